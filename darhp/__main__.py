@@ -1,0 +1,3 @@
+from darhp.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,80 @@
+"""``darhp`` command-line dispatcher.
+
+Every subcommand lives in its own module exposing ``add_arguments(parser)`` and
+``main(args) -> int``; the module is imported only when that subcommand runs, so the
+product (``run``) never loads the simulator, and ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Any
+
+# (command path, module, one-line help)
+COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
+    (("run",), "service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
+    (("demo",), "sim.demo", "simulated vehicle + world + service in one command, with a report"),
+    (("evaluate",), "sim.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
+    (("record",), "comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
+    (("replay",), "comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
+    (("sim", "vehicle"), "sim.vehicle_main", "PX4-compatible simulated quadrotor over MAVLink/UDP"),
+    (("sim", "world"), "sim.world_main", "publish the simulated actor and clouds over zenoh"),
+    (("bench", "replan"), "darhp.bench_replan", "time a full DA-RHP replan (JSON)"),
+    (("bench", "dag"), "darhp.bench_dag", "layered DAG search vs networkx / scipy (JSON)"),
+    (("bench", "comms"), "comms.bench", "decode/validate and zenoh latency (JSON)"),
+    (("bench", "service"), "service.bench", "setpoint jitter while replanning (JSON)"),
+]
+
+
+def _find_command(argv: list[str]) -> tuple[tuple[str, ...], str] | None:
+    """The (path, module) whose command words lead the positional arguments."""
+    words = [a for a in argv if not a.startswith("-")][:2]
+    for path, module, _ in COMMANDS:
+        if tuple(words[: len(path)]) == path:
+            return path, module
+    return None
+
+
+def _build_parser(selected: tuple[str, ...] | None) -> tuple[argparse.ArgumentParser, argparse.ArgumentParser | None]:
+    parser = argparse.ArgumentParser(prog="darhp", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    groups: dict[str, Any] = {}
+    chosen = None
+    for path, module, help_text in COMMANDS:
+        sub = top
+        if len(path) == 2:
+            if path[0] not in groups:
+                gp = top.add_parser(path[0], help=f"{path[0]} subcommands")
+                groups[path[0]] = gp.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
+            sub = groups[path[0]]
+        p = sub.add_parser(path[-1], help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        if path == selected:
+            chosen = p
+    return parser, chosen
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    found = _find_command(argv)
+    parser, chosen = _build_parser(found[0] if found else None)
+    module = None
+    if found is not None and chosen is not None:
+        module = importlib.import_module(found[1])
+        module.add_arguments(chosen)
+    args = parser.parse_args(argv)
+    if module is None:  # unreachable: argparse exits on an unknown command
+        parser.print_help()
+        return 2
+    level = logging.WARNING if args.quiet else (logging.INFO if args.verbose < 2 else logging.DEBUG)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
+    return int(module.main(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
