@@ -113,3 +113,47 @@ class Pose:
         """Map body-frame points (N, 3) into the world frame (N, 3)."""
         pts = np.asarray(points_body)
         return pts @ self.rotation.T.astype(pts.dtype, copy=False) + self.p_enu_m.astype(pts.dtype, copy=False)
+
+
+@dataclass(frozen=True, slots=True)
+class StampedPose:
+    """An observed actor pose.
+
+    Attributes
+    ----------
+    stamp_s : float, time of the observation in seconds (the clock of the inputs: ROS
+        header stamp for zenoh inputs, sim time in simulation).
+    pose : Pose, actor body -> ENU map.
+    """
+
+    stamp_s: float
+    pose: Pose
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.stamp_s):
+            raise InputError(f"observation stamp {self.stamp_s} is not finite")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """The drone's state in the ENU map frame (converted from PX4 NED by ``frames.MapFrame``).
+
+    Attributes
+    ----------
+    p_enu_m : (3,) position, metres.
+    v_enu_m_s : (3,) velocity, m/s.
+    a_enu_m_s2 : (3,) acceleration, m/s^2 (zeros if unknown).
+    yaw_rad : heading of the body x axis, ENU (CCW from east).
+    """
+
+    p_enu_m: np.ndarray
+    v_enu_m_s: np.ndarray
+    a_enu_m_s2: np.ndarray
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p_enu_m", _as_vec("vehicle position", self.p_enu_m, 3))
+        object.__setattr__(self, "v_enu_m_s", _as_vec("vehicle velocity", self.v_enu_m_s, 3))
+        object.__setattr__(self, "a_enu_m_s2", _as_vec("vehicle acceleration", self.a_enu_m_s2, 3))
+        if not np.isfinite(self.yaw_rad):
+            raise InputError("vehicle yaw is not finite")
