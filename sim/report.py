@@ -58,11 +58,27 @@ def draw_boxes(
             x, y, w, bh = (int(round(float(v))) for v in box)
             cv2.rectangle(img, (x, y), (x + w - 1, y + bh - 1), colour, 1 if name != "truth" else 2)
         if legend:
-            cv2.putText(img, name, (4, h - 6 - int(12 * i * scale * 2.2)), cv2.FONT_HERSHEY_SIMPLEX,
-                        scale, colour, 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                name,
+                (4, h - 6 - int(12 * i * scale * 2.2)),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                scale,
+                colour,
+                1,
+                cv2.LINE_AA,
+            )
     if caption:
-        cv2.putText(img, caption, (4, int(14 * scale * 2)), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            caption,
+            (4, int(14 * scale * 2)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            scale,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     return img
 
 
@@ -95,11 +111,15 @@ def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> int
                 img = np.pad(img, ((0, img.shape[0] % 2), (0, img.shape[1] % 2), (0, 0)))
             if writer is None:
                 size = (img.shape[1], img.shape[0])
-                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
+                writer = cv2.VideoWriter(
+                    str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size
+                )
                 if not writer.isOpened():
                     raise ReportError(f"cannot open an mp4v video writer for {path}")
             elif (img.shape[1], img.shape[0]) != size:
-                raise ValueError(f"frame {n} has size {img.shape[1]}x{img.shape[0]}; expected {size}")
+                raise ValueError(
+                    f"frame {n} has size {img.shape[1]}x{img.shape[0]}; expected {size}"
+                )
             writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             n += 1
     finally:
@@ -143,8 +163,15 @@ def plot_topdown(
             idx = np.random.default_rng(seed).choice(len(xyz), max_points, replace=False)
         idx = idx[np.argsort(xyz[idx, 2])]
         colours = None if background_rgb is None else np.asarray(background_rgb)[idx] / 255.0
-        ax.scatter(xyz[idx, 0], xyz[idx, 1], s=1.0, c=colours if colours is not None else "0.7",
-                   marker="s", linewidths=0, rasterized=True)
+        ax.scatter(
+            xyz[idx, 0],
+            xyz[idx, 1],
+            s=1.0,
+            c=colours if colours is not None else "0.7",
+            marker="s",
+            linewidths=0,
+            rasterized=True,
+        )
     styles = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:cyan"]
     if actor_enu_m is not None and len(actor_enu_m):
         a = np.asarray(actor_enu_m)
@@ -271,6 +298,9 @@ def text_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], digits: in
     """A plain aligned text table for the terminal."""
     cells = [list(headers)] + [[fmt(c, digits) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    lines = ["  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    lines = [
+        "  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths)))
+        for r in cells
+    ]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)

@@ -129,7 +129,9 @@ class OpenCvTracker:
             ok, box = self._tracker.update(img)  # type: ignore[attr-defined]
         except cv2.error as exc:
             self.errors += 1
-            log.warning("%s tracker failed and stops: %s", self.name, str(exc).strip().splitlines()[-1])
+            log.warning(
+                "%s tracker failed and stops: %s", self.name, str(exc).strip().splitlines()[-1]
+            )
             self._tracker = None
             return None
         if not ok:
@@ -174,7 +176,9 @@ def _valid_mask(hsv: np.ndarray, p: ColorModelParams) -> np.ndarray:
     return cv2.inRange(hsv, lo, hi)
 
 
-def _ratio_histogram(hsv: np.ndarray, box: tuple[int, int, int, int], p: ColorModelParams) -> np.ndarray:
+def _ratio_histogram(
+    hsv: np.ndarray, box: tuple[int, int, int, int], p: ColorModelParams
+) -> np.ndarray:
     """Object/background likelihood ratio histogram scaled to 0..255.
 
     The ratio (object density over image density) suppresses colours that are common in
@@ -228,7 +232,13 @@ class CamShiftTracker:
         img = _check_rgb(rgb)
         prob = _backproject(_hsv(img), self._hist)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 1.0)
-        if prob[self._window[1] : self._window[1] + self._window[3], self._window[0] : self._window[0] + self._window[2]].sum() == 0:
+        if (
+            prob[
+                self._window[1] : self._window[1] + self._window[3],
+                self._window[0] : self._window[0] + self._window[2],
+            ].sum()
+            == 0
+        ):
             # CamShift degenerates on an empty window; report the target lost this frame
             return None
         _, window = cv2.CamShift(prob, self._window, crit)
@@ -271,7 +281,10 @@ class ColorDetector:
         k = int(np.argmax(areas)) + 1
         if stats[k, cv2.CC_STAT_AREA] < self.params.min_blob_px:
             return None
-        x, y, w, h = (float(stats[k, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        x, y, w, h = (
+            float(stats[k, i])
+            for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
+        )
         return (x, y, w, h)
 
 

@@ -41,11 +41,20 @@ def test_plots_and_tables(tmp_path):
     xyz = np.random.default_rng(0).uniform(-5, 5, (500, 3))
     rgb = np.random.default_rng(1).integers(0, 255, (500, 3), dtype=np.uint8)
     files = [
-        report.plot_topdown(tmp_path / "top.png", {"a": p, "b": p + 1}, background_xyz=xyz,
-                            background_rgb=rgb, actor_enu_m=p * 0.5),
+        report.plot_topdown(
+            tmp_path / "top.png",
+            {"a": p, "b": p + 1},
+            background_xyz=xyz,
+            background_rgb=rgb,
+            actor_enu_m=p * 0.5,
+        ),
         report.plot_series(tmp_path / "s.png", {"x": (t, t)}, ylabel="v", title="t"),
-        report.plot_panels(tmp_path / "p.png", {"KCF": {"a": (t, t)}, "MIL": {"a": (t, t)}, "CSRT": {}},
-                           ylabel="iou", title="iou"),
+        report.plot_panels(
+            tmp_path / "p.png",
+            {"KCF": {"a": (t, t)}, "MIL": {"a": (t, t)}, "CSRT": {}},
+            ylabel="iou",
+            title="iou",
+        ),
     ]
     for f in files:
         assert f.stat().st_size > 1000

@@ -32,8 +32,12 @@ def test_iou_analytic_values():
 def test_iou_matches_pixel_count():
     rng = np.random.default_rng(1)
     for _ in range(50):
-        a = tuple(int(v) for v in rng.integers(0, 30, 2)) + tuple(int(v) for v in rng.integers(1, 20, 2))
-        b = tuple(int(v) for v in rng.integers(0, 30, 2)) + tuple(int(v) for v in rng.integers(1, 20, 2))
+        a = tuple(int(v) for v in rng.integers(0, 30, 2)) + tuple(
+            int(v) for v in rng.integers(1, 20, 2)
+        )
+        b = tuple(int(v) for v in rng.integers(0, 30, 2)) + tuple(
+            int(v) for v in rng.integers(1, 20, 2)
+        )
         ma = np.zeros((60, 60), bool)
         mb = np.zeros((60, 60), bool)
         ma[a[1] : a[1] + a[3], a[0] : a[0] + a[2]] = True
