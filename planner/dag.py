@@ -1,0 +1,161 @@
+"""Layered-DAG viewpoint search (paper section IV-A, "Computation of optimal viewpoints").
+
+The graph has a root (the chaser's current position, layer 0) and one layer of candidate
+viewpoints per prediction step. An edge joins node ``j`` of layer ``i-1`` to node ``k`` of
+layer ``i`` iff their distance is at most ``r_max``; its weight is that distance plus
+``weight * node_costs[i][k]`` (the paper's w_i = ||x_{i-1} - x_i|| + lambda L(x_i|T_i)).
+
+The layer order *is* a topological order (paper eq. for S_T), so no DFS/topological sort
+is run: one dynamic-programming relaxation per layer, vectorised as an (n_{i-1}, n_i)
+distance matrix, computes the cheapest path to every node. Nodes that cannot be reached
+from the root keep an infinite cost and are pruned from the next relaxation; if a whole
+layer becomes unreachable, :class:`~planner.errors.NoFeasiblePath` names it.
+
+Ties between equal-cost predecessors or end nodes go to the lowest index (``argmin``), so
+the result is deterministic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, NoFeasiblePath
+
+__all__ = ["DagResult", "shortest_path"]
+
+
+@dataclass(frozen=True, slots=True)
+class DagResult:
+    """Optimal viewpoint sequence through the layered DAG.
+
+    Attributes
+    ----------
+    indices : tuple[int, ...]
+        Chosen node index in each layer, ``len(indices) == len(layers)``.
+    cost : float
+        Total path cost: sum of edge lengths (m) plus ``weight`` times the chosen nodes' costs.
+    points : np.ndarray, shape (N, 3)
+        The chosen viewpoints, ENU metres (row ``i`` is ``layers[i][indices[i]]``).
+    reachable_counts : tuple[int, ...]
+        How many nodes of each layer are reachable from the root within ``r_max`` hops.
+    """
+
+    indices: tuple[int, ...]
+    cost: float
+    points: np.ndarray
+    reachable_counts: tuple[int, ...]
+
+
+def _check_inputs(
+    root: np.ndarray,
+    layers: Sequence[np.ndarray],
+    node_costs: Sequence[np.ndarray],
+    r_max: float,
+    weight: float,
+) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    root_a = np.asarray(root, dtype=np.float64)
+    if root_a.shape != (3,):
+        raise InputError(f"root has shape {root_a.shape}; expected (3,) ENU metres")
+    if not np.all(np.isfinite(root_a)):
+        raise InputError(f"root contains NaN or inf: {root_a}")
+    if len(layers) == 0:
+        raise InputError("layers is empty; expected at least one layer of candidate viewpoints")
+    if len(node_costs) != len(layers):
+        raise InputError(f"got {len(layers)} layers but {len(node_costs)} node_costs arrays; expected one per layer")
+    if not np.isfinite(r_max) or r_max <= 0:
+        raise InputError(f"r_max must be a positive finite distance in metres, got {r_max!r}")
+    if not np.isfinite(weight) or weight < 0:
+        raise InputError(f"weight must be finite and >= 0, got {weight!r}")
+    pts_out: list[np.ndarray] = []
+    cost_out: list[np.ndarray] = []
+    for i, (pts, cst) in enumerate(zip(layers, node_costs)):
+        p = np.asarray(pts, dtype=np.float64)
+        c = np.asarray(cst, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise InputError(f"layers[{i}] has shape {p.shape}; expected (n_i, 3) ENU metres")
+        if c.shape != (p.shape[0],):
+            raise InputError(f"node_costs[{i}] has shape {c.shape}; expected ({p.shape[0]},) to match layers[{i}]")
+        if not np.all(np.isfinite(p)):
+            raise InputError(f"layers[{i}] contains NaN or inf")
+        if not np.all(np.isfinite(c)):
+            raise InputError(f"node_costs[{i}] contains NaN or inf")
+        if np.any(c < 0):
+            raise InputError(f"node_costs[{i}] has negative entries (min {c.min():.3g}); costs must be >= 0")
+        pts_out.append(p)
+        cost_out.append(c)
+    return root_a, pts_out, cost_out
+
+
+def shortest_path(
+    root: np.ndarray,
+    layers: Sequence[np.ndarray],
+    node_costs: Sequence[np.ndarray],
+    r_max: float,
+    weight: float,
+) -> DagResult:
+    """Cheapest root-to-last-layer viewpoint sequence in the layered DAG.
+
+    Parameters
+    ----------
+    root : np.ndarray, shape (3,)
+        Chaser position at t_0, ENU metres (layer 0, the single source).
+    layers : sequence of np.ndarray, each shape (n_i, 3)
+        Candidate viewpoints of prediction steps 1..N, ENU metres. ``n_i`` may differ.
+    node_costs : sequence of np.ndarray, each shape (n_i,)
+        Non-negative detectability cost L(x | T_i) of every candidate.
+    r_max : float
+        Maximum distance (m) between consecutive viewpoints; an edge exists iff
+        ``||x_{i-1} - x_i|| <= r_max``.
+    weight : float
+        lambda >= 0, importance of the detectability cost against travel distance.
+
+    Returns
+    -------
+    DagResult
+
+    Raises
+    ------
+    InputError
+        Malformed shapes, NaN/inf, negative costs, ``r_max <= 0`` or ``weight < 0``.
+    NoFeasiblePath
+        Some layer has no node within ``r_max`` of a reachable node of the previous layer
+        (the message names the layer and the nearest miss).
+    """
+    root_a, pts, costs = _check_inputs(root, layers, node_costs, r_max, weight)
+    r2 = float(r_max) ** 2
+    prev_pts = root_a[None, :]
+    prev_cost = np.zeros(1)
+    back: list[np.ndarray] = []  # back[i][k]: predecessor index (in layer i-1) of node k in layer i
+    reach: list[int] = []
+    for i, (p, c) in enumerate(zip(pts, costs)):
+        if p.shape[0] == 0:
+            raise NoFeasiblePath(f"layer {i + 1} of {len(pts)} has no candidate viewpoints")
+        alive = np.flatnonzero(np.isfinite(prev_cost))  # prune unreachable predecessors
+        diff = prev_pts[alive, None, :] - p[None, :, :]  # (n_alive, n_i, 3)
+        d2 = np.einsum("ijk,ijk->ij", diff, diff)
+        total = np.where(d2 <= r2, prev_cost[alive, None] + np.sqrt(d2), np.inf)
+        best = np.argmin(total, axis=0)  # (n_i,) position within `alive`
+        new_cost = total[best, np.arange(p.shape[0])]
+        if not np.any(np.isfinite(new_cost)):
+            nearest = float(np.sqrt(d2.min()))
+            raise NoFeasiblePath(
+                f"layer {i + 1} of {len(pts)} is unreachable: its nearest candidate is {nearest:.3f} m "
+                f"from a reachable node of layer {i}, more than r_max = {r_max:.3f} m"
+            )
+        new_cost = new_cost + weight * c  # node cost is added on the edge into the node
+        back.append(alive[best])
+        reach.append(int(np.count_nonzero(np.isfinite(new_cost))))
+        prev_pts, prev_cost = p, new_cost
+    k = int(np.argmin(prev_cost))
+    total_cost = float(prev_cost[k])
+    idx = [k]
+    for i in range(len(pts) - 1, 0, -1):
+        k = int(back[i][k])
+        idx.append(k)
+    idx.reverse()
+    points = np.stack([pts[i][j] for i, j in enumerate(idx)])
+    points.setflags(write=False)
+    return DagResult(indices=tuple(idx), cost=total_cost, points=points, reachable_counts=tuple(reach))

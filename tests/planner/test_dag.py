@@ -1,0 +1,182 @@
+"""planner.dag: layered DAG search against brute-force enumeration."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from planner.dag import shortest_path
+from planner.errors import InputError, NoFeasiblePath
+
+
+def brute_force(root, layers, costs, r_max, weight):
+    """Minimum cost over every sequence (one node per layer) and the set of optimal sequences.
+
+    Feasibility uses the same squared-distance test as the DP (documented in planner.dag) so
+    that lattice instances with edges of length exactly r_max are decided identically.
+    """
+    best = np.inf
+    best_seqs = []
+    for seq in itertools.product(*(range(len(p)) for p in layers)):
+        prev = np.asarray(root, float)
+        total = 0.0
+        ok = True
+        for i, j in enumerate(seq):
+            q = layers[i][j]
+            d2 = float(np.sum((prev - q) ** 2))
+            if d2 > r_max**2:
+                ok = False
+                break
+            total += np.sqrt(d2) + weight * costs[i][j]
+            prev = q
+        if not ok:
+            continue
+        if total < best - 1e-12:
+            best, best_seqs = total, [seq]
+        elif abs(total - best) <= 1e-12:
+            best_seqs.append(seq)
+    return best, best_seqs
+
+
+def path_cost(root, layers, costs, weight, seq):
+    pts = [np.asarray(root, float)] + [layers[i][j] for i, j in enumerate(seq)]
+    return sum(np.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(seq))) + weight * sum(
+        costs[i][j] for i, j in enumerate(seq)
+    )
+
+
+def random_instance(rng, n_layers, max_nodes, spread):
+    root = rng.uniform(-1, 1, 3)
+    layers, costs = [], []
+    centre = root.copy()
+    for _ in range(n_layers):
+        centre = centre + rng.normal(0, 1.5, 3)
+        n = int(rng.integers(1, max_nodes + 1))
+        layers.append(centre + rng.uniform(-spread, spread, (n, 3)))
+        costs.append(rng.uniform(0, 1, n))
+    return root, layers, costs
+
+
+def test_matches_brute_force_on_random_instances():
+    rng = np.random.default_rng(1234)
+    n_feasible = n_infeasible = 0
+    for _ in range(300):
+        n_layers = int(rng.integers(1, 5))
+        root, layers, costs = random_instance(rng, n_layers, 5, 2.0)
+        r_max = float(rng.uniform(1.0, 6.0))
+        weight = float(rng.choice([0.0, 0.5, 20.0]))
+        best, seqs = brute_force(root, layers, costs, r_max, weight)
+        if not np.isfinite(best):
+            n_infeasible += 1
+            with pytest.raises(NoFeasiblePath, match="layer"):
+                shortest_path(root, layers, costs, r_max, weight)
+            continue
+        n_feasible += 1
+        res = shortest_path(root, layers, costs, r_max, weight)
+        # 1e-9: both sum the same few float64 terms in different orders.
+        assert res.cost == pytest.approx(best, abs=1e-9)
+        assert res.indices in seqs
+        assert path_cost(root, layers, costs, weight, res.indices) == pytest.approx(res.cost, abs=1e-9)
+        np.testing.assert_array_equal(res.points, np.stack([layers[i][j] for i, j in enumerate(res.indices)]))
+        assert len(res.indices) == len(layers)
+    # the generator must really exercise both outcomes
+    assert n_feasible > 100 and n_infeasible > 20
+
+
+def test_ties_on_a_lattice_are_optimal_and_deterministic():
+    """Integer lattice points: many equal-cost paths and edges of length exactly r_max."""
+    rng = np.random.default_rng(7)
+    for _ in range(100):
+        root = np.zeros(3)
+        layers = [rng.integers(-2, 3, (int(rng.integers(1, 6)), 3)).astype(float) for _ in range(3)]
+        costs = [rng.integers(0, 2, len(p)).astype(float) for p in layers]
+        r_max = float(rng.integers(1, 4))
+        best, seqs = brute_force(root, layers, costs, r_max, 1.0)
+        if not np.isfinite(best):
+            with pytest.raises(NoFeasiblePath):
+                shortest_path(root, layers, costs, r_max, 1.0)
+            continue
+        res = shortest_path(root, layers, costs, r_max, 1.0)
+        assert res.cost == pytest.approx(best, abs=1e-9)
+        assert res.indices in seqs
+        assert shortest_path(root, layers, costs, r_max, 1.0).indices == res.indices
+
+
+def test_edge_of_length_exactly_r_max_exists():
+    res = shortest_path(np.zeros(3), [np.array([[3.0, 4.0, 0.0]])], [np.zeros(1)], 5.0, 1.0)
+    assert res.cost == 5.0 and res.indices == (0,)
+    with pytest.raises(NoFeasiblePath, match="layer 1 of 1 is unreachable"):
+        shortest_path(np.zeros(3), [np.array([[3.0, 4.0, 0.0]])], [np.zeros(1)], 4.999, 1.0)
+
+
+def test_detectability_weight_trades_against_distance():
+    # near node costs 1, far node (2 m further) costs 0: lambda decides
+    layer = np.array([[1.0, 0, 0], [3.0, 0, 0]])
+    cost = np.array([1.0, 0.0])
+    assert shortest_path(np.zeros(3), [layer], [cost], 10.0, 1.0).indices == (0,)
+    assert shortest_path(np.zeros(3), [layer], [cost], 10.0, 3.0).indices == (1,)
+
+
+def test_unreachable_nodes_are_pruned_not_used():
+    # layer 1: node 0 reachable, node 1 far away (unreachable) but would be a perfect bridge
+    layers = [np.array([[1.0, 0, 0], [50.0, 0, 0]]), np.array([[2.0, 0, 0], [51.0, 0, 0]])]
+    costs = [np.array([0.0, 0.0]), np.array([5.0, 0.0])]
+    res = shortest_path(np.zeros(3), layers, costs, 2.0, 1.0)
+    assert res.indices == (0, 0)
+    assert res.reachable_counts == (1, 1)
+    assert res.cost == pytest.approx(2.0 + 5.0)
+
+
+def test_error_names_the_layer_that_became_unreachable():
+    layers = [np.array([[1.0, 0, 0]]), np.array([[2.0, 0, 0]]), np.array([[10.0, 0, 0]])]
+    costs = [np.zeros(1)] * 3
+    with pytest.raises(NoFeasiblePath, match=r"layer 3 of 3 is unreachable.*8\.000 m"):
+        shortest_path(np.zeros(3), layers, costs, 2.0, 1.0)
+    with pytest.raises(NoFeasiblePath, match="layer 2 of 2 has no candidate"):
+        shortest_path(np.zeros(3), [np.ones((1, 3)), np.zeros((0, 3))], [np.zeros(1), np.zeros(0)], 2.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"root": np.zeros(2)}, r"root has shape \(2,\)"),
+        ({"root": np.array([0.0, np.nan, 0.0])}, "root contains NaN"),
+        ({"layers": []}, "layers is empty"),
+        ({"layers": [np.zeros((2, 2))]}, r"layers\[0\] has shape \(2, 2\)"),
+        ({"layers": [np.array([[0.0, 0.0, np.inf], [0, 0, 0]])]}, r"layers\[0\] contains NaN"),
+        ({"node_costs": [np.zeros(3)]}, r"node_costs\[0\] has shape \(3,\)"),
+        ({"node_costs": [np.array([0.0, -1.0])]}, "negative"),
+        ({"node_costs": [np.array([0.0, np.nan])]}, r"node_costs\[0\] contains NaN"),
+        ({"node_costs": []}, "one per layer"),
+        ({"r_max": 0.0}, "r_max must be a positive"),
+        ({"r_max": float("nan")}, "r_max must be a positive"),
+        ({"weight": -1.0}, "weight must be finite and >= 0"),
+    ],
+)
+def test_input_validation(kwargs, match):
+    args = {
+        "root": np.zeros(3),
+        "layers": [np.array([[1.0, 0, 0], [0, 1.0, 0]])],
+        "node_costs": [np.array([0.0, 1.0])],
+        "r_max": 2.0,
+        "weight": 1.0,
+    }
+    args.update(kwargs)
+    with pytest.raises(InputError, match=match):
+        shortest_path(**args)
+
+
+def test_paper_sized_instance():
+    """8 viewpoints x 4 layers on view spheres of radius 5 m around a moving actor."""
+    rng = np.random.default_rng(3)
+    az = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    ring = np.stack([5 * np.cos(az), 5 * np.sin(az), np.full(8, 2.0)], axis=1)
+    layers = [ring + np.array([1.5 * (i + 1), 0.0, 0.0]) for i in range(4)]
+    costs = [rng.uniform(0, 1, 8) for _ in range(4)]
+    root = np.array([-5.0, 0.0, 2.0])
+    best, seqs = brute_force(root, layers, costs, 6.0, 20.0)
+    res = shortest_path(root, layers, costs, 6.0, 20.0)
+    assert res.cost == pytest.approx(best, abs=1e-9) and res.indices in seqs
+    assert not res.points.flags.writeable
