@@ -1,0 +1,226 @@
+"""The one adapter to ProxSuite's dense ProxQP solver.
+
+Problem form (ProxQP's)::
+
+    minimise    1/2 x^T H x + g^T x
+    subject to  A x = b,   l <= C x <= u
+
+:func:`solve_qp` maps ProxSuite's ``QPSolverOutput`` to plain status strings (see
+:data:`STATUS_NAMES`) and reports ``ok`` only for a solved problem with a finite solution,
+so a failed solve is never mistaken for a trajectory. Note that ProxQP's infeasibility
+detection is weak on some infeasible problems: it then runs to ``max_iter`` and reports
+``"max_iter_reached"`` (still ``ok=False``); keep ``max_iter`` modest in real-time use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from proxsuite import proxqp
+
+from .errors import InputError
+
+__all__ = ["STATUS_NAMES", "QpProblem", "QpSolution", "solve_qp"]
+
+#: ProxSuite status -> our status string.
+STATUS_NAMES: dict[proxqp.QPSolverOutput, str] = {
+    proxqp.PROXQP_SOLVED: "solved",
+    proxqp.PROXQP_MAX_ITER_REACHED: "max_iter_reached",
+    proxqp.PROXQP_PRIMAL_INFEASIBLE: "primal_infeasible",
+    proxqp.PROXQP_DUAL_INFEASIBLE: "dual_infeasible",
+    proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "solved_closest_primal_feasible",
+    proxqp.PROXQP_NOT_RUN: "not_run",
+}
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, slots=True)
+class QpProblem:
+    """A dense convex QP in ProxQP form (see module docstring).
+
+    Attributes
+    ----------
+    H : np.ndarray, shape (n, n)
+        Symmetric positive semi-definite Hessian.
+    g : np.ndarray, shape (n,)
+    A : np.ndarray, shape (n_eq, n)
+    b : np.ndarray, shape (n_eq,)
+    C : np.ndarray, shape (n_in, n)
+    l, u : np.ndarray, shape (n_in,)
+        Lower/upper bounds of ``C x``; use +-inf for a one-sided row.
+    """
+
+    H: np.ndarray
+    g: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    C: np.ndarray
+    l: np.ndarray  # noqa: E741 - ProxQP's name
+    u: np.ndarray
+
+    def __post_init__(self) -> None:
+        arrays = {k: np.array(getattr(self, k), dtype=np.float64) for k in ("H", "g", "A", "b", "C", "l", "u")}
+        for k in ("g", "b", "l"):
+            if arrays[k].ndim != 1:
+                raise InputError(f"QP vector {k} has shape {arrays[k].shape}; expected 1-D")
+        n, n_eq, n_in = arrays["g"].shape[0], arrays["b"].shape[0], arrays["l"].shape[0]
+        expected = {"H": (n, n), "A": (n_eq, n), "C": (n_in, n), "u": (n_in,)}
+        for k, shape in expected.items():
+            if arrays[k].shape != shape:
+                raise InputError(f"QP matrix {k} has shape {arrays[k].shape}; expected {shape}")
+        for k in ("H", "g", "A", "b", "C"):
+            if not np.all(np.isfinite(arrays[k])):
+                raise InputError(f"QP matrix {k} contains NaN or inf")
+        if np.any(np.isnan(arrays["l"])) or np.any(np.isnan(arrays["u"])):
+            raise InputError("QP bounds l/u contain NaN (use +-inf for a missing side)")
+        H = arrays["H"]
+        scale = max(1.0, float(np.abs(H).max(initial=0.0)))
+        if not np.allclose(H, H.T, rtol=0.0, atol=1e-10 * scale):
+            raise InputError("QP Hessian H is not symmetric")
+        for k, a in arrays.items():
+            object.__setattr__(self, k, _ro(a))
+
+    @property
+    def n(self) -> int:
+        """Number of variables."""
+        return int(self.g.shape[0])
+
+    def objective(self, x: np.ndarray) -> float:
+        """``1/2 x^T H x + g^T x``."""
+        return float(0.5 * x @ self.H @ x + self.g @ x)
+
+    def violation(self, x: np.ndarray) -> float:
+        """Largest absolute violation of the equality and inequality constraints at ``x``."""
+        eq = float(np.max(np.abs(self.A @ x - self.b), initial=0.0))
+        cx = self.C @ x
+        ineq = float(np.max(np.maximum(self.l - cx, cx - self.u), initial=0.0))
+        return max(eq, ineq, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class QpSolution:
+    """What the solver returned.
+
+    Attributes
+    ----------
+    status : str
+        One of :data:`STATUS_NAMES` values, or ``"non_finite"`` if the solver returned NaN/inf.
+    ok : bool
+        ``status == "solved"`` and ``x`` is finite.
+    x : np.ndarray, shape (n,)
+        Primal solution (meaningless unless ``ok``).
+    y : np.ndarray, shape (n_eq,)
+        Equality multipliers.
+    z : np.ndarray, shape (n_in,)
+        Inequality multipliers.
+    iterations : int
+    objective : float
+        ``1/2 x^T H x + g^T x`` at ``x``.
+    primal_residual : float
+        Largest constraint violation at ``x``, recomputed here (not ProxQP's scaled value).
+    """
+
+    status: str
+    ok: bool
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    iterations: int
+    objective: float
+    primal_residual: float
+
+
+# ProxQP treats |bound| >= 1e20 as infinite.
+_PROXQP_INF = 1e20
+
+
+def solve_qp(
+    problem: QpProblem,
+    *,
+    x0: np.ndarray | None = None,
+    eps_abs: float = 1e-8,
+    eps_rel: float = 0.0,
+    max_iter: int = 1000,
+    eps_infeasible: float = 1e-8,
+) -> QpSolution:
+    """Solve ``problem`` with ProxSuite's dense ProxQP.
+
+    Parameters
+    ----------
+    problem : QpProblem
+    x0 : np.ndarray, shape (n,), optional
+        Primal warm start (e.g. the previous plan resampled); without it ProxQP starts from
+        the equality-constrained initial guess.
+    eps_abs, eps_rel : float
+        ProxQP's absolute/relative stopping tolerances.
+    max_iter : int
+        Iteration cap; reaching it gives status ``"max_iter_reached"``.
+    eps_infeasible : float
+        ProxQP's primal/dual infeasibility thresholds. Its default (1e-4) declared a feasible,
+        velocity-limited spline QP of ours "primal infeasible"; 1e-8 solved it. Smaller values
+        make true infeasibility slower to detect (then ``max_iter`` ends the solve).
+
+    Returns
+    -------
+    QpSolution
+        Never raises on solver failure: check ``.ok`` / ``.status``.
+    """
+    if eps_abs <= 0 or eps_rel < 0 or max_iter < 1 or eps_infeasible <= 0:
+        raise InputError(
+            f"bad solver settings eps_abs={eps_abs}, eps_rel={eps_rel}, max_iter={max_iter}, "
+            f"eps_infeasible={eps_infeasible}"
+        )
+    p = problem
+    n_eq, n_in = p.b.shape[0], p.l.shape[0]
+    l_ = np.clip(p.l, -_PROXQP_INF, _PROXQP_INF)
+    u_ = np.clip(p.u, -_PROXQP_INF, _PROXQP_INF)
+    solver = proxqp.dense.QP(p.n, n_eq, n_in)
+    st = solver.settings
+    st.eps_abs = eps_abs
+    st.eps_rel = eps_rel
+    st.max_iter = max_iter
+    st.eps_primal_inf = eps_infeasible
+    st.eps_dual_inf = eps_infeasible
+    st.verbose = False
+    solver.init(
+        p.H,
+        p.g,
+        p.A if n_eq else None,
+        p.b if n_eq else None,
+        p.C if n_in else None,
+        l_ if n_in else None,
+        u_ if n_in else None,
+    )
+    if x0 is not None:
+        x0a = np.asarray(x0, dtype=np.float64)
+        if x0a.shape != (p.n,) or not np.all(np.isfinite(x0a)):
+            raise InputError(f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({p.n},) finite")
+        st.initial_guess = proxqp.WARM_START
+        solver.solve(x0a, np.zeros(n_eq), np.zeros(n_in))
+    else:
+        st.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        solver.solve()
+    res = solver.results
+    x = np.array(res.x, dtype=np.float64)
+    y = np.array(res.y, dtype=np.float64) if n_eq else np.zeros(0)
+    z = np.array(res.z, dtype=np.float64) if n_in else np.zeros(0)
+    status = STATUS_NAMES.get(res.info.status, f"unknown:{res.info.status}")
+    finite = bool(np.all(np.isfinite(x)))
+    if not finite:
+        status = "non_finite"
+    viol = p.violation(x) if finite else float("inf")
+    return QpSolution(
+        status=status,
+        ok=status == "solved",
+        x=_ro(x),
+        y=_ro(y),
+        z=_ro(z),
+        iterations=int(res.info.iter),
+        objective=p.objective(x) if finite else float("nan"),
+        primal_residual=viol,
+    )

@@ -1,0 +1,556 @@
+"""Smooth, dynamically feasible chase trajectory through the DAG's viewpoints (paper IV-B).
+
+Given knot times ``t_0 < ... < t_N``, viewpoints ``w_1..w_N`` (one per knot after t_0) and
+the vehicle's state at t_0, find a piecewise polynomial x(t) (degree ``order``, one piece per
+``[t_i, t_{i+1}]``, in *local* time ``tau = t - t_i`` for conditioning) minimising::
+
+    integral_{t_0}^{t_N} ||x'''(t)||^2 dt  +  rho * sum_i ||x(t_i) - w_i||^2
+
+subject to x(t_0) = p0, x'(t_0) = v0, x''(t_0) = a0, continuity of derivatives 0..C at the
+interior knots, and optionally |x'_k| <= v_max_k, |x''_k| <= a_max_k (per axis k) and
+z >= z_min at ``samples_per_segment`` sample points in each segment.
+
+Choices
+-------
+- **C4 continuity with order 5 (default).** For the paper's problem (no limits) the
+  Euler-Lagrange equation gives x^(6) = 0 between knots and continuity of x..x'''' at each
+  knot (only x^(5) jumps, by the waypoint "force" rho (x(t_i) - w_i)). So the exact
+  minimiser over *all* smooth functions is a C4 piecewise quintic: with order 5 and C4 the
+  QP loses nothing, and the setpoint's jerk is continuous. ``continuity`` can be lowered
+  (down to 2) to give the inequality constraints more freedom.
+- **One QP per axis.** Cost and constraints do not couple x, y and z (limits are per axis,
+  the altitude bound only touches z), so the joint Hessian is block diagonal and the joint
+  problem is exactly three independent QPs of ``N * (order + 1)`` variables. Solving them
+  separately is cheaper (3 n^3 instead of 27 n^3 for a dense factorisation) and reports
+  which axis failed.
+- **Limits at samples.** Samples are at ``tau = T_i * s / S`` for ``s = 1..S`` (never at t_0,
+  where the state is fixed by the vehicle: a vehicle already over a limit must not make the
+  QP infeasible). Between samples a limit may be exceeded slightly.
+
+Beyond its time range, :class:`PolyTrajectory` holds safely (see its docstring).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from math import factorial
+
+import numpy as np
+
+from .errors import InputError
+from .qp import QpProblem, QpSolution, solve_qp
+
+__all__ = [
+    "PolyTrajectory",
+    "SmoothResult",
+    "SmoothingParams",
+    "build_spline_qp",
+    "jerk_cost_matrix",
+    "smooth",
+    "smooth_with_params",
+]
+
+AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothingParams:
+    """Configuration of the smoothing QP (TOML table ``[planner.smoothing]``).
+
+    Attributes
+    ----------
+    order : int
+        Polynomial degree per segment (>= 3).
+    continuity : int
+        Highest derivative continuous at interior knots (2 <= continuity <= order - 1).
+    rho : float
+        Waypoint weight, units 1/s^5 (the jerk integral is m^2/s^5, the waypoint term m^2).
+        With 1 s segments, rho = 1000 keeps the curve within a few centimetres to decimetres of
+        the viewpoints for typical chase manoeuvres.
+    v_max_m_s : float or None
+        Per-axis speed limit |v_k| at the samples (None: unconstrained).
+    a_max_m_s2 : float or None
+        Per-axis acceleration limit |a_k| at the samples.
+    z_min_m : float or None
+        Minimum altitude (ENU z) at the samples.
+    samples_per_segment : int
+        Constraint sample points per segment.
+    qp_eps_abs : float
+        ProxQP absolute tolerance.
+    qp_max_iter : int
+        ProxQP iteration cap (an infeasible problem may run to it: keep it modest).
+    """
+
+    order: int = 5
+    continuity: int = 4
+    rho: float = 1000.0
+    v_max_m_s: float | None = 6.0
+    a_max_m_s2: float | None = 4.0
+    z_min_m: float | None = 1.0
+    samples_per_segment: int = 5
+    qp_eps_abs: float = 1e-7
+    qp_max_iter: int = 500
+
+    def __post_init__(self) -> None:
+        _check_structure(self.order, self.continuity, self.samples_per_segment)
+        if not (np.isfinite(self.rho) and self.rho > 0):
+            raise InputError(f"rho must be positive and finite, got {self.rho}")
+        for name in ("v_max_m_s", "a_max_m_s2"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise InputError(f"{name} must be positive and finite or None, got {v}")
+        if self.z_min_m is not None and not np.isfinite(self.z_min_m):
+            raise InputError(f"z_min_m must be finite or None, got {self.z_min_m}")
+        if not (self.qp_eps_abs > 0 and self.qp_max_iter >= 1):
+            raise InputError("qp_eps_abs must be > 0 and qp_max_iter >= 1")
+
+
+def _check_structure(order: int, continuity: int, samples_per_segment: int) -> None:
+    if order < 3:
+        raise InputError(f"order must be >= 3 (jerk is minimised), got {order}")
+    if not 2 <= continuity <= order - 1:
+        raise InputError(f"continuity must be in [2, order - 1] = [2, {order - 1}], got {continuity}")
+    if samples_per_segment < 1:
+        raise InputError(f"samples_per_segment must be >= 1, got {samples_per_segment}")
+
+
+@lru_cache(maxsize=16)
+def _falling_factorials(order: int) -> np.ndarray:
+    """F[d, k] = k! / (k - d)! for k >= d else 0; shape (order+1, order+1), read-only."""
+    F = np.zeros((order + 1, order + 1))
+    for d in range(order + 1):
+        for k in range(d, order + 1):
+            F[d, k] = factorial(k) / factorial(k - d)
+    F.setflags(write=False)
+    return F
+
+
+def _deriv_row(order: int, d: int, tau: float | np.ndarray) -> np.ndarray:
+    """Row(s) r with r @ c = d-th derivative of sum_k c_k tau^k at tau; shape (..., order+1)."""
+    tau_a = np.asarray(tau, dtype=np.float64)
+    k = np.arange(order + 1)
+    powers = np.maximum(k - d, 0)
+    return _falling_factorials(order)[d] * np.power(tau_a[..., None], powers)
+
+
+def jerk_cost_matrix(order: int, duration_s: float) -> np.ndarray:
+    """Q (order+1, order+1) with c^T Q c = integral_0^T (d^3/dtau^3 sum_k c_k tau^k)^2 dtau."""
+    k = np.arange(order + 1)
+    a = np.where(k >= 3, k * (k - 1) * (k - 2), 0).astype(np.float64)
+    e = k[:, None] + k[None, :] - 5  # exponent of T after integrating tau^(j+k-6)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(e > 0, np.outer(a, a) * np.power(duration_s, np.maximum(e, 1)) / np.maximum(e, 1), 0.0)
+    return q
+
+
+@dataclass(frozen=True, slots=True)
+class PolyTrajectory:
+    """Piecewise polynomial position trajectory, ENU metres, absolute time in seconds.
+
+    Segment ``i`` covers ``[times[i], times[i+1])`` and evaluates
+    ``sum_k coefficients[i, k, :] * (t - times[i])**k``.
+
+    Outside ``[t_start, t_end]`` (a safe hold for a flight controller):
+
+    - ``t < t_start`` (clock jitter, a plan stamped slightly ahead): the state *at* t_start —
+      position, velocity, acceleration and jerk of the start, which is the vehicle's state when
+      the plan was made, so the setpoint stays continuous with what the vehicle is doing.
+    - ``t > t_end``: hover at the end position, zero velocity, acceleration and jerk. The
+      receding-horizon planner replans long before the end; if it stops, this never commands
+      the vehicle into space that was not planned (no extrapolation).
+
+    Attributes
+    ----------
+    times : np.ndarray, shape (N+1,)
+        Strictly increasing knot times, seconds.
+    coefficients : np.ndarray, shape (N, order+1, 3)
+        Local-time polynomial coefficients per segment and axis.
+    """
+
+    times: np.ndarray
+    coefficients: np.ndarray
+
+    def __post_init__(self) -> None:
+        t = np.array(self.times, dtype=np.float64)
+        c = np.array(self.coefficients, dtype=np.float64)
+        if t.ndim != 1 or t.shape[0] < 2:
+            raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
+        if c.ndim != 3 or c.shape[0] != t.shape[0] - 1 or c.shape[2] != 3 or c.shape[1] < 1:
+            raise InputError(f"coefficients have shape {c.shape}; expected ({t.shape[0] - 1}, order+1, 3)")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(c))):
+            raise InputError("trajectory times/coefficients contain NaN or inf")
+        if np.any(np.diff(t) <= 0):
+            raise InputError("trajectory times must be strictly increasing")
+        t.setflags(write=False)
+        c.setflags(write=False)
+        object.__setattr__(self, "times", t)
+        object.__setattr__(self, "coefficients", c)
+
+    @property
+    def t_start(self) -> float:
+        return float(self.times[0])
+
+    @property
+    def t_end(self) -> float:
+        return float(self.times[-1])
+
+    @property
+    def order(self) -> int:
+        return int(self.coefficients.shape[1] - 1)
+
+    def derivative(self, t: float | np.ndarray, d: int) -> np.ndarray:
+        """d-th time derivative at ``t``: scalar t -> (3,), array (M,) -> (M, 3)."""
+        t_arr = np.asarray(t, dtype=np.float64)
+        scalar = t_arr.ndim == 0
+        tt = np.atleast_1d(t_arr)
+        if tt.ndim != 1:
+            raise InputError(f"t has shape {t_arr.shape}; expected scalar or (M,)")
+        if not np.all(np.isfinite(tt)):
+            raise InputError("t contains NaN or inf")
+        after = tt > self.times[-1]
+        tq = np.clip(tt, self.times[0], self.times[-1])
+        n_seg = self.coefficients.shape[0]
+        idx = np.clip(np.searchsorted(self.times, tq, side="right") - 1, 0, n_seg - 1)
+        tau = tq - self.times[idx]
+        rows = _deriv_row(self.order, d, tau)  # (M, K)
+        out = np.einsum("mk,mka->ma", rows, self.coefficients[idx])
+        if d == 0:
+            if np.any(after):
+                out[after] = self.coefficients[-1].T @ _deriv_row(self.order, 0, self.times[-1] - self.times[-2])
+        else:
+            out[after] = 0.0
+        return out[0] if scalar else out
+
+    def position(self, t: float | np.ndarray) -> np.ndarray:
+        """Position p_enu_m: scalar t -> (3,), array (M,) -> (M, 3)."""
+        return self.derivative(t, 0)
+
+    def velocity(self, t: float | np.ndarray) -> np.ndarray:
+        """Velocity v_enu_m_s, same shapes as :meth:`position`."""
+        return self.derivative(t, 1)
+
+    def acceleration(self, t: float | np.ndarray) -> np.ndarray:
+        """Acceleration a_enu_m_s2, same shapes as :meth:`position`."""
+        return self.derivative(t, 2)
+
+    def jerk(self, t: float | np.ndarray) -> np.ndarray:
+        """Jerk (m/s^3), same shapes as :meth:`position`."""
+        return self.derivative(t, 3)
+
+    def jerk_integral(self) -> float:
+        """integral_{t_start}^{t_end} ||x'''(t)||^2 dt, exact."""
+        total = 0.0
+        for i in range(self.coefficients.shape[0]):
+            q = jerk_cost_matrix(self.order, float(self.times[i + 1] - self.times[i]))
+            c = self.coefficients[i]
+            total += float(np.einsum("ka,kl,la->", c, q, c))
+        return total
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothResult:
+    """Outcome of :func:`smooth`.
+
+    Attributes
+    ----------
+    status : str
+        ``"solved"`` or the first failing axis' QP status (``"max_iter_reached"``,
+        ``"primal_infeasible"``, ...; see :mod:`planner.qp`).
+    ok : bool
+        All three axes solved.
+    trajectory : PolyTrajectory or None
+        None unless ``ok``.
+    cost : float
+        Objective value (jerk integral + rho * waypoint residuals), summed over axes; NaN if not ok.
+    iterations : int
+        ProxQP iterations summed over axes.
+    axis_status : tuple[str, str, str]
+        Status of the x, y and z QPs.
+    primal_residual : float
+        Largest constraint violation over the axes (m, m/s or m/s^2).
+    detail : str
+        Human-readable summary, e.g. ``"z: max_iter_reached (violation 3.2)"``.
+    """
+
+    status: str
+    ok: bool
+    trajectory: PolyTrajectory | None
+    cost: float
+    iterations: int
+    axis_status: tuple[str, ...]
+    primal_residual: float
+    detail: str
+
+
+def build_spline_qp(
+    times: np.ndarray,
+    targets: np.ndarray,
+    initial_state: np.ndarray,
+    *,
+    order: int = 5,
+    rho: float,
+    continuity: int = 4,
+    samples_per_segment: int = 5,
+    v_max: float | None = None,
+    a_max: float | None = None,
+    p_min: float | None = None,
+) -> QpProblem:
+    """Matrices of the smoothing QP for **one axis**.
+
+    Variables are ``c[i * (order+1) + k]``, the coefficient of ``tau**k`` of segment ``i`` in
+    local time ``tau = t - times[i]``. The QP's objective ``1/2 c^T H c + g^T c`` equals the
+    problem's cost minus the constant ``rho * sum(targets**2)``.
+
+    Parameters
+    ----------
+    times : np.ndarray, shape (N+1,)
+        Strictly increasing knot times, s.
+    targets : np.ndarray, shape (N,)
+        Waypoint coordinate for knots 1..N, m.
+    initial_state : np.ndarray, shape (3,)
+        Position, velocity and acceleration at times[0] (m, m/s, m/s^2).
+    order, rho, continuity, samples_per_segment
+        See :class:`SmoothingParams`.
+    v_max, a_max : float, optional
+        Symmetric velocity / acceleration bounds at the samples.
+    p_min : float, optional
+        Lower position bound at the samples (the altitude floor on z).
+
+    Returns
+    -------
+    QpProblem
+        Equality rows: 3 initial conditions, then ``continuity + 1`` rows per interior knot.
+        Inequality rows per sample (segment-major): velocity, acceleration, position, for
+        each bound given.
+    """
+    _check_structure(order, continuity, samples_per_segment)
+    t = np.asarray(times, dtype=np.float64)
+    w = np.asarray(targets, dtype=np.float64)
+    x0 = np.asarray(initial_state, dtype=np.float64)
+    n_seg = t.shape[0] - 1
+    if w.shape != (n_seg,) or x0.shape != (3,):
+        raise InputError(f"targets {w.shape} / initial_state {x0.shape}; expected ({n_seg},) / (3,)")
+    K = order + 1
+    n = n_seg * K
+    dur = np.diff(t)
+    H = np.zeros((n, n))
+    g = np.zeros(n)
+    for i in range(n_seg):
+        sl = slice(i * K, (i + 1) * K)
+        e = _deriv_row(order, 0, dur[i])
+        H[sl, sl] += 2.0 * (jerk_cost_matrix(order, dur[i]) + rho * np.outer(e, e))
+        g[sl] += -2.0 * rho * w[i] * e
+    n_eq = 3 + (n_seg - 1) * (continuity + 1)
+    A = np.zeros((n_eq, n))
+    b = np.zeros(n_eq)
+    A[:3, :K] = np.stack([_deriv_row(order, d, 0.0) for d in range(3)])
+    b[:3] = x0
+    ds = np.arange(continuity + 1)
+    F = _falling_factorials(order)[: continuity + 1]  # (C+1, K)
+    start_rows = F * (np.arange(K)[None, :] == ds[:, None])  # derivative d at tau = 0
+    for i in range(1, n_seg):
+        r = 3 + (i - 1) * (continuity + 1)
+        end_rows = F * np.power(dur[i - 1], np.maximum(np.arange(K)[None, :] - ds[:, None], 0))
+        A[r : r + continuity + 1, (i - 1) * K : i * K] = end_rows
+        A[r : r + continuity + 1, i * K : (i + 1) * K] = -start_rows
+    # Inequalities: for every sample (segment-major), one row per bound given.
+    kinds: list[tuple[int, float, float]] = []
+    if v_max is not None:
+        kinds.append((1, -v_max, v_max))
+    if a_max is not None:
+        kinds.append((2, -a_max, a_max))
+    if p_min is not None:
+        kinds.append((0, p_min, np.inf))
+    S = samples_per_segment
+    n_k = len(kinds)
+    C = np.zeros((n_seg * S * n_k, n))
+    lo = np.empty(n_seg * S * n_k)
+    hi = np.empty(n_seg * S * n_k)
+    if n_k:
+        taus = dur[:, None] * (np.arange(1, S + 1) / S)[None, :]  # (n_seg, S)
+        for j, (d, lo_j, hi_j) in enumerate(kinds):
+            rows = _deriv_row(order, d, taus)  # (n_seg, S, K)
+            for i in range(n_seg):
+                sample_rows = i * S * n_k + np.arange(S) * n_k + j
+                C[sample_rows, i * K : (i + 1) * K] = rows[i]
+            lo[j::n_k] = lo_j
+            hi[j::n_k] = hi_j
+    return QpProblem(H=0.5 * (H + H.T), g=g, A=A, b=b, C=C, l=lo, u=hi)
+
+
+def _per_axis(name: str, v: float | np.ndarray | None) -> np.ndarray | None:
+    if v is None:
+        return None
+    a = np.broadcast_to(np.asarray(v, dtype=np.float64), (3,)) if np.ndim(v) == 0 else np.asarray(v, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise InputError(f"{name} must be a positive number or (3,) per-axis array, got {v!r}")
+    return a
+
+
+def _vec3(name: str, v: np.ndarray) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise InputError(f"{name} must be a finite (3,) ENU vector, got shape {a.shape}")
+    return a
+
+
+def _resample(previous: PolyTrajectory, times: np.ndarray, order: int) -> np.ndarray:
+    """Least-squares fit of the previous plan's positions on the new segments: (N, K, 3)."""
+    K = order + 1
+    m = 2 * K
+    u = np.linspace(0.0, 1.0, m)
+    out = np.empty((times.shape[0] - 1, K, 3))
+    for i in range(times.shape[0] - 1):
+        T = times[i + 1] - times[i]
+        taus = u * T
+        V = _deriv_row(order, 0, taus)  # (m, K)
+        P = previous.position(times[i] + taus)  # (m, 3)
+        out[i] = np.linalg.lstsq(V, P, rcond=None)[0]
+    return out
+
+
+def smooth(
+    times: np.ndarray,
+    waypoints: np.ndarray,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    a0: np.ndarray,
+    *,
+    order: int = 5,
+    rho: float,
+    continuity: int = 4,
+    v_max: float | np.ndarray | None = None,
+    a_max: float | np.ndarray | None = None,
+    z_min: float | None = None,
+    samples_per_segment: int = 5,
+    warm_start: PolyTrajectory | None = None,
+    eps_abs: float = 1e-7,
+    max_iter: int = 500,
+) -> SmoothResult:
+    """Solve the smoothing QP (see module docstring) with ProxSuite, one axis at a time.
+
+    Parameters
+    ----------
+    times : np.ndarray, shape (N+1,)
+        Knot times t_0..t_N, s, strictly increasing; t_0 is "now".
+    waypoints : np.ndarray, shape (N, 3)
+        Viewpoints w_1..w_N for t_1..t_N, ENU m.
+    p0, v0, a0 : np.ndarray, shape (3,)
+        Vehicle position (m), velocity (m/s), acceleration (m/s^2) at t_0, ENU.
+    order, rho, continuity, samples_per_segment
+        See :class:`SmoothingParams`.
+    v_max, a_max : float or np.ndarray (3,), optional
+        Per-axis |velocity| / |acceleration| bounds at the samples.
+    z_min : float, optional
+        Altitude floor (ENU z, m) at the samples.
+    warm_start : PolyTrajectory, optional
+        Previous plan; its positions on the new segments are fitted and given to ProxQP as the
+        primal starting point.
+    eps_abs, max_iter
+        ProxQP settings.
+
+    Returns
+    -------
+    SmoothResult
+        ``ok`` False (with ``status``/``detail``) when any axis is infeasible or does not
+        converge; never raises for solver failure. Raises ``InputError`` for bad input.
+    """
+    _check_structure(order, continuity, samples_per_segment)
+    t = np.asarray(times, dtype=np.float64)
+    if t.ndim != 1 or t.shape[0] < 2:
+        raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise InputError("times must be finite and strictly increasing")
+    n_seg = t.shape[0] - 1
+    w = np.asarray(waypoints, dtype=np.float64)
+    if w.shape != (n_seg, 3) or not np.all(np.isfinite(w)):
+        raise InputError(f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres")
+    state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # (3 derivs, 3 axes)
+    if not (np.isfinite(rho) and rho > 0):
+        raise InputError(f"rho must be positive and finite, got {rho}")
+    vm = _per_axis("v_max", v_max)
+    am = _per_axis("a_max", a_max)
+    if z_min is not None and not np.isfinite(z_min):
+        raise InputError(f"z_min must be finite or None, got {z_min}")
+    guess = _resample(warm_start, t, order) if warm_start is not None else None
+
+    K = order + 1
+    coeffs = np.empty((n_seg, K, 3))
+    statuses: list[str] = []
+    sols: list[QpSolution] = []
+    cost = 0.0
+    for k in range(3):
+        qp = build_spline_qp(
+            t,
+            w[:, k],
+            state[:, k],
+            order=order,
+            rho=rho,
+            continuity=continuity,
+            samples_per_segment=samples_per_segment,
+            v_max=None if vm is None else float(vm[k]),
+            a_max=None if am is None else float(am[k]),
+            p_min=z_min if k == 2 else None,
+        )
+        x0 = None if guess is None else guess[:, :, k].reshape(-1)
+        sol = solve_qp(qp, x0=x0, eps_abs=eps_abs, max_iter=max_iter)
+        sols.append(sol)
+        statuses.append(sol.status)
+        coeffs[:, :, k] = sol.x.reshape(n_seg, K)
+        cost += sol.objective + rho * float(np.sum(w[:, k] ** 2))
+    iterations = sum(s.iterations for s in sols)
+    residual = max(s.primal_residual for s in sols)
+    failed = [(AXES[k], s) for k, s in enumerate(sols) if not s.ok]
+    if failed:
+        detail = "; ".join(f"{a}: {s.status} (violation {s.primal_residual:.3g})" for a, s in failed)
+        return SmoothResult(
+            status=failed[0][1].status,
+            ok=False,
+            trajectory=None,
+            cost=float("nan"),
+            iterations=iterations,
+            axis_status=tuple(statuses),
+            primal_residual=residual,
+            detail=detail,
+        )
+    return SmoothResult(
+        status="solved",
+        ok=True,
+        trajectory=PolyTrajectory(times=t, coefficients=coeffs),
+        cost=float(cost),
+        iterations=iterations,
+        axis_status=tuple(statuses),
+        primal_residual=residual,
+        detail="solved",
+    )
+
+
+def smooth_with_params(
+    times: np.ndarray,
+    waypoints: np.ndarray,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    a0: np.ndarray,
+    params: SmoothingParams,
+    *,
+    warm_start: PolyTrajectory | None = None,
+) -> SmoothResult:
+    """:func:`smooth` with every setting taken from ``params``."""
+    return smooth(
+        times,
+        waypoints,
+        p0,
+        v0,
+        a0,
+        order=params.order,
+        rho=params.rho,
+        continuity=params.continuity,
+        v_max=params.v_max_m_s,
+        a_max=params.a_max_m_s2,
+        z_min=params.z_min_m,
+        samples_per_segment=params.samples_per_segment,
+        warm_start=warm_start,
+        eps_abs=params.qp_eps_abs,
+        max_iter=params.qp_max_iter,
+    )
