@@ -5,11 +5,11 @@ the images (no re-initialisation), as in the paper's validation:
 
 - ``KCF``, ``CSRT``, ``MIL``: OpenCV's trackers (KCF and CSRT come from opencv-contrib;
   ``cv2.legacy`` is used when a build only exposes them there).
-- ``CamShift``: a hue/saturation histogram of the first box, back-projected on each frame
-  and followed with ``cv2.CamShift``.
+- ``CamShift``: an RGB ratio histogram of the first box, back-projected on each frame and
+  followed with ``cv2.CamShift``.
 - ``ColorDetector``: a per-frame detector standing in for the paper's learning-based ones
   (YOLOv3, DSFD need trained weights and are not reproduced): the actor's colour model (a
-  hue/saturation ratio histogram of the first box against the rest of the first frame),
+  RGB ratio histogram of the first box against the whole first frame),
   back-projected, thresholded, cleaned and reduced to its largest blob. It keeps no state
   between frames.
 
@@ -141,75 +141,67 @@ class OpenCvTracker:
 
 @dataclass(frozen=True, slots=True)
 class ColorModelParams:
-    """Hue/saturation histogram parameters shared by CamShift and the colour detector.
+    """Colour model shared by CamShift and the colour detector: a 3-D RGB histogram, as the
+    paper's detectability metric uses (hue is undefined for the white-clad actor, so the
+    classic hue/saturation model is not used).
 
     Attributes
     ----------
-    hue_bins, sat_bins : histogram bins over OpenCV hue (0..180) and saturation (0..256).
-    min_value : pixels darker than this (HSV value, 0..255) are ignored when building the
-        model (hue is meaningless there).
-    min_saturation : pixels less saturated than this are ignored when building the model.
+    bins_per_channel : histogram bins per RGB channel.
     detect_threshold : back-projection threshold (0..255) of the colour detector.
     min_blob_px : smallest blob area (pixels) the detector reports.
     """
 
-    hue_bins: int = 30
-    sat_bins: int = 32
-    min_value: int = 32
-    min_saturation: int = 0
+    bins_per_channel: int = 16
     detect_threshold: int = 64
     min_blob_px: int = 4
 
 
-def _hsv(rgb: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+def _bin_index(rgb: np.ndarray, p: ColorModelParams) -> np.ndarray:
+    """(H, W) flat RGB bin index of every pixel.
+
+    Histograms are computed in numpy: OpenCV's Python binding passes a (b, b, b) float
+    array to ``calcBackProject`` as a 2-D b-channel matrix, which silently drops the third
+    dimension (seen with OpenCV 5.1).
+    """
+    b = p.bins_per_channel
+    q = (rgb.astype(np.int32) * b) >> 8
+    return (q[..., 0] * b + q[..., 1]) * b + q[..., 2]
 
 
-def _hs_hist(hsv: np.ndarray, mask: np.ndarray | None, p: ColorModelParams) -> np.ndarray:
-    hist = cv2.calcHist([hsv], [0, 1], mask, [p.hue_bins, p.sat_bins], [0, 180, 0, 256])
-    return hist.astype(np.float32)
-
-
-def _valid_mask(hsv: np.ndarray, p: ColorModelParams) -> np.ndarray:
-    lo = np.array([0, p.min_saturation, p.min_value], dtype=np.uint8)
-    hi = np.array([180, 255, 255], dtype=np.uint8)
-    return cv2.inRange(hsv, lo, hi)
+def _rgb_hist(rgb: np.ndarray, mask: np.ndarray | None, p: ColorModelParams) -> np.ndarray:
+    idx = _bin_index(rgb, p)
+    if mask is not None:
+        idx = idx[mask > 0]
+    return np.bincount(idx.ravel(), minlength=p.bins_per_channel**3).astype(np.float64)
 
 
 def _ratio_histogram(
-    hsv: np.ndarray, box: tuple[int, int, int, int], p: ColorModelParams
+    rgb: np.ndarray, box: tuple[int, int, int, int], p: ColorModelParams
 ) -> np.ndarray:
-    """Object/background likelihood ratio histogram scaled to 0..255.
-
-    The ratio (object density over image density) suppresses colours that are common in
-    the whole frame, as in Swain and Ballard's ratio histogram.
-    """
+    """Object/frame likelihood ratio histogram (Swain and Ballard's ratio histogram), scaled
+    so that its largest bin is 255: colours common in the whole frame are suppressed."""
     x, y, w, h = box
-    valid = _valid_mask(hsv, p)
-    obj_mask = np.zeros(hsv.shape[:2], np.uint8)
-    obj_mask[y : y + h, x : x + w] = valid[y : y + h, x : x + w]
-    obj = _hs_hist(hsv, obj_mask, p)
-    scene = _hs_hist(hsv, valid, p)
-    if obj.sum() <= 0:
-        # an all-dark target: fall back to the plain box histogram without the mask
-        obj_mask[y : y + h, x : x + w] = 255
-        obj = _hs_hist(hsv, obj_mask, p)
-        scene = _hs_hist(hsv, None, p)
+    obj_mask = np.zeros(rgb.shape[:2], np.uint8)
+    obj_mask[y : y + h, x : x + w] = 255
+    obj = _rgb_hist(rgb, obj_mask, p)
+    scene = _rgb_hist(rgb, None, p)
     obj /= max(float(obj.sum()), 1.0)
     scene /= max(float(scene.sum()), 1.0)
     ratio = np.where(scene > 0, obj / np.maximum(scene, 1e-12), 0.0)
     top = float(ratio.max())
     if top > 0:
         ratio = np.minimum(ratio / top, 1.0)
-    return (ratio * 255.0).astype(np.float32)
+    return np.round(ratio * 255.0).astype(np.uint8)
 
 
-def _backproject(hsv: np.ndarray, hist: np.ndarray) -> np.ndarray:
-    return cv2.calcBackProject([hsv], [0, 1], hist, [0, 180, 0, 256], 1)
+def _backproject(rgb: np.ndarray, hist: np.ndarray, p: ColorModelParams) -> np.ndarray:
+    """(H, W) uint8 back-projection: each pixel's bin value of ``hist`` (0..255)."""
+    return hist[_bin_index(rgb, p)]
 
 
 class CamShiftTracker:
-    """CamShift on the back-projection of the first box's hue/saturation ratio histogram."""
+    """CamShift on the back-projection of the first box's RGB ratio histogram."""
 
     name = "CamShift"
 
@@ -223,14 +215,14 @@ class CamShiftTracker:
         b = _clip_box(box, img.shape[1], img.shape[0])
         if b is None:
             raise TrackerError(f"CamShift: initial box {box} is empty inside the image")
-        self._hist = _ratio_histogram(_hsv(img), b, self.params)
+        self._hist = _ratio_histogram(img, b, self.params)
         self._window = b
 
     def update(self, rgb: np.ndarray) -> Box | None:
         if self._hist is None or self._window is None:
             return None
         img = _check_rgb(rgb)
-        prob = _backproject(_hsv(img), self._hist)
+        prob = _backproject(img, self._hist, self.params)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 1.0)
         if (
             prob[
@@ -265,13 +257,13 @@ class ColorDetector:
         b = _clip_box(box, img.shape[1], img.shape[0])
         if b is None:
             raise TrackerError(f"ColorDetector: initial box {box} is empty inside the image")
-        self._hist = _ratio_histogram(_hsv(img), b, self.params)
+        self._hist = _ratio_histogram(img, b, self.params)
 
     def update(self, rgb: np.ndarray) -> Box | None:
         if self._hist is None:
             return None
         img = _check_rgb(rgb)
-        prob = _backproject(_hsv(img), self._hist)
+        prob = _backproject(img, self._hist, self.params)
         _, mask = cv2.threshold(prob, self.params.detect_threshold, 255, cv2.THRESH_BINARY)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
         n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)

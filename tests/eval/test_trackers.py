@@ -98,3 +98,19 @@ def test_frames_without_truth_are_not_scored_and_init_waits_for_actor():
 def test_unknown_tracker_name():
     with pytest.raises(ValueError, match="unknown tracker"):
         make_tracker("YOLOv3")
+
+
+def test_backprojection_matches_per_pixel_lookup():
+    from sim.trackers import ColorModelParams, _backproject, _ratio_histogram
+
+    p = ColorModelParams(bins_per_channel=8)
+    rgb = np.random.default_rng(3).integers(0, 256, (12, 16, 3), dtype=np.uint8)
+    hist = _ratio_histogram(rgb, (2, 3, 5, 4), p)
+    assert hist.shape == (8**3,) and hist.max() == 255
+    bp = _backproject(rgb, hist, p)
+    for r in range(12):
+        for c in range(16):
+            i, j, k = (int(v) // 32 for v in rgb[r, c])
+            assert bp[r, c] == hist[(i * 8 + j) * 8 + k]
+    # bins present only outside the box score 0; each box pixel's bin scores > 0
+    assert np.all(bp[3:7, 2:7] > 0)
