@@ -78,6 +78,9 @@ class QpProblem:
                 raise InputError(f"QP matrix {k} contains NaN or inf")
         if np.any(np.isnan(arrays["l"])) or np.any(np.isnan(arrays["u"])):
             raise InputError("QP bounds l/u contain NaN (use +-inf for a missing side)")
+        if np.any(arrays["l"] > arrays["u"]):
+            bad = int(np.flatnonzero(arrays["l"] > arrays["u"])[0])
+            raise InputError(f"QP bound row {bad} has l > u ({arrays['l'][bad]} > {arrays['u'][bad]})")
         H = arrays["H"]
         scale = max(1.0, float(np.abs(H).max(initial=0.0)))
         if not np.allclose(H, H.T, rtol=0.0, atol=1e-10 * scale):

@@ -1,0 +1,356 @@
+"""planner.smoothing: min-jerk spline QP against analytic answers and an independent KKT solve."""
+
+from __future__ import annotations
+
+from math import factorial
+
+import numpy as np
+import pytest
+from numpy.polynomial import legendre
+from numpy.polynomial import polynomial as P
+
+from planner.config import from_mapping
+from planner.errors import InputError
+from planner.smoothing import (
+    PolyTrajectory,
+    SmoothingParams,
+    build_spline_qp,
+    jerk_cost_matrix,
+    smooth,
+    smooth_with_params,
+)
+
+TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])  # paper: H = 4 s, N = 4
+WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])
+P0, V0, A0 = np.array([0.0, 0.0, 3.0]), np.array([1.0, -0.5, 0.2]), np.array([0.3, 0.1, -0.2])
+
+
+def seg_deriv(coeffs_seg, d, tau):
+    """d-th derivative of sum_k c_k tau^k by numpy.polynomial (independent of planner code)."""
+    return P.polyval(tau, P.polyder(coeffs_seg, d)) if d else P.polyval(tau, coeffs_seg)
+
+
+# ---------------------------------------------------------------- analytic jerk integrals
+
+
+def test_jerk_cost_matrix_on_known_polynomials():
+    T = 1.7
+    Q = jerk_cost_matrix(5, T)
+    cube = np.array([0, 0, 0, 1.0, 0, 0])  # jerk 6 -> 36 T
+    assert cube @ Q @ cube == pytest.approx(36 * T, rel=1e-12)
+    quart = np.array([0, 0, 0, 0, 1.0, 0])  # jerk 24 tau -> 192 T^3
+    assert quart @ Q @ quart == pytest.approx(192 * T**3, rel=1e-12)
+    mix = cube + quart  # (6 + 24 tau)^2 -> 36 T + 144 T^2 + 192 T^3
+    assert mix @ Q @ mix == pytest.approx(36 * T + 144 * T**2 + 192 * T**3, rel=1e-12)
+    quad = np.array([1.0, 2.0, 3.0, 0, 0, 0])  # zero jerk
+    assert quad @ Q @ quad == 0.0
+
+
+def test_jerk_integral_matches_quadrature():
+    rng = np.random.default_rng(0)
+    times = np.array([0.0, 0.7, 2.0])
+    traj = PolyTrajectory(times=times, coefficients=rng.normal(size=(2, 6, 3)))
+    numeric = 0.0
+    for i in range(2):  # per segment: the jerk jumps at the knot
+        tau = np.linspace(0.0, times[i + 1] - times[i], 100_001)
+        j2 = sum(seg_deriv(traj.coefficients[i, :, k], 3, tau) ** 2 for k in range(3))
+        numeric += float(np.sum((j2[1:] + j2[:-1]) * np.diff(tau)) / 2)  # trapezoid, rel. error ~1e-9
+    assert traj.jerk_integral() == pytest.approx(numeric, rel=1e-7)
+
+
+# ---------------------------------------------------------------- independent KKT solve
+
+
+def independent_kkt(times, targets, x0, rho, continuity, order=5):
+    """Same problem built a different way: Gauss-Legendre jerk Gram matrix, numpy.polynomial
+    derivatives for the constraints, and a dense KKT solve with numpy.linalg."""
+    n_seg = len(times) - 1
+    K = order + 1
+    n = n_seg * K
+    Hm = np.zeros((n, n))
+    g = np.zeros(n)
+    nodes, wts = legendre.leggauss(8)  # exact for degree <= 15 (jerk^2 has degree 4)
+    for i in range(n_seg):
+        T = times[i + 1] - times[i]
+        tau = (nodes + 1) * T / 2
+        B = np.stack([seg_deriv(np.eye(K)[k], 3, tau) for k in range(K)])  # (K, q)
+        Hm[i * K : (i + 1) * K, i * K : (i + 1) * K] += (B * wts * T / 2) @ B.T
+        e = np.array([T**k for k in range(K)])
+        Hm[i * K : (i + 1) * K, i * K : (i + 1) * K] += rho * np.outer(e, e)
+        g[i * K : (i + 1) * K] += -rho * targets[i] * e
+    rows, rhs = [], []
+    for d in range(3):
+        r = np.zeros(n)
+        r[:K] = [seg_deriv(np.eye(K)[k], d, 0.0) for k in range(K)]
+        rows.append(r)
+        rhs.append(x0[d])
+    for i in range(1, n_seg):
+        T = times[i] - times[i - 1]
+        for d in range(continuity + 1):
+            r = np.zeros(n)
+            r[(i - 1) * K : i * K] = [seg_deriv(np.eye(K)[k], d, T) for k in range(K)]
+            r[i * K : (i + 1) * K] = [-seg_deriv(np.eye(K)[k], d, 0.0) for k in range(K)]
+            rows.append(r)
+            rhs.append(0.0)
+    A = np.array(rows)
+    m = A.shape[0]
+    kkt = np.block([[2 * Hm, A.T], [A, np.zeros((m, m))]])
+    sol = np.linalg.solve(kkt, np.concatenate([-2 * g, rhs]))
+    c = sol[:n]
+    cost = c @ Hm @ c + 2 * g @ c + rho * np.sum(np.asarray(targets) ** 2)
+    return c.reshape(n_seg, K), float(cost)
+
+
+@pytest.mark.parametrize("continuity", [2, 3, 4])
+def test_unconstrained_solution_equals_independent_kkt_solve(continuity):
+    rho = 300.0
+    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, continuity=continuity, eps_abs=1e-10)
+    assert res.ok and res.status == "solved"
+    total = 0.0
+    for k in range(3):
+        c_ref, cost_ref = independent_kkt(TIMES, WAYPOINTS[:, k], [P0[k], V0[k], A0[k]], rho, continuity)
+        # 1e-6 relative: the KKT matrix has condition number ~1e8 (coefficients up to tau^5)
+        np.testing.assert_allclose(res.trajectory.coefficients[:, :, k], c_ref, rtol=1e-6, atol=1e-6)
+        total += cost_ref
+    assert res.cost == pytest.approx(total, rel=1e-8)
+
+
+def test_reported_cost_is_jerk_integral_plus_waypoint_residuals():
+    rho = 1000.0
+    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, v_max=3.0, a_max=3.0, z_min=2.0)
+    assert res.ok
+    tr = res.trajectory
+    expect = tr.jerk_integral() + rho * np.sum((tr.position(TIMES[1:]) - WAYPOINTS) ** 2)
+    assert res.cost == pytest.approx(expect, rel=1e-9)
+
+
+def test_c4_quintic_meets_the_euler_lagrange_conditions():
+    """With C4 the spline is the optimum over *all* functions (see smoothing docstring):
+    x^(5) jumps at interior knots by -rho (x(t_i) - w_i); at t_N x''' = x'''' = 0 and
+    x^(5)(t_N) = -rho (x(t_N) - w_N)."""
+    rho = 50.0
+    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, continuity=4, eps_abs=1e-11)
+    c = res.trajectory.coefficients
+    dur = np.diff(TIMES)
+    for k in range(3):
+        for i in range(1, 4):
+            left5 = seg_deriv(c[i - 1, :, k], 5, dur[i - 1])
+            right5 = seg_deriv(c[i, :, k], 5, 0.0)
+            resid = seg_deriv(c[i - 1, :, k], 0, dur[i - 1]) - WAYPOINTS[i - 1, k]
+            # tolerance: x^(5) is ~1e2 here and the solve is accurate to ~1e-8 relative
+            assert left5 - right5 + rho * resid == pytest.approx(0.0, abs=1e-4)
+        end = c[-1, :, k]
+        assert seg_deriv(end, 3, dur[-1]) == pytest.approx(0.0, abs=1e-5)
+        assert seg_deriv(end, 4, dur[-1]) == pytest.approx(0.0, abs=1e-5)
+        resid_n = seg_deriv(end, 0, dur[-1]) - WAYPOINTS[-1, k]
+        assert seg_deriv(end, 5, dur[-1]) + rho * resid_n == pytest.approx(0.0, abs=1e-4)
+
+
+# ---------------------------------------------------------------- constraints and continuity
+
+
+def constrained_case():
+    # far waypoints: the speed and acceleration limits and the altitude floor all bind
+    w = np.array([[5.0, 1.0, 1.0], [10.0, 3.0, 0.0], [15.0, 3.0, 0.5], [20.0, 2.0, 2.5]])
+    kw = {"rho": 1000.0, "v_max": 3.0, "a_max": np.array([2.0, 2.0, 1.5]), "z_min": 1.5, "samples_per_segment": 6}
+    return w, kw, smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, **kw)
+
+
+def test_limits_hold_at_the_samples():
+    w, kw, res = constrained_case()
+    assert res.ok, res.detail
+    tr = res.trajectory
+    S = kw["samples_per_segment"]
+    ts = np.concatenate([TIMES[i] + np.diff(TIMES)[i] * np.arange(1, S + 1) / S for i in range(4)])
+    ts[-1] = TIMES[-1]  # the last sample is t_end itself; evaluate on the polynomial, not the hold
+    v = tr.velocity(ts[:-1])
+    a = tr.acceleration(ts[:-1])
+    # 1e-6: ProxQP's eps_abs = 1e-9 on the preconditioned problem
+    assert np.all(np.abs(v) <= 3.0 + 1e-6)
+    assert np.all(np.abs(a) <= kw["a_max"] + 1e-6)
+    assert np.all(tr.position(ts)[:, 2] >= 1.5 - 1e-6)
+    # the limits really bind (otherwise this test would prove nothing)
+    assert np.max(np.abs(v[:, 0])) == pytest.approx(3.0, abs=1e-4)
+    assert np.min(tr.position(ts)[:, 2]) == pytest.approx(1.5, abs=1e-4)
+    # and the unconstrained solution would have violated them
+    free = smooth(TIMES, w, P0, V0, A0, rho=kw["rho"])
+    assert np.max(np.abs(free.trajectory.velocity(ts[:-1]))) > 3.5
+
+
+def test_constrained_solution_is_locally_optimal():
+    """Random small feasible perturbations (within the equality null space) never lower the cost."""
+    w, kw, res = constrained_case()
+    rng = np.random.default_rng(5)
+    for k in range(3):
+        qp = build_spline_qp(
+            TIMES, w[:, k], np.array([P0[k], V0[k], A0[k]]), rho=kw["rho"], samples_per_segment=6,
+            v_max=3.0, a_max=float(kw["a_max"][k]), p_min=1.5 if k == 2 else None,
+        )
+        x = res.trajectory.coefficients[:, :, k].reshape(-1)
+        f0 = qp.objective(x)
+        _, s, vt = np.linalg.svd(qp.A)
+        null = vt[np.sum(s > 1e-10) :]  # basis of {d : A d = 0}
+        tried = 0
+        for _ in range(2000):
+            d = null.T @ rng.normal(size=null.shape[0])
+            d *= 1e-3 / np.linalg.norm(d)
+            y = x + d
+            cy = qp.C @ y
+            if np.all(cy <= qp.u + 1e-9) and np.all(cy >= qp.l - 1e-9):
+                tried += 1
+                # slack: the solution is optimal to ~eps_abs, a 1e-3 step changes f by >> 1e-7
+                assert qp.objective(y) >= f0 - 1e-7
+        assert tried > 20
+
+
+def test_continuity_at_knots_and_exact_initial_state():
+    for continuity in (2, 3, 4):
+        res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=continuity, v_max=4.0, a_max=4.0)
+        assert res.ok
+        c = res.trajectory.coefficients
+        dur = np.diff(TIMES)
+        for i in range(1, 4):
+            for k in range(3):
+                for d in range(continuity + 1):
+                    left = seg_deriv(c[i - 1, :, k], d, dur[i - 1])
+                    right = seg_deriv(c[i, :, k], d, 0.0)
+                    # scale: d-th derivatives here are up to ~1e2
+                    assert left == pytest.approx(right, abs=1e-7 * max(1.0, abs(left)))
+        tr = res.trajectory
+        np.testing.assert_allclose(tr.position(TIMES[0]), P0, atol=1e-9)
+        np.testing.assert_allclose(tr.velocity(TIMES[0]), V0, atol=1e-9)
+        np.testing.assert_allclose(tr.acceleration(TIMES[0]), A0, atol=1e-9)
+
+
+def test_lower_continuity_finds_the_same_c4_optimum_without_limits():
+    """The unconstrained optimum over all functions is C4 (Euler-Lagrange), so a QP that only
+    imposes C2 must still return it; with binding limits the extra freedom is used."""
+    c2 = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=2, eps_abs=1e-10)
+    c4 = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=4, eps_abs=1e-10)
+    np.testing.assert_allclose(c2.trajectory.coefficients, c4.trajectory.coefficients, atol=1e-6)
+    w, kw, lim4 = constrained_case()
+    lim2 = smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, continuity=2, **kw)
+    assert lim2.ok and lim4.ok
+    assert lim2.cost < lim4.cost - 1e-3  # a larger feasible set helps once limits bind
+    c = lim2.trajectory.coefficients
+    jumps = [abs(seg_deriv(c[i - 1, :, k], 3, 1.0) - seg_deriv(c[i, :, k], 3, 0.0)) for i in range(1, 4) for k in range(3)]
+    assert max(jumps) > 1e-3  # and the jerk then jumps at some knot
+
+
+def test_waypoints_are_approached_as_rho_grows():
+    errs = []
+    for rho in (1.0, 100.0, 10_000.0):
+        tr = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho).trajectory
+        errs.append(float(np.max(np.linalg.norm(tr.position(TIMES[1:]) - WAYPOINTS, axis=1))))
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 0.05
+
+
+# ---------------------------------------------------------------- failure reporting
+
+
+def test_infeasible_problem_reports_status_without_trajectory():
+    # start at z = 0, floor at 10 m, but |vz| <= 0.01 and |az| <= 0.01 at 10 samples per segment
+    res = smooth(
+        np.array([0.0, 0.2, 0.4]), np.array([[1.0, 0, 10], [2.0, 0, 10]]), np.zeros(3), np.zeros(3),
+        np.zeros(3), rho=100.0, v_max=0.01, a_max=0.01, z_min=10.0, samples_per_segment=10, max_iter=300,
+    )
+    assert not res.ok
+    assert res.trajectory is None
+    assert res.status in ("primal_infeasible", "max_iter_reached", "solved_closest_primal_feasible")
+    assert res.axis_status[2] == res.status  # the z axis is the one that failed
+    assert "z:" in res.detail
+    assert np.isnan(res.cost)
+
+
+def test_warm_start_gives_the_same_solution():
+    w, kw, first = constrained_case()
+    later = TIMES + 0.3
+    tr = first.trajectory
+    p, v, a = tr.position(later[0]), tr.velocity(later[0]), tr.acceleration(later[0])
+    cold = smooth(later, w + 0.2, p, v, a, eps_abs=1e-9, **kw)
+    warm = smooth(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=tr, **kw)
+    assert cold.ok and warm.ok
+    # both solve to eps_abs = 1e-9; the optimum is unique (strictly convex on the feasible set)
+    np.testing.assert_allclose(warm.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
+    assert warm.cost == pytest.approx(cold.cost, rel=1e-7)
+
+
+# ---------------------------------------------------------------- PolyTrajectory evaluation
+
+
+def test_shapes_and_safe_hold_outside_the_time_range():
+    tr = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=1000.0).trajectory
+    assert tr.position(11.5).shape == (3,)
+    assert tr.velocity(np.array([10.0, 12.0, 13.9])).shape == (3, 3)
+    assert tr.t_start == 10.0 and tr.t_end == 14.0
+    # before the start: the start state (velocity continues as the vehicle was moving)
+    np.testing.assert_allclose(tr.position(9.0), P0, atol=1e-9)
+    np.testing.assert_allclose(tr.velocity(9.0), V0, atol=1e-9)
+    # after the end: hover at the end point
+    end = tr.coefficients[-1].T @ (1.0 ** np.arange(6))
+    np.testing.assert_allclose(tr.position(20.0), end, atol=1e-12)
+    for f in (tr.velocity, tr.acceleration, tr.jerk):
+        np.testing.assert_array_equal(f(np.array([14.5, 100.0])), 0.0)
+    # array evaluation equals scalar evaluation
+    ts = np.linspace(9.0, 15.0, 37)
+    np.testing.assert_allclose(tr.position(ts), np.stack([tr.position(float(t)) for t in ts]))
+
+
+def test_evaluation_matches_hand_polynomial():
+    c = np.zeros((2, 6, 3))
+    c[0, :, 0] = [1, 2, 3, 4, 5, 6]
+    c[1, :, 1] = [0, 0, 0, 1, 0, 0]
+    tr = PolyTrajectory(times=np.array([0.0, 1.0, 3.0]), coefficients=c)
+    t = 0.4
+    assert tr.position(t)[0] == pytest.approx(sum((k + 1) * t**k for k in range(6)))
+    assert tr.jerk(t)[0] == pytest.approx(sum((k + 1) * factorial(k) / factorial(k - 3) * t ** (k - 3) for k in range(3, 6)))
+    assert tr.velocity(2.0)[1] == pytest.approx(3.0)  # d/dt (t-1)^3 at t = 2
+    assert tr.jerk(2.5)[1] == pytest.approx(6.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"times": np.array([0.0, 1.0, 1.0, 2.0, 3.0])}, "strictly increasing"),
+        ({"times": np.array([0.0])}, "expected"),
+        ({"waypoints": np.zeros((3, 3))}, r"expected \(4, 3\)"),
+        ({"waypoints": np.full((4, 3), np.nan)}, "NaN"),
+        ({"p0": np.zeros(2)}, "p0 must be a finite"),
+        ({"rho": 0.0}, "rho must be positive"),
+        ({"v_max": -1.0}, "v_max must be a positive"),
+        ({"a_max": np.array([1.0, 2.0])}, "a_max must be a positive"),
+        ({"continuity": 5}, "continuity must be in"),
+        ({"order": 2}, "order must be >= 3"),
+        ({"z_min": float("inf")}, "z_min must be finite"),
+    ],
+)
+def test_input_validation(kwargs, match):
+    args = {"times": TIMES, "waypoints": WAYPOINTS, "p0": P0, "v0": V0, "a0": A0, "rho": 10.0}
+    args.update(kwargs)
+    with pytest.raises(InputError, match=match):
+        smooth(**args)
+
+
+def test_params_from_toml_mapping_and_smooth_with_params():
+    params = from_mapping(SmoothingParams, {"rho": 500, "v_max_m_s": 4.0, "samples_per_segment": 3})
+    assert params.rho == 500.0 and params.continuity == 4 and params.a_max_m_s2 == 4.0
+    a = smooth_with_params(TIMES, WAYPOINTS, P0, V0, A0, params)
+    b = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=4.0, a_max=4.0, z_min=1.0, samples_per_segment=3, eps_abs=1e-7, max_iter=500)
+    np.testing.assert_allclose(a.trajectory.coefficients, b.trajectory.coefficients)
+    with pytest.raises(InputError, match="continuity"):
+        SmoothingParams(continuity=1)
+    with pytest.raises(InputError, match="v_max_m_s"):
+        SmoothingParams(v_max_m_s=0.0)
+
+
+def test_build_spline_qp_structure():
+    qp = build_spline_qp(TIMES, WAYPOINTS[:, 0], np.array([0.0, 1.0, 0.0]), rho=10.0, continuity=3,
+                         samples_per_segment=4, v_max=2.0, p_min=1.0)
+    assert qp.n == 4 * 6
+    assert qp.A.shape == (3 + 3 * 4, 24)  # 3 initial conditions + 4 rows (C3) per interior knot
+    assert qp.C.shape == (4 * 4 * 2, 24)  # 4 samples x 4 segments x (velocity, position)
+    np.testing.assert_array_equal(qp.l[0::2], -2.0)
+    np.testing.assert_array_equal(qp.l[1::2], 1.0)
+    assert np.all(np.isinf(qp.u[1::2]))
+    assert np.all(np.linalg.eigvalsh(qp.H) >= -1e-9)  # convex
