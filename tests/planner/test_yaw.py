@@ -1,0 +1,149 @@
+"""planner.yaw: pointing, unwrapping across +-pi and the yaw-rate limit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.camera import CameraPose
+from planner.config import from_mapping
+from planner.errors import InputError
+from planner.geometry import Pose
+from planner.yaw import YawParams, YawTrajectory, yaw_profile
+
+LOOSE = 1e6  # rad/s: the limit never binds
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def orbit(m=41, radius=5.0, turns=1.0):
+    """Camera circling an actor at the origin: the bearing sweeps through +-pi."""
+    t = np.linspace(0.0, 4.0, m)
+    ang = 2 * np.pi * turns * t / 4.0
+    cam = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.full(m, 3.0)], axis=1)
+    tgt = np.zeros((m, 3)) + np.array([0.0, 0.0, 1.0])
+    return t, cam, tgt
+
+
+def test_points_body_x_at_the_target_when_the_limit_is_loose():
+    rng = np.random.default_rng(2)
+    t = np.linspace(0, 2, 21)
+    cam = rng.uniform(-10, 10, (21, 3))
+    tgt = rng.uniform(-10, 10, (21, 3))
+    expect = np.arctan2(tgt[:, 1] - cam[:, 1], tgt[:, 0] - cam[:, 0])
+    prof = yaw_profile(t, cam, tgt, float(expect[0]), LOOSE)
+    # exact up to float rounding of the unwrapping arithmetic
+    np.testing.assert_allclose(wrap(prof.yaw_rad - expect), 0.0, atol=1e-12)
+    # and body x of the resulting pose really points at the target (horizontal projection)
+    for k in (0, 7, 20):
+        body_x = Pose.from_xyz_yaw(cam[k], float(prof.yaw(t[k]))).rotation[:, 0]
+        d = tgt[k] - cam[k]
+        d[2] = 0.0
+        assert body_x @ (d / np.linalg.norm(d)) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_yaw_agrees_with_camera_look_at():
+    """The optical axis of CameraPose.look_at has the same heading as our yaw."""
+    cam, tgt = np.array([1.0, 2.0, 4.0]), np.array([-3.0, -1.0, 1.0])
+    prof = yaw_profile(np.array([0.0, 0.1]), np.stack([cam, cam]), np.stack([tgt, tgt]), 0.0, LOOSE)
+    axis = CameraPose.look_at(cam, tgt).optical_axis
+    assert float(prof.yaw(0.1)) == pytest.approx(np.arctan2(axis[1], axis[0]), abs=1e-12)
+
+
+def test_starts_from_the_current_yaw_on_any_branch():
+    t, cam, tgt = orbit()
+    for yaw0 in (np.pi, np.pi + 4 * np.pi, -3 * np.pi):
+        prof = yaw_profile(t, cam, tgt, yaw0, LOOSE)
+        assert prof.yaw_rad[0] == yaw0
+        assert abs(prof.yaw_rad[1] - yaw0) < 0.2  # continues on the same branch
+
+
+def test_unwrapped_across_plus_minus_pi():
+    t, cam, tgt = orbit(turns=1.5)  # 1.5 turns: the bearing crosses +-pi at least once
+    bearing0 = float(np.arctan2(-cam[0, 1], -cam[0, 0]))
+    prof = yaw_profile(t, cam, tgt, bearing0, LOOSE)
+    steps = np.diff(prof.yaw_rad)
+    assert np.max(np.abs(steps)) < 0.3  # no 2 pi jumps: each step is 1.5 * 2pi / 40 = 0.24 rad
+    assert np.all(steps > 0)  # a counter-clockwise orbit turns the heading steadily
+    assert prof.yaw_rad[-1] - prof.yaw_rad[0] == pytest.approx(1.5 * 2 * np.pi, abs=1e-9)
+    assert np.max(np.abs(prof.yaw_rad)) > np.pi  # really leaves (-pi, pi]
+    # the wrapped raw bearing does jump, so the test is meaningful
+    raw = np.arctan2(-cam[:, 1], -cam[:, 0])
+    assert np.max(np.abs(np.diff(raw))) > np.pi
+
+
+def test_rate_limit_is_respected_and_catches_up():
+    t = np.linspace(0.0, 3.0, 31)
+    cam = np.zeros((31, 3))
+    tgt = np.tile([0.0, -5.0, 0.0], (31, 1))  # bearing -pi/2; start facing east (0)
+    rate = np.deg2rad(60.0)
+    prof = yaw_profile(t, cam, tgt, 0.0, rate)
+    assert np.all(np.abs(np.diff(prof.yaw_rad)) <= rate * 0.1 + 1e-12)
+    ts = np.linspace(-1.0, 4.0, 501)
+    assert np.all(np.abs(prof.yaw_rate(ts)) <= rate + 1e-12)
+    # turns the short way (clockwise, negative) and reaches the bearing after pi/2 / rate = 1.5 s
+    assert prof.yaw_rad[5] == pytest.approx(-rate * 0.5)
+    assert np.all(prof.yaw_rad[16:] == pytest.approx(-np.pi / 2, abs=1e-12))
+    # linear interpolation between samples; yaw_rate is its derivative
+    assert float(prof.yaw(0.25)) == pytest.approx(-rate * 0.25)
+    assert float(prof.yaw_rate(0.25)) == pytest.approx(-rate)
+    assert float(prof.yaw_rate(2.5)) == 0.0
+
+
+def test_turns_the_short_way_across_pi():
+    # facing 170 deg, target at -170 deg: turn +20 deg through pi, not -340
+    yaw0 = np.deg2rad(170.0)
+    tgt_dir = np.deg2rad(-170.0)
+    t = np.array([0.0, 1.0])
+    cam = np.zeros((2, 3))
+    tgt = np.tile([np.cos(tgt_dir), np.sin(tgt_dir), 0.0], (2, 1))
+    prof = yaw_profile(t, cam, tgt, yaw0, LOOSE)
+    assert prof.yaw_rad[1] == pytest.approx(np.deg2rad(190.0))
+
+
+def test_outside_the_range_and_degenerate_geometry():
+    t, cam, tgt = orbit(m=11)
+    prof = yaw_profile(t, cam, tgt, 0.0, 1.0)
+    assert float(prof.yaw(-5.0)) == prof.yaw_rad[0]
+    assert float(prof.yaw(99.0)) == prof.yaw_rad[-1]
+    assert float(prof.yaw_rate(99.0)) == 0.0
+    assert prof.yaw(np.array([0.0, 1.0])).shape == (2,)
+    # actor straight below: bearing undefined -> heading held
+    below = yaw_profile(np.array([0.0, 0.5, 1.0]), np.zeros((3, 3)), np.array([[1.0, 0, 0], [0, 0, -3.0], [0, 0, -3.0]]), 0.3, LOOSE)
+    np.testing.assert_allclose(below.yaw_rad, [0.3, 0.0, 0.0], atol=1e-12)
+    single = yaw_profile(np.array([2.0]), np.zeros((1, 3)), np.ones((1, 3)), 0.7, 1.0)
+    assert float(single.yaw(5.0)) == 0.7 and float(single.yaw_rate(2.0)) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"times": np.array([0.0, 0.0, 1.0])}, "strictly increasing"),
+        ({"cam_p_enu_m": np.zeros((3, 2))}, r"expected \(3, 3\)"),
+        ({"target_p_enu_m": np.full((3, 3), np.nan)}, "NaN"),
+        ({"yaw0_rad": float("nan")}, "yaw0_rad must be finite"),
+        ({"yaw_rate_max_rad_s": 0.0}, "yaw_rate_max_rad_s must be positive"),
+    ],
+)
+def test_input_validation(kwargs, match):
+    args = {
+        "times": np.array([0.0, 0.5, 1.0]),
+        "cam_p_enu_m": np.zeros((3, 3)),
+        "target_p_enu_m": np.ones((3, 3)),
+        "yaw0_rad": 0.0,
+        "yaw_rate_max_rad_s": 1.0,
+    }
+    args.update(kwargs)
+    with pytest.raises(InputError, match=match):
+        yaw_profile(**args)
+
+
+def test_params_and_trajectory_validation():
+    p = from_mapping(YawParams, {"yaw_rate_max_deg_s": 45})
+    assert p.yaw_rate_max_rad_s == pytest.approx(np.pi / 4)
+    with pytest.raises(InputError, match="yaw_rate_max_deg_s"):
+        YawParams(yaw_rate_max_deg_s=-1.0)
+    with pytest.raises(InputError, match="strictly increasing"):
+        YawTrajectory(times=np.array([1.0, 0.0]), yaw_rad=np.zeros(2), bearing_rad=np.zeros(2))
