@@ -1,0 +1,216 @@
+"""The root configuration tree of ``darhp run``: frozen dataclasses loaded once from TOML.
+
+Every threshold lives here with its unit in its name. The TOML file mirrors the tree::
+
+    [planner]   -> planner.config.PlannerConfig   (DA-RHP parameters, owned by the planner)
+    [comms]     -> comms.config.CommsConfig       (zenoh session and keys, owned by comms)
+    [vehicle]   -> VehicleConfig                  (MAVSDK link, timeouts, takeoff)
+    [vehicle.frame] -> MapFrameConfig             (map ENU <-> PX4 local NED transform)
+    [offboard]  -> OffboardConfig                 (setpoint stream)
+    [safety]    -> SafetyConfig                   (geofence, speed limits, failsafes)
+    [service]   -> ServiceConfig                  (planner thread, status, mission length)
+
+``load_config(None)`` gives the defaults, which fly the paper's setup (r_d = 5 m,
+lambda = 20, H = 4 s, N = 4) against PX4 SITL's offboard port. See deploy/darhp.toml for
+every key with its documentation.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from comms.config import CommsConfig
+from planner.config import ConfigError, PlannerConfig, from_mapping
+from planner.frames import MapFrame
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "ConfigError",
+    "DarhpConfig",
+    "MapFrameConfig",
+    "OffboardConfig",
+    "SafetyConfig",
+    "ServiceConfig",
+    "VehicleConfig",
+    "load_config",
+]
+
+STOP_ACTIONS = ("hold", "land")
+# MAVSDK flight-mode names in which, after a link loss, the service may take the vehicle
+# back into OFFBOARD (PX4's offboard-loss failsafe lands in one of these).
+DEFAULT_LINK_RESUME_MODES = ("OFFBOARD", "HOLD", "POSCTL", "ALTCTL")
+
+
+def _positive(where: str, **values: float) -> None:
+    for name, v in values.items():
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{where}.{name} must be a positive number, got {v}")
+
+
+@dataclass(frozen=True, slots=True)
+class MapFrameConfig:
+    """Map ENU frame relative to PX4's local frame (see planner.frames.MapFrame).
+
+    offset_enu_m : position of the map origin in PX4's local frame, ENU axes, metres.
+    yaw_deg : rotation of the map axes relative to local ENU, counter-clockwise, degrees.
+    """
+
+    offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if len(self.offset_enu_m) != 3:
+            raise ConfigError(f"vehicle.frame.offset_enu_m needs 3 numbers, got {self.offset_enu_m}")
+
+    def map_frame(self) -> MapFrame:
+        return MapFrame(offset_enu_m=list(self.offset_enu_m), yaw_rad=math.radians(self.yaw_deg))
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleConfig:
+    """The MAVSDK link to PX4 and the takeoff."""
+
+    address: str = "udpin://0.0.0.0:14540"
+    connect_timeout_s: float = 60.0  # wait for an autopilot heartbeat
+    health_timeout_s: float = 60.0  # wait for local/global position and home
+    command_timeout_s: float = 5.0  # every MAVSDK call (arm, takeoff, mode changes)
+    link_timeout_s: float = 1.5  # no telemetry for this long = link lost
+    takeoff_altitude_m: float = 3.0  # above home
+    takeoff_timeout_s: float = 30.0
+    takeoff_reached_fraction: float = 0.9  # airborne once this fraction of the altitude is reached
+    airborne_altitude_m: float = 0.5  # above home: on restart, counts as already flying
+    frame: MapFrameConfig = field(default_factory=MapFrameConfig)
+
+    def __post_init__(self) -> None:
+        _positive(
+            "vehicle",
+            connect_timeout_s=self.connect_timeout_s,
+            health_timeout_s=self.health_timeout_s,
+            command_timeout_s=self.command_timeout_s,
+            link_timeout_s=self.link_timeout_s,
+            takeoff_altitude_m=self.takeoff_altitude_m,
+            takeoff_timeout_s=self.takeoff_timeout_s,
+            takeoff_reached_fraction=self.takeoff_reached_fraction,
+        )
+        if "://" not in self.address:
+            raise ConfigError(f"vehicle.address {self.address!r} is not a MAVSDK URL like udpin://0.0.0.0:14540")
+
+
+@dataclass(frozen=True, slots=True)
+class OffboardConfig:
+    """The setpoint stream."""
+
+    setpoint_rate_hz: float = 50.0
+    prestream_s: float = 0.5  # stream setpoints this long before asking for OFFBOARD (PX4 needs > 2 Hz)
+    mode_confirm_timeout_s: float = 3.0  # wait for the heartbeat to show OFFBOARD after start()
+    resume_after_link_loss: bool = True
+    link_resume_modes: tuple[str, ...] = DEFAULT_LINK_RESUME_MODES
+
+    def __post_init__(self) -> None:
+        _positive(
+            "offboard",
+            setpoint_rate_hz=self.setpoint_rate_hz,
+            prestream_s=self.prestream_s,
+            mode_confirm_timeout_s=self.mode_confirm_timeout_s,
+        )
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.setpoint_rate_hz
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    """Geofence, limits and failsafes. Altitudes are metres above home."""
+
+    geofence_radius_m: float = 60.0
+    min_altitude_m: float = 1.5
+    max_altitude_m: float = 20.0
+    max_speed_m_s: float = 5.0  # clamps velocity feed-forward and position-setpoint jumps
+    max_accel_m_s2: float = 5.0  # clamps acceleration feed-forward
+    target_lost_timeout_s: float = 1.5  # T_lost: no actor observation for this long -> hold
+    hold_distance_m: float = 5.0  # while the target is lost, hold at least this far from its last position
+    planner_stall_timeout_s: float = 5.0  # planner thread silent this long = unhealthy (watchdog stops)
+    stop_action: str = "hold"  # on shutdown or end of mission: "hold" or "land"
+    shutdown_timeout_s: float = 1.5  # the stop action must be acknowledged within this
+
+    def __post_init__(self) -> None:
+        _positive(
+            "safety",
+            geofence_radius_m=self.geofence_radius_m,
+            max_speed_m_s=self.max_speed_m_s,
+            max_accel_m_s2=self.max_accel_m_s2,
+            target_lost_timeout_s=self.target_lost_timeout_s,
+            hold_distance_m=self.hold_distance_m,
+            planner_stall_timeout_s=self.planner_stall_timeout_s,
+            shutdown_timeout_s=self.shutdown_timeout_s,
+        )
+        if not self.max_altitude_m > self.min_altitude_m:
+            raise ConfigError(
+                f"safety.max_altitude_m ({self.max_altitude_m}) must exceed safety.min_altitude_m ({self.min_altitude_m})"
+            )
+        if self.stop_action not in STOP_ACTIONS:
+            raise ConfigError(f"safety.stop_action must be one of {STOP_ACTIONS}, got {self.stop_action!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceConfig:
+    """The planner thread and status reporting."""
+
+    planner_rate_hz: float = 10.0  # planner.step() at most this often (it decides whether to replan)
+    status_rate_hz: float = 2.0  # status messages on the status key
+    supervisor_rate_hz: float = 20.0  # failsafe checks
+    mission_duration_s: float = 0.0  # stop (stop_action) after this long in OFFBOARD; 0 = run until told
+
+    def __post_init__(self) -> None:
+        _positive(
+            "service",
+            planner_rate_hz=self.planner_rate_hz,
+            status_rate_hz=self.status_rate_hz,
+            supervisor_rate_hz=self.supervisor_rate_hz,
+        )
+        if self.mission_duration_s < 0:
+            raise ConfigError(f"service.mission_duration_s must be >= 0, got {self.mission_duration_s}")
+
+
+@dataclass(frozen=True, slots=True)
+class DarhpConfig:
+    """Everything ``darhp run`` needs, one tree."""
+
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    comms: CommsConfig = field(default_factory=CommsConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    offboard: OffboardConfig = field(default_factory=OffboardConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+
+
+def load_config(path: str | Path | None = None) -> DarhpConfig:
+    """Read the TOML file at ``path`` (defaults for every missing key; None = all defaults).
+
+    Raises
+    ------
+    ConfigError
+        Unknown key, wrong type or out-of-range value (the message names the key).
+    FileNotFoundError
+        If ``path`` does not exist.
+    """
+    if path is None:
+        return DarhpConfig()
+    p = Path(path)
+    with p.open("rb") as f:
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from e
+    try:
+        return from_mapping(DarhpConfig, data)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from e

@@ -1,0 +1,93 @@
+"""Failsafe decisions while flying in OFFBOARD: pure functions of the current situation.
+
+Positions are ENU map metres; times are monotonic seconds unless named ``*_input_s``
+(the inputs' clock, see ``service.clock``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .state_machine import FlightState
+
+
+@dataclass(frozen=True, slots=True)
+class ChaseSituation:
+    """What the supervisor knows each tick.
+
+    Attributes
+    ----------
+    now_s : monotonic now.
+    last_observation_s : monotonic receipt time of the latest actor observation (None: never).
+    plan_valid_until_input_s : end of the current plan's trajectory in the input clock
+        (None: no plan yet).
+    now_input_s : now in the input clock.
+    """
+
+    now_s: float
+    last_observation_s: float | None
+    plan_valid_until_input_s: float | None
+    now_input_s: float
+
+
+def chase_mode(s: ChaseSituation, target_lost_timeout_s: float) -> tuple[FlightState, str]:
+    """Which OFFBOARD sub-state to fly, and why.
+
+    - No observation for ``target_lost_timeout_s`` (or none ever) -> TARGET_LOST.
+    - Otherwise, no plan or the last valid plan has run out -> NO_PLAN (hold).
+    - Otherwise CHASING (a planner failure keeps the last valid plan until it runs out).
+    """
+    if s.last_observation_s is None:
+        return FlightState.TARGET_LOST, "no actor observation received yet"
+    silent_s = s.now_s - s.last_observation_s
+    if silent_s > target_lost_timeout_s:
+        return FlightState.TARGET_LOST, f"no actor observation for {silent_s:.1f} s (> {target_lost_timeout_s:.1f} s)"
+    if s.plan_valid_until_input_s is None:
+        return FlightState.NO_PLAN, "waiting for the first plan"
+    if s.now_input_s > s.plan_valid_until_input_s:
+        late = s.now_input_s - s.plan_valid_until_input_s
+        return FlightState.NO_PLAN, f"last valid plan ran out {late:.1f} s ago"
+    return FlightState.CHASING, "following the plan"
+
+
+def hold_point(p_vehicle_enu_m: np.ndarray, p_actor_enu_m: np.ndarray | None, hold_distance_m: float) -> np.ndarray:
+    """Where to hold while the target is lost: here, or pushed out to ``hold_distance_m``.
+
+    The vehicle keeps its altitude; if it is horizontally closer than ``hold_distance_m``
+    to the actor's last known position, it moves straight away from it (along +x of the
+    map if exactly above it) until the horizontal distance is ``hold_distance_m``.
+
+    Parameters
+    ----------
+    p_vehicle_enu_m : (3,) vehicle position.
+    p_actor_enu_m : (3,) last known actor position, or None.
+    hold_distance_m : minimum horizontal distance to keep.
+
+    Returns
+    -------
+    (3,) hold position, ENU metres.
+    """
+    p = np.asarray(p_vehicle_enu_m, dtype=np.float64).reshape(3).copy()
+    if p_actor_enu_m is None:
+        return p
+    a = np.asarray(p_actor_enu_m, dtype=np.float64).reshape(3)
+    d = p[:2] - a[:2]
+    r = float(np.hypot(d[0], d[1]))
+    if r >= hold_distance_m:
+        return p
+    direction = d / r if r > 1e-6 else np.array([1.0, 0.0])
+    p[:2] = a[:2] + direction * hold_distance_m
+    return p
+
+
+def yaw_towards(p_from_enu_m: np.ndarray, p_to_enu_m: np.ndarray | None, fallback_yaw_rad: float) -> float:
+    """ENU heading (rad) from one point to another, or ``fallback_yaw_rad`` when too close or unknown."""
+    if p_to_enu_m is None:
+        return fallback_yaw_rad
+    d = np.asarray(p_to_enu_m, dtype=np.float64)[:2] - np.asarray(p_from_enu_m, dtype=np.float64)[:2]
+    if float(np.hypot(d[0], d[1])) < 0.3:
+        return fallback_yaw_rad
+    return math.atan2(float(d[1]), float(d[0]))

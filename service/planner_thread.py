@@ -1,0 +1,200 @@
+"""The planner thread: runs ``RecedingHorizonPlanner.step`` on the latest inputs.
+
+Each iteration (at most ``service.planner_rate_hz``) it reads the ``InputStore`` (pose
+history, map, actor cloud; a new map or actor cloud version is handed to the planner),
+the vehicle state (ENU, from telemetry through the MapFrame) and now in the inputs'
+clock, and calls ``planner.step``. The planner decides whether to replan. A new ``Plan``
+is published by replacing ``self.plan`` (one reference assignment, atomic for the
+streamer's reader). An exception or a failed step is logged and counted and the last
+valid plan stays in place; the supervisor holds when it runs out.
+
+The planner's heavy parts (numpy, numba) release the GIL, so the asyncio loop keeps its
+deadlines while the planner works.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planner.geometry import VehicleState
+
+from .clock import InputClock
+from .config import ServiceConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PlannerStats:
+    """Counters and recent timings of the planner thread."""
+
+    steps: int = 0
+    replans: int = 0
+    failures: int = 0  # steps that returned an error (no feasible path, QP failure, ...)
+    exceptions: int = 0  # steps that raised
+    waiting: int = 0  # iterations skipped for lack of inputs
+    last_error: str | None = None
+    last_reason: str = ""
+    lambda_used: float | None = None
+    map_version: int | None = None
+    actor_cloud_version: int | None = None
+    replan_ms: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
+    last_timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        ms = np.fromiter(self.replan_ms, dtype=np.float64) if self.replan_ms else np.zeros(0)
+        return {
+            "steps": self.steps,
+            "replans": self.replans,
+            "failures": self.failures,
+            "exceptions": self.exceptions,
+            "last_error": self.last_error,
+            "last_reason": self.last_reason,
+            "lambda": self.lambda_used,
+            "map_version": self.map_version,
+            "replan_ms_median": float(np.median(ms)) if ms.size else None,
+            "replan_ms_max": float(ms.max()) if ms.size else None,
+            "last_timings_ms": dict(self.last_timings_ms),
+        }
+
+
+class PlannerThread:
+    """Runs the planner in its own thread.
+
+    Parameters
+    ----------
+    planner : RecedingHorizonPlanner (or anything with set_map/set_actor_cloud/step).
+    store : comms.inputs.InputStore.
+    vehicle_state : callable returning the current VehicleState (ENU) or None.
+    clock : InputClock, updated here from each new observation.
+    cfg : ServiceConfig (planner_rate_hz).
+    receipt_to_mono : converts the store's receipt time to monotonic seconds.
+    on_plan : called in this thread with each new Plan (e.g. to publish the path).
+    timer : the planner's timer (time.perf_counter), also used for the step time.
+    """
+
+    def __init__(
+        self,
+        planner: Any,
+        store: Any,
+        vehicle_state: Callable[[], VehicleState | None],
+        clock: InputClock,
+        cfg: ServiceConfig,
+        *,
+        receipt_to_mono: Callable[[float], float] = lambda s: s,
+        on_plan: Callable[[Any], None] | None = None,
+        timer: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.planner = planner
+        self.store = store
+        self.vehicle_state = vehicle_state
+        self.clock = clock
+        self.cfg = cfg
+        self.receipt_to_mono = receipt_to_mono
+        self.on_plan = on_plan
+        self.timer = timer
+        self.plan: Any = None  # latest valid Plan; replaced whole, never mutated
+        self.stats = PlannerStats()
+        self.heartbeat_mono_s = time.monotonic()
+        self.last_observation_mono_s: float | None = None
+        self.last_actor_p_enu_m: np.ndarray | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("planner thread still busy %.1f s after stop; leaving it (daemon)", timeout_s)
+
+    def is_alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def healthy(self, stall_timeout_s: float) -> bool:
+        """Alive and has finished an iteration within ``stall_timeout_s``."""
+        return self.is_alive() and time.monotonic() - self.heartbeat_mono_s <= stall_timeout_s
+
+    # ----------------------------------------------------------------- loop
+    def _run(self) -> None:
+        period = 1.0 / self.cfg.planner_rate_hz
+        log.info("planner thread started (at most %.1f Hz)", self.cfg.planner_rate_hz)
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                self._iterate()
+            except Exception as e:  # the thread must survive any planner bug
+                self.stats.exceptions += 1
+                self.stats.last_error = f"{type(e).__name__}: {e}"
+                log.exception("planner step raised; keeping the last valid plan")
+            self.heartbeat_mono_s = time.monotonic()
+            self._stop.wait(max(0.0, period - (self.heartbeat_mono_s - t0)))
+        log.info("planner thread stopped")
+
+    def _sync_inputs(self) -> list[Any]:
+        store = self.store
+        latest = store.latest_pose()
+        received = store.last_pose_received_s
+        if latest is not None and received is not None:
+            mono = self.receipt_to_mono(received)
+            self.clock.observe(latest.stamp_s, mono)
+            self.last_observation_mono_s = mono
+            self.last_actor_p_enu_m = np.asarray(latest.pose.p_enu_m, dtype=np.float64)
+        m = store.map_cloud()
+        if m is not None and m[0] != self.stats.map_version:
+            log.info("new map (version %d, %d points)", m[0], len(m[1].xyz))
+            self.planner.set_map(m[1])
+            self.stats.map_version = m[0]
+        a = store.actor_cloud()
+        if a is not None and a[0] != self.stats.actor_cloud_version:
+            log.info("new actor cloud (version %d, %d points)", a[0], len(a[1].xyz))
+            self.planner.set_actor_cloud(a[1])
+            self.stats.actor_cloud_version = a[0]
+        return list(store.pose_history())
+
+    def _iterate(self) -> None:
+        history = self._sync_inputs()
+        vehicle = self.vehicle_state()
+        if not history or vehicle is None or not self.clock.synced:
+            self.stats.waiting += 1
+            return
+        now_s = self.clock.now()
+        t0 = self.timer()
+        result = self.planner.step(history, now_s, vehicle)
+        step_ms = (self.timer() - t0) * 1e3
+        st = self.stats
+        st.steps += 1
+        st.last_reason = str(result.reason)
+        if result.error is not None:
+            st.failures += 1
+            if st.last_error != result.error:
+                log.warning("planner failed (%s); keeping the last valid plan", result.error)
+            st.last_error = str(result.error)
+            return
+        if result.replanned and result.plan is not None:
+            plan = result.plan
+            st.replans += 1
+            st.replan_ms.append(step_ms)
+            st.last_timings_ms = {str(k): float(v) for k, v in dict(getattr(plan, "timings_ms", {}) or {}).items()}
+            lam = float(plan.lambda_detect)
+            if lam != st.lambda_used:
+                if lam == 0.0:
+                    log.warning("planning without detectability (lambda = 0): %s", plan.reason)
+                else:
+                    log.info("planning with detectability (lambda = %s)", lam)
+            st.lambda_used = lam
+            self.plan = plan
+            log.debug("replanned (%s) in %.1f ms: %s", result.reason, step_ms, st.last_timings_ms)
+            if self.on_plan is not None:
+                self.on_plan(plan)

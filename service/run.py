@@ -1,0 +1,745 @@
+"""``darhp run``: the offboard flight service (connect, take off, chase, failsafes, stop).
+
+``FlightService`` wires the parts together in one asyncio TaskGroup:
+
+- ``VehicleLink.run_telemetry``: MAVSDK telemetry generators -> ``VehicleTelemetry``;
+- ``SetpointStreamer.run``: the 50 Hz setpoint stream (deadline scheduled);
+- ``_status_loop``: status on the zenoh status key and sd_notify STATUS;
+- ``_watchdog_loop``: sd_notify WATCHDOG=1 only while the stream and the planner thread are alive;
+- ``_fly``: the flight supervisor (state machine, failsafes, shutdown).
+
+The planner runs in ``PlannerThread`` beside the loop. SIGTERM/SIGINT request a stop
+(hold or land, ``safety.stop_action``); SIGUSR1 asks the service to take control again
+after a pilot override.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import inspect
+import logging
+import math
+import signal
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from planner.geometry import VehicleState
+
+from .clock import InputClock
+from .config import ConfigError, DarhpConfig, load_config
+from .errors import ServiceError, VehicleError, VehicleTimeout
+from .failsafe import ChaseSituation, chase_mode, hold_point
+from .geofence import Geofence
+from .planner_thread import PlannerThread
+from .sdnotify import SdNotifier
+from .setpoints import HoldCommand, PlanCommand, SetpointStreamer
+from .state_machine import (
+    AIRBORNE_STATES,
+    OFFBOARD_STATES,
+    FlightState,
+    FlightStateMachine,
+    Transition,
+)
+from .vehicle_link import FlightMode, VehicleLink
+
+log = logging.getLogger(__name__)
+S = FlightState
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_VEHICLE = 3
+
+
+class _Stop(Exception):
+    """Raised inside the supervisor when a stop was requested while waiting."""
+
+
+class FlightService:
+    """The flight service; ``await FlightService(cfg).run()`` flies until stopped.
+
+    Parameters
+    ----------
+    cfg : DarhpConfig
+    planner : a RecedingHorizonPlanner (built from ``cfg.planner`` when None); tests
+        inject wrappers to trigger faults.
+    notifier : SdNotifier (from the environment when None).
+    session : an open zenoh session to use (opened from ``cfg.comms`` and closed here when None).
+    """
+
+    def __init__(
+        self,
+        cfg: DarhpConfig,
+        *,
+        planner: Any = None,
+        notifier: SdNotifier | None = None,
+        session: Any = None,
+    ) -> None:
+        self.cfg = cfg
+        self.frame = cfg.vehicle.frame.map_frame()
+        self.notifier = notifier if notifier is not None else SdNotifier()
+        self.sm = FlightStateMachine()
+        self.sm.add_listener(self._on_transition)
+        self.stop_requested = asyncio.Event()
+        self.resume_requested = asyncio.Event()
+        self.clock = InputClock()
+        self._planner = planner
+        self._session = session
+        self._own_session = session is None
+        self.link: VehicleLink | None = None
+        self.streamer: SetpointStreamer | None = None
+        self.planner_thread: PlannerThread | None = None
+        self.store: Any = None
+        self.publisher: Any = None
+        self.fence: Geofence | None = None
+        self.home_enu_m: np.ndarray | None = None
+        self.reason = "starting"
+        self.offboard_since_s: float | None = None  # monotonic, when OFFBOARD was confirmed
+        self.status_errors = 0
+        self.started_mono_s = time.monotonic()
+        self.first_setpoint_s: float | None = None
+        self._status_now = asyncio.Event()
+        self._no_map_logged = False
+        self.stop_reason = "stop requested"
+        self._status_force_ok = False
+        self._transition_pending = False
+
+    # ------------------------------------------------------------------ requests
+    def request_stop(self, why: str = "stop requested") -> None:
+        if not self.stop_requested.is_set():
+            log.info("%s: stopping (%s)", why, self.cfg.safety.stop_action)
+            self.stop_reason = why
+            self.stop_requested.set()
+
+    def request_resume(self) -> None:
+        log.info("resume requested")
+        self.resume_requested.set()
+
+    # ------------------------------------------------------------------ run
+    async def run(self) -> int:
+        """Fly until stopped; returns the process exit code."""
+        from comms.inputs import InputStore, InputSubscriber
+        from comms.outputs import OutputPublisher
+        from comms.session import open_session
+
+        cfg = self.cfg
+        if self._session is None:
+            self._session = await asyncio.to_thread(open_session, cfg.comms)
+        try:
+            self.store = InputStore(cfg.comms)
+            self.publisher = OutputPublisher(self._session, cfg.comms)
+            self._status_force_ok = "force" in inspect.signature(self.publisher.publish_status).parameters
+            with InputSubscriber(self._session, cfg.comms, self.store):
+                return await self._run_with_inputs()
+        finally:
+            if self._own_session:
+                with contextlib.suppress(Exception):
+                    self._session.close()
+            for h in logging.getLogger().handlers:
+                h.flush()
+
+    async def _run_with_inputs(self) -> int:
+        cfg = self.cfg
+        planner = self._planner
+        if planner is None:
+            from planner.rhp import RecedingHorizonPlanner
+
+            planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
+        self.planner_thread = PlannerThread(
+            planner,
+            self.store,
+            self._vehicle_state_enu,
+            self.clock,
+            cfg.service,
+            receipt_to_mono=self._receipt_to_mono,
+            on_plan=self._publish_plan,
+        )
+        self.planner_thread.start()
+        code = EXIT_ERROR
+        try:
+            async with VehicleLink(cfg.vehicle) as link:
+                self.link = link
+                self.streamer = SetpointStreamer(link, self.frame, cfg.offboard, cfg.safety, self.clock.now,
+                                                 on_sent=self._publish_setpoint)
+                self.notifier.ready(f"darhp {self.sm.state.value}")
+                try:
+                    code = await self._run_tasks(link)
+                except Exception as eg:  # TaskGroup failures arrive as an ExceptionGroup
+                    for e in getattr(eg, "exceptions", (eg,)):
+                        log.error("service failed: %s: %s", type(e).__name__, e, exc_info=e)
+                    await self._emergency_stop(link)
+                    code = EXIT_ERROR
+        finally:
+            self.notifier.stopping(f"darhp {self.sm.state.value}")
+            self.planner_thread.stop()
+            self._publish_status(force=True)
+        return code
+
+    async def _run_tasks(self, link: VehicleLink) -> int:
+        assert self.streamer is not None
+        async with asyncio.TaskGroup() as tg:
+            background = [
+                tg.create_task(self.streamer.run(), name="setpoints"),
+                tg.create_task(self._status_loop(), name="status"),
+                tg.create_task(self._watchdog_loop(), name="watchdog"),
+            ]
+            code = await self._fly(link, tg, background)
+            for t in background:
+                t.cancel()
+        return code
+
+    # ------------------------------------------------------------------ state helpers
+    def _on_transition(self, tr: Transition) -> None:
+        self.reason = tr.reason
+        self._transition_pending = True
+        self._status_now.set()
+
+    def _go(self, dst: FlightState, reason: str) -> None:
+        self.sm.transition(dst, reason)
+
+    def _receipt_to_mono(self, received_s: float) -> float:
+        # comms stamps receipt with time.monotonic() (InputStore.last_pose_received_s)
+        return received_s
+
+    def _vehicle_state_enu(self) -> VehicleState | None:
+        link = self.link
+        if link is None:
+            return None
+        k = link.telemetry.kinematics
+        if k is None:
+            return None
+        yaw_ned = link.telemetry.yaw_ned_rad
+        yaw = self.frame.yaw_from_ned(yaw_ned) if yaw_ned is not None else 0.0
+        return VehicleState(
+            self.frame.point_from_ned(k.p_ned_m),
+            self.frame.vector_from_ned(k.v_ned_m_s),
+            np.zeros(3),
+            yaw,
+        )
+
+    def _vehicle_p_enu(self) -> np.ndarray:
+        vs = self._vehicle_state_enu()
+        if vs is None:
+            raise VehicleError("no vehicle position yet")
+        return vs.p_enu_m
+
+    def _actor_p_enu(self) -> np.ndarray | None:
+        pt = self.planner_thread
+        return None if pt is None else pt.last_actor_p_enu_m
+
+    def _last_observation_s(self) -> float | None:
+        pt = self.planner_thread
+        return None if pt is None else pt.last_observation_mono_s
+
+    async def _wait_for(self, what: str, cond: Callable[[], bool], timeout_s: float | None,
+                        progress: Callable[[], str] | None = None, poll_s: float = 0.05) -> None:
+        """Poll ``cond`` until true; raises VehicleTimeout or _Stop. Logs progress every 5 s."""
+        t0 = time.monotonic()
+        next_log = t0 + 5.0
+        while not cond():
+            if self.stop_requested.is_set():
+                raise _Stop(what)
+            now = time.monotonic()
+            if timeout_s is not None and now - t0 > timeout_s:
+                raise VehicleTimeout(f"{what}: not done after {timeout_s:.0f} s"
+                                     + (f" ({progress()})" if progress else ""))
+            if now >= next_log:
+                log.info("still %s (%.0f s)%s", what, now - t0, f": {progress()}" if progress else "")
+                next_log = now + 5.0
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop_requested.wait(), poll_s)
+
+    # ------------------------------------------------------------------ flight
+    async def _fly(self, link: VehicleLink, tg: asyncio.TaskGroup, background: list[asyncio.Task[Any]]) -> int:
+        cfg = self.cfg
+        try:
+            self._go(S.CONNECTING, f"connecting to {cfg.vehicle.address}")
+            connect = asyncio.create_task(link.connect())
+            stop_wait = asyncio.create_task(self.stop_requested.wait())
+            await asyncio.wait({connect, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+            stop_wait.cancel()
+            if not connect.done():
+                connect.cancel()
+                raise _Stop("connecting")
+            connect.result()
+            background.append(tg.create_task(link.run_telemetry(), name="telemetry"))
+            self._go(S.WAITING_HEALTH, "autopilot found; waiting for position and home")
+            await self._wait_healthy(link)
+            airborne = await self._airborne(link)
+            if airborne:
+                mode = link.telemetry.flight_mode
+                log.info("vehicle already airborne (armed, %.1f m above home, mode %s): skipping arm and takeoff",
+                         link.telemetry.altitude_above_home_m() or float("nan"), getattr(mode, "name", mode))
+                if not self._may_take_control(mode):
+                    self._go(S.ENTERING_OFFBOARD, "already airborne")
+                    self._go(S.PILOT_OVERRIDE, f"airborne in {getattr(mode, 'name', mode)}: not taking control")
+                else:
+                    self._go(S.ENTERING_OFFBOARD, "already airborne: skipping arm and takeoff")
+            else:
+                await self._takeoff(link)
+                self._go(S.ENTERING_OFFBOARD, "takeoff done")
+            await self._flight_loop(link)
+        except _Stop as e:
+            log.info("stop requested while %s", e)
+        except VehicleTimeout as e:
+            log.error("%s", e)
+            if self.sm.state not in AIRBORNE_STATES:
+                self._go(S.FAILED, str(e))
+                return EXIT_VEHICLE
+        except VehicleError as e:
+            log.error("%s", e)
+            if self.sm.state not in AIRBORNE_STATES:
+                self._go(S.FAILED, str(e))
+                return EXIT_VEHICLE
+        await self._stop(link)
+        return EXIT_OK
+
+    async def _wait_healthy(self, link: VehicleLink) -> None:
+        t = link.telemetry
+        await self._wait_for(
+            "waiting for vehicle health (local/global position, home)",
+            lambda: t.health_ok and t.kinematics is not None and t.home() is not None and t.armed is not None,
+            self.cfg.vehicle.health_timeout_s,
+            lambda: t.health_text,
+        )
+        home = t.home()
+        assert home is not None
+        self.home_enu_m = self.frame.point_from_ned(home.p_ned_m)
+        s = self.cfg.safety
+        self.fence = Geofence(self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        assert self.streamer is not None
+        self.streamer.set_fence(self.fence)
+        log.info("vehicle healthy; home at %s (map ENU, from %s); geofence radius %.0f m, altitude %.1f..%.1f m",
+                 np.round(self.home_enu_m, 2).tolist(), home.source, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+
+    async def _airborne(self, link: VehicleLink) -> bool:
+        t = link.telemetry
+        # EXTENDED_SYS_STATE (in_air) may lag the heartbeat a little.
+        with contextlib.suppress(VehicleTimeout):
+            await self._wait_for("waiting for the landed state", lambda: t.in_air is not None, 2.0)
+        alt = t.altitude_above_home_m()
+        high = alt is not None and alt > self.cfg.vehicle.airborne_altitude_m
+        return bool(t.armed) and (bool(t.in_air) or high)
+
+    def _may_take_control(self, mode: Any) -> bool:
+        return mode is not None and mode.name in self.cfg.offboard.link_resume_modes
+
+    async def _takeoff(self, link: VehicleLink) -> None:
+        v = self.cfg.vehicle
+        t = link.telemetry
+        self._go(S.ARMING, "on the ground: arming")
+        await link.set_takeoff_altitude(v.takeoff_altitude_m)
+        await link.arm()
+        self._go(S.TAKING_OFF, f"armed: taking off to {v.takeoff_altitude_m:.1f} m")
+        await link.takeoff()
+        target = v.takeoff_reached_fraction * v.takeoff_altitude_m
+        await self._wait_for(
+            f"climbing to {v.takeoff_altitude_m:.1f} m",
+            lambda: (t.altitude_above_home_m() or 0.0) >= target,
+            v.takeoff_timeout_s,
+            lambda: f"altitude {t.altitude_above_home_m() or float('nan'):.1f} m, mode {getattr(t.flight_mode, 'name', None)}",
+        )
+        log.info("takeoff done: %.1f m above home", t.altitude_above_home_m() or float("nan"))
+
+    async def _enter_offboard(self, link: VehicleLink) -> bool:
+        """Stream a hold at the current position, then ask for OFFBOARD; True on success."""
+        assert self.streamer is not None
+        cfg = self.cfg
+        vs = self._vehicle_state_enu()
+        if vs is None:
+            raise VehicleError("no vehicle position to start offboard from")
+        p = vs.p_enu_m
+        if self.fence is not None:
+            p, _ = self.fence.clip(p)
+        self.streamer.start(HoldCommand(p, vs.yaw_rad, self._actor_p_enu), vs.p_enu_m)
+        await self._wait_for("streaming setpoints before OFFBOARD", lambda: self.streamer.stats.sent > 0, 5.0)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self.stop_requested.wait(), cfg.offboard.prestream_s)
+        if self.stop_requested.is_set():
+            raise _Stop("entering offboard")
+        for attempt in range(1, 4):
+            try:
+                await link.start_offboard()
+                await self._wait_offboard(link, time.monotonic())
+                self.offboard_since_s = time.monotonic()
+                if self.first_setpoint_s is None and self.streamer.stats.first_sent_mono_s is not None:
+                    self.first_setpoint_s = self.streamer.stats.first_sent_mono_s - self.started_mono_s
+                return True
+            except (VehicleTimeout, VehicleError) as e:
+                log.warning("OFFBOARD attempt %d failed: %s", attempt, e)
+        return False
+
+    async def _wait_offboard(self, link: VehicleLink, requested_s: float) -> None:
+        t = link.telemetry
+        await self._wait_for(
+            "waiting for OFFBOARD",
+            lambda: t.flight_mode == FlightMode.OFFBOARD and t.flight_mode_stamp_s >= requested_s,
+            self.cfg.offboard.mode_confirm_timeout_s,
+            lambda: f"mode {getattr(t.flight_mode, 'name', None)}",
+        )
+
+    async def _flight_loop(self, link: VehicleLink) -> None:
+        """From ENTERING_OFFBOARD (or PILOT_OVERRIDE) until a stop is requested."""
+        period = 1.0 / self.cfg.service.supervisor_rate_hz
+        while not self.stop_requested.is_set():
+            st = self.sm.state
+            if st is S.ENTERING_OFFBOARD:
+                if await self._enter_offboard(link):
+                    self._go(S.CHASING, "OFFBOARD engaged")
+                    self._chase_tick(link, force=True)
+                else:
+                    assert self.streamer is not None
+                    self.streamer.stop()
+                    self._go(S.PILOT_OVERRIDE, "vehicle refused OFFBOARD three times; passive")
+            elif st in OFFBOARD_STATES:
+                self._chase_tick(link)
+            elif st is S.LINK_LOST:
+                await self._link_lost(link)
+            elif st is S.PILOT_OVERRIDE:
+                await self._pilot_override(link)
+            if self._mission_over():
+                self.request_stop(f"mission time {self.cfg.service.mission_duration_s:.0f} s reached")
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop_requested.wait(), period)
+
+    def _mission_over(self) -> bool:
+        d = self.cfg.service.mission_duration_s
+        return d > 0 and self.offboard_since_s is not None and time.monotonic() - self.offboard_since_s >= d
+
+    def _link_ok(self, link: VehicleLink) -> bool:
+        t = link.telemetry
+        return t.age_s() <= self.cfg.vehicle.link_timeout_s
+
+    def _chase_tick(self, link: VehicleLink, force: bool = False) -> None:
+        assert self.streamer is not None and self.planner_thread is not None
+        t = link.telemetry
+        if not self._link_ok(link):
+            self.streamer.stop()
+            self._go(S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s")
+            return
+        if (t.flight_mode != FlightMode.OFFBOARD and self.offboard_since_s is not None
+                and t.flight_mode_stamp_s > self.offboard_since_s):
+            self.streamer.stop()
+            self._go(S.PILOT_OVERRIDE,
+                     f"flight mode changed to {getattr(t.flight_mode, 'name', t.flight_mode)}: pilot override, "
+                     "not commanding (SIGUSR1 to resume)")
+            return
+        plan = self.planner_thread.plan
+        now = time.monotonic()
+        situation = ChaseSituation(
+            now_s=now,
+            last_observation_s=self._last_observation_s(),
+            plan_valid_until_input_s=None if plan is None else plan.t_end_s,
+            now_input_s=self.clock.now(),
+        )
+        mode, why = chase_mode(situation, self.cfg.safety.target_lost_timeout_s)
+        prev = self.sm.state
+        if mode is S.CHASING:
+            cmd = self.streamer.command
+            if force or prev is not S.CHASING or not (isinstance(cmd, PlanCommand) and cmd.plan is plan):
+                self.streamer.set_command(PlanCommand(plan))
+            lam = self.planner_thread.stats.lambda_used
+            if lam == 0.0 and not self._no_map_logged:
+                self._no_map_logged = True
+                log.warning("no map yet: chasing without detectability (lambda = 0)")
+                self._status_now.set()
+            elif lam and self._no_map_logged:
+                self._no_map_logged = False
+        elif mode is not prev or force:
+            here = self._current_setpoint_p(link)
+            if mode is S.TARGET_LOST:
+                actor = self._actor_p_enu()
+                p = hold_point(here, actor, self.cfg.safety.hold_distance_m)
+                if self.fence is not None:
+                    p, _ = self.fence.clip(p)
+                self.streamer.set_command(HoldCommand(p, self._yaw(), actor))
+            else:  # NO_PLAN: hold here, facing the actor as it is observed
+                self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))
+        if mode is not prev:
+            self._go(mode, why)
+
+    def _current_setpoint_p(self, link: VehicleLink) -> np.ndarray:
+        assert self.streamer is not None
+        sp = self.streamer.last_setpoint_enu
+        return sp.p_enu_m.copy() if sp is not None else self._vehicle_p_enu()
+
+    def _yaw(self) -> float:
+        assert self.streamer is not None
+        sp = self.streamer.last_setpoint_enu
+        if sp is not None:
+            return sp.yaw_rad
+        vs = self._vehicle_state_enu()
+        return 0.0 if vs is None else vs.yaw_rad
+
+    async def _link_lost(self, link: VehicleLink) -> None:
+        t = link.telemetry
+        lost_at = time.monotonic()
+        log.warning("MAVLink link lost; waiting for it to come back (MAVSDK keeps listening on %s)",
+                    self.cfg.vehicle.address)
+        await self._wait_for("waiting for the MAVLink link", lambda: self._link_ok(link), None,
+                             lambda: f"no telemetry for {t.age_s():.1f} s")
+        back = time.monotonic()
+        # The flight mode cached before the loss is stale: wait for a fresh heartbeat.
+        try:
+            await self._wait_for("waiting for a heartbeat after the link came back",
+                                 lambda: t.flight_mode_stamp_s > back, 3.0)
+        except VehicleTimeout:
+            log.warning("link back after %.1f s but no heartbeat yet", back - lost_at)
+            return
+        mode = t.flight_mode
+        log.info("link back after %.1f s: vehicle %s, %s, mode %s", back - lost_at,
+                 "armed" if t.armed else "disarmed", "in air" if t.in_air else "on ground",
+                 getattr(mode, "name", mode))
+        if not t.armed or t.in_air is False:
+            self.request_stop("vehicle landed or disarmed during the link loss")
+            return
+        if self.cfg.offboard.resume_after_link_loss and self._may_take_control(mode):
+            self.offboard_since_s = None
+            self._go(S.ENTERING_OFFBOARD, f"link back, vehicle still in the air ({mode.name}): resuming without re-arming")
+        else:
+            self._go(S.PILOT_OVERRIDE, f"link back, vehicle in {getattr(mode, 'name', mode)}: not taking control")
+
+    async def _pilot_override(self, link: VehicleLink) -> None:
+        """Passive: nothing is sent until a resume request (SIGUSR1) or a stop."""
+        self.resume_requested.clear()
+        t = link.telemetry
+        resume = asyncio.create_task(self.resume_requested.wait())
+        stop = asyncio.create_task(self.stop_requested.wait())
+        await asyncio.wait({resume, stop}, return_when=asyncio.FIRST_COMPLETED)
+        resume.cancel()
+        stop.cancel()
+        if self.stop_requested.is_set():
+            return
+        if not self._link_ok(link):
+            self._go(S.LINK_LOST, "resume requested but the link is down")
+        elif t.armed and t.in_air:
+            self.offboard_since_s = None
+            self._go(S.ENTERING_OFFBOARD, "resume requested by the operator")
+        else:
+            log.warning("resume requested but the vehicle is not flying; staying passive")
+
+    async def _stop(self, link: VehicleLink) -> None:
+        """Leave OFFBOARD into hold or land (never when the pilot has control)."""
+        state = self.sm.state
+        if state in (S.STOPPED, S.FAILED):
+            return
+        action = self.cfg.safety.stop_action
+        timeout = self.cfg.safety.shutdown_timeout_s
+        reason = self.stop_reason
+        self._go(S.STOPPING, reason)
+        commanding = state in OFFBOARD_STATES or state in (S.ENTERING_OFFBOARD, S.TAKING_OFF)
+        if not commanding:
+            why = {S.PILOT_OVERRIDE: "pilot has control", S.LINK_LOST: "link is down"}.get(state, "not flying")
+            self._go(S.STOPPED, f"stopped without commanding the vehicle ({why})")
+            return
+        try:
+            if action == "land":
+                self._go(S.LANDING, "landing")
+                if self.streamer is not None:
+                    self.streamer.stop()
+                await link.land(timeout_s=timeout)
+            else:
+                self._go(S.HOLDING, "holding position")
+                if self.streamer is not None:
+                    self.streamer.stop()
+                if state is S.TAKING_OFF:
+                    await link.hold(timeout_s=timeout)
+                else:
+                    await link.stop_offboard(timeout_s=timeout)
+            self._go(S.STOPPED, f"{action} commanded")
+        except (VehicleError, ServiceError) as e:
+            log.error("stop action %s failed: %s (PX4's offboard-loss failsafe takes over)", action, e)
+            self._go(S.STOPPED, f"{action} not acknowledged: {e}")
+
+    async def _emergency_stop(self, link: VehicleLink) -> None:
+        if self.streamer is not None:
+            self.streamer.stop()
+        if self.sm.state in OFFBOARD_STATES:
+            with contextlib.suppress(VehicleError, ServiceError):
+                await link.stop_offboard(timeout_s=self.cfg.safety.shutdown_timeout_s)
+        self.sm.try_transition(S.FAILED, "internal error")
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """The status message (JSON-able) published on the status key."""
+        link, st, pt = self.link, self.streamer, self.planner_thread
+        out: dict[str, Any] = {
+            "state": self.sm.state.value,
+            "reason": self.reason,
+            "state_age_s": round(time.monotonic() - self.sm.since_s, 3),
+            "uptime_s": round(time.monotonic() - self.started_mono_s, 3),
+        }
+        if link is not None:
+            t = link.telemetry
+            vs = self._vehicle_state_enu()
+            out["vehicle"] = {
+                "connected": t.age_s() <= self.cfg.vehicle.link_timeout_s,
+                "flight_mode": getattr(t.flight_mode, "name", None),
+                "armed": t.armed,
+                "in_air": t.in_air,
+                "altitude_m": t.altitude_above_home_m(),
+                "p_enu_m": None if vs is None else [round(float(x), 3) for x in vs.p_enu_m],
+                "v_enu_m_s": None if vs is None else [round(float(x), 3) for x in vs.v_enu_m_s],
+                "telemetry_age_s": None if not math.isfinite(t.age_s()) else round(t.age_s(), 3),
+            }
+            out["setpoint_errors"] = link.setpoint_errors
+        if st is not None:
+            s = st.stats
+            out["setpoints"] = {
+                "streaming": st.active.is_set(),
+                "sent": s.sent,
+                "overruns": s.overruns,
+                "geofence_clips": s.geofence_clips,
+                "speed_clamps": s.speed_clamps,
+                "jump_limits": s.jump_limits,
+                **{k: round(v, 3) for k, v in s.interval_summary().items()},
+            }
+        if pt is not None:
+            out["planner"] = pt.stats.summary()
+            out["planner"]["alive"] = pt.is_alive()
+            lam = pt.stats.lambda_used
+            out["detectability"] = "off (no map: lambda = 0)" if lam == 0.0 else ("on" if lam else "no plan yet")
+            actor = pt.last_actor_p_enu_m
+            obs = pt.last_observation_mono_s
+            out["actor"] = {
+                "p_enu_m": None if actor is None else [round(float(x), 3) for x in actor],
+                "observation_age_s": None if obs is None else round(time.monotonic() - obs, 3),
+            }
+        if self.store is not None:
+            with contextlib.suppress(Exception):
+                out["inputs"] = self.store.counters()
+        if self.first_setpoint_s is not None:
+            out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
+        return out
+
+    def _publish_status(self, force: bool = False) -> None:
+        if self.publisher is None:
+            return
+        try:
+            if force and self._status_force_ok:
+                self.publisher.publish_status(self.status(), force=True)
+            else:
+                self.publisher.publish_status(self.status())
+        except Exception as e:  # a status hiccup must never stop the flight
+            self.status_errors += 1
+            if self.status_errors in (1, 10, 100):
+                log.warning("status not published (%d so far): %s", self.status_errors, e, exc_info=True)
+
+    def _publish_plan(self, plan: Any) -> None:
+        if self.publisher is None:
+            return
+        try:
+            traj = plan.trajectory
+            t = np.linspace(float(traj.t_start), float(traj.t_end), self.cfg.comms.outputs.path_samples)
+            times = np.asarray(plan.times_s, dtype=np.float64)
+            self.publisher.publish_path(
+                float(plan.t0_s), t, np.asarray(traj.position(t)), np.asarray(plan.yaw.yaw(t)),
+                np.asarray(plan.viewpoints_enu_m), times[1:],
+            )
+        except Exception as e:  # never let publishing break the planner thread
+            self.status_errors += 1
+            if self.status_errors in (1, 10, 100):
+                log.warning("plan not published (%d so far): %s", self.status_errors, e, exc_info=True)
+
+    def _publish_setpoint(self, sp: Any, stamp_s: float) -> None:
+        if self.publisher is None:
+            return
+        try:
+            self.publisher.publish_setpoint(sp, stamp_s)
+        except Exception as e:  # never let publishing break the stream
+            self.status_errors += 1
+            if self.status_errors in (1, 10, 100):
+                log.warning("setpoint not published (%d so far): %s", self.status_errors, e, exc_info=True)
+
+    async def _status_loop(self) -> None:
+        period = 1.0 / self.cfg.service.status_rate_hz
+        last_text = ""
+        while True:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._status_now.wait(), period)
+            self._status_now.clear()
+            force, self._transition_pending = self._transition_pending, False
+            self._publish_status(force)
+            text = f"{self.sm.state.value}: {self.reason}"
+            if text != last_text:
+                self.notifier.status(text)
+                last_text = text
+
+    def healthy(self) -> tuple[bool, str]:
+        """Whether the loop is healthy enough to ping the systemd watchdog, and why not."""
+        st, pt = self.streamer, self.planner_thread
+        if st is None or pt is None:
+            return False, "starting"
+        if time.monotonic() - st.heartbeat_mono_s > 1.0:
+            return False, "setpoint stream stalled"
+        if not pt.healthy(self.cfg.safety.planner_stall_timeout_s):
+            return False, "planner thread dead or stalled"
+        return True, "ok"
+
+    async def _watchdog_loop(self) -> None:
+        interval = self.notifier.watchdog_interval_s
+        if interval is None:
+            return
+        log.info("systemd watchdog every %.2f s", interval / 2)
+        withheld = False
+        while True:
+            ok, why = self.healthy()
+            if ok:
+                self.notifier.watchdog()
+                withheld = False
+            elif not withheld:
+                log.error("not pinging the systemd watchdog: %s", why)
+                withheld = True
+            await asyncio.sleep(interval / 2)
+
+
+async def serve(cfg: DarhpConfig, *, install_signals: bool = True, **kwargs: Any) -> int:
+    """Run a FlightService with SIGTERM/SIGINT (stop) and SIGUSR1 (resume) handlers."""
+    service = FlightService(cfg, **kwargs)
+    loop = asyncio.get_running_loop()
+    if install_signals:
+        loop.add_signal_handler(signal.SIGTERM, service.request_stop, "SIGTERM")
+        loop.add_signal_handler(signal.SIGINT, service.request_stop, "SIGINT")
+        loop.add_signal_handler(signal.SIGUSR1, service.request_resume)
+    try:
+        return await service.run()
+    finally:
+        if install_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+                loop.remove_signal_handler(sig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", "-c", metavar="TOML", help="config file (deploy/darhp.toml documents every key)")
+    parser.add_argument("--vehicle", metavar="URL", help="override vehicle.address (e.g. udpin://0.0.0.0:14540)")
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="override service.mission_duration_s: stop after this long in OFFBOARD")
+    parser.add_argument("--stop-action", choices=("hold", "land"), help="override safety.stop_action")
+    parser.add_argument("--check-config", action="store_true", help="load and validate the config, print it, exit")
+
+
+def apply_overrides(cfg: DarhpConfig, args: argparse.Namespace) -> DarhpConfig:
+    if getattr(args, "vehicle", None):
+        cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, address=args.vehicle))
+    if getattr(args, "duration", None) is not None:
+        cfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, mission_duration_s=args.duration))
+    if getattr(args, "stop_action", None):
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, stop_action=args.stop_action))
+    return cfg
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        cfg = apply_overrides(load_config(args.config), args)
+    except (ConfigError, OSError) as e:
+        log.error("config: %s", e)
+        return 2
+    if args.check_config:
+        print(cfg)
+        return 0
+    return asyncio.run(serve(cfg))

@@ -1,0 +1,333 @@
+"""The MAVSDK adapter: the only module that talks to MAVSDK and the only place degrees appear.
+
+Everything crossing this boundary is NED (PX4's local frame, metres, m/s, m/s^2) with
+angles in radians; conversion to the map's ENU frame happens in ``service.setpoints``
+through ``planner.frames.MapFrame``. Telemetry arrives through MAVSDK's async generators
+(one task each, started by ``VehicleLink.run_telemetry``) into ``VehicleTelemetry``,
+whose fields are replaced whole (never mutated) so the planner thread can read them
+without a lock. Every MAVSDK await has a timeout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import (
+    AccelerationNed,
+    OffboardAsync,
+    OffboardError,
+    PositionNedYaw,
+    VelocityNedYaw,
+)
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+
+from .config import VehicleConfig
+from .errors import VehicleError, VehicleTimeout
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+__all__ = ["FlightMode", "Kinematics", "LandedState", "NedSetpoint", "VehicleLink", "VehicleTelemetry"]
+
+
+@dataclass(frozen=True, slots=True)
+class NedSetpoint:
+    """One offboard setpoint in PX4's local NED frame.
+
+    Attributes
+    ----------
+    p_ned_m : (3,) position, metres.
+    v_ned_m_s : (3,) velocity feed-forward, m/s.
+    a_ned_m_s2 : (3,) acceleration feed-forward, m/s^2.
+    yaw_ned_rad : heading, clockwise from north, radians.
+    """
+
+    p_ned_m: np.ndarray
+    v_ned_m_s: np.ndarray
+    a_ned_m_s2: np.ndarray
+    yaw_ned_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class Kinematics:
+    """Vehicle position/velocity in local NED with its monotonic receipt time."""
+
+    p_ned_m: np.ndarray  # (3,)
+    v_ned_m_s: np.ndarray  # (3,)
+    stamp_s: float  # time.monotonic() at receipt
+
+
+@dataclass(frozen=True, slots=True)
+class Home:
+    """Home in local NED (metres) and whether it came from HOME_POSITION or a fallback."""
+
+    p_ned_m: np.ndarray  # (3,)
+    source: str
+
+
+def yaw_from_quaternion_ned(w: float, x: float, y: float, z: float) -> float:
+    """Heading (rad, clockwise from north) of an FRD body -> NED quaternion."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class VehicleTelemetry:
+    """Latest telemetry values, each replaced whole when a new message arrives.
+
+    All times are ``time.monotonic()`` seconds. ``None`` means never received.
+    """
+
+    def __init__(self) -> None:
+        self.kinematics: Kinematics | None = None
+        self.yaw_ned_rad: float | None = None
+        self.flight_mode: FlightMode | None = None
+        self.flight_mode_stamp_s: float = -math.inf
+        self.armed: bool | None = None
+        self.in_air: bool | None = None
+        self.landed_state: LandedState | None = None
+        self.relative_altitude_m: float | None = None
+        self.health_ok: bool = False  # local + global position and home OK
+        self.health_text: str = "no health report yet"
+        self.home_ned_m: np.ndarray | None = None  # from HOME_POSITION local fields, if finite
+        self.connected: bool = False
+        self.last_rx_s: float = -math.inf  # any telemetry
+        self.messages = 0
+
+    def touch(self) -> None:
+        self.last_rx_s = time.monotonic()
+        self.messages += 1
+
+    def age_s(self) -> float:
+        """Seconds since any telemetry arrived (inf if none)."""
+        return time.monotonic() - self.last_rx_s
+
+    def home(self) -> Home | None:
+        """Home position in local NED.
+
+        HOME_POSITION's local fields when the autopilot fills them; otherwise the point
+        below the vehicle at the home altitude (from the relative altitude), which is
+        exact on the ground and keeps the altitude band right in the air.
+        """
+        if self.home_ned_m is not None:
+            return Home(self.home_ned_m, "HOME_POSITION")
+        k = self.kinematics
+        if k is None or self.relative_altitude_m is None or not math.isfinite(self.relative_altitude_m):
+            return None
+        p = k.p_ned_m.copy()
+        p[2] = p[2] + self.relative_altitude_m
+        return Home(p, "below the vehicle (HOME_POSITION has no local position)")
+
+    def altitude_above_home_m(self) -> float | None:
+        home = self.home()
+        k = self.kinematics
+        if home is None or k is None:
+            return self.relative_altitude_m
+        return float(home.p_ned_m[2] - k.p_ned_m[2])
+
+
+class VehicleLink:
+    """A MAVSDK connection to one PX4 autopilot, as a companion computer.
+
+    Parameters
+    ----------
+    cfg : VehicleConfig (address, timeouts).
+
+    Use as ``async with VehicleLink(cfg) as link: await link.connect(); ...`` and run
+    ``link.run_telemetry()`` as a task for as long as the link is used.
+    """
+
+    def __init__(self, cfg: VehicleConfig) -> None:
+        self.cfg = cfg
+        self.telemetry = VehicleTelemetry()
+        self._mavsdk: Mavsdk | None = None
+        self._system: Any = None
+        self._tel: TelemetryAsync | None = None
+        self._action: ActionAsync | None = None
+        self._offboard: OffboardAsync | None = None
+        self.setpoints_sent = 0
+        self.setpoint_errors = 0
+
+    async def __aenter__(self) -> VehicleLink:
+        config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(config)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()
+            self._mavsdk = None
+
+    # ------------------------------------------------------------------ connection
+    async def connect(self) -> None:
+        """Open the configured connection and wait for an autopilot.
+
+        Raises
+        ------
+        VehicleError
+            The address could not be opened.
+        VehicleTimeout
+            No autopilot heartbeat within ``connect_timeout_s``.
+        """
+        assert self._mavsdk is not None, "use VehicleLink as an async context manager"
+        log.info("connecting to the vehicle at %s (waiting up to %.0f s for an autopilot)",
+                 self.cfg.address, self.cfg.connect_timeout_s)
+        try:
+            await asyncio.wait_for(self._mavsdk.add_any_connection(self.cfg.address), self.cfg.command_timeout_s)
+        except MavsdkError as e:
+            raise VehicleError(f"cannot open MAVLink connection {self.cfg.address}: {e}") from e
+        except TimeoutError as e:
+            raise VehicleTimeout(f"opening MAVLink connection {self.cfg.address} timed out") from e
+        system = await self._mavsdk.first_autopilot(timeout_s=self.cfg.connect_timeout_s)
+        if system is None:
+            raise VehicleTimeout(
+                f"no autopilot heartbeat on {self.cfg.address} within {self.cfg.connect_timeout_s:.0f} s "
+                "(is PX4 running and sending to this address?)"
+            )
+        self._system = system
+        self._tel = TelemetryAsync(system)
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        self.telemetry.connected = True
+        self.telemetry.touch()
+        log.info("autopilot found on %s", self.cfg.address)
+
+    # ------------------------------------------------------------------ telemetry
+    async def run_telemetry(self) -> None:
+        """Consume MAVSDK's telemetry generators until cancelled (one task per stream)."""
+        assert self._tel is not None and self._system is not None, "connect() first"
+        tel = self._tel
+        t = self.telemetry
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._consume(tel.subscribe_position_velocity_ned(), self._on_pv), name="tel-pv")
+            tg.create_task(self._consume(tel.subscribe_attitude_quaternion(), self._on_quat), name="tel-att")
+            tg.create_task(self._consume(tel.subscribe_flight_mode(), self._on_mode), name="tel-mode")
+            tg.create_task(self._consume(tel.subscribe_armed(), lambda v: setattr(t, "armed", bool(v))), name="tel-armed")
+            tg.create_task(self._consume(tel.subscribe_in_air(), lambda v: setattr(t, "in_air", bool(v))), name="tel-inair")
+            tg.create_task(self._consume(tel.subscribe_landed_state(), lambda v: setattr(t, "landed_state", v)), name="tel-landed")
+            tg.create_task(self._consume(tel.subscribe_position(), self._on_position), name="tel-pos")
+            tg.create_task(self._consume(tel.subscribe_health(), self._on_health), name="tel-health")
+            tg.create_task(self._consume(tel.subscribe_home(), self._on_home), name="tel-home")
+            tg.create_task(self._consume(self._system.is_connected_state(), self._on_connected), name="tel-conn")
+
+    async def _consume(self, gen: AsyncIterator[Any], handler: Callable[[Any], None]) -> None:
+        async for value in gen:
+            self.telemetry.touch()
+            handler(value)
+
+    def _on_pv(self, pv: Any) -> None:
+        p, v = pv.position, pv.velocity
+        self.telemetry.kinematics = Kinematics(
+            np.array([p.north_m, p.east_m, p.down_m], dtype=np.float64),
+            np.array([v.north_m_s, v.east_m_s, v.down_m_s], dtype=np.float64),
+            time.monotonic(),
+        )
+
+    def _on_quat(self, q: Any) -> None:
+        if all(math.isfinite(c) for c in (q.w, q.x, q.y, q.z)):
+            self.telemetry.yaw_ned_rad = yaw_from_quaternion_ned(q.w, q.x, q.y, q.z)
+
+    def _on_mode(self, mode: Any) -> None:
+        t = self.telemetry
+        if mode != t.flight_mode:
+            log.info("vehicle flight mode: %s", getattr(mode, "name", mode))
+        t.flight_mode = mode
+        t.flight_mode_stamp_s = time.monotonic()
+
+    def _on_position(self, pos: Any) -> None:
+        self.telemetry.relative_altitude_m = float(pos.relative_altitude_m)
+
+    def _on_health(self, h: Any) -> None:
+        missing = [
+            name
+            for name, ok in (
+                ("local position", h.is_local_position_ok),
+                ("global position", h.is_global_position_ok),
+                ("home position", h.is_home_position_ok),
+            )
+            if not ok
+        ]
+        self.telemetry.health_ok = not missing
+        self.telemetry.health_text = "ok" if not missing else "waiting for " + ", ".join(missing)
+
+    def _on_home(self, home: Any) -> None:
+        p = np.array([home.local_north_m, home.local_east_m, home.local_down_m], dtype=np.float64)
+        if np.all(np.isfinite(p)):
+            self.telemetry.home_ned_m = p
+
+    def _on_connected(self, connected: Any) -> None:
+        if bool(connected) != self.telemetry.connected:
+            log.warning("MAVLink link %s", "back" if connected else "lost (no heartbeat)")
+        self.telemetry.connected = bool(connected)
+
+    # ------------------------------------------------------------------ commands
+    async def _call(self, what: str, make: Callable[[], Awaitable[T]], timeout_s: float | None = None) -> T:
+        timeout = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        try:
+            return await asyncio.wait_for(make(), timeout)
+        except TimeoutError as e:
+            raise VehicleTimeout(f"{what}: no answer within {timeout:.1f} s") from e
+        except MavsdkError as e:
+            raise VehicleError(f"{what} failed: {e}") from e
+
+    def _plugins(self) -> tuple[ActionAsync, OffboardAsync]:
+        if self._action is None or self._offboard is None:
+            raise VehicleError("not connected to a vehicle")
+        return self._action, self._offboard
+
+    async def set_takeoff_altitude(self, altitude_m: float) -> None:
+        action, _ = self._plugins()
+        await self._call("set takeoff altitude", lambda: action.set_takeoff_altitude(float(altitude_m)))
+
+    async def arm(self) -> None:
+        action, _ = self._plugins()
+        await self._call("arm", action.arm)
+
+    async def takeoff(self) -> None:
+        action, _ = self._plugins()
+        await self._call("takeoff", action.takeoff)
+
+    async def hold(self, timeout_s: float | None = None) -> None:
+        action, _ = self._plugins()
+        await self._call("hold", action.hold, timeout_s)
+
+    async def land(self, timeout_s: float | None = None) -> None:
+        action, _ = self._plugins()
+        await self._call("land", action.land, timeout_s)
+
+    async def start_offboard(self) -> None:
+        _, offboard = self._plugins()
+        await self._call("start offboard", offboard.start)
+
+    async def stop_offboard(self, timeout_s: float | None = None) -> None:
+        """Leave OFFBOARD; PX4 goes to HOLD (AUTO.LOITER)."""
+        _, offboard = self._plugins()
+        await self._call("stop offboard", offboard.stop, timeout_s)
+
+    async def send_setpoint(self, sp: NedSetpoint, timeout_s: float) -> bool:
+        """Send one position + velocity + acceleration + yaw setpoint (radians -> degrees here).
+
+        Returns False (and counts) when MAVSDK refuses or times out; never raises for that.
+        """
+        _, offboard = self._plugins()
+        yaw_deg = math.degrees(sp.yaw_ned_rad)
+        p, v, a = sp.p_ned_m, sp.v_ned_m_s, sp.a_ned_m_s2
+        pos = PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw_deg)
+        vel = VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg)
+        acc = AccelerationNed(float(a[0]), float(a[1]), float(a[2]))
+        try:
+            await asyncio.wait_for(offboard.set_position_velocity_acceleration_ned(pos, vel, acc), timeout_s)
+        except (OffboardError, TimeoutError) as e:
+            self.setpoint_errors += 1
+            if self.setpoint_errors in (1, 10, 100) or self.setpoint_errors % 1000 == 0:
+                log.warning("setpoint not sent (%d so far): %s", self.setpoint_errors, e or "timeout")
+            return False
+        self.setpoints_sent += 1
+        return True
