@@ -424,7 +424,7 @@ def smooth(
     a_max: float | np.ndarray | None = None,
     z_min: float | None = None,
     samples_per_segment: int = 5,
-    warm_start: PolyTrajectory | None = None,
+    warm_start: PolyTrajectory | SmoothResult | None = None,
     eps_abs: float = 1e-7,
     max_iter: int = 500,
 ) -> SmoothResult:
@@ -444,9 +444,9 @@ def smooth(
         Per-axis |velocity| / |acceleration| bounds at the samples.
     z_min : float, optional
         Altitude floor (ENU z, m) at the samples.
-    warm_start : PolyTrajectory, optional
-        Previous plan; its positions on the new segments are fitted and given to ProxQP as the
-        primal starting point.
+    warm_start : PolyTrajectory or SmoothResult, optional
+        Previous plan (a failed SmoothResult is ignored); its positions on the new segments are
+        fitted and given to ProxQP as the primal starting point.
     eps_abs, max_iter
         ProxQP settings.
 
@@ -473,7 +473,8 @@ def smooth(
     am = _per_axis("a_max", a_max)
     if z_min is not None and not np.isfinite(z_min):
         raise InputError(f"z_min must be finite or None, got {z_min}")
-    guess = _resample(warm_start, t, order) if warm_start is not None else None
+    prev = warm_start.trajectory if isinstance(warm_start, SmoothResult) else warm_start
+    guess = _resample(prev, t, order) if prev is not None else None
 
     K = order + 1
     coeffs = np.empty((n_seg, K, 3))
@@ -534,7 +535,7 @@ def smooth_with_params(
     a0: np.ndarray,
     params: SmoothingParams,
     *,
-    warm_start: PolyTrajectory | None = None,
+    warm_start: PolyTrajectory | SmoothResult | None = None,
 ) -> SmoothResult:
     """:func:`smooth` with every setting taken from ``params``."""
     return smooth(

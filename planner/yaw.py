@@ -10,7 +10,7 @@ turns; wrap it only at the MAVSDK boundary.
 
 Between samples the yaw is interpolated linearly, so :meth:`YawTrajectory.yaw_rate` is the
 exact derivative of :meth:`YawTrajectory.yaw` and never exceeds the limit. Sample densely
-(:attr:`YawParams.sample_period_s`, 0.1 s by default) for a smooth turn.
+(:attr:`YawParams.samples_per_s`, 10 Hz by default) for a smooth turn.
 
 When the actor is (almost) straight below or above the camera (horizontal range below
 ``min_range_m``) the bearing is undefined and the previous heading is held.
@@ -37,21 +37,21 @@ class YawParams:
         Yaw-rate limit, degrees per second (> 0).
     min_horizontal_range_m : float
         Below this horizontal camera-actor distance the bearing is undefined; hold heading.
-    sample_period_s : float
-        Spacing of the yaw samples the planner evaluates along a plan.
+    samples_per_s : float
+        Density of the yaw samples the planner evaluates along a plan (Hz).
     """
 
     yaw_rate_max_deg_s: float = 90.0
     min_horizontal_range_m: float = 0.1
-    sample_period_s: float = 0.1
+    samples_per_s: float = 10.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.yaw_rate_max_deg_s) and self.yaw_rate_max_deg_s > 0):
             raise InputError(f"yaw_rate_max_deg_s must be positive, got {self.yaw_rate_max_deg_s}")
         if not (np.isfinite(self.min_horizontal_range_m) and self.min_horizontal_range_m >= 0):
             raise InputError(f"min_horizontal_range_m must be >= 0, got {self.min_horizontal_range_m}")
-        if not (np.isfinite(self.sample_period_s) and self.sample_period_s > 0):
-            raise InputError(f"sample_period_s must be positive, got {self.sample_period_s}")
+        if not (np.isfinite(self.samples_per_s) and self.samples_per_s > 0):
+            raise InputError(f"samples_per_s must be positive, got {self.samples_per_s}")
 
     @property
     def yaw_rate_max_rad_s(self) -> float:

@@ -274,6 +274,9 @@ def test_warm_start_gives_the_same_solution():
     # both solve to eps_abs = 1e-9; the optimum is unique (strictly convex on the feasible set)
     np.testing.assert_allclose(warm.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
     assert warm.cost == pytest.approx(cold.cost, rel=1e-7)
+    # a previous SmoothResult is accepted too (its trajectory is used)
+    warm2 = smooth(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=first, **kw)
+    np.testing.assert_allclose(warm2.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
 
 
 # ---------------------------------------------------------------- PolyTrajectory evaluation
