@@ -1,0 +1,306 @@
+"""The footage camera: what the drone's camera sees, with the actor's true mask and box.
+
+It is independent of the planner's point renderer (``planner/render.py`` is never imported):
+
+- Scenes made of primitives are **ray cast**: one ray per pixel centre, analytic
+  intersections with every primitive (plane, ellipsoid, box, cylinder, cone; nearest hit),
+  procedural texture of the hit point filtered by the pixel footprint, Lambert shading
+  from the sun plus ambient light, distance haze and a sky gradient. Primitives are culled
+  per frame by projecting their bounding spheres to a pixel rectangle; only the rays in
+  that rectangle are tested. All in float32 numpy.
+- Point-only scenes (loaded from PLY/NPZ) are **splatted**: each point is a disk whose
+  radius is its local spacing scaled by focal length / depth, drawn into a z-buffer (a
+  compiled numba loop), then relief-shaded with normals taken from the depth image.
+- The actor is always ray cast from its primitives at its true pose, and composited by
+  depth. The ground-truth mask is the set of pixels whose nearest surface is the actor.
+
+Shadows, reflections and motion blur are not modelled. Sensor noise is Gaussian, seeded
+per frame from (seed, t_s), so frames are reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numba
+import numpy as np
+
+from planner.camera import CameraPose, PinholeCamera
+from planner.cloud import RgbCloud
+
+from .scene import (
+    SUN_DIR_ENU,
+    Primitive,
+    SceneError,
+    albedo,
+    intersect,
+    lambert,
+    normal_local,
+)
+
+if TYPE_CHECKING:
+    from .world import World
+
+SKY_ZENITH = np.array([0.55, 0.67, 0.84], np.float32)
+SKY_HORIZON = np.array([0.84, 0.87, 0.91], np.float32)
+NEAR_M = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One rendered footage frame.
+
+    Attributes
+    ----------
+    rgb : (H, W, 3) uint8 image.
+    actor_mask : (H, W) bool, pixels whose nearest surface is the actor.
+    actor_box : (x, y, w, h) ints, the tight bounding box of ``actor_mask`` in pixels
+        (column, row of the top-left pixel, width, height), or None when no pixel is actor.
+    depth_m : (H, W) float32 depth along the optical axis, inf where nothing is hit.
+    t_s : the time the frame shows.
+    """
+
+    rgb: np.ndarray
+    actor_mask: np.ndarray
+    actor_box: tuple[int, int, int, int] | None
+    depth_m: np.ndarray
+    t_s: float
+
+
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Tight (x, y, w, h) bounding box of a boolean mask, None if empty."""
+    rows = np.nonzero(mask.any(axis=1))[0]
+    if rows.size == 0:
+        return None
+    cols = np.nonzero(mask.any(axis=0))[0]
+    return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)
+
+
+def estimate_spacing(xyz: np.ndarray, voxel_m: float = 0.5) -> np.ndarray:
+    """(N,) float32 local point spacing (m): voxel edge / sqrt(points in the voxel), i.e.
+    the spacing of a surface that crosses the voxel with its points evenly spread."""
+    keys = np.floor(np.asarray(xyz, np.float64) / voxel_m).astype(np.int64)
+    keys -= keys.min(axis=0)
+    flat = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    return (voxel_m / np.sqrt(counts[inv.reshape(-1)])).astype(np.float32)
+
+
+@numba.njit(cache=True)
+def _splat(u, v, z, rad, rgb, zbuf, cbuf):  # pragma: no cover - compiled
+    H, W = zbuf.shape
+    for i in range(u.shape[0]):
+        r = rad[i]
+        y0 = max(int(np.floor(v[i] - r)), 0)
+        y1 = min(int(np.ceil(v[i] + r)), H - 1)
+        x0 = max(int(np.floor(u[i] - r)), 0)
+        x1 = min(int(np.ceil(u[i] + r)), W - 1)
+        r2 = r * r
+        zi = z[i]
+        for yy in range(y0, y1 + 1):
+            dy = yy + 0.5 - v[i]
+            for xx in range(x0, x1 + 1):
+                dx = xx + 0.5 - u[i]
+                if dx * dx + dy * dy <= r2 and zi < zbuf[yy, xx]:
+                    zbuf[yy, xx] = zi
+                    cbuf[yy, xx, 0] = rgb[i, 0]
+                    cbuf[yy, xx, 1] = rgb[i, 1]
+                    cbuf[yy, xx, 2] = rgb[i, 2]
+
+
+class FootageCamera:
+    """A pinhole camera rendering footage of a :class:`sim.world.World`.
+
+    Parameters
+    ----------
+    width_px, height_px : image size (default 320 x 240).
+    hfov_deg : horizontal field of view (paper: 120 degrees).
+    noise_std : Gaussian sensor noise, grey levels (0 disables).
+    seed : noise seed; frame noise is drawn from ``default_rng([seed, round(t_s * 1e6)])``.
+    haze_m : distance at which haze reaches 63 % (1 - 1/e) of the horizon colour.
+    """
+
+    def __init__(self, width_px: int = 320, height_px: int = 240, hfov_deg: float = 120.0, *,
+                 noise_std: float = 2.0, seed: int = 0, haze_m: float = 250.0) -> None:
+        self.camera = PinholeCamera(int(width_px), int(height_px), float(np.deg2rad(hfov_deg)))
+        self.noise_std = float(noise_std)
+        self.seed = int(seed)
+        self.haze_m = float(haze_m)
+        cam = self.camera
+        jj, ii = np.meshgrid(np.arange(cam.width_px), np.arange(cam.height_px))
+        d = np.stack([(jj + 0.5 - cam.cx) / cam.fx, (ii + 0.5 - cam.cy) / cam.fy,
+                      np.ones(jj.shape)], axis=-1)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        self._dirs_cam = d.astype(np.float32)  # (H, W, 3) unit rays in the camera frame
+        self._pix_angle = np.float32(1.0 / cam.fx)
+        self._spacing_cache: tuple[int, np.ndarray] | None = None
+
+    @property
+    def width_px(self) -> int:
+        return self.camera.width_px
+
+    @property
+    def height_px(self) -> int:
+        return self.camera.height_px
+
+    # ---- culling -------------------------------------------------------------------------
+    def _rect(self, prim: Primitive, cam_pose: CameraPose) -> tuple[int, int, int, int] | None:
+        """(row0, row1, col0, col1) pixel rectangle that may see ``prim``; None if none."""
+        H, W = self.camera.height_px, self.camera.width_px
+        c, r = prim.bounding_sphere()
+        if not np.isfinite(r):
+            return 0, H, 0, W
+        cc = cam_pose.world_to_cam(c[None, :])[0]
+        if cc[2] + r < NEAR_M:
+            return None
+        if cc[2] - r <= NEAR_M:
+            return 0, H, 0, W
+        cam = self.camera
+        xs = np.array([cc[0] - r, cc[0] + r])
+        ys = np.array([cc[1] - r, cc[1] + r])
+        zs = np.array([cc[2] - r, cc[2] + r])
+        u = cam.fx * xs[:, None] / zs[None, :] + cam.cx
+        v = cam.fy * ys[:, None] / zs[None, :] + cam.cy
+        c0 = max(int(np.floor(u.min())), 0)
+        c1 = min(int(np.ceil(u.max())) + 1, W)
+        r0 = max(int(np.floor(v.min())), 0)
+        r1 = min(int(np.ceil(v.max())) + 1, H)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return r0, r1, c0, c1
+
+    # ---- rendering -----------------------------------------------------------------------
+    def render(self, world: World, cam_pose: CameraPose, t_s: float) -> Frame:
+        """Render the world at time ``t_s`` from ``cam_pose`` (camera -> ENU).
+
+        Returns
+        -------
+        Frame with rgb, the actor's true mask and box, and depth.
+        """
+        if not isinstance(cam_pose, CameraPose):
+            raise SceneError(f"cam_pose must be a planner.camera.CameraPose, got {type(cam_pose).__name__}")
+        if not np.isfinite(t_s):
+            raise SceneError(f"frame time {t_s} is not finite")
+        H, W = self.camera.height_px, self.camera.width_px
+        R = cam_pose.R_world_cam.astype(np.float32)
+        eye = cam_pose.eye_enu_m.astype(np.float32)
+        dirs = self._dirs_cam @ R.T  # (H, W, 3) world-frame unit rays
+        tbuf = np.full((H, W), np.inf, np.float32)
+        ids = np.full((H, W), -1, np.int32)
+        scene = world.scene
+        pose = world.track.pose_at(float(t_s))
+        prims = list(scene.primitives)
+        n_static = len(prims)
+        prims += [p.transformed(pose) for p in scene.actor_parts]
+        splat_rgb = None
+        if scene.points is not None:
+            splat_rgb = self._splat_points(scene.points, cam_pose, tbuf)
+            ids[np.isfinite(tbuf)] = -2
+        for i, prim in enumerate(prims):
+            rect = self._rect(prim, cam_pose)
+            if rect is None:
+                continue
+            r0, r1, c0, c1 = rect
+            o_l = (eye - prim.center_m.astype(np.float32)) @ prim.R.astype(np.float32)
+            d_l = dirs[r0:r1, c0:c1] @ prim.R.astype(np.float32)
+            t = intersect(prim, o_l, d_l)
+            sub_t = tbuf[r0:r1, c0:c1]
+            closer = t < sub_t
+            if np.any(closer):
+                sub_t[closer] = t[closer]
+                ids[r0:r1, c0:c1][closer] = i
+        color = self._shade(prims, ids, tbuf, dirs, eye, splat_rgb)
+        if self.noise_std > 0:
+            g = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0x7FFFFFFFFFFFFFFF])
+            color += g.standard_normal((H, W, 3), dtype=np.float32) * np.float32(self.noise_std / 255.0)
+        rgb = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        mask = ids >= n_static
+        depth = tbuf * self._dirs_cam[..., 2]
+        return Frame(rgb, mask, mask_box(mask), depth.astype(np.float32), float(t_s))
+
+    def _shade(self, prims: list[Primitive], ids: np.ndarray, tbuf: np.ndarray, dirs: np.ndarray,
+               eye: np.ndarray, splat_rgb: np.ndarray | None) -> np.ndarray:
+        H, W = ids.shape
+        out = np.empty((H, W, 3), np.float32)
+        flat_ids = ids.reshape(-1)
+        flat_t = tbuf.reshape(-1)
+        flat_d = dirs.reshape(-1, 3)
+        flat_out = out.reshape(-1, 3)
+        # sky for misses
+        sky = flat_ids == -1
+        if np.any(sky):
+            up = np.clip(flat_d[sky, 2], 0.0, 1.0)[:, None]
+            flat_out[sky] = SKY_HORIZON * (1 - up) + SKY_ZENITH * up
+        if splat_rgb is not None:
+            m = flat_ids == -2
+            flat_out[m] = splat_rgb.reshape(-1, 3)[m]
+        order = np.argsort(flat_ids, kind="stable")
+        counts = np.bincount(flat_ids + 2, minlength=len(prims) + 2)
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        sun = SUN_DIR_ENU.astype(np.float32)
+        for i, prim in enumerate(prims):
+            a, b = starts[i + 2], starts[i + 3]
+            if a == b:
+                continue
+            idx = order[a:b]
+            t = flat_t[idx]
+            d = flat_d[idx]
+            pw = eye[None, :] + t[:, None] * d
+            Rf = prim.R.astype(np.float32)
+            pl = (pw - prim.center_m.astype(np.float32)) @ Rf
+            nl = normal_local(prim, pl)
+            nw = nl @ Rf.T
+            cos_i = np.abs(np.einsum("ij,ij->i", nw, d))
+            fp = t * self._pix_angle / np.maximum(cos_i, 0.25)
+            col = albedo(prim.material, pw, nw, fp, prim.tint, pl)
+            col *= lambert(nw, sun)[:, None]
+            flat_out[idx] = col
+        hit = (flat_ids >= 0) & np.isfinite(flat_t)
+        if np.any(hit):
+            fog = (1.0 - np.exp(-flat_t[hit] / np.float32(self.haze_m)))[:, None]
+            flat_out[hit] = flat_out[hit] * (1 - fog) + SKY_HORIZON * fog
+        return out
+
+    def _splat_points(self, cloud: RgbCloud, cam_pose: CameraPose, tbuf: np.ndarray) -> np.ndarray:
+        """Splat a point scene into ``tbuf`` (ray distance, in place); returns rgb float."""
+        H, W = tbuf.shape
+        cam = self.camera
+        if self._spacing_cache is None or self._spacing_cache[0] != id(cloud):
+            self._spacing_cache = (id(cloud), estimate_spacing(cloud.xyz))
+        spacing = self._spacing_cache[1]
+        pc = cam_pose.world_to_cam(cloud.xyz).astype(np.float32)
+        z = pc[:, 2]
+        front = z > NEAR_M
+        pc, z, sp = pc[front], z[front], spacing[front]
+        rgb = cloud.rgb[front]
+        u = cam.fx * pc[:, 0] / z + cam.cx
+        v = cam.fy * pc[:, 1] / z + cam.cy
+        rad = np.clip(0.75 * sp * np.float32(cam.fx) / z, 0.6, 12.0).astype(np.float32)
+        vis = (u > -rad) & (u < W + rad) & (v > -rad) & (v < H + rad)
+        zbuf = np.full((H, W), np.inf, np.float32)
+        cbuf = np.zeros((H, W, 3), np.uint8)
+        _splat(u[vis].astype(np.float32), v[vis].astype(np.float32), z[vis], rad[vis],
+               np.ascontiguousarray(rgb[vis]), zbuf, cbuf)
+        col = cbuf.astype(np.float32) / 255.0
+        # relief shading with normals from the depth image (camera frame)
+        ok = np.isfinite(zbuf)
+        zf = np.where(ok, zbuf, 0.0).astype(np.float32)
+        X = self._dirs_cam / self._dirs_cam[..., 2:3] * zf[..., None]
+        du = np.zeros_like(X)
+        dv = np.zeros_like(X)
+        du[:, 1:-1] = X[:, 2:] - X[:, :-2]
+        dv[1:-1, :] = X[2:, :] - X[:-2, :]
+        n = np.cross(dv, du)
+        nn = np.linalg.norm(n, axis=-1, keepdims=True)
+        good = ok & (nn[..., 0] > 0)
+        good[:, 1:-1] &= ok[:, 2:] & ok[:, :-2]
+        good[1:-1, :] &= ok[2:, :] & ok[:-2, :]
+        n = n / np.maximum(nn, 1e-12)
+        n[n[..., 2] > 0] *= -1.0  # face the camera
+        sun_c = (SUN_DIR_ENU @ cam_pose.R_world_cam).astype(np.float32)
+        shade = np.where(good, 0.85 + 0.2 * np.clip(n @ sun_c, 0.0, 1.0), 1.0)
+        col *= shade[..., None]
+        tbuf[...] = np.minimum(tbuf, zbuf / self._dirs_cam[..., 2])
+        return col
+
