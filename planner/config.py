@@ -6,6 +6,7 @@ Defaults fly the paper's setup: H = 4 s, N = 4, 8 viewpoints, K = 5, r_d = 5 m, 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -71,3 +72,88 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
             raise ConfigError(f"{where} must be a string, got {value!r}")
         return value
     return value
+
+
+# ---------------------------------------------------------------------------------------
+# The planner's configuration tree ([planner] in the TOML file). Imported here, after the
+# loader, so that the modules defining the parameter blocks never import this one.
+# ---------------------------------------------------------------------------------------
+from dataclasses import dataclass, field  # noqa: E402
+
+from .detectability import DetectabilityParams  # noqa: E402
+from .errors import InputError  # noqa: E402
+from .prediction import PredictionParams  # noqa: E402
+from .render import RenderParams  # noqa: E402
+from .smoothing import SmoothingParams  # noqa: E402
+from .viewsphere import ViewSphereParams  # noqa: E402
+from .yaw import YawParams  # noqa: E402
+
+
+@dataclass(frozen=True, slots=True)
+class PlannerConfig:
+    """DA-RHP settings, the ``[planner]`` TOML table (sub-tables ``[planner.render]`` ...).
+
+    Load with ``from_mapping(PlannerConfig, toml_data["planner"])``. The defaults fly the
+    paper's setup: H = 4 s, N = 4, 8 viewpoints at r_d = 5 m, K = 5, lambda = 20.
+
+    Attributes
+    ----------
+    horizon_s : planning horizon H, seconds.
+    n_steps : prediction steps N over the horizon (dt = H / N).
+    lambda_detect : detectability weight lambda (0 = plain chase, paper's baseline).
+    r_max_m : largest step between consecutive viewpoints, metres. 5 m with dt = 1 s: the
+        paper bounds the step by r_d / dt (r_d = 5 m); it admits moving one azimuth on the
+        default 8-azimuth ring at 25 degrees (chord 2 r_d cos 25 sin 22.5 = 3.47 m) while the
+        actor walks 1.3 m (4.77 m in all), but not two azimuths (chord 6.41 m, at least 5.11 m
+        even when the actor walks towards the new view), which would be a > 5 m/s dash.
+    r_max_relax_factor : when no path exists within r_max, one retry with r_max times this.
+    replan_error_threshold_m : the paper's epsilon: replan when the accumulated prediction
+        error (a sum of distances over the observations since the last replan, metres; see
+        ``planner.prediction``) exceeds it. 2 m is ~1.2 s of 0.1 m noise at 10 Hz, or a 0.5 m/s
+        change of the actor's velocity after about 0.9 s.
+    max_plan_age_fraction : replan when the plan is older than this fraction of H (the plan is
+        about to run out), dimensionless.
+    tracking_tolerance_m : the vehicle is "tracking the plan" within this distance of the
+        plan's position at now; then the next plan starts from the plan's state, else from
+        the vehicle's.
+    prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
+    """
+
+    horizon_s: float = 4.0
+    n_steps: int = 4
+    lambda_detect: float = 20.0
+    r_max_m: float = 5.0
+    r_max_relax_factor: float = 1.5
+    replan_error_threshold_m: float = 2.0
+    max_plan_age_fraction: float = 0.5
+    tracking_tolerance_m: float = 1.0
+    prediction: PredictionParams = field(default_factory=PredictionParams)
+    render: RenderParams = field(default_factory=RenderParams)
+    detectability: DetectabilityParams = field(default_factory=DetectabilityParams)
+    view_sphere: ViewSphereParams = field(default_factory=ViewSphereParams)
+    smoothing: SmoothingParams = field(default_factory=SmoothingParams)
+    yaw: YawParams = field(default_factory=YawParams)
+
+    def __post_init__(self) -> None:
+        positive = {
+            "horizon_s": self.horizon_s,
+            "r_max_m": self.r_max_m,
+            "replan_error_threshold_m": self.replan_error_threshold_m,
+            "max_plan_age_fraction": self.max_plan_age_fraction,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"planner {name} = {value}; expected a positive finite value")
+        if self.n_steps < 1:
+            raise InputError(f"planner n_steps = {self.n_steps}; expected >= 1")
+        if not (math.isfinite(self.lambda_detect) and self.lambda_detect >= 0):
+            raise InputError(f"planner lambda_detect = {self.lambda_detect}; expected >= 0")
+        if not (math.isfinite(self.r_max_relax_factor) and self.r_max_relax_factor >= 1):
+            raise InputError(f"planner r_max_relax_factor = {self.r_max_relax_factor}; expected >= 1")
+        if not (math.isfinite(self.tracking_tolerance_m) and self.tracking_tolerance_m >= 0):
+            raise InputError(f"planner tracking_tolerance_m = {self.tracking_tolerance_m}; expected >= 0")
+
+    @property
+    def dt_s(self) -> float:
+        """Step between knots, H / N seconds."""
+        return self.horizon_s / self.n_steps

@@ -1,0 +1,466 @@
+"""The detection-aware receding-horizon planner (paper Algorithm 1).
+
+``RecedingHorizonPlanner.step(history, now_s, vehicle)`` is called by the service at its
+own rate. It decides whether to replan and, if so, runs the paper's pipeline:
+
+1. window [now, now + H] with times t_0 = now, ..., t_N = now + H (dt = H / N);
+2. constant-velocity prediction of the actor poses at t_1..t_N (``planner.prediction``);
+3. a view sphere of candidate viewpoints at r_d around each predicted actor centre;
+4. the detectability score of every candidate (render background + actor, variance
+   ratio) and its cost L = ``detectability_cost(score)``;
+5. the layered DAG search from the root x_c(t_0) with edges of length <= r_max and
+   weights ||x_{i-1} - x_i|| + lambda L(x_i);
+6. the smoothing QP through the chosen viewpoints from the initial state (p, v, a) at t_0;
+7. a yaw profile that points the camera at the predicted actor centre.
+
+Replan triggers (any of, all reported in ``StepResult.reason``): no plan yet; a new or
+cleared map; a new actor cloud; the accumulated prediction error (metres, see
+``planner.prediction.AccumulatedError``) above ``replan_error_threshold_m``; the plan older
+than ``max_plan_age_fraction * horizon_s``; ``now_s`` before the plan's start (time went
+backwards). A failed replan keeps the triggers, so the next step retries.
+
+Initial state and root: when the current plan covers ``now_s`` and the vehicle is within
+``tracking_tolerance_m`` of the plan's position there, the new plan starts from the *plan's*
+state at now (position, velocity, acceleration, yaw): that is the paper's x_c(t) and makes
+consecutive plans join without a jump in the setpoints (the vehicle tracks the setpoints,
+not its own noisy estimate). Otherwise (first plan, the vehicle was pushed off, offboard
+not yet engaged) the plan starts from the vehicle's state. ``Plan.initial_state_source``
+says which.
+
+Failures never raise: the DAG having no path within r_max is retried with r_max times
+``r_max_relax_factor``; if that fails too, the previous plan is kept while it still covers
+now, else (no plan, or an expired one) a catch-up search runs with r_max large enough that
+every edge exists. A smoothing QP that fails keeps the previous plan. ``StepResult.error``
+describes any failure. Exceptions are raised only for bad inputs (wrong types, NaN).
+
+Without a map (or without an actor cloud) lambda is 0: a plain chase along the view
+spheres, and the reason says so. Timings (ms) per stage come from the injected ``timer``
+(a callable returning seconds); the default timer returns 0.0, so the planner itself never
+reads a clock. Same inputs give the same plan (no randomness anywhere).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cloud import RgbCloud
+from .config import PlannerConfig
+from .dag import DagResult, shortest_path
+from .detectability import PreparedActor, detectability_cost, score_viewpoints
+from .errors import InputError, NoFeasiblePath
+from .geometry import StampedPose, VehicleState
+from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
+from .render import PreparedBackground, prepare_actor, prepare_background
+from .smoothing import PolyTrajectory, smooth_with_params
+from .viewsphere import view_sphere
+from .yaw import YawTrajectory, yaw_profile
+
+__all__ = ["Plan", "RecedingHorizonPlanner", "Setpoint", "StepResult"]
+
+CATCH_UP_MARGIN_M = 1e-6
+
+
+def _zero_timer() -> float:
+    return 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """One sample of a plan, ENU.
+
+    Attributes
+    ----------
+    p_enu_m, v_enu_m_s, a_enu_m_s2 : (3,) position (m), velocity (m/s), acceleration (m/s^2).
+    yaw_rad : heading of the camera (body x), ENU, unwrapped radians.
+    yaw_rate_rad_s : its rate, rad/s.
+    """
+
+    p_enu_m: np.ndarray
+    v_enu_m_s: np.ndarray
+    a_enu_m_s2: np.ndarray
+    yaw_rad: float
+    yaw_rate_rad_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """A DA-RHP plan over [t0_s, t0_s + H].
+
+    Attributes
+    ----------
+    t0_s : start of the window (the ``now_s`` of the replan), seconds.
+    trajectory : position spline (``planner.smoothing.PolyTrajectory``), ENU.
+    yaw : yaw profile (``planner.yaw.YawTrajectory``), ENU radians.
+    times_s : (N+1,) knot times t_0..t_N, seconds.
+    viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N.
+    actor_p_enu_m : (N, 3) predicted actor centres at t_1..t_N (the view-sphere centres).
+    candidates_enu_m : N arrays (M_i, 3), every candidate viewpoint of each step.
+    scores : N arrays (M_i,), variance ratio of every candidate (zeros when lambda = 0).
+    indices : chosen candidate index per step.
+    lambda_detect : the lambda used (0 for a plain chase).
+    r_max_m : the r_max the DAG search used (may be relaxed, see ``reason``).
+    dag_cost : DAG path cost (m + lambda * cost).
+    root_enu_m : (3,) DAG root and trajectory start.
+    initial_state_source : "plan" (previous plan at t0) or "vehicle".
+    qp_status : the smoothing QP's status.
+    reason : why this plan was made (triggers, fallbacks, lambda = 0 notes).
+    timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``,
+        ``render_score``, ``dag``, ``qp``, ``yaw``, ``total``.
+    """
+
+    t0_s: float
+    trajectory: PolyTrajectory
+    yaw: YawTrajectory
+    times_s: np.ndarray
+    viewpoints_enu_m: np.ndarray
+    actor_p_enu_m: np.ndarray
+    candidates_enu_m: tuple[np.ndarray, ...]
+    scores: tuple[np.ndarray, ...]
+    indices: tuple[int, ...]
+    lambda_detect: float
+    r_max_m: float
+    dag_cost: float
+    root_enu_m: np.ndarray
+    initial_state_source: str
+    qp_status: str
+    reason: str
+    timings_ms: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self.times_s[-1])
+
+    @property
+    def chosen_scores(self) -> np.ndarray:
+        """(N,) scores of the chosen viewpoints."""
+        return np.array([s[i] for s, i in zip(self.scores, self.indices)], dtype=np.float64)
+
+    def covers(self, t_s: float) -> bool:
+        return float(self.times_s[0]) <= t_s <= self.t_end_s
+
+    def sample(self, t_s: float) -> Setpoint:
+        """The setpoint at ``t_s``; before t0 the start state, after t_N the trajectory's
+        end behaviour (``PolyTrajectory`` holds its end state)."""
+        t = max(float(t_s), float(self.times_s[0]))
+        return Setpoint(
+            p_enu_m=np.asarray(self.trajectory.position(t), dtype=np.float64),
+            v_enu_m_s=np.asarray(self.trajectory.velocity(t), dtype=np.float64),
+            a_enu_m_s2=np.asarray(self.trajectory.acceleration(t), dtype=np.float64),
+            yaw_rad=float(self.yaw.yaw(t)),
+            yaw_rate_rad_s=float(self.yaw.yaw_rate(t)),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """What one ``step`` did.
+
+    Attributes
+    ----------
+    replanned : a new plan was made this step.
+    plan : the plan to fly now (new, or the previous one), or None if there is none yet.
+    reason : why it replanned, or why not.
+    error : a failure description (no observations, no feasible path, QP failure), else None.
+    accumulated_error_m : the accumulated prediction error before this step's decision.
+    """
+
+    replanned: bool
+    plan: Plan | None
+    reason: str
+    error: str | None = None
+    accumulated_error_m: float = 0.0
+
+
+@dataclass(slots=True)
+class _State:
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    yaw: float
+    source: str
+
+
+class RecedingHorizonPlanner:
+    """DA-RHP (see the module docstring for the algorithm, triggers and fallbacks).
+
+    Parameters
+    ----------
+    config : PlannerConfig
+    timer : callable returning seconds (e.g. ``time.perf_counter``) for the stage timings;
+        default returns 0.0 (timings are then 0).
+    """
+
+    def __init__(self, config: PlannerConfig, timer: Callable[[], float] | None = None) -> None:
+        if not isinstance(config, PlannerConfig):
+            raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
+        self.config = config
+        self._timer: Callable[[], float] = timer if timer is not None else _zero_timer
+        self._camera = config.render.camera()
+        self._background: PreparedBackground | None = None
+        self._actor: PreparedActor | None = None
+        self._plan: Plan | None = None
+        self._acc = AccumulatedError()
+        self._pending: list[str] = []
+        self.map_prepare_ms = 0.0
+        self.counters: dict[str, int] = {
+            "steps": 0,
+            "replans": 0,
+            "no_observations": 0,
+            "dag_relaxed": 0,
+            "dag_catch_up": 0,
+            "dag_failed_kept_plan": 0,
+            "qp_failed_kept_plan": 0,
+            "stale_history": 0,
+        }
+
+    # ----------------------------------------------------------------- inputs
+    @property
+    def plan(self) -> Plan | None:
+        """The current plan (None before the first successful replan)."""
+        return self._plan
+
+    @property
+    def has_map(self) -> bool:
+        return self._background is not None
+
+    @property
+    def accumulated_error_m(self) -> float:
+        return self._acc.total_m
+
+    def set_map(self, cloud: RgbCloud | None) -> None:
+        """Use a new background map (ENU) from the next replan, or none (plain chase).
+
+        The map is prepared (``planner.render.prepare_background``) here, in the caller;
+        ``map_prepare_ms`` holds the time it took on the planner's timer.
+        """
+        if cloud is None:
+            self._background = None
+            self._pending.append("map cleared")
+            return
+        if not isinstance(cloud, RgbCloud):
+            raise TypeError(f"map must be an RgbCloud or None, got {type(cloud).__name__}")
+        t0 = self._timer()
+        self._background = prepare_background(cloud, self.config.render)
+        self.map_prepare_ms = 1e3 * (self._timer() - t0)
+        self._pending.append("new map")
+
+    def set_actor_cloud(self, cloud: RgbCloud) -> None:
+        """The actor's appearance model P_a, in the actor body frame."""
+        if not isinstance(cloud, RgbCloud):
+            raise TypeError(f"actor cloud must be an RgbCloud, got {type(cloud).__name__}")
+        self._actor = PreparedActor(*prepare_actor(cloud, self.config.render))
+        self._pending.append("new actor cloud")
+
+    # ------------------------------------------------------------------ step
+    def step(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> StepResult:
+        """Decide whether to replan at ``now_s`` and do it (see module docstring).
+
+        Parameters
+        ----------
+        history : recent actor observations (ENU), any order.
+        now_s : current time on the observations' clock, seconds.
+        vehicle : current drone state (ENU).
+        """
+        now = self._check_step_inputs(history, now_s, vehicle)
+        self.counters["steps"] += 1
+        if len(history) == 0:
+            self.counters["no_observations"] += 1
+            return StepResult(False, self._plan, "no actor observations", "no actor observations",
+                              self._acc.total_m)
+        acc = self._acc.update(history)
+        reasons = list(dict.fromkeys(self._pending))  # unique, in order
+        cfg = self.config
+        if self._plan is None:
+            reasons.insert(0, "no plan yet")
+        else:
+            age = now - self._plan.t0_s
+            if acc > cfg.replan_error_threshold_m:
+                reasons.append(f"accumulated error {acc:.3f} m > {cfg.replan_error_threshold_m:g} m")
+            max_age = cfg.max_plan_age_fraction * cfg.horizon_s
+            if age > max_age:
+                reasons.append(f"plan age {age:.3f} s > {max_age:g} s")
+            if age < 0:
+                reasons.append(f"time went backwards ({age:.3f} s before the plan start)")
+        if not reasons:
+            return StepResult(False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)",
+                              None, acc)
+        return self._replan(history, now, vehicle, "; ".join(reasons), acc)
+
+    def replan(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState,
+               reason: str = "forced") -> StepResult:
+        """Replan now regardless of the triggers (benchmarks, operator request)."""
+        now = self._check_step_inputs(history, now_s, vehicle)
+        if len(history) == 0:
+            self.counters["no_observations"] += 1
+            return StepResult(False, self._plan, "no actor observations", "no actor observations",
+                              self._acc.total_m)
+        acc = self._acc.update(history)
+        return self._replan(history, now, vehicle, reason, acc)
+
+    # -------------------------------------------------------------- internals
+    @staticmethod
+    def _check_step_inputs(history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> float:
+        if not isinstance(vehicle, VehicleState):
+            raise TypeError(f"vehicle must be a VehicleState, got {type(vehicle).__name__}")
+        if isinstance(now_s, bool) or not isinstance(now_s, int | float | np.floating | np.integer):
+            raise TypeError(f"now_s must be a number of seconds, got {type(now_s).__name__}")
+        if not math.isfinite(float(now_s)):
+            raise InputError(f"now_s {now_s} is not finite")
+        if isinstance(history, str | bytes) or not isinstance(history, Sequence):
+            raise TypeError(f"history must be a sequence of StampedPose, got {type(history).__name__}")
+        return float(now_s)
+
+    def _initial_state(self, now: float, vehicle: VehicleState) -> _State:
+        plan = self._plan
+        if plan is not None and plan.covers(now):
+            sp = plan.sample(now)
+            if float(np.linalg.norm(sp.p_enu_m - vehicle.p_enu_m)) <= self.config.tracking_tolerance_m:
+                return _State(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad, "plan")
+        return _State(vehicle.p_enu_m.copy(), vehicle.v_enu_m_s.copy(), vehicle.a_enu_m_s2.copy(),
+                      float(vehicle.yaw_rad), "vehicle")
+
+    def _actor_centres(self, fit: MotionFit, times: np.ndarray) -> np.ndarray:
+        """(M, 3) predicted actor centres: the predicted body origin (at the feet) raised by
+        ``view_sphere.target_height_m`` (as ``planner.viewsphere.actor_center_enu_m``)."""
+        p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
+        return np.asarray(p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64)
+
+    def _search(self, root: np.ndarray, layers: list[np.ndarray], costs: list[np.ndarray],
+                lam: float, now: float) -> tuple[DagResult | None, float, list[str], str | None]:
+        """DAG search with the fallbacks; (result or None, r_max used, notes, error)."""
+        cfg = self.config
+        notes: list[str] = []
+        empty = [i + 1 for i, layer in enumerate(layers) if len(layer) == 0]
+        if empty:
+            return None, cfg.r_max_m, notes, (
+                f"no candidate viewpoints at step(s) {empty} (all below min_altitude_m?); "
+                "keeping the previous plan")
+        try:
+            return shortest_path(root, layers, costs, cfg.r_max_m, lam), cfg.r_max_m, notes, None
+        except NoFeasiblePath as exc:
+            first = str(exc)
+        r_relaxed = cfg.r_max_m * cfg.r_max_relax_factor
+        try:
+            res = shortest_path(root, layers, costs, r_relaxed, lam)
+            self.counters["dag_relaxed"] += 1
+            notes.append(f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m")
+            return res, r_relaxed, notes, None
+        except NoFeasiblePath as exc:
+            second = str(exc)
+        if self._plan is not None and self._plan.covers(now):
+            self.counters["dag_failed_kept_plan"] += 1
+            return None, r_relaxed, notes, (
+                f"no feasible viewpoint path within r_max {cfg.r_max_m:g} m nor {r_relaxed:g} m "
+                f"({second}); keeping the previous plan")
+        # catch-up: no usable plan; allow every edge so the drone heads for the actor
+        pts = [root[None, :], *layers]
+        r_catch = max(
+            float(np.max(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)))
+            for a, b in zip(pts[:-1], pts[1:])
+        ) + CATCH_UP_MARGIN_M
+        r_catch = max(r_catch, r_relaxed)
+        res = shortest_path(root, layers, costs, r_catch, lam)
+        self.counters["dag_catch_up"] += 1
+        notes.append(f"catch-up: viewpoints out of reach within {r_relaxed:g} m ({second}); "
+                     f"searched with r_max {r_catch:.3g} m")
+        return res, r_catch, notes, None
+
+    def _replan(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState,
+                reason: str, acc: float) -> StepResult:
+        cfg = self.config
+        tm = self._timer
+        t_start = tm()
+        timings: dict[str, float] = {}
+
+        # 1-2. window and prediction
+        times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
+        fit = fit_constant_velocity(history, cfg.prediction, now)
+        if fit.stale:
+            self.counters["stale_history"] += 1
+            reason += f"; stale observations ({fit.age_s:.2f} s old): actor held at its last position"
+        actor_poses = fit.poses_at(times[1:])
+        centres = self._actor_centres(fit, times[1:])
+        t_pred = tm()
+        timings["predict"] = 1e3 * (t_pred - t_start)
+
+        # 3-4. view spheres and detectability
+        layers = [np.asarray(view_sphere(c, cfg.view_sphere), dtype=np.float64) for c in centres]
+        lam = cfg.lambda_detect
+        if self._background is None:
+            lam = 0.0
+            reason += "; no map: chasing without detectability"
+        elif self._actor is None:
+            lam = 0.0
+            reason += "; no actor cloud: chasing without detectability"
+        elif lam == 0.0:
+            reason += "; lambda_detect = 0: plain chase"
+        if lam > 0.0:
+            assert self._background is not None and self._actor is not None
+            raw = score_viewpoints(self._camera, self._background, self._actor, actor_poses, layers,
+                                   cfg.detectability, target_height_m=cfg.view_sphere.target_height_m)
+            scores = [np.asarray(s, dtype=np.float64) for s in raw]
+            costs = [np.asarray(detectability_cost(s), dtype=np.float64).reshape(-1) for s in scores]
+        else:
+            scores = [np.zeros(len(layer)) for layer in layers]
+            costs = [np.zeros(len(layer)) for layer in layers]
+        t_score = tm()
+        timings["render_score"] = 1e3 * (t_score - t_pred)
+
+        # 5. DAG from the initial state
+        x0 = self._initial_state(now, vehicle)
+        dag, r_used, notes, err = self._search(x0.p, layers, costs, lam, now)
+        t_dag = tm()
+        timings["dag"] = 1e3 * (t_dag - t_score)
+        if dag is None:
+            return StepResult(False, self._plan, reason, err, acc)
+        if notes:
+            reason += "; " + "; ".join(notes)
+
+        # 6. smoothing QP
+        warm = self._plan.trajectory if self._plan is not None else None
+        res = smooth_with_params(times, dag.points, x0.p, x0.v, x0.a, cfg.smoothing, warm_start=warm)
+        t_qp = tm()
+        timings["qp"] = 1e3 * (t_qp - t_dag)
+        if not res.ok or res.trajectory is None:
+            self.counters["qp_failed_kept_plan"] += 1
+            return StepResult(False, self._plan, reason,
+                              f"smoothing QP failed ({res.detail}); keeping the previous plan", acc)
+        traj = res.trajectory
+
+        # 7. yaw pointing at the predicted actor centre
+        n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
+        ty = np.linspace(times[0], times[-1], n_yaw)
+        yaw = yaw_profile(ty, np.asarray(traj.position(ty)), self._actor_centres(fit, ty), x0.yaw,
+                          cfg.yaw.yaw_rate_max_rad_s, min_range_m=cfg.yaw.min_horizontal_range_m)
+        t_end = tm()
+        timings["yaw"] = 1e3 * (t_end - t_qp)
+        timings["total"] = 1e3 * (t_end - t_start)
+
+        plan = Plan(
+            t0_s=now,
+            trajectory=traj,
+            yaw=yaw,
+            times_s=times,
+            viewpoints_enu_m=np.asarray(dag.points, dtype=np.float64),
+            actor_p_enu_m=centres,
+            candidates_enu_m=tuple(layers),
+            scores=tuple(scores),
+            indices=dag.indices,
+            lambda_detect=lam,
+            r_max_m=r_used,
+            dag_cost=dag.cost,
+            root_enu_m=np.asarray(x0.p, dtype=np.float64),
+            initial_state_source=x0.source,
+            qp_status=res.status,
+            reason=reason,
+            timings_ms=timings,
+        )
+        self._plan = plan
+        self._acc.reset(fit)
+        self._pending.clear()
+        self.counters["replans"] += 1
+        return StepResult(True, plan, reason, None, acc)
