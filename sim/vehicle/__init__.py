@@ -1,0 +1,1 @@
+"""PX4-compatible simulated quadrotor: dynamics, commander, MAVLink server, faults."""
