@@ -1,0 +1,380 @@
+"""Compiled (numba) kernels behind ``planner.render`` and ``planner.detectability``.
+
+Private module. Every kernel here has a pure-numpy twin in ``render.py`` /
+``detectability.py`` that the tests compare it with; keep the arithmetic of the two in the
+same order so the results agree bit for bit (labels) or to rounding (depths, scores).
+
+Labels are passed as plain ints (0 empty, 1 background, 2 actor) to keep the kernels free of
+Python-level imports.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_EMPTY = 0
+_BACKGROUND = 1
+_ACTOR = 2
+
+
+# --------------------------------------------------------------------------------------
+# point spacing (splat size) estimation
+# --------------------------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def knn_spacing(xyz, cell_m, k, cap_m):  # pragma: no cover - compiled
+    """Local surface point spacing (P,) of every point of ``xyz`` (P, 3).
+
+    For points sampled on a surface with spacing s, the k-th nearest neighbour lies at
+    about r_k = s * sqrt(k / pi); we return r_k / sqrt(k / pi), searching the 27 grid cells
+    of edge ``cell_m`` around each point, and ``cap_m`` when fewer than k neighbours lie
+    within ``cell_m``.
+    """
+    n = xyz.shape[0]
+    out = np.empty(n, np.float32)
+    if n == 0:
+        return out
+    inv = 1.0 / cell_m
+    keys = np.empty(n, np.int64)
+    ix = np.empty(n, np.int64)
+    iy = np.empty(n, np.int64)
+    iz = np.empty(n, np.int64)
+    mx = np.int64(1 << 62)
+    my = mx
+    mz = mx
+    for i in range(n):
+        ix[i] = np.int64(math.floor(xyz[i, 0] * inv))
+        iy[i] = np.int64(math.floor(xyz[i, 1] * inv))
+        iz[i] = np.int64(math.floor(xyz[i, 2] * inv))
+        mx = min(mx, ix[i])
+        my = min(my, iy[i])
+        mz = min(mz, iz[i])
+    # keys with a one-cell margin so that neighbour offsets stay non-negative
+    sy = np.int64(1 << 21)
+    sz = np.int64(1 << 21)
+    for i in range(n):
+        ix[i] -= mx - 1
+        iy[i] -= my - 1
+        iz[i] -= mz - 1
+        keys[i] = (ix[i] * sy + iy[i]) * sz + iz[i]
+    order = np.argsort(keys)
+    sk = keys[order]
+    best = np.empty(k, np.float64)
+    scale = 1.0 / math.sqrt(k / math.pi)
+    cell2 = cell_m * cell_m
+    for i in range(n):
+        for j in range(k):
+            best[j] = np.inf
+        px = xyz[i, 0]
+        py = xyz[i, 1]
+        pz = xyz[i, 2]
+        for ox in range(-1, 2):
+            for oy in range(-1, 2):
+                for oz in range(-1, 2):
+                    key = ((ix[i] + ox) * sy + (iy[i] + oy)) * sz + (iz[i] + oz)
+                    lo = np.searchsorted(sk, key)
+                    m = lo
+                    while m < n and sk[m] == key:
+                        q = order[m]
+                        m += 1
+                        if q == i:
+                            continue
+                        dx = xyz[q, 0] - px
+                        dy = xyz[q, 1] - py
+                        dz = xyz[q, 2] - pz
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 < best[k - 1]:
+                            t = k - 1
+                            while t > 0 and best[t - 1] > d2:
+                                best[t] = best[t - 1]
+                                t -= 1
+                            best[t] = d2
+        if best[k - 1] > cell2:
+            out[i] = cap_m
+        else:
+            s = math.sqrt(best[k - 1]) * scale
+            out[i] = min(s, cap_m)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# rendering
+# --------------------------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def splat_range(
+    xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
+    depth, img, label,
+):  # pragma: no cover - compiled
+    """Z-buffer the points ``start:stop`` into ``depth``/``img``/``label`` (in place).
+
+    A point at optical depth z >= near_m projects to (u, v) = (fx x/z + cx, fy y/z + cy)
+    and covers a screen-aligned square of half-size min(fx r / z, max_half_px) pixels: every
+    pixel whose centre lies in the square, and always the pixel containing (u, v). Returns
+    the number of points that touched the image.
+    """
+    H = depth.shape[0]
+    W = depth.shape[1]
+    e0 = eye[0]
+    e1 = eye[1]
+    e2 = eye[2]
+    drawn = 0
+    for i in range(start, stop):
+        dx = np.float64(xyz[i, 0]) - e0
+        dy = np.float64(xyz[i, 1]) - e1
+        dz = np.float64(xyz[i, 2]) - e2
+        z = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+        if z < near_m:
+            continue
+        x = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
+        y = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
+        iz = 1.0 / z
+        u = fx * x * iz + cx
+        v = fy * y * iz + cy
+        half = fx * np.float64(radius_m[i]) * iz
+        if half > max_half_px:
+            half = max_half_px
+        if u + half < 0.0 or v + half < 0.0 or u - half >= W or v - half >= H:
+            continue
+        fu = math.floor(u)
+        fv = math.floor(v)
+        c0 = min(fu, math.ceil(u - half - 0.5))
+        c1 = max(fu, math.floor(u + half - 0.5))
+        r0 = min(fv, math.ceil(v - half - 0.5))
+        r1 = max(fv, math.floor(v + half - 0.5))
+        c0 = max(c0, 0)
+        r0 = max(r0, 0)
+        c1 = min(c1, W - 1)
+        r1 = min(r1, H - 1)
+        if c0 > c1 or r0 > r1:
+            continue
+        drawn += 1
+        zf = np.float32(z)
+        for rr in range(r0, r1 + 1):
+            for cc in range(c0, c1 + 1):
+                if zf < depth[rr, cc]:
+                    depth[rr, cc] = zf
+                    img[rr, cc, 0] = rgb[i, 0]
+                    img[rr, cc, 1] = rgb[i, 1]
+                    img[rr, cc, 2] = rgb[i, 2]
+                    label[rr, cc] = label_value
+    return drawn
+
+
+@njit(cache=True, error_model="numpy")
+def block_level(box_min, box_max, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod_factor):  # pragma: no cover - compiled
+    """LOD level of block ``b`` for this view, or -1 when the block is culled.
+
+    Culling: the block's bounding sphere lies wholly behind the near plane, outside one of
+    the four side planes of the frustum, or the box is farther than ``max_range_m``. Level:
+    the coarsest whose voxel is <= lod_factor * (distance to the box) / fx, i.e. at most
+    ``lod_factor`` pixels at the box's nearest point.
+    """
+    c0 = 0.5 * (box_min[b, 0] + box_max[b, 0])
+    c1 = 0.5 * (box_min[b, 1] + box_max[b, 1])
+    c2 = 0.5 * (box_min[b, 2] + box_max[b, 2])
+    h0 = 0.5 * (box_max[b, 0] - box_min[b, 0])
+    h1 = 0.5 * (box_max[b, 1] - box_min[b, 1])
+    h2 = 0.5 * (box_max[b, 2] - box_min[b, 2])
+    rad = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+    dx = c0 - eye[0]
+    dy = c1 - eye[1]
+    dz = c2 - eye[2]
+    z = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+    if z < near_m - rad:
+        return -1
+    x = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
+    y = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
+    nh = 1.0 / math.sqrt(1.0 + tan_h * tan_h)
+    nv = 1.0 / math.sqrt(1.0 + tan_v * tan_v)
+    if (x - z * tan_h) * nh > rad or (-x - z * tan_h) * nh > rad:
+        return -1
+    if (y - z * tan_v) * nv > rad or (-y - z * tan_v) * nv > rad:
+        return -1
+    # distance from the eye to the box
+    qx = max(box_min[b, 0] - eye[0], 0.0, eye[0] - box_max[b, 0])
+    qy = max(box_min[b, 1] - eye[1], 0.0, eye[1] - box_max[b, 1])
+    qz = max(box_min[b, 2] - eye[2], 0.0, eye[2] - box_max[b, 2])
+    dmin = math.sqrt(qx * qx + qy * qy + qz * qz)
+    if dmin > max_range_m:
+        return -1
+    allowed = lod_factor * dmin / fx
+    level = 0
+    n_levels = level_voxel_m.shape[0]
+    while level + 1 < n_levels and level_voxel_m[level + 1] <= allowed:
+        level += 1
+    return level
+
+
+@njit(cache=True, error_model="numpy")
+def render_background(
+    xyz, rgb, radius_m, offsets, box_min, box_max, level_voxel_m, R, eye, fx, fy, cx, cy,
+    tan_h, tan_v, near_m, max_range_m, lod_factor, max_half_px, depth, img, label,
+):  # pragma: no cover - compiled
+    """Splat every visible block of a prepared background at its LOD level; returns the
+    number of points drawn."""
+    n_blocks = box_min.shape[0]
+    drawn = 0
+    for b in range(n_blocks):
+        lv = block_level(box_min, box_max, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod_factor)
+        if lv < 0:
+            continue
+        drawn += splat_range(
+            xyz, rgb, radius_m, offsets[lv, b], offsets[lv, b + 1], R, eye, fx, fy, cx, cy,
+            near_m, max_half_px, _BACKGROUND, depth, img, label,
+        )
+    return drawn
+
+
+# --------------------------------------------------------------------------------------
+# detectability (variance ratio) of a rendered view
+# --------------------------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def variance_ratio_image(
+    img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
+    count_a, count_b, bin_of, hist_a, hist_b,
+):  # pragma: no cover - compiled
+    """Variance ratio of a labelled image (numba twin of ``detectability.variance_ratio``).
+
+    Returns the score, -1.0 when fewer than ``min_actor_px`` actor pixels, -2.0 when no
+    background pixel. Work arrays: count_a, count_b (bins**3,) float64; bin_of (H*W,) int64;
+    hist_a, hist_b (n_llr,) float64.
+    """
+    H = label.shape[0]
+    W = label.shape[1]
+    for j in range(count_a.shape[0]):
+        count_a[j] = 0.0
+        count_b[j] = 0.0
+    n_a = 0
+    n_b = 0
+    su = 0.0
+    sv = 0.0
+    for r in range(H):
+        for c in range(W):
+            lab = label[r, c]
+            p = r * W + c
+            if lab == _EMPTY:
+                bin_of[p] = -1
+                continue
+            q = ((img[r, c, 0] * bins) >> 8) * bins * bins + ((img[r, c, 1] * bins) >> 8) * bins + ((img[r, c, 2] * bins) >> 8)
+            bin_of[p] = q
+            if lab == _ACTOR:
+                count_a[q] += 1.0
+                n_a += 1
+                su += c
+                sv += r
+            else:
+                count_b[q] += 1.0
+                n_b += 1
+    if n_a < min_actor_px or n_a == 0:
+        return -1.0
+    if n_b == 0:
+        return -2.0
+    ua = su / n_a
+    va = sv / n_a
+    hmax = math.log(1.0 / eps)
+    for j in range(n_llr):
+        hist_a[j] = 0.0
+        hist_b[j] = 0.0
+    wsum = 0.0
+    for r in range(H):
+        for c in range(W):
+            p = r * W + c
+            q = bin_of[p]
+            if q < 0:
+                continue
+            pa = max(count_a[q] / n_a, eps)
+            pb = max(count_b[q] / n_b, eps)
+            h = math.log(pa / pb)
+            k = int(math.floor((h + hmax) / (2.0 * hmax) * n_llr))
+            k = min(max(k, 0), n_llr - 1)
+            if label[r, c] == _ACTOR:
+                hist_a[k] += 1.0
+            else:
+                w = 1.0
+                if weighted:
+                    du = c - ua
+                    dv = r - va
+                    d = math.sqrt(du * du + dv * dv)
+                    if d <= d_c_px:
+                        w = w_max * (1.0 - d / d_c_px) + d / d_c_px
+                hist_b[k] += w
+                wsum += w
+    # moments with respect to bin centres
+    step = 2.0 * hmax / n_llr
+    ma = 0.0
+    mb = 0.0
+    for j in range(n_llr):
+        hj = -hmax + (j + 0.5) * step
+        hist_a[j] /= n_a
+        hist_b[j] /= wsum
+        ma += hist_a[j] * hj
+        mb += hist_b[j] * hj
+    mm = 0.5 * (ma + mb)
+    va_ = 0.0
+    vb_ = 0.0
+    vm_ = 0.0
+    for j in range(n_llr):
+        hj = -hmax + (j + 0.5) * step
+        va_ += hist_a[j] * (hj - ma) ** 2
+        vb_ += hist_b[j] * (hj - mb) ** 2
+        vm_ += 0.5 * (hist_a[j] + hist_b[j]) * (hj - mm) ** 2
+    return vm_ / (va_ + vb_ + var_floor)
+
+
+@njit(cache=True, error_model="numpy")
+def score_views(
+    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, level_voxel_m,
+    act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
+    width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod_factor, max_half_px,
+    bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
+):  # pragma: no cover - compiled
+    """Render and score V views in one call.
+
+    ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
+    occupies ``act_offsets[i]:act_offsets[i + 1]`` (with radii ``act_radius`` repeated).
+    View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
+    ``view_actor[v]``. Returns (scores (V,), points drawn (V,)); a view whose actor is
+    absent or fully occluded scores 0.
+    """
+    n_views = Rs.shape[0]
+    scores = np.zeros(n_views, np.float64)
+    drawn = np.zeros(n_views, np.int64)
+    depth = np.empty((height, width), np.float32)
+    img = np.empty((height, width, 3), np.uint8)
+    label = np.empty((height, width), np.uint8)
+    count_a = np.empty(bins * bins * bins, np.float64)
+    count_b = np.empty(bins * bins * bins, np.float64)
+    bin_of = np.empty(height * width, np.int64)
+    hist_a = np.empty(n_llr, np.float64)
+    hist_b = np.empty(n_llr, np.float64)
+    for v in range(n_views):
+        depth[:, :] = np.inf
+        img[:, :, :] = 0
+        label[:, :] = _EMPTY
+        R = Rs[v]
+        eye = eyes[v]
+        nd = render_background(
+            bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, level_voxel_m, R, eye,
+            fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod_factor, max_half_px,
+            depth, img, label,
+        )
+        a = view_actor[v]
+        nd += splat_range(
+            act_xyz, act_rgb, act_radius, act_offsets[a], act_offsets[a + 1], R, eye,
+            fx, fy, cx, cy, near_m, max_half_px, _ACTOR, depth, img, label,
+        )
+        drawn[v] = nd
+        s = variance_ratio_image(
+            img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
+            count_a, count_b, bin_of, hist_a, hist_b,
+        )
+        scores[v] = s if s >= 0.0 else 0.0
+    return scores, drawn

@@ -1,0 +1,339 @@
+"""Colour detectability of the actor in a rendered view (paper section III).
+
+``variance_ratio`` is the paper's score R(I_s), computed exactly as written:
+
+1. RGB 3-D binning with ``bins_per_channel`` bins per channel; the densities
+   phi(c | U) = |Q(c | U)| / |U| of the actor pixels U_a and the background pixels U_b.
+2. The log-likelihood ratio image I_l(u) = log(max(phi(c|U_a), eps) / max(phi(c|U_b), eps)).
+3. Histograms of I_l over ``n_llr_bins`` equal bins of [-log(1/eps), log(1/eps)] (the whole
+   range I_l can take): unweighted for U_a; for U_b each pixel weighs
+   w(u) = w_max (1 - d/d_c) + d/d_c if d <= d_c else 1, d = |u - centroid(U_a)| in pixels.
+   Both are normalised to sum to 1 (p_a, p_b).
+4. R = Var(h; (p_a + p_b)/2) / (Var(h; p_a) + Var(h; p_b) + variance_floor), with h the bin
+   centres. ``variance_floor`` (default: the quantisation variance of two histograms,
+   2 * step**2 / 12) only keeps R finite when both histograms are single spikes; the paper
+   leaves that case undefined.
+
+``weighted=False`` gives the unweighted score of Collins et al. (2005) in RGB.
+
+``score_viewpoints`` is the per-replan hot path: it renders and scores every candidate
+viewpoint of a horizon in one compiled call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _render_kernels as _k
+from .camera import PinholeCamera
+from .cloud import RgbCloud
+from .errors import InputError
+from .geometry import Pose
+from .render import LABEL_ACTOR, LABEL_EMPTY, PreparedBackground, RenderedView, prepare_actor
+
+
+@dataclass(frozen=True, slots=True)
+class DetectabilityParams:
+    """Settings of the variance-ratio score (TOML table ``[planner.detectability]``).
+
+    Attributes
+    ----------
+    bins_per_channel : RGB bins per channel (the 3-D binning has this cubed bins).
+    epsilon : the eps of I_l (Collins et al. use 0.001).
+    w_max : background weight at the actor's centroid (w(u) at d = 0); 1 disables it.
+    d_c_fraction : d_c as a fraction of the image width (resolution independent).
+    d_c_px : d_c in pixels; overrides ``d_c_fraction`` when set.
+    n_llr_bins : bins of the I_l histograms.
+    variance_floor : added to the within-class variance; None means 2 * step**2 / 12 with
+        step the I_l bin width.
+    min_actor_px : a view with fewer visible actor pixels scores 0 (``score_view``).
+    """
+
+    bins_per_channel: int = 8
+    epsilon: float = 1e-3
+    w_max: float = 4.0
+    d_c_fraction: float = 0.25
+    d_c_px: float | None = None
+    n_llr_bins: int = 64
+    variance_floor: float | None = None
+    min_actor_px: int = 1
+
+    def __post_init__(self) -> None:
+        if not (1 <= self.bins_per_channel <= 256):
+            raise InputError(f"bins_per_channel = {self.bins_per_channel}; expected 1..256")
+        if not (0 < self.epsilon < 1):
+            raise InputError(f"epsilon = {self.epsilon}; expected in (0, 1)")
+        if not (self.w_max >= 1 and math.isfinite(self.w_max)):
+            raise InputError(f"w_max = {self.w_max}; expected >= 1")
+        if not (self.d_c_fraction > 0 and math.isfinite(self.d_c_fraction)):
+            raise InputError(f"d_c_fraction = {self.d_c_fraction}; expected > 0")
+        if self.d_c_px is not None and not (self.d_c_px > 0 and math.isfinite(self.d_c_px)):
+            raise InputError(f"d_c_px = {self.d_c_px}; expected > 0")
+        if self.n_llr_bins < 2:
+            raise InputError(f"n_llr_bins = {self.n_llr_bins}; expected >= 2")
+        if self.variance_floor is not None and not (self.variance_floor >= 0):
+            raise InputError(f"variance_floor = {self.variance_floor}; expected >= 0")
+        if self.min_actor_px < 1:
+            raise InputError(f"min_actor_px = {self.min_actor_px}; expected >= 1")
+
+    @property
+    def llr_max(self) -> float:
+        """|I_l| never exceeds log(1/eps)."""
+        return math.log(1.0 / self.epsilon)
+
+    @property
+    def llr_step(self) -> float:
+        return 2.0 * self.llr_max / self.n_llr_bins
+
+    def floor(self) -> float:
+        """The variance floor actually used."""
+        if self.variance_floor is not None:
+            return float(self.variance_floor)
+        return 2.0 * self.llr_step**2 / 12.0
+
+    def d_c_for(self, width_px: int) -> float:
+        """d_c in pixels for an image ``width_px`` wide."""
+        return float(self.d_c_px) if self.d_c_px is not None else self.d_c_fraction * width_px
+
+
+def rgb_bin_index(image_rgb: np.ndarray, bins_per_channel: int) -> np.ndarray:
+    """Flat RGB bin (..., ) int64 of each colour (..., 3) uint8: channel bin floor(c B / 256)."""
+    q = (image_rgb.astype(np.int64) * bins_per_channel) >> 8
+    return (q[..., 0] * bins_per_channel + q[..., 1]) * bins_per_channel + q[..., 2]
+
+
+def likelihood_image(
+    image_rgb: np.ndarray, target_mask: np.ndarray, valid_mask: np.ndarray, params: DetectabilityParams
+) -> np.ndarray:
+    """The log-likelihood ratio image I_l (H, W) float64 (NaN outside ``valid_mask``)."""
+    bins = rgb_bin_index(image_rgb, params.bins_per_channel)
+    a = target_mask & valid_mask
+    b = ~target_mask & valid_mask
+    nb = params.bins_per_channel**3
+    phi_a = np.bincount(bins[a], minlength=nb) / max(int(a.sum()), 1)
+    phi_b = np.bincount(bins[b], minlength=nb) / max(int(b.sum()), 1)
+    eps = params.epsilon
+    llr = np.log(np.maximum(phi_a, eps) / np.maximum(phi_b, eps))
+    out = np.full(target_mask.shape, np.nan)
+    out[valid_mask] = llr[bins[valid_mask]]
+    return out
+
+
+def background_weights(shape: tuple[int, int], centroid_rc: np.ndarray, d_c_px: float, w_max: float) -> np.ndarray:
+    """w(u) (H, W) of the paper for every pixel, with d measured from ``centroid_rc``
+    (row, col) in pixels."""
+    rows, cols = np.indices(shape)
+    d = np.hypot(rows - centroid_rc[0], cols - centroid_rc[1])
+    return np.where(d <= d_c_px, w_max * (1.0 - d / d_c_px) + d / d_c_px, 1.0)
+
+
+def variance_ratio(
+    image_rgb: np.ndarray,
+    target_mask: np.ndarray,
+    *,
+    weighted: bool = True,
+    valid_mask: np.ndarray | None = None,
+    params: DetectabilityParams | None = None,
+) -> float:
+    """Variance ratio R(I_s) of the actor pixels against the background pixels.
+
+    Parameters
+    ----------
+    image_rgb : (H, W, 3) uint8 image.
+    target_mask : (H, W) bool, True on actor pixels (U_a).
+    weighted : weight background pixels near the actor (the paper); False gives Collins et
+        al.'s unweighted score.
+    valid_mask : (H, W) bool, pixels that take part (e.g. not empty); default all.
+        Background U_b = valid & ~target.
+    params : score settings (default ``DetectabilityParams()``).
+
+    Returns
+    -------
+    float, R >= 0 (larger: the actor's colours stand out more).
+
+    Raises
+    ------
+    InputError (ValueError) on bad shapes or when there is no actor or no background pixel.
+    """
+    params = params or DetectabilityParams()
+    img = np.asarray(image_rgb)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"image has shape {img.shape}; expected (H, W, 3) rgb")
+    if img.dtype != np.uint8:
+        raise InputError(f"image has dtype {img.dtype}; expected uint8")
+    tm = np.asarray(target_mask, dtype=bool)
+    if tm.shape != img.shape[:2]:
+        raise InputError(f"target mask has shape {tm.shape}; expected {img.shape[:2]}")
+    vm = np.ones(tm.shape, bool) if valid_mask is None else np.asarray(valid_mask, dtype=bool)
+    if vm.shape != tm.shape:
+        raise InputError(f"valid mask has shape {vm.shape}; expected {tm.shape}")
+    a = tm & vm
+    b = ~tm & vm
+    n_a = int(a.sum())
+    n_b = int(b.sum())
+    if n_a == 0:
+        raise InputError("no actor pixels in the view; the variance ratio is undefined")
+    if n_b == 0:
+        raise InputError("no background pixels in the view; the variance ratio is undefined")
+    llr = likelihood_image(img, tm, vm, params)
+    hmax, n = params.llr_max, params.n_llr_bins
+    k = np.clip(np.floor((llr + hmax) / (2.0 * hmax) * n), 0, n - 1)
+    centres = -hmax + (np.arange(n) + 0.5) * params.llr_step
+    p_a = np.bincount(k[a].astype(np.int64), minlength=n) / n_a
+    if weighted:
+        rows, cols = np.nonzero(a)
+        centroid = np.array([rows.mean(), cols.mean()])
+        w = background_weights(tm.shape, centroid, params.d_c_for(tm.shape[1]), params.w_max)[b]
+    else:
+        w = np.ones(n_b)
+    p_b = np.bincount(k[b].astype(np.int64), weights=w, minlength=n) / w.sum()
+    return float(
+        _var(centres, 0.5 * (p_a + p_b)) / (_var(centres, p_a) + _var(centres, p_b) + params.floor())
+    )
+
+
+def _var(h: np.ndarray, p: np.ndarray) -> float:
+    """Var(h; p) of values h under the probabilities p (sum 1)."""
+    m = float(np.sum(p * h))
+    return float(np.sum(p * (h - m) ** 2))
+
+
+def score_view(view: RenderedView, params: DetectabilityParams | None = None, *, weighted: bool = True) -> float:
+    """Score of a rendered view: its variance ratio over the non-empty pixels, and 0 when
+    fewer than ``min_actor_px`` actor pixels (occluded or out of view) or no background
+    pixel are visible."""
+    params = params or DetectabilityParams()
+    valid = view.label != LABEL_EMPTY
+    actor = view.label == LABEL_ACTOR
+    n_a = int(actor.sum())
+    if n_a < params.min_actor_px or n_a == int(valid.sum()):
+        return 0.0
+    return variance_ratio(view.rgb, actor, weighted=weighted, valid_mask=valid, params=params)
+
+
+def detectability_cost(score: float | np.ndarray, *, scale: float = 1.0) -> float | np.ndarray:
+    """The paper's detection cost L(x | T) from a variance ratio: 1 / (1 + score / scale).
+
+    Positive, strictly decreasing, 1 for a view without the actor (score 0), tending to 0
+    for a perfectly separable one. See planner/README.md for why lambda = 20 is meaningful
+    with it.
+    """
+    s = np.maximum(np.asarray(score, dtype=np.float64), 0.0) / scale
+    c = 1.0 / (1.0 + s)
+    return float(c) if c.ndim == 0 else c
+
+
+@dataclass(frozen=True, slots=True)
+class PreparedActor:
+    """The actor's body-frame cloud as the renderer draws it (built by ``prepare_actor_cloud``).
+
+    Attributes
+    ----------
+    xyz : (P, 3) float32 body frame, metres (origin at the feet).
+    rgb : (P, 3) uint8.
+    radius_m : (P,) float32 splat radii.
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    radius_m: np.ndarray
+
+
+def prepare_actor_cloud(actor_body: RgbCloud, background: PreparedBackground) -> PreparedActor:
+    """Downsample the actor and estimate its splat radii once (when the actor cloud
+    changes), so that ``score_viewpoints`` does not redo it every replan."""
+    xyz, rgb, rad = prepare_actor(actor_body, background.params)
+    return PreparedActor(xyz, rgb, rad)
+
+
+def look_at_rotations(eyes_enu_m: np.ndarray, targets_enu_m: np.ndarray) -> np.ndarray:
+    """R_world_cam (V, 3, 3) of cameras at ``eyes`` (V, 3) looking at ``targets`` (V, 3),
+    identical to ``CameraPose.look_at`` (no roll; looking straight down, image x is east)."""
+    d = targets_enu_m - eyes_enu_m
+    n = np.linalg.norm(d, axis=1)
+    if np.any(~(n > 1e-9)):
+        raise InputError("a viewpoint coincides with its look-at target")
+    z = d / n[:, None]
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    nx = np.linalg.norm(x, axis=1)
+    flat = nx < 1e-9
+    x = np.where(flat[:, None], np.array([1.0, 0.0, 0.0]), x / np.where(flat, 1.0, nx)[:, None])
+    y = np.cross(z, x)
+    return np.ascontiguousarray(np.stack([x, y, z], axis=2))
+
+
+def score_viewpoints(
+    camera: PinholeCamera,
+    background: PreparedBackground,
+    actor_body: RgbCloud | PreparedActor,
+    actor_poses: Sequence[Pose],
+    viewpoints: Sequence[np.ndarray],
+    params: DetectabilityParams | None = None,
+    *,
+    target_height_m: float = 0.9,
+    weighted: bool = True,
+) -> list[np.ndarray]:
+    """Render and score every candidate viewpoint of a horizon (the replan hot path).
+
+    Parameters
+    ----------
+    camera : scoring intrinsics (e.g. ``RenderParams.camera()``).
+    background : the prepared map.
+    actor_body : the actor cloud in its body frame, or its ``PreparedActor`` (faster: the
+        actor's downsampling and radii are then not recomputed).
+    actor_poses : N predicted poses (body origin at the feet -> ENU).
+    viewpoints : N arrays (M_i, 3), candidate camera centres (ENU metres) for pose i.
+    params : score settings.
+    target_height_m : the camera at a viewpoint of pose i looks at
+        ``pose_i.p_enu_m + (0, 0, target_height_m)`` (the actor's centre; use
+        ``ViewSphereParams.target_height_m``).
+    weighted : as in ``variance_ratio``.
+
+    Returns
+    -------
+    list of N arrays (M_i,) float64: the variance ratio of each viewpoint, 0 where the
+    actor is absent or fully occluded.
+    """
+    params = params or DetectabilityParams()
+    if len(actor_poses) != len(viewpoints):
+        raise InputError(f"{len(actor_poses)} actor poses but {len(viewpoints)} viewpoint sets")
+    actor = actor_body if isinstance(actor_body, PreparedActor) else prepare_actor_cloud(actor_body, background)
+    vps = []
+    for i, v in enumerate(viewpoints):
+        a = np.asarray(v, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != 3:
+            raise InputError(f"viewpoints[{i}] has shape {a.shape}; expected (M, 3)")
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"viewpoints[{i}] contains NaN or inf")
+        vps.append(a)
+    counts = [len(a) for a in vps]
+    if sum(counts) == 0:
+        return [np.zeros(0) for _ in vps]
+    n_act = len(actor.xyz)
+    act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
+    targets = []
+    for i, pose in enumerate(actor_poses):
+        act_xyz[i * n_act : (i + 1) * n_act] = pose.apply(actor.xyz)
+        targets.append(np.repeat((pose.p_enu_m + np.array([0.0, 0.0, target_height_m]))[None], counts[i], 0))
+    eyes = np.ascontiguousarray(np.concatenate(vps))
+    Rs = look_at_rotations(eyes, np.concatenate(targets))
+    view_actor = np.repeat(np.arange(len(vps)), counts).astype(np.int64)
+    act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
+    act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
+    act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
+    p = background.params
+    scores, _ = _k.score_views(
+        background.xyz, background.rgb, background.radius_m, background.offsets,
+        background.box_min, background.box_max, background.level_voxel_m,
+        act_xyz, act_rgb, act_rad, act_offsets, view_actor, Rs, eyes,
+        camera.width_px, camera.height_px, camera.fx, camera.fy, camera.cx, camera.cy,
+        camera.cx / camera.fx, camera.cy / camera.fy, p.near_m, p.max_range_m, p.lod_factor,
+        p.max_splat_half_px, params.bins_per_channel, params.epsilon, params.w_max,
+        params.d_c_for(camera.width_px), params.n_llr_bins, weighted, params.floor(),
+        params.min_actor_px,
+    )
+    return list(np.split(scores, np.cumsum(counts)[:-1]))

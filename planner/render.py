@@ -1,0 +1,449 @@
+"""Z-buffered point-splat renderer of the map P_b and the actor P_a(T) (paper section III).
+
+What goes in: a map cloud (ENU metres) prepared once by ``prepare_background``, the actor
+cloud already placed in the world (``RgbCloud.transformed(pose)``), a ``PinholeCamera`` and
+a ``CameraPose``. What comes out: a ``RenderedView`` with the colour image, a per-pixel
+label (``LABEL_EMPTY``, ``LABEL_BACKGROUND``, ``LABEL_ACTOR``) and the optical depth.
+
+How it renders
+--------------
+- Each point becomes a screen-aligned square splat at its optical depth z, of half-size
+  ``fx * r / z`` pixels (capped at ``max_splat_half_px``), where ``r`` is half the local
+  point spacing times ``splat_scale``; the spacing is estimated per point from its k-th
+  nearest neighbour (``knn_k``). So a sparse near surface closes at any resolution and
+  far points cannot leak through it. The splat covers every pixel whose centre is in the
+  square and always the pixel that contains the projected point.
+- Near points hide far ones (z-buffer on the optical depth, float32; the first drawn wins
+  a tie). Points with z < ``near_m`` are culled, and so are points whose splat misses the
+  image entirely.
+- Level of detail: the map is stored at ``n_lod_levels`` voxel sizes
+  ``base_voxel_m * 2**l`` in blocks of ``block_m``. Per view, blocks outside the frustum or
+  beyond ``max_range_m`` are skipped and each visible block is drawn at the coarsest level
+  whose voxel is at most ``lod_factor`` pixels wide at the block's nearest point. Work per
+  view therefore scales with the number of pixels and visible blocks, not with the map.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from . import _render_kernels as _k
+from .camera import CameraPose, PinholeCamera
+from .cloud import RgbCloud
+from .errors import InputError
+
+LABEL_EMPTY = 0
+LABEL_BACKGROUND = 1
+LABEL_ACTOR = 2
+
+Backend = Literal["numba", "numpy"]
+
+
+@dataclass(frozen=True, slots=True)
+class RenderParams:
+    """Renderer settings (TOML table ``[planner.render]``).
+
+    Attributes
+    ----------
+    width_px, height_px, hfov_deg : the planner's scoring camera (``camera()``). 64x48 keeps
+        the ranking of views of a 320x240 render (see README) at a fraction of the cost.
+    near_m : points nearer than this optical depth are culled.
+    max_range_m : map blocks farther than this from the eye are not drawn.
+    base_voxel_m : voxel of LOD level 0 (the finest map the planner keeps).
+    n_lod_levels : number of levels; level l has voxel ``base_voxel_m * 2**l``.
+    lod_factor : a block is drawn at the coarsest level whose voxel spans at most this many
+        pixels at the block's nearest point.
+    block_m : edge of the cubic blocks used for culling and LOD selection.
+    splat_scale : splat edge in units of the local point spacing (>= 2 closes randomly
+        sampled surfaces; see README).
+    max_splat_half_px : cap on the splat half-size (pixels).
+    knn_k : neighbour rank used to estimate the local spacing.
+    max_point_spacing_m : map spacing estimates are capped at this (also the search cell).
+    actor_voxel_m : the actor cloud is voxel-downsampled to this before scoring (0: keep).
+    actor_max_spacing_m : cap (and search cell) for the actor's spacing estimate.
+    """
+
+    width_px: int = 64
+    height_px: int = 48
+    hfov_deg: float = 120.0
+    near_m: float = 0.1
+    max_range_m: float = 150.0
+    base_voxel_m: float = 0.05
+    n_lod_levels: int = 7
+    lod_factor: float = 1.0
+    block_m: float = 4.0
+    splat_scale: float = 2.0
+    max_splat_half_px: float = 8.0
+    knn_k: int = 6
+    max_point_spacing_m: float = 0.6
+    actor_voxel_m: float = 0.04
+    actor_max_spacing_m: float = 0.15
+
+    def __post_init__(self) -> None:
+        positive = {
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "near_m": self.near_m,
+            "max_range_m": self.max_range_m,
+            "base_voxel_m": self.base_voxel_m,
+            "n_lod_levels": self.n_lod_levels,
+            "lod_factor": self.lod_factor,
+            "block_m": self.block_m,
+            "splat_scale": self.splat_scale,
+            "max_splat_half_px": self.max_splat_half_px,
+            "knn_k": self.knn_k,
+            "max_point_spacing_m": self.max_point_spacing_m,
+            "actor_max_spacing_m": self.actor_max_spacing_m,
+        }
+        for name, value in positive.items():
+            if not (value > 0 and math.isfinite(value)):
+                raise InputError(f"render parameter {name} = {value}; expected a positive finite value")
+        if not (self.actor_voxel_m >= 0 and math.isfinite(self.actor_voxel_m)):
+            raise InputError(f"render parameter actor_voxel_m = {self.actor_voxel_m}; expected >= 0")
+        if not (0 < self.hfov_deg < 180):
+            raise InputError(f"render parameter hfov_deg = {self.hfov_deg}; expected in (0, 180)")
+
+    def camera(self) -> PinholeCamera:
+        """The scoring camera (intrinsics) these parameters describe."""
+        return PinholeCamera(self.width_px, self.height_px, math.radians(self.hfov_deg))
+
+
+@dataclass(frozen=True, slots=True)
+class PreparedBackground:
+    """A map cloud made ready for fast rendering (built by ``prepare_background``).
+
+    Attributes
+    ----------
+    xyz : (P, 3) float32 ENU metres, the points of every LOD level, grouped by level then
+        by block.
+    rgb : (P, 3) uint8 colours.
+    radius_m : (P,) float32 splat radius of each point (metres).
+    offsets : (L, B + 1) int64; level l of block b is ``xyz[offsets[l, b]:offsets[l, b + 1]]``.
+    box_min, box_max : (B, 3) float64 bounds of each block's points, padded by their largest
+        splat radius.
+    level_voxel_m : (L,) float64 voxel edge of each level.
+    params : the ``RenderParams`` used.
+    n_input_points : size of the cloud it was built from.
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    radius_m: np.ndarray
+    offsets: np.ndarray
+    box_min: np.ndarray
+    box_max: np.ndarray
+    level_voxel_m: np.ndarray
+    params: RenderParams
+    n_input_points: int
+
+    @property
+    def n_blocks(self) -> int:
+        return int(self.box_min.shape[0])
+
+    def level_size(self, level: int) -> int:
+        """Number of points stored at LOD ``level``."""
+        return int(self.offsets[level, -1] - self.offsets[level, 0])
+
+
+@dataclass(frozen=True, slots=True)
+class RenderedView:
+    """One rendered image.
+
+    Attributes
+    ----------
+    rgb : (H, W, 3) uint8 colour (0 where empty).
+    label : (H, W) uint8, LABEL_EMPTY / LABEL_BACKGROUND / LABEL_ACTOR.
+    depth_m : (H, W) float32 optical depth (camera z) of the visible point, inf where empty.
+    """
+
+    rgb: np.ndarray
+    label: np.ndarray
+    depth_m: np.ndarray
+
+    @property
+    def actor_mask(self) -> np.ndarray:
+        return self.label == LABEL_ACTOR
+
+    @property
+    def valid_mask(self) -> np.ndarray:
+        return self.label != LABEL_EMPTY
+
+
+def splat_radii(xyz: np.ndarray, *, splat_scale: float, knn_k: int, max_spacing_m: float) -> np.ndarray:
+    """Splat radius (P,) float32 metres of each point of ``xyz`` (P, 3) float32:
+    ``0.5 * splat_scale * spacing`` with the spacing estimated from the k-th neighbour and
+    capped at ``max_spacing_m``."""
+    pts = np.ascontiguousarray(xyz, dtype=np.float32)
+    if len(pts) <= knn_k:
+        spacing = np.full(len(pts), max_spacing_m, np.float32)
+    else:
+        spacing = _k.knn_spacing(pts, float(max_spacing_m), int(knn_k), float(max_spacing_m))
+    return (0.5 * splat_scale * spacing).astype(np.float32)
+
+
+def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackground:
+    """Build the LOD pyramid, splat radii and block index of a map cloud (once per map).
+
+    Parameters
+    ----------
+    cloud : the map P_b, ENU metres.
+    params : renderer settings.
+    """
+    if not isinstance(cloud, RgbCloud):
+        raise InputError(f"background must be an RgbCloud, got {type(cloud).__name__}")
+    levels: list[RgbCloud] = []
+    voxels: list[float] = []
+    cur = cloud
+    for lv in range(params.n_lod_levels):
+        voxel = params.base_voxel_m * 2.0**lv
+        cur = cur.voxel_downsample(voxel)
+        levels.append(cur)
+        voxels.append(voxel)
+    radii = [
+        splat_radii(
+            c.xyz,
+            splat_scale=params.splat_scale,
+            knn_k=params.knn_k,
+            max_spacing_m=max(params.max_point_spacing_m, 2.0 * v),
+        )
+        for c, v in zip(levels, voxels)
+    ]
+    all_xyz = np.concatenate([c.xyz for c in levels])
+    keys = np.floor(all_xyz / np.float32(params.block_m)).astype(np.int64)
+    _, block_id = np.unique(keys, axis=0, return_inverse=True)
+    block_id = block_id.reshape(-1)
+    n_blocks = int(block_id.max()) + 1
+    xyz_parts, rgb_parts, rad_parts = [], [], []
+    offsets = np.zeros((len(levels), n_blocks + 1), np.int64)
+    start = 0
+    pos = 0
+    for lv, c in enumerate(levels):
+        ids = block_id[start : start + len(c)]
+        order = np.argsort(ids, kind="stable")
+        xyz_parts.append(c.xyz[order])
+        rgb_parts.append(c.rgb[order])
+        rad_parts.append(radii[lv][order])
+        offsets[lv] = pos + np.searchsorted(ids[order], np.arange(n_blocks + 1))
+        start += len(c)
+        pos += len(c)
+    xyz = np.ascontiguousarray(np.concatenate(xyz_parts))
+    rgb = np.ascontiguousarray(np.concatenate(rgb_parts))
+    rad = np.ascontiguousarray(np.concatenate(rad_parts))
+    # block ids of the reordered points
+    sorted_ids = np.concatenate(
+        [np.repeat(np.arange(n_blocks), np.diff(offsets[lv])) for lv in range(len(levels))]
+    )
+    box_min = np.full((n_blocks, 3), np.inf)
+    box_max = np.full((n_blocks, 3), -np.inf)
+    pad = np.zeros(n_blocks)
+    np.minimum.at(box_min, sorted_ids, xyz.astype(np.float64))
+    np.maximum.at(box_max, sorted_ids, xyz.astype(np.float64))
+    np.maximum.at(pad, sorted_ids, rad.astype(np.float64))
+    box_min -= pad[:, None]
+    box_max += pad[:, None]
+    for a in (xyz, rgb, rad, offsets, box_min, box_max):
+        a.flags.writeable = False
+    lvox = np.array(voxels, dtype=np.float64)
+    lvox.flags.writeable = False
+    return PreparedBackground(xyz, rgb, rad, offsets, box_min, box_max, lvox, params, len(cloud))
+
+
+def prepare_actor(cloud: RgbCloud, params: RenderParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The actor's points as the renderer draws them: (xyz (P, 3) float32, rgb (P, 3)
+    uint8, radius_m (P,) float32), downsampled to ``actor_voxel_m`` when that is > 0.
+    Radii do not depend on the frame, so a body-frame result can be transformed later."""
+    c = cloud.voxel_downsample(params.actor_voxel_m) if params.actor_voxel_m > 0 else cloud
+    rad = splat_radii(
+        c.xyz,
+        splat_scale=params.splat_scale,
+        knn_k=params.knn_k,
+        max_spacing_m=params.actor_max_spacing_m,
+    )
+    return np.ascontiguousarray(c.xyz), np.ascontiguousarray(c.rgb), rad
+
+
+def _frustum_tans(camera: PinholeCamera) -> tuple[float, float]:
+    return camera.cx / camera.fx, camera.cy / camera.fy
+
+
+def render_view(
+    camera: PinholeCamera,
+    cam_pose: CameraPose,
+    background: PreparedBackground,
+    actor_world: RgbCloud | None,
+    *,
+    backend: Backend = "numba",
+) -> RenderedView:
+    """Render background ∪ actor from one camera pose.
+
+    Parameters
+    ----------
+    camera : intrinsics (image size, field of view).
+    cam_pose : camera -> ENU world.
+    background : the prepared map.
+    actor_world : the actor cloud already in the ENU world (P_a(T)), or None.
+    backend : "numba" (compiled, default) or "numpy" (reference; slow, for tests).
+
+    Returns
+    -------
+    RenderedView with rgb (H, W, 3), label (H, W) and depth_m (H, W).
+    """
+    p = background.params
+    if actor_world is not None:
+        act_xyz, act_rgb, act_rad = prepare_actor(actor_world, p)
+    else:
+        act_xyz = np.zeros((0, 3), np.float32)
+        act_rgb = np.zeros((0, 3), np.uint8)
+        act_rad = np.zeros(0, np.float32)
+    if backend == "numba":
+        return _render_numba(camera, cam_pose, background, act_xyz, act_rgb, act_rad)
+    if backend == "numpy":
+        return _render_numpy(camera, cam_pose, background, act_xyz, act_rgb, act_rad)
+    raise InputError(f"unknown render backend {backend!r}; expected 'numba' or 'numpy'")
+
+
+def _render_numba(
+    camera: PinholeCamera,
+    cam_pose: CameraPose,
+    bg: PreparedBackground,
+    act_xyz: np.ndarray,
+    act_rgb: np.ndarray,
+    act_rad: np.ndarray,
+) -> RenderedView:
+    p = bg.params
+    H, W = camera.height_px, camera.width_px
+    depth = np.full((H, W), np.inf, np.float32)
+    img = np.zeros((H, W, 3), np.uint8)
+    label = np.zeros((H, W), np.uint8)
+    R = np.ascontiguousarray(cam_pose.R_world_cam)
+    eye = np.ascontiguousarray(cam_pose.eye_enu_m)
+    tan_h, tan_v = _frustum_tans(camera)
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    _k.render_background(
+        bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.level_voxel_m,
+        R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m, p.lod_factor,
+        p.max_splat_half_px, depth, img, label,
+    )
+    if len(act_xyz):
+        _k.splat_range(
+            act_xyz, act_rgb, act_rad, 0, len(act_xyz), R, eye, fx, fy, cx, cy, p.near_m,
+            p.max_splat_half_px, LABEL_ACTOR, depth, img, label,
+        )
+    return RenderedView(img, label, depth)
+
+
+# --------------------------------------------------------------------------------------
+# numpy reference (same arithmetic, vectorised; used by tests to check the kernels)
+# --------------------------------------------------------------------------------------
+
+
+def select_blocks_numpy(camera: PinholeCamera, cam_pose: CameraPose, bg: PreparedBackground) -> np.ndarray:
+    """LOD level (B,) int of every block for this view, -1 where culled (numpy twin of
+    the kernel ``block_level``)."""
+    p = bg.params
+    R = cam_pose.R_world_cam
+    eye = cam_pose.eye_enu_m
+    tan_h, tan_v = _frustum_tans(camera)
+    c = 0.5 * (bg.box_min + bg.box_max)
+    h = 0.5 * (bg.box_max - bg.box_min)
+    rad = np.sqrt(h[:, 0] * h[:, 0] + h[:, 1] * h[:, 1] + h[:, 2] * h[:, 2])
+    d = c - eye
+    z = R[0, 2] * d[:, 0] + R[1, 2] * d[:, 1] + R[2, 2] * d[:, 2]
+    x = R[0, 0] * d[:, 0] + R[1, 0] * d[:, 1] + R[2, 0] * d[:, 2]
+    y = R[0, 1] * d[:, 0] + R[1, 1] * d[:, 1] + R[2, 1] * d[:, 2]
+    nh = 1.0 / math.sqrt(1.0 + tan_h * tan_h)
+    nv = 1.0 / math.sqrt(1.0 + tan_v * tan_v)
+    culled = (z < p.near_m - rad) | ((x - z * tan_h) * nh > rad) | ((-x - z * tan_h) * nh > rad)
+    culled |= ((y - z * tan_v) * nv > rad) | ((-y - z * tan_v) * nv > rad)
+    q = np.maximum(np.maximum(bg.box_min - eye, 0.0), eye - bg.box_max)
+    dmin = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2])
+    culled |= dmin > p.max_range_m
+    allowed = p.lod_factor * dmin / camera.fx
+    level = np.zeros(len(c), np.int64)
+    for lv in range(1, len(bg.level_voxel_m)):
+        level = np.where((level == lv - 1) & (bg.level_voxel_m[lv] <= allowed), lv, level)
+    return np.where(culled, -1, level)
+
+
+def _splat_numpy(
+    xyz: np.ndarray,
+    rgb: np.ndarray,
+    radius_m: np.ndarray,
+    labels: np.ndarray,
+    camera: PinholeCamera,
+    cam_pose: CameraPose,
+    near_m: float,
+    max_half_px: float,
+) -> RenderedView:
+    """Z-buffer points in drawing order (the first drawn wins a depth tie)."""
+    H, W = camera.height_px, camera.width_px
+    depth = np.full((H, W), np.inf, np.float32)
+    img = np.zeros((H, W, 3), np.uint8)
+    label = np.zeros((H, W), np.uint8)
+    R = cam_pose.R_world_cam
+    d = xyz.astype(np.float64) - cam_pose.eye_enu_m
+    z = R[0, 2] * d[:, 0] + R[1, 2] * d[:, 1] + R[2, 2] * d[:, 2]
+    keep = z >= near_m
+    idx = np.nonzero(keep)[0]
+    d, z = d[keep], z[keep]
+    x = R[0, 0] * d[:, 0] + R[1, 0] * d[:, 1] + R[2, 0] * d[:, 2]
+    y = R[0, 1] * d[:, 0] + R[1, 1] * d[:, 1] + R[2, 1] * d[:, 2]
+    iz = 1.0 / z
+    u = camera.fx * x * iz + camera.cx
+    v = camera.fy * y * iz + camera.cy
+    half = np.minimum(camera.fx * radius_m[idx].astype(np.float64) * iz, max_half_px)
+    inside = ~((u + half < 0.0) | (v + half < 0.0) | (u - half >= W) | (v - half >= H))
+    idx, z, u, v, half = idx[inside], z[inside], u[inside], v[inside], half[inside]
+    fu, fv = np.floor(u), np.floor(v)
+    c0 = np.maximum(np.minimum(fu, np.ceil(u - half - 0.5)), 0).astype(np.int64)
+    c1 = np.minimum(np.maximum(fu, np.floor(u + half - 0.5)), W - 1).astype(np.int64)
+    r0 = np.maximum(np.minimum(fv, np.ceil(v - half - 0.5)), 0).astype(np.int64)
+    r1 = np.minimum(np.maximum(fv, np.floor(v + half - 0.5)), H - 1).astype(np.int64)
+    ok = (c0 <= c1) & (r0 <= r1)
+    idx, z, c0, c1, r0, r1 = idx[ok], z[ok], c0[ok], c1[ok], r0[ok], r1[ok]
+    if len(idx) == 0:
+        return RenderedView(img, label, depth)
+    nc = c1 - c0 + 1
+    nr = r1 - r0 + 1
+    cnt = nc * nr
+    rep = np.repeat(np.arange(len(idx)), cnt)
+    k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    rows = r0[rep] + k // nc[rep]
+    cols = c0[rep] + k % nc[rep]
+    pix = rows * W + cols
+    zf = z[rep].astype(np.float32)
+    order = np.lexsort((rep, zf, pix))  # by pixel, then depth, then drawing order
+    pix_s = pix[order]
+    first = np.ones(len(order), bool)
+    first[1:] = pix_s[1:] != pix_s[:-1]
+    win = order[first]
+    src = idx[rep[win]]
+    pw = pix[win]
+    depth.reshape(-1)[pw] = zf[win]
+    img.reshape(-1, 3)[pw] = rgb[src]
+    label.reshape(-1)[pw] = labels[src]
+    return RenderedView(img, label, depth)
+
+
+def _render_numpy(
+    camera: PinholeCamera,
+    cam_pose: CameraPose,
+    bg: PreparedBackground,
+    act_xyz: np.ndarray,
+    act_rgb: np.ndarray,
+    act_rad: np.ndarray,
+) -> RenderedView:
+    levels = select_blocks_numpy(camera, cam_pose, bg)
+    ranges = [np.arange(bg.offsets[lv, b], bg.offsets[lv, b + 1]) for b, lv in enumerate(levels) if lv >= 0]
+    sel = np.concatenate(ranges) if ranges else np.zeros(0, np.int64)
+    xyz = np.concatenate([bg.xyz[sel], act_xyz])
+    rgb = np.concatenate([bg.rgb[sel], act_rgb])
+    rad = np.concatenate([bg.radius_m[sel], act_rad])
+    labels = np.concatenate(
+        [np.full(len(sel), LABEL_BACKGROUND, np.uint8), np.full(len(act_xyz), LABEL_ACTOR, np.uint8)]
+    )
+    return _splat_numpy(xyz, rgb, rad, labels, camera, cam_pose, bg.params.near_m, bg.params.max_splat_half_px)

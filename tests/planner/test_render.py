@@ -1,0 +1,205 @@
+"""Tests of planner.render: projection, culling, occlusion, closed surfaces, numba == numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner import _render_kernels as K
+from planner._render_scenes import synthetic_actor, synthetic_background
+from planner.camera import CameraPose, PinholeCamera
+from planner.cloud import RgbCloud
+from planner.errors import InputError
+from planner.geometry import Pose
+from planner.render import (
+    LABEL_ACTOR,
+    LABEL_BACKGROUND,
+    LABEL_EMPTY,
+    RenderParams,
+    prepare_background,
+    render_view,
+    select_blocks_numpy,
+)
+
+CAM = PinholeCamera(64, 48)
+
+
+def _plane(rng, centre, u_axis, v_axis, size_u, size_v, n, rgb):
+    """n random points (uniform) on a rectangle, one colour."""
+    a = (rng.random((n, 1)) - 0.5) * size_u
+    b = (rng.random((n, 1)) - 0.5) * size_v
+    xyz = np.asarray(centre) + a * np.asarray(u_axis) + b * np.asarray(v_axis)
+    return RgbCloud(xyz.astype(np.float32), np.tile(np.array(rgb, np.uint8), (n, 1)))
+
+
+def test_single_point_lands_on_its_analytic_pixel():
+    # One far point: an isolated point gets the capped spacing as radius (0.1 m here,
+    # 0.1 * fx / 100 < 0.02 px at 100 m), so it covers exactly the pixel containing its
+    # projection.
+    pose = CameraPose.from_yaw_pitch(np.zeros(3), 0.0)  # looks east
+    p_world = np.array([100.0, 12.0, -7.0])
+    bg = prepare_background(RgbCloud(p_world[None].astype(np.float32), [[10, 20, 30]]), RenderParams(n_lod_levels=1, max_point_spacing_m=0.1, splat_scale=2.0))
+    for backend in ("numba", "numpy"):
+        view = render_view(CAM, pose, bg, None, backend=backend)
+        uv = CAM.project(pose.world_to_cam(np.asarray(bg.xyz[:1], np.float64)))[0]
+        col, row = int(np.floor(uv[0])), int(np.floor(uv[1]))
+        # east-looking camera: +y (north) is image left, -z (down) is image bottom
+        assert col < CAM.cx and row > CAM.cy
+        assert np.count_nonzero(view.label) == 1
+        assert view.label[row, col] == LABEL_BACKGROUND
+        assert tuple(view.rgb[row, col]) == (10, 20, 30)
+        z = pose.world_to_cam(np.asarray(bg.xyz[:1], np.float64))[0, 2]
+        assert view.depth_m[row, col] == pytest.approx(z, rel=1e-6)  # float32 storage
+        assert np.isinf(view.depth_m[view.label == LABEL_EMPTY]).all()
+
+
+def test_zero_radius_points_project_to_analytic_pixels():
+    rng = np.random.default_rng(3)
+    cam = PinholeCamera(80, 60)
+    pose = CameraPose.look_at(np.array([0.0, 0.0, 2.0]), np.array([10.0, 3.0, 0.0]))
+    world = pose.eye_enu_m + (pose.R_world_cam @ np.column_stack(
+        [rng.uniform(-8, 8, 200), rng.uniform(-6, 6, 200), rng.uniform(5, 20, 200)]).T).T
+    world = world.astype(np.float32)
+    uv = cam.project(pose.world_to_cam(world.astype(np.float64)))
+    for i in range(len(world)):
+        depth = np.full((60, 80), np.inf, np.float32)
+        img = np.zeros((60, 80, 3), np.uint8)
+        lab = np.zeros((60, 80), np.uint8)
+        drawn = K.splat_range(
+            world, np.full((len(world), 3), 7, np.uint8), np.zeros(len(world), np.float32), i, i + 1,
+            pose.R_world_cam, pose.eye_enu_m, cam.fx, cam.fy, cam.cx, cam.cy, 0.1, 8.0, 2, depth, img, lab,
+        )
+        inside = 0 <= uv[i, 0] < 80 and 0 <= uv[i, 1] < 60
+        assert drawn == int(inside)
+        if inside:
+            assert lab[int(np.floor(uv[i, 1])), int(np.floor(uv[i, 0]))] == 2
+            assert np.count_nonzero(lab) == 1
+        else:
+            assert np.count_nonzero(lab) == 0
+
+
+def test_points_behind_camera_or_outside_image_are_culled():
+    pose = CameraPose.from_yaw_pitch(np.zeros(3), 0.0)  # looks east (+x)
+    behind = np.array([[-5.0, 0.0, 0.0], [-50.0, 1.0, 1.0], [0.05, 0.0, 0.0]])  # last: nearer than near_m
+    outside = np.array([[5.0, 50.0, 0.0], [5.0, 0.0, -40.0], [5.0, -50.0, 0.0]])  # far off the 120x98 deg FOV
+    for pts in (behind, outside):
+        bg = prepare_background(RgbCloud(pts.astype(np.float32), np.full((3, 3), 200, np.uint8)), RenderParams(max_point_spacing_m=0.05))
+        for backend in ("numba", "numpy"):
+            view = render_view(CAM, pose, bg, None, backend=backend)
+            assert np.all(view.label == LABEL_EMPTY)
+            assert np.all(np.isinf(view.depth_m))
+
+
+def _wall_scene(rng, actor_x):
+    """A dense red wall (plane x = 5, 6 m wide, 4 m tall) and a blue actor at x = actor_x."""
+    wall = _plane(rng, [5.0, 0.0, 2.0], [0, 1, 0], [0, 0, 1], 6.0, 4.0, 20_000, (200, 30, 30))
+    ground = _plane(rng, [10.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 30.0, 30.0, 20_000, (60, 140, 60))
+    bg = prepare_background(RgbCloud.concatenate([wall, ground]), RenderParams())
+    actor = synthetic_actor(rng, 2000).transformed(Pose.from_xyz_yaw(np.array([actor_x, 0.0, 0.0])))
+    cam_pose = CameraPose.look_at(np.array([0.0, 0.0, 1.5]), np.array([actor_x, 0.0, 0.9]))
+    return bg, actor, cam_pose
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_wall_between_camera_and_actor_hides_it(backend):
+    rng = np.random.default_rng(0)
+    bg, actor, cam_pose = _wall_scene(rng, actor_x=8.0)
+    view = render_view(CAM, cam_pose, bg, actor, backend=backend)
+    assert np.count_nonzero(view.label == LABEL_ACTOR) == 0
+    # the wall covers the image centre
+    assert view.label[24, 32] == LABEL_BACKGROUND and tuple(view.rgb[24, 32]) == (200, 30, 30)
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_actor_in_front_of_wall_is_visible_and_nearer(backend):
+    rng = np.random.default_rng(0)
+    bg, actor, cam_pose = _wall_scene(rng, actor_x=3.0)
+    view = render_view(CAM, cam_pose, bg, actor, backend=backend)
+    mask = view.label == LABEL_ACTOR
+    # a 1.8 m x 0.5 m actor at 3 m seen by fx = 18.5 px/rad covers roughly 11 x 3 px
+    assert mask.sum() >= 15
+    assert mask[24, 32]
+    assert np.all(view.depth_m[mask] < 3.4)
+    wall_px = (view.label == LABEL_BACKGROUND) & (view.rgb[..., 0] == 200)
+    assert wall_px.sum() > 100 and np.all(view.depth_m[wall_px] > 4.0)  # optical depth of the x = 5 wall: 4.4..5.1
+
+
+@pytest.fixture(scope="module")
+def near_far_scene():
+    rng = np.random.default_rng(5)
+    near = _plane(rng, [2.0, 0.0, 0.0], [0, 1, 0], [0, 0, 1], 6.0, 5.0, 5000, (250, 250, 0))
+    far = _plane(rng, [30.0, 0.0, 0.0], [0, 1, 0], [0, 0, 1], 200.0, 150.0, 60_000, (0, 250, 0))
+    return RgbCloud.concatenate([near, far])
+
+
+@pytest.mark.parametrize("size", [(64, 48), (320, 240)])
+def test_sparse_near_surface_is_closed(size, near_far_scene):
+    # A near wall sampled at ~8 cm (about 3 px at 320x240 and 2 m) in front of a far
+    # green plane: with 1-px splats most wall pixels would show the far plane; with
+    # spacing-sized splats almost none may (the few leaks left are Poisson gaps larger
+    # than twice the mean spacing, probability ~exp(-4) per splat before overlap).
+    cam = PinholeCamera(*size)
+    bg = prepare_background(near_far_scene, RenderParams())
+    view = render_view(cam, CameraPose.from_yaw_pitch(np.zeros(3), 0.0), bg, None)
+    # wall spans y in [-3, 3], z in [-2.5, 2.5] at x = 2: the projected interior, shrunk by 10 %
+    half_w = 0.9 * 1.5 * cam.fx
+    half_h = 0.9 * 1.25 * cam.fy
+    cols = slice(int(cam.cx - half_w), int(cam.cx + half_w))
+    rows = slice(int(cam.cy - half_h), int(cam.cy + half_h))
+    inner = view.rgb[rows, cols]
+    far_px = np.all(inner == (0, 250, 0), axis=-1)
+    assert inner.shape[0] * inner.shape[1] > 1000
+    # measured: 0.15 % at both sizes; with 1-px splats (splat_scale 0.01) 24 % / 17 %,
+    # plus 77 % empty pixels at 320x240
+    assert far_px.mean() < 0.005
+    assert np.mean(view.label[rows, cols] == LABEL_EMPTY) < 0.001
+
+
+def test_numba_kernel_matches_numpy_reference():
+    rng = np.random.default_rng(11)
+    bg_cloud = synthetic_background(rng, 20_000, size_m=30.0)
+    actor = synthetic_actor(rng, 1500)
+    for params in (RenderParams(), RenderParams(splat_scale=1.0, lod_factor=2.0, block_m=2.0)):
+        bg = prepare_background(bg_cloud, params)
+        for _ in range(6):
+            a = Pose.from_xyz_yaw(np.r_[rng.uniform(-8, 8, 2), 0.0], rng.uniform(-3, 3))
+            az, el = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.8)
+            target = a.p_enu_m + np.array([0.0, 0.0, 0.9])
+            eye = target + rng.uniform(3, 8) * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+            cam = PinholeCamera(int(rng.choice([48, 64, 97])), int(rng.choice([36, 48, 61])))
+            pose = CameraPose.look_at(eye, target)
+            aw = actor.transformed(a)
+            v1 = render_view(cam, pose, bg, aw, backend="numba")
+            v2 = render_view(cam, pose, bg, aw, backend="numpy")
+            np.testing.assert_array_equal(v1.label, v2.label)
+            np.testing.assert_array_equal(v1.depth_m, v2.depth_m)
+            np.testing.assert_array_equal(v1.rgb, v2.rgb)
+            assert np.count_nonzero(v1.label == LABEL_BACKGROUND) > 100
+
+
+def test_lod_selection_culls_behind_and_coarsens_with_distance():
+    rng = np.random.default_rng(2)
+    ground = _plane(rng, [0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 200.0, 200.0, 30_000, (100, 100, 100))
+    bg = prepare_background(ground, RenderParams())
+    pose = CameraPose.from_yaw_pitch(np.array([0.0, 0.0, 2.0]), 0.0, -0.3)  # looks east, down
+    levels = select_blocks_numpy(CAM, pose, bg)
+    centres = 0.5 * (bg.box_min + bg.box_max)
+    behind = centres[:, 0] < -10
+    assert np.all(levels[behind] == -1)
+    far = np.linalg.norm(centres[:, :2], axis=1) > 60
+    near = (np.linalg.norm(centres[:, :2], axis=1) < 8) & (levels >= 0)
+    assert near.any() and (far & (levels >= 0)).any()
+    assert levels[near].max() < levels[far & (levels >= 0)].min()
+    # every level keeps at most the points of the finer one
+    sizes = [bg.level_size(lv) for lv in range(len(bg.level_voxel_m))]
+    assert all(a >= b for a, b in zip(sizes, sizes[1:])) and sizes[-1] < sizes[0] / 5
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(InputError, match="block_m"):
+        RenderParams(block_m=0.0)
+    with pytest.raises(InputError, match="RgbCloud"):
+        prepare_background(np.zeros((3, 3)), RenderParams())  # type: ignore[arg-type]
+    bg = prepare_background(RgbCloud(np.ones((4, 3), np.float32), np.zeros((4, 3), np.uint8)), RenderParams())
+    with pytest.raises(InputError, match="backend"):
+        render_view(CAM, CameraPose.from_yaw_pitch(np.zeros(3), 0.0), bg, None, backend="gl")  # type: ignore[arg-type]
