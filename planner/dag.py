@@ -134,9 +134,13 @@ def shortest_path(
         if p.shape[0] == 0:
             raise NoFeasiblePath(f"layer {i + 1} of {len(pts)} has no candidate viewpoints")
         alive = np.flatnonzero(np.isfinite(prev_cost))  # prune unreachable predecessors
-        diff = prev_pts[alive, None, :] - p[None, :, :]  # (n_alive, n_i, 3)
-        d2 = np.einsum("ijk,ijk->ij", diff, diff)
-        total = np.where(d2 <= r2, prev_cost[alive, None] + np.sqrt(d2), np.inf)
+        q = prev_pts[alive]
+        d2 = (q[:, 0, None] - p[None, :, 0]) ** 2  # (n_alive, n_i), coordinate by coordinate:
+        d2 += (q[:, 1, None] - p[None, :, 1]) ** 2  # no (n_alive, n_i, 3) temporary
+        d2 += (q[:, 2, None] - p[None, :, 2]) ** 2
+        total = np.sqrt(d2)
+        total += prev_cost[alive, None]
+        total[d2 > r2] = np.inf
         best = np.argmin(total, axis=0)  # (n_i,) position within `alive`
         new_cost = total[best, np.arange(p.shape[0])]
         if not np.any(np.isfinite(new_cost)):
