@@ -248,6 +248,8 @@ class SetpointStreamer:
         """The stream loop; runs until cancelled."""
         loop = asyncio.get_running_loop()
         period = self.cfg.period_s
+        next_t = loop.time()
+        last_send: float | None = None
         while True:
             if not self.active.is_set():
                 self.heartbeat_mono_s = time.monotonic()

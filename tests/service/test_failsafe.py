@@ -1,0 +1,55 @@
+"""Failsafe decisions: target lost, no plan, hold point and yaw towards the last position."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.failsafe import ChaseSituation, chase_mode, hold_point, yaw_towards
+from service.state_machine import FlightState as S
+
+
+def _sit(last_obs: float | None, valid_until: float | None, now: float = 100.0, now_in: float = 50.0) -> ChaseSituation:
+    return ChaseSituation(now_s=now, last_observation_s=last_obs, plan_valid_until_input_s=valid_until,
+                          now_input_s=now_in)
+
+
+def test_chasing_with_fresh_observation_and_valid_plan() -> None:
+    assert chase_mode(_sit(99.5, 52.0), 1.5)[0] is S.CHASING
+
+
+def test_target_lost_after_timeout_even_with_a_plan() -> None:
+    mode, why = chase_mode(_sit(98.0, 52.0), 1.5)
+    assert mode is S.TARGET_LOST
+    assert "2.0 s" in why
+    assert chase_mode(_sit(None, 52.0), 1.5)[0] is S.TARGET_LOST
+
+
+def test_planner_failure_keeps_last_plan_while_it_lasts_then_holds() -> None:
+    # plan valid until input time 51: at 50.9 still chasing, at 51.1 hold
+    assert chase_mode(_sit(99.9, 51.0, now_in=50.9), 1.5)[0] is S.CHASING
+    mode, why = chase_mode(_sit(99.9, 51.0, now_in=51.1), 1.5)
+    assert mode is S.NO_PLAN
+    assert "ran out" in why
+    assert chase_mode(_sit(99.9, None), 1.5)[0] is S.NO_PLAN
+
+
+def test_hold_point_pushes_out_to_the_hold_distance() -> None:
+    actor = np.array([2.0, 3.0, 0.0])
+    p = hold_point(np.array([4.0, 3.0, 4.0]), actor, 5.0)  # 2 m east of the actor
+    np.testing.assert_allclose(p, [7.0, 3.0, 4.0])
+    far = np.array([10.0, 3.0, 4.0])
+    np.testing.assert_array_equal(hold_point(far, actor, 5.0), far)
+    above = hold_point(np.array([2.0, 3.0, 6.0]), actor, 5.0)
+    assert math.hypot(above[0] - 2.0, above[1] - 3.0) == pytest.approx(5.0)
+    assert above[2] == 6.0
+    np.testing.assert_array_equal(hold_point(far, None, 5.0), far)
+
+
+def test_yaw_towards() -> None:
+    assert yaw_towards(np.zeros(3), np.array([0.0, 2.0, 5.0]), 0.3) == pytest.approx(math.pi / 2)
+    assert yaw_towards(np.zeros(3), np.array([-1.0, 0.0, 0.0]), 0.3) == pytest.approx(math.pi)
+    assert yaw_towards(np.zeros(3), np.array([0.1, 0.0, 0.0]), 0.3) == 0.3  # too close: keep yaw
+    assert yaw_towards(np.zeros(3), None, -1.0) == -1.0
