@@ -433,6 +433,11 @@ class SimVehicle:
         return LandedState.IN_AIR
 
     @property
+    def last_offboard_setpoint_s(self) -> float:
+        """Sim time of the last valid offboard setpoint (-inf if none yet)."""
+        return self._offboard_sp_time_s
+
+    @property
     def offboard_signal_ok(self) -> bool:
         """True while a valid offboard setpoint arrived within COM_OF_LOSS_T."""
         return self._time_s - self._offboard_sp_time_s <= self.params["COM_OF_LOSS_T"]
