@@ -136,12 +136,10 @@ def _deriv_row(order: int, d: int, tau: float | np.ndarray) -> np.ndarray:
 
 def jerk_cost_matrix(order: int, duration_s: float) -> np.ndarray:
     """Q (order+1, order+1) with c^T Q c = integral_0^T (d^3/dtau^3 sum_k c_k tau^k)^2 dtau."""
+    a = _falling_factorials(order)[3]  # k (k-1) (k-2), zero for k < 3
     k = np.arange(order + 1)
-    a = np.where(k >= 3, k * (k - 1) * (k - 2), 0).astype(np.float64)
-    e = k[:, None] + k[None, :] - 5  # exponent of T after integrating tau^(j+k-6)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(e > 0, np.outer(a, a) * np.power(duration_s, np.maximum(e, 1)) / np.maximum(e, 1), 0.0)
-    return q
+    e = np.maximum(k[:, None] + k[None, :] - 5, 1)  # exponent of T after integrating tau^(j+k-6)
+    return np.outer(a, a) * np.power(float(duration_s), e) / e
 
 
 @dataclass(frozen=True, slots=True)
@@ -283,6 +281,88 @@ class SmoothResult:
     detail: str
 
 
+@dataclass(frozen=True, slots=True)
+class _SplineStructure:
+    """The parts of the smoothing QP that depend only on the knot times (shared by all axes)."""
+
+    H: np.ndarray  # (n, n) 2 (jerk Gram + rho E^T E)
+    E: np.ndarray  # (N, n) rows evaluating x(t_i), i = 1..N
+    A: np.ndarray  # (n_eq, n) initial conditions then continuity rows
+    rows: dict[int, np.ndarray]  # derivative order -> (N * S, n) sample rows
+    rho: float
+
+
+def _spline_structure(
+    times: np.ndarray, order: int, rho: float, continuity: int, samples_per_segment: int
+) -> _SplineStructure:
+    t = np.asarray(times, dtype=np.float64)
+    n_seg = t.shape[0] - 1
+    K = order + 1
+    n = n_seg * K
+    dur = np.diff(t)
+    H = np.zeros((n, n))
+    E = np.zeros((n_seg, n))
+    for i in range(n_seg):
+        sl = slice(i * K, (i + 1) * K)
+        e = _deriv_row(order, 0, dur[i])
+        E[i, sl] = e
+        H[sl, sl] = 2.0 * (jerk_cost_matrix(order, dur[i]) + rho * np.outer(e, e))
+    n_eq = 3 + (n_seg - 1) * (continuity + 1)
+    A = np.zeros((n_eq, n))
+    F = _falling_factorials(order)
+    A[:3, :K] = F[:3] * (np.arange(K)[None, :] == np.arange(3)[:, None])  # d-th derivative at tau = 0
+    ds = np.arange(continuity + 1)
+    start_rows = F[: continuity + 1] * (np.arange(K)[None, :] == ds[:, None])
+    for i in range(1, n_seg):
+        r = 3 + (i - 1) * (continuity + 1)
+        end_rows = F[: continuity + 1] * np.power(dur[i - 1], np.maximum(np.arange(K)[None, :] - ds[:, None], 0))
+        A[r : r + continuity + 1, (i - 1) * K : i * K] = end_rows
+        A[r : r + continuity + 1, i * K : (i + 1) * K] = -start_rows
+    S = samples_per_segment
+    taus = dur[:, None] * (np.arange(1, S + 1) / S)[None, :]  # (n_seg, S)
+    rows: dict[int, np.ndarray] = {}
+    for d in (0, 1, 2):
+        R = np.zeros((n_seg * S, n))
+        vals = _deriv_row(order, d, taus)  # (n_seg, S, K)
+        for i in range(n_seg):
+            R[i * S : (i + 1) * S, i * K : (i + 1) * K] = vals[i]
+        rows[d] = R
+    return _SplineStructure(H=0.5 * (H + H.T), E=E, A=A, rows=rows, rho=float(rho))
+
+
+def _assemble(
+    st: _SplineStructure,
+    targets: np.ndarray,
+    initial_state: np.ndarray,
+    v_max: float | None,
+    a_max: float | None,
+    p_min: float | None,
+) -> QpProblem:
+    n_eq = st.A.shape[0]
+    b = np.zeros(n_eq)
+    b[:3] = initial_state
+    blocks: list[np.ndarray] = []
+    lows: list[np.ndarray] = []
+    ups: list[np.ndarray] = []
+    m = st.rows[0].shape[0]
+    for d, lo, hi in ((1, v_max, v_max), (2, a_max, a_max), (0, p_min, None)):
+        if lo is None:
+            continue
+        blocks.append(st.rows[d])
+        if d == 0:
+            lows.append(np.full(m, lo))
+            ups.append(np.full(m, np.inf))
+        else:
+            lows.append(np.full(m, -lo))
+            ups.append(np.full(m, hi))
+    n = st.H.shape[0]
+    C = np.concatenate(blocks) if blocks else np.zeros((0, n))
+    lo_a = np.concatenate(lows) if lows else np.zeros(0)
+    up_a = np.concatenate(ups) if ups else np.zeros(0)
+    g = -2.0 * st.rho * (targets @ st.E)
+    return QpProblem(H=st.H, g=g, A=st.A, b=b, C=C, l=lo_a, u=up_a)
+
+
 def build_spline_qp(
     times: np.ndarray,
     targets: np.ndarray,
@@ -320,63 +400,24 @@ def build_spline_qp(
     Returns
     -------
     QpProblem
-        Equality rows: 3 initial conditions, then ``continuity + 1`` rows per interior knot.
-        Inequality rows per sample (segment-major): velocity, acceleration, position, for
-        each bound given.
+        Equality rows: 3 initial conditions (p, v, a), then ``continuity + 1`` rows per
+        interior knot. Inequality rows in blocks of ``N * samples_per_segment`` (segment-major
+        samples): velocity, then acceleration, then position, each block only if its bound is
+        given.
     """
     _check_structure(order, continuity, samples_per_segment)
     t = np.asarray(times, dtype=np.float64)
     w = np.asarray(targets, dtype=np.float64)
     x0 = np.asarray(initial_state, dtype=np.float64)
+    if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise InputError(f"times must be (N+1,) finite and strictly increasing, got shape {t.shape}")
     n_seg = t.shape[0] - 1
     if w.shape != (n_seg,) or x0.shape != (3,):
         raise InputError(f"targets {w.shape} / initial_state {x0.shape}; expected ({n_seg},) / (3,)")
-    K = order + 1
-    n = n_seg * K
-    dur = np.diff(t)
-    H = np.zeros((n, n))
-    g = np.zeros(n)
-    for i in range(n_seg):
-        sl = slice(i * K, (i + 1) * K)
-        e = _deriv_row(order, 0, dur[i])
-        H[sl, sl] += 2.0 * (jerk_cost_matrix(order, dur[i]) + rho * np.outer(e, e))
-        g[sl] += -2.0 * rho * w[i] * e
-    n_eq = 3 + (n_seg - 1) * (continuity + 1)
-    A = np.zeros((n_eq, n))
-    b = np.zeros(n_eq)
-    A[:3, :K] = np.stack([_deriv_row(order, d, 0.0) for d in range(3)])
-    b[:3] = x0
-    ds = np.arange(continuity + 1)
-    F = _falling_factorials(order)[: continuity + 1]  # (C+1, K)
-    start_rows = F * (np.arange(K)[None, :] == ds[:, None])  # derivative d at tau = 0
-    for i in range(1, n_seg):
-        r = 3 + (i - 1) * (continuity + 1)
-        end_rows = F * np.power(dur[i - 1], np.maximum(np.arange(K)[None, :] - ds[:, None], 0))
-        A[r : r + continuity + 1, (i - 1) * K : i * K] = end_rows
-        A[r : r + continuity + 1, i * K : (i + 1) * K] = -start_rows
-    # Inequalities: for every sample (segment-major), one row per bound given.
-    kinds: list[tuple[int, float, float]] = []
-    if v_max is not None:
-        kinds.append((1, -v_max, v_max))
-    if a_max is not None:
-        kinds.append((2, -a_max, a_max))
-    if p_min is not None:
-        kinds.append((0, p_min, np.inf))
-    S = samples_per_segment
-    n_k = len(kinds)
-    C = np.zeros((n_seg * S * n_k, n))
-    lo = np.empty(n_seg * S * n_k)
-    hi = np.empty(n_seg * S * n_k)
-    if n_k:
-        taus = dur[:, None] * (np.arange(1, S + 1) / S)[None, :]  # (n_seg, S)
-        for j, (d, lo_j, hi_j) in enumerate(kinds):
-            rows = _deriv_row(order, d, taus)  # (n_seg, S, K)
-            for i in range(n_seg):
-                sample_rows = i * S * n_k + np.arange(S) * n_k + j
-                C[sample_rows, i * K : (i + 1) * K] = rows[i]
-            lo[j::n_k] = lo_j
-            hi[j::n_k] = hi_j
-    return QpProblem(H=0.5 * (H + H.T), g=g, A=A, b=b, C=C, l=lo, u=hi)
+    if not (np.isfinite(rho) and rho > 0):
+        raise InputError(f"rho must be positive and finite, got {rho}")
+    st = _spline_structure(t, order, rho, continuity, samples_per_segment)
+    return _assemble(st, w, x0, v_max, a_max, p_min)
 
 
 def _per_axis(name: str, v: float | np.ndarray | None) -> np.ndarray | None:
@@ -481,18 +522,15 @@ def smooth(
     statuses: list[str] = []
     sols: list[QpSolution] = []
     cost = 0.0
+    st = _spline_structure(t, order, rho, continuity, samples_per_segment)
     for k in range(3):
-        qp = build_spline_qp(
-            t,
+        qp = _assemble(
+            st,
             w[:, k],
             state[:, k],
-            order=order,
-            rho=rho,
-            continuity=continuity,
-            samples_per_segment=samples_per_segment,
-            v_max=None if vm is None else float(vm[k]),
-            a_max=None if am is None else float(am[k]),
-            p_min=z_min if k == 2 else None,
+            None if vm is None else float(vm[k]),
+            None if am is None else float(am[k]),
+            z_min if k == 2 else None,
         )
         x0 = None if guess is None else guess[:, :, k].reshape(-1)
         sol = solve_qp(qp, x0=x0, eps_abs=eps_abs, max_iter=max_iter)

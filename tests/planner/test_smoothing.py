@@ -353,7 +353,14 @@ def test_build_spline_qp_structure():
     assert qp.n == 4 * 6
     assert qp.A.shape == (3 + 3 * 4, 24)  # 3 initial conditions + 4 rows (C3) per interior knot
     assert qp.C.shape == (4 * 4 * 2, 24)  # 4 samples x 4 segments x (velocity, position)
-    np.testing.assert_array_equal(qp.l[0::2], -2.0)
-    np.testing.assert_array_equal(qp.l[1::2], 1.0)
-    assert np.all(np.isinf(qp.u[1::2]))
+    np.testing.assert_array_equal(qp.l[:16], -2.0)  # velocity block first
+    np.testing.assert_array_equal(qp.u[:16], 2.0)
+    np.testing.assert_array_equal(qp.l[16:], 1.0)  # then the position floor
+    assert np.all(np.isinf(qp.u[16:]))
+    # rows evaluate what they claim: velocity row 5 is segment 1, sample 2 (tau = 0.5 s)
+    c = np.random.default_rng(0).normal(size=24)
+    assert qp.C[5] @ c == pytest.approx(seg_deriv(c[6:12], 1, 0.5))
+    assert qp.C[16 + 15] @ c == pytest.approx(seg_deriv(c[18:24], 0, 1.0))
+    assert qp.A[2] @ c == pytest.approx(2 * c[2])  # x''(t0)
+    np.testing.assert_array_equal(qp.b, [0.0, 1.0, 0.0] + [0.0] * 12)
     assert np.all(np.linalg.eigvalsh(qp.H) >= -1e-9)  # convex
