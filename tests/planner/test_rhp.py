@@ -1,0 +1,337 @@
+"""RecedingHorizonPlanner: replan triggers, the end-to-end pipeline, fallbacks, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from planner.cloud import RgbCloud
+from planner.config import PlannerConfig
+from planner.errors import InputError
+from planner.geometry import Pose, StampedPose, VehicleState
+from planner.rhp import RecedingHorizonPlanner
+from planner.smoothing import SmoothingParams
+
+V_ACTOR = np.array([0.8, 0.0, 0.0])
+
+
+def history(now_s, v=V_ACTOR, p0=(0.0, 0.0, 0.0), n=10, rate_hz=10.0):
+    """n observations up to now_s of an actor at p0 + v t (body origin at the feet)."""
+    out = []
+    for k in range(n):
+        t = now_s - (n - 1 - k) / rate_hz
+        out.append(StampedPose(t, Pose.from_xyz_yaw(np.asarray(p0) + v * t, 0.0)))
+    return out
+
+
+def vehicle_at(p, v=(0.0, 0.0, 0.0), yaw=np.pi):
+    return VehicleState(np.asarray(p, float), np.asarray(v, float), np.zeros(3), yaw)
+
+
+def on_plan(plan, t):
+    sp = plan.sample(t)
+    return VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
+
+
+START = vehicle_at([5.0, 0.0, 3.0])
+
+
+# ------------------------------------------------------------------------- triggers (no map)
+def test_first_step_plans_a_plain_chase_without_map():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    res = rhp.step(history(0.0), 0.0, START)
+    assert res.replanned and res.error is None
+    assert "no plan yet" in res.reason
+    assert "no map: chasing without detectability" in res.reason
+    plan = res.plan
+    assert plan is not None and plan.lambda_detect == 0.0
+    np.testing.assert_allclose(plan.times_s, [0, 1, 2, 3, 4])
+    assert plan.viewpoints_enu_m.shape == (4, 3) and plan.actor_p_enu_m.shape == (4, 3)
+    # plain chase: the DAG only minimises travel, so from the east the drone stays east (azimuth 0)
+    assert plan.indices == (0, 0, 0, 0)
+
+
+def test_no_replan_while_prediction_holds_then_age_triggers():
+    cfg = PlannerConfig()  # max age 0.5 * 4 s = 2 s
+    rhp = RecedingHorizonPlanner(cfg)
+    first = rhp.step(history(0.0), 0.0, START).plan
+    assert first is not None
+    for now in (0.5, 1.0, 1.9):
+        res = rhp.step(history(now), now, on_plan(first, now))
+        assert not res.replanned and res.plan is first and res.error is None
+        assert res.accumulated_error_m == pytest.approx(0.0, abs=1e-9)  # perfectly predicted
+        assert "plan still valid" in res.reason
+    res = rhp.step(history(2.1), 2.1, on_plan(first, 2.1))
+    assert res.replanned and "plan age 2.100 s > 2 s" in res.reason
+    assert res.plan is not None and res.plan.t0_s == 2.1
+
+
+def test_accumulated_error_over_threshold_replans_and_under_does_not():
+    cfg = PlannerConfig(replan_error_threshold_m=1.0)
+    rhp = RecedingHorizonPlanner(cfg)
+    rhp.step(history(0.0), 0.0, START)
+    # the actor stops at t = 0 (predicted to walk on at 0.8 m/s): error of obs k is 0.08 k m
+    stopped = history(0.0)
+    hist = list(stopped)
+    totals = []
+    replans = []
+    for k in range(1, 6):
+        hist.append(StampedPose(0.1 * k, stopped[-1].pose))
+        plan = rhp.plan
+        assert plan is not None
+        res = rhp.step(hist, 0.1 * k, on_plan(plan, 0.1 * k))
+        totals.append(res.accumulated_error_m)
+        replans.append(res.replanned)
+    expect = np.cumsum(0.08 * np.arange(1, 6))  # 0.08, 0.24, 0.48, 0.80, 1.20
+    np.testing.assert_allclose(totals, expect, atol=1e-9)
+    assert replans[:4] == [False] * 4  # 0.80 m <= 1 m
+    assert replans[4] is True  # 1.20 m > 1 m
+    assert rhp.accumulated_error_m == 0.0  # reset with the new plan
+
+
+def test_time_going_backwards_replans():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    rhp.step(history(5.0), 5.0, START)
+    res = rhp.step(history(4.0), 4.0, START)
+    assert res.replanned and "time went backwards" in res.reason
+
+
+def test_no_observations_reports_without_raising():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    res = rhp.step([], 0.0, START)
+    assert not res.replanned and res.plan is None and res.error == "no actor observations"
+    assert rhp.counters["no_observations"] == 1
+
+
+def test_stale_history_is_reported_and_the_actor_held():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    res = rhp.step(history(0.0), 3.0, START)
+    assert res.replanned and "stale observations" in res.reason
+    assert res.plan is not None
+    np.testing.assert_allclose(res.plan.actor_p_enu_m[:, :2], 0.0, atol=1e-9)  # held at the last fix
+
+
+def test_bad_inputs_raise():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    with pytest.raises(TypeError, match="VehicleState"):
+        rhp.step(history(0.0), 0.0, np.zeros(3))  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="StampedPose"):
+        rhp.step([(0.0, np.zeros(3))], 0.0, START)  # type: ignore[list-item]
+    with pytest.raises(InputError, match="not finite"):
+        rhp.step(history(0.0), float("nan"), START)
+    with pytest.raises(TypeError, match="RgbCloud"):
+        rhp.set_map(np.zeros((10, 3)))  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="PlannerConfig"):
+        RecedingHorizonPlanner({})  # type: ignore[arg-type]
+
+
+# -------------------------------------------------------------- trajectory and continuity
+def test_trajectory_starts_at_the_vehicle_state_and_viewpoints_sit_on_the_spheres():
+    cfg = PlannerConfig()
+    rhp = RecedingHorizonPlanner(cfg)
+    veh = VehicleState(np.array([5.0, 1.0, 3.0]), np.array([0.5, -0.2, 0.1]), np.array([0.1, 0.0, 0.0]), 2.5)
+    plan = rhp.step(history(0.0), 0.0, veh).plan
+    assert plan is not None and plan.initial_state_source == "vehicle"
+    sp = plan.sample(0.0)
+    np.testing.assert_allclose(sp.p_enu_m, veh.p_enu_m, atol=1e-6)
+    np.testing.assert_allclose(sp.v_enu_m_s, veh.v_enu_m_s, atol=1e-6)
+    np.testing.assert_allclose(sp.a_enu_m_s2, veh.a_enu_m_s2, atol=1e-6)
+    assert sp.yaw_rad == pytest.approx(2.5)
+    np.testing.assert_allclose(plan.root_enu_m, veh.p_enu_m)
+    # predicted actor centres: the constant-velocity track raised by target_height_m
+    th = cfg.view_sphere.target_height_m
+    truth = np.array([V_ACTOR * t + [0, 0, th] for t in plan.times_s[1:]])
+    np.testing.assert_allclose(plan.actor_p_enu_m, truth, atol=1e-9)
+    d = np.linalg.norm(plan.viewpoints_enu_m - plan.actor_p_enu_m, axis=1)
+    np.testing.assert_allclose(d, cfg.view_sphere.r_d_m, atol=1e-9)
+    # consecutive viewpoints within r_max
+    steps = np.linalg.norm(np.diff(np.vstack([plan.root_enu_m, plan.viewpoints_enu_m]), axis=0), axis=1)
+    assert np.all(steps <= cfg.r_max_m)
+    # the yaw ends up pointing at the actor (90 deg/s is enough to turn within the horizon)
+    end = plan.sample(plan.t_end_s)
+    look = plan.actor_p_enu_m[-1] - end.p_enu_m
+    err = (end.yaw_rad - np.arctan2(look[1], look[0]) + np.pi) % (2 * np.pi) - np.pi
+    assert abs(err) < 0.1
+
+
+def test_next_plan_starts_from_the_plan_when_tracked_else_from_the_vehicle():
+    cfg = PlannerConfig()
+    rhp = RecedingHorizonPlanner(cfg)
+    first = rhp.step(history(0.0), 0.0, START).plan
+    assert first is not None
+    tracked = on_plan(first, 2.5)
+    nudged = VehicleState(tracked.p_enu_m + np.array([0.3, 0, 0]), tracked.v_enu_m_s + 0.2, np.zeros(3), 0.0)
+    second = rhp.step(history(2.5), 2.5, nudged).plan  # within tracking_tolerance_m = 1 m
+    assert second is not None and second.initial_state_source == "plan"
+    np.testing.assert_allclose(second.sample(2.5).p_enu_m, first.sample(2.5).p_enu_m, atol=1e-6)
+    np.testing.assert_allclose(second.sample(2.5).v_enu_m_s, first.sample(2.5).v_enu_m_s, atol=1e-6)
+    pushed = vehicle_at(tracked.p_enu_m + np.array([0, 2.0, 0]))
+    third = rhp.step(history(5.0), 5.0, pushed).plan
+    assert third is not None and third.initial_state_source == "vehicle"
+    np.testing.assert_allclose(third.sample(5.0).p_enu_m, pushed.p_enu_m, atol=1e-6)
+
+
+def test_injected_timer_measures_every_stage_and_default_timer_reads_zero():
+    ticks = itertools.count()
+    rhp = RecedingHorizonPlanner(PlannerConfig(), timer=lambda: 0.001 * next(ticks))
+    plan = rhp.step(history(0.0), 0.0, START).plan
+    assert plan is not None
+    stages = ("predict", "render_score", "dag", "qp", "yaw")
+    assert all(plan.timings_ms[s] > 0 for s in stages)
+    assert plan.timings_ms["total"] == pytest.approx(sum(plan.timings_ms[s] for s in stages))
+    plain = RecedingHorizonPlanner(PlannerConfig()).step(history(0.0), 0.0, START).plan
+    assert plain is not None and all(v == 0.0 for v in plain.timings_ms.values())
+
+
+# ----------------------------------------------------------------------------- fallbacks
+def test_relaxed_r_max_when_the_path_is_just_out_of_reach():
+    # the actor walks at 2.4 m/s: staying on azimuth 0 needs 2.4 m steps, the first step
+    # from 8 m east of the actor about 5.6 m: over r_max = 5 m, within 1.5 * 5 m
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    v = np.array([2.4, 0.0, 0.0])
+    res = rhp.step(history(0.0, v=v), 0.0, vehicle_at([-8.0, 0.0, 3.0]))
+    assert res.replanned and res.plan is not None
+    assert "relaxed to 7.5 m" in res.reason and res.plan.r_max_m == 7.5
+    assert rhp.counters["dag_relaxed"] == 1
+
+
+def test_catch_up_when_far_away_without_a_plan():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    res = rhp.step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
+    assert res.replanned and res.error is None and "catch-up" in res.reason
+    assert res.plan is not None and res.plan.r_max_m > 7.5
+    assert rhp.counters["dag_catch_up"] == 1
+
+
+def test_unreachable_viewpoints_keep_the_previous_plan():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    first = rhp.step(history(0.0), 0.0, START).plan
+    assert first is not None
+    # the actor is suddenly seen 40 m away: the error trigger fires, no path within 7.5 m
+    jumped = history(1.0)[:-3] + history(1.0, p0=(40.0, 0.0, 0.0))[-3:]
+    res = rhp.step(jumped, 1.0, on_plan(first, 1.0))
+    assert not res.replanned and res.plan is first
+    assert res.error is not None and "no feasible viewpoint path" in res.error
+    assert "keeping the previous plan" in res.error
+    assert rhp.counters["dag_failed_kept_plan"] == 1
+    # the trigger is kept: the next step tries again
+    res2 = rhp.step(jumped, 1.1, on_plan(first, 1.1))
+    assert not res2.replanned and res2.error is not None
+
+
+def test_qp_failure_keeps_the_previous_plan():
+    smoothing = SmoothingParams(v_max_m_s=2.0, a_max_m_s2=1.0)
+    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=smoothing))
+    first = rhp.step(history(0.0), 0.0, START).plan
+    assert first is not None
+    # off the plan (so the QP starts from the vehicle) at 8 m/s: cannot get under 2 m/s by
+    # the first constraint sample 0.2 s later with 1 m/s^2
+    fast = vehicle_at(first.sample(2.5).p_enu_m + np.array([0, 3.0, 0]), v=(8.0, 0.0, 0.0))
+    res = rhp.step(history(2.5), 2.5, fast)
+    assert not res.replanned and res.plan is first
+    assert res.error is not None and "smoothing QP failed" in res.error
+    assert rhp.counters["qp_failed_kept_plan"] == 1
+
+
+# -------------------------------------------------------- detectability (rendered scene)
+WHITE = (235, 235, 235)
+DARK = (35, 30, 30)
+
+
+def wall_scene(rng: np.random.Generator) -> RgbCloud:
+    """Grey ground; a white wall 7 m north of the origin and a dark wall 7 m south, both
+    40 m long and 12 m high. A white actor at the origin is hard to see against the north
+    wall (viewed from the south) and easy against the south one (viewed from the north)."""
+    n_g, n_w = 12_000, 14_000
+    g = np.column_stack([rng.uniform(-20, 20, (n_g, 2)), np.zeros(n_g)])
+    g_rgb = np.full((n_g, 3), 110.0)
+    parts, cols = [g], [g_rgb]
+    for y, col in ((7.0, WHITE), (-7.0, DARK)):
+        w = np.column_stack([rng.uniform(-20, 20, n_w), np.full(n_w, y), rng.uniform(0, 12, n_w)])
+        parts.append(w)
+        cols.append(np.tile(col, (n_w, 1)).astype(float))
+    rgb = np.clip(np.concatenate(cols) + rng.normal(0, 4, (n_g + 2 * n_w, 3)), 0, 255)
+    return RgbCloud(np.concatenate(parts).astype(np.float32), rgb.astype(np.uint8))
+
+
+def white_actor(rng: np.random.Generator) -> RgbCloud:
+    n = 2000
+    a = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(0, 1.8, n)
+    xyz = np.column_stack([0.25 * np.cos(a), 0.25 * np.sin(a), z])
+    rgb = np.clip(np.tile(WHITE, (n, 1)) + rng.normal(0, 4, (n, 3)), 0, 255)
+    return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(3)
+    return wall_scene(rng), white_actor(rng)
+
+
+def planner_with_scene(scene, **cfg):
+    rhp = RecedingHorizonPlanner(PlannerConfig(**cfg))
+    rhp.set_map(scene[0])
+    rhp.set_actor_cloud(scene[1])
+    return rhp
+
+
+STILL = np.zeros(3)
+
+
+def test_lambda_20_prefers_the_dark_background_and_lambda_0_does_not(scene):
+    da = planner_with_scene(scene).step(history(0.0, v=STILL), 0.0, START)
+    plain = planner_with_scene(scene, lambda_detect=0.0).step(history(0.0, v=STILL), 0.0, START)
+    assert da.plan is not None and plain.plan is not None
+    assert "new map" in da.reason and "new actor cloud" in da.reason
+    assert da.plan.lambda_detect == 20.0 and plain.plan.lambda_detect == 0.0
+    assert "lambda_detect = 0: plain chase" in plain.reason
+    # the scene's known answer: from the north (y > 0) the white actor is seen against the
+    # dark wall and scores far above the views from the south (white wall behind it)
+    for cand, sc in zip(da.plan.candidates_enu_m, da.plan.scores):
+        north = sc[cand[:, 1] > 1.0]
+        south = sc[cand[:, 1] < -1.0]
+        assert north.min() > 2.0 * south.max()
+    # plain RHP stays east (shortest travel); DA-RHP moves round to the north
+    assert plain.plan.indices == (0, 0, 0, 0)
+    assert np.all(plain.plan.scores[0] == 0.0)  # not scored at all
+    assert da.plan.viewpoints_enu_m[-1, 1] > 3.0
+    assert da.plan.indices != plain.plan.indices
+    assert da.plan.chosen_scores.mean() > plain_scores(da.plan, plain.plan.indices).mean()
+
+
+def plain_scores(plan, indices):
+    return np.array([s[i] for s, i in zip(plan.scores, indices)])
+
+
+def test_new_map_and_cleared_map_trigger_replans(scene):
+    rhp = planner_with_scene(scene)
+    first = rhp.step(history(0.0, v=STILL), 0.0, START).plan
+    assert first is not None
+    assert not rhp.step(history(0.5, v=STILL), 0.5, on_plan(first, 0.5)).replanned
+    rhp.set_map(None)
+    res = rhp.step(history(0.6, v=STILL), 0.6, on_plan(first, 0.6))
+    assert res.replanned and "map cleared" in res.reason and "no map" in res.reason
+    assert res.plan is not None and res.plan.lambda_detect == 0.0
+    rhp.set_map(scene[0])
+    res = rhp.step(history(0.7, v=STILL), 0.7, on_plan(res.plan, 0.7))
+    assert res.replanned and "new map" in res.reason and res.plan is not None
+    assert res.plan.lambda_detect == 20.0
+
+
+def test_same_inputs_give_the_same_plan(scene):
+    a = planner_with_scene(scene).step(history(0.0), 0.0, START).plan
+    b = planner_with_scene(scene).step(history(0.0), 0.0, START).plan
+    assert a is not None and b is not None
+    assert a.indices == b.indices
+    for x, y in zip(a.scores, b.scores):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a.trajectory.coefficients, b.trajectory.coefficients)
+    np.testing.assert_array_equal(a.yaw.yaw_rad, b.yaw.yaw_rad)
+    fields = {f.name for f in dataclasses.fields(a)} - {"trajectory", "yaw", "candidates_enu_m", "scores",
+                                                          "timings_ms"}
+    for name in fields:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
