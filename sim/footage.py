@@ -10,7 +10,8 @@ It is independent of the planner's point renderer (``planner/render.py`` is neve
   that rectangle are tested. All in float32 numpy.
 - Point-only scenes (loaded from PLY/NPZ) are **splatted**: each point is a disk whose
   radius is its local spacing scaled by focal length / depth, drawn into a z-buffer (a
-  compiled numba loop), then relief-shaded with normals taken from the depth image.
+  compiled numba loop); each point is relief-shaded by the sun with a normal fitted to
+  its neighbourhood (PCA per 0.5 m voxel), so it is drawn as a small lit surfel.
 - The actor is always ray cast from its primitives at its true pose, and composited by
   depth. The ground-truth mask is the set of pixels whose nearest surface is the actor.
 
@@ -87,6 +88,28 @@ def estimate_spacing(xyz: np.ndarray, voxel_m: float = 0.5) -> np.ndarray:
     return (voxel_m / np.sqrt(counts[inv.reshape(-1)])).astype(np.float32)
 
 
+def estimate_normals(xyz: np.ndarray, voxel_m: float = 0.5) -> np.ndarray:
+    """(N, 3) float32 unit surface normals: the least-variance axis of the points sharing
+    each point's voxel (PCA); +z where a voxel has fewer than 3 points. Sign arbitrary."""
+    p = np.asarray(xyz, np.float64)
+    keys = np.floor(p / voxel_m).astype(np.int64)
+    keys -= keys.min(axis=0)
+    flat = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    m = len(counts)
+    mean = np.stack([np.bincount(inv, p[:, k], m) for k in range(3)], 1) / counts[:, None]
+    q = p - mean[inv]
+    cov = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(inv, q[:, a] * q[:, b], m)
+    _, vecs = np.linalg.eigh(cov)
+    n = vecs[:, :, 0]
+    n[counts < 3] = (0.0, 0.0, 1.0)
+    return n[inv].astype(np.float32)
+
+
 @numba.njit(cache=True)
 def _splat(u, v, z, rad, rgb, zbuf, cbuf):  # pragma: no cover - compiled
     H, W = zbuf.shape
@@ -134,7 +157,7 @@ class FootageCamera:
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         self._dirs_cam = d.astype(np.float32)  # (H, W, 3) unit rays in the camera frame
         self._pix_angle = np.float32(1.0 / cam.fx)
-        self._spacing_cache: tuple[int, np.ndarray] | None = None
+        self._spacing_cache: tuple[int, np.ndarray, np.ndarray] | None = None
 
     @property
     def width_px(self) -> int:
@@ -267,13 +290,18 @@ class FootageCamera:
         H, W = tbuf.shape
         cam = self.camera
         if self._spacing_cache is None or self._spacing_cache[0] != id(cloud):
-            self._spacing_cache = (id(cloud), estimate_spacing(cloud.xyz))
-        spacing = self._spacing_cache[1]
+            self._spacing_cache = (id(cloud), estimate_spacing(cloud.xyz), estimate_normals(cloud.xyz))
+        _, spacing, normals = self._spacing_cache
         pc = cam_pose.world_to_cam(cloud.xyz).astype(np.float32)
         z = pc[:, 2]
         front = z > NEAR_M
         pc, z, sp = pc[front], z[front], spacing[front]
-        rgb = cloud.rgb[front]
+        # relief shading of each surfel: its normal turned towards the camera, lit by the sun
+        view = cloud.xyz[front] - cam_pose.eye_enu_m.astype(np.float32)
+        n = normals[front]
+        n = np.where((np.einsum("ij,ij->i", n, view) > 0)[:, None], -n, n)
+        shade = np.float32(0.82) + np.float32(0.25) * np.maximum(n @ SUN_DIR_ENU.astype(np.float32), 0)
+        rgb = np.clip(cloud.rgb[front].astype(np.float32) * shade[:, None], 0, 255).astype(np.uint8)
         u = cam.fx * pc[:, 0] / z + cam.cx
         v = cam.fy * pc[:, 1] / z + cam.cy
         rad = np.clip(0.75 * sp * np.float32(cam.fx) / z, 0.6, 12.0).astype(np.float32)
@@ -283,24 +311,6 @@ class FootageCamera:
         _splat(u[vis].astype(np.float32), v[vis].astype(np.float32), z[vis], rad[vis],
                np.ascontiguousarray(rgb[vis]), zbuf, cbuf)
         col = cbuf.astype(np.float32) / 255.0
-        # relief shading with normals from the depth image (camera frame)
-        ok = np.isfinite(zbuf)
-        zf = np.where(ok, zbuf, 0.0).astype(np.float32)
-        X = self._dirs_cam / self._dirs_cam[..., 2:3] * zf[..., None]
-        du = np.zeros_like(X)
-        dv = np.zeros_like(X)
-        du[:, 1:-1] = X[:, 2:] - X[:, :-2]
-        dv[1:-1, :] = X[2:, :] - X[:-2, :]
-        n = np.cross(dv, du)
-        nn = np.linalg.norm(n, axis=-1, keepdims=True)
-        good = ok & (nn[..., 0] > 0)
-        good[:, 1:-1] &= ok[:, 2:] & ok[:, :-2]
-        good[1:-1, :] &= ok[2:, :] & ok[:-2, :]
-        n = n / np.maximum(nn, 1e-12)
-        n[n[..., 2] > 0] *= -1.0  # face the camera
-        sun_c = (SUN_DIR_ENU @ cam_pose.R_world_cam).astype(np.float32)
-        shade = np.where(good, 0.85 + 0.2 * np.clip(n @ sun_c, 0.0, 1.0), 1.0)
-        col *= shade[..., None]
         tbuf[...] = np.minimum(tbuf, zbuf / self._dirs_cam[..., 2])
         return col
 
