@@ -335,3 +335,38 @@ def test_same_inputs_give_the_same_plan(scene):
                                                           "timings_ms"}
     for name in fields:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_closed_loop_with_perfect_tracking_gives_continuous_setpoints():
+    # 30 s of an actor on a 10 m circle at 1.3 m/s, observed at 10 Hz, a service stepping
+    # the planner at 10 Hz and a vehicle that flies the setpoints exactly: every replan
+    # joins the previous plan without a jump, no step fails, and the drone keeps close.
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    w = 1.3 / 10.0
+
+    def actor(t):
+        return np.array([10 * np.cos(w * t), 10 * np.sin(w * t), 0.0])
+
+    obs = []
+    veh = vehicle_at([15.0, 0.0, 3.0])
+    replans = 0
+    for k in range(301):
+        now = 0.1 * k
+        obs = [*obs[-19:], StampedPose(now, Pose.from_xyz_yaw(actor(now), 0.0))]
+        before = rhp.plan.sample(now) if rhp.plan is not None else None
+        res = rhp.step(obs, now, veh)
+        assert res.error is None, res.error
+        assert res.plan is not None
+        sp = res.plan.sample(now)
+        if res.replanned and before is not None:
+            replans += 1
+            assert res.plan.initial_state_source == "plan"
+            np.testing.assert_allclose(sp.p_enu_m, before.p_enu_m, atol=1e-6)
+            np.testing.assert_allclose(sp.v_enu_m_s, before.v_enu_m_s, atol=1e-6)
+            np.testing.assert_allclose(sp.a_enu_m_s2, before.a_enu_m_s2, atol=1e-6)
+            assert sp.yaw_rad == pytest.approx(before.yaw_rad, abs=1e-9)
+        veh = VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
+        if now > 5.0:  # after the approach: about r_d from the actor's centre
+            d = np.linalg.norm(sp.p_enu_m - (actor(now) + np.array([0, 0, 0.9])))
+            assert 4.0 < d < 6.0
+    assert 10 <= replans <= 40  # the age trigger alone gives one per 2 s
