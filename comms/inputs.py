@@ -23,6 +23,7 @@ from typing import Any
 import zenoh
 
 from planner.cloud import RgbCloud
+from planner.errors import InputError
 from planner.geometry import StampedPose
 
 from . import codec
@@ -167,6 +168,9 @@ class InputStore:
         except DecodeError as exc:
             self._reject(POSE, exc)
             return False
+        except InputError as exc:  # a planner type refused the values
+            self._reject(POSE, DecodeError(str(exc)))
+            return False
         return self.put_pose(pose)
 
     def put_pose(self, pose: StampedPose) -> bool:
@@ -233,6 +237,9 @@ class InputStore:
             )
         except DecodeError as exc:
             self._reject(kind, exc)
+            return False
+        except InputError as exc:  # a planner type refused the values
+            self._reject(kind, DecodeError(str(exc)))
             return False
         return self.put_cloud(kind, decoded.cloud, decoded.stamp_s)
 
