@@ -503,8 +503,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--camera-pitch-deg",
         type=float,
-        default=MissionConfig.camera_pitch_deg,
-        help="camera mount pitch (negative down)",
+        default=None,
+        help="camera mount pitch, negative down (default: down by the view sphere's elevation)",
     )
     parser.add_argument(
         "--camera-attitude",
@@ -542,6 +542,9 @@ def main(args: argparse.Namespace) -> int:
     from .footage import FootageCamera
     from .world import load_world, make_world
 
+    if getattr(args, "verbose", 0) < 1:
+        # the simulated vehicle logs every mode change at INFO: quiet it unless -v
+        logging.getLogger("sim.vehicle").setLevel(logging.WARNING)
     lambdas = list(dict.fromkeys(args.lambdas))
     tracker_names = [n.strip() for n in args.trackers.split(",") if n.strip()]
     unknown = sorted(set(tracker_names) - set(TRACKER_NAMES))
@@ -563,7 +566,7 @@ def main(args: argparse.Namespace) -> int:
         duration_s=float(args.duration),
         observations=args.observations,
         footage_fps=float(args.fps),
-        camera_pitch_deg=float(args.camera_pitch_deg),
+        camera_pitch_deg=args.camera_pitch_deg,
         camera_attitude=args.camera_attitude,
         seed=int(args.seed),
     )

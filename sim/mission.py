@@ -72,18 +72,19 @@ class MissionConfig:
     noise_pos_m, dropout_prob : ObservationModel settings in ``noisy`` mode.
     history_s : observations older than this are dropped from the planner's history.
     footage_fps : footage frame rate.
-    camera_pitch_deg : camera mount pitch about the body lateral axis (negative = down).
+    camera_pitch_deg : camera mount pitch about the body lateral axis (negative = down);
+        None: down by the view sphere's lowest elevation (see ``camera_pitch_rad``).
     camera_attitude : ``"body"`` (camera tilts with the vehicle) or ``"level"`` (yaw only).
     start_distance_m : horizontal distance behind the actor at start (None: view-sphere r_d).
-    start_height_m : start height above the actor's pose origin (None: r_d * sin(lowest
-        view-sphere elevation), i.e. on the planner's sphere).
+    start_height_m : start height above the actor's pose origin (None: on the planner's
+        sphere, target_height_m + r_d * sin(lowest elevation)).
     log_rate_hz : vehicle truth logging rate.
     seed : seed of the observation noise.
     """
 
     duration_s: float = 60.0
     setpoint_rate_hz: float = 50.0
-    vehicle_rate_hz: float = 200.0
+    vehicle_rate_hz: float = 250.0
     planner_rate_hz: float = 10.0
     observation_rate_hz: float = 30.0
     observations: str = "truth"
@@ -91,7 +92,7 @@ class MissionConfig:
     dropout_prob: float = 0.0
     history_s: float = 2.0
     footage_fps: float = 10.0
-    camera_pitch_deg: float = -20.0
+    camera_pitch_deg: float | None = None
     camera_attitude: str = "body"
     start_distance_m: float | None = None
     start_height_m: float | None = None
@@ -211,11 +212,12 @@ class LockstepVehicle:
     """
 
     def __init__(self, home_enu_m: np.ndarray, **vehicle_kwargs: Any) -> None:
-        from sim.vehicle import SimVehicle  # S2's module
+        from sim.vehicle.px4 import SimVehicle  # S2's module
 
         self.home_enu_m = np.asarray(home_enu_m, dtype=np.float64)
         self.frame = MapFrame(offset_enu_m=-self.home_enu_m)
         self.vehicle = SimVehicle(**vehicle_kwargs)
+        self.invalid_setpoints = 0
 
     @property
     def time_s(self) -> float:
@@ -235,16 +237,23 @@ class LockstepVehicle:
         return VehicleState(p, v, a, yaw), R
 
     def send_setpoint(self, sp: Setpoint) -> None:
-        f = self.frame
-        self.vehicle.set_offboard_setpoint(
-            p_ned_m=f.point_to_ned(sp.p_enu_m),
-            v_ned_m_s=f.vector_to_ned(sp.v_enu_m_s),
-            a_ned_m_s2=f.vector_to_ned(sp.a_enu_m_s2),
-            yaw_rad=f.yaw_to_ned(sp.yaw_rad),
-            yaw_rate_rad_s=-float(sp.yaw_rate_rad_s),
-        )
+        from sim.vehicle.px4 import OffboardSetpoint
 
-    def hold_setpoint(self, p_enu_m: np.ndarray, yaw_rad: float) -> Setpoint:
+        f = self.frame
+        ok = self.vehicle.set_offboard_setpoint(
+            OffboardSetpoint(
+                p_ned_m=tuple(float(x) for x in f.point_to_ned(sp.p_enu_m)),
+                v_ned_m_s=tuple(float(x) for x in f.vector_to_ned(sp.v_enu_m_s)),
+                a_ned_m_s2=tuple(float(x) for x in f.vector_to_ned(sp.a_enu_m_s2)),
+                yaw_rad=f.yaw_to_ned(sp.yaw_rad),
+                yaw_rate_rad_s=-float(sp.yaw_rate_rad_s),
+            )
+        )
+        if not ok:
+            self.invalid_setpoints += 1
+
+    @staticmethod
+    def hold_setpoint(p_enu_m: np.ndarray, yaw_rad: float) -> Setpoint:
         return Setpoint(
             np.asarray(p_enu_m, dtype=np.float64), np.zeros(3), np.zeros(3), float(yaw_rad), 0.0
         )
@@ -253,29 +262,43 @@ class LockstepVehicle:
         self,
         p_enu_m: np.ndarray,
         yaw_rad: float,
-        rate_hz: float,
         setpoint_rate_hz: float,
-        timeout_s: float = 60.0,
+        timeout_s: float = 90.0,
         tol_m: float = 0.15,
     ) -> None:
-        """Arm, stream a hold setpoint, switch to OFFBOARD and fly to ``p_enu_m``; settle."""
+        """As the service does with PX4: wait for the GPS fix, arm, take off (NAV_TAKEOFF) to
+        the start height, stream setpoints, switch to OFFBOARD, fly to ``p_enu_m`` and settle
+        there (within ``tol_m`` and 0.1 m/s for 1 s)."""
+        from sim.vehicle.px4 import MainMode
+
         v = self.vehicle
-        dt = 1.0 / rate_hz
-        per = max(1, int(round(rate_hz / setpoint_rate_hz)))
+        dt = 1.0 / setpoint_rate_hz
+        if not v.run_until(lambda s: s.gps_fix, timeout_s=30.0):
+            raise MissionError("simulated vehicle got no GPS fix within 30 s")
+        out = v.command_arm()
+        if not out.ok:
+            raise MissionError(f"arming refused: {out.result.name} {out.text or ''}")
+        home_alt = v.home.alt_amsl_m if v.home is not None else v.origin_lat_lon_alt[2]
+        out = v.command_takeoff(home_alt + max(float(p_enu_m[2] - self.home_enu_m[2]), 1.0))
+        if not out.ok:
+            raise MissionError(f"takeoff refused: {out.result.name} {out.text or ''}")
+        target_up = 0.9 * float(p_enu_m[2] - self.home_enu_m[2])
+        if not v.run_until(lambda s: -s.state.position_ned_m[2] >= target_up, timeout_s=30.0):
+            raise MissionError("takeoff did not reach the start height within 30 s")
         sp = self.hold_setpoint(p_enu_m, yaw_rad)
-        v.arm()
-        for _ in range(int(0.5 * rate_hz)):  # > 2 Hz stream before the switch, as PX4 wants
+        for _ in range(
+            int(0.5 * setpoint_rate_hz)
+        ):  # > 2 Hz stream before the switch, as PX4 wants
             self.send_setpoint(sp)
             v.step(dt)
-        v.start_offboard()
+        out = v.request_mode(MainMode.OFFBOARD)
+        if not out.ok:
+            raise MissionError(f"OFFBOARD refused: {out.result.name} {out.text or ''}")
         settled = 0.0
         t_end = self.time_s + timeout_s
-        k = 0
         while self.time_s < t_end:
-            if k % per == 0:
-                self.send_setpoint(sp)
+            self.send_setpoint(sp)
             v.step(dt)
-            k += 1
             st, _ = self.state_enu()
             close = (
                 float(np.linalg.norm(st.p_enu_m - sp.p_enu_m)) < tol_m
@@ -287,26 +310,44 @@ class LockstepVehicle:
         st, _ = self.state_enu()
         raise MissionError(
             f"vehicle did not reach the start point {np.round(p_enu_m, 2)} within {timeout_s:g} s "
-            f"(at {np.round(st.p_enu_m, 2)}, mode {getattr(v, 'mode', '?')})"
+            f"(at {np.round(st.p_enu_m, 2)}, mode {v.mode})"
         )
 
 
 # ----------------------------------------------------------------------------- mission
 
 
+def _lowest_elevation_rad(planner_config: PlannerConfig) -> float:
+    elevs = tuple(planner_config.view_sphere.elevations_deg)
+    return math.radians(min(elevs)) if elevs else 0.0
+
+
+def camera_pitch_rad(planner_config: PlannerConfig, cfg: MissionConfig) -> float:
+    """The footage camera's mount pitch: ``cfg.camera_pitch_deg`` if set, else looking down
+    by the view sphere's lowest elevation, so that a drone on its sphere (yawed at the
+    actor, as the planner's yaw profile does) has the actor's centre on the optical axis."""
+    if cfg.camera_pitch_deg is not None:
+        return math.radians(cfg.camera_pitch_deg)
+    return -_lowest_elevation_rad(planner_config)
+
+
 def start_pose(
     world: Any, planner_config: PlannerConfig, cfg: MissionConfig
 ) -> tuple[np.ndarray, float]:
-    """Start position (ENU) behind the actor's initial pose, and the yaw facing it."""
-    vs = planner_config.viewsphere
+    """Start position (ENU) behind the actor's initial pose, facing it, and that yaw.
+
+    Default: on the planner's view sphere around the actor's centre (``target_height_m``
+    above its feet) at the lowest ring's elevation, directly behind the walking direction.
+    """
+    vs = planner_config.view_sphere
     r_d = float(vs.r_d_m)
-    dist = float(cfg.start_distance_m) if cfg.start_distance_m is not None else r_d
-    if cfg.start_height_m is not None:
-        height = float(cfg.start_height_m)
-    else:
-        elev = min(float(e) for e in vs.elevations_deg) if vs.elevations_deg else 30.0
-        height = r_d * math.sin(math.radians(elev))
-        dist = r_d * math.cos(math.radians(elev)) if cfg.start_distance_m is None else dist
+    elev = _lowest_elevation_rad(planner_config)
+    dist = r_d * math.cos(elev) if cfg.start_distance_m is None else float(cfg.start_distance_m)
+    height = (
+        float(vs.target_height_m) + r_d * math.sin(elev)
+        if cfg.start_height_m is None
+        else float(cfg.start_height_m)
+    )
     pose0 = world.track.pose_at(0.0)
     heading = pose0.yaw_rad
     v0 = np.asarray(world.track.velocity_at(0.0), dtype=np.float64)
@@ -314,9 +355,7 @@ def start_pose(
         heading = math.atan2(v0[1], v0[0])
     back = -np.array([math.cos(heading), math.sin(heading), 0.0])
     p = pose0.p_enu_m + dist * back + np.array([0.0, 0.0, height])
-    z_min = getattr(vs, "min_altitude_m", None)
-    if z_min is not None:
-        p[2] = max(p[2], float(z_min))
+    p[2] = max(p[2], float(vs.min_altitude_m))
     return p, heading
 
 
@@ -370,7 +409,7 @@ def run_mission(
     p_start, yaw_start = start_pose(world, pcfg, cfg)
     home = np.array([p_start[0], p_start[1], 0.0])
     veh = LockstepVehicle(home)
-    veh.take_off_to(p_start, yaw_start, cfg.vehicle_rate_hz, cfg.setpoint_rate_hz)
+    veh.take_off_to(p_start, yaw_start, cfg.setpoint_rate_hz)
 
     observe, obs_rate = _observer(world, cfg)
     dt = 1.0 / cfg.vehicle_rate_hz
@@ -381,7 +420,7 @@ def run_mission(
 
     k_sp, k_plan, k_obs = every(cfg.setpoint_rate_hz), every(cfg.planner_rate_hz), every(obs_rate)
     k_log, k_frame = every(cfg.log_rate_hz), every(cfg.footage_fps)
-    pitch = math.radians(cfg.camera_pitch_deg)
+    pitch = camera_pitch_rad(pcfg, cfg)
 
     history: deque[StampedPose] = deque()
     plan: Plan | None = None
@@ -398,7 +437,7 @@ def run_mission(
         t = k * dt
         if k % k_obs == 0:
             obs = observe(t)
-            if obs is not None:
+            if obs is not None and (not history or obs.stamp_s > history[-1].stamp_s):
                 history.append(obs)
             while history and history[0].stamp_s < t - cfg.history_s:
                 history.popleft()

@@ -1,0 +1,60 @@
+"""Camera mounting and attitude conversion of sim.mission, against analytic answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planner.geometry import rot_to_quat
+from sim.mission import body_rotation_enu, camera_pose_from_body, flight_metrics, yaw_rotation
+
+
+def test_identity_px4_attitude_points_north():
+    # PX4 q = identity: body FRD aligned with NED, nose north. In ENU the body x (forward)
+    # is north, body y (left) is west, body z (up) is up.
+    R = body_rotation_enu(np.array([1.0, 0, 0, 0]))
+    np.testing.assert_allclose(R[:, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(R[:, 1], [-1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(R[:, 2], [0, 0, 1], atol=1e-12)
+
+
+def test_px4_yaw_east_gives_enu_yaw_zero():
+    # NED yaw +90 deg (clockwise from north) = facing east = ENU yaw 0
+    R_ned = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # rotation about NED z by +90 deg
+    R = body_rotation_enu(rot_to_quat(R_ned))
+    np.testing.assert_allclose(R, yaw_rotation(0.0), atol=1e-12)
+
+
+@pytest.mark.parametrize("pitch_deg", [0.0, -20.0, -45.0])
+def test_camera_axes_on_a_level_body(pitch_deg):
+    p = math.radians(pitch_deg)
+    yaw = math.radians(30.0)
+    cam = camera_pose_from_body(np.array([1.0, 2, 3]), yaw_rotation(yaw), p)
+    R = cam.R_world_cam
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    # optical axis: heading yaw, elevation pitch
+    np.testing.assert_allclose(
+        R[:, 2], [math.cos(yaw) * math.cos(p), math.sin(yaw) * math.cos(p), math.sin(p)], atol=1e-12
+    )
+    # image x to the right of the heading, horizontal; image y points downwards
+    np.testing.assert_allclose(R[:, 0], [math.sin(yaw), -math.cos(yaw), 0.0], atol=1e-12)
+    assert R[2, 1] < 0
+    np.testing.assert_allclose(cam.eye_enu_m, [1, 2, 3])
+
+
+def test_flight_metrics_on_a_known_path():
+    t = np.linspace(0, 10, 101)
+    p = np.stack([t, np.zeros_like(t), np.full_like(t, 2.0)], axis=1)  # 1 m/s east, 10 m
+    v = np.tile([1.0, 0, 0], (101, 1))
+    a = np.zeros((101, 3))
+    a[50] = [0, 3.0, 4.0]
+    actor = p + np.array([0, 5.0, 0])
+    m = flight_metrics(t, p, v, a, actor)
+    assert m["travel_distance_m"] == pytest.approx(10.0)
+    assert m["speed_mean_m_s"] == pytest.approx(1.0)
+    assert m["accel_max_m_s2"] == pytest.approx(5.0)
+    assert m["accel_mean_m_s2"] == pytest.approx(5.0 / 101)
+    assert m["mean_distance_to_actor_m"] == pytest.approx(5.0)
