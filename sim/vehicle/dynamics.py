@@ -164,6 +164,15 @@ class ControlOutput:
     a_sp_ned_m_s2: np.ndarray
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two (3,) vectors (np.cross is slow for single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _norm(a: np.ndarray) -> float:
+    return math.sqrt(float(np.dot(a, a)))
+
+
 def _nan_to_zero(a: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(a), a, 0.0)
 
@@ -251,7 +260,7 @@ class PositionController:
         limits : VelocityLimits, optional
             Defaults to MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN.
         """
-        P = self.params
+        P = self.params.snapshot()
         lim = limits or self.default_limits()
         kp_pos = np.array([P["MPC_XY_P"], P["MPC_XY_P"], P["MPC_Z_P"]])
         kp_vel = np.array([P["MPC_XY_VEL_P_ACC"], P["MPC_XY_VEL_P_ACC"], P["MPC_Z_VEL_P_ACC"]])
@@ -278,7 +287,7 @@ class PositionController:
 
         # Acceleration -> thrust vector through the hover thrust, with the tilt limit.
         body_z = np.array([-a_sp[0], -a_sp[1], GRAVITY_M_S2])
-        body_z /= np.linalg.norm(body_z)
+        body_z /= _norm(body_z)
         body_z = limit_tilt(body_z, tilt_max)
         collective = (a_sp[2] * hover / GRAVITY_M_S2 - hover) / body_z[2]
         collective = min(collective, -thr_min)
@@ -290,7 +299,7 @@ class PositionController:
             v_err[2] = 0.0
 
         # Saturation: vertical priority, keeping a horizontal margin.
-        xy_norm = float(np.linalg.norm(thr[:2]))
+        xy_norm = _norm(thr[:2])
         margin = min(xy_norm, P["MPC_THR_XY_MARG"])
         thr[2] = max(thr[2], -math.sqrt(max(thr_max * thr_max - margin * margin, 0.0)))
         xy_max = math.sqrt(max(thr_max * thr_max - thr[2] * thr[2], 0.0))
@@ -305,24 +314,24 @@ class PositionController:
         # Axes without a velocity setpoint do not integrate.
         v_err = np.where(np.isfinite(v_sp), v_err, 0.0)
         self._v_int += v_err * ki_vel * dt_s
-        self._v_int[2] = float(np.clip(self._v_int[2], -GRAVITY_M_S2, GRAVITY_M_S2))
+        self._v_int[2] = min(max(float(self._v_int[2]), -GRAVITY_M_S2), GRAVITY_M_S2)
 
         return ControlOutput(thrust_ned=thr, v_sp_ned_m_s=v_sp, a_sp_ned_m_s2=a_sp)
 
 
 def attitude_from_thrust(thrust_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Body->NED rotation (3, 3) whose -z_body is along ``thrust_ned`` (3,) with heading ``yaw_rad``."""
-    n = float(np.linalg.norm(thrust_ned))
+    n = _norm(thrust_ned)
     z_b = -thrust_ned / n if n > 1e-9 else _E3.copy()
     x_c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    y_b = np.cross(z_b, x_c)
-    ny = float(np.linalg.norm(y_b))
+    y_b = _cross(z_b, x_c)
+    ny = _norm(y_b)
     if ny < 1e-6:  # thrust horizontal along the heading: pick any consistent frame
         y_b = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
     else:
         y_b /= ny
-    x_b = np.cross(y_b, z_b)
-    return np.column_stack([x_b, y_b, z_b])
+    x_b = _cross(y_b, z_b)
+    return np.array([x_b, y_b, z_b]).T
 
 
 def _so3_log(R: np.ndarray) -> np.ndarray:
@@ -345,7 +354,7 @@ def _so3_log(R: np.ndarray) -> np.ndarray:
 
 def _so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a rotation vector (3,) (Rodrigues)."""
-    angle = float(np.linalg.norm(w))
+    angle = _norm(w)
     if angle < 1e-12:
         return np.eye(3)
     k = w / angle
@@ -382,6 +391,7 @@ class Multicopter:
         self.R_ned_body = attitude_from_thrust(np.array([0.0, 0.0, -1.0]), yaw_rad)
         self.omega_body_rad_s = np.zeros(3)
         self.thrust = 0.0
+        self._steps = 0
         self.on_ground = self.p_ned_m[2] >= airframe.ground_z_ned_m - 1e-6
 
     @property
@@ -406,14 +416,17 @@ class Multicopter:
         # Attitude: first-order on the rotation error, expressed in the body frame.
         err = _so3_log(self.R_ned_body.T @ R_sp)
         omega = np.array([err[0] / af.tilt_tau_s, err[1] / af.tilt_tau_s, err[2] / af.yaw_tau_s])
-        tilt_rate = float(np.linalg.norm(omega[:2]))
+        tilt_rate = math.hypot(omega[0], omega[1])
         if tilt_rate > max_tilt_rate_rad_s:
             omega[:2] *= max_tilt_rate_rad_s / tilt_rate
         omega[2] = min(max(omega[2], -max_yaw_rate_rad_s), max_yaw_rate_rad_s)
         self.omega_body_rad_s = omega
         R = self.R_ned_body @ _so3_exp(omega * dt_s)
-        u, _, vt = np.linalg.svd(R)  # keep it orthonormal
-        self.R_ned_body = u @ vt
+        self._steps += 1
+        if self._steps % 64 == 0:  # keep it orthonormal against round-off
+            u, _, vt = np.linalg.svd(R)
+            R = u @ vt
+        self.R_ned_body = R
 
         # Thrust: first-order lag, clipped to [0, 1].
         alpha = 1.0 - math.exp(-dt_s / af.thrust_tau_s)
@@ -423,7 +436,7 @@ class Multicopter:
         v_air = self.v_ned_m_s - wind_ned_m_s
         f = self.R_ned_body[:, 2] * (-self.thrust * af.max_thrust_n)
         f = f + af.mass_kg * GRAVITY_M_S2 * _E3
-        f = f - af.drag_linear_kg_s * v_air - af.drag_quadratic_kg_m * float(np.linalg.norm(v_air)) * v_air
+        f = f - af.drag_linear_kg_s * v_air - af.drag_quadratic_kg_m * _norm(v_air) * v_air
         a = f / af.mass_kg
 
         v_new = self.v_ned_m_s + a * dt_s

@@ -133,6 +133,11 @@ class ParamStore:
             self._values[name] = v
         return v
 
+    def snapshot(self) -> dict[str, float]:
+        """A consistent copy of all values (one lock acquisition; used per control step)."""
+        with self._lock:
+            return dict(self._values)
+
     def names(self) -> list[str]:
         """All parameter names in a fixed order (the index used by PARAM_VALUE)."""
         return list(SPECS)
