@@ -235,7 +235,9 @@ class RecedingHorizonPlanner:
         """Use a new background map (ENU) from the next replan, or none (plain chase).
 
         The map is prepared (``planner.render.prepare_background``) here, in the caller;
-        ``map_prepare_ms`` holds the time it took on the planner's timer.
+        ``map_prepare_ms`` holds the time it took on the planner's timer. That takes seconds
+        for 10^5..10^6 points: a real-time caller prepares in a worker and hands the result
+        to ``set_prepared_map``.
         """
         if cloud is None:
             self._background = None
@@ -246,6 +248,14 @@ class RecedingHorizonPlanner:
         t0 = self._timer()
         self._background = prepare_background(cloud, self.config.render)
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
+        self._pending.append("new map")
+
+    def set_prepared_map(self, background: PreparedBackground) -> None:
+        """Use a map already prepared by ``prepare_background`` (e.g. in a worker thread:
+        preparing 200k points takes seconds, too long for a control loop)."""
+        if not isinstance(background, PreparedBackground):
+            raise TypeError(f"expected a PreparedBackground, got {type(background).__name__}")
+        self._background = background
         self._pending.append("new map")
 
     def set_actor_cloud(self, cloud: RgbCloud) -> None:
@@ -430,6 +440,8 @@ class RecedingHorizonPlanner:
             return StepResult(False, self._plan, reason,
                               f"smoothing QP failed ({res.detail}); keeping the previous plan", acc)
         traj = res.trajectory
+        if res.status != "solved":
+            reason += f"; QP {res.status}: {res.detail}"
 
         # 7. yaw pointing at the predicted actor centre
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)

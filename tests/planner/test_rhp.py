@@ -204,6 +204,12 @@ def test_catch_up_when_far_away_without_a_plan():
     assert res.replanned and res.error is None and "catch-up" in res.reason
     assert res.plan is not None and res.plan.r_max_m > 7.5
     assert rhp.counters["dag_catch_up"] == 1
+    # the dash is bounded by the QP's per-axis speed limit: a soft limit (exact penalty) that
+    # the 35 m pull of the first viewpoint may push a little over, and only checked at samples
+    t = np.linspace(0.0, 4.0, 401)
+    v = res.plan.trajectory.velocity(t)
+    assert np.abs(v).max() <= 1.25 * PlannerConfig().smoothing.v_max_m_s
+    assert res.plan.sample(4.0).p_enu_m[0] < 30.0  # heading for the actor
 
 
 def test_unreachable_viewpoints_keep_the_previous_plan():
@@ -222,18 +228,35 @@ def test_unreachable_viewpoints_keep_the_previous_plan():
     assert not res2.replanned and res2.error is not None
 
 
-def test_qp_failure_keeps_the_previous_plan():
-    smoothing = SmoothingParams(v_max_m_s=2.0, a_max_m_s2=1.0)
-    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=smoothing))
+def test_qp_failure_keeps_the_previous_plan(monkeypatch):
+    import planner.rhp as rhp_mod
+
+    rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
-    # off the plan (so the QP starts from the vehicle) at 8 m/s: cannot get under 2 m/s by
-    # the first constraint sample 0.2 s later with 1 m/s^2
-    fast = vehicle_at(first.sample(2.5).p_enu_m + np.array([0, 3.0, 0]), v=(8.0, 0.0, 0.0))
-    res = rhp.step(history(2.5), 2.5, fast)
+    real = rhp_mod.smooth_with_params
+
+    def failing(*args, **kwargs):  # the real solve, reported as failed (fault injection)
+        res = real(*args, **kwargs)
+        return dataclasses.replace(res, ok=False, status="primal_infeasible", trajectory=None,
+                                   detail="x: primal_infeasible (injected)")
+
+    monkeypatch.setattr(rhp_mod, "smooth_with_params", failing)
+    res = rhp.step(history(2.5), 2.5, on_plan(first, 2.5))  # age trigger
     assert not res.replanned and res.plan is first
-    assert res.error is not None and "smoothing QP failed" in res.error
+    assert res.error is not None and "smoothing QP failed (x: primal_infeasible (injected))" in res.error
     assert rhp.counters["qp_failed_kept_plan"] == 1
+    monkeypatch.setattr(rhp_mod, "smooth_with_params", real)
+    res = rhp.step(history(2.6), 2.6, on_plan(first, 2.6))  # the trigger was kept: retried
+    assert res.replanned and res.plan is not None and res.plan.t0_s == 2.6
+
+
+def test_solver_that_does_not_converge_gives_no_plan_and_says_so():
+    # one ProxQP iteration cannot reach 1e-7: a real, unmodified solver failure
+    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1)))
+    res = rhp.step(history(0.0), 0.0, START)
+    assert not res.replanned and res.plan is None
+    assert res.error is not None and "smoothing QP failed" in res.error
 
 
 # -------------------------------------------------------- detectability (rendered scene)
@@ -320,6 +343,22 @@ def test_new_map_and_cleared_map_trigger_replans(scene):
     res = rhp.step(history(0.7, v=STILL), 0.7, on_plan(res.plan, 0.7))
     assert res.replanned and "new map" in res.reason and res.plan is not None
     assert res.plan.lambda_detect == 20.0
+
+
+def test_prepared_map_handover_equals_set_map(scene):
+    from planner.render import prepare_background
+
+    cfg = PlannerConfig()
+    a = planner_with_scene(scene).step(history(0.0), 0.0, START).plan
+    rhp = RecedingHorizonPlanner(cfg)
+    rhp.set_prepared_map(prepare_background(scene[0], cfg.render))
+    rhp.set_actor_cloud(scene[1])
+    res = rhp.step(history(0.0), 0.0, START)
+    assert res.plan is not None and a is not None and "new map" in res.reason
+    assert res.plan.indices == a.indices
+    np.testing.assert_array_equal(res.plan.scores[0], a.scores[0])
+    with pytest.raises(TypeError, match="PreparedBackground"):
+        rhp.set_prepared_map(scene[0])  # type: ignore[arg-type]
 
 
 def test_same_inputs_give_the_same_plan(scene):
