@@ -44,7 +44,8 @@ def test_r_max_admits_one_azimuth_step_with_the_actor_walking_but_not_two():
 def test_every_float_threshold_name_carries_a_unit():
     units = ("_s", "_m", "_m_s", "_m_s2", "_deg", "_deg_s", "_px", "_fraction", "_factor")
     unitless_ok = {"lambda_detect", "epsilon", "w_max", "rho", "splat_scale", "lod_factor",
-                   "outlier_mad_factor", "qp_eps_abs", "samples_per_s", "variance_floor"}
+                   "outlier_mad_factor", "qp_eps_abs", "samples_per_s", "variance_floor",
+                   "slack_weight"}  # weights and solver tolerances are dimensionless here
     top = PlannerConfig()
     for block in [top, *(getattr(top, f.name) for f in dataclasses.fields(top)
                          if dataclasses.is_dataclass(getattr(top, f.name)))]:
