@@ -30,6 +30,7 @@ from .clock import InputClock
 from .config import ServiceConfig
 
 log = logging.getLogger(__name__)
+FAILURE_LOG_INTERVAL_S = 5.0  # planner failures are counted always, logged at most this often
 
 
 @dataclass
@@ -106,6 +107,7 @@ class PlannerThread:
         self.heartbeat_mono_s = time.monotonic()
         self.last_observation_mono_s: float | None = None
         self.last_actor_p_enu_m: np.ndarray | None = None
+        self._last_failure_log_s = -float("inf")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
 
@@ -178,9 +180,11 @@ class PlannerThread:
         st.last_reason = str(result.reason)
         if result.error is not None:
             st.failures += 1
-            if st.last_error != result.error:
-                log.warning("planner failed (%s); keeping the last valid plan", result.error)
             st.last_error = str(result.error)
+            now = time.monotonic()
+            if now - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S:
+                log.warning("planner failed (%d failures so far): %s", st.failures, result.error)
+                self._last_failure_log_s = now
             return
         if result.replanned and result.plan is not None:
             plan = result.plan

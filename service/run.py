@@ -31,6 +31,7 @@ import numpy as np
 
 from planner.geometry import VehicleState
 
+from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
 from .errors import ServiceError, VehicleError, VehicleTimeout
@@ -251,8 +252,7 @@ class FlightService:
             if now >= next_log:
                 log.info("still %s (%.0f s)%s", what, now - t0, f": {progress()}" if progress else "")
                 next_log = now + 5.0
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.stop_requested.wait(), poll_s)
+            await wait_event(self.stop_requested, poll_s)
 
     # ------------------------------------------------------------------ flight
     async def _fly(self, link: VehicleLink, tg: asyncio.TaskGroup, background: list[asyncio.Task[Any]]) -> int:
@@ -358,8 +358,7 @@ class FlightService:
             p, _ = self.fence.clip(p)
         self.streamer.start(HoldCommand(p, vs.yaw_rad, self._actor_p_enu), vs.p_enu_m)
         await self._wait_for("streaming setpoints before OFFBOARD", lambda: self.streamer.stats.sent > 0, 5.0)
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self.stop_requested.wait(), cfg.offboard.prestream_s)
+        await wait_event(self.stop_requested, cfg.offboard.prestream_s)
         if self.stop_requested.is_set():
             raise _Stop("entering offboard")
         for attempt in range(1, 4):
@@ -404,8 +403,7 @@ class FlightService:
                 await self._pilot_override(link)
             if self._mission_over():
                 self.request_stop(f"mission time {self.cfg.service.mission_duration_s:.0f} s reached")
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.stop_requested.wait(), period)
+            await wait_event(self.stop_requested, period)
 
     def _mission_over(self) -> bool:
         d = self.cfg.service.mission_duration_s
@@ -660,8 +658,7 @@ class FlightService:
         period = 1.0 / self.cfg.service.status_rate_hz
         last_text = ""
         while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._status_now.wait(), period)
+            await wait_event(self._status_now, period)
             self._status_now.clear()
             force, self._transition_pending = self._transition_pending, False
             self._publish_status(force)

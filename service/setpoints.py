@@ -28,6 +28,7 @@ import numpy as np
 
 from planner.frames import MapFrame
 
+from .aio import wait_event
 from .config import OffboardConfig, SafetyConfig
 from .failsafe import yaw_towards
 from .geofence import Geofence, clamp_norm, limit_step
@@ -253,9 +254,7 @@ class SetpointStreamer:
         while True:
             if not self.active.is_set():
                 self.heartbeat_mono_s = time.monotonic()
-                try:
-                    await asyncio.wait_for(self.active.wait(), timeout=0.5)
-                except TimeoutError:
+                if not await wait_event(self.active, 0.5):
                     continue
                 next_t = loop.time()
                 last_send: float | None = None

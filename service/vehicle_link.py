@@ -30,6 +30,7 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
+from .aio import with_timeout
 from .config import VehicleConfig
 from .errors import VehicleError, VehicleTimeout
 
@@ -180,7 +181,7 @@ class VehicleLink:
         log.info("connecting to the vehicle at %s (waiting up to %.0f s for an autopilot)",
                  self.cfg.address, self.cfg.connect_timeout_s)
         try:
-            await asyncio.wait_for(self._mavsdk.add_any_connection(self.cfg.address), self.cfg.command_timeout_s)
+            await with_timeout(self._mavsdk.add_any_connection(self.cfg.address), self.cfg.command_timeout_s)
         except MavsdkError as e:
             raise VehicleError(f"cannot open MAVLink connection {self.cfg.address}: {e}") from e
         except TimeoutError as e:
@@ -271,7 +272,7 @@ class VehicleLink:
     async def _call(self, what: str, make: Callable[[], Awaitable[T]], timeout_s: float | None = None) -> T:
         timeout = self.cfg.command_timeout_s if timeout_s is None else timeout_s
         try:
-            return await asyncio.wait_for(make(), timeout)
+            return await with_timeout(make(), timeout)
         except TimeoutError as e:
             raise VehicleTimeout(f"{what}: no answer within {timeout:.1f} s") from e
         except MavsdkError as e:
@@ -323,7 +324,7 @@ class VehicleLink:
         vel = VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg)
         acc = AccelerationNed(float(a[0]), float(a[1]), float(a[2]))
         try:
-            await asyncio.wait_for(offboard.set_position_velocity_acceleration_ned(pos, vel, acc), timeout_s)
+            await with_timeout(offboard.set_position_velocity_acceleration_ned(pos, vel, acc), timeout_s)
         except (OffboardError, TimeoutError) as e:
             self.setpoint_errors += 1
             if self.setpoint_errors in (1, 10, 100) or self.setpoint_errors % 1000 == 0:
