@@ -23,6 +23,7 @@ from typing import Any
 THREAD_VARS = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 STAGES = ("render_score", "dag", "qp", "yaw", "predict", "total")
 ACTOR_SPEED_M_S = 1.3
+TARGET_TOTAL_MS = 20.0  # issue 2: a whole replan <= 20 ms median at 200k points on one core
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -249,6 +250,9 @@ def main(args: argparse.Namespace) -> int:
         "lambda_detect": config.lambda_detect,
         "r_max_m": config.r_max_m,
         "runs": runs,
+        "target_total_median_ms_at_200k": TARGET_TOTAL_MS,
+        "paper_ms": {"detectability": 220.0, "graph_search": 1.0, "qp": 3.0,
+                     "cpu": "i7-6700K @ 4 GHz, 200k points, 32 views"},
         "note": "stages from the planner's injected time.perf_counter timer; warm-up replans "
                 "(numba JIT) excluded; map preparation timed separately",
     }
