@@ -192,6 +192,8 @@ class RecedingHorizonPlanner:
     config : PlannerConfig
     timer : callable returning seconds (e.g. ``time.perf_counter``) for the stage timings;
         default returns 0.0 (timings are then 0).
+
+    Not thread-safe: call every method from one thread (the service's planner thread).
     """
 
     def __init__(self, config: PlannerConfig, timer: Callable[[], float] | None = None) -> None:
