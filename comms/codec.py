@@ -321,9 +321,9 @@ def decode_cloud(
     rgb[:, 0] = (c >> 16) & 0xFF
     rgb[:, 1] = (c >> 8) & 0xFF
     rgb[:, 2] = c & 0xFF
-    finite = np.isfinite(xyz).all(axis=1)
     dropped = 0
-    if not finite.all():
+    if not np.isfinite(xyz).all():  # the cheap test first; per-point only when needed
+        finite = np.isfinite(xyz).all(axis=1)
         bad = int(n - np.count_nonzero(finite))
         if not drop_nonfinite:
             raise NonFiniteValue(f"cloud has {bad} of {n} points with NaN/inf coordinates")
