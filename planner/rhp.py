@@ -108,6 +108,8 @@ class Plan:
     initial_state_source : "plan" (previous plan at t0) or "vehicle".
     qp_status : the smoothing QP's status.
     reason : why this plan was made (triggers, fallbacks, lambda = 0 notes).
+    prediction : the fitted actor motion the plan was made for (velocity, observations used,
+        outliers, duplicate and out-of-order stamps, staleness).
     timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``,
         ``render_score``, ``dag``, ``qp``, ``yaw``, ``total``.
     """
@@ -128,6 +130,7 @@ class Plan:
     initial_state_source: str
     qp_status: str
     reason: str
+    prediction: MotionFit
     timings_ms: Mapping[str, float] = field(default_factory=dict)
 
     @property
@@ -394,6 +397,12 @@ class RecedingHorizonPlanner:
         if fit.stale:
             self.counters["stale_history"] += 1
             reason += f"; stale observations ({fit.age_s:.2f} s old): actor held at its last position"
+        notes = [f"{n} {what}" for n, what in ((fit.n_outliers, "outlier(s) dropped"),
+                                               (fit.n_duplicates, "duplicate stamp(s) dropped"),
+                                               (fit.n_out_of_order, "out-of-order observation(s) sorted"))
+                 if n]
+        if notes:
+            reason += "; prediction: " + ", ".join(notes)
         actor_poses = fit.poses_at(times[1:])
         centres = self._actor_centres(fit, times[1:])
         t_pred = tm()
@@ -471,6 +480,7 @@ class RecedingHorizonPlanner:
             initial_state_source=x0.source,
             qp_status=res.status,
             reason=reason,
+            prediction=fit,
             timings_ms=timings,
         )
         self._plan = plan

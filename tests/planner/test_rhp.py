@@ -114,6 +114,19 @@ def test_stale_history_is_reported_and_the_actor_held():
     np.testing.assert_allclose(res.plan.actor_p_enu_m[:, :2], 0.0, atol=1e-9)  # held at the last fix
 
 
+def test_messy_observations_are_reported_in_the_plan():
+    hist = history(1.0)
+    hist = [hist[3], *hist[:3], *hist[4:], hist[-1]]  # one arrives late, the newest twice
+    wild = StampedPose(hist[5].stamp_s + 0.01, Pose.from_xyz_yaw([30.0, 0.0, 0.0], 0.0))
+    res = RecedingHorizonPlanner(PlannerConfig()).step([*hist, wild], 1.0, START)
+    assert res.plan is not None
+    fit = res.plan.prediction
+    assert (fit.n_outliers, fit.n_duplicates) == (1, 1) and fit.n_out_of_order == 2
+    np.testing.assert_allclose(fit.v_enu_m_s, V_ACTOR, atol=1e-9)
+    assert ("prediction: 1 outlier(s) dropped, 1 duplicate stamp(s) dropped, "
+            "2 out-of-order observation(s) sorted") in res.reason
+
+
 def test_bad_inputs_raise():
     rhp = RecedingHorizonPlanner(PlannerConfig())
     with pytest.raises(TypeError, match="VehicleState"):
@@ -371,9 +384,11 @@ def test_same_inputs_give_the_same_plan(scene):
     np.testing.assert_array_equal(a.trajectory.coefficients, b.trajectory.coefficients)
     np.testing.assert_array_equal(a.yaw.yaw_rad, b.yaw.yaw_rad)
     fields = {f.name for f in dataclasses.fields(a)} - {"trajectory", "yaw", "candidates_enu_m", "scores",
-                                                          "timings_ms"}
+                                                          "timings_ms", "prediction"}
     for name in fields:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    for f in dataclasses.fields(a.prediction):
+        np.testing.assert_array_equal(getattr(a.prediction, f.name), getattr(b.prediction, f.name))
 
 
 def test_closed_loop_with_perfect_tracking_gives_continuous_setpoints():
