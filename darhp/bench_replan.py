@@ -9,7 +9,9 @@ puts the vehicle near its previous viewpoint (varied per replan), then forces a 
 The process pins itself to one core (``os.sched_setaffinity``) and sets
 ``NUMBA_NUM_THREADS`` / BLAS threads to 1 before numba and numpy load. The first
 ``--warmup`` replans (numba JIT compile, caches) are reported separately and excluded from
-the statistics. Map preparation (``set_map``) is timed separately too.
+the statistics; before any timing, a small map is prepared and planned once so that numba
+compiles or loads its cache (``jit_warmup_ms``). Map preparation (``set_map``) is timed
+separately too.
 """
 
 from __future__ import annotations
@@ -211,6 +213,25 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
     }
 
 
+def _jit_warmup(config: Any, seed: int) -> float:
+    """Prepare a small map and replan once, so that numba compiles (or loads its cache)
+    before anything is timed; returns the wall time in ms."""
+    import time
+
+    import numpy as np
+
+    from planner.geometry import Pose, StampedPose, VehicleState
+    from planner.rhp import RecedingHorizonPlanner
+
+    t0 = time.perf_counter()
+    planner = RecedingHorizonPlanner(config)
+    planner.set_map(make_background(5_000, seed))
+    planner.set_actor_cloud(make_actor(300, seed))
+    hist = [StampedPose(0.1 * k, Pose.from_xyz_yaw(np.array([0.1 * k, 0.0, 0.0]), 0.0)) for k in range(5)]
+    planner.replan(hist, 0.4, VehicleState(np.array([5.0, 0, 3.0]), np.zeros(3), np.zeros(3), np.pi))
+    return round(1e3 * (time.perf_counter() - t0), 3)
+
+
 def main(args: argparse.Namespace) -> int:
     if args.replans < 1 or args.warmup < 0:
         print("error: --replans must be >= 1 and --warmup >= 0", file=sys.stderr)
@@ -233,6 +254,7 @@ def main(args: argparse.Namespace) -> int:
         config = dataclasses.replace(
             config, render=dataclasses.replace(config.render, width_px=w_px, height_px=h_px))
     sizes = args.points or [200_000, 1_000_000]
+    jit_ms = _jit_warmup(config, args.seed)
     runs = [run_size(n, args, config) for n in sizes]
     out = {
         "benchmark": "replan",
@@ -249,6 +271,7 @@ def main(args: argparse.Namespace) -> int:
         "viewpoints_per_step": config.view_sphere.size,
         "lambda_detect": config.lambda_detect,
         "r_max_m": config.r_max_m,
+        "jit_warmup_ms": jit_ms,
         "runs": runs,
         "target_total_median_ms_at_200k": TARGET_TOTAL_MS,
         "paper_ms": {"detectability": 220.0, "graph_search": 1.0, "qp": 3.0,
