@@ -122,6 +122,7 @@ class QpSolution:
     z : np.ndarray, shape (n_in,)
         Inequality multipliers.
     iterations : int
+        Total inner iterations (ProxQP's ``info.iter``).
     objective : float
         ``1/2 x^T H x + g^T x`` at ``x``.
     primal_residual : float
@@ -149,6 +150,7 @@ def solve_qp(
     eps_abs: float = 1e-8,
     eps_rel: float = 0.0,
     max_iter: int = 1000,
+    max_iter_in: int = 50,
     eps_infeasible: float = 1e-8,
 ) -> QpSolution:
     """Solve ``problem`` with ProxSuite's dense ProxQP.
@@ -162,7 +164,12 @@ def solve_qp(
     eps_abs, eps_rel : float
         ProxQP's absolute/relative stopping tolerances.
     max_iter : int
-        Iteration cap; reaching it gives status ``"max_iter_reached"``.
+        Cap on ProxQP's *outer* (proximal) iterations; reaching it gives status
+        ``"max_iter_reached"``. Each outer iteration runs up to ``max_iter_in`` inner ones
+        (ProxQP's default 1500 let one hard, infeasible spline QP run 270,000 inner iterations,
+        2.8 s), so the work is bounded by ``max_iter * max_iter_in``.
+    max_iter_in : int
+        Cap on inner iterations per outer iteration.
     eps_infeasible : float
         ProxQP's primal/dual infeasibility thresholds. Its default (1e-4) declared a feasible,
         velocity-limited spline QP of ours "primal infeasible"; 1e-8 solved it. Smaller values
@@ -173,7 +180,7 @@ def solve_qp(
     QpSolution
         Never raises on solver failure: check ``.ok`` / ``.status``.
     """
-    if eps_abs <= 0 or eps_rel < 0 or max_iter < 1 or eps_infeasible <= 0:
+    if eps_abs <= 0 or eps_rel < 0 or max_iter < 1 or max_iter_in < 1 or eps_infeasible <= 0:
         raise InputError(
             f"bad solver settings eps_abs={eps_abs}, eps_rel={eps_rel}, max_iter={max_iter}, "
             f"eps_infeasible={eps_infeasible}"
@@ -187,6 +194,7 @@ def solve_qp(
     st.eps_abs = eps_abs
     st.eps_rel = eps_rel
     st.max_iter = max_iter
+    st.max_iter_in = max_iter_in
     st.eps_primal_inf = eps_infeasible
     st.eps_dual_inf = eps_infeasible
     st.verbose = False

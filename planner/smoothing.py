@@ -24,8 +24,15 @@ Choices
   separately is cheaper (3 n^3 instead of 27 n^3 for a dense factorisation) and reports
   which axis failed.
 - **Limits at samples.** Samples are at ``tau = T_i * s / S`` for ``s = 1..S`` (never at t_0,
-  where the state is fixed by the vehicle: a vehicle already over a limit must not make the
-  QP infeasible). Between samples a limit may be exceeded slightly.
+  where the state is fixed by the vehicle). Between samples a limit may be exceeded slightly.
+- **Soft limits (default).** A vehicle already over the speed limit, or below the altitude
+  floor, cannot satisfy hard limits at the first samples (8 m/s cannot become 6 m/s within
+  0.2 s at 4 m/s^2), and a hard QP would then leave the vehicle without a plan. So each bound
+  kind gets one slack per segment with a stiff quadratic penalty (``slack_weight`` s^2):
+  slacks are zero while no limit binds, within ~1e-3 of zero when one binds in a feasible
+  problem, and otherwise only the segments that must violate do, by about the least amount;
+  the result says so (``"solved_relaxed"``, ``limit_excess``, ``detail``).
+  ``soft_limits=False`` gives the hard QP.
 
 Beyond its time range, :class:`PolyTrajectory` holds safely (see its docstring).
 """
@@ -52,6 +59,9 @@ __all__ = [
 ]
 
 AXES = ("x", "y", "z")
+# a slack above this (m/s, m/s^2 or m) counts as a relaxed limit; below it is the quadratic
+# penalty's give on a binding limit (multiplier / (2 slack_weight)), not an infeasible start
+_RELAXED_TOL = 1e-3
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,10 +86,17 @@ class SmoothingParams:
         Minimum altitude (ENU z) at the samples.
     samples_per_segment : int
         Constraint sample points per segment.
+    soft_limits : bool
+        Soft limits with per-segment slacks (see :func:`smooth`), so a vehicle that starts over
+        a limit or below the floor still gets a plan (status ``"solved_relaxed"``).
+    slack_weight : float
+        Quadratic penalty weight of a slack (per (m/s)^2, (m/s^2)^2 or m^2). A binding limit
+        is widened by its multiplier / (2 slack_weight): ~3e-4 m/s in a hard-braking test at
+        1e8, below the 1e-3 reporting threshold. 1e10 made ProxQP stall on infeasible starts.
     qp_eps_abs : float
         ProxQP absolute tolerance.
     qp_max_iter : int
-        ProxQP iteration cap (an infeasible problem may run to it: keep it modest).
+        ProxQP outer-iteration cap (an infeasible hard problem runs to it: keep it modest).
     """
 
     order: int = 5
@@ -89,8 +106,10 @@ class SmoothingParams:
     a_max_m_s2: float | None = 4.0
     z_min_m: float | None = 1.0
     samples_per_segment: int = 5
+    soft_limits: bool = True
+    slack_weight: float = 1e8
     qp_eps_abs: float = 1e-7
-    qp_max_iter: int = 500
+    qp_max_iter: int = 100
 
     def __post_init__(self) -> None:
         _check_structure(self.order, self.continuity, self.samples_per_segment)
@@ -102,6 +121,8 @@ class SmoothingParams:
                 raise InputError(f"{name} must be positive and finite or None, got {v}")
         if self.z_min_m is not None and not np.isfinite(self.z_min_m):
             raise InputError(f"z_min_m must be finite or None, got {self.z_min_m}")
+        if not (np.isfinite(self.slack_weight) and self.slack_weight > 0):
+            raise InputError(f"slack_weight must be positive, got {self.slack_weight}")
         if not (self.qp_eps_abs > 0 and self.qp_max_iter >= 1):
             raise InputError("qp_eps_abs must be > 0 and qp_max_iter >= 1")
 
@@ -253,10 +274,11 @@ class SmoothResult:
     Attributes
     ----------
     status : str
-        ``"solved"`` or the first failing axis' QP status (``"max_iter_reached"``,
-        ``"primal_infeasible"``, ...; see :mod:`planner.qp`).
+        ``"solved"``; ``"solved_relaxed"`` when soft limits had to be widened (see
+        ``detail``/``limit_excess``); or the first failing axis' QP status
+        (``"max_iter_reached"``, ``"primal_infeasible"``, ...; see :mod:`planner.qp`).
     ok : bool
-        All three axes solved.
+        All three axes solved (``"solved"`` or ``"solved_relaxed"``).
     trajectory : PolyTrajectory or None
         None unless ``ok``.
     cost : float
@@ -266,7 +288,9 @@ class SmoothResult:
     axis_status : tuple[str, str, str]
         Status of the x, y and z QPs.
     primal_residual : float
-        Largest constraint violation over the axes (m, m/s or m/s^2).
+        Largest constraint violation of the QPs as posed (with slacks, if soft).
+    limit_excess : float
+        Largest amount by which a soft limit was widened (m/s, m/s^2 or m; 0 if none).
     detail : str
         Human-readable summary, e.g. ``"z: max_iter_reached (violation 3.2)"``.
     """
@@ -278,6 +302,7 @@ class SmoothResult:
     iterations: int
     axis_status: tuple[str, ...]
     primal_residual: float
+    limit_excess: float
     detail: str
 
 
@@ -337,30 +362,65 @@ def _assemble(
     v_max: float | None,
     a_max: float | None,
     p_min: float | None,
+    slack_weight: float | None = None,
 ) -> QpProblem:
-    n_eq = st.A.shape[0]
-    b = np.zeros(n_eq)
+    """One axis' QP. With ``slack_weight`` the limits are soft: one slack variable per bound
+    kind and segment (appended after the coefficients, kind-major) widens that segment's bound,
+    at a cost ``slack_weight * s^2``. (A linear exact penalty with ``s >= 0`` rows made ProxQP
+    take 25-60 iterations even when no limit binds; the quadratic one keeps the 2 of the hard
+    QP there, at the price of widening a *binding* bound by multiplier / (2 slack_weight).)"""
+    n_c = st.H.shape[0]
+    n_seg = st.E.shape[0]
+    m = st.rows[0].shape[0]
+    S = m // n_seg
+    kinds = [(d, lim) for d, lim in ((1, v_max), (2, a_max), (0, p_min)) if lim is not None]
+    soft = slack_weight is not None and bool(kinds)
+    n_s = len(kinds) * n_seg if soft else 0
+    n = n_c + n_s
+    H = st.H
+    g = -2.0 * st.rho * (targets @ st.E)
+    A = st.A
+    if soft:
+        assert slack_weight is not None
+        H = np.zeros((n, n))
+        H[:n_c, :n_c] = st.H
+        H[n_c:, n_c:] = np.eye(n_s) * (2.0 * slack_weight)
+        g = np.concatenate([g, np.zeros(n_s)])
+        A = np.hstack([st.A, np.zeros((st.A.shape[0], n_s))])
+    b = np.zeros(A.shape[0])
     b[:3] = initial_state
     blocks: list[np.ndarray] = []
     lows: list[np.ndarray] = []
     ups: list[np.ndarray] = []
-    m = st.rows[0].shape[0]
-    for d, lo, hi in ((1, v_max, v_max), (2, a_max, a_max), (0, p_min, None)):
-        if lo is None:
-            continue
-        blocks.append(st.rows[d])
-        if d == 0:
-            lows.append(np.full(m, lo))
-            ups.append(np.full(m, np.inf))
+    inf = np.full(m, np.inf)
+    for j, (d, lim) in enumerate(kinds):
+        R = st.rows[d]
+        if soft:
+            E_s = np.zeros((m, n_s))
+            E_s[np.arange(m), j * n_seg + np.arange(m) // S] = 1.0  # sample -> its segment's slack
+            if d == 0:  # floor: x + s >= p_min
+                blocks.append(np.hstack([R, E_s]))
+                lows.append(np.full(m, lim))
+                ups.append(inf)
+            else:  # |x^(d)| <= lim + s as two one-sided rows
+                blocks.append(np.hstack([R, -E_s]))
+                lows.append(-inf)
+                ups.append(np.full(m, lim))
+                blocks.append(np.hstack([R, E_s]))
+                lows.append(np.full(m, -lim))
+                ups.append(inf)
+        elif d == 0:
+            blocks.append(R)
+            lows.append(np.full(m, lim))
+            ups.append(inf)
         else:
-            lows.append(np.full(m, -lo))
-            ups.append(np.full(m, hi))
-    n = st.H.shape[0]
+            blocks.append(R)
+            lows.append(np.full(m, -lim))
+            ups.append(np.full(m, lim))
     C = np.concatenate(blocks) if blocks else np.zeros((0, n))
     lo_a = np.concatenate(lows) if lows else np.zeros(0)
     up_a = np.concatenate(ups) if ups else np.zeros(0)
-    g = -2.0 * st.rho * (targets @ st.E)
-    return QpProblem(H=st.H, g=g, A=st.A, b=b, C=C, l=lo_a, u=up_a)
+    return QpProblem(H=H, g=g, A=A, b=b, C=C, l=lo_a, u=up_a)
 
 
 def build_spline_qp(
@@ -466,8 +526,10 @@ def smooth(
     z_min: float | None = None,
     samples_per_segment: int = 5,
     warm_start: PolyTrajectory | SmoothResult | None = None,
+    soft_limits: bool = True,
+    slack_weight: float = 1e8,
     eps_abs: float = 1e-7,
-    max_iter: int = 500,
+    max_iter: int = 100,
 ) -> SmoothResult:
     """Solve the smoothing QP (see module docstring) with ProxSuite, one axis at a time.
 
@@ -488,6 +550,13 @@ def smooth(
     warm_start : PolyTrajectory or SmoothResult, optional
         Previous plan (a failed SmoothResult is ignored); its positions on the new segments are
         fitted and given to ProxQP as the primal starting point.
+    soft_limits : bool
+        Limits as soft constraints (default): a per-segment slack widens a bound only when the
+        hard problem is infeasible (a vehicle starting over the speed limit or below the
+        floor); the result then has status ``"solved_relaxed"`` and reports the excess. With
+        False the limits are hard and such a start gives ``ok=False``.
+    slack_weight : float
+        Quadratic penalty weight of a slack (see :class:`SmoothingParams`).
     eps_abs, max_iter
         ProxQP settings.
 
@@ -517,27 +586,36 @@ def smooth(
     prev = warm_start.trajectory if isinstance(warm_start, SmoothResult) else warm_start
     guess = _resample(prev, t, order) if prev is not None else None
 
+    if not (np.isfinite(slack_weight) and slack_weight > 0):
+        raise InputError(f"slack_weight must be positive and finite, got {slack_weight}")
     K = order + 1
+    n_c = n_seg * K
     coeffs = np.empty((n_seg, K, 3))
-    statuses: list[str] = []
     sols: list[QpSolution] = []
-    cost = 0.0
+    relaxed: list[str] = []
+    max_excess = 0.0
     st = _spline_structure(t, order, rho, continuity, samples_per_segment)
     for k in range(3):
-        qp = _assemble(
-            st,
-            w[:, k],
-            state[:, k],
+        bounds = (
             None if vm is None else float(vm[k]),
             None if am is None else float(am[k]),
             z_min if k == 2 else None,
         )
-        x0 = None if guess is None else guess[:, :, k].reshape(-1)
+        qp = _assemble(st, w[:, k], state[:, k], *bounds, slack_weight=slack_weight if soft_limits else None)
+        x0 = None
+        if guess is not None:
+            x0 = np.concatenate([guess[:, :, k].reshape(-1), np.zeros(qp.n - n_c)])
         sol = solve_qp(qp, x0=x0, eps_abs=eps_abs, max_iter=max_iter)
         sols.append(sol)
-        statuses.append(sol.status)
-        coeffs[:, :, k] = sol.x.reshape(n_seg, K)
-        cost += sol.objective + rho * float(np.sum(w[:, k] ** 2))
+        c = sol.x[:n_c]
+        coeffs[:, :, k] = c.reshape(n_seg, K)
+        slack = sol.x[n_c:].reshape(-1, n_seg) if qp.n > n_c else np.zeros((0, n_seg))
+        names = [name for name, b in zip(("velocity", "acceleration", "altitude floor"), bounds) if b is not None]
+        for name, row in zip(names, slack):
+            for i in np.flatnonzero(row > _RELAXED_TOL):
+                relaxed.append(f"{AXES[k]} {name} limit relaxed by {row[i]:.3g} in segment {i}")
+                max_excess = max(max_excess, float(row[i]))
+    statuses = tuple(s.status for s in sols)
     iterations = sum(s.iterations for s in sols)
     residual = max(s.primal_residual for s in sols)
     failed = [(AXES[k], s) for k, s in enumerate(sols) if not s.ok]
@@ -549,19 +627,24 @@ def smooth(
             trajectory=None,
             cost=float("nan"),
             iterations=iterations,
-            axis_status=tuple(statuses),
+            axis_status=statuses,
             primal_residual=residual,
+            limit_excess=max_excess,
             detail=detail,
         )
+    traj = PolyTrajectory(times=t, coefficients=coeffs)
+    residuals = traj.position(t[1:]) - w if n_seg else np.zeros((0, 3))
+    cost = traj.jerk_integral() + rho * float(np.sum(residuals**2))
     return SmoothResult(
-        status="solved",
+        status="solved_relaxed" if relaxed else "solved",
         ok=True,
-        trajectory=PolyTrajectory(times=t, coefficients=coeffs),
+        trajectory=traj,
         cost=float(cost),
         iterations=iterations,
-        axis_status=tuple(statuses),
+        axis_status=statuses,
         primal_residual=residual,
-        detail="solved",
+        limit_excess=max_excess,
+        detail="; ".join(relaxed) if relaxed else "solved",
     )
 
 
@@ -590,6 +673,8 @@ def smooth_with_params(
         z_min=params.z_min_m,
         samples_per_segment=params.samples_per_segment,
         warm_start=warm_start,
+        soft_limits=params.soft_limits,
+        slack_weight=params.slack_weight,
         eps_abs=params.qp_eps_abs,
         max_iter=params.qp_max_iter,
     )

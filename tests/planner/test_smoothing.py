@@ -118,7 +118,7 @@ def test_unconstrained_solution_equals_independent_kkt_solve(continuity):
 def test_reported_cost_is_jerk_integral_plus_waypoint_residuals():
     rho = 1000.0
     res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, v_max=3.0, a_max=3.0, z_min=2.0)
-    assert res.ok
+    assert res.ok  # soft limits: the reported cost excludes the slack penalty
     tr = res.trajectory
     expect = tr.jerk_integral() + rho * np.sum((tr.position(TIMES[1:]) - WAYPOINTS) ** 2)
     assert res.cost == pytest.approx(expect, rel=1e-9)
@@ -152,7 +152,8 @@ def test_c4_quintic_meets_the_euler_lagrange_conditions():
 def constrained_case():
     # far waypoints: the speed and acceleration limits and the altitude floor all bind
     w = np.array([[5.0, 1.0, 1.0], [10.0, 3.0, 0.0], [15.0, 3.0, 0.5], [20.0, 2.0, 2.5]])
-    kw = {"rho": 1000.0, "v_max": 3.0, "a_max": np.array([2.0, 2.0, 1.5]), "z_min": 1.5, "samples_per_segment": 6}
+    kw = {"rho": 1000.0, "v_max": 3.0, "a_max": np.array([2.0, 2.0, 1.5]), "z_min": 1.5, "samples_per_segment": 6,
+          "soft_limits": False}
     return w, kw, smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, **kw)
 
 
@@ -205,7 +206,8 @@ def test_constrained_solution_is_locally_optimal():
 
 def test_continuity_at_knots_and_exact_initial_state():
     for continuity in (2, 3, 4):
-        res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=continuity, v_max=4.0, a_max=4.0)
+        res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=continuity, v_max=4.0, a_max=4.0,
+                     soft_limits=False)
         assert res.ok
         c = res.trajectory.coefficients
         dur = np.diff(TIMES)
@@ -249,18 +251,78 @@ def test_waypoints_are_approached_as_rho_grows():
 # ---------------------------------------------------------------- failure reporting
 
 
-def test_infeasible_problem_reports_status_without_trajectory():
+INFEASIBLE = {
     # start at z = 0, floor at 10 m, but |vz| <= 0.01 and |az| <= 0.01 at 10 samples per segment
-    res = smooth(
-        np.array([0.0, 0.2, 0.4]), np.array([[1.0, 0, 10], [2.0, 0, 10]]), np.zeros(3), np.zeros(3),
-        np.zeros(3), rho=100.0, v_max=0.01, a_max=0.01, z_min=10.0, samples_per_segment=10, max_iter=300,
-    )
+    "times": np.array([0.0, 0.2, 0.4]),
+    "waypoints": np.array([[1.0, 0, 10], [2.0, 0, 10]]),
+    "p0": np.zeros(3),
+    "v0": np.zeros(3),
+    "a0": np.zeros(3),
+    "rho": 100.0,
+    "v_max": 0.01,
+    "a_max": 0.01,
+    "z_min": 10.0,
+    "samples_per_segment": 10,
+}
+
+
+def test_infeasible_hard_problem_reports_status_without_trajectory():
+    res = smooth(**INFEASIBLE, soft_limits=False, max_iter=50)
     assert not res.ok
     assert res.trajectory is None
+    # ProxQP's infeasibility detection is weak: it may instead stop at the iteration cap
     assert res.status in ("primal_infeasible", "max_iter_reached", "solved_closest_primal_feasible")
     assert res.axis_status[2] == res.status  # the z axis is the one that failed
+    assert res.axis_status[:2] == ("solved", "solved")
     assert "z:" in res.detail
     assert np.isnan(res.cost)
+
+
+def test_soft_limits_give_a_plan_from_below_the_floor():
+    """On the ground (z = 0) with the floor at 1 m: the first samples cannot be above it."""
+    p0 = np.array([0.0, 0.0, 0.0])
+    kw = {"rho": 1000.0, "v_max": 6.0, "a_max": 4.0, "z_min": 1.0}
+    hard = smooth(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), soft_limits=False, max_iter=50, **kw)
+    assert not hard.ok
+    res = smooth(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), **kw)
+    assert res.ok and res.status == "solved_relaxed"
+    assert "z altitude floor limit relaxed by 0.9" in res.detail
+    # z(0.2 s) <= 1/2 * 4 m/s^2 * (0.2 s)^2 = 0.08 m plus what jerk adds between samples
+    assert 0.8 < res.limit_excess <= 1.0
+    tr = res.trajectory
+    np.testing.assert_allclose(tr.position(TIMES[0]), p0, atol=1e-9)
+    assert np.all(tr.position(np.linspace(11.0, 14.0, 31))[:, 2] >= 1.0 - 1e-2)  # above it later
+
+
+def test_start_over_the_speed_limit():
+    """8 m/s east with v_max 6 and a_max 4: no plan can meet the limit at the first samples."""
+    v0 = np.array([8.0, 0.0, 0.0])
+    kw = {"rho": 1000.0, "v_max": 6.0, "a_max": 4.0, "z_min": 1.0}
+    hard = smooth(TIMES, WAYPOINTS, P0, v0, np.zeros(3), soft_limits=False, max_iter=50, **kw)
+    assert not hard.ok
+    soft = smooth(TIMES, WAYPOINTS, P0, v0, np.zeros(3), **kw)
+    assert soft.ok and soft.status == "solved_relaxed"
+    assert soft.detail.startswith("x velocity limit relaxed by")
+    assert "x velocity limit relaxed by 1.5" in soft.detail.split(";")[0] and "segment 0" in soft.detail
+    tr = soft.trajectory
+    np.testing.assert_allclose(tr.velocity(TIMES[0]), v0, atol=1e-9)  # still starts from the vehicle
+    # the quadratic penalty spreads a little of the excess into later segments, but little
+    later = np.linspace(12.0, 14.0, 11)
+    assert np.all(np.abs(tr.velocity(later)) <= 6.0 + 1e-2)
+    assert 1.0 < soft.limit_excess < 2.0  # 8 -> ~6.4 m/s by the first sample at 4 m/s^2, roughly
+
+
+def test_soft_limits_match_hard_limits_when_feasible():
+    w, kw, hard = constrained_case()
+    soft = smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, **{**kw, "soft_limits": True})
+    assert soft.status == "solved" and soft.limit_excess < 1e-3
+    # the quadratic penalty gives a binding bound ~3e-4 m/s; the curves differ by about that much
+    ts = np.linspace(TIMES[0], TIMES[-1], 81)
+    np.testing.assert_allclose(soft.trajectory.position(ts), hard.trajectory.position(ts), atol=5e-3)
+    assert soft.cost == pytest.approx(hard.cost, rel=1e-3)
+    free_res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0)  # nothing binds
+    free_hard = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0, soft_limits=False)
+    np.testing.assert_allclose(free_res.trajectory.coefficients, free_hard.trajectory.coefficients, atol=1e-9)
 
 
 def test_warm_start_gives_the_same_solution():
@@ -339,7 +401,8 @@ def test_params_from_toml_mapping_and_smooth_with_params():
     params = from_mapping(SmoothingParams, {"rho": 500, "v_max_m_s": 4.0, "samples_per_segment": 3})
     assert params.rho == 500.0 and params.continuity == 4 and params.a_max_m_s2 == 4.0
     a = smooth_with_params(TIMES, WAYPOINTS, P0, V0, A0, params)
-    b = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=4.0, a_max=4.0, z_min=1.0, samples_per_segment=3, eps_abs=1e-7, max_iter=500)
+    b = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=4.0, a_max=4.0, z_min=1.0, samples_per_segment=3,
+               eps_abs=1e-7, max_iter=100, soft_limits=True, slack_weight=1e8)
     np.testing.assert_allclose(a.trajectory.coefficients, b.trajectory.coefficients)
     with pytest.raises(InputError, match="continuity"):
         SmoothingParams(continuity=1)
