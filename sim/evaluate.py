@@ -190,9 +190,9 @@ def evaluate_run(
     det, visible = footage_detectability(frames, getattr(planner_config, "detectability", None))
     with _progress_bar(len(tracker_names), f"track {label}", "tracker") as bar:
         tracks = run_trackers(frames, tracker_names, progress=lambda _n: bar.update(1))
-    metrics = flight_metrics(
-        mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, mlog.actor_p_enu_m
-    )
+    # distance to the actor's centre (the view spheres' centre, r_d away when on the sphere)
+    centre = mlog.actor_p_enu_m + np.array([0.0, 0.0, planner_config.view_sphere.target_height_m])
+    metrics = flight_metrics(mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, centre)
     return RunResult(
         scene,
         float(lam),
