@@ -327,13 +327,19 @@ def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_th
         children.append(b)
         assert b.ready.wait(TIMEOUT_S)
         assert wait_for(lambda: {"a", "b"} <= a.seen and {"a", "b"} <= b.seen)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        with zenoh.open(conf) as outside:
-            sub = outside.declare_subscriber("disc/**", lambda s: outside_seen.add(str(s.key_expr)))
-            assert wait_for(lambda: {"disc/a", "disc/b"} <= outside_seen)
-            sub.undeclare()
+        for mode in ("client", "peer"):  # a stock zenoh tool in either mode
+            conf = zenoh.Config()
+            conf.insert_json5("mode", json.dumps(mode))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("listen/endpoints", "[]")
+            conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            outside_seen.clear()
+            with zenoh.open(conf) as outside:
+                sub = outside.declare_subscriber(
+                    "disc/**", lambda s: outside_seen.add(str(s.key_expr))
+                )
+                assert wait_for(lambda: {"disc/a", "disc/b"} <= outside_seen), mode
+                sub.undeclare()
         # a third darhp process meets both (gossip over the loopback links)
         c = _Child("c", endpoint)
         children.append(c)
