@@ -90,3 +90,20 @@ def test_runs_differ_only_in_lambda(small_world):
     np.testing.assert_array_equal(a.p_enu_m[0], b.p_enu_m[0])  # same start
     assert [r.lambda_detect for r in b.replans] == [20.0] * len(b.replans)
     assert [r.lambda_detect for r in a.replans] == [0.0] * len(a.replans)
+
+
+def test_truth_fed_tracker_scores_one_on_real_footage(small_world):
+    from sim.evaluate import footage_detectability, render_footage
+    from sim.footage import FootageCamera
+    from sim.trackers import TruthTracker, run_tracker
+
+    cfg = MissionConfig(duration_s=1.0, footage_fps=5.0, observations="noisy")
+    log = run_mission(small_world, PlannerConfig(), cfg, lambda_detect=0.0)
+    frames = render_footage(small_world, log, FootageCamera(width_px=160, height_px=120))
+    assert len(frames) == 6
+    # the drone starts on the view sphere looking at the actor: it is in every frame
+    assert all(f.actor_box is not None for f in frames)
+    res = run_tracker(TruthTracker([f.actor_box for f in frames]), frames)
+    np.testing.assert_allclose(res.iou, 1.0)
+    det, visible = footage_detectability(frames)
+    assert visible == 1.0 and np.all(det > 0)
