@@ -227,6 +227,11 @@ class PolyTrajectory:
             raise InputError(f"t has shape {t_arr.shape}; expected scalar or (M,)")
         if not np.all(np.isfinite(tt)):
             raise InputError("t contains NaN or inf")
+        if d < 0:
+            raise InputError(f"derivative order must be >= 0, got {d}")
+        if d > self.order:
+            zeros = np.zeros((tt.shape[0], 3))
+            return zeros[0] if scalar else zeros
         after = tt > self.times[-1]
         tq = np.clip(tt, self.times[0], self.times[-1])
         n_seg = self.coefficients.shape[0]

@@ -372,6 +372,12 @@ def test_evaluation_matches_hand_polynomial():
     assert tr.jerk(t)[0] == pytest.approx(sum((k + 1) * factorial(k) / factorial(k - 3) * t ** (k - 3) for k in range(3, 6)))
     assert tr.velocity(2.0)[1] == pytest.approx(3.0)  # d/dt (t-1)^3 at t = 2
     assert tr.jerk(2.5)[1] == pytest.approx(6.0)
+    np.testing.assert_array_equal(tr.derivative(np.array([0.5, 2.0]), 6), 0.0)  # above the order
+    assert tr.derivative(0.4, 5)[0] == pytest.approx(6 * 120.0)
+    with pytest.raises(InputError, match="derivative order"):
+        tr.derivative(0.4, -1)
+    with pytest.raises(InputError, match="NaN"):
+        tr.position(np.array([0.0, np.nan]))
 
 
 @pytest.mark.parametrize(
