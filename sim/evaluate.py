@@ -135,6 +135,12 @@ def _progress_bar(total: float, desc: str, unit: str) -> Any:
     )
 
 
+def _note(text: str) -> None:
+    """A progress line on stderr when no progress bar is shown (not a TTY)."""
+    if not sys.stderr.isatty():
+        print(f"[evaluate] {text}", file=sys.stderr, flush=True)
+
+
 def render_footage(world: Any, mlog: MissionLog, camera: Any, desc: str = "render") -> list[Any]:
     """Footage frames (``sim.footage.Frame``) at the logged camera poses and times."""
     frames = []
@@ -178,6 +184,8 @@ def evaluate_run(
 ) -> RunResult:
     """Fly, render, track and measure one (scene, lambda)."""
     label = f"{scene} lambda={lam:g}"
+    t0 = time.perf_counter()
+    _note(f"{label}: flying {mcfg.duration_s:g} s (sim time)")
     with _progress_bar(mcfg.duration_s, f"fly {label}", "s") as bar:
         last = [0.0]
 
@@ -186,10 +194,16 @@ def evaluate_run(
             last[0] = t
 
         mlog = run_mission(world, planner_config, mcfg, lambda_detect=lam, progress=tick)
+    _note(
+        f"{label}: flown in {mlog.wall_s:.0f} s, {len(mlog.replans)} replans; rendering "
+        f"{len(mlog.frame_t_s)} frames"
+    )
     frames = render_footage(world, mlog, camera, desc=f"render {label}")
+    _note(f"{label}: rendered; running {', '.join(tracker_names)}")
     det, visible = footage_detectability(frames, getattr(planner_config, "detectability", None))
     with _progress_bar(len(tracker_names), f"track {label}", "tracker") as bar:
         tracks = run_trackers(frames, tracker_names, progress=lambda _n: bar.update(1))
+    _note(f"{label}: done in {time.perf_counter() - t0:.0f} s")
     # distance to the actor's centre (the view spheres' centre, r_d away when on the sphere)
     centre = mlog.actor_p_enu_m + np.array([0.0, 0.0, planner_config.view_sphere.target_height_m])
     metrics = flight_metrics(mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, centre)
