@@ -80,6 +80,9 @@ class PlannerThread:
     receipt_to_mono : converts the store's receipt time to monotonic seconds.
     on_plan : called in this thread with each new Plan (e.g. to publish the path).
     timer : the planner's timer (time.perf_counter), also used for the step time.
+    prepare_map : if given, a new map is prepared with it in a worker thread (seconds for
+        10^5 points) and handed over with ``planner.set_prepared_map``; the planner keeps
+        flying the old map meanwhile. Otherwise ``planner.set_map`` runs in this thread.
     """
 
     def __init__(
@@ -93,6 +96,7 @@ class PlannerThread:
         receipt_to_mono: Callable[[float], float] = lambda s: s,
         on_plan: Callable[[Any], None] | None = None,
         timer: Callable[[], float] = time.perf_counter,
+        prepare_map: Callable[[Any], Any] | None = None,
     ) -> None:
         self.planner = planner
         self.store = store
@@ -108,6 +112,9 @@ class PlannerThread:
         self.last_observation_mono_s: float | None = None
         self.last_actor_p_enu_m: np.ndarray | None = None
         self._last_failure_log_s = -float("inf")
+        self.prepare_map = prepare_map
+        self._preparing: int | None = None  # map version being prepared in the worker
+        self._prepared: tuple[int, Any, float] | None = None  # (version, prepared, seconds)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
 
@@ -155,15 +162,46 @@ class PlannerThread:
             self.last_actor_p_enu_m = np.asarray(latest.pose.p_enu_m, dtype=np.float64)
         m = store.map_cloud()
         if m is not None and m[0] != self.stats.map_version:
-            log.info("new map (version %d, %d points)", m[0], len(m[1].xyz))
-            self.planner.set_map(m[1])
-            self.stats.map_version = m[0]
+            self._take_map(m[0], m[1])
         a = store.actor_cloud()
         if a is not None and a[0] != self.stats.actor_cloud_version:
             log.info("new actor cloud (version %d, %d points)", a[0], len(a[1].xyz))
             self.planner.set_actor_cloud(a[1])
             self.stats.actor_cloud_version = a[0]
         return list(store.pose_history())
+
+    def _take_map(self, version: int, cloud: Any) -> None:
+        if self.prepare_map is None:
+            log.info("new map (version %d, %d points): preparing", version, len(cloud.xyz))
+            self.planner.set_map(cloud)
+            self.stats.map_version = version
+            return
+        done = self._prepared
+        if done is not None:
+            self._prepared = None
+            self._preparing = None
+            self.planner.set_prepared_map(done[1])
+            self.stats.map_version = done[0]
+            log.info("map version %d in use (prepared in %.1f s)", done[0], done[2])
+            if done[0] == version:
+                return
+        if self._preparing is None:
+            self._preparing = version
+            log.info("new map (version %d, %d points): preparing in a worker thread", version, len(cloud.xyz))
+            threading.Thread(target=self._prepare, args=(version, cloud), name="map-prepare", daemon=True).start()
+
+    def _prepare(self, version: int, cloud: Any) -> None:
+        assert self.prepare_map is not None
+        t0 = time.monotonic()
+        try:
+            prepared = self.prepare_map(cloud)
+        except Exception as e:  # a bad map must not kill the service; keep the old one
+            log.exception("preparing map version %d failed; keeping the previous map", version)
+            self.stats.last_error = f"map preparation failed: {e}"
+            self.stats.map_version = version  # do not retry the same cloud
+            self._preparing = None
+            return
+        self._prepared = (version, prepared, time.monotonic() - t0)
 
     def _iterate(self) -> None:
         history = self._sync_inputs()

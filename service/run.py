@@ -151,6 +151,15 @@ class FlightService:
             from planner.rhp import RecedingHorizonPlanner
 
             planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
+        prepare_map = None
+        if hasattr(planner, "set_prepared_map"):
+            from planner.render import prepare_background
+
+            render = cfg.planner.render
+
+            def prepare_map(cloud: Any) -> Any:
+                return prepare_background(cloud, render)
+
         self.planner_thread = PlannerThread(
             planner,
             self.store,
@@ -159,6 +168,7 @@ class FlightService:
             cfg.service,
             receipt_to_mono=self._receipt_to_mono,
             on_plan=self._publish_plan,
+            prepare_map=prepare_map,
         )
         self.planner_thread.start()
         code = EXIT_ERROR
@@ -178,7 +188,7 @@ class FlightService:
         finally:
             self.notifier.stopping(f"darhp {self.sm.state.value}")
             self.planner_thread.stop()
-            self._publish_status(force=True)
+            await self._publish_final_status()
         return code
 
     async def _run_tasks(self, link: VehicleLink) -> int:
@@ -571,6 +581,11 @@ class FlightService:
             "reason": self.reason,
             "state_age_s": round(time.monotonic() - self.sm.since_s, 3),
             "uptime_s": round(time.monotonic() - self.started_mono_s, 3),
+            "transitions": [
+                {"from": tr.src.value, "to": tr.dst.value, "reason": tr.reason,
+                 "t_s": round(tr.stamp_s - self.started_mono_s, 3)}
+                for tr in self.sm.history[-10:]
+            ],
         }
         if link is not None:
             t = link.telemetry
@@ -615,18 +630,25 @@ class FlightService:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
         return out
 
-    def _publish_status(self, force: bool = False) -> None:
+    def _publish_status(self, force: bool = False) -> bool:
+        """Publish the status; False if the publisher's rate limit dropped it (or it failed)."""
         if self.publisher is None:
-            return
+            return False
         try:
             if force and self._status_force_ok:
-                self.publisher.publish_status(self.status(), force=True)
-            else:
-                self.publisher.publish_status(self.status())
+                return bool(self.publisher.publish_status(self.status(), force=True))
+            return bool(self.publisher.publish_status(self.status()))
         except Exception as e:  # a status hiccup must never stop the flight
             self.status_errors += 1
             if self.status_errors in (1, 10, 100):
                 log.warning("status not published (%d so far): %s", self.status_errors, e, exc_info=True)
+            return False
+
+    async def _publish_final_status(self) -> None:
+        """The last status (stopped/failed), retried past the publisher's rate limit (<= 1.1 s)."""
+        deadline = time.monotonic() + 1.1
+        while not self._publish_status(force=True) and time.monotonic() < deadline and self.publisher is not None:
+            await asyncio.sleep(0.05)
 
     def _publish_plan(self, plan: Any) -> None:
         if self.publisher is None:
@@ -660,8 +682,13 @@ class FlightService:
         while True:
             await wait_event(self._status_now, period)
             self._status_now.clear()
-            force, self._transition_pending = self._transition_pending, False
-            self._publish_status(force)
+            # a state change is retried until the publisher's rate limit lets it through;
+            # the status carries the recent transitions, so none is lost when coalesced
+            if self._publish_status(self._transition_pending):
+                self._transition_pending = False
+            elif self._transition_pending:
+                self._status_now.set()
+                await asyncio.sleep(0.1)
             text = f"{self.sm.state.value}: {self.reason}"
             if text != last_text:
                 self.notifier.status(text)

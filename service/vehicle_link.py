@@ -328,7 +328,7 @@ class VehicleLink:
         except (OffboardError, TimeoutError) as e:
             self.setpoint_errors += 1
             if self.setpoint_errors in (1, 10, 100) or self.setpoint_errors % 1000 == 0:
-                log.warning("setpoint not sent (%d so far): %s", self.setpoint_errors, e or "timeout")
+                log.warning("setpoint not sent (%d so far): %s", self.setpoint_errors, str(e) or type(e).__name__)
             return False
         self.setpoints_sent += 1
         return True
