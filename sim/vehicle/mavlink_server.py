@@ -225,6 +225,7 @@ class MavlinkServer:
         self._last_gcs_heartbeat_s = -math.inf
         self._text_cursor = 0
         self._home_sent: object = None
+        self._statustext_id = 0
         self._rx_queue: list[tuple[float, bytes, tuple[str, int]]] = []
         self._tx_queue: list[tuple[float, bytes]] = []
         self._stop = threading.Event()
@@ -693,7 +694,20 @@ class MavlinkServer:
         if not self.statustext_to_all and now - self._last_gcs_heartbeat_s > GCS_HEARTBEAT_TIMEOUT_S:
             return
         for t in texts:
-            self._send(self._mav.statustext_encode(int(t.severity), t.text.encode()[:50]))
+            self._send_statustext(int(t.severity), t.text)
+
+    def _send_statustext(self, severity: int, text: str) -> None:
+        """One STATUSTEXT, or MAVLink 2 chunks (shared non-zero id, chunk_seq 0..) if > 50 bytes."""
+        raw = text.encode("utf-8", errors="replace")
+        if len(raw) <= 50:
+            self._send(self._mav.statustext_encode(severity, raw))
+            return
+        self._statustext_id = self._statustext_id % 65535 + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")  # the receiver needs a short (null-terminated) last chunk
+        for seq, chunk in enumerate(chunks):
+            self._send(self._mav.statustext_encode(severity, chunk, self._statustext_id, seq))
 
     def _send_message_by_id(self, mid: int, now: float) -> bool:
         """Build and send message ``mid``; False if this vehicle cannot provide it."""
