@@ -180,3 +180,19 @@ def test_paper_sized_instance():
     res = shortest_path(root, layers, costs, 6.0, 20.0)
     assert res.cost == pytest.approx(best, abs=1e-9) and res.indices in seqs
     assert not res.points.flags.writeable
+
+
+def test_agrees_with_scipy_and_networkx_on_a_larger_graph():
+    """Independent references beyond brute-force sizes (the bench's graph builder)."""
+    pytest.importorskip("scipy")
+    pytest.importorskip("networkx")
+    import networkx
+    import scipy
+
+    from darhp.bench_dag import make_instance, run_size
+
+    inst = make_instance(np.random.default_rng(11), 40, 4)
+    entry = run_size(inst, 1, 1e5, {"scipy": scipy, "networkx": networkx})
+    assert entry["all_agree"]
+    assert set(entry["others"]) == {"scipy_dijkstra", "networkx_dijkstra", "networkx_bellman_ford"}
+    assert entry["edges"] > 1000
