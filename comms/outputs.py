@@ -38,8 +38,8 @@ class PlanLike(Protocol):
     t0_s: float
     trajectory: Any
     yaw: Any
-    viewpoints: np.ndarray
-    times: np.ndarray
+    viewpoints_enu_m: np.ndarray
+    times_s: np.ndarray
 
 
 class _RateLimiter:
@@ -129,14 +129,14 @@ class OutputPublisher:
 
     def publish_plan(self, plan: PlanLike, n_samples: int | None = None) -> bool:
         """Sample ``plan.trajectory`` / ``plan.yaw`` at ``n_samples`` times and publish it
-        with its viewpoints (``plan.viewpoints`` at ``plan.times[1:]``)."""
+        with its viewpoints (``plan.viewpoints_enu_m`` at ``plan.times_s[1:]``)."""
         n = n_samples or self._cfg.outputs.path_samples
         traj = plan.trajectory
         t = np.linspace(float(traj.t_start), float(traj.t_end), max(n, 2))
         pos = np.asarray(traj.position(t), dtype=np.float64)
         yaw = np.asarray(plan.yaw.yaw(t), dtype=np.float64)
-        vp = np.asarray(plan.viewpoints, dtype=np.float64).reshape(-1, 3)
-        times = np.asarray(plan.times, dtype=np.float64).reshape(-1)
+        vp = np.asarray(plan.viewpoints_enu_m, dtype=np.float64).reshape(-1, 3)
+        times = np.asarray(plan.times_s, dtype=np.float64).reshape(-1)
         vt = times[1 : 1 + vp.shape[0]] if times.shape[0] == vp.shape[0] + 1 else None
         return self.publish_path(float(plan.t0_s), t, pos, yaw, vp, vt)
 

@@ -525,3 +525,51 @@ def test_access_control_denies_a_configured_key():
         assert wait_for(lambda: got.count("acl/plan/path") >= 5, action=send)
         assert "acl/status" not in got
         sub.undeclare()
+
+
+def test_publish_plan_samples_the_trajectory_and_yaw(pair_cfgs):
+    a_cfg, b_cfg = pair_cfgs
+
+    class Traj:  # p(t) = (t, 2t, 5) over [10, 14]
+        t_start, t_end = 10.0, 14.0
+
+        def position(self, t):
+            t = np.asarray(t, dtype=float)
+            return np.column_stack([t, 2 * t, np.full(t.shape, 5.0)])
+
+    class Yaw:
+        def yaw(self, t):
+            return 0.1 * (np.asarray(t) - 10.0)
+
+    class FakePlan:
+        t0_s = 10.0
+        trajectory, yaw = Traj(), Yaw()
+        times_s = np.array([10.0, 11.0, 12.0, 13.0, 14.0])
+        viewpoints_enu_m = np.arange(12.0).reshape(4, 3)
+
+    got: dict[str, bytes] = {}
+    with open_session(a_cfg) as sa, open_session(b_cfg) as sb:
+        sub = sb.declare_subscriber(
+            "t/plan/**", lambda s: got.__setitem__(str(s.key_expr), s.payload.to_bytes())
+        )
+        clock = [0.0]
+        out = OutputPublisher(sa, a_cfg, clock=lambda: clock[0])
+
+        def send() -> None:
+            clock[0] += 1.0  # past the 2 Hz limit every time
+            out.publish_plan(FakePlan(), n_samples=9)
+
+        assert wait_for(lambda: {"t/plan/path", "t/plan/viewpoints"} <= set(got), action=send)
+        sub.undeclare()
+        out.close()
+    path = codec.decode_path(got["t/plan/path"])
+    t = np.linspace(10.0, 14.0, 9)
+    np.testing.assert_allclose(path.times_s, t, atol=1e-9)
+    np.testing.assert_allclose(path.p_enu_m, Traj().position(t))
+    # yaw quaternion about z: q = (cos(psi/2), 0, 0, sin(psi/2))
+    np.testing.assert_allclose(
+        2 * np.arctan2(path.q_wxyz[:, 3], path.q_wxyz[:, 0]), 0.1 * (t - 10.0), atol=1e-12
+    )
+    vps = codec.decode_path(got["t/plan/viewpoints"])
+    np.testing.assert_array_equal(vps.p_enu_m, FakePlan.viewpoints_enu_m)
+    np.testing.assert_allclose(vps.times_s, [11.0, 12.0, 13.0, 14.0], atol=1e-9)
