@@ -48,9 +48,9 @@ class _RateLimiter:
         self._clock = clock
         self._last: float | None = None
 
-    def allow(self) -> bool:
+    def allow(self, *, force: bool = False) -> bool:
         now = self._clock()
-        if self._last is not None and now - self._last < self._period_s:
+        if not force and self._last is not None and now - self._last < self._period_s:
             return False
         self._last = now
         return True
@@ -149,9 +149,10 @@ class OutputPublisher:
         )
         return True
 
-    def publish_status(self, status: Mapping[str, Any]) -> bool:
-        """Publish a status dict as JSON in a std_msgs/String."""
-        if not self._limits["status"].allow():
+    def publish_status(self, status: Mapping[str, Any], *, force: bool = False) -> bool:
+        """Publish a status dict as JSON in a std_msgs/String. ``force`` bypasses the rate
+        limit (state transitions must never be dropped) and restarts its period."""
+        if not self._limits["status"].allow(force=force):
             return False
         self._put("status", codec.encode_status(status))
         return True
