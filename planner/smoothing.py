@@ -40,7 +40,6 @@ Beyond its time range, :class:`PolyTrajectory` holds safely (see its docstring).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from math import factorial
 
 import numpy as np
@@ -136,15 +135,24 @@ def _check_structure(order: int, continuity: int, samples_per_segment: int) -> N
         raise InputError(f"samples_per_segment must be >= 1, got {samples_per_segment}")
 
 
-@lru_cache(maxsize=16)
-def _falling_factorials(order: int) -> np.ndarray:
-    """F[d, k] = k! / (k - d)! for k >= d else 0; shape (order+1, order+1), read-only."""
-    F = np.zeros((order + 1, order + 1))
-    for d in range(order + 1):
-        for k in range(d, order + 1):
+def _falling_table(size: int) -> np.ndarray:
+    """F[d, k] = k! / (k - d)! for k >= d else 0; shape (size, size), read-only."""
+    F = np.zeros((size, size))
+    for d in range(size):
+        for k in range(d, size):
             F[d, k] = factorial(k) / factorial(k - d)
     F.setflags(write=False)
     return F
+
+
+_FALLING = _falling_table(12)  # a constant (read-only), covers order <= 11
+
+
+def _falling_factorials(order: int) -> np.ndarray:
+    """F[d, k] = k! / (k - d)! for 0 <= d, k <= order."""
+    if order < _FALLING.shape[0]:
+        return _FALLING[: order + 1, : order + 1]
+    return _falling_table(order + 1)
 
 
 def _deriv_row(order: int, d: int, tau: float | np.ndarray) -> np.ndarray:
