@@ -536,6 +536,21 @@ class MavlinkServer:
         elif t == "PARAM_SET":
             if self._for_us(msg):
                 self._handle_param_set(msg)
+        elif t == "MISSION_REQUEST_LIST":
+            # No mission support: an empty plan, so ground stations stop asking.
+            if self._for_us(msg):
+                self._send(self._mav.mission_count_encode(
+                    msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+        elif t == "MISSION_COUNT":
+            if self._for_us(msg):
+                self._send(self._mav.mission_ack_encode(
+                    msg.get_srcSystem(), msg.get_srcComponent(), mavlink2.MAV_MISSION_UNSUPPORTED,
+                    getattr(msg, "mission_type", 0)))
+        elif t == "MISSION_CLEAR_ALL":
+            if self._for_us(msg):
+                self._send(self._mav.mission_ack_encode(
+                    msg.get_srcSystem(), msg.get_srcComponent(), mavlink2.MAV_MISSION_ACCEPTED,
+                    getattr(msg, "mission_type", 0)))
 
     def _send_param(self, name: str, index: int, count: int) -> None:
         spec = SPECS[name]

@@ -597,6 +597,43 @@ class SimVehicle:
         self.offboard_setpoints_received += 1
         return True
 
+    def start_hovering(self, p_ned_m: np.ndarray, yaw_rad: float = 0.0) -> None:
+        """Skip boot and takeoff: GPS fix, home at the origin, armed, hovering in AUTO.LOITER.
+
+        Parameters
+        ----------
+        p_ned_m : (3,) hover position in local NED (above the ground, z < 0)
+        yaw_rad : NED heading
+
+        To fly offboard afterwards: stream setpoints, then ``request_mode(MainMode.OFFBOARD)``.
+        """
+        p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)
+        ground = self.config.airframe.ground_z_ned_m
+        if not (np.all(np.isfinite(p)) and p[2] < ground - 0.2):
+            raise VehicleConfigError(f"hover position {p} must be finite and at least 0.2 m above the ground")
+        b = self.body
+        b.p_ned_m = p.copy()
+        b.v_ned_m_s = np.zeros(3)
+        b.a_ned_m_s2 = np.zeros(3)
+        b.R_ned_body = attitude_from_thrust(np.array([0.0, 0.0, -1.0]), yaw_rad)
+        b.omega_body_rad_s = np.zeros(3)
+        b.thrust = self.config.airframe.hover_thrust
+        b.on_ground = False
+        if not self._gps_fault:
+            self._gps_fix = True
+        lat, lon, alt = self.origin_lat_lon_alt
+        self._home = HomePosition(lat, lon, alt - ground, np.array([0.0, 0.0, ground]))
+        self._ready_reported = True
+        self._armed = True
+        self._arm_time_s = self._time_s
+        self._took_off = True
+        self._landed = False
+        self._contact_s = 0.0
+        self.controller.reset()
+        self._failsafe = False
+        self._user_mode = HOLD
+        self._set_nav_mode(HOLD, "start hovering")
+
     # ------------------------------------------------------------------ faults
     def set_gps_fault(self, no_fix: bool) -> None:
         """Simulate losing (True) or regaining (False) the GPS fix."""

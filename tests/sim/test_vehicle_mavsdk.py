@@ -288,3 +288,9 @@ def test_mavsdk_arming_refused_without_gps_fix(link):
                 assert v.mode == HOLD and not v.armed
 
     asyncio.run(attempt())
+
+
+def test_mission_list_is_empty_so_ground_stations_stop_asking(peer):
+    peer.send(peer.mav.mission_request_list_encode(1, 1, 0))
+    count = peer.recv("MISSION_COUNT")
+    assert count is not None and count.count == 0 and count.target_system == 255

@@ -315,3 +315,18 @@ def test_step_keeps_fixed_physics_rate_with_remainders():
         v.step(-1.0)
     with pytest.raises(VehicleConfigError, match="physics_rate_hz"):
         VehicleConfig(physics_rate_hz=50.0)
+
+
+def test_start_hovering_skips_boot_and_takeoff():
+    v = SimVehicle()
+    v.start_hovering(np.array([2.0, -1.0, -4.0]), yaw_rad=0.5)
+    s = v.state
+    assert s.armed and s.mode == HOLD and s.landed_state == LandedState.IN_AIR and s.home_set
+    v.step(3.0)
+    # Starts in equilibrium (hover thrust, level): it stays put to within millimetres.
+    assert v.state.position_ned_m == pytest.approx([2.0, -1.0, -4.0], abs=0.005)
+    assert v.state.yaw_rad == pytest.approx(0.5, abs=1e-3)
+    v.set_offboard_setpoint(OffboardSetpoint(p_ned_m=(2.0, -1.0, -4.0), yaw_rad=0.5))
+    assert v.request_mode(OFFBOARD.main).ok
+    with pytest.raises(VehicleConfigError, match="above the ground"):
+        SimVehicle().start_hovering(np.array([0.0, 0.0, 0.0]))
