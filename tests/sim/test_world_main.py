@@ -54,3 +54,69 @@ def test_world_publishes_clouds_and_every_observation_once():
     # re-published clouds carry the same stamp: counted as unchanged, not as new versions
     assert store.counters()["w/map/cloud"]["accepted"] == 1
     assert store.counters()["w/target/cloud"]["rejected_total"] == 0
+
+
+def test_sim_world_cli_stops_cleanly_on_sigint(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from comms.config import CommsConfig, ZenohConfig
+    from tests.comms.conftest import free_port
+
+    port = free_port()
+    cfg_file = tmp_path / "darhp.toml"
+    cfg_file.write_text(
+        '[comms]\nnamespace = "cliw"\n[comms.zenoh]\nauto_discovery = false\ngossip_scouting = false\n'
+        f'listen_endpoints = ["tcp/127.0.0.1:{port}"]\n'
+    )
+    sub_cfg = CommsConfig(
+        namespace="cliw",
+        zenoh=ZenohConfig(
+            auto_discovery=False,
+            gossip_scouting=False,
+            connect_endpoints=(f"tcp/127.0.0.1:{port}",),
+        ),
+    )
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "darhp.cli",
+            "sim",
+            "world",
+            "--points",
+            "2000",
+            "--duration",
+            "120",
+            "--rate-hz",
+            "20",
+            "--config",
+            str(cfg_file),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        assert proc.stdout is not None
+        assert "world: 2000 map points" in proc.stdout.readline()
+        store = InputStore(sub_cfg)
+        with open_session(sub_cfg) as s, InputSubscriber(s, sub_cfg, store):
+            # the map comes by query at once; poses keep coming at 20 Hz
+            assert store.wait_until(
+                lambda st: (
+                    st.map_cloud() is not None
+                    and st.counters()["cliw/target/pose"]["accepted"] >= 5
+                ),
+                TIMEOUT_S,
+            )
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+    assert "published" in out
+    assert len(store.map_cloud()[1]) == 2000
