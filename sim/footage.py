@@ -32,12 +32,14 @@ from planner.cloud import RgbCloud
 
 from .scene import (
     SUN_DIR_ENU,
+    Kind,
     Primitive,
     SceneError,
     albedo,
     intersect,
     lambert,
     normal_local,
+    rmul,
 )
 
 if TYPE_CHECKING:
@@ -111,25 +113,49 @@ def estimate_normals(xyz: np.ndarray, voxel_m: float = 0.5) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _splat(u, v, z, rad, rgb, zbuf, cbuf):  # pragma: no cover - compiled
+def _splat(xyz, rgb, spacing, normals, eye, R, intr, sun, zbuf, cbuf):  # pragma: no cover
+    """Project, relief-shade and z-buffer every point as a disk (compiled loop).
+
+    xyz (N, 3) world points; R (3, 3) camera -> world (columns = camera axes in ENU);
+    intr = (fx, fy, cx, cy, near, r_min_px, r_max_px, disk_scale)."""
     H, W = zbuf.shape
-    for i in range(u.shape[0]):
-        r = rad[i]
-        y0 = max(int(np.floor(v[i] - r)), 0)
-        y1 = min(int(np.ceil(v[i] + r)), H - 1)
-        x0 = max(int(np.floor(u[i] - r)), 0)
-        x1 = min(int(np.ceil(u[i] + r)), W - 1)
+    fx, fy, cx, cy, near, r_min, r_max, k = intr
+    for i in range(xyz.shape[0]):
+        vx = xyz[i, 0] - eye[0]
+        vy = xyz[i, 1] - eye[1]
+        vz = xyz[i, 2] - eye[2]
+        z = vx * R[0, 2] + vy * R[1, 2] + vz * R[2, 2]
+        if z <= near:
+            continue
+        x = vx * R[0, 0] + vy * R[1, 0] + vz * R[2, 0]
+        y = vx * R[0, 1] + vy * R[1, 1] + vz * R[2, 1]
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+        r = min(max(k * spacing[i] * fx / z, r_min), r_max)
+        if u < -r or u > W + r or v < -r or v > H + r:
+            continue
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        ns = nx * sun[0] + ny * sun[1] + nz * sun[2]
+        if nx * vx + ny * vy + nz * vz > 0:  # turn the normal towards the camera
+            ns = -ns
+        shade = 0.82 + 0.25 * max(ns, 0.0)
+        cr = min(rgb[i, 0] * shade, 255.0)
+        cg = min(rgb[i, 1] * shade, 255.0)
+        cb = min(rgb[i, 2] * shade, 255.0)
+        y0 = max(int(np.floor(v - r)), 0)
+        y1 = min(int(np.ceil(v + r)), H - 1)
+        x0 = max(int(np.floor(u - r)), 0)
+        x1 = min(int(np.ceil(u + r)), W - 1)
         r2 = r * r
-        zi = z[i]
         for yy in range(y0, y1 + 1):
-            dy = yy + 0.5 - v[i]
+            dy = yy + 0.5 - v
             for xx in range(x0, x1 + 1):
-                dx = xx + 0.5 - u[i]
-                if dx * dx + dy * dy <= r2 and zi < zbuf[yy, xx]:
-                    zbuf[yy, xx] = zi
-                    cbuf[yy, xx, 0] = rgb[i, 0]
-                    cbuf[yy, xx, 1] = rgb[i, 1]
-                    cbuf[yy, xx, 2] = rgb[i, 2]
+                dx = xx + 0.5 - u
+                if dx * dx + dy * dy <= r2 and z < zbuf[yy, xx]:
+                    zbuf[yy, xx] = z
+                    cbuf[yy, xx, 0] = cr
+                    cbuf[yy, xx, 1] = cg
+                    cbuf[yy, xx, 2] = cb
 
 
 class FootageCamera:
@@ -157,7 +183,8 @@ class FootageCamera:
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         self._dirs_cam = d.astype(np.float32)  # (H, W, 3) unit rays in the camera frame
         self._pix_angle = np.float32(1.0 / cam.fx)
-        self._spacing_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        # (cloud, spacing (N,), normals (N, 3)) of the last point scene rendered
+        self._spacing_cache: tuple[RgbCloud, np.ndarray, np.ndarray] | None = None
 
     @property
     def width_px(self) -> int:
@@ -208,7 +235,7 @@ class FootageCamera:
         H, W = self.camera.height_px, self.camera.width_px
         R = cam_pose.R_world_cam.astype(np.float32)
         eye = cam_pose.eye_enu_m.astype(np.float32)
-        dirs = self._dirs_cam @ R.T  # (H, W, 3) world-frame unit rays
+        dirs = rmul(self._dirs_cam, R.T)  # (H, W, 3) world-frame unit rays
         tbuf = np.full((H, W), np.inf, np.float32)
         ids = np.full((H, W), -1, np.int32)
         scene = world.scene
@@ -226,8 +253,13 @@ class FootageCamera:
                 continue
             r0, r1, c0, c1 = rect
             o_l = (eye - prim.center_m.astype(np.float32)) @ prim.R.astype(np.float32)
-            d_l = dirs[r0:r1, c0:c1] @ prim.R.astype(np.float32)
-            t = intersect(prim, o_l, d_l)
+            if prim.kind == Kind.PLANE:  # only the local z of the rays matters
+                dz = rmul(dirs[r0:r1, c0:c1], prim.R[:, 2])
+                with np.errstate(divide="ignore"):
+                    t = -o_l[2] / dz
+                t = np.where(t > 1e-4, t, np.float32(np.inf)).astype(np.float32)
+            else:
+                t = intersect(prim, o_l, rmul(dirs[r0:r1, c0:c1], prim.R))
             sub_t = tbuf[r0:r1, c0:c1]
             closer = t < sub_t
             if np.any(closer):
@@ -271,46 +303,30 @@ class FootageCamera:
             d = flat_d[idx]
             pw = eye[None, :] + t[:, None] * d
             Rf = prim.R.astype(np.float32)
-            pl = (pw - prim.center_m.astype(np.float32)) @ Rf
+            pl = rmul(pw - prim.center_m.astype(np.float32), Rf)
             nl = normal_local(prim, pl)
-            nw = nl @ Rf.T
+            nw = rmul(nl, Rf.T)
             cos_i = np.abs(np.einsum("ij,ij->i", nw, d))
             fp = t * self._pix_angle / np.maximum(cos_i, 0.25)
             col = albedo(prim.material, pw, nw, fp, prim.tint, pl)
             col *= lambert(nw, sun)[:, None]
-            flat_out[idx] = col
-        hit = (flat_ids >= 0) & np.isfinite(flat_t)
-        if np.any(hit):
-            fog = (1.0 - np.exp(-flat_t[hit] / np.float32(self.haze_m)))[:, None]
-            flat_out[hit] = flat_out[hit] * (1 - fog) + SKY_HORIZON * fog
+            fog = (1.0 - np.exp(-t / np.float32(self.haze_m)))[:, None]
+            flat_out[idx] = col * (1 - fog) + SKY_HORIZON * fog
         return out
 
     def _splat_points(self, cloud: RgbCloud, cam_pose: CameraPose, tbuf: np.ndarray) -> np.ndarray:
         """Splat a point scene into ``tbuf`` (ray distance, in place); returns rgb float."""
         H, W = tbuf.shape
-        cam = self.camera
-        if self._spacing_cache is None or self._spacing_cache[0] != id(cloud):
-            self._spacing_cache = (id(cloud), estimate_spacing(cloud.xyz), estimate_normals(cloud.xyz))
+        if self._spacing_cache is None or self._spacing_cache[0] is not cloud:
+            self._spacing_cache = (cloud, estimate_spacing(cloud.xyz), estimate_normals(cloud.xyz))
         _, spacing, normals = self._spacing_cache
-        pc = cam_pose.world_to_cam(cloud.xyz).astype(np.float32)
-        z = pc[:, 2]
-        front = z > NEAR_M
-        pc, z, sp = pc[front], z[front], spacing[front]
-        # relief shading of each surfel: its normal turned towards the camera, lit by the sun
-        view = cloud.xyz[front] - cam_pose.eye_enu_m.astype(np.float32)
-        n = normals[front]
-        n = np.where((np.einsum("ij,ij->i", n, view) > 0)[:, None], -n, n)
-        shade = np.float32(0.82) + np.float32(0.25) * np.maximum(n @ SUN_DIR_ENU.astype(np.float32), 0)
-        rgb = np.clip(cloud.rgb[front].astype(np.float32) * shade[:, None], 0, 255).astype(np.uint8)
-        u = cam.fx * pc[:, 0] / z + cam.cx
-        v = cam.fy * pc[:, 1] / z + cam.cy
-        rad = np.clip(0.75 * sp * np.float32(cam.fx) / z, 0.6, 12.0).astype(np.float32)
-        vis = (u > -rad) & (u < W + rad) & (v > -rad) & (v < H + rad)
+        cam_ = self.camera
+        intr = np.array([cam_.fx, cam_.fy, cam_.cx, cam_.cy, NEAR_M, 0.6, 12.0, 0.75], np.float64)
         zbuf = np.full((H, W), np.inf, np.float32)
-        cbuf = np.zeros((H, W, 3), np.uint8)
-        _splat(u[vis].astype(np.float32), v[vis].astype(np.float32), z[vis], rad[vis],
-               np.ascontiguousarray(rgb[vis]), zbuf, cbuf)
-        col = cbuf.astype(np.float32) / 255.0
+        cbuf = np.zeros((H, W, 3), np.float32)
+        _splat(cloud.xyz, cloud.rgb, spacing, normals, cam_pose.eye_enu_m, cam_pose.R_world_cam,
+               intr, SUN_DIR_ENU, zbuf, cbuf)
+        col = cbuf / np.float32(255.0)
         tbuf[...] = np.minimum(tbuf, zbuf / self._dirs_cam[..., 2])
         return col
 

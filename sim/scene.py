@@ -62,6 +62,18 @@ DIFFUSE = 0.42
 _EPS_T = 1e-4  # metres: nearest accepted ray parameter (avoids self hits at the eye)
 
 
+def rmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``a @ m`` for row vectors a (..., k) and a small matrix m (k, j) in a's dtype.
+
+    Both operands are made contiguous first: numpy's matmul falls back to a slow loop
+    (hundreds of times slower) for transposed or strided operands with tiny dimensions."""
+    a = np.asarray(a)
+    m = np.ascontiguousarray(m, dtype=a.dtype)
+    lead = a.shape[:-1]
+    out = np.ascontiguousarray(a).reshape(-1, a.shape[-1]) @ m
+    return out.reshape(*lead, m.shape[-1]) if m.ndim == 2 else out.reshape(lead)
+
+
 def _rot_z(yaw_rad: float) -> np.ndarray:
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -123,7 +135,7 @@ class Primitive:
     def to_local(self, p_parent: np.ndarray) -> np.ndarray:
         """Local coordinates (N, 3) of parent-frame points (N, 3)."""
         p = np.asarray(p_parent)
-        return (p - self.center_m.astype(p.dtype)) @ self.R.astype(p.dtype)
+        return rmul(p - self.center_m.astype(p.dtype), self.R)
 
     def bounding_sphere(self) -> tuple[np.ndarray, float]:
         """(centre (3,) in the parent frame, radius m); radius inf for a plane."""
@@ -336,19 +348,24 @@ def _wave_bank(seed: int, n: int, f_lo: float, f_hi: float) -> tuple[np.ndarray,
 
 
 # Fixed (read-only) noise banks: coarse drifts and fine grain.
-_WAVES_COARSE = _wave_bank(11, 5, 0.05, 0.5)
-_WAVES_FINE = _wave_bank(23, 9, 2.0, 12.0)
+_WAVES_COARSE = _wave_bank(11, 4, 0.05, 0.5)
+_WAVES_FINE = _wave_bank(23, 6, 2.0, 12.0)
 for _a in (*_WAVES_COARSE, *_WAVES_FINE):
     _a.flags.writeable = False
 
 
-def _noise(p: np.ndarray, bank: tuple[np.ndarray, np.ndarray], footprint_m: np.ndarray) -> np.ndarray:
-    """Band-limited sum of sines in about [-1, 1]; waves finer than the footprint fade."""
+def _noise(p: np.ndarray, bank: tuple[np.ndarray, np.ndarray], footprint_m: np.ndarray | None) -> np.ndarray:
+    """Band-limited sum of sines in about [-1, 1]; waves finer than the footprint fade
+    (``footprint_m`` None: no filtering, for banks much coarser than any footprint)."""
     w, ph = bank
-    arg = p @ w.T + ph
-    fw = np.linalg.norm(w, axis=1) / np.float32(2 * np.pi)
-    att = 1.0 / (1.0 + (footprint_m[:, None] * fw[None, :] * 2.0) ** 2)
-    return (np.sin(arg) * att).sum(axis=1) * np.float32(1.0 / np.sqrt(len(ph)))
+    arg = rmul(p, w.T)
+    arg += ph
+    s = np.sin(arg, out=arg)
+    if footprint_m is not None:
+        fw = np.linalg.norm(w, axis=1) * np.float32(1.0 / np.pi)  # 2 x frequency, 1/m
+        x = footprint_m[:, None] * fw[None, :]
+        s /= 1.0 + x * x
+    return s.sum(axis=1) * np.float32(1.0 / np.sqrt(len(ph)))
 
 
 def _stripe_coverage(x: np.ndarray, period: float, width: float, footprint: np.ndarray) -> np.ndarray:
@@ -408,7 +425,7 @@ def _brick(p_world: np.ndarray, n_world: np.ndarray, fp: np.ndarray, tint: float
 
 def _snow(p: np.ndarray, fp: np.ndarray, mat: Material, tint: float) -> np.ndarray:
     base = np.array(_BASE[mat], np.float32)
-    coarse = _noise(p, _WAVES_COARSE, fp)
+    coarse = _noise(p, _WAVES_COARSE, None)
     fine = _noise(p * np.float32(1.7), _WAVES_FINE, fp)
     out = np.empty((len(p), 3), np.float32)
     bright = 1.0 + 0.035 * coarse + 0.018 * fine + 0.01 * tint
@@ -463,14 +480,14 @@ def albedo(
     base = np.array(_BASE[material], np.float32) * (1.0 + 0.1 * tint)
     q = p if p_local is None else np.asarray(p_local, dtype=np.float32)
     amp = {Material.ROCK: 0.12, Material.FOLIAGE: 0.18, Material.BARK: 0.12}.get(material, 0.02)
-    nz = _noise(q * np.float32(3.0), _WAVES_FINE, fp * 3.0) + 0.5 * _noise(q, _WAVES_COARSE, fp)
+    nz = _noise(q * np.float32(3.0), _WAVES_FINE, fp * 3.0) + 0.5 * _noise(q, _WAVES_COARSE, None)
     return base[None, :] * (1.0 + amp * nz)[:, None]
 
 
 def lambert(n_world: np.ndarray, sun_dir: np.ndarray = SUN_DIR_ENU) -> np.ndarray:
     """(N,) shading factor ambient + diffuse * max(0, n . sun)."""
     d = np.asarray(sun_dir, dtype=np.float32)
-    return AMBIENT + DIFFUSE * np.maximum(np.asarray(n_world, np.float32) @ d, 0.0)
+    return AMBIENT + DIFFUSE * np.maximum(rmul(np.asarray(n_world, np.float32), d), 0.0)
 
 
 def to_rgb8(c: np.ndarray) -> np.ndarray:
@@ -786,7 +803,7 @@ def sample_surface(
     frac = np.empty(len(prims))
     for i, p in enumerate(prims):
         m = 600
-        pts = _sample_local(p, m, rng, extent) @ p.R.T + p.center_m
+        pts = rmul(_sample_local(p, m, rng, extent), p.R.T) + p.center_m
         frac[i] = max(_visible_mask(i, prims, pts, ground_z).mean(), 0.0)
     vis = area * frac
     if vis.sum() <= 0:
@@ -800,13 +817,13 @@ def sample_surface(
             want = n_points * vis[i] / vis.sum()
             m = int(np.ceil(factor * want / frac[i])) + 8
             pl = _sample_local(p, m, rng, extent)
-            pw = pl @ p.R.T + p.center_m
+            pw = rmul(pl, p.R.T) + p.center_m
             keep = _visible_mask(i, prims, pw, ground_z)
             pl, pw = pl[keep], pw[keep]
             if len(pw) == 0:
                 continue
             nl = normal_local(p, pl.astype(np.float32))
-            nw = nl @ p.R.T.astype(np.float32)
+            nw = rmul(nl, p.R.T)
             spacing = np.full(len(pw), np.sqrt(vis.sum() / n_points), np.float32)
             col = albedo(p.material, pw.astype(np.float32), nw, spacing, p.tint, pl.astype(np.float32))
             if shade_dir is not None:
