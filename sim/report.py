@@ -69,6 +69,7 @@ def draw_boxes(
                 cv2.LINE_AA,
             )
     if caption:
+        caption = caption.replace("λ", "lambda")  # OpenCV's Hershey fonts are ASCII only
         cv2.putText(
             img,
             caption,
