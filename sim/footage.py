@@ -321,7 +321,7 @@ class FootageCamera:
             self._spacing_cache = (cloud, estimate_spacing(cloud.xyz), estimate_normals(cloud.xyz))
         _, spacing, normals = self._spacing_cache
         cam_ = self.camera
-        intr = np.array([cam_.fx, cam_.fy, cam_.cx, cam_.cy, NEAR_M, 0.6, 12.0, 0.75], np.float64)
+        intr = np.array([cam_.fx, cam_.fy, cam_.cx, cam_.cy, NEAR_M, 0.6, 12.0, 1.0], np.float64)
         zbuf = np.full((H, W), np.inf, np.float32)
         cbuf = np.zeros((H, W, 3), np.float32)
         _splat(cloud.xyz, cloud.rgb, spacing, normals, cam_pose.eye_enu_m, cam_pose.R_world_cam,
