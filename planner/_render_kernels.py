@@ -167,21 +167,27 @@ def splat_range(
 
 
 @njit(cache=True, error_model="numpy")
-def block_level(box_min, box_max, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod_factor):  # pragma: no cover - compiled
+def block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod):  # pragma: no cover - compiled
     """LOD level of block ``b`` for this view, or -1 when the block is culled.
 
-    Culling: the block's bounding sphere lies wholly behind the near plane, outside one of
-    the four side planes of the frustum, or the box is farther than ``max_range_m``. Level:
-    the coarsest whose voxel is <= lod_factor * (distance to the box) / fx, i.e. at most
-    ``lod_factor`` pixels at the box's nearest point.
+    Culling: the block's bounding sphere, grown by its largest splat radius ``box_pad[b]``,
+    lies wholly behind the near plane or outside one of the four side planes of the
+    frustum, or the box is farther than ``max_range_m``.
+    ``lod`` = (lod_factor, points_per_px, max_extra_levels, n_pixels).
+    Distance rule: the coarsest level whose voxel is <= lod_factor * (distance to the box)
+    / fx, i.e. at most ``lod_factor`` pixels at the box's nearest point. Density rule
+    (points_per_px > 0): up to ``max_extra_levels`` coarser while the level still has at
+    least points_per_px points per pixel of the box's projected area (faces weighted by
+    their obliquity, at most the whole image), which thins surfaces seen at grazing angles.
     """
     c0 = 0.5 * (box_min[b, 0] + box_max[b, 0])
     c1 = 0.5 * (box_min[b, 1] + box_max[b, 1])
     c2 = 0.5 * (box_min[b, 2] + box_max[b, 2])
-    h0 = 0.5 * (box_max[b, 0] - box_min[b, 0])
-    h1 = 0.5 * (box_max[b, 1] - box_min[b, 1])
-    h2 = 0.5 * (box_max[b, 2] - box_min[b, 2])
-    rad = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+    e0 = box_max[b, 0] - box_min[b, 0]
+    e1 = box_max[b, 1] - box_min[b, 1]
+    e2 = box_max[b, 2] - box_min[b, 2]
+    half_diag = 0.5 * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    rad = half_diag + box_pad[b]
     dx = c0 - eye[0]
     dy = c1 - eye[1]
     dz = c2 - eye[2]
@@ -203,25 +209,31 @@ def block_level(box_min, box_max, b, R, eye, tan_h, tan_v, near_m, max_range_m, 
     dmin = math.sqrt(qx * qx + qy * qy + qz * qz)
     if dmin > max_range_m:
         return -1
-    allowed = lod_factor * dmin / fx
+    allowed = lod[0] * dmin / fx
     level = 0
     n_levels = level_voxel_m.shape[0]
     while level + 1 < n_levels and level_voxel_m[level + 1] <= allowed:
         level += 1
+    if lod[1] > 0.0 and z > half_diag:
+        area_px = (e1 * e2 * abs(dx) + e0 * e2 * abs(dy) + e0 * e1 * abs(dz)) * fx * fx / (z * z * z)
+        area_px = min(area_px, lod[3])
+        top = min(n_levels - 1, level + int(lod[2]))
+        while level < top and offsets[level + 1, b + 1] - offsets[level + 1, b] >= lod[1] * area_px:
+            level += 1
     return level
 
 
 @njit(cache=True, error_model="numpy")
 def render_background(
-    xyz, rgb, radius_m, offsets, box_min, box_max, level_voxel_m, R, eye, fx, fy, cx, cy,
-    tan_h, tan_v, near_m, max_range_m, lod_factor, max_half_px, depth, img, label,
+    xyz, rgb, radius_m, offsets, box_min, box_max, box_pad, level_voxel_m, R, eye, fx, fy, cx, cy,
+    tan_h, tan_v, near_m, max_range_m, lod, max_half_px, depth, img, label,
 ):  # pragma: no cover - compiled
     """Splat every visible block of a prepared background at its LOD level; returns the
     number of points drawn."""
     n_blocks = box_min.shape[0]
     drawn = 0
     for b in range(n_blocks):
-        lv = block_level(box_min, box_max, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod_factor)
+        lv = block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod)
         if lv < 0:
             continue
         drawn += splat_range(
@@ -331,9 +343,9 @@ def variance_ratio_image(
 
 @njit(cache=True, error_model="numpy")
 def score_views(
-    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, level_voxel_m,
+    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
     act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
-    width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod_factor, max_half_px,
+    width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
     bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
 ):  # pragma: no cover - compiled
     """Render and score V views in one call.
@@ -362,8 +374,8 @@ def score_views(
         R = Rs[v]
         eye = eyes[v]
         nd = render_background(
-            bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, level_voxel_m, R, eye,
-            fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod_factor, max_half_px,
+            bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m, R, eye,
+            fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
             depth, img, label,
         )
         a = view_actor[v]

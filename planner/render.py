@@ -56,7 +56,11 @@ class RenderParams:
     base_voxel_m : voxel of LOD level 0 (the finest map the planner keeps).
     n_lod_levels : number of levels; level l has voxel ``base_voxel_m * 2**l``.
     lod_factor : a block is drawn at the coarsest level whose voxel spans at most this many
-        pixels at the block's nearest point.
+        pixels at the block's nearest point (distance rule) ...
+    lod_points_per_px : ... or up to ``lod_max_extra_levels`` coarser while that level keeps
+        at least this many points per pixel of the block's projected area (density rule,
+        for surfaces seen at grazing angles; 0 disables it).
+    lod_max_extra_levels : see ``lod_points_per_px``.
     block_m : edge of the cubic blocks used for culling and LOD selection.
     splat_scale : splat edge in units of the local point spacing (>= 2 closes randomly
         sampled surfaces; see README).
@@ -74,7 +78,9 @@ class RenderParams:
     max_range_m: float = 150.0
     base_voxel_m: float = 0.05
     n_lod_levels: int = 7
-    lod_factor: float = 1.0
+    lod_factor: float = 1.5
+    lod_points_per_px: float = 1.0
+    lod_max_extra_levels: int = 2
     block_m: float = 4.0
     splat_scale: float = 2.0
     max_splat_half_px: float = 8.0
@@ -102,6 +108,8 @@ class RenderParams:
         for name, value in positive.items():
             if not (value > 0 and math.isfinite(value)):
                 raise InputError(f"render parameter {name} = {value}; expected a positive finite value")
+        if not (self.lod_points_per_px >= 0 and self.lod_max_extra_levels >= 0):
+            raise InputError("lod_points_per_px and lod_max_extra_levels must be >= 0")
         if not (self.actor_voxel_m >= 0 and math.isfinite(self.actor_voxel_m)):
             raise InputError(f"render parameter actor_voxel_m = {self.actor_voxel_m}; expected >= 0")
         if not (0 < self.hfov_deg < 180):
@@ -110,6 +118,13 @@ class RenderParams:
     def camera(self) -> PinholeCamera:
         """The scoring camera (intrinsics) these parameters describe."""
         return PinholeCamera(self.width_px, self.height_px, math.radians(self.hfov_deg))
+
+    def lod_array(self, camera: PinholeCamera) -> np.ndarray:
+        """(4,) float64 LOD settings as the kernels take them."""
+        return np.array(
+            [self.lod_factor, self.lod_points_per_px, float(self.lod_max_extra_levels),
+             float(camera.width_px * camera.height_px)]
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,8 +138,8 @@ class PreparedBackground:
     rgb : (P, 3) uint8 colours.
     radius_m : (P,) float32 splat radius of each point (metres).
     offsets : (L, B + 1) int64; level l of block b is ``xyz[offsets[l, b]:offsets[l, b + 1]]``.
-    box_min, box_max : (B, 3) float64 bounds of each block's points, padded by their largest
-        splat radius.
+    box_min, box_max : (B, 3) float64 bounds of each block's points (all levels).
+    box_pad_m : (B,) float64 largest splat radius in each block (grows the culling sphere).
     level_voxel_m : (L,) float64 voxel edge of each level.
     params : the ``RenderParams`` used.
     n_input_points : size of the cloud it was built from.
@@ -136,6 +151,7 @@ class PreparedBackground:
     offsets: np.ndarray
     box_min: np.ndarray
     box_max: np.ndarray
+    box_pad_m: np.ndarray
     level_voxel_m: np.ndarray
     params: RenderParams
     n_input_points: int
@@ -243,13 +259,11 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
     np.minimum.at(box_min, sorted_ids, xyz.astype(np.float64))
     np.maximum.at(box_max, sorted_ids, xyz.astype(np.float64))
     np.maximum.at(pad, sorted_ids, rad.astype(np.float64))
-    box_min -= pad[:, None]
-    box_max += pad[:, None]
-    for a in (xyz, rgb, rad, offsets, box_min, box_max):
+    for a in (xyz, rgb, rad, offsets, box_min, box_max, pad):
         a.flags.writeable = False
     lvox = np.array(voxels, dtype=np.float64)
     lvox.flags.writeable = False
-    return PreparedBackground(xyz, rgb, rad, offsets, box_min, box_max, lvox, params, len(cloud))
+    return PreparedBackground(xyz, rgb, rad, offsets, box_min, box_max, pad, lvox, params, len(cloud))
 
 
 def prepare_actor(cloud: RgbCloud, params: RenderParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -324,8 +338,8 @@ def _render_numba(
     tan_h, tan_v = _frustum_tans(camera)
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
     _k.render_background(
-        bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.level_voxel_m,
-        R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m, p.lod_factor,
+        bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m,
+        bg.level_voxel_m, R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m, p.lod_array(camera),
         p.max_splat_half_px, depth, img, label,
     )
     if len(act_xyz):
@@ -349,8 +363,9 @@ def select_blocks_numpy(camera: PinholeCamera, cam_pose: CameraPose, bg: Prepare
     eye = cam_pose.eye_enu_m
     tan_h, tan_v = _frustum_tans(camera)
     c = 0.5 * (bg.box_min + bg.box_max)
-    h = 0.5 * (bg.box_max - bg.box_min)
-    rad = np.sqrt(h[:, 0] * h[:, 0] + h[:, 1] * h[:, 1] + h[:, 2] * h[:, 2])
+    e = bg.box_max - bg.box_min
+    half_diag = 0.5 * np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
+    rad = half_diag + bg.box_pad_m
     d = c - eye
     z = R[0, 2] * d[:, 0] + R[1, 2] * d[:, 1] + R[2, 2] * d[:, 2]
     x = R[0, 0] * d[:, 0] + R[1, 0] * d[:, 1] + R[2, 0] * d[:, 2]
@@ -364,8 +379,22 @@ def select_blocks_numpy(camera: PinholeCamera, cam_pose: CameraPose, bg: Prepare
     culled |= dmin > p.max_range_m
     allowed = p.lod_factor * dmin / camera.fx
     level = np.zeros(len(c), np.int64)
-    for lv in range(1, len(bg.level_voxel_m)):
+    n_levels = len(bg.level_voxel_m)
+    for lv in range(1, n_levels):
         level = np.where((level == lv - 1) & (bg.level_voxel_m[lv] <= allowed), lv, level)
+    if p.lod_points_per_px > 0:
+        zs = np.where(z > half_diag, z, 1.0)
+        area = (e[:, 1] * e[:, 2] * np.abs(d[:, 0]) + e[:, 0] * e[:, 2] * np.abs(d[:, 1]) + e[:, 0] * e[:, 1] * np.abs(d[:, 2])) * camera.fx * camera.fx / (zs * zs * zs)
+        area = np.minimum(area, float(camera.width_px * camera.height_px))
+        top = np.minimum(n_levels - 1, level + p.lod_max_extra_levels)
+        counts = np.diff(bg.offsets, axis=1)  # (L, B)
+        blocks = np.arange(len(c))
+        go = z > half_diag
+        for _ in range(n_levels):
+            nxt = np.minimum(level + 1, n_levels - 1)
+            step = go & (level < top) & (counts[nxt, blocks] >= p.lod_points_per_px * area)
+            go = step
+            level = np.where(step, level + 1, level)
     return np.where(culled, -1, level)
 
 

@@ -298,17 +298,19 @@ def test_score_viewpoints_bad_input(scene, prepared):
 
 def test_low_resolution_ranks_views_like_320x240(scene, prepared):
     """The planner scores at 64x48; its ranking of the candidates of each predicted pose must
-    agree with a 320x240 render. Measured on this scene (20 poses x 16 views, weighted score):
-    mean Spearman rho over poses 0.76, Kendall tau 0.67, Spearman pooled over all 320 views
-    0.755; the best 64x48 view is among the best three at 320x240 for 70 % of the poses.
+    agree with a 320x240 render. Measured on this scene (32 poses x 16 views, weighted score,
+    default RenderParams vs 320x240 with LOD by distance only): mean Spearman rho over poses
+    0.79, Kendall tau 0.69, Spearman pooled over all 512 views 0.80; the best 64x48 view is
+    among the best three at 320x240 for 75 % of the poses.
     The thresholds leave some margin for the random scene."""
     bg_cloud, actor = scene
     vs = ViewSphereParams(n_azimuth=8, elevations_deg=(15.0, 35.0))
     rng = np.random.default_rng(21)
-    poses, layers = _horizon(rng, 20, vs)
+    poses, layers = _horizon(rng, 32, vs)
     dp = DetectabilityParams()
     lo_p = RenderParams()
-    hi_p = RenderParams(width_px=320, height_px=240)
+    # reference: 5x the resolution, LOD by distance only, at most one pixel per voxel
+    hi_p = RenderParams(width_px=320, height_px=240, lod_factor=1.0, lod_points_per_px=0.0)
     # the prepared map does not depend on the resolution (LOD is chosen per view)
     lo = score_viewpoints(lo_p.camera(), prepared, actor, poses, layers, dp)
     hi = score_viewpoints(hi_p.camera(), prepared, actor, poses, layers, dp)
@@ -318,7 +320,7 @@ def test_low_resolution_ranks_views_like_320x240(scene, prepared):
             rhos.append(stats.spearmanr(a, b).statistic)
             taus.append(stats.kendalltau(a, b).statistic)
     pooled = stats.spearmanr(np.concatenate(lo), np.concatenate(hi)).statistic
-    assert len(rhos) >= 15
+    assert len(rhos) >= 25
     # the best low-resolution view is among the 3 best high-resolution views for most poses
     top = [np.argmax(a) in np.argsort(b)[-3:] for a, b in zip(lo, hi)]
     assert np.mean(rhos) > 0.65 and np.mean(taus) > 0.55 and pooled > 0.7 and np.mean(top) > 0.6
