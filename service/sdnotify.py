@@ -56,8 +56,9 @@ class SdNotifier:
     def notify(self, **fields: str | int) -> bool:
         """Send ``KEY=VALUE`` lines, e.g. ``notify(READY=1, STATUS="chasing")``.
 
-        Returns True if a datagram was sent. Errors are logged and counted, never raised:
-        a broken notify socket must not take the flight service down.
+        Returns True if a datagram was sent. The socket is non-blocking (a receiver that does
+        not read must not stall the flight loop). Errors are logged and counted, never
+        raised: a broken notify socket must not take the flight service down.
         """
         if self._address is None:
             return False
@@ -65,10 +66,13 @@ class SdNotifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # never block the event loop: a full receive queue drops the notification
+                self._sock.setblocking(False)
             self._sock.sendto(payload, self._address)
         except OSError as e:
             self.errors += 1
-            log.warning("sd_notify to %r failed: %s", self._address, e)
+            if self.errors in (1, 10, 100) or self.errors % 1000 == 0:
+                log.warning("sd_notify to %r failed (%d so far): %s", self._address, self.errors, e)
             return False
         self.sent += 1
         return True

@@ -140,13 +140,27 @@ class Vehicle:
         self.port = free_port()
         self.server = MavlinkServer(SimVehicle(), bind_host="127.0.0.1", bind_port=0,
                                     target=("127.0.0.1", self.port), **server_kwargs)
+        self.log: list[tuple[float, str, bool, np.ndarray]] = []  # (monotonic, mode, armed, p_ned_m) at 10 Hz
+        self._stop = threading.Event()
+        self._sampler = threading.Thread(target=self._sample, name="test-vehicle-log", daemon=True)
 
     def __enter__(self) -> Vehicle:
         self.server.start()
+        self._sampler.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._sampler.join(2.0)
         self.server.stop()
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.1):
+            s = self.truth()
+            self.log.append((time.monotonic(), s.mode.name, bool(s.armed), s.position_ned_m.copy()))
+
+    def log_since(self, t0: float) -> list[tuple[float, str, bool, np.ndarray]]:
+        return [e for e in list(self.log) if e[0] >= t0]
 
     def truth(self) -> Any:
         with self.server.locked() as v:

@@ -70,3 +70,14 @@ def test_missing_socket_counts_errors(tmp_path: Path) -> None:
 )
 def test_watchdog_interval(env: dict[str, str], expected: float | None) -> None:
     assert SdNotifier(env).watchdog_interval_s == expected
+
+
+def test_a_receiver_that_does_not_read_never_blocks_the_sender(tmp_path: Path) -> None:
+    path = tmp_path / "full.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sysd:
+        sysd.bind(str(path))
+        n = SdNotifier({"NOTIFY_SOCKET": str(path)})
+        results = [n.watchdog() for _ in range(500)]  # the kernel queue holds far fewer
+        assert results[0] and not all(results)
+        assert n.errors == results.count(False)
+        n.close()

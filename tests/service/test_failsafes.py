@@ -1,0 +1,243 @@
+"""Failsafes, each triggered by injecting its fault into one closed-loop flight (no map:
+that is itself the "no map yet" failsafe), with the real planner, MAVSDK over UDP to
+S2's simulated PX4 and zenoh inputs. The tests share one flight and run in file order.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from planner.rhp import RecedingHorizonPlanner
+from service.config import DarhpConfig
+from service.sdnotify import SdNotifier
+from tests.service.harness import (
+    ServiceThread,
+    Vehicle,
+    World,
+    comms_config,
+    free_port,
+    service_config,
+    straight_track,
+)
+
+pytestmark = pytest.mark.slow
+
+
+class FaultyPlanner:
+    """The real planner, which raises while ``fail`` is set and blocks while ``block`` is set."""
+
+    def __init__(self, cfg: DarhpConfig) -> None:
+        self.inner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
+        self.fail = threading.Event()
+        self.block = threading.Event()
+        self.raised = 0
+
+    def set_map(self, cloud) -> None:
+        self.inner.set_map(cloud)
+
+    def set_actor_cloud(self, cloud) -> None:
+        self.inner.set_actor_cloud(cloud)
+
+    def step(self, history, now_s, vehicle):
+        while self.block.is_set():
+            time.sleep(0.05)
+        if self.fail.is_set():
+            self.raised += 1
+            raise RuntimeError("injected planner fault")
+        return self.inner.step(history, now_s, vehicle)
+
+
+class Flight:
+    def __init__(self) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        self.track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 60.0, 120.0)
+        self.notify_name = f"darhp-test-{uuid.uuid4().hex}"
+        self.sysd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sysd.bind(b"\0" + self.notify_name.encode())
+        self.sysd.settimeout(0.2)
+        self._grams: list[str] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        """Reads like systemd does, all the time."""
+        while not self._stop.is_set():
+            try:
+                g = self.sysd.recv(4096).decode()
+            except TimeoutError:
+                continue
+            with self._lock:
+                self._grams.append(g)
+
+    def datagrams(self) -> list[str]:
+        """Datagrams received since the last call."""
+        with self._lock:
+            out, self._grams = self._grams, []
+        return out
+
+    def close(self) -> None:
+        self._stop.set()
+        self._reader.join(1.0)
+        self.sysd.close()
+
+
+@pytest.fixture(scope="module")
+def flight():
+    f = Flight()
+    with Vehicle() as veh, World(f.endpoint, f.track) as world:
+        cfg = service_config(veh.port, f.endpoint,
+                             safety={"target_lost_timeout_s": 1.0, "planner_stall_timeout_s": 2.0,
+                                     "geofence_radius_m": 80.0})
+        planner = FaultyPlanner(cfg)
+        notifier = SdNotifier({"NOTIFY_SOCKET": "@" + f.notify_name, "WATCHDOG_USEC": "400000"})
+        with ServiceThread(cfg, planner=planner, notifier=notifier) as svc:
+            f.veh, f.world, f.svc, f.planner, f.cfg = veh, world, svc, planner, cfg
+            assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
+            world.start_walk()
+            yield f
+            svc.stop()
+    f.close()
+
+
+def _chasing(f: Flight, timeout_s: float = 20.0) -> None:
+    assert f.svc.wait_state("chasing", timeout_s), f"not chasing: {f.svc.state}, {f.svc.visited()[-6:]}"
+
+
+def test_ready_and_watchdog_notifications(flight: Flight) -> None:
+    _chasing(flight)
+    grams = flight.datagrams()
+    assert grams[0].startswith("READY=1"), grams[:3]
+    assert "WATCHDOG=1" in grams
+    assert any(g.startswith("STATUS=chasing") for g in grams), grams
+
+
+def test_no_map_chases_without_detectability(flight: Flight) -> None:
+    _chasing(flight)
+    service = flight.svc.service
+    assert flight.veh.wait(lambda: service.planner_thread.stats.replans > 0, 10.0)
+    assert service.planner_thread.stats.lambda_used == 0.0
+    status = service.status()
+    assert status["detectability"].startswith("off (no map")
+    assert flight.veh.mode_name() == "OFFBOARD"
+
+
+def test_target_lost_holds_at_a_safe_distance_facing_the_last_position(flight: Flight) -> None:
+    f = flight
+    _chasing(f)
+    f.world.paused.set()
+    try:
+        assert f.svc.wait_state("target_lost", 10.0)
+        service = f.svc.service
+        last = service.planner_thread.last_actor_p_enu_m.copy()
+        frame = f.cfg.vehicle.frame.map_frame()
+        hold_m = f.cfg.safety.hold_distance_m
+
+        def settled() -> bool:
+            s = f.veh.truth()
+            p = frame.point_from_ned(s.position_ned_m)
+            d = math.hypot(*(p[:2] - last[:2]))
+            bearing_ned = math.atan2(*(frame.point_to_ned(last)[:2] - s.position_ned_m[:2])[::-1])
+            yaw_err = abs((s.yaw_rad - bearing_ned + math.pi) % (2 * math.pi) - math.pi)
+            return d >= hold_m - 0.3 and yaw_err < math.radians(10) and np.linalg.norm(s.velocity_ned_m_s) < 0.3
+
+        assert f.veh.wait(settled, 10.0), "did not settle at the hold distance facing the actor"
+        assert f.veh.mode_name() == "OFFBOARD"
+    finally:
+        f.world.paused.clear()
+    _chasing(f, 10.0)
+
+
+def test_planner_exception_keeps_last_plan_then_holds(flight: Flight) -> None:
+    f = flight
+    _chasing(f)
+    service = f.svc.service
+    t_fault = time.monotonic()
+    f.planner.fail.set()
+    try:
+        assert f.svc.wait_state("no_plan", 3.0 * f.cfg.planner.horizon_s)
+        plan = service.planner_thread.plan
+        # the last valid plan flew until it ran out (its end is in the input clock)
+        assert service.clock.now() >= plan.t_end_s
+        assert f.planner.raised > 0 and service.planner_thread.stats.exceptions > 0
+        assert service.planner_thread.is_alive()
+        assert f.veh.mode_name() == "OFFBOARD"
+        assert all(m == "OFFBOARD" for _, m, _, _ in f.veh.log_since(t_fault))
+    finally:
+        f.planner.fail.clear()
+    _chasing(f, 10.0)
+
+
+def test_planner_stall_withholds_the_watchdog(flight: Flight) -> None:
+    f = flight
+    _chasing(f)
+    service = f.svc.service
+    f.planner.block.set()
+    try:
+        assert f.veh.wait(lambda: not service.healthy()[0], 10.0)
+        assert service.healthy()[1] == "planner thread dead or stalled"
+        f.datagrams()  # drain
+        # while unhealthy, no WATCHDOG=1 arrives (the interval is 0.2 s: 5 would be due in 1 s)
+        assert not f.veh.wait(lambda: "WATCHDOG=1" in f.datagrams(), 1.0)
+    finally:
+        f.planner.block.clear()
+    assert f.veh.wait(lambda: "WATCHDOG=1" in f.datagrams(), 5.0)
+    _chasing(f, 10.0)
+
+
+def test_link_loss_resumes_without_rearming(flight: Flight) -> None:
+    f = flight
+    _chasing(f)
+    t_fault = time.monotonic()
+    n_before = len(f.svc.visited())
+    f.veh.server.kill_link(3.0)
+    assert f.svc.wait_state("link_lost", 5.0)
+    _chasing(f, 20.0)
+    log = f.veh.log_since(t_fault)
+    assert all(armed for _, _, armed, _ in log), "vehicle was disarmed"
+    modes = [m for _, m, _, _ in log]
+    assert "POSCTL" in modes  # PX4's offboard-loss failsafe (COM_OBL_RC_ACT = 0) kicked in meanwhile
+    after = f.svc.visited()[n_before:]
+    assert "link_lost" in after and "arming" not in after and "taking_off" not in after, after
+    assert f.veh.mode_name() == "OFFBOARD"
+
+
+def test_pilot_override_is_never_fought(flight: Flight) -> None:
+    f = flight
+    _chasing(f)
+    service = f.svc.service
+    f.veh.server.pilot_mode_change("POSCTL")
+    assert f.svc.wait_state("pilot_override", 5.0)
+    sent = service.streamer.stats.sent
+    assert not service.streamer.active.is_set()
+    # the service does not take control back by itself
+    assert not f.veh.wait(lambda: f.veh.mode_name() != "POSCTL", 3.0)
+    assert service.streamer.stats.sent == sent
+    assert f.svc.state == "pilot_override"
+    # until the operator asks (SIGUSR1 in production)
+    f.svc.call(service.request_resume)
+    _chasing(f, 10.0)
+    assert f.veh.mode_name() == "OFFBOARD"
+
+
+def test_stop_leaves_offboard_into_hold(flight: Flight) -> None:
+    f = flight
+    _chasing(f)
+    assert f.svc.stop() == 0
+    assert f.svc.visited()[-3:] == ["stopping", "holding", "stopped"]
+    assert f.veh.wait(lambda: f.veh.mode_name() == "AUTO.LOITER", 3.0)
+    grams = f.datagrams()
+    assert any(g.startswith("STOPPING=1") for g in grams), grams
+
+
+def test_harness_comms_helpers_are_loopback_only() -> None:
+    cfg = comms_config("tcp/127.0.0.1:1", listen=True)
+    assert cfg.zenoh.listen_endpoints == ("tcp/127.0.0.1:1",) and not cfg.zenoh.auto_discovery
