@@ -202,9 +202,10 @@ class ServiceThread:
 
         try:
             self.exit_code = asyncio.run(go())
-        except BaseException as e:  # reported to the test
+        except Exception as e:  # reported to the test
             self.error = e
             self._ready.set()
+            raise
 
     def __enter__(self) -> ServiceThread:
         self._thread.start()
