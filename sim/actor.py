@@ -47,8 +47,8 @@ def actor_parts() -> tuple[Primitive, ...]:
 def actor_cloud(n_points: int = 3000, seed: int = 0, parts: tuple[Primitive, ...] | None = None) -> RgbCloud:
     """The appearance cloud P_a (n_points, body frame), uniform by visible area.
 
-    Colours bake the ambient light plus half the diffuse term (the actor turns, so the
-    sun side is not fixed in its body frame)."""
+    Colours bake the sky light and the sun term's mean over headings (the actor turns,
+    so its sunlit side is not fixed in its body frame)."""
     rng = np.random.default_rng([seed, 7])
     return sample_surface(parts if parts is not None else actor_parts(), n_points, rng,
                           ground_z=None, shade_dir=None)

@@ -54,10 +54,15 @@ class Material(IntEnum):
     SHOE = 10
 
 
-# Lighting shared by the cloud colours and the footage camera.
+# Lighting shared by the cloud colours and the footage camera: a bright overcast winter day.
+# shade = AMBIENT + SKY * n_z + DIFFUSE * max(0, n . sun): mostly sky light, so that what
+# the actor looks like depends little on which side the camera sees (the planner's actor
+# cloud cannot know the sun), and detectability is decided by the background.
 SUN_DIR_ENU = np.array([-0.45, -0.55, 0.70]) / np.linalg.norm([-0.45, -0.55, 0.70])
-AMBIENT = 0.62
-DIFFUSE = 0.42
+AMBIENT = 0.80
+SKY = 0.08
+DIFFUSE = 0.10
+MEAN_SUN_TERM = 0.25  # about the mean of max(0, n . sun) over headings, baked into P_a
 
 _EPS_T = 1e-4  # metres: nearest accepted ray parameter (avoids self hits at the eye)
 
@@ -385,14 +390,14 @@ BRICK_COURSE_M = 0.09
 MORTAR_M = 0.015
 
 _BASE = {
-    Material.SNOW_GROUND: (0.90, 0.92, 0.96),
+    Material.SNOW_GROUND: (0.88, 0.90, 0.94),
     Material.SNOW_PILE: (0.93, 0.945, 0.98),
     Material.BRICK: (0.56, 0.25, 0.18),
     Material.ROOF: (0.30, 0.23, 0.21),
     Material.BARK: (0.30, 0.21, 0.15),
     Material.FOLIAGE: (0.11, 0.26, 0.13),
     Material.ROCK: (0.43, 0.43, 0.45),
-    Material.CLOTH_WHITE: (0.94, 0.94, 0.93),
+    Material.CLOTH_WHITE: (0.97, 0.97, 0.96),
     Material.HAIR: (0.22, 0.15, 0.10),
     Material.SKIN: (0.87, 0.67, 0.55),
     Material.SHOE: (0.14, 0.14, 0.16),
@@ -484,10 +489,15 @@ def albedo(
     return base[None, :] * (1.0 + amp * nz)[:, None]
 
 
-def lambert(n_world: np.ndarray, sun_dir: np.ndarray = SUN_DIR_ENU) -> np.ndarray:
-    """(N,) shading factor ambient + diffuse * max(0, n . sun)."""
+def lambert(n_world: np.ndarray, sun_dir: np.ndarray | None = SUN_DIR_ENU) -> np.ndarray:
+    """(N,) shading factor AMBIENT + SKY * n_z + DIFFUSE * max(0, n . sun); with
+    ``sun_dir`` None the sun term is its mean over headings (for a body that turns)."""
+    n = np.asarray(n_world, np.float32)
+    base = np.float32(AMBIENT) + np.float32(SKY) * n[:, 2]
+    if sun_dir is None:
+        return base + np.float32(DIFFUSE * MEAN_SUN_TERM)
     d = np.asarray(sun_dir, dtype=np.float32)
-    return AMBIENT + DIFFUSE * np.maximum(rmul(np.asarray(n_world, np.float32), d), 0.0)
+    return base + np.float32(DIFFUSE) * np.maximum(rmul(n, d), 0.0)
 
 
 def to_rgb8(c: np.ndarray) -> np.ndarray:
@@ -781,8 +791,8 @@ def sample_surface(
     extent : (lo (2,), hi (2,)) xy rectangle for PLANE primitives.
     ground_z : points of non-plane primitives at or below this height are dropped (their
         bottoms rest on the ground); None keeps them.
-    shade_dir : sun direction baked into the colours with :func:`lambert`; None bakes only
-        the ambient + half the diffuse term (a body that turns, e.g. the actor).
+    shade_dir : sun direction baked into the colours with :func:`lambert`; None bakes the
+        sun term's mean over headings (a body that turns, e.g. the actor).
 
     Returns
     -------
@@ -826,10 +836,7 @@ def sample_surface(
             nw = rmul(nl, p.R.T)
             spacing = np.full(len(pw), np.sqrt(vis.sum() / n_points), np.float32)
             col = albedo(p.material, pw.astype(np.float32), nw, spacing, p.tint, pl.astype(np.float32))
-            if shade_dir is not None:
-                col = col * lambert(nw, shade_dir)[:, None]
-            else:
-                col = col * (AMBIENT + 0.5 * DIFFUSE)
+            col = col * lambert(nw, shade_dir)[:, None]
             xyz_parts.append(pw.astype(np.float32))
             rgb_parts.append(to_rgb8(col))
         xyz = np.concatenate(xyz_parts)
