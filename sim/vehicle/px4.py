@@ -355,7 +355,7 @@ class SimVehicle:
         self._armed = False
         self._user_mode = HOLD  # PX4 boots in Hold (AUTO.LOITER)
         self._nav_mode = HOLD
-        self._failsafe = False
+        self._clear_failsafe()
         self._gps_fault = False
         self._gps_fix = False
         self._home: HomePosition | None = None
@@ -630,7 +630,7 @@ class SimVehicle:
         self._landed = False
         self._contact_s = 0.0
         self.controller.reset()
-        self._failsafe = False
+        self._clear_failsafe()
         self._user_mode = HOLD
         self._set_nav_mode(HOLD, "start hovering")
 
@@ -652,7 +652,7 @@ class SimVehicle:
 
     def pilot_mode_change(self, mode: FlightMode) -> None:
         """A mode switch as if from the RC (no ack, always applied, clears a failsafe)."""
-        self._failsafe = False
+        self._clear_failsafe()
         self._user_mode = mode
         self._set_nav_mode(mode, "pilot (RC) mode switch")
 
@@ -689,7 +689,7 @@ class SimVehicle:
         if self._armed and not self._mode_can_run(mode):
             log.info("mode %s rejected: cannot run now", mode)
             return CommandOutcome(MavResult.TEMPORARILY_REJECTED)
-        self._failsafe = False
+        self._clear_failsafe()
         self._user_mode = mode
         self._set_nav_mode(mode, "commanded")
         return CommandOutcome(MavResult.ACCEPTED)
@@ -728,12 +728,17 @@ class SimVehicle:
         self._say(Severity.INFO, why)
         self.controller.reset()
         if self._failsafe:
-            self._failsafe = False
+            self._clear_failsafe()
         if self._nav_mode != self._user_mode:
             self._set_nav_mode(self._user_mode, "disarmed: back to the user's mode")
 
+    def _clear_failsafe(self) -> None:
+        self._failsafe = False
+        self._failsafe_cause: str | None = None
+
     def _failsafe_action(self, reason: str, action: int) -> None:
         self._failsafe = True
+        self._failsafe_cause = "offboard"
         self._say(Severity.CRITICAL, "Failsafe activated")
         log.info("failsafe (%s): action %d", reason, action)
         if action == 7:
@@ -745,6 +750,13 @@ class SimVehicle:
             return
         self._set_nav_mode(_OFFBOARD_LOSS_ACTIONS.get(action, POSCTL), f"failsafe: {reason}")
 
+    def _failsafe_condition_cleared(self) -> bool:
+        if self._failsafe_cause == "offboard":
+            return self._user_mode == OFFBOARD and self.offboard_signal_ok and self._mode_can_run(OFFBOARD)
+        if self._failsafe_cause == "gps":
+            return self._gps_fix and self._mode_can_run(self._user_mode)
+        return False
+
     def _update_commander(self, dt: float) -> None:
         t = self._time_s
         # GPS and home.
@@ -755,6 +767,10 @@ class SimVehicle:
         if not self._armed and not self._ready_reported and not self.arming_check_failures():
             self._ready_reported = True
             self._say(Severity.INFO, "Ready for takeoff!")
+        if self._armed and self._failsafe and self._failsafe_condition_cleared():
+            # PX4's mode fallbacks clear when their condition clears: back to the user's mode.
+            self._clear_failsafe()
+            self._set_nav_mode(self._user_mode, "failsafe condition cleared")
         if self._armed:
             # Offboard loss.
             if self._nav_mode == OFFBOARD and not self.offboard_signal_ok:
@@ -762,6 +778,7 @@ class SimVehicle:
             # GPS loss in a position mode while flying: descend (PX4 falls back to Descend/Land).
             if not self._gps_fix and self._nav_mode in _POSITION_MODES and self._nav_mode != LAND and not self._landed:
                 self._failsafe = True
+                self._failsafe_cause = "gps"
                 self._say(Severity.CRITICAL, "Failsafe activated")
                 self._set_nav_mode(LAND, "failsafe: no global position")
 

@@ -261,12 +261,23 @@ def test_mavsdk_arms_takes_off_follows_offboard_and_falls_back_to_posctl(link):
             server.set_drop("rx", 1.0)
             mode = await _until(tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.POSCTL, 5.0)
             assert mode == MavsdkFlightMode.POSCTL
+            with server.locked() as v:
+                switched_s, mode = v.mode_changes[-1]
+                assert mode == POSCTL and v.failsafe and v.user_mode == OFFBOARD
+                assert 1.0 < switched_s - v.last_offboard_setpoint_s <= 1.0 + 0.01  # COM_OF_LOSS_T, 1 s
+            # The link heals. MAVSDK 4.1 stopped its 20 Hz re-sending when it saw the mode leave
+            # OFFBOARD, so nothing brings OFFBOARD back by itself: the client must set a setpoint
+            # and start offboard again.
+            server.set_drop("rx", 0.0)
+            assert not await off.is_active()
+            await off.set_position_ned(PositionNedYaw(3.0, 2.0, -3.0, 0.0))
+            await asyncio.wait_for(off.start(), 5.0)
+            mode = await _until(tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.OFFBOARD, 5.0)
+            assert mode == MavsdkFlightMode.OFFBOARD
 
     asyncio.run(fly())
     with server.locked() as v:
-        switched_s, mode = v.mode_changes[-1]
-        assert mode == POSCTL and v.failsafe and v.user_mode == OFFBOARD
-        assert 1.0 < switched_s - v.last_offboard_setpoint_s <= 1.0 + 0.01  # COM_OF_LOSS_T, 1 s
+        assert v.mode == OFFBOARD and not v.failsafe
 
 
 def test_mavsdk_arming_refused_without_gps_fix(link):

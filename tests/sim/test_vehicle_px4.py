@@ -196,9 +196,20 @@ def test_offboard_loss_falls_back_to_posctl_after_com_of_loss_t():
     p0 = v.state.position_ned_m
     v.step(5.0)
     assert np.abs(v.state.position_ned_m - p0).max() < 0.1
-    # A fresh stream and an explicit request take OFFBOARD back and clear the failsafe.
+    # PX4's mode fallback clears with its condition: a fresh stream brings OFFBOARD back by itself.
     v.set_offboard_setpoint(OffboardSetpoint(p_ned_m=(0, 0, -5)))
-    assert v.request_mode(OFFBOARD.main).ok and not v.failsafe and v.system_status == 4
+    v.step(0.01)
+    assert v.mode == OFFBOARD and not v.failsafe and v.system_status == 4
+
+
+def test_offboard_loss_then_user_mode_change_is_a_takeover():
+    v = airborne()
+    assert v.run_until(lambda s: s.mode == POSCTL, 3.0)
+    assert v.request_mode(HOLD.main, HOLD.sub).ok
+    assert v.mode == HOLD and v.user_mode == HOLD and not v.failsafe
+    v.set_offboard_setpoint(OffboardSetpoint(p_ned_m=(0, 0, -5)))
+    v.step(0.1)
+    assert v.mode == HOLD  # a returning stream no longer matters: the user chose Hold
 
 
 @pytest.mark.parametrize(("action", "mode"), [(4, LAND), (5, HOLD), (3, RTL)])
