@@ -162,6 +162,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = with_namespace(load_comms_config(args.config), args.namespace)
+    if args.out.exists():
+        log.error("%s exists already; not overwriting", args.out)
+        return 1
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -98,8 +98,12 @@ def replay_bag(
     stop: threading.Event | None = None,
     progress: bool | None = None,
     wall_ns: Callable[[], int] = time.time_ns,
+    wait_subscribers_s: float = 0.0,
 ) -> ReplayStats:
     """Publish the bag's messages at their recorded timing (scaled by ``rate``).
+
+    ``wait_subscribers_s`` > 0 first waits (at most that long) until a subscriber matches
+    each key (or the time is up), so a replay started together with its receiver loses nothing.
 
     Raises
     ------
@@ -134,9 +138,16 @@ def replay_bag(
                 stats.published[key] = 0
                 log.info("replaying %s (%s) on %s", c.topic, c.msgtype, key)
         keys = {c.topic: key_for_topic(cfg, c.topic, remaps) for c in conns}
+        deadline = time.monotonic() + wait_subscribers_s
+        while time.monotonic() < deadline and not all(p.matching_status.matching for p in pubs.values()):
+            if stop.wait(0.05):
+                break
         types = {c.topic: c.msgtype for c in conns}
         t_begin = reader.start_time + int(start_s * 1e9)
-        count = sum(1 for _ in reader.messages(connections=conns, start=t_begin))
+        if start_s <= 0:  # from the metadata; reading a big bag twice is slow
+            count = sum(int(c.msgcount) for c in conns)
+        else:
+            count = sum(1 for _ in reader.messages(connections=conns, start=t_begin))
         while not stop.is_set():
             bar = tqdm(
                 total=count, unit="msg", disable=not progress, desc=f"replay {Path(bag).name}"
@@ -192,6 +203,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([comms] table)")
     parser.add_argument("--namespace", default=None, help="key prefix (overrides the config)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--wait", type=float, default=5.0, help="wait up to N s for a subscriber before starting"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -222,6 +236,7 @@ def main(args: argparse.Namespace) -> int:
                 do_restamp=args.restamp,
                 stop=stop,
                 progress=False if args.no_progress else None,
+                wait_subscribers_s=args.wait,
             )
     except (BagError, SessionError, ValueError) as exc:
         log.error("%s", exc)

@@ -268,3 +268,40 @@ def test_record_cli_closes_the_bag_on_sigint(tmp_path):
     assert recorded, "the recorder saw none of the 40 poses"
     assert {t for t, _, _ in recorded} == {"/target/pose"}
     assert {p for _, _, p in recorded} <= sent
+
+
+def test_replay_waits_for_its_receiver_and_loses_nothing(tmp_path):
+    bag = tmp_path / "bag"
+    ts = codec.typestore()
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cp = w.add_connection("/target/pose", codec.POSE_STAMPED, typestore=ts)
+        cm = w.add_connection("/map/cloud", codec.POINT_CLOUD2, typestore=ts)
+        w.write(cm, int(1e9), codec.encode_cloud(_cloud(100, 4), 1.0, "map"))
+        for i in range(10):
+            sp = StampedPose(1.0 + 0.01 * i, Pose.from_xyz_yaw(np.array([i, 0.0, 0.0])))
+            w.write(cp, int((1.0 + 0.01 * i) * 1e9), codec.encode_pose(sp, "map"))
+    a_cfg, b_cfg = isolated_pair()
+    out = tmp_path / "copy"
+    with open_session(a_cfg) as sa:
+        result = {}
+        th = threading.Thread(
+            target=lambda: result.update(
+                s=replay_bag(sa, a_cfg, bag, progress=False, wait_subscribers_s=TIMEOUT_S)
+            )
+        )
+        th.start()  # the replay is up before its receiver exists
+        with open_session(b_cfg) as sb:
+            stats = RecordStats()
+            stop = threading.Event()
+            rec = threading.Thread(
+                target=record_bag, args=(sb, b_cfg, out), kwargs={"stop": stop, "stats": stats}
+            )
+            rec.start()
+            th.join(TIMEOUT_S)
+            assert wait_for(lambda: sum(stats.messages.values()) >= 11)
+            stop.set()
+            rec.join(TIMEOUT_S)
+    copy, orig = _read_bag(out), _read_bag(bag)
+    for topic in ("/target/pose", "/map/cloud"):  # order across keys is not guaranteed
+        assert [p for t, _, p in copy if t == topic] == [p for t, _, p in orig if t == topic]
+    assert len(copy) == len(orig) == 11

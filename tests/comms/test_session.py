@@ -239,7 +239,9 @@ def test_outputs_cross_zenoh_and_are_rate_limited(pair_cfgs):
         clock[0] += 10.0
         assert out.publish_status({"state": "HOLD", "n": 3})
         assert not out.publish_status({"state": "dropped"})  # same instant: over 1 Hz
-        assert out.publish_status({"state": "HOLD", "n": 3}, force=True)  # transitions always go out
+        assert out.publish_status(
+            {"state": "HOLD", "n": 3}, force=True
+        )  # transitions always go out
         t = np.linspace(0, 4, 5)
         assert out.publish_path(1.0, t, np.column_stack([t, t, t]), np.zeros(5), np.ones((4, 3)))
         assert not out.publish_path(1.0, t, np.column_stack([t, t, t]))
