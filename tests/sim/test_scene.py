@@ -264,3 +264,23 @@ def test_ply_world_uses_user_path_less_default(tmp_path):
     lo, hi = c.bounds()
     pos = w.track.positions_at(np.linspace(0, 60, 50))
     assert np.all(pos[:, :2] >= lo[:2]) and np.all(pos[:, :2] <= hi[:2])
+
+
+def test_ply_big_endian(tmp_path):
+    dt = np.dtype([("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    arr = np.zeros(3, dt)
+    arr["x"], arr["y"], arr["z"] = [1, 2, 3], [4, 5, 6], [7, 8, 9]
+    arr["red"], arr["green"], arr["blue"] = [10, 20, 30], [40, 50, 60], [70, 80, 90]
+    head = ("ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
+            "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    p = tmp_path / "be.ply"
+    p.write_bytes(head.encode() + arr.tobytes())
+    c = read_ply(p)
+    assert np.allclose(c.xyz, [[1, 4, 7], [2, 5, 8], [3, 6, 9]])
+    assert c.rgb[:, 0].tolist() == [10, 20, 30] and c.rgb[:, 2].tolist() == [70, 80, 90]
+
+
+def test_point_density_is_configurable():
+    w = make_world(1, points=50_000, duration_s=30.0)
+    assert len(w.background) == 50_000
+    assert w.track.duration_s == 30.0
