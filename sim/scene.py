@@ -641,19 +641,19 @@ def generate_scene(seed: int = 0) -> Scene:
         ((-17.0, 1.5), 3.0, 2.6, 2.0),
         ((-25.0, 1.0), 2.4, 2.2, 1.8),
     ]
-    for i, (c, a, b, hgt) in enumerate(piles):
-        a *= rng.uniform(0.85, 1.15)
-        b *= rng.uniform(0.85, 1.15)
+    for i, (c, ra, rb, hgt) in enumerate(piles):
+        ra *= rng.uniform(0.85, 1.15)
+        rb *= rng.uniform(0.85, 1.15)
         hgt *= rng.uniform(0.85, 1.15)
         bury = rng.uniform(0.3, 0.7)
         cz = -bury
         cc = hgt + bury
         # ground footprint radius of the buried ellipsoid
-        foot = max(a, b) * np.sqrt(max(1 - (bury / cc) ** 2, 0.0))
+        foot = max(ra, rb) * np.sqrt(max(1 - (bury / cc) ** 2, 0.0))
         cxy = _push_clear(np.asarray(c) + jit(0.8), foot, route, 1.3)
         prims.append(
             Primitive(Kind.ELLIPSOID, Material.SNOW_PILE, np.array([cxy[0], cxy[1], cz]),
-                      _rot_z(float(rng.uniform(0, np.pi))), np.array([a, b, cc]),
+                      _rot_z(float(rng.uniform(0, np.pi))), np.array([ra, rb, cc]),
                       tint=float(rng.uniform(-1, 1)), name=f"pile{i}")
         )
     # Spruce trees: trunk cylinder + dark green cone.

@@ -208,6 +208,6 @@ def write_npz(path: str | Path, cloud: RgbCloud, *, actor_path_enu_m: np.ndarray
         arrays["seed"] = np.array(int(seed))
     try:
         with open(Path(path), "wb") as f:  # a file object: numpy adds no ".npz" suffix
-            np.savez_compressed(f, **arrays)
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
     except OSError as exc:
         raise SceneFileError(f"{path}: cannot write: {exc}") from exc
