@@ -13,6 +13,7 @@ import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.action import ActionError, ActionResult
 from mavsdk.plugins.offboard import PositionNedYaw
@@ -280,7 +281,7 @@ def test_mavsdk_arms_takes_off_follows_offboard_and_falls_back_to_posctl(link):
         assert v.mode == OFFBOARD and not v.failsafe
 
 
-def test_mavsdk_arming_refused_without_gps_fix(link):
+def test_mavsdk_arming_refused_without_gps_fix_and_params_round_trip(link):
     server, client_port = link
     server.set_gps_fix(False)
 
@@ -294,9 +295,15 @@ def test_mavsdk_arming_refused_without_gps_fix(link):
                 await asyncio.wait_for(act.arm(), 5.0)
             assert err.value.result == ActionResult.COMMAND_DENIED
             assert not await tel.armed()
-            # The offboard-start path without a setpoint fails inside MAVSDK already.
             with server.locked() as v:
                 assert v.mode == HOLD and not v.armed
+            # MAVSDK's parameter plugin against the bytewise-integer parameter protocol.
+            param = ParamAsync(system)
+            assert await asyncio.wait_for(param.get_param_float("COM_OF_LOSS_T"), 5.0) == pytest.approx(1.0)
+            await asyncio.wait_for(param.set_param_int("COM_OBL_RC_ACT", 4), 5.0)
+            assert await asyncio.wait_for(param.get_param_int("COM_OBL_RC_ACT"), 5.0) == 4
+            with server.locked() as v:
+                assert v.params["COM_OBL_RC_ACT"] == 4.0
 
     asyncio.run(attempt())
 
@@ -305,3 +312,45 @@ def test_mission_list_is_empty_so_ground_stations_stop_asking(peer):
     peer.send(peer.mav.mission_request_list_encode(1, 1, 0))
     count = peer.recv("MISSION_COUNT")
     assert count is not None and count.count == 0 and count.target_system == 255
+
+
+def test_fixed_delay_holds_datagrams_back_then_delivers(link, peer):
+    server, _ = link
+    server.set_delay("rx", 0.5)
+    peer.send(peer.mav.ping_encode(42, 9, 0, 0))
+    # The request sits in the vehicle's delay queue for 0.5 s: no reply in the first 0.3 s ...
+    assert peer.recv("PING", timeout_s=0.3, cond=lambda m: m.seq == 9) is None
+    # ... and it is delivered afterwards, not lost.
+    assert peer.recv("PING", timeout_s=3.0, cond=lambda m: m.seq == 9) is not None
+    assert server.faults.delayed["rx"] >= 1 and server.faults.dropped["rx"] == 0
+
+
+def test_cli_runs_until_sigterm_and_serves_control_port():
+    import signal
+    import subprocess
+    import sys
+
+    client_port, control_port = free_udp_port(), free_udp_port()
+    peer = RawPeer(client_port, 0)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "darhp.cli", "sim", "vehicle", "--bind-host", "127.0.0.1", "--bind-port", "0",
+         "--target", f"127.0.0.1:{client_port}", "--control-port", str(control_port), "--param", "COM_OBL_RC_ACT=5"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    try:
+        hb = peer.recv("HEARTBEAT", timeout_s=20.0)
+        assert hb is not None and hb.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(5.0)
+            s.sendto(b"status", ("127.0.0.1", control_port))
+            reply = s.recv(65535).decode()
+        assert reply.startswith("ok ") and '"mode": "AUTO.LOITER"' in reply
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=10.0)
+        assert proc.returncode == 0
+        assert b"simulated PX4 quadrotor on udp 127.0.0.1:" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        peer.close()
