@@ -58,6 +58,23 @@ def test_jerk_integral_matches_quadrature():
     assert traj.jerk_integral() == pytest.approx(numeric, rel=1e-7)
 
 
+def test_single_segment_from_rest_has_the_closed_form_answer():
+    """From rest on [0, 1] with a free end, the natural conditions x'''(1) = x''''(1) = 0 give
+    x = p (10 tau^3 - 5 tau^4 + tau^5) / 6, jerk 10 p (1 - tau)^2 and jerk integral 20 p^2; so
+    p = rho w / (20 + rho) and the cost is 20 rho / (20 + rho) w^2 per axis."""
+    rho = 100.0
+    w = np.array([[1.0, -2.0, 0.5]])
+    res = smooth(np.array([0.0, 1.0]), w, np.zeros(3), np.zeros(3), np.zeros(3), rho=rho, eps_abs=1e-11)
+    p = rho * w[0] / (20.0 + rho)
+    tr = res.trajectory
+    np.testing.assert_allclose(tr.position(1.0), p, atol=1e-8)
+    tau = np.linspace(0.0, 0.999, 7)
+    np.testing.assert_allclose(tr.jerk(tau), 10 * np.outer((1 - tau) ** 2, p), atol=1e-6)
+    np.testing.assert_allclose(tr.coefficients[0, 3:, :], np.outer([10 / 6, -5 / 6, 1 / 6], p), atol=1e-7)
+    assert tr.jerk_integral() == pytest.approx(20 * np.sum(p**2), rel=1e-8)
+    assert res.cost == pytest.approx(20 * rho / (20 + rho) * np.sum(w**2), rel=1e-8)
+
+
 # ---------------------------------------------------------------- independent KKT solve
 
 
