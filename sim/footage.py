@@ -113,7 +113,7 @@ def estimate_normals(xyz: np.ndarray, voxel_m: float = 0.5) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _splat(xyz, rgb, spacing, normals, eye, R, intr, sun, zbuf, cbuf):  # pragma: no cover
+def _splat(xyz, rgb, spacing, normals, eye, R, intr, sun, zbuf, cbuf, sbuf):  # pragma: no cover
     """Project, relief-shade and z-buffer every point as a disk (compiled loop).
 
     xyz (N, 3) world points; R (3, 3) camera -> world (columns = camera axes in ENU);
@@ -153,6 +153,7 @@ def _splat(xyz, rgb, spacing, normals, eye, R, intr, sun, zbuf, cbuf):  # pragma
                 dx = xx + 0.5 - u
                 if dx * dx + dy * dy <= r2 and z < zbuf[yy, xx]:
                     zbuf[yy, xx] = z
+                    sbuf[yy, xx] = spacing[i]
                     cbuf[yy, xx, 0] = cr
                     cbuf[yy, xx, 1] = cg
                     cbuf[yy, xx, 2] = cb
@@ -244,9 +245,15 @@ class FootageCamera:
         n_static = len(prims)
         prims += [p.transformed(pose) for p in scene.actor_parts]
         splat_rgb = None
+        splat_t = None
         if scene.points is not None:
-            splat_rgb = self._splat_points(scene.points, cam_pose, tbuf)
+            splat_rgb, spacing = self._splat_points(scene.points, cam_pose, tbuf)
             ids[np.isfinite(tbuf)] = -2
+            # A disk stands for a patch of surface one spacing wide but is drawn at its
+            # centre's depth; a primitive (the actor) wins unless it is more than one
+            # spacing behind, so the ground's disks do not swallow the feet.
+            splat_t = tbuf.copy()
+            tbuf += spacing
         for i, prim in enumerate(prims):
             rect = self._rect(prim, cam_pose)
             if rect is None:
@@ -265,6 +272,9 @@ class FootageCamera:
             if np.any(closer):
                 sub_t[closer] = t[closer]
                 ids[r0:r1, c0:c1][closer] = i
+        if splat_t is not None:
+            still = ids == -2
+            tbuf[still] = splat_t[still]
         color = self._shade(prims, ids, tbuf, dirs, eye, splat_rgb)
         if self.noise_std > 0:
             g = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0x7FFFFFFFFFFFFFFF])
@@ -314,8 +324,10 @@ class FootageCamera:
             flat_out[idx] = col * (1 - fog) + SKY_HORIZON * fog
         return out
 
-    def _splat_points(self, cloud: RgbCloud, cam_pose: CameraPose, tbuf: np.ndarray) -> np.ndarray:
-        """Splat a point scene into ``tbuf`` (ray distance, in place); returns rgb float."""
+    def _splat_points(self, cloud: RgbCloud, cam_pose: CameraPose,
+                      tbuf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Splat a point scene into ``tbuf`` (ray distance, in place); returns (rgb float
+        (H, W, 3), spacing (H, W) of the point drawn at each pixel, 0 where none)."""
         H, W = tbuf.shape
         if self._spacing_cache is None or self._spacing_cache[0] is not cloud:
             self._spacing_cache = (cloud, estimate_spacing(cloud.xyz), estimate_normals(cloud.xyz))
@@ -324,11 +336,12 @@ class FootageCamera:
         intr = np.array([cam_.fx, cam_.fy, cam_.cx, cam_.cy, NEAR_M, 0.6, 12.0, 1.0], np.float64)
         zbuf = np.full((H, W), np.inf, np.float32)
         cbuf = np.zeros((H, W, 3), np.float32)
+        sbuf = np.zeros((H, W), np.float32)
         _splat(cloud.xyz, cloud.rgb, spacing, normals, cam_pose.eye_enu_m, cam_pose.R_world_cam,
-               intr, SUN_DIR_ENU, zbuf, cbuf)
+               intr, SUN_DIR_ENU, zbuf, cbuf, sbuf)
         col = cbuf / np.float32(255.0)
-        tbuf[...] = np.minimum(tbuf, zbuf / self._dirs_cam[..., 2])
-        return col
+        tbuf[...] = zbuf / self._dirs_cam[..., 2]
+        return col, sbuf
 
 
 

@@ -222,3 +222,23 @@ def test_footage_does_not_use_the_planner_renderer():
                 assert node.module is None or "render" not in node.module, (name, node.module)
             if isinstance(node, ast.Import):
                 assert all("render" not in a.name for a in node.names), name
+
+
+def test_saved_point_scene_renders_like_the_primitive_scene(tmp_path, world0, cam):
+    """The NPZ of a world, splatted, shows the same actor box as the ray-cast original
+    (the actor is ray cast in both; within 1 px where no object occludes it) and mostly
+    the same colours around it (mean absolute difference < 12 grey levels)."""
+    from sim.world import load_world, save_world
+
+    p = tmp_path / "w.npz"
+    save_world(world0, p)
+    wl = load_world(p)
+    for t, off in [(5.0, (0, -5, 1.5)), (20.0, (4, 3, 2.0))]:
+        cp, _ = _look(world0, t, off)
+        a, b = cam.render(world0, cp, t), cam.render(wl, cp, t)
+        assert a.actor_box is not None and b.actor_box is not None
+        assert np.abs(np.subtract(a.actor_box, b.actor_box)).max() <= 1
+        both = np.isfinite(a.depth_m) & np.isfinite(b.depth_m)
+        assert both.mean() > 0.4
+        diff = np.abs(a.rgb.astype(int) - b.rgb.astype(int))[both].mean()
+        assert diff < 12.0, diff
