@@ -241,6 +241,16 @@ def test_unreachable_viewpoints_keep_the_previous_plan():
     assert not res2.replanned and res2.error is not None
 
 
+def test_catch_up_when_the_previous_plan_has_expired():
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    first = rhp.step(history(0.0), 0.0, START).plan
+    assert first is not None
+    # 10 s later (the plan ended at 4 s) the actor is 40 m away: no point keeping the old plan
+    res = rhp.step(history(10.0, p0=(40.0, 0.0, 0.0)), 10.0, on_plan(first, 10.0))
+    assert res.replanned and res.error is None and "catch-up" in res.reason
+    assert res.plan is not None and res.plan.t0_s == 10.0
+
+
 def test_qp_failure_keeps_the_previous_plan(monkeypatch):
     import planner.rhp as rhp_mod
 
