@@ -26,16 +26,18 @@ _ACTOR = 2
 
 
 @njit(cache=True, error_model="numpy")
-def knn_spacing(xyz, cell_m, k, cap_m):  # pragma: no cover - compiled
-    """Local surface point spacing (P,) of every point of ``xyz`` (P, 3).
+def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
+    """Local surface point spacing (P,) float32 of the points of ``xyz`` (P, 3) where
+    ``query`` (P,) bool is set (NaN elsewhere).
 
     For points sampled on a surface with spacing s, the k-th nearest neighbour lies at
     about r_k = s * sqrt(k / pi); we return r_k / sqrt(k / pi), searching the 27 grid cells
-    of edge ``cell_m`` around each point, and ``cap_m`` when fewer than k neighbours lie
-    within ``cell_m``.
+    of edge ``cell_m`` around each point, and -1 when fewer than k neighbours lie within
+    ``cell_m`` (the caller retries those with a larger cell). Points are visited cell by
+    cell so the 27 neighbour cells are looked up once per occupied cell.
     """
     n = xyz.shape[0]
-    out = np.empty(n, np.float32)
+    out = np.full(n, np.nan, np.float32)
     if n == 0:
         return out
     inv = 1.0 / cell_m
@@ -63,41 +65,74 @@ def knn_spacing(xyz, cell_m, k, cap_m):  # pragma: no cover - compiled
         keys[i] = (ix[i] * sy + iy[i]) * sz + iz[i]
     order = np.argsort(keys)
     sk = keys[order]
+    # occupied cells: unique keys and the start of each run in sorted order
+    n_cells = 1
+    for m in range(1, n):
+        if sk[m] != sk[m - 1]:
+            n_cells += 1
+    ukeys = np.empty(n_cells, np.int64)
+    starts = np.empty(n_cells + 1, np.int64)
+    ukeys[0] = sk[0]
+    starts[0] = 0
+    c = 0
+    for m in range(1, n):
+        if sk[m] != sk[m - 1]:
+            c += 1
+            ukeys[c] = sk[m]
+            starts[c] = m
+    starts[n_cells] = n
     best = np.empty(k, np.float64)
+    lo = np.empty(27, np.int64)
+    hi = np.empty(27, np.int64)
     scale = 1.0 / math.sqrt(k / math.pi)
     cell2 = cell_m * cell_m
-    for i in range(n):
-        for j in range(k):
-            best[j] = np.inf
-        px = xyz[i, 0]
-        py = xyz[i, 1]
-        pz = xyz[i, 2]
+    for c in range(n_cells):
+        any_query = False
+        for m in range(starts[c], starts[c + 1]):
+            if query[order[m]]:
+                any_query = True
+                break
+        if not any_query:
+            continue
+        i0 = order[starts[c]]
+        t = 0
         for ox in range(-1, 2):
             for oy in range(-1, 2):
                 for oz in range(-1, 2):
-                    key = ((ix[i] + ox) * sy + (iy[i] + oy)) * sz + (iz[i] + oz)
-                    lo = np.searchsorted(sk, key)
-                    m = lo
-                    while m < n and sk[m] == key:
-                        q = order[m]
-                        m += 1
-                        if q == i:
-                            continue
-                        dx = xyz[q, 0] - px
-                        dy = xyz[q, 1] - py
-                        dz = xyz[q, 2] - pz
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 < best[k - 1]:
-                            t = k - 1
-                            while t > 0 and best[t - 1] > d2:
-                                best[t] = best[t - 1]
-                                t -= 1
-                            best[t] = d2
-        if best[k - 1] > cell2:
-            out[i] = cap_m
-        else:
-            s = math.sqrt(best[k - 1]) * scale
-            out[i] = min(s, cap_m)
+                    key = ((ix[i0] + ox) * sy + (iy[i0] + oy)) * sz + (iz[i0] + oz)
+                    j = np.searchsorted(ukeys, key)
+                    if j < n_cells and ukeys[j] == key:
+                        lo[t] = starts[j]
+                        hi[t] = starts[j + 1]
+                        t += 1
+        for m in range(starts[c], starts[c + 1]):
+            i = order[m]
+            if not query[i]:
+                continue
+            for j in range(k):
+                best[j] = np.inf
+            px = xyz[i, 0]
+            py = xyz[i, 1]
+            pz = xyz[i, 2]
+            for r in range(t):
+                for mm in range(lo[r], hi[r]):
+                    q = order[mm]
+                    if q == i:
+                        continue
+                    dx = xyz[q, 0] - px
+                    dy = xyz[q, 1] - py
+                    dz = xyz[q, 2] - pz
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < best[k - 1]:
+                        u = k - 1
+                        while u > 0 and best[u - 1] > d2:
+                            best[u] = best[u - 1]
+                            u -= 1
+                        best[u] = d2
+            if best[k - 1] > cell2:
+                out[i] = -1.0
+            else:
+                out[i] = math.sqrt(best[k - 1]) * scale
     return out
 
 

@@ -189,16 +189,49 @@ class RenderedView:
         return self.label != LABEL_EMPTY
 
 
-def splat_radii(xyz: np.ndarray, *, splat_scale: float, knn_k: int, max_spacing_m: float) -> np.ndarray:
+def splat_radii(
+    xyz: np.ndarray, *, splat_scale: float, knn_k: int, max_spacing_m: float, min_spacing_m: float = 0.0
+) -> np.ndarray:
     """Splat radius (P,) float32 metres of each point of ``xyz`` (P, 3) float32:
-    ``0.5 * splat_scale * spacing`` with the spacing estimated from the k-th neighbour and
-    capped at ``max_spacing_m``."""
+    ``0.5 * splat_scale * spacing``, the spacing estimated from the k-th neighbour and
+    capped at ``max_spacing_m``. The search first uses cells of 4 * ``min_spacing_m`` (the
+    voxel of a downsampled cloud) and retries only the points it could not settle with
+    cells of ``max_spacing_m``; the result is the same as one search with the large cell."""
     pts = np.ascontiguousarray(xyz, dtype=np.float32)
-    if len(pts) <= knn_k:
-        spacing = np.full(len(pts), max_spacing_m, np.float32)
-    else:
-        spacing = _k.knn_spacing(pts, float(max_spacing_m), int(knn_k), float(max_spacing_m))
+    spacing = np.full(len(pts), max_spacing_m, np.float32)
+    if len(pts) > knn_k:
+        todo = np.ones(len(pts), bool)
+        small = 4.0 * min_spacing_m
+        cells = [small, max_spacing_m] if 0 < small < max_spacing_m else [max_spacing_m]
+        for cell in cells:
+            s = _k.knn_spacing(pts, todo, float(cell), int(knn_k))
+            done = todo & (s >= 0)
+            spacing[done] = np.minimum(s[done], max_spacing_m)
+            todo &= ~done
+            if not todo.any():
+                break
     return (0.5 * splat_scale * spacing).astype(np.float32)
+
+
+def voxel_downsample(cloud: RgbCloud, voxel_m: float) -> RgbCloud:
+    """``RgbCloud.voxel_downsample`` (centroid and mean colour per voxel, the same voxel
+    grid) computed with ``np.bincount`` instead of ``np.add.at`` (several times faster on
+    large maps)."""
+    if not (voxel_m > 0 and np.isfinite(voxel_m)):
+        raise InputError(f"voxel size must be positive and finite, got {voxel_m}")
+    keys = np.floor(cloud.xyz / np.float32(voxel_m)).astype(np.int64)
+    keys -= keys.min(axis=0)
+    if np.any(keys.max(axis=0) >= 1 << 21):
+        raise InputError(f"cloud too extended for voxel {voxel_m} m (over 2^21 voxels per axis)")
+    flat = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    m = counts.shape[0]
+    xyz = np.column_stack([np.bincount(inv, weights=cloud.xyz[:, j], minlength=m) for j in range(3)])
+    rgb = np.column_stack([np.bincount(inv, weights=cloud.rgb[:, j], minlength=m) for j in range(3)])
+    xyz /= counts[:, None]
+    rgb = np.rint(rgb / counts[:, None])
+    return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
 
 
 def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackground:
@@ -216,7 +249,7 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
     cur = cloud
     for lv in range(params.n_lod_levels):
         voxel = params.base_voxel_m * 2.0**lv
-        cur = cur.voxel_downsample(voxel)
+        cur = voxel_downsample(cur, voxel)
         levels.append(cur)
         voxels.append(voxel)
     radii = [
@@ -225,12 +258,16 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
             splat_scale=params.splat_scale,
             knn_k=params.knn_k,
             max_spacing_m=max(params.max_point_spacing_m, 2.0 * v),
+            min_spacing_m=v,
         )
         for c, v in zip(levels, voxels)
     ]
     all_xyz = np.concatenate([c.xyz for c in levels])
     keys = np.floor(all_xyz / np.float32(params.block_m)).astype(np.int64)
-    _, block_id = np.unique(keys, axis=0, return_inverse=True)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, block_id = np.unique(flat, return_inverse=True)
     block_id = block_id.reshape(-1)
     n_blocks = int(block_id.max()) + 1
     xyz_parts, rgb_parts, rad_parts = [], [], []
@@ -249,16 +286,20 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
     xyz = np.ascontiguousarray(np.concatenate(xyz_parts))
     rgb = np.ascontiguousarray(np.concatenate(rgb_parts))
     rad = np.ascontiguousarray(np.concatenate(rad_parts))
-    # block ids of the reordered points
-    sorted_ids = np.concatenate(
-        [np.repeat(np.arange(n_blocks), np.diff(offsets[lv])) for lv in range(len(levels))]
-    )
+    # per-block bounds and largest radius, level by level over the block-sorted runs
     box_min = np.full((n_blocks, 3), np.inf)
     box_max = np.full((n_blocks, 3), -np.inf)
     pad = np.zeros(n_blocks)
-    np.minimum.at(box_min, sorted_ids, xyz.astype(np.float64))
-    np.maximum.at(box_max, sorted_ids, xyz.astype(np.float64))
-    np.maximum.at(pad, sorted_ids, rad.astype(np.float64))
+    for lv in range(len(levels)):
+        counts = np.diff(offsets[lv])
+        nonempty = np.nonzero(counts)[0]
+        starts = offsets[lv, nonempty]
+        seg_xyz = xyz[offsets[lv, 0] : offsets[lv, -1]].astype(np.float64)
+        seg_rad = rad[offsets[lv, 0] : offsets[lv, -1]].astype(np.float64)
+        rel = starts - offsets[lv, 0]
+        box_min[nonempty] = np.minimum(box_min[nonempty], np.minimum.reduceat(seg_xyz, rel, axis=0))
+        box_max[nonempty] = np.maximum(box_max[nonempty], np.maximum.reduceat(seg_xyz, rel, axis=0))
+        pad[nonempty] = np.maximum(pad[nonempty], np.maximum.reduceat(seg_rad, rel))
     for a in (xyz, rgb, rad, offsets, box_min, box_max, pad):
         a.flags.writeable = False
     lvox = np.array(voxels, dtype=np.float64)
@@ -270,12 +311,13 @@ def prepare_actor(cloud: RgbCloud, params: RenderParams) -> tuple[np.ndarray, np
     """The actor's points as the renderer draws them: (xyz (P, 3) float32, rgb (P, 3)
     uint8, radius_m (P,) float32), downsampled to ``actor_voxel_m`` when that is > 0.
     Radii do not depend on the frame, so a body-frame result can be transformed later."""
-    c = cloud.voxel_downsample(params.actor_voxel_m) if params.actor_voxel_m > 0 else cloud
+    c = voxel_downsample(cloud, params.actor_voxel_m) if params.actor_voxel_m > 0 else cloud
     rad = splat_radii(
         c.xyz,
         splat_scale=params.splat_scale,
         knn_k=params.knn_k,
         max_spacing_m=params.actor_max_spacing_m,
+        min_spacing_m=params.actor_voxel_m,
     )
     return np.ascontiguousarray(c.xyz), np.ascontiguousarray(c.rgb), rad
 

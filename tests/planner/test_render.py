@@ -19,6 +19,7 @@ from planner.render import (
     prepare_background,
     render_view,
     select_blocks_numpy,
+    voxel_downsample,
 )
 
 CAM = PinholeCamera(64, 48)
@@ -203,3 +204,12 @@ def test_bad_inputs_raise():
     bg = prepare_background(RgbCloud(np.ones((4, 3), np.float32), np.zeros((4, 3), np.uint8)), RenderParams())
     with pytest.raises(InputError, match="backend"):
         render_view(CAM, CameraPose.from_yaw_pitch(np.zeros(3), 0.0), bg, None, backend="gl")  # type: ignore[arg-type]
+
+
+def test_fast_voxel_downsample_equals_the_cloud_method():
+    rng = np.random.default_rng(9)
+    cloud = RgbCloud(rng.uniform(-5, 5, (20_000, 3)).astype(np.float32), rng.integers(0, 256, (20_000, 3)))
+    for voxel in (0.1, 0.7):
+        a, b = voxel_downsample(cloud, voxel), cloud.voxel_downsample(voxel)
+        np.testing.assert_allclose(a.xyz, b.xyz, rtol=0, atol=1e-6)  # float32 rounding of the same sums
+        assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max() <= 1  # rint of equal means (ties)
