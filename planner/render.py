@@ -229,7 +229,7 @@ def voxel_downsample(cloud: RgbCloud, voxel_m: float) -> RgbCloud:
     m = counts.shape[0]
     xyz = np.column_stack([np.bincount(inv, weights=cloud.xyz[:, j], minlength=m) for j in range(3)])
     rgb = np.column_stack([np.bincount(inv, weights=cloud.rgb[:, j], minlength=m) for j in range(3)])
-    xyz /= counts[:, None]
+    xyz = xyz / counts[:, None]
     rgb = np.rint(rgb / counts[:, None])
     return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
 
