@@ -1,12 +1,14 @@
 """The actor: its figure (primitives and appearance cloud), its walk and its observations.
 
 Body frame: origin at the feet on the ground, x forward (walking direction), y left, z up,
-metres. The figure is rigid (no limb animation); its pose is a yaw about z plus a position.
+metres. The appearance cloud P_a is the figure standing; the footage camera can show it
+mid-stride (legs and arms swinging with the walked distance, :func:`posed_parts`). The
+pose is a yaw about z plus a position.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -42,6 +44,58 @@ def actor_parts() -> tuple[Primitive, ...]:
     parts.append(P(K.ELLIPSOID, M.HAIR, np.array([-0.025, 0.0, 1.665]),
                    size_m=np.array([0.1, 0.092, 0.085]), name="hair"))
     return tuple(parts)
+
+
+STRIDE_M = 1.4  # walked distance per full gait cycle (two steps)
+LEG_SWING_RAD = 0.32  # hip swing amplitude at full speed (about 18 degrees)
+ARM_SWING_RAD = 0.25
+HIP_Z_M = 0.9
+SHOULDER_Z_M = 1.42
+_LIMBS = {  # part name -> (pivot (x, y, z) in the body frame, swing sign, arm?)
+    "leg_l": ((0.0, 0.1, HIP_Z_M), 1.0, False),
+    "shoe_l": ((0.0, 0.1, HIP_Z_M), 1.0, False),
+    "leg_r": ((0.0, -0.1, HIP_Z_M), -1.0, False),
+    "shoe_r": ((0.0, -0.1, HIP_Z_M), -1.0, False),
+    "arm_l": ((0.0, 0.29, SHOULDER_Z_M), -1.0, True),
+    "hand_l": ((0.0, 0.29, SHOULDER_Z_M), -1.0, True),
+    "arm_r": ((0.0, -0.29, SHOULDER_Z_M), 1.0, True),
+    "hand_r": ((0.0, -0.29, SHOULDER_Z_M), 1.0, True),
+}
+
+
+def _rot_y(a_rad: float) -> np.ndarray:
+    c, s = np.cos(a_rad), np.sin(a_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def posed_parts(parts: tuple[Primitive, ...], phase_rad: float, amount: float) -> tuple[Primitive, ...]:
+    """The figure mid-stride: legs swing about the hips and arms about the shoulders
+    (opposite to the leg on their side) by ``amount`` (0 standing .. 1 full speed) times
+    the swing amplitudes, ``sin(phase_rad)``; the body is then moved down so the lowest
+    shoe corner touches the ground (z = 0). Parts without a limb name are unchanged. Body frame in and out."""
+    amount = float(np.clip(amount, 0.0, 1.0))
+    if amount == 0.0:
+        return parts
+    swing = np.sin(phase_rad)
+    theta_leg = LEG_SWING_RAD * amount * swing
+    out = []
+    for p in parts:
+        limb = _LIMBS.get(p.name)
+        if limb is None:
+            out.append(p)
+            continue
+        pivot, sign, arm = limb
+        Ry = _rot_y(sign * (ARM_SWING_RAD * amount * swing if arm else theta_leg))
+        piv = np.asarray(pivot)
+        out.append(replace(p, center_m=piv + Ry @ (p.center_m - piv), R=Ry @ p.R))
+    # lower the body until the lowest shoe corner touches the ground again
+    unit = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    lows = [float(((unit * p.size_m) @ p.R.T + p.center_m)[:, 2].min())
+            for p in out if p.name.startswith("shoe") and p.kind == Kind.BOX]
+    if not lows:
+        return tuple(out)
+    dz = np.array([0.0, 0.0, min(lows)])
+    return tuple(replace(p, center_m=p.center_m - dz) for p in out)
 
 
 def actor_cloud(n_points: int = 3000, seed: int = 0, parts: tuple[Primitive, ...] | None = None) -> RgbCloud:
@@ -232,6 +286,12 @@ class ActorTrack:
         p = self.positions_at(np.array([float(t_s)]))[0]
         yaw = float(self.yaws_at(np.array([float(t_s)]))[0])
         return Pose.from_xyz_yaw(p, yaw)
+
+    def gait_at(self, t_s: float) -> tuple[float, float]:
+        """(gait phase rad = 2 pi x walked distance / STRIDE_M, swing amount = speed /
+        max speed in [0, 1]) at t_s, for :func:`posed_parts`."""
+        s = float(self.arc_length_at(float(t_s)))
+        return 2 * np.pi * s / STRIDE_M, float(self.speed_at(float(t_s))) / self.max_speed_m_s
 
     def velocity_at(self, t_s: float) -> np.ndarray:
         """(3,) true ENU velocity (m/s) at t_s."""

@@ -30,6 +30,7 @@ import numpy as np
 from planner.camera import CameraPose, PinholeCamera
 from planner.cloud import RgbCloud
 
+from .actor import posed_parts
 from .scene import (
     SUN_DIR_ENU,
     Kind,
@@ -169,10 +170,14 @@ class FootageCamera:
     noise_std : Gaussian sensor noise, grey levels (0 disables).
     seed : noise seed; frame noise is drawn from ``default_rng([seed, round(t_s * 1e6)])``.
     haze_m : distance at which haze reaches 63 % (1 - 1/e) of the horizon colour.
+    animate : show the actor mid-stride (limbs swinging with the walked distance, see
+        ``sim.actor.posed_parts``); False renders the rigid standing figure.
     """
 
     def __init__(self, width_px: int = 320, height_px: int = 240, hfov_deg: float = 120.0, *,
-                 noise_std: float = 2.0, seed: int = 0, haze_m: float = 250.0) -> None:
+                 noise_std: float = 2.0, seed: int = 0, haze_m: float = 250.0,
+                 animate: bool = True) -> None:
+        self.animate = bool(animate)
         self.camera = PinholeCamera(int(width_px), int(height_px), float(np.deg2rad(hfov_deg)))
         self.noise_std = float(noise_std)
         self.seed = int(seed)
@@ -243,7 +248,11 @@ class FootageCamera:
         pose = world.track.pose_at(float(t_s))
         prims = list(scene.primitives)
         n_static = len(prims)
-        prims += [p.transformed(pose) for p in scene.actor_parts]
+        parts = scene.actor_parts
+        if self.animate:
+            phase, amount = world.track.gait_at(float(t_s))
+            parts = posed_parts(parts, phase, amount)
+        prims += [p.transformed(pose) for p in parts]
         splat_rgb = None
         splat_t = None
         if scene.points is not None:

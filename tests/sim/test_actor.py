@@ -150,3 +150,37 @@ def test_observe_rate_latency_and_window(track):
         ObservationModel(dropout_prob=1.0)
     with pytest.raises(SceneError, match="rate_hz"):
         ObservationModel(rate_hz=0.0)
+
+
+def _lowest_z(parts) -> float:
+    z = []
+    for p in parts:
+        if p.name.startswith("shoe"):
+            corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * p.size_m
+            z.append((corners @ p.R.T + p.center_m)[:, 2].min())
+    return float(min(z))
+
+
+def test_gait_swings_limbs_and_keeps_feet_on_the_ground():
+    from sim.actor import posed_parts
+
+    rest = actor_parts()
+    assert posed_parts(rest, 1.0, 0.0) is rest  # standing still: the rest pose
+    assert _lowest_z(rest) == pytest.approx(0.0, abs=1e-9)
+    x_shoe = []
+    for ph in np.linspace(0, 2 * np.pi, 9):
+        p = posed_parts(rest, ph, 1.0)
+        # the lowest shoe corner stays on the ground (the body drops as the legs open)
+        assert _lowest_z(p) == pytest.approx(0.0, abs=1e-9)
+        x_shoe.append(next(q.center_m[0] for q in p if q.name == "shoe_l"))
+        for q in p:  # rotations stay rotations
+            assert np.allclose(q.R @ q.R.T, np.eye(3), atol=1e-9)
+    assert max(x_shoe) - min(x_shoe) > 0.4  # a real stride (about 2 x 0.86 m x sin 18 deg)
+    # the gait follows the walked distance: one cycle per 1.4 m
+    route = np.column_stack([DEFAULT_ROUTE_XY, np.zeros(len(DEFAULT_ROUTE_XY))])
+    tr = ActorTrack(route, duration_s=60.0)
+    ph0, a0 = tr.gait_at(0.0)
+    ph1, a1 = tr.gait_at(30.0)
+    assert ph0 == 0.0 and a0 == 0.0
+    assert ph1 == pytest.approx(2 * np.pi * tr.arc_length_at(30.0) / 1.4)
+    assert 0.5 < a1 <= 1.0
