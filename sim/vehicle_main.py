@@ -15,7 +15,7 @@ from sim.vehicle.dynamics import WindParams
 from sim.vehicle.errors import VehicleConfigError
 from sim.vehicle.mavlink_server import MavlinkServer
 from sim.vehicle.params import SPECS
-from sim.vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT, SimVehicle, VehicleConfig
+from sim.vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT, EstimatorParams, SimVehicle, VehicleConfig
 
 log = logging.getLogger("sim.vehicle.main")
 
@@ -60,7 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="N,E,D", help="mean wind, NED m/s")
     parser.add_argument("--gust-std", type=float, default=0.0, help="gust standard deviation (m/s)")
     parser.add_argument("--gust-tau", type=float, default=2.0, help="gust correlation time (s)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of gusts and link drops")
+    parser.add_argument("--drift-std", type=float, default=0.0,
+                        help="position-estimate drift std (m), e.g. 0.3 like PX4 SITL at rest")
+    parser.add_argument("--seed", type=int, default=0, help="seed of gusts, estimate drift and link drops")
     parser.add_argument("--gps-fix-delay", type=float, default=1.0, help="sim seconds until GPS fix and home")
     parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                         help="PX4 parameter override, e.g. COM_OBL_RC_ACT=4 (repeatable)")
@@ -76,6 +78,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = VehicleConfig(
             wind=WindParams(mean_ned_m_s=tuple(args.wind), gust_std_m_s=args.gust_std, gust_tau_s=args.gust_tau, seed=args.seed),
+            estimator=EstimatorParams(drift_std_m=args.drift_std, seed=args.seed),
             gps_fix_delay_s=args.gps_fix_delay,
             params=dict(args.param),
         )

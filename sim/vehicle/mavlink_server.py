@@ -760,7 +760,7 @@ class MavlinkServer:
         elif mid == mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             msg = M.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, int(s.landed_state))
         elif mid == mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT:
-            lat, lon, alt = v.local_to_global(s.position_ned_m)
+            lat, lon, alt = v.local_to_global(v.estimated_position_ned_m)
             vel = float(np.linalg.norm(s.velocity_ned_m_s[:2]))
             cog = (math.degrees(math.atan2(s.velocity_ned_m_s[1], s.velocity_ned_m_s[0])) % 360.0) if vel > 0.2 else 0.0
             fix = mavlink2.GPS_FIX_TYPE_3D_FIX if s.gps_fix else mavlink2.GPS_FIX_TYPE_NO_FIX
@@ -770,7 +770,7 @@ class MavlinkServer:
                 10 if s.gps_fix else 0,
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            lat, lon, alt = v.local_to_global(s.position_ned_m)
+            lat, lon, alt = v.local_to_global(v.estimated_position_ned_m)
             home_alt = v.home.alt_amsl_m if v.home is not None else v.origin_lat_lon_alt[2]
             vn, ve, vd = (int(np.clip(c * 100, -32767, 32767)) for c in s.velocity_ned_m_s)
             hdg = int(round(math.degrees(s.yaw_rad) % 360.0 * 100)) % 36000
@@ -778,7 +778,7 @@ class MavlinkServer:
                 boot_ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int((alt - home_alt) * 1000), vn, ve, vd, hdg
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            p, vel = s.position_ned_m, s.velocity_ned_m_s
+            p, vel = v.estimated_position_ned_m, s.velocity_ned_m_s
             msg = M.local_position_ned_encode(boot_ms, *(float(x) for x in p), *(float(x) for x in vel))
         elif mid == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
             roll, pitch, yaw = _euler_zyx(s.q_wxyz)
@@ -798,7 +798,7 @@ class MavlinkServer:
                 *(float(x) for x in out.a_sp_ned_m_s2), float(sp.yaw_rad), float(sp.yaw_rate_rad_s),
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_VFR_HUD:
-            _, _, alt = v.local_to_global(s.position_ned_m)
+            _, _, alt = v.local_to_global(v.estimated_position_ned_m)
             gs = float(np.linalg.norm(s.velocity_ned_m_s[:2]))
             hdg = int(round(math.degrees(s.yaw_rad) % 360.0)) % 360
             msg = M.vfr_hud_encode(gs, gs, hdg, int(round(s.thrust * 100)), alt, -float(s.velocity_ned_m_s[2]))

@@ -272,6 +272,26 @@ class OffboardSetpoint:
 
 
 @dataclass(frozen=True, slots=True)
+class EstimatorParams:
+    """Position-estimate error, like an EKF's slow drift at rest (PX4 SITL: about +-0.3 m).
+
+    The estimate is truth plus a smooth bias: per axis a sum of three sinusoids with seeded
+    periods in [``drift_period_s``, 3 x ``drift_period_s``] and phases, scaled to a standard
+    deviation of ``drift_std_m`` and shifted to start at zero. As in PX4, the controller and the
+    telemetry use the estimate, so the true position misses a setpoint by minus the bias.
+    0 (default) = exact.
+    """
+
+    drift_std_m: float = 0.0
+    drift_period_s: float = 30.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.drift_std_m >= 0.0 and self.drift_period_s > 0.0):
+            raise VehicleConfigError("estimator drift_std_m must be >= 0 and drift_period_s > 0")
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleConfig:
     """Everything that defines a simulated vehicle.
 
@@ -281,6 +301,8 @@ class VehicleConfig:
         Physical model.
     wind : WindParams
         Mean wind and gusts (seeded).
+    estimator : EstimatorParams
+        Drift of the position estimate (none by default).
     physics_rate_hz : float
         Fixed integration rate (>= 100 Hz).
     gps_fix_delay_s : float
@@ -292,6 +314,7 @@ class VehicleConfig:
 
     airframe: AirframeParams = field(default_factory=AirframeParams)
     wind: WindParams = field(default_factory=WindParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
     physics_rate_hz: float = 250.0
     gps_fix_delay_s: float = 1.0
     params: dict[str, float] = field(default_factory=dict)
@@ -348,6 +371,12 @@ class SimVehicle:
         self.body = Multicopter(self.config.airframe, start_p_ned_m, start_yaw_rad)
         self.controller = PositionController(self.params)
         self.wind = WindModel(self.config.wind)
+        est = self.config.estimator
+        rng = np.random.default_rng(est.seed)
+        self._est_omega = 2 * math.pi / rng.uniform(est.drift_period_s, 3 * est.drift_period_s, size=(3, 3))
+        self._est_phase = rng.uniform(0.0, 2 * math.pi, size=(3, 3))
+        self._est_amp_m = est.drift_std_m * math.sqrt(2.0 / 3.0)  # std of 3 unit sinusoids: sqrt(3/2)
+        self._est_bias_ned_m = np.zeros(3)
         self._dt = 1.0 / self.config.physics_rate_hz
         self._time_s = 0.0
         self._pending_s = 0.0
@@ -431,6 +460,14 @@ class SimVehicle:
         if self._nav_mode == LAND or (self._nav_mode == RTL and self._rtl_phase == _RtlPhase.DESCEND):
             return LandedState.LANDING
         return LandedState.IN_AIR
+
+    @property
+    def estimated_position_ned_m(self) -> np.ndarray:
+        """(3,) the position the autopilot believes (truth + estimator drift); telemetry reports it."""
+        return self.body.p_ned_m + self._est_bias_ned_m
+
+    def _p_est(self) -> np.ndarray:
+        return self.body.p_ned_m + self._est_bias_ned_m
 
     @property
     def last_offboard_setpoint_s(self) -> float:
@@ -703,19 +740,20 @@ class SimVehicle:
 
     def _enter_mode(self, mode: FlightMode) -> None:
         b = self.body
-        self._hold_p_ned_m = b.p_ned_m.copy()
+        p_est = self._p_est()
+        self._hold_p_ned_m = p_est.copy()
         self._hold_yaw_rad = b.yaw_rad
         self._yaw_sp_rad = b.yaw_rad
         if mode == RTL:
             home_z = self._home.p_ned_m[2] if self._home is not None else 0.0
-            self._rtl_z_ned_m = min(b.p_ned_m[2], home_z - self.params["RTL_RETURN_ALT"])
+            self._rtl_z_ned_m = min(p_est[2], home_z - self.params["RTL_RETURN_ALT"])
             self._rtl_phase = _RtlPhase.CLIMB
             if self._landed:
                 self._rtl_phase = _RtlPhase.DESCEND
 
     def set_home_here(self) -> None:
         """Home := the current position (PX4 does this on arming; MAV_CMD_DO_SET_HOME p1 = 1)."""
-        p = self.body.p_ned_m.copy()
+        p = self._p_est()
         lat, lon, alt = self.local_to_global(p)
         self._home = HomePosition(lat, lon, alt, p)
 
@@ -813,7 +851,7 @@ class SimVehicle:
     def _land_descent_rate(self) -> float:
         P = self.params
         home_z = self._home.p_ned_m[2] if self._home is not None else 0.0
-        height = home_z - self.body.p_ned_m[2]
+        height = home_z - self._p_est()[2]
         alt1, alt2 = P["MPC_LAND_ALT1"], P["MPC_LAND_ALT2"]
         fast, slow = P["MPC_Z_VEL_MAX_DN"], P["MPC_LAND_SPEED"]
         if height >= alt1:
@@ -832,6 +870,7 @@ class SimVehicle:
         """Controller setpoint, velocity limits and yaw setpoint for the current nav mode."""
         P = self.params
         b = self.body
+        p_est = self._p_est()
         nan3 = np.full(3, np.nan)
         mode = self._nav_mode
         auto_yaw_rate = math.radians(P["MPC_YAWRAUTO_MAX"])
@@ -851,7 +890,7 @@ class SimVehicle:
         if mode == TAKEOFF:
             p = np.array([self._hold_p_ned_m[0], self._hold_p_ned_m[1], self._takeoff_z_ned_m])
             lim = VelocityLimits(default.xy_m_s, P["MPC_TKO_SPEED"], default.down_m_s)
-            if abs(b.p_ned_m[2] - self._takeoff_z_ned_m) < 0.3 and not self._landed:
+            if abs(p_est[2] - self._takeoff_z_ned_m) < 0.3 and not self._landed:
                 self._user_mode = HOLD
                 self._set_nav_mode(HOLD, "takeoff complete")
                 self._hold_p_ned_m = p
@@ -863,12 +902,12 @@ class SimVehicle:
             cruise = VelocityLimits(P["MPC_XY_CRUISE"], default.up_m_s, default.down_m_s)
             if self._rtl_phase == _RtlPhase.CLIMB:
                 p = np.array([self._hold_p_ned_m[0], self._hold_p_ned_m[1], self._rtl_z_ned_m])
-                if b.p_ned_m[2] - self._rtl_z_ned_m < 0.5:
+                if p_est[2] - self._rtl_z_ned_m < 0.5:
                     self._rtl_phase = _RtlPhase.RETURN
                     self._say(Severity.INFO, "RTL: climb complete, returning")
             elif self._rtl_phase == _RtlPhase.RETURN:
                 p = np.array([home[0], home[1], self._rtl_z_ned_m])
-                if np.linalg.norm(b.p_ned_m[:2] - home[:2]) < P["NAV_ACC_RAD"] and np.linalg.norm(b.v_ned_m_s[:2]) < 1.0:
+                if np.linalg.norm(p_est[:2] - home[:2]) < P["NAV_ACC_RAD"] and np.linalg.norm(b.v_ned_m_s[:2]) < 1.0:
                     self._rtl_phase = _RtlPhase.DESCEND
                     self._say(Severity.INFO, "RTL: landing at home")
             else:
@@ -895,7 +934,7 @@ class SimVehicle:
             sp, limits, yaw = self._mode_setpoint(dt)
             if self._landed:
                 self.controller.reset()
-            out = self.controller.update(dt, b.p_ned_m, b.v_ned_m_s, b.a_ned_m_s2, sp, limits)
+            out = self.controller.update(dt, self._p_est(), b.v_ned_m_s, b.a_ned_m_s2, sp, limits)
             self.last_control, self.last_setpoint = out, sp
             R_sp = attitude_from_thrust(out.thrust_ned, yaw)
             thrust_sp = float(np.linalg.norm(out.thrust_ned))
@@ -903,6 +942,9 @@ class SimVehicle:
             self.last_control, self.last_setpoint = None, None
             R_sp = attitude_from_thrust(np.array([0.0, 0.0, -1.0]), b.yaw_rad if not b.on_ground else self._hold_yaw_rad)
             thrust_sp = 0.0
+        if self._est_amp_m > 0.0:
+            waves = np.sin(self._est_omega * self._time_s + self._est_phase) - np.sin(self._est_phase)
+            self._est_bias_ned_m = self._est_amp_m * waves.sum(axis=1)
         wind = self.wind.step(dt)
         b.step(dt, R_sp, thrust_sp, wind, math.radians(P["MC_ROLLRATE_MAX"]), math.radians(P["MC_YAWRATE_MAX"]))
         self._time_s += dt

@@ -341,3 +341,28 @@ def test_start_hovering_skips_boot_and_takeoff():
     assert v.request_mode(OFFBOARD.main).ok
     with pytest.raises(VehicleConfigError, match="above the ground"):
         SimVehicle().start_hovering(np.array([0.0, 0.0, 0.0]))
+
+
+def test_estimator_drift_moves_the_truth_not_the_estimate():
+    # With drift, PX4 holds its *estimate* on the setpoint, so the true position wanders by
+    # minus the bias (NOTES.md: local NED drifts about +-0.3 m at rest in SITL).
+    from sim.vehicle.px4 import EstimatorParams
+
+    v = SimVehicle(VehicleConfig(estimator=EstimatorParams(drift_std_m=0.3, drift_period_s=30.0, seed=2)))
+    v.start_hovering(np.array([0.0, 0.0, -5.0]))
+    offsets = []
+    for _ in range(30):
+        v.step(1.0)
+        est = v.estimated_position_ned_m
+        # The bias is smooth (periods 30-90 s, rate < 0.15 m/s); the P position loop
+        # (MPC_XY_P ~ 1/s) lags such a ramp by about rate / gain, so the estimate stays
+        # within 0.15 m of the setpoint.
+        assert est == pytest.approx([0.0, 0.0, -5.0], abs=0.15)
+        offsets.append(v.state.position_ned_m - est)
+    offsets = np.abs(np.array(offsets))
+    assert offsets.max() > 0.3  # the truth really moved
+    assert offsets.max() < 3 * 0.3 * math.sqrt(3)  # bound of the three-sinusoid sum, shifted
+    default = SimVehicle()
+    default.start_hovering(np.array([0.0, 0.0, -5.0]))
+    default.step(2.0)
+    np.testing.assert_array_equal(default.estimated_position_ned_m, default.state.position_ned_m)
