@@ -116,6 +116,8 @@ class PlannerConfig:
     tracking_tolerance_m : the vehicle is "tracking the plan" within this distance of the
         plan's position at now; then the next plan starts from the plan's state, else from
         the vehicle's.
+    score_all_viewpoints : also render and score the candidates the DAG cannot reach within
+        r_max (they cannot be chosen; for logging and plots only, costs render time).
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
     """
 
@@ -127,6 +129,7 @@ class PlannerConfig:
     replan_error_threshold_m: float = 2.0
     max_plan_age_fraction: float = 0.5
     tracking_tolerance_m: float = 1.0
+    score_all_viewpoints: bool = False
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
     detectability: DetectabilityParams = field(default_factory=DetectabilityParams)

@@ -6,8 +6,10 @@ own rate. It decides whether to replan and, if so, runs the paper's pipeline:
 1. window [now, now + H] with times t_0 = now, ..., t_N = now + H (dt = H / N);
 2. constant-velocity prediction of the actor poses at t_1..t_N (``planner.prediction``);
 3. a view sphere of candidate viewpoints at r_d around each predicted actor centre;
-4. the detectability score of every candidate (render background + actor, variance
-   ratio) and its cost L = ``detectability_cost(score)``;
+4. the detectability score (render background + actor, variance ratio) and its cost
+   L = ``detectability_cost(score)`` of every candidate the DAG search can reach from the
+   root within its r_max (the paper prunes unreachable vertices; rendering them would be
+   wasted; ``score_all_viewpoints`` scores all of them for logging);
 5. the layered DAG search from the root x_c(t_0) with edges of length <= r_max and
    weights ||x_{i-1} - x_i|| + lambda L(x_i);
 6. the smoothing QP through the chosen viewpoints from the initial state (p, v, a) at t_0;
@@ -99,7 +101,9 @@ class Plan:
     viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N.
     actor_p_enu_m : (N, 3) predicted actor centres at t_1..t_N (the view-sphere centres).
     candidates_enu_m : N arrays (M_i, 3), every candidate viewpoint of each step.
-    scores : N arrays (M_i,), variance ratio of every candidate (zeros when lambda = 0).
+    scores : N arrays (M_i,), variance ratio of each candidate; NaN where not scored (not
+        reachable within the r_max used, or lambda = 0). The chosen ones are always scored
+        when lambda > 0.
     indices : chosen candidate index per step.
     lambda_detect : the lambda used (0 for a plain chase).
     r_max_m : the r_max the DAG search used (may be relaxed, see ``reason``).
@@ -110,8 +114,10 @@ class Plan:
     reason : why this plan was made (triggers, fallbacks, lambda = 0 notes).
     prediction : the fitted actor motion the plan was made for (velocity, observations used,
         outliers, duplicate and out-of-order stamps, staleness).
-    timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``,
-        ``render_score``, ``dag``, ``qp``, ``yaw``, ``total``.
+    timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``
+        (prediction, view spheres, initial state), ``render_score`` (rendering and scoring the
+        reachable candidates), ``dag`` (reachability and search, with its fallbacks), ``qp``,
+        ``yaw``, ``total`` (their sum).
     """
 
     t0_s: float
@@ -185,6 +191,23 @@ class _State:
     a: np.ndarray
     yaw: float
     source: str
+
+
+def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float) -> list[np.ndarray]:
+    """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
+    <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches)."""
+    r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    out = []
+    for layer in layers:
+        if len(prev) == 0 or len(layer) == 0:
+            mask = np.zeros(len(layer), bool)
+        else:
+            d = prev[:, None, :] - layer[None, :, :]
+            mask = np.any(np.einsum("ijk,ijk->ij", d, d) <= r2, axis=0)
+        out.append(mask)
+        prev = layer[mask]
+    return out
 
 
 class RecedingHorizonPlanner:
@@ -344,9 +367,10 @@ class RecedingHorizonPlanner:
         p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
         return np.asarray(p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64)
 
-    def _search(self, root: np.ndarray, layers: list[np.ndarray], costs: list[np.ndarray],
+    def _search(self, root: np.ndarray, layers: list[np.ndarray], costs_for: Callable[[float], list[np.ndarray]],
                 lam: float, now: float) -> tuple[DagResult | None, float, list[str], str | None]:
-        """DAG search with the fallbacks; (result or None, r_max used, notes, error)."""
+        """DAG search with the fallbacks; (result or None, r_max used, notes, error).
+        ``costs_for(r)`` gives the node costs valid for every node reachable within r."""
         cfg = self.config
         notes: list[str] = []
         empty = [i + 1 for i, layer in enumerate(layers) if len(layer) == 0]
@@ -355,12 +379,12 @@ class RecedingHorizonPlanner:
                 f"no candidate viewpoints at step(s) {empty} (all below min_altitude_m?); "
                 "keeping the previous plan")
         try:
-            return shortest_path(root, layers, costs, cfg.r_max_m, lam), cfg.r_max_m, notes, None
+            return shortest_path(root, layers, costs_for(cfg.r_max_m), cfg.r_max_m, lam), cfg.r_max_m, notes, None
         except NoFeasiblePath as exc:
             first = str(exc)
         r_relaxed = cfg.r_max_m * cfg.r_max_relax_factor
         try:
-            res = shortest_path(root, layers, costs, r_relaxed, lam)
+            res = shortest_path(root, layers, costs_for(r_relaxed), r_relaxed, lam)
             self.counters["dag_relaxed"] += 1
             notes.append(f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m")
             return res, r_relaxed, notes, None
@@ -378,7 +402,7 @@ class RecedingHorizonPlanner:
             for a, b in zip(pts[:-1], pts[1:])
         ) + CATCH_UP_MARGIN_M
         r_catch = max(r_catch, r_relaxed)
-        res = shortest_path(root, layers, costs, r_catch, lam)
+        res = shortest_path(root, layers, costs_for(r_catch), r_catch, lam)
         self.counters["dag_catch_up"] += 1
         notes.append(f"catch-up: viewpoints out of reach within {r_relaxed:g} m ({second}); "
                      f"searched with r_max {r_catch:.3g} m")
@@ -397,18 +421,16 @@ class RecedingHorizonPlanner:
         if fit.stale:
             self.counters["stale_history"] += 1
             reason += f"; stale observations ({fit.age_s:.2f} s old): actor held at its last position"
-        notes = [f"{n} {what}" for n, what in ((fit.n_outliers, "outlier(s) dropped"),
-                                               (fit.n_duplicates, "duplicate stamp(s) dropped"),
-                                               (fit.n_out_of_order, "out-of-order observation(s) sorted"))
-                 if n]
-        if notes:
-            reason += "; prediction: " + ", ".join(notes)
+        pred_notes = [f"{n} {what}" for n, what in ((fit.n_outliers, "outlier(s) dropped"),
+                                                    (fit.n_duplicates, "duplicate stamp(s) dropped"),
+                                                    (fit.n_out_of_order, "out-of-order observation(s) sorted"))
+                      if n]
+        if pred_notes:
+            reason += "; prediction: " + ", ".join(pred_notes)
         actor_poses = fit.poses_at(times[1:])
         centres = self._actor_centres(fit, times[1:])
-        t_pred = tm()
-        timings["predict"] = 1e3 * (t_pred - t_start)
 
-        # 3-4. view spheres and detectability
+        # 3. view spheres, lambda and the initial state (the DAG's root)
         layers = [np.asarray(view_sphere(c, cfg.view_sphere), dtype=np.float64) for c in centres]
         lam = cfg.lambda_detect
         if self._background is None:
@@ -419,23 +441,36 @@ class RecedingHorizonPlanner:
             reason += "; no actor cloud: chasing without detectability"
         elif lam == 0.0:
             reason += "; lambda_detect = 0: plain chase"
-        if lam > 0.0:
-            assert self._background is not None and self._actor is not None
-            raw = score_viewpoints(self._camera, self._background, self._actor, actor_poses, layers,
-                                   cfg.detectability, target_height_m=cfg.view_sphere.target_height_m)
-            scores = [np.asarray(s, dtype=np.float64) for s in raw]
-            costs = [np.asarray(detectability_cost(s), dtype=np.float64).reshape(-1) for s in scores]
-        else:
-            scores = [np.zeros(len(layer)) for layer in layers]
-            costs = [np.zeros(len(layer)) for layer in layers]
-        t_score = tm()
-        timings["render_score"] = 1e3 * (t_score - t_pred)
-
-        # 5. DAG from the initial state
         x0 = self._initial_state(now, vehicle)
-        dag, r_used, notes, err = self._search(x0.p, layers, costs, lam, now)
+        t_pred = tm()
+        timings["predict"] = 1e3 * (t_pred - t_start)
+        scores = [np.full(len(layer), np.nan) for layer in layers]
+        score_s = [0.0]
+
+        def costs_for(r_m: float) -> list[np.ndarray]:
+            if lam == 0.0:
+                return [np.zeros(len(layer)) for layer in layers]
+            t_a = tm()
+            want = ([np.ones(len(layer), bool) for layer in layers] if cfg.score_all_viewpoints
+                    else _reachable(x0.p, layers, r_m))
+            todo = [w & np.isnan(sc) for w, sc in zip(want, scores)]
+            if any(t.any() for t in todo):
+                assert self._background is not None and self._actor is not None
+                raw = score_viewpoints(self._camera, self._background, self._actor, actor_poses,
+                                       [layer[t] for layer, t in zip(layers, todo)], cfg.detectability,
+                                       target_height_m=cfg.view_sphere.target_height_m)
+                for sc, t, r in zip(scores, todo, raw):
+                    sc[t] = np.asarray(r, dtype=np.float64)
+            score_s[0] += tm() - t_a
+            # an unscored node (unreachable within r_m) gets the cost of a view without the actor
+            return [np.asarray(detectability_cost(np.nan_to_num(sc, nan=0.0)), dtype=np.float64).reshape(-1)
+                    for sc in scores]
+
+        # 4-5. detectability of the reachable candidates and the DAG from the initial state
+        dag, r_used, notes, err = self._search(x0.p, layers, costs_for, lam, now)
         t_dag = tm()
-        timings["dag"] = 1e3 * (t_dag - t_score)
+        timings["render_score"] = 1e3 * score_s[0]
+        timings["dag"] = 1e3 * (t_dag - t_pred) - timings["render_score"]
         if dag is None:
             return StepResult(False, self._plan, reason, err, acc)
         if notes:

@@ -193,7 +193,8 @@ def test_injected_timer_measures_every_stage_and_default_timer_reads_zero():
     plan = rhp.step(history(0.0), 0.0, START).plan
     assert plan is not None
     stages = ("predict", "render_score", "dag", "qp", "yaw")
-    assert all(plan.timings_ms[s] > 0 for s in stages)
+    assert all(plan.timings_ms[s] > 0 for s in stages if s != "render_score")
+    assert plan.timings_ms["render_score"] == 0.0  # no map: nothing rendered
     assert plan.timings_ms["total"] == pytest.approx(sum(plan.timings_ms[s] for s in stages))
     plain = RecedingHorizonPlanner(PlannerConfig()).step(history(0.0), 0.0, START).plan
     assert plain is not None and all(v == 0.0 for v in plain.timings_ms.values())
@@ -335,18 +336,36 @@ def test_lambda_20_prefers_the_dark_background_and_lambda_0_does_not(scene):
     assert "new map" in da.reason and "new actor cloud" in da.reason
     assert da.plan.lambda_detect == 20.0 and plain.plan.lambda_detect == 0.0
     assert "lambda_detect = 0: plain chase" in plain.reason
-    # the scene's known answer: from the north (y > 0) the white actor is seen against the
-    # dark wall and scores far above the views from the south (white wall behind it)
-    for cand, sc in zip(da.plan.candidates_enu_m, da.plan.scores):
-        north = sc[cand[:, 1] > 1.0]
-        south = sc[cand[:, 1] < -1.0]
-        assert north.min() > 2.0 * south.max()
     # plain RHP stays east (shortest travel); DA-RHP moves round to the north
     assert plain.plan.indices == (0, 0, 0, 0)
-    assert np.all(plain.plan.scores[0] == 0.0)  # not scored at all
+    assert np.all(np.isnan(plain.plan.scores[0]))  # not scored at all
     assert da.plan.viewpoints_enu_m[-1, 1] > 3.0
     assert da.plan.indices != plain.plan.indices
     assert da.plan.chosen_scores.mean() > plain_scores(da.plan, plain.plan.indices).mean()
+
+
+def test_known_answer_scores_and_only_reachable_candidates_are_rendered(scene):
+    everything = planner_with_scene(scene, score_all_viewpoints=True).step(
+        history(0.0, v=STILL), 0.0, START).plan
+    lazy = planner_with_scene(scene).step(history(0.0, v=STILL), 0.0, START).plan
+    assert everything is not None and lazy is not None
+    # the scene's known answer: from the north (y > 0) the white actor is seen against the
+    # dark wall and scores far above the views from the south (white wall behind it)
+    for cand, sc in zip(everything.candidates_enu_m, everything.scores):
+        assert not np.any(np.isnan(sc))
+        north = sc[cand[:, 1] > 1.0]
+        south = sc[cand[:, 1] < -1.0]
+        assert north.min() > 2.0 * south.max()
+    # scoring only what the DAG can reach changes nothing but the work
+    assert lazy.indices == everything.indices and lazy.dag_cost == everything.dag_cost
+    scored = np.concatenate([~np.isnan(s) for s in lazy.scores])
+    assert 0 < scored.sum() < scored.size
+    # the root is 5 m east of the actor: step 1 can only reach the 3 eastern candidates
+    assert np.count_nonzero(~np.isnan(lazy.scores[0])) == 3
+    for a, b in zip(lazy.scores, everything.scores):
+        ok = ~np.isnan(a)
+        np.testing.assert_array_equal(a[ok], b[ok])
+    assert not np.any(np.isnan(lazy.chosen_scores))
 
 
 def plain_scores(plan, indices):
