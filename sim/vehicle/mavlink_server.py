@@ -473,9 +473,10 @@ class MavlinkServer:
 
     def _handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         self.counters.rx_datagrams += 1
-        self._remote = addr  # PX4 replies to the source of the latest packet
         parser = self._parsers.get(addr)
         if parser is None:
+            if len(self._parsers) >= 16:  # bound the per-source parser state
+                self._parsers.pop(next(iter(self._parsers)))
             parser = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
             parser.robust_parsing = True
             self._parsers[addr] = parser
@@ -485,14 +486,18 @@ class MavlinkServer:
             self.counters.rx_bad += 1
             log.debug("bad MAVLink datagram from %s: %s", addr, exc)
             return
-        for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
+        good = [m for m in msgs if m.get_type() != "BAD_DATA"]
+        self.counters.rx_bad += len(msgs) - len(good)
+        if not good:
+            if not msgs:
                 self.counters.rx_bad += 1
-                continue
+            return
+        self._remote = addr  # PX4 replies to the source of the latest (valid) packet
+        for msg in good:
             self.counters.rx_messages += 1
             try:
                 self._handle_message(msg, time.monotonic())
-            except (ValueError, TypeError, KeyError, AttributeError) as exc:
+            except (ValueError, TypeError, KeyError, AttributeError, ArithmeticError) as exc:
                 self.counters.rx_bad += 1
                 log.warning("could not handle %s: %s", msg.get_type(), exc)
 

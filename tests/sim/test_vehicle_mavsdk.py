@@ -354,3 +354,22 @@ def test_cli_runs_until_sigterm_and_serves_control_port():
             proc.kill()
             proc.wait()
         peer.close()
+
+
+def test_garbage_and_bad_setpoints_are_counted_not_fatal(link, peer):
+    server, client_port = link
+    assert peer.recv("HEARTBEAT") is not None
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+        stranger.sendto(b"\x00garbage, not MAVLink\xff" * 4, ("127.0.0.1", server.bound_port))
+    # A setpoint with x but no y (PX4 rejects incomplete pairs), and one in an unsupported frame.
+    peer.send(peer.mav.set_position_target_local_ned_encode(
+        0, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b0000_1101_1111_1010, 1, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    peer.send(peer.mav.set_position_target_local_ned_encode(
+        0, 1, 1, mavlink2.MAV_FRAME_GLOBAL, 0b0000_1101_1111_1000, 1, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    peer.send(peer.mav.ping_encode(1, 77, 0, 0))
+    assert peer.recv("PING", cond=lambda m: m.seq == 77) is not None  # still serving, still to us
+    with server.locked():
+        assert server.counters.rx_bad >= 1
+        assert server.counters.setpoints_rejected == 2
+        assert server.remote == ("127.0.0.1", client_port)  # garbage did not take the link over
+        assert not server.vehicle.offboard_signal_ok
