@@ -267,6 +267,7 @@ class ActorTrack:
         return np.where((t >= 0) & (t <= self.duration_s), v, 0.0)
 
     def arc_length_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Distance walked (m) by time(s) t_s, clamped to [0, duration_s]."""
         return np.interp(np.asarray(t_s, dtype=np.float64), self._tg, self._sg)
 
     def positions_at(self, t_s: np.ndarray) -> np.ndarray:
@@ -277,6 +278,7 @@ class ActorTrack:
         return np.column_stack([p, z])
 
     def yaws_at(self, t_s: np.ndarray) -> np.ndarray:
+        """Headings (M,) rad, ENU (CCW from east), along the walking direction at times (M,)."""
         s = np.atleast_1d(self.arc_length_at(t_s))
         _, tg = self._geom(s)
         return np.arctan2(tg[:, 1], tg[:, 0])
