@@ -346,3 +346,20 @@ def test_actor_coloured_surroundings_score_lower_in_a_render():
     same = score_viewpoints(PinholeCamera(), walls(ACTOR_SHIRT_RGB), actor, [pose], eye)[0][0]
     contrast = score_viewpoints(PinholeCamera(), walls((200, 120, 40)), actor, [pose], eye)[0][0]
     assert contrast > 5 * same
+
+
+def test_score_viewpoints_occluded_actor_scores_zero_and_empty_layers():
+    rng = np.random.default_rng(8)
+    from planner.cloud import RgbCloud
+
+    ground = np.column_stack([rng.uniform(-15, 15, (40_000, 2)), np.zeros(40_000)])
+    wall = np.column_stack([np.full(20_000, 3.0), rng.uniform(-4, 4, 20_000), rng.uniform(0, 5, 20_000)])
+    xyz = np.concatenate([ground, wall]).astype(np.float32)
+    rgb = np.concatenate([np.tile([60, 140, 60], (40_000, 1)), np.tile([200, 40, 40], (20_000, 1))])
+    bg = prepare_background(RgbCloud(xyz, rgb), RenderParams())
+    actor = synthetic_actor(rng, 2000)
+    pose = Pose.from_xyz_yaw(np.zeros(3))
+    eyes = np.array([[6.0, 0.0, 2.0], [-5.0, 0.0, 2.0]])  # behind the wall at x = 3; in the open
+    got = score_viewpoints(PinholeCamera(), bg, actor, [pose, pose], [eyes, np.zeros((0, 3))])
+    assert got[0][0] == 0.0 and got[0][1] > 0.5
+    assert got[1].shape == (0,)
