@@ -43,7 +43,7 @@ import numpy as np
 from planner.camera import CameraPose
 from planner.config import PlannerConfig
 from planner.frames import MapFrame
-from planner.geometry import Pose, StampedPose, VehicleState, quat_to_rot
+from planner.geometry import StampedPose, VehicleState, quat_to_rot, rot_to_quat
 from planner.rhp import Plan, RecedingHorizonPlanner, Setpoint
 
 log = logging.getLogger(__name__)
@@ -471,7 +471,7 @@ def run_mission(
             rows["v"].append(state.v_enu_m_s)
             rows["a"].append(state.a_enu_m_s2)
             rows["yaw"].append(state.yaw_rad)
-            rows["q"].append(Pose(np.zeros(3), _rot_to_quat(R)).q_wxyz)
+            rows["q"].append(rot_to_quat(R))
             rows["actor"].append(world.track.pose_at(t).p_enu_m)
             rows["sp"].append(last_sp.p_enu_m)
         if k % k_frame == 0:
@@ -502,12 +502,6 @@ def run_mission(
         wall_s=time.perf_counter() - wall0,
         plans=plans,
     )
-
-
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    from planner.geometry import rot_to_quat
-
-    return rot_to_quat(R)
 
 
 # ----------------------------------------------------------------------------- metrics
