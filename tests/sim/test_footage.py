@@ -163,7 +163,7 @@ def test_layout_makes_bearing_matter(world0, cam):
     """Along the default route the actor has brick behind it from some bearings and snow
     from others: the paper's white-on-red vs white-on-white choice."""
     best_contrast = []
-    for t in (8.0, 16.0, 27.0, 38.0):
+    for t in (8.0, 27.0, 38.0):  # legs 1, 3 and 4 of the route
         reds = []
         for az in np.linspace(0, 2 * np.pi, 8, endpoint=False):
             cp, _ = _look(world0, t, (5 * np.cos(az), 5 * np.sin(az), 1.2))
@@ -178,7 +178,7 @@ def test_layout_makes_bearing_matter(world0, cam):
             px = f.rgb[ring].astype(int)
             reds.append(np.mean(px[:, 0] - px[:, 2] > 40))
         best_contrast.append((np.nanmax(reds), np.nanmin(reds)))
-    assert any(hi > 0.3 and lo < 0.05 for hi, lo in best_contrast), best_contrast
+    assert sum(hi > 0.3 and lo < 0.05 for hi, lo in best_contrast) >= 2, best_contrast
 
 
 def test_point_scene_is_splatted_without_holes_and_occludes(cam):
