@@ -613,7 +613,7 @@ class SimVehicle:
         mode = FlightMode(int(main), int(sub) if int(main) == MainMode.AUTO else 0)
         if not mode.is_known or mode in (READY, MISSION):
             return CommandOutcome(MavResult.DENIED if not mode.is_known else MavResult.TEMPORARILY_REJECTED)
-        if mode == OFFBOARD and self._armed and self._deny_offboard_remaining != 0:
+        if mode == OFFBOARD and self._deny_offboard_remaining != 0:
             if self._deny_offboard_remaining > 0:
                 self._deny_offboard_remaining -= 1
             log.info("OFFBOARD request rejected by fault injection")
@@ -684,7 +684,7 @@ class SimVehicle:
         self._reject_arming_remaining = int(count)
 
     def deny_offboard(self, count: int = -1) -> None:
-        """Reject the next ``count`` OFFBOARD requests while armed (-1 = all, 0 = stop)."""
+        """Reject the next ``count`` OFFBOARD requests (-1 = all, 0 = stop): TEMPORARILY_REJECTED."""
         self._deny_offboard_remaining = int(count)
 
     def pilot_mode_change(self, mode: FlightMode) -> None:

@@ -373,3 +373,26 @@ def test_garbage_and_bad_setpoints_are_counted_not_fatal(link, peer):
         assert server.counters.setpoints_rejected == 2
         assert server.remote == ("127.0.0.1", client_port)  # garbage did not take the link over
         assert not server.vehicle.offboard_signal_ok
+
+
+def test_mavsdk_offboard_start_reports_success_even_when_the_commander_rejects(link):
+    # PX4 (2025) acks DO_SET_MODE twice: ACCEPTED from the receiver, then the verdict. MAVSDK
+    # completes start() on the first ack, so a rejected switch still "succeeds": the client must
+    # check the flight mode it gets back.
+    server, client_port = link
+    with server.locked() as v:
+        v.start_hovering(np.array([0.0, 0.0, -3.0]))
+    server.deny_offboard(-1)
+
+    async def attempt():
+        async with _companion() as m:
+            system = await _connect(m, client_port)
+            tel, off = TelemetryAsync(system), OffboardAsync(system)
+            await _until(tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.HOLD, 5.0)
+            await off.set_position_ned(PositionNedYaw(0.0, 0.0, -3.0, 0.0))
+            await asyncio.wait_for(off.start(), 5.0)  # no OffboardError
+            with server.locked() as v:
+                assert v.mode == HOLD  # the commander's verdict was TEMPORARILY_REJECTED
+                assert server.counters.commands[mavlink2.MAV_CMD_DO_SET_MODE] >= 1
+
+    asyncio.run(attempt())
