@@ -125,8 +125,8 @@ def setpoint_from_local_ned(msg, yaw_rad_now: float) -> OffboardSetpoint | None:
         v, a = rot @ v, rot @ a
     return OffboardSetpoint(
         p_ned_m=p,
-        v_ned_m_s=tuple(float(x) for x in v),
-        a_ned_m_s2=tuple(float(x) for x in a),
+        v_ned_m_s=(float(v[0]), float(v[1]), float(v[2])),
+        a_ned_m_s2=(float(a[0]), float(a[1]), float(a[2])),
         yaw_rad=pick(msg.yaw, _TM_YAW),
         yaw_rate_rad_s=pick(msg.yaw_rate, _TM_YAW_RATE),
     )
@@ -783,8 +783,8 @@ class MavlinkServer:
                 boot_ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int((alt - home_alt) * 1000), vn, ve, vd, hdg
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            p, vel = v.estimated_position_ned_m, s.velocity_ned_m_s
-            msg = M.local_position_ned_encode(boot_ms, *(float(x) for x in p), *(float(x) for x in vel))
+            p_est, vel = v.estimated_position_ned_m, s.velocity_ned_m_s
+            msg = M.local_position_ned_encode(boot_ms, *(float(x) for x in p_est), *(float(x) for x in vel))
         elif mid == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
             roll, pitch, yaw = _euler_zyx(s.q_wxyz)
             w = s.angular_velocity_body_rad_s
