@@ -783,8 +783,8 @@ class MavlinkServer:
                 boot_ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int((alt - home_alt) * 1000), vn, ve, vd, hdg
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            p_est, vel = v.estimated_position_ned_m, s.velocity_ned_m_s
-            msg = M.local_position_ned_encode(boot_ms, *(float(x) for x in p_est), *(float(x) for x in vel))
+            p_est, v_ned = v.estimated_position_ned_m, s.velocity_ned_m_s
+            msg = M.local_position_ned_encode(boot_ms, *(float(x) for x in p_est), *(float(x) for x in v_ned))
         elif mid == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
             roll, pitch, yaw = _euler_zyx(s.q_wxyz)
             w = s.angular_velocity_body_rad_s
