@@ -168,6 +168,8 @@ class ServiceConfig:
     status_rate_hz: float = 2.0  # status messages on the status key
     supervisor_rate_hz: float = 20.0  # failsafe checks
     mission_duration_s: float = 0.0  # stop (stop_action) after this long in OFFBOARD; 0 = run until told
+    gil_switch_interval_s: float = 0.001  # sys.setswitchinterval: how long the planner thread may hold the GIL
+    planner_thread_nice: int = 10  # the planner thread's nice increment (Linux): the setpoint loop runs first
 
     def __post_init__(self) -> None:
         _positive(
@@ -175,7 +177,10 @@ class ServiceConfig:
             planner_rate_hz=self.planner_rate_hz,
             status_rate_hz=self.status_rate_hz,
             supervisor_rate_hz=self.supervisor_rate_hz,
+            gil_switch_interval_s=self.gil_switch_interval_s,
         )
+        if not 0 <= self.planner_thread_nice <= 19:
+            raise ConfigError(f"service.planner_thread_nice must be in 0..19, got {self.planner_thread_nice}")
         if self.mission_duration_s < 0:
             raise ConfigError(f"service.mission_duration_s must be >= 0, got {self.mission_duration_s}")
 

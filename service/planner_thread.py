@@ -15,6 +15,7 @@ deadlines while the planner works.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -136,9 +137,22 @@ class PlannerThread:
         return self.is_alive() and time.monotonic() - self.heartbeat_mono_s <= stall_timeout_s
 
     # ----------------------------------------------------------------- loop
+    def _lower_priority(self) -> None:
+        """Raise this thread's nice value so the kernel runs the setpoint loop first."""
+        nice = self.cfg.planner_thread_nice
+        if nice <= 0 or not hasattr(os, "setpriority"):
+            return
+        try:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+        except OSError as e:
+            log.warning("could not lower the planner thread's priority: %s", e)
+
     def _run(self) -> None:
         period = 1.0 / self.cfg.planner_rate_hz
-        log.info("planner thread started (at most %.1f Hz)", self.cfg.planner_rate_hz)
+        self._lower_priority()
+        log.info("planner thread started (at most %.1f Hz, nice +%d)", self.cfg.planner_rate_hz,
+                 self.cfg.planner_thread_nice)
         while not self._stop.is_set():
             t0 = time.monotonic()
             try:

@@ -23,6 +23,7 @@ import inspect
 import logging
 import math
 import signal
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -129,6 +130,9 @@ class FlightService:
         from comms.session import open_session
 
         cfg = self.cfg
+        # The planner thread's pure-Python parts hold the GIL; a short switch interval lets
+        # the setpoint loop (and MAVSDK's callback threads) in sooner. Process-wide.
+        sys.setswitchinterval(cfg.service.gil_switch_interval_s)
         if self._session is None:
             self._session = await asyncio.to_thread(open_session, cfg.comms)
         try:

@@ -263,7 +263,7 @@ class SetpointStreamer:
             sp = self.tick(dt)
             if sp is not None and self.active.is_set():
                 t_send = time.perf_counter()
-                ok = await self.link.send_setpoint(sp, timeout_s=5 * period)
+                ok = self.link.send_setpoint(sp)
                 if ok:
                     st = self.stats
                     if st.last_sent_perf_s is not None and last_send is not None:

@@ -6,6 +6,12 @@ through ``planner.frames.MapFrame``. Telemetry arrives through MAVSDK's async ge
 (one task each, started by ``VehicleLink.run_telemetry``) into ``VehicleTelemetry``,
 whose fields are replaced whole (never mutated) so the planner thread can read them
 without a lock. Every MAVSDK await has a timeout.
+
+Setpoints go through MAVSDK's synchronous ``Offboard`` plugin, called directly from the
+event loop: setting a setpoint only queues a MAVLink message (microseconds), while the
+asyncio wrapper would hop through a thread-pool worker on every tick -- two extra thread
+wake-ups that show up as setpoint jitter when the planner thread and other processes
+compete for the CPU. Everything else (commands with acks, telemetry) uses the asyncio API.
 """
 
 from __future__ import annotations
@@ -19,16 +25,18 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
+from mavsdk.asyncio import ComponentType, Configuration, MavsdkError, System
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import (
     AccelerationNed,
-    OffboardAsync,
     OffboardError,
     PositionNedYaw,
     VelocityNedYaw,
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+from mavsdk.enums import ForwardingOption
+from mavsdk.mavsdk import Mavsdk
+from mavsdk.plugins.offboard import Offboard
 
 from .aio import with_timeout
 from .config import VehicleConfig
@@ -152,7 +160,7 @@ class VehicleLink:
         self._system: Any = None
         self._tel: TelemetryAsync | None = None
         self._action: ActionAsync | None = None
-        self._offboard: OffboardAsync | None = None
+        self._offboard: Offboard | None = None  # one plugin instance for setpoints, start and stop
         self.setpoints_sent = 0
         self.setpoint_errors = 0
 
@@ -167,6 +175,21 @@ class VehicleLink:
             self._mavsdk = None
 
     # ------------------------------------------------------------------ connection
+    async def _first_autopilot(self, timeout_s: float) -> Any:
+        """MAVSDK's first_autopilot_async bridged into the loop (cancellable)."""
+        assert self._mavsdk is not None
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+
+        def on_result(raw: Any) -> None:  # MAVSDK's callback thread
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(raw))
+
+        handle = self._mavsdk.first_autopilot_async(timeout_s, on_result)
+        try:
+            return await fut
+        finally:
+            self._mavsdk.cancel_first_autopilot(handle)
+
     async def connect(self) -> None:
         """Open the configured connection and wait for an autopilot.
 
@@ -181,24 +204,46 @@ class VehicleLink:
         log.info("connecting to the vehicle at %s (waiting up to %.0f s for an autopilot)",
                  self.cfg.address, self.cfg.connect_timeout_s)
         try:
-            await with_timeout(self._mavsdk.add_any_connection(self.cfg.address), self.cfg.command_timeout_s)
-        except MavsdkError as e:
+            await with_timeout(
+                asyncio.to_thread(self._mavsdk.add_any_connection_with_handle_and_forwarding,
+                                  self.cfg.address, ForwardingOption.OFF),
+                self.cfg.command_timeout_s,
+            )
+        except (ConnectionError, MavsdkError) as e:
             raise VehicleError(f"cannot open MAVLink connection {self.cfg.address}: {e}") from e
         except TimeoutError as e:
             raise VehicleTimeout(f"opening MAVLink connection {self.cfg.address} timed out") from e
-        system = await self._mavsdk.first_autopilot(timeout_s=self.cfg.connect_timeout_s)
-        if system is None:
+        raw = await self._first_autopilot(self.cfg.connect_timeout_s)
+        if raw is None:
             raise VehicleTimeout(
                 f"no autopilot heartbeat on {self.cfg.address} within {self.cfg.connect_timeout_s:.0f} s "
                 "(is PX4 running and sending to this address?)"
             )
+        system = System(raw)
         self._system = system
         self._tel = TelemetryAsync(system)
         self._action = ActionAsync(system)
-        self._offboard = OffboardAsync(system)
+        self._offboard = Offboard(raw)
         self.telemetry.connected = True
         self.telemetry.touch()
         log.info("autopilot found on %s", self.cfg.address)
+        await self._lower_telemetry_rates()
+
+    async def _lower_telemetry_rates(self) -> None:
+        """Ask for the streams the service reads at the rates it needs (fewer loop wake-ups).
+
+        Best effort: an autopilot that refuses keeps its own rates.
+        """
+        assert self._tel is not None
+        tel = self._tel
+        for what, call in (
+            ("position", lambda: tel.set_rate_position(5.0)),
+            ("attitude", lambda: tel.set_rate_attitude_quaternion(10.0)),
+        ):
+            try:
+                await self._call(f"set {what} rate", call, 2.0)
+            except VehicleError as e:
+                log.info("keeping the autopilot's %s rate: %s", what, e)
 
     # ------------------------------------------------------------------ telemetry
     async def run_telemetry(self) -> None:
@@ -278,7 +323,7 @@ class VehicleLink:
         except MavsdkError as e:
             raise VehicleError(f"{what} failed: {e}") from e
 
-    def _plugins(self) -> tuple[ActionAsync, OffboardAsync]:
+    def _plugins(self) -> tuple[ActionAsync, Offboard]:
         if self._action is None or self._offboard is None:
             raise VehicleError("not connected to a vehicle")
         return self._action, self._offboard
@@ -305,30 +350,33 @@ class VehicleLink:
 
     async def start_offboard(self) -> None:
         _, offboard = self._plugins()
-        await self._call("start offboard", offboard.start)
+        await self._call("start offboard", lambda: asyncio.to_thread(offboard.start))
 
     async def stop_offboard(self, timeout_s: float | None = None) -> None:
         """Leave OFFBOARD; PX4 goes to HOLD (AUTO.LOITER)."""
         _, offboard = self._plugins()
-        await self._call("stop offboard", offboard.stop, timeout_s)
+        await self._call("stop offboard", lambda: asyncio.to_thread(offboard.stop), timeout_s)
 
-    async def send_setpoint(self, sp: NedSetpoint, timeout_s: float) -> bool:
+    def send_setpoint(self, sp: NedSetpoint) -> bool:
         """Send one position + velocity + acceleration + yaw setpoint (radians -> degrees here).
 
-        Returns False (and counts) when MAVSDK refuses or times out; never raises for that.
+        Synchronous and non-blocking (MAVSDK queues the message). Returns False (and
+        counts) when MAVSDK refuses it; never raises for that.
         """
-        _, offboard = self._plugins()
+        offboard = self._offboard
+        if offboard is None:
+            raise VehicleError("not connected to a vehicle")
         yaw_deg = math.degrees(sp.yaw_ned_rad)
         p, v, a = sp.p_ned_m, sp.v_ned_m_s, sp.a_ned_m_s2
         pos = PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw_deg)
         vel = VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg)
         acc = AccelerationNed(float(a[0]), float(a[1]), float(a[2]))
         try:
-            await with_timeout(offboard.set_position_velocity_acceleration_ned(pos, vel, acc), timeout_s)
-        except (OffboardError, TimeoutError) as e:
+            offboard.set_position_velocity_acceleration_ned(pos, vel, acc)
+        except OffboardError as e:
             self.setpoint_errors += 1
             if self.setpoint_errors in (1, 10, 100) or self.setpoint_errors % 1000 == 0:
-                log.warning("setpoint not sent (%d so far): %s", self.setpoint_errors, str(e) or type(e).__name__)
+                log.warning("setpoint not sent (%d so far): %s", self.setpoint_errors, e)
             return False
         self.setpoints_sent += 1
         return True

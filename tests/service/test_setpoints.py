@@ -33,7 +33,7 @@ class _Link:
         self.done = asyncio.Event()
         self.n = n
 
-    async def send_setpoint(self, sp, timeout_s: float) -> bool:
+    def send_setpoint(self, sp) -> bool:
         self.sent.append(sp)
         if len(self.sent) >= self.n:
             self.done.set()
