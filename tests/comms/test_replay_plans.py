@@ -1,0 +1,284 @@
+"""A bag recorded from the simulated world replays into the planner and gives the live plans.
+
+The live run: ``sim.world_main.run_world`` publishes the sim actor and clouds over a real
+zenoh session (isolated loopback pair); in the receiving session ``comms.record.record_bag``
+writes an MCAP bag while ``comms.offline.PayloadCapture`` keeps the same payloads. The replay:
+``comms.replay.replay_bag`` publishes the bag over a second session pair at 20x, captured
+again. Both decoded streams (and the bag read directly) are planned by
+``comms.offline.plan_over_events`` (5 Hz on the header stamps, kinematic vehicle on the
+plan) and every step and plan is compared.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import threading
+import time
+from argparse import Namespace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from comms import codec
+from comms.config import CommsConfig
+from comms.errors import BagError
+from comms.inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE
+from comms.offline import (
+    DecodedStream,
+    InputEvent,
+    KinematicFollower,
+    OfflineRun,
+    PayloadCapture,
+    compare_plans,
+    compare_runs,
+    decode_events,
+    events_equal,
+    header_stamp_ns,
+    plan_over_events,
+    quantise_stamp_s,
+    read_bag_events,
+    start_state,
+)
+from comms.record import RecordStats, record_bag
+from comms.replay import replay_bag
+from comms.session import open_session
+from planner.config import PlannerConfig
+from planner.geometry import Pose, StampedPose
+from sim.actor import ObservationModel
+from sim.world import make_world
+from sim.world_main import run_world
+
+from .conftest import isolated_pair
+
+TIMEOUT_S = 15.0
+MISSION_S = 6.5
+# Tolerance for plan floats between two runs in one process. The planner is deterministic up
+# to the last bits of the smoothing QP / trajectory arithmetic (observed: 5e-15 m in
+# positions, varying between runs of the same inputs in one process, even with
+# OPENBLAS_NUM_THREADS=1); every discrete decision is compared exactly.
+PLAN_ATOL = 1e-9
+
+
+def _wait_matching(session: Any, cfg: CommsConfig) -> None:
+    """Until a subscriber matches each input key (probe publishers, undeclared after)."""
+    probes = [session.declare_publisher(cfg.key(k)) for k in INPUT_KINDS]
+    try:
+        deadline = time.monotonic() + TIMEOUT_S
+        while not all(p.matching_status.matching for p in probes):
+            assert time.monotonic() < deadline, "no subscriber matched the input keys"
+            time.sleep(0.02)
+    finally:
+        for p in probes:
+            p.undeclare()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Live world -> (bag, live capture); then bag -> replay over zenoh -> capture."""
+    bag = tmp_path_factory.mktemp("replay_plans") / "flight"
+    world = make_world(0, points=20_000, duration_s=MISSION_S + 1.0)
+    observer = ObservationModel(noise_pos_m=0.05, rate_hz=10.0, seed=4)
+    a_cfg, b_cfg = isolated_pair("rp")
+    stats = RecordStats()
+    stop = threading.Event()
+    ready = threading.Event()
+    with open_session(a_cfg) as sa, open_session(b_cfg) as sb, PayloadCapture(sb, b_cfg) as live:
+        rec = threading.Thread(target=record_bag, args=(sb, b_cfg, bag),
+                               kwargs={"stop": stop, "on_ready": ready.set, "stats": stats})
+        rec.start()
+        try:
+            assert ready.wait(TIMEOUT_S)
+            _wait_matching(sa, a_cfg)
+            ws = run_world(sa, a_cfg, world, observer, duration_s=MISSION_S, tick_hz=10.0,
+                           map_period_s=2.0, stamp_origin_s=time.time())
+
+            def all_in(c: PayloadCapture) -> bool:
+                return (c.count(POSE) >= ws.poses and stats.messages.get("/target/pose", 0) >= ws.poses
+                        and stats.messages.get("/map/cloud", 0) >= ws.map_publications)
+
+            live.wait_for(all_in, 5.0)  # DROP congestion may lose a pose: compared below anyway
+        finally:
+            stop.set()
+            rec.join(TIMEOUT_S)
+        live_items = live.items()
+
+    c_cfg, d_cfg = isolated_pair("rp")
+    with open_session(c_cfg) as sc, open_session(d_cfg) as sd, PayloadCapture(sd, d_cfg) as again:
+        rs = replay_bag(sc, c_cfg, bag, rate=20.0, wait_subscribers_s=TIMEOUT_S, progress=False)
+        total = sum(rs.published.values())
+        assert again.wait_for(lambda c: len(c.items()) >= total, TIMEOUT_S)
+        replay_items = again.items()
+    return {"bag": bag, "world_stats": ws, "live": live_items, "replay": replay_items, "cfg": b_cfg,
+            "replay_stats": rs}
+
+
+@pytest.fixture(scope="module")
+def runs(recorded: dict[str, Any]) -> dict[str, Any]:
+    cfg = recorded["cfg"]
+    streams = {
+        "live": decode_events(recorded["live"], cfg),
+        "replay": decode_events(recorded["replay"], cfg),
+        "bag": read_bag_events(recorded["bag"], cfg),
+    }
+    pcfg = PlannerConfig()
+    plans = {name: plan_over_events(s.events, pcfg, comms_cfg=cfg, rate_hz=5.0)
+             for name, s in streams.items() if name != "bag"}
+    return {"streams": streams, "plans": plans}
+
+
+def test_the_bag_holds_the_live_stream(recorded: dict[str, Any], runs: dict[str, Any]) -> None:
+    streams: dict[str, DecodedStream] = runs["streams"]
+    live = streams["live"]
+    ws = recorded["world_stats"]
+    # what the world sent arrived: every pose (loopback, small payloads), one map, one actor cloud
+    assert live.count(POSE) == ws.poses >= int(MISSION_S * 10) - 1
+    assert live.count(MAP_CLOUD) == 1 and live.count(ACTOR_CLOUD) == 1
+    assert live.repeats == 2 * (ws.map_publications - 1)  # re-published clouds, same stamp and bytes
+    assert live.rejected == {}
+    assert events_equal(live.events, streams["bag"].events)
+    assert events_equal(live.events, streams["replay"].events)
+    # the raw arrival lists hold the same payloads (replay keeps the re-publications too)
+    digest = sorted(hashlib.sha256(p).hexdigest() for _, p in recorded["live"])
+    assert digest == sorted(hashlib.sha256(p).hexdigest() for _, p in recorded["replay"])
+
+
+def test_replayed_bag_gives_the_live_plans(runs: dict[str, Any]) -> None:
+    live: OfflineRun = runs["plans"]["live"]
+    replay: OfflineRun = runs["plans"]["replay"]
+    assert len(live.replans) > 2
+    assert len(live.replans) == len(replay.replans)
+    assert [s.index for s in live.replans] == [s.index for s in replay.replans]
+    assert live.map_versions == replay.map_versions == 1
+    first = live.replans[0].plan
+    assert first is not None and first.lambda_detect > 0  # map and actor cloud in use
+    assert all(s.error is None for s in live.steps)
+    # every step: same time, decision, reason and error; every plan: same discrete choices,
+    # floats within PLAN_ATOL (see the note at the top)
+    assert compare_runs(live, replay, atol=PLAN_ATOL) == []
+    for a, b in zip(live.replans, replay.replans):
+        assert a.plan is not None and b.plan is not None
+        assert a.plan.indices == b.plan.indices
+        np.testing.assert_array_equal(a.plan.times_s, b.plan.times_s)
+        np.testing.assert_array_equal(a.plan.actor_p_enu_m, b.plan.actor_p_enu_m)
+
+
+def test_same_stream_in_any_arrival_order_gives_the_same_plans(recorded: dict[str, Any], runs: dict[str, Any]) -> None:
+    items = list(recorded["live"])
+    random.Random(1).shuffle(items)
+    shuffled = decode_events(items, recorded["cfg"])
+    assert events_equal(shuffled.events, runs["streams"]["live"].events)
+    again = plan_over_events(shuffled.events, PlannerConfig(), comms_cfg=recorded["cfg"], rate_hz=5.0)
+    assert compare_runs(runs["plans"]["live"], again, atol=PLAN_ATOL) == []
+
+
+def test_replay_plan_cli_writes_the_plans(recorded: dict[str, Any], runs: dict[str, Any], tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from comms import plan_replay
+
+    toml = tmp_path / "darhp.toml"
+    toml.write_text('[comms]\nnamespace = "rp"\n[planner]\nhorizon_s = 4.0\n')
+    out = tmp_path / "plans"
+    args = Namespace(bag=recorded["bag"], out=out, rate_hz=5.0, config=toml, samples=11, force=False)
+    assert plan_replay.main(args) == 0
+    lines = [json.loads(x) for x in (out / "plans.jsonl").read_text().splitlines()]
+    live: OfflineRun = runs["plans"]["live"]
+    assert len(lines) == len(live.steps)
+    replans = [x for x in lines if x["replanned"]]
+    assert [x["step"] for x in replans] == [s.index for s in live.replans]
+    for x, s in zip(replans, live.replans):
+        assert s.plan is not None
+        assert x["reason"] == s.reason and x["indices"] == list(s.plan.indices)
+        np.testing.assert_allclose(x["viewpoints_enu_m"], s.plan.viewpoints_enu_m, rtol=0, atol=PLAN_ATOL)
+        assert len(x["trajectory"]["t_s"]) == 11 and x["timings_ms"]["total"] > 0  # perf_counter timer
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["replans"] == len(live.replans)
+    assert summary["replan_ms"]["n"] == len(live.replans) and summary["replan_ms"]["median"] > 0
+    chosen = np.concatenate([s.plan.chosen_scores for s in live.replans if s.plan is not None])
+    assert summary["chosen_scores"]["max"] == pytest.approx(float(chosen.max()), abs=1e-12)
+    text = capsys.readouterr().out
+    assert f"{len(live.replans)} replans" in text and "replan ms: median" in text
+    assert plan_replay.main(args) == 1  # refuses to overwrite without --force
+
+
+# ----------------------------------------------------------------------------- small units
+
+
+def _pose(stamp_s: float, x: float) -> StampedPose:
+    return StampedPose(stamp_s, Pose.from_xyz_yaw(np.array([x, 0.0, 0.0]), 0.0))
+
+
+def test_header_stamp_is_the_rounded_nanosecond() -> None:
+    t = 1_765_000_000.123456789
+    payload = codec.encode_pose(_pose(t, 0.0))
+    sec, nsec = codec.stamp_to_ros(t)
+    assert header_stamp_ns(payload) == sec * 1_000_000_000 + nsec
+    decoded = codec.decode_pose(payload)
+    # what the wire gives is the quantised stamp; an in-process stream must use the same
+    assert decoded.stamp_s == quantise_stamp_s(t)
+
+
+def test_decode_events_orders_dedupes_and_counts_rejections() -> None:
+    cfg = CommsConfig()
+    p1, p2 = codec.encode_pose(_pose(10.0, 1.0)), codec.encode_pose(_pose(10.1, 2.0))
+    cloud = codec.encode_cloud(make_world(0, points=50).background, 10.0, "map")
+    bad_frame = codec.encode_pose(_pose(10.2, 3.0), frame_id="odom")
+    items: list[tuple[str, bytes]] = [(POSE, p2), (POSE, p1), (MAP_CLOUD, cloud), (MAP_CLOUD, cloud),
+                                      (POSE, p1[:20]), (POSE, bad_frame)]
+    s = decode_events(items, cfg)
+    assert [(e.kind, e.stamp_ns) for e in s.events] == [
+        (MAP_CLOUD, 10_000_000_000), (POSE, 10_000_000_000), (POSE, 10_100_000_000)]
+    assert s.repeats == 1
+    assert s.rejected == {POSE: {"cdr": 1, "frame_id": 1}}
+    assert isinstance(s.events[1], InputEvent) and s.events[1].stamp_s == 10.0
+
+
+def test_bag_topics_under_a_namespace_and_foreign_topics(tmp_path: Path) -> None:
+    ts = codec.typestore()
+    bag = tmp_path / "ros2bag"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c_pose = w.add_connection("/drone1/target/pose", codec.POSE_STAMPED, typestore=ts)
+        c_other = w.add_connection("/drone1/target/pose_cov", codec.POSE_STAMPED, typestore=ts)
+        c_str = w.add_connection("/status", codec.STRING, typestore=ts)
+        for i in range(3):
+            w.write(c_pose, i, codec.encode_pose(_pose(5.0 + 0.1 * i, float(i))))
+            w.write(c_other, i, codec.encode_pose(_pose(9.0 + 0.1 * i, 9.0)))
+        w.write(c_str, 5, codec.encode_status({"state": "x"}))
+    s = read_bag_events(bag, CommsConfig())
+    assert [e.kind for e in s.events] == [POSE] * 3
+    assert [e.value.pose.p_enu_m[0] for e in s.events if isinstance(e.value, StampedPose)] == [0.0, 1.0, 2.0]
+    empty = tmp_path / "empty"
+    with Writer(empty, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        w.write(w.add_connection("/status", codec.STRING, typestore=ts), 1, codec.encode_status({}))
+    with pytest.raises(BagError, match="no planner input topic"):
+        read_bag_events(empty, CommsConfig())
+    with pytest.raises(BagError, match="cannot open bag"):
+        read_bag_events(tmp_path / "missing", CommsConfig())
+
+
+def test_kinematic_follower_is_on_the_plan(runs: dict[str, Any]) -> None:
+    live: OfflineRun = runs["plans"]["live"]
+    first = live.steps[0]
+    pose0 = runs["streams"]["live"].events
+    p0 = next(e.value for e in pose0 if isinstance(e.value, StampedPose))
+    start = start_state(p0, PlannerConfig())
+    np.testing.assert_array_equal(first.vehicle.p_enu_m, start.p_enu_m)
+    vs = PlannerConfig().view_sphere
+    centre = p0.pose.p_enu_m + np.array([0.0, 0.0, vs.target_height_m])
+    assert np.linalg.norm(start.p_enu_m - centre) == pytest.approx(vs.r_d_m, abs=1e-9)  # on the sphere
+    follower = KinematicFollower(start)
+    plan = live.replans[0].plan
+    assert plan is not None
+    t = 0.5 * (plan.times_s[0] + plan.times_s[-1])
+    st = follower.state_at(float(t), plan)
+    sp = plan.sample(float(t))
+    np.testing.assert_array_equal(st.p_enu_m, sp.p_enu_m)
+    np.testing.assert_array_equal(st.v_enu_m_s, sp.v_enu_m_s)
+    assert st.yaw_rad == sp.yaw_rad
+    # after the first plan every replan starts from the plan's own state (vehicle on it)
+    assert all(s.plan is not None and s.plan.initial_state_source == "plan" for s in live.replans[1:])
+    assert compare_plans(plan, plan) == []
