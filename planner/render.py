@@ -78,7 +78,7 @@ class RenderParams:
     max_range_m: float = 150.0
     base_voxel_m: float = 0.05
     n_lod_levels: int = 7
-    lod_factor: float = 1.5
+    lod_factor: float = 2.0
     lod_points_per_px: float = 1.0
     lod_max_extra_levels: int = 2
     block_m: float = 4.0
