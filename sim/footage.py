@@ -34,6 +34,7 @@ from .actor import posed_parts
 from .scene import (
     SUN_DIR_ENU,
     Kind,
+    Material,
     Primitive,
     SceneError,
     albedo,
@@ -249,10 +250,18 @@ class FootageCamera:
         prims = list(scene.primitives)
         n_static = len(prims)
         parts = scene.actor_parts
-        if self.animate:
-            phase, amount = world.track.gait_at(float(t_s))
-            parts = posed_parts(parts, phase, amount)
-        prims += [p.transformed(pose) for p in parts]
+        # cull the whole figure at once with a sphere around its waist that holds every
+        # part (plus 0.3 m for the limbs' swing)
+        waist_b = np.array([0.0, 0.0, 0.9])
+        reach = max((float(np.linalg.norm(c - waist_b)) + r
+                     for c, r in (p.bounding_sphere() for p in parts)), default=0.0) + 0.3
+        waist = Primitive(Kind.ELLIPSOID, Material.SKIN, pose.apply(waist_b[None, :])[0],
+                          size_m=np.full(3, reach))
+        if parts and self._rect(waist, cam_pose) is not None:
+            if self.animate:
+                phase, amount = world.track.gait_at(float(t_s))
+                parts = posed_parts(parts, phase, amount)
+            prims += [p.transformed(pose) for p in parts]
         splat_rgb = None
         splat_t = None
         if scene.points is not None:

@@ -121,11 +121,11 @@ class Primitive:
                 f"primitive {self.name!r}: shapes center {c.shape}, R {R.shape}, size {s.shape};"
                 " expected (3,), (3, 3), (3,)"
             )
-        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(R)) and np.all(np.isfinite(s))):
+        if not np.isfinite(c.sum() + R.sum() + s.sum()):
             raise SceneError(f"primitive {self.name!r} has NaN or inf parameters")
-        if self.kind != Kind.PLANE and not np.all(s > 0):
+        if self.kind != Kind.PLANE and not s.min() > 0:
             raise SceneError(f"primitive {self.name!r} has non-positive size {s}")
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        if not float(np.abs(R @ R.T - np.eye(3)).max()) < 1e-6:
             raise SceneError(f"primitive {self.name!r}: R is not a rotation")
         object.__setattr__(self, "center_m", c)
         object.__setattr__(self, "R", R)
@@ -343,34 +343,59 @@ def _hash01(*ints: np.ndarray) -> np.ndarray:
     return (h >> np.uint32(8)).astype(np.float32) / np.float32(1 << 24)
 
 
-def _wave_bank(seed: int, n: int, f_lo: float, f_hi: float) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 3) wave vectors (rad/m) with log-uniform frequencies and (n,) phases."""
+_TILE_N = 256
+
+
+def _make_tile(seed: int) -> np.ndarray:
+    """(256, 256) float32 periodic fractal value noise in [-1, 1] (five octaves of
+    smoothstep-interpolated random lattices), generated once."""
     g = np.random.default_rng(seed)
-    d = g.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    f = np.exp(g.uniform(np.log(f_lo), np.log(f_hi), n)) * 2 * np.pi
-    return (d * f[:, None]).astype(np.float32), g.uniform(0, 2 * np.pi, n).astype(np.float32)
+    n = _TILE_N
+    out = np.zeros((n, n))
+    for cells, w in ((8, 1.0), (16, 0.6), (32, 0.4), (64, 0.25), (128, 0.15)):
+        grid = g.uniform(-1.0, 1.0, (cells, cells))
+        x = np.arange(n) * cells / n
+        i0 = np.floor(x).astype(np.int64)
+        f = x - i0
+        f = f * f * (3 - 2 * f)
+        i1 = (i0 + 1) % cells
+        rows = grid[i0] * (1 - f)[:, None] + grid[i1] * f[:, None]  # (n, cells)
+        out += w * (rows[:, i0] * (1 - f)[None, :] + rows[:, i1] * f[None, :])
+    out /= 2.5 * out.std()
+    tile = np.clip(out, -1.0, 1.0).astype(np.float32)
+    tile.flags.writeable = False
+    return tile
 
 
-# Fixed (read-only) noise banks: coarse drifts and fine grain.
-_WAVES_COARSE = _wave_bank(11, 4, 0.05, 0.5)
-_WAVES_FINE = _wave_bank(23, 6, 2.0, 12.0)
-for _a in (*_WAVES_COARSE, *_WAVES_FINE):
-    _a.flags.writeable = False
+_TILE = _make_tile(11)
+_TILE_FLAT = _TILE.reshape(-1)
 
 
-def _noise(p: np.ndarray, bank: tuple[np.ndarray, np.ndarray], footprint_m: np.ndarray | None) -> np.ndarray:
-    """Band-limited sum of sines in about [-1, 1]; waves finer than the footprint fade
-    (``footprint_m`` None: no filtering, for banks much coarser than any footprint)."""
-    w, ph = bank
-    arg = rmul(p, w.T)
-    arg += ph
-    s = np.sin(arg, out=arg)
+def _noise(p: np.ndarray, period_m: float, footprint_m: np.ndarray | None = None,
+           offset_m: float = 0.0, slant: tuple[float, float] = (0.37, 0.61)) -> np.ndarray:
+    """Fractal noise (N,) in [-1, 1] at points p (N, 3): a bilinear lookup of the fixed
+    tile repeated every ``period_m`` metres, projected along a slanted axis so vertical
+    surfaces vary too. Detail finer than ``footprint_m`` (a few texels) fades out."""
+    k = np.float32(_TILE_N / period_m)
+    u = (p[:, 0] + np.float32(slant[0]) * p[:, 2] + np.float32(offset_m)) * k
+    v = (p[:, 1] + np.float32(slant[1]) * p[:, 2] - np.float32(offset_m)) * k
+    fu = np.floor(u)
+    fv = np.floor(v)
+    au, av = u - fu, v - fv
+    m = _TILE_N - 1  # the tile size is a power of two: & wraps negatives too
+    i0 = fu.astype(np.int32) & m
+    j0 = fv.astype(np.int32) & m
+    i1 = (i0 + 1) & m
+    r0 = j0 * _TILE_N
+    r1 = ((j0 + 1) & m) * _TILE_N
+    t = _TILE_FLAT
+    top = t[r0 + i0] * (1 - au) + t[r0 + i1] * au
+    bot = t[r1 + i0] * (1 - au) + t[r1 + i1] * au
+    val = top * (1 - av) + bot * av
     if footprint_m is not None:
-        fw = np.linalg.norm(w, axis=1) * np.float32(1.0 / np.pi)  # 2 x frequency, 1/m
-        x = footprint_m[:, None] * fw[None, :]
-        s /= 1.0 + x * x
-    return s.sum(axis=1) * np.float32(1.0 / np.sqrt(len(ph)))
+        x = footprint_m * (k / np.float32(4.0))  # footprint in units of 4 texels
+        val = val / (1.0 + x * x)
+    return val
 
 
 def _stripe_coverage(x: np.ndarray, period: float, width: float, footprint: np.ndarray) -> np.ndarray:
@@ -430,13 +455,16 @@ def _brick(p_world: np.ndarray, n_world: np.ndarray, fp: np.ndarray, tint: float
 
 def _snow(p: np.ndarray, fp: np.ndarray, mat: Material, tint: float) -> np.ndarray:
     base = np.array(_BASE[mat], np.float32)
-    coarse = _noise(p, _WAVES_COARSE, None)
-    fine = _noise(p * np.float32(1.7), _WAVES_FINE, fp)
+    coarse = _noise(p, 64.0)
+    tone = _noise(p, 40.0, offset_m=17.3)
+    fine = _noise(p, 6.0, fp)
+    if mat == Material.SNOW_PILE:  # steep surfaces: a second projection hides streaks
+        fine = 0.5 * fine + 0.5 * _noise(p, 6.0, fp, 5.1, (-0.58, 0.27))
     out = np.empty((len(p), 3), np.float32)
-    bright = 1.0 + 0.035 * coarse + 0.018 * fine + 0.01 * tint
+    bright = 1.0 + 0.06 * coarse + 0.05 * fine + 0.01 * tint
     out[:] = base[None, :] * bright[:, None]
-    out[:, 2] += 0.02 * coarse  # slight blue / grey shifts
-    out[:, 0] -= 0.012 * fine
+    out[:, 2] += 0.03 * tone  # slight blue / grey shifts
+    out[:, 0] -= 0.02 * fine
     return out
 
 
@@ -479,13 +507,13 @@ def albedo(
             pt = p[tiles]
             line = _stripe_coverage(pt[:, 2], 0.2, 0.03, fp[tiles] * 0.7)
             base = np.array(_BASE[Material.ROOF], np.float32)
-            shade = 1.0 - 0.35 * line + 0.05 * _noise(pt, _WAVES_FINE, fp[tiles])
+            shade = 1.0 - 0.35 * line + 0.05 * _noise(pt, 4.0, fp[tiles])
             out[tiles] = base[None, :] * shade[:, None]
         return out
     base = np.array(_BASE[material], np.float32) * (1.0 + 0.1 * tint)
     q = p if p_local is None else np.asarray(p_local, dtype=np.float32)
-    amp = {Material.ROCK: 0.12, Material.FOLIAGE: 0.18, Material.BARK: 0.12}.get(material, 0.02)
-    nz = _noise(q * np.float32(3.0), _WAVES_FINE, fp * 3.0) + 0.5 * _noise(q, _WAVES_COARSE, None)
+    amp = {Material.ROCK: 0.3, Material.FOLIAGE: 0.4, Material.BARK: 0.3}.get(material, 0.04)
+    nz = _noise(q, 2.0, fp) + 0.5 * _noise(q, 16.0)
     return base[None, :] * (1.0 + amp * nz)[:, None]
 
 
