@@ -5,6 +5,7 @@ S2's simulated PX4 and zenoh inputs. The tests share one flight and run in file 
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import threading
@@ -210,7 +211,7 @@ def test_link_loss_resumes_without_rearming(flight: Flight) -> None:
     assert f.veh.mode_name() == "OFFBOARD"
 
 
-def test_pilot_override_is_never_fought(flight: Flight) -> None:
+def test_pilot_override_is_never_fought(flight: Flight, caplog: pytest.LogCaptureFixture) -> None:
     f = flight
     _chasing(f)
     service = f.svc.service
@@ -222,10 +223,14 @@ def test_pilot_override_is_never_fought(flight: Flight) -> None:
     assert not f.veh.wait(lambda: f.veh.mode_name() != "POSCTL", 3.0)
     assert service.streamer.stats.sent == sent
     assert f.svc.state == "pilot_override"
-    # until the operator asks (SIGUSR1 in production)
+    # until the operator asks (SIGUSR1 in production); PX4 refuses the first OFFBOARD request
+    # (acked ACCEPTED first, then rejected): the service sees the mode unchanged and retries
+    f.veh.server.deny_offboard(1)
     f.svc.call(service.request_resume)
-    _chasing(f, 10.0)
+    caplog.set_level(logging.WARNING, logger="service.run")
+    _chasing(f, 15.0)
     assert f.veh.mode_name() == "OFFBOARD"
+    assert "OFFBOARD attempt 1 failed" in caplog.text
 
 
 def test_stop_leaves_offboard_into_hold(flight: Flight) -> None:
