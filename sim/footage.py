@@ -50,6 +50,7 @@ if TYPE_CHECKING:
 SKY_ZENITH = np.array([0.55, 0.67, 0.84], np.float32)
 SKY_HORIZON = np.array([0.84, 0.87, 0.91], np.float32)
 NEAR_M = 0.05
+_UNIT_CORNERS = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,11 +215,24 @@ class FootageCamera:
         if cc[2] - r <= NEAR_M:
             return 0, H, 0, W
         cam = self.camera
-        xs = np.array([cc[0] - r, cc[0] + r])
-        ys = np.array([cc[1] - r, cc[1] + r])
-        zs = np.array([cc[2] - r, cc[2] + r])
-        u = cam.fx * xs[:, None] / zs[None, :] + cam.cx
-        v = cam.fy * ys[:, None] / zs[None, :] + cam.cy
+        # tighter: the 8 corners of the primitive's local bounding box, when all are in
+        # front of the camera (their projections' hull contains the primitive's image)
+        s = prim.size_m
+        if prim.kind in (Kind.CYLINDER, Kind.CONE):
+            off, half = np.array([0.0, 0.0, 0.5 * s[2]]), np.array([s[0], s[1], 0.5 * s[2]])
+        else:
+            off, half = np.zeros(3), s
+        corners = prim.center_m + (off + _UNIT_CORNERS * half) @ prim.R.T
+        pc = (corners - cam_pose.eye_enu_m) @ cam_pose.R_world_cam
+        if pc[:, 2].min() > NEAR_M:
+            u = cam.fx * pc[:, 0] / pc[:, 2] + cam.cx
+            v = cam.fy * pc[:, 1] / pc[:, 2] + cam.cy
+        else:  # the bounding sphere's cube, all in front (checked above)
+            xs = np.array([cc[0] - r, cc[0] + r])
+            ys = np.array([cc[1] - r, cc[1] + r])
+            zs = np.array([cc[2] - r, cc[2] + r])
+            u = cam.fx * xs[:, None] / zs[None, :] + cam.cx
+            v = cam.fy * ys[:, None] / zs[None, :] + cam.cy
         c0 = max(int(np.floor(u.min())), 0)
         c1 = min(int(np.ceil(u.max())) + 1, W)
         r0 = max(int(np.floor(v.min())), 0)

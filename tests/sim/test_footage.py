@@ -242,3 +242,21 @@ def test_saved_point_scene_renders_like_the_primitive_scene(tmp_path, world0, ca
         assert both.mean() > 0.4
         diff = np.abs(a.rgb.astype(int) - b.rgb.astype(int))[both].mean()
         assert diff < 12.0, diff
+
+
+class _NoCulling(FootageCamera):
+    """Tests every primitive against every ray (culling only by the 'behind' test)."""
+
+    def _rect(self, prim, cam_pose):
+        r = super()._rect(prim, cam_pose)
+        return None if r is None else (0, self.height_px, 0, self.width_px)
+
+
+def test_culling_is_conservative(world0):
+    """Screen-rectangle culling changes nothing: frames equal the unculled brute force."""
+    fast, brute = FootageCamera(160, 120), _NoCulling(160, 120)
+    for t, off in [(5.0, (0, -5, 1.5)), (20.0, (4, 3, 2.0)), (33.0, (5, 0, 3.0)), (47.0, (-1, 6, 0.5))]:
+        cp, _ = _look(world0, t, off)
+        a, b = fast.render(world0, cp, t), brute.render(world0, cp, t)
+        assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.actor_mask, b.actor_mask)
+        assert np.array_equal(a.depth_m, b.depth_m)
