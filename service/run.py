@@ -770,4 +770,10 @@ def main(args: argparse.Namespace) -> int:
     if args.check_config:
         print(cfg)
         return 0
-    return asyncio.run(serve(cfg))
+    from comms.errors import CommsError
+
+    try:
+        return asyncio.run(serve(cfg))
+    except CommsError as e:
+        log.error("comms: %s", e)
+        return EXIT_ERROR

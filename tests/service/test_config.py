@@ -120,3 +120,31 @@ def test_systemd_unit_has_the_required_settings() -> None:
     assert settings["NoNewPrivileges"] == "yes"
     assert settings["ProtectSystem"] == "strict"
     assert "darhp run" in settings["ExecStart"]
+
+
+def test_run_reports_a_bad_comms_setup_with_exit_1(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import argparse
+
+    from service.run import main
+
+    cfg = _write(tmp_path, """
+[comms.zenoh]
+mode = "client"
+connect_endpoints = ["tls/127.0.0.1:1"]
+[comms.zenoh.tls]
+root_ca_certificate = "/nonexistent/ca.pem"
+""")
+    args = argparse.Namespace(config=str(cfg), vehicle=None, duration=None, stop_action=None, check_config=False)
+    assert main(args) == 1
+    assert "no such file" in caplog.text
+
+
+def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import argparse
+
+    from service.run import main
+
+    args = argparse.Namespace(config=str(_write(tmp_path, "[safety]\nbogus_m = 1\n")), vehicle=None,
+                              duration=None, stop_action=None, check_config=False)
+    assert main(args) == 2
+    assert "bogus_m" in caplog.text
