@@ -190,6 +190,14 @@ def splat_range(
             continue
         drawn += 1
         zf = np.float32(z)
+        if r0 == r1 and c0 == c1:  # the common one-pixel splat
+            if zf < depth[r0, c0]:
+                depth[r0, c0] = zf
+                img[r0, c0, 0] = rgb[i, 0]
+                img[r0, c0, 1] = rgb[i, 1]
+                img[r0, c0, 2] = rgb[i, 2]
+                label[r0, c0] = label_value
+            continue
         for rr in range(r0, r1 + 1):
             for cc in range(c0, c1 + 1):
                 if zf < depth[rr, cc]:

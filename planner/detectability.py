@@ -63,8 +63,8 @@ class DetectabilityParams:
     min_actor_px: int = 1
 
     def __post_init__(self) -> None:
-        if not (1 <= self.bins_per_channel <= 256):
-            raise InputError(f"bins_per_channel = {self.bins_per_channel}; expected 1..256")
+        if not (1 <= self.bins_per_channel <= 64):
+            raise InputError(f"bins_per_channel = {self.bins_per_channel}; expected 1..64")
         if not (0 < self.epsilon < 1):
             raise InputError(f"epsilon = {self.epsilon}; expected in (0, 1)")
         if not (self.w_max >= 1 and math.isfinite(self.w_max)):

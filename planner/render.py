@@ -199,6 +199,8 @@ def splat_radii(
     cells of ``max_spacing_m``; the result is the same as one search with the large cell."""
     pts = np.ascontiguousarray(xyz, dtype=np.float32)
     spacing = np.full(len(pts), max_spacing_m, np.float32)
+    if len(pts) and np.any((pts.max(axis=0) - pts.min(axis=0)) / min(max_spacing_m, 4.0 * min_spacing_m or max_spacing_m) > 2**20 - 3):
+        raise InputError("cloud too extended for the spacing search (over 2^20 cells per axis)")
     if len(pts) > knn_k:
         todo = np.ones(len(pts), bool)
         small = 4.0 * min_spacing_m
