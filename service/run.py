@@ -56,6 +56,7 @@ S = FlightState
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_VEHICLE = 3
+SUMMARY_LOG_INTERVAL_S = 10.0  # one INFO line with stream and planner numbers
 
 
 class _Stop(Exception):
@@ -680,10 +681,29 @@ class FlightService:
             if self.status_errors in (1, 10, 100):
                 log.warning("setpoint not published (%d so far): %s", self.status_errors, e, exc_info=True)
 
+    def _log_summary(self) -> None:
+        st, pt = self.streamer, self.planner_thread
+        if st is None or pt is None:
+            return
+        iv = st.stats.interval_summary()
+        ps = pt.stats.summary()
+        log.info(
+            "%s | setpoints %d sent, %.1f Hz, p99 %.1f ms, %d overruns, %d fence clips | planner %d replans, "
+            "median %s ms, %d failures, %d exceptions, lambda %s",
+            self.sm.state.value, st.stats.sent, iv.get("rate_hz", 0.0), iv.get("p99_ms", 0.0), st.stats.overruns,
+            st.stats.geofence_clips, ps["replans"],
+            "-" if ps["replan_ms_median"] is None else f"{ps['replan_ms_median']:.0f}",
+            ps["failures"], ps["exceptions"], ps["lambda"],
+        )
+
     async def _status_loop(self) -> None:
         period = 1.0 / self.cfg.service.status_rate_hz
         last_text = ""
+        next_summary = time.monotonic() + SUMMARY_LOG_INTERVAL_S
         while True:
+            if time.monotonic() >= next_summary:
+                next_summary += SUMMARY_LOG_INTERVAL_S
+                self._log_summary()
             await wait_event(self._status_now, period)
             self._status_now.clear()
             # a state change is retried until the publisher's rate limit lets it through;
