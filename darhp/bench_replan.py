@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render resolution WxH (default: the planner config's)")
     parser.add_argument("--seed", type=int, default=0, help="scene and workload seed")
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
+    parser.add_argument("--timer", choices=("wall", "cpu"), default="wall",
+                        help="stage timer: wall (time.perf_counter, default) or cpu (this thread's "
+                             "CPU time, time.thread_time: not inflated when other jobs share the core)")
 
 
 def _pin_one_core() -> list[int] | None:
@@ -161,14 +164,18 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
     rng = np.random.default_rng(args.seed + n_points)
     background = make_background(n_points, args.seed)
     actor = make_actor(args.actor_points, args.seed)
-    planner = RecedingHorizonPlanner(config, timer=time.perf_counter)
+    timer = time.thread_time if args.timer == "cpu" else time.perf_counter
+    planner = RecedingHorizonPlanner(config, timer=timer)
     planner.set_map(background)
     map_ms = planner.map_prepare_ms
     planner.set_actor_cloud(actor)
 
     warm: list[float] = []
     samples: dict[str, list[float]] = {s: [] for s in STAGES}
+    wall_total: list[float] = []
+    cpu_total: list[float] = []
     failures: list[str] = []
+    views: list[int] = []
     sources: dict[str, int] = {}
     n_total = args.warmup + args.replans
     for k in range(n_total):
@@ -188,7 +195,9 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
             off = np.array([5.0 * np.cos(bearing), 5.0 * np.sin(bearing), 2.0 + rng.uniform(0, 1.5)])
             veh = VehicleState(p + off, v + rng.normal(0, 0.3, 3), np.zeros(3), bearing + np.pi)
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         res = planner.replan(hist, now, veh, reason="bench")
+        cpu_ms = 1e3 * (time.thread_time() - c0)
         wall_ms = 1e3 * (time.perf_counter() - t0)
         if k < args.warmup:
             warm.append(round(wall_ms, 3))
@@ -198,6 +207,9 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
             continue
         for s in STAGES:
             samples[s].append(float(res.plan.timings_ms.get(s, 0.0)))
+        wall_total.append(wall_ms)
+        cpu_total.append(cpu_ms)
+        views.append(int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.scores)))
         src = res.plan.initial_state_source
         sources[src] = sources.get(src, 0) + 1
     return {
@@ -210,6 +222,9 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
         "failures": failures[:5],
         "initial_state_sources": sources,
         "stages_ms": {s: _stats(v) for s, v in samples.items() if v},
+        "replan_wall_ms": _stats(wall_total) if wall_total else None,
+        "replan_cpu_ms": _stats(cpu_total) if cpu_total else None,
+        "views_scored_mean": round(float(np.mean(views)), 2) if views else None,
     }
 
 
@@ -276,8 +291,10 @@ def main(args: argparse.Namespace) -> int:
         "target_total_median_ms_at_200k": TARGET_TOTAL_MS,
         "paper_ms": {"detectability": 220.0, "graph_search": 1.0, "qp": 3.0,
                      "cpu": "i7-6700K @ 4 GHz, 200k points, 32 views"},
-        "note": "stages from the planner's injected time.perf_counter timer; warm-up replans "
-                "(numba JIT) excluded; map preparation timed separately",
+        "stage_timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
+        "note": "stages_ms from the planner's injected timer; replan_wall_ms / replan_cpu_ms "
+                "around each whole replan (CPU time is what a quiet core would take); warm-up "
+                "replans (numba JIT) excluded; map preparation timed separately",
     }
     print(json.dumps(out, indent=2))
     return 0
