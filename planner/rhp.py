@@ -232,7 +232,7 @@ class RecedingHorizonPlanner:
         self._actor: PreparedActor | None = None
         self._plan: Plan | None = None
         self._acc = AccumulatedError()
-        self._pending: list[str] = []
+        self._pending: dict[str, None] = {}  # replan triggers from the inputs, an ordered set
         self.map_prepare_ms = 0.0
         self.counters: dict[str, int] = {
             "steps": 0,
@@ -242,6 +242,7 @@ class RecedingHorizonPlanner:
             "dag_catch_up": 0,
             "dag_failed_kept_plan": 0,
             "qp_failed_kept_plan": 0,
+            "qp_limits_relaxed": 0,
             "stale_history": 0,
         }
 
@@ -269,14 +270,14 @@ class RecedingHorizonPlanner:
         """
         if cloud is None:
             self._background = None
-            self._pending.append("map cleared")
+            self._pending["map cleared"] = None
             return
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"map must be an RgbCloud or None, got {type(cloud).__name__}")
         t0 = self._timer()
         self._background = prepare_background(cloud, self.config.render)
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
-        self._pending.append("new map")
+        self._pending["new map"] = None
 
     def set_prepared_map(self, background: PreparedBackground) -> None:
         """Use a map already prepared by ``prepare_background`` (e.g. in a worker thread:
@@ -284,14 +285,14 @@ class RecedingHorizonPlanner:
         if not isinstance(background, PreparedBackground):
             raise TypeError(f"expected a PreparedBackground, got {type(background).__name__}")
         self._background = background
-        self._pending.append("new map")
+        self._pending["new map"] = None
 
     def set_actor_cloud(self, cloud: RgbCloud) -> None:
         """The actor's appearance model P_a, in the actor body frame."""
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"actor cloud must be an RgbCloud, got {type(cloud).__name__}")
         self._actor = PreparedActor(*prepare_actor(cloud, self.config.render))
-        self._pending.append("new actor cloud")
+        self._pending["new actor cloud"] = None
 
     # ------------------------------------------------------------------ step
     def step(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> StepResult:
@@ -310,7 +311,7 @@ class RecedingHorizonPlanner:
             return StepResult(False, self._plan, "no actor observations", "no actor observations",
                               self._acc.total_m)
         acc = self._acc.update(history)
-        reasons = list(dict.fromkeys(self._pending))  # unique, in order
+        reasons = list(self._pending)
         cfg = self.config
         if self._plan is None:
             reasons.insert(0, "no plan yet")
@@ -487,6 +488,7 @@ class RecedingHorizonPlanner:
                               f"smoothing QP failed ({res.detail}); keeping the previous plan", acc)
         traj = res.trajectory
         if res.status != "solved":
+            self.counters["qp_limits_relaxed"] += 1
             reason += f"; QP {res.status}: {res.detail}"
 
         # 7. yaw pointing at the predicted actor centre
