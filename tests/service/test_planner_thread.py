@@ -1,0 +1,188 @@
+"""PlannerThread and InputClock: input hand-over, map preparation in a worker, failure
+counting, plan swap. The planner and the store are small stand-ins here; the closed-loop
+tests run the real RecedingHorizonPlanner and InputStore."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from planner.geometry import Pose, StampedPose, VehicleState
+from service.clock import InputClock
+from service.config import ServiceConfig
+from service.planner_thread import PlannerThread
+
+
+def test_input_clock_takes_the_least_delayed_offset() -> None:
+    mono = [100.0]
+    c = InputClock(window=3, mono=lambda: mono[0])
+    assert not c.synced and c.now() == 100.0
+    c.observe(5000.0, 100.3)  # 0.3 s transport delay
+    c.observe(5000.1, 100.2)  # 0.1 s
+    c.observe(5000.2, 100.5)  # 0.3 s
+    assert c.synced
+    assert c.now() == pytest.approx(5000.0 - 100.1 + 100.0)  # offset 4900.0 - 0.1
+    c.observe(5000.2, 200.0)  # same stamp again: ignored
+    assert c.to_mono(c.to_input(42.0)) == pytest.approx(42.0)
+
+
+@dataclass
+class _Result:
+    replanned: bool
+    plan: object
+    reason: str
+    error: str | None = None
+
+
+@dataclass
+class _Plan:
+    t0_s: float
+    lambda_detect: float
+    reason: str = "test"
+    timings_ms: dict | None = None
+
+
+class _Planner:
+    def __init__(self) -> None:
+        self.maps: list[object] = []
+        self.prepared: list[object] = []
+        self.mode = "ok"
+        self.steps = 0
+
+    def set_map(self, cloud) -> None:
+        self.maps.append(cloud)
+
+    def set_prepared_map(self, prepared) -> None:
+        self.prepared.append(prepared)
+
+    def set_actor_cloud(self, cloud) -> None:
+        pass
+
+    def step(self, history, now_s, vehicle):
+        self.steps += 1
+        if self.mode == "raise":
+            raise RuntimeError("boom")
+        if self.mode == "fail":
+            return _Result(False, None, "no path", "no feasible path")
+        return _Result(True, _Plan(now_s, 20.0 if self.prepared or self.maps else 0.0), "test")
+
+
+class _Cloud:
+    def __init__(self, n: int) -> None:
+        self.xyz = np.zeros((n, 3))
+
+
+class _Store:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.history: list[StampedPose] = []
+        self.received: float | None = None
+        self.map: tuple[int, _Cloud] | None = None
+
+    def add_pose(self, stamp: float) -> None:
+        with self.lock:
+            self.history.append(StampedPose(stamp, Pose.from_xyz_yaw(np.array([stamp, 0.0, 0.0]))))
+            self.received = time.monotonic()
+
+    def latest_pose(self):
+        with self.lock:
+            return self.history[-1] if self.history else None
+
+    @property
+    def last_pose_received_s(self):
+        return self.received
+
+    def pose_history(self):
+        with self.lock:
+            return list(self.history)
+
+    def map_cloud(self):
+        return self.map
+
+    def actor_cloud(self):
+        return None
+
+
+def _wait(pred, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+def _thread(planner, store, prepare=None) -> PlannerThread:
+    vs = VehicleState(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
+    return PlannerThread(planner, store, lambda: vs, InputClock(), ServiceConfig(planner_rate_hz=100.0,
+                         planner_thread_nice=0), prepare_map=prepare)
+
+
+def test_waits_for_inputs_then_plans_and_swaps_the_plan() -> None:
+    planner, store = _Planner(), _Store()
+    pt = _thread(planner, store)
+    pt.start()
+    try:
+        assert _wait(lambda: pt.stats.waiting > 2)
+        assert pt.plan is None and planner.steps == 0
+        store.add_pose(1000.0)
+        assert _wait(lambda: pt.plan is not None)
+        first = pt.plan
+        assert _wait(lambda: pt.plan is not first)  # every step replans here: a new object each time
+        assert pt.stats.lambda_used == 0.0
+        np.testing.assert_allclose(pt.last_actor_p_enu_m, [1000.0, 0.0, 0.0])
+        assert pt.healthy(1.0)
+    finally:
+        pt.stop()
+    assert not pt.is_alive()
+
+
+def test_failures_and_exceptions_keep_the_last_plan() -> None:
+    planner, store = _Planner(), _Store()
+    store.add_pose(5.0)
+    pt = _thread(planner, store)
+    pt.start()
+    try:
+        assert _wait(lambda: pt.plan is not None)
+        planner.mode = "fail"
+        kept = pt.plan
+        assert _wait(lambda: pt.stats.failures >= 3)
+        planner.mode = "raise"
+        assert _wait(lambda: pt.stats.exceptions >= 3)
+        assert pt.plan is kept
+        assert pt.stats.last_error == "RuntimeError: boom"
+        assert pt.is_alive()
+    finally:
+        pt.stop()
+
+
+def test_a_new_map_is_prepared_in_a_worker_and_handed_over() -> None:
+    planner, store = _Planner(), _Store()
+    store.add_pose(5.0)
+    release = threading.Event()
+    threads: list[str] = []
+
+    def prepare(cloud):
+        threads.append(threading.current_thread().name)
+        release.wait(5.0)
+        return ("prepared", len(cloud.xyz))
+
+    pt = _thread(planner, store, prepare)
+    pt.start()
+    try:
+        store.map = (3, _Cloud(7))
+        assert _wait(lambda: threads == ["map-prepare"])
+        steps = planner.steps
+        assert _wait(lambda: planner.steps > steps + 3)  # the planner keeps stepping meanwhile
+        assert planner.prepared == []
+        release.set()
+        assert _wait(lambda: planner.prepared == [("prepared", 7)])
+        assert pt.stats.map_version == 3
+        assert planner.maps == []  # set_map (in this thread) was never used
+        assert _wait(lambda: pt.stats.lambda_used == 20.0)
+    finally:
+        pt.stop()
