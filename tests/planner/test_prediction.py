@@ -166,3 +166,16 @@ def test_accumulated_error_inactive_before_reset():
     acc = AccumulatedError()
     assert not acc.active
     assert acc.update(track([0.0, 1.0])) == 0.0
+
+
+def test_max_observations_and_fit_vertical():
+    # climbing at 0.5 m/s; an old segment walked west must not enter a 5-observation fit
+    old = track(np.arange(0, 1.0, 0.1), v=np.array([-1.0, 0, 0]))
+    new = [StampedPose(1.0 + 0.1 * k, Pose.from_xyz_yaw(P0 + np.array([0.3 * k, 0, 0.05 * k]), 0.0)) for k in range(5)]
+    params = PredictionParams(window_s=10.0, max_observations=5)
+    fit = fit_constant_velocity(old + new, params)
+    assert fit.n_used == 5
+    np.testing.assert_allclose(fit.v_enu_m_s, [3.0, 0.0, 0.5], atol=1e-9)
+    flat = fit_constant_velocity(old + new, PredictionParams(window_s=10.0, max_observations=5,
+                                                             fit_vertical=False))
+    np.testing.assert_allclose(flat.v_enu_m_s, [3.0, 0.0, 0.0], atol=1e-9)
