@@ -453,3 +453,17 @@ def test_closed_loop_with_perfect_tracking_gives_continuous_setpoints():
             d = np.linalg.norm(sp.p_enu_m - (actor(now) + np.array([0, 0, 0.9])))
             assert 4.0 < d < 6.0
     assert 10 <= replans <= 40  # the age trigger alone gives one per 2 s
+
+
+def test_relaxed_and_catch_up_searches_score_what_they_can_newly_reach(scene):
+    rhp = planner_with_scene(scene)
+    res = rhp.step(history(0.0, v=np.array([2.4, 0.0, 0.0])), 0.0, vehicle_at([-8.0, 0.0, 3.0]))
+    assert res.plan is not None and "relaxed to 7.5 m" in res.reason
+    assert not np.any(np.isnan(res.plan.chosen_scores))
+    # nothing is reachable within 5 m at step 1, so everything scored was reached within 7.5 m
+    first = res.plan.scores[0]
+    reach = np.linalg.norm(res.plan.candidates_enu_m[0] - res.plan.root_enu_m, axis=1) <= 7.5
+    np.testing.assert_array_equal(~np.isnan(first), reach)
+    far = planner_with_scene(scene).step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
+    assert far.plan is not None and "catch-up" in far.reason
+    assert not any(np.any(np.isnan(s)) for s in far.plan.scores)  # every edge exists
