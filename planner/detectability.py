@@ -332,7 +332,7 @@ def score_viewpoints(
         act_xyz, act_rgb, act_rad, act_offsets, view_actor, Rs, eyes,
         camera.width_px, camera.height_px, camera.fx, camera.fy, camera.cx, camera.cy,
         camera.cx / camera.fx, camera.cy / camera.fy, p.near_m, p.max_range_m, p.lod_array(camera),
-        p.max_splat_half_px, params.bins_per_channel, params.epsilon, params.w_max,
+        p.max_half_px(camera), params.bins_per_channel, params.epsilon, params.w_max,
         params.d_c_for(camera.width_px), params.n_llr_bins, weighted, params.floor(),
         params.min_actor_px,
     )

@@ -8,7 +8,7 @@ label (``LABEL_EMPTY``, ``LABEL_BACKGROUND``, ``LABEL_ACTOR``) and the optical d
 How it renders
 --------------
 - Each point becomes a screen-aligned square splat at its optical depth z, of half-size
-  ``fx * r / z`` pixels (capped at ``max_splat_half_px``), where ``r`` is half the local
+  ``fx * r / z`` pixels (capped at ``max_splat_fraction`` of the image width), where ``r`` is half the local
   point spacing times ``splat_scale``; the spacing is estimated per point from its k-th
   nearest neighbour (``knn_k``). So a sparse near surface closes at any resolution and
   far points cannot leak through it. The splat covers every pixel whose centre is in the
@@ -64,7 +64,9 @@ class RenderParams:
     block_m : edge of the cubic blocks used for culling and LOD selection.
     splat_scale : splat edge in units of the local point spacing (>= 2 closes randomly
         sampled surfaces; see README).
-    max_splat_half_px : cap on the splat half-size (pixels).
+    max_splat_fraction : cap on the splat half-size, as a fraction of the image width (so
+        the same at every resolution; it only keeps a point just in front of the lens
+        from covering the whole image).
     knn_k : neighbour rank used to estimate the local spacing.
     max_point_spacing_m : map spacing estimates are capped at this (also the search cell).
     actor_voxel_m : the actor cloud is voxel-downsampled to this before scoring (0: keep).
@@ -83,7 +85,7 @@ class RenderParams:
     lod_max_extra_levels: int = 2
     block_m: float = 4.0
     splat_scale: float = 2.0
-    max_splat_half_px: float = 8.0
+    max_splat_fraction: float = 0.125
     knn_k: int = 6
     max_point_spacing_m: float = 0.6
     actor_voxel_m: float = 0.04
@@ -100,7 +102,7 @@ class RenderParams:
             "lod_factor": self.lod_factor,
             "block_m": self.block_m,
             "splat_scale": self.splat_scale,
-            "max_splat_half_px": self.max_splat_half_px,
+            "max_splat_fraction": self.max_splat_fraction,
             "knn_k": self.knn_k,
             "max_point_spacing_m": self.max_point_spacing_m,
             "actor_max_spacing_m": self.actor_max_spacing_m,
@@ -118,6 +120,10 @@ class RenderParams:
     def camera(self) -> PinholeCamera:
         """The scoring camera (intrinsics) these parameters describe."""
         return PinholeCamera(self.width_px, self.height_px, math.radians(self.hfov_deg))
+
+    def max_half_px(self, camera: PinholeCamera) -> float:
+        """The splat half-size cap in pixels for ``camera``."""
+        return self.max_splat_fraction * camera.width_px
 
     def lod_array(self, camera: PinholeCamera) -> np.ndarray:
         """(4,) float64 LOD settings as the kernels take them."""
@@ -384,12 +390,12 @@ def _render_numba(
     _k.render_background(
         bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m,
         bg.level_voxel_m, R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m, p.lod_array(camera),
-        p.max_splat_half_px, depth, img, label,
+        p.max_half_px(camera), depth, img, label,
     )
     if len(act_xyz):
         _k.splat_range(
             act_xyz, act_rgb, act_rad, 0, len(act_xyz), R, eye, fx, fy, cx, cy, p.near_m,
-            p.max_splat_half_px, LABEL_ACTOR, depth, img, label,
+            p.max_half_px(camera), LABEL_ACTOR, depth, img, label,
         )
     return RenderedView(img, label, depth)
 
@@ -519,4 +525,4 @@ def _render_numpy(
     labels = np.concatenate(
         [np.full(len(sel), LABEL_BACKGROUND, np.uint8), np.full(len(act_xyz), LABEL_ACTOR, np.uint8)]
     )
-    return _splat_numpy(xyz, rgb, rad, labels, camera, cam_pose, bg.params.near_m, bg.params.max_splat_half_px)
+    return _splat_numpy(xyz, rgb, rad, labels, camera, cam_pose, bg.params.near_m, bg.params.max_half_px(camera))

@@ -300,9 +300,9 @@ def test_low_resolution_ranks_views_like_320x240(scene, prepared):
     """The planner scores at 64x48; its ranking of the candidates of each predicted pose must
     agree with a 320x240 render. Measured on this scene (32 poses x 16 views, weighted score,
     default RenderParams vs 320x240 with LOD by distance only): mean Spearman rho over poses
-    0.80, Kendall tau 0.71, Spearman pooled over all 512 views 0.80; the best 64x48 view is
-    among the best three at 320x240 for 84 % of the poses; choosing by 64x48 loses 0.79 m of
-    equivalent travel (lambda = 20) per pose against the best view, a random choice 4.25 m.
+    0.94, Kendall tau 0.84, Spearman pooled over all 512 views 0.97; the best 64x48 view is
+    among the best three at 320x240 for 94 % of the poses; choosing by 64x48 loses 0.24 m of
+    equivalent travel (lambda = 20) per pose against the best view, a random choice 4.97 m.
     The thresholds leave some margin for the random scene."""
     bg_cloud, actor = scene
     vs = ViewSphereParams(n_azimuth=8, elevations_deg=(15.0, 35.0))
@@ -328,8 +328,8 @@ def test_low_resolution_ranks_views_like_320x240(scene, prepared):
     # against picking a view at random
     regret = np.mean([20 * (detectability_cost(b[np.argmax(a)]) - detectability_cost(b.max())) for a, b in zip(lo, hi)])
     random_pick = np.mean([20 * (np.mean(detectability_cost(b)) - detectability_cost(b.max())) for b in hi])
-    assert regret < 0.35 * random_pick
-    assert np.mean(rhos) > 0.65 and np.mean(taus) > 0.55 and pooled > 0.7 and np.mean(top) > 0.6
+    assert regret < 0.15 * random_pick
+    assert np.mean(rhos) > 0.85 and np.mean(taus) > 0.7 and pooled > 0.9 and np.mean(top) > 0.8
 
 
 def test_actor_coloured_surroundings_score_lower_in_a_render():

@@ -150,8 +150,8 @@ def test_sparse_near_surface_is_closed(size, near_far_scene):
     inner = view.rgb[rows, cols]
     far_px = np.all(inner == (0, 250, 0), axis=-1)
     assert inner.shape[0] * inner.shape[1] > 1000
-    # measured: 0.15 % at both sizes; with 1-px splats (splat_scale 0.01) 24 % / 17 %,
-    # plus 77 % empty pixels at 320x240
+    # measured: 0 % at 64x48, 0.14 % at 320x240; with 1-px splats (splat_scale 0.01)
+    # 19 % / 13 % far pixels plus 52 % / 81 % empty ones
     assert far_px.mean() < 0.005
     assert np.mean(view.label[rows, cols] == LABEL_EMPTY) < 0.001
 
