@@ -20,6 +20,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("evaluate",), "sim.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
+    (("replay-plan",), "comms.plan_replay", "run the planner offline over a recorded bag and write the plans"),
     (("sim", "vehicle"), "sim.vehicle_main", "PX4-compatible simulated quadrotor over MAVLink/UDP"),
     (("sim", "world"), "sim.world_main", "publish the simulated actor and clouds over zenoh"),
     (("bench", "replan"), "darhp.bench_replan", "time a full DA-RHP replan (JSON)"),
