@@ -315,13 +315,17 @@ def white_actor(rng: np.random.Generator) -> RgbCloud:
 
 @pytest.fixture(scope="module")
 def scene():
+    """(map cloud, actor cloud, the map prepared once for the default render settings)."""
+    from planner.render import prepare_background
+
     rng = np.random.default_rng(3)
-    return wall_scene(rng), white_actor(rng)
+    bg = wall_scene(rng)
+    return bg, white_actor(rng), prepare_background(bg, PlannerConfig().render)
 
 
 def planner_with_scene(scene, **cfg):
     rhp = RecedingHorizonPlanner(PlannerConfig(**cfg))
-    rhp.set_map(scene[0])
+    rhp.set_prepared_map(scene[2])  # = set_map(scene[0]), without preparing it again
     rhp.set_actor_cloud(scene[1])
     return rhp
 
@@ -388,12 +392,9 @@ def test_new_map_and_cleared_map_trigger_replans(scene):
 
 
 def test_prepared_map_handover_equals_set_map(scene):
-    from planner.render import prepare_background
-
-    cfg = PlannerConfig()
     a = planner_with_scene(scene).step(history(0.0), 0.0, START).plan
-    rhp = RecedingHorizonPlanner(cfg)
-    rhp.set_prepared_map(prepare_background(scene[0], cfg.render))
+    rhp = RecedingHorizonPlanner(PlannerConfig())
+    rhp.set_map(scene[0])
     rhp.set_actor_cloud(scene[1])
     res = rhp.step(history(0.0), 0.0, START)
     assert res.plan is not None and a is not None and "new map" in res.reason
