@@ -8,9 +8,9 @@ label (``LABEL_EMPTY``, ``LABEL_BACKGROUND``, ``LABEL_ACTOR``) and the optical d
 How it renders
 --------------
 - Each point becomes a screen-aligned square splat at its optical depth z, of half-size
-  ``fx * r / z`` pixels (capped at ``max_splat_fraction`` of the image width), where ``r`` is half the local
-  point spacing times ``splat_scale``; the spacing is estimated per point from its k-th
-  nearest neighbour (``knn_k``). So a sparse near surface closes at any resolution and
+  ``fx * r / z`` pixels (capped at ``max_splat_fraction`` of the image width), where ``r``
+  is half the local point spacing times ``splat_scale``; the spacing is estimated per point
+  from its k-th nearest neighbour (``knn_k``). So a sparse near surface closes at any resolution and
   far points cannot leak through it. The splat covers every pixel whose centre is in the
   square and always the pixel that contains the projected point.
 - Near points hide far ones (z-buffer on the optical depth, float32; the first drawn wins
@@ -19,8 +19,10 @@ How it renders
 - Level of detail: the map is stored at ``n_lod_levels`` voxel sizes
   ``base_voxel_m * 2**l`` in blocks of ``block_m``. Per view, blocks outside the frustum or
   beyond ``max_range_m`` are skipped and each visible block is drawn at the coarsest level
-  whose voxel is at most ``lod_factor`` pixels wide at the block's nearest point. Work per
-  view therefore scales with the number of pixels and visible blocks, not with the map.
+  whose voxel is at most ``lod_factor`` pixels wide at the block's nearest point, or a
+  little coarser where the block's surface is seen at a grazing angle (see
+  ``lod_points_per_px``). Work per view therefore scales with the number of pixels and
+  visible blocks, not with the map.
 """
 
 from __future__ import annotations
