@@ -133,6 +133,7 @@ class SafetyConfig:
     geofence_radius_m: float = 60.0
     min_altitude_m: float = 1.5
     max_altitude_m: float = 20.0
+    geofence_margin_m: float = 1.0  # setpoints stay this far inside the fence (room for tracking overshoot)
     max_speed_m_s: float = 5.0  # clamps velocity feed-forward and position-setpoint jumps
     max_accel_m_s2: float = 5.0  # clamps acceleration feed-forward
     target_lost_timeout_s: float = 1.5  # T_lost: no actor observation for this long -> hold
@@ -155,6 +156,12 @@ class SafetyConfig:
         if not self.max_altitude_m > self.min_altitude_m:
             raise ConfigError(
                 f"safety.max_altitude_m ({self.max_altitude_m}) must exceed safety.min_altitude_m ({self.min_altitude_m})"
+            )
+        m = self.geofence_margin_m
+        if not (0 <= m < self.geofence_radius_m and self.max_altitude_m - self.min_altitude_m > 2 * m):
+            raise ConfigError(
+                f"safety.geofence_margin_m ({m}) must be >= 0 and leave room inside the fence "
+                f"(radius {self.geofence_radius_m} m, altitude band {self.min_altitude_m}..{self.max_altitude_m} m)"
             )
         if self.stop_action not in STOP_ACTIONS:
             raise ConfigError(f"safety.stop_action must be one of {STOP_ACTIONS}, got {self.stop_action!r}")

@@ -41,6 +41,12 @@ class Geofence:
             )
         object.__setattr__(self, "home_enu_m", home)
 
+    def shrunk(self, margin_m: float) -> Geofence:
+        """The fence moved ``margin_m`` inwards on every side (setpoints are kept there so
+        the vehicle's tracking overshoot stays inside the real fence)."""
+        return Geofence(self.home_enu_m, self.radius_m - margin_m, self.min_altitude_m + margin_m,
+                        self.max_altitude_m - margin_m)
+
     def contains(self, p_enu_m: np.ndarray, *, tol_m: float = 1e-9) -> bool:
         """True if the point (3,) lies inside the fence (boundary included, within ``tol_m``)."""
         d = np.asarray(p_enu_m, dtype=np.float64) - self.home_enu_m

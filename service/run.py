@@ -99,7 +99,8 @@ class FlightService:
         self.planner_thread: PlannerThread | None = None
         self.store: Any = None
         self.publisher: Any = None
-        self.fence: Geofence | None = None
+        self.fence: Geofence | None = None  # the configured fence (what must never be left)
+        self.command_fence: Geofence | None = None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
         self.home_enu_m: np.ndarray | None = None
         self.reason = "starting"
         self.offboard_since_s: float | None = None  # monotonic, when OFFBOARD was confirmed
@@ -327,8 +328,9 @@ class FlightService:
         self.home_enu_m = self.frame.point_from_ned(home.p_ned_m)
         s = self.cfg.safety
         self.fence = Geofence(self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        self.command_fence = self.fence.shrunk(s.geofence_margin_m)
         assert self.streamer is not None
-        self.streamer.set_fence(self.fence)
+        self.streamer.set_fence(self.command_fence)
         log.info("vehicle healthy; home at %s (map ENU, from %s); geofence radius %.0f m, altitude %.1f..%.1f m",
                  np.round(self.home_enu_m, 2).tolist(), home.source, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
 
@@ -369,8 +371,8 @@ class FlightService:
         if vs is None:
             raise VehicleError("no vehicle position to start offboard from")
         p = vs.p_enu_m
-        if self.fence is not None:
-            p, _ = self.fence.clip(p)
+        if self.command_fence is not None:
+            p, _ = self.command_fence.clip(p)
         self.streamer.start(HoldCommand(p, vs.yaw_rad, self._actor_p_enu), vs.p_enu_m)
         await self._wait_for("streaming setpoints before OFFBOARD", lambda: self.streamer.stats.sent > 0, 5.0)
         await wait_event(self.stop_requested, cfg.offboard.prestream_s)
@@ -468,8 +470,8 @@ class FlightService:
             if mode is S.TARGET_LOST:
                 actor = self._actor_p_enu()
                 p = hold_point(here, actor, self.cfg.safety.hold_distance_m)
-                if self.fence is not None:
-                    p, _ = self.fence.clip(p)
+                if self.command_fence is not None:
+                    p, _ = self.command_fence.clip(p)
                 self.streamer.set_command(HoldCommand(p, self._yaw(), actor))
             else:  # NO_PLAN: hold here, facing the actor as it is observed
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))

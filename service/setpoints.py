@@ -146,6 +146,12 @@ class SafetyFilter:
         self.prev_p_enu_m = None if p_enu_m is None else np.asarray(p_enu_m, dtype=np.float64).copy()
 
     def apply(self, sp: EnuSetpoint, dt_s: float) -> EnuSetpoint:
+        """Filter one setpoint; ``dt_s`` is the time since the previous one.
+
+        Feed-forward stays consistent with the commanded motion: clipped at the fence ->
+        no feed-forward; velocity clamped -> no acceleration feed-forward; position slewing
+        (jump limited) -> velocity = the slew, no acceleration.
+        """
         p, v, a = sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2
         if self.fence is not None:
             p, clipped = self.fence.clip(p)
@@ -153,11 +159,16 @@ class SafetyFilter:
                 self.stats.geofence_clips += 1
                 v, a = np.zeros(3), np.zeros(3)
         v, c = clamp_norm(v, self.safety.max_speed_m_s)
-        self.stats.speed_clamps += c
+        if c:
+            self.stats.speed_clamps += 1
+            a = np.zeros(3)
         a, c = clamp_norm(a, self.safety.max_accel_m_s2)
         self.stats.accel_clamps += c
-        p, c = limit_step(self.prev_p_enu_m, p, self.safety.max_speed_m_s * dt_s)
-        self.stats.jump_limits += c
+        prev = self.prev_p_enu_m
+        p, c = limit_step(prev, p, self.safety.max_speed_m_s * dt_s)
+        if c and prev is not None:
+            self.stats.jump_limits += 1
+            v, a = (p - prev) / dt_s, np.zeros(3)
         self.prev_p_enu_m = p
         return EnuSetpoint(p, v, a, sp.yaw_rad, sp.yaw_rate_rad_s)
 

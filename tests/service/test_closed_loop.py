@@ -90,3 +90,39 @@ def test_closed_loop_chase(world_data) -> None:
     with lock:
         seen = {s["state"] for s in statuses}
     assert "chasing" in seen and "stopped" in seen, seen
+
+
+def test_geofence_and_max_speed_bound_the_chase() -> None:
+    """The actor walks out of a 10 m fence: the vehicle stops at the fence; speed <= 2 m/s."""
+    from tests.service.harness import straight_track
+
+    track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 25.0, 20.0)  # ~1.25 m/s east, out of the fence
+    with closed_loop(track, safety={"geofence_radius_m": 10.0, "max_altitude_m": 4.0, "max_speed_m_s": 2.0}) as (
+        veh, world, svc,
+    ):
+        assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
+        service = svc.service
+        frame = svc.cfg.vehicle.frame.map_frame()
+        world.start_walk()
+        t0 = time.monotonic()
+        assert veh.wait(lambda: service.streamer.stats.geofence_clips > 0, 30.0), "the fence never clipped"
+        # then keep flying against the fence for a while
+        veh.wait(lambda: time.monotonic() - t0 > 20.0, 25.0, poll_s=0.2)
+        log = veh.log_since(t0)
+        svc.stop()
+    home = service.home_enu_m
+    speeds = []
+    for (ta, _, _, pa), (tb, _, _, pb) in zip(log, log[1:]):
+        speeds.append(np.linalg.norm(pb - pa) / (tb - ta))
+    for _, mode, _, p_ned in log:
+        p = frame.point_from_ned(p_ned)
+        assert np.hypot(*(p[:2] - home[:2])) < 10.0 + 0.5, f"left the fence radius at {p}"
+        assert p[2] - home[2] < 4.0 + 0.5, f"above the fence at {p}"
+        assert mode == "OFFBOARD"
+    # the jump limiter and the velocity clamp hold the setpoints to 2 m/s; the vehicle may
+    # exceed that by its position-error term (PX4: MPC_XY_P x lag), hence the 1.5 factor
+    assert max(speeds) < 2.0 * 1.5, f"max speed {max(speeds):.2f} m/s"
+    assert float(np.median(speeds)) < 2.0
+    # and it did end up at the fence, facing away from home towards the actor
+    last = frame.point_from_ned(log[-1][3])
+    assert np.hypot(*(last[:2] - home[:2])) > 8.0

@@ -68,6 +68,7 @@ def test_unknown_key_is_an_error_naming_it(tmp_path: Path) -> None:
     [
         ('[safety]\nstop_action = "crash"\n', "stop_action must be one of"),
         ("[safety]\nmin_altitude_m = 30.0\n", "must exceed"),
+        ("[safety]\ngeofence_margin_m = 9.5\nmin_altitude_m = 1.0\nmax_altitude_m = 10.0\n", "leave room"),
         ("[offboard]\nsetpoint_rate_hz = 0\n", "setpoint_rate_hz must be a positive"),
         ('[offboard]\nsetpoint_rate_hz = "fast"\n', "must be a number"),
         ('[vehicle]\naddress = "14540"\n', "not a MAVSDK URL"),

@@ -89,3 +89,11 @@ def test_limit_step_slews_at_the_limit() -> None:
     q, limited = limit_step(None, target, 0.1)
     assert not limited
     np.testing.assert_array_equal(q, target)
+
+
+def test_shrunk_fence() -> None:
+    f = _fence().shrunk(1.0)
+    assert (f.radius_m, f.min_altitude_m, f.max_altitude_m) == (9.0, 2.5, 19.0)
+    np.testing.assert_array_equal(f.home_enu_m, _fence().home_enu_m)
+    with pytest.raises(ValueError, match="radius_m"):
+        _fence().shrunk(10.0)

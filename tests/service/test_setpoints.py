@@ -77,10 +77,30 @@ def test_speed_clamp_and_jump_limit() -> None:
     s.filter.reset(np.array([0.0, 0.0, 5.0]))
     s.set_command(_Line(np.array([10.0, 0.0, 5.0]), np.array([0.0, 12.0, 0.0])))
     sp = s.tick(0.02)
-    assert np.linalg.norm(sp.v_ned_m_s) == pytest.approx(3.0)
     # the position may move at most 3 m/s * 0.02 s from the previous setpoint (the vehicle)
     assert sp.p_ned_m[1] == pytest.approx(0.06)  # east = ENU x
     assert s.stats.speed_clamps == 1 and s.stats.jump_limits == 1
+    # slewing: the velocity feed-forward is the slew itself (3 m/s east), no acceleration
+    np.testing.assert_allclose(sp.v_ned_m_s, [0.0, 3.0, 0.0], atol=1e-9)
+    np.testing.assert_array_equal(sp.a_ned_m_s2, np.zeros(3))
+
+
+def test_velocity_clamp_drops_the_acceleration_feed_forward() -> None:
+    t = [0.0]
+    s = _streamer(None, t, safety=SafetyConfig(max_speed_m_s=3.0))
+
+    class _Accel(_Line):
+        def sample(self, t):
+            sp = super().sample(t)
+            return EnuSetpoint(sp.p_enu_m, sp.v_enu_m_s, np.array([0.0, 2.0, 0.0]), 0.0)
+
+    s.set_command(_Accel(np.array([0.0, 0.0, 5.0]), np.array([0.0, 4.0, 0.0])))
+    sp = s.tick(0.02)
+    assert np.linalg.norm(sp.v_ned_m_s) == pytest.approx(3.0)
+    np.testing.assert_array_equal(sp.a_ned_m_s2, np.zeros(3))
+    s.set_command(_Accel(np.array([0.0, 0.0, 5.0]), np.array([0.0, 1.0, 0.0])))
+    sp = s.tick(0.02)
+    np.testing.assert_allclose(sp.a_ned_m_s2, [2.0, 0.0, 0.0])  # north acceleration passes
 
 
 def test_hold_command_faces_the_look_at_point() -> None:
