@@ -5,7 +5,8 @@ Private module. Every kernel here has a pure-numpy twin in ``render.py`` /
 same order so the results agree bit for bit (labels) or to rounding (depths, scores).
 
 Labels are passed as plain ints (0 empty, 1 background, 2 actor) to keep the kernels free of
-Python-level imports.
+Python-level imports. The kernels release the GIL (``nogil=True``): a replan running in the
+service's planner thread does not stall the asyncio loop that streams setpoints.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ _ACTOR = 2
 # --------------------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
     """Local surface point spacing (P,) float32 of the points of ``xyz`` (P, 3) where
     ``query`` (P,) bool is set (NaN elsewhere).
@@ -141,7 +142,7 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
 # --------------------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def splat_range(
     xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
     depth, img, label,
@@ -209,7 +210,7 @@ def splat_range(
     return drawn
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod):  # pragma: no cover - compiled
     """LOD level of block ``b`` for this view, or -1 when the block is culled.
 
@@ -266,7 +267,7 @@ def block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, nea
     return level
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def render_background(
     xyz, rgb, radius_m, offsets, box_min, box_max, box_pad, level_voxel_m, R, eye, fx, fy, cx, cy,
     tan_h, tan_v, near_m, max_range_m, lod, max_half_px, depth, img, label,
@@ -291,7 +292,7 @@ def render_background(
 # --------------------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def variance_ratio_image(
     img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
     count_a, count_b, bin_of, hist_a, hist_b,
@@ -384,7 +385,7 @@ def variance_ratio_image(
     return vm_ / (va_ + vb_ + var_floor)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def score_views(
     bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
     act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
