@@ -299,6 +299,12 @@ def score_viewpoints(
     actor is absent or fully occluded.
     """
     params = params or DetectabilityParams()
+    if not isinstance(camera, PinholeCamera):
+        raise InputError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
+    if not isinstance(background, PreparedBackground):
+        raise InputError(f"background must come from prepare_background, got {type(background).__name__}")
+    if not all(isinstance(p, Pose) for p in actor_poses):
+        raise InputError("actor_poses must be planner.geometry.Pose objects")
     if len(actor_poses) != len(viewpoints):
         raise InputError(f"{len(actor_poses)} actor poses but {len(viewpoints)} viewpoint sets")
     actor = actor_body if isinstance(actor_body, PreparedActor) else prepare_actor_cloud(actor_body, background)

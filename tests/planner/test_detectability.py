@@ -292,6 +292,10 @@ def test_score_viewpoints_bad_input(scene, prepared):
     bg = prepared
     with pytest.raises(InputError, match="viewpoint sets"):
         score_viewpoints(PinholeCamera(), bg, actor, [Pose.from_xyz_yaw(np.zeros(3))], [], DetectabilityParams())
+    with pytest.raises(InputError, match="prepare_background"):
+        score_viewpoints(PinholeCamera(), scene[0], actor, [], [])
+    with pytest.raises(InputError, match="Pose"):
+        score_viewpoints(PinholeCamera(), bg, actor, [np.zeros(3)], [np.zeros((1, 3))])
     with pytest.raises(InputError, match=r"expected \(M, 3\)"):
         score_viewpoints(PinholeCamera(), bg, actor, [Pose.from_xyz_yaw(np.zeros(3))], [np.zeros((2, 2))])
 
