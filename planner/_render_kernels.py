@@ -159,16 +159,20 @@ def splat_range(
     e0 = eye[0]
     e1 = eye[1]
     e2 = eye[2]
+    # the rotation in scalars: stores into the image buffers would otherwise force reloads
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     drawn = 0
     for i in range(start, stop):
         dx = np.float64(xyz[i, 0]) - e0
         dy = np.float64(xyz[i, 1]) - e1
         dz = np.float64(xyz[i, 2]) - e2
-        z = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+        z = r02 * dx + r12 * dy + r22 * dz
         if z < near_m:
             continue
-        x = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-        y = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
+        x = r00 * dx + r10 * dy + r20 * dz
+        y = r01 * dx + r11 * dy + r21 * dz
         iz = 1.0 / z
         u = fx * x * iz + cx
         v = fy * y * iz + cy
