@@ -128,6 +128,30 @@ def quantise_stamp_s(stamp_s: float) -> float:
     return codec.stamp_from_ros(*codec.stamp_to_ros(stamp_s))
 
 
+def value_event(kind: str, value: StampedPose | RgbCloud, stamp_s: float | None = None) -> InputEvent:
+    """An event made in-process, without CDR (e.g. straight from the simulator).
+
+    The stamp (``value.stamp_s`` for a pose, ``stamp_s`` for a cloud) is quantised to the
+    nanosecond as the wire does, so the same data planned from the wire and from here gives
+    the same plans. The digest hashes the stamp and the value's arrays (not a CDR payload:
+    ``events_equal`` against a decoded stream compares those hashes, use the values)."""
+    h = hashlib.sha256(kind.encode())
+    if isinstance(value, StampedPose):
+        sec, nsec = codec.stamp_to_ros(value.stamp_s)
+        value = StampedPose(codec.stamp_from_ros(sec, nsec), value.pose)
+        h.update(np.asarray(value.pose.p_enu_m, dtype=np.float64).tobytes())
+        h.update(np.asarray(value.pose.q_wxyz, dtype=np.float64).tobytes())
+    else:
+        if stamp_s is None:
+            raise ValueError("a cloud event needs stamp_s")
+        sec, nsec = codec.stamp_to_ros(stamp_s)
+        h.update(value.xyz.tobytes())
+        h.update(value.rgb.tobytes())
+    stamp_ns = sec * NS_PER_S + nsec
+    h.update(str(stamp_ns).encode())
+    return InputEvent(stamp_ns, kind, value, h.hexdigest())
+
+
 def decode_payload(kind: str, payload: bytes | memoryview, cfg: CommsConfig) -> InputEvent:
     """Decode and validate one payload as ``InputStore.offer`` does (same limits, frames).
 

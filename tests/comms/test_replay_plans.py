@@ -43,6 +43,7 @@ from comms.offline import (
     quantise_stamp_s,
     read_bag_events,
     start_state,
+    value_event,
 )
 from comms.record import RecordStats, record_bag
 from comms.replay import replay_bag
@@ -94,8 +95,9 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         try:
             assert ready.wait(TIMEOUT_S)
             _wait_matching(sa, a_cfg)
+            origin = time.time()
             ws = run_world(sa, a_cfg, world, observer, duration_s=MISSION_S, tick_hz=10.0,
-                           map_period_s=2.0, stamp_origin_s=time.time())
+                           map_period_s=2.0, stamp_origin_s=origin)
 
             def all_in(c: PayloadCapture) -> bool:
                 return (c.count(POSE) >= ws.poses and stats.messages.get("/target/pose", 0) >= ws.poses
@@ -114,7 +116,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         assert again.wait_for(lambda c: len(c.items()) >= total, TIMEOUT_S)
         replay_items = again.items()
     return {"bag": bag, "world_stats": ws, "live": live_items, "replay": replay_items, "cfg": b_cfg,
-            "replay_stats": rs}
+            "replay_stats": rs, "world": world, "observer": observer, "origin": origin}
 
 
 @pytest.fixture(scope="module")
@@ -203,6 +205,45 @@ def test_replay_plan_cli_writes_the_plans(recorded: dict[str, Any], runs: dict[s
     text = capsys.readouterr().out
     assert f"{len(live.replans)} replans" in text and "replan ms: median" in text
     assert plan_replay.main(args) == 1  # refuses to overwrite without --force
+
+
+def test_the_sims_own_values_give_the_wire_plans(recorded: dict[str, Any], runs: dict[str, Any]) -> None:
+    """No CDR at all: the world's observations and clouds as values, stamps quantised to the
+    nanosecond as the wire does, give the same events and exactly the same plans."""
+    world, observer, origin = recorded["world"], recorded["observer"], recorded["origin"]
+    events = [value_event(MAP_CLOUD, world.background, origin), value_event(ACTOR_CLOUD, world.actor_body, origin)]
+    events += [value_event(POSE, StampedPose(o.stamp_s + origin, o.pose))
+               for _, o in observer.between(world.track, -1.0, MISSION_S)]
+    events.sort(key=InputEvent.sort_key)
+    wire = runs["streams"]["live"].events
+    assert [(e.kind, e.stamp_ns) for e in events] == [(e.kind, e.stamp_ns) for e in wire]
+    for a, b in zip(events, wire):
+        if isinstance(a.value, StampedPose):
+            assert isinstance(b.value, StampedPose) and a.value.stamp_s == b.value.stamp_s
+            np.testing.assert_array_equal(a.value.pose.p_enu_m, b.value.pose.p_enu_m)
+            np.testing.assert_allclose(a.value.pose.q_wxyz, b.value.pose.q_wxyz, rtol=0, atol=1e-15)
+        else:
+            assert isinstance(b.value, type(a.value))
+            np.testing.assert_array_equal(a.value.xyz, b.value.xyz)
+            np.testing.assert_array_equal(a.value.rgb, b.value.rgb)
+    mine = plan_over_events(events, PlannerConfig(), comms_cfg=recorded["cfg"], rate_hz=5.0)
+    assert compare_runs(runs["plans"]["live"], mine, atol=PLAN_ATOL) == []
+
+
+def test_simulated_px4_closed_loop_gives_the_same_plans(runs: dict[str, Any], recorded: dict[str, Any]) -> None:
+    from sim.replan_replay import plan_with_sim_vehicle
+
+    pcfg = PlannerConfig()
+    cfg = recorded["cfg"]
+    live, v_live = plan_with_sim_vehicle(runs["streams"]["live"].events, pcfg, comms_cfg=cfg)
+    replay, v_replay = plan_with_sim_vehicle(runs["streams"]["replay"].events, pcfg, comms_cfg=cfg)
+    assert len(live.replans) > 2 and all(s.error is None for s in live.steps)
+    assert compare_runs(live, replay, atol=PLAN_ATOL) == []
+    assert v_live.track_error_m == pytest.approx(v_replay.track_error_m, abs=PLAN_ATOL)
+    # the simulated PX4 really flew: it moved with the actor and stayed near its plan
+    path = np.array([s.vehicle.p_enu_m for s in live.steps])
+    assert np.linalg.norm(path[-1] - path[0]) > 3.0
+    assert float(np.median(v_live.track_error_m)) < 0.5
 
 
 # ----------------------------------------------------------------------------- small units
