@@ -304,8 +304,8 @@ def variance_ratio_image(
     """Variance ratio of a labelled image (numba twin of ``detectability.variance_ratio``).
 
     Returns the score, -1.0 when fewer than ``min_actor_px`` actor pixels, -2.0 when no
-    background pixel. Work arrays: count_a, count_b (bins**3,) float64; bin_of (H*W,) int64;
-    hist_a, hist_b (n_llr,) float64.
+    background pixel. Work arrays (overwritten): count_a, count_b (bins**3,) float64; bin_of
+    (H*W,) int64; hist_a, hist_b (n_llr,) float64.
     """
     H = label.shape[0]
     W = label.shape[1]
@@ -343,6 +343,14 @@ def variance_ratio_image(
     for j in range(n_llr):
         hist_a[j] = 0.0
         hist_b[j] = 0.0
+    # I_l and its histogram bin once per occupied colour bin (stored over count_a)
+    for q in range(count_a.shape[0]):
+        if count_a[q] > 0.0 or count_b[q] > 0.0:
+            pa = max(count_a[q] / n_a, eps)
+            pb = max(count_b[q] / n_b, eps)
+            h = math.log(pa / pb)
+            k = int(math.floor((h + hmax) / (2.0 * hmax) * n_llr))
+            count_a[q] = min(max(k, 0), n_llr - 1)
     wsum = 0.0
     for r in range(H):
         for c in range(W):
@@ -350,11 +358,7 @@ def variance_ratio_image(
             q = bin_of[p]
             if q < 0:
                 continue
-            pa = max(count_a[q] / n_a, eps)
-            pb = max(count_b[q] / n_b, eps)
-            h = math.log(pa / pb)
-            k = int(math.floor((h + hmax) / (2.0 * hmax) * n_llr))
-            k = min(max(k, 0), n_llr - 1)
+            k = int(count_a[q])
             if label[r, c] == _ACTOR:
                 hist_a[k] += 1.0
             else:
