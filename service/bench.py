@@ -113,7 +113,8 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         base,
         comms=comms,
         vehicle=VehicleConfig(address=f"udpin://127.0.0.1:{vport}",
-                              frame=MapFrameConfig(offset_enu_m=tuple(-x for x in DEFAULT_START_MAP_ENU_M))),
+                              frame=MapFrameConfig(offset_enu_m=(-DEFAULT_START_MAP_ENU_M[0], -DEFAULT_START_MAP_ENU_M[1],
+                                                                 -DEFAULT_START_MAP_ENU_M[2]))),
         offboard=dataclasses.replace(base.offboard, setpoint_rate_hz=args.rate_hz),
         safety=dataclasses.replace(base.safety, geofence_radius_m=80.0),
         service=ServiceConfig(planner_rate_hz=1000.0 if args.planner == "forced" else 10.0),
@@ -136,8 +137,10 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             await asyncio.sleep(0.2)
         st, pt = service.streamer, service.planner_thread
         assert st is not None and pt is not None
-        result["time_to_first_setpoint_s"] = round(st.stats.first_sent_mono_s - t_start, 3)
-        result["time_to_offboard_s"] = round(service.offboard_since_s - t_start, 3)
+        first, engaged = st.stats.first_sent_mono_s, service.offboard_since_s
+        assert first is not None and engaged is not None
+        result["time_to_first_setpoint_s"] = round(first - t_start, 3)
+        result["time_to_offboard_s"] = round(engaged - t_start, 3)
         result["time_to_chasing_with_map_s"] = round(time.monotonic() - t_start, 3)
         st.stats.intervals_s.clear()
         replans0, n_ms0 = pt.stats.replans, len(pt.stats.replan_ms)

@@ -22,6 +22,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from comms.config import CommsConfig
 from planner.config import ConfigError, PlannerConfig, from_mapping
 from planner.frames import MapFrame
@@ -70,7 +72,8 @@ class MapFrameConfig:
             raise ConfigError(f"vehicle.frame.offset_enu_m needs 3 numbers, got {self.offset_enu_m}")
 
     def map_frame(self) -> MapFrame:
-        return MapFrame(offset_enu_m=list(self.offset_enu_m), yaw_rad=math.radians(self.yaw_deg))
+        return MapFrame(offset_enu_m=np.asarray(self.offset_enu_m, dtype=np.float64),
+                        yaw_rad=math.radians(self.yaw_deg))
 
 
 @dataclass(frozen=True, slots=True)

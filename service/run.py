@@ -373,8 +373,9 @@ class FlightService:
         p = vs.p_enu_m
         if self.command_fence is not None:
             p, _ = self.command_fence.clip(p)
-        self.streamer.start(HoldCommand(p, vs.yaw_rad, self._actor_p_enu), vs.p_enu_m)
-        await self._wait_for("streaming setpoints before OFFBOARD", lambda: self.streamer.stats.sent > 0, 5.0)
+        streamer = self.streamer
+        streamer.start(HoldCommand(p, vs.yaw_rad, self._actor_p_enu), vs.p_enu_m)
+        await self._wait_for("streaming setpoints before OFFBOARD", lambda: streamer.stats.sent > 0, 5.0)
         await wait_event(self.stop_requested, cfg.offboard.prestream_s)
         if self.stop_requested.is_set():
             raise _Stop("entering offboard")
@@ -513,7 +514,7 @@ class FlightService:
         if not t.armed or t.in_air is False:
             self.request_stop("vehicle landed or disarmed during the link loss")
             return
-        if self.cfg.offboard.resume_after_link_loss and self._may_take_control(mode):
+        if mode is not None and self.cfg.offboard.resume_after_link_loss and self._may_take_control(mode):
             self.offboard_since_s = None
             self._go(S.ENTERING_OFFBOARD, f"link back, vehicle still in the air ({mode.name}): resuming without re-arming")
         else:

@@ -268,7 +268,7 @@ class SetpointStreamer:
                 if not await wait_event(self.active, 0.5):
                     continue
                 next_t = loop.time()
-                last_send: float | None = None
+                last_send = None
             now = loop.time()
             dt = period if last_send is None else max(period, now - last_send)
             sp = self.tick(dt)

@@ -181,8 +181,12 @@ class VehicleLink:
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[Any] = loop.create_future()
 
+        def settle(raw: Any) -> None:
+            if not fut.done():
+                fut.set_result(raw)
+
         def on_result(raw: Any) -> None:  # MAVSDK's callback thread
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(raw))
+            loop.call_soon_threadsafe(settle, raw)
 
         handle = self._mavsdk.first_autopilot_async(timeout_s, on_result)
         try:
