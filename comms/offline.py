@@ -21,9 +21,14 @@ both a live zenoh stream and a recorded bag become the same thing, an ordered li
   (its state at t is ``plan.sample(t)``), starting behind the actor's first pose on the view
   sphere; ``sim.replan_replay`` has one driven by the simulated PX4 (lockstep dynamics).
 
-Two streams with equal events therefore give bit-identical plans (no randomness, no clock
-reads in the planner; the timer only fills ``timings_ms``). ``plan_fingerprint`` /
-``compare_plans`` check that. Stamps are integer nanoseconds on the wire (ROS Time); a
+Two streams with equal events therefore give the same plans (no randomness, no clock reads
+in the planner; the timer only fills ``timings_ms``); ``plan_fingerprint`` / ``compare_plans``
+/ ``compare_runs`` check that. Bit-identical except for one thing outside our code:
+ProxSuite 0.8's dense solve of one and the same QP (bitwise equal H, g, A, b, C, l, u, x0)
+returns one of two results differing by ~4e-15 depending on the process's heap state (seen
+in isolation: 300 solves of a captured smoothing QP gave 2 distinct x; with
+OMP_NUM_THREADS=1 too), and the warm start carries that into later plans. Compare floats
+with a tolerance (1e-9 is ample) and discrete choices exactly. Stamps are integer nanoseconds on the wire (ROS Time); a
 stream made in-process from float stamps must be quantised the same way
 (``quantise_stamp_s``) to give the same plans.
 """
@@ -580,9 +585,10 @@ def compare_runs(a: OfflineRun, b: OfflineRun, *, atol: float = 0.0) -> list[str
                        f"{(sb.t_ns, sb.replanned, sb.reason, sb.error)}")
             continue
         va, vb = sa.vehicle, sb.vehicle
-        if not (np.array_equal(va.p_enu_m, vb.p_enu_m) and np.array_equal(va.v_enu_m_s, vb.v_enu_m_s)
-                and np.array_equal(va.a_enu_m_s2, vb.a_enu_m_s2) and va.yaw_rad == vb.yaw_rad) and atol == 0.0:
-            out.append(f"{where}: vehicle states differ")
+        dv = max(float(np.max(np.abs(va.p_enu_m - vb.p_enu_m))), float(np.max(np.abs(va.v_enu_m_s - vb.v_enu_m_s))),
+                 float(np.max(np.abs(va.a_enu_m_s2 - vb.a_enu_m_s2))), abs(va.yaw_rad - vb.yaw_rad))
+        if dv > atol or not math.isfinite(dv):
+            out.append(f"{where}: vehicle states differ by {dv:.3g}")
         if sa.plan is not None and sb.plan is not None:
             out.extend(f"{where}: {d}" for d in compare_plans(sa.plan, sb.plan, atol=atol))
     return out

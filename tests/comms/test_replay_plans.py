@@ -58,10 +58,11 @@ from .conftest import isolated_pair
 
 TIMEOUT_S = 15.0
 MISSION_S = 6.5
-# Tolerance for plan floats between two runs in one process. The planner is deterministic up
-# to the last bits of the smoothing QP / trajectory arithmetic (observed: 5e-15 m in
-# positions, varying between runs of the same inputs in one process, even with
-# OPENBLAS_NUM_THREADS=1); every discrete decision is compared exactly.
+# Tolerance for plan floats. The planner is deterministic, but ProxSuite 0.8's dense solve of a
+# bitwise-identical QP returns one of two results ~4e-15 apart depending on the heap state
+# (reproduced in isolation, also with OMP_NUM_THREADS=1; see comms/offline.py), and warm
+# starts carry that on. Every discrete decision (replan or not, reason, chosen viewpoints,
+# QP status) is compared exactly.
 PLAN_ATOL = 1e-9
 
 
