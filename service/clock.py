@@ -22,10 +22,15 @@ class InputClock:
     ----------
     window : number of recent (stamp, receipt) pairs the offset is the max of.
     mono : the monotonic clock (injected for tests).
+    restart_count : this many consecutive observations older than the newest one mean the
+        source restarted (e.g. a simulator with stamps from zero): the estimate starts over.
     """
 
-    def __init__(self, window: int = 50, mono: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, window: int = 50, mono: Callable[[], float] = time.monotonic,
+                 restart_count: int = 20) -> None:
         self._mono = mono
+        self._restart_count = restart_count
+        self._old_in_a_row = 0
         self._offsets: deque[float] = deque(maxlen=window)
         self._offset_s: float | None = None
         self._last_stamp_s: float | None = None
@@ -40,7 +45,14 @@ class InputClock:
         """Record an observation stamped ``stamp_s`` that arrived at monotonic ``received_mono_s``."""
         with self._lock:
             if self._last_stamp_s is not None and stamp_s <= self._last_stamp_s:
-                return  # same observation seen again, or out of order
+                if stamp_s == self._last_stamp_s:
+                    return  # the same observation seen again
+                self._old_in_a_row += 1
+                if self._old_in_a_row < self._restart_count:
+                    return  # out of order
+                # this many older stamps in a row: the source restarted with another origin
+                self._offsets.clear()
+            self._old_in_a_row = 0
             self._last_stamp_s = stamp_s
             self._offsets.append(stamp_s - received_mono_s)
             self._offset_s = max(self._offsets)

@@ -30,6 +30,16 @@ def test_input_clock_takes_the_least_delayed_offset() -> None:
     assert c.to_mono(c.to_input(42.0)) == pytest.approx(42.0)
 
 
+def test_input_clock_follows_a_restarted_source() -> None:
+    c = InputClock(window=5, mono=lambda: 0.0, restart_count=3)
+    c.observe(5000.0, 10.0)
+    c.observe(4000.0, 10.1)  # out of order: ignored
+    c.observe(4000.1, 10.2)
+    assert c.to_input(10.0) == pytest.approx(5000.0)
+    c.observe(4000.2, 10.3)  # third older stamp in a row: the source restarted
+    assert c.to_input(10.3) == pytest.approx(4000.2)
+
+
 @dataclass
 class _Result:
     replanned: bool
