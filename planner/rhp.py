@@ -500,6 +500,8 @@ class RecedingHorizonPlanner:
         timings["yaw"] = 1e3 * (t_end - t_qp)
         timings["total"] = 1e3 * (t_end - t_start)
 
+        for arr in (times, centres, x0.p, *layers, *scores):
+            arr.setflags(write=False)  # a Plan is shared with other threads: never mutated
         plan = Plan(
             t0_s=now,
             trajectory=traj,

@@ -154,6 +154,10 @@ def test_trajectory_starts_at_the_vehicle_state_and_viewpoints_sit_on_the_sphere
     np.testing.assert_allclose(sp.a_enu_m_s2, veh.a_enu_m_s2, atol=1e-6)
     assert sp.yaw_rad == pytest.approx(2.5)
     np.testing.assert_allclose(plan.root_enu_m, veh.p_enu_m)
+    with pytest.raises(ValueError, match="read-only"):  # plans are shared between threads
+        plan.viewpoints_enu_m[0, 0] = 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        plan.scores[0][0] = 1.0
     # predicted actor centres: the constant-velocity track raised by target_height_m
     th = cfg.view_sphere.target_height_m
     truth = np.array([V_ACTOR * t + [0, 0, th] for t in plan.times_s[1:]])
