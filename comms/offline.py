@@ -108,6 +108,9 @@ class DecodedStream:
         e.g. a cloud re-published every few seconds) appear once.
     rejected : kind -> reason -> count of payloads that failed decoding/validation.
     repeats : payloads dropped as exact repeats.
+
+    Every distinct cloud is held decoded (a bag whose map changes every few seconds holds all
+    of those maps: about 15 bytes per point each).
     """
 
     events: list[InputEvent]
@@ -189,17 +192,18 @@ def decode_events(items: Iterable[tuple[str, bytes | memoryview]], cfg: CommsCon
     """(kind, CDR payload) pairs in any order -> a ``DecodedStream`` (never raises on bad data:
     rejected payloads are counted per kind and reason)."""
     stream = DecodedStream([])
-    seen: set[tuple[str, int, str]] = set()
+    seen: set[tuple[str, str]] = set()  # (kind, payload digest); the stamp is in the payload
     for kind, payload in items:
+        data = bytes(payload)
+        ident = (kind, hashlib.sha256(data).hexdigest())
+        if ident in seen:  # a re-publication: not decoded again
+            stream.repeats += 1
+            continue
         try:
-            ev = decode_payload(kind, payload, cfg)
+            ev = decode_payload(kind, data, cfg)
         except DecodeError as exc:
             per = stream.rejected.setdefault(kind, {})
             per[exc.reason] = per.get(exc.reason, 0) + 1
-            continue
-        ident = (ev.kind, ev.stamp_ns, ev.digest)
-        if ident in seen:
-            stream.repeats += 1
             continue
         seen.add(ident)
         stream.events.append(ev)

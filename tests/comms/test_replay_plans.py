@@ -27,7 +27,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from comms import codec
 from comms.config import CommsConfig
 from comms.errors import BagError
-from comms.inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE
+from comms.inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE, InputStore, InputSubscriber
 from comms.offline import (
     DecodedStream,
     InputEvent,
@@ -111,13 +111,17 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         live_items = live.items()
 
     c_cfg, d_cfg = isolated_pair("rp")
-    with open_session(c_cfg) as sc, open_session(d_cfg) as sd, PayloadCapture(sd, d_cfg) as again:
+    store = InputStore(d_cfg)  # what the service reads, fed by the service's own subscriber
+    with (open_session(c_cfg) as sc, open_session(d_cfg) as sd, PayloadCapture(sd, d_cfg) as again,
+          InputSubscriber(sd, d_cfg, store, query_latest=False)):
         rs = replay_bag(sc, c_cfg, bag, rate=20.0, wait_subscribers_s=TIMEOUT_S, progress=False)
         total = sum(rs.published.values())
         assert again.wait_for(lambda c: len(c.items()) >= total, TIMEOUT_S)
+        n_poses = rs.published["rp/target/pose"]
+        assert store.wait_until(lambda st: st.counters()["rp/target/pose"]["accepted"] >= n_poses, TIMEOUT_S)
         replay_items = again.items()
     return {"bag": bag, "world_stats": ws, "live": live_items, "replay": replay_items, "cfg": b_cfg,
-            "replay_stats": rs, "world": world, "observer": observer, "origin": origin}
+            "replay_stats": rs, "world": world, "observer": observer, "origin": origin, "store": store}
 
 
 @pytest.fixture(scope="module")
@@ -148,6 +152,29 @@ def test_the_bag_holds_the_live_stream(recorded: dict[str, Any], runs: dict[str,
     # the raw arrival lists hold the same payloads (replay keeps the re-publications too)
     digest = sorted(hashlib.sha256(p).hexdigest() for _, p in recorded["live"])
     assert digest == sorted(hashlib.sha256(p).hexdigest() for _, p in recorded["replay"])
+
+
+def test_the_services_store_gets_the_stream(recorded: dict[str, Any], runs: dict[str, Any]) -> None:
+    """The replay into the service's InputSubscriber/InputStore holds what the offline
+    planner's store held at the last step: the same pose history and clouds, bit for bit."""
+    store: InputStore = recorded["store"]
+    events = runs["streams"]["live"].events
+    poses = [e.value for e in events if isinstance(e.value, StampedPose)]
+    history = store.pose_history()
+    max_age = recorded["cfg"].limits.pose_history_max_age_s
+    expected = [p for p in poses if p.stamp_s >= poses[-1].stamp_s - max_age][-len(history):]
+    assert len(history) == len(expected) >= 40
+    for a, b in zip(history, expected):
+        assert a.stamp_s == b.stamp_s
+        np.testing.assert_array_equal(a.pose.p_enu_m, b.pose.p_enu_m)
+        np.testing.assert_array_equal(a.pose.q_wxyz, b.pose.q_wxyz)
+    got_map, want_map = store.map_cloud(), next(e.value for e in events if e.kind == MAP_CLOUD)
+    assert got_map is not None and isinstance(want_map, type(got_map[1]))
+    np.testing.assert_array_equal(got_map[1].xyz, want_map.xyz)
+    np.testing.assert_array_equal(got_map[1].rgb, want_map.rgb)
+    counters = store.counters()
+    assert counters["rp/map/cloud"]["accepted"] == 1 and counters["rp/map/cloud"]["unchanged"] >= 1
+    assert all(c["rejected_total"] == 0 for c in counters.values())
 
 
 def test_replayed_bag_gives_the_live_plans(runs: dict[str, Any]) -> None:
@@ -293,6 +320,12 @@ def test_bag_topics_under_a_namespace_and_foreign_topics(tmp_path: Path) -> None
     s = read_bag_events(bag, CommsConfig())
     assert [e.kind for e in s.events] == [POSE] * 3
     assert [e.value.pose.p_enu_m[0] for e in s.events if isinstance(e.value, StampedPose)] == [0.0, 1.0, 2.0]
+    sq = tmp_path / "sqlite"
+    with Writer(sq, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        c = w.add_connection("/target/pose", codec.POSE_STAMPED, typestore=ts)
+        for i in range(2):
+            w.write(c, i, codec.encode_pose(_pose(7.0 + i, float(i))))
+    assert [e.stamp_ns for e in read_bag_events(sq, CommsConfig()).events] == [7_000_000_000, 8_000_000_000]
     empty = tmp_path / "empty"
     with Writer(empty, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         w.write(w.add_connection("/status", codec.STRING, typestore=ts), 1, codec.encode_status({}))
@@ -300,6 +333,29 @@ def test_bag_topics_under_a_namespace_and_foreign_topics(tmp_path: Path) -> None
         read_bag_events(empty, CommsConfig())
     with pytest.raises(BagError, match="cannot open bag"):
         read_bag_events(tmp_path / "missing", CommsConfig())
+
+
+def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> None:
+    """Two different poses with one stamp: the canonical order picks the same one whatever
+    the arrival order; the other is rejected as the service's store would."""
+    a = codec.encode_pose(_pose(1.0, 0.0))
+    b1, b2 = codec.encode_pose(_pose(1.1, 0.1)), codec.encode_pose(_pose(1.1, 5.0))
+    c = codec.encode_pose(_pose(1.2, 0.2))
+    pcfg = PlannerConfig()
+    runs = [plan_over_events(decode_events(items, CommsConfig()).events, pcfg, rate_hz=10.0)
+            for items in ([(POSE, a), (POSE, b1), (POSE, b2), (POSE, c)],
+                          [(POSE, c), (POSE, b2), (POSE, a), (POSE, b1)])]
+    assert compare_runs(runs[0], runs[1]) == []
+    assert [s.t_ns for s in runs[0].steps] == [1_000_000_000, 1_100_000_000, 1_200_000_000]
+    assert runs[0].store_counters["target/pose"]["rejected"] == {"stamp_order": 1}
+    first = runs[0].replans[0].plan
+    assert first is not None and first.lambda_detect == 0.0 and "no map" in first.reason
+
+
+def test_replay_plan_is_a_darhp_command(tmp_path: Path) -> None:
+    from darhp import cli
+
+    assert cli.main(["-q", "replay-plan", str(tmp_path / "missing")]) == 1  # BagError, logged
 
 
 def test_kinematic_follower_is_on_the_plan(runs: dict[str, Any]) -> None:
