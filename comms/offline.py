@@ -67,7 +67,11 @@ log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
 KIND_RANK = {MAP_CLOUD: 0, ACTOR_CLOUD: 1, POSE: 2}  # clouds first at equal stamps
-KIND_TYPES = {POSE: codec.POSE_STAMPED, ACTOR_CLOUD: codec.POINT_CLOUD2, MAP_CLOUD: codec.POINT_CLOUD2}
+KIND_TYPES = {
+    POSE: codec.POSE_STAMPED,
+    ACTOR_CLOUD: codec.POINT_CLOUD2,
+    MAP_CLOUD: codec.POINT_CLOUD2,
+}
 
 
 # ----------------------------------------------------------------------------- events
@@ -136,7 +140,9 @@ def quantise_stamp_s(stamp_s: float) -> float:
     return codec.stamp_from_ros(*codec.stamp_to_ros(stamp_s))
 
 
-def value_event(kind: str, value: StampedPose | RgbCloud, stamp_s: float | None = None) -> InputEvent:
+def value_event(
+    kind: str, value: StampedPose | RgbCloud, stamp_s: float | None = None
+) -> InputEvent:
     """An event made in-process, without CDR (e.g. straight from the simulator).
 
     The stamp (``value.stamp_s`` for a pose, ``stamp_s`` for a cloud) is quantised to the
@@ -173,14 +179,20 @@ def decode_payload(kind: str, payload: bytes | memoryview, cfg: CommsConfig) -> 
     try:
         value: StampedPose | RgbCloud
         if kind == POSE:
-            value = codec.decode_pose(data, expected_frame=frames.map_frame_id or None,
-                                      quat_norm_tolerance=lim.quat_norm_tolerance)
+            value = codec.decode_pose(
+                data,
+                expected_frame=frames.map_frame_id or None,
+                quat_norm_tolerance=lim.quat_norm_tolerance,
+            )
         elif kind in (ACTOR_CLOUD, MAP_CLOUD):
             frame = frames.actor_frame_id if kind == ACTOR_CLOUD else frames.map_frame_id
-            value = codec.decode_cloud(data, expected_frame=frame or None,
-                                       max_points=lim.max_cloud_points,
-                                       max_payload_bytes=lim.max_payload_bytes,
-                                       drop_nonfinite=lim.drop_nonfinite_points).cloud
+            value = codec.decode_cloud(
+                data,
+                expected_frame=frame or None,
+                max_points=lim.max_cloud_points,
+                max_payload_bytes=lim.max_payload_bytes,
+                drop_nonfinite=lim.drop_nonfinite_points,
+            ).cloud
         else:
             raise ValueError(f"unknown input kind {kind!r}; expected one of {INPUT_KINDS}")
     except InputError as exc:  # a planner type refused the values
@@ -188,7 +200,9 @@ def decode_payload(kind: str, payload: bytes | memoryview, cfg: CommsConfig) -> 
     return InputEvent(header_stamp_ns(data), kind, value, hashlib.sha256(data).hexdigest())
 
 
-def decode_events(items: Iterable[tuple[str, bytes | memoryview]], cfg: CommsConfig) -> DecodedStream:
+def decode_events(
+    items: Iterable[tuple[str, bytes | memoryview]], cfg: CommsConfig
+) -> DecodedStream:
     """(kind, CDR payload) pairs in any order -> a ``DecodedStream`` (never raises on bad data:
     rejected payloads are counted per kind and reason)."""
     stream = DecodedStream([])
@@ -213,7 +227,9 @@ def decode_events(items: Iterable[tuple[str, bytes | memoryview]], cfg: CommsCon
 
 def events_equal(a: Sequence[InputEvent], b: Sequence[InputEvent]) -> bool:
     """Same kinds, stamps and payloads, in the same order."""
-    return [(e.kind, e.stamp_ns, e.digest) for e in a] == [(e.kind, e.stamp_ns, e.digest) for e in b]
+    return [(e.kind, e.stamp_ns, e.digest) for e in a] == [
+        (e.kind, e.stamp_ns, e.digest) for e in b
+    ]
 
 
 def _match_kind(topic: str, msgtype: str, cfg: CommsConfig) -> str | None:
@@ -225,8 +241,9 @@ def _match_kind(topic: str, msgtype: str, cfg: CommsConfig) -> str | None:
     return None
 
 
-def read_bag_payloads(bag: str | Path, cfg: CommsConfig,
-                      topics: Mapping[str, str] | None = None) -> Iterator[tuple[str, bytes]]:
+def read_bag_payloads(
+    bag: str | Path, cfg: CommsConfig, topics: Mapping[str, str] | None = None
+) -> Iterator[tuple[str, bytes]]:
     """(kind, CDR payload) of every input message in a rosbag2 bag (MCAP or sqlite3).
 
     A topic is an input when its name is the input's key (``/target/pose``) or ends with it
@@ -255,15 +272,18 @@ def read_bag_payloads(bag: str | Path, cfg: CommsConfig,
                 log.info("bag topic %s (%s) is not a planner input; skipped", c.topic, c.msgtype)
         conns = [c for c in reader.connections if c.topic in kinds]
         if not conns:
-            raise BagError(f"bag {bag} has no planner input topic (found {[c.topic for c in reader.connections]})")
+            raise BagError(
+                f"bag {bag} has no planner input topic (found {[c.topic for c in reader.connections]})"
+            )
         for conn, _t_ns, raw in reader.messages(connections=conns):
             yield kinds[conn.topic], bytes(raw)
     finally:
         reader.close()
 
 
-def read_bag_events(bag: str | Path, cfg: CommsConfig,
-                    topics: Mapping[str, str] | None = None) -> DecodedStream:
+def read_bag_events(
+    bag: str | Path, cfg: CommsConfig, topics: Mapping[str, str] | None = None
+) -> DecodedStream:
     """``decode_events(read_bag_payloads(...))``."""
     return decode_events(read_bag_payloads(bag, cfg, topics), cfg)
 
@@ -284,11 +304,17 @@ class PayloadCapture:
 
     def __enter__(self) -> PayloadCapture:
         for kind in INPUT_KINDS:
-            self._subs.append(self._session.declare_subscriber(self._cfg.key(kind), self._callback(kind)))
+            self._subs.append(
+                self._session.declare_subscriber(self._cfg.key(kind), self._callback(kind))
+            )
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         for sub in self._subs:
             try:
                 sub.undeclare()
@@ -468,7 +494,9 @@ def plan_over_events(
     planner = RecedingHorizonPlanner(planner_cfg, timer=timer)
     first_pose = poses[0].value
     assert isinstance(first_pose, StampedPose)
-    model = vehicle if vehicle is not None else KinematicFollower(start_state(first_pose, planner_cfg))
+    model = (
+        vehicle if vehicle is not None else KinematicFollower(start_state(first_pose, planner_cfg))
+    )
     map_version: int | None = None
     actor_version: int | None = None
     i = 0
@@ -505,8 +533,17 @@ def plan_over_events(
         state = model.state_at(now_s, planner.plan)
         t0 = tm()
         res = planner.step(history, now_s, state)
-        rec = StepRecord(k, t_ns, now_s, res.replanned, res.reason, res.error,
-                         res.plan if res.replanned else None, state, 1e3 * (tm() - t0))
+        rec = StepRecord(
+            k,
+            t_ns,
+            now_s,
+            res.replanned,
+            res.reason,
+            res.error,
+            res.plan if res.replanned else None,
+            state,
+            1e3 * (tm() - t0),
+        )
         run.steps.append(rec)
         if on_step is not None:
             on_step(rec)
@@ -530,7 +567,9 @@ def plan_fingerprint(plan: Plan, n_samples: int = 81) -> dict[str, Any]:
         "times_s": np.asarray(plan.times_s),
         "viewpoints_enu_m": np.asarray(plan.viewpoints_enu_m),
         "actor_p_enu_m": np.asarray(plan.actor_p_enu_m),
-        "candidates_enu_m": np.concatenate([np.asarray(c).reshape(-1, 3) for c in plan.candidates_enu_m]),
+        "candidates_enu_m": np.concatenate(
+            [np.asarray(c).reshape(-1, 3) for c in plan.candidates_enu_m]
+        ),
         "scores": np.concatenate([np.asarray(s).reshape(-1) for s in plan.scores]),
         "indices": tuple(int(i) for i in plan.indices),
         "lambda_detect": plan.lambda_detect,
@@ -561,7 +600,11 @@ def compare_plans(a: Plan, b: Plan, *, atol: float = 0.0) -> list[str]:
                 out.append(f"{name}: shape {va.shape} != {vb_arr.shape}")
                 continue
             same_nan = bool(np.array_equal(np.isnan(va), np.isnan(vb_arr)))
-            diff = float(np.nanmax(np.abs(va - vb_arr))) if va.size and not np.all(np.isnan(va)) else 0.0
+            diff = (
+                float(np.nanmax(np.abs(va - vb_arr)))
+                if va.size and not np.all(np.isnan(va))
+                else 0.0
+            )
             if not same_nan:
                 out.append(f"{name}: NaN in different places")
             elif atol == 0.0 and not np.array_equal(va, vb_arr, equal_nan=True):
@@ -584,13 +627,25 @@ def compare_runs(a: OfflineRun, b: OfflineRun, *, atol: float = 0.0) -> list[str
         out.append(f"{len(a.steps)} steps != {len(b.steps)} steps")
     for sa, sb in zip(a.steps, b.steps):
         where = f"step {sa.index} (t {sa.now_s:.3f})"
-        if (sa.index, sa.t_ns, sa.replanned, sa.reason, sa.error) != (sb.index, sb.t_ns, sb.replanned, sb.reason, sb.error):
-            out.append(f"{where}: {(sa.t_ns, sa.replanned, sa.reason, sa.error)} != "
-                       f"{(sb.t_ns, sb.replanned, sb.reason, sb.error)}")
+        if (sa.index, sa.t_ns, sa.replanned, sa.reason, sa.error) != (
+            sb.index,
+            sb.t_ns,
+            sb.replanned,
+            sb.reason,
+            sb.error,
+        ):
+            out.append(
+                f"{where}: {(sa.t_ns, sa.replanned, sa.reason, sa.error)} != "
+                f"{(sb.t_ns, sb.replanned, sb.reason, sb.error)}"
+            )
             continue
         va, vb = sa.vehicle, sb.vehicle
-        dv = max(float(np.max(np.abs(va.p_enu_m - vb.p_enu_m))), float(np.max(np.abs(va.v_enu_m_s - vb.v_enu_m_s))),
-                 float(np.max(np.abs(va.a_enu_m_s2 - vb.a_enu_m_s2))), abs(va.yaw_rad - vb.yaw_rad))
+        dv = max(
+            float(np.max(np.abs(va.p_enu_m - vb.p_enu_m))),
+            float(np.max(np.abs(va.v_enu_m_s - vb.v_enu_m_s))),
+            float(np.max(np.abs(va.a_enu_m_s2 - vb.a_enu_m_s2))),
+            abs(va.yaw_rad - vb.yaw_rad),
+        )
         if dv > atol or not math.isfinite(dv):
             out.append(f"{where}: vehicle states differ by {dv:.3g}")
         if sa.plan is not None and sb.plan is not None:
@@ -603,8 +658,11 @@ def compare_runs(a: OfflineRun, b: OfflineRun, *, atol: float = 0.0) -> list[str
 
 def _floats(a: Any) -> Any:
     arr = np.asarray(a, dtype=np.float64)
-    return [None if not math.isfinite(x) else float(x) for x in arr.reshape(-1)] if arr.ndim <= 1 else [
-        _floats(row) for row in arr]
+    return (
+        [None if not math.isfinite(x) else float(x) for x in arr.reshape(-1)]
+        if arr.ndim <= 1
+        else [_floats(row) for row in arr]
+    )
 
 
 def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
@@ -623,23 +681,25 @@ def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
     plan = rec.plan
     if plan is not None:
         ts = np.linspace(float(plan.times_s[0]), float(plan.times_s[-1]), n_samples)
-        out.update({
-            "times_s": _floats(plan.times_s),
-            "viewpoints_enu_m": _floats(plan.viewpoints_enu_m),
-            "actor_p_enu_m": _floats(plan.actor_p_enu_m),
-            "chosen_scores": _floats(plan.chosen_scores),
-            "scores": [_floats(s) for s in plan.scores],
-            "indices": [int(i) for i in plan.indices],
-            "lambda": plan.lambda_detect,
-            "r_max_m": plan.r_max_m,
-            "dag_cost": plan.dag_cost,
-            "qp_status": plan.qp_status,
-            "initial_state_source": plan.initial_state_source,
-            "timings_ms": {str(k): float(v) for k, v in plan.timings_ms.items()},
-            "trajectory": {
-                "t_s": _floats(ts),
-                "p_enu_m": _floats(plan.trajectory.position(ts)),
-                "yaw_rad": _floats(plan.yaw.yaw(ts)),
-            },
-        })
+        out.update(
+            {
+                "times_s": _floats(plan.times_s),
+                "viewpoints_enu_m": _floats(plan.viewpoints_enu_m),
+                "actor_p_enu_m": _floats(plan.actor_p_enu_m),
+                "chosen_scores": _floats(plan.chosen_scores),
+                "scores": [_floats(s) for s in plan.scores],
+                "indices": [int(i) for i in plan.indices],
+                "lambda": plan.lambda_detect,
+                "r_max_m": plan.r_max_m,
+                "dag_cost": plan.dag_cost,
+                "qp_status": plan.qp_status,
+                "initial_state_source": plan.initial_state_source,
+                "timings_ms": {str(k): float(v) for k, v in plan.timings_ms.items()},
+                "trajectory": {
+                    "t_s": _floats(ts),
+                    "p_enu_m": _floats(plan.trajectory.position(ts)),
+                    "yaw_rad": _floats(plan.yaw.yaw(ts)),
+                },
+            }
+        )
     return out

@@ -56,8 +56,14 @@ def _stats(values: list[float]) -> dict[str, float] | None:
     a = a[np.isfinite(a)]
     if a.size == 0:
         return None
-    return {"n": int(a.size), "min": float(a.min()), "median": float(np.median(a)),
-            "mean": float(a.mean()), "p90": float(np.percentile(a, 90)), "max": float(a.max())}
+    return {
+        "n": int(a.size),
+        "min": float(a.min()),
+        "median": float(np.median(a)),
+        "mean": float(a.mean()),
+        "p90": float(np.percentile(a, 90)),
+        "max": float(a.max()),
+    }
 
 
 def _trigger(reason: str) -> str:
@@ -69,7 +75,9 @@ def _trigger(reason: str) -> str:
     return head
 
 
-def summarise(run: OfflineRun, counts: dict[str, int], rejected: dict[str, dict[str, int]]) -> dict[str, Any]:
+def summarise(
+    run: OfflineRun, counts: dict[str, int], rejected: dict[str, dict[str, int]]
+) -> dict[str, Any]:
     """The summary written to ``summary.json`` and printed."""
     replans = run.replans
     chosen = [float(x) for r in replans if r.plan is not None for x in r.plan.chosen_scores]
@@ -95,11 +103,21 @@ def summarise(run: OfflineRun, counts: dict[str, int], rejected: dict[str, dict[
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, help="rosbag2 directory (MCAP or sqlite3)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output directory (default: BAG-plans next to the bag)")
-    parser.add_argument("--rate-hz", type=float, default=5.0, help="planner step rate on the stamps' clock")
-    parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([planner] and [comms] tables)")
-    parser.add_argument("--samples", type=int, default=21, help="trajectory samples per plan in the JSON")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output directory (default: BAG-plans next to the bag)",
+    )
+    parser.add_argument(
+        "--rate-hz", type=float, default=5.0, help="planner step rate on the stamps' clock"
+    )
+    parser.add_argument(
+        "--config", type=Path, default=None, help="darhp TOML ([planner] and [comms] tables)"
+    )
+    parser.add_argument(
+        "--samples", type=int, default=21, help="trajectory samples per plan in the JSON"
+    )
     parser.add_argument("--force", action="store_true", help="overwrite OUT/plans.jsonl")
 
 
@@ -130,25 +148,40 @@ def main(args: argparse.Namespace) -> int:
         log.error("%s has no valid actor pose: nothing to plan", args.bag)
         return 1
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{args.bag}: {counts[POSE]} poses, {counts[MAP_CLOUD]} maps, {counts[ACTOR_CLOUD]} actor clouds; "
-          f"planning at {args.rate_hz:g} Hz", flush=True)
+    print(
+        f"{args.bag}: {counts[POSE]} poses, {counts[MAP_CLOUD]} maps, {counts[ACTOR_CLOUD]} actor clouds; "
+        f"planning at {args.rate_hz:g} Hz",
+        flush=True,
+    )
     with plans_path.open("w") as f:
 
         def write(rec: StepRecord) -> None:
             f.write(json.dumps(step_to_json(rec, args.samples), allow_nan=False) + "\n")
 
-        run = plan_over_events(stream.events, planner_cfg, comms_cfg=comms_cfg, rate_hz=args.rate_hz,
-                               timer=time.perf_counter, on_step=write)
+        run = plan_over_events(
+            stream.events,
+            planner_cfg,
+            comms_cfg=comms_cfg,
+            rate_hz=args.rate_hz,
+            timer=time.perf_counter,
+            on_step=write,
+        )
     summary = summarise(run, counts, stream.rejected)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     ms, sc = summary["replan_ms"], summary["chosen_scores"]
-    print(f"{summary['steps']} steps over {summary['span_s']:.1f} s, {summary['replans']} replans "
-          f"({summary['failed_steps']} failed steps), triggers {summary['triggers']}")
+    print(
+        f"{summary['steps']} steps over {summary['span_s']:.1f} s, {summary['replans']} replans "
+        f"({summary['failed_steps']} failed steps), triggers {summary['triggers']}"
+    )
     if ms is not None:
-        print(f"replan ms: median {ms['median']:.1f}, p90 {ms['p90']:.1f}, max {ms['max']:.1f}"
-              f" (map prepare ms: {', '.join(f'{x:.0f}' for x in run.map_prepare_ms) or '-'})")
+        print(
+            f"replan ms: median {ms['median']:.1f}, p90 {ms['p90']:.1f}, max {ms['max']:.1f}"
+            f" (map prepare ms: {', '.join(f'{x:.0f}' for x in run.map_prepare_ms) or '-'})"
+        )
     if sc is not None:
-        print(f"chosen viewpoint scores: min {sc['min']:.3f}, median {sc['median']:.3f}, "
-              f"mean {sc['mean']:.3f}, max {sc['max']:.3f} (lambda {summary['lambda']})")
+        print(
+            f"chosen viewpoint scores: min {sc['min']:.3f}, median {sc['median']:.3f}, "
+            f"mean {sc['mean']:.3f}, max {sc['max']:.3f} (lambda {summary['lambda']})"
+        )
     print(f"wrote {plans_path} and {out / 'summary.json'}")
     return 0

@@ -44,7 +44,9 @@ class SimVehicleFollower:
         OFFBOARD refused at the start.
     """
 
-    def __init__(self, start: VehicleState, *, setpoint_rate_hz: float = 50.0, **vehicle_kwargs: Any) -> None:
+    def __init__(
+        self, start: VehicleState, *, setpoint_rate_hz: float = 50.0, **vehicle_kwargs: Any
+    ) -> None:
         from sim.vehicle.px4 import MainMode
 
         if not setpoint_rate_hz > 0:
@@ -83,7 +85,9 @@ class SimVehicleFollower:
             self._v_s += dt
         st, _ = lv.state_enu()
         if plan is not None:
-            self.track_error_m.append(float(np.linalg.norm(st.p_enu_m - plan.sample(now_s).p_enu_m)))
+            self.track_error_m.append(
+                float(np.linalg.norm(st.p_enu_m - plan.sample(now_s).p_enu_m))
+            )
         return st
 
 
@@ -102,8 +106,10 @@ def plan_with_sim_vehicle(
     first = next((e.value for e in sorted(events, key=InputEvent.sort_key) if e.kind == POSE), None)
     if not isinstance(first, StampedPose):
         raise ValueError("the stream has no actor pose")
-    vehicle = SimVehicleFollower(start_state(first, planner_cfg), setpoint_rate_hz=setpoint_rate_hz,
-                                 **vehicle_kwargs)
-    run = plan_over_events(events, planner_cfg, comms_cfg=comms_cfg, rate_hz=rate_hz, vehicle=vehicle,
-                           timer=timer)
+    vehicle = SimVehicleFollower(
+        start_state(first, planner_cfg), setpoint_rate_hz=setpoint_rate_hz, **vehicle_kwargs
+    )
+    run = plan_over_events(
+        events, planner_cfg, comms_cfg=comms_cfg, rate_hz=rate_hz, vehicle=vehicle, timer=timer
+    )
     return run, vehicle

@@ -90,19 +90,33 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     stop = threading.Event()
     ready = threading.Event()
     with open_session(a_cfg) as sa, open_session(b_cfg) as sb, PayloadCapture(sb, b_cfg) as live:
-        rec = threading.Thread(target=record_bag, args=(sb, b_cfg, bag),
-                               kwargs={"stop": stop, "on_ready": ready.set, "stats": stats})
+        rec = threading.Thread(
+            target=record_bag,
+            args=(sb, b_cfg, bag),
+            kwargs={"stop": stop, "on_ready": ready.set, "stats": stats},
+        )
         rec.start()
         try:
             assert ready.wait(TIMEOUT_S)
             _wait_matching(sa, a_cfg)
             origin = time.time()
-            ws = run_world(sa, a_cfg, world, observer, duration_s=MISSION_S, tick_hz=10.0,
-                           map_period_s=2.0, stamp_origin_s=origin)
+            ws = run_world(
+                sa,
+                a_cfg,
+                world,
+                observer,
+                duration_s=MISSION_S,
+                tick_hz=10.0,
+                map_period_s=2.0,
+                stamp_origin_s=origin,
+            )
 
             def all_in(c: PayloadCapture) -> bool:
-                return (c.count(POSE) >= ws.poses and stats.messages.get("/target/pose", 0) >= ws.poses
-                        and stats.messages.get("/map/cloud", 0) >= ws.map_publications)
+                return (
+                    c.count(POSE) >= ws.poses
+                    and stats.messages.get("/target/pose", 0) >= ws.poses
+                    and stats.messages.get("/map/cloud", 0) >= ws.map_publications
+                )
 
             live.wait_for(all_in, 5.0)  # DROP congestion may lose a pose: compared below anyway
         finally:
@@ -112,16 +126,32 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
     c_cfg, d_cfg = isolated_pair("rp")
     store = InputStore(d_cfg)  # what the service reads, fed by the service's own subscriber
-    with (open_session(c_cfg) as sc, open_session(d_cfg) as sd, PayloadCapture(sd, d_cfg) as again,
-          InputSubscriber(sd, d_cfg, store, query_latest=False)):
+    with (
+        open_session(c_cfg) as sc,
+        open_session(d_cfg) as sd,
+        PayloadCapture(sd, d_cfg) as again,
+        InputSubscriber(sd, d_cfg, store, query_latest=False),
+    ):
         rs = replay_bag(sc, c_cfg, bag, rate=20.0, wait_subscribers_s=TIMEOUT_S, progress=False)
         total = sum(rs.published.values())
         assert again.wait_for(lambda c: len(c.items()) >= total, TIMEOUT_S)
         n_poses = rs.published["rp/target/pose"]
-        assert store.wait_until(lambda st: st.counters()["rp/target/pose"]["accepted"] >= n_poses, TIMEOUT_S)
+        assert store.wait_until(
+            lambda st: st.counters()["rp/target/pose"]["accepted"] >= n_poses, TIMEOUT_S
+        )
         replay_items = again.items()
-    return {"bag": bag, "world_stats": ws, "live": live_items, "replay": replay_items, "cfg": b_cfg,
-            "replay_stats": rs, "world": world, "observer": observer, "origin": origin, "store": store}
+    return {
+        "bag": bag,
+        "world_stats": ws,
+        "live": live_items,
+        "replay": replay_items,
+        "cfg": b_cfg,
+        "replay_stats": rs,
+        "world": world,
+        "observer": observer,
+        "origin": origin,
+        "store": store,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -133,8 +163,11 @@ def runs(recorded: dict[str, Any]) -> dict[str, Any]:
         "bag": read_bag_events(recorded["bag"], cfg),
     }
     pcfg = PlannerConfig()
-    plans = {name: plan_over_events(s.events, pcfg, comms_cfg=cfg, rate_hz=5.0)
-             for name, s in streams.items() if name != "bag"}
+    plans = {
+        name: plan_over_events(s.events, pcfg, comms_cfg=cfg, rate_hz=5.0)
+        for name, s in streams.items()
+        if name != "bag"
+    }
     return {"streams": streams, "plans": plans}
 
 
@@ -145,7 +178,9 @@ def test_the_bag_holds_the_live_stream(recorded: dict[str, Any], runs: dict[str,
     # what the world sent arrived: every pose (loopback, small payloads), one map, one actor cloud
     assert live.count(POSE) == ws.poses >= int(MISSION_S * 10) - 1
     assert live.count(MAP_CLOUD) == 1 and live.count(ACTOR_CLOUD) == 1
-    assert live.repeats == 2 * (ws.map_publications - 1)  # re-published clouds, same stamp and bytes
+    assert live.repeats == 2 * (
+        ws.map_publications - 1
+    )  # re-published clouds, same stamp and bytes
     assert live.rejected == {}
     assert events_equal(live.events, streams["bag"].events)
     assert events_equal(live.events, streams["replay"].events)
@@ -162,7 +197,7 @@ def test_the_services_store_gets_the_stream(recorded: dict[str, Any], runs: dict
     poses = [e.value for e in events if isinstance(e.value, StampedPose)]
     history = store.pose_history()
     max_age = recorded["cfg"].limits.pose_history_max_age_s
-    expected = [p for p in poses if p.stamp_s >= poses[-1].stamp_s - max_age][-len(history):]
+    expected = [p for p in poses if p.stamp_s >= poses[-1].stamp_s - max_age][-len(history) :]
     assert len(history) == len(expected) >= 40
     for a, b in zip(history, expected):
         assert a.stamp_s == b.stamp_s
@@ -197,23 +232,33 @@ def test_replayed_bag_gives_the_live_plans(runs: dict[str, Any]) -> None:
         np.testing.assert_array_equal(a.plan.actor_p_enu_m, b.plan.actor_p_enu_m)
 
 
-def test_same_stream_in_any_arrival_order_gives_the_same_plans(recorded: dict[str, Any], runs: dict[str, Any]) -> None:
+def test_same_stream_in_any_arrival_order_gives_the_same_plans(
+    recorded: dict[str, Any], runs: dict[str, Any]
+) -> None:
     items = list(recorded["live"])
     random.Random(1).shuffle(items)
     shuffled = decode_events(items, recorded["cfg"])
     assert events_equal(shuffled.events, runs["streams"]["live"].events)
-    again = plan_over_events(shuffled.events, PlannerConfig(), comms_cfg=recorded["cfg"], rate_hz=5.0)
+    again = plan_over_events(
+        shuffled.events, PlannerConfig(), comms_cfg=recorded["cfg"], rate_hz=5.0
+    )
     assert compare_runs(runs["plans"]["live"], again, atol=PLAN_ATOL) == []
 
 
-def test_replay_plan_cli_writes_the_plans(recorded: dict[str, Any], runs: dict[str, Any], tmp_path: Path,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_replay_plan_cli_writes_the_plans(
+    recorded: dict[str, Any],
+    runs: dict[str, Any],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     from comms import plan_replay
 
     toml = tmp_path / "darhp.toml"
     toml.write_text('[comms]\nnamespace = "rp"\n[planner]\nhorizon_s = 4.0\n')
     out = tmp_path / "plans"
-    args = Namespace(bag=recorded["bag"], out=out, rate_hz=5.0, config=toml, samples=11, force=False)
+    args = Namespace(
+        bag=recorded["bag"], out=out, rate_hz=5.0, config=toml, samples=11, force=False
+    )
     assert plan_replay.main(args) == 0
     lines = [json.loads(x) for x in (out / "plans.jsonl").read_text().splitlines()]
     live: OfflineRun = runs["plans"]["live"]
@@ -223,8 +268,12 @@ def test_replay_plan_cli_writes_the_plans(recorded: dict[str, Any], runs: dict[s
     for x, s in zip(replans, live.replans):
         assert s.plan is not None
         assert x["reason"] == s.reason and x["indices"] == list(s.plan.indices)
-        np.testing.assert_allclose(x["viewpoints_enu_m"], s.plan.viewpoints_enu_m, rtol=0, atol=PLAN_ATOL)
-        assert len(x["trajectory"]["t_s"]) == 11 and x["timings_ms"]["total"] > 0  # perf_counter timer
+        np.testing.assert_allclose(
+            x["viewpoints_enu_m"], s.plan.viewpoints_enu_m, rtol=0, atol=PLAN_ATOL
+        )
+        assert (
+            len(x["trajectory"]["t_s"]) == 11 and x["timings_ms"]["total"] > 0
+        )  # perf_counter timer
     summary = json.loads((out / "summary.json").read_text())
     assert summary["replans"] == len(live.replans)
     assert summary["replan_ms"]["n"] == len(live.replans) and summary["replan_ms"]["median"] > 0
@@ -235,13 +284,20 @@ def test_replay_plan_cli_writes_the_plans(recorded: dict[str, Any], runs: dict[s
     assert plan_replay.main(args) == 1  # refuses to overwrite without --force
 
 
-def test_the_sims_own_values_give_the_wire_plans(recorded: dict[str, Any], runs: dict[str, Any]) -> None:
+def test_the_sims_own_values_give_the_wire_plans(
+    recorded: dict[str, Any], runs: dict[str, Any]
+) -> None:
     """No CDR at all: the world's observations and clouds as values, stamps quantised to the
     nanosecond as the wire does, give the same events and exactly the same plans."""
     world, observer, origin = recorded["world"], recorded["observer"], recorded["origin"]
-    events = [value_event(MAP_CLOUD, world.background, origin), value_event(ACTOR_CLOUD, world.actor_body, origin)]
-    events += [value_event(POSE, StampedPose(o.stamp_s + origin, o.pose))
-               for _, o in observer.between(world.track, -1.0, MISSION_S)]
+    events = [
+        value_event(MAP_CLOUD, world.background, origin),
+        value_event(ACTOR_CLOUD, world.actor_body, origin),
+    ]
+    events += [
+        value_event(POSE, StampedPose(o.stamp_s + origin, o.pose))
+        for _, o in observer.between(world.track, -1.0, MISSION_S)
+    ]
     events.sort(key=InputEvent.sort_key)
     wire = runs["streams"]["live"].events
     assert [(e.kind, e.stamp_ns) for e in events] == [(e.kind, e.stamp_ns) for e in wire]
@@ -258,7 +314,9 @@ def test_the_sims_own_values_give_the_wire_plans(recorded: dict[str, Any], runs:
     assert compare_runs(runs["plans"]["live"], mine, atol=PLAN_ATOL) == []
 
 
-def test_simulated_px4_closed_loop_gives_the_same_plans(runs: dict[str, Any], recorded: dict[str, Any]) -> None:
+def test_simulated_px4_closed_loop_gives_the_same_plans(
+    runs: dict[str, Any], recorded: dict[str, Any]
+) -> None:
     from sim.replan_replay import plan_with_sim_vehicle
 
     pcfg = PlannerConfig()
@@ -296,11 +354,20 @@ def test_decode_events_orders_dedupes_and_counts_rejections() -> None:
     p1, p2 = codec.encode_pose(_pose(10.0, 1.0)), codec.encode_pose(_pose(10.1, 2.0))
     cloud = codec.encode_cloud(make_world(0, points=50).background, 10.0, "map")
     bad_frame = codec.encode_pose(_pose(10.2, 3.0), frame_id="odom")
-    items: list[tuple[str, bytes]] = [(POSE, p2), (POSE, p1), (MAP_CLOUD, cloud), (MAP_CLOUD, cloud),
-                                      (POSE, p1[:20]), (POSE, bad_frame)]
+    items: list[tuple[str, bytes]] = [
+        (POSE, p2),
+        (POSE, p1),
+        (MAP_CLOUD, cloud),
+        (MAP_CLOUD, cloud),
+        (POSE, p1[:20]),
+        (POSE, bad_frame),
+    ]
     s = decode_events(items, cfg)
     assert [(e.kind, e.stamp_ns) for e in s.events] == [
-        (MAP_CLOUD, 10_000_000_000), (POSE, 10_000_000_000), (POSE, 10_100_000_000)]
+        (MAP_CLOUD, 10_000_000_000),
+        (POSE, 10_000_000_000),
+        (POSE, 10_100_000_000),
+    ]
     assert s.repeats == 1
     assert s.rejected == {POSE: {"cdr": 1, "frame_id": 1}}
     assert isinstance(s.events[1], InputEvent) and s.events[1].stamp_s == 10.0
@@ -319,13 +386,20 @@ def test_bag_topics_under_a_namespace_and_foreign_topics(tmp_path: Path) -> None
         w.write(c_str, 5, codec.encode_status({"state": "x"}))
     s = read_bag_events(bag, CommsConfig())
     assert [e.kind for e in s.events] == [POSE] * 3
-    assert [e.value.pose.p_enu_m[0] for e in s.events if isinstance(e.value, StampedPose)] == [0.0, 1.0, 2.0]
+    assert [e.value.pose.p_enu_m[0] for e in s.events if isinstance(e.value, StampedPose)] == [
+        0.0,
+        1.0,
+        2.0,
+    ]
     sq = tmp_path / "sqlite"
     with Writer(sq, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
         c = w.add_connection("/target/pose", codec.POSE_STAMPED, typestore=ts)
         for i in range(2):
             w.write(c, i, codec.encode_pose(_pose(7.0 + i, float(i))))
-    assert [e.stamp_ns for e in read_bag_events(sq, CommsConfig()).events] == [7_000_000_000, 8_000_000_000]
+    assert [e.stamp_ns for e in read_bag_events(sq, CommsConfig()).events] == [
+        7_000_000_000,
+        8_000_000_000,
+    ]
     empty = tmp_path / "empty"
     with Writer(empty, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         w.write(w.add_connection("/status", codec.STRING, typestore=ts), 1, codec.encode_status({}))
@@ -342,9 +416,13 @@ def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> Non
     b1, b2 = codec.encode_pose(_pose(1.1, 0.1)), codec.encode_pose(_pose(1.1, 5.0))
     c = codec.encode_pose(_pose(1.2, 0.2))
     pcfg = PlannerConfig()
-    runs = [plan_over_events(decode_events(items, CommsConfig()).events, pcfg, rate_hz=10.0)
-            for items in ([(POSE, a), (POSE, b1), (POSE, b2), (POSE, c)],
-                          [(POSE, c), (POSE, b2), (POSE, a), (POSE, b1)])]
+    runs = [
+        plan_over_events(decode_events(items, CommsConfig()).events, pcfg, rate_hz=10.0)
+        for items in (
+            [(POSE, a), (POSE, b1), (POSE, b2), (POSE, c)],
+            [(POSE, c), (POSE, b2), (POSE, a), (POSE, b1)],
+        )
+    ]
     assert compare_runs(runs[0], runs[1]) == []
     assert [s.t_ns for s in runs[0].steps] == [1_000_000_000, 1_100_000_000, 1_200_000_000]
     assert runs[0].store_counters["target/pose"]["rejected"] == {"stamp_order": 1}
@@ -367,7 +445,9 @@ def test_kinematic_follower_is_on_the_plan(runs: dict[str, Any]) -> None:
     np.testing.assert_array_equal(first.vehicle.p_enu_m, start.p_enu_m)
     vs = PlannerConfig().view_sphere
     centre = p0.pose.p_enu_m + np.array([0.0, 0.0, vs.target_height_m])
-    assert np.linalg.norm(start.p_enu_m - centre) == pytest.approx(vs.r_d_m, abs=1e-9)  # on the sphere
+    assert np.linalg.norm(start.p_enu_m - centre) == pytest.approx(
+        vs.r_d_m, abs=1e-9
+    )  # on the sphere
     follower = KinematicFollower(start)
     plan = live.replans[0].plan
     assert plan is not None
@@ -378,5 +458,7 @@ def test_kinematic_follower_is_on_the_plan(runs: dict[str, Any]) -> None:
     np.testing.assert_array_equal(st.v_enu_m_s, sp.v_enu_m_s)
     assert st.yaw_rad == sp.yaw_rad
     # after the first plan every replan starts from the plan's own state (vehicle on it)
-    assert all(s.plan is not None and s.plan.initial_state_source == "plan" for s in live.replans[1:])
+    assert all(
+        s.plan is not None and s.plan.initial_state_source == "plan" for s in live.replans[1:]
+    )
     assert compare_plans(plan, plan) == []
