@@ -460,6 +460,7 @@ def plan_over_events(
     rate_hz: float = 5.0,
     vehicle: VehicleModel | None = None,
     timer: Callable[[], float] | None = None,
+    start_ns: int | None = None,
     end_ns: int | None = None,
     on_step: Callable[[StepRecord], None] | None = None,
 ) -> OfflineRun:
@@ -474,6 +475,8 @@ def plan_over_events(
     vehicle : default ``KinematicFollower(start_state(first pose))``.
     timer : seconds for timings (e.g. ``time.perf_counter``); default all zeros, so that two
         runs' records compare equal field by field.
+    start_ns : first step time to run the planner at (default the first pose stamp); earlier
+        inputs still go into the store (history, map), the step grid stays on the first pose.
     end_ns : last step time (default the last pose stamp).
     on_step : called with each StepRecord as it is made (e.g. to write JSON lines).
     """
@@ -525,6 +528,9 @@ def plan_over_events(
             planner.set_actor_cloud(a[1])
             actor_version = a[0]
             run.actor_versions += 1
+        if start_ns is not None and t_ns < start_ns:
+            k += 1
+            continue
         history = store.pose_history()
         if not history:
             run.waiting += 1

@@ -87,6 +87,10 @@ def summarise(
         "replans": len(replans),
         "failed_steps": sum(1 for s in run.steps if s.error is not None),
         "replan_ms": _stats([r.step_ms for r in replans]),
+        "stage_ms_median": {
+            stage: float(np.median([r.plan.timings_ms[stage] for r in replans if r.plan]))
+            for stage in (replans[0].plan.timings_ms if replans and replans[0].plan else {})
+        },
         "chosen_scores": _stats(chosen),
         "lambda": sorted({r.plan.lambda_detect for r in replans if r.plan is not None}),
         "triggers": dict(Counter(_trigger(r.reason) for r in replans)),
@@ -116,6 +120,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--config", type=Path, default=None, help="darhp TOML ([planner] and [comms] tables)"
     )
     parser.add_argument(
+        "--start", type=float, default=0.0, help="plan from this many seconds after the first pose"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, help="plan this many seconds (default: to the end)"
+    )
+    parser.add_argument(
         "--samples", type=int, default=21, help="trajectory samples per plan in the JSON"
     )
     parser.add_argument("--force", action="store_true", help="overwrite OUT/plans.jsonl")
@@ -133,8 +143,8 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, OSError, tomllib.TOMLDecodeError) as exc:
         log.error("config: %s", exc)
         return 2
-    if not args.rate_hz > 0:
-        log.error("--rate-hz must be > 0")
+    if not args.rate_hz > 0 or args.start < 0 or (args.duration is not None and args.duration <= 0):
+        log.error("--rate-hz and --duration must be > 0, --start >= 0")
         return 2
     try:
         stream = read_bag_events(args.bag, comms_cfg)
@@ -158,11 +168,16 @@ def main(args: argparse.Namespace) -> int:
         def write(rec: StepRecord) -> None:
             f.write(json.dumps(step_to_json(rec, args.samples), allow_nan=False) + "\n")
 
+        t_first = next(e.stamp_ns for e in stream.events if e.kind == POSE)
+        start_ns = t_first + round(args.start * 1e9)
+        end_ns = None if args.duration is None else start_ns + round(args.duration * 1e9)
         run = plan_over_events(
             stream.events,
             planner_cfg,
             comms_cfg=comms_cfg,
             rate_hz=args.rate_hz,
+            start_ns=start_ns,
+            end_ns=end_ns,
             timer=time.perf_counter,
             on_step=write,
         )

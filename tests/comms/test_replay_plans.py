@@ -257,7 +257,14 @@ def test_replay_plan_cli_writes_the_plans(
     toml.write_text('[comms]\nnamespace = "rp"\n[planner]\nhorizon_s = 4.0\n')
     out = tmp_path / "plans"
     args = Namespace(
-        bag=recorded["bag"], out=out, rate_hz=5.0, config=toml, samples=11, force=False
+        bag=recorded["bag"],
+        out=out,
+        rate_hz=5.0,
+        config=toml,
+        samples=11,
+        force=False,
+        start=0.0,
+        duration=None,
     )
     assert plan_replay.main(args) == 0
     lines = [json.loads(x) for x in (out / "plans.jsonl").read_text().splitlines()]
@@ -281,7 +288,16 @@ def test_replay_plan_cli_writes_the_plans(
     assert summary["chosen_scores"]["max"] == pytest.approx(float(chosen.max()), abs=1e-12)
     text = capsys.readouterr().out
     assert f"{len(live.replans)} replans" in text and "replan ms: median" in text
+    assert set(summary["stage_ms_median"]) >= {"render_score", "qp", "total"}
     assert plan_replay.main(args) == 1  # refuses to overwrite without --force
+    # a window: steps from 2 s after the first pose for 2 s (11 steps at 5 Hz, ends included)
+    part = Namespace(**{**vars(args), "out": tmp_path / "part", "start": 2.0, "duration": 2.0})
+    assert plan_replay.main(part) == 0
+    window = [json.loads(x) for x in (tmp_path / "part" / "plans.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in window] == list(range(10, 21))
+    assert window[0]["replanned"] and window[0]["reason"].startswith("no plan yet")
+    bad = Namespace(**{**vars(args), "out": tmp_path / "bad", "rate_hz": 0.0})
+    assert plan_replay.main(bad) == 2
 
 
 def test_the_sims_own_values_give_the_wire_plans(
