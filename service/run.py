@@ -56,6 +56,7 @@ S = FlightState
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_VEHICLE = 3
+TAKEOFF_MODE_GRACE_S = 1.5  # after the takeoff command the heartbeat may still show the old mode
 SUMMARY_LOG_INTERVAL_S = 10.0  # one INFO line with stream and planner numbers
 
 
@@ -296,8 +297,7 @@ class FlightService:
                     self._go(S.PILOT_OVERRIDE, f"airborne in {getattr(mode, 'name', mode)}: not taking control")
                 else:
                     self._go(S.ENTERING_OFFBOARD, "already airborne: skipping arm and takeoff")
-            else:
-                await self._takeoff(link)
+            elif await self._takeoff(link):
                 self._go(S.ENTERING_OFFBOARD, "takeoff done")
             await self._flight_loop(link)
         except _Stop as e:
@@ -346,7 +346,9 @@ class FlightService:
     def _may_take_control(self, mode: Any) -> bool:
         return mode is not None and mode.name in self.cfg.offboard.link_resume_modes
 
-    async def _takeoff(self, link: VehicleLink) -> None:
+    async def _takeoff(self, link: VehicleLink) -> bool:
+        """Arm and climb; False if the climb was interrupted (link lost or pilot took over),
+        with the state machine already in LINK_LOST / PILOT_OVERRIDE."""
         v = self.cfg.vehicle
         t = link.telemetry
         self._go(S.ARMING, "on the ground: arming")
@@ -354,14 +356,30 @@ class FlightService:
         await link.arm()
         self._go(S.TAKING_OFF, f"armed: taking off to {v.takeoff_altitude_m:.1f} m")
         await link.takeoff()
+        commanded = time.monotonic()
         target = v.takeoff_reached_fraction * v.takeoff_altitude_m
+        interrupted: list[tuple[FlightState, str]] = []
+
+        def done_or_interrupted() -> bool:
+            if not self._link_ok(link):
+                interrupted.append((S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s during the takeoff"))
+            elif (t.flight_mode_stamp_s > commanded + TAKEOFF_MODE_GRACE_S
+                  and t.flight_mode not in (FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.READY)):
+                interrupted.append((S.PILOT_OVERRIDE, f"flight mode changed to "
+                                    f"{getattr(t.flight_mode, 'name', t.flight_mode)} during the takeoff: not commanding"))
+            return bool(interrupted) or (t.altitude_above_home_m() or 0.0) >= target
+
         await self._wait_for(
             f"climbing to {v.takeoff_altitude_m:.1f} m",
-            lambda: (t.altitude_above_home_m() or 0.0) >= target,
+            done_or_interrupted,
             v.takeoff_timeout_s,
             lambda: f"altitude {t.altitude_above_home_m() or float('nan'):.1f} m, mode {getattr(t.flight_mode, 'name', None)}",
         )
+        if interrupted:
+            self._go(*interrupted[0])
+            return False
         log.info("takeoff done: %.1f m above home", t.altitude_above_home_m() or float("nan"))
+        return True
 
     async def _enter_offboard(self, link: VehicleLink) -> bool:
         """Stream a hold at the current position, then ask for OFFBOARD; True on success."""
@@ -514,7 +532,8 @@ class FlightService:
         if not t.armed or t.in_air is False:
             self.request_stop("vehicle landed or disarmed during the link loss")
             return
-        if mode is not None and self.cfg.offboard.resume_after_link_loss and self._may_take_control(mode):
+        ours = mode == FlightMode.TAKEOFF  # our own takeoff, interrupted by the loss
+        if mode is not None and self.cfg.offboard.resume_after_link_loss and (ours or self._may_take_control(mode)):
             self.offboard_since_s = None
             self._go(S.ENTERING_OFFBOARD, f"link back, vehicle still in the air ({mode.name}): resuming without re-arming")
         else:

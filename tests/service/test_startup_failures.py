@@ -58,3 +58,19 @@ def test_no_autopilot_times_out_connecting() -> None:
             assert svc.wait_state("failed", 20.0), svc.visited()
             assert svc.stop() == 3
         assert "no autopilot heartbeat" in svc.service.reason
+
+
+def test_pilot_mode_change_during_takeoff_is_not_fought() -> None:
+    ep = _endpoint()
+    with Vehicle() as veh, World(ep, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)):
+        cfg = service_config(veh.port, ep, vehicle={"takeoff_altitude_m": 8.0})
+        with ServiceThread(cfg) as svc:
+            assert svc.wait_state("taking_off", 30.0), svc.visited()
+            assert veh.wait(lambda: veh.mode_name() == "AUTO.TAKEOFF", 10.0)
+            veh.server.pilot_mode_change("POSCTL")
+            assert svc.wait_state("pilot_override", 10.0), svc.visited()
+            assert not veh.wait(lambda: veh.mode_name() != "POSCTL", 2.0)
+            assert not svc.service.streamer.active.is_set()
+            assert svc.stop() == 0
+        assert svc.visited()[-4:] == ["taking_off", "pilot_override", "stopping", "stopped"]
+        assert veh.mode_name() == "POSCTL" and veh.truth().armed
