@@ -241,18 +241,57 @@ def _match_kind(topic: str, msgtype: str, cfg: CommsConfig) -> str | None:
     return None
 
 
+def select_input_topics(
+    connections: Iterable[tuple[str, str]],
+    cfg: CommsConfig,
+    topics: Mapping[str, str] | None = None,
+) -> dict[str, str]:
+    """topic -> input kind for a bag's (topic, msgtype) pairs.
+
+    ``topics`` (kind -> topic) fixes a kind's topic. Otherwise a topic is an input when it is
+    the input's key (``/target/pose``) or ends with it (``/drone1/target/pose``) and its type
+    matches. When several topics match one kind, ``/<cfg.namespace>/<key>`` (or ``/<key>``
+    without a namespace) wins; if that does not decide, ``BagError`` names them.
+    """
+    fixed = dict(topics or {})
+    for kind in fixed:
+        if kind not in INPUT_KINDS:
+            raise ValueError(f"unknown input kind {kind!r}; expected one of {INPUT_KINDS}")
+    candidates: dict[str, set[str]] = {k: set() for k in INPUT_KINDS}
+    for topic, msgtype in connections:
+        hit = next((k for k, t in fixed.items() if t == topic), None)
+        if hit is None:
+            hit = _match_kind(topic, msgtype, cfg)
+            if hit in fixed:
+                hit = None  # that kind's topic is fixed
+        if hit is not None:
+            candidates[hit].add(topic)
+    out: dict[str, str] = {}
+    for kind, found in candidates.items():
+        if len(found) > 1:
+            key = str(getattr(cfg.keys, kind)).strip("/")
+            preferred = "/" + (f"{cfg.namespace}/{key}" if cfg.namespace else key)
+            if preferred not in found:
+                raise BagError(
+                    f"topics {sorted(found)} all look like {kind}; choose one (--topic {kind}=TOPIC "
+                    "or the [comms] namespace)"
+                )
+            found = {preferred}
+        for topic in found:
+            out[topic] = kind
+    return out
+
+
 def read_bag_payloads(
     bag: str | Path, cfg: CommsConfig, topics: Mapping[str, str] | None = None
 ) -> Iterator[tuple[str, bytes]]:
-    """(kind, CDR payload) of every input message in a rosbag2 bag (MCAP or sqlite3).
-
-    A topic is an input when its name is the input's key (``/target/pose``) or ends with it
-    (``/drone1/target/pose``) and its type matches; ``topics`` (kind -> topic) overrides that.
+    """(kind, CDR payload) of every input message in a rosbag2 bag (MCAP or sqlite3), in the
+    bag's order; topics chosen by ``select_input_topics``.
 
     Raises
     ------
     BagError
-        The bag cannot be opened or has no input topic.
+        The bag cannot be opened, has no input topic, or two topics claim one input.
     """
     try:
         reader = Reader(Path(bag))
@@ -260,15 +299,9 @@ def read_bag_payloads(
     except (ReaderError, OSError) as exc:
         raise BagError(f"cannot open bag {bag}: {exc}") from exc
     try:
-        kinds: dict[str, str] = {}
+        kinds = select_input_topics(((c.topic, c.msgtype) for c in reader.connections), cfg, topics)
         for c in reader.connections:
-            if topics is not None:
-                kind = next((k for k, t in topics.items() if t == c.topic), None)
-            else:
-                kind = _match_kind(c.topic, c.msgtype, cfg)
-            if kind is not None:
-                kinds[c.topic] = kind
-            else:
+            if c.topic not in kinds:
                 log.info("bag topic %s (%s) is not a planner input; skipped", c.topic, c.msgtype)
         conns = [c for c in reader.connections if c.topic in kinds]
         if not conns:

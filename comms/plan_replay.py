@@ -32,9 +32,9 @@ import numpy as np
 
 from planner.config import ConfigError, PlannerConfig, from_mapping
 
-from .config import load_comms_config
+from .config import load_comms_config, with_namespace
 from .errors import BagError
-from .inputs import ACTOR_CLOUD, MAP_CLOUD, POSE
+from .inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE
 from .offline import OfflineRun, StepRecord, plan_over_events, read_bag_events, step_to_json
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,19 @@ def load_planner_config(path: Path | None) -> PlannerConfig:
     with open(path, "rb") as f:
         data = tomllib.load(f)
     return from_mapping(PlannerConfig, data.get("planner", {}), where="planner")
+
+
+def parse_topics(items: list[str]) -> dict[str, str]:
+    """``["target_pose=/a/b", ...]`` -> ``{"target_pose": "/a/b"}``; ValueError if malformed."""
+    out: dict[str, str] = {}
+    for item in items:
+        kind, sep, topic = item.partition("=")
+        if not sep or kind not in INPUT_KINDS or not topic:
+            raise ValueError(
+                f"bad --topic {item!r}; expected KIND=TOPIC with KIND in {INPUT_KINDS}"
+            )
+        out[kind] = topic
+    return out
 
 
 def _stats(values: list[float]) -> dict[str, float] | None:
@@ -128,6 +141,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--samples", type=int, default=21, help="trajectory samples per plan in the JSON"
     )
+    parser.add_argument(
+        "--topic",
+        action="append",
+        default=[],
+        metavar="KIND=TOPIC",
+        help="use TOPIC for input KIND (target_pose, target_cloud, map_cloud); repeatable",
+    )
+    parser.add_argument(
+        "--namespace", default=None, help="prefer /NS/<key> topics (overrides the config)"
+    )
     parser.add_argument("--force", action="store_true", help="overwrite OUT/plans.jsonl")
 
 
@@ -139,15 +162,16 @@ def main(args: argparse.Namespace) -> int:
         return 1
     try:
         planner_cfg = load_planner_config(args.config)
-        comms_cfg = load_comms_config(args.config)
-    except (ConfigError, OSError, tomllib.TOMLDecodeError) as exc:
+        comms_cfg = with_namespace(load_comms_config(args.config), args.namespace)
+        topics = parse_topics(args.topic)
+    except (ConfigError, OSError, tomllib.TOMLDecodeError, ValueError) as exc:
         log.error("config: %s", exc)
         return 2
     if not args.rate_hz > 0 or args.start < 0 or (args.duration is not None and args.duration <= 0):
         log.error("--rate-hz and --duration must be > 0, --start >= 0")
         return 2
     try:
-        stream = read_bag_events(args.bag, comms_cfg)
+        stream = read_bag_events(args.bag, comms_cfg, topics or None)
     except BagError as exc:
         log.error("%s", exc)
         return 1

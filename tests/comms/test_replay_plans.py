@@ -265,6 +265,8 @@ def test_replay_plan_cli_writes_the_plans(
         force=False,
         start=0.0,
         duration=None,
+        topic=[],
+        namespace=None,
     )
     assert plan_replay.main(args) == 0
     lines = [json.loads(x) for x in (out / "plans.jsonl").read_text().splitlines()]
@@ -297,6 +299,8 @@ def test_replay_plan_cli_writes_the_plans(
     assert [x["step"] for x in window] == list(range(10, 21))
     assert window[0]["replanned"] and window[0]["reason"].startswith("no plan yet")
     bad = Namespace(**{**vars(args), "out": tmp_path / "bad", "rate_hz": 0.0})
+    assert plan_replay.main(bad) == 2
+    bad = Namespace(**{**vars(args), "out": tmp_path / "bad", "topic": ["pose=/x"]})
     assert plan_replay.main(bad) == 2
 
 
@@ -407,6 +411,25 @@ def test_bag_topics_under_a_namespace_and_foreign_topics(tmp_path: Path) -> None
         1.0,
         2.0,
     ]
+    two = tmp_path / "two_drones"
+    with Writer(two, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        for ns, x in (("drone1", 1.0), ("drone2", 2.0)):
+            c = w.add_connection(f"/{ns}/target/pose", codec.POSE_STAMPED, typestore=ts)
+            w.write(c, 1, codec.encode_pose(_pose(5.0, x)))
+    with pytest.raises(BagError, match="all look like target_pose"):
+        read_bag_events(two, CommsConfig())
+
+    def xs(stream: DecodedStream) -> list[float]:
+        return [
+            float(e.value.pose.p_enu_m[0])
+            for e in stream.events
+            if isinstance(e.value, StampedPose)
+        ]
+
+    assert xs(read_bag_events(two, CommsConfig(namespace="drone2"))) == [2.0]
+    assert xs(read_bag_events(two, CommsConfig(), {POSE: "/drone1/target/pose"})) == [1.0]
+    with pytest.raises(ValueError, match="unknown input kind"):
+        read_bag_events(two, CommsConfig(), {"pose": "/drone1/target/pose"})
     sq = tmp_path / "sqlite"
     with Writer(sq, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
         c = w.add_connection("/target/pose", codec.POSE_STAMPED, typestore=ts)
