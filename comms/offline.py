@@ -28,9 +28,11 @@ ProxSuite 0.8's dense solve of one and the same QP (bitwise equal H, g, A, b, C,
 returns one of two results differing by ~4e-15 depending on the process's heap state (seen
 in isolation: 300 solves of a captured smoothing QP gave 2 distinct x; with
 OMP_NUM_THREADS=1 too), and the warm start carries that into later plans. Compare floats
-with a tolerance (1e-9 is ample) and discrete choices exactly. Stamps are integer nanoseconds on the wire (ROS Time); a
-stream made in-process from float stamps must be quantised the same way
-(``quantise_stamp_s``) to give the same plans.
+with a tolerance (1e-9 is ample) and discrete choices exactly.
+
+Stamps are integer nanoseconds on the wire (ROS Time); a stream made in-process from float
+stamps must be quantised the same way (``quantise_stamp_s``, ``value_event``) to give the
+same plans.
 """
 
 from __future__ import annotations
@@ -166,8 +168,11 @@ def value_event(
     return InputEvent(stamp_ns, kind, value, h.hexdigest())
 
 
-def decode_payload(kind: str, payload: bytes | memoryview, cfg: CommsConfig) -> InputEvent:
+def decode_payload(
+    kind: str, payload: bytes | memoryview, cfg: CommsConfig, digest: str | None = None
+) -> InputEvent:
     """Decode and validate one payload as ``InputStore.offer`` does (same limits, frames).
+    ``digest``: the payload's SHA-256 hex if already computed.
 
     Raises
     ------
@@ -197,7 +202,8 @@ def decode_payload(kind: str, payload: bytes | memoryview, cfg: CommsConfig) -> 
             raise ValueError(f"unknown input kind {kind!r}; expected one of {INPUT_KINDS}")
     except InputError as exc:  # a planner type refused the values
         raise DecodeError(str(exc)) from exc
-    return InputEvent(header_stamp_ns(data), kind, value, hashlib.sha256(data).hexdigest())
+    digest = digest if digest is not None else hashlib.sha256(data).hexdigest()
+    return InputEvent(header_stamp_ns(data), kind, value, digest)
 
 
 def decode_events(
@@ -214,7 +220,7 @@ def decode_events(
             stream.repeats += 1
             continue
         try:
-            ev = decode_payload(kind, data, cfg)
+            ev = decode_payload(kind, data, cfg, ident[1])
         except DecodeError as exc:
             per = stream.rejected.setdefault(kind, {})
             per[exc.reason] = per.get(exc.reason, 0) + 1
