@@ -56,7 +56,7 @@ from rosbags.rosbag2.errors import ReaderError
 
 from planner.cloud import RgbCloud
 from planner.config import PlannerConfig
-from planner.errors import InputError
+from planner.errors import InputError, PlannerError
 from planner.geometry import StampedPose, VehicleState
 from planner.rhp import Plan, RecedingHorizonPlanner
 
@@ -472,6 +472,8 @@ class OfflineRun:
     planner_counters : the planner's counters at the end.
     map_versions, actor_versions : how many maps / actor clouds were handed to the planner.
     map_prepare_ms : per map, the preparation time on the timer.
+    input_errors : clouds the planner refused (the previous one stays in use, as in the
+        service).
     """
 
     steps: list[StepRecord] = field(default_factory=list)
@@ -481,6 +483,7 @@ class OfflineRun:
     map_versions: int = 0
     actor_versions: int = 0
     map_prepare_ms: list[float] = field(default_factory=list)
+    input_errors: list[str] = field(default_factory=list)
 
     @property
     def replans(self) -> list[StepRecord]:
@@ -558,15 +561,25 @@ def plan_over_events(
             i += 1
         m = store.map_cloud()
         if m is not None and m[0] != map_version:
-            planner.set_map(m[1])
-            run.map_prepare_ms.append(planner.map_prepare_ms)
             map_version = m[0]
-            run.map_versions += 1
+            try:
+                planner.set_map(m[1])
+            except (PlannerError, ValueError) as exc:  # as the service: keep the previous map
+                log.warning("map at %.3f s refused by the planner: %s", now_s, exc)
+                run.input_errors.append(f"map at t_ns {t_ns}: {exc}")
+            else:
+                run.map_prepare_ms.append(planner.map_prepare_ms)
+                run.map_versions += 1
         a = store.actor_cloud()
         if a is not None and a[0] != actor_version:
-            planner.set_actor_cloud(a[1])
             actor_version = a[0]
-            run.actor_versions += 1
+            try:
+                planner.set_actor_cloud(a[1])
+            except (PlannerError, ValueError) as exc:
+                log.warning("actor cloud at %.3f s refused by the planner: %s", now_s, exc)
+                run.input_errors.append(f"actor cloud at t_ns {t_ns}: {exc}")
+            else:
+                run.actor_versions += 1
         if start_ns is not None and t_ns < start_ns:
             k += 1
             continue

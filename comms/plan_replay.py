@@ -111,6 +111,7 @@ def summarise(
         "maps": run.map_versions,
         "map_prepare_ms": run.map_prepare_ms,
         "actor_clouds": run.actor_versions,
+        "input_errors": run.input_errors,
         "inputs": counts,
         "rejected_on_decode": rejected,
         "store": run.store_counters,

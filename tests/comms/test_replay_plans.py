@@ -469,6 +469,29 @@ def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> Non
     assert first is not None and first.lambda_detect == 0.0 and "no map" in first.reason
 
 
+def test_a_map_the_planner_refuses_is_counted_and_planning_goes_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from planner.errors import CloudError
+    from planner.rhp import RecedingHorizonPlanner
+
+    def refuse(self: RecedingHorizonPlanner, cloud: Any) -> None:
+        raise CloudError("map too small to render")
+
+    monkeypatch.setattr(RecedingHorizonPlanner, "set_map", refuse)
+    cloud = codec.encode_cloud(make_world(0, points=50).background, 1.0, "map")
+    items = [(MAP_CLOUD, cloud)] + [
+        (POSE, codec.encode_pose(_pose(1.0 + 0.1 * i, 0.1 * i))) for i in range(3)
+    ]
+    run = plan_over_events(
+        decode_events(items, CommsConfig()).events, PlannerConfig(), rate_hz=10.0
+    )
+    assert run.map_versions == 0 and len(run.input_errors) == 1
+    assert "map too small" in run.input_errors[0]
+    assert len(run.steps) == 3 and run.steps[0].replanned
+    assert run.replans[0].plan is not None and run.replans[0].plan.lambda_detect == 0.0
+
+
 def test_replay_plan_is_a_darhp_command(tmp_path: Path) -> None:
     from darhp import cli
 
