@@ -48,6 +48,8 @@ def test_closed_loop_chase(world_data) -> None:
             assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
             frame = svc.cfg.vehicle.frame.map_frame()
             service = svc.service
+            # the first plan with the map (a cold numba cache compiles the renderer first)
+            assert veh.wait(lambda: service.planner_thread.stats.lambda_used == svc.cfg.planner.lambda_detect, 120.0)
             world.start_walk()
             sent0 = service.streamer.stats.sent
             t0 = time.monotonic()
@@ -103,6 +105,7 @@ def test_geofence_and_max_speed_bound_the_chase() -> None:
         assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
         service = svc.service
         frame = svc.cfg.vehicle.frame.map_frame()
+        assert veh.wait(lambda: service.planner_thread.stats.replans > 0, 60.0)
         world.start_walk()
         t0 = time.monotonic()
         assert veh.wait(lambda: service.streamer.stats.geofence_clips > 0, 30.0), "the fence never clipped"

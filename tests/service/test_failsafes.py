@@ -103,6 +103,7 @@ def flight():
         with ServiceThread(cfg, planner=planner, notifier=notifier) as svc:
             f.veh, f.world, f.svc, f.planner, f.cfg = veh, world, svc, planner, cfg
             assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
+            assert veh.wait(lambda: svc.service.planner_thread.stats.replans > 0, 60.0)
             world.start_walk()
             yield f
             svc.stop()

@@ -94,7 +94,7 @@ def test_sigterm_mid_flight_then_restart_while_airborne(tmp_path: Path) -> None:
             log1 = tmp_path / "run1.log"
             procs.append(_start(config, log1, notify))
             assert veh.wait(lambda: veh.mode_name() == "OFFBOARD", 90.0), log1.read_text()[-3000:]
-            world.start_walk()
+            world.start_walk()  # (no distance assertions here: a cold planner may hold a while)
             t_chase = time.monotonic()
             assert veh.wait(lambda: veh.log_since(t_chase) and len(veh.log_since(t_chase)) > 20, 10.0)
 
