@@ -27,7 +27,9 @@ in the planner; the timer only fills ``timings_ms``); ``plan_fingerprint`` / ``c
 ProxSuite 0.8's dense solve of one and the same QP (bitwise equal H, g, A, b, C, l, u, x0)
 returns one of two results differing by ~4e-15 depending on the process's heap state (seen
 in isolation: 300 solves of a captured smoothing QP gave 2 distinct x; with
-OMP_NUM_THREADS=1 too), and the warm start carries that into later plans. Compare floats
+OMP_NUM_THREADS=1 too; the SSE build of ProxSuite gave 1, its AVX2 and AVX-512 builds 2 each,
+so most likely the alignment of its buffers), and the warm start carries that into later
+plans. Compare floats
 with a tolerance (1e-9 is ample) and discrete choices exactly.
 
 Stamps are integer nanoseconds on the wire (ROS Time); a stream made in-process from float
