@@ -725,6 +725,11 @@ def _floats(a: Any) -> Any:
     )
 
 
+def _finite(x: float) -> float | None:
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
 def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
     """A JSON-ready dict of a step: t, reason, error, and for a replan the viewpoints, knot
     times, chosen and all scores, lambda, timings and ``n_samples`` trajectory samples."""
@@ -749,12 +754,12 @@ def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
                 "chosen_scores": _floats(plan.chosen_scores),
                 "scores": [_floats(s) for s in plan.scores],
                 "indices": [int(i) for i in plan.indices],
-                "lambda": plan.lambda_detect,
-                "r_max_m": plan.r_max_m,
-                "dag_cost": plan.dag_cost,
+                "lambda": _finite(plan.lambda_detect),
+                "r_max_m": _finite(plan.r_max_m),
+                "dag_cost": _finite(plan.dag_cost),
                 "qp_status": plan.qp_status,
                 "initial_state_source": plan.initial_state_source,
-                "timings_ms": {str(k): float(v) for k, v in plan.timings_ms.items()},
+                "timings_ms": {str(k): _finite(v) for k, v in plan.timings_ms.items()},
                 "trajectory": {
                     "t_s": _floats(ts),
                     "p_enu_m": _floats(plan.trajectory.position(ts)),
