@@ -643,6 +643,19 @@ def main(args: argparse.Namespace) -> int:
         print()
         print(report.text_table(h2, r2))
         print()
+        if wins:
+            rows = [[n, v] for n, v in wins["mean_iou"].items()]
+            rows += [
+                ["mean over trackers", wins["all_trackers_mean_iou"]],
+                ["footage detectability", wins["detectability_mean"]],
+                ["travel ratio (DA / plain)", wins["travel_ratio_mean"]],
+            ]
+            print(
+                f"win rate of lambda={wins['lambda_da']:g} over lambda={wins['lambda_plain']:g} "
+                f"({wins['scenes']} scenes):"
+            )
+            print(report.text_table(["", "win rate"], rows))
+            print()
         print(NOT_REPRODUCED)
         print(f"report: {out.resolve()} ({setup['wall_s']:.0f} s)")
     return 0

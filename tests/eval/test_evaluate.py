@@ -107,3 +107,30 @@ def test_truth_fed_tracker_scores_one_on_real_footage(small_world):
     np.testing.assert_allclose(res.iou, 1.0)
     det, visible = footage_detectability(frames)
     assert visible == 1.0 and np.all(det > 0)
+
+
+def test_win_rates_count_scenes_where_the_larger_lambda_wins():
+    from sim.evaluate import win_rates
+
+    def run(scene, lam, kcf, det, dist):
+        return {
+            "scene": scene,
+            "lambda": lam,
+            "detectability_mean": det,
+            "travel_distance_m": dist,
+            "trackers": {"KCF": {"mean_iou": kcf}},
+        }
+
+    runs = [
+        run("a", 0.0, 0.2, 1.0, 10.0),
+        run("a", 20.0, 0.5, 2.0, 12.0),  # DA wins
+        run("b", 0.0, 0.6, 1.0, 10.0),
+        run("b", 20.0, 0.1, 0.5, 15.0),  # DA loses
+        run("c", 0.0, 0.3, 1.0, 10.0),
+        run("c", 20.0, 0.3, 1.5, 13.0),  # tie on KCF
+    ]
+    w = win_rates(runs, [0.0, 20.0])
+    assert w["scenes"] == 3
+    assert w["mean_iou"]["KCF"] == pytest.approx((1 + 0 + 0.5) / 3)
+    assert w["detectability_mean"] == pytest.approx(2 / 3)
+    assert w["travel_ratio_mean"] == pytest.approx((1.2 + 1.5 + 1.3) / 3)
