@@ -432,7 +432,7 @@ class Demo:
         }
 
     def write_report(self, service_rc: int | None) -> dict[str, Any]:
-        from .evaluate import footage_detectability
+        from .evaluate import FootageFrame, footage_detectability
         from .footage import FootageCamera
 
         a = self.args
@@ -458,7 +458,8 @@ class Demo:
         ):
             i = int(np.clip(np.searchsorted(t, tf), 0, len(t) - 1))
             cam = camera_pose_from_body(p[i], body_rotation_enu(m["q"][i]), pitch)
-            frames.append(camera.render(self.world, cam, float(tf)))
+            fr = camera.render(self.world, cam, float(tf))
+            frames.append(FootageFrame(fr.rgb, fr.actor_mask, fr.actor_box, float(tf)))
         det, visible = footage_detectability(frames, self.pcfg.detectability)
         if frames:
             report.write_mp4(

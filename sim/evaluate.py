@@ -66,6 +66,17 @@ NOT_REPRODUCED = (
 )
 
 
+@dataclass(frozen=True, slots=True)
+class FootageFrame:
+    """A rendered footage frame without its depth image: rgb (H, W, 3) uint8, actor_mask
+    (H, W) bool, actor_box (x, y, w, h) px or None, t_s mission seconds."""
+
+    rgb: np.ndarray
+    actor_mask: np.ndarray
+    actor_box: tuple[int, int, int, int] | None
+    t_s: float
+
+
 @dataclass(slots=True)
 class RunResult:
     """One mission (one scene, one lambda) and what was measured on its footage."""
@@ -142,11 +153,15 @@ def _note(text: str) -> None:
 
 
 def render_footage(world: Any, mlog: MissionLog, camera: Any, desc: str = "render") -> list[Any]:
-    """Footage frames (``sim.footage.Frame``) at the logged camera poses and times."""
+    """Footage frames at the logged camera poses and times (``FootageFrame``: a
+    ``sim.footage.Frame`` without depth)."""
     frames = []
     with _progress_bar(len(mlog.frame_t_s), desc, "frame") as bar:
         for t, pose in zip(mlog.frame_t_s, mlog.cam_poses):
-            frames.append(camera.render(world, pose, float(t)))
+            f = camera.render(world, pose, float(t))
+            # keep what the trackers and the metric read; the depth image would double the
+            # memory of a 60 s footage (about 300 kB per 320 x 240 frame)
+            frames.append(FootageFrame(f.rgb, f.actor_mask, f.actor_box, float(t)))
             bar.update(1)
     return frames
 
