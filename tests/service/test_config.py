@@ -84,7 +84,8 @@ def test_bad_values(tmp_path: Path, text: str, match: str) -> None:
 def test_the_example_config_loads_and_documents_every_key() -> None:
     example = REPO / "deploy" / "darhp.toml"
     cfg = load_config(example)
-    assert cfg == DarhpConfig() or isinstance(cfg, DarhpConfig)
+    # The example promises "a missing key takes the default shown here": its values are the defaults.
+    assert cfg == DarhpConfig()
     text = example.read_text()
     import dataclasses
 
