@@ -29,6 +29,7 @@ from planner.geometry import StampedPose
 from . import codec
 from .config import CommsConfig
 from .errors import DecodeError, StampError
+from .session import undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -350,11 +351,7 @@ class InputSubscriber:
         self.close()
 
     def close(self) -> None:
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except zenoh.ZError as err:  # the session may already be closed
-                log.debug("undeclare failed: %s", err)
+        undeclare_all(self._subs)
         self._subs.clear()
 
     def _make_callback(self, kind: str) -> Callable[[zenoh.Sample], None]:
@@ -465,11 +462,7 @@ class InputPublisher:
         return on_query
 
     def close(self) -> None:
-        for ent in [*self._queryables, self._pose_pub, *self._cloud_pubs.values()]:
-            try:
-                ent.undeclare()
-            except zenoh.ZError as err:
-                log.debug("undeclare failed: %s", err)
+        undeclare_all([*self._queryables, self._pose_pub, *self._cloud_pubs.values()])
         self._queryables.clear()
 
     def __enter__(self) -> InputPublisher:

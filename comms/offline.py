@@ -66,6 +66,7 @@ from . import codec
 from .config import CommsConfig
 from .errors import BagError, DecodeError
 from .inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE, InputStore
+from .session import undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -356,11 +357,7 @@ class PayloadCapture:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except zenoh.ZError as err:
-                log.debug("undeclare failed: %s", err)
+        undeclare_all(self._subs)
         self._subs.clear()
 
     def _callback(self, kind: str) -> Callable[[zenoh.Sample], None]:

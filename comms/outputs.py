@@ -17,6 +17,7 @@ import zenoh
 
 from . import codec
 from .config import CommsConfig
+from .session import undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -158,11 +159,7 @@ class OutputPublisher:
         return True
 
     def close(self) -> None:
-        for pub in self._pubs.values():
-            try:
-                pub.undeclare()
-            except zenoh.ZError as err:
-                log.debug("undeclare failed: %s", err)
+        undeclare_all(self._pubs.values())
 
     def __enter__(self) -> OutputPublisher:
         return self

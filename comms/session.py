@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -147,3 +149,12 @@ def open_session(cfg: CommsConfig) -> zenoh.Session:
         return zenoh.open(build_zenoh_config(cfg))
     except zenoh.ZError as exc:
         raise SessionError(f"cannot open zenoh session: {exc}") from exc
+
+
+def undeclare_all(entities: Iterable[Any]) -> None:
+    """Undeclare zenoh subscribers/publishers/queryables, tolerating a closed session."""
+    for ent in entities:
+        try:
+            ent.undeclare()
+        except zenoh.ZError as err:  # the session may already be closed
+            log.debug("undeclare failed: %s", err)

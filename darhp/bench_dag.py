@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
@@ -38,6 +37,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+from darhp.benchutil import load_average, pin_one_core
 
 LAMBDA = 20.0
 R_MAX_M = 10.0
@@ -55,18 +56,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip networkx Bellman-Ford above this many edges (it is slow)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
-
-
-def _pin_one_core() -> list[int] | None:
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    cpus = sorted(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpus[-1]})
-    return sorted(os.sched_getaffinity(0))
-
-
-def _load() -> list[float] | None:
-    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
 
 
 def make_instance(rng: np.random.Generator, n_per_layer: int, n_layers: int) -> dict[str, Any]:
@@ -208,8 +197,8 @@ def main(args: argparse.Namespace) -> int:
     if args.layers < 1 or args.repeats < 1:
         print("darhp bench dag: --layers and --repeats must be >= 1", file=sys.stderr)
         return 2
-    cpus = None if args.no_pin else _pin_one_core()
-    load_start = _load()
+    cpus = None if args.no_pin else pin_one_core()
+    load_start = load_average()
     rng = np.random.default_rng(args.seed)
     targets = [int(e) for e in (args.edges or [1e3, 1e4, 1e5, 1e6])]
 
@@ -246,7 +235,7 @@ def main(args: argparse.Namespace) -> int:
         "r_max_m": R_MAX_M,
         "cpus": cpus,
         "loadavg_start": load_start,
-        "loadavg_end": _load(),
+        "loadavg_end": load_average(),
         "notes": notes,
         "paper_case": paper_case,
         "sizes": sizes,

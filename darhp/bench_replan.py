@@ -22,7 +22,8 @@ import os
 import sys
 from typing import Any
 
-THREAD_VARS = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+from darhp.benchutil import pin_one_core
+
 STAGES = ("render_score", "dag", "qp", "yaw", "predict", "total")
 ACTOR_SPEED_M_S = 1.3
 TARGET_TOTAL_MS = 20.0  # issue 2: a whole replan <= 20 ms median at 200k points on one core
@@ -42,16 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timer", choices=("wall", "cpu"), default="wall",
                         help="stage timer: wall (time.perf_counter, default) or cpu (this thread's "
                              "CPU time, time.thread_time: not inflated when other jobs share the core)")
-
-
-def _pin_one_core() -> list[int] | None:
-    for var in THREAD_VARS:
-        os.environ[var] = "1"
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    cpus = sorted(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpus[-1]})
-    return sorted(os.sched_getaffinity(0))
 
 
 def make_background(n_points: int, seed: int) -> Any:
@@ -251,7 +242,7 @@ def main(args: argparse.Namespace) -> int:
     if args.replans < 1 or args.warmup < 0:
         print("error: --replans must be >= 1 and --warmup >= 0", file=sys.stderr)
         return 2
-    affinity = None if args.no_pin else _pin_one_core()
+    affinity = None if args.no_pin else pin_one_core(single_thread_env=True)
     load_start = os.getloadavg()
     import dataclasses
 
