@@ -433,7 +433,7 @@ class Demo:
 
     def write_report(self, service_rc: int | None) -> dict[str, Any]:
         from .evaluate import FootageFrame, footage_detectability
-        from .footage import FootageCamera
+        from .footage import footage_camera_from_args
 
         a = self.args
         m = self._mission_arrays()
@@ -447,7 +447,7 @@ class Demo:
         centre = actor + np.array([0.0, 0.0, self.pcfg.view_sphere.target_height_m])
         flight = flight_metrics(t, p, m["v"], m["a"], centre)
         # footage at a fixed rate from the recorded truth (nearest 50 Hz sample)
-        camera = FootageCamera(width_px=a.width, height_px=a.height, hfov_deg=a.hfov_deg)
+        camera = footage_camera_from_args(a)
         pitch = camera_pitch_rad(self.pcfg, self.mcfg)
         frame_t = np.arange(0.0, (t[-1] if len(t) else 0.0) + 1e-9, 1.0 / a.fps)
         frames = []
@@ -580,12 +580,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="scene seed")
     parser.add_argument("--points", type=int, default=200_000, help="background points")
-    parser.add_argument("--fps", type=float, default=10.0, help="footage frame rate")
-    parser.add_argument("--width", type=int, default=320, help="footage width, px")
-    parser.add_argument("--height", type=int, default=240, help="footage height, px")
-    parser.add_argument(
-        "--hfov-deg", type=float, default=120.0, help="footage horizontal FOV, degrees"
-    )
+    from .footage import add_footage_arguments
+
+    add_footage_arguments(parser)
     parser.add_argument(
         "--takeoff-timeout",
         type=float,

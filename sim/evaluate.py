@@ -523,12 +523,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="truth",
         help="planner input: the actor's true pose (paper) or noisy observations",
     )
-    parser.add_argument("--fps", type=float, default=10.0, help="footage frame rate")
-    parser.add_argument("--width", type=int, default=320, help="footage width, px")
-    parser.add_argument("--height", type=int, default=240, help="footage height, px")
-    parser.add_argument(
-        "--hfov-deg", type=float, default=120.0, help="footage horizontal FOV, degrees"
-    )
+    from .footage import add_footage_arguments
+
+    add_footage_arguments(parser)
     parser.add_argument(
         "--camera-pitch-deg",
         type=float,
@@ -568,7 +565,7 @@ def load_planner_config(path: Path | None) -> Any:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .footage import FootageCamera
+    from .footage import footage_camera_from_args
     from .world import load_world, make_world
 
     if getattr(args, "verbose", 0) < 1:
@@ -599,7 +596,7 @@ def main(args: argparse.Namespace) -> int:
         camera_attitude=args.camera_attitude,
         seed=int(args.seed),
     )
-    camera = FootageCamera(width_px=args.width, height_px=args.height, hfov_deg=args.hfov_deg)
+    camera = footage_camera_from_args(args)
     out = args.out or Path(f"darhp-eval-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
 
