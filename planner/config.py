@@ -116,6 +116,13 @@ class PlannerConfig:
     tracking_tolerance_m : the vehicle is "tracking the plan" within this distance of the
         plan's position at now; then the next plan starts from the plan's state, else from
         the vehicle's.
+    clearance_m : obstacle clearance, metres: candidate viewpoints closer than this to a map
+        point, and DAG edges whose straight step passes closer (sampled every
+        ``occupancy_voxel_m / 2``), are removed before the search (``planner.occupancy``;
+        conservative: a voxel grid may also reject points up to ~2 voxel diagonals farther).
+        0 disables the check. Without a map there is nothing to check. 1.0 m keeps viewpoints
+        at ``view_sphere.min_altitude_m`` (1.5 m) clear of flat ground at z = 0.
+    occupancy_voxel_m : cell edge of the occupancy grid, metres.
     score_all_viewpoints : also render and score the candidates the DAG cannot reach within
         r_max (they cannot be chosen; for logging and plots only, costs render time).
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
@@ -129,6 +136,8 @@ class PlannerConfig:
     replan_error_threshold_m: float = 2.0
     max_plan_age_fraction: float = 0.5
     tracking_tolerance_m: float = 1.0
+    clearance_m: float = 1.0
+    occupancy_voxel_m: float = 0.5
     score_all_viewpoints: bool = False
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
@@ -143,6 +152,7 @@ class PlannerConfig:
             "r_max_m": self.r_max_m,
             "replan_error_threshold_m": self.replan_error_threshold_m,
             "max_plan_age_fraction": self.max_plan_age_fraction,
+            "occupancy_voxel_m": self.occupancy_voxel_m,
         }
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):
@@ -153,6 +163,8 @@ class PlannerConfig:
             raise InputError(f"planner lambda_detect = {self.lambda_detect}; expected >= 0")
         if not (math.isfinite(self.r_max_relax_factor) and self.r_max_relax_factor >= 1):
             raise InputError(f"planner r_max_relax_factor = {self.r_max_relax_factor}; expected >= 1")
+        if not (math.isfinite(self.clearance_m) and self.clearance_m >= 0):
+            raise InputError(f"planner clearance_m = {self.clearance_m}; expected >= 0 (0 disables)")
         if not (math.isfinite(self.tracking_tolerance_m) and self.tracking_tolerance_m >= 0):
             raise InputError(f"planner tracking_tolerance_m = {self.tracking_tolerance_m}; expected >= 0")
 

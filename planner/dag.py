@@ -4,6 +4,8 @@ The graph has a root (the chaser's current position, layer 0) and one layer of c
 viewpoints per prediction step. An edge joins node ``j`` of layer ``i-1`` to node ``k`` of
 layer ``i`` iff their distance is at most ``r_max``; its weight is that distance plus
 ``weight * node_costs[i][k]`` (the paper's w_i = ||x_{i-1} - x_i|| + lambda L(x_i|T_i)).
+An optional ``edge_mask`` removes further edges (the planner's obstacle clearance: a
+viewpoint too close to the map, or a straight step through an obstacle).
 
 The layer order *is* a topological order (paper eq. for S_T), so no DFS/topological sort
 is run: one dynamic-programming relaxation per layer, vectorised as an (n_{i-1}, n_i)
@@ -89,12 +91,32 @@ def _check_inputs(
     return root_a, pts_out, cost_out
 
 
+def _check_masks(edge_mask: Sequence[np.ndarray] | None, pts: list[np.ndarray]) -> list[np.ndarray] | None:
+    if edge_mask is None:
+        return None
+    if len(edge_mask) != len(pts):
+        raise InputError(f"got {len(edge_mask)} edge masks for {len(pts)} layers; expected one per layer")
+    out: list[np.ndarray] = []
+    prev_n = 1
+    for i, (mk, p) in enumerate(zip(edge_mask, pts)):
+        a = np.asarray(mk)
+        if a.dtype != np.bool_:
+            raise InputError(f"edge_mask[{i}] has dtype {a.dtype}; expected bool")
+        if a.shape != (prev_n, p.shape[0]):
+            raise InputError(f"edge_mask[{i}] has shape {a.shape}; expected ({prev_n}, {p.shape[0]}) "
+                             f"(nodes of layer {i} x nodes of layer {i + 1})")
+        out.append(a)
+        prev_n = p.shape[0]
+    return out
+
+
 def shortest_path(
     root: np.ndarray,
     layers: Sequence[np.ndarray],
     node_costs: Sequence[np.ndarray],
     r_max: float,
     weight: float,
+    edge_mask: Sequence[np.ndarray] | None = None,
 ) -> DagResult:
     """Cheapest root-to-last-layer viewpoint sequence in the layered DAG.
 
@@ -111,6 +133,9 @@ def shortest_path(
         ``||x_{i-1} - x_i|| <= r_max``.
     weight : float
         lambda >= 0, importance of the detectability cost against travel distance.
+    edge_mask : sequence of np.ndarray, each shape (n_{i-1}, n_i) bool, optional
+        One per layer (``n_0 = 1``: the root's row). An edge exists iff it is within
+        ``r_max`` *and* its mask entry is True. None: every edge within r_max.
 
     Returns
     -------
@@ -119,12 +144,14 @@ def shortest_path(
     Raises
     ------
     InputError
-        Malformed shapes, NaN/inf, negative costs, ``r_max <= 0`` or ``weight < 0``.
+        Malformed shapes, NaN/inf, negative costs, ``r_max <= 0``, ``weight < 0`` or a
+        mask of the wrong shape or dtype.
     NoFeasiblePath
         Some layer has no node within ``r_max`` of a reachable node of the previous layer
         (the message names the layer and the nearest miss).
     """
     root_a, pts, costs = _check_inputs(root, layers, node_costs, r_max, weight)
+    masks = _check_masks(edge_mask, pts)
     r2 = float(r_max) ** 2
     prev_pts = root_a[None, :]
     prev_cost = np.zeros(1)
@@ -141,10 +168,18 @@ def shortest_path(
         total = np.sqrt(d2)
         total += prev_cost[alive, None]
         total[d2 > r2] = np.inf
+        if masks is not None:
+            total[~masks[i][alive]] = np.inf
         best = np.argmin(total, axis=0)  # (n_i,) position within `alive`
         new_cost = total[best, np.arange(p.shape[0])]
         if not np.any(np.isfinite(new_cost)):
             nearest = float(np.sqrt(d2.min()))
+            if masks is not None and nearest <= r_max:
+                within = d2 <= r2
+                raise NoFeasiblePath(
+                    f"layer {i + 1} of {len(pts)} is unreachable: all {int(within.sum())} edge(s) "
+                    f"within r_max = {r_max:.3f} m from reachable nodes of layer {i} are masked out"
+                )
             raise NoFeasiblePath(
                 f"layer {i + 1} of {len(pts)} is unreachable: its nearest candidate is {nearest:.3f} m "
                 f"from a reachable node of layer {i}, more than r_max = {r_max:.3f} m"

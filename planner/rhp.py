@@ -35,6 +35,19 @@ now, else (no plan, or an expired one) a catch-up search runs with r_max large e
 every edge exists. A smoothing QP that fails keeps the previous plan. ``StepResult.error``
 describes any failure. Exceptions are raised only for bad inputs (wrong types, NaN).
 
+Obstacle clearance (``PlannerConfig.clearance_m``, 0 disables; needs a map): candidate
+viewpoints closer than the clearance to a map point (``planner.occupancy.points_clear``)
+lose every incoming edge, and edges whose straight step passes an obstacle
+(``segments_clear``, sampled every half voxel) are removed from the DAG, the root's edges
+included (a root already too close to the map may leave that margin but not re-enter it).
+Blocked candidates are not rendered. The fallbacks above search the same masked graph; when
+even the catch-up search finds no obstacle-free sequence the plan *holds*: every
+viewpoint is the root, so the QP brakes to a hover there (``Plan.indices`` are -1, the
+reason and ``counters["clearance_hold"]`` say so). The smoothed trajectory is not itself
+checked against the map (it can cut a corner between two clear steps);
+``Plan.trajectory_blocked_samples`` counts its samples (at the yaw samples' times) that lie
+in blocked cells.
+
 Without a map (or without an actor cloud) lambda is 0: a plain chase along the view
 spheres, and the reason says so. Timings (ms) per stage come from the injected ``timer``
 (a callable returning seconds); the default timer returns 0.0, so the planner itself never
@@ -55,6 +68,7 @@ from .dag import DagResult, shortest_path
 from .detectability import PreparedActor, detectability_cost, score_viewpoints
 from .errors import InputError, NoFeasiblePath
 from .geometry import StampedPose, VehicleState
+from .occupancy import OccupancyGrid, points_clear, prepare_occupancy, segments_clear
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .smoothing import PolyTrajectory, smooth_with_params
@@ -102,9 +116,10 @@ class Plan:
     actor_p_enu_m : (N, 3) predicted actor centres at t_1..t_N (the view-sphere centres).
     candidates_enu_m : N arrays (M_i, 3), every candidate viewpoint of each step.
     scores : N arrays (M_i,), variance ratio of each candidate; NaN where not scored (not
-        reachable within the r_max used, or lambda = 0). The chosen ones are always scored
-        when lambda > 0.
-    indices : chosen candidate index per step.
+        reachable within the r_max used, blocked by the clearance, or lambda = 0). The chosen
+        ones are always scored when lambda > 0.
+    indices : chosen candidate index per step; -1 in a hold plan (no obstacle-free path:
+        the viewpoints are the root).
     lambda_detect : the lambda used (0 for a plain chase).
     r_max_m : the r_max the DAG search used (may be relaxed, see ``reason``).
     dag_cost : DAG path cost (m + lambda * cost).
@@ -112,12 +127,19 @@ class Plan:
     initial_state_source : "plan" (previous plan at t0) or "vehicle".
     qp_status : the smoothing QP's status.
     reason : why this plan was made (triggers, fallbacks, lambda = 0 notes).
+    blocked_viewpoints : candidates removed for being too close to the map (clearance).
+    blocked_steps : edges within the r_max used that were removed because their straight
+        step passes too close to the map (edges into blocked candidates not counted).
+    trajectory_blocked_samples : samples of the smoothed trajectory (at the yaw profile's
+        times) lying in blocked cells of the occupancy grid (the QP is not obstacle aware).
     prediction : the fitted actor motion the plan was made for (velocity, observations used,
         outliers, duplicate and out-of-order stamps, staleness).
     timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``
         (prediction, view spheres, initial state), ``render_score`` (rendering and scoring the
-        reachable candidates), ``dag`` (reachability and search, with its fallbacks), ``qp``,
-        ``yaw``, ``total`` (their sum).
+        reachable candidates), ``dag`` (obstacle clearance checks, reachability and search,
+        with its fallbacks), ``qp``, ``yaw``, ``total`` (the sum of those five), and
+        ``clearance``: the part of ``dag`` spent on the occupancy checks of the candidates,
+        the steps and the trajectory (not added again to ``total``).
     """
 
     t0_s: float
@@ -138,6 +160,9 @@ class Plan:
     reason: str
     prediction: MotionFit
     timings_ms: Mapping[str, float] = field(default_factory=dict)
+    blocked_viewpoints: int = 0
+    blocked_steps: int = 0
+    trajectory_blocked_samples: int = 0
 
     @property
     def t_end_s(self) -> float:
@@ -145,8 +170,9 @@ class Plan:
 
     @property
     def chosen_scores(self) -> np.ndarray:
-        """(N,) scores of the chosen viewpoints."""
-        return np.array([s[i] for s, i in zip(self.scores, self.indices)], dtype=np.float64)
+        """(N,) scores of the chosen viewpoints (NaN for a hold plan's -1 indices)."""
+        return np.array([s[i] if i >= 0 else np.nan for s, i in zip(self.scores, self.indices)],
+                        dtype=np.float64)
 
     def covers(self, t_s: float) -> bool:
         return float(self.times_s[0]) <= t_s <= self.t_end_s
@@ -193,21 +219,61 @@ class _State:
     source: str
 
 
-def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float) -> list[np.ndarray]:
+def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
+               edge_mask: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
     """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
-    <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches)."""
+    <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches) over
+    edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
     r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2
     prev = np.asarray(root, dtype=np.float64)[None, :]
+    rows = np.zeros(1, np.int64)  # indices of ``prev`` in its layer (the root: row 0)
     out = []
-    for layer in layers:
+    for i, layer in enumerate(layers):
         if len(prev) == 0 or len(layer) == 0:
             mask = np.zeros(len(layer), bool)
         else:
             d = prev[:, None, :] - layer[None, :, :]
-            mask = np.any(np.einsum("ijk,ijk->ij", d, d) <= r2, axis=0)
+            ok = np.einsum("ijk,ijk->ij", d, d) <= r2
+            if edge_mask is not None:
+                ok &= edge_mask[i][rows]
+            mask = np.any(ok, axis=0)
         out.append(mask)
+        rows = np.flatnonzero(mask)
         prev = layer[mask]
     return out
+
+
+def _edge_masks(occ: OccupancyGrid, root: np.ndarray, layers: Sequence[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(edge masks (n_{i-1}, n_i) bool as ``shortest_path`` takes them, node masks (n_i,)
+    bool: the candidate keeps the clearance). Steps are checked only between clear nodes
+    (the root always: a blocked root may leave its margin, ``skip_blocked_start``)."""
+    node_ok = [points_clear(occ, layer) for layer in layers]
+    masks: list[np.ndarray] = []
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    prev_ok = np.ones(1, bool)
+    for i, layer in enumerate(layers):
+        m = np.zeros((len(prev), len(layer)), bool)
+        if prev_ok.any() and node_ok[i].any():
+            m[np.ix_(prev_ok, node_ok[i])] = segments_clear(occ, prev[prev_ok], layer[node_ok[i]],
+                                                           skip_blocked_start=(i == 0))
+        masks.append(m)
+        prev, prev_ok = layer, node_ok[i]
+    return masks, node_ok
+
+
+def _count_blocked_steps(root: np.ndarray, layers: Sequence[np.ndarray], masks: Sequence[np.ndarray],
+                         node_ok: Sequence[np.ndarray], r_m: float) -> int:
+    """Edges within ``r_m`` between clear nodes (the root included) that the masks remove."""
+    r2 = r_m * r_m
+    n = 0
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    prev_ok = np.ones(1, bool)
+    for layer, m, ok in zip(layers, masks, node_ok):
+        d = prev[:, None, :] - layer[None, :, :]
+        within = (np.einsum("ijk,ijk->ij", d, d) <= r2) & prev_ok[:, None] & ok[None, :]
+        n += int(np.count_nonzero(within & ~m))
+        prev, prev_ok = layer, ok
+    return n
 
 
 class RecedingHorizonPlanner:
@@ -229,6 +295,7 @@ class RecedingHorizonPlanner:
         self._timer: Callable[[], float] = timer if timer is not None else _zero_timer
         self._camera = config.render.camera()
         self._background: PreparedBackground | None = None
+        self._occupancy: OccupancyGrid | None = None
         self._actor: PreparedActor | None = None
         self._plan: Plan | None = None
         self._acc = AccumulatedError()
@@ -244,6 +311,10 @@ class RecedingHorizonPlanner:
             "qp_failed_kept_plan": 0,
             "qp_limits_relaxed": 0,
             "stale_history": 0,
+            "clearance_blocked_viewpoints": 0,
+            "clearance_blocked_steps": 0,
+            "clearance_hold": 0,
+            "trajectory_blocked_plans": 0,
         }
 
     # ----------------------------------------------------------------- inputs
@@ -270,21 +341,41 @@ class RecedingHorizonPlanner:
         """
         if cloud is None:
             self._background = None
+            self._occupancy = None
             self._pending["map cleared"] = None
             return
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"map must be an RgbCloud or None, got {type(cloud).__name__}")
         t0 = self._timer()
-        self._background = prepare_background(cloud, self.config.render)
+        cfg = self.config
+        self._background = prepare_background(cloud, cfg.render, clearance_m=cfg.clearance_m,
+                                              occupancy_voxel_m=cfg.occupancy_voxel_m)
+        self._occupancy = self._background.occupancy
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
         self._pending["new map"] = None
 
     def set_prepared_map(self, background: PreparedBackground) -> None:
         """Use a map already prepared by ``prepare_background`` (e.g. in a worker thread:
-        preparing 200k points takes seconds, too long for a control loop)."""
+        preparing 200k points takes seconds, too long for a control loop).
+
+        With ``clearance_m > 0`` the map's ``occupancy`` is used when it was built with this
+        config's clearance and voxel (``prepare_background(..., clearance_m=...)``);
+        otherwise it is built here, in the caller, from the finest LOD level (points within
+        ``sqrt(3) * base_voxel_m`` of the original ones, so the clearance is widened by that
+        much to stay conservative): ~0.2 s for 200k points.
+        """
         if not isinstance(background, PreparedBackground):
             raise TypeError(f"expected a PreparedBackground, got {type(background).__name__}")
+        cfg = self.config
+        occ = background.occupancy
+        if cfg.clearance_m <= 0:
+            occ = None
+        elif occ is None or occ.clearance_m != cfg.clearance_m or occ.voxel_m != cfg.occupancy_voxel_m:
+            lv0 = background.xyz[background.offsets[0, 0]:background.offsets[0, -1]]
+            pad = math.sqrt(3.0) * float(background.level_voxel_m[0])
+            occ = prepare_occupancy(lv0, cfg.clearance_m + pad, cfg.occupancy_voxel_m)
         self._background = background
+        self._occupancy = occ
         self._pending["new map"] = None
 
     def set_actor_cloud(self, cloud: RgbCloud) -> None:
@@ -369,9 +460,11 @@ class RecedingHorizonPlanner:
         return np.asarray(p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64)
 
     def _search(self, root: np.ndarray, layers: list[np.ndarray], costs_for: Callable[[float], list[np.ndarray]],
-                lam: float, now: float) -> tuple[DagResult | None, float, list[str], str | None]:
+                lam: float, now: float, masks: list[np.ndarray] | None = None,
+                ) -> tuple[DagResult | None, float, list[str], str | None]:
         """DAG search with the fallbacks; (result or None, r_max used, notes, error).
-        ``costs_for(r)`` gives the node costs valid for every node reachable within r."""
+        ``costs_for(r)`` gives the node costs valid for every node reachable within r;
+        ``masks`` are the clearance edge masks (None: no obstacle check)."""
         cfg = self.config
         notes: list[str] = []
         empty = [i + 1 for i, layer in enumerate(layers) if len(layer) == 0]
@@ -380,12 +473,13 @@ class RecedingHorizonPlanner:
                 f"no candidate viewpoints at step(s) {empty} (all below min_altitude_m?); "
                 "keeping the previous plan")
         try:
-            return shortest_path(root, layers, costs_for(cfg.r_max_m), cfg.r_max_m, lam), cfg.r_max_m, notes, None
+            res = shortest_path(root, layers, costs_for(cfg.r_max_m), cfg.r_max_m, lam, masks)
+            return res, cfg.r_max_m, notes, None
         except NoFeasiblePath as exc:
             first = str(exc)
         r_relaxed = cfg.r_max_m * cfg.r_max_relax_factor
         try:
-            res = shortest_path(root, layers, costs_for(r_relaxed), r_relaxed, lam)
+            res = shortest_path(root, layers, costs_for(r_relaxed), r_relaxed, lam, masks)
             self.counters["dag_relaxed"] += 1
             notes.append(f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m")
             return res, r_relaxed, notes, None
@@ -403,7 +497,19 @@ class RecedingHorizonPlanner:
             for a, b in zip(pts[:-1], pts[1:])
         ) + CATCH_UP_MARGIN_M
         r_catch = max(r_catch, r_relaxed)
-        res = shortest_path(root, layers, costs_for(r_catch), r_catch, lam)
+        try:
+            res = shortest_path(root, layers, costs_for(r_catch), r_catch, lam, masks)
+        except NoFeasiblePath as exc:
+            if masks is None:
+                raise  # cannot happen: every edge exists
+            # nothing obstacle-free at all: hold (brake to a hover at the root)
+            self.counters["clearance_hold"] += 1
+            n = len(layers)
+            hold = np.repeat(np.asarray(root, dtype=np.float64)[None, :], n, axis=0)
+            hold.setflags(write=False)
+            notes.append(f"no obstacle-free viewpoint path even with r_max {r_catch:.3g} m ({exc}); "
+                         "holding position")
+            return DagResult((-1,) * n, 0.0, hold, (0,) * n), r_catch, notes, None
         self.counters["dag_catch_up"] += 1
         notes.append(f"catch-up: viewpoints out of reach within {r_relaxed:g} m ({second}); "
                      f"searched with r_max {r_catch:.3g} m")
@@ -445,6 +551,17 @@ class RecedingHorizonPlanner:
         x0 = self._initial_state(now, vehicle)
         t_pred = tm()
         timings["predict"] = 1e3 * (t_pred - t_start)
+
+        # obstacle clearance: blocked candidates and steps leave the DAG
+        occ = self._occupancy if self._background is not None else None
+        masks: list[np.ndarray] | None = None
+        node_ok: list[np.ndarray] = []
+        n_blocked_vp = 0
+        if occ is not None:
+            masks, node_ok = _edge_masks(occ, x0.p, layers)
+            n_blocked_vp = int(sum(int((~ok).sum()) for ok in node_ok))
+        t_clear = tm()
+        clearance_s = t_clear - t_pred
         scores = [np.full(len(layer), np.nan) for layer in layers]
         score_s = [0.0]
 
@@ -453,7 +570,9 @@ class RecedingHorizonPlanner:
                 return [np.zeros(len(layer)) for layer in layers]
             t_a = tm()
             want = ([np.ones(len(layer), bool) for layer in layers] if cfg.score_all_viewpoints
-                    else _reachable(x0.p, layers, r_m))
+                    else _reachable(x0.p, layers, r_m, masks))
+            if masks is not None:  # blocked candidates can never be chosen: not rendered
+                want = [w & ok for w, ok in zip(want, node_ok)]
             todo = [w & np.isnan(sc) for w, sc in zip(want, scores)]
             if any(t.any() for t in todo):
                 assert self._background is not None and self._actor is not None
@@ -468,10 +587,18 @@ class RecedingHorizonPlanner:
                     for sc in scores]
 
         # 4-5. detectability of the reachable candidates and the DAG from the initial state
-        dag, r_used, notes, err = self._search(x0.p, layers, costs_for, lam, now)
+        dag, r_used, notes, err = self._search(x0.p, layers, costs_for, lam, now, masks)
         t_dag = tm()
         timings["render_score"] = 1e3 * score_s[0]
-        timings["dag"] = 1e3 * (t_dag - t_pred) - timings["render_score"]
+        timings["dag"] = 1e3 * (t_dag - t_pred) - timings["render_score"]  # clearance included
+        n_blocked_steps = 0
+        if masks is not None:
+            self.counters["clearance_blocked_viewpoints"] += n_blocked_vp
+            n_blocked_steps = _count_blocked_steps(x0.p, layers, masks, node_ok, r_used)
+            self.counters["clearance_blocked_steps"] += n_blocked_steps
+            if n_blocked_vp or n_blocked_steps:
+                reason += (f"; clearance {cfg.clearance_m:g} m: {n_blocked_vp} candidate(s) and "
+                           f"{n_blocked_steps} step(s) blocked")
         if dag is None:
             return StepResult(False, self._plan, reason, err, acc)
         if notes:
@@ -494,10 +621,20 @@ class RecedingHorizonPlanner:
         # 7. yaw pointing at the predicted actor centre
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
         ty = np.linspace(times[0], times[-1], n_yaw)
-        yaw = yaw_profile(ty, np.asarray(traj.position(ty)), self._actor_centres(fit, ty), x0.yaw,
+        traj_p = np.asarray(traj.position(ty))
+        yaw = yaw_profile(ty, traj_p, self._actor_centres(fit, ty), x0.yaw,
                           cfg.yaw.yaw_rate_max_rad_s, min_range_m=cfg.yaw.min_horizontal_range_m)
+        t_yaw = tm()
+        timings["yaw"] = 1e3 * (t_yaw - t_qp)
+        n_traj_blocked = 0
+        if occ is not None:
+            n_traj_blocked = int(np.count_nonzero(~points_clear(occ, traj_p[1:])))  # t_0 is the root
+            if n_traj_blocked:
+                self.counters["trajectory_blocked_plans"] += 1
+                reason += f"; {n_traj_blocked} trajectory sample(s) within the clearance margin"
         t_end = tm()
-        timings["yaw"] = 1e3 * (t_end - t_qp)
+        timings["dag"] += 1e3 * (t_end - t_yaw)
+        timings["clearance"] = 1e3 * (clearance_s + t_end - t_yaw)  # part of "dag", not added to total
         timings["total"] = 1e3 * (t_end - t_start)
 
         for arr in (times, centres, x0.p, *layers, *scores):
@@ -521,6 +658,9 @@ class RecedingHorizonPlanner:
             reason=reason,
             prediction=fit,
             timings_ms=timings,
+            blocked_viewpoints=n_blocked_vp,
+            blocked_steps=n_blocked_steps,
+            trajectory_blocked_samples=n_traj_blocked,
         )
         self._plan = plan
         self._acc.reset(fit)
