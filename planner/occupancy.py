@@ -8,7 +8,12 @@ What it is
 ----------
 The map points are binned into cubic cells of edge ``voxel_m`` on a grid anchored at the
 ENU origin (cell ``floor(p / voxel_m)``), and the bounding box of the points in each
-occupied cell is kept. A cell is *blocked* when the distance between its cube and the
+occupied cell is kept. A map cloud samples surfaces only, so the inside of a house or a
+snow pile holds no points: every cell *below* an occupied cell of its vertical column,
+down to the column's lowest occupied cell, is made solid too (its box is the whole cube).
+Space under a roof, a tree crown or an overhang therefore counts as obstacle: conservative
+for a filming drone, and the inside of a building cannot pass for free space. These
+occupied and filled cells are the *solid* cells. A cell is *blocked* when the distance between its cube and the
 bounding box of some occupied cell is at most ``clearance_m``. The blocked cells are stored
 as sorted packed int64 keys (a hashed voxel set: memory follows the map's surface, not its
 bounding volume) and looked up with ``np.searchsorted``.
@@ -21,7 +26,10 @@ Guarantees (d(q) = distance from q to the nearest map point, s = ``voxel_m``)
   the nearest occupied cell's point box (<= sqrt(3) s; about the point spacing along a dense
   surface). At s = 0.5 m that is at most 1.73 m beyond the clearance, usually much less.
 - ``segments_clear`` samples each segment at spacing <= s / 2 (both ends included), so an
-  accepted segment keeps d >= ``clearance_m`` - s / 4 everywhere.
+  accepted segment keeps d >= ``clearance_m`` - s / 4 everywhere. With
+  ``skip_blocked_start`` (the vehicle's own position, already too close) the leading
+  blocked samples are tolerated as long as they stay out of solid cells other than the
+  start's own cell: the segment may leave the margin but not pass through the obstacle.
 - The ground: its points lie near z = 0 and their cells' point boxes are flat, so a
   viewpoint at ``min_altitude_m`` (1.5 m) or higher is not rejected because of the ground as
   long as ``clearance_m`` < 1.5 m minus the ground's height there (1.0 m leaves 0.5 m for
@@ -55,6 +63,8 @@ class OccupancyGrid:
     voxel_m : cell edge, metres (grid anchored at the ENU origin).
     clearance_m : the clearance the blocked set was dilated by, metres.
     keys : (K,) int64, sorted packed keys of the blocked cells (read-only).
+    solid_keys : (S,) int64, sorted packed keys of the solid cells (occupied or filled below
+        an occupied cell; a subset of ``keys``; read-only).
     n_points : number of map points it was built from.
     n_occupied : number of cells holding map points.
     """
@@ -62,6 +72,7 @@ class OccupancyGrid:
     voxel_m: float
     clearance_m: float
     keys: np.ndarray
+    solid_keys: np.ndarray
     n_points: int
     n_occupied: int
 
@@ -115,6 +126,33 @@ def _blocked_keys(cells, lo, hi, voxel_m, clearance_m, reach, half):  # pragma: 
     return out
 
 
+@njit(cache=True, nogil=True)
+def _fill_columns(cells):  # pragma: no cover - compiled
+    """(S, 3) solid cells and (S,) bool "filled" from the occupied ``cells`` (n, 3), sorted by
+    packed key (so by column, z ascending): each column's gaps between its lowest and
+    highest occupied cell are filled."""
+    n = cells.shape[0]
+    total = 0
+    for i in range(n):
+        total += 1
+        if i + 1 < n and cells[i + 1, 0] == cells[i, 0] and cells[i + 1, 1] == cells[i, 1]:
+            total += cells[i + 1, 2] - cells[i, 2] - 1
+    out = np.empty((total, 3), np.int64)
+    filled = np.zeros(total, np.bool_)
+    k = 0
+    for i in range(n):
+        out[k] = cells[i]
+        k += 1
+        if i + 1 < n and cells[i + 1, 0] == cells[i, 0] and cells[i + 1, 1] == cells[i, 1]:
+            for z in range(cells[i, 2] + 1, cells[i + 1, 2]):
+                out[k, 0] = cells[i, 0]
+                out[k, 1] = cells[i, 1]
+                out[k, 2] = z
+                filled[k] = True
+                k += 1
+    return out, filled
+
+
 def prepare_occupancy(xyz_enu_m: np.ndarray, clearance_m: float, voxel_m: float = 0.5) -> OccupancyGrid:
     """Build the blocked-cell set of a map (once per map).
 
@@ -151,7 +189,7 @@ def prepare_occupancy(xyz_enu_m: np.ndarray, clearance_m: float, voxel_m: float 
     if len(pts) == 0:
         keys = np.zeros(0, np.int64)
         keys.setflags(write=False)
-        return OccupancyGrid(float(voxel_m), float(clearance_m), keys, 0, 0)
+        return OccupancyGrid(float(voxel_m), float(clearance_m), keys, keys, 0, 0)
     cells = _cell_indices(pts, voxel_m)
     if cells.min() - reach < 0 or cells.max() + reach >= _LIMIT:
         raise InputError(f"map extends beyond {_HALF * voxel_m:g} m from the ENU origin; "
@@ -164,11 +202,18 @@ def prepare_occupancy(xyz_enu_m: np.ndarray, clearance_m: float, voxel_m: float 
     lo = np.minimum.reduceat(p_sorted, starts, axis=0)
     hi = np.maximum.reduceat(p_sorted, starts, axis=0)
     occ_cells = np.ascontiguousarray(cells[order][starts])
-    raw = _blocked_keys(occ_cells, np.ascontiguousarray(lo), np.ascontiguousarray(hi),
-                        float(voxel_m), float(clearance_m), reach, _HALF)
+    solid, filled = _fill_columns(occ_cells)
+    box_lo = np.empty((len(solid), 3))
+    box_hi = np.empty((len(solid), 3))
+    box_lo[~filled], box_hi[~filled] = lo, hi
+    box_lo[filled] = (solid[filled] - _HALF) * voxel_m
+    box_hi[filled] = box_lo[filled] + voxel_m
+    raw = _blocked_keys(solid, box_lo, box_hi, float(voxel_m), float(clearance_m), reach, _HALF)
     keys = np.unique(raw)
-    keys.setflags(write=False)
-    return OccupancyGrid(float(voxel_m), float(clearance_m), keys, len(pts), len(starts))
+    solid_keys = _pack(solid)  # sorted: occupied cells were, and fills keep the order
+    for a in (keys, solid_keys):
+        a.setflags(write=False)
+    return OccupancyGrid(float(voxel_m), float(clearance_m), keys, solid_keys, len(pts), len(starts))
 
 
 def _check_points(pts: np.ndarray, name: str) -> np.ndarray:
@@ -237,24 +282,31 @@ def segments_clear(occ: OccupancyGrid, a: np.ndarray, b: np.ndarray, *,
     n, m = pa.shape[0], pb.shape[0]
     if n == 0 or m == 0 or occ.keys.shape[0] == 0:
         return np.ones((n, m), bool)
-    return _segments_clear_kernel(occ.keys, pa, pb, float(occ.voxel_m), _HALF, _LIMIT,
+    return _segments_clear_kernel(occ.keys, occ.solid_keys, pa, pb, float(occ.voxel_m), _HALF, _LIMIT,
                                   bool(skip_blocked_start))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _is_blocked(keys, x, y, z, voxel_m, half, limit):  # pragma: no cover - compiled
+def _cell_key(x, y, z, voxel_m, half, limit):  # pragma: no cover - compiled
+    """Packed key of the cell holding (x, y, z), or -1 outside the grid."""
     ix = np.int64(math.floor(x / voxel_m)) + half
     iy = np.int64(math.floor(y / voxel_m)) + half
     iz = np.int64(math.floor(z / voxel_m)) + half
     if ix < 0 or iy < 0 or iz < 0 or ix >= limit or iy >= limit or iz >= limit:
+        return np.int64(-1)
+    return (ix << 42) | (iy << 21) | iz
+
+
+@njit(cache=True, nogil=True)
+def _contains(keys, key):  # pragma: no cover - compiled
+    if key < 0 or keys.shape[0] == 0:
         return False
-    key = (ix << 42) | (iy << 21) | iz
     i = np.searchsorted(keys, key)
     return i < keys.shape[0] and keys[i] == key
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _segments_clear_kernel(keys, a, b, voxel_m, half, limit, skip_blocked_start):  # pragma: no cover
+def _segments_clear_kernel(keys, solid, a, b, voxel_m, half, limit, skip_blocked_start):  # pragma: no cover
     """(n, m) bool; sample k of segment (j, q) is a_j + (k / K) (b_q - a_j), k = 0..K,
     K = max(1, ceil(length / (voxel_m / 2))); stops at the first offending sample."""
     n, m = a.shape[0], b.shape[0]
@@ -268,11 +320,13 @@ def _segments_clear_kernel(keys, a, b, voxel_m, half, limit, skip_blocked_start)
             length = math.sqrt(dx * dx + dy * dy + dz * dz)
             kk = max(1, int(math.ceil(length / step)))
             seen_clear = not skip_blocked_start
+            start_key = _cell_key(a[j, 0], a[j, 1], a[j, 2], voxel_m, half, limit)
             for k in range(kk + 1):
                 t = k / kk
-                if _is_blocked(keys, a[j, 0] + t * dx, a[j, 1] + t * dy, a[j, 2] + t * dz,
-                               voxel_m, half, limit):
-                    if seen_clear:
+                key = _cell_key(a[j, 0] + t * dx, a[j, 1] + t * dy, a[j, 2] + t * dz, voxel_m, half, limit)
+                if _contains(keys, key):
+                    # a blocked start may cross the margin, not a solid cell (but its own)
+                    if seen_clear or (key != start_key and _contains(solid, key)):
                         out[j, q] = False
                         break
                 else:

@@ -196,3 +196,87 @@ def test_agrees_with_scipy_and_networkx_on_a_larger_graph():
     assert entry["all_agree"]
     assert set(entry["others"]) == {"scipy_dijkstra", "networkx_dijkstra", "networkx_bellman_ford"}
     assert entry["edges"] > 1000
+
+
+def brute_force_masked(root, layers, costs, r_max, weight, masks):
+    """As ``brute_force``, with edge (prev j -> node k of layer i) allowed only where
+    ``masks[i][j, k]`` (the root is row 0 of masks[0])."""
+    best = np.inf
+    best_seqs = []
+    for seq in itertools.product(*(range(len(p)) for p in layers)):
+        prev = np.asarray(root, float)
+        prev_j = 0
+        total = 0.0
+        ok = True
+        for i, j in enumerate(seq):
+            q = layers[i][j]
+            d2 = float(np.sum((prev - q) ** 2))
+            if d2 > r_max**2 or not masks[i][prev_j, j]:
+                ok = False
+                break
+            total += np.sqrt(d2) + weight * costs[i][j]
+            prev, prev_j = q, j
+        if not ok:
+            continue
+        if total < best - 1e-12:
+            best, best_seqs = total, [seq]
+        elif abs(total - best) <= 1e-12:
+            best_seqs.append(seq)
+    return best, best_seqs
+
+
+def test_edge_masks_match_brute_force_on_random_instances():
+    rng = np.random.default_rng(4321)
+    n_feasible = n_infeasible = n_changed = 0
+    for _ in range(300):
+        n_layers = int(rng.integers(1, 5))
+        root, layers, costs = random_instance(rng, n_layers, 5, 2.0)
+        r_max = float(rng.uniform(2.0, 8.0))
+        weight = float(rng.choice([0.0, 0.5, 20.0]))
+        sizes = [1] + [len(p) for p in layers]
+        keep = float(rng.uniform(0.3, 1.0))
+        masks = [rng.random((sizes[i], sizes[i + 1])) < keep for i in range(n_layers)]
+        best, seqs = brute_force_masked(root, layers, costs, r_max, weight, masks)
+        unmasked, _ = brute_force(root, layers, costs, r_max, weight)
+        n_changed += int(best != unmasked)
+        if not np.isfinite(best):
+            n_infeasible += 1
+            with pytest.raises(NoFeasiblePath, match="layer"):
+                shortest_path(root, layers, costs, r_max, weight, edge_mask=masks)
+            continue
+        n_feasible += 1
+        res = shortest_path(root, layers, costs, r_max, weight, edge_mask=masks)
+        assert res.cost == pytest.approx(best, abs=1e-9)  # same few float64 terms, other order
+        assert res.indices in seqs
+        # the chosen path uses allowed edges only
+        prev_j = 0
+        for i, j in enumerate(res.indices):
+            assert masks[i][prev_j, j]
+            prev_j = j
+    assert n_feasible > 50 and n_infeasible > 20 and n_changed > 50  # both branches exercised
+
+
+def test_all_true_mask_is_the_unmasked_search_and_masked_out_layer_is_named():
+    rng = np.random.default_rng(7)
+    root, layers, costs = random_instance(rng, 4, 6, 1.0)
+    sizes = [1] + [len(p) for p in layers]
+    full = [np.ones((sizes[i], sizes[i + 1]), bool) for i in range(4)]
+    a = shortest_path(root, layers, costs, 50.0, 1.0)
+    b = shortest_path(root, layers, costs, 50.0, 1.0, edge_mask=full)
+    assert a.indices == b.indices and a.cost == b.cost
+    blocked = [m.copy() for m in full]
+    blocked[2][:] = False  # nothing enters layer 3
+    with pytest.raises(NoFeasiblePath, match="layer 3 of 4 .* masked out"):
+        shortest_path(root, layers, costs, 50.0, 1.0, edge_mask=blocked)
+
+
+def test_edge_mask_validation():
+    root = np.zeros(3)
+    layers = [np.ones((2, 3)), np.ones((3, 3))]
+    costs = [np.zeros(2), np.zeros(3)]
+    with pytest.raises(InputError, match="one per layer"):
+        shortest_path(root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2), bool)])
+    with pytest.raises(InputError, match=r"edge_mask\[1\] has shape \(3, 2\); expected \(2, 3\)"):
+        shortest_path(root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2), bool), np.ones((3, 2), bool)])
+    with pytest.raises(InputError, match="dtype"):
+        shortest_path(root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2)), np.ones((2, 3), bool)])
