@@ -276,6 +276,14 @@ def _count_blocked_steps(root: np.ndarray, layers: Sequence[np.ndarray], masks: 
     return n
 
 
+def prepare_map(cloud: RgbCloud, config: PlannerConfig) -> PreparedBackground:
+    """Prepare a map (ENU) for ``config``: render LODs, block index and, with
+    ``config.clearance_m > 0``, the occupancy grid. Seconds at 10^5..10^6 points, so a
+    real-time caller runs it in a worker and hands the result to ``set_prepared_map``."""
+    return prepare_background(cloud, config.render, clearance_m=config.clearance_m,
+                              occupancy_voxel_m=config.occupancy_voxel_m)
+
+
 class RecedingHorizonPlanner:
     """DA-RHP (see the module docstring for the algorithm, triggers and fallbacks).
 
@@ -328,6 +336,11 @@ class RecedingHorizonPlanner:
         return self._background is not None
 
     @property
+    def occupancy(self) -> OccupancyGrid | None:
+        """The obstacle grid of the current map (None without a map or with clearance 0)."""
+        return self._occupancy
+
+    @property
     def accumulated_error_m(self) -> float:
         return self._acc.total_m
 
@@ -347,9 +360,7 @@ class RecedingHorizonPlanner:
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"map must be an RgbCloud or None, got {type(cloud).__name__}")
         t0 = self._timer()
-        cfg = self.config
-        self._background = prepare_background(cloud, cfg.render, clearance_m=cfg.clearance_m,
-                                              occupancy_voxel_m=cfg.occupancy_voxel_m)
+        self._background = prepare_map(cloud, self.config)
         self._occupancy = self._background.occupancy
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
         self._pending["new map"] = None

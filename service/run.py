@@ -160,12 +160,13 @@ class FlightService:
             planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
         prepare_map = None
         if hasattr(planner, "set_prepared_map"):
-            from planner.render import prepare_background
+            from planner.rhp import prepare_map as prepare_planner_map
 
-            render = cfg.planner.render
+            planner_cfg = cfg.planner
 
             def prepare_map(cloud: Any) -> Any:
-                return prepare_background(cloud, render)
+                # the worker builds the occupancy grid too, off the planner thread
+                return prepare_planner_map(cloud, planner_cfg)
 
         self.planner_thread = PlannerThread(
             planner,

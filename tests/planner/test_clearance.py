@@ -15,7 +15,7 @@ from planner.errors import InputError
 from planner.geometry import Pose, StampedPose, VehicleState
 from planner.occupancy import points_clear, prepare_occupancy, segments_clear
 from planner.render import RenderParams, prepare_background
-from planner.rhp import RecedingHorizonPlanner
+from planner.rhp import RecedingHorizonPlanner, prepare_map
 
 VOXEL = 0.5
 CLEAR = 1.0
@@ -252,10 +252,23 @@ def test_prepared_map_without_occupancy_gets_one(block_map):
     cloud, tree = block_map
     cfg = PlannerConfig()
     rhp = RecedingHorizonPlanner(cfg)
-    rhp.set_prepared_map(prepare_background(cloud, cfg.render))  # as the service's worker does
+    rhp.set_prepared_map(prepare_background(cloud, cfg.render))  # a map prepared without a grid
     plans, flown = fly(rhp, 6.0)
     assert rhp.counters["clearance_blocked_viewpoints"] > 0
     assert tree.query(np.concatenate([p.viewpoints_enu_m for p in plans]))[0].min() >= CLEAR
+
+
+def test_prepare_map_builds_the_grid_the_planner_uses(block_map):
+    # what the service's map worker calls: the grid is built there, not in the planner thread
+    cloud, _ = block_map
+    cfg = PlannerConfig()
+    prepared = prepare_map(cloud, cfg)
+    assert prepared.occupancy is not None
+    assert prepared.occupancy.clearance_m == cfg.clearance_m
+    assert prepared.occupancy.voxel_m == cfg.occupancy_voxel_m
+    rhp = RecedingHorizonPlanner(cfg)
+    rhp.set_prepared_map(prepared)
+    assert rhp.occupancy is prepared.occupancy  # used as is, not rebuilt
 
 
 def test_nothing_clear_holds_position():
