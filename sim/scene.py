@@ -67,6 +67,20 @@ MEAN_SUN_TERM = 0.25  # about the mean of max(0, n . sun) over headings, baked i
 _EPS_T = 1e-4  # metres: nearest accepted ray parameter (avoids self hits at the eye)
 
 
+def _side_hit(a: np.ndarray, b: np.ndarray, c: np.ndarray, oz: float, dz: np.ndarray, h: float) -> np.ndarray:
+    """Nearest ray parameter t > eps of the quadric a t^2 + 2 b t + c = 0 whose hit lies at
+    0 <= z <= h (the side of a cylinder or cone along z); inf where none."""
+    disc = b * b - a * c
+    sq = np.sqrt(np.maximum(disc, 0))
+    best = np.full(np.shape(a), np.inf, np.float32)
+    for sign in (-1.0, 1.0):
+        ts = (-b + np.float32(sign) * sq) / a
+        zs = oz + ts * dz
+        ok = (disc >= 0) & (ts > _EPS_T) & (zs >= 0) & (zs <= h)
+        best = np.where(ok & (ts < best), ts, best)
+    return best
+
+
 def rmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
     """``a @ m`` for row vectors a (..., k) and a small matrix m (k, j) in a's dtype.
 
@@ -247,14 +261,7 @@ def intersect(prim: Primitive, o_local: np.ndarray, d_local: np.ndarray) -> np.n
             a = dx * dx + dy * dy
             b = o[0] * dx + o[1] * dy
             c = np.float32(o[0] * o[0] + o[1] * o[1] - r * r)
-            disc = b * b - a * c
-            sq = np.sqrt(np.maximum(disc, 0))
-            best = np.full(dx.shape, inf, np.float32)
-            for sign in (-1.0, 1.0):
-                ts = (-b + np.float32(sign) * sq) / a
-                zs = o[2] + ts * dz
-                ok = (disc >= 0) & (ts > _EPS_T) & (zs >= 0) & (zs <= h)
-                best = np.where(ok & (ts < best), ts, best)
+            best = _side_hit(a, b, c, o[2], dz, h)
             for zc in (0.0, h):
                 tc = (np.float32(zc) - o[2]) / dz
                 xc, yc = o[0] + tc * dx, o[1] + tc * dy
@@ -267,14 +274,7 @@ def intersect(prim: Primitive, o_local: np.ndarray, d_local: np.ndarray) -> np.n
         a = dx * dx + dy * dy - k2 * dz * dz
         b = o[0] * dx + o[1] * dy + k2 * hz * dz
         c = np.float32(o[0] * o[0] + o[1] * o[1] - k2 * hz * hz)
-        disc = b * b - a * c
-        sq = np.sqrt(np.maximum(disc, 0))
-        best = np.full(dx.shape, inf, np.float32)
-        for sign in (-1.0, 1.0):
-            ts = (-b + np.float32(sign) * sq) / a
-            zs = o[2] + ts * dz
-            ok = (disc >= 0) & (ts > _EPS_T) & (zs >= 0) & (zs <= h)
-            best = np.where(ok & (ts < best), ts, best)
+        best = _side_hit(a, b, c, o[2], dz, h)
         tc = -o[2] / dz
         xc, yc = o[0] + tc * dx, o[1] + tc * dy
         ok = (tc > _EPS_T) & (xc * xc + yc * yc <= r * r)
