@@ -17,7 +17,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any
 
 import zenoh
@@ -29,7 +28,7 @@ from planner.geometry import StampedPose
 from . import codec
 from .config import CommsConfig
 from .errors import DecodeError, StampError
-from .session import undeclare_all
+from .session import Closing, undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -310,7 +309,7 @@ class InputStore:
         self._lock.notify_all()
 
 
-class InputSubscriber:
+class InputSubscriber(Closing):
     """Context manager subscribing the three input keys into an ``InputStore``.
 
     Callbacks run on zenoh's threads and only decode + store; any unexpected exception is
@@ -342,14 +341,6 @@ class InputSubscriber:
                 self._session.get(self._cfg.key(kind), self._make_reply_callback(kind), timeout=5.0)
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
     def close(self) -> None:
         undeclare_all(self._subs)
         self._subs.clear()
@@ -380,7 +371,7 @@ class InputSubscriber:
         return on_reply
 
 
-class InputPublisher:
+class InputPublisher(Closing):
     """Publishes the planner inputs (used by ``darhp sim world``, replay tools and tests).
 
     Poses go out with congestion control DROP (the latest matters); clouds with BLOCK so a
@@ -464,14 +455,3 @@ class InputPublisher:
     def close(self) -> None:
         undeclare_all([*self._queryables, self._pose_pub, *self._cloud_pubs.values()])
         self._queryables.clear()
-
-    def __enter__(self) -> InputPublisher:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -48,7 +48,6 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Protocol
 
 import numpy as np
@@ -66,7 +65,7 @@ from . import codec
 from .config import CommsConfig
 from .errors import BagError, DecodeError
 from .inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE, InputStore
-from .session import undeclare_all
+from .session import Closing, undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -330,7 +329,7 @@ def read_bag_events(
     return decode_events(read_bag_payloads(bag, cfg, topics), cfg)
 
 
-class PayloadCapture:
+class PayloadCapture(Closing):
     """Context manager: raw subscribers on the three input keys keeping every payload.
 
     ``items()`` returns (kind, payload) in arrival order; ``count(kind)`` how many arrived.
@@ -351,12 +350,7 @@ class PayloadCapture:
             )
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def close(self) -> None:
         undeclare_all(self._subs)
         self._subs.clear()
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Mapping
-from types import TracebackType
 from typing import Any, Protocol
 
 import numpy as np
@@ -17,7 +16,7 @@ import zenoh
 
 from . import codec
 from .config import CommsConfig
-from .session import undeclare_all
+from .session import Closing, undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +56,7 @@ class _RateLimiter:
         return True
 
 
-class OutputPublisher:
+class OutputPublisher(Closing):
     """Publishes plan, viewpoints, setpoint and status on the output keys.
 
     Parameters
@@ -160,14 +159,3 @@ class OutputPublisher:
 
     def close(self) -> None:
         undeclare_all(self._pubs.values())
-
-    def __enter__(self) -> OutputPublisher:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

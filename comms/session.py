@@ -18,7 +18,8 @@ import json
 import logging
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -26,6 +27,8 @@ from .config import CommsConfig
 from .errors import SessionError
 
 log = logging.getLogger(__name__)
+
+_C = TypeVar("_C", bound="Closing")
 
 
 def _j(value: object) -> str:
@@ -158,3 +161,22 @@ def undeclare_all(entities: Iterable[Any]) -> None:
             ent.undeclare()
         except zenoh.ZError as err:  # the session may already be closed
             log.debug("undeclare failed: %s", err)
+
+
+class Closing:
+    """Context-manager protocol for the zenoh wrappers: ``with X(...) as x`` calls
+    ``x.close()`` on the way out. Subclasses define ``close`` (and may extend ``__enter__``)."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self: _C) -> _C:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
