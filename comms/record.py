@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +22,8 @@ from typing import Any
 import zenoh
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.errors import WriterError
+
+from darhp.signals import stop_event_on_signals
 
 from . import codec
 from .config import CommsConfig, load_comms_config, with_namespace
@@ -165,14 +166,7 @@ def main(args: argparse.Namespace) -> int:
     if args.out.exists():
         log.error("%s exists already; not overwriting", args.out)
         return 1
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: closing the bag", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals("closing the bag")
     try:
         with open_session(cfg) as session:
             stats = record_bag(

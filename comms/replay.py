@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import struct
 import sys
 import threading
@@ -27,6 +26,8 @@ import zenoh
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.errors import ReaderError
 from tqdm import tqdm
+
+from darhp.signals import stop_event_on_signals
 
 from .config import CommsConfig, load_comms_config, with_namespace
 from .errors import BagError, SessionError
@@ -215,13 +216,7 @@ def main(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     cfg = with_namespace(load_comms_config(args.config), args.namespace)
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals("stopping the replay")
     try:
         with open_session(cfg) as session:
             stats = replay_bag(

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 
+from darhp.signals import stop_event_on_signals
 from sim.vehicle.dynamics import WindParams
 from sim.vehicle.errors import VehicleConfigError
 from sim.vehicle.mavlink_server import MavlinkServer
@@ -100,14 +99,7 @@ def main(args: argparse.Namespace) -> int:
         log.error("cannot bind UDP %s:%s: %s", args.bind_host, args.bind_port, exc)
         return 1
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals("stopping")
     server.start()
     log.info(
         "simulated PX4 quadrotor on udp %s:%d -> %s:%d (control port %s, speed x%.2f, home %s)",

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from comms.config import CommsConfig, load_comms_config, with_namespace
 from comms.errors import SessionError
 from comms.inputs import InputPublisher
 from comms.session import open_session
+from darhp.signals import stop_event_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -136,13 +136,7 @@ def main(args: argparse.Namespace) -> int:
     observer = ObservationModel(
         noise_pos_m=args.noise_m, rate_hz=args.rate_hz, dropout_prob=args.dropout, seed=args.seed
     )
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals("stopping the world")
     origin = time.time() if args.stamp_origin == "unix" else 0.0
     try:
         with open_session(cfg) as session:
