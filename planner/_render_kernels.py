@@ -154,6 +154,21 @@ def splat_range(
     pixel whose centre lies in the square, and always the pixel containing (u, v). Returns
     the number of points that touched the image.
     """
+    return splat_range_cover(
+        xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
+        depth, img, label, np.empty((0, 0), np.uint8),
+    )
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def splat_range_cover(
+    xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
+    depth, img, label, cover,
+):  # pragma: no cover - compiled
+    """``splat_range`` that also sets ``cover`` (H, W) uint8 to 1 on every pixel a splat
+    covers, whether or not it wins the depth test (the footprint the points would have
+    with nothing else drawn). A (0, 0) ``cover`` marks nothing."""
+    mark = cover.shape[0] > 0
     H = depth.shape[0]
     W = depth.shape[1]
     e0 = eye[0]
@@ -196,6 +211,8 @@ def splat_range(
         drawn += 1
         zf = np.float32(z)
         if r0 == r1 and c0 == c1:  # the common one-pixel splat
+            if mark:
+                cover[r0, c0] = 1
             if zf < depth[r0, c0]:
                 depth[r0, c0] = zf
                 img[r0, c0, 0] = rgb[i, 0]
@@ -205,6 +222,8 @@ def splat_range(
             continue
         for rr in range(r0, r1 + 1):
             for cc in range(c0, c1 + 1):
+                if mark:
+                    cover[rr, cc] = 1
                 if zf < depth[rr, cc]:
                     depth[rr, cc] = zf
                     img[rr, cc, 0] = rgb[i, 0]
@@ -280,13 +299,14 @@ def render_background(
     number of points drawn."""
     n_blocks = box_min.shape[0]
     drawn = 0
+    no_cover = np.empty((0, 0), np.uint8)
     for b in range(n_blocks):
         lv = block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod)
         if lv < 0:
             continue
-        drawn += splat_range(
+        drawn += splat_range_cover(
             xyz, rgb, radius_m, offsets[lv, b], offsets[lv, b + 1], R, eye, fx, fy, cx, cy,
-            near_m, max_half_px, _BACKGROUND, depth, img, label,
+            near_m, max_half_px, _BACKGROUND, depth, img, label, no_cover,
         )
     return drawn
 
@@ -405,15 +425,21 @@ def score_views(
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
     occupies ``act_offsets[i]:act_offsets[i + 1]`` (with radii ``act_radius`` repeated).
     View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
-    ``view_actor[v]``. Returns (scores (V,), points drawn (V,)); a view whose actor is
-    absent or fully occluded scores 0.
+    ``view_actor[v]``. Returns (scores (V,) float64, points drawn (V,), actor_px (V,),
+    unoccluded_px (V,) int64): actor_px counts the pixels the actor wins in the z-test
+    against the background, unoccluded_px the pixels its splats cover at all (what a render
+    without background would label actor), from the same splat pass. A view with fewer
+    than ``min_actor_px`` actor pixels, or no background pixel, scores 0.
     """
     n_views = Rs.shape[0]
     scores = np.zeros(n_views, np.float64)
     drawn = np.zeros(n_views, np.int64)
+    actor_px = np.zeros(n_views, np.int64)
+    unoccluded_px = np.zeros(n_views, np.int64)
     depth = np.empty((height, width), np.float32)
     img = np.empty((height, width, 3), np.uint8)
     label = np.empty((height, width), np.uint8)
+    cover = np.empty((height, width), np.uint8)
     count_a = np.empty(bins * bins * bins, np.float64)
     count_b = np.empty(bins * bins * bins, np.float64)
     bin_of = np.empty(height * width, np.int64)
@@ -423,6 +449,7 @@ def score_views(
         depth[:, :] = np.inf
         img[:, :, :] = 0
         label[:, :] = _EMPTY
+        cover[:, :] = 0
         R = Rs[v]
         eye = eyes[v]
         nd = render_background(
@@ -431,14 +458,22 @@ def score_views(
             depth, img, label,
         )
         a = view_actor[v]
-        nd += splat_range(
+        nd += splat_range_cover(
             act_xyz, act_rgb, act_radius, act_offsets[a], act_offsets[a + 1], R, eye,
-            fx, fy, cx, cy, near_m, max_half_px, _ACTOR, depth, img, label,
+            fx, fy, cx, cy, near_m, max_half_px, _ACTOR, depth, img, label, cover,
         )
         drawn[v] = nd
+        n_vis = 0
+        n_cov = 0
+        for r in range(height):
+            for c in range(width):
+                n_vis += label[r, c] == _ACTOR
+                n_cov += cover[r, c]
+        actor_px[v] = n_vis
+        unoccluded_px[v] = n_cov
         s = variance_ratio_image(
             img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
             count_a, count_b, bin_of, hist_a, hist_b,
         )
         scores[v] = s if s >= 0.0 else 0.0
-    return scores, drawn
+    return scores, drawn, actor_px, unoccluded_px

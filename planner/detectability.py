@@ -29,11 +29,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _render_kernels as _k
-from .camera import PinholeCamera
+from .camera import CameraPose, PinholeCamera
 from .cloud import RgbCloud
 from .errors import InputError
 from .geometry import Pose
-from .render import LABEL_ACTOR, LABEL_EMPTY, PreparedBackground, RenderedView, prepare_actor
+from .render import (
+    LABEL_ACTOR,
+    LABEL_EMPTY,
+    Backend,
+    PreparedBackground,
+    RenderedView,
+    prepare_actor,
+    render_prepared,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,7 +58,17 @@ class DetectabilityParams:
     n_llr_bins : bins of the I_l histograms.
     variance_floor : added to the within-class variance; None means 2 * step**2 / 12 with
         step the I_l bin width.
-    min_actor_px : a view with fewer visible actor pixels scores 0 (``score_view``).
+    min_actor_px : a view with fewer visible actor pixels (after the z-test against the
+        map) scores exactly 0, i.e. cost 1, the worst: the actor counts as hidden
+        (``score_view``, ``score_viewpoints``). Default 5, from measurements at the
+        default 64x48 / 120 deg camera and r_d = 5 m: a clear view shows 12-29 actor
+        pixels at 25 deg elevation (8 or more from 10 to 60 deg; three actor clouds over
+        flat ground, where ground splats hide a few pixels of the feet); an actor fully
+        behind a wall leaks 0-1 stray pixels through the splat gaps; head and shoulders
+        over a wall show 2-6. Below 5 pixels the colour histograms are too few samples
+        for a meaningful variance ratio (4 pixels can spike it), and a tracker would not
+        hold such a view either. The count is in pixels of the scoring camera: scale it
+        with the pixel count at another resolution.
     """
 
     bins_per_channel: int = 8
@@ -60,7 +78,7 @@ class DetectabilityParams:
     d_c_px: float | None = None
     n_llr_bins: int = 64
     variance_floor: float | None = None
-    min_actor_px: int = 1
+    min_actor_px: int = 5
 
     def __post_init__(self) -> None:
         if not (1 <= self.bins_per_channel <= 64):
@@ -266,6 +284,43 @@ def look_at_rotations(eyes_enu_m: np.ndarray, targets_enu_m: np.ndarray) -> np.n
     return np.ascontiguousarray(np.stack([x, y, z], axis=2))
 
 
+@dataclass(frozen=True, slots=True)
+class ViewScores:
+    """Scores and actor visibility of the M candidate viewpoints of one horizon step
+    (``score_viewpoints_detail``). Arrays are read-only.
+
+    Attributes
+    ----------
+    scores : (M,) float64 variance ratio, exactly 0 where fewer than ``min_actor_px``
+        actor pixels are visible (hidden or out of frame) or no background pixel is.
+    actor_px : (M,) int64 actor pixels visible after the z-test against the map.
+    unoccluded_px : (M,) int64 actor pixels the same render would have with no map at all
+        (the actor's footprint in the image; 0 when it is out of frame).
+    visible_fraction : (M,) float64 ``actor_px / unoccluded_px`` in [0, 1]; NaN where
+        ``unoccluded_px`` is 0.
+    """
+
+    scores: np.ndarray
+    actor_px: np.ndarray
+    unoccluded_px: np.ndarray
+    visible_fraction: np.ndarray
+
+    @staticmethod
+    def from_counts(scores: np.ndarray, actor_px: np.ndarray, unoccluded_px: np.ndarray) -> ViewScores:
+        """Build from per-view scores and pixel counts (M,) (copies; the fraction derived)."""
+        sc = np.array(scores, dtype=np.float64)
+        a = np.array(actor_px, dtype=np.int64)
+        u = np.array(unoccluded_px, dtype=np.int64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f = np.where(u > 0, a / np.maximum(u, 1), np.nan)
+        for x in (sc, a, u, f):
+            x.flags.writeable = False
+        return ViewScores(sc, a, u, f)
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+
 def score_viewpoints(
     camera: PinholeCamera,
     background: PreparedBackground,
@@ -296,9 +351,43 @@ def score_viewpoints(
     Returns
     -------
     list of N arrays (M_i,) float64: the variance ratio of each viewpoint, 0 where the
-    actor is absent or fully occluded.
+    actor is absent or hidden (fewer than ``params.min_actor_px`` visible pixels). The
+    ``scores`` of ``score_viewpoints_detail``.
+    """
+    detail = score_viewpoints_detail(camera, background, actor_body, actor_poses, viewpoints, params,
+                                     target_height_m=target_height_m, weighted=weighted)
+    return [np.array(d.scores) for d in detail]
+
+
+def score_viewpoints_detail(
+    camera: PinholeCamera,
+    background: PreparedBackground,
+    actor_body: RgbCloud | PreparedActor,
+    actor_poses: Sequence[Pose],
+    viewpoints: Sequence[np.ndarray],
+    params: DetectabilityParams | None = None,
+    *,
+    target_height_m: float = 0.9,
+    weighted: bool = True,
+    backend: Backend = "numba",
+) -> list[ViewScores]:
+    """``score_viewpoints`` with the actor's visibility: per step a ``ViewScores`` with the
+    scores, visible and unoccluded actor pixels and their ratio, all from one render per
+    view (the unoccluded footprint is marked while the actor is splatted).
+
+    Parameters are those of ``score_viewpoints``, plus ``backend``: "numba" (one compiled
+    call for every view, default) or "numpy" (the reference: ``render_view(...,
+    backend="numpy")`` with and without the map, scored by ``score_view``; slow, for
+    tests). Both draw the same actor points (the prepared body-frame actor moved to each
+    pose).
+
+    Returns
+    -------
+    list of N ``ViewScores`` (M_i views each).
     """
     params = params or DetectabilityParams()
+    if backend not in ("numba", "numpy"):
+        raise InputError(f"unknown backend {backend!r}; expected 'numba' or 'numpy'")
     if not isinstance(camera, PinholeCamera):
         raise InputError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
     if not isinstance(background, PreparedBackground):
@@ -318,7 +407,7 @@ def score_viewpoints(
         vps.append(a)
     counts = [len(a) for a in vps]
     if sum(counts) == 0:
-        return [np.zeros(0) for _ in vps]
+        return [ViewScores.from_counts(np.zeros(0), np.zeros(0), np.zeros(0)) for _ in vps]
     n_act = len(actor.xyz)
     act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
     targets = []
@@ -329,17 +418,54 @@ def score_viewpoints(
     Rs = look_at_rotations(eyes, np.concatenate(targets))
     view_actor = np.repeat(np.arange(len(vps)), counts).astype(np.int64)
     act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
-    act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
-    act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
-    p = background.params
-    scores, _ = _k.score_views(
-        background.xyz, background.rgb, background.radius_m, background.offsets,
-        background.box_min, background.box_max, background.box_pad_m, background.level_voxel_m,
-        act_xyz, act_rgb, act_rad, act_offsets, view_actor, Rs, eyes,
-        camera.width_px, camera.height_px, camera.fx, camera.fy, camera.cx, camera.cy,
-        camera.cx / camera.fx, camera.cy / camera.fy, p.near_m, p.max_range_m, p.lod_array(camera),
-        p.max_half_px(camera), params.bins_per_channel, params.epsilon, params.w_max,
-        params.d_c_for(camera.width_px), params.n_llr_bins, weighted, params.floor(),
-        params.min_actor_px,
-    )
-    return list(np.split(scores, np.cumsum(counts)[:-1]))
+    if backend == "numpy":
+        scores, actor_px, unoccluded_px = _score_views_numpy(
+            camera, background, actor, act_xyz, act_offsets, view_actor, Rs, eyes, params, weighted)
+    else:
+        act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
+        act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
+        p = background.params
+        scores, _, actor_px, unoccluded_px = _k.score_views(
+            background.xyz, background.rgb, background.radius_m, background.offsets,
+            background.box_min, background.box_max, background.box_pad_m, background.level_voxel_m,
+            act_xyz, act_rgb, act_rad, act_offsets, view_actor, Rs, eyes,
+            camera.width_px, camera.height_px, camera.fx, camera.fy, camera.cx, camera.cy,
+            camera.cx / camera.fx, camera.cy / camera.fy, p.near_m, p.max_range_m, p.lod_array(camera),
+            p.max_half_px(camera), params.bins_per_channel, params.epsilon, params.w_max,
+            params.d_c_for(camera.width_px), params.n_llr_bins, weighted, params.floor(),
+            params.min_actor_px,
+        )
+    cuts = np.cumsum(counts)[:-1]
+    return [ViewScores.from_counts(s, a, u) for s, a, u in
+            zip(np.split(scores, cuts), np.split(actor_px, cuts), np.split(unoccluded_px, cuts))]
+
+
+def _score_views_numpy(
+    camera: PinholeCamera,
+    background: PreparedBackground,
+    actor: PreparedActor,
+    act_xyz: np.ndarray,
+    act_offsets: np.ndarray,
+    view_actor: np.ndarray,
+    Rs: np.ndarray,
+    eyes: np.ndarray,
+    params: DetectabilityParams,
+    weighted: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference for ``_k.score_views``: (scores, actor_px, unoccluded_px) (V,) from two
+    numpy renders per view (with and without the map)."""
+    n = len(Rs)
+    scores = np.zeros(n)
+    actor_px = np.zeros(n, np.int64)
+    unoccluded_px = np.zeros(n, np.int64)
+    for v in range(n):
+        pose = CameraPose(Rs[v], eyes[v])
+        a = int(view_actor[v])
+        xyz = act_xyz[act_offsets[a] : act_offsets[a + 1]]
+        full = render_prepared(camera, pose, background, xyz, actor.rgb, actor.radius_m, backend="numpy")
+        bare = render_prepared(camera, pose, background, xyz, actor.rgb, actor.radius_m, backend="numpy",
+                               draw_background=False)
+        actor_px[v] = int(np.count_nonzero(full.label == LABEL_ACTOR))
+        unoccluded_px[v] = int(np.count_nonzero(bare.label == LABEL_ACTOR))
+        scores[v] = score_view(full, params, weighted=weighted)
+    return scores, actor_px, unoccluded_px

@@ -356,6 +356,7 @@ def render_view(
     actor_world: RgbCloud | None,
     *,
     backend: Backend = "numba",
+    draw_background: bool = True,
 ) -> RenderedView:
     """Render background ∪ actor from one camera pose.
 
@@ -366,6 +367,9 @@ def render_view(
     background : the prepared map.
     actor_world : the actor cloud already in the ENU world (P_a(T)), or None.
     backend : "numba" (compiled, default) or "numpy" (reference; slow, for tests).
+    draw_background : False renders the actor alone (the map's points are skipped; the
+        map still supplies the ``RenderParams``): its actor pixels are the ones the actor
+        would cover unoccluded (``detectability.ViewScores.unoccluded_px``).
 
     Returns
     -------
@@ -378,10 +382,28 @@ def render_view(
         act_xyz = np.zeros((0, 3), np.float32)
         act_rgb = np.zeros((0, 3), np.uint8)
         act_rad = np.zeros(0, np.float32)
+    return render_prepared(camera, cam_pose, background, act_xyz, act_rgb, act_rad, backend=backend,
+                           draw_background=draw_background)
+
+
+def render_prepared(
+    camera: PinholeCamera,
+    cam_pose: CameraPose,
+    background: PreparedBackground,
+    actor_xyz: np.ndarray,
+    actor_rgb: np.ndarray,
+    actor_radius_m: np.ndarray,
+    *,
+    backend: Backend = "numba",
+    draw_background: bool = True,
+) -> RenderedView:
+    """``render_view`` of actor points already prepared (``prepare_actor``) and placed in
+    the ENU world: ``actor_xyz`` (P, 3) float32, ``actor_rgb`` (P, 3) uint8,
+    ``actor_radius_m`` (P,) float32 (P may be 0)."""
     if backend == "numba":
-        return _render_numba(camera, cam_pose, background, act_xyz, act_rgb, act_rad)
+        return _render_numba(camera, cam_pose, background, actor_xyz, actor_rgb, actor_radius_m, draw_background)
     if backend == "numpy":
-        return _render_numpy(camera, cam_pose, background, act_xyz, act_rgb, act_rad)
+        return _render_numpy(camera, cam_pose, background, actor_xyz, actor_rgb, actor_radius_m, draw_background)
     raise InputError(f"unknown render backend {backend!r}; expected 'numba' or 'numpy'")
 
 
@@ -392,6 +414,7 @@ def _render_numba(
     act_xyz: np.ndarray,
     act_rgb: np.ndarray,
     act_rad: np.ndarray,
+    draw_background: bool = True,
 ) -> RenderedView:
     p = bg.params
     H, W = camera.height_px, camera.width_px
@@ -402,11 +425,12 @@ def _render_numba(
     eye = np.ascontiguousarray(cam_pose.eye_enu_m)
     tan_h, tan_v = _frustum_tans(camera)
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    _k.render_background(
-        bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m,
-        bg.level_voxel_m, R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m, p.lod_array(camera),
-        p.max_half_px(camera), depth, img, label,
-    )
+    if draw_background:
+        _k.render_background(
+            bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m,
+            bg.level_voxel_m, R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m,
+            p.lod_array(camera), p.max_half_px(camera), depth, img, label,
+        )
     if len(act_xyz):
         _k.splat_range(
             act_xyz, act_rgb, act_rad, 0, len(act_xyz), R, eye, fx, fy, cx, cy, p.near_m,
@@ -530,10 +554,11 @@ def _render_numpy(
     act_xyz: np.ndarray,
     act_rgb: np.ndarray,
     act_rad: np.ndarray,
+    draw_background: bool = True,
 ) -> RenderedView:
     levels = select_blocks_numpy(camera, cam_pose, bg)
     ranges = [np.arange(bg.offsets[lv, b], bg.offsets[lv, b + 1]) for b, lv in enumerate(levels) if lv >= 0]
-    sel = np.concatenate(ranges) if ranges else np.zeros(0, np.int64)
+    sel = np.concatenate(ranges) if ranges and draw_background else np.zeros(0, np.int64)
     xyz = np.concatenate([bg.xyz[sel], act_xyz])
     rgb = np.concatenate([bg.rgb[sel], act_rgb])
     rad = np.concatenate([bg.radius_m[sel], act_rad])
