@@ -213,3 +213,24 @@ def test_fast_voxel_downsample_equals_the_cloud_method():
         a, b = voxel_downsample(cloud, voxel), cloud.voxel_downsample(voxel)
         np.testing.assert_allclose(a.xyz, b.xyz, rtol=0, atol=1e-6)  # float32 rounding of the same sums
         assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max() <= 1  # rint of equal means (ties)
+
+
+@pytest.mark.parametrize("actor_x", [3.0, 8.0])
+def test_render_without_background_is_the_unoccluded_actor(actor_x):
+    """draw_background=False draws the actor alone: both backends agree, nothing but actor
+    pixels, and the actor's pixels with the map are a subset of them (all of them in front
+    of the wall at x = 5, none behind it)."""
+    rng = np.random.default_rng(0)
+    bg, actor, cam_pose = _wall_scene(rng, actor_x=actor_x)
+    full = render_view(CAM, cam_pose, bg, actor)
+    bare = [render_view(CAM, cam_pose, bg, actor, backend=b, draw_background=False) for b in ("numba", "numpy")]
+    for v in bare[1:]:
+        np.testing.assert_array_equal(v.label, bare[0].label)
+        np.testing.assert_array_equal(v.depth_m, bare[0].depth_m)
+        np.testing.assert_array_equal(v.rgb, bare[0].rgb)
+    mask = bare[0].label == LABEL_ACTOR
+    assert np.all(bare[0].label[~mask] == LABEL_EMPTY) and mask.sum() >= 6
+    seen = full.label == LABEL_ACTOR
+    assert np.all(mask[seen])
+    # in front of the wall the ground still hides a few pixels of the feet
+    assert (seen.sum() >= 0.7 * mask.sum()) if actor_x < 5 else (seen.sum() == 0)
