@@ -156,7 +156,7 @@ def splat_range(
     """
     return splat_range_cover(
         xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
-        depth, img, label, np.empty((0, 0), np.uint8),
+        depth, img, label, None,
     )
 
 
@@ -167,8 +167,8 @@ def splat_range_cover(
 ):  # pragma: no cover - compiled
     """``splat_range`` that also sets ``cover`` (H, W) uint8 to 1 on every pixel a splat
     covers, whether or not it wins the depth test (the footprint the points would have
-    with nothing else drawn). A (0, 0) ``cover`` marks nothing."""
-    mark = cover.shape[0] > 0
+    with nothing else drawn). ``cover=None`` marks nothing: numba compiles that case
+    separately and prunes the marking (no cost for the map's points)."""
     H = depth.shape[0]
     W = depth.shape[1]
     e0 = eye[0]
@@ -211,7 +211,7 @@ def splat_range_cover(
         drawn += 1
         zf = np.float32(z)
         if r0 == r1 and c0 == c1:  # the common one-pixel splat
-            if mark:
+            if cover is not None:
                 cover[r0, c0] = 1
             if zf < depth[r0, c0]:
                 depth[r0, c0] = zf
@@ -222,7 +222,7 @@ def splat_range_cover(
             continue
         for rr in range(r0, r1 + 1):
             for cc in range(c0, c1 + 1):
-                if mark:
+                if cover is not None:
                     cover[rr, cc] = 1
                 if zf < depth[rr, cc]:
                     depth[rr, cc] = zf
@@ -299,14 +299,13 @@ def render_background(
     number of points drawn."""
     n_blocks = box_min.shape[0]
     drawn = 0
-    no_cover = np.empty((0, 0), np.uint8)
     for b in range(n_blocks):
         lv = block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod)
         if lv < 0:
             continue
         drawn += splat_range_cover(
             xyz, rgb, radius_m, offsets[lv, b], offsets[lv, b + 1], R, eye, fx, fy, cx, cy,
-            near_m, max_half_px, _BACKGROUND, depth, img, label, no_cover,
+            near_m, max_half_px, _BACKGROUND, depth, img, label, None,
         )
     return drawn
 
