@@ -311,8 +311,7 @@ class ViewScores:
         sc = np.array(scores, dtype=np.float64)
         a = np.array(actor_px, dtype=np.int64)
         u = np.array(unoccluded_px, dtype=np.int64)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            f = np.where(u > 0, a / np.maximum(u, 1), np.nan)
+        f = np.divide(a, u, out=np.full(u.shape, np.nan), where=u > 0)
         for x in (sc, a, u, f):
             x.flags.writeable = False
         return ViewScores(sc, a, u, f)
@@ -435,9 +434,9 @@ def score_viewpoints_detail(
             params.d_c_for(camera.width_px), params.n_llr_bins, weighted, params.floor(),
             params.min_actor_px,
         )
-    cuts = np.cumsum(counts)[:-1]
-    return [ViewScores.from_counts(s, a, u) for s, a, u in
-            zip(np.split(scores, cuts), np.split(actor_px, cuts), np.split(unoccluded_px, cuts))]
+    ends = np.cumsum(counts).tolist()
+    return [ViewScores.from_counts(scores[e - m : e], actor_px[e - m : e], unoccluded_px[e - m : e])
+            for e, m in zip(ends, counts)]
 
 
 def _score_views_numpy(
