@@ -64,6 +64,8 @@ __all__ = [
 _MM_CAP = 65535  # uint16 cap of the stored distances, millimetres
 _EPS_M = 1e-7  # slack on the bounds against float rounding (metres); exact paths do not use it
 _START_TOL_M = 1e-9  # skip_blocked_start: the start's own distance, minus rounding
+_MAX_PIECE = 8  # longest exactly checked piece of a segment, voxels
+_BLOCK = 4  # columns per side of the blocks whose obstacle z-range prunes whole blocks
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +89,8 @@ class ClearanceField:
     run_start : (nx * ny + 1,) int64, filled runs of column c are
         ``runs[run_start[c]:run_start[c + 1]]``.
     runs : (R, 2) int32, inclusive z-cell ranges of filled cells.
+    block_z : (ceil(nx / 4), ceil(ny / 4), 2) int32, lowest and highest obstacle cell of each
+        block of 4 x 4 columns (-1, -1 for an empty block): whole blocks are skipped.
     obstacle_lo_m, obstacle_hi_m : (3,) float64, bounding box of O (points and filled cubes).
     """
 
@@ -102,6 +106,7 @@ class ClearanceField:
     col_zhi: np.ndarray
     run_start: np.ndarray
     runs: np.ndarray
+    block_z: np.ndarray
     obstacle_lo_m: np.ndarray
     obstacle_hi_m: np.ndarray
 
@@ -110,7 +115,8 @@ class ClearanceField:
         """Memory held by the field's arrays, bytes."""
         return int(sum(a.nbytes for a in (self.origin_enu_m, self.edt_mm, self.points,
                                           self.col_start, self.col_zlo, self.col_zhi,
-                                          self.run_start, self.runs, self.obstacle_lo_m,
+                                          self.run_start, self.runs, self.block_z,
+                                          self.obstacle_lo_m,
                                           self.obstacle_hi_m)))
 
     @property
@@ -133,7 +139,8 @@ def _empty_field(voxel_m: float) -> ClearanceField:
     one = np.zeros(1, np.int64)
     ci = np.zeros(0, np.int32)
     arrays = (z3.copy(), np.zeros((0, 0, 0), np.uint16), np.zeros((0, 3)), one, ci, ci.copy(),
-              one.copy(), np.zeros((0, 2), np.int32), z3.copy(), z3.copy())
+              one.copy(), np.zeros((0, 2), np.int32), np.zeros((0, 0, 2), np.int32), z3.copy(),
+              z3.copy())
     _freeze(*arrays)
     return ClearanceField(float(voxel_m), arrays[0], (0, 0, 0), 0, 0, *arrays[1:])
 
@@ -321,11 +328,29 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
         fhi = np.column_stack([rx + 1, ry + 1, runs[:, 1] + 1]) * s + origin
         ob_lo = np.minimum(ob_lo, flo.min(axis=0))
         ob_hi = np.maximum(ob_hi, fhi.max(axis=0))
+    block_z = _block_ranges(col_zlo, col_zhi, nx, ny)
     origin = np.asarray(origin, np.float64)
-    arrays = (origin, edt, points, col_start, col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi)
+    arrays = (origin, edt, points, col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo,
+              ob_hi)
     _freeze(*arrays)
     return ClearanceField(s, origin, (nx, ny, nz), len(pts), n_filled, edt, points, col_start,
-                          col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi)
+                          col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
+
+
+def _block_ranges(col_zlo: np.ndarray, col_zhi: np.ndarray, nx: int, ny: int) -> np.ndarray:
+    """(ceil(nx / B), ceil(ny / B), 2) int32 lowest / highest obstacle cell of each block of
+    B x B columns (B = ``_BLOCK``), -1 for empty blocks."""
+    b = _BLOCK
+    nbx, nby = -(-nx // b), -(-ny // b)
+    big = np.iinfo(np.int32).max
+    zl = np.full((nbx * b, nby * b), big, np.int64)
+    zh = np.full((nbx * b, nby * b), -1, np.int64)
+    zl[:nx, :ny] = np.where(col_zlo >= 0, col_zlo, big).reshape(nx, ny)
+    zh[:nx, :ny] = col_zhi.reshape(nx, ny)
+    lo = zl.reshape(nbx, b, nby, b).min(axis=(1, 3))
+    hi = zh.reshape(nbx, b, nby, b).max(axis=(1, 3))
+    lo[hi < 0] = -1
+    return np.ascontiguousarray(np.stack([lo, hi], axis=-1).astype(np.int32))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -393,9 +418,10 @@ def _first_at_or_above(points, lo, hi, zmin):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _nearest_exact(qx, qy, qz, radius, first_only, origin, s, shape, points, col_start,
-                   col_zlo, col_zhi, run_start, runs):  # pragma: no cover - compiled
+                   col_zlo, col_zhi, run_start, runs, block_z):  # pragma: no cover - compiled
     """Nearest point of O to q strictly within ``radius``: (d2, nx, ny, nz, found). With
-    ``first_only`` it returns at the first obstacle found within the radius."""
+    ``first_only`` it returns at the first obstacle found within the radius. Blocks, then
+    columns, are skipped when their obstacle box is no closer than the best so far."""
     nx, ny, nz = shape
     best2 = radius * radius
     bx = np.nan
@@ -406,75 +432,94 @@ def _nearest_exact(qx, qy, qz, radius, first_only, origin, s, shape, points, col
     ix1 = min(nx - 1, math.floor((qx + radius - origin[0]) / s))
     iy0 = max(0, math.floor((qy - radius - origin[1]) / s))
     iy1 = min(ny - 1, math.floor((qy + radius - origin[1]) / s))
-    for ix in range(ix0, ix1 + 1):
-        x0 = origin[0] + ix * s
-        gx = _gap(qx, x0, x0 + s)
-        gx2 = gx * gx
-        if gx2 >= best2:
+    if ix0 > ix1 or iy0 > iy1:
+        return best2, bx, by, bz, found
+    bsz = _BLOCK * s
+    for bxi in range(ix0 // _BLOCK, ix1 // _BLOCK + 1):
+        bx0 = origin[0] + bxi * bsz
+        gbx = _gap(qx, bx0, bx0 + bsz)
+        if gbx * gbx >= best2:
             continue
-        for iy in range(iy0, iy1 + 1):
-            y0 = origin[1] + iy * s
-            gy = _gap(qy, y0, y0 + s)
-            g2 = gx2 + gy * gy
-            if g2 >= best2:
+        for byi in range(iy0 // _BLOCK, iy1 // _BLOCK + 1):
+            bzlo = block_z[bxi, byi, 0]
+            if bzlo < 0:
                 continue
-            c = ix * ny + iy
-            zlo = col_zlo[c]
-            if zlo < 0:
+            by0 = origin[1] + byi * bsz
+            gby = _gap(qy, by0, by0 + bsz)
+            gbz = _gap(qz, origin[2] + bzlo * s, origin[2] + (block_z[bxi, byi, 1] + 1) * s)
+            if gbx * gbx + gby * gby + gbz * gbz >= best2:
                 continue
-            gz = _gap(qz, origin[2] + zlo * s, origin[2] + (col_zhi[c] + 1) * s)
-            if g2 + gz * gz >= best2:
-                continue
-            r = math.sqrt(best2 - g2)
-            k = _first_at_or_above(points, col_start[c], col_start[c + 1], qz - r)
-            hi = col_start[c + 1]
-            while k < hi:
-                pz = points[k, 2]
-                if pz > qz + r:
-                    break
-                dx = points[k, 0] - qx
-                dy = points[k, 1] - qy
-                dz = pz - qz
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < best2:
-                    best2 = d2
-                    bx = points[k, 0]
-                    by = points[k, 1]
-                    bz = pz
-                    found = True
-                    if first_only:
-                        return best2, bx, by, bz, found
-                    r = math.sqrt(max(best2 - g2, 0.0))
-                k += 1
-            for j in range(run_start[c], run_start[c + 1]):
-                z0 = origin[2] + runs[j, 0] * s
-                z1 = origin[2] + (runs[j, 1] + 1) * s
-                gz = _gap(qz, z0, z1)
-                d2 = g2 + gz * gz
-                if d2 < best2:
-                    best2 = d2
-                    bx = min(max(qx, x0), x0 + s)
-                    by = min(max(qy, y0), y0 + s)
-                    bz = min(max(qz, z0), z1)
-                    found = True
-                    if first_only:
-                        return best2, bx, by, bz, found
+            for ix in range(max(ix0, bxi * _BLOCK), min(ix1, bxi * _BLOCK + _BLOCK - 1) + 1):
+                x0 = origin[0] + ix * s
+                gx = _gap(qx, x0, x0 + s)
+                gx2 = gx * gx
+                if gx2 >= best2:
+                    continue
+                for iy in range(max(iy0, byi * _BLOCK), min(iy1, byi * _BLOCK + _BLOCK - 1) + 1):
+                    c = ix * ny + iy
+                    zlo = col_zlo[c]
+                    if zlo < 0:
+                        continue
+                    y0 = origin[1] + iy * s
+                    gy = _gap(qy, y0, y0 + s)
+                    g2 = gx2 + gy * gy
+                    if g2 >= best2:
+                        continue
+                    gz = _gap(qz, origin[2] + zlo * s, origin[2] + (col_zhi[c] + 1) * s)
+                    if g2 + gz * gz >= best2:
+                        continue
+                    r = math.sqrt(best2 - g2)
+                    k = _first_at_or_above(points, col_start[c], col_start[c + 1], qz - r)
+                    hi = col_start[c + 1]
+                    while k < hi:
+                        pz = points[k, 2]
+                        if pz > qz + r:
+                            break
+                        dx = points[k, 0] - qx
+                        dy = points[k, 1] - qy
+                        dz = pz - qz
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 < best2:
+                            best2 = d2
+                            bx = points[k, 0]
+                            by = points[k, 1]
+                            bz = pz
+                            found = True
+                            if first_only:
+                                return best2, bx, by, bz, found
+                            r = math.sqrt(max(best2 - g2, 0.0))
+                        k += 1
+                    for j in range(run_start[c], run_start[c + 1]):
+                        z0 = origin[2] + runs[j, 0] * s
+                        z1 = origin[2] + (runs[j, 1] + 1) * s
+                        gz = _gap(qz, z0, z1)
+                        d2 = g2 + gz * gz
+                        if d2 < best2:
+                            best2 = d2
+                            bx = min(max(qx, x0), x0 + s)
+                            by = min(max(qy, y0), y0 + s)
+                            bz = min(max(qz, z0), z1)
+                            found = True
+                            if first_only:
+                                return best2, bx, by, bz, found
     return best2, bx, by, bz, found
 
 
 @njit(cache=True, nogil=True)
 def _nearest_kernel(q, radius, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                    run_start, runs, ob_lo, ob_hi):  # pragma: no cover - compiled
+                    run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
     m = q.shape[0]
     d = np.full(m, np.inf)
     near = np.full((m, 3), np.nan)
     for i in range(m):
-        lb, _ = _bounds(q[i, 0], q[i, 1], q[i, 2], origin, s, edt, ob_lo, ob_hi)
+        lb, ub = _bounds(q[i, 0], q[i, 1], q[i, 2], origin, s, edt, ob_lo, ob_hi)
         if lb >= radius:
             continue
-        d2, bx, by, bz, found = _nearest_exact(q[i, 0], q[i, 1], q[i, 2], radius, False, origin,
+        # d <= ub: searching within ub (plus slack) finds the same nearest point
+        r = min(radius, ub + _EPS_M)
+        d2, bx, by, bz, found = _nearest_exact(q[i, 0], q[i, 1], q[i, 2], r, False, origin,
                                                s, shape, points, col_start, col_zlo, col_zhi,
-                                               run_start, runs)
+                                               run_start, runs, block_z)
         if found:
             d[i] = math.sqrt(d2)
             near[i, 0] = bx
@@ -485,7 +530,7 @@ def _nearest_kernel(q, radius, origin, s, shape, edt, points, col_start, col_zlo
 
 @njit(cache=True, nogil=True)
 def _point_clear(qx, qy, qz, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                 run_start, runs, ob_lo, ob_hi):  # pragma: no cover - compiled
+                 run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
     """Exact d(q) >= c."""
     if c <= 0.0:
         return True
@@ -495,18 +540,18 @@ def _point_clear(qx, qy, qz, c, origin, s, shape, edt, points, col_start, col_zl
     if ub < c:
         return False
     found = _nearest_exact(qx, qy, qz, c, True, origin, s, shape, points, col_start, col_zlo,
-                           col_zhi, run_start, runs)[4]
+                           col_zhi, run_start, runs, block_z)[4]
     return not found
 
 
 @njit(cache=True, nogil=True)
 def _points_clear_kernel(q, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                         run_start, runs, ob_lo, ob_hi):  # pragma: no cover - compiled
+                         run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
     m = q.shape[0]
     out = np.empty(m, np.bool_)
     for i in range(m):
         out[i] = _point_clear(q[i, 0], q[i, 1], q[i, 2], c, origin, s, shape, edt, points,
-                              col_start, col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi)
+                              col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
     return out
 
 
@@ -590,10 +635,24 @@ def _seg_box_d2(a, dvec, lo, hi, ts):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _column_near_piece(cx, cy, dvec, dxy2, reach2):  # pragma: no cover - compiled
+    """The point (cx, cy) (relative to the piece's start) lies within sqrt(reach2) of the
+    piece's xy projection."""
+    tt = 0.0
+    if dxy2 > 0.0:
+        tt = min(max((cx * dvec[0] + cy * dvec[1]) / dxy2, 0.0), 1.0)
+    ex = cx - tt * dvec[0]
+    ey = cy - tt * dvec[1]
+    return ex * ex + ey * ey <= reach2 * (1.0 + 1e-12) + 1e-12
+
+
+@njit(cache=True, nogil=True)
 def _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col_zhi,
-                   run_start, runs, tmp):  # pragma: no cover - compiled
+                   run_start, runs, block_z, tmp):  # pragma: no cover - compiled
     """True when some point of O lies strictly closer than ``thr`` to the segment p0 -> p1.
-    ``tmp`` is (5, 8) float64 scratch."""
+    Blocks and columns are pruned by the distance of their centre to the piece's xy
+    projection and by their obstacle z-range; then points by height (binary search) and
+    filled runs by the exact segment-box distance. ``tmp`` is (5, 8) float64 scratch."""
     nx, ny, nz = shape
     thr2 = thr * thr
     dvec = tmp[0, :3]
@@ -613,105 +672,150 @@ def _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, co
     ix1 = min(nx - 1, math.floor((xmax + thr - origin[0]) / s))
     iy0 = max(0, math.floor((ymin - thr - origin[1]) / s))
     iy1 = min(ny - 1, math.floor((ymax + thr - origin[1]) / s))
-    for ix in range(ix0, ix1 + 1):
-        x0 = origin[0] + ix * s
-        gx = max(0.0, x0 - xmax, xmin - (x0 + s))
-        if gx >= thr:
-            continue
-        for iy in range(iy0, iy1 + 1):
-            y0 = origin[1] + iy * s
-            gy = max(0.0, y0 - ymax, ymin - (y0 + s))
-            if gx * gx + gy * gy >= thr2:
+    if ix0 > ix1 or iy0 > iy1:
+        return False
+    dxy2 = dvec[0] * dvec[0] + dvec[1] * dvec[1]
+    # a column (block) with a point within thr of the piece has its centre within reach
+    reach = thr + 0.7071067811865476 * s
+    reach2 = reach * reach
+    bsz = _BLOCK * s
+    breach = thr + 0.7071067811865476 * bsz
+    breach2 = breach * breach
+    for bxi in range(ix0 // _BLOCK, ix1 // _BLOCK + 1):
+        bx0 = origin[0] + bxi * bsz
+        for byi in range(iy0 // _BLOCK, iy1 // _BLOCK + 1):
+            bzlo = block_z[bxi, byi, 0]
+            if bzlo < 0:
                 continue
-            c = ix * ny + iy
-            zlo = col_zlo[c]
-            if zlo < 0:
+            if (origin[2] + (block_z[bxi, byi, 1] + 1) * s < zmin
+                    or origin[2] + bzlo * s > zmax):
                 continue
-            cz0 = origin[2] + zlo * s
-            cz1 = origin[2] + (col_zhi[c] + 1) * s
-            if cz1 < zmin or cz0 > zmax:
+            by0 = origin[1] + byi * bsz
+            if not _column_near_piece(bx0 + 0.5 * bsz - p0[0], by0 + 0.5 * bsz - p0[1], dvec,
+                                      dxy2, breach2):
                 continue
-            k = _first_at_or_above(points, col_start[c], col_start[c + 1], zmin)
-            hi_k = col_start[c + 1]
-            while k < hi_k:
-                pz = points[k, 2]
-                if pz > zmax:
-                    break
-                d2 = _seg_point_d2(p0[0], p0[1], p0[2], dvec[0], dvec[1], dvec[2], dd,
-                                   points[k, 0], points[k, 1], pz)
-                if d2 < thr2:
-                    return True
-                k += 1
-            for j in range(run_start[c], run_start[c + 1]):
-                lo[0] = x0
-                lo[1] = y0
-                lo[2] = origin[2] + runs[j, 0] * s
-                hi[0] = x0 + s
-                hi[1] = y0 + s
-                hi[2] = origin[2] + (runs[j, 1] + 1) * s
-                if hi[2] < zmin or lo[2] > zmax:
+            for ix in range(max(ix0, bxi * _BLOCK), min(ix1, bxi * _BLOCK + _BLOCK - 1) + 1):
+                x0 = origin[0] + ix * s
+                if max(0.0, x0 - xmax, xmin - (x0 + s)) >= thr:
                     continue
-                if _seg_box_d2(p0, dvec, lo, hi, ts) < thr2:
-                    return True
+                for iy in range(max(iy0, byi * _BLOCK), min(iy1, byi * _BLOCK + _BLOCK - 1) + 1):
+                    c = ix * ny + iy
+                    zlo = col_zlo[c]
+                    if zlo < 0:
+                        continue
+                    cz0 = origin[2] + zlo * s
+                    cz1 = origin[2] + (col_zhi[c] + 1) * s
+                    if cz1 < zmin or cz0 > zmax:
+                        continue
+                    y0 = origin[1] + iy * s
+                    if not _column_near_piece(x0 + 0.5 * s - p0[0], y0 + 0.5 * s - p0[1], dvec,
+                                              dxy2, reach2):
+                        continue
+                    k = _first_at_or_above(points, col_start[c], col_start[c + 1], zmin)
+                    hi_k = col_start[c + 1]
+                    while k < hi_k:
+                        pz = points[k, 2]
+                        if pz > zmax:
+                            break
+                        d2 = _seg_point_d2(p0[0], p0[1], p0[2], dvec[0], dvec[1], dvec[2], dd,
+                                           points[k, 0], points[k, 1], pz)
+                        if d2 < thr2:
+                            return True
+                        k += 1
+                    for j in range(run_start[c], run_start[c + 1]):
+                        lo[0] = x0
+                        lo[1] = y0
+                        lo[2] = origin[2] + runs[j, 0] * s
+                        hi[0] = x0 + s
+                        hi[1] = y0 + s
+                        hi[2] = origin[2] + (runs[j, 1] + 1) * s
+                        if hi[2] < zmin or lo[2] > zmax:
+                            continue
+                        if _seg_box_d2(p0, dvec, lo, hi, ts) < thr2:
+                            return True
     return False
 
 
 @njit(cache=True, nogil=True)
 def _segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                     run_start, runs, ob_lo, ob_hi, tmp):  # pragma: no cover - compiled
-    """True when min over the segment a -> b of d < thr (sphere tracing on the lower bound,
-    exact pieces where it is too small). ``tmp`` is (5, 8) float64 scratch."""
+                     run_start, runs, block_z, ob_lo, ob_hi, tmp, band):  # pragma: no cover - compiled
+    """True when min over the segment a -> b of d < thr. Phase 1 walks the segment on the
+    bounds: where lb - thr >= s / 2 the next lb - thr metres are clear (sphere tracing);
+    elsewhere it steps s / 2 and marks that stretch uncertain, and an upper bound below thr
+    anywhere answers "blocked". Phase 2 checks the merged uncertain stretches exactly
+    (pieces of at most ``_MAX_PIECE`` voxels). ``tmp`` is (5, 8) float64 scratch, ``band``
+    (K, 2) float64 scratch for the stretches (grown when full)."""
     if thr <= 0.0:
-        return False
+        return False, band
     dx = b[0] - a[0]
     dy = b[1] - a[1]
     dz = b[2] - a[2]
     length = math.sqrt(dx * dx + dy * dy + dz * dz)
-    piece = 2.0 * s
-    p0 = tmp[4, :3]
-    p1 = tmp[4, 3:6]
     if length == 0.0:
         return not _point_clear(a[0], a[1], a[2], thr, origin, s, shape, edt, points, col_start,
-                                col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi)
+                                col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi), band
     ux = dx / length
     uy = dy / length
     uz = dz / length
+    sigma = 0.5 * s
+    nb = 0
     t = 0.0
     while t < length:
-        qx = a[0] + t * ux
-        qy = a[1] + t * uy
-        qz = a[2] + t * uz
-        lb, ub = _bounds(qx, qy, qz, origin, s, edt, ob_lo, ob_hi)
-        if lb - thr >= 0.5 * piece:
+        lb, ub = _bounds(a[0] + t * ux, a[1] + t * uy, a[2] + t * uz, origin, s, edt, ob_lo,
+                         ob_hi)
+        if ub < thr:
+            return True, band
+        if lb - thr >= sigma:
             t += lb - thr  # every point within lb - thr of q keeps d >= thr
             continue
-        if ub < thr:
-            return True
-        t1 = min(t + piece, length)
-        p0[0] = qx
-        p0[1] = qy
-        p0[2] = qz
-        if t1 >= length:
-            p1[0] = b[0]
-            p1[1] = b[1]
-            p1[2] = b[2]
+        t1 = min(t + sigma, length)
+        if nb > 0 and band[nb - 1, 1] >= t:
+            band[nb - 1, 1] = t1
         else:
-            p1[0] = a[0] + t1 * ux
-            p1[1] = a[1] + t1 * uy
-            p1[2] = a[2] + t1 * uz
-        if _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col_zhi,
-                          run_start, runs, tmp):
-            return True
-        if t1 >= length:
-            return False
+            if nb == band.shape[0]:
+                grown = np.empty((2 * nb, 2))
+                grown[:nb] = band
+                band = grown
+            band[nb, 0] = t
+            band[nb, 1] = t1
+            nb += 1
         t = t1
-    # the loop stepped past the end on a lower bound: the end is covered by that step
-    return False
+    if nb == 0:
+        return False, band
+    # the end point (t = length) of the last stretch must be checked, not stepped over
+    if band[nb - 1, 1] >= length:
+        band[nb - 1, 1] = length
+    p0 = tmp[4, :3]
+    p1 = tmp[4, 3:6]
+    max_piece = _MAX_PIECE * s
+    for i in range(nb):
+        t0 = band[i, 0]
+        tend = band[i, 1]
+        while True:
+            t1 = min(t0 + max_piece, tend)
+            p0[0] = a[0] + t0 * ux
+            p0[1] = a[1] + t0 * uy
+            p0[2] = a[2] + t0 * uz
+            if t1 >= length:
+                p1[0] = b[0]
+                p1[1] = b[1]
+                p1[2] = b[2]
+            else:
+                p1[0] = a[0] + t1 * ux
+                p1[1] = a[1] + t1 * uy
+                p1[2] = a[2] + t1 * uz
+            if _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo,
+                              col_zhi, run_start, runs, block_z, tmp):
+                return True, band
+            if t1 >= tend:
+                break
+            t0 = t1
+    return False, band
 
 
 @njit(cache=True, nogil=True)
 def _segments_kernel(a, b, c, skip_blocked_start, origin, s, shape, edt, points, col_start,
-                     col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi):  # pragma: no cover
+                     col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover
     n = a.shape[0]
     m = b.shape[0]
     out = np.ones((n, m), np.bool_)
@@ -720,35 +824,43 @@ def _segments_kernel(a, b, c, skip_blocked_start, origin, s, shape, edt, points,
     b_ok = np.ones(m, np.bool_)
     if skip_blocked_start:
         for j in range(n):
-            lb, _ = _bounds(a[j, 0], a[j, 1], a[j, 2], origin, s, edt, ob_lo, ob_hi)
+            lb, ub = _bounds(a[j, 0], a[j, 1], a[j, 2], origin, s, edt, ob_lo, ob_hi)
             if lb < c:
-                d2, _x, _y, _z, found = _nearest_exact(a[j, 0], a[j, 1], a[j, 2], c, False,
+                d2, _x, _y, _z, found = _nearest_exact(a[j, 0], a[j, 1], a[j, 2],
+                                                       min(c, ub + _EPS_M), False,
                                                        origin, s, shape, points, col_start,
-                                                       col_zlo, col_zhi, run_start, runs)
+                                                       col_zlo, col_zhi, run_start, runs, block_z)
                 if found:
                     thr[j] = math.sqrt(d2) - _START_TOL_M
         for k in range(m):
             b_ok[k] = _point_clear(b[k, 0], b[k, 1], b[k, 2], c, origin, s, shape, edt, points,
-                                   col_start, col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi)
+                                   col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
+    band = np.empty((16, 2))
     for j in range(n):
         for k in range(m):
             if not b_ok[k]:
                 out[j, k] = False
-            elif _segment_blocked(a[j], b[k], thr[j], origin, s, shape, edt, points, col_start,
-                                  col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi, tmp):
+                continue
+            blocked, band = _segment_blocked(a[j], b[k], thr[j], origin, s, shape, edt, points,
+                                             col_start, col_zlo, col_zhi, run_start, runs, block_z,
+                                             ob_lo, ob_hi, tmp, band)
+            if blocked:
                 out[j, k] = False
     return out
 
 
 @njit(cache=True, nogil=True)
 def _pairs_kernel(a, b, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                  run_start, runs, ob_lo, ob_hi):  # pragma: no cover - compiled
+                  run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
     n = a.shape[0]
     out = np.ones(n, np.bool_)
     tmp = np.zeros((5, 8))
+    band = np.empty((16, 2))
     for j in range(n):
-        out[j] = not _segment_blocked(a[j], b[j], c, origin, s, shape, edt, points, col_start,
-                                      col_zlo, col_zhi, run_start, runs, ob_lo, ob_hi, tmp)
+        blocked, band = _segment_blocked(a[j], b[j], c, origin, s, shape, edt, points, col_start,
+                                         col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi, tmp,
+                                         band)
+        out[j] = not blocked
     return out
 
 
@@ -775,7 +887,7 @@ def _check_distance(value: float, name: str) -> float:
 def _args(field: ClearanceField) -> tuple:
     return (field.origin_enu_m, field.voxel_m, field.shape, field.edt_mm, field.points,
             field.col_start, field.col_zlo, field.col_zhi, field.run_start, field.runs,
-            field.obstacle_lo_m, field.obstacle_hi_m)
+            field.block_z, field.obstacle_lo_m, field.obstacle_hi_m)
 
 
 def distance_lower_bound(field: ClearanceField, pts: np.ndarray) -> np.ndarray:
