@@ -17,7 +17,11 @@
 ``weighted=False`` gives the unweighted score of Collins et al. (2005) in RGB.
 
 ``score_viewpoints`` is the per-replan hot path: it renders and scores every candidate
-viewpoint of a horizon in one compiled call.
+viewpoint of a horizon in one compiled call. ``score_viewpoints_detail`` is the same call
+returning, per step, ``ViewScores`` with the actor's visibility: pixels visible after the
+z-test against the map, pixels it would cover with no map, and their ratio. The score only
+ever sees the visible actor pixels, so a partly hidden actor is scored on what shows, and
+fewer than ``min_actor_px`` of them count as hidden (score 0, cost 1).
 """
 
 from __future__ import annotations
