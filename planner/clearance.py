@@ -373,7 +373,7 @@ def _bounds(qx, qy, qz, origin, s, edt, ob_lo, ob_hi):  # pragma: no cover - com
     gx = _gap(qx, ob_lo[0], ob_hi[0])
     gy = _gap(qy, ob_lo[1], ob_hi[1])
     gz = _gap(qz, ob_lo[2], ob_hi[2])
-    box = math.sqrt(gx * gx + gy * gy + gz * gz) - _EPS_M
+    g2 = gx * gx + gy * gy + gz * gz  # squared distance to O's bounding box
     fx = (qx - origin[0]) / s
     fy = (qy - origin[1]) / s
     fz = (qz - origin[2]) / s
@@ -382,7 +382,7 @@ def _bounds(qx, qy, qz, origin, s, edt, ob_lo, ob_hi):  # pragma: no cover - com
     iz = math.floor(fz)
     nx, ny, nz = edt.shape
     if ix < 0 or iy < 0 or iz < 0 or ix >= nx or iy >= ny or iz >= nz:
-        return max(box, 0.0), np.inf
+        return max(math.sqrt(g2) - _EPS_M, 0.0), np.inf
     ux = (fx - ix - 0.5) * s
     uy = (fy - iy - 0.5) * s
     uz = (fz - iz - 0.5) * s
@@ -390,9 +390,11 @@ def _bounds(qx, qy, qz, origin, s, edt, ob_lo, ob_hi):  # pragma: no cover - com
     dmm = edt[ix, iy, iz]
     dc = dmm * 1e-3
     h = 0.8660254037844386 * s
-    lb = max(box, dc - h - u - _EPS_M, 0.0)
+    lb = dc - h - u - _EPS_M
+    if g2 > 0.0 and (lb < 0.0 or g2 > lb * lb):
+        lb = max(lb, math.sqrt(g2) - _EPS_M)
     ub = np.inf if dmm >= _MM_CAP else dc + 1e-3 + h + u + _EPS_M
-    return lb, ub
+    return max(lb, 0.0), ub
 
 
 @njit(cache=True, nogil=True)
@@ -740,8 +742,8 @@ def _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, co
 def _segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
                      run_start, runs, block_z, ob_lo, ob_hi, tmp, band):  # pragma: no cover - compiled
     """True when min over the segment a -> b of d < thr. Phase 1 walks the segment on the
-    bounds: where lb - thr >= s / 2 the next lb - thr metres are clear (sphere tracing);
-    elsewhere it steps s / 2 and marks that stretch uncertain, and an upper bound below thr
+    bounds: where lb - thr >= s the next lb - thr metres are clear (sphere tracing);
+    elsewhere it steps s and marks that stretch uncertain, and an upper bound below thr
     anywhere answers "blocked". Phase 2 checks the merged uncertain stretches exactly
     (pieces of at most ``_MAX_PIECE`` voxels). ``tmp`` is (5, 8) float64 scratch, ``band``
     (K, 2) float64 scratch for the stretches (grown when full)."""
@@ -757,7 +759,7 @@ def _segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zl
     ux = dx / length
     uy = dy / length
     uz = dz / length
-    sigma = 0.5 * s
+    sigma = s
     nb = 0
     t = 0.0
     while t < length:
