@@ -81,7 +81,7 @@ class ClearanceField:
     n_filled_cells : filled (solid, point-free) cells.
     edt_mm : (nx, ny, nz) uint16, centre-to-nearest-obstacle-cell-centre distance, mm (floor,
         capped at 65535).
-    points : (P, 3) map points (float32 or float64 as given), sorted by column, then z.
+    points : (P, 3) float64 map points, sorted by column, then z.
     col_start : (nx * ny + 1,) int64, points of column c = ix * ny + iy are
         ``points[col_start[c]:col_start[c + 1]]``.
     col_zlo, col_zhi : (nx * ny,) int32, lowest and highest obstacle cell of each column
@@ -236,8 +236,7 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
     Parameters
     ----------
     xyz_enu_m : np.ndarray, shape (P, 3)
-        Map points, ENU metres (an ``RgbCloud.xyz``). float32 points are kept as float32
-        (exactly), anything else as float64.
+        Map points, ENU metres (an ``RgbCloud.xyz``); kept as float64 (exact for float32).
     voxel_m : float
         Cell edge, metres (> 0). Smaller: tighter bounds (faster queries), more memory.
     pad_m : float
@@ -267,16 +266,14 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
         raise InputError(f"pad_m = {pad_m!r}; expected a non-negative distance in metres")
     if not (isinstance(max_cells, (int, np.integer)) and max_cells >= 1):
         raise InputError(f"max_cells = {max_cells!r}; expected a positive integer")
-    if pts.dtype != np.float32:
-        if not np.issubdtype(pts.dtype, np.number):
-            raise InputError(f"clearance field points have dtype {pts.dtype}; expected floats")
-        pts = pts.astype(np.float64)
+    if not np.issubdtype(pts.dtype, np.number):
+        raise InputError(f"clearance field points have dtype {pts.dtype}; expected floats")
+    pts = pts.astype(np.float64)  # exact for float32 input; one compiled variant per kernel
     if not np.all(np.isfinite(pts)):
         raise InputError("clearance field points contain NaN or inf")
     if len(pts) == 0:
         return _empty_field(float(voxel_m))
-    p64 = pts.astype(np.float64)
-    lo_m, hi_m = p64.min(axis=0), p64.max(axis=0)
+    lo_m, hi_m = pts.min(axis=0), pts.max(axis=0)
     s = float(voxel_m)
     while True:
         lo_cell = np.floor((lo_m - pad_m) / s)
@@ -287,12 +284,12 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
         s *= max(1.01, (float(np.prod(dims)) / max_cells) ** (1.0 / 3.0))
     origin = lo_cell * s
     nx, ny, nz = (int(v) for v in dims)
-    cells = np.floor((p64 - origin) / s).astype(np.int64)
+    cells = np.floor((pts - origin) / s).astype(np.int64)
     if cells.min() < 0 or np.any(cells.max(axis=0) >= (nx, ny, nz)):
         raise InputError("clearance field: points fall outside their own grid (coordinates too "
                          "large for the voxel?)")
     col = cells[:, 0] * ny + cells[:, 1]
-    order = np.lexsort((p64[:, 2], col))
+    order = np.lexsort((pts[:, 2], col))
     col = col[order]
     iz = cells[order, 2]
     points = np.ascontiguousarray(pts[order])

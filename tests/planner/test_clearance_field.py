@@ -301,10 +301,10 @@ def test_house_interior_is_not_free():
 
 def test_float32_points_and_voxel_growth():
     rng = np.random.default_rng(4)
-    xyz = scene(4).astype(np.float32)
+    xyz = scene(4).astype(np.float32)  # an RgbCloud's xyz
     f = build_clearance_field(xyz, voxel_m=0.1, pad_m=1.0, max_cells=50_000)
     assert f.voxel_m > 0.1 and np.prod(f.shape) <= 50_000
-    assert f.points.dtype == np.float32
+    assert f.points.dtype == np.float64
     cubes = filled_cubes(xyz, f)
     assert f.n_filled_cells == len(cubes)
     q = queries(rng, 800)
