@@ -34,11 +34,19 @@ Choices
   the result says so (``"solved_relaxed"``, ``limit_excess``, ``detail``).
   ``soft_limits=False`` gives the hard QP.
 
+Half-spaces (collision repair)
+------------------------------
+:func:`smooth_joint` solves the same problem as :func:`smooth_with_params` (same cost, same
+soft limits) as **one** ProxSuite QP over all three axes, because a :class:`HalfSpace`
+``normal . x(t_s) >= offset_m`` couples x, y and z. :mod:`planner.safety` uses it to push a
+spline that clips the map back to the safe side of separating planes.
+
 Beyond its time range, :class:`PolyTrajectory` holds safely (see its docstring).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from math import factorial
 
@@ -48,12 +56,14 @@ from .errors import InputError
 from .qp import QpProblem, QpSolution, solve_qp
 
 __all__ = [
+    "HalfSpace",
     "PolyTrajectory",
     "SmoothResult",
     "SmoothingParams",
     "build_spline_qp",
     "jerk_cost_matrix",
     "smooth",
+    "smooth_joint",
     "smooth_with_params",
 ]
 
@@ -509,6 +519,42 @@ def _vec3(name: str, v: np.ndarray) -> np.ndarray:
     return a
 
 
+def _check_problem(
+    times: np.ndarray, waypoints: np.ndarray, p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, rho: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated times (N+1,), waypoints (N, 3) and initial state (3 derivatives, 3 axes)."""
+    t = np.asarray(times, dtype=np.float64)
+    if t.ndim != 1 or t.shape[0] < 2:
+        raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise InputError("times must be finite and strictly increasing")
+    n_seg = t.shape[0] - 1
+    w = np.asarray(waypoints, dtype=np.float64)
+    if w.shape != (n_seg, 3) or not np.all(np.isfinite(w)):
+        raise InputError(f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres")
+    state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # (3 derivs, 3 axes)
+    if not (np.isfinite(rho) and rho > 0):
+        raise InputError(f"rho must be positive and finite, got {rho}")
+    return t, w, state
+
+
+def _relaxed_notes(
+    axis: int, bounds: tuple[float | None, ...], slack: np.ndarray, n_seg: int
+) -> tuple[list[str], float]:
+    """Which soft limits of one axis were widened (slacks laid out as in :func:`_assemble`)."""
+    if slack.size == 0:
+        return [], 0.0
+    rows = slack.reshape(-1, n_seg)
+    names = [name for name, b in zip(("velocity", "acceleration", "altitude floor"), bounds) if b is not None]
+    notes: list[str] = []
+    excess = 0.0
+    for name, row in zip(names, rows):
+        for i in np.flatnonzero(row > _RELAXED_TOL):
+            notes.append(f"{AXES[axis]} {name} limit relaxed by {row[i]:.3g} in segment {i}")
+            excess = max(excess, float(row[i]))
+    return notes, excess
+
+
 def _resample(previous: PolyTrajectory, times: np.ndarray, order: int) -> np.ndarray:
     """Least-squares fit of the previous plan's positions on the new segments: (N, K, 3)."""
     K = order + 1
@@ -580,18 +626,8 @@ def smooth(
         converge; never raises for solver failure. Raises ``InputError`` for bad input.
     """
     _check_structure(order, continuity, samples_per_segment)
-    t = np.asarray(times, dtype=np.float64)
-    if t.ndim != 1 or t.shape[0] < 2:
-        raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
-    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise InputError("times must be finite and strictly increasing")
+    t, w, state = _check_problem(times, waypoints, p0, v0, a0, rho)
     n_seg = t.shape[0] - 1
-    w = np.asarray(waypoints, dtype=np.float64)
-    if w.shape != (n_seg, 3) or not np.all(np.isfinite(w)):
-        raise InputError(f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres")
-    state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # (3 derivs, 3 axes)
-    if not (np.isfinite(rho) and rho > 0):
-        raise InputError(f"rho must be positive and finite, got {rho}")
     vm = _per_axis("v_max", v_max)
     am = _per_axis("a_max", a_max)
     if z_min is not None and not np.isfinite(z_min):
@@ -622,12 +658,9 @@ def smooth(
         sols.append(sol)
         c = sol.x[:n_c]
         coeffs[:, :, k] = c.reshape(n_seg, K)
-        slack = sol.x[n_c:].reshape(-1, n_seg) if qp.n > n_c else np.zeros((0, n_seg))
-        names = [name for name, b in zip(("velocity", "acceleration", "altitude floor"), bounds) if b is not None]
-        for name, row in zip(names, slack):
-            for i in np.flatnonzero(row > _RELAXED_TOL):
-                relaxed.append(f"{AXES[k]} {name} limit relaxed by {row[i]:.3g} in segment {i}")
-                max_excess = max(max_excess, float(row[i]))
+        notes, excess = _relaxed_notes(k, bounds, sol.x[n_c:], n_seg)
+        relaxed += notes
+        max_excess = max(max_excess, excess)
     statuses = tuple(s.status for s in sols)
     iterations = sum(s.iterations for s in sols)
     residual = max(s.primal_residual for s in sols)
@@ -690,4 +723,197 @@ def smooth_with_params(
         slack_weight=params.slack_weight,
         eps_abs=params.qp_eps_abs,
         max_iter=params.qp_max_iter,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class HalfSpace:
+    """A hard position constraint ``normal . x(t_s) >= offset_m`` for :func:`smooth_joint`.
+
+    Attributes
+    ----------
+    t_s : float
+        Absolute time, s, within the knot times ``[t_0, t_N]`` (at ``t_0`` the position is
+        the vehicle's, so a half-space there is either already met or makes the QP infeasible).
+    normal : np.ndarray, shape (3,)
+        Unit normal, ENU (norm within 1e-6 of 1; not normalised silently, since that would
+        change what ``offset_m`` means).
+    offset_m : float
+        Signed distance of the plane from the ENU origin along ``normal``, m.
+    """
+
+    t_s: float
+    normal: np.ndarray
+    offset_m: float
+
+    def __post_init__(self) -> None:
+        n = np.array(self.normal, dtype=np.float64)
+        if n.shape != (3,) or not np.all(np.isfinite(n)):
+            raise InputError(f"half-space normal must be a finite (3,) vector, got shape {n.shape}")
+        if abs(float(np.linalg.norm(n)) - 1.0) > 1e-6:
+            raise InputError(f"half-space normal must be a unit vector, got norm {np.linalg.norm(n):.6g}")
+        if not (np.isfinite(self.t_s) and np.isfinite(self.offset_m)):
+            raise InputError(f"half-space t_s={self.t_s} / offset_m={self.offset_m} must be finite")
+        n.setflags(write=False)
+        object.__setattr__(self, "normal", n)
+        object.__setattr__(self, "t_s", float(self.t_s))
+        object.__setattr__(self, "offset_m", float(self.offset_m))
+
+    def margin_m(self, p_enu_m: np.ndarray) -> np.ndarray | float:
+        """``normal . p - offset_m`` (>= 0 inside): p (3,) -> float, (M, 3) -> (M,)."""
+        v = np.asarray(p_enu_m, dtype=np.float64) @ self.normal - self.offset_m
+        return float(v) if np.ndim(v) == 0 else v
+
+
+def smooth_joint(
+    times: np.ndarray,
+    waypoints: np.ndarray,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    a0: np.ndarray,
+    params: SmoothingParams,
+    *,
+    halfspaces: Sequence[HalfSpace] = (),
+    warm_start: PolyTrajectory | SmoothResult | None = None,
+) -> SmoothResult:
+    """:func:`smooth_with_params`' problem as one 3-axis QP, plus hard half-space constraints.
+
+    The variables are the three axes' coefficient (and slack) vectors of :func:`smooth`,
+    stacked x, y, z; cost, equalities and the (soft, by default) v/a/z limits are those
+    axes' blocks, unchanged, so without half-spaces the solution equals
+    :func:`smooth_with_params`' within the QP tolerance. Each :class:`HalfSpace` adds one row
+    ``sum_k normal_k x_k(t_s) >= offset_m`` that couples the axes.
+
+    **Half-spaces are hard.** They are collision constraints: a soft plane would let the
+    optimiser trade a few centimetres of clearance for less jerk, and then nothing could
+    certify the result; the caller (:func:`planner.safety.repair_trajectory`) re-checks the
+    curve and falls back when the planes cannot all be met. The v/a/z limits stay soft (as in
+    :func:`smooth`), so a feasible set of planes always gives a plan; a dodge that needs more
+    than the limits shows as ``"solved_relaxed"`` with ``limit_excess``. Conflicting planes
+    (or a plane at ``t_0`` that the start violates) give ``ok=False`` with ProxQP's status
+    (``"primal_infeasible"``, or ``"max_iter_reached"`` when its detection does not fire).
+
+    Parameters
+    ----------
+    times : np.ndarray, shape (N+1,)
+        Knot times, s, strictly increasing.
+    waypoints : np.ndarray, shape (N, 3)
+        Viewpoints for t_1..t_N, ENU m.
+    p0, v0, a0 : np.ndarray, shape (3,)
+        Vehicle state at t_0, ENU (m, m/s, m/s^2).
+    params : SmoothingParams
+        Every QP setting (as :func:`smooth_with_params`).
+    halfspaces : sequence of HalfSpace
+        Hard constraints; each ``t_s`` must lie in ``[t_0, t_N]`` (InputError otherwise).
+    warm_start : PolyTrajectory or SmoothResult, optional
+        Previous plan or the unconstrained solution (primal starting point).
+
+    Returns
+    -------
+    SmoothResult
+        ``axis_status`` repeats the joint status for x, y and z; ``detail`` names the
+        half-spaces violated by more than 1e-6 m (none when ok). Never raises for solver
+        failure; InputError for bad input.
+    """
+    order, S = params.order, params.samples_per_segment
+    t, w, state = _check_problem(times, waypoints, p0, v0, a0, params.rho)
+    hs = tuple(halfspaces)
+    for h in hs:
+        if not isinstance(h, HalfSpace):
+            raise InputError(f"halfspaces must be HalfSpace instances, got {type(h).__name__}")
+        if not t[0] <= h.t_s <= t[-1]:
+            raise InputError(f"half-space at t_s={h.t_s} lies outside the knot times [{t[0]}, {t[-1]}]")
+    n_seg = t.shape[0] - 1
+    K = order + 1
+    n_c = n_seg * K
+    st = _spline_structure(t, order, params.rho, params.continuity, S)
+    vm = _per_axis("v_max", params.v_max_m_s)
+    am = _per_axis("a_max", params.a_max_m_s2)
+    axis_bounds: list[tuple[float | None, ...]] = []
+    qps: list[QpProblem] = []
+    for k in range(3):
+        bounds = (
+            None if vm is None else float(vm[k]),
+            None if am is None else float(am[k]),
+            params.z_min_m if k == 2 else None,
+        )
+        axis_bounds.append(bounds)
+        sw = params.slack_weight if params.soft_limits else None
+        qps.append(_assemble(st, w[:, k], state[:, k], *bounds, slack_weight=sw))
+    offsets = np.cumsum([0] + [q.n for q in qps])
+    n = int(offsets[-1])
+
+    def block_diag(mats: list[np.ndarray]) -> np.ndarray:
+        out = np.zeros((sum(m.shape[0] for m in mats), n))
+        r = 0
+        for k, m in enumerate(mats):
+            out[r : r + m.shape[0], offsets[k] : offsets[k + 1]] = m
+            r += m.shape[0]
+        return out
+
+    H = block_diag([q.H for q in qps])
+    A = block_diag([q.A for q in qps])
+    C_hs = np.zeros((len(hs), n))
+    for j, h in enumerate(hs):
+        i = min(int(np.searchsorted(t, h.t_s, side="right")) - 1, n_seg - 1)
+        row = _deriv_row(order, 0, h.t_s - t[i])
+        for k in range(3):
+            C_hs[j, offsets[k] + i * K : offsets[k] + (i + 1) * K] = h.normal[k] * row
+    qp = QpProblem(
+        H=0.5 * (H + H.T),
+        g=np.concatenate([q.g for q in qps]),
+        A=A,
+        b=np.concatenate([q.b for q in qps]),
+        C=np.vstack([block_diag([q.C for q in qps]), C_hs]),
+        l=np.concatenate([q.l for q in qps] + [np.array([h.offset_m for h in hs])]),
+        u=np.concatenate([q.u for q in qps] + [np.full(len(hs), np.inf)]),
+    )
+    prev = warm_start.trajectory if isinstance(warm_start, SmoothResult) else warm_start
+    x0 = None
+    if prev is not None:
+        guess = _resample(prev, t, order)
+        x0 = np.concatenate(
+            [np.concatenate([guess[:, :, k].reshape(-1), np.zeros(qps[k].n - n_c)]) for k in range(3)]
+        )
+    sol = solve_qp(qp, x0=x0, eps_abs=params.qp_eps_abs, max_iter=params.qp_max_iter)
+    coeffs = np.stack([sol.x[offsets[k] : offsets[k] + n_c].reshape(n_seg, K) for k in range(3)], axis=-1)
+    relaxed: list[str] = []
+    max_excess = 0.0
+    for k in range(3):
+        notes, excess = _relaxed_notes(k, axis_bounds[k], sol.x[offsets[k] + n_c : offsets[k + 1]], n_seg)
+        relaxed += notes
+        max_excess = max(max_excess, excess)
+    statuses = (sol.status,) * 3
+    if not sol.ok:
+        return SmoothResult(
+            status=sol.status,
+            ok=False,
+            trajectory=None,
+            cost=float("nan"),
+            iterations=sol.iterations,
+            axis_status=statuses,
+            primal_residual=sol.primal_residual,
+            limit_excess=max_excess,
+            detail=f"joint QP with {len(hs)} half-space(s): {sol.status} (violation {sol.primal_residual:.3g})",
+        )
+    traj = PolyTrajectory(times=t, coefficients=coeffs)
+    residuals = traj.position(t[1:]) - w
+    cost = traj.jerk_integral() + params.rho * float(np.sum(residuals**2))
+    notes = list(relaxed)
+    if hs:
+        pos = traj.position(np.array([h.t_s for h in hs]))
+        margins = np.array([h.margin_m(p) for h, p in zip(hs, pos)])
+        bad = np.flatnonzero(margins < -1e-6)
+        if bad.size:
+            notes.append(f"{bad.size} half-space(s) violated by up to {-margins.min():.3g} m")
+    return SmoothResult(
+        status="solved_relaxed" if relaxed else "solved",
+        ok=True,
+        trajectory=traj,
+        cost=float(cost),
+        iterations=sol.iterations,
+        axis_status=statuses,
+        primal_residual=sol.primal_residual,
+        limit_excess=max_excess,
+        detail="; ".join(notes) if notes else "solved",
     )
