@@ -25,20 +25,37 @@ What it holds
   ``D - h - |u| <= d(q) <= D + h + |u| + 1 mm`` (O inside an obstacle cell lies within h of its
   centre). The lower bound is O(1) per point; the two bounds decide most queries;
 - the points sorted by column and height with a per-column index (point buckets), the
-  z-range of obstacle cells of every column and each column's filled runs, for the exact
-  answers near the boundary: a query enumerates only the columns within reach, skips a
-  column whose obstacle z-range is out of reach, and binary-searches its points by height.
+  z-range of obstacle cells of every column and of every block of 4 x 4 columns, and each
+  column's filled runs, for the exact answers near the boundary: a query visits only the
+  blocks and columns whose obstacle box is within reach and binary-searches their points by
+  height.
 
-Segments are *sphere traced*: where the lower bound at a point of the segment exceeds the
-threshold by ``lb - c`` the next ``lb - c`` metres are clear (d is 1-Lipschitz); elsewhere a
-piece of the segment is checked exactly (closed-form segment-point distance; segment-cube
-distance minimised exactly over the pieces where it is a quadratic). Every answer is exact up
-to float64 rounding of the distances (no sampling); the kernels are numba ``nogil`` so a
-planner thread does not hold the GIL.
+Segments are checked in two phases. A walk on the bounds (sphere tracing): where the lower
+bound at a point of the segment exceeds the threshold c, the next ``lb - c`` metres are clear
+(d is 1-Lipschitz); where an upper bound is below c the segment is rejected at once; the rest
+is marked uncertain, a voxel at a time. The merged uncertain stretches are then checked
+exactly (closed-form segment-point distance; segment-cube distance minimised exactly on the
+pieces where it is a quadratic). Every answer is exact up to float64 rounding of the
+distances (no sampling); the kernels are numba ``nogil`` so a planner thread does not hold
+the GIL.
 
-Measured (``sim.world.make_world(seed=0, points=...).background``, voxel 0.25 m, pad 3 m,
-clearance 1.0 m, 2 shared cores with other jobs running): see ``planner/README.md``,
-section "Clearance field", for build time, memory and per-replan costs.
+Measured (``sim.world.make_world(seed=0, points=...).background``, 233 x 225 x 52 cells at
+voxel 0.25 m, pad 3 m, clearance 1.0 m; 2 cores shared with other jobs, load ~2.3; min of
+7-15 runs; workload in ``planner/README.md``, section "Clearance field"):
+
+==========================================================  ===========  ===========
+                                                             200k points  1M points
+==========================================================  ===========  ===========
+build (numba cache warm)                                      0.12 s       0.48 s
+nbytes                                                        11.6 MB      30.8 MB
+32 x 4 viewpoints, points_clear                               0.03 ms      0.03 ms
+root -> 32 + 3 x 32 x 32 segments (median 6.4 m), all pairs   2.3 ms       3.3 ms
+same, between clear candidates only                           1.4 ms       2.1 ms
+same, clear candidates <= 5 m apart (443 pairs)               0.39 ms      0.60 ms
+400 trajectory samples, points_clear                          0.07 ms      0.07 ms
+400 trajectory samples, nearest_obstacle(r = 2.15 m)          0.57 ms      0.85 ms
+128 lines of sight, pairs_clear                               0.10 ms      0.12 ms
+==========================================================  ===========  ===========
 """
 
 from __future__ import annotations
