@@ -83,6 +83,8 @@ _EPS_M = 1e-7  # slack on the bounds against float rounding (metres); exact path
 _START_TOL_M = 1e-9  # skip_blocked_start: the start's own distance, minus rounding
 _MAX_PIECE = 8  # longest exactly checked piece of a segment, voxels
 _BLOCK = 4  # columns per side of the blocks whose obstacle z-range prunes whole blocks
+_MAX_COORD_M = 1e7  # |coordinate| and distance limit: keeps cell indices and walks well inside float64
+_MIN_CELLS = 64  # the padded grid has at least 2 cells per axis (one spare)
 
 
 @dataclass(frozen=True, slots=True)
@@ -260,7 +262,7 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
         Margin of the grid around the points' bounding box, metres (>= 0). Beyond the grid
         the lower bound is the distance to O's bounding box; answers stay exact everywhere.
     max_cells : int
-        Most cells of the dense grid. If the padded box needs more at ``voxel_m``, the voxel
+        Most cells of the dense grid (>= 64). If the padded box needs more at ``voxel_m``, the voxel
         grows until it fits (``field.voxel_m`` reports it); the filled cells are then those
         of the coarser grid (module docstring).
 
@@ -272,22 +274,24 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
     Raises
     ------
     InputError
-        Bad shape, NaN/inf points, non-positive or non-finite sizes.
+        Bad shape or dtype, NaN/inf points, points beyond 1e7 m, sizes out of range.
     """
     pts = np.asarray(xyz_enu_m)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"clearance field points have shape {pts.shape}; expected (P, 3) ENU metres")
-    if not (isinstance(voxel_m, (int, float)) and math.isfinite(voxel_m) and voxel_m > 0):
+    if not (isinstance(voxel_m, (int, float)) and 0 < voxel_m <= _MAX_COORD_M):
         raise InputError(f"voxel_m = {voxel_m!r}; expected a positive distance in metres")
-    if not (isinstance(pad_m, (int, float)) and math.isfinite(pad_m) and pad_m >= 0):
+    if not (isinstance(pad_m, (int, float)) and 0 <= pad_m <= _MAX_COORD_M):
         raise InputError(f"pad_m = {pad_m!r}; expected a non-negative distance in metres")
-    if not (isinstance(max_cells, (int, np.integer)) and max_cells >= 1):
-        raise InputError(f"max_cells = {max_cells!r}; expected a positive integer")
+    if not (isinstance(max_cells, (int, np.integer)) and max_cells >= _MIN_CELLS):
+        raise InputError(f"max_cells = {max_cells!r}; expected an integer >= {_MIN_CELLS}")
     if not np.issubdtype(pts.dtype, np.number):
         raise InputError(f"clearance field points have dtype {pts.dtype}; expected floats")
     pts = pts.astype(np.float64)  # exact for float32 input; one compiled variant per kernel
     if not np.all(np.isfinite(pts)):
         raise InputError("clearance field points contain NaN or inf")
+    if pts.size and float(np.max(np.abs(pts))) > _MAX_COORD_M:
+        raise InputError(f"clearance field points lie beyond {_MAX_COORD_M:g} m from the map origin")
     if len(pts) == 0:
         return _empty_field(float(voxel_m))
     lo_m, hi_m = pts.min(axis=0), pts.max(axis=0)
@@ -885,18 +889,24 @@ def _pairs_kernel(a, b, c, origin, s, shape, edt, points, col_start, col_zlo, co
 
 
 def _check_points(pts: np.ndarray, name: str) -> np.ndarray:
-    p = np.asarray(pts, dtype=np.float64)
+    try:
+        p = np.asarray(pts, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} are not numeric (M, 3) ENU metres: {exc}") from exc
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"{name} has shape {p.shape}; expected (M, 3) ENU metres")
     if not np.all(np.isfinite(p)):
         raise InputError(f"{name} contain NaN or inf")
+    if p.size and float(np.max(np.abs(p))) > _MAX_COORD_M:
+        raise InputError(f"{name} lie beyond {_MAX_COORD_M:g} m from the map origin")
     return np.ascontiguousarray(p)
 
 
 def _check_distance(value: float, name: str) -> float:
-    if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value)
-            and value >= 0):
-        raise InputError(f"{name} = {value!r}; expected a finite distance >= 0 in metres")
+    if not (isinstance(value, (int, float, np.floating, np.integer))
+            and not isinstance(value, bool) and math.isfinite(value)
+            and 0 <= value <= _MAX_COORD_M):
+        raise InputError(f"{name} = {value!r}; expected a distance in [0, {_MAX_COORD_M:g}] metres")
     return float(value)
 
 

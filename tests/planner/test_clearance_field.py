@@ -185,7 +185,8 @@ def test_bad_map_raises(bad):
 
 
 @pytest.mark.parametrize("kwargs", [{"voxel_m": 0.0}, {"voxel_m": -1.0}, {"voxel_m": math.nan},
-                                    {"pad_m": -0.1}, {"max_cells": 0}])
+                                    {"pad_m": -0.1}, {"max_cells": 0}, {"max_cells": 63},
+                                    {"pad_m": math.inf}])
 def test_bad_sizes_raise(kwargs):
     with pytest.raises(InputError):
         build_clearance_field(np.zeros((3, 3)), **kwargs)
@@ -213,6 +214,14 @@ def test_nan_queries_raise(world):
         points_clear(field, ok, -1.0)
     with pytest.raises(InputError, match="clearance_m"):
         points_clear(field, ok, math.inf)
+    with pytest.raises(InputError, match="radius_m"):
+        nearest_obstacle(field, ok, math.nan)
+    with pytest.raises(InputError, match="beyond"):
+        pairs_clear(field, ok, np.array([[1e300, 0.0, 0.0]]), 1.0)
+    with pytest.raises(InputError, match="not numeric"):
+        points_clear(field, [["a", "b", "c"]], 1.0)
+    with pytest.raises(InputError, match="beyond"):
+        build_clearance_field(np.array([[0.0, 0.0, 0.0], [2e7, 0.0, 0.0]]))
 
 
 # ---------------------------------------------------------------------------------------------
