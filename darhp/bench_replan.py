@@ -11,7 +11,10 @@ The process pins itself to one core (``os.sched_setaffinity``) and sets
 ``--warmup`` replans (numba JIT compile, caches) are reported separately and excluded from
 the statistics; before any timing, a small map is prepared and planned once so that numba
 compiles or loads its cache (``jit_warmup_ms``). Map preparation (``set_map``) is timed
-separately too.
+separately too, and so is building the map's clearance field alone (``clearance_field``:
+build time and memory); ``stages_ms.clearance_checks`` is the cost of every clearance query
+of a replan (candidates, DAG steps, the trajectory, line of sight), ``stages_ms.repair`` the
+re-solves of trajectories that needed a repair, ``safety_status`` how the plans stood.
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ from typing import Any
 
 from darhp.benchutil import pin_one_core
 
-STAGES = ("render_score", "dag", "qp", "yaw", "predict", "total")
+STAGES = ("render_score", "dag", "qp", "safety", "yaw", "predict", "total", "clearance_checks", "repair")
 ACTOR_SPEED_M_S = 1.3
 TARGET_TOTAL_MS = 20.0  # issue 2: a whole replan <= 20 ms median at 200k points on one core
+TARGET_SAFETY_MS = 3.0  # issue 7: the clearance checks of a replan <= 3 ms at 200k points
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -160,6 +164,16 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
     planner.set_map(background)
     map_ms = planner.map_prepare_ms
     planner.set_actor_cloud(actor)
+    field_info: dict[str, Any] | None = None
+    if config.clearance_m > 0:
+        from planner.clearance import build_clearance_field
+
+        t_f = time.perf_counter()
+        field = build_clearance_field(background.xyz, voxel_m=config.clearance_voxel_m)
+        field_info = {"build_ms": round(1e3 * (time.perf_counter() - t_f), 3),
+                      "nbytes": int(field.nbytes), "mbytes": round(field.nbytes / 2**20, 2),
+                      "voxel_m": float(field.voxel_m), "shape": [int(x) for x in field.shape]}
+    safety: dict[str, int] = {}
 
     warm: list[float] = []
     samples: dict[str, list[float]] = {s: [] for s in STAGES}
@@ -203,10 +217,14 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
         views.append(int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.scores)))
         src = res.plan.initial_state_source
         sources[src] = sources.get(src, 0) + 1
+        st = str(res.plan.safety)
+        safety[st] = safety.get(st, 0) + 1
     return {
         "background_points": n_points,
         "actor_points": args.actor_points,
         "map_prepare_ms": round(map_ms, 3),
+        "clearance_field": field_info,
+        "safety_status": safety,
         "warmup_replans_ms": warm,
         "timed_replans": len(samples["total"]),
         "failed_replans": len(failures),
@@ -280,6 +298,8 @@ def main(args: argparse.Namespace) -> int:
         "jit_warmup_ms": jit_ms,
         "runs": runs,
         "target_total_median_ms_at_200k": TARGET_TOTAL_MS,
+        "target_clearance_checks_median_ms_at_200k": TARGET_SAFETY_MS,
+        "clearance_m": config.clearance_m,
         "paper_ms": {"detectability": 220.0, "graph_search": 1.0, "qp": 3.0,
                      "cpu": "i7-6700K @ 4 GHz, 200k points, 32 views"},
         "stage_timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",

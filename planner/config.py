@@ -84,6 +84,7 @@ from .detectability import DetectabilityParams  # noqa: E402
 from .errors import InputError  # noqa: E402
 from .prediction import PredictionParams  # noqa: E402
 from .render import RenderParams  # noqa: E402
+from .safety import SafetyParams  # noqa: E402
 from .smoothing import SmoothingParams  # noqa: E402
 from .viewsphere import ViewSphereParams  # noqa: E402
 from .yaw import YawParams  # noqa: E402
@@ -116,13 +117,20 @@ class PlannerConfig:
     tracking_tolerance_m : the vehicle is "tracking the plan" within this distance of the
         plan's position at now; then the next plan starts from the plan's state, else from
         the vehicle's.
-    clearance_m : obstacle clearance, metres: candidate viewpoints closer than this to a map
-        point, and DAG edges whose straight step passes closer (sampled every
-        ``occupancy_voxel_m / 2``), are removed before the search (``planner.occupancy``;
-        conservative: a voxel grid may also reject points up to ~2 voxel diagonals farther).
-        0 disables the check. Without a map there is nothing to check. 1.0 m keeps viewpoints
-        at ``view_sphere.min_altitude_m`` (1.5 m) clear of flat ground at z = 0.
-    occupancy_voxel_m : cell edge of the occupancy grid, metres.
+    clearance_m : obstacle clearance, metres, against the map's clearance field
+        (``planner.clearance``: exact distance to the map's points and the filled inside of
+        its columns): candidate viewpoints closer than this, and DAG edges whose straight step
+        passes closer, are removed before the search; the smoothed trajectory is checked and
+        repaired to keep it (``planner.safety``). 0 disables every check. Without a map there
+        is nothing to check. 1.0 m keeps viewpoints at ``view_sphere.min_altitude_m`` (1.5 m)
+        clear of flat ground at z = 0.
+    clearance_voxel_m : cell edge of the clearance field's grid, metres. Speed and memory
+        only: the answers are exact at any voxel (the field grows it by itself for maps whose
+        padded bounds would need more than 16 million cells).
+    line_of_sight_radius_m : the line from a chosen viewpoint to the predicted actor centre
+        counts as blocked when it passes closer than this to the map (about the spacing of a
+        surface's points, so that a ray cannot slip between the points of a wall).
+    safety : the trajectory check and repair (``planner.safety.SafetyParams``).
     score_all_viewpoints : also render and score the candidates the DAG cannot reach within
         r_max (they cannot be chosen; for logging and plots only, costs render time).
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
@@ -137,13 +145,15 @@ class PlannerConfig:
     max_plan_age_fraction: float = 0.5
     tracking_tolerance_m: float = 1.0
     clearance_m: float = 1.0
-    occupancy_voxel_m: float = 0.5
+    clearance_voxel_m: float = 0.25
+    line_of_sight_radius_m: float = 0.2
     score_all_viewpoints: bool = False
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
     detectability: DetectabilityParams = field(default_factory=DetectabilityParams)
     view_sphere: ViewSphereParams = field(default_factory=ViewSphereParams)
     smoothing: SmoothingParams = field(default_factory=SmoothingParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
     yaw: YawParams = field(default_factory=YawParams)
 
     def __post_init__(self) -> None:
@@ -152,7 +162,8 @@ class PlannerConfig:
             "r_max_m": self.r_max_m,
             "replan_error_threshold_m": self.replan_error_threshold_m,
             "max_plan_age_fraction": self.max_plan_age_fraction,
-            "occupancy_voxel_m": self.occupancy_voxel_m,
+            "clearance_voxel_m": self.clearance_voxel_m,
+            "line_of_sight_radius_m": self.line_of_sight_radius_m,
         }
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):

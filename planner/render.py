@@ -37,7 +37,6 @@ from . import _render_kernels as _k
 from .camera import CameraPose, PinholeCamera
 from .cloud import RgbCloud
 from .errors import InputError
-from .occupancy import OccupancyGrid, prepare_occupancy
 
 LABEL_EMPTY = 0
 LABEL_BACKGROUND = 1
@@ -152,9 +151,6 @@ class PreparedBackground:
     level_voxel_m : (L,) float64 voxel edge of each level.
     params : the ``RenderParams`` used.
     n_input_points : size of the cloud it was built from.
-    occupancy : blocked cells for the planner's obstacle clearance
-        (``planner.occupancy``), built from the full-resolution cloud when
-        ``prepare_background`` got ``clearance_m > 0``, else None.
     """
 
     xyz: np.ndarray
@@ -167,7 +163,6 @@ class PreparedBackground:
     level_voxel_m: np.ndarray
     params: RenderParams
     n_input_points: int
-    occupancy: OccupancyGrid | None = None
 
     @property
     def n_blocks(self) -> int:
@@ -249,23 +244,19 @@ def voxel_downsample(cloud: RgbCloud, voxel_m: float) -> RgbCloud:
     return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
 
 
-def prepare_background(cloud: RgbCloud, params: RenderParams, *, clearance_m: float = 0.0,
-                       occupancy_voxel_m: float = 0.5) -> PreparedBackground:
+def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackground:
     """Build the LOD pyramid, splat radii and block index of a map cloud (once per map).
 
     Parameters
     ----------
     cloud : the map P_b, ENU metres.
     params : renderer settings.
-    clearance_m : when > 0, also build ``occupancy`` (``planner.occupancy.prepare_occupancy``
-        of every point of ``cloud``, this clearance, ``occupancy_voxel_m`` cells) for the
-        planner's obstacle check (``PlannerConfig.clearance_m``); 0 builds none.
-    occupancy_voxel_m : cell edge of that grid, metres.
+
+    The planner's obstacle clearance is not built here: ``planner.rhp.prepare_map`` builds
+    the map's ``planner.clearance.ClearanceField`` next to this.
     """
     if not isinstance(cloud, RgbCloud):
         raise InputError(f"background must be an RgbCloud, got {type(cloud).__name__}")
-    if not (math.isfinite(clearance_m) and clearance_m >= 0):
-        raise InputError(f"clearance_m = {clearance_m}; expected >= 0 metres")
     levels: list[RgbCloud] = []
     voxels: list[float] = []
     cur = cloud
@@ -326,8 +317,7 @@ def prepare_background(cloud: RgbCloud, params: RenderParams, *, clearance_m: fl
         a.flags.writeable = False
     lvox = np.array(voxels, dtype=np.float64)
     lvox.flags.writeable = False
-    occ = prepare_occupancy(cloud.xyz, clearance_m, occupancy_voxel_m) if clearance_m > 0 else None
-    return PreparedBackground(xyz, rgb, rad, offsets, box_min, box_max, pad, lvox, params, len(cloud), occ)
+    return PreparedBackground(xyz, rgb, rad, offsets, box_min, box_max, pad, lvox, params, len(cloud))
 
 
 def prepare_actor(cloud: RgbCloud, params: RenderParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -31,22 +31,36 @@ says which.
 
 Failures never raise: the DAG having no path within r_max is retried with r_max times
 ``r_max_relax_factor``; if that fails too, the previous plan is kept while it still covers
-now, else (no plan, or an expired one) a catch-up search runs with r_max large enough that
-every edge exists. A smoothing QP that fails keeps the previous plan. ``StepResult.error``
-describes any failure. Exceptions are raised only for bad inputs (wrong types, NaN).
+now (and, with a map, still keeps the clearance on the current map), else a catch-up search
+runs with r_max large enough that every edge exists. ``StepResult.error`` describes any
+failure and ``StepResult.infeasible`` names the constraint that made it (see
+``Infeasibility``). Exceptions are raised only for bad inputs (wrong types, NaN).
 
-Obstacle clearance (``PlannerConfig.clearance_m``, 0 disables; needs a map): candidate
-viewpoints closer than the clearance to a map point (``planner.occupancy.points_clear``)
-lose every incoming edge, and edges whose straight step passes an obstacle
-(``segments_clear``, sampled every half voxel) are removed from the DAG, the root's edges
-included (a root already too close to the map may leave that margin but not re-enter it).
-Blocked candidates are not rendered. The fallbacks above search the same masked graph; when
-even the catch-up search finds no obstacle-free sequence the plan *holds*: every
-viewpoint is the root, so the QP brakes to a hover there (``Plan.indices`` are -1, the
-reason and ``counters["clearance_hold"]`` say so). The smoothed trajectory is not itself
-checked against the map (it can cut a corner between two clear steps);
-``Plan.trajectory_blocked_samples`` counts its samples (at the yaw samples' times) that lie
-in blocked cells.
+Collision and occlusion safety (``PlannerConfig.clearance_m``, 0 disables; needs a map). The
+map's ``planner.clearance.ClearanceField`` (exact distance to the map's points and the filled
+inside of its columns, built once per map by ``prepare_map``, in the caller's worker) is used
+four times per replan:
+
+- candidate viewpoints closer than the clearance are dropped before scoring (they are never
+  rendered and lose every incoming edge; candidates below ``min_altitude_m`` are not even
+  generated);
+- DAG edges whose straight step comes closer than the clearance are masked out
+  (``planner.dag.shortest_path(edge_mask=...)``), the root's edges included (a root already
+  inside the margin may leave it, never get closer);
+- the smoothed spline is checked densely with a certified bound between samples
+  (``planner.safety.check_trajectory``); where it cuts a corner it is repaired by separating
+  half-spaces and re-solved (``planner.safety.repair_trajectory``);
+- the line of sight from every chosen viewpoint to the predicted actor centre is checked
+  (``Plan.line_of_sight``); hidden views already cost the maximum through the render
+  (``planner.detectability``: fewer than ``min_actor_px`` visible actor pixels score 0).
+
+When the search, the QP or the repair cannot give a safe plan, the fallback chain is: the
+previous plan, if it covers now and keeps the clearance on the current map; else a *hold*
+plan that brakes to a hover at the root (``Plan.safety == "hold"``, indices -1), itself
+checked and repaired; else no plan at all: ``StepResult.hold`` tells the caller to hold with
+its own means (the service commands a hold), and the planner drops its plan. No returned
+plan's trajectory violates the clearance against the map it was made from (``Plan.safety``
+and ``Plan.min_clearance_m`` say how it stands).
 
 Without a map (or without an actor cloud) lambda is 0: a plain chase along the view
 spheres, and the reason says so. Timings (ms) per stage come from the injected ``timer``
@@ -62,22 +76,41 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .clearance import (
+    ClearanceField,
+    build_clearance_field,
+    nearest_obstacle,
+    pairs_clear,
+    points_clear,
+    segments_clear,
+)
 from .cloud import RgbCloud
 from .config import PlannerConfig
 from .dag import DagResult, shortest_path
-from .detectability import PreparedActor, detectability_cost, score_viewpoints
+from .detectability import PreparedActor, detectability_cost, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import StampedPose, VehicleState
-from .occupancy import OccupancyGrid, points_clear, prepare_occupancy, segments_clear
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
 from .render import PreparedBackground, prepare_actor, prepare_background
-from .smoothing import PolyTrajectory, smooth_with_params
+from .safety import (
+    NearestFn,
+    RepairResult,
+    TrajectoryCheck,
+    check_trajectory,
+    nearest_radius_m,
+    repair_trajectory,
+)
+from .smoothing import PolyTrajectory, SmoothResult, smooth_with_params
 from .viewsphere import view_sphere
 from .yaw import YawTrajectory, yaw_profile
 
-__all__ = ["Plan", "RecedingHorizonPlanner", "Setpoint", "StepResult"]
+__all__ = ["CONSTRAINTS", "Infeasibility", "Plan", "PreparedMap", "RecedingHorizonPlanner", "Setpoint", "StepResult",
+           "prepare_map"]
 
 CATCH_UP_MARGIN_M = 1e-6
+NEAREST_REACH_M = 1.0  # nearest-obstacle queries look this far beyond clearance + repair margin
+# what can make a replan infeasible (``Infeasibility.constraint``)
+CONSTRAINTS = ("altitude", "clearance_viewpoints", "clearance_steps", "r_max", "qp", "trajectory_clearance")
 
 
 def _zero_timer() -> float:
@@ -130,16 +163,31 @@ class Plan:
     blocked_viewpoints : candidates removed for being too close to the map (clearance).
     blocked_steps : edges within the r_max used that were removed because their straight
         step passes too close to the map (edges into blocked candidates not counted).
-    trajectory_blocked_samples : samples of the smoothed trajectory (at the yaw profile's
-        times) lying in blocked cells of the occupancy grid (the QP is not obstacle aware).
+    visible_fractions : N arrays (M_i,): the share of the actor's pixels a candidate's render
+        shows after occlusion by the map (``planner.detectability.ViewScores``); NaN where
+        not rendered or the actor is out of frame.
+    line_of_sight : per step, whether the straight line from the chosen viewpoint (the root
+        for a hold plan) to the predicted actor centre keeps ``line_of_sight_radius_m`` from
+        the map; all True without a map.
+    safety : how the trajectory stands against the map: ``"unchecked"`` (no map or clearance
+        0), ``"clear"`` (the smoothed spline kept the clearance), ``"repaired"`` (it did after
+        ``repair_iterations`` re-solves with separating half-spaces), ``"hold"`` (a braking
+        hold at the root, checked like the others; see ``reason``).
+    min_clearance_m : a certified lower bound of the distance from the trajectory to the map
+        over [t0, t_N] (``TrajectoryCheck.lower_bound_m``, capped at the radius the check
+        looks within, a little over clearance + 1 m); inf when unchecked.
+    repair_iterations : re-solves the repair needed (0 if none).
     prediction : the fitted actor motion the plan was made for (velocity, observations used,
         outliers, duplicate and out-of-order stamps, staleness).
     timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``
         (prediction, view spheres, initial state), ``render_score`` (rendering and scoring the
-        reachable candidates), ``dag`` (obstacle clearance checks, reachability and search,
-        with its fallbacks), ``qp``, ``yaw``, ``total`` (the sum of those five), and
-        ``clearance``: the part of ``dag`` spent on the occupancy checks of the candidates,
-        the steps and the trajectory (not added again to ``total``).
+        reachable candidates), ``dag`` (the clearance checks of candidates and steps,
+        reachability and search, with its fallbacks), ``qp`` (the smoothing QP, and a hold
+        plan's), ``safety`` (the trajectory's clearance check, its repair, line of sight),
+        ``yaw``, ``total`` (wall time of the whole replan, about the sum of those six); and,
+        not added again to ``total``: ``clearance_checks`` (every clearance query: candidates,
+        steps, trajectory, line of sight; the issue's "safety checks") and ``repair`` (the
+        repair's re-solves, 0 when the first curve was clear).
     """
 
     t0_s: float
@@ -162,7 +210,11 @@ class Plan:
     timings_ms: Mapping[str, float] = field(default_factory=dict)
     blocked_viewpoints: int = 0
     blocked_steps: int = 0
-    trajectory_blocked_samples: int = 0
+    visible_fractions: tuple[np.ndarray, ...] = ()
+    line_of_sight: tuple[bool, ...] = ()
+    safety: str = "unchecked"
+    min_clearance_m: float = math.inf
+    repair_iterations: int = 0
 
     @property
     def t_end_s(self) -> float:
@@ -201,6 +253,10 @@ class StepResult:
     reason : why it replanned, or why not.
     error : a failure description (no observations, no feasible path, QP failure), else None.
     accumulated_error_m : the accumulated prediction error before this step's decision.
+    hold : True when the planner has no safe plan to offer at all (not even a braking hold
+        that keeps the clearance): ``plan`` is None and the caller must hold by its own means.
+    infeasible : what stopped the planner from making the plan it wanted (also set when it
+        fell back to the previous plan or a hold plan), else None.
     """
 
     replanned: bool
@@ -208,6 +264,44 @@ class StepResult:
     reason: str
     error: str | None = None
     accumulated_error_m: float = 0.0
+    hold: bool = False
+    infeasible: Infeasibility | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Infeasibility:
+    """Why a replan could not give the plan it searched for.
+
+    Attributes
+    ----------
+    constraint : one of ``CONSTRAINTS``: ``"altitude"`` (a step has no candidate above
+        ``min_altitude_m``), ``"clearance_viewpoints"`` (every candidate of a step is within
+        ``clearance_m`` of the map), ``"clearance_steps"`` (candidates are clear and within
+        r_max, but every straight step to them passes the map too closely),
+        ``"r_max"`` (no clear candidate within reach), ``"qp"`` (the smoothing QP failed),
+        ``"trajectory_clearance"`` (the smoothed trajectory could not be repaired to keep the
+        clearance).
+    step : the 1-based prediction step concerned, or None.
+    detail : a human-readable explanation with the numbers.
+    """
+
+    constraint: str
+    step: int | None
+    detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class PreparedMap:
+    """A map made ready for the planner by ``prepare_map``.
+
+    Attributes
+    ----------
+    background : the renderer's LODs and block index (``planner.render``).
+    clearance : the map's clearance field, or None when ``clearance_m`` is 0.
+    """
+
+    background: PreparedBackground
+    clearance: ClearanceField | None
 
 
 @dataclass(slots=True)
@@ -243,18 +337,19 @@ def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
     return out
 
 
-def _edge_masks(occ: OccupancyGrid, root: np.ndarray, layers: Sequence[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, layers: Sequence[np.ndarray],
+                ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(edge masks (n_{i-1}, n_i) bool as ``shortest_path`` takes them, node masks (n_i,)
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes
-    (the root always: a blocked root may leave its margin, ``skip_blocked_start``)."""
-    node_ok = [points_clear(occ, layer) for layer in layers]
+    (the root always: a root inside the margin may leave it, ``skip_blocked_start``)."""
+    node_ok = [points_clear(field, layer, clearance_m) for layer in layers]
     masks: list[np.ndarray] = []
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
     for i, layer in enumerate(layers):
         m = np.zeros((len(prev), len(layer)), bool)
         if prev_ok.any() and node_ok[i].any():
-            m[np.ix_(prev_ok, node_ok[i])] = segments_clear(occ, prev[prev_ok], layer[node_ok[i]],
+            m[np.ix_(prev_ok, node_ok[i])] = segments_clear(field, prev[prev_ok], layer[node_ok[i]], clearance_m,
                                                            skip_blocked_start=(i == 0))
         masks.append(m)
         prev, prev_ok = layer, node_ok[i]
@@ -276,12 +371,55 @@ def _count_blocked_steps(root: np.ndarray, layers: Sequence[np.ndarray], masks: 
     return n
 
 
-def prepare_map(cloud: RgbCloud, config: PlannerConfig) -> PreparedBackground:
-    """Prepare a map (ENU) for ``config``: render LODs, block index and, with
-    ``config.clearance_m > 0``, the occupancy grid. Seconds at 10^5..10^6 points, so a
-    real-time caller runs it in a worker and hands the result to ``set_prepared_map``."""
-    return prepare_background(cloud, config.render, clearance_m=config.clearance_m,
-                              occupancy_voxel_m=config.occupancy_voxel_m)
+def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[np.ndarray] | None,
+              masks: Sequence[np.ndarray] | None, r_m: float, clearance_m: float) -> Infeasibility:
+    """Which constraint first leaves a step without a reachable candidate (walking the layers
+    from the root as the DAG search does, with steps <= ``r_m``)."""
+    n = len(layers)
+    r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    rows = np.zeros(1, np.int64)
+    for i, layer in enumerate(layers):
+        step = i + 1
+        if len(layer) == 0:
+            return Infeasibility("altitude", step, f"step {step} of {n} has no candidate viewpoint above "
+                                 "min_altitude_m")
+        ok = node_ok[i] if node_ok is not None else np.ones(len(layer), bool)
+        if not ok.any():
+            return Infeasibility("clearance_viewpoints", step,
+                                 f"all {len(layer)} candidates of step {step} of {n} are within "
+                                 f"clearance {clearance_m:g} m of the map")
+        d = prev[:, None, :] - layer[None, :, :]
+        d2 = np.einsum("ijk,ijk->ij", d, d)
+        within = (d2 <= r2) & ok[None, :]
+        if not within.any():
+            near = float(np.sqrt(d2[:, ok].min()))
+            return Infeasibility("r_max", step, f"the nearest clear candidate of step {step} of {n} is "
+                                 f"{near:.2f} m from a reachable viewpoint of step {i}, more than r_max "
+                                 f"{r_m:.3g} m")
+        allowed = within & (masks[i][rows] if masks is not None else True)
+        if not allowed.any():
+            return Infeasibility("clearance_steps", step,
+                                 f"every straight step within r_max {r_m:.3g} m into step {step} of {n} "
+                                 f"({int(within.sum())} of them) passes within clearance {clearance_m:g} m "
+                                 "of the map")
+        reach = np.any(allowed, axis=0)
+        rows = np.flatnonzero(reach)
+        prev = layer[reach]
+    return Infeasibility("r_max", None, "no path (diagnosis found every step reachable)")
+
+
+def prepare_map(cloud: RgbCloud, config: PlannerConfig) -> PreparedMap:
+    """Prepare a map (ENU) for ``config``: the renderer's LODs and block index and, with
+    ``config.clearance_m > 0``, the clearance field of every point. Seconds at 10^5..10^6
+    points, so a real-time caller runs it in a worker and hands the result to
+    ``set_prepared_map`` (the planner keeps the old map until then)."""
+    if not isinstance(cloud, RgbCloud):
+        raise InputError(f"map must be an RgbCloud, got {type(cloud).__name__}")
+    background = prepare_background(cloud, config.render)
+    field = (build_clearance_field(cloud.xyz, voxel_m=config.clearance_voxel_m)
+             if config.clearance_m > 0 else None)
+    return PreparedMap(background, field)
 
 
 class RecedingHorizonPlanner:
@@ -303,7 +441,8 @@ class RecedingHorizonPlanner:
         self._timer: Callable[[], float] = timer if timer is not None else _zero_timer
         self._camera = config.render.camera()
         self._background: PreparedBackground | None = None
-        self._occupancy: OccupancyGrid | None = None
+        self._field: ClearanceField | None = None
+        self._clear_m = 0.0  # the clearance enforced on the current field (config + any pad)
         self._actor: PreparedActor | None = None
         self._plan: Plan | None = None
         self._acc = AccumulatedError()
@@ -321,14 +460,19 @@ class RecedingHorizonPlanner:
             "stale_history": 0,
             "clearance_blocked_viewpoints": 0,
             "clearance_blocked_steps": 0,
-            "clearance_hold": 0,
-            "trajectory_blocked_plans": 0,
+            "trajectory_repaired": 0,
+            "trajectory_unrepairable": 0,
+            "previous_plan_unsafe": 0,
+            "hold_plans": 0,
+            "no_safe_plan": 0,
+            "line_of_sight_blocked": 0,
         }
 
     # ----------------------------------------------------------------- inputs
     @property
     def plan(self) -> Plan | None:
-        """The current plan (None before the first successful replan)."""
+        """The current plan (None before the first successful replan, or after the planner
+        found no safe plan at all)."""
         return self._plan
 
     @property
@@ -336,9 +480,14 @@ class RecedingHorizonPlanner:
         return self._background is not None
 
     @property
-    def occupancy(self) -> OccupancyGrid | None:
-        """The obstacle grid of the current map (None without a map or with clearance 0)."""
-        return self._occupancy
+    def clearance_field(self) -> ClearanceField | None:
+        """The clearance field of the current map (None without a map or with clearance 0)."""
+        return self._field
+
+    @property
+    def clearance_m(self) -> float:
+        """The clearance enforced against ``clearance_field`` (0 when none)."""
+        return self._clear_m if self._field is not None else 0.0
 
     @property
     def accumulated_error_m(self) -> float:
@@ -347,46 +496,48 @@ class RecedingHorizonPlanner:
     def set_map(self, cloud: RgbCloud | None) -> None:
         """Use a new background map (ENU) from the next replan, or none (plain chase).
 
-        The map is prepared (``planner.render.prepare_background``) here, in the caller;
-        ``map_prepare_ms`` holds the time it took on the planner's timer. That takes seconds
-        for 10^5..10^6 points: a real-time caller prepares in a worker and hands the result
-        to ``set_prepared_map``.
+        The map is prepared (``prepare_map``) here, in the caller; ``map_prepare_ms`` holds
+        the time it took on the planner's timer. That takes seconds for 10^5..10^6 points: a
+        real-time caller prepares in a worker and hands the result to ``set_prepared_map``.
         """
         if cloud is None:
             self._background = None
-            self._occupancy = None
+            self._field = None
             self._pending["map cleared"] = None
             return
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"map must be an RgbCloud or None, got {type(cloud).__name__}")
         t0 = self._timer()
-        self._background = prepare_map(cloud, self.config)
-        self._occupancy = self._background.occupancy
+        prepared = prepare_map(cloud, self.config)
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
-        self._pending["new map"] = None
+        self.set_prepared_map(prepared)
 
-    def set_prepared_map(self, background: PreparedBackground) -> None:
-        """Use a map already prepared by ``prepare_background`` (e.g. in a worker thread:
-        preparing 200k points takes seconds, too long for a control loop).
+    def set_prepared_map(self, prepared: PreparedMap | PreparedBackground) -> None:
+        """Use a map already prepared by ``prepare_map`` (e.g. in a worker thread: preparing
+        200k points takes seconds, too long for a control loop).
 
-        With ``clearance_m > 0`` the map's ``occupancy`` is used when it was built with this
-        config's clearance and voxel (``prepare_background(..., clearance_m=...)``);
-        otherwise it is built here, in the caller, from the finest LOD level (points within
-        ``sqrt(3) * base_voxel_m`` of the original ones, so the clearance is widened by that
-        much to stay conservative): ~0.2 s for 200k points.
+        A bare ``PreparedBackground`` (``planner.render.prepare_background``) is accepted too:
+        with ``clearance_m > 0`` its field is then built here, in the caller, from the finest
+        LOD level (its points are within ``sqrt(3)/2 * base_voxel_m`` of original ones, so
+        the clearance enforced is widened by that much), ~0.1-0.3 s at 200k points.
         """
-        if not isinstance(background, PreparedBackground):
-            raise TypeError(f"expected a PreparedBackground, got {type(background).__name__}")
         cfg = self.config
-        occ = background.occupancy
-        if cfg.clearance_m <= 0:
-            occ = None
-        elif occ is None or occ.clearance_m != cfg.clearance_m or occ.voxel_m != cfg.occupancy_voxel_m:
-            lv0 = background.xyz[background.offsets[0, 0]:background.offsets[0, -1]]
-            pad = math.sqrt(3.0) * float(background.level_voxel_m[0])
-            occ = prepare_occupancy(lv0, cfg.clearance_m + pad, cfg.occupancy_voxel_m)
+        if isinstance(prepared, PreparedMap):
+            background, field, clear = prepared.background, prepared.clearance, cfg.clearance_m
+            if cfg.clearance_m > 0 and field is None:
+                raise InputError("the map was prepared without a clearance field but clearance_m is "
+                                 f"{cfg.clearance_m:g} m; prepare it with this planner's config")
+        elif isinstance(prepared, PreparedBackground):
+            background = prepared
+            pad = 0.5 * math.sqrt(3.0) * float(prepared.level_voxel_m[0])
+            lv0 = prepared.xyz[prepared.offsets[0, 0]:prepared.offsets[0, -1]]
+            field = build_clearance_field(lv0, voxel_m=cfg.clearance_voxel_m) if cfg.clearance_m > 0 else None
+            clear = cfg.clearance_m + pad
+        else:
+            raise TypeError(f"expected a PreparedMap or PreparedBackground, got {type(prepared).__name__}")
         self._background = background
-        self._occupancy = occ
+        self._field = field if cfg.clearance_m > 0 else None
+        self._clear_m = clear
         self._pending["new map"] = None
 
     def set_actor_cloud(self, cloud: RgbCloud) -> None:
@@ -470,19 +621,18 @@ class RecedingHorizonPlanner:
         p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
         return np.asarray(p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64)
 
+    # ---------------------------------------------------------------- search
     def _search(self, root: np.ndarray, layers: list[np.ndarray], costs_for: Callable[[float], list[np.ndarray]],
-                lam: float, now: float, masks: list[np.ndarray] | None = None,
-                ) -> tuple[DagResult | None, float, list[str], str | None]:
-        """DAG search with the fallbacks; (result or None, r_max used, notes, error).
+                lam: float, now: float, masks: list[np.ndarray] | None, node_ok: list[np.ndarray] | None,
+                ) -> tuple[DagResult | None, float, list[str], Infeasibility | None]:
+        """DAG search with the fallbacks; (result or None, r_max used, notes, why not).
         ``costs_for(r)`` gives the node costs valid for every node reachable within r;
-        ``masks`` are the clearance edge masks (None: no obstacle check)."""
+        ``masks`` are the clearance edge masks (None: no obstacle check). None with a reason
+        means: keep the previous plan if it is still safe, else hold."""
         cfg = self.config
         notes: list[str] = []
-        empty = [i + 1 for i, layer in enumerate(layers) if len(layer) == 0]
-        if empty:
-            return None, cfg.r_max_m, notes, (
-                f"no candidate viewpoints at step(s) {empty} (all below min_altitude_m?); "
-                "keeping the previous plan")
+        if any(len(layer) == 0 for layer in layers):
+            return None, cfg.r_max_m, notes, _diagnose(root, layers, node_ok, masks, cfg.r_max_m, self._clear_m)
         try:
             res = shortest_path(root, layers, costs_for(cfg.r_max_m), cfg.r_max_m, lam, masks)
             return res, cfg.r_max_m, notes, None
@@ -494,13 +644,10 @@ class RecedingHorizonPlanner:
             self.counters["dag_relaxed"] += 1
             notes.append(f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m")
             return res, r_relaxed, notes, None
-        except NoFeasiblePath as exc:
-            second = str(exc)
-        if self._plan is not None and self._plan.covers(now):
-            self.counters["dag_failed_kept_plan"] += 1
-            return None, r_relaxed, notes, (
-                f"no feasible viewpoint path within r_max {cfg.r_max_m:g} m nor {r_relaxed:g} m "
-                f"({second}); keeping the previous plan")
+        except NoFeasiblePath:
+            pass
+        if self._previous_if_safe(now) is not None:
+            return None, r_relaxed, notes, _diagnose(root, layers, node_ok, masks, r_relaxed, self._clear_m)
         # catch-up: no usable plan; allow every edge so the drone heads for the actor
         pts = [root[None, :], *layers]
         r_catch = max(
@@ -510,28 +657,76 @@ class RecedingHorizonPlanner:
         r_catch = max(r_catch, r_relaxed)
         try:
             res = shortest_path(root, layers, costs_for(r_catch), r_catch, lam, masks)
-        except NoFeasiblePath as exc:
-            if masks is None:
-                raise  # cannot happen: every edge exists
-            # nothing obstacle-free at all: hold (brake to a hover at the root)
-            self.counters["clearance_hold"] += 1
-            n = len(layers)
-            hold = np.repeat(np.asarray(root, dtype=np.float64)[None, :], n, axis=0)
-            hold.setflags(write=False)
-            notes.append(f"no obstacle-free viewpoint path even with r_max {r_catch:.3g} m ({exc}); "
-                         "holding position")
-            return DagResult((-1,) * n, 0.0, hold, (0,) * n), r_catch, notes, None
+        except NoFeasiblePath:
+            # nothing obstacle-free at any reach (without masks every edge exists)
+            return None, r_catch, notes, _diagnose(root, layers, node_ok, masks, r_catch, self._clear_m)
         self.counters["dag_catch_up"] += 1
-        notes.append(f"catch-up: viewpoints out of reach within {r_relaxed:g} m ({second}); "
-                     f"searched with r_max {r_catch:.3g} m")
+        notes.append(f"catch-up: viewpoints out of reach within {r_relaxed:g} m; searched with r_max {r_catch:.3g} m")
         return res, r_catch, notes, None
 
+    # ---------------------------------------------------------------- safety
+    def _nearest(self) -> NearestFn | None:
+        field = self._field
+        if field is None or self._background is None:
+            return None
+        reach = max(nearest_radius_m(self._clear_m, self.config.safety),
+                    self._clear_m + self.config.safety.repair_margin_m + NEAREST_REACH_M)
+
+        def nearest(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return nearest_obstacle(field, pts, reach)
+
+        return nearest
+
+    def _check(self, traj: PolyTrajectory, t0: float, t1: float, nearest: NearestFn) -> TrajectoryCheck:
+        return check_trajectory(traj, t0, t1, nearest, self._clear_m, self.config.safety)
+
+    def _previous_if_safe(self, now: float) -> Plan | None:
+        """The previous plan if it covers ``now`` and, from now on, keeps the clearance on the
+        *current* map (a new map may have put an obstacle on it)."""
+        prev = self._plan
+        if prev is None or not prev.covers(now):
+            return None
+        nearest = self._nearest()
+        if nearest is None:
+            return prev
+        if self._check(prev.trajectory, now, prev.t_end_s, nearest).ok:
+            return prev
+        self.counters["previous_plan_unsafe"] += 1
+        return None
+
+    def _make_safe(self, ctx: _Ctx, waypoints: np.ndarray, reference: np.ndarray, res: SmoothResult,
+                   ) -> tuple[str, SmoothResult, TrajectoryCheck | None, int, TrajectoryCheck | None]:
+        """(status, result, check, repair iterations, failed check): status "unchecked"
+        without a field, "clear", "repaired", or "" when the trajectory could not be made to
+        keep the clearance (then ``failed check`` says where)."""
+        nearest = self._nearest()
+        assert res.trajectory is not None
+        if nearest is None:
+            return "unchecked", res, None, 0, None
+        tm = self._timer
+        t_a = tm()
+        t0, t1 = float(ctx.times[0]), float(ctx.times[-1])
+        chk = self._check(res.trajectory, t0, t1, nearest)
+        t_b = tm()
+        ctx.check_s += t_b - t_a
+        if chk.ok:
+            self._lap(ctx, "safety")
+            return "clear", res, chk, 0, None
+        rep: RepairResult = repair_trajectory(ctx.times, waypoints, reference, ctx.x0.p, ctx.x0.v, ctx.x0.a,
+                                              self.config.smoothing, self.config.safety, nearest, self._clear_m, res)
+        ctx.repair_s += self._lap(ctx, "safety") - t_b
+        if rep.ok and rep.result is not None and rep.result.trajectory is not None:
+            self.counters["trajectory_repaired"] += 1
+            return "repaired", rep.result, rep.check, int(rep.iterations), None
+        self.counters["trajectory_unrepairable"] += 1
+        return "", res, None, int(rep.iterations), rep.check
+
+    # ----------------------------------------------------------------- replan
     def _replan(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState,
                 reason: str, acc: float) -> StepResult:
         cfg = self.config
         tm = self._timer
         t_start = tm()
-        timings: dict[str, float] = {}
 
         # 1-2. window and prediction
         times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
@@ -560,20 +755,22 @@ class RecedingHorizonPlanner:
         elif lam == 0.0:
             reason += "; lambda_detect = 0: plain chase"
         x0 = self._initial_state(now, vehicle)
+        ctx = _Ctx(now=now, acc=acc, reason=reason, times=times, fit=fit, centres=centres, layers=layers,
+                   lam=lam, x0=x0, t_start=t_start,
+                   scores=[np.full(len(layer), np.nan) for layer in layers],
+                   visible=[np.full(len(layer), np.nan) for layer in layers])
         t_pred = tm()
-        timings["predict"] = 1e3 * (t_pred - t_start)
+        ctx.timings["predict"] = 1e3 * (t_pred - t_start)
+        ctx.mark = t_pred
 
         # obstacle clearance: blocked candidates and steps leave the DAG
-        occ = self._occupancy if self._background is not None else None
+        field = self._field if self._background is not None else None
         masks: list[np.ndarray] | None = None
-        node_ok: list[np.ndarray] = []
-        n_blocked_vp = 0
-        if occ is not None:
-            masks, node_ok = _edge_masks(occ, x0.p, layers)
-            n_blocked_vp = int(sum(int((~ok).sum()) for ok in node_ok))
-        t_clear = tm()
-        clearance_s = t_clear - t_pred
-        scores = [np.full(len(layer), np.nan) for layer in layers]
+        node_ok: list[np.ndarray] | None = None
+        if field is not None:
+            masks, node_ok = _edge_masks(field, self._clear_m, x0.p, layers)
+            ctx.blocked_vp = int(sum(int((~ok).sum()) for ok in node_ok))
+        ctx.check_s = tm() - t_pred
         score_s = [0.0]
 
         def costs_for(r_m: float) -> list[np.ndarray]:
@@ -582,99 +779,189 @@ class RecedingHorizonPlanner:
             t_a = tm()
             want = ([np.ones(len(layer), bool) for layer in layers] if cfg.score_all_viewpoints
                     else _reachable(x0.p, layers, r_m, masks))
-            if masks is not None:  # blocked candidates can never be chosen: not rendered
+            if node_ok is not None:  # blocked candidates can never be chosen: not rendered
                 want = [w & ok for w, ok in zip(want, node_ok)]
-            todo = [w & np.isnan(sc) for w, sc in zip(want, scores)]
+            todo = [w & np.isnan(sc) for w, sc in zip(want, ctx.scores)]
             if any(t.any() for t in todo):
                 assert self._background is not None and self._actor is not None
-                raw = score_viewpoints(self._camera, self._background, self._actor, actor_poses,
-                                       [layer[t] for layer, t in zip(layers, todo)], cfg.detectability,
-                                       target_height_m=cfg.view_sphere.target_height_m)
-                for sc, t, r in zip(scores, todo, raw):
-                    sc[t] = np.asarray(r, dtype=np.float64)
+                raw = score_viewpoints_detail(self._camera, self._background, self._actor, actor_poses,
+                                              [layer[t] for layer, t in zip(layers, todo)], cfg.detectability,
+                                              target_height_m=cfg.view_sphere.target_height_m)
+                for sc, vis, t, r in zip(ctx.scores, ctx.visible, todo, raw):
+                    sc[t] = np.asarray(r.scores, dtype=np.float64)
+                    vis[t] = np.asarray(r.visible_fraction, dtype=np.float64)
             score_s[0] += tm() - t_a
             # an unscored node (unreachable within r_m) gets the cost of a view without the actor
             return [np.asarray(detectability_cost(np.nan_to_num(sc, nan=0.0)), dtype=np.float64).reshape(-1)
-                    for sc in scores]
+                    for sc in ctx.scores]
 
         # 4-5. detectability of the reachable candidates and the DAG from the initial state
-        dag, r_used, notes, err = self._search(x0.p, layers, costs_for, lam, now, masks)
+        dag, r_used, notes, why = self._search(x0.p, layers, costs_for, lam, now, masks, node_ok)
         t_dag = tm()
-        timings["render_score"] = 1e3 * score_s[0]
-        timings["dag"] = 1e3 * (t_dag - t_pred) - timings["render_score"]  # clearance included
-        n_blocked_steps = 0
-        if masks is not None:
-            self.counters["clearance_blocked_viewpoints"] += n_blocked_vp
-            n_blocked_steps = _count_blocked_steps(x0.p, layers, masks, node_ok, r_used)
-            self.counters["clearance_blocked_steps"] += n_blocked_steps
-            if n_blocked_vp or n_blocked_steps:
-                reason += (f"; clearance {cfg.clearance_m:g} m: {n_blocked_vp} candidate(s) and "
-                           f"{n_blocked_steps} step(s) blocked")
-        if dag is None:
-            return StepResult(False, self._plan, reason, err, acc)
+        ctx.timings["render_score"] = 1e3 * score_s[0]
+        ctx.timings["dag"] = 1e3 * (t_dag - t_pred) - ctx.timings["render_score"]  # node/edge checks included
+        ctx.mark = t_dag
+        ctx.r_used = r_used
+        if masks is not None and node_ok is not None:
+            self.counters["clearance_blocked_viewpoints"] += ctx.blocked_vp
+            ctx.blocked_steps = _count_blocked_steps(x0.p, layers, masks, node_ok, r_used)
+            self.counters["clearance_blocked_steps"] += ctx.blocked_steps
+            if ctx.blocked_vp or ctx.blocked_steps:
+                ctx.reason += (f"; clearance {cfg.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
+                               f"{ctx.blocked_steps} step(s) blocked")
         if notes:
-            reason += "; " + "; ".join(notes)
+            ctx.reason += "; " + "; ".join(notes)
+        if dag is None:
+            assert why is not None
+            if why.constraint not in ("clearance_viewpoints", "clearance_steps"):
+                self.counters["dag_failed_kept_plan"] += 1
+            return self._fallback(ctx, why)
 
-        # 6. smoothing QP
+        # 6. smoothing QP, then the clearance of the curve itself
         warm = self._plan.trajectory if self._plan is not None else None
         res = smooth_with_params(times, dag.points, x0.p, x0.v, x0.a, cfg.smoothing, warm_start=warm)
-        t_qp = tm()
-        timings["qp"] = 1e3 * (t_qp - t_dag)
+        self._lap(ctx, "qp")
         if not res.ok or res.trajectory is None:
             self.counters["qp_failed_kept_plan"] += 1
-            return StepResult(False, self._plan, reason,
-                              f"smoothing QP failed ({res.detail}); keeping the previous plan", acc)
-        traj = res.trajectory
+            return self._fallback(ctx, Infeasibility("qp", None, f"smoothing QP failed ({res.detail})"))
         if res.status != "solved":
             self.counters["qp_limits_relaxed"] += 1
-            reason += f"; QP {res.status}: {res.detail}"
+            ctx.reason += f"; QP {res.status}: {res.detail}"
+        reference = np.vstack([x0.p[None, :], dag.points])
+        status, res, chk, iters, failed = self._make_safe(ctx, np.asarray(dag.points), reference, res)
+        if not status:
+            where = "" if failed is None or failed.first_violation_t_s is None else (
+                f" at t0 + {failed.first_violation_t_s - now:.2f} s")
+            dist = "" if failed is None else f" (closest {failed.min_distance_m:.2f} m)"
+            why = Infeasibility("trajectory_clearance", None,
+                                f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
+                                f"{where}{dist} and {iters} repair re-solve(s) did not fix it")
+            return self._fallback(ctx, why)
+        if status == "repaired":
+            ctx.reason += f"; trajectory repaired to keep clearance {self._clear_m:g} m ({iters} re-solve(s))"
+        return self._finish(ctx, dag, res, status, chk, iters, None)
 
+    def _lap(self, ctx: _Ctx, stage: str) -> float:
+        """Add the time since the last lap to ``stage``; the laps partition the replan."""
+        t = self._timer()
+        ctx.timings[stage] = ctx.timings.get(stage, 0.0) + 1e3 * (t - ctx.mark)
+        ctx.mark = t
+        return t
+
+    def _fallback(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
+        """No safe plan from the search: keep the previous plan if it is still safe, else a
+        braking hold at the root (checked and repaired like any plan), else none at all."""
+        prev = self._previous_if_safe(ctx.now)
+        if prev is not None:
+            return StepResult(False, prev, ctx.reason, f"{why.detail}; keeping the previous plan", ctx.acc,
+                              infeasible=why)
+        n = len(ctx.layers)
+        hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
+        res = smooth_with_params(ctx.times, hold_pts, ctx.x0.p, ctx.x0.v, ctx.x0.a, self.config.smoothing)
+        self._lap(ctx, "qp")
+        if res.ok and res.trajectory is not None:
+            reference = np.vstack([ctx.x0.p[None, :], hold_pts])
+            status, res, chk, iters, _ = self._make_safe(ctx, hold_pts, reference, res)
+            if status:
+                self.counters["hold_plans"] += 1
+                ctx.reason += f"; {why.detail}; holding at the root"
+                hold_pts.setflags(write=False)
+                dag = DagResult((-1,) * n, 0.0, hold_pts, (0,) * n)
+                return self._finish(ctx, dag, res, "hold", chk, iters, why)
+        self.counters["no_safe_plan"] += 1
+        self._plan = None
+        return StepResult(False, None, ctx.reason,
+                          f"{why.detail}; no safe plan (not even a braking hold keeps the clearance): hold",
+                          ctx.acc, hold=True, infeasible=why)
+
+    def _finish(self, ctx: _Ctx, dag: DagResult, res: SmoothResult, safety: str, chk: TrajectoryCheck | None,
+                iters: int, why: Infeasibility | None) -> StepResult:
+        """Yaw, line of sight, the Plan; the planner's state moves on to it."""
+        cfg = self.config
+        traj = res.trajectory
+        assert traj is not None
         # 7. yaw pointing at the predicted actor centre
+        times = ctx.times
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
         ty = np.linspace(times[0], times[-1], n_yaw)
         traj_p = np.asarray(traj.position(ty))
-        yaw = yaw_profile(ty, traj_p, self._actor_centres(fit, ty), x0.yaw,
+        yaw = yaw_profile(ty, traj_p, self._actor_centres(ctx.fit, ty), ctx.x0.yaw,
                           cfg.yaw.yaw_rate_max_rad_s, min_range_m=cfg.yaw.min_horizontal_range_m)
-        t_yaw = tm()
-        timings["yaw"] = 1e3 * (t_yaw - t_qp)
-        n_traj_blocked = 0
-        if occ is not None:
-            n_traj_blocked = int(np.count_nonzero(~points_clear(occ, traj_p[1:])))  # t_0 is the root
-            if n_traj_blocked:
-                self.counters["trajectory_blocked_plans"] += 1
-                reason += f"; {n_traj_blocked} trajectory sample(s) within the clearance margin"
-        t_end = tm()
-        timings["dag"] += 1e3 * (t_end - t_yaw)
-        timings["clearance"] = 1e3 * (clearance_s + t_end - t_yaw)  # part of "dag", not added to total
-        timings["total"] = 1e3 * (t_end - t_start)
+        t_yaw = self._lap(ctx, "yaw")
+        viewpoints = np.asarray(dag.points, dtype=np.float64)
+        los = np.ones(len(viewpoints), bool)
+        if self._field is not None and self._background is not None:
+            los = pairs_clear(self._field, viewpoints, ctx.centres, cfg.line_of_sight_radius_m)
+            if not los.all():
+                self.counters["line_of_sight_blocked"] += 1
+                steps = [i + 1 for i in np.flatnonzero(~los)]
+                ctx.reason += f"; line of sight to the actor blocked by the map at step(s) {steps}"
+        t_end = self._lap(ctx, "safety")
+        ctx.check_s += t_end - t_yaw
+        tl = ctx.timings
+        tl.setdefault("qp", 0.0)
+        tl["clearance_checks"] = 1e3 * ctx.check_s  # viewpoints, steps, trajectory, line of sight
+        tl["repair"] = 1e3 * ctx.repair_s
+        tl["total"] = 1e3 * (t_end - ctx.t_start)
 
-        for arr in (times, centres, x0.p, *layers, *scores):
+        for arr in (times, ctx.centres, ctx.x0.p, *ctx.layers, *ctx.scores, *ctx.visible):
             arr.setflags(write=False)  # a Plan is shared with other threads: never mutated
+        los.setflags(write=False)
         plan = Plan(
-            t0_s=now,
+            t0_s=ctx.now,
             trajectory=traj,
             yaw=yaw,
             times_s=times,
-            viewpoints_enu_m=np.asarray(dag.points, dtype=np.float64),
-            actor_p_enu_m=centres,
-            candidates_enu_m=tuple(layers),
-            scores=tuple(scores),
+            viewpoints_enu_m=viewpoints,
+            actor_p_enu_m=ctx.centres,
+            candidates_enu_m=tuple(ctx.layers),
+            scores=tuple(ctx.scores),
             indices=dag.indices,
-            lambda_detect=lam,
-            r_max_m=r_used,
+            lambda_detect=ctx.lam,
+            r_max_m=ctx.r_used,
             dag_cost=dag.cost,
-            root_enu_m=np.asarray(x0.p, dtype=np.float64),
-            initial_state_source=x0.source,
+            root_enu_m=np.asarray(ctx.x0.p, dtype=np.float64),
+            initial_state_source=ctx.x0.source,
             qp_status=res.status,
-            reason=reason,
-            prediction=fit,
-            timings_ms=timings,
-            blocked_viewpoints=n_blocked_vp,
-            blocked_steps=n_blocked_steps,
-            trajectory_blocked_samples=n_traj_blocked,
+            reason=ctx.reason,
+            prediction=ctx.fit,
+            timings_ms=tl,
+            blocked_viewpoints=ctx.blocked_vp,
+            blocked_steps=ctx.blocked_steps,
+            visible_fractions=tuple(ctx.visible),
+            line_of_sight=tuple(bool(x) for x in los),
+            safety=safety,
+            min_clearance_m=(math.inf if chk is None or not math.isfinite(chk.lower_bound_m)
+                             else float(chk.lower_bound_m)),
+            repair_iterations=int(iters),
         )
         self._plan = plan
-        self._acc.reset(fit)
+        self._acc.reset(ctx.fit)
         self._pending.clear()
         self.counters["replans"] += 1
-        return StepResult(True, plan, reason, None, acc)
+        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why)
+
+
+@dataclass(slots=True)
+class _Ctx:
+    """What one replan has worked out so far (shared by the plan and its fallbacks)."""
+
+    now: float
+    acc: float
+    reason: str
+    times: np.ndarray
+    fit: MotionFit
+    centres: np.ndarray
+    layers: list[np.ndarray]
+    lam: float
+    x0: _State
+    t_start: float
+    scores: list[np.ndarray]
+    visible: list[np.ndarray]
+    r_used: float = 0.0
+    blocked_vp: int = 0
+    blocked_steps: int = 0
+    mark: float = 0.0  # end of the last timed lap
+    check_s: float = 0.0
+    repair_s: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)

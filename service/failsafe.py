@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -81,6 +82,21 @@ def hold_point(p_vehicle_enu_m: np.ndarray, p_actor_enu_m: np.ndarray | None, ho
     direction = d / r if r > 1e-6 else np.array([1.0, 0.0])
     p[:2] = a[:2] + direction * hold_distance_m
     return p
+
+
+def clear_hold_point(here_enu_m: np.ndarray, target_enu_m: np.ndarray, field: Any, clearance_m: float) -> tuple[np.ndarray, bool]:
+    """``target_enu_m`` if the straight move there from ``here_enu_m`` keeps ``clearance_m``
+    from the map (``planner.clearance.pairs_clear``; a start already inside the margin may
+    leave it), else ``here_enu_m``; and whether the target was kept. No field (no map, or
+    clearance 0): the target as is."""
+    here = np.asarray(here_enu_m, dtype=np.float64).reshape(3)
+    target = np.asarray(target_enu_m, dtype=np.float64).reshape(3)
+    if field is None or clearance_m <= 0 or np.allclose(here, target):
+        return target, True
+    from planner.clearance import segments_clear
+
+    ok = bool(segments_clear(field, here[None, :], target[None, :], clearance_m, skip_blocked_start=True)[0, 0])
+    return (target, True) if ok else (here.copy(), False)
 
 
 def yaw_towards(p_from_enu_m: np.ndarray, p_to_enu_m: np.ndarray | None, fallback_yaw_rad: float) -> float:

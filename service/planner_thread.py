@@ -41,6 +41,10 @@ class PlannerStats:
     steps: int = 0
     replans: int = 0
     failures: int = 0  # steps that returned an error (no feasible path, QP failure, ...)
+    holds: int = 0  # steps where the planner had no safe plan at all: the plan was dropped (hold)
+    infeasible: dict[str, int] = field(default_factory=dict)  # constraint -> steps it stopped a plan
+    last_infeasible: str | None = None
+    last_safety: str | None = None  # Plan.safety of the latest plan ("clear", "repaired", "hold", ...)
     exceptions: int = 0  # steps that raised
     waiting: int = 0  # iterations skipped for lack of inputs
     last_error: str | None = None
@@ -57,6 +61,10 @@ class PlannerStats:
             "steps": self.steps,
             "replans": self.replans,
             "failures": self.failures,
+            "holds": self.holds,
+            "infeasible": dict(self.infeasible),
+            "last_infeasible": self.last_infeasible,
+            "last_safety": self.last_safety,
             "exceptions": self.exceptions,
             "last_error": self.last_error,
             "last_reason": self.last_reason,
@@ -230,6 +238,16 @@ class PlannerThread:
         st = self.stats
         st.steps += 1
         st.last_reason = str(result.reason)
+        why = getattr(result, "infeasible", None)
+        if why is not None:
+            st.infeasible[why.constraint] = st.infeasible.get(why.constraint, 0) + 1
+            st.last_infeasible = f"{why.constraint}: {why.detail}"
+        if getattr(result, "hold", False):
+            # no safe plan at all: drop the one being flown, the supervisor holds (NO_PLAN)
+            st.holds += 1
+            if self.plan is not None:
+                log.warning("planner has no safe plan (%s): dropping the current plan, holding", result.error)
+            self.plan = None
         if result.error is not None:
             st.failures += 1
             st.last_error = str(result.error)
@@ -250,6 +268,10 @@ class PlannerThread:
                 else:
                     log.info("planning with detectability (lambda = %s)", lam)
             st.lambda_used = lam
+            st.last_safety = str(getattr(plan, "safety", "")) or None
+            if why is not None and time.monotonic() - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S:
+                self._last_failure_log_s = time.monotonic()
+                log.warning("planner fell back to a %s plan: %s", st.last_safety, st.last_infeasible)
             self.plan = plan
             log.debug("replanned (%s) in %.1f ms: %s", result.reason, step_ms, st.last_timings_ms)
             if self.on_plan is not None:

@@ -36,7 +36,7 @@ from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
 from .errors import ServiceError, VehicleError, VehicleTimeout
-from .failsafe import ChaseSituation, chase_mode, hold_point
+from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
 from .planner_thread import PlannerThread
 from .sdnotify import SdNotifier
@@ -165,7 +165,7 @@ class FlightService:
             planner_cfg = cfg.planner
 
             def prepare_map(cloud: Any) -> Any:
-                # the worker builds the occupancy grid too, off the planner thread
+                # the worker builds the clearance field too, off the planner thread
                 return prepare_planner_map(cloud, planner_cfg)
 
         self.planner_thread = PlannerThread(
@@ -492,6 +492,12 @@ class FlightService:
                 p = hold_point(here, actor, self.cfg.safety.hold_distance_m)
                 if self.command_fence is not None:
                     p, _ = self.command_fence.clip(p)
+                planner = self.planner_thread.planner
+                p, kept = clear_hold_point(here, p, getattr(planner, "clearance_field", None),
+                                           float(getattr(planner, "clearance_m", 0.0)))
+                if not kept:
+                    log.warning("target lost: backing off to the hold distance would pass the map "
+                                "closer than the clearance; holding here")
                 self.streamer.set_command(HoldCommand(p, self._yaw(), actor))
             else:  # NO_PLAN: hold here, facing the actor as it is observed
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))

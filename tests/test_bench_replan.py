@@ -24,6 +24,14 @@ def test_bench_replan_prints_stage_statistics(capsys):
         s = run["stages_ms"][stage]
         assert 0.0 < s["median"] <= s["p95"] <= s["max"]
     assert run["map_prepare_ms"] > 0
+    # issue 7: the clearance checks of each replan and the field's build are measured
+    assert out["clearance_m"] == 1.0 and out["target_clearance_checks_median_ms_at_200k"] == 3.0
+    field = run["clearance_field"]
+    assert field["build_ms"] > 0 and field["nbytes"] > 0 and len(field["shape"]) == 3
+    s = run["stages_ms"]["clearance_checks"]
+    assert 0.0 < s["median"] <= s["max"]
+    assert sum(run["safety_status"].values()) == run["timed_replans"]
+    assert set(run["safety_status"]) <= {"clear", "repaired", "hold"}
 
 
 def test_bench_scene_has_the_requested_size_and_colours():

@@ -45,7 +45,8 @@ def test_every_float_threshold_name_carries_a_unit():
     units = ("_s", "_m", "_m_s", "_m_s2", "_deg", "_deg_s", "_px", "_fraction", "_factor")
     unitless_ok = {"lambda_detect", "epsilon", "w_max", "rho", "splat_scale", "lod_factor",
                    "outlier_mad_factor", "qp_eps_abs", "samples_per_s", "variance_floor",
-                   "slack_weight"}  # weights and solver tolerances are dimensionless here
+                   "slack_weight",  # weights and solver tolerances are dimensionless here
+                   "max_limit_excess"}  # compared with speed (m/s) and acceleration (m/s^2) excesses alike
     top = PlannerConfig()
     for block in [top, *(getattr(top, f.name) for f in dataclasses.fields(top)
                          if dataclasses.is_dataclass(getattr(top, f.name)))]:

@@ -196,7 +196,7 @@ def test_injected_timer_measures_every_stage_and_default_timer_reads_zero():
     rhp = RecedingHorizonPlanner(PlannerConfig(), timer=lambda: 0.001 * next(ticks))
     plan = rhp.step(history(0.0), 0.0, START).plan
     assert plan is not None
-    stages = ("predict", "render_score", "dag", "qp", "yaw")
+    stages = ("predict", "render_score", "dag", "qp", "safety", "yaw")  # the laps partition the replan
     assert all(plan.timings_ms[s] > 0 for s in stages if s != "render_score")
     assert plan.timings_ms["render_score"] == 0.0  # no map: nothing rendered
     assert plan.timings_ms["total"] == pytest.approx(sum(plan.timings_ms[s] for s in stages))
@@ -238,7 +238,8 @@ def test_unreachable_viewpoints_keep_the_previous_plan():
     jumped = history(1.0)[:-3] + history(1.0, p0=(40.0, 0.0, 0.0))[-3:]
     res = rhp.step(jumped, 1.0, on_plan(first, 1.0))
     assert not res.replanned and res.plan is first
-    assert res.error is not None and "no feasible viewpoint path" in res.error
+    assert res.infeasible is not None and res.infeasible.constraint == "r_max" and res.infeasible.step == 1
+    assert res.error is not None and "more than r_max 7.5 m" in res.error
     assert "keeping the previous plan" in res.error
     assert rhp.counters["dag_failed_kept_plan"] == 1
     # the trigger is kept: the next step tries again
@@ -279,12 +280,23 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
     assert res.replanned and res.plan is not None and res.plan.t0_s == 2.6
 
 
-def test_solver_that_does_not_converge_gives_no_plan_and_says_so():
-    # one ProxQP iteration cannot reach 1e-7: a real, unmodified solver failure
+def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
+    # one ProxQP iteration cannot reach 1e-7 for the chase: a real, unmodified solver
+    # failure; braking to a hover where the vehicle is (here: at rest) still solves
     rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1)))
     res = rhp.step(history(0.0), 0.0, START)
-    assert not res.replanned and res.plan is None
-    assert res.error is not None and "smoothing QP failed" in res.error
+    assert res.infeasible is not None and res.infeasible.constraint == "qp"
+    assert "smoothing QP failed" in res.infeasible.detail and "holding at the root" in res.reason
+    assert res.plan is not None and res.plan.safety == "hold" and res.plan.indices == (-1,) * 4
+    np.testing.assert_allclose(res.plan.trajectory.position(res.plan.times_s), np.tile(START.p_enu_m, (5, 1)),
+                               atol=1e-3)
+    # a moving start cannot be braked in one iteration either: no plan at all, hold
+    moving = vehicle_at([5.0, 0.0, 3.0], v=(2.0, -1.0, 0.5))
+    res = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1))).step(history(0.0), 0.0, moving)
+    if res.plan is None:
+        assert res.hold and res.error is not None and "no safe plan" in res.error
+    else:
+        assert res.plan.safety == "hold"
 
 
 # -------------------------------------------------------- detectability (rendered scene)

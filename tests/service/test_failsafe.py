@@ -53,3 +53,21 @@ def test_yaw_towards() -> None:
     assert yaw_towards(np.zeros(3), np.array([-1.0, 0.0, 0.0]), 0.3) == pytest.approx(math.pi)
     assert yaw_towards(np.zeros(3), np.array([0.1, 0.0, 0.0]), 0.3) == 0.3  # too close: keep yaw
     assert yaw_towards(np.zeros(3), None, -1.0) == -1.0
+
+
+def test_the_target_lost_back_off_does_not_cross_the_map() -> None:
+    from planner.clearance import build_clearance_field
+    from service.failsafe import clear_hold_point
+
+    # a wall 2 m east of the vehicle; backing off east (away from the actor) would cross it
+    yy, zz = np.meshgrid(np.arange(-5, 5, 0.1), np.arange(0, 6, 0.1))
+    wall = np.column_stack([np.full(yy.size, 2.0), yy.ravel(), zz.ravel()])
+    field = build_clearance_field(wall)
+    here = np.array([0.0, 0.0, 3.0])
+    target = np.array([4.0, 0.0, 3.0])
+    p, kept = clear_hold_point(here, target, field, 1.0)
+    assert not kept and np.array_equal(p, here)
+    p, kept = clear_hold_point(here, np.array([-3.0, 0.0, 3.0]), field, 1.0)  # away from the wall
+    assert kept and np.array_equal(p, [-3.0, 0.0, 3.0])
+    p, kept = clear_hold_point(here, target, None, 1.0)  # no map: nothing to check
+    assert kept and np.array_equal(p, target)

@@ -41,11 +41,20 @@ def test_input_clock_follows_a_restarted_source() -> None:
 
 
 @dataclass
+class _Why:
+    constraint: str
+    step: int | None
+    detail: str
+
+
+@dataclass
 class _Result:
     replanned: bool
     plan: object
     reason: str
     error: str | None = None
+    hold: bool = False
+    infeasible: _Why | None = None
 
 
 @dataclass
@@ -78,6 +87,9 @@ class _Planner:
             raise RuntimeError("boom")
         if self.mode == "fail":
             return _Result(False, None, "no path", "no feasible path")
+        if self.mode == "hold":
+            return _Result(False, None, "unsafe", "no safe plan: hold", hold=True,
+                           infeasible=_Why("trajectory_clearance", None, "clips the house"))
         return _Result(True, _Plan(now_s, 20.0 if self.prepared or self.maps else 0.0), "test")
 
 
@@ -194,5 +206,24 @@ def test_a_new_map_is_prepared_in_a_worker_and_handed_over() -> None:
         assert pt.stats.map_version == 3
         assert planner.maps == []  # set_map (in this thread) was never used
         assert _wait(lambda: pt.stats.lambda_used == 20.0)
+    finally:
+        pt.stop()
+
+
+def test_no_safe_plan_drops_the_plan_so_the_supervisor_holds() -> None:
+    planner, store = _Planner(), _Store()
+    store.add_pose(5.0)
+    pt = _thread(planner, store)
+    pt.start()
+    try:
+        assert _wait(lambda: pt.plan is not None)
+        planner.mode = "hold"  # the planner has nothing safe, not even a braking hold
+        assert _wait(lambda: pt.plan is None and pt.stats.holds >= 2)
+        assert pt.stats.infeasible.get("trajectory_clearance", 0) >= 2
+        assert pt.stats.last_infeasible == "trajectory_clearance: clips the house"
+        summary = pt.stats.summary()
+        assert summary["holds"] >= 2 and summary["infeasible"]["trajectory_clearance"] >= 2
+        planner.mode = "ok"
+        assert _wait(lambda: pt.plan is not None)  # flying again once a safe plan comes
     finally:
         pt.stop()
