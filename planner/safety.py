@@ -87,6 +87,10 @@ class SafetyParams:
     repair_margin_m : float
         Extra distance beyond the threshold that each half-space asks for, so that the
         re-solved curve clears by more than the check's between-sample slack.
+    tight_margin_m : float
+        The margin of a second try in the same round when the planes at ``repair_margin_m``
+        are out of reach or need more than the limit budget (a vehicle braking hard towards
+        a wall: the last centimetres of margin decide). Not used if >= repair_margin_m.
     halfspaces_per_run : int
         Half-spaces spread over each contiguous run of violating samples per repair, plus
         one at the run's closest sample.
@@ -106,6 +110,7 @@ class SafetyParams:
     max_samples: int = 2000
     max_repairs: int = 4
     repair_margin_m: float = 0.15
+    tight_margin_m: float = 0.03
     halfspaces_per_run: int = 3
     nearest_radius_margin_m: float = 1.0
     escape_tolerance_m: float = 0.05
@@ -116,7 +121,7 @@ class SafetyParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"{name} must be positive and finite, got {v}")
-        for name in ("repair_margin_m", "escape_tolerance_m", "max_limit_excess"):
+        for name in ("repair_margin_m", "tight_margin_m", "escape_tolerance_m", "max_limit_excess"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"{name} must be >= 0 and finite, got {v}")
@@ -424,16 +429,15 @@ def _new_halfspaces(
     s: _Samples,
     times: np.ndarray,
     reference: np.ndarray,
-    clearance_m: float,
     params: SafetyParams,
+    margin_m: float,
 ) -> list[HalfSpace]:
     """Separating half-spaces at the offending samples of one check.
 
     For each run of violating sample intervals, its closest sample and ``halfspaces_per_run``
     samples spread over the run (fewer when they coincide) get a plane with normal from the sample's nearest obstacle point o
     towards the reference polyline at that time (the clearance-checked path: the safe side,
-    even when the curve has crossed a thin wall), at distance ``threshold + repair_margin_m``
-    from o, reduced to the reference's own distance from o when that is smaller (so the
+    even when the curve has crossed a thin wall), at distance ``threshold + margin_m`` from o, reduced to the reference's own distance from o when that is smaller (so the
     reference point itself always satisfies the plane) but never below the threshold.
     """
     bad_int = (s.lb < s.thr_interval - _EPS_M) | (s.d[1:] < s.thr_sample[1:] - _EPS_M)
@@ -460,12 +464,42 @@ def _new_halfspaces(
                 continue
             n = u / norm
             thr = float(s.thr_sample[j])
-            want = thr + params.repair_margin_m
+            want = thr + margin_m
             ref_margin = float(n @ ro)
             if ref_margin >= thr:
                 want = min(want, ref_margin)
             out.append(HalfSpace(t_s=float(s.t[j]), normal=n, offset_m=float(n @ o) + want))
     return out
+
+
+def _unreachable(
+    planes: list[HalfSpace],
+    t0: float,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    smoothing: SmoothingParams,
+    excess_budget: float,
+) -> str:
+    """Why a plane cannot be met within the acceleration limit plus the excess budget ("" if
+    all can). With |a_k| <= A_k = a_max + budget on each axis, n . x(t) is at most
+    n . (p0 + v0 tau) + tau^2 / 2 * sum_k |n_k| A_k (tau = t - t0), whatever the profile
+    (a0 and the speed limit only shrink the reachable set). A plane beyond that asks for a
+    dodge the vehicle cannot fly: it is refused without a QP solve, which for such planes
+    runs to max_iter (~30 ms) or relaxes the limits far beyond the budget."""
+    if smoothing.a_max_m_s2 is None:
+        return ""
+    A = float(smoothing.a_max_m_s2) + excess_budget
+    p = np.asarray(p0, dtype=np.float64)
+    v = np.asarray(v0, dtype=np.float64)
+    for h in planes:
+        tau = h.t_s - t0
+        reach = float(h.normal @ (p + v * tau)) + 0.5 * tau**2 * A * float(np.abs(h.normal).sum())
+        if reach < h.offset_m:
+            return (
+                f"unreachable: a half-space at t0 + {tau:.3f} s needs {h.offset_m - reach:.3g} m more than "
+                f"|a| <= {A:.3g} m/s^2 per axis can reach (moving towards the map too fast to turn away)"
+            )
+    return ""
 
 
 def repair_trajectory(
@@ -538,27 +572,36 @@ def repair_trajectory(
     if chk.ok:
         return RepairResult(True, first, chk, 0, 0, "clear without repair")
     excess_budget = first.limit_excess + params.max_limit_excess
+    margins = [params.repair_margin_m]
+    if params.tight_margin_m < params.repair_margin_m:
+        margins.append(params.tight_margin_m)
     planes: list[HalfSpace] = []
     current = first
-    for it in range(1, params.max_repairs + 1):
-        new = _new_halfspaces(samples, t, ref, clearance_m, params)
-        if not new:
-            return RepairResult(False, None, chk, it - 1, len(planes), f"no half-space to add ({chk.detail})")
+    it = 0
+    while it < params.max_repairs:
+        failure = ""
+        for margin in margins:  # the tight margin only when the first one fails
+            new = _new_halfspaces(samples, t, ref, params, margin)
+            if not new:
+                return RepairResult(False, None, chk, it, len(planes), f"no half-space to add ({chk.detail})")
+            failure = _unreachable(new, t0, p0, v0, smoothing, excess_budget)
+            if failure:
+                continue
+            it += 1
+            n_planes = len(planes) + len(new)
+            res = smooth_joint(t, waypoints, p0, v0, a0, smoothing, halfspaces=planes + new, warm_start=current)
+            if not res.ok or res.trajectory is None:
+                failure = f"re-solve {it} with {n_planes} half-space(s) failed: {res.detail}"
+            elif res.limit_excess > excess_budget:
+                failure = f"re-solve {it} needs limit excess {res.limit_excess:.3g} > {excess_budget:.3g}: {res.detail}"
+            else:
+                break
+            if it >= params.max_repairs:
+                break
+        if failure:
+            return RepairResult(False, None, chk, it, len(planes) + len(new), failure)
         planes += new
-        res = smooth_joint(t, waypoints, p0, v0, a0, smoothing, halfspaces=planes, warm_start=current)
-        if not res.ok or res.trajectory is None:
-            return RepairResult(
-                False, None, chk, it, len(planes), f"re-solve {it} with {len(planes)} half-space(s) failed: {res.detail}"
-            )
-        if res.limit_excess > excess_budget:
-            return RepairResult(
-                False,
-                None,
-                chk,
-                it,
-                len(planes),
-                f"re-solve {it} needs limit excess {res.limit_excess:.3g} > {excess_budget:.3g}: {res.detail}",
-            )
+        assert res.trajectory is not None  # ok, within budget (the loop broke without failure)
         chk, samples = _evaluate(res.trajectory, t0, t1, nearest, clearance_m, params)
         current = res
         if chk.ok:
@@ -569,8 +612,7 @@ def repair_trajectory(
         False,
         None,
         chk,
-        params.max_repairs,
+        it,
         len(planes),
-        f"still unsafe after {params.max_repairs} re-solve(s) with {len(planes)} half-space(s): {chk.detail}",
+        f"still unsafe after {it} re-solve(s) with {len(planes)} half-space(s): {chk.detail}",
     )
-

@@ -726,6 +726,14 @@ def smooth_with_params(
     )
 
 
+# Relative ProxQP tolerance of the joint solve. When half-spaces force a soft limit wide open
+# by e, its multiplier is 2 slack_weight e (~1e8), and the absolute dual residual cannot get
+# below ~1e-7 in double precision: with eps_rel = 0 such feasible QPs ran to max_iter (8 of 8
+# captured from the planner), with 1e-12 they solved in 70-210 iterations. Problems whose
+# limits do not bind have terms ~1e3, where 1e-12 adds nothing to eps_abs.
+_JOINT_EPS_REL = 1e-12
+
+
 @dataclass(frozen=True, slots=True)
 class HalfSpace:
     """A hard position constraint ``normal . x(t_s) >= offset_m`` for :func:`smooth_joint`.
@@ -875,7 +883,7 @@ def smooth_joint(
         x0 = np.concatenate(
             [np.concatenate([guess[:, :, k].reshape(-1), np.zeros(qps[k].n - n_c)]) for k in range(3)]
         )
-    sol = solve_qp(qp, x0=x0, eps_abs=params.qp_eps_abs, max_iter=params.qp_max_iter)
+    sol = solve_qp(qp, x0=x0, eps_abs=params.qp_eps_abs, eps_rel=_JOINT_EPS_REL, max_iter=params.qp_max_iter)
     coeffs = np.stack([sol.x[offsets[k] : offsets[k] + n_c].reshape(n_seg, K) for k in range(3)], axis=-1)
     relaxed: list[str] = []
     max_excess = 0.0
