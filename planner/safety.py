@@ -80,8 +80,13 @@ class SafetyParams:
         Largest path length between two check samples (a bound: speed bound x time step).
         The certified bound between samples is at most half of it below the samples.
     max_samples : int
-        Cap on the number of check samples over the window (a wild spline with a huge speed
-        bound would need more; the check then uses longer steps and stays certified).
+        Cap on the number of initial check samples over the window (a wild spline with a
+        huge speed bound would need more; the check then uses longer steps and stays
+        certified).
+    refine_levels : int
+        Where both samples of an interval meet the threshold but the bound between them
+        does not (a curve running close to a wall), the interval is halved, up to this many
+        times; each level halves the slack, 3 levels leave spacing/16 (6 mm).
     max_repairs : int
         Re-solves with added half-spaces before giving up (ok=False, the caller falls back).
     repair_margin_m : float
@@ -108,6 +113,7 @@ class SafetyParams:
 
     check_spacing_m: float = 0.1
     max_samples: int = 2000
+    refine_levels: int = 3
     max_repairs: int = 4
     repair_margin_m: float = 0.15
     tight_margin_m: float = 0.03
@@ -127,8 +133,8 @@ class SafetyParams:
                 raise InputError(f"{name} must be >= 0 and finite, got {v}")
         if self.nearest_radius_margin_m <= self.check_spacing_m / 2:
             raise InputError("nearest_radius_margin_m must exceed check_spacing_m / 2")
-        if self.max_samples < 2 or self.max_repairs < 0 or self.halfspaces_per_run < 1:
-            raise InputError("need max_samples >= 2, max_repairs >= 0, halfspaces_per_run >= 1")
+        if self.max_samples < 2 or self.max_repairs < 0 or self.halfspaces_per_run < 1 or self.refine_levels < 0:
+            raise InputError("need max_samples >= 2, max_repairs >= 0, halfspaces_per_run >= 1, refine_levels >= 0")
 
 
 def nearest_radius_m(clearance_m: float, params: SafetyParams) -> float:
@@ -309,6 +315,17 @@ def _knot_jumps(traj: PolyTrajectory, t: np.ndarray) -> np.ndarray:
     return out
 
 
+def _query(nearest: NearestFn, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d_raw, near = nearest(x)
+    d_raw = np.array(d_raw, dtype=np.float64)
+    near = np.array(near, dtype=np.float64)
+    if d_raw.shape != x.shape[:1] or near.shape != x.shape:
+        raise InputError(f"NearestFn returned shapes {d_raw.shape}, {near.shape}; expected {x.shape[:1]}, {x.shape}")
+    if np.any(np.isnan(d_raw)) or np.any(d_raw < 0):
+        raise InputError("NearestFn returned NaN or negative distances")
+    return d_raw, near
+
+
 def _evaluate(
     traj: PolyTrajectory,
     t0: float,
@@ -323,28 +340,37 @@ def _evaluate(
         raise InputError(f"clearance_m must be positive and finite, got {clearance_m}")
     t, v = _sample_times(traj, float(t0), float(t1), params)
     x = traj.position(t)
-    d_raw, near = nearest(x)
-    d_raw = np.asarray(d_raw, dtype=np.float64)
-    near = np.asarray(near, dtype=np.float64)
-    if d_raw.shape != t.shape or near.shape != x.shape:
-        raise InputError(f"NearestFn returned shapes {d_raw.shape}, {near.shape}; expected {t.shape}, {x.shape}")
-    if np.any(np.isnan(d_raw)) or np.any(d_raw < 0):
-        raise InputError("NearestFn returned NaN or negative distances")
+    d_raw, near = _query(nearest, x)
     cap = nearest_radius_m(clearance_m, params)
-    d = np.minimum(d_raw, cap)  # inf (beyond the radius) -> the radius: a lower bound
-    h = np.diff(t)
-    d_end = d[1:] - _knot_jumps(traj, t)  # the curve's own end of each interval (see _knot_jumps)
-    lb = np.minimum(np.minimum(d[:-1], d_end), 0.5 * (d[:-1] + d_end - v * h))
-    d0 = float(d[0])
-    thr_s = np.full(t.shape, float(clearance_m))
-    thr_i = np.full(h.shape, float(clearance_m))
-    clear = np.flatnonzero(d >= clearance_m)
-    clear_from = float(t[clear[0]]) if clear.size else float("nan")
-    if d0 < clearance_m:  # start inside the margin: do not get closer until clear
-        j = int(clear[0]) if clear.size else t.shape[0]
-        thr_s[:j] = d0 - params.escape_tolerance_m
-        thr_i[:j] = d0 - params.escape_tolerance_m  # intervals ending at or before the first clear sample
-    bad = np.flatnonzero((lb < thr_i - _EPS_M) | (d[1:] < thr_s[1:] - _EPS_M))
+    for level in range(params.refine_levels + 1):
+        d = np.minimum(d_raw, cap)  # inf (beyond the radius) -> the radius: a lower bound
+        h = np.diff(t)
+        d_end = d[1:] - _knot_jumps(traj, t)  # the curve's own end of each interval (see _knot_jumps)
+        lb = np.minimum(np.minimum(d[:-1], d_end), 0.5 * (d[:-1] + d_end - v * h))
+        d0 = float(d[0])
+        thr_s = np.full(t.shape, float(clearance_m))
+        thr_i = np.full(h.shape, float(clearance_m))
+        clear = np.flatnonzero(d >= clearance_m)
+        clear_from = float(t[clear[0]]) if clear.size else float("nan")
+        if d0 < clearance_m:  # start inside the margin: do not get closer until clear
+            j = int(clear[0]) if clear.size else t.shape[0]
+            thr_s[:j] = d0 - params.escape_tolerance_m
+            thr_i[:j] = d0 - params.escape_tolerance_m  # intervals ending at or before the first clear sample
+        bad_mask = (lb < thr_i - _EPS_M) | (d[1:] < thr_s[1:] - _EPS_M)
+        # refine: halve the intervals whose samples are fine but whose bound is not
+        split = np.flatnonzero(bad_mask & (d[:-1] >= thr_s[:-1]) & (d[1:] >= thr_s[1:]))
+        if level == params.refine_levels or split.size == 0:
+            break
+        t_mid = 0.5 * (t[split] + t[split + 1])
+        x_mid = traj.position(t_mid)
+        d_mid, near_mid = _query(nearest, x_mid)
+        order = np.argsort(np.concatenate([t, t_mid]), kind="stable")
+        t = np.concatenate([t, t_mid])[order]
+        x = np.concatenate([x, x_mid])[order]
+        d_raw = np.concatenate([d_raw, d_mid])[order]
+        near = np.concatenate([near, near_mid])[order]
+        v = np.insert(v, split + 1, v[split])  # both halves keep their parent's speed bound
+    bad = np.flatnonzero(bad_mask)
     first_bad = float("nan")
     if bad.size:
         j = int(bad[0])

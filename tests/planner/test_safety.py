@@ -274,11 +274,14 @@ def test_a_dip_between_samples_is_caught():
     line[0, 1] = [5.0, 0.0, 0.0]
     tr = PolyTrajectory(times=np.array([0.0, 2.0]), coefficients=line)
     obs = Obstacles(points=[[0.0, 0.6, 3.0]])
-    coarse = SafetyParams(check_spacing_m=2.0, nearest_radius_margin_m=5.0)
+    coarse = SafetyParams(check_spacing_m=2.0, nearest_radius_margin_m=5.0, refine_levels=0)
     chk = check_trajectory(tr, 0.0, 2.0, obs.nearest_fn(nearest_radius_m(CLEAR, coarse)), CLEAR, coarse)
     assert chk.n_samples == 6 and chk.min_distance_m > CLEAR  # every sample is clear ...
     assert not chk.ok and chk.n_violations >= 1  # ... but the curve between them is not
     assert chk.lower_bound_m <= 0.6
+    refined = SafetyParams(check_spacing_m=2.0, nearest_radius_margin_m=5.0, refine_levels=1)
+    chk = check_trajectory(tr, 0.0, 2.0, obs.nearest_fn(5.0), CLEAR, refined)
+    assert chk.n_samples == 7 and chk.min_distance_m == pytest.approx(0.6)  # the midpoint found it
     fine = check_trajectory(tr, 0.0, 2.0, obs.nearest_fn(nearest_radius_m(CLEAR, SP)), CLEAR, SP)
     assert not fine.ok and fine.min_distance_m == pytest.approx(0.6, abs=0.01)
     assert fine.first_violation_t_s == pytest.approx(0.88, abs=0.1)  # d < 1 from x = -0.8 m
@@ -287,10 +290,10 @@ def test_a_dip_between_samples_is_caught():
     assert ok.ok and 1.4 <= ok.lower_bound_m <= 1.5 and ok.min_distance_m == pytest.approx(1.5, abs=1e-3)
 
 
-@pytest.mark.parametrize("spacing", [0.1, 0.5, 2.0])
-def test_certified_bound_holds_on_random_curves(spacing):
+@pytest.mark.parametrize(("spacing", "refine"), [(0.1, 0), (0.1, 3), (0.5, 0), (2.0, 0), (2.0, 3)])
+def test_certified_bound_holds_on_random_curves(spacing, refine):
     rng = np.random.default_rng(int(spacing * 10))
-    params = SafetyParams(check_spacing_m=spacing, nearest_radius_margin_m=max(1.0, spacing))
+    params = SafetyParams(check_spacing_m=spacing, nearest_radius_margin_m=max(1.0, spacing), refine_levels=refine)
     n_ok = n_bad = 0
     for _ in range(40):
         tr = random_traj(rng)
@@ -520,3 +523,27 @@ def test_params_from_toml_mapping_and_validation():
     with pytest.raises(InputError, match="clearance_m"):
         tr = random_traj(np.random.default_rng(0))
         check_trajectory(tr, tr.t_start, tr.t_end, Obstacles().nearest_fn(2.0), 0.0, SP)
+
+
+def test_rushing_at_a_wall_is_refused_fast_and_a_gentle_approach_is_repaired_or_clear():
+    """A wall face at y = 0 (solid below it); the reference turns away from it. At 6 m/s
+    towards the wall from 1.6 m no curve within |a| <= 4.5 m/s^2 per axis can stay 1 m
+    away (stopping takes 4.5 m): refused, without an unsafe result. At 2.5 m/s from 2 m
+    (a constant-deceleration stop takes 0.78 of the 1 m of room) the unconstrained spline
+    comes to 0.88 m, and the repair (tight margin, refined check) fixes it."""
+    wall = Obstacles(boxes=[((-20.0, -10.0, 0.0), (20.0, 0.0, 8.0))])
+    near = wall.nearest_fn(nearest_radius_m(CLEAR, SP))
+    times = np.arange(5.0)
+    for y0, vy, must_fail in ((1.6, -6.0, True), (2.0, -2.5, False)):
+        p0 = np.array([0.0, y0, 3.0])
+        ref = np.array([p0, [1.0, y0 + 1.0, 3], [2.0, y0 + 2.0, 3], [3.0, y0 + 3.0, 3], [4.0, y0 + 4.0, 3]])
+        first = smooth_with_params(times, ref[1:], p0, np.array([0.0, vy, 0.0]), np.zeros(3), SM)
+        rep = repair_trajectory(times, ref[1:], ref, p0, np.array([0.0, vy, 0.0]), np.zeros(3), SM, SP, near, CLEAR, first)
+        if must_fail:
+            assert not rep.ok and rep.result is None
+            assert "unreachable" in rep.detail or "limit excess" in rep.detail, rep.detail
+        else:
+            assert dense_min(first.trajectory, 0.0, 4.0, wall)[1].min() < CLEAR
+            assert rep.ok and rep.iterations >= 1, rep.detail
+            _, d = dense_min(rep.result.trajectory, 0.0, 4.0, wall)
+            assert d.min() >= CLEAR
