@@ -49,6 +49,7 @@ from .mission import (
     camera_pitch_rad,
     camera_pose_from_body,
     flight_metrics,
+    map_clearance_metrics,
     start_pose,
 )
 
@@ -316,7 +317,8 @@ class Demo:
             f"travel {metrics['travel_distance_m']:.1f} m, detectability mean "
             f"{metrics['detectability_mean']:.3f}, replans {metrics['replans']}, setpoints "
             f"{metrics['setpoint_rate_hz']:.1f} Hz, distance to actor "
-            f"{metrics['mean_distance_to_actor_m']:.2f} m, geofence violations "
+            f"{metrics['mean_distance_to_actor_m']:.2f} m, closest to the map "
+            f"{metrics['min_distance_to_map_m']:.2f} m, geofence violations "
             f"{metrics['geofence_violations']}"
         )
         print(f"report: {self.out.resolve()}")
@@ -446,6 +448,7 @@ class Demo:
         )
         centre = actor + np.array([0.0, 0.0, self.pcfg.view_sphere.target_height_m])
         flight = flight_metrics(t, p, m["v"], m["a"], centre)
+        flight.update(map_clearance_metrics(p, self.world.background.xyz, self.pcfg.clearance_m))
         # footage at a fixed rate from the recorded truth (nearest 50 Hz sample)
         camera = footage_camera_from_args(a)
         pitch = camera_pitch_rad(self.pcfg, self.mcfg)
@@ -521,6 +524,8 @@ class Demo:
             "replan_ms_median": pl.get("replan_ms_median"),
             "replan_ms_max": pl.get("replan_ms_max"),
             "planner_failures": pl.get("failures"),
+            "planner_holds": pl.get("holds"),
+            "planner_infeasible": pl.get("infeasible"),
             "setpoint_rate_hz": sent_rate if sent_rate is not None else vehicle_rate,
             "vehicle_setpoint_rate_hz": vehicle_rate,
             "setpoint_interval": {k: v for k, v in sp.items() if k not in ("streaming",)},

@@ -36,7 +36,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from . import report
-from .mission import MissionConfig, MissionLog, flight_metrics, run_mission
+from .mission import MissionConfig, MissionLog, flight_metrics, map_clearance_metrics, run_mission
 from .trackers import TRACKER_NAMES, TrackResult, run_trackers
 
 log = logging.getLogger(__name__)
@@ -222,6 +222,8 @@ def evaluate_run(
     # distance to the actor's centre (the view spheres' centre, r_d away when on the sphere)
     centre = mlog.actor_p_enu_m + np.array([0.0, 0.0, planner_config.view_sphere.target_height_m])
     metrics = flight_metrics(mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, centre)
+    metrics.update(map_clearance_metrics(mlog.p_enu_m, world.background.xyz,
+                                         float(getattr(planner_config, "clearance_m", 0.0))))
     return RunResult(
         scene,
         float(lam),
@@ -320,6 +322,7 @@ def tables(
         "speed mean/max [m/s]",
         "accel mean/max [m/s²]",
         "dist. to actor [m]",
+        "min dist. to map [m]",
         "replans",
         "replan ms (median/max)",
     ]
@@ -335,6 +338,7 @@ def tables(
                 f"{s['speed_mean_m_s']:.2f} / {s['speed_max_m_s']:.2f}",
                 f"{s['accel_mean_m_s2']:.2f} / {s['accel_max_m_s2']:.2f}",
                 s.get("mean_distance_to_actor_m", math.nan),
+                s.get("min_distance_to_map_m", math.nan),
                 s["replans"],
                 f"{s['replan_ms_median']:.0f} / {s['replan_ms_max']:.0f}",
             ]

@@ -534,3 +534,21 @@ def flight_metrics(
             np.mean(np.linalg.norm(p - np.asarray(actor_p_enu_m), axis=1))
         )
     return out
+
+
+def map_clearance_metrics(p_enu_m: np.ndarray, background_xyz_enu_m: np.ndarray, clearance_m: float) -> dict[str, float]:
+    """How close a flown path came to the map: the smallest exact distance from the logged
+    positions (M, 3) to the map's obstacles (its points and the filled inside of its columns,
+    ``planner.clearance``, the planner's own definition) and the share of samples closer than
+    ``clearance_m``. Distances beyond ``clearance_m + 5 m`` are not resolved (reported as that)."""
+    from planner.clearance import build_clearance_field, nearest_obstacle
+
+    p = np.asarray(p_enu_m, dtype=np.float64).reshape(-1, 3)
+    reach = float(clearance_m) + 5.0
+    if len(p) == 0:
+        return {"min_distance_to_map_m": reach, "frac_within_clearance": 0.0}
+    field = build_clearance_field(np.asarray(background_xyz_enu_m))
+    d, _ = nearest_obstacle(field, p, reach)
+    d = np.minimum(d, reach)
+    return {"min_distance_to_map_m": float(d.min()),
+            "frac_within_clearance": float(np.mean(d < clearance_m)) if clearance_m > 0 else 0.0}

@@ -44,6 +44,8 @@ def test_short_demo_end_to_end(tmp_path):
     assert 40.0 < metrics["setpoint_rate_hz"] < 60.0
     assert 3.0 < metrics["mean_distance_to_actor_m"] < 7.0  # r_d = 5 m
     assert metrics["geofence_violations"] == 0
+    # issue 7: the flown path keeps the planner's clearance from the map (exact field)
+    assert metrics["min_distance_to_map_m"] >= 0.9 and metrics["frac_within_clearance"] < 0.02
     for name in (
         "paths.png",
         "detectability.png",

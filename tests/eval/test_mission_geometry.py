@@ -58,3 +58,16 @@ def test_flight_metrics_on_a_known_path():
     assert m["accel_max_m_s2"] == pytest.approx(5.0)
     assert m["accel_mean_m_s2"] == pytest.approx(5.0 / 101)
     assert m["mean_distance_to_actor_m"] == pytest.approx(5.0)
+
+
+def test_map_clearance_metrics_against_brute_force():
+    from sim.mission import map_clearance_metrics
+
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([np.full(2000, 3.0), rng.uniform(-5, 5, 2000), rng.uniform(0, 4, 2000)])
+    t = np.linspace(0, 1, 201)
+    path = np.stack([t * 2.5, np.zeros_like(t), np.full_like(t, 2.0)], axis=1)  # ends 0.5 m from the wall
+    m = map_clearance_metrics(path, wall, 1.0)
+    d = np.min(np.linalg.norm(path[:, None, :] - wall[None, :, :], axis=2), axis=1)
+    assert m["min_distance_to_map_m"] == pytest.approx(d.min(), abs=1e-9)
+    assert m["frac_within_clearance"] == pytest.approx(np.mean(d < 1.0))
