@@ -23,7 +23,9 @@ property; exact for a straight line at constant speed). Samples are spaced so th
     d(x(t)) >= max(d_j - V (t - t_j), d_{j+1} - V (t_j + h - t)) >= (d_j + d_{j+1} - V h) / 2
 
 so ``ok`` (every interval's bound >= its threshold) implies ``d >= clearance_m`` along the
-entire curve. A NearestFn reports ``inf`` beyond its radius; that is read as
+entire curve. An interval whose two samples meet the threshold but whose bound does not (a
+curve running along the margin) is halved, up to ``refine_levels`` times, which halves its
+slack each time (``V h / 2`` <= spacing/2 = 5 cm at first, 6 mm after 3 levels). A NearestFn reports ``inf`` beyond its radius; that is read as
 ``d = clearance_m + nearest_radius_margin_m`` (the radius the caller promises), a lower bound,
 so the certificate still holds. Outside the trajectory's time range it holds its end
 points (see PolyTrajectory), which are samples.
@@ -201,7 +203,7 @@ class RepairResult:
     check : TrajectoryCheck
         Check of the last trajectory examined (of ``result`` when ok).
     iterations : int
-        Re-solves performed (0 when ``first`` was clear).
+        QP re-solves performed (0 when ``first`` was clear; a tight-margin retry counts).
     n_halfspaces : int
         Half-spaces in the last re-solve.
     detail : str
@@ -546,7 +548,15 @@ def repair_trajectory(
     Each round takes the violating runs of the last check, adds separating half-spaces at
     some of their samples (see :func:`_new_halfspaces`; all earlier ones are kept), re-solves
     with :func:`planner.smoothing.smooth_joint` (warm-started from the last curve) and
-    re-checks on ``[times[0], times[-1]]``, up to ``params.max_repairs`` rounds.
+    re-checks on ``[times[0], times[-1]]``; at most ``params.max_repairs`` QP solves in all.
+    A round's planes are first placed at ``repair_margin_m``; if they are out of reach (see
+    :func:`_unreachable`: refused without a solve) or the solve fails or needs more than the
+    limit budget, the round is tried once more at ``tight_margin_m`` before giving up.
+
+    Where it is weak: the C4 quintic's acceleration starts at a0 and ramps (min-jerk), so a
+    vehicle braking towards a wall needs a peak 1.5-2x above a constant-deceleration stop,
+    and such dodges are refused by the limit budget; a start inside the margin with velocity
+    towards the obstacle cannot meet the escape rule and is refused.
 
     Parameters
     ----------
