@@ -416,7 +416,7 @@ def test_clear_first_is_returned_unchanged_and_failures_never_raise():
     assert not r3.ok and r3.result is None and r3.detail
 
 
-N_SCENES = 80
+N_SCENES = 160
 
 
 def random_scene(rng):
