@@ -221,38 +221,42 @@ def test_returned_trajectories_never_violate_clearance_over_random_scenes_and_st
             assert plan.min_clearance_m <= d.min() + TOL  # the reported bound is a lower bound
     assert seen["clear"] > 20
     # the clipping cases happened and were handled
-    print(seen)
     assert seen["repaired"] > 0 and seen["repaired"] + seen["hold"] + seen["no_plan"] >= 5, seen
 
 
 def test_a_spline_that_clips_a_corner_is_repaired():
-    """The vehicle rushes east at 5 m/s past the corner of a block while its viewpoints lie
-    north: the straight steps are clear but the smoothed curve overshoots into the corner."""
+    """The vehicle rushes east at 4 m/s just north of a block while its viewpoints lie
+    north-west: the straight steps are clear, but the smoothed curve through the same
+    viewpoints overshoots to 0.5 m from the block; the planner returns the repaired one."""
     rng = np.random.default_rng(11)
     block = ([2.0, -6.0, 0.0], [8.0, 1.0, 6.0])
     xyz = np.concatenate([ground(-14, 14, -14, 14, 0.3), box_surface(*block, 0.1, rng)])
     tree = cKDTree(xyz)
     cfg = PlannerConfig()
-    hist = walking([-0.5, 0.5, 0.0], p0=(0.0, 6.0, 0.0))
-    start = state([-1.0, 2.3, 3.0], v=(5.0, 0.0, 0.0), yaw=0.0)
+    hist = walking([0.0, 0.5, 0.0], p0=(0.0, 4.0, 0.0))
+    start = state([-1.0, 2.4, 3.0], v=(4.0, 0.0, 0.0), yaw=0.0)
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(hist(0.0), 0.0, start)
     plan = res.plan
-    assert plan is not None
-    assert plan.safety in ("repaired", "hold"), plan.safety
+    assert plan is not None and plan.safety == "repaired", (plan and plan.safety, res.reason)
+    assert plan.repair_iterations >= 1 and rhp.counters["trajectory_repaired"] == 1
+    assert "trajectory repaired" in plan.reason
     assert tree.query(dense(plan))[0].min() >= CLEAR - TOL
-    if plan.safety == "repaired":
-        assert plan.repair_iterations >= 1 and rhp.counters["trajectory_repaired"] == 1
-        assert "trajectory repaired" in plan.reason
-    # the same curve without the repair does clip: the spline through the same viewpoints
+    assert not inside_any(dense(plan, n=801), [block]).any()
+    # the unrepaired curve through the same viewpoints from the same state does clip
     from planner.smoothing import smooth_with_params
 
     raw = smooth_with_params(plan.times_s, plan.viewpoints_enu_m, start.p_enu_m, start.v_enu_m_s,
                              start.a_enu_m_s2, cfg.smoothing)
-    if plan.safety == "repaired":
-        assert raw.trajectory is not None
-        assert tree.query(raw.trajectory.position(np.linspace(0, 4, 4001)))[0].min() < CLEAR
+    assert raw.trajectory is not None
+    assert tree.query(raw.trajectory.position(np.linspace(0, 4, 4001)))[0].min() < 0.7
+    # and the repair stayed flyable: the per-axis limits, enforced at the QP's samples (5 per
+    # segment), widened there by at most the budget
+    S = cfg.smoothing.samples_per_segment
+    ts = (plan.times_s[:-1, None] + np.diff(plan.times_s)[:, None] * (np.arange(1, S + 1) / S)).ravel()
+    assert np.abs(plan.trajectory.velocity(ts)).max() <= cfg.smoothing.v_max_m_s + cfg.safety.max_limit_excess + 1e-3
+    assert np.abs(plan.trajectory.acceleration(ts)).max() <= cfg.smoothing.a_max_m_s2 + cfg.safety.max_limit_excess + 1e-3
 
 
 # ------------------------------------------------------------------ infeasible, holds
