@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import inspect
 import logging
 import math
@@ -136,6 +137,12 @@ class FlightService:
         # The planner thread's pure-Python parts hold the GIL; a short switch interval lets
         # the setpoint loop (and MAVSDK's callback threads) in sooner. Process-wide.
         sys.setswitchinterval(cfg.service.gil_switch_interval_s)
+        # Everything alive now (modules, numba dispatchers, config) lives as long as the
+        # process: move it out of the collector's reach, so that a full collection (which
+        # holds the GIL, 17-48 ms measured in the planner thread) only scans what the flight
+        # allocates.
+        gc.collect()
+        gc.freeze()
         if self._session is None:
             self._session = await asyncio.to_thread(open_session, cfg.comms)
         try:
