@@ -338,19 +338,25 @@ def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
 
 
 def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, layers: Sequence[np.ndarray],
-                ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+                r_m: float = math.inf) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(edge masks (n_{i-1}, n_i) bool as ``shortest_path`` takes them, node masks (n_i,)
-    bool: the candidate keeps the clearance). Steps are checked only between clear nodes
-    (the root always: a root inside the margin may leave it, ``skip_blocked_start``)."""
+    bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
+    no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
+    for it); the root's always may start inside the margin (``skip_blocked_start``)."""
     node_ok = [points_clear(field, layer, clearance_m) for layer in layers]
     masks: list[np.ndarray] = []
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
+    r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
     for i, layer in enumerate(layers):
         m = np.zeros((len(prev), len(layer)), bool)
         if prev_ok.any() and node_ok[i].any():
-            m[np.ix_(prev_ok, node_ok[i])] = segments_clear(field, prev[prev_ok], layer[node_ok[i]], clearance_m,
-                                                           skip_blocked_start=(i == 0))
+            d = prev[:, None, :] - layer[None, :, :]
+            j, k = np.nonzero(prev_ok[:, None] & node_ok[i][None, :] & (np.einsum("ijk,ijk->ij", d, d) <= r2))
+            if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
+                m[0, k] = segments_clear(field, prev[:1], layer[k], clearance_m, skip_blocked_start=True)[0]
+            elif len(k):
+                m[j, k] = pairs_clear(field, prev[j], layer[k], clearance_m)
         masks.append(m)
         prev, prev_ok = layer, node_ok[i]
     return masks, node_ok
@@ -624,11 +630,13 @@ class RecedingHorizonPlanner:
     # ---------------------------------------------------------------- search
     def _search(self, root: np.ndarray, layers: list[np.ndarray], costs_for: Callable[[float], list[np.ndarray]],
                 lam: float, now: float, masks: list[np.ndarray] | None, node_ok: list[np.ndarray] | None,
+                remask: Callable[[float], list[np.ndarray]] | None = None,
                 ) -> tuple[DagResult | None, float, list[str], Infeasibility | None]:
         """DAG search with the fallbacks; (result or None, r_max used, notes, why not).
         ``costs_for(r)`` gives the node costs valid for every node reachable within r;
-        ``masks`` are the clearance edge masks (None: no obstacle check). None with a reason
-        means: keep the previous plan if it is still safe, else hold."""
+        ``masks`` are the clearance edge masks (None: no obstacle check), made for steps up to
+        the relaxed r_max; ``remask(r)`` makes them for the catch-up's longer reach. None with
+        a reason means: keep the previous plan if it is still safe, else hold."""
         cfg = self.config
         notes: list[str] = []
         if any(len(layer) == 0 for layer in layers):
@@ -655,6 +663,8 @@ class RecedingHorizonPlanner:
             for a, b in zip(pts[:-1], pts[1:])
         ) + CATCH_UP_MARGIN_M
         r_catch = max(r_catch, r_relaxed)
+        if masks is not None and remask is not None:
+            masks = remask(r_catch)
         try:
             res = shortest_path(root, layers, costs_for(r_catch), r_catch, lam, masks)
         except NoFeasiblePath:
@@ -767,9 +777,19 @@ class RecedingHorizonPlanner:
         field = self._field if self._background is not None else None
         masks: list[np.ndarray] | None = None
         node_ok: list[np.ndarray] | None = None
-        if field is not None:
-            masks, node_ok = _edge_masks(field, self._clear_m, x0.p, layers)
+        if field is not None:  # the steps the strict and relaxed searches can take (see remask)
+            masks, node_ok = _edge_masks(field, self._clear_m, x0.p, layers, cfg.r_max_m * cfg.r_max_relax_factor)
             ctx.blocked_vp = int(sum(int((~ok).sum()) for ok in node_ok))
+        mask_box = [masks]
+
+        def remask(r_m: float) -> list[np.ndarray]:
+            assert field is not None
+            t_a = tm()
+            new = _edge_masks(field, self._clear_m, x0.p, layers, r_m)[0]
+            mask_box[0] = new
+            ctx.check_s += tm() - t_a
+            return new
+
         ctx.check_s = tm() - t_pred
         score_s = [0.0]
 
@@ -778,7 +798,7 @@ class RecedingHorizonPlanner:
                 return [np.zeros(len(layer)) for layer in layers]
             t_a = tm()
             want = ([np.ones(len(layer), bool) for layer in layers] if cfg.score_all_viewpoints
-                    else _reachable(x0.p, layers, r_m, masks))
+                    else _reachable(x0.p, layers, r_m, mask_box[0]))
             if node_ok is not None:  # blocked candidates can never be chosen: not rendered
                 want = [w & ok for w, ok in zip(want, node_ok)]
             todo = [w & np.isnan(sc) for w, sc in zip(want, ctx.scores)]
@@ -796,7 +816,9 @@ class RecedingHorizonPlanner:
                     for sc in ctx.scores]
 
         # 4-5. detectability of the reachable candidates and the DAG from the initial state
-        dag, r_used, notes, why = self._search(x0.p, layers, costs_for, lam, now, masks, node_ok)
+        dag, r_used, notes, why = self._search(x0.p, layers, costs_for, lam, now, masks, node_ok,
+                                               remask if field is not None else None)
+        masks = mask_box[0]
         t_dag = tm()
         ctx.timings["render_score"] = 1e3 * score_s[0]
         ctx.timings["dag"] = 1e3 * (t_dag - t_pred) - ctx.timings["render_score"]  # node/edge checks included
