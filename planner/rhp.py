@@ -705,10 +705,10 @@ class RecedingHorizonPlanner:
         return None
 
     def _make_safe(self, ctx: _Ctx, waypoints: np.ndarray, reference: np.ndarray, res: SmoothResult,
-                   ) -> tuple[str, SmoothResult, TrajectoryCheck | None, int, TrajectoryCheck | None]:
-        """(status, result, check, repair iterations, failed check): status "unchecked"
+                   ) -> tuple[str, SmoothResult, TrajectoryCheck | None, int, RepairResult | None]:
+        """(status, result, check, repair iterations, failed repair): status "unchecked"
         without a field, "clear", "repaired", or "" when the trajectory could not be made to
-        keep the clearance (then ``failed check`` says where)."""
+        keep the clearance (then ``check`` is the first curve's and the repair says why)."""
         nearest = self._nearest()
         assert res.trajectory is not None
         if nearest is None:
@@ -729,7 +729,7 @@ class RecedingHorizonPlanner:
             self.counters["trajectory_repaired"] += 1
             return "repaired", rep.result, rep.check, int(rep.iterations), None
         self.counters["trajectory_unrepairable"] += 1
-        return "", res, None, int(rep.iterations), rep.check
+        return "", res, chk, int(rep.iterations), rep
 
     # ----------------------------------------------------------------- replan
     def _replan(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState,
@@ -852,12 +852,13 @@ class RecedingHorizonPlanner:
         reference = np.vstack([x0.p[None, :], dag.points])
         status, res, chk, iters, failed = self._make_safe(ctx, np.asarray(dag.points), reference, res)
         if not status:
-            where = "" if failed is None or failed.first_violation_t_s is None else (
-                f" at t0 + {failed.first_violation_t_s - now:.2f} s")
-            dist = "" if failed is None else f" (closest {failed.min_distance_m:.2f} m)"
+            where = "" if chk is None or not math.isfinite(chk.first_violation_t_s) else (
+                f" at t0 + {chk.first_violation_t_s - now:.2f} s")
+            start = "far" if chk is None or not math.isfinite(chk.start_distance_m) else f"{chk.start_distance_m:.2f} m"
+            dist = "" if chk is None else f" (closest {chk.min_distance_m:.2f} m, start {start})"
             why = Infeasibility("trajectory_clearance", None,
                                 f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
-                                f"{where}{dist} and {iters} repair re-solve(s) did not fix it")
+                                f"{where}{dist}; repair: {failed.detail if failed is not None else 'none'}")
             return self._fallback(ctx, why)
         if status == "repaired":
             ctx.reason += f"; trajectory repaired to keep clearance {self._clear_m:g} m ({iters} re-solve(s))"
