@@ -379,6 +379,10 @@ def _noise(p: np.ndarray, period_m: float, footprint_m: np.ndarray | None = None
     k = np.float32(_TILE_N / period_m)
     u = (p[:, 0] + np.float32(slant[0]) * p[:, 2] + np.float32(offset_m)) * k
     v = (p[:, 1] + np.float32(slant[1]) * p[:, 2] - np.float32(offset_m)) * k
+    # rays that hit nothing reach here as inf/NaN points (their colour is discarded): look
+    # them up at texel 0 instead of casting NaN to int (undefined, and a RuntimeWarning)
+    u = np.where(np.isfinite(u), u, np.float32(0.0))
+    v = np.where(np.isfinite(v), v, np.float32(0.0))
     fu = np.floor(u)
     fv = np.floor(v)
     au, av = u - fu, v - fv
