@@ -20,26 +20,13 @@ from planner.geometry import Pose, StampedPose, VehicleState
 from planner.render import prepare_background
 from planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
 from sim.actor import actor_cloud
+from tests.planner.scenes import box_surface
 
 CLEAR = 1.0
 TOL = 1e-6
 
 
 # ------------------------------------------------------------------------------ scenes
-def box_surface(lo, hi, spacing, rng):
-    """Random points on the six faces of the box [lo, hi], about ``spacing`` apart."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    pts = []
-    for ax in range(3):
-        o = [a for a in range(3) if a != ax]
-        n = int((hi[o[0]] - lo[o[0]]) * (hi[o[1]] - lo[o[1]]) / spacing**2) + 1
-        for side in (lo[ax], hi[ax]):
-            p = rng.uniform(lo, hi, (n, 3))
-            p[:, ax] = side
-            pts.append(p)
-    return np.concatenate(pts)
-
-
 def ground(x0, x1, y0, y1, spacing=0.25):
     gx, gy = np.meshgrid(np.arange(x0, x1, spacing), np.arange(y0, y1, spacing))
     return np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
