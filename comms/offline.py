@@ -440,6 +440,8 @@ class StepRecord:
     plan : the new plan when ``replanned``, else None.
     vehicle : the vehicle state given to the planner.
     step_ms : the step's duration on the injected timer (0 with the default timer).
+    hold : the planner had no safe plan at all (``StepResult.hold``).
+    infeasible : ``"constraint: detail"`` of ``StepResult.infeasible``, else None.
     """
 
     index: int
@@ -451,6 +453,8 @@ class StepRecord:
     plan: Plan | None
     vehicle: VehicleState
     step_ms: float
+    hold: bool = False
+    infeasible: str | None = None
 
 
 @dataclass
@@ -594,6 +598,8 @@ def plan_over_events(
             res.plan if res.replanned else None,
             state,
             1e3 * (tm() - t0),
+            bool(res.hold),
+            None if res.infeasible is None else f"{res.infeasible.constraint}: {res.infeasible.detail}",
         )
         run.steps.append(rec)
         if on_step is not None:
@@ -732,6 +738,8 @@ def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
         "reason": rec.reason,
         "error": rec.error,
         "step_ms": rec.step_ms,
+        "hold": rec.hold,
+        "infeasible": rec.infeasible,
         "vehicle_p_enu_m": _floats(rec.vehicle.p_enu_m),
     }
     plan = rec.plan
@@ -750,6 +758,11 @@ def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
                 "dag_cost": _finite(plan.dag_cost),
                 "qp_status": plan.qp_status,
                 "initial_state_source": plan.initial_state_source,
+                "safety": plan.safety,
+                "min_clearance_m": _finite(plan.min_clearance_m),
+                "repair_iterations": int(plan.repair_iterations),
+                "line_of_sight": [bool(x) for x in plan.line_of_sight],
+                "visible_fractions": [_floats(v) for v in plan.visible_fractions],
                 "timings_ms": {str(k): _finite(v) for k, v in plan.timings_ms.items()},
                 "trajectory": {
                     "t_s": _floats(ts),

@@ -283,6 +283,9 @@ def test_replay_plan_cli_writes_the_plans(
         assert (
             len(x["trajectory"]["t_s"]) == 11 and x["timings_ms"]["total"] > 0
         )  # perf_counter timer
+        # the collision/occlusion status of each plan is in the replay output
+        assert x["safety"] == s.plan.safety and x["safety"] in ("clear", "repaired", "hold", "unchecked")
+        assert x["line_of_sight"] == list(s.plan.line_of_sight) and x["hold"] is False
     summary = json.loads((out / "summary.json").read_text())
     assert summary["replans"] == len(live.replans)
     assert summary["replan_ms"]["n"] == len(live.replans) and summary["replan_ms"]["median"] > 0
