@@ -337,7 +337,9 @@ def start_pose(
     """Start position (ENU) behind the actor's initial pose, facing it, and that yaw.
 
     Default: on the planner's view sphere around the actor's centre (``target_height_m``
-    above its feet) at the lowest ring's elevation, directly behind the walking direction.
+    above its feet) at the lowest ring's elevation, directly behind the walking direction;
+    when that point or its take-off column is within the planner's ``clearance_m`` of the
+    map, the nearest clear bearing around the actor (15 degree steps).
     """
     vs = planner_config.view_sphere
     r_d = float(vs.r_d_m)
@@ -353,10 +355,39 @@ def start_pose(
     v0 = np.asarray(world.track.velocity_at(0.0), dtype=np.float64)
     if float(np.linalg.norm(v0[:2])) > 1e-3:
         heading = math.atan2(v0[1], v0[0])
-    back = -np.array([math.cos(heading), math.sin(heading), 0.0])
-    p = pose0.p_enu_m + dist * back + np.array([0.0, 0.0, height])
-    p[2] = max(p[2], float(vs.min_altitude_m))
-    return p, heading
+    base = pose0.p_enu_m + np.array([0.0, 0.0, 0.0])
+    clearance = float(getattr(planner_config, "clearance_m", 0.0))
+    field = None
+    if clearance > 0 and len(world.background) > 0:
+        from planner.clearance import build_clearance_field
+
+        field = build_clearance_field(np.asarray(world.background.xyz))
+    # directly behind, else the nearest bearing (15 degree steps, alternating sides) whose
+    # start point and vertical take-off column (from clearance above the ground up) keep
+    # the planner's clearance from the map: a pilot does not take off under a tree
+    p = _start_at(base, heading + math.pi, dist, height, float(vs.min_altitude_m))
+    for k in range(25):
+        delta = math.radians(15.0) * ((k + 1) // 2) * (1 if k % 2 else -1)
+        q = _start_at(base, heading + math.pi + delta, dist, height, float(vs.min_altitude_m))
+        if field is None or _clear_start(field, q, clearance):
+            p = q
+            break
+    yaw = math.atan2(base[1] - p[1], base[0] - p[0])
+    return p, yaw
+
+
+def _start_at(actor_p: np.ndarray, bearing_rad: float, dist_m: float, height_m: float,
+              min_altitude_m: float) -> np.ndarray:
+    p = actor_p + np.array([dist_m * math.cos(bearing_rad), dist_m * math.sin(bearing_rad), height_m])
+    p[2] = max(p[2], min_altitude_m)
+    return p
+
+
+def _clear_start(field: Any, p: np.ndarray, clearance_m: float) -> bool:
+    from planner.clearance import pairs_clear
+
+    low = np.array([p[0], p[1], min(p[2], clearance_m + 0.05)])
+    return bool(pairs_clear(field, low[None, :], p[None, :], clearance_m)[0])
 
 
 def _observer(
