@@ -288,6 +288,7 @@ def test_replay_plan_cli_writes_the_plans(
         assert x["line_of_sight"] == list(s.plan.line_of_sight) and x["hold"] is False
     summary = json.loads((out / "summary.json").read_text())
     assert summary["replans"] == len(live.replans)
+    assert sum(summary["safety"].values()) == len(live.replans) and summary["hold_steps"] == 0
     assert summary["replan_ms"]["n"] == len(live.replans) and summary["replan_ms"]["median"] > 0
     chosen = np.concatenate([s.plan.chosen_scores for s in live.replans if s.plan is not None])
     assert summary["chosen_scores"]["max"] == pytest.approx(float(chosen.max()), abs=1e-12)
