@@ -451,6 +451,7 @@ class RecedingHorizonPlanner:
         self._clear_m = 0.0  # the clearance enforced on the current field (config + any pad)
         self._actor: PreparedActor | None = None
         self._plan: Plan | None = None
+        self._prev_checked: tuple[tuple[int, float, int, float], bool] | None = None  # (key, ok)
         self._acc = AccumulatedError()
         self._pending: dict[str, None] = {}  # replan triggers from the inputs, an ordered set
         self.map_prepare_ms = 0.0
@@ -699,7 +700,12 @@ class RecedingHorizonPlanner:
         nearest = self._nearest()
         if nearest is None:
             return prev
-        if self._check(prev.trajectory, now, prev.t_end_s, nearest).ok:
+        key = (id(prev), now, id(self._field), self._clear_m)  # the plan and field are kept alive by self
+        if self._prev_checked is not None and self._prev_checked[0] == key:
+            return prev if self._prev_checked[1] else None  # asked twice in one replan
+        ok = self._check(prev.trajectory, now, prev.t_end_s, nearest).ok
+        self._prev_checked = (key, ok)
+        if ok:
             return prev
         self.counters["previous_plan_unsafe"] += 1
         return None
