@@ -313,12 +313,24 @@ class _State:
     source: str
 
 
+def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, m) squared distances between the rows of ``a`` (n, 3) and ``b`` (m, 3)."""
+    d = a[:, None, :] - b[None, :, :]
+    return np.einsum("ijk,ijk->ij", d, d)
+
+
+def _reach_sq(r_m: float) -> float:
+    """Squared step bound a hair over ``r_m`` (inf for an infinite one), so that the walks
+    over the layers here reach a superset of what ``shortest_path`` reaches within r_m."""
+    return (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
+
+
 def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
                edge_mask: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
     """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
     <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches) over
     edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
-    r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2
+    r2 = _reach_sq(r_m)
     prev = np.asarray(root, dtype=np.float64)[None, :]
     rows = np.zeros(1, np.int64)  # indices of ``prev`` in its layer (the root: row 0)
     out = []
@@ -326,8 +338,7 @@ def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
         if len(prev) == 0 or len(layer) == 0:
             mask = np.zeros(len(layer), bool)
         else:
-            d = prev[:, None, :] - layer[None, :, :]
-            ok = np.einsum("ijk,ijk->ij", d, d) <= r2
+            ok = _sq_dists(prev, layer) <= r2
             if edge_mask is not None:
                 ok &= edge_mask[i][rows]
             mask = np.any(ok, axis=0)
@@ -347,12 +358,11 @@ def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, lay
     masks: list[np.ndarray] = []
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
-    r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
+    r2 = _reach_sq(r_m)
     for i, layer in enumerate(layers):
         m = np.zeros((len(prev), len(layer)), bool)
         if prev_ok.any() and node_ok[i].any():
-            d = prev[:, None, :] - layer[None, :, :]
-            j, k = np.nonzero(prev_ok[:, None] & node_ok[i][None, :] & (np.einsum("ijk,ijk->ij", d, d) <= r2))
+            j, k = np.nonzero(prev_ok[:, None] & node_ok[i][None, :] & (_sq_dists(prev, layer) <= r2))
             if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
                 m[0, k] = segments_clear(field, prev[:1], layer[k], clearance_m, skip_blocked_start=True)[0]
             elif len(k):
@@ -370,8 +380,7 @@ def _count_blocked_steps(root: np.ndarray, layers: Sequence[np.ndarray], masks: 
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
     for layer, m, ok in zip(layers, masks, node_ok):
-        d = prev[:, None, :] - layer[None, :, :]
-        within = (np.einsum("ijk,ijk->ij", d, d) <= r2) & prev_ok[:, None] & ok[None, :]
+        within = (_sq_dists(prev, layer) <= r2) & prev_ok[:, None] & ok[None, :]
         n += int(np.count_nonzero(within & ~m))
         prev, prev_ok = layer, ok
     return n
@@ -382,7 +391,7 @@ def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[
     """Which constraint first leaves a step without a reachable candidate (walking the layers
     from the root as the DAG search does, with steps <= ``r_m``)."""
     n = len(layers)
-    r2 = (r_m * (1.0 + 1e-9) + 1e-9) ** 2
+    r2 = _reach_sq(r_m)
     prev = np.asarray(root, dtype=np.float64)[None, :]
     rows = np.zeros(1, np.int64)
     for i, layer in enumerate(layers):
@@ -395,8 +404,7 @@ def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[
             return Infeasibility("clearance_viewpoints", step,
                                  f"all {len(layer)} candidates of step {step} of {n} are within "
                                  f"clearance {clearance_m:g} m of the map")
-        d = prev[:, None, :] - layer[None, :, :]
-        d2 = np.einsum("ijk,ijk->ij", d, d)
+        d2 = _sq_dists(prev, layer)
         within = (d2 <= r2) & ok[None, :]
         if not within.any():
             near = float(np.sqrt(d2[:, ok].min()))
