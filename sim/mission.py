@@ -357,11 +357,7 @@ def start_pose(
         heading = math.atan2(v0[1], v0[0])
     base = pose0.p_enu_m + np.array([0.0, 0.0, 0.0])
     clearance = float(getattr(planner_config, "clearance_m", 0.0))
-    field = None
-    if clearance > 0 and len(world.background) > 0:
-        from planner.clearance import build_clearance_field
-
-        field = build_clearance_field(np.asarray(world.background.xyz))
+    field = map_field(np.asarray(world.background.xyz)) if clearance > 0 and len(world.background) > 0 else None
     # directly behind, else the nearest bearing (15 degree steps, alternating sides) whose
     # start point and vertical take-off column (from clearance above the ground up) keep
     # the planner's clearance from the map: a pilot does not take off under a tree
@@ -374,6 +370,22 @@ def start_pose(
             break
     yaw = math.atan2(base[1] - p[1], base[0] - p[0])
     return p, yaw
+
+
+_FIELD_CACHE: list[tuple[np.ndarray, Any]] = []  # (the map's xyz array, its field): the last one
+
+
+def map_field(xyz_enu_m: np.ndarray) -> Any:
+    """The ``planner.clearance`` field of a map, built once per map array: a mission's start
+    pose and its flown-path metrics ask for the same world's field (0.1-0.5 s each build)."""
+    from planner.clearance import build_clearance_field
+
+    if _FIELD_CACHE and _FIELD_CACHE[0][0] is xyz_enu_m:
+        return _FIELD_CACHE[0][1]
+    field = build_clearance_field(xyz_enu_m)
+    if not xyz_enu_m.flags.writeable:  # only a read-only array (an RgbCloud's) cannot change under the cache
+        _FIELD_CACHE[:] = [(xyz_enu_m, field)]
+    return field
 
 
 def _start_at(actor_p: np.ndarray, bearing_rad: float, dist_m: float, height_m: float,
@@ -572,13 +584,13 @@ def map_clearance_metrics(p_enu_m: np.ndarray, background_xyz_enu_m: np.ndarray,
     positions (M, 3) to the map's obstacles (its points and the filled inside of its columns,
     ``planner.clearance``, the planner's own definition) and the share of samples closer than
     ``clearance_m``. Distances beyond ``clearance_m + 5 m`` are not resolved (reported as that)."""
-    from planner.clearance import build_clearance_field, nearest_obstacle
+    from planner.clearance import nearest_obstacle
 
     p = np.asarray(p_enu_m, dtype=np.float64).reshape(-1, 3)
     reach = float(clearance_m) + 5.0
     if len(p) == 0:
         return {"min_distance_to_map_m": reach, "frac_within_clearance": 0.0}
-    field = build_clearance_field(np.asarray(background_xyz_enu_m))
+    field = map_field(np.asarray(background_xyz_enu_m))
     d, _ = nearest_obstacle(field, p, reach)
     d = np.minimum(d, reach)
     return {"min_distance_to_map_m": float(d.min()),
