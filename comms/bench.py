@@ -22,9 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from planner.cloud import RgbCloud
-from planner.geometry import Pose, StampedPose
-
+from ..planner.cloud import RgbCloud
+from ..planner.geometry import Pose, StampedPose
 from . import codec
 from .config import CommsConfig, ZenohConfig
 from .inputs import InputStore

@@ -38,10 +38,9 @@ import numpy as np
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 
-from planner.cloud import RgbCloud
-from planner.errors import InputError
-from planner.geometry import Pose, StampedPose, yaw_to_quat
-
+from ..planner.cloud import RgbCloud
+from ..planner.errors import InputError
+from ..planner.geometry import Pose, StampedPose, yaw_to_quat
 from .errors import (
     CloudFieldError,
     CloudSizeError,

@@ -21,10 +21,9 @@ from typing import Any
 
 import zenoh
 
-from planner.cloud import RgbCloud
-from planner.errors import InputError
-from planner.geometry import StampedPose
-
+from ..planner.cloud import RgbCloud
+from ..planner.errors import InputError
+from ..planner.geometry import StampedPose
 from . import codec
 from .config import CommsConfig
 from .errors import DecodeError, StampError

@@ -55,12 +55,11 @@ import zenoh
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.errors import ReaderError
 
-from planner.cloud import RgbCloud
-from planner.config import PlannerConfig
-from planner.errors import InputError, PlannerError
-from planner.geometry import StampedPose, VehicleState
-from planner.rhp import Plan, RecedingHorizonPlanner
-
+from ..planner.cloud import RgbCloud
+from ..planner.config import PlannerConfig
+from ..planner.errors import InputError, PlannerError
+from ..planner.geometry import StampedPose, VehicleState
+from ..planner.rhp import Plan, RecedingHorizonPlanner
 from . import codec
 from .config import CommsConfig
 from .errors import BagError, DecodeError

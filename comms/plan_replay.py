@@ -30,8 +30,7 @@ except ImportError:  # Python 3.10
 
 import numpy as np
 
-from planner.config import ConfigError, PlannerConfig, from_mapping
-
+from ..planner.config import ConfigError, PlannerConfig, from_mapping
 from .config import load_comms_config, with_namespace
 from .errors import BagError
 from .inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE

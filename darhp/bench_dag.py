@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from darhp.benchutil import load_average, pin_one_core
+from .benchutil import load_average, pin_one_core
 
 LAMBDA = 20.0
 R_MAX_M = 10.0
@@ -110,7 +110,7 @@ def _agree(a: float, b: float) -> bool:
 
 
 def run_size(inst: dict[str, Any], repeats: int, max_bf_edges: float, libs: dict[str, Any]) -> dict[str, Any]:
-    from planner.dag import shortest_path
+    from .planner.dag import shortest_path
 
     src, dst, w, n_v, last = edge_list(inst)
     entry: dict[str, Any] = {
@@ -203,7 +203,7 @@ def main(args: argparse.Namespace) -> int:
     targets = [int(e) for e in (args.edges or [1e3, 1e4, 1e5, 1e6])]
 
     # the paper's case: 8 viewpoints x 4 layers on 5 m view spheres around a walking actor
-    from planner.dag import shortest_path
+    from .planner.dag import shortest_path
 
     az = np.linspace(0, 2 * np.pi, 8, endpoint=False)
     ring = np.stack([5 * np.cos(az), 5 * np.sin(az), np.full(8, 2.0)], axis=1)

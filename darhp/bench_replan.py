@@ -25,7 +25,7 @@ import os
 import sys
 from typing import Any
 
-from darhp.benchutil import pin_one_core
+from .benchutil import pin_one_core
 
 STAGES = ("render_score", "dag", "qp", "safety", "yaw", "predict", "total", "clearance_checks", "repair")
 ACTOR_SPEED_M_S = 1.3
@@ -57,7 +57,7 @@ def make_background(n_points: int, seed: int) -> Any:
     """
     import numpy as np
 
-    from planner.cloud import RgbCloud
+    from .planner.cloud import RgbCloud
 
     rng = np.random.default_rng(seed)
     n_ground = int(0.45 * n_points)
@@ -113,7 +113,7 @@ def make_actor(n_points: int, seed: int) -> Any:
     """A standing person in white clothes, body frame at the feet (x forward, z up)."""
     import numpy as np
 
-    from planner.cloud import RgbCloud
+    from .planner.cloud import RgbCloud
 
     rng = np.random.default_rng(seed + 1)
     z = rng.random(n_points) * 1.75
@@ -153,8 +153,8 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
 
     import numpy as np
 
-    from planner.geometry import Pose, StampedPose, VehicleState
-    from planner.rhp import RecedingHorizonPlanner
+    from .planner.geometry import Pose, StampedPose, VehicleState
+    from .planner.rhp import RecedingHorizonPlanner
 
     rng = np.random.default_rng(args.seed + n_points)
     background = make_background(n_points, args.seed)
@@ -166,7 +166,7 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
     planner.set_actor_cloud(actor)
     field_info: dict[str, Any] | None = None
     if config.clearance_m > 0:
-        from planner.clearance import build_clearance_field
+        from .planner.clearance import build_clearance_field
 
         t_f = time.perf_counter()
         field = build_clearance_field(background.xyz, voxel_m=config.clearance_voxel_m)
@@ -244,8 +244,8 @@ def _jit_warmup(config: Any, seed: int) -> float:
 
     import numpy as np
 
-    from planner.geometry import Pose, StampedPose, VehicleState
-    from planner.rhp import RecedingHorizonPlanner
+    from .planner.geometry import Pose, StampedPose, VehicleState
+    from .planner.rhp import RecedingHorizonPlanner
 
     t0 = time.perf_counter()
     planner = RecedingHorizonPlanner(config)
@@ -266,7 +266,7 @@ def main(args: argparse.Namespace) -> int:
 
     import numba
 
-    from planner.config import PlannerConfig
+    from .planner.config import PlannerConfig
 
     config = PlannerConfig()
     if args.resolution:

@@ -86,8 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
-    from comms.config import CommsConfig, ZenohConfig
-    from planner.rhp import RecedingHorizonPlanner
+    from ..comms.config import CommsConfig, ZenohConfig
+    from ..planner.rhp import RecedingHorizonPlanner
 
     endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
     vport = _free_port(socket.SOCK_DGRAM)

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from comms.config import CommsConfig
-from planner.config import ConfigError, PlannerConfig, from_mapping
-from planner.frames import MapFrame
+from ..comms.config import CommsConfig
+from ..planner.config import ConfigError, PlannerConfig, from_mapping
+from ..planner.frames import MapFrame
 
 if sys.version_info >= (3, 11):
     import tomllib

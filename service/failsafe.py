@@ -93,7 +93,7 @@ def clear_hold_point(here_enu_m: np.ndarray, target_enu_m: np.ndarray, field: An
     target = np.asarray(target_enu_m, dtype=np.float64).reshape(3)
     if field is None or clearance_m <= 0 or np.allclose(here, target):
         return target, True
-    from planner.clearance import segments_clear
+    from ..planner.clearance import segments_clear
 
     ok = bool(segments_clear(field, here[None, :], target[None, :], clearance_m, skip_blocked_start=True)[0, 0])
     return (target, True) if ok else (here.copy(), False)

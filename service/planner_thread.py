@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.geometry import VehicleState
-
+from ..planner.geometry import VehicleState
 from .clock import InputClock
 from .config import ServiceConfig
 

@@ -31,8 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.geometry import VehicleState
-
+from ..planner.geometry import VehicleState
 from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
@@ -129,9 +128,9 @@ class FlightService:
     # ------------------------------------------------------------------ run
     async def run(self) -> int:
         """Fly until stopped; returns the process exit code."""
-        from comms.inputs import InputStore, InputSubscriber
-        from comms.outputs import OutputPublisher
-        from comms.session import open_session
+        from ..comms.inputs import InputStore, InputSubscriber
+        from ..comms.outputs import OutputPublisher
+        from ..comms.session import open_session
 
         cfg = self.cfg
         # The planner thread's pure-Python parts hold the GIL; a short switch interval lets
@@ -162,12 +161,12 @@ class FlightService:
         cfg = self.cfg
         planner = self._planner
         if planner is None:
-            from planner.rhp import RecedingHorizonPlanner
+            from ..planner.rhp import RecedingHorizonPlanner
 
             planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
         prepare_map = None
         if hasattr(planner, "set_prepared_map"):
-            from planner.rhp import prepare_map as prepare_planner_map
+            from ..planner.rhp import prepare_map as prepare_planner_map
 
             planner_cfg = cfg.planner
 
@@ -826,7 +825,7 @@ def main(args: argparse.Namespace) -> int:
     if args.check_config:
         print(cfg)
         return 0
-    from comms.errors import CommsError
+    from ..comms.errors import CommsError
 
     try:
         return asyncio.run(serve(cfg))

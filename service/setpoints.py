@@ -26,8 +26,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from planner.frames import MapFrame
-
+from ..planner.frames import MapFrame
 from .aio import wait_event
 from .config import OffboardConfig, SafetyConfig
 from .failsafe import yaw_towards

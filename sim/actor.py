@@ -12,9 +12,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.cloud import RgbCloud
-from planner.geometry import Pose, StampedPose
-
+from ..planner.cloud import RgbCloud
+from ..planner.geometry import Pose, StampedPose
 from .scene import Kind, Material, Primitive, SceneError, sample_surface
 
 ACTOR_HEIGHT_M = 1.75

@@ -142,7 +142,7 @@ class Demo:
 
     # ------------------------------------------------------------------ threads
     def _publish_poses(self, publisher: Any) -> None:
-        from planner.geometry import StampedPose
+        from ..planner.geometry import StampedPose
 
         period = 1.0 / POSE_RATE_HZ
         next_t = time.monotonic()
@@ -175,8 +175,8 @@ class Demo:
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
     def _on_status(self, sample: Any) -> None:
-        from comms.codec import decode_status
-        from comms.errors import DecodeError
+        from ..comms.codec import decode_status
+        from ..comms.errors import DecodeError
 
         try:
             st = decode_status(sample.payload.to_bytes())
@@ -189,12 +189,11 @@ class Demo:
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
-        from comms.config import CommsConfig, ZenohConfig
-        from comms.inputs import InputPublisher
-        from comms.session import open_session
-        from planner.config import PlannerConfig
-        from planner.frames import MapFrame, yaw_enu_to_ned
-
+        from ..comms.config import CommsConfig, ZenohConfig
+        from ..comms.inputs import InputPublisher
+        from ..comms.session import open_session
+        from ..planner.config import PlannerConfig
+        from ..planner.frames import MapFrame, yaw_enu_to_ned
         from .vehicle.mavlink_server import MavlinkServer
         from .vehicle.px4 import SimVehicle
         from .world import make_world
@@ -604,7 +603,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if getattr(args, "verbose", 0) < 1:
-        logging.getLogger("sim.vehicle").setLevel(logging.WARNING)
+        logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
     if not (args.duration > 0 and args.fps > 0 and args.points >= 1):
         print("darhp demo: --duration and --fps must be > 0, --points >= 1", file=sys.stderr)
         return 2

@@ -170,7 +170,7 @@ def footage_detectability(frames: Sequence[Any], params: Any = None) -> tuple[np
     """(per-frame variance ratio of the footage with its true actor mask, fraction of
     frames with the actor visible). Frames without actor or background pixels score 0
     (as the planner scores an absent actor)."""
-    from planner.detectability import variance_ratio
+    from ..planner.detectability import variance_ratio
 
     out = np.zeros(len(frames))
     visible = 0
@@ -559,7 +559,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_planner_config(path: Path | None) -> Any:
-    from planner.config import PlannerConfig, from_mapping
+    from ..planner.config import PlannerConfig, from_mapping
 
     if path is None:
         return PlannerConfig()
@@ -574,7 +574,7 @@ def main(args: argparse.Namespace) -> int:
 
     if getattr(args, "verbose", 0) < 1:
         # the simulated vehicle logs every mode change at INFO: quiet it unless -v
-        logging.getLogger("sim.vehicle").setLevel(logging.WARNING)
+        logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
     lambdas = list(dict.fromkeys(args.lambdas))
     tracker_names = [n.strip() for n in args.trackers.split(",") if n.strip()]
     unknown = sorted(set(tracker_names) - set(TRACKER_NAMES))

@@ -28,9 +28,8 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
-from planner.camera import CameraPose, PinholeCamera
-from planner.cloud import RgbCloud
-
+from ..planner.camera import CameraPose, PinholeCamera
+from ..planner.cloud import RgbCloud
 from .actor import posed_parts
 from .scene import (
     SUN_DIR_ENU,

@@ -40,11 +40,11 @@ from typing import Any
 
 import numpy as np
 
-from planner.camera import CameraPose
-from planner.config import PlannerConfig
-from planner.frames import MapFrame
-from planner.geometry import StampedPose, VehicleState, quat_to_rot, rot_to_quat
-from planner.rhp import Plan, RecedingHorizonPlanner, Setpoint
+from ..planner.camera import CameraPose
+from ..planner.config import PlannerConfig
+from ..planner.frames import MapFrame
+from ..planner.geometry import StampedPose, VehicleState, quat_to_rot, rot_to_quat
+from ..planner.rhp import Plan, RecedingHorizonPlanner, Setpoint
 
 log = logging.getLogger(__name__)
 
@@ -212,7 +212,7 @@ class LockstepVehicle:
     """
 
     def __init__(self, home_enu_m: np.ndarray, **vehicle_kwargs: Any) -> None:
-        from sim.vehicle.px4 import SimVehicle  # S2's module
+        from .vehicle.px4 import SimVehicle  # S2's module
 
         self.home_enu_m = np.asarray(home_enu_m, dtype=np.float64)
         self.frame = MapFrame(offset_enu_m=-self.home_enu_m)
@@ -237,7 +237,7 @@ class LockstepVehicle:
         return VehicleState(p, v, a, yaw), R
 
     def send_setpoint(self, sp: Setpoint) -> None:
-        from sim.vehicle.px4 import OffboardSetpoint
+        from .vehicle.px4 import OffboardSetpoint
 
         f = self.frame
         ok = self.vehicle.set_offboard_setpoint(
@@ -269,7 +269,7 @@ class LockstepVehicle:
         """As the service does with PX4: wait for the GPS fix, arm, take off (NAV_TAKEOFF) to
         the start height, stream setpoints, switch to OFFBOARD, fly to ``p_enu_m`` and settle
         there (within ``tol_m`` and 0.1 m/s for 1 s)."""
-        from sim.vehicle.px4 import MainMode
+        from .vehicle.px4 import MainMode
 
         v = self.vehicle
         dt = 1.0 / setpoint_rate_hz
@@ -378,7 +378,7 @@ _FIELD_CACHE: list[tuple[np.ndarray, Any]] = []  # (the map's xyz array, its fie
 def map_field(xyz_enu_m: np.ndarray) -> Any:
     """The ``planner.clearance`` field of a map, built once per map array: a mission's start
     pose and its flown-path metrics ask for the same world's field (0.1-0.5 s each build)."""
-    from planner.clearance import build_clearance_field
+    from ..planner.clearance import build_clearance_field
 
     if _FIELD_CACHE and _FIELD_CACHE[0][0] is xyz_enu_m:
         return _FIELD_CACHE[0][1]
@@ -396,7 +396,7 @@ def _start_at(actor_p: np.ndarray, bearing_rad: float, dist_m: float, height_m: 
 
 
 def _clear_start(field: Any, p: np.ndarray, clearance_m: float) -> bool:
-    from planner.clearance import pairs_clear
+    from ..planner.clearance import pairs_clear
 
     low = np.array([p[0], p[1], min(p[2], clearance_m + 0.05)])
     return bool(pairs_clear(field, low[None, :], p[None, :], clearance_m)[0])
@@ -408,7 +408,7 @@ def _observer(
     """(observe(t) -> StampedPose | None, rate_hz) for the chosen observation mode."""
     if cfg.observations == "truth":
         return (lambda t: StampedPose(t, world.track.pose_at(t))), cfg.observation_rate_hz
-    from sim.actor import ObservationModel  # S1's module
+    from .actor import ObservationModel  # S1's module
 
     model = ObservationModel(
         noise_pos_m=cfg.noise_pos_m,
@@ -584,7 +584,7 @@ def map_clearance_metrics(p_enu_m: np.ndarray, background_xyz_enu_m: np.ndarray,
     positions (M, 3) to the map's obstacles (its points and the filled inside of its columns,
     ``planner.clearance``, the planner's own definition) and the share of samples closer than
     ``clearance_m``. Distances beyond ``clearance_m + 5 m`` are not resolved (reported as that)."""
-    from planner.clearance import nearest_obstacle
+    from ..planner.clearance import nearest_obstacle
 
     p = np.asarray(p_enu_m, dtype=np.float64).reshape(-1, 3)
     reach = float(clearance_m) + 5.0

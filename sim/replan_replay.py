@@ -17,13 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from comms.config import CommsConfig
-from comms.inputs import POSE
-from comms.offline import InputEvent, OfflineRun, plan_over_events, start_state
-from planner.config import PlannerConfig
-from planner.geometry import StampedPose, VehicleState
-from planner.rhp import Plan, Setpoint
-
+from ..comms.config import CommsConfig
+from ..comms.inputs import POSE
+from ..comms.offline import InputEvent, OfflineRun, plan_over_events, start_state
+from ..planner.config import PlannerConfig
+from ..planner.geometry import StampedPose, VehicleState
+from ..planner.rhp import Plan, Setpoint
 from .mission import LockstepVehicle, MissionError
 
 SETTLE_S = 0.5  # setpoint stream before OFFBOARD, as PX4 wants (> 2 Hz for a while)
@@ -47,7 +46,7 @@ class SimVehicleFollower:
     def __init__(
         self, start: VehicleState, *, setpoint_rate_hz: float = 50.0, **vehicle_kwargs: Any
     ) -> None:
-        from sim.vehicle.px4 import MainMode
+        from .vehicle.px4 import MainMode
 
         if not setpoint_rate_hz > 0:
             raise ValueError(f"setpoint_rate_hz must be > 0, got {setpoint_rate_hz}")

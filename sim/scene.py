@@ -24,8 +24,8 @@ from enum import IntEnum
 
 import numpy as np
 
-from planner.cloud import RgbCloud
-from planner.geometry import Pose
+from ..planner.cloud import RgbCloud
+from ..planner.geometry import Pose
 
 
 class SceneError(ValueError):

@@ -18,9 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from planner.cloud import RgbCloud
-from planner.errors import CloudError
-
+from ..planner.cloud import RgbCloud
+from ..planner.errors import CloudError
 from .scene import SceneError
 
 

@@ -9,14 +9,14 @@ from __future__ import annotations
 import argparse
 import logging
 
-from darhp.signals import stop_event_on_signals
-from sim.vehicle.dynamics import WindParams
-from sim.vehicle.errors import VehicleConfigError
-from sim.vehicle.mavlink_server import MavlinkServer
-from sim.vehicle.params import SPECS
-from sim.vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT, EstimatorParams, SimVehicle, VehicleConfig
+from ..signals import stop_event_on_signals
+from .vehicle.dynamics import WindParams
+from .vehicle.errors import VehicleConfigError
+from .vehicle.mavlink_server import MavlinkServer
+from .vehicle.params import SPECS
+from .vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT, EstimatorParams, SimVehicle, VehicleConfig
 
-log = logging.getLogger("sim.vehicle.main")
+log = logging.getLogger("darhp.sim.vehicle.main")
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if not args.quiet:
-        logging.getLogger("sim.vehicle").setLevel(logging.INFO)
+        logging.getLogger("darhp.sim.vehicle").setLevel(logging.INFO)
     try:
         config = VehicleConfig(
             wind=WindParams(mean_ned_m_s=tuple(args.wind), gust_std_m_s=args.gust_std, gust_tau_s=args.gust_tau, seed=args.seed),

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.cloud import RgbCloud
-
+from ..planner.cloud import RgbCloud
 from .actor import ActorTrack, actor_cloud, actor_parts
 from .scene import Scene, SceneError, generate_scene, sample_surface
 from .scenefile import SceneFileError, read_npz, read_ply, write_npz, write_ply

@@ -26,11 +26,11 @@ from pathlib import Path
 
 import zenoh
 
-from comms.config import CommsConfig, load_comms_config, with_namespace
-from comms.errors import SessionError
-from comms.inputs import InputPublisher
-from comms.session import open_session
-from darhp.signals import stop_event_on_signals
+from ..comms.config import CommsConfig, load_comms_config, with_namespace
+from ..comms.errors import SessionError
+from ..comms.inputs import InputPublisher
+from ..comms.session import open_session
+from ..signals import stop_event_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -125,8 +125,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from sim.actor import ObservationModel
-    from sim.world import load_world, make_world
+    from .actor import ObservationModel
+    from .world import load_world, make_world
 
     cfg = with_namespace(load_comms_config(args.config), args.namespace)
     if args.scene is not None:

@@ -25,6 +25,6 @@ def test_help_lists_commands_without_importing_subcommands():
            "with contextlib.redirect_stdout(buf):\n" \
            "    try: cli.main(['--help'])\n" \
            "    except SystemExit: pass\n" \
-           "print('sim' in sys.modules, 'service' in sys.modules, 'evaluate' in buf.getvalue())"
+           "print('darhp.sim' in sys.modules, 'darhp.service' in sys.modules, 'evaluate' in buf.getvalue())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False", "True"]

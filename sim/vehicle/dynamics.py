@@ -22,8 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.geometry import rot_to_quat
-
+from ...planner.geometry import rot_to_quat
 from .errors import VehicleConfigError
 from .params import ParamStore
 

@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from comms.config import CommsConfig, ZenohConfig
+from darhp.comms.config import CommsConfig, ZenohConfig
 
 
 def free_port() -> int:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from comms.bench import run
+from darhp.comms.bench import run
 
 
 def test_bench_reports_all_measurements():

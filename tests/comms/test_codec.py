@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from comms import codec
-from comms.errors import (
+from darhp.comms import codec
+from darhp.comms.errors import (
     CloudFieldError,
     CloudSizeError,
     FrameError,
@@ -14,8 +14,8 @@ from comms.errors import (
     NonFiniteValue,
     QuaternionError,
 )
-from planner.cloud import RgbCloud
-from planner.geometry import Pose, StampedPose, quat_to_rot
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.geometry import Pose, StampedPose, quat_to_rot
 
 TS = codec.typestore()
 

@@ -7,8 +7,8 @@ import math
 import pytest
 import tomllib
 
-from comms.config import CommsConfig, load_comms_config, with_namespace
-from planner.config import ConfigError, from_mapping
+from darhp.comms.config import CommsConfig, load_comms_config, with_namespace
+from darhp.planner.config import ConfigError, from_mapping
 
 TOML = """
 [comms]

@@ -7,11 +7,11 @@ import logging
 
 import numpy as np
 
-from comms import codec
-from comms.config import CommsConfig, LimitsConfig
-from comms.inputs import InputStore
-from planner.cloud import RgbCloud
-from planner.geometry import Pose, StampedPose
+from darhp.comms import codec
+from darhp.comms.config import CommsConfig, LimitsConfig
+from darhp.comms.inputs import InputStore
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.geometry import Pose, StampedPose
 
 
 class FakeClock:
@@ -119,7 +119,7 @@ def test_map_versions_and_republication():
 
 def test_rejections_are_logged_rate_limited(caplog):
     store, mono, _ = _store(reject_log_interval_s=5.0)
-    with caplog.at_level(logging.WARNING, logger="comms.inputs"):
+    with caplog.at_level(logging.WARNING, logger="darhp.comms.inputs"):
         for _ in range(10):
             store.offer_pose(b"bad")
         mono.t += 6.0

@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-from comms import codec
-from comms.config import CommsConfig, ZenohConfig
-from comms.inputs import InputPublisher, InputStore, InputSubscriber
-from comms.record import RecordStats, record_bag
-from comms.replay import parse_remaps, replay_bag, restamp
-from comms.session import open_session
-from planner.cloud import RgbCloud
-from planner.geometry import Pose, StampedPose
+from darhp.comms import codec
+from darhp.comms.config import CommsConfig, ZenohConfig
+from darhp.comms.inputs import InputPublisher, InputStore, InputSubscriber
+from darhp.comms.record import RecordStats, record_bag
+from darhp.comms.replay import parse_remaps, replay_bag, restamp
+from darhp.comms.session import open_session
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.geometry import Pose, StampedPose
 
 from .conftest import free_port, isolated_pair
 from .test_session import TIMEOUT_S, wait_for

@@ -24,11 +24,18 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from comms import codec
-from comms.config import CommsConfig
-from comms.errors import BagError
-from comms.inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE, InputStore, InputSubscriber
-from comms.offline import (
+from darhp.comms import codec
+from darhp.comms.config import CommsConfig
+from darhp.comms.errors import BagError
+from darhp.comms.inputs import (
+    ACTOR_CLOUD,
+    INPUT_KINDS,
+    MAP_CLOUD,
+    POSE,
+    InputStore,
+    InputSubscriber,
+)
+from darhp.comms.offline import (
     DecodedStream,
     InputEvent,
     KinematicFollower,
@@ -45,14 +52,14 @@ from comms.offline import (
     start_state,
     value_event,
 )
-from comms.record import RecordStats, record_bag
-from comms.replay import replay_bag
-from comms.session import open_session
-from planner.config import PlannerConfig
-from planner.geometry import Pose, StampedPose
-from sim.actor import ObservationModel
-from sim.world import make_world
-from sim.world_main import run_world
+from darhp.comms.record import RecordStats, record_bag
+from darhp.comms.replay import replay_bag
+from darhp.comms.session import open_session
+from darhp.planner.config import PlannerConfig
+from darhp.planner.geometry import Pose, StampedPose
+from darhp.sim.actor import ObservationModel
+from darhp.sim.world import make_world
+from darhp.sim.world_main import run_world
 
 from .conftest import isolated_pair
 
@@ -251,7 +258,7 @@ def test_replay_plan_cli_writes_the_plans(
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from comms import plan_replay
+    from darhp.comms import plan_replay
 
     toml = tmp_path / "darhp.toml"
     toml.write_text('[comms]\nnamespace = "rp"\n[planner]\nhorizon_s = 4.0\n')
@@ -341,7 +348,7 @@ def test_the_sims_own_values_give_the_wire_plans(
 def test_simulated_px4_closed_loop_gives_the_same_plans(
     runs: dict[str, Any], recorded: dict[str, Any]
 ) -> None:
-    from sim.replan_replay import plan_with_sim_vehicle
+    from darhp.sim.replan_replay import plan_with_sim_vehicle
 
     pcfg = PlannerConfig()
     cfg = recorded["cfg"]
@@ -476,8 +483,8 @@ def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> Non
 def test_a_map_the_planner_refuses_is_counted_and_planning_goes_on(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from planner.errors import CloudError
-    from planner.rhp import RecedingHorizonPlanner
+    from darhp.planner.errors import CloudError
+    from darhp.planner.rhp import RecedingHorizonPlanner
 
     def refuse(self: RecedingHorizonPlanner, cloud: Any) -> None:
         raise CloudError("map too small to render")

@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from comms import codec
-from comms.config import WELL_KNOWN_ENDPOINT, CommsConfig, TlsConfig, ZenohConfig
-from comms.errors import SessionError
-from comms.inputs import InputPublisher, InputStore, InputSubscriber
-from comms.outputs import OutputPublisher
-from comms.session import build_zenoh_config, open_session
-from planner.cloud import RgbCloud
-from planner.geometry import Pose, StampedPose
+from darhp.comms import codec
+from darhp.comms.config import WELL_KNOWN_ENDPOINT, CommsConfig, TlsConfig, ZenohConfig
+from darhp.comms.errors import SessionError
+from darhp.comms.inputs import InputPublisher, InputStore, InputSubscriber
+from darhp.comms.outputs import OutputPublisher
+from darhp.comms.session import build_zenoh_config, open_session
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.geometry import Pose, StampedPose
 
 from .conftest import free_port, isolated_pair
 

@@ -12,8 +12,8 @@ import json
 import sys
 import threading
 
-from comms.config import CommsConfig, ZenohConfig
-from comms.session import open_session
+from darhp.comms.config import CommsConfig, ZenohConfig
+from darhp.comms.session import open_session
 
 
 def main() -> int:

@@ -9,7 +9,7 @@ import pytest
 import tomllib
 
 from darhp.cli import main as darhp_main
-from sim.demo import METRIC_KEYS
+from darhp.sim.demo import METRIC_KEYS
 
 
 @pytest.mark.timeout(240)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from darhp.cli import main as darhp_main
-from planner.config import PlannerConfig
-from sim.mission import MissionConfig, run_mission
-from sim.world import make_world
+from darhp.planner.config import PlannerConfig
+from darhp.sim.mission import MissionConfig, run_mission
+from darhp.sim.world import make_world
 
 TRACKERS = ("KCF", "CSRT", "MIL", "CamShift", "ColorDetector")
 
@@ -93,9 +93,9 @@ def test_runs_differ_only_in_lambda(small_world):
 
 
 def test_truth_fed_tracker_scores_one_on_real_footage(small_world):
-    from sim.evaluate import footage_detectability, render_footage
-    from sim.footage import FootageCamera
-    from sim.trackers import TruthTracker, run_tracker
+    from darhp.sim.evaluate import footage_detectability, render_footage
+    from darhp.sim.footage import FootageCamera
+    from darhp.sim.trackers import TruthTracker, run_tracker
 
     cfg = MissionConfig(duration_s=1.0, footage_fps=5.0, observations="noisy")
     log = run_mission(small_world, PlannerConfig(), cfg, lambda_detect=0.0)
@@ -110,7 +110,7 @@ def test_truth_fed_tracker_scores_one_on_real_footage(small_world):
 
 
 def test_win_rates_count_scenes_where_the_larger_lambda_wins():
-    from sim.evaluate import win_rates
+    from darhp.sim.evaluate import win_rates
 
     def run(scene, lam, kcf, det, dist):
         return {

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from planner.geometry import rot_to_quat
-from sim.mission import body_rotation_enu, camera_pose_from_body, flight_metrics, yaw_rotation
+from darhp.planner.geometry import rot_to_quat
+from darhp.sim.mission import body_rotation_enu, camera_pose_from_body, flight_metrics, yaw_rotation
 
 
 def test_identity_px4_attitude_points_north():
@@ -61,7 +61,7 @@ def test_flight_metrics_on_a_known_path():
 
 
 def test_map_clearance_metrics_against_brute_force():
-    from sim.mission import map_clearance_metrics
+    from darhp.sim.mission import map_clearance_metrics
 
     rng = np.random.default_rng(0)
     wall = np.column_stack([np.full(2000, 3.0), rng.uniform(-5, 5, 2000), rng.uniform(0, 4, 2000)])
@@ -76,11 +76,11 @@ def test_map_clearance_metrics_against_brute_force():
 def test_start_pose_avoids_taking_off_next_to_an_obstacle():
     from types import SimpleNamespace
 
-    from planner.clearance import build_clearance_field, pairs_clear
-    from planner.cloud import RgbCloud
-    from planner.config import PlannerConfig
-    from planner.geometry import Pose
-    from sim.mission import MissionConfig, start_pose
+    from darhp.planner.clearance import build_clearance_field, pairs_clear
+    from darhp.planner.cloud import RgbCloud
+    from darhp.planner.config import PlannerConfig
+    from darhp.planner.geometry import Pose
+    from darhp.sim.mission import MissionConfig, start_pose
 
     class Standing:  # an actor at the origin walking east: "behind" is west
         def pose_at(self, t_s):

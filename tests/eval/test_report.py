@@ -8,7 +8,7 @@ import math
 import cv2
 import numpy as np
 
-from sim import report
+from darhp.sim import report
 
 
 def test_write_mp4_round_trip(tmp_path):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.trackers import (
+from darhp.sim.trackers import (
     TRACKER_NAMES,
     ColorDetector,
     TruthTracker,
@@ -101,7 +101,7 @@ def test_unknown_tracker_name():
 
 
 def test_backprojection_matches_per_pixel_lookup():
-    from sim.trackers import ColorModelParams, _backproject, _ratio_histogram
+    from darhp.sim.trackers import ColorModelParams, _backproject, _ratio_histogram
 
     p = ColorModelParams(bins_per_channel=8)
     rgb = np.random.default_rng(3).integers(0, 256, (12, 16, 3), dtype=np.uint8)

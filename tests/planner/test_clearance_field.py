@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from planner.clearance import (
+from darhp.planner.clearance import (
     ClearanceField,
     build_clearance_field,
     distance_lower_bound,
@@ -22,7 +22,7 @@ from planner.clearance import (
     points_clear,
     segments_clear,
 )
-from planner.errors import InputError
+from darhp.planner.errors import InputError
 from tests.planner.scenes import box_surface
 
 # ---------------------------------------------------------------------------------------------

@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from planner.config import ConfigError, PlannerConfig, from_mapping
-from planner.errors import InputError
-from planner.prediction import PredictionParams
+from darhp.planner.config import ConfigError, PlannerConfig, from_mapping
+from darhp.planner.errors import InputError
+from darhp.planner.prediction import PredictionParams
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from planner.dag import shortest_path
-from planner.errors import InputError, NoFeasiblePath
+from darhp.planner.dag import shortest_path
+from darhp.planner.errors import InputError, NoFeasiblePath
 
 
 def brute_force(root, layers, costs, r_max, weight):

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from planner import _render_kernels as K
-from planner._render_scenes import ACTOR_SHIRT_RGB, synthetic_actor, synthetic_background
-from planner.camera import CameraPose, PinholeCamera
-from planner.detectability import (
+from darhp.planner import _render_kernels as K
+from darhp.planner._render_scenes import ACTOR_SHIRT_RGB, synthetic_actor, synthetic_background
+from darhp.planner.camera import CameraPose, PinholeCamera
+from darhp.planner.detectability import (
     DetectabilityParams,
     detectability_cost,
     look_at_rotations,
@@ -22,9 +22,9 @@ from planner.detectability import (
     score_viewpoints,
     variance_ratio,
 )
-from planner.errors import InputError
-from planner.geometry import Pose
-from planner.render import (
+from darhp.planner.errors import InputError
+from darhp.planner.geometry import Pose
+from darhp.planner.render import (
     LABEL_ACTOR,
     LABEL_BACKGROUND,
     LABEL_EMPTY,
@@ -32,7 +32,7 @@ from planner.render import (
     prepare_background,
     render_view,
 )
-from planner.viewsphere import ViewSphereParams, view_sphere
+from darhp.planner.viewsphere import ViewSphereParams, view_sphere
 
 BLUE = (40, 60, 220)
 RED = (220, 40, 40)
@@ -146,7 +146,7 @@ def test_variance_ratio_decomposition(seed):
     rng = np.random.default_rng(seed)
     img, target, valid = random_labelled_image(rng, 20, 20)
     p = DetectabilityParams()
-    from planner.detectability import likelihood_image
+    from darhp.planner.detectability import likelihood_image
 
     llr = likelihood_image(img, target, valid, p)
     k = np.clip(np.floor((llr + p.llr_max) / (2 * p.llr_max) * p.n_llr_bins), 0, p.n_llr_bins - 1)
@@ -347,7 +347,7 @@ def test_actor_coloured_surroundings_score_lower_in_a_render():
         back = rng.uniform([-6, 4, 0], [6, 4, 4], (20_000, 3))
         xyz = np.concatenate([pts, back]).astype(np.float32)
         col = np.clip(np.array(rgb) + rng.normal(0, 5, (len(xyz), 3)), 0, 255).astype(np.uint8)
-        from planner.cloud import RgbCloud
+        from darhp.planner.cloud import RgbCloud
 
         return prepare_background(RgbCloud(xyz, col), RenderParams())
 
@@ -360,7 +360,7 @@ def test_actor_coloured_surroundings_score_lower_in_a_render():
 
 def test_score_viewpoints_occluded_actor_scores_zero_and_empty_layers():
     rng = np.random.default_rng(8)
-    from planner.cloud import RgbCloud
+    from darhp.planner.cloud import RgbCloud
 
     ground = np.column_stack([rng.uniform(-15, 15, (40_000, 2)), np.zeros(40_000)])
     wall = np.column_stack([np.full(20_000, 3.0), rng.uniform(-4, 4, 20_000), rng.uniform(0, 5, 20_000)])

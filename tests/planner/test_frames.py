@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planner.frames import MapFrame, enu_to_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu
+from darhp.planner.frames import MapFrame, enu_to_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu
 
 
 def test_enu_to_ned_axes():

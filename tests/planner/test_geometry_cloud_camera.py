@@ -3,10 +3,17 @@
 import numpy as np
 import pytest
 
-from planner.camera import CameraPose, PinholeCamera
-from planner.cloud import RgbCloud
-from planner.errors import CloudError, InputError
-from planner.geometry import Pose, StampedPose, quat_to_rot, quat_to_yaw, rot_to_quat, yaw_to_quat
+from darhp.planner.camera import CameraPose, PinholeCamera
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.errors import CloudError, InputError
+from darhp.planner.geometry import (
+    Pose,
+    StampedPose,
+    quat_to_rot,
+    quat_to_yaw,
+    rot_to_quat,
+    yaw_to_quat,
+)
 
 
 def test_quaternion_rotation_round_trip():

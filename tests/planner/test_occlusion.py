@@ -9,10 +9,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from planner._render_scenes import synthetic_actor, synthetic_background
-from planner.camera import CameraPose, PinholeCamera
-from planner.cloud import RgbCloud
-from planner.detectability import (
+from darhp.planner._render_scenes import synthetic_actor, synthetic_background
+from darhp.planner.camera import CameraPose, PinholeCamera
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.detectability import (
     DetectabilityParams,
     PreparedActor,
     ViewScores,
@@ -22,9 +22,9 @@ from planner.detectability import (
     score_viewpoints,
     score_viewpoints_detail,
 )
-from planner.geometry import Pose
-from planner.render import LABEL_ACTOR, RenderParams, prepare_background, render_view
-from planner.viewsphere import ViewSphereParams, view_spheres
+from darhp.planner.geometry import Pose
+from darhp.planner.render import LABEL_ACTOR, RenderParams, prepare_background, render_view
+from darhp.planner.viewsphere import ViewSphereParams, view_spheres
 
 TARGET_H = 0.9  # look-at height above the actor's feet (ViewSphereParams default)
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.errors import InputError
-from planner.geometry import Pose, StampedPose
-from planner.prediction import (
+from darhp.planner.errors import InputError
+from darhp.planner.geometry import Pose, StampedPose
+from darhp.planner.prediction import (
     AccumulatedError,
     PredictionParams,
     fit_constant_velocity,

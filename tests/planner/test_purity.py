@@ -38,6 +38,8 @@ def _violations(path: Path) -> list[str]:
         elif isinstance(node, ast.ImportFrom):
             if node.level == 0 and node.module and node.module.split(".")[0] in FORBIDDEN_MODULES:
                 out.append(f"{path.name}:{node.lineno} imports from {node.module}")
+            elif node.level >= 2:  # "..comms": leaves darhp.planner for a sibling package
+                out.append(f"{path.name}:{node.lineno} imports from {'.' * node.level}{node.module or ''}")
         elif isinstance(node, ast.Call):
             f = node.func
             if isinstance(f, ast.Name) and f.id in FORBIDDEN_CALLS:
@@ -62,11 +64,12 @@ def test_planner_module_is_pure(path: Path):
 def test_the_scanner_catches_violations(tmp_path: Path):
     bad = tmp_path / "bad.py"
     bad.write_text(
-        "import time\nfrom comms.codec import x\nimport numpy as np\n"
+        "import time\nfrom comms.codec import x\nfrom ..service import run\nimport numpy as np\n"
         "def f():\n    print(time.monotonic())\n    return np.random.rand(3)\n"
     )
     found = _violations(bad)
     assert any("imports time" in v for v in found)
     assert any("comms.codec" in v for v in found)
+    assert any("..service" in v for v in found)
     assert any("calls print()" in v for v in found)
     assert any("global RNG" in v for v in found)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.errors import InputError
-from planner.qp import QpProblem, solve_qp
+from darhp.planner.errors import InputError
+from darhp.planner.qp import QpProblem, solve_qp
 
 # min (x0 - 1)^2 + (x1 - 2)^2  ==  1/2 x^T (2I) x + (-2, -4) x + 5
 H = 2.0 * np.eye(2)

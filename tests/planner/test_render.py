@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner import _render_kernels as K
-from planner._render_scenes import synthetic_actor, synthetic_background
-from planner.camera import CameraPose, PinholeCamera
-from planner.cloud import RgbCloud
-from planner.errors import InputError
-from planner.geometry import Pose
-from planner.render import (
+from darhp.planner import _render_kernels as K
+from darhp.planner._render_scenes import synthetic_actor, synthetic_background
+from darhp.planner.camera import CameraPose, PinholeCamera
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.errors import InputError
+from darhp.planner.geometry import Pose
+from darhp.planner.render import (
     LABEL_ACTOR,
     LABEL_BACKGROUND,
     LABEL_EMPTY,

@@ -8,12 +8,12 @@ import itertools
 import numpy as np
 import pytest
 
-from planner.cloud import RgbCloud
-from planner.config import PlannerConfig
-from planner.errors import InputError
-from planner.geometry import Pose, StampedPose, VehicleState
-from planner.rhp import RecedingHorizonPlanner
-from planner.smoothing import SmoothingParams
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.config import PlannerConfig
+from darhp.planner.errors import InputError
+from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.rhp import RecedingHorizonPlanner
+from darhp.planner.smoothing import SmoothingParams
 
 V_ACTOR = np.array([0.8, 0.0, 0.0])
 
@@ -258,7 +258,7 @@ def test_catch_up_when_the_previous_plan_has_expired():
 
 
 def test_qp_failure_keeps_the_previous_plan(monkeypatch):
-    import planner.rhp as rhp_mod
+    import darhp.planner.rhp as rhp_mod
 
     rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
@@ -332,7 +332,7 @@ def white_actor(rng: np.random.Generator) -> RgbCloud:
 @pytest.fixture(scope="module")
 def scene():
     """(map cloud, actor cloud, the map prepared once for the default render settings)."""
-    from planner.render import prepare_background
+    from darhp.planner.render import prepare_background
 
     rng = np.random.default_rng(3)
     bg = wall_scene(rng)

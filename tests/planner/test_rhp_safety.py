@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from planner.cloud import RgbCloud
-from planner.config import PlannerConfig
-from planner.detectability import detectability_cost
-from planner.geometry import Pose, StampedPose, VehicleState
-from planner.render import prepare_background
-from planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
-from sim.actor import actor_cloud
+from darhp.planner.cloud import RgbCloud
+from darhp.planner.config import PlannerConfig
+from darhp.planner.detectability import detectability_cost
+from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.render import prepare_background
+from darhp.planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
+from darhp.sim.actor import actor_cloud
 from tests.planner.scenes import box_surface
 
 CLEAR = 1.0
@@ -232,7 +232,7 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     assert tree.query(dense(plan))[0].min() >= CLEAR - TOL
     assert not inside_any(dense(plan, n=801), [block]).any()
     # the unrepaired curve through the same viewpoints from the same state does clip
-    from planner.smoothing import smooth_with_params
+    from darhp.planner.smoothing import smooth_with_params
 
     raw = smooth_with_params(plan.times_s, plan.viewpoints_enu_m, start.p_enu_m, start.v_enu_m_s,
                              start.a_enu_m_s2, cfg.smoothing)

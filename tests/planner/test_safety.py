@@ -14,9 +14,9 @@ import pytest
 from numpy.polynomial import legendre
 from numpy.polynomial import polynomial as P
 
-from planner.config import from_mapping
-from planner.errors import InputError
-from planner.safety import (
+from darhp.planner.config import from_mapping
+from darhp.planner.errors import InputError
+from darhp.planner.safety import (
     SafetyParams,
     TrajectoryCheck,
     check_trajectory,
@@ -24,7 +24,7 @@ from planner.safety import (
     repair_trajectory,
     speed_bound,
 )
-from planner.smoothing import (
+from darhp.planner.smoothing import (
     HalfSpace,
     PolyTrajectory,
     SmoothingParams,

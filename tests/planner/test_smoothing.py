@@ -9,9 +9,9 @@ import pytest
 from numpy.polynomial import legendre
 from numpy.polynomial import polynomial as P
 
-from planner.config import from_mapping
-from planner.errors import InputError
-from planner.smoothing import (
+from darhp.planner.config import from_mapping
+from darhp.planner.errors import InputError
+from darhp.planner.smoothing import (
     PolyTrajectory,
     SmoothingParams,
     build_spline_qp,

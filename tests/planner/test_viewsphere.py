@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.errors import InputError
-from planner.geometry import Pose
-from planner.viewsphere import ViewSphereParams, actor_center_enu_m, view_sphere, view_spheres
+from darhp.planner.errors import InputError
+from darhp.planner.geometry import Pose
+from darhp.planner.viewsphere import ViewSphereParams, actor_center_enu_m, view_sphere, view_spheres
 
 
 def test_default_is_eight_viewpoints_at_r_d_on_one_ring():

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.camera import CameraPose
-from planner.config import from_mapping
-from planner.errors import InputError
-from planner.geometry import Pose
-from planner.yaw import YawParams, YawTrajectory, yaw_profile
+from darhp.planner.camera import CameraPose
+from darhp.planner.config import from_mapping
+from darhp.planner.errors import InputError
+from darhp.planner.geometry import Pose
+from darhp.planner.yaw import YawParams, YawTrajectory, yaw_profile
 
 LOOSE = 1e6  # rad/s: the limit never binds
 

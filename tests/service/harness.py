@@ -19,16 +19,22 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from comms.config import CommsConfig, ZenohConfig
-from comms.inputs import InputPublisher
-from comms.session import open_session
-from planner.geometry import Pose, StampedPose
-from service.config import DarhpConfig, OffboardConfig, SafetyConfig, ServiceConfig, VehicleConfig
-from service.run import FlightService
-from service.sdnotify import SdNotifier
-from sim.actor import ActorTrack, actor_cloud
-from sim.vehicle.mavlink_server import MavlinkServer
-from sim.vehicle.px4 import SimVehicle
+from darhp.comms.config import CommsConfig, ZenohConfig
+from darhp.comms.inputs import InputPublisher
+from darhp.comms.session import open_session
+from darhp.planner.geometry import Pose, StampedPose
+from darhp.service.config import (
+    DarhpConfig,
+    OffboardConfig,
+    SafetyConfig,
+    ServiceConfig,
+    VehicleConfig,
+)
+from darhp.service.run import FlightService
+from darhp.service.sdnotify import SdNotifier
+from darhp.sim.actor import ActorTrack, actor_cloud
+from darhp.sim.vehicle.mavlink_server import MavlinkServer
+from darhp.sim.vehicle.px4 import SimVehicle
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:

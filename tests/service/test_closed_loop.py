@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from comms import codec
+from darhp.comms import codec
 from tests.service.harness import closed_loop
 
 pytestmark = pytest.mark.slow
@@ -25,13 +25,13 @@ START_MAP_ENU_M = np.array([-29.0, -12.0, 0.0])  # where the vehicle boots, in t
 
 @pytest.fixture(scope="module")
 def world_data():
-    from sim.world import make_world
+    from darhp.sim.world import make_world
 
     return make_world(0, points=30_000, duration_s=60.0)
 
 
 def test_closed_loop_chase(world_data) -> None:
-    from service.config import MapFrameConfig
+    from darhp.service.config import MapFrameConfig
 
     frame_cfg = {"frame": MapFrameConfig(offset_enu_m=tuple(float(x) for x in -START_MAP_ENU_M))}
     statuses: list[dict] = []

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.config import ConfigError, DarhpConfig, load_config
+from darhp.service.config import ConfigError, DarhpConfig, load_config
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -127,7 +127,7 @@ def test_systemd_unit_has_the_required_settings() -> None:
 def test_run_reports_a_bad_comms_setup_with_exit_1(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     import argparse
 
-    from service.run import main
+    from darhp.service.run import main
 
     cfg = _write(tmp_path, """
 [comms.zenoh]
@@ -144,7 +144,7 @@ root_ca_certificate = "/nonexistent/ca.pem"
 def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     import argparse
 
-    from service.run import main
+    from darhp.service.run import main
 
     args = argparse.Namespace(config=str(_write(tmp_path, "[safety]\nbogus_m = 1\n")), vehicle=None,
                               duration=None, stop_action=None, check_config=False)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from service.failsafe import ChaseSituation, chase_mode, hold_point, yaw_towards
-from service.state_machine import FlightState as S
+from darhp.service.failsafe import ChaseSituation, chase_mode, hold_point, yaw_towards
+from darhp.service.state_machine import FlightState as S
 
 
 def _sit(last_obs: float | None, valid_until: float | None, now: float = 100.0, now_in: float = 50.0) -> ChaseSituation:
@@ -56,8 +56,8 @@ def test_yaw_towards() -> None:
 
 
 def test_the_target_lost_back_off_does_not_cross_the_map() -> None:
-    from planner.clearance import build_clearance_field
-    from service.failsafe import clear_hold_point
+    from darhp.planner.clearance import build_clearance_field
+    from darhp.service.failsafe import clear_hold_point
 
     # a wall 2 m east of the vehicle; backing off east (away from the actor) would cross it
     yy, zz = np.meshgrid(np.arange(-5, 5, 0.1), np.arange(0, 6, 0.1))

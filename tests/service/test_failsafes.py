@@ -15,9 +15,9 @@ import uuid
 import numpy as np
 import pytest
 
-from planner.rhp import RecedingHorizonPlanner
-from service.config import DarhpConfig
-from service.sdnotify import SdNotifier
+from darhp.planner.rhp import RecedingHorizonPlanner
+from darhp.service.config import DarhpConfig
+from darhp.service.sdnotify import SdNotifier
 from tests.service.harness import (
     ServiceThread,
     Vehicle,
@@ -228,7 +228,7 @@ def test_pilot_override_is_never_fought(flight: Flight, caplog: pytest.LogCaptur
     # (acked ACCEPTED first, then rejected): the service sees the mode unchanged and retries
     f.veh.server.deny_offboard(1)
     f.svc.call(service.request_resume)
-    caplog.set_level(logging.WARNING, logger="service.run")
+    caplog.set_level(logging.WARNING, logger="darhp.service.run")
     _chasing(f, 15.0)
     assert f.veh.mode_name() == "OFFBOARD"
     assert "OFFBOARD attempt 1 failed" in caplog.text

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.geofence import Geofence, clamp_norm, limit_step
+from darhp.service.geofence import Geofence, clamp_norm, limit_step
 
 
 def _fence() -> Geofence:

@@ -16,22 +16,23 @@ def _imports(path: Path) -> set[str]:
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            # relative imports keep their dots: "..sim.x" leaves service/ for sim/
+            names.add("." * node.level + node.module)
     return names
 
 
 def test_no_service_module_imports_sim() -> None:
     files = sorted(SERVICE.glob("*.py"))
     assert len(files) >= 10
-    offenders = {f.name: sorted(n for n in _imports(f) if n == "sim" or n.startswith("sim."))
+    offenders = {f.name: sorted(n for n in _imports(f) if (n.startswith("..") and n.lstrip(".").split(".")[0] == "sim") or n.startswith("darhp.sim"))
                  for f in files}
     assert not {k: v for k, v in offenders.items() if v}
 
 
 def test_importing_the_service_loads_no_sim_module() -> None:
-    code = ("import sys, service.run, service.bench; "
-            "print(sorted(m for m in sys.modules if m == 'sim' or m.startswith('sim.')))")
+    code = ("import sys, darhp.service.run, darhp.service.bench; "
+            "print(sorted(m for m in sys.modules if m == 'darhp.sim' or m.startswith('darhp.sim.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=SERVICE.parent)
     assert out.stdout.strip() == "[]"

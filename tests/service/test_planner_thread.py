@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from planner.geometry import Pose, StampedPose, VehicleState
-from service.clock import InputClock
-from service.config import ServiceConfig
-from service.planner_thread import PlannerThread
+from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.service.clock import InputClock
+from darhp.service.config import ServiceConfig
+from darhp.service.planner_thread import PlannerThread
 
 
 def test_input_clock_takes_the_least_delayed_offset() -> None:

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from service.vehicle_link import FlightMode
+from darhp.service.vehicle_link import FlightMode
 from tests.service.harness import ServiceThread, World, free_port, service_config, straight_track
 
 URL = os.environ.get("DARHP_PX4_URL", "")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from service.sdnotify import SdNotifier
+from darhp.service.sdnotify import SdNotifier
 
 
 def _recv(sock: socket.socket) -> str:

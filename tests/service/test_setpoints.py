@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from planner.frames import MapFrame
-from service.config import OffboardConfig, SafetyConfig
-from service.geofence import Geofence
-from service.setpoints import EnuSetpoint, HoldCommand, SetpointStreamer
+from darhp.planner.frames import MapFrame
+from darhp.service.config import OffboardConfig, SafetyConfig
+from darhp.service.geofence import Geofence
+from darhp.service.setpoints import EnuSetpoint, HoldCommand, SetpointStreamer
 
 
 class _Line:

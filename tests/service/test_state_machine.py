@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from service.errors import TransitionError
-from service.state_machine import FINAL_STATES, FlightState, FlightStateMachine, allowed
+from darhp.service.errors import TransitionError
+from darhp.service.state_machine import FINAL_STATES, FlightState, FlightStateMachine, allowed
 
 S = FlightState
 

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from planner.geometry import quat_to_rot
-from service.vehicle_link import Kinematics, VehicleTelemetry, yaw_from_quaternion_ned
+from darhp.planner.geometry import quat_to_rot
+from darhp.service.vehicle_link import Kinematics, VehicleTelemetry, yaw_from_quaternion_ned
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 30.0, 90.0, 179.0, -120.0])

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.geometry import wrap_angle
-from sim.actor import ACTOR_HEIGHT_M, ActorTrack, ObservationModel, actor_cloud, actor_parts
-from sim.scene import DEFAULT_ROUTE_XY, SceneError
+from darhp.planner.geometry import wrap_angle
+from darhp.sim.actor import ACTOR_HEIGHT_M, ActorTrack, ObservationModel, actor_cloud, actor_parts
+from darhp.sim.scene import DEFAULT_ROUTE_XY, SceneError
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +162,7 @@ def _lowest_z(parts) -> float:
 
 
 def test_gait_swings_limbs_and_keeps_feet_on_the_ground():
-    from sim.actor import posed_parts
+    from darhp.sim.actor import posed_parts
 
     rest = actor_parts()
     assert posed_parts(rest, 1.0, 0.0) is rest  # standing still: the rest pose

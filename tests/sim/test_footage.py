@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.camera import CameraPose, PinholeCamera
-from planner.cloud import RgbCloud
-from sim.actor import ACTOR_HEIGHT_M, ActorTrack, actor_cloud, actor_parts
-from sim.footage import FootageCamera, mask_box
-from sim.scene import Kind, Material, Primitive, Scene, SceneError, _rot_z
-from sim.world import World, make_world
+from darhp.planner.camera import CameraPose, PinholeCamera
+from darhp.planner.cloud import RgbCloud
+from darhp.sim.actor import ACTOR_HEIGHT_M, ActorTrack, actor_cloud, actor_parts
+from darhp.sim.footage import FootageCamera, mask_box
+from darhp.sim.scene import Kind, Material, Primitive, Scene, SceneError, _rot_z
+from darhp.sim.world import World, make_world
 
 GROUND = Primitive(Kind.PLANE, Material.SNOW_GROUND, np.zeros(3), size_m=np.zeros(3), name="ground")
 ROUTE = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
@@ -228,7 +228,7 @@ def test_saved_point_scene_renders_like_the_primitive_scene(tmp_path, world0, ca
     """The NPZ of a world, splatted, shows the same actor box as the ray-cast original
     (the actor is ray cast in both; within 1 px where no object occludes it) and mostly
     the same colours around it (mean absolute difference < 12 grey levels)."""
-    from sim.world import load_world, save_world
+    from darhp.sim.world import load_world, save_world
 
     p = tmp_path / "w.npz"
     save_world(world0, p)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.cloud import RgbCloud
-from sim.actor import ActorTrack
-from sim.scene import (
+from darhp.planner.cloud import RgbCloud
+from darhp.sim.actor import ActorTrack
+from darhp.sim.scene import (
     Kind,
     Material,
     Primitive,
@@ -19,8 +19,8 @@ from sim.scene import (
     normal_local,
     sample_surface,
 )
-from sim.scenefile import SceneFileError, read_npz, read_ply, write_npz, write_ply
-from sim.world import load_world, make_world, save_world
+from darhp.sim.scenefile import SceneFileError, read_npz, read_ply, write_npz, write_ply
+from darhp.sim.world import load_world, make_world, save_world
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def test_intersection_matches_brute_force_march(k):
 def test_samples_lie_on_surface_with_unit_outward_normals(k):
     prim = _prims()[k]
     rng = np.random.default_rng(10 + k)
-    from sim.scene import _sample_local
+    from darhp.sim.scene import _sample_local
 
     pl = _sample_local(prim, 2000, rng, None)
     n = normal_local(prim, pl.astype(np.float32))
@@ -86,7 +86,7 @@ def test_samples_lie_on_surface_with_unit_outward_normals(k):
 def test_box_sampling_is_uniform_by_area():
     """Face counts follow face areas (binomial: tolerance 4 standard errors)."""
     prim = Primitive(Kind.BOX, Material.BRICK, np.zeros(3), size_m=np.array([3.0, 1.0, 0.5]))
-    from sim.scene import _sample_local
+    from darhp.sim.scene import _sample_local
 
     n = 20000
     p = _sample_local(prim, n, np.random.default_rng(0), None)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.vehicle.dynamics import (
+from darhp.sim.vehicle.dynamics import (
     GRAVITY_M_S2,
     AirframeParams,
     ControlSetpoint,
@@ -21,8 +21,8 @@ from sim.vehicle.dynamics import (
     tilt_of,
     yaw_of,
 )
-from sim.vehicle.errors import VehicleConfigError
-from sim.vehicle.params import ParamStore
+from darhp.sim.vehicle.errors import VehicleConfigError
+from darhp.sim.vehicle.params import ParamStore
 
 DT = 1.0 / 250.0
 NAN3 = (math.nan, math.nan, math.nan)

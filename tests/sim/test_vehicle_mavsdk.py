@@ -20,9 +20,9 @@ from mavsdk.plugins.offboard import PositionNedYaw
 from mavsdk.plugins.telemetry import FlightMode as MavsdkFlightMode
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim.vehicle.mavlink_server import MavlinkServer, base_mode_of, setpoint_from_local_ned
-from sim.vehicle.params import decode_param_value, encode_param_value
-from sim.vehicle.px4 import HOLD, OFFBOARD, POSCTL, SimVehicle
+from darhp.sim.vehicle.mavlink_server import MavlinkServer, base_mode_of, setpoint_from_local_ned
+from darhp.sim.vehicle.params import decode_param_value, encode_param_value
+from darhp.sim.vehicle.px4 import HOLD, OFFBOARD, POSCTL, SimVehicle
 
 pytestmark = pytest.mark.timeout(60)
 

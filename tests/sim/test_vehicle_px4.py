@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.vehicle.errors import VehicleConfigError
-from sim.vehicle.px4 import (
+from darhp.sim.vehicle.errors import VehicleConfigError
+from darhp.sim.vehicle.px4 import (
     HOLD,
     LAND,
     OFFBOARD,
@@ -346,7 +346,7 @@ def test_start_hovering_skips_boot_and_takeoff():
 def test_estimator_drift_moves_the_truth_not_the_estimate():
     # With drift, PX4 holds its *estimate* on the setpoint, so the true position wanders by
     # minus the bias (NOTES.md: local NED drifts about +-0.3 m at rest in SITL).
-    from sim.vehicle.px4 import EstimatorParams
+    from darhp.sim.vehicle.px4 import EstimatorParams
 
     v = SimVehicle(VehicleConfig(estimator=EstimatorParams(drift_std_m=0.3, drift_period_s=30.0, seed=2)))
     v.start_hovering(np.array([0.0, 0.0, -5.0]))

@@ -6,11 +6,11 @@ import threading
 
 import numpy as np
 
-from comms.inputs import InputStore, InputSubscriber
-from comms.session import open_session
-from sim.actor import ObservationModel
-from sim.world import make_world
-from sim.world_main import run_world
+from darhp.comms.inputs import InputStore, InputSubscriber
+from darhp.comms.session import open_session
+from darhp.sim.actor import ObservationModel
+from darhp.sim.world import make_world
+from darhp.sim.world_main import run_world
 from tests.comms.conftest import isolated_pair
 from tests.comms.test_session import TIMEOUT_S, wait_for
 
@@ -62,7 +62,7 @@ def test_sim_world_cli_stops_cleanly_on_sigint(tmp_path):
     import subprocess
     import sys
 
-    from comms.config import CommsConfig, ZenohConfig
+    from darhp.comms.config import CommsConfig, ZenohConfig
     from tests.comms.conftest import free_port
 
     port = free_port()
