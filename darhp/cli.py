@@ -17,6 +17,7 @@ from typing import Any
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("run",), "darhp.service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
     (("demo",), "darhp.sim.demo", "simulated vehicle + world + service in one command, with a report"),
+    (("evaluate", "metric"), "darhp.sim.metric_eval", "detectability score variants vs tracker success on short clips"),
     (("evaluate",), "darhp.sim.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
@@ -46,8 +47,15 @@ def _build_parser(selected: tuple[str, ...] | None) -> tuple[argparse.ArgumentPa
     top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     groups: dict[str, Any] = {}
     chosen = None
+    singles = {path[0] for path, _, _ in COMMANDS if len(path) == 1}
     for path, module, help_text in COMMANDS:
         sub = top
+        # a word that is a command itself and leads a longer one ("evaluate", "evaluate
+        # metric"): the longer one is a group only when it is the command being run
+        if len(path) == 2 and path[0] in singles and selected != path:
+            continue
+        if len(path) == 1 and selected is not None and len(selected) == 2 and selected[0] == path[0]:
+            continue
         if len(path) == 2:
             if path[0] not in groups:
                 gp = top.add_parser(path[0], help=f"{path[0]} subcommands")

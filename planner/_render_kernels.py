@@ -318,13 +318,15 @@ def render_background(
 @njit(cache=True, error_model="numpy", nogil=True)
 def variance_ratio_image(
     img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
-    count_a, count_b, bin_of, hist_a, hist_b,
+    window_factor, d_c_actor_factor, count_a, count_b, bin_of, hist_a, hist_b,
 ):  # pragma: no cover - compiled
     """Variance ratio of a labelled image (numba twin of ``detectability.variance_ratio``).
 
-    Returns the score, -1.0 when fewer than ``min_actor_px`` actor pixels, -2.0 when no
-    background pixel. Work arrays (overwritten): count_a, count_b (bins**3,) float64; bin_of
-    (H*W,) int64; hist_a, hist_b (n_llr,) float64.
+    ``window_factor`` > 0 restricts the background to the window of that many actor-box
+    sides around the box centre; ``d_c_actor_factor`` > 0 makes d_c that many box heights
+    (else ``d_c_px``). Returns the score, -1.0 when fewer than ``min_actor_px`` actor
+    pixels, -2.0 when no background pixel. Work arrays (overwritten): count_a, count_b
+    (bins**3,) float64; bin_of (H*W,) int64; hist_a, hist_b (n_llr,) float64.
     """
     H = label.shape[0]
     W = label.shape[1]
@@ -335,6 +337,10 @@ def variance_ratio_image(
     n_b = 0
     su = 0.0
     sv = 0.0
+    r0 = H
+    r1 = -1
+    c0 = W
+    c1 = -1
     for r in range(H):
         for c in range(W):
             lab = label[r, c]
@@ -349,11 +355,29 @@ def variance_ratio_image(
                 n_a += 1
                 su += c
                 sv += r
-            else:
-                count_b[q] += 1.0
-                n_b += 1
+                r0 = min(r0, r)
+                r1 = max(r1, r)
+                c0 = min(c0, c)
+                c1 = max(c1, c)
     if n_a < min_actor_px or n_a == 0:
         return -1.0
+    rc = 0.5 * (r0 + r1)
+    cc = 0.5 * (c0 + c1)
+    hr = 0.5 * window_factor * (r1 - r0 + 1)
+    hc = 0.5 * window_factor * (c1 - c0 + 1)
+    if d_c_actor_factor > 0.0:
+        d_c_px = d_c_actor_factor * (r1 - r0 + 1)
+    for r in range(H):
+        for c in range(W):
+            p = r * W + c
+            q = bin_of[p]
+            if q < 0 or label[r, c] == _ACTOR:
+                continue
+            if window_factor > 0.0 and (abs(r - rc) > hr or abs(c - cc) > hc):
+                bin_of[p] = -1
+                continue
+            count_b[q] += 1.0
+            n_b += 1
     if n_b == 0:
         return -2.0
     ua = su / n_a
@@ -418,8 +442,10 @@ def score_views(
     act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
     width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
     bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
+    window_factor, d_c_actor_factor,
 ):  # pragma: no cover - compiled
-    """Render and score V views in one call.
+    """Render and score V views in one call (the score's window and d_c as in
+    ``variance_ratio_image``).
 
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
     occupies ``act_offsets[i]:act_offsets[i + 1]`` (with radii ``act_radius`` repeated).
@@ -472,7 +498,7 @@ def score_views(
         unoccluded_px[v] = n_cov
         s = variance_ratio_image(
             img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
-            count_a, count_b, bin_of, hist_a, hist_b,
+            window_factor, d_c_actor_factor, count_a, count_b, bin_of, hist_a, hist_b,
         )
         scores[v] = s if s >= 0.0 else 0.0
     return scores, drawn, actor_px, unoccluded_px

@@ -47,6 +47,8 @@ from .render import (
     render_prepared,
 )
 
+METRICS: tuple[str, ...] = ("paper", "collins", "window", "window_weighted", "actor_scaled")
+
 
 @dataclass(frozen=True, slots=True)
 class DetectabilityParams:
@@ -72,7 +74,28 @@ class DetectabilityParams:
         over a wall show 2-6. Below 5 pixels the colour histograms are too few samples
         for a meaningful variance ratio (4 pixels can spike it), and a tracker would not
         hold such a view either. The count is in pixels of the scoring camera: scale it
-        with the pixel count at another resolution.
+        with the pixel count at another resolution (the crop render scales it itself).
+    metric : which background support the score uses (``METRICS``):
+        ``"paper"``: every background pixel, weighted by w(u) with d_c = ``d_c_px`` or
+        ``d_c_fraction`` x the image width (the paper's weighted variance ratio);
+        ``"collins"``: every background pixel, unweighted (Collins et al. 2005, in RGB);
+        ``"window"``: only the background pixels inside a window ``window_factor`` times the
+        actor's projected box (per axis, centred on the box; what a tracker's search window
+        sees), unweighted;
+        ``"window_weighted"``: the same window, weighted by w(u) with d_c =
+        ``d_c_actor_factor`` x the box height;
+        ``"actor_scaled"``: every background pixel, weighted by w(u) with d_c =
+        ``d_c_actor_factor`` x the box height (d_c follows the actor's size, not the image's).
+    window_factor : window side / actor box side, per axis (``"window*"`` metrics), >= 1.
+    d_c_actor_factor : d_c / actor box height in pixels (``"window_weighted"``,
+        ``"actor_scaled"``).
+    crop_factor : 0 renders the scoring camera as given; > 0 renders instead a square crop
+        around the actor, ``crop_px`` x ``crop_px`` pixels, whose field of view spans
+        ``crop_factor`` x the actor's height at the viewpoint's distance (the camera looks at
+        the actor's centre, so the crop is centred on it): a finer render where it matters.
+        ``min_actor_px`` is scaled by the crop's pixel area per solid angle over the scoring
+        camera's.
+    crop_px : side of the crop render, pixels.
     """
 
     bins_per_channel: int = 8
@@ -83,8 +106,23 @@ class DetectabilityParams:
     n_llr_bins: int = 64
     variance_floor: float | None = None
     min_actor_px: int = 5
+    metric: str = "paper"
+    window_factor: float = 3.0
+    d_c_actor_factor: float = 1.0
+    crop_factor: float = 0.0
+    crop_px: int = 48
 
     def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise InputError(f"metric = {self.metric!r}; expected one of {', '.join(METRICS)}")
+        if not (self.window_factor >= 1 and math.isfinite(self.window_factor)):
+            raise InputError(f"window_factor = {self.window_factor}; expected >= 1")
+        if not (self.d_c_actor_factor > 0 and math.isfinite(self.d_c_actor_factor)):
+            raise InputError(f"d_c_actor_factor = {self.d_c_actor_factor}; expected > 0")
+        if not (self.crop_factor == 0 or (self.crop_factor >= 1 and math.isfinite(self.crop_factor))):
+            raise InputError(f"crop_factor = {self.crop_factor}; expected 0 (off) or >= 1")
+        if not (8 <= self.crop_px <= 1024):
+            raise InputError(f"crop_px = {self.crop_px}; expected 8..1024")
         if not (1 <= self.bins_per_channel <= 64):
             raise InputError(f"bins_per_channel = {self.bins_per_channel}; expected 1..64")
         if not (0 < self.epsilon < 1):
@@ -101,6 +139,21 @@ class DetectabilityParams:
             raise InputError(f"variance_floor = {self.variance_floor}; expected >= 0")
         if self.min_actor_px < 1:
             raise InputError(f"min_actor_px = {self.min_actor_px}; expected >= 1")
+
+    @property
+    def weighted(self) -> bool:
+        """Whether background pixels are weighted by w(u)."""
+        return self.metric in ("paper", "window_weighted", "actor_scaled")
+
+    @property
+    def windowed(self) -> bool:
+        """Whether the background is restricted to the window around the actor's box."""
+        return self.metric in ("window", "window_weighted")
+
+    @property
+    def actor_scaled_d_c(self) -> bool:
+        """Whether d_c follows the actor's box height (else the image width)."""
+        return self.metric in ("window_weighted", "actor_scaled")
 
     @property
     def llr_max(self) -> float:
@@ -153,11 +206,30 @@ def background_weights(shape: tuple[int, int], centroid_rc: np.ndarray, d_c_px: 
     return np.where(d <= d_c_px, w_max * (1.0 - d / d_c_px) + d / d_c_px, 1.0)
 
 
+def actor_box_rc(target_mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(row_min, row_max, col_min, col_max) of the True pixels (inclusive); the mask must
+    have one."""
+    rows = np.nonzero(target_mask.any(axis=1))[0]
+    cols = np.nonzero(target_mask.any(axis=0))[0]
+    return int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])
+
+
+def window_mask(shape: tuple[int, int], box_rc: tuple[int, int, int, int], factor: float) -> np.ndarray:
+    """(H, W) bool: pixels whose row and column lie within ``factor`` / 2 box sides of the
+    box's centre (the box (row_min, row_max, col_min, col_max), sides counted in pixels,
+    max - min + 1)."""
+    r0, r1, c0, c1 = box_rc
+    rc, cc = 0.5 * (r0 + r1), 0.5 * (c0 + c1)
+    hr, hc = 0.5 * factor * (r1 - r0 + 1), 0.5 * factor * (c1 - c0 + 1)
+    rows, cols = np.indices(shape)
+    return (np.abs(rows - rc) <= hr) & (np.abs(cols - cc) <= hc)
+
+
 def variance_ratio(
     image_rgb: np.ndarray,
     target_mask: np.ndarray,
     *,
-    weighted: bool = True,
+    weighted: bool | None = None,
     valid_mask: np.ndarray | None = None,
     params: DetectabilityParams | None = None,
 ) -> float:
@@ -167,11 +239,12 @@ def variance_ratio(
     ----------
     image_rgb : (H, W, 3) uint8 image.
     target_mask : (H, W) bool, True on actor pixels (U_a).
-    weighted : weight background pixels near the actor (the paper); False gives Collins et
-        al.'s unweighted score.
+    weighted : None (default) follows ``params.metric``; True / False force the w(u)
+        weighting on / off (False with the default metric: Collins et al.'s unweighted
+        score).
     valid_mask : (H, W) bool, pixels that take part (e.g. not empty); default all.
-        Background U_b = valid & ~target.
-    params : score settings (default ``DetectabilityParams()``).
+        Background U_b = valid & ~target (& inside the window for the windowed metrics).
+    params : score settings (default ``DetectabilityParams()``, the paper's metric).
 
     Returns
     -------
@@ -194,11 +267,14 @@ def variance_ratio(
     if vm.shape != tm.shape:
         raise InputError(f"valid mask has shape {vm.shape}; expected {tm.shape}")
     a = tm & vm
-    b = ~tm & vm
     n_a = int(a.sum())
-    n_b = int(b.sum())
     if n_a == 0:
         raise InputError("no actor pixels in the view; the variance ratio is undefined")
+    box = actor_box_rc(a)
+    if params.windowed:
+        vm = vm & (window_mask(tm.shape, box, params.window_factor) | a)
+    b = ~tm & vm
+    n_b = int(b.sum())
     if n_b == 0:
         raise InputError("no background pixels in the view; the variance ratio is undefined")
     llr = likelihood_image(img, tm, vm, params)
@@ -206,10 +282,12 @@ def variance_ratio(
     k = np.clip(np.floor((llr + hmax) / (2.0 * hmax) * n), 0, n - 1)
     centres = -hmax + (np.arange(n) + 0.5) * params.llr_step
     p_a = np.bincount(k[a].astype(np.int64), minlength=n) / n_a
-    if weighted:
+    if params.weighted if weighted is None else weighted:
         rows, cols = np.nonzero(a)
         centroid = np.array([rows.mean(), cols.mean()])
-        w = background_weights(tm.shape, centroid, params.d_c_for(tm.shape[1]), params.w_max)[b]
+        d_c = (params.d_c_actor_factor * (box[1] - box[0] + 1) if params.actor_scaled_d_c
+               else params.d_c_for(tm.shape[1]))
+        w = background_weights(tm.shape, centroid, d_c, params.w_max)[b]
     else:
         w = np.ones(n_b)
     p_b = np.bincount(k[b].astype(np.int64), weights=w, minlength=n) / w.sum()
@@ -224,17 +302,22 @@ def _var(h: np.ndarray, p: np.ndarray) -> float:
     return float(np.sum(p * (h - m) ** 2))
 
 
-def score_view(view: RenderedView, params: DetectabilityParams | None = None, *, weighted: bool = True) -> float:
+def score_view(view: RenderedView, params: DetectabilityParams | None = None, *,
+               weighted: bool | None = None, min_actor_px: int | None = None) -> float:
     """Score of a rendered view: its variance ratio over the non-empty pixels, and 0 when
-    fewer than ``min_actor_px`` actor pixels (occluded or out of view) or no background
-    pixel are visible."""
+    fewer than ``min_actor_px`` (default ``params.min_actor_px``) actor pixels (occluded or
+    out of view) or no background pixel (in the window, for the windowed metrics) are
+    visible."""
     params = params or DetectabilityParams()
     valid = view.label != LABEL_EMPTY
     actor = view.label == LABEL_ACTOR
     n_a = int(actor.sum())
-    if n_a < params.min_actor_px or n_a == int(valid.sum()):
+    if n_a < (params.min_actor_px if min_actor_px is None else min_actor_px) or n_a == int(valid.sum()):
         return 0.0
-    return variance_ratio(view.rgb, actor, weighted=weighted, valid_mask=valid, params=params)
+    try:
+        return variance_ratio(view.rgb, actor, weighted=weighted, valid_mask=valid, params=params)
+    except InputError:  # no background pixel inside the window
+        return 0.0
 
 
 def detectability_cost(score: float | np.ndarray, *, scale: float = 1.0) -> float | np.ndarray:
@@ -324,6 +407,32 @@ class ViewScores:
         return int(self.scores.shape[0])
 
 
+def scoring_camera(
+    camera: PinholeCamera,
+    params: DetectabilityParams,
+    actor: PreparedActor,
+    eyes_enu_m: np.ndarray,
+    targets_enu_m: np.ndarray,
+) -> tuple[PinholeCamera, int]:
+    """The camera the score renders with and its ``min_actor_px``.
+
+    Without a crop (``crop_factor`` 0): ``camera`` and ``params.min_actor_px``. With one: a
+    ``crop_px`` square camera whose field of view spans ``crop_factor`` x the actor cloud's
+    height at the mean eye-target distance (every candidate of a view sphere is r_d away),
+    and ``min_actor_px`` scaled by its pixels per steradian over ``camera``'s (fx ratio
+    squared), so "hidden" means the same solid angle.
+    """
+    if params.crop_factor <= 0 or len(eyes_enu_m) == 0:
+        return camera, params.min_actor_px
+    height_m = float(actor.xyz[:, 2].max() - actor.xyz[:, 2].min()) if len(actor.xyz) else 1.75
+    dist_m = float(np.mean(np.linalg.norm(targets_enu_m - eyes_enu_m, axis=1)))
+    half = 0.5 * params.crop_factor * max(height_m, 0.1)
+    fov = 2.0 * math.atan2(half, max(dist_m, 1e-3))
+    crop = PinholeCamera(params.crop_px, params.crop_px, min(fov, math.radians(170.0)))
+    scale = (crop.fx / camera.fx) ** 2
+    return crop, max(int(round(params.min_actor_px * max(scale, 1.0))), 1)
+
+
 def score_viewpoints(
     camera: PinholeCamera,
     background: PreparedBackground,
@@ -333,7 +442,7 @@ def score_viewpoints(
     params: DetectabilityParams | None = None,
     *,
     target_height_m: float = 0.9,
-    weighted: bool = True,
+    weighted: bool | None = None,
 ) -> list[np.ndarray]:
     """Render and score every candidate viewpoint of a horizon (the replan hot path).
 
@@ -349,7 +458,7 @@ def score_viewpoints(
     target_height_m : the camera at a viewpoint of pose i looks at
         ``pose_i.p_enu_m + (0, 0, target_height_m)`` (the actor's centre; use
         ``ViewSphereParams.target_height_m``).
-    weighted : as in ``variance_ratio``.
+    weighted : as in ``variance_ratio`` (None: as ``params.metric`` says).
 
     Returns
     -------
@@ -371,7 +480,7 @@ def score_viewpoints_detail(
     params: DetectabilityParams | None = None,
     *,
     target_height_m: float = 0.9,
-    weighted: bool = True,
+    weighted: bool | None = None,
     backend: Backend = "numba",
 ) -> list[ViewScores]:
     """``score_viewpoints`` with the actor's visibility: per step a ``ViewScores`` with the
@@ -418,12 +527,16 @@ def score_viewpoints_detail(
         act_xyz[i * n_act : (i + 1) * n_act] = pose.apply(actor.xyz)
         targets.append(np.repeat((pose.p_enu_m + np.array([0.0, 0.0, target_height_m]))[None], counts[i], 0))
     eyes = np.ascontiguousarray(np.concatenate(vps))
-    Rs = look_at_rotations(eyes, np.concatenate(targets))
+    all_targets = np.concatenate(targets)
+    Rs = look_at_rotations(eyes, all_targets)
+    camera, min_px = scoring_camera(camera, params, actor, eyes, all_targets)
+    use_weights = params.weighted if weighted is None else bool(weighted)
     view_actor = np.repeat(np.arange(len(vps)), counts).astype(np.int64)
     act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
     if backend == "numpy":
         scores, actor_px, unoccluded_px = _score_views_numpy(
-            camera, background, actor, act_xyz, act_offsets, view_actor, Rs, eyes, params, weighted)
+            camera, background, actor, act_xyz, act_offsets, view_actor, Rs, eyes, params, use_weights,
+            min_px)
     else:
         act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
         act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
@@ -435,8 +548,9 @@ def score_viewpoints_detail(
             camera.width_px, camera.height_px, camera.fx, camera.fy, camera.cx, camera.cy,
             camera.cx / camera.fx, camera.cy / camera.fy, p.near_m, p.max_range_m, p.lod_array(camera),
             p.max_half_px(camera), params.bins_per_channel, params.epsilon, params.w_max,
-            params.d_c_for(camera.width_px), params.n_llr_bins, weighted, params.floor(),
-            params.min_actor_px,
+            params.d_c_for(camera.width_px), params.n_llr_bins, use_weights, params.floor(),
+            min_px, params.window_factor if params.windowed else 0.0,
+            params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
     ends = np.cumsum(counts).tolist()
     return [ViewScores.from_counts(scores[e - m : e], actor_px[e - m : e], unoccluded_px[e - m : e])
@@ -454,6 +568,7 @@ def _score_views_numpy(
     eyes: np.ndarray,
     params: DetectabilityParams,
     weighted: bool,
+    min_actor_px: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Reference for ``_k.score_views``: (scores, actor_px, unoccluded_px) (V,) from two
     numpy renders per view (with and without the map)."""
@@ -470,5 +585,5 @@ def _score_views_numpy(
                                draw_background=False)
         actor_px[v] = int(np.count_nonzero(full.label == LABEL_ACTOR))
         unoccluded_px[v] = int(np.count_nonzero(bare.label == LABEL_ACTOR))
-        scores[v] = score_view(full, params, weighted=weighted)
+        scores[v] = score_view(full, params, weighted=weighted, min_actor_px=min_actor_px)
     return scores, actor_px, unoccluded_px

@@ -19,22 +19,36 @@ from .scene import Kind, Material, Primitive, SceneError, sample_surface
 ACTOR_HEIGHT_M = 1.75
 
 
-def actor_parts() -> tuple[Primitive, ...]:
-    """The person-sized figure (1.75 m) in its body frame: white jacket and trousers, dark
-    hair and shoes, skin-tone face and hands."""
+OUTFITS: tuple[str, ...] = ("white", "black", "red", "blue", "two_colour")
+_OUTFIT_MATERIALS = {  # outfit -> (jacket and sleeves, trousers)
+    "white": (Material.CLOTH_WHITE, Material.CLOTH_WHITE),
+    "black": (Material.CLOTH_BLACK, Material.CLOTH_BLACK),
+    "red": (Material.CLOTH_RED, Material.CLOTH_RED),
+    "blue": (Material.CLOTH_BLUE, Material.CLOTH_BLUE),
+    "two_colour": (Material.CLOTH_RED, Material.CLOTH_BLUE),
+}
+
+
+def actor_parts(outfit: str = "white") -> tuple[Primitive, ...]:
+    """The person-sized figure (1.75 m) in its body frame: jacket and trousers of the
+    ``outfit`` (``OUTFITS``; default white, the paper's actor), dark hair and shoes,
+    skin-tone face and hands."""
+    if outfit not in _OUTFIT_MATERIALS:
+        raise SceneError(f"unknown outfit {outfit!r}; expected one of {OUTFITS}")
+    top, bottom = _OUTFIT_MATERIALS[outfit]
     P, M, K = Primitive, Material, Kind
     parts: list[Primitive] = []
     for side, y in (("l", 0.1), ("r", -0.1)):
         parts.append(P(K.BOX, M.SHOE, np.array([0.04, y, 0.045]), size_m=np.array([0.13, 0.055, 0.045]),
                        name=f"shoe_{side}"))
-        parts.append(P(K.CYLINDER, M.CLOTH_WHITE, np.array([0.0, y, 0.08]),
+        parts.append(P(K.CYLINDER, bottom, np.array([0.0, y, 0.08]),
                        size_m=np.array([0.075, 0.075, 0.82]), name=f"leg_{side}"))
         ya = 0.29 if y > 0 else -0.29
-        parts.append(P(K.CYLINDER, M.CLOTH_WHITE, np.array([0.0, ya, 0.82]),
+        parts.append(P(K.CYLINDER, top, np.array([0.0, ya, 0.82]),
                        size_m=np.array([0.055, 0.055, 0.6]), name=f"arm_{side}"))
         parts.append(P(K.ELLIPSOID, M.SKIN, np.array([0.0, ya, 0.79]),
                        size_m=np.array([0.045, 0.04, 0.06]), name=f"hand_{side}"))
-    parts.append(P(K.ELLIPSOID, M.CLOTH_WHITE, np.array([0.0, 0.0, 1.15]),
+    parts.append(P(K.ELLIPSOID, top, np.array([0.0, 0.0, 1.15]),
                    size_m=np.array([0.15, 0.23, 0.34]), name="torso"))
     parts.append(P(K.CYLINDER, M.SKIN, np.array([0.0, 0.0, 1.42]),
                    size_m=np.array([0.05, 0.05, 0.14]), name="neck"))

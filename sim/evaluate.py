@@ -181,7 +181,7 @@ def footage_detectability(frames: Sequence[Any], params: Any = None) -> tuple[np
         visible += 1
         try:
             kw = {} if params is None else {"params": params}
-            out[i] = float(variance_ratio(f.rgb, mask, weighted=True, **kw))
+            out[i] = float(variance_ratio(f.rgb, mask, **kw))
         except ValueError as exc:
             log.debug("frame %d: detectability undefined (%s); scored 0", i, exc)
     return out, visible / max(len(frames), 1)

@@ -19,6 +19,7 @@ pattern), shared by both so the cloud and the footage show the same world.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
@@ -52,6 +53,16 @@ class Material(IntEnum):
     HAIR = 8
     SKIN = 9
     SHOE = 10
+    SOIL = 11
+    GRASS = 12
+    ASPHALT = 13
+    GRAVEL = 14
+    CONCRETE = 15
+    ICE = 16  # frozen water
+    WOOD = 17  # board fences
+    CLOTH_BLACK = 18
+    CLOTH_RED = 19
+    CLOTH_BLUE = 20
 
 
 # Lighting shared by the cloud colours and the footage camera: a bright overcast winter day.
@@ -430,8 +441,22 @@ _BASE = {
     Material.HAIR: (0.22, 0.15, 0.10),
     Material.SKIN: (0.87, 0.67, 0.55),
     Material.SHOE: (0.14, 0.14, 0.16),
+    Material.SOIL: (0.33, 0.24, 0.16),
+    Material.GRASS: (0.28, 0.45, 0.17),
+    Material.ASPHALT: (0.22, 0.22, 0.24),
+    Material.GRAVEL: (0.55, 0.52, 0.48),
+    Material.CONCRETE: (0.66, 0.65, 0.62),
+    Material.ICE: (0.62, 0.74, 0.84),
+    Material.WOOD: (0.50, 0.35, 0.20),
+    Material.CLOTH_BLACK: (0.07, 0.07, 0.08),
+    Material.CLOTH_RED: (0.72, 0.09, 0.09),
+    Material.CLOTH_BLUE: (0.10, 0.20, 0.62),
 }
 _MORTAR = np.array([0.74, 0.72, 0.68], np.float32)
+# relative texture amplitude of the generic materials (noise of the albedo)
+_NOISE_AMP = {Material.ROCK: 0.3, Material.FOLIAGE: 0.4, Material.BARK: 0.3, Material.SOIL: 0.3,
+              Material.GRASS: 0.3, Material.ASPHALT: 0.12, Material.GRAVEL: 0.35,
+              Material.CONCRETE: 0.08, Material.ICE: 0.1, Material.WOOD: 0.25}
 
 
 def _brick(p_world: np.ndarray, n_world: np.ndarray, fp: np.ndarray, tint: float) -> np.ndarray:
@@ -516,7 +541,7 @@ def albedo(
         return out
     base = np.array(_BASE[material], np.float32) * (1.0 + 0.1 * tint)
     q = p if p_local is None else np.asarray(p_local, dtype=np.float32)
-    amp = {Material.ROCK: 0.3, Material.FOLIAGE: 0.4, Material.BARK: 0.3}.get(material, 0.04)
+    amp = _NOISE_AMP.get(material, 0.04)
     nz = _noise(q, 2.0, fp) + 0.5 * _noise(q, 16.0)
     return base[None, :] * (1.0 + amp * nz)[:, None]
 
@@ -600,7 +625,31 @@ def _push_clear(p_xy: np.ndarray, radius: float, poly: np.ndarray, clearance: fl
     return p
 
 
-def generate_scene(seed: int = 0) -> Scene:
+SCENE_KINDS: tuple[str, ...] = ("snow", "mixed")
+# Seeds for choosing anything (score variants, parameters) and seeds held out from every
+# choice: results on HELD_OUT_SEEDS are reported, never tuned on.
+TRAIN_SEEDS = range(0, 1000)
+HELD_OUT_SEEDS = range(1000, 2000)
+
+GROUND_MATERIALS: tuple[Material, ...] = (
+    Material.SNOW_GROUND, Material.SOIL, Material.GRASS, Material.ASPHALT, Material.GRAVEL,
+    Material.CONCRETE, Material.ICE,
+)
+WALL_MATERIALS: tuple[Material, ...] = (Material.BRICK, Material.CONCRETE)
+
+
+def generate_scene(seed: int = 0, kind: str = "snow") -> Scene:
+    """The scene of ``kind`` (``SCENE_KINDS``), deterministic from ``seed``: ``"snow"`` is
+    the paper's snowy setting (below), ``"mixed"`` the varied grounds, walls, hedges,
+    fences and outfits of ``generate_mixed_scene``."""
+    if kind == "mixed":
+        return generate_mixed_scene(seed)
+    if kind != "snow":
+        raise SceneError(f"unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
+    return _generate_snow_scene(seed)
+
+
+def _generate_snow_scene(seed: int = 0) -> Scene:
     """The paper's snowy setting, deterministic from ``seed``.
 
     Layout (ENU metres; jittered by the seed, objects pushed clear of the route):
@@ -723,6 +772,121 @@ def generate_scene(seed: int = 0) -> Scene:
     route3 = np.column_stack([route, np.zeros(len(route))])
     return Scene(tuple(prims), actor_parts(), DEFAULT_EXTENT_LO.copy(), DEFAULT_EXTENT_HI.copy(),
                  route3, None, int(seed))
+
+
+def _leg_frame(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """(mid (2,), unit direction (2,), length, left normal (2,)) of a route leg."""
+    d = b - a
+    length = float(np.linalg.norm(d))
+    u = d / length
+    return 0.5 * (a + b), u, length, np.array([-u[1], u[0]])
+
+
+def generate_mixed_scene(seed: int) -> Scene:
+    """A scene where the background right behind the actor decides: the default route
+    over ground patches of different materials whose boundaries run along the legs
+    (the actor walks along, or close to, a border between two ground types), walls,
+    hedges and board fences beside the legs, the brick or concrete house, a few trees and
+    rocks, snow piles on snowy ground, and an outfit for the actor (``sim.actor.OUTFITS``).
+
+    Deterministic from ``seed``. Ground patches are thin boxes (tops 1-4 cm above z = 0,
+    each higher than the previous so overlaps are resolved, never coplanar); every solid
+    keeps the route's clearance (the actor's body column never enters one).
+    """
+    from .actor import OUTFITS, actor_parts
+
+    rng = np.random.default_rng([seed, 31])
+    route = DEFAULT_ROUTE_XY
+    lo, hi = DEFAULT_EXTENT_LO, DEFAULT_EXTENT_HI
+
+    def pick(options: Sequence[Material], avoid: Sequence[Material] = ()) -> Material:
+        opts = [m for m in options if m not in avoid]
+        return opts[int(rng.integers(len(opts)))]
+
+    base = pick(GROUND_MATERIALS)
+    prims: list[Primitive] = [Primitive(Kind.PLANE, base, np.zeros(3), size_m=np.zeros(3), name="ground")]
+    top = 0.01
+    # ground patches: one per leg, a strip on one side whose edge runs along the leg
+    for i in range(len(route) - 1):
+        a, b = route[i], route[i + 1]
+        mid, u, length, nrm = _leg_frame(a, b)
+        side = float(rng.choice([-1.0, 1.0]))
+        edge = float(rng.uniform(-1.2, 1.2))  # the border's offset from the walking line
+        width = float(rng.uniform(5.0, 10.0))
+        centre = mid + nrm * (edge + side * width / 2)
+        half_len = length / 2 + float(rng.uniform(1.0, 4.0))
+        top += 0.004
+        prims.append(Primitive(Kind.BOX, pick(GROUND_MATERIALS, (base,)),
+                               np.array([centre[0], centre[1], (top - 0.02) / 2]),
+                               _rot_z(float(np.arctan2(u[1], u[0]))),
+                               np.array([half_len, width / 2, (top + 0.02) / 2]),
+                               tint=float(rng.uniform(-1, 1)), name=f"patch{i}"))
+    for j in range(int(rng.integers(2, 5))):  # loose patches (a pond, a lawn, a car park)
+        c = rng.uniform(lo + 4, hi - 4)
+        half = rng.uniform(2.0, 6.0, 2)
+        top += 0.004
+        prims.append(Primitive(Kind.BOX, pick(GROUND_MATERIALS), np.array([c[0], c[1], (top - 0.02) / 2]),
+                               _rot_z(float(rng.uniform(0, np.pi))), np.array([half[0], half[1], (top + 0.02) / 2]),
+                               tint=float(rng.uniform(-1, 1)), name=f"lpatch{j}"))
+    # a structure beside each leg: a wall, a hedge or a board fence, 2.3-4 m from the line
+    for i in range(len(route) - 1):
+        a, b = route[i], route[i + 1]
+        mid, u, length, nrm = _leg_frame(a, b)
+        kind_i = int(rng.integers(3))
+        side = float(rng.choice([-1.0, 1.0]))
+        off = float(rng.uniform(2.3, 4.0))
+        frac = float(rng.uniform(0.4, 0.8))
+        shift = float(rng.uniform(-0.5, 0.5)) * (1 - frac) * length
+        if kind_i == 0:
+            mat, thick, h = pick(WALL_MATERIALS), 0.2, float(rng.uniform(2.2, 3.0))
+        elif kind_i == 1:
+            mat, thick, h = Material.FOLIAGE, float(rng.uniform(0.35, 0.5)), float(rng.uniform(1.3, 2.0))
+        else:
+            mat, thick, h = Material.WOOD, 0.04, float(rng.uniform(1.2, 1.8))
+        c = mid + u * shift + nrm * side * (off + thick)
+        ends = c[None, :] + np.linspace(-1, 1, 21)[:, None] * (frac * length / 2) * u[None, :]
+        if min(_dist_to_polyline(e, route) for e in ends) < 1.5 + thick:
+            continue  # it would reach another leg near a corner
+        prims.append(Primitive(Kind.BOX, mat, np.array([c[0], c[1], h / 2]), _rot_z(float(np.arctan2(u[1], u[0]))),
+                               np.array([frac * length / 2, thick, h / 2]), tint=float(rng.uniform(-1, 1)),
+                               name=f"{('wall', 'hedge', 'fence')[kind_i]}{i}"))
+    # the house in the middle of the loop
+    hc = np.array([-2.0, 1.0]) + rng.uniform(-0.3, 0.3, 2)
+    hl, hw, hh = 8.0, 6.0, 3.2 * rng.uniform(0.95, 1.05)
+    Rh = _rot_z(float(rng.uniform(-0.05, 0.05)))
+    prims.append(Primitive(Kind.BOX, pick(WALL_MATERIALS), np.array([hc[0], hc[1], hh / 2]), Rh,
+                           np.array([hl / 2, hw / 2, hh / 2]), tint=float(rng.uniform(-1, 1)), name="house"))
+    half_side = (hw / 2 + 0.35) / np.sqrt(2.0)
+    prims.append(Primitive(Kind.BOX, Material.ROOF, np.array([hc[0], hc[1], hh]), Rh @ _rot_x(np.pi / 4),
+                           np.array([hl / 2 - 0.01, half_side, half_side]), name="roof"))
+    for i in range(int(rng.integers(3, 7))):  # trees
+        crown_r = rng.uniform(1.3, 1.9)
+        cxy = _push_clear(rng.uniform(lo + 3, hi - 3), crown_r, route, 1.5)
+        trunk_h = rng.uniform(1.6, 2.2)
+        tint = float(rng.uniform(-1, 1))
+        prims.append(Primitive(Kind.CYLINDER, Material.BARK, np.array([cxy[0], cxy[1], 0.0]),
+                               size_m=np.array([0.22, 0.22, trunk_h]), tint=tint, name=f"trunk{i}"))
+        prims.append(Primitive(Kind.CONE, Material.FOLIAGE, np.array([cxy[0], cxy[1], trunk_h * 0.6]),
+                               size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]), tint=tint,
+                               name=f"crown{i}"))
+    for i in range(int(rng.integers(3, 7))):  # rocks
+        r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
+        cxy = _push_clear(rng.uniform(lo + 2, hi - 2), r[0], route, 1.0)
+        prims.append(Primitive(Kind.ELLIPSOID, Material.ROCK, np.array([cxy[0], cxy[1], -0.3 * r[2]]),
+                               _rot_z(float(rng.uniform(0, np.pi))), r, tint=float(rng.uniform(-1, 1)),
+                               name=f"rock{i}"))
+    if base == Material.SNOW_GROUND:
+        for i in range(int(rng.integers(3, 7))):  # snow piles
+            ra, rb, hgt = rng.uniform(2.2, 3.4), rng.uniform(2.0, 3.0), rng.uniform(1.6, 2.4)
+            bury = rng.uniform(0.3, 0.7)
+            foot = max(ra, rb) * np.sqrt(max(1 - (bury / (hgt + bury)) ** 2, 0.0))
+            cxy = _push_clear(rng.uniform(lo + 3, hi - 3), foot, route, 1.3)
+            prims.append(Primitive(Kind.ELLIPSOID, Material.SNOW_PILE, np.array([cxy[0], cxy[1], -bury]),
+                                   _rot_z(float(rng.uniform(0, np.pi))), np.array([ra, rb, hgt + bury]),
+                                   tint=float(rng.uniform(-1, 1)), name=f"pile{i}"))
+    outfit = OUTFITS[int(rng.integers(len(OUTFITS)))]
+    route3 = np.column_stack([route, np.zeros(len(route))])
+    return Scene(tuple(prims), actor_parts(outfit), lo.copy(), hi.copy(), route3, None, int(seed))
 
 
 # ---- surface sampling -----------------------------------------------------------------------

@@ -42,18 +42,24 @@ class World:
 
 
 def make_world(seed: int = 0, *, points: int = 200_000, duration_s: float = 60.0,
-               actor_points: int = DEFAULT_ACTOR_POINTS) -> World:
-    """The default snowy scene (see ``sim.scene.generate_scene``) with ``points`` background
-    points sampled uniformly by visible area, the 1.75 m actor and a ``duration_s`` walk
-    along the default route (max 1.3 m/s). Deterministic from ``seed``."""
+               actor_points: int = DEFAULT_ACTOR_POINTS, kind: str = "snow") -> World:
+    """The scene of ``kind`` (see ``sim.scene.generate_scene``: the default snowy scene,
+    or ``"mixed"``) with ``points`` background points sampled uniformly by visible area,
+    the 1.75 m actor in the scene's outfit and a ``duration_s`` walk along the route (max
+    1.3 m/s). Deterministic from ``seed``."""
     if points < 1:
         raise SceneError(f"points must be >= 1, got {points}")
-    scene = generate_scene(seed)
+    scene = generate_scene(seed, kind=kind)
     rng = np.random.default_rng([seed, 1])
     background = sample_surface(scene.primitives, int(points), rng,
                                 extent=(scene.extent_lo_m, scene.extent_hi_m))
-    track = ActorTrack(scene.route_enu_m, duration_s=duration_s, seed=seed)
-    return World(scene, background, actor_cloud(actor_points, seed), track)
+    track = make_track(scene, duration_s, seed)
+    return World(scene, background, actor_cloud(actor_points, seed, scene.actor_parts), track)
+
+
+def make_track(scene: Scene, duration_s: float, seed: int) -> ActorTrack:
+    """The actor's walk along ``scene``'s route (what ``make_world`` uses)."""
+    return ActorTrack(scene.route_enu_m, duration_s=duration_s, seed=seed)
 
 
 def _default_route(cloud: RgbCloud) -> np.ndarray:

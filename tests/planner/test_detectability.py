@@ -122,7 +122,7 @@ def test_numba_scorer_equals_numpy_variance_ratio(seed):
     for weighted in (True, False):
         want = variance_ratio(img, target, weighted=weighted, valid_mask=valid, params=p)
         got = K.variance_ratio_image(
-            img, label, B, p.epsilon, p.w_max, p.d_c_for(32), n, weighted, p.floor(), 1,
+            img, label, B, p.epsilon, p.w_max, p.d_c_for(32), n, weighted, p.floor(), 1, 0.0, 0.0,
             np.empty(B**3), np.empty(B**3), np.empty(24 * 32, np.int64), np.empty(n), np.empty(n),
         )
         assert got == pytest.approx(want, rel=1e-12)

@@ -1,0 +1,680 @@
+"""``darhp evaluate metric``: does the detectability score rank views as trackers do?
+
+Thousands of short clips, each a scene, an actor pose on its walk and a camera viewpoint
+around it (view-sphere azimuths, elevations 10-60 degrees, distances 3-8 m) with the drone's
+motion over the clip (hover jitter always; plus nothing, a smooth orbit step of one azimuth
+or a fast planner-like swing of one azimuth; the body-fixed camera tilts with the
+acceleration). The footage comes from ``sim.footage.FootageCamera`` (the independent ray
+caster), never from the planner's renderer. Every tracker of ``sim.trackers`` runs on each
+clip from the first frame's true box; success = mean IOU (and the fraction of frames with
+IOU >= 0.4). On the clip's first pose, every candidate score variant (``variants()``) is
+computed on the planner's own render (``planner.detectability.score_viewpoints_detail``,
+the view the planner would score at that viewpoint).
+
+Clips come in *groups*: the 8 azimuths of one view sphere (one actor pose, one elevation
+and distance, one motion kind). The planner's decision is a ranking among the candidates
+of one sphere, so the headline is the **within-group** rank correlation (Spearman and
+Kendall per group, averaged over groups), next to the pooled one over all clips; both with
+bootstrap confidence intervals (groups, resp. clips, resampled with replacement).
+
+Extension points (used by the ``Detector`` and the parallel run): ``run_clip(spec,
+variant_params, tracker_names) -> ClipResult`` is a pure function of picklable arguments
+(each process builds and caches the scene it needs); ``evaluate_clips(specs, ...,
+map_fn=map)`` takes any ``map``-like executor; trackers are whatever
+``sim.trackers.make_tracker`` knows by name.
+
+Outputs (``--out DIR``): ``results.json`` (setup, correlations, every clip), ``results.md``
+(tables), ``scatter_<variant>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MOTIONS: tuple[str, ...] = ("hover", "orbit", "swing")
+GRAVITY_M_S2 = 9.81
+
+
+# ----------------------------------------------------------------------------- variants
+
+
+def variants() -> dict[str, dict[str, Any]]:
+    """The candidate scores: name -> ``DetectabilityParams`` overrides of the defaults.
+
+    The paper's metric and Collins et al.'s, background windows of 2-5 actor boxes (what a
+    tracker's search window sees), the paper's weighting with d_c scaled to the actor's box
+    (with and without the window), and the same scores on a finer crop render around the
+    actor (``crop_factor`` 4: the crop spans 4 actor heights, 48 x 48 pixels)."""
+    v: dict[str, dict[str, Any]] = {
+        "paper": {"metric": "paper"},
+        "collins": {"metric": "collins"},
+        "window2": {"metric": "window", "window_factor": 2.0},
+        "window3": {"metric": "window", "window_factor": 3.0},
+        "window5": {"metric": "window", "window_factor": 5.0},
+        "window3_weighted": {"metric": "window_weighted", "window_factor": 3.0, "d_c_actor_factor": 1.0},
+        "actor_scaled_w4": {"metric": "actor_scaled", "d_c_actor_factor": 1.0, "w_max": 4.0},
+        "actor_scaled_w16": {"metric": "actor_scaled", "d_c_actor_factor": 1.5, "w_max": 16.0},
+    }
+    for name in ("paper", "collins", "window2", "window3", "window3_weighted"):
+        v[f"crop4_{name}"] = {**v[name], "crop_factor": 4.0, "crop_px": 48}
+    return v
+
+
+def variant_params(names: Sequence[str] | None = None, base: Any = None) -> dict[str, Any]:
+    """name -> ``DetectabilityParams`` (the defaults of ``base`` with each variant's
+    overrides)."""
+    from ..planner.detectability import DetectabilityParams
+
+    base = base or DetectabilityParams()
+    table = variants()
+    names = list(table) if names is None else list(names)
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        raise ValueError(f"unknown score variant(s) {unknown}; choose from {list(table)}")
+    return {n: dataclasses.replace(base, **table[n]) for n in names}
+
+
+# ----------------------------------------------------------------------------- clips
+
+
+@dataclass(frozen=True, slots=True)
+class ClipSpec:
+    """One clip: everything ``run_clip`` needs (picklable, deterministic).
+
+    Attributes
+    ----------
+    clip_id : index in the run.
+    group : the view sphere (actor pose + elevation + distance + motion) it belongs to.
+    scene_seed, scene_kind, points : the world (``sim.world.make_world``).
+    t0_s : actor track time of the first frame.
+    azimuth_rad : world-fixed bearing of the camera from the actor's centre (ENU, CCW
+        from east) at the first frame.
+    elevation_rad, distance_m : on the sphere around the actor's centre.
+    motion : "hover", "orbit" (one azimuth step, smooth, over the whole clip) or "swing"
+        (one azimuth step in about a second, like a planner swing).
+    direction : +1 / -1, the orbit or swing direction.
+    azimuth_step_rad : the orbit / swing angle.
+    n_frames, fps : the clip (frames at t0 + k / fps).
+    width_px, height_px, hfov_deg : the footage camera.
+    camera_attitude : "body" (tilts with the acceleration) or "level" (a gimbal).
+    jitter_m : hover jitter amplitude per axis.
+    seed : jitter and sensor noise.
+    """
+
+    clip_id: int
+    group: int
+    scene_seed: int
+    scene_kind: str
+    points: int
+    t0_s: float
+    azimuth_rad: float
+    elevation_rad: float
+    distance_m: float
+    motion: str
+    direction: float
+    azimuth_step_rad: float
+    n_frames: int
+    fps: float
+    width_px: int = 320
+    height_px: int = 240
+    hfov_deg: float = 120.0
+    camera_attitude: str = "body"
+    jitter_m: float = 0.08
+    seed: int = 0
+
+
+@dataclass(slots=True)
+class ClipResult:
+    """What one clip gave: the scores of every variant on the planner's render of the
+    first pose, each tracker's success on the footage, and visibility.
+
+    Attributes
+    ----------
+    clip_id, group : from the spec.
+    scores : variant -> score (0 where the planner counts the actor as hidden).
+    planner_actor_px, planner_visible_fraction : the planner render's visible actor
+        pixels and visible share (default camera, no crop).
+    footage_actor_px : true actor pixels in the first footage frame.
+    visible_frames : frames with a true box.
+    trackers : tracker -> {"mean_iou", "frac_iou_ge_0_4"}.
+    wall_s : seconds this clip took.
+    """
+
+    clip_id: int
+    group: int
+    scores: dict[str, float] = field(default_factory=dict)
+    planner_actor_px: int = 0
+    planner_visible_fraction: float = float("nan")
+    footage_actor_px: int = 0
+    visible_frames: int = 0
+    trackers: dict[str, dict[str, float]] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def clip_times(spec: ClipSpec) -> np.ndarray:
+    """(n_frames,) actor track times of the frames."""
+    return spec.t0_s + np.arange(spec.n_frames) / spec.fps
+
+
+def clip_azimuths(spec: ClipSpec, dt_s: np.ndarray) -> np.ndarray:
+    """Bearing (n,) of the camera at clip-relative times ``dt_s``."""
+    if spec.motion == "hover":
+        return np.full(len(dt_s), spec.azimuth_rad)
+    dur = max(spec.n_frames - 1, 1) / spec.fps
+    if spec.motion == "orbit":
+        s = _smoothstep(dt_s / dur)
+    elif spec.motion == "swing":
+        s = _smoothstep((dt_s - 0.2 * dur) / min(1.0, 0.6 * dur))
+    else:
+        raise ValueError(f"unknown motion {spec.motion!r}; expected one of {MOTIONS}")
+    return spec.azimuth_rad + spec.direction * spec.azimuth_step_rad * s
+
+
+def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float = 0.9) -> list[Any]:
+    """The footage camera's poses over the clip.
+
+    The drone keeps its place on the sphere around the walking actor's centre (moving with
+    it), plus the motion's bearing change and a hover jitter (a sum of three smooth sines
+    per axis, 0.2-0.6 Hz, amplitude ``jitter_m``). It yaws at the actor's centre; the camera
+    is pitched down by the elevation (aimed at the actor at hover). With the body
+    attitude the camera tilts with the drone, whose thrust balances gravity and its
+    acceleration (finite differences of the eye path), as a quadrotor must."""
+    from ..planner.camera import CameraPose
+    from .mission import camera_pose_from_body
+
+    dt_pad = 1.0 / spec.fps
+    n = spec.n_frames
+    # two padding samples each side for the second difference
+    dts = (np.arange(-2, n + 2)) * dt_pad
+    ts = spec.t0_s + dts
+    centres = np.array([track.pose_at(float(t)).p_enu_m for t in ts]) + np.array([0.0, 0.0, target_height_m])
+    az = clip_azimuths(spec, dts)
+    ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
+    offs = spec.distance_m * np.column_stack([ce * np.cos(az), ce * np.sin(az), np.full(len(az), se)])
+    rng = np.random.default_rng([spec.seed, spec.clip_id, 17])
+    freq = rng.uniform(0.2, 0.6, (3, 3))
+    phase = rng.uniform(0, 2 * np.pi, (3, 3))
+    jit = np.stack([np.sum(np.sin(2 * np.pi * freq[a][None, :] * dts[:, None] + phase[a][None, :]), axis=1)
+                    for a in range(3)], axis=1) * (spec.jitter_m / math.sqrt(1.5))
+    eyes = centres + offs + jit
+    acc = np.zeros_like(eyes)
+    acc[1:-1] = (eyes[2:] - 2 * eyes[1:-1] + eyes[:-2]) / dt_pad**2
+    poses = []
+    for k in range(2, n + 2):
+        eye, c = eyes[k], centres[k]
+        if spec.camera_attitude == "level":
+            poses.append(CameraPose.look_at(eye, c))
+            continue
+        thrust = acc[k] + np.array([0.0, 0.0, GRAVITY_M_S2])
+        z_b = thrust / np.linalg.norm(thrust)
+        d = c - eye
+        yaw = math.atan2(d[1], d[0])
+        x_h = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        y_b = np.cross(z_b, x_h)
+        y_b /= np.linalg.norm(y_b)
+        x_b = np.cross(y_b, z_b)
+        R_enu_body = np.column_stack([x_b, y_b, z_b])
+        pitch = math.atan2(d[2], math.hypot(d[0], d[1]))  # the mount: at the centre at hover
+        poses.append(camera_pose_from_body(eye, R_enu_body, pitch))
+    return poses
+
+
+@functools.lru_cache(maxsize=2)
+def _scene_assets(seed: int, kind: str, points: int, duration_s: float) -> tuple[Any, Any, Any]:
+    """(world, prepared background, prepared actor) of a scene, cached per process."""
+    from ..planner.detectability import prepare_actor_cloud
+    from ..planner.render import RenderParams, prepare_background
+    from .world import make_world
+
+    world = make_world(seed=seed, points=points, duration_s=duration_s, kind=kind)
+    bg = prepare_background(world.background, RenderParams())
+    actor = prepare_actor_cloud(world.actor_body, bg)
+    return world, bg, actor
+
+
+def scene_duration_s() -> float:
+    """The walk's duration in every clip scene (the default mission length)."""
+    return 60.0
+
+
+def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: Sequence[str]) -> ClipResult:
+    """Render, track and score one clip (pure: the result depends only on the arguments)."""
+    from ..planner.detectability import score_viewpoints_detail
+    from ..planner.render import RenderParams
+    from .footage import FootageCamera
+    from .trackers import make_tracker, run_tracker
+
+    t_wall = time.perf_counter()
+    world, bg, actor = _scene_assets(spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s())
+    res = ClipResult(spec.clip_id, spec.group)
+    # the planner's view of the first pose: from the nominal viewpoint, at the actor's centre
+    pose0 = world.track.pose_at(spec.t0_s)
+    th = 0.9
+    ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
+    eye0 = pose0.p_enu_m + np.array([0.0, 0.0, th]) + spec.distance_m * np.array(
+        [ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
+    cam = RenderParams().camera()
+    for name, params in variant_params.items():
+        d = score_viewpoints_detail(cam, bg, actor, [pose0], [eye0[None]], params, target_height_m=th)[0]
+        res.scores[name] = float(d.scores[0])
+        if params.crop_factor == 0 and res.planner_actor_px == 0:
+            res.planner_actor_px = int(d.actor_px[0])
+            res.planner_visible_fraction = float(d.visible_fraction[0])
+    # footage
+    fcam = FootageCamera(spec.width_px, spec.height_px, spec.hfov_deg, seed=spec.seed)
+    frames = [fcam.render(world, p, float(t)) for p, t in zip(clip_camera_poses(spec, world.track, th),
+                                                             clip_times(spec))]
+    res.footage_actor_px = int(frames[0].actor_mask.sum())
+    res.visible_frames = sum(f.actor_box is not None for f in frames)
+    for name in tracker_names:
+        tr = run_tracker(make_tracker(name), frames)
+        res.trackers[name] = {"mean_iou": tr.mean_iou, "frac_iou_ge_0_4": tr.frac_iou_ge(0.4)}
+    res.wall_s = time.perf_counter() - t_wall
+    return res
+
+
+def make_clip_specs(
+    seeds: Sequence[int],
+    n_clips: int,
+    *,
+    scene_kind: str = "mixed",
+    points: int = 200_000,
+    n_azimuth: int = 8,
+    n_frames: int = 14,
+    fps: float = 10.0,
+    elevation_deg: tuple[float, float] = (10.0, 60.0),
+    distance_m: tuple[float, float] = (3.0, 8.0),
+    camera_attitude: str = "body",
+    seed: int = 0,
+) -> list[ClipSpec]:
+    """At least ``n_clips`` clips in groups of up to ``n_azimuth`` (one view sphere each),
+    spread evenly over ``seeds``.
+
+    Per group: an actor time on the walk, an elevation and a distance (uniform in the
+    ranges), a motion kind (cycling hover / orbit / swing) and a direction; azimuths are
+    the sphere's ``n_azimuth`` bearings from a random offset. Viewpoints inside a scene
+    primitive (or below 0.5 m), at the first or last frame, are left out of the group.
+    """
+    from .scene import Kind, generate_scene
+    from .world import make_track
+
+    if not seeds:
+        raise ValueError("no scene seeds")
+    rng = np.random.default_rng([seed, 4242])
+    per_group = n_azimuth
+    n_groups = max(1, math.ceil(n_clips / per_group))
+    specs: list[ClipSpec] = []
+    dur = scene_duration_s()
+    clip_s = (n_frames - 1) / fps
+    g = 0
+    for si, s in enumerate(seeds):
+        groups_here = n_groups // len(seeds) + (1 if si < n_groups % len(seeds) else 0)
+        if groups_here == 0:
+            continue
+        scene = generate_scene(s, kind=scene_kind)
+        solids = [p for p in scene.primitives if p.kind != Kind.PLANE]
+        track = make_track(scene, dur, s)
+        made = 0
+        tries = 0
+        while made < groups_here and tries < 50 * groups_here:
+            tries += 1
+            t0 = float(rng.uniform(3.0, dur - 3.0 - clip_s))
+            el = math.radians(float(rng.uniform(*elevation_deg)))
+            dist = float(rng.uniform(*distance_m))
+            motion = MOTIONS[g % len(MOTIONS)]
+            direction = float(rng.choice([-1.0, 1.0]))
+            off = float(rng.uniform(0, 2 * np.pi / n_azimuth))
+            step = 2 * np.pi / n_azimuth
+            members = []
+            for k in range(n_azimuth):
+                spec = ClipSpec(len(specs) + len(members), g, int(s), scene_kind, int(points), t0,
+                                off + k * step, el, dist, motion, direction, step, int(n_frames), float(fps),
+                                camera_attitude=camera_attitude, seed=int(seed))
+                if _viewpoint_clear(spec, track, solids):
+                    members.append(spec)
+            if len(members) < max(3, n_azimuth // 2):
+                continue
+            specs += members
+            made += 1
+            g += 1
+    return specs
+
+
+def _viewpoint_clear(spec: ClipSpec, track: Any, solids: Sequence[Any]) -> bool:
+    for dt in (0.0, (spec.n_frames - 1) / spec.fps):
+        c = track.pose_at(spec.t0_s + dt).p_enu_m + np.array([0.0, 0.0, 0.9])
+        az = float(clip_azimuths(spec, np.array([dt]))[0])
+        ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
+        eye = c + spec.distance_m * np.array([ce * math.cos(az), ce * math.sin(az), se])
+        if eye[2] < 0.5:
+            return False
+        for p in solids:
+            if bool(p.inside(eye[None], margin_m=0.3)[0]):
+                return False
+    return True
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n with ties given their average rank."""
+    from scipy.stats import rankdata
+
+    return np.asarray(rankdata(x), dtype=np.float64)
+
+
+def rank_correlations(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(Spearman rho, Kendall tau-b) of two samples; NaN when either is constant or
+    n < 3."""
+    from scipy.stats import kendalltau, spearmanr
+
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan"), float("nan")
+    rho = float(spearmanr(x, y).statistic)
+    tau = float(kendalltau(x, y).statistic)
+    return rho, tau
+
+
+def within_group_correlations(
+    groups: np.ndarray, x: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per group (sorted unique ``groups``): (rho (G,), tau (G,)), NaN where undefined."""
+    ug = np.unique(groups)
+    rho = np.full(len(ug), np.nan)
+    tau = np.full(len(ug), np.nan)
+    for i, gid in enumerate(ug):
+        m = groups == gid
+        rho[i], tau[i] = rank_correlations(x[m], y[m])
+    return rho, tau
+
+
+def _ci(samples: np.ndarray, level: float = 0.95) -> list[float]:
+    s = samples[np.isfinite(samples)]
+    if s.size == 0:
+        return [float("nan"), float("nan")]
+    a = (1 - level) / 2
+    return [float(np.quantile(s, a)), float(np.quantile(s, 1 - a))]
+
+
+def correlation_table(
+    results: Sequence[ClipResult],
+    variant_names: Sequence[str],
+    tracker_names: Sequence[str],
+    *,
+    success: str = "mean_iou",
+    n_boot: int = 1000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Spearman and Kendall between each variant's score and each tracker's success:
+    pooled over the clips and within groups (mean over groups where defined), each with
+    a 95 % bootstrap interval; plus the mean over trackers."""
+    rng = np.random.default_rng([seed, 99])
+    groups = np.array([r.group for r in results])
+    ug = np.unique(groups)
+    succ = {t: np.array([r.trackers[t][success] for r in results]) for t in tracker_names}
+    out: dict[str, Any] = {}
+    boot_groups = rng.integers(0, len(ug), size=(n_boot, len(ug)))
+    n_pool_boot = max(n_boot // 5, 50)
+    boot_clips = rng.integers(0, len(results), size=(n_pool_boot, len(results)))
+    for v in variant_names:
+        x = np.array([r.scores[v] for r in results])
+        per: dict[str, Any] = {}
+        within_rho = []
+        for t in tracker_names:
+            y = succ[t]
+            rho_p, tau_p = rank_correlations(x, y)
+            rho_g, tau_g = within_group_correlations(groups, x, y)
+            within_rho.append(rho_g)
+            bs_w = np.array([np.nanmean(rho_g[b]) if np.isfinite(rho_g[b]).any() else np.nan
+                             for b in boot_groups])
+            bs_p = np.array([rank_correlations(x[b], y[b])[0] for b in boot_clips])
+            per[t] = {
+                "pooled_spearman": rho_p,
+                "pooled_spearman_ci": _ci(bs_p),
+                "pooled_kendall": tau_p,
+                "within_spearman": float(np.nanmean(rho_g)) if np.isfinite(rho_g).any() else float("nan"),
+                "within_spearman_ci": _ci(bs_w),
+                "within_kendall": float(np.nanmean(tau_g)) if np.isfinite(tau_g).any() else float("nan"),
+                "groups_defined": int(np.isfinite(rho_g).sum()),
+            }
+        W = np.stack(within_rho)  # (T, G)
+        per_group_mean = np.nanmean(np.where(np.isfinite(W), W, np.nan), axis=0) if W.size else W
+        tracker_means = np.array([per[t]["within_spearman"] for t in tracker_names])
+        bs_avg = np.array([np.nanmean([np.nanmean(W[i, b]) for i in range(len(tracker_names))])
+                           for b in boot_groups])
+        out[v] = {
+            "trackers": per,
+            "mean_within_spearman": float(np.nanmean(tracker_means)),
+            "mean_within_spearman_ci": _ci(bs_avg),
+            "mean_within_kendall": float(np.nanmean([per[t]["within_kendall"] for t in tracker_names])),
+            "mean_pooled_spearman": float(np.nanmean([per[t]["pooled_spearman"] for t in tracker_names])),
+            "mean_pooled_kendall": float(np.nanmean([per[t]["pooled_kendall"] for t in tracker_names])),
+            "groups": int(len(ug)),
+            "_per_group_mean": per_group_mean,
+        }
+    return out
+
+
+def usable(results: Iterable[ClipResult], min_visible_fraction: float = 0.5) -> list[ClipResult]:
+    """Clips that test the colour score: the actor in the first footage frame and at
+    least ``min_visible_fraction`` of it unoccluded in the planner's render (hidden views
+    are the occlusion rule's business, not the colour score's)."""
+    return [r for r in results
+            if r.footage_actor_px > 0 and r.visible_frames > 0
+            and np.isfinite(r.planner_visible_fraction) and r.planner_visible_fraction >= min_visible_fraction]
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def evaluate_clips(
+    specs: Sequence[ClipSpec],
+    variant_params: Mapping[str, Any],
+    tracker_names: Sequence[str],
+    *,
+    map_fn: Callable[..., Iterable[ClipResult]] = map,
+    progress: Callable[[ClipResult], None] | None = None,
+) -> list[ClipResult]:
+    """``run_clip`` over ``specs`` through ``map_fn`` (the builtin ``map``, or any
+    executor's ``map`` for a parallel run: the results are the same), in spec order."""
+    fn = functools.partial(run_clip, variant_params=dict(variant_params), tracker_names=list(tracker_names))
+    out = []
+    for r in map_fn(fn, specs):
+        out.append(r)
+        if progress is not None:
+            progress(r)
+    out.sort(key=lambda r: r.clip_id)
+    return out
+
+
+def _seed_list(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part[1:]:
+            a, b = part.split("-", 1)
+            out += list(range(int(a), int(b) + 1))
+        else:
+            out.append(int(part))
+    if not out:
+        raise argparse.ArgumentTypeError(f"no seeds in {text!r}")
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .scene import HELD_OUT_SEEDS, SCENE_KINDS, TRAIN_SEEDS
+
+    parser.add_argument("--clips", type=int, default=2000, help="number of clips (default 2000; ~8 per view sphere)")
+    parser.add_argument("--split", choices=("heldout", "train"), default="heldout",
+                        help=f"scene seeds: held-out {HELD_OUT_SEEDS.start}.. or training {TRAIN_SEEDS.start}..")
+    parser.add_argument("--scenes", type=int, default=25, help="number of scenes (seeds from the split)")
+    parser.add_argument("--seeds", type=_seed_list, default=None, help="explicit scene seeds, e.g. 0-9,20")
+    parser.add_argument("--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
+    parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
+    parser.add_argument("--frames", type=int, default=14, help="frames per clip (at --fps)")
+    parser.add_argument("--fps", type=float, default=10.0, help="clip frame rate")
+    parser.add_argument("--camera-attitude", choices=("body", "level"), default="body",
+                        help="camera tilts with the drone (fixed mount) or stays level (gimbal)")
+    parser.add_argument("--trackers", default=None, help="comma-separated trackers (default all)")
+    parser.add_argument("--variants", default=None, help="comma-separated score variants (default all)")
+    parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
+    parser.add_argument("--out", type=Path, default=None, help="report folder (default darhp-metric-<time>)")
+    parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
+
+
+def _progress_bar(total: int) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="clips", unit="clip", dynamic_ncols=True, file=sys.stderr,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0)
+
+
+def markdown(table: Mapping[str, Any], tracker_names: Sequence[str], setup: Mapping[str, Any]) -> str:
+    lines = [
+        "# Detectability score vs tracker success",
+        "",
+        f"{setup['clips_used']} clips used of {setup['clips']} ({setup['groups']} view spheres), scenes "
+        f"{setup['seeds'][0]}..{setup['seeds'][-1]} ({setup['scene_kind']}), success = mean IOU.",
+        "",
+        "Within-sphere Spearman (mean over spheres; 95 % bootstrap interval of the tracker average):",
+        "",
+        "| variant | " + " | ".join(tracker_names) + " | mean | 95 % CI | pooled ρ | pooled τ |",
+        "|---|" + "---|" * (len(tracker_names) + 4),
+    ]
+    for v, row in sorted(table.items(), key=lambda kv: -np.nan_to_num(kv[1]["mean_within_spearman"], nan=-9)):
+        cells = [f"{row['trackers'][t]['within_spearman']:.3f}" for t in tracker_names]
+        ci = row["mean_within_spearman_ci"]
+        lines.append(f"| {v} | " + " | ".join(cells) + f" | **{row['mean_within_spearman']:.3f}** | "
+                     f"[{ci[0]:.3f}, {ci[1]:.3f}] | {row['mean_pooled_spearman']:.3f} | "
+                     f"{row['mean_pooled_kendall']:.3f} |")
+    lines += ["", "Within-sphere Kendall τ (mean over spheres):", "",
+              "| variant | " + " | ".join(tracker_names) + " | mean |",
+              "|---|" + "---|" * (len(tracker_names) + 1)]
+    for v, row in table.items():
+        cells = [f"{row['trackers'][t]['within_kendall']:.3f}" for t in tracker_names]
+        lines.append(f"| {v} | " + " | ".join(cells) + f" | {row['mean_within_kendall']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def scatter_plots(out: Path, results: Sequence[ClipResult], variant_names: Sequence[str],
+                  tracker_names: Sequence[str]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    for v in variant_names:
+        x = np.array([r.scores[v] for r in results])
+        fig, axes = plt.subplots(1, len(tracker_names), figsize=(3.0 * len(tracker_names), 3.0), squeeze=False)
+        for ax, t in zip(axes[0], tracker_names):
+            y = np.array([r.trackers[t]["mean_iou"] for r in results])
+            ax.scatter(x, y, s=4, alpha=0.4)
+            ax.set_xscale("symlog", linthresh=1.0)
+            ax.set_title(t, fontsize=9)
+            ax.set_xlabel(f"{v} score", fontsize=8)
+            ax.set_ylim(-0.02, 1.02)
+        axes[0][0].set_ylabel("mean IOU")
+        fig.tight_layout()
+        f = out / f"scatter_{v}.png"
+        fig.savefig(f, dpi=80)
+        plt.close(fig)
+        files.append(f)
+    return files
+
+
+def main(args: argparse.Namespace) -> int:
+    return run(args)
+
+
+def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = map) -> int:
+    """``main`` with the clips mapped by ``map_fn`` (see ``evaluate_clips``)."""
+    from .scene import HELD_OUT_SEEDS, TRAIN_SEEDS
+    from .trackers import TRACKER_NAMES
+
+    if getattr(args, "verbose", 0) < 1:
+        logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
+    trackers = list(TRACKER_NAMES) if args.trackers is None else [t.strip() for t in args.trackers.split(",") if t.strip()]
+    unknown = sorted(set(trackers) - set(TRACKER_NAMES))
+    if unknown:
+        print(f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(TRACKER_NAMES)}",
+              file=sys.stderr)
+        return 2
+    try:
+        vparams = variant_params(None if args.variants is None else [v.strip() for v in args.variants.split(",")])
+    except ValueError as exc:
+        print(f"darhp evaluate metric: {exc}", file=sys.stderr)
+        return 2
+    if args.clips < 1 or args.scenes < 1 or args.frames < 2:
+        print("darhp evaluate metric: --clips, --scenes >= 1 and --frames >= 2", file=sys.stderr)
+        return 2
+    base = HELD_OUT_SEEDS if args.split == "heldout" else TRAIN_SEEDS
+    seeds = args.seeds if args.seeds is not None else [base.start + i for i in range(args.scenes)]
+    out = args.out or Path(f"darhp-metric-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    specs = make_clip_specs(seeds, args.clips, scene_kind=args.scene_kind, points=args.points,
+                            n_frames=args.frames, fps=args.fps, camera_attitude=args.camera_attitude,
+                            seed=args.seed)
+    with _progress_bar(len(specs)) as bar:
+        results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=lambda _r: bar.update(1))
+    used = usable(results)
+    if len({r.group for r in used}) < 2:
+        print("darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate", file=sys.stderr)
+        return 1
+    table = correlation_table(used, list(vparams), trackers, n_boot=args.bootstrap, seed=args.seed)
+    table_frac = correlation_table(used, list(vparams), trackers, success="frac_iou_ge_0_4",
+                                   n_boot=max(args.bootstrap // 5, 50), seed=args.seed)
+    for tb in (table, table_frac):
+        for row in tb.values():
+            row.pop("_per_group_mean", None)
+    setup = {
+        "clips": len(results), "clips_used": len(used), "groups": len({r.group for r in used}),
+        "seeds": seeds, "split": args.split if args.seeds is None else "explicit",
+        "scene_kind": args.scene_kind, "points": args.points, "frames": args.frames, "fps": args.fps,
+        "camera_attitude": args.camera_attitude, "trackers": trackers, "variants": variants(),
+        "seed": args.seed, "wall_s": time.perf_counter() - t0,
+        "motions": {m: sum(s.motion == m for s in specs) for m in MOTIONS},
+    }
+    result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac,
+              "clips": [dict(r.as_dict(), **{"spec": dataclasses.asdict(s)}) for r, s in zip(results, specs)]}
+    from . import report
+
+    report.write_json(out / "results.json", result)
+    (out / "results.md").write_text(markdown(table, trackers, setup))
+    scatter_plots(out, used, list(vparams), trackers)
+    if args.json:
+        print(json.dumps(report.to_jsonable({"setup": setup, "mean_iou": table}), indent=2))
+    else:
+        print(markdown(table, trackers, setup))
+        print(f"report: {out.resolve()} ({setup['wall_s']:.0f} s)")
+    return 0
