@@ -23,7 +23,7 @@ import zenoh
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.errors import WriterError
 
-from ..signals import stop_event_on_signals
+from ..util.signals import stop_event_on_signals
 from . import codec
 from .config import CommsConfig, load_comms_config, with_namespace
 from .errors import BagError, SessionError

@@ -27,7 +27,7 @@ from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.errors import ReaderError
 from tqdm import tqdm
 
-from ..signals import stop_event_on_signals
+from ..util.signals import stop_event_on_signals
 from .config import CommsConfig, load_comms_config, with_namespace
 from .errors import BagError, SessionError
 from .session import open_session

@@ -16,17 +16,17 @@ from typing import Any
 # (command path, module, one-line help)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("run",), "darhp.service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
-    (("demo",), "darhp.sim.demo", "simulated vehicle + world + service in one command, with a report"),
-    (("evaluate",), "darhp.sim.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
+    (("demo",), "darhp.sim.eval.demo", "simulated vehicle + world + service in one command, with a report"),
+    (("evaluate",), "darhp.sim.eval.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
-    (("replay-plan",), "darhp.comms.plan_replay", "run the planner offline over a recorded bag and write the plans"),
-    (("sim", "vehicle"), "darhp.sim.vehicle_main", "PX4-compatible simulated quadrotor over MAVLink/UDP"),
-    (("sim", "world"), "darhp.sim.world_main", "publish the simulated actor and clouds over zenoh"),
-    (("bench", "replan"), "darhp.bench_replan", "time a full DA-RHP replan (JSON)"),
-    (("bench", "dag"), "darhp.bench_dag", "layered DAG search vs networkx / scipy (JSON)"),
-    (("bench", "comms"), "darhp.comms.bench", "decode/validate and zenoh latency (JSON)"),
-    (("bench", "service"), "darhp.service.bench", "setpoint jitter while replanning (JSON)"),
+    (("replay-plan",), "darhp.service.plan_replay", "run the planner offline over a recorded bag and write the plans"),
+    (("sim", "vehicle"), "darhp.sim.vehicle.main", "PX4-compatible simulated quadrotor over MAVLink/UDP"),
+    (("sim", "world"), "darhp.sim.world.publisher", "publish the simulated actor and clouds over zenoh"),
+    (("bench", "replan"), "darhp.bench.replan", "time a full DA-RHP replan (JSON)"),
+    (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
+    (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
+    (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
 ]
 
 

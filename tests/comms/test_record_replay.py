@@ -22,9 +22,8 @@ from darhp.comms.replay import parse_remaps, replay_bag, restamp
 from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-
-from .conftest import free_port, isolated_pair
-from .test_session import TIMEOUT_S, wait_for
+from tests.comms.conftest import free_port, isolated_pair
+from tests.comms.test_session import TIMEOUT_S, wait_for
 
 
 def _cloud(n: int, seed: int) -> RgbCloud:

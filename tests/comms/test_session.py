@@ -25,8 +25,7 @@ from darhp.comms.outputs import OutputPublisher
 from darhp.comms.session import build_zenoh_config, open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-
-from .conftest import free_port, isolated_pair
+from tests.comms.conftest import free_port, isolated_pair
 
 HERE = Path(__file__).parent
 TIMEOUT_S = 15.0

@@ -189,7 +189,7 @@ def test_agrees_with_scipy_and_networkx_on_a_larger_graph():
     import networkx
     import scipy
 
-    from darhp.bench_dag import make_instance, run_size
+    from darhp.bench.dag import make_instance, run_size
 
     inst = make_instance(np.random.default_rng(11), 40, 4)
     entry = run_size(inst, 1, 1e5, {"scipy": scipy, "networkx": networkx})

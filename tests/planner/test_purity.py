@@ -1,7 +1,9 @@
-"""planner/ is pure: no transport, vehicle, simulator, asyncio, clock, printing, file I/O or global RNG.
+"""planner/ is pure: no printing, file I/O or global RNG.
 
-Scans the source of every planner/*.py with ``ast`` (nothing is imported), so a violation
-in any module fails here with the file and line.
+Which modules the planner may import (no transport, vehicle, concurrency, clock) is the
+import-linter contract in pyproject.toml (`tools/layers.sh`). What an import contract cannot
+see, calls, is scanned here with ``ast`` (nothing is imported), so a violation in any module
+fails with the file and line.
 """
 
 from __future__ import annotations
@@ -14,13 +16,6 @@ import pytest
 PLANNER = Path(__file__).resolve().parents[2] / "planner"
 FILES = sorted(PLANNER.glob("*.py"))
 
-FORBIDDEN_MODULES = {
-    "comms", "service", "sim", "darhp",  # other packages of this project
-    "zenoh", "mavsdk", "pymavlink",  # transport and vehicle
-    "asyncio", "threading", "socket", "subprocess",  # concurrency and I/O
-    "time", "datetime",  # clock reads
-    "random",  # global RNG
-}
 FORBIDDEN_CALLS = {"print", "open", "input", "breakpoint"}
 # numpy's global-RNG entry points (np.random.default_rng(seed) is the allowed way)
 GLOBAL_RNG = {"seed", "rand", "randn", "randint", "random", "normal", "uniform", "choice",
@@ -31,16 +26,7 @@ def _violations(path: Path) -> list[str]:
     tree = ast.parse(path.read_text(), filename=str(path))
     out: list[str] = []
     for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            for alias in node.names:
-                if alias.name.split(".")[0] in FORBIDDEN_MODULES:
-                    out.append(f"{path.name}:{node.lineno} imports {alias.name}")
-        elif isinstance(node, ast.ImportFrom):
-            if node.level == 0 and node.module and node.module.split(".")[0] in FORBIDDEN_MODULES:
-                out.append(f"{path.name}:{node.lineno} imports from {node.module}")
-            elif node.level >= 2:  # "..comms": leaves darhp.planner for a sibling package
-                out.append(f"{path.name}:{node.lineno} imports from {'.' * node.level}{node.module or ''}")
-        elif isinstance(node, ast.Call):
+        if isinstance(node, ast.Call):
             f = node.func
             if isinstance(f, ast.Name) and f.id in FORBIDDEN_CALLS:
                 out.append(f"{path.name}:{node.lineno} calls {f.id}()")
@@ -64,12 +50,10 @@ def test_planner_module_is_pure(path: Path):
 def test_the_scanner_catches_violations(tmp_path: Path):
     bad = tmp_path / "bad.py"
     bad.write_text(
-        "import time\nfrom comms.codec import x\nfrom ..service import run\nimport numpy as np\n"
-        "def f():\n    print(time.monotonic())\n    return np.random.rand(3)\n"
+        "import numpy as np\n"
+        "def f():\n    print(1)\n    open('x')\n    return np.random.rand(3)\n"
     )
     found = _violations(bad)
-    assert any("imports time" in v for v in found)
-    assert any("comms.codec" in v for v in found)
-    assert any("..service" in v for v in found)
     assert any("calls print()" in v for v in found)
+    assert any("calls open()" in v for v in found)
     assert any("global RNG" in v for v in found)

@@ -19,7 +19,7 @@ from darhp.planner.detectability import detectability_cost
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
 from darhp.planner.render import prepare_background
 from darhp.planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
-from darhp.sim.actor import actor_cloud
+from darhp.sim.world.actor import actor_cloud
 from tests.planner.scenes import box_surface
 
 CLEAR = 1.0

@@ -32,9 +32,9 @@ from darhp.service.config import (
 )
 from darhp.service.run import FlightService
 from darhp.service.sdnotify import SdNotifier
-from darhp.sim.actor import ActorTrack, actor_cloud
 from darhp.sim.vehicle.mavlink_server import MavlinkServer
 from darhp.sim.vehicle.px4 import SimVehicle
+from darhp.sim.world.actor import ActorTrack, actor_cloud
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:

@@ -25,7 +25,7 @@ START_MAP_ENU_M = np.array([-29.0, -12.0, 0.0])  # where the vehicle boots, in t
 
 @pytest.fixture(scope="module")
 def world_data():
-    from darhp.sim.world import make_world
+    from darhp.sim.world.world import make_world
 
     return make_world(0, points=30_000, duration_s=60.0)
 

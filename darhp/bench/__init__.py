@@ -1,0 +1,1 @@
+"""Benchmarks: each module is a `darhp bench ...` command printing JSON."""

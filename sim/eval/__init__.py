@@ -1,0 +1,1 @@
+"""The evaluation harness: in-process missions, footage camera, trackers, demo, evaluate, reports."""

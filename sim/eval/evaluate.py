@@ -1,0 +1,677 @@
+"""``darhp evaluate``: the paper's validation, plain RHP (lambda = 0) vs DA-RHP (lambda = 20).
+
+For each scene and each lambda the same mission is flown in sim time, in process
+(``sim.eval.mission.run_mission``: the real ``RecedingHorizonPlanner`` and the simulated
+vehicle's dynamics in lockstep, same seed, same world, same config except lambda). The
+drone camera's footage is then rendered with sim's footage camera (``sim.eval.footage``, not
+the planner's renderer) from the logged vehicle truth, with ground-truth actor boxes, and
+the OpenCV trackers (KCF, CSRT, MIL, CamShift) and the colour detector run on it
+(``sim.eval.trackers``). YOLOv3 and DSFD from the paper are NOT reproduced: they need trained
+weights; the colour detector stands in for them.
+
+Outputs (``--out DIR``): ``results.json``, ``results.md``, ``paths_<scene>.png``,
+``iou_<scene>.png``, ``speed_<scene>.png``, ``accel_<scene>.png``,
+``detectability_<scene>.png``, ``footage_<scene>.mp4`` (the runs side by side with boxes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from . import report
+from .mission import MissionConfig, MissionLog, flight_metrics, map_clearance_metrics, run_mission
+from .trackers import TRACKER_NAMES, TrackResult, run_trackers
+
+log = logging.getLogger(__name__)
+
+# The paper's Table I (IOU; detection IOU / AP; path length in metres).
+PAPER_TABLE: dict[str, dict[str, Any]] = {
+    "plain RHP": {
+        "KCF": 0.0522,
+        "CSR-DCF": 0.5175,
+        "DSFD": "0.5332 / 0.3197",
+        "YOLOv3": "0.5089 / 0.1879",
+        "dist_m": 73,
+    },
+    "DA-RHP": {
+        "KCF": 0.4663,
+        "CSR-DCF": 0.5725,
+        "DSFD": "0.8876 / 0.7313",
+        "YOLOv3": "0.7042 / 0.3277",
+        "dist_m": 91,
+    },
+}
+
+NOT_REPRODUCED = (
+    "YOLOv3 and DSFD (the paper's learning-based detectors) are not reproduced: they need "
+    "weights trained on footage of the actor. ColorDetector (histogram back-projection of "
+    "the actor's colour model, threshold, largest blob) stands in for them."
+)
+
+
+@dataclass(frozen=True, slots=True)
+class FootageFrame:
+    """A rendered footage frame without its depth image: rgb (H, W, 3) uint8, actor_mask
+    (H, W) bool, actor_box (x, y, w, h) px or None, t_s mission seconds."""
+
+    rgb: np.ndarray
+    actor_mask: np.ndarray
+    actor_box: tuple[int, int, int, int] | None
+    t_s: float
+
+
+@dataclass(slots=True)
+class RunResult:
+    """One mission (one scene, one lambda) and what was measured on its footage."""
+
+    scene: str
+    lambda_detect: float
+    metrics: dict[str, float]
+    trackers: dict[str, TrackResult]
+    detectability: np.ndarray  # (F,) per footage frame (0 where the actor is not visible)
+    frame_t_s: np.ndarray
+    visible_frac: float
+    log: MissionLog
+    frames: list[Any] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        rp = self.log.replans
+        total = [r.timings_ms.get("total", r.wall_ms) for r in rp]
+        wall = [r.wall_ms for r in rp]
+        stages: dict[str, float] = {}
+        for r in rp:
+            for k, v in r.timings_ms.items():
+                stages[k] = stages.get(k, 0.0) + float(v)
+        det = self.detectability
+        out: dict[str, Any] = {
+            "lambda": self.lambda_detect,
+            "scene": self.scene,
+            **self.metrics,
+            "detectability_mean": float(np.mean(det)) if det.size else 0.0,
+            "detectability_min": float(np.min(det)) if det.size else 0.0,
+            "actor_visible_frac": self.visible_frac,
+            "frames": int(len(self.frame_t_s)),
+            "replans": len(rp),
+            "replan_ms_mean": float(np.mean(total)) if total else 0.0,
+            "replan_ms_median": float(np.median(total)) if total else 0.0,
+            "replan_ms_max": float(np.max(total)) if total else 0.0,
+            "step_wall_ms_mean": float(np.mean(wall)) if wall else 0.0,
+            "stage_ms_mean": {k: v / len(rp) for k, v in stages.items()} if rp else {},
+            "replan_rate_hz": len(rp) / max(self.metrics.get("duration_s", 0.0), 1e-9),
+            "planner_counters": self.log.planner_counters,
+            "planner_errors": self.log.step_errors,
+            "mission_wall_s": self.log.wall_s,
+            "trackers": {
+                name: {
+                    "mean_iou": tr.mean_iou,
+                    "frac_iou_ge_0_4": tr.frac_iou_ge(0.4),
+                    "opencv_errors": tr.errors,
+                }
+                for name, tr in self.trackers.items()
+            },
+        }
+        return out
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+def _progress_bar(total: float, desc: str, unit: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        leave=False,
+        disable=not sys.stderr.isatty(),
+        dynamic_ncols=True,
+    )
+
+
+def _note(text: str) -> None:
+    """A progress line on stderr when no progress bar is shown (not a TTY)."""
+    if not sys.stderr.isatty():
+        print(f"[evaluate] {text}", file=sys.stderr, flush=True)
+
+
+def render_footage(world: Any, mlog: MissionLog, camera: Any, desc: str = "render") -> list[Any]:
+    """Footage frames at the logged camera poses and times (``FootageFrame``: a
+    ``sim.eval.footage.Frame`` without depth)."""
+    frames = []
+    with _progress_bar(len(mlog.frame_t_s), desc, "frame") as bar:
+        for t, pose in zip(mlog.frame_t_s, mlog.cam_poses):
+            f = camera.render(world, pose, float(t))
+            # keep what the trackers and the metric read; the depth image would double the
+            # memory of a 60 s footage (about 300 kB per 320 x 240 frame)
+            frames.append(FootageFrame(f.rgb, f.actor_mask, f.actor_box, float(t)))
+            bar.update(1)
+    return frames
+
+
+def footage_detectability(frames: Sequence[Any], params: Any = None) -> tuple[np.ndarray, float]:
+    """(per-frame variance ratio of the footage with its true actor mask, fraction of
+    frames with the actor visible). Frames without actor or background pixels score 0
+    (as the planner scores an absent actor)."""
+    from ...planner.detectability import variance_ratio
+
+    out = np.zeros(len(frames))
+    visible = 0
+    for i, f in enumerate(frames):
+        mask = np.asarray(f.actor_mask, dtype=bool)
+        if not mask.any():
+            continue
+        visible += 1
+        try:
+            kw = {} if params is None else {"params": params}
+            out[i] = float(variance_ratio(f.rgb, mask, weighted=True, **kw))
+        except ValueError as exc:
+            log.debug("frame %d: detectability undefined (%s); scored 0", i, exc)
+    return out, visible / max(len(frames), 1)
+
+
+def evaluate_run(
+    world: Any,
+    scene: str,
+    planner_config: Any,
+    mcfg: MissionConfig,
+    lam: float,
+    camera: Any,
+    tracker_names: Sequence[str],
+    keep_frames: bool = True,
+) -> RunResult:
+    """Fly, render, track and measure one (scene, lambda)."""
+    label = f"{scene} lambda={lam:g}"
+    t0 = time.perf_counter()
+    _note(f"{label}: flying {mcfg.duration_s:g} s (sim time)")
+    with _progress_bar(mcfg.duration_s, f"fly {label}", "s") as bar:
+        last = [0.0]
+
+        def tick(t: float) -> None:
+            bar.update(t - last[0])
+            last[0] = t
+
+        mlog = run_mission(world, planner_config, mcfg, lambda_detect=lam, progress=tick)
+    _note(
+        f"{label}: flown in {mlog.wall_s:.0f} s, {len(mlog.replans)} replans; rendering "
+        f"{len(mlog.frame_t_s)} frames"
+    )
+    frames = render_footage(world, mlog, camera, desc=f"render {label}")
+    _note(f"{label}: rendered; running {', '.join(tracker_names)}")
+    det, visible = footage_detectability(frames, getattr(planner_config, "detectability", None))
+    with _progress_bar(len(tracker_names), f"track {label}", "tracker") as bar:
+        tracks = run_trackers(frames, tracker_names, progress=lambda _n: bar.update(1))
+    _note(f"{label}: done in {time.perf_counter() - t0:.0f} s")
+    # distance to the actor's centre (the view spheres' centre, r_d away when on the sphere)
+    centre = mlog.actor_p_enu_m + np.array([0.0, 0.0, planner_config.view_sphere.target_height_m])
+    metrics = flight_metrics(mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, centre)
+    metrics.update(map_clearance_metrics(mlog.p_enu_m, world.background.xyz,
+                                         float(getattr(planner_config, "clearance_m", 0.0))))
+    return RunResult(
+        scene,
+        float(lam),
+        metrics,
+        tracks,
+        det,
+        mlog.frame_t_s,
+        visible,
+        mlog,
+        frames if keep_frames else [],
+    )
+
+
+def win_rates(summaries: Sequence[dict[str, Any]], lambdas: Sequence[float]) -> dict[str, Any]:
+    """Per tracker (and for detectability and mean IOU over trackers): the fraction of
+    scenes where the largest lambda beats lambda = min (ties count half)."""
+    lo, hi = min(lambdas), max(lambdas)
+    by_scene: dict[str, dict[float, dict[str, Any]]] = {}
+    for s in summaries:
+        by_scene.setdefault(s["scene"], {})[s["lambda"]] = s
+    pairs = [(d[lo], d[hi]) for d in by_scene.values() if lo in d and hi in d]
+    if not pairs or lo == hi:
+        return {}
+
+    def rate(key: Any) -> float:
+        w = 0.0
+        for a, b in pairs:
+            va, vb = key(a), key(b)
+            w += 1.0 if vb > va else (0.5 if vb == va else 0.0)
+        return w / len(pairs)
+
+    out: dict[str, Any] = {"scenes": len(pairs), "lambda_plain": lo, "lambda_da": hi}
+    names = list(pairs[0][0]["trackers"])
+    out["mean_iou"] = {n: rate(lambda s, n=n: s["trackers"][n]["mean_iou"]) for n in names}
+    out["all_trackers_mean_iou"] = rate(
+        lambda s: np.mean([v["mean_iou"] for v in s["trackers"].values()])
+    )
+    out["detectability_mean"] = rate(lambda s: s["detectability_mean"])
+    ratios = [
+        b["travel_distance_m"] / a["travel_distance_m"]
+        for a, b in pairs
+        if a["travel_distance_m"] > 0
+    ]
+    out["travel_ratio_mean"] = float(np.mean(ratios)) if ratios else math.nan
+    return out
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _run_label(lam: float, lambdas: Sequence[float]) -> str:
+    if lam == 0:
+        return f"plain RHP (λ={lam:g})"
+    return f"DA-RHP (λ={lam:g})" if lam == max(lambdas) else f"λ={lam:g}"
+
+
+def tables(
+    summaries: Sequence[dict[str, Any]], lambdas: Sequence[float], tracker_names: Sequence[str]
+) -> tuple[list[str], list[list[Any]], list[str], list[list[Any]]]:
+    """(IOU table headers, rows; motion table headers, rows) with the paper's rows."""
+    h1 = [
+        "run",
+        "scene",
+        *[f"{n} IOU" for n in tracker_names],
+        *[f"{n} ≥0.4" for n in tracker_names],
+        "dist [m]",
+    ]
+    r1: list[list[Any]] = []
+    for s in summaries:
+        r1.append(
+            [
+                _run_label(s["lambda"], lambdas),
+                s["scene"],
+                *[s["trackers"][n]["mean_iou"] for n in tracker_names],
+                *[s["trackers"][n]["frac_iou_ge_0_4"] for n in tracker_names],
+                round(s["travel_distance_m"], 1),
+            ]
+        )
+    for name, row in PAPER_TABLE.items():
+        vals = {"KCF": row["KCF"], "CSRT": row["CSR-DCF"]}
+        r1.append(
+            [
+                f"paper: {name}",
+                "AirSim snow",
+                *[vals.get(n, "-") for n in tracker_names],
+                *["-" for _ in tracker_names],
+                row["dist_m"],
+            ]
+        )
+    h2 = [
+        "run",
+        "scene",
+        "detect. mean",
+        "detect. min",
+        "visible",
+        "speed mean/max [m/s]",
+        "accel mean/max [m/s²]",
+        "dist. to actor [m]",
+        "min dist. to map [m]",
+        "replans",
+        "replan ms (median/max)",
+    ]
+    r2: list[list[Any]] = []
+    for s in summaries:
+        r2.append(
+            [
+                _run_label(s["lambda"], lambdas),
+                s["scene"],
+                s["detectability_mean"],
+                s["detectability_min"],
+                s["actor_visible_frac"],
+                f"{s['speed_mean_m_s']:.2f} / {s['speed_max_m_s']:.2f}",
+                f"{s['accel_mean_m_s2']:.2f} / {s['accel_max_m_s2']:.2f}",
+                s.get("mean_distance_to_actor_m", math.nan),
+                s.get("min_distance_to_map_m", math.nan),
+                s["replans"],
+                f"{s['replan_ms_median']:.0f} / {s['replan_ms_max']:.0f}",
+            ]
+        )
+    return h1, r1, h2, r2
+
+
+def markdown_report(
+    summaries: Sequence[dict[str, Any]],
+    lambdas: Sequence[float],
+    tracker_names: Sequence[str],
+    wins: dict[str, Any],
+    setup: dict[str, Any],
+) -> str:
+    h1, r1, h2, r2 = tables(summaries, lambdas, tracker_names)
+    lines = [
+        "# darhp evaluate: plain RHP vs DA-RHP",
+        "",
+        "Mean IOU with the true actor box per tracker, fraction of frames with IOU ≥ 0.4, and "
+        "path length. The paper's rows are its Table I (AirSim snow scene, 60 s); its detection "
+        f"columns are DSFD {PAPER_TABLE['plain RHP']['DSFD']} → {PAPER_TABLE['DA-RHP']['DSFD']} and "
+        f"YOLOv3 {PAPER_TABLE['plain RHP']['YOLOv3']} → {PAPER_TABLE['DA-RHP']['YOLOv3']} (IOU / AP).",
+        "",
+        report.markdown_table(h1, r1),
+        "",
+        "Footage detectability (variance ratio of each footage frame with its true mask; 0 when "
+        "the actor is not visible), motion and planner timing:",
+        "",
+        report.markdown_table(h2, r2),
+        "",
+        f"**Not reproduced:** {NOT_REPRODUCED}",
+        "",
+    ]
+    if wins:
+        lines += [
+            f"## Win rate of λ={wins['lambda_da']:g} over λ={wins['lambda_plain']:g} "
+            f"({wins['scenes']} scenes)",
+            "",
+            report.markdown_table(
+                ["tracker", "win rate (mean IOU)"],
+                [[n, v] for n, v in wins["mean_iou"].items()]
+                + [
+                    ["mean over trackers", wins["all_trackers_mean_iou"]],
+                    ["footage detectability", wins["detectability_mean"]],
+                    ["travel ratio (DA / plain)", wins["travel_ratio_mean"]],
+                ],
+            ),
+            "",
+        ]
+    lines += ["## Setup", "", "```json", json.dumps(report.to_jsonable(setup), indent=2), "```", ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def write_scene_outputs(
+    out: Path,
+    scene: str,
+    world: Any,
+    runs: Sequence[RunResult],
+    lambdas: Sequence[float],
+    fps: float,
+    video: bool = True,
+) -> list[Path]:
+    """Plots and the side-by-side footage of one scene's runs."""
+    files: list[Path] = []
+    tag = scene.replace("/", "_").replace(" ", "_")
+    labels = {r.lambda_detect: _run_label(r.lambda_detect, lambdas) for r in runs}
+    bg = world.background
+    files.append(
+        report.plot_topdown(
+            out / f"paths_{tag}.png",
+            {labels[r.lambda_detect]: r.log.p_enu_m for r in runs},
+            background_xyz=np.asarray(bg.xyz),
+            background_rgb=np.asarray(bg.rgb),
+            actor_enu_m=runs[0].log.actor_p_enu_m,
+            title=f"top-down paths, {scene}",
+        )
+    )
+    names = list(runs[0].trackers)
+    files.append(
+        report.plot_panels(
+            out / f"iou_{tag}.png",
+            {
+                n: {
+                    labels[r.lambda_detect]: (
+                        r.frame_t_s,
+                        np.nan_to_num(r.trackers[n].iou, nan=0.0),
+                    )
+                    for r in runs
+                }
+                for n in names
+            },
+            ylabel="IOU",
+            title=f"IOU over time, {scene}",
+            ylim=(-0.02, 1.02),
+        )
+    )
+    files.append(
+        report.plot_series(
+            out / f"speed_{tag}.png",
+            {
+                labels[r.lambda_detect]: (r.log.t_s, np.linalg.norm(r.log.v_enu_m_s, axis=1))
+                for r in runs
+            },
+            ylabel="speed [m/s]",
+            title=f"drone speed, {scene}",
+        )
+    )
+    files.append(
+        report.plot_series(
+            out / f"accel_{tag}.png",
+            {
+                labels[r.lambda_detect]: (r.log.t_s, np.linalg.norm(r.log.a_enu_m_s2, axis=1))
+                for r in runs
+            },
+            ylabel="|a| [m/s²]",
+            title=f"drone acceleration, {scene}",
+        )
+    )
+    files.append(
+        report.plot_series(
+            out / f"detectability_{tag}.png",
+            {labels[r.lambda_detect]: (r.frame_t_s, r.detectability) for r in runs},
+            ylabel="variance ratio",
+            title=f"footage detectability, {scene}",
+        )
+    )
+    if video and all(r.frames for r in runs):
+
+        def frames_iter() -> Any:
+            for i in range(min(len(r.frames) for r in runs)):
+                imgs = []
+                for r in runs:
+                    f = r.frames[i]
+                    boxes = {n: r.trackers[n].boxes[i] for n in names}
+                    boxes["truth"] = f.actor_box
+                    cap = f"{labels[r.lambda_detect]} t={r.frame_t_s[i]:.1f}s"
+                    imgs.append(report.draw_boxes(f.rgb, boxes, caption=cap))
+                img = imgs[0]
+                for other in imgs[1:]:
+                    img = report.side_by_side(img, other)
+                yield img
+
+        p = out / f"footage_{tag}.mp4"
+        report.write_mp4(p, frames_iter(), fps)
+        files.append(p)
+    return files
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+    if not vals or any(not math.isfinite(v) or v < 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"lambdas must be finite and >= 0, got {text!r}")
+    return vals
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--lambdas",
+        type=_float_list,
+        default=[0.0, 20.0],
+        help="comma-separated lambda values to fly (default 0,20)",
+    )
+    parser.add_argument("--duration", type=float, default=60.0, help="mission length, sim seconds")
+    parser.add_argument("--scenes", type=int, default=1, help="number of random scenes (seeds)")
+    parser.add_argument("--seed", type=int, default=0, help="first scene seed")
+    parser.add_argument(
+        "--scene", type=Path, default=None, help="evaluate on a scene file (PLY/NPZ)"
+    )
+    parser.add_argument(
+        "--points", type=int, default=200_000, help="background points of generated scenes"
+    )
+    parser.add_argument(
+        "--observations",
+        choices=("truth", "noisy"),
+        default="truth",
+        help="planner input: the actor's true pose (paper) or noisy observations",
+    )
+    from .footage import add_footage_arguments
+
+    add_footage_arguments(parser)
+    parser.add_argument(
+        "--camera-pitch-deg",
+        type=float,
+        default=None,
+        help="camera mount pitch, negative down (default: down by the view sphere's elevation)",
+    )
+    parser.add_argument(
+        "--camera-attitude",
+        choices=("body", "level"),
+        default="body",
+        help="camera tilts with the body (fixed mount) or stays level (gimbal)",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML file whose [planner] table overrides the planner defaults",
+    )
+    parser.add_argument(
+        "--trackers", default=",".join(TRACKER_NAMES), help="comma-separated trackers to run"
+    )
+    parser.add_argument("--no-video", action="store_true", help="skip the MP4 footage")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="report folder (default darhp-eval-<timestamp>)"
+    )
+    parser.add_argument("--json", action="store_true", help="print the results as JSON to stdout")
+
+
+def load_planner_config(path: Path | None) -> Any:
+    from ...planner.config import PlannerConfig, from_mapping
+
+    if path is None:
+        return PlannerConfig()
+    with open(path, "rb") as fh:
+        data = tomllib.load(fh)
+    return from_mapping(PlannerConfig, data.get("planner", {}), where="planner")
+
+
+def main(args: argparse.Namespace) -> int:
+    from ..world.world import load_world, make_world
+    from .footage import footage_camera_from_args
+
+    if getattr(args, "verbose", 0) < 1:
+        # the simulated vehicle logs every mode change at INFO: quiet it unless -v
+        logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
+    lambdas = list(dict.fromkeys(args.lambdas))
+    tracker_names = [n.strip() for n in args.trackers.split(",") if n.strip()]
+    unknown = sorted(set(tracker_names) - set(TRACKER_NAMES))
+    if unknown:
+        print(
+            f"darhp evaluate: unknown tracker(s) {unknown}; choose from {list(TRACKER_NAMES)}",
+            file=sys.stderr,
+        )
+        return 2
+    if args.duration <= 0 or args.scenes < 1:
+        print("darhp evaluate: --duration must be > 0 and --scenes >= 1", file=sys.stderr)
+        return 2
+    try:
+        pcfg = load_planner_config(args.config)
+    except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
+        print(f"darhp evaluate: cannot load planner config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    mcfg = MissionConfig(
+        duration_s=float(args.duration),
+        observations=args.observations,
+        footage_fps=float(args.fps),
+        camera_pitch_deg=args.camera_pitch_deg,
+        camera_attitude=args.camera_attitude,
+        seed=int(args.seed),
+    )
+    camera = footage_camera_from_args(args)
+    out = args.out or Path(f"darhp-eval-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+
+    if args.scene is not None:
+        scenes: list[tuple[str, Any]] = [(str(args.scene), None)]
+    else:
+        scenes = [(f"seed{args.seed + i}", args.seed + i) for i in range(args.scenes)]
+    t_wall = time.perf_counter()
+    summaries: list[dict[str, Any]] = []
+    files: list[Path] = []
+    for scene, seed in scenes:
+        try:
+            if seed is None:
+                world = load_world(args.scene)
+            else:
+                world = make_world(
+                    seed=seed, points=args.points, duration_s=max(args.duration, 1.0)
+                )
+        except (OSError, ValueError) as exc:
+            print(f"darhp evaluate: cannot build scene {scene}: {exc}", file=sys.stderr)
+            return 2
+        runs = [
+            evaluate_run(
+                world, scene, pcfg, mcfg, lam, camera, tracker_names, keep_frames=not args.no_video
+            )
+            for lam in lambdas
+        ]
+        summaries += [r.summary() for r in runs]
+        files += write_scene_outputs(
+            out, scene, world, runs, lambdas, args.fps, video=not args.no_video
+        )
+        del runs
+    wins = win_rates(summaries, lambdas) if len(lambdas) > 1 else {}
+    setup = {
+        "lambdas": lambdas,
+        "mission": dataclasses.asdict(mcfg),
+        "planner": dataclasses.asdict(pcfg),
+        "footage": {
+            "width_px": args.width,
+            "height_px": args.height,
+            "hfov_deg": args.hfov_deg,
+            "fps": args.fps,
+        },
+        "points": args.points,
+        "scenes": [s for s, _ in scenes],
+        "wall_s": time.perf_counter() - t_wall,
+    }
+    result = {"runs": summaries, "win_rate": wins, "setup": setup, "not_reproduced": NOT_REPRODUCED}
+    report.write_json(out / "results.json", result)
+    (out / "results.md").write_text(markdown_report(summaries, lambdas, tracker_names, wins, setup))
+    if args.json:
+        print(json.dumps(report.to_jsonable(result), indent=2))
+    else:
+        h1, r1, h2, r2 = tables(summaries, lambdas, tracker_names)
+        print(report.text_table(h1, r1))
+        print()
+        print(report.text_table(h2, r2))
+        print()
+        if wins:
+            rows = [[n, v] for n, v in wins["mean_iou"].items()]
+            rows += [
+                ["mean over trackers", wins["all_trackers_mean_iou"]],
+                ["footage detectability", wins["detectability_mean"]],
+                ["travel ratio (DA / plain)", wins["travel_ratio_mean"]],
+            ]
+            print(
+                f"win rate of lambda={wins['lambda_da']:g} over lambda={wins['lambda_plain']:g} "
+                f"({wins['scenes']} scenes):"
+            )
+            print(report.text_table(["", "win rate"], rows))
+            print()
+        print(NOT_REPRODUCED)
+        print(f"report: {out.resolve()} ({setup['wall_s']:.0f} s)")
+    return 0

@@ -1,0 +1,1 @@
+"""The simulated world: scenes (map cloud), the actor, its observations, and the zenoh publisher."""

@@ -1,0 +1,165 @@
+"""``darhp sim world``: publish the simulated actor and both clouds over zenoh.
+
+Everything goes out through ``comms.inputs.InputPublisher`` on the comms keys, so a real
+PX4 SITL (or a drone on the bench) can be flown against a simulated actor:
+
+- ``target/pose``: noisy, lossy observations from ``sim.world.actor.ObservationModel`` at
+  ``--rate-hz`` (sim time runs in real time);
+- ``target/cloud``: the actor appearance cloud P_a (actor body frame), and
+- ``map/cloud``: the background P_b (ENU map frame), both on start and again every
+  ``--map-period`` seconds (late subscribers also get them at once by query).
+
+Stamps: sim time t = 0 is the wall clock (UNIX time) at start, so stamps are
+``t0_unix + t`` like ROS stamps (``--stamp-origin zero`` publishes plain sim time). Runs until
+the walk ends (``--duration``, default the track's) or SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from ...comms.config import CommsConfig, load_comms_config, with_namespace
+from ...comms.errors import SessionError
+from ...comms.inputs import InputPublisher
+from ...comms.session import open_session
+from ...util.signals import stop_event_on_signals
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class WorldStats:
+    poses: int = 0
+    map_publications: int = 0
+    duration_s: float = 0.0
+
+
+def run_world(
+    session: zenoh.Session,
+    cfg: CommsConfig,
+    world: object,
+    observer: object,
+    *,
+    duration_s: float,
+    tick_hz: float,
+    map_period_s: float = 5.0,
+    stamp_origin_s: float = 0.0,
+    stop: threading.Event | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    on_start: Callable[[], None] | None = None,
+) -> WorldStats:
+    """Publish the world until ``duration_s`` of sim time has passed or ``stop`` is set.
+
+    Parameters
+    ----------
+    world : sim.world.World (``background``, ``actor_body``, ``track``).
+    observer : sim.world.actor.ObservationModel (``between(track, t0_s, t1_s)``).
+    tick_hz : loop rate; every observation arriving in a tick is published once.
+    stamp_origin_s : added to sim time to make the message stamps.
+    """
+    stop = stop or threading.Event()
+    stats = WorldStats()
+    bg, actor, track = world.background, world.actor_body, world.track  # type: ignore[attr-defined]
+    period = 1.0 / tick_hz
+    with InputPublisher(session, cfg) as pub:
+        t_start = clock()
+        pub.publish_map(bg, stamp_origin_s)
+        pub.publish_actor_cloud(actor, stamp_origin_s)
+        stats.map_publications += 1
+        next_map = map_period_s
+        if on_start is not None:
+            on_start()
+        last_t = -1.0
+        next_tick = t_start
+        while not stop.is_set():
+            t = clock() - t_start
+            for _arrival, obs in observer.between(track, last_t, min(t, duration_s)):  # type: ignore[attr-defined]
+                shifted = type(obs)(obs.stamp_s + stamp_origin_s, obs.pose)
+                pub.publish_pose(shifted)
+                stats.poses += 1
+            last_t = min(t, duration_s)
+            if map_period_s > 0 and t >= next_map:
+                pub.republish_clouds()
+                stats.map_publications += 1
+                next_map += map_period_s
+            if t >= duration_s:
+                break
+            next_tick += period
+            delay = next_tick - clock()
+            if delay < -period:  # fell behind (a slow machine): skip ahead, do not burst
+                next_tick = clock()
+            elif delay > 0 and stop.wait(delay):
+                break
+        stats.duration_s = clock() - t_start
+    return stats
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="scene, walk and noise seed")
+    parser.add_argument("--points", type=int, default=200_000, help="background points")
+    parser.add_argument(
+        "--scene", type=Path, default=None, help="PLY/NPZ scene instead of the default"
+    )
+    parser.add_argument("--rate-hz", type=float, default=10.0, help="observation rate")
+    parser.add_argument("--duration", type=float, default=60.0, help="walk duration, s")
+    parser.add_argument(
+        "--noise-m", type=float, default=0.0, help="observation noise (std per axis), m"
+    )
+    parser.add_argument(
+        "--dropout", type=float, default=0.0, help="probability an observation is lost"
+    )
+    parser.add_argument(
+        "--map-period", type=float, default=5.0, help="re-publish the clouds every N s (0: never)"
+    )
+    parser.add_argument("--stamp-origin", choices=("unix", "zero"), default="unix")
+    parser.add_argument("--namespace", default=None, help="key prefix (overrides the config)")
+    parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([comms] table)")
+
+
+def main(args: argparse.Namespace) -> int:
+    from .actor import ObservationModel
+    from .world import load_world, make_world
+
+    cfg = with_namespace(load_comms_config(args.config), args.namespace)
+    if args.scene is not None:
+        world = load_world(args.scene, duration_s=args.duration, seed=args.seed)
+    else:
+        world = make_world(args.seed, points=args.points, duration_s=args.duration)
+    observer = ObservationModel(
+        noise_pos_m=args.noise_m, rate_hz=args.rate_hz, dropout_prob=args.dropout, seed=args.seed
+    )
+    stop = stop_event_on_signals("stopping the world")
+    origin = time.time() if args.stamp_origin == "unix" else 0.0
+    try:
+        with open_session(cfg) as session:
+            stats = run_world(
+                session,
+                cfg,
+                world,
+                observer,
+                duration_s=float(world.track.duration_s),
+                tick_hz=max(args.rate_hz, 1.0),
+                map_period_s=args.map_period,
+                stamp_origin_s=origin,
+                stop=stop,
+                on_start=lambda: print(
+                    f"world: {len(world.background)} map points, {len(world.actor_body)} actor points, "
+                    f"{world.track.duration_s:.0f} s walk on {cfg.key('target_pose')}",
+                    flush=True,
+                ),
+            )
+    except SessionError as exc:
+        log.error("%s", exc)
+        return 1
+    print(
+        f"published {stats.poses} poses and the clouds {stats.map_publications} times in {stats.duration_s:.1f} s"
+    )
+    return 0

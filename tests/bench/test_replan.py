@@ -1,0 +1,46 @@
+"""``darhp bench replan`` runs and prints the documented JSON (a smoke test: no timing asserted)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from darhp.bench import replan as bench_replan
+from darhp.cli import main
+
+
+def test_bench_replan_prints_stage_statistics(capsys):
+    # --no-pin: do not pin the test process to one core
+    rc = main(["bench", "replan", "--json", "--points", "20000", "--replans", "3", "--warmup", "1",
+               "--actor-points", "500", "--resolution", "32x24", "--no-pin"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["resolution"] == "32x24" and out["viewpoints_per_step"] == 8 and out["n_steps"] == 4
+    (run,) = out["runs"]
+    assert run["background_points"] == 20000 and run["timed_replans"] == 3 and run["failed_replans"] == 0
+    assert len(run["warmup_replans_ms"]) == 1
+    for stage in ("render_score", "dag", "qp", "total"):
+        s = run["stages_ms"][stage]
+        assert 0.0 < s["median"] <= s["p95"] <= s["max"]
+    assert run["map_prepare_ms"] > 0
+    # issue 7: the clearance checks of each replan and the field's build are measured
+    assert out["clearance_m"] == 1.0 and out["target_clearance_checks_median_ms_at_200k"] == 3.0
+    field = run["clearance_field"]
+    assert field["build_ms"] > 0 and field["nbytes"] > 0 and len(field["shape"]) == 3
+    s = run["stages_ms"]["clearance_checks"]
+    assert 0.0 < s["median"] <= s["max"]
+    assert sum(run["safety_status"].values()) == run["timed_replans"]
+    assert set(run["safety_status"]) <= {"clear", "repaired", "hold"}
+
+
+def test_bench_scene_has_the_requested_size_and_colours():
+    bg = bench_replan.make_background(10_000, seed=1)
+    assert len(bg) == 10_000
+    lo, hi = bg.bounds()
+    assert np.all(lo[:2] >= -30.5) and np.all(hi[:2] <= 30.5)
+    reds = (bg.rgb[:, 0].astype(int) - bg.rgb[:, 2]) > 60  # brick
+    whites = bg.rgb.min(axis=1) >= 220  # snow
+    assert reds.mean() > 0.15 and whites.mean() > 0.4
+    actor = bench_replan.make_actor(800, seed=1)
+    assert len(actor) == 800 and actor.xyz[:, 2].max() <= 1.75
