@@ -133,6 +133,14 @@ class PlannerConfig:
     safety : the trajectory check and repair (``planner.safety.SafetyParams``).
     score_all_viewpoints : also render and score the candidates the DAG cannot reach within
         r_max (they cannot be chosen; for logging and plots only, costs render time).
+    catch_up_speed_m_s : when the drone is farther from every view than the relaxed r_max
+        allows (after a stall, a restart, a late start), the catch-up plan flies towards the
+        nearest clear view of the last step at up to this speed, m/s (ramping up from the
+        current speed at half ``smoothing.a_max_m_s2``); keep it below ``smoothing.v_max_m_s``
+        and the service's ``safety.max_speed_m_s``.
+    catch_up_half_width_m : the catch-up path is searched in a corridor this far to each side
+        of the straight line to that view (and up to r_max above it), metres: obstacles
+        narrower than this are flown around.
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
     """
 
@@ -148,6 +156,8 @@ class PlannerConfig:
     clearance_voxel_m: float = 0.25
     line_of_sight_radius_m: float = 0.2
     score_all_viewpoints: bool = False
+    catch_up_speed_m_s: float = 4.0
+    catch_up_half_width_m: float = 15.0
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
     detectability: DetectabilityParams = field(default_factory=DetectabilityParams)
@@ -164,6 +174,8 @@ class PlannerConfig:
             "max_plan_age_fraction": self.max_plan_age_fraction,
             "clearance_voxel_m": self.clearance_voxel_m,
             "line_of_sight_radius_m": self.line_of_sight_radius_m,
+            "catch_up_speed_m_s": self.catch_up_speed_m_s,
+            "catch_up_half_width_m": self.catch_up_half_width_m,
         }
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):

@@ -30,9 +30,12 @@ not yet engaged) the plan starts from the vehicle's state. ``Plan.initial_state_
 says which.
 
 Failures never raise: the DAG having no path within r_max is retried with r_max times
-``r_max_relax_factor``; if that fails too, the previous plan is kept while it still covers
-now (and, with a map, still keeps the clearance on the current map), else a catch-up search
-runs with r_max large enough that every edge exists. ``StepResult.error`` describes any
+``r_max_relax_factor``; if that fails too because the drone is farther from every view than
+that (``r_max``), the *catch-up* flies a clear path towards the nearest view at up to
+``catch_up_speed_m_s`` (``_catch_up``; never the stale previous plan); for any other reason
+the previous plan is kept while it still covers now (and, with a map, still keeps the
+clearance on the current map), else a search runs with r_max large enough that every edge
+exists. ``StepResult.error`` describes any
 failure and ``StepResult.infeasible`` names the constraint that made it (see
 ``Infeasibility``). Exceptions are raised only for bad inputs (wrong types, NaN).
 
@@ -108,6 +111,7 @@ __all__ = ["CONSTRAINTS", "Infeasibility", "Plan", "PreparedMap", "RecedingHoriz
            "prepare_map"]
 
 CATCH_UP_MARGIN_M = 1e-6
+CATCH_UP_RAMP_M_S2 = 4.0  # the catch-up's speed ramp x 2 when the smoothing has no acceleration limit
 NEAREST_REACH_M = 1.0  # nearest-obstacle queries look this far beyond clearance + repair margin
 # what can make a replan infeasible (``Infeasibility.constraint``)
 CONSTRAINTS = ("altitude", "clearance_viewpoints", "clearance_steps", "r_max", "qp", "trajectory_clearance")
@@ -423,6 +427,53 @@ def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[
     return Infeasibility("r_max", None, "no path (diagnosis found every step reachable)")
 
 
+def _corridor_layers(p0: np.ndarray, goal: np.ndarray, spacing_m: float, half_width_m: float,
+                     z_min_m: float) -> tuple[list[np.ndarray], float]:
+    """Layers (n_k, 3) of a search corridor from ``p0`` (3,) to ``goal`` (3,), ENU metres, and
+    the step bound that joins them: one layer every <= ``spacing_m`` along the straight line
+    (the last is the goal alone), each a grid across it (``spacing_m / 2`` apart, up to
+    ``half_width_m`` to each side, and 0 to ``2 spacing_m`` above the line in four levels,
+    never below ``z_min_m``). A path through them moves forward every step, sideways by up
+    to three cells (56 degrees off the line) and up or down by up to one level."""
+    d = np.asarray(goal, np.float64) - p0
+    horiz = float(np.hypot(d[0], d[1]))
+    k_layers = max(1, int(math.ceil(float(np.linalg.norm(d)) / spacing_m)))
+    across = np.array([-d[1] / horiz, d[0] / horiz, 0.0]) if horiz > 1e-9 else np.array([1.0, 0.0, 0.0])
+    lat = spacing_m / 2.0
+    n_side = int(math.floor(half_width_m / lat))
+    offsets = np.arange(-n_side, n_side + 1) * lat
+    ups = np.arange(4) * (2.0 * spacing_m / 3.0)
+    grid = (offsets[:, None, None] * across[None, None, :]
+            + ups[None, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]).reshape(-1, 3)
+    layers = []
+    for k in range(1, k_layers):
+        pts = p0 + (k / k_layers) * d + grid
+        pts[:, 2] = np.maximum(pts[:, 2], z_min_m)
+        layers.append(pts)
+    layers.append(np.asarray(goal, np.float64)[None, :].copy())
+    step = float(np.linalg.norm(d)) / k_layers
+    return layers, math.sqrt(step**2 + (3.0 * lat) ** 2 + (ups[1] if len(ups) > 1 else 0.0) ** 2) * (1.0 + 1e-6)
+
+
+def _along(path: np.ndarray, s_m: np.ndarray) -> np.ndarray:
+    """Points (len(s_m), 3) at arc lengths ``s_m`` along the polyline ``path`` (n, 3), clamped
+    to its end."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.clip(np.asarray(s_m, np.float64), 0.0, cum[-1])
+    return np.column_stack([np.interp(s, cum, path[:, i]) for i in range(3)])
+
+
+def _ramp_distances(times_s: np.ndarray, v0_m_s: float, v_m_s: float, a_m_s2: float) -> np.ndarray:
+    """Distance covered by ``times_s`` (from 0) speeding up from ``v0_m_s`` towards ``v_m_s``
+    at ``a_m_s2`` (slowing down at it when already faster)."""
+    t = np.asarray(times_s, np.float64)
+    t_ramp = abs(v_m_s - v0_m_s) / a_m_s2
+    sign = 1.0 if v_m_s >= v0_m_s else -1.0
+    tr = np.minimum(t, t_ramp)
+    return v0_m_s * tr + 0.5 * sign * a_m_s2 * tr**2 + v_m_s * np.maximum(t - t_ramp, 0.0)
+
+
 def prepare_map(cloud: RgbCloud, config: PlannerConfig) -> PreparedMap:
     """Prepare a map (ENU) for ``config``: the renderer's LODs and block index and, with
     ``config.clearance_m > 0``, the clearance field of every point. Seconds at 10^5..10^6
@@ -663,8 +714,11 @@ class RecedingHorizonPlanner:
             return res, r_relaxed, notes, None
         except NoFeasiblePath:
             pass
-        if self._previous_if_safe(now) is not None:
-            return None, r_relaxed, notes, _diagnose(root, layers, node_ok, masks, r_relaxed, self._clear_m)
+        why = _diagnose(root, layers, node_ok, masks, r_relaxed, self._clear_m)
+        if why.constraint == "r_max" or self._previous_if_safe(now) is not None:
+            # r_max: far from every reachable view; the caller flies the catch-up, never the
+            # stale previous plan
+            return None, r_relaxed, notes, why
         # catch-up: no usable plan; allow every edge so the drone heads for the actor
         pts = [root[None, :], *layers]
         r_catch = max(
@@ -703,7 +757,7 @@ class RecedingHorizonPlanner:
         """The previous plan if it covers ``now`` and, from now on, keeps the clearance on the
         *current* map (a new map may have put an obstacle on it)."""
         prev = self._plan
-        if prev is None or not prev.covers(now):
+        if prev is None or not prev.covers(now) or now >= prev.t_end_s:  # nothing left of it to fly
             return None
         nearest = self._nearest()
         if nearest is None:
@@ -849,6 +903,8 @@ class RecedingHorizonPlanner:
             ctx.reason += "; " + "; ".join(notes)
         if dag is None:
             assert why is not None
+            if why.constraint == "r_max":
+                return self._catch_up(ctx, why)
             if why.constraint not in ("clearance_viewpoints", "clearance_steps"):
                 self.counters["dag_failed_kept_plan"] += 1
             return self._fallback(ctx, why)
@@ -877,6 +933,63 @@ class RecedingHorizonPlanner:
         if status == "repaired":
             ctx.reason += f"; trajectory repaired to keep clearance {self._clear_m:g} m ({iters} re-solve(s))"
         return self._finish(ctx, dag, res, status, chk, iters, None)
+
+    def _catch_up(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
+        """Far from every reachable view: fly towards the nearest clear view of the last step
+        along a clear path (``_corridor_layers``, searched like the DAG with the clearance
+        masks), at up to ``catch_up_speed_m_s``. The plan's waypoints are spaced by that speed
+        along the path, so the drone closes the gap at a bounded speed and the next replans
+        (every half horizon) walk on from where it is."""
+        cfg = self.config
+        field = self._field if self._background is not None else None
+        p0 = np.asarray(ctx.x0.p, dtype=np.float64)
+        last = ctx.layers[-1]
+        ok = points_clear(field, last, self._clear_m) if field is not None else np.ones(len(last), bool)
+        if not ok.any():
+            return self._fallback(ctx, why)
+        goals = last[ok]
+        goal = goals[int(np.argmin(np.linalg.norm(goals - p0, axis=1)))]
+        layers, r = _corridor_layers(p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m,
+                                     cfg.view_sphere.min_altitude_m)
+        masks = None
+        if field is not None:
+            t_a = self._timer()
+            masks = _edge_masks(field, self._clear_m, p0, layers, r)[0]
+            ctx.check_s += self._timer() - t_a
+        try:
+            path = shortest_path(p0, layers, [np.zeros(len(layer)) for layer in layers], r, 0.0, masks)
+        except NoFeasiblePath:
+            return self._fallback(ctx, Infeasibility(
+                "clearance_steps", None, f"{why.detail}; catch-up: no clear path within "
+                f"{cfg.catch_up_half_width_m:g} m of the straight line to the nearest view"))
+        poly = np.vstack([p0[None, :], path.points])
+        n = len(ctx.layers)
+        sm = cfg.smoothing
+        speed0 = float(np.linalg.norm(ctx.x0.v))
+        if sm.v_max_m_s is not None:
+            speed0 = min(speed0, sm.v_max_m_s)
+        ramp = 0.5 * (sm.a_max_m_s2 if sm.a_max_m_s2 is not None else CATCH_UP_RAMP_M_S2)
+        s = _ramp_distances(ctx.times[1:] - ctx.times[0], speed0, cfg.catch_up_speed_m_s, ramp)
+        waypoints = _along(poly, s)
+        self._lap(ctx, "dag")
+        res = smooth_with_params(ctx.times, waypoints, p0, ctx.x0.v, ctx.x0.a, cfg.smoothing)
+        self._lap(ctx, "qp")
+        if not res.ok or res.trajectory is None:
+            return self._fallback(ctx, Infeasibility("qp", None, f"catch-up smoothing QP failed ({res.detail})"))
+        reference = np.vstack([p0[None, :], waypoints])
+        status, res, chk, iters, failed = self._make_safe(ctx, waypoints, reference, res)
+        if not status:
+            return self._fallback(ctx, Infeasibility(
+                "trajectory_clearance", None, "the catch-up trajectory comes within clearance "
+                f"{self._clear_m:g} m of the map; repair: {failed.detail if failed is not None else 'none'}"))
+        self.counters["dag_catch_up"] += 1
+        gap = float(np.linalg.norm(goal - p0))
+        ctx.reason += (f"; catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
+                       f"clear path towards the nearest view ({gap:.1f} m away) at up to "
+                       f"{cfg.catch_up_speed_m_s:g} m/s")
+        waypoints.setflags(write=False)
+        dag = DagResult((-1,) * n, float(path.cost), waypoints, (0,) * n)
+        return self._finish(ctx, dag, res, status, chk, iters, why)
 
     def _lap(self, ctx: _Ctx, stage: str) -> float:
         """Add the time since the last lap to ``stage``; the laps partition the replan."""

@@ -217,34 +217,35 @@ def test_relaxed_r_max_when_the_path_is_just_out_of_reach():
 
 
 def test_catch_up_when_far_away_without_a_plan():
-    rhp = RecedingHorizonPlanner(PlannerConfig())
+    cfg = PlannerConfig()
+    rhp = RecedingHorizonPlanner(cfg)
     res = rhp.step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
     assert res.replanned and res.error is None and "catch-up" in res.reason
-    assert res.plan is not None and res.plan.r_max_m > 7.5
+    assert res.plan is not None and res.plan.indices == (-1, -1, -1, -1)  # not views: a path to them
     assert rhp.counters["dag_catch_up"] == 1
-    # the dash is bounded by the QP's per-axis speed limit: a soft limit (exact penalty) that
-    # the 35 m pull of the first viewpoint may push a little over, and only checked at samples
+    # waypoints spaced by the catch-up speed, ramping up from rest at a_max / 2: the curve
+    # stays within the QP's speed limit (a soft limit, checked here densely)
     t = np.linspace(0.0, 4.0, 401)
     v = res.plan.trajectory.velocity(t)
-    assert np.abs(v).max() <= 1.25 * PlannerConfig().smoothing.v_max_m_s
-    assert res.plan.sample(4.0).p_enu_m[0] < 30.0  # heading for the actor
+    assert np.linalg.norm(v, axis=1).max() <= 1.05 * cfg.catch_up_speed_m_s
+    ramp = 0.5 * cfg.smoothing.a_max_m_s2
+    t_ramp = cfg.catch_up_speed_m_s / ramp
+    flown = 0.5 * ramp * t_ramp**2 + cfg.catch_up_speed_m_s * (4.0 - t_ramp)  # 12 m in 4 s
+    assert res.plan.sample(4.0).p_enu_m[0] == pytest.approx(40.0 - flown, abs=0.5)  # heading for the actor
 
 
-def test_unreachable_viewpoints_keep_the_previous_plan():
+def test_an_actor_seen_far_away_is_caught_up_not_kept_behind():
     rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
-    # the actor is suddenly seen 40 m away: the error trigger fires, no path within 7.5 m
+    # the actor is suddenly seen 40 m away: the error trigger fires, no view within 7.5 m;
+    # the previous plan still covers now but flies the wrong way: never keep it (issue 12)
     jumped = history(1.0)[:-3] + history(1.0, p0=(40.0, 0.0, 0.0))[-3:]
     res = rhp.step(jumped, 1.0, on_plan(first, 1.0))
-    assert not res.replanned and res.plan is first
+    assert res.replanned and res.plan is not first and res.error is None
     assert res.infeasible is not None and res.infeasible.constraint == "r_max" and res.infeasible.step == 1
-    assert res.error is not None and "more than r_max 7.5 m" in res.error
-    assert "keeping the previous plan" in res.error
-    assert rhp.counters["dag_failed_kept_plan"] == 1
-    # the trigger is kept: the next step tries again
-    res2 = rhp.step(jumped, 1.1, on_plan(first, 1.1))
-    assert not res2.replanned and res2.error is not None
+    assert "catch-up" in res.reason and "more than r_max 7.5 m" in res.reason
+    assert rhp.counters["dag_failed_kept_plan"] == 0
 
 
 def test_catch_up_when_the_previous_plan_has_expired():
@@ -483,4 +484,5 @@ def test_relaxed_and_catch_up_searches_score_what_they_can_newly_reach(scene):
     np.testing.assert_array_equal(~np.isnan(first), reach)
     far = planner_with_scene(scene).step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
     assert far.plan is not None and "catch-up" in far.reason
-    assert not any(np.any(np.isnan(s)) for s in far.plan.scores)  # every edge exists
+    # far from every view, nothing is worth rendering: the catch-up flies a clear path to them
+    assert all(np.all(np.isnan(s)) for s in far.plan.scores) and far.plan.indices == (-1,) * 4
