@@ -18,7 +18,7 @@ from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
 from darhp.planner.rhp import RecedingHorizonPlanner, prepare_map
-from darhp.sim.actor import actor_cloud
+from darhp.sim.world.actor import actor_cloud
 from tests.planner.scenes import box_surface
 
 V_ACTOR = np.array([1.3, 0.0, 0.0])
