@@ -1,6 +1,6 @@
 """Planner parameters (frozen dataclasses) and a pure mapping -> dataclass loader.
 
-Defaults fly the paper's setup: H = 4 s, N = 4, 8 viewpoints, K = 5, r_d = 5 m, lambda = 20.
+Defaults fly the paper's setup: H = 4 s, N = 4, 8 viewpoints, K = 5, r_d = 5 m, lambda = 4 m on the range cost (the paper: 20 on 1/(1+R)).
 """
 
 from __future__ import annotations
@@ -95,13 +95,18 @@ class PlannerConfig:
     """DA-RHP settings, the ``[planner]`` TOML table (sub-tables ``[planner.render]`` ...).
 
     Load with ``from_mapping(PlannerConfig, toml_data["planner"])``. The defaults fly the
-    paper's setup: H = 4 s, N = 4, 8 viewpoints at r_d = 5 m, K = 5, lambda = 20.
+    paper's setup: H = 4 s, N = 4, 8 viewpoints at r_d = 5 m, K = 5, lambda = 4 m on the range cost.
 
     Attributes
     ----------
     horizon_s : planning horizon H, seconds.
     n_steps : prediction steps N over the horizon (dt = H / N).
-    lambda_detect : detectability weight lambda (0 = plain chase, paper's baseline).
+    lambda_detect : detectability weight lambda, metres (0 = plain chase, the paper's
+        baseline). With the default ``detectability.cost = "range"`` a replan's best view costs
+        0 and its worst visible one 1, so lambda is the extra travel per time step worth
+        moving from the worst view to the best, the same in every scene; 4 m is a little more
+        than one azimuth step of the default sphere (3.47 m). The paper's 20 was on its
+        1 / (1 + R), whose spread changes with the scene (planner/README.md, "Cost and lambda").
     r_max_m : largest step between consecutive viewpoints, metres. 5 m with dt = 1 s: the
         paper bounds the step by r_d / dt (r_d = 5 m); it admits moving one azimuth on the
         default 8-azimuth ring at 25 degrees (chord 2 r_d cos 25 sin 22.5 = 3.47 m) while the
@@ -146,7 +151,7 @@ class PlannerConfig:
 
     horizon_s: float = 4.0
     n_steps: int = 4
-    lambda_detect: float = 20.0
+    lambda_detect: float = 4.0
     r_max_m: float = 5.0
     r_max_relax_factor: float = 1.5
     replan_error_threshold_m: float = 2.0

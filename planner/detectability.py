@@ -48,6 +48,7 @@ from .render import (
 )
 
 METRICS: tuple[str, ...] = ("paper", "collins", "window", "window_weighted", "actor_scaled")
+COSTS: tuple[str, ...] = ("range", "inverse")
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +97,18 @@ class DetectabilityParams:
         ``min_actor_px`` is scaled by the crop's pixel area per solid angle over the scoring
         camera's.
     crop_px : side of the crop render, pixels.
+    cost : how a replan turns scores into the costs L the DAG weighs by lambda
+        (``detectability_costs``): ``"range"`` (default) L = (R_best - R) / span over the
+        replan's visible candidates, span = max(R_best - R_worst, ``cost_span_floor_fraction`` x
+        R_best), so L is 0 at the best view and 1 at the worst of a clearly spread replan,
+        whatever the scene's score scale (scores x 10 give the same costs); lambda is then
+        metres of travel per time step worth moving from the replan's worst view to its
+        best. ``"inverse"``: the paper's form 1 / (1 + R), whose spread (and so what lambda
+        means) changes with the scene's score scale.
+    cost_span_floor_fraction : the ``"range"`` span is at least this fraction of the best score, so
+        views that differ by noise (a flat replan) are not stretched to the full [0, 1].
+    hidden_cost_factor : ``"range"`` cost of a view without the actor (score 0: hidden, out of
+        frame, fewer than ``min_actor_px``) or not scored; above every visible view's.
     """
 
     bins_per_channel: int = 8
@@ -111,8 +124,17 @@ class DetectabilityParams:
     d_c_actor_factor: float = 1.0
     crop_factor: float = 0.0
     crop_px: int = 48
+    cost: str = "range"
+    cost_span_floor_fraction: float = 0.25
+    hidden_cost_factor: float = 1.5
 
     def __post_init__(self) -> None:
+        if self.cost not in COSTS:
+            raise InputError(f"cost = {self.cost!r}; expected one of {', '.join(COSTS)}")
+        if not (0 < self.cost_span_floor_fraction <= 1):
+            raise InputError(f"cost_span_floor_fraction = {self.cost_span_floor_fraction}; expected in (0, 1]")
+        if not (self.hidden_cost_factor >= 1 and math.isfinite(self.hidden_cost_factor)):
+            raise InputError(f"hidden_cost_factor = {self.hidden_cost_factor}; expected >= 1")
         if self.metric not in METRICS:
             raise InputError(f"metric = {self.metric!r}; expected one of {', '.join(METRICS)}")
         if not (self.window_factor >= 1 and math.isfinite(self.window_factor)):
@@ -330,6 +352,40 @@ def detectability_cost(score: float | np.ndarray, *, scale: float = 1.0) -> floa
     s = np.maximum(np.asarray(score, dtype=np.float64), 0.0) / scale
     c = 1.0 / (1.0 + s)
     return float(c) if c.ndim == 0 else c
+
+
+def detectability_costs(scores: Sequence[np.ndarray], params: DetectabilityParams | None = None) -> list[np.ndarray]:
+    """The costs L (per step, arrays like ``scores``) of one replan's candidates.
+
+    Parameters
+    ----------
+    scores : per horizon step an array (M_i,) of scores; 0 where the actor is hidden, NaN
+        where the candidate was not scored (unreachable).
+    params : ``cost``, ``cost_span_floor_fraction``, ``hidden_cost_factor`` (see ``DetectabilityParams``).
+
+    Returns
+    -------
+    list of float64 arrays (M_i,): ``"inverse"``: 1 / (1 + R), 1 for hidden and unscored;
+    ``"range"``: (R_best - R) / span in [0, 1] for visible views (R > 0, finite), R_best and
+    span over every step's visible views together, ``hidden_cost_factor`` for the others.
+    """
+    params = params or DetectabilityParams()
+    arrs = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
+    if params.cost == "inverse":
+        return [np.asarray(detectability_cost(np.nan_to_num(a, nan=0.0)), dtype=np.float64).reshape(-1)
+                for a in arrs]
+    vis = [np.isfinite(a) & (a > 0) for a in arrs]
+    vals = np.concatenate([a[v] for a, v in zip(arrs, vis)]) if arrs else np.zeros(0)
+    out = []
+    if vals.size == 0:
+        return [np.full(a.shape, params.hidden_cost_factor) for a in arrs]
+    best, worst = float(vals.max()), float(vals.min())
+    span = max(best - worst, params.cost_span_floor_fraction * best)
+    for a, v in zip(arrs, vis):
+        c = np.full(a.shape, params.hidden_cost_factor)
+        c[v] = np.clip((best - a[v]) / span, 0.0, 1.0)
+        out.append(c)
+    return out
 
 
 @dataclass(frozen=True, slots=True)

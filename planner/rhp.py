@@ -90,7 +90,7 @@ from .clearance import (
 from .cloud import RgbCloud
 from .config import PlannerConfig
 from .dag import DagResult, shortest_path
-from .detectability import PreparedActor, detectability_cost, score_viewpoints_detail
+from .detectability import PreparedActor, detectability_costs, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import StampedPose, VehicleState
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
@@ -880,8 +880,7 @@ class RecedingHorizonPlanner:
                     vis[t] = np.asarray(r.visible_fraction, dtype=np.float64)
             score_s[0] += tm() - t_a
             # an unscored node (unreachable within r_m) gets the cost of a view without the actor
-            return [np.asarray(detectability_cost(np.nan_to_num(sc, nan=0.0)), dtype=np.float64).reshape(-1)
-                    for sc in ctx.scores]
+            return detectability_costs(ctx.scores, cfg.detectability)
 
         # 4-5. detectability of the reachable candidates and the DAG from the initial state
         dag, r_used, notes, why = self._search(x0.p, layers, costs_for, lam, now, masks, node_ok,

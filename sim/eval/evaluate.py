@@ -509,8 +509,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--lambdas",
         type=_float_list,
-        default=[0.0, 20.0],
-        help="comma-separated lambda values to fly (default 0,20)",
+        default=None,
+        help="comma-separated lambda values to fly (default 0 and the planner config's lambda_detect)",
     )
     parser.add_argument("--duration", type=float, default=60.0, help="mission length, sim seconds")
     parser.add_argument("--scenes", type=int, default=1, help="number of random scenes (seeds)")
@@ -520,6 +520,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--points", type=int, default=200_000, help="background points of generated scenes"
+    )
+    parser.add_argument(
+        "--scene-kind",
+        choices=("snow", "mixed"),
+        default="snow",
+        help="generated scenes: the paper's snowy one or the mixed grounds/walls/outfits "
+        "(held-out seeds start at 1000)",
     )
     parser.add_argument(
         "--observations",
@@ -575,7 +582,7 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "verbose", 0) < 1:
         # the simulated vehicle logs every mode change at INFO: quiet it unless -v
         logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
-    lambdas = list(dict.fromkeys(args.lambdas))
+    lambdas = None if args.lambdas is None else list(dict.fromkeys(args.lambdas))
     tracker_names = [n.strip() for n in args.trackers.split(",") if n.strip()]
     unknown = sorted(set(tracker_names) - set(TRACKER_NAMES))
     if unknown:
@@ -592,6 +599,8 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
         print(f"darhp evaluate: cannot load planner config {args.config}: {exc}", file=sys.stderr)
         return 2
+    if lambdas is None:
+        lambdas = list(dict.fromkeys([0.0, float(pcfg.lambda_detect)]))
     mcfg = MissionConfig(
         duration_s=float(args.duration),
         observations=args.observations,
@@ -617,7 +626,8 @@ def main(args: argparse.Namespace) -> int:
                 world = load_world(args.scene)
             else:
                 world = make_world(
-                    seed=seed, points=args.points, duration_s=max(args.duration, 1.0)
+                    seed=seed, points=args.points, duration_s=max(args.duration, 1.0),
+                    kind=args.scene_kind,
                 )
         except (OSError, ValueError) as exc:
             print(f"darhp evaluate: cannot build scene {scene}: {exc}", file=sys.stderr)
@@ -645,6 +655,7 @@ def main(args: argparse.Namespace) -> int:
             "fps": args.fps,
         },
         "points": args.points,
+        "scene_kind": args.scene_kind,
         "scenes": [s for s, _ in scenes],
         "wall_s": time.perf_counter() - t_wall,
     }

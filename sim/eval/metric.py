@@ -23,7 +23,9 @@ variant_params, tracker_names) -> ClipResult`` is a pure function of picklable a
 map_fn=map)`` takes any ``map``-like executor; trackers are whatever
 ``sim.eval.trackers.make_tracker`` knows by name.
 
-Outputs (``--out DIR``): ``results.json`` (setup, correlations, every clip), ``results.md``
+Outputs (``--out DIR``): ``clips.jsonl`` (every clip's spec and result, written as it
+finishes; ``--analyse`` recomputes the tables from it), ``results.json`` (setup,
+correlations for mean IOU and for the fraction of frames with IOU >= 0.4), ``results.md``
 (tables), ``scatter_<variant>.png``.
 """
 
@@ -303,7 +305,7 @@ def make_clip_specs(
     scene_kind: str = "mixed",
     points: int = 200_000,
     n_azimuth: int = 8,
-    n_frames: int = 14,
+    n_frames: int = 12,
     fps: float = 10.0,
     elevation_deg: tuple[float, float] = (10.0, 60.0),
     distance_m: tuple[float, float] = (3.0, 8.0),
@@ -540,7 +542,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator")
     parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
     parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
-    parser.add_argument("--frames", type=int, default=14, help="frames per clip (at --fps)")
+    parser.add_argument("--frames", type=int, default=12, help="frames per clip (at --fps)")
     parser.add_argument("--fps", type=float, default=10.0, help="clip frame rate")
     parser.add_argument("--camera-attitude", choices=("body", "level"), default="body",
                         help="camera tilts with the drone (fixed mount) or stays level (gimbal)")
@@ -548,7 +550,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default=None, help="comma-separated score variants (default all)")
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
     parser.add_argument("--out", type=Path, default=None, help="report folder (default darhp-metric-<time>)")
+    parser.add_argument("--analyse", type=Path, default=None, metavar="CLIPS_JSONL",
+                        help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)")
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
+
+
+def read_clips(path: Path) -> tuple[list[ClipSpec], list[ClipResult]]:
+    """(specs, results) from a run's ``clips.jsonl`` (one clip per line, in finishing
+    order; sorted by clip id here)."""
+    specs, results = [], []
+    with open(path) as fh:
+        for line in fh:
+            if not line.strip():
+                continue
+            d = json.loads(line)
+            specs.append(ClipSpec(**d.pop("spec")))
+            results.append(ClipResult(**d))
+    order = np.argsort([s.clip_id for s in specs], kind="stable")
+    return [specs[i] for i in order], [results[i] for i in order]
 
 
 def _progress_bar(total: int) -> Any:
@@ -642,11 +661,23 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
     out = args.out or Path(f"darhp-metric-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    specs = make_clip_specs(seeds, args.clips, scene_kind=args.scene_kind, points=args.points,
-                            n_frames=args.frames, fps=args.fps, camera_attitude=args.camera_attitude,
-                            seed=args.seed)
-    with _progress_bar(len(specs)) as bar:
-        results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=lambda _r: bar.update(1))
+    if args.analyse is not None:
+        specs, results = read_clips(args.analyse)
+        seeds = sorted({s.scene_seed for s in specs})
+        trackers = [t for t in trackers if all(t in r.trackers for r in results)]
+        vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
+    else:
+        specs = make_clip_specs(seeds, args.clips, scene_kind=args.scene_kind, points=args.points,
+                                n_frames=args.frames, fps=args.fps, camera_attitude=args.camera_attitude,
+                                seed=args.seed)
+        by_id = {s.clip_id: s for s in specs}
+        with _progress_bar(len(specs)) as bar, open(out / "clips.jsonl", "w") as fh:
+            def done(r: ClipResult) -> None:
+                fh.write(json.dumps({**r.as_dict(), "spec": dataclasses.asdict(by_id[r.clip_id])}) + "\n")
+                fh.flush()
+                bar.update(1)
+
+            results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=done)
     used = usable(results)
     if len({r.group for r in used}) < 2:
         print("darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate", file=sys.stderr)
@@ -660,13 +691,13 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
     setup = {
         "clips": len(results), "clips_used": len(used), "groups": len({r.group for r in used}),
         "seeds": seeds, "split": args.split if args.seeds is None else "explicit",
-        "scene_kind": args.scene_kind, "points": args.points, "frames": args.frames, "fps": args.fps,
-        "camera_attitude": args.camera_attitude, "trackers": trackers, "variants": variants(),
+        "scene_kind": specs[0].scene_kind, "points": specs[0].points, "frames": specs[0].n_frames,
+        "fps": specs[0].fps, "camera_attitude": specs[0].camera_attitude, "trackers": trackers,
+        "variants": {k: v for k, v in variants().items() if k in vparams},
         "seed": args.seed, "wall_s": time.perf_counter() - t0,
         "motions": {m: sum(s.motion == m for s in specs) for m in MOTIONS},
     }
-    result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac,
-              "clips": [dict(r.as_dict(), **{"spec": dataclasses.asdict(s)}) for r, s in zip(results, specs)]}
+    result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac}
     from . import report
 
     report.write_json(out / "results.json", result)

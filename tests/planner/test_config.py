@@ -20,7 +20,10 @@ else:  # pragma: no cover
 
 def test_defaults_fly_the_paper_setup():
     c = PlannerConfig()
-    assert (c.horizon_s, c.n_steps, c.lambda_detect) == (4.0, 4, 20.0)
+    # lambda is metres of travel per step for the worst-to-best view (the range cost, issue 11),
+    # not the paper's 20 on 1 / (1 + R)
+    assert (c.horizon_s, c.n_steps, c.lambda_detect) == (4.0, 4, 4.0)
+    assert c.detectability.cost == "range"
     assert c.dt_s == 1.0
     assert c.view_sphere.size == 8 and c.view_sphere.r_d_m == 5.0
     assert c.smoothing.order == 5

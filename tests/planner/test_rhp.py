@@ -350,12 +350,12 @@ def planner_with_scene(scene, **cfg):
 STILL = np.zeros(3)
 
 
-def test_lambda_20_prefers_the_dark_background_and_lambda_0_does_not(scene):
+def test_default_lambda_prefers_the_dark_background_and_lambda_0_does_not(scene):
     da = planner_with_scene(scene).step(history(0.0, v=STILL), 0.0, START)
     plain = planner_with_scene(scene, lambda_detect=0.0).step(history(0.0, v=STILL), 0.0, START)
     assert da.plan is not None and plain.plan is not None
     assert "new map" in da.reason and "new actor cloud" in da.reason
-    assert da.plan.lambda_detect == 20.0 and plain.plan.lambda_detect == 0.0
+    assert da.plan.lambda_detect == PlannerConfig().lambda_detect > 0 and plain.plan.lambda_detect == 0.0
     assert "lambda_detect = 0: plain chase" in plain.reason
     # plain RHP stays east (shortest travel); DA-RHP moves round to the north
     assert plain.plan.indices == (0, 0, 0, 0)
@@ -405,7 +405,7 @@ def test_new_map_and_cleared_map_trigger_replans(scene):
     rhp.set_map(scene[0])
     res = rhp.step(history(0.7, v=STILL), 0.7, on_plan(res.plan, 0.7))
     assert res.replanned and "new map" in res.reason and res.plan is not None
-    assert res.plan.lambda_detect == 20.0
+    assert res.plan.lambda_detect == PlannerConfig().lambda_detect
 
 
 def test_prepared_map_handover_equals_set_map(scene):

@@ -22,7 +22,7 @@ def _write(tmp_path: Path, text: str) -> Path:
 def test_defaults_fly_the_paper_setup() -> None:
     cfg = load_config(None)
     assert isinstance(cfg, DarhpConfig)
-    assert cfg.planner.lambda_detect == 20.0
+    assert cfg.planner.lambda_detect == 4.0  # metres, with the range cost (issue 11)
     assert cfg.planner.horizon_s == 4.0 and cfg.planner.n_steps == 4
     assert cfg.planner.view_sphere.r_d_m == 5.0
     assert cfg.offboard.setpoint_rate_hz == 50.0
