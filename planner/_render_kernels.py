@@ -142,43 +142,40 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
 # --------------------------------------------------------------------------------------
 
 
+_NO_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)  # an empty pixel's z-buffer key
+KEY_PAD = 4  # the z-buffer has this many spare columns and rows (a 4x4 splat never leaves it)
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
-def splat_range(
-    xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
-    depth, img, label,
+def splat_keys(
+    xyz, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, width, height,
+    code0, code_sign, keys, codes, n_drawn, zbits, cover,
 ):  # pragma: no cover - compiled
-    """Z-buffer the points ``start:stop`` into ``depth``/``img``/``label`` (in place).
+    """Z-buffer the points ``start:stop`` into ``keys`` (in place).
 
     A point at optical depth z >= near_m projects to (u, v) = (fx x/z + cx, fy y/z + cy)
     and covers a screen-aligned square of half-size min(fx r / z, max_half_px) pixels: every
-    pixel whose centre lies in the square, and always the pixel containing (u, v). Returns
-    the number of points that touched the image.
+    pixel whose centre lies in the square, and always the pixel containing (u, v).
+
+    The z-buffer holds one uint64 key per pixel, row-major with row stride width + KEY_PAD:
+    the float32 depth's bits (depths are > 0, so their bits order like the depths) above
+    the point's drawing sequence number. The smallest key wins, so the nearer point wins
+    and on an exact float32 tie the first drawn: the same result as a strict depth test in
+    drawing order, computed with a branch-free min. ``codes[seq]`` records which point a
+    sequence number is (``code0 + code_sign * i``); ``n_drawn[0]`` counts them.
+    ``zbits`` is a (1,) float32 scratch cell (its bits are the key's high half). ``cover``
+    (flat like ``keys``, uint8) is set to 1 on every pixel a splat covers whether or not it
+    wins; ``cover=None`` marks nothing (numba compiles that case apart).
     """
-    return splat_range_cover(
-        xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
-        depth, img, label, None,
-    )
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def splat_range_cover(
-    xyz, rgb, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, label_value,
-    depth, img, label, cover,
-):  # pragma: no cover - compiled
-    """``splat_range`` that also sets ``cover`` (H, W) uint8 to 1 on every pixel a splat
-    covers, whether or not it wins the depth test (the footprint the points would have
-    with nothing else drawn). ``cover=None`` marks nothing: numba compiles that case
-    separately and prunes the marking (no cost for the map's points)."""
-    H = depth.shape[0]
-    W = depth.shape[1]
+    stride = width + KEY_PAD
     e0 = eye[0]
     e1 = eye[1]
     e2 = eye[2]
-    # the rotation in scalars: stores into the image buffers would otherwise force reloads
+    # the rotation in scalars: stores into the buffers would otherwise force reloads
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
-    drawn = 0
+    bits = zbits.view(np.uint32)
     for i in range(start, stop):
         dx = np.float64(xyz[i, 0]) - e0
         dy = np.float64(xyz[i, 1]) - e1
@@ -194,7 +191,7 @@ def splat_range_cover(
         half = fx * np.float64(radius_m[i]) * iz
         if half > max_half_px:
             half = max_half_px
-        if u + half < 0.0 or v + half < 0.0 or u - half >= W or v - half >= H:
+        if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
             continue
         fu = math.floor(u)
         fv = math.floor(v)
@@ -204,33 +201,80 @@ def splat_range_cover(
         r1 = max(fv, math.floor(v + half - 0.5))
         c0 = max(c0, 0)
         r0 = max(r0, 0)
-        c1 = min(c1, W - 1)
-        r1 = min(r1, H - 1)
+        c1 = min(c1, width - 1)
+        r1 = min(r1, height - 1)
         if c0 > c1 or r0 > r1:
             continue
-        drawn += 1
-        zf = np.float32(z)
-        if r0 == r1 and c0 == c1:  # the common one-pixel splat
-            if cover is not None:
-                cover[r0, c0] = 1
-            if zf < depth[r0, c0]:
-                depth[r0, c0] = zf
-                img[r0, c0, 0] = rgb[i, 0]
-                img[r0, c0, 1] = rgb[i, 1]
-                img[r0, c0, 2] = rgb[i, 2]
-                label[r0, c0] = label_value
+        seq = n_drawn[0]
+        n_drawn[0] = seq + 1
+        codes[seq] = code0 + code_sign * i
+        zbits[0] = np.float32(z)
+        key = (np.uint64(bits[0]) << np.uint64(32)) | np.uint64(seq)
+        nr = r1 - r0 + 1
+        nc = c1 - c0 + 1
+        base = r0 * stride + c0
+        if cover is None and nr <= 2 and nc <= 2:  # most splats: a fixed 2x2 block, masked
+            k01 = key if nc > 1 else _NO_KEY
+            k10 = key if nr > 1 else _NO_KEY
+            k11 = k01 if nr > 1 else _NO_KEY
+            keys[base] = min(keys[base], key)
+            keys[base + 1] = min(keys[base + 1], k01)
+            keys[base + stride] = min(keys[base + stride], k10)
+            keys[base + stride + 1] = min(keys[base + stride + 1], k11)
+            continue
+        if cover is None and nr <= 4 and nc <= 4:  # a fixed 4x4 block, masked
+            for a in range(4):
+                kr = key if a < nr else _NO_KEY
+                for b in range(4):
+                    kb = kr if b < nc else _NO_KEY
+                    q = base + a * stride + b
+                    keys[q] = min(keys[q], kb)
             continue
         for rr in range(r0, r1 + 1):
-            for cc in range(c0, c1 + 1):
+            row = rr * stride
+            for q in range(row + c0, row + c1 + 1):
                 if cover is not None:
-                    cover[rr, cc] = 1
-                if zf < depth[rr, cc]:
-                    depth[rr, cc] = zf
-                    img[rr, cc, 0] = rgb[i, 0]
-                    img[rr, cc, 1] = rgb[i, 1]
-                    img[rr, cc, 2] = rgb[i, 2]
-                    label[rr, cc] = label_value
-    return drawn
+                    cover[q] = 1
+                keys[q] = min(keys[q], key)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def resolve_keys(keys, codes, zbits, bg_rgb, act_rgb, depth, img, label):  # pragma: no cover - compiled
+    """Turn a z-buffer of ``splat_keys`` into ``depth`` (H, W) float32 (inf where empty),
+    ``img`` (H, W, 3) uint8 and ``label`` (H, W) uint8. A code >= 0 is a background point
+    (``bg_rgb`` row), a code c <= -2 the actor point -2 - c (``act_rgb`` row). Returns the
+    number of actor pixels."""
+    H = label.shape[0]
+    W = label.shape[1]
+    stride = W + KEY_PAD
+    bits = zbits.view(np.uint32)
+    n_actor = 0
+    for r in range(H):
+        for c in range(W):
+            k = keys[r * stride + c]
+            if k == _NO_KEY:
+                depth[r, c] = np.inf
+                img[r, c, 0] = 0
+                img[r, c, 1] = 0
+                img[r, c, 2] = 0
+                label[r, c] = _EMPTY
+                continue
+            bits[0] = np.uint32(k >> np.uint64(32))
+            depth[r, c] = zbits[0]
+            w = codes[np.int64(k & np.uint64(0xFFFFFFFF))]
+            if w >= 0:
+                img[r, c, 0] = bg_rgb[w, 0]
+                img[r, c, 1] = bg_rgb[w, 1]
+                img[r, c, 2] = bg_rgb[w, 2]
+                label[r, c] = _BACKGROUND
+            else:
+                j = -2 - w
+                img[r, c, 0] = act_rgb[j, 0]
+                img[r, c, 1] = act_rgb[j, 1]
+                img[r, c, 2] = act_rgb[j, 2]
+                label[r, c] = _ACTOR
+                n_actor += 1
+    return n_actor
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -291,23 +335,94 @@ def block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, nea
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def render_background(
-    xyz, rgb, radius_m, offsets, box_min, box_max, box_pad, level_voxel_m, R, eye, fx, fy, cx, cy,
-    tan_h, tan_v, near_m, max_range_m, lod, max_half_px, depth, img, label,
+def max_drawn(offsets, n_actor):  # pragma: no cover - compiled
+    """An upper bound on the points one view draws: every block at its largest level, plus
+    ``n_actor`` (the size of a ``codes`` array for ``render_one``)."""
+    n = n_actor
+    for b in range(offsets.shape[1] - 1):
+        m = 0
+        for lv in range(offsets.shape[0]):
+            m = max(m, offsets[lv, b + 1] - offsets[lv, b])
+        n += m
+    return n
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def render_one(
+    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
+    act_xyz, act_rgb, act_radius, a0, a1, R, eye, fx, fy, cx, cy, tan_h, tan_v, near_m,
+    max_range_m, lod, max_half_px, draw_background, keys, codes, zbits, cover, depth, img, label,
 ):  # pragma: no cover - compiled
-    """Splat every visible block of a prepared background at its LOD level; returns the
-    number of points drawn."""
-    n_blocks = box_min.shape[0]
-    drawn = 0
-    for b in range(n_blocks):
-        lv = block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod)
-        if lv < 0:
-            continue
-        drawn += splat_range_cover(
-            xyz, rgb, radius_m, offsets[lv, b], offsets[lv, b + 1], R, eye, fx, fy, cx, cy,
-            near_m, max_half_px, _BACKGROUND, depth, img, label, None,
+    """Render one view from scratch: every visible block of the prepared background at its
+    LOD level (unless ``draw_background`` is False), then the actor points ``a0:a1``
+    (marking their footprint in ``cover``), into ``depth``/``img``/``label`` (H, W).
+    Work arrays: ``keys`` ((H + KEY_PAD) * (W + KEY_PAD),) uint64, ``codes`` (``max_drawn``,)
+    int64, ``zbits`` (1,) float32, ``cover`` like ``keys`` but uint8. Returns (points
+    drawn, actor pixels visible, actor pixels covered)."""
+    H = label.shape[0]
+    W = label.shape[1]
+    keys[:] = _NO_KEY
+    cover[:] = 0
+    n_drawn = np.zeros(1, np.int64)
+    if draw_background:
+        for b in range(box_min.shape[0]):
+            lv = block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m,
+                             fx, level_voxel_m, lod)
+            if lv < 0:
+                continue
+            splat_keys(bg_xyz, bg_radius, offsets[lv, b], offsets[lv, b + 1], R, eye, fx, fy, cx, cy, near_m,
+                       max_half_px, W, H, 0, 1, keys, codes, n_drawn, zbits, None)
+    splat_keys(act_xyz, act_radius, a0, a1, R, eye, fx, fy, cx, cy, near_m, max_half_px, W, H, -2, -1,
+               keys, codes, n_drawn, zbits, cover)
+    n_vis = resolve_keys(keys, codes, zbits, bg_rgb, act_rgb, depth, img, label)
+    n_cov = 0
+    stride = W + KEY_PAD
+    for r in range(H):
+        for c in range(W):
+            n_cov += cover[r * stride + c]
+    return n_drawn[0], n_vis, n_cov
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def render_views(
+    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
+    act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
+    width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
+):  # pragma: no cover - compiled
+    """Render V views in one call, the shared pass behind every score of the views.
+
+    ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
+    occupies ``act_offsets[i]:act_offsets[i + 1]`` (with ``act_rgb`` and ``act_radius``
+    alike). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
+    ``view_actor[v]``. Returns (img (V, H, W, 3) uint8, label (V, H, W) uint8, points drawn
+    (V,), actor_px (V,), unoccluded_px (V,) int64): actor_px counts the pixels the actor
+    wins in the z-test against the background, unoccluded_px the pixels its splats cover
+    at all (what a render without background would label actor), from the same splat pass.
+    """
+    n_views = Rs.shape[0]
+    imgs = np.zeros((n_views, height, width, 3), np.uint8)
+    labels = np.zeros((n_views, height, width), np.uint8)
+    drawn = np.zeros(n_views, np.int64)
+    actor_px = np.zeros(n_views, np.int64)
+    unoccluded_px = np.zeros(n_views, np.int64)
+    n_keys = (height + KEY_PAD) * (width + KEY_PAD)
+    keys = np.empty(n_keys, np.uint64)
+    cover = np.empty(n_keys, np.uint8)
+    n_act = 0
+    for a in range(act_offsets.shape[0] - 1):
+        n_act = max(n_act, act_offsets[a + 1] - act_offsets[a])
+    codes = np.empty(max_drawn(offsets, n_act), np.int64)
+    zbits = np.zeros(1, np.float32)
+    depth = np.empty((height, width), np.float32)
+    for v in range(n_views):
+        a = view_actor[v]
+        drawn[v], actor_px[v], unoccluded_px[v] = render_one(
+            bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
+            act_xyz, act_rgb, act_radius, act_offsets[a], act_offsets[a + 1], Rs[v], eyes[v],
+            fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px, True,
+            keys, codes, zbits, cover, depth, imgs[v], labels[v],
         )
-    return drawn
+    return imgs, labels, drawn, actor_px, unoccluded_px
 
 
 # --------------------------------------------------------------------------------------
@@ -444,8 +559,8 @@ def score_views(
     bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
     window_factor, d_c_actor_factor,
 ):  # pragma: no cover - compiled
-    """Render and score V views in one call (the score's window and d_c as in
-    ``variance_ratio_image``).
+    """Render (``render_views``) and score V views in one call (the score's window and d_c
+    as in ``variance_ratio_image``).
 
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
     occupies ``act_offsets[i]:act_offsets[i + 1]`` (with radii ``act_radius`` repeated).
@@ -456,48 +571,21 @@ def score_views(
     without background would label actor), from the same splat pass. A view with fewer
     than ``min_actor_px`` actor pixels, or no background pixel, scores 0.
     """
+    imgs, labels, drawn, actor_px, unoccluded_px = render_views(
+        bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
+        act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
+        width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
+    )
     n_views = Rs.shape[0]
     scores = np.zeros(n_views, np.float64)
-    drawn = np.zeros(n_views, np.int64)
-    actor_px = np.zeros(n_views, np.int64)
-    unoccluded_px = np.zeros(n_views, np.int64)
-    depth = np.empty((height, width), np.float32)
-    img = np.empty((height, width, 3), np.uint8)
-    label = np.empty((height, width), np.uint8)
-    cover = np.empty((height, width), np.uint8)
     count_a = np.empty(bins * bins * bins, np.float64)
     count_b = np.empty(bins * bins * bins, np.float64)
     bin_of = np.empty(height * width, np.int64)
     hist_a = np.empty(n_llr, np.float64)
     hist_b = np.empty(n_llr, np.float64)
     for v in range(n_views):
-        depth[:, :] = np.inf
-        img[:, :, :] = 0
-        label[:, :] = _EMPTY
-        cover[:, :] = 0
-        R = Rs[v]
-        eye = eyes[v]
-        nd = render_background(
-            bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m, R, eye,
-            fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
-            depth, img, label,
-        )
-        a = view_actor[v]
-        nd += splat_range_cover(
-            act_xyz, act_rgb, act_radius, act_offsets[a], act_offsets[a + 1], R, eye,
-            fx, fy, cx, cy, near_m, max_half_px, _ACTOR, depth, img, label, cover,
-        )
-        drawn[v] = nd
-        n_vis = 0
-        n_cov = 0
-        for r in range(height):
-            for c in range(width):
-                n_vis += label[r, c] == _ACTOR
-                n_cov += cover[r, c]
-        actor_px[v] = n_vis
-        unoccluded_px[v] = n_cov
         s = variance_ratio_image(
-            img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
+            imgs[v], labels[v], bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
             window_factor, d_c_actor_factor, count_a, count_b, bin_of, hist_a, hist_b,
         )
         scores[v] = s if s >= 0.0 else 0.0

@@ -408,24 +408,22 @@ def _render_numba(
 ) -> RenderedView:
     p = bg.params
     H, W = camera.height_px, camera.width_px
-    depth = np.full((H, W), np.inf, np.float32)
-    img = np.zeros((H, W, 3), np.uint8)
-    label = np.zeros((H, W), np.uint8)
+    depth = np.empty((H, W), np.float32)
+    img = np.empty((H, W, 3), np.uint8)
+    label = np.empty((H, W), np.uint8)
+    n_keys = (H + _k.KEY_PAD) * (W + _k.KEY_PAD)
     R = np.ascontiguousarray(cam_pose.R_world_cam)
     eye = np.ascontiguousarray(cam_pose.eye_enu_m)
     tan_h, tan_v = _frustum_tans(camera)
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    if draw_background:
-        _k.render_background(
-            bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m,
-            bg.level_voxel_m, R, eye, fx, fy, cx, cy, tan_h, tan_v, p.near_m, p.max_range_m,
-            p.lod_array(camera), p.max_half_px(camera), depth, img, label,
-        )
-    if len(act_xyz):
-        _k.splat_range(
-            act_xyz, act_rgb, act_rad, 0, len(act_xyz), R, eye, fx, fy, cx, cy, p.near_m,
-            p.max_half_px(camera), LABEL_ACTOR, depth, img, label,
-        )
+    codes = np.empty(_k.max_drawn(bg.offsets, len(act_xyz)), np.int64)
+    _k.render_one(
+        bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m, bg.level_voxel_m,
+        np.ascontiguousarray(act_xyz, np.float32), np.ascontiguousarray(act_rgb, np.uint8),
+        np.ascontiguousarray(act_rad, np.float32), 0, len(act_xyz), R, eye,
+        camera.fx, camera.fy, camera.cx, camera.cy, tan_h, tan_v, p.near_m, p.max_range_m,
+        p.lod_array(camera), p.max_half_px(camera), draw_background,
+        np.empty(n_keys, np.uint64), codes, np.zeros(1, np.float32), np.empty(n_keys, np.uint8), depth, img, label,
+    )
     return RenderedView(img, label, depth)
 
 

@@ -62,14 +62,22 @@ def test_zero_radius_points_project_to_analytic_pixels():
         [rng.uniform(-8, 8, 200), rng.uniform(-6, 6, 200), rng.uniform(5, 20, 200)]).T).T
     world = world.astype(np.float32)
     uv = cam.project(pose.world_to_cam(world.astype(np.float64)))
+    n_keys = (60 + K.KEY_PAD) * (80 + K.KEY_PAD)
+    no_map = prepare_background(RgbCloud(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)), RenderParams())
     for i in range(len(world)):
-        depth = np.full((60, 80), np.inf, np.float32)
-        img = np.zeros((60, 80, 3), np.uint8)
-        lab = np.zeros((60, 80), np.uint8)
-        drawn = K.splat_range(
+        depth = np.empty((60, 80), np.float32)
+        img = np.empty((60, 80, 3), np.uint8)
+        lab = np.empty((60, 80), np.uint8)
+        drawn, n_actor, _ = K.render_one(
+            no_map.xyz, no_map.rgb, no_map.radius_m, no_map.offsets, no_map.box_min, no_map.box_max,
+            no_map.box_pad_m, no_map.level_voxel_m,
             world, np.full((len(world), 3), 7, np.uint8), np.zeros(len(world), np.float32), i, i + 1,
-            pose.R_world_cam, pose.eye_enu_m, cam.fx, cam.fy, cam.cx, cam.cy, 0.1, 8.0, 2, depth, img, lab,
+            pose.R_world_cam, pose.eye_enu_m, cam.fx, cam.fy, cam.cx, cam.cy, cam.cx / cam.fx, cam.cy / cam.fy,
+            0.1, 150.0, RenderParams().lod_array(cam), 8.0, False,
+            np.empty(n_keys, np.uint64), np.empty(len(world) + 1, np.int64), np.zeros(1, np.float32),
+            np.empty(n_keys, np.uint8), depth, img, lab,
         )
+        assert n_actor == drawn
         inside = 0 <= uv[i, 0] < 80 and 0 <= uv[i, 1] < 60
         assert drawn == int(inside)
         if inside:
