@@ -16,10 +16,3 @@ class CloudError(InputError):
 class NoFeasiblePath(PlannerError):
     """No viewpoint sequence reaches the last layer of the DAG within r_max."""
 
-
-class QpFailure(PlannerError):
-    """The smoothing QP did not produce a usable solution (status attached)."""
-
-    def __init__(self, message: str, status: str) -> None:
-        super().__init__(message)
-        self.status = status

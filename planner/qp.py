@@ -7,7 +7,10 @@ Problem form (ProxQP's)::
 
 :func:`solve_qp` maps ProxSuite's ``QPSolverOutput`` to plain status strings (see
 :data:`STATUS_NAMES`) and reports ``ok`` only for a solved problem with a finite solution,
-so a failed solve is never mistaken for a trajectory. Note that ProxQP's infeasibility
+so a failed solve is never mistaken for a trajectory. :class:`DenseQpSolver` keeps one ProxQP
+object between solves of problems that differ only in ``g`` and ``b`` (the smoother's case:
+the matrices depend on the knot durations and limits, the vectors on the waypoints and the
+start state), so the matrices are copied, equilibrated and checked once. Note that ProxQP's infeasibility
 detection is weak on some infeasible problems: it then runs to ``max_iter`` and reports
 ``"max_iter_reached"`` (still ``ok=False``); keep ``max_iter`` modest in real-time use.
 """
@@ -21,7 +24,7 @@ from proxsuite import proxqp
 
 from .errors import InputError
 
-__all__ = ["STATUS_NAMES", "QpProblem", "QpSolution", "solve_qp"]
+__all__ = ["STATUS_NAMES", "DenseQpSolver", "QpProblem", "QpSolution", "solve_qp"]
 
 #: ProxSuite status -> our status string.
 STATUS_NAMES: dict[proxqp.QPSolverOutput, str] = {
@@ -235,3 +238,102 @@ def solve_qp(
         objective=p.objective(x) if finite else float("nan"),
         primal_residual=viol,
     )
+
+
+class DenseQpSolver:
+    """A dense ProxQP kept between solves: ``H, A, C, l, u`` fixed at construction, ``g`` and
+    ``b`` given per solve (``update(g, b)``: no re-allocation, no new preconditioner).
+
+    Same settings and statuses as :func:`solve_qp` (see there). Not thread-safe: one owner.
+
+    Parameters
+    ----------
+    H, A, C, l, u : np.ndarray
+        As in :class:`QpProblem` (float64, C-contiguous; validated once here).
+    eps_abs, eps_rel, max_iter, max_iter_in, eps_infeasible
+        As in :func:`solve_qp`.
+    """
+
+    __slots__ = ("_H", "_A", "_C", "_l", "_u", "_solver", "_n_eq", "_n_in")
+
+    def __init__(self, H: np.ndarray, A: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,  # noqa: E741
+                 *, eps_abs: float = 1e-8, eps_rel: float = 0.0, max_iter: int = 1000, max_iter_in: int = 50,
+                 eps_infeasible: float = 1e-8) -> None:
+        if eps_abs <= 0 or eps_rel < 0 or max_iter < 1 or max_iter_in < 1 or eps_infeasible <= 0:
+            raise InputError(f"bad solver settings eps_abs={eps_abs}, eps_rel={eps_rel}, max_iter={max_iter}")
+        n = H.shape[0]
+        p = QpProblem(H=H, g=np.zeros(n), A=A, b=np.zeros(A.shape[0]), C=C, l=l, u=u)  # validates shapes
+        self._H, self._A, self._C, self._l, self._u = p.H, p.A, p.C, p.l, p.u
+        self._n_eq, self._n_in = p.A.shape[0], p.C.shape[0]
+        solver = proxqp.dense.QP(n, self._n_eq, self._n_in)
+        st = solver.settings
+        st.eps_abs = eps_abs
+        st.eps_rel = eps_rel
+        st.max_iter = max_iter
+        st.max_iter_in = max_iter_in
+        st.eps_primal_inf = eps_infeasible
+        st.eps_dual_inf = eps_infeasible
+        st.verbose = False
+        st.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        solver.init(
+            p.H,
+            p.g,
+            p.A if self._n_eq else None,
+            p.b if self._n_eq else None,
+            p.C if self._n_in else None,
+            np.clip(p.l, -_PROXQP_INF, _PROXQP_INF) if self._n_in else None,
+            np.clip(p.u, -_PROXQP_INF, _PROXQP_INF) if self._n_in else None,
+        )
+        self._solver = solver
+
+    @property
+    def n(self) -> int:
+        """Number of variables."""
+        return int(self._H.shape[0])
+
+    def solve(self, g: np.ndarray, b: np.ndarray, x0: np.ndarray | None = None) -> QpSolution:
+        """Solve with linear term ``g`` (n,) and equality right-hand side ``b`` (n_eq,).
+
+        ``x0`` (n,): primal warm start; without it ProxQP starts from the equality-constrained
+        initial guess. Never raises on solver failure: check ``.ok`` / ``.status``.
+        """
+        g = np.ascontiguousarray(g, dtype=np.float64)
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        if g.shape != (self.n,) or b.shape != (self._n_eq,):
+            raise InputError(f"g {g.shape} / b {b.shape}; expected ({self.n},) / ({self._n_eq},)")
+        if not (np.isfinite(g).all() and np.isfinite(b).all()):
+            raise InputError("QP vectors g/b contain NaN or inf")
+        solver = self._solver
+        solver.update(g=g, b=b if self._n_eq else None)
+        if x0 is not None:
+            x0a = np.asarray(x0, dtype=np.float64)
+            if x0a.shape != (self.n,) or not np.isfinite(x0a).all():
+                raise InputError(f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({self.n},)")
+            solver.settings.initial_guess = proxqp.WARM_START
+            solver.solve(x0a, None, None)
+        else:
+            solver.settings.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            solver.solve()
+        res = solver.results
+        x = np.array(res.x, dtype=np.float64)
+        status = STATUS_NAMES.get(res.info.status, f"unknown:{res.info.status}")
+        finite = bool(np.isfinite(x).all())
+        if not finite:
+            status = "non_finite"
+        if finite:
+            eq = float(np.max(np.abs(self._A @ x - b), initial=0.0))
+            cx = self._C @ x
+            viol = max(eq, float(np.max(np.maximum(self._l - cx, cx - self._u), initial=0.0)), 0.0)
+            obj = float(0.5 * x @ self._H @ x + g @ x)
+        else:
+            viol, obj = float("inf"), float("nan")
+        return QpSolution(
+            status=status,
+            ok=status == "solved",
+            x=_ro(x),
+            y=_ro(np.array(res.y, dtype=np.float64) if self._n_eq else np.zeros(0)),
+            z=_ro(np.array(res.z, dtype=np.float64) if self._n_in else np.zeros(0)),
+            iterations=int(res.info.iter),
+            objective=obj,
+            primal_residual=viol,
+        )

@@ -100,7 +100,8 @@ from .safety import (
     nearest_radius_m,
     repair_trajectory,
 )
-from .smoothing import PolyTrajectory, SmoothResult, smooth_with_params
+from .smoothing import SmoothResult, SplineSmoother
+from .trajectory import PolyTrajectory
 from .viewsphere import view_sphere
 from .yaw import YawTrajectory, yaw_profile
 
@@ -142,7 +143,7 @@ class Plan:
     Attributes
     ----------
     t0_s : start of the window (the ``now_s`` of the replan), seconds.
-    trajectory : position spline (``planner.smoothing.PolyTrajectory``), ENU.
+    trajectory : position spline (``planner.trajectory.PolyTrajectory``), ENU.
     yaw : yaw profile (``planner.yaw.YawTrajectory``), ENU radians.
     times_s : (N+1,) knot times t_0..t_N, seconds.
     viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N.
@@ -454,6 +455,7 @@ class RecedingHorizonPlanner:
         self.config = config
         self._timer: Callable[[], float] = timer if timer is not None else _zero_timer
         self._camera = config.render.camera()
+        self._smoother = SplineSmoother(config.smoothing)  # keeps the QP's matrices for the knot grid
         self._background: PreparedBackground | None = None
         self._field: ClearanceField | None = None
         self._clear_m = 0.0  # the clearance enforced on the current field (config + any pad)
@@ -737,7 +739,7 @@ class RecedingHorizonPlanner:
             self._lap(ctx, "safety")
             return "clear", res, chk, 0, None
         rep: RepairResult = repair_trajectory(ctx.times, waypoints, reference, ctx.x0.p, ctx.x0.v, ctx.x0.a,
-                                              self.config.smoothing, self.config.safety, nearest, self._clear_m, res)
+                                              self._smoother, self.config.safety, nearest, self._clear_m, res)
         ctx.repair_s += self._lap(ctx, "safety") - t_b
         if rep.ok and rep.result is not None and rep.result.trajectory is not None:
             self.counters["trajectory_repaired"] += 1
@@ -854,8 +856,7 @@ class RecedingHorizonPlanner:
             return self._fallback(ctx, why)
 
         # 6. smoothing QP, then the clearance of the curve itself
-        warm = self._plan.trajectory if self._plan is not None else None
-        res = smooth_with_params(times, dag.points, x0.p, x0.v, x0.a, cfg.smoothing, warm_start=warm)
+        res = self._smoother.smooth(times, dag.points, x0.p, x0.v, x0.a)
         self._lap(ctx, "qp")
         if not res.ok or res.trajectory is None:
             self.counters["qp_failed_kept_plan"] += 1
@@ -894,7 +895,7 @@ class RecedingHorizonPlanner:
                               infeasible=why)
         n = len(ctx.layers)
         hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
-        res = smooth_with_params(ctx.times, hold_pts, ctx.x0.p, ctx.x0.v, ctx.x0.a, self.config.smoothing)
+        res = self._smoother.smooth(ctx.times, hold_pts, ctx.x0.p, ctx.x0.v, ctx.x0.a)
         self._lap(ctx, "qp")
         if res.ok and res.trajectory is not None:
             reference = np.vstack([ctx.x0.p[None, :], hold_pts])

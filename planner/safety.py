@@ -1,12 +1,12 @@
 """Trajectory safety against the map: a certified clearance check and a half-space repair.
 
-In: a smoothed :class:`~planner.smoothing.PolyTrajectory` (ENU m, absolute s), a
+In: a smoothed :class:`~planner.trajectory.PolyTrajectory` (ENU m, absolute s), a
 :data:`NearestFn` (distance to the obstacle set O and its nearest point; the planner passes
 ``lambda p: nearest_obstacle(field, p, r)`` of :mod:`planner.clearance` with
 ``r = nearest_radius_m(clearance_m, params)``), the clearance in metres. Out: a
 :class:`TrajectoryCheck` (is the *whole curve*, not only its samples, at least
 ``clearance_m`` from O) and, when it is not, a :class:`RepairResult` from
-:func:`repair_trajectory`: the spline re-solved by :func:`planner.smoothing.smooth_joint`
+:func:`repair_trajectory`: the spline re-solved by :class:`planner.smoothing.SplineSmoother`
 with hard half-spaces that separate it from the offending obstacle points, re-checked, or
 ``ok=False`` so the caller falls back.
 
@@ -50,7 +50,8 @@ from math import comb
 import numpy as np
 
 from .errors import InputError
-from .smoothing import HalfSpace, PolyTrajectory, SmoothingParams, SmoothResult, smooth_joint
+from .smoothing import HalfSpace, SmoothResult, SplineSmoother
+from .trajectory import PolyTrajectory
 
 __all__ = [
     "NearestFn",
@@ -505,7 +506,7 @@ def _unreachable(
     t0: float,
     p0: np.ndarray,
     v0: np.ndarray,
-    smoothing: SmoothingParams,
+    a_max_m_s2: float | None,
     excess_budget: float,
 ) -> str:
     """Why a plane cannot be met within the acceleration limit plus the excess budget ("" if
@@ -514,9 +515,9 @@ def _unreachable(
     (a0 and the speed limit only shrink the reachable set). A plane beyond that asks for a
     dodge the vehicle cannot fly: it is refused without a QP solve, which for such planes
     runs to max_iter (~30 ms) or relaxes the limits far beyond the budget."""
-    if smoothing.a_max_m_s2 is None:
+    if a_max_m_s2 is None:
         return ""
-    A = float(smoothing.a_max_m_s2) + excess_budget
+    A = float(a_max_m_s2) + excess_budget
     p = np.asarray(p0, dtype=np.float64)
     v = np.asarray(v0, dtype=np.float64)
     for h in planes:
@@ -537,7 +538,7 @@ def repair_trajectory(
     p0: np.ndarray,
     v0: np.ndarray,
     a0: np.ndarray,
-    smoothing: SmoothingParams,
+    smoother: SplineSmoother,
     params: SafetyParams,
     nearest: NearestFn,
     clearance_m: float,
@@ -547,7 +548,7 @@ def repair_trajectory(
 
     Each round takes the violating runs of the last check, adds separating half-spaces at
     some of their samples (see :func:`_new_halfspaces`; all earlier ones are kept), re-solves
-    with :func:`planner.smoothing.smooth_joint` (warm-started from the last curve) and
+    with ``smoother.smooth(..., halfspaces=...)`` (warm-started from the last curve) and
     re-checks on ``[times[0], times[-1]]``; at most ``params.max_repairs`` QP solves in all.
     A round's planes are first placed at ``repair_margin_m``; if they are out of reach (see
     :func:`_unreachable`: refused without a solve) or the solve fails or needs more than the
@@ -569,13 +570,13 @@ def repair_trajectory(
         point at a sample's time sets the safe side of that sample's half-space.
     p0, v0, a0 : np.ndarray, shape (3,)
         Start state, ENU.
-    smoothing : SmoothingParams
-        The settings ``first`` was solved with.
+    smoother : SplineSmoother
+        The smoother ``first`` was solved with (its settings and cached matrices).
     params : SafetyParams
     nearest : NearestFn
     clearance_m : float
     first : SmoothResult
-        The unconstrained solve (``smooth_with_params``).
+        The solve without half-spaces (``smoother.smooth(...)``).
 
     Returns
     -------
@@ -620,12 +621,12 @@ def repair_trajectory(
             new = _new_halfspaces(samples, t, ref, params, margin)
             if not new:
                 return RepairResult(False, None, chk, it, len(planes), f"no half-space to add ({chk.detail})")
-            failure = _unreachable(new, t0, p0, v0, smoothing, excess_budget)
+            failure = _unreachable(new, t0, p0, v0, smoother.params.a_max_m_s2, excess_budget)
             if failure:
                 continue
             it += 1
             n_planes = len(planes) + len(new)
-            res = smooth_joint(t, waypoints, p0, v0, a0, smoothing, halfspaces=planes + new, warm_start=current)
+            res = smoother.smooth(t, waypoints, p0, v0, a0, halfspaces=planes + new, warm_start=current)
             if not res.ok or res.trajectory is None:
                 failure = f"re-solve {it} with {n_planes} half-space(s) failed: {res.detail}"
             elif res.limit_excess > excess_budget:

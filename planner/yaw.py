@@ -68,7 +68,7 @@ def _wrap(a: float) -> float:
 class YawTrajectory:
     """Piecewise-linear unwrapped yaw, ENU radians (counter-clockwise from east).
 
-    Outside the sample range (as :class:`planner.smoothing.PolyTrajectory`): before
+    Outside the sample range (as :class:`planner.trajectory.PolyTrajectory`): before
     ``t_start`` the state at the start (start yaw, first segment's rate); after ``t_end`` the
     last yaw held with zero rate.
 

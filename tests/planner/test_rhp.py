@@ -263,27 +263,29 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
     rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
-    real = rhp_mod.smooth_with_params
+    real = rhp_mod.SplineSmoother.smooth
 
-    def failing(*args, **kwargs):  # the real solve, reported as failed (fault injection)
-        res = real(*args, **kwargs)
+    def failing(self, *args, **kwargs):  # the real solve, reported as failed (fault injection)
+        res = real(self, *args, **kwargs)
         return dataclasses.replace(res, ok=False, status="primal_infeasible", trajectory=None,
                                    detail="x: primal_infeasible (injected)")
 
-    monkeypatch.setattr(rhp_mod, "smooth_with_params", failing)
+    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", failing)
     res = rhp.step(history(2.5), 2.5, on_plan(first, 2.5))  # age trigger
     assert not res.replanned and res.plan is first
     assert res.error is not None and "smoothing QP failed (x: primal_infeasible (injected))" in res.error
     assert rhp.counters["qp_failed_kept_plan"] == 1
-    monkeypatch.setattr(rhp_mod, "smooth_with_params", real)
+    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", real)
     res = rhp.step(history(2.6), 2.6, on_plan(first, 2.6))  # the trigger was kept: retried
     assert res.replanned and res.plan is not None and res.plan.t0_s == 2.6
 
 
 def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
-    # one ProxQP iteration cannot reach 1e-7 for the chase: a real, unmodified solver
-    # failure; braking to a hover where the vehicle is (here: at rest) still solves
-    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1)))
+    # the chase needs more than 0.5 m/s, so the closed form breaks the limit and the QP runs;
+    # one ProxQP iteration cannot reach 1e-7 for it: a real, unmodified solver failure;
+    # braking to a hover where the vehicle is (here: at rest) still solves
+    one_iter = SmoothingParams(qp_max_iter=1, v_max_m_s=0.5)
+    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter))
     res = rhp.step(history(0.0), 0.0, START)
     assert res.infeasible is not None and res.infeasible.constraint == "qp"
     assert "smoothing QP failed" in res.infeasible.detail and "holding at the root" in res.reason
@@ -292,7 +294,7 @@ def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
                                atol=1e-3)
     # a moving start cannot be braked in one iteration either: no plan at all, hold
     moving = vehicle_at([5.0, 0.0, 3.0], v=(2.0, -1.0, 0.5))
-    res = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1))).step(history(0.0), 0.0, moving)
+    res = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter)).step(history(0.0), 0.0, moving)
     if res.plan is None:
         assert res.hold and res.error is not None and "no safe plan" in res.error
     else:

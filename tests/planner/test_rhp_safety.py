@@ -232,10 +232,10 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     assert tree.query(dense(plan))[0].min() >= CLEAR - TOL
     assert not inside_any(dense(plan, n=801), [block]).any()
     # the unrepaired curve through the same viewpoints from the same state does clip
-    from darhp.planner.smoothing import smooth_with_params
+    from darhp.planner.smoothing import smooth
 
-    raw = smooth_with_params(plan.times_s, plan.viewpoints_enu_m, start.p_enu_m, start.v_enu_m_s,
-                             start.a_enu_m_s2, cfg.smoothing)
+    raw = smooth(plan.times_s, plan.viewpoints_enu_m, start.p_enu_m, start.v_enu_m_s, start.a_enu_m_s2,
+                 cfg.smoothing)
     assert raw.trajectory is not None
     assert tree.query(raw.trajectory.position(np.linspace(0, 4, 4001)))[0].min() < 0.7
     # and the repair stayed flyable: the per-axis limits, enforced at the QP's samples (5 per

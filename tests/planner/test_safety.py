@@ -1,4 +1,4 @@
-"""planner.safety and planner.smoothing.smooth_joint: against brute-force distances and an
+"""planner.safety and planner.smoothing's half-spaces: against brute-force distances and an
 independent KKT solve.
 
 Obstacles in these tests are a point set plus solid axis-aligned boxes; the brute-force
@@ -24,14 +24,8 @@ from darhp.planner.safety import (
     repair_trajectory,
     speed_bound,
 )
-from darhp.planner.smoothing import (
-    HalfSpace,
-    PolyTrajectory,
-    SmoothingParams,
-    SmoothResult,
-    smooth_joint,
-    smooth_with_params,
-)
+from darhp.planner.smoothing import HalfSpace, SmoothingParams, SmoothResult, SplineSmoother, smooth
+from darhp.planner.trajectory import PolyTrajectory
 
 TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])
 WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])
@@ -39,6 +33,9 @@ P0, V0, A0 = np.array([0.0, 0.0, 3.0]), np.array([1.0, -0.5, 0.2]), np.array([0.
 CLEAR = 1.0
 SP = SafetyParams()
 SM = SmoothingParams()
+SMOOTHER = SplineSmoother(SM)
+# x >= -1 km at t = 12 s: never binds, but makes the solve the joint (3-axis) QP
+FAR = (HalfSpace(12.0, np.array([1.0, 0.0, 0.0]), -1e3),)
 
 
 class Obstacles:
@@ -93,19 +90,20 @@ def dense_min(traj, t0, t1, obstacles, step=1e-3):
     return t, d
 
 
-# ============================================================ smooth_joint
+# ============================================================ half-spaces (the joint QP)
 
 
 def test_joint_without_halfspaces_equals_per_axis_solve():
     for v0, sm in ((V0, SM), (np.array([8.0, 0.0, 0.0]), SM), (V0, SmoothingParams(soft_limits=False))):
-        a = smooth_with_params(TIMES, WAYPOINTS, P0, v0, A0, sm)
-        b = smooth_joint(TIMES, WAYPOINTS, P0, v0, A0, sm)
+        a = smooth(TIMES, WAYPOINTS, P0, v0, A0, sm)
+        b = smooth(TIMES, WAYPOINTS, P0, v0, A0, sm, halfspaces=FAR)
         assert a.ok and b.ok and a.status == b.status
+        assert a.method == "qp" and b.method == "joint_qp"  # a limit binds on some axis: both QPs ran
         # both solved to eps_abs 1e-7 on a problem with condition ~1e8: agree to ~1e-6
         np.testing.assert_allclose(b.trajectory.coefficients, a.trajectory.coefficients, atol=1e-5)
         assert b.cost == pytest.approx(a.cost, rel=1e-6)
         assert b.limit_excess == pytest.approx(a.limit_excess, abs=1e-4)
-    assert smooth_joint(TIMES, WAYPOINTS, P0, np.array([8.0, 0, 0]), A0, SM).status == "solved_relaxed"
+    assert smooth(TIMES, WAYPOINTS, P0, np.array([8.0, 0, 0]), A0, SM, halfspaces=FAR).status == "solved_relaxed"
 
 
 def _seg(c, d, tau):
@@ -173,14 +171,14 @@ def independent_joint_kkt(times, w, state, rho, halfspaces, continuity=4, order=
 
 def test_joint_with_halfspaces_matches_independent_kkt_and_holds():
     sm = SmoothingParams(v_max_m_s=None, a_max_m_s2=None, z_min_m=None, qp_eps_abs=1e-10, qp_max_iter=1000)
-    free = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, sm)
+    free = smooth(TIMES, WAYPOINTS, P0, V0, A0, sm)
     # three planes that cut the free curve, one that does not bind, axes mixed by the normals
     hs = []
     for t_s, n, push in ((11.5, [0.0, 1.0, 0.0], 0.4), (12.6, [1.0, -1.0, 0.5], 0.3), (13.3, [0, 0, 1.0], 0.2),
                          (10.5, [1.0, 0, 0], -5.0)):
         n = np.asarray(n) / np.linalg.norm(n)
         hs.append(HalfSpace(t_s, n, float(n @ free.trajectory.position(t_s)) + push))
-    res = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, sm, halfspaces=hs, warm_start=free)
+    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, sm, halfspaces=hs, warm_start=free)
     assert res.ok and res.status == "solved", res.detail
     state = np.stack([P0, V0, A0])
     coeffs, cost, active = independent_joint_kkt(TIMES, WAYPOINTS, state, sm.rho, hs)
@@ -194,25 +192,25 @@ def test_joint_with_halfspaces_matches_independent_kkt_and_holds():
 
 
 def test_joint_with_default_soft_limits_meets_every_halfspace():
-    free = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, SM)
+    free = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM)
     hs = [HalfSpace(t, np.array([0.0, -1.0, 0.0]), -float(free.trajectory.position(t)[1]) + 0.3)
           for t in (11.2, 11.6, 12.0, 12.4)]
-    res = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs)
+    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs)
     assert res.ok
     for h in hs:
         assert h.margin_m(res.trajectory.position(h.t_s)) >= -1e-6
     # same answer as a warm-started solve
-    res2 = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs, warm_start=free)
+    res2 = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs, warm_start=free)
     np.testing.assert_allclose(res2.trajectory.coefficients, res.trajectory.coefficients, atol=1e-4)
 
 
 def test_conflicting_halfspaces_report_failure_without_raising():
     n = np.array([1.0, 0.0, 0.0])
     hs = [HalfSpace(12.0, n, 5.0), HalfSpace(12.0, -n, -4.0)]  # x >= 5 and x <= 4 at once
-    res = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs)
+    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs)
     assert not res.ok and res.trajectory is None and np.isnan(res.cost)
     assert res.status in ("primal_infeasible", "max_iter_reached", "solved_closest_primal_feasible")
-    at_start = smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=[HalfSpace(10.0, n, 1.0)])
+    at_start = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=[HalfSpace(10.0, n, 1.0)])
     assert not at_start.ok  # the start position is fixed at x = 0 < 1
 
 
@@ -231,7 +229,7 @@ def test_halfspace_validation(kwargs, match):
 
 def test_halfspace_outside_the_knot_times_is_rejected():
     with pytest.raises(InputError, match="outside the knot times"):
-        smooth_joint(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=[HalfSpace(15.0, np.array([1.0, 0, 0]), 0.0)])
+        smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=[HalfSpace(15.0, np.array([1.0, 0, 0]), 0.0)])
 
 
 # ============================================================ certified check
@@ -372,10 +370,10 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     _, d_ref = dense_min(PolyTrajectory(times=times, coefficients=_polyline_coeffs(times, ref)), 0, 4, block)
     assert d_ref.min() >= CLEAR  # the reference itself is clear
     near = block.nearest_fn(nearest_radius_m(CLEAR, SP))
-    first = smooth_with_params(times, ref[1:], p0, v0, a0, SM)
+    first = smooth(times, ref[1:], p0, v0, a0, SM)
     _, d_first = dense_min(first.trajectory, 0, 4, block)
     assert d_first.min() < 0.8  # the spline clips the corner
-    rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, SP, near, CLEAR, first)
+    rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, near, CLEAR, first)
     assert rep.ok and rep.result is not None and rep.iterations >= 1 and rep.n_halfspaces >= 1, rep.detail
     assert rep.check.ok and rep.check.n_violations == 0
     t, d = dense_min(rep.result.trajectory, 0, 4, block)  # 1 ms brute force
@@ -396,23 +394,23 @@ def _polyline_coeffs(times, ref):
 def test_clear_first_is_returned_unchanged_and_failures_never_raise():
     block, times, ref, p0, v0, a0 = corner_case(L=3.0)  # slower: the spline stays clear
     near = block.nearest_fn(nearest_radius_m(CLEAR, SP))
-    first = smooth_with_params(times, ref[1:], p0, v0, a0, SM)
-    rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, SP, near, CLEAR, first)
+    first = smooth(times, ref[1:], p0, v0, a0, SM)
+    rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, near, CLEAR, first)
     assert rep.ok and rep.result is first and rep.iterations == 0 and rep.n_halfspaces == 0
     block, times, ref, p0, v0, a0 = corner_case()
     near = block.nearest_fn(nearest_radius_m(CLEAR, SP))
-    first = smooth_with_params(times, ref[1:], p0, v0, a0, SM)
-    none = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, SafetyParams(max_repairs=0), near, CLEAR, first)
+    first = smooth(times, ref[1:], p0, v0, a0, SM)
+    none = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SafetyParams(max_repairs=0), near, CLEAR, first)
     assert not none.ok and none.result is None and "still unsafe" in none.detail
     failed = SmoothResult("max_iter_reached", False, None, float("nan"), 100, ("max_iter_reached",) * 3, 1.0, 0.0, "x")
-    bad = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, SP, near, CLEAR, failed)
+    bad = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, near, CLEAR, failed)
     assert not bad.ok and bad.result is None and not bad.check.ok and "nothing to repair" in bad.detail
     tight = SafetyParams(max_limit_excess=0.0)  # the corner dodge within the limits: ok or refused, never unsafe
-    r2 = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, tight, near, CLEAR, first)
+    r2 = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, tight, near, CLEAR, first)
     assert r2.ok is (r2.result is not None)
     # a wall across the whole path: the repair cannot succeed, and says so
     wall = Obstacles(boxes=[((-20.0, 5.0, -5.0), (20.0, 6.0, 20.0))])
-    r3 = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, SP, wall.nearest_fn(2.0), CLEAR, first)
+    r3 = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, wall.nearest_fn(2.0), CLEAR, first)
     assert not r3.ok and r3.result is None and r3.detail
 
 
@@ -488,8 +486,8 @@ def test_property_random_scenes_never_ok_and_unsafe():
         v0 = (ref[1] - ref[0]) * rng.uniform(0.0, 1.3) + rng.normal(scale=1.0, size=3)
         a0 = rng.normal(scale=1.0, size=3)
         near = obs.nearest_fn(nearest_radius_m(CLEAR, SP))
-        first = smooth_with_params(times, ref[1:], p0, v0, a0, SM)
-        rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SM, SP, near, CLEAR, first)
+        first = smooth(times, ref[1:], p0, v0, a0, SM)
+        rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, near, CLEAR, first)
         assert isinstance(rep.check, TrajectoryCheck)
         if not rep.ok:
             assert rep.result is None
@@ -537,8 +535,8 @@ def test_rushing_at_a_wall_is_refused_fast_and_a_gentle_approach_is_repaired_or_
     for y0, vy, must_fail in ((1.6, -6.0, True), (2.0, -2.5, False)):
         p0 = np.array([0.0, y0, 3.0])
         ref = np.array([p0, [1.0, y0 + 1.0, 3], [2.0, y0 + 2.0, 3], [3.0, y0 + 3.0, 3], [4.0, y0 + 4.0, 3]])
-        first = smooth_with_params(times, ref[1:], p0, np.array([0.0, vy, 0.0]), np.zeros(3), SM)
-        rep = repair_trajectory(times, ref[1:], ref, p0, np.array([0.0, vy, 0.0]), np.zeros(3), SM, SP, near, CLEAR, first)
+        first = smooth(times, ref[1:], p0, np.array([0.0, vy, 0.0]), np.zeros(3), SM)
+        rep = repair_trajectory(times, ref[1:], ref, p0, np.array([0.0, vy, 0.0]), np.zeros(3), SMOOTHER, SP, near, CLEAR, first)
         if must_fail:
             assert not rep.ok and rep.result is None
             assert "unreachable" in rep.detail or "limit excess" in rep.detail, rep.detail

@@ -11,18 +11,21 @@ from numpy.polynomial import polynomial as P
 
 from darhp.planner.config import from_mapping
 from darhp.planner.errors import InputError
-from darhp.planner.smoothing import (
-    PolyTrajectory,
-    SmoothingParams,
-    build_spline_qp,
-    jerk_cost_matrix,
-    smooth,
-    smooth_with_params,
-)
+from darhp.planner.qp import solve_qp
+from darhp.planner.smoothing import SmoothingParams, SplineSmoother, build_spline_qp, smooth
+from darhp.planner.trajectory import PolyTrajectory, jerk_cost_matrix
 
 TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])  # paper: H = 4 s, N = 4
 WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])
 P0, V0, A0 = np.array([0.0, 0.0, 3.0]), np.array([1.0, -0.5, 0.2]), np.array([0.3, 0.1, -0.2])
+
+
+def smooth_kw(times, waypoints, p0, v0, a0, *, rho, v_max=None, a_max=None, z_min=None, eps_abs=1e-7,
+              max_iter=100, warm_start=None, **kw):
+    """``smooth`` with the math's names for the settings; no limits unless given."""
+    params = SmoothingParams(rho=rho, v_max_m_s=v_max, a_max_m_s2=a_max, z_min_m=z_min, qp_eps_abs=eps_abs,
+                             qp_max_iter=max_iter, **kw)
+    return smooth(times, waypoints, p0, v0, a0, params, warm_start=warm_start)
 
 
 def seg_deriv(coeffs_seg, d, tau):
@@ -64,7 +67,7 @@ def test_single_segment_from_rest_has_the_closed_form_answer():
     p = rho w / (20 + rho) and the cost is 20 rho / (20 + rho) w^2 per axis."""
     rho = 100.0
     w = np.array([[1.0, -2.0, 0.5]])
-    res = smooth(np.array([0.0, 1.0]), w, np.zeros(3), np.zeros(3), np.zeros(3), rho=rho, eps_abs=1e-11)
+    res = smooth_kw(np.array([0.0, 1.0]), w, np.zeros(3), np.zeros(3), np.zeros(3), rho=rho, eps_abs=1e-11)
     p = rho * w[0] / (20.0 + rho)
     tr = res.trajectory
     np.testing.assert_allclose(tr.position(1.0), p, atol=1e-8)
@@ -121,7 +124,7 @@ def independent_kkt(times, targets, x0, rho, continuity, order=5):
 @pytest.mark.parametrize("continuity", [2, 3, 4])
 def test_unconstrained_solution_equals_independent_kkt_solve(continuity):
     rho = 300.0
-    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, continuity=continuity, eps_abs=1e-10)
+    res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, continuity=continuity, eps_abs=1e-10)
     assert res.ok and res.status == "solved"
     total = 0.0
     for k in range(3):
@@ -132,9 +135,41 @@ def test_unconstrained_solution_equals_independent_kkt_solve(continuity):
     assert res.cost == pytest.approx(total, rel=1e-8)
 
 
+def test_closed_form_equals_the_qp_when_no_limit_binds():
+    """With the default (soft) limits and random chases that stay within them, the closed form
+    is used and equals a tight ProxQP solve of the same QP (slacks included) and the
+    independent KKT solve; it is not used as soon as a limit would be broken."""
+    rng = np.random.default_rng(3)
+    params = SmoothingParams(v_max_m_s=6.0, a_max_m_s2=4.0, z_min_m=1.0)
+    used = 0
+    for _ in range(20):
+        w = np.cumsum(rng.uniform(-1.2, 1.2, (4, 3)), axis=0) + np.array([0.0, 0.0, 4.0])
+        v0, a0 = rng.uniform(-1, 1, 3), rng.uniform(-0.5, 0.5, 3)
+        p0 = P0 + np.array([0.0, 0.0, 1.0])
+        res = smooth(TIMES, w, p0, v0, a0, params)
+        assert res.ok
+        if res.method != "closed_form":
+            continue
+        used += 1
+        state = np.stack([p0, v0, a0])
+        for k in range(3):
+            qp = build_spline_qp(TIMES, w[:, k], state[:, k], rho=params.rho, v_max=6.0, a_max=4.0,
+                                 p_min=1.0 if k == 2 else None, slack_weight=params.slack_weight)
+            sol = solve_qp(qp, eps_abs=1e-11, max_iter=1000)
+            assert sol.ok
+            # 1e-6: ProxQP to 1e-11 on a problem of condition ~1e8; the slacks are exactly 0 here
+            np.testing.assert_allclose(res.trajectory.coefficients[:, :, k].reshape(-1), sol.x[:24], atol=1e-6)
+            assert np.abs(sol.x[24:]).max() < 1e-9
+            c_ref, _ = independent_kkt(TIMES, w[:, k], state[:, k], params.rho, 4)
+            np.testing.assert_allclose(res.trajectory.coefficients[:, :, k], c_ref, rtol=1e-6, atol=1e-6)
+    assert used >= 10  # most of these chases keep the limits
+    fast = smooth(TIMES, WAYPOINTS * 4.0, P0, V0, A0, params)  # 8 m/s: the limits bind
+    assert fast.method == "qp" and fast.iterations > 0
+
+
 def test_reported_cost_is_jerk_integral_plus_waypoint_residuals():
     rho = 1000.0
-    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, v_max=3.0, a_max=3.0, z_min=2.0)
+    res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, v_max=3.0, a_max=3.0, z_min=2.0)
     assert res.ok  # soft limits: the reported cost excludes the slack penalty
     tr = res.trajectory
     expect = tr.jerk_integral() + rho * np.sum((tr.position(TIMES[1:]) - WAYPOINTS) ** 2)
@@ -146,7 +181,7 @@ def test_c4_quintic_meets_the_euler_lagrange_conditions():
     x^(5) jumps at interior knots by -rho (x(t_i) - w_i); at t_N x''' = x'''' = 0 and
     x^(5)(t_N) = -rho (x(t_N) - w_N)."""
     rho = 50.0
-    res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, continuity=4, eps_abs=1e-11)
+    res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=rho, continuity=4, eps_abs=1e-11)
     c = res.trajectory.coefficients
     dur = np.diff(TIMES)
     for k in range(3):
@@ -169,9 +204,9 @@ def test_c4_quintic_meets_the_euler_lagrange_conditions():
 def constrained_case():
     # far waypoints: the speed and acceleration limits and the altitude floor all bind
     w = np.array([[5.0, 1.0, 1.0], [10.0, 3.0, 0.0], [15.0, 3.0, 0.5], [20.0, 2.0, 2.5]])
-    kw = {"rho": 1000.0, "v_max": 3.0, "a_max": np.array([2.0, 2.0, 1.5]), "z_min": 1.5, "samples_per_segment": 6,
+    kw = {"rho": 1000.0, "v_max": 3.0, "a_max": 2.0, "z_min": 1.5, "samples_per_segment": 6,
           "soft_limits": False}
-    return w, kw, smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, **kw)
+    return w, kw, smooth_kw(TIMES, w, P0, V0, A0, eps_abs=1e-9, **kw)
 
 
 def test_limits_hold_at_the_samples():
@@ -191,7 +226,7 @@ def test_limits_hold_at_the_samples():
     assert np.max(np.abs(v[:, 0])) == pytest.approx(3.0, abs=1e-4)
     assert np.min(tr.position(ts)[:, 2]) == pytest.approx(1.5, abs=1e-4)
     # and the unconstrained solution would have violated them
-    free = smooth(TIMES, w, P0, V0, A0, rho=kw["rho"])
+    free = smooth_kw(TIMES, w, P0, V0, A0, rho=kw["rho"])
     assert np.max(np.abs(free.trajectory.velocity(ts[:-1]))) > 3.5
 
 
@@ -202,7 +237,7 @@ def test_constrained_solution_is_locally_optimal():
     for k in range(3):
         qp = build_spline_qp(
             TIMES, w[:, k], np.array([P0[k], V0[k], A0[k]]), rho=kw["rho"], samples_per_segment=6,
-            v_max=3.0, a_max=float(kw["a_max"][k]), p_min=1.5 if k == 2 else None,
+            v_max=3.0, a_max=kw["a_max"], p_min=1.5 if k == 2 else None,
         )
         x = res.trajectory.coefficients[:, :, k].reshape(-1)
         f0 = qp.objective(x)
@@ -223,7 +258,7 @@ def test_constrained_solution_is_locally_optimal():
 
 def test_continuity_at_knots_and_exact_initial_state():
     for continuity in (2, 3, 4):
-        res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=continuity, v_max=4.0, a_max=4.0,
+        res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=continuity, v_max=4.0, a_max=4.0,
                      soft_limits=False)
         assert res.ok
         c = res.trajectory.coefficients
@@ -244,11 +279,11 @@ def test_continuity_at_knots_and_exact_initial_state():
 def test_lower_continuity_finds_the_same_c4_optimum_without_limits():
     """The unconstrained optimum over all functions is C4 (Euler-Lagrange), so a QP that only
     imposes C2 must still return it; with binding limits the extra freedom is used."""
-    c2 = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=2, eps_abs=1e-10)
-    c4 = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=4, eps_abs=1e-10)
+    c2 = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=2, eps_abs=1e-10)
+    c4 = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=4, eps_abs=1e-10)
     np.testing.assert_allclose(c2.trajectory.coefficients, c4.trajectory.coefficients, atol=1e-6)
     w, kw, lim4 = constrained_case()
-    lim2 = smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, continuity=2, **kw)
+    lim2 = smooth_kw(TIMES, w, P0, V0, A0, eps_abs=1e-9, continuity=2, **kw)
     assert lim2.ok and lim4.ok
     assert lim2.cost < lim4.cost - 1e-3  # a larger feasible set helps once limits bind
     c = lim2.trajectory.coefficients
@@ -259,7 +294,7 @@ def test_lower_continuity_finds_the_same_c4_optimum_without_limits():
 def test_waypoints_are_approached_as_rho_grows():
     errs = []
     for rho in (1.0, 100.0, 10_000.0):
-        tr = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=rho).trajectory
+        tr = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=rho).trajectory
         errs.append(float(np.max(np.linalg.norm(tr.position(TIMES[1:]) - WAYPOINTS, axis=1))))
     assert errs[0] > errs[1] > errs[2]
     assert errs[2] < 0.05
@@ -284,7 +319,7 @@ INFEASIBLE = {
 
 
 def test_infeasible_hard_problem_reports_status_without_trajectory():
-    res = smooth(**INFEASIBLE, soft_limits=False, max_iter=50)
+    res = smooth_kw(**INFEASIBLE, soft_limits=False, max_iter=50)
     assert not res.ok
     assert res.trajectory is None
     # ProxQP's infeasibility detection is weak: it may instead stop at the iteration cap
@@ -299,9 +334,9 @@ def test_soft_limits_give_a_plan_from_below_the_floor():
     """On the ground (z = 0) with the floor at 1 m: the first samples cannot be above it."""
     p0 = np.array([0.0, 0.0, 0.0])
     kw = {"rho": 1000.0, "v_max": 6.0, "a_max": 4.0, "z_min": 1.0}
-    hard = smooth(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), soft_limits=False, max_iter=50, **kw)
+    hard = smooth_kw(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), soft_limits=False, max_iter=50, **kw)
     assert not hard.ok
-    res = smooth(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), **kw)
+    res = smooth_kw(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), **kw)
     assert res.ok and res.status == "solved_relaxed"
     assert "z altitude floor limit relaxed by 0.9" in res.detail
     # z(0.2 s) <= 1/2 * 4 m/s^2 * (0.2 s)^2 = 0.08 m plus what jerk adds between samples
@@ -315,9 +350,9 @@ def test_start_over_the_speed_limit():
     """8 m/s east with v_max 6 and a_max 4: no plan can meet the limit at the first samples."""
     v0 = np.array([8.0, 0.0, 0.0])
     kw = {"rho": 1000.0, "v_max": 6.0, "a_max": 4.0, "z_min": 1.0}
-    hard = smooth(TIMES, WAYPOINTS, P0, v0, np.zeros(3), soft_limits=False, max_iter=50, **kw)
+    hard = smooth_kw(TIMES, WAYPOINTS, P0, v0, np.zeros(3), soft_limits=False, max_iter=50, **kw)
     assert not hard.ok
-    soft = smooth(TIMES, WAYPOINTS, P0, v0, np.zeros(3), **kw)
+    soft = smooth_kw(TIMES, WAYPOINTS, P0, v0, np.zeros(3), **kw)
     assert soft.ok and soft.status == "solved_relaxed"
     assert soft.detail.startswith("x velocity limit relaxed by")
     assert "x velocity limit relaxed by 1.5" in soft.detail.split(";")[0] and "segment 0" in soft.detail
@@ -331,14 +366,14 @@ def test_start_over_the_speed_limit():
 
 def test_soft_limits_match_hard_limits_when_feasible():
     w, kw, hard = constrained_case()
-    soft = smooth(TIMES, w, P0, V0, A0, eps_abs=1e-9, **{**kw, "soft_limits": True})
+    soft = smooth_kw(TIMES, w, P0, V0, A0, eps_abs=1e-9, **{**kw, "soft_limits": True})
     assert soft.status == "solved" and soft.limit_excess < 1e-3
     # the quadratic penalty gives a binding bound ~3e-4 m/s; the curves differ by about that much
     ts = np.linspace(TIMES[0], TIMES[-1], 81)
     np.testing.assert_allclose(soft.trajectory.position(ts), hard.trajectory.position(ts), atol=5e-3)
     assert soft.cost == pytest.approx(hard.cost, rel=1e-3)
-    free_res = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0)  # nothing binds
-    free_hard = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0, soft_limits=False)
+    free_res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0)  # nothing binds
+    free_hard = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0, soft_limits=False)
     np.testing.assert_allclose(free_res.trajectory.coefficients, free_hard.trajectory.coefficients, atol=1e-9)
 
 
@@ -347,14 +382,14 @@ def test_warm_start_gives_the_same_solution():
     later = TIMES + 0.3
     tr = first.trajectory
     p, v, a = tr.position(later[0]), tr.velocity(later[0]), tr.acceleration(later[0])
-    cold = smooth(later, w + 0.2, p, v, a, eps_abs=1e-9, **kw)
-    warm = smooth(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=tr, **kw)
+    cold = smooth_kw(later, w + 0.2, p, v, a, eps_abs=1e-9, **kw)
+    warm = smooth_kw(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=tr, **kw)
     assert cold.ok and warm.ok
     # both solve to eps_abs = 1e-9; the optimum is unique (strictly convex on the feasible set)
     np.testing.assert_allclose(warm.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
     assert warm.cost == pytest.approx(cold.cost, rel=1e-7)
     # a previous SmoothResult is accepted too (its trajectory is used)
-    warm2 = smooth(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=first, **kw)
+    warm2 = smooth_kw(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=first, **kw)
     np.testing.assert_allclose(warm2.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
 
 
@@ -362,7 +397,7 @@ def test_warm_start_gives_the_same_solution():
 
 
 def test_shapes_and_safe_hold_outside_the_time_range():
-    tr = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=1000.0).trajectory
+    tr = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=1000.0).trajectory
     assert tr.position(11.5).shape == (3,)
     assert tr.velocity(np.array([10.0, 12.0, 13.9])).shape == (3, 3)
     assert tr.t_start == 10.0 and tr.t_end == 14.0
@@ -406,27 +441,31 @@ def test_evaluation_matches_hand_polynomial():
         ({"waypoints": np.full((4, 3), np.nan)}, "NaN"),
         ({"p0": np.zeros(2)}, "p0 must be a finite"),
         ({"rho": 0.0}, "rho must be positive"),
-        ({"v_max": -1.0}, "v_max must be a positive"),
-        ({"a_max": np.array([1.0, 2.0])}, "a_max must be a positive"),
+        ({"v_max": -1.0}, "v_max_m_s must be positive"),
+        ({"a_max": np.array([1.0, 2.0])}, "a_max_m_s2 must be a number"),
         ({"continuity": 5}, "continuity must be in"),
         ({"order": 2}, "order must be >= 3"),
-        ({"z_min": float("inf")}, "z_min must be finite"),
+        ({"z_min": float("inf")}, "z_min_m must be finite"),
     ],
 )
 def test_input_validation(kwargs, match):
     args = {"times": TIMES, "waypoints": WAYPOINTS, "p0": P0, "v0": V0, "a0": A0, "rho": 10.0}
     args.update(kwargs)
     with pytest.raises(InputError, match=match):
-        smooth(**args)
+        smooth_kw(**args)
 
 
-def test_params_from_toml_mapping_and_smooth_with_params():
+def test_params_from_toml_mapping_and_the_cached_smoother():
     params = from_mapping(SmoothingParams, {"rho": 500, "v_max_m_s": 4.0, "samples_per_segment": 3})
     assert params.rho == 500.0 and params.continuity == 4 and params.a_max_m_s2 == 4.0
-    a = smooth_with_params(TIMES, WAYPOINTS, P0, V0, A0, params)
-    b = smooth(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=4.0, a_max=4.0, z_min=1.0, samples_per_segment=3,
-               eps_abs=1e-7, max_iter=100, soft_limits=True, slack_weight=1e8)
+    a = smooth(TIMES, WAYPOINTS, P0, V0, A0, params)
+    b = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=4.0, a_max=4.0, z_min=1.0, samples_per_segment=3,
+                  eps_abs=1e-7, max_iter=100, soft_limits=True, slack_weight=1e8)
     np.testing.assert_allclose(a.trajectory.coefficients, b.trajectory.coefficients)
+    cached = SplineSmoother(params)  # the planner's way: later calls reuse the first one's matrices
+    for _ in range(2):
+        c = cached.smooth(TIMES, WAYPOINTS, P0, V0, A0)
+        np.testing.assert_allclose(c.trajectory.coefficients, a.trajectory.coefficients)
     with pytest.raises(InputError, match="continuity"):
         SmoothingParams(continuity=1)
     with pytest.raises(InputError, match="v_max_m_s"):
