@@ -973,7 +973,7 @@ class RecedingHorizonPlanner:
         s = _ramp_distances(ctx.times[1:] - ctx.times[0], speed0, cfg.catch_up_speed_m_s, ramp)
         waypoints = _along(poly, s)
         self._lap(ctx, "dag")
-        res = smooth_with_params(ctx.times, waypoints, p0, ctx.x0.v, ctx.x0.a, cfg.smoothing)
+        res = self._smoother.smooth(ctx.times, waypoints, p0, ctx.x0.v, ctx.x0.a)
         self._lap(ctx, "qp")
         if not res.ok or res.trajectory is None:
             return self._fallback(ctx, Infeasibility("qp", None, f"catch-up smoothing QP failed ({res.detail})"))
