@@ -16,6 +16,7 @@ from typing import Any
 # (command path, module, one-line help)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("run",), "darhp.service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
+    (("warmup",), "darhp.service.warmup", "compile or load every planner kernel into the numba cache (before flying)"),
     (("demo",), "darhp.sim.eval.demo", "simulated vehicle + world + service in one command, with a report"),
     (("evaluate",), "darhp.sim.eval.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),

@@ -180,6 +180,7 @@ class ServiceConfig:
     mission_duration_s: float = 0.0  # stop (stop_action) after this long in OFFBOARD; 0 = run until told
     gil_switch_interval_s: float = 0.001  # sys.setswitchinterval: how long the planner thread may hold the GIL
     planner_thread_nice: int = 10  # the planner thread's nice increment (Linux): the setpoint loop runs first
+    warm_up: bool = True  # compile/load every planner kernel before arming (service.warmup)
 
     def __post_init__(self) -> None:
         _positive(

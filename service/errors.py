@@ -21,3 +21,7 @@ class LinkLost(VehicleError, ConnectionError):
 
 class TransitionError(ServiceError, ValueError):
     """A flight-state transition that the state machine does not allow."""
+
+
+class WarmupError(ServiceError):
+    """The planner warm-up (``service.warmup``) failed: the service does not arm."""

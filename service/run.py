@@ -35,7 +35,7 @@ from ..planner.geometry import VehicleState
 from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
-from .errors import ServiceError, VehicleError, VehicleTimeout
+from .errors import ServiceError, VehicleError, VehicleTimeout, WarmupError
 from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
 from .planner_thread import PlannerThread
@@ -49,6 +49,7 @@ from .state_machine import (
     Transition,
 )
 from .vehicle_link import FlightMode, VehicleLink
+from .warmup import KernelEvent, KernelMonitor, WarmupReport, warm_up
 
 log = logging.getLogger(__name__)
 S = FlightState
@@ -113,6 +114,15 @@ class FlightService:
         self.stop_reason = "stop requested"
         self._status_force_ok = False
         self._transition_pending = False
+        # numba: every kernel is warmed before arming; compiles or cache loads while armed
+        # are counted (they would hold the GIL and pause the setpoint stream)
+        self.kernels = KernelMonitor()
+        self.kernels.on_event = self._on_kernel_event
+        self.warmup: WarmupReport | None = None
+        self._warmup_task: asyncio.Task[WarmupReport] | None = None
+        self.armed_since_mono_s: float | None = None  # from our arm command (or an airborne start) to the stop
+        self.kernel_events_armed = 0
+        self.kernel_lock_s_armed = 0.0
 
     # ------------------------------------------------------------------ requests
     def request_stop(self, why: str = "stop requested") -> None:
@@ -142,6 +152,7 @@ class FlightService:
         # allocates.
         gc.collect()
         gc.freeze()
+        self.kernels.install()
         if self._session is None:
             self._session = await asyncio.to_thread(open_session, cfg.comms)
         try:
@@ -151,6 +162,7 @@ class FlightService:
             with InputSubscriber(self._session, cfg.comms, self.store):
                 return await self._run_with_inputs()
         finally:
+            self.kernels.uninstall()
             if self._own_session:
                 with contextlib.suppress(Exception):
                     self._session.close()
@@ -185,6 +197,10 @@ class FlightService:
             prepare_map=prepare_map,
         )
         self.planner_thread.start()
+        if cfg.service.warm_up:
+            # in a worker while the vehicle connects: the kernels compile (or load from the
+            # numba cache) before anything is armed; _fly waits for it before arming
+            self._warmup_task = asyncio.create_task(asyncio.to_thread(warm_up, cfg.planner), name="warmup")
         code = EXIT_ERROR
         try:
             async with VehicleLink(cfg.vehicle) as link:
@@ -220,9 +236,39 @@ class FlightService:
 
     # ------------------------------------------------------------------ state helpers
     def _on_transition(self, tr: Transition) -> None:
+        if tr.dst is S.ARMING or (tr.dst is S.ENTERING_OFFBOARD and self.armed_since_mono_s is None):
+            self.armed_since_mono_s = tr.stamp_s
+        elif tr.dst in (S.STOPPED, S.FAILED):
+            self.armed_since_mono_s = None
         self.reason = tr.reason
         self._transition_pending = True
         self._status_now.set()
+
+    def _on_kernel_event(self, e: KernelEvent) -> None:
+        """numba took its compiler lock (a compile or a cache load; any thread)."""
+        if self.armed_since_mono_s is None or e.start_mono_s < self.armed_since_mono_s:
+            return
+        self.kernel_events_armed += 1
+        self.kernel_lock_s_armed += e.duration_s
+        n = self.kernel_events_armed
+        if n in (1, 10, 100) or n % 1000 == 0:
+            log.error("numba compiled or loaded a kernel while armed (%d so far, %.0f ms this time, in %s): "
+                      "a kernel the warm-up did not cover", n, 1e3 * e.duration_s, e.thread)
+
+    async def _await_warmup(self) -> None:
+        """Wait for the planner warm-up (never arm or take control before it is done)."""
+        task = self._warmup_task
+        if task is None:
+            return
+        if not task.done():
+            log.info("waiting for the planner warm-up (numba kernels compile on the first start after an "
+                     "install: run `darhp warmup` beforehand)")
+        await self._wait_for("warming up the planner", task.done, None)
+        try:
+            self.warmup = task.result()
+        except Exception as e:  # a planner bug on the synthetic scene: do not fly it
+            raise WarmupError(f"planner warm-up failed: {type(e).__name__}: {e}") from e
+        log.info("planner warm-up: %s", self.warmup.summary())
 
     def _go(self, dst: FlightState, reason: str) -> None:
         self.sm.transition(dst, reason)
@@ -294,6 +340,7 @@ class FlightService:
             background.append(tg.create_task(link.run_telemetry(), name="telemetry"))
             self._go(S.WAITING_HEALTH, "autopilot found; waiting for position and home")
             await self._wait_healthy(link)
+            await self._await_warmup()
             airborne = await self._airborne(link)
             if airborne:
                 mode = link.telemetry.flight_mode
@@ -319,6 +366,10 @@ class FlightService:
             if self.sm.state not in AIRBORNE_STATES:
                 self._go(S.FAILED, str(e))
                 return EXIT_VEHICLE
+        except WarmupError as e:
+            log.error("%s: not arming", e, exc_info=e)
+            self._go(S.FAILED, str(e))
+            return EXIT_ERROR
         await self._stop(link)
         return EXIT_OK
 
@@ -668,6 +719,15 @@ class FlightService:
                 out["inputs"] = self.store.counters()
         if self.first_setpoint_s is not None:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
+        w = self.warmup
+        out["kernels"] = {
+            "warm": w is not None,
+            "warmup_s": None if w is None else round(w.seconds, 3),
+            "compiled": None if w is None else w.compiled,
+            "loaded": None if w is None else w.loaded,
+            "events_while_armed": self.kernel_events_armed,
+            "lock_s_while_armed": round(self.kernel_lock_s_armed, 3),
+        }
         return out
 
     def _publish_status(self, force: bool = False) -> bool:
