@@ -143,8 +143,9 @@ def _pose_from_msg(msg: Any, quat_norm_tolerance: float, what: str) -> Pose:
     q = np.array([o.w, o.x, o.y, o.z], dtype=np.float64)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise NonFiniteValue(f"{what} has a NaN/inf position {p} or orientation {q}")
-    n = float(np.linalg.norm(q))
-    if abs(n - 1.0) > quat_norm_tolerance:
+    with np.errstate(over="ignore"):  # a huge quaternion is rejected below, not warned about
+        n = float(np.linalg.norm(q))
+    if not abs(n - 1.0) <= quat_norm_tolerance:
         raise QuaternionError(
             f"{what} orientation is not a unit quaternion (norm {n:.6f}, tolerance {quat_norm_tolerance})"
         )

@@ -21,6 +21,8 @@ Example
 
 from __future__ import annotations
 
+import math
+
 try:
     import tomllib
 except ImportError:  # Python 3.10
@@ -92,7 +94,7 @@ class ZenohConfig:
 
 @dataclass(frozen=True, slots=True)
 class LimitsConfig:
-    """Validation limits applied to every input."""
+    """Validation limits applied to every input (see comms/README.md, "Validation")."""
 
     max_cloud_points: int = 2_000_000
     max_payload_bytes: int = 64 * 1024 * 1024
@@ -101,8 +103,51 @@ class LimitsConfig:
     drop_nonfinite_points: bool = False  # False: a cloud with any NaN/inf point is rejected
     pose_history_length: int = 64
     pose_history_max_age_s: float = 5.0
-    out_of_order_reset_count: int = 20  # this many consecutive old poses = source restarted
+    # A pose history reset (the source restarted with older stamps) needs this many
+    # consecutive old poses, consistent among themselves (increasing stamps, plausible
+    # speed), spread over at least history_reset_min_s of receive time, with no fresh pose
+    # in between: a burst of stale poses is rejected, never a reset.
+    out_of_order_reset_count: int = 20
+    history_reset_min_s: float = 1.0
+    # Plausibility: |coordinate| bound before the service knows its region, the region's
+    # reach beyond the geofence / the map (set by the service) and the actor's top speed
+    # between consecutive poses.
+    max_position_abs_m: float = 100_000.0
+    pose_reach_m: float = 100.0
+    max_pose_speed_m_s: float = 20.0
     reject_log_interval_s: float = 5.0
+    # Receive path: poses queue (oldest dropped beyond this), each cloud key keeps only its
+    # latest undecoded payload and is decoded at most once per cloud_min_interval_s.
+    pose_queue_length: int = 256
+    cloud_min_interval_s: float = 1.0
+    # A different cloud with an older stamp than the stored one replaces it after this many
+    # receipts while the stored cloud is not re-published (the real source is back).
+    cloud_reclaim_count: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("max_cloud_points", "max_payload_bytes", "out_of_order_reset_count",
+                     "pose_queue_length", "cloud_reclaim_count"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(f"comms.limits.{name} must be an integer >= 1, got {v!r}")
+        if self.pose_history_length < 2:
+            raise ConfigError(
+                f"comms.limits.pose_history_length must be >= 2, got {self.pose_history_length}"
+            )
+        for name in ("quat_norm_tolerance", "pose_history_max_age_s", "max_position_abs_m",
+                     "pose_reach_m", "max_pose_speed_m_s", "reject_log_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"comms.limits.{name} must be a positive number, got {v!r}")
+        for name in ("history_reset_min_s", "cloud_min_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"comms.limits.{name} must be a number >= 0, got {v!r}")
+        if not self.future_stamp_tolerance_s >= 0:  # inf disables the check
+            raise ConfigError(
+                "comms.limits.future_stamp_tolerance_s must be >= 0 (inf disables it), "
+                f"got {self.future_stamp_tolerance_s!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,10 +187,6 @@ class CommsConfig:
         if self.zenoh.mode not in ("peer", "client", "router"):
             raise ConfigError(
                 f"comms.zenoh.mode must be peer, client or router, got {self.zenoh.mode!r}"
-            )
-        if self.limits.max_cloud_points <= 0 or self.limits.pose_history_length < 2:
-            raise ConfigError(
-                "comms.limits: max_cloud_points must be > 0, pose_history_length >= 2"
             )
 
     def key(self, name: str) -> str:

@@ -1,8 +1,17 @@
-"""Inputs over zenoh: the latest-value store, its subscriber, and a publisher for them.
+"""Inputs over zenoh: the latest-value store, its receive path, and a publisher for them.
 
-Data flow: zenoh thread -> ``InputSubscriber`` callback -> ``InputStore.offer_*`` (decode,
-validate, store under a lock; never raises, never blocks on anything but the store's lock)
--> the service reads ``pose_history()``, ``map_cloud()``, ``actor_cloud()``.
+Data flow: zenoh thread -> ``InputSubscriber`` callback, which only hands the payload to an
+``InputReceiver`` -> two worker threads (one for poses, one for clouds) -> ``InputStore.offer_*``
+(decode, validate, store under a lock; never raises) -> the service reads
+``pose_history()``, ``map_cloud()``, ``actor_cloud()``.
+
+Poses never wait behind clouds: they have their own queue and thread, and zenoh's thread is
+never held by a decode. Each cloud key keeps only its latest undecoded payload (an older one
+still waiting is *superseded*) and is decoded at most once per
+``limits.cloud_min_interval_s``, so memory and CPU stay bounded whatever a publisher sends. A
+cloud re-published unchanged (same bytes after the stamp) is recognised by its digest before
+decoding. Actor clouds are reduced to the planner's actor voxel before storage (the planner
+would reduce them identically, ``planner.render.prepare_actor``).
 
 Late joiners: ``InputPublisher`` answers queries on the cloud keys with the latest cloud it
 published, and ``InputSubscriber`` queries those keys once on entry, so a service started
@@ -11,19 +20,23 @@ after the world still gets the map without waiting for the next periodic re-publ
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 import zenoh
 
 from ..planner.cloud import RgbCloud
 from ..planner.errors import InputError
 from ..planner.geometry import StampedPose
+from ..util.ratelog import RateLimitedLog
 from . import codec
 from .config import CommsConfig
 from .errors import DecodeError, StampError
@@ -35,16 +48,56 @@ Clock = Callable[[], float]
 
 POSE, ACTOR_CLOUD, MAP_CLOUD = "target_pose", "target_cloud", "map_cloud"
 INPUT_KINDS = (POSE, ACTOR_CLOUD, MAP_CLOUD)
+CLOUD_KINDS = (ACTOR_CLOUD, MAP_CLOUD)
+# A PointCloud2's stamp sits at bytes 4..12 (after the 4-byte encapsulation header): the
+# digest of what follows identifies the cloud's content (frame, layout, points).
+_STAMP_END = 12
+
+
+def content_digest(payload: bytes | memoryview) -> bytes:
+    """Digest of a header-first CDR payload without its stamp (what makes two clouds the same)."""
+    return hashlib.blake2b(memoryview(payload)[_STAMP_END:], digest_size=16).digest()
+
+
+def _array_digest(cloud: RgbCloud) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(cloud.xyz.tobytes())
+    h.update(cloud.rgb.tobytes())
+    return h.digest()
+
+
+class StoredCloud(NamedTuple):
+    """A stored cloud: ``version`` (increases with every accepted cloud), header stamp,
+    the cloud, its content digest, the points received (before any reduction), and how it
+    came in (``"first"``, ``"newer"``: a newer stamp, ``"reclaimed"``: an older cloud that
+    kept arriving while the stored one was not re-published)."""
+
+    version: int
+    stamp_s: float
+    cloud: RgbCloud
+    digest: bytes
+    received_points: int
+    taken: str
 
 
 @dataclass
 class _KeyStats:
+    received: int = 0  # every payload handed over (offered, superseded or dropped)
     accepted: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     unchanged: int = 0
+    superseded: int = 0  # a cloud replaced by a newer payload before it was decoded
+    dropped: int = 0  # a pose dropped because the pose queue was full
+    resets: int = 0  # pose history resets (a restarted source) / cloud reclaims
     last_received_s: float | None = None
-    last_logged_s: dict[str, float] = field(default_factory=dict)
-    suppressed: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class _PoseRun:
+    """Consecutive poses that did not fit the history but fit each other."""
+
+    poses: list[StampedPose] = field(default_factory=list)
+    first_received_s: float = 0.0
 
 
 class InputStore:
@@ -60,6 +113,14 @@ class InputStore:
         The clock of the message stamps (ROS stamps are UNIX time); a stamp later than
         ``stamp_clock() + limits.future_stamp_tolerance_s`` is rejected. Use the sim clock in
         simulation; ``future_stamp_tolerance_s = inf`` disables the check.
+    actor_voxel_m : float
+        Actor clouds are voxel-downsampled to this before storage (0 keeps them); give the
+        planner's ``render.actor_voxel_m``, the reduction it would apply itself.
+
+    Pose plausibility: every coordinate within ``limits.max_position_abs_m``; once regions
+    are known (``set_pose_regions`` from the service's geofence, plus the stored map's
+    bounding box) inside one of them grown by ``limits.pose_reach_m``; and no faster than
+    ``limits.max_pose_speed_m_s`` from the newest accepted pose.
     """
 
     def __init__(
@@ -68,21 +129,24 @@ class InputStore:
         *,
         clock: Clock = time.monotonic,
         stamp_clock: Clock = time.time,
+        actor_voxel_m: float = 0.0,
     ) -> None:
         self._cfg = cfg or CommsConfig()
         self._clock = clock
         self._stamp_clock = stamp_clock
+        self._actor_voxel_m = float(actor_voxel_m)
         self._lock = threading.Condition(threading.Lock())
         lim = self._cfg.limits
         self._history: deque[StampedPose] = deque(maxlen=lim.pose_history_length)
-        self._old_in_a_row = 0
-        self._clouds: dict[str, tuple[int, float, RgbCloud] | None] = {
-            ACTOR_CLOUD: None,
-            MAP_CLOUD: None,
-        }
+        self._run = _PoseRun()
+        self._clouds: dict[str, StoredCloud | None] = {k: None for k in CLOUD_KINDS}
+        self._reclaim: dict[str, dict[bytes, int]] = {k: {} for k in CLOUD_KINDS}
+        self._regions: list[tuple[np.ndarray, np.ndarray]] = []
+        self._map_region: tuple[np.ndarray, np.ndarray] | None = None
         self._version = 0
         self._stats = {k: _KeyStats() for k in INPUT_KINDS}
         self._keys = {k: self._cfg.key(k) for k in INPUT_KINDS}
+        self._rlog = RateLimitedLog(log, lim.reject_log_interval_s, clock=clock)
 
     # ------------------------------------------------------------------ readers
 
@@ -103,16 +167,19 @@ class InputStore:
     def map_cloud(self) -> tuple[int, RgbCloud] | None:
         """(version, cloud) of the latest accepted map P_b (ENU map frame), or None.
         The version increases with every accepted cloud (map or actor)."""
-        return self._cloud(MAP_CLOUD)
+        e = self.cloud_entry(MAP_CLOUD)
+        return None if e is None else (e.version, e.cloud)
 
     def actor_cloud(self) -> tuple[int, RgbCloud] | None:
         """(version, cloud) of the latest accepted actor cloud P_a (actor body frame)."""
-        return self._cloud(ACTOR_CLOUD)
+        e = self.cloud_entry(ACTOR_CLOUD)
+        return None if e is None else (e.version, e.cloud)
 
-    def _cloud(self, kind: str) -> tuple[int, RgbCloud] | None:
+    def cloud_entry(self, kind: str) -> StoredCloud | None:
+        """The stored cloud of ``kind`` (``MAP_CLOUD`` or ``ACTOR_CLOUD``) with its stamp,
+        digest and how it was taken, or None."""
         with self._lock:
-            entry = self._clouds[kind]
-            return None if entry is None else (entry[0], entry[2])
+            return self._clouds[kind]
 
     @property
     def last_pose_received_s(self) -> float | None:
@@ -126,15 +193,22 @@ class InputStore:
             return self._stats[kind].last_received_s
 
     def counters(self) -> dict[str, dict[str, Any]]:
-        """Per key: accepted, rejected (per reason), rejected_total, unchanged (a cloud
-        re-published with the same stamp) and last_received_s."""
+        """Per key: received (every payload handed over), accepted, rejected (per reason),
+        rejected_total, unchanged (a cloud re-published with the same content), superseded
+        (a cloud replaced by a newer one before decoding), dropped (pose queue full),
+        resets (pose history resets, cloud reclaims) and last_received_s. Every received
+        payload ends in exactly one of accepted, rejected, unchanged, superseded, dropped."""
         with self._lock:
             return {
                 self._keys[k]: {
+                    "received": s.received,
                     "accepted": s.accepted,
                     "rejected": dict(s.rejected),
                     "rejected_total": sum(s.rejected.values()),
                     "unchanged": s.unchanged,
+                    "superseded": s.superseded,
+                    "dropped": s.dropped,
+                    "resets": s.resets,
                     "last_received_s": s.last_received_s,
                 }
                 for k, s in self._stats.items()
@@ -153,10 +227,56 @@ class InputStore:
             with self._lock:
                 self._lock.wait(min(remaining, 0.1))
 
+    # ------------------------------------------------------------------ plausibility
+
+    def set_pose_regions(self, boxes: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Where the actor can plausibly be: axis-aligned ENU boxes (lo (3,), hi (3,)), e.g.
+        the geofence's; each is grown by ``limits.pose_reach_m``. The stored map's bounding
+        box is added by the store itself. Replaces earlier boxes."""
+        reach = self._cfg.limits.pose_reach_m
+        grown = []
+        for lo, hi in boxes:
+            lo_a = np.asarray(lo, dtype=np.float64).reshape(3) - reach
+            hi_a = np.asarray(hi, dtype=np.float64).reshape(3) + reach
+            if not (np.all(np.isfinite(lo_a)) and np.all(np.isfinite(hi_a)) and np.all(lo_a <= hi_a)):
+                raise ValueError(f"pose region ({lo}, {hi}) is not a finite box")
+            grown.append((lo_a, hi_a))
+        with self._lock:
+            self._regions = grown
+
+    def _implausible_locked(self, pose: StampedPose) -> StampError | None:
+        lim = self._cfg.limits
+        p = np.asarray(pose.pose.p_enu_m, dtype=np.float64)
+        if float(np.max(np.abs(p))) > lim.max_position_abs_m:
+            return StampError(
+                f"pose position {np.round(p, 3).tolist()} is beyond max_position_abs_m "
+                f"{lim.max_position_abs_m:g} m", "implausible_position")
+        boxes = list(self._regions)
+        if self._map_region is not None:
+            boxes.append(self._map_region)
+        if boxes and not any(bool(np.all(p >= lo) and np.all(p <= hi)) for lo, hi in boxes):
+            return StampError(
+                f"pose position {np.round(p, 3).tolist()} is more than pose_reach_m "
+                f"{lim.pose_reach_m:g} m outside the geofence and the map", "implausible_position")
+        return None
+
+    def _too_fast(self, a: StampedPose, b: StampedPose) -> float | None:
+        """The speed from ``a`` to the later ``b`` if it exceeds the limit, else None."""
+        dt = b.stamp_s - a.stamp_s
+        d = float(np.linalg.norm(np.asarray(b.pose.p_enu_m) - np.asarray(a.pose.p_enu_m)))
+        if dt <= 0:
+            return math.inf if d > 0 else None
+        v = d / dt
+        return v if v > self._cfg.limits.max_pose_speed_m_s else None
+
     # ------------------------------------------------------------------ writers
 
     def offer_pose(self, payload: bytes | memoryview) -> bool:
         """Decode, validate and store a PoseStamped payload. Never raises; False if rejected."""
+        self._note_received(POSE)
+        return self._offer_pose(payload)
+
+    def _offer_pose(self, payload: bytes | memoryview) -> bool:
         lim, frames = self._cfg.limits, self._cfg.frames
         try:
             pose = codec.decode_pose(
@@ -170,10 +290,14 @@ class InputStore:
         except InputError as exc:  # a planner type refused the values
             self._reject(POSE, DecodeError(str(exc)))
             return False
-        return self.put_pose(pose)
+        return self._put_pose(pose)
 
     def put_pose(self, pose: StampedPose) -> bool:
-        """Store an already-decoded pose after the stamp checks. Never raises."""
+        """Store an already-decoded pose after the stamp and plausibility checks. Never raises."""
+        self._note_received(POSE)
+        return self._put_pose(pose)
+
+    def _put_pose(self, pose: StampedPose) -> bool:
         lim = self._cfg.limits
         future = pose.stamp_s - self._stamp_clock()
         if future > lim.future_stamp_tolerance_s:
@@ -182,50 +306,101 @@ class InputStore:
             )
             return False
         with self._lock:
-            if self._history and pose.stamp_s <= self._history[-1].stamp_s:
-                self._old_in_a_row += 1
-                if self._old_in_a_row < lim.out_of_order_reset_count:
-                    latest = self._history[-1].stamp_s
+            bad = self._implausible_locked(pose)
+            if bad is not None:
+                self._reject_locked(POSE, bad)
+                return False
+            if self._history:
+                latest = self._history[-1]
+                err: StampError | None = None
+                if pose.stamp_s <= latest.stamp_s:
                     err = StampError(
-                        f"pose stamp {pose.stamp_s:.6f} is not newer than the latest {latest:.6f}",
-                        "stamp_order",
-                    )
+                        f"pose stamp {pose.stamp_s:.6f} is not newer than the latest "
+                        f"{latest.stamp_s:.6f}", "stamp_order")
+                else:
+                    v = self._too_fast(latest, pose)
+                    if v is not None:
+                        err = StampError(
+                            f"pose moved at {v:.1f} m/s from the latest one (max_pose_speed_m_s "
+                            f"{lim.max_pose_speed_m_s:g})", "implausible_speed")
+                if err is not None:
                     self._reject_locked(POSE, err)
+                    if self._extend_run_locked(pose):
+                        return True
                     return False
-                log.warning(
-                    "%s: %d consecutive poses older than the latest; assuming the source restarted and "
-                    "clearing the pose history",
-                    self._keys[POSE],
-                    self._old_in_a_row,
-                )
-                self._history.clear()
-            self._old_in_a_row = 0
+            self._run = _PoseRun()
             self._history.append(pose)
             self._accept_locked(POSE)
         return True
 
+    def _extend_run_locked(self, pose: StampedPose) -> bool:
+        """Track poses that do not fit the history but fit each other (a restarted or
+        relocated source). True if this pose completed such a run: the history was reset
+        to the run (the pose is then counted as accepted, the earlier ones stay rejected)."""
+        lim = self._cfg.limits
+        run, now = self._run, self._clock()
+        if run.poses and (pose.stamp_s <= run.poses[-1].stamp_s
+                          or self._too_fast(run.poses[-1], pose) is not None):
+            run = self._run = _PoseRun()
+        if not run.poses:
+            run.first_received_s = now
+        run.poses.append(pose)
+        if len(run.poses) > lim.out_of_order_reset_count:
+            del run.poses[0]
+        if len(run.poses) < lim.out_of_order_reset_count or now - run.first_received_s < lim.history_reset_min_s:
+            return False
+        st = self._stats[POSE]
+        # undo this pose's rejection: it is the one that completes the reset
+        reason = next(reversed(st.rejected))
+        st.rejected[reason] -= 1
+        if st.rejected[reason] == 0:
+            del st.rejected[reason]
+        st.resets += 1
+        self._rlog.warning(
+            f"{POSE}:reset",
+            "%s: %d consistent poses over %.1f s did not fit the history (older stamps or a "
+            "jump); assuming the source restarted and resetting the pose history",
+            self._keys[POSE], len(run.poses), now - run.first_received_s)
+        self._history.clear()
+        self._history.extend(run.poses)
+        self._run = _PoseRun()
+        self._accept_locked(POSE)
+        return True
+
     def offer_actor_cloud(self, payload: bytes | memoryview) -> bool:
         """Decode, validate and store an actor-cloud PointCloud2 (actor body frame)."""
-        return self._offer_cloud(ACTOR_CLOUD, payload, self._cfg.frames.actor_frame_id)
+        return self.offer(ACTOR_CLOUD, payload)
 
     def offer_map_cloud(self, payload: bytes | memoryview) -> bool:
         """Decode, validate and store a map PointCloud2 (map frame); replaces the map atomically."""
-        return self._offer_cloud(MAP_CLOUD, payload, self._cfg.frames.map_frame_id)
+        return self.offer(MAP_CLOUD, payload)
 
     def offer(self, kind: str, payload: bytes | memoryview) -> bool:
         """Dispatch on ``kind`` (one of INPUT_KINDS)."""
         if kind == POSE:
             return self.offer_pose(payload)
-        return self._offer_cloud(
-            kind,
-            payload,
-            self._cfg.frames.actor_frame_id
-            if kind == ACTOR_CLOUD
-            else self._cfg.frames.map_frame_id,
-        )
+        self._note_received(kind)
+        return self.offer_received(kind, payload)
+
+    def offer_received(self, kind: str, payload: bytes | memoryview) -> bool:
+        """``offer`` for a payload already counted as received (``note_received``)."""
+        if kind == POSE:
+            return self._offer_pose(payload)
+        frame = self._cfg.frames.actor_frame_id if kind == ACTOR_CLOUD else self._cfg.frames.map_frame_id
+        try:
+            return self._offer_cloud(kind, payload, frame)
+        except Exception as exc:  # every received payload ends counted, even on a bug
+            self._reject(kind, DecodeError(f"internal error: {type(exc).__name__}: {exc}", "internal"))
+            raise
 
     def _offer_cloud(self, kind: str, payload: bytes | memoryview, frame: str) -> bool:
         lim = self._cfg.limits
+        digest = content_digest(payload) if len(payload) > _STAMP_END else b""
+        with self._lock:
+            entry = self._clouds[kind]
+            if entry is not None and digest == entry.digest:
+                self._unchanged_locked(kind)
+                return True
         try:
             decoded = codec.decode_cloud(
                 payload,
@@ -240,47 +415,125 @@ class InputStore:
         except InputError as exc:  # a planner type refused the values
             self._reject(kind, DecodeError(str(exc)))
             return False
-        return self.put_cloud(kind, decoded.cloud, decoded.stamp_s)
+        return self._put_cloud(kind, decoded.cloud, decoded.stamp_s, digest)
 
-    def put_cloud(self, kind: str, cloud: RgbCloud, stamp_s: float) -> bool:
+    def put_cloud(self, kind: str, cloud: RgbCloud, stamp_s: float, digest: bytes | None = None) -> bool:
         """Store a decoded cloud of ``kind`` after the stamp checks. Never raises.
 
-        A cloud with the same stamp as the stored one is a re-publication: counted as
-        ``unchanged`` and not stored again (the version does not move)."""
+        Which cloud is kept (the rule for maps and actor clouds alike):
+
+        - the same content (digest) as the stored cloud is a re-publication: counted as
+          ``unchanged``, the version does not move;
+        - a different cloud with a newer stamp replaces the stored one (``taken = "newer"``);
+        - a different cloud with an older or equal stamp is rejected (``stamp_order``), but
+          once the same cloud has arrived ``limits.cloud_reclaim_count`` times while the
+          stored one was not re-published, it replaces it (``"reclaimed"``): a source that
+          keeps re-publishing its map gets it back after someone else's newer cloud.
+        """
+        self._note_received(kind)
+        return self._put_cloud(kind, cloud, stamp_s, digest)
+
+    def _put_cloud(self, kind: str, cloud: RgbCloud, stamp_s: float, digest: bytes | None) -> bool:
+        lim = self._cfg.limits
         future = stamp_s - self._stamp_clock()
-        if future > self._cfg.limits.future_stamp_tolerance_s:
+        if future > lim.future_stamp_tolerance_s:
             self._reject(
                 kind, StampError(f"cloud stamp is {future:.3f} s in the future", "stamp_future")
             )
             return False
+        if digest is None or not digest:
+            digest = _array_digest(cloud)
         with self._lock:
             entry = self._clouds[kind]
-            if entry is not None and stamp_s <= entry[1]:
-                if stamp_s == entry[1]:
-                    self._stats[kind].unchanged += 1
-                    self._stats[kind].last_received_s = self._clock()
+            taken = "first"
+            if entry is not None:
+                if digest == entry.digest:
+                    self._unchanged_locked(kind)
                     return True
-                err = StampError(
-                    f"cloud stamp {stamp_s:.6f} is older than the stored {entry[1]:.6f}",
-                    "stamp_order",
-                )
-                self._reject_locked(kind, err)
+                taken = "newer"
+                if stamp_s <= entry.stamp_s:
+                    seen = self._reclaim[kind]
+                    seen[digest] = seen.get(digest, 0) + 1
+                    if len(seen) > 8:  # bounded: forget the oldest candidate
+                        del seen[next(iter(seen))]
+                    if seen[digest] < lim.cloud_reclaim_count:
+                        err = StampError(
+                            f"cloud stamp {stamp_s:.6f} is older than the stored {entry.stamp_s:.6f} "
+                            f"(receipt {seen[digest]} of {lim.cloud_reclaim_count} to take it back)",
+                            "stamp_order")
+                        self._reject_locked(kind, err)
+                        return False
+                    taken = "reclaimed"
+                    self._stats[kind].resets += 1
+        # reduce and measure outside the lock (seconds for millions of points)
+        received_points = len(cloud)
+        if kind == ACTOR_CLOUD and self._actor_voxel_m > 0:
+            from ..planner.render import voxel_downsample
+
+            try:
+                cloud = voxel_downsample(cloud, self._actor_voxel_m)
+            except InputError as exc:
+                self._reject(kind, DecodeError(f"actor cloud cannot be reduced: {exc}", "cloud_size"))
                 return False
+        region = None
+        if kind == MAP_CLOUD:
+            lo, hi = cloud.xyz.min(axis=0).astype(np.float64), cloud.xyz.max(axis=0).astype(np.float64)
+            reach = lim.pose_reach_m
+            region = (lo - reach, hi + reach)
+        with self._lock:
             self._version += 1
-            self._clouds[kind] = (self._version, stamp_s, cloud)
+            self._clouds[kind] = StoredCloud(self._version, stamp_s, cloud, digest, received_points, taken)
+            self._reclaim[kind].clear()
+            if region is not None:
+                self._map_region = region
             self._accept_locked(kind)
+        if taken == "reclaimed":
+            self._rlog.warning(
+                f"{kind}:reclaimed",
+                "%s: a cloud older than the stored one (stamp %.3f) arrived %d times while the "
+                "stored one was not re-published: taking it back", self._keys[kind], stamp_s,
+                lim.cloud_reclaim_count)
         return True
 
     def reset_stamps(self) -> None:
         """Forget the pose history and the cloud stamps (e.g. when a replay loops)."""
         with self._lock:
             self._history.clear()
-            self._old_in_a_row = 0
+            self._run = _PoseRun()
             for kind, entry in self._clouds.items():
                 if entry is not None:
-                    self._clouds[kind] = (entry[0], float("-inf"), entry[2])
+                    self._clouds[kind] = entry._replace(stamp_s=float("-inf"))
 
     # ------------------------------------------------------------------ bookkeeping
+
+    def _note_received(self, kind: str) -> None:
+        with self._lock:
+            self._stats[kind].received += 1
+
+    def note_received(self, kind: str) -> None:
+        """Count a payload handed over to a receive path (it ends offered or dropped)."""
+        self._note_received(kind)
+
+    def note_dropped(self, kind: str, *, superseded: bool) -> None:
+        """Count a received payload the receive path dropped before offering it (a cloud
+        superseded by a newer one, or a pose beyond the queue)."""
+        with self._lock:
+            st = self._stats[kind]
+            if superseded:
+                st.superseded += 1
+            else:
+                st.dropped += 1
+            self._lock.notify_all()
+        if not superseded:
+            self._rlog.warning(f"{kind}:dropped", "%s: receive queue full, dropping the oldest input",
+                               self._keys[kind])
+
+    def _unchanged_locked(self, kind: str) -> None:
+        st = self._stats[kind]
+        st.unchanged += 1
+        st.last_received_s = self._clock()
+        self._reclaim[kind].clear()  # the stored cloud's source is alive
+        self._lock.notify_all()
 
     def _accept_locked(self, kind: str) -> None:
         st = self._stats[kind]
@@ -296,24 +549,130 @@ class InputStore:
         st = self._stats[kind]
         reason = exc.reason
         st.rejected[reason] = st.rejected.get(reason, 0) + 1
-        now = self._clock()
-        last = st.last_logged_s.get(reason)
-        if last is None or now - last >= self._cfg.limits.reject_log_interval_s:
-            extra = st.suppressed.pop(reason, 0)
-            more = f" ({extra} more since the last report)" if extra else ""
-            log.warning("rejected %s input [%s]: %s%s", self._keys[kind], reason, exc, more)
-            st.last_logged_s[reason] = now
-        else:
-            st.suppressed[reason] = st.suppressed.get(reason, 0) + 1
+        self._rlog.warning(f"{kind}:{reason}", "rejected %s input [%s]: %s", self._keys[kind], reason, exc)
         self._lock.notify_all()
+
+
+class InputReceiver:
+    """The receive path between zenoh's threads and an ``InputStore``.
+
+    ``submit(kind, payload)`` is all a zenoh callback does: poses go to a bounded FIFO
+    (``limits.pose_queue_length``; beyond it the oldest is dropped and counted), each cloud
+    key to a one-payload slot (a payload still waiting is superseded and counted). Two
+    daemon threads decode and store: one for poses, one for clouds, so a cloud being decoded
+    never delays a pose. Each cloud key is decoded at most once per
+    ``limits.cloud_min_interval_s``. Payloads may be ``bytes`` or ``zenoh.ZBytes`` (copied
+    to bytes in the worker, not in zenoh's thread).
+    """
+
+    def __init__(self, store: InputStore, cfg: CommsConfig) -> None:
+        self._store = store
+        lim = cfg.limits
+        self._interval_s = lim.cloud_min_interval_s
+        self._max_poses = lim.pose_queue_length
+        self._cond = threading.Condition(threading.Lock())
+        self._poses: deque[Any] = deque()
+        self._clouds: dict[str, Any] = {}
+        self._next_s: dict[str, float] = {k: 0.0 for k in CLOUD_KINDS}
+        self._busy = 0
+        self._closed = False
+        self._rlog = RateLimitedLog(log, lim.reject_log_interval_s)
+        self._threads = [
+            threading.Thread(target=self._pose_loop, name="inputs-pose", daemon=True),
+            threading.Thread(target=self._cloud_loop, name="inputs-cloud", daemon=True),
+        ]
+
+    def start(self) -> InputReceiver:
+        for t in self._threads:
+            t.start()
+        return self
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        for t in self._threads:
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(timeout_s)
+
+    def submit(self, kind: str, payload: Any) -> None:
+        """Hand a payload over (from any thread; never blocks on a decode)."""
+        self._store.note_received(kind)
+        dropped = False
+        with self._cond:
+            if kind == POSE:
+                if len(self._poses) >= self._max_poses:
+                    self._poses.popleft()
+                    dropped = True
+                self._poses.append(payload)
+            else:
+                dropped = self._clouds.get(kind) is not None
+                self._clouds[kind] = payload
+            self._cond.notify_all()
+        if dropped:
+            self._store.note_dropped(kind, superseded=kind != POSE)
+
+    def idle(self) -> bool:
+        """Nothing waiting and nothing being decoded (rate-limited clouds count as waiting)."""
+        with self._cond:
+            return not self._poses and not self._clouds and self._busy == 0
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait until ``idle()``; False on timeout. For tests and tools."""
+        deadline = time.monotonic() + timeout_s
+        while not self.idle():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def _offer(self, kind: str, payload: Any) -> None:
+        try:
+            data = payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload
+            self._store.offer_received(kind, data)
+        except Exception:  # noqa: BLE001 - logged (rate-limited); the worker must survive any payload
+            self._rlog.exception(f"{kind}:unexpected", "unexpected error handling %s", kind)
+        finally:
+            with self._cond:
+                self._busy -= 1
+                self._cond.notify_all()
+
+    def _pose_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._poses and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                payload = self._poses.popleft()
+                self._busy += 1
+            self._offer(POSE, payload)
+
+    def _cloud_loop(self) -> None:
+        while True:
+            with self._cond:
+                while True:
+                    if self._closed:
+                        return
+                    now = time.monotonic()
+                    ready = [k for k in self._clouds if self._next_s[k] <= now]
+                    if ready:
+                        kind = min(ready, key=lambda k: self._next_s[k])
+                        payload = self._clouds.pop(kind)
+                        self._busy += 1
+                        self._next_s[kind] = now + self._interval_s
+                        break
+                    wait = min((self._next_s[k] - now for k in self._clouds), default=None)
+                    self._cond.wait(wait)
+            self._offer(kind, payload)
 
 
 class InputSubscriber(Closing):
     """Context manager subscribing the three input keys into an ``InputStore``.
 
-    Callbacks run on zenoh's threads and only decode + store; any unexpected exception is
-    logged there, never propagated. On entry it also queries the cloud keys once so a late
-    joiner gets the latest map and actor cloud from a publisher's queryable.
+    Callbacks run on zenoh's threads and only hand the payload to an ``InputReceiver``
+    (``receiver``); its threads decode and store. On entry it also queries the cloud keys
+    once so a late joiner gets the latest map and actor cloud from a publisher's queryable.
     """
 
     def __init__(
@@ -329,43 +688,47 @@ class InputSubscriber(Closing):
         self._store = store
         self._query_latest = query_latest
         self._subs: list[Any] = []
+        self.receiver = InputReceiver(store, cfg)
+        self._rlog = RateLimitedLog(log, cfg.limits.reject_log_interval_s)
 
     def __enter__(self) -> InputSubscriber:
+        self.receiver.start()
         for kind in INPUT_KINDS:
             self._subs.append(
                 self._session.declare_subscriber(self._cfg.key(kind), self._make_callback(kind))
             )
         if self._query_latest:
-            for kind in (MAP_CLOUD, ACTOR_CLOUD):
+            for kind in CLOUD_KINDS:
                 self._session.get(self._cfg.key(kind), self._make_reply_callback(kind), timeout=5.0)
         return self
 
     def close(self) -> None:
         undeclare_all(self._subs)
         self._subs.clear()
+        self.receiver.close()
 
     def _make_callback(self, kind: str) -> Callable[[zenoh.Sample], None]:
-        store = self._store
+        receiver = self.receiver
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 if sample.kind == zenoh.SampleKind.PUT:
-                    store.offer(kind, sample.payload.to_bytes())
-            except Exception:  # never raise into zenoh's thread
-                log.exception("unexpected error handling %s", kind)
+                    receiver.submit(kind, sample.payload)
+            except Exception:  # noqa: BLE001 - logged (rate-limited); never raise into zenoh's thread
+                self._rlog.exception(f"{kind}:callback", "unexpected error handling %s", kind)
 
         return on_sample
 
     def _make_reply_callback(self, kind: str) -> Callable[[zenoh.Reply], None]:
-        store = self._store
+        receiver = self.receiver
 
         def on_reply(reply: zenoh.Reply) -> None:
             try:
                 sample = reply.ok
                 if sample is not None:
-                    store.offer(kind, sample.payload.to_bytes())
-            except Exception:  # never raise into zenoh's thread
-                log.exception("unexpected error handling a %s reply", kind)
+                    receiver.submit(kind, sample.payload)
+            except Exception:  # noqa: BLE001 - logged (rate-limited); never raise into zenoh's thread
+                self._rlog.exception(f"{kind}:reply", "unexpected error handling a %s reply", kind)
 
         return on_reply
 

@@ -124,7 +124,7 @@ def test_200k_point_cloud_and_poses_cross_a_real_session_intact(pair_cfgs):
             np.testing.assert_array_equal(got.rgb, cloud.rgb)
             poses = [
                 StampedPose(
-                    stamp + 0.01 * i, Pose.from_xyz_yaw(np.array([i, 2.0 * i, 1.0]), 0.1 * i)
+                    stamp + 0.01 * i, Pose.from_xyz_yaw(np.array([0.05 * i, 0.1 * i, 1.0]), 0.1 * i)
                 )
                 for i in range(1, 400)
             ]
@@ -198,14 +198,20 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(pair_cfgs):
                 sa.put("t/target/pose", codec.encode_pose(sp, "map"))
 
             assert wait_for(lambda: store.latest_pose() is not None, action=probe)
+            def settled(s: InputStore, key: str, n: int) -> bool:
+                c = s.counters()[key]
+                return c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] >= n
+
             for key, payloads in bad.items():
-                for p in payloads:
+                base = store.counters()[key]["received"]
+                for i, p in enumerate(payloads, start=1):  # one at a time: none superseded
                     sa.put(key, p)
+                    assert store.wait_until(lambda s, k=key, n=base + i: settled(s, k, n), TIMEOUT_S)
             total = sum(sum(v.values()) for v in expected.values())
             assert store.wait_until(
                 lambda s: sum(c["rejected_total"] for c in s.counters().values()) >= total,
                 TIMEOUT_S,
-            )
+            ), store.counters()
             counters = store.counters()
             for key, reasons in expected.items():
                 assert counters[key]["rejected"] == reasons, key
