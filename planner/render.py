@@ -73,6 +73,10 @@ class RenderParams:
     max_point_spacing_m : map spacing estimates are capped at this (also the search cell).
     actor_voxel_m : the actor cloud is voxel-downsampled to this before scoring (0: keep).
     actor_max_spacing_m : cap (and search cell) for the actor's spacing estimate.
+    max_map_points : most points of LOD level 0. A denser map is voxel-downsampled coarser
+        than ``base_voxel_m`` (every level's voxel grows by the same factor) until level 0
+        fits, so ``prepare_background``'s cost (linear in level 0's size, mostly the splat
+        radii) stays bounded whatever map arrives.
     """
 
     width_px: int = 64
@@ -92,6 +96,7 @@ class RenderParams:
     max_point_spacing_m: float = 0.6
     actor_voxel_m: float = 0.04
     actor_max_spacing_m: float = 0.15
+    max_map_points: int = 1_000_000
 
     def __post_init__(self) -> None:
         positive = {
@@ -108,6 +113,7 @@ class RenderParams:
             "knn_k": self.knn_k,
             "max_point_spacing_m": self.max_point_spacing_m,
             "actor_max_spacing_m": self.actor_max_spacing_m,
+            "max_map_points": self.max_map_points,
         }
         for name, value in positive.items():
             if not (value > 0 and math.isfinite(value)):
@@ -257,11 +263,17 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
     """
     if not isinstance(cloud, RgbCloud):
         raise InputError(f"background must be an RgbCloud, got {type(cloud).__name__}")
-    levels: list[RgbCloud] = []
-    voxels: list[float] = []
-    cur = cloud
-    for lv in range(params.n_lod_levels):
-        voxel = params.base_voxel_m * 2.0**lv
+    base = params.base_voxel_m
+    cur = voxel_downsample(cloud, base)
+    while len(cur) > params.max_map_points:
+        # a sampled surface keeps ~1/voxel^2 points: grow the voxel by the square root of the
+        # excess (and a little more), from the level-0 cloud (a few steps at most)
+        base *= max(1.05, 1.02 * math.sqrt(len(cur) / params.max_map_points))
+        cur = voxel_downsample(cur, base)
+    levels: list[RgbCloud] = [cur]
+    voxels: list[float] = [base]
+    for lv in range(1, params.n_lod_levels):
+        voxel = base * 2.0**lv
         cur = voxel_downsample(cur, voxel)
         levels.append(cur)
         voxels.append(voxel)

@@ -6,6 +6,7 @@ Positions are ENU map metres; times are monotonic seconds unless named ``*_input
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -26,12 +27,24 @@ class ChaseSituation:
     plan_valid_until_input_s : end of the current plan's trajectory in the input clock
         (None: no plan yet).
     now_input_s : now in the input clock.
+    plan_made_input_s : when the plan being flown was made (its t0), input clock.
+    plan_safety : its ``Plan.safety`` (``"hold"``: a braking hover, not a chase).
+    plan_reason : its ``Plan.reason`` (a catch-up says so).
+    failed_since_plan : planner steps that failed since that plan was made.
+    last_error : the latest planner failure, if any.
+    actor_distance_m : horizontal distance from the vehicle to the latest actor observation.
     """
 
     now_s: float
     last_observation_s: float | None
     plan_valid_until_input_s: float | None
     now_input_s: float
+    plan_made_input_s: float | None = None
+    plan_safety: str | None = None
+    plan_reason: str = ""
+    failed_since_plan: int = 0
+    last_error: str | None = None
+    actor_distance_m: float | None = None
 
 
 def chase_mode(s: ChaseSituation, target_lost_timeout_s: float) -> tuple[FlightState, str]:
@@ -39,7 +52,9 @@ def chase_mode(s: ChaseSituation, target_lost_timeout_s: float) -> tuple[FlightS
 
     - No observation for ``target_lost_timeout_s`` (or none ever) -> TARGET_LOST.
     - Otherwise, no plan or the last valid plan has run out -> NO_PLAN (hold).
-    - Otherwise CHASING (a planner failure keeps the last valid plan until it runs out).
+    - Otherwise CHASING (a planner failure keeps the last valid plan until it runs out),
+      and the reason says what the drone is really doing: hovering on the planner's hold
+      plan, catching up, or flying an old plan while the planner keeps failing.
     """
     if s.last_observation_s is None:
         return FlightState.TARGET_LOST, "no actor observation received yet"
@@ -51,7 +66,44 @@ def chase_mode(s: ChaseSituation, target_lost_timeout_s: float) -> tuple[FlightS
     if s.now_input_s > s.plan_valid_until_input_s:
         late = s.now_input_s - s.plan_valid_until_input_s
         return FlightState.NO_PLAN, f"last valid plan ran out {late:.1f} s ago"
-    return FlightState.CHASING, "following the plan"
+    return FlightState.CHASING, _chasing_reason(s)
+
+
+class ChaseActivity(enum.Enum):
+    """What the drone really does while the state is CHASING (the status says it)."""
+
+    FOLLOWING = "following the plan"
+    FOLLOWING_OLD_PLAN = "following an old plan"  # the planner kept failing since it was made
+    CATCHING_UP = "catching up"  # far from every reachable view, flying a clear path back
+    HOVERING = "hovering"  # the planner's braking hold plan: no safe way on
+
+
+def chase_activity(s: ChaseSituation) -> ChaseActivity:
+    """Which ``ChaseActivity`` the plan being flown amounts to."""
+    if s.plan_safety == "hold":
+        return ChaseActivity.HOVERING
+    if "catch-up" in s.plan_reason:
+        return ChaseActivity.CATCHING_UP
+    if s.failed_since_plan > 0:
+        return ChaseActivity.FOLLOWING_OLD_PLAN
+    return ChaseActivity.FOLLOWING
+
+
+def _chasing_reason(s: ChaseSituation) -> str:
+    act = chase_activity(s)
+    away = "" if s.actor_distance_m is None else f"; actor {s.actor_distance_m:.1f} m away"
+    failing = ""
+    if s.failed_since_plan > 0:
+        failing = (f"; the planner failed {s.failed_since_plan} times since"
+                   + (f" ({s.last_error})" if s.last_error else ""))
+    if act is ChaseActivity.HOVERING:
+        return f"hovering: the planner has no safe way on, braking plan ({s.plan_reason}){failing}{away}"
+    if act is ChaseActivity.CATCHING_UP:
+        return f"catching up: far from every reachable view{failing}{away}"
+    if act is ChaseActivity.FOLLOWING_OLD_PLAN:
+        age = "" if s.plan_made_input_s is None else f" made {s.now_input_s - s.plan_made_input_s:.1f} s ago"
+        return f"following an old plan{age}{failing}{away}"
+    return f"following the plan{away}"
 
 
 def hold_point(p_vehicle_enu_m: np.ndarray, p_actor_enu_m: np.ndarray | None, hold_distance_m: float) -> np.ndarray:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..planner.geometry import VehicleState
+from ..util.ratelog import RateLimitedLog
 from .clock import InputClock
 from .config import ServiceConfig
 
@@ -47,6 +48,7 @@ class PlannerStats:
     exceptions: int = 0  # steps that raised
     waiting: int = 0  # iterations skipped for lack of inputs
     last_error: str | None = None
+    failed_since_plan: int = 0  # failed steps since the plan being flown was made
     last_reason: str = ""
     lambda_used: float | None = None
     map_version: int | None = None
@@ -66,6 +68,7 @@ class PlannerStats:
             "last_safety": self.last_safety,
             "exceptions": self.exceptions,
             "last_error": self.last_error,
+            "failed_since_plan": self.failed_since_plan,
             "last_reason": self.last_reason,
             "lambda": self.lambda_used,
             "map_version": self.map_version,
@@ -120,6 +123,8 @@ class PlannerThread:
         self.last_observation_mono_s: float | None = None
         self.last_actor_p_enu_m: np.ndarray | None = None
         self._last_failure_log_s = -float("inf")
+        # every line an input can trigger (a new cloud, a failing or raising step) is rate-limited
+        self._rlog = RateLimitedLog(log, FAILURE_LOG_INTERVAL_S)
         self.prepare_map = prepare_map
         self._preparing: int | None = None  # map version being prepared in the worker
         self._prepared: tuple[int, Any, float] | None = None  # (version, prepared, seconds)
@@ -164,10 +169,11 @@ class PlannerThread:
             t0 = time.monotonic()
             try:
                 self._iterate()
-            except Exception as e:  # the thread must survive any planner bug
+            except Exception as e:  # noqa: BLE001 - logged (rate-limited): the thread must survive any planner bug
                 self.stats.exceptions += 1
                 self.stats.last_error = f"{type(e).__name__}: {e}"
-                log.exception("planner step raised; keeping the last valid plan")
+                self._rlog.exception("raised", "planner step raised (%d so far); keeping the last valid plan",
+                                     self.stats.exceptions)
             self.heartbeat_mono_s = time.monotonic()
             self._stop.wait(max(0.0, period - (self.heartbeat_mono_s - t0)))
         log.info("planner thread stopped")
@@ -186,14 +192,14 @@ class PlannerThread:
             self._take_map(m[0], m[1])
         a = store.actor_cloud()
         if a is not None and a[0] != self.stats.actor_cloud_version:
-            log.info("new actor cloud (version %d, %d points)", a[0], len(a[1].xyz))
+            self._rlog.info("actor", "new actor cloud (version %d, %d points)", a[0], len(a[1].xyz))
             self.planner.set_actor_cloud(a[1])
             self.stats.actor_cloud_version = a[0]
         return list(store.pose_history())
 
     def _take_map(self, version: int, cloud: Any) -> None:
         if self.prepare_map is None:
-            log.info("new map (version %d, %d points): preparing", version, len(cloud.xyz))
+            self._rlog.info("map", "new map (version %d, %d points): preparing", version, len(cloud.xyz))
             self.planner.set_map(cloud)
             self.stats.map_version = version
             return
@@ -203,12 +209,13 @@ class PlannerThread:
             self._preparing = None
             self.planner.set_prepared_map(done[1])
             self.stats.map_version = done[0]
-            log.info("map version %d in use (prepared in %.1f s)", done[0], done[2])
+            self._rlog.info("map-done", "map version %d in use (prepared in %.1f s)", done[0], done[2])
             if done[0] == version:
                 return
         if self._preparing is None:
             self._preparing = version
-            log.info("new map (version %d, %d points): preparing in a worker thread", version, len(cloud.xyz))
+            self._rlog.info("map", "new map (version %d, %d points): preparing in a worker thread", version,
+                            len(cloud.xyz))
             threading.Thread(target=self._prepare, args=(version, cloud), name="map-prepare", daemon=True).start()
 
     def _prepare(self, version: int, cloud: Any) -> None:
@@ -216,8 +223,8 @@ class PlannerThread:
         t0 = time.monotonic()
         try:
             prepared = self.prepare_map(cloud)
-        except Exception as e:  # a bad map must not kill the service; keep the old one
-            log.exception("preparing map version %d failed; keeping the previous map", version)
+        except Exception as e:  # noqa: BLE001 - logged (rate-limited): a bad map must not kill the service
+            self._rlog.exception("map-failed", "preparing map version %d failed; keeping the previous map", version)
             self.stats.last_error = f"map preparation failed: {e}"
             self.stats.map_version = version  # do not retry the same cloud
             self._preparing = None
@@ -245,10 +252,12 @@ class PlannerThread:
             # no safe plan at all: drop the one being flown, the supervisor holds (NO_PLAN)
             st.holds += 1
             if self.plan is not None:
-                log.warning("planner has no safe plan (%s): dropping the current plan, holding", result.error)
+                self._rlog.warning("hold", "planner has no safe plan (%s): dropping the current plan, holding",
+                                   result.error)
             self.plan = None
         if result.error is not None:
             st.failures += 1
+            st.failed_since_plan += 1
             st.last_error = str(result.error)
             now = time.monotonic()
             if now - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S:
@@ -263,15 +272,16 @@ class PlannerThread:
             lam = float(plan.lambda_detect)
             if lam != st.lambda_used:
                 if lam == 0.0:
-                    log.warning("planning without detectability (lambda = 0): %s", plan.reason)
+                    self._rlog.warning("lambda", "planning without detectability (lambda = 0): %s", plan.reason)
                 else:
-                    log.info("planning with detectability (lambda = %s)", lam)
+                    self._rlog.info("lambda", "planning with detectability (lambda = %s)", lam)
             st.lambda_used = lam
             st.last_safety = str(getattr(plan, "safety", "")) or None
             if why is not None and time.monotonic() - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S:
                 self._last_failure_log_s = time.monotonic()
                 log.warning("planner fell back to a %s plan: %s", st.last_safety, st.last_infeasible)
             self.plan = plan
+            st.failed_since_plan = 0
             log.debug("replanned (%s) in %.1f ms: %s", result.reason, step_ms, st.last_timings_ms)
             if self.on_plan is not None:
                 self.on_plan(plan)

@@ -145,7 +145,8 @@ class FlightService:
         if self._session is None:
             self._session = await asyncio.to_thread(open_session, cfg.comms)
         try:
-            self.store = InputStore(cfg.comms)
+            # actor clouds are reduced on receipt to the voxel the planner renders them at
+            self.store = InputStore(cfg.comms, actor_voxel_m=cfg.planner.render.actor_voxel_m)
             self.publisher = OutputPublisher(self._session, cfg.comms)
             self._status_force_ok = "force" in inspect.signature(self.publisher.publish_status).parameters
             with InputSubscriber(self._session, cfg.comms, self.store):
@@ -338,8 +339,18 @@ class FlightService:
         self.command_fence = self.fence.shrunk(s.geofence_margin_m)
         assert self.streamer is not None
         self.streamer.set_fence(self.command_fence)
+        self._set_pose_regions()
         log.info("vehicle healthy; home at %s (map ENU, from %s); geofence radius %.0f m, altitude %.1f..%.1f m",
                  np.round(self.home_enu_m, 2).tolist(), home.source, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+
+    def _set_pose_regions(self) -> None:
+        """Actor poses are plausible near the geofence (and the map; the store adds that):
+        its box, grown by ``comms.limits.pose_reach_m`` in the store."""
+        if self.store is None or self.fence is None or self.home_enu_m is None:
+            return
+        r, top = self.cfg.safety.geofence_radius_m, self.cfg.safety.max_altitude_m
+        home = np.asarray(self.home_enu_m, dtype=np.float64)
+        self.store.set_pose_regions([(home - np.array([r, r, 0.0]), home + np.array([r, r, top]))])
 
     async def _airborne(self, link: VehicleLink) -> bool:
         t = link.telemetry
@@ -472,11 +483,20 @@ class FlightService:
             return
         plan = self.planner_thread.plan
         now = time.monotonic()
+        pstats = self.planner_thread.stats
+        actor, vs = self._actor_p_enu(), self._vehicle_state_enu()
         situation = ChaseSituation(
             now_s=now,
             last_observation_s=self._last_observation_s(),
             plan_valid_until_input_s=None if plan is None else plan.t_end_s,
             now_input_s=self.clock.now(),
+            plan_made_input_s=None if plan is None else float(plan.t0_s),
+            plan_safety=None if plan is None else str(getattr(plan, "safety", "")),
+            plan_reason="" if plan is None else str(getattr(plan, "reason", "")),
+            failed_since_plan=pstats.failed_since_plan,
+            last_error=pstats.last_infeasible or pstats.last_error,
+            actor_distance_m=None if actor is None or vs is None
+            else float(np.hypot(*(np.asarray(vs.p_enu_m)[:2] - np.asarray(actor)[:2]))),
         )
         mode, why = chase_mode(situation, self.cfg.safety.target_lost_timeout_s)
         prev = self.sm.state
@@ -509,6 +529,8 @@ class FlightService:
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))
         if mode is not prev:
             self._go(mode, why)
+        elif mode is S.CHASING:
+            self.reason = why  # the status says what the drone is doing now (no transition)
 
     def _current_setpoint_p(self, link: VehicleLink) -> np.ndarray:
         assert self.streamer is not None
@@ -666,6 +688,14 @@ class FlightService:
         if self.store is not None:
             with contextlib.suppress(Exception):
                 out["inputs"] = self.store.counters()
+            for kind, name in (("map_cloud", "map"), ("target_cloud", "actor_cloud")):
+                e = self.store.cloud_entry(kind)
+                if e is not None:  # which cloud is in the store, and how it got there
+                    out[name] = {"version": e.version, "stamp_s": e.stamp_s, "points": len(e.cloud),
+                                 "received_points": e.received_points, "taken": e.taken,
+                                 "digest": e.digest.hex()[:12]}
+            if pt is not None and "map" in out:
+                out["map"]["in_use_version"] = pt.stats.map_version
         if self.first_setpoint_s is not None:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
         return out

@@ -196,6 +196,27 @@ def test_lod_selection_culls_behind_and_coarsens_with_distance():
     assert all(a >= b for a, b in zip(sizes, sizes[1:])) and sizes[-1] < sizes[0] / 5
 
 
+def test_a_map_denser_than_max_map_points_is_coarsened_to_fit():
+    # issue 12: preparation is linear in level 0's size; a 2M-point map must not take 38 s
+    rng = np.random.default_rng(3)
+    ground = _plane(rng, [0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 8.0, 8.0, 100_000, (90, 90, 90))
+    full = prepare_background(ground, RenderParams())
+    n0 = full.level_size(0)
+    assert n0 == len(voxel_downsample(ground, 0.05))
+    assert n0 > 20_000  # dense: nearly every 5 cm cell of the 8 m square holds a point
+    small = prepare_background(ground, RenderParams(max_map_points=10_000))
+    assert 5_000 < small.level_size(0) <= 10_000
+    grown = small.level_voxel_m / full.level_voxel_m
+    assert grown[0] > 1.0 and np.allclose(grown, grown[0])  # every level grew by one factor
+    # a densely sampled 8 m square keeps about (8 / v)^2 points at voxel v: the factor is
+    # about the square root of the excess
+    assert grown[0] < 1.3 * np.sqrt(n0 / 10_000)
+    # under the budget nothing changes
+    same = prepare_background(ground, RenderParams(max_map_points=n0))
+    np.testing.assert_array_equal(same.xyz, full.xyz)
+    np.testing.assert_array_equal(same.level_voxel_m, full.level_voxel_m)
+
+
 def test_bad_inputs_raise():
     with pytest.raises(InputError, match="block_m"):
         RenderParams(block_m=0.0)

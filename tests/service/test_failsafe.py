@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from darhp.service.failsafe import ChaseSituation, chase_mode, hold_point, yaw_towards
+from darhp.service.failsafe import (
+    ChaseActivity,
+    ChaseSituation,
+    chase_activity,
+    chase_mode,
+    hold_point,
+    yaw_towards,
+)
 from darhp.service.state_machine import FlightState as S
 
 
@@ -34,6 +41,26 @@ def test_planner_failure_keeps_last_plan_while_it_lasts_then_holds() -> None:
     assert mode is S.NO_PLAN
     assert "ran out" in why
     assert chase_mode(_sit(99.9, None), 1.5)[0] is S.NO_PLAN
+
+
+def test_the_chase_reason_tells_what_the_drone_really_does() -> None:
+    # issue 12: the status said "chasing: following the plan" while the drone hovered
+    base = dict(now_s=100.0, last_observation_s=99.9, plan_valid_until_input_s=52.0, now_input_s=50.0,
+                plan_made_input_s=48.0, actor_distance_m=23.8)
+    cases = {
+        ChaseActivity.HOVERING: ChaseSituation(**base, plan_safety="hold", plan_reason="no safe viewpoint"),
+        ChaseActivity.CATCHING_UP: ChaseSituation(**base, plan_safety="clear", plan_reason="error; catch-up: r_max"),
+        ChaseActivity.FOLLOWING_OLD_PLAN: ChaseSituation(**base, plan_safety="clear", failed_since_plan=7,
+                                                         last_error="r_max: 23.6 m from a reachable view"),
+        ChaseActivity.FOLLOWING: ChaseSituation(**base, plan_safety="clear"),
+    }
+    reasons = set()
+    for activity, sit in cases.items():
+        mode, why = chase_mode(sit, 1.5)
+        assert mode is S.CHASING and chase_activity(sit) is activity
+        assert why.startswith(activity.value) and "23.8 m" in why
+        reasons.add(why)
+    assert len(reasons) == 4
 
 
 def test_hold_point_pushes_out_to_the_hold_distance() -> None:
