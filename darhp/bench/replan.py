@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", type=str, default=None,
                         help="render resolution WxH (default: the planner config's)")
     parser.add_argument("--seed", type=int, default=0, help="scene and workload seed")
+    parser.add_argument("--config", type=str, default=None,
+                        help="TOML file whose [planner] table overrides the defaults (e.g. another "
+                             "[planner.detectability] metric)")
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
     parser.add_argument("--timer", choices=("wall", "cpu"), default="wall",
                         help="stage timer: wall (time.perf_counter, default) or cpu (this thread's "
@@ -269,6 +272,17 @@ def main(args: argparse.Namespace) -> int:
     from ..planner.config import PlannerConfig
 
     config = PlannerConfig()
+    if args.config:
+        import tomllib
+
+        from ..planner.config import from_mapping
+
+        try:
+            with open(args.config, "rb") as fh:
+                config = from_mapping(PlannerConfig, tomllib.load(fh).get("planner", {}), where="planner")
+        except (OSError, ValueError) as exc:
+            print(f"error: --config {args.config}: {exc}", file=sys.stderr)
+            return 2
     if args.resolution:
         try:
             w_px, h_px = (int(x) for x in args.resolution.lower().split("x"))
@@ -294,6 +308,7 @@ def main(args: argparse.Namespace) -> int:
         "n_steps": config.n_steps,
         "viewpoints_per_step": config.view_sphere.size,
         "lambda_detect": config.lambda_detect,
+        "detectability": dataclasses.asdict(config.detectability),
         "r_max_m": config.r_max_m,
         "jit_warmup_ms": jit_ms,
         "runs": runs,
