@@ -90,6 +90,8 @@ class ZenohConfig:
     tls: TlsConfig = field(default_factory=TlsConfig)
     access_control_path: str = ""  # JSON5 file holding zenoh's "access_control" object
     access_control_json5: str = ""  # the same object inline (wins over the path)
+    # listening on a wildcard address (0.0.0.0, [::]) is refused unless this says it is meant
+    listen_on_all_interfaces: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -189,10 +191,57 @@ class CommsConfig:
                 f"comms.zenoh.mode must be peer, client or router, got {self.zenoh.mode!r}"
             )
 
+        z = self.zenoh
+        named = [("well_known_endpoint", z.well_known_endpoint)]
+        for name in ("fallback_listen_endpoints", "listen_endpoints", "connect_endpoints"):
+            named += [(name, e) for e in getattr(z, name)]
+        for name, endpoint in named:
+            bad = endpoint_problem(endpoint)
+            if bad:
+                raise ConfigError(f"comms.zenoh.{name}: {endpoint!r} {bad}")
+        listening = [e for n, e in named if n != "connect_endpoints"]
+        wild = [e for e in listening if endpoint_host(e) in WILDCARD_HOSTS]
+        if wild and not z.listen_on_all_interfaces:
+            raise ConfigError(
+                f"comms.zenoh listens on every interface ({wild}); use a specific address (e.g. "
+                "tcp/127.0.0.1:7447 or the drone's LAN address) or set "
+                "comms.zenoh.listen_on_all_interfaces = true if that is meant")
+
     def key(self, name: str) -> str:
         """The full key expression of ``keys.<name>`` under the namespace prefix."""
         rel = str(getattr(self.keys, name)).strip("/")
         return f"{self.namespace}/{rel}" if self.namespace else rel
+
+
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "serial")
+WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::", "")
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a ``proto/host:port`` zenoh endpoint (None for unix sockets/serial)."""
+    proto, _, addr = endpoint.partition("/")
+    if proto in ("unixsock-stream", "serial"):
+        return None
+    addr = addr.split("?", 1)[0].split("#", 1)[0]
+    return addr.rpartition(":")[0]
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """None if ``endpoint`` is a zenoh locator we can use, else what is wrong with it."""
+    proto, sep, addr = endpoint.partition("/")
+    if not sep or proto not in ENDPOINT_PROTOCOLS:
+        return f"is not a zenoh endpoint proto/host:port (allowed protocols: {list(ENDPOINT_PROTOCOLS)})"
+    if proto in ("unixsock-stream", "serial"):
+        return None if addr else "has no path"
+    addr = addr.split("?", 1)[0].split("#", 1)[0]
+    host, colon, port = addr.rpartition(":")
+    if not colon or not port.isdigit():
+        return "has no numeric port (host:port)"
+    if not 0 <= int(port) <= 65535:
+        return f"has port {port} out of range (allowed: 0..65535; 0 = any free port)"
+    if host.startswith("[") != host.endswith("]"):
+        return "has a malformed IPv6 host (write [::1]:7447)"
+    return None
 
 
 def load_comms_config(path: str | Path | None) -> CommsConfig:

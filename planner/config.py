@@ -35,7 +35,12 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], *, where: str = "") -> T
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         kwargs[name] = _coerce(hints[name], value, f"{where}.{name}" if where else name)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # a dataclass's own range check (e.g. an InputError): name the table
+        raise ConfigError(f"[{where or cls.__name__}] {exc}") from exc
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:

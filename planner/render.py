@@ -43,6 +43,8 @@ LABEL_BACKGROUND = 1
 LABEL_ACTOR = 2
 
 Backend = Literal["numba", "numpy"]
+MAX_RENDER_SIDE_PX = 1024  # a scoring render larger than this is a configuration mistake
+MAX_RENDER_PIXELS = 640 * 480
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,6 +124,12 @@ class RenderParams:
             raise InputError("lod_points_per_px and lod_max_extra_levels must be >= 0")
         if not (self.actor_voxel_m >= 0 and math.isfinite(self.actor_voxel_m)):
             raise InputError(f"render parameter actor_voxel_m = {self.actor_voxel_m}; expected >= 0")
+        if not (self.width_px <= MAX_RENDER_SIDE_PX and self.height_px <= MAX_RENDER_SIDE_PX
+                and self.width_px * self.height_px <= MAX_RENDER_PIXELS):
+            raise InputError(
+                f"render size width_px x height_px = {self.width_px} x {self.height_px}; allowed: each "
+                f"side <= {MAX_RENDER_SIDE_PX} px and at most {MAX_RENDER_PIXELS} pixels (the planner "
+                "renders every candidate view each replan; 64 x 48 ranks views like 320 x 240)")
         if not (0 < self.hfov_deg < 180):
             raise InputError(f"render parameter hfov_deg = {self.hfov_deg}; expected in (0, 180)")
 

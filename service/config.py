@@ -56,6 +56,40 @@ def _positive(where: str, **values: float) -> None:
             raise ConfigError(f"{where}.{name} must be a positive number, got {v}")
 
 
+# MAVSDK's telemetry FlightMode names (tests/service/test_config.py checks them against MAVSDK).
+FLIGHT_MODE_NAMES = ("UNKNOWN", "READY", "TAKEOFF", "HOLD", "MISSION", "RETURN_TO_LAUNCH", "LAND",
+                     "OFFBOARD", "FOLLOW_ME", "MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED",
+                     "RATTITUDE")
+# What a multicopter's PX4 configuration can fly at all (the upper ends of PX4's own parameter
+# ranges): MPC_XY_VEL_MAX <= 20 m/s, MPC_ACC_HOR_MAX <= 15 m/s^2, GF_MAX_HOR_DIST and
+# GF_MAX_VER_DIST <= 10 km. A config beyond these is a mistake, not a wish.
+VEHICLE_MAX_SPEED_M_S = 20.0
+VEHICLE_MAX_ACCEL_M_S2 = 15.0
+VEHICLE_MAX_DISTANCE_M = 10_000.0
+MIN_SETPOINT_RATE_HZ = 2.0  # PX4 leaves OFFBOARD below this (COM_OF_LOSS_T rules)
+MAX_SETPOINT_RATE_HZ = 250.0
+
+
+def _at_most(where: str, limit: float, why: str, **values: float | None) -> None:
+    for name, v in values.items():
+        if v is not None and not v <= limit:
+            raise ConfigError(f"{where}.{name} = {v:g} is beyond {limit:g} ({why})")
+
+
+def _port_ok(address: str) -> str | None:
+    """None if the ``host:port`` at the end of a URL or endpoint has a port in 1..65535 (0 too
+    for a zenoh listener: an ephemeral port), else what is wrong."""
+    rest = address.split("#", 1)[0].split("?", 1)[0]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or host.endswith(":") and not host.endswith("]"):
+        return "has no host:port"
+    if not port.isdigit():
+        return f"port {port!r} is not a number"
+    if not 0 <= int(port) <= 65535:
+        return f"port {port} is out of range (allowed: 1..65535)"
+    return None
+
+
 @dataclass(frozen=True, slots=True)
 class MapFrameConfig:
     """Map ENU frame relative to PX4's local frame (see planner.frames.MapFrame).
@@ -104,6 +138,16 @@ class VehicleConfig:
         )
         if "://" not in self.address:
             raise ConfigError(f"vehicle.address {self.address!r} is not a MAVSDK URL like udpin://0.0.0.0:14540")
+        scheme, _, rest = self.address.partition("://")
+        if scheme in ("udp", "udpin", "udpout", "tcp", "tcpin", "tcpout"):
+            bad = _port_ok(rest)
+            if bad is None and rest.rpartition(":")[2] == "0":
+                bad = "port 0 is not allowed (allowed: 1..65535)"
+            if bad:
+                raise ConfigError(f"vehicle.address {self.address!r}: {bad}; e.g. udpin://127.0.0.1:14540")
+        elif scheme != "serial":
+            raise ConfigError(f"vehicle.address {self.address!r}: unknown scheme {scheme!r}; allowed: udpin, "
+                              "udpout, tcpin, tcpout, serial (e.g. serial:///dev/ttyACM0:921600)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,6 +167,13 @@ class OffboardConfig:
             prestream_s=self.prestream_s,
             mode_confirm_timeout_s=self.mode_confirm_timeout_s,
         )
+        if not MIN_SETPOINT_RATE_HZ < self.setpoint_rate_hz <= MAX_SETPOINT_RATE_HZ:
+            raise ConfigError(f"offboard.setpoint_rate_hz = {self.setpoint_rate_hz:g}; allowed: more than "
+                              f"{MIN_SETPOINT_RATE_HZ:g} (PX4 leaves OFFBOARD below it) up to {MAX_SETPOINT_RATE_HZ:g}")
+        unknown = [m for m in self.link_resume_modes if m not in FLIGHT_MODE_NAMES]
+        if unknown:
+            raise ConfigError(f"offboard.link_resume_modes: unknown flight mode(s) {unknown}; allowed: "
+                              f"{list(FLIGHT_MODE_NAMES)}")
 
     @property
     def period_s(self) -> float:
@@ -156,6 +207,11 @@ class SafetyConfig:
             planner_stall_timeout_s=self.planner_stall_timeout_s,
             shutdown_timeout_s=self.shutdown_timeout_s,
         )
+        _at_most("safety", VEHICLE_MAX_SPEED_M_S, "PX4's MPC_XY_VEL_MAX range", max_speed_m_s=self.max_speed_m_s)
+        _at_most("safety", VEHICLE_MAX_ACCEL_M_S2, "PX4's MPC_ACC_HOR_MAX range", max_accel_m_s2=self.max_accel_m_s2)
+        _at_most("safety", VEHICLE_MAX_DISTANCE_M, "PX4's GF_MAX_HOR_DIST / GF_MAX_VER_DIST range",
+                 geofence_radius_m=self.geofence_radius_m, max_altitude_m=self.max_altitude_m,
+                 hold_distance_m=self.hold_distance_m)
         if not self.max_altitude_m > self.min_altitude_m:
             raise ConfigError(
                 f"safety.max_altitude_m ({self.max_altitude_m}) must exceed safety.min_altitude_m ({self.min_altitude_m})"
@@ -206,6 +262,18 @@ class DarhpConfig:
     offboard: OffboardConfig = field(default_factory=OffboardConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+
+    def __post_init__(self) -> None:
+        # the planner may not plan faster than any vehicle can fly (the streamer clamps to
+        # safety.max_speed_m_s; beyond the vehicle's range that is a mistake)
+        sm = self.planner.smoothing
+        _at_most("planner.smoothing", VEHICLE_MAX_SPEED_M_S, "PX4's MPC_XY_VEL_MAX range", v_max_m_s=sm.v_max_m_s)
+        _at_most("planner.smoothing", VEHICLE_MAX_ACCEL_M_S2, "PX4's MPC_ACC_HOR_MAX range",
+                 a_max_m_s2=sm.a_max_m_s2)
+        _at_most("planner", VEHICLE_MAX_SPEED_M_S, "PX4's MPC_XY_VEL_MAX range",
+                 catch_up_speed_m_s=self.planner.catch_up_speed_m_s)
+        _at_most("planner.view_sphere", VEHICLE_MAX_DISTANCE_M, "the geofence's range",
+                 r_d_m=self.planner.view_sphere.r_d_m)
 
 
 def load_config(path: str | Path | None = None) -> DarhpConfig:

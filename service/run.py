@@ -912,8 +912,16 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, OSError) as e:
         log.error("config: %s", e)
         return 2
+    from ..comms.session import check_session_files
+
+    problems = check_session_files(cfg.comms)
+    if problems:  # refuse now: systemd would otherwise restart a failing run in a loop
+        for p in problems:
+            log.error("config: %s", p)
+        return 2
     if args.check_config:
         print(cfg)
+        print(f"{args.config or 'defaults'}: config OK")
         return 0
     from ..comms.errors import CommsError
 

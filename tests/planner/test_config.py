@@ -111,7 +111,7 @@ def test_wrong_types_and_values():
         from_mapping(PlannerConfig, {"n_steps": 4.5})
     with pytest.raises(ConfigError, match="must be a table"):
         from_mapping(PlannerConfig, {"smoothing": 3})
-    with pytest.raises(InputError, match="horizon_s"):
+    with pytest.raises(ConfigError, match=r"\[PlannerConfig\] .*horizon_s"):
         from_mapping(PlannerConfig, {"horizon_s": -4.0})
     with pytest.raises(InputError, match="lambda_detect"):
         PlannerConfig(lambda_detect=-1.0)

@@ -124,7 +124,8 @@ def test_systemd_unit_has_the_required_settings() -> None:
     assert "darhp run" in settings["ExecStart"]
 
 
-def test_run_reports_a_bad_comms_setup_with_exit_1(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_run_refuses_a_missing_tls_file_before_starting(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # issue 12: it used to fail inside run (exit 1), and systemd restarted it in a loop
     import argparse
 
     from darhp.service.run import main
@@ -137,8 +138,95 @@ connect_endpoints = ["tls/127.0.0.1:1"]
 root_ca_certificate = "/nonexistent/ca.pem"
 """)
     args = argparse.Namespace(config=str(cfg), vehicle=None, duration=None, stop_action=None, check_config=False)
-    assert main(args) == 1
-    assert "no such file" in caplog.text
+    assert main(args) == 2
+    assert "comms.zenoh.tls.root_ca_certificate: no such file" in caplog.text
+
+
+_PEM = "-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "allowed"),
+    [
+        ('[comms.zenoh]\nmode = "client"\nconnect_endpoints = ["tls/127.0.0.1:7447"]\n',
+         "comms.zenoh.connect_endpoints", "root_ca_certificate"),
+        ('[comms.zenoh]\nlisten_endpoints = ["tls/127.0.0.1:7448"]\n', "comms.zenoh.listen_endpoints",
+         "listen_certificate and listen_private_key"),
+        ('[comms.zenoh.tls]\nlisten_certificate = "NOTPEM"\n', "comms.zenoh.tls.listen_certificate",
+         "not a PEM file"),
+        ('[comms.zenoh]\naccess_control_path = "/nonexistent/acl.json5"\n', "comms.zenoh.access_control_path",
+         "JSON5 file"),
+        ('[comms.zenoh]\naccess_control_json5 = "{ enabled: true, rules: [ }"\n', "comms.zenoh.access_control_json5",
+         "not a valid zenoh access_control"),
+        ('[offboard]\nlink_resume_modes = ["HOLD", "WARP"]\n', "offboard.link_resume_modes", "'POSCTL'"),
+        ('[offboard]\nsetpoint_rate_hz = 1.0\n', "offboard.setpoint_rate_hz", "more than 2"),
+        ('[comms.zenoh]\nlisten_endpoints = ["tcp/127.0.0.1:99999"]\n', "comms.zenoh.listen_endpoints",
+         "0..65535"),
+        ('[comms.zenoh]\nconnect_endpoints = ["tcp/router"]\n', "comms.zenoh.connect_endpoints", "host:port"),
+        ('[comms.zenoh]\nwell_known_endpoint = "carrier-pigeon/x:1"\n', "comms.zenoh.well_known_endpoint",
+         "allowed protocols"),
+        ('[vehicle]\naddress = "udpin://0.0.0.0:99999"\n', "vehicle.address", "1..65535"),
+        ('[vehicle]\naddress = "http://px4:80"\n', "vehicle.address", "udpin, udpout"),
+        ("[planner.render]\nwidth_px = 100000\nheight_px = 100000\n", "planner.render", "each side <= 1024"),
+        ("[safety]\ngeofence_radius_m = 1e9\n", "safety.geofence_radius_m", "beyond 10000"),
+        ("[safety]\nmax_speed_m_s = 500.0\n", "safety.max_speed_m_s", "beyond 20"),
+        ("[safety]\nmax_accel_m_s2 = 100.0\n", "safety.max_accel_m_s2", "beyond 15"),
+        ("[planner.smoothing]\nv_max_m_s = 300.0\n", "planner.smoothing.v_max_m_s", "beyond 20"),
+        ('[comms.zenoh]\nlisten_endpoints = ["tcp/0.0.0.0:7448"]\n', "comms.zenoh",
+         "listen_on_all_interfaces = true"),
+        ('[comms.zenoh]\nlisten_endpoints = ["tcp/[::]:7448"]\n', "comms.zenoh",
+         "listen_on_all_interfaces = true"),
+    ],
+)
+def test_check_config_rejects_what_would_break_or_endanger_a_flight(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, text: str, key: str, allowed: str
+) -> None:
+    import argparse
+
+    from darhp.service.run import main
+
+    text = text.replace("NOTPEM", str(tmp_path / "bad.pem"))
+    (tmp_path / "bad.pem").write_text("not a certificate\n")
+    args = argparse.Namespace(config=str(_write(tmp_path, text)), vehicle=None, duration=None,
+                              stop_action=None, check_config=True)
+    assert main(args) == 2
+    # every message names the key and what is allowed
+    assert key in caplog.text and allowed in caplog.text, caplog.text
+
+
+def test_check_config_accepts_explicit_choices(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from darhp.service.run import main
+
+    for name in ("ca.pem", "srv.pem", "srv.key"):
+        (tmp_path / name).write_text(_PEM)
+    text = f"""
+[comms.zenoh]
+listen_endpoints = ["tls/0.0.0.0:7448"]
+listen_on_all_interfaces = true
+[comms.zenoh.tls]
+root_ca_certificate = "{tmp_path / 'ca.pem'}"
+listen_certificate = "{tmp_path / 'srv.pem'}"
+listen_private_key = "{tmp_path / 'srv.key'}"
+enable_mtls = true
+[offboard]
+link_resume_modes = ["HOLD"]
+[vehicle]
+address = "serial:///dev/ttyACM0:921600"
+"""
+    args = argparse.Namespace(config=str(_write(tmp_path, text)), vehicle=None, duration=None,
+                              stop_action=None, check_config=True)
+    assert main(args) == 0
+    assert "config OK" in capsys.readouterr().out
+
+
+def test_flight_mode_names_are_mavsdks() -> None:
+    from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+    from darhp.service.config import FLIGHT_MODE_NAMES
+
+    assert FLIGHT_MODE_NAMES == tuple(m.name for m in FlightMode)
 
 
 def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
