@@ -15,8 +15,7 @@ from darhp.comms.inputs import InputStore, InputSubscriber
 from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-
-from .conftest import isolated_pair
+from tests.comms.conftest import isolated_pair
 
 TIMEOUT_S = 10.0
 

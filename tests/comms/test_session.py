@@ -25,7 +25,7 @@ from darhp.comms.outputs import OutputPublisher
 from darhp.comms.session import build_zenoh_config, open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-from tests.comms.conftest import free_port, isolated_pair
+from tests.comms.conftest import free_port, isolated_pair, issue_cert, make_ca
 
 HERE = Path(__file__).parent
 TIMEOUT_S = 15.0
@@ -366,73 +366,12 @@ def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_th
 # ---------------------------------------------------------------- TLS and access control
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
-def _make_ca(d: Path, name: str) -> None:
-    _openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        f"{name}.key",
-        "-out",
-        f"{name}.pem",
-        "-days",
-        "2",
-        "-subj",
-        f"/CN={name}",
-        cwd=d,
-    )
-
-
 @pytest.fixture(scope="module")
 def tls_dir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("tls")
-    _make_ca(d, "ca")
-    _make_ca(d, "otherca")
-    _openssl(
-        "req",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        "srv.key",
-        "-out",
-        "srv.csr",
-        "-subj",
-        "/CN=localhost",
-        cwd=d,
-    )
-    (d / "ext.cnf").write_text(
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
-    )
-    _openssl(
-        "x509",
-        "-req",
-        "-in",
-        "srv.csr",
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-out",
-        "srv.pem",
-        "-days",
-        "2",
-        "-extfile",
-        "ext.cnf",
-        cwd=d,
-    )
+    make_ca(d, "ca")
+    make_ca(d, "otherca")
+    issue_cert(d, "ca", "srv", "localhost")
     return d
 
 
