@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -77,8 +78,13 @@ def _deserialize(data: bytes | memoryview, typename: str, max_bytes: int | None 
         raise MalformedCdr(
             f"{typename} payload of {n} bytes exceeds the limit of {max_bytes} bytes"
         )
+    if n < 4 or bytes(data[:2]) not in (b"\x00\x00", b"\x00\x01"):
+        raise MalformedCdr(f"not a {typename} CDR payload ({n} bytes): bad encapsulation header")
+    ts = typestore()
     try:
-        return typestore().deserialize_cdr(data, typename)
+        msgdef = ts.get_msgdef(typename)
+        func = msgdef.deserialize_cdr_le if data[1] else msgdef.deserialize_cdr_be
+        message, pos = func(memoryview(data)[4:], 0, msgdef.cls, ts)
     except (
         SerdeError,
         ValueError,
@@ -87,8 +93,28 @@ def _deserialize(data: bytes | memoryview, typename: str, max_bytes: int | None 
         OverflowError,
         MemoryError,
         KeyError,
+        struct.error,
+        UnicodeDecodeError,
     ) as exc:
         raise MalformedCdr(f"not a valid {typename} CDR payload ({n} bytes): {exc}") from exc
+    trailing = n - 4 - pos
+    if trailing:
+        _check_padding(data, trailing, typename)
+    return message
+
+
+def _check_padding(data: bytes | memoryview, trailing: int, typename: str) -> None:
+    """Bytes after the message are legitimate only as XCDR end padding: the encapsulation
+    options' two low bits declare how many (DDS-XTypes 7.6.3.1.2; Fast DDS and Cyclone DDS
+    pad a sample to a multiple of 4 and say so), they are zero, and the payload then ends
+    on a 4-byte boundary. rosbags (and our encoder) pad nothing and declare 0, so for them
+    any trailing byte is garbage."""
+    declared = data[3] & 0x03
+    n = len(data)
+    if trailing != declared or n % 4 != 0 or any(data[n - trailing:]):
+        raise MalformedCdr(
+            f"{typename} payload has {trailing} byte(s) after the message; the encapsulation "
+            f"declares {declared} byte(s) of padding")
 
 
 # ----------------------------------------------------------------------------- stamps/headers

@@ -297,3 +297,33 @@ def test_nonfinite_points_reject_or_drop():
 def test_cloud_frame_checked():
     with pytest.raises(FrameError):
         codec.decode_cloud(codec.encode_cloud(_cloud(5), 1.0, "map"), expected_frame="actor")
+
+
+@pytest.mark.parametrize("extra", [1, 2, 3])
+def test_trailing_bytes_after_a_valid_message_are_rejected(extra):
+    # issue 12: rosbags tolerates up to 3 trailing bytes (room for DDS padding); a payload we
+    # or rosbags serialised has exactly serialize_cdr's length, so they are garbage
+    pose = codec.encode_pose(StampedPose(5.0, Pose.from_xyz_yaw(np.zeros(3))), "map")
+    cloud = codec.encode_cloud(RgbCloud(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8)), 5.0, "map")
+    for payload, decode in ((pose, codec.decode_pose), (cloud, codec.decode_cloud)):
+        assert len(payload) == len(codec.typestore().serialize_cdr(
+            codec.typestore().deserialize_cdr(payload, codec.POSE_STAMPED if decode is codec.decode_pose
+                                              else codec.POINT_CLOUD2),
+            codec.POSE_STAMPED if decode is codec.decode_pose else codec.POINT_CLOUD2))
+        decode(payload)
+        for tail in (b"\x00" * extra, b"\xab" * extra):
+            with pytest.raises(MalformedCdr, match=f"{extra} byte"):
+                decode(payload + tail)
+
+
+def test_declared_xcdr_end_padding_is_accepted():
+    # Fast DDS / Cyclone pad a sample to 4 bytes and declare it in the options' low bits
+    plain = codec.encode_status({"state": "HOLD"})  # 4 + 4 + 17 bytes: 3 to pad
+    pad = (-len(plain)) % 4
+    assert pad
+    padded = plain[:3] + bytes([pad]) + plain[4:] + b"\x00" * pad
+    assert codec.decode_status(padded) == {"state": "HOLD"}
+    with pytest.raises(MalformedCdr, match="declares"):
+        codec.decode_status(plain[:3] + bytes([pad]) + plain[4:] + b"\x01" * pad)  # not zero
+    with pytest.raises(MalformedCdr, match="declares"):
+        codec.decode_status(plain + b"\x00" * pad)  # padding not declared
