@@ -28,6 +28,7 @@ from ..planner.cloud import RgbCloud
 from ..planner.errors import InputError
 from ..planner.geometry import StampedPose
 from . import codec
+from .bagcheck import check_bag
 from .config import CommsConfig
 from .errors import BagError, DecodeError
 from .inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE
@@ -267,6 +268,7 @@ def read_bag_payloads(
     BagError
         The bag cannot be opened, has no input topic, or two topics claim one input.
     """
+    check_bag(bag)
     try:
         reader = Reader(Path(bag))
         reader.open()

@@ -25,6 +25,7 @@ from rosbags.rosbag2.errors import WriterError
 
 from ..util.signals import stop_event_on_signals
 from . import codec
+from .bagcheck import add_mcap_checksums
 from .config import CommsConfig, load_comms_config, with_namespace
 from .errors import BagError, SessionError
 from .session import open_session
@@ -140,6 +141,10 @@ def record_bag(
         for sub in subs:
             sub.undeclare()
         writer.close()
+        # rosbags writes every MCAP CRC as 0 (not computed): add them, so that damage on
+        # disk is found on replay (comms.bagcheck.verify_bag)
+        for f in sorted(Path(out).glob("*.mcap")):
+            add_mcap_checksums(f)
     return stats
 
 

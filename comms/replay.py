@@ -28,6 +28,7 @@ from rosbags.rosbag2.errors import ReaderError
 from tqdm import tqdm
 
 from ..util.signals import stop_event_on_signals
+from .bagcheck import check_bag
 from .config import CommsConfig, load_comms_config, with_namespace
 from .errors import BagError, SessionError
 from .session import open_session
@@ -108,7 +109,8 @@ def replay_bag(
     Raises
     ------
     BagError
-        The bag cannot be opened.
+        The bag cannot be opened, or a checksum or sqlite's integrity check says it is damaged
+        (``comms.bagcheck``): nothing is published then.
     """
     if rate < 0:
         raise ValueError(f"rate must be >= 0, got {rate}")
@@ -117,6 +119,7 @@ def replay_bag(
     stats = ReplayStats()
     if progress is None:
         progress = sys.stderr.isatty()
+    check_bag(bag)
     try:
         reader = Reader(Path(bag))
         reader.open()
@@ -217,6 +220,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = with_namespace(load_comms_config(args.config), args.namespace)
     stop = stop_event_on_signals("stopping the replay")
     try:
+        check_bag(args.bag)  # a damaged bag fails before any session opens
         with open_session(cfg) as session:
             stats = replay_bag(
                 session,

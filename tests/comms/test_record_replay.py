@@ -15,6 +15,7 @@ import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from darhp.comms import codec
+from darhp.comms.bagcheck import verify_bag
 from darhp.comms.config import CommsConfig, ZenohConfig
 from darhp.comms.inputs import InputPublisher, InputStore, InputSubscriber
 from darhp.comms.record import RecordStats, record_bag
@@ -105,6 +106,8 @@ def test_record_then_replay_gives_the_identical_stream(tmp_path, storage):
     }
     with Reader(bag) as r:
         assert r.message_count == len(recorded)
+    # darhp record writes the MCAP checksums rosbags leaves at 0 (chunks, data section, summary)
+    assert verify_bag(bag) >= (3 if storage == "mcap" else 1)
 
     c_cfg, d_cfg = isolated_pair("rp")
     got: list[tuple[str, bytes]] = []
