@@ -18,6 +18,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("run",), "darhp.service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
     (("demo",), "darhp.sim.demo", "simulated vehicle + world + service in one command, with a report"),
     (("evaluate",), "darhp.sim.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
+    (("evaluate", "train-detector"), "darhp.sim.detector", "train (or load) the actor detector and measure it on held-out images"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
     (("replay-plan",), "darhp.comms.plan_replay", "run the planner offline over a recorded bag and write the plans"),
@@ -31,9 +32,10 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
 
 
 def _find_command(argv: list[str]) -> tuple[tuple[str, ...], str] | None:
-    """The (path, module) whose command words lead the positional arguments."""
+    """The (path, module) whose command words lead the positional arguments (the longest
+    such path: ``evaluate train-detector`` before ``evaluate``)."""
     words = [a for a in argv if not a.startswith("-")][:2]
-    for path, module, _ in COMMANDS:
+    for path, module, _ in sorted(COMMANDS, key=lambda c: -len(c[0])):
         if tuple(words[: len(path)]) == path:
             return path, module
     return None
@@ -44,17 +46,24 @@ def _build_parser(selected: tuple[str, ...] | None) -> tuple[argparse.ArgumentPa
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parsers: dict[tuple[str, ...], argparse.ArgumentParser] = {}
     groups: dict[str, Any] = {}
     chosen = None
-    for path, module, help_text in COMMANDS:
+    # one-word commands first: a word can be a command and a group (``evaluate`` and
+    # ``evaluate train-detector``); its subcommands are then optional
+    for path, module, help_text in sorted(COMMANDS, key=lambda c: len(c[0])):
         sub = top
         if len(path) == 2:
             if path[0] not in groups:
-                gp = top.add_parser(path[0], help=f"{path[0]} subcommands")
-                groups[path[0]] = gp.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
+                own = parsers.get(path[:1])
+                gp = own if own is not None else top.add_parser(path[0], help=f"{path[0]} subcommands")
+                groups[path[0]] = gp.add_subparsers(
+                    dest="subcommand", metavar="SUBCOMMAND", required=own is None
+                )
             sub = groups[path[0]]
         p = sub.add_parser(path[-1], help=help_text, description=help_text)
         p.set_defaults(_module=module)
+        parsers[path] = p
         if path == selected:
             chosen = p
     return parser, chosen

@@ -5,9 +5,15 @@ For each scene and each lambda the same mission is flown in sim time, in process
 vehicle's dynamics in lockstep, same seed, same world, same config except lambda). The
 drone camera's footage is then rendered with sim's footage camera (``sim.footage``, not
 the planner's renderer) from the logged vehicle truth, with ground-truth actor boxes, and
-the OpenCV trackers (KCF, CSRT, MIL, CamShift) and the colour detector run on it
-(``sim.trackers``). YOLOv3 and DSFD from the paper are NOT reproduced: they need trained
-weights; the colour detector stands in for them.
+the OpenCV trackers (KCF, CSRT, MIL, CamShift), the colour detector and the trained
+actor detector ("Detector", ``sim.detector``: HOG + linear SVM trained on 500 footage
+images of training scenes, as the paper trained YOLOv3 and DSFD; detections at
+confidence >= 0.5) run on it (``sim.trackers``).
+
+The runs are independent tasks (``sim.parallel``): by default they go to a pool of one
+process per core; ``--workers 1`` runs them here, ``--scheduler tcp://host:8786`` on a
+Dask cluster. Each run is seeded by its own settings, so the results do not depend on
+where or in which order they ran.
 
 Outputs (``--out DIR``): ``results.json``, ``results.md``, ``paths_<scene>.png``,
 ``iou_<scene>.png``, ``speed_<scene>.png``, ``accel_<scene>.png``,
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -37,7 +44,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from . import report
 from .mission import MissionConfig, MissionLog, flight_metrics, map_clearance_metrics, run_mission
-from .trackers import TRACKER_NAMES, TrackResult, run_trackers
+from .trackers import ALL_TRACKER_NAMES, DETECTOR_NAME, TrackResult, run_trackers
 
 log = logging.getLogger(__name__)
 
@@ -60,9 +67,10 @@ PAPER_TABLE: dict[str, dict[str, Any]] = {
 }
 
 NOT_REPRODUCED = (
-    "YOLOv3 and DSFD (the paper's learning-based detectors) are not reproduced: they need "
-    "weights trained on footage of the actor. ColorDetector (histogram back-projection of "
-    "the actor's colour model, threshold, largest blob) stands in for them."
+    "YOLOv3 and DSFD (the paper's networks) are not reproduced; in their place Detector is a "
+    "HOG + linear SVM actor detector trained the paper's way (500 footage images of training "
+    "scenes from random viewpoints, single class, detections at confidence >= 0.5; "
+    "`darhp evaluate train-detector`). ColorDetector is a colour back-projection detector."
 )
 
 
@@ -75,6 +83,34 @@ class FootageFrame:
     actor_mask: np.ndarray
     actor_box: tuple[int, int, int, int] | None
     t_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class EncodedFrame:
+    """A footage frame kept for the video, JPEG-encoded (about 15 kB instead of 230 kB at
+    320 x 240, so that a run's frames travel cheaply from a worker process): ``rgb``
+    decodes it; ``actor_box`` and ``t_s`` as in ``FootageFrame``."""
+
+    jpeg: bytes
+    actor_box: tuple[int, int, int, int] | None
+    t_s: float
+
+    @classmethod
+    def encode(cls, f: Any, quality: int = 90) -> EncodedFrame:
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        if not ok:
+            raise ValueError("JPEG encoding of a footage frame failed")
+        return cls(buf.tobytes(), f.actor_box, float(f.t_s))
+
+    @property
+    def rgb(self) -> np.ndarray:
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 @dataclass(slots=True)
@@ -133,7 +169,7 @@ class RunResult:
 # ----------------------------------------------------------------------------- pipeline
 
 
-def _progress_bar(total: float, desc: str, unit: str) -> Any:
+def _progress_bar(total: float, desc: str, unit: str, show: bool = True) -> Any:
     from tqdm import tqdm
 
     return tqdm(
@@ -141,22 +177,24 @@ def _progress_bar(total: float, desc: str, unit: str) -> Any:
         desc=desc,
         unit=unit,
         leave=False,
-        disable=not sys.stderr.isatty(),
+        disable=not (show and sys.stderr.isatty()),
         dynamic_ncols=True,
     )
 
 
-def _note(text: str) -> None:
+def _note(text: str, show: bool = True) -> None:
     """A progress line on stderr when no progress bar is shown (not a TTY)."""
-    if not sys.stderr.isatty():
+    if show and not sys.stderr.isatty():
         print(f"[evaluate] {text}", file=sys.stderr, flush=True)
 
 
-def render_footage(world: Any, mlog: MissionLog, camera: Any, desc: str = "render") -> list[Any]:
+def render_footage(
+    world: Any, mlog: MissionLog, camera: Any, desc: str = "render", show: bool = True
+) -> list[Any]:
     """Footage frames at the logged camera poses and times (``FootageFrame``: a
     ``sim.footage.Frame`` without depth)."""
     frames = []
-    with _progress_bar(len(mlog.frame_t_s), desc, "frame") as bar:
+    with _progress_bar(len(mlog.frame_t_s), desc, "frame", show) as bar:
         for t, pose in zip(mlog.frame_t_s, mlog.cam_poses):
             f = camera.render(world, pose, float(t))
             # keep what the trackers and the metric read; the depth image would double the
@@ -196,12 +234,16 @@ def evaluate_run(
     camera: Any,
     tracker_names: Sequence[str],
     keep_frames: bool = True,
+    detector: Any = None,
+    show: bool = True,
 ) -> RunResult:
-    """Fly, render, track and measure one (scene, lambda)."""
+    """Fly, render, track and measure one (scene, lambda). ``detector``: the
+    ``sim.detector.ActorDetector`` the "Detector" tracker uses (default: the cached
+    model); ``keep_frames`` keeps JPEG-encoded frames for the video; ``show``: progress."""
     label = f"{scene} lambda={lam:g}"
     t0 = time.perf_counter()
-    _note(f"{label}: flying {mcfg.duration_s:g} s (sim time)")
-    with _progress_bar(mcfg.duration_s, f"fly {label}", "s") as bar:
+    _note(f"{label}: flying {mcfg.duration_s:g} s (sim time)", show)
+    with _progress_bar(mcfg.duration_s, f"fly {label}", "s", show) as bar:
         last = [0.0]
 
         def tick(t: float) -> None:
@@ -211,14 +253,17 @@ def evaluate_run(
         mlog = run_mission(world, planner_config, mcfg, lambda_detect=lam, progress=tick)
     _note(
         f"{label}: flown in {mlog.wall_s:.0f} s, {len(mlog.replans)} replans; rendering "
-        f"{len(mlog.frame_t_s)} frames"
+        f"{len(mlog.frame_t_s)} frames",
+        show,
     )
-    frames = render_footage(world, mlog, camera, desc=f"render {label}")
-    _note(f"{label}: rendered; running {', '.join(tracker_names)}")
+    frames = render_footage(world, mlog, camera, desc=f"render {label}", show=show)
+    _note(f"{label}: rendered; running {', '.join(tracker_names)}", show)
     det, visible = footage_detectability(frames, getattr(planner_config, "detectability", None))
-    with _progress_bar(len(tracker_names), f"track {label}", "tracker") as bar:
-        tracks = run_trackers(frames, tracker_names, progress=lambda _n: bar.update(1))
-    _note(f"{label}: done in {time.perf_counter() - t0:.0f} s")
+    with _progress_bar(len(tracker_names), f"track {label}", "tracker", show) as bar:
+        tracks = run_trackers(
+            frames, tracker_names, progress=lambda _n: bar.update(1), detector=detector
+        )
+    _note(f"{label}: done in {time.perf_counter() - t0:.0f} s", show)
     # distance to the actor's centre (the view spheres' centre, r_d away when on the sphere)
     centre = mlog.actor_p_enu_m + np.array([0.0, 0.0, planner_config.view_sphere.target_height_m])
     metrics = flight_metrics(mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, centre)
@@ -233,8 +278,49 @@ def evaluate_run(
         mlog.frame_t_s,
         visible,
         mlog,
-        frames if keep_frames else [],
+        [EncodedFrame.encode(f) for f in frames] if keep_frames else [],
     )
+
+
+@dataclass(frozen=True, slots=True)
+class RunTask:
+    """One (scene, lambda) run as a task a worker process can do alone: the scene is
+    rebuilt from its seed (or file) in the worker, once per process."""
+
+    scene: str
+    seed: int | None
+    scene_file: str | None
+    points: int
+    duration_s: float
+    planner_config: Any
+    mission: MissionConfig
+    lambda_detect: float
+    camera: tuple[int, int, float]  # footage width_px, height_px, hfov_deg
+    tracker_names: tuple[str, ...]
+    keep_frames: bool
+    detector: Any = None
+    show: bool = True
+
+
+@functools.lru_cache(maxsize=1)
+def _task_world(seed: int | None, scene_file: str | None, points: int, duration_s: float) -> Any:
+    from .world import load_world, make_world
+
+    if scene_file is not None:
+        return load_world(scene_file)
+    assert seed is not None
+    return make_world(seed=seed, points=points, duration_s=max(duration_s, 1.0))
+
+
+def run_task(task: RunTask) -> RunResult:
+    """``evaluate_run`` of one task (what the pool and the cluster workers run)."""
+    from .footage import FootageCamera
+
+    world = _task_world(task.seed, task.scene_file, task.points, task.duration_s)
+    w, h, fov = task.camera
+    return evaluate_run(world, task.scene, task.planner_config, task.mission,
+                        task.lambda_detect, FootageCamera(w, h, fov), task.tracker_names,
+                        keep_frames=task.keep_frames, detector=task.detector, show=task.show)
 
 
 def win_rates(summaries: Sequence[dict[str, Any]], lambdas: Sequence[float]) -> dict[str, Any]:
@@ -549,8 +635,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="TOML file whose [planner] table overrides the planner defaults",
     )
     parser.add_argument(
-        "--trackers", default=",".join(TRACKER_NAMES), help="comma-separated trackers to run"
+        "--trackers", default=",".join(ALL_TRACKER_NAMES), help="comma-separated trackers to run"
     )
+    parser.add_argument(
+        "--detector-model",
+        type=Path,
+        default=None,
+        help="the Detector's model file (default: the cached model of the paper's recipe, "
+        "trained first if missing; see 'darhp evaluate train-detector')",
+    )
+    from .parallel import add_arguments as add_parallel_arguments
+
+    add_parallel_arguments(parser)
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 footage")
     parser.add_argument(
         "--out", type=Path, default=None, help="report folder (default darhp-eval-<timestamp>)"
@@ -568,24 +664,48 @@ def load_planner_config(path: Path | None) -> Any:
     return from_mapping(PlannerConfig, data.get("planner", {}), where="planner")
 
 
+def _detector_model(args: argparse.Namespace, runner: Any) -> Any:
+    """The Detector's model: ``--detector-model``, else the cached model of the paper's
+    recipe for this footage camera (trained first, with ``runner``'s workers, if missing)."""
+    from . import detector as det
+
+    if args.detector_model is not None:
+        return det.ActorDetector.load(args.detector_model)
+    spec = det.TrainingSpec(width_px=int(args.width), height_px=int(args.height),
+                            hfov_deg=float(args.hfov_deg))
+    path = det.model_path(spec, det.DetectorParams())
+    if not path.exists():
+        _note(f"no trained detector for this camera yet: training it ({spec.images} images; "
+              f"minutes), cached at {path}")
+    model, path, _ = det.load_or_train(
+        spec, map_fn=lambda fn, items: list(runner.map(fn, items)),
+        progress=lambda m: _note(f"detector: {m}"),
+    )
+    return model
+
+
 def main(args: argparse.Namespace) -> int:
-    from .footage import footage_camera_from_args
-    from .world import load_world, make_world
+    from . import detector as det
+    from .parallel import ParallelError, TaskRunner
+    from .world import load_world
 
     if getattr(args, "verbose", 0) < 1:
         # the simulated vehicle logs every mode change at INFO: quiet it unless -v
         logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
     lambdas = list(dict.fromkeys(args.lambdas))
     tracker_names = [n.strip() for n in args.trackers.split(",") if n.strip()]
-    unknown = sorted(set(tracker_names) - set(TRACKER_NAMES))
+    unknown = sorted(set(tracker_names) - set(ALL_TRACKER_NAMES))
     if unknown:
         print(
-            f"darhp evaluate: unknown tracker(s) {unknown}; choose from {list(TRACKER_NAMES)}",
+            f"darhp evaluate: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
             file=sys.stderr,
         )
         return 2
     if args.duration <= 0 or args.scenes < 1:
         print("darhp evaluate: --duration must be > 0 and --scenes >= 1", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print("darhp evaluate: --workers must be >= 1", file=sys.stderr)
         return 2
     try:
         pcfg = load_planner_config(args.config)
@@ -600,39 +720,52 @@ def main(args: argparse.Namespace) -> int:
         camera_attitude=args.camera_attitude,
         seed=int(args.seed),
     )
-    camera = footage_camera_from_args(args)
     out = args.out or Path(f"darhp-eval-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
 
     if args.scene is not None:
         scenes: list[tuple[str, Any]] = [(str(args.scene), None)]
+        try:
+            load_world(args.scene)  # a clear error here rather than in a worker
+        except (OSError, ValueError) as exc:
+            print(f"darhp evaluate: cannot build scene {args.scene}: {exc}", file=sys.stderr)
+            return 2
     else:
         scenes = [(f"seed{args.seed + i}", args.seed + i) for i in range(args.scenes)]
     t_wall = time.perf_counter()
     summaries: list[dict[str, Any]] = []
     files: list[Path] = []
-    for scene, seed in scenes:
-        try:
-            if seed is None:
-                world = load_world(args.scene)
-            else:
-                world = make_world(
-                    seed=seed, points=args.points, duration_s=max(args.duration, 1.0)
-                )
-        except (OSError, ValueError) as exc:
-            print(f"darhp evaluate: cannot build scene {scene}: {exc}", file=sys.stderr)
-            return 2
-        runs = [
-            evaluate_run(
-                world, scene, pcfg, mcfg, lam, camera, tracker_names, keep_frames=not args.no_video
-            )
-            for lam in lambdas
-        ]
-        summaries += [r.summary() for r in runs]
-        files += write_scene_outputs(
-            out, scene, world, runs, lambdas, args.fps, video=not args.no_video
-        )
-        del runs
+    try:
+        with TaskRunner(args.workers, args.scheduler) as runner:
+            model = _detector_model(args, runner) if DETECTOR_NAME in tracker_names else None
+            serial = runner.kind == "serial"
+            tasks = [
+                RunTask(scene, seed, None if seed is not None else str(args.scene), int(args.points),
+                        float(args.duration), pcfg, mcfg, float(lam),
+                        (int(args.width), int(args.height), float(args.hfov_deg)),
+                        tuple(tracker_names), not args.no_video, model, show=serial)
+                for scene, seed in scenes
+                for lam in lambdas
+            ]
+            if not serial:
+                _note(f"{len(tasks)} runs on {runner.describe()}")
+            pending: list[RunResult] = []
+            with _progress_bar(len(tasks), "runs", "run", not serial) as bar:
+                for task, run in zip(tasks, runner.map(run_task, tasks)):
+                    bar.update(1)
+                    _note(f"{task.scene} lambda={task.lambda_detect:g} done", not serial)
+                    pending.append(run)
+                    if len(pending) == len(lambdas):  # a scene's runs are all in
+                        world = _task_world(task.seed, task.scene_file, task.points,
+                                            task.duration_s)
+                        summaries += [r.summary() for r in pending]
+                        files += write_scene_outputs(out, task.scene, world, pending, lambdas,
+                                                     args.fps, video=not args.no_video)
+                        pending = []
+            runner_info = runner.describe()
+    except (ParallelError, det.DetectorError) as exc:
+        print(f"darhp evaluate: {exc}", file=sys.stderr)
+        return 1
     wins = win_rates(summaries, lambdas) if len(lambdas) > 1 else {}
     setup = {
         "lambdas": lambdas,
@@ -646,6 +779,7 @@ def main(args: argparse.Namespace) -> int:
         },
         "points": args.points,
         "scenes": [s for s, _ in scenes],
+        "runner": runner_info,
         "wall_s": time.perf_counter() - t_wall,
     }
     result = {"runs": summaries, "win_rate": wins, "setup": setup, "not_reproduced": NOT_REPRODUCED}

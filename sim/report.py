@@ -30,6 +30,7 @@ BOX_COLOURS: dict[str, tuple[int, int, int]] = {
     "MIL": (80, 140, 255),
     "CamShift": (255, 200, 0),
     "ColorDetector": (255, 0, 255),
+    "Detector": (0, 230, 230),
 }
 
 

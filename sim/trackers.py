@@ -12,6 +12,9 @@ the images (no re-initialisation), as in the paper's validation:
   RGB ratio histogram of the first box against the whole first frame),
   back-projected, thresholded, cleaned and reduced to its largest blob. It keeps no state
   between frames.
+- ``Detector``: the trained actor detector (``sim.detector``: HOG + linear SVM trained on
+  footage of training scenes, as the paper trained YOLOv3 and DSFD): on every frame, the
+  most confident detection at confidence >= 0.5, else nothing. It ignores the initial box.
 
 Boxes are ``(x, y, w, h)`` in pixels of the image (x = column of the left edge, y = row of
 the top edge). Images are RGB uint8 (H, W, 3); OpenCV is fed BGR internally.
@@ -32,6 +35,9 @@ log = logging.getLogger(__name__)
 Box = tuple[float, float, float, float]
 
 TRACKER_NAMES: tuple[str, ...] = ("KCF", "CSRT", "MIL", "CamShift", "ColorDetector")
+# ... and the trained detector, which needs a model (trained once and cached: sim.detector)
+DETECTOR_NAME = "Detector"
+ALL_TRACKER_NAMES: tuple[str, ...] = (*TRACKER_NAMES, DETECTOR_NAME)
 
 
 class TrackerError(RuntimeError):
@@ -298,15 +304,23 @@ class TruthTracker:
         return b
 
 
-def make_tracker(name: str, params: ColorModelParams | None = None) -> Tracker:
-    """A fresh tracker by name (one of ``TRACKER_NAMES``)."""
+def make_tracker(
+    name: str, params: ColorModelParams | None = None, detector: object | None = None
+) -> Tracker:
+    """A fresh tracker by name (one of ``ALL_TRACKER_NAMES``). ``Detector`` uses the
+    ``sim.detector.ActorDetector`` given as ``detector``, else the default model (loaded
+    from the cache, trained first if missing)."""
+    if name == DETECTOR_NAME:
+        from .detector import Detector, default_model
+
+        return Detector(detector if detector is not None else default_model())  # type: ignore[arg-type]
     if name in ("KCF", "CSRT", "MIL"):
         return OpenCvTracker(name)
     if name == "CamShift":
         return CamShiftTracker(params)
     if name == "ColorDetector":
         return ColorDetector(params)
-    raise ValueError(f"unknown tracker {name!r}; expected one of {TRACKER_NAMES}")
+    raise ValueError(f"unknown tracker {name!r}; expected one of {ALL_TRACKER_NAMES}")
 
 
 @dataclass(slots=True)
@@ -347,7 +361,8 @@ def run_tracker(tracker: Tracker, frames: Sequence[FrameLike]) -> TrackResult:
     every later frame, score IOU against each frame's true box.
 
     The initialisation frame itself is scored with the init box (IOU 1), as the tracker
-    was given it. Frames without a true box are not scored (NaN).
+    was given it; a per-frame detector (``tracker.per_frame``) is scored on its own output
+    on every frame from that one on. Frames without a true box are not scored (NaN).
     """
     res = TrackResult(tracker.name)
     n = len(frames)
@@ -360,8 +375,13 @@ def run_tracker(tracker: Tracker, frames: Sequence[FrameLike]) -> TrackResult:
         assert first.actor_box is not None
         init_box: Box = tuple(float(v) for v in first.actor_box)  # type: ignore[assignment]
         tracker.init(first.rgb, init_box)
-        boxes[start] = init_box
-        ious[start] = 1.0
+        per_frame = bool(getattr(tracker, "per_frame", False))
+        if per_frame:
+            boxes[start] = tracker.update(first.rgb)
+            ious[start] = iou(boxes[start], init_box)
+        else:
+            boxes[start] = init_box
+            ious[start] = 1.0
         for i in range(start + 1, n):
             b = tracker.update(frames[i].rgb)
             boxes[i] = b
@@ -379,11 +399,13 @@ def run_trackers(
     names: Sequence[str] = TRACKER_NAMES,
     params: ColorModelParams | None = None,
     progress: Callable[[str], None] | None = None,
+    detector: object | None = None,
 ) -> dict[str, TrackResult]:
-    """Run each named tracker (a fresh instance) over the same footage."""
+    """Run each named tracker (a fresh instance) over the same footage (``detector``: the
+    model ``Detector`` uses, see ``make_tracker``)."""
     out: dict[str, TrackResult] = {}
     for name in names:
-        out[name] = run_tracker(make_tracker(name, params), frames)
+        out[name] = run_tracker(make_tracker(name, params, detector), frames)
         if progress is not None:
             progress(name)
     return out

@@ -14,7 +14,7 @@ from darhp.planner.config import PlannerConfig
 from darhp.sim.mission import MissionConfig, run_mission
 from darhp.sim.world import make_world
 
-TRACKERS = ("KCF", "CSRT", "MIL", "CamShift", "ColorDetector")
+TRACKERS = ("KCF", "CSRT", "MIL", "CamShift", "ColorDetector", "Detector")
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def small_world():
     return make_world(seed=0, points=5000, duration_s=3.0)
 
 
-def test_short_evaluation_writes_every_output(tmp_path, capsys):
+def test_short_evaluation_writes_every_output(tmp_path, capsys, tiny_detector):
     out = tmp_path / "eval"
     argv = [
         "-q",
@@ -39,6 +39,10 @@ def test_short_evaluation_writes_every_output(tmp_path, capsys):
         "120",
         "--out",
         str(out),
+        "--detector-model",
+        str(tiny_detector[1]),
+        "--workers",
+        "1",
         "--json",
     ]
     assert darhp_main(argv) == 0
