@@ -16,26 +16,27 @@ from typing import Any
 # (command path, module, one-line help)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("run",), "darhp.service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
-    (("demo",), "darhp.sim.demo", "simulated vehicle + world + service in one command, with a report"),
-    (("evaluate",), "darhp.sim.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
-    (("evaluate", "train-detector"), "darhp.sim.detector", "train (or load) the actor detector and measure it on held-out images"),
+    (("warmup",), "darhp.service.warmup", "compile or load every planner kernel into the numba cache (before flying)"),
+    (("demo",), "darhp.sim.eval.demo", "simulated vehicle + world + service in one command, with a report"),
+    (("evaluate", "metric"), "darhp.sim.eval.metric", "detectability score variants vs tracker success on short clips"),
+    (("evaluate", "train-detector"), "darhp.sim.eval.detector", "train (or load) the actor detector and measure it on held-out images"),
+    (("evaluate",), "darhp.sim.eval.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
-    (("replay-plan",), "darhp.comms.plan_replay", "run the planner offline over a recorded bag and write the plans"),
-    (("sim", "vehicle"), "darhp.sim.vehicle_main", "PX4-compatible simulated quadrotor over MAVLink/UDP"),
-    (("sim", "world"), "darhp.sim.world_main", "publish the simulated actor and clouds over zenoh"),
-    (("bench", "replan"), "darhp.bench_replan", "time a full DA-RHP replan (JSON)"),
-    (("bench", "dag"), "darhp.bench_dag", "layered DAG search vs networkx / scipy (JSON)"),
-    (("bench", "comms"), "darhp.comms.bench", "decode/validate and zenoh latency (JSON)"),
-    (("bench", "service"), "darhp.service.bench", "setpoint jitter while replanning (JSON)"),
+    (("replay-plan",), "darhp.service.plan_replay", "run the planner offline over a recorded bag and write the plans"),
+    (("sim", "vehicle"), "darhp.sim.vehicle.main", "PX4-compatible simulated quadrotor over MAVLink/UDP"),
+    (("sim", "world"), "darhp.sim.world.publisher", "publish the simulated actor and clouds over zenoh"),
+    (("bench", "replan"), "darhp.bench.replan", "time a full DA-RHP replan (JSON)"),
+    (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
+    (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
+    (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
 ]
 
 
 def _find_command(argv: list[str]) -> tuple[tuple[str, ...], str] | None:
-    """The (path, module) whose command words lead the positional arguments (the longest
-    such path: ``evaluate train-detector`` before ``evaluate``)."""
+    """The (path, module) whose command words lead the positional arguments."""
     words = [a for a in argv if not a.startswith("-")][:2]
-    for path, module, _ in sorted(COMMANDS, key=lambda c: -len(c[0])):
+    for path, module, _ in COMMANDS:
         if tuple(words[: len(path)]) == path:
             return path, module
     return None
@@ -46,24 +47,24 @@ def _build_parser(selected: tuple[str, ...] | None) -> tuple[argparse.ArgumentPa
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    parsers: dict[tuple[str, ...], argparse.ArgumentParser] = {}
     groups: dict[str, Any] = {}
     chosen = None
-    # one-word commands first: a word can be a command and a group (``evaluate`` and
-    # ``evaluate train-detector``); its subcommands are then optional
-    for path, module, help_text in sorted(COMMANDS, key=lambda c: len(c[0])):
+    singles = {path[0] for path, _, _ in COMMANDS if len(path) == 1}
+    for path, module, help_text in COMMANDS:
         sub = top
+        # a word that is a command itself and leads a longer one ("evaluate", "evaluate
+        # metric"): the longer one is a group only when it is the command being run
+        if len(path) == 2 and path[0] in singles and selected != path:
+            continue
+        if len(path) == 1 and selected is not None and len(selected) == 2 and selected[0] == path[0]:
+            continue
         if len(path) == 2:
             if path[0] not in groups:
-                own = parsers.get(path[:1])
-                gp = own if own is not None else top.add_parser(path[0], help=f"{path[0]} subcommands")
-                groups[path[0]] = gp.add_subparsers(
-                    dest="subcommand", metavar="SUBCOMMAND", required=own is None
-                )
+                gp = top.add_parser(path[0], help=f"{path[0]} subcommands")
+                groups[path[0]] = gp.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
             sub = groups[path[0]]
         p = sub.add_parser(path[-1], help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        parsers[path] = p
         if path == selected:
             chosen = p
     return parser, chosen

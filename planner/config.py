@@ -1,6 +1,6 @@
 """Planner parameters (frozen dataclasses) and a pure mapping -> dataclass loader.
 
-Defaults fly the paper's setup: H = 4 s, N = 4, 8 viewpoints, K = 5, r_d = 5 m, lambda = 20.
+Defaults fly the paper's setup: H = 4 s, N = 4, 8 viewpoints, K = 5, r_d = 5 m, lambda = 4 m on the range cost (the paper: 20 on 1/(1+R)).
 """
 
 from __future__ import annotations
@@ -95,13 +95,18 @@ class PlannerConfig:
     """DA-RHP settings, the ``[planner]`` TOML table (sub-tables ``[planner.render]`` ...).
 
     Load with ``from_mapping(PlannerConfig, toml_data["planner"])``. The defaults fly the
-    paper's setup: H = 4 s, N = 4, 8 viewpoints at r_d = 5 m, K = 5, lambda = 20.
+    paper's setup: H = 4 s, N = 4, 8 viewpoints at r_d = 5 m, K = 5, lambda = 4 m on the range cost.
 
     Attributes
     ----------
     horizon_s : planning horizon H, seconds.
     n_steps : prediction steps N over the horizon (dt = H / N).
-    lambda_detect : detectability weight lambda (0 = plain chase, paper's baseline).
+    lambda_detect : detectability weight lambda, metres (0 = plain chase, the paper's
+        baseline). With the default ``detectability.cost = "range"`` a replan's best view costs
+        0 and its worst visible one 1, so lambda is the extra travel per time step worth
+        moving from the worst view to the best, the same in every scene; 4 m is a little more
+        than one azimuth step of the default sphere (3.47 m). The paper's 20 was on its
+        1 / (1 + R), whose spread changes with the scene (planner/README.md, "Cost and lambda").
     r_max_m : largest step between consecutive viewpoints, metres. 5 m with dt = 1 s: the
         paper bounds the step by r_d / dt (r_d = 5 m); it admits moving one azimuth on the
         default 8-azimuth ring at 25 degrees (chord 2 r_d cos 25 sin 22.5 = 3.47 m) while the
@@ -133,12 +138,20 @@ class PlannerConfig:
     safety : the trajectory check and repair (``planner.safety.SafetyParams``).
     score_all_viewpoints : also render and score the candidates the DAG cannot reach within
         r_max (they cannot be chosen; for logging and plots only, costs render time).
+    catch_up_speed_m_s : when the drone is farther from every view than the relaxed r_max
+        allows (after a stall, a restart, a late start), the catch-up plan flies towards the
+        nearest clear view of the last step at up to this speed, m/s (ramping up from the
+        current speed at half ``smoothing.a_max_m_s2``); keep it below ``smoothing.v_max_m_s``
+        and the service's ``safety.max_speed_m_s``.
+    catch_up_half_width_m : the catch-up path is searched in a corridor this far to each side
+        of the straight line to that view (and up to r_max above it), metres: obstacles
+        narrower than this are flown around.
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
     """
 
     horizon_s: float = 4.0
     n_steps: int = 4
-    lambda_detect: float = 20.0
+    lambda_detect: float = 4.0
     r_max_m: float = 5.0
     r_max_relax_factor: float = 1.5
     replan_error_threshold_m: float = 2.0
@@ -148,6 +161,8 @@ class PlannerConfig:
     clearance_voxel_m: float = 0.25
     line_of_sight_radius_m: float = 0.2
     score_all_viewpoints: bool = False
+    catch_up_speed_m_s: float = 4.0
+    catch_up_half_width_m: float = 15.0
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
     detectability: DetectabilityParams = field(default_factory=DetectabilityParams)
@@ -164,6 +179,8 @@ class PlannerConfig:
             "max_plan_age_fraction": self.max_plan_age_fraction,
             "clearance_voxel_m": self.clearance_voxel_m,
             "line_of_sight_radius_m": self.line_of_sight_radius_m,
+            "catch_up_speed_m_s": self.catch_up_speed_m_s,
+            "catch_up_half_width_m": self.catch_up_half_width_m,
         }
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):

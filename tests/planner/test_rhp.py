@@ -217,34 +217,35 @@ def test_relaxed_r_max_when_the_path_is_just_out_of_reach():
 
 
 def test_catch_up_when_far_away_without_a_plan():
-    rhp = RecedingHorizonPlanner(PlannerConfig())
+    cfg = PlannerConfig()
+    rhp = RecedingHorizonPlanner(cfg)
     res = rhp.step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
     assert res.replanned and res.error is None and "catch-up" in res.reason
-    assert res.plan is not None and res.plan.r_max_m > 7.5
+    assert res.plan is not None and res.plan.indices == (-1, -1, -1, -1)  # not views: a path to them
     assert rhp.counters["dag_catch_up"] == 1
-    # the dash is bounded by the QP's per-axis speed limit: a soft limit (exact penalty) that
-    # the 35 m pull of the first viewpoint may push a little over, and only checked at samples
+    # waypoints spaced by the catch-up speed, ramping up from rest at a_max / 2: the curve
+    # stays within the QP's speed limit (a soft limit, checked here densely)
     t = np.linspace(0.0, 4.0, 401)
     v = res.plan.trajectory.velocity(t)
-    assert np.abs(v).max() <= 1.25 * PlannerConfig().smoothing.v_max_m_s
-    assert res.plan.sample(4.0).p_enu_m[0] < 30.0  # heading for the actor
+    assert np.linalg.norm(v, axis=1).max() <= 1.05 * cfg.catch_up_speed_m_s
+    ramp = 0.5 * cfg.smoothing.a_max_m_s2
+    t_ramp = cfg.catch_up_speed_m_s / ramp
+    flown = 0.5 * ramp * t_ramp**2 + cfg.catch_up_speed_m_s * (4.0 - t_ramp)  # 12 m in 4 s
+    assert res.plan.sample(4.0).p_enu_m[0] == pytest.approx(40.0 - flown, abs=0.5)  # heading for the actor
 
 
-def test_unreachable_viewpoints_keep_the_previous_plan():
+def test_an_actor_seen_far_away_is_caught_up_not_kept_behind():
     rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
-    # the actor is suddenly seen 40 m away: the error trigger fires, no path within 7.5 m
+    # the actor is suddenly seen 40 m away: the error trigger fires, no view within 7.5 m;
+    # the previous plan still covers now but flies the wrong way: never keep it (issue 12)
     jumped = history(1.0)[:-3] + history(1.0, p0=(40.0, 0.0, 0.0))[-3:]
     res = rhp.step(jumped, 1.0, on_plan(first, 1.0))
-    assert not res.replanned and res.plan is first
+    assert res.replanned and res.plan is not first and res.error is None
     assert res.infeasible is not None and res.infeasible.constraint == "r_max" and res.infeasible.step == 1
-    assert res.error is not None and "more than r_max 7.5 m" in res.error
-    assert "keeping the previous plan" in res.error
-    assert rhp.counters["dag_failed_kept_plan"] == 1
-    # the trigger is kept: the next step tries again
-    res2 = rhp.step(jumped, 1.1, on_plan(first, 1.1))
-    assert not res2.replanned and res2.error is not None
+    assert "catch-up" in res.reason and "more than r_max 7.5 m" in res.reason
+    assert rhp.counters["dag_failed_kept_plan"] == 0
 
 
 def test_catch_up_when_the_previous_plan_has_expired():
@@ -263,27 +264,29 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
     rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
-    real = rhp_mod.smooth_with_params
+    real = rhp_mod.SplineSmoother.smooth
 
-    def failing(*args, **kwargs):  # the real solve, reported as failed (fault injection)
-        res = real(*args, **kwargs)
+    def failing(self, *args, **kwargs):  # the real solve, reported as failed (fault injection)
+        res = real(self, *args, **kwargs)
         return dataclasses.replace(res, ok=False, status="primal_infeasible", trajectory=None,
                                    detail="x: primal_infeasible (injected)")
 
-    monkeypatch.setattr(rhp_mod, "smooth_with_params", failing)
+    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", failing)
     res = rhp.step(history(2.5), 2.5, on_plan(first, 2.5))  # age trigger
     assert not res.replanned and res.plan is first
     assert res.error is not None and "smoothing QP failed (x: primal_infeasible (injected))" in res.error
     assert rhp.counters["qp_failed_kept_plan"] == 1
-    monkeypatch.setattr(rhp_mod, "smooth_with_params", real)
+    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", real)
     res = rhp.step(history(2.6), 2.6, on_plan(first, 2.6))  # the trigger was kept: retried
     assert res.replanned and res.plan is not None and res.plan.t0_s == 2.6
 
 
 def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
-    # one ProxQP iteration cannot reach 1e-7 for the chase: a real, unmodified solver
-    # failure; braking to a hover where the vehicle is (here: at rest) still solves
-    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1)))
+    # the chase needs more than 0.5 m/s, so the closed form breaks the limit and the QP runs;
+    # one ProxQP iteration cannot reach 1e-7 for it: a real, unmodified solver failure;
+    # braking to a hover where the vehicle is (here: at rest) still solves
+    one_iter = SmoothingParams(qp_max_iter=1, v_max_m_s=0.5)
+    rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter))
     res = rhp.step(history(0.0), 0.0, START)
     assert res.infeasible is not None and res.infeasible.constraint == "qp"
     assert "smoothing QP failed" in res.infeasible.detail and "holding at the root" in res.reason
@@ -292,7 +295,7 @@ def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
                                atol=1e-3)
     # a moving start cannot be braked in one iteration either: no plan at all, hold
     moving = vehicle_at([5.0, 0.0, 3.0], v=(2.0, -1.0, 0.5))
-    res = RecedingHorizonPlanner(PlannerConfig(smoothing=SmoothingParams(qp_max_iter=1))).step(history(0.0), 0.0, moving)
+    res = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter)).step(history(0.0), 0.0, moving)
     if res.plan is None:
         assert res.hold and res.error is not None and "no safe plan" in res.error
     else:
@@ -349,12 +352,12 @@ def planner_with_scene(scene, **cfg):
 STILL = np.zeros(3)
 
 
-def test_lambda_20_prefers_the_dark_background_and_lambda_0_does_not(scene):
+def test_default_lambda_prefers_the_dark_background_and_lambda_0_does_not(scene):
     da = planner_with_scene(scene).step(history(0.0, v=STILL), 0.0, START)
     plain = planner_with_scene(scene, lambda_detect=0.0).step(history(0.0, v=STILL), 0.0, START)
     assert da.plan is not None and plain.plan is not None
     assert "new map" in da.reason and "new actor cloud" in da.reason
-    assert da.plan.lambda_detect == 20.0 and plain.plan.lambda_detect == 0.0
+    assert da.plan.lambda_detect == PlannerConfig().lambda_detect > 0 and plain.plan.lambda_detect == 0.0
     assert "lambda_detect = 0: plain chase" in plain.reason
     # plain RHP stays east (shortest travel); DA-RHP moves round to the north
     assert plain.plan.indices == (0, 0, 0, 0)
@@ -404,7 +407,7 @@ def test_new_map_and_cleared_map_trigger_replans(scene):
     rhp.set_map(scene[0])
     res = rhp.step(history(0.7, v=STILL), 0.7, on_plan(res.plan, 0.7))
     assert res.replanned and "new map" in res.reason and res.plan is not None
-    assert res.plan.lambda_detect == 20.0
+    assert res.plan.lambda_detect == PlannerConfig().lambda_detect
 
 
 def test_prepared_map_handover_equals_set_map(scene):
@@ -483,4 +486,5 @@ def test_relaxed_and_catch_up_searches_score_what_they_can_newly_reach(scene):
     np.testing.assert_array_equal(~np.isnan(first), reach)
     far = planner_with_scene(scene).step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
     assert far.plan is not None and "catch-up" in far.reason
-    assert not any(np.any(np.isnan(s)) for s in far.plan.scores)  # every edge exists
+    # far from every view, nothing is worth rendering: the catch-up flies a clear path to them
+    assert all(np.all(np.isnan(s)) for s in far.plan.scores) and far.plan.indices == (-1,) * 4
