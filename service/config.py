@@ -45,9 +45,13 @@ __all__ = [
 ]
 
 STOP_ACTIONS = ("hold", "land")
-# MAVSDK flight-mode names in which, after a link loss, the service may take the vehicle
-# back into OFFBOARD (PX4's offboard-loss failsafe lands in one of these).
-DEFAULT_LINK_RESUME_MODES = ("OFFBOARD", "HOLD", "POSCTL", "ALTCTL")
+# MAVSDK flight-mode names from which the service takes the vehicle back into OFFBOARD on its
+# own: after a link loss, or when it starts and finds the vehicle in the air (a restart).
+# OFFBOARD (PX4 never left it) and HOLD (our stop action, and PX4's offboard-loss action with
+# the recommended COM_OBL_RC_ACT = 5). Not POSCTL/ALTCTL: that is where a pilot who took over
+# would be (and PX4's default offboard-loss action, which cannot be told apart); from there
+# only an operator's SIGUSR1 takes control again. See deploy/README.md.
+DEFAULT_LINK_RESUME_MODES = ("OFFBOARD", "HOLD")
 
 
 def _positive(where: str, **values: float) -> None:

@@ -39,6 +39,7 @@ from .errors import ServiceError, VehicleError, VehicleTimeout, WarmupError
 from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
 from .planner_thread import PlannerThread
+from .px4_params import FLOAT_PARAMS, INT_PARAMS, ParamFinding, check_failsafe_params
 from .sdnotify import SdNotifier
 from .setpoints import HoldCommand, PlanCommand, SetpointStreamer
 from .state_machine import (
@@ -104,6 +105,10 @@ class FlightService:
         self.fence: Geofence | None = None  # the configured fence (what must never be left)
         self.command_fence: Geofence | None = None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
         self.home_enu_m: np.ndarray | None = None
+        self._fence_home: Any = None  # the HOME_POSITION the fence is centred on
+        self.fence_updates = 0
+        self.px4_params: dict[str, float] = {}
+        self.param_findings: list[ParamFinding] = []
         self.reason = "starting"
         self.offboard_since_s: float | None = None  # monotonic, when OFFBOARD was confirmed
         self.status_errors = 0
@@ -375,22 +380,53 @@ class FlightService:
 
     async def _wait_healthy(self, link: VehicleLink) -> None:
         t = link.telemetry
+
+        def progress() -> str:
+            missing = [] if t.health_ok else [t.health_text]
+            if t.home() is None:
+                missing.append("no HOME_POSITION with a local position yet (the geofence is centred on it)")
+            return "; ".join(missing) or "waiting for the armed state"
+
         await self._wait_for(
-            "waiting for vehicle health (local/global position, home)",
+            "waiting for vehicle health (local/global position, HOME_POSITION)",
             lambda: t.health_ok and t.kinematics is not None and t.home() is not None and t.armed is not None,
             self.cfg.vehicle.health_timeout_s,
-            lambda: t.health_text,
+            progress,
         )
-        home = t.home()
-        assert home is not None
+        self._sync_fence(link)
+        await self._check_px4_params(link)
+
+    def _sync_fence(self, link: VehicleLink) -> None:
+        """Centre the geofence on PX4's latest HOME_POSITION (PX4 sets home again at arming)."""
+        home = link.telemetry.home()
+        if home is None or home is self._fence_home:
+            return
+        first = self._fence_home is None
+        self._fence_home = home
         self.home_enu_m = self.frame.point_from_ned(home.p_ned_m)
         s = self.cfg.safety
         self.fence = Geofence(self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
         self.command_fence = self.fence.shrunk(s.geofence_margin_m)
         assert self.streamer is not None
         self.streamer.set_fence(self.command_fence)
-        log.info("vehicle healthy; home at %s (map ENU, from %s); geofence radius %.0f m, altitude %.1f..%.1f m",
-                 np.round(self.home_enu_m, 2).tolist(), home.source, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        self.fence_updates += 0 if first else 1
+        log.info("%s; home at %s (map ENU, from HOME_POSITION, local NED %s); geofence radius %.0f m, "
+                 "altitude %.1f..%.1f m", "vehicle healthy" if first else "PX4 moved home: geofence re-centred",
+                 np.round(self.home_enu_m, 2).tolist(), np.round(home.p_ned_m, 2).tolist(),
+                 s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+
+    async def _check_px4_params(self, link: VehicleLink) -> None:
+        """Read PX4's failsafe parameters once and say what they make PX4 do without us."""
+        try:
+            self.px4_params = await link.read_params(INT_PARAMS, FLOAT_PARAMS, timeout_s=2.0)
+        except VehicleError as e:
+            log.warning("could not read PX4's failsafe parameters: %s", e)
+            return
+        self.param_findings = check_failsafe_params(self.px4_params)
+        for f in self.param_findings:
+            {"error": log.error, "warning": log.warning}.get(f.severity, log.info)("PX4 parameters: %s", f.text)
+        if self.px4_params and not any(f.severity != "info" for f in self.param_findings):
+            log.info("PX4 failsafe parameters: %s", ", ".join(f"{k}={v:g}" for k, v in self.px4_params.items()))
 
     async def _airborne(self, link: VehicleLink) -> bool:
         t = link.telemetry
@@ -480,14 +516,14 @@ class FlightService:
         """From ENTERING_OFFBOARD (or PILOT_OVERRIDE) until a stop is requested."""
         period = 1.0 / self.cfg.service.supervisor_rate_hz
         while not self.stop_requested.is_set():
+            self._sync_fence(link)
             st = self.sm.state
             if st is S.ENTERING_OFFBOARD:
                 if await self._enter_offboard(link):
                     self._go(S.CHASING, "OFFBOARD engaged")
                     self._chase_tick(link, force=True)
                 else:
-                    assert self.streamer is not None
-                    self.streamer.stop()
+                    self._stop_streaming(link)
                     self._go(S.PILOT_OVERRIDE, "vehicle refused OFFBOARD three times; passive")
             elif st in OFFBOARD_STATES:
                 self._chase_tick(link)
@@ -511,12 +547,12 @@ class FlightService:
         assert self.streamer is not None and self.planner_thread is not None
         t = link.telemetry
         if not self._link_ok(link):
-            self.streamer.stop()
+            self._stop_streaming(link)
             self._go(S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s")
             return
         if (t.flight_mode != FlightMode.OFFBOARD and self.offboard_since_s is not None
                 and t.flight_mode_stamp_s > self.offboard_since_s):
-            self.streamer.stop()
+            self._stop_streaming(link)
             self._go(S.PILOT_OVERRIDE,
                      f"flight mode changed to {getattr(t.flight_mode, 'name', t.flight_mode)}: pilot override, "
                      "not commanding (SIGUSR1 to resume)")
@@ -560,6 +596,15 @@ class FlightService:
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))
         if mode is not prev:
             self._go(mode, why)
+
+    def _stop_streaming(self, link: VehicleLink) -> None:
+        """Stop commanding without a mode command: our stream and MAVSDK's own re-sending of
+        the last setpoint (which kept a stale setpoint, feed-forward included, reaching PX4
+        after a link loss or a pilot's takeover). PX4 then takes its offboard-loss action,
+        or stays in the mode the pilot chose."""
+        assert self.streamer is not None
+        self.streamer.stop()
+        link.release_offboard()
 
     def _current_setpoint_p(self, link: VehicleLink) -> np.ndarray:
         assert self.streamer is not None

@@ -33,6 +33,7 @@ from mavsdk.asyncio.plugins.offboard import (
     PositionNedYaw,
     VelocityNedYaw,
 )
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 from mavsdk.enums import ForwardingOption
 from mavsdk.mavsdk import Mavsdk
@@ -44,8 +45,10 @@ from .errors import VehicleError, VehicleTimeout
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+HOME_MOVED_M = 0.05  # a HOME_POSITION this far from the last one is a new home (PX4 re-sets it at arming)
 
-__all__ = ["FlightMode", "Kinematics", "LandedState", "NedSetpoint", "VehicleLink", "VehicleTelemetry"]
+__all__ = ["FlightMode", "GlobalPosition", "Home", "Kinematics", "LandedState", "NedSetpoint", "VehicleLink",
+           "VehicleTelemetry"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,10 +80,31 @@ class Kinematics:
 
 @dataclass(frozen=True, slots=True)
 class Home:
-    """Home in local NED (metres) and whether it came from HOME_POSITION or a fallback."""
+    """PX4's home from HOME_POSITION: local NED (metres) and geodetic position.
+
+    ``lat_deg``/``lon_deg``/``alt_amsl_m`` are NaN when the autopilot did not fill them.
+    ``stamp_s`` is the monotonic receipt time of the message that set it.
+    """
 
     p_ned_m: np.ndarray  # (3,)
-    source: str
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    stamp_s: float
+
+    @property
+    def has_global(self) -> bool:
+        return all(math.isfinite(x) for x in (self.lat_deg, self.lon_deg, self.alt_amsl_m))
+
+
+@dataclass(frozen=True, slots=True)
+class GlobalPosition:
+    """The vehicle's geodetic position (GLOBAL_POSITION_INT), degrees and metres AMSL."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    relative_altitude_m: float
 
 
 def yaw_from_quaternion_ned(w: float, x: float, y: float, z: float) -> float:
@@ -105,8 +129,10 @@ class VehicleTelemetry:
         self.relative_altitude_m: float | None = None
         self.health_ok: bool = False  # local + global position and home OK
         self.health_text: str = "no health report yet"
-        self.home_ned_m: np.ndarray | None = None  # from HOME_POSITION local fields, if finite
-        self.connected: bool = False
+        self.home_position: Home | None = None  # the latest HOME_POSITION with a finite local position
+        self.home_updates = 0  # HOME_POSITION messages that moved home (PX4 sets it again at arming)
+        self.global_position: GlobalPosition | None = None
+        self.connected: bool = False  # MAVSDK's heartbeat-based connection state (not telemetry)
         self.last_rx_s: float = -math.inf  # any telemetry
         self.messages = 0
 
@@ -119,23 +145,20 @@ class VehicleTelemetry:
         return time.monotonic() - self.last_rx_s
 
     def home(self) -> Home | None:
-        """Home position in local NED.
+        """PX4's home from HOME_POSITION (None until one with a local position arrived).
 
-        HOME_POSITION's local fields when the autopilot fills them; otherwise the point
-        below the vehicle at the home altitude (from the relative altitude), which is
-        exact on the ground and keeps the altitude band right in the air.
+        There is no fallback: a point guessed from the vehicle's position is exact only on
+        the ground, and after a restart in the air it put the geofence 11.6 m off.
         """
-        if self.home_ned_m is not None:
-            return Home(self.home_ned_m, "HOME_POSITION")
-        k = self.kinematics
-        if k is None or self.relative_altitude_m is None or not math.isfinite(self.relative_altitude_m):
-            return None
-        p = k.p_ned_m.copy()
-        p[2] = p[2] + self.relative_altitude_m
-        return Home(p, "below the vehicle (HOME_POSITION has no local position)")
+        return self.home_position
+
+    @property
+    def home_ned_m(self) -> np.ndarray | None:
+        h = self.home_position
+        return None if h is None else h.p_ned_m
 
     def altitude_above_home_m(self) -> float | None:
-        home = self.home()
+        home = self.home_position
         k = self.kinematics
         if home is None or k is None:
             return self.relative_altitude_m
@@ -158,9 +181,12 @@ class VehicleLink:
         self.telemetry = VehicleTelemetry()
         self._mavsdk: Mavsdk | None = None
         self._system: Any = None
+        self._raw_system: Any = None  # MAVSDK's synchronous System (the Offboard plugin's)
         self._tel: TelemetryAsync | None = None
         self._action: ActionAsync | None = None
         self._offboard: Offboard | None = None  # one plugin instance for setpoints, start and stop
+        self._param: ParamAsync | None = None
+        self.offboard_releases = 0
         self.setpoints_sent = 0
         self.setpoint_errors = 0
 
@@ -225,9 +251,11 @@ class VehicleLink:
             )
         system = System(raw)
         self._system = system
+        self._raw_system = raw
         self._tel = TelemetryAsync(system)
         self._action = ActionAsync(system)
         self._offboard = Offboard(raw)
+        self._param = ParamAsync(system)
         self.telemetry.connected = True
         self.telemetry.touch()
         log.info("autopilot found on %s", self.cfg.address)
@@ -265,11 +293,17 @@ class VehicleLink:
             tg.create_task(self._consume(tel.subscribe_position(), self._on_position), name="tel-pos")
             tg.create_task(self._consume(tel.subscribe_health(), self._on_health), name="tel-health")
             tg.create_task(self._consume(tel.subscribe_home(), self._on_home), name="tel-home")
-            tg.create_task(self._consume(self._system.is_connected_state(), self._on_connected), name="tel-conn")
+            tg.create_task(self._consume(self._system.is_connected_state(), self._on_connected, telemetry=False),
+                           name="tel-conn")
 
-    async def _consume(self, gen: AsyncIterator[Any], handler: Callable[[Any], None]) -> None:
+    async def _consume(self, gen: AsyncIterator[Any], handler: Callable[[Any], None], *,
+                       telemetry: bool = True) -> None:
+        """Feed ``handler`` every value of ``gen``; values of a telemetry stream also count as
+        'the link is alive'. MAVSDK's connection state is not telemetry: it changes to False
+        when heartbeats stop, and counting that value made a lost link look back."""
         async for value in gen:
-            self.telemetry.touch()
+            if telemetry:
+                self.telemetry.touch()
             handler(value)
 
     def _on_pv(self, pv: Any) -> None:
@@ -293,6 +327,10 @@ class VehicleLink:
 
     def _on_position(self, pos: Any) -> None:
         self.telemetry.relative_altitude_m = float(pos.relative_altitude_m)
+        g = GlobalPosition(float(pos.latitude_deg), float(pos.longitude_deg), float(pos.absolute_altitude_m),
+                           float(pos.relative_altitude_m))
+        if math.isfinite(g.lat_deg) and math.isfinite(g.lon_deg) and math.isfinite(g.alt_amsl_m):
+            self.telemetry.global_position = g
 
     def _on_health(self, h: Any) -> None:
         missing = [
@@ -309,8 +347,20 @@ class VehicleLink:
 
     def _on_home(self, home: Any) -> None:
         p = np.array([home.local_north_m, home.local_east_m, home.local_down_m], dtype=np.float64)
-        if np.all(np.isfinite(p)):
-            self.telemetry.home_ned_m = p
+        if not np.all(np.isfinite(p)):
+            return
+        t = self.telemetry
+        prev = t.home_position
+        new = Home(p, float(home.latitude_deg), float(home.longitude_deg), float(home.absolute_altitude_m),
+                   time.monotonic())
+        if prev is None or float(np.linalg.norm(prev.p_ned_m - p)) > HOME_MOVED_M:
+            if prev is not None:
+                t.home_updates += 1
+                log.info("PX4 moved home by %.2f m to local NED %s", float(np.linalg.norm(prev.p_ned_m - p)),
+                         np.round(p, 2).tolist())
+            t.home_position = new
+        elif not prev.has_global and new.has_global:
+            t.home_position = new
 
     def _on_connected(self, connected: Any) -> None:
         if bool(connected) != self.telemetry.connected:
@@ -355,6 +405,38 @@ class VehicleLink:
     async def start_offboard(self) -> None:
         _, offboard = self._plugins()
         await self._call("start offboard", lambda: asyncio.to_thread(offboard.start))
+
+    def release_offboard(self) -> None:
+        """End MAVSDK's own re-sending of the last setpoint without a mode command.
+
+        Once a setpoint is set, MAVSDK re-sends it at 20 Hz until ``offboard.stop()`` (which
+        commands HOLD: it would fight a pilot who took over) or, for a vehicle whose heartbeat
+        shows another mode, 3 s after the start; with the link down it never stops. Destroying
+        the Offboard plugin instance ends it (its deinit stops the timer) and sends nothing;
+        a new instance takes the next setpoint. On a real PX4: offboard_control_mode fell
+        from 20 Hz to 0 and PX4 took its offboard-loss action 1 s later.
+        """
+        offboard = self._offboard
+        if offboard is None or self._raw_system is None:
+            return
+        self._offboard = Offboard(self._raw_system)
+        offboard.destroy()
+        self.offboard_releases += 1
+        log.info("offboard setpoints released (MAVSDK no longer re-sends the last one)")
+
+    async def read_params(self, int_names: tuple[str, ...], float_names: tuple[str, ...] = (),
+                          timeout_s: float | None = None) -> dict[str, float]:
+        """PX4 parameters by name (missing or unreadable ones are left out and logged)."""
+        if self._param is None:
+            raise VehicleError("not connected to a vehicle")
+        param = self._param
+        out: dict[str, float] = {}
+        for name, getter in [(n, param.get_param_int) for n in int_names] + [(n, param.get_param_float) for n in float_names]:
+            try:
+                out[name] = float(await self._call(f"read parameter {name}", lambda g=getter, n=name: g(n), timeout_s))
+            except VehicleError as e:
+                log.info("parameter %s not read: %s", name, e)
+        return out
 
     async def stop_offboard(self, timeout_s: float | None = None) -> None:
         """Leave OFFBOARD; PX4 goes to HOLD (AUTO.LOITER)."""

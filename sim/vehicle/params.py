@@ -36,6 +36,9 @@ class ParamSpec:
 _SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("COM_OF_LOSS_T", 1.0, False, "offboard loss timeout [s]"),
     ParamSpec("COM_OBL_RC_ACT", 0, True, "offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
+    ParamSpec("COM_RC_IN_MODE", 1, True, "stick input: 0 RC, 1 MAVLink joystick (SITL default), 2 RC+joystick fallback, 3 first kept, 4 none"),
+    ParamSpec("NAV_DLL_ACT", 0, True, "GCS data-link loss action: 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
+    ParamSpec("NAV_RCL_ACT", 2, True, "RC loss action: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
     ParamSpec("COM_DISARM_LAND", 2.0, False, "auto-disarm after landing [s] (<= 0 disables)"),
     ParamSpec("COM_DISARM_PRFLT", 10.0, False, "auto-disarm if armed but no takeoff [s] (<= 0 disables)"),
     ParamSpec("MIS_TAKEOFF_ALT", 2.5, False, "default takeoff altitude above home [m]"),

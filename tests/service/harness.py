@@ -34,6 +34,7 @@ from darhp.service.run import FlightService
 from darhp.service.sdnotify import SdNotifier
 from darhp.sim.vehicle.mavlink_server import MavlinkServer
 from darhp.sim.vehicle.px4 import SimVehicle
+from darhp.sim.vehicle.px4 import VehicleConfig as SimVehicleConfig
 from darhp.sim.world.actor import ActorTrack, actor_cloud
 
 
@@ -142,9 +143,12 @@ class World:
 class Vehicle:
     """S2's SimVehicle behind its MavlinkServer on test ports; ``port`` is where the service listens."""
 
-    def __init__(self, **server_kwargs: Any) -> None:
+    def __init__(self, *, params: dict[str, float] | None = None, sim: SimVehicle | None = None,
+                 **server_kwargs: Any) -> None:
         self.port = free_port()
-        self.server = MavlinkServer(SimVehicle(), bind_host="127.0.0.1", bind_port=0,
+        if sim is None:
+            sim = SimVehicle(SimVehicleConfig(params=dict(params or {})))
+        self.server = MavlinkServer(sim, bind_host="127.0.0.1", bind_port=0,
                                     target=("127.0.0.1", self.port), **server_kwargs)
         self.log: list[tuple[float, str, bool, np.ndarray]] = []  # (monotonic, mode, armed, p_ned_m) at 10 Hz
         self._stop = threading.Event()
@@ -171,6 +175,11 @@ class Vehicle:
     def truth(self) -> Any:
         with self.server.locked() as v:
             return v.state
+
+    def setpoints_received(self) -> int:
+        """Offboard setpoints the simulated PX4 has received (valid ones)."""
+        with self.server.locked() as v:
+            return int(v.offboard_setpoints_received)
 
     def mode_name(self) -> str:
         with self.server.locked() as v:

@@ -94,7 +94,8 @@ class Flight:
 @pytest.fixture(scope="module")
 def flight():
     f = Flight()
-    with Vehicle() as veh, World(f.endpoint, f.track) as world:
+    # PX4 set up as deploy/README.md recommends: offboard loss -> Hold (COM_OBL_RC_ACT 5)
+    with Vehicle(params={"COM_OBL_RC_ACT": 5}) as veh, World(f.endpoint, f.track) as world:
         cfg = service_config(veh.port, f.endpoint,
                              safety={"target_lost_timeout_s": 1.0, "planner_stall_timeout_s": 2.0,
                                      "geofence_radius_m": 80.0})
@@ -195,9 +196,33 @@ def test_planner_stall_withholds_the_watchdog(flight: Flight) -> None:
     _chasing(f, 10.0)
 
 
-def test_link_loss_resumes_without_rearming(flight: Flight) -> None:
+def _received_after(f: Flight, t_mono_s: float, window_s: float) -> int:
+    """Setpoints the simulated PX4 receives from ``t_mono_s`` on, over ``window_s``."""
+    while time.monotonic() < t_mono_s:
+        time.sleep(0.01)
+    n0 = f.veh.setpoints_received()
+    time.sleep(window_s)
+    return f.veh.setpoints_received() - n0
+
+
+def _transition_time(f: Flight, dst: str, after_s: float) -> float:
+    for tr in f.svc.service.sm.history:
+        if tr.dst.value == dst and tr.stamp_s >= after_s:
+            return tr.stamp_s
+    raise AssertionError(f"no transition to {dst}")
+
+
+def test_px4_failsafe_params_were_read_at_start_up(flight: Flight) -> None:
+    service = flight.svc.service
+    assert service.px4_params["COM_OBL_RC_ACT"] == 5 and service.px4_params["COM_OF_LOSS_T"] == 1.0
+    assert {"COM_RC_IN_MODE", "NAV_DLL_ACT"} <= set(service.px4_params)
+    assert [fd.param for fd in service.param_findings if fd.severity != "info"] == []
+
+
+def test_link_loss_resumes_without_rearming(flight: Flight, caplog: pytest.LogCaptureFixture) -> None:
     f = flight
     _chasing(f)
+    caplog.set_level(logging.INFO, logger="darhp.service.run")
     t_fault = time.monotonic()
     n_before = len(f.svc.visited())
     f.veh.server.kill_link(3.0)
@@ -206,20 +231,70 @@ def test_link_loss_resumes_without_rearming(flight: Flight) -> None:
     log = f.veh.log_since(t_fault)
     assert all(armed for _, _, armed, _ in log), "vehicle was disarmed"
     modes = [m for _, m, _, _ in log]
-    assert "POSCTL" in modes  # PX4's offboard-loss failsafe (COM_OBL_RC_ACT = 0) kicked in meanwhile
+    assert "AUTO.LOITER" in modes  # PX4's offboard-loss failsafe (COM_OBL_RC_ACT = 5: Hold) meanwhile
     after = f.svc.visited()[n_before:]
     assert "link_lost" in after and "arming" not in after and "taking_off" not in after, after
     assert f.veh.mode_name() == "OFFBOARD"
+    # the link was not "back" before it was (issue 12: MAVSDK's connection state turning
+    # False counted as telemetry: "link back after 1.4 s but no heartbeat yet")
+    assert "but no heartbeat yet" not in caplog.text
+    back = _transition_time(f, "entering_offboard", t_fault)
+    assert back >= t_fault + 3.0 - 0.2, f"left link_lost {back - t_fault:.2f} s into a 3 s loss"
+
+
+def test_one_way_link_loss_ends_the_stale_setpoints(flight: Flight) -> None:
+    """Telemetry lost, our setpoints still arriving: MAVSDK used to re-send the last one at
+    20 Hz, so PX4 stayed in OFFBOARD flying a stale setpoint with its feed-forward."""
+    f = flight
+    _chasing(f)
+    t_fault = time.monotonic()
+    f.veh.server.set_drop("tx", 1.0)  # the vehicle's messages are lost, ours still reach it
+    try:
+        assert f.svc.wait_state("link_lost", 5.0)
+        lost = _transition_time(f, "link_lost", t_fault)
+        assert _received_after(f, lost + 0.3, 1.0) == 0, "setpoints kept reaching the vehicle"
+        # so PX4 took its own offboard-loss action
+        assert f.veh.wait(lambda: f.veh.mode_name() == "AUTO.LOITER", 3.0), f.veh.mode_name()
+    finally:
+        f.veh.server.set_drop("tx", 0.0)
+    _chasing(f, 20.0)
+    assert f.veh.mode_name() == "OFFBOARD"
+
+
+def test_link_back_in_posctl_is_a_pilot_not_taken_over(flight: Flight) -> None:
+    """With PX4's default COM_OBL_RC_ACT = 0 an offboard loss ends in POSCTL, which is also
+    where a pilot would be: the service stays passive until the operator asks."""
+    f = flight
+    _chasing(f)
+    with f.veh.server.locked() as v:
+        v.params.set("COM_OBL_RC_ACT", 0)
+    try:
+        f.veh.server.kill_link(3.0)
+        assert f.svc.wait_state("link_lost", 5.0)
+        assert f.svc.wait_state("pilot_override", 15.0), f.svc.visited()[-5:]
+        assert f.veh.mode_name() == "POSCTL"
+        t = time.monotonic()
+        assert _received_after(f, t, 1.5) == 0 and f.veh.mode_name() == "POSCTL"
+        assert f.svc.state == "pilot_override"
+    finally:
+        with f.veh.server.locked() as v:
+            v.params.set("COM_OBL_RC_ACT", 5)
+    f.svc.call(f.svc.service.request_resume)
+    _chasing(f, 15.0)
 
 
 def test_pilot_override_is_never_fought(flight: Flight, caplog: pytest.LogCaptureFixture) -> None:
     f = flight
     _chasing(f)
     service = f.svc.service
+    t_switch = time.monotonic()
     f.veh.server.pilot_mode_change("POSCTL")
     assert f.svc.wait_state("pilot_override", 5.0)
     sent = service.streamer.stats.sent
     assert not service.streamer.active.is_set()
+    # nothing reaches PX4 any more, not even MAVSDK's re-sent last setpoint
+    passive = _transition_time(f, "pilot_override", t_switch)
+    assert _received_after(f, passive + 0.3, 1.5) == 0
     # the service does not take control back by itself
     assert not f.veh.wait(lambda: f.veh.mode_name() != "POSCTL", 3.0)
     assert service.streamer.stats.sent == sent
