@@ -187,6 +187,9 @@ class MavlinkServer:
         Send STATUSTEXT even to a link without a GCS heartbeat.
     fault_seed : int
         Seed of the drop decisions.
+    home_delay_s : float
+        Withhold HOME_POSITION for this long after the server starts (MAVSDK's health and
+        position arrive first), as a real PX4 can: the service must wait for it.
     """
 
     def __init__(
@@ -203,6 +206,7 @@ class MavlinkServer:
         statustext_to_all: bool = False,
         fault_seed: int = 0,
         stream_rates_hz: dict[int, float] | None = None,
+        home_delay_s: float = 0.0,
     ) -> None:
         if not (math.isfinite(speed_factor) and speed_factor > 0):
             raise VehicleConfigError(f"speed_factor must be > 0, got {speed_factor}")
@@ -213,6 +217,7 @@ class MavlinkServer:
         self.speed_factor = float(speed_factor)
         self.double_ack_set_mode = double_ack_set_mode
         self.statustext_to_all = statustext_to_all
+        self.home_delay_s = float(home_delay_s)  # HOME_POSITION withheld this long after start (a late home)
         self._period_s = 1.0 / loop_hz
         self._target = (target[0], int(target[1]))
         self._remote: tuple[str, int] = self._target
@@ -300,8 +305,8 @@ class MavlinkServer:
                 self.vehicle.step(dt)
                 self._send_streams(now)
                 if self.vehicle.home is not self._home_sent:  # PX4 publishes a new home at once
-                    self._home_sent = self.vehicle.home
-                    self._send_message_by_id(mavlink2.MAVLINK_MSG_ID_HOME_POSITION, now)
+                    if self._send_message_by_id(mavlink2.MAVLINK_MSG_ID_HOME_POSITION, now):
+                        self._home_sent = self.vehicle.home
                 self._send_status_texts(now)
             self._release_tx(now)
             self._serve_control()
@@ -809,7 +814,7 @@ class MavlinkServer:
             msg = M.vfr_hud_encode(gs, gs, hdg, int(round(s.thrust * 100)), alt, -float(s.velocity_ned_m_s[2]))
         elif mid == mavlink2.MAVLINK_MSG_ID_HOME_POSITION:
             h = v.home
-            if h is None:
+            if h is None or time.monotonic() - self._boot_wall_s < self.home_delay_s:
                 return False
             msg = M.home_position_encode(
                 int(h.lat_deg * 1e7), int(h.lon_deg * 1e7), int(h.alt_amsl_m * 1000),
