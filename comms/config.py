@@ -21,6 +21,8 @@ Example
 
 from __future__ import annotations
 
+import math
+
 try:
     import tomllib
 except ImportError:  # Python 3.10
@@ -88,11 +90,13 @@ class ZenohConfig:
     tls: TlsConfig = field(default_factory=TlsConfig)
     access_control_path: str = ""  # JSON5 file holding zenoh's "access_control" object
     access_control_json5: str = ""  # the same object inline (wins over the path)
+    # listening on a wildcard address (0.0.0.0, [::]) is refused unless this says it is meant
+    listen_on_all_interfaces: bool = False
 
 
 @dataclass(frozen=True, slots=True)
 class LimitsConfig:
-    """Validation limits applied to every input."""
+    """Validation limits applied to every input (see comms/README.md, "Validation")."""
 
     max_cloud_points: int = 2_000_000
     max_payload_bytes: int = 64 * 1024 * 1024
@@ -101,8 +105,51 @@ class LimitsConfig:
     drop_nonfinite_points: bool = False  # False: a cloud with any NaN/inf point is rejected
     pose_history_length: int = 64
     pose_history_max_age_s: float = 5.0
-    out_of_order_reset_count: int = 20  # this many consecutive old poses = source restarted
+    # A pose history reset (the source restarted with older stamps) needs this many
+    # consecutive old poses, consistent among themselves (increasing stamps, plausible
+    # speed), spread over at least history_reset_min_s of receive time, with no fresh pose
+    # in between: a burst of stale poses is rejected, never a reset.
+    out_of_order_reset_count: int = 20
+    history_reset_min_s: float = 1.0
+    # Plausibility: |coordinate| bound before the service knows its region, the region's
+    # reach beyond the geofence / the map (set by the service) and the actor's top speed
+    # between consecutive poses.
+    max_position_abs_m: float = 100_000.0
+    pose_reach_m: float = 100.0
+    max_pose_speed_m_s: float = 20.0
     reject_log_interval_s: float = 5.0
+    # Receive path: poses queue (oldest dropped beyond this), each cloud key keeps only its
+    # latest undecoded payload and is decoded at most once per cloud_min_interval_s.
+    pose_queue_length: int = 256
+    cloud_min_interval_s: float = 1.0
+    # A different cloud with an older stamp than the stored one replaces it after this many
+    # receipts while the stored cloud is not re-published (the real source is back).
+    cloud_reclaim_count: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("max_cloud_points", "max_payload_bytes", "out_of_order_reset_count",
+                     "pose_queue_length", "cloud_reclaim_count"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(f"comms.limits.{name} must be an integer >= 1, got {v!r}")
+        if self.pose_history_length < 2:
+            raise ConfigError(
+                f"comms.limits.pose_history_length must be >= 2, got {self.pose_history_length}"
+            )
+        for name in ("quat_norm_tolerance", "pose_history_max_age_s", "max_position_abs_m",
+                     "pose_reach_m", "max_pose_speed_m_s", "reject_log_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"comms.limits.{name} must be a positive number, got {v!r}")
+        for name in ("history_reset_min_s", "cloud_min_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"comms.limits.{name} must be a number >= 0, got {v!r}")
+        if not self.future_stamp_tolerance_s >= 0:  # inf disables the check
+            raise ConfigError(
+                "comms.limits.future_stamp_tolerance_s must be >= 0 (inf disables it), "
+                f"got {self.future_stamp_tolerance_s!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,15 +190,58 @@ class CommsConfig:
             raise ConfigError(
                 f"comms.zenoh.mode must be peer, client or router, got {self.zenoh.mode!r}"
             )
-        if self.limits.max_cloud_points <= 0 or self.limits.pose_history_length < 2:
+
+        z = self.zenoh
+        named = [("well_known_endpoint", z.well_known_endpoint)]
+        for name in ("fallback_listen_endpoints", "listen_endpoints", "connect_endpoints"):
+            named += [(name, e) for e in getattr(z, name)]
+        for name, endpoint in named:
+            bad = endpoint_problem(endpoint)
+            if bad:
+                raise ConfigError(f"comms.zenoh.{name}: {endpoint!r} {bad}")
+        listening = [e for n, e in named if n != "connect_endpoints"]
+        wild = [e for e in listening if endpoint_host(e) in WILDCARD_HOSTS]
+        if wild and not z.listen_on_all_interfaces:
             raise ConfigError(
-                "comms.limits: max_cloud_points must be > 0, pose_history_length >= 2"
-            )
+                f"comms.zenoh listens on every interface ({wild}); use a specific address (e.g. "
+                "tcp/127.0.0.1:7447 or the drone's LAN address) or set "
+                "comms.zenoh.listen_on_all_interfaces = true if that is meant")
 
     def key(self, name: str) -> str:
         """The full key expression of ``keys.<name>`` under the namespace prefix."""
         rel = str(getattr(self.keys, name)).strip("/")
         return f"{self.namespace}/{rel}" if self.namespace else rel
+
+
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "serial")
+WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::", "")
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a ``proto/host:port`` zenoh endpoint (None for unix sockets/serial)."""
+    proto, _, addr = endpoint.partition("/")
+    if proto in ("unixsock-stream", "serial"):
+        return None
+    addr = addr.split("?", 1)[0].split("#", 1)[0]
+    return addr.rpartition(":")[0]
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """None if ``endpoint`` is a zenoh locator we can use, else what is wrong with it."""
+    proto, sep, addr = endpoint.partition("/")
+    if not sep or proto not in ENDPOINT_PROTOCOLS:
+        return f"is not a zenoh endpoint proto/host:port (allowed protocols: {list(ENDPOINT_PROTOCOLS)})"
+    if proto in ("unixsock-stream", "serial"):
+        return None if addr else "has no path"
+    addr = addr.split("?", 1)[0].split("#", 1)[0]
+    host, colon, port = addr.rpartition(":")
+    if not colon or not port.isdigit():
+        return "has no numeric port (host:port)"
+    if not 0 <= int(port) <= 65535:
+        return f"has port {port} out of range (allowed: 0..65535; 0 = any free port)"
+    if host.startswith("[") != host.endswith("]"):
+        return "has a malformed IPv6 host (write [::1]:7447)"
+    return None
 
 
 def load_comms_config(path: str | Path | None) -> CommsConfig:
