@@ -64,8 +64,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from . import _clearance_kernels as _k
 from .errors import InputError
 
 __all__ = [
@@ -78,11 +78,6 @@ __all__ = [
     "segments_clear",
 ]
 
-_MM_CAP = 65535  # uint16 cap of the stored distances, millimetres
-_EPS_M = 1e-7  # slack on the bounds against float rounding (metres); exact paths do not use it
-_START_TOL_M = 1e-9  # skip_blocked_start: the start's own distance, minus rounding
-_MAX_PIECE = 8  # longest exactly checked piece of a segment, voxels
-_BLOCK = 4  # columns per side of the blocks whose obstacle z-range prunes whole blocks
 _MAX_COORD_M = 1e7  # |coordinate| and distance limit: keeps cell indices and walks well inside float64
 _MIN_CELLS = 64  # the padded grid has at least 2 cells per axis (one spare)
 
@@ -162,90 +157,6 @@ def _empty_field(voxel_m: float) -> ClearanceField:
               z3.copy())
     _freeze(*arrays)
     return ClearanceField(float(voxel_m), arrays[0], (0, 0, 0), 0, 0, *arrays[1:])
-
-
-@njit(cache=True, nogil=True)
-def _dt1d(f, n, d, v, z):  # pragma: no cover - compiled
-    """Felzenszwalb-Huttenlocher 1-D squared distance transform of f[:n] (inf = no site)
-    into d[:n]; v (n,) int64 and z (n + 1,) float64 are scratch."""
-    k = -1
-    for q in range(n):
-        fq = f[q]
-        if fq == np.inf:
-            continue
-        if k < 0:
-            k = 0
-            v[0] = q
-            z[0] = -np.inf
-            z[1] = np.inf
-            continue
-        while True:
-            vk = v[k]
-            s = ((fq + q * q) - (f[vk] + vk * vk)) / (2.0 * (q - vk))
-            if s <= z[k]:
-                k -= 1  # z[0] = -inf, so k never drops below 0
-            else:
-                break
-        k += 1
-        v[k] = q
-        z[k] = s
-        z[k + 1] = np.inf
-    if k < 0:
-        for q in range(n):
-            d[q] = np.inf
-        return
-    k = 0
-    for q in range(n):
-        while z[k + 1] < q:
-            k += 1
-        dq = q - v[k]
-        d[q] = dq * dq + f[v[k]]
-
-
-@njit(cache=True, nogil=True)
-def _edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no cover - compiled
-    """(nx, ny, nz) uint16: floor(mm) distance from each cell centre to the nearest obstacle
-    cell centre (column c's obstacle cells are z in [col_zlo[c], col_zhi[c]]); squared cell
-    distances >= cap2 are treated as "far" and stored as cap_mm (still a lower bound)."""
-    g = np.empty((nx, ny, nz), np.int32)
-    nmax = max(nx, ny, nz)
-    f = np.empty(nmax)
-    d = np.empty(nmax)
-    v = np.empty(nmax, np.int64)
-    z = np.empty(nmax + 1)
-    for x in range(nx):
-        for y in range(ny):
-            c = x * ny + y
-            lo = col_zlo[c]
-            hi = col_zhi[c]
-            for k in range(nz):
-                if lo < 0:
-                    g[x, y, k] = cap2
-                else:
-                    dz = lo - k if k < lo else (k - hi if k > hi else 0)
-                    g[x, y, k] = min(dz * dz, cap2)
-        for k in range(nz):
-            for y in range(ny):
-                val = g[x, y, k]
-                f[y] = np.inf if val >= cap2 else float(val)
-            _dt1d(f, ny, d, v, z)
-            for y in range(ny):
-                g[x, y, k] = cap2 if d[y] >= cap2 else np.int32(d[y])
-    out = np.empty((nx, ny, nz), np.uint16)
-    scale = voxel_m * 1000.0
-    for y in range(ny):
-        for k in range(nz):
-            for x in range(nx):
-                val = g[x, y, k]
-                f[x] = np.inf if val >= cap2 else float(val)
-            _dt1d(f, nx, d, v, z)
-            for x in range(nx):
-                if d[x] >= cap2:
-                    out[x, y, k] = cap_mm
-                else:
-                    mm = math.floor(math.sqrt(d[x]) * scale)
-                    out[x, y, k] = min(mm, cap_mm)
-    return out
 
 
 def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m: float = 3.0,
@@ -334,8 +245,8 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
     # dense EDT of obstacle cells
     cap_cells = 65.536 / s
     cap2 = int(min(math.ceil(cap_cells * cap_cells) + 1, 2**31 - 1))
-    cap_mm = int(min(_MM_CAP, math.floor(math.sqrt(cap2) * s * 1000.0)))
-    edt = _edt_mm(col_zlo, col_zhi, nx, ny, nz, s, np.int32(cap2), cap_mm)
+    cap_mm = int(min(_k.MM_CAP, math.floor(math.sqrt(cap2) * s * 1000.0)))
+    edt = _k.edt_mm(col_zlo, col_zhi, nx, ny, nz, s, np.int32(cap2), cap_mm)
     # bounding box of O: the points and the filled cubes (inside their columns' cells)
     ob_lo = lo_m.copy()
     ob_hi = hi_m.copy()
@@ -357,8 +268,8 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
 
 def _block_ranges(col_zlo: np.ndarray, col_zhi: np.ndarray, nx: int, ny: int) -> np.ndarray:
     """(ceil(nx / B), ceil(ny / B), 2) int32 lowest / highest obstacle cell of each block of
-    B x B columns (B = ``_BLOCK``), -1 for empty blocks."""
-    b = _BLOCK
+    B x B columns (B = ``_clearance_kernels.BLOCK``), -1 for empty blocks."""
+    b = _k.BLOCK
     nbx, nby = -(-nx // b), -(-ny // b)
     big = np.iinfo(np.int32).max
     zl = np.full((nbx * b, nby * b), big, np.int64)
@@ -369,519 +280,6 @@ def _block_ranges(col_zlo: np.ndarray, col_zhi: np.ndarray, nx: int, ny: int) ->
     hi = zh.reshape(nbx, b, nby, b).max(axis=(1, 3))
     lo[hi < 0] = -1
     return np.ascontiguousarray(np.stack([lo, hi], axis=-1).astype(np.int32))
-
-
-# ---------------------------------------------------------------------------------------------
-# compiled queries (F below stands for the field's arrays, passed one by one)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _gap(v, lo, hi):  # pragma: no cover - compiled
-    """Distance from v to the interval [lo, hi]."""
-    if v < lo:
-        return lo - v
-    if v > hi:
-        return v - hi
-    return 0.0
-
-
-@njit(cache=True, nogil=True)
-def _bounds(qx, qy, qz, origin, s, edt, ob_lo, ob_hi):  # pragma: no cover - compiled
-    """(lower, upper) bounds of d(q), metres (upper = inf when unknown)."""
-    gx = _gap(qx, ob_lo[0], ob_hi[0])
-    gy = _gap(qy, ob_lo[1], ob_hi[1])
-    gz = _gap(qz, ob_lo[2], ob_hi[2])
-    g2 = gx * gx + gy * gy + gz * gz  # squared distance to O's bounding box
-    fx = (qx - origin[0]) / s
-    fy = (qy - origin[1]) / s
-    fz = (qz - origin[2]) / s
-    ix = math.floor(fx)
-    iy = math.floor(fy)
-    iz = math.floor(fz)
-    nx, ny, nz = edt.shape
-    if ix < 0 or iy < 0 or iz < 0 or ix >= nx or iy >= ny or iz >= nz:
-        return max(math.sqrt(g2) - _EPS_M, 0.0), np.inf
-    ux = (fx - ix - 0.5) * s
-    uy = (fy - iy - 0.5) * s
-    uz = (fz - iz - 0.5) * s
-    u = math.sqrt(ux * ux + uy * uy + uz * uz)
-    dmm = edt[ix, iy, iz]
-    dc = dmm * 1e-3
-    h = 0.8660254037844386 * s
-    lb = dc - h - u - _EPS_M
-    if g2 > 0.0 and (lb < 0.0 or g2 > lb * lb):
-        lb = max(lb, math.sqrt(g2) - _EPS_M)
-    ub = np.inf if dmm >= _MM_CAP else dc + 1e-3 + h + u + _EPS_M
-    return max(lb, 0.0), ub
-
-
-@njit(cache=True, nogil=True)
-def _lower_bounds(q, origin, s, edt, ob_lo, ob_hi):  # pragma: no cover - compiled
-    m = q.shape[0]
-    out = np.empty(m)
-    for i in range(m):
-        out[i] = _bounds(q[i, 0], q[i, 1], q[i, 2], origin, s, edt, ob_lo, ob_hi)[0]
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _first_at_or_above(points, lo, hi, zmin):  # pragma: no cover - compiled
-    """First index k in [lo, hi) with points[k, 2] >= zmin (points sorted by z there)."""
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if points[mid, 2] < zmin:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
-@njit(cache=True, nogil=True)
-def _nearest_exact(qx, qy, qz, radius, first_only, origin, s, shape, points, col_start,
-                   col_zlo, col_zhi, run_start, runs, block_z):  # pragma: no cover - compiled
-    """Nearest point of O to q strictly within ``radius``: (d2, nx, ny, nz, found). With
-    ``first_only`` it returns at the first obstacle found within the radius. Blocks, then
-    columns, are skipped when their obstacle box is no closer than the best so far."""
-    nx, ny, nz = shape
-    best2 = radius * radius
-    bx = np.nan
-    by = np.nan
-    bz = np.nan
-    found = False
-    ix0 = max(0, math.floor((qx - radius - origin[0]) / s))
-    ix1 = min(nx - 1, math.floor((qx + radius - origin[0]) / s))
-    iy0 = max(0, math.floor((qy - radius - origin[1]) / s))
-    iy1 = min(ny - 1, math.floor((qy + radius - origin[1]) / s))
-    if ix0 > ix1 or iy0 > iy1:
-        return best2, bx, by, bz, found
-    bsz = _BLOCK * s
-    for bxi in range(ix0 // _BLOCK, ix1 // _BLOCK + 1):
-        bx0 = origin[0] + bxi * bsz
-        gbx = _gap(qx, bx0, bx0 + bsz)
-        if gbx * gbx >= best2:
-            continue
-        for byi in range(iy0 // _BLOCK, iy1 // _BLOCK + 1):
-            bzlo = block_z[bxi, byi, 0]
-            if bzlo < 0:
-                continue
-            by0 = origin[1] + byi * bsz
-            gby = _gap(qy, by0, by0 + bsz)
-            gbz = _gap(qz, origin[2] + bzlo * s, origin[2] + (block_z[bxi, byi, 1] + 1) * s)
-            if gbx * gbx + gby * gby + gbz * gbz >= best2:
-                continue
-            for ix in range(max(ix0, bxi * _BLOCK), min(ix1, bxi * _BLOCK + _BLOCK - 1) + 1):
-                x0 = origin[0] + ix * s
-                gx = _gap(qx, x0, x0 + s)
-                gx2 = gx * gx
-                if gx2 >= best2:
-                    continue
-                for iy in range(max(iy0, byi * _BLOCK), min(iy1, byi * _BLOCK + _BLOCK - 1) + 1):
-                    c = ix * ny + iy
-                    zlo = col_zlo[c]
-                    if zlo < 0:
-                        continue
-                    y0 = origin[1] + iy * s
-                    gy = _gap(qy, y0, y0 + s)
-                    g2 = gx2 + gy * gy
-                    if g2 >= best2:
-                        continue
-                    gz = _gap(qz, origin[2] + zlo * s, origin[2] + (col_zhi[c] + 1) * s)
-                    if g2 + gz * gz >= best2:
-                        continue
-                    r = math.sqrt(best2 - g2)
-                    k = _first_at_or_above(points, col_start[c], col_start[c + 1], qz - r)
-                    hi = col_start[c + 1]
-                    while k < hi:
-                        pz = points[k, 2]
-                        if pz > qz + r:
-                            break
-                        dx = points[k, 0] - qx
-                        dy = points[k, 1] - qy
-                        dz = pz - qz
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 < best2:
-                            best2 = d2
-                            bx = points[k, 0]
-                            by = points[k, 1]
-                            bz = pz
-                            found = True
-                            if first_only:
-                                return best2, bx, by, bz, found
-                            r = math.sqrt(max(best2 - g2, 0.0))
-                        k += 1
-                    for j in range(run_start[c], run_start[c + 1]):
-                        z0 = origin[2] + runs[j, 0] * s
-                        z1 = origin[2] + (runs[j, 1] + 1) * s
-                        gz = _gap(qz, z0, z1)
-                        d2 = g2 + gz * gz
-                        if d2 < best2:
-                            best2 = d2
-                            bx = min(max(qx, x0), x0 + s)
-                            by = min(max(qy, y0), y0 + s)
-                            bz = min(max(qz, z0), z1)
-                            found = True
-                            if first_only:
-                                return best2, bx, by, bz, found
-    return best2, bx, by, bz, found
-
-
-@njit(cache=True, nogil=True)
-def _nearest_kernel(q, radius, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                    run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
-    m = q.shape[0]
-    d = np.full(m, np.inf)
-    near = np.full((m, 3), np.nan)
-    for i in range(m):
-        lb, ub = _bounds(q[i, 0], q[i, 1], q[i, 2], origin, s, edt, ob_lo, ob_hi)
-        if lb >= radius:
-            continue
-        # d <= ub: searching within ub (plus slack) finds the same nearest point
-        r = min(radius, ub + _EPS_M)
-        d2, bx, by, bz, found = _nearest_exact(q[i, 0], q[i, 1], q[i, 2], r, False, origin,
-                                               s, shape, points, col_start, col_zlo, col_zhi,
-                                               run_start, runs, block_z)
-        if found:
-            d[i] = math.sqrt(d2)
-            near[i, 0] = bx
-            near[i, 1] = by
-            near[i, 2] = bz
-    return d, near
-
-
-@njit(cache=True, nogil=True)
-def _point_clear(qx, qy, qz, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                 run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
-    """Exact d(q) >= c."""
-    if c <= 0.0:
-        return True
-    lb, ub = _bounds(qx, qy, qz, origin, s, edt, ob_lo, ob_hi)
-    if lb >= c:
-        return True
-    if ub < c:
-        return False
-    found = _nearest_exact(qx, qy, qz, c, True, origin, s, shape, points, col_start, col_zlo,
-                           col_zhi, run_start, runs, block_z)[4]
-    return not found
-
-
-@njit(cache=True, nogil=True)
-def _points_clear_kernel(q, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                         run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
-    m = q.shape[0]
-    out = np.empty(m, np.bool_)
-    for i in range(m):
-        out[i] = _point_clear(q[i, 0], q[i, 1], q[i, 2], c, origin, s, shape, edt, points,
-                              col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _seg_point_d2(ax, ay, az, dx, dy, dz, dd, px, py, pz):  # pragma: no cover - compiled
-    """Squared distance from p to the segment a + t d, t in [0, 1] (dd = |d|^2)."""
-    wx = px - ax
-    wy = py - ay
-    wz = pz - az
-    t = 0.0
-    if dd > 0.0:
-        t = (wx * dx + wy * dy + wz * dz) / dd
-        t = min(max(t, 0.0), 1.0)
-    ex = wx - t * dx
-    ey = wy - t * dy
-    ez = wz - t * dz
-    return ex * ex + ey * ey + ez * ez
-
-
-@njit(cache=True, nogil=True)
-def _point_box_d2(x, y, z, lo0, lo1, lo2, hi0, hi1, hi2):  # pragma: no cover - compiled
-    gx = _gap(x, lo0, hi0)
-    gy = _gap(y, lo1, hi1)
-    gz = _gap(z, lo2, hi2)
-    return gx * gx + gy * gy + gz * gz
-
-
-@njit(cache=True, nogil=True)
-def _seg_box_d2(a, dvec, lo, hi, ts):  # pragma: no cover - compiled
-    """Exact squared distance from the segment a + t d (t in [0, 1]) to the box [lo, hi]:
-    between the parameters where the segment crosses a face plane the squared distance is a
-    quadratic in t, minimised in closed form on each piece. ``ts`` is (8,) scratch."""
-    n = 0
-    ts[n] = 0.0
-    n += 1
-    ts[n] = 1.0
-    n += 1
-    for i in range(3):
-        if dvec[i] != 0.0:
-            for bound in (lo[i], hi[i]):
-                t = (bound - a[i]) / dvec[i]
-                if 0.0 < t < 1.0:
-                    ts[n] = t
-                    n += 1
-    for i in range(1, n):  # insertion sort
-        v = ts[i]
-        j = i - 1
-        while j >= 0 and ts[j] > v:
-            ts[j + 1] = ts[j]
-            j -= 1
-        ts[j + 1] = v
-    best = np.inf
-    for k in range(n):  # the breakpoints themselves
-        t = ts[k]
-        d2 = _point_box_d2(a[0] + t * dvec[0], a[1] + t * dvec[1], a[2] + t * dvec[2],
-                           lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
-        best = min(best, d2)
-    for k in range(n - 1):
-        t0 = ts[k]
-        t1 = ts[k + 1]
-        if t1 <= t0:
-            continue
-        tm = 0.5 * (t0 + t1)
-        qa = 0.0
-        qb = 0.0
-        for i in range(3):
-            x = a[i] + tm * dvec[i]
-            if x < lo[i]:
-                qa += dvec[i] * dvec[i]
-                qb += 2.0 * dvec[i] * (a[i] - lo[i])
-            elif x > hi[i]:
-                qa += dvec[i] * dvec[i]
-                qb += 2.0 * dvec[i] * (a[i] - hi[i])
-        if qa > 0.0:
-            t = -qb / (2.0 * qa)
-            if t0 < t < t1:
-                d2 = _point_box_d2(a[0] + t * dvec[0], a[1] + t * dvec[1], a[2] + t * dvec[2],
-                                   lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
-                best = min(best, d2)
-    return best
-
-
-@njit(cache=True, nogil=True)
-def _column_near_piece(cx, cy, dvec, dxy2, reach2):  # pragma: no cover - compiled
-    """The point (cx, cy) (relative to the piece's start) lies within sqrt(reach2) of the
-    piece's xy projection."""
-    tt = 0.0
-    if dxy2 > 0.0:
-        tt = min(max((cx * dvec[0] + cy * dvec[1]) / dxy2, 0.0), 1.0)
-    ex = cx - tt * dvec[0]
-    ey = cy - tt * dvec[1]
-    return ex * ex + ey * ey <= reach2 * (1.0 + 1e-12) + 1e-12
-
-
-@njit(cache=True, nogil=True)
-def _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col_zhi,
-                   run_start, runs, block_z, tmp):  # pragma: no cover - compiled
-    """True when some point of O lies strictly closer than ``thr`` to the segment p0 -> p1.
-    Blocks and columns are pruned by the distance of their centre to the piece's xy
-    projection and by their obstacle z-range; then points by height (binary search) and
-    filled runs by the exact segment-box distance. ``tmp`` is (5, 8) float64 scratch."""
-    nx, ny, nz = shape
-    thr2 = thr * thr
-    dvec = tmp[0, :3]
-    lo = tmp[1, :3]
-    hi = tmp[2, :3]
-    ts = tmp[3]
-    for i in range(3):
-        dvec[i] = p1[i] - p0[i]
-    dd = dvec[0] * dvec[0] + dvec[1] * dvec[1] + dvec[2] * dvec[2]
-    xmin = min(p0[0], p1[0])
-    xmax = max(p0[0], p1[0])
-    ymin = min(p0[1], p1[1])
-    ymax = max(p0[1], p1[1])
-    zmin = min(p0[2], p1[2]) - thr
-    zmax = max(p0[2], p1[2]) + thr
-    ix0 = max(0, math.floor((xmin - thr - origin[0]) / s))
-    ix1 = min(nx - 1, math.floor((xmax + thr - origin[0]) / s))
-    iy0 = max(0, math.floor((ymin - thr - origin[1]) / s))
-    iy1 = min(ny - 1, math.floor((ymax + thr - origin[1]) / s))
-    if ix0 > ix1 or iy0 > iy1:
-        return False
-    dxy2 = dvec[0] * dvec[0] + dvec[1] * dvec[1]
-    # a column (block) with a point within thr of the piece has its centre within reach
-    reach = thr + 0.7071067811865476 * s
-    reach2 = reach * reach
-    bsz = _BLOCK * s
-    breach = thr + 0.7071067811865476 * bsz
-    breach2 = breach * breach
-    for bxi in range(ix0 // _BLOCK, ix1 // _BLOCK + 1):
-        bx0 = origin[0] + bxi * bsz
-        for byi in range(iy0 // _BLOCK, iy1 // _BLOCK + 1):
-            bzlo = block_z[bxi, byi, 0]
-            if bzlo < 0:
-                continue
-            if (origin[2] + (block_z[bxi, byi, 1] + 1) * s < zmin
-                    or origin[2] + bzlo * s > zmax):
-                continue
-            by0 = origin[1] + byi * bsz
-            if not _column_near_piece(bx0 + 0.5 * bsz - p0[0], by0 + 0.5 * bsz - p0[1], dvec,
-                                      dxy2, breach2):
-                continue
-            for ix in range(max(ix0, bxi * _BLOCK), min(ix1, bxi * _BLOCK + _BLOCK - 1) + 1):
-                x0 = origin[0] + ix * s
-                if max(0.0, x0 - xmax, xmin - (x0 + s)) >= thr:
-                    continue
-                for iy in range(max(iy0, byi * _BLOCK), min(iy1, byi * _BLOCK + _BLOCK - 1) + 1):
-                    c = ix * ny + iy
-                    zlo = col_zlo[c]
-                    if zlo < 0:
-                        continue
-                    cz0 = origin[2] + zlo * s
-                    cz1 = origin[2] + (col_zhi[c] + 1) * s
-                    if cz1 < zmin or cz0 > zmax:
-                        continue
-                    y0 = origin[1] + iy * s
-                    if not _column_near_piece(x0 + 0.5 * s - p0[0], y0 + 0.5 * s - p0[1], dvec,
-                                              dxy2, reach2):
-                        continue
-                    k = _first_at_or_above(points, col_start[c], col_start[c + 1], zmin)
-                    hi_k = col_start[c + 1]
-                    while k < hi_k:
-                        pz = points[k, 2]
-                        if pz > zmax:
-                            break
-                        d2 = _seg_point_d2(p0[0], p0[1], p0[2], dvec[0], dvec[1], dvec[2], dd,
-                                           points[k, 0], points[k, 1], pz)
-                        if d2 < thr2:
-                            return True
-                        k += 1
-                    for j in range(run_start[c], run_start[c + 1]):
-                        lo[0] = x0
-                        lo[1] = y0
-                        lo[2] = origin[2] + runs[j, 0] * s
-                        hi[0] = x0 + s
-                        hi[1] = y0 + s
-                        hi[2] = origin[2] + (runs[j, 1] + 1) * s
-                        if hi[2] < zmin or lo[2] > zmax:
-                            continue
-                        if _seg_box_d2(p0, dvec, lo, hi, ts) < thr2:
-                            return True
-    return False
-
-
-@njit(cache=True, nogil=True)
-def _segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                     run_start, runs, block_z, ob_lo, ob_hi, tmp, band):  # pragma: no cover - compiled
-    """True when min over the segment a -> b of d < thr. Phase 1 walks the segment on the
-    bounds: where lb - thr >= s the next lb - thr metres are clear (sphere tracing);
-    elsewhere it steps s and marks that stretch uncertain, and an upper bound below thr
-    anywhere answers "blocked". Phase 2 checks the merged uncertain stretches exactly
-    (pieces of at most ``_MAX_PIECE`` voxels). ``tmp`` is (5, 8) float64 scratch, ``band``
-    (K, 2) float64 scratch for the stretches (grown when full)."""
-    if thr <= 0.0:
-        return False, band
-    dx = b[0] - a[0]
-    dy = b[1] - a[1]
-    dz = b[2] - a[2]
-    length = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if length == 0.0:
-        return not _point_clear(a[0], a[1], a[2], thr, origin, s, shape, edt, points, col_start,
-                                col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi), band
-    ux = dx / length
-    uy = dy / length
-    uz = dz / length
-    sigma = s
-    nb = 0
-    t = 0.0
-    while t < length:
-        lb, ub = _bounds(a[0] + t * ux, a[1] + t * uy, a[2] + t * uz, origin, s, edt, ob_lo,
-                         ob_hi)
-        if ub < thr:
-            return True, band
-        if lb - thr >= sigma:
-            t += lb - thr  # every point within lb - thr of q keeps d >= thr
-            continue
-        t1 = min(t + sigma, length)
-        if nb > 0 and band[nb - 1, 1] >= t:
-            band[nb - 1, 1] = t1
-        else:
-            if nb == band.shape[0]:
-                grown = np.empty((2 * nb, 2))
-                grown[:nb] = band
-                band = grown
-            band[nb, 0] = t
-            band[nb, 1] = t1
-            nb += 1
-        t = t1
-    if nb == 0:
-        return False, band
-    # the end point (t = length) of the last stretch must be checked, not stepped over
-    if band[nb - 1, 1] >= length:
-        band[nb - 1, 1] = length
-    p0 = tmp[4, :3]
-    p1 = tmp[4, 3:6]
-    max_piece = _MAX_PIECE * s
-    for i in range(nb):
-        t0 = band[i, 0]
-        tend = band[i, 1]
-        while True:
-            t1 = min(t0 + max_piece, tend)
-            p0[0] = a[0] + t0 * ux
-            p0[1] = a[1] + t0 * uy
-            p0[2] = a[2] + t0 * uz
-            if t1 >= length:
-                p1[0] = b[0]
-                p1[1] = b[1]
-                p1[2] = b[2]
-            else:
-                p1[0] = a[0] + t1 * ux
-                p1[1] = a[1] + t1 * uy
-                p1[2] = a[2] + t1 * uz
-            if _piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo,
-                              col_zhi, run_start, runs, block_z, tmp):
-                return True, band
-            if t1 >= tend:
-                break
-            t0 = t1
-    return False, band
-
-
-@njit(cache=True, nogil=True)
-def _segments_kernel(a, b, c, skip_blocked_start, origin, s, shape, edt, points, col_start,
-                     col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover
-    n = a.shape[0]
-    m = b.shape[0]
-    out = np.ones((n, m), np.bool_)
-    tmp = np.zeros((5, 8))
-    thr = np.full(n, c)
-    b_ok = np.ones(m, np.bool_)
-    if skip_blocked_start:
-        for j in range(n):
-            lb, ub = _bounds(a[j, 0], a[j, 1], a[j, 2], origin, s, edt, ob_lo, ob_hi)
-            if lb < c:
-                d2, _x, _y, _z, found = _nearest_exact(a[j, 0], a[j, 1], a[j, 2],
-                                                       min(c, ub + _EPS_M), False,
-                                                       origin, s, shape, points, col_start,
-                                                       col_zlo, col_zhi, run_start, runs, block_z)
-                if found:
-                    thr[j] = math.sqrt(d2) - _START_TOL_M
-        for k in range(m):
-            b_ok[k] = _point_clear(b[k, 0], b[k, 1], b[k, 2], c, origin, s, shape, edt, points,
-                                   col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
-    band = np.empty((16, 2))
-    for j in range(n):
-        for k in range(m):
-            if not b_ok[k]:
-                out[j, k] = False
-                continue
-            blocked, band = _segment_blocked(a[j], b[k], thr[j], origin, s, shape, edt, points,
-                                             col_start, col_zlo, col_zhi, run_start, runs, block_z,
-                                             ob_lo, ob_hi, tmp, band)
-            if blocked:
-                out[j, k] = False
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _pairs_kernel(a, b, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                  run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
-    n = a.shape[0]
-    out = np.ones(n, np.bool_)
-    tmp = np.zeros((5, 8))
-    band = np.empty((16, 2))
-    for j in range(n):
-        blocked, band = _segment_blocked(a[j], b[j], c, origin, s, shape, edt, points, col_start,
-                                         col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi, tmp,
-                                         band)
-        out[j] = not blocked
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -934,7 +332,7 @@ def distance_lower_bound(field: ClearanceField, pts: np.ndarray) -> np.ndarray:
     q = _check_points(pts, "query points")
     if field.empty:
         return np.full(q.shape[0], np.inf)
-    return _lower_bounds(q, field.origin_enu_m, field.voxel_m, field.edt_mm, field.obstacle_lo_m,
+    return _k.lower_bounds(q, field.origin_enu_m, field.voxel_m, field.edt_mm, field.obstacle_lo_m,
                          field.obstacle_hi_m)
 
 
@@ -963,7 +361,7 @@ def nearest_obstacle(field: ClearanceField, pts: np.ndarray,
     if field.empty or q.shape[0] == 0:
         return np.full(q.shape[0], np.inf), np.full((q.shape[0], 3), np.nan)
     f = _args(field)
-    return _nearest_kernel(q, r, f[0], f[1], f[2], *f[3:])
+    return _k.nearest_kernel(q, r, f[0], f[1], f[2], *f[3:])
 
 
 def points_clear(field: ClearanceField, pts: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -986,7 +384,7 @@ def points_clear(field: ClearanceField, pts: np.ndarray, clearance_m: float) -> 
     if field.empty or q.shape[0] == 0:
         return np.ones(q.shape[0], bool)
     f = _args(field)
-    return _points_clear_kernel(q, c, *f)
+    return _k.points_clear_kernel(q, c, *f)
 
 
 def segments_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearance_m: float, *,
@@ -1017,7 +415,7 @@ def segments_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearanc
     c = _check_distance(clearance_m, "clearance_m")
     if field.empty or pa.shape[0] == 0 or pb.shape[0] == 0:
         return np.ones((pa.shape[0], pb.shape[0]), bool)
-    return _segments_kernel(pa, pb, c, bool(skip_blocked_start), *_args(field))
+    return _k.segments_kernel(pa, pb, c, bool(skip_blocked_start), *_args(field))
 
 
 def pairs_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -1043,4 +441,4 @@ def pairs_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearance_m
     c = _check_distance(clearance_m, "clearance_m")
     if field.empty or pa.shape[0] == 0:
         return np.ones(pa.shape[0], bool)
-    return _pairs_kernel(pa, pb, c, *_args(field))
+    return _k.pairs_kernel(pa, pb, c, *_args(field))

@@ -74,7 +74,8 @@ reads a clock. Same inputs give the same plan (no randomness anywhere).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,7 +93,7 @@ from .config import PlannerConfig
 from .dag import DagResult, shortest_path
 from .detectability import PreparedActor, detectability_cost, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
-from .geometry import StampedPose, VehicleState
+from .geometry import Pose, StampedPose, VehicleState
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
@@ -116,6 +117,9 @@ CATCH_UP_RAMP_M_S2 = 4.0  # the catch-up's speed ramp x 2 when the smoothing has
 NEAREST_REACH_M = 1.0  # nearest-obstacle queries look this far beyond clearance + repair margin
 # what can make a replan infeasible (``Infeasibility.constraint``)
 CONSTRAINTS = ("altitude", "clearance_viewpoints", "clearance_steps", "r_max", "qp", "trajectory_clearance")
+# the stages of ``Plan.timings_ms`` that partition a replan, and the side totals beside them
+STAGES = ("predict", "render_score", "dag", "qp", "safety", "yaw")
+SIDE_TOTALS = ("clearance_checks", "repair")
 
 
 def _zero_timer() -> float:
@@ -475,6 +479,139 @@ def _ramp_distances(times_s: np.ndarray, v0_m_s: float, v_m_s: float, a_m_s2: fl
     return v0_m_s * tr + 0.5 * sign * a_m_s2 * tr**2 + v_m_s * np.maximum(t - t_ramp, 0.0)
 
 
+class Stopwatch:
+    """Stage times of one replan, in milliseconds, on the planner's injected timer.
+
+    ``lap(stage)`` books the time since the previous lap (or the start) to ``stage``, less
+    what ``carve`` booked meanwhile to stages of their own: the laps and carved stages
+    partition the replan, and ``finish()`` sets ``total`` to their sum. ``tally(key)`` books
+    a side total that overlaps the stages (``clearance_checks``, ``repair``).
+    """
+
+    __slots__ = ("_timer", "_start", "_mark", "_carved", "ms")
+
+    def __init__(self, timer: Callable[[], float]) -> None:
+        self._timer = timer
+        self._start = self._mark = timer()
+        self._carved = 0.0  # seconds carved out since the last lap
+        self.ms: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        t = self._timer()
+        self._book(stage, t - self._mark - self._carved)
+        self._mark = t
+        self._carved = 0.0
+
+    @contextmanager
+    def carve(self, stage: str) -> Iterator[None]:
+        """Time the block as ``stage``, taken out of the lap it falls in."""
+        t = self._timer()
+        try:
+            yield
+        finally:
+            dt = self._timer() - t
+            self._book(stage, dt)
+            self._carved += dt
+
+    @contextmanager
+    def tally(self, key: str) -> Iterator[None]:
+        """Time the block into the side total ``key`` (the laps still count it)."""
+        t = self._timer()
+        try:
+            yield
+        finally:
+            self._book(key, self._timer() - t)
+
+    def finish(self) -> dict[str, float]:
+        """Every stage (0 where it did not run), the side totals and ``total`` (start to the
+        last lap)."""
+        out = {s: self.ms.get(s, 0.0) for s in STAGES}
+        out.update({k: self.ms.get(k, 0.0) for k in SIDE_TOTALS})
+        out["total"] = 1e3 * (self._mark - self._start)
+        return out
+
+    def _book(self, key: str, seconds: float) -> None:
+        self.ms[key] = self.ms.get(key, 0.0) + 1e3 * seconds
+
+
+@dataclass(slots=True)
+class _ClearanceGraph:
+    """The map's verdict on one replan's candidates: ``node_ok`` (M_i,) bool per step (the
+    candidate keeps the clearance) and ``edges`` (n_{i-1}, n_i) bool per step as
+    ``shortest_path`` takes them, made for steps up to ``reach_m``."""
+
+    node_ok: list[np.ndarray]
+    edges: list[np.ndarray]
+    reach_m: float
+
+    @property
+    def blocked_viewpoints(self) -> int:
+        return int(sum(int((~ok).sum()) for ok in self.node_ok))
+
+
+@dataclass(slots=True)
+class _Search:
+    """What the DAG search found: the path (None: nothing within any reach tried), the r_max
+    it used, notes for the reason, and why not."""
+
+    dag: DagResult | None
+    r_used_m: float
+    notes: list[str]
+    why: Infeasibility | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Safe:
+    """How a smoothed trajectory stands against the map (``_make_safe``): ``status``
+    "unchecked" (no field), "clear", "repaired", or "" when it could not be made safe (then
+    ``check`` is the first curve's and ``failed`` the repair that says why)."""
+
+    status: str
+    result: SmoothResult
+    check: TrajectoryCheck | None
+    iterations: int = 0
+    failed: RepairResult | None = None
+
+
+class _Scorer:
+    """Renders and scores a replan's candidates on demand, each at most once: ``costs(r, edges)``
+    gives the node costs for a search with reach ``r`` (only the candidates reachable within
+    it over ``edges``, and clear of the map, are rendered; the others cost 1, a view without
+    the actor). Scores and visible fractions accumulate in ``ctx.scores`` / ``ctx.visible``."""
+
+    def __init__(self, planner: RecedingHorizonPlanner, ctx: _Ctx, node_ok: list[np.ndarray] | None) -> None:
+        self._planner = planner
+        self._ctx = ctx
+        self._node_ok = node_ok
+
+    def costs(self, r_m: float, edges: list[np.ndarray] | None) -> list[np.ndarray]:
+        ctx = self._ctx
+        if ctx.lam == 0.0:
+            return [np.zeros(len(layer)) for layer in ctx.layers]
+        with ctx.watch.carve("render_score"):
+            self._render(r_m, edges)
+        return [np.asarray(detectability_cost(np.nan_to_num(sc, nan=0.0)), dtype=np.float64).reshape(-1)
+                for sc in ctx.scores]
+
+    def _render(self, r_m: float, edges: list[np.ndarray] | None) -> None:
+        pl, ctx = self._planner, self._ctx
+        cfg = pl.config
+        want = ([np.ones(len(layer), bool) for layer in ctx.layers] if cfg.score_all_viewpoints
+                else _reachable(ctx.x0.p, ctx.layers, r_m, edges))
+        if self._node_ok is not None:  # blocked candidates can never be chosen: not rendered
+            want = [w & ok for w, ok in zip(want, self._node_ok)]
+        todo = [w & np.isnan(sc) for w, sc in zip(want, ctx.scores)]
+        if not any(t.any() for t in todo):
+            return
+        assert pl._background is not None and pl._actor is not None
+        raw = score_viewpoints_detail(pl._camera, pl._background, pl._actor, ctx.actor_poses,
+                                      [layer[t] for layer, t in zip(ctx.layers, todo)], cfg.detectability,
+                                      target_height_m=cfg.view_sphere.target_height_m)
+        for sc, vis, t, r in zip(ctx.scores, ctx.visible, todo, raw):
+            sc[t] = np.asarray(r.scores, dtype=np.float64)
+            vis[t] = np.asarray(r.visible_fraction, dtype=np.float64)
+
+
 def prepare_map(cloud: RgbCloud, config: PlannerConfig) -> PreparedMap:
     """Prepare a map (ENU) for ``config``: the renderer's LODs and block index and, with
     ``config.clearance_m > 0``, the clearance field of every point. Seconds at 10^5..10^6
@@ -580,32 +717,19 @@ class RecedingHorizonPlanner:
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
         self.set_prepared_map(prepared)
 
-    def set_prepared_map(self, prepared: PreparedMap | PreparedBackground) -> None:
+    def set_prepared_map(self, prepared: PreparedMap) -> None:
         """Use a map already prepared by ``prepare_map`` (e.g. in a worker thread: preparing
-        200k points takes seconds, too long for a control loop).
-
-        A bare ``PreparedBackground`` (``planner.render.prepare_background``) is accepted too:
-        with ``clearance_m > 0`` its field is then built here, in the caller, from the finest
-        LOD level (its points are within ``sqrt(3)/2 * base_voxel_m`` of original ones, so
-        the clearance enforced is widened by that much), ~0.1-0.3 s at 200k points.
-        """
+        a large map takes long for a control loop), from the next replan."""
         cfg = self.config
-        if isinstance(prepared, PreparedMap):
-            background, field, clear = prepared.background, prepared.clearance, cfg.clearance_m
-            if cfg.clearance_m > 0 and field is None:
-                raise InputError("the map was prepared without a clearance field but clearance_m is "
-                                 f"{cfg.clearance_m:g} m; prepare it with this planner's config")
-        elif isinstance(prepared, PreparedBackground):
-            background = prepared
-            pad = 0.5 * math.sqrt(3.0) * float(prepared.level_voxel_m[0])
-            lv0 = prepared.xyz[prepared.offsets[0, 0]:prepared.offsets[0, -1]]
-            field = build_clearance_field(lv0, voxel_m=cfg.clearance_voxel_m) if cfg.clearance_m > 0 else None
-            clear = cfg.clearance_m + pad
-        else:
-            raise TypeError(f"expected a PreparedMap or PreparedBackground, got {type(prepared).__name__}")
-        self._background = background
-        self._field = field if cfg.clearance_m > 0 else None
-        self._clear_m = clear
+        if not isinstance(prepared, PreparedMap):
+            raise TypeError("expected a PreparedMap from prepare_map (not a bare PreparedBackground), "
+                            f"got {type(prepared).__name__}")
+        if cfg.clearance_m > 0 and prepared.clearance is None:
+            raise InputError("the map was prepared without a clearance field but clearance_m is "
+                             f"{cfg.clearance_m:g} m; prepare it with this planner's config")
+        self._background = prepared.background
+        self._field = prepared.clearance if cfg.clearance_m > 0 else None
+        self._clear_m = cfg.clearance_m
         self._pending["new map"] = None
 
     def set_actor_cloud(self, cloud: RgbCloud) -> None:
@@ -689,60 +813,263 @@ class RecedingHorizonPlanner:
         p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
         return np.asarray(p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64)
 
-    # ---------------------------------------------------------------- search
-    def _search(self, root: np.ndarray, layers: list[np.ndarray], costs_for: Callable[[float], list[np.ndarray]],
-                lam: float, now: float, masks: list[np.ndarray] | None, node_ok: list[np.ndarray] | None,
-                remask: Callable[[float], list[np.ndarray]] | None = None,
-                ) -> tuple[DagResult | None, float, list[str], Infeasibility | None]:
-        """DAG search with the fallbacks; (result or None, r_max used, notes, why not).
-        ``costs_for(r)`` gives the node costs valid for every node reachable within r;
-        ``masks`` are the clearance edge masks (None: no obstacle check), made for steps up to
-        the relaxed r_max; ``remask(r)`` makes them for the catch-up's longer reach. None with
-        a reason means: keep the previous plan if it is still safe, else hold."""
+    # ----------------------------------------------------------------- replan
+    def _replan(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState,
+                reason: str, acc: float) -> StepResult:
+        """The pipeline, stage by stage: predict -> candidates -> (clearance graph) -> score
+        and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
+        hands over to the fallback chain (``_recover``)."""
+        ctx = self._predict(history, now, vehicle, reason, acc, Stopwatch(self._timer))
+        graph = self._clearance_graph(ctx)
+        found = self._search(ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None))
+        ctx.watch.lap("dag")  # node and edge checks included
+        self._note_search(ctx, graph, found)
+        if found.dag is None:
+            assert found.why is not None
+            return self._recover(ctx, found.why)
+        dag = found.dag
+        res = self._smooth(ctx, dag.points)
+        if not res.ok or res.trajectory is None:
+            self.counters["qp_failed_kept_plan"] += 1
+            return self._fallback(ctx, Infeasibility("qp", None, f"smoothing QP failed ({res.detail})"))
+        if res.status != "solved":
+            self.counters["qp_limits_relaxed"] += 1
+            ctx.notes.append(f"QP {res.status}: {res.detail}")
+        safe = self._make_safe(ctx, np.asarray(dag.points), res)
+        if not safe.status:
+            return self._fallback(ctx, self._unsafe_why(ctx, safe))
+        if safe.status == "repaired":
+            ctx.notes.append(f"trajectory repaired to keep clearance {self._clear_m:g} m ({safe.iterations} re-solve(s))")
+        return self._finish(ctx, dag, safe, safe.status, None)
+
+    def _predict(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState, reason: str,
+                 acc: float, watch: Stopwatch) -> _Ctx:
+        """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
+        spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
+        times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
+        fit = fit_constant_velocity(history, cfg.prediction, now)
         notes: list[str] = []
+        if fit.stale:
+            self.counters["stale_history"] += 1
+            notes.append(f"stale observations ({fit.age_s:.2f} s old): actor held at its last position")
+        pred_notes = [f"{n} {what}" for n, what in ((fit.n_outliers, "outlier(s) dropped"),
+                                                    (fit.n_duplicates, "duplicate stamp(s) dropped"),
+                                                    (fit.n_out_of_order, "out-of-order observation(s) sorted"))
+                      if n]
+        if pred_notes:
+            notes.append("prediction: " + ", ".join(pred_notes))
+        centres = self._actor_centres(fit, times[1:])
+        layers = [np.asarray(view_sphere(c, cfg.view_sphere), dtype=np.float64) for c in centres]
+        lam = cfg.lambda_detect
+        if self._background is None:
+            lam = 0.0
+            notes.append("no map: chasing without detectability")
+        elif self._actor is None:
+            lam = 0.0
+            notes.append("no actor cloud: chasing without detectability")
+        elif lam == 0.0:
+            notes.append("lambda_detect = 0: plain chase")
+        ctx = _Ctx(now=now, acc=acc, trigger=reason, notes=notes, times=times, fit=fit,
+                   actor_poses=fit.poses_at(times[1:]), centres=centres, layers=layers, lam=lam,
+                   x0=self._initial_state(now, vehicle), watch=watch,
+                   scores=[np.full(len(layer), np.nan) for layer in layers],
+                   visible=[np.full(len(layer), np.nan) for layer in layers])
+        watch.lap("predict")
+        return ctx
+
+    def _clearance_graph(self, ctx: _Ctx) -> _ClearanceGraph | None:
+        """Which candidates and steps keep the clearance (None without a map's field), for
+        the steps the strict and the relaxed searches can take."""
+        field = self._active_field()
+        if field is None:
+            return None
+        reach = self.config.r_max_m * self.config.r_max_relax_factor
+        with ctx.watch.tally("clearance_checks"):
+            edges, node_ok = _edge_masks(field, self._clear_m, ctx.x0.p, ctx.layers, reach)
+        return _ClearanceGraph(node_ok, edges, reach)
+
+    def _search(self, ctx: _Ctx, graph: _ClearanceGraph | None, scorer: _Scorer) -> _Search:
+        """Stages 4-5: score the reachable candidates and search the DAG, with the search's own
+        fallbacks (r_max relaxed, then every edge allowed). ``dag`` None with ``why`` means:
+        the caller's fallback chain takes over."""
+        cfg = self.config
+        root, layers, lam = ctx.x0.p, ctx.layers, ctx.lam
+        node_ok = graph.node_ok if graph is not None else None
+
+        def edges() -> list[np.ndarray] | None:
+            return graph.edges if graph is not None else None
+
+        def diagnose(r_m: float) -> Infeasibility:
+            return _diagnose(root, layers, node_ok, edges(), r_m, self._clear_m)
+
+        def attempt(r_m: float) -> DagResult:
+            return shortest_path(root, layers, scorer.costs(r_m, edges()), r_m, lam, edges())
+
         if any(len(layer) == 0 for layer in layers):
-            return None, cfg.r_max_m, notes, _diagnose(root, layers, node_ok, masks, cfg.r_max_m, self._clear_m)
+            return _Search(None, cfg.r_max_m, [], diagnose(cfg.r_max_m))
         try:
-            res = shortest_path(root, layers, costs_for(cfg.r_max_m), cfg.r_max_m, lam, masks)
-            return res, cfg.r_max_m, notes, None
+            return _Search(attempt(cfg.r_max_m), cfg.r_max_m, [])
         except NoFeasiblePath as exc:
             first = str(exc)
         r_relaxed = cfg.r_max_m * cfg.r_max_relax_factor
         try:
-            res = shortest_path(root, layers, costs_for(r_relaxed), r_relaxed, lam, masks)
+            res = attempt(r_relaxed)
             self.counters["dag_relaxed"] += 1
-            notes.append(f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m")
-            return res, r_relaxed, notes, None
+            return _Search(res, r_relaxed, [f"no path within r_max {cfg.r_max_m:g} m ({first}); "
+                                            f"relaxed to {r_relaxed:g} m"])
         except NoFeasiblePath:
             pass
-        why = _diagnose(root, layers, node_ok, masks, r_relaxed, self._clear_m)
-        if why.constraint == "r_max" or self._previous_if_safe(now) is not None:
+        why = diagnose(r_relaxed)
+        if why.constraint == "r_max" or self._previous_if_safe(ctx.now) is not None:
             # r_max: far from every reachable view; the caller flies the catch-up, never the
             # stale previous plan
-            return None, r_relaxed, notes, why
-        # catch-up: no usable plan; allow every edge so the drone heads for the actor
+            return _Search(None, r_relaxed, [], why)
+        # no usable plan; allow every edge so the drone heads for the actor
         pts = [root[None, :], *layers]
         r_catch = max(
             float(np.max(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)))
             for a, b in zip(pts[:-1], pts[1:])
         ) + CATCH_UP_MARGIN_M
         r_catch = max(r_catch, r_relaxed)
-        if masks is not None and remask is not None:
-            masks = remask(r_catch)
+        if graph is not None:
+            field = self._active_field()
+            assert field is not None
+            with ctx.watch.tally("clearance_checks"):
+                graph.edges = _edge_masks(field, self._clear_m, root, layers, r_catch)[0]
+            graph.reach_m = r_catch
         try:
-            res = shortest_path(root, layers, costs_for(r_catch), r_catch, lam, masks)
+            res = attempt(r_catch)
         except NoFeasiblePath:
             # nothing obstacle-free at any reach (without masks every edge exists)
-            return None, r_catch, notes, _diagnose(root, layers, node_ok, masks, r_catch, self._clear_m)
+            return _Search(None, r_catch, [], diagnose(r_catch))
         self.counters["dag_catch_up"] += 1
-        notes.append(f"catch-up: viewpoints out of reach within {r_relaxed:g} m; searched with r_max {r_catch:.3g} m")
-        return res, r_catch, notes, None
+        return _Search(res, r_catch, [f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
+                                      f"searched with r_max {r_catch:.3g} m"])
+
+    def _note_search(self, ctx: _Ctx, graph: _ClearanceGraph | None, found: _Search) -> None:
+        """Count and name what the clearance removed, and the search's fallbacks."""
+        ctx.r_used = found.r_used_m
+        if graph is not None:
+            ctx.blocked_vp = graph.blocked_viewpoints
+            self.counters["clearance_blocked_viewpoints"] += ctx.blocked_vp
+            ctx.blocked_steps = _count_blocked_steps(ctx.x0.p, ctx.layers, graph.edges, graph.node_ok, found.r_used_m)
+            self.counters["clearance_blocked_steps"] += ctx.blocked_steps
+            if ctx.blocked_vp or ctx.blocked_steps:
+                ctx.notes.append(f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
+                                 f"{ctx.blocked_steps} step(s) blocked")
+        ctx.notes.extend(found.notes)
+
+    def _smooth(self, ctx: _Ctx, waypoints: np.ndarray) -> SmoothResult:
+        """Stage 6: the smoothing QP from the initial state through ``waypoints`` (N, 3)."""
+        res = self._smoother.smooth(ctx.times, waypoints, ctx.x0.p, ctx.x0.v, ctx.x0.a)
+        ctx.watch.lap("qp")
+        return res
+
+    def _unsafe_why(self, ctx: _Ctx, safe: _Safe) -> Infeasibility:
+        chk, failed = safe.check, safe.failed
+        where = "" if chk is None or not math.isfinite(chk.first_violation_t_s) else (
+            f" at t0 + {chk.first_violation_t_s - ctx.now:.2f} s")
+        start = "far" if chk is None or not math.isfinite(chk.start_distance_m) else f"{chk.start_distance_m:.2f} m"
+        dist = "" if chk is None else f" (closest {chk.min_distance_m:.2f} m, start {start})"
+        return Infeasibility("trajectory_clearance", None,
+                             f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
+                             f"{where}{dist}; repair: {failed.detail if failed is not None else 'none'}")
+
+    # ------------------------------------------------------------ fallbacks
+    def _recover(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
+        """The search found nothing: far from every view (r_max) -> the catch-up corridor;
+        otherwise the fallback chain (previous plan, hold, none)."""
+        if why.constraint == "r_max":
+            return self._catch_up(ctx, why)
+        if why.constraint not in ("clearance_viewpoints", "clearance_steps"):
+            self.counters["dag_failed_kept_plan"] += 1
+        return self._fallback(ctx, why)
+
+    def _catch_up(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
+        """Far from every reachable view: fly towards the nearest clear view of the last step
+        along a clear path (``_corridor_layers``, searched like the DAG with the clearance
+        masks), at up to ``catch_up_speed_m_s``. The plan's waypoints are spaced by that speed
+        along the path, so the drone closes the gap at a bounded speed and the next replans
+        (every half horizon) walk on from where it is."""
+        cfg = self.config
+        field = self._active_field()
+        p0 = np.asarray(ctx.x0.p, dtype=np.float64)
+        last = ctx.layers[-1]
+        ok = points_clear(field, last, self._clear_m) if field is not None else np.ones(len(last), bool)
+        if not ok.any():
+            return self._fallback(ctx, why)
+        goals = last[ok]
+        goal = goals[int(np.argmin(np.linalg.norm(goals - p0, axis=1)))]
+        layers, r = _corridor_layers(p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m,
+                                     cfg.view_sphere.min_altitude_m)
+        masks = None
+        if field is not None:
+            with ctx.watch.tally("clearance_checks"):
+                masks = _edge_masks(field, self._clear_m, p0, layers, r)[0]
+        try:
+            path = shortest_path(p0, layers, [np.zeros(len(layer)) for layer in layers], r, 0.0, masks)
+        except NoFeasiblePath:
+            return self._fallback(ctx, Infeasibility(
+                "clearance_steps", None, f"{why.detail}; catch-up: no clear path within "
+                f"{cfg.catch_up_half_width_m:g} m of the straight line to the nearest view"))
+        poly = np.vstack([p0[None, :], path.points])
+        n = len(ctx.layers)
+        sm = cfg.smoothing
+        speed0 = float(np.linalg.norm(ctx.x0.v))
+        if sm.v_max_m_s is not None:
+            speed0 = min(speed0, sm.v_max_m_s)
+        ramp = 0.5 * (sm.a_max_m_s2 if sm.a_max_m_s2 is not None else CATCH_UP_RAMP_M_S2)
+        s = _ramp_distances(ctx.times[1:] - ctx.times[0], speed0, cfg.catch_up_speed_m_s, ramp)
+        waypoints = _along(poly, s)
+        ctx.watch.lap("dag")
+        res = self._smooth(ctx, waypoints)
+        if not res.ok or res.trajectory is None:
+            return self._fallback(ctx, Infeasibility("qp", None, f"catch-up smoothing QP failed ({res.detail})"))
+        safe = self._make_safe(ctx, waypoints, res)
+        if not safe.status:
+            return self._fallback(ctx, Infeasibility(
+                "trajectory_clearance", None, "the catch-up trajectory comes within clearance "
+                f"{self._clear_m:g} m of the map; repair: {safe.failed.detail if safe.failed is not None else 'none'}"))
+        self.counters["dag_catch_up"] += 1
+        gap = float(np.linalg.norm(goal - p0))
+        ctx.notes.append(f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
+                         f"clear path towards the nearest view ({gap:.1f} m away) at up to "
+                         f"{cfg.catch_up_speed_m_s:g} m/s")
+        waypoints.setflags(write=False)
+        return self._finish(ctx, DagResult((-1,) * n, float(path.cost), waypoints, (0,) * n), safe, safe.status, why)
+
+    def _fallback(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
+        """No safe plan from the search: keep the previous plan if it is still safe, else a
+        braking hold at the root (checked and repaired like any plan), else none at all."""
+        prev = self._previous_if_safe(ctx.now)
+        if prev is not None:
+            return StepResult(False, prev, ctx.reason, f"{why.detail}; keeping the previous plan", ctx.acc,
+                              infeasible=why)
+        n = len(ctx.layers)
+        hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
+        res = self._smooth(ctx, hold_pts)
+        if res.ok and res.trajectory is not None:
+            safe = self._make_safe(ctx, hold_pts, res)
+            if safe.status:
+                self.counters["hold_plans"] += 1
+                ctx.notes.append(f"{why.detail}; holding at the root")
+                hold_pts.setflags(write=False)
+                return self._finish(ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, "hold", why)
+        self.counters["no_safe_plan"] += 1
+        self._plan = None
+        return StepResult(False, None, ctx.reason,
+                          f"{why.detail}; no safe plan (not even a braking hold keeps the clearance): hold",
+                          ctx.acc, hold=True, infeasible=why)
 
     # ---------------------------------------------------------------- safety
+    def _active_field(self) -> ClearanceField | None:
+        """The field the checks use: the map's, while there is a map."""
+        return self._field if self._background is not None else None
+
     def _nearest(self) -> NearestFn | None:
-        field = self._field
-        if field is None or self._background is None:
+        field = self._active_field()
+        if field is None:
             return None
         reach = max(nearest_radius_m(self._clear_m, self.config.safety),
                     self._clear_m + self.config.safety.repair_margin_m + NEAREST_REACH_M)
@@ -774,290 +1101,56 @@ class RecedingHorizonPlanner:
         self.counters["previous_plan_unsafe"] += 1
         return None
 
-    def _make_safe(self, ctx: _Ctx, waypoints: np.ndarray, reference: np.ndarray, res: SmoothResult,
-                   ) -> tuple[str, SmoothResult, TrajectoryCheck | None, int, RepairResult | None]:
-        """(status, result, check, repair iterations, failed repair): status "unchecked"
-        without a field, "clear", "repaired", or "" when the trajectory could not be made to
-        keep the clearance (then ``check`` is the first curve's and the repair says why)."""
+    def _make_safe(self, ctx: _Ctx, waypoints: np.ndarray, res: SmoothResult) -> _Safe:
+        """Stage 7: check the smoothed trajectory against the map and repair it where it cuts
+        a corner (the reference polyline: the root, then ``waypoints`` (N, 3))."""
         nearest = self._nearest()
         assert res.trajectory is not None
         if nearest is None:
-            return "unchecked", res, None, 0, None
-        tm = self._timer
-        t_a = tm()
-        t0, t1 = float(ctx.times[0]), float(ctx.times[-1])
-        chk = self._check(res.trajectory, t0, t1, nearest)
-        t_b = tm()
-        ctx.check_s += t_b - t_a
+            return _Safe("unchecked", res, None)
+        with ctx.watch.tally("clearance_checks"):
+            chk = self._check(res.trajectory, float(ctx.times[0]), float(ctx.times[-1]), nearest)
         if chk.ok:
-            self._lap(ctx, "safety")
-            return "clear", res, chk, 0, None
-        rep: RepairResult = repair_trajectory(ctx.times, waypoints, reference, ctx.x0.p, ctx.x0.v, ctx.x0.a,
-                                              self._smoother, self.config.safety, nearest, self._clear_m, res)
-        ctx.repair_s += self._lap(ctx, "safety") - t_b
+            ctx.watch.lap("safety")
+            return _Safe("clear", res, chk)
+        reference = np.vstack([ctx.x0.p[None, :], waypoints])
+        with ctx.watch.tally("repair"):
+            rep: RepairResult = repair_trajectory(ctx.times, waypoints, reference, ctx.x0.p, ctx.x0.v, ctx.x0.a,
+                                                  self._smoother, self.config.safety, nearest, self._clear_m, res)
+        ctx.watch.lap("safety")
         if rep.ok and rep.result is not None and rep.result.trajectory is not None:
             self.counters["trajectory_repaired"] += 1
-            return "repaired", rep.result, rep.check, int(rep.iterations), None
+            return _Safe("repaired", rep.result, rep.check, int(rep.iterations))
         self.counters["trajectory_unrepairable"] += 1
-        return "", res, chk, int(rep.iterations), rep
+        return _Safe("", res, chk, int(rep.iterations), rep)
 
-    # ----------------------------------------------------------------- replan
-    def _replan(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState,
-                reason: str, acc: float) -> StepResult:
+    # ---------------------------------------------------------------- finish
+    def _finish(self, ctx: _Ctx, dag: DagResult, safe: _Safe, safety: str, why: Infeasibility | None) -> StepResult:
+        """Stage 8, yaw, then the line of sight and the Plan; the planner's state moves on to it."""
         cfg = self.config
-        tm = self._timer
-        t_start = tm()
-
-        # 1-2. window and prediction
-        times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
-        fit = fit_constant_velocity(history, cfg.prediction, now)
-        if fit.stale:
-            self.counters["stale_history"] += 1
-            reason += f"; stale observations ({fit.age_s:.2f} s old): actor held at its last position"
-        pred_notes = [f"{n} {what}" for n, what in ((fit.n_outliers, "outlier(s) dropped"),
-                                                    (fit.n_duplicates, "duplicate stamp(s) dropped"),
-                                                    (fit.n_out_of_order, "out-of-order observation(s) sorted"))
-                      if n]
-        if pred_notes:
-            reason += "; prediction: " + ", ".join(pred_notes)
-        actor_poses = fit.poses_at(times[1:])
-        centres = self._actor_centres(fit, times[1:])
-
-        # 3. view spheres, lambda and the initial state (the DAG's root)
-        layers = [np.asarray(view_sphere(c, cfg.view_sphere), dtype=np.float64) for c in centres]
-        lam = cfg.lambda_detect
-        if self._background is None:
-            lam = 0.0
-            reason += "; no map: chasing without detectability"
-        elif self._actor is None:
-            lam = 0.0
-            reason += "; no actor cloud: chasing without detectability"
-        elif lam == 0.0:
-            reason += "; lambda_detect = 0: plain chase"
-        x0 = self._initial_state(now, vehicle)
-        ctx = _Ctx(now=now, acc=acc, reason=reason, times=times, fit=fit, centres=centres, layers=layers,
-                   lam=lam, x0=x0, t_start=t_start,
-                   scores=[np.full(len(layer), np.nan) for layer in layers],
-                   visible=[np.full(len(layer), np.nan) for layer in layers])
-        t_pred = tm()
-        ctx.timings["predict"] = 1e3 * (t_pred - t_start)
-        ctx.mark = t_pred
-
-        # obstacle clearance: blocked candidates and steps leave the DAG
-        field = self._field if self._background is not None else None
-        masks: list[np.ndarray] | None = None
-        node_ok: list[np.ndarray] | None = None
-        if field is not None:  # the steps the strict and relaxed searches can take (see remask)
-            masks, node_ok = _edge_masks(field, self._clear_m, x0.p, layers, cfg.r_max_m * cfg.r_max_relax_factor)
-            ctx.blocked_vp = int(sum(int((~ok).sum()) for ok in node_ok))
-        mask_box = [masks]
-
-        def remask(r_m: float) -> list[np.ndarray]:
-            assert field is not None
-            t_a = tm()
-            new = _edge_masks(field, self._clear_m, x0.p, layers, r_m)[0]
-            mask_box[0] = new
-            ctx.check_s += tm() - t_a
-            return new
-
-        ctx.check_s = tm() - t_pred
-        score_s = [0.0]
-
-        def costs_for(r_m: float) -> list[np.ndarray]:
-            if lam == 0.0:
-                return [np.zeros(len(layer)) for layer in layers]
-            t_a = tm()
-            want = ([np.ones(len(layer), bool) for layer in layers] if cfg.score_all_viewpoints
-                    else _reachable(x0.p, layers, r_m, mask_box[0]))
-            if node_ok is not None:  # blocked candidates can never be chosen: not rendered
-                want = [w & ok for w, ok in zip(want, node_ok)]
-            todo = [w & np.isnan(sc) for w, sc in zip(want, ctx.scores)]
-            if any(t.any() for t in todo):
-                assert self._background is not None and self._actor is not None
-                raw = score_viewpoints_detail(self._camera, self._background, self._actor, actor_poses,
-                                              [layer[t] for layer, t in zip(layers, todo)], cfg.detectability,
-                                              target_height_m=cfg.view_sphere.target_height_m)
-                for sc, vis, t, r in zip(ctx.scores, ctx.visible, todo, raw):
-                    sc[t] = np.asarray(r.scores, dtype=np.float64)
-                    vis[t] = np.asarray(r.visible_fraction, dtype=np.float64)
-            score_s[0] += tm() - t_a
-            # an unscored node (unreachable within r_m) gets the cost of a view without the actor
-            return [np.asarray(detectability_cost(np.nan_to_num(sc, nan=0.0)), dtype=np.float64).reshape(-1)
-                    for sc in ctx.scores]
-
-        # 4-5. detectability of the reachable candidates and the DAG from the initial state
-        dag, r_used, notes, why = self._search(x0.p, layers, costs_for, lam, now, masks, node_ok,
-                                               remask if field is not None else None)
-        masks = mask_box[0]
-        t_dag = tm()
-        ctx.timings["render_score"] = 1e3 * score_s[0]
-        ctx.timings["dag"] = 1e3 * (t_dag - t_pred) - ctx.timings["render_score"]  # node/edge checks included
-        ctx.mark = t_dag
-        ctx.r_used = r_used
-        if masks is not None and node_ok is not None:
-            self.counters["clearance_blocked_viewpoints"] += ctx.blocked_vp
-            ctx.blocked_steps = _count_blocked_steps(x0.p, layers, masks, node_ok, r_used)
-            self.counters["clearance_blocked_steps"] += ctx.blocked_steps
-            if ctx.blocked_vp or ctx.blocked_steps:
-                ctx.reason += (f"; clearance {cfg.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
-                               f"{ctx.blocked_steps} step(s) blocked")
-        if notes:
-            ctx.reason += "; " + "; ".join(notes)
-        if dag is None:
-            assert why is not None
-            if why.constraint == "r_max":
-                return self._catch_up(ctx, why)
-            if why.constraint not in ("clearance_viewpoints", "clearance_steps"):
-                self.counters["dag_failed_kept_plan"] += 1
-            return self._fallback(ctx, why)
-
-        # 6. smoothing QP, then the clearance of the curve itself
-        res = self._smoother.smooth(times, dag.points, x0.p, x0.v, x0.a)
-        self._lap(ctx, "qp")
-        if not res.ok or res.trajectory is None:
-            self.counters["qp_failed_kept_plan"] += 1
-            return self._fallback(ctx, Infeasibility("qp", None, f"smoothing QP failed ({res.detail})"))
-        if res.status != "solved":
-            self.counters["qp_limits_relaxed"] += 1
-            ctx.reason += f"; QP {res.status}: {res.detail}"
-        reference = np.vstack([x0.p[None, :], dag.points])
-        status, res, chk, iters, failed = self._make_safe(ctx, np.asarray(dag.points), reference, res)
-        if not status:
-            where = "" if chk is None or not math.isfinite(chk.first_violation_t_s) else (
-                f" at t0 + {chk.first_violation_t_s - now:.2f} s")
-            start = "far" if chk is None or not math.isfinite(chk.start_distance_m) else f"{chk.start_distance_m:.2f} m"
-            dist = "" if chk is None else f" (closest {chk.min_distance_m:.2f} m, start {start})"
-            why = Infeasibility("trajectory_clearance", None,
-                                f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
-                                f"{where}{dist}; repair: {failed.detail if failed is not None else 'none'}")
-            return self._fallback(ctx, why)
-        if status == "repaired":
-            ctx.reason += f"; trajectory repaired to keep clearance {self._clear_m:g} m ({iters} re-solve(s))"
-        return self._finish(ctx, dag, res, status, chk, iters, None)
-
-    def _catch_up(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
-        """Far from every reachable view: fly towards the nearest clear view of the last step
-        along a clear path (``_corridor_layers``, searched like the DAG with the clearance
-        masks), at up to ``catch_up_speed_m_s``. The plan's waypoints are spaced by that speed
-        along the path, so the drone closes the gap at a bounded speed and the next replans
-        (every half horizon) walk on from where it is."""
-        cfg = self.config
-        field = self._field if self._background is not None else None
-        p0 = np.asarray(ctx.x0.p, dtype=np.float64)
-        last = ctx.layers[-1]
-        ok = points_clear(field, last, self._clear_m) if field is not None else np.ones(len(last), bool)
-        if not ok.any():
-            return self._fallback(ctx, why)
-        goals = last[ok]
-        goal = goals[int(np.argmin(np.linalg.norm(goals - p0, axis=1)))]
-        layers, r = _corridor_layers(p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m,
-                                     cfg.view_sphere.min_altitude_m)
-        masks = None
-        if field is not None:
-            t_a = self._timer()
-            masks = _edge_masks(field, self._clear_m, p0, layers, r)[0]
-            ctx.check_s += self._timer() - t_a
-        try:
-            path = shortest_path(p0, layers, [np.zeros(len(layer)) for layer in layers], r, 0.0, masks)
-        except NoFeasiblePath:
-            return self._fallback(ctx, Infeasibility(
-                "clearance_steps", None, f"{why.detail}; catch-up: no clear path within "
-                f"{cfg.catch_up_half_width_m:g} m of the straight line to the nearest view"))
-        poly = np.vstack([p0[None, :], path.points])
-        n = len(ctx.layers)
-        sm = cfg.smoothing
-        speed0 = float(np.linalg.norm(ctx.x0.v))
-        if sm.v_max_m_s is not None:
-            speed0 = min(speed0, sm.v_max_m_s)
-        ramp = 0.5 * (sm.a_max_m_s2 if sm.a_max_m_s2 is not None else CATCH_UP_RAMP_M_S2)
-        s = _ramp_distances(ctx.times[1:] - ctx.times[0], speed0, cfg.catch_up_speed_m_s, ramp)
-        waypoints = _along(poly, s)
-        self._lap(ctx, "dag")
-        res = self._smoother.smooth(ctx.times, waypoints, p0, ctx.x0.v, ctx.x0.a)
-        self._lap(ctx, "qp")
-        if not res.ok or res.trajectory is None:
-            return self._fallback(ctx, Infeasibility("qp", None, f"catch-up smoothing QP failed ({res.detail})"))
-        reference = np.vstack([p0[None, :], waypoints])
-        status, res, chk, iters, failed = self._make_safe(ctx, waypoints, reference, res)
-        if not status:
-            return self._fallback(ctx, Infeasibility(
-                "trajectory_clearance", None, "the catch-up trajectory comes within clearance "
-                f"{self._clear_m:g} m of the map; repair: {failed.detail if failed is not None else 'none'}"))
-        self.counters["dag_catch_up"] += 1
-        gap = float(np.linalg.norm(goal - p0))
-        ctx.reason += (f"; catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
-                       f"clear path towards the nearest view ({gap:.1f} m away) at up to "
-                       f"{cfg.catch_up_speed_m_s:g} m/s")
-        waypoints.setflags(write=False)
-        dag = DagResult((-1,) * n, float(path.cost), waypoints, (0,) * n)
-        return self._finish(ctx, dag, res, status, chk, iters, why)
-
-    def _lap(self, ctx: _Ctx, stage: str) -> float:
-        """Add the time since the last lap to ``stage``; the laps partition the replan."""
-        t = self._timer()
-        ctx.timings[stage] = ctx.timings.get(stage, 0.0) + 1e3 * (t - ctx.mark)
-        ctx.mark = t
-        return t
-
-    def _fallback(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
-        """No safe plan from the search: keep the previous plan if it is still safe, else a
-        braking hold at the root (checked and repaired like any plan), else none at all."""
-        prev = self._previous_if_safe(ctx.now)
-        if prev is not None:
-            return StepResult(False, prev, ctx.reason, f"{why.detail}; keeping the previous plan", ctx.acc,
-                              infeasible=why)
-        n = len(ctx.layers)
-        hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
-        res = self._smoother.smooth(ctx.times, hold_pts, ctx.x0.p, ctx.x0.v, ctx.x0.a)
-        self._lap(ctx, "qp")
-        if res.ok and res.trajectory is not None:
-            reference = np.vstack([ctx.x0.p[None, :], hold_pts])
-            status, res, chk, iters, _ = self._make_safe(ctx, hold_pts, reference, res)
-            if status:
-                self.counters["hold_plans"] += 1
-                ctx.reason += f"; {why.detail}; holding at the root"
-                hold_pts.setflags(write=False)
-                dag = DagResult((-1,) * n, 0.0, hold_pts, (0,) * n)
-                return self._finish(ctx, dag, res, "hold", chk, iters, why)
-        self.counters["no_safe_plan"] += 1
-        self._plan = None
-        return StepResult(False, None, ctx.reason,
-                          f"{why.detail}; no safe plan (not even a braking hold keeps the clearance): hold",
-                          ctx.acc, hold=True, infeasible=why)
-
-    def _finish(self, ctx: _Ctx, dag: DagResult, res: SmoothResult, safety: str, chk: TrajectoryCheck | None,
-                iters: int, why: Infeasibility | None) -> StepResult:
-        """Yaw, line of sight, the Plan; the planner's state moves on to it."""
-        cfg = self.config
-        traj = res.trajectory
+        traj = safe.result.trajectory
         assert traj is not None
-        # 7. yaw pointing at the predicted actor centre
         times = ctx.times
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
         ty = np.linspace(times[0], times[-1], n_yaw)
-        traj_p = np.asarray(traj.position(ty))
-        yaw = yaw_profile(ty, traj_p, self._actor_centres(ctx.fit, ty), ctx.x0.yaw,
+        yaw = yaw_profile(ty, np.asarray(traj.position(ty)), self._actor_centres(ctx.fit, ty), ctx.x0.yaw,
                           cfg.yaw.yaw_rate_max_rad_s, min_range_m=cfg.yaw.min_horizontal_range_m)
-        t_yaw = self._lap(ctx, "yaw")
+        ctx.watch.lap("yaw")
         viewpoints = np.asarray(dag.points, dtype=np.float64)
         los = np.ones(len(viewpoints), bool)
-        if self._field is not None and self._background is not None:
-            los = pairs_clear(self._field, viewpoints, ctx.centres, cfg.line_of_sight_radius_m)
+        field = self._active_field()
+        if field is not None:
+            with ctx.watch.tally("clearance_checks"):
+                los = pairs_clear(field, viewpoints, ctx.centres, cfg.line_of_sight_radius_m)
             if not los.all():
                 self.counters["line_of_sight_blocked"] += 1
                 steps = [i + 1 for i in np.flatnonzero(~los)]
-                ctx.reason += f"; line of sight to the actor blocked by the map at step(s) {steps}"
-        t_end = self._lap(ctx, "safety")
-        ctx.check_s += t_end - t_yaw
-        tl = ctx.timings
-        tl.setdefault("qp", 0.0)
-        tl["clearance_checks"] = 1e3 * ctx.check_s  # viewpoints, steps, trajectory, line of sight
-        tl["repair"] = 1e3 * ctx.repair_s
-        tl["total"] = 1e3 * (t_end - ctx.t_start)
-
+                ctx.notes.append(f"line of sight to the actor blocked by the map at step(s) {steps}")
+        ctx.watch.lap("safety")
         for arr in (times, ctx.centres, ctx.x0.p, *ctx.layers, *ctx.scores, *ctx.visible):
             arr.setflags(write=False)  # a Plan is shared with other threads: never mutated
         los.setflags(write=False)
+        chk = safe.check
         plan = Plan(
             t0_s=ctx.now,
             trajectory=traj,
@@ -1073,10 +1166,10 @@ class RecedingHorizonPlanner:
             dag_cost=dag.cost,
             root_enu_m=np.asarray(ctx.x0.p, dtype=np.float64),
             initial_state_source=ctx.x0.source,
-            qp_status=res.status,
+            qp_status=safe.result.status,
             reason=ctx.reason,
             prediction=ctx.fit,
-            timings_ms=tl,
+            timings_ms=ctx.watch.finish(),
             blocked_viewpoints=ctx.blocked_vp,
             blocked_steps=ctx.blocked_steps,
             visible_fractions=tuple(ctx.visible),
@@ -1084,7 +1177,7 @@ class RecedingHorizonPlanner:
             safety=safety,
             min_clearance_m=(math.inf if chk is None or not math.isfinite(chk.lower_bound_m)
                              else float(chk.lower_bound_m)),
-            repair_iterations=int(iters),
+            repair_iterations=int(safe.iterations),
         )
         self._plan = plan
         self._acc.reset(ctx.fit)
@@ -1095,24 +1188,26 @@ class RecedingHorizonPlanner:
 
 @dataclass(slots=True)
 class _Ctx:
-    """What one replan has worked out so far (shared by the plan and its fallbacks)."""
+    """What one replan has worked out so far (shared by its stages and the fallbacks)."""
 
     now: float
     acc: float
-    reason: str
+    trigger: str  # why it replans
+    notes: list[str]  # what happened on the way, in order (the reason after the trigger)
     times: np.ndarray
     fit: MotionFit
+    actor_poses: list[Pose]
     centres: np.ndarray
     layers: list[np.ndarray]
     lam: float
     x0: _State
-    t_start: float
+    watch: Stopwatch
     scores: list[np.ndarray]
     visible: list[np.ndarray]
     r_used: float = 0.0
     blocked_vp: int = 0
     blocked_steps: int = 0
-    mark: float = 0.0  # end of the last timed lap
-    check_s: float = 0.0
-    repair_s: float = 0.0
-    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def reason(self) -> str:
+        return "; ".join([self.trigger, *self.notes])

@@ -334,12 +334,13 @@ def white_actor(rng: np.random.Generator) -> RgbCloud:
 
 @pytest.fixture(scope="module")
 def scene():
-    """(map cloud, actor cloud, the map prepared once for the default render settings)."""
-    from darhp.planner.render import prepare_background
+    """(map cloud, actor cloud, the map prepared once for the default render and clearance
+    settings)."""
+    from darhp.planner.rhp import prepare_map
 
     rng = np.random.default_rng(3)
     bg = wall_scene(rng)
-    return bg, white_actor(rng), prepare_background(bg, PlannerConfig().render)
+    return bg, white_actor(rng), prepare_map(bg, PlannerConfig())
 
 
 def planner_with_scene(scene, **cfg):

@@ -347,7 +347,7 @@ def test_a_hidden_actor_costs_the_most_and_line_of_sight_is_checked():
 
 
 # ------------------------------------------------------------------------ preparation
-def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_get_one(house_map):
+def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_are_refused(house_map):
     cloud, tree = house_map
     cfg = PlannerConfig()
     prepared = prepare_map(cloud, cfg)
@@ -355,9 +355,8 @@ def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_get_o
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_prepared_map(prepared)
     assert rhp.clearance_field is prepared.clearance and rhp.clearance_m == CLEAR  # used as is
-    bare = RecedingHorizonPlanner(cfg)
-    bare.set_prepared_map(prepare_background(cloud, cfg.render))  # no field: built from LOD 0
-    assert bare.clearance_field is not None and bare.clearance_m > CLEAR  # widened by the LOD's error
+    with pytest.raises(TypeError, match="PreparedMap from prepare_map"):
+        RecedingHorizonPlanner(cfg).set_prepared_map(prepare_background(cloud, cfg.render))  # type: ignore[arg-type]
     off = RecedingHorizonPlanner(dataclasses.replace(cfg, clearance_m=0.0))
     off.set_map(cloud)
     assert off.clearance_field is None
