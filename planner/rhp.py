@@ -91,7 +91,7 @@ from .clearance import (
 from .cloud import RgbCloud
 from .config import PlannerConfig
 from .dag import DagResult, shortest_path
-from .detectability import PreparedActor, detectability_cost, score_viewpoints_detail
+from .detectability import PreparedActor, detectability_costs, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
@@ -590,8 +590,8 @@ class _Scorer:
             return [np.zeros(len(layer)) for layer in ctx.layers]
         with ctx.watch.carve("render_score"):
             self._render(r_m, edges)
-        return [np.asarray(detectability_cost(np.nan_to_num(sc, nan=0.0)), dtype=np.float64).reshape(-1)
-                for sc in ctx.scores]
+        # an unscored node (unreachable within r) gets the cost of a view without the actor
+        return detectability_costs(ctx.scores, self._planner.config.detectability)
 
     def _render(self, r_m: float, edges: list[np.ndarray] | None) -> None:
         pl, ctx = self._planner, self._ctx
