@@ -28,7 +28,7 @@ except ImportError:  # Python 3.10
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..planner.config import ConfigError, from_mapping
+from ..util.config import ConfigError, from_mapping
 
 WELL_KNOWN_ENDPOINT = "tcp/127.0.0.1:7447"
 

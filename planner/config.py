@@ -1,93 +1,25 @@
-"""Planner parameters (frozen dataclasses) and a pure mapping -> dataclass loader.
+"""Planner parameters: the ``[planner]`` tree of frozen dataclasses.
 
 Defaults fly the paper's setup: H = 4 s, N = 4, 8 viewpoints, K = 5, r_d = 5 m, lambda = 20.
+Tables load with ``darhp.util.config.from_mapping`` (re-exported here with ``ConfigError``).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import types
-import typing
-from collections.abc import Mapping
-from typing import Any, TypeVar
+from dataclasses import dataclass, field
 
-T = TypeVar("T")
+from ..util.config import ConfigError, from_mapping
+from .detectability import DetectabilityParams
+from .errors import InputError
+from .prediction import PredictionParams
+from .render import RenderParams
+from .safety import SafetyParams
+from .smoothing import SmoothingParams
+from .viewsphere import ViewSphereParams
+from .yaw import YawParams
 
-
-class ConfigError(ValueError):
-    """A configuration table has an unknown key or a value of the wrong type."""
-
-
-def from_mapping(cls: type[T], data: Mapping[str, Any], *, where: str = "") -> T:
-    """Build the frozen dataclass ``cls`` from a (TOML) mapping, recursively.
-
-    Unknown keys raise ``ConfigError`` naming the key; missing keys take defaults; lists
-    become tuples; ints are accepted for float fields.
-    """
-    if not dataclasses.is_dataclass(cls):
-        raise TypeError(f"{cls} is not a dataclass")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in [{where or cls.__name__}]; known: {sorted(names)}")
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        kwargs[name] = _coerce(hints[name], value, f"{where}.{name}" if where else name)
-    return cls(**kwargs)
-
-
-def _coerce(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None:
-            return None
-        return _coerce(args[0], value, where)
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"[{where}] must be a table")
-        return from_mapping(tp, value, where=where)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where} must be a list, got {value!r}")
-        targs = typing.get_args(tp)
-        inner = targs[0] if targs else Any
-        return tuple(_coerce(inner, v, where) for v in value)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    return value
-
-
-# ---------------------------------------------------------------------------------------
-# The planner's configuration tree ([planner] in the TOML file). Imported here, after the
-# loader, so that the modules defining the parameter blocks never import this one.
-# ---------------------------------------------------------------------------------------
-from dataclasses import dataclass, field  # noqa: E402
-
-from .detectability import DetectabilityParams  # noqa: E402
-from .errors import InputError  # noqa: E402
-from .prediction import PredictionParams  # noqa: E402
-from .render import RenderParams  # noqa: E402
-from .safety import SafetyParams  # noqa: E402
-from .smoothing import SmoothingParams  # noqa: E402
-from .viewsphere import ViewSphereParams  # noqa: E402
-from .yaw import YawParams  # noqa: E402
+__all__ = ["ConfigError", "PlannerConfig", "from_mapping"]
 
 
 @dataclass(frozen=True, slots=True)

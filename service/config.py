@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from ..comms.config import CommsConfig
-from ..planner.config import ConfigError, PlannerConfig, from_mapping
+from ..planner.config import PlannerConfig
 from ..planner.frames import MapFrame
+from ..util.config import ConfigError, from_mapping
 
 if sys.version_info >= (3, 11):
     import tomllib

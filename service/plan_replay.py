@@ -34,7 +34,8 @@ from ..comms.bag import read_bag_events
 from ..comms.config import load_comms_config, with_namespace
 from ..comms.errors import BagError
 from ..comms.inputs import ACTOR_CLOUD, INPUT_KINDS, MAP_CLOUD, POSE
-from ..planner.config import ConfigError, PlannerConfig, from_mapping
+from ..planner.config import PlannerConfig
+from ..util.config import ConfigError, from_mapping
 from .offline import OfflineRun, StepRecord, plan_over_events, step_to_json
 
 log = logging.getLogger(__name__)

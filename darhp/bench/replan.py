@@ -1,6 +1,6 @@
 """``darhp bench replan --json``: time whole DA-RHP replans on the paper's workload.
 
-Workload: a synthetic snowy yard generated here (white ground with speckle, white snow
+Workload: a synthetic snowy yard (``sim.world.synthetic.snow_yard``: white ground with speckle, white snow
 mounds, brick-red walls and a dark shed; ``--points`` coloured points, default 200,000 and
 1,000,000), a white-clothed actor of a few thousand points, 8 viewpoints x N = 4 steps,
 H = 4 s. Each timed replan moves the actor along a loop through the yard at 1.3 m/s and
@@ -49,83 +49,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "CPU time, time.thread_time: not inflated when other jobs share the core)")
 
 
-def make_background(n_points: int, seed: int) -> Any:
-    """A 60 m x 60 m snowy yard centred on the origin (ENU), ``n_points`` points.
-
-    45 % ground (snow white with grey speckle), 20 % four snow mounds, 25 % brick walls
-    (north and east sides and a wall segment in the middle), 10 % a dark shed to the west.
-    """
-    import numpy as np
-
-    from ..planner.cloud import RgbCloud
-
-    rng = np.random.default_rng(seed)
-    n_ground = int(0.45 * n_points)
-    n_mound = int(0.20 * n_points)
-    n_wall = int(0.25 * n_points)
-    n_shed = n_points - n_ground - n_mound - n_wall
-    parts_xyz = []
-    parts_rgb = []
-
-    g = rng.uniform(-30, 30, size=(n_ground, 2))
-    parts_xyz.append(np.column_stack([g, rng.normal(0.0, 0.01, n_ground)]))
-    shade = rng.integers(225, 256, size=(n_ground, 1))
-    rgb = np.repeat(shade, 3, axis=1)
-    speck = rng.random(n_ground) < 0.05
-    rgb[speck] = rng.integers(120, 170, size=(int(speck.sum()), 1))
-    parts_rgb.append(rgb)
-
-    centres = np.array([[8.0, -6.0], [-10.0, 9.0], [12.0, 10.0], [-6.0, -12.0]])
-    radii = np.array([3.0, 2.5, 3.5, 2.0])
-    k = rng.integers(0, len(centres), n_mound)
-    u = rng.normal(size=(n_mound, 3))
-    u[:, 2] = np.abs(u[:, 2])
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    parts_xyz.append(np.column_stack([centres[k] + radii[k, None] * u[:, :2], radii[k] * u[:, 2] * 0.6]))
-    parts_rgb.append(np.repeat(rng.integers(230, 256, size=(n_mound, 1)), 3, axis=1))
-
-    # walls: (x0, y0, x1, y1, height)
-    walls = np.array([[-30, 30, 30, 30, 4.0], [30, -30, 30, 30, 4.0], [-4, 4, 6, 4, 3.0]])
-    lengths = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1])
-    w = rng.choice(len(walls), n_wall, p=lengths / lengths.sum())
-    s = rng.random(n_wall)
-    h = rng.random(n_wall) * walls[w, 4]
-    parts_xyz.append(np.column_stack([
-        walls[w, 0] + s * (walls[w, 2] - walls[w, 0]), walls[w, 1] + s * (walls[w, 3] - walls[w, 1]), h]))
-    brick = np.array([150, 60, 45]) + rng.integers(-20, 21, size=(n_wall, 1))
-    mortar = (np.floor(h / 0.08) % 4) == 0
-    brick[mortar] = [190, 180, 170]
-    parts_rgb.append(brick)
-
-    f = rng.random(n_shed)
-    face = rng.integers(0, 3, n_shed)
-    sx = np.where(face == 0, -20.0, -20.0 + 6.0 * f)
-    sy = np.where(face == 0, -5.0 + 10.0 * f, np.where(face == 1, -5.0, 5.0))
-    parts_xyz.append(np.column_stack([sx, sy, rng.random(n_shed) * 3.0]))
-    parts_rgb.append(np.repeat(rng.integers(30, 60, size=(n_shed, 1)), 3, axis=1))
-
-    xyz = np.concatenate(parts_xyz).astype(np.float32)
-    rgb = np.clip(np.concatenate(parts_rgb), 0, 255).astype(np.uint8)
-    return RgbCloud(xyz, rgb)
-
-
-def make_actor(n_points: int, seed: int) -> Any:
-    """A standing person in white clothes, body frame at the feet (x forward, z up)."""
-    import numpy as np
-
-    from ..planner.cloud import RgbCloud
-
-    rng = np.random.default_rng(seed + 1)
-    z = rng.random(n_points) * 1.75
-    a = rng.random(n_points) * 2 * np.pi
-    r = np.where(z > 1.5, 0.11, np.where(z > 0.85, 0.22, 0.16))
-    xyz = np.column_stack([r * np.cos(a) * 0.7, r * np.sin(a), z])
-    rgb = np.where((z > 1.5)[:, None], np.array([200, 160, 130]), np.array([240, 240, 240]))
-    rgb = np.where((z < 0.85)[:, None], np.array([225, 225, 230]), rgb)
-    rgb = rgb + rng.integers(-8, 9, size=(n_points, 1))
-    return RgbCloud(xyz.astype(np.float32), np.clip(rgb, 0, 255).astype(np.uint8))
-
-
 def _actor_track(t_s: Any) -> tuple[Any, Any]:
     """Actor position (3,) and velocity (3,) on a 12 m-radius loop at 1.3 m/s."""
     import numpy as np
@@ -155,10 +78,11 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
 
     from ..planner.geometry import Pose, StampedPose, VehicleState
     from ..planner.rhp import RecedingHorizonPlanner
+    from ..sim.world.synthetic import snow_yard, white_actor
 
     rng = np.random.default_rng(args.seed + n_points)
-    background = make_background(n_points, args.seed)
-    actor = make_actor(args.actor_points, args.seed)
+    background = snow_yard(n_points, args.seed)
+    actor = white_actor(args.actor_points, args.seed)
     timer = time.thread_time if args.timer == "cpu" else time.perf_counter
     planner = RecedingHorizonPlanner(config, timer=timer)
     planner.set_map(background)
@@ -246,11 +170,12 @@ def _jit_warmup(config: Any, seed: int) -> float:
 
     from ..planner.geometry import Pose, StampedPose, VehicleState
     from ..planner.rhp import RecedingHorizonPlanner
+    from ..sim.world.synthetic import snow_yard, white_actor
 
     t0 = time.perf_counter()
     planner = RecedingHorizonPlanner(config)
-    planner.set_map(make_background(5_000, seed))
-    planner.set_actor_cloud(make_actor(300, seed))
+    planner.set_map(snow_yard(5_000, seed))
+    planner.set_actor_cloud(white_actor(300, seed))
     hist = [StampedPose(0.1 * k, Pose.from_xyz_yaw(np.array([0.1 * k, 0.0, 0.0]), 0.0)) for k in range(5)]
     planner.replan(hist, 0.4, VehicleState(np.array([5.0, 0, 3.0]), np.zeros(3), np.zeros(3), np.pi))
     return round(1e3 * (time.perf_counter() - t0), 3)

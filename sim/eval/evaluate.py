@@ -559,7 +559,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_planner_config(path: Path | None) -> Any:
-    from ...planner.config import PlannerConfig, from_mapping
+    from ...planner.config import PlannerConfig
+    from ...util.config import from_mapping
 
     if path is None:
         return PlannerConfig()

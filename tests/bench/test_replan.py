@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 
-from darhp.bench import replan as bench_replan
 from darhp.cli import main
+from darhp.sim.world.synthetic import snow_yard, white_actor
 
 
 def test_bench_replan_prints_stage_statistics(capsys):
@@ -35,12 +35,12 @@ def test_bench_replan_prints_stage_statistics(capsys):
 
 
 def test_bench_scene_has_the_requested_size_and_colours():
-    bg = bench_replan.make_background(10_000, seed=1)
+    bg = snow_yard(10_000, seed=1)
     assert len(bg) == 10_000
     lo, hi = bg.bounds()
     assert np.all(lo[:2] >= -30.5) and np.all(hi[:2] <= 30.5)
     reds = (bg.rgb[:, 0].astype(int) - bg.rgb[:, 2]) > 60  # brick
     whites = bg.rgb.min(axis=1) >= 220  # snow
     assert reds.mean() > 0.15 and whites.mean() > 0.4
-    actor = bench_replan.make_actor(800, seed=1)
+    actor = white_actor(800, seed=1)
     assert len(actor) == 800 and actor.xyz[:, 2].max() <= 1.75

@@ -8,7 +8,7 @@ import pytest
 import tomllib
 
 from darhp.comms.config import CommsConfig, load_comms_config, with_namespace
-from darhp.planner.config import ConfigError, from_mapping
+from darhp.util.config import ConfigError, from_mapping
 
 TOML = """
 [comms]

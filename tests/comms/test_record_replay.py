@@ -22,8 +22,8 @@ from darhp.comms.replay import parse_remaps, replay_bag, restamp
 from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-from tests.comms.conftest import free_port, isolated_pair
-from tests.comms.test_session import TIMEOUT_S, wait_for
+
+TIMEOUT_S = 15.0
 
 
 def _cloud(n: int, seed: int) -> RgbCloud:
@@ -38,7 +38,7 @@ def _read_bag(path: Path) -> list[tuple[str, str, bytes]]:
         return [(c.topic, c.msgtype, bytes(raw)) for c, _, raw in r.messages()]
 
 
-def _record_stream(bag: Path, storage: str) -> list[tuple[str, bytes]]:
+def _record_stream(isolated_pair, wait_for, bag: Path, storage: str) -> list[tuple[str, bytes]]:
     """Publish a stream (probe poses, clouds, 30 poses) while record_bag runs; return what
     was sent as (topic, payload) in order."""
     a_cfg, b_cfg = isolated_pair("rec")
@@ -88,9 +88,9 @@ def _record_stream(bag: Path, storage: str) -> list[tuple[str, bytes]]:
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_record_then_replay_gives_the_identical_stream(tmp_path, storage):
+def test_record_then_replay_gives_the_identical_stream(isolated_pair, wait_for, tmp_path, storage):
     bag = tmp_path / "bag"
-    sent = _record_stream(bag, storage)
+    sent = _record_stream(isolated_pair, wait_for, bag, storage)
     recorded = _read_bag(bag)  # rosbags opens it
     for topic in ("/target/pose", "/map/cloud", "/target/cloud"):
         rec = [p for t, _, p in recorded if t == topic]
@@ -136,7 +136,7 @@ def test_record_then_replay_gives_the_identical_stream(tmp_path, storage):
     np.testing.assert_array_equal(store.map_cloud()[1].xyz, _cloud(5000, 1).xyz)
 
 
-def test_replay_start_remap_rate0_and_loop_with_restamp(tmp_path):
+def test_replay_start_remap_rate0_and_loop_with_restamp(isolated_pair, wait_for, tmp_path):
     bag = tmp_path / "bag"
     ts = codec.typestore()
     with Writer(
@@ -217,7 +217,7 @@ def _toml(path: Path, port: int) -> Path:
     return path
 
 
-def test_record_cli_closes_the_bag_on_sigint(tmp_path):
+def test_record_cli_closes_the_bag_on_sigint(free_port, wait_for, tmp_path):
     port = free_port()
     cfg_file = _toml(tmp_path / "darhp.toml", port)
     pub_cfg = CommsConfig(
@@ -269,7 +269,7 @@ def test_record_cli_closes_the_bag_on_sigint(tmp_path):
     assert {p for _, _, p in recorded} <= sent
 
 
-def test_replay_waits_for_its_receiver_and_loses_nothing(tmp_path):
+def test_replay_waits_for_its_receiver_and_loses_nothing(isolated_pair, wait_for, tmp_path):
     bag = tmp_path / "bag"
     ts = codec.typestore()
     with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:

@@ -25,22 +25,9 @@ from darhp.comms.outputs import OutputPublisher
 from darhp.comms.session import build_zenoh_config, open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-from tests.comms.conftest import free_port, isolated_pair
 
 HERE = Path(__file__).parent
 TIMEOUT_S = 15.0
-
-
-def wait_for(cond, timeout_s: float = TIMEOUT_S, action=None) -> bool:
-    """Poll ``cond`` (running ``action`` before each poll, e.g. a re-publish) until true."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if action is not None:
-            action()
-        if cond():
-            return True
-        threading.Event().wait(0.05)
-    return bool(cond())
 
 
 def _cloud(n: int, seed: int = 0) -> RgbCloud:
@@ -105,7 +92,7 @@ def test_namespace_prefixes_every_key():
 # ---------------------------------------------------------------- data over zenoh
 
 
-def test_200k_point_cloud_and_poses_cross_a_real_session_intact(pair_cfgs):
+def test_200k_point_cloud_and_poses_cross_a_real_session_intact(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     cloud = _cloud(200_000, seed=11)
     with open_session(a_cfg) as sa, open_session(b_cfg) as sb:
@@ -142,7 +129,7 @@ def test_200k_point_cloud_and_poses_cross_a_real_session_intact(pair_cfgs):
             assert store.counters()["t/target/pose"]["rejected_total"] == 0
 
 
-def test_late_subscriber_gets_the_latest_clouds_by_query(pair_cfgs):
+def test_late_subscriber_gets_the_latest_clouds_by_query(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     m, act = _cloud(1000, 1), _cloud(300, 2)
     with open_session(a_cfg) as sa, InputPublisher(sa, a_cfg) as pub:
@@ -159,7 +146,7 @@ def test_late_subscriber_gets_the_latest_clouds_by_query(pair_cfgs):
             np.testing.assert_array_equal(store.actor_cloud()[1].rgb, act.rgb)
 
 
-def test_malformed_payloads_over_zenoh_are_counted_without_crashing(pair_cfgs):
+def test_malformed_payloads_over_zenoh_are_counted_without_crashing(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     ts = codec.typestore()
     good_cloud = codec.encode_cloud(_cloud(50), 5.0, "map")
@@ -214,7 +201,7 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(pair_cfgs):
             assert store.wait_until(lambda s: s.latest_pose().stamp_s == 3.0, TIMEOUT_S)
 
 
-def test_outputs_cross_zenoh_and_are_rate_limited(pair_cfgs):
+def test_outputs_cross_zenoh_and_are_rate_limited(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     got: queue.Queue[tuple[str, bytes]] = queue.Queue()
     clock = [0.0]
@@ -314,7 +301,7 @@ class _Child:
                 self.proc.wait()
 
 
-def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_them():
+def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_them(free_port, wait_for):
     """Two peers started one after the other (the first owns the well-known endpoint), an
     outside client on that endpoint, then the owner exits and a new process takes over."""
     port = 7447 if _port_free(7447) else free_port()  # 7447 may be held by another test run
@@ -446,7 +433,7 @@ def _tls_cfg(
     )
 
 
-def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(tls_dir):
+def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(free_port, wait_for, tls_dir):
     ep = f"tls/localhost:{free_port()}"
     server_cfg = _tls_cfg(
         listen=(ep,),
@@ -480,7 +467,7 @@ def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(tls_dir):
                 s.undeclare()
 
 
-def test_access_control_denies_a_configured_key():
+def test_access_control_denies_a_configured_key(free_port, isolated_pair, wait_for):
     port = free_port()
     acl = json.dumps(
         {
@@ -529,7 +516,7 @@ def test_access_control_denies_a_configured_key():
         sub.undeclare()
 
 
-def test_publish_plan_samples_the_trajectory_and_yaw(pair_cfgs):
+def test_publish_plan_samples_the_trajectory_and_yaw(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
 
     class Traj:  # p(t) = (t, 2t, 5) over [10, 14]

@@ -12,7 +12,6 @@ import pytest
 
 from darhp.comms import codec
 from darhp.comms.session import open_session
-from tests.comms.conftest import isolated_pair
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -43,7 +42,7 @@ def test_fly_sim_vehicle_flies_the_square_and_lands():
     assert out.stdout.count("reached within") == 4 and "landed" in out.stdout
 
 
-def test_watch_status_prints_what_the_service_publishes(tmp_path: Path):
+def test_watch_status_prints_what_the_service_publishes(isolated_pair, tmp_path: Path):
     listen, connect = isolated_pair("ex")
     cfg_file = tmp_path / "darhp.toml"
     endpoint = connect.zenoh.connect_endpoints[0]
@@ -75,7 +74,7 @@ def test_watch_status_prints_what_the_service_publishes(tmp_path: Path):
     assert len(lines) == 2 and all("state=chasing" in ln for ln in lines), out.stdout
 
 
-def test_watch_status_gives_up_without_a_service(tmp_path: Path):
+def test_watch_status_gives_up_without_a_service(isolated_pair, tmp_path: Path):
     _, connect = isolated_pair("ex")
     cfg_file = tmp_path / "darhp.toml"
     cfg_file.write_text(

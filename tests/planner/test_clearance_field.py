@@ -23,7 +23,7 @@ from darhp.planner.clearance import (
     segments_clear,
 )
 from darhp.planner.errors import InputError
-from tests.planner.scenes import box_surface
+from darhp.sim.world.synthetic import box_surface
 
 # ---------------------------------------------------------------------------------------------
 # scenes and brute force
@@ -40,9 +40,9 @@ def scene(seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     parts = [
         ground(-6.0, 6.0, -6.0, 6.0, 0.4, rng),
-        box_surface([-3.0, -2.0, 0.0], [0.0, 1.0, 2.5], 0.35, rng),
-        box_surface([2.0, -4.0, 0.0], [2.3, 2.0, 2.0], 0.3, rng),
-        box_surface([1.0, 3.0, 2.5], [3.0, 5.0, 4.0], 0.4, rng),  # crown over the ground
+        box_surface([-3.0, -2.0, 0.0], [0.0, 1.0, 2.5], rng, spacing_m=0.35),
+        box_surface([2.0, -4.0, 0.0], [2.3, 2.0, 2.0], rng, spacing_m=0.3),
+        box_surface([1.0, 3.0, 2.5], [3.0, 5.0, 4.0], rng, spacing_m=0.4),  # crown over the ground
         rng.uniform([-6, -6, 0], [6, 6, 5], (60, 3)),
     ]
     return np.concatenate(parts)
@@ -136,7 +136,7 @@ def test_edt_against_brute_force():
     """The stored EDT is the floor (mm) of the centre-to-nearest-obstacle-cell-centre
     distance: brute force over every obstacle cell."""
     rng = np.random.default_rng(5)
-    xyz = np.concatenate([box_surface([0, 0, 0], [1.0, 1.0, 1.5], 0.2, rng),
+    xyz = np.concatenate([box_surface([0, 0, 0], [1.0, 1.0, 1.5], rng, spacing_m=0.2),
                           rng.uniform(-2, 3, (20, 3))])
     f = build_clearance_field(xyz, voxel_m=0.25, pad_m=0.6)
     s = f.voxel_m
@@ -278,7 +278,7 @@ def test_house_interior_is_not_free():
     """A closed box of surface points: its inside is filled, so a point in the middle of the
     house, 1.5 m from every wall point, is not clear at 1 m, and d there is 0."""
     rng = np.random.default_rng(3)
-    house = box_surface([-3, -3, 0], [3, 3, 3], 0.2, rng)
+    house = box_surface([-3, -3, 0], [3, 3, 3], rng, spacing_m=0.2)
     xyz = np.concatenate([house, ground(-8, 8, -8, 8, 0.3, rng)])
     f = build_clearance_field(xyz, voxel_m=0.25)
     centre = np.array([[0.0, 0.0, 1.5]])

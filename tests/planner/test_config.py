@@ -8,9 +8,10 @@ import sys
 
 import pytest
 
-from darhp.planner.config import ConfigError, PlannerConfig, from_mapping
+from darhp.planner.config import PlannerConfig
 from darhp.planner.errors import InputError
 from darhp.planner.prediction import PredictionParams
+from darhp.util.config import ConfigError, from_mapping
 
 if sys.version_info >= (3, 11):
     import tomllib

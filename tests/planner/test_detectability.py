@@ -11,7 +11,6 @@ import pytest
 from scipy import stats
 
 from darhp.planner import _render_kernels as K
-from darhp.planner._render_scenes import ACTOR_SHIRT_RGB, synthetic_actor, synthetic_background
 from darhp.planner.camera import CameraPose, PinholeCamera
 from darhp.planner.detectability import (
     DetectabilityParams,
@@ -33,6 +32,7 @@ from darhp.planner.render import (
     render_view,
 )
 from darhp.planner.viewsphere import ViewSphereParams, view_sphere
+from darhp.sim.world.synthetic import ACTOR_SHIRT_RGB, box_actor, patch_yard
 
 BLUE = (40, 60, 220)
 RED = (220, 40, 40)
@@ -239,7 +239,7 @@ def test_look_at_rotations_match_camera_pose():
 @pytest.fixture(scope="module")
 def scene():
     rng = np.random.default_rng(7)
-    return synthetic_background(rng, 100_000, size_m=60.0), synthetic_actor(rng, 2500)
+    return patch_yard(rng, 100_000, size_m=60.0), box_actor(rng, 2500)
 
 
 @pytest.fixture(scope="module")
@@ -340,7 +340,7 @@ def test_actor_coloured_surroundings_score_lower_in_a_render():
     """End to end: the same actor against actor-coloured walls scores far below against
     contrasting ones."""
     rng = np.random.default_rng(4)
-    actor = synthetic_actor(rng, 2500)
+    actor = box_actor(rng, 2500)
 
     def walls(rgb):
         pts = rng.uniform([-10, -10, 0], [10, 10, 0], (30_000, 3))
@@ -367,7 +367,7 @@ def test_score_viewpoints_occluded_actor_scores_zero_and_empty_layers():
     xyz = np.concatenate([ground, wall]).astype(np.float32)
     rgb = np.concatenate([np.tile([60, 140, 60], (40_000, 1)), np.tile([200, 40, 40], (20_000, 1))])
     bg = prepare_background(RgbCloud(xyz, rgb), RenderParams())
-    actor = synthetic_actor(rng, 2000)
+    actor = box_actor(rng, 2000)
     pose = Pose.from_xyz_yaw(np.zeros(3))
     eyes = np.array([[6.0, 0.0, 2.0], [-5.0, 0.0, 2.0]])  # behind the wall at x = 3; in the open
     got = score_viewpoints(PinholeCamera(), bg, actor, [pose, pose], [eyes, np.zeros((0, 3))])

@@ -9,7 +9,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from darhp.planner._render_scenes import synthetic_actor, synthetic_background
 from darhp.planner.camera import CameraPose, PinholeCamera
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.detectability import (
@@ -25,6 +24,7 @@ from darhp.planner.detectability import (
 from darhp.planner.geometry import Pose
 from darhp.planner.render import LABEL_ACTOR, RenderParams, prepare_background, render_view
 from darhp.planner.viewsphere import ViewSphereParams, view_spheres
+from darhp.sim.world.synthetic import box_actor, patch_yard
 
 TARGET_H = 0.9  # look-at height above the actor's feet (ViewSphereParams default)
 
@@ -51,7 +51,7 @@ def _eyes_facing(side: float, n: int = 5) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def actor() -> RgbCloud:
-    return synthetic_actor(np.random.default_rng(3), 2500)
+    return box_actor(np.random.default_rng(3), 2500)
 
 
 def test_actor_fully_behind_a_wall_costs_exactly_the_maximum(actor):
@@ -156,7 +156,7 @@ def test_visible_pixels_are_scored_exactly(actor):
 @pytest.fixture(scope="module")
 def random_scene():
     rng = np.random.default_rng(11)
-    return prepare_background(synthetic_background(rng, 30_000, size_m=30.0), RenderParams()), rng
+    return prepare_background(patch_yard(rng, 30_000, size_m=30.0), RenderParams()), rng
 
 
 def test_numba_detail_equals_numpy_reference(random_scene, actor):

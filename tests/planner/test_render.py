@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from darhp.planner import _render_kernels as K
-from darhp.planner._render_scenes import synthetic_actor, synthetic_background
 from darhp.planner.camera import CameraPose, PinholeCamera
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.errors import InputError
@@ -21,6 +20,7 @@ from darhp.planner.render import (
     select_blocks_numpy,
     voxel_downsample,
 )
+from darhp.sim.world.synthetic import box_actor, patch_yard
 
 CAM = PinholeCamera(64, 48)
 
@@ -96,7 +96,7 @@ def _wall_scene(rng, actor_x):
     wall = _plane(rng, [5.0, 0.0, 2.0], [0, 1, 0], [0, 0, 1], 6.0, 4.0, 20_000, (200, 30, 30))
     ground = _plane(rng, [10.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 30.0, 30.0, 20_000, (60, 140, 60))
     bg = prepare_background(RgbCloud.concatenate([wall, ground]), RenderParams())
-    actor = synthetic_actor(rng, 2000).transformed(Pose.from_xyz_yaw(np.array([actor_x, 0.0, 0.0])))
+    actor = box_actor(rng, 2000).transformed(Pose.from_xyz_yaw(np.array([actor_x, 0.0, 0.0])))
     cam_pose = CameraPose.look_at(np.array([0.0, 0.0, 1.5]), np.array([actor_x, 0.0, 0.9]))
     return bg, actor, cam_pose
 
@@ -158,8 +158,8 @@ def test_sparse_near_surface_is_closed(size, near_far_scene):
 
 def test_numba_kernel_matches_numpy_reference():
     rng = np.random.default_rng(11)
-    bg_cloud = synthetic_background(rng, 20_000, size_m=30.0)
-    actor = synthetic_actor(rng, 1500)
+    bg_cloud = patch_yard(rng, 20_000, size_m=30.0)
+    actor = box_actor(rng, 1500)
     for params in (RenderParams(), RenderParams(splat_scale=1.0, lod_factor=2.0, block_m=2.0)):
         bg = prepare_background(bg_cloud, params)
         for _ in range(6):

@@ -19,7 +19,7 @@ from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
 from darhp.planner.rhp import RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
-from tests.planner.scenes import box_surface
+from darhp.sim.world.synthetic import box_surface
 
 V_ACTOR = np.array([1.3, 0.0, 0.0])
 BOXES = [([-40.0, -4.0, 0.0], [-36.0, 4.0, 8.0]), ([-20.0, -4.0, 0.0], [-17.0, 4.0, 8.0])]
@@ -40,7 +40,7 @@ def scene():
     rng = np.random.default_rng(3)
     gx, gy = np.meshgrid(np.arange(-70.0, 60.0, 0.5), np.arange(-25.0, 25.0, 0.5))
     ground = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
-    xyz = np.concatenate([ground] + [box_surface(lo, hi, 0.2, rng) for lo, hi in BOXES])
+    xyz = np.concatenate([ground] + [box_surface(lo, hi, rng, spacing_m=0.2) for lo, hi in BOXES])
     cloud = RgbCloud(xyz.astype(np.float32), np.full((len(xyz), 3), 128, np.uint8))
     cfg = PlannerConfig()
     return cfg, prepare_map(cloud, cfg), cKDTree(xyz)

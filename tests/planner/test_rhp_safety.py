@@ -20,7 +20,7 @@ from darhp.planner.geometry import Pose, StampedPose, VehicleState
 from darhp.planner.render import prepare_background
 from darhp.planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
-from tests.planner.scenes import box_surface
+from darhp.sim.world.synthetic import box_surface
 
 CLEAR = 1.0
 TOL = 1e-6
@@ -88,7 +88,7 @@ HOUSE = ([3.0, 3.0, 0.0], [8.0, 9.0, 4.0])  # 5 m x 6 m x 4 m, closed: walls, ro
 @pytest.fixture(scope="module")
 def house_map():
     rng = np.random.default_rng(5)
-    xyz = np.concatenate([ground(-15, 20, -12, 25), box_surface(*HOUSE, 0.1, rng)])
+    xyz = np.concatenate([ground(-15, 20, -12, 25), box_surface(*HOUSE, rng, spacing_m=0.1)])
     return cloud_of(xyz), cKDTree(xyz)
 
 
@@ -127,7 +127,7 @@ WALL = ([0.0, -3.0, 0.0], [0.3, 3.0, 4.0])  # 30 cm thick, 6 m long, 4 m high
 @pytest.fixture(scope="module")
 def wall_map():
     rng = np.random.default_rng(3)
-    xyz = np.concatenate([ground(-12, 12, -12, 12), box_surface(*WALL, 0.08, rng)])
+    xyz = np.concatenate([ground(-12, 12, -12, 12), box_surface(*WALL, rng, spacing_m=0.08)])
     return cloud_of(xyz), cKDTree(xyz)
 
 
@@ -161,7 +161,7 @@ def random_scene(rng):
         hi = c + half * np.array([1, 1, 1])
         lo[2] = 0.0
         boxes.append((lo, hi))
-    pts = [ground(-14, 14, -14, 14, 0.3)] + [box_surface(lo, hi, 0.12, rng) for lo, hi in boxes]
+    pts = [ground(-14, 14, -14, 14, 0.3)] + [box_surface(lo, hi, rng, spacing_m=0.12) for lo, hi in boxes]
     xyz = np.concatenate(pts)
     return cloud_of(xyz), cKDTree(xyz), boxes
 
@@ -217,7 +217,7 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     viewpoints overshoots to 0.5 m from the block; the planner returns the repaired one."""
     rng = np.random.default_rng(11)
     block = ([2.0, -6.0, 0.0], [8.0, 1.0, 6.0])
-    xyz = np.concatenate([ground(-14, 14, -14, 14, 0.3), box_surface(*block, 0.1, rng)])
+    xyz = np.concatenate([ground(-14, 14, -14, 14, 0.3), box_surface(*block, rng, spacing_m=0.1)])
     tree = cKDTree(xyz)
     cfg = PlannerConfig()
     hist = walking([0.0, 0.5, 0.0], p0=(0.0, 4.0, 0.0))
@@ -270,7 +270,7 @@ def test_blocked_steps_are_named_when_candidates_are_clear_but_unreachable(wall_
     rng = np.random.default_rng(4)
     ring = [([-3.3, -3.3, 0], [3.3, -3.0, 4.0]), ([-3.3, 3.0, 0], [3.3, 3.3, 4.0]),
             ([-3.3, -3.3, 0], [-3.0, 3.3, 4.0]), ([3.0, -3.3, 0], [3.3, 3.3, 4.0])]
-    xyz = np.concatenate([ground(-15, 15, -15, 15)] + [box_surface(lo, hi, 0.08, rng) for lo, hi in ring])
+    xyz = np.concatenate([ground(-15, 15, -15, 15)] + [box_surface(lo, hi, rng, spacing_m=0.08) for lo, hi in ring])
     cfg = dataclasses.replace(PlannerConfig(), r_max_m=8.0, r_max_relax_factor=1.0)
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_map(cloud_of(xyz))
@@ -288,7 +288,7 @@ def test_no_safe_plan_at_all_tells_the_caller_to_hold():
     wall = ([2.0, -20.0, 0.0], [2.3, 20.0, 8.0])
     roof = ground(-15, 15, -15, 15, 0.2)
     roof[:, 2] = 2.5
-    xyz = np.concatenate([roof, box_surface(*wall, 0.1, rng)])
+    xyz = np.concatenate([roof, box_surface(*wall, rng, spacing_m=0.1)])
     rhp = RecedingHorizonPlanner(PlannerConfig())
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(walking([0, 1, 0], p0=(-3, 0, 0))(0.0), 0.0, state([-0.6, 0.0, 3.6], v=(6.0, 0.0, 0.0), yaw=0.0))
@@ -322,7 +322,7 @@ def test_a_hidden_actor_costs_the_most_and_line_of_sight_is_checked():
     viewpoints see the actor."""
     rng = np.random.default_rng(9)
     wall = ([-2.0, -4.0, 0.0], [-1.7, 4.0, 6.0])
-    xyz = np.concatenate([ground(-15, 15, -15, 15), box_surface(*wall, 0.06, rng)])
+    xyz = np.concatenate([ground(-15, 15, -15, 15), box_surface(*wall, rng, spacing_m=0.06)])
     cfg = dataclasses.replace(PlannerConfig(), score_all_viewpoints=True)
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_map(cloud_of(xyz, (150, 60, 40)))

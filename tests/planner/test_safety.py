@@ -14,7 +14,6 @@ import pytest
 from numpy.polynomial import legendre
 from numpy.polynomial import polynomial as P
 
-from darhp.planner.config import from_mapping
 from darhp.planner.errors import InputError
 from darhp.planner.safety import (
     SafetyParams,
@@ -32,6 +31,7 @@ from darhp.planner.smoothing import (
     smooth_joint,
     smooth_with_params,
 )
+from darhp.util.config import from_mapping
 
 TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])
 WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])

@@ -9,7 +9,6 @@ import pytest
 from numpy.polynomial import legendre
 from numpy.polynomial import polynomial as P
 
-from darhp.planner.config import from_mapping
 from darhp.planner.errors import InputError
 from darhp.planner.smoothing import (
     PolyTrajectory,
@@ -19,6 +18,7 @@ from darhp.planner.smoothing import (
     smooth,
     smooth_with_params,
 )
+from darhp.util.config import from_mapping
 
 TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])  # paper: H = 4 s, N = 4
 WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])

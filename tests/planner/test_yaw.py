@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from darhp.planner.camera import CameraPose
-from darhp.planner.config import from_mapping
 from darhp.planner.errors import InputError
 from darhp.planner.geometry import Pose
 from darhp.planner.yaw import YawParams, YawTrajectory, yaw_profile
+from darhp.util.config import from_mapping
 
 LOOSE = 1e6  # rad/s: the limit never binds
 

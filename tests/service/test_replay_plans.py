@@ -62,7 +62,6 @@ from darhp.service.offline import (
 from darhp.sim.world.actor import ObservationModel
 from darhp.sim.world.publisher import run_world
 from darhp.sim.world.world import make_world
-from tests.comms.conftest import isolated_pair
 
 TIMEOUT_S = 15.0
 MISSION_S = 6.5
@@ -88,7 +87,7 @@ def _wait_matching(session: Any, cfg: CommsConfig) -> None:
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def recorded(isolated_pair, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """Live world -> (bag, live capture); then bag -> replay over zenoh -> capture."""
     bag = tmp_path_factory.mktemp("replay_plans") / "flight"
     world = make_world(0, points=20_000, duration_s=MISSION_S + 1.0)

@@ -14,7 +14,6 @@ from darhp.sim.eval.trackers import (
     run_tracker,
     run_trackers,
 )
-from tests.sim.eval.synthetic import moving_rectangle
 
 
 def test_iou_analytic_values():
@@ -45,7 +44,7 @@ def test_iou_matches_pixel_count():
         assert iou(a, b) == pytest.approx(brute)
 
 
-def test_tracker_fed_truth_has_iou_one():
+def test_tracker_fed_truth_has_iou_one(moving_rectangle):
     frames = moving_rectangle(20)
     res = run_tracker(TruthTracker([f.actor_box for f in frames]), frames)
     assert res.init_frame == 0
@@ -55,7 +54,7 @@ def test_tracker_fed_truth_has_iou_one():
 
 
 @pytest.mark.parametrize("name", ["KCF", "CSRT"])
-def test_correlation_trackers_follow_easy_target(name):
+def test_correlation_trackers_follow_easy_target(moving_rectangle, name):
     frames = moving_rectangle(40)
     res = run_tracker(make_tracker(name), frames)
     assert res.errors == 0
@@ -63,7 +62,7 @@ def test_correlation_trackers_follow_easy_target(name):
     assert res.frac_iou_ge(0.4) > 0.9
 
 
-def test_all_trackers_run_and_colour_detector_finds_distinct_target():
+def test_all_trackers_run_and_colour_detector_finds_distinct_target(moving_rectangle):
     frames = moving_rectangle(15)
     results = run_trackers(frames)
     assert set(results) == set(TRACKER_NAMES)
@@ -75,7 +74,7 @@ def test_all_trackers_run_and_colour_detector_finds_distinct_target():
     assert results["ColorDetector"].mean_iou > 0.9
 
 
-def test_colour_detector_reports_nothing_when_target_leaves():
+def test_colour_detector_reports_nothing_when_target_leaves(moving_rectangle):
     frames = moving_rectangle(2)
     det = ColorDetector()
     det.init(frames[0].rgb, frames[0].actor_box)
@@ -85,7 +84,7 @@ def test_colour_detector_reports_nothing_when_target_leaves():
     assert det.update(empty) is None
 
 
-def test_frames_without_truth_are_not_scored_and_init_waits_for_actor():
+def test_frames_without_truth_are_not_scored_and_init_waits_for_actor(moving_rectangle):
     frames = moving_rectangle(6)
     hidden = [type(f)(f.rgb, f.actor_mask, None) for f in frames[:2]] + frames[2:]
     res = run_tracker(make_tracker("KCF"), hidden)

@@ -11,11 +11,11 @@ from darhp.comms.session import open_session
 from darhp.sim.world.actor import ObservationModel
 from darhp.sim.world.publisher import run_world
 from darhp.sim.world.world import make_world
-from tests.comms.conftest import isolated_pair
-from tests.comms.test_session import TIMEOUT_S, wait_for
+
+TIMEOUT_S = 15.0
 
 
-def test_world_publishes_clouds_and_every_observation_once():
+def test_world_publishes_clouds_and_every_observation_once(isolated_pair, wait_for):
     world = make_world(3, points=2000, duration_s=1.5)
     observer = ObservationModel(rate_hz=20.0, seed=3)
     a_cfg, b_cfg = isolated_pair("w")
@@ -56,14 +56,13 @@ def test_world_publishes_clouds_and_every_observation_once():
     assert store.counters()["w/target/cloud"]["rejected_total"] == 0
 
 
-def test_sim_world_cli_stops_cleanly_on_sigint(tmp_path):
+def test_sim_world_cli_stops_cleanly_on_sigint(free_port, tmp_path):
     import os
     import signal
     import subprocess
     import sys
 
     from darhp.comms.config import CommsConfig, ZenohConfig
-    from tests.comms.conftest import free_port
 
     port = free_port()
     cfg_file = tmp_path / "darhp.toml"

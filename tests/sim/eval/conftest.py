@@ -1,4 +1,4 @@
-"""Synthetic footage for tracker tests: a coloured rectangle moving over a textured,
+"""Fixtures of the evaluation tests. ``moving_rectangle``: synthetic footage for tracker tests, a coloured rectangle moving over a textured,
 differently coloured background, with its exact box."""
 
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 
 @dataclass(frozen=True)
@@ -15,7 +16,7 @@ class SynthFrame:
     actor_box: tuple[int, int, int, int] | None
 
 
-def moving_rectangle(
+def _moving_rectangle(
     n_frames: int = 40,
     size: tuple[int, int] = (240, 320),
     box_wh: tuple[int, int] = (24, 36),
@@ -46,3 +47,9 @@ def moving_rectangle(
         mask[y : y + bh, x : x + bw] = True
         frames.append(SynthFrame(img, mask, (x, y, bw, bh)))
     return frames
+
+
+@pytest.fixture(scope="session")
+def moving_rectangle():
+    """``moving_rectangle(n_frames, ...) -> list[SynthFrame]`` (see ``_moving_rectangle``)."""
+    return _moving_rectangle
