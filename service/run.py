@@ -35,10 +35,11 @@ from ..planner.geometry import VehicleState
 from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
-from .errors import ServiceError, VehicleError, VehicleTimeout
+from .errors import ServiceError, VehicleError, VehicleTimeout, WarmupError
 from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
 from .planner_thread import PlannerThread
+from .px4_params import FLOAT_PARAMS, INT_PARAMS, ParamFinding, check_failsafe_params
 from .sdnotify import SdNotifier
 from .setpoints import HoldCommand, PlanCommand, SetpointStreamer
 from .state_machine import (
@@ -49,6 +50,7 @@ from .state_machine import (
     Transition,
 )
 from .vehicle_link import FlightMode, VehicleLink
+from .warmup import KernelEvent, KernelMonitor, WarmupReport, warm_up
 
 log = logging.getLogger(__name__)
 S = FlightState
@@ -103,6 +105,10 @@ class FlightService:
         self.fence: Geofence | None = None  # the configured fence (what must never be left)
         self.command_fence: Geofence | None = None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
         self.home_enu_m: np.ndarray | None = None
+        self._fence_home: Any = None  # the HOME_POSITION the fence is centred on
+        self.fence_updates = 0
+        self.px4_params: dict[str, float] = {}
+        self.param_findings: list[ParamFinding] = []
         self.reason = "starting"
         self.offboard_since_s: float | None = None  # monotonic, when OFFBOARD was confirmed
         self.status_errors = 0
@@ -113,6 +119,15 @@ class FlightService:
         self.stop_reason = "stop requested"
         self._status_force_ok = False
         self._transition_pending = False
+        # numba: every kernel is warmed before arming; compiles or cache loads while armed
+        # are counted (they would hold the GIL and pause the setpoint stream)
+        self.kernels = KernelMonitor()
+        self.kernels.on_event = self._on_kernel_event
+        self.warmup: WarmupReport | None = None
+        self._warmup_task: asyncio.Task[WarmupReport] | None = None
+        self.armed_since_mono_s: float | None = None  # from our arm command (or an airborne start) to the stop
+        self.kernel_events_armed = 0
+        self.kernel_lock_s_armed = 0.0
 
     # ------------------------------------------------------------------ requests
     def request_stop(self, why: str = "stop requested") -> None:
@@ -142,15 +157,18 @@ class FlightService:
         # allocates.
         gc.collect()
         gc.freeze()
+        self.kernels.install()
         if self._session is None:
             self._session = await asyncio.to_thread(open_session, cfg.comms)
         try:
-            self.store = InputStore(cfg.comms)
+            # actor clouds are reduced on receipt to the voxel the planner renders them at
+            self.store = InputStore(cfg.comms, actor_voxel_m=cfg.planner.render.actor_voxel_m)
             self.publisher = OutputPublisher(self._session, cfg.comms)
             self._status_force_ok = "force" in inspect.signature(self.publisher.publish_status).parameters
             with InputSubscriber(self._session, cfg.comms, self.store):
                 return await self._run_with_inputs()
         finally:
+            self.kernels.uninstall()
             if self._own_session:
                 with contextlib.suppress(Exception):
                     self._session.close()
@@ -185,6 +203,10 @@ class FlightService:
             prepare_map=prepare_map,
         )
         self.planner_thread.start()
+        if cfg.service.warm_up:
+            # in a worker while the vehicle connects: the kernels compile (or load from the
+            # numba cache) before anything is armed; _fly waits for it before arming
+            self._warmup_task = asyncio.create_task(asyncio.to_thread(warm_up, cfg.planner), name="warmup")
         code = EXIT_ERROR
         try:
             async with VehicleLink(cfg.vehicle) as link:
@@ -220,9 +242,39 @@ class FlightService:
 
     # ------------------------------------------------------------------ state helpers
     def _on_transition(self, tr: Transition) -> None:
+        if tr.dst is S.ARMING or (tr.dst is S.ENTERING_OFFBOARD and self.armed_since_mono_s is None):
+            self.armed_since_mono_s = tr.stamp_s
+        elif tr.dst in (S.STOPPED, S.FAILED):
+            self.armed_since_mono_s = None
         self.reason = tr.reason
         self._transition_pending = True
         self._status_now.set()
+
+    def _on_kernel_event(self, e: KernelEvent) -> None:
+        """numba took its compiler lock (a compile or a cache load; any thread)."""
+        if self.armed_since_mono_s is None or e.start_mono_s < self.armed_since_mono_s:
+            return
+        self.kernel_events_armed += 1
+        self.kernel_lock_s_armed += e.duration_s
+        n = self.kernel_events_armed
+        if n in (1, 10, 100) or n % 1000 == 0:
+            log.error("numba compiled or loaded a kernel while armed (%d so far, %.0f ms this time, in %s): "
+                      "a kernel the warm-up did not cover", n, 1e3 * e.duration_s, e.thread)
+
+    async def _await_warmup(self) -> None:
+        """Wait for the planner warm-up (never arm or take control before it is done)."""
+        task = self._warmup_task
+        if task is None:
+            return
+        if not task.done():
+            log.info("waiting for the planner warm-up (numba kernels compile on the first start after an "
+                     "install: run `darhp warmup` beforehand)")
+        await self._wait_for("warming up the planner", task.done, None)
+        try:
+            self.warmup = task.result()
+        except Exception as e:  # a planner bug on the synthetic scene: do not fly it
+            raise WarmupError(f"planner warm-up failed: {type(e).__name__}: {e}") from e
+        log.info("planner warm-up: %s", self.warmup.summary())
 
     def _go(self, dst: FlightState, reason: str) -> None:
         self.sm.transition(dst, reason)
@@ -294,6 +346,7 @@ class FlightService:
             background.append(tg.create_task(link.run_telemetry(), name="telemetry"))
             self._go(S.WAITING_HEALTH, "autopilot found; waiting for position and home")
             await self._wait_healthy(link)
+            await self._await_warmup()
             airborne = await self._airborne(link)
             if airborne:
                 mode = link.telemetry.flight_mode
@@ -319,27 +372,72 @@ class FlightService:
             if self.sm.state not in AIRBORNE_STATES:
                 self._go(S.FAILED, str(e))
                 return EXIT_VEHICLE
+        except WarmupError as e:
+            log.error("%s: not arming", e, exc_info=e)
+            self._go(S.FAILED, str(e))
+            return EXIT_ERROR
         await self._stop(link)
         return EXIT_OK
 
     async def _wait_healthy(self, link: VehicleLink) -> None:
         t = link.telemetry
+
+        def progress() -> str:
+            missing = [] if t.health_ok else [t.health_text]
+            if t.home() is None:
+                missing.append("no HOME_POSITION with a local position yet (the geofence is centred on it)")
+            return "; ".join(missing) or "waiting for the armed state"
+
         await self._wait_for(
-            "waiting for vehicle health (local/global position, home)",
+            "waiting for vehicle health (local/global position, HOME_POSITION)",
             lambda: t.health_ok and t.kinematics is not None and t.home() is not None and t.armed is not None,
             self.cfg.vehicle.health_timeout_s,
-            lambda: t.health_text,
+            progress,
         )
-        home = t.home()
-        assert home is not None
+        self._sync_fence(link)
+        await self._check_px4_params(link)
+
+    def _sync_fence(self, link: VehicleLink) -> None:
+        """Centre the geofence on PX4's latest HOME_POSITION (PX4 sets home again at arming)."""
+        home = link.telemetry.home()
+        if home is None or home is self._fence_home:
+            return
+        first = self._fence_home is None
+        self._fence_home = home
         self.home_enu_m = self.frame.point_from_ned(home.p_ned_m)
         s = self.cfg.safety
         self.fence = Geofence(self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
         self.command_fence = self.fence.shrunk(s.geofence_margin_m)
         assert self.streamer is not None
         self.streamer.set_fence(self.command_fence)
-        log.info("vehicle healthy; home at %s (map ENU, from %s); geofence radius %.0f m, altitude %.1f..%.1f m",
-                 np.round(self.home_enu_m, 2).tolist(), home.source, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        self.fence_updates += 0 if first else 1
+        self._set_pose_regions()
+        log.info("%s; home at %s (map ENU, from HOME_POSITION, local NED %s); geofence radius %.0f m, "
+                 "altitude %.1f..%.1f m", "vehicle healthy" if first else "PX4 moved home: geofence re-centred",
+                 np.round(self.home_enu_m, 2).tolist(), np.round(home.p_ned_m, 2).tolist(),
+                 s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+
+    async def _check_px4_params(self, link: VehicleLink) -> None:
+        """Read PX4's failsafe parameters once and say what they make PX4 do without us."""
+        try:
+            self.px4_params = await link.read_params(INT_PARAMS, FLOAT_PARAMS, timeout_s=2.0)
+        except VehicleError as e:
+            log.warning("could not read PX4's failsafe parameters: %s", e)
+            return
+        self.param_findings = check_failsafe_params(self.px4_params)
+        for f in self.param_findings:
+            {"error": log.error, "warning": log.warning}.get(f.severity, log.info)("PX4 parameters: %s", f.text)
+        if self.px4_params and not any(f.severity != "info" for f in self.param_findings):
+            log.info("PX4 failsafe parameters: %s", ", ".join(f"{k}={v:g}" for k, v in self.px4_params.items()))
+
+    def _set_pose_regions(self) -> None:
+        """Actor poses are plausible near the geofence (and the map; the store adds that):
+        its box, grown by ``comms.limits.pose_reach_m`` in the store."""
+        if self.store is None or self.fence is None or self.home_enu_m is None:
+            return
+        r, top = self.cfg.safety.geofence_radius_m, self.cfg.safety.max_altitude_m
+        home = np.asarray(self.home_enu_m, dtype=np.float64)
+        self.store.set_pose_regions([(home - np.array([r, r, 0.0]), home + np.array([r, r, top]))])
 
     async def _airborne(self, link: VehicleLink) -> bool:
         t = link.telemetry
@@ -429,14 +527,14 @@ class FlightService:
         """From ENTERING_OFFBOARD (or PILOT_OVERRIDE) until a stop is requested."""
         period = 1.0 / self.cfg.service.supervisor_rate_hz
         while not self.stop_requested.is_set():
+            self._sync_fence(link)
             st = self.sm.state
             if st is S.ENTERING_OFFBOARD:
                 if await self._enter_offboard(link):
                     self._go(S.CHASING, "OFFBOARD engaged")
                     self._chase_tick(link, force=True)
                 else:
-                    assert self.streamer is not None
-                    self.streamer.stop()
+                    self._stop_streaming(link)
                     self._go(S.PILOT_OVERRIDE, "vehicle refused OFFBOARD three times; passive")
             elif st in OFFBOARD_STATES:
                 self._chase_tick(link)
@@ -460,23 +558,32 @@ class FlightService:
         assert self.streamer is not None and self.planner_thread is not None
         t = link.telemetry
         if not self._link_ok(link):
-            self.streamer.stop()
+            self._stop_streaming(link)
             self._go(S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s")
             return
         if (t.flight_mode != FlightMode.OFFBOARD and self.offboard_since_s is not None
                 and t.flight_mode_stamp_s > self.offboard_since_s):
-            self.streamer.stop()
+            self._stop_streaming(link)
             self._go(S.PILOT_OVERRIDE,
                      f"flight mode changed to {getattr(t.flight_mode, 'name', t.flight_mode)}: pilot override, "
                      "not commanding (SIGUSR1 to resume)")
             return
         plan = self.planner_thread.plan
         now = time.monotonic()
+        pstats = self.planner_thread.stats
+        actor, vs = self._actor_p_enu(), self._vehicle_state_enu()
         situation = ChaseSituation(
             now_s=now,
             last_observation_s=self._last_observation_s(),
             plan_valid_until_input_s=None if plan is None else plan.t_end_s,
             now_input_s=self.clock.now(),
+            plan_made_input_s=None if plan is None else float(plan.t0_s),
+            plan_safety=None if plan is None else str(getattr(plan, "safety", "")),
+            plan_reason="" if plan is None else str(getattr(plan, "reason", "")),
+            failed_since_plan=pstats.failed_since_plan,
+            last_error=pstats.last_infeasible or pstats.last_error,
+            actor_distance_m=None if actor is None or vs is None
+            else float(np.hypot(*(np.asarray(vs.p_enu_m)[:2] - np.asarray(actor)[:2]))),
         )
         mode, why = chase_mode(situation, self.cfg.safety.target_lost_timeout_s)
         prev = self.sm.state
@@ -509,6 +616,17 @@ class FlightService:
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))
         if mode is not prev:
             self._go(mode, why)
+        elif mode is S.CHASING:
+            self.reason = why  # the status says what the drone is doing now (no transition)
+
+    def _stop_streaming(self, link: VehicleLink) -> None:
+        """Stop commanding without a mode command: our stream and MAVSDK's own re-sending of
+        the last setpoint (which kept a stale setpoint, feed-forward included, reaching PX4
+        after a link loss or a pilot's takeover). PX4 then takes its offboard-loss action,
+        or stays in the mode the pilot chose."""
+        assert self.streamer is not None
+        self.streamer.stop()
+        link.release_offboard()
 
     def _current_setpoint_p(self, link: VehicleLink) -> np.ndarray:
         assert self.streamer is not None
@@ -666,8 +784,25 @@ class FlightService:
         if self.store is not None:
             with contextlib.suppress(Exception):
                 out["inputs"] = self.store.counters()
+            for kind, name in (("map_cloud", "map"), ("target_cloud", "actor_cloud")):
+                e = self.store.cloud_entry(kind)
+                if e is not None:  # which cloud is in the store, and how it got there
+                    out[name] = {"version": e.version, "stamp_s": e.stamp_s, "points": len(e.cloud),
+                                 "received_points": e.received_points, "taken": e.taken,
+                                 "digest": e.digest.hex()[:12]}
+            if pt is not None and "map" in out:
+                out["map"]["in_use_version"] = pt.stats.map_version
         if self.first_setpoint_s is not None:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
+        w = self.warmup
+        out["kernels"] = {
+            "warm": w is not None,
+            "warmup_s": None if w is None else round(w.seconds, 3),
+            "compiled": None if w is None else w.compiled,
+            "loaded": None if w is None else w.loaded,
+            "events_while_armed": self.kernel_events_armed,
+            "lock_s_while_armed": round(self.kernel_lock_s_armed, 3),
+        }
         return out
 
     def _publish_status(self, force: bool = False) -> bool:
@@ -822,8 +957,16 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, OSError) as e:
         log.error("config: %s", e)
         return 2
+    from ..comms.session import check_session_files
+
+    problems = check_session_files(cfg.comms)
+    if problems:  # refuse now: systemd would otherwise restart a failing run in a loop
+        for p in problems:
+            log.error("config: %s", p)
+        return 2
     if args.check_config:
         print(cfg)
+        print(f"{args.config or 'defaults'}: config OK")
         return 0
     from ..comms.errors import CommsError
 

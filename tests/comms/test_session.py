@@ -110,7 +110,7 @@ def test_200k_point_cloud_and_poses_cross_a_real_session_intact(wait_for, pair_c
             np.testing.assert_array_equal(got.rgb, cloud.rgb)
             poses = [
                 StampedPose(
-                    stamp + 0.01 * i, Pose.from_xyz_yaw(np.array([i, 2.0 * i, 1.0]), 0.1 * i)
+                    stamp + 0.01 * i, Pose.from_xyz_yaw(np.array([0.05 * i, 0.1 * i, 1.0]), 0.1 * i)
                 )
                 for i in range(1, 400)
             ]
@@ -184,14 +184,20 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(wait_for, pa
                 sa.put("t/target/pose", codec.encode_pose(sp, "map"))
 
             assert wait_for(lambda: store.latest_pose() is not None, action=probe)
+            def settled(s: InputStore, key: str, n: int) -> bool:
+                c = s.counters()[key]
+                return c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] >= n
+
             for key, payloads in bad.items():
-                for p in payloads:
+                base = store.counters()[key]["received"]
+                for i, p in enumerate(payloads, start=1):  # one at a time: none superseded
                     sa.put(key, p)
+                    assert store.wait_until(lambda s, k=key, n=base + i: settled(s, k, n), TIMEOUT_S)
             total = sum(sum(v.values()) for v in expected.values())
             assert store.wait_until(
                 lambda s: sum(c["rejected_total"] for c in s.counters().values()) >= total,
                 TIMEOUT_S,
-            )
+            ), store.counters()
             counters = store.counters()
             for key, reasons in expected.items():
                 assert counters[key]["rejected"] == reasons, key
@@ -347,73 +353,12 @@ def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_th
 # ---------------------------------------------------------------- TLS and access control
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
-def _make_ca(d: Path, name: str) -> None:
-    _openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        f"{name}.key",
-        "-out",
-        f"{name}.pem",
-        "-days",
-        "2",
-        "-subj",
-        f"/CN={name}",
-        cwd=d,
-    )
-
-
 @pytest.fixture(scope="module")
-def tls_dir(tmp_path_factory) -> Path:
+def tls_dir(make_ca, issue_cert, tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("tls")
-    _make_ca(d, "ca")
-    _make_ca(d, "otherca")
-    _openssl(
-        "req",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        "srv.key",
-        "-out",
-        "srv.csr",
-        "-subj",
-        "/CN=localhost",
-        cwd=d,
-    )
-    (d / "ext.cnf").write_text(
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
-    )
-    _openssl(
-        "x509",
-        "-req",
-        "-in",
-        "srv.csr",
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-out",
-        "srv.pem",
-        "-days",
-        "2",
-        "-extfile",
-        "ext.cnf",
-        cwd=d,
-    )
+    make_ca(d, "ca")
+    make_ca(d, "otherca")
+    issue_cert(d, "ca", "srv", "localhost")
     return d
 
 
