@@ -130,9 +130,9 @@ class DetectorParams:
     block_cells: int = 2
     nbins: int = 9
     fill: float = 0.7
-    min_actor_px: float = 14.0
+    min_actor_px: float = 18.0
     max_actor_px: float = 90.0
-    scale_step: float = 1.15
+    scale_step: float = 1.2
     stride_px: int = 4
     svm_c: float = 0.01
     positive_weight: float = 3.0
@@ -759,24 +759,42 @@ def fit_platt(scores: np.ndarray, labels: np.ndarray, iterations: int = 100) -> 
     return float(a), float(b)
 
 
-def _mine(
-    model: ActorDetector, images: Sequence[LabelledImage], per_image: int
-) -> list[np.ndarray]:
-    """Per image, the ``per_image`` highest-scoring windows (score > -1, after
-    non-maximum suppression) whose implied box misses the actor."""
+def _hard_negatives(job: tuple[ActorDetector, LabelledImage, int]) -> np.ndarray:
+    """HOG vectors (k, D) of one image's ``per_image`` highest-scoring windows (score > -1,
+    after non-maximum suppression) whose implied box misses the actor."""
+    model, im, per_image = job
     p = model.params
-    out: list[np.ndarray] = []
-    for im in images:
-        boxes, scores = model.windows(im.rgb, min_score=-1.0)
-        if len(boxes) == 0:
-            continue
-        if im.box is not None:
-            near = ious_with(np.asarray(im.box, np.float64), _implied_boxes(boxes, p)) >= p.negative_iou
-            scores = np.where(near, -np.inf, scores)
-        keep = model._nms(boxes, scores, per_image)
-        img = _bgr(im.rgb)
-        out += [_patch(img, tuple(float(v) for v in boxes[k]), p) for k in keep]
-    return out
+    boxes, scores = model.windows(im.rgb, min_score=-1.0)
+    if len(boxes) == 0:
+        return _features(_hog(p), [])
+    if im.box is not None:
+        near = ious_with(np.asarray(im.box, np.float64), _implied_boxes(boxes, p)) >= p.negative_iou
+        scores = np.where(near, -np.inf, scores)
+    keep = model._nms(boxes, scores, per_image)
+    img = _bgr(im.rgb)
+    return _features(_hog(p), [_patch(img, tuple(float(v) for v in boxes[k]), p) for k in keep])
+
+
+def _scored_detections(
+    job: tuple[ActorDetector, LabelledImage, float],
+) -> tuple[list[tuple[float, float, bool]], bool, float]:
+    """One image's detections at any confidence as (score, confidence, right at
+    ``iou_threshold``; at most one right per actor, best first), whether the image has a
+    usable actor, and the IOU of the best detection at the model's confidence (0: none)."""
+    model, im, iou_threshold = job
+    p = model.params
+    usable = _usable_box(im.box, im.rgb.shape, p)
+    boxes, scores = model.windows(im.rgb, min_score=-1.5)
+    dets = model._finish(im.rgb, boxes, scores, min_confidence=0.0)
+    out = []
+    matched = False
+    for d in dets:
+        right = usable and not matched and box_iou(d.box, im.box) >= iou_threshold
+        matched = matched or right
+        out.append((d.score, d.confidence, right))
+    top = [d for d in dets if d.confidence >= p.confidence]
+    best = box_iou(top[0].box, im.box) if (usable and top) else 0.0
+    return out, usable, best
 
 
 def train(
@@ -786,10 +804,14 @@ def train(
     *,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    map_fn: Callable[..., list[Any]] | None = None,
 ) -> ActorDetector:
-    """Train the detector on ``images`` and calibrate its confidence on ``calibration``."""
+    """Train the detector on ``images`` and calibrate its confidence on ``calibration``.
+    ``map_fn(fn, items)`` may spread the per-image work (mining, calibration) over
+    processes; the model does not depend on it."""
     p = params or DetectorParams()
     say = progress or (lambda _m: None)
+    mapper = map_fn or _serial_map
     t0 = time.perf_counter()
     c0 = time.process_time()
     rng = np.random.default_rng([int(seed), 11])
@@ -822,24 +844,20 @@ def train(
         model = ActorDetector(p, w, b, np.zeros((len(w) + 1, 4)), (-1.0, 0.0))
         say(f"round {r}: {len(x_neg)} negatives, SVM {svm_s:.1f} s")
         if r < p.hard_negative_rounds:
-            hard = _mine(model, images, p.hard_negatives_per_image)
-            if not hard:
+            tm = time.perf_counter()
+            hard = mapper(_hard_negatives, [(model, im, p.hard_negatives_per_image) for im in images])
+            hard_x = np.vstack([x_neg[:0], *hard])
+            rounds[-1]["mining_s"] = time.perf_counter() - tm
+            if len(hard_x) == 0:
                 break
-            x_neg = np.vstack([x_neg, _features(hog, hard)])
+            x_neg = np.vstack([x_neg, hard_x])
     assert model is not None
     reg = _fit_ridge(x_pos, t_pos, p.ridge)
     model = ActorDetector(p, model.weights, model.bias, reg, (-1.0, 0.0))
     # calibration: the detector's own detections on unseen images of the training scenes
-    cs, cy = [], []
-    for im in calibration:
-        boxes, scores = model.windows(im.rgb, min_score=-1.5)
-        dets = model._finish(im.rgb, boxes, scores, min_confidence=0.0)
-        matched = False
-        for d in dets:  # best first: at most one right detection per actor
-            right = not matched and box_iou(d.box, im.box) >= 0.5
-            matched = matched or right
-            cs.append(d.score)
-            cy.append(right)
+    per_image = mapper(_scored_detections, [(model, im, 0.5) for im in calibration])
+    cs = [sc for dets, _, _ in per_image for sc, _, _ in dets]
+    cy = [right for dets, _, _ in per_image for _, _, right in dets]
     platt = fit_platt(np.asarray(cs), np.asarray(cy, bool))
     info = {
         "train_images": len(images),
@@ -850,7 +868,7 @@ def train(
         "calibration_right": int(np.sum(cy)),
         "rounds": rounds,
         "train_wall_s": time.perf_counter() - t0,
-        "train_cpu_s": time.process_time() - c0,
+        "train_cpu_s_main_process": time.process_time() - c0,
         "descriptor_size": int(hog.getDescriptorSize()),
     }
     return ActorDetector(p, model.weights, model.bias, reg, platt, info)
@@ -860,29 +878,20 @@ def train(
 
 
 def evaluate_detector(
-    model: ActorDetector, images: Sequence[LabelledImage], iou_threshold: float = 0.5
+    model: ActorDetector,
+    images: Sequence[LabelledImage],
+    iou_threshold: float = 0.5,
+    map_fn: Callable[..., list[Any]] | None = None,
 ) -> dict[str, Any]:
     """Precision and recall at ``iou_threshold`` of the detections at the model's
     confidence, average precision over all confidences (VOC all-point), and the mean IOU
     of the best detection per image with a usable actor (0 when none), over ``images``."""
     p = model.params
-    records: list[tuple[float, bool]] = []  # (confidence, right) of every detection
-    n_truth = 0
-    best_ious = []
     t0 = time.perf_counter()
-    for im in images:
-        usable = _usable_box(im.box, im.rgb.shape, p)
-        n_truth += int(usable)
-        boxes, scores = model.windows(im.rgb, min_score=-1.5)
-        dets = model._finish(im.rgb, boxes, scores, min_confidence=0.0)
-        matched = False
-        for d in dets:
-            right = usable and not matched and box_iou(d.box, im.box) >= iou_threshold
-            matched = matched or right
-            records.append((d.confidence, right))
-        if usable:
-            top = [d for d in dets if d.confidence >= p.confidence]
-            best_ious.append(box_iou(top[0].box, im.box) if top else 0.0)
+    per_image = (map_fn or _serial_map)(_scored_detections, [(model, im, iou_threshold) for im in images])
+    records = [(conf, right) for dets, _, _ in per_image for _, conf, right in dets]
+    n_truth = sum(int(usable) for _, usable, _ in per_image)
+    best_ious = [best for _, usable, best in per_image if usable]
     at = [r for c, r in records if c >= p.confidence]
     tp = int(sum(at))
     precision = tp / len(at) if at else 0.0
@@ -898,7 +907,7 @@ def evaluate_detector(
         "mean_best_iou": float(np.mean(best_ious)) if best_ious else 0.0,
         "confidence": p.confidence,
         "iou_threshold": iou_threshold,
-        "ms_per_image": 1e3 * (time.perf_counter() - t0) / max(len(images), 1),
+        "wall_ms_per_image": 1e3 * (time.perf_counter() - t0) / max(len(images), 1),
     }
 
 
@@ -967,7 +976,7 @@ def train_from_spec(
     cal = footage_images(spec.calibration_images, spec.calibration_seeds, **common)
     render_s = time.perf_counter() - t0
     say(f"rendered {len(imgs)} training and {len(cal)} calibration images in {render_s:.0f} s")
-    model = train(imgs, cal, p, seed=spec.seed, progress=say)
+    model = train(imgs, cal, p, seed=spec.seed, progress=say, map_fn=map_fn)
     info = dict(model.info)
     info.update({"render_wall_s": render_s, "spec": asdict(spec)})
     return ActorDetector(model.params, model.weights, model.bias, model.regressor, model.platt, info)
@@ -1070,7 +1079,7 @@ def main(args: Any) -> int:
                                       sampling_seed=spec.seed + 1, width_px=spec.width_px,
                                       height_px=spec.height_px, hfov_deg=spec.hfov_deg,
                                       views=spec.views, map_fn=map_fn)
-                summary["held_out"] = evaluate_detector(model, test)
+                summary["held_out"] = evaluate_detector(model, test, map_fn=map_fn)
                 summary["held_out"]["scene_seeds"] = [TEST_SEEDS[0], TEST_SEEDS[-1]]
     except (ParallelError, DetectorError) as exc:
         print(f"darhp evaluate train-detector: {exc}", file=sys.stderr)

@@ -262,8 +262,11 @@ def scene_duration_s() -> float:
     return 60.0
 
 
-def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: Sequence[str]) -> ClipResult:
-    """Render, track and score one clip (pure: the result depends only on the arguments)."""
+def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: Sequence[str],
+             detector: Any = None) -> ClipResult:
+    """Render, track and score one clip (pure: the result depends only on the arguments).
+    ``detector``: the ``sim.eval.detector.ActorDetector`` "Detector" uses (default: the
+    cached model)."""
     from ...planner.detectability import score_viewpoints_detail
     from ...planner.render import RenderParams
     from .footage import FootageCamera
@@ -292,7 +295,7 @@ def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: S
     res.footage_actor_px = int(frames[0].actor_mask.sum())
     res.visible_frames = sum(f.actor_box is not None for f in frames)
     for name in tracker_names:
-        tr = run_tracker(make_tracker(name), frames)
+        tr = run_tracker(make_tracker(name, detector=detector), frames)
         res.trackers[name] = {"mean_iou": tr.mean_iou, "frac_iou_ge_0_4": tr.frac_iou_ge(0.4)}
     res.wall_s = time.perf_counter() - t_wall
     return res
@@ -502,10 +505,12 @@ def evaluate_clips(
     *,
     map_fn: Callable[..., Iterable[ClipResult]] = map,
     progress: Callable[[ClipResult], None] | None = None,
+    detector: Any = None,
 ) -> list[ClipResult]:
     """``run_clip`` over ``specs`` through ``map_fn`` (the builtin ``map``, or any
     executor's ``map`` for a parallel run: the results are the same), in spec order."""
-    fn = functools.partial(run_clip, variant_params=dict(variant_params), tracker_names=list(tracker_names))
+    fn = functools.partial(run_clip, variant_params=dict(variant_params), tracker_names=list(tracker_names),
+                           detector=detector)
     out = []
     for r in map_fn(fn, specs):
         out.append(r)
@@ -553,6 +558,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--analyse", type=Path, default=None, metavar="CLIPS_JSONL",
                         help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)")
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
+    parser.add_argument("--detector-model", type=Path, default=None,
+                        help="the Detector's model file (default: the cached model, trained first if missing)")
+    from .parallel import add_arguments as add_parallel_arguments
+
+    add_parallel_arguments(parser)
 
 
 def read_clips(path: Path) -> tuple[list[ClipSpec], list[ClipResult]]:
@@ -632,22 +642,41 @@ def scatter_plots(out: Path, results: Sequence[ClipResult], variant_names: Seque
 
 
 def main(args: argparse.Namespace) -> int:
-    return run(args)
+    """The clips go to every core (``--workers``) or to a Dask cluster (``--scheduler``)."""
+    from .parallel import ParallelError, TaskRunner
+
+    try:
+        with TaskRunner(getattr(args, "workers", None), getattr(args, "scheduler", None)) as runner:
+            # a few clips per message: each takes about a second
+            return run(args, map_fn=functools.partial(runner.map, chunksize=4))
+    except ParallelError as exc:
+        print(f"darhp evaluate metric: {exc}", file=sys.stderr)
+        return 1
 
 
 def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = map) -> int:
     """``main`` with the clips mapped by ``map_fn`` (see ``evaluate_clips``)."""
     from ..world.scene import HELD_OUT_SEEDS, TRAIN_SEEDS
-    from .trackers import TRACKER_NAMES
+    from . import detector as det
+    from .trackers import ALL_TRACKER_NAMES, DETECTOR_NAME
 
     if getattr(args, "verbose", 0) < 1:
         logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
-    trackers = list(TRACKER_NAMES) if args.trackers is None else [t.strip() for t in args.trackers.split(",") if t.strip()]
-    unknown = sorted(set(trackers) - set(TRACKER_NAMES))
+    trackers = list(ALL_TRACKER_NAMES) if args.trackers is None else [t.strip() for t in args.trackers.split(",") if t.strip()]
+    unknown = sorted(set(trackers) - set(ALL_TRACKER_NAMES))
     if unknown:
-        print(f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(TRACKER_NAMES)}",
+        print(f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
               file=sys.stderr)
         return 2
+    model = None
+    if DETECTOR_NAME in trackers and args.analyse is None:
+        # loaded (or trained) once here, then sent with the tasks: no worker trains it
+        try:
+            model = (det.ActorDetector.load(args.detector_model)
+                     if getattr(args, "detector_model", None) is not None else det.default_model())
+        except det.DetectorError as exc:
+            print(f"darhp evaluate metric: {exc}", file=sys.stderr)
+            return 1
     try:
         vparams = variant_params(None if args.variants is None else [v.strip() for v in args.variants.split(",")])
     except ValueError as exc:
@@ -677,7 +706,8 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
                 fh.flush()
                 bar.update(1)
 
-            results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=done)
+            results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=done,
+                                     detector=model)
     used = usable(results)
     if len({r.group for r in used}) < 2:
         print("darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate", file=sys.stderr)
