@@ -19,6 +19,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("warmup",), "darhp.service.warmup", "compile or load every planner kernel into the numba cache (before flying)"),
     (("demo",), "darhp.sim.eval.demo", "simulated vehicle + world + service in one command, with a report"),
     (("evaluate", "metric"), "darhp.sim.eval.metric", "detectability score variants vs tracker success on short clips"),
+    (("evaluate", "train-detector"), "darhp.sim.eval.detector", "train (or load) the actor detector and measure it on held-out images"),
     (("evaluate",), "darhp.sim.eval.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
