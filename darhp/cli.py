@@ -30,6 +30,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
     (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
     (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
+    (("bench", "page"), "darhp.bench.page", "write docs/benchmarks.md from the saved bench JSON"),
 ]
 
 
