@@ -316,7 +316,7 @@ def make_clip_specs(
     seed: int = 0,
 ) -> list[ClipSpec]:
     """At least ``n_clips`` clips in groups of up to ``n_azimuth`` (one view sphere each),
-    spread evenly over ``seeds``.
+    spread evenly over ``seeds``, in round-robin order over the scenes.
 
     Per group: an actor time on the walk, an elevation and a distance (uniform in the
     ranges), a motion kind (cycling hover / orbit / swing) and a direction; azimuths are
@@ -365,7 +365,13 @@ def make_clip_specs(
             specs += members
             made += 1
             g += 1
-    return specs
+    # round-robin over the scenes (the first groups of every scene, then the second ...), so
+    # that a run stopped early still covers every scene; ids follow that order
+    rank = {}
+    for sp in specs:
+        rank.setdefault(sp.group, (sum(1 for k in rank.values() if k[1] == sp.scene_seed), sp.scene_seed))
+    specs.sort(key=lambda sp: (rank[sp.group], sp.clip_id))
+    return [dataclasses.replace(sp, clip_id=i) for i, sp in enumerate(specs)]
 
 
 def _viewpoint_clear(spec: ClipSpec, track: Any, solids: Sequence[Any]) -> bool:
@@ -647,8 +653,9 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         with TaskRunner(getattr(args, "workers", None), getattr(args, "scheduler", None)) as runner:
-            # a few clips per message: each takes about a second
-            return run(args, map_fn=functools.partial(runner.map, chunksize=4))
+            # one view sphere per message (the specs come group by group): a worker then
+            # builds each scene it needs about once per sphere, not once per clip
+            return run(args, map_fn=functools.partial(runner.map, chunksize=8))
     except ParallelError as exc:
         print(f"darhp evaluate metric: {exc}", file=sys.stderr)
         return 1
