@@ -8,6 +8,7 @@ through ``enu_to_ned``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,3 +78,50 @@ class MapFrame:
 
     def yaw_from_ned(self, yaw_ned_rad: float) -> float:
         return float(wrap_angle(yaw_ned_to_enu(yaw_ned_rad) - self.yaw_rad))
+
+
+# ----------------------------------------------------------------------------- geodetic
+WGS84_A_M = 6378137.0  # semi-major axis
+WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
+
+
+def _radii_m(lat_rad: float) -> tuple[float, float]:
+    """(meridian, prime vertical) radii of curvature of WGS-84 at ``lat_rad``, metres."""
+    s2 = math.sin(lat_rad) ** 2
+    w = math.sqrt(1.0 - WGS84_E2 * s2)
+    return WGS84_A_M * (1.0 - WGS84_E2) / w**3, WGS84_A_M / w
+
+
+def geodetic_to_ned_m(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
+                      lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+    """(3,) NED position, metres, of a geodetic point relative to a reference point.
+
+    Both altitudes in the same datum (PX4: AMSL). Tangent-plane approximation with the
+    ellipsoid's radii of curvature at the midpoint latitude: within 1 mm per kilometre of
+    separation at mid latitudes, plenty for a map and a vehicle a few hundred metres apart.
+    """
+    vals = (ref_lat_deg, ref_lon_deg, ref_alt_m, lat_deg, lon_deg, alt_m)
+    if not all(math.isfinite(float(v)) for v in vals):
+        raise ValueError(f"geodetic points must be finite, got {vals}")
+    lat0, lat1 = math.radians(ref_lat_deg), math.radians(lat_deg)
+    mid = 0.5 * (lat0 + lat1)
+    m, n = _radii_m(mid)
+    dlon = math.radians((lon_deg - ref_lon_deg + 180.0) % 360.0 - 180.0)
+    return np.array([(lat1 - lat0) * m, dlon * n * math.cos(mid), -(alt_m - ref_alt_m)])
+
+
+def ned_to_geodetic(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
+                    p_ned_m: np.ndarray) -> tuple[float, float, float]:
+    """(lat_deg, lon_deg, alt_m) of the point ``p_ned_m`` (3,) metres NED from the reference;
+    the inverse of ``geodetic_to_ned_m`` (iterated on the midpoint latitude)."""
+    p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)
+    lat0 = math.radians(ref_lat_deg)
+    lat1 = lat0
+    for _ in range(4):
+        mid = 0.5 * (lat0 + lat1)
+        m, n = _radii_m(mid)
+        lat1 = lat0 + float(p[0]) / m
+    mid = 0.5 * (lat0 + lat1)
+    _, n = _radii_m(mid)
+    lon = ref_lon_deg + math.degrees(float(p[1]) / (n * math.cos(mid)))
+    return math.degrees(lat1), (lon + 180.0) % 360.0 - 180.0, ref_alt_m - float(p[2])

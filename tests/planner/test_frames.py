@@ -1,5 +1,7 @@
 """ENU <-> NED: the one axis swap, tested both ways, and the map <-> local transform."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -68,3 +70,37 @@ def test_map_frame_round_trips():
     np.testing.assert_allclose(f.vector_from_ned(f.vector_to_ned(p)), p, atol=1e-9)
     for yaw in np.linspace(-3, 3, 13):
         assert np.isclose(f.yaw_from_ned(f.yaw_to_ned(yaw)), yaw, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- geodetic
+def _meridian_arc_m(lat0_deg: float, lat1_deg: float, n: int = 20001) -> float:
+    """Brute force: the integral of WGS-84's meridian radius of curvature."""
+    from darhp.planner.frames import WGS84_A_M, WGS84_E2
+
+    phi = np.radians(np.linspace(lat0_deg, lat1_deg, n))
+    m = WGS84_A_M * (1 - WGS84_E2) / (1 - WGS84_E2 * np.sin(phi) ** 2) ** 1.5
+    return float(np.trapezoid(m, phi))
+
+
+def test_geodetic_offsets_match_the_ellipsoids_arcs_and_invert():
+    from darhp.planner.frames import geodetic_to_ned_m, ned_to_geodetic
+
+    home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home
+    # north: the meridian arc (integrated); 1 mm over 1 km is the tangent-plane error budget
+    lat1 = home[0] + 0.009  # about 1 km north
+    p = geodetic_to_ned_m(*home, lat1, home[1], home[2] + 12.0)
+    assert p[0] == pytest.approx(_meridian_arc_m(home[0], lat1), abs=1e-3)
+    assert p[1] == pytest.approx(0.0, abs=1e-9) and p[2] == pytest.approx(-12.0)
+    # east along the parallel: exactly the prime-vertical radius times cos(lat) times dlon
+    from darhp.planner.frames import WGS84_A_M, WGS84_E2
+
+    phi = math.radians(home[0])
+    n = WGS84_A_M / math.sqrt(1 - WGS84_E2 * math.sin(phi) ** 2)
+    e = geodetic_to_ned_m(*home, home[0], home[1] + 0.01, home[2])
+    assert e[1] == pytest.approx(n * math.cos(phi) * math.radians(0.01), rel=1e-12) and abs(e[0]) < 1e-9
+    # round trip, also across the antimeridian
+    for ref, ned in ((home, np.array([-250.0, 410.0, 3.0])), ((-33.9, 179.999, 10.0), np.array([5.0, 300.0, -1.0]))):
+        lat, lon, alt = ned_to_geodetic(*ref, ned)
+        np.testing.assert_allclose(geodetic_to_ned_m(*ref, lat, lon, alt), ned, atol=1e-6)
+    with pytest.raises(ValueError, match="finite"):
+        geodetic_to_ned_m(*home, float("nan"), 8.5, 0.0)
