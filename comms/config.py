@@ -43,6 +43,7 @@ class KeyConfig:
     target_pose: str = "target/pose"
     target_cloud: str = "target/cloud"
     map_cloud: str = "map/cloud"
+    map_origin: str = "map/origin"  # the map's geodetic origin (comms.map_origin), JSON in a String
     plan_path: str = "plan/path"
     plan_viewpoints: str = "plan/viewpoints"
     plan_setpoint: str = "plan/setpoint"

@@ -81,47 +81,46 @@ class MapFrame:
 
 
 # ----------------------------------------------------------------------------- geodetic
-WGS84_A_M = 6378137.0  # semi-major axis
-WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
-
-
-def _radii_m(lat_rad: float) -> tuple[float, float]:
-    """(meridian, prime vertical) radii of curvature of WGS-84 at ``lat_rad``, metres."""
-    s2 = math.sin(lat_rad) ** 2
-    w = math.sqrt(1.0 - WGS84_E2 * s2)
-    return WGS84_A_M * (1.0 - WGS84_E2) / w**3, WGS84_A_M / w
+PX4_EARTH_RADIUS_M = 6371000.0  # the sphere PX4's local frame is projected on
 
 
 def geodetic_to_ned_m(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
                       lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
-    """(3,) NED position, metres, of a geodetic point relative to a reference point.
-
-    Both altitudes in the same datum (PX4: AMSL). Tangent-plane approximation with the
-    ellipsoid's radii of curvature at the midpoint latitude: within 1 mm per kilometre of
-    separation at mid latitudes, plenty for a map and a vehicle a few hundred metres apart.
+    """(3,) NED position, metres, of a geodetic point relative to a reference point, as PX4
+    places it in its local frame: the azimuthal equidistant projection on a sphere of radius
+    ``PX4_EARTH_RADIUS_M`` about the reference (the horizontal distance is the great-circle
+    distance, the direction its initial bearing); down is the altitude difference (both
+    altitudes in one datum, PX4: AMSL).
     """
     vals = (ref_lat_deg, ref_lon_deg, ref_alt_m, lat_deg, lon_deg, alt_m)
     if not all(math.isfinite(float(v)) for v in vals):
         raise ValueError(f"geodetic points must be finite, got {vals}")
-    lat0, lat1 = math.radians(ref_lat_deg), math.radians(lat_deg)
-    mid = 0.5 * (lat0 + lat1)
-    m, n = _radii_m(mid)
-    dlon = math.radians((lon_deg - ref_lon_deg + 180.0) % 360.0 - 180.0)
-    return np.array([(lat1 - lat0) * m, dlon * n * math.cos(mid), -(alt_m - ref_alt_m)])
+    lat0, lon0 = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    dlon = lon - lon0
+    cos_c = math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * math.cos(dlon)
+    c = math.acos(min(1.0, max(-1.0, cos_c)))  # angular distance
+    k = c / math.sin(c) if c > 0 else 1.0
+    north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * math.cos(dlon))
+    east = k * math.cos(lat) * math.sin(dlon)
+    return np.array([north * PX4_EARTH_RADIUS_M, east * PX4_EARTH_RADIUS_M, -(alt_m - ref_alt_m)])
 
 
 def ned_to_geodetic(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
                     p_ned_m: np.ndarray) -> tuple[float, float, float]:
     """(lat_deg, lon_deg, alt_m) of the point ``p_ned_m`` (3,) metres NED from the reference;
-    the inverse of ``geodetic_to_ned_m`` (iterated on the midpoint latitude)."""
+    the inverse of ``geodetic_to_ned_m``."""
     p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)
-    lat0 = math.radians(ref_lat_deg)
-    lat1 = lat0
-    for _ in range(4):
-        mid = 0.5 * (lat0 + lat1)
-        m, n = _radii_m(mid)
-        lat1 = lat0 + float(p[0]) / m
-    mid = 0.5 * (lat0 + lat1)
-    _, n = _radii_m(mid)
-    lon = ref_lon_deg + math.degrees(float(p[1]) / (n * math.cos(mid)))
-    return math.degrees(lat1), (lon + 180.0) % 360.0 - 180.0, ref_alt_m - float(p[2])
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"NED offset must be finite, got {p}")
+    x, y = float(p[0]) / PX4_EARTH_RADIUS_M, float(p[1]) / PX4_EARTH_RADIUS_M
+    lat0, lon0 = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    c = math.hypot(x, y)
+    if c == 0.0:
+        lat, lon = lat0, lon0
+    else:
+        sin_c, cos_c = math.sin(c), math.cos(c)
+        lat = math.asin(cos_c * math.sin(lat0) + x * sin_c * math.cos(lat0) / c)
+        lon = lon0 + math.atan2(y * sin_c, c * math.cos(lat0) * cos_c - x * math.sin(lat0) * sin_c)
+    lon_deg = (math.degrees(lon) + 180.0) % 360.0 - 180.0
+    return math.degrees(lat), lon_deg, ref_alt_m - float(p[2])

@@ -94,20 +94,47 @@ def _port_ok(address: str) -> str | None:
     return None
 
 
+ALIGNMENTS = ("offset", "geodetic")
+
+
 @dataclass(frozen=True, slots=True)
 class MapFrameConfig:
     """Map ENU frame relative to PX4's local frame (see planner.frames.MapFrame).
 
+    alignment : "offset" (default): the map origin is ``offset_enu_m`` in PX4's local frame,
+        its axes turned by ``yaw_deg``. "geodetic": the map origin is a point on the Earth
+        (``map_origin_lat_lon_alt``, or when that is empty the ``map/origin`` zenoh key the
+        map source publishes), placed in PX4's local frame through PX4's HOME_POSITION
+        (latitude, longitude, altitude AMSL and local position) before anything is armed.
     offset_enu_m : position of the map origin in PX4's local frame, ENU axes, metres.
-    yaw_deg : rotation of the map axes relative to local ENU, counter-clockwise, degrees.
+    yaw_deg : rotation of the map axes relative to local ENU (east, north), counter-clockwise,
+        degrees (with "geodetic" and an origin from zenoh, the message's yaw_deg is used).
+    map_origin_lat_lon_alt : [latitude deg, longitude deg, altitude m AMSL] of the map origin
+        (geodetic only; empty = from zenoh).
     """
 
+    alignment: str = "offset"
     offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_deg: float = 0.0
+    map_origin_lat_lon_alt: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.offset_enu_m) != 3:
             raise ConfigError(f"vehicle.frame.offset_enu_m needs 3 numbers, got {self.offset_enu_m}")
+        if self.alignment not in ALIGNMENTS:
+            raise ConfigError(f"vehicle.frame.alignment must be one of {ALIGNMENTS}, got {self.alignment!r}")
+        o = self.map_origin_lat_lon_alt
+        if o:
+            if len(o) != 3 or not all(math.isfinite(float(x)) for x in o):
+                raise ConfigError(f"vehicle.frame.map_origin_lat_lon_alt needs [lat_deg, lon_deg, alt_m], got {list(o)}")
+            if not (-90 <= o[0] <= 90 and -180 <= o[1] <= 180 and -500 <= o[2] <= 10_000):
+                raise ConfigError(f"vehicle.frame.map_origin_lat_lon_alt {list(o)}: latitude -90..90, "
+                                  "longitude -180..180, altitude -500..10000 m AMSL")
+            if self.alignment != "geodetic":
+                raise ConfigError('vehicle.frame.map_origin_lat_lon_alt is used only with alignment = "geodetic"')
+        if self.alignment == "geodetic" and any(x != 0.0 for x in self.offset_enu_m):
+            raise ConfigError('vehicle.frame.offset_enu_m must stay [0, 0, 0] with alignment = "geodetic" '
+                              "(the offset comes from the map origin and PX4's home)")
 
     def map_frame(self) -> MapFrame:
         return MapFrame(offset_enu_m=np.asarray(self.offset_enu_m, dtype=np.float64),

@@ -25,3 +25,7 @@ class TransitionError(ServiceError, ValueError):
 
 class WarmupError(ServiceError):
     """The planner warm-up (``service.warmup``) failed: the service does not arm."""
+
+
+class AlignmentError(ServiceError):
+    """The map, the actor and the vehicle cannot all be inside the geofence: not arming."""

@@ -35,7 +35,7 @@ from ..planner.geometry import VehicleState
 from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
-from .errors import ServiceError, VehicleError, VehicleTimeout, WarmupError
+from .errors import AlignmentError, ServiceError, VehicleError, VehicleTimeout, WarmupError
 from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
 from .planner_thread import PlannerThread
@@ -106,6 +106,11 @@ class FlightService:
         self.command_fence: Geofence | None = None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
         self.home_enu_m: np.ndarray | None = None
         self._fence_home: Any = None  # the HOME_POSITION the fence is centred on
+        # [vehicle.frame] alignment: "offset" is known now; "geodetic" once PX4's home is
+        self.aligned = cfg.vehicle.frame.alignment == "offset"
+        self.alignment: dict[str, Any] = {"mode": cfg.vehicle.frame.alignment, "aligned": self.aligned}
+        self.map_origin_sub: Any = None
+        self._map_box: tuple[int, np.ndarray, np.ndarray] | None = None  # (map version, lo, hi)
         self.fence_updates = 0
         self.px4_params: dict[str, float] = {}
         self.param_findings: list[ParamFinding] = []
@@ -165,7 +170,13 @@ class FlightService:
             self.store = InputStore(cfg.comms, actor_voxel_m=cfg.planner.render.actor_voxel_m)
             self.publisher = OutputPublisher(self._session, cfg.comms)
             self._status_force_ok = "force" in inspect.signature(self.publisher.publish_status).parameters
-            with InputSubscriber(self._session, cfg.comms, self.store):
+            with contextlib.ExitStack() as inputs:
+                inputs.enter_context(InputSubscriber(self._session, cfg.comms, self.store))
+                fc = cfg.vehicle.frame
+                if fc.alignment == "geodetic" and not fc.map_origin_lat_lon_alt:
+                    from ..comms.map_origin import MapOriginSubscriber
+
+                    self.map_origin_sub = inputs.enter_context(MapOriginSubscriber(self._session, cfg.comms))
                 return await self._run_with_inputs()
         finally:
             self.kernels.uninstall()
@@ -285,7 +296,7 @@ class FlightService:
 
     def _vehicle_state_enu(self) -> VehicleState | None:
         link = self.link
-        if link is None:
+        if link is None or not self.aligned:  # no plan in a map frame that is not known yet
             return None
         k = link.telemetry.kinematics
         if k is None:
@@ -348,7 +359,14 @@ class FlightService:
             await self._wait_healthy(link)
             await self._await_warmup()
             airborne = await self._airborne(link)
-            if airborne:
+            problems = self._alignment_problems()
+            if problems and not airborne:
+                raise AlignmentError("refusing to arm: " + " | ".join(problems))
+            if problems:
+                self._go(S.ENTERING_OFFBOARD, "already airborne")
+                self._go(S.PILOT_OVERRIDE, "not taking control: " + " | ".join(problems))
+                log.error("not taking control of the airborne vehicle: %s", " | ".join(problems))
+            elif airborne:
                 mode = link.telemetry.flight_mode
                 log.info("vehicle already airborne (armed, %.1f m above home, mode %s): skipping arm and takeoff",
                          link.telemetry.altitude_above_home_m() or float("nan"), getattr(mode, "name", mode))
@@ -376,6 +394,10 @@ class FlightService:
             log.error("%s: not arming", e, exc_info=e)
             self._go(S.FAILED, str(e))
             return EXIT_ERROR
+        except AlignmentError as e:
+            log.error("%s", e)
+            self._go(S.FAILED, str(e))
+            return EXIT_VEHICLE
         await self._stop(link)
         return EXIT_OK
 
@@ -394,8 +416,85 @@ class FlightService:
             self.cfg.vehicle.health_timeout_s,
             progress,
         )
+        await self._align(link)
         self._sync_fence(link)
         await self._check_px4_params(link)
+
+    async def _align(self, link: VehicleLink) -> None:
+        """``alignment = "geodetic"``: place the map origin in PX4's local frame through PX4's
+        home (its latitude/longitude/altitude and its local position) once, before arming."""
+        fc = self.cfg.vehicle.frame
+        if fc.alignment != "geodetic":
+            return
+        from ..comms.map_origin import MapOrigin
+        from ..planner.frames import MapFrame, enu_to_ned, geodetic_to_ned_m
+
+        t = link.telemetry
+        timeout = self.cfg.vehicle.health_timeout_s
+        await self._wait_for("waiting for a HOME_POSITION with latitude, longitude and altitude",
+                             lambda: (h := t.home()) is not None and h.has_global, timeout)
+        if fc.map_origin_lat_lon_alt:
+            lat, lon, alt = fc.map_origin_lat_lon_alt
+            origin, source = MapOrigin(float(lat), float(lon), float(alt), fc.yaw_deg), "vehicle.frame.map_origin_lat_lon_alt"
+        else:
+            sub = self.map_origin_sub
+            key = self.cfg.comms.key("map_origin")
+            assert sub is not None
+            await self._wait_for(f"waiting for the map origin on {key}", lambda: sub.latest is not None, timeout,
+                                 lambda: f"{sub.received} received, {sub.rejected} rejected")
+            origin, source = sub.latest, key
+        home = t.home()
+        assert home is not None
+        p_origin_ned = home.p_ned_m + geodetic_to_ned_m(home.lat_deg, home.lon_deg, home.alt_amsl_m,
+                                                         origin.lat_deg, origin.lon_deg, origin.alt_amsl_m)
+        offset = enu_to_ned(p_origin_ned)  # the swap is its own inverse: NED -> ENU
+        self.frame = MapFrame(offset_enu_m=offset, yaw_rad=math.radians(origin.yaw_deg))
+        assert self.streamer is not None
+        self.streamer.frame = self.frame
+        self.aligned = True
+        self.alignment = {
+            "mode": "geodetic", "aligned": True, "source": source,
+            "map_origin": [origin.lat_deg, origin.lon_deg, origin.alt_amsl_m, origin.yaw_deg],
+            "home": [home.lat_deg, home.lon_deg, home.alt_amsl_m],
+            "offset_enu_m": [round(float(x), 3) for x in offset],
+        }
+        log.info("map aligned through PX4's home (%.7f, %.7f, %.1f m AMSL): map origin (%.7f, %.7f, %.1f m, "
+                 "yaw %.1f deg, from %s) is at local ENU %s, %.0f m from home", home.lat_deg, home.lon_deg,
+                 home.alt_amsl_m, origin.lat_deg, origin.lon_deg, origin.alt_amsl_m, origin.yaw_deg, source,
+                 np.round(offset, 2).tolist(), float(np.linalg.norm(enu_to_ned(home.p_ned_m) - offset)))
+
+    def _alignment_problems(self) -> list[str]:
+        """Why the map, the actor and the vehicle cannot all be inside the geofence (empty: they can)."""
+        fence = self.fence
+        if fence is None:
+            return []
+        c, r, s = fence.home_enu_m, fence.radius_m, self.cfg.safety
+        how = ('check [vehicle.frame] (alignment "geodetic": the map origin\'s latitude/longitude/altitude; '
+               '"offset": offset_enu_m = minus the drone\'s start position in the map); deploy/README.md, '
+               '"Aligning the map with PX4"')
+        out = []
+        m = self.store.map_cloud() if self.store is not None else None
+        if m is not None:
+            if self._map_box is None or self._map_box[0] != m[0]:
+                xyz = np.asarray(m[1].xyz)
+                self._map_box = (m[0], xyz.min(axis=0).astype(np.float64), xyz.max(axis=0).astype(np.float64))
+            _, lo, hi = self._map_box
+            gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)
+            d = float(np.hypot(gap[0], gap[1]))
+            if d > r:
+                out.append(f"the map (x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} m) is {d:.0f} m "
+                           f"from the vehicle's home at {np.round(c[:2], 1).tolist()}, outside the "
+                           f"{r:.0f} m geofence")
+            if lo[2] > c[2] + s.max_altitude_m or hi[2] < c[2] - s.max_altitude_m:
+                out.append(f"the map's heights ({lo[2]:.0f}..{hi[2]:.0f} m) are more than the fence's "
+                           f"{s.max_altitude_m:.0f} m from home's ({c[2]:.1f} m): the altitudes do not match")
+        actor = self._actor_p_enu()
+        if actor is not None:
+            d = float(np.hypot(*(actor[:2] - c[:2])))
+            if d > r:
+                out.append(f"the actor at {np.round(actor[:2], 1).tolist()} is {d:.0f} m from the vehicle's "
+                           f"home, outside the {r:.0f} m geofence")
+        return [f"{p}; {how}" for p in out]
 
     def _sync_fence(self, link: VehicleLink) -> None:
         """Centre the geofence on PX4's latest HOME_POSITION (PX4 sets home again at arming)."""
@@ -794,6 +893,7 @@ class FlightService:
                 out["map"]["in_use_version"] = pt.stats.map_version
         if self.first_setpoint_s is not None:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
+        out["alignment"] = dict(self.alignment)
         w = self.warmup
         out["kernels"] = {
             "warm": w is not None,

@@ -32,6 +32,7 @@ from enum import IntEnum
 
 import numpy as np
 
+from ...planner.frames import geodetic_to_ned_m, ned_to_geodetic
 from .dynamics import (
     AirframeParams,
     ControlOutput,
@@ -49,7 +50,6 @@ from .params import ParamStore
 
 log = logging.getLogger(__name__)
 
-EARTH_RADIUS_M = 6378137.0
 DEFAULT_HOME_LAT_LON_ALT = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
 
 
@@ -521,21 +521,16 @@ class SimVehicle:
             return 4
         return 3 if not self.arming_check_failures() else 0
 
-    # ------------------------------------------------------------------ geodesy (flat earth)
+    # ------------------------------------------------------------------ geodesy (PX4's projection)
     def local_to_global(self, p_ned_m: np.ndarray) -> tuple[float, float, float]:
-        """Local NED (3,) m -> (lat_deg, lon_deg, alt_amsl_m), flat-earth about the origin."""
-        p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)
-        lat0, lon0, alt0 = self.origin_lat_lon_alt
-        lat = lat0 + math.degrees(p[0] / EARTH_RADIUS_M)
-        lon = lon0 + math.degrees(p[1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-        return lat, lon, alt0 - float(p[2])
+        """Local NED (3,) m -> (lat_deg, lon_deg, alt_amsl_m) about the origin, by PX4's own
+        map projection (azimuthal equidistant on a 6371 km sphere), so that a geodetic point
+        lands where a real PX4 puts it in its local frame."""
+        return ned_to_geodetic(*self.origin_lat_lon_alt, p_ned_m)
 
     def global_to_local(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> np.ndarray:
         """Inverse of :meth:`local_to_global`: (3,) NED m."""
-        lat0, lon0, alt0 = self.origin_lat_lon_alt
-        north = math.radians(lat_deg - lat0) * EARTH_RADIUS_M
-        east = math.radians(lon_deg - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
-        return np.array([north, east, alt0 - alt_amsl_m])
+        return geodetic_to_ned_m(*self.origin_lat_lon_alt, lat_deg, lon_deg, alt_amsl_m)
 
     # ------------------------------------------------------------------ status texts
     def _say(self, severity: Severity, text: str) -> str:

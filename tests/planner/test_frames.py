@@ -73,34 +73,35 @@ def test_map_frame_round_trips():
 
 
 # ----------------------------------------------------------------------------- geodetic
-def _meridian_arc_m(lat0_deg: float, lat1_deg: float, n: int = 20001) -> float:
-    """Brute force: the integral of WGS-84's meridian radius of curvature."""
-    from darhp.planner.frames import WGS84_A_M, WGS84_E2
+def _great_circle(lat0, lon0, lat1, lon1, r):
+    """Independent reference: haversine distance and initial bearing (rad, from north)."""
+    p0, p1, dl = math.radians(lat0), math.radians(lat1), math.radians(lon1 - lon0)
+    h = math.sin((p1 - p0) / 2) ** 2 + math.cos(p0) * math.cos(p1) * math.sin(dl / 2) ** 2
+    d = 2 * r * math.asin(math.sqrt(h))
+    brg = math.atan2(math.sin(dl) * math.cos(p1), math.cos(p0) * math.sin(p1) - math.sin(p0) * math.cos(p1) * math.cos(dl))
+    return d, brg
 
-    phi = np.radians(np.linspace(lat0_deg, lat1_deg, n))
-    m = WGS84_A_M * (1 - WGS84_E2) / (1 - WGS84_E2 * np.sin(phi) ** 2) ** 1.5
-    return float(np.trapezoid(m, phi))
 
-
-def test_geodetic_offsets_match_the_ellipsoids_arcs_and_invert():
-    from darhp.planner.frames import geodetic_to_ned_m, ned_to_geodetic
+@pytest.mark.parametrize(("lat1", "lon1"), [(47.406742, 8.545594), (47.397742, 8.558), (47.39, 8.53), (47.5, 8.7)])
+def test_geodetic_offsets_are_px4s_azimuthal_equidistant_projection(lat1, lon1):
+    from darhp.planner.frames import PX4_EARTH_RADIUS_M, geodetic_to_ned_m, ned_to_geodetic
 
     home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home
-    # north: the meridian arc (integrated); 1 mm over 1 km is the tangent-plane error budget
-    lat1 = home[0] + 0.009  # about 1 km north
-    p = geodetic_to_ned_m(*home, lat1, home[1], home[2] + 12.0)
-    assert p[0] == pytest.approx(_meridian_arc_m(home[0], lat1), abs=1e-3)
-    assert p[1] == pytest.approx(0.0, abs=1e-9) and p[2] == pytest.approx(-12.0)
-    # east along the parallel: exactly the prime-vertical radius times cos(lat) times dlon
-    from darhp.planner.frames import WGS84_A_M, WGS84_E2
+    p = geodetic_to_ned_m(*home, lat1, lon1, home[2] + 12.0)
+    d, brg = _great_circle(home[0], home[1], lat1, lon1, PX4_EARTH_RADIUS_M)
+    assert math.hypot(p[0], p[1]) == pytest.approx(d, rel=1e-9)  # equidistant
+    assert math.atan2(p[1], p[0]) == pytest.approx(brg, abs=1e-9)  # azimuthal
+    assert p[2] == pytest.approx(-12.0)
+    lat, lon, alt = ned_to_geodetic(*home, p)
+    assert (lat, lon, alt) == pytest.approx((lat1, lon1, home[2] + 12.0), abs=1e-10)
 
-    phi = math.radians(home[0])
-    n = WGS84_A_M / math.sqrt(1 - WGS84_E2 * math.sin(phi) ** 2)
-    e = geodetic_to_ned_m(*home, home[0], home[1] + 0.01, home[2])
-    assert e[1] == pytest.approx(n * math.cos(phi) * math.radians(0.01), rel=1e-12) and abs(e[0]) < 1e-9
-    # round trip, also across the antimeridian
-    for ref, ned in ((home, np.array([-250.0, 410.0, 3.0])), ((-33.9, 179.999, 10.0), np.array([5.0, 300.0, -1.0]))):
-        lat, lon, alt = ned_to_geodetic(*ref, ned)
-        np.testing.assert_allclose(geodetic_to_ned_m(*ref, lat, lon, alt), ned, atol=1e-6)
+
+def test_geodetic_round_trip_across_the_antimeridian_and_bad_input():
+    from darhp.planner.frames import geodetic_to_ned_m, ned_to_geodetic
+
+    ref = (-33.9, 179.999, 10.0)
+    ned = np.array([5.0, 300.0, -1.0])
+    np.testing.assert_allclose(geodetic_to_ned_m(*ref, *ned_to_geodetic(*ref, ned)), ned, atol=1e-6)
+    assert ned_to_geodetic(*ref, np.zeros(3)) == pytest.approx(ref)
     with pytest.raises(ValueError, match="finite"):
-        geodetic_to_ned_m(*home, float("nan"), 8.5, 0.0)
+        geodetic_to_ned_m(*ref, float("nan"), 8.5, 0.0)

@@ -312,8 +312,8 @@ def test_local_global_round_trip_and_scale():
     p = np.array([120.0, -45.0, -7.5])
     np.testing.assert_allclose(v.global_to_local(*v.local_to_global(p)), p, atol=1e-6)
     lat, lon, alt = v.local_to_global(np.array([111.0, 0.0, 0.0]))
-    # 1 deg of latitude is ~111.3 km on the WGS-84 equatorial radius used here.
-    assert (lat - 10.0) == pytest.approx(111.0 / 111319.49, rel=1e-4)
+    # PX4's projection is on a 6371 km sphere: 1 deg of latitude is 111.195 km
+    assert (lat - 10.0) == pytest.approx(111.0 / (6371000.0 * np.pi / 180.0), rel=1e-9)
     assert alt == 100.0
 
 
