@@ -7,7 +7,11 @@ PX4 SITL (or a drone on the bench) can be flown against a simulated actor:
   ``--rate-hz`` (sim time runs in real time);
 - ``target/cloud``: the actor appearance cloud P_a (actor body frame), and
 - ``map/cloud``: the background P_b (ENU map frame), both on start and again every
-  ``--map-period`` seconds (late subscribers also get them at once by query).
+  ``--map-period`` seconds (late subscribers also get them at once by query);
+- ``map/origin``: the map's geodetic origin (``comms.map_origin``), for a service with
+  ``[vehicle.frame] alignment = "geodetic"``. ``--origin LAT,LON,ALT`` sets it; by default it
+  is placed so that a PX4 whose home is ``--vehicle-home`` (PX4 SITL's default) boots
+  ``START_BEHIND_M`` behind the actor's first position, facing its walk.
 
 Stamps: sim time t = 0 is the wall clock (UNIX time) at start, so stamps are
 ``t0_unix + t`` like ROS stamps (``--stamp-origin zero`` publishes plain sim time). Runs until
@@ -17,6 +21,7 @@ the walk ends (``--duration``, default the track's) or SIGINT/SIGTERM.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import threading
 import time
@@ -24,15 +29,35 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from ...comms.config import CommsConfig, load_comms_config, with_namespace
 from ...comms.errors import SessionError
 from ...comms.inputs import InputPublisher
+from ...comms.map_origin import MapOrigin, MapOriginPublisher
 from ...comms.session import open_session
+from ...planner.frames import enu_to_ned, ned_to_geodetic
 from ...util.signals import stop_event_on_signals
 
+PX4_SITL_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (lat, lon, alt AMSL)
+START_BEHIND_M = 5.0
+
 log = logging.getLogger(__name__)
+
+
+def default_origin(world: object, vehicle_home: tuple[float, float, float] = PX4_SITL_HOME) -> MapOrigin:
+    """The map origin that puts a vehicle booting at ``vehicle_home`` (lat, lon, alt AMSL)
+    ``START_BEHIND_M`` behind the actor's first position (on the map's z = 0), map axes east
+    and north."""
+    pose = world.track.pose_at(0.0)  # type: ignore[attr-defined]
+    heading = pose.rotation[:, 0]  # the body x axis: the walking direction
+    h = np.array([heading[0], heading[1], 0.0])
+    h = h / max(float(np.linalg.norm(h)), 1e-9)
+    start = np.asarray(pose.p_enu_m, dtype=np.float64) - START_BEHIND_M * h
+    start[2] = 0.0
+    lat, lon, alt = ned_to_geodetic(*vehicle_home, enu_to_ned(-start))
+    return MapOrigin(lat, lon, alt)
 
 
 @dataclass
@@ -55,6 +80,7 @@ def run_world(
     stop: threading.Event | None = None,
     clock: Callable[[], float] = time.monotonic,
     on_start: Callable[[], None] | None = None,
+    origin: MapOrigin | None = None,
 ) -> WorldStats:
     """Publish the world until ``duration_s`` of sim time has passed or ``stop`` is set.
 
@@ -64,12 +90,16 @@ def run_world(
     observer : sim.world.actor.ObservationModel (``between(track, t0_s, t1_s)``).
     tick_hz : loop rate; every observation arriving in a tick is published once.
     stamp_origin_s : added to sim time to make the message stamps.
+    origin : the map's geodetic origin, published on ``map/origin`` (None: not published).
     """
     stop = stop or threading.Event()
     stats = WorldStats()
     bg, actor, track = world.background, world.actor_body, world.track  # type: ignore[attr-defined]
     period = 1.0 / tick_hz
-    with InputPublisher(session, cfg) as pub:
+    with contextlib.ExitStack() as stack:
+        pub = stack.enter_context(InputPublisher(session, cfg))
+        if origin is not None:
+            stack.enter_context(MapOriginPublisher(session, cfg, origin))
         t_start = clock()
         pub.publish_map(bg, stamp_origin_s)
         pub.publish_actor_cloud(actor, stamp_origin_s)
@@ -120,8 +150,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--map-period", type=float, default=5.0, help="re-publish the clouds every N s (0: never)"
     )
     parser.add_argument("--stamp-origin", choices=("unix", "zero"), default="unix")
+    parser.add_argument("--origin", type=_lat_lon_alt, default=None, metavar="LAT,LON,ALT",
+                        help="the map origin's latitude, longitude (deg), altitude (m AMSL) on map/origin "
+                             "(default: the drone at --vehicle-home boots 5 m behind the actor)")
+    parser.add_argument("--vehicle-home", type=_lat_lon_alt, default=PX4_SITL_HOME, metavar="LAT,LON,ALT",
+                        help="the vehicle's home for the default --origin (PX4 SITL's by default)")
     parser.add_argument("--namespace", default=None, help="key prefix (overrides the config)")
     parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([comms] table)")
+
+
+def _lat_lon_alt(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+        MapOrigin(lat, lon, alt)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (degrees, degrees, metres AMSL): {e}") from e
+    return lat, lon, alt
 
 
 def main(args: argparse.Namespace) -> int:
@@ -138,6 +182,7 @@ def main(args: argparse.Namespace) -> int:
     )
     stop = stop_event_on_signals("stopping the world")
     origin = time.time() if args.stamp_origin == "unix" else 0.0
+    map_origin = MapOrigin(*args.origin) if args.origin is not None else default_origin(world, args.vehicle_home)
     try:
         with open_session(cfg) as session:
             stats = run_world(
@@ -150,9 +195,12 @@ def main(args: argparse.Namespace) -> int:
                 map_period_s=args.map_period,
                 stamp_origin_s=origin,
                 stop=stop,
+                origin=map_origin,
                 on_start=lambda: print(
                     f"world: {len(world.background)} map points, {len(world.actor_body)} actor points, "
-                    f"{world.track.duration_s:.0f} s walk on {cfg.key('target_pose')}",
+                    f"{world.track.duration_s:.0f} s walk on {cfg.key('target_pose')}\n"
+                    f"map origin on {cfg.key('map_origin')}: {map_origin.lat_deg:.7f}, "
+                    f"{map_origin.lon_deg:.7f}, {map_origin.alt_amsl_m:.2f} m AMSL",
                     flush=True,
                 ),
             )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from darhp.comms.inputs import InputStore, InputSubscriber
 from darhp.comms.session import open_session
@@ -120,3 +121,18 @@ def test_sim_world_cli_stops_cleanly_on_sigint(tmp_path):
     assert proc.returncode == 0
     assert "published" in out
     assert len(store.map_cloud()[1]) == 2000
+
+
+def test_the_default_origin_boots_px4_sitl_five_metres_behind_the_actor():
+    from darhp.planner.frames import geodetic_to_ned_m, ned_to_enu
+    from darhp.sim.world.publisher import PX4_SITL_HOME, START_BEHIND_M, default_origin
+
+    world = make_world(0, points=2000, duration_s=10.0)
+    o = default_origin(world)
+    # where PX4's home (local 0) lands in the map: minus the map origin's local ENU position
+    boot = -ned_to_enu(geodetic_to_ned_m(*PX4_SITL_HOME, o.lat_deg, o.lon_deg, o.alt_amsl_m))
+    actor = world.track.pose_at(0.0)
+    d = actor.p_enu_m[:2] - boot[:2]
+    assert np.linalg.norm(d) == pytest.approx(START_BEHIND_M, abs=1e-6) and boot[2] == pytest.approx(0.0, abs=1e-6)
+    walk = actor.rotation[:2, 0]
+    assert float(np.dot(d, walk)) == pytest.approx(START_BEHIND_M * np.linalg.norm(walk), abs=1e-6)  # behind it
