@@ -100,6 +100,15 @@ def test_the_example_config_loads_and_documents_every_key() -> None:
     missing = [full for full, name in keys(DarhpConfig()) if
                not full.startswith(("planner.", "comms.")) and f"{name} =" not in text and f"# {name} =" not in text]
     assert not missing, f"deploy/darhp.toml does not document {missing}"
+    # the input limits (what every input is checked against) are listed with their defaults
+    from darhp.comms.config import LimitsConfig
+
+    lines = {ln.lstrip("# ").split("=")[0].strip(): ln for ln in text.splitlines() if "=" in ln}
+    for f in dataclasses.fields(LimitsConfig):
+        assert f.name in lines, f"deploy/darhp.toml does not list comms.limits.{f.name}"
+        value = lines[f.name].split("=", 1)[1].split("#")[0].strip()
+        want = getattr(LimitsConfig(), f.name)
+        assert value == (str(want).lower() if isinstance(want, bool) else repr(want)), (f.name, value, want)
 
 
 @pytest.mark.parametrize("name", ["peer-loopback.toml", "client-router.toml", "client-tls.toml"])
