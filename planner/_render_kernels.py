@@ -34,8 +34,13 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
     For points sampled on a surface with spacing s, the k-th nearest neighbour lies at
     about r_k = s * sqrt(k / pi); we return r_k / sqrt(k / pi), searching the 27 grid cells
     of edge ``cell_m`` around each point, and -1 when fewer than k neighbours lie within
-    ``cell_m`` (the caller retries those with a larger cell). Points are visited cell by
-    cell so the 27 neighbour cells are looked up once per occupied cell.
+    ``cell_m`` (the caller retries those with a larger cell).
+
+    The points are sorted by cell (x, y, then z) into a contiguous copy, so a cell and the
+    two above and below it are one run of that copy; the runs of the nine neighbouring
+    columns are found with one forward-only pointer per column offset (the cells are
+    visited in key order, so every target key only grows): no search per cell, and the
+    distance loops read memory in order.
     """
     n = xyz.shape[0]
     out = np.full(n, np.nan, np.float32)
@@ -66,6 +71,11 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
         keys[i] = (ix[i] * sy + iy[i]) * sz + iz[i]
     order = np.argsort(keys)
     sk = keys[order]
+    pts = np.empty((n, 3), xyz.dtype)  # the points in cell order
+    for m in range(n):
+        pts[m, 0] = xyz[order[m], 0]
+        pts[m, 1] = xyz[order[m], 1]
+        pts[m, 2] = xyz[order[m], 2]
     # occupied cells: unique keys and the start of each run in sorted order
     n_cells = 1
     for m in range(1, n):
@@ -83,8 +93,15 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
             starts[c] = m
     starts[n_cells] = n
     best = np.empty(k, np.float64)
-    lo = np.empty(27, np.int64)
-    hi = np.empty(27, np.int64)
+    lo = np.empty(9, np.int64)
+    hi = np.empty(9, np.int64)
+    ptr = np.zeros(9, np.int64)  # per column offset: first cell with key >= its target
+    delta = np.empty(9, np.int64)  # key offset of the cell below in that column
+    t = 0
+    for ox in range(-1, 2):
+        for oy in range(-1, 2):
+            delta[t] = (ox * sy + oy) * sz - 1
+            t += 1
     scale = 1.0 / math.sqrt(k / math.pi)
     cell2 = cell_m * cell_m
     for c in range(n_cells):
@@ -95,34 +112,33 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
                 break
         if not any_query:
             continue
-        i0 = order[starts[c]]
-        t = 0
-        for ox in range(-1, 2):
-            for oy in range(-1, 2):
-                for oz in range(-1, 2):
-                    key = ((ix[i0] + ox) * sy + (iy[i0] + oy)) * sz + (iz[i0] + oz)
-                    j = np.searchsorted(ukeys, key)
-                    if j < n_cells and ukeys[j] == key:
-                        lo[t] = starts[j]
-                        hi[t] = starts[j + 1]
-                        t += 1
+        for t in range(9):
+            first = ukeys[c] + delta[t]  # the cell below, in column t; its run ends 2 above
+            j = ptr[t]
+            while j < n_cells and ukeys[j] < first:
+                j += 1
+            ptr[t] = j
+            e = j
+            while e < n_cells and ukeys[e] <= first + 2:
+                e += 1
+            lo[t] = starts[j]
+            hi[t] = starts[e]
         for m in range(starts[c], starts[c + 1]):
             i = order[m]
             if not query[i]:
                 continue
             for j in range(k):
                 best[j] = np.inf
-            px = xyz[i, 0]
-            py = xyz[i, 1]
-            pz = xyz[i, 2]
-            for r in range(t):
+            px = pts[m, 0]
+            py = pts[m, 1]
+            pz = pts[m, 2]
+            for r in range(9):
                 for mm in range(lo[r], hi[r]):
-                    q = order[mm]
-                    if q == i:
+                    if mm == m:
                         continue
-                    dx = xyz[q, 0] - px
-                    dy = xyz[q, 1] - py
-                    dz = xyz[q, 2] - pz
+                    dx = pts[mm, 0] - px
+                    dy = pts[mm, 1] - py
+                    dz = pts[mm, 2] - pz
                     d2 = dx * dx + dy * dy + dz * dz
                     if d2 < best[k - 1]:
                         u = k - 1
