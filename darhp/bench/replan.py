@@ -1,20 +1,25 @@
 """``darhp bench replan --json``: time whole DA-RHP replans on the paper's workload.
 
 Workload: a synthetic snowy yard generated here (white ground with speckle, white snow
-mounds, brick-red walls and a dark shed; ``--points`` coloured points, default 200,000 and
-1,000,000), a white-clothed actor of a few thousand points, 8 viewpoints x N = 4 steps,
-H = 4 s. Each timed replan moves the actor along a loop through the yard at 1.3 m/s and
-puts the vehicle near its previous viewpoint (varied per replan), then forces a replan.
+mounds, brick-red walls and a dark shed; ``--points`` coloured points, default 200,000,
+1,000,000 and 5,000,000), a white-clothed actor of a few thousand points, 8 viewpoints x
+N = 4 steps, H = 4 s. Each timed replan moves the actor along a loop through the yard at
+1.3 m/s and puts the vehicle near its previous viewpoint (varied per replan), then forces a
+replan.
 
 The process pins itself to one core (``os.sched_setaffinity``) and sets
 ``NUMBA_NUM_THREADS`` / BLAS threads to 1 before numba and numpy load. The first
 ``--warmup`` replans (numba JIT compile, caches) are reported separately and excluded from
 the statistics; before any timing, a small map is prepared and planned once so that numba
-compiles or loads its cache (``jit_warmup_ms``). Map preparation (``set_map``) is timed
-separately too, and so is building the map's clearance field alone (``clearance_field``:
-build time and memory); ``stages_ms.clearance_checks`` is the cost of every clearance query
-of a replan (candidates, DAG steps, the trajectory, line of sight), ``stages_ms.repair`` the
-re-solves of trajectories that needed a repair, ``safety_status`` how the plans stood.
+compiles or loads its cache (``jit_warmup_ms``). Map preparation (``prepare_map``'s two
+parts: the renderer's LODs and the clearance field, wall and CPU time, and the field's
+memory) is timed separately; ``stages_ms.clearance_checks`` is the cost of every clearance
+query of a replan (candidates, DAG steps, the trajectory, line of sight),
+``stages_ms.repair`` the re-solves of trajectories that needed a repair, ``safety_status``
+how the plans stood. Each run carries the issue's targets for its size.
+
+``--scaling`` prints instead how each stage grows: the stage medians over map sizes x views
+per sphere (8, 16, 32 azimuths) x steps N (4, 8), the map prepared once per size.
 """
 
 from __future__ import annotations
@@ -29,14 +34,19 @@ from .util import pin_one_core
 
 STAGES = ("render_score", "dag", "qp", "safety", "yaw", "predict", "total", "clearance_checks", "repair")
 ACTOR_SPEED_M_S = 1.3
-TARGET_TOTAL_MS = 20.0  # issue 2: a whole replan <= 20 ms median at 200k points on one core
+SIZES = (200_000, 1_000_000, 5_000_000)  # default --points
+SCALING_VIEWS = (8, 16, 32)  # --scaling: views per sphere (azimuths on the ring)
+SCALING_STEPS = (4, 8)  # --scaling: steps N over the same horizon
+# issue 14, one core: whole replan median (ms) and map preparation (ms) by map size
+TARGET_TOTAL_MS = {200_000: 6.0, 1_000_000: 8.0, 5_000_000: 30.0}
+TARGET_MAP_PREPARE_MS = {200_000: 300.0, 1_000_000: 1000.0}
 TARGET_SAFETY_MS = 3.0  # issue 7: the clearance checks of a replan <= 3 ms at 200k points
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
     parser.add_argument("--points", type=int, action="append", default=None,
-                        help="background points (repeatable; default 200000 and 1000000)")
+                        help="background points (repeatable; default 200000, 1000000 and 5000000)")
     parser.add_argument("--replans", type=int, default=50, help="timed replans per size (>= 1)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed warm-up replans (JIT)")
     parser.add_argument("--actor-points", type=int, default=3000, help="actor cloud points")
@@ -47,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timer", choices=("wall", "cpu"), default="wall",
                         help="stage timer: wall (time.perf_counter, default) or cpu (this thread's "
                              "CPU time, time.thread_time: not inflated when other jobs share the core)")
+    parser.add_argument("--scaling", action="store_true",
+                        help="instead: the stage medians over points x views per sphere (8, 16, 32) x "
+                             "steps N (4, 8) as a JSON table (use a small --replans, e.g. 15)")
 
 
 def make_background(n_points: int, seed: int) -> Any:
@@ -148,7 +161,43 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, Any]:
+def prepare(n_points: int, args: argparse.Namespace, config: Any) -> tuple[Any, dict[str, Any]]:
+    """The bench map of ``n_points`` prepared for ``config`` (a ``PreparedMap``) and how long
+    each part took: the renderer's LODs and the clearance field, wall and CPU ms, and the
+    field's size."""
+    import time
+
+    from ..planner.clearance import build_clearance_field
+    from ..planner.render import prepare_background
+    from ..planner.rhp import PreparedMap
+
+    background = make_background(n_points, args.seed)
+
+    def timed(fn: Any) -> tuple[Any, float, float]:
+        w, c = time.perf_counter(), time.thread_time()
+        out = fn()
+        return out, 1e3 * (time.perf_counter() - w), 1e3 * (time.thread_time() - c)
+
+    lods, lod_wall, lod_cpu = timed(lambda: prepare_background(background, config.render))
+    field, field_wall, field_cpu = (timed(lambda: build_clearance_field(background.xyz, voxel_m=config.clearance_voxel_m))
+                                    if config.clearance_m > 0 else (None, 0.0, 0.0))
+    info: dict[str, Any] = {
+        "map_prepare_ms": round(lod_wall + field_wall, 3),
+        "map_prepare_cpu_ms": round(lod_cpu + field_cpu, 3),
+        "render_lods_ms": {"wall": round(lod_wall, 3), "cpu": round(lod_cpu, 3),
+                           "lod0_points": lods.level_size(0), "stored_points": int(len(lods.xyz))},
+        "clearance_field": None if field is None else {
+            "build_ms": round(field_wall, 3), "build_cpu_ms": round(field_cpu, 3), "nbytes": int(field.nbytes),
+            "mbytes": round(field.nbytes / 2**20, 2), "voxel_m": float(field.voxel_m),
+            "shape": [int(x) for x in field.shape]},
+    }
+    return PreparedMap(lods, field), info
+
+
+def run_size(n_points: int, args: argparse.Namespace, config: Any, prepared: Any = None,
+             prep_info: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Time ``args.warmup + args.replans`` replans on the bench map of ``n_points`` (prepared
+    here unless ``prepared`` is given) with ``config``."""
     import time
 
     import numpy as np
@@ -157,22 +206,13 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
     from ..planner.rhp import RecedingHorizonPlanner
 
     rng = np.random.default_rng(args.seed + n_points)
-    background = make_background(n_points, args.seed)
+    if prepared is None:
+        prepared, prep_info = prepare(n_points, args, config)
     actor = make_actor(args.actor_points, args.seed)
     timer = time.thread_time if args.timer == "cpu" else time.perf_counter
     planner = RecedingHorizonPlanner(config, timer=timer)
-    planner.set_map(background)
-    map_ms = planner.map_prepare_ms
+    planner.set_prepared_map(prepared)
     planner.set_actor_cloud(actor)
-    field_info: dict[str, Any] | None = None
-    if config.clearance_m > 0:
-        from ..planner.clearance import build_clearance_field
-
-        t_f = time.perf_counter()
-        field = build_clearance_field(background.xyz, voxel_m=config.clearance_voxel_m)
-        field_info = {"build_ms": round(1e3 * (time.perf_counter() - t_f), 3),
-                      "nbytes": int(field.nbytes), "mbytes": round(field.nbytes / 2**20, 2),
-                      "voxel_m": float(field.voxel_m), "shape": [int(x) for x in field.shape]}
     safety: dict[str, int] = {}
 
     warm: list[float] = []
@@ -222,8 +262,7 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
     return {
         "background_points": n_points,
         "actor_points": args.actor_points,
-        "map_prepare_ms": round(map_ms, 3),
-        "clearance_field": field_info,
+        **(prep_info or {}),
         "safety_status": safety,
         "warmup_replans_ms": warm,
         "timed_replans": len(samples["total"]),
@@ -234,7 +273,34 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any) -> dict[str, 
         "replan_wall_ms": _stats(wall_total) if wall_total else None,
         "replan_cpu_ms": _stats(cpu_total) if cpu_total else None,
         "views_scored_mean": round(float(np.mean(views)), 2) if views else None,
+        "views_per_sphere": config.view_sphere.size,
+        "n_steps": config.n_steps,
     }
+
+
+def scaling(args: argparse.Namespace, config: Any) -> list[dict[str, Any]]:
+    """Every stage's median (and the whole replan's) over the grid of map sizes x views per
+    sphere (azimuths on the one ring) x steps N (H fixed), the map prepared once per size."""
+    import dataclasses
+
+    rows = []
+    for n in args.points or SIZES:
+        prepared, info = prepare(n, args, config)
+        for views in SCALING_VIEWS:
+            for n_steps in SCALING_STEPS:
+                cfg = dataclasses.replace(config, n_steps=n_steps,
+                                          view_sphere=dataclasses.replace(config.view_sphere, n_azimuth=views))
+                run = run_size(n, args, cfg, prepared, info)
+                rows.append({
+                    "points": n, "views_per_sphere": views, "n_steps": n_steps,
+                    "views_scored_mean": run["views_scored_mean"],
+                    "stages_median_ms": {s: v["median"] for s, v in run["stages_ms"].items()},
+                    "replan_cpu_median_ms": run["replan_cpu_ms"]["median"] if run["replan_cpu_ms"] else None,
+                    "replan_wall_median_ms": run["replan_wall_ms"]["median"] if run["replan_wall_ms"] else None,
+                    "failed_replans": run["failed_replans"],
+                    "map_prepare_ms": info["map_prepare_ms"],
+                })
+    return rows
 
 
 def _jit_warmup(config: Any, seed: int) -> float:
@@ -277,9 +343,28 @@ def main(args: argparse.Namespace) -> int:
             return 2
         config = dataclasses.replace(
             config, render=dataclasses.replace(config.render, width_px=w_px, height_px=h_px))
-    sizes = args.points or [200_000, 1_000_000]
+    sizes = args.points or list(SIZES)
     jit_ms = _jit_warmup(config, args.seed)
+    if args.scaling:
+        rows = scaling(args, config)
+        print(json.dumps({
+            "benchmark": "replan_scaling",
+            "one_core": affinity is not None and len(affinity) == 1,
+            "loadavg_1m_start": round(load_start[0], 2),
+            "loadavg_1m_end": round(os.getloadavg()[0], 2),
+            "stage_timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
+            "replans_per_cell": args.replans,
+            "resolution": f"{config.render.width_px}x{config.render.height_px}",
+            "horizon_s": config.horizon_s,
+            "note": "views_per_sphere = azimuths on the one 25 deg ring; N steps over the same horizon; "
+                    "stages_median_ms from the planner's timer; map prepared once per size",
+            "rows": rows,
+        }, indent=2))
+        return 0
     runs = [run_size(n, args, config) for n in sizes]
+    for run in runs:
+        n = run["background_points"]
+        run["targets"] = {"total_median_ms": TARGET_TOTAL_MS.get(n), "map_prepare_ms": TARGET_MAP_PREPARE_MS.get(n)}
     out = {
         "benchmark": "replan",
         "one_core": affinity is not None and len(affinity) == 1,
@@ -297,7 +382,8 @@ def main(args: argparse.Namespace) -> int:
         "r_max_m": config.r_max_m,
         "jit_warmup_ms": jit_ms,
         "runs": runs,
-        "target_total_median_ms_at_200k": TARGET_TOTAL_MS,
+        "target_total_median_ms": {str(k): v for k, v in TARGET_TOTAL_MS.items()},
+        "target_map_prepare_ms": {str(k): v for k, v in TARGET_MAP_PREPARE_MS.items()},
         "target_clearance_checks_median_ms_at_200k": TARGET_SAFETY_MS,
         "clearance_m": config.clearance_m,
         "paper_ms": {"detectability": 220.0, "graph_search": 1.0, "qp": 3.0,

@@ -23,7 +23,12 @@ def test_bench_replan_prints_stage_statistics(capsys):
     for stage in ("render_score", "dag", "qp", "total"):
         s = run["stages_ms"][stage]
         assert 0.0 < s["median"] <= s["p95"] <= s["max"]
-    assert run["map_prepare_ms"] > 0
+    assert run["map_prepare_ms"] > 0 and run["map_prepare_cpu_ms"] > 0
+    lods = run["render_lods_ms"]  # the two parts of prepare_map, timed apart
+    assert lods["wall"] > 0 and lods["lod0_points"] <= 20000 <= lods["stored_points"]
+    assert run["map_prepare_ms"] >= lods["wall"]
+    assert out["target_total_median_ms"] == {"200000": 6.0, "1000000": 8.0, "5000000": 30.0}
+    assert run["targets"] == {"total_median_ms": None, "map_prepare_ms": None}  # none for 20k points
     # issue 7: the clearance checks of each replan and the field's build are measured
     assert out["clearance_m"] == 1.0 and out["target_clearance_checks_median_ms_at_200k"] == 3.0
     field = run["clearance_field"]
@@ -32,6 +37,22 @@ def test_bench_replan_prints_stage_statistics(capsys):
     assert 0.0 < s["median"] <= s["max"]
     assert sum(run["safety_status"].values()) == run["timed_replans"]
     assert set(run["safety_status"]) <= {"clear", "repaired", "hold"}
+
+
+def test_bench_replan_scaling_table_covers_the_grid(capsys):
+    rc = main(["bench", "replan", "--json", "--scaling", "--points", "20000", "--replans", "2", "--warmup", "0",
+               "--actor-points", "300", "--resolution", "32x24", "--no-pin"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["benchmark"] == "replan_scaling" and out["replans_per_cell"] == 2
+    rows = out["rows"]
+    assert {(r["views_per_sphere"], r["n_steps"]) for r in rows} == {(v, n) for v in (8, 16, 32) for n in (4, 8)}
+    for r in rows:
+        assert r["points"] == 20000 and r["failed_replans"] == 0
+        assert r["stages_median_ms"]["total"] > 0 and r["views_scored_mean"] > 0
+    # more candidates per sphere and more steps: more views rendered
+    by = {(r["views_per_sphere"], r["n_steps"]): r["views_scored_mean"] for r in rows}
+    assert by[(32, 8)] > by[(8, 4)]
 
 
 def test_bench_scene_has_the_requested_size_and_colours():
