@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from ..comms.config import CommsConfig
-from ..planner.config import ConfigError, PlannerConfig, from_mapping
+from ..planner.config import PlannerConfig
 from ..planner.frames import MapFrame
+from ..util.config import ConfigError, from_mapping
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -45,9 +46,13 @@ __all__ = [
 ]
 
 STOP_ACTIONS = ("hold", "land")
-# MAVSDK flight-mode names in which, after a link loss, the service may take the vehicle
-# back into OFFBOARD (PX4's offboard-loss failsafe lands in one of these).
-DEFAULT_LINK_RESUME_MODES = ("OFFBOARD", "HOLD", "POSCTL", "ALTCTL")
+# MAVSDK flight-mode names from which the service takes the vehicle back into OFFBOARD on its
+# own: after a link loss, or when it starts and finds the vehicle in the air (a restart).
+# OFFBOARD (PX4 never left it) and HOLD (our stop action, and PX4's offboard-loss action with
+# the recommended COM_OBL_RC_ACT = 5). Not POSCTL/ALTCTL: that is where a pilot who took over
+# would be (and PX4's default offboard-loss action, which cannot be told apart); from there
+# only an operator's SIGUSR1 takes control again. See deploy/README.md.
+DEFAULT_LINK_RESUME_MODES = ("OFFBOARD", "HOLD")
 
 
 def _positive(where: str, **values: float) -> None:

@@ -9,11 +9,11 @@ import pytest
 from numpy.polynomial import legendre
 from numpy.polynomial import polynomial as P
 
-from darhp.planner.config import from_mapping
 from darhp.planner.errors import InputError
 from darhp.planner.qp import solve_qp
 from darhp.planner.smoothing import SmoothingParams, SplineSmoother, build_spline_qp, smooth
 from darhp.planner.trajectory import PolyTrajectory, jerk_cost_matrix
+from darhp.util.config import from_mapping
 
 TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])  # paper: H = 4 s, N = 4
 WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])

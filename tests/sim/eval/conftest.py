@@ -1,11 +1,32 @@
-"""Synthetic footage for tracker tests: a coloured rectangle moving over a textured,
-differently coloured background, with its exact box."""
+"""Fixtures of the evaluation tests: ``moving_rectangle`` (synthetic footage for tracker
+tests, a coloured rectangle moving over a textured, differently coloured background, with
+its exact box) and ``tiny_detector`` (a detector trained on a handful of footage images)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
+
+from darhp.sim.eval import detector as D
+
+# few windows and a coarse pyramid: the smoke tests check the pipeline, not the accuracy
+TINY_PARAMS = D.DetectorParams(
+    jitter_copies=1, random_negatives=8, hard_negative_rounds=1, hard_negatives_per_image=4,
+    min_actor_px=16.0, max_actor_px=70.0, scale_step=1.3,
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_detector(tmp_path_factory):
+    """(model, its file, training images, calibration images): a detector trained on 6
+    footage images of 2 training scenes and calibrated on 4 of 2 others (~10 s)."""
+    imgs = D.footage_images(6, D.TRAIN_SEEDS[:2])
+    cal = D.footage_images(4, D.CALIBRATION_SEEDS[:2])
+    model = D.train(imgs, cal, TINY_PARAMS)
+    path = model.save(tmp_path_factory.mktemp("detector") / "tiny.npz")
+    return model, path, imgs, cal
 
 
 @dataclass(frozen=True)
@@ -15,7 +36,7 @@ class SynthFrame:
     actor_box: tuple[int, int, int, int] | None
 
 
-def moving_rectangle(
+def _moving_rectangle(
     n_frames: int = 40,
     size: tuple[int, int] = (240, 320),
     box_wh: tuple[int, int] = (24, 36),
@@ -46,3 +67,9 @@ def moving_rectangle(
         mask[y : y + bh, x : x + bw] = True
         frames.append(SynthFrame(img, mask, (x, y, bw, bh)))
     return frames
+
+
+@pytest.fixture(scope="session")
+def moving_rectangle():
+    """``moving_rectangle(n_frames, ...) -> list[SynthFrame]`` (see ``_moving_rectangle``)."""
+    return _moving_rectangle
