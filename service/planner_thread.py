@@ -54,6 +54,9 @@ class PlannerStats:
     map_version: int | None = None
     actor_cloud_version: int | None = None
     replan_ms: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
+    # the service's own work around each replan, ms: (reading the inputs, the planner's step
+    # outside its timed stages (input checks, triggers, building the Plan), publishing it)
+    overhead_ms: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=2000))
     last_timings_ms: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
@@ -232,6 +235,7 @@ class PlannerThread:
         self._prepared = (version, prepared, time.monotonic() - t0)
 
     def _iterate(self) -> None:
+        t_in = self.timer()
         history = self._sync_inputs()
         vehicle = self.vehicle_state()
         if not history or vehicle is None or not self.clock.synced:
@@ -240,7 +244,16 @@ class PlannerThread:
         now_s = self.clock.now()
         t0 = self.timer()
         result = self.planner.step(history, now_s, vehicle)
-        step_ms = (self.timer() - t0) * 1e3
+        t1 = self.timer()
+        step_ms = (t1 - t0) * 1e3
+        self._handle(result, step_ms)
+        if result.replanned and result.plan is not None:
+            stages_ms = float(dict(getattr(result.plan, "timings_ms", {}) or {}).get("total", 0.0))
+            self.stats.overhead_ms.append((1e3 * (t0 - t_in), max(step_ms - stages_ms, 0.0),
+                                           1e3 * (self.timer() - t1)))
+
+    def _handle(self, result: Any, step_ms: float) -> None:
+        """Count, log and publish what one ``planner.step`` gave."""
         st = self.stats
         st.steps += 1
         st.last_reason = str(result.reason)

@@ -9,6 +9,10 @@ vehicle chases with the map in use, it measures for ``--duration`` seconds:
 - the wall-clock interval between consecutive setpoints sent to MAVSDK (p50/p99/max; the
   target is p99 <= 1.5 x the nominal period at 50 Hz);
 - replans (count, rate, median/max duration);
+- the service's own overhead around a replan (``service_overhead_ms``): reading the inputs
+  (pose history, map and actor versions, vehicle state, clock), the planner's step outside
+  its timed stages (input checks, triggers, building the Plan), publishing the plan (stats,
+  the plan reference, the path callback), each and summed;
 - time from start to the first offboard setpoint and to OFFBOARD, and the stop time
   (stop request -> hold acknowledged).
 
@@ -72,6 +76,21 @@ def _percentiles_ms(a: np.ndarray) -> dict[str, float]:
         "p99_ms": round(float(np.percentile(a, 99) * 1e3), 3),
         "max_ms": round(float(a.max() * 1e3), 3),
     }
+
+
+def _overhead(rows: list[tuple[float, float, float]]) -> dict[str, Any]:
+    """Median / p99 / max (ms) of the service's own work around each replan: reading the
+    inputs, the planner's step outside its timed stages (input checks, triggers, building the
+    Plan), publishing the plan, and their sum."""
+    if not rows:
+        return {}
+    a = np.asarray(rows, dtype=np.float64)
+    out: dict[str, Any] = {"n": len(rows)}
+    for name, col in (("inputs", a[:, 0]), ("plan_building", a[:, 1]), ("publish", a[:, 2]),
+                      ("total", a.sum(axis=1))):
+        out[name] = {"median": round(float(np.median(col)), 3), "p99": round(float(np.percentile(col, 99)), 3),
+                     "max": round(float(col.max()), 3)}
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -144,6 +163,7 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         result["time_to_chasing_with_map_s"] = round(time.monotonic() - t_start, 3)
         st.stats.intervals_s.clear()
         replans0, n_ms0 = pt.stats.replans, len(pt.stats.replan_ms)
+        pt.stats.overhead_ms.clear()
         overruns0 = st.stats.overruns
         load0 = os.getloadavg()
         t0 = time.monotonic()
@@ -163,6 +183,7 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             result["replan_ms"] = {"median": round(float(np.median(ms)), 1),
                                    "p90": round(float(np.percentile(ms, 90)), 1),
                                    "max": round(float(ms.max()), 1)}
+        result["service_overhead_ms"] = _overhead(list(pt.stats.overhead_ms))
         result["planner_timings_ms_last"] = pt.stats.last_timings_ms
         result["planner_failures"] = pt.stats.failures
         result["loadavg_1m"] = [round(load0[0], 2), round(os.getloadavg()[0], 2)]

@@ -227,3 +227,32 @@ def test_no_safe_plan_drops_the_plan_so_the_supervisor_holds() -> None:
         assert _wait(lambda: pt.plan is not None)  # flying again once a safe plan comes
     finally:
         pt.stop()
+
+
+def test_the_service_overhead_around_each_replan_is_measured_apart() -> None:
+    clock = {"t": 0.0}  # the thread's timer, advanced by the fakes below
+
+    class Timed(_Planner):
+        def step(self, history, now_s, vehicle):
+            clock["t"] += 0.020  # 20 ms in the step, of which the planner's stages report 5
+            res = super().step(history, now_s, vehicle)
+            res.plan.timings_ms = {"total": 5.0}
+            return res
+
+    def on_plan(plan) -> None:
+        clock["t"] += 0.010  # publishing takes 10 ms
+
+    store = _Store()
+    vs = VehicleState(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
+    pt = PlannerThread(Timed(), store, lambda: vs, InputClock(), ServiceConfig(planner_rate_hz=100.0,
+                       planner_thread_nice=0), on_plan=on_plan, timer=lambda: clock["t"])
+    store.add_pose(1000.0)
+    pt.start()
+    try:
+        assert _wait(lambda: len(pt.stats.overhead_ms) >= 3)
+    finally:
+        pt.stop()
+    for inputs, building, publish in list(pt.stats.overhead_ms):
+        assert inputs == pytest.approx(0.0, abs=1e-9)
+        assert building == pytest.approx(15.0)  # 20 ms step - 5 ms of stages
+        assert publish == pytest.approx(10.0)
