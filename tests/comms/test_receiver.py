@@ -15,12 +15,11 @@ from darhp.comms.inputs import InputStore, InputSubscriber
 from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-from tests.comms.conftest import isolated_pair
 
 TIMEOUT_S = 10.0
 
 
-def _cfgs(**limits) -> tuple[CommsConfig, CommsConfig]:
+def _cfgs(isolated_pair, **limits) -> tuple[CommsConfig, CommsConfig]:
     a, b = isolated_pair("rx")
     lim = dataclasses.replace(LimitsConfig(), **limits)
     return a, dataclasses.replace(b, limits=lim)
@@ -61,10 +60,10 @@ def _wait(pred, timeout_s: float = TIMEOUT_S) -> bool:
     return pred()
 
 
-def test_poses_are_stored_while_a_cloud_is_being_decoded(monkeypatch):
+def test_poses_are_stored_while_a_cloud_is_being_decoded(isolated_pair, monkeypatch):
     # the decode is held until the poses are in (zenoh-python already runs each subscriber's
     # callback in its own thread; this guards our two workers against sharing one queue)
-    a_cfg, b_cfg = _cfgs(cloud_min_interval_s=0.0)
+    a_cfg, b_cfg = _cfgs(isolated_pair, cloud_min_interval_s=0.0)
     blocker = _BlockingDecode(codec.decode_cloud)
     monkeypatch.setattr(codec, "decode_cloud", blocker)
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
@@ -88,10 +87,10 @@ def test_poses_are_stored_while_a_cloud_is_being_decoded(monkeypatch):
         assert store.wait_until(lambda st: st.map_cloud() is not None, TIMEOUT_S)
 
 
-def test_each_cloud_key_keeps_only_its_latest_payload(monkeypatch):
+def test_each_cloud_key_keeps_only_its_latest_payload(isolated_pair, monkeypatch):
     # issue 12: every 2M-point cloud at 5 Hz was queued (zenoh's per-subscriber callback
     # thread) and decoded in turn; RSS grew to 1.35 GB
-    a_cfg, b_cfg = _cfgs(cloud_min_interval_s=0.0)
+    a_cfg, b_cfg = _cfgs(isolated_pair, cloud_min_interval_s=0.0)
     blocker = _BlockingDecode(codec.decode_cloud)
     monkeypatch.setattr(codec, "decode_cloud", blocker)
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
@@ -113,8 +112,8 @@ def test_each_cloud_key_keeps_only_its_latest_payload(monkeypatch):
     np.testing.assert_array_equal(store.map_cloud()[1].xyz, clouds[-1].xyz)
 
 
-def test_clouds_are_decoded_at_most_once_per_interval():
-    a_cfg, b_cfg = _cfgs(cloud_min_interval_s=0.5)
+def test_clouds_are_decoded_at_most_once_per_interval(isolated_pair):
+    a_cfg, b_cfg = _cfgs(isolated_pair, cloud_min_interval_s=0.5)
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
     with open_session(a_cfg) as sa, open_session(b_cfg) as sb, InputSubscriber(sb, b_cfg, store, query_latest=False) as sub:
         pub = sa.declare_publisher("rx/target/cloud")
