@@ -1,5 +1,7 @@
 """ENU <-> NED: the one axis swap, tested both ways, and the map <-> local transform."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -68,3 +70,38 @@ def test_map_frame_round_trips():
     np.testing.assert_allclose(f.vector_from_ned(f.vector_to_ned(p)), p, atol=1e-9)
     for yaw in np.linspace(-3, 3, 13):
         assert np.isclose(f.yaw_from_ned(f.yaw_to_ned(yaw)), yaw, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- geodetic
+def _great_circle(lat0, lon0, lat1, lon1, r):
+    """Independent reference: haversine distance and initial bearing (rad, from north)."""
+    p0, p1, dl = math.radians(lat0), math.radians(lat1), math.radians(lon1 - lon0)
+    h = math.sin((p1 - p0) / 2) ** 2 + math.cos(p0) * math.cos(p1) * math.sin(dl / 2) ** 2
+    d = 2 * r * math.asin(math.sqrt(h))
+    brg = math.atan2(math.sin(dl) * math.cos(p1), math.cos(p0) * math.sin(p1) - math.sin(p0) * math.cos(p1) * math.cos(dl))
+    return d, brg
+
+
+@pytest.mark.parametrize(("lat1", "lon1"), [(47.406742, 8.545594), (47.397742, 8.558), (47.39, 8.53), (47.5, 8.7)])
+def test_geodetic_offsets_are_px4s_azimuthal_equidistant_projection(lat1, lon1):
+    from darhp.planner.frames import PX4_EARTH_RADIUS_M, geodetic_to_ned_m, ned_to_geodetic
+
+    home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home
+    p = geodetic_to_ned_m(*home, lat1, lon1, home[2] + 12.0)
+    d, brg = _great_circle(home[0], home[1], lat1, lon1, PX4_EARTH_RADIUS_M)
+    assert math.hypot(p[0], p[1]) == pytest.approx(d, rel=1e-9)  # equidistant
+    assert math.atan2(p[1], p[0]) == pytest.approx(brg, abs=1e-9)  # azimuthal
+    assert p[2] == pytest.approx(-12.0)
+    lat, lon, alt = ned_to_geodetic(*home, p)
+    assert (lat, lon, alt) == pytest.approx((lat1, lon1, home[2] + 12.0), abs=1e-10)
+
+
+def test_geodetic_round_trip_across_the_antimeridian_and_bad_input():
+    from darhp.planner.frames import geodetic_to_ned_m, ned_to_geodetic
+
+    ref = (-33.9, 179.999, 10.0)
+    ned = np.array([5.0, 300.0, -1.0])
+    np.testing.assert_allclose(geodetic_to_ned_m(*ref, *ned_to_geodetic(*ref, ned)), ned, atol=1e-6)
+    assert ned_to_geodetic(*ref, np.zeros(3)) == pytest.approx(ref)
+    with pytest.raises(ValueError, match="finite"):
+        geodetic_to_ned_m(*ref, float("nan"), 8.5, 0.0)
