@@ -2,9 +2,9 @@
 
 Thousands of short clips, each a scene, an actor pose on its walk and a camera viewpoint
 around it (view-sphere azimuths, elevations 10-60 degrees, distances 3-8 m) with the drone's
-motion over the clip (hover jitter always; plus nothing, a smooth orbit step of one azimuth
-or a fast planner-like swing of one azimuth; the body-fixed camera tilts with the
-acceleration). The footage comes from ``sim.eval.footage.FootageCamera`` (the independent ray
+motion over the clip (hover jitter always; plus nothing, an orbit round the actor at
+1-2 m/s, or the onset of a planner-like swing, 2.5-4 m/s^2 up to 3-4 m/s; the body-fixed
+camera tilts with the acceleration). The footage comes from ``sim.eval.footage.FootageCamera`` (the independent ray
 caster), never from the planner's renderer. Every tracker of ``sim.eval.trackers`` runs on each
 clip from the first frame's true box; success = mean IOU (and the fraction of frames with
 IOU >= 0.4). On the clip's first pose, every candidate score variant (``variants()``) is
@@ -107,10 +107,12 @@ class ClipSpec:
     azimuth_rad : world-fixed bearing of the camera from the actor's centre (ENU, CCW
         from east) at the first frame.
     elevation_rad, distance_m : on the sphere around the actor's centre.
-    motion : "hover", "orbit" (one azimuth step, smooth, over the whole clip) or "swing"
-        (one azimuth step in about a second, like a planner swing).
-    direction : +1 / -1, the orbit or swing direction.
-    azimuth_step_rad : the orbit / swing angle.
+    motion : "hover" (jitter only), "orbit" (round the actor at ``speed_m_s``) or
+        "swing" (from hover, round the actor at ``accel_m_s2`` up to ``speed_m_s``: the
+        onset of a planner swing to the next azimuth).
+    direction : +1 / -1, the orbit or swing direction (counter-clockwise / clockwise).
+    speed_m_s, accel_m_s2 : tangential speed and acceleration of the orbit / swing, within
+        what the planner's smoothing allows (``v_max_m_s`` 6, ``a_max_m_s2`` 4).
     n_frames, fps : the clip (frames at t0 + k / fps).
     width_px, height_px, hfov_deg : the footage camera.
     camera_attitude : "body" (tilts with the acceleration) or "level" (a gimbal).
@@ -129,7 +131,8 @@ class ClipSpec:
     distance_m: float
     motion: str
     direction: float
-    azimuth_step_rad: float
+    speed_m_s: float
+    accel_m_s2: float
     n_frames: int
     fps: float
     width_px: int = 320
@@ -171,11 +174,6 @@ class ClipResult:
         return dataclasses.asdict(self)
 
 
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
 def clip_times(spec: ClipSpec) -> np.ndarray:
     """(n_frames,) actor track times of the frames."""
     return spec.t0_s + np.arange(spec.n_frames) / spec.fps
@@ -183,16 +181,20 @@ def clip_times(spec: ClipSpec) -> np.ndarray:
 
 def clip_azimuths(spec: ClipSpec, dt_s: np.ndarray) -> np.ndarray:
     """Bearing (n,) of the camera at clip-relative times ``dt_s``."""
+    dt = np.asarray(dt_s, dtype=np.float64)
     if spec.motion == "hover":
-        return np.full(len(dt_s), spec.azimuth_rad)
-    dur = max(spec.n_frames - 1, 1) / spec.fps
+        return np.full(len(dt), spec.azimuth_rad)
+    v, a = spec.speed_m_s, spec.accel_m_s2
     if spec.motion == "orbit":
-        s = _smoothstep(dt_s / dur)
+        arc = v * dt
     elif spec.motion == "swing":
-        s = _smoothstep((dt_s - 0.2 * dur) / min(1.0, 0.6 * dur))
+        t = np.maximum(dt, 0.0)
+        t_v = v / a
+        arc = np.where(t < t_v, 0.5 * a * t * t, 0.5 * v * t_v + v * (t - t_v))
     else:
         raise ValueError(f"unknown motion {spec.motion!r}; expected one of {MOTIONS}")
-    return spec.azimuth_rad + spec.direction * spec.azimuth_step_rad * s
+    r_h = spec.distance_m * math.cos(spec.elevation_rad)
+    return spec.azimuth_rad + spec.direction * arc / r_h
 
 
 def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float = 0.9) -> list[Any]:
@@ -319,7 +321,8 @@ def make_clip_specs(
     spread evenly over ``seeds``, in round-robin order over the scenes.
 
     Per group: an actor time on the walk, an elevation and a distance (uniform in the
-    ranges), a motion kind (cycling hover / orbit / swing) and a direction; azimuths are
+    ranges), a motion kind (cycling hover / orbit / swing) with its speed and acceleration,
+    and a direction; azimuths are
     the sphere's ``n_azimuth`` bearings from a random offset. Viewpoints inside a scene
     primitive (or below 0.5 m), at the first or last frame, are left out of the group.
     """
@@ -352,12 +355,15 @@ def make_clip_specs(
             motion = MOTIONS[g % len(MOTIONS)]
             direction = float(rng.choice([-1.0, 1.0]))
             off = float(rng.uniform(0, 2 * np.pi / n_azimuth))
+            # an orbit at 1-2 m/s; a swing's onset at 2.5-4 m/s^2 up to 3-4 m/s
+            speed = float(rng.uniform(1.0, 2.0)) if motion == "orbit" else float(rng.uniform(3.0, 4.0))
+            accel = float(rng.uniform(2.5, 4.0))
             step = 2 * np.pi / n_azimuth
             members = []
             for k in range(n_azimuth):
                 spec = ClipSpec(len(specs) + len(members), g, int(s), scene_kind, int(points), t0,
-                                off + k * step, el, dist, motion, direction, step, int(n_frames), float(fps),
-                                camera_attitude=camera_attitude, seed=int(seed))
+                                off + k * step, el, dist, motion, direction, speed, accel, int(n_frames),
+                                float(fps), camera_attitude=camera_attitude, seed=int(seed))
                 if _viewpoint_clear(spec, track, solids):
                     members.append(spec)
             if len(members) < max(3, n_azimuth // 2):

@@ -133,7 +133,7 @@ def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
     scene = generate_scene(0, kind="mixed")
     track = ActorTrack(scene.route_enu_m, duration_s=60.0, seed=0)
     base = me.ClipSpec(0, 0, 0, "mixed", 1000, 20.0, 0.3, math.radians(30), 5.0, "hover", 1.0,
-                       math.pi / 4, 12, 10.0, jitter_m=0.0)
+                       3.0, 3.0, 12, 10.0, jitter_m=0.0)
     times = me.clip_times(base)
     for motion in me.MOTIONS:
         spec = dataclasses.replace(base, motion=motion, camera_attitude="level")
@@ -146,7 +146,10 @@ def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
             assert math.atan2(off[1], off[0]) == pytest.approx(math.remainder(a, 2 * math.pi), abs=1e-9)
             # looking at the centre: the optical axis (camera z) points at it
             assert pose.R_world_cam[:, 2] @ (-off / 5.0) == pytest.approx(1.0, abs=1e-9)
-        assert az[-1] - az[0] == pytest.approx({"hover": 0.0}.get(motion, math.pi / 4), abs=1e-9)
+        # the arc flown round the actor: none, v T, or 1/2 a t_v^2 + v (T - t_v) (t_v = v / a = 1 s)
+        T, r_h = 1.1, 5.0 * math.cos(math.radians(30))
+        arc = {"hover": 0.0, "orbit": 3.0 * T, "swing": 0.5 * 3.0 * 1.0 + 3.0 * (T - 1.0)}[motion]
+        assert az[-1] - az[0] == pytest.approx(arc / r_h, abs=1e-9)
     # body attitude: the camera's horizontal axis tilts with the lateral acceleration of a swing
     spec = dataclasses.replace(base, motion="swing")
     tilt = [abs(math.asin(p.R_world_cam[2, 0])) for p in me.clip_camera_poses(spec, track)]
