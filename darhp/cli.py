@@ -29,6 +29,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "replan"), "darhp.bench.replan", "time a full DA-RHP replan (JSON)"),
     (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
     (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
+    (("bench", "inputs"), "darhp.bench.inputs", "2M-point actor clouds at 5 Hz beside 20 Hz poses: pose age, RSS, map preparation (JSON)"),
     (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
     (("bench", "page"), "darhp.bench.page", "write docs/benchmarks.md from the saved bench JSON"),
 ]
