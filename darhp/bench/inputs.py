@@ -10,7 +10,8 @@ Reported:
 
 - the age of the newest pose, sampled at 100 Hz: max and p99, and the number of
   ``target_lost`` flaps (the age crossing ``safety.target_lost_timeout_s``, 1.5 s);
-- the process's resident memory: at start, the peak (VmHWM) and at the end;
+- the process's resident memory: at start, the peak so far after each quarter of the run
+  (flat = bounded), the peak (VmHWM) and at the end;
 - clouds received, decoded (accepted), superseded, and the planner's steps;
 - map preparation of a ``--map-points`` (2M) sim map with the default ``max_map_points``
   and without the bound (``--skip-map`` leaves it out).
@@ -26,6 +27,7 @@ import multiprocessing as mp
 import os
 import socket
 import struct
+import threading
 import time
 from typing import Any
 
@@ -75,22 +77,28 @@ def _publish(port: int, points: int, cloud_hz: float, pose_hz: float, duration_s
         pub = InputPublisher(s, cfg, serve_latest=False)
         start.wait()
         t0 = time.monotonic()
-        next_cloud, next_pose, i = t0, t0, 0
-        while time.monotonic() - t0 < duration_s:
-            now = time.monotonic()
-            if now >= next_pose:
-                t = now - t0
+
+        def poses() -> None:  # its own thread: a 32 MB put (congestion control BLOCK) never delays a pose
+            next_t = t0
+            while time.monotonic() - t0 < duration_s:
+                t = time.monotonic() - t0
                 pub.publish_pose(StampedPose(time.time(), Pose.from_xyz_yaw(np.array([1.2 * t, 0.0, 0.0]))))
-                next_pose += 1.0 / pose_hz
-            if now >= next_cloud:
-                i += 1
-                payload = bytearray(base)
-                struct.pack_into("<iI", payload, 4, *codec.stamp_to_ros(time.time()))
-                # one point moves a little: a new cloud every time (the data ends before is_dense)
-                struct.pack_into("<f", payload, len(payload) - 1 - 16 * (1 + i % 1000), 1e-3 * i)
-                pub.publish_cloud_payload("target_cloud", bytes(payload))
-                next_cloud += 1.0 / cloud_hz
-            time.sleep(max(0.0, min(next_pose, next_cloud) - time.monotonic()))
+                next_t += 1.0 / pose_hz
+                time.sleep(max(0.0, next_t - time.monotonic()))
+
+        th = threading.Thread(target=poses, daemon=True)
+        th.start()
+        next_cloud, i = t0, 0
+        while time.monotonic() - t0 < duration_s:
+            i += 1
+            payload = bytearray(base)
+            struct.pack_into("<iI", payload, 4, *codec.stamp_to_ros(time.time()))
+            # one point moves a little: a new cloud every time (the data ends before is_dense)
+            struct.pack_into("<f", payload, len(payload) - 1 - 16 * (1 + i % 1000), 1e-3 * i)
+            pub.publish_cloud_payload("target_cloud", bytes(payload))
+            next_cloud += 1.0 / cloud_hz
+            time.sleep(max(0.0, next_cloud - time.monotonic()))
+        th.join()
         pub.close()
 
 
@@ -147,12 +155,16 @@ def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, d
         deadline = time.monotonic() + duration_s + 30.0
         while store.last_pose_received_s is None and time.monotonic() < deadline:
             time.sleep(0.01)
-        t_end = time.monotonic() + duration_s - 1.0
-        rss_max = _rss_kb()
+        t_start = time.monotonic()
+        t_end = t_start + duration_s - 1.0
+        rss_max, rss_quarters, quarter = _rss_kb(), [], 1
         while time.monotonic() < t_end:
             last = store.last_pose_received_s
             ages.append(time.monotonic() - last if last is not None else float("inf"))
             rss_max = max(rss_max, _rss_kb())
+            if time.monotonic() >= t_start + quarter * (duration_s - 1.0) / 4:
+                rss_quarters.append(round(rss_max / 1024, 1))  # the peak so far: bounded means flat
+                quarter += 1
             time.sleep(0.01)
         proc.join(duration_s + 30.0)
         pt.stop()
@@ -173,6 +185,7 @@ def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, d
         "stored_actor_points": None if store.actor_cloud() is None else len(store.actor_cloud()[1]),
         "planner_steps": steps,
         "rss_start_mb": round(rss0 / 1024, 1), "rss_max_mb": round(rss_max / 1024, 1),
+        "rss_max_by_quarter_mb": rss_quarters,
         "rss_peak_hwm_mb": round(_rss_kb("VmHWM") / 1024, 1), "rss_end_mb": round(_rss_kb() / 1024, 1),
     }
     if not skip_map:
@@ -194,5 +207,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     result = run(args.points, args.cloud_rate_hz, args.pose_rate_hz, args.duration, args.map_points, args.skip_map)
+    result = {"title": "Large actor clouds beside poses (issue 12)",
+              "command": f"darhp bench inputs --json --points {args.points} --cloud-rate-hz {args.cloud_rate_hz:g} "
+                         f"--pose-rate-hz {args.pose_rate_hz:g} --duration {args.duration:g}"
+                         + (" --skip-map" if args.skip_map else f" --map-points {args.map_points}"),
+              **result}
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
