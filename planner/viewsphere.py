@@ -96,9 +96,15 @@ def view_sphere(center_enu_m: np.ndarray, params: ViewSphereParams) -> np.ndarra
     out = np.concatenate(pts)
     # lifting can make rounding put z a hair under the limit; and rings can merge
     out[:, 2] = np.maximum(out[:, 2], params.min_altitude_m)
+    # greedy de-duplication in order: a point is kept unless within 1e-9 r of a kept one
+    d = out[:, None, :] - out[None, :, :]
+    close = np.sqrt(np.einsum("ijk,ijk->ij", d, d)) <= 1e-9 * r
+    np.fill_diagonal(close, False)
+    if not close.any():
+        return out
     keep: list[int] = []
     for i in range(len(out)):
-        if all(np.linalg.norm(out[i] - out[j]) > 1e-9 * r for j in keep):
+        if not close[i, keep].any():
             keep.append(i)
     return out[keep]
 
