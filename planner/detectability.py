@@ -419,12 +419,19 @@ def look_at_rotations(eyes_enu_m: np.ndarray, targets_enu_m: np.ndarray) -> np.n
     if np.any(~(n > 1e-9)):
         raise InputError("a viewpoint coincides with its look-at target")
     z = d / n[:, None]
-    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    nx = np.linalg.norm(x, axis=1)
+    z0, z1, z2 = z[:, 0], z[:, 1], z[:, 2]
+    # x = z x up and y = z x x, written out as np.cross computes them (same rounding)
+    x = np.column_stack([z1 * 1.0 - z2 * 0.0, z2 * 0.0 - z0 * 1.0, z0 * 0.0 - z1 * 0.0])
+    nx = np.sqrt(np.einsum("ij,ij->i", x, x))
     flat = nx < 1e-9
     x = np.where(flat[:, None], np.array([1.0, 0.0, 0.0]), x / np.where(flat, 1.0, nx)[:, None])
-    y = np.cross(z, x)
-    return np.ascontiguousarray(np.stack([x, y, z], axis=2))
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    y = np.column_stack([z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0])
+    out = np.empty((len(z), 3, 3))
+    out[:, :, 0] = x
+    out[:, :, 1] = y
+    out[:, :, 2] = z
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -565,25 +572,25 @@ def score_viewpoints_detail(
     if len(actor_poses) != len(viewpoints):
         raise InputError(f"{len(actor_poses)} actor poses but {len(viewpoints)} viewpoint sets")
     actor = actor_body if isinstance(actor_body, PreparedActor) else prepare_actor_cloud(actor_body, background)
-    vps = []
-    for i, v in enumerate(viewpoints):
-        a = np.asarray(v, dtype=np.float64)
+    vps = [np.asarray(v, dtype=np.float64) for v in viewpoints]
+    for i, a in enumerate(vps):
         if a.ndim != 2 or a.shape[1] != 3:
             raise InputError(f"viewpoints[{i}] has shape {a.shape}; expected (M, 3)")
-        if not np.all(np.isfinite(a)):
-            raise InputError(f"viewpoints[{i}] contains NaN or inf")
-        vps.append(a)
     counts = [len(a) for a in vps]
     if sum(counts) == 0:
         return [ViewScores.from_counts(np.zeros(0), np.zeros(0), np.zeros(0)) for _ in vps]
+    eyes = np.ascontiguousarray(np.concatenate(vps))
+    if not np.isfinite(eyes).all():
+        bad = next(i for i, a in enumerate(vps) if not np.isfinite(a).all())
+        raise InputError(f"viewpoints[{bad}] contains NaN or inf")
     n_act = len(actor.xyz)
     act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
-    targets = []
+    centres = np.empty((len(actor_poses), 3))
     for i, pose in enumerate(actor_poses):
         act_xyz[i * n_act : (i + 1) * n_act] = pose.apply(actor.xyz)
-        targets.append(np.repeat((pose.p_enu_m + np.array([0.0, 0.0, target_height_m]))[None], counts[i], 0))
-    eyes = np.ascontiguousarray(np.concatenate(vps))
-    all_targets = np.concatenate(targets)
+        centres[i] = pose.p_enu_m
+    centres[:, 2] += target_height_m
+    all_targets = np.repeat(centres, counts, axis=0)
     Rs = look_at_rotations(eyes, all_targets)
     camera, min_px = scoring_camera(camera, params, actor, eyes, all_targets)
     use_weights = params.weighted if weighted is None else bool(weighted)
@@ -608,9 +615,10 @@ def score_viewpoints_detail(
             min_px, params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
+    every = ViewScores.from_counts(scores, actor_px, unoccluded_px)  # one read-only copy, sliced per step
     ends = np.cumsum(counts).tolist()
-    return [ViewScores.from_counts(scores[e - m : e], actor_px[e - m : e], unoccluded_px[e - m : e])
-            for e, m in zip(ends, counts)]
+    return [ViewScores(every.scores[e - m : e], every.actor_px[e - m : e], every.unoccluded_px[e - m : e],
+                       every.visible_fraction[e - m : e]) for e, m in zip(ends, counts)]
 
 
 def _score_views_numpy(
