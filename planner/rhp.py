@@ -59,7 +59,7 @@ four times per replan:
 
 When the search, the QP or the repair cannot give a safe plan, the fallback chain is: the
 previous plan, if it covers now and keeps the clearance on the current map; else a *hold*
-plan that brakes to a hover at the root (``Plan.safety == "hold"``, indices -1), itself
+plan that brakes to a hover at the root (``Plan.safety is Safety.HOLD``, indices -1), itself
 checked and repaired; else no plan at all: ``StepResult.hold`` tells the caller to hold with
 its own means (the service commands a hold), and the planner drops its plan. No returned
 plan's trajectory violates the clearance against the map it was made from (``Plan.safety``
@@ -73,6 +73,7 @@ reads a clock. Same inputs give the same plan (no randomness anywhere).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -94,6 +95,7 @@ from .dag import DagResult, shortest_path
 from .detectability import PreparedActor, detectability_costs, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
+from .outcomes import Constraint, Safety, Trigger
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
@@ -115,8 +117,15 @@ __all__ = ["CONSTRAINTS", "Infeasibility", "Plan", "PreparedMap", "RecedingHoriz
 CATCH_UP_MARGIN_M = 1e-6
 CATCH_UP_RAMP_M_S2 = 4.0  # the catch-up's speed ramp x 2 when the smoothing has no acceleration limit
 NEAREST_REACH_M = 1.0  # nearest-obstacle queries look this far beyond clearance + repair margin
+# the sentence of each trigger without numbers, as ``StepResult.reason`` says it
+_TRIGGER_TEXT = {
+    Trigger.NO_PLAN: "no plan yet",
+    Trigger.NEW_MAP: "new map",
+    Trigger.MAP_CLEARED: "map cleared",
+    Trigger.NEW_ACTOR_CLOUD: "new actor cloud",
+}
 # what can make a replan infeasible (``Infeasibility.constraint``)
-CONSTRAINTS = ("altitude", "clearance_viewpoints", "clearance_steps", "r_max", "qp", "trajectory_clearance")
+CONSTRAINTS = tuple(Constraint)
 # the stages of ``Plan.timings_ms`` that partition a replan, and the side totals beside them
 STAGES = ("predict", "render_score", "dag", "qp", "safety", "yaw")
 SIDE_TOTALS = ("clearance_checks", "repair")
@@ -178,9 +187,10 @@ class Plan:
     line_of_sight : per step, whether the straight line from the chosen viewpoint (the root
         for a hold plan) to the predicted actor centre keeps ``line_of_sight_radius_m`` from
         the map; all True without a map.
-    safety : how the trajectory stands against the map: ``"unchecked"`` (no map or clearance
-        0), ``"clear"`` (the smoothed spline kept the clearance), ``"repaired"`` (it did after
-        ``repair_iterations`` re-solves with separating half-spaces), ``"hold"`` (a braking
+    safety : how the trajectory stands against the map (``planner.outcomes.Safety``):
+        ``UNCHECKED`` (no map or clearance 0), ``CLEAR`` (the smoothed spline kept the
+        clearance), ``REPAIRED`` (it did after ``repair_iterations`` re-solves with
+        separating half-spaces), ``HOLD`` (a braking
         hold at the root, checked like the others; see ``reason``).
     min_clearance_m : a certified lower bound of the distance from the trajectory to the map
         over [t0, t_N] (``TrajectoryCheck.lower_bound_m``, capped at the radius the check
@@ -221,7 +231,7 @@ class Plan:
     blocked_steps: int = 0
     visible_fractions: tuple[np.ndarray, ...] = ()
     line_of_sight: tuple[bool, ...] = ()
-    safety: str = "unchecked"
+    safety: Safety = Safety.UNCHECKED
     min_clearance_m: float = math.inf
     repair_iterations: int = 0
 
@@ -266,6 +276,8 @@ class StepResult:
         that keeps the clearance): ``plan`` is None and the caller must hold by its own means.
     infeasible : what stopped the planner from making the plan it wanted (also set when it
         fell back to the previous plan or a hold plan), else None.
+    triggers : why this step replanned (empty when it did not try), in the order ``reason``
+        names them.
     """
 
     replanned: bool
@@ -275,6 +287,7 @@ class StepResult:
     accumulated_error_m: float = 0.0
     hold: bool = False
     infeasible: Infeasibility | None = None
+    triggers: tuple[Trigger, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -283,18 +296,18 @@ class Infeasibility:
 
     Attributes
     ----------
-    constraint : one of ``CONSTRAINTS``: ``"altitude"`` (a step has no candidate above
-        ``min_altitude_m``), ``"clearance_viewpoints"`` (every candidate of a step is within
-        ``clearance_m`` of the map), ``"clearance_steps"`` (candidates are clear and within
-        r_max, but every straight step to them passes the map too closely),
-        ``"r_max"`` (no clear candidate within reach), ``"qp"`` (the smoothing QP failed),
-        ``"trajectory_clearance"`` (the smoothed trajectory could not be repaired to keep the
+    constraint : a ``planner.outcomes.Constraint``: ``ALTITUDE`` (a step has no candidate above
+        ``min_altitude_m``), ``CLEARANCE_VIEWPOINTS`` (every candidate of a step is within
+        ``clearance_m`` of the map), ``CLEARANCE_STEPS`` (candidates are clear and within
+        r_max, but every straight step to them passes the map too closely), ``R_MAX`` (no
+        clear candidate within reach), ``QP`` (the smoothing QP failed),
+        ``TRAJECTORY_CLEARANCE`` (the smoothed trajectory could not be repaired to keep the
         clearance).
     step : the 1-based prediction step concerned, or None.
     detail : a human-readable explanation with the numbers.
     """
 
-    constraint: str
+    constraint: Constraint
     step: int | None
     detail: str
 
@@ -406,30 +419,30 @@ def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[
     for i, layer in enumerate(layers):
         step = i + 1
         if len(layer) == 0:
-            return Infeasibility("altitude", step, f"step {step} of {n} has no candidate viewpoint above "
+            return Infeasibility(Constraint.ALTITUDE, step, f"step {step} of {n} has no candidate viewpoint above "
                                  "min_altitude_m")
         ok = node_ok[i] if node_ok is not None else np.ones(len(layer), bool)
         if not ok.any():
-            return Infeasibility("clearance_viewpoints", step,
+            return Infeasibility(Constraint.CLEARANCE_VIEWPOINTS, step,
                                  f"all {len(layer)} candidates of step {step} of {n} are within "
                                  f"clearance {clearance_m:g} m of the map")
         d2 = _sq_dists(prev, layer)
         within = (d2 <= r2) & ok[None, :]
         if not within.any():
             near = float(np.sqrt(d2[:, ok].min()))
-            return Infeasibility("r_max", step, f"the nearest clear candidate of step {step} of {n} is "
+            return Infeasibility(Constraint.R_MAX, step, f"the nearest clear candidate of step {step} of {n} is "
                                  f"{near:.2f} m from a reachable viewpoint of step {i}, more than r_max "
                                  f"{r_m:.3g} m")
         allowed = within & (masks[i][rows] if masks is not None else True)
         if not allowed.any():
-            return Infeasibility("clearance_steps", step,
+            return Infeasibility(Constraint.CLEARANCE_STEPS, step,
                                  f"every straight step within r_max {r_m:.3g} m into step {step} of {n} "
                                  f"({int(within.sum())} of them) passes within clearance {clearance_m:g} m "
                                  "of the map")
         reach = np.any(allowed, axis=0)
         rows = np.flatnonzero(reach)
         prev = layer[reach]
-    return Infeasibility("r_max", None, "no path (diagnosis found every step reachable)")
+    return Infeasibility(Constraint.R_MAX, None, "no path (diagnosis found every step reachable)")
 
 
 def _corridor_layers(p0: np.ndarray, goal: np.ndarray, spacing_m: float, half_width_m: float,
@@ -563,10 +576,10 @@ class _Search:
 @dataclass(frozen=True, slots=True)
 class _Safe:
     """How a smoothed trajectory stands against the map (``_make_safe``): ``status``
-    "unchecked" (no field), "clear", "repaired", or "" when it could not be made safe (then
+    UNCHECKED (no field), CLEAR, REPAIRED, or None when it could not be made safe (then
     ``check`` is the first curve's and ``failed`` the repair that says why)."""
 
-    status: str
+    status: Safety | None  # None: could not be made safe
     result: SmoothResult
     check: TrajectoryCheck | None
     iterations: int = 0
@@ -651,7 +664,7 @@ class RecedingHorizonPlanner:
         self._plan: Plan | None = None
         self._prev_checked: tuple[tuple[int, float, int, float], bool] | None = None  # (key, ok)
         self._acc = AccumulatedError()
-        self._pending: dict[str, None] = {}  # replan triggers from the inputs, an ordered set
+        self._pending: dict[Trigger, None] = {}  # replan triggers from the inputs, an ordered set
         self.map_prepare_ms = 0.0
         self.counters: dict[str, int] = {
             "steps": 0,
@@ -708,7 +721,7 @@ class RecedingHorizonPlanner:
         if cloud is None:
             self._background = None
             self._field = None
-            self._pending["map cleared"] = None
+            self._pending[Trigger.MAP_CLEARED] = None
             return
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"map must be an RgbCloud or None, got {type(cloud).__name__}")
@@ -730,14 +743,14 @@ class RecedingHorizonPlanner:
         self._background = prepared.background
         self._field = prepared.clearance if cfg.clearance_m > 0 else None
         self._clear_m = cfg.clearance_m
-        self._pending["new map"] = None
+        self._pending[Trigger.NEW_MAP] = None
 
     def set_actor_cloud(self, cloud: RgbCloud) -> None:
         """The actor's appearance model P_a, in the actor body frame."""
         if not isinstance(cloud, RgbCloud):
             raise TypeError(f"actor cloud must be an RgbCloud, got {type(cloud).__name__}")
         self._actor = PreparedActor(*prepare_actor(cloud, self.config.render))
-        self._pending["new actor cloud"] = None
+        self._pending[Trigger.NEW_ACTOR_CLOUD] = None
 
     # ------------------------------------------------------------------ step
     def step(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> StepResult:
@@ -756,23 +769,24 @@ class RecedingHorizonPlanner:
             return StepResult(False, self._plan, "no actor observations", "no actor observations",
                               self._acc.total_m)
         acc = self._acc.update(history)
-        reasons = list(self._pending)
         cfg = self.config
+        said = {t: _TRIGGER_TEXT[t] for t in self._pending}  # trigger -> its sentence
         if self._plan is None:
-            reasons.insert(0, "no plan yet")
+            said = {Trigger.NO_PLAN: _TRIGGER_TEXT[Trigger.NO_PLAN], **said}
         else:
             age = now - self._plan.t0_s
             if acc > cfg.replan_error_threshold_m:
-                reasons.append(f"accumulated error {acc:.3f} m > {cfg.replan_error_threshold_m:g} m")
+                said[Trigger.ACCUMULATED_ERROR] = f"accumulated error {acc:.3f} m > {cfg.replan_error_threshold_m:g} m"
             max_age = cfg.max_plan_age_fraction * cfg.horizon_s
             if age > max_age:
-                reasons.append(f"plan age {age:.3f} s > {max_age:g} s")
+                said[Trigger.PLAN_AGE] = f"plan age {age:.3f} s > {max_age:g} s"
             if age < 0:
-                reasons.append(f"time went backwards ({age:.3f} s before the plan start)")
-        if not reasons:
+                said[Trigger.TIME_BACKWARDS] = f"time went backwards ({age:.3f} s before the plan start)"
+        if not said:
             return StepResult(False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)",
                               None, acc)
-        return self._replan(history, now, vehicle, "; ".join(reasons), acc)
+        return dataclasses.replace(self._replan(history, now, vehicle, "; ".join(said.values()), acc),
+                                   triggers=tuple(said))
 
     def replan(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState,
                reason: str = "forced") -> StepResult:
@@ -783,7 +797,7 @@ class RecedingHorizonPlanner:
             return StepResult(False, self._plan, "no actor observations", "no actor observations",
                               self._acc.total_m)
         acc = self._acc.update(history)
-        return self._replan(history, now, vehicle, reason, acc)
+        return dataclasses.replace(self._replan(history, now, vehicle, reason, acc), triggers=(Trigger.FORCED,))
 
     # -------------------------------------------------------------- internals
     @staticmethod
@@ -831,14 +845,14 @@ class RecedingHorizonPlanner:
         res = self._smooth(ctx, dag.points)
         if not res.ok or res.trajectory is None:
             self.counters["qp_failed_kept_plan"] += 1
-            return self._fallback(ctx, Infeasibility("qp", None, f"smoothing QP failed ({res.detail})"))
+            return self._fallback(ctx, Infeasibility(Constraint.QP, None, f"smoothing QP failed ({res.detail})"))
         if res.status != "solved":
             self.counters["qp_limits_relaxed"] += 1
             ctx.notes.append(f"QP {res.status}: {res.detail}")
         safe = self._make_safe(ctx, np.asarray(dag.points), res)
         if not safe.status:
             return self._fallback(ctx, self._unsafe_why(ctx, safe))
-        if safe.status == "repaired":
+        if safe.status == Safety.REPAIRED:
             ctx.notes.append(f"trajectory repaired to keep clearance {self._clear_m:g} m ({safe.iterations} re-solve(s))")
         return self._finish(ctx, dag, safe, safe.status, None)
 
@@ -921,7 +935,7 @@ class RecedingHorizonPlanner:
         except NoFeasiblePath:
             pass
         why = diagnose(r_relaxed)
-        if why.constraint == "r_max" or self._previous_if_safe(ctx.now) is not None:
+        if why.constraint == Constraint.R_MAX or self._previous_if_safe(ctx.now) is not None:
             # r_max: far from every reachable view; the caller flies the catch-up, never the
             # stale previous plan
             return _Search(None, r_relaxed, [], why)
@@ -972,7 +986,7 @@ class RecedingHorizonPlanner:
             f" at t0 + {chk.first_violation_t_s - ctx.now:.2f} s")
         start = "far" if chk is None or not math.isfinite(chk.start_distance_m) else f"{chk.start_distance_m:.2f} m"
         dist = "" if chk is None else f" (closest {chk.min_distance_m:.2f} m, start {start})"
-        return Infeasibility("trajectory_clearance", None,
+        return Infeasibility(Constraint.TRAJECTORY_CLEARANCE, None,
                              f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
                              f"{where}{dist}; repair: {failed.detail if failed is not None else 'none'}")
 
@@ -980,9 +994,9 @@ class RecedingHorizonPlanner:
     def _recover(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
         """The search found nothing: far from every view (r_max) -> the catch-up corridor;
         otherwise the fallback chain (previous plan, hold, none)."""
-        if why.constraint == "r_max":
+        if why.constraint == Constraint.R_MAX:
             return self._catch_up(ctx, why)
-        if why.constraint not in ("clearance_viewpoints", "clearance_steps"):
+        if why.constraint not in (Constraint.CLEARANCE_VIEWPOINTS, Constraint.CLEARANCE_STEPS):
             self.counters["dag_failed_kept_plan"] += 1
         return self._fallback(ctx, why)
 
@@ -1011,7 +1025,7 @@ class RecedingHorizonPlanner:
             path = shortest_path(p0, layers, [np.zeros(len(layer)) for layer in layers], r, 0.0, masks)
         except NoFeasiblePath:
             return self._fallback(ctx, Infeasibility(
-                "clearance_steps", None, f"{why.detail}; catch-up: no clear path within "
+                Constraint.CLEARANCE_STEPS, None, f"{why.detail}; catch-up: no clear path within "
                 f"{cfg.catch_up_half_width_m:g} m of the straight line to the nearest view"))
         poly = np.vstack([p0[None, :], path.points])
         n = len(ctx.layers)
@@ -1025,11 +1039,11 @@ class RecedingHorizonPlanner:
         ctx.watch.lap("dag")
         res = self._smooth(ctx, waypoints)
         if not res.ok or res.trajectory is None:
-            return self._fallback(ctx, Infeasibility("qp", None, f"catch-up smoothing QP failed ({res.detail})"))
+            return self._fallback(ctx, Infeasibility(Constraint.QP, None, f"catch-up smoothing QP failed ({res.detail})"))
         safe = self._make_safe(ctx, waypoints, res)
         if not safe.status:
             return self._fallback(ctx, Infeasibility(
-                "trajectory_clearance", None, "the catch-up trajectory comes within clearance "
+                Constraint.TRAJECTORY_CLEARANCE, None, "the catch-up trajectory comes within clearance "
                 f"{self._clear_m:g} m of the map; repair: {safe.failed.detail if safe.failed is not None else 'none'}"))
         self.counters["dag_catch_up"] += 1
         gap = float(np.linalg.norm(goal - p0))
@@ -1055,7 +1069,7 @@ class RecedingHorizonPlanner:
                 self.counters["hold_plans"] += 1
                 ctx.notes.append(f"{why.detail}; holding at the root")
                 hold_pts.setflags(write=False)
-                return self._finish(ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, "hold", why)
+                return self._finish(ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, Safety.HOLD, why)
         self.counters["no_safe_plan"] += 1
         self._plan = None
         return StepResult(False, None, ctx.reason,
@@ -1107,12 +1121,12 @@ class RecedingHorizonPlanner:
         nearest = self._nearest()
         assert res.trajectory is not None
         if nearest is None:
-            return _Safe("unchecked", res, None)
+            return _Safe(Safety.UNCHECKED, res, None)
         with ctx.watch.tally("clearance_checks"):
             chk = self._check(res.trajectory, float(ctx.times[0]), float(ctx.times[-1]), nearest)
         if chk.ok:
             ctx.watch.lap("safety")
-            return _Safe("clear", res, chk)
+            return _Safe(Safety.CLEAR, res, chk)
         reference = np.vstack([ctx.x0.p[None, :], waypoints])
         with ctx.watch.tally("repair"):
             rep: RepairResult = repair_trajectory(ctx.times, waypoints, reference, ctx.x0.p, ctx.x0.v, ctx.x0.a,
@@ -1120,12 +1134,12 @@ class RecedingHorizonPlanner:
         ctx.watch.lap("safety")
         if rep.ok and rep.result is not None and rep.result.trajectory is not None:
             self.counters["trajectory_repaired"] += 1
-            return _Safe("repaired", rep.result, rep.check, int(rep.iterations))
+            return _Safe(Safety.REPAIRED, rep.result, rep.check, int(rep.iterations))
         self.counters["trajectory_unrepairable"] += 1
-        return _Safe("", res, chk, int(rep.iterations), rep)
+        return _Safe(None, res, chk, int(rep.iterations), rep)
 
     # ---------------------------------------------------------------- finish
-    def _finish(self, ctx: _Ctx, dag: DagResult, safe: _Safe, safety: str, why: Infeasibility | None) -> StepResult:
+    def _finish(self, ctx: _Ctx, dag: DagResult, safe: _Safe, safety: Safety, why: Infeasibility | None) -> StepResult:
         """Stage 8, yaw, then the line of sight and the Plan; the planner's state moves on to it."""
         cfg = self.config
         traj = safe.result.trajectory

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from ..planner.outcomes import Safety
 from .state_machine import FlightState
 
 
@@ -80,7 +81,7 @@ class ChaseActivity(enum.Enum):
 
 def chase_activity(s: ChaseSituation) -> ChaseActivity:
     """Which ``ChaseActivity`` the plan being flown amounts to."""
-    if s.plan_safety == "hold":
+    if s.plan_safety == Safety.HOLD:
         return ChaseActivity.HOVERING
     if "catch-up" in s.plan_reason:
         return ChaseActivity.CATCHING_UP

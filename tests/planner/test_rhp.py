@@ -12,6 +12,7 @@ from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.errors import InputError
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.outcomes import Constraint, Safety, Trigger
 from darhp.planner.rhp import RecedingHorizonPlanner
 from darhp.planner.smoothing import SmoothingParams
 
@@ -44,8 +45,8 @@ def test_first_step_plans_a_plain_chase_without_map():
     rhp = RecedingHorizonPlanner(PlannerConfig())
     res = rhp.step(history(0.0), 0.0, START)
     assert res.replanned and res.error is None
-    assert "no plan yet" in res.reason
-    assert "no map: chasing without detectability" in res.reason
+    assert res.triggers == (Trigger.NO_PLAN,)
+    assert not rhp.has_map and res.plan is not None and res.plan.lambda_detect == 0.0
     plan = res.plan
     assert plan is not None and plan.lambda_detect == 0.0
     np.testing.assert_allclose(plan.times_s, [0, 1, 2, 3, 4])
@@ -65,7 +66,7 @@ def test_no_replan_while_prediction_holds_then_age_triggers():
         assert res.accumulated_error_m == pytest.approx(0.0, abs=1e-9)  # perfectly predicted
         assert "plan still valid" in res.reason
     res = rhp.step(history(2.1), 2.1, on_plan(first, 2.1))
-    assert res.replanned and "plan age 2.100 s > 2 s" in res.reason
+    assert res.replanned and res.triggers == (Trigger.PLAN_AGE,)
     assert res.plan is not None and res.plan.t0_s == 2.1
 
 
@@ -96,7 +97,7 @@ def test_time_going_backwards_replans():
     rhp = RecedingHorizonPlanner(PlannerConfig())
     rhp.step(history(5.0), 5.0, START)
     res = rhp.step(history(4.0), 4.0, START)
-    assert res.replanned and "time went backwards" in res.reason
+    assert res.replanned and Trigger.TIME_BACKWARDS in res.triggers
 
 
 def test_no_observations_reports_without_raising():
@@ -243,7 +244,7 @@ def test_an_actor_seen_far_away_is_caught_up_not_kept_behind():
     jumped = history(1.0)[:-3] + history(1.0, p0=(40.0, 0.0, 0.0))[-3:]
     res = rhp.step(jumped, 1.0, on_plan(first, 1.0))
     assert res.replanned and res.plan is not first and res.error is None
-    assert res.infeasible is not None and res.infeasible.constraint == "r_max" and res.infeasible.step == 1
+    assert res.infeasible is not None and res.infeasible.constraint is Constraint.R_MAX and res.infeasible.step == 1
     assert "catch-up" in res.reason and "more than r_max 7.5 m" in res.reason
     assert rhp.counters["dag_failed_kept_plan"] == 0
 
@@ -288,9 +289,9 @@ def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
     one_iter = SmoothingParams(qp_max_iter=1, v_max_m_s=0.5)
     rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter))
     res = rhp.step(history(0.0), 0.0, START)
-    assert res.infeasible is not None and res.infeasible.constraint == "qp"
+    assert res.infeasible is not None and res.infeasible.constraint is Constraint.QP
     assert "smoothing QP failed" in res.infeasible.detail and "holding at the root" in res.reason
-    assert res.plan is not None and res.plan.safety == "hold" and res.plan.indices == (-1,) * 4
+    assert res.plan is not None and res.plan.safety is Safety.HOLD and res.plan.indices == (-1,) * 4
     np.testing.assert_allclose(res.plan.trajectory.position(res.plan.times_s), np.tile(START.p_enu_m, (5, 1)),
                                atol=1e-3)
     # a moving start cannot be braked in one iteration either: no plan at all, hold
@@ -299,7 +300,7 @@ def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
     if res.plan is None:
         assert res.hold and res.error is not None and "no safe plan" in res.error
     else:
-        assert res.plan.safety == "hold"
+        assert res.plan.safety is Safety.HOLD
 
 
 # -------------------------------------------------------- detectability (rendered scene)
@@ -357,7 +358,7 @@ def test_default_lambda_prefers_the_dark_background_and_lambda_0_does_not(scene)
     da = planner_with_scene(scene).step(history(0.0, v=STILL), 0.0, START)
     plain = planner_with_scene(scene, lambda_detect=0.0).step(history(0.0, v=STILL), 0.0, START)
     assert da.plan is not None and plain.plan is not None
-    assert "new map" in da.reason and "new actor cloud" in da.reason
+    assert da.triggers == (Trigger.NO_PLAN, Trigger.NEW_MAP, Trigger.NEW_ACTOR_CLOUD)
     assert da.plan.lambda_detect == PlannerConfig().lambda_detect > 0 and plain.plan.lambda_detect == 0.0
     assert "lambda_detect = 0: plain chase" in plain.reason
     # plain RHP stays east (shortest travel); DA-RHP moves round to the north
@@ -403,11 +404,11 @@ def test_new_map_and_cleared_map_trigger_replans(scene):
     assert not rhp.step(history(0.5, v=STILL), 0.5, on_plan(first, 0.5)).replanned
     rhp.set_map(None)
     res = rhp.step(history(0.6, v=STILL), 0.6, on_plan(first, 0.6))
-    assert res.replanned and "map cleared" in res.reason and "no map" in res.reason
+    assert res.replanned and res.triggers == (Trigger.MAP_CLEARED,) and not rhp.has_map
     assert res.plan is not None and res.plan.lambda_detect == 0.0
     rhp.set_map(scene[0])
     res = rhp.step(history(0.7, v=STILL), 0.7, on_plan(res.plan, 0.7))
-    assert res.replanned and "new map" in res.reason and res.plan is not None
+    assert res.replanned and res.triggers == (Trigger.NEW_MAP,) and res.plan is not None
     assert res.plan.lambda_detect == PlannerConfig().lambda_detect
 
 
@@ -417,7 +418,7 @@ def test_prepared_map_handover_equals_set_map(scene):
     rhp.set_map(scene[0])
     rhp.set_actor_cloud(scene[1])
     res = rhp.step(history(0.0), 0.0, START)
-    assert res.plan is not None and a is not None and "new map" in res.reason
+    assert res.plan is not None and a is not None and Trigger.NEW_MAP in res.triggers
     assert res.plan.indices == a.indices
     np.testing.assert_array_equal(res.plan.scores[0], a.scores[0])
     with pytest.raises(TypeError, match="PreparedBackground"):

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.outcomes import Constraint, Safety
 from darhp.planner.rhp import RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
 from darhp.sim.world.synthetic import box_surface
@@ -74,7 +75,7 @@ def test_catches_up_along_a_clear_path_in_bounded_time(scene, behind_m):
         t = k * DT
         res = rhp.step(history(t), t, veh)
         assert res.error is None, f"t = {t:.1f} s: {res.error}"
-        assert res.plan is not None and res.plan.safety in ("clear", "repaired")
+        assert res.plan is not None and res.plan.safety in (Safety.CLEAR, Safety.REPAIRED)
         flown.extend(res.plan.sample(s).p_enu_m for s in t + np.arange(5) * DT / 5)
         sp = res.plan.sample(t + DT)
         veh = VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
@@ -101,7 +102,7 @@ def test_a_stale_plan_is_not_kept_when_the_drone_is_far_behind(scene):
     res = rhp.step(history(t), t, far)
     assert res.error is None and res.replanned, res.error
     assert res.plan is not first.plan and "catch-up" in res.reason
-    assert res.infeasible is not None and res.infeasible.constraint == "r_max"
+    assert res.infeasible is not None and res.infeasible.constraint is Constraint.R_MAX
     # it heads for the actor: 4 s on, at most the catch-up speed along the way
     end = res.plan.sample(t + cfg.horizon_s).p_enu_m
     assert np.linalg.norm(end - actor_centre(t + cfg.horizon_s, cfg)) < np.linalg.norm(far.p_enu_m - actor_centre(t, cfg))

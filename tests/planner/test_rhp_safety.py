@@ -17,8 +17,9 @@ from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.detectability import detectability_cost
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.outcomes import Constraint, Safety
 from darhp.planner.render import prepare_background
-from darhp.planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
+from darhp.planner.rhp import PreparedMap, RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
 from darhp.sim.world.synthetic import box_surface
 
@@ -117,7 +118,7 @@ def test_viewpoints_inside_the_house_are_never_chosen_and_the_path_goes_around(h
     assert tree.query(traj)[0].min() >= CLEAR - TOL
     assert not inside_any(traj, [HOUSE]).any()
     assert tree.query(flown)[0].min() >= CLEAR - TOL
-    assert all(p.safety in ("clear", "repaired", "hold") for p in plans)
+    assert all(p.safety in (Safety.CLEAR, Safety.REPAIRED, Safety.HOLD) for p in plans)
     assert all(p.min_clearance_m >= CLEAR - TOL for p in plans)
 
 
@@ -141,7 +142,7 @@ def test_dag_goes_around_a_wall_not_through_it(wall_map):
     hist = walking([0.0, 0.0, 0.0], p0=(-1.5, 0.0, 0.0), yaw=math.pi)
     res = rhp.step(hist(0.0), 0.0, state([3.3, 0.0, 3.0]))
     plan = res.plan
-    assert plan is not None and plan.safety in ("clear", "repaired")
+    assert plan is not None and plan.safety in (Safety.CLEAR, Safety.REPAIRED)
     assert plan.blocked_steps > 0  # straight steps through the wall existed and were removed
     pts = np.vstack([plan.root_enu_m, plan.viewpoints_enu_m])
     for a, b in zip(pts[:-1], pts[1:]):
@@ -197,7 +198,7 @@ def test_returned_trajectories_never_violate_clearance_over_random_scenes_and_st
             hist = walking(v_actor, p0=actor)
             res = rhp.step(hist(0.0), 0.0, state(p0, v0))
             if res.plan is None:
-                assert res.hold and res.infeasible is not None and res.infeasible.constraint in CONSTRAINTS
+                assert res.hold and res.infeasible is not None and res.infeasible.constraint in set(Constraint)
                 seen["no_plan"] += 1
                 continue
             plan = res.plan
@@ -226,7 +227,7 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(hist(0.0), 0.0, start)
     plan = res.plan
-    assert plan is not None and plan.safety == "repaired", (plan and plan.safety, res.reason)
+    assert plan is not None and plan.safety is Safety.REPAIRED, (plan and plan.safety, res.reason)
     assert plan.repair_iterations >= 1 and rhp.counters["trajectory_repaired"] == 1
     assert "trajectory repaired" in plan.reason
     assert tree.query(dense(plan))[0].min() >= CLEAR - TOL
@@ -256,10 +257,10 @@ def test_every_candidate_blocked_says_which_constraint_and_holds():
     rhp.set_map(cloud_of(np.concatenate([ground(-15, 15, -15, 15), roof])))
     start = np.array([4.53, 0.0, 3.01])
     res = rhp.step(walking([0, 1, 0])(0.0), 0.0, state(start))
-    assert res.infeasible is not None and res.infeasible.constraint == "clearance_viewpoints"
+    assert res.infeasible is not None and res.infeasible.constraint is Constraint.CLEARANCE_VIEWPOINTS
     assert res.infeasible.step == 1 and "within clearance 1 m" in res.infeasible.detail
     plan = res.plan
-    assert plan is not None and plan.safety == "hold" and plan.indices == (-1, -1, -1, -1)
+    assert plan is not None and plan.safety is Safety.HOLD and plan.indices == (-1, -1, -1, -1)
     assert "holding at the root" in res.reason and rhp.counters["hold_plans"] == 1
     np.testing.assert_allclose(plan.trajectory.position(plan.times_s), np.tile(start, (5, 1)), atol=0.05)
     assert np.all(np.isnan(plan.chosen_scores))
@@ -276,8 +277,8 @@ def test_blocked_steps_are_named_when_candidates_are_clear_but_unreachable(wall_
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(walking([0, 0, 0], p0=(9.0, 0.0, 0.0))(0.0), 0.0, state([0.0, 0.0, 2.5]))
     assert res.infeasible is not None
-    assert res.infeasible.constraint == "clearance_steps", res.infeasible
-    assert res.plan is not None and res.plan.safety == "hold"
+    assert res.infeasible.constraint is Constraint.CLEARANCE_STEPS, res.infeasible
+    assert res.plan is not None and res.plan.safety is Safety.HOLD
     assert cKDTree(xyz).query(dense(res.plan))[0].min() >= CLEAR - TOL
 
 
@@ -293,7 +294,7 @@ def test_no_safe_plan_at_all_tells_the_caller_to_hold():
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(walking([0, 1, 0], p0=(-3, 0, 0))(0.0), 0.0, state([-0.6, 0.0, 3.6], v=(6.0, 0.0, 0.0), yaw=0.0))
     assert res.plan is None and res.hold
-    assert res.infeasible is not None and res.infeasible.constraint in CONSTRAINTS
+    assert res.infeasible is not None and res.infeasible.constraint in set(Constraint)
     assert "no safe plan" in (res.error or "")
     assert rhp.plan is None and rhp.counters["no_safe_plan"] == 1
 
@@ -304,7 +305,7 @@ def test_a_previous_plan_that_a_new_map_makes_unsafe_is_not_kept(wall_map):
     rhp = RecedingHorizonPlanner(cfg)
     hist = walking([0.0, 0.0, 0.0], p0=(-4.0, 0.0, 0.0), yaw=0.0)
     first = rhp.step(hist(0.0), 0.0, state([4.0, 0.0, 3.0])).plan  # no map: straight west through x = 0
-    assert first is not None and first.safety == "unchecked"
+    assert first is not None and first.safety is Safety.UNCHECKED
     assert tree.query(dense(first))[0].min() < CLEAR
     rhp.set_map(cloud)
     res = rhp.step(hist(0.1), 0.1, VehicleState(*(lambda s: (s.p_enu_m, s.v_enu_m_s, s.a_enu_m_s2, s.yaw_rad))(first.sample(0.1))))
@@ -361,4 +362,4 @@ def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_are_r
     off.set_map(cloud)
     assert off.clearance_field is None
     res = off.step(walking([0, 1, 0])(0.0), 0.0, state([5.0, 0.0, 3.0]))
-    assert res.plan is not None and res.plan.safety == "unchecked"
+    assert res.plan is not None and res.plan.safety is Safety.UNCHECKED
