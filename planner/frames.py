@@ -8,6 +8,7 @@ through ``enu_to_ned``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,3 +78,49 @@ class MapFrame:
 
     def yaw_from_ned(self, yaw_ned_rad: float) -> float:
         return float(wrap_angle(yaw_ned_to_enu(yaw_ned_rad) - self.yaw_rad))
+
+
+# ----------------------------------------------------------------------------- geodetic
+PX4_EARTH_RADIUS_M = 6371000.0  # the sphere PX4's local frame is projected on
+
+
+def geodetic_to_ned_m(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
+                      lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+    """(3,) NED position, metres, of a geodetic point relative to a reference point, as PX4
+    places it in its local frame: the azimuthal equidistant projection on a sphere of radius
+    ``PX4_EARTH_RADIUS_M`` about the reference (the horizontal distance is the great-circle
+    distance, the direction its initial bearing); down is the altitude difference (both
+    altitudes in one datum, PX4: AMSL).
+    """
+    vals = (ref_lat_deg, ref_lon_deg, ref_alt_m, lat_deg, lon_deg, alt_m)
+    if not all(math.isfinite(float(v)) for v in vals):
+        raise ValueError(f"geodetic points must be finite, got {vals}")
+    lat0, lon0 = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    dlon = lon - lon0
+    cos_c = math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * math.cos(dlon)
+    c = math.acos(min(1.0, max(-1.0, cos_c)))  # angular distance
+    k = c / math.sin(c) if c > 0 else 1.0
+    north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * math.cos(dlon))
+    east = k * math.cos(lat) * math.sin(dlon)
+    return np.array([north * PX4_EARTH_RADIUS_M, east * PX4_EARTH_RADIUS_M, -(alt_m - ref_alt_m)])
+
+
+def ned_to_geodetic(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
+                    p_ned_m: np.ndarray) -> tuple[float, float, float]:
+    """(lat_deg, lon_deg, alt_m) of the point ``p_ned_m`` (3,) metres NED from the reference;
+    the inverse of ``geodetic_to_ned_m``."""
+    p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"NED offset must be finite, got {p}")
+    x, y = float(p[0]) / PX4_EARTH_RADIUS_M, float(p[1]) / PX4_EARTH_RADIUS_M
+    lat0, lon0 = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    c = math.hypot(x, y)
+    if c == 0.0:
+        lat, lon = lat0, lon0
+    else:
+        sin_c, cos_c = math.sin(c), math.cos(c)
+        lat = math.asin(cos_c * math.sin(lat0) + x * sin_c * math.cos(lat0) / c)
+        lon = lon0 + math.atan2(y * sin_c, c * math.cos(lat0) * cos_c - x * math.sin(lat0) * sin_c)
+    lon_deg = (math.degrees(lon) + 180.0) % 360.0 - 180.0
+    return math.degrees(lat), lon_deg, ref_alt_m - float(p[2])
