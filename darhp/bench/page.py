@@ -84,7 +84,8 @@ def render(files: list[Path]) -> str:
         data = json.loads(f.read_text())
         title = data.get("title", f.stem) if isinstance(data, dict) else f.stem
         parts.append(f"## {title}\n")
-        parts.append(f"File: `{f.as_posix()}`.")
+        # the page names the file as the repository does, wherever --dir points
+        parts.append(f"File: `{(DEFAULT_DIR / f.name).as_posix()}`.")
         if isinstance(data, dict) and data.get("command"):
             parts.append(f" Command: `{data['command']}`.")
         parts.append("\n\n")
