@@ -182,6 +182,23 @@ def test_failures_and_exceptions_keep_the_last_plan() -> None:
         pt.stop()
 
 
+def test_what_an_input_makes_the_planner_do_is_logged_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
+    # issue 12: bad inputs made the planner raise InputError over and over, each one logged
+    planner, store = _Planner(), _Store()
+    store.add_pose(5.0)
+    planner.mode = "raise"
+    pt = _thread(planner, store)
+    with caplog.at_level("WARNING", logger="darhp.service.planner_thread"):
+        pt.start()
+        try:
+            assert _wait(lambda: pt.stats.exceptions >= 50)  # 100 Hz: about 0.5 s
+        finally:
+            pt.stop()
+    raised = [r for r in caplog.records if "planner step raised" in r.getMessage()]
+    assert len(raised) == 1 and pt.stats.exceptions >= 50  # counted every time, logged once per 5 s
+    assert pt.stats.failed_since_plan == 0  # exceptions are not failed steps
+
+
 def test_a_new_map_is_prepared_in_a_worker_and_handed_over() -> None:
     planner, store = _Planner(), _Store()
     store.add_pose(5.0)
