@@ -57,6 +57,8 @@ PATH = "nav_msgs/msg/Path"
 ODOMETRY = "nav_msgs/msg/Odometry"
 STRING = "std_msgs/msg/String"
 
+MAX_POSE_BYTES = 64 * 1024  # a PoseStamped is ~80 bytes; anything near this is not one
+
 # sensor_msgs/msg/PointField datatypes
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 _FIELD_SIZE = {INT8: 1, UINT8: 1, INT16: 2, UINT16: 2, INT32: 4, UINT32: 4, FLOAT32: 4, FLOAT64: 8}
@@ -201,7 +203,7 @@ def decode_pose(
     ------
     MalformedCdr, FrameError, NonFiniteValue, QuaternionError
     """
-    msg = _deserialize(data, POSE_STAMPED, max_bytes=64 * 1024)
+    msg = _deserialize(data, POSE_STAMPED, max_bytes=MAX_POSE_BYTES)
     stamp_s = _check_header(msg.header, expected_frame, "pose")
     return StampedPose(stamp_s, _pose_from_msg(msg.pose, quat_norm_tolerance, "pose"))
 

@@ -514,6 +514,10 @@ class InputStore:
         """Count a payload handed over to a receive path (it ends offered or dropped)."""
         self._note_received(kind)
 
+    def reject_received(self, kind: str, exc: DecodeError) -> None:
+        """Count a received payload the receive path rejected before offering it."""
+        self._reject(kind, exc)
+
     def note_dropped(self, kind: str, *, superseded: bool) -> None:
         """Count a received payload the receive path dropped before offering it (a cloud
         superseded by a newer one, or a pose beyond the queue)."""
@@ -570,6 +574,8 @@ class InputReceiver:
         lim = cfg.limits
         self._interval_s = lim.cloud_min_interval_s
         self._max_poses = lim.pose_queue_length
+        self._max_bytes = {POSE: codec.MAX_POSE_BYTES, ACTOR_CLOUD: lim.max_payload_bytes,
+                           MAP_CLOUD: lim.max_payload_bytes}
         self._cond = threading.Condition(threading.Lock())
         self._poses: deque[Any] = deque()
         self._clouds: dict[str, Any] = {}
@@ -596,8 +602,14 @@ class InputReceiver:
                 t.join(timeout_s)
 
     def submit(self, kind: str, payload: Any) -> None:
-        """Hand a payload over (from any thread; never blocks on a decode)."""
+        """Hand a payload over (from any thread; never blocks on a decode). A payload over
+        the size limit is rejected here, before it is held or copied."""
         self._store.note_received(kind)
+        n = len(payload)
+        if n > self._max_bytes[kind]:
+            self._store.reject_received(kind, DecodeError(
+                f"payload of {n} bytes exceeds the limit of {self._max_bytes[kind]} bytes", "cdr"))
+            return
         dropped = False
         with self._cond:
             if kind == POSE:

@@ -132,3 +132,21 @@ def test_clouds_are_decoded_at_most_once_per_interval(isolated_pair):
     assert 2 <= c["accepted"] <= 4, c
     assert c["accepted"] + c["superseded"] == i
     assert store.actor_cloud()[1].xyz.shape == (200, 3)
+
+
+def test_an_oversized_payload_is_rejected_before_it_is_held(monkeypatch, isolated_pair):
+    a_cfg, b_cfg = _cfgs(isolated_pair, cloud_min_interval_s=0.0, max_payload_bytes=100_000)
+    calls = []
+    real = codec.decode_cloud
+    monkeypatch.setattr(codec, "decode_cloud", lambda *a, **k: calls.append(1) or real(*a, **k))
+    store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
+    with open_session(a_cfg) as sa, open_session(b_cfg) as sb, InputSubscriber(sb, b_cfg, store, query_latest=False) as sub:
+        t = iter(np.arange(100.0, 200.0, 0.05))
+        assert _wait(lambda: sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None)
+        sa.put("rx/map/cloud", codec.encode_cloud(_cloud(10_000, 1), 1.0, "map"))  # 160 kB
+        sa.put("rx/target/pose", b"\x00\x01\x00\x00" + bytes(70_000))
+        assert _wait(lambda: store.counters()["rx/map/cloud"]["rejected_total"] == 1)
+        assert sub.receiver.drain(TIMEOUT_S)
+    assert calls == []  # never decoded
+    assert store.counters()["rx/map/cloud"]["rejected"] == {"cdr": 1}
+    assert store.counters()["rx/target/pose"]["rejected"] == {"cdr": 1}
