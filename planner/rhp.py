@@ -730,6 +730,11 @@ class RecedingHorizonPlanner:
         self.map_prepare_ms = 1e3 * (self._timer() - t0)
         self.set_prepared_map(prepared)
 
+    def prepare_map(self, cloud: RgbCloud) -> PreparedMap:
+        """``prepare_map(cloud, self.config)``: touches no planner state, so a worker thread
+        may call it while this planner keeps planning on the old map."""
+        return prepare_map(cloud, self.config)
+
     def set_prepared_map(self, prepared: PreparedMap) -> None:
         """Use a map already prepared by ``prepare_map`` (e.g. in a worker thread: preparing
         a large map takes long for a control loop), from the next replan."""

@@ -29,6 +29,7 @@ from ..planner.geometry import VehicleState
 from ..util.ratelog import RateLimitedLog
 from .clock import InputClock
 from .config import ServiceConfig
+from .planner_api import ServicePlanner
 
 log = logging.getLogger(__name__)
 FAILURE_LOG_INTERVAL_S = 5.0  # planner failures are counted always, logged at most this often
@@ -94,14 +95,15 @@ class PlannerThread:
     receipt_to_mono : converts the store's receipt time to monotonic seconds.
     on_plan : called in this thread with each new Plan (e.g. to publish the path).
     timer : the planner's timer (time.perf_counter), also used for the step time.
-    prepare_map : if given, a new map is prepared with it in a worker thread (seconds for
-        10^5 points) and handed over with ``planner.set_prepared_map``; the planner keeps
-        flying the old map meanwhile. Otherwise ``planner.set_map`` runs in this thread.
+
+    A new map is prepared by ``planner.prepare_map`` in a worker thread (seconds for 10^5
+    points) and handed over with ``planner.set_prepared_map``; the planner keeps flying the
+    old map meanwhile.
     """
 
     def __init__(
         self,
-        planner: Any,
+        planner: ServicePlanner,
         store: Any,
         vehicle_state: Callable[[], VehicleState | None],
         clock: InputClock,
@@ -110,7 +112,6 @@ class PlannerThread:
         receipt_to_mono: Callable[[float], float] = lambda s: s,
         on_plan: Callable[[Any], None] | None = None,
         timer: Callable[[], float] = time.perf_counter,
-        prepare_map: Callable[[Any], Any] | None = None,
     ) -> None:
         self.planner = planner
         self.store = store
@@ -128,7 +129,6 @@ class PlannerThread:
         self._last_failure_log_s = -float("inf")
         # every line an input can trigger (a new cloud, a failing or raising step) is rate-limited
         self._rlog = RateLimitedLog(log, FAILURE_LOG_INTERVAL_S)
-        self.prepare_map = prepare_map
         self._preparing: int | None = None  # map version being prepared in the worker
         self._prepared: tuple[int, Any, float] | None = None  # (version, prepared, seconds)
         self._stop = threading.Event()
@@ -201,11 +201,6 @@ class PlannerThread:
         return list(store.pose_history())
 
     def _take_map(self, version: int, cloud: Any) -> None:
-        if self.prepare_map is None:
-            self._rlog.info("map", "new map (version %d, %d points): preparing", version, len(cloud.xyz))
-            self.planner.set_map(cloud)
-            self.stats.map_version = version
-            return
         done = self._prepared
         if done is not None:
             self._prepared = None
@@ -222,10 +217,9 @@ class PlannerThread:
             threading.Thread(target=self._prepare, args=(version, cloud), name="map-prepare", daemon=True).start()
 
     def _prepare(self, version: int, cloud: Any) -> None:
-        assert self.prepare_map is not None
         t0 = time.monotonic()
         try:
-            prepared = self.prepare_map(cloud)
+            prepared = self.planner.prepare_map(cloud)
         except Exception as e:  # noqa: BLE001 - logged (rate-limited): a bad map must not kill the service
             self._rlog.exception("map-failed", "preparing map version %d failed; keeping the previous map", version)
             self.stats.last_error = f"map preparation failed: {e}"
@@ -248,7 +242,7 @@ class PlannerThread:
         step_ms = (t1 - t0) * 1e3
         self._handle(result, step_ms)
         if result.replanned and result.plan is not None:
-            stages_ms = float(dict(getattr(result.plan, "timings_ms", {}) or {}).get("total", 0.0))
+            stages_ms = float(result.plan.timings_ms.get("total", 0.0))
             self.stats.overhead_ms.append((1e3 * (t0 - t_in), max(step_ms - stages_ms, 0.0),
                                            1e3 * (self.timer() - t1)))
 
@@ -257,11 +251,11 @@ class PlannerThread:
         st = self.stats
         st.steps += 1
         st.last_reason = str(result.reason)
-        why = getattr(result, "infeasible", None)
+        why = result.infeasible
         if why is not None:
             st.infeasible[why.constraint] = st.infeasible.get(why.constraint, 0) + 1
             st.last_infeasible = f"{why.constraint}: {why.detail}"
-        if getattr(result, "hold", False):
+        if result.hold:
             # no safe plan at all: drop the one being flown, the supervisor holds (NO_PLAN)
             st.holds += 1
             if self.plan is not None:
@@ -281,7 +275,7 @@ class PlannerThread:
             plan = result.plan
             st.replans += 1
             st.replan_ms.append(step_ms)
-            st.last_timings_ms = {str(k): float(v) for k, v in dict(getattr(plan, "timings_ms", {}) or {}).items()}
+            st.last_timings_ms = {str(k): float(v) for k, v in plan.timings_ms.items()}
             lam = float(plan.lambda_detect)
             if lam != st.lambda_used:
                 if lam == 0.0:
@@ -289,7 +283,7 @@ class PlannerThread:
                 else:
                     self._rlog.info("lambda", "planning with detectability (lambda = %s)", lam)
             st.lambda_used = lam
-            st.last_safety = str(getattr(plan, "safety", "")) or None
+            st.last_safety = str(plan.safety)
             if why is not None and time.monotonic() - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S:
                 self._last_failure_log_s = time.monotonic()
                 log.warning("planner fell back to a %s plan: %s", st.last_safety, st.last_infeasible)

@@ -38,6 +38,7 @@ from .config import ConfigError, DarhpConfig, load_config
 from .errors import AlignmentError, ServiceError, VehicleError, VehicleTimeout, WarmupError
 from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
+from .planner_api import ServicePlanner
 from .planner_thread import PlannerThread
 from .px4_params import FLOAT_PARAMS, INT_PARAMS, ParamFinding, check_failsafe_params
 from .sdnotify import SdNotifier
@@ -82,7 +83,7 @@ class FlightService:
         self,
         cfg: DarhpConfig,
         *,
-        planner: Any = None,
+        planner: ServicePlanner | None = None,
         notifier: SdNotifier | None = None,
         session: Any = None,
     ) -> None:
@@ -193,16 +194,6 @@ class FlightService:
             from ..planner.rhp import RecedingHorizonPlanner
 
             planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
-        prepare_map = None
-        if hasattr(planner, "set_prepared_map"):
-            from ..planner.rhp import prepare_map as prepare_planner_map
-
-            planner_cfg = cfg.planner
-
-            def prepare_map(cloud: Any) -> Any:
-                # the worker builds the clearance field too, off the planner thread
-                return prepare_planner_map(cloud, planner_cfg)
-
         self.planner_thread = PlannerThread(
             planner,
             self.store,
@@ -211,7 +202,6 @@ class FlightService:
             cfg.service,
             receipt_to_mono=self._receipt_to_mono,
             on_plan=self._publish_plan,
-            prepare_map=prepare_map,
         )
         self.planner_thread.start()
         if cfg.service.warm_up:
@@ -677,8 +667,8 @@ class FlightService:
             plan_valid_until_input_s=None if plan is None else plan.t_end_s,
             now_input_s=self.clock.now(),
             plan_made_input_s=None if plan is None else float(plan.t0_s),
-            plan_safety=None if plan is None else str(getattr(plan, "safety", "")),
-            plan_reason="" if plan is None else str(getattr(plan, "reason", "")),
+            plan_safety=None if plan is None else str(plan.safety),
+            plan_reason="" if plan is None else plan.reason,
             failed_since_plan=pstats.failed_since_plan,
             last_error=pstats.last_infeasible or pstats.last_error,
             actor_distance_m=None if actor is None or vs is None
@@ -705,8 +695,7 @@ class FlightService:
                 if self.command_fence is not None:
                     p, _ = self.command_fence.clip(p)
                 planner = self.planner_thread.planner
-                p, kept = clear_hold_point(here, p, getattr(planner, "clearance_field", None),
-                                           float(getattr(planner, "clearance_m", 0.0)))
+                p, kept = clear_hold_point(here, p, planner.clearance_field, planner.clearance_m)
                 if not kept:
                     log.warning("target lost: backing off to the hold distance would pass the map "
                                 "closer than the clearance; holding here")

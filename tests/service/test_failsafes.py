@@ -31,20 +31,14 @@ from tests.service.harness import (
 pytestmark = pytest.mark.slow
 
 
-class FaultyPlanner:
+class FaultyPlanner(RecedingHorizonPlanner):
     """The real planner, which raises while ``fail`` is set and blocks while ``block`` is set."""
 
     def __init__(self, cfg: DarhpConfig) -> None:
-        self.inner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
+        super().__init__(cfg.planner, timer=time.perf_counter)
         self.fail = threading.Event()
         self.block = threading.Event()
         self.raised = 0
-
-    def set_map(self, cloud) -> None:
-        self.inner.set_map(cloud)
-
-    def set_actor_cloud(self, cloud) -> None:
-        self.inner.set_actor_cloud(cloud)
 
     def step(self, history, now_s, vehicle):
         while self.block.is_set():
@@ -52,7 +46,7 @@ class FaultyPlanner:
         if self.fail.is_set():
             self.raised += 1
             raise RuntimeError("injected planner fault")
-        return self.inner.step(history, now_s, vehicle)
+        return super().step(history, now_s, vehicle)
 
 
 class Flight:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -62,18 +62,25 @@ class _Plan:
     t0_s: float
     lambda_detect: float
     reason: str = "test"
-    timings_ms: dict | None = None
+    timings_ms: dict = field(default_factory=dict)
+    safety: str = "clear"
 
 
 class _Planner:
-    def __init__(self) -> None:
-        self.maps: list[object] = []
+    """A ``ServicePlanner`` whose steps and map preparation the tests script."""
+
+    def __init__(self, prepare=None) -> None:
         self.prepared: list[object] = []
         self.mode = "ok"
         self.steps = 0
+        self.plan = None
+        self.clearance_field = None
+        self.clearance_m = 0.0
+        self.counters: dict[str, int] = {}
+        self._prepare = prepare if prepare is not None else (lambda cloud: ("prepared", len(cloud.xyz)))
 
-    def set_map(self, cloud) -> None:
-        self.maps.append(cloud)
+    def prepare_map(self, cloud):
+        return self._prepare(cloud)
 
     def set_prepared_map(self, prepared) -> None:
         self.prepared.append(prepared)
@@ -90,7 +97,7 @@ class _Planner:
         if self.mode == "hold":
             return _Result(False, None, "unsafe", "no safe plan: hold", hold=True,
                            infeasible=_Why("trajectory_clearance", None, "clips the house"))
-        return _Result(True, _Plan(now_s, 20.0 if self.prepared or self.maps else 0.0), "test")
+        return _Result(True, _Plan(now_s, 20.0 if self.prepared else 0.0), "test")
 
 
 class _Cloud:
@@ -138,10 +145,10 @@ def _wait(pred, timeout_s: float = 5.0) -> bool:
     return pred()
 
 
-def _thread(planner, store, prepare=None) -> PlannerThread:
+def _thread(planner, store) -> PlannerThread:
     vs = VehicleState(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
     return PlannerThread(planner, store, lambda: vs, InputClock(), ServiceConfig(planner_rate_hz=100.0,
-                         planner_thread_nice=0), prepare_map=prepare)
+                         planner_thread_nice=0))
 
 
 def test_waits_for_inputs_then_plans_and_swaps_the_plan() -> None:
@@ -183,7 +190,7 @@ def test_failures_and_exceptions_keep_the_last_plan() -> None:
 
 
 def test_a_new_map_is_prepared_in_a_worker_and_handed_over() -> None:
-    planner, store = _Planner(), _Store()
+    store = _Store()
     store.add_pose(5.0)
     release = threading.Event()
     threads: list[str] = []
@@ -193,7 +200,8 @@ def test_a_new_map_is_prepared_in_a_worker_and_handed_over() -> None:
         release.wait(5.0)
         return ("prepared", len(cloud.xyz))
 
-    pt = _thread(planner, store, prepare)
+    planner = _Planner(prepare)
+    pt = _thread(planner, store)
     pt.start()
     try:
         store.map = (3, _Cloud(7))
@@ -204,7 +212,6 @@ def test_a_new_map_is_prepared_in_a_worker_and_handed_over() -> None:
         release.set()
         assert _wait(lambda: planner.prepared == [("prepared", 7)])
         assert pt.stats.map_version == 3
-        assert planner.maps == []  # set_map (in this thread) was never used
         assert _wait(lambda: pt.stats.lambda_used == 20.0)
     finally:
         pt.stop()
