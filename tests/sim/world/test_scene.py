@@ -284,3 +284,73 @@ def test_point_density_is_configurable():
     w = make_world(1, points=50_000, duration_s=30.0)
     assert len(w.background) == 50_000
     assert w.track.duration_s == 30.0
+
+
+# ---- mixed scenes (issue 11) ------------------------------------------------------------
+
+
+def test_mixed_scenes_are_deterministic_and_differ_by_seed():
+    from darhp.sim.world.scene import generate_scene
+
+    a, b, c = (generate_scene(s, kind="mixed") for s in (5, 5, 6))
+    key = [(p.name, int(p.material), tuple(np.round(p.center_m, 9))) for p in a.primitives]
+    assert key == [(p.name, int(p.material), tuple(np.round(p.center_m, 9))) for p in b.primitives]
+    assert key != [(p.name, int(p.material), tuple(np.round(p.center_m, 9))) for p in c.primitives]
+    with pytest.raises(SceneError, match="scene kind"):
+        generate_scene(0, kind="moon")
+
+
+def test_mixed_scenes_put_a_ground_border_along_every_leg_and_use_every_material():
+    """Every leg has a ground patch of another material than the base ground whose long
+    edge runs 0-1.2 m beside the walking line; over 40 seeds every ground material, wall
+    material, hedge, fence and outfit occurs; patch tops are distinct (no z-fighting)."""
+    from darhp.sim.world.actor import OUTFITS
+    from darhp.sim.world.scene import GROUND_MATERIALS, Material, generate_scene
+
+    seen_mat, seen_outfit, seen_kind = set(), set(), set()
+    for seed in range(40):
+        sc = generate_scene(seed, kind="mixed")
+        base = sc.primitives[0].material
+        patches = [p for p in sc.primitives if p.name.startswith("patch")]
+        assert len(patches) == len(sc.route_enu_m) - 1
+        tops = [p.center_m[2] + p.size_m[2] for p in sc.primitives if "patch" in p.name]
+        assert len(set(np.round(tops, 6))) == len(tops) and max(tops) < 0.05
+        for i, p in enumerate(patches):
+            assert p.material != base
+            a, b = sc.route_enu_m[i, :2], sc.route_enu_m[i + 1, :2]
+            u = (b - a) / np.linalg.norm(b - a)
+            nrm = np.array([-u[1], u[0]])
+            centre_off = float((p.center_m[:2] - 0.5 * (a + b)) @ nrm)
+            edge = min(abs(centre_off - p.size_m[1]), abs(centre_off + p.size_m[1]))
+            assert edge <= 1.2 + 1e-9
+        seen_mat |= {p.material for p in sc.primitives}
+        seen_kind |= {p.name.rstrip("0123456789") for p in sc.primitives}
+        torso = next(p for p in sc.actor_parts if p.name == "torso")
+        leg = next(p for p in sc.actor_parts if p.name == "leg_l")
+        seen_outfit.add((torso.material, leg.material))
+    assert set(GROUND_MATERIALS) <= seen_mat and {Material.BRICK, Material.CONCRETE, Material.WOOD} <= seen_mat
+    assert {"wall", "hedge", "fence", "house", "lpatch"} <= seen_kind
+    assert len(seen_outfit) == len(OUTFITS)
+
+
+@pytest.mark.parametrize("seed", [1000, 1003])
+def test_mixed_route_is_clear_of_obstacles(seed):
+    """The actor's body column never enters a solid of a mixed scene (ground patches are
+    only 1-4 cm high, below the column's lowest sample)."""
+    w = make_world(seed, points=2000, kind="mixed")
+    ts = np.arange(0.0, w.track.duration_s, 0.1)
+    feet = w.track.positions_at(ts)
+    ring = 0.35 * np.array([[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
+    pts = np.concatenate([feet + ring[k] + [0, 0, z] for k in range(8) for z in (0.1, 0.5, 0.9, 1.3, 1.7)])
+    for p in w.scene.primitives:
+        if p.kind != Kind.PLANE:
+            assert not np.any(p.inside(pts, margin_m=0.0)), p.name
+    # the actor cloud wears the scene's outfit: its torso-height points have the jacket's
+    # colour (base albedo under the mean sky + sun shading, about 0.8-1.0)
+    from darhp.sim.world.scene import _BASE
+
+    torso = next(p for p in w.scene.actor_parts if p.name == "torso")
+    z = w.actor_body.xyz[:, 2]
+    mean = w.actor_body.rgb[(z > 1.0) & (z < 1.3)].astype(float).mean(axis=0)
+    want = 255 * np.array(_BASE[torso.material]) * 0.9
+    assert np.all(np.abs(mean - want) < 45), (mean, want)
