@@ -309,7 +309,10 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
     pos = 0
     for lv, c in enumerate(levels):
         ids = block_id[start : start + len(c)]
-        order = np.argsort(ids, kind="stable")
+        # the stable order by block, from a sort of unique keys: numpy's default sort releases
+        # the GIL, its stable sort does not (~0.3 s held at 10^6 points, a pause for every
+        # other thread while a map is prepared in a worker)
+        order = np.argsort(ids.astype(np.int64) * len(ids) + np.arange(len(ids), dtype=np.int64))
         xyz_parts.append(c.xyz[order])
         rgb_parts.append(c.rgb[order])
         rad_parts.append(radii[lv][order])

@@ -14,7 +14,9 @@ Reported:
   (flat = bounded), the peak (VmHWM) and at the end;
 - clouds received, decoded (accepted), superseded, and the planner's steps;
 - map preparation of a ``--map-points`` (2M) sim map with the default ``max_map_points``
-  and without the bound (``--skip-map`` leaves it out).
+  and without the bound, and how long a worker decoding, reducing or preparing such a
+  cloud holds the GIL (the longest gap of a thread sleeping 1 ms at a time beside it);
+  ``--skip-map`` leaves both out.
 
 Numbers are wall time with other jobs sharing the cores (the load average is given).
 """
@@ -100,6 +102,53 @@ def _publish(port: int, points: int, cloud_hz: float, pose_hz: float, duration_s
             time.sleep(max(0.0, next_cloud - time.monotonic()))
         th.join()
         pub.close()
+
+
+def _gil_gaps(fn: Any) -> dict[str, float]:
+    """Run ``fn`` in a thread; meanwhile this thread sleeps 1 ms at a time (as the setpoint
+    loop waits for its deadlines): the longest gap is the longest the worker held the GIL
+    (plus scheduling)."""
+    gaps: list[float] = []
+    done = threading.Event()
+    th = threading.Thread(target=lambda: (fn(), done.set()), daemon=True)
+    t0 = time.perf_counter()
+    th.start()
+    last = t0
+    while not done.is_set():
+        time.sleep(0.001)
+        now = time.perf_counter()
+        gaps.append(now - last)
+        last = now
+    g = np.array(gaps)
+    return {"s": round(time.perf_counter() - t0, 2), "max_gap_ms": round(float(g.max()) * 1e3, 1),
+            "p99_gap_ms": round(float(np.percentile(g, 99)) * 1e3, 1)}
+
+
+def _off_thread_costs(points: int) -> dict[str, Any]:
+    """What a 2M-point cloud costs the other threads while a worker handles it."""
+    import sys
+
+    from ..comms import codec
+    from ..comms.config import CommsConfig
+    from ..comms.inputs import InputStore
+    from ..planner.config import PlannerConfig
+    from ..planner.rhp import prepare_map
+    from ..sim.world.world import make_world
+
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.001)  # as the service sets it (service.gil_switch_interval_s)
+    try:
+        cfg = PlannerConfig()
+        cloud = make_world(0, points=points).background
+        store = InputStore(CommsConfig(), stamp_clock=lambda: 1e12, actor_voxel_m=cfg.render.actor_voxel_m)
+        as_map, as_actor = codec.encode_cloud(cloud, 1.0, "map"), codec.encode_cloud(cloud, 1.0, "actor")
+        return {
+            "map_offer": _gil_gaps(lambda: store.offer("map_cloud", as_map)),
+            "actor_offer_with_reduction": _gil_gaps(lambda: store.offer("target_cloud", as_actor)),
+            "map_prepare": _gil_gaps(lambda: prepare_map(cloud, cfg)),
+        }
+    finally:
+        sys.setswitchinterval(switch)
 
 
 def _map_preparation(points: int) -> dict[str, Any]:
@@ -190,6 +239,7 @@ def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, d
     }
     if not skip_map:
         result["map_preparation"] = _map_preparation(map_points)
+        result["while_a_worker_handles_it"] = _off_thread_costs(map_points)
     result["loadavg"] = load_average()
     result["cpus"] = os.cpu_count()
     return result
