@@ -251,6 +251,42 @@ def _jit_warmup(config: Any, seed: int) -> float:
     return round(1e3 * (time.perf_counter() - t0), 3)
 
 
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run."""
+    parts = ["darhp bench replan --json"]
+    if args.scaling:
+        parts.append("--scaling")
+    for n in args.points or []:
+        parts.append(f"--points {n}")
+    parts += [f"--replans {args.replans}", f"--warmup {args.warmup}", f"--timer {args.timer}"]
+    for flag, value, default in (("--resolution", args.resolution, None), ("--config", args.config, None),
+                                 ("--actor-points", args.actor_points, 3000), ("--seed", args.seed, 0)):
+        if value != default:
+            parts.append(f"{flag} {value}")
+    if args.no_pin:
+        parts.append("--no-pin")
+    return " ".join(parts)
+
+
+def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The headline table: per map size the preparation, the stage medians and the whole
+    replan against the targets (ms)."""
+    cols = ["points", "map prepare (LODs + field)", "target", "render+score", "dag", "qp", "safety", "yaw",
+            "predict", "total median", "target", "total p95", "views rendered"]
+    rows = []
+    for r in runs:
+        st = r["stages_ms"]
+        med = {k: v["median"] for k, v in st.items()}
+        rows.append([r["background_points"],
+                     f"{r['map_prepare_ms']:.0f} ({r['render_lods_ms']['wall']:.0f} + "
+                     f"{(r['clearance_field'] or {}).get('build_ms', 0.0):.0f})",
+                     r["targets"]["map_prepare_ms"], med.get("render_score"), med.get("dag"), med.get("qp"),
+                     med.get("safety"), med.get("yaw"), med.get("predict"), med.get("total"),
+                     r["targets"]["total_median_ms"], st["total"]["p95"] if "total" in st else None,
+                     r["views_scored_mean"]])
+    return {"columns": cols, "rows": rows}
+
+
 def main(args: argparse.Namespace) -> int:
     if args.replans < 1 or args.warmup < 0:
         print("error: --replans must be >= 1 and --warmup >= 0", file=sys.stderr)
@@ -289,6 +325,14 @@ def main(args: argparse.Namespace) -> int:
         rows = scaling(args, config)
         print(json.dumps({
             "benchmark": "replan_scaling",
+            "title": "Replan: how each stage grows with views, steps and points",
+            "command": _command(args),
+            "table": {"columns": ["points", "views/sphere", "N", "views rendered", "render+score", "dag", "qp",
+                                  "safety", "yaw", "predict", "total"],
+                      "rows": [[r["points"], r["views_per_sphere"], r["n_steps"], r["views_scored_mean"],
+                                *(r["stages_median_ms"].get(k) for k in ("render_score", "dag", "qp", "safety",
+                                                                          "yaw", "predict", "total"))]
+                               for r in rows]},
             "one_core": affinity is not None and len(affinity) == 1,
             "loadavg_1m_start": round(load_start[0], 2),
             "loadavg_1m_end": round(os.getloadavg()[0], 2),
@@ -307,6 +351,9 @@ def main(args: argparse.Namespace) -> int:
         run["targets"] = {"total_median_ms": TARGET_TOTAL_MS.get(n), "map_prepare_ms": TARGET_MAP_PREPARE_MS.get(n)}
     out = {
         "benchmark": "replan",
+        "title": "Replan on one core (stage medians, ms; map preparation, ms)",
+        "command": _command(args),
+        "table": _table(runs),
         "one_core": affinity is not None and len(affinity) == 1,
         "cpu_affinity": affinity,
         "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),
