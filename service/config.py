@@ -306,6 +306,17 @@ class DarhpConfig:
                  catch_up_speed_m_s=self.planner.catch_up_speed_m_s)
         _at_most("planner.view_sphere", VEHICLE_MAX_DISTANCE_M, "the geofence's range",
                  r_d_m=self.planner.view_sphere.r_d_m)
+        # the streamer clamps every setpoint to [safety]: a plan beyond it would not be flown as planned
+        for key, limit, name in ((sm.v_max_m_s, self.safety.max_speed_m_s, "max_speed_m_s"),
+                                 (sm.a_max_m_s2, self.safety.max_accel_m_s2, "max_accel_m_s2")):
+            if key is not None and key > limit:
+                what = "v_max_m_s" if name == "max_speed_m_s" else "a_max_m_s2"
+                raise ConfigError(f"planner.smoothing.{what} ({key:g}) exceeds safety.{name} ({limit:g}): the "
+                                  f"setpoint stream clamps to safety.{name}, so the plan would not be flown as "
+                                  f"planned; lower planner.smoothing.{what} or raise safety.{name}")
+        if self.planner.catch_up_speed_m_s > self.safety.max_speed_m_s:
+            raise ConfigError(f"planner.catch_up_speed_m_s ({self.planner.catch_up_speed_m_s:g}) exceeds "
+                              f"safety.max_speed_m_s ({self.safety.max_speed_m_s:g})")
 
 
 def load_config(path: str | Path | None = None) -> DarhpConfig:
