@@ -325,7 +325,7 @@ class InputStore:
                             f"{lim.max_pose_speed_m_s:g})", "implausible_speed")
                 if err is not None:
                     self._reject_locked(POSE, err)
-                    if self._extend_run_locked(pose):
+                    if self._extend_run_locked(pose, err.reason):
                         return True
                     return False
             self._run = _PoseRun()
@@ -333,7 +333,7 @@ class InputStore:
             self._accept_locked(POSE)
         return True
 
-    def _extend_run_locked(self, pose: StampedPose) -> bool:
+    def _extend_run_locked(self, pose: StampedPose, reason: str) -> bool:
         """Track poses that do not fit the history but fit each other (a restarted or
         relocated source). True if this pose completed such a run: the history was reset
         to the run (the pose is then counted as accepted, the earlier ones stay rejected)."""
@@ -350,8 +350,7 @@ class InputStore:
         if len(run.poses) < lim.out_of_order_reset_count or now - run.first_received_s < lim.history_reset_min_s:
             return False
         st = self._stats[POSE]
-        # undo this pose's rejection: it is the one that completes the reset
-        reason = next(reversed(st.rejected))
+        # undo this pose's rejection (counted under ``reason``): it completes the reset
         st.rejected[reason] -= 1
         if st.rejected[reason] == 0:
             del st.rejected[reason]

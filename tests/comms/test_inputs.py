@@ -81,6 +81,21 @@ def test_restarted_source_resets_history_after_a_consistent_run_over_time():
     assert c["resets"] == 1 and c["rejected"] == {"stamp_order": 2} and c["accepted"] == 2
 
 
+def test_a_restarted_source_resets_the_history_and_counts_stay_exact():
+    store, mono, _ = _store(out_of_order_reset_count=3, history_reset_min_s=1.0)
+    assert store.offer_pose(_pose(990.0))
+    assert not store.offer_pose(_pose(980.0))  # stamp_order
+    assert not store.offer_pose(_pose(991.0, x=500.0))  # implausible_speed (counted after it)
+    for i, t in enumerate((985.0, 985.5, 986.0)):  # a restarted source: older, consistent, over 1.2 s
+        assert store.offer_pose(_pose(t)) == (i == 2)
+        mono.t += 0.6
+    c = store.counters()["d1/target/pose"]
+    # the pose completing the reset is accepted, not rejected: under its own reason
+    assert c["rejected"] == {"stamp_order": 3, "implausible_speed": 1} and c["resets"] == 1
+    assert c["received"] == c["accepted"] + c["rejected_total"] == 6
+    assert [p.stamp_s for p in store.pose_history()] == [985.0, 985.5, 986.0]
+
+
 def test_a_burst_of_stale_poses_never_wipes_the_history():
     # issue 12: 20 poses with old stamps cleared the history
     store, mono, _ = _store()  # defaults: 20 poses over >= 1 s
