@@ -43,7 +43,7 @@ def storage_files(bag: str | Path) -> list[Path]:
     if p.is_file():
         return [p]
     if not p.is_dir():
-        raise BagError(f"no bag at {p}")
+        raise BagError(f"cannot open bag {p}: no such file or directory")
     files = sorted([*p.glob("*.mcap"), *p.glob("*.db3")])
     if not files:
         raise BagError(f"bag {p} has no .mcap or .db3 storage file")

@@ -215,7 +215,10 @@ def test_the_services_store_gets_the_stream(recorded: dict[str, Any], runs: dict
     np.testing.assert_array_equal(got_map[1].xyz, want_map.xyz)
     np.testing.assert_array_equal(got_map[1].rgb, want_map.rgb)
     counters = store.counters()
-    assert counters["rp/map/cloud"]["accepted"] == 1 and counters["rp/map/cloud"]["unchanged"] >= 1
+    # the map came twice (the late joiner's query and a re-publication): the second one was
+    # recognised as unchanged, or superseded before decoding if it came within the first's
+    m = counters["rp/map/cloud"]
+    assert m["accepted"] == 1 and m["unchanged"] + m["superseded"] >= 1
     assert all(c["rejected_total"] == 0 for c in counters.values())
 
 
@@ -463,7 +466,7 @@ def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> Non
     """Two different poses with one stamp: the canonical order picks the same one whatever
     the arrival order; the other is rejected as the service's store would."""
     a = codec.encode_pose(_pose(1.0, 0.0))
-    b1, b2 = codec.encode_pose(_pose(1.1, 0.1)), codec.encode_pose(_pose(1.1, 5.0))
+    b1, b2 = codec.encode_pose(_pose(1.1, 0.1)), codec.encode_pose(_pose(1.1, 0.5))  # both plausible (<= 5 m/s)
     c = codec.encode_pose(_pose(1.2, 0.2))
     pcfg = PlannerConfig()
     runs = [
