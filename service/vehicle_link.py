@@ -45,7 +45,8 @@ from .errors import VehicleError, VehicleTimeout
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-HOME_MOVED_M = 0.05  # a HOME_POSITION this far from the last one is a new home (PX4 re-sets it at arming)
+HOME_MOVED_M = 0.5  # a HOME_POSITION this far from the last one is a new home (PX4 re-sets it at arming;
+# its local position also jitters by decimetres with the EKF: 17 re-centrings in 40 s at 0.05 m on SITL)
 
 __all__ = ["FlightMode", "GlobalPosition", "Home", "Kinematics", "LandedState", "NedSetpoint", "VehicleLink",
            "VehicleTelemetry"]

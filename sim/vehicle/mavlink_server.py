@@ -249,6 +249,11 @@ class MavlinkServer:
 
     # ------------------------------------------------------------------ lifecycle
     @property
+    def boot_mono_s(self) -> float:
+        """time.monotonic() when the server was made (its boot; ``home_delay_s`` counts from it)."""
+        return self._boot_wall_s
+
+    @property
     def bound_port(self) -> int:
         return int(self._sock.getsockname()[1])
 

@@ -4,7 +4,6 @@ restart in the air the fence centre was 11.6 m off, from 'the point below the ve
 from __future__ import annotations
 
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -32,13 +31,12 @@ def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it(
         with veh.server.locked() as v:
             home_ned = v.home.p_ned_m.copy()
         cfg = service_config(veh.port, endpoint, vehicle={"health_timeout_s": 30.0})
-        t0 = time.monotonic()
         with ServiceThread(cfg) as svc:
             assert svc.wait_state({"entering_offboard", "chasing"}, 40.0), svc.visited()
             service = svc.service
             # it waited for the late HOME_POSITION ...
             left = next(tr.stamp_s for tr in service.sm.history if tr.src.value == "waiting_health")
-            assert left - t0 >= 4.0 - 0.5
+            assert left - veh.server.boot_mono_s >= 4.0 - 0.1  # HOME_POSITION is withheld from the server's start
             # ... and the fence is centred on it, not below the vehicle (10.8 m away)
             frame = cfg.vehicle.frame.map_frame()
             np.testing.assert_allclose(service.fence.home_enu_m[:2], frame.point_from_ned(home_ned)[:2], atol=0.05)

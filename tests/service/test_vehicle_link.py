@@ -54,7 +54,7 @@ def test_home_only_from_home_position_never_guessed_below_the_vehicle() -> None:
     assert home is not None and home.has_global and home.lat_deg == 47.4
     np.testing.assert_allclose(home.p_ned_m, [0.0, 0.0, 0.2])
     assert t.altitude_above_home_m() == pytest.approx(10.2)
-    link._on_home(_Home(0.01, 0.0, 0.2))  # the same home re-sent (jitter below HOME_MOVED_M)
+    link._on_home(_Home(0.3, 0.0, 0.2))  # the same home re-sent (EKF jitter below HOME_MOVED_M)
     assert t.home() is home and t.home_updates == 0
     link._on_home(_Home(-0.18, 0.13, 1.07))  # PX4 sets home again at arming (seen on SITL)
     assert t.home_updates == 1 and t.home() is not home
