@@ -31,6 +31,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
     (("bench", "inputs"), "darhp.bench.inputs", "2M-point actor clouds at 5 Hz beside 20 Hz poses: pose age, RSS, map preparation (JSON)"),
     (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
+    (("bench", "warmup"), "darhp.bench.warmup", "planner warm-up from an empty and a filled numba cache (JSON)"),
     (("bench", "page"), "darhp.bench.page", "write docs/benchmarks.md from the saved bench JSON"),
 ]
 

@@ -883,6 +883,9 @@ class FlightService:
         if self.first_setpoint_s is not None:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
         out["alignment"] = dict(self.alignment)
+        out["px4_params"] = dict(self.px4_params)
+        out["px4_param_findings"] = [f"{f.severity}: {f.param}" for f in self.param_findings]
+        out["fence_updates"] = self.fence_updates
         w = self.warmup
         out["kernels"] = {
             "warm": w is not None,
