@@ -60,6 +60,7 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_VEHICLE = 3
 TAKEOFF_MODE_GRACE_S = 1.5  # after the takeoff command the heartbeat may still show the old mode
+CATCH_UP_SPEED_OF_MAX = 0.8  # the planner's catch-up flies at most this fraction of safety.max_speed_m_s
 SUMMARY_LOG_INTERVAL_S = 10.0  # one INFO line with stream and planner numbers
 
 
@@ -133,6 +134,7 @@ class FlightService:
         self._warmup_task: asyncio.Task[WarmupReport] | None = None
         self.armed_since_mono_s: float | None = None  # from our arm command (or an airborne start) to the stop
         self.kernel_events_armed = 0
+        self._catch_up_capped_logged = False
         self.kernel_lock_s_armed = 0.0
 
     # ------------------------------------------------------------------ requests
@@ -193,7 +195,7 @@ class FlightService:
         if planner is None:
             from ..planner.rhp import RecedingHorizonPlanner
 
-            planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
+            planner = RecedingHorizonPlanner(self._planner_config(), timer=time.perf_counter)
         self.planner_thread = PlannerThread(
             planner,
             self.store,
@@ -207,7 +209,7 @@ class FlightService:
         if cfg.service.warm_up:
             # in a worker while the vehicle connects: the kernels compile (or load from the
             # numba cache) before anything is armed; _fly waits for it before arming
-            self._warmup_task = asyncio.create_task(asyncio.to_thread(warm_up, cfg.planner), name="warmup")
+            self._warmup_task = asyncio.create_task(asyncio.to_thread(warm_up, self._planner_config()), name="warmup")
         code = EXIT_ERROR
         try:
             async with VehicleLink(cfg.vehicle) as link:
@@ -250,6 +252,20 @@ class FlightService:
         self.reason = tr.reason
         self._transition_pending = True
         self._status_now.set()
+
+    def _planner_config(self) -> Any:
+        """``cfg.planner`` with the catch-up no faster than the setpoints may move: a catch-up
+        plan at 4 m/s slewed down to a 2 m/s ``safety.max_speed_m_s`` made the vehicle
+        overshoot to 2.9 m/s chasing the slewed setpoint (sim, actor outside the fence)."""
+        p, s = self.cfg.planner, self.cfg.safety
+        cap = CATCH_UP_SPEED_OF_MAX * s.max_speed_m_s
+        if p.catch_up_speed_m_s <= cap:
+            return p
+        if not self._catch_up_capped_logged:
+            self._catch_up_capped_logged = True
+            log.info("planner.catch_up_speed_m_s %.1f capped at %.1f m/s (%.0f %% of safety.max_speed_m_s)",
+                     p.catch_up_speed_m_s, cap, 100 * CATCH_UP_SPEED_OF_MAX)
+        return dataclasses.replace(p, catch_up_speed_m_s=cap)
 
     def _on_kernel_event(self, e: KernelEvent) -> None:
         """numba took its compiler lock (a compile or a cache load; any thread)."""

@@ -5,7 +5,11 @@ The service runs in a child process with ``NUMBA_CACHE_DIR`` set to an empty fol
 the simulated vehicle with a map. Asserted from the recorded events (not from how fast the
 machine is): the warm-up compiled the kernels and finished before the arm command; numba
 never took its compiler lock (no compile, no cache load) from the arm command on; and the
-stream never paused longer than 100 ms.
+stream never paused: no interval between setpoints reached ``MAX_PAUSE_S``. That bound is
+far above a busy machine's scheduling noise (the 50 Hz stream's worst interval was 40-52 ms
+at load 3-4, up to 0.42 s at load 14 with six other jobs on 2 cores) and far below the pause
+a compile or cache load in flight caused (2.06 s); the 100 ms goal itself is measured, not
+asserted here (service/README.md, "Cold start").
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-MAX_PAUSE_S = 0.1
+MAX_PAUSE_S = 0.5
 
 
 def test_first_flight_from_an_empty_numba_cache(tmp_path: Path) -> None:
@@ -46,7 +50,7 @@ def test_first_flight_from_an_empty_numba_cache(tmp_path: Path) -> None:
     assert rec["kernel_events"] and min(t for t, _, _ in rec["kernel_events"]) < armed_at
     after = [e for e in rec["kernel_events"] if e[0] + e[1] >= armed_at]
     assert not after and rec["events_while_armed"] == 0, after
-    # the stream: no pause longer than 100 ms from its first setpoint on
+    # the stream never paused from its first setpoint on
     assert rec["first_setpoint_mono_s"] > armed_at and rec["setpoints_sent"] > 300
     assert max(rec["intervals_s"]) < MAX_PAUSE_S, max(rec["intervals_s"])
     assert rec["replans"] >= 3 and rec["lambda"] and rec["lambda"] > 0  # flew with the map
