@@ -9,7 +9,6 @@ closing the bag cleanly.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import queue
 import threading
@@ -23,12 +22,10 @@ import zenoh
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.errors import WriterError
 
-from ..util.signals import stop_event_on_signals
 from . import codec
 from .bagcheck import add_mcap_checksums
-from .config import CommsConfig, load_comms_config, with_namespace
-from .errors import BagError, SessionError
-from .session import open_session
+from .config import CommsConfig
+from .errors import BagError
 
 log = logging.getLogger(__name__)
 
@@ -156,38 +153,5 @@ def _write(
     stats.bytes += len(payload)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("out", type=Path, help="bag directory to create (must not exist)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([comms] table)")
-    parser.add_argument("--namespace", default=None, help="key prefix (overrides the config)")
-    parser.add_argument("--outputs", action="store_true", help="also record plan/setpoint/status")
-    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
 
 
-def main(args: argparse.Namespace) -> int:
-    cfg = with_namespace(load_comms_config(args.config), args.namespace)
-    if args.out.exists():
-        log.error("%s exists already; not overwriting", args.out)
-        return 1
-    stop = stop_event_on_signals("closing the bag")
-    try:
-        with open_session(cfg) as session:
-            stats = record_bag(
-                session,
-                cfg,
-                args.out,
-                duration_s=args.duration,
-                stop=stop,
-                include_outputs=args.outputs,
-                storage=args.storage,
-                on_ready=lambda: print(f"recording into {args.out}", flush=True),
-            )
-    except (BagError, SessionError) as exc:
-        log.error("%s", exc)
-        return 1
-    total = sum(stats.messages.values())
-    print(
-        f"wrote {total} messages ({stats.bytes / 1e6:.1f} MB, {stats.duration_s:.1f} s) to {args.out}: {stats.messages}"
-    )
-    return 0

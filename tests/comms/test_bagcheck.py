@@ -117,8 +117,8 @@ def test_sqlite3_integrity_is_checked(tmp_path):
 
 
 def test_replay_and_replay_plan_exit_non_zero_on_a_damaged_bag(tmp_path, caplog):
-    from darhp.comms import replay
-    from darhp.service import plan_replay
+    from darhp.commands import replay
+    from darhp.commands import replay_plan as plan_replay
 
     bag = _write_bag(tmp_path / "bag")
     f = next(bag.glob("*.mcap"))

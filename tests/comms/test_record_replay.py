@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
+from darhp.commands.replay import parse_remaps
 from darhp.comms import codec
 from darhp.comms.bagcheck import verify_bag
 from darhp.comms.config import CommsConfig, ZenohConfig
 from darhp.comms.inputs import InputPublisher, InputStore, InputSubscriber
 from darhp.comms.record import RecordStats, record_bag
-from darhp.comms.replay import parse_remaps, replay_bag, restamp
+from darhp.comms.replay import replay_bag, restamp
 from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose

@@ -258,7 +258,7 @@ def test_replay_plan_cli_writes_the_plans(
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from darhp.service import plan_replay
+    from darhp.commands import replay_plan as plan_replay
 
     toml = tmp_path / "darhp.toml"
     toml.write_text('[comms]\nnamespace = "rp"\n[planner]\nhorizon_s = 4.0\n')

@@ -9,12 +9,12 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ...util.signals import stop_event_on_signals
-from .dynamics import WindParams
-from .errors import VehicleConfigError
-from .mavlink_server import MavlinkServer
-from .params import SPECS
-from .px4 import DEFAULT_HOME_LAT_LON_ALT, EstimatorParams, SimVehicle, VehicleConfig
+from ..sim.vehicle.dynamics import WindParams
+from ..sim.vehicle.errors import VehicleConfigError
+from ..sim.vehicle.mavlink_server import MavlinkServer
+from ..sim.vehicle.params import SPECS
+from ..sim.vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT, EstimatorParams, SimVehicle, VehicleConfig
+from ..util.signals import stop_event_on_signals
 
 log = logging.getLogger("darhp.sim.vehicle.main")
 
