@@ -221,7 +221,7 @@ def select_input_topics(
     cfg: CommsConfig,
     topics: Mapping[str, str] | None = None,
 ) -> dict[str, str]:
-    """topic -> input kind for a bag's (topic, msgtype) pairs.
+    """Topic -> input kind for a bag's (topic, msgtype) pairs.
 
     ``topics`` (kind -> topic) fixes a kind's topic. Otherwise a topic is an input when it is
     the input's key (``/target/pose``) or ends with it (``/drone1/target/pose``) and its type

@@ -404,6 +404,8 @@ def encode_path(
 
 @dataclass(frozen=True, slots=True)
 class DecodedPath:
+    """A decoded nav_msgs/Path: stamp, frame and the poses' times, positions and attitudes (ENU)."""
+
     stamp_s: float
     frame_id: str
     times_s: np.ndarray  # (M,)
@@ -449,6 +451,8 @@ class SetpointLike(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class DecodedSetpoint:
+    """A decoded setpoint (nav_msgs/Odometry): position, velocity, yaw and yaw rate, ENU."""
+
     stamp_s: float
     p_enu_m: np.ndarray  # (3,)
     v_enu_m_s: np.ndarray  # (3,)

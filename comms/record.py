@@ -50,6 +50,8 @@ def topic_of(cfg: CommsConfig, name: str) -> str:
 
 @dataclass
 class RecordStats:
+    """What a recording wrote: messages per topic, payload bytes and its duration."""
+
     messages: dict[str, int] = field(default_factory=dict)
     bytes: int = 0
     duration_s: float = 0.0

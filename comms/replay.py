@@ -69,6 +69,8 @@ def restamp(payload: bytes, offset_ns: int) -> bytes:
 
 @dataclass
 class ReplayStats:
+    """What a replay published: messages per key and the loops it made."""
+
     published: dict[str, int] = field(default_factory=dict)
     loops: int = 0
 

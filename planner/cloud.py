@@ -56,7 +56,7 @@ class RgbCloud:
         return int(self.xyz.shape[0])
 
     def transformed(self, pose: Pose) -> RgbCloud:
-        """This cloud with every point mapped by ``pose`` (body -> world)."""
+        """The cloud with every point mapped by ``pose`` (body -> world)."""
         return RgbCloud(pose.apply(self.xyz).astype(np.float32), self.rgb)
 
     def voxel_downsample(self, voxel_m: float) -> RgbCloud:

@@ -252,7 +252,7 @@ class FlightService:
         self._status_now.set()
 
     def _on_kernel_event(self, e: KernelEvent) -> None:
-        """numba took its compiler lock (a compile or a cache load; any thread)."""
+        """Numba took its compiler lock (a compile or a cache load; any thread)."""
         if self.armed_since_mono_s is None or e.start_mono_s < self.armed_since_mono_s:
             return
         self.kernel_events_armed += 1

@@ -48,6 +48,8 @@ class EnuSetpoint:
 
 
 class Command(Protocol):
+    """What the streamer flies: a plan or a hold, sampled at input-clock times."""
+
     def sample(self, t_input_s: float) -> EnuSetpoint: ...
 
 

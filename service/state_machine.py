@@ -1,4 +1,4 @@
-"""Flight states of the service and the transitions allowed between them.
+r"""Flight states of the service and the transitions allowed between them.
 
 The state machine is bookkeeping, not a scheduler: the flight supervisor
 (``service.run``) decides when to move, and ``FlightStateMachine.transition`` checks the
@@ -7,7 +7,7 @@ move is allowed, logs it and tells listeners (the status publisher, sd_notify).
 Life of a flight::
 
     STARTING -> CONNECTING -> WAITING_HEALTH -> ARMING -> TAKING_OFF -> ENTERING_OFFBOARD
-                                            \\-> (already airborne) ----/
+                                            \-> (already airborne) ----/
     ENTERING_OFFBOARD -> CHASING <-> TARGET_LOST / NO_PLAN
     any airborne state -> LINK_LOST -> ENTERING_OFFBOARD (resume, no re-arm)
     any offboard state -> PILOT_OVERRIDE (passive) -> ENTERING_OFFBOARD (on request)
@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 
 
 class FlightState(enum.Enum):
+    """The service's flight states (see the module docstring for the life of a flight)."""
+
     STARTING = "starting"
     CONNECTING = "connecting"
     WAITING_HEALTH = "waiting_health"
@@ -84,6 +86,8 @@ def allowed(src: FlightState, dst: FlightState) -> bool:
 
 @dataclass(frozen=True, slots=True)
 class Transition:
+    """One state change: from, to, why and when (monotonic seconds)."""
+
     src: FlightState
     dst: FlightState
     reason: str

@@ -78,7 +78,7 @@ def variants() -> dict[str, dict[str, Any]]:
 
 
 def variant_params(names: Sequence[str] | None = None, base: Any = None) -> dict[str, Any]:
-    """name -> ``DetectabilityParams`` (the defaults of ``base`` with each variant's
+    """Name -> ``DetectabilityParams`` (the defaults of ``base`` with each variant's
     overrides)."""
     from ...planner.detectability import DetectabilityParams
 

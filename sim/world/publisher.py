@@ -57,6 +57,8 @@ def default_origin(world: object, vehicle_home: tuple[float, float, float] = PX4
 
 @dataclass
 class WorldStats:
+    """What the world publisher sent: poses, map publications and its duration."""
+
     poses: int = 0
     map_publications: int = 0
     duration_s: float = 0.0

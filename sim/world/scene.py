@@ -34,6 +34,8 @@ class SceneError(ValueError):
 
 
 class Kind(IntEnum):
+    """The analytic shape of a primitive (see the module docstring for each one's parameters)."""
+
     PLANE = 0
     ELLIPSOID = 1
     BOX = 2
@@ -42,6 +44,8 @@ class Kind(IntEnum):
 
 
 class Material(IntEnum):
+    """The procedural colour function of a primitive's surface."""
+
     SNOW_GROUND = 0
     SNOW_PILE = 1
     BRICK = 2
@@ -158,7 +162,7 @@ class Primitive:
 
     # ---- placement -------------------------------------------------------------------
     def transformed(self, pose: Pose) -> Primitive:
-        """This primitive with its parent frame mapped by ``pose`` (parent -> world)."""
+        """The primitive with its parent frame mapped by ``pose`` (parent -> world)."""
         Rp = pose.rotation
         return replace(self, center_m=Rp @ self.center_m + pose.p_enu_m, R=Rp @ self.R)
 
@@ -558,7 +562,7 @@ def lambert(n_world: np.ndarray, sun_dir: np.ndarray | None = SUN_DIR_ENU) -> np
 
 
 def to_rgb8(c: np.ndarray) -> np.ndarray:
-    """float colours in [0, 1] -> uint8, clipped and rounded."""
+    """Float colours in [0, 1] -> uint8, clipped and rounded."""
     return np.clip(np.rint(np.asarray(c) * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -894,7 +898,7 @@ def generate_mixed_scene(seed: int) -> Scene:
 
 def _sample_local(prim: Primitive, n: int, rng: np.random.Generator,
                   extent: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
-    """n points uniform by area on the primitive's surface, local frame (n, 3)."""
+    """N points uniform by area on the primitive's surface, local frame (n, 3)."""
     s = prim.size_m
     if prim.kind == Kind.PLANE:
         if extent is None:

@@ -41,7 +41,7 @@ def _wall_map(rng: np.random.Generator, wall_x_m: float, top_m: float, spacing_m
 
 
 def _eyes_facing(side: float, n: int = 5) -> np.ndarray:
-    """n camera centres on the default view sphere (r_d 5 m, 25 deg elevation) of an actor
+    """N camera centres on the default view sphere (r_d 5 m, 25 deg elevation) of an actor
     at the origin, within +-20 deg of azimuth around the +x (side 1) or -x (side -1) axis."""
     el = np.radians(25.0)
     az = np.radians(np.linspace(-20, 20, n)) + (0.0 if side > 0 else np.pi)

@@ -26,7 +26,7 @@ CAM = PinholeCamera(64, 48)
 
 
 def _plane(rng, centre, u_axis, v_axis, size_u, size_v, n, rgb):
-    """n random points (uniform) on a rectangle, one colour."""
+    """N random points (uniform) on a rectangle, one colour."""
     a = (rng.random((n, 1)) - 0.5) * size_u
     b = (rng.random((n, 1)) - 0.5) * size_v
     xyz = np.asarray(centre) + a * np.asarray(u_axis) + b * np.asarray(v_axis)

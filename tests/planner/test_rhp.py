@@ -20,7 +20,7 @@ V_ACTOR = np.array([0.8, 0.0, 0.0])
 
 
 def history(now_s, v=V_ACTOR, p0=(0.0, 0.0, 0.0), n=10, rate_hz=10.0):
-    """n observations up to now_s of an actor at p0 + v t (body origin at the feet)."""
+    """N observations up to now_s of an actor at p0 + v t (body origin at the feet)."""
     out = []
     for k in range(n):
         t = now_s - (n - 1 - k) / rate_hz
