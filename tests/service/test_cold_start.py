@@ -6,7 +6,7 @@ the simulated vehicle with a map. Asserted from the recorded events (not from ho
 machine is): the warm-up compiled the kernels and finished before the arm command; numba
 never took its compiler lock (no compile, no cache load) from the arm command on; and the
 stream never paused: no interval between setpoints reached ``MAX_PAUSE_S``. That bound is
-far above a busy machine's scheduling noise (the 50 Hz stream's worst interval was 40-52 ms
+above a busy machine's scheduling noise (the 50 Hz stream's worst interval was 40-52 ms
 at load 3-4, up to 0.42 s at load 14 with six other jobs on 2 cores) and far below the pause
 a compile or cache load in flight caused (2.06 s); the 100 ms goal itself is measured, not
 asserted here (service/README.md, "Cold start").
