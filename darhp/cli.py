@@ -29,6 +29,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
     (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
     (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
+    (("bench", "qp"), "darhp.bench.qp", "the planner's spline QPs: ProxSuite vs OSQP, PIQP, DAQP, quadprog, Clarabel (JSON)"),
 ]
 
 
