@@ -96,6 +96,15 @@ class Pose:
         object.__setattr__(self, "p_enu_m", p)
         object.__setattr__(self, "q_wxyz", q / n)
 
+    @classmethod
+    def _trusted(cls, p_enu_m: np.ndarray, q_wxyz: np.ndarray) -> Pose:
+        """A pose from arrays already known to be a finite (3,) float64 position and a unit
+        (4,) float64 quaternion (e.g. a fit's output): no checks, no copies. Internal use."""
+        pose = object.__new__(cls)
+        object.__setattr__(pose, "p_enu_m", p_enu_m)
+        object.__setattr__(pose, "q_wxyz", q_wxyz)
+        return pose
+
     @staticmethod
     def from_xyz_yaw(p_enu_m: np.ndarray, yaw_rad: float = 0.0) -> Pose:
         return Pose(np.asarray(p_enu_m, dtype=np.float64), yaw_to_quat(yaw_rad))

@@ -121,8 +121,12 @@ class MotionFit:
 
     def poses_at(self, times_s: np.ndarray) -> list[Pose]:
         """Predicted actor poses (body -> ENU) at stamps (M,)."""
-        p = self.position_at(np.asarray(times_s, dtype=np.float64).reshape(-1))
-        return [Pose(p[i], self.q_wxyz) for i in range(p.shape[0])]
+        t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        if not np.isfinite(t).all():
+            raise InputError("prediction times contain NaN or inf")
+        p = self.position_at(t)
+        # finite rows and the fit's unit quaternion: valid poses, built without re-checking
+        return [Pose._trusted(p[i], self.q_wxyz) for i in range(p.shape[0])]
 
 
 def _check_history(history: Sequence[StampedPose]) -> None:
@@ -136,9 +140,10 @@ def _check_history(history: Sequence[StampedPose]) -> None:
 def _clean(history: Sequence[StampedPose]) -> tuple[list[StampedPose], int, int]:
     """Sorted by stamp, one observation per stamp (the last received); counts of
     (duplicates dropped, out-of-order arrivals)."""
-    out_of_order = sum(
-        1 for a, b in zip(history[:-1], history[1:]) if b.stamp_s < a.stamp_s
-    )
+    stamps = [float(o.stamp_s) for o in history]
+    if all(a < b for a, b in zip(stamps[:-1], stamps[1:])):  # the usual case: nothing to do
+        return list(history), 0, 0
+    out_of_order = sum(1 for a, b in zip(stamps[:-1], stamps[1:]) if b < a)
     by_stamp: dict[float, StampedPose] = {}
     for obs in history:
         by_stamp[float(obs.stamp_s)] = obs  # later arrival wins
@@ -150,10 +155,10 @@ def _clean(history: Sequence[StampedPose]) -> tuple[list[StampedPose], int, int]
 def _lstsq_line(t: np.ndarray, p: np.ndarray, t_ref: float) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares p ~ a + b (t - t_ref) per axis; (a (3,), b (3,)). Needs >= 2 distinct t."""
     dt = t - t_ref
-    dm = dt.mean()
-    pm = p.mean(axis=0)
-    var = float(np.sum((dt - dm) ** 2))
-    b = ((dt - dm) @ (p - pm)) / var
+    dm = float(dt.sum()) / dt.shape[0]
+    pm = p.sum(axis=0) / p.shape[0]
+    e = dt - dm
+    b = (e @ (p - pm)) / float(e @ e)
     a = pm - b * dm
     return a, b
 
@@ -186,22 +191,30 @@ def fit_constant_velocity(
     ordered, n_dup, n_ooo = _clean(history)
     newest = ordered[-1]
     t_ref = float(newest.stamp_s)
-    recent = [o for o in ordered if o.stamp_s >= t_ref - params.window_s]
-    recent = recent[-params.max_observations :]
+    first = max(0, len(ordered) - params.max_observations)
+    while ordered[first].stamp_s < t_ref - params.window_s:  # sorted: the window is a suffix
+        first += 1
+    recent = ordered[first:]
     t = np.array([o.stamp_s for o in recent], dtype=np.float64)
-    p = np.stack([o.pose.p_enu_m for o in recent]).astype(np.float64)
+    p = np.array([o.pose.p_enu_m for o in recent], dtype=np.float64)
 
     n_out = 0
     if len(recent) >= 2:
         a, b = _lstsq_line(t, p, t_ref)
         if len(recent) >= 3:
-            res = np.linalg.norm(p - (a + (t - t_ref)[:, None] * b), axis=1)
-            thr = max(params.outlier_min_m, params.outlier_mad_factor * MAD_TO_SIGMA * float(np.median(res)))
+            d = p - (a + (t - t_ref)[:, None] * b)
+            res = np.sqrt(np.einsum("ij,ij->i", d, d))
+            srt = np.sort(res)
+            n = len(recent)
+            median = 0.5 * (float(srt[(n - 1) // 2]) + float(srt[n // 2]))  # np.median's definition
+            thr = max(params.outlier_min_m, params.outlier_mad_factor * MAD_TO_SIGMA * median)
             keep = res <= thr
-            if keep.sum() < 2:  # keep the two best-fitting observations
-                keep = np.zeros(len(recent), bool)
+            n_keep = int(np.count_nonzero(keep))
+            if n_keep < 2:  # keep the two best-fitting observations
+                keep = np.zeros(n, bool)
                 keep[np.argsort(res, kind="stable")[:2]] = True
-            n_out = int(len(recent) - keep.sum())
+                n_keep = 2
+            n_out = n - n_keep
             if n_out:
                 a, b = _lstsq_line(t[keep], p[keep], t_ref)
         p_ref, v = a, b
@@ -210,7 +223,8 @@ def fit_constant_velocity(
     if not params.fit_vertical:
         v = v.copy()
         v[2] = 0.0
-    speed = float(np.linalg.norm(v))
+    vx, vy, vz = (float(x) for x in v)
+    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
     if speed > params.max_speed_m_s:
         v = v * (params.max_speed_m_s / speed)
 
@@ -218,9 +232,9 @@ def fit_constant_velocity(
     stale = age > params.stale_after_s
     if stale:
         v = np.zeros(3)
-    hspeed = float(np.hypot(v[0], v[1]))
+    hspeed = math.hypot(float(v[0]), float(v[1]))
     if hspeed >= params.min_speed_m_s and hspeed > 0.0:
-        q = yaw_to_quat(float(np.arctan2(v[1], v[0])))
+        q = yaw_to_quat(math.atan2(float(v[1]), float(v[0])))
     else:
         q = newest.pose.q_wxyz.copy()
     return MotionFit(

@@ -105,7 +105,7 @@ from .safety import (
 )
 from .smoothing import SmoothResult, SplineSmoother
 from .trajectory import PolyTrajectory
-from .viewsphere import view_sphere
+from .viewsphere import view_spheres_at
 from .yaw import YawTrajectory, yaw_profile
 
 __all__ = ["CONSTRAINTS", "Infeasibility", "Plan", "PreparedMap", "RecedingHorizonPlanner", "Setpoint", "StepResult",
@@ -238,10 +238,11 @@ class Plan:
         """The setpoint at ``t_s``; before t0 the start state, after t_N the trajectory's
         end behaviour (``PolyTrajectory`` holds its end state)."""
         t = max(float(t_s), float(self.times_s[0]))
+        p, v, a = self.trajectory.state(t)
         return Setpoint(
-            p_enu_m=np.asarray(self.trajectory.position(t), dtype=np.float64),
-            v_enu_m_s=np.asarray(self.trajectory.velocity(t), dtype=np.float64),
-            a_enu_m_s2=np.asarray(self.trajectory.acceleration(t), dtype=np.float64),
+            p_enu_m=p,
+            v_enu_m_s=v,
+            a_enu_m_s2=a,
             yaw_rad=float(self.yaw.yaw(t)),
             yaw_rate_rad_s=float(self.yaw.yaw_rate(t)),
         )
@@ -359,11 +360,16 @@ def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, lay
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
     no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
     for it); the root's always may start inside the margin (``skip_blocked_start``)."""
-    node_ok = [points_clear(field, layer, clearance_m) for layer in layers]
+    # one query per kind for all layers (each clearance call has a fixed cost of its own)
+    sizes = [len(layer) for layer in layers]
+    splits = np.cumsum(sizes)[:-1]
+    ok_all = points_clear(field, np.concatenate(layers), clearance_m) if sum(sizes) else np.zeros(0, bool)
+    node_ok = list(np.split(ok_all, splits))
     masks: list[np.ndarray] = []
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
     r2 = _reach_sq(r_m)
+    steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # mask, j, k, from, to
     for i, layer in enumerate(layers):
         m = np.zeros((len(prev), len(layer)), bool)
         if prev_ok.any() and node_ok[i].any():
@@ -371,9 +377,17 @@ def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, lay
             if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
                 m[0, k] = segments_clear(field, prev[:1], layer[k], clearance_m, skip_blocked_start=True)[0]
             elif len(k):
-                m[j, k] = pairs_clear(field, prev[j], layer[k], clearance_m)
+                steps.append((m, j, k, prev, layer))
         masks.append(m)
         prev, prev_ok = layer, node_ok[i]
+    if steps:  # every step between layers in one row-wise query
+        a = np.concatenate([frm[j] for _, j, _, frm, _ in steps])
+        b = np.concatenate([to[k] for _, _, k, _, to in steps])
+        clear = pairs_clear(field, a, b, clearance_m)
+        at = 0
+        for m, j, k, _, _ in steps:
+            m[j, k] = clear[at : at + len(k)]
+            at += len(k)
     return masks, node_ok
 
 
@@ -697,8 +711,9 @@ class RecedingHorizonPlanner:
         """DAG search with the fallbacks; (result or None, r_max used, notes, why not).
         ``costs_for(r)`` gives the node costs valid for every node reachable within r;
         ``masks`` are the clearance edge masks (None: no obstacle check), made for steps up to
-        the relaxed r_max; ``remask(r)`` makes them for the catch-up's longer reach. None with
-        a reason means: keep the previous plan if it is still safe, else hold."""
+        r_max; ``remask(r)`` makes them for the relaxed search's and the catch-up's longer
+        reach (only when those run: most replans never need the longer steps checked). None
+        with a reason means: keep the previous plan if it is still safe, else hold."""
         cfg = self.config
         notes: list[str] = []
         if any(len(layer) == 0 for layer in layers):
@@ -709,6 +724,8 @@ class RecedingHorizonPlanner:
         except NoFeasiblePath as exc:
             first = str(exc)
         r_relaxed = cfg.r_max_m * cfg.r_max_relax_factor
+        if masks is not None and remask is not None:
+            masks = remask(r_relaxed)
         try:
             res = shortest_path(root, layers, costs_for(r_relaxed), r_relaxed, lam, masks)
             self.counters["dag_relaxed"] += 1
@@ -824,7 +841,7 @@ class RecedingHorizonPlanner:
         centres = self._actor_centres(fit, times[1:])
 
         # 3. view spheres, lambda and the initial state (the DAG's root)
-        layers = [np.asarray(view_sphere(c, cfg.view_sphere), dtype=np.float64) for c in centres]
+        layers = view_spheres_at(centres, cfg.view_sphere)
         lam = cfg.lambda_detect
         if self._background is None:
             lam = 0.0
@@ -847,8 +864,8 @@ class RecedingHorizonPlanner:
         field = self._field if self._background is not None else None
         masks: list[np.ndarray] | None = None
         node_ok: list[np.ndarray] | None = None
-        if field is not None:  # the steps the strict and relaxed searches can take (see remask)
-            masks, node_ok = _edge_masks(field, self._clear_m, x0.p, layers, cfg.r_max_m * cfg.r_max_relax_factor)
+        if field is not None:  # the steps the strict search can take (longer ones: see remask)
+            masks, node_ok = _edge_masks(field, self._clear_m, x0.p, layers, cfg.r_max_m)
             ctx.blocked_vp = int(sum(int((~ok).sum()) for ok in node_ok))
         mask_box = [masks]
 

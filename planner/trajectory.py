@@ -13,6 +13,7 @@ and ``jerk_cost_matrix(order, T)`` the Gram matrix of the jerk integral over ``[
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from math import factorial
 
@@ -143,6 +144,32 @@ class PolyTrajectory:
             else:
                 out[after] = 0.0
         return out[0] if scalar else out
+
+    def state(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position (3,), velocity (3,), acceleration (3,)) at one time ``t_s``: the same
+        values as :meth:`position`, :meth:`velocity` and :meth:`acceleration`, in one
+        evaluation (the setpoint stream's call)."""
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise InputError(f"t {t_s} is not finite")
+        times = self.times
+        c = self.coefficients
+        K = c.shape[1]
+        if t > times[-1]:  # hover at the end point
+            end = derivative_rows(K - 1, 0, float(times[-1] - times[-2])) @ c[-1]
+            return end, np.zeros(3), np.zeros(3)
+        tq = max(t, float(times[0]))
+        i = min(max(int(np.searchsorted(times, tq, side="right")) - 1, 0), c.shape[0] - 1)
+        tau = tq - float(times[i])
+        pw = tau ** np.arange(K, dtype=np.float64)  # tau^0 .. tau^(K-1)
+        F = falling_factorials(K - 1)
+        rows = np.zeros((3, K))
+        rows[0] = pw
+        rows[1, 1:] = F[1, 1:] * pw[:-1]
+        if K > 2:
+            rows[2, 2:] = F[2, 2:] * pw[:-2]
+        pva = rows @ c[i]  # (3 derivatives, 3 axes)
+        return pva[0].copy(), pva[1].copy(), pva[2].copy()
 
     def position(self, t: float | np.ndarray) -> np.ndarray:
         """Position p_enu_m: scalar t -> (3,), array (M,) -> (M, 3)."""

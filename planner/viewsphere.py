@@ -91,16 +91,45 @@ def view_sphere(center_enu_m: np.ndarray, params: ViewSphereParams) -> np.ndarra
             [np.cos(az) * math.cos(el), np.sin(az) * math.cos(el), np.full(len(az), math.sin(el))]
         )
         pts.append(c + r * ring)
+        ring_radius = r * math.cos(el)
     if not pts:
         return np.zeros((0, 3))
-    out = np.concatenate(pts)
+    out = np.concatenate(pts) if len(pts) > 1 else pts[0]
     # lifting can make rounding put z a hair under the limit; and rings can merge
-    out[:, 2] = np.maximum(out[:, 2], params.min_altitude_m)
-    keep: list[int] = []
-    for i in range(len(out)):
-        if all(np.linalg.norm(out[i] - out[j]) > 1e-9 * r for j in keep):
-            keep.append(i)
-    return out[keep]
+    np.maximum(out[:, 2], params.min_altitude_m, out=out[:, 2])
+    if len(pts) == 1 and ring_radius > 1e-6 * r:
+        return out  # one ring of distinct azimuths: no two candidates coincide
+    d = out[:, None, :] - out[None, :, :]
+    close = np.einsum("ijk,ijk->ij", d, d) <= (1e-9 * r) ** 2
+    dup = np.triu(close, 1).any(axis=0)  # a candidate equal to an earlier one is dropped
+    return out[~dup]
+
+
+def view_spheres_at(centres_enu_m: np.ndarray, params: ViewSphereParams) -> list[np.ndarray]:
+    """``view_sphere`` of each row of ``centres_enu_m`` (N, 3): N arrays (M_i, 3), equal to
+    calling it per centre. When every ring of every sphere stays above ``min_altitude_m``
+    (nothing to lift or drop) and the rings are distinct circles (nothing to merge), all
+    spheres are one broadcast sum; otherwise each goes through :func:`view_sphere`."""
+    c = np.asarray(centres_enu_m, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 3 or not np.isfinite(c).all():
+        raise InputError(f"view sphere centres have shape {c.shape} (or NaN); expected finite (N, 3) ENU")
+    r = params.r_d_m
+    els = [math.radians(e) for e in params.elevations_deg]
+    simple = (
+        len(c) > 0
+        and len(set(params.elevations_deg)) == len(els)
+        and all(math.cos(el) > 1e-6 for el in els)
+        and float(c[:, 2].min()) + r * min(math.sin(el) for el in els) >= params.min_altitude_m
+    )
+    if not simple:
+        return [view_sphere(ci, params) for ci in c]
+    az = math.radians(params.azimuth_offset_deg) + 2.0 * np.pi * np.arange(params.n_azimuth) / params.n_azimuth
+    unit = np.concatenate([
+        np.column_stack([np.cos(az) * math.cos(el), np.sin(az) * math.cos(el), np.full(len(az), math.sin(el))])
+        for el in els
+    ])
+    out = c[:, None, :] + (r * unit)[None, :, :]  # (N, M, 3), as view_sphere's c + r * ring
+    return [out[i] for i in range(len(c))]
 
 
 def view_spheres(poses: list[Pose], params: ViewSphereParams) -> list[np.ndarray]:

@@ -18,6 +18,7 @@ When the actor is (almost) straight below or above the camera (horizontal range 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,11 +58,6 @@ class YawParams:
     def yaw_rate_max_rad_s(self) -> float:
         """The rate limit in rad/s."""
         return float(np.deg2rad(self.yaw_rate_max_deg_s))
-
-
-def _wrap(a: float) -> float:
-    """Angle in [-pi, pi)."""
-    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,20 +183,21 @@ def yaw_profile(
     if not (np.isfinite(yaw_rate_max_rad_s) and yaw_rate_max_rad_s > 0):
         raise InputError(f"yaw_rate_max_rad_s must be positive, got {yaw_rate_max_rad_s}")
     d = tgt[:, :2] - cam[:, :2]
-    rng = np.hypot(d[:, 0], d[:, 1])
-    raw = np.arctan2(d[:, 1], d[:, 0])
-    yaw = np.empty(m)
-    bearing = np.empty(m)
+    defined = (np.hypot(d[:, 0], d[:, 1]) >= min_range_m).tolist()
+    raw = np.arctan2(d[:, 1], d[:, 0]).tolist()
+    steps = (yaw_rate_max_rad_s * np.diff(t)).tolist()
+    # the rate limit makes each sample depend on the previous one: a scalar loop on floats
+    two_pi = 2.0 * math.pi
+    yaw = [float(yaw0_rad)] * m
+    bearing = [0.0] * m
     prev = float(yaw0_rad)
     held = prev  # last defined bearing (unwrapped), for the undefined-range case
     for k in range(m):
-        want = prev + _wrap(raw[k] - prev) if rng[k] >= min_range_m else held
+        want = prev + ((raw[k] - prev + math.pi) % two_pi - math.pi) if defined[k] else held
         held = want
         bearing[k] = want
-        if k == 0:
-            yaw[0] = float(yaw0_rad)
-        else:
-            step = yaw_rate_max_rad_s * (t[k] - t[k - 1])
-            yaw[k] = prev + float(np.clip(want - prev, -step, step))
-        prev = yaw[k]
-    return YawTrajectory(times=t, yaw_rad=yaw, bearing_rad=bearing)
+        if k:
+            step = steps[k - 1]
+            prev += min(max(want - prev, -step), step)
+            yaw[k] = prev
+    return YawTrajectory(times=t, yaw_rad=np.array(yaw), bearing_rad=np.array(bearing))

@@ -414,6 +414,18 @@ def test_shapes_and_safe_hold_outside_the_time_range():
     np.testing.assert_allclose(tr.position(ts), np.stack([tr.position(float(t)) for t in ts]))
 
 
+def test_state_equals_position_velocity_acceleration():
+    tr = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=1000.0).trajectory
+    for t in (9.0, 10.0, 10.37, 11.0, 12.999, 13.5, 14.0, 14.2, 100.0):  # before, at knots, inside, after
+        p, v, a = tr.state(t)
+        # the same polynomial rows, summed in another order: equal to rounding
+        np.testing.assert_allclose(p, tr.position(t), rtol=1e-14, atol=1e-12)
+        np.testing.assert_allclose(v, tr.velocity(t), rtol=1e-14, atol=1e-12)
+        np.testing.assert_allclose(a, tr.acceleration(t), rtol=1e-14, atol=1e-12)
+    with pytest.raises(InputError, match="not finite"):
+        tr.state(float("nan"))
+
+
 def test_evaluation_matches_hand_polynomial():
     c = np.zeros((2, 6, 3))
     c[0, :, 0] = [1, 2, 3, 4, 5, 6]

@@ -7,7 +7,13 @@ import pytest
 
 from darhp.planner.errors import InputError
 from darhp.planner.geometry import Pose
-from darhp.planner.viewsphere import ViewSphereParams, actor_center_enu_m, view_sphere, view_spheres
+from darhp.planner.viewsphere import (
+    ViewSphereParams,
+    actor_center_enu_m,
+    view_sphere,
+    view_spheres,
+    view_spheres_at,
+)
 
 
 def test_default_is_eight_viewpoints_at_r_d_on_one_ring():
@@ -80,3 +86,17 @@ def test_bad_parameters_raise():
         ViewSphereParams(elevations_deg=())
     with pytest.raises(InputError, match="centre"):
         view_sphere(np.array([0.0, np.nan, 0.0]), ViewSphereParams())
+
+
+def test_view_spheres_at_equals_one_sphere_per_centre():
+    rng = np.random.default_rng(4)
+    centres = np.column_stack([rng.uniform(-20, 20, (6, 2)), rng.uniform(-1.0, 6.0, 6)])  # some need lifting
+    for params in (ViewSphereParams(), ViewSphereParams(elevations_deg=(15.0, 40.0), n_azimuth=12),
+                   ViewSphereParams(elevations_deg=(-10.0, 25.0)), ViewSphereParams(below_min_altitude="drop")):
+        for cs in (centres, centres + np.array([0.0, 0.0, 10.0])):  # the second set: all above the floor
+            got = view_spheres_at(cs, params)
+            assert len(got) == len(cs)
+            for c, g in zip(cs, got):
+                np.testing.assert_array_equal(g, view_sphere(c, params))
+    with pytest.raises(InputError, match="expected finite"):
+        view_spheres_at(np.zeros((2, 2)), ViewSphereParams())
