@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -56,6 +57,8 @@ PATH = "nav_msgs/msg/Path"
 ODOMETRY = "nav_msgs/msg/Odometry"
 STRING = "std_msgs/msg/String"
 
+MAX_POSE_BYTES = 64 * 1024  # a PoseStamped is ~80 bytes; anything near this is not one
+
 # sensor_msgs/msg/PointField datatypes
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 _FIELD_SIZE = {INT8: 1, UINT8: 1, INT16: 2, UINT16: 2, INT32: 4, UINT32: 4, FLOAT32: 4, FLOAT64: 8}
@@ -77,8 +80,13 @@ def _deserialize(data: bytes | memoryview, typename: str, max_bytes: int | None 
         raise MalformedCdr(
             f"{typename} payload of {n} bytes exceeds the limit of {max_bytes} bytes"
         )
+    if n < 4 or bytes(data[:2]) not in (b"\x00\x00", b"\x00\x01"):
+        raise MalformedCdr(f"not a {typename} CDR payload ({n} bytes): bad encapsulation header")
+    ts = typestore()
     try:
-        return typestore().deserialize_cdr(data, typename)
+        msgdef = ts.get_msgdef(typename)
+        func = msgdef.deserialize_cdr_le if data[1] else msgdef.deserialize_cdr_be
+        message, pos = func(memoryview(data)[4:], 0, msgdef.cls, ts)
     except (
         SerdeError,
         ValueError,
@@ -87,8 +95,28 @@ def _deserialize(data: bytes | memoryview, typename: str, max_bytes: int | None 
         OverflowError,
         MemoryError,
         KeyError,
+        struct.error,
+        UnicodeDecodeError,
     ) as exc:
         raise MalformedCdr(f"not a valid {typename} CDR payload ({n} bytes): {exc}") from exc
+    trailing = n - 4 - pos
+    if trailing:
+        _check_padding(data, trailing, typename)
+    return message
+
+
+def _check_padding(data: bytes | memoryview, trailing: int, typename: str) -> None:
+    """Bytes after the message are legitimate only as XCDR end padding: the encapsulation
+    options' two low bits declare how many (DDS-XTypes 7.6.3.1.2; Fast DDS and Cyclone DDS
+    pad a sample to a multiple of 4 and say so), they are zero, and the payload then ends
+    on a 4-byte boundary. rosbags (and our encoder) pad nothing and declare 0, so for them
+    any trailing byte is garbage."""
+    declared = data[3] & 0x03
+    n = len(data)
+    if trailing != declared or n % 4 != 0 or any(data[n - trailing:]):
+        raise MalformedCdr(
+            f"{typename} payload has {trailing} byte(s) after the message; the encapsulation "
+            f"declares {declared} byte(s) of padding")
 
 
 # ----------------------------------------------------------------------------- stamps/headers
@@ -143,8 +171,9 @@ def _pose_from_msg(msg: Any, quat_norm_tolerance: float, what: str) -> Pose:
     q = np.array([o.w, o.x, o.y, o.z], dtype=np.float64)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise NonFiniteValue(f"{what} has a NaN/inf position {p} or orientation {q}")
-    n = float(np.linalg.norm(q))
-    if abs(n - 1.0) > quat_norm_tolerance:
+    with np.errstate(over="ignore"):  # a huge quaternion is rejected below, not warned about
+        n = float(np.linalg.norm(q))
+    if not abs(n - 1.0) <= quat_norm_tolerance:
         raise QuaternionError(
             f"{what} orientation is not a unit quaternion (norm {n:.6f}, tolerance {quat_norm_tolerance})"
         )
@@ -174,7 +203,7 @@ def decode_pose(
     ------
     MalformedCdr, FrameError, NonFiniteValue, QuaternionError
     """
-    msg = _deserialize(data, POSE_STAMPED, max_bytes=64 * 1024)
+    msg = _deserialize(data, POSE_STAMPED, max_bytes=MAX_POSE_BYTES)
     stamp_s = _check_header(msg.header, expected_frame, "pose")
     return StampedPose(stamp_s, _pose_from_msg(msg.pose, quat_norm_tolerance, "pose"))
 

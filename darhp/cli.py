@@ -19,6 +19,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("warmup",), "darhp.service.warmup", "compile or load every planner kernel into the numba cache (before flying)"),
     (("demo",), "darhp.sim.eval.demo", "simulated vehicle + world + service in one command, with a report"),
     (("evaluate", "metric"), "darhp.sim.eval.metric", "detectability score variants vs tracker success on short clips"),
+    (("evaluate", "train-detector"), "darhp.sim.eval.detector", "train (or load) the actor detector and measure it on held-out images"),
     (("evaluate",), "darhp.sim.eval.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.comms.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.comms.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),
@@ -28,8 +29,10 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "replan"), "darhp.bench.replan", "time a full DA-RHP replan (JSON)"),
     (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
     (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
+    (("bench", "inputs"), "darhp.bench.inputs", "2M-point actor clouds at 5 Hz beside 20 Hz poses: pose age, RSS, map preparation (JSON)"),
     (("bench", "service"), "darhp.bench.service", "setpoint jitter while replanning (JSON)"),
     (("bench", "qp"), "darhp.bench.qp", "the planner's spline QPs: ProxSuite vs OSQP, PIQP, DAQP, quadprog, Clarabel (JSON)"),
+    (("bench", "page"), "darhp.bench.page", "write docs/benchmarks.md from the saved bench JSON"),
 ]
 
 

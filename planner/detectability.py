@@ -48,6 +48,7 @@ from .render import (
 )
 
 METRICS: tuple[str, ...] = ("paper", "collins", "window", "window_weighted", "actor_scaled")
+COSTS: tuple[str, ...] = ("range", "inverse")
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +97,18 @@ class DetectabilityParams:
         ``min_actor_px`` is scaled by the crop's pixel area per solid angle over the scoring
         camera's.
     crop_px : side of the crop render, pixels.
+    cost : how a replan turns scores into the costs L the DAG weighs by lambda
+        (``detectability_costs``): ``"range"`` (default) L = (R_best - R) / span over the
+        replan's visible candidates, span = max(R_best - R_worst, ``cost_span_floor_fraction`` x
+        R_best), so L is 0 at the best view and 1 at the worst of a clearly spread replan,
+        whatever the scene's score scale (scores x 10 give the same costs); lambda is then
+        metres of travel per time step worth moving from the replan's worst view to its
+        best. ``"inverse"``: the paper's form 1 / (1 + R), whose spread (and so what lambda
+        means) changes with the scene's score scale.
+    cost_span_floor_fraction : the ``"range"`` span is at least this fraction of the best score, so
+        views that differ by noise (a flat replan) are not stretched to the full [0, 1].
+    hidden_cost_factor : ``"range"`` cost of a view without the actor (score 0: hidden, out of
+        frame, fewer than ``min_actor_px``) or not scored; above every visible view's.
     """
 
     bins_per_channel: int = 8
@@ -111,8 +124,17 @@ class DetectabilityParams:
     d_c_actor_factor: float = 1.0
     crop_factor: float = 0.0
     crop_px: int = 48
+    cost: str = "range"
+    cost_span_floor_fraction: float = 0.25
+    hidden_cost_factor: float = 1.5
 
     def __post_init__(self) -> None:
+        if self.cost not in COSTS:
+            raise InputError(f"cost = {self.cost!r}; expected one of {', '.join(COSTS)}")
+        if not (0 < self.cost_span_floor_fraction <= 1):
+            raise InputError(f"cost_span_floor_fraction = {self.cost_span_floor_fraction}; expected in (0, 1]")
+        if not (self.hidden_cost_factor >= 1 and math.isfinite(self.hidden_cost_factor)):
+            raise InputError(f"hidden_cost_factor = {self.hidden_cost_factor}; expected >= 1")
         if self.metric not in METRICS:
             raise InputError(f"metric = {self.metric!r}; expected one of {', '.join(METRICS)}")
         if not (self.window_factor >= 1 and math.isfinite(self.window_factor)):
@@ -332,6 +354,40 @@ def detectability_cost(score: float | np.ndarray, *, scale: float = 1.0) -> floa
     return float(c) if c.ndim == 0 else c
 
 
+def detectability_costs(scores: Sequence[np.ndarray], params: DetectabilityParams | None = None) -> list[np.ndarray]:
+    """The costs L (per step, arrays like ``scores``) of one replan's candidates.
+
+    Parameters
+    ----------
+    scores : per horizon step an array (M_i,) of scores; 0 where the actor is hidden, NaN
+        where the candidate was not scored (unreachable).
+    params : ``cost``, ``cost_span_floor_fraction``, ``hidden_cost_factor`` (see ``DetectabilityParams``).
+
+    Returns
+    -------
+    list of float64 arrays (M_i,): ``"inverse"``: 1 / (1 + R), 1 for hidden and unscored;
+    ``"range"``: (R_best - R) / span in [0, 1] for visible views (R > 0, finite), R_best and
+    span over every step's visible views together, ``hidden_cost_factor`` for the others.
+    """
+    params = params or DetectabilityParams()
+    arrs = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
+    if params.cost == "inverse":
+        return [np.asarray(detectability_cost(np.nan_to_num(a, nan=0.0)), dtype=np.float64).reshape(-1)
+                for a in arrs]
+    vis = [np.isfinite(a) & (a > 0) for a in arrs]
+    vals = np.concatenate([a[v] for a, v in zip(arrs, vis)]) if arrs else np.zeros(0)
+    out = []
+    if vals.size == 0:
+        return [np.full(a.shape, params.hidden_cost_factor) for a in arrs]
+    best, worst = float(vals.max()), float(vals.min())
+    span = max(best - worst, params.cost_span_floor_fraction * best)
+    for a, v in zip(arrs, vis):
+        c = np.full(a.shape, params.hidden_cost_factor)
+        c[v] = np.clip((best - a[v]) / span, 0.0, 1.0)
+        out.append(c)
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class PreparedActor:
     """The actor's body-frame cloud as the renderer draws it (built by ``prepare_actor_cloud``).
@@ -363,12 +419,19 @@ def look_at_rotations(eyes_enu_m: np.ndarray, targets_enu_m: np.ndarray) -> np.n
     if np.any(~(n > 1e-9)):
         raise InputError("a viewpoint coincides with its look-at target")
     z = d / n[:, None]
-    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    nx = np.linalg.norm(x, axis=1)
+    z0, z1, z2 = z[:, 0], z[:, 1], z[:, 2]
+    # x = z x up and y = z x x, written out as np.cross computes them (same rounding)
+    x = np.column_stack([z1 * 1.0 - z2 * 0.0, z2 * 0.0 - z0 * 1.0, z0 * 0.0 - z1 * 0.0])
+    nx = np.sqrt(np.einsum("ij,ij->i", x, x))
     flat = nx < 1e-9
     x = np.where(flat[:, None], np.array([1.0, 0.0, 0.0]), x / np.where(flat, 1.0, nx)[:, None])
-    y = np.cross(z, x)
-    return np.ascontiguousarray(np.stack([x, y, z], axis=2))
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    y = np.column_stack([z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0])
+    out = np.empty((len(z), 3, 3))
+    out[:, :, 0] = x
+    out[:, :, 1] = y
+    out[:, :, 2] = z
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -509,25 +572,25 @@ def score_viewpoints_detail(
     if len(actor_poses) != len(viewpoints):
         raise InputError(f"{len(actor_poses)} actor poses but {len(viewpoints)} viewpoint sets")
     actor = actor_body if isinstance(actor_body, PreparedActor) else prepare_actor_cloud(actor_body, background)
-    vps = []
-    for i, v in enumerate(viewpoints):
-        a = np.asarray(v, dtype=np.float64)
+    vps = [np.asarray(v, dtype=np.float64) for v in viewpoints]
+    for i, a in enumerate(vps):
         if a.ndim != 2 or a.shape[1] != 3:
             raise InputError(f"viewpoints[{i}] has shape {a.shape}; expected (M, 3)")
-        if not np.all(np.isfinite(a)):
-            raise InputError(f"viewpoints[{i}] contains NaN or inf")
-        vps.append(a)
     counts = [len(a) for a in vps]
     if sum(counts) == 0:
         return [ViewScores.from_counts(np.zeros(0), np.zeros(0), np.zeros(0)) for _ in vps]
+    eyes = np.ascontiguousarray(np.concatenate(vps))
+    if not np.isfinite(eyes).all():
+        bad = next(i for i, a in enumerate(vps) if not np.isfinite(a).all())
+        raise InputError(f"viewpoints[{bad}] contains NaN or inf")
     n_act = len(actor.xyz)
     act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
-    targets = []
+    centres = np.empty((len(actor_poses), 3))
     for i, pose in enumerate(actor_poses):
         act_xyz[i * n_act : (i + 1) * n_act] = pose.apply(actor.xyz)
-        targets.append(np.repeat((pose.p_enu_m + np.array([0.0, 0.0, target_height_m]))[None], counts[i], 0))
-    eyes = np.ascontiguousarray(np.concatenate(vps))
-    all_targets = np.concatenate(targets)
+        centres[i] = pose.p_enu_m
+    centres[:, 2] += target_height_m
+    all_targets = np.repeat(centres, counts, axis=0)
     Rs = look_at_rotations(eyes, all_targets)
     camera, min_px = scoring_camera(camera, params, actor, eyes, all_targets)
     use_weights = params.weighted if weighted is None else bool(weighted)
@@ -552,9 +615,10 @@ def score_viewpoints_detail(
             min_px, params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
+    every = ViewScores.from_counts(scores, actor_px, unoccluded_px)  # one read-only copy, sliced per step
     ends = np.cumsum(counts).tolist()
-    return [ViewScores.from_counts(scores[e - m : e], actor_px[e - m : e], unoccluded_px[e - m : e])
-            for e, m in zip(ends, counts)]
+    return [ViewScores(every.scores[e - m : e], every.actor_px[e - m : e], every.unoccluded_px[e - m : e],
+                       every.visible_fraction[e - m : e]) for e, m in zip(ends, counts)]
 
 
 def _score_views_numpy(

@@ -99,10 +99,17 @@ def view_sphere(center_enu_m: np.ndarray, params: ViewSphereParams) -> np.ndarra
     np.maximum(out[:, 2], params.min_altitude_m, out=out[:, 2])
     if len(pts) == 1 and ring_radius > 1e-6 * r:
         return out  # one ring of distinct azimuths: no two candidates coincide
+    # greedy de-duplication in order: a point is kept unless within 1e-9 r of a kept one
     d = out[:, None, :] - out[None, :, :]
-    close = np.einsum("ijk,ijk->ij", d, d) <= (1e-9 * r) ** 2
-    dup = np.triu(close, 1).any(axis=0)  # a candidate equal to an earlier one is dropped
-    return out[~dup]
+    close = np.sqrt(np.einsum("ijk,ijk->ij", d, d)) <= 1e-9 * r
+    np.fill_diagonal(close, False)
+    if not close.any():
+        return out
+    keep: list[int] = []
+    for i in range(len(out)):
+        if not close[i, keep].any():
+            keep.append(i)
+    return out[keep]
 
 
 def view_spheres_at(centres_enu_m: np.ndarray, params: ViewSphereParams) -> list[np.ndarray]:

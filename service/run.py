@@ -35,10 +35,12 @@ from ..planner.geometry import VehicleState
 from .aio import wait_event
 from .clock import InputClock
 from .config import ConfigError, DarhpConfig, load_config
-from .errors import ServiceError, VehicleError, VehicleTimeout, WarmupError
+from .errors import AlignmentError, ServiceError, VehicleError, VehicleTimeout, WarmupError
 from .failsafe import ChaseSituation, chase_mode, clear_hold_point, hold_point
 from .geofence import Geofence
+from .planner_api import ServicePlanner
 from .planner_thread import PlannerThread
+from .px4_params import FLOAT_PARAMS, INT_PARAMS, ParamFinding, check_failsafe_params
 from .sdnotify import SdNotifier
 from .setpoints import HoldCommand, PlanCommand, SetpointStreamer
 from .state_machine import (
@@ -81,7 +83,7 @@ class FlightService:
         self,
         cfg: DarhpConfig,
         *,
-        planner: Any = None,
+        planner: ServicePlanner | None = None,
         notifier: SdNotifier | None = None,
         session: Any = None,
     ) -> None:
@@ -104,6 +106,15 @@ class FlightService:
         self.fence: Geofence | None = None  # the configured fence (what must never be left)
         self.command_fence: Geofence | None = None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
         self.home_enu_m: np.ndarray | None = None
+        self._fence_home: Any = None  # the HOME_POSITION the fence is centred on
+        # [vehicle.frame] alignment: "offset" is known now; "geodetic" once PX4's home is
+        self.aligned = cfg.vehicle.frame.alignment == "offset"
+        self.alignment: dict[str, Any] = {"mode": cfg.vehicle.frame.alignment, "aligned": self.aligned}
+        self.map_origin_sub: Any = None
+        self._map_box: tuple[int, np.ndarray, np.ndarray] | None = None  # (map version, lo, hi)
+        self.fence_updates = 0
+        self.px4_params: dict[str, float] = {}
+        self.param_findings: list[ParamFinding] = []
         self.reason = "starting"
         self.offboard_since_s: float | None = None  # monotonic, when OFFBOARD was confirmed
         self.status_errors = 0
@@ -156,10 +167,17 @@ class FlightService:
         if self._session is None:
             self._session = await asyncio.to_thread(open_session, cfg.comms)
         try:
-            self.store = InputStore(cfg.comms)
+            # actor clouds are reduced on receipt to the voxel the planner renders them at
+            self.store = InputStore(cfg.comms, actor_voxel_m=cfg.planner.render.actor_voxel_m)
             self.publisher = OutputPublisher(self._session, cfg.comms)
             self._status_force_ok = "force" in inspect.signature(self.publisher.publish_status).parameters
-            with InputSubscriber(self._session, cfg.comms, self.store):
+            with contextlib.ExitStack() as inputs:
+                inputs.enter_context(InputSubscriber(self._session, cfg.comms, self.store))
+                fc = cfg.vehicle.frame
+                if fc.alignment == "geodetic" and not fc.map_origin_lat_lon_alt:
+                    from ..comms.map_origin import MapOriginSubscriber
+
+                    self.map_origin_sub = inputs.enter_context(MapOriginSubscriber(self._session, cfg.comms))
                 return await self._run_with_inputs()
         finally:
             self.kernels.uninstall()
@@ -176,16 +194,6 @@ class FlightService:
             from ..planner.rhp import RecedingHorizonPlanner
 
             planner = RecedingHorizonPlanner(cfg.planner, timer=time.perf_counter)
-        prepare_map = None
-        if hasattr(planner, "set_prepared_map"):
-            from ..planner.rhp import prepare_map as prepare_planner_map
-
-            planner_cfg = cfg.planner
-
-            def prepare_map(cloud: Any) -> Any:
-                # the worker builds the clearance field too, off the planner thread
-                return prepare_planner_map(cloud, planner_cfg)
-
         self.planner_thread = PlannerThread(
             planner,
             self.store,
@@ -194,7 +202,6 @@ class FlightService:
             cfg.service,
             receipt_to_mono=self._receipt_to_mono,
             on_plan=self._publish_plan,
-            prepare_map=prepare_map,
         )
         self.planner_thread.start()
         if cfg.service.warm_up:
@@ -279,7 +286,7 @@ class FlightService:
 
     def _vehicle_state_enu(self) -> VehicleState | None:
         link = self.link
-        if link is None:
+        if link is None or not self.aligned:  # no plan in a map frame that is not known yet
             return None
         k = link.telemetry.kinematics
         if k is None:
@@ -342,7 +349,14 @@ class FlightService:
             await self._wait_healthy(link)
             await self._await_warmup()
             airborne = await self._airborne(link)
-            if airborne:
+            problems = self._alignment_problems()
+            if problems and not airborne:
+                raise AlignmentError("refusing to arm: " + " | ".join(problems))
+            if problems:
+                self._go(S.ENTERING_OFFBOARD, "already airborne")
+                self._go(S.PILOT_OVERRIDE, "not taking control: " + " | ".join(problems))
+                log.error("not taking control of the airborne vehicle: %s", " | ".join(problems))
+            elif airborne:
                 mode = link.telemetry.flight_mode
                 log.info("vehicle already airborne (armed, %.1f m above home, mode %s): skipping arm and takeoff",
                          link.telemetry.altitude_above_home_m() or float("nan"), getattr(mode, "name", mode))
@@ -370,27 +384,149 @@ class FlightService:
             log.error("%s: not arming", e, exc_info=e)
             self._go(S.FAILED, str(e))
             return EXIT_ERROR
+        except AlignmentError as e:
+            log.error("%s", e)
+            self._go(S.FAILED, str(e))
+            return EXIT_VEHICLE
         await self._stop(link)
         return EXIT_OK
 
     async def _wait_healthy(self, link: VehicleLink) -> None:
         t = link.telemetry
+
+        def progress() -> str:
+            missing = [] if t.health_ok else [t.health_text]
+            if t.home() is None:
+                missing.append("no HOME_POSITION with a local position yet (the geofence is centred on it)")
+            return "; ".join(missing) or "waiting for the armed state"
+
         await self._wait_for(
-            "waiting for vehicle health (local/global position, home)",
+            "waiting for vehicle health (local/global position, HOME_POSITION)",
             lambda: t.health_ok and t.kinematics is not None and t.home() is not None and t.armed is not None,
             self.cfg.vehicle.health_timeout_s,
-            lambda: t.health_text,
+            progress,
         )
+        await self._align(link)
+        self._sync_fence(link)
+        await self._check_px4_params(link)
+
+    async def _align(self, link: VehicleLink) -> None:
+        """``alignment = "geodetic"``: place the map origin in PX4's local frame through PX4's
+        home (its latitude/longitude/altitude and its local position) once, before arming."""
+        fc = self.cfg.vehicle.frame
+        if fc.alignment != "geodetic":
+            return
+        from ..comms.map_origin import MapOrigin
+        from ..planner.frames import MapFrame, enu_to_ned, geodetic_to_ned_m
+
+        t = link.telemetry
+        timeout = self.cfg.vehicle.health_timeout_s
+        await self._wait_for("waiting for a HOME_POSITION with latitude, longitude and altitude",
+                             lambda: (h := t.home()) is not None and h.has_global, timeout)
+        if fc.map_origin_lat_lon_alt:
+            lat, lon, alt = fc.map_origin_lat_lon_alt
+            origin, source = MapOrigin(float(lat), float(lon), float(alt), fc.yaw_deg), "vehicle.frame.map_origin_lat_lon_alt"
+        else:
+            sub = self.map_origin_sub
+            key = self.cfg.comms.key("map_origin")
+            assert sub is not None
+            await self._wait_for(f"waiting for the map origin on {key}", lambda: sub.latest is not None, timeout,
+                                 lambda: f"{sub.received} received, {sub.rejected} rejected")
+            origin, source = sub.latest, key
         home = t.home()
         assert home is not None
+        p_origin_ned = home.p_ned_m + geodetic_to_ned_m(home.lat_deg, home.lon_deg, home.alt_amsl_m,
+                                                         origin.lat_deg, origin.lon_deg, origin.alt_amsl_m)
+        offset = enu_to_ned(p_origin_ned)  # the swap is its own inverse: NED -> ENU
+        self.frame = MapFrame(offset_enu_m=offset, yaw_rad=math.radians(origin.yaw_deg))
+        assert self.streamer is not None
+        self.streamer.frame = self.frame
+        self.aligned = True
+        self.alignment = {
+            "mode": "geodetic", "aligned": True, "source": source,
+            "map_origin": [origin.lat_deg, origin.lon_deg, origin.alt_amsl_m, origin.yaw_deg],
+            "home": [home.lat_deg, home.lon_deg, home.alt_amsl_m],
+            "offset_enu_m": [round(float(x), 3) for x in offset],
+        }
+        log.info("map aligned through PX4's home (%.7f, %.7f, %.1f m AMSL): map origin (%.7f, %.7f, %.1f m, "
+                 "yaw %.1f deg, from %s) is at local ENU %s, %.0f m from home", home.lat_deg, home.lon_deg,
+                 home.alt_amsl_m, origin.lat_deg, origin.lon_deg, origin.alt_amsl_m, origin.yaw_deg, source,
+                 np.round(offset, 2).tolist(), float(np.linalg.norm(enu_to_ned(home.p_ned_m) - offset)))
+
+    def _alignment_problems(self) -> list[str]:
+        """Why the map, the actor and the vehicle cannot all be inside the geofence (empty: they can)."""
+        fence = self.fence
+        if fence is None:
+            return []
+        c, r, s = fence.home_enu_m, fence.radius_m, self.cfg.safety
+        how = ('check [vehicle.frame] (alignment "geodetic": the map origin\'s latitude/longitude/altitude; '
+               '"offset": offset_enu_m = minus the drone\'s start position in the map); deploy/README.md, '
+               '"Aligning the map with PX4"')
+        out = []
+        m = self.store.map_cloud() if self.store is not None else None
+        if m is not None:
+            if self._map_box is None or self._map_box[0] != m[0]:
+                xyz = np.asarray(m[1].xyz)
+                self._map_box = (m[0], xyz.min(axis=0).astype(np.float64), xyz.max(axis=0).astype(np.float64))
+            _, lo, hi = self._map_box
+            gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)
+            d = float(np.hypot(gap[0], gap[1]))
+            if d > r:
+                out.append(f"the map (x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} m) is {d:.0f} m "
+                           f"from the vehicle's home at {np.round(c[:2], 1).tolist()}, outside the "
+                           f"{r:.0f} m geofence")
+            if lo[2] > c[2] + s.max_altitude_m or hi[2] < c[2] - s.max_altitude_m:
+                out.append(f"the map's heights ({lo[2]:.0f}..{hi[2]:.0f} m) are more than the fence's "
+                           f"{s.max_altitude_m:.0f} m from home's ({c[2]:.1f} m): the altitudes do not match")
+        actor = self._actor_p_enu()
+        if actor is not None:
+            d = float(np.hypot(*(actor[:2] - c[:2])))
+            if d > r:
+                out.append(f"the actor at {np.round(actor[:2], 1).tolist()} is {d:.0f} m from the vehicle's "
+                           f"home, outside the {r:.0f} m geofence")
+        return [f"{p}; {how}" for p in out]
+
+    def _sync_fence(self, link: VehicleLink) -> None:
+        """Centre the geofence on PX4's latest HOME_POSITION (PX4 sets home again at arming)."""
+        home = link.telemetry.home()
+        if home is None or home is self._fence_home:
+            return
+        first = self._fence_home is None
+        self._fence_home = home
         self.home_enu_m = self.frame.point_from_ned(home.p_ned_m)
         s = self.cfg.safety
         self.fence = Geofence(self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
         self.command_fence = self.fence.shrunk(s.geofence_margin_m)
         assert self.streamer is not None
         self.streamer.set_fence(self.command_fence)
-        log.info("vehicle healthy; home at %s (map ENU, from %s); geofence radius %.0f m, altitude %.1f..%.1f m",
-                 np.round(self.home_enu_m, 2).tolist(), home.source, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        self.fence_updates += 0 if first else 1
+        self._set_pose_regions()
+        log.info("%s; home at %s (map ENU, from HOME_POSITION, local NED %s); geofence radius %.0f m, "
+                 "altitude %.1f..%.1f m", "vehicle healthy" if first else "PX4 moved home: geofence re-centred",
+                 np.round(self.home_enu_m, 2).tolist(), np.round(home.p_ned_m, 2).tolist(),
+                 s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+
+    async def _check_px4_params(self, link: VehicleLink) -> None:
+        """Read PX4's failsafe parameters once and say what they make PX4 do without us."""
+        try:
+            self.px4_params = await link.read_params(INT_PARAMS, FLOAT_PARAMS, timeout_s=2.0)
+        except VehicleError as e:
+            log.warning("could not read PX4's failsafe parameters: %s", e)
+            return
+        self.param_findings = check_failsafe_params(self.px4_params)
+        for f in self.param_findings:
+            {"error": log.error, "warning": log.warning}.get(f.severity, log.info)("PX4 parameters: %s", f.text)
+        if self.px4_params and not any(f.severity != "info" for f in self.param_findings):
+            log.info("PX4 failsafe parameters: %s", ", ".join(f"{k}={v:g}" for k, v in self.px4_params.items()))
+
+    def _set_pose_regions(self) -> None:
+        """Actor poses are plausible near the geofence (and the map; the store adds that):
+        its box, grown by ``comms.limits.pose_reach_m`` in the store."""
+        if self.store is None or self.fence is None or self.home_enu_m is None:
+            return
+        r, top = self.cfg.safety.geofence_radius_m, self.cfg.safety.max_altitude_m
+        home = np.asarray(self.home_enu_m, dtype=np.float64)
+        self.store.set_pose_regions([(home - np.array([r, r, 0.0]), home + np.array([r, r, top]))])
 
     async def _airborne(self, link: VehicleLink) -> bool:
         t = link.telemetry
@@ -480,14 +616,14 @@ class FlightService:
         """From ENTERING_OFFBOARD (or PILOT_OVERRIDE) until a stop is requested."""
         period = 1.0 / self.cfg.service.supervisor_rate_hz
         while not self.stop_requested.is_set():
+            self._sync_fence(link)
             st = self.sm.state
             if st is S.ENTERING_OFFBOARD:
                 if await self._enter_offboard(link):
                     self._go(S.CHASING, "OFFBOARD engaged")
                     self._chase_tick(link, force=True)
                 else:
-                    assert self.streamer is not None
-                    self.streamer.stop()
+                    self._stop_streaming(link)
                     self._go(S.PILOT_OVERRIDE, "vehicle refused OFFBOARD three times; passive")
             elif st in OFFBOARD_STATES:
                 self._chase_tick(link)
@@ -511,23 +647,32 @@ class FlightService:
         assert self.streamer is not None and self.planner_thread is not None
         t = link.telemetry
         if not self._link_ok(link):
-            self.streamer.stop()
+            self._stop_streaming(link)
             self._go(S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s")
             return
         if (t.flight_mode != FlightMode.OFFBOARD and self.offboard_since_s is not None
                 and t.flight_mode_stamp_s > self.offboard_since_s):
-            self.streamer.stop()
+            self._stop_streaming(link)
             self._go(S.PILOT_OVERRIDE,
                      f"flight mode changed to {getattr(t.flight_mode, 'name', t.flight_mode)}: pilot override, "
                      "not commanding (SIGUSR1 to resume)")
             return
         plan = self.planner_thread.plan
         now = time.monotonic()
+        pstats = self.planner_thread.stats
+        actor, vs = self._actor_p_enu(), self._vehicle_state_enu()
         situation = ChaseSituation(
             now_s=now,
             last_observation_s=self._last_observation_s(),
             plan_valid_until_input_s=None if plan is None else plan.t_end_s,
             now_input_s=self.clock.now(),
+            plan_made_input_s=None if plan is None else float(plan.t0_s),
+            plan_safety=None if plan is None else str(plan.safety),
+            plan_reason="" if plan is None else plan.reason,
+            failed_since_plan=pstats.failed_since_plan,
+            last_error=pstats.last_infeasible or pstats.last_error,
+            actor_distance_m=None if actor is None or vs is None
+            else float(np.hypot(*(np.asarray(vs.p_enu_m)[:2] - np.asarray(actor)[:2]))),
         )
         mode, why = chase_mode(situation, self.cfg.safety.target_lost_timeout_s)
         prev = self.sm.state
@@ -550,8 +695,7 @@ class FlightService:
                 if self.command_fence is not None:
                     p, _ = self.command_fence.clip(p)
                 planner = self.planner_thread.planner
-                p, kept = clear_hold_point(here, p, getattr(planner, "clearance_field", None),
-                                           float(getattr(planner, "clearance_m", 0.0)))
+                p, kept = clear_hold_point(here, p, planner.clearance_field, planner.clearance_m)
                 if not kept:
                     log.warning("target lost: backing off to the hold distance would pass the map "
                                 "closer than the clearance; holding here")
@@ -560,6 +704,17 @@ class FlightService:
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))
         if mode is not prev:
             self._go(mode, why)
+        elif mode is S.CHASING:
+            self.reason = why  # the status says what the drone is doing now (no transition)
+
+    def _stop_streaming(self, link: VehicleLink) -> None:
+        """Stop commanding without a mode command: our stream and MAVSDK's own re-sending of
+        the last setpoint (which kept a stale setpoint, feed-forward included, reaching PX4
+        after a link loss or a pilot's takeover). PX4 then takes its offboard-loss action,
+        or stays in the mode the pilot chose."""
+        assert self.streamer is not None
+        self.streamer.stop()
+        link.release_offboard()
 
     def _current_setpoint_p(self, link: VehicleLink) -> np.ndarray:
         assert self.streamer is not None
@@ -717,8 +872,17 @@ class FlightService:
         if self.store is not None:
             with contextlib.suppress(Exception):
                 out["inputs"] = self.store.counters()
+            for kind, name in (("map_cloud", "map"), ("target_cloud", "actor_cloud")):
+                e = self.store.cloud_entry(kind)
+                if e is not None:  # which cloud is in the store, and how it got there
+                    out[name] = {"version": e.version, "stamp_s": e.stamp_s, "points": len(e.cloud),
+                                 "received_points": e.received_points, "taken": e.taken,
+                                 "digest": e.digest.hex()[:12]}
+            if pt is not None and "map" in out:
+                out["map"]["in_use_version"] = pt.stats.map_version
         if self.first_setpoint_s is not None:
             out["time_to_first_setpoint_s"] = round(self.first_setpoint_s, 3)
+        out["alignment"] = dict(self.alignment)
         w = self.warmup
         out["kernels"] = {
             "warm": w is not None,
@@ -882,8 +1046,16 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, OSError) as e:
         log.error("config: %s", e)
         return 2
+    from ..comms.session import check_session_files
+
+    problems = check_session_files(cfg.comms)
+    if problems:  # refuse now: systemd would otherwise restart a failing run in a loop
+        for p in problems:
+            log.error("config: %s", p)
+        return 2
     if args.check_config:
         print(cfg)
+        print(f"{args.config or 'defaults'}: config OK")
         return 0
     from ..comms.errors import CommsError
 

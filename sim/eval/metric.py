@@ -2,9 +2,9 @@
 
 Thousands of short clips, each a scene, an actor pose on its walk and a camera viewpoint
 around it (view-sphere azimuths, elevations 10-60 degrees, distances 3-8 m) with the drone's
-motion over the clip (hover jitter always; plus nothing, a smooth orbit step of one azimuth
-or a fast planner-like swing of one azimuth; the body-fixed camera tilts with the
-acceleration). The footage comes from ``sim.eval.footage.FootageCamera`` (the independent ray
+motion over the clip (hover jitter always; plus nothing, an orbit round the actor at
+1-2 m/s, or the onset of a planner-like swing, 2.5-4 m/s^2 up to 3-4 m/s; the body-fixed
+camera tilts with the acceleration). The footage comes from ``sim.eval.footage.FootageCamera`` (the independent ray
 caster), never from the planner's renderer. Every tracker of ``sim.eval.trackers`` runs on each
 clip from the first frame's true box; success = mean IOU (and the fraction of frames with
 IOU >= 0.4). On the clip's first pose, every candidate score variant (``variants()``) is
@@ -23,7 +23,9 @@ variant_params, tracker_names) -> ClipResult`` is a pure function of picklable a
 map_fn=map)`` takes any ``map``-like executor; trackers are whatever
 ``sim.eval.trackers.make_tracker`` knows by name.
 
-Outputs (``--out DIR``): ``results.json`` (setup, correlations, every clip), ``results.md``
+Outputs (``--out DIR``): ``clips.jsonl`` (every clip's spec and result, written as it
+finishes; ``--analyse`` recomputes the tables from it), ``results.json`` (setup,
+correlations for mean IOU and for the fraction of frames with IOU >= 0.4), ``results.md``
 (tables), ``scatter_<variant>.png``.
 """
 
@@ -105,10 +107,12 @@ class ClipSpec:
     azimuth_rad : world-fixed bearing of the camera from the actor's centre (ENU, CCW
         from east) at the first frame.
     elevation_rad, distance_m : on the sphere around the actor's centre.
-    motion : "hover", "orbit" (one azimuth step, smooth, over the whole clip) or "swing"
-        (one azimuth step in about a second, like a planner swing).
-    direction : +1 / -1, the orbit or swing direction.
-    azimuth_step_rad : the orbit / swing angle.
+    motion : "hover" (jitter only), "orbit" (round the actor at ``speed_m_s``) or
+        "swing" (from hover, round the actor at ``accel_m_s2`` up to ``speed_m_s``: the
+        onset of a planner swing to the next azimuth).
+    direction : +1 / -1, the orbit or swing direction (counter-clockwise / clockwise).
+    speed_m_s, accel_m_s2 : tangential speed and acceleration of the orbit / swing, within
+        what the planner's smoothing allows (``v_max_m_s`` 6, ``a_max_m_s2`` 4).
     n_frames, fps : the clip (frames at t0 + k / fps).
     width_px, height_px, hfov_deg : the footage camera.
     camera_attitude : "body" (tilts with the acceleration) or "level" (a gimbal).
@@ -127,7 +131,8 @@ class ClipSpec:
     distance_m: float
     motion: str
     direction: float
-    azimuth_step_rad: float
+    speed_m_s: float
+    accel_m_s2: float
     n_frames: int
     fps: float
     width_px: int = 320
@@ -169,11 +174,6 @@ class ClipResult:
         return dataclasses.asdict(self)
 
 
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
 def clip_times(spec: ClipSpec) -> np.ndarray:
     """(n_frames,) actor track times of the frames."""
     return spec.t0_s + np.arange(spec.n_frames) / spec.fps
@@ -181,16 +181,20 @@ def clip_times(spec: ClipSpec) -> np.ndarray:
 
 def clip_azimuths(spec: ClipSpec, dt_s: np.ndarray) -> np.ndarray:
     """Bearing (n,) of the camera at clip-relative times ``dt_s``."""
+    dt = np.asarray(dt_s, dtype=np.float64)
     if spec.motion == "hover":
-        return np.full(len(dt_s), spec.azimuth_rad)
-    dur = max(spec.n_frames - 1, 1) / spec.fps
+        return np.full(len(dt), spec.azimuth_rad)
+    v, a = spec.speed_m_s, spec.accel_m_s2
     if spec.motion == "orbit":
-        s = _smoothstep(dt_s / dur)
+        arc = v * dt
     elif spec.motion == "swing":
-        s = _smoothstep((dt_s - 0.2 * dur) / min(1.0, 0.6 * dur))
+        t = np.maximum(dt, 0.0)
+        t_v = v / a
+        arc = np.where(t < t_v, 0.5 * a * t * t, 0.5 * v * t_v + v * (t - t_v))
     else:
         raise ValueError(f"unknown motion {spec.motion!r}; expected one of {MOTIONS}")
-    return spec.azimuth_rad + spec.direction * spec.azimuth_step_rad * s
+    r_h = spec.distance_m * math.cos(spec.elevation_rad)
+    return spec.azimuth_rad + spec.direction * arc / r_h
 
 
 def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float = 0.9) -> list[Any]:
@@ -260,8 +264,11 @@ def scene_duration_s() -> float:
     return 60.0
 
 
-def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: Sequence[str]) -> ClipResult:
-    """Render, track and score one clip (pure: the result depends only on the arguments)."""
+def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: Sequence[str],
+             detector: Any = None) -> ClipResult:
+    """Render, track and score one clip (pure: the result depends only on the arguments).
+    ``detector``: the ``sim.eval.detector.ActorDetector`` "Detector" uses (default: the
+    cached model)."""
     from ...planner.detectability import score_viewpoints_detail
     from ...planner.render import RenderParams
     from .footage import FootageCamera
@@ -290,7 +297,7 @@ def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: S
     res.footage_actor_px = int(frames[0].actor_mask.sum())
     res.visible_frames = sum(f.actor_box is not None for f in frames)
     for name in tracker_names:
-        tr = run_tracker(make_tracker(name), frames)
+        tr = run_tracker(make_tracker(name, detector=detector), frames)
         res.trackers[name] = {"mean_iou": tr.mean_iou, "frac_iou_ge_0_4": tr.frac_iou_ge(0.4)}
     res.wall_s = time.perf_counter() - t_wall
     return res
@@ -303,7 +310,7 @@ def make_clip_specs(
     scene_kind: str = "mixed",
     points: int = 200_000,
     n_azimuth: int = 8,
-    n_frames: int = 14,
+    n_frames: int = 12,
     fps: float = 10.0,
     elevation_deg: tuple[float, float] = (10.0, 60.0),
     distance_m: tuple[float, float] = (3.0, 8.0),
@@ -311,10 +318,11 @@ def make_clip_specs(
     seed: int = 0,
 ) -> list[ClipSpec]:
     """At least ``n_clips`` clips in groups of up to ``n_azimuth`` (one view sphere each),
-    spread evenly over ``seeds``.
+    spread evenly over ``seeds``, in round-robin order over the scenes.
 
     Per group: an actor time on the walk, an elevation and a distance (uniform in the
-    ranges), a motion kind (cycling hover / orbit / swing) and a direction; azimuths are
+    ranges), a motion kind (cycling hover / orbit / swing) with its speed and acceleration,
+    and a direction; azimuths are
     the sphere's ``n_azimuth`` bearings from a random offset. Viewpoints inside a scene
     primitive (or below 0.5 m), at the first or last frame, are left out of the group.
     """
@@ -347,12 +355,15 @@ def make_clip_specs(
             motion = MOTIONS[g % len(MOTIONS)]
             direction = float(rng.choice([-1.0, 1.0]))
             off = float(rng.uniform(0, 2 * np.pi / n_azimuth))
+            # an orbit at 1-2 m/s; a swing's onset at 2.5-4 m/s^2 up to 3-4 m/s
+            speed = float(rng.uniform(1.0, 2.0)) if motion == "orbit" else float(rng.uniform(3.0, 4.0))
+            accel = float(rng.uniform(2.5, 4.0))
             step = 2 * np.pi / n_azimuth
             members = []
             for k in range(n_azimuth):
                 spec = ClipSpec(len(specs) + len(members), g, int(s), scene_kind, int(points), t0,
-                                off + k * step, el, dist, motion, direction, step, int(n_frames), float(fps),
-                                camera_attitude=camera_attitude, seed=int(seed))
+                                off + k * step, el, dist, motion, direction, speed, accel, int(n_frames),
+                                float(fps), camera_attitude=camera_attitude, seed=int(seed))
                 if _viewpoint_clear(spec, track, solids):
                     members.append(spec)
             if len(members) < max(3, n_azimuth // 2):
@@ -360,7 +371,13 @@ def make_clip_specs(
             specs += members
             made += 1
             g += 1
-    return specs
+    # round-robin over the scenes (the first groups of every scene, then the second ...), so
+    # that a run stopped early still covers every scene; ids follow that order
+    rank = {}
+    for sp in specs:
+        rank.setdefault(sp.group, (sum(1 for k in rank.values() if k[1] == sp.scene_seed), sp.scene_seed))
+    specs.sort(key=lambda sp: (rank[sp.group], sp.clip_id))
+    return [dataclasses.replace(sp, clip_id=i) for i, sp in enumerate(specs)]
 
 
 def _viewpoint_clear(spec: ClipSpec, track: Any, solids: Sequence[Any]) -> bool:
@@ -500,10 +517,12 @@ def evaluate_clips(
     *,
     map_fn: Callable[..., Iterable[ClipResult]] = map,
     progress: Callable[[ClipResult], None] | None = None,
+    detector: Any = None,
 ) -> list[ClipResult]:
     """``run_clip`` over ``specs`` through ``map_fn`` (the builtin ``map``, or any
     executor's ``map`` for a parallel run: the results are the same), in spec order."""
-    fn = functools.partial(run_clip, variant_params=dict(variant_params), tracker_names=list(tracker_names))
+    fn = functools.partial(run_clip, variant_params=dict(variant_params), tracker_names=list(tracker_names),
+                           detector=detector)
     out = []
     for r in map_fn(fn, specs):
         out.append(r)
@@ -540,7 +559,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator")
     parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
     parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
-    parser.add_argument("--frames", type=int, default=14, help="frames per clip (at --fps)")
+    parser.add_argument("--frames", type=int, default=12, help="frames per clip (at --fps)")
     parser.add_argument("--fps", type=float, default=10.0, help="clip frame rate")
     parser.add_argument("--camera-attitude", choices=("body", "level"), default="body",
                         help="camera tilts with the drone (fixed mount) or stays level (gimbal)")
@@ -548,7 +567,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default=None, help="comma-separated score variants (default all)")
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
     parser.add_argument("--out", type=Path, default=None, help="report folder (default darhp-metric-<time>)")
+    parser.add_argument("--analyse", type=Path, default=None, metavar="CLIPS_JSONL",
+                        help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)")
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
+    parser.add_argument("--detector-model", type=Path, default=None,
+                        help="the Detector's model file (default: the cached model, trained first if missing)")
+    from .parallel import add_arguments as add_parallel_arguments
+
+    add_parallel_arguments(parser)
+
+
+def read_clips(path: Path) -> tuple[list[ClipSpec], list[ClipResult]]:
+    """(specs, results) from a run's ``clips.jsonl`` (one clip per line, in finishing
+    order; sorted by clip id here)."""
+    specs, results = [], []
+    with open(path) as fh:
+        for line in fh:
+            if not line.strip():
+                continue
+            d = json.loads(line)
+            specs.append(ClipSpec(**d.pop("spec")))
+            results.append(ClipResult(**d))
+    order = np.argsort([s.clip_id for s in specs], kind="stable")
+    return [specs[i] for i in order], [results[i] for i in order]
 
 
 def _progress_bar(total: int) -> Any:
@@ -613,22 +654,42 @@ def scatter_plots(out: Path, results: Sequence[ClipResult], variant_names: Seque
 
 
 def main(args: argparse.Namespace) -> int:
-    return run(args)
+    """The clips go to every core (``--workers``) or to a Dask cluster (``--scheduler``)."""
+    from .parallel import ParallelError, TaskRunner
+
+    try:
+        with TaskRunner(getattr(args, "workers", None), getattr(args, "scheduler", None)) as runner:
+            # one view sphere per message (the specs come group by group): a worker then
+            # builds each scene it needs about once per sphere, not once per clip
+            return run(args, map_fn=functools.partial(runner.map, chunksize=8))
+    except ParallelError as exc:
+        print(f"darhp evaluate metric: {exc}", file=sys.stderr)
+        return 1
 
 
 def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = map) -> int:
     """``main`` with the clips mapped by ``map_fn`` (see ``evaluate_clips``)."""
     from ..world.scene import HELD_OUT_SEEDS, TRAIN_SEEDS
-    from .trackers import TRACKER_NAMES
+    from . import detector as det
+    from .trackers import ALL_TRACKER_NAMES, DETECTOR_NAME
 
     if getattr(args, "verbose", 0) < 1:
         logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
-    trackers = list(TRACKER_NAMES) if args.trackers is None else [t.strip() for t in args.trackers.split(",") if t.strip()]
-    unknown = sorted(set(trackers) - set(TRACKER_NAMES))
+    trackers = list(ALL_TRACKER_NAMES) if args.trackers is None else [t.strip() for t in args.trackers.split(",") if t.strip()]
+    unknown = sorted(set(trackers) - set(ALL_TRACKER_NAMES))
     if unknown:
-        print(f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(TRACKER_NAMES)}",
+        print(f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
               file=sys.stderr)
         return 2
+    model = None
+    if DETECTOR_NAME in trackers and args.analyse is None:
+        # loaded (or trained) once here, then sent with the tasks: no worker trains it
+        try:
+            model = (det.ActorDetector.load(args.detector_model)
+                     if getattr(args, "detector_model", None) is not None else det.default_model())
+        except det.DetectorError as exc:
+            print(f"darhp evaluate metric: {exc}", file=sys.stderr)
+            return 1
     try:
         vparams = variant_params(None if args.variants is None else [v.strip() for v in args.variants.split(",")])
     except ValueError as exc:
@@ -642,11 +703,24 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
     out = args.out or Path(f"darhp-metric-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    specs = make_clip_specs(seeds, args.clips, scene_kind=args.scene_kind, points=args.points,
-                            n_frames=args.frames, fps=args.fps, camera_attitude=args.camera_attitude,
-                            seed=args.seed)
-    with _progress_bar(len(specs)) as bar:
-        results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=lambda _r: bar.update(1))
+    if args.analyse is not None:
+        specs, results = read_clips(args.analyse)
+        seeds = sorted({s.scene_seed for s in specs})
+        trackers = [t for t in trackers if all(t in r.trackers for r in results)]
+        vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
+    else:
+        specs = make_clip_specs(seeds, args.clips, scene_kind=args.scene_kind, points=args.points,
+                                n_frames=args.frames, fps=args.fps, camera_attitude=args.camera_attitude,
+                                seed=args.seed)
+        by_id = {s.clip_id: s for s in specs}
+        with _progress_bar(len(specs)) as bar, open(out / "clips.jsonl", "w") as fh:
+            def done(r: ClipResult) -> None:
+                fh.write(json.dumps({**r.as_dict(), "spec": dataclasses.asdict(by_id[r.clip_id])}) + "\n")
+                fh.flush()
+                bar.update(1)
+
+            results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=done,
+                                     detector=model)
     used = usable(results)
     if len({r.group for r in used}) < 2:
         print("darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate", file=sys.stderr)
@@ -660,13 +734,13 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
     setup = {
         "clips": len(results), "clips_used": len(used), "groups": len({r.group for r in used}),
         "seeds": seeds, "split": args.split if args.seeds is None else "explicit",
-        "scene_kind": args.scene_kind, "points": args.points, "frames": args.frames, "fps": args.fps,
-        "camera_attitude": args.camera_attitude, "trackers": trackers, "variants": variants(),
+        "scene_kind": specs[0].scene_kind, "points": specs[0].points, "frames": specs[0].n_frames,
+        "fps": specs[0].fps, "camera_attitude": specs[0].camera_attitude, "trackers": trackers,
+        "variants": {k: v for k, v in variants().items() if k in vparams},
         "seed": args.seed, "wall_s": time.perf_counter() - t0,
         "motions": {m: sum(s.motion == m for s in specs) for m in MOTIONS},
     }
-    result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac,
-              "clips": [dict(r.as_dict(), **{"spec": dataclasses.asdict(s)}) for r, s in zip(results, specs)]}
+    result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac}
     from . import report
 
     report.write_json(out / "results.json", result)

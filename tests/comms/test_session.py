@@ -25,22 +25,9 @@ from darhp.comms.outputs import OutputPublisher
 from darhp.comms.session import build_zenoh_config, open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-from tests.comms.conftest import free_port, isolated_pair
 
 HERE = Path(__file__).parent
 TIMEOUT_S = 15.0
-
-
-def wait_for(cond, timeout_s: float = TIMEOUT_S, action=None) -> bool:
-    """Poll ``cond`` (running ``action`` before each poll, e.g. a re-publish) until true."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if action is not None:
-            action()
-        if cond():
-            return True
-        threading.Event().wait(0.05)
-    return bool(cond())
 
 
 def _cloud(n: int, seed: int = 0) -> RgbCloud:
@@ -105,7 +92,7 @@ def test_namespace_prefixes_every_key():
 # ---------------------------------------------------------------- data over zenoh
 
 
-def test_200k_point_cloud_and_poses_cross_a_real_session_intact(pair_cfgs):
+def test_200k_point_cloud_and_poses_cross_a_real_session_intact(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     cloud = _cloud(200_000, seed=11)
     with open_session(a_cfg) as sa, open_session(b_cfg) as sb:
@@ -123,7 +110,7 @@ def test_200k_point_cloud_and_poses_cross_a_real_session_intact(pair_cfgs):
             np.testing.assert_array_equal(got.rgb, cloud.rgb)
             poses = [
                 StampedPose(
-                    stamp + 0.01 * i, Pose.from_xyz_yaw(np.array([i, 2.0 * i, 1.0]), 0.1 * i)
+                    stamp + 0.01 * i, Pose.from_xyz_yaw(np.array([0.05 * i, 0.1 * i, 1.0]), 0.1 * i)
                 )
                 for i in range(1, 400)
             ]
@@ -142,7 +129,7 @@ def test_200k_point_cloud_and_poses_cross_a_real_session_intact(pair_cfgs):
             assert store.counters()["t/target/pose"]["rejected_total"] == 0
 
 
-def test_late_subscriber_gets_the_latest_clouds_by_query(pair_cfgs):
+def test_late_subscriber_gets_the_latest_clouds_by_query(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     m, act = _cloud(1000, 1), _cloud(300, 2)
     with open_session(a_cfg) as sa, InputPublisher(sa, a_cfg) as pub:
@@ -159,7 +146,7 @@ def test_late_subscriber_gets_the_latest_clouds_by_query(pair_cfgs):
             np.testing.assert_array_equal(store.actor_cloud()[1].rgb, act.rgb)
 
 
-def test_malformed_payloads_over_zenoh_are_counted_without_crashing(pair_cfgs):
+def test_malformed_payloads_over_zenoh_are_counted_without_crashing(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     ts = codec.typestore()
     good_cloud = codec.encode_cloud(_cloud(50), 5.0, "map")
@@ -197,14 +184,20 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(pair_cfgs):
                 sa.put("t/target/pose", codec.encode_pose(sp, "map"))
 
             assert wait_for(lambda: store.latest_pose() is not None, action=probe)
+            def settled(s: InputStore, key: str, n: int) -> bool:
+                c = s.counters()[key]
+                return c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] >= n
+
             for key, payloads in bad.items():
-                for p in payloads:
+                base = store.counters()[key]["received"]
+                for i, p in enumerate(payloads, start=1):  # one at a time: none superseded
                     sa.put(key, p)
+                    assert store.wait_until(lambda s, k=key, n=base + i: settled(s, k, n), TIMEOUT_S)
             total = sum(sum(v.values()) for v in expected.values())
             assert store.wait_until(
                 lambda s: sum(c["rejected_total"] for c in s.counters().values()) >= total,
                 TIMEOUT_S,
-            )
+            ), store.counters()
             counters = store.counters()
             for key, reasons in expected.items():
                 assert counters[key]["rejected"] == reasons, key
@@ -214,7 +207,7 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(pair_cfgs):
             assert store.wait_until(lambda s: s.latest_pose().stamp_s == 3.0, TIMEOUT_S)
 
 
-def test_outputs_cross_zenoh_and_are_rate_limited(pair_cfgs):
+def test_outputs_cross_zenoh_and_are_rate_limited(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
     got: queue.Queue[tuple[str, bytes]] = queue.Queue()
     clock = [0.0]
@@ -314,7 +307,7 @@ class _Child:
                 self.proc.wait()
 
 
-def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_them():
+def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_them(free_port, wait_for):
     """Two peers started one after the other (the first owns the well-known endpoint), an
     outside client on that endpoint, then the owner exits and a new process takes over."""
     port = 7447 if _port_free(7447) else free_port()  # 7447 may be held by another test run
@@ -360,73 +353,12 @@ def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_th
 # ---------------------------------------------------------------- TLS and access control
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
-def _make_ca(d: Path, name: str) -> None:
-    _openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        f"{name}.key",
-        "-out",
-        f"{name}.pem",
-        "-days",
-        "2",
-        "-subj",
-        f"/CN={name}",
-        cwd=d,
-    )
-
-
 @pytest.fixture(scope="module")
-def tls_dir(tmp_path_factory) -> Path:
+def tls_dir(make_ca, issue_cert, tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("tls")
-    _make_ca(d, "ca")
-    _make_ca(d, "otherca")
-    _openssl(
-        "req",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        "srv.key",
-        "-out",
-        "srv.csr",
-        "-subj",
-        "/CN=localhost",
-        cwd=d,
-    )
-    (d / "ext.cnf").write_text(
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
-    )
-    _openssl(
-        "x509",
-        "-req",
-        "-in",
-        "srv.csr",
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-out",
-        "srv.pem",
-        "-days",
-        "2",
-        "-extfile",
-        "ext.cnf",
-        cwd=d,
-    )
+    make_ca(d, "ca")
+    make_ca(d, "otherca")
+    issue_cert(d, "ca", "srv", "localhost")
     return d
 
 
@@ -446,7 +378,7 @@ def _tls_cfg(
     )
 
 
-def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(tls_dir):
+def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(free_port, wait_for, tls_dir):
     ep = f"tls/localhost:{free_port()}"
     server_cfg = _tls_cfg(
         listen=(ep,),
@@ -480,7 +412,7 @@ def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(tls_dir):
                 s.undeclare()
 
 
-def test_access_control_denies_a_configured_key():
+def test_access_control_denies_a_configured_key(free_port, isolated_pair, wait_for):
     port = free_port()
     acl = json.dumps(
         {
@@ -529,7 +461,7 @@ def test_access_control_denies_a_configured_key():
         sub.undeclare()
 
 
-def test_publish_plan_samples_the_trajectory_and_yaw(pair_cfgs):
+def test_publish_plan_samples_the_trajectory_and_yaw(wait_for, pair_cfgs):
     a_cfg, b_cfg = pair_cfgs
 
     class Traj:  # p(t) = (t, 2t, 5) over [10, 14]

@@ -8,9 +8,10 @@ import sys
 
 import pytest
 
-from darhp.planner.config import ConfigError, PlannerConfig, from_mapping
+from darhp.planner.config import PlannerConfig
 from darhp.planner.errors import InputError
 from darhp.planner.prediction import PredictionParams
+from darhp.util.config import ConfigError, from_mapping
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -20,7 +21,10 @@ else:  # pragma: no cover
 
 def test_defaults_fly_the_paper_setup():
     c = PlannerConfig()
-    assert (c.horizon_s, c.n_steps, c.lambda_detect) == (4.0, 4, 20.0)
+    # lambda is metres of travel per step for the worst-to-best view (the range cost, issue 11),
+    # not the paper's 20 on 1 / (1 + R)
+    assert (c.horizon_s, c.n_steps, c.lambda_detect) == (4.0, 4, 4.0)
+    assert c.detectability.cost == "range"
     assert c.dt_s == 1.0
     assert c.view_sphere.size == 8 and c.view_sphere.r_d_m == 5.0
     assert c.smoothing.order == 5
@@ -111,7 +115,7 @@ def test_wrong_types_and_values():
         from_mapping(PlannerConfig, {"n_steps": 4.5})
     with pytest.raises(ConfigError, match="must be a table"):
         from_mapping(PlannerConfig, {"smoothing": 3})
-    with pytest.raises(InputError, match="horizon_s"):
+    with pytest.raises(ConfigError, match=r"\[PlannerConfig\] .*horizon_s"):
         from_mapping(PlannerConfig, {"horizon_s": -4.0})
     with pytest.raises(InputError, match="lambda_detect"):
         PlannerConfig(lambda_detect=-1.0)

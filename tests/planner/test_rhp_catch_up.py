@@ -17,9 +17,10 @@ from scipy.spatial import cKDTree
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.outcomes import Constraint, Safety
 from darhp.planner.rhp import RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
-from tests.planner.scenes import box_surface
+from darhp.sim.world.synthetic import box_surface
 
 V_ACTOR = np.array([1.3, 0.0, 0.0])
 BOXES = [([-40.0, -4.0, 0.0], [-36.0, 4.0, 8.0]), ([-20.0, -4.0, 0.0], [-17.0, 4.0, 8.0])]
@@ -40,7 +41,7 @@ def scene():
     rng = np.random.default_rng(3)
     gx, gy = np.meshgrid(np.arange(-70.0, 60.0, 0.5), np.arange(-25.0, 25.0, 0.5))
     ground = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
-    xyz = np.concatenate([ground] + [box_surface(lo, hi, 0.2, rng) for lo, hi in BOXES])
+    xyz = np.concatenate([ground] + [box_surface(lo, hi, rng, spacing_m=0.2) for lo, hi in BOXES])
     cloud = RgbCloud(xyz.astype(np.float32), np.full((len(xyz), 3), 128, np.uint8))
     cfg = PlannerConfig()
     return cfg, prepare_map(cloud, cfg), cKDTree(xyz)
@@ -74,7 +75,7 @@ def test_catches_up_along_a_clear_path_in_bounded_time(scene, behind_m):
         t = k * DT
         res = rhp.step(history(t), t, veh)
         assert res.error is None, f"t = {t:.1f} s: {res.error}"
-        assert res.plan is not None and res.plan.safety in ("clear", "repaired")
+        assert res.plan is not None and res.plan.safety in (Safety.CLEAR, Safety.REPAIRED)
         flown.extend(res.plan.sample(s).p_enu_m for s in t + np.arange(5) * DT / 5)
         sp = res.plan.sample(t + DT)
         veh = VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
@@ -101,7 +102,7 @@ def test_a_stale_plan_is_not_kept_when_the_drone_is_far_behind(scene):
     res = rhp.step(history(t), t, far)
     assert res.error is None and res.replanned, res.error
     assert res.plan is not first.plan and "catch-up" in res.reason
-    assert res.infeasible is not None and res.infeasible.constraint == "r_max"
+    assert res.infeasible is not None and res.infeasible.constraint is Constraint.R_MAX
     # it heads for the actor: 4 s on, at most the catch-up speed along the way
     end = res.plan.sample(t + cfg.horizon_s).p_enu_m
     assert np.linalg.norm(end - actor_centre(t + cfg.horizon_s, cfg)) < np.linalg.norm(far.p_enu_m - actor_centre(t, cfg))

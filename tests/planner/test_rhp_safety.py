@@ -17,10 +17,11 @@ from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.detectability import detectability_cost
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
+from darhp.planner.outcomes import Constraint, Safety
 from darhp.planner.render import prepare_background
-from darhp.planner.rhp import CONSTRAINTS, PreparedMap, RecedingHorizonPlanner, prepare_map
+from darhp.planner.rhp import PreparedMap, RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
-from tests.planner.scenes import box_surface
+from darhp.sim.world.synthetic import box_surface
 
 CLEAR = 1.0
 TOL = 1e-6
@@ -88,7 +89,7 @@ HOUSE = ([3.0, 3.0, 0.0], [8.0, 9.0, 4.0])  # 5 m x 6 m x 4 m, closed: walls, ro
 @pytest.fixture(scope="module")
 def house_map():
     rng = np.random.default_rng(5)
-    xyz = np.concatenate([ground(-15, 20, -12, 25), box_surface(*HOUSE, 0.1, rng)])
+    xyz = np.concatenate([ground(-15, 20, -12, 25), box_surface(*HOUSE, rng, spacing_m=0.1)])
     return cloud_of(xyz), cKDTree(xyz)
 
 
@@ -117,7 +118,7 @@ def test_viewpoints_inside_the_house_are_never_chosen_and_the_path_goes_around(h
     assert tree.query(traj)[0].min() >= CLEAR - TOL
     assert not inside_any(traj, [HOUSE]).any()
     assert tree.query(flown)[0].min() >= CLEAR - TOL
-    assert all(p.safety in ("clear", "repaired", "hold") for p in plans)
+    assert all(p.safety in (Safety.CLEAR, Safety.REPAIRED, Safety.HOLD) for p in plans)
     assert all(p.min_clearance_m >= CLEAR - TOL for p in plans)
 
 
@@ -127,7 +128,7 @@ WALL = ([0.0, -3.0, 0.0], [0.3, 3.0, 4.0])  # 30 cm thick, 6 m long, 4 m high
 @pytest.fixture(scope="module")
 def wall_map():
     rng = np.random.default_rng(3)
-    xyz = np.concatenate([ground(-12, 12, -12, 12), box_surface(*WALL, 0.08, rng)])
+    xyz = np.concatenate([ground(-12, 12, -12, 12), box_surface(*WALL, rng, spacing_m=0.08)])
     return cloud_of(xyz), cKDTree(xyz)
 
 
@@ -141,7 +142,7 @@ def test_dag_goes_around_a_wall_not_through_it(wall_map):
     hist = walking([0.0, 0.0, 0.0], p0=(-1.5, 0.0, 0.0), yaw=math.pi)
     res = rhp.step(hist(0.0), 0.0, state([3.3, 0.0, 3.0]))
     plan = res.plan
-    assert plan is not None and plan.safety in ("clear", "repaired")
+    assert plan is not None and plan.safety in (Safety.CLEAR, Safety.REPAIRED)
     assert plan.blocked_steps > 0  # straight steps through the wall existed and were removed
     pts = np.vstack([plan.root_enu_m, plan.viewpoints_enu_m])
     for a, b in zip(pts[:-1], pts[1:]):
@@ -161,7 +162,7 @@ def random_scene(rng):
         hi = c + half * np.array([1, 1, 1])
         lo[2] = 0.0
         boxes.append((lo, hi))
-    pts = [ground(-14, 14, -14, 14, 0.3)] + [box_surface(lo, hi, 0.12, rng) for lo, hi in boxes]
+    pts = [ground(-14, 14, -14, 14, 0.3)] + [box_surface(lo, hi, rng, spacing_m=0.12) for lo, hi in boxes]
     xyz = np.concatenate(pts)
     return cloud_of(xyz), cKDTree(xyz), boxes
 
@@ -197,7 +198,7 @@ def test_returned_trajectories_never_violate_clearance_over_random_scenes_and_st
             hist = walking(v_actor, p0=actor)
             res = rhp.step(hist(0.0), 0.0, state(p0, v0))
             if res.plan is None:
-                assert res.hold and res.infeasible is not None and res.infeasible.constraint in CONSTRAINTS
+                assert res.hold and res.infeasible is not None and res.infeasible.constraint in set(Constraint)
                 seen["no_plan"] += 1
                 continue
             plan = res.plan
@@ -217,7 +218,7 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     viewpoints overshoots to 0.5 m from the block; the planner returns the repaired one."""
     rng = np.random.default_rng(11)
     block = ([2.0, -6.0, 0.0], [8.0, 1.0, 6.0])
-    xyz = np.concatenate([ground(-14, 14, -14, 14, 0.3), box_surface(*block, 0.1, rng)])
+    xyz = np.concatenate([ground(-14, 14, -14, 14, 0.3), box_surface(*block, rng, spacing_m=0.1)])
     tree = cKDTree(xyz)
     cfg = PlannerConfig()
     hist = walking([0.0, 0.5, 0.0], p0=(0.0, 4.0, 0.0))
@@ -226,7 +227,7 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(hist(0.0), 0.0, start)
     plan = res.plan
-    assert plan is not None and plan.safety == "repaired", (plan and plan.safety, res.reason)
+    assert plan is not None and plan.safety is Safety.REPAIRED, (plan and plan.safety, res.reason)
     assert plan.repair_iterations >= 1 and rhp.counters["trajectory_repaired"] == 1
     assert "trajectory repaired" in plan.reason
     assert tree.query(dense(plan))[0].min() >= CLEAR - TOL
@@ -256,10 +257,10 @@ def test_every_candidate_blocked_says_which_constraint_and_holds():
     rhp.set_map(cloud_of(np.concatenate([ground(-15, 15, -15, 15), roof])))
     start = np.array([4.53, 0.0, 3.01])
     res = rhp.step(walking([0, 1, 0])(0.0), 0.0, state(start))
-    assert res.infeasible is not None and res.infeasible.constraint == "clearance_viewpoints"
+    assert res.infeasible is not None and res.infeasible.constraint is Constraint.CLEARANCE_VIEWPOINTS
     assert res.infeasible.step == 1 and "within clearance 1 m" in res.infeasible.detail
     plan = res.plan
-    assert plan is not None and plan.safety == "hold" and plan.indices == (-1, -1, -1, -1)
+    assert plan is not None and plan.safety is Safety.HOLD and plan.indices == (-1, -1, -1, -1)
     assert "holding at the root" in res.reason and rhp.counters["hold_plans"] == 1
     np.testing.assert_allclose(plan.trajectory.position(plan.times_s), np.tile(start, (5, 1)), atol=0.05)
     assert np.all(np.isnan(plan.chosen_scores))
@@ -270,14 +271,14 @@ def test_blocked_steps_are_named_when_candidates_are_clear_but_unreachable(wall_
     rng = np.random.default_rng(4)
     ring = [([-3.3, -3.3, 0], [3.3, -3.0, 4.0]), ([-3.3, 3.0, 0], [3.3, 3.3, 4.0]),
             ([-3.3, -3.3, 0], [-3.0, 3.3, 4.0]), ([3.0, -3.3, 0], [3.3, 3.3, 4.0])]
-    xyz = np.concatenate([ground(-15, 15, -15, 15)] + [box_surface(lo, hi, 0.08, rng) for lo, hi in ring])
+    xyz = np.concatenate([ground(-15, 15, -15, 15)] + [box_surface(lo, hi, rng, spacing_m=0.08) for lo, hi in ring])
     cfg = dataclasses.replace(PlannerConfig(), r_max_m=8.0, r_max_relax_factor=1.0)
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(walking([0, 0, 0], p0=(9.0, 0.0, 0.0))(0.0), 0.0, state([0.0, 0.0, 2.5]))
     assert res.infeasible is not None
-    assert res.infeasible.constraint == "clearance_steps", res.infeasible
-    assert res.plan is not None and res.plan.safety == "hold"
+    assert res.infeasible.constraint is Constraint.CLEARANCE_STEPS, res.infeasible
+    assert res.plan is not None and res.plan.safety is Safety.HOLD
     assert cKDTree(xyz).query(dense(res.plan))[0].min() >= CLEAR - TOL
 
 
@@ -288,12 +289,12 @@ def test_no_safe_plan_at_all_tells_the_caller_to_hold():
     wall = ([2.0, -20.0, 0.0], [2.3, 20.0, 8.0])
     roof = ground(-15, 15, -15, 15, 0.2)
     roof[:, 2] = 2.5
-    xyz = np.concatenate([roof, box_surface(*wall, 0.1, rng)])
+    xyz = np.concatenate([roof, box_surface(*wall, rng, spacing_m=0.1)])
     rhp = RecedingHorizonPlanner(PlannerConfig())
     rhp.set_map(cloud_of(xyz))
     res = rhp.step(walking([0, 1, 0], p0=(-3, 0, 0))(0.0), 0.0, state([-0.6, 0.0, 3.6], v=(6.0, 0.0, 0.0), yaw=0.0))
     assert res.plan is None and res.hold
-    assert res.infeasible is not None and res.infeasible.constraint in CONSTRAINTS
+    assert res.infeasible is not None and res.infeasible.constraint in set(Constraint)
     assert "no safe plan" in (res.error or "")
     assert rhp.plan is None and rhp.counters["no_safe_plan"] == 1
 
@@ -304,7 +305,7 @@ def test_a_previous_plan_that_a_new_map_makes_unsafe_is_not_kept(wall_map):
     rhp = RecedingHorizonPlanner(cfg)
     hist = walking([0.0, 0.0, 0.0], p0=(-4.0, 0.0, 0.0), yaw=0.0)
     first = rhp.step(hist(0.0), 0.0, state([4.0, 0.0, 3.0])).plan  # no map: straight west through x = 0
-    assert first is not None and first.safety == "unchecked"
+    assert first is not None and first.safety is Safety.UNCHECKED
     assert tree.query(dense(first))[0].min() < CLEAR
     rhp.set_map(cloud)
     res = rhp.step(hist(0.1), 0.1, VehicleState(*(lambda s: (s.p_enu_m, s.v_enu_m_s, s.a_enu_m_s2, s.yaw_rad))(first.sample(0.1))))
@@ -322,7 +323,7 @@ def test_a_hidden_actor_costs_the_most_and_line_of_sight_is_checked():
     viewpoints see the actor."""
     rng = np.random.default_rng(9)
     wall = ([-2.0, -4.0, 0.0], [-1.7, 4.0, 6.0])
-    xyz = np.concatenate([ground(-15, 15, -15, 15), box_surface(*wall, 0.06, rng)])
+    xyz = np.concatenate([ground(-15, 15, -15, 15), box_surface(*wall, rng, spacing_m=0.06)])
     cfg = dataclasses.replace(PlannerConfig(), score_all_viewpoints=True)
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_map(cloud_of(xyz, (150, 60, 40)))
@@ -347,7 +348,7 @@ def test_a_hidden_actor_costs_the_most_and_line_of_sight_is_checked():
 
 
 # ------------------------------------------------------------------------ preparation
-def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_get_one(house_map):
+def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_are_refused(house_map):
     cloud, tree = house_map
     cfg = PlannerConfig()
     prepared = prepare_map(cloud, cfg)
@@ -355,11 +356,10 @@ def test_prepare_map_builds_the_field_off_the_planner_and_bare_backgrounds_get_o
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_prepared_map(prepared)
     assert rhp.clearance_field is prepared.clearance and rhp.clearance_m == CLEAR  # used as is
-    bare = RecedingHorizonPlanner(cfg)
-    bare.set_prepared_map(prepare_background(cloud, cfg.render))  # no field: built from LOD 0
-    assert bare.clearance_field is not None and bare.clearance_m > CLEAR  # widened by the LOD's error
+    with pytest.raises(TypeError, match="PreparedMap from prepare_map"):
+        RecedingHorizonPlanner(cfg).set_prepared_map(prepare_background(cloud, cfg.render))  # type: ignore[arg-type]
     off = RecedingHorizonPlanner(dataclasses.replace(cfg, clearance_m=0.0))
     off.set_map(cloud)
     assert off.clearance_field is None
     res = off.step(walking([0, 1, 0])(0.0), 0.0, state([5.0, 0.0, 3.0]))
-    assert res.plan is not None and res.plan.safety == "unchecked"
+    assert res.plan is not None and res.plan.safety is Safety.UNCHECKED
