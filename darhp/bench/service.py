@@ -144,7 +144,10 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     service = FlightService(cfg, planner=planner, notifier=SdNotifier({}))
     t_start = time.monotonic()
     task = asyncio.create_task(service.run())
-    result: dict[str, Any] = {"planner": args.planner, "points": args.points, "setpoint_rate_hz": args.rate_hz,
+    result: dict[str, Any] = {"title": "Service: setpoint timing and overhead while replanning",
+                              "command": f"darhp bench service --json --duration {args.duration:g} --points "
+                                         f"{args.points} --rate-hz {args.rate_hz:g} --planner {args.planner}",
+                              "planner": args.planner, "points": args.points, "setpoint_rate_hz": args.rate_hz,
                               "nominal_period_ms": 1e3 / args.rate_hz, "duration_s": args.duration}
     try:
         deadline = t_start + args.timeout
