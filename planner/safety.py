@@ -43,6 +43,7 @@ the receding horizon keeps moving it out.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from math import comb
@@ -219,12 +220,15 @@ class RepairResult:
     detail: str
 
 
+@functools.lru_cache(maxsize=16)
 def _bernstein_matrix(n: int) -> np.ndarray:
-    """M (n+1, n+1) with Bernstein control points P = M @ power coefficients on [0, 1]."""
+    """M (n+1, n+1) with Bernstein control points P = M @ power coefficients on [0, 1]
+    (read-only; built once per degree)."""
     M = np.zeros((n + 1, n + 1))
     for j in range(n + 1):
         for k in range(j + 1):
             M[j, k] = comb(j, k) / comb(n, k)
+    M.setflags(write=False)
     return M
 
 
@@ -232,9 +236,11 @@ def _reparametrise(c: np.ndarray, a: float, L: float) -> np.ndarray:
     """Coefficients (K, 3) in u in [0, 1] of sum_k c_k tau^k with tau = a + L u."""
     K = c.shape[0]
     out = np.zeros_like(c)
-    for k in range(K):  # (a + L u)^k = sum_j C(k, j) a^(k-j) L^j u^j
+    col = np.empty(K)
+    for k in range(K):  # (a + L u)^k = sum_j C(k, j) a^(k-j) L^j u^j, added for j <= k at once
         for j in range(k + 1):
-            out[j] += c[k] * (comb(k, j) * a ** (k - j) * L**j)
+            col[j] = comb(k, j) * a ** (k - j) * L**j
+        out[: k + 1] += col[: k + 1, None] * c[k][None, :]
     return out
 
 
