@@ -108,7 +108,7 @@ from .safety import (
 )
 from .smoothing import SmoothResult, SplineSmoother
 from .trajectory import PolyTrajectory
-from .viewsphere import view_sphere
+from .viewsphere import view_spheres_at
 from .yaw import YawTrajectory, yaw_profile
 
 __all__ = ["CONSTRAINTS", "Infeasibility", "Plan", "PreparedMap", "RecedingHorizonPlanner", "Setpoint", "StepResult",
@@ -252,10 +252,11 @@ class Plan:
         """The setpoint at ``t_s``; before t0 the start state, after t_N the trajectory's
         end behaviour (``PolyTrajectory`` holds its end state)."""
         t = max(float(t_s), float(self.times_s[0]))
+        p, v, a = self.trajectory.state(t)
         return Setpoint(
-            p_enu_m=np.asarray(self.trajectory.position(t), dtype=np.float64),
-            v_enu_m_s=np.asarray(self.trajectory.velocity(t), dtype=np.float64),
-            a_enu_m_s2=np.asarray(self.trajectory.acceleration(t), dtype=np.float64),
+            p_enu_m=p,
+            v_enu_m_s=v,
+            a_enu_m_s2=a,
             yaw_rad=float(self.yaw.yaw(t)),
             yaw_rate_rad_s=float(self.yaw.yaw_rate(t)),
         )
@@ -376,11 +377,15 @@ def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, lay
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
     no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
     for it); the root's always may start inside the margin (``skip_blocked_start``)."""
-    node_ok = [points_clear(field, layer, clearance_m) for layer in layers]
+    # one query per kind for all layers (each clearance call has a fixed cost of its own)
+    sizes = [len(layer) for layer in layers]
+    ok_all = points_clear(field, np.concatenate(layers), clearance_m) if sum(sizes) else np.zeros(0, bool)
+    node_ok = list(np.split(ok_all, np.cumsum(sizes)[:-1]))
     masks: list[np.ndarray] = []
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
     r2 = _reach_sq(r_m)
+    steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # mask, j, k, from, to
     for i, layer in enumerate(layers):
         m = np.zeros((len(prev), len(layer)), bool)
         if prev_ok.any() and node_ok[i].any():
@@ -388,9 +393,17 @@ def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, lay
             if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
                 m[0, k] = segments_clear(field, prev[:1], layer[k], clearance_m, skip_blocked_start=True)[0]
             elif len(k):
-                m[j, k] = pairs_clear(field, prev[j], layer[k], clearance_m)
+                steps.append((m, j, k, prev, layer))
         masks.append(m)
         prev, prev_ok = layer, node_ok[i]
+    if steps:  # every step between layers in one row-wise query
+        a = np.concatenate([frm[j] for _, j, _, frm, _ in steps])
+        b = np.concatenate([to[k] for _, _, k, _, to in steps])
+        clear = pairs_clear(field, a, b, clearance_m)
+        at = 0
+        for m, j, k, _, _ in steps:
+            m[j, k] = clear[at : at + len(k)]
+            at += len(k)
     return masks, node_ok
 
 
@@ -879,7 +892,7 @@ class RecedingHorizonPlanner:
         if pred_notes:
             notes.append("prediction: " + ", ".join(pred_notes))
         centres = self._actor_centres(fit, times[1:])
-        layers = [np.asarray(view_sphere(c, cfg.view_sphere), dtype=np.float64) for c in centres]
+        layers = view_spheres_at(centres, cfg.view_sphere)
         lam = cfg.lambda_detect
         if self._background is None:
             lam = 0.0
@@ -899,14 +912,25 @@ class RecedingHorizonPlanner:
 
     def _clearance_graph(self, ctx: _Ctx) -> _ClearanceGraph | None:
         """Which candidates and steps keep the clearance (None without a map's field), for
-        the steps the strict and the relaxed searches can take."""
+        the steps the strict search can take (``_search`` extends it for longer reaches when
+        the relaxed search or the catch-up runs: most replans never need those checked)."""
         field = self._active_field()
         if field is None:
             return None
-        reach = self.config.r_max_m * self.config.r_max_relax_factor
+        reach = self.config.r_max_m
         with ctx.watch.tally("clearance_checks"):
             edges, node_ok = _edge_masks(field, self._clear_m, ctx.x0.p, ctx.layers, reach)
         return _ClearanceGraph(node_ok, edges, reach)
+
+    def _extend_graph(self, ctx: _Ctx, graph: _ClearanceGraph | None, reach_m: float) -> None:
+        """Check the steps up to ``reach_m`` too (a search with a longer reach needs them)."""
+        if graph is None or graph.reach_m >= reach_m:
+            return
+        field = self._active_field()
+        assert field is not None
+        with ctx.watch.tally("clearance_checks"):
+            graph.edges = _edge_masks(field, self._clear_m, ctx.x0.p, ctx.layers, reach_m)[0]
+        graph.reach_m = reach_m
 
     def _search(self, ctx: _Ctx, graph: _ClearanceGraph | None, scorer: _Scorer) -> _Search:
         """Stages 4-5: score the reachable candidates and search the DAG, with the search's own
@@ -932,6 +956,7 @@ class RecedingHorizonPlanner:
         except NoFeasiblePath as exc:
             first = str(exc)
         r_relaxed = cfg.r_max_m * cfg.r_max_relax_factor
+        self._extend_graph(ctx, graph, r_relaxed)
         try:
             res = attempt(r_relaxed)
             self.counters["dag_relaxed"] += 1
@@ -951,12 +976,7 @@ class RecedingHorizonPlanner:
             for a, b in zip(pts[:-1], pts[1:])
         ) + CATCH_UP_MARGIN_M
         r_catch = max(r_catch, r_relaxed)
-        if graph is not None:
-            field = self._active_field()
-            assert field is not None
-            with ctx.watch.tally("clearance_checks"):
-                graph.edges = _edge_masks(field, self._clear_m, root, layers, r_catch)[0]
-            graph.reach_m = r_catch
+        self._extend_graph(ctx, graph, r_catch)
         try:
             res = attempt(r_catch)
         except NoFeasiblePath:
