@@ -207,17 +207,15 @@ def main(args: argparse.Namespace) -> int:
 
     az = np.linspace(0, 2 * np.pi, 8, endpoint=False)
     ring = np.stack([5 * np.cos(az), 5 * np.sin(az), np.full(8, 2.0)], axis=1)
-    paper = {
-        "root": np.array([-5.0, 0.0, 2.0]),
-        "layers": [ring + np.array([1.3 * (i + 1), 0.0, 0.0]) for i in range(4)],
-        "costs": [rng.uniform(0, 1, 8) for _ in range(4)],
-    }
+    root = np.array([-5.0, 0.0, 2.0])
+    layers = [ring + np.array([1.3 * (i + 1), 0.0, 0.0]) for i in range(4)]
+    costs = [rng.uniform(0, 1, 8) for _ in range(4)]
     for _ in range(20):  # warm caches
-        shortest_path(paper["root"], paper["layers"], paper["costs"], 6.0, LAMBDA)
+        shortest_path(root, layers, costs, 6.0, LAMBDA)
     times = []
     for _ in range(1000):
         t0 = time.perf_counter()
-        shortest_path(paper["root"], paper["layers"], paper["costs"], 6.0, LAMBDA)
+        shortest_path(root, layers, costs, 6.0, LAMBDA)
         times.append(1e3 * (time.perf_counter() - t0))
     times.sort()
     paper_case = {"nodes": "8 x 4", "r_max_m": 6.0, "runs": len(times),

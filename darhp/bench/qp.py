@@ -86,7 +86,8 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
     from ..planner.geometry import Pose, StampedPose, VehicleState
     from ..planner.rhp import RecedingHorizonPlanner
     from ..planner.safety import SafetyParams, nearest_radius_m, repair_trajectory
-    from .replan import _actor_track, make_actor, make_background
+    from ..sim.world.synthetic import snow_yard, white_actor
+    from .replan import _actor_track
 
     calls: list[dict[str, Any]] = []
     real = smoothing.SplineSmoother.smooth
@@ -103,8 +104,8 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
     rng = np.random.default_rng(args.seed)
     with mock.patch.object(smoothing.SplineSmoother, "smooth", recording):
         planner = RecedingHorizonPlanner(config)
-        planner.set_map(make_background(args.points, args.seed))
-        planner.set_actor_cloud(make_actor(3000, args.seed))
+        planner.set_map(snow_yard(args.points, args.seed))
+        planner.set_actor_cloud(white_actor(3000, args.seed))
         for k in range(args.replans):
             now = 0.7 * k + float(rng.uniform(0.0, 0.2))
             hist = []

@@ -114,7 +114,7 @@ def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> int
             if writer is None:
                 size = (img.shape[1], img.shape[0])
                 writer = cv2.VideoWriter(
-                    str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size
+                    str(path), cv2.VideoWriter.fourcc(*"mp4v"), float(fps), size
                 )
                 if not writer.isOpened():
                     raise ReportError(f"cannot open an mp4v video writer for {path}")
