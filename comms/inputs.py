@@ -383,11 +383,9 @@ class InputStore:
 
     def offer_received(self, kind: str, payload: bytes | memoryview) -> bool:
         """``offer`` for a payload already counted as received (``note_received``)."""
-        if kind == POSE:
-            return self._offer_pose(payload)
         frame = self._cfg.frames.actor_frame_id if kind == ACTOR_CLOUD else self._cfg.frames.map_frame_id
         try:
-            return self._offer_cloud(kind, payload, frame)
+            return self._offer_pose(payload) if kind == POSE else self._offer_cloud(kind, payload, frame)
         except Exception as exc:  # every received payload ends counted, even on a bug
             self._reject(kind, DecodeError(f"internal error: {type(exc).__name__}: {exc}", "internal"))
             raise
@@ -637,9 +635,13 @@ class InputReceiver:
             time.sleep(0.005)
         return True
 
-    def _offer(self, kind: str, payload: Any) -> None:
+    def _offer(self, kind: str, held: list[Any]) -> None:
+        """Offer the one payload in ``held``; the list is emptied first, so that for a large
+        cloud only the bytes copy stays alive while it is decoded (not zenoh's buffer too)."""
         try:
+            payload = held.pop()
             data = payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else payload
+            del payload
             self._store.offer_received(kind, data)
         except Exception:  # noqa: BLE001 - logged (rate-limited); the worker must survive any payload
             self._rlog.exception(f"{kind}:unexpected", "unexpected error handling %s", kind)
@@ -655,9 +657,9 @@ class InputReceiver:
                     self._cond.wait()
                 if self._closed:
                     return
-                payload = self._poses.popleft()
+                held = [self._poses.popleft()]
                 self._busy += 1
-            self._offer(POSE, payload)
+            self._offer(POSE, held)
 
     def _cloud_loop(self) -> None:
         while True:
@@ -669,13 +671,13 @@ class InputReceiver:
                     ready = [k for k in self._clouds if self._next_s[k] <= now]
                     if ready:
                         kind = min(ready, key=lambda k: self._next_s[k])
-                        payload = self._clouds.pop(kind)
+                        held = [self._clouds.pop(kind)]
                         self._busy += 1
                         self._next_s[kind] = now + self._interval_s
                         break
                     wait = min((self._next_s[k] - now for k in self._clouds), default=None)
                     self._cond.wait(wait)
-            self._offer(kind, payload)
+            self._offer(kind, held)
 
 
 class InputSubscriber(Closing):
