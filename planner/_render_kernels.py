@@ -40,7 +40,9 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
     two above and below it are one run of that copy; the runs of the nine neighbouring
     columns are found with one forward-only pointer per column offset (the cells are
     visited in key order, so every target key only grows): no search per cell, and the
-    distance loops read memory in order.
+    distance loops read memory in order. The own column is searched first; a neighbour
+    column is skipped when the point's distance to it (with a margin for float32 rounding)
+    is already no less than the k-th nearest distance found.
     """
     n = xyz.shape[0]
     out = np.full(n, np.nan, np.float32)
@@ -104,6 +106,7 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
             t += 1
     scale = 1.0 / math.sqrt(k / math.pi)
     cell2 = cell_m * cell_m
+    visit = np.array([4, 1, 3, 5, 7, 0, 2, 6, 8])  # own column, then its edge and corner neighbours
     for c in range(n_cells):
         any_query = False
         for m in range(starts[c], starts[c + 1]):
@@ -132,7 +135,23 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
             px = pts[m, 0]
             py = pts[m, 1]
             pz = pts[m, 2]
-            for r in range(9):
+            # the point's distance to its own cell's x and y faces: a neighbour column whose
+            # nearest possible point is no nearer than the k-th best so far is skipped
+            x_lo = (ix[i] + mx - 1) * cell_m
+            y_lo = (iy[i] + my - 1) * cell_m
+            gap_x0 = max(px - x_lo - 1e-9, 0.0)
+            gap_x1 = max(x_lo + cell_m - px - 1e-9, 0.0)
+            gap_y0 = max(py - y_lo - 1e-9, 0.0)
+            gap_y1 = max(y_lo + cell_m - py - 1e-9, 0.0)
+            for rank in range(9):
+                r = visit[rank]
+                if rank > 0:
+                    ox = r // 3 - 1
+                    oy = r % 3 - 1
+                    gx = gap_x0 if ox < 0 else (gap_x1 if ox > 0 else 0.0)
+                    gy = gap_y0 if oy < 0 else (gap_y1 if oy > 0 else 0.0)
+                    if (gx * gx + gy * gy) * (1.0 - 1e-5) >= best[k - 1]:
+                        continue
                 for mm in range(lo[r], hi[r]):
                     if mm == m:
                         continue
