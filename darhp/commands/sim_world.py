@@ -54,8 +54,8 @@ def _lat_lon_alt(text: str) -> tuple[float, float, float]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .actor import ObservationModel
-    from .world import load_world, make_world
+    from ..sim.world.actor import ObservationModel
+    from ..sim.world.world import load_world, make_world
 
     cfg = with_namespace(load_comms_config(args.config), args.namespace)
     if args.scene is not None:
