@@ -145,7 +145,8 @@ def test_an_oversized_payload_is_rejected_before_it_is_held(monkeypatch, isolate
         assert _wait(lambda: sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None)
         sa.put("rx/map/cloud", codec.encode_cloud(_cloud(10_000, 1), 1.0, "map"))  # 160 kB
         sa.put("rx/target/pose", b"\x00\x01\x00\x00" + bytes(70_000))
-        assert _wait(lambda: store.counters()["rx/map/cloud"]["rejected_total"] == 1)
+        assert _wait(lambda: store.counters()["rx/map/cloud"]["rejected_total"] == 1
+                     and store.counters()["rx/target/pose"]["rejected_total"] == 1)
         assert sub.receiver.drain(TIMEOUT_S)
     assert calls == []  # never decoded
     assert store.counters()["rx/map/cloud"]["rejected"] == {"cdr": 1}
