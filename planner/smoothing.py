@@ -143,7 +143,7 @@ class SmoothingParams:
     order: int = 5
     continuity: int = 4
     rho: float = 1000.0
-    v_max_m_s: float | None = 5.0  # <= the service's safety.max_speed_m_s (checked at load)
+    v_max_m_s: float | None = 5.0
     a_max_m_s2: float | None = 4.0
     z_min_m: float | None = 1.0
     samples_per_segment: int = 5

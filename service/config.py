@@ -17,6 +17,7 @@ every key with its documentation.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass, field
@@ -306,18 +307,20 @@ class DarhpConfig:
                  catch_up_speed_m_s=self.planner.catch_up_speed_m_s)
         _at_most("planner.view_sphere", VEHICLE_MAX_DISTANCE_M, "the geofence's range",
                  r_d_m=self.planner.view_sphere.r_d_m)
-        # the streamer clamps every setpoint to [safety]: a plan beyond it would not be flown as planned
-        for key, limit, name in ((sm.v_max_m_s, self.safety.max_speed_m_s, "max_speed_m_s"),
-                                 (sm.a_max_m_s2, self.safety.max_accel_m_s2, "max_accel_m_s2")):
-            if key is not None and key > limit:
-                what = "v_max_m_s" if name == "max_speed_m_s" else "a_max_m_s2"
-                raise ConfigError(f"planner.smoothing.{what} ({key:g}) exceeds safety.{name} ({limit:g}): the "
-                                  f"setpoint stream clamps to safety.{name}, so the plan would not be flown as "
-                                  f"planned; lower planner.smoothing.{what} or raise safety.{name}")
-        if self.planner.catch_up_speed_m_s > self.safety.max_speed_m_s:
-            raise ConfigError(f"planner.catch_up_speed_m_s ({self.planner.catch_up_speed_m_s:g}) exceeds "
-                              f"safety.max_speed_m_s ({self.safety.max_speed_m_s:g})")
-
+        # The streamer clamps every setpoint to [safety], so the planner's limits are derived
+        # from it: a planner speed, acceleration or catch-up speed above the safety limit is
+        # capped to it (a lower one is kept). Lowering safety.max_speed_m_s for a cautious
+        # flight thereby slows the plans too, instead of clamping plans made for more.
+        sf = self.safety
+        capped = dataclasses.replace(
+            sm,
+            v_max_m_s=None if sm.v_max_m_s is None else min(sm.v_max_m_s, sf.max_speed_m_s),
+            a_max_m_s2=None if sm.a_max_m_s2 is None else min(sm.a_max_m_s2, sf.max_accel_m_s2),
+        )
+        planner = dataclasses.replace(self.planner, smoothing=capped,
+                                      catch_up_speed_m_s=min(self.planner.catch_up_speed_m_s, sf.max_speed_m_s))
+        if planner != self.planner:
+            object.__setattr__(self, "planner", planner)
 
 def load_config(path: str | Path | None = None) -> DarhpConfig:
     """Read the TOML file at ``path`` (defaults for every missing key; None = all defaults).

@@ -249,17 +249,17 @@ def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.Log
     assert "bogus_m" in caplog.text
 
 
-def test_planner_limits_may_not_exceed_what_the_service_streams(tmp_path):
+def test_the_planner_limits_are_capped_by_what_the_service_streams(tmp_path):
     # the defaults agree: the planner plans within the setpoint clamps
     cfg = load_config(None)
     assert cfg.planner.smoothing.v_max_m_s <= cfg.safety.max_speed_m_s
     assert cfg.planner.smoothing.a_max_m_s2 <= cfg.safety.max_accel_m_s2
-    f = tmp_path / "fast.toml"
-    f.write_text("[planner.smoothing]\nv_max_m_s = 6.0\n")
-    with pytest.raises(ConfigError, match=r"planner\.smoothing\.v_max_m_s \(6\) exceeds safety\.max_speed_m_s \(5\)"):
-        load_config(f)
-    f.write_text("[planner.smoothing]\nv_max_m_s = 6.0\n[safety]\nmax_speed_m_s = 6.0\n")
-    assert load_config(f).planner.smoothing.v_max_m_s == 6.0  # raising both is fine
-    f.write_text("[planner.smoothing]\na_max_m_s2 = 5.5\n")
-    with pytest.raises(ConfigError, match=r"a_max_m_s2 \(5\.5\) exceeds safety\.max_accel_m_s2"):
-        load_config(f)
+    assert cfg.planner.catch_up_speed_m_s <= cfg.safety.max_speed_m_s
+    f = tmp_path / "slow.toml"
+    f.write_text("[safety]\nmax_speed_m_s = 2.0\nmax_accel_m_s2 = 1.5\n")
+    slow = load_config(f)  # a cautious flight: the plans slow down too
+    assert slow.planner.smoothing.v_max_m_s == 2.0 and slow.planner.smoothing.a_max_m_s2 == 1.5
+    assert slow.planner.catch_up_speed_m_s == 2.0
+    f.write_text("[planner.smoothing]\nv_max_m_s = 6.0\n[safety]\nmax_speed_m_s = 6.5\n")
+    fast = load_config(f)  # below the safety limit: kept as set
+    assert fast.planner.smoothing.v_max_m_s == 6.0 and fast.planner.catch_up_speed_m_s == 4.0
