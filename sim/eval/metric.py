@@ -49,6 +49,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 MOTIONS: tuple[str, ...] = ("hover", "orbit", "swing")
+# the actor's centre above its feet, where the planner's cameras look (ViewSphereParams)
+TARGET_HEIGHT_M = 0.9
 GRAVITY_M_S2 = 9.81
 
 
@@ -197,7 +199,7 @@ def clip_azimuths(spec: ClipSpec, dt_s: np.ndarray) -> np.ndarray:
     return spec.azimuth_rad + spec.direction * arc / r_h
 
 
-def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float = 0.9) -> list[Any]:
+def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float | None = None) -> list[Any]:
     """The footage camera's poses over the clip.
 
     The drone keeps its place on the sphere around the walking actor's centre (moving with
@@ -209,6 +211,7 @@ def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float = 0.9) 
     from ...planner.camera import CameraPose
     from .mission import camera_pose_from_body
 
+    target_height_m = TARGET_HEIGHT_M if target_height_m is None else target_height_m
     dt_pad = 1.0 / spec.fps
     n = spec.n_frames
     # two padding samples each side for the second difference
@@ -279,7 +282,7 @@ def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: S
     res = ClipResult(spec.clip_id, spec.group)
     # the planner's view of the first pose: from the nominal viewpoint, at the actor's centre
     pose0 = world.track.pose_at(spec.t0_s)
-    th = 0.9
+    th = TARGET_HEIGHT_M
     ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
     eye0 = pose0.p_enu_m + np.array([0.0, 0.0, th]) + spec.distance_m * np.array(
         [ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
@@ -382,7 +385,7 @@ def make_clip_specs(
 
 def _viewpoint_clear(spec: ClipSpec, track: Any, solids: Sequence[Any]) -> bool:
     for dt in (0.0, (spec.n_frames - 1) / spec.fps):
-        c = track.pose_at(spec.t0_s + dt).p_enu_m + np.array([0.0, 0.0, 0.9])
+        c = track.pose_at(spec.t0_s + dt).p_enu_m + np.array([0.0, 0.0, TARGET_HEIGHT_M])
         az = float(clip_azimuths(spec, np.array([dt]))[0])
         ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
         eye = c + spec.distance_m * np.array([ce * math.cos(az), ce * math.sin(az), se])

@@ -130,6 +130,9 @@ def test_clip_specs_are_view_spheres_within_the_ranges_and_clear():
 
 
 def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
+    from darhp.planner.viewsphere import ViewSphereParams
+
+    assert me.TARGET_HEIGHT_M == ViewSphereParams().target_height_m  # where the planner looks
     scene = generate_scene(0, kind="mixed")
     track = ActorTrack(scene.route_enu_m, duration_s=60.0, seed=0)
     base = me.ClipSpec(0, 0, 0, "mixed", 1000, 20.0, 0.3, math.radians(30), 5.0, "hover", 1.0,
