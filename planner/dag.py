@@ -61,7 +61,7 @@ def _check_inputs(
     root_a = np.asarray(root, dtype=np.float64)
     if root_a.shape != (3,):
         raise InputError(f"root has shape {root_a.shape}; expected (3,) ENU metres")
-    if not np.all(np.isfinite(root_a)):
+    if not np.isfinite(root_a).all():
         raise InputError(f"root contains NaN or inf: {root_a}")
     if len(layers) == 0:
         raise InputError("layers is empty; expected at least one layer of candidate viewpoints")
@@ -80,11 +80,11 @@ def _check_inputs(
             raise InputError(f"layers[{i}] has shape {p.shape}; expected (n_i, 3) ENU metres")
         if c.shape != (p.shape[0],):
             raise InputError(f"node_costs[{i}] has shape {c.shape}; expected ({p.shape[0]},) to match layers[{i}]")
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             raise InputError(f"layers[{i}] contains NaN or inf")
-        if not np.all(np.isfinite(c)):
+        if not np.isfinite(c).all():
             raise InputError(f"node_costs[{i}] contains NaN or inf")
-        if np.any(c < 0):
+        if (c < 0).any():
             raise InputError(f"node_costs[{i}] has negative entries (min {c.min():.3g}); costs must be >= 0")
         pts_out.append(p)
         cost_out.append(c)
@@ -172,7 +172,7 @@ def shortest_path(
             total[~masks[i][alive]] = np.inf
         best = np.argmin(total, axis=0)  # (n_i,) position within `alive`
         new_cost = total[best, np.arange(p.shape[0])]
-        if not np.any(np.isfinite(new_cost)):
+        if not np.isfinite(new_cost).any():
             nearest = float(np.sqrt(d2.min()))
             if masks is not None and nearest <= r_max:
                 within = d2 <= r2

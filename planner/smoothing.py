@@ -464,7 +464,7 @@ def build_spline_qp(
 
 
 def _snap(durations: np.ndarray) -> tuple[int, ...]:
-    return tuple(int(k) for k in np.rint(durations / DURATION_QUANTUM_S))
+    return tuple(np.rint(durations / DURATION_QUANTUM_S).astype(np.int64).tolist())
 
 
 class _Grid:
@@ -551,7 +551,7 @@ class SplineSmoother:
         self._grids: dict[tuple[int, ...], _Grid] = {}
 
     def _grid(self, t: np.ndarray) -> _Grid:
-        key = _snap(np.diff(t))
+        key = _snap(t[1:] - t[:-1])
         grid = self._grids.get(key)
         if grid is None:
             if len(self._grids) >= _CACHE_SIZE:
@@ -633,13 +633,16 @@ class SplineSmoother:
     # ------------------------------------------------------------------ internals
     def _trajectory(self, grid: _Grid, t: np.ndarray, coeffs: np.ndarray) -> PolyTrajectory:
         n_seg = t.shape[0] - 1
-        return PolyTrajectory(times=t, coefficients=coeffs.reshape(n_seg, self.params.order + 1, 3))
+        c = coeffs.reshape(n_seg, self.params.order + 1, 3)
+        if not np.isfinite(c).all():  # never from a solve that reported ok; checked anyway
+            return PolyTrajectory(times=t, coefficients=c)  # raises InputError
+        return PolyTrajectory._trusted(t, c)  # t was validated by _check_problem
 
     def _cost(self, grid: _Grid, coeffs: np.ndarray, w: np.ndarray) -> float:
         """Jerk integral + rho * waypoint residuals, from the QP matrices (exact)."""
         st = grid.st
-        half_quad = 0.5 * float(np.einsum("ik,ik->", coeffs, st.H @ coeffs))  # c^T (Q + rho E^T E) c
-        return half_quad - 2.0 * st.rho * float(np.einsum("ik,ik->", w, st.E @ coeffs)) + st.rho * float(np.sum(w**2))
+        half_quad = 0.5 * float((coeffs * (st.H @ coeffs)).sum())  # c^T (Q + rho E^T E) c
+        return half_quad - 2.0 * st.rho * float((w * (st.E @ coeffs)).sum()) + st.rho * float((w * w).sum())
 
     @staticmethod
     def _eq_residual(grid: _Grid, coeffs: np.ndarray, state: np.ndarray) -> float:
@@ -784,7 +787,7 @@ def _check_problem(
     t = np.asarray(times, dtype=np.float64)
     if t.ndim != 1 or t.shape[0] < 2:
         raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
-    if not np.isfinite(t).all() or bool((np.diff(t) <= 0).any()):
+    if not np.isfinite(t).all() or bool((t[1:] <= t[:-1]).any()):
         raise InputError("times must be finite and strictly increasing")
     n_seg = t.shape[0] - 1
     w = np.asarray(waypoints, dtype=np.float64)

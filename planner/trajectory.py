@@ -103,6 +103,20 @@ class PolyTrajectory:
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "coefficients", c)
 
+    @classmethod
+    def _trusted(cls, times: np.ndarray, coefficients: np.ndarray) -> PolyTrajectory:
+        """From arrays already checked (finite, increasing float64 times (N+1,), finite
+        float64 coefficients (N, K, 3)), e.g. the smoother's own solution: no re-checks.
+        Both are copied (the caller keeps its arrays) and made read-only."""
+        t = times.copy()
+        c = np.array(coefficients, dtype=np.float64)
+        t.setflags(write=False)
+        c.setflags(write=False)
+        traj = object.__new__(cls)
+        object.__setattr__(traj, "times", t)
+        object.__setattr__(traj, "coefficients", c)
+        return traj
+
     @property
     def t_start(self) -> float:
         return float(self.times[0])

@@ -36,9 +36,10 @@ active set in numpy (kept when it is feasible to 1e-9 with multipliers of the ri
 ``reference_polished``). Reported per method and category: time per problem (all three axes
 or the joint QP; median, p99, mean, in microseconds), iterations per problem, the largest
 difference in the solution (coefficients and slacks, max norm) and in the objective
-(relative to max(1, |f_ref|)) from the reference, and failed solves. Times are wall clock
-(``time.perf_counter``) on one pinned core; each problem is solved ``--repeats`` times in
-recorded order (warm starts see the problems as the planner sends them).
+(relative to max(1, |f_ref|)) from the reference, and failed solves. Times are this
+thread's CPU time (``--timer cpu``, default: not inflated by other jobs on the core) or wall
+clock, on one pinned core; each problem is solved ``--repeats`` times in recorded order (warm
+starts see the problems as the planner sends them).
 """
 
 from __future__ import annotations
@@ -69,6 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed passes over the problems")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
+    parser.add_argument("--timer", choices=("cpu", "wall"), default="cpu",
+                        help="per-solve timer: this thread's CPU time (default; other jobs on the core do "
+                             "not inflate it) or wall clock")
     parser.add_argument("--out", type=str, default=None, help="also write the JSON to this file")
 
 
@@ -81,12 +85,12 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
 
     from ..planner import smoothing
     from ..planner.clearance import build_clearance_field, nearest_obstacle
-    from ..planner.cloud import RgbCloud
     from ..planner.config import PlannerConfig
     from ..planner.geometry import Pose, StampedPose, VehicleState
     from ..planner.rhp import RecedingHorizonPlanner
     from ..planner.safety import SafetyParams, nearest_radius_m, repair_trajectory
-    from .replan import _actor_track, make_actor, make_background
+    from ..sim.world.synthetic import box_surface, snow_yard, white_actor
+    from .replan import _actor_track
 
     calls: list[dict[str, Any]] = []
     real = smoothing.SplineSmoother.smooth
@@ -103,8 +107,8 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
     rng = np.random.default_rng(args.seed)
     with mock.patch.object(smoothing.SplineSmoother, "smooth", recording):
         planner = RecedingHorizonPlanner(config)
-        planner.set_map(make_background(args.points, args.seed))
-        planner.set_actor_cloud(make_actor(3000, args.seed))
+        planner.set_map(snow_yard(args.points, args.seed))
+        planner.set_actor_cloud(white_actor(3000, args.seed))
         for k in range(args.replans):
             now = 0.7 * k + float(rng.uniform(0.0, 0.2))
             hist = []
@@ -127,17 +131,8 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
                 veh = VehicleState(p + off, vel, np.zeros(3), bearing + np.pi)
             planner.replan(hist, now, veh, reason="bench")
         # corner turns around a 4 x 4 x 5 m block: the repair's half-space re-solves
-        g = np.mgrid[0:4.01:0.1, 0:4.01:0.1].reshape(2, -1).T
-        zs = np.arange(0.0, 5.01, 0.1)
-        faces = [np.column_stack([g, np.full(len(g), z)]) for z in (0.0, 5.0)]
-        for x in (0.0, 4.0):
-            yz = np.mgrid[0:4.01:0.1, 0:5.01:0.1].reshape(2, -1).T
-            faces.append(np.column_stack([np.full(len(yz), x), yz]))
-            faces.append(np.column_stack([yz[:, 0], np.full(len(yz), x), yz[:, 1]]))
-        pts = np.unique(np.round(np.concatenate(faces), 6), axis=0)
-        del zs
-        cloud = RgbCloud(pts.astype(np.float32), np.full((len(pts), 3), 128, np.uint8))
-        field = build_clearance_field(cloud.xyz, voxel_m=config.clearance_voxel_m)
+        block = box_surface([0.0, 0.0, 0.0], [4.0, 4.0, 5.0], rng, spacing_m=0.1)  # all six faces
+        field = build_clearance_field(block, voxel_m=config.clearance_voxel_m)
         sp = SafetyParams()
         clear = config.clearance_m
         reach = nearest_radius_m(clear, sp) + 1.0
@@ -418,10 +413,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cats = {"free": [c for c in calls if c["method"] == "closed_form"],
             "limits": [c for c in calls if c["method"] == "qp"],
             "halfspaces": [c for c in calls if c["method"] == "joint_qp"]}
-    return {cat: _category(cat, cs, args.repeats) for cat, cs in cats.items()}
+    clock = time.thread_time if args.timer == "cpu" else time.perf_counter
+    return {cat: _category(cat, cs, args.repeats, clock) for cat, cs in cats.items()}
 
 
-def _category(cat: str, cs: list[dict[str, Any]], repeats: int) -> dict[str, Any]:
+def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[[], float]) -> dict[str, Any]:
     import numpy as np
     from proxsuite import proxqp
 
@@ -502,25 +498,25 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int) -> dict[str, Any
         for rep in range(repeats):
             for i, c in enumerate(cs):
                 if name == "planner":
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     r = smoother.smooth(c["times"], c["waypoints"], c["state"][0], c["state"][1], c["state"][2],
                                         halfspaces=c["halfspaces"])
-                    dt = time.perf_counter() - t0
+                    dt = clock() - t0
                     xi, it_i, ok_i = _planner_vectors(r, probs[i], offs[i]), r.iterations, r.ok
                 elif name == "proxsuite_per_call":
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     xi, it_i, ok_i = _per_call_proxsuite(c, joint)
-                    dt = time.perf_counter() - t0
+                    dt = clock() - t0
                 else:
                     fn = methods[name]
                     xi, it_i, ok_i = [], 0, True
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     for k in range(len(probs[i])):
                         x, it, ok = fn(i, k)
                         xi.append(x)
                         it_i += it
                         ok_i = ok_i and ok
-                    dt = time.perf_counter() - t0
+                    dt = clock() - t0
                 times_us.append(1e6 * dt)
                 if rep == repeats - 1:
                     iters.append(it_i)
@@ -574,8 +570,20 @@ def main(args: argparse.Namespace) -> int:
     import numpy as np
 
     results = run(args)
+    rows = []
+    for cat, res in results.items():
+        for name, m in res.get("methods", {}).items():
+            rows.append([cat, name, m["time_us"]["median"], m["time_us"]["p99"], m["iterations"]["median"],
+                         m["max_abs_dx"], m["max_rel_dobjective"], m["failed"]])
     out = {
+        "title": "The planner's spline QPs: ProxSuite and its peers (darhp bench qp)",
+        "command": (f"darhp bench qp --json --points {args.points} --replans {args.replans} --corners {args.corners} "
+                    f"--repeats {args.repeats} --timer {args.timer}"),
+        "table": {"columns": ["problems", "method", "median us", "p99 us", "iterations (median)",
+                              "max |dx|", "max rel. d objective", "failed"], "rows": rows},
         "benchmark": "qp",
+        "timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
+        "problem_counts": {cat: res.get("problems", 0) for cat, res in results.items()},
         "one_core": affinity is not None and len(affinity) == 1,
         "cpu_affinity": affinity,
         "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),
