@@ -393,7 +393,9 @@ def tables(
             ]
         )
     for name, row in PAPER_TABLE.items():
-        vals = {"KCF": row["KCF"], "CSRT": row["CSR-DCF"]}
+        # the paper's trained detectors stand beside ours: its YOLOv3 IOU (of IOU / AP)
+        vals = {"KCF": row["KCF"], "CSRT": row["CSR-DCF"],
+                "Detector": float(str(row["YOLOv3"]).split("/")[0])}
         r1.append(
             [
                 f"paper: {name}",
@@ -450,7 +452,8 @@ def markdown_report(
         "Mean IOU with the true actor box per tracker, fraction of frames with IOU ≥ 0.4, and "
         "path length. The paper's rows are its Table I (AirSim snow scene, 60 s); its detection "
         f"columns are DSFD {PAPER_TABLE['plain RHP']['DSFD']} → {PAPER_TABLE['DA-RHP']['DSFD']} and "
-        f"YOLOv3 {PAPER_TABLE['plain RHP']['YOLOv3']} → {PAPER_TABLE['DA-RHP']['YOLOv3']} (IOU / AP).",
+        f"YOLOv3 {PAPER_TABLE['plain RHP']['YOLOv3']} → {PAPER_TABLE['DA-RHP']['YOLOv3']} (IOU / AP); "
+        "the Detector column of its rows shows YOLOv3's IOU.",
         "",
         report.markdown_table(h1, r1),
         "",
