@@ -30,7 +30,7 @@ except ImportError:  # Python 3.10
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..planner.config import ConfigError, from_mapping
+from ..util.config import ConfigError, from_mapping
 
 WELL_KNOWN_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -43,6 +43,7 @@ class KeyConfig:
     target_pose: str = "target/pose"
     target_cloud: str = "target/cloud"
     map_cloud: str = "map/cloud"
+    map_origin: str = "map/origin"  # the map's geodetic origin (comms.map_origin), JSON in a String
     plan_path: str = "plan/path"
     plan_viewpoints: str = "plan/viewpoints"
     plan_setpoint: str = "plan/setpoint"

@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from ..comms.config import CommsConfig
-from ..planner.config import ConfigError, PlannerConfig, from_mapping
+from ..planner.config import PlannerConfig
 from ..planner.frames import MapFrame
+from ..util.config import ConfigError, from_mapping
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -94,20 +95,47 @@ def _port_ok(address: str) -> str | None:
     return None
 
 
+ALIGNMENTS = ("offset", "geodetic")
+
+
 @dataclass(frozen=True, slots=True)
 class MapFrameConfig:
     """Map ENU frame relative to PX4's local frame (see planner.frames.MapFrame).
 
+    alignment : "offset" (default): the map origin is ``offset_enu_m`` in PX4's local frame,
+        its axes turned by ``yaw_deg``. "geodetic": the map origin is a point on the Earth
+        (``map_origin_lat_lon_alt``, or when that is empty the ``map/origin`` zenoh key the
+        map source publishes), placed in PX4's local frame through PX4's HOME_POSITION
+        (latitude, longitude, altitude AMSL and local position) before anything is armed.
     offset_enu_m : position of the map origin in PX4's local frame, ENU axes, metres.
-    yaw_deg : rotation of the map axes relative to local ENU, counter-clockwise, degrees.
+    yaw_deg : rotation of the map axes relative to local ENU (east, north), counter-clockwise,
+        degrees (with "geodetic" and an origin from zenoh, the message's yaw_deg is used).
+    map_origin_lat_lon_alt : [latitude deg, longitude deg, altitude m AMSL] of the map origin
+        (geodetic only; empty = from zenoh).
     """
 
+    alignment: str = "offset"
     offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_deg: float = 0.0
+    map_origin_lat_lon_alt: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.offset_enu_m) != 3:
             raise ConfigError(f"vehicle.frame.offset_enu_m needs 3 numbers, got {self.offset_enu_m}")
+        if self.alignment not in ALIGNMENTS:
+            raise ConfigError(f"vehicle.frame.alignment must be one of {ALIGNMENTS}, got {self.alignment!r}")
+        o = self.map_origin_lat_lon_alt
+        if o:
+            if len(o) != 3 or not all(math.isfinite(float(x)) for x in o):
+                raise ConfigError(f"vehicle.frame.map_origin_lat_lon_alt needs [lat_deg, lon_deg, alt_m], got {list(o)}")
+            if not (-90 <= o[0] <= 90 and -180 <= o[1] <= 180 and -500 <= o[2] <= 10_000):
+                raise ConfigError(f"vehicle.frame.map_origin_lat_lon_alt {list(o)}: latitude -90..90, "
+                                  "longitude -180..180, altitude -500..10000 m AMSL")
+            if self.alignment != "geodetic":
+                raise ConfigError('vehicle.frame.map_origin_lat_lon_alt is used only with alignment = "geodetic"')
+        if self.alignment == "geodetic" and any(x != 0.0 for x in self.offset_enu_m):
+            raise ConfigError('vehicle.frame.offset_enu_m must stay [0, 0, 0] with alignment = "geodetic" '
+                              "(the offset comes from the map origin and PX4's home)")
 
     def map_frame(self) -> MapFrame:
         return MapFrame(offset_enu_m=np.asarray(self.offset_enu_m, dtype=np.float64),
@@ -278,6 +306,17 @@ class DarhpConfig:
                  catch_up_speed_m_s=self.planner.catch_up_speed_m_s)
         _at_most("planner.view_sphere", VEHICLE_MAX_DISTANCE_M, "the geofence's range",
                  r_d_m=self.planner.view_sphere.r_d_m)
+        # the streamer clamps every setpoint to [safety]: a plan beyond it would not be flown as planned
+        for key, limit, name in ((sm.v_max_m_s, self.safety.max_speed_m_s, "max_speed_m_s"),
+                                 (sm.a_max_m_s2, self.safety.max_accel_m_s2, "max_accel_m_s2")):
+            if key is not None and key > limit:
+                what = "v_max_m_s" if name == "max_speed_m_s" else "a_max_m_s2"
+                raise ConfigError(f"planner.smoothing.{what} ({key:g}) exceeds safety.{name} ({limit:g}): the "
+                                  f"setpoint stream clamps to safety.{name}, so the plan would not be flown as "
+                                  f"planned; lower planner.smoothing.{what} or raise safety.{name}")
+        if self.planner.catch_up_speed_m_s > self.safety.max_speed_m_s:
+            raise ConfigError(f"planner.catch_up_speed_m_s ({self.planner.catch_up_speed_m_s:g}) exceeds "
+                              f"safety.max_speed_m_s ({self.safety.max_speed_m_s:g})")
 
 
 def load_config(path: str | Path | None = None) -> DarhpConfig:

@@ -7,7 +7,11 @@ PX4 SITL (or a drone on the bench) can be flown against a simulated actor:
   ``--rate-hz`` (sim time runs in real time);
 - ``target/cloud``: the actor appearance cloud P_a (actor body frame), and
 - ``map/cloud``: the background P_b (ENU map frame), both on start and again every
-  ``--map-period`` seconds (late subscribers also get them at once by query).
+  ``--map-period`` seconds (late subscribers also get them at once by query);
+- ``map/origin``: the map's geodetic origin (``comms.map_origin``), for a service with
+  ``[vehicle.frame] alignment = "geodetic"``. ``--origin LAT,LON,ALT`` sets it; by default it
+  is placed so that a PX4 whose home is ``--vehicle-home`` (PX4 SITL's default) boots
+  ``START_BEHIND_M`` behind the actor's first position, facing its walk.
 
 Stamps: sim time t = 0 is the wall clock (UNIX time) at start, so stamps are
 ``t0_unix + t`` like ROS stamps (``--stamp-origin zero`` publishes plain sim time). Runs until
@@ -16,27 +20,45 @@ the walk ends (``--duration``, default the track's) or SIGINT/SIGTERM.
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
+import numpy as np
 import zenoh
 
-from ...comms.config import CommsConfig, load_comms_config, with_namespace
-from ...comms.errors import SessionError
+from ...comms.config import CommsConfig
 from ...comms.inputs import InputPublisher
-from ...comms.session import open_session
-from ...util.signals import stop_event_on_signals
+from ...comms.map_origin import MapOrigin, MapOriginPublisher
+from ...planner.frames import enu_to_ned, ned_to_geodetic
+
+PX4_SITL_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (lat, lon, alt AMSL)
+START_BEHIND_M = 5.0
 
 log = logging.getLogger(__name__)
 
 
+def default_origin(world: object, vehicle_home: tuple[float, float, float] = PX4_SITL_HOME) -> MapOrigin:
+    """The map origin that puts a vehicle booting at ``vehicle_home`` (lat, lon, alt AMSL)
+    ``START_BEHIND_M`` behind the actor's first position (on the map's z = 0), map axes east
+    and north."""
+    pose = world.track.pose_at(0.0)  # type: ignore[attr-defined]
+    heading = pose.rotation[:, 0]  # the body x axis: the walking direction
+    h = np.array([heading[0], heading[1], 0.0])
+    h = h / max(float(np.linalg.norm(h)), 1e-9)
+    start = np.asarray(pose.p_enu_m, dtype=np.float64) - START_BEHIND_M * h
+    start[2] = 0.0
+    lat, lon, alt = ned_to_geodetic(*vehicle_home, enu_to_ned(-start))
+    return MapOrigin(lat, lon, alt)
+
+
 @dataclass
 class WorldStats:
+    """What the world publisher sent: poses, map publications and its duration."""
+
     poses: int = 0
     map_publications: int = 0
     duration_s: float = 0.0
@@ -55,6 +77,7 @@ def run_world(
     stop: threading.Event | None = None,
     clock: Callable[[], float] = time.monotonic,
     on_start: Callable[[], None] | None = None,
+    origin: MapOrigin | None = None,
 ) -> WorldStats:
     """Publish the world until ``duration_s`` of sim time has passed or ``stop`` is set.
 
@@ -64,12 +87,16 @@ def run_world(
     observer : sim.world.actor.ObservationModel (``between(track, t0_s, t1_s)``).
     tick_hz : loop rate; every observation arriving in a tick is published once.
     stamp_origin_s : added to sim time to make the message stamps.
+    origin : the map's geodetic origin, published on ``map/origin`` (None: not published).
     """
     stop = stop or threading.Event()
     stats = WorldStats()
     bg, actor, track = world.background, world.actor_body, world.track  # type: ignore[attr-defined]
     period = 1.0 / tick_hz
-    with InputPublisher(session, cfg) as pub:
+    with contextlib.ExitStack() as stack:
+        pub = stack.enter_context(InputPublisher(session, cfg))
+        if origin is not None:
+            stack.enter_context(MapOriginPublisher(session, cfg, origin))
         t_start = clock()
         pub.publish_map(bg, stamp_origin_s)
         pub.publish_actor_cloud(actor, stamp_origin_s)
@@ -102,64 +129,7 @@ def run_world(
     return stats
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="scene, walk and noise seed")
-    parser.add_argument("--points", type=int, default=200_000, help="background points")
-    parser.add_argument(
-        "--scene", type=Path, default=None, help="PLY/NPZ scene instead of the default"
-    )
-    parser.add_argument("--rate-hz", type=float, default=10.0, help="observation rate")
-    parser.add_argument("--duration", type=float, default=60.0, help="walk duration, s")
-    parser.add_argument(
-        "--noise-m", type=float, default=0.0, help="observation noise (std per axis), m"
-    )
-    parser.add_argument(
-        "--dropout", type=float, default=0.0, help="probability an observation is lost"
-    )
-    parser.add_argument(
-        "--map-period", type=float, default=5.0, help="re-publish the clouds every N s (0: never)"
-    )
-    parser.add_argument("--stamp-origin", choices=("unix", "zero"), default="unix")
-    parser.add_argument("--namespace", default=None, help="key prefix (overrides the config)")
-    parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([comms] table)")
 
 
-def main(args: argparse.Namespace) -> int:
-    from .actor import ObservationModel
-    from .world import load_world, make_world
 
-    cfg = with_namespace(load_comms_config(args.config), args.namespace)
-    if args.scene is not None:
-        world = load_world(args.scene, duration_s=args.duration, seed=args.seed)
-    else:
-        world = make_world(args.seed, points=args.points, duration_s=args.duration)
-    observer = ObservationModel(
-        noise_pos_m=args.noise_m, rate_hz=args.rate_hz, dropout_prob=args.dropout, seed=args.seed
-    )
-    stop = stop_event_on_signals("stopping the world")
-    origin = time.time() if args.stamp_origin == "unix" else 0.0
-    try:
-        with open_session(cfg) as session:
-            stats = run_world(
-                session,
-                cfg,
-                world,
-                observer,
-                duration_s=float(world.track.duration_s),
-                tick_hz=max(args.rate_hz, 1.0),
-                map_period_s=args.map_period,
-                stamp_origin_s=origin,
-                stop=stop,
-                on_start=lambda: print(
-                    f"world: {len(world.background)} map points, {len(world.actor_body)} actor points, "
-                    f"{world.track.duration_s:.0f} s walk on {cfg.key('target_pose')}",
-                    flush=True,
-                ),
-            )
-    except SessionError as exc:
-        log.error("%s", exc)
-        return 1
-    print(
-        f"published {stats.poses} poses and the clouds {stats.map_publications} times in {stats.duration_s:.1f} s"
-    )
-    return 0
+

@@ -17,7 +17,6 @@ from darhp.comms.outputs import OutputPublisher
 from darhp.comms.session import check_session_files, open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
-from tests.comms.conftest import free_port, issue_cert, make_ca
 
 ACL = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "acl.json5"
 TIMEOUT_S = 15.0
@@ -25,7 +24,7 @@ NS = "drone1"
 
 
 @pytest.fixture(scope="module")
-def certs(tmp_path_factory) -> Path:
+def certs(make_ca, issue_cert, tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("acl-tls")
     make_ca(d, "ca")
     for name in ("drone", "tracker", "mapper", "rogue"):
@@ -65,7 +64,7 @@ def _wait(pred, timeout_s: float = TIMEOUT_S, action=None) -> bool:
     return bool(pred())
 
 
-def test_the_shipped_acl_lets_each_input_in_only_from_its_publisher(certs: Path) -> None:
+def test_the_shipped_acl_lets_each_input_in_only_from_its_publisher(free_port, certs: Path) -> None:
     ep = f"tls/localhost:{free_port()}"
     drone_cfg = _cfg(certs, "drone", listen=ep, acl=True)
     assert check_session_files(drone_cfg) == []

@@ -9,11 +9,11 @@ import pytest
 from numpy.polynomial import legendre
 from numpy.polynomial import polynomial as P
 
-from darhp.planner.config import from_mapping
 from darhp.planner.errors import InputError
 from darhp.planner.qp import solve_qp
 from darhp.planner.smoothing import SmoothingParams, SplineSmoother, build_spline_qp, smooth
 from darhp.planner.trajectory import PolyTrajectory, jerk_cost_matrix
+from darhp.util.config import from_mapping
 
 TIMES = np.array([10.0, 11.0, 12.0, 13.0, 14.0])  # paper: H = 4 s, N = 4
 WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2.0, 2.5]])
@@ -412,6 +412,18 @@ def test_shapes_and_safe_hold_outside_the_time_range():
     # array evaluation equals scalar evaluation
     ts = np.linspace(9.0, 15.0, 37)
     np.testing.assert_allclose(tr.position(ts), np.stack([tr.position(float(t)) for t in ts]))
+
+
+def test_state_equals_position_velocity_acceleration():
+    tr = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=1000.0).trajectory
+    for t in (9.0, 10.0, 10.37, 11.0, 12.999, 13.5, 14.0, 14.2, 100.0):  # before, at knots, inside, after
+        p, v, a = tr.state(t)
+        # the same polynomial rows, summed in another order: equal to rounding
+        np.testing.assert_allclose(p, tr.position(t), rtol=1e-14, atol=1e-12)
+        np.testing.assert_allclose(v, tr.velocity(t), rtol=1e-14, atol=1e-12)
+        np.testing.assert_allclose(a, tr.acceleration(t), rtol=1e-14, atol=1e-12)
+    with pytest.raises(InputError, match="not finite"):
+        tr.state(float("nan"))
 
 
 def test_evaluation_matches_hand_polynomial():

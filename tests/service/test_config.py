@@ -100,6 +100,15 @@ def test_the_example_config_loads_and_documents_every_key() -> None:
     missing = [full for full, name in keys(DarhpConfig()) if
                not full.startswith(("planner.", "comms.")) and f"{name} =" not in text and f"# {name} =" not in text]
     assert not missing, f"deploy/darhp.toml does not document {missing}"
+    # the input limits (what every input is checked against) are listed with their defaults
+    from darhp.comms.config import LimitsConfig
+
+    lines = {ln.lstrip("# ").split("=")[0].strip(): ln for ln in text.splitlines() if "=" in ln}
+    for f in dataclasses.fields(LimitsConfig):
+        assert f.name in lines, f"deploy/darhp.toml does not list comms.limits.{f.name}"
+        value = lines[f.name].split("=", 1)[1].split("#")[0].strip()
+        want = getattr(LimitsConfig(), f.name)
+        assert value == (str(want).lower() if isinstance(want, bool) else repr(want)), (f.name, value, want)
 
 
 @pytest.mark.parametrize("name", ["peer-loopback.toml", "client-router.toml", "client-tls.toml"])
@@ -238,3 +247,19 @@ def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.Log
                               duration=None, stop_action=None, check_config=False)
     assert main(args) == 2
     assert "bogus_m" in caplog.text
+
+
+def test_planner_limits_may_not_exceed_what_the_service_streams(tmp_path):
+    # the defaults agree: the planner plans within the setpoint clamps
+    cfg = load_config(None)
+    assert cfg.planner.smoothing.v_max_m_s <= cfg.safety.max_speed_m_s
+    assert cfg.planner.smoothing.a_max_m_s2 <= cfg.safety.max_accel_m_s2
+    f = tmp_path / "fast.toml"
+    f.write_text("[planner.smoothing]\nv_max_m_s = 6.0\n")
+    with pytest.raises(ConfigError, match=r"planner\.smoothing\.v_max_m_s \(6\) exceeds safety\.max_speed_m_s \(5\)"):
+        load_config(f)
+    f.write_text("[planner.smoothing]\nv_max_m_s = 6.0\n[safety]\nmax_speed_m_s = 6.0\n")
+    assert load_config(f).planner.smoothing.v_max_m_s == 6.0  # raising both is fine
+    f.write_text("[planner.smoothing]\na_max_m_s2 = 5.5\n")
+    with pytest.raises(ConfigError, match=r"a_max_m_s2 \(5\.5\) exceeds safety\.max_accel_m_s2"):
+        load_config(f)
