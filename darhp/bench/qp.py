@@ -31,7 +31,7 @@ soft QPs, ``halfspaces`` as the joint QP):
 - ``planner``: ``SplineSmoother.smooth`` itself (validation, closed form, limit check,
   QP fallback, the trajectory object): what the planner's QP stage costs now.
 
-Reference: a ProxSuite solve at eps_abs 1e-12, polished by solving the KKT system of its
+Reference: a ProxSuite solve at eps_abs 1e-10, polished by solving the KKT system of its
 active set in numpy (kept when it is feasible to 1e-9 with multipliers of the right sign,
 ``reference_polished``). Reported per method and category: time per problem (all three axes
 or the joint QP; median, p99, mean, in microseconds), iterations per problem, the largest
@@ -207,7 +207,9 @@ def _reference(qp: Any) -> tuple[Any, float, bool]:
 
     from ..planner.qp import solve_qp
 
-    sol = solve_qp(qp, eps_abs=1e-12, max_iter=20_000, max_iter_in=1_000)
+    # 1e-10 (1e-12 relative): tighter can be out of reach in double precision on the soft
+    # problems (multipliers ~1e8) and only runs to the iteration cap; the polish below is exact
+    sol = solve_qp(qp, eps_abs=1e-10, eps_rel=1e-12, max_iter=2_000, max_iter_in=200)
     x = np.array(sol.x)
     scale = max(1.0, float(np.abs(sol.z).max(initial=0.0)))
     act = np.flatnonzero(np.abs(sol.z) > 1e-8 * scale)
