@@ -28,8 +28,8 @@ Detection runs the window over an image pyramid that covers actors ``min_actor_p
 ``max_actor_px`` tall, keeps the windows that survive non-maximum suppression, regresses
 their boxes and returns them with their confidence (``detect``). The model is a small NPZ
 (weights, bias, regressor, sigmoid, parameters) under the user cache directory, keyed by
-the training recipe and by the source of the scene, actor and footage modules, so a
-changed world retrains (``load_or_train``). It is never committed.
+the training recipe, this module's source and a few probe images of the world, so a
+changed world retrains (``load_or_train``, ``model_key``). It is never committed.
 """
 
 from __future__ import annotations
@@ -942,15 +942,23 @@ def cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "darhp" / "detector"
 
 
+@functools.lru_cache(maxsize=8)
 def model_key(spec: TrainingSpec, params: DetectorParams) -> str:
-    """A hash of the recipe and of the world's source (scene, actor, footage, this file):
-    a changed world or recipe gets a new model."""
+    """A hash of the recipe, of this file's source and of what the world looks like: the
+    first training image of each scene kind, rendered now (about a second). A change of the
+    scenes, the actor or the footage camera that shows in those images, or of the recipe or
+    the training code, gets a new model; a refactoring that renders the same does not."""
     h = hashlib.sha256()
     h.update(json.dumps([FORMAT_VERSION, asdict(spec), asdict(params)], sort_keys=True).encode())
-    here = Path(__file__).resolve().parent
-    for f in (here.parent / "world" / "scene.py", here.parent / "world" / "actor.py",
-              here.parent / "world" / "world.py", here / "footage.py", here / "detector.py"):
-        h.update(f.read_bytes())
+    h.update(Path(__file__).read_bytes())
+    for kind in spec.kinds:
+        seed = next((s for s in spec.train_seeds if scene_kind(s, spec.kinds) == kind), None)
+        if seed is None:
+            continue
+        for im in scene_images(seed, 1, kind=kind, sampling_seed=spec.seed, width_px=spec.width_px,
+                               height_px=spec.height_px, hfov_deg=spec.hfov_deg, views=spec.views):
+            h.update(im.rgb.tobytes())
+            h.update(repr(im.box).encode())
     return h.hexdigest()[:16]
 
 
