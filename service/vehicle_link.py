@@ -45,8 +45,7 @@ from .errors import VehicleError, VehicleTimeout
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-HOME_MOVED_M = 0.5  # a HOME_POSITION this far from the last one is a new home (PX4 re-sets it at arming;
-# its local position also jitters by decimetres with the EKF: 17 re-centrings in 40 s at 0.05 m on SITL)
+HOME_MOVED_M = 0.5  # a HOME_POSITION this far (horizontally) from the kept one is a new home
 
 __all__ = ["FlightMode", "GlobalPosition", "Home", "Kinematics", "LandedState", "NedSetpoint", "VehicleLink",
            "VehicleTelemetry"]
@@ -131,7 +130,9 @@ class VehicleTelemetry:
         self.health_ok: bool = False  # local + global position and home OK
         self.health_text: str = "no health report yet"
         self.home_position: Home | None = None  # the latest HOME_POSITION with a finite local position
-        self.home_updates = 0  # HOME_POSITION messages that moved home (PX4 sets it again at arming)
+        self.home_updates = 0  # HOME_POSITION messages that moved home horizontally (a new home)
+        self.latest_home: Home | None = None  # the last HOME_POSITION as sent (its altitude wanders in flight)
+        self.home_altitude_spread_m = 0.0  # largest altitude difference of a HOME_POSITION from the kept home
         self.global_position: GlobalPosition | None = None
         self.connected: bool = False  # MAVSDK's heartbeat-based connection state (not telemetry)
         self.last_rx_s: float = -math.inf  # any telemetry
@@ -347,6 +348,11 @@ class VehicleLink:
         self.telemetry.health_text = "ok" if not missing else "waiting for " + ", ".join(missing)
 
     def _on_home(self, home: Any) -> None:
+        """A HOME_POSITION. Home counts as moved when it moved horizontally by more than
+        ``HOME_MOVED_M`` (a new home: re-armed elsewhere, DO_SET_HOME). Its altitude alone
+        does not: in flight PX4 SITL re-sent home every 2 s with the altitude wandering by up
+        to 2.2 m (local down and AMSL moving together), which re-centred the fence's altitude
+        band 9 times in 40 s and clipped half the setpoints to its floor."""
         p = np.array([home.local_north_m, home.local_east_m, home.local_down_m], dtype=np.float64)
         if not np.all(np.isfinite(p)):
             return
@@ -354,14 +360,19 @@ class VehicleLink:
         prev = t.home_position
         new = Home(p, float(home.latitude_deg), float(home.longitude_deg), float(home.absolute_altitude_m),
                    time.monotonic())
-        if prev is None or float(np.linalg.norm(prev.p_ned_m - p)) > HOME_MOVED_M:
-            if prev is not None:
-                t.home_updates += 1
-                log.info("PX4 moved home by %.2f m to local NED %s", float(np.linalg.norm(prev.p_ned_m - p)),
-                         np.round(p, 2).tolist())
+        t.latest_home = new
+        if prev is None:
+            t.home_position = new
+            return
+        dz = abs(float(prev.p_ned_m[2] - p[2]))
+        t.home_altitude_spread_m = max(t.home_altitude_spread_m, dz)
+        moved = float(np.hypot(*(prev.p_ned_m[:2] - p[:2])))
+        if moved > HOME_MOVED_M:
+            t.home_updates += 1
+            log.info("PX4 moved home by %.2f m to local NED %s", moved, np.round(p, 2).tolist())
             t.home_position = new
         elif not prev.has_global and new.has_global:
-            t.home_position = new
+            t.home_position = Home(prev.p_ned_m, new.lat_deg, new.lon_deg, new.alt_amsl_m, prev.stamp_s)
 
     def _on_connected(self, connected: Any) -> None:
         if bool(connected) != self.telemetry.connected:

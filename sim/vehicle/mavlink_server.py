@@ -43,6 +43,7 @@ from .params import SPECS, decode_param_value, encode_param_value
 from .px4 import (
     CommandOutcome,
     FlightMode,
+    LandedState,
     MainMode,
     MavResult,
     OffboardSetpoint,
@@ -190,6 +191,10 @@ class MavlinkServer:
     home_delay_s : float
         Withhold HOME_POSITION for this long after the server starts (MAVSDK's health and
         position arrive first), as a real PX4 can: the service must wait for it.
+    home_alt_wander_m : float
+        In flight, each HOME_POSITION's altitude (local down and AMSL together) is off by a
+        seeded normal error of this standard deviation, as PX4 SITL's wandered (std about
+        0.6 m, range 2.2 m in 45 s); the horizontal position stays.
     """
 
     def __init__(
@@ -207,6 +212,7 @@ class MavlinkServer:
         fault_seed: int = 0,
         stream_rates_hz: dict[int, float] | None = None,
         home_delay_s: float = 0.0,
+        home_alt_wander_m: float = 0.0,
     ) -> None:
         if not (math.isfinite(speed_factor) and speed_factor > 0):
             raise VehicleConfigError(f"speed_factor must be > 0, got {speed_factor}")
@@ -218,6 +224,8 @@ class MavlinkServer:
         self.double_ack_set_mode = double_ack_set_mode
         self.statustext_to_all = statustext_to_all
         self.home_delay_s = float(home_delay_s)  # HOME_POSITION withheld this long after start (a late home)
+        self.home_alt_wander_m = float(home_alt_wander_m)  # std of the in-flight home altitude (PX4 SITL: ~0.6)
+        self._home_rng = np.random.default_rng([fault_seed, 12])
         self._period_s = 1.0 / loop_hz
         self._target = (target[0], int(target[1]))
         self._remote: tuple[str, int] = self._target
@@ -821,9 +829,13 @@ class MavlinkServer:
             h = v.home
             if h is None or time.monotonic() - self._boot_wall_s < self.home_delay_s:
                 return False
+            # in flight PX4 SITL re-sends home with its altitude wandering (local down and
+            # AMSL together, up to 2.2 m within 45 s); the horizontal position stays
+            dz = float(self._home_rng.normal(0.0, self.home_alt_wander_m)) if (
+                self.home_alt_wander_m > 0 and v.armed and v.landed_state != LandedState.ON_GROUND) else 0.0
             msg = M.home_position_encode(
-                int(h.lat_deg * 1e7), int(h.lon_deg * 1e7), int(h.alt_amsl_m * 1000),
-                float(h.p_ned_m[0]), float(h.p_ned_m[1]), float(h.p_ned_m[2]),
+                int(h.lat_deg * 1e7), int(h.lon_deg * 1e7), int((h.alt_amsl_m - dz) * 1000),
+                float(h.p_ned_m[0]), float(h.p_ned_m[1]), float(h.p_ned_m[2] + dz),
                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, usec,
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:

@@ -37,6 +37,8 @@ from darhp.sim.vehicle.px4 import SimVehicle
 from darhp.sim.vehicle.px4 import VehicleConfig as SimVehicleConfig
 from darhp.sim.world.actor import ActorTrack, actor_cloud
 
+PX4_HOME_ALT_WANDER_M = 0.6  # std of HOME_POSITION's altitude in flight on PX4 SITL (45 s, 2.2 m range)
+
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
@@ -148,6 +150,7 @@ class Vehicle:
         self.port = free_port()
         if sim is None:
             sim = SimVehicle(SimVehicleConfig(params=dict(params or {})))
+        server_kwargs.setdefault("home_alt_wander_m", PX4_HOME_ALT_WANDER_M)  # as PX4 SITL in flight
         self.server = MavlinkServer(sim, bind_host="127.0.0.1", bind_port=0,
                                     target=("127.0.0.1", self.port), **server_kwargs)
         self.log: list[tuple[float, str, bool, np.ndarray]] = []  # (monotonic, mode, armed, p_ned_m) at 10 Hz

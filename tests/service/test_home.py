@@ -41,12 +41,20 @@ def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it(
             frame = cfg.vehicle.frame.map_frame()
             np.testing.assert_allclose(service.fence.home_enu_m[:2], frame.point_from_ned(home_ned)[:2], atol=0.05)
             assert service.link.telemetry.home().has_global
+            # in flight PX4 re-sends home with a wandering altitude (the harness's sim does
+            # too): the fence keeps its altitude band
+            tel = service.link.telemetry
+            z0 = float(service.fence.home_enu_m[2])
+            assert veh.wait(lambda: tel.home_altitude_spread_m > 0.1, 8.0), "the sim's home altitude did not wander"
+            assert service.fence_updates == 0 and float(service.fence.home_enu_m[2]) == z0
             # PX4 moves home (it sets it again at arming; here a DO_SET_HOME): the fence follows
             with veh.server.locked() as v:
                 lat, lon, alt = v.local_to_global(np.array([3.0, 4.0, 0.0]))
                 v.set_home(lat, lon, alt)
                 new_home = v.home.p_ned_m.copy()
             assert veh.wait(lambda: service.fence_updates == 1, 5.0)
-            np.testing.assert_allclose(service.fence.home_enu_m, frame.point_from_ned(new_home), atol=0.05)
+            # (horizontally exact; its altitude is the wandering one of the message that moved it)
+            np.testing.assert_allclose(service.fence.home_enu_m[:2], frame.point_from_ned(new_home)[:2], atol=0.05)
+            assert abs(service.fence.home_enu_m[2] - frame.point_from_ned(new_home)[2]) < 4 * 0.6
             np.testing.assert_allclose(service.command_fence.home_enu_m, service.fence.home_enu_m)
             assert svc.stop() == 0

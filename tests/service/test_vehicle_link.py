@@ -54,11 +54,16 @@ def test_home_only_from_home_position_never_guessed_below_the_vehicle() -> None:
     assert home is not None and home.has_global and home.lat_deg == 47.4
     np.testing.assert_allclose(home.p_ned_m, [0.0, 0.0, 0.2])
     assert t.altitude_above_home_m() == pytest.approx(10.2)
-    link._on_home(_Home(0.3, 0.0, 0.2))  # the same home re-sent (EKF jitter below HOME_MOVED_M)
+    link._on_home(_Home(0.3, 0.0, 0.2))  # the same home re-sent (below HOME_MOVED_M)
     assert t.home() is home and t.home_updates == 0
-    link._on_home(_Home(-0.18, 0.13, 1.07))  # PX4 sets home again at arming (seen on SITL)
+    # in flight PX4 SITL re-sends home with its altitude wandering (down and AMSL together)
+    for d in (0.5, 1.78, -0.39):
+        link._on_home(_Home(0.0, 0.0, d, alt=489.83 - d))
+    assert t.home() is home and t.home_updates == 0 and t.home_altitude_spread_m == pytest.approx(1.58)
+    assert t.latest_home is not None and t.latest_home.p_ned_m[2] == pytest.approx(-0.39)
+    link._on_home(_Home(3.0, 4.0, 0.2))  # a new home (DO_SET_HOME, re-armed elsewhere)
     assert t.home_updates == 1 and t.home() is not home
-    np.testing.assert_allclose(t.home_ned_m, [-0.18, 0.13, 1.07], atol=1e-6)
+    np.testing.assert_allclose(t.home_ned_m, [3.0, 4.0, 0.2], atol=1e-6)
 
 
 def test_the_connection_state_is_not_telemetry() -> None:
