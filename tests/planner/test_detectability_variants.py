@@ -212,11 +212,11 @@ def test_params_reject_bad_variant_settings():
 def test_crop_camera_spans_the_actor_heights_asked_for():
     """The crop's vertical field of view covers crop_factor actor heights at the
     viewpoint's distance, and min_actor_px grows with its pixels per solid angle."""
-    from darhp.planner._render_scenes import synthetic_actor, synthetic_background
+    from darhp.sim.world.synthetic import box_actor, patch_yard
 
     rng = np.random.default_rng(1)
-    bg = prepare_background(synthetic_background(rng, 5000), RenderParams())
-    actor = prepare_actor_cloud(synthetic_actor(rng), bg)
+    bg = prepare_background(patch_yard(rng, 5000), RenderParams())
+    actor = prepare_actor_cloud(box_actor(rng), bg)
     h = float(actor.xyz[:, 2].max() - actor.xyz[:, 2].min())
     p = DetectabilityParams(crop_factor=3.0, crop_px=40)
     base = PinholeCamera()
