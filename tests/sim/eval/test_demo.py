@@ -9,6 +9,7 @@ import pytest
 import tomllib
 
 from darhp.cli import main as darhp_main
+from darhp.planner.config import PlannerConfig
 from darhp.sim.eval.demo import METRIC_KEYS
 
 
@@ -35,7 +36,7 @@ def test_short_demo_end_to_end(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     for key in METRIC_KEYS:
         assert key in metrics, key
-    assert metrics["lambda"] == 20.0
+    assert metrics["lambda"] == PlannerConfig().lambda_detect  # the planner config's default
     assert metrics["service_exit_code"] == 0
     assert metrics["offboard_frac"] == 1.0  # OFFBOARD for the whole mission window
     assert metrics["replans"] >= 1
@@ -57,5 +58,5 @@ def test_short_demo_end_to_end(tmp_path):
     ):
         assert (out / name).stat().st_size > 0, name
     cfg = tomllib.loads((out / "darhp-demo.toml").read_text())
-    assert cfg["planner"]["lambda_detect"] == 20.0
+    assert cfg["planner"]["lambda_detect"] == PlannerConfig().lambda_detect
     assert cfg["vehicle"]["address"].startswith("udpin://127.0.0.1:")
