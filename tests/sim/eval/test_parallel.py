@@ -10,7 +10,13 @@ from darhp.planner.config import PlannerConfig
 from darhp.sim.eval import detector as D
 from darhp.sim.eval.evaluate import RunTask, run_task
 from darhp.sim.eval.mission import MissionConfig
-from darhp.sim.eval.parallel import THREAD_VARS, ParallelError, TaskRunner, worker_threads
+from darhp.sim.eval.parallel import (
+    THREAD_VARS,
+    ParallelError,
+    TaskRunner,
+    run_tasks,
+    worker_threads,
+)
 
 distributed = pytest.importorskip("distributed")
 
@@ -76,3 +82,9 @@ def test_unreachable_scheduler_is_a_clear_error():
 def test_workers_must_be_positive():
     with pytest.raises(ValueError, match="workers must be >= 1"):
         TaskRunner(0)
+
+
+def test_run_tasks_keeps_item_order_and_reports_each_result():
+    seen: list[int] = []
+    assert run_tasks(abs, [-3, 1, -2], workers=1, progress=seen.append) == [3, 1, 2]
+    assert seen == [3, 1, 2]
