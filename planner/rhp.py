@@ -854,8 +854,8 @@ class RecedingHorizonPlanner:
         ctx = self._predict(history, now, vehicle, reason, acc, Stopwatch(self._timer))
         graph = self._clearance_graph(ctx)
         found = self._search(ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None))
-        ctx.watch.lap("dag")  # node and edge checks included
         self._note_search(ctx, graph, found)
+        ctx.watch.lap("dag")  # node and edge checks and the blocked-step count included
         if found.dag is None:
             assert found.why is not None
             return self._recover(ctx, found.why)

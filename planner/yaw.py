@@ -125,6 +125,14 @@ class YawTrajectory:
         tt = np.asarray(t, dtype=np.float64)
         if not np.all(np.isfinite(tt)):
             raise InputError("t contains NaN or inf")
+        times = self.times
+        if tt.ndim == 0 and times.shape[0] > 1:  # one sample (the setpoint stream): one segment's slope
+            ts = float(tt)
+            if ts >= times[-1]:
+                return 0.0
+            i = min(max(int(np.searchsorted(times, ts, side="right")) - 1, 0), times.shape[0] - 2)
+            y = self.yaw_rad
+            return float((y[i + 1] - y[i]) / (times[i + 1] - times[i]))
         rates = self._rates()
         if self.times.shape[0] == 1:
             out = np.zeros(tt.shape)

@@ -147,3 +147,11 @@ def test_params_and_trajectory_validation():
         YawParams(yaw_rate_max_deg_s=-1.0)
     with pytest.raises(InputError, match="strictly increasing"):
         YawTrajectory(times=np.array([1.0, 0.0]), yaw_rad=np.zeros(2), bearing_rad=np.zeros(2))
+
+
+def test_scalar_yaw_rate_equals_the_array_answer():
+    t = np.linspace(0.0, 4.0, 41)
+    cam = np.column_stack([np.cos(t), np.sin(t), np.full(41, 3.0)]) * 5.0
+    traj = yaw_profile(t, cam, np.zeros((41, 3)), 0.3, np.deg2rad(90.0))
+    q = np.array([-1.0, 0.0, 0.05, 1.0, 1.05, 3.99, 4.0, 9.0])  # before, at and between samples, after
+    np.testing.assert_array_equal(np.array([traj.yaw_rate(float(x)) for x in q]), traj.yaw_rate(q))
