@@ -183,6 +183,9 @@ class FlightService:
                 return await self._run_with_inputs()
         finally:
             self.kernels.uninstall()
+            # the flight is over: what was frozen at start-up may be collected again (else the
+            # planner's ProxSuite solvers outlive the interpreter and nanobind reports leaks)
+            gc.unfreeze()
             if self._own_session:
                 with contextlib.suppress(Exception):
                     self._session.close()
