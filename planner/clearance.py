@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -308,7 +309,7 @@ def _check_distance(value: float, name: str) -> float:
     return float(value)
 
 
-def _args(field: ClearanceField) -> tuple:
+def _args(field: ClearanceField) -> tuple[Any, ...]:
     return (field.origin_enu_m, field.voxel_m, field.shape, field.edt_mm, field.points,
             field.col_start, field.col_zlo, field.col_zhi, field.run_start, field.runs,
             field.block_z, field.obstacle_lo_m, field.obstacle_hi_m)
