@@ -15,11 +15,11 @@ from typing import Any
 
 # (command path, module, one-line help)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
-    (("run",), "darhp.service.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
-    (("warmup",), "darhp.service.warmup", "compile or load every planner kernel into the numba cache (before flying)"),
+    (("run",), "darhp.commands.run", "fly the DA-RHP offboard service against PX4 (MAVSDK)"),
+    (("warmup",), "darhp.commands.warmup", "compile or load every planner kernel into the numba cache (before flying)"),
     (("demo",), "darhp.commands.demo", "simulated vehicle + world + service in one command, with a report"),
     (("evaluate", "metric"), "darhp.sim.eval.metric", "detectability score variants vs tracker success on short clips"),
-    (("evaluate", "train-detector"), "darhp.sim.eval.detector", "train (or load) the actor detector and measure it on held-out images"),
+    (("evaluate", "train-detector"), "darhp.commands.train_detector", "train (or load) the actor detector and measure it on held-out images"),
     (("evaluate",), "darhp.sim.eval.evaluate", "plain RHP vs DA-RHP footage, trackers and IOU (paper table)"),
     (("record",), "darhp.commands.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
     (("replay",), "darhp.commands.replay", "replay a rosbag2 bag onto zenoh at the recorded timing"),

@@ -137,7 +137,7 @@ def test_run_refuses_a_missing_tls_file_before_starting(tmp_path: Path, caplog: 
     # issue 12: it used to fail inside run (exit 1), and systemd restarted it in a loop
     import argparse
 
-    from darhp.service.run import main
+    from darhp.commands.run import main
 
     cfg = _write(tmp_path, """
 [comms.zenoh]
@@ -192,7 +192,7 @@ def test_check_config_rejects_what_would_break_or_endanger_a_flight(
 ) -> None:
     import argparse
 
-    from darhp.service.run import main
+    from darhp.commands.run import main
 
     text = text.replace("NOTPEM", str(tmp_path / "bad.pem"))
     (tmp_path / "bad.pem").write_text("not a certificate\n")
@@ -206,7 +206,7 @@ def test_check_config_rejects_what_would_break_or_endanger_a_flight(
 def test_check_config_accepts_explicit_choices(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import argparse
 
-    from darhp.service.run import main
+    from darhp.commands.run import main
 
     for name in ("ca.pem", "srv.pem", "srv.key"):
         (tmp_path / name).write_text(_PEM)
@@ -241,7 +241,7 @@ def test_flight_mode_names_are_mavsdks() -> None:
 def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     import argparse
 
-    from darhp.service.run import main
+    from darhp.commands.run import main
 
     args = argparse.Namespace(config=str(_write(tmp_path, "[safety]\nbogus_m = 1\n")), vehicle=None,
                               duration=None, stop_action=None, check_config=False)
