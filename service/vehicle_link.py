@@ -17,6 +17,7 @@ compete for the CPU. Everything else (commands with acks, telemetry) uses the as
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import time
@@ -443,9 +444,11 @@ class VehicleLink:
             raise VehicleError("not connected to a vehicle")
         param = self._param
         out: dict[str, float] = {}
-        for name, getter in [(n, param.get_param_int) for n in int_names] + [(n, param.get_param_float) for n in float_names]:
+        getters: list[tuple[str, Callable[[str], Awaitable[float]]]] = (
+            [(n, param.get_param_int) for n in int_names] + [(n, param.get_param_float) for n in float_names])
+        for name, getter in getters:
             try:
-                out[name] = float(await self._call(f"read parameter {name}", lambda g=getter, n=name: g(n), timeout_s))
+                out[name] = float(await self._call(f"read parameter {name}", functools.partial(getter, name), timeout_s))
             except VehicleError as e:
                 log.info("parameter %s not read: %s", name, e)
         return out

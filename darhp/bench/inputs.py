@@ -110,7 +110,11 @@ def _gil_gaps(fn: Any) -> dict[str, float]:
     (plus scheduling)."""
     gaps: list[float] = []
     done = threading.Event()
-    th = threading.Thread(target=lambda: (fn(), done.set()), daemon=True)
+    def run() -> None:
+        fn()
+        done.set()
+
+    th = threading.Thread(target=run, daemon=True)
     t0 = time.perf_counter()
     th.start()
     last = t0
@@ -231,7 +235,7 @@ def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, d
         "poses_accepted": counters["target/pose"]["accepted"],
         "clouds_received": cloud["received"], "clouds_decoded": cloud["accepted"],
         "clouds_superseded": cloud["superseded"], "clouds_unchanged": cloud["unchanged"],
-        "stored_actor_points": None if store.actor_cloud() is None else len(store.actor_cloud()[1]),
+        "stored_actor_points": None if (stored := store.actor_cloud()) is None else len(stored[1]),
         "planner_steps": steps,
         "rss_start_mb": round(rss0 / 1024, 1), "rss_max_mb": round(rss_max / 1024, 1),
         "rss_max_by_quarter_mb": rss_quarters,

@@ -45,6 +45,7 @@ starts see the problems as the planner sends them).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -133,9 +134,9 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
         # corner turns around a 4 x 4 x 5 m block: the repair's half-space re-solves
         block = box_surface([0.0, 0.0, 0.0], [4.0, 4.0, 5.0], rng, spacing_m=0.1)  # all six faces
         field = build_clearance_field(block, voxel_m=config.clearance_voxel_m)
-        sp = SafetyParams()
+        safety = SafetyParams()
         clear = config.clearance_m
-        reach = nearest_radius_m(clear, sp) + 1.0
+        reach = nearest_radius_m(clear, safety) + 1.0
 
         def nearest(q: Any) -> Any:
             return nearest_obstacle(field, q, reach)
@@ -148,9 +149,14 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
             ref = np.array([[-o, 1 + 2 * L, 3], [-o, 1 + L, 3], [-o, -o, 3], [-o + L, -o, 3], [-o + 2 * L, -o, 3]])
             v0 = np.array([0.0, -L, 0.0])
             first = smoother.smooth(times, ref[1:], ref[0], v0, np.zeros(3))
-            repair_trajectory(times, ref[1:], ref, ref[0], v0, np.zeros(3), smoother, sp, nearest, clear, first)
+            repair_trajectory(times, ref[1:], ref, ref[0], v0, np.zeros(3), smoother, safety, nearest, clear, first)
     return calls
 
+
+
+def _joint_call(fn: Any, probs: Any, cfs: Any, i: int, k: int) -> Any:
+    """A peer solver on the joint (3-axis, half-space) problem ``k`` of record ``i``."""
+    return fn(("j", i), probs[i][k], cfs[i][k])
 
 # ----------------------------------------------------------------------------- problems
 def _axis_problems(call: dict[str, Any]) -> list[Any]:
@@ -174,6 +180,7 @@ def _joint_problem(call: dict[str, Any]) -> Any:
 
     from ..planner import smoothing as sm
     from ..planner.qp import QpProblem
+    from ..planner.trajectory import derivative_rows
 
     p = call["params"]
     t, w, state, hs = call["times"], call["waypoints"], call["state"], call["halfspaces"]
@@ -193,7 +200,7 @@ def _joint_problem(call: dict[str, Any]) -> Any:
     C_hs = np.zeros((len(hs), n))
     for j, h in enumerate(hs):
         i = min(int(np.searchsorted(t, h.t_s, side="right")) - 1, n_seg - 1)
-        row = sm.derivative_rows(p.order, 0, h.t_s - t[i])
+        row = derivative_rows(p.order, 0, h.t_s - t[i])
         for k in range(3):
             C_hs[j, offsets[k] + i * K : offsets[k] + (i + 1) * K] = h.normal[k] * row
     return QpProblem(H=H, g=g, A=A, b=b, C=np.vstack([C_lim, C_hs]),
@@ -243,7 +250,7 @@ class _Solvers:
     problem structure (what the planner keeps between solves), ``x_cf`` is the closed form."""
 
     def __init__(self) -> None:
-        self.kept: dict[tuple[str, Any], Any] = {}
+        self.kept: dict[tuple[Any, ...], Any] = {}
 
     # ProxSuite ------------------------------------------------------------------------
     def _prox_kept(self, key: Any, qp: Any, backend: Any = None) -> Any:
@@ -467,7 +474,7 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[
             key, q, x, "warm", proxqp.dense.DenseBackend.PrimalDualLDLT))
     for name in ("osqp", "piqp", "daqp", "quadprog", "clarabel"):
         fn = getattr(solvers, name)
-        methods[name] = keyed(fn) if not joint else (lambda i, k, fn=fn: fn(("j", i), probs[i][k], cfs[i][k]))
+        methods[name] = keyed(fn) if not joint else functools.partial(_joint_call, fn, probs, cfs)
     res_cat: dict[str, Any] = {"problems": len(cs), "qps_per_problem": len(probs[0]),
                                "variables": [q.n for q in probs[0]],
                                "equalities": [int(q.A.shape[0]) for q in probs[0]],
@@ -588,7 +595,7 @@ def main(args: argparse.Namespace) -> int:
         "problem_counts": {cat: res.get("problems", 0) for cat, res in results.items()},
         "one_core": affinity is not None and len(affinity) == 1,
         "cpu_affinity": affinity,
-        "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),
+        "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),  # type: ignore[attr-defined]
         "loadavg_start": load_start,
         "loadavg_end": load_average(),
         "numpy": np.__version__,

@@ -356,7 +356,7 @@ def main(args: argparse.Namespace) -> int:
         "table": _table(runs),
         "one_core": affinity is not None and len(affinity) == 1,
         "cpu_affinity": affinity,
-        "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),
+        "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),  # type: ignore[attr-defined]
         "loadavg_1m_start": round(load_start[0], 2),
         "loadavg_1m_end": round(os.getloadavg()[0], 2),
         "cpu_count": os.cpu_count(),

@@ -309,10 +309,15 @@ def _patch(img: np.ndarray, window: Box, p: DetectorParams) -> np.ndarray:
     return cv2.warpAffine(src, m, (ww, wh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
+def _box4(b: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
+    """A box (x, y, w, h) as four floats."""
+    return (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
+
+
 def _features(hog: cv2.HOGDescriptor, patches: Sequence[np.ndarray]) -> np.ndarray:
     if not patches:
         return np.zeros((0, int(hog.getDescriptorSize())), np.float32)
-    return np.stack([hog.compute(q).ravel() for q in patches]).astype(np.float32)
+    return np.stack([np.asarray(hog.compute(q)).ravel() for q in patches]).astype(np.float32)
 
 
 def _bgr(rgb: np.ndarray) -> np.ndarray:
@@ -656,8 +661,8 @@ def _positive_windows(
     mirror images."""
     assert im.box is not None
     img = _bgr(im.rgb)
-    box = tuple(float(v) for v in im.box)
-    out = []
+    box = _box4(im.box)
+    out: list[tuple[np.ndarray, np.ndarray]] = []
     wins = [_window_for_box(box, p)]
     for _ in range(p.jitter_copies):
         x, y, w, h = wins[0]
@@ -681,7 +686,7 @@ def _random_negatives(
     img = _bgr(im.rgb)
     H, W = img.shape[:2]
     ww, wh = p.window_px
-    out = []
+    out: list[np.ndarray] = []
     tries = 0
     while len(out) < count and tries < 20 * count:
         tries += 1
@@ -700,7 +705,7 @@ def _random_negatives(
 def _train_svm(x: np.ndarray, y: np.ndarray, p: DetectorParams) -> tuple[np.ndarray, float]:
     """Linear C-SVM (``cv2.ml.SVM``) on features ``x`` (N, D), labels ``y`` in {-1, 1}:
     (weights (D,), bias) with score = weights . x + bias (> 0 for the actor)."""
-    svm = cv2.ml.SVM_create()
+    svm = cv2.ml.SVM.create()
     svm.setType(cv2.ml.SVM_C_SVC)
     svm.setKernel(cv2.ml.SVM_LINEAR)
     svm.setC(p.svm_c)
@@ -772,7 +777,7 @@ def _hard_negatives(job: tuple[ActorDetector, LabelledImage, int]) -> np.ndarray
         scores = np.where(near, -np.inf, scores)
     keep = model._nms(boxes, scores, per_image)
     img = _bgr(im.rgb)
-    return _features(_hog(p), [_patch(img, tuple(float(v) for v in boxes[k]), p) for k in keep])
+    return _features(_hog(p), [_patch(img, _box4(boxes[k]), p) for k in keep])
 
 
 def _scored_detections(
@@ -978,7 +983,7 @@ def train_from_spec(
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
     cam = {"width_px": spec.width_px, "height_px": spec.height_px, "hfov_deg": spec.hfov_deg}
-    common = {"kinds": spec.kinds, "sampling_seed": spec.seed, "views": spec.views,
+    common: dict[str, Any] = {"kinds": spec.kinds, "sampling_seed": spec.seed, "views": spec.views,
               "map_fn": map_fn, **cam}
     imgs = footage_images(spec.images, spec.train_seeds, **common)
     cal = footage_images(spec.calibration_images, spec.calibration_seeds, **common)

@@ -53,6 +53,11 @@ _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _FLU_FRD = np.diag([1.0, -1.0, -1.0])
 
 
+def _triple(v: np.ndarray) -> tuple[float, float, float]:
+    """A (3,) vector as a tuple of three floats (what the sim vehicle's setpoint holds)."""
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
 class MissionError(RuntimeError):
     """The closed loop could not be set up or flown (e.g. takeoff never completed)."""
 
@@ -242,9 +247,9 @@ class LockstepVehicle:
         f = self.frame
         ok = self.vehicle.set_offboard_setpoint(
             OffboardSetpoint(
-                p_ned_m=tuple(float(x) for x in f.point_to_ned(sp.p_enu_m)),
-                v_ned_m_s=tuple(float(x) for x in f.vector_to_ned(sp.v_enu_m_s)),
-                a_ned_m_s2=tuple(float(x) for x in f.vector_to_ned(sp.a_enu_m_s2)),
+                p_ned_m=_triple(f.point_to_ned(sp.p_enu_m)),
+                v_ned_m_s=_triple(f.vector_to_ned(sp.v_enu_m_s)),
+                a_ned_m_s2=_triple(f.vector_to_ned(sp.a_enu_m_s2)),
                 yaw_rad=f.yaw_to_ned(sp.yaw_rad),
                 yaw_rate_rad_s=-float(sp.yaw_rate_rad_s),
             )

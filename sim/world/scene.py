@@ -82,7 +82,8 @@ MEAN_SUN_TERM = 0.25  # about the mean of max(0, n . sun) over headings, baked i
 _EPS_T = 1e-4  # metres: nearest accepted ray parameter (avoids self hits at the eye)
 
 
-def _side_hit(a: np.ndarray, b: np.ndarray, c: np.ndarray, oz: float, dz: np.ndarray, h: float) -> np.ndarray:
+def _side_hit(a: np.ndarray, b: np.ndarray, c: np.ndarray | np.floating, oz: float, dz: np.ndarray,
+              h: float) -> np.ndarray:
     """Nearest ray parameter t > eps of the quadric a t^2 + 2 b t + c = 0 whose hit lies at
     0 <= z <= h (the side of a cylinder or cone along z); inf where none."""
     disc = b * b - a * c
