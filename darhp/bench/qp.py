@@ -31,19 +31,21 @@ soft QPs, ``halfspaces`` as the joint QP):
 - ``planner``: ``SplineSmoother.smooth`` itself (validation, closed form, limit check,
   QP fallback, the trajectory object): what the planner's QP stage costs now.
 
-Reference: a ProxSuite solve at eps_abs 1e-12, polished by solving the KKT system of its
+Reference: a ProxSuite solve at eps_abs 1e-10, polished by solving the KKT system of its
 active set in numpy (kept when it is feasible to 1e-9 with multipliers of the right sign,
 ``reference_polished``). Reported per method and category: time per problem (all three axes
 or the joint QP; median, p99, mean, in microseconds), iterations per problem, the largest
 difference in the solution (coefficients and slacks, max norm) and in the objective
-(relative to max(1, |f_ref|)) from the reference, and failed solves. Times are wall clock
-(``time.perf_counter``) on one pinned core; each problem is solved ``--repeats`` times in
-recorded order (warm starts see the problems as the planner sends them).
+(relative to max(1, |f_ref|)) from the reference, and failed solves. Times are this
+thread's CPU time (``--timer cpu``, default: not inflated by other jobs on the core) or wall
+clock, on one pinned core; each problem is solved ``--repeats`` times in recorded order (warm
+starts see the problems as the planner sends them).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -69,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed passes over the problems")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
+    parser.add_argument("--timer", choices=("cpu", "wall"), default="cpu",
+                        help="per-solve timer: this thread's CPU time (default; other jobs on the core do "
+                             "not inflate it) or wall clock")
     parser.add_argument("--out", type=str, default=None, help="also write the JSON to this file")
 
 
@@ -81,12 +86,11 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
 
     from ..planner import smoothing
     from ..planner.clearance import build_clearance_field, nearest_obstacle
-    from ..planner.cloud import RgbCloud
     from ..planner.config import PlannerConfig
     from ..planner.geometry import Pose, StampedPose, VehicleState
     from ..planner.rhp import RecedingHorizonPlanner
     from ..planner.safety import SafetyParams, nearest_radius_m, repair_trajectory
-    from ..sim.world.synthetic import snow_yard, white_actor
+    from ..sim.world.synthetic import box_surface, snow_yard, white_actor
     from .replan import _actor_track
 
     calls: list[dict[str, Any]] = []
@@ -128,20 +132,11 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
                 veh = VehicleState(p + off, vel, np.zeros(3), bearing + np.pi)
             planner.replan(hist, now, veh, reason="bench")
         # corner turns around a 4 x 4 x 5 m block: the repair's half-space re-solves
-        g = np.mgrid[0:4.01:0.1, 0:4.01:0.1].reshape(2, -1).T
-        zs = np.arange(0.0, 5.01, 0.1)
-        faces = [np.column_stack([g, np.full(len(g), z)]) for z in (0.0, 5.0)]
-        for x in (0.0, 4.0):
-            yz = np.mgrid[0:4.01:0.1, 0:5.01:0.1].reshape(2, -1).T
-            faces.append(np.column_stack([np.full(len(yz), x), yz]))
-            faces.append(np.column_stack([yz[:, 0], np.full(len(yz), x), yz[:, 1]]))
-        pts = np.unique(np.round(np.concatenate(faces), 6), axis=0)
-        del zs
-        cloud = RgbCloud(pts.astype(np.float32), np.full((len(pts), 3), 128, np.uint8))
-        field = build_clearance_field(cloud.xyz, voxel_m=config.clearance_voxel_m)
-        sp = SafetyParams()
+        block = box_surface([0.0, 0.0, 0.0], [4.0, 4.0, 5.0], rng, spacing_m=0.1)  # all six faces
+        field = build_clearance_field(block, voxel_m=config.clearance_voxel_m)
+        safety = SafetyParams()
         clear = config.clearance_m
-        reach = nearest_radius_m(clear, sp) + 1.0
+        reach = nearest_radius_m(clear, safety) + 1.0
 
         def nearest(q: Any) -> Any:
             return nearest_obstacle(field, q, reach)
@@ -154,9 +149,14 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
             ref = np.array([[-o, 1 + 2 * L, 3], [-o, 1 + L, 3], [-o, -o, 3], [-o + L, -o, 3], [-o + 2 * L, -o, 3]])
             v0 = np.array([0.0, -L, 0.0])
             first = smoother.smooth(times, ref[1:], ref[0], v0, np.zeros(3))
-            repair_trajectory(times, ref[1:], ref, ref[0], v0, np.zeros(3), smoother, sp, nearest, clear, first)
+            repair_trajectory(times, ref[1:], ref, ref[0], v0, np.zeros(3), smoother, safety, nearest, clear, first)
     return calls
 
+
+
+def _joint_call(fn: Any, probs: Any, cfs: Any, i: int, k: int) -> Any:
+    """A peer solver on the joint (3-axis, half-space) problem ``k`` of record ``i``."""
+    return fn(("j", i), probs[i][k], cfs[i][k])
 
 # ----------------------------------------------------------------------------- problems
 def _axis_problems(call: dict[str, Any]) -> list[Any]:
@@ -180,6 +180,7 @@ def _joint_problem(call: dict[str, Any]) -> Any:
 
     from ..planner import smoothing as sm
     from ..planner.qp import QpProblem
+    from ..planner.trajectory import derivative_rows
 
     p = call["params"]
     t, w, state, hs = call["times"], call["waypoints"], call["state"], call["halfspaces"]
@@ -199,7 +200,7 @@ def _joint_problem(call: dict[str, Any]) -> Any:
     C_hs = np.zeros((len(hs), n))
     for j, h in enumerate(hs):
         i = min(int(np.searchsorted(t, h.t_s, side="right")) - 1, n_seg - 1)
-        row = sm.derivative_rows(p.order, 0, h.t_s - t[i])
+        row = derivative_rows(p.order, 0, h.t_s - t[i])
         for k in range(3):
             C_hs[j, offsets[k] + i * K : offsets[k] + (i + 1) * K] = h.normal[k] * row
     return QpProblem(H=H, g=g, A=A, b=b, C=np.vstack([C_lim, C_hs]),
@@ -213,7 +214,9 @@ def _reference(qp: Any) -> tuple[Any, float, bool]:
 
     from ..planner.qp import solve_qp
 
-    sol = solve_qp(qp, eps_abs=1e-12, max_iter=20_000, max_iter_in=1_000)
+    # 1e-10 (1e-12 relative): tighter can be out of reach in double precision on the soft
+    # problems (multipliers ~1e8) and only runs to the iteration cap; the polish below is exact
+    sol = solve_qp(qp, eps_abs=1e-10, eps_rel=1e-12, max_iter=2_000, max_iter_in=200)
     x = np.array(sol.x)
     scale = max(1.0, float(np.abs(sol.z).max(initial=0.0)))
     act = np.flatnonzero(np.abs(sol.z) > 1e-8 * scale)
@@ -247,7 +250,7 @@ class _Solvers:
     problem structure (what the planner keeps between solves), ``x_cf`` is the closed form."""
 
     def __init__(self) -> None:
-        self.kept: dict[tuple[str, Any], Any] = {}
+        self.kept: dict[tuple[Any, ...], Any] = {}
 
     # ProxSuite ------------------------------------------------------------------------
     def _prox_kept(self, key: Any, qp: Any, backend: Any = None) -> Any:
@@ -419,10 +422,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cats = {"free": [c for c in calls if c["method"] == "closed_form"],
             "limits": [c for c in calls if c["method"] == "qp"],
             "halfspaces": [c for c in calls if c["method"] == "joint_qp"]}
-    return {cat: _category(cat, cs, args.repeats) for cat, cs in cats.items()}
+    clock = time.thread_time if args.timer == "cpu" else time.perf_counter
+    return {cat: _category(cat, cs, args.repeats, clock) for cat, cs in cats.items()}
 
 
-def _category(cat: str, cs: list[dict[str, Any]], repeats: int) -> dict[str, Any]:
+def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[[], float]) -> dict[str, Any]:
     import numpy as np
     from proxsuite import proxqp
 
@@ -470,7 +474,7 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int) -> dict[str, Any
             key, q, x, "warm", proxqp.dense.DenseBackend.PrimalDualLDLT))
     for name in ("osqp", "piqp", "daqp", "quadprog", "clarabel"):
         fn = getattr(solvers, name)
-        methods[name] = keyed(fn) if not joint else (lambda i, k, fn=fn: fn(("j", i), probs[i][k], cfs[i][k]))
+        methods[name] = keyed(fn) if not joint else functools.partial(_joint_call, fn, probs, cfs)
     res_cat: dict[str, Any] = {"problems": len(cs), "qps_per_problem": len(probs[0]),
                                "variables": [q.n for q in probs[0]],
                                "equalities": [int(q.A.shape[0]) for q in probs[0]],
@@ -503,25 +507,25 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int) -> dict[str, Any
         for rep in range(repeats):
             for i, c in enumerate(cs):
                 if name == "planner":
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     r = smoother.smooth(c["times"], c["waypoints"], c["state"][0], c["state"][1], c["state"][2],
                                         halfspaces=c["halfspaces"])
-                    dt = time.perf_counter() - t0
+                    dt = clock() - t0
                     xi, it_i, ok_i = _planner_vectors(r, probs[i], offs[i]), r.iterations, r.ok
                 elif name == "proxsuite_per_call":
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     xi, it_i, ok_i = _per_call_proxsuite(c, joint)
-                    dt = time.perf_counter() - t0
+                    dt = clock() - t0
                 else:
                     fn = methods[name]
                     xi, it_i, ok_i = [], 0, True
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     for k in range(len(probs[i])):
                         x, it, ok = fn(i, k)
                         xi.append(x)
                         it_i += it
                         ok_i = ok_i and ok
-                    dt = time.perf_counter() - t0
+                    dt = clock() - t0
                 times_us.append(1e6 * dt)
                 if rep == repeats - 1:
                     iters.append(it_i)
@@ -575,11 +579,23 @@ def main(args: argparse.Namespace) -> int:
     import numpy as np
 
     results = run(args)
+    rows = []
+    for cat, res in results.items():
+        for name, m in res.get("methods", {}).items():
+            rows.append([cat, name, m["time_us"]["median"], m["time_us"]["p99"], m["iterations"]["median"],
+                         m["max_abs_dx"], m["max_rel_dobjective"], m["failed"]])
     out = {
+        "title": "The planner's spline QPs: ProxSuite and its peers (darhp bench qp)",
+        "command": (f"darhp bench qp --json --points {args.points} --replans {args.replans} --corners {args.corners} "
+                    f"--repeats {args.repeats} --timer {args.timer}"),
+        "table": {"columns": ["problems", "method", "median us", "p99 us", "iterations (median)",
+                              "max |dx|", "max rel. d objective", "failed"], "rows": rows},
         "benchmark": "qp",
+        "timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
+        "problem_counts": {cat: res.get("problems", 0) for cat, res in results.items()},
         "one_core": affinity is not None and len(affinity) == 1,
         "cpu_affinity": affinity,
-        "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),
+        "numba_num_threads": int(numba.config.NUMBA_NUM_THREADS),  # type: ignore[attr-defined]
         "loadavg_start": load_start,
         "loadavg_end": load_average(),
         "numpy": np.__version__,

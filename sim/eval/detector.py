@@ -28,8 +28,8 @@ Detection runs the window over an image pyramid that covers actors ``min_actor_p
 ``max_actor_px`` tall, keeps the windows that survive non-maximum suppression, regresses
 their boxes and returns them with their confidence (``detect``). The model is a small NPZ
 (weights, bias, regressor, sigmoid, parameters) under the user cache directory, keyed by
-the training recipe and by the source of the scene, actor and footage modules, so a
-changed world retrains (``load_or_train``). It is never committed.
+the training recipe, this module's source and a few probe images of the world, so a
+changed world retrains (``load_or_train``, ``model_key``). It is never committed.
 """
 
 from __future__ import annotations
@@ -309,10 +309,15 @@ def _patch(img: np.ndarray, window: Box, p: DetectorParams) -> np.ndarray:
     return cv2.warpAffine(src, m, (ww, wh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
+def _box4(b: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
+    """A box (x, y, w, h) as four floats."""
+    return (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
+
+
 def _features(hog: cv2.HOGDescriptor, patches: Sequence[np.ndarray]) -> np.ndarray:
     if not patches:
         return np.zeros((0, int(hog.getDescriptorSize())), np.float32)
-    return np.stack([hog.compute(q).ravel() for q in patches]).astype(np.float32)
+    return np.stack([np.asarray(hog.compute(q)).ravel() for q in patches]).astype(np.float32)
 
 
 def _bgr(rgb: np.ndarray) -> np.ndarray:
@@ -656,8 +661,8 @@ def _positive_windows(
     mirror images."""
     assert im.box is not None
     img = _bgr(im.rgb)
-    box = tuple(float(v) for v in im.box)
-    out = []
+    box = _box4(im.box)
+    out: list[tuple[np.ndarray, np.ndarray]] = []
     wins = [_window_for_box(box, p)]
     for _ in range(p.jitter_copies):
         x, y, w, h = wins[0]
@@ -681,7 +686,7 @@ def _random_negatives(
     img = _bgr(im.rgb)
     H, W = img.shape[:2]
     ww, wh = p.window_px
-    out = []
+    out: list[np.ndarray] = []
     tries = 0
     while len(out) < count and tries < 20 * count:
         tries += 1
@@ -700,7 +705,7 @@ def _random_negatives(
 def _train_svm(x: np.ndarray, y: np.ndarray, p: DetectorParams) -> tuple[np.ndarray, float]:
     """Linear C-SVM (``cv2.ml.SVM``) on features ``x`` (N, D), labels ``y`` in {-1, 1}:
     (weights (D,), bias) with score = weights . x + bias (> 0 for the actor)."""
-    svm = cv2.ml.SVM_create()
+    svm = cv2.ml.SVM.create()
     svm.setType(cv2.ml.SVM_C_SVC)
     svm.setKernel(cv2.ml.SVM_LINEAR)
     svm.setC(p.svm_c)
@@ -772,7 +777,7 @@ def _hard_negatives(job: tuple[ActorDetector, LabelledImage, int]) -> np.ndarray
         scores = np.where(near, -np.inf, scores)
     keep = model._nms(boxes, scores, per_image)
     img = _bgr(im.rgb)
-    return _features(_hog(p), [_patch(img, tuple(float(v) for v in boxes[k]), p) for k in keep])
+    return _features(_hog(p), [_patch(img, _box4(boxes[k]), p) for k in keep])
 
 
 def _scored_detections(
@@ -942,15 +947,23 @@ def cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "darhp" / "detector"
 
 
+@functools.lru_cache(maxsize=8)
 def model_key(spec: TrainingSpec, params: DetectorParams) -> str:
-    """A hash of the recipe and of the world's source (scene, actor, footage, this file):
-    a changed world or recipe gets a new model."""
+    """A hash of the recipe, of this file's source and of what the world looks like: the
+    first training image of each scene kind, rendered now (about a second). A change of the
+    scenes, the actor or the footage camera that shows in those images, or of the recipe or
+    the training code, gets a new model; a refactoring that renders the same does not."""
     h = hashlib.sha256()
     h.update(json.dumps([FORMAT_VERSION, asdict(spec), asdict(params)], sort_keys=True).encode())
-    here = Path(__file__).resolve().parent
-    for f in (here.parent / "world" / "scene.py", here.parent / "world" / "actor.py",
-              here.parent / "world" / "world.py", here / "footage.py", here / "detector.py"):
-        h.update(f.read_bytes())
+    h.update(Path(__file__).read_bytes())
+    for kind in spec.kinds:
+        seed = next((s for s in spec.train_seeds if scene_kind(s, spec.kinds) == kind), None)
+        if seed is None:
+            continue
+        for im in scene_images(seed, 1, kind=kind, sampling_seed=spec.seed, width_px=spec.width_px,
+                               height_px=spec.height_px, hfov_deg=spec.hfov_deg, views=spec.views):
+            h.update(im.rgb.tobytes())
+            h.update(repr(im.box).encode())
     return h.hexdigest()[:16]
 
 
@@ -970,7 +983,7 @@ def train_from_spec(
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
     cam = {"width_px": spec.width_px, "height_px": spec.height_px, "hfov_deg": spec.hfov_deg}
-    common = {"kinds": spec.kinds, "sampling_seed": spec.seed, "views": spec.views,
+    common: dict[str, Any] = {"kinds": spec.kinds, "sampling_seed": spec.seed, "views": spec.views,
               "map_fn": map_fn, **cam}
     imgs = footage_images(spec.images, spec.train_seeds, **common)
     cal = footage_images(spec.calibration_images, spec.calibration_seeds, **common)
@@ -1008,25 +1021,6 @@ def load_or_train(
 # ----------------------------------------------------------------------------- command
 
 
-def add_arguments(parser: Any) -> None:
-    """``darhp evaluate train-detector``."""
-    from .parallel import add_arguments as add_parallel
-
-    d = TrainingSpec()
-    parser.add_argument("--images", type=int, default=d.images,
-                        help=f"training images (default {d.images}, as the paper)")
-    parser.add_argument("--calibration-images", type=int, default=d.calibration_images,
-                        help="images of other training scenes that calibrate the confidence")
-    parser.add_argument("--test-images", type=int, default=200,
-                        help="held-out images the accuracy is measured on (0 skips)")
-    parser.add_argument("--seed", type=int, default=0, help="viewpoint sampling seed")
-    parser.add_argument("--width", type=int, default=d.width_px, help="footage width, px")
-    parser.add_argument("--height", type=int, default=d.height_px, help="footage height, px")
-    parser.add_argument("--hfov-deg", type=float, default=d.hfov_deg, help="footage FOV, degrees")
-    parser.add_argument("--retrain", action="store_true", help="train even if a cached model exists")
-    add_parallel(parser)
-    parser.add_argument("--out", type=Path, default=None, help="also write the JSON summary here")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def spec_from_args(args: Any) -> TrainingSpec:
@@ -1040,65 +1034,6 @@ def spec_from_args(args: Any) -> TrainingSpec:
     )
 
 
-def main(args: Any) -> int:
-    import sys
-
-    from .parallel import ParallelError, TaskRunner
-
-    if args.images < 1 or args.calibration_images < 1 or args.test_images < 0:
-        print("darhp evaluate train-detector: --images and --calibration-images must be >= 1",
-              file=sys.stderr)
-        return 2
-    spec = spec_from_args(args)
-
-    def say(msg: str) -> None:
-        print(f"[train-detector] {msg}", file=sys.stderr, flush=True)
-
-    try:
-        with TaskRunner(args.workers, args.scheduler) as runner:
-            def map_fn(fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
-                return list(runner.map(fn, items))
-
-            t0 = time.perf_counter()
-            model, path, trained = load_or_train(spec, retrain=args.retrain, map_fn=map_fn,
-                                                 progress=say)
-            wall = time.perf_counter() - t0
-            say(f"{'trained' if trained else 'loaded'} {path} in {wall:.0f} s")
-            summary: dict[str, Any] = {
-                "model_path": str(path),
-                "trained_now": trained,
-                "wall_s": wall,
-                "params": asdict(model.params),
-                "training": model.info,
-                "runner": runner.describe(),
-            }
-            if args.test_images > 0:
-                say(f"measuring on {args.test_images} held-out images (scenes {TEST_SEEDS[0]}-"
-                    f"{TEST_SEEDS[-1]})")
-                test = footage_images(args.test_images, TEST_SEEDS, kinds=spec.kinds,
-                                      sampling_seed=spec.seed + 1, width_px=spec.width_px,
-                                      height_px=spec.height_px, hfov_deg=spec.hfov_deg,
-                                      views=spec.views, map_fn=map_fn)
-                summary["held_out"] = evaluate_detector(model, test, map_fn=map_fn)
-                summary["held_out"]["scene_seeds"] = [TEST_SEEDS[0], TEST_SEEDS[-1]]
-    except (ParallelError, DetectorError) as exc:
-        print(f"darhp evaluate train-detector: {exc}", file=sys.stderr)
-        return 1
-    text = json.dumps(summary, indent=2, default=float)
-    if args.out is not None:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
-    if args.json:
-        print(text)
-    else:
-        h = summary.get("held_out")
-        if h:
-            print(f"held-out: precision {h['precision']:.3f} recall {h['recall']:.3f} at IOU "
-                  f"{h['iou_threshold']} and confidence >= {h['confidence']}, AP "
-                  f"{h['average_precision']:.3f}, mean best IOU {h['mean_best_iou']:.3f} "
-                  f"({h['actors']} actors in {h['images']} images)")
-        print(f"model: {path}")
-    return 0
 
 
 @functools.lru_cache(maxsize=4)
