@@ -74,7 +74,9 @@ def check_bag(bag: str | Path) -> None:
     damage cannot be detected."""
     files = storage_files(bag)
     if verify_bag(bag) == 0 and any(f.suffix == ".mcap" for f in files):
-        log.warning("bag %s has no MCAP checksums (all CRCs 0): damage inside it cannot be detected", bag)
+        log.warning(
+            "bag %s has no MCAP checksums (all CRCs 0): damage inside it cannot be detected", bag
+        )
 
 
 def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
@@ -94,7 +96,9 @@ def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
     except ImportError as exc:
         raise BagError(f"{where}: cannot check a {kind} chunk ({exc})") from exc
     except Exception as exc:  # noqa: BLE001 - any decoder failure means damaged data; re-raised as BagError
-        raise BagError(f"{where}: {kind} chunk does not decompress ({type(exc).__name__}: {exc})") from exc
+        raise BagError(
+            f"{where}: {kind} chunk does not decompress ({type(exc).__name__}: {exc})"
+        ) from exc
     raise BagError(f"{where}: unknown chunk compression {kind!r}")
 
 
@@ -126,13 +130,17 @@ def verify_mcap(path: str | Path) -> int:
             opcode, length = _REC.unpack(head)
             where = f"{path}: record 0x{opcode:02x} at byte {offset}"
             if length > _MAX_RECORD or offset + _REC.size + length > size:
-                raise BagError(f"{where}: length {length} runs past the end of the file ({size} bytes)")
+                raise BagError(
+                    f"{where}: length {length} runs past the end of the file ({size} bytes)"
+                )
             body = _read_exact(f, length, where)
             if opcode == _DATA_END:
                 (stored,) = struct.unpack_from("<I", body, 0)
                 if stored and stored != data_crc:
-                    raise BagError(f"{where}: data section CRC mismatch (stored {stored:#010x}, "
-                                   f"computed {data_crc:#010x}): the file is damaged")
+                    raise BagError(
+                        f"{where}: data section CRC mismatch (stored {stored:#010x}, "
+                        f"computed {data_crc:#010x}): the file is damaged"
+                    )
                 checked += bool(stored)
                 in_data = False
                 continue
@@ -149,15 +157,21 @@ def verify_mcap(path: str | Path) -> int:
                 if stored and start:
                     crc = zlib.crc32(head + body[:16], summary_crc if summary_start == start else 0)
                     if summary_start != start:
-                        raise BagError(f"{where}: footer's summary_start {start} is not where the "
-                                       f"summary begins ({summary_start})")
+                        raise BagError(
+                            f"{where}: footer's summary_start {start} is not where the "
+                            f"summary begins ({summary_start})"
+                        )
                     if crc != stored:
-                        raise BagError(f"{where}: summary CRC mismatch (stored {stored:#010x}, "
-                                       f"computed {crc:#010x}): the file is damaged")
+                        raise BagError(
+                            f"{where}: summary CRC mismatch (stored {stored:#010x}, "
+                            f"computed {crc:#010x}): the file is damaged"
+                        )
                     checked += 1
                 tail = f.read(len(MCAP_MAGIC) + 1)
                 if tail != MCAP_MAGIC:
-                    raise BagError(f"{path}: no closing magic after the footer (damaged or truncated)")
+                    raise BagError(
+                        f"{path}: no closing magic after the footer (damaged or truncated)"
+                    )
                 return checked
 
 
@@ -165,7 +179,7 @@ def _check_chunk(body: bytes, where: str) -> int:
     try:
         _t0, _t1, usize, crc, clen = struct.unpack_from("<QQQII", body, 0)
         pos = 8 * 3 + 4 + 4
-        compression = body[pos:pos + clen].decode()
+        compression = body[pos : pos + clen].decode()
         pos += clen
         (rlen,) = struct.unpack_from("<Q", body, pos)
         pos += 8
@@ -180,8 +194,10 @@ def _check_chunk(body: bytes, where: str) -> int:
         return 0
     got = zlib.crc32(records)
     if got != crc:
-        raise BagError(f"{where}: chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x}): "
-                       "the chunk is damaged")
+        raise BagError(
+            f"{where}: chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x}): "
+            "the chunk is damaged"
+        )
     return 1
 
 
@@ -211,7 +227,9 @@ def add_mcap_checksums(path: str | Path) -> int:
             if opcode == _CHUNK:
                 _t0, _t1, usize, crc, clen = struct.unpack_from("<QQQII", body, 0)
                 pos = 32 + clen + 8
-                records = _decompress(body[32:32 + clen].decode(), bytes(body[pos:]), usize, where)
+                records = _decompress(
+                    body[32 : 32 + clen].decode(), bytes(body[pos:]), usize, where
+                )
                 struct.pack_into("<I", body, 24, zlib.crc32(records))
                 written += 1
             elif opcode == _DATA_END:

@@ -113,10 +113,11 @@ def _check_padding(data: bytes | memoryview, trailing: int, typename: str) -> No
     any trailing byte is garbage."""
     declared = data[3] & 0x03
     n = len(data)
-    if trailing != declared or n % 4 != 0 or any(data[n - trailing:]):
+    if trailing != declared or n % 4 != 0 or any(data[n - trailing :]):
         raise MalformedCdr(
             f"{typename} payload has {trailing} byte(s) after the message; the encapsulation "
-            f"declares {declared} byte(s) of padding")
+            f"declares {declared} byte(s) of padding"
+        )
 
 
 # ----------------------------------------------------------------------------- stamps/headers

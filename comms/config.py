@@ -128,8 +128,13 @@ class LimitsConfig:
     cloud_reclaim_count: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("max_cloud_points", "max_payload_bytes", "out_of_order_reset_count",
-                     "pose_queue_length", "cloud_reclaim_count"):
+        for name in (
+            "max_cloud_points",
+            "max_payload_bytes",
+            "out_of_order_reset_count",
+            "pose_queue_length",
+            "cloud_reclaim_count",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ConfigError(f"comms.limits.{name} must be an integer >= 1, got {v!r}")
@@ -137,8 +142,14 @@ class LimitsConfig:
             raise ConfigError(
                 f"comms.limits.pose_history_length must be >= 2, got {self.pose_history_length}"
             )
-        for name in ("quat_norm_tolerance", "pose_history_max_age_s", "max_position_abs_m",
-                     "pose_reach_m", "max_pose_speed_m_s", "reject_log_interval_s"):
+        for name in (
+            "quat_norm_tolerance",
+            "pose_history_max_age_s",
+            "max_position_abs_m",
+            "pose_reach_m",
+            "max_pose_speed_m_s",
+            "reject_log_interval_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"comms.limits.{name} must be a positive number, got {v!r}")
@@ -206,7 +217,8 @@ class CommsConfig:
             raise ConfigError(
                 f"comms.zenoh listens on every interface ({wild}); use a specific address (e.g. "
                 "tcp/127.0.0.1:7447 or the drone's LAN address) or set "
-                "comms.zenoh.listen_on_all_interfaces = true if that is meant")
+                "comms.zenoh.listen_on_all_interfaces = true if that is meant"
+            )
 
     def key(self, name: str) -> str:
         """The full key expression of ``keys.<name>`` under the namespace prefix."""

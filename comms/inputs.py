@@ -238,7 +238,9 @@ class InputStore:
         for lo, hi in boxes:
             lo_a = np.asarray(lo, dtype=np.float64).reshape(3) - reach
             hi_a = np.asarray(hi, dtype=np.float64).reshape(3) + reach
-            if not (np.all(np.isfinite(lo_a)) and np.all(np.isfinite(hi_a)) and np.all(lo_a <= hi_a)):
+            if not (
+                np.all(np.isfinite(lo_a)) and np.all(np.isfinite(hi_a)) and np.all(lo_a <= hi_a)
+            ):
                 raise ValueError(f"pose region ({lo}, {hi}) is not a finite box")
             grown.append((lo_a, hi_a))
         with self._lock:
@@ -250,14 +252,18 @@ class InputStore:
         if float(np.max(np.abs(p))) > lim.max_position_abs_m:
             return StampError(
                 f"pose position {np.round(p, 3).tolist()} is beyond max_position_abs_m "
-                f"{lim.max_position_abs_m:g} m", "implausible_position")
+                f"{lim.max_position_abs_m:g} m",
+                "implausible_position",
+            )
         boxes = list(self._regions)
         if self._map_region is not None:
             boxes.append(self._map_region)
         if boxes and not any(bool(np.all(p >= lo) and np.all(p <= hi)) for lo, hi in boxes):
             return StampError(
                 f"pose position {np.round(p, 3).tolist()} is more than pose_reach_m "
-                f"{lim.pose_reach_m:g} m outside the geofence and the map", "implausible_position")
+                f"{lim.pose_reach_m:g} m outside the geofence and the map",
+                "implausible_position",
+            )
         return None
 
     def _too_fast(self, a: StampedPose, b: StampedPose) -> float | None:
@@ -316,13 +322,17 @@ class InputStore:
                 if pose.stamp_s <= latest.stamp_s:
                     err = StampError(
                         f"pose stamp {pose.stamp_s:.6f} is not newer than the latest "
-                        f"{latest.stamp_s:.6f}", "stamp_order")
+                        f"{latest.stamp_s:.6f}",
+                        "stamp_order",
+                    )
                 else:
                     v = self._too_fast(latest, pose)
                     if v is not None:
                         err = StampError(
                             f"pose moved at {v:.1f} m/s from the latest one (max_pose_speed_m_s "
-                            f"{lim.max_pose_speed_m_s:g})", "implausible_speed")
+                            f"{lim.max_pose_speed_m_s:g})",
+                            "implausible_speed",
+                        )
                 if err is not None:
                     self._reject_locked(POSE, err)
                     if self._extend_run_locked(pose, err.reason):
@@ -339,15 +349,19 @@ class InputStore:
         to the run (the pose is then counted as accepted, the earlier ones stay rejected)."""
         lim = self._cfg.limits
         run, now = self._run, self._clock()
-        if run.poses and (pose.stamp_s <= run.poses[-1].stamp_s
-                          or self._too_fast(run.poses[-1], pose) is not None):
+        if run.poses and (
+            pose.stamp_s <= run.poses[-1].stamp_s or self._too_fast(run.poses[-1], pose) is not None
+        ):
             run = self._run = _PoseRun()
         if not run.poses:
             run.first_received_s = now
         run.poses.append(pose)
         if len(run.poses) > lim.out_of_order_reset_count:
             del run.poses[0]
-        if len(run.poses) < lim.out_of_order_reset_count or now - run.first_received_s < lim.history_reset_min_s:
+        if (
+            len(run.poses) < lim.out_of_order_reset_count
+            or now - run.first_received_s < lim.history_reset_min_s
+        ):
             return False
         st = self._stats[POSE]
         # undo this pose's rejection (counted under ``reason``): it completes the reset
@@ -359,7 +373,10 @@ class InputStore:
             f"{POSE}:reset",
             "%s: %d consistent poses over %.1f s did not fit the history (older stamps or a "
             "jump); assuming the source restarted and resetting the pose history",
-            self._keys[POSE], len(run.poses), now - run.first_received_s)
+            self._keys[POSE],
+            len(run.poses),
+            now - run.first_received_s,
+        )
         self._history.clear()
         self._history.extend(run.poses)
         self._run = _PoseRun()
@@ -383,11 +400,21 @@ class InputStore:
 
     def offer_received(self, kind: str, payload: bytes | memoryview) -> bool:
         """``offer`` for a payload already counted as received (``note_received``)."""
-        frame = self._cfg.frames.actor_frame_id if kind == ACTOR_CLOUD else self._cfg.frames.map_frame_id
+        frame = (
+            self._cfg.frames.actor_frame_id
+            if kind == ACTOR_CLOUD
+            else self._cfg.frames.map_frame_id
+        )
         try:
-            return self._offer_pose(payload) if kind == POSE else self._offer_cloud(kind, payload, frame)
+            return (
+                self._offer_pose(payload)
+                if kind == POSE
+                else self._offer_cloud(kind, payload, frame)
+            )
         except Exception as exc:  # every received payload ends counted, even on a bug
-            self._reject(kind, DecodeError(f"internal error: {type(exc).__name__}: {exc}", "internal"))
+            self._reject(
+                kind, DecodeError(f"internal error: {type(exc).__name__}: {exc}", "internal")
+            )
             raise
 
     def _offer_cloud(self, kind: str, payload: bytes | memoryview, frame: str) -> bool:
@@ -414,7 +441,9 @@ class InputStore:
             return False
         return self._put_cloud(kind, decoded.cloud, decoded.stamp_s, digest)
 
-    def put_cloud(self, kind: str, cloud: RgbCloud, stamp_s: float, digest: bytes | None = None) -> bool:
+    def put_cloud(
+        self, kind: str, cloud: RgbCloud, stamp_s: float, digest: bytes | None = None
+    ) -> bool:
         """Store a decoded cloud of ``kind`` after the stamp checks. Never raises.
 
         Which cloud is kept (the rule for maps and actor clouds alike):
@@ -457,7 +486,8 @@ class InputStore:
                         err = StampError(
                             f"cloud stamp {stamp_s:.6f} is older than the stored {entry.stamp_s:.6f} "
                             f"(receipt {seen[digest]} of {lim.cloud_reclaim_count} to take it back)",
-                            "stamp_order")
+                            "stamp_order",
+                        )
                         self._reject_locked(kind, err)
                         return False
                     taken = "reclaimed"
@@ -470,16 +500,23 @@ class InputStore:
             try:
                 cloud = voxel_downsample(cloud, self._actor_voxel_m)
             except InputError as exc:
-                self._reject(kind, DecodeError(f"actor cloud cannot be reduced: {exc}", "cloud_size"))
+                self._reject(
+                    kind, DecodeError(f"actor cloud cannot be reduced: {exc}", "cloud_size")
+                )
                 return False
         region = None
         if kind == MAP_CLOUD:
-            lo, hi = cloud.xyz.min(axis=0).astype(np.float64), cloud.xyz.max(axis=0).astype(np.float64)
+            lo, hi = (
+                cloud.xyz.min(axis=0).astype(np.float64),
+                cloud.xyz.max(axis=0).astype(np.float64),
+            )
             reach = lim.pose_reach_m
             region = (lo - reach, hi + reach)
         with self._lock:
             self._version += 1
-            self._clouds[kind] = StoredCloud(self._version, stamp_s, cloud, digest, received_points, taken)
+            self._clouds[kind] = StoredCloud(
+                self._version, stamp_s, cloud, digest, received_points, taken
+            )
             self._reclaim[kind].clear()
             if region is not None:
                 self._map_region = region
@@ -488,8 +525,11 @@ class InputStore:
             self._rlog.warning(
                 f"{kind}:reclaimed",
                 "%s: a cloud older than the stored one (stamp %.3f) arrived %d times while the "
-                "stored one was not re-published: taking it back", self._keys[kind], stamp_s,
-                lim.cloud_reclaim_count)
+                "stored one was not re-published: taking it back",
+                self._keys[kind],
+                stamp_s,
+                lim.cloud_reclaim_count,
+            )
         return True
 
     def reset_stamps(self) -> None:
@@ -526,8 +566,11 @@ class InputStore:
                 st.dropped += 1
             self._lock.notify_all()
         if not superseded:
-            self._rlog.warning(f"{kind}:dropped", "%s: receive queue full, dropping the oldest input",
-                               self._keys[kind])
+            self._rlog.warning(
+                f"{kind}:dropped",
+                "%s: receive queue full, dropping the oldest input",
+                self._keys[kind],
+            )
 
     def _unchanged_locked(self, kind: str) -> None:
         st = self._stats[kind]
@@ -550,7 +593,9 @@ class InputStore:
         st = self._stats[kind]
         reason = exc.reason
         st.rejected[reason] = st.rejected.get(reason, 0) + 1
-        self._rlog.warning(f"{kind}:{reason}", "rejected %s input [%s]: %s", self._keys[kind], reason, exc)
+        self._rlog.warning(
+            f"{kind}:{reason}", "rejected %s input [%s]: %s", self._keys[kind], reason, exc
+        )
         self._lock.notify_all()
 
 
@@ -571,8 +616,11 @@ class InputReceiver:
         lim = cfg.limits
         self._interval_s = lim.cloud_min_interval_s
         self._max_poses = lim.pose_queue_length
-        self._max_bytes = {POSE: codec.MAX_POSE_BYTES, ACTOR_CLOUD: lim.max_payload_bytes,
-                           MAP_CLOUD: lim.max_payload_bytes}
+        self._max_bytes = {
+            POSE: codec.MAX_POSE_BYTES,
+            ACTOR_CLOUD: lim.max_payload_bytes,
+            MAP_CLOUD: lim.max_payload_bytes,
+        }
         self._cond = threading.Condition(threading.Lock())
         self._poses: deque[Any] = deque()
         self._clouds: dict[str, Any] = {}
@@ -604,8 +652,13 @@ class InputReceiver:
         self._store.note_received(kind)
         n = len(payload)
         if n > self._max_bytes[kind]:
-            self._store.reject_received(kind, DecodeError(
-                f"payload of {n} bytes exceeds the limit of {self._max_bytes[kind]} bytes", "cdr"))
+            self._store.reject_received(
+                kind,
+                DecodeError(
+                    f"payload of {n} bytes exceeds the limit of {self._max_bytes[kind]} bytes",
+                    "cdr",
+                ),
+            )
             return
         dropped = False
         with self._cond:

@@ -32,7 +32,13 @@ from .session import Closing, undeclare_all
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MapOrigin", "MapOriginPublisher", "MapOriginSubscriber", "decode_map_origin", "encode_map_origin"]
+__all__ = [
+    "MapOrigin",
+    "MapOriginPublisher",
+    "MapOriginSubscriber",
+    "decode_map_origin",
+    "encode_map_origin",
+]
 KEY = "map_origin"
 
 
@@ -60,8 +66,14 @@ class MapOrigin:
 
 
 def encode_map_origin(origin: MapOrigin) -> bytes:
-    return codec.encode_status({"lat_deg": origin.lat_deg, "lon_deg": origin.lon_deg,
-                                "alt_amsl_m": origin.alt_amsl_m, "yaw_deg": origin.yaw_deg})
+    return codec.encode_status(
+        {
+            "lat_deg": origin.lat_deg,
+            "lon_deg": origin.lon_deg,
+            "alt_amsl_m": origin.alt_amsl_m,
+            "yaw_deg": origin.yaw_deg,
+        }
+    )
 
 
 def decode_map_origin(data: bytes | memoryview) -> MapOrigin:
@@ -84,8 +96,11 @@ class MapOriginPublisher(Closing):
     def __init__(self, session: zenoh.Session, cfg: CommsConfig, origin: MapOrigin) -> None:
         self._key = cfg.key(KEY)
         self._payload = encode_map_origin(origin)
-        self._pub = session.declare_publisher(self._key, encoding=zenoh.Encoding.APPLICATION_CDR,
-                                              reliability=zenoh.Reliability.RELIABLE)
+        self._pub = session.declare_publisher(
+            self._key,
+            encoding=zenoh.Encoding.APPLICATION_CDR,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         self._queryable = session.declare_queryable(self._key, self._on_query)
         self.publish(origin)
 
@@ -110,8 +125,12 @@ class MapOriginSubscriber(Closing):
     ``on_origin`` (optional) is called from zenoh's thread with each new valid origin.
     """
 
-    def __init__(self, session: zenoh.Session, cfg: CommsConfig,
-                 on_origin: Callable[[MapOrigin], None] | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: CommsConfig,
+        on_origin: Callable[[MapOrigin], None] | None = None,
+    ) -> None:
         self._session = session
         self._key = cfg.key(KEY)
         self._on_origin = on_origin

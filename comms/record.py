@@ -153,7 +153,3 @@ def _write(
     writer.write(conn, t_ns, payload)
     stats.messages[topic] += 1
     stats.bytes += len(payload)
-
-
-
-

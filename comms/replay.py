@@ -42,8 +42,6 @@ HEADER_FIRST = {
 }
 
 
-
-
 def key_for_topic(cfg: CommsConfig, topic: str, remaps: dict[str, str]) -> str:
     if topic in remaps:
         return remaps[topic]
@@ -132,7 +130,9 @@ def replay_bag(
                 log.info("replaying %s (%s) on %s", c.topic, c.msgtype, key)
         keys = {c.topic: key_for_topic(cfg, c.topic, remaps) for c in conns}
         deadline = time.monotonic() + wait_subscribers_s
-        while time.monotonic() < deadline and not all(p.matching_status.matching for p in pubs.values()):
+        while time.monotonic() < deadline and not all(
+            p.matching_status.matching for p in pubs.values()
+        ):
             if stop.wait(0.05):
                 break
         types = {c.topic: c.msgtype for c in conns}
@@ -173,7 +173,3 @@ def replay_bag(
             p.undeclare()
         reader.close()
     return stats
-
-
-
-

@@ -114,8 +114,13 @@ def check_session_files(cfg: CommsConfig) -> list[str]:
     parse (zenoh's JSON5). Returns one message per problem, each naming its key."""
     z, tls = cfg.zenoh, cfg.zenoh.tls
     problems: list[str] = []
-    for name in ("root_ca_certificate", "listen_certificate", "listen_private_key",
-                 "connect_certificate", "connect_private_key"):
+    for name in (
+        "root_ca_certificate",
+        "listen_certificate",
+        "listen_private_key",
+        "connect_certificate",
+        "connect_private_key",
+    ):
         path = getattr(tls, name)
         if not path:
             continue
@@ -126,24 +131,36 @@ def check_session_files(cfg: CommsConfig) -> list[str]:
             problems.append(f"comms.zenoh.tls.{name}: cannot read {path!r} ({exc.strerror})")
             continue
         if head is None:
-            problems.append(f"comms.zenoh.tls.{name}: no such file {path!r} (a PEM file is required)")
+            problems.append(
+                f"comms.zenoh.tls.{name}: no such file {path!r} (a PEM file is required)"
+            )
         elif b"-----BEGIN" not in head:
-            problems.append(f"comms.zenoh.tls.{name}: {path!r} is not a PEM file (no -----BEGIN line)")
+            problems.append(
+                f"comms.zenoh.tls.{name}: {path!r} is not a PEM file (no -----BEGIN line)"
+            )
     tls_listen = [e for e in z.listen_endpoints if e.startswith("tls/")]
     tls_connect = [e for e in z.connect_endpoints if e.startswith("tls/")]
     if tls_listen and not (tls.listen_certificate and tls.listen_private_key):
-        problems.append(f"comms.zenoh.listen_endpoints {tls_listen} are TLS: set comms.zenoh.tls."
-                        "listen_certificate and listen_private_key")
+        problems.append(
+            f"comms.zenoh.listen_endpoints {tls_listen} are TLS: set comms.zenoh.tls."
+            "listen_certificate and listen_private_key"
+        )
     if tls_connect and not tls.root_ca_certificate:
-        problems.append(f"comms.zenoh.connect_endpoints {tls_connect} are TLS: set comms.zenoh.tls."
-                        "root_ca_certificate (the CA that signed the listener)")
+        problems.append(
+            f"comms.zenoh.connect_endpoints {tls_connect} are TLS: set comms.zenoh.tls."
+            "root_ca_certificate (the CA that signed the listener)"
+        )
     if tls.enable_mtls:
         if tls_connect and not (tls.connect_certificate and tls.connect_private_key):
-            problems.append("comms.zenoh.tls.enable_mtls with TLS connect endpoints needs "
-                            "connect_certificate and connect_private_key")
+            problems.append(
+                "comms.zenoh.tls.enable_mtls with TLS connect endpoints needs "
+                "connect_certificate and connect_private_key"
+            )
         if tls_listen and not tls.root_ca_certificate:
-            problems.append("comms.zenoh.tls.enable_mtls on a TLS listener needs root_ca_certificate "
-                            "(the CA its clients' certificates must chain to)")
+            problems.append(
+                "comms.zenoh.tls.enable_mtls on a TLS listener needs root_ca_certificate "
+                "(the CA its clients' certificates must chain to)"
+            )
     try:
         acl = _access_control_text(cfg)
     except SessionError as exc:
@@ -170,9 +187,11 @@ def _access_control_text(cfg: CommsConfig) -> str:
         try:
             return Path(z.access_control_path).read_text()
         except OSError as exc:
-            raise SessionError(f"comms.zenoh.access_control_path: cannot read {z.access_control_path!r} "
-                               f"({exc.strerror}); a JSON5 file with zenoh's access_control object is "
-                               "required") from exc
+            raise SessionError(
+                f"comms.zenoh.access_control_path: cannot read {z.access_control_path!r} "
+                f"({exc.strerror}); a JSON5 file with zenoh's access_control object is "
+                "required"
+            ) from exc
     return ""
 
 

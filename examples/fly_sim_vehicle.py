@@ -59,12 +59,16 @@ async def fly(url: str, side_m: float, altitude_m: float) -> float:
                 await asyncio.wait_for(offboard.start(), 5.0)
             pv = await _first(
                 tel.subscribe_position_velocity_ned(),
-                lambda p, t=p_ned: math.dist((p.position.north_m, p.position.east_m, p.position.down_m), t) < 0.3,
+                lambda p, t=p_ned: (
+                    math.dist((p.position.north_m, p.position.east_m, p.position.down_m), t) < 0.3
+                ),
                 20.0,
             )
             err = math.dist((pv.position.north_m, pv.position.east_m, pv.position.down_m), p_ned)
             worst = max(worst, err)
-            print(f"corner {i}: ENU ({east:.1f}, {north:.1f}, {altitude_m:.1f}) m reached within {err:.2f} m")
+            print(
+                f"corner {i}: ENU ({east:.1f}, {north:.1f}, {altitude_m:.1f}) m reached within {err:.2f} m"
+            )
         await asyncio.wait_for(offboard.stop(), 5.0)
         await asyncio.wait_for(action.land(), 5.0)
         await _first(tel.subscribe_in_air(), lambda a: not a, 40.0)
@@ -88,7 +92,9 @@ def main() -> int:
         asyncio.run(fly(args.url, args.side, args.altitude))
         return 0
     port = _free_udp_port()
-    server = MavlinkServer(SimVehicle(), bind_host="127.0.0.1", bind_port=0, target=("127.0.0.1", port))
+    server = MavlinkServer(
+        SimVehicle(), bind_host="127.0.0.1", bind_port=0, target=("127.0.0.1", port)
+    )
     server.start()
     try:
         asyncio.run(fly(f"udpin://127.0.0.1:{port}", args.side, args.altitude))

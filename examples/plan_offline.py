@@ -32,8 +32,9 @@ def main() -> int:
     # start 5 m behind the actor, 3 m up, at rest
     start = world.track.pose_at(0.0)
     back = -np.array([np.cos(start.yaw_rad), np.sin(start.yaw_rad), 0.0])
-    vehicle = VehicleState(start.p_enu_m + 5.0 * back + [0.0, 0.0, 3.0], np.zeros(3), np.zeros(3),
-                           float(start.yaw_rad))
+    vehicle = VehicleState(
+        start.p_enu_m + 5.0 * back + [0.0, 0.0, 3.0], np.zeros(3), np.zeros(3), float(start.yaw_rad)
+    )
 
     history: list[StampedPose] = []
     flown = [vehicle.p_enu_m.copy()]
@@ -46,16 +47,20 @@ def main() -> int:
             print(f"t={now_s:5.1f} s  no plan: {result.reason}")
             continue
         if result.replanned:
-            print(f"t={now_s:5.1f} s  replanned ({result.reason}); "
-                  f"viewpoint scores {np.round(result.plan.chosen_scores, 2).tolist()}")
+            print(
+                f"t={now_s:5.1f} s  replanned ({result.reason}); "
+                f"viewpoint scores {np.round(result.plan.chosen_scores, 2).tolist()}"
+            )
         sp = result.plan.sample(now_s + dt_s)  # the vehicle is exactly on its plan
         vehicle = VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
         flown.append(sp.p_enu_m.copy())
     path = np.asarray(flown)
     length_m = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
     actor = world.track.pose_at(args.seconds).p_enu_m
-    print(f"flown {length_m:.1f} m; final distance to the actor "
-          f"{float(np.linalg.norm(path[-1] - actor)):.2f} m")
+    print(
+        f"flown {length_m:.1f} m; final distance to the actor "
+        f"{float(np.linalg.norm(path[-1] - actor)):.2f} m"
+    )
     return 0
 
 

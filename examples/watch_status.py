@@ -28,7 +28,9 @@ def main() -> int:
     ap.add_argument("--config", default=None, help="the service's TOML file ([comms] is read)")
     ap.add_argument("--namespace", default=None, help="override [comms] namespace")
     ap.add_argument("--count", type=int, default=0, help="stop after this many (0: until Ctrl-C)")
-    ap.add_argument("--timeout", type=float, default=30.0, help="give up after this long without one [s]")
+    ap.add_argument(
+        "--timeout", type=float, default=30.0, help="give up after this long without one [s]"
+    )
     args = ap.parse_args()
 
     cfg = with_namespace(load_comms_config(args.config), args.namespace)

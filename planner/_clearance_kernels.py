@@ -112,6 +112,7 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
 # ---------------------------------------------------------------------------------------------
 # queries
 
+
 @njit(cache=True, nogil=True, inline="always")
 def gap(v, lo, hi):  # pragma: no cover - compiled
     """Distance from v to the interval [lo, hi]."""
@@ -174,8 +175,23 @@ def first_at_or_above(points, lo, hi, zmin):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def nearest_exact(qx, qy, qz, radius, first_only, origin, s, shape, points, col_start,
-                   col_zlo, col_zhi, run_start, runs, block_z):  # pragma: no cover - compiled
+def nearest_exact(
+    qx,
+    qy,
+    qz,
+    radius,
+    first_only,
+    origin,
+    s,
+    shape,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+):  # pragma: no cover - compiled
     """Nearest point of O to q strictly within ``radius``: (d2, nx, ny, nz, found). With
     ``first_only`` it returns at the first obstacle found within the radius. Blocks, then
     columns, are skipped when their obstacle box is no closer than the best so far."""
@@ -263,8 +279,23 @@ def nearest_exact(qx, qy, qz, radius, first_only, origin, s, shape, points, col_
 
 
 @njit(cache=True, nogil=True)
-def nearest_kernel(q, radius, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                    run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
+def nearest_kernel(
+    q,
+    radius,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover - compiled
     m = q.shape[0]
     d = np.full(m, np.inf)
     near = np.full((m, 3), np.nan)
@@ -274,9 +305,23 @@ def nearest_kernel(q, radius, origin, s, shape, edt, points, col_start, col_zlo,
             continue
         # d <= ub: searching within ub (plus slack) finds the same nearest point
         r = min(radius, ub + EPS_M)
-        d2, bx, by, bz, found = nearest_exact(q[i, 0], q[i, 1], q[i, 2], r, False, origin,
-                                               s, shape, points, col_start, col_zlo, col_zhi,
-                                               run_start, runs, block_z)
+        d2, bx, by, bz, found = nearest_exact(
+            q[i, 0],
+            q[i, 1],
+            q[i, 2],
+            r,
+            False,
+            origin,
+            s,
+            shape,
+            points,
+            col_start,
+            col_zlo,
+            col_zhi,
+            run_start,
+            runs,
+            block_z,
+        )
         if found:
             d[i] = math.sqrt(d2)
             near[i, 0] = bx
@@ -286,8 +331,25 @@ def nearest_kernel(q, radius, origin, s, shape, edt, points, col_start, col_zlo,
 
 
 @njit(cache=True, nogil=True)
-def point_clear(qx, qy, qz, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                 run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
+def point_clear(
+    qx,
+    qy,
+    qz,
+    c,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover - compiled
     """Exact d(q) >= c."""
     if c <= 0.0:
         return True
@@ -296,19 +358,66 @@ def point_clear(qx, qy, qz, c, origin, s, shape, edt, points, col_start, col_zlo
         return True
     if ub < c:
         return False
-    found = nearest_exact(qx, qy, qz, c, True, origin, s, shape, points, col_start, col_zlo,
-                           col_zhi, run_start, runs, block_z)[4]
+    found = nearest_exact(
+        qx,
+        qy,
+        qz,
+        c,
+        True,
+        origin,
+        s,
+        shape,
+        points,
+        col_start,
+        col_zlo,
+        col_zhi,
+        run_start,
+        runs,
+        block_z,
+    )[4]
     return not found
 
 
 @njit(cache=True, nogil=True)
-def points_clear_kernel(q, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                         run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
+def points_clear_kernel(
+    q,
+    c,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover - compiled
     m = q.shape[0]
     out = np.empty(m, np.bool_)
     for i in range(m):
-        out[i] = point_clear(q[i, 0], q[i, 1], q[i, 2], c, origin, s, shape, edt, points,
-                              col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
+        out[i] = point_clear(
+            q[i, 0],
+            q[i, 1],
+            q[i, 2],
+            c,
+            origin,
+            s,
+            shape,
+            edt,
+            points,
+            col_start,
+            col_zlo,
+            col_zhi,
+            run_start,
+            runs,
+            block_z,
+            ob_lo,
+            ob_hi,
+        )
     return out
 
 
@@ -363,8 +472,17 @@ def seg_box_d2(a, dvec, lo, hi, ts):  # pragma: no cover - compiled
     best = np.inf
     for k in range(n):  # the breakpoints themselves
         t = ts[k]
-        d2 = point_box_d2(a[0] + t * dvec[0], a[1] + t * dvec[1], a[2] + t * dvec[2],
-                           lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+        d2 = point_box_d2(
+            a[0] + t * dvec[0],
+            a[1] + t * dvec[1],
+            a[2] + t * dvec[2],
+            lo[0],
+            lo[1],
+            lo[2],
+            hi[0],
+            hi[1],
+            hi[2],
+        )
         best = min(best, d2)
     for k in range(n - 1):
         t0 = ts[k]
@@ -385,8 +503,17 @@ def seg_box_d2(a, dvec, lo, hi, ts):  # pragma: no cover - compiled
         if qa > 0.0:
             t = -qb / (2.0 * qa)
             if t0 < t < t1:
-                d2 = point_box_d2(a[0] + t * dvec[0], a[1] + t * dvec[1], a[2] + t * dvec[2],
-                                   lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+                d2 = point_box_d2(
+                    a[0] + t * dvec[0],
+                    a[1] + t * dvec[1],
+                    a[2] + t * dvec[2],
+                    lo[0],
+                    lo[1],
+                    lo[2],
+                    hi[0],
+                    hi[1],
+                    hi[2],
+                )
                 best = min(best, d2)
     return best
 
@@ -404,8 +531,22 @@ def column_near_piece(cx, cy, dvec, dxy2, reach2):  # pragma: no cover - compile
 
 
 @njit(cache=True, nogil=True)
-def piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col_zhi,
-                   run_start, runs, block_z, tmp):  # pragma: no cover - compiled
+def piece_blocked(
+    p0,
+    p1,
+    thr,
+    origin,
+    s,
+    shape,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    tmp,
+):  # pragma: no cover - compiled
     """True when some point of O lies strictly closer than ``thr`` to the segment p0 -> p1.
     Blocks and columns are pruned by the distance of their centre to the piece's xy
     projection and by their obstacle z-range; then points by height (binary search) and
@@ -444,12 +585,12 @@ def piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col
             bzlo = block_z[bxi, byi, 0]
             if bzlo < 0:
                 continue
-            if (origin[2] + (block_z[bxi, byi, 1] + 1) * s < zmin
-                    or origin[2] + bzlo * s > zmax):
+            if origin[2] + (block_z[bxi, byi, 1] + 1) * s < zmin or origin[2] + bzlo * s > zmax:
                 continue
             by0 = origin[1] + byi * bsz
-            if not column_near_piece(bx0 + 0.5 * bsz - p0[0], by0 + 0.5 * bsz - p0[1], dvec,
-                                      dxy2, breach2):
+            if not column_near_piece(
+                bx0 + 0.5 * bsz - p0[0], by0 + 0.5 * bsz - p0[1], dvec, dxy2, breach2
+            ):
                 continue
             for ix in range(max(ix0, bxi * BLOCK), min(ix1, bxi * BLOCK + BLOCK - 1) + 1):
                 x0 = origin[0] + ix * s
@@ -465,8 +606,9 @@ def piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col
                     if cz1 < zmin or cz0 > zmax:
                         continue
                     y0 = origin[1] + iy * s
-                    if not column_near_piece(x0 + 0.5 * s - p0[0], y0 + 0.5 * s - p0[1], dvec,
-                                              dxy2, reach2):
+                    if not column_near_piece(
+                        x0 + 0.5 * s - p0[0], y0 + 0.5 * s - p0[1], dvec, dxy2, reach2
+                    ):
                         continue
                     k = first_at_or_above(points, col_start[c], col_start[c + 1], zmin)
                     hi_k = col_start[c + 1]
@@ -474,8 +616,18 @@ def piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col
                         pz = points[k, 2]
                         if pz > zmax:
                             break
-                        d2 = seg_point_d2(p0[0], p0[1], p0[2], dvec[0], dvec[1], dvec[2], dd,
-                                           points[k, 0], points[k, 1], pz)
+                        d2 = seg_point_d2(
+                            p0[0],
+                            p0[1],
+                            p0[2],
+                            dvec[0],
+                            dvec[1],
+                            dvec[2],
+                            dd,
+                            points[k, 0],
+                            points[k, 1],
+                            pz,
+                        )
                         if d2 < thr2:
                             return True
                         k += 1
@@ -494,8 +646,26 @@ def piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo, col
 
 
 @njit(cache=True, nogil=True)
-def segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                     run_start, runs, block_z, ob_lo, ob_hi, tmp, band):  # pragma: no cover - compiled
+def segment_blocked(
+    a,
+    b,
+    thr,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+    tmp,
+    band,
+):  # pragma: no cover - compiled
     """True when min over the segment a -> b of d < thr. Phase 1 walks the segment on the
     bounds: where lb - thr >= s the next lb - thr metres are clear (sphere tracing);
     elsewhere it steps s and marks that stretch uncertain, and an upper bound below thr
@@ -509,8 +679,25 @@ def segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo
     dz = b[2] - a[2]
     length = math.sqrt(dx * dx + dy * dy + dz * dz)
     if length == 0.0:
-        return not point_clear(a[0], a[1], a[2], thr, origin, s, shape, edt, points, col_start,
-                                col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi), band
+        return not point_clear(
+            a[0],
+            a[1],
+            a[2],
+            thr,
+            origin,
+            s,
+            shape,
+            edt,
+            points,
+            col_start,
+            col_zlo,
+            col_zhi,
+            run_start,
+            runs,
+            block_z,
+            ob_lo,
+            ob_hi,
+        ), band
     ux = dx / length
     uy = dy / length
     uz = dz / length
@@ -518,8 +705,7 @@ def segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo
     nb = 0
     t = 0.0
     while t < length:
-        lb, ub = bounds(a[0] + t * ux, a[1] + t * uy, a[2] + t * uz, origin, s, edt, ob_lo,
-                         ob_hi)
+        lb, ub = bounds(a[0] + t * ux, a[1] + t * uy, a[2] + t * uz, origin, s, edt, ob_lo, ob_hi)
         if ub < thr:
             return True, band
         if lb - thr >= sigma:
@@ -561,8 +747,22 @@ def segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo
                 p1[0] = a[0] + t1 * ux
                 p1[1] = a[1] + t1 * uy
                 p1[2] = a[2] + t1 * uz
-            if piece_blocked(p0, p1, thr, origin, s, shape, points, col_start, col_zlo,
-                              col_zhi, run_start, runs, block_z, tmp):
+            if piece_blocked(
+                p0,
+                p1,
+                thr,
+                origin,
+                s,
+                shape,
+                points,
+                col_start,
+                col_zlo,
+                col_zhi,
+                run_start,
+                runs,
+                block_z,
+                tmp,
+            ):
                 return True, band
             if t1 >= tend:
                 break
@@ -571,8 +771,25 @@ def segment_blocked(a, b, thr, origin, s, shape, edt, points, col_start, col_zlo
 
 
 @njit(cache=True, nogil=True)
-def segments_kernel(a, b, c, skip_blocked_start, origin, s, shape, edt, points, col_start,
-                     col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover
+def segments_kernel(
+    a,
+    b,
+    c,
+    skip_blocked_start,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover
     n = a.shape[0]
     m = b.shape[0]
     out = np.ones((n, m), np.bool_)
@@ -583,39 +800,119 @@ def segments_kernel(a, b, c, skip_blocked_start, origin, s, shape, edt, points, 
         for j in range(n):
             lb, ub = bounds(a[j, 0], a[j, 1], a[j, 2], origin, s, edt, ob_lo, ob_hi)
             if lb < c:
-                d2, _x, _y, _z, found = nearest_exact(a[j, 0], a[j, 1], a[j, 2],
-                                                       min(c, ub + EPS_M), False,
-                                                       origin, s, shape, points, col_start,
-                                                       col_zlo, col_zhi, run_start, runs, block_z)
+                d2, _x, _y, _z, found = nearest_exact(
+                    a[j, 0],
+                    a[j, 1],
+                    a[j, 2],
+                    min(c, ub + EPS_M),
+                    False,
+                    origin,
+                    s,
+                    shape,
+                    points,
+                    col_start,
+                    col_zlo,
+                    col_zhi,
+                    run_start,
+                    runs,
+                    block_z,
+                )
                 if found:
                     thr[j] = math.sqrt(d2) - START_TOL_M
         for k in range(m):
-            b_ok[k] = point_clear(b[k, 0], b[k, 1], b[k, 2], c, origin, s, shape, edt, points,
-                                   col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
+            b_ok[k] = point_clear(
+                b[k, 0],
+                b[k, 1],
+                b[k, 2],
+                c,
+                origin,
+                s,
+                shape,
+                edt,
+                points,
+                col_start,
+                col_zlo,
+                col_zhi,
+                run_start,
+                runs,
+                block_z,
+                ob_lo,
+                ob_hi,
+            )
     band = np.empty((16, 2))
     for j in range(n):
         for k in range(m):
             if not b_ok[k]:
                 out[j, k] = False
                 continue
-            blocked, band = segment_blocked(a[j], b[k], thr[j], origin, s, shape, edt, points,
-                                             col_start, col_zlo, col_zhi, run_start, runs, block_z,
-                                             ob_lo, ob_hi, tmp, band)
+            blocked, band = segment_blocked(
+                a[j],
+                b[k],
+                thr[j],
+                origin,
+                s,
+                shape,
+                edt,
+                points,
+                col_start,
+                col_zlo,
+                col_zhi,
+                run_start,
+                runs,
+                block_z,
+                ob_lo,
+                ob_hi,
+                tmp,
+                band,
+            )
             if blocked:
                 out[j, k] = False
     return out
 
 
 @njit(cache=True, nogil=True)
-def pairs_kernel(a, b, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
-                  run_start, runs, block_z, ob_lo, ob_hi):  # pragma: no cover - compiled
+def pairs_kernel(
+    a,
+    b,
+    c,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover - compiled
     n = a.shape[0]
     out = np.ones(n, np.bool_)
     tmp = np.zeros((5, 8))
     band = np.empty((16, 2))
     for j in range(n):
-        blocked, band = segment_blocked(a[j], b[j], c, origin, s, shape, edt, points, col_start,
-                                         col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi, tmp,
-                                         band)
+        blocked, band = segment_blocked(
+            a[j],
+            b[j],
+            c,
+            origin,
+            s,
+            shape,
+            edt,
+            points,
+            col_start,
+            col_zlo,
+            col_zhi,
+            run_start,
+            runs,
+            block_z,
+            ob_lo,
+            ob_hi,
+            tmp,
+            band,
+        )
         out[j] = not blocked
     return out

@@ -183,8 +183,27 @@ KEY_PAD = 4  # the z-buffer has this many spare columns and rows (a 4x4 splat ne
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def splat_keys(
-    xyz, radius_m, start, stop, R, eye, fx, fy, cx, cy, near_m, max_half_px, width, height,
-    code0, code_sign, keys, codes, n_drawn, zbits, cover,
+    xyz,
+    radius_m,
+    start,
+    stop,
+    R,
+    eye,
+    fx,
+    fy,
+    cx,
+    cy,
+    near_m,
+    max_half_px,
+    width,
+    height,
+    code0,
+    code_sign,
+    keys,
+    codes,
+    n_drawn,
+    zbits,
+    cover,
 ):  # pragma: no cover - compiled
     """Z-buffer the points ``start:stop`` into ``keys`` (in place).
 
@@ -274,7 +293,9 @@ def splat_keys(
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def resolve_keys(keys, codes, zbits, bg_rgb, act_rgb, depth, img, label):  # pragma: no cover - compiled
+def resolve_keys(
+    keys, codes, zbits, bg_rgb, act_rgb, depth, img, label
+):  # pragma: no cover - compiled
     """Turn a z-buffer of ``splat_keys`` into ``depth`` (H, W) float32 (inf where empty),
     ``img`` (H, W, 3) uint8 and ``label`` (H, W) uint8. A code >= 0 is a background point
     (``bg_rgb`` row), a code c <= -2 the actor point -2 - c (``act_rgb`` row). Returns the
@@ -313,7 +334,22 @@ def resolve_keys(keys, codes, zbits, bg_rgb, act_rgb, depth, img, label):  # pra
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m, fx, level_voxel_m, lod):  # pragma: no cover - compiled
+def block_level(
+    box_min,
+    box_max,
+    box_pad,
+    offsets,
+    b,
+    R,
+    eye,
+    tan_h,
+    tan_v,
+    near_m,
+    max_range_m,
+    fx,
+    level_voxel_m,
+    lod,
+):  # pragma: no cover - compiled
     """LOD level of block ``b`` for this view, or -1 when the block is culled.
 
     Culling: the block's bounding sphere, grown by its largest splat radius ``box_pad[b]``,
@@ -361,7 +397,9 @@ def block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, nea
     while level + 1 < n_levels and level_voxel_m[level + 1] <= allowed:
         level += 1
     if lod[1] > 0.0 and z > half_diag:
-        area_px = (e1 * e2 * abs(dx) + e0 * e2 * abs(dy) + e0 * e1 * abs(dz)) * fx * fx / (z * z * z)
+        area_px = (
+            (e1 * e2 * abs(dx) + e0 * e2 * abs(dy) + e0 * e1 * abs(dz)) * fx * fx / (z * z * z)
+        )
         area_px = min(area_px, lod[3])
         top = min(n_levels - 1, level + int(lod[2]))
         while level < top and offsets[level + 1, b + 1] - offsets[level + 1, b] >= lod[1] * area_px:
@@ -384,9 +422,39 @@ def max_drawn(offsets, n_actor):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def render_one(
-    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
-    act_xyz, act_rgb, act_radius, a0, a1, R, eye, fx, fy, cx, cy, tan_h, tan_v, near_m,
-    max_range_m, lod, max_half_px, draw_background, keys, codes, zbits, cover, depth, img, label,
+    bg_xyz,
+    bg_rgb,
+    bg_radius,
+    offsets,
+    box_min,
+    box_max,
+    box_pad,
+    level_voxel_m,
+    act_xyz,
+    act_rgb,
+    act_radius,
+    a0,
+    a1,
+    R,
+    eye,
+    fx,
+    fy,
+    cx,
+    cy,
+    tan_h,
+    tan_v,
+    near_m,
+    max_range_m,
+    lod,
+    max_half_px,
+    draw_background,
+    keys,
+    codes,
+    zbits,
+    cover,
+    depth,
+    img,
+    label,
 ):  # pragma: no cover - compiled
     """Render one view from scratch: every visible block of the prepared background at its
     LOD level (unless ``draw_background`` is False), then the actor points ``a0:a1``
@@ -401,14 +469,70 @@ def render_one(
     n_drawn = np.zeros(1, np.int64)
     if draw_background:
         for b in range(box_min.shape[0]):
-            lv = block_level(box_min, box_max, box_pad, offsets, b, R, eye, tan_h, tan_v, near_m, max_range_m,
-                             fx, level_voxel_m, lod)
+            lv = block_level(
+                box_min,
+                box_max,
+                box_pad,
+                offsets,
+                b,
+                R,
+                eye,
+                tan_h,
+                tan_v,
+                near_m,
+                max_range_m,
+                fx,
+                level_voxel_m,
+                lod,
+            )
             if lv < 0:
                 continue
-            splat_keys(bg_xyz, bg_radius, offsets[lv, b], offsets[lv, b + 1], R, eye, fx, fy, cx, cy, near_m,
-                       max_half_px, W, H, 0, 1, keys, codes, n_drawn, zbits, None)
-    splat_keys(act_xyz, act_radius, a0, a1, R, eye, fx, fy, cx, cy, near_m, max_half_px, W, H, -2, -1,
-               keys, codes, n_drawn, zbits, cover)
+            splat_keys(
+                bg_xyz,
+                bg_radius,
+                offsets[lv, b],
+                offsets[lv, b + 1],
+                R,
+                eye,
+                fx,
+                fy,
+                cx,
+                cy,
+                near_m,
+                max_half_px,
+                W,
+                H,
+                0,
+                1,
+                keys,
+                codes,
+                n_drawn,
+                zbits,
+                None,
+            )
+    splat_keys(
+        act_xyz,
+        act_radius,
+        a0,
+        a1,
+        R,
+        eye,
+        fx,
+        fy,
+        cx,
+        cy,
+        near_m,
+        max_half_px,
+        W,
+        H,
+        -2,
+        -1,
+        keys,
+        codes,
+        n_drawn,
+        zbits,
+        cover,
+    )
     n_vis = resolve_keys(keys, codes, zbits, bg_rgb, act_rgb, depth, img, label)
     n_cov = 0
     stride = W + KEY_PAD
@@ -420,9 +544,33 @@ def render_one(
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def render_views(
-    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
-    act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
-    width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
+    bg_xyz,
+    bg_rgb,
+    bg_radius,
+    offsets,
+    box_min,
+    box_max,
+    box_pad,
+    level_voxel_m,
+    act_xyz,
+    act_rgb,
+    act_radius,
+    act_offsets,
+    view_actor,
+    Rs,
+    eyes,
+    width,
+    height,
+    fx,
+    fy,
+    cx,
+    cy,
+    tan_h,
+    tan_v,
+    near_m,
+    max_range_m,
+    lod,
+    max_half_px,
 ):  # pragma: no cover - compiled
     """Render V views in one call, the shared pass behind every score of the views.
 
@@ -452,10 +600,39 @@ def render_views(
     for v in range(n_views):
         a = view_actor[v]
         drawn[v], actor_px[v], unoccluded_px[v] = render_one(
-            bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
-            act_xyz, act_rgb, act_radius, act_offsets[a], act_offsets[a + 1], Rs[v], eyes[v],
-            fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px, True,
-            keys, codes, zbits, cover, depth, imgs[v], labels[v],
+            bg_xyz,
+            bg_rgb,
+            bg_radius,
+            offsets,
+            box_min,
+            box_max,
+            box_pad,
+            level_voxel_m,
+            act_xyz,
+            act_rgb,
+            act_radius,
+            act_offsets[a],
+            act_offsets[a + 1],
+            Rs[v],
+            eyes[v],
+            fx,
+            fy,
+            cx,
+            cy,
+            tan_h,
+            tan_v,
+            near_m,
+            max_range_m,
+            lod,
+            max_half_px,
+            True,
+            keys,
+            codes,
+            zbits,
+            cover,
+            depth,
+            imgs[v],
+            labels[v],
         )
     return imgs, labels, drawn, actor_px, unoccluded_px
 
@@ -467,8 +644,23 @@ def render_views(
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def variance_ratio_image(
-    img, label, bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
-    window_factor, d_c_actor_factor, count_a, count_b, bin_of, hist_a, hist_b,
+    img,
+    label,
+    bins,
+    eps,
+    w_max,
+    d_c_px,
+    n_llr,
+    weighted,
+    var_floor,
+    min_actor_px,
+    window_factor,
+    d_c_actor_factor,
+    count_a,
+    count_b,
+    bin_of,
+    hist_a,
+    hist_b,
 ):  # pragma: no cover - compiled
     """Variance ratio of a labelled image (numba twin of ``detectability.variance_ratio``).
 
@@ -498,7 +690,11 @@ def variance_ratio_image(
             if lab == _EMPTY:
                 bin_of[p] = -1
                 continue
-            q = ((img[r, c, 0] * bins) >> 8) * bins * bins + ((img[r, c, 1] * bins) >> 8) * bins + ((img[r, c, 2] * bins) >> 8)
+            q = (
+                ((img[r, c, 0] * bins) >> 8) * bins * bins
+                + ((img[r, c, 1] * bins) >> 8) * bins
+                + ((img[r, c, 2] * bins) >> 8)
+            )
             bin_of[p] = q
             if lab == _ACTOR:
                 count_a[q] += 1.0
@@ -588,11 +784,43 @@ def variance_ratio_image(
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def score_views(
-    bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
-    act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
-    width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
-    bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
-    window_factor, d_c_actor_factor,
+    bg_xyz,
+    bg_rgb,
+    bg_radius,
+    offsets,
+    box_min,
+    box_max,
+    box_pad,
+    level_voxel_m,
+    act_xyz,
+    act_rgb,
+    act_radius,
+    act_offsets,
+    view_actor,
+    Rs,
+    eyes,
+    width,
+    height,
+    fx,
+    fy,
+    cx,
+    cy,
+    tan_h,
+    tan_v,
+    near_m,
+    max_range_m,
+    lod,
+    max_half_px,
+    bins,
+    eps,
+    w_max,
+    d_c_px,
+    n_llr,
+    weighted,
+    var_floor,
+    min_actor_px,
+    window_factor,
+    d_c_actor_factor,
 ):  # pragma: no cover - compiled
     """Render (``render_views``) and score V views in one call (the score's window and d_c
     as in ``variance_ratio_image``).
@@ -607,9 +835,33 @@ def score_views(
     than ``min_actor_px`` actor pixels, or no background pixel, scores 0.
     """
     imgs, labels, drawn, actor_px, unoccluded_px = render_views(
-        bg_xyz, bg_rgb, bg_radius, offsets, box_min, box_max, box_pad, level_voxel_m,
-        act_xyz, act_rgb, act_radius, act_offsets, view_actor, Rs, eyes,
-        width, height, fx, fy, cx, cy, tan_h, tan_v, near_m, max_range_m, lod, max_half_px,
+        bg_xyz,
+        bg_rgb,
+        bg_radius,
+        offsets,
+        box_min,
+        box_max,
+        box_pad,
+        level_voxel_m,
+        act_xyz,
+        act_rgb,
+        act_radius,
+        act_offsets,
+        view_actor,
+        Rs,
+        eyes,
+        width,
+        height,
+        fx,
+        fy,
+        cx,
+        cy,
+        tan_h,
+        tan_v,
+        near_m,
+        max_range_m,
+        lod,
+        max_half_px,
     )
     n_views = Rs.shape[0]
     scores = np.zeros(n_views, np.float64)
@@ -620,8 +872,23 @@ def score_views(
     hist_b = np.empty(n_llr, np.float64)
     for v in range(n_views):
         s = variance_ratio_image(
-            imgs[v], labels[v], bins, eps, w_max, d_c_px, n_llr, weighted, var_floor, min_actor_px,
-            window_factor, d_c_actor_factor, count_a, count_b, bin_of, hist_a, hist_b,
+            imgs[v],
+            labels[v],
+            bins,
+            eps,
+            w_max,
+            d_c_px,
+            n_llr,
+            weighted,
+            var_floor,
+            min_actor_px,
+            window_factor,
+            d_c_actor_factor,
+            count_a,
+            count_b,
+            bin_of,
+            hist_a,
+            hist_b,
         )
         scores[v] = s if s >= 0.0 else 0.0
     return scores, drawn, actor_px, unoccluded_px

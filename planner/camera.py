@@ -67,7 +67,9 @@ class PinholeCamera:
         """Pixel coordinates (N, 2) (u = column, v = row, continuous; pixel centres at +0.5)
         of camera-frame points (N, 3) with z > 0."""
         p = np.asarray(p_cam, dtype=np.float64)
-        return np.stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1)
+        return np.stack(
+            [self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1
+        )
 
 
 @dataclass(frozen=True, slots=True)

@@ -79,7 +79,9 @@ __all__ = [
     "segments_clear",
 ]
 
-_MAX_COORD_M = 1e7  # |coordinate| and distance limit: keeps cell indices and walks well inside float64
+_MAX_COORD_M = (
+    1e7  # |coordinate| and distance limit: keeps cell indices and walks well inside float64
+)
 _MIN_CELLS = 64  # the padded grid has at least 2 cells per axis (one spare)
 
 
@@ -128,11 +130,24 @@ class ClearanceField:
     @property
     def nbytes(self) -> int:
         """Memory held by the field's arrays, bytes."""
-        return int(sum(a.nbytes for a in (self.origin_enu_m, self.edt_mm, self.points,
-                                          self.col_start, self.col_zlo, self.col_zhi,
-                                          self.run_start, self.runs, self.block_z,
-                                          self.obstacle_lo_m,
-                                          self.obstacle_hi_m)))
+        return int(
+            sum(
+                a.nbytes
+                for a in (
+                    self.origin_enu_m,
+                    self.edt_mm,
+                    self.points,
+                    self.col_start,
+                    self.col_zlo,
+                    self.col_zhi,
+                    self.run_start,
+                    self.runs,
+                    self.block_z,
+                    self.obstacle_lo_m,
+                    self.obstacle_hi_m,
+                )
+            )
+        )
 
     @property
     def empty(self) -> bool:
@@ -153,15 +168,26 @@ def _empty_field(voxel_m: float) -> ClearanceField:
     z3 = np.zeros(3)
     one = np.zeros(1, np.int64)
     ci = np.zeros(0, np.int32)
-    arrays = (z3.copy(), np.zeros((0, 0, 0), np.uint16), np.zeros((0, 3)), one, ci, ci.copy(),
-              one.copy(), np.zeros((0, 2), np.int32), np.zeros((0, 0, 2), np.int32), z3.copy(),
-              z3.copy())
+    arrays = (
+        z3.copy(),
+        np.zeros((0, 0, 0), np.uint16),
+        np.zeros((0, 3)),
+        one,
+        ci,
+        ci.copy(),
+        one.copy(),
+        np.zeros((0, 2), np.int32),
+        np.zeros((0, 0, 2), np.int32),
+        z3.copy(),
+        z3.copy(),
+    )
     _freeze(*arrays)
     return ClearanceField(float(voxel_m), arrays[0], (0, 0, 0), 0, 0, *arrays[1:])
 
 
-def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m: float = 3.0,
-                          max_cells: int = 16_000_000) -> ClearanceField:
+def build_clearance_field(
+    xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m: float = 3.0, max_cells: int = 16_000_000
+) -> ClearanceField:
     """Build the clearance field of a map (once per map; seconds at 10^6 points).
 
     Parameters
@@ -190,7 +216,9 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
     """
     pts = np.asarray(xyz_enu_m)
     if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"clearance field points have shape {pts.shape}; expected (P, 3) ENU metres")
+        raise InputError(
+            f"clearance field points have shape {pts.shape}; expected (P, 3) ENU metres"
+        )
     if not (isinstance(voxel_m, (int, float)) and 0 < voxel_m <= _MAX_COORD_M):
         raise InputError(f"voxel_m = {voxel_m!r}; expected a positive distance in metres")
     if not (isinstance(pad_m, (int, float)) and 0 <= pad_m <= _MAX_COORD_M):
@@ -203,7 +231,9 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
     if not np.all(np.isfinite(pts)):
         raise InputError("clearance field points contain NaN or inf")
     if pts.size and float(np.max(np.abs(pts))) > _MAX_COORD_M:
-        raise InputError(f"clearance field points lie beyond {_MAX_COORD_M:g} m from the map origin")
+        raise InputError(
+            f"clearance field points lie beyond {_MAX_COORD_M:g} m from the map origin"
+        )
     if len(pts) == 0:
         return _empty_field(float(voxel_m))
     lo_m, hi_m = pts.min(axis=0), pts.max(axis=0)
@@ -219,8 +249,10 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
     nx, ny, nz = (int(v) for v in dims)
     cells = np.floor((pts - origin) / s).astype(np.int64)
     if cells.min() < 0 or np.any(cells.max(axis=0) >= (nx, ny, nz)):
-        raise InputError("clearance field: points fall outside their own grid (coordinates too "
-                         "large for the voxel?)")
+        raise InputError(
+            "clearance field: points fall outside their own grid (coordinates too "
+            "large for the voxel?)"
+        )
     col = cells[:, 0] * ny + cells[:, 1]
     order = np.lexsort((pts[:, 2], col))
     col = col[order]
@@ -260,11 +292,37 @@ def build_clearance_field(xyz_enu_m: np.ndarray, *, voxel_m: float = 0.25, pad_m
         ob_hi = np.maximum(ob_hi, fhi.max(axis=0))
     block_z = _block_ranges(col_zlo, col_zhi, nx, ny)
     origin = np.asarray(origin, np.float64)
-    arrays = (origin, edt, points, col_start, col_zlo, col_zhi, run_start, runs, block_z, ob_lo,
-              ob_hi)
+    arrays = (
+        origin,
+        edt,
+        points,
+        col_start,
+        col_zlo,
+        col_zhi,
+        run_start,
+        runs,
+        block_z,
+        ob_lo,
+        ob_hi,
+    )
     _freeze(*arrays)
-    return ClearanceField(s, origin, (nx, ny, nz), len(pts), n_filled, edt, points, col_start,
-                          col_zlo, col_zhi, run_start, runs, block_z, ob_lo, ob_hi)
+    return ClearanceField(
+        s,
+        origin,
+        (nx, ny, nz),
+        len(pts),
+        n_filled,
+        edt,
+        points,
+        col_start,
+        col_zlo,
+        col_zhi,
+        run_start,
+        runs,
+        block_z,
+        ob_lo,
+        ob_hi,
+    )
 
 
 def _block_ranges(col_zlo: np.ndarray, col_zhi: np.ndarray, nx: int, ny: int) -> np.ndarray:
@@ -302,17 +360,32 @@ def _check_points(pts: np.ndarray, name: str) -> np.ndarray:
 
 
 def _check_distance(value: float, name: str) -> float:
-    if not (isinstance(value, (int, float, np.floating, np.integer))
-            and not isinstance(value, bool) and math.isfinite(value)
-            and 0 <= value <= _MAX_COORD_M):
+    if not (
+        isinstance(value, (int, float, np.floating, np.integer))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and 0 <= value <= _MAX_COORD_M
+    ):
         raise InputError(f"{name} = {value!r}; expected a distance in [0, {_MAX_COORD_M:g}] metres")
     return float(value)
 
 
 def _args(field: ClearanceField) -> tuple[Any, ...]:
-    return (field.origin_enu_m, field.voxel_m, field.shape, field.edt_mm, field.points,
-            field.col_start, field.col_zlo, field.col_zhi, field.run_start, field.runs,
-            field.block_z, field.obstacle_lo_m, field.obstacle_hi_m)
+    return (
+        field.origin_enu_m,
+        field.voxel_m,
+        field.shape,
+        field.edt_mm,
+        field.points,
+        field.col_start,
+        field.col_zlo,
+        field.col_zhi,
+        field.run_start,
+        field.runs,
+        field.block_z,
+        field.obstacle_lo_m,
+        field.obstacle_hi_m,
+    )
 
 
 def distance_lower_bound(field: ClearanceField, pts: np.ndarray) -> np.ndarray:
@@ -333,12 +406,14 @@ def distance_lower_bound(field: ClearanceField, pts: np.ndarray) -> np.ndarray:
     q = _check_points(pts, "query points")
     if field.empty:
         return np.full(q.shape[0], np.inf)
-    return _k.lower_bounds(q, field.origin_enu_m, field.voxel_m, field.edt_mm, field.obstacle_lo_m,
-                         field.obstacle_hi_m)
+    return _k.lower_bounds(
+        q, field.origin_enu_m, field.voxel_m, field.edt_mm, field.obstacle_lo_m, field.obstacle_hi_m
+    )
 
 
-def nearest_obstacle(field: ClearanceField, pts: np.ndarray,
-                     radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+def nearest_obstacle(
+    field: ClearanceField, pts: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact distance to O and the nearest point of O, for queries closer than ``radius_m``.
 
     Parameters
@@ -388,8 +463,14 @@ def points_clear(field: ClearanceField, pts: np.ndarray, clearance_m: float) -> 
     return _k.points_clear_kernel(q, c, *f)
 
 
-def segments_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearance_m: float, *,
-                   skip_blocked_start: bool = False) -> np.ndarray:
+def segments_clear(
+    field: ClearanceField,
+    a: np.ndarray,
+    b: np.ndarray,
+    clearance_m: float,
+    *,
+    skip_blocked_start: bool = False,
+) -> np.ndarray:
     """Exact: which straight segments a_j -> b_k keep d >= ``clearance_m``, every pair (j, k).
 
     Parameters
@@ -419,7 +500,9 @@ def segments_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearanc
     return _k.segments_kernel(pa, pb, c, bool(skip_blocked_start), *_args(field))
 
 
-def pairs_clear(field: ClearanceField, a: np.ndarray, b: np.ndarray, clearance_m: float) -> np.ndarray:
+def pairs_clear(
+    field: ClearanceField, a: np.ndarray, b: np.ndarray, clearance_m: float
+) -> np.ndarray:
     """Exact, row-wise: segment a_k -> b_k keeps d >= ``clearance_m`` (lines of sight,
     trajectory chords).
 

@@ -66,7 +66,9 @@ class RgbCloud:
         keys = np.floor(self.xyz / np.float32(voxel_m)).astype(np.int64)
         keys -= keys.min(axis=0)
         if np.any(keys.max(axis=0) >= 1 << 21):
-            raise CloudError(f"cloud too extended for voxel {voxel_m} m (over 2^21 voxels per axis)")
+            raise CloudError(
+                f"cloud too extended for voxel {voxel_m} m (over 2^21 voxels per axis)"
+            )
         flat = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
         _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
         inv = inv.reshape(-1)

@@ -122,11 +122,17 @@ class PlannerConfig:
         if not (math.isfinite(self.lambda_detect) and self.lambda_detect >= 0):
             raise InputError(f"planner lambda_detect = {self.lambda_detect}; expected >= 0")
         if not (math.isfinite(self.r_max_relax_factor) and self.r_max_relax_factor >= 1):
-            raise InputError(f"planner r_max_relax_factor = {self.r_max_relax_factor}; expected >= 1")
+            raise InputError(
+                f"planner r_max_relax_factor = {self.r_max_relax_factor}; expected >= 1"
+            )
         if not (math.isfinite(self.clearance_m) and self.clearance_m >= 0):
-            raise InputError(f"planner clearance_m = {self.clearance_m}; expected >= 0 (0 disables)")
+            raise InputError(
+                f"planner clearance_m = {self.clearance_m}; expected >= 0 (0 disables)"
+            )
         if not (math.isfinite(self.tracking_tolerance_m) and self.tracking_tolerance_m >= 0):
-            raise InputError(f"planner tracking_tolerance_m = {self.tracking_tolerance_m}; expected >= 0")
+            raise InputError(
+                f"planner tracking_tolerance_m = {self.tracking_tolerance_m}; expected >= 0"
+            )
 
     @property
     def dt_s(self) -> float:

@@ -66,7 +66,9 @@ def _check_inputs(
     if len(layers) == 0:
         raise InputError("layers is empty; expected at least one layer of candidate viewpoints")
     if len(node_costs) != len(layers):
-        raise InputError(f"got {len(layers)} layers but {len(node_costs)} node_costs arrays; expected one per layer")
+        raise InputError(
+            f"got {len(layers)} layers but {len(node_costs)} node_costs arrays; expected one per layer"
+        )
     if not np.isfinite(r_max) or r_max <= 0:
         raise InputError(f"r_max must be a positive finite distance in metres, got {r_max!r}")
     if not np.isfinite(weight) or weight < 0:
@@ -79,23 +81,31 @@ def _check_inputs(
         if p.ndim != 2 or p.shape[1] != 3:
             raise InputError(f"layers[{i}] has shape {p.shape}; expected (n_i, 3) ENU metres")
         if c.shape != (p.shape[0],):
-            raise InputError(f"node_costs[{i}] has shape {c.shape}; expected ({p.shape[0]},) to match layers[{i}]")
+            raise InputError(
+                f"node_costs[{i}] has shape {c.shape}; expected ({p.shape[0]},) to match layers[{i}]"
+            )
         if not np.isfinite(p).all():
             raise InputError(f"layers[{i}] contains NaN or inf")
         if not np.isfinite(c).all():
             raise InputError(f"node_costs[{i}] contains NaN or inf")
         if (c < 0).any():
-            raise InputError(f"node_costs[{i}] has negative entries (min {c.min():.3g}); costs must be >= 0")
+            raise InputError(
+                f"node_costs[{i}] has negative entries (min {c.min():.3g}); costs must be >= 0"
+            )
         pts_out.append(p)
         cost_out.append(c)
     return root_a, pts_out, cost_out
 
 
-def _check_masks(edge_mask: Sequence[np.ndarray] | None, pts: list[np.ndarray]) -> list[np.ndarray] | None:
+def _check_masks(
+    edge_mask: Sequence[np.ndarray] | None, pts: list[np.ndarray]
+) -> list[np.ndarray] | None:
     if edge_mask is None:
         return None
     if len(edge_mask) != len(pts):
-        raise InputError(f"got {len(edge_mask)} edge masks for {len(pts)} layers; expected one per layer")
+        raise InputError(
+            f"got {len(edge_mask)} edge masks for {len(pts)} layers; expected one per layer"
+        )
     out: list[np.ndarray] = []
     prev_n = 1
     for i, (mk, p) in enumerate(zip(edge_mask, pts)):
@@ -103,8 +113,10 @@ def _check_masks(edge_mask: Sequence[np.ndarray] | None, pts: list[np.ndarray]) 
         if a.dtype != np.bool_:
             raise InputError(f"edge_mask[{i}] has dtype {a.dtype}; expected bool")
         if a.shape != (prev_n, p.shape[0]):
-            raise InputError(f"edge_mask[{i}] has shape {a.shape}; expected ({prev_n}, {p.shape[0]}) "
-                             f"(nodes of layer {i} x nodes of layer {i + 1})")
+            raise InputError(
+                f"edge_mask[{i}] has shape {a.shape}; expected ({prev_n}, {p.shape[0]}) "
+                f"(nodes of layer {i} x nodes of layer {i + 1})"
+            )
         out.append(a)
         prev_n = p.shape[0]
     return out
@@ -197,4 +209,6 @@ def shortest_path(
     idx.reverse()
     points = np.stack([pts[i][j] for i, j in enumerate(idx)])
     points.setflags(write=False)
-    return DagResult(indices=tuple(idx), cost=total_cost, points=points, reachable_counts=tuple(reach))
+    return DagResult(
+        indices=tuple(idx), cost=total_cost, points=points, reachable_counts=tuple(reach)
+    )

@@ -132,7 +132,9 @@ class DetectabilityParams:
         if self.cost not in COSTS:
             raise InputError(f"cost = {self.cost!r}; expected one of {', '.join(COSTS)}")
         if not (0 < self.cost_span_floor_fraction <= 1):
-            raise InputError(f"cost_span_floor_fraction = {self.cost_span_floor_fraction}; expected in (0, 1]")
+            raise InputError(
+                f"cost_span_floor_fraction = {self.cost_span_floor_fraction}; expected in (0, 1]"
+            )
         if not (self.hidden_cost_factor >= 1 and math.isfinite(self.hidden_cost_factor)):
             raise InputError(f"hidden_cost_factor = {self.hidden_cost_factor}; expected >= 1")
         if self.metric not in METRICS:
@@ -141,7 +143,9 @@ class DetectabilityParams:
             raise InputError(f"window_factor = {self.window_factor}; expected >= 1")
         if not (self.d_c_actor_factor > 0 and math.isfinite(self.d_c_actor_factor)):
             raise InputError(f"d_c_actor_factor = {self.d_c_actor_factor}; expected > 0")
-        if not (self.crop_factor == 0 or (self.crop_factor >= 1 and math.isfinite(self.crop_factor))):
+        if not (
+            self.crop_factor == 0 or (self.crop_factor >= 1 and math.isfinite(self.crop_factor))
+        ):
             raise InputError(f"crop_factor = {self.crop_factor}; expected 0 (off) or >= 1")
         if not (8 <= self.crop_px <= 1024):
             raise InputError(f"crop_px = {self.crop_px}; expected 8..1024")
@@ -204,7 +208,10 @@ def rgb_bin_index(image_rgb: np.ndarray, bins_per_channel: int) -> np.ndarray:
 
 
 def likelihood_image(
-    image_rgb: np.ndarray, target_mask: np.ndarray, valid_mask: np.ndarray, params: DetectabilityParams
+    image_rgb: np.ndarray,
+    target_mask: np.ndarray,
+    valid_mask: np.ndarray,
+    params: DetectabilityParams,
 ) -> np.ndarray:
     """The log-likelihood ratio image I_l (H, W) float64 (NaN outside ``valid_mask``)."""
     bins = rgb_bin_index(image_rgb, params.bins_per_channel)
@@ -220,7 +227,9 @@ def likelihood_image(
     return out
 
 
-def background_weights(shape: tuple[int, int], centroid_rc: np.ndarray, d_c_px: float, w_max: float) -> np.ndarray:
+def background_weights(
+    shape: tuple[int, int], centroid_rc: np.ndarray, d_c_px: float, w_max: float
+) -> np.ndarray:
     """w(u) (H, W) of the paper for every pixel, with d measured from ``centroid_rc``
     (row, col) in pixels."""
     rows, cols = np.indices(shape)
@@ -236,7 +245,9 @@ def actor_box_rc(target_mask: np.ndarray) -> tuple[int, int, int, int]:
     return int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])
 
 
-def window_mask(shape: tuple[int, int], box_rc: tuple[int, int, int, int], factor: float) -> np.ndarray:
+def window_mask(
+    shape: tuple[int, int], box_rc: tuple[int, int, int, int], factor: float
+) -> np.ndarray:
     """(H, W) bool: pixels whose row and column lie within ``factor`` / 2 box sides of the
     box's centre (the box (row_min, row_max, col_min, col_max), sides counted in pixels,
     max - min + 1)."""
@@ -307,14 +318,18 @@ def variance_ratio(
     if params.weighted if weighted is None else weighted:
         rows, cols = np.nonzero(a)
         centroid = np.array([rows.mean(), cols.mean()])
-        d_c = (params.d_c_actor_factor * (box[1] - box[0] + 1) if params.actor_scaled_d_c
-               else params.d_c_for(tm.shape[1]))
+        d_c = (
+            params.d_c_actor_factor * (box[1] - box[0] + 1)
+            if params.actor_scaled_d_c
+            else params.d_c_for(tm.shape[1])
+        )
         w = background_weights(tm.shape, centroid, d_c, params.w_max)[b]
     else:
         w = np.ones(n_b)
     p_b = np.bincount(k[b].astype(np.int64), weights=w, minlength=n) / w.sum()
     return float(
-        _var(centres, 0.5 * (p_a + p_b)) / (_var(centres, p_a) + _var(centres, p_b) + params.floor())
+        _var(centres, 0.5 * (p_a + p_b))
+        / (_var(centres, p_a) + _var(centres, p_b) + params.floor())
     )
 
 
@@ -324,8 +339,13 @@ def _var(h: np.ndarray, p: np.ndarray) -> float:
     return float(np.sum(p * (h - m) ** 2))
 
 
-def score_view(view: RenderedView, params: DetectabilityParams | None = None, *,
-               weighted: bool | None = None, min_actor_px: int | None = None) -> float:
+def score_view(
+    view: RenderedView,
+    params: DetectabilityParams | None = None,
+    *,
+    weighted: bool | None = None,
+    min_actor_px: int | None = None,
+) -> float:
     """Score of a rendered view: its variance ratio over the non-empty pixels, and 0 when
     fewer than ``min_actor_px`` (default ``params.min_actor_px``) actor pixels (occluded or
     out of view) or no background pixel (in the window, for the windowed metrics) are
@@ -334,7 +354,9 @@ def score_view(view: RenderedView, params: DetectabilityParams | None = None, *,
     valid = view.label != LABEL_EMPTY
     actor = view.label == LABEL_ACTOR
     n_a = int(actor.sum())
-    if n_a < (params.min_actor_px if min_actor_px is None else min_actor_px) or n_a == int(valid.sum()):
+    if n_a < (params.min_actor_px if min_actor_px is None else min_actor_px) or n_a == int(
+        valid.sum()
+    ):
         return 0.0
     try:
         return variance_ratio(view.rgb, actor, weighted=weighted, valid_mask=valid, params=params)
@@ -354,7 +376,9 @@ def detectability_cost(score: float | np.ndarray, *, scale: float = 1.0) -> floa
     return float(c) if c.ndim == 0 else c
 
 
-def detectability_costs(scores: Sequence[np.ndarray], params: DetectabilityParams | None = None) -> list[np.ndarray]:
+def detectability_costs(
+    scores: Sequence[np.ndarray], params: DetectabilityParams | None = None
+) -> list[np.ndarray]:
     """The costs L (per step, arrays like ``scores``) of one replan's candidates.
 
     Parameters
@@ -372,8 +396,10 @@ def detectability_costs(scores: Sequence[np.ndarray], params: DetectabilityParam
     params = params or DetectabilityParams()
     arrs = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
     if params.cost == "inverse":
-        return [np.asarray(detectability_cost(np.nan_to_num(a, nan=0.0)), dtype=np.float64).reshape(-1)
-                for a in arrs]
+        return [
+            np.asarray(detectability_cost(np.nan_to_num(a, nan=0.0)), dtype=np.float64).reshape(-1)
+            for a in arrs
+        ]
     vis = [np.isfinite(a) & (a > 0) for a in arrs]
     vals = np.concatenate([a[v] for a, v in zip(arrs, vis)]) if arrs else np.zeros(0)
     out = []
@@ -456,7 +482,9 @@ class ViewScores:
     visible_fraction: np.ndarray
 
     @staticmethod
-    def from_counts(scores: np.ndarray, actor_px: np.ndarray, unoccluded_px: np.ndarray) -> ViewScores:
+    def from_counts(
+        scores: np.ndarray, actor_px: np.ndarray, unoccluded_px: np.ndarray
+    ) -> ViewScores:
         """Build from per-view scores and pixel counts (M,) (copies; the fraction derived)."""
         sc = np.array(scores, dtype=np.float64)
         a = np.array(actor_px, dtype=np.int64)
@@ -529,8 +557,16 @@ def score_viewpoints(
     actor is absent or hidden (fewer than ``params.min_actor_px`` visible pixels). The
     ``scores`` of ``score_viewpoints_detail``.
     """
-    detail = score_viewpoints_detail(camera, background, actor_body, actor_poses, viewpoints, params,
-                                     target_height_m=target_height_m, weighted=weighted)
+    detail = score_viewpoints_detail(
+        camera,
+        background,
+        actor_body,
+        actor_poses,
+        viewpoints,
+        params,
+        target_height_m=target_height_m,
+        weighted=weighted,
+    )
     return [np.array(d.scores) for d in detail]
 
 
@@ -566,12 +602,18 @@ def score_viewpoints_detail(
     if not isinstance(camera, PinholeCamera):
         raise InputError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
     if not isinstance(background, PreparedBackground):
-        raise InputError(f"background must come from prepare_background, got {type(background).__name__}")
+        raise InputError(
+            f"background must come from prepare_background, got {type(background).__name__}"
+        )
     if not all(isinstance(p, Pose) for p in actor_poses):
         raise InputError("actor_poses must be planner.geometry.Pose objects")
     if len(actor_poses) != len(viewpoints):
         raise InputError(f"{len(actor_poses)} actor poses but {len(viewpoints)} viewpoint sets")
-    actor = actor_body if isinstance(actor_body, PreparedActor) else prepare_actor_cloud(actor_body, background)
+    actor = (
+        actor_body
+        if isinstance(actor_body, PreparedActor)
+        else prepare_actor_cloud(actor_body, background)
+    )
     vps = [np.asarray(v, dtype=np.float64) for v in viewpoints]
     for i, a in enumerate(vps):
         if a.ndim != 2 or a.shape[1] != 3:
@@ -598,27 +640,74 @@ def score_viewpoints_detail(
     act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
     if backend == "numpy":
         scores, actor_px, unoccluded_px = _score_views_numpy(
-            camera, background, actor, act_xyz, act_offsets, view_actor, Rs, eyes, params, use_weights,
-            min_px)
+            camera,
+            background,
+            actor,
+            act_xyz,
+            act_offsets,
+            view_actor,
+            Rs,
+            eyes,
+            params,
+            use_weights,
+            min_px,
+        )
     else:
         act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
         act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
         p = background.params
         scores, _, actor_px, unoccluded_px = _k.score_views(
-            background.xyz, background.rgb, background.radius_m, background.offsets,
-            background.box_min, background.box_max, background.box_pad_m, background.level_voxel_m,
-            act_xyz, act_rgb, act_rad, act_offsets, view_actor, Rs, eyes,
-            camera.width_px, camera.height_px, camera.fx, camera.fy, camera.cx, camera.cy,
-            camera.cx / camera.fx, camera.cy / camera.fy, p.near_m, p.max_range_m, p.lod_array(camera),
-            p.max_half_px(camera), params.bins_per_channel, params.epsilon, params.w_max,
-            params.d_c_for(camera.width_px), params.n_llr_bins, use_weights, params.floor(),
-            min_px, params.window_factor if params.windowed else 0.0,
+            background.xyz,
+            background.rgb,
+            background.radius_m,
+            background.offsets,
+            background.box_min,
+            background.box_max,
+            background.box_pad_m,
+            background.level_voxel_m,
+            act_xyz,
+            act_rgb,
+            act_rad,
+            act_offsets,
+            view_actor,
+            Rs,
+            eyes,
+            camera.width_px,
+            camera.height_px,
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            camera.cx / camera.fx,
+            camera.cy / camera.fy,
+            p.near_m,
+            p.max_range_m,
+            p.lod_array(camera),
+            p.max_half_px(camera),
+            params.bins_per_channel,
+            params.epsilon,
+            params.w_max,
+            params.d_c_for(camera.width_px),
+            params.n_llr_bins,
+            use_weights,
+            params.floor(),
+            min_px,
+            params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
-    every = ViewScores.from_counts(scores, actor_px, unoccluded_px)  # one read-only copy, sliced per step
+    every = ViewScores.from_counts(
+        scores, actor_px, unoccluded_px
+    )  # one read-only copy, sliced per step
     ends = np.cumsum(counts).tolist()
-    return [ViewScores(every.scores[e - m : e], every.actor_px[e - m : e], every.unoccluded_px[e - m : e],
-                       every.visible_fraction[e - m : e]) for e, m in zip(ends, counts)]
+    return [
+        ViewScores(
+            every.scores[e - m : e],
+            every.actor_px[e - m : e],
+            every.unoccluded_px[e - m : e],
+            every.visible_fraction[e - m : e],
+        )
+        for e, m in zip(ends, counts)
+    ]
 
 
 def _score_views_numpy(
@@ -644,9 +733,19 @@ def _score_views_numpy(
         pose = CameraPose(Rs[v], eyes[v])
         a = int(view_actor[v])
         xyz = act_xyz[act_offsets[a] : act_offsets[a + 1]]
-        full = render_prepared(camera, pose, background, xyz, actor.rgb, actor.radius_m, backend="numpy")
-        bare = render_prepared(camera, pose, background, xyz, actor.rgb, actor.radius_m, backend="numpy",
-                               draw_background=False)
+        full = render_prepared(
+            camera, pose, background, xyz, actor.rgb, actor.radius_m, backend="numpy"
+        )
+        bare = render_prepared(
+            camera,
+            pose,
+            background,
+            xyz,
+            actor.rgb,
+            actor.radius_m,
+            backend="numpy",
+            draw_background=False,
+        )
         actor_px[v] = int(np.count_nonzero(full.label == LABEL_ACTOR))
         unoccluded_px[v] = int(np.count_nonzero(bare.label == LABEL_ACTOR))
         scores[v] = score_view(full, params, weighted=weighted, min_actor_px=min_actor_px)

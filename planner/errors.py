@@ -15,4 +15,3 @@ class CloudError(InputError):
 
 class NoFeasiblePath(PlannerError):
     """No viewpoint sequence reaches the last layer of the DAG within r_max."""
-

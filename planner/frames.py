@@ -54,7 +54,9 @@ class MapFrame:
     yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "offset_enu_m", np.asarray(self.offset_enu_m, dtype=np.float64).reshape(3))
+        object.__setattr__(
+            self, "offset_enu_m", np.asarray(self.offset_enu_m, dtype=np.float64).reshape(3)
+        )
 
     def _rz(self) -> np.ndarray:
         c, s = np.cos(self.yaw_rad), np.sin(self.yaw_rad)
@@ -84,8 +86,14 @@ class MapFrame:
 PX4_EARTH_RADIUS_M = 6371000.0  # the sphere PX4's local frame is projected on
 
 
-def geodetic_to_ned_m(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
-                      lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+def geodetic_to_ned_m(
+    ref_lat_deg: float,
+    ref_lon_deg: float,
+    ref_alt_m: float,
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+) -> np.ndarray:
     """(3,) NED position, metres, of a geodetic point relative to a reference point, as PX4
     places it in its local frame: the azimuthal equidistant projection on a sphere of radius
     ``PX4_EARTH_RADIUS_M`` about the reference (the horizontal distance is the great-circle
@@ -106,8 +114,9 @@ def geodetic_to_ned_m(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
     return np.array([north * PX4_EARTH_RADIUS_M, east * PX4_EARTH_RADIUS_M, -(alt_m - ref_alt_m)])
 
 
-def ned_to_geodetic(ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float,
-                    p_ned_m: np.ndarray) -> tuple[float, float, float]:
+def ned_to_geodetic(
+    ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float, p_ned_m: np.ndarray
+) -> tuple[float, float, float]:
     """(lat_deg, lon_deg, alt_m) of the point ``p_ned_m`` (3,) metres NED from the reference;
     the inverse of ``geodetic_to_ned_m``."""
     p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)

@@ -47,8 +47,12 @@ class Constraint(_Outcome):
     """What stopped a replan from giving the plan it searched for (``Infeasibility.constraint``)."""
 
     ALTITUDE = "altitude"  # a step has no candidate above the altitude floor
-    CLEARANCE_VIEWPOINTS = "clearance_viewpoints"  # every candidate of a step is too close to the map
-    CLEARANCE_STEPS = "clearance_steps"  # candidates clear and in reach, but every straight step is not
+    CLEARANCE_VIEWPOINTS = (
+        "clearance_viewpoints"  # every candidate of a step is too close to the map
+    )
+    CLEARANCE_STEPS = (
+        "clearance_steps"  # candidates clear and in reach, but every straight step is not
+    )
     R_MAX = "r_max"  # no clear candidate within reach
     QP = "qp"  # the smoothing QP failed
     TRAJECTORY_CLEARANCE = "trajectory_clearance"  # the smoothed curve could not be repaired

@@ -73,13 +73,21 @@ class PredictionParams:
     fit_vertical: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "min_speed_m_s", "outlier_min_m", "outlier_mad_factor",
-                     "stale_after_s", "max_speed_m_s"):
+        for name in (
+            "window_s",
+            "min_speed_m_s",
+            "outlier_min_m",
+            "outlier_mad_factor",
+            "stale_after_s",
+            "max_speed_m_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"prediction {name} must be finite and >= 0, got {v}")
         if self.max_observations < 1:
-            raise InputError(f"prediction max_observations must be >= 1, got {self.max_observations}")
+            raise InputError(
+                f"prediction max_observations must be >= 1, got {self.max_observations}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,7 +271,9 @@ def predict_constant_velocity(
     """
     tt = np.asarray(times, dtype=np.float64)
     if tt.ndim != 1 or not np.all(np.isfinite(tt)):
-        raise InputError(f"prediction times have shape {tt.shape} or non-finite values; expected (N,)")
+        raise InputError(
+            f"prediction times have shape {tt.shape} or non-finite values; expected (N,)"
+        )
     return fit_constant_velocity(history, params, now_s).poses_at(tt)
 
 

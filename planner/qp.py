@@ -67,7 +67,10 @@ class QpProblem:
     u: np.ndarray
 
     def __post_init__(self) -> None:
-        arrays = {k: np.array(getattr(self, k), dtype=np.float64) for k in ("H", "g", "A", "b", "C", "l", "u")}
+        arrays = {
+            k: np.array(getattr(self, k), dtype=np.float64)
+            for k in ("H", "g", "A", "b", "C", "l", "u")
+        }
         for k in ("g", "b", "l"):
             if arrays[k].ndim != 1:
                 raise InputError(f"QP vector {k} has shape {arrays[k].shape}; expected 1-D")
@@ -83,7 +86,9 @@ class QpProblem:
             raise InputError("QP bounds l/u contain NaN (use +-inf for a missing side)")
         if np.any(arrays["l"] > arrays["u"]):
             bad = int(np.flatnonzero(arrays["l"] > arrays["u"])[0])
-            raise InputError(f"QP bound row {bad} has l > u ({arrays['l'][bad]} > {arrays['u'][bad]})")
+            raise InputError(
+                f"QP bound row {bad} has l > u ({arrays['l'][bad]} > {arrays['u'][bad]})"
+            )
         H = arrays["H"]
         scale = max(1.0, float(np.abs(H).max(initial=0.0)))
         if not np.allclose(H, H.T, rtol=0.0, atol=1e-10 * scale):
@@ -213,7 +218,9 @@ def solve_qp(
     if x0 is not None:
         x0a = np.asarray(x0, dtype=np.float64)
         if x0a.shape != (p.n,) or not np.all(np.isfinite(x0a)):
-            raise InputError(f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({p.n},) finite")
+            raise InputError(
+                f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({p.n},) finite"
+            )
         st.initial_guess = proxqp.WARM_START
         solver.solve(x0a, np.zeros(n_eq), np.zeros(n_in))
     else:
@@ -256,13 +263,28 @@ class DenseQpSolver:
 
     __slots__ = ("_H", "_A", "_C", "_l", "_u", "_solver", "_n_eq", "_n_in")
 
-    def __init__(self, H: np.ndarray, A: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,  # noqa: E741
-                 *, eps_abs: float = 1e-8, eps_rel: float = 0.0, max_iter: int = 1000, max_iter_in: int = 50,
-                 eps_infeasible: float = 1e-8) -> None:
+    def __init__(
+        self,
+        H: np.ndarray,
+        A: np.ndarray,
+        C: np.ndarray,
+        l: np.ndarray,  # noqa: E741
+        u: np.ndarray,
+        *,
+        eps_abs: float = 1e-8,
+        eps_rel: float = 0.0,
+        max_iter: int = 1000,
+        max_iter_in: int = 50,
+        eps_infeasible: float = 1e-8,
+    ) -> None:
         if eps_abs <= 0 or eps_rel < 0 or max_iter < 1 or max_iter_in < 1 or eps_infeasible <= 0:
-            raise InputError(f"bad solver settings eps_abs={eps_abs}, eps_rel={eps_rel}, max_iter={max_iter}")
+            raise InputError(
+                f"bad solver settings eps_abs={eps_abs}, eps_rel={eps_rel}, max_iter={max_iter}"
+            )
         n = H.shape[0]
-        p = QpProblem(H=H, g=np.zeros(n), A=A, b=np.zeros(A.shape[0]), C=C, l=l, u=u)  # validates shapes
+        p = QpProblem(
+            H=H, g=np.zeros(n), A=A, b=np.zeros(A.shape[0]), C=C, l=l, u=u
+        )  # validates shapes
         self._H, self._A, self._C, self._l, self._u = p.H, p.A, p.C, p.l, p.u
         self._n_eq, self._n_in = p.A.shape[0], p.C.shape[0]
         solver = proxqp.dense.QP(n, self._n_eq, self._n_in)
@@ -308,7 +330,9 @@ class DenseQpSolver:
         if x0 is not None:
             x0a = np.asarray(x0, dtype=np.float64)
             if x0a.shape != (self.n,) or not np.isfinite(x0a).all():
-                raise InputError(f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({self.n},)")
+                raise InputError(
+                    f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({self.n},)"
+                )
             solver.settings.initial_guess = proxqp.WARM_START
             solver.solve(x0a, None, None)
         else:

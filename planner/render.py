@@ -119,17 +119,25 @@ class RenderParams:
         }
         for name, value in positive.items():
             if not (value > 0 and math.isfinite(value)):
-                raise InputError(f"render parameter {name} = {value}; expected a positive finite value")
+                raise InputError(
+                    f"render parameter {name} = {value}; expected a positive finite value"
+                )
         if not (self.lod_points_per_px >= 0 and self.lod_max_extra_levels >= 0):
             raise InputError("lod_points_per_px and lod_max_extra_levels must be >= 0")
         if not (self.actor_voxel_m >= 0 and math.isfinite(self.actor_voxel_m)):
-            raise InputError(f"render parameter actor_voxel_m = {self.actor_voxel_m}; expected >= 0")
-        if not (self.width_px <= MAX_RENDER_SIDE_PX and self.height_px <= MAX_RENDER_SIDE_PX
-                and self.width_px * self.height_px <= MAX_RENDER_PIXELS):
+            raise InputError(
+                f"render parameter actor_voxel_m = {self.actor_voxel_m}; expected >= 0"
+            )
+        if not (
+            self.width_px <= MAX_RENDER_SIDE_PX
+            and self.height_px <= MAX_RENDER_SIDE_PX
+            and self.width_px * self.height_px <= MAX_RENDER_PIXELS
+        ):
             raise InputError(
                 f"render size width_px x height_px = {self.width_px} x {self.height_px}; allowed: each "
                 f"side <= {MAX_RENDER_SIDE_PX} px and at most {MAX_RENDER_PIXELS} pixels (the planner "
-                "renders every candidate view each replan; 64 x 48 ranks views like 320 x 240)")
+                "renders every candidate view each replan; 64 x 48 ranks views like 320 x 240)"
+            )
         if not (0 < self.hfov_deg < 180):
             raise InputError(f"render parameter hfov_deg = {self.hfov_deg}; expected in (0, 180)")
 
@@ -144,8 +152,12 @@ class RenderParams:
     def lod_array(self, camera: PinholeCamera) -> np.ndarray:
         """(4,) float64 LOD settings as the kernels take them."""
         return np.array(
-            [self.lod_factor, self.lod_points_per_px, float(self.lod_max_extra_levels),
-             float(camera.width_px * camera.height_px)]
+            [
+                self.lod_factor,
+                self.lod_points_per_px,
+                float(self.lod_max_extra_levels),
+                float(camera.width_px * camera.height_px),
+            ]
         )
 
 
@@ -212,7 +224,12 @@ class RenderedView:
 
 
 def splat_radii(
-    xyz: np.ndarray, *, splat_scale: float, knn_k: int, max_spacing_m: float, min_spacing_m: float = 0.0
+    xyz: np.ndarray,
+    *,
+    splat_scale: float,
+    knn_k: int,
+    max_spacing_m: float,
+    min_spacing_m: float = 0.0,
 ) -> np.ndarray:
     """Splat radius (P,) float32 metres of each point of ``xyz`` (P, 3) float32:
     ``0.5 * splat_scale * spacing``, the spacing estimated from the k-th neighbour and
@@ -221,7 +238,11 @@ def splat_radii(
     cells of ``max_spacing_m``; the result is the same as one search with the large cell."""
     pts = np.ascontiguousarray(xyz, dtype=np.float32)
     spacing = np.full(len(pts), max_spacing_m, np.float32)
-    if len(pts) and np.any((pts.max(axis=0) - pts.min(axis=0)) / min(max_spacing_m, 4.0 * min_spacing_m or max_spacing_m) > 2**20 - 3):
+    if len(pts) and np.any(
+        (pts.max(axis=0) - pts.min(axis=0))
+        / min(max_spacing_m, 4.0 * min_spacing_m or max_spacing_m)
+        > 2**20 - 3
+    ):
         raise InputError("cloud too extended for the spacing search (over 2^20 cells per axis)")
     if len(pts) > knn_k:
         todo = np.ones(len(pts), bool)
@@ -251,8 +272,12 @@ def voxel_downsample(cloud: RgbCloud, voxel_m: float) -> RgbCloud:
     _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     m = counts.shape[0]
-    xyz = np.column_stack([np.bincount(inv, weights=cloud.xyz[:, j], minlength=m) for j in range(3)])
-    rgb = np.column_stack([np.bincount(inv, weights=cloud.rgb[:, j], minlength=m) for j in range(3)])
+    xyz = np.column_stack(
+        [np.bincount(inv, weights=cloud.xyz[:, j], minlength=m) for j in range(3)]
+    )
+    rgb = np.column_stack(
+        [np.bincount(inv, weights=cloud.rgb[:, j], minlength=m) for j in range(3)]
+    )
     xyz = xyz / counts[:, None]
     rgb = np.rint(rgb / counts[:, None])
     return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
@@ -340,10 +365,14 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
         a.flags.writeable = False
     lvox = np.array(voxels, dtype=np.float64)
     lvox.flags.writeable = False
-    return PreparedBackground(xyz, rgb, rad, offsets, box_min, box_max, pad, lvox, params, len(cloud))
+    return PreparedBackground(
+        xyz, rgb, rad, offsets, box_min, box_max, pad, lvox, params, len(cloud)
+    )
 
 
-def prepare_actor(cloud: RgbCloud, params: RenderParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def prepare_actor(
+    cloud: RgbCloud, params: RenderParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The actor's points as the renderer draws them: (xyz (P, 3) float32, rgb (P, 3)
     uint8, radius_m (P,) float32), downsampled to ``actor_voxel_m`` when that is > 0.
     Radii do not depend on the frame, so a body-frame result can be transformed later."""
@@ -395,8 +424,16 @@ def render_view(
         act_xyz = np.zeros((0, 3), np.float32)
         act_rgb = np.zeros((0, 3), np.uint8)
         act_rad = np.zeros(0, np.float32)
-    return render_prepared(camera, cam_pose, background, act_xyz, act_rgb, act_rad, backend=backend,
-                           draw_background=draw_background)
+    return render_prepared(
+        camera,
+        cam_pose,
+        background,
+        act_xyz,
+        act_rgb,
+        act_rad,
+        backend=backend,
+        draw_background=draw_background,
+    )
 
 
 def render_prepared(
@@ -414,9 +451,13 @@ def render_prepared(
     the ENU world: ``actor_xyz`` (P, 3) float32, ``actor_rgb`` (P, 3) uint8,
     ``actor_radius_m`` (P,) float32 (P may be 0)."""
     if backend == "numba":
-        return _render_numba(camera, cam_pose, background, actor_xyz, actor_rgb, actor_radius_m, draw_background)
+        return _render_numba(
+            camera, cam_pose, background, actor_xyz, actor_rgb, actor_radius_m, draw_background
+        )
     if backend == "numpy":
-        return _render_numpy(camera, cam_pose, background, actor_xyz, actor_rgb, actor_radius_m, draw_background)
+        return _render_numpy(
+            camera, cam_pose, background, actor_xyz, actor_rgb, actor_radius_m, draw_background
+        )
     raise InputError(f"unknown render backend {backend!r}; expected 'numba' or 'numpy'")
 
 
@@ -440,12 +481,39 @@ def _render_numba(
     tan_h, tan_v = _frustum_tans(camera)
     codes = np.empty(_k.max_drawn(bg.offsets, len(act_xyz)), np.int64)
     _k.render_one(
-        bg.xyz, bg.rgb, bg.radius_m, bg.offsets, bg.box_min, bg.box_max, bg.box_pad_m, bg.level_voxel_m,
-        np.ascontiguousarray(act_xyz, np.float32), np.ascontiguousarray(act_rgb, np.uint8),
-        np.ascontiguousarray(act_rad, np.float32), 0, len(act_xyz), R, eye,
-        camera.fx, camera.fy, camera.cx, camera.cy, tan_h, tan_v, p.near_m, p.max_range_m,
-        p.lod_array(camera), p.max_half_px(camera), draw_background,
-        np.empty(n_keys, np.uint64), codes, np.zeros(1, np.float32), np.empty(n_keys, np.uint8), depth, img, label,
+        bg.xyz,
+        bg.rgb,
+        bg.radius_m,
+        bg.offsets,
+        bg.box_min,
+        bg.box_max,
+        bg.box_pad_m,
+        bg.level_voxel_m,
+        np.ascontiguousarray(act_xyz, np.float32),
+        np.ascontiguousarray(act_rgb, np.uint8),
+        np.ascontiguousarray(act_rad, np.float32),
+        0,
+        len(act_xyz),
+        R,
+        eye,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        tan_h,
+        tan_v,
+        p.near_m,
+        p.max_range_m,
+        p.lod_array(camera),
+        p.max_half_px(camera),
+        draw_background,
+        np.empty(n_keys, np.uint64),
+        codes,
+        np.zeros(1, np.float32),
+        np.empty(n_keys, np.uint8),
+        depth,
+        img,
+        label,
     )
     return RenderedView(img, label, depth)
 
@@ -455,7 +523,9 @@ def _render_numba(
 # --------------------------------------------------------------------------------------
 
 
-def select_blocks_numpy(camera: PinholeCamera, cam_pose: CameraPose, bg: PreparedBackground) -> np.ndarray:
+def select_blocks_numpy(
+    camera: PinholeCamera, cam_pose: CameraPose, bg: PreparedBackground
+) -> np.ndarray:
     """LOD level (B,) int of every block for this view, -1 where culled (numpy twin of
     the kernel ``block_level``)."""
     p = bg.params
@@ -484,7 +554,16 @@ def select_blocks_numpy(camera: PinholeCamera, cam_pose: CameraPose, bg: Prepare
         level = np.where((level == lv - 1) & (bg.level_voxel_m[lv] <= allowed), lv, level)
     if p.lod_points_per_px > 0:
         zs = np.where(z > half_diag, z, 1.0)
-        area = (e[:, 1] * e[:, 2] * np.abs(d[:, 0]) + e[:, 0] * e[:, 2] * np.abs(d[:, 1]) + e[:, 0] * e[:, 1] * np.abs(d[:, 2])) * camera.fx * camera.fx / (zs * zs * zs)
+        area = (
+            (
+                e[:, 1] * e[:, 2] * np.abs(d[:, 0])
+                + e[:, 0] * e[:, 2] * np.abs(d[:, 1])
+                + e[:, 0] * e[:, 1] * np.abs(d[:, 2])
+            )
+            * camera.fx
+            * camera.fx
+            / (zs * zs * zs)
+        )
         area = np.minimum(area, float(camera.width_px * camera.height_px))
         top = np.minimum(n_levels - 1, level + p.lod_max_extra_levels)
         counts = np.diff(bg.offsets, axis=1)  # (L, B)
@@ -568,12 +647,21 @@ def _render_numpy(
     draw_background: bool = True,
 ) -> RenderedView:
     levels = select_blocks_numpy(camera, cam_pose, bg)
-    ranges = [np.arange(bg.offsets[lv, b], bg.offsets[lv, b + 1]) for b, lv in enumerate(levels) if lv >= 0]
+    ranges = [
+        np.arange(bg.offsets[lv, b], bg.offsets[lv, b + 1])
+        for b, lv in enumerate(levels)
+        if lv >= 0
+    ]
     sel = np.concatenate(ranges) if ranges and draw_background else np.zeros(0, np.int64)
     xyz = np.concatenate([bg.xyz[sel], act_xyz])
     rgb = np.concatenate([bg.rgb[sel], act_rgb])
     rad = np.concatenate([bg.radius_m[sel], act_rad])
     labels = np.concatenate(
-        [np.full(len(sel), LABEL_BACKGROUND, np.uint8), np.full(len(act_xyz), LABEL_ACTOR, np.uint8)]
+        [
+            np.full(len(sel), LABEL_BACKGROUND, np.uint8),
+            np.full(len(act_xyz), LABEL_ACTOR, np.uint8),
+        ]
     )
-    return _splat_numpy(xyz, rgb, rad, labels, camera, cam_pose, bg.params.near_m, bg.params.max_half_px(camera))
+    return _splat_numpy(
+        xyz, rgb, rad, labels, camera, cam_pose, bg.params.near_m, bg.params.max_half_px(camera)
+    )

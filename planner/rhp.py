@@ -111,11 +111,21 @@ from .trajectory import PolyTrajectory
 from .viewsphere import view_spheres_at
 from .yaw import YawTrajectory, yaw_profile
 
-__all__ = ["CONSTRAINTS", "Infeasibility", "Plan", "PreparedMap", "RecedingHorizonPlanner", "Setpoint", "StepResult",
-           "prepare_map"]
+__all__ = [
+    "CONSTRAINTS",
+    "Infeasibility",
+    "Plan",
+    "PreparedMap",
+    "RecedingHorizonPlanner",
+    "Setpoint",
+    "StepResult",
+    "prepare_map",
+]
 
 CATCH_UP_MARGIN_M = 1e-6
-CATCH_UP_RAMP_M_S2 = 4.0  # the catch-up's speed ramp x 2 when the smoothing has no acceleration limit
+CATCH_UP_RAMP_M_S2 = (
+    4.0  # the catch-up's speed ramp x 2 when the smoothing has no acceleration limit
+)
 NEAREST_REACH_M = 1.0  # nearest-obstacle queries look this far beyond clearance + repair margin
 # the sentence of each trigger without numbers, as ``StepResult.reason`` says it
 _TRIGGER_TEXT = {
@@ -242,8 +252,10 @@ class Plan:
     @property
     def chosen_scores(self) -> np.ndarray:
         """(N,) scores of the chosen viewpoints (NaN for a hold plan's -1 indices)."""
-        return np.array([s[i] if i >= 0 else np.nan for s, i in zip(self.scores, self.indices)],
-                        dtype=np.float64)
+        return np.array(
+            [s[i] if i >= 0 else np.nan for s, i in zip(self.scores, self.indices)],
+            dtype=np.float64,
+        )
 
     def covers(self, t_s: float) -> bool:
         return float(self.times_s[0]) <= t_s <= self.t_end_s
@@ -348,8 +360,12 @@ def _reach_sq(r_m: float) -> float:
     return (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
 
 
-def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
-               edge_mask: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
+def _reachable(
+    root: np.ndarray,
+    layers: Sequence[np.ndarray],
+    r_m: float,
+    edge_mask: Sequence[np.ndarray] | None = None,
+) -> list[np.ndarray]:
     """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
     <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches) over
     edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
@@ -371,27 +387,42 @@ def _reachable(root: np.ndarray, layers: Sequence[np.ndarray], r_m: float,
     return out
 
 
-def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, layers: Sequence[np.ndarray],
-                r_m: float = math.inf) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _edge_masks(
+    field: ClearanceField,
+    clearance_m: float,
+    root: np.ndarray,
+    layers: Sequence[np.ndarray],
+    r_m: float = math.inf,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(edge masks (n_{i-1}, n_i) bool as ``shortest_path`` takes them, node masks (n_i,)
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
     no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
     for it); the root's always may start inside the margin (``skip_blocked_start``)."""
     # one query per kind for all layers (each clearance call has a fixed cost of its own)
     sizes = [len(layer) for layer in layers]
-    ok_all = points_clear(field, np.concatenate(layers), clearance_m) if sum(sizes) else np.zeros(0, bool)
+    ok_all = (
+        points_clear(field, np.concatenate(layers), clearance_m)
+        if sum(sizes)
+        else np.zeros(0, bool)
+    )
     node_ok = list(np.split(ok_all, np.cumsum(sizes)[:-1]))
     masks: list[np.ndarray] = []
     prev = np.asarray(root, dtype=np.float64)[None, :]
     prev_ok = np.ones(1, bool)
     r2 = _reach_sq(r_m)
-    steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # mask, j, k, from, to
+    steps: list[
+        tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    ] = []  # mask, j, k, from, to
     for i, layer in enumerate(layers):
         m = np.zeros((len(prev), len(layer)), bool)
         if prev_ok.any() and node_ok[i].any():
-            j, k = np.nonzero(prev_ok[:, None] & node_ok[i][None, :] & (_sq_dists(prev, layer) <= r2))
+            j, k = np.nonzero(
+                prev_ok[:, None] & node_ok[i][None, :] & (_sq_dists(prev, layer) <= r2)
+            )
             if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
-                m[0, k] = segments_clear(field, prev[:1], layer[k], clearance_m, skip_blocked_start=True)[0]
+                m[0, k] = segments_clear(
+                    field, prev[:1], layer[k], clearance_m, skip_blocked_start=True
+                )[0]
             elif len(k):
                 steps.append((m, j, k, prev, layer))
         masks.append(m)
@@ -407,8 +438,13 @@ def _edge_masks(field: ClearanceField, clearance_m: float, root: np.ndarray, lay
     return masks, node_ok
 
 
-def _count_blocked_steps(root: np.ndarray, layers: Sequence[np.ndarray], masks: Sequence[np.ndarray],
-                         node_ok: Sequence[np.ndarray], r_m: float) -> int:
+def _count_blocked_steps(
+    root: np.ndarray,
+    layers: Sequence[np.ndarray],
+    masks: Sequence[np.ndarray],
+    node_ok: Sequence[np.ndarray],
+    r_m: float,
+) -> int:
     """Edges within ``r_m`` between clear nodes (the root included) that the masks remove."""
     r2 = r_m * r_m
     n = 0
@@ -421,8 +457,14 @@ def _count_blocked_steps(root: np.ndarray, layers: Sequence[np.ndarray], masks: 
     return n
 
 
-def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[np.ndarray] | None,
-              masks: Sequence[np.ndarray] | None, r_m: float, clearance_m: float) -> Infeasibility:
+def _diagnose(
+    root: np.ndarray,
+    layers: Sequence[np.ndarray],
+    node_ok: Sequence[np.ndarray] | None,
+    masks: Sequence[np.ndarray] | None,
+    r_m: float,
+    clearance_m: float,
+) -> Infeasibility:
     """Which constraint first leaves a step without a reachable candidate (walking the layers
     from the root as the DAG search does, with steps <= ``r_m``)."""
     n = len(layers)
@@ -432,34 +474,48 @@ def _diagnose(root: np.ndarray, layers: Sequence[np.ndarray], node_ok: Sequence[
     for i, layer in enumerate(layers):
         step = i + 1
         if len(layer) == 0:
-            return Infeasibility(Constraint.ALTITUDE, step, f"step {step} of {n} has no candidate viewpoint above "
-                                 "min_altitude_m")
+            return Infeasibility(
+                Constraint.ALTITUDE,
+                step,
+                f"step {step} of {n} has no candidate viewpoint above min_altitude_m",
+            )
         ok = node_ok[i] if node_ok is not None else np.ones(len(layer), bool)
         if not ok.any():
-            return Infeasibility(Constraint.CLEARANCE_VIEWPOINTS, step,
-                                 f"all {len(layer)} candidates of step {step} of {n} are within "
-                                 f"clearance {clearance_m:g} m of the map")
+            return Infeasibility(
+                Constraint.CLEARANCE_VIEWPOINTS,
+                step,
+                f"all {len(layer)} candidates of step {step} of {n} are within "
+                f"clearance {clearance_m:g} m of the map",
+            )
         d2 = _sq_dists(prev, layer)
         within = (d2 <= r2) & ok[None, :]
         if not within.any():
             near = float(np.sqrt(d2[:, ok].min()))
-            return Infeasibility(Constraint.R_MAX, step, f"the nearest clear candidate of step {step} of {n} is "
-                                 f"{near:.2f} m from a reachable viewpoint of step {i}, more than r_max "
-                                 f"{r_m:.3g} m")
+            return Infeasibility(
+                Constraint.R_MAX,
+                step,
+                f"the nearest clear candidate of step {step} of {n} is "
+                f"{near:.2f} m from a reachable viewpoint of step {i}, more than r_max "
+                f"{r_m:.3g} m",
+            )
         allowed = within & (masks[i][rows] if masks is not None else True)
         if not allowed.any():
-            return Infeasibility(Constraint.CLEARANCE_STEPS, step,
-                                 f"every straight step within r_max {r_m:.3g} m into step {step} of {n} "
-                                 f"({int(within.sum())} of them) passes within clearance {clearance_m:g} m "
-                                 "of the map")
+            return Infeasibility(
+                Constraint.CLEARANCE_STEPS,
+                step,
+                f"every straight step within r_max {r_m:.3g} m into step {step} of {n} "
+                f"({int(within.sum())} of them) passes within clearance {clearance_m:g} m "
+                "of the map",
+            )
         reach = np.any(allowed, axis=0)
         rows = np.flatnonzero(reach)
         prev = layer[reach]
     return Infeasibility(Constraint.R_MAX, None, "no path (diagnosis found every step reachable)")
 
 
-def _corridor_layers(p0: np.ndarray, goal: np.ndarray, spacing_m: float, half_width_m: float,
-                     z_min_m: float) -> tuple[list[np.ndarray], float]:
+def _corridor_layers(
+    p0: np.ndarray, goal: np.ndarray, spacing_m: float, half_width_m: float, z_min_m: float
+) -> tuple[list[np.ndarray], float]:
     """Layers (n_k, 3) of a search corridor from ``p0`` (3,) to ``goal`` (3,), ENU metres, and
     the step bound that joins them: one layer every <= ``spacing_m`` along the straight line
     (the last is the goal alone), each a grid across it (``spacing_m / 2`` apart, up to
@@ -469,13 +525,17 @@ def _corridor_layers(p0: np.ndarray, goal: np.ndarray, spacing_m: float, half_wi
     d = np.asarray(goal, np.float64) - p0
     horiz = float(np.hypot(d[0], d[1]))
     k_layers = max(1, int(math.ceil(float(np.linalg.norm(d)) / spacing_m)))
-    across = np.array([-d[1] / horiz, d[0] / horiz, 0.0]) if horiz > 1e-9 else np.array([1.0, 0.0, 0.0])
+    across = (
+        np.array([-d[1] / horiz, d[0] / horiz, 0.0]) if horiz > 1e-9 else np.array([1.0, 0.0, 0.0])
+    )
     lat = spacing_m / 2.0
     n_side = int(math.floor(half_width_m / lat))
     offsets = np.arange(-n_side, n_side + 1) * lat
     ups = np.arange(4) * (2.0 * spacing_m / 3.0)
-    grid = (offsets[:, None, None] * across[None, None, :]
-            + ups[None, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]).reshape(-1, 3)
+    grid = (
+        offsets[:, None, None] * across[None, None, :]
+        + ups[None, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]
+    ).reshape(-1, 3)
     layers = []
     for k in range(1, k_layers):
         pts = p0 + (k / k_layers) * d + grid
@@ -483,7 +543,9 @@ def _corridor_layers(p0: np.ndarray, goal: np.ndarray, spacing_m: float, half_wi
         layers.append(pts)
     layers.append(np.asarray(goal, np.float64)[None, :].copy())
     step = float(np.linalg.norm(d)) / k_layers
-    return layers, math.sqrt(step**2 + (3.0 * lat) ** 2 + (ups[1] if len(ups) > 1 else 0.0) ** 2) * (1.0 + 1e-6)
+    return layers, math.sqrt(
+        step**2 + (3.0 * lat) ** 2 + (ups[1] if len(ups) > 1 else 0.0) ** 2
+    ) * (1.0 + 1e-6)
 
 
 def _along(path: np.ndarray, s_m: np.ndarray) -> np.ndarray:
@@ -605,7 +667,9 @@ class _Scorer:
     it over ``edges``, and clear of the map, are rendered; the others cost 1, a view without
     the actor). Scores and visible fractions accumulate in ``ctx.scores`` / ``ctx.visible``."""
 
-    def __init__(self, planner: RecedingHorizonPlanner, ctx: _Ctx, node_ok: list[np.ndarray] | None) -> None:
+    def __init__(
+        self, planner: RecedingHorizonPlanner, ctx: _Ctx, node_ok: list[np.ndarray] | None
+    ) -> None:
         self._planner = planner
         self._ctx = ctx
         self._node_ok = node_ok
@@ -622,17 +686,26 @@ class _Scorer:
     def _render(self, r_m: float, edges: list[np.ndarray] | None) -> None:
         pl, ctx = self._planner, self._ctx
         cfg = pl.config
-        want = ([np.ones(len(layer), bool) for layer in ctx.layers] if cfg.score_all_viewpoints
-                else _reachable(ctx.x0.p, ctx.layers, r_m, edges))
+        want = (
+            [np.ones(len(layer), bool) for layer in ctx.layers]
+            if cfg.score_all_viewpoints
+            else _reachable(ctx.x0.p, ctx.layers, r_m, edges)
+        )
         if self._node_ok is not None:  # blocked candidates can never be chosen: not rendered
             want = [w & ok for w, ok in zip(want, self._node_ok)]
         todo = [w & np.isnan(sc) for w, sc in zip(want, ctx.scores)]
         if not any(t.any() for t in todo):
             return
         assert pl._background is not None and pl._actor is not None
-        raw = score_viewpoints_detail(pl._camera, pl._background, pl._actor, ctx.actor_poses,
-                                      [layer[t] for layer, t in zip(ctx.layers, todo)], cfg.detectability,
-                                      target_height_m=cfg.view_sphere.target_height_m)
+        raw = score_viewpoints_detail(
+            pl._camera,
+            pl._background,
+            pl._actor,
+            ctx.actor_poses,
+            [layer[t] for layer, t in zip(ctx.layers, todo)],
+            cfg.detectability,
+            target_height_m=cfg.view_sphere.target_height_m,
+        )
         for sc, vis, t, r in zip(ctx.scores, ctx.visible, todo, raw):
             sc[t] = np.asarray(r.scores, dtype=np.float64)
             vis[t] = np.asarray(r.visible_fraction, dtype=np.float64)
@@ -646,8 +719,11 @@ def prepare_map(cloud: RgbCloud, config: PlannerConfig) -> PreparedMap:
     if not isinstance(cloud, RgbCloud):
         raise InputError(f"map must be an RgbCloud, got {type(cloud).__name__}")
     background = prepare_background(cloud, config.render)
-    field = (build_clearance_field(cloud.xyz, voxel_m=config.clearance_voxel_m)
-             if config.clearance_m > 0 else None)
+    field = (
+        build_clearance_field(cloud.xyz, voxel_m=config.clearance_voxel_m)
+        if config.clearance_m > 0
+        else None
+    )
     return PreparedMap(background, field)
 
 
@@ -669,7 +745,9 @@ class RecedingHorizonPlanner:
         self.config = config
         self._timer: Callable[[], float] = timer if timer is not None else _zero_timer
         self._camera = config.render.camera()
-        self._smoother = SplineSmoother(config.smoothing)  # keeps the QP's matrices for the knot grid
+        self._smoother = SplineSmoother(
+            config.smoothing
+        )  # keeps the QP's matrices for the knot grid
         self._background: PreparedBackground | None = None
         self._field: ClearanceField | None = None
         self._clear_m = 0.0  # the clearance enforced on the current field (config + any pad)
@@ -753,11 +831,15 @@ class RecedingHorizonPlanner:
         a large map takes long for a control loop), from the next replan."""
         cfg = self.config
         if not isinstance(prepared, PreparedMap):
-            raise TypeError("expected a PreparedMap from prepare_map (not a bare PreparedBackground), "
-                            f"got {type(prepared).__name__}")
+            raise TypeError(
+                "expected a PreparedMap from prepare_map (not a bare PreparedBackground), "
+                f"got {type(prepared).__name__}"
+            )
         if cfg.clearance_m > 0 and prepared.clearance is None:
-            raise InputError("the map was prepared without a clearance field but clearance_m is "
-                             f"{cfg.clearance_m:g} m; prepare it with this planner's config")
+            raise InputError(
+                "the map was prepared without a clearance field but clearance_m is "
+                f"{cfg.clearance_m:g} m; prepare it with this planner's config"
+            )
         self._background = prepared.background
         self._field = prepared.clearance if cfg.clearance_m > 0 else None
         self._clear_m = cfg.clearance_m
@@ -771,7 +853,9 @@ class RecedingHorizonPlanner:
         self._pending[Trigger.NEW_ACTOR_CLOUD] = None
 
     # ------------------------------------------------------------------ step
-    def step(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> StepResult:
+    def step(
+        self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState
+    ) -> StepResult:
         """Decide whether to replan at ``now_s`` and do it (see module docstring).
 
         Parameters
@@ -784,8 +868,13 @@ class RecedingHorizonPlanner:
         self.counters["steps"] += 1
         if len(history) == 0:
             self.counters["no_observations"] += 1
-            return StepResult(False, self._plan, "no actor observations", "no actor observations",
-                              self._acc.total_m)
+            return StepResult(
+                False,
+                self._plan,
+                "no actor observations",
+                "no actor observations",
+                self._acc.total_m,
+            )
         acc = self._acc.update(history)
         cfg = self.config
         said = {t: _TRIGGER_TEXT[t] for t in self._pending}  # trigger -> its sentence
@@ -794,32 +883,52 @@ class RecedingHorizonPlanner:
         else:
             age = now - self._plan.t0_s
             if acc > cfg.replan_error_threshold_m:
-                said[Trigger.ACCUMULATED_ERROR] = f"accumulated error {acc:.3f} m > {cfg.replan_error_threshold_m:g} m"
+                said[Trigger.ACCUMULATED_ERROR] = (
+                    f"accumulated error {acc:.3f} m > {cfg.replan_error_threshold_m:g} m"
+                )
             max_age = cfg.max_plan_age_fraction * cfg.horizon_s
             if age > max_age:
                 said[Trigger.PLAN_AGE] = f"plan age {age:.3f} s > {max_age:g} s"
             if age < 0:
-                said[Trigger.TIME_BACKWARDS] = f"time went backwards ({age:.3f} s before the plan start)"
+                said[Trigger.TIME_BACKWARDS] = (
+                    f"time went backwards ({age:.3f} s before the plan start)"
+                )
         if not said:
-            return StepResult(False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)",
-                              None, acc)
-        return dataclasses.replace(self._replan(history, now, vehicle, "; ".join(said.values()), acc),
-                                   triggers=tuple(said))
+            return StepResult(
+                False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)", None, acc
+            )
+        return dataclasses.replace(
+            self._replan(history, now, vehicle, "; ".join(said.values()), acc), triggers=tuple(said)
+        )
 
-    def replan(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState,
-               reason: str = "forced") -> StepResult:
+    def replan(
+        self,
+        history: Sequence[StampedPose],
+        now_s: float,
+        vehicle: VehicleState,
+        reason: str = "forced",
+    ) -> StepResult:
         """Replan now regardless of the triggers (benchmarks, operator request)."""
         now = self._check_step_inputs(history, now_s, vehicle)
         if len(history) == 0:
             self.counters["no_observations"] += 1
-            return StepResult(False, self._plan, "no actor observations", "no actor observations",
-                              self._acc.total_m)
+            return StepResult(
+                False,
+                self._plan,
+                "no actor observations",
+                "no actor observations",
+                self._acc.total_m,
+            )
         acc = self._acc.update(history)
-        return dataclasses.replace(self._replan(history, now, vehicle, reason, acc), triggers=(Trigger.FORCED,))
+        return dataclasses.replace(
+            self._replan(history, now, vehicle, reason, acc), triggers=(Trigger.FORCED,)
+        )
 
     # -------------------------------------------------------------- internals
     @staticmethod
-    def _check_step_inputs(history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> float:
+    def _check_step_inputs(
+        history: Sequence[StampedPose], now_s: float, vehicle: VehicleState
+    ) -> float:
         if not isinstance(vehicle, VehicleState):
             raise TypeError(f"vehicle must be a VehicleState, got {type(vehicle).__name__}")
         if isinstance(now_s, bool) or not isinstance(now_s, int | float | np.floating | np.integer):
@@ -827,33 +936,53 @@ class RecedingHorizonPlanner:
         if not math.isfinite(float(now_s)):
             raise InputError(f"now_s {now_s} is not finite")
         if isinstance(history, str | bytes) or not isinstance(history, Sequence):
-            raise TypeError(f"history must be a sequence of StampedPose, got {type(history).__name__}")
+            raise TypeError(
+                f"history must be a sequence of StampedPose, got {type(history).__name__}"
+            )
         return float(now_s)
 
     def _initial_state(self, now: float, vehicle: VehicleState) -> _State:
         plan = self._plan
         if plan is not None and plan.covers(now):
             sp = plan.sample(now)
-            if float(np.linalg.norm(sp.p_enu_m - vehicle.p_enu_m)) <= self.config.tracking_tolerance_m:
+            if (
+                float(np.linalg.norm(sp.p_enu_m - vehicle.p_enu_m))
+                <= self.config.tracking_tolerance_m
+            ):
                 return _State(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad, "plan")
-        return _State(vehicle.p_enu_m.copy(), vehicle.v_enu_m_s.copy(), vehicle.a_enu_m_s2.copy(),
-                      float(vehicle.yaw_rad), "vehicle")
+        return _State(
+            vehicle.p_enu_m.copy(),
+            vehicle.v_enu_m_s.copy(),
+            vehicle.a_enu_m_s2.copy(),
+            float(vehicle.yaw_rad),
+            "vehicle",
+        )
 
     def _actor_centres(self, fit: MotionFit, times: np.ndarray) -> np.ndarray:
         """(M, 3) predicted actor centres: the predicted body origin (at the feet) raised by
         ``view_sphere.target_height_m`` (as ``planner.viewsphere.actor_center_enu_m``)."""
         p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
-        return np.asarray(p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64)
+        return np.asarray(
+            p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64
+        )
 
     # ----------------------------------------------------------------- replan
-    def _replan(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState,
-                reason: str, acc: float) -> StepResult:
+    def _replan(
+        self,
+        history: Sequence[StampedPose],
+        now: float,
+        vehicle: VehicleState,
+        reason: str,
+        acc: float,
+    ) -> StepResult:
         """The pipeline, stage by stage: predict -> candidates -> (clearance graph) -> score
         and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
         hands over to the fallback chain (``_recover``)."""
         ctx = self._predict(history, now, vehicle, reason, acc, Stopwatch(self._timer))
         graph = self._clearance_graph(ctx)
-        found = self._search(ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None))
+        found = self._search(
+            ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None)
+        )
         self._note_search(ctx, graph, found)
         ctx.watch.lap("dag")  # node and edge checks and the blocked-step count included
         if found.dag is None:
@@ -863,7 +992,9 @@ class RecedingHorizonPlanner:
         res = self._smooth(ctx, dag.points)
         if not res.ok or res.trajectory is None:
             self.counters["qp_failed_kept_plan"] += 1
-            return self._fallback(ctx, Infeasibility(Constraint.QP, None, f"smoothing QP failed ({res.detail})"))
+            return self._fallback(
+                ctx, Infeasibility(Constraint.QP, None, f"smoothing QP failed ({res.detail})")
+            )
         if res.status != "solved":
             self.counters["qp_limits_relaxed"] += 1
             ctx.notes.append(f"QP {res.status}: {res.detail}")
@@ -871,11 +1002,20 @@ class RecedingHorizonPlanner:
         if not safe.status:
             return self._fallback(ctx, self._unsafe_why(ctx, safe))
         if safe.status == Safety.REPAIRED:
-            ctx.notes.append(f"trajectory repaired to keep clearance {self._clear_m:g} m ({safe.iterations} re-solve(s))")
+            ctx.notes.append(
+                f"trajectory repaired to keep clearance {self._clear_m:g} m ({safe.iterations} re-solve(s))"
+            )
         return self._finish(ctx, dag, safe, safe.status, None)
 
-    def _predict(self, history: Sequence[StampedPose], now: float, vehicle: VehicleState, reason: str,
-                 acc: float, watch: Stopwatch) -> _Ctx:
+    def _predict(
+        self,
+        history: Sequence[StampedPose],
+        now: float,
+        vehicle: VehicleState,
+        reason: str,
+        acc: float,
+        watch: Stopwatch,
+    ) -> _Ctx:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
@@ -884,11 +1024,18 @@ class RecedingHorizonPlanner:
         notes: list[str] = []
         if fit.stale:
             self.counters["stale_history"] += 1
-            notes.append(f"stale observations ({fit.age_s:.2f} s old): actor held at its last position")
-        pred_notes = [f"{n} {what}" for n, what in ((fit.n_outliers, "outlier(s) dropped"),
-                                                    (fit.n_duplicates, "duplicate stamp(s) dropped"),
-                                                    (fit.n_out_of_order, "out-of-order observation(s) sorted"))
-                      if n]
+            notes.append(
+                f"stale observations ({fit.age_s:.2f} s old): actor held at its last position"
+            )
+        pred_notes = [
+            f"{n} {what}"
+            for n, what in (
+                (fit.n_outliers, "outlier(s) dropped"),
+                (fit.n_duplicates, "duplicate stamp(s) dropped"),
+                (fit.n_out_of_order, "out-of-order observation(s) sorted"),
+            )
+            if n
+        ]
         if pred_notes:
             notes.append("prediction: " + ", ".join(pred_notes))
         centres = self._actor_centres(fit, times[1:])
@@ -902,11 +1049,22 @@ class RecedingHorizonPlanner:
             notes.append("no actor cloud: chasing without detectability")
         elif lam == 0.0:
             notes.append("lambda_detect = 0: plain chase")
-        ctx = _Ctx(now=now, acc=acc, trigger=reason, notes=notes, times=times, fit=fit,
-                   actor_poses=fit.poses_at(times[1:]), centres=centres, layers=layers, lam=lam,
-                   x0=self._initial_state(now, vehicle), watch=watch,
-                   scores=[np.full(len(layer), np.nan) for layer in layers],
-                   visible=[np.full(len(layer), np.nan) for layer in layers])
+        ctx = _Ctx(
+            now=now,
+            acc=acc,
+            trigger=reason,
+            notes=notes,
+            times=times,
+            fit=fit,
+            actor_poses=fit.poses_at(times[1:]),
+            centres=centres,
+            layers=layers,
+            lam=lam,
+            x0=self._initial_state(now, vehicle),
+            watch=watch,
+            scores=[np.full(len(layer), np.nan) for layer in layers],
+            visible=[np.full(len(layer), np.nan) for layer in layers],
+        )
         watch.lap("predict")
         return ctx
 
@@ -960,8 +1118,11 @@ class RecedingHorizonPlanner:
         try:
             res = attempt(r_relaxed)
             self.counters["dag_relaxed"] += 1
-            return _Search(res, r_relaxed, [f"no path within r_max {cfg.r_max_m:g} m ({first}); "
-                                            f"relaxed to {r_relaxed:g} m"])
+            return _Search(
+                res,
+                r_relaxed,
+                [f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m"],
+            )
         except NoFeasiblePath:
             pass
         why = diagnose(r_relaxed)
@@ -971,10 +1132,13 @@ class RecedingHorizonPlanner:
             return _Search(None, r_relaxed, [], why)
         # no usable plan; allow every edge so the drone heads for the actor
         pts = [root[None, :], *layers]
-        r_catch = max(
-            float(np.max(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)))
-            for a, b in zip(pts[:-1], pts[1:])
-        ) + CATCH_UP_MARGIN_M
+        r_catch = (
+            max(
+                float(np.max(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)))
+                for a, b in zip(pts[:-1], pts[1:])
+            )
+            + CATCH_UP_MARGIN_M
+        )
         r_catch = max(r_catch, r_relaxed)
         self._extend_graph(ctx, graph, r_catch)
         try:
@@ -983,8 +1147,14 @@ class RecedingHorizonPlanner:
             # nothing obstacle-free at any reach (without masks every edge exists)
             return _Search(None, r_catch, [], diagnose(r_catch))
         self.counters["dag_catch_up"] += 1
-        return _Search(res, r_catch, [f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
-                                      f"searched with r_max {r_catch:.3g} m"])
+        return _Search(
+            res,
+            r_catch,
+            [
+                f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
+                f"searched with r_max {r_catch:.3g} m"
+            ],
+        )
 
     def _note_search(self, ctx: _Ctx, graph: _ClearanceGraph | None, found: _Search) -> None:
         """Count and name what the clearance removed, and the search's fallbacks."""
@@ -992,11 +1162,15 @@ class RecedingHorizonPlanner:
         if graph is not None:
             ctx.blocked_vp = graph.blocked_viewpoints
             self.counters["clearance_blocked_viewpoints"] += ctx.blocked_vp
-            ctx.blocked_steps = _count_blocked_steps(ctx.x0.p, ctx.layers, graph.edges, graph.node_ok, found.r_used_m)
+            ctx.blocked_steps = _count_blocked_steps(
+                ctx.x0.p, ctx.layers, graph.edges, graph.node_ok, found.r_used_m
+            )
             self.counters["clearance_blocked_steps"] += ctx.blocked_steps
             if ctx.blocked_vp or ctx.blocked_steps:
-                ctx.notes.append(f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
-                                 f"{ctx.blocked_steps} step(s) blocked")
+                ctx.notes.append(
+                    f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
+                    f"{ctx.blocked_steps} step(s) blocked"
+                )
         ctx.notes.extend(found.notes)
 
     def _smooth(self, ctx: _Ctx, waypoints: np.ndarray) -> SmoothResult:
@@ -1007,13 +1181,23 @@ class RecedingHorizonPlanner:
 
     def _unsafe_why(self, ctx: _Ctx, safe: _Safe) -> Infeasibility:
         chk, failed = safe.check, safe.failed
-        where = "" if chk is None or not math.isfinite(chk.first_violation_t_s) else (
-            f" at t0 + {chk.first_violation_t_s - ctx.now:.2f} s")
-        start = "far" if chk is None or not math.isfinite(chk.start_distance_m) else f"{chk.start_distance_m:.2f} m"
+        where = (
+            ""
+            if chk is None or not math.isfinite(chk.first_violation_t_s)
+            else (f" at t0 + {chk.first_violation_t_s - ctx.now:.2f} s")
+        )
+        start = (
+            "far"
+            if chk is None or not math.isfinite(chk.start_distance_m)
+            else f"{chk.start_distance_m:.2f} m"
+        )
         dist = "" if chk is None else f" (closest {chk.min_distance_m:.2f} m, start {start})"
-        return Infeasibility(Constraint.TRAJECTORY_CLEARANCE, None,
-                             f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
-                             f"{where}{dist}; repair: {failed.detail if failed is not None else 'none'}")
+        return Infeasibility(
+            Constraint.TRAJECTORY_CLEARANCE,
+            None,
+            f"the smoothed trajectory comes within clearance {self._clear_m:g} m of the map"
+            f"{where}{dist}; repair: {failed.detail if failed is not None else 'none'}",
+        )
 
     # ------------------------------------------------------------ fallbacks
     def _recover(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
@@ -1035,23 +1219,36 @@ class RecedingHorizonPlanner:
         field = self._active_field()
         p0 = np.asarray(ctx.x0.p, dtype=np.float64)
         last = ctx.layers[-1]
-        ok = points_clear(field, last, self._clear_m) if field is not None else np.ones(len(last), bool)
+        ok = (
+            points_clear(field, last, self._clear_m)
+            if field is not None
+            else np.ones(len(last), bool)
+        )
         if not ok.any():
             return self._fallback(ctx, why)
         goals = last[ok]
         goal = goals[int(np.argmin(np.linalg.norm(goals - p0, axis=1)))]
-        layers, r = _corridor_layers(p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m,
-                                     cfg.view_sphere.min_altitude_m)
+        layers, r = _corridor_layers(
+            p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m, cfg.view_sphere.min_altitude_m
+        )
         masks = None
         if field is not None:
             with ctx.watch.tally("clearance_checks"):
                 masks = _edge_masks(field, self._clear_m, p0, layers, r)[0]
         try:
-            path = shortest_path(p0, layers, [np.zeros(len(layer)) for layer in layers], r, 0.0, masks)
+            path = shortest_path(
+                p0, layers, [np.zeros(len(layer)) for layer in layers], r, 0.0, masks
+            )
         except NoFeasiblePath:
-            return self._fallback(ctx, Infeasibility(
-                Constraint.CLEARANCE_STEPS, None, f"{why.detail}; catch-up: no clear path within "
-                f"{cfg.catch_up_half_width_m:g} m of the straight line to the nearest view"))
+            return self._fallback(
+                ctx,
+                Infeasibility(
+                    Constraint.CLEARANCE_STEPS,
+                    None,
+                    f"{why.detail}; catch-up: no clear path within "
+                    f"{cfg.catch_up_half_width_m:g} m of the straight line to the nearest view",
+                ),
+            )
         poly = np.vstack([p0[None, :], path.points])
         n = len(ctx.layers)
         sm = cfg.smoothing
@@ -1064,27 +1261,46 @@ class RecedingHorizonPlanner:
         ctx.watch.lap("dag")
         res = self._smooth(ctx, waypoints)
         if not res.ok or res.trajectory is None:
-            return self._fallback(ctx, Infeasibility(Constraint.QP, None, f"catch-up smoothing QP failed ({res.detail})"))
+            return self._fallback(
+                ctx,
+                Infeasibility(Constraint.QP, None, f"catch-up smoothing QP failed ({res.detail})"),
+            )
         safe = self._make_safe(ctx, waypoints, res)
         if not safe.status:
-            return self._fallback(ctx, Infeasibility(
-                Constraint.TRAJECTORY_CLEARANCE, None, "the catch-up trajectory comes within clearance "
-                f"{self._clear_m:g} m of the map; repair: {safe.failed.detail if safe.failed is not None else 'none'}"))
+            return self._fallback(
+                ctx,
+                Infeasibility(
+                    Constraint.TRAJECTORY_CLEARANCE,
+                    None,
+                    "the catch-up trajectory comes within clearance "
+                    f"{self._clear_m:g} m of the map; repair: {safe.failed.detail if safe.failed is not None else 'none'}",
+                ),
+            )
         self.counters["dag_catch_up"] += 1
         gap = float(np.linalg.norm(goal - p0))
-        ctx.notes.append(f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
-                         f"clear path towards the nearest view ({gap:.1f} m away) at up to "
-                         f"{cfg.catch_up_speed_m_s:g} m/s")
+        ctx.notes.append(
+            f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
+            f"clear path towards the nearest view ({gap:.1f} m away) at up to "
+            f"{cfg.catch_up_speed_m_s:g} m/s"
+        )
         waypoints.setflags(write=False)
-        return self._finish(ctx, DagResult((-1,) * n, float(path.cost), waypoints, (0,) * n), safe, safe.status, why)
+        return self._finish(
+            ctx, DagResult((-1,) * n, float(path.cost), waypoints, (0,) * n), safe, safe.status, why
+        )
 
     def _fallback(self, ctx: _Ctx, why: Infeasibility) -> StepResult:
         """No safe plan from the search: keep the previous plan if it is still safe, else a
         braking hold at the root (checked and repaired like any plan), else none at all."""
         prev = self._previous_if_safe(ctx.now)
         if prev is not None:
-            return StepResult(False, prev, ctx.reason, f"{why.detail}; keeping the previous plan", ctx.acc,
-                              infeasible=why)
+            return StepResult(
+                False,
+                prev,
+                ctx.reason,
+                f"{why.detail}; keeping the previous plan",
+                ctx.acc,
+                infeasible=why,
+            )
         n = len(ctx.layers)
         hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
         res = self._smooth(ctx, hold_pts)
@@ -1094,12 +1310,20 @@ class RecedingHorizonPlanner:
                 self.counters["hold_plans"] += 1
                 ctx.notes.append(f"{why.detail}; holding at the root")
                 hold_pts.setflags(write=False)
-                return self._finish(ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, Safety.HOLD, why)
+                return self._finish(
+                    ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, Safety.HOLD, why
+                )
         self.counters["no_safe_plan"] += 1
         self._plan = None
-        return StepResult(False, None, ctx.reason,
-                          f"{why.detail}; no safe plan (not even a braking hold keeps the clearance): hold",
-                          ctx.acc, hold=True, infeasible=why)
+        return StepResult(
+            False,
+            None,
+            ctx.reason,
+            f"{why.detail}; no safe plan (not even a braking hold keeps the clearance): hold",
+            ctx.acc,
+            hold=True,
+            infeasible=why,
+        )
 
     # ---------------------------------------------------------------- safety
     def _active_field(self) -> ClearanceField | None:
@@ -1110,15 +1334,19 @@ class RecedingHorizonPlanner:
         field = self._active_field()
         if field is None:
             return None
-        reach = max(nearest_radius_m(self._clear_m, self.config.safety),
-                    self._clear_m + self.config.safety.repair_margin_m + NEAREST_REACH_M)
+        reach = max(
+            nearest_radius_m(self._clear_m, self.config.safety),
+            self._clear_m + self.config.safety.repair_margin_m + NEAREST_REACH_M,
+        )
 
         def nearest(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return nearest_obstacle(field, pts, reach)
 
         return nearest
 
-    def _check(self, traj: PolyTrajectory, t0: float, t1: float, nearest: NearestFn) -> TrajectoryCheck:
+    def _check(
+        self, traj: PolyTrajectory, t0: float, t1: float, nearest: NearestFn
+    ) -> TrajectoryCheck:
         return check_trajectory(traj, t0, t1, nearest, self._clear_m, self.config.safety)
 
     def _previous_if_safe(self, now: float) -> Plan | None:
@@ -1130,7 +1358,12 @@ class RecedingHorizonPlanner:
         nearest = self._nearest()
         if nearest is None:
             return prev
-        key = (id(prev), now, id(self._field), self._clear_m)  # the plan and field are kept alive by self
+        key = (
+            id(prev),
+            now,
+            id(self._field),
+            self._clear_m,
+        )  # the plan and field are kept alive by self
         if self._prev_checked is not None and self._prev_checked[0] == key:
             return prev if self._prev_checked[1] else None  # asked twice in one replan
         ok = self._check(prev.trajectory, now, prev.t_end_s, nearest).ok
@@ -1154,8 +1387,19 @@ class RecedingHorizonPlanner:
             return _Safe(Safety.CLEAR, res, chk)
         reference = np.vstack([ctx.x0.p[None, :], waypoints])
         with ctx.watch.tally("repair"):
-            rep: RepairResult = repair_trajectory(ctx.times, waypoints, reference, ctx.x0.p, ctx.x0.v, ctx.x0.a,
-                                                  self._smoother, self.config.safety, nearest, self._clear_m, res)
+            rep: RepairResult = repair_trajectory(
+                ctx.times,
+                waypoints,
+                reference,
+                ctx.x0.p,
+                ctx.x0.v,
+                ctx.x0.a,
+                self._smoother,
+                self.config.safety,
+                nearest,
+                self._clear_m,
+                res,
+            )
         ctx.watch.lap("safety")
         if rep.ok and rep.result is not None and rep.result.trajectory is not None:
             self.counters["trajectory_repaired"] += 1
@@ -1164,7 +1408,9 @@ class RecedingHorizonPlanner:
         return _Safe(None, res, chk, int(rep.iterations), rep)
 
     # ---------------------------------------------------------------- finish
-    def _finish(self, ctx: _Ctx, dag: DagResult, safe: _Safe, safety: Safety, why: Infeasibility | None) -> StepResult:
+    def _finish(
+        self, ctx: _Ctx, dag: DagResult, safe: _Safe, safety: Safety, why: Infeasibility | None
+    ) -> StepResult:
         """Stage 8, yaw, then the line of sight and the Plan; the planner's state moves on to it."""
         cfg = self.config
         traj = safe.result.trajectory
@@ -1172,8 +1418,14 @@ class RecedingHorizonPlanner:
         times = ctx.times
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
         ty = np.linspace(times[0], times[-1], n_yaw)
-        yaw = yaw_profile(ty, np.asarray(traj.position(ty)), self._actor_centres(ctx.fit, ty), ctx.x0.yaw,
-                          cfg.yaw.yaw_rate_max_rad_s, min_range_m=cfg.yaw.min_horizontal_range_m)
+        yaw = yaw_profile(
+            ty,
+            np.asarray(traj.position(ty)),
+            self._actor_centres(ctx.fit, ty),
+            ctx.x0.yaw,
+            cfg.yaw.yaw_rate_max_rad_s,
+            min_range_m=cfg.yaw.min_horizontal_range_m,
+        )
         ctx.watch.lap("yaw")
         viewpoints = np.asarray(dag.points, dtype=np.float64)
         los = np.ones(len(viewpoints), bool)
@@ -1184,7 +1436,9 @@ class RecedingHorizonPlanner:
             if not los.all():
                 self.counters["line_of_sight_blocked"] += 1
                 steps = [i + 1 for i in np.flatnonzero(~los)]
-                ctx.notes.append(f"line of sight to the actor blocked by the map at step(s) {steps}")
+                ctx.notes.append(
+                    f"line of sight to the actor blocked by the map at step(s) {steps}"
+                )
         ctx.watch.lap("safety")
         for arr in (times, ctx.centres, ctx.x0.p, *ctx.layers, *ctx.scores, *ctx.visible):
             arr.setflags(write=False)  # a Plan is shared with other threads: never mutated
@@ -1214,8 +1468,11 @@ class RecedingHorizonPlanner:
             visible_fractions=tuple(ctx.visible),
             line_of_sight=tuple(bool(x) for x in los),
             safety=safety,
-            min_clearance_m=(math.inf if chk is None or not math.isfinite(chk.lower_bound_m)
-                             else float(chk.lower_bound_m)),
+            min_clearance_m=(
+                math.inf
+                if chk is None or not math.isfinite(chk.lower_bound_m)
+                else float(chk.lower_bound_m)
+            ),
             repair_iterations=int(safe.iterations),
         )
         self._plan = plan

@@ -137,8 +137,15 @@ class SafetyParams:
                 raise InputError(f"{name} must be >= 0 and finite, got {v}")
         if self.nearest_radius_margin_m <= self.check_spacing_m / 2:
             raise InputError("nearest_radius_margin_m must exceed check_spacing_m / 2")
-        if self.max_samples < 2 or self.max_repairs < 0 or self.halfspaces_per_run < 1 or self.refine_levels < 0:
-            raise InputError("need max_samples >= 2, max_repairs >= 0, halfspaces_per_run >= 1, refine_levels >= 0")
+        if (
+            self.max_samples < 2
+            or self.max_repairs < 0
+            or self.halfspaces_per_run < 1
+            or self.refine_levels < 0
+        ):
+            raise InputError(
+                "need max_samples >= 2, max_repairs >= 0, halfspaces_per_run >= 1, refine_levels >= 0"
+            )
 
 
 def nearest_radius_m(clearance_m: float, params: SafetyParams) -> float:
@@ -273,7 +280,9 @@ class _Samples:
     d0: float
 
 
-def _sample_times(traj: PolyTrajectory, t0: float, t1: float, params: SafetyParams) -> tuple[np.ndarray, np.ndarray]:
+def _sample_times(
+    traj: PolyTrajectory, t0: float, t1: float, params: SafetyParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Sample times (S,) and per-interval speed bounds (S-1,) over [t0, t1]."""
     a_w = max(t0, traj.t_start)
     b_w = min(t1, traj.t_end)
@@ -284,13 +293,17 @@ def _sample_times(traj: PolyTrajectory, t0: float, t1: float, params: SafetyPara
     for i in range(knots.shape[0] - 1):
         lo, hi = max(a_w, float(knots[i])), min(b_w, float(knots[i + 1]))
         if hi > lo:
-            pieces.append((lo, hi, speed_bound(traj, i, lo - float(knots[i]), hi - float(knots[i]))))
+            pieces.append(
+                (lo, hi, speed_bound(traj, i, lo - float(knots[i]), hi - float(knots[i])))
+            )
     lengths = np.array([v * (hi - lo) for lo, hi, v in pieces])
     # (1 - 1e-9): a bound that is an exact multiple of the spacing up to rounding needs no extra step
     counts = np.maximum(1, np.ceil(lengths / params.check_spacing_m * (1 - 1e-9))).astype(np.int64)
     budget = params.max_samples - 1 - (a_w > t0) - (t1 > b_w)
     if counts.sum() > budget:  # scale down: longer steps, a coarser but still certified bound
-        counts = np.maximum(1, np.floor(counts * (budget - len(pieces)) / counts.sum())).astype(np.int64)
+        counts = np.maximum(1, np.floor(counts * (budget - len(pieces)) / counts.sum())).astype(
+            np.int64
+        )
     ts: list[np.ndarray] = []
     vs: list[np.ndarray] = []
     if a_w > t0:  # before t_start the curve holds its start point: zero speed
@@ -329,7 +342,9 @@ def _query(nearest: NearestFn, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d_raw = np.array(d_raw, dtype=np.float64)
     near = np.array(near, dtype=np.float64)
     if d_raw.shape != x.shape[:1] or near.shape != x.shape:
-        raise InputError(f"NearestFn returned shapes {d_raw.shape}, {near.shape}; expected {x.shape[:1]}, {x.shape}")
+        raise InputError(
+            f"NearestFn returned shapes {d_raw.shape}, {near.shape}; expected {x.shape[:1]}, {x.shape}"
+        )
     if np.any(np.isnan(d_raw)) or np.any(d_raw < 0):
         raise InputError("NearestFn returned NaN or negative distances")
     return d_raw, near
@@ -354,7 +369,9 @@ def _evaluate(
     for level in range(params.refine_levels + 1):
         d = np.minimum(d_raw, cap)  # inf (beyond the radius) -> the radius: a lower bound
         h = np.diff(t)
-        d_end = d[1:] - _knot_jumps(traj, t)  # the curve's own end of each interval (see _knot_jumps)
+        d_end = d[1:] - _knot_jumps(
+            traj, t
+        )  # the curve's own end of each interval (see _knot_jumps)
         lb = np.minimum(np.minimum(d[:-1], d_end), 0.5 * (d[:-1] + d_end - v * h))
         d0 = float(d[0])
         thr_s = np.full(t.shape, float(clearance_m))
@@ -364,7 +381,9 @@ def _evaluate(
         if d0 < clearance_m:  # start inside the margin: do not get closer until clear
             j = int(clear[0]) if clear.size else t.shape[0]
             thr_s[:j] = d0 - params.escape_tolerance_m
-            thr_i[:j] = d0 - params.escape_tolerance_m  # intervals ending at or before the first clear sample
+            thr_i[:j] = (
+                d0 - params.escape_tolerance_m
+            )  # intervals ending at or before the first clear sample
         bad_mask = (lb < thr_i - _EPS_M) | (d[1:] < thr_s[1:] - _EPS_M)
         # refine: halve the intervals whose samples are fine but whose bound is not
         split = np.flatnonzero(bad_mask & (d[:-1] >= thr_s[:-1]) & (d[1:] >= thr_s[1:]))
@@ -410,7 +429,9 @@ def _evaluate(
         t_samples_s=t,
         d_samples_m=d_raw,
     )
-    return chk, _Samples(t=t, x=x, d=d, nearest=near, lb=lb, thr_sample=thr_s, thr_interval=thr_i, d0=d0)
+    return chk, _Samples(
+        t=t, x=x, d=d, nearest=near, lb=lb, thr_sample=thr_s, thr_interval=thr_i, d0=d0
+    )
 
 
 def check_trajectory(
@@ -597,7 +618,9 @@ def repair_trajectory(
     if t.ndim != 1 or t.shape[0] < 2:
         raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
     if ref.shape != (t.shape[0], 3) or not np.all(np.isfinite(ref)):
-        raise InputError(f"reference_enu_m has shape {ref.shape}; expected ({t.shape[0]}, 3) finite")
+        raise InputError(
+            f"reference_enu_m has shape {ref.shape}; expected ({t.shape[0]}, 3) finite"
+        )
     t0, t1 = float(t[0]), float(t[-1])
     if not first.ok or first.trajectory is None:
         chk = TrajectoryCheck(
@@ -610,7 +633,9 @@ def repair_trajectory(
             start_distance_m=float("nan"),
             detail="not checked: no trajectory",
         )
-        return RepairResult(False, None, chk, 0, 0, f"first solve failed ({first.status}): nothing to repair")
+        return RepairResult(
+            False, None, chk, 0, 0, f"first solve failed ({first.status}): nothing to repair"
+        )
     chk, samples = _evaluate(first.trajectory, t0, t1, nearest, clearance_m, params)
     if chk.ok:
         return RepairResult(True, first, chk, 0, 0, "clear without repair")
@@ -626,13 +651,17 @@ def repair_trajectory(
         for margin in margins:  # the tight margin only when the first one fails
             new = _new_halfspaces(samples, t, ref, params, margin)
             if not new:
-                return RepairResult(False, None, chk, it, len(planes), f"no half-space to add ({chk.detail})")
+                return RepairResult(
+                    False, None, chk, it, len(planes), f"no half-space to add ({chk.detail})"
+                )
             failure = _unreachable(new, t0, p0, v0, smoother.params.a_max_m_s2, excess_budget)
             if failure:
                 continue
             it += 1
             n_planes = len(planes) + len(new)
-            res = smoother.smooth(t, waypoints, p0, v0, a0, halfspaces=planes + new, warm_start=current)
+            res = smoother.smooth(
+                t, waypoints, p0, v0, a0, halfspaces=planes + new, warm_start=current
+            )
             if not res.ok or res.trajectory is None:
                 failure = f"re-solve {it} with {n_planes} half-space(s) failed: {res.detail}"
             elif res.limit_excess > excess_budget:
@@ -649,7 +678,12 @@ def repair_trajectory(
         current = res
         if chk.ok:
             return RepairResult(
-                True, res, chk, it, len(planes), f"repaired with {len(planes)} half-space(s) in {it} re-solve(s)"
+                True,
+                res,
+                chk,
+                it,
+                len(planes),
+                f"repaired with {len(planes)} half-space(s) in {it} re-solve(s)",
             )
     return RepairResult(
         False,

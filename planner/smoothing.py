@@ -159,7 +159,9 @@ class SmoothingParams:
         for name in ("v_max_m_s", "a_max_m_s2", "z_min_m"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
-                raise InputError(f"{name} must be a number (the same for every axis) or None, got {v!r}")
+                raise InputError(
+                    f"{name} must be a number (the same for every axis) or None, got {v!r}"
+                )
         for name in ("v_max_m_s", "a_max_m_s2"):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
@@ -176,7 +178,9 @@ def _check_structure(order: int, continuity: int, samples_per_segment: int) -> N
     if order < 3:
         raise InputError(f"order must be >= 3 (jerk is minimised), got {order}")
     if not 2 <= continuity <= order - 1:
-        raise InputError(f"continuity must be in [2, order - 1] = [2, {order - 1}], got {continuity}")
+        raise InputError(
+            f"continuity must be in [2, order - 1] = [2, {order - 1}], got {continuity}"
+        )
     if samples_per_segment < 1:
         raise InputError(f"samples_per_segment must be >= 1, got {samples_per_segment}")
 
@@ -206,7 +210,9 @@ class HalfSpace:
         if n.shape != (3,) or not np.all(np.isfinite(n)):
             raise InputError(f"half-space normal must be a finite (3,) vector, got shape {n.shape}")
         if abs(float(np.linalg.norm(n)) - 1.0) > 1e-6:
-            raise InputError(f"half-space normal must be a unit vector, got norm {np.linalg.norm(n):.6g}")
+            raise InputError(
+                f"half-space normal must be a unit vector, got norm {np.linalg.norm(n):.6g}"
+            )
         if not (np.isfinite(self.t_s) and np.isfinite(self.offset_m)):
             raise InputError(f"half-space t_s={self.t_s} / offset_m={self.offset_m} must be finite")
         n.setflags(write=False)
@@ -291,12 +297,16 @@ def _spline_structure(
     n_eq = 3 + (n_seg - 1) * (continuity + 1)
     A = np.zeros((n_eq, n))
     F = falling_factorials(order)
-    A[:3, :K] = F[:3] * (np.arange(K)[None, :] == np.arange(3)[:, None])  # d-th derivative at tau = 0
+    A[:3, :K] = F[:3] * (
+        np.arange(K)[None, :] == np.arange(3)[:, None]
+    )  # d-th derivative at tau = 0
     ds = np.arange(continuity + 1)
     start_rows = F[: continuity + 1] * (np.arange(K)[None, :] == ds[:, None])
     for i in range(1, n_seg):
         r = 3 + (i - 1) * (continuity + 1)
-        end_rows = F[: continuity + 1] * np.power(dur[i - 1], np.maximum(np.arange(K)[None, :] - ds[:, None], 0))
+        end_rows = F[: continuity + 1] * np.power(
+            dur[i - 1], np.maximum(np.arange(K)[None, :] - ds[:, None], 0)
+        )
         A[r : r + continuity + 1, (i - 1) * K : i * K] = end_rows
         A[r : r + continuity + 1, i * K : (i + 1) * K] = -start_rows
     S = samples_per_segment
@@ -392,8 +402,9 @@ def _axis_template(
     return _AxisTemplate(H=H, A=A, C=C, l=lo_a, u=up_a, n_c=n_c, bounds=(v_max, a_max, p_min))
 
 
-def _linear_terms(st: _SplineStructure, n: int, targets: np.ndarray, initial_state: np.ndarray,
-                  n_eq: int) -> tuple[np.ndarray, np.ndarray]:
+def _linear_terms(
+    st: _SplineStructure, n: int, targets: np.ndarray, initial_state: np.ndarray, n_eq: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(g (n,), b (n_eq,)) of one axis: g = -2 rho E^T w on the coefficients (0 on slacks)."""
     g = np.zeros(n)
     g[: st.E.shape[1]] = -2.0 * st.rho * (targets @ st.E)
@@ -451,10 +462,14 @@ def build_spline_qp(
     w = np.asarray(targets, dtype=np.float64)
     x0 = np.asarray(initial_state, dtype=np.float64)
     if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise InputError(f"times must be (N+1,) finite and strictly increasing, got shape {t.shape}")
+        raise InputError(
+            f"times must be (N+1,) finite and strictly increasing, got shape {t.shape}"
+        )
     n_seg = t.shape[0] - 1
     if w.shape != (n_seg,) or x0.shape != (3,):
-        raise InputError(f"targets {w.shape} / initial_state {x0.shape}; expected ({n_seg},) / (3,)")
+        raise InputError(
+            f"targets {w.shape} / initial_state {x0.shape}; expected ({n_seg},) / (3,)"
+        )
     if not (np.isfinite(rho) and rho > 0):
         raise InputError(f"rho must be positive and finite, got {rho}")
     st = _spline_structure(np.diff(t), order, rho, continuity, samples_per_segment)
@@ -487,11 +502,14 @@ class _Grid:
         rhs[:n, :n_seg] = 2.0 * st.rho * st.E.T  # -g for a unit waypoint
         rhs[n : n + 3, n_seg:] = np.eye(3)  # b for a unit start derivative
         self.X = np.ascontiguousarray(np.linalg.solve(kkt, rhs)[:n])  # (n, N + 3)
-        self.check_rows = np.vstack([st.rows[1], st.rows[2], st.rows[0]])  # velocity, acceleration, position
+        self.check_rows = np.vstack(
+            [st.rows[1], st.rows[2], st.rows[0]]
+        )  # velocity, acceleration, position
         self.n_samples = st.rows[0].shape[0]
         sw = p.slack_weight if p.soft_limits else None
         self.axes = tuple(
-            _axis_template(st, p.v_max_m_s, p.a_max_m_s2, p.z_min_m if k == 2 else None, sw) for k in range(3)
+            _axis_template(st, p.v_max_m_s, p.a_max_m_s2, p.z_min_m if k == 2 else None, sw)
+            for k in range(3)
         )
         self.solvers: list[DenseQpSolver | None] = [None, None, None]
         self.joint: tuple[np.ndarray, ...] | None = None
@@ -601,7 +619,9 @@ class SplineSmoother:
             if not isinstance(h, HalfSpace):
                 raise InputError(f"halfspaces must be HalfSpace instances, got {type(h).__name__}")
             if not t[0] <= h.t_s <= t[-1]:
-                raise InputError(f"half-space at t_s={h.t_s} lies outside the knot times [{t[0]}, {t[-1]}]")
+                raise InputError(
+                    f"half-space at t_s={h.t_s} lies outside the knot times [{t[0]}, {t[-1]}]"
+                )
         grid = self._grid(t)
         free = grid.X @ np.concatenate([w, state])  # (n, 3): the closed form of every axis
         vals = grid.check_rows @ free  # (3 S N, 3): velocity, acceleration, position samples
@@ -610,7 +630,10 @@ class SplineSmoother:
         if p.v_max_m_s is not None:
             bad = [b or bool(np.abs(vals[:m, k]).max() > p.v_max_m_s) for k, b in enumerate(bad)]
         if p.a_max_m_s2 is not None:
-            bad = [b or bool(np.abs(vals[m : 2 * m, k]).max() > p.a_max_m_s2) for k, b in enumerate(bad)]
+            bad = [
+                b or bool(np.abs(vals[m : 2 * m, k]).max() > p.a_max_m_s2)
+                for k, b in enumerate(bad)
+            ]
         if p.z_min_m is not None and bool(vals[2 * m :, 2].min() < p.z_min_m):
             bad[2] = True
         traj_free = None
@@ -624,9 +647,16 @@ class SplineSmoother:
         if not any(bad):
             traj = traj_free if traj_free is not None else self._trajectory(grid, t, free)
             return SmoothResult(
-                status="solved", ok=True, trajectory=traj, cost=self._cost(grid, free, w), iterations=0,
-                axis_status=("solved",) * 3, primal_residual=self._eq_residual(grid, free, state),
-                limit_excess=0.0, detail="solved", method="closed_form",
+                status="solved",
+                ok=True,
+                trajectory=traj,
+                cost=self._cost(grid, free, w),
+                iterations=0,
+                axis_status=("solved",) * 3,
+                primal_residual=self._eq_residual(grid, free, state),
+                limit_excess=0.0,
+                detail="solved",
+                method="closed_form",
             )
         return self._solve_axes(grid, t, w, state, free, bad)
 
@@ -642,7 +672,11 @@ class SplineSmoother:
         """Jerk integral + rho * waypoint residuals, from the QP matrices (exact)."""
         st = grid.st
         half_quad = 0.5 * float((coeffs * (st.H @ coeffs)).sum())  # c^T (Q + rho E^T E) c
-        return half_quad - 2.0 * st.rho * float((w * (st.E @ coeffs)).sum()) + st.rho * float((w * w).sum())
+        return (
+            half_quad
+            - 2.0 * st.rho * float((w * (st.E @ coeffs)).sum())
+            + st.rho * float((w * w).sum())
+        )
 
     @staticmethod
     def _eq_residual(grid: _Grid, coeffs: np.ndarray, state: np.ndarray) -> float:
@@ -650,8 +684,15 @@ class SplineSmoother:
         r[:3] -= state
         return float(np.abs(r).max())
 
-    def _solve_axes(self, grid: _Grid, t: np.ndarray, w: np.ndarray, state: np.ndarray, free: np.ndarray,
-                    bad: list[bool]) -> SmoothResult:
+    def _solve_axes(
+        self,
+        grid: _Grid,
+        t: np.ndarray,
+        w: np.ndarray,
+        state: np.ndarray,
+        free: np.ndarray,
+        bad: list[bool],
+    ) -> SmoothResult:
         p = self.params
         coeffs = free.copy()
         statuses = ["solved", "solved", "solved"]
@@ -679,22 +720,44 @@ class SplineSmoother:
             relaxed += notes
             max_excess = max(max_excess, excess)
         if failed:
-            detail = "; ".join(f"{a}: {s.status} (violation {s.primal_residual:.3g})" for a, s in failed)
+            detail = "; ".join(
+                f"{a}: {s.status} (violation {s.primal_residual:.3g})" for a, s in failed
+            )
             return SmoothResult(
-                status=failed[0][1].status, ok=False, trajectory=None, cost=float("nan"), iterations=iterations,
-                axis_status=tuple(statuses), primal_residual=residual, limit_excess=max_excess, detail=detail,
+                status=failed[0][1].status,
+                ok=False,
+                trajectory=None,
+                cost=float("nan"),
+                iterations=iterations,
+                axis_status=tuple(statuses),
+                primal_residual=residual,
+                limit_excess=max_excess,
+                detail=detail,
                 method="qp",
             )
         return SmoothResult(
-            status="solved_relaxed" if relaxed else "solved", ok=True, trajectory=self._trajectory(grid, t, coeffs),
-            cost=self._cost(grid, coeffs, w), iterations=iterations, axis_status=tuple(statuses),
-            primal_residual=residual, limit_excess=max_excess, detail="; ".join(relaxed) if relaxed else "solved",
+            status="solved_relaxed" if relaxed else "solved",
+            ok=True,
+            trajectory=self._trajectory(grid, t, coeffs),
+            cost=self._cost(grid, coeffs, w),
+            iterations=iterations,
+            axis_status=tuple(statuses),
+            primal_residual=residual,
+            limit_excess=max_excess,
+            detail="; ".join(relaxed) if relaxed else "solved",
             method="qp",
         )
 
-    def _solve_joint(self, grid: _Grid, t: np.ndarray, w: np.ndarray, state: np.ndarray,
-                     hs: tuple[HalfSpace, ...], free: np.ndarray,
-                     warm_start: PolyTrajectory | SmoothResult | None) -> SmoothResult:
+    def _solve_joint(
+        self,
+        grid: _Grid,
+        t: np.ndarray,
+        w: np.ndarray,
+        state: np.ndarray,
+        hs: tuple[HalfSpace, ...],
+        free: np.ndarray,
+        warm_start: PolyTrajectory | SmoothResult | None,
+    ) -> SmoothResult:
         p = self.params
         H, A, C_lim, l_lim, u_lim, offsets = grid.joint_blocks()
         n = H.shape[0]
@@ -716,30 +779,48 @@ class SplineSmoother:
             for k in range(3):
                 C_hs[j, offsets[k] + i * K : offsets[k] + (i + 1) * K] = h.normal[k] * row
         qp = QpProblem(
-            H=H, g=g, A=A, b=b, C=np.vstack([C_lim, C_hs]),
+            H=H,
+            g=g,
+            A=A,
+            b=b,
+            C=np.vstack([C_lim, C_hs]),
             l=np.concatenate([l_lim, np.array([h.offset_m for h in hs])]),
             u=np.concatenate([u_lim, np.full(len(hs), np.inf)]),
         )
         start = free
         prev = warm_start.trajectory if isinstance(warm_start, SmoothResult) else warm_start
-        if prev is not None and prev.coefficients.shape == (n_seg, K, 3) and np.array_equal(prev.times, t):
+        if (
+            prev is not None
+            and prev.coefficients.shape == (n_seg, K, 3)
+            and np.array_equal(prev.times, t)
+        ):
             start = prev.coefficients.reshape(n_c, 3)
         x0 = np.zeros(n)
         for k in range(3):
             x0[offsets[k] : offsets[k] + n_c] = start[:, k]
-        sol = solve_qp(qp, x0=x0, eps_abs=p.qp_eps_abs, eps_rel=_JOINT_EPS_REL, max_iter=p.qp_max_iter)
+        sol = solve_qp(
+            qp, x0=x0, eps_abs=p.qp_eps_abs, eps_rel=_JOINT_EPS_REL, max_iter=p.qp_max_iter
+        )
         coeffs = np.stack([sol.x[offsets[k] : offsets[k] + n_c] for k in range(3)], axis=-1)
         relaxed: list[str] = []
         max_excess = 0.0
         for k, tpl in enumerate(grid.axes):
-            notes, excess = _relaxed_notes(k, tpl.bounds, sol.x[offsets[k] + n_c : offsets[k + 1]], n_seg)
+            notes, excess = _relaxed_notes(
+                k, tpl.bounds, sol.x[offsets[k] + n_c : offsets[k + 1]], n_seg
+            )
             relaxed += notes
             max_excess = max(max_excess, excess)
         statuses = (sol.status,) * 3
         if not sol.ok:
             return SmoothResult(
-                status=sol.status, ok=False, trajectory=None, cost=float("nan"), iterations=sol.iterations,
-                axis_status=statuses, primal_residual=sol.primal_residual, limit_excess=max_excess,
+                status=sol.status,
+                ok=False,
+                trajectory=None,
+                cost=float("nan"),
+                iterations=sol.iterations,
+                axis_status=statuses,
+                primal_residual=sol.primal_residual,
+                limit_excess=max_excess,
                 detail=f"joint QP with {len(hs)} half-space(s): {sol.status} (violation {sol.primal_residual:.3g})",
                 method="joint_qp",
             )
@@ -751,10 +832,16 @@ class SplineSmoother:
         if violated.size:
             notes.append(f"{violated.size} half-space(s) violated by up to {-margins.min():.3g} m")
         return SmoothResult(
-            status="solved_relaxed" if relaxed else "solved", ok=True, trajectory=traj,
-            cost=self._cost(grid, coeffs, w), iterations=sol.iterations, axis_status=statuses,
-            primal_residual=sol.primal_residual, limit_excess=max_excess,
-            detail="; ".join(notes) if notes else "solved", method="joint_qp",
+            status="solved_relaxed" if relaxed else "solved",
+            ok=True,
+            trajectory=traj,
+            cost=self._cost(grid, coeffs, w),
+            iterations=sol.iterations,
+            axis_status=statuses,
+            primal_residual=sol.primal_residual,
+            limit_excess=max_excess,
+            detail="; ".join(notes) if notes else "solved",
+            method="joint_qp",
         )
 
 
@@ -770,7 +857,9 @@ def smooth(
     warm_start: PolyTrajectory | SmoothResult | None = None,
 ) -> SmoothResult:
     """``SplineSmoother(params).smooth(...)`` (no cache kept between calls)."""
-    return SplineSmoother(params).smooth(times, waypoints, p0, v0, a0, halfspaces=halfspaces, warm_start=warm_start)
+    return SplineSmoother(params).smooth(
+        times, waypoints, p0, v0, a0, halfspaces=halfspaces, warm_start=warm_start
+    )
 
 
 def _vec3(name: str, v: np.ndarray) -> np.ndarray:
@@ -792,7 +881,9 @@ def _check_problem(
     n_seg = t.shape[0] - 1
     w = np.asarray(waypoints, dtype=np.float64)
     if w.shape != (n_seg, 3) or not np.isfinite(w).all():
-        raise InputError(f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres")
+        raise InputError(
+            f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres"
+        )
     state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # (3 derivs, 3 axes)
     return t, w, state
 
@@ -804,7 +895,11 @@ def _relaxed_notes(
     if slack.size == 0:
         return [], 0.0
     rows = slack.reshape(-1, n_seg)
-    names = [name for name, b in zip(("velocity", "acceleration", "altitude floor"), bounds) if b is not None]
+    names = [
+        name
+        for name, b in zip(("velocity", "acceleration", "altitude floor"), bounds)
+        if b is not None
+    ]
     notes: list[str] = []
     excess = 0.0
     for name, row in zip(names, rows):

@@ -93,7 +93,9 @@ class PolyTrajectory:
         if t.ndim != 1 or t.shape[0] < 2:
             raise InputError(f"times has shape {t.shape}; expected (N+1,) with N >= 1")
         if c.ndim != 3 or c.shape[0] != t.shape[0] - 1 or c.shape[2] != 3 or c.shape[1] < 1:
-            raise InputError(f"coefficients have shape {c.shape}; expected ({t.shape[0] - 1}, order+1, 3)")
+            raise InputError(
+                f"coefficients have shape {c.shape}; expected ({t.shape[0] - 1}, order+1, 3)"
+            )
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(c))):
             raise InputError("trajectory times/coefficients contain NaN or inf")
         if np.any(np.diff(t) <= 0):
@@ -154,7 +156,9 @@ class PolyTrajectory:
         out = np.einsum("mk,mka->ma", rows, self.coefficients[idx])
         if after.any():
             if d == 0:
-                out[after] = self.coefficients[-1].T @ derivative_rows(self.order, 0, times[-1] - times[-2])
+                out[after] = self.coefficients[-1].T @ derivative_rows(
+                    self.order, 0, times[-1] - times[-2]
+                )
             else:
                 out[after] = 0.0
         return out[0] if scalar else out

@@ -54,9 +54,13 @@ class ViewSphereParams:
         if self.n_azimuth < 1:
             raise InputError(f"n_azimuth = {self.n_azimuth}; expected >= 1")
         if not self.elevations_deg or any(not (-90 <= e <= 90) for e in self.elevations_deg):
-            raise InputError(f"elevations_deg = {self.elevations_deg}; expected values in [-90, 90]")
+            raise InputError(
+                f"elevations_deg = {self.elevations_deg}; expected values in [-90, 90]"
+            )
         if self.below_min_altitude not in ("lift", "drop"):
-            raise InputError(f"below_min_altitude = {self.below_min_altitude!r}; expected 'lift' or 'drop'")
+            raise InputError(
+                f"below_min_altitude = {self.below_min_altitude!r}; expected 'lift' or 'drop'"
+            )
         if not (math.isfinite(self.min_altitude_m) and math.isfinite(self.target_height_m)):
             raise InputError("min_altitude_m and target_height_m must be finite")
 
@@ -78,7 +82,10 @@ def view_sphere(center_enu_m: np.ndarray, params: ViewSphereParams) -> np.ndarra
     if c.shape != (3,) or not np.all(np.isfinite(c)):
         raise InputError(f"view sphere centre {c!r}; expected a finite (3,) ENU position")
     r = params.r_d_m
-    az = math.radians(params.azimuth_offset_deg) + 2.0 * np.pi * np.arange(params.n_azimuth) / params.n_azimuth
+    az = (
+        math.radians(params.azimuth_offset_deg)
+        + 2.0 * np.pi * np.arange(params.n_azimuth) / params.n_azimuth
+    )
     pts: list[np.ndarray] = []
     sin_min = (params.min_altitude_m - c[2]) / r  # sin(elevation) that reaches min altitude
     for el_deg in params.elevations_deg:
@@ -119,7 +126,9 @@ def view_spheres_at(centres_enu_m: np.ndarray, params: ViewSphereParams) -> list
     spheres are one broadcast sum; otherwise each goes through :func:`view_sphere`."""
     c = np.asarray(centres_enu_m, dtype=np.float64)
     if c.ndim != 2 or c.shape[1] != 3 or not np.isfinite(c).all():
-        raise InputError(f"view sphere centres have shape {c.shape} (or NaN); expected finite (N, 3) ENU")
+        raise InputError(
+            f"view sphere centres have shape {c.shape} (or NaN); expected finite (N, 3) ENU"
+        )
     r = params.r_d_m
     els = [math.radians(e) for e in params.elevations_deg]
     simple = (
@@ -130,11 +139,22 @@ def view_spheres_at(centres_enu_m: np.ndarray, params: ViewSphereParams) -> list
     )
     if not simple:
         return [view_sphere(ci, params) for ci in c]
-    az = math.radians(params.azimuth_offset_deg) + 2.0 * np.pi * np.arange(params.n_azimuth) / params.n_azimuth
-    unit = np.concatenate([
-        np.column_stack([np.cos(az) * math.cos(el), np.sin(az) * math.cos(el), np.full(len(az), math.sin(el))])
-        for el in els
-    ])
+    az = (
+        math.radians(params.azimuth_offset_deg)
+        + 2.0 * np.pi * np.arange(params.n_azimuth) / params.n_azimuth
+    )
+    unit = np.concatenate(
+        [
+            np.column_stack(
+                [
+                    np.cos(az) * math.cos(el),
+                    np.sin(az) * math.cos(el),
+                    np.full(len(az), math.sin(el)),
+                ]
+            )
+            for el in els
+        ]
+    )
     out = c[:, None, :] + (r * unit)[None, :, :]  # (N, M, 3), as view_sphere's c + r * ring
     return [out[i] for i in range(len(c))]
 

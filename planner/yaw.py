@@ -50,7 +50,9 @@ class YawParams:
         if not (np.isfinite(self.yaw_rate_max_deg_s) and self.yaw_rate_max_deg_s > 0):
             raise InputError(f"yaw_rate_max_deg_s must be positive, got {self.yaw_rate_max_deg_s}")
         if not (np.isfinite(self.min_horizontal_range_m) and self.min_horizontal_range_m >= 0):
-            raise InputError(f"min_horizontal_range_m must be >= 0, got {self.min_horizontal_range_m}")
+            raise InputError(
+                f"min_horizontal_range_m must be >= 0, got {self.min_horizontal_range_m}"
+            )
         if not (np.isfinite(self.samples_per_s) and self.samples_per_s > 0):
             raise InputError(f"samples_per_s must be positive, got {self.samples_per_s}")
 
@@ -87,7 +89,9 @@ class YawTrajectory:
         y = np.array(self.yaw_rad, dtype=np.float64)
         b = np.array(self.bearing_rad, dtype=np.float64)
         if t.ndim != 1 or t.shape[0] < 1 or y.shape != t.shape or b.shape != t.shape:
-            raise InputError(f"times {t.shape}, yaw_rad {y.shape}, bearing_rad {b.shape}: expected equal (M,), M >= 1")
+            raise InputError(
+                f"times {t.shape}, yaw_rad {y.shape}, bearing_rad {b.shape}: expected equal (M,), M >= 1"
+            )
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y)) and np.all(np.isfinite(b))):
             raise InputError("yaw trajectory contains NaN or inf")
         if np.any(np.diff(t) <= 0):
@@ -126,7 +130,9 @@ class YawTrajectory:
         if not np.all(np.isfinite(tt)):
             raise InputError("t contains NaN or inf")
         times = self.times
-        if tt.ndim == 0 and times.shape[0] > 1:  # one sample (the setpoint stream): one segment's slope
+        if (
+            tt.ndim == 0 and times.shape[0] > 1
+        ):  # one sample (the setpoint stream): one segment's slope
             ts = float(tt)
             if ts >= times[-1]:
                 return 0.0
@@ -181,7 +187,9 @@ def yaw_profile(
         raise InputError(f"times has shape {t.shape}; expected (M,) with M >= 1")
     m = t.shape[0]
     if cam.shape != (m, 3) or tgt.shape != (m, 3):
-        raise InputError(f"cam_p_enu_m {cam.shape} / target_p_enu_m {tgt.shape}; expected ({m}, 3) each")
+        raise InputError(
+            f"cam_p_enu_m {cam.shape} / target_p_enu_m {tgt.shape}; expected ({m}, 3) each"
+        )
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(cam)) and np.all(np.isfinite(tgt))):
         raise InputError("yaw_profile inputs contain NaN or inf")
     if np.any(np.diff(t) <= 0):

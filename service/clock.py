@@ -26,8 +26,9 @@ class InputClock:
         source restarted (e.g. a simulator with stamps from zero): the estimate starts over.
     """
 
-    def __init__(self, window: int = 50, mono: Callable[[], float] = time.monotonic,
-                 restart_count: int = 20) -> None:
+    def __init__(
+        self, window: int = 50, mono: Callable[[], float] = time.monotonic, restart_count: int = 20
+    ) -> None:
         self._mono = mono
         self._restart_count = restart_count
         self._old_in_a_row = 0

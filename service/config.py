@@ -63,9 +63,23 @@ def _positive(where: str, **values: float) -> None:
 
 
 # MAVSDK's telemetry FlightMode names (tests/service/test_config.py checks them against MAVSDK).
-FLIGHT_MODE_NAMES = ("UNKNOWN", "READY", "TAKEOFF", "HOLD", "MISSION", "RETURN_TO_LAUNCH", "LAND",
-                     "OFFBOARD", "FOLLOW_ME", "MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED",
-                     "RATTITUDE")
+FLIGHT_MODE_NAMES = (
+    "UNKNOWN",
+    "READY",
+    "TAKEOFF",
+    "HOLD",
+    "MISSION",
+    "RETURN_TO_LAUNCH",
+    "LAND",
+    "OFFBOARD",
+    "FOLLOW_ME",
+    "MANUAL",
+    "ALTCTL",
+    "POSCTL",
+    "ACRO",
+    "STABILIZED",
+    "RATTITUDE",
+)
 # What a multicopter's PX4 configuration can fly at all (the upper ends of PX4's own parameter
 # ranges): MPC_XY_VEL_MAX <= 20 m/s, MPC_ACC_HOR_MAX <= 15 m/s^2, GF_MAX_HOR_DIST and
 # GF_MAX_VER_DIST <= 10 km. A config beyond these is a mistake, not a wish.
@@ -122,25 +136,39 @@ class MapFrameConfig:
 
     def __post_init__(self) -> None:
         if len(self.offset_enu_m) != 3:
-            raise ConfigError(f"vehicle.frame.offset_enu_m needs 3 numbers, got {self.offset_enu_m}")
+            raise ConfigError(
+                f"vehicle.frame.offset_enu_m needs 3 numbers, got {self.offset_enu_m}"
+            )
         if self.alignment not in ALIGNMENTS:
-            raise ConfigError(f"vehicle.frame.alignment must be one of {ALIGNMENTS}, got {self.alignment!r}")
+            raise ConfigError(
+                f"vehicle.frame.alignment must be one of {ALIGNMENTS}, got {self.alignment!r}"
+            )
         o = self.map_origin_lat_lon_alt
         if o:
             if len(o) != 3 or not all(math.isfinite(float(x)) for x in o):
-                raise ConfigError(f"vehicle.frame.map_origin_lat_lon_alt needs [lat_deg, lon_deg, alt_m], got {list(o)}")
+                raise ConfigError(
+                    f"vehicle.frame.map_origin_lat_lon_alt needs [lat_deg, lon_deg, alt_m], got {list(o)}"
+                )
             if not (-90 <= o[0] <= 90 and -180 <= o[1] <= 180 and -500 <= o[2] <= 10_000):
-                raise ConfigError(f"vehicle.frame.map_origin_lat_lon_alt {list(o)}: latitude -90..90, "
-                                  "longitude -180..180, altitude -500..10000 m AMSL")
+                raise ConfigError(
+                    f"vehicle.frame.map_origin_lat_lon_alt {list(o)}: latitude -90..90, "
+                    "longitude -180..180, altitude -500..10000 m AMSL"
+                )
             if self.alignment != "geodetic":
-                raise ConfigError('vehicle.frame.map_origin_lat_lon_alt is used only with alignment = "geodetic"')
+                raise ConfigError(
+                    'vehicle.frame.map_origin_lat_lon_alt is used only with alignment = "geodetic"'
+                )
         if self.alignment == "geodetic" and any(x != 0.0 for x in self.offset_enu_m):
-            raise ConfigError('vehicle.frame.offset_enu_m must stay [0, 0, 0] with alignment = "geodetic" '
-                              "(the offset comes from the map origin and PX4's home)")
+            raise ConfigError(
+                'vehicle.frame.offset_enu_m must stay [0, 0, 0] with alignment = "geodetic" '
+                "(the offset comes from the map origin and PX4's home)"
+            )
 
     def map_frame(self) -> MapFrame:
-        return MapFrame(offset_enu_m=np.asarray(self.offset_enu_m, dtype=np.float64),
-                        yaw_rad=math.radians(self.yaw_deg))
+        return MapFrame(
+            offset_enu_m=np.asarray(self.offset_enu_m, dtype=np.float64),
+            yaw_rad=math.radians(self.yaw_deg),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,17 +198,23 @@ class VehicleConfig:
             takeoff_reached_fraction=self.takeoff_reached_fraction,
         )
         if "://" not in self.address:
-            raise ConfigError(f"vehicle.address {self.address!r} is not a MAVSDK URL like udpin://0.0.0.0:14540")
+            raise ConfigError(
+                f"vehicle.address {self.address!r} is not a MAVSDK URL like udpin://0.0.0.0:14540"
+            )
         scheme, _, rest = self.address.partition("://")
         if scheme in ("udp", "udpin", "udpout", "tcp", "tcpin", "tcpout"):
             bad = _port_ok(rest)
             if bad is None and rest.rpartition(":")[2] == "0":
                 bad = "port 0 is not allowed (allowed: 1..65535)"
             if bad:
-                raise ConfigError(f"vehicle.address {self.address!r}: {bad}; e.g. udpin://127.0.0.1:14540")
+                raise ConfigError(
+                    f"vehicle.address {self.address!r}: {bad}; e.g. udpin://127.0.0.1:14540"
+                )
         elif scheme != "serial":
-            raise ConfigError(f"vehicle.address {self.address!r}: unknown scheme {scheme!r}; allowed: udpin, "
-                              "udpout, tcpin, tcpout, serial (e.g. serial:///dev/ttyACM0:921600)")
+            raise ConfigError(
+                f"vehicle.address {self.address!r}: unknown scheme {scheme!r}; allowed: udpin, "
+                "udpout, tcpin, tcpout, serial (e.g. serial:///dev/ttyACM0:921600)"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,7 +222,9 @@ class OffboardConfig:
     """The setpoint stream."""
 
     setpoint_rate_hz: float = 50.0
-    prestream_s: float = 0.5  # stream setpoints this long before asking for OFFBOARD (PX4 needs > 2 Hz)
+    prestream_s: float = (
+        0.5  # stream setpoints this long before asking for OFFBOARD (PX4 needs > 2 Hz)
+    )
     mode_confirm_timeout_s: float = 3.0  # wait for the heartbeat to show OFFBOARD after start()
     resume_after_link_loss: bool = True
     link_resume_modes: tuple[str, ...] = DEFAULT_LINK_RESUME_MODES
@@ -201,12 +237,16 @@ class OffboardConfig:
             mode_confirm_timeout_s=self.mode_confirm_timeout_s,
         )
         if not MIN_SETPOINT_RATE_HZ < self.setpoint_rate_hz <= MAX_SETPOINT_RATE_HZ:
-            raise ConfigError(f"offboard.setpoint_rate_hz = {self.setpoint_rate_hz:g}; allowed: more than "
-                              f"{MIN_SETPOINT_RATE_HZ:g} (PX4 leaves OFFBOARD below it) up to {MAX_SETPOINT_RATE_HZ:g}")
+            raise ConfigError(
+                f"offboard.setpoint_rate_hz = {self.setpoint_rate_hz:g}; allowed: more than "
+                f"{MIN_SETPOINT_RATE_HZ:g} (PX4 leaves OFFBOARD below it) up to {MAX_SETPOINT_RATE_HZ:g}"
+            )
         unknown = [m for m in self.link_resume_modes if m not in FLIGHT_MODE_NAMES]
         if unknown:
-            raise ConfigError(f"offboard.link_resume_modes: unknown flight mode(s) {unknown}; allowed: "
-                              f"{list(FLIGHT_MODE_NAMES)}")
+            raise ConfigError(
+                f"offboard.link_resume_modes: unknown flight mode(s) {unknown}; allowed: "
+                f"{list(FLIGHT_MODE_NAMES)}"
+            )
 
     @property
     def period_s(self) -> float:
@@ -220,12 +260,18 @@ class SafetyConfig:
     geofence_radius_m: float = 60.0
     min_altitude_m: float = 1.5
     max_altitude_m: float = 20.0
-    geofence_margin_m: float = 1.0  # setpoints stay this far inside the fence (room for tracking overshoot)
+    geofence_margin_m: float = (
+        1.0  # setpoints stay this far inside the fence (room for tracking overshoot)
+    )
     max_speed_m_s: float = 5.0  # clamps velocity feed-forward and position-setpoint jumps
     max_accel_m_s2: float = 5.0  # clamps acceleration feed-forward
     target_lost_timeout_s: float = 1.5  # T_lost: no actor observation for this long -> hold
-    hold_distance_m: float = 5.0  # while the target is lost, hold at least this far from its last position
-    planner_stall_timeout_s: float = 5.0  # planner thread silent this long = unhealthy (watchdog stops)
+    hold_distance_m: float = (
+        5.0  # while the target is lost, hold at least this far from its last position
+    )
+    planner_stall_timeout_s: float = (
+        5.0  # planner thread silent this long = unhealthy (watchdog stops)
+    )
     stop_action: str = "hold"  # on shutdown or end of mission: "hold" or "land"
     shutdown_timeout_s: float = 1.5  # the stop action must be acknowledged within this
 
@@ -240,35 +286,62 @@ class SafetyConfig:
             planner_stall_timeout_s=self.planner_stall_timeout_s,
             shutdown_timeout_s=self.shutdown_timeout_s,
         )
-        _at_most("safety", VEHICLE_MAX_SPEED_M_S, "PX4's MPC_XY_VEL_MAX range", max_speed_m_s=self.max_speed_m_s)
-        _at_most("safety", VEHICLE_MAX_ACCEL_M_S2, "PX4's MPC_ACC_HOR_MAX range", max_accel_m_s2=self.max_accel_m_s2)
-        _at_most("safety", VEHICLE_MAX_DISTANCE_M, "PX4's GF_MAX_HOR_DIST / GF_MAX_VER_DIST range",
-                 geofence_radius_m=self.geofence_radius_m, max_altitude_m=self.max_altitude_m,
-                 hold_distance_m=self.hold_distance_m)
+        _at_most(
+            "safety",
+            VEHICLE_MAX_SPEED_M_S,
+            "PX4's MPC_XY_VEL_MAX range",
+            max_speed_m_s=self.max_speed_m_s,
+        )
+        _at_most(
+            "safety",
+            VEHICLE_MAX_ACCEL_M_S2,
+            "PX4's MPC_ACC_HOR_MAX range",
+            max_accel_m_s2=self.max_accel_m_s2,
+        )
+        _at_most(
+            "safety",
+            VEHICLE_MAX_DISTANCE_M,
+            "PX4's GF_MAX_HOR_DIST / GF_MAX_VER_DIST range",
+            geofence_radius_m=self.geofence_radius_m,
+            max_altitude_m=self.max_altitude_m,
+            hold_distance_m=self.hold_distance_m,
+        )
         if not self.max_altitude_m > self.min_altitude_m:
             raise ConfigError(
                 f"safety.max_altitude_m ({self.max_altitude_m}) must exceed safety.min_altitude_m ({self.min_altitude_m})"
             )
         m = self.geofence_margin_m
-        if not (0 <= m < self.geofence_radius_m and self.max_altitude_m - self.min_altitude_m > 2 * m):
+        if not (
+            0 <= m < self.geofence_radius_m and self.max_altitude_m - self.min_altitude_m > 2 * m
+        ):
             raise ConfigError(
                 f"safety.geofence_margin_m ({m}) must be >= 0 and leave room inside the fence "
                 f"(radius {self.geofence_radius_m} m, altitude band {self.min_altitude_m}..{self.max_altitude_m} m)"
             )
         if self.stop_action not in STOP_ACTIONS:
-            raise ConfigError(f"safety.stop_action must be one of {STOP_ACTIONS}, got {self.stop_action!r}")
+            raise ConfigError(
+                f"safety.stop_action must be one of {STOP_ACTIONS}, got {self.stop_action!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
 class ServiceConfig:
     """The planner thread and status reporting."""
 
-    planner_rate_hz: float = 10.0  # planner.step() at most this often (it decides whether to replan)
+    planner_rate_hz: float = (
+        10.0  # planner.step() at most this often (it decides whether to replan)
+    )
     status_rate_hz: float = 2.0  # status messages on the status key
     supervisor_rate_hz: float = 20.0  # failsafe checks
-    mission_duration_s: float = 0.0  # stop (stop_action) after this long in OFFBOARD; 0 = run until told
-    gil_switch_interval_s: float = 0.001  # sys.setswitchinterval: how long the planner thread may hold the GIL
-    planner_thread_nice: int = 10  # the planner thread's nice increment (Linux): the setpoint loop runs first
+    mission_duration_s: float = (
+        0.0  # stop (stop_action) after this long in OFFBOARD; 0 = run until told
+    )
+    gil_switch_interval_s: float = (
+        0.001  # sys.setswitchinterval: how long the planner thread may hold the GIL
+    )
+    planner_thread_nice: int = (
+        10  # the planner thread's nice increment (Linux): the setpoint loop runs first
+    )
     warm_up: bool = True  # compile/load every planner kernel before arming (service.warmup)
 
     def __post_init__(self) -> None:
@@ -280,9 +353,13 @@ class ServiceConfig:
             gil_switch_interval_s=self.gil_switch_interval_s,
         )
         if not 0 <= self.planner_thread_nice <= 19:
-            raise ConfigError(f"service.planner_thread_nice must be in 0..19, got {self.planner_thread_nice}")
+            raise ConfigError(
+                f"service.planner_thread_nice must be in 0..19, got {self.planner_thread_nice}"
+            )
         if self.mission_duration_s < 0:
-            raise ConfigError(f"service.mission_duration_s must be >= 0, got {self.mission_duration_s}")
+            raise ConfigError(
+                f"service.mission_duration_s must be >= 0, got {self.mission_duration_s}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -300,13 +377,30 @@ class DarhpConfig:
         # the planner may not plan faster than any vehicle can fly (the streamer clamps to
         # safety.max_speed_m_s; beyond the vehicle's range that is a mistake)
         sm = self.planner.smoothing
-        _at_most("planner.smoothing", VEHICLE_MAX_SPEED_M_S, "PX4's MPC_XY_VEL_MAX range", v_max_m_s=sm.v_max_m_s)
-        _at_most("planner.smoothing", VEHICLE_MAX_ACCEL_M_S2, "PX4's MPC_ACC_HOR_MAX range",
-                 a_max_m_s2=sm.a_max_m_s2)
-        _at_most("planner", VEHICLE_MAX_SPEED_M_S, "PX4's MPC_XY_VEL_MAX range",
-                 catch_up_speed_m_s=self.planner.catch_up_speed_m_s)
-        _at_most("planner.view_sphere", VEHICLE_MAX_DISTANCE_M, "the geofence's range",
-                 r_d_m=self.planner.view_sphere.r_d_m)
+        _at_most(
+            "planner.smoothing",
+            VEHICLE_MAX_SPEED_M_S,
+            "PX4's MPC_XY_VEL_MAX range",
+            v_max_m_s=sm.v_max_m_s,
+        )
+        _at_most(
+            "planner.smoothing",
+            VEHICLE_MAX_ACCEL_M_S2,
+            "PX4's MPC_ACC_HOR_MAX range",
+            a_max_m_s2=sm.a_max_m_s2,
+        )
+        _at_most(
+            "planner",
+            VEHICLE_MAX_SPEED_M_S,
+            "PX4's MPC_XY_VEL_MAX range",
+            catch_up_speed_m_s=self.planner.catch_up_speed_m_s,
+        )
+        _at_most(
+            "planner.view_sphere",
+            VEHICLE_MAX_DISTANCE_M,
+            "the geofence's range",
+            r_d_m=self.planner.view_sphere.r_d_m,
+        )
         # The streamer clamps every setpoint to [safety], so the planner's limits are derived
         # from it: a planner speed, acceleration or catch-up speed above the safety limit is
         # capped to it (a lower one is kept). Lowering safety.max_speed_m_s for a cautious
@@ -317,10 +411,14 @@ class DarhpConfig:
             v_max_m_s=None if sm.v_max_m_s is None else min(sm.v_max_m_s, sf.max_speed_m_s),
             a_max_m_s2=None if sm.a_max_m_s2 is None else min(sm.a_max_m_s2, sf.max_accel_m_s2),
         )
-        planner = dataclasses.replace(self.planner, smoothing=capped,
-                                      catch_up_speed_m_s=min(self.planner.catch_up_speed_m_s, sf.max_speed_m_s))
+        planner = dataclasses.replace(
+            self.planner,
+            smoothing=capped,
+            catch_up_speed_m_s=min(self.planner.catch_up_speed_m_s, sf.max_speed_m_s),
+        )
         if planner != self.planner:
             object.__setattr__(self, "planner", planner)
+
 
 def load_config(path: str | Path | None = None) -> DarhpConfig:
     """Read the TOML file at ``path`` (defaults for every missing key; None = all defaults).

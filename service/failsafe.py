@@ -61,7 +61,10 @@ def chase_mode(s: ChaseSituation, target_lost_timeout_s: float) -> tuple[FlightS
         return FlightState.TARGET_LOST, "no actor observation received yet"
     silent_s = s.now_s - s.last_observation_s
     if silent_s > target_lost_timeout_s:
-        return FlightState.TARGET_LOST, f"no actor observation for {silent_s:.1f} s (> {target_lost_timeout_s:.1f} s)"
+        return (
+            FlightState.TARGET_LOST,
+            f"no actor observation for {silent_s:.1f} s (> {target_lost_timeout_s:.1f} s)",
+        )
     if s.plan_valid_until_input_s is None:
         return FlightState.NO_PLAN, "waiting for the first plan"
     if s.now_input_s > s.plan_valid_until_input_s:
@@ -95,19 +98,26 @@ def _chasing_reason(s: ChaseSituation) -> str:
     away = "" if s.actor_distance_m is None else f"; actor {s.actor_distance_m:.1f} m away"
     failing = ""
     if s.failed_since_plan > 0:
-        failing = (f"; the planner failed {s.failed_since_plan} times since"
-                   + (f" ({s.last_error})" if s.last_error else ""))
+        failing = f"; the planner failed {s.failed_since_plan} times since" + (
+            f" ({s.last_error})" if s.last_error else ""
+        )
     if act is ChaseActivity.HOVERING:
         return f"hovering: the planner has no safe way on, braking plan ({s.plan_reason}){failing}{away}"
     if act is ChaseActivity.CATCHING_UP:
         return f"catching up: far from every reachable view{failing}{away}"
     if act is ChaseActivity.FOLLOWING_OLD_PLAN:
-        age = "" if s.plan_made_input_s is None else f" made {s.now_input_s - s.plan_made_input_s:.1f} s ago"
+        age = (
+            ""
+            if s.plan_made_input_s is None
+            else f" made {s.now_input_s - s.plan_made_input_s:.1f} s ago"
+        )
         return f"following an old plan{age}{failing}{away}"
     return f"following the plan{away}"
 
 
-def hold_point(p_vehicle_enu_m: np.ndarray, p_actor_enu_m: np.ndarray | None, hold_distance_m: float) -> np.ndarray:
+def hold_point(
+    p_vehicle_enu_m: np.ndarray, p_actor_enu_m: np.ndarray | None, hold_distance_m: float
+) -> np.ndarray:
     """Where to hold while the target is lost: here, or pushed out to ``hold_distance_m``.
 
     The vehicle keeps its altitude; if it is horizontally closer than ``hold_distance_m``
@@ -137,7 +147,9 @@ def hold_point(p_vehicle_enu_m: np.ndarray, p_actor_enu_m: np.ndarray | None, ho
     return p
 
 
-def clear_hold_point(here_enu_m: np.ndarray, target_enu_m: np.ndarray, field: Any, clearance_m: float) -> tuple[np.ndarray, bool]:
+def clear_hold_point(
+    here_enu_m: np.ndarray, target_enu_m: np.ndarray, field: Any, clearance_m: float
+) -> tuple[np.ndarray, bool]:
     """``target_enu_m`` if the straight move there from ``here_enu_m`` keeps ``clearance_m``
     from the map (``planner.clearance.pairs_clear``; a start already inside the margin may
     leave it), else ``here_enu_m``; and whether the target was kept. No field (no map, or
@@ -148,15 +160,24 @@ def clear_hold_point(here_enu_m: np.ndarray, target_enu_m: np.ndarray, field: An
         return target, True
     from ..planner.clearance import segments_clear
 
-    ok = bool(segments_clear(field, here[None, :], target[None, :], clearance_m, skip_blocked_start=True)[0, 0])
+    ok = bool(
+        segments_clear(field, here[None, :], target[None, :], clearance_m, skip_blocked_start=True)[
+            0, 0
+        ]
+    )
     return (target, True) if ok else (here.copy(), False)
 
 
-def yaw_towards(p_from_enu_m: np.ndarray, p_to_enu_m: np.ndarray | None, fallback_yaw_rad: float) -> float:
+def yaw_towards(
+    p_from_enu_m: np.ndarray, p_to_enu_m: np.ndarray | None, fallback_yaw_rad: float
+) -> float:
     """ENU heading (rad) from one point to another, or ``fallback_yaw_rad`` when too close or unknown."""
     if p_to_enu_m is None:
         return fallback_yaw_rad
-    d = np.asarray(p_to_enu_m, dtype=np.float64)[:2] - np.asarray(p_from_enu_m, dtype=np.float64)[:2]
+    d = (
+        np.asarray(p_to_enu_m, dtype=np.float64)[:2]
+        - np.asarray(p_from_enu_m, dtype=np.float64)[:2]
+    )
     if float(np.hypot(d[0], d[1])) < 0.3:
         return fallback_yaw_rad
     return math.atan2(float(d[1]), float(d[0]))

@@ -44,8 +44,12 @@ class Geofence:
     def shrunk(self, margin_m: float) -> Geofence:
         """The fence moved ``margin_m`` inwards on every side (setpoints are kept there so
         the vehicle's tracking overshoot stays inside the real fence)."""
-        return Geofence(self.home_enu_m, self.radius_m - margin_m, self.min_altitude_m + margin_m,
-                        self.max_altitude_m - margin_m)
+        return Geofence(
+            self.home_enu_m,
+            self.radius_m - margin_m,
+            self.min_altitude_m + margin_m,
+            self.max_altitude_m - margin_m,
+        )
 
     def contains(self, p_enu_m: np.ndarray, *, tol_m: float = 1e-9) -> bool:
         """True if the point (3,) lies inside the fence (boundary included, within ``tol_m``)."""
@@ -82,7 +86,9 @@ def clamp_norm(v: np.ndarray, max_norm: float) -> tuple[np.ndarray, bool]:
     return v, False
 
 
-def limit_step(p_prev_enu_m: np.ndarray | None, p_enu_m: np.ndarray, max_step_m: float) -> tuple[np.ndarray, bool]:
+def limit_step(
+    p_prev_enu_m: np.ndarray | None, p_enu_m: np.ndarray, max_step_m: float
+) -> tuple[np.ndarray, bool]:
     """Move from ``p_prev_enu_m`` towards ``p_enu_m`` by at most ``max_step_m``.
 
     This bounds how far a position setpoint may jump between two consecutive ticks; with

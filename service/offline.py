@@ -271,7 +271,9 @@ def plan_over_events(
             state,
             1e3 * (tm() - t0),
             bool(res.hold),
-            None if res.infeasible is None else f"{res.infeasible.constraint}: {res.infeasible.detail}",
+            None
+            if res.infeasible is None
+            else f"{res.infeasible.constraint}: {res.infeasible.detail}",
         )
         run.steps.append(rec)
         if on_step is not None:

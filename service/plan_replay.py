@@ -43,8 +43,6 @@ def load_planner_config(path: Path | None) -> PlannerConfig:
     return from_mapping(PlannerConfig, data.get("planner", {}), where="planner")
 
 
-
-
 def _stats(values: list[float]) -> dict[str, float] | None:
     if not values:
         return None
@@ -92,7 +90,9 @@ def summarise(
         "triggers": dict(Counter(_trigger(r.reason) for r in replans)),
         "safety": dict(Counter(str(r.plan.safety) for r in replans if r.plan is not None)),
         "hold_steps": sum(1 for s in run.steps if s.hold),
-        "infeasible": dict(Counter(s.infeasible.split(":", 1)[0] for s in run.steps if s.infeasible)),
+        "infeasible": dict(
+            Counter(s.infeasible.split(":", 1)[0] for s in run.steps if s.infeasible)
+        ),
         "span_s": (run.steps[-1].now_s - run.steps[0].now_s) if run.steps else 0.0,
         "maps": run.map_versions,
         "map_prepare_ms": run.map_prepare_ms,
@@ -103,7 +103,3 @@ def summarise(
         "store": run.store_counters,
         "planner_counters": run.planner_counters,
     }
-
-
-
-

@@ -41,7 +41,9 @@ class ServicePlanner(Protocol):
         """Event counts since start (replans, fallbacks, ...), for the status."""
         ...
 
-    def step(self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState) -> StepResult:
+    def step(
+        self, history: Sequence[StampedPose], now_s: float, vehicle: VehicleState
+    ) -> StepResult:
         """Replan if a trigger says so; return what happened."""
         ...
 

@@ -43,9 +43,13 @@ class PlannerStats:
     replans: int = 0
     failures: int = 0  # steps that returned an error (no feasible path, QP failure, ...)
     holds: int = 0  # steps where the planner had no safe plan at all: the plan was dropped (hold)
-    infeasible: dict[str, int] = field(default_factory=dict)  # constraint -> steps it stopped a plan
+    infeasible: dict[str, int] = field(
+        default_factory=dict
+    )  # constraint -> steps it stopped a plan
     last_infeasible: str | None = None
-    last_safety: str | None = None  # Plan.safety of the latest plan ("clear", "repaired", "hold", ...)
+    last_safety: str | None = (
+        None  # Plan.safety of the latest plan ("clear", "repaired", "hold", ...)
+    )
     exceptions: int = 0  # steps that raised
     waiting: int = 0  # iterations skipped for lack of inputs
     last_error: str | None = None
@@ -57,7 +61,9 @@ class PlannerStats:
     replan_ms: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
     # the service's own work around each replan, ms: (reading the inputs, the planner's step
     # outside its timed stages (input checks, triggers, building the Plan), publishing it)
-    overhead_ms: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=2000))
+    overhead_ms: deque[tuple[float, float, float]] = field(
+        default_factory=lambda: deque(maxlen=2000)
+    )
     last_timings_ms: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
@@ -142,7 +148,9 @@ class PlannerThread:
         self._stop.set()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
-            log.warning("planner thread still busy %.1f s after stop; leaving it (daemon)", timeout_s)
+            log.warning(
+                "planner thread still busy %.1f s after stop; leaving it (daemon)", timeout_s
+            )
 
     def is_alive(self) -> bool:
         return self._thread.is_alive()
@@ -166,8 +174,11 @@ class PlannerThread:
     def _run(self) -> None:
         period = 1.0 / self.cfg.planner_rate_hz
         self._lower_priority()
-        log.info("planner thread started (at most %.1f Hz, nice +%d)", self.cfg.planner_rate_hz,
-                 self.cfg.planner_thread_nice)
+        log.info(
+            "planner thread started (at most %.1f Hz, nice +%d)",
+            self.cfg.planner_rate_hz,
+            self.cfg.planner_thread_nice,
+        )
         while not self._stop.is_set():
             t0 = time.monotonic()
             try:
@@ -175,8 +186,11 @@ class PlannerThread:
             except Exception as e:  # noqa: BLE001 - logged (rate-limited): the thread must survive any planner bug
                 self.stats.exceptions += 1
                 self.stats.last_error = f"{type(e).__name__}: {e}"
-                self._rlog.exception("raised", "planner step raised (%d so far); keeping the last valid plan",
-                                     self.stats.exceptions)
+                self._rlog.exception(
+                    "raised",
+                    "planner step raised (%d so far); keeping the last valid plan",
+                    self.stats.exceptions,
+                )
             self.heartbeat_mono_s = time.monotonic()
             self._stop.wait(max(0.0, period - (self.heartbeat_mono_s - t0)))
         log.info("planner thread stopped")
@@ -207,21 +221,31 @@ class PlannerThread:
             self._preparing = None
             self.planner.set_prepared_map(done[1])
             self.stats.map_version = done[0]
-            self._rlog.info("map-done", "map version %d in use (prepared in %.1f s)", done[0], done[2])
+            self._rlog.info(
+                "map-done", "map version %d in use (prepared in %.1f s)", done[0], done[2]
+            )
             if done[0] == version:
                 return
         if self._preparing is None:
             self._preparing = version
-            self._rlog.info("map", "new map (version %d, %d points): preparing in a worker thread", version,
-                            len(cloud.xyz))
-            threading.Thread(target=self._prepare, args=(version, cloud), name="map-prepare", daemon=True).start()
+            self._rlog.info(
+                "map",
+                "new map (version %d, %d points): preparing in a worker thread",
+                version,
+                len(cloud.xyz),
+            )
+            threading.Thread(
+                target=self._prepare, args=(version, cloud), name="map-prepare", daemon=True
+            ).start()
 
     def _prepare(self, version: int, cloud: Any) -> None:
         t0 = time.monotonic()
         try:
             prepared = self.planner.prepare_map(cloud)
         except Exception as e:  # noqa: BLE001 - logged (rate-limited): a bad map must not kill the service
-            self._rlog.exception("map-failed", "preparing map version %d failed; keeping the previous map", version)
+            self._rlog.exception(
+                "map-failed", "preparing map version %d failed; keeping the previous map", version
+            )
             self.stats.last_error = f"map preparation failed: {e}"
             self.stats.map_version = version  # do not retry the same cloud
             self._preparing = None
@@ -243,8 +267,9 @@ class PlannerThread:
         self._handle(result, step_ms)
         if result.replanned and result.plan is not None:
             stages_ms = float(result.plan.timings_ms.get("total", 0.0))
-            self.stats.overhead_ms.append((1e3 * (t0 - t_in), max(step_ms - stages_ms, 0.0),
-                                           1e3 * (self.timer() - t1)))
+            self.stats.overhead_ms.append(
+                (1e3 * (t0 - t_in), max(step_ms - stages_ms, 0.0), 1e3 * (self.timer() - t1))
+            )
 
     def _handle(self, result: Any, step_ms: float) -> None:
         """Count, log and publish what one ``planner.step`` gave."""
@@ -259,8 +284,11 @@ class PlannerThread:
             # no safe plan at all: drop the one being flown, the supervisor holds (NO_PLAN)
             st.holds += 1
             if self.plan is not None:
-                self._rlog.warning("hold", "planner has no safe plan (%s): dropping the current plan, holding",
-                                   result.error)
+                self._rlog.warning(
+                    "hold",
+                    "planner has no safe plan (%s): dropping the current plan, holding",
+                    result.error,
+                )
             self.plan = None
         if result.error is not None:
             st.failures += 1
@@ -279,14 +307,21 @@ class PlannerThread:
             lam = float(plan.lambda_detect)
             if lam != st.lambda_used:
                 if lam == 0.0:
-                    self._rlog.warning("lambda", "planning without detectability (lambda = 0): %s", plan.reason)
+                    self._rlog.warning(
+                        "lambda", "planning without detectability (lambda = 0): %s", plan.reason
+                    )
                 else:
                     self._rlog.info("lambda", "planning with detectability (lambda = %s)", lam)
             st.lambda_used = lam
             st.last_safety = str(plan.safety)
-            if why is not None and time.monotonic() - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S:
+            if (
+                why is not None
+                and time.monotonic() - self._last_failure_log_s >= FAILURE_LOG_INTERVAL_S
+            ):
                 self._last_failure_log_s = time.monotonic()
-                log.warning("planner fell back to a %s plan: %s", st.last_safety, st.last_infeasible)
+                log.warning(
+                    "planner fell back to a %s plan: %s", st.last_safety, st.last_infeasible
+                )
             self.plan = plan
             st.failed_since_plan = 0
             log.debug("replanned (%s) in %.1f ms: %s", result.reason, step_ms, st.last_timings_ms)

@@ -59,7 +59,9 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_VEHICLE = 3
 TAKEOFF_MODE_GRACE_S = 1.5  # after the takeoff command the heartbeat may still show the old mode
-CATCH_UP_SPEED_OF_MAX = 0.8  # the planner's catch-up flies at most this fraction of safety.max_speed_m_s
+CATCH_UP_SPEED_OF_MAX = (
+    0.8  # the planner's catch-up flies at most this fraction of safety.max_speed_m_s
+)
 SUMMARY_LOG_INTERVAL_S = 10.0  # one INFO line with stream and planner numbers
 
 
@@ -104,12 +106,17 @@ class FlightService:
         self.store: Any = None
         self.publisher: Any = None
         self.fence: Geofence | None = None  # the configured fence (what must never be left)
-        self.command_fence: Geofence | None = None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
+        self.command_fence: Geofence | None = (
+            None  # shrunk by safety.geofence_margin_m: setpoints are clipped to it
+        )
         self.home_enu_m: np.ndarray | None = None
         self._fence_home: Any = None  # the HOME_POSITION the fence is centred on
         # [vehicle.frame] alignment: "offset" is known now; "geodetic" once PX4's home is
         self.aligned = cfg.vehicle.frame.alignment == "offset"
-        self.alignment: dict[str, Any] = {"mode": cfg.vehicle.frame.alignment, "aligned": self.aligned}
+        self.alignment: dict[str, Any] = {
+            "mode": cfg.vehicle.frame.alignment,
+            "aligned": self.aligned,
+        }
         self.map_origin_sub: Any = None
         self._map_box: tuple[int, np.ndarray, np.ndarray] | None = None  # (map version, lo, hi)
         self.fence_updates = 0
@@ -131,7 +138,9 @@ class FlightService:
         self.kernels.on_event = self._on_kernel_event
         self.warmup: WarmupReport | None = None
         self._warmup_task: asyncio.Task[WarmupReport] | None = None
-        self.armed_since_mono_s: float | None = None  # from our arm command (or an airborne start) to the stop
+        self.armed_since_mono_s: float | None = (
+            None  # from our arm command (or an airborne start) to the stop
+        )
         self.kernel_events_armed = 0
         self._catch_up_capped_logged = False
         self.kernel_lock_s_armed = 0.0
@@ -171,14 +180,18 @@ class FlightService:
             # actor clouds are reduced on receipt to the voxel the planner renders them at
             self.store = InputStore(cfg.comms, actor_voxel_m=cfg.planner.render.actor_voxel_m)
             self.publisher = OutputPublisher(self._session, cfg.comms)
-            self._status_force_ok = "force" in inspect.signature(self.publisher.publish_status).parameters
+            self._status_force_ok = (
+                "force" in inspect.signature(self.publisher.publish_status).parameters
+            )
             with contextlib.ExitStack() as inputs:
                 inputs.enter_context(InputSubscriber(self._session, cfg.comms, self.store))
                 fc = cfg.vehicle.frame
                 if fc.alignment == "geodetic" and not fc.map_origin_lat_lon_alt:
                     from ..comms.map_origin import MapOriginSubscriber
 
-                    self.map_origin_sub = inputs.enter_context(MapOriginSubscriber(self._session, cfg.comms))
+                    self.map_origin_sub = inputs.enter_context(
+                        MapOriginSubscriber(self._session, cfg.comms)
+                    )
                 return await self._run_with_inputs()
         finally:
             self.kernels.uninstall()
@@ -211,13 +224,21 @@ class FlightService:
         if cfg.service.warm_up:
             # in a worker while the vehicle connects: the kernels compile (or load from the
             # numba cache) before anything is armed; _fly waits for it before arming
-            self._warmup_task = asyncio.create_task(asyncio.to_thread(warm_up, self._planner_config()), name="warmup")
+            self._warmup_task = asyncio.create_task(
+                asyncio.to_thread(warm_up, self._planner_config()), name="warmup"
+            )
         code = EXIT_ERROR
         try:
             async with VehicleLink(cfg.vehicle) as link:
                 self.link = link
-                self.streamer = SetpointStreamer(link, self.frame, cfg.offboard, cfg.safety, self.clock.now,
-                                                 on_sent=self._publish_setpoint)
+                self.streamer = SetpointStreamer(
+                    link,
+                    self.frame,
+                    cfg.offboard,
+                    cfg.safety,
+                    self.clock.now,
+                    on_sent=self._publish_setpoint,
+                )
                 self.notifier.ready(f"darhp {self.sm.state.value}")
                 try:
                     code = await self._run_tasks(link)
@@ -247,7 +268,9 @@ class FlightService:
 
     # ------------------------------------------------------------------ state helpers
     def _on_transition(self, tr: Transition) -> None:
-        if tr.dst is S.ARMING or (tr.dst is S.ENTERING_OFFBOARD and self.armed_since_mono_s is None):
+        if tr.dst is S.ARMING or (
+            tr.dst is S.ENTERING_OFFBOARD and self.armed_since_mono_s is None
+        ):
             self.armed_since_mono_s = tr.stamp_s
         elif tr.dst in (S.STOPPED, S.FAILED):
             self.armed_since_mono_s = None
@@ -265,8 +288,12 @@ class FlightService:
             return p
         if not self._catch_up_capped_logged:
             self._catch_up_capped_logged = True
-            log.info("planner.catch_up_speed_m_s %.1f capped at %.1f m/s (%.0f %% of safety.max_speed_m_s)",
-                     p.catch_up_speed_m_s, cap, 100 * CATCH_UP_SPEED_OF_MAX)
+            log.info(
+                "planner.catch_up_speed_m_s %.1f capped at %.1f m/s (%.0f %% of safety.max_speed_m_s)",
+                p.catch_up_speed_m_s,
+                cap,
+                100 * CATCH_UP_SPEED_OF_MAX,
+            )
         return dataclasses.replace(p, catch_up_speed_m_s=cap)
 
     def _on_kernel_event(self, e: KernelEvent) -> None:
@@ -277,8 +304,13 @@ class FlightService:
         self.kernel_lock_s_armed += e.duration_s
         n = self.kernel_events_armed
         if n in (1, 10, 100) or n % 1000 == 0:
-            log.error("numba compiled or loaded a kernel while armed (%d so far, %.0f ms this time, in %s): "
-                      "a kernel the warm-up did not cover", n, 1e3 * e.duration_s, e.thread)
+            log.error(
+                "numba compiled or loaded a kernel while armed (%d so far, %.0f ms this time, in %s): "
+                "a kernel the warm-up did not cover",
+                n,
+                1e3 * e.duration_s,
+                e.thread,
+            )
 
     async def _await_warmup(self) -> None:
         """Wait for the planner warm-up (never arm or take control before it is done)."""
@@ -286,8 +318,10 @@ class FlightService:
         if task is None:
             return
         if not task.done():
-            log.info("waiting for the planner warm-up (numba kernels compile on the first start after an "
-                     "install: run `darhp warmup` beforehand)")
+            log.info(
+                "waiting for the planner warm-up (numba kernels compile on the first start after an "
+                "install: run `darhp warmup` beforehand)"
+            )
         await self._wait_for("warming up the planner", task.done, None)
         try:
             self.warmup = task.result()
@@ -332,8 +366,14 @@ class FlightService:
         pt = self.planner_thread
         return None if pt is None else pt.last_observation_mono_s
 
-    async def _wait_for(self, what: str, cond: Callable[[], bool], timeout_s: float | None,
-                        progress: Callable[[], str] | None = None, poll_s: float = 0.05) -> None:
+    async def _wait_for(
+        self,
+        what: str,
+        cond: Callable[[], bool],
+        timeout_s: float | None,
+        progress: Callable[[], str] | None = None,
+        poll_s: float = 0.05,
+    ) -> None:
         """Poll ``cond`` until true; raises VehicleTimeout or _Stop. Logs progress every 5 s."""
         t0 = time.monotonic()
         next_log = t0 + 5.0
@@ -342,15 +382,21 @@ class FlightService:
                 raise _Stop(what)
             now = time.monotonic()
             if timeout_s is not None and now - t0 > timeout_s:
-                raise VehicleTimeout(f"{what}: not done after {timeout_s:.0f} s"
-                                     + (f" ({progress()})" if progress else ""))
+                raise VehicleTimeout(
+                    f"{what}: not done after {timeout_s:.0f} s"
+                    + (f" ({progress()})" if progress else "")
+                )
             if now >= next_log:
-                log.info("still %s (%.0f s)%s", what, now - t0, f": {progress()}" if progress else "")
+                log.info(
+                    "still %s (%.0f s)%s", what, now - t0, f": {progress()}" if progress else ""
+                )
                 next_log = now + 5.0
             await wait_event(self.stop_requested, poll_s)
 
     # ------------------------------------------------------------------ flight
-    async def _fly(self, link: VehicleLink, tg: asyncio.TaskGroup, background: list[asyncio.Task[Any]]) -> int:
+    async def _fly(
+        self, link: VehicleLink, tg: asyncio.TaskGroup, background: list[asyncio.Task[Any]]
+    ) -> int:
         cfg = self.cfg
         try:
             self._go(S.CONNECTING, f"connecting to {cfg.vehicle.address}")
@@ -376,11 +422,17 @@ class FlightService:
                 log.error("not taking control of the airborne vehicle: %s", " | ".join(problems))
             elif airborne:
                 mode = link.telemetry.flight_mode
-                log.info("vehicle already airborne (armed, %.1f m above home, mode %s): skipping arm and takeoff",
-                         link.telemetry.altitude_above_home_m() or float("nan"), getattr(mode, "name", mode))
+                log.info(
+                    "vehicle already airborne (armed, %.1f m above home, mode %s): skipping arm and takeoff",
+                    link.telemetry.altitude_above_home_m() or float("nan"),
+                    getattr(mode, "name", mode),
+                )
                 if not self._may_take_control(mode):
                     self._go(S.ENTERING_OFFBOARD, "already airborne")
-                    self._go(S.PILOT_OVERRIDE, f"airborne in {getattr(mode, 'name', mode)}: not taking control")
+                    self._go(
+                        S.PILOT_OVERRIDE,
+                        f"airborne in {getattr(mode, 'name', mode)}: not taking control",
+                    )
                 else:
                     self._go(S.ENTERING_OFFBOARD, "already airborne: skipping arm and takeoff")
             elif await self._takeoff(link):
@@ -415,12 +467,19 @@ class FlightService:
         def progress() -> str:
             missing = [] if t.health_ok else [t.health_text]
             if t.home() is None:
-                missing.append("no HOME_POSITION with a local position yet (the geofence is centred on it)")
+                missing.append(
+                    "no HOME_POSITION with a local position yet (the geofence is centred on it)"
+                )
             return "; ".join(missing) or "waiting for the armed state"
 
         await self._wait_for(
             "waiting for vehicle health (local/global position, HOME_POSITION)",
-            lambda: t.health_ok and t.kinematics is not None and t.home() is not None and t.armed is not None,
+            lambda: (
+                t.health_ok
+                and t.kinematics is not None
+                and t.home() is not None
+                and t.armed is not None
+            ),
             self.cfg.vehicle.health_timeout_s,
             progress,
         )
@@ -439,37 +498,65 @@ class FlightService:
 
         t = link.telemetry
         timeout = self.cfg.vehicle.health_timeout_s
-        await self._wait_for("waiting for a HOME_POSITION with latitude, longitude and altitude",
-                             lambda: (h := t.home()) is not None and h.has_global, timeout)
+        await self._wait_for(
+            "waiting for a HOME_POSITION with latitude, longitude and altitude",
+            lambda: (h := t.home()) is not None and h.has_global,
+            timeout,
+        )
         if fc.map_origin_lat_lon_alt:
             lat, lon, alt = fc.map_origin_lat_lon_alt
-            origin, source = MapOrigin(float(lat), float(lon), float(alt), fc.yaw_deg), "vehicle.frame.map_origin_lat_lon_alt"
+            origin, source = (
+                MapOrigin(float(lat), float(lon), float(alt), fc.yaw_deg),
+                "vehicle.frame.map_origin_lat_lon_alt",
+            )
         else:
             sub = self.map_origin_sub
             key = self.cfg.comms.key("map_origin")
             assert sub is not None
-            await self._wait_for(f"waiting for the map origin on {key}", lambda: sub.latest is not None, timeout,
-                                 lambda: f"{sub.received} received, {sub.rejected} rejected")
+            await self._wait_for(
+                f"waiting for the map origin on {key}",
+                lambda: sub.latest is not None,
+                timeout,
+                lambda: f"{sub.received} received, {sub.rejected} rejected",
+            )
             origin, source = sub.latest, key
         home = t.home()
         assert home is not None
-        p_origin_ned = home.p_ned_m + geodetic_to_ned_m(home.lat_deg, home.lon_deg, home.alt_amsl_m,
-                                                         origin.lat_deg, origin.lon_deg, origin.alt_amsl_m)
+        p_origin_ned = home.p_ned_m + geodetic_to_ned_m(
+            home.lat_deg,
+            home.lon_deg,
+            home.alt_amsl_m,
+            origin.lat_deg,
+            origin.lon_deg,
+            origin.alt_amsl_m,
+        )
         offset = enu_to_ned(p_origin_ned)  # the swap is its own inverse: NED -> ENU
         self.frame = MapFrame(offset_enu_m=offset, yaw_rad=math.radians(origin.yaw_deg))
         assert self.streamer is not None
         self.streamer.frame = self.frame
         self.aligned = True
         self.alignment = {
-            "mode": "geodetic", "aligned": True, "source": source,
+            "mode": "geodetic",
+            "aligned": True,
+            "source": source,
             "map_origin": [origin.lat_deg, origin.lon_deg, origin.alt_amsl_m, origin.yaw_deg],
             "home": [home.lat_deg, home.lon_deg, home.alt_amsl_m],
             "offset_enu_m": [round(float(x), 3) for x in offset],
         }
-        log.info("map aligned through PX4's home (%.7f, %.7f, %.1f m AMSL): map origin (%.7f, %.7f, %.1f m, "
-                 "yaw %.1f deg, from %s) is at local ENU %s, %.0f m from home", home.lat_deg, home.lon_deg,
-                 home.alt_amsl_m, origin.lat_deg, origin.lon_deg, origin.alt_amsl_m, origin.yaw_deg, source,
-                 np.round(offset, 2).tolist(), float(np.linalg.norm(enu_to_ned(home.p_ned_m) - offset)))
+        log.info(
+            "map aligned through PX4's home (%.7f, %.7f, %.1f m AMSL): map origin (%.7f, %.7f, %.1f m, "
+            "yaw %.1f deg, from %s) is at local ENU %s, %.0f m from home",
+            home.lat_deg,
+            home.lon_deg,
+            home.alt_amsl_m,
+            origin.lat_deg,
+            origin.lon_deg,
+            origin.alt_amsl_m,
+            origin.yaw_deg,
+            source,
+            np.round(offset, 2).tolist(),
+            float(np.linalg.norm(enu_to_ned(home.p_ned_m) - offset)),
+        )
 
     def _alignment_problems(self) -> list[str]:
         """Why the map, the actor and the vehicle cannot all be inside the geofence (empty: they can)."""
@@ -477,31 +564,43 @@ class FlightService:
         if fence is None:
             return []
         c, r, s = fence.home_enu_m, fence.radius_m, self.cfg.safety
-        how = ('check [vehicle.frame] (alignment "geodetic": the map origin\'s latitude/longitude/altitude; '
-               '"offset": offset_enu_m = minus the drone\'s start position in the map); deploy/README.md, '
-               '"Aligning the map with PX4"')
+        how = (
+            'check [vehicle.frame] (alignment "geodetic": the map origin\'s latitude/longitude/altitude; '
+            '"offset": offset_enu_m = minus the drone\'s start position in the map); deploy/README.md, '
+            '"Aligning the map with PX4"'
+        )
         out = []
         m = self.store.map_cloud() if self.store is not None else None
         if m is not None:
             if self._map_box is None or self._map_box[0] != m[0]:
                 xyz = np.asarray(m[1].xyz)
-                self._map_box = (m[0], xyz.min(axis=0).astype(np.float64), xyz.max(axis=0).astype(np.float64))
+                self._map_box = (
+                    m[0],
+                    xyz.min(axis=0).astype(np.float64),
+                    xyz.max(axis=0).astype(np.float64),
+                )
             _, lo, hi = self._map_box
             gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)
             d = float(np.hypot(gap[0], gap[1]))
             if d > r:
-                out.append(f"the map (x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} m) is {d:.0f} m "
-                           f"from the vehicle's home at {np.round(c[:2], 1).tolist()}, outside the "
-                           f"{r:.0f} m geofence")
+                out.append(
+                    f"the map (x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} m) is {d:.0f} m "
+                    f"from the vehicle's home at {np.round(c[:2], 1).tolist()}, outside the "
+                    f"{r:.0f} m geofence"
+                )
             if lo[2] > c[2] + s.max_altitude_m or hi[2] < c[2] - s.max_altitude_m:
-                out.append(f"the map's heights ({lo[2]:.0f}..{hi[2]:.0f} m) are more than the fence's "
-                           f"{s.max_altitude_m:.0f} m from home's ({c[2]:.1f} m): the altitudes do not match")
+                out.append(
+                    f"the map's heights ({lo[2]:.0f}..{hi[2]:.0f} m) are more than the fence's "
+                    f"{s.max_altitude_m:.0f} m from home's ({c[2]:.1f} m): the altitudes do not match"
+                )
         actor = self._actor_p_enu()
         if actor is not None:
             d = float(np.hypot(*(actor[:2] - c[:2])))
             if d > r:
-                out.append(f"the actor at {np.round(actor[:2], 1).tolist()} is {d:.0f} m from the vehicle's "
-                           f"home, outside the {r:.0f} m geofence")
+                out.append(
+                    f"the actor at {np.round(actor[:2], 1).tolist()} is {d:.0f} m from the vehicle's "
+                    f"home, outside the {r:.0f} m geofence"
+                )
         return [f"{p}; {how}" for p in out]
 
     def _sync_fence(self, link: VehicleLink) -> None:
@@ -513,16 +612,24 @@ class FlightService:
         self._fence_home = home
         self.home_enu_m = self.frame.point_from_ned(home.p_ned_m)
         s = self.cfg.safety
-        self.fence = Geofence(self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        self.fence = Geofence(
+            self.home_enu_m, s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m
+        )
         self.command_fence = self.fence.shrunk(s.geofence_margin_m)
         assert self.streamer is not None
         self.streamer.set_fence(self.command_fence)
         self.fence_updates += 0 if first else 1
         self._set_pose_regions()
-        log.info("%s; home at %s (map ENU, from HOME_POSITION, local NED %s); geofence radius %.0f m, "
-                 "altitude %.1f..%.1f m", "vehicle healthy" if first else "PX4 moved home: geofence re-centred",
-                 np.round(self.home_enu_m, 2).tolist(), np.round(home.p_ned_m, 2).tolist(),
-                 s.geofence_radius_m, s.min_altitude_m, s.max_altitude_m)
+        log.info(
+            "%s; home at %s (map ENU, from HOME_POSITION, local NED %s); geofence radius %.0f m, "
+            "altitude %.1f..%.1f m",
+            "vehicle healthy" if first else "PX4 moved home: geofence re-centred",
+            np.round(self.home_enu_m, 2).tolist(),
+            np.round(home.p_ned_m, 2).tolist(),
+            s.geofence_radius_m,
+            s.min_altitude_m,
+            s.max_altitude_m,
+        )
 
     async def _check_px4_params(self, link: VehicleLink) -> None:
         """Read PX4's failsafe parameters once and say what they make PX4 do without us."""
@@ -533,9 +640,14 @@ class FlightService:
             return
         self.param_findings = check_failsafe_params(self.px4_params)
         for f in self.param_findings:
-            {"error": log.error, "warning": log.warning}.get(f.severity, log.info)("PX4 parameters: %s", f.text)
+            {"error": log.error, "warning": log.warning}.get(f.severity, log.info)(
+                "PX4 parameters: %s", f.text
+            )
         if self.px4_params and not any(f.severity != "info" for f in self.param_findings):
-            log.info("PX4 failsafe parameters: %s", ", ".join(f"{k}={v:g}" for k, v in self.px4_params.items()))
+            log.info(
+                "PX4 failsafe parameters: %s",
+                ", ".join(f"{k}={v:g}" for k, v in self.px4_params.items()),
+            )
 
     def _set_pose_regions(self) -> None:
         """Actor poses are plausible near the geofence (and the map; the store adds that):
@@ -574,18 +686,30 @@ class FlightService:
 
         def done_or_interrupted() -> bool:
             if not self._link_ok(link):
-                interrupted.append((S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s during the takeoff"))
-            elif (t.flight_mode_stamp_s > commanded + TAKEOFF_MODE_GRACE_S
-                  and t.flight_mode not in (FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.READY)):
-                interrupted.append((S.PILOT_OVERRIDE, f"flight mode changed to "
-                                    f"{getattr(t.flight_mode, 'name', t.flight_mode)} during the takeoff: not commanding"))
+                interrupted.append(
+                    (S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s during the takeoff")
+                )
+            elif t.flight_mode_stamp_s > commanded + TAKEOFF_MODE_GRACE_S and t.flight_mode not in (
+                FlightMode.TAKEOFF,
+                FlightMode.HOLD,
+                FlightMode.READY,
+            ):
+                interrupted.append(
+                    (
+                        S.PILOT_OVERRIDE,
+                        f"flight mode changed to "
+                        f"{getattr(t.flight_mode, 'name', t.flight_mode)} during the takeoff: not commanding",
+                    )
+                )
             return bool(interrupted) or (t.altitude_above_home_m() or 0.0) >= target
 
         await self._wait_for(
             f"climbing to {v.takeoff_altitude_m:.1f} m",
             done_or_interrupted,
             v.takeoff_timeout_s,
-            lambda: f"altitude {t.altitude_above_home_m() or float('nan'):.1f} m, mode {getattr(t.flight_mode, 'name', None)}",
+            lambda: (
+                f"altitude {t.altitude_above_home_m() or float('nan'):.1f} m, mode {getattr(t.flight_mode, 'name', None)}"
+            ),
         )
         if interrupted:
             self._go(*interrupted[0])
@@ -605,7 +729,9 @@ class FlightService:
             p, _ = self.command_fence.clip(p)
         streamer = self.streamer
         streamer.start(HoldCommand(p, vs.yaw_rad, self._actor_p_enu), vs.p_enu_m)
-        await self._wait_for("streaming setpoints before OFFBOARD", lambda: streamer.stats.sent > 0, 5.0)
+        await self._wait_for(
+            "streaming setpoints before OFFBOARD", lambda: streamer.stats.sent > 0, 5.0
+        )
         await wait_event(self.stop_requested, cfg.offboard.prestream_s)
         if self.stop_requested.is_set():
             raise _Stop("entering offboard")
@@ -614,8 +740,13 @@ class FlightService:
                 await link.start_offboard()
                 await self._wait_offboard(link, time.monotonic())
                 self.offboard_since_s = time.monotonic()
-                if self.first_setpoint_s is None and self.streamer.stats.first_sent_mono_s is not None:
-                    self.first_setpoint_s = self.streamer.stats.first_sent_mono_s - self.started_mono_s
+                if (
+                    self.first_setpoint_s is None
+                    and self.streamer.stats.first_sent_mono_s is not None
+                ):
+                    self.first_setpoint_s = (
+                        self.streamer.stats.first_sent_mono_s - self.started_mono_s
+                    )
                 return True
             except (VehicleTimeout, VehicleError) as e:
                 log.warning("OFFBOARD attempt %d failed: %s", attempt, e)
@@ -650,12 +781,18 @@ class FlightService:
             elif st is S.PILOT_OVERRIDE:
                 await self._pilot_override(link)
             if self._mission_over():
-                self.request_stop(f"mission time {self.cfg.service.mission_duration_s:.0f} s reached")
+                self.request_stop(
+                    f"mission time {self.cfg.service.mission_duration_s:.0f} s reached"
+                )
             await wait_event(self.stop_requested, period)
 
     def _mission_over(self) -> bool:
         d = self.cfg.service.mission_duration_s
-        return d > 0 and self.offboard_since_s is not None and time.monotonic() - self.offboard_since_s >= d
+        return (
+            d > 0
+            and self.offboard_since_s is not None
+            and time.monotonic() - self.offboard_since_s >= d
+        )
 
     def _link_ok(self, link: VehicleLink) -> bool:
         t = link.telemetry
@@ -668,12 +805,17 @@ class FlightService:
             self._stop_streaming(link)
             self._go(S.LINK_LOST, f"no telemetry for {t.age_s():.1f} s")
             return
-        if (t.flight_mode != FlightMode.OFFBOARD and self.offboard_since_s is not None
-                and t.flight_mode_stamp_s > self.offboard_since_s):
+        if (
+            t.flight_mode != FlightMode.OFFBOARD
+            and self.offboard_since_s is not None
+            and t.flight_mode_stamp_s > self.offboard_since_s
+        ):
             self._stop_streaming(link)
-            self._go(S.PILOT_OVERRIDE,
-                     f"flight mode changed to {getattr(t.flight_mode, 'name', t.flight_mode)}: pilot override, "
-                     "not commanding (SIGUSR1 to resume)")
+            self._go(
+                S.PILOT_OVERRIDE,
+                f"flight mode changed to {getattr(t.flight_mode, 'name', t.flight_mode)}: pilot override, "
+                "not commanding (SIGUSR1 to resume)",
+            )
             return
         plan = self.planner_thread.plan
         now = time.monotonic()
@@ -689,14 +831,19 @@ class FlightService:
             plan_reason="" if plan is None else plan.reason,
             failed_since_plan=pstats.failed_since_plan,
             last_error=pstats.last_infeasible or pstats.last_error,
-            actor_distance_m=None if actor is None or vs is None
+            actor_distance_m=None
+            if actor is None or vs is None
             else float(np.hypot(*(np.asarray(vs.p_enu_m)[:2] - np.asarray(actor)[:2]))),
         )
         mode, why = chase_mode(situation, self.cfg.safety.target_lost_timeout_s)
         prev = self.sm.state
         if mode is S.CHASING:
             cmd = self.streamer.command
-            if force or prev is not S.CHASING or not (isinstance(cmd, PlanCommand) and cmd.plan is plan):
+            if (
+                force
+                or prev is not S.CHASING
+                or not (isinstance(cmd, PlanCommand) and cmd.plan is plan)
+            ):
                 self.streamer.set_command(PlanCommand(plan))
             lam = self.planner_thread.stats.lambda_used
             if lam == 0.0 and not self._no_map_logged:
@@ -715,8 +862,10 @@ class FlightService:
                 planner = self.planner_thread.planner
                 p, kept = clear_hold_point(here, p, planner.clearance_field, planner.clearance_m)
                 if not kept:
-                    log.warning("target lost: backing off to the hold distance would pass the map "
-                                "closer than the clearance; holding here")
+                    log.warning(
+                        "target lost: backing off to the hold distance would pass the map "
+                        "closer than the clearance; holding here"
+                    )
                 self.streamer.set_command(HoldCommand(p, self._yaw(), actor))
             else:  # NO_PLAN: hold here, facing the actor as it is observed
                 self.streamer.set_command(HoldCommand(here, self._yaw(), self._actor_p_enu))
@@ -750,31 +899,54 @@ class FlightService:
     async def _link_lost(self, link: VehicleLink) -> None:
         t = link.telemetry
         lost_at = time.monotonic()
-        log.warning("MAVLink link lost; waiting for it to come back (MAVSDK keeps listening on %s)",
-                    self.cfg.vehicle.address)
-        await self._wait_for("waiting for the MAVLink link", lambda: self._link_ok(link), None,
-                             lambda: f"no telemetry for {t.age_s():.1f} s")
+        log.warning(
+            "MAVLink link lost; waiting for it to come back (MAVSDK keeps listening on %s)",
+            self.cfg.vehicle.address,
+        )
+        await self._wait_for(
+            "waiting for the MAVLink link",
+            lambda: self._link_ok(link),
+            None,
+            lambda: f"no telemetry for {t.age_s():.1f} s",
+        )
         back = time.monotonic()
         # The flight mode cached before the loss is stale: wait for a fresh heartbeat.
         try:
-            await self._wait_for("waiting for a heartbeat after the link came back",
-                                 lambda: t.flight_mode_stamp_s > back, 3.0)
+            await self._wait_for(
+                "waiting for a heartbeat after the link came back",
+                lambda: t.flight_mode_stamp_s > back,
+                3.0,
+            )
         except VehicleTimeout:
             log.warning("link back after %.1f s but no heartbeat yet", back - lost_at)
             return
         mode = t.flight_mode
-        log.info("link back after %.1f s: vehicle %s, %s, mode %s", back - lost_at,
-                 "armed" if t.armed else "disarmed", "in air" if t.in_air else "on ground",
-                 getattr(mode, "name", mode))
+        log.info(
+            "link back after %.1f s: vehicle %s, %s, mode %s",
+            back - lost_at,
+            "armed" if t.armed else "disarmed",
+            "in air" if t.in_air else "on ground",
+            getattr(mode, "name", mode),
+        )
         if not t.armed or t.in_air is False:
             self.request_stop("vehicle landed or disarmed during the link loss")
             return
         ours = mode == FlightMode.TAKEOFF  # our own takeoff, interrupted by the loss
-        if mode is not None and self.cfg.offboard.resume_after_link_loss and (ours or self._may_take_control(mode)):
+        if (
+            mode is not None
+            and self.cfg.offboard.resume_after_link_loss
+            and (ours or self._may_take_control(mode))
+        ):
             self.offboard_since_s = None
-            self._go(S.ENTERING_OFFBOARD, f"link back, vehicle still in the air ({mode.name}): resuming without re-arming")
+            self._go(
+                S.ENTERING_OFFBOARD,
+                f"link back, vehicle still in the air ({mode.name}): resuming without re-arming",
+            )
         else:
-            self._go(S.PILOT_OVERRIDE, f"link back, vehicle in {getattr(mode, 'name', mode)}: not taking control")
+            self._go(
+                S.PILOT_OVERRIDE,
+                f"link back, vehicle in {getattr(mode, 'name', mode)}: not taking control",
+            )
 
     async def _pilot_override(self, link: VehicleLink) -> None:
         """Passive: nothing is sent until a resume request (SIGUSR1) or a stop."""
@@ -806,7 +978,9 @@ class FlightService:
         self._go(S.STOPPING, reason)
         commanding = state in OFFBOARD_STATES or state in (S.ENTERING_OFFBOARD, S.TAKING_OFF)
         if not commanding:
-            why = {S.PILOT_OVERRIDE: "pilot has control", S.LINK_LOST: "link is down"}.get(state, "not flying")
+            why = {S.PILOT_OVERRIDE: "pilot has control", S.LINK_LOST: "link is down"}.get(
+                state, "not flying"
+            )
             self._go(S.STOPPED, f"stopped without commanding the vehicle ({why})")
             return
         try:
@@ -825,7 +999,9 @@ class FlightService:
                     await link.stop_offboard(timeout_s=timeout)
             self._go(S.STOPPED, f"{action} commanded")
         except (VehicleError, ServiceError) as e:
-            log.error("stop action %s failed: %s (PX4's offboard-loss failsafe takes over)", action, e)
+            log.error(
+                "stop action %s failed: %s (PX4's offboard-loss failsafe takes over)", action, e
+            )
             self._go(S.STOPPED, f"{action} not acknowledged: {e}")
 
     async def _emergency_stop(self, link: VehicleLink) -> None:
@@ -846,8 +1022,12 @@ class FlightService:
             "state_age_s": round(time.monotonic() - self.sm.since_s, 3),
             "uptime_s": round(time.monotonic() - self.started_mono_s, 3),
             "transitions": [
-                {"from": tr.src.value, "to": tr.dst.value, "reason": tr.reason,
-                 "t_s": round(tr.stamp_s - self.started_mono_s, 3)}
+                {
+                    "from": tr.src.value,
+                    "to": tr.dst.value,
+                    "reason": tr.reason,
+                    "t_s": round(tr.stamp_s - self.started_mono_s, 3),
+                }
                 for tr in self.sm.history[-10:]
             ],
         }
@@ -880,7 +1060,9 @@ class FlightService:
             out["planner"] = pt.stats.summary()
             out["planner"]["alive"] = pt.is_alive()
             lam = pt.stats.lambda_used
-            out["detectability"] = "off (no map: lambda = 0)" if lam == 0.0 else ("on" if lam else "no plan yet")
+            out["detectability"] = (
+                "off (no map: lambda = 0)" if lam == 0.0 else ("on" if lam else "no plan yet")
+            )
             actor = pt.last_actor_p_enu_m
             obs = pt.last_observation_mono_s
             out["actor"] = {
@@ -893,9 +1075,14 @@ class FlightService:
             for kind, name in (("map_cloud", "map"), ("target_cloud", "actor_cloud")):
                 e = self.store.cloud_entry(kind)
                 if e is not None:  # which cloud is in the store, and how it got there
-                    out[name] = {"version": e.version, "stamp_s": e.stamp_s, "points": len(e.cloud),
-                                 "received_points": e.received_points, "taken": e.taken,
-                                 "digest": e.digest.hex()[:12]}
+                    out[name] = {
+                        "version": e.version,
+                        "stamp_s": e.stamp_s,
+                        "points": len(e.cloud),
+                        "received_points": e.received_points,
+                        "taken": e.taken,
+                        "digest": e.digest.hex()[:12],
+                    }
             if pt is not None and "map" in out:
                 out["map"]["in_use_version"] = pt.stats.map_version
         if self.first_setpoint_s is not None:
@@ -926,13 +1113,19 @@ class FlightService:
         except Exception as e:  # a status hiccup must never stop the flight
             self.status_errors += 1
             if self.status_errors in (1, 10, 100):
-                log.warning("status not published (%d so far): %s", self.status_errors, e, exc_info=True)
+                log.warning(
+                    "status not published (%d so far): %s", self.status_errors, e, exc_info=True
+                )
             return False
 
     async def _publish_final_status(self) -> None:
         """The last status (stopped/failed), retried past the publisher's rate limit (<= 1.1 s)."""
         deadline = time.monotonic() + 1.1
-        while not self._publish_status(force=True) and time.monotonic() < deadline and self.publisher is not None:
+        while (
+            not self._publish_status(force=True)
+            and time.monotonic() < deadline
+            and self.publisher is not None
+        ):
             await asyncio.sleep(0.05)
 
     def _publish_plan(self, plan: Any) -> None:
@@ -940,16 +1133,24 @@ class FlightService:
             return
         try:
             traj = plan.trajectory
-            t = np.linspace(float(traj.t_start), float(traj.t_end), self.cfg.comms.outputs.path_samples)
+            t = np.linspace(
+                float(traj.t_start), float(traj.t_end), self.cfg.comms.outputs.path_samples
+            )
             times = np.asarray(plan.times_s, dtype=np.float64)
             self.publisher.publish_path(
-                float(plan.t0_s), t, np.asarray(traj.position(t)), np.asarray(plan.yaw.yaw(t)),
-                np.asarray(plan.viewpoints_enu_m), times[1:],
+                float(plan.t0_s),
+                t,
+                np.asarray(traj.position(t)),
+                np.asarray(plan.yaw.yaw(t)),
+                np.asarray(plan.viewpoints_enu_m),
+                times[1:],
             )
         except Exception as e:  # never let publishing break the planner thread
             self.status_errors += 1
             if self.status_errors in (1, 10, 100):
-                log.warning("plan not published (%d so far): %s", self.status_errors, e, exc_info=True)
+                log.warning(
+                    "plan not published (%d so far): %s", self.status_errors, e, exc_info=True
+                )
 
     def _publish_setpoint(self, sp: Any, stamp_s: float) -> None:
         if self.publisher is None:
@@ -959,7 +1160,9 @@ class FlightService:
         except Exception as e:  # never let publishing break the stream
             self.status_errors += 1
             if self.status_errors in (1, 10, 100):
-                log.warning("setpoint not published (%d so far): %s", self.status_errors, e, exc_info=True)
+                log.warning(
+                    "setpoint not published (%d so far): %s", self.status_errors, e, exc_info=True
+                )
 
     def _log_summary(self) -> None:
         st, pt = self.streamer, self.planner_thread
@@ -970,10 +1173,17 @@ class FlightService:
         log.info(
             "%s | setpoints %d sent, %.1f Hz, p99 %.1f ms, %d overruns, %d fence clips | planner %d replans, "
             "median %s ms, %d failures, %d exceptions, lambda %s",
-            self.sm.state.value, st.stats.sent, iv.get("rate_hz", 0.0), iv.get("p99_ms", 0.0), st.stats.overruns,
-            st.stats.geofence_clips, ps["replans"],
+            self.sm.state.value,
+            st.stats.sent,
+            iv.get("rate_hz", 0.0),
+            iv.get("p99_ms", 0.0),
+            st.stats.overruns,
+            st.stats.geofence_clips,
+            ps["replans"],
             "-" if ps["replan_ms_median"] is None else f"{ps['replan_ms_median']:.0f}",
-            ps["failures"], ps["exceptions"], ps["lambda"],
+            ps["failures"],
+            ps["exceptions"],
+            ps["lambda"],
         )
 
     async def _status_loop(self) -> None:
@@ -1040,9 +1250,3 @@ async def serve(cfg: DarhpConfig, *, install_signals: bool = True, **kwargs: Any
         if install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
                 loop.remove_signal_handler(sig)
-
-
-
-
-
-

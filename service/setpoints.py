@@ -144,7 +144,9 @@ class SafetyFilter:
 
     def reset(self, p_enu_m: np.ndarray | None) -> None:
         """Restart the jump limiter from ``p_enu_m`` (e.g. the vehicle's position)."""
-        self.prev_p_enu_m = None if p_enu_m is None else np.asarray(p_enu_m, dtype=np.float64).copy()
+        self.prev_p_enu_m = (
+            None if p_enu_m is None else np.asarray(p_enu_m, dtype=np.float64).copy()
+        )
 
     def apply(self, sp: EnuSetpoint, dt_s: float) -> EnuSetpoint:
         """Filter one setpoint; ``dt_s`` is the time since the previous one.
@@ -241,8 +243,12 @@ class SetpointStreamer:
             self.stats.sample_errors += 1
             log.warning("could not sample %r: %s", cmd, e)
             return None
-        if not (np.all(np.isfinite(raw.p_enu_m)) and np.all(np.isfinite(raw.v_enu_m_s))
-                and np.all(np.isfinite(raw.a_enu_m_s2)) and math.isfinite(raw.yaw_rad)):
+        if not (
+            np.all(np.isfinite(raw.p_enu_m))
+            and np.all(np.isfinite(raw.v_enu_m_s))
+            and np.all(np.isfinite(raw.a_enu_m_s2))
+            and math.isfinite(raw.yaw_rad)
+        ):
             self.stats.sample_errors += 1
             log.warning("%r gave a non-finite setpoint; not sent", cmd)
             return None

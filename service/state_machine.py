@@ -135,7 +135,9 @@ class FlightStateMachine:
         if dst is self._state:
             return None
         if not allowed(self._state, dst):
-            raise TransitionError(f"flight state {self._state.value} -> {dst.value} is not allowed ({reason})")
+            raise TransitionError(
+                f"flight state {self._state.value} -> {dst.value} is not allowed ({reason})"
+            )
         tr = Transition(self._state, dst, reason, self._clock())
         self._state = dst
         self._since_s = tr.stamp_s

@@ -48,8 +48,16 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 HOME_MOVED_M = 0.5  # a HOME_POSITION this far (horizontally) from the kept one is a new home
 
-__all__ = ["FlightMode", "GlobalPosition", "Home", "Kinematics", "LandedState", "NedSetpoint", "VehicleLink",
-           "VehicleTelemetry"]
+__all__ = [
+    "FlightMode",
+    "GlobalPosition",
+    "Home",
+    "Kinematics",
+    "LandedState",
+    "NedSetpoint",
+    "VehicleLink",
+    "VehicleTelemetry",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,10 +138,16 @@ class VehicleTelemetry:
         self.relative_altitude_m: float | None = None
         self.health_ok: bool = False  # local + global position and home OK
         self.health_text: str = "no health report yet"
-        self.home_position: Home | None = None  # the latest HOME_POSITION with a finite local position
+        self.home_position: Home | None = (
+            None  # the latest HOME_POSITION with a finite local position
+        )
         self.home_updates = 0  # HOME_POSITION messages that moved home horizontally (a new home)
-        self.latest_home: Home | None = None  # the last HOME_POSITION as sent (its altitude wanders in flight)
-        self.home_altitude_spread_m = 0.0  # largest altitude difference of a HOME_POSITION from the kept home
+        self.latest_home: Home | None = (
+            None  # the last HOME_POSITION as sent (its altitude wanders in flight)
+        )
+        self.home_altitude_spread_m = (
+            0.0  # largest altitude difference of a HOME_POSITION from the kept home
+        )
         self.global_position: GlobalPosition | None = None
         self.connected: bool = False  # MAVSDK's heartbeat-based connection state (not telemetry)
         self.last_rx_s: float = -math.inf  # any telemetry
@@ -234,12 +248,18 @@ class VehicleLink:
             No autopilot heartbeat within ``connect_timeout_s``.
         """
         assert self._mavsdk is not None, "use VehicleLink as an async context manager"
-        log.info("connecting to the vehicle at %s (waiting up to %.0f s for an autopilot)",
-                 self.cfg.address, self.cfg.connect_timeout_s)
+        log.info(
+            "connecting to the vehicle at %s (waiting up to %.0f s for an autopilot)",
+            self.cfg.address,
+            self.cfg.connect_timeout_s,
+        )
         try:
             await with_timeout(
-                asyncio.to_thread(self._mavsdk.add_any_connection_with_handle_and_forwarding,
-                                  self.cfg.address, ForwardingOption.OFF),
+                asyncio.to_thread(
+                    self._mavsdk.add_any_connection_with_handle_and_forwarding,
+                    self.cfg.address,
+                    ForwardingOption.OFF,
+                ),
                 self.cfg.command_timeout_s,
             )
         except (ConnectionError, MavsdkError) as e:
@@ -287,20 +307,46 @@ class VehicleLink:
         tel = self._tel
         t = self.telemetry
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(self._consume(tel.subscribe_position_velocity_ned(), self._on_pv), name="tel-pv")
-            tg.create_task(self._consume(tel.subscribe_attitude_quaternion(), self._on_quat), name="tel-att")
-            tg.create_task(self._consume(tel.subscribe_flight_mode(), self._on_mode), name="tel-mode")
-            tg.create_task(self._consume(tel.subscribe_armed(), lambda v: setattr(t, "armed", bool(v))), name="tel-armed")
-            tg.create_task(self._consume(tel.subscribe_in_air(), lambda v: setattr(t, "in_air", bool(v))), name="tel-inair")
-            tg.create_task(self._consume(tel.subscribe_landed_state(), lambda v: setattr(t, "landed_state", v)), name="tel-landed")
-            tg.create_task(self._consume(tel.subscribe_position(), self._on_position), name="tel-pos")
-            tg.create_task(self._consume(tel.subscribe_health(), self._on_health), name="tel-health")
+            tg.create_task(
+                self._consume(tel.subscribe_position_velocity_ned(), self._on_pv), name="tel-pv"
+            )
+            tg.create_task(
+                self._consume(tel.subscribe_attitude_quaternion(), self._on_quat), name="tel-att"
+            )
+            tg.create_task(
+                self._consume(tel.subscribe_flight_mode(), self._on_mode), name="tel-mode"
+            )
+            tg.create_task(
+                self._consume(tel.subscribe_armed(), lambda v: setattr(t, "armed", bool(v))),
+                name="tel-armed",
+            )
+            tg.create_task(
+                self._consume(tel.subscribe_in_air(), lambda v: setattr(t, "in_air", bool(v))),
+                name="tel-inair",
+            )
+            tg.create_task(
+                self._consume(
+                    tel.subscribe_landed_state(), lambda v: setattr(t, "landed_state", v)
+                ),
+                name="tel-landed",
+            )
+            tg.create_task(
+                self._consume(tel.subscribe_position(), self._on_position), name="tel-pos"
+            )
+            tg.create_task(
+                self._consume(tel.subscribe_health(), self._on_health), name="tel-health"
+            )
             tg.create_task(self._consume(tel.subscribe_home(), self._on_home), name="tel-home")
-            tg.create_task(self._consume(self._system.is_connected_state(), self._on_connected, telemetry=False),
-                           name="tel-conn")
+            tg.create_task(
+                self._consume(
+                    self._system.is_connected_state(), self._on_connected, telemetry=False
+                ),
+                name="tel-conn",
+            )
 
-    async def _consume(self, gen: AsyncIterator[Any], handler: Callable[[Any], None], *,
-                       telemetry: bool = True) -> None:
+    async def _consume(
+        self, gen: AsyncIterator[Any], handler: Callable[[Any], None], *, telemetry: bool = True
+    ) -> None:
         """Feed ``handler`` every value of ``gen``; values of a telemetry stream also count as
         'the link is alive'. MAVSDK's connection state is not telemetry: it changes to False
         when heartbeats stop, and counting that value made a lost link look back."""
@@ -330,8 +376,12 @@ class VehicleLink:
 
     def _on_position(self, pos: Any) -> None:
         self.telemetry.relative_altitude_m = float(pos.relative_altitude_m)
-        g = GlobalPosition(float(pos.latitude_deg), float(pos.longitude_deg), float(pos.absolute_altitude_m),
-                           float(pos.relative_altitude_m))
+        g = GlobalPosition(
+            float(pos.latitude_deg),
+            float(pos.longitude_deg),
+            float(pos.absolute_altitude_m),
+            float(pos.relative_altitude_m),
+        )
         if math.isfinite(g.lat_deg) and math.isfinite(g.lon_deg) and math.isfinite(g.alt_amsl_m):
             self.telemetry.global_position = g
 
@@ -359,8 +409,13 @@ class VehicleLink:
             return
         t = self.telemetry
         prev = t.home_position
-        new = Home(p, float(home.latitude_deg), float(home.longitude_deg), float(home.absolute_altitude_m),
-                   time.monotonic())
+        new = Home(
+            p,
+            float(home.latitude_deg),
+            float(home.longitude_deg),
+            float(home.absolute_altitude_m),
+            time.monotonic(),
+        )
         t.latest_home = new
         if prev is None:
             t.home_position = new
@@ -373,7 +428,9 @@ class VehicleLink:
             log.info("PX4 moved home by %.2f m to local NED %s", moved, np.round(p, 2).tolist())
             t.home_position = new
         elif not prev.has_global and new.has_global:
-            t.home_position = Home(prev.p_ned_m, new.lat_deg, new.lon_deg, new.alt_amsl_m, prev.stamp_s)
+            t.home_position = Home(
+                prev.p_ned_m, new.lat_deg, new.lon_deg, new.alt_amsl_m, prev.stamp_s
+            )
 
     def _on_connected(self, connected: Any) -> None:
         if bool(connected) != self.telemetry.connected:
@@ -381,7 +438,9 @@ class VehicleLink:
         self.telemetry.connected = bool(connected)
 
     # ------------------------------------------------------------------ commands
-    async def _call(self, what: str, make: Callable[[], Awaitable[T]], timeout_s: float | None = None) -> T:
+    async def _call(
+        self, what: str, make: Callable[[], Awaitable[T]], timeout_s: float | None = None
+    ) -> T:
         timeout = self.cfg.command_timeout_s if timeout_s is None else timeout_s
         try:
             return await with_timeout(make(), timeout)
@@ -397,7 +456,9 @@ class VehicleLink:
 
     async def set_takeoff_altitude(self, altitude_m: float) -> None:
         action, _ = self._plugins()
-        await self._call("set takeoff altitude", lambda: action.set_takeoff_altitude(float(altitude_m)))
+        await self._call(
+            "set takeoff altitude", lambda: action.set_takeoff_altitude(float(altitude_m))
+        )
 
     async def arm(self) -> None:
         action, _ = self._plugins()
@@ -437,18 +498,27 @@ class VehicleLink:
         self.offboard_releases += 1
         log.info("offboard setpoints released (MAVSDK no longer re-sends the last one)")
 
-    async def read_params(self, int_names: tuple[str, ...], float_names: tuple[str, ...] = (),
-                          timeout_s: float | None = None) -> dict[str, float]:
+    async def read_params(
+        self,
+        int_names: tuple[str, ...],
+        float_names: tuple[str, ...] = (),
+        timeout_s: float | None = None,
+    ) -> dict[str, float]:
         """PX4 parameters by name (missing or unreadable ones are left out and logged)."""
         if self._param is None:
             raise VehicleError("not connected to a vehicle")
         param = self._param
         out: dict[str, float] = {}
-        getters: list[tuple[str, Callable[[str], Awaitable[float]]]] = (
-            [(n, param.get_param_int) for n in int_names] + [(n, param.get_param_float) for n in float_names])
+        getters: list[tuple[str, Callable[[str], Awaitable[float]]]] = [
+            (n, param.get_param_int) for n in int_names
+        ] + [(n, param.get_param_float) for n in float_names]
         for name, getter in getters:
             try:
-                out[name] = float(await self._call(f"read parameter {name}", functools.partial(getter, name), timeout_s))
+                out[name] = float(
+                    await self._call(
+                        f"read parameter {name}", functools.partial(getter, name), timeout_s
+                    )
+                )
             except VehicleError as e:
                 log.info("parameter %s not read: %s", name, e)
         return out

@@ -75,9 +75,11 @@ class WarmupReport:
         return self.end_mono_s - self.start_mono_s
 
     def summary(self) -> str:
-        return (f"{self.kernels} kernels warm in {self.seconds:.1f} s ({self.compiled} compiled, "
-                f"{self.loaded} loaded from the numba cache, compiler lock held {self.lock_s:.1f} s)"
-                + (f"; never used: {', '.join(self.cold)}" if self.cold else ""))
+        return (
+            f"{self.kernels} kernels warm in {self.seconds:.1f} s ({self.compiled} compiled, "
+            f"{self.loaded} loaded from the numba cache, compiler lock held {self.lock_s:.1f} s)"
+            + (f"; never used: {', '.join(self.cold)}" if self.cold else "")
+        )
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -180,7 +182,9 @@ class KernelMonitor:
 
 
 # ------------------------------------------------------------------------ the synthetic scene
-def _box_surface(lo: np.ndarray, hi: np.ndarray, spacing_m: float, rng: np.random.Generator) -> np.ndarray:
+def _box_surface(
+    lo: np.ndarray, hi: np.ndarray, spacing_m: float, rng: np.random.Generator
+) -> np.ndarray:
     pts = []
     for ax in range(3):
         o = [a for a in range(3) if a != ax]
@@ -200,7 +204,9 @@ def _scene(rng: np.random.Generator) -> tuple[Any, Any]:
     ground = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
     block = _box_surface(np.array([2.0, -6.0, 0.0]), np.array([8.0, 1.0, 6.0]), 0.1, rng)
     xyz = np.concatenate([ground, block])
-    rgb = np.concatenate([np.tile([200, 200, 205], (len(ground), 1)), np.tile([150, 60, 40], (len(block), 1))])
+    rgb = np.concatenate(
+        [np.tile([200, 200, 205], (len(ground), 1)), np.tile([150, 60, 40], (len(block), 1))]
+    )
     n = 1500
     ang = rng.uniform(0, 2 * np.pi, n)
     actor = np.column_stack([0.25 * np.cos(ang), 0.25 * np.sin(ang), rng.uniform(0.0, 1.8, n)])
@@ -208,13 +214,17 @@ def _scene(rng: np.random.Generator) -> tuple[Any, Any]:
     return RgbCloud(xyz, rgb.astype(np.uint8)), RgbCloud(actor, colours.astype(np.uint8))
 
 
-def _walking(v: tuple[float, float, float], p0: tuple[float, float, float], now_s: float) -> list[Any]:
+def _walking(
+    v: tuple[float, float, float], p0: tuple[float, float, float], now_s: float
+) -> list[Any]:
     from ..planner.geometry import Pose, StampedPose
 
     vel, start = np.asarray(v), np.asarray(p0)
     heading = float(np.arctan2(vel[1], vel[0]))
-    return [StampedPose(float(t), Pose.from_xyz_yaw(start + vel * t, heading))
-            for t in now_s - (9 - np.arange(10)) / 10.0]
+    return [
+        StampedPose(float(t), Pose.from_xyz_yaw(start + vel * t, heading))
+        for t in now_s - (9 - np.arange(10)) / 10.0
+    ]
 
 
 def warm_up(planner_cfg: Any = None) -> WarmupReport:
@@ -240,8 +250,13 @@ def warm_up(planner_cfg: Any = None) -> WarmupReport:
         prepared = prepare_map(map_cloud, cfg)
         plans: list[str] = []
 
-        def fly(rhp: Any, start: VehicleState, v: tuple[float, float, float], p0: tuple[float, float, float],
-                steps: int) -> None:
+        def fly(
+            rhp: Any,
+            start: VehicleState,
+            v: tuple[float, float, float],
+            p0: tuple[float, float, float],
+            steps: int,
+        ) -> None:
             veh = start
             for k in range(steps):
                 t = 0.5 * k
@@ -253,8 +268,11 @@ def warm_up(planner_cfg: Any = None) -> WarmupReport:
                 sp = res.plan.sample(t + 0.5)
                 veh = VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
 
-        def state(p: tuple[float, float, float], v: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                  yaw: float = 0.0) -> VehicleState:
+        def state(
+            p: tuple[float, float, float],
+            v: tuple[float, float, float] = (0.0, 0.0, 0.0),
+            yaw: float = 0.0,
+        ) -> VehicleState:
             return VehicleState(np.asarray(p, float), np.asarray(v, float), np.zeros(3), yaw)
 
         # detection-aware chase beside the block (render, score, DAG masks, QP, checks)
@@ -272,22 +290,44 @@ def warm_up(planner_cfg: Any = None) -> WarmupReport:
         far.set_actor_cloud(actor_cloud)
         fly(far, state((12.0, -3.0, 3.0)), (-0.6, 0.0, 0.0), (-12.0, -3.0, 0.0), 2)
         # no map: the plain chase (lambda = 0)
-        fly(RecedingHorizonPlanner(cfg), state((5.0, 0.0, 3.0)), (0.8, 0.0, 0.0), (0.0, 0.0, 0.0), 2)
+        fly(
+            RecedingHorizonPlanner(cfg), state((5.0, 0.0, 3.0)), (0.8, 0.0, 0.0), (0.0, 0.0, 0.0), 2
+        )
         # the public helpers the planner's steps do not call (plots, tools)
-        render_view(cfg.render.camera(), CameraPose.look_at(np.array([-6.0, 6.0, 3.0]), np.array([0.0, 0.0, 1.0])),
-                    prepared.background, actor_cloud)
+        render_view(
+            cfg.render.camera(),
+            CameraPose.look_at(np.array([-6.0, 6.0, 3.0]), np.array([0.0, 0.0, 1.0])),
+            prepared.background,
+            actor_cloud,
+        )
         if prepared.clearance is not None:
             distance_lower_bound(prepared.clearance, np.array([[0.0, 0.0, 2.0]]))
         lock_s = sum(e.duration_s for e in mon.events)
     hits1, misses1 = _counts(dispatchers)
-    cold = tuple(sorted(name for name, d in dispatchers.items() if not d.overloads and name not in _callees(dispatchers)))
-    report = WarmupReport(t0, time.monotonic(), len(dispatchers), misses1 - misses0, hits1 - hits0,
-                          lock_s, cold, tuple(plans))
+    cold = tuple(
+        sorted(
+            name
+            for name, d in dispatchers.items()
+            if not d.overloads and name not in _callees(dispatchers)
+        )
+    )
+    report = WarmupReport(
+        t0,
+        time.monotonic(),
+        len(dispatchers),
+        misses1 - misses0,
+        hits1 - hits0,
+        lock_s,
+        cold,
+        tuple(plans),
+    )
     if cold:
-        log.warning("warm-up left %d kernel(s) unused (they would compile in flight): %s", len(cold), ", ".join(cold))
+        log.warning(
+            "warm-up left %d kernel(s) unused (they would compile in flight): %s",
+            len(cold),
+            ", ".join(cold),
+        )
     return report
 
 
 # ------------------------------------------------------------------------ darhp warmup
-
-

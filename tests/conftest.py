@@ -58,8 +58,11 @@ def _isolated_pair(namespace: str = "") -> tuple[CommsConfig, CommsConfig]:
     return listen, connect
 
 
-def _wait_for(cond: Callable[[], object], timeout_s: float = WAIT_TIMEOUT_S,
-              action: Callable[[], object] | None = None) -> bool:
+def _wait_for(
+    cond: Callable[[], object],
+    timeout_s: float = WAIT_TIMEOUT_S,
+    action: Callable[[], object] | None = None,
+) -> bool:
     """Poll ``cond`` (running ``action`` before each poll, e.g. a re-publish) until true."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -20,11 +20,15 @@ def test_every_command_module_exists_and_has_entry_points():
 
 
 def test_help_lists_commands_without_importing_subcommands():
-    code = "import sys; from darhp import cli; import contextlib, io\n" \
-           "buf = io.StringIO()\n" \
-           "with contextlib.redirect_stdout(buf):\n" \
-           "    try: cli.main(['--help'])\n" \
-           "    except SystemExit: pass\n" \
-           "print('darhp.sim' in sys.modules, 'darhp.service' in sys.modules, 'evaluate' in buf.getvalue())"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    code = (
+        "import sys; from darhp import cli; import contextlib, io\n"
+        "buf = io.StringIO()\n"
+        "with contextlib.redirect_stdout(buf):\n"
+        "    try: cli.main(['--help'])\n"
+        "    except SystemExit: pass\n"
+        "print('darhp.sim' in sys.modules, 'darhp.service' in sys.modules, 'evaluate' in buf.getvalue())"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     assert out.split() == ["False", "False", "True"]

@@ -48,12 +48,25 @@ CUBE_M = 10.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
-    parser.add_argument("--edges", type=float, action="append", default=None,
-                        help="target edge count (repeatable; default 1e3 1e4 1e5 1e6)")
-    parser.add_argument("--layers", type=int, default=4, help="layers after the root (paper: N = 4)")
-    parser.add_argument("--repeats", type=int, default=7, help="timed runs per method and size (median)")
-    parser.add_argument("--max-bellman-ford-edges", type=float, default=1e5,
-                        help="skip networkx Bellman-Ford above this many edges (it is slow)")
+    parser.add_argument(
+        "--edges",
+        type=float,
+        action="append",
+        default=None,
+        help="target edge count (repeatable; default 1e3 1e4 1e5 1e6)",
+    )
+    parser.add_argument(
+        "--layers", type=int, default=4, help="layers after the root (paper: N = 4)"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=7, help="timed runs per method and size (median)"
+    )
+    parser.add_argument(
+        "--max-bellman-ford-edges",
+        type=float,
+        default=1e5,
+        help="skip networkx Bellman-Ford above this many edges (it is slow)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
 
@@ -61,7 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def make_instance(rng: np.random.Generator, n_per_layer: int, n_layers: int) -> dict[str, Any]:
     root = np.array([0.0, 0.0, 0.0])
     layers = [
-        np.array([LAYER_STEP_M * (i + 1), 0.0, 0.0]) + rng.uniform(-CUBE_M / 2, CUBE_M / 2, (n_per_layer, 3))
+        np.array([LAYER_STEP_M * (i + 1), 0.0, 0.0])
+        + rng.uniform(-CUBE_M / 2, CUBE_M / 2, (n_per_layer, 3))
         for i in range(n_layers)
     ]
     costs = [rng.uniform(0.0, 1.0, n_per_layer) for _ in range(n_layers)]
@@ -109,7 +123,9 @@ def _agree(a: float, b: float) -> bool:
     return abs(a - b) <= 1e-9 * max(1.0, abs(a))
 
 
-def run_size(inst: dict[str, Any], repeats: int, max_bf_edges: float, libs: dict[str, Any]) -> dict[str, Any]:
+def run_size(
+    inst: dict[str, Any], repeats: int, max_bf_edges: float, libs: dict[str, Any]
+) -> dict[str, Any]:
     from ..planner.dag import shortest_path
 
     src, dst, w, n_v, last = edge_list(inst)
@@ -130,7 +146,9 @@ def run_size(inst: dict[str, Any], repeats: int, max_bf_edges: float, libs: dict
         t0 = time.perf_counter()
         csr = sp.sparse.csr_matrix((w, (src, dst)), shape=(n_v, n_v))
         build_ms = 1e3 * (time.perf_counter() - t0)
-        ms, dist = _median_ms(lambda: sp.sparse.csgraph.dijkstra(csr, directed=True, indices=0), repeats)
+        ms, dist = _median_ms(
+            lambda: sp.sparse.csgraph.dijkstra(csr, directed=True, indices=0), repeats
+        )
         cost = float(np.min(dist[last]))
         ok = _agree(cost, res.cost)
         all_agree &= ok
@@ -141,10 +159,15 @@ def run_size(inst: dict[str, Any], repeats: int, max_bf_edges: float, libs: dict
             return float(np.min(sp.sparse.csgraph.dijkstra(m, directed=True, indices=0)[last_]))
 
         e2e_ms, _ = _median_ms(scipy_from_points, repeats)
-        methods["scipy_dijkstra"] = {"build_ms": round(build_ms, 3), "solve_ms": round(ms, 4), "cost": cost,
-                                     "agrees": ok, "speedup": round(ms / ours_ms, 2),
-                                     "from_points_ms": round(e2e_ms, 3),
-                                     "speedup_from_points": round(e2e_ms / ours_ms, 2)}
+        methods["scipy_dijkstra"] = {
+            "build_ms": round(build_ms, 3),
+            "solve_ms": round(ms, 4),
+            "cost": cost,
+            "agrees": ok,
+            "speedup": round(ms / ours_ms, 2),
+            "from_points_ms": round(e2e_ms, 3),
+            "speedup_from_points": round(e2e_ms / ours_ms, 2),
+        }
     nx = libs.get("networkx")
     if nx is not None:
         t0 = time.perf_counter()
@@ -161,15 +184,24 @@ def run_size(inst: dict[str, Any], repeats: int, max_bf_edges: float, libs: dict
         cost = nx_min(d)
         ok = _agree(cost, res.cost)
         all_agree &= ok
-        methods["networkx_dijkstra"] = {"build_ms": round(build_ms, 3), "solve_ms": round(ms, 3), "cost": cost,
-                                        "agrees": ok, "speedup": round(ms / ours_ms, 1)}
+        methods["networkx_dijkstra"] = {
+            "build_ms": round(build_ms, 3),
+            "solve_ms": round(ms, 3),
+            "cost": cost,
+            "agrees": ok,
+            "speedup": round(ms / ours_ms, 1),
+        }
         if len(src) <= max_bf_edges:
             ms, d = _median_ms(lambda: nx.single_source_bellman_ford_path_length(g, 0), reps)
             cost = nx_min(d)
             ok = _agree(cost, res.cost)
             all_agree &= ok
-            methods["networkx_bellman_ford"] = {"solve_ms": round(ms, 3), "cost": cost, "agrees": ok,
-                                                "speedup": round(ms / ours_ms, 1)}
+            methods["networkx_bellman_ford"] = {
+                "solve_ms": round(ms, 3),
+                "cost": cost,
+                "agrees": ok,
+                "speedup": round(ms / ours_ms, 1),
+            }
         del g
     entry["others"] = methods
     entry["all_agree"] = all_agree
@@ -218,8 +250,13 @@ def main(args: argparse.Namespace) -> int:
         shortest_path(root, layers, costs, 6.0, LAMBDA)
         times.append(1e3 * (time.perf_counter() - t0))
     times.sort()
-    paper_case = {"nodes": "8 x 4", "r_max_m": 6.0, "runs": len(times),
-                  "median_ms": round(statistics.median(times), 4), "p95_ms": round(times[int(0.95 * len(times))], 4)}
+    paper_case = {
+        "nodes": "8 x 4",
+        "r_max_m": 6.0,
+        "runs": len(times),
+        "median_ms": round(statistics.median(times), 4),
+        "p95_ms": round(times[int(0.95 * len(times))], 4),
+    }
 
     sizes = []
     for target in targets:

@@ -56,13 +56,23 @@ def _configs(port: int) -> tuple[Any, Any]:
     from ..comms.config import CommsConfig, ZenohConfig
 
     ep = f"tcp/127.0.0.1:{port}"
-    listen = CommsConfig(zenoh=ZenohConfig(auto_discovery=False, gossip_scouting=False, listen_endpoints=(ep,)))
-    connect = CommsConfig(zenoh=ZenohConfig(auto_discovery=False, gossip_scouting=False, connect_endpoints=(ep,),
-                                            connect_retry_period_ms=100))
+    listen = CommsConfig(
+        zenoh=ZenohConfig(auto_discovery=False, gossip_scouting=False, listen_endpoints=(ep,))
+    )
+    connect = CommsConfig(
+        zenoh=ZenohConfig(
+            auto_discovery=False,
+            gossip_scouting=False,
+            connect_endpoints=(ep,),
+            connect_retry_period_ms=100,
+        )
+    )
     return listen, connect
 
 
-def _publish(port: int, points: int, cloud_hz: float, pose_hz: float, duration_s: float, start: Any) -> None:
+def _publish(
+    port: int, points: int, cloud_hz: float, pose_hz: float, duration_s: float, start: Any
+) -> None:
     """The publisher process: different N-point clouds and a walking actor's poses."""
     from ..comms import codec
     from ..comms.inputs import InputPublisher
@@ -72,19 +82,25 @@ def _publish(port: int, points: int, cloud_hz: float, pose_hz: float, duration_s
 
     _, cfg = _configs(port)
     rng = np.random.default_rng(0)
-    body = RgbCloud((rng.normal(size=(points, 3)) * [0.25, 0.2, 0.45] + [0, 0, 0.9]).astype(np.float32),
-                    rng.integers(0, 256, (points, 3), dtype=np.uint8))
+    body = RgbCloud(
+        (rng.normal(size=(points, 3)) * [0.25, 0.2, 0.45] + [0, 0, 0.9]).astype(np.float32),
+        rng.integers(0, 256, (points, 3), dtype=np.uint8),
+    )
     base = codec.encode_cloud(body, time.time(), "actor")
     with open_session(cfg) as s:
         pub = InputPublisher(s, cfg, serve_latest=False)
         start.wait()
         t0 = time.monotonic()
 
-        def poses() -> None:  # its own thread: a 32 MB put (congestion control BLOCK) never delays a pose
+        def poses() -> (
+            None
+        ):  # its own thread: a 32 MB put (congestion control BLOCK) never delays a pose
             next_t = t0
             while time.monotonic() - t0 < duration_s:
                 t = time.monotonic() - t0
-                pub.publish_pose(StampedPose(time.time(), Pose.from_xyz_yaw(np.array([1.2 * t, 0.0, 0.0]))))
+                pub.publish_pose(
+                    StampedPose(time.time(), Pose.from_xyz_yaw(np.array([1.2 * t, 0.0, 0.0])))
+                )
                 next_t += 1.0 / pose_hz
                 time.sleep(max(0.0, next_t - time.monotonic()))
 
@@ -110,6 +126,7 @@ def _gil_gaps(fn: Any) -> dict[str, float]:
     (plus scheduling)."""
     gaps: list[float] = []
     done = threading.Event()
+
     def run() -> None:
         fn()
         done.set()
@@ -124,8 +141,11 @@ def _gil_gaps(fn: Any) -> dict[str, float]:
         gaps.append(now - last)
         last = now
     g = np.array(gaps)
-    return {"s": round(time.perf_counter() - t0, 2), "max_gap_ms": round(float(g.max()) * 1e3, 1),
-            "p99_gap_ms": round(float(np.percentile(g, 99)) * 1e3, 1)}
+    return {
+        "s": round(time.perf_counter() - t0, 2),
+        "max_gap_ms": round(float(g.max()) * 1e3, 1),
+        "p99_gap_ms": round(float(np.percentile(g, 99)) * 1e3, 1),
+    }
 
 
 def _off_thread_costs(points: int) -> dict[str, Any]:
@@ -144,8 +164,13 @@ def _off_thread_costs(points: int) -> dict[str, Any]:
     try:
         cfg = PlannerConfig()
         cloud = make_world(0, points=points).background
-        store = InputStore(CommsConfig(), stamp_clock=lambda: 1e12, actor_voxel_m=cfg.render.actor_voxel_m)
-        as_map, as_actor = codec.encode_cloud(cloud, 1.0, "map"), codec.encode_cloud(cloud, 1.0, "actor")
+        store = InputStore(
+            CommsConfig(), stamp_clock=lambda: 1e12, actor_voxel_m=cfg.render.actor_voxel_m
+        )
+        as_map, as_actor = (
+            codec.encode_cloud(cloud, 1.0, "map"),
+            codec.encode_cloud(cloud, 1.0, "actor"),
+        )
         return {
             "map_offer": _gil_gaps(lambda: store.offer("map_cloud", as_map)),
             "actor_offer_with_reduction": _gil_gaps(lambda: store.offer("target_cloud", as_actor)),
@@ -177,8 +202,14 @@ def _map_preparation(points: int) -> dict[str, Any]:
     return out
 
 
-def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, duration_s: float = 20.0,
-        map_points: int = 2_000_000, skip_map: bool = False) -> dict[str, Any]:
+def run(
+    points: int = 2_000_000,
+    cloud_hz: float = 5.0,
+    pose_hz: float = 20.0,
+    duration_s: float = 20.0,
+    map_points: int = 2_000_000,
+    skip_map: bool = False,
+) -> dict[str, Any]:
     from ..comms.inputs import InputStore, InputSubscriber
     from ..comms.session import open_session
     from ..planner.config import PlannerConfig
@@ -195,14 +226,18 @@ def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, d
     rss0 = _rss_kb()
     ctx = mp.get_context("spawn")
     start = ctx.Event()
-    proc = ctx.Process(target=_publish, args=(port, points, cloud_hz, pose_hz, duration_s, start), daemon=True)
+    proc = ctx.Process(
+        target=_publish, args=(port, points, cloud_hz, pose_hz, duration_s, start), daemon=True
+    )
     proc.start()
     store = InputStore(cfg, actor_voxel_m=planner_cfg.render.actor_voxel_m)
     planner = RecedingHorizonPlanner(planner_cfg, timer=time.perf_counter)
     vs = VehicleState(np.array([-5.0, 0.0, 3.0]), np.zeros(3), np.zeros(3), 0.0)
     ages: list[float] = []
     with open_session(cfg) as session, InputSubscriber(session, cfg, store, query_latest=False):
-        pt = PlannerThread(planner, store, lambda: vs, InputClock(), ServiceConfig(planner_thread_nice=0))
+        pt = PlannerThread(
+            planner, store, lambda: vs, InputClock(), ServiceConfig(planner_thread_nice=0)
+        )
         pt.start()
         start.set()
         deadline = time.monotonic() + duration_s + 30.0
@@ -228,18 +263,26 @@ def run(points: int = 2_000_000, cloud_hz: float = 5.0, pose_hz: float = 20.0, d
     flaps = int(np.count_nonzero(over[1:] & ~over[:-1]) + (1 if over.size and over[0] else 0))
     cloud = counters["target/cloud"]
     result: dict[str, Any] = {
-        "points": points, "cloud_rate_hz": cloud_hz, "pose_rate_hz": pose_hz, "duration_s": duration_s,
+        "points": points,
+        "cloud_rate_hz": cloud_hz,
+        "pose_rate_hz": pose_hz,
+        "duration_s": duration_s,
         "pose_age_max_s": round(float(a.max()), 3) if a.size else None,
         "pose_age_p99_s": round(float(np.percentile(a, 99)), 3) if a.size else None,
-        "target_lost_flaps": flaps, "target_lost_timeout_s": lost_s,
+        "target_lost_flaps": flaps,
+        "target_lost_timeout_s": lost_s,
         "poses_accepted": counters["target/pose"]["accepted"],
-        "clouds_received": cloud["received"], "clouds_decoded": cloud["accepted"],
-        "clouds_superseded": cloud["superseded"], "clouds_unchanged": cloud["unchanged"],
+        "clouds_received": cloud["received"],
+        "clouds_decoded": cloud["accepted"],
+        "clouds_superseded": cloud["superseded"],
+        "clouds_unchanged": cloud["unchanged"],
         "stored_actor_points": None if (stored := store.actor_cloud()) is None else len(stored[1]),
         "planner_steps": steps,
-        "rss_start_mb": round(rss0 / 1024, 1), "rss_max_mb": round(rss_max / 1024, 1),
+        "rss_start_mb": round(rss0 / 1024, 1),
+        "rss_max_mb": round(rss_max / 1024, 1),
         "rss_max_by_quarter_mb": rss_quarters,
-        "rss_peak_hwm_mb": round(_rss_kb("VmHWM") / 1024, 1), "rss_end_mb": round(_rss_kb() / 1024, 1),
+        "rss_peak_hwm_mb": round(_rss_kb("VmHWM") / 1024, 1),
+        "rss_end_mb": round(_rss_kb() / 1024, 1),
     }
     if not skip_map:
         result["map_preparation"] = _map_preparation(map_points)
@@ -256,15 +299,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-rate-hz", type=float, default=20.0)
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of publishing")
     parser.add_argument("--map-points", type=int, default=2_000_000)
-    parser.add_argument("--skip-map", action="store_true", help="leave out the map preparation timing")
+    parser.add_argument(
+        "--skip-map", action="store_true", help="leave out the map preparation timing"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
-    result = run(args.points, args.cloud_rate_hz, args.pose_rate_hz, args.duration, args.map_points, args.skip_map)
-    result = {"title": "Large actor clouds beside poses (issue 12)",
-              "command": f"darhp bench inputs --json --points {args.points} --cloud-rate-hz {args.cloud_rate_hz:g} "
-                         f"--pose-rate-hz {args.pose_rate_hz:g} --duration {args.duration:g}"
-                         + (" --skip-map" if args.skip_map else f" --map-points {args.map_points}"),
-              **result}
+    result = run(
+        args.points,
+        args.cloud_rate_hz,
+        args.pose_rate_hz,
+        args.duration,
+        args.map_points,
+        args.skip_map,
+    )
+    result = {
+        "title": "Large actor clouds beside poses (issue 12)",
+        "command": f"darhp bench inputs --json --points {args.points} --cloud-rate-hz {args.cloud_rate_hz:g} "
+        f"--pose-rate-hz {args.pose_rate_hz:g} --duration {args.duration:g}"
+        + (" --skip-map" if args.skip_map else f" --map-points {args.map_points}"),
+        **result,
+    }
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0

@@ -111,7 +111,10 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.check:
         if not out.exists() or out.read_text() != page:
-            print(f"{out} is out of date with {args.dir}/*.json: run `darhp bench page`", file=sys.stderr)
+            print(
+                f"{out} is out of date with {args.dir}/*.json: run `darhp bench page`",
+                file=sys.stderr,
+            )
             return 1
         return 0
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -57,23 +57,50 @@ from .util import load_average, pin_one_core
 
 TOL = 1e-7  # every solver's tolerance (the planner's qp_eps_abs)
 GAMMA = 1e3  # augmented-Lagrangian weight that makes H positive definite for DAQP and quadprog
-METHODS_AXIS = ("planner", "proxsuite_per_call", "proxsuite_kept_cold", "proxsuite_kept_warm",
-                "proxsuite_kept_prev", "proxsuite_kept_pdldlt", "osqp", "piqp", "daqp", "quadprog", "clarabel")
-METHODS_JOINT = ("planner", "proxsuite_per_call", "proxsuite_prebuilt_warm", "osqp", "piqp", "daqp", "quadprog",
-                 "clarabel")
+METHODS_AXIS = (
+    "planner",
+    "proxsuite_per_call",
+    "proxsuite_kept_cold",
+    "proxsuite_kept_warm",
+    "proxsuite_kept_prev",
+    "proxsuite_kept_pdldlt",
+    "osqp",
+    "piqp",
+    "daqp",
+    "quadprog",
+    "clarabel",
+)
+METHODS_JOINT = (
+    "planner",
+    "proxsuite_per_call",
+    "proxsuite_prebuilt_warm",
+    "osqp",
+    "piqp",
+    "daqp",
+    "quadprog",
+    "clarabel",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
-    parser.add_argument("--points", type=int, default=100_000, help="yard points for the recorded replans")
+    parser.add_argument(
+        "--points", type=int, default=100_000, help="yard points for the recorded replans"
+    )
     parser.add_argument("--replans", type=int, default=80, help="recorded replans (>= 1)")
-    parser.add_argument("--corners", type=int, default=24, help="corner turns whose repair re-solves are recorded")
+    parser.add_argument(
+        "--corners", type=int, default=24, help="corner turns whose repair re-solves are recorded"
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed passes over the problems")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
-    parser.add_argument("--timer", choices=("cpu", "wall"), default="cpu",
-                        help="per-solve timer: this thread's CPU time (default; other jobs on the core do "
-                             "not inflate it) or wall clock")
+    parser.add_argument(
+        "--timer",
+        choices=("cpu", "wall"),
+        default="cpu",
+        help="per-solve timer: this thread's CPU time (default; other jobs on the core do "
+        "not inflate it) or wall clock",
+    )
     parser.add_argument("--out", type=str, default=None, help="also write the JSON to this file")
 
 
@@ -96,12 +123,21 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
     calls: list[dict[str, Any]] = []
     real = smoothing.SplineSmoother.smooth
 
-    def recording(self: Any, times: Any, waypoints: Any, p0: Any, v0: Any, a0: Any, **kw: Any) -> Any:
+    def recording(
+        self: Any, times: Any, waypoints: Any, p0: Any, v0: Any, a0: Any, **kw: Any
+    ) -> Any:
         res = real(self, times, waypoints, p0, v0, a0, **kw)
-        calls.append({"times": np.array(times, float), "waypoints": np.array(waypoints, float),
-                      "state": np.stack([np.array(p0, float), np.array(v0, float), np.array(a0, float)]),
-                      "halfspaces": tuple(kw.get("halfspaces", ())), "params": self.params, "method": res.method,
-                      "ok": res.ok})
+        calls.append(
+            {
+                "times": np.array(times, float),
+                "waypoints": np.array(waypoints, float),
+                "state": np.stack([np.array(p0, float), np.array(v0, float), np.array(a0, float)]),
+                "halfspaces": tuple(kw.get("halfspaces", ())),
+                "params": self.params,
+                "method": res.method,
+                "ok": res.ok,
+            }
+        )
         return res
 
     config = PlannerConfig()
@@ -122,13 +158,21 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
             u = rng.random()
             if plan is not None and u < 0.4:  # tracking the plan
                 sp = plan.sample(now)
-                veh = VehicleState(sp.p_enu_m + rng.normal(0, 0.1, 3), sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
+                veh = VehicleState(
+                    sp.p_enu_m + rng.normal(0, 0.1, 3), sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad
+                )
             else:  # somewhere around the actor; a third of these arriving fast (limits bind)
                 bearing = float(rng.uniform(-np.pi, np.pi))
-                off = np.array([5.0 * np.cos(bearing), 5.0 * np.sin(bearing), 2.0 + rng.uniform(0, 1.5)])
+                off = np.array(
+                    [5.0 * np.cos(bearing), 5.0 * np.sin(bearing), 2.0 + rng.uniform(0, 1.5)]
+                )
                 vel = v + rng.normal(0, 0.3, 3)
                 if u > 0.8:
-                    vel = vel + rng.normal(0, 1.0, 3) + 5.0 * rng.choice([-1.0, 1.0]) * np.eye(3)[rng.integers(0, 2)]
+                    vel = (
+                        vel
+                        + rng.normal(0, 1.0, 3)
+                        + 5.0 * rng.choice([-1.0, 1.0]) * np.eye(3)[rng.integers(0, 2)]
+                    )
                 veh = VehicleState(p + off, vel, np.zeros(3), bearing + np.pi)
             planner.replan(hist, now, veh, reason="bench")
         # corner turns around a 4 x 4 x 5 m block: the repair's half-space re-solves
@@ -146,17 +190,37 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
         for _ in range(args.corners):
             L = float(rng.uniform(3.5, 5.5))
             o = float(rng.uniform(1.05, 1.35))
-            ref = np.array([[-o, 1 + 2 * L, 3], [-o, 1 + L, 3], [-o, -o, 3], [-o + L, -o, 3], [-o + 2 * L, -o, 3]])
+            ref = np.array(
+                [
+                    [-o, 1 + 2 * L, 3],
+                    [-o, 1 + L, 3],
+                    [-o, -o, 3],
+                    [-o + L, -o, 3],
+                    [-o + 2 * L, -o, 3],
+                ]
+            )
             v0 = np.array([0.0, -L, 0.0])
             first = smoother.smooth(times, ref[1:], ref[0], v0, np.zeros(3))
-            repair_trajectory(times, ref[1:], ref, ref[0], v0, np.zeros(3), smoother, safety, nearest, clear, first)
+            repair_trajectory(
+                times,
+                ref[1:],
+                ref,
+                ref[0],
+                v0,
+                np.zeros(3),
+                smoother,
+                safety,
+                nearest,
+                clear,
+                first,
+            )
     return calls
-
 
 
 def _joint_call(fn: Any, probs: Any, cfs: Any, i: int, k: int) -> Any:
     """A peer solver on the joint (3-axis, half-space) problem ``k`` of record ``i``."""
     return fn(("j", i), probs[i][k], cfs[i][k])
+
 
 # ----------------------------------------------------------------------------- problems
 def _axis_problems(call: dict[str, Any]) -> list[Any]:
@@ -166,11 +230,21 @@ def _axis_problems(call: dict[str, Any]) -> list[Any]:
     p = call["params"]
     out = []
     for k in range(3):
-        out.append(build_spline_qp(
-            call["times"], call["waypoints"][:, k], call["state"][:, k], order=p.order, rho=p.rho,
-            continuity=p.continuity, samples_per_segment=p.samples_per_segment, v_max=p.v_max_m_s,
-            a_max=p.a_max_m_s2, p_min=p.z_min_m if k == 2 else None,
-            slack_weight=p.slack_weight if p.soft_limits else None))
+        out.append(
+            build_spline_qp(
+                call["times"],
+                call["waypoints"][:, k],
+                call["state"][:, k],
+                order=p.order,
+                rho=p.rho,
+                continuity=p.continuity,
+                samples_per_segment=p.samples_per_segment,
+                v_max=p.v_max_m_s,
+                a_max=p.a_max_m_s2,
+                p_min=p.z_min_m if k == 2 else None,
+                slack_weight=p.slack_weight if p.soft_limits else None,
+            )
+        )
     return out
 
 
@@ -203,9 +277,15 @@ def _joint_problem(call: dict[str, Any]) -> Any:
         row = derivative_rows(p.order, 0, h.t_s - t[i])
         for k in range(3):
             C_hs[j, offsets[k] + i * K : offsets[k] + (i + 1) * K] = h.normal[k] * row
-    return QpProblem(H=H, g=g, A=A, b=b, C=np.vstack([C_lim, C_hs]),
-                     l=np.concatenate([l_lim, [h.offset_m for h in hs]]),
-                     u=np.concatenate([u_lim, np.full(len(hs), np.inf)]))
+    return QpProblem(
+        H=H,
+        g=g,
+        A=A,
+        b=b,
+        C=np.vstack([C_lim, C_hs]),
+        l=np.concatenate([l_lim, [h.offset_m for h in hs]]),
+        u=np.concatenate([u_lim, np.full(len(hs), np.inf)]),
+    )
 
 
 def _reference(qp: Any) -> tuple[Any, float, bool]:
@@ -236,10 +316,16 @@ def _reference(qp: Any) -> tuple[Any, float, bool]:
     xp, mult = z[: qp.n], z[qp.n :]
     mu = mult[qp.A.shape[0] :]
     if act.size:  # ProxQP's sign: + on an upper bound, - on a lower one
-        sign_ok = bool(np.all(np.where(bound == qp.u[act], mu >= -1e-9 * scale, mu <= 1e-9 * scale)))
+        sign_ok = bool(
+            np.all(np.where(bound == qp.u[act], mu >= -1e-9 * scale, mu <= 1e-9 * scale))
+        )
     else:
         sign_ok = True
-    if qp.violation(xp) <= 1e-9 and sign_ok and qp.objective(xp) <= qp.objective(x) + 1e-9 * max(1.0, abs(qp.objective(x))):
+    if (
+        qp.violation(xp) <= 1e-9
+        and sign_ok
+        and qp.objective(xp) <= qp.objective(x) + 1e-9 * max(1.0, abs(qp.objective(x)))
+    ):
         return xp, qp.objective(xp), True
     return x, qp.objective(x), False
 
@@ -266,11 +352,15 @@ class _Solvers:
             st.eps_abs, st.eps_rel, st.max_iter, st.max_iter_in = TOL, 0.0, 100, 50
             st.eps_primal_inf = st.eps_dual_inf = 1e-8
             st.verbose = False
-            s.init(qp.H, qp.g, qp.A, qp.b, qp.C, np.clip(qp.l, -1e20, 1e20), np.clip(qp.u, -1e20, 1e20))
+            s.init(
+                qp.H, qp.g, qp.A, qp.b, qp.C, np.clip(qp.l, -1e20, 1e20), np.clip(qp.u, -1e20, 1e20)
+            )
             self.kept[k] = s
         return s
 
-    def proxsuite_kept(self, key: Any, qp: Any, x_cf: Any, start: str, backend: Any = None) -> tuple[Any, int, bool]:
+    def proxsuite_kept(
+        self, key: Any, qp: Any, x_cf: Any, start: str, backend: Any = None
+    ) -> tuple[Any, int, bool]:
         from proxsuite import proxqp
 
         s = self._prox_kept(key, qp, backend)
@@ -279,8 +369,11 @@ class _Solvers:
             s.settings.initial_guess = proxqp.WARM_START
             s.solve(x_cf, None, None)
         else:
-            s.settings.initial_guess = (proxqp.WARM_START_WITH_PREVIOUS_RESULT if start == "prev"
-                                        else proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS)
+            s.settings.initial_guess = (
+                proxqp.WARM_START_WITH_PREVIOUS_RESULT
+                if start == "prev"
+                else proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            )
             s.solve()
         r = s.results
         return r.x, int(r.info.iter), r.info.status == proxqp.PROXQP_SOLVED
@@ -297,8 +390,18 @@ class _Solvers:
         s = self.kept.get(k)
         if s is None:
             s = osqp.OSQP()
-            s.setup(P=sparse.csc_matrix(np.triu(qp.H)), q=qp.g, A=sparse.csc_matrix(np.vstack([qp.A, qp.C])),
-                    l=lo, u=up, eps_abs=TOL, eps_rel=TOL, polishing=True, verbose=False, max_iter=20_000)
+            s.setup(
+                P=sparse.csc_matrix(np.triu(qp.H)),
+                q=qp.g,
+                A=sparse.csc_matrix(np.vstack([qp.A, qp.C])),
+                l=lo,
+                u=up,
+                eps_abs=TOL,
+                eps_rel=TOL,
+                polishing=True,
+                verbose=False,
+                max_iter=20_000,
+            )
             self.kept[k] = s
         else:
             s.update(q=qp.g, l=lo, u=up)
@@ -316,7 +419,15 @@ class _Solvers:
         if s is None:
             s = piqp.DenseSolver()
             s.settings.eps_abs, s.settings.eps_rel, s.settings.verbose = TOL, 0.0, False
-            s.setup(np.asfortranarray(qp.H), qp.g, np.asfortranarray(qp.A), qp.b, np.asfortranarray(qp.C), hl, hu)
+            s.setup(
+                np.asfortranarray(qp.H),
+                qp.g,
+                np.asfortranarray(qp.A),
+                qp.b,
+                np.asfortranarray(qp.C),
+                hl,
+                hu,
+            )
             self.kept[k] = s
         else:
             s.update(c=qp.g, b=qp.b)
@@ -340,7 +451,9 @@ class _Solvers:
         Aall = np.vstack([qp.A, qp.C])
         up = np.clip(np.concatenate([qp.b, qp.u]), -1e30, 1e30)
         lo = np.clip(np.concatenate([qp.b, qp.l]), -1e30, 1e30)
-        sense = np.concatenate([np.full(qp.A.shape[0], 5), np.zeros(qp.C.shape[0])]).astype(np.int32)
+        sense = np.concatenate([np.full(qp.A.shape[0], 5), np.zeros(qp.C.shape[0])]).astype(
+            np.int32
+        )
         x, _, flag, info = daqp.solve(Hpd, f, Aall, up, lo, sense, primal_tol=TOL, dual_tol=TOL)
         return np.asarray(x), int(info["iterations"]), int(flag) == 1
 
@@ -374,7 +487,10 @@ class _Solvers:
         fin_u = np.isfinite(qp.u)
         Am = sparse.csc_matrix(np.vstack([qp.A, qp.C[fin_u], -qp.C[fin_l]]))
         bv = np.concatenate([qp.b, qp.u[fin_u], -qp.l[fin_l]])
-        cones = [clarabel.ZeroConeT(qp.A.shape[0]), clarabel.NonnegativeConeT(int(fin_u.sum() + fin_l.sum()))]
+        cones = [
+            clarabel.ZeroConeT(qp.A.shape[0]),
+            clarabel.NonnegativeConeT(int(fin_u.sum() + fin_l.sum())),
+        ]
         st = clarabel.DefaultSettings()
         st.verbose = False
         st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = TOL
@@ -387,8 +503,11 @@ def _stats(values: list[float]) -> dict[str, float]:
     import numpy as np
 
     a = np.asarray(values, dtype=np.float64)
-    return {"median": round(float(np.median(a)), 2), "p99": round(float(np.percentile(a, 99)), 2),
-            "mean": round(float(a.mean()), 2)}
+    return {
+        "median": round(float(np.median(a)), 2),
+        "p99": round(float(np.percentile(a, 99)), 2),
+        "mean": round(float(a.mean()), 2),
+    }
 
 
 def _per_call_proxsuite(call: dict[str, Any], joint: bool) -> tuple[list[Any], int, bool]:
@@ -403,14 +522,26 @@ def _per_call_proxsuite(call: dict[str, Any], joint: bool) -> tuple[list[Any], i
         qp = _joint_problem(call)
         sol = solve_qp(qp, eps_abs=p.qp_eps_abs, eps_rel=1e-12, max_iter=p.qp_max_iter)
         return [sol.x], sol.iterations, sol.ok
-    st = sm._spline_structure(np.diff(call["times"]), p.order, p.rho, p.continuity, p.samples_per_segment)
+    st = sm._spline_structure(
+        np.diff(call["times"]), p.order, p.rho, p.continuity, p.samples_per_segment
+    )
     xs, iters, ok = [], 0, True
     for k in range(3):
-        tpl = sm._axis_template(st, p.v_max_m_s, p.a_max_m_s2, p.z_min_m if k == 2 else None,
-                                p.slack_weight if p.soft_limits else None)
-        g, b = sm._linear_terms(st, tpl.n, call["waypoints"][:, k], call["state"][:, k], tpl.A.shape[0])
-        sol = solve_qp(QpProblem(H=tpl.H, g=g, A=tpl.A, b=b, C=tpl.C, l=tpl.l, u=tpl.u),
-                       eps_abs=p.qp_eps_abs, max_iter=p.qp_max_iter)
+        tpl = sm._axis_template(
+            st,
+            p.v_max_m_s,
+            p.a_max_m_s2,
+            p.z_min_m if k == 2 else None,
+            p.slack_weight if p.soft_limits else None,
+        )
+        g, b = sm._linear_terms(
+            st, tpl.n, call["waypoints"][:, k], call["state"][:, k], tpl.A.shape[0]
+        )
+        sol = solve_qp(
+            QpProblem(H=tpl.H, g=g, A=tpl.A, b=b, C=tpl.C, l=tpl.l, u=tpl.u),
+            eps_abs=p.qp_eps_abs,
+            max_iter=p.qp_max_iter,
+        )
         xs.append(sol.x)
         iters += sol.iterations
         ok = ok and sol.ok
@@ -419,14 +550,18 @@ def _per_call_proxsuite(call: dict[str, Any], joint: bool) -> tuple[list[Any], i
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     calls = [c for c in _record(args) if c["ok"]]
-    cats = {"free": [c for c in calls if c["method"] == "closed_form"],
-            "limits": [c for c in calls if c["method"] == "qp"],
-            "halfspaces": [c for c in calls if c["method"] == "joint_qp"]}
+    cats = {
+        "free": [c for c in calls if c["method"] == "closed_form"],
+        "limits": [c for c in calls if c["method"] == "qp"],
+        "halfspaces": [c for c in calls if c["method"] == "joint_qp"],
+    }
     clock = time.thread_time if args.timer == "cpu" else time.perf_counter
     return {cat: _category(cat, cs, args.repeats, clock) for cat, cs in cats.items()}
 
 
-def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[[], float]) -> dict[str, Any]:
+def _category(
+    cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[[], float]
+) -> dict[str, Any]:
     import numpy as np
     from proxsuite import proxqp
 
@@ -455,36 +590,61 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[
             cfs.append([x])
         else:
             offs.append(None)
-            cfs.append([np.concatenate([free[:, k], np.zeros(q.n - free.shape[0])]) for k, q in enumerate(ps)])
+            cfs.append(
+                [
+                    np.concatenate([free[:, k], np.zeros(q.n - free.shape[0])])
+                    for k, q in enumerate(ps)
+                ]
+            )
     solvers = _Solvers()
     methods: dict[str, Callable[[int, int], tuple[Any, int, bool]]] = {}
-    def keyed(fn: Callable[..., tuple[Any, int, bool]]) -> Callable[[int, int], tuple[Any, int, bool]]:
+
+    def keyed(
+        fn: Callable[..., tuple[Any, int, bool]],
+    ) -> Callable[[int, int], tuple[Any, int, bool]]:
         return lambda i, k: fn((cat, k if not joint else i), probs[i][k], cfs[i][k])
 
     if joint:
+
         def prebuilt(i: int, k: int) -> tuple[Any, int, bool]:
             sol = solve_qp(probs[i][k], x0=cfs[i][k], eps_abs=TOL, eps_rel=1e-12, max_iter=100)
             return sol.x, sol.iterations, sol.ok
+
         methods["proxsuite_prebuilt_warm"] = prebuilt
     else:
-        methods["proxsuite_kept_cold"] = keyed(lambda key, q, x: solvers.proxsuite_kept(key, q, x, "cold"))
-        methods["proxsuite_kept_warm"] = keyed(lambda key, q, x: solvers.proxsuite_kept(key, q, x, "warm"))
-        methods["proxsuite_kept_prev"] = keyed(lambda key, q, x: solvers.proxsuite_kept(key, q, x, "prev"))
-        methods["proxsuite_kept_pdldlt"] = keyed(lambda key, q, x: solvers.proxsuite_kept(
-            key, q, x, "warm", proxqp.dense.DenseBackend.PrimalDualLDLT))
+        methods["proxsuite_kept_cold"] = keyed(
+            lambda key, q, x: solvers.proxsuite_kept(key, q, x, "cold")
+        )
+        methods["proxsuite_kept_warm"] = keyed(
+            lambda key, q, x: solvers.proxsuite_kept(key, q, x, "warm")
+        )
+        methods["proxsuite_kept_prev"] = keyed(
+            lambda key, q, x: solvers.proxsuite_kept(key, q, x, "prev")
+        )
+        methods["proxsuite_kept_pdldlt"] = keyed(
+            lambda key, q, x: solvers.proxsuite_kept(
+                key, q, x, "warm", proxqp.dense.DenseBackend.PrimalDualLDLT
+            )
+        )
     for name in ("osqp", "piqp", "daqp", "quadprog", "clarabel"):
         fn = getattr(solvers, name)
         methods[name] = keyed(fn) if not joint else functools.partial(_joint_call, fn, probs, cfs)
-    res_cat: dict[str, Any] = {"problems": len(cs), "qps_per_problem": len(probs[0]),
-                               "variables": [q.n for q in probs[0]],
-                               "equalities": [int(q.A.shape[0]) for q in probs[0]],
-                               "inequalities": [int(q.C.shape[0]) for q in probs[0]],
-                               "reference_polished": int(sum(r[2] for rs in refs for r in rs)),
-                               "reference_qps": int(sum(len(rs) for rs in refs)), "methods": {}}
+    res_cat: dict[str, Any] = {
+        "problems": len(cs),
+        "qps_per_problem": len(probs[0]),
+        "variables": [q.n for q in probs[0]],
+        "equalities": [int(q.A.shape[0]) for q in probs[0]],
+        "inequalities": [int(q.C.shape[0]) for q in probs[0]],
+        "reference_polished": int(sum(r[2] for rs in refs for r in rs)),
+        "reference_qps": int(sum(len(rs) for rs in refs)),
+        "methods": {},
+    }
     if joint:
         res_cat["halfspaces_per_problem"] = _stats([float(len(c["halfspaces"])) for c in cs])
 
-    def record(name: str, times_us: list[float], iters: list[int], xs: list[list[Any]], oks: list[bool]) -> None:
+    def record(
+        name: str, times_us: list[float], iters: list[int], xs: list[list[Any]], oks: list[bool]
+    ) -> None:
         dx, dobj = 0.0, 0.0
         for ps, rs, xk in zip(probs, refs, xs):
             for q, (xr, fr, _), x in zip(ps, rs, xk):
@@ -494,9 +654,13 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[
                     continue
                 dx = max(dx, float(np.abs(x - xr).max()))
                 dobj = max(dobj, abs(q.objective(x) - fr) / max(1.0, abs(fr)))
-        res_cat["methods"][name] = {"time_us": _stats(times_us), "iterations": {
-            "median": float(np.median(iters)), "max": int(max(iters))}, "max_abs_dx": float(f"{dx:.3g}"),
-            "max_rel_dobjective": float(f"{dobj:.3g}"), "failed": int(sum(not o for o in oks))}
+        res_cat["methods"][name] = {
+            "time_us": _stats(times_us),
+            "iterations": {"median": float(np.median(iters)), "max": int(max(iters))},
+            "max_abs_dx": float(f"{dx:.3g}"),
+            "max_rel_dobjective": float(f"{dobj:.3g}"),
+            "failed": int(sum(not o for o in oks)),
+        }
 
     # the planner's own call (validation, closed form, QP fallback, trajectory)
     for name in ("planner", "proxsuite_per_call", *methods):
@@ -508,8 +672,14 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[
             for i, c in enumerate(cs):
                 if name == "planner":
                     t0 = clock()
-                    r = smoother.smooth(c["times"], c["waypoints"], c["state"][0], c["state"][1], c["state"][2],
-                                        halfspaces=c["halfspaces"])
+                    r = smoother.smooth(
+                        c["times"],
+                        c["waypoints"],
+                        c["state"][0],
+                        c["state"][1],
+                        c["state"][2],
+                        halfspaces=c["halfspaces"],
+                    )
                     dt = clock() - t0
                     xi, it_i, ok_i = _planner_vectors(r, probs[i], offs[i]), r.iterations, r.ok
                 elif name == "proxsuite_per_call":
@@ -533,8 +703,6 @@ def _category(cat: str, cs: list[dict[str, Any]], repeats: int, clock: Callable[
                     oks.append(ok_i)
         record(name, times_us, iters, xs, oks)
     return res_cat
-
-
 
 
 def _planner_vectors(res: Any, probs: list[Any], offsets: Any) -> list[Any]:
@@ -582,14 +750,37 @@ def main(args: argparse.Namespace) -> int:
     rows = []
     for cat, res in results.items():
         for name, m in res.get("methods", {}).items():
-            rows.append([cat, name, m["time_us"]["median"], m["time_us"]["p99"], m["iterations"]["median"],
-                         m["max_abs_dx"], m["max_rel_dobjective"], m["failed"]])
+            rows.append(
+                [
+                    cat,
+                    name,
+                    m["time_us"]["median"],
+                    m["time_us"]["p99"],
+                    m["iterations"]["median"],
+                    m["max_abs_dx"],
+                    m["max_rel_dobjective"],
+                    m["failed"],
+                ]
+            )
     out = {
         "title": "The planner's spline QPs: ProxSuite and its peers (darhp bench qp)",
-        "command": (f"darhp bench qp --json --points {args.points} --replans {args.replans} --corners {args.corners} "
-                    f"--repeats {args.repeats} --timer {args.timer}"),
-        "table": {"columns": ["problems", "method", "median us", "p99 us", "iterations (median)",
-                              "max |dx|", "max rel. d objective", "failed"], "rows": rows},
+        "command": (
+            f"darhp bench qp --json --points {args.points} --replans {args.replans} --corners {args.corners} "
+            f"--repeats {args.repeats} --timer {args.timer}"
+        ),
+        "table": {
+            "columns": [
+                "problems",
+                "method",
+                "median us",
+                "p99 us",
+                "iterations (median)",
+                "max |dx|",
+                "max rel. d objective",
+                "failed",
+            ],
+            "rows": rows,
+        },
         "benchmark": "qp",
         "timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
         "problem_counts": {cat: res.get("problems", 0) for cat, res in results.items()},
@@ -606,8 +797,8 @@ def main(args: argparse.Namespace) -> int:
         "repeats": args.repeats,
         "categories": results,
         "note": "time_us per problem (the three axis QPs, or the joint QP); max_abs_dx / "
-                "max_rel_dobjective against the polished reference; 'planner' is SplineSmoother.smooth "
-                "(closed form, else per-axis ProxQP kept between solves, else the joint QP)",
+        "max_rel_dobjective against the polished reference; 'planner' is SplineSmoother.smooth "
+        "(closed form, else per-axis ProxQP kept between solves, else the joint QP)",
     }
     text = json.dumps(out, indent=2)
     print(text)

@@ -32,7 +32,17 @@ from typing import Any
 
 from .util import pin_one_core
 
-STAGES = ("render_score", "dag", "qp", "safety", "yaw", "predict", "total", "clearance_checks", "repair")
+STAGES = (
+    "render_score",
+    "dag",
+    "qp",
+    "safety",
+    "yaw",
+    "predict",
+    "total",
+    "clearance_checks",
+    "repair",
+)
 ACTOR_SPEED_M_S = 1.3
 SIZES = (200_000, 1_000_000, 5_000_000)  # default --points
 SCALING_VIEWS = (8, 16, 32)  # --scaling: views per sphere (azimuths on the ring)
@@ -45,24 +55,44 @@ TARGET_SAFETY_MS = 3.0  # issue 7: the clearance checks of a replan <= 3 ms at 2
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
-    parser.add_argument("--points", type=int, action="append", default=None,
-                        help="background points (repeatable; default 200000, 1000000 and 5000000)")
+    parser.add_argument(
+        "--points",
+        type=int,
+        action="append",
+        default=None,
+        help="background points (repeatable; default 200000, 1000000 and 5000000)",
+    )
     parser.add_argument("--replans", type=int, default=50, help="timed replans per size (>= 1)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed warm-up replans (JIT)")
     parser.add_argument("--actor-points", type=int, default=3000, help="actor cloud points")
-    parser.add_argument("--resolution", type=str, default=None,
-                        help="render resolution WxH (default: the planner config's)")
+    parser.add_argument(
+        "--resolution",
+        type=str,
+        default=None,
+        help="render resolution WxH (default: the planner config's)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="scene and workload seed")
-    parser.add_argument("--config", type=str, default=None,
-                        help="TOML file whose [planner] table overrides the defaults (e.g. another "
-                             "[planner.detectability] metric)")
+    parser.add_argument(
+        "--config",
+        type=str,
+        default=None,
+        help="TOML file whose [planner] table overrides the defaults (e.g. another "
+        "[planner.detectability] metric)",
+    )
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
-    parser.add_argument("--timer", choices=("wall", "cpu"), default="wall",
-                        help="stage timer: wall (time.perf_counter, default) or cpu (this thread's "
-                             "CPU time, time.thread_time: not inflated when other jobs share the core)")
-    parser.add_argument("--scaling", action="store_true",
-                        help="instead: the stage medians over points x views per sphere (8, 16, 32) x "
-                             "steps N (4, 8) as a JSON table (use a small --replans, e.g. 15)")
+    parser.add_argument(
+        "--timer",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="stage timer: wall (time.perf_counter, default) or cpu (this thread's "
+        "CPU time, time.thread_time: not inflated when other jobs share the core)",
+    )
+    parser.add_argument(
+        "--scaling",
+        action="store_true",
+        help="instead: the stage medians over points x views per sphere (8, 16, 32) x "
+        "steps N (4, 8) as a JSON table (use a small --replans, e.g. 15)",
+    )
 
 
 def _actor_track(t_s: Any) -> tuple[Any, Any]:
@@ -106,23 +136,41 @@ def prepare(n_points: int, args: argparse.Namespace, config: Any) -> tuple[Any, 
         return out, 1e3 * (time.perf_counter() - w), 1e3 * (time.thread_time() - c)
 
     lods, lod_wall, lod_cpu = timed(lambda: prepare_background(background, config.render))
-    field, field_wall, field_cpu = (timed(lambda: build_clearance_field(background.xyz, voxel_m=config.clearance_voxel_m))
-                                    if config.clearance_m > 0 else (None, 0.0, 0.0))
+    field, field_wall, field_cpu = (
+        timed(lambda: build_clearance_field(background.xyz, voxel_m=config.clearance_voxel_m))
+        if config.clearance_m > 0
+        else (None, 0.0, 0.0)
+    )
     info: dict[str, Any] = {
         "map_prepare_ms": round(lod_wall + field_wall, 3),
         "map_prepare_cpu_ms": round(lod_cpu + field_cpu, 3),
-        "render_lods_ms": {"wall": round(lod_wall, 3), "cpu": round(lod_cpu, 3),
-                           "lod0_points": lods.level_size(0), "stored_points": int(len(lods.xyz))},
-        "clearance_field": None if field is None else {
-            "build_ms": round(field_wall, 3), "build_cpu_ms": round(field_cpu, 3), "nbytes": int(field.nbytes),
-            "mbytes": round(field.nbytes / 2**20, 2), "voxel_m": float(field.voxel_m),
-            "shape": [int(x) for x in field.shape]},
+        "render_lods_ms": {
+            "wall": round(lod_wall, 3),
+            "cpu": round(lod_cpu, 3),
+            "lod0_points": lods.level_size(0),
+            "stored_points": int(len(lods.xyz)),
+        },
+        "clearance_field": None
+        if field is None
+        else {
+            "build_ms": round(field_wall, 3),
+            "build_cpu_ms": round(field_cpu, 3),
+            "nbytes": int(field.nbytes),
+            "mbytes": round(field.nbytes / 2**20, 2),
+            "voxel_m": float(field.voxel_m),
+            "shape": [int(x) for x in field.shape],
+        },
     }
     return PreparedMap(lods, field), info
 
 
-def run_size(n_points: int, args: argparse.Namespace, config: Any, prepared: Any = None,
-             prep_info: dict[str, Any] | None = None) -> dict[str, Any]:
+def run_size(
+    n_points: int,
+    args: argparse.Namespace,
+    config: Any,
+    prepared: Any = None,
+    prep_info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Time ``args.warmup + args.replans`` replans on the bench map of ``n_points`` (prepared
     here unless ``prepared`` is given) with ``config``."""
     import time
@@ -162,10 +210,14 @@ def run_size(n_points: int, args: argparse.Namespace, config: Any, prepared: Any
         plan = planner.plan
         if plan is not None and rng.random() < 0.5:
             sp = plan.sample(now)  # tracking the plan
-            veh = VehicleState(sp.p_enu_m + rng.normal(0, 0.1, 3), sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)
+            veh = VehicleState(
+                sp.p_enu_m + rng.normal(0, 0.1, 3), sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad
+            )
         else:
             bearing = float(rng.uniform(-np.pi, np.pi))
-            off = np.array([5.0 * np.cos(bearing), 5.0 * np.sin(bearing), 2.0 + rng.uniform(0, 1.5)])
+            off = np.array(
+                [5.0 * np.cos(bearing), 5.0 * np.sin(bearing), 2.0 + rng.uniform(0, 1.5)]
+            )
             veh = VehicleState(p + off, v + rng.normal(0, 0.3, 3), np.zeros(3), bearing + np.pi)
         t0 = time.perf_counter()
         c0 = time.thread_time()
@@ -216,18 +268,29 @@ def scaling(args: argparse.Namespace, config: Any) -> list[dict[str, Any]]:
         prepared, info = prepare(n, args, config)
         for views in SCALING_VIEWS:
             for n_steps in SCALING_STEPS:
-                cfg = dataclasses.replace(config, n_steps=n_steps,
-                                          view_sphere=dataclasses.replace(config.view_sphere, n_azimuth=views))
+                cfg = dataclasses.replace(
+                    config,
+                    n_steps=n_steps,
+                    view_sphere=dataclasses.replace(config.view_sphere, n_azimuth=views),
+                )
                 run = run_size(n, args, cfg, prepared, info)
-                rows.append({
-                    "points": n, "views_per_sphere": views, "n_steps": n_steps,
-                    "views_scored_mean": run["views_scored_mean"],
-                    "stages_median_ms": {s: v["median"] for s, v in run["stages_ms"].items()},
-                    "replan_cpu_median_ms": run["replan_cpu_ms"]["median"] if run["replan_cpu_ms"] else None,
-                    "replan_wall_median_ms": run["replan_wall_ms"]["median"] if run["replan_wall_ms"] else None,
-                    "failed_replans": run["failed_replans"],
-                    "map_prepare_ms": info["map_prepare_ms"],
-                })
+                rows.append(
+                    {
+                        "points": n,
+                        "views_per_sphere": views,
+                        "n_steps": n_steps,
+                        "views_scored_mean": run["views_scored_mean"],
+                        "stages_median_ms": {s: v["median"] for s, v in run["stages_ms"].items()},
+                        "replan_cpu_median_ms": run["replan_cpu_ms"]["median"]
+                        if run["replan_cpu_ms"]
+                        else None,
+                        "replan_wall_median_ms": run["replan_wall_ms"]["median"]
+                        if run["replan_wall_ms"]
+                        else None,
+                        "failed_replans": run["failed_replans"],
+                        "map_prepare_ms": info["map_prepare_ms"],
+                    }
+                )
     return rows
 
 
@@ -246,8 +309,13 @@ def _jit_warmup(config: Any, seed: int) -> float:
     planner = RecedingHorizonPlanner(config)
     planner.set_map(snow_yard(5_000, seed))
     planner.set_actor_cloud(white_actor(300, seed))
-    hist = [StampedPose(0.1 * k, Pose.from_xyz_yaw(np.array([0.1 * k, 0.0, 0.0]), 0.0)) for k in range(5)]
-    planner.replan(hist, 0.4, VehicleState(np.array([5.0, 0, 3.0]), np.zeros(3), np.zeros(3), np.pi))
+    hist = [
+        StampedPose(0.1 * k, Pose.from_xyz_yaw(np.array([0.1 * k, 0.0, 0.0]), 0.0))
+        for k in range(5)
+    ]
+    planner.replan(
+        hist, 0.4, VehicleState(np.array([5.0, 0, 3.0]), np.zeros(3), np.zeros(3), np.pi)
+    )
     return round(1e3 * (time.perf_counter() - t0), 3)
 
 
@@ -259,8 +327,12 @@ def _command(args: argparse.Namespace) -> str:
     for n in args.points or []:
         parts.append(f"--points {n}")
     parts += [f"--replans {args.replans}", f"--warmup {args.warmup}", f"--timer {args.timer}"]
-    for flag, value, default in (("--resolution", args.resolution, None), ("--config", args.config, None),
-                                 ("--actor-points", args.actor_points, 3000), ("--seed", args.seed, 0)):
+    for flag, value, default in (
+        ("--resolution", args.resolution, None),
+        ("--config", args.config, None),
+        ("--actor-points", args.actor_points, 3000),
+        ("--seed", args.seed, 0),
+    ):
         if value != default:
             parts.append(f"{flag} {value}")
     if args.no_pin:
@@ -271,19 +343,43 @@ def _command(args: argparse.Namespace) -> str:
 def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """The headline table: per map size the preparation, the stage medians and the whole
     replan against the targets (ms)."""
-    cols = ["points", "map prepare (LODs + field)", "target", "render+score", "dag", "qp", "safety", "yaw",
-            "predict", "total median", "target", "total p95", "views rendered"]
+    cols = [
+        "points",
+        "map prepare (LODs + field)",
+        "target",
+        "render+score",
+        "dag",
+        "qp",
+        "safety",
+        "yaw",
+        "predict",
+        "total median",
+        "target",
+        "total p95",
+        "views rendered",
+    ]
     rows = []
     for r in runs:
         st = r["stages_ms"]
         med = {k: v["median"] for k, v in st.items()}
-        rows.append([r["background_points"],
-                     f"{r['map_prepare_ms']:.0f} ({r['render_lods_ms']['wall']:.0f} + "
-                     f"{(r['clearance_field'] or {}).get('build_ms', 0.0):.0f})",
-                     r["targets"]["map_prepare_ms"], med.get("render_score"), med.get("dag"), med.get("qp"),
-                     med.get("safety"), med.get("yaw"), med.get("predict"), med.get("total"),
-                     r["targets"]["total_median_ms"], st["total"]["p95"] if "total" in st else None,
-                     r["views_scored_mean"]])
+        rows.append(
+            [
+                r["background_points"],
+                f"{r['map_prepare_ms']:.0f} ({r['render_lods_ms']['wall']:.0f} + "
+                f"{(r['clearance_field'] or {}).get('build_ms', 0.0):.0f})",
+                r["targets"]["map_prepare_ms"],
+                med.get("render_score"),
+                med.get("dag"),
+                med.get("qp"),
+                med.get("safety"),
+                med.get("yaw"),
+                med.get("predict"),
+                med.get("total"),
+                r["targets"]["total_median_ms"],
+                st["total"]["p95"] if "total" in st else None,
+                r["views_scored_mean"],
+            ]
+        )
     return {"columns": cols, "rows": rows}
 
 
@@ -307,7 +403,9 @@ def main(args: argparse.Namespace) -> int:
 
         try:
             with open(args.config, "rb") as fh:
-                config = from_mapping(PlannerConfig, tomllib.load(fh).get("planner", {}), where="planner")
+                config = from_mapping(
+                    PlannerConfig, tomllib.load(fh).get("planner", {}), where="planner"
+                )
         except (OSError, ValueError) as exc:
             print(f"error: --config {args.config}: {exc}", file=sys.stderr)
             return 2
@@ -315,40 +413,84 @@ def main(args: argparse.Namespace) -> int:
         try:
             w_px, h_px = (int(x) for x in args.resolution.lower().split("x"))
         except ValueError:
-            print(f"error: --resolution {args.resolution!r}; expected WxH, e.g. 64x48", file=sys.stderr)
+            print(
+                f"error: --resolution {args.resolution!r}; expected WxH, e.g. 64x48",
+                file=sys.stderr,
+            )
             return 2
         config = dataclasses.replace(
-            config, render=dataclasses.replace(config.render, width_px=w_px, height_px=h_px))
+            config, render=dataclasses.replace(config.render, width_px=w_px, height_px=h_px)
+        )
     sizes = args.points or list(SIZES)
     jit_ms = _jit_warmup(config, args.seed)
     if args.scaling:
         rows = scaling(args, config)
-        print(json.dumps({
-            "benchmark": "replan_scaling",
-            "title": "Replan: how each stage grows with views, steps and points",
-            "command": _command(args),
-            "table": {"columns": ["points", "views/sphere", "N", "views rendered", "render+score", "dag", "qp",
-                                  "safety", "yaw", "predict", "total"],
-                      "rows": [[r["points"], r["views_per_sphere"], r["n_steps"], r["views_scored_mean"],
-                                *(r["stages_median_ms"].get(k) for k in ("render_score", "dag", "qp", "safety",
-                                                                          "yaw", "predict", "total"))]
-                               for r in rows]},
-            "one_core": affinity is not None and len(affinity) == 1,
-            "loadavg_1m_start": round(load_start[0], 2),
-            "loadavg_1m_end": round(os.getloadavg()[0], 2),
-            "stage_timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
-            "replans_per_cell": args.replans,
-            "resolution": f"{config.render.width_px}x{config.render.height_px}",
-            "horizon_s": config.horizon_s,
-            "note": "views_per_sphere = azimuths on the one 25 deg ring; N steps over the same horizon; "
+        print(
+            json.dumps(
+                {
+                    "benchmark": "replan_scaling",
+                    "title": "Replan: how each stage grows with views, steps and points",
+                    "command": _command(args),
+                    "table": {
+                        "columns": [
+                            "points",
+                            "views/sphere",
+                            "N",
+                            "views rendered",
+                            "render+score",
+                            "dag",
+                            "qp",
+                            "safety",
+                            "yaw",
+                            "predict",
+                            "total",
+                        ],
+                        "rows": [
+                            [
+                                r["points"],
+                                r["views_per_sphere"],
+                                r["n_steps"],
+                                r["views_scored_mean"],
+                                *(
+                                    r["stages_median_ms"].get(k)
+                                    for k in (
+                                        "render_score",
+                                        "dag",
+                                        "qp",
+                                        "safety",
+                                        "yaw",
+                                        "predict",
+                                        "total",
+                                    )
+                                ),
+                            ]
+                            for r in rows
+                        ],
+                    },
+                    "one_core": affinity is not None and len(affinity) == 1,
+                    "loadavg_1m_start": round(load_start[0], 2),
+                    "loadavg_1m_end": round(os.getloadavg()[0], 2),
+                    "stage_timer": "time.thread_time (CPU)"
+                    if args.timer == "cpu"
+                    else "time.perf_counter (wall)",
+                    "replans_per_cell": args.replans,
+                    "resolution": f"{config.render.width_px}x{config.render.height_px}",
+                    "horizon_s": config.horizon_s,
+                    "note": "views_per_sphere = azimuths on the one 25 deg ring; N steps over the same horizon; "
                     "stages_median_ms from the planner's timer; map prepared once per size",
-            "rows": rows,
-        }, indent=2))
+                    "rows": rows,
+                },
+                indent=2,
+            )
+        )
         return 0
     runs = [run_size(n, args, config) for n in sizes]
     for run in runs:
         n = run["background_points"]
-        run["targets"] = {"total_median_ms": TARGET_TOTAL_MS.get(n), "map_prepare_ms": TARGET_MAP_PREPARE_MS.get(n)}
+        run["targets"] = {
+            "total_median_ms": TARGET_TOTAL_MS.get(n),
+            "map_prepare_ms": TARGET_MAP_PREPARE_MS.get(n),
+        }
     out = {
         "benchmark": "replan",
         "title": "Replan on one core (stage medians, ms; map preparation, ms)",
@@ -374,12 +516,18 @@ def main(args: argparse.Namespace) -> int:
         "target_map_prepare_ms": {str(k): v for k, v in TARGET_MAP_PREPARE_MS.items()},
         "target_clearance_checks_median_ms_at_200k": TARGET_SAFETY_MS,
         "clearance_m": config.clearance_m,
-        "paper_ms": {"detectability": 220.0, "graph_search": 1.0, "qp": 3.0,
-                     "cpu": "i7-6700K @ 4 GHz, 200k points, 32 views"},
-        "stage_timer": "time.thread_time (CPU)" if args.timer == "cpu" else "time.perf_counter (wall)",
+        "paper_ms": {
+            "detectability": 220.0,
+            "graph_search": 1.0,
+            "qp": 3.0,
+            "cpu": "i7-6700K @ 4 GHz, 200k points, 32 views",
+        },
+        "stage_timer": "time.thread_time (CPU)"
+        if args.timer == "cpu"
+        else "time.perf_counter (wall)",
         "note": "stages_ms from the planner's injected timer; replan_wall_ms / replan_cpu_ms "
-                "around each whole replan (CPU time is what a quiet core would take); warm-up "
-                "replans (numba JIT) excluded; map preparation timed separately",
+        "around each whole replan (CPU time is what a quiet core would take); warm-up "
+        "replans (numba JIT) excluded; map preparation timed separately",
     }
     print(json.dumps(out, indent=2))
     return 0

@@ -86,22 +86,42 @@ def _overhead(rows: list[tuple[float, float, float]]) -> dict[str, Any]:
         return {}
     a = np.asarray(rows, dtype=np.float64)
     out: dict[str, Any] = {"n": len(rows)}
-    for name, col in (("inputs", a[:, 0]), ("plan_building", a[:, 1]), ("publish", a[:, 2]),
-                      ("total", a.sum(axis=1))):
-        out[name] = {"median": round(float(np.median(col)), 3), "p99": round(float(np.percentile(col, 99)), 3),
-                     "max": round(float(col.max()), 3)}
+    for name, col in (
+        ("inputs", a[:, 0]),
+        ("plan_building", a[:, 1]),
+        ("publish", a[:, 2]),
+        ("total", a.sum(axis=1)),
+    ):
+        out[name] = {
+            "median": round(float(np.median(col)), 3),
+            "p99": round(float(np.percentile(col, 99)), 3),
+            "max": round(float(col.max()), 3),
+        }
     return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--json", action="store_true", help="print one JSON object (default: a readable summary)")
-    parser.add_argument("--duration", type=float, default=20.0, help="measurement window while chasing, s")
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object (default: a readable summary)"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=20.0, help="measurement window while chasing, s"
+    )
     parser.add_argument("--points", type=int, default=200_000, help="map points (sim world)")
     parser.add_argument("--rate-hz", type=float, default=50.0, help="setpoint rate")
-    parser.add_argument("--planner", choices=("forced", "normal"), default="forced",
-                        help="forced: replan on every step, as fast as possible (the benchmark); "
-                             "normal: the planner's own triggers (baseline)")
-    parser.add_argument("--timeout", type=float, default=180.0, help="give up if not chasing with the map by then, s")
+    parser.add_argument(
+        "--planner",
+        choices=("forced", "normal"),
+        default="forced",
+        help="forced: replan on every step, as fast as possible (the benchmark); "
+        "normal: the planner's own triggers (baseline)",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=180.0,
+        help="give up if not chasing with the map by then, s",
+    )
 
 
 async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
@@ -112,28 +132,69 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     vport = _free_port(socket.SOCK_DGRAM)
     world_toml = tmp / "world.toml"
     world_toml.write_text(
-        "[comms.zenoh]\nmode = \"peer\"\nauto_discovery = false\n"
-        f"listen_endpoints = [\"{endpoint}\"]\nmulticast_scouting = false\ngossip_scouting = false\n"
+        '[comms.zenoh]\nmode = "peer"\nauto_discovery = false\n'
+        f'listen_endpoints = ["{endpoint}"]\nmulticast_scouting = false\ngossip_scouting = false\n'
     )
     darhp = [sys.executable, "-m", "darhp", "-q"]
     logs = {name: (tmp / f"{name}.log").open("w") for name in ("vehicle", "world")}
     procs = [
-        subprocess.Popen([*darhp, "sim", "vehicle", "--bind-host", "127.0.0.1", "--bind-port", "0",
-                          "--target", f"127.0.0.1:{vport}"], stdout=logs["vehicle"], stderr=subprocess.STDOUT),
-        subprocess.Popen([*darhp, "sim", "world", "--points", str(args.points), "--config", str(world_toml),
-                          "--duration", str(args.timeout + args.duration + 60), "--map-period", "0"],
-                         stdout=logs["world"], stderr=subprocess.STDOUT),
+        subprocess.Popen(
+            [
+                *darhp,
+                "sim",
+                "vehicle",
+                "--bind-host",
+                "127.0.0.1",
+                "--bind-port",
+                "0",
+                "--target",
+                f"127.0.0.1:{vport}",
+            ],
+            stdout=logs["vehicle"],
+            stderr=subprocess.STDOUT,
+        ),
+        subprocess.Popen(
+            [
+                *darhp,
+                "sim",
+                "world",
+                "--points",
+                str(args.points),
+                "--config",
+                str(world_toml),
+                "--duration",
+                str(args.timeout + args.duration + 60),
+                "--map-period",
+                "0",
+            ],
+            stdout=logs["world"],
+            stderr=subprocess.STDOUT,
+        ),
     ]
-    comms = CommsConfig(zenoh=ZenohConfig(mode="peer", auto_discovery=False, connect_endpoints=(endpoint,),
-                                          multicast_scouting=False, gossip_scouting=False,
-                                          connect_retry_period_ms=100))
+    comms = CommsConfig(
+        zenoh=ZenohConfig(
+            mode="peer",
+            auto_discovery=False,
+            connect_endpoints=(endpoint,),
+            multicast_scouting=False,
+            gossip_scouting=False,
+            connect_retry_period_ms=100,
+        )
+    )
     base = DarhpConfig()
     cfg = dataclasses.replace(
         base,
         comms=comms,
-        vehicle=VehicleConfig(address=f"udpin://127.0.0.1:{vport}",
-                              frame=MapFrameConfig(offset_enu_m=(-DEFAULT_START_MAP_ENU_M[0], -DEFAULT_START_MAP_ENU_M[1],
-                                                                 -DEFAULT_START_MAP_ENU_M[2]))),
+        vehicle=VehicleConfig(
+            address=f"udpin://127.0.0.1:{vport}",
+            frame=MapFrameConfig(
+                offset_enu_m=(
+                    -DEFAULT_START_MAP_ENU_M[0],
+                    -DEFAULT_START_MAP_ENU_M[1],
+                    -DEFAULT_START_MAP_ENU_M[2],
+                )
+            ),
+        ),
         offboard=dataclasses.replace(base.offboard, setpoint_rate_hz=args.rate_hz),
         safety=dataclasses.replace(base.safety, geofence_radius_m=80.0),
         service=ServiceConfig(planner_rate_hz=1000.0 if args.planner == "forced" else 10.0),
@@ -144,18 +205,28 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     service = FlightService(cfg, planner=planner, notifier=SdNotifier({}))
     t_start = time.monotonic()
     task = asyncio.create_task(service.run())
-    result: dict[str, Any] = {"title": "Service: setpoint timing and overhead while replanning",
-                              "command": f"darhp bench service --json --duration {args.duration:g} --points "
-                                         f"{args.points} --rate-hz {args.rate_hz:g} --planner {args.planner}",
-                              "planner": args.planner, "points": args.points, "setpoint_rate_hz": args.rate_hz,
-                              "nominal_period_ms": 1e3 / args.rate_hz, "duration_s": args.duration}
+    result: dict[str, Any] = {
+        "title": "Service: setpoint timing and overhead while replanning",
+        "command": f"darhp bench service --json --duration {args.duration:g} --points "
+        f"{args.points} --rate-hz {args.rate_hz:g} --planner {args.planner}",
+        "planner": args.planner,
+        "points": args.points,
+        "setpoint_rate_hz": args.rate_hz,
+        "nominal_period_ms": 1e3 / args.rate_hz,
+        "duration_s": args.duration,
+    }
     try:
         deadline = t_start + args.timeout
-        while not (service.sm.state.value == "chasing" and service.planner_thread is not None
-                   and service.planner_thread.stats.lambda_used):
+        while not (
+            service.sm.state.value == "chasing"
+            and service.planner_thread is not None
+            and service.planner_thread.stats.lambda_used
+        ):
             if task.done() or time.monotonic() > deadline:
-                raise RuntimeError(f"not chasing with the map after {args.timeout:.0f} s "
-                                   f"(state {service.sm.state.value}; see {tmp})")
+                raise RuntimeError(
+                    f"not chasing with the map after {args.timeout:.0f} s "
+                    f"(state {service.sm.state.value}; see {tmp})"
+                )
             await asyncio.sleep(0.2)
         st, pt = service.streamer, service.planner_thread
         assert st is not None and pt is not None
@@ -183,9 +254,11 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         result["replans"] = replans
         result["replan_hz"] = round(replans / elapsed, 3)
         if ms.size:
-            result["replan_ms"] = {"median": round(float(np.median(ms)), 1),
-                                   "p90": round(float(np.percentile(ms, 90)), 1),
-                                   "max": round(float(ms.max()), 1)}
+            result["replan_ms"] = {
+                "median": round(float(np.median(ms)), 1),
+                "p90": round(float(np.percentile(ms, 90)), 1),
+                "max": round(float(ms.max()), 1),
+            }
         result["service_overhead_ms"] = _overhead(list(pt.stats.overhead_ms))
         result["planner_timings_ms_last"] = pt.stats.last_timings_ms
         result["planner_failures"] = pt.stats.failures
@@ -233,12 +306,20 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         si = result["setpoint_interval"]
-        print(f"setpoints at {args.rate_hz:g} Hz while replanning flat out on {args.points} points:")
-        print(f"  interval p50 {si['p50_ms']:.2f} ms, p99 {si['p99_ms']:.2f} ms, max {si['max_ms']:.2f} ms "
-              f"(p99 {result['p99_over_nominal']:.2f} x nominal; target <= 1.5: {'met' if result['p99_target_met'] else 'MISSED'})")
-        print(f"  replans {result['replans']} ({result['replan_hz']:.2f} Hz), median "
-              f"{result.get('replan_ms', {}).get('median', float('nan'))} ms")
-        print(f"  start -> first setpoint {result['time_to_first_setpoint_s']:.2f} s, -> OFFBOARD "
-              f"{result['time_to_offboard_s']:.2f} s; stop -> hold {result['stop_to_hold_s']:.3f} s")
+        print(
+            f"setpoints at {args.rate_hz:g} Hz while replanning flat out on {args.points} points:"
+        )
+        print(
+            f"  interval p50 {si['p50_ms']:.2f} ms, p99 {si['p99_ms']:.2f} ms, max {si['max_ms']:.2f} ms "
+            f"(p99 {result['p99_over_nominal']:.2f} x nominal; target <= 1.5: {'met' if result['p99_target_met'] else 'MISSED'})"
+        )
+        print(
+            f"  replans {result['replans']} ({result['replan_hz']:.2f} Hz), median "
+            f"{result.get('replan_ms', {}).get('median', float('nan'))} ms"
+        )
+        print(
+            f"  start -> first setpoint {result['time_to_first_setpoint_s']:.2f} s, -> OFFBOARD "
+            f"{result['time_to_offboard_s']:.2f} s; stop -> hold {result['stop_to_hold_s']:.3f} s"
+        )
         print(f"  load average {result['loadavg_1m']}")
     return 0

@@ -25,13 +25,25 @@ from .util import load_average
 def _run(cache_dir: str) -> dict[str, Any]:
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
     t0 = time.monotonic()
-    out = subprocess.run([sys.executable, "-m", "darhp", "-q", "warmup", "--json"], env=env,
-                         capture_output=True, text=True, timeout=1800, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "darhp", "-q", "warmup", "--json"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=True,
+    )
     wall = time.monotonic() - t0
     report = json.loads(out.stdout)
-    return {"process_wall_s": round(wall, 2), "warmup_s": report["seconds"], "compiled": report["compiled"],
-            "loaded": report["loaded"], "compiler_lock_s": round(report["lock_s"], 2), "kernels": report["kernels"],
-            "cold": report["cold"]}
+    return {
+        "process_wall_s": round(wall, 2),
+        "warmup_s": report["seconds"],
+        "compiled": report["compiled"],
+        "loaded": report["loaded"],
+        "compiler_lock_s": round(report["lock_s"], 2),
+        "kernels": report["kernels"],
+        "cold": report["cold"],
+    }
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +55,16 @@ def main(args: argparse.Namespace) -> int:
         load0 = load_average()
         cold = _run(cache)
         warm = _run(cache)
-    print(json.dumps({"bench": "warmup", "empty_cache": cold, "filled_cache": warm,
-                      "load_average": [load0, load_average()], "cpus": os.cpu_count()}, indent=2))
+    print(
+        json.dumps(
+            {
+                "bench": "warmup",
+                "empty_cache": cold,
+                "filled_cache": warm,
+                "load_average": [load0, load_average()],
+                "cpus": os.cpu_count(),
+            },
+            indent=2,
+        )
+    )
     return 0

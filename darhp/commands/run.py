@@ -14,21 +14,39 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", "-c", metavar="TOML", help="config file (deploy/darhp.toml documents every key)")
-    parser.add_argument("--vehicle", metavar="URL", help="override vehicle.address (e.g. udpin://0.0.0.0:14540)")
-    parser.add_argument("--duration", type=float, metavar="S",
-                        help="override service.mission_duration_s: stop after this long in OFFBOARD")
-    parser.add_argument("--stop-action", choices=("hold", "land"), help="override safety.stop_action")
-    parser.add_argument("--check-config", action="store_true", help="load and validate the config, print it, exit")
+    parser.add_argument(
+        "--config", "-c", metavar="TOML", help="config file (deploy/darhp.toml documents every key)"
+    )
+    parser.add_argument(
+        "--vehicle", metavar="URL", help="override vehicle.address (e.g. udpin://0.0.0.0:14540)"
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="override service.mission_duration_s: stop after this long in OFFBOARD",
+    )
+    parser.add_argument(
+        "--stop-action", choices=("hold", "land"), help="override safety.stop_action"
+    )
+    parser.add_argument(
+        "--check-config", action="store_true", help="load and validate the config, print it, exit"
+    )
 
 
 def apply_overrides(cfg: DarhpConfig, args: argparse.Namespace) -> DarhpConfig:
     if getattr(args, "vehicle", None):
-        cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, address=args.vehicle))
+        cfg = dataclasses.replace(
+            cfg, vehicle=dataclasses.replace(cfg.vehicle, address=args.vehicle)
+        )
     if getattr(args, "duration", None) is not None:
-        cfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, mission_duration_s=args.duration))
+        cfg = dataclasses.replace(
+            cfg, service=dataclasses.replace(cfg.service, mission_duration_s=args.duration)
+        )
     if getattr(args, "stop_action", None):
-        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, stop_action=args.stop_action))
+        cfg = dataclasses.replace(
+            cfg, safety=dataclasses.replace(cfg.safety, stop_action=args.stop_action)
+        )
     return cfg
 
 

@@ -23,9 +23,13 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     try:
         values = tuple(float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"{what} must be {n} comma-separated numbers, got {text!r}"
+        ) from None
     if len(values) != n:
-        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"{what} must be {n} comma-separated numbers, got {text!r}"
+        )
     return values
 
 
@@ -40,35 +44,80 @@ def _param(text: str) -> tuple[str, float]:
     name, sep, value = text.partition("=")
     name = name.strip().upper()
     if not sep or name not in SPECS:
-        raise argparse.ArgumentTypeError(f"--param must be NAME=VALUE with a known NAME ({', '.join(SPECS)}), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--param must be NAME=VALUE with a known NAME ({', '.join(SPECS)}), got {text!r}"
+        )
     try:
         return name, float(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--param {name}: value {value!r} is not a number") from None
+        raise argparse.ArgumentTypeError(
+            f"--param {name}: value {value!r} is not a number"
+        ) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bind-host", default="0.0.0.0", help="UDP address to bind (default 0.0.0.0)")
-    parser.add_argument("--bind-port", type=int, default=14580, help="UDP port to bind (PX4 SITL: 14580)")
-    parser.add_argument("--target", type=_host_port, default=("127.0.0.1", 14540),
-                        help="HOST:PORT to send to until a client speaks (PX4 SITL: 127.0.0.1:14540)")
-    parser.add_argument("--home", type=lambda s: _floats(s, 3, "--home"), default=DEFAULT_HOME_LAT_LON_ALT,
-                        metavar="LAT,LON,ALT", help="geodetic origin/home (deg, deg, m AMSL)")
-    parser.add_argument("--speed-factor", type=float, default=1.0, help="sim seconds per wall second")
-    parser.add_argument("--wind", type=lambda s: _floats(s, 3, "--wind"), default=(0.0, 0.0, 0.0),
-                        metavar="N,E,D", help="mean wind, NED m/s")
+    parser.add_argument(
+        "--bind-host", default="0.0.0.0", help="UDP address to bind (default 0.0.0.0)"
+    )
+    parser.add_argument(
+        "--bind-port", type=int, default=14580, help="UDP port to bind (PX4 SITL: 14580)"
+    )
+    parser.add_argument(
+        "--target",
+        type=_host_port,
+        default=("127.0.0.1", 14540),
+        help="HOST:PORT to send to until a client speaks (PX4 SITL: 127.0.0.1:14540)",
+    )
+    parser.add_argument(
+        "--home",
+        type=lambda s: _floats(s, 3, "--home"),
+        default=DEFAULT_HOME_LAT_LON_ALT,
+        metavar="LAT,LON,ALT",
+        help="geodetic origin/home (deg, deg, m AMSL)",
+    )
+    parser.add_argument(
+        "--speed-factor", type=float, default=1.0, help="sim seconds per wall second"
+    )
+    parser.add_argument(
+        "--wind",
+        type=lambda s: _floats(s, 3, "--wind"),
+        default=(0.0, 0.0, 0.0),
+        metavar="N,E,D",
+        help="mean wind, NED m/s",
+    )
     parser.add_argument("--gust-std", type=float, default=0.0, help="gust standard deviation (m/s)")
     parser.add_argument("--gust-tau", type=float, default=2.0, help="gust correlation time (s)")
-    parser.add_argument("--drift-std", type=float, default=0.0,
-                        help="position-estimate drift std (m), e.g. 0.3 like PX4 SITL at rest")
-    parser.add_argument("--seed", type=int, default=0, help="seed of gusts, estimate drift and link drops")
-    parser.add_argument("--gps-fix-delay", type=float, default=1.0, help="sim seconds until GPS fix and home")
-    parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
-                        help="PX4 parameter override, e.g. COM_OBL_RC_ACT=4 (repeatable)")
-    parser.add_argument("--control-port", type=int, default=None,
-                        help="localhost UDP port for text fault commands (see sim/README.md)")
-    parser.add_argument("--statustext-to-all", action="store_true",
-                        help="send STATUSTEXT also to links without a GCS heartbeat")
+    parser.add_argument(
+        "--drift-std",
+        type=float,
+        default=0.0,
+        help="position-estimate drift std (m), e.g. 0.3 like PX4 SITL at rest",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of gusts, estimate drift and link drops"
+    )
+    parser.add_argument(
+        "--gps-fix-delay", type=float, default=1.0, help="sim seconds until GPS fix and home"
+    )
+    parser.add_argument(
+        "--param",
+        type=_param,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="PX4 parameter override, e.g. COM_OBL_RC_ACT=4 (repeatable)",
+    )
+    parser.add_argument(
+        "--control-port",
+        type=int,
+        default=None,
+        help="localhost UDP port for text fault commands (see sim/README.md)",
+    )
+    parser.add_argument(
+        "--statustext-to-all",
+        action="store_true",
+        help="send STATUSTEXT also to links without a GCS heartbeat",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -76,7 +125,12 @@ def main(args: argparse.Namespace) -> int:
         logging.getLogger("darhp.sim.vehicle").setLevel(logging.INFO)
     try:
         config = VehicleConfig(
-            wind=WindParams(mean_ned_m_s=tuple(args.wind), gust_std_m_s=args.gust_std, gust_tau_s=args.gust_tau, seed=args.seed),
+            wind=WindParams(
+                mean_ned_m_s=tuple(args.wind),
+                gust_std_m_s=args.gust_std,
+                gust_tau_s=args.gust_tau,
+                seed=args.seed,
+            ),
             estimator=EstimatorParams(drift_std_m=args.drift_std, seed=args.seed),
             gps_fix_delay_s=args.gps_fix_delay,
             params=dict(args.param),
@@ -103,8 +157,13 @@ def main(args: argparse.Namespace) -> int:
     server.start()
     log.info(
         "simulated PX4 quadrotor on udp %s:%d -> %s:%d (control port %s, speed x%.2f, home %s)",
-        args.bind_host, server.bound_port, args.target[0], args.target[1], server.control_port,
-        args.speed_factor, tuple(args.home),
+        args.bind_host,
+        server.bound_port,
+        args.target[0],
+        args.target[1],
+        server.control_port,
+        args.speed_factor,
+        tuple(args.home),
     )
     while not stop.wait(1.0):
         pass

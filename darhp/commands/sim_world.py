@@ -35,11 +35,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--map-period", type=float, default=5.0, help="re-publish the clouds every N s (0: never)"
     )
     parser.add_argument("--stamp-origin", choices=("unix", "zero"), default="unix")
-    parser.add_argument("--origin", type=_lat_lon_alt, default=None, metavar="LAT,LON,ALT",
-                        help="the map origin's latitude, longitude (deg), altitude (m AMSL) on map/origin "
-                             "(default: the drone at --vehicle-home boots 5 m behind the actor)")
-    parser.add_argument("--vehicle-home", type=_lat_lon_alt, default=PX4_SITL_HOME, metavar="LAT,LON,ALT",
-                        help="the vehicle's home for the default --origin (PX4 SITL's by default)")
+    parser.add_argument(
+        "--origin",
+        type=_lat_lon_alt,
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="the map origin's latitude, longitude (deg), altitude (m AMSL) on map/origin "
+        "(default: the drone at --vehicle-home boots 5 m behind the actor)",
+    )
+    parser.add_argument(
+        "--vehicle-home",
+        type=_lat_lon_alt,
+        default=PX4_SITL_HOME,
+        metavar="LAT,LON,ALT",
+        help="the vehicle's home for the default --origin (PX4 SITL's by default)",
+    )
     parser.add_argument("--namespace", default=None, help="key prefix (overrides the config)")
     parser.add_argument("--config", type=Path, default=None, help="darhp TOML ([comms] table)")
 
@@ -49,7 +59,9 @@ def _lat_lon_alt(text: str) -> tuple[float, float, float]:
         lat, lon, alt = (float(x) for x in text.split(","))
         MapOrigin(lat, lon, alt)
     except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (degrees, degrees, metres AMSL): {e}") from e
+        raise argparse.ArgumentTypeError(
+            f"expected LAT,LON,ALT (degrees, degrees, metres AMSL): {e}"
+        ) from e
     return lat, lon, alt
 
 
@@ -67,7 +79,11 @@ def main(args: argparse.Namespace) -> int:
     )
     stop = stop_event_on_signals("stopping the world")
     origin = time.time() if args.stamp_origin == "unix" else 0.0
-    map_origin = MapOrigin(*args.origin) if args.origin is not None else default_origin(world, args.vehicle_home)
+    map_origin = (
+        MapOrigin(*args.origin)
+        if args.origin is not None
+        else default_origin(world, args.vehicle_home)
+    )
     try:
         with open_session(cfg) as session:
             stats = run_world(

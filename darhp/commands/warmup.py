@@ -12,7 +12,9 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", "-c", metavar="TOML", help="the service's config (its [planner] table is used)")
+    parser.add_argument(
+        "--config", "-c", metavar="TOML", help="the service's config (its [planner] table is used)"
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 

@@ -35,7 +35,9 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], *, where: str = "") -> T
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in [{where or cls.__name__}]; known: {sorted(names)}")
+        raise ConfigError(
+            f"unknown key(s) {unknown} in [{where or cls.__name__}]; known: {sorted(names)}"
+        )
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         kwargs[name] = _coerce(hints[name], value, f"{where}.{name}" if where else name)

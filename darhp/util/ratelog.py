@@ -34,8 +34,14 @@ class RateLimitedLog:
     Thread-safe: zenoh callbacks, worker threads and the asyncio loop may share one.
     """
 
-    def __init__(self, logger: logging.Logger, interval_s: float = 5.0, *,
-                 clock: Callable[[], float] = time.monotonic, max_topics: int = 256) -> None:
+    def __init__(
+        self,
+        logger: logging.Logger,
+        interval_s: float = 5.0,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        max_topics: int = 256,
+    ) -> None:
         if not interval_s > 0:
             raise ValueError(f"interval_s must be > 0, got {interval_s}")
         self.logger = logger
@@ -67,7 +73,11 @@ class RateLimitedLog:
                 self._held.pop(old, None)
             self.written += 1
         if held:
-            msg = f"{msg} ({held} more like this in the last {now - last:.0f} s)" if last is not None else msg
+            msg = (
+                f"{msg} ({held} more like this in the last {now - last:.0f} s)"
+                if last is not None
+                else msg
+            )
         self.logger.log(level, msg, *args, exc_info=exc_info)
         return True
 

@@ -200,8 +200,13 @@ class Demo:
 
         a = self.args
         self.out.mkdir(parents=True, exist_ok=True)
-        lam = 0.0 if a.plain else float(PlannerConfig().lambda_detect if a.lambda_detect is None
-                                        else a.lambda_detect)
+        lam = (
+            0.0
+            if a.plain
+            else float(
+                PlannerConfig().lambda_detect if a.lambda_detect is None else a.lambda_detect
+            )
+        )
         self.lam = lam
         self.pcfg = dataclasses.replace(PlannerConfig(), lambda_detect=lam)
         self.mcfg = MissionConfig(duration_s=a.duration, footage_fps=a.fps)
@@ -564,7 +569,3 @@ class Demo:
         if len(pts) < 2 or pts[-1][0] <= pts[0][0]:
             return None
         return float(pts[-1][1] - pts[0][1]) / (pts[-1][0] - pts[0][0])
-
-
-
-

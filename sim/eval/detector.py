@@ -221,8 +221,15 @@ def _implied_boxes(windows: np.ndarray, p: DetectorParams) -> np.ndarray:
     """``_implied_box`` of each row of ``windows`` (N, 4)."""
     bh = p.fill * windows[:, 3]
     bw = 0.5 * bh
-    return np.stack([windows[:, 0] + 0.5 * (windows[:, 2] - bw),
-                     windows[:, 1] + 0.5 * (windows[:, 3] - bh), bw, bh], axis=1)
+    return np.stack(
+        [
+            windows[:, 0] + 0.5 * (windows[:, 2] - bw),
+            windows[:, 1] + 0.5 * (windows[:, 3] - bh),
+            bw,
+            bh,
+        ],
+        axis=1,
+    )
 
 
 def _window_for_box(box: Box, p: DetectorParams) -> Box:
@@ -400,8 +407,11 @@ class ActorDetector:
                 continue
             uv = np.asarray(locs, np.float64).reshape(-1, 2)
             n = len(uv)
-            boxes.append(np.column_stack([uv[:, 0] / sx, uv[:, 1] / sy,
-                                          np.full(n, ww / sx), np.full(n, wh / sy)]))
+            boxes.append(
+                np.column_stack(
+                    [uv[:, 0] / sx, uv[:, 1] / sy, np.full(n, ww / sx), np.full(n, wh / sy)]
+                )
+            )
             scores.append(np.asarray(weights, np.float64).ravel())
         return np.vstack(boxes), np.concatenate(scores)
 
@@ -603,7 +613,9 @@ def _per_scene(total: int, seeds: Sequence[int]) -> list[tuple[int, int]]:
     if n == 0 or total < 1:
         raise DetectorError(f"need scene seeds and at least one image (got {n} seeds, {total})")
     base, extra = divmod(int(total), n)
-    return [(int(s), base + (1 if i < extra else 0)) for i, s in enumerate(seeds) if base or i < extra]
+    return [
+        (int(s), base + (1 if i < extra else 0)) for i, s in enumerate(seeds) if base or i < extra
+    ]
 
 
 def footage_images(
@@ -637,7 +649,13 @@ def _serial_map(fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
 def _scene_job(job: tuple[Any, ...]) -> list[LabelledImage]:
     s, kind, n, sampling_seed, w, h, fov, views = job
     return scene_images(
-        s, n, kind=kind, sampling_seed=sampling_seed, width_px=w, height_px=h, hfov_deg=fov,
+        s,
+        n,
+        kind=kind,
+        sampling_seed=sampling_seed,
+        width_px=w,
+        height_px=h,
+        hfov_deg=fov,
         views=views,
     )
 
@@ -645,7 +663,9 @@ def _scene_job(job: tuple[Any, ...]) -> list[LabelledImage]:
 # ----------------------------------------------------------------------------- training
 
 
-def _usable_box(box: tuple[int, int, int, int] | None, shape: tuple[int, ...], p: DetectorParams) -> bool:
+def _usable_box(
+    box: tuple[int, int, int, int] | None, shape: tuple[int, ...], p: DetectorParams
+) -> bool:
     """A box the detector is trained and tested to find: seen, not cut by the image edge,
     at least ``min_actor_px`` tall."""
     if box is None:
@@ -711,7 +731,9 @@ def _train_svm(x: np.ndarray, y: np.ndarray, p: DetectorParams) -> tuple[np.ndar
     svm.setC(p.svm_c)
     svm.setClassWeights(np.array([[1.0], [p.positive_weight]], np.float64))  # labels -1, 1
     svm.setTermCriteria((cv2.TERM_CRITERIA_MAX_ITER + cv2.TERM_CRITERIA_EPS, 20000, 1e-4))
-    svm.train(np.ascontiguousarray(x, np.float32), cv2.ml.ROW_SAMPLE, y.astype(np.int32).reshape(-1, 1))
+    svm.train(
+        np.ascontiguousarray(x, np.float32), cv2.ml.ROW_SAMPLE, y.astype(np.int32).reshape(-1, 1)
+    )
     sv = svm.getSupportVectors()  # linear kernel: OpenCV compresses to one weight vector
     rho, alpha, _ = svm.getDecisionFunction(0)
     w = (-float(alpha[0, 0]) * sv[0]).astype(np.float32)
@@ -827,7 +849,9 @@ def train(
     pw = [pt for im in pos for pt in _positive_windows(im, p, rng)]
     x_pos = _features(hog, [q for q, _ in pw])
     t_pos = np.stack([t for _, t in pw])
-    x_neg = _features(hog, [q for im in images for q in _random_negatives(im, p, rng, p.random_negatives)])
+    x_neg = _features(
+        hog, [q for im in images for q in _random_negatives(im, p, rng, p.random_negatives)]
+    )
     say(f"{len(pos)} positive images ({len(x_pos)} windows), {len(x_neg)} random negatives")
     rounds = []
     model = None
@@ -850,7 +874,9 @@ def train(
         say(f"round {r}: {len(x_neg)} negatives, SVM {svm_s:.1f} s")
         if r < p.hard_negative_rounds:
             tm = time.perf_counter()
-            hard = mapper(_hard_negatives, [(model, im, p.hard_negatives_per_image) for im in images])
+            hard = mapper(
+                _hard_negatives, [(model, im, p.hard_negatives_per_image) for im in images]
+            )
             hard_x = np.vstack([x_neg[:0], *hard])
             rounds[-1]["mining_s"] = time.perf_counter() - tm
             if len(hard_x) == 0:
@@ -893,7 +919,9 @@ def evaluate_detector(
     of the best detection per image with a usable actor (0 when none), over ``images``."""
     p = model.params
     t0 = time.perf_counter()
-    per_image = (map_fn or _serial_map)(_scored_detections, [(model, im, iou_threshold) for im in images])
+    per_image = (map_fn or _serial_map)(
+        _scored_detections, [(model, im, iou_threshold) for im in images]
+    )
     records = [(conf, right) for dets, _, _ in per_image for _, conf, right in dets]
     n_truth = sum(int(usable) for _, usable, _ in per_image)
     best_ious = [best for _, usable, best in per_image if usable]
@@ -960,8 +988,16 @@ def model_key(spec: TrainingSpec, params: DetectorParams) -> str:
         seed = next((s for s in spec.train_seeds if scene_kind(s, spec.kinds) == kind), None)
         if seed is None:
             continue
-        for im in scene_images(seed, 1, kind=kind, sampling_seed=spec.seed, width_px=spec.width_px,
-                               height_px=spec.height_px, hfov_deg=spec.hfov_deg, views=spec.views):
+        for im in scene_images(
+            seed,
+            1,
+            kind=kind,
+            sampling_seed=spec.seed,
+            width_px=spec.width_px,
+            height_px=spec.height_px,
+            hfov_deg=spec.hfov_deg,
+            views=spec.views,
+        ):
             h.update(im.rgb.tobytes())
             h.update(repr(im.box).encode())
     return h.hexdigest()[:16]
@@ -983,8 +1019,13 @@ def train_from_spec(
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
     cam = {"width_px": spec.width_px, "height_px": spec.height_px, "hfov_deg": spec.hfov_deg}
-    common: dict[str, Any] = {"kinds": spec.kinds, "sampling_seed": spec.seed, "views": spec.views,
-              "map_fn": map_fn, **cam}
+    common: dict[str, Any] = {
+        "kinds": spec.kinds,
+        "sampling_seed": spec.seed,
+        "views": spec.views,
+        "map_fn": map_fn,
+        **cam,
+    }
     imgs = footage_images(spec.images, spec.train_seeds, **common)
     cal = footage_images(spec.calibration_images, spec.calibration_seeds, **common)
     render_s = time.perf_counter() - t0
@@ -992,7 +1033,9 @@ def train_from_spec(
     model = train(imgs, cal, p, seed=spec.seed, progress=say, map_fn=map_fn)
     info = dict(model.info)
     info.update({"render_wall_s": render_s, "spec": asdict(spec)})
-    return ActorDetector(model.params, model.weights, model.bias, model.regressor, model.platt, info)
+    return ActorDetector(
+        model.params, model.weights, model.bias, model.regressor, model.platt, info
+    )
 
 
 def load_or_train(
@@ -1021,8 +1064,6 @@ def load_or_train(
 # ----------------------------------------------------------------------------- command
 
 
-
-
 def spec_from_args(args: Any) -> TrainingSpec:
     return TrainingSpec(
         images=int(args.images),
@@ -1032,8 +1073,6 @@ def spec_from_args(args: Any) -> TrainingSpec:
         hfov_deg=float(args.hfov_deg),
         seed=int(args.seed),
     )
-
-
 
 
 @functools.lru_cache(maxsize=4)

@@ -99,8 +99,9 @@ class EncodedFrame:
     def encode(cls, f: Any, quality: int = 90) -> EncodedFrame:
         import cv2
 
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        ok, buf = cv2.imencode(
+            ".jpg", cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+        )
         if not ok:
             raise ValueError("JPEG encoding of a footage frame failed")
         return cls(buf.tobytes(), f.actor_box, float(f.t_s))
@@ -267,8 +268,11 @@ def evaluate_run(
     # distance to the actor's centre (the view spheres' centre, r_d away when on the sphere)
     centre = mlog.actor_p_enu_m + np.array([0.0, 0.0, planner_config.view_sphere.target_height_m])
     metrics = flight_metrics(mlog.t_s, mlog.p_enu_m, mlog.v_enu_m_s, mlog.a_enu_m_s2, centre)
-    metrics.update(map_clearance_metrics(mlog.p_enu_m, world.background.xyz,
-                                         float(getattr(planner_config, "clearance_m", 0.0))))
+    metrics.update(
+        map_clearance_metrics(
+            mlog.p_enu_m, world.background.xyz, float(getattr(planner_config, "clearance_m", 0.0))
+        )
+    )
     return RunResult(
         scene,
         float(lam),
@@ -322,9 +326,18 @@ def run_task(task: RunTask) -> RunResult:
 
     world = _task_world(task.seed, task.scene_file, task.scene_kind, task.points, task.duration_s)
     w, h, fov = task.camera
-    return evaluate_run(world, task.scene, task.planner_config, task.mission,
-                        task.lambda_detect, FootageCamera(w, h, fov), task.tracker_names,
-                        keep_frames=task.keep_frames, detector=task.detector, show=task.show)
+    return evaluate_run(
+        world,
+        task.scene,
+        task.planner_config,
+        task.mission,
+        task.lambda_detect,
+        FootageCamera(w, h, fov),
+        task.tracker_names,
+        keep_frames=task.keep_frames,
+        detector=task.detector,
+        show=task.show,
+    )
 
 
 def win_rates(summaries: Sequence[dict[str, Any]], lambdas: Sequence[float]) -> dict[str, Any]:
@@ -394,8 +407,11 @@ def tables(
         )
     for name, row in PAPER_TABLE.items():
         # the paper's trained detectors stand beside ours: its YOLOv3 IOU (of IOU / AP)
-        vals = {"KCF": row["KCF"], "CSRT": row["CSR-DCF"],
-                "Detector": float(str(row["YOLOv3"]).split("/")[0])}
+        vals = {
+            "KCF": row["KCF"],
+            "CSRT": row["CSR-DCF"],
+            "Detector": float(str(row["YOLOv3"]).split("/")[0]),
+        }
         r1.append(
             [
                 f"paper: {name}",
@@ -686,14 +702,18 @@ def _detector_model(args: argparse.Namespace, runner: Any) -> Any:
 
     if args.detector_model is not None:
         return det.ActorDetector.load(args.detector_model)
-    spec = det.TrainingSpec(width_px=int(args.width), height_px=int(args.height),
-                            hfov_deg=float(args.hfov_deg))
+    spec = det.TrainingSpec(
+        width_px=int(args.width), height_px=int(args.height), hfov_deg=float(args.hfov_deg)
+    )
     path = det.model_path(spec, det.DetectorParams())
     if not path.exists():
-        _note(f"no trained detector for this camera yet: training it ({spec.images} images; "
-              f"minutes), cached at {path}")
+        _note(
+            f"no trained detector for this camera yet: training it ({spec.images} images; "
+            f"minutes), cached at {path}"
+        )
     model, path, _ = det.load_or_train(
-        spec, map_fn=lambda fn, items: list(runner.map(fn, items)),
+        spec,
+        map_fn=lambda fn, items: list(runner.map(fn, items)),
         progress=lambda m: _note(f"detector: {m}"),
     )
     return model
@@ -757,11 +777,22 @@ def main(args: argparse.Namespace) -> int:
             model = _detector_model(args, runner) if DETECTOR_NAME in tracker_names else None
             serial = runner.kind == "serial"
             tasks = [
-                RunTask(scene, seed, None if seed is not None else str(args.scene),
-                        str(args.scene_kind), int(args.points),
-                        float(args.duration), pcfg, mcfg, float(lam),
-                        (int(args.width), int(args.height), float(args.hfov_deg)),
-                        tuple(tracker_names), not args.no_video, model, show=serial)
+                RunTask(
+                    scene,
+                    seed,
+                    None if seed is not None else str(args.scene),
+                    str(args.scene_kind),
+                    int(args.points),
+                    float(args.duration),
+                    pcfg,
+                    mcfg,
+                    float(lam),
+                    (int(args.width), int(args.height), float(args.hfov_deg)),
+                    tuple(tracker_names),
+                    not args.no_video,
+                    model,
+                    show=serial,
+                )
                 for scene, seed in scenes
                 for lam in lambdas
             ]
@@ -774,11 +805,23 @@ def main(args: argparse.Namespace) -> int:
                     _note(f"{task.scene} lambda={task.lambda_detect:g} done", not serial)
                     pending.append(run)
                     if len(pending) == len(lambdas):  # a scene's runs are all in
-                        world = _task_world(task.seed, task.scene_file, task.scene_kind,
-                                            task.points, task.duration_s)
+                        world = _task_world(
+                            task.seed,
+                            task.scene_file,
+                            task.scene_kind,
+                            task.points,
+                            task.duration_s,
+                        )
                         summaries += [r.summary() for r in pending]
-                        files += write_scene_outputs(out, task.scene, world, pending, lambdas,
-                                                     args.fps, video=not args.no_video)
+                        files += write_scene_outputs(
+                            out,
+                            task.scene,
+                            world,
+                            pending,
+                            lambdas,
+                            args.fps,
+                            video=not args.no_video,
+                        )
                         pending = []
             runner_info = runner.describe()
     except (ParallelError, det.DetectorError) as exc:

@@ -176,9 +176,17 @@ class FootageCamera:
         ``sim.world.actor.posed_parts``); False renders the rigid standing figure.
     """
 
-    def __init__(self, width_px: int = 320, height_px: int = 240, hfov_deg: float = 120.0, *,
-                 noise_std: float = 2.0, seed: int = 0, haze_m: float = 250.0,
-                 animate: bool = True) -> None:
+    def __init__(
+        self,
+        width_px: int = 320,
+        height_px: int = 240,
+        hfov_deg: float = 120.0,
+        *,
+        noise_std: float = 2.0,
+        seed: int = 0,
+        haze_m: float = 250.0,
+        animate: bool = True,
+    ) -> None:
         self.animate = bool(animate)
         self.camera = PinholeCamera(int(width_px), int(height_px), float(np.deg2rad(hfov_deg)))
         self.noise_std = float(noise_std)
@@ -186,8 +194,9 @@ class FootageCamera:
         self.haze_m = float(haze_m)
         cam = self.camera
         jj, ii = np.meshgrid(np.arange(cam.width_px), np.arange(cam.height_px))
-        d = np.stack([(jj + 0.5 - cam.cx) / cam.fx, (ii + 0.5 - cam.cy) / cam.fy,
-                      np.ones(jj.shape)], axis=-1)
+        d = np.stack(
+            [(jj + 0.5 - cam.cx) / cam.fx, (ii + 0.5 - cam.cy) / cam.fy, np.ones(jj.shape)], axis=-1
+        )
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         self._dirs_cam = d.astype(np.float32)  # (H, W, 3) unit rays in the camera frame
         self._pix_angle = np.float32(1.0 / cam.fx)
@@ -250,7 +259,9 @@ class FootageCamera:
         Frame with rgb, the actor's true mask and box, and depth.
         """
         if not isinstance(cam_pose, CameraPose):
-            raise SceneError(f"cam_pose must be a planner.camera.CameraPose, got {type(cam_pose).__name__}")
+            raise SceneError(
+                f"cam_pose must be a planner.camera.CameraPose, got {type(cam_pose).__name__}"
+            )
         if not np.isfinite(t_s):
             raise SceneError(f"frame time {t_s} is not finite")
         H, W = self.camera.height_px, self.camera.width_px
@@ -267,10 +278,19 @@ class FootageCamera:
         # cull the whole figure at once with a sphere around its waist that holds every
         # part (plus 0.3 m for the limbs' swing)
         waist_b = np.array([0.0, 0.0, 0.9])
-        reach = max((float(np.linalg.norm(c - waist_b)) + r
-                     for c, r in (p.bounding_sphere() for p in parts)), default=0.0) + 0.3
-        waist = Primitive(Kind.ELLIPSOID, Material.SKIN, pose.apply(waist_b[None, :])[0],
-                          size_m=np.full(3, reach))
+        reach = (
+            max(
+                (
+                    float(np.linalg.norm(c - waist_b)) + r
+                    for c, r in (p.bounding_sphere() for p in parts)
+                ),
+                default=0.0,
+            )
+            + 0.3
+        )
+        waist = Primitive(
+            Kind.ELLIPSOID, Material.SKIN, pose.apply(waist_b[None, :])[0], size_m=np.full(3, reach)
+        )
         if parts and self._rect(waist, cam_pose) is not None:
             if self.animate:
                 phase, amount = world.track.gait_at(float(t_s))
@@ -309,15 +329,26 @@ class FootageCamera:
             tbuf[still] = splat_t[still]
         color = self._shade(prims, ids, tbuf, dirs, eye, splat_rgb)
         if self.noise_std > 0:
-            g = np.random.default_rng([self.seed, int(round(float(t_s) * 1e6)) & 0x7FFFFFFFFFFFFFFF])
-            color += g.standard_normal((H, W, 3), dtype=np.float32) * np.float32(self.noise_std / 255.0)
+            g = np.random.default_rng(
+                [self.seed, int(round(float(t_s) * 1e6)) & 0x7FFFFFFFFFFFFFFF]
+            )
+            color += g.standard_normal((H, W, 3), dtype=np.float32) * np.float32(
+                self.noise_std / 255.0
+            )
         rgb = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
         mask = ids >= n_static
         depth = tbuf * self._dirs_cam[..., 2]
         return Frame(rgb, mask, mask_box(mask), depth.astype(np.float32), float(t_s))
 
-    def _shade(self, prims: list[Primitive], ids: np.ndarray, tbuf: np.ndarray, dirs: np.ndarray,
-               eye: np.ndarray, splat_rgb: np.ndarray | None) -> np.ndarray:
+    def _shade(
+        self,
+        prims: list[Primitive],
+        ids: np.ndarray,
+        tbuf: np.ndarray,
+        dirs: np.ndarray,
+        eye: np.ndarray,
+        splat_rgb: np.ndarray | None,
+    ) -> np.ndarray:
         H, W = ids.shape
         out = np.empty((H, W, 3), np.float32)
         flat_ids = ids.reshape(-1)
@@ -356,8 +387,9 @@ class FootageCamera:
             flat_out[idx] = col * (1 - fog) + SKY_HORIZON * fog
         return out
 
-    def _splat_points(self, cloud: RgbCloud, cam_pose: CameraPose,
-                      tbuf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _splat_points(
+        self, cloud: RgbCloud, cam_pose: CameraPose, tbuf: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Splat a point scene into ``tbuf`` (ray distance, in place); returns (rgb float
         (H, W, 3), spacing (H, W) of the point drawn at each pixel, 0 where none)."""
         H, W = tbuf.shape
@@ -369,12 +401,22 @@ class FootageCamera:
         zbuf = np.full((H, W), np.inf, np.float32)
         cbuf = np.zeros((H, W, 3), np.float32)
         sbuf = np.zeros((H, W), np.float32)
-        _splat(cloud.xyz, cloud.rgb, spacing, normals, cam_pose.eye_enu_m, cam_pose.R_world_cam,
-               intr, SUN_DIR_ENU, zbuf, cbuf, sbuf)
+        _splat(
+            cloud.xyz,
+            cloud.rgb,
+            spacing,
+            normals,
+            cam_pose.eye_enu_m,
+            cam_pose.R_world_cam,
+            intr,
+            SUN_DIR_ENU,
+            zbuf,
+            cbuf,
+            sbuf,
+        )
         col = cbuf / np.float32(255.0)
         tbuf[...] = zbuf / self._dirs_cam[..., 2]
         return col, sbuf
-
 
 
 def bench(frames: int = 200, points: int = 200_000, seed: int = 0) -> dict[str, float]:
@@ -386,16 +428,26 @@ def bench(frames: int = 200, points: int = 200_000, seed: int = 0) -> dict[str, 
     from ..world.world import World, make_world
 
     world = make_world(seed, points=points)
-    pts_world = World(replace(world.scene, primitives=(), points=world.background),
-                      world.background, world.actor_body, world.track)
+    pts_world = World(
+        replace(world.scene, primitives=(), points=world.background),
+        world.background,
+        world.actor_body,
+        world.track,
+    )
     cam = FootageCamera()
     poses = []
     for t in np.linspace(0.0, world.track.duration_s, frames, endpoint=False):
         p = world.track.pose_at(float(t))
         back = np.array([-np.cos(p.yaw_rad), -np.sin(p.yaw_rad), 0.0]) * 5.0 + [0.0, 0.0, 2.5]
-        poses.append((float(t), CameraPose.look_at(p.p_enu_m + back, p.p_enu_m + np.array([0.0, 0.0, 0.9]))))
-    out: dict[str, float] = {"frames": float(frames), "points": float(points),
-                             "width_px": float(cam.width_px), "height_px": float(cam.height_px)}
+        poses.append(
+            (float(t), CameraPose.look_at(p.p_enu_m + back, p.p_enu_m + np.array([0.0, 0.0, 0.9])))
+        )
+    out: dict[str, float] = {
+        "frames": float(frames),
+        "points": float(points),
+        "width_px": float(cam.width_px),
+        "height_px": float(cam.height_px),
+    }
     for name, w in (("raycast", world), ("splat", pts_world)):
         cam.render(w, poses[0][1], poses[0][0])  # warm up (numba compile, caches)
         c0, w0 = time.process_time(), time.perf_counter()

@@ -70,7 +70,11 @@ def variants() -> dict[str, dict[str, Any]]:
         "window2": {"metric": "window", "window_factor": 2.0},
         "window3": {"metric": "window", "window_factor": 3.0},
         "window5": {"metric": "window", "window_factor": 5.0},
-        "window3_weighted": {"metric": "window_weighted", "window_factor": 3.0, "d_c_actor_factor": 1.0},
+        "window3_weighted": {
+            "metric": "window_weighted",
+            "window_factor": 3.0,
+            "d_c_actor_factor": 1.0,
+        },
         "actor_scaled_w4": {"metric": "actor_scaled", "d_c_actor_factor": 1.0, "w_max": 4.0},
         "actor_scaled_w16": {"metric": "actor_scaled", "d_c_actor_factor": 1.5, "w_max": 16.0},
     }
@@ -199,7 +203,9 @@ def clip_azimuths(spec: ClipSpec, dt_s: np.ndarray) -> np.ndarray:
     return spec.azimuth_rad + spec.direction * arc / r_h
 
 
-def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float | None = None) -> list[Any]:
+def clip_camera_poses(
+    spec: ClipSpec, track: Any, target_height_m: float | None = None
+) -> list[Any]:
     """The footage camera's poses over the clip.
 
     The drone keeps its place on the sphere around the walking actor's centre (moving with
@@ -217,15 +223,24 @@ def clip_camera_poses(spec: ClipSpec, track: Any, target_height_m: float | None 
     # two padding samples each side for the second difference
     dts = (np.arange(-2, n + 2)) * dt_pad
     ts = spec.t0_s + dts
-    centres = np.array([track.pose_at(float(t)).p_enu_m for t in ts]) + np.array([0.0, 0.0, target_height_m])
+    centres = np.array([track.pose_at(float(t)).p_enu_m for t in ts]) + np.array(
+        [0.0, 0.0, target_height_m]
+    )
     az = clip_azimuths(spec, dts)
     ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
-    offs = spec.distance_m * np.column_stack([ce * np.cos(az), ce * np.sin(az), np.full(len(az), se)])
+    offs = spec.distance_m * np.column_stack(
+        [ce * np.cos(az), ce * np.sin(az), np.full(len(az), se)]
+    )
     rng = np.random.default_rng([spec.seed, spec.clip_id, 17])
     freq = rng.uniform(0.2, 0.6, (3, 3))
     phase = rng.uniform(0, 2 * np.pi, (3, 3))
-    jit = np.stack([np.sum(np.sin(2 * np.pi * freq[a][None, :] * dts[:, None] + phase[a][None, :]), axis=1)
-                    for a in range(3)], axis=1) * (spec.jitter_m / math.sqrt(1.5))
+    jit = np.stack(
+        [
+            np.sum(np.sin(2 * np.pi * freq[a][None, :] * dts[:, None] + phase[a][None, :]), axis=1)
+            for a in range(3)
+        ],
+        axis=1,
+    ) * (spec.jitter_m / math.sqrt(1.5))
     eyes = centres + offs + jit
     acc = np.zeros_like(eyes)
     acc[1:-1] = (eyes[2:] - 2 * eyes[1:-1] + eyes[:-2]) / dt_pad**2
@@ -267,8 +282,12 @@ def scene_duration_s() -> float:
     return 60.0
 
 
-def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: Sequence[str],
-             detector: Any = None) -> ClipResult:
+def run_clip(
+    spec: ClipSpec,
+    variant_params: Mapping[str, Any],
+    tracker_names: Sequence[str],
+    detector: Any = None,
+) -> ClipResult:
     """Render, track and score one clip (pure: the result depends only on the arguments).
     ``detector``: the ``sim.eval.detector.ActorDetector`` "Detector" uses (default: the
     cached model)."""
@@ -278,25 +297,35 @@ def run_clip(spec: ClipSpec, variant_params: Mapping[str, Any], tracker_names: S
     from .trackers import make_tracker, run_tracker
 
     t_wall = time.perf_counter()
-    world, bg, actor = _scene_assets(spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s())
+    world, bg, actor = _scene_assets(
+        spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s()
+    )
     res = ClipResult(spec.clip_id, spec.group)
     # the planner's view of the first pose: from the nominal viewpoint, at the actor's centre
     pose0 = world.track.pose_at(spec.t0_s)
     th = TARGET_HEIGHT_M
     ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
-    eye0 = pose0.p_enu_m + np.array([0.0, 0.0, th]) + spec.distance_m * np.array(
-        [ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
+    eye0 = (
+        pose0.p_enu_m
+        + np.array([0.0, 0.0, th])
+        + spec.distance_m
+        * np.array([ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
+    )
     cam = RenderParams().camera()
     for name, params in variant_params.items():
-        d = score_viewpoints_detail(cam, bg, actor, [pose0], [eye0[None]], params, target_height_m=th)[0]
+        d = score_viewpoints_detail(
+            cam, bg, actor, [pose0], [eye0[None]], params, target_height_m=th
+        )[0]
         res.scores[name] = float(d.scores[0])
         if params.crop_factor == 0 and res.planner_actor_px == 0:
             res.planner_actor_px = int(d.actor_px[0])
             res.planner_visible_fraction = float(d.visible_fraction[0])
     # footage
     fcam = FootageCamera(spec.width_px, spec.height_px, spec.hfov_deg, seed=spec.seed)
-    frames = [fcam.render(world, p, float(t)) for p, t in zip(clip_camera_poses(spec, world.track, th),
-                                                             clip_times(spec))]
+    frames = [
+        fcam.render(world, p, float(t))
+        for p, t in zip(clip_camera_poses(spec, world.track, th), clip_times(spec))
+    ]
     res.footage_actor_px = int(frames[0].actor_mask.sum())
     res.visible_frames = sum(f.actor_box is not None for f in frames)
     for name in tracker_names:
@@ -359,14 +388,32 @@ def make_clip_specs(
             direction = float(rng.choice([-1.0, 1.0]))
             off = float(rng.uniform(0, 2 * np.pi / n_azimuth))
             # an orbit at 1-2 m/s; a swing's onset at 2.5-4 m/s^2 up to 3-4 m/s
-            speed = float(rng.uniform(1.0, 2.0)) if motion == "orbit" else float(rng.uniform(3.0, 4.0))
+            speed = (
+                float(rng.uniform(1.0, 2.0)) if motion == "orbit" else float(rng.uniform(3.0, 4.0))
+            )
             accel = float(rng.uniform(2.5, 4.0))
             step = 2 * np.pi / n_azimuth
             members = []
             for k in range(n_azimuth):
-                spec = ClipSpec(len(specs) + len(members), g, int(s), scene_kind, int(points), t0,
-                                off + k * step, el, dist, motion, direction, speed, accel, int(n_frames),
-                                float(fps), camera_attitude=camera_attitude, seed=int(seed))
+                spec = ClipSpec(
+                    len(specs) + len(members),
+                    g,
+                    int(s),
+                    scene_kind,
+                    int(points),
+                    t0,
+                    off + k * step,
+                    el,
+                    dist,
+                    motion,
+                    direction,
+                    speed,
+                    accel,
+                    int(n_frames),
+                    float(fps),
+                    camera_attitude=camera_attitude,
+                    seed=int(seed),
+                )
                 if _viewpoint_clear(spec, track, solids):
                     members.append(spec)
             if len(members) < max(3, n_azimuth // 2):
@@ -378,7 +425,9 @@ def make_clip_specs(
     # that a run stopped early still covers every scene; ids follow that order
     rank = {}
     for sp in specs:
-        rank.setdefault(sp.group, (sum(1 for k in rank.values() if k[1] == sp.scene_seed), sp.scene_seed))
+        rank.setdefault(
+            sp.group, (sum(1 for k in rank.values() if k[1] == sp.scene_seed), sp.scene_seed)
+        )
     specs.sort(key=lambda sp: (rank[sp.group], sp.clip_id))
     return [dataclasses.replace(sp, clip_id=i) for i, sp in enumerate(specs)]
 
@@ -471,30 +520,48 @@ def correlation_table(
             rho_p, tau_p = rank_correlations(x, y)
             rho_g, tau_g = within_group_correlations(groups, x, y)
             within_rho.append(rho_g)
-            bs_w = np.array([np.nanmean(rho_g[b]) if np.isfinite(rho_g[b]).any() else np.nan
-                             for b in boot_groups])
+            bs_w = np.array(
+                [
+                    np.nanmean(rho_g[b]) if np.isfinite(rho_g[b]).any() else np.nan
+                    for b in boot_groups
+                ]
+            )
             bs_p = np.array([rank_correlations(x[b], y[b])[0] for b in boot_clips])
             per[t] = {
                 "pooled_spearman": rho_p,
                 "pooled_spearman_ci": _ci(bs_p),
                 "pooled_kendall": tau_p,
-                "within_spearman": float(np.nanmean(rho_g)) if np.isfinite(rho_g).any() else float("nan"),
+                "within_spearman": float(np.nanmean(rho_g))
+                if np.isfinite(rho_g).any()
+                else float("nan"),
                 "within_spearman_ci": _ci(bs_w),
-                "within_kendall": float(np.nanmean(tau_g)) if np.isfinite(tau_g).any() else float("nan"),
+                "within_kendall": float(np.nanmean(tau_g))
+                if np.isfinite(tau_g).any()
+                else float("nan"),
                 "groups_defined": int(np.isfinite(rho_g).sum()),
             }
         W = np.stack(within_rho)  # (T, G)
         per_group_mean = np.nanmean(np.where(np.isfinite(W), W, np.nan), axis=0) if W.size else W
         tracker_means = np.array([per[t]["within_spearman"] for t in tracker_names])
-        bs_avg = np.array([np.nanmean([np.nanmean(W[i, b]) for i in range(len(tracker_names))])
-                           for b in boot_groups])
+        bs_avg = np.array(
+            [
+                np.nanmean([np.nanmean(W[i, b]) for i in range(len(tracker_names))])
+                for b in boot_groups
+            ]
+        )
         out[v] = {
             "trackers": per,
             "mean_within_spearman": float(np.nanmean(tracker_means)),
             "mean_within_spearman_ci": _ci(bs_avg),
-            "mean_within_kendall": float(np.nanmean([per[t]["within_kendall"] for t in tracker_names])),
-            "mean_pooled_spearman": float(np.nanmean([per[t]["pooled_spearman"] for t in tracker_names])),
-            "mean_pooled_kendall": float(np.nanmean([per[t]["pooled_kendall"] for t in tracker_names])),
+            "mean_within_kendall": float(
+                np.nanmean([per[t]["within_kendall"] for t in tracker_names])
+            ),
+            "mean_pooled_spearman": float(
+                np.nanmean([per[t]["pooled_spearman"] for t in tracker_names])
+            ),
+            "mean_pooled_kendall": float(
+                np.nanmean([per[t]["pooled_kendall"] for t in tracker_names])
+            ),
             "groups": int(len(ug)),
             "_per_group_mean": per_group_mean,
         }
@@ -505,9 +572,14 @@ def usable(results: Iterable[ClipResult], min_visible_fraction: float = 0.5) -> 
     """Clips that test the colour score: the actor in the first footage frame and at
     least ``min_visible_fraction`` of it unoccluded in the planner's render (hidden views
     are the occlusion rule's business, not the colour score's)."""
-    return [r for r in results
-            if r.footage_actor_px > 0 and r.visible_frames > 0
-            and np.isfinite(r.planner_visible_fraction) and r.planner_visible_fraction >= min_visible_fraction]
+    return [
+        r
+        for r in results
+        if r.footage_actor_px > 0
+        and r.visible_frames > 0
+        and np.isfinite(r.planner_visible_fraction)
+        and r.planner_visible_fraction >= min_visible_fraction
+    ]
 
 
 # ----------------------------------------------------------------------------- run
@@ -524,8 +596,12 @@ def evaluate_clips(
 ) -> list[ClipResult]:
     """``run_clip`` over ``specs`` through ``map_fn`` (the builtin ``map``, or any
     executor's ``map`` for a parallel run: the results are the same), in spec order."""
-    fn = functools.partial(run_clip, variant_params=dict(variant_params), tracker_names=list(tracker_names),
-                           detector=detector)
+    fn = functools.partial(
+        run_clip,
+        variant_params=dict(variant_params),
+        tracker_names=list(tracker_names),
+        detector=detector,
+    )
     out = []
     for r in map_fn(fn, specs):
         out.append(r)
@@ -554,27 +630,56 @@ def _seed_list(text: str) -> list[int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..world.scene import HELD_OUT_SEEDS, SCENE_KINDS, TRAIN_SEEDS
 
-    parser.add_argument("--clips", type=int, default=2000, help="number of clips (default 2000; ~8 per view sphere)")
-    parser.add_argument("--split", choices=("heldout", "train"), default="heldout",
-                        help=f"scene seeds: held-out {HELD_OUT_SEEDS.start}.. or training {TRAIN_SEEDS.start}..")
-    parser.add_argument("--scenes", type=int, default=25, help="number of scenes (seeds from the split)")
-    parser.add_argument("--seeds", type=_seed_list, default=None, help="explicit scene seeds, e.g. 0-9,20")
-    parser.add_argument("--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator")
+    parser.add_argument(
+        "--clips", type=int, default=2000, help="number of clips (default 2000; ~8 per view sphere)"
+    )
+    parser.add_argument(
+        "--split",
+        choices=("heldout", "train"),
+        default="heldout",
+        help=f"scene seeds: held-out {HELD_OUT_SEEDS.start}.. or training {TRAIN_SEEDS.start}..",
+    )
+    parser.add_argument(
+        "--scenes", type=int, default=25, help="number of scenes (seeds from the split)"
+    )
+    parser.add_argument(
+        "--seeds", type=_seed_list, default=None, help="explicit scene seeds, e.g. 0-9,20"
+    )
+    parser.add_argument(
+        "--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
     parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
     parser.add_argument("--frames", type=int, default=12, help="frames per clip (at --fps)")
     parser.add_argument("--fps", type=float, default=10.0, help="clip frame rate")
-    parser.add_argument("--camera-attitude", choices=("body", "level"), default="body",
-                        help="camera tilts with the drone (fixed mount) or stays level (gimbal)")
+    parser.add_argument(
+        "--camera-attitude",
+        choices=("body", "level"),
+        default="body",
+        help="camera tilts with the drone (fixed mount) or stays level (gimbal)",
+    )
     parser.add_argument("--trackers", default=None, help="comma-separated trackers (default all)")
-    parser.add_argument("--variants", default=None, help="comma-separated score variants (default all)")
+    parser.add_argument(
+        "--variants", default=None, help="comma-separated score variants (default all)"
+    )
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
-    parser.add_argument("--out", type=Path, default=None, help="report folder (default darhp-metric-<time>)")
-    parser.add_argument("--analyse", type=Path, default=None, metavar="CLIPS_JSONL",
-                        help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="report folder (default darhp-metric-<time>)"
+    )
+    parser.add_argument(
+        "--analyse",
+        type=Path,
+        default=None,
+        metavar="CLIPS_JSONL",
+        help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)",
+    )
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
-    parser.add_argument("--detector-model", type=Path, default=None,
-                        help="the Detector's model file (default: the cached model, trained first if missing)")
+    parser.add_argument(
+        "--detector-model",
+        type=Path,
+        default=None,
+        help="the Detector's model file (default: the cached model, trained first if missing)",
+    )
     from .parallel import add_arguments as add_parallel_arguments
 
     add_parallel_arguments(parser)
@@ -598,11 +703,19 @@ def read_clips(path: Path) -> tuple[list[ClipSpec], list[ClipResult]]:
 def _progress_bar(total: int) -> Any:
     from tqdm import tqdm
 
-    return tqdm(total=total, desc="clips", unit="clip", dynamic_ncols=True, file=sys.stderr,
-                mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    return tqdm(
+        total=total,
+        desc="clips",
+        unit="clip",
+        dynamic_ncols=True,
+        file=sys.stderr,
+        mininterval=1.0 if sys.stderr.isatty() else 30.0,
+    )
 
 
-def markdown(table: Mapping[str, Any], tracker_names: Sequence[str], setup: Mapping[str, Any]) -> str:
+def markdown(
+    table: Mapping[str, Any], tracker_names: Sequence[str], setup: Mapping[str, Any]
+) -> str:
     lines = [
         "# Detectability score vs tracker success",
         "",
@@ -614,23 +727,35 @@ def markdown(table: Mapping[str, Any], tracker_names: Sequence[str], setup: Mapp
         "| variant | " + " | ".join(tracker_names) + " | mean | 95 % CI | pooled ρ | pooled τ |",
         "|---|" + "---|" * (len(tracker_names) + 4),
     ]
-    for v, row in sorted(table.items(), key=lambda kv: -np.nan_to_num(kv[1]["mean_within_spearman"], nan=-9)):
+    for v, row in sorted(
+        table.items(), key=lambda kv: -np.nan_to_num(kv[1]["mean_within_spearman"], nan=-9)
+    ):
         cells = [f"{row['trackers'][t]['within_spearman']:.3f}" for t in tracker_names]
         ci = row["mean_within_spearman_ci"]
-        lines.append(f"| {v} | " + " | ".join(cells) + f" | **{row['mean_within_spearman']:.3f}** | "
-                     f"[{ci[0]:.3f}, {ci[1]:.3f}] | {row['mean_pooled_spearman']:.3f} | "
-                     f"{row['mean_pooled_kendall']:.3f} |")
-    lines += ["", "Within-sphere Kendall τ (mean over spheres):", "",
-              "| variant | " + " | ".join(tracker_names) + " | mean |",
-              "|---|" + "---|" * (len(tracker_names) + 1)]
+        lines.append(
+            f"| {v} | " + " | ".join(cells) + f" | **{row['mean_within_spearman']:.3f}** | "
+            f"[{ci[0]:.3f}, {ci[1]:.3f}] | {row['mean_pooled_spearman']:.3f} | "
+            f"{row['mean_pooled_kendall']:.3f} |"
+        )
+    lines += [
+        "",
+        "Within-sphere Kendall τ (mean over spheres):",
+        "",
+        "| variant | " + " | ".join(tracker_names) + " | mean |",
+        "|---|" + "---|" * (len(tracker_names) + 1),
+    ]
     for v, row in table.items():
         cells = [f"{row['trackers'][t]['within_kendall']:.3f}" for t in tracker_names]
         lines.append(f"| {v} | " + " | ".join(cells) + f" | {row['mean_within_kendall']:.3f} |")
     return "\n".join(lines) + "\n"
 
 
-def scatter_plots(out: Path, results: Sequence[ClipResult], variant_names: Sequence[str],
-                  tracker_names: Sequence[str]) -> list[Path]:
+def scatter_plots(
+    out: Path,
+    results: Sequence[ClipResult],
+    variant_names: Sequence[str],
+    tracker_names: Sequence[str],
+) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -639,7 +764,9 @@ def scatter_plots(out: Path, results: Sequence[ClipResult], variant_names: Seque
     files = []
     for v in variant_names:
         x = np.array([r.scores[v] for r in results])
-        fig, axes = plt.subplots(1, len(tracker_names), figsize=(3.0 * len(tracker_names), 3.0), squeeze=False)
+        fig, axes = plt.subplots(
+            1, len(tracker_names), figsize=(3.0 * len(tracker_names), 3.0), squeeze=False
+        )
         for ax, t in zip(axes[0], tracker_names):
             y = np.array([r.trackers[t]["mean_iou"] for r in results])
             ax.scatter(x, y, s=4, alpha=0.4)
@@ -678,23 +805,34 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
 
     if getattr(args, "verbose", 0) < 1:
         logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
-    trackers = list(ALL_TRACKER_NAMES) if args.trackers is None else [t.strip() for t in args.trackers.split(",") if t.strip()]
+    trackers = (
+        list(ALL_TRACKER_NAMES)
+        if args.trackers is None
+        else [t.strip() for t in args.trackers.split(",") if t.strip()]
+    )
     unknown = sorted(set(trackers) - set(ALL_TRACKER_NAMES))
     if unknown:
-        print(f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
-              file=sys.stderr)
+        print(
+            f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
+            file=sys.stderr,
+        )
         return 2
     model = None
     if DETECTOR_NAME in trackers and args.analyse is None:
         # loaded (or trained) once here, then sent with the tasks: no worker trains it
         try:
-            model = (det.ActorDetector.load(args.detector_model)
-                     if getattr(args, "detector_model", None) is not None else det.default_model())
+            model = (
+                det.ActorDetector.load(args.detector_model)
+                if getattr(args, "detector_model", None) is not None
+                else det.default_model()
+            )
         except det.DetectorError as exc:
             print(f"darhp evaluate metric: {exc}", file=sys.stderr)
             return 1
     try:
-        vparams = variant_params(None if args.variants is None else [v.strip() for v in args.variants.split(",")])
+        vparams = variant_params(
+            None if args.variants is None else [v.strip() for v in args.variants.split(",")]
+        )
     except ValueError as exc:
         print(f"darhp evaluate metric: {exc}", file=sys.stderr)
         return 2
@@ -712,35 +850,63 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
         trackers = [t for t in trackers if all(t in r.trackers for r in results)]
         vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
     else:
-        specs = make_clip_specs(seeds, args.clips, scene_kind=args.scene_kind, points=args.points,
-                                n_frames=args.frames, fps=args.fps, camera_attitude=args.camera_attitude,
-                                seed=args.seed)
+        specs = make_clip_specs(
+            seeds,
+            args.clips,
+            scene_kind=args.scene_kind,
+            points=args.points,
+            n_frames=args.frames,
+            fps=args.fps,
+            camera_attitude=args.camera_attitude,
+            seed=args.seed,
+        )
         by_id = {s.clip_id: s for s in specs}
         with _progress_bar(len(specs)) as bar, open(out / "clips.jsonl", "w") as fh:
+
             def done(r: ClipResult) -> None:
-                fh.write(json.dumps({**r.as_dict(), "spec": dataclasses.asdict(by_id[r.clip_id])}) + "\n")
+                fh.write(
+                    json.dumps({**r.as_dict(), "spec": dataclasses.asdict(by_id[r.clip_id])}) + "\n"
+                )
                 fh.flush()
                 bar.update(1)
 
-            results = evaluate_clips(specs, vparams, trackers, map_fn=map_fn, progress=done,
-                                     detector=model)
+            results = evaluate_clips(
+                specs, vparams, trackers, map_fn=map_fn, progress=done, detector=model
+            )
     used = usable(results)
     if len({r.group for r in used}) < 2:
-        print("darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate", file=sys.stderr)
+        print(
+            "darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate",
+            file=sys.stderr,
+        )
         return 1
     table = correlation_table(used, list(vparams), trackers, n_boot=args.bootstrap, seed=args.seed)
-    table_frac = correlation_table(used, list(vparams), trackers, success="frac_iou_ge_0_4",
-                                   n_boot=max(args.bootstrap // 5, 50), seed=args.seed)
+    table_frac = correlation_table(
+        used,
+        list(vparams),
+        trackers,
+        success="frac_iou_ge_0_4",
+        n_boot=max(args.bootstrap // 5, 50),
+        seed=args.seed,
+    )
     for tb in (table, table_frac):
         for row in tb.values():
             row.pop("_per_group_mean", None)
     setup = {
-        "clips": len(results), "clips_used": len(used), "groups": len({r.group for r in used}),
-        "seeds": seeds, "split": args.split if args.seeds is None else "explicit",
-        "scene_kind": specs[0].scene_kind, "points": specs[0].points, "frames": specs[0].n_frames,
-        "fps": specs[0].fps, "camera_attitude": specs[0].camera_attitude, "trackers": trackers,
+        "clips": len(results),
+        "clips_used": len(used),
+        "groups": len({r.group for r in used}),
+        "seeds": seeds,
+        "split": args.split if args.seeds is None else "explicit",
+        "scene_kind": specs[0].scene_kind,
+        "points": specs[0].points,
+        "frames": specs[0].n_frames,
+        "fps": specs[0].fps,
+        "camera_attitude": specs[0].camera_attitude,
+        "trackers": trackers,
         "variants": {k: v for k, v in variants().items() if k in vparams},
-        "seed": args.seed, "wall_s": time.perf_counter() - t0,
+        "seed": args.seed,
+        "wall_s": time.perf_counter() - t0,
         "motions": {m: sum(s.motion == m for s in specs) for m in MOTIONS},
     }
     result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac}

@@ -362,7 +362,11 @@ def start_pose(
         heading = math.atan2(v0[1], v0[0])
     base = pose0.p_enu_m + np.array([0.0, 0.0, 0.0])
     clearance = float(getattr(planner_config, "clearance_m", 0.0))
-    field = map_field(np.asarray(world.background.xyz)) if clearance > 0 and len(world.background) > 0 else None
+    field = (
+        map_field(np.asarray(world.background.xyz))
+        if clearance > 0 and len(world.background) > 0
+        else None
+    )
     # directly behind, else the nearest bearing (15 degree steps, alternating sides) whose
     # start point and vertical take-off column (from clearance above the ground up) keep
     # the planner's clearance from the map: a pilot does not take off under a tree
@@ -388,14 +392,19 @@ def map_field(xyz_enu_m: np.ndarray) -> Any:
     if _FIELD_CACHE and _FIELD_CACHE[0][0] is xyz_enu_m:
         return _FIELD_CACHE[0][1]
     field = build_clearance_field(xyz_enu_m)
-    if not xyz_enu_m.flags.writeable:  # only a read-only array (an RgbCloud's) cannot change under the cache
+    if (
+        not xyz_enu_m.flags.writeable
+    ):  # only a read-only array (an RgbCloud's) cannot change under the cache
         _FIELD_CACHE[:] = [(xyz_enu_m, field)]
     return field
 
 
-def _start_at(actor_p: np.ndarray, bearing_rad: float, dist_m: float, height_m: float,
-              min_altitude_m: float) -> np.ndarray:
-    p = actor_p + np.array([dist_m * math.cos(bearing_rad), dist_m * math.sin(bearing_rad), height_m])
+def _start_at(
+    actor_p: np.ndarray, bearing_rad: float, dist_m: float, height_m: float, min_altitude_m: float
+) -> np.ndarray:
+    p = actor_p + np.array(
+        [dist_m * math.cos(bearing_rad), dist_m * math.sin(bearing_rad), height_m]
+    )
     p[2] = max(p[2], min_altitude_m)
     return p
 
@@ -584,7 +593,9 @@ def flight_metrics(
     return out
 
 
-def map_clearance_metrics(p_enu_m: np.ndarray, background_xyz_enu_m: np.ndarray, clearance_m: float) -> dict[str, float]:
+def map_clearance_metrics(
+    p_enu_m: np.ndarray, background_xyz_enu_m: np.ndarray, clearance_m: float
+) -> dict[str, float]:
     """How close a flown path came to the map: the smallest exact distance from the logged
     positions (M, 3) to the map's obstacles (its points and the filled inside of its columns,
     ``planner.clearance``, the planner's own definition) and the share of samples closer than
@@ -598,5 +609,7 @@ def map_clearance_metrics(p_enu_m: np.ndarray, background_xyz_enu_m: np.ndarray,
     field = map_field(np.asarray(background_xyz_enu_m))
     d, _ = nearest_obstacle(field, p, reach)
     d = np.minimum(d, reach)
-    return {"min_distance_to_map_m": float(d.min()),
-            "frac_within_clearance": float(np.mean(d < clearance_m)) if clearance_m > 0 else 0.0}
+    return {
+        "min_distance_to_map_m": float(d.min()),
+        "frac_within_clearance": float(np.mean(d < clearance_m)) if clearance_m > 0 else 0.0,
+    }

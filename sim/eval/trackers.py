@@ -85,7 +85,9 @@ def _check_rgb(rgb: np.ndarray) -> np.ndarray:
     return a
 
 
-def _clip_box(box: Box | Sequence[int], width: int, height: int) -> tuple[int, int, int, int] | None:
+def _clip_box(
+    box: Box | Sequence[int], width: int, height: int
+) -> tuple[int, int, int, int] | None:
     x, y, w, h = (float(v) for v in box)
     x0 = int(np.clip(np.floor(x), 0, width - 1))
     y0 = int(np.clip(np.floor(y), 0, height - 1))

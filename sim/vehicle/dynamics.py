@@ -66,7 +66,9 @@ class AirframeParams:
         if not self.mass_kg > 0:
             raise VehicleConfigError(f"mass_kg must be > 0, got {self.mass_kg}")
         if not 0.05 < self.hover_thrust < 0.95:
-            raise VehicleConfigError(f"hover_thrust must be in (0.05, 0.95), got {self.hover_thrust}")
+            raise VehicleConfigError(
+                f"hover_thrust must be in (0.05, 0.95), got {self.hover_thrust}"
+            )
         for name in ("tilt_tau_s", "yaw_tau_s", "thrust_tau_s"):
             if not getattr(self, name) > 0:
                 raise VehicleConfigError(f"{name} must be > 0")
@@ -106,7 +108,9 @@ class WindModel:
         if p.gust_std_m_s > 0:
             # Exact discretisation of the OU process with stationary std gust_std_m_s.
             a = math.exp(-dt_s / p.gust_tau_s)
-            self._gust = a * self._gust + p.gust_std_m_s * math.sqrt(1 - a * a) * self._rng.standard_normal(3)
+            self._gust = a * self._gust + p.gust_std_m_s * math.sqrt(
+                1 - a * a
+            ) * self._rng.standard_normal(3)
             self._gust[2] *= 0.3  # vertical gusts are weaker near the ground
         return self.velocity_ned_m_s
 
@@ -132,7 +136,9 @@ class ControlSetpoint:
 
     def is_valid(self) -> bool:
         """PX4's rule: every axis has some setpoint, and x/y come in pairs (position, velocity, acceleration)."""
-        have = np.isfinite(self.p_ned_m) | np.isfinite(self.v_ned_m_s) | np.isfinite(self.a_ned_m_s2)
+        have = (
+            np.isfinite(self.p_ned_m) | np.isfinite(self.v_ned_m_s) | np.isfinite(self.a_ned_m_s2)
+        )
         if not have.all():
             return False
         for arr in (self.p_ned_m, self.v_ned_m_s, self.a_ned_m_s2):
@@ -165,7 +171,9 @@ class ControlOutput:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product of two (3,) vectors (np.cross is slow for single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def _norm(a: np.ndarray) -> float:
@@ -211,7 +219,13 @@ def limit_tilt(body_z: np.ndarray, max_tilt_rad: float) -> np.ndarray:
     horiz = body_z[:2]
     n = float(np.linalg.norm(horiz))
     direction = horiz / n if n > 1e-9 else np.array([1.0, 0.0])
-    return np.array([direction[0] * math.sin(max_tilt_rad), direction[1] * math.sin(max_tilt_rad), math.cos(max_tilt_rad)])
+    return np.array(
+        [
+            direction[0] * math.sin(max_tilt_rad),
+            direction[1] * math.sin(max_tilt_rad),
+            math.cos(max_tilt_rad),
+        ]
+    )
 
 
 class PositionController:
@@ -308,7 +322,9 @@ class PositionController:
         # Horizontal tracking anti-windup: feed back the part of a_sp that saturation removed.
         a_xy_produced = thr[:2] * (GRAVITY_M_S2 / hover)
         a_xy = a_sp[:2]
-        a_xy_limited = a_xy_produced if np.dot(a_xy, a_xy) > np.dot(a_xy_produced, a_xy_produced) else a_xy
+        a_xy_limited = (
+            a_xy_produced if np.dot(a_xy, a_xy) > np.dot(a_xy_produced, a_xy_produced) else a_xy
+        )
         v_err[:2] -= (2.0 / kp_vel[0]) * (a_xy - a_xy_limited)
         # Axes without a velocity setpoint do not integrate.
         v_err = np.where(np.isfinite(v_sp), v_err, 0.0)
@@ -381,9 +397,13 @@ class Multicopter:
     friction when resting).
     """
 
-    def __init__(self, airframe: AirframeParams, p_ned_m: np.ndarray | None = None, yaw_rad: float = 0.0) -> None:
+    def __init__(
+        self, airframe: AirframeParams, p_ned_m: np.ndarray | None = None, yaw_rad: float = 0.0
+    ) -> None:
         self.airframe = airframe
-        self.p_ned_m = np.zeros(3) if p_ned_m is None else np.asarray(p_ned_m, dtype=np.float64).copy()
+        self.p_ned_m = (
+            np.zeros(3) if p_ned_m is None else np.asarray(p_ned_m, dtype=np.float64).copy()
+        )
         self.p_ned_m[2] = min(self.p_ned_m[2], airframe.ground_z_ned_m)
         self.v_ned_m_s = np.zeros(3)
         self.a_ned_m_s2 = np.zeros(3)

@@ -109,8 +109,13 @@ class LinkFaults:
     def describe(self) -> dict:
         with self._lock:
             return {
-                d: {"drop_probability": f.drop_probability, "delay_s": f.delay_s} for d, f in self._dir.items()
-            } | {"link_down_until_s": self._down_until, "dropped": dict(self.dropped), "delayed": dict(self.delayed)}
+                d: {"drop_probability": f.drop_probability, "delay_s": f.delay_s}
+                for d, f in self._dir.items()
+            } | {
+                "link_down_until_s": self._down_until,
+                "dropped": dict(self.dropped),
+                "delayed": dict(self.delayed),
+            }
 
 
 def parse_count(word: str) -> int:

@@ -87,9 +87,21 @@ def _int_param(x: float, default: int = 0) -> int:
 def base_mode_of(mode: FlightMode, armed: bool) -> int:
     """HEARTBEAT base_mode flags as PX4 sets them for a mode."""
     b = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    if mode.main in (MainMode.MANUAL, MainMode.STABILIZED, MainMode.ALTCTL, MainMode.POSCTL, MainMode.ACRO):
+    if mode.main in (
+        MainMode.MANUAL,
+        MainMode.STABILIZED,
+        MainMode.ALTCTL,
+        MainMode.POSCTL,
+        MainMode.ACRO,
+    ):
         b |= mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-    if mode.main in (MainMode.STABILIZED, MainMode.ALTCTL, MainMode.POSCTL, MainMode.AUTO, MainMode.OFFBOARD):
+    if mode.main in (
+        MainMode.STABILIZED,
+        MainMode.ALTCTL,
+        MainMode.POSCTL,
+        MainMode.AUTO,
+        MainMode.OFFBOARD,
+    ):
         b |= mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
     if mode.main in (MainMode.POSCTL, MainMode.AUTO):
         b |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -223,8 +235,12 @@ class MavlinkServer:
         self.speed_factor = float(speed_factor)
         self.double_ack_set_mode = double_ack_set_mode
         self.statustext_to_all = statustext_to_all
-        self.home_delay_s = float(home_delay_s)  # HOME_POSITION withheld this long after start (a late home)
-        self.home_alt_wander_m = float(home_alt_wander_m)  # std of the in-flight home altitude (PX4 SITL: ~0.6)
+        self.home_delay_s = float(
+            home_delay_s
+        )  # HOME_POSITION withheld this long after start (a late home)
+        self.home_alt_wander_m = float(
+            home_alt_wander_m
+        )  # std of the in-flight home altitude (PX4 SITL: ~0.6)
         self._home_rng = np.random.default_rng([fault_seed, 12])
         self._period_s = 1.0 / loop_hz
         self._target = (target[0], int(target[1]))
@@ -544,7 +560,11 @@ class MavlinkServer:
                 self._handle_global_setpoint(msg)
         elif t == "PING":
             if msg.target_system == 0 and msg.target_component == 0:
-                self._send(self._mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
+                self._send(
+                    self._mav.ping_encode(
+                        msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                    )
+                )
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
                 self._send(self._mav.timesync_encode(int(v.time_s * 1e9), msg.ts1))
@@ -562,18 +582,34 @@ class MavlinkServer:
         elif t == "MISSION_REQUEST_LIST":
             # No mission support: an empty plan, so ground stations stop asking.
             if self._for_us(msg):
-                self._send(self._mav.mission_count_encode(
-                    msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+                self._send(
+                    self._mav.mission_count_encode(
+                        msg.get_srcSystem(),
+                        msg.get_srcComponent(),
+                        0,
+                        getattr(msg, "mission_type", 0),
+                    )
+                )
         elif t == "MISSION_COUNT":
             if self._for_us(msg):
-                self._send(self._mav.mission_ack_encode(
-                    msg.get_srcSystem(), msg.get_srcComponent(), mavlink2.MAV_MISSION_UNSUPPORTED,
-                    getattr(msg, "mission_type", 0)))
+                self._send(
+                    self._mav.mission_ack_encode(
+                        msg.get_srcSystem(),
+                        msg.get_srcComponent(),
+                        mavlink2.MAV_MISSION_UNSUPPORTED,
+                        getattr(msg, "mission_type", 0),
+                    )
+                )
         elif t == "MISSION_CLEAR_ALL":
             if self._for_us(msg):
-                self._send(self._mav.mission_ack_encode(
-                    msg.get_srcSystem(), msg.get_srcComponent(), mavlink2.MAV_MISSION_ACCEPTED,
-                    getattr(msg, "mission_type", 0)))
+                self._send(
+                    self._mav.mission_ack_encode(
+                        msg.get_srcSystem(),
+                        msg.get_srcComponent(),
+                        mavlink2.MAV_MISSION_ACCEPTED,
+                        getattr(msg, "mission_type", 0),
+                    )
+                )
 
     def _send_param(self, name: str, index: int, count: int) -> None:
         spec = SPECS[name]
@@ -626,7 +662,10 @@ class MavlinkServer:
             self.counters.setpoints_rejected += 1
             return
         alt = float(msg.alt)
-        if msg.coordinate_frame in (mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT):
+        if msg.coordinate_frame in (
+            mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        ):
             home = v.home
             alt += home.alt_amsl_m if home is not None else v.origin_lat_lon_alt[2]
         p = v.global_to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt)
@@ -680,10 +719,14 @@ class MavlinkServer:
             sent = self._send_message_by_id(_int_param(p1, -1), now=time.monotonic())
             outcome = CommandOutcome(MavResult.ACCEPTED if sent else MavResult.UNSUPPORTED)
         elif cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._send_message_by_id(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now=time.monotonic())
+            self._send_message_by_id(
+                mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now=time.monotonic()
+            )
             outcome = CommandOutcome(MavResult.ACCEPTED)
         elif cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            outcome = CommandOutcome(self._set_interval(_int_param(p1, -1), p2 if math.isfinite(p2) else 0.0))
+            outcome = CommandOutcome(
+                self._set_interval(_int_param(p1, -1), p2 if math.isfinite(p2) else 0.0)
+            )
         else:
             log.debug("unsupported command %d", cmd)
             outcome = CommandOutcome(MavResult.UNSUPPORTED)
@@ -729,7 +772,10 @@ class MavlinkServer:
         if not texts:
             return
         self._text_cursor = texts[-1].seq
-        if not self.statustext_to_all and now - self._last_gcs_heartbeat_s > GCS_HEARTBEAT_TIMEOUT_S:
+        if (
+            not self.statustext_to_all
+            and now - self._last_gcs_heartbeat_s > GCS_HEARTBEAT_TIMEOUT_S
+        ):
             return
         for t in texts:
             self._send_statustext(int(t.severity), t.text)
@@ -779,17 +825,32 @@ class MavlinkServer:
                 health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
             if v.arming_check_failures():
                 health &= ~mavlink2.MAV_SYS_STATUS_PREARM_CHECK
-            msg = M.sys_status_encode(sensors, sensors, health, 250, 16200, 1000 if s.armed else 100, 90, 0, 0, 0, 0, 0, 0)
+            msg = M.sys_status_encode(
+                sensors, sensors, health, 250, 16200, 1000 if s.armed else 100, 90, 0, 0, 0, 0, 0, 0
+            )
         elif mid == mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            msg = M.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, int(s.landed_state))
+            msg = M.extended_sys_state_encode(
+                mavlink2.MAV_VTOL_STATE_UNDEFINED, int(s.landed_state)
+            )
         elif mid == mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT:
             lat, lon, alt = v.local_to_global(v.estimated_position_ned_m)
             vel = float(np.linalg.norm(s.velocity_ned_m_s[:2]))
-            cog = (math.degrees(math.atan2(s.velocity_ned_m_s[1], s.velocity_ned_m_s[0])) % 360.0) if vel > 0.2 else 0.0
+            cog = (
+                (math.degrees(math.atan2(s.velocity_ned_m_s[1], s.velocity_ned_m_s[0])) % 360.0)
+                if vel > 0.2
+                else 0.0
+            )
             fix = mavlink2.GPS_FIX_TYPE_3D_FIX if s.gps_fix else mavlink2.GPS_FIX_TYPE_NO_FIX
             msg = M.gps_raw_int_encode(
-                usec, fix, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
-                70 if s.gps_fix else 9999, 100 if s.gps_fix else 9999, int(vel * 100), int(cog * 100) % 36000,
+                usec,
+                fix,
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int(alt * 1000),
+                70 if s.gps_fix else 9999,
+                100 if s.gps_fix else 9999,
+                int(vel * 100),
+                int(cog * 100) % 36000,
                 10 if s.gps_fix else 0,
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
@@ -798,45 +859,81 @@ class MavlinkServer:
             vn, ve, vd = (int(np.clip(c * 100, -32767, 32767)) for c in s.velocity_ned_m_s)
             hdg = int(round(math.degrees(s.yaw_rad) % 360.0 * 100)) % 36000
             msg = M.global_position_int_encode(
-                boot_ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int((alt - home_alt) * 1000), vn, ve, vd, hdg
+                boot_ms,
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int(alt * 1000),
+                int((alt - home_alt) * 1000),
+                vn,
+                ve,
+                vd,
+                hdg,
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             p_est, v_ned = v.estimated_position_ned_m, s.velocity_ned_m_s
-            msg = M.local_position_ned_encode(boot_ms, *(float(x) for x in p_est), *(float(x) for x in v_ned))
+            msg = M.local_position_ned_encode(
+                boot_ms, *(float(x) for x in p_est), *(float(x) for x in v_ned)
+            )
         elif mid == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
             roll, pitch, yaw = _euler_zyx(s.q_wxyz)
             w = s.angular_velocity_body_rad_s
-            msg = M.attitude_encode(boot_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
+            msg = M.attitude_encode(
+                boot_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2])
+            )
         elif mid == mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             q = s.q_wxyz
             w = s.angular_velocity_body_rad_s
-            msg = M.attitude_quaternion_encode(boot_ms, *(float(c) for c in q), float(w[0]), float(w[1]), float(w[2]))
+            msg = M.attitude_quaternion_encode(
+                boot_ms, *(float(c) for c in q), float(w[0]), float(w[1]), float(w[2])
+            )
         elif mid == mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
             sp, out = v.last_setpoint, v.last_control
             if sp is None or out is None:
                 return True  # PX4 streams it only while a position setpoint exists
             msg = M.position_target_local_ned_encode(
-                boot_ms, mavlink2.MAV_FRAME_LOCAL_NED, 0,
-                *(float(x) for x in sp.p_ned_m), *(float(x) for x in out.v_sp_ned_m_s),
-                *(float(x) for x in out.a_sp_ned_m_s2), float(sp.yaw_rad), float(sp.yaw_rate_rad_s),
+                boot_ms,
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                0,
+                *(float(x) for x in sp.p_ned_m),
+                *(float(x) for x in out.v_sp_ned_m_s),
+                *(float(x) for x in out.a_sp_ned_m_s2),
+                float(sp.yaw_rad),
+                float(sp.yaw_rate_rad_s),
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_VFR_HUD:
             _, _, alt = v.local_to_global(v.estimated_position_ned_m)
             gs = float(np.linalg.norm(s.velocity_ned_m_s[:2]))
             hdg = int(round(math.degrees(s.yaw_rad) % 360.0)) % 360
-            msg = M.vfr_hud_encode(gs, gs, hdg, int(round(s.thrust * 100)), alt, -float(s.velocity_ned_m_s[2]))
+            msg = M.vfr_hud_encode(
+                gs, gs, hdg, int(round(s.thrust * 100)), alt, -float(s.velocity_ned_m_s[2])
+            )
         elif mid == mavlink2.MAVLINK_MSG_ID_HOME_POSITION:
             h = v.home
             if h is None or time.monotonic() - self._boot_wall_s < self.home_delay_s:
                 return False
             # in flight PX4 SITL re-sends home with its altitude wandering (local down and
             # AMSL together, up to 2.2 m within 45 s); the horizontal position stays
-            dz = float(self._home_rng.normal(0.0, self.home_alt_wander_m)) if (
-                self.home_alt_wander_m > 0 and v.armed and v.landed_state != LandedState.ON_GROUND) else 0.0
+            dz = (
+                float(self._home_rng.normal(0.0, self.home_alt_wander_m))
+                if (
+                    self.home_alt_wander_m > 0
+                    and v.armed
+                    and v.landed_state != LandedState.ON_GROUND
+                )
+                else 0.0
+            )
             msg = M.home_position_encode(
-                int(h.lat_deg * 1e7), int(h.lon_deg * 1e7), int((h.alt_amsl_m - dz) * 1000),
-                float(h.p_ned_m[0]), float(h.p_ned_m[1]), float(h.p_ned_m[2] + dz),
-                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, usec,
+                int(h.lat_deg * 1e7),
+                int(h.lon_deg * 1e7),
+                int((h.alt_amsl_m - dz) * 1000),
+                float(h.p_ned_m[0]),
+                float(h.p_ned_m[1]),
+                float(h.p_ned_m[2] + dz),
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                usec,
             )
         elif mid == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (
@@ -850,7 +947,17 @@ class MavlinkServer:
             )
             version = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
             msg = M.autopilot_version_encode(
-                caps, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0010, 0x5349_4D00_0000_0001
+                caps,
+                version,
+                version,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0x26AC,
+                0x0010,
+                0x5349_4D00_0000_0001,
             )
         else:
             return False

@@ -35,12 +35,31 @@ class ParamSpec:
 # name, default, is_int, meaning. Angles in degrees and rates in deg/s, as in PX4.
 _SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("COM_OF_LOSS_T", 1.0, False, "offboard loss timeout [s]"),
-    ParamSpec("COM_OBL_RC_ACT", 0, True, "offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
-    ParamSpec("COM_RC_IN_MODE", 1, True, "stick input: 0 RC, 1 MAVLink joystick (SITL default), 2 RC+joystick fallback, 3 first kept, 4 none"),
-    ParamSpec("NAV_DLL_ACT", 0, True, "GCS data-link loss action: 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
-    ParamSpec("NAV_RCL_ACT", 2, True, "RC loss action: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
+    ParamSpec(
+        "COM_OBL_RC_ACT",
+        0,
+        True,
+        "offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm",
+    ),
+    ParamSpec(
+        "COM_RC_IN_MODE",
+        1,
+        True,
+        "stick input: 0 RC, 1 MAVLink joystick (SITL default), 2 RC+joystick fallback, 3 first kept, 4 none",
+    ),
+    ParamSpec(
+        "NAV_DLL_ACT",
+        0,
+        True,
+        "GCS data-link loss action: 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm",
+    ),
+    ParamSpec(
+        "NAV_RCL_ACT", 2, True, "RC loss action: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"
+    ),
     ParamSpec("COM_DISARM_LAND", 2.0, False, "auto-disarm after landing [s] (<= 0 disables)"),
-    ParamSpec("COM_DISARM_PRFLT", 10.0, False, "auto-disarm if armed but no takeoff [s] (<= 0 disables)"),
+    ParamSpec(
+        "COM_DISARM_PRFLT", 10.0, False, "auto-disarm if armed but no takeoff [s] (<= 0 disables)"
+    ),
     ParamSpec("MIS_TAKEOFF_ALT", 2.5, False, "default takeoff altitude above home [m]"),
     ParamSpec("MPC_XY_P", 0.95, False, "horizontal position gain [1/s]"),
     ParamSpec("MPC_Z_P", 1.0, False, "vertical position gain [1/s]"),
@@ -56,16 +75,24 @@ _SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_Z_VEL_MAX_DN", 1.5, False, "max descent rate [m/s]"),
     ParamSpec("MPC_TKO_SPEED", 1.5, False, "takeoff climb rate [m/s]"),
     ParamSpec("MPC_LAND_SPEED", 0.7, False, "landing descent rate near the ground [m/s]"),
-    ParamSpec("MPC_LAND_ALT1", 10.0, False, "above this height landing descends at MPC_Z_VEL_MAX_DN [m]"),
-    ParamSpec("MPC_LAND_ALT2", 5.0, False, "below this height landing descends at MPC_LAND_SPEED [m]"),
+    ParamSpec(
+        "MPC_LAND_ALT1", 10.0, False, "above this height landing descends at MPC_Z_VEL_MAX_DN [m]"
+    ),
+    ParamSpec(
+        "MPC_LAND_ALT2", 5.0, False, "below this height landing descends at MPC_LAND_SPEED [m]"
+    ),
     ParamSpec("MPC_TILTMAX_AIR", 45.0, False, "max tilt in air [deg]"),
     ParamSpec("MPC_THR_HOVER", 0.5, False, "hover thrust (normalised) [-]"),
     ParamSpec("MPC_THR_MIN", 0.12, False, "min collective thrust in position control [-]"),
     ParamSpec("MPC_THR_MAX", 1.0, False, "max collective thrust [-]"),
-    ParamSpec("MPC_THR_XY_MARG", 0.3, False, "horizontal thrust margin kept at full vertical demand [-]"),
+    ParamSpec(
+        "MPC_THR_XY_MARG", 0.3, False, "horizontal thrust margin kept at full vertical demand [-]"
+    ),
     ParamSpec("MPC_YAWRAUTO_MAX", 45.0, False, "yaw rate limit in auto modes [deg/s]"),
     ParamSpec("MC_YAWRATE_MAX", 200.0, False, "yaw rate limit of the attitude controller [deg/s]"),
-    ParamSpec("MC_ROLLRATE_MAX", 220.0, False, "roll/pitch rate limit of the attitude controller [deg/s]"),
+    ParamSpec(
+        "MC_ROLLRATE_MAX", 220.0, False, "roll/pitch rate limit of the attitude controller [deg/s]"
+    ),
     ParamSpec("RTL_RETURN_ALT", 30.0, False, "RTL climbs to at least this height above home [m]"),
     ParamSpec("RTL_DESCEND_ALT", 10.0, False, "RTL descends to this height before landing [m]"),
     ParamSpec("NAV_ACC_RAD", 2.0, False, "acceptance radius of an auto waypoint [m]"),

@@ -164,7 +164,8 @@ LAND = FlightMode(MainMode.AUTO, AutoSubMode.LAND)
 READY = FlightMode(MainMode.AUTO, AutoSubMode.READY)
 
 _MODES_BY_NAME = {
-    m.name: m for m in (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED, OFFBOARD, TAKEOFF, HOLD, MISSION, RTL, LAND)
+    m.name: m
+    for m in (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED, OFFBOARD, TAKEOFF, HOLD, MISSION, RTL, LAND)
 }
 _MODES_BY_NAME["HOLD"] = HOLD
 _MODES_BY_NAME["LOITER"] = HOLD
@@ -373,9 +374,13 @@ class SimVehicle:
         self.wind = WindModel(self.config.wind)
         est = self.config.estimator
         rng = np.random.default_rng(est.seed)
-        self._est_omega = 2 * math.pi / rng.uniform(est.drift_period_s, 3 * est.drift_period_s, size=(3, 3))
+        self._est_omega = (
+            2 * math.pi / rng.uniform(est.drift_period_s, 3 * est.drift_period_s, size=(3, 3))
+        )
         self._est_phase = rng.uniform(0.0, 2 * math.pi, size=(3, 3))
-        self._est_amp_m = est.drift_std_m * math.sqrt(2.0 / 3.0)  # std of 3 unit sinusoids: sqrt(3/2)
+        self._est_amp_m = est.drift_std_m * math.sqrt(
+            2.0 / 3.0
+        )  # std of 3 unit sinusoids: sqrt(3/2)
         self._est_bias_ned_m = np.zeros(3)
         self._dt = 1.0 / self.config.physics_rate_hz
         self._time_s = 0.0
@@ -457,7 +462,9 @@ class SimVehicle:
             return LandedState.ON_GROUND
         if self._nav_mode == TAKEOFF:
             return LandedState.TAKEOFF
-        if self._nav_mode == LAND or (self._nav_mode == RTL and self._rtl_phase == _RtlPhase.DESCEND):
+        if self._nav_mode == LAND or (
+            self._nav_mode == RTL and self._rtl_phase == _RtlPhase.DESCEND
+        ):
             return LandedState.LANDING
         return LandedState.IN_AIR
 
@@ -551,13 +558,17 @@ class SimVehicle:
         if self._reject_arming_remaining != 0:
             if self._reject_arming_remaining > 0:
                 self._reject_arming_remaining -= 1
-            text = self._say(Severity.CRITICAL, "Arming denied: rejected by simulator fault injection")
+            text = self._say(
+                Severity.CRITICAL, "Arming denied: rejected by simulator fault injection"
+            )
             return CommandOutcome(MavResult.TEMPORARILY_REJECTED, text)
         if not force:
             failures = self.arming_check_failures()
             if failures:
                 log.info("arming refused: %s", "; ".join(failures))
-                text = self._say(Severity.CRITICAL, "Arming denied: Resolve system health failures first")
+                text = self._say(
+                    Severity.CRITICAL, "Arming denied: Resolve system health failures first"
+                )
                 return CommandOutcome(MavResult.TEMPORARILY_REJECTED, text)
         self._armed = True
         self._arm_time_s = self._time_s
@@ -607,14 +618,18 @@ class SimVehicle:
         """The commander's verdict on a mode change (MAV_CMD_DO_SET_MODE's second ack)."""
         mode = FlightMode(int(main), int(sub) if int(main) == MainMode.AUTO else 0)
         if not mode.is_known or mode in (READY, MISSION):
-            return CommandOutcome(MavResult.DENIED if not mode.is_known else MavResult.TEMPORARILY_REJECTED)
+            return CommandOutcome(
+                MavResult.DENIED if not mode.is_known else MavResult.TEMPORARILY_REJECTED
+            )
         if mode == OFFBOARD and self._deny_offboard_remaining != 0:
             if self._deny_offboard_remaining > 0:
                 self._deny_offboard_remaining -= 1
             log.info("OFFBOARD request rejected by fault injection")
             return CommandOutcome(MavResult.TEMPORARILY_REJECTED)
         if mode == TAKEOFF:
-            self._takeoff_z_ned_m = (self._home.p_ned_m[2] if self._home is not None else 0.0) - self.params["MIS_TAKEOFF_ALT"]
+            self._takeoff_z_ned_m = (
+                self._home.p_ned_m[2] if self._home is not None else 0.0
+            ) - self.params["MIS_TAKEOFF_ALT"]
         return self._change_mode(mode)
 
     def set_offboard_setpoint(self, sp: OffboardSetpoint | ControlSetpoint) -> bool:
@@ -642,7 +657,9 @@ class SimVehicle:
         p = np.asarray(p_ned_m, dtype=np.float64).reshape(3)
         ground = self.config.airframe.ground_z_ned_m
         if not (np.all(np.isfinite(p)) and p[2] < ground - 0.2):
-            raise VehicleConfigError(f"hover position {p} must be finite and at least 0.2 m above the ground")
+            raise VehicleConfigError(
+                f"hover position {p} must be finite and at least 0.2 m above the ground"
+            )
         b = self.body
         b.p_ned_m = p.copy()
         b.v_ned_m_s = np.zeros(3)
@@ -754,7 +771,9 @@ class SimVehicle:
 
     def set_home(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> None:
         """Home := a geodetic position (MAV_CMD_DO_SET_HOME with coordinates)."""
-        self._home = HomePosition(lat_deg, lon_deg, alt_amsl_m, self.global_to_local(lat_deg, lon_deg, alt_amsl_m))
+        self._home = HomePosition(
+            lat_deg, lon_deg, alt_amsl_m, self.global_to_local(lat_deg, lon_deg, alt_amsl_m)
+        )
 
     def _disarm(self, why: str) -> None:
         self._armed = False
@@ -785,7 +804,11 @@ class SimVehicle:
 
     def _failsafe_condition_cleared(self) -> bool:
         if self._failsafe_cause == "offboard":
-            return self._user_mode == OFFBOARD and self.offboard_signal_ok and self._mode_can_run(OFFBOARD)
+            return (
+                self._user_mode == OFFBOARD
+                and self.offboard_signal_ok
+                and self._mode_can_run(OFFBOARD)
+            )
         if self._failsafe_cause == "gps":
             return self._gps_fix and self._mode_can_run(self._user_mode)
         return False
@@ -809,7 +832,12 @@ class SimVehicle:
             if self._nav_mode == OFFBOARD and not self.offboard_signal_ok:
                 self._failsafe_action("offboard signal lost", int(self.params["COM_OBL_RC_ACT"]))
             # GPS loss in a position mode while flying: descend (PX4 falls back to Descend/Land).
-            if not self._gps_fix and self._nav_mode in _POSITION_MODES and self._nav_mode != LAND and not self._landed:
+            if (
+                not self._gps_fix
+                and self._nav_mode in _POSITION_MODES
+                and self._nav_mode != LAND
+                and not self._landed
+            ):
                 self._failsafe = True
                 self._failsafe_cause = "gps"
                 self._say(Severity.CRITICAL, "Failsafe activated")
@@ -877,7 +905,9 @@ class SimVehicle:
                 yaw = self._slew_yaw(sp.yaw_rad, yaw_rate_max, dt)
             elif math.isfinite(sp.yaw_rate_rad_s):
                 rate = max(-yaw_rate_max, min(yaw_rate_max, sp.yaw_rate_rad_s))
-                self._yaw_sp_rad = (self._yaw_sp_rad + rate * dt + math.pi) % (2 * math.pi) - math.pi
+                self._yaw_sp_rad = (self._yaw_sp_rad + rate * dt + math.pi) % (
+                    2 * math.pi
+                ) - math.pi
                 yaw = self._yaw_sp_rad
             else:
                 yaw = self._yaw_sp_rad
@@ -889,9 +919,17 @@ class SimVehicle:
                 self._user_mode = HOLD
                 self._set_nav_mode(HOLD, "takeoff complete")
                 self._hold_p_ned_m = p
-            return ControlSetpoint(p_ned_m=p, v_ned_m_s=nan3.copy(), a_ned_m_s2=nan3.copy()), lim, self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt)
+            return (
+                ControlSetpoint(p_ned_m=p, v_ned_m_s=nan3.copy(), a_ned_m_s2=nan3.copy()),
+                lim,
+                self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt),
+            )
         if mode == LAND:
-            return self._land_setpoint(self._hold_p_ned_m[:2]), None, self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt)
+            return (
+                self._land_setpoint(self._hold_p_ned_m[:2]),
+                None,
+                self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt),
+            )
         if mode == RTL:
             home = self._home.p_ned_m if self._home is not None else np.zeros(3)
             cruise = VelocityLimits(P["MPC_XY_CRUISE"], default.up_m_s, default.down_m_s)
@@ -902,19 +940,40 @@ class SimVehicle:
                     self._say(Severity.INFO, "RTL: climb complete, returning")
             elif self._rtl_phase == _RtlPhase.RETURN:
                 p = np.array([home[0], home[1], self._rtl_z_ned_m])
-                if np.linalg.norm(p_est[:2] - home[:2]) < P["NAV_ACC_RAD"] and np.linalg.norm(b.v_ned_m_s[:2]) < 1.0:
+                if (
+                    np.linalg.norm(p_est[:2] - home[:2]) < P["NAV_ACC_RAD"]
+                    and np.linalg.norm(b.v_ned_m_s[:2]) < 1.0
+                ):
                     self._rtl_phase = _RtlPhase.DESCEND
                     self._say(Severity.INFO, "RTL: landing at home")
             else:
-                return self._land_setpoint(home[:2]), cruise, self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt)
-            return ControlSetpoint(p_ned_m=p, v_ned_m_s=nan3.copy(), a_ned_m_s2=nan3.copy()), cruise, self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt)
+                return (
+                    self._land_setpoint(home[:2]),
+                    cruise,
+                    self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt),
+                )
+            return (
+                ControlSetpoint(p_ned_m=p, v_ned_m_s=nan3.copy(), a_ned_m_s2=nan3.copy()),
+                cruise,
+                self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt),
+            )
         if mode in (ALTCTL, STABILIZED, MANUAL, ACRO):
             # No RC in the simulator: sticks centred = hold altitude, zero horizontal velocity.
             v = np.array([0.0, 0.0, np.nan])
             p = np.array([np.nan, np.nan, self._hold_p_ned_m[2]])
-            return ControlSetpoint(p_ned_m=p, v_ned_m_s=v, a_ned_m_s2=nan3.copy()), None, self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt)
+            return (
+                ControlSetpoint(p_ned_m=p, v_ned_m_s=v, a_ned_m_s2=nan3.copy()),
+                None,
+                self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt),
+            )
         # HOLD / POSCTL (sticks centred) / OFFBOARD without any setpoint yet.
-        return ControlSetpoint(p_ned_m=self._hold_p_ned_m.copy(), v_ned_m_s=nan3.copy(), a_ned_m_s2=nan3.copy()), None, self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt)
+        return (
+            ControlSetpoint(
+                p_ned_m=self._hold_p_ned_m.copy(), v_ned_m_s=nan3.copy(), a_ned_m_s2=nan3.copy()
+            ),
+            None,
+            self._slew_yaw(self._hold_yaw_rad, auto_yaw_rate, dt),
+        )
 
     def _land_setpoint(self, xy_ned_m: np.ndarray) -> ControlSetpoint:
         p = np.array([xy_ned_m[0], xy_ned_m[1], np.nan])
@@ -935,11 +994,22 @@ class SimVehicle:
             thrust_sp = float(np.linalg.norm(out.thrust_ned))
         else:
             self.last_control, self.last_setpoint = None, None
-            R_sp = attitude_from_thrust(np.array([0.0, 0.0, -1.0]), b.yaw_rad if not b.on_ground else self._hold_yaw_rad)
+            R_sp = attitude_from_thrust(
+                np.array([0.0, 0.0, -1.0]), b.yaw_rad if not b.on_ground else self._hold_yaw_rad
+            )
             thrust_sp = 0.0
         if self._est_amp_m > 0.0:
-            waves = np.sin(self._est_omega * self._time_s + self._est_phase) - np.sin(self._est_phase)
+            waves = np.sin(self._est_omega * self._time_s + self._est_phase) - np.sin(
+                self._est_phase
+            )
             self._est_bias_ned_m = self._est_amp_m * waves.sum(axis=1)
         wind = self.wind.step(dt)
-        b.step(dt, R_sp, thrust_sp, wind, math.radians(P["MC_ROLLRATE_MAX"]), math.radians(P["MC_YAWRATE_MAX"]))
+        b.step(
+            dt,
+            R_sp,
+            thrust_sp,
+            wind,
+            math.radians(P["MC_ROLLRATE_MAX"]),
+            math.radians(P["MC_YAWRATE_MAX"]),
+        )
         self._time_s += dt

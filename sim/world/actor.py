@@ -39,23 +39,79 @@ def actor_parts(outfit: str = "white") -> tuple[Primitive, ...]:
     P, M, K = Primitive, Material, Kind
     parts: list[Primitive] = []
     for side, y in (("l", 0.1), ("r", -0.1)):
-        parts.append(P(K.BOX, M.SHOE, np.array([0.04, y, 0.045]), size_m=np.array([0.13, 0.055, 0.045]),
-                       name=f"shoe_{side}"))
-        parts.append(P(K.CYLINDER, bottom, np.array([0.0, y, 0.08]),
-                       size_m=np.array([0.075, 0.075, 0.82]), name=f"leg_{side}"))
+        parts.append(
+            P(
+                K.BOX,
+                M.SHOE,
+                np.array([0.04, y, 0.045]),
+                size_m=np.array([0.13, 0.055, 0.045]),
+                name=f"shoe_{side}",
+            )
+        )
+        parts.append(
+            P(
+                K.CYLINDER,
+                bottom,
+                np.array([0.0, y, 0.08]),
+                size_m=np.array([0.075, 0.075, 0.82]),
+                name=f"leg_{side}",
+            )
+        )
         ya = 0.29 if y > 0 else -0.29
-        parts.append(P(K.CYLINDER, top, np.array([0.0, ya, 0.82]),
-                       size_m=np.array([0.055, 0.055, 0.6]), name=f"arm_{side}"))
-        parts.append(P(K.ELLIPSOID, M.SKIN, np.array([0.0, ya, 0.79]),
-                       size_m=np.array([0.045, 0.04, 0.06]), name=f"hand_{side}"))
-    parts.append(P(K.ELLIPSOID, top, np.array([0.0, 0.0, 1.15]),
-                   size_m=np.array([0.15, 0.23, 0.34]), name="torso"))
-    parts.append(P(K.CYLINDER, M.SKIN, np.array([0.0, 0.0, 1.42]),
-                   size_m=np.array([0.05, 0.05, 0.14]), name="neck"))
-    parts.append(P(K.ELLIPSOID, M.SKIN, np.array([0.015, 0.0, 1.63]),
-                   size_m=np.array([0.1, 0.085, 0.11]), name="head"))
-    parts.append(P(K.ELLIPSOID, M.HAIR, np.array([-0.025, 0.0, 1.665]),
-                   size_m=np.array([0.1, 0.092, 0.085]), name="hair"))
+        parts.append(
+            P(
+                K.CYLINDER,
+                top,
+                np.array([0.0, ya, 0.82]),
+                size_m=np.array([0.055, 0.055, 0.6]),
+                name=f"arm_{side}",
+            )
+        )
+        parts.append(
+            P(
+                K.ELLIPSOID,
+                M.SKIN,
+                np.array([0.0, ya, 0.79]),
+                size_m=np.array([0.045, 0.04, 0.06]),
+                name=f"hand_{side}",
+            )
+        )
+    parts.append(
+        P(
+            K.ELLIPSOID,
+            top,
+            np.array([0.0, 0.0, 1.15]),
+            size_m=np.array([0.15, 0.23, 0.34]),
+            name="torso",
+        )
+    )
+    parts.append(
+        P(
+            K.CYLINDER,
+            M.SKIN,
+            np.array([0.0, 0.0, 1.42]),
+            size_m=np.array([0.05, 0.05, 0.14]),
+            name="neck",
+        )
+    )
+    parts.append(
+        P(
+            K.ELLIPSOID,
+            M.SKIN,
+            np.array([0.015, 0.0, 1.63]),
+            size_m=np.array([0.1, 0.085, 0.11]),
+            name="head",
+        )
+    )
+    parts.append(
+        P(
+            K.ELLIPSOID,
+            M.HAIR,
+            np.array([-0.025, 0.0, 1.665]),
+            size_m=np.array([0.1, 0.092, 0.085]),
+            name="hair",
+        )
+    )
     return tuple(parts)
 
 
@@ -81,7 +137,9 @@ def _rot_y(a_rad: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def posed_parts(parts: tuple[Primitive, ...], phase_rad: float, amount: float) -> tuple[Primitive, ...]:
+def posed_parts(
+    parts: tuple[Primitive, ...], phase_rad: float, amount: float
+) -> tuple[Primitive, ...]:
     """The figure mid-stride: legs swing about the hips and arms about the shoulders
     (opposite to the leg on their side) by ``amount`` (0 standing .. 1 full speed) times
     the swing amplitudes, ``sin(phase_rad)``; the body is then moved down so the lowest
@@ -103,22 +161,28 @@ def posed_parts(parts: tuple[Primitive, ...], phase_rad: float, amount: float) -
         out.append(replace(p, center_m=piv + Ry @ (p.center_m - piv), R=Ry @ p.R))
     # lower the body until the lowest shoe corner touches the ground again
     unit = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-    lows = [float(((unit * p.size_m) @ p.R.T + p.center_m)[:, 2].min())
-            for p in out if p.name.startswith("shoe") and p.kind == Kind.BOX]
+    lows = [
+        float(((unit * p.size_m) @ p.R.T + p.center_m)[:, 2].min())
+        for p in out
+        if p.name.startswith("shoe") and p.kind == Kind.BOX
+    ]
     if not lows:
         return tuple(out)
     dz = np.array([0.0, 0.0, min(lows)])
     return tuple(replace(p, center_m=p.center_m - dz) for p in out)
 
 
-def actor_cloud(n_points: int = 3000, seed: int = 0, parts: tuple[Primitive, ...] | None = None) -> RgbCloud:
+def actor_cloud(
+    n_points: int = 3000, seed: int = 0, parts: tuple[Primitive, ...] | None = None
+) -> RgbCloud:
     """The appearance cloud P_a (n_points, body frame), uniform by visible area.
 
     Colours bake the sky light and the sun term's mean over headings (the actor turns,
     so its sunlit side is not fixed in its body frame)."""
     rng = np.random.default_rng([seed, 7])
-    return sample_surface(parts if parts is not None else actor_parts(), n_points, rng,
-                          ground_z=None, shade_dir=None)
+    return sample_surface(
+        parts if parts is not None else actor_parts(), n_points, rng, ground_z=None, shade_dir=None
+    )
 
 
 # ---- the walk --------------------------------------------------------------------------------
@@ -184,7 +248,9 @@ class ActorTrack:
         self.max_speed_m_s = float(max_speed_m_s)
         self._segs = self._build(w[:, :2], turn_radius_m)
         self.length_m = self._segs[-1].s0 + self._segs[-1].length
-        poly_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(w[:, :2], axis=0), axis=1))])
+        poly_cum = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(w[:, :2], axis=0), axis=1))]
+        )
         self._z_knots_s = poly_cum * (self.length_m / poly_cum[-1])
         self._z_knots = w[:, 2]
         g = np.random.default_rng([seed, 3])
@@ -268,7 +334,11 @@ class ActorTrack:
     def _speed_shape(self, t: np.ndarray) -> np.ndarray:
         """Unit-mean speed profile with smooth easing at both ends."""
         a1, a2 = self._amp
-        v = 1.0 + a1 * np.sin(2 * np.pi * t / 17.0 + self._ph[0]) + a2 * np.sin(2 * np.pi * t / 7.3 + self._ph[1])
+        v = (
+            1.0
+            + a1 * np.sin(2 * np.pi * t / 17.0 + self._ph[0])
+            + a2 * np.sin(2 * np.pi * t / 7.3 + self._ph[1])
+        )
         ease = _smoothstep(t / 3.0) * _smoothstep((self.duration_s - t) / 2.0)
         return v * ease
 
@@ -381,7 +451,9 @@ class ObservationModel:
         k = self.latest_index(t_s)
         return None if k < 0 else self.sample(track, k)
 
-    def between(self, track: ActorTrack, t0_s: float, t1_s: float) -> list[tuple[float, StampedPose]]:
+    def between(
+        self, track: ActorTrack, t0_s: float, t1_s: float
+    ) -> list[tuple[float, StampedPose]]:
         """All delivered observations arriving in (t0_s, t1_s], as (arrival_s, observation)."""
         k0 = self.latest_index(t0_s) + 1
         k1 = self.latest_index(t1_s)

@@ -41,7 +41,9 @@ START_BEHIND_M = 5.0
 log = logging.getLogger(__name__)
 
 
-def default_origin(world: object, vehicle_home: tuple[float, float, float] = PX4_SITL_HOME) -> MapOrigin:
+def default_origin(
+    world: object, vehicle_home: tuple[float, float, float] = PX4_SITL_HOME
+) -> MapOrigin:
     """The map origin that puts a vehicle booting at ``vehicle_home`` (lat, lon, alt AMSL)
     ``START_BEHIND_M`` behind the actor's first position (on the map's z = 0), map axes east
     and north."""
@@ -127,9 +129,3 @@ def run_world(
                 break
         stats.duration_s = clock() - t_start
     return stats
-
-
-
-
-
-

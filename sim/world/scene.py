@@ -82,8 +82,9 @@ MEAN_SUN_TERM = 0.25  # about the mean of max(0, n . sun) over headings, baked i
 _EPS_T = 1e-4  # metres: nearest accepted ray parameter (avoids self hits at the eye)
 
 
-def _side_hit(a: np.ndarray, b: np.ndarray, c: np.ndarray | np.floating, oz: float, dz: np.ndarray,
-              h: float) -> np.ndarray:
+def _side_hit(
+    a: np.ndarray, b: np.ndarray, c: np.ndarray | np.floating, oz: float, dz: np.ndarray, h: float
+) -> np.ndarray:
     """Nearest ray parameter t > eps of the quadric a t^2 + 2 b t + c = 0 whose hit lies at
     0 <= z <= h (the side of a cylinder or cone along z); inf where none."""
     disc = b * b - a * c
@@ -387,8 +388,13 @@ _TILE = _make_tile(11)
 _TILE_FLAT = _TILE.reshape(-1)
 
 
-def _noise(p: np.ndarray, period_m: float, footprint_m: np.ndarray | None = None,
-           offset_m: float = 0.0, slant: tuple[float, float] = (0.37, 0.61)) -> np.ndarray:
+def _noise(
+    p: np.ndarray,
+    period_m: float,
+    footprint_m: np.ndarray | None = None,
+    offset_m: float = 0.0,
+    slant: tuple[float, float] = (0.37, 0.61),
+) -> np.ndarray:
     """Fractal noise (N,) in [-1, 1] at points p (N, 3): a bilinear lookup of the fixed
     tile repeated every ``period_m`` metres, projected along a slanted axis so vertical
     surfaces vary too. Detail finer than ``footprint_m`` (a few texels) fades out."""
@@ -418,7 +424,9 @@ def _noise(p: np.ndarray, period_m: float, footprint_m: np.ndarray | None = None
     return val
 
 
-def _stripe_coverage(x: np.ndarray, period: float, width: float, footprint: np.ndarray) -> np.ndarray:
+def _stripe_coverage(
+    x: np.ndarray, period: float, width: float, footprint: np.ndarray
+) -> np.ndarray:
     """Fraction of [x - f/2, x + f/2] covered by stripes [k P, k P + w): a box-filtered
     (anti-aliased) periodic pulse."""
 
@@ -459,9 +467,18 @@ _BASE = {
 }
 _MORTAR = np.array([0.74, 0.72, 0.68], np.float32)
 # relative texture amplitude of the generic materials (noise of the albedo)
-_NOISE_AMP = {Material.ROCK: 0.3, Material.FOLIAGE: 0.4, Material.BARK: 0.3, Material.SOIL: 0.3,
-              Material.GRASS: 0.3, Material.ASPHALT: 0.12, Material.GRAVEL: 0.35,
-              Material.CONCRETE: 0.08, Material.ICE: 0.1, Material.WOOD: 0.25}
+_NOISE_AMP = {
+    Material.ROCK: 0.3,
+    Material.FOLIAGE: 0.4,
+    Material.BARK: 0.3,
+    Material.SOIL: 0.3,
+    Material.GRASS: 0.3,
+    Material.ASPHALT: 0.12,
+    Material.GRAVEL: 0.35,
+    Material.CONCRETE: 0.08,
+    Material.ICE: 0.1,
+    Material.WOOD: 0.25,
+}
 
 
 def _brick(p_world: np.ndarray, n_world: np.ndarray, fp: np.ndarray, tint: float) -> np.ndarray:
@@ -637,8 +654,13 @@ TRAIN_SEEDS = range(0, 1000)
 HELD_OUT_SEEDS = range(1000, 2000)
 
 GROUND_MATERIALS: tuple[Material, ...] = (
-    Material.SNOW_GROUND, Material.SOIL, Material.GRASS, Material.ASPHALT, Material.GRAVEL,
-    Material.CONCRETE, Material.ICE,
+    Material.SNOW_GROUND,
+    Material.SOIL,
+    Material.GRASS,
+    Material.ASPHALT,
+    Material.GRAVEL,
+    Material.CONCRETE,
+    Material.ICE,
 )
 WALL_MATERIALS: tuple[Material, ...] = (Material.BRICK, Material.CONCRETE)
 
@@ -703,14 +725,27 @@ def _generate_snow_scene(seed: int = 0) -> Scene:
     yaw_h = float(rng.uniform(-0.05, 0.05))
     Rh = _rot_z(yaw_h)
     prims.append(
-        Primitive(Kind.BOX, Material.BRICK, np.array([hc[0], hc[1], hh / 2]), Rh,
-                  np.array([hl / 2, hw / 2, hh / 2]), tint=float(rng.uniform(-1, 1)), name="house")
+        Primitive(
+            Kind.BOX,
+            Material.BRICK,
+            np.array([hc[0], hc[1], hh / 2]),
+            Rh,
+            np.array([hl / 2, hw / 2, hh / 2]),
+            tint=float(rng.uniform(-1, 1)),
+            name="house",
+        )
     )
     eave = 0.35
     half_side = (hw / 2 + eave) / np.sqrt(2.0)
     prims.append(
-        Primitive(Kind.BOX, Material.ROOF, np.array([hc[0], hc[1], hh]), Rh @ _rot_x(np.pi / 4),
-                  np.array([hl / 2 - 0.01, half_side, half_side]), name="roof")
+        Primitive(
+            Kind.BOX,
+            Material.ROOF,
+            np.array([hc[0], hc[1], hh]),
+            Rh @ _rot_x(np.pi / 4),
+            np.array([hl / 2 - 0.01, half_side, half_side]),
+            name="roof",
+        )
     )
     # Snow piles: (centre xy, radii a, b, height above ground); buried ellipsoids.
     piles = [
@@ -738,13 +773,26 @@ def _generate_snow_scene(seed: int = 0) -> Scene:
         foot = max(ra, rb) * np.sqrt(max(1 - (bury / cc) ** 2, 0.0))
         cxy = _push_clear(np.asarray(c) + jit(0.8), foot, route, 1.3)
         prims.append(
-            Primitive(Kind.ELLIPSOID, Material.SNOW_PILE, np.array([cxy[0], cxy[1], cz]),
-                      _rot_z(float(rng.uniform(0, np.pi))), np.array([ra, rb, cc]),
-                      tint=float(rng.uniform(-1, 1)), name=f"pile{i}")
+            Primitive(
+                Kind.ELLIPSOID,
+                Material.SNOW_PILE,
+                np.array([cxy[0], cxy[1], cz]),
+                _rot_z(float(rng.uniform(0, np.pi))),
+                np.array([ra, rb, cc]),
+                tint=float(rng.uniform(-1, 1)),
+                name=f"pile{i}",
+            )
         )
     # Spruce trees: trunk cylinder + dark green cone.
-    trees = [(-19.0, 14.5), (-22.5, 11.5), (-15.0, 18.0), (-26.0, 14.0), (15.5, 12.5),
-             (-28.0, -14.0), (16.0, -16.0)]
+    trees = [
+        (-19.0, 14.5),
+        (-22.5, 11.5),
+        (-15.0, 18.0),
+        (-26.0, 14.0),
+        (15.5, 12.5),
+        (-28.0, -14.0),
+        (16.0, -16.0),
+    ]
     n_extra = int(rng.integers(0, 3))
     for _ in range(n_extra):
         trees.append(tuple(rng.uniform(DEFAULT_EXTENT_LO + 3, DEFAULT_EXTENT_HI - 3)))
@@ -755,28 +803,55 @@ def _generate_snow_scene(seed: int = 0) -> Scene:
         crown_h = rng.uniform(3.5, 5.0)
         tint = float(rng.uniform(-1, 1))
         prims.append(
-            Primitive(Kind.CYLINDER, Material.BARK, np.array([cxy[0], cxy[1], 0.0]),
-                      size_m=np.array([0.22, 0.22, trunk_h]), tint=tint, name=f"trunk{i}")
+            Primitive(
+                Kind.CYLINDER,
+                Material.BARK,
+                np.array([cxy[0], cxy[1], 0.0]),
+                size_m=np.array([0.22, 0.22, trunk_h]),
+                tint=tint,
+                name=f"trunk{i}",
+            )
         )
         prims.append(
-            Primitive(Kind.CONE, Material.FOLIAGE, np.array([cxy[0], cxy[1], trunk_h * 0.6]),
-                      size_m=np.array([crown_r, crown_r, crown_h]), tint=tint, name=f"crown{i}")
+            Primitive(
+                Kind.CONE,
+                Material.FOLIAGE,
+                np.array([cxy[0], cxy[1], trunk_h * 0.6]),
+                size_m=np.array([crown_r, crown_r, crown_h]),
+                tint=tint,
+                name=f"crown{i}",
+            )
         )
     # Rocks: grey ellipsoids, half buried.
     n_rocks = 6 + int(rng.integers(0, 4))
     for i in range(n_rocks):
         r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
-        cxy = _push_clear(rng.uniform(DEFAULT_EXTENT_LO + 2, DEFAULT_EXTENT_HI - 2), r[0], route, 1.0)
+        cxy = _push_clear(
+            rng.uniform(DEFAULT_EXTENT_LO + 2, DEFAULT_EXTENT_HI - 2), r[0], route, 1.0
+        )
         prims.append(
-            Primitive(Kind.ELLIPSOID, Material.ROCK, np.array([cxy[0], cxy[1], -0.3 * r[2]]),
-                      _rot_z(float(rng.uniform(0, np.pi))), r, tint=float(rng.uniform(-1, 1)),
-                      name=f"rock{i}")
+            Primitive(
+                Kind.ELLIPSOID,
+                Material.ROCK,
+                np.array([cxy[0], cxy[1], -0.3 * r[2]]),
+                _rot_z(float(rng.uniform(0, np.pi))),
+                r,
+                tint=float(rng.uniform(-1, 1)),
+                name=f"rock{i}",
+            )
         )
     from .actor import actor_parts  # local import: actor builds on the primitives above
 
     route3 = np.column_stack([route, np.zeros(len(route))])
-    return Scene(tuple(prims), actor_parts(), DEFAULT_EXTENT_LO.copy(), DEFAULT_EXTENT_HI.copy(),
-                 route3, None, int(seed))
+    return Scene(
+        tuple(prims),
+        actor_parts(),
+        DEFAULT_EXTENT_LO.copy(),
+        DEFAULT_EXTENT_HI.copy(),
+        route3,
+        None,
+        int(seed),
+    )
 
 
 def _leg_frame(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
@@ -809,7 +884,9 @@ def generate_mixed_scene(seed: int) -> Scene:
         return opts[int(rng.integers(len(opts)))]
 
     base = pick(GROUND_MATERIALS)
-    prims: list[Primitive] = [Primitive(Kind.PLANE, base, np.zeros(3), size_m=np.zeros(3), name="ground")]
+    prims: list[Primitive] = [
+        Primitive(Kind.PLANE, base, np.zeros(3), size_m=np.zeros(3), name="ground")
+    ]
     top = 0.01
     # ground patches: one per leg, a strip on one side whose edge runs along the leg
     for i in range(len(route) - 1):
@@ -821,18 +898,32 @@ def generate_mixed_scene(seed: int) -> Scene:
         centre = mid + nrm * (edge + side * width / 2)
         half_len = length / 2 + float(rng.uniform(1.0, 4.0))
         top += 0.004
-        prims.append(Primitive(Kind.BOX, pick(GROUND_MATERIALS, (base,)),
-                               np.array([centre[0], centre[1], (top - 0.02) / 2]),
-                               _rot_z(float(np.arctan2(u[1], u[0]))),
-                               np.array([half_len, width / 2, (top + 0.02) / 2]),
-                               tint=float(rng.uniform(-1, 1)), name=f"patch{i}"))
+        prims.append(
+            Primitive(
+                Kind.BOX,
+                pick(GROUND_MATERIALS, (base,)),
+                np.array([centre[0], centre[1], (top - 0.02) / 2]),
+                _rot_z(float(np.arctan2(u[1], u[0]))),
+                np.array([half_len, width / 2, (top + 0.02) / 2]),
+                tint=float(rng.uniform(-1, 1)),
+                name=f"patch{i}",
+            )
+        )
     for j in range(int(rng.integers(2, 5))):  # loose patches (a pond, a lawn, a car park)
         c = rng.uniform(lo + 4, hi - 4)
         half = rng.uniform(2.0, 6.0, 2)
         top += 0.004
-        prims.append(Primitive(Kind.BOX, pick(GROUND_MATERIALS), np.array([c[0], c[1], (top - 0.02) / 2]),
-                               _rot_z(float(rng.uniform(0, np.pi))), np.array([half[0], half[1], (top + 0.02) / 2]),
-                               tint=float(rng.uniform(-1, 1)), name=f"lpatch{j}"))
+        prims.append(
+            Primitive(
+                Kind.BOX,
+                pick(GROUND_MATERIALS),
+                np.array([c[0], c[1], (top - 0.02) / 2]),
+                _rot_z(float(rng.uniform(0, np.pi))),
+                np.array([half[0], half[1], (top + 0.02) / 2]),
+                tint=float(rng.uniform(-1, 1)),
+                name=f"lpatch{j}",
+            )
+        )
     # a structure beside each leg: a wall, a hedge or a board fence, 2.3-4 m from the line
     for i in range(len(route) - 1):
         a, b = route[i], route[i + 1]
@@ -845,50 +936,110 @@ def generate_mixed_scene(seed: int) -> Scene:
         if kind_i == 0:
             mat, thick, h = pick(WALL_MATERIALS), 0.2, float(rng.uniform(2.2, 3.0))
         elif kind_i == 1:
-            mat, thick, h = Material.FOLIAGE, float(rng.uniform(0.35, 0.5)), float(rng.uniform(1.3, 2.0))
+            mat, thick, h = (
+                Material.FOLIAGE,
+                float(rng.uniform(0.35, 0.5)),
+                float(rng.uniform(1.3, 2.0)),
+            )
         else:
             mat, thick, h = Material.WOOD, 0.04, float(rng.uniform(1.2, 1.8))
         c = mid + u * shift + nrm * side * (off + thick)
         ends = c[None, :] + np.linspace(-1, 1, 21)[:, None] * (frac * length / 2) * u[None, :]
         if min(_dist_to_polyline(e, route) for e in ends) < 1.5 + thick:
             continue  # it would reach another leg near a corner
-        prims.append(Primitive(Kind.BOX, mat, np.array([c[0], c[1], h / 2]), _rot_z(float(np.arctan2(u[1], u[0]))),
-                               np.array([frac * length / 2, thick, h / 2]), tint=float(rng.uniform(-1, 1)),
-                               name=f"{('wall', 'hedge', 'fence')[kind_i]}{i}"))
+        prims.append(
+            Primitive(
+                Kind.BOX,
+                mat,
+                np.array([c[0], c[1], h / 2]),
+                _rot_z(float(np.arctan2(u[1], u[0]))),
+                np.array([frac * length / 2, thick, h / 2]),
+                tint=float(rng.uniform(-1, 1)),
+                name=f"{('wall', 'hedge', 'fence')[kind_i]}{i}",
+            )
+        )
     # the house in the middle of the loop
     hc = np.array([-2.0, 1.0]) + rng.uniform(-0.3, 0.3, 2)
     hl, hw, hh = 8.0, 6.0, 3.2 * rng.uniform(0.95, 1.05)
     Rh = _rot_z(float(rng.uniform(-0.05, 0.05)))
-    prims.append(Primitive(Kind.BOX, pick(WALL_MATERIALS), np.array([hc[0], hc[1], hh / 2]), Rh,
-                           np.array([hl / 2, hw / 2, hh / 2]), tint=float(rng.uniform(-1, 1)), name="house"))
+    prims.append(
+        Primitive(
+            Kind.BOX,
+            pick(WALL_MATERIALS),
+            np.array([hc[0], hc[1], hh / 2]),
+            Rh,
+            np.array([hl / 2, hw / 2, hh / 2]),
+            tint=float(rng.uniform(-1, 1)),
+            name="house",
+        )
+    )
     half_side = (hw / 2 + 0.35) / np.sqrt(2.0)
-    prims.append(Primitive(Kind.BOX, Material.ROOF, np.array([hc[0], hc[1], hh]), Rh @ _rot_x(np.pi / 4),
-                           np.array([hl / 2 - 0.01, half_side, half_side]), name="roof"))
+    prims.append(
+        Primitive(
+            Kind.BOX,
+            Material.ROOF,
+            np.array([hc[0], hc[1], hh]),
+            Rh @ _rot_x(np.pi / 4),
+            np.array([hl / 2 - 0.01, half_side, half_side]),
+            name="roof",
+        )
+    )
     for i in range(int(rng.integers(3, 7))):  # trees
         crown_r = rng.uniform(1.3, 1.9)
         cxy = _push_clear(rng.uniform(lo + 3, hi - 3), crown_r, route, 1.5)
         trunk_h = rng.uniform(1.6, 2.2)
         tint = float(rng.uniform(-1, 1))
-        prims.append(Primitive(Kind.CYLINDER, Material.BARK, np.array([cxy[0], cxy[1], 0.0]),
-                               size_m=np.array([0.22, 0.22, trunk_h]), tint=tint, name=f"trunk{i}"))
-        prims.append(Primitive(Kind.CONE, Material.FOLIAGE, np.array([cxy[0], cxy[1], trunk_h * 0.6]),
-                               size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]), tint=tint,
-                               name=f"crown{i}"))
+        prims.append(
+            Primitive(
+                Kind.CYLINDER,
+                Material.BARK,
+                np.array([cxy[0], cxy[1], 0.0]),
+                size_m=np.array([0.22, 0.22, trunk_h]),
+                tint=tint,
+                name=f"trunk{i}",
+            )
+        )
+        prims.append(
+            Primitive(
+                Kind.CONE,
+                Material.FOLIAGE,
+                np.array([cxy[0], cxy[1], trunk_h * 0.6]),
+                size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]),
+                tint=tint,
+                name=f"crown{i}",
+            )
+        )
     for i in range(int(rng.integers(3, 7))):  # rocks
         r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
         cxy = _push_clear(rng.uniform(lo + 2, hi - 2), r[0], route, 1.0)
-        prims.append(Primitive(Kind.ELLIPSOID, Material.ROCK, np.array([cxy[0], cxy[1], -0.3 * r[2]]),
-                               _rot_z(float(rng.uniform(0, np.pi))), r, tint=float(rng.uniform(-1, 1)),
-                               name=f"rock{i}"))
+        prims.append(
+            Primitive(
+                Kind.ELLIPSOID,
+                Material.ROCK,
+                np.array([cxy[0], cxy[1], -0.3 * r[2]]),
+                _rot_z(float(rng.uniform(0, np.pi))),
+                r,
+                tint=float(rng.uniform(-1, 1)),
+                name=f"rock{i}",
+            )
+        )
     if base == Material.SNOW_GROUND:
         for i in range(int(rng.integers(3, 7))):  # snow piles
             ra, rb, hgt = rng.uniform(2.2, 3.4), rng.uniform(2.0, 3.0), rng.uniform(1.6, 2.4)
             bury = rng.uniform(0.3, 0.7)
             foot = max(ra, rb) * np.sqrt(max(1 - (bury / (hgt + bury)) ** 2, 0.0))
             cxy = _push_clear(rng.uniform(lo + 3, hi - 3), foot, route, 1.3)
-            prims.append(Primitive(Kind.ELLIPSOID, Material.SNOW_PILE, np.array([cxy[0], cxy[1], -bury]),
-                                   _rot_z(float(rng.uniform(0, np.pi))), np.array([ra, rb, hgt + bury]),
-                                   tint=float(rng.uniform(-1, 1)), name=f"pile{i}"))
+            prims.append(
+                Primitive(
+                    Kind.ELLIPSOID,
+                    Material.SNOW_PILE,
+                    np.array([cxy[0], cxy[1], -bury]),
+                    _rot_z(float(rng.uniform(0, np.pi))),
+                    np.array([ra, rb, hgt + bury]),
+                    tint=float(rng.uniform(-1, 1)),
+                    name=f"pile{i}",
+                )
+            )
     outfit = OUTFITS[int(rng.integers(len(OUTFITS)))]
     route3 = np.column_stack([route, np.zeros(len(route))])
     return Scene(tuple(prims), actor_parts(outfit), lo.copy(), hi.copy(), route3, None, int(seed))
@@ -897,8 +1048,9 @@ def generate_mixed_scene(seed: int) -> Scene:
 # ---- surface sampling -----------------------------------------------------------------------
 
 
-def _sample_local(prim: Primitive, n: int, rng: np.random.Generator,
-                  extent: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+def _sample_local(
+    prim: Primitive, n: int, rng: np.random.Generator, extent: tuple[np.ndarray, np.ndarray] | None
+) -> np.ndarray:
     """N points uniform by area on the primitive's surface, local frame (n, 3)."""
     s = prim.size_m
     if prim.kind == Kind.PLANE:
@@ -954,8 +1106,9 @@ def _overlaps(a: Primitive, b: Primitive) -> bool:
     return float(np.linalg.norm(ca - cb)) < ra + rb
 
 
-def _visible_mask(i: int, prims: tuple[Primitive, ...], p_parent: np.ndarray,
-                  ground_z: float | None) -> np.ndarray:
+def _visible_mask(
+    i: int, prims: tuple[Primitive, ...], p_parent: np.ndarray, ground_z: float | None
+) -> np.ndarray:
     """Points of primitive i not buried in another primitive (nor under the ground)."""
     keep = np.ones(len(p_parent), bool)
     if ground_z is not None and prims[i].kind != Kind.PLANE:
@@ -1036,7 +1189,9 @@ def sample_surface(
             nl = normal_local(p, pl.astype(np.float32))
             nw = rmul(nl, p.R.T)
             spacing = np.full(len(pw), np.sqrt(vis.sum() / n_points), np.float32)
-            col = albedo(p.material, pw.astype(np.float32), nw, spacing, p.tint, pl.astype(np.float32))
+            col = albedo(
+                p.material, pw.astype(np.float32), nw, spacing, p.tint, pl.astype(np.float32)
+            )
             col = col * lambert(nw, shade_dir)[:, None]
             xyz_parts.append(pw.astype(np.float32))
             rgb_parts.append(to_rgb8(col))

@@ -28,16 +28,33 @@ class SceneFileError(SceneError):
 
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
-_COLOUR_NAMES = (("red", "green", "blue"), ("r", "g", "b"),
-                 ("diffuse_red", "diffuse_green", "diffuse_blue"))
+_COLOUR_NAMES = (
+    ("red", "green", "blue"),
+    ("r", "g", "b"),
+    ("diffuse_red", "diffuse_green", "diffuse_blue"),
+)
 
 
-def _parse_header(raw: bytes, path: Path) -> tuple[str, list[tuple[str, int, list[tuple[str, str]]]], int]:
+def _parse_header(
+    raw: bytes, path: Path
+) -> tuple[str, list[tuple[str, int, list[tuple[str, str]]]], int]:
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise SceneFileError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
@@ -103,8 +120,10 @@ def read_ply(path: str | Path) -> RgbCloud:
         order = "<" if fmt == "binary_little_endian" else ">"
         dt = np.dtype([(nm, order + t) for nm, t in props])
         if len(raw) - start < n * dt.itemsize:
-            raise SceneFileError(f"{p}: truncated: {n} vertices need {n * dt.itemsize} bytes, "
-                                 f"file has {len(raw) - start}")
+            raise SceneFileError(
+                f"{p}: truncated: {n} vertices need {n * dt.itemsize} bytes, "
+                f"file has {len(raw) - start}"
+            )
         arr = np.frombuffer(raw, dtype=dt, count=n, offset=start)
         cols = {nm: arr[nm].astype(np.float64) for nm in names}
     xyz = np.column_stack([cols["x"], cols["y"], cols["z"]])
@@ -133,7 +152,9 @@ def write_ply(path: str | Path, cloud: RgbCloud, *, binary: bool = True) -> None
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
     if binary:
-        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+        dt = np.dtype(
+            [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+        )
         arr = np.empty(n, dt)
         arr["x"], arr["y"], arr["z"] = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
         arr["r"], arr["g"], arr["b"] = cloud.rgb[:, 0], cloud.rgb[:, 1], cloud.rgb[:, 2]
@@ -170,7 +191,9 @@ def read_npz(path: str | Path) -> dict[str, Any]:
     if "actor_path_enu_m" in data:
         route = np.asarray(data["actor_path_enu_m"], np.float64)
         if route.ndim != 2 or route.shape[1] != 3 or route.shape[0] < 2:
-            raise SceneFileError(f"{p}: actor_path_enu_m has shape {route.shape}; expected (K >= 2, 3)")
+            raise SceneFileError(
+                f"{p}: actor_path_enu_m has shape {route.shape}; expected (K >= 2, 3)"
+            )
 
     def scalar(key: str) -> float | None:
         if key not in data:
@@ -184,14 +207,26 @@ def read_npz(path: str | Path) -> dict[str, Any]:
     if speed is not None and not speed > 0:
         raise SceneFileError(f"{p}: actor_speed_m_s must be > 0, got {speed}")
     seed = scalar("seed")
-    return {"cloud": cloud, "actor_path_enu_m": route, "actor_speed_m_s": speed,
-            "actor_cloud": actor, "duration_s": scalar("duration_s"),
-            "seed": None if seed is None else int(seed)}
+    return {
+        "cloud": cloud,
+        "actor_path_enu_m": route,
+        "actor_speed_m_s": speed,
+        "actor_cloud": actor,
+        "duration_s": scalar("duration_s"),
+        "seed": None if seed is None else int(seed),
+    }
 
 
-def write_npz(path: str | Path, cloud: RgbCloud, *, actor_path_enu_m: np.ndarray | None = None,
-              actor_speed_m_s: float | None = None, actor_cloud: RgbCloud | None = None,
-              duration_s: float | None = None, seed: int | None = None) -> None:
+def write_npz(
+    path: str | Path,
+    cloud: RgbCloud,
+    *,
+    actor_path_enu_m: np.ndarray | None = None,
+    actor_speed_m_s: float | None = None,
+    actor_cloud: RgbCloud | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+) -> None:
     """Write an NPZ scene (compressed) with the keys of :func:`read_npz`."""
     arrays: dict[str, np.ndarray] = {"xyz": np.asarray(cloud.xyz), "rgb": np.asarray(cloud.rgb)}
     if actor_path_enu_m is not None:

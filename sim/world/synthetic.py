@@ -26,8 +26,14 @@ ACTOR_SHIRT_RGB = (90, 170, 230)
 ACTOR_TROUSERS_RGB = (40, 40, 60)
 
 
-def box_surface(lo: np.ndarray | list[float], hi: np.ndarray | list[float], rng: np.random.Generator, *,
-                n: int | None = None, spacing_m: float | None = None) -> np.ndarray:
+def box_surface(
+    lo: np.ndarray | list[float],
+    hi: np.ndarray | list[float],
+    rng: np.random.Generator,
+    *,
+    n: int | None = None,
+    spacing_m: float | None = None,
+) -> np.ndarray:
     """Points (M, 3) on the faces of the box [lo, hi].
 
     Exactly one of ``n`` and ``spacing_m``: ``n`` points uniform by area on the five faces
@@ -63,7 +69,14 @@ def patch_yard(rng: np.random.Generator, n_points: int = 200_000, size_m: float 
     """A ground square of ``size_m`` with coloured 8 m patches (some actor-coloured) and a
     dozen box houses; about 70 % of the points on the ground. ENU metres, ground at z = 0."""
     palette = np.array(
-        [[70, 140, 60], [120, 100, 70], [130, 130, 130], [200, 190, 150], list(ACTOR_SHIRT_RGB), [60, 90, 40]],
+        [
+            [70, 140, 60],
+            [120, 100, 70],
+            [130, 130, 130],
+            [200, 190, 150],
+            list(ACTOR_SHIRT_RGB),
+            [60, 90, 40],
+        ],
         float,
     )
     n_ground = int(0.7 * n_points)
@@ -81,7 +94,11 @@ def patch_yard(rng: np.random.Generator, n_points: int = 200_000, size_m: float 
         h = rng.uniform(2.5, 6.0)
         lo = np.array([c[0] - half[0], c[1] - half[1], 0.0])
         hi = np.array([c[0] + half[0], c[1] + half[1], h])
-        m = n_left // n_houses if i < n_houses - 1 else n_left - (n_houses - 1) * (n_left // n_houses)
+        m = (
+            n_left // n_houses
+            if i < n_houses - 1
+            else n_left - (n_houses - 1) * (n_left // n_houses)
+        )
         parts.append(box_surface(lo, hi, rng, n=m))
         base = palette[rng.integers(len(palette))] if i % 3 else np.array(ACTOR_SHIRT_RGB, float)
         colours.append(base + rng.normal(0, 8, (m, 3)))
@@ -97,6 +114,7 @@ def box_actor(rng: np.random.Generator, n_points: int = 3000) -> RgbCloud:
     rgb = np.where(p[:, 2:3] > 0.9, np.array(ACTOR_SHIRT_RGB), np.array(ACTOR_TROUSERS_RGB))
     rgb = np.clip(rgb + rng.normal(0, 6, rgb.shape), 0, 255).astype(np.uint8)
     return RgbCloud(p.astype(np.float32), rgb)
+
 
 def snow_yard(n_points: int, seed: int) -> RgbCloud:
     """A 60 m x 60 m snowy yard centred on the origin (ENU), ``n_points`` points.
@@ -126,7 +144,9 @@ def snow_yard(n_points: int, seed: int) -> RgbCloud:
     u = rng.normal(size=(n_mound, 3))
     u[:, 2] = np.abs(u[:, 2])
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    parts_xyz.append(np.column_stack([centres[k] + radii[k, None] * u[:, :2], radii[k] * u[:, 2] * 0.6]))
+    parts_xyz.append(
+        np.column_stack([centres[k] + radii[k, None] * u[:, :2], radii[k] * u[:, 2] * 0.6])
+    )
     parts_rgb.append(np.repeat(rng.integers(230, 256, size=(n_mound, 1)), 3, axis=1))
 
     # walls: (x0, y0, x1, y1, height)
@@ -135,8 +155,15 @@ def snow_yard(n_points: int, seed: int) -> RgbCloud:
     w = rng.choice(len(walls), n_wall, p=lengths / lengths.sum())
     s = rng.random(n_wall)
     h = rng.random(n_wall) * walls[w, 4]
-    parts_xyz.append(np.column_stack([
-        walls[w, 0] + s * (walls[w, 2] - walls[w, 0]), walls[w, 1] + s * (walls[w, 3] - walls[w, 1]), h]))
+    parts_xyz.append(
+        np.column_stack(
+            [
+                walls[w, 0] + s * (walls[w, 2] - walls[w, 0]),
+                walls[w, 1] + s * (walls[w, 3] - walls[w, 1]),
+                h,
+            ]
+        )
+    )
     brick = np.array([150, 60, 45]) + rng.integers(-20, 21, size=(n_wall, 1))
     mortar = (np.floor(h / 0.08) % 4) == 0
     brick[mortar] = [190, 180, 170]

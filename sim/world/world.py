@@ -41,8 +41,14 @@ class World:
     track: ActorTrack
 
 
-def make_world(seed: int = 0, *, points: int = 200_000, duration_s: float = 60.0,
-               actor_points: int = DEFAULT_ACTOR_POINTS, kind: str = "snow") -> World:
+def make_world(
+    seed: int = 0,
+    *,
+    points: int = 200_000,
+    duration_s: float = 60.0,
+    actor_points: int = DEFAULT_ACTOR_POINTS,
+    kind: str = "snow",
+) -> World:
     """The scene of ``kind`` (see ``sim.world.scene.generate_scene``: the default snowy scene,
     or ``"mixed"``) with ``points`` background points sampled uniformly by visible area,
     the 1.75 m actor in the scene's outfit and a ``duration_s`` walk along the route (max
@@ -51,8 +57,9 @@ def make_world(seed: int = 0, *, points: int = 200_000, duration_s: float = 60.0
         raise SceneError(f"points must be >= 1, got {points}")
     scene = generate_scene(seed, kind=kind)
     rng = np.random.default_rng([seed, 1])
-    background = sample_surface(scene.primitives, int(points), rng,
-                                extent=(scene.extent_lo_m, scene.extent_hi_m))
+    background = sample_surface(
+        scene.primitives, int(points), rng, extent=(scene.extent_lo_m, scene.extent_hi_m)
+    )
     track = make_track(scene, duration_s, seed)
     return World(scene, background, actor_cloud(actor_points, seed, scene.actor_parts), track)
 
@@ -72,8 +79,13 @@ def _default_route(cloud: RgbCloud) -> np.ndarray:
     return np.column_stack([xy, np.full(len(xy), z0)])
 
 
-def load_world(path: str | Path, *, duration_s: float | None = None, seed: int = 0,
-               max_points: int | None = None) -> World:
+def load_world(
+    path: str | Path,
+    *,
+    duration_s: float | None = None,
+    seed: int = 0,
+    max_points: int | None = None,
+) -> World:
     """A world from a user scene file (PLY or NPZ of coloured ENU points).
 
     Parameters
@@ -99,7 +111,9 @@ def load_world(path: str | Path, *, duration_s: float | None = None, seed: int =
     else:
         raise SceneFileError(f"{p}: unknown scene file type {suffix!r}; expected .ply or .npz")
     if max_points is not None and len(cloud) > max_points:
-        pick = np.sort(np.random.default_rng([seed, 2]).choice(len(cloud), max_points, replace=False))
+        pick = np.sort(
+            np.random.default_rng([seed, 2]).choice(len(cloud), max_points, replace=False)
+        )
         cloud = RgbCloud(cloud.xyz[pick], cloud.rgb[pick])
     if duration_s is None:
         duration_s = file_duration
@@ -111,8 +125,15 @@ def load_world(path: str | Path, *, duration_s: float | None = None, seed: int =
     vmax = DEFAULT_FILE_SPEED_M_S if speed is None else float(speed)
     track = ActorTrack(route, duration_s=duration_s, max_speed_m_s=vmax, seed=seed)
     lo, hi = cloud.bounds()
-    scene = Scene((), actor_parts(), lo[:2].astype(np.float64), hi[:2].astype(np.float64),
-                  np.asarray(route, np.float64), cloud, -1)
+    scene = Scene(
+        (),
+        actor_parts(),
+        lo[:2].astype(np.float64),
+        hi[:2].astype(np.float64),
+        np.asarray(route, np.float64),
+        cloud,
+        -1,
+    )
     if actor is None:
         actor = actor_cloud(DEFAULT_ACTOR_POINTS, seed)
     return World(scene, cloud, actor, track)
@@ -124,7 +145,12 @@ def save_world(world: World, path: str | Path) -> None:
     if p.suffix.lower() == ".ply":
         write_ply(p, world.background)
         return
-    write_npz(p, world.background, actor_path_enu_m=world.track.waypoints_enu_m,
-              actor_speed_m_s=world.track.max_speed_m_s, actor_cloud=world.actor_body,
-              duration_s=world.track.duration_s,
-              seed=None if world.scene.seed < 0 else world.scene.seed)
+    write_npz(
+        p,
+        world.background,
+        actor_path_enu_m=world.track.waypoints_enu_m,
+        actor_speed_m_s=world.track.max_speed_m_s,
+        actor_cloud=world.actor_body,
+        duration_s=world.track.duration_s,
+        seed=None if world.scene.seed < 0 else world.scene.seed,
+    )

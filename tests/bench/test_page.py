@@ -16,13 +16,20 @@ def _args(d: Path, out: Path, check: bool) -> argparse.Namespace:
 def test_page_has_each_run_its_table_and_every_scalar(tmp_path: Path):
     d = tmp_path / "bench"
     d.mkdir()
-    (d / "b.json").write_text(json.dumps({
-        "command": "darhp bench replan --json",
-        "table": {"columns": ["points", "total ms"], "rows": [[200000, 5.83], [1000000, 7.1]]},
-        "sizes": [{"points": 200000, "stages_ms": {"qp": {"median": 0.41}}}],
-        "load_average": [1.2, 1.1, 1.0],
-        "samples": list(range(50)),
-    }))
+    (d / "b.json").write_text(
+        json.dumps(
+            {
+                "command": "darhp bench replan --json",
+                "table": {
+                    "columns": ["points", "total ms"],
+                    "rows": [[200000, 5.83], [1000000, 7.1]],
+                },
+                "sizes": [{"points": 200000, "stages_ms": {"qp": {"median": 0.41}}}],
+                "load_average": [1.2, 1.1, 1.0],
+                "samples": list(range(50)),
+            }
+        )
+    )
     (d / "a.json").write_text(json.dumps({"latency_ms": 0.03, "ok": True}))
     text = page.render(sorted(d.glob("*.json")))
     assert text.index("## a") < text.index("## b")  # name order
@@ -47,4 +54,6 @@ def test_check_fails_until_the_page_is_rewritten(tmp_path: Path):
 
 def test_the_repository_page_is_up_to_date():
     repo = Path(__file__).resolve().parents[2]
-    assert page.main(_args(repo / "docs" / "bench", repo / "docs" / "benchmarks.md", check=True)) == 0
+    assert (
+        page.main(_args(repo / "docs" / "bench", repo / "docs" / "benchmarks.md", check=True)) == 0
+    )

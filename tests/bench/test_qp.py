@@ -12,8 +12,22 @@ from darhp.cli import main
 def test_bench_qp_solvers_agree_with_the_reference(capsys):
     for peer in ("osqp", "piqp", "daqp", "quadprog", "clarabel"):  # the 'bench' extra
         pytest.importorskip(peer)
-    rc = main(["bench", "qp", "--json", "--points", "5000", "--replans", "6", "--corners", "2", "--repeats", "1",
-               "--no-pin"])
+    rc = main(
+        [
+            "bench",
+            "qp",
+            "--json",
+            "--points",
+            "5000",
+            "--replans",
+            "6",
+            "--corners",
+            "2",
+            "--repeats",
+            "1",
+            "--no-pin",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     cats = out["categories"]

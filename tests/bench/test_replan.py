@@ -12,13 +12,33 @@ from darhp.sim.world.synthetic import snow_yard, white_actor
 
 def test_bench_replan_prints_stage_statistics(capsys):
     # --no-pin: do not pin the test process to one core
-    rc = main(["bench", "replan", "--json", "--points", "20000", "--replans", "3", "--warmup", "1",
-               "--actor-points", "500", "--resolution", "32x24", "--no-pin"])
+    rc = main(
+        [
+            "bench",
+            "replan",
+            "--json",
+            "--points",
+            "20000",
+            "--replans",
+            "3",
+            "--warmup",
+            "1",
+            "--actor-points",
+            "500",
+            "--resolution",
+            "32x24",
+            "--no-pin",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["resolution"] == "32x24" and out["viewpoints_per_step"] == 8 and out["n_steps"] == 4
     (run,) = out["runs"]
-    assert run["background_points"] == 20000 and run["timed_replans"] == 3 and run["failed_replans"] == 0
+    assert (
+        run["background_points"] == 20000
+        and run["timed_replans"] == 3
+        and run["failed_replans"] == 0
+    )
     assert len(run["warmup_replans_ms"]) == 1
     for stage in ("render_score", "dag", "qp", "total"):
         s = run["stages_ms"][stage]
@@ -28,7 +48,10 @@ def test_bench_replan_prints_stage_statistics(capsys):
     assert lods["wall"] > 0 and lods["lod0_points"] <= 20000 <= lods["stored_points"]
     assert run["map_prepare_ms"] >= lods["wall"]
     assert out["target_total_median_ms"] == {"200000": 6.0, "1000000": 8.0, "5000000": 30.0}
-    assert run["targets"] == {"total_median_ms": None, "map_prepare_ms": None}  # none for 20k points
+    assert run["targets"] == {
+        "total_median_ms": None,
+        "map_prepare_ms": None,
+    }  # none for 20k points
     # issue 7: the clearance checks of each replan and the field's build are measured
     assert out["clearance_m"] == 1.0 and out["target_clearance_checks_median_ms_at_200k"] == 3.0
     field = run["clearance_field"]
@@ -40,13 +63,32 @@ def test_bench_replan_prints_stage_statistics(capsys):
 
 
 def test_bench_replan_scaling_table_covers_the_grid(capsys):
-    rc = main(["bench", "replan", "--json", "--scaling", "--points", "20000", "--replans", "2", "--warmup", "0",
-               "--actor-points", "300", "--resolution", "32x24", "--no-pin"])
+    rc = main(
+        [
+            "bench",
+            "replan",
+            "--json",
+            "--scaling",
+            "--points",
+            "20000",
+            "--replans",
+            "2",
+            "--warmup",
+            "0",
+            "--actor-points",
+            "300",
+            "--resolution",
+            "32x24",
+            "--no-pin",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["benchmark"] == "replan_scaling" and out["replans_per_cell"] == 2
     rows = out["rows"]
-    assert {(r["views_per_sphere"], r["n_steps"]) for r in rows} == {(v, n) for v in (8, 16, 32) for n in (4, 8)}
+    assert {(r["views_per_sphere"], r["n_steps"]) for r in rows} == {
+        (v, n) for v in (8, 16, 32) for n in (4, 8)
+    }
     for r in rows:
         assert r["points"] == 20000 and r["failed_replans"] == 0
         assert r["stages_median_ms"]["total"] > 0 and r["views_scored_mean"] > 0

@@ -32,15 +32,36 @@ def certs(make_ca, issue_cert, tmp_path_factory) -> Path:
     return d
 
 
-def _cfg(d: Path, name: str, *, listen: str = "", connect: str = "", acl: bool = False) -> CommsConfig:
-    tls = TlsConfig(root_ca_certificate=str(d / "ca.pem"), enable_mtls=True,
-                    **({"listen_certificate": str(d / f"{name}.pem"), "listen_private_key": str(d / f"{name}.key")}
-                       if listen else
-                       {"connect_certificate": str(d / f"{name}.pem"), "connect_private_key": str(d / f"{name}.key")}))
-    return CommsConfig(namespace=NS, zenoh=ZenohConfig(
-        auto_discovery=False, gossip_scouting=False, connect_retry_period_ms=200,
-        listen_endpoints=(listen,) if listen else (), connect_endpoints=(connect,) if connect else (),
-        tls=tls, access_control_path=str(ACL) if acl else ""))
+def _cfg(
+    d: Path, name: str, *, listen: str = "", connect: str = "", acl: bool = False
+) -> CommsConfig:
+    tls = TlsConfig(
+        root_ca_certificate=str(d / "ca.pem"),
+        enable_mtls=True,
+        **(
+            {
+                "listen_certificate": str(d / f"{name}.pem"),
+                "listen_private_key": str(d / f"{name}.key"),
+            }
+            if listen
+            else {
+                "connect_certificate": str(d / f"{name}.pem"),
+                "connect_private_key": str(d / f"{name}.key"),
+            }
+        ),
+    )
+    return CommsConfig(
+        namespace=NS,
+        zenoh=ZenohConfig(
+            auto_discovery=False,
+            gossip_scouting=False,
+            connect_retry_period_ms=200,
+            listen_endpoints=(listen,) if listen else (),
+            connect_endpoints=(connect,) if connect else (),
+            tls=tls,
+            access_control_path=str(ACL) if acl else "",
+        ),
+    )
 
 
 def _pose(t: float, x: float) -> bytes:
@@ -49,7 +70,10 @@ def _pose(t: float, x: float) -> bytes:
 
 def _cloud(seed: int, stamp: float) -> tuple[RgbCloud, bytes]:
     rng = np.random.default_rng(seed)
-    c = RgbCloud(rng.uniform(-10, 10, (300, 3)).astype(np.float32), rng.integers(0, 256, (300, 3), dtype=np.uint8))
+    c = RgbCloud(
+        rng.uniform(-10, 10, (300, 3)).astype(np.float32),
+        rng.integers(0, 256, (300, 3), dtype=np.uint8),
+    )
     return c, codec.encode_cloud(c, stamp, "map")
 
 
@@ -80,9 +104,14 @@ def test_the_shipped_acl_lets_each_input_in_only_from_its_publisher(free_port, c
         assert _wait(lambda: len(drone.info.peers_zid()) == 3)
         # the outputs reach any authenticated peer: the rogue's link is up and subscribed
         statuses: list[bytes] = []
-        rogue_sub = rogue.declare_subscriber(f"{NS}/status", lambda s: statuses.append(s.payload.to_bytes()))
+        rogue_sub = rogue.declare_subscriber(
+            f"{NS}/status", lambda s: statuses.append(s.payload.to_bytes())
+        )
         out = OutputPublisher(drone, drone_cfg)
-        assert _wait(lambda: bool(statuses), action=lambda: out.publish_status({"state": "CHASING"}, force=True))
+        assert _wait(
+            lambda: bool(statuses),
+            action=lambda: out.publish_status({"state": "CHASING"}, force=True),
+        )
         # the wrong publishers try first: poses from the mapper and the rogue, maps from the
         # tracker and the rogue (x = 50 marks them)
         for i in range(20):
@@ -94,10 +123,15 @@ def test_the_shipped_acl_lets_each_input_in_only_from_its_publisher(free_port, c
         rogue.put(f"{NS}/target/cloud", bad_map)
         # then the right ones
         stamps = iter(now + 1.0 + 0.05 * np.arange(1000))
-        assert _wait(lambda: store.counters()[f"{NS}/target/pose"]["accepted"] >= 20,
-                     action=lambda: tracker.put(f"{NS}/target/pose", _pose(float(next(stamps)), 0.0)))
+        assert _wait(
+            lambda: store.counters()[f"{NS}/target/pose"]["accepted"] >= 20,
+            action=lambda: tracker.put(f"{NS}/target/pose", _pose(float(next(stamps)), 0.0)),
+        )
         good_map, good_payload = _cloud(1, now)
-        assert _wait(lambda: store.map_cloud() is not None, action=lambda: mapper.put(f"{NS}/map/cloud", good_payload))
+        assert _wait(
+            lambda: store.map_cloud() is not None,
+            action=lambda: mapper.put(f"{NS}/map/cloud", good_payload),
+        )
         assert sub.receiver.drain(TIMEOUT_S)
         c = store.counters()
         # nothing from the wrong publishers reached the store at all (zenoh dropped it on ingress)

@@ -23,8 +23,10 @@ def _write_bag(path: Path, storage: str = "mcap", sealed: bool = True) -> Path:
     ts = codec.typestore()
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     rng = np.random.default_rng(0)
-    cloud = RgbCloud(rng.uniform(-20, 20, (4000, 3)).astype(np.float32),
-                     rng.integers(0, 256, (4000, 3), dtype=np.uint8))
+    cloud = RgbCloud(
+        rng.uniform(-20, 20, (4000, 3)).astype(np.float32),
+        rng.integers(0, 256, (4000, 3), dtype=np.uint8),
+    )
     with Writer(path, version=9, storage_plugin=plugin) as w:
         m = w.add_connection("/map/cloud", codec.POINT_CLOUD2, typestore=ts)
         p = w.add_connection("/target/pose", codec.POSE_STAMPED, typestore=ts)
@@ -51,7 +53,9 @@ def _records(f: Path) -> list[tuple[int, int, int]]:
 
 def _damage(f: Path, offset: int, n: int, seed: int = 1) -> None:
     b = bytearray(f.read_bytes())
-    b[offset:offset + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    b[offset : offset + n] = (
+        np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    )
     f.write_bytes(bytes(b))
 
 
@@ -110,7 +114,7 @@ def test_sqlite3_integrity_is_checked(tmp_path):
     with sqlite3.connect(db) as con:
         page = con.execute("PRAGMA page_size").fetchone()[0]
     b = bytearray(db.read_bytes())
-    b[page: page + 64] = bytes(range(64))  # the second page's header: a b-tree page no more
+    b[page : page + 64] = bytes(range(64))  # the second page's header: a b-tree page no more
     db.write_bytes(bytes(b))
     with pytest.raises(BagError, match="sqlite3"):
         verify_bag(bag)
@@ -124,13 +128,34 @@ def test_replay_and_replay_plan_exit_non_zero_on_a_damaged_bag(tmp_path, caplog)
     f = next(bag.glob("*.mcap"))
     _, off, _ = next(r for r in _records(f) if r[0] == 0x06)
     _damage(f, off + 9 + 60 + 8_000, 4096)
-    args = argparse.Namespace(bag=bag, remap=[], config=None, namespace=None, rate=1.0, start=0.0, loop=False,
-                              topics=None, restamp=False, no_progress=True, wait=0.0)
+    args = argparse.Namespace(
+        bag=bag,
+        remap=[],
+        config=None,
+        namespace=None,
+        rate=1.0,
+        start=0.0,
+        loop=False,
+        topics=None,
+        restamp=False,
+        no_progress=True,
+        wait=0.0,
+    )
     assert replay.main(args) == 1
     assert "chunk CRC mismatch" in caplog.text
     caplog.clear()
-    pargs = argparse.Namespace(bag=bag, out=tmp_path / "plans", force=False, config=None, namespace=None,
-                               topic=[], rate_hz=5.0, start=0.0, duration=None, samples=21)
+    pargs = argparse.Namespace(
+        bag=bag,
+        out=tmp_path / "plans",
+        force=False,
+        config=None,
+        namespace=None,
+        topic=[],
+        rate_hz=5.0,
+        start=0.0,
+        duration=None,
+        samples=21,
+    )
     assert plan_replay.main(pargs) == 1
     assert "chunk CRC mismatch" in caplog.text
     assert not (tmp_path / "plans" / "plans.jsonl").exists()

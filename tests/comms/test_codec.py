@@ -304,12 +304,19 @@ def test_trailing_bytes_after_a_valid_message_are_rejected(extra):
     # issue 12: rosbags tolerates up to 3 trailing bytes (room for DDS padding); a payload we
     # or rosbags serialised has exactly serialize_cdr's length, so they are garbage
     pose = codec.encode_pose(StampedPose(5.0, Pose.from_xyz_yaw(np.zeros(3))), "map")
-    cloud = codec.encode_cloud(RgbCloud(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8)), 5.0, "map")
+    cloud = codec.encode_cloud(
+        RgbCloud(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8)), 5.0, "map"
+    )
     for payload, decode in ((pose, codec.decode_pose), (cloud, codec.decode_cloud)):
-        assert len(payload) == len(codec.typestore().serialize_cdr(
-            codec.typestore().deserialize_cdr(payload, codec.POSE_STAMPED if decode is codec.decode_pose
-                                              else codec.POINT_CLOUD2),
-            codec.POSE_STAMPED if decode is codec.decode_pose else codec.POINT_CLOUD2))
+        assert len(payload) == len(
+            codec.typestore().serialize_cdr(
+                codec.typestore().deserialize_cdr(
+                    payload,
+                    codec.POSE_STAMPED if decode is codec.decode_pose else codec.POINT_CLOUD2,
+                ),
+                codec.POSE_STAMPED if decode is codec.decode_pose else codec.POINT_CLOUD2,
+            )
+        )
         decode(payload)
         for tail in (b"\x00" * extra, b"\xab" * extra):
             with pytest.raises(MalformedCdr, match=f"{extra} byte"):

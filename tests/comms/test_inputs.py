@@ -86,7 +86,9 @@ def test_a_restarted_source_resets_the_history_and_counts_stay_exact():
     assert store.offer_pose(_pose(990.0))
     assert not store.offer_pose(_pose(980.0))  # stamp_order
     assert not store.offer_pose(_pose(991.0, x=500.0))  # implausible_speed (counted after it)
-    for i, t in enumerate((985.0, 985.5, 986.0)):  # a restarted source: older, consistent, over 1.2 s
+    for i, t in enumerate(
+        (985.0, 985.5, 986.0)
+    ):  # a restarted source: older, consistent, over 1.2 s
         assert store.offer_pose(_pose(t)) == (i == 2)
         mono.t += 0.6
     c = store.counters()["d1/target/pose"]
@@ -132,7 +134,9 @@ def test_implausible_positions_and_speeds_are_rejected():
 def test_the_map_box_counts_as_a_plausible_region():
     store, _, _ = _store(pose_reach_m=10.0)
     store.set_pose_regions([(np.zeros(3), np.ones(3))])
-    far = RgbCloud(np.array([[500.0, 0, 0], [520.0, 10, 5]], np.float32), np.zeros((2, 3), np.uint8))
+    far = RgbCloud(
+        np.array([[500.0, 0, 0], [520.0, 10, 5]], np.float32), np.zeros((2, 3), np.uint8)
+    )
     assert not store.offer_pose(_pose(990.0, x=515.0))
     assert store.offer_map_cloud(codec.encode_cloud(far, 5.0, "map"))
     assert store.offer_pose(_pose(990.5, x=515.0))
@@ -256,7 +260,9 @@ def test_an_unchanged_cloud_is_recognised_before_decoding(monkeypatch):
     assert store.offer_map_cloud(codec.encode_cloud(a, 5.0, "map"))
     calls = []
     real_decode = codec.decode_cloud
-    monkeypatch.setattr(codec, "decode_cloud", lambda *a, **k: calls.append(1) or real_decode(*a, **k))
+    monkeypatch.setattr(
+        codec, "decode_cloud", lambda *a, **k: calls.append(1) or real_decode(*a, **k)
+    )
     version = store.map_cloud()[0]
     assert store.offer_map_cloud(codec.encode_cloud(a, 9.0, "map"))  # same content, new stamp
     assert calls == [] and store.map_cloud()[0] == version
@@ -270,8 +276,10 @@ def test_actor_clouds_are_reduced_as_the_planner_would_reduce_them():
     cfg = CommsConfig()
     store = InputStore(cfg, stamp_clock=lambda: 1e9, actor_voxel_m=params.actor_voxel_m)
     rng = np.random.default_rng(4)
-    body = RgbCloud((rng.normal(size=(50_000, 3)) * [0.2, 0.2, 0.5]).astype(np.float32),
-                    rng.integers(0, 256, (50_000, 3), dtype=np.uint8))
+    body = RgbCloud(
+        (rng.normal(size=(50_000, 3)) * [0.2, 0.2, 0.5]).astype(np.float32),
+        rng.integers(0, 256, (50_000, 3), dtype=np.uint8),
+    )
     assert store.offer_actor_cloud(codec.encode_cloud(body, 1.0, "actor"))
     e = store.cloud_entry("target_cloud")
     assert e.received_points == 50_000 and len(e.cloud) < 20_000
@@ -294,6 +302,9 @@ def test_every_received_payload_is_counted_once():
         n += 1
     total = 0
     for c in store.counters().values():
-        assert c["received"] == c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] + c["dropped"]
+        assert (
+            c["received"]
+            == c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] + c["dropped"]
+        )
         total += c["received"]
     assert total == n

@@ -27,12 +27,16 @@ def _cfgs(isolated_pair, **limits) -> tuple[CommsConfig, CommsConfig]:
 
 def _cloud(n: int, seed: int) -> RgbCloud:
     rng = np.random.default_rng(seed)
-    return RgbCloud(rng.uniform(-20, 20, (n, 3)).astype(np.float32),
-                    rng.integers(0, 256, (n, 3), dtype=np.uint8))
+    return RgbCloud(
+        rng.uniform(-20, 20, (n, 3)).astype(np.float32),
+        rng.integers(0, 256, (n, 3), dtype=np.uint8),
+    )
 
 
 def _pose(t: float) -> bytes:
-    return codec.encode_pose(StampedPose(t, Pose.from_xyz_yaw(np.array([0.01 * t, 0.0, 0.0]))), "map")
+    return codec.encode_pose(
+        StampedPose(t, Pose.from_xyz_yaw(np.array([0.01 * t, 0.0, 0.0]))), "map"
+    )
 
 
 class _BlockingDecode:
@@ -67,7 +71,11 @@ def test_poses_are_stored_while_a_cloud_is_being_decoded(isolated_pair, monkeypa
     blocker = _BlockingDecode(codec.decode_cloud)
     monkeypatch.setattr(codec, "decode_cloud", blocker)
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
-    with open_session(a_cfg) as sa, open_session(b_cfg) as sb, InputSubscriber(sb, b_cfg, store, query_latest=False):
+    with (
+        open_session(a_cfg) as sa,
+        open_session(b_cfg) as sb,
+        InputSubscriber(sb, b_cfg, store, query_latest=False),
+    ):
         pub = sa.declare_publisher("rx/target/pose")
         t = iter(np.arange(100.0, 200.0, 0.05))
         # the link is up once a pose gets through
@@ -79,7 +87,9 @@ def test_poses_are_stored_while_a_cloud_is_being_decoded(isolated_pair, monkeypa
         for s in stamps:
             pub.put(_pose(s))
         try:
-            assert store.wait_until(lambda st: abs(st.latest_pose().stamp_s - stamps[-1]) < 1e-6, TIMEOUT_S)
+            assert store.wait_until(
+                lambda st: abs(st.latest_pose().stamp_s - stamps[-1]) < 1e-6, TIMEOUT_S
+            )
             assert store.counters()["rx/target/pose"]["accepted"] == before + 10
             assert store.map_cloud() is None  # the map decode is still held
         finally:
@@ -95,10 +105,18 @@ def test_each_cloud_key_keeps_only_its_latest_payload(isolated_pair, monkeypatch
     monkeypatch.setattr(codec, "decode_cloud", blocker)
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
     clouds = [_cloud(2000, i) for i in range(6)]
-    with open_session(a_cfg) as sa, open_session(b_cfg) as sb, InputSubscriber(sb, b_cfg, store, query_latest=False) as sub:
+    with (
+        open_session(a_cfg) as sa,
+        open_session(b_cfg) as sb,
+        InputSubscriber(sb, b_cfg, store, query_latest=False) as sub,
+    ):
         pub = sa.declare_publisher("rx/map/cloud")
         t = iter(np.arange(100.0, 200.0, 0.05))
-        assert _wait(lambda: sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None)
+        assert _wait(
+            lambda: (
+                sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None
+            )
+        )
         pub.put(codec.encode_cloud(clouds[0], 1.0, "map"))
         assert blocker.started.wait(TIMEOUT_S)  # the first is being decoded (held)
         for i, c in enumerate(clouds[1:], start=2):
@@ -115,10 +133,18 @@ def test_each_cloud_key_keeps_only_its_latest_payload(isolated_pair, monkeypatch
 def test_clouds_are_decoded_at_most_once_per_interval(isolated_pair):
     a_cfg, b_cfg = _cfgs(isolated_pair, cloud_min_interval_s=0.5)
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
-    with open_session(a_cfg) as sa, open_session(b_cfg) as sb, InputSubscriber(sb, b_cfg, store, query_latest=False) as sub:
+    with (
+        open_session(a_cfg) as sa,
+        open_session(b_cfg) as sb,
+        InputSubscriber(sb, b_cfg, store, query_latest=False) as sub,
+    ):
         pub = sa.declare_publisher("rx/target/cloud")
         t = iter(np.arange(100.0, 200.0, 0.05))
-        assert _wait(lambda: sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None)
+        assert _wait(
+            lambda: (
+                sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None
+            )
+        )
         t0 = time.monotonic()
         i = 0
         while time.monotonic() - t0 < 1.2:  # ~60 different clouds in 1.2 s
@@ -140,13 +166,25 @@ def test_an_oversized_payload_is_rejected_before_it_is_held(monkeypatch, isolate
     real = codec.decode_cloud
     monkeypatch.setattr(codec, "decode_cloud", lambda *a, **k: calls.append(1) or real(*a, **k))
     store = InputStore(b_cfg, stamp_clock=lambda: 1e6)
-    with open_session(a_cfg) as sa, open_session(b_cfg) as sb, InputSubscriber(sb, b_cfg, store, query_latest=False) as sub:
+    with (
+        open_session(a_cfg) as sa,
+        open_session(b_cfg) as sb,
+        InputSubscriber(sb, b_cfg, store, query_latest=False) as sub,
+    ):
         t = iter(np.arange(100.0, 200.0, 0.05))
-        assert _wait(lambda: sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None)
+        assert _wait(
+            lambda: (
+                sa.put("rx/target/pose", _pose(float(next(t)))) or store.latest_pose() is not None
+            )
+        )
         sa.put("rx/map/cloud", codec.encode_cloud(_cloud(10_000, 1), 1.0, "map"))  # 160 kB
         sa.put("rx/target/pose", b"\x00\x01\x00\x00" + bytes(70_000))
-        assert _wait(lambda: store.counters()["rx/map/cloud"]["rejected_total"] == 1
-                     and store.counters()["rx/target/pose"]["rejected_total"] == 1)
+        assert _wait(
+            lambda: (
+                store.counters()["rx/map/cloud"]["rejected_total"] == 1
+                and store.counters()["rx/target/pose"]["rejected_total"] == 1
+            )
+        )
         assert sub.receiver.drain(TIMEOUT_S)
     assert calls == []  # never decoded
     assert store.counters()["rx/map/cloud"]["rejected"] == {"cdr": 1}

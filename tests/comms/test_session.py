@@ -184,6 +184,7 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(wait_for, pa
                 sa.put("t/target/pose", codec.encode_pose(sp, "map"))
 
             assert wait_for(lambda: store.latest_pose() is not None, action=probe)
+
             def settled(s: InputStore, key: str, n: int) -> bool:
                 c = s.counters()[key]
                 return c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] >= n
@@ -192,7 +193,9 @@ def test_malformed_payloads_over_zenoh_are_counted_without_crashing(wait_for, pa
                 base = store.counters()[key]["received"]
                 for i, p in enumerate(payloads, start=1):  # one at a time: none superseded
                     sa.put(key, p)
-                    assert store.wait_until(lambda s, k=key, n=base + i: settled(s, k, n), TIMEOUT_S)
+                    assert store.wait_until(
+                        lambda s, k=key, n=base + i: settled(s, k, n), TIMEOUT_S
+                    )
             total = sum(sum(v.values()) for v in expected.values())
             assert store.wait_until(
                 lambda s: sum(c["rejected_total"] for c in s.counters().values()) >= total,
@@ -307,7 +310,9 @@ class _Child:
                 self.proc.wait()
 
 
-def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_them(free_port, wait_for):
+def test_darhp_processes_find_each_other_in_any_order_and_outside_tools_reach_them(
+    free_port, wait_for
+):
     """Two peers started one after the other (the first owns the well-known endpoint), an
     outside client on that endpoint, then the owner exits and a new process takes over."""
     port = 7447 if _port_free(7447) else free_port()  # 7447 may be held by another test run
@@ -378,7 +383,9 @@ def _tls_cfg(
     )
 
 
-def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(free_port, wait_for, tls_dir):
+def test_tls_accepts_the_client_trusting_the_ca_and_refuses_the_others(
+    free_port, wait_for, tls_dir
+):
     ep = f"tls/localhost:{free_port()}"
     server_cfg = _tls_cfg(
         listen=(ep,),

@@ -17,13 +17,20 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _run(name: str, *args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, str(EXAMPLES / name), *args], capture_output=True,
-                          text=True, timeout=timeout_s)
+    return subprocess.run(
+        [sys.executable, str(EXAMPLES / name), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
 
 
 def test_every_example_is_covered_here():
     assert sorted(p.name for p in EXAMPLES.glob("*.py")) == [
-        "fly_sim_vehicle.py", "plan_offline.py", "watch_status.py"]
+        "fly_sim_vehicle.py",
+        "plan_offline.py",
+        "watch_status.py",
+    ]
 
 
 def test_plan_offline_chases_the_actor():
@@ -63,8 +70,16 @@ def test_watch_status_prints_what_the_service_publishes(isolated_pair, tmp_path:
         th = threading.Thread(target=publish, daemon=True)
         th.start()
         try:
-            out = _run("watch_status.py", "--config", str(cfg_file), "--count", "2", "--timeout", "20",
-                       timeout_s=60.0)
+            out = _run(
+                "watch_status.py",
+                "--config",
+                str(cfg_file),
+                "--count",
+                "2",
+                "--timeout",
+                "20",
+                timeout_s=60.0,
+            )
         finally:
             stop.set()
             th.join()
@@ -78,9 +93,17 @@ def test_watch_status_gives_up_without_a_service(isolated_pair, tmp_path: Path):
     _, connect = isolated_pair("ex")
     cfg_file = tmp_path / "darhp.toml"
     cfg_file.write_text(
-        '[comms.zenoh]\nauto_discovery = false\ngossip_scouting = false\n'
+        "[comms.zenoh]\nauto_discovery = false\ngossip_scouting = false\n"
         f'connect_endpoints = ["{connect.zenoh.connect_endpoints[0]}"]\n'
     )
-    out = _run("watch_status.py", "--config", str(cfg_file), "--count", "1", "--timeout", "1",
-               timeout_s=60.0)
+    out = _run(
+        "watch_status.py",
+        "--config",
+        str(cfg_file),
+        "--count",
+        "1",
+        "--timeout",
+        "1",
+        timeout_s=60.0,
+    )
     assert out.returncode == 1 and "no status within" in out.stderr

@@ -136,8 +136,9 @@ def test_edt_against_brute_force():
     """The stored EDT is the floor (mm) of the centre-to-nearest-obstacle-cell-centre
     distance: brute force over every obstacle cell."""
     rng = np.random.default_rng(5)
-    xyz = np.concatenate([box_surface([0, 0, 0], [1.0, 1.0, 1.5], rng, spacing_m=0.2),
-                          rng.uniform(-2, 3, (20, 3))])
+    xyz = np.concatenate(
+        [box_surface([0, 0, 0], [1.0, 1.0, 1.5], rng, spacing_m=0.2), rng.uniform(-2, 3, (20, 3))]
+    )
     f = build_clearance_field(xyz, voxel_m=0.25, pad_m=0.6)
     s = f.voxel_m
     occ = np.unique(np.floor((xyz - f.origin_enu_m) / s).astype(np.int64), axis=0)
@@ -164,16 +165,27 @@ def test_empty_map_is_free():
     assert pairs_clear(f, q, q[::-1], 1.0).all()
 
 
-@pytest.mark.parametrize("bad", [np.zeros((4, 2)), np.zeros(3), np.array([[0.0, np.nan, 1.0]]),
-                                 np.array([[0.0, np.inf, 1.0]])])
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros((4, 2)), np.zeros(3), np.array([[0.0, np.nan, 1.0]]), np.array([[0.0, np.inf, 1.0]])],
+)
 def test_bad_map_raises(bad):
     with pytest.raises(InputError, match="clearance field points"):
         build_clearance_field(bad)
 
 
-@pytest.mark.parametrize("kwargs", [{"voxel_m": 0.0}, {"voxel_m": -1.0}, {"voxel_m": math.nan},
-                                    {"pad_m": -0.1}, {"max_cells": 0}, {"max_cells": 63},
-                                    {"pad_m": math.inf}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"voxel_m": 0.0},
+        {"voxel_m": -1.0},
+        {"voxel_m": math.nan},
+        {"pad_m": -0.1},
+        {"max_cells": 0},
+        {"max_cells": 63},
+        {"pad_m": math.inf},
+    ],
+)
 def test_bad_sizes_raise(kwargs):
     with pytest.raises(InputError):
         build_clearance_field(np.zeros((3, 3)), **kwargs)
@@ -228,8 +240,10 @@ def test_lower_bound_certified_and_tight(world):
     assert np.all(lb <= d)
     # inside the grid the bound loses at most 2 sqrt(3) voxel + 1 mm (lb = D - h - |u| and
     # d <= D + h + |u| + 1 mm, h and |u| each at most half the cell diagonal)
-    inside = np.all((q > field.origin_enu_m) & (q < field.origin_enu_m + np.array(field.shape)
-                                                * field.voxel_m), axis=1)
+    inside = np.all(
+        (q > field.origin_enu_m) & (q < field.origin_enu_m + np.array(field.shape) * field.voxel_m),
+        axis=1,
+    )
     near = inside & (d < 60.0)
     assert near.sum() > 1000
     assert np.all(d[near] - lb[near] <= 2.0 * math.sqrt(3) * field.voxel_m + 1e-3 + 1e-6)
@@ -252,9 +266,14 @@ def test_nearest_obstacle_exact(world):
         in_cube = np.zeros(hit.sum(), bool)
         if len(cubes):
             lo = cubes[None]
-            in_cube = np.any(np.all((near[hit][:, None] >= lo - 1e-12)
-                                    & (near[hit][:, None] <= lo + field.voxel_m + 1e-12), axis=2),
-                             axis=1)
+            in_cube = np.any(
+                np.all(
+                    (near[hit][:, None] >= lo - 1e-12)
+                    & (near[hit][:, None] <= lo + field.voxel_m + 1e-12),
+                    axis=2,
+                ),
+                axis=1,
+            )
         assert np.all(on_point | in_cube)
         # where it is unique, it is the brute-force nearest
         same = np.linalg.norm(near[hit] - near_bf[hit], axis=1) < 1e-9
@@ -383,8 +402,8 @@ def test_segment_exact_at_the_boundary():
     a, b = random_segments(rng, 150, length=3.0)
     for k in range(len(a)):
         m, _ = brute_segment_min(xyz, np.zeros((0, 3)), f.voxel_m, a[k], b[k])
-        assert pairs_clear(f, a[k:k + 1], b[k:k + 1], max(m - 1e-9, 0.0))[0]
-        assert not pairs_clear(f, a[k:k + 1], b[k:k + 1], m + 1e-9)[0]
+        assert pairs_clear(f, a[k : k + 1], b[k : k + 1], max(m - 1e-9, 0.0))[0]
+        assert not pairs_clear(f, a[k : k + 1], b[k : k + 1], m + 1e-9)[0]
     # and grazing: a segment passing one point sideways at exactly r
     p = xyz[0]
     u = np.array([1.0, 0.0, 0.0])

@@ -47,13 +47,29 @@ def test_r_max_admits_one_azimuth_step_with_the_actor_walking_but_not_two():
 
 def test_every_float_threshold_name_carries_a_unit():
     units = ("_s", "_m", "_m_s", "_m_s2", "_deg", "_deg_s", "_px", "_fraction", "_factor")
-    unitless_ok = {"lambda_detect", "epsilon", "w_max", "rho", "splat_scale", "lod_factor",
-                   "outlier_mad_factor", "qp_eps_abs", "samples_per_s", "variance_floor",
-                   "slack_weight",  # weights and solver tolerances are dimensionless here
-                   "max_limit_excess"}  # compared with speed (m/s) and acceleration (m/s^2) excesses alike
+    unitless_ok = {
+        "lambda_detect",
+        "epsilon",
+        "w_max",
+        "rho",
+        "splat_scale",
+        "lod_factor",
+        "outlier_mad_factor",
+        "qp_eps_abs",
+        "samples_per_s",
+        "variance_floor",
+        "slack_weight",  # weights and solver tolerances are dimensionless here
+        "max_limit_excess",
+    }  # compared with speed (m/s) and acceleration (m/s^2) excesses alike
     top = PlannerConfig()
-    for block in [top, *(getattr(top, f.name) for f in dataclasses.fields(top)
-                         if dataclasses.is_dataclass(getattr(top, f.name)))]:
+    for block in [
+        top,
+        *(
+            getattr(top, f.name)
+            for f in dataclasses.fields(top)
+            if dataclasses.is_dataclass(getattr(top, f.name))
+        ),
+    ]:
         for f in dataclasses.fields(block):
             if f.type in ("float", "float | None") and f.name not in unitless_ok:
                 assert f.name.endswith(units), f"{type(block).__name__}.{f.name} has no unit suffix"
@@ -105,7 +121,9 @@ def test_load_from_toml():
 
 def test_unknown_key_is_an_error_naming_it():
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['horizon'\] in \[planner\]"):
-        from_mapping(PlannerConfig, tomllib.loads("[planner]\nhorizon = 4")["planner"], where="planner")
+        from_mapping(
+            PlannerConfig, tomllib.loads("[planner]\nhorizon = 4")["planner"], where="planner"
+        )
     with pytest.raises(ConfigError, match=r"\['windows_s'\] in \[planner.prediction\]"):
         from_mapping(PlannerConfig, {"prediction": {"windows_s": 1.0}}, where="planner")
 

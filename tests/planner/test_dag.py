@@ -78,8 +78,12 @@ def test_matches_brute_force_on_random_instances():
         # 1e-9: both sum the same few float64 terms in different orders.
         assert res.cost == pytest.approx(best, abs=1e-9)
         assert res.indices in seqs
-        assert path_cost(root, layers, costs, weight, res.indices) == pytest.approx(res.cost, abs=1e-9)
-        np.testing.assert_array_equal(res.points, np.stack([layers[i][j] for i, j in enumerate(res.indices)]))
+        assert path_cost(root, layers, costs, weight, res.indices) == pytest.approx(
+            res.cost, abs=1e-9
+        )
+        np.testing.assert_array_equal(
+            res.points, np.stack([layers[i][j] for i, j in enumerate(res.indices)])
+        )
         assert len(res.indices) == len(layers)
     # the generator must really exercise both outcomes
     assert n_feasible > 100 and n_infeasible > 20
@@ -135,7 +139,9 @@ def test_error_names_the_layer_that_became_unreachable():
     with pytest.raises(NoFeasiblePath, match=r"layer 3 of 3 is unreachable.*8\.000 m"):
         shortest_path(np.zeros(3), layers, costs, 2.0, 1.0)
     with pytest.raises(NoFeasiblePath, match="layer 2 of 2 has no candidate"):
-        shortest_path(np.zeros(3), [np.ones((1, 3)), np.zeros((0, 3))], [np.zeros(1), np.zeros(0)], 2.0, 1.0)
+        shortest_path(
+            np.zeros(3), [np.ones((1, 3)), np.zeros((0, 3))], [np.zeros(1), np.zeros(0)], 2.0, 1.0
+        )
 
 
 @pytest.mark.parametrize(
@@ -277,6 +283,10 @@ def test_edge_mask_validation():
     with pytest.raises(InputError, match="one per layer"):
         shortest_path(root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2), bool)])
     with pytest.raises(InputError, match=r"edge_mask\[1\] has shape \(3, 2\); expected \(2, 3\)"):
-        shortest_path(root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2), bool), np.ones((3, 2), bool)])
+        shortest_path(
+            root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2), bool), np.ones((3, 2), bool)]
+        )
     with pytest.raises(InputError, match="dtype"):
-        shortest_path(root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2)), np.ones((2, 3), bool)])
+        shortest_path(
+            root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2)), np.ones((2, 3), bool)]
+        )

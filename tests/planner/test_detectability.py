@@ -105,8 +105,12 @@ def random_labelled_image(rng, H=9, W=11):
 def test_variance_ratio_equals_brute_force(seed, weighted):
     rng = np.random.default_rng(seed)
     img, target, valid = random_labelled_image(rng)
-    p = DetectabilityParams(bins_per_channel=int(rng.choice([4, 8, 16])), n_llr_bins=int(rng.choice([16, 64])),
-                            d_c_px=float(rng.uniform(2, 6)), w_max=float(rng.uniform(1.5, 6)))
+    p = DetectabilityParams(
+        bins_per_channel=int(rng.choice([4, 8, 16])),
+        n_llr_bins=int(rng.choice([16, 64])),
+        d_c_px=float(rng.uniform(2, 6)),
+        w_max=float(rng.uniform(1.5, 6)),
+    )
     got = variance_ratio(img, target, weighted=weighted, valid_mask=valid, params=p)
     want = brute_force_vr(img, target, valid, p, weighted)
     assert got == pytest.approx(want, rel=1e-12)  # same formula, only summation order differs
@@ -116,14 +120,31 @@ def test_variance_ratio_equals_brute_force(seed, weighted):
 def test_numba_scorer_equals_numpy_variance_ratio(seed):
     rng = np.random.default_rng(100 + seed)
     img, target, valid = random_labelled_image(rng, 24, 32)
-    label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(np.uint8)
+    label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(
+        np.uint8
+    )
     p = DetectabilityParams(bins_per_channel=int(rng.choice([4, 8, 16])))
     B, n = p.bins_per_channel, p.n_llr_bins
     for weighted in (True, False):
         want = variance_ratio(img, target, weighted=weighted, valid_mask=valid, params=p)
         got = K.variance_ratio_image(
-            img, label, B, p.epsilon, p.w_max, p.d_c_for(32), n, weighted, p.floor(), 1, 0.0, 0.0,
-            np.empty(B**3), np.empty(B**3), np.empty(24 * 32, np.int64), np.empty(n), np.empty(n),
+            img,
+            label,
+            B,
+            p.epsilon,
+            p.w_max,
+            p.d_c_for(32),
+            n,
+            weighted,
+            p.floor(),
+            1,
+            0.0,
+            0.0,
+            np.empty(B**3),
+            np.empty(B**3),
+            np.empty(24 * 32, np.int64),
+            np.empty(n),
+            np.empty(n),
         )
         assert got == pytest.approx(want, rel=1e-12)
 
@@ -156,7 +177,9 @@ def test_variance_ratio_decomposition(seed):
     ma, mb = h[a].mean(), h[b].mean()
     f = p.floor()
     want = (va + vb) / (2 * (va + vb + f)) + (ma - mb) ** 2 / (4 * (va + vb + f))
-    assert variance_ratio(img, target, weighted=False, valid_mask=valid, params=p) == pytest.approx(want, rel=1e-10)
+    assert variance_ratio(img, target, weighted=False, valid_mask=valid, params=p) == pytest.approx(
+        want, rel=1e-10
+    )
 
 
 def test_distinct_colours_score_far_above_same_colours():
@@ -164,7 +187,10 @@ def test_distinct_colours_score_far_above_same_colours():
     distinct, t = _actor_on(RED)
     same, _ = _actor_on(BLUE)
     # mild noise so that neither image is degenerate
-    noisy = [np.clip(x.astype(int) + rng.integers(-6, 7, x.shape), 0, 255).astype(np.uint8) for x in (distinct, same)]
+    noisy = [
+        np.clip(x.astype(int) + rng.integers(-6, 7, x.shape), 0, 255).astype(np.uint8)
+        for x in (distinct, same)
+    ]
     for weighted in (True, False):
         r_distinct = variance_ratio(noisy[0], t, weighted=weighted)
         r_same = variance_ratio(noisy[1], t, weighted=weighted)
@@ -180,7 +206,11 @@ def test_confusing_pixels_near_actor_lower_weighted_score_only():
     near_img[14:16, 16:22] = BLUE
     near_img[24:26, 16:22] = BLUE
     far_img[0:4, 0:6] = BLUE
-    assert np.all(near_img[~t] == BLUE, axis=-1).sum() == np.all(far_img[~t] == BLUE, axis=-1).sum() == 24
+    assert (
+        np.all(near_img[~t] == BLUE, axis=-1).sum()
+        == np.all(far_img[~t] == BLUE, axis=-1).sum()
+        == 24
+    )
     p = DetectabilityParams()
     unw_near = variance_ratio(near_img, t, weighted=False, params=p)
     unw_far = variance_ratio(far_img, t, weighted=False, params=p)
@@ -208,14 +238,17 @@ def test_empty_pixels_are_excluded():
     img, t = _actor_on(RED)
     img[0:10, 0:10] = GREEN
     valid = np.ones_like(t)
-    junk = np.zeros((40, 15, 3), np.uint8) + np.array(BLUE, np.uint8)  # actor-coloured junk, masked out
+    junk = np.zeros((40, 15, 3), np.uint8) + np.array(
+        BLUE, np.uint8
+    )  # actor-coloured junk, masked out
     wide = np.concatenate([img, junk], axis=1)
     wide_t = np.concatenate([t, np.zeros((40, 15), bool)], axis=1)
     wide_v = np.concatenate([valid, np.zeros((40, 15), bool)], axis=1)
     p = DetectabilityParams(d_c_px=10.0)  # fixed d_c: the widths differ
     for weighted in (True, False):
-        assert variance_ratio(wide, wide_t, valid_mask=wide_v, weighted=weighted, params=p) == pytest.approx(
-            variance_ratio(img, t, weighted=weighted, params=p), rel=1e-12)
+        assert variance_ratio(
+            wide, wide_t, valid_mask=wide_v, weighted=weighted, params=p
+        ) == pytest.approx(variance_ratio(img, t, weighted=weighted, params=p), rel=1e-12)
 
 
 def test_detectability_cost_positive_and_decreasing():
@@ -233,7 +266,9 @@ def test_look_at_rotations_match_camera_pose():
     targets[0] = eyes[0] + np.array([0, 0, -2.0])  # straight down
     R = look_at_rotations(eyes, targets)
     for i in range(20):
-        np.testing.assert_allclose(R[i], CameraPose.look_at(eyes[i], targets[i]).R_world_cam, atol=1e-15)
+        np.testing.assert_allclose(
+            R[i], CameraPose.look_at(eyes[i], targets[i]).R_world_cam, atol=1e-15
+        )
 
 
 @pytest.fixture(scope="module")
@@ -249,7 +284,10 @@ def prepared(scene):
 
 
 def _horizon(rng, n_poses, vs: ViewSphereParams):
-    poses = [Pose.from_xyz_yaw(np.r_[rng.uniform(-20, 20, 2), 0.0], rng.uniform(-3, 3)) for _ in range(n_poses)]
+    poses = [
+        Pose.from_xyz_yaw(np.r_[rng.uniform(-20, 20, 2), 0.0], rng.uniform(-3, 3))
+        for _ in range(n_poses)
+    ]
     return poses, [view_sphere(p.p_enu_m + np.array([0, 0, vs.target_height_m]), vs) for p in poses]
 
 
@@ -261,7 +299,8 @@ def test_score_view_on_a_render_and_absent_actor_scores_zero(scene, prepared):
     pose = CameraPose.look_at(np.array([4.0, 1.0, 2.5]), np.array([0.0, 0.0, 0.9]))
     view = render_view(cam, pose, bg, actor.transformed(a))
     assert score_view(view) == pytest.approx(
-        variance_ratio(view.rgb, view.actor_mask, valid_mask=view.valid_mask), rel=1e-15)
+        variance_ratio(view.rgb, view.actor_mask, valid_mask=view.valid_mask), rel=1e-15
+    )
     away = CameraPose.look_at(np.array([4.0, 1.0, 2.5]), np.array([8.0, 2.0, 0.9]))  # actor behind
     assert score_view(render_view(cam, away, bg, actor.transformed(a))) == 0.0
 
@@ -276,12 +315,18 @@ def test_score_viewpoints_equals_render_then_score(scene, prepared):
     poses, layers = _horizon(rng, 4, vs)
     dp = DetectabilityParams()
     for prepared in (actor, prepare_actor_cloud(actor, bg)):
-        got = score_viewpoints(cam, bg, prepared, poses, layers, dp, target_height_m=vs.target_height_m)
+        got = score_viewpoints(
+            cam, bg, prepared, poses, layers, dp, target_height_m=vs.target_height_m
+        )
         assert [len(g) for g in got] == [len(v) for v in layers]
         for i, pose in enumerate(poses):
             for j, eye in enumerate(layers[i]):
-                view = render_view(cam, CameraPose.look_at(eye, pose.p_enu_m + np.array([0, 0, 0.9])), bg,
-                                   actor.transformed(pose))
+                view = render_view(
+                    cam,
+                    CameraPose.look_at(eye, pose.p_enu_m + np.array([0, 0, 0.9])),
+                    bg,
+                    actor.transformed(pose),
+                )
                 assert got[i][j] == pytest.approx(score_view(view, dp), rel=1e-9, abs=1e-12)
     flat = np.concatenate(got)
     assert np.all(flat >= 0) and np.count_nonzero(flat) > len(flat) // 2
@@ -291,13 +336,17 @@ def test_score_viewpoints_bad_input(scene, prepared):
     actor = scene[1]
     bg = prepared
     with pytest.raises(InputError, match="viewpoint sets"):
-        score_viewpoints(PinholeCamera(), bg, actor, [Pose.from_xyz_yaw(np.zeros(3))], [], DetectabilityParams())
+        score_viewpoints(
+            PinholeCamera(), bg, actor, [Pose.from_xyz_yaw(np.zeros(3))], [], DetectabilityParams()
+        )
     with pytest.raises(InputError, match="prepare_background"):
         score_viewpoints(PinholeCamera(), scene[0], actor, [], [])
     with pytest.raises(InputError, match="Pose"):
         score_viewpoints(PinholeCamera(), bg, actor, [np.zeros(3)], [np.zeros((1, 3))])
     with pytest.raises(InputError, match=r"expected \(M, 3\)"):
-        score_viewpoints(PinholeCamera(), bg, actor, [Pose.from_xyz_yaw(np.zeros(3))], [np.zeros((2, 2))])
+        score_viewpoints(
+            PinholeCamera(), bg, actor, [Pose.from_xyz_yaw(np.zeros(3))], [np.zeros((2, 2))]
+        )
 
 
 def test_low_resolution_ranks_views_like_320x240(scene, prepared):
@@ -330,8 +379,15 @@ def test_low_resolution_ranks_views_like_320x240(scene, prepared):
     top = [np.argmax(a) in np.argsort(b)[-3:] for a, b in zip(lo, hi)]
     # what planning loses: lambda * (L(320x240 score of the 64x48 choice) - L(best)), metres,
     # against picking a view at random
-    regret = np.mean([20 * (detectability_cost(b[np.argmax(a)]) - detectability_cost(b.max())) for a, b in zip(lo, hi)])
-    random_pick = np.mean([20 * (np.mean(detectability_cost(b)) - detectability_cost(b.max())) for b in hi])
+    regret = np.mean(
+        [
+            20 * (detectability_cost(b[np.argmax(a)]) - detectability_cost(b.max()))
+            for a, b in zip(lo, hi)
+        ]
+    )
+    random_pick = np.mean(
+        [20 * (np.mean(detectability_cost(b)) - detectability_cost(b.max())) for b in hi]
+    )
     assert regret < 0.15 * random_pick
     assert np.mean(rhos) > 0.85 and np.mean(taus) > 0.7 and pooled > 0.9 and np.mean(top) > 0.8
 
@@ -363,7 +419,9 @@ def test_score_viewpoints_occluded_actor_scores_zero_and_empty_layers():
     from darhp.planner.cloud import RgbCloud
 
     ground = np.column_stack([rng.uniform(-15, 15, (40_000, 2)), np.zeros(40_000)])
-    wall = np.column_stack([np.full(20_000, 3.0), rng.uniform(-4, 4, 20_000), rng.uniform(0, 5, 20_000)])
+    wall = np.column_stack(
+        [np.full(20_000, 3.0), rng.uniform(-4, 4, 20_000), rng.uniform(0, 5, 20_000)]
+    )
     xyz = np.concatenate([ground, wall]).astype(np.float32)
     rgb = np.concatenate([np.tile([60, 140, 60], (40_000, 1)), np.tile([200, 40, 40], (20_000, 1))])
     bg = prepare_background(RgbCloud(xyz, rgb), RenderParams())

@@ -48,12 +48,17 @@ def test_range_cost_of_a_flat_replan_is_not_stretched_and_all_hidden_is_hidden()
     flat = [np.array([2.0, 2.05, 2.1])]
     c = detectability_costs(flat, RANGE)[0]
     assert c.max() == pytest.approx(0.1 / (0.25 * 2.1))  # the floor, not 1
-    assert np.all(detectability_costs([np.zeros(3), np.full(2, np.nan)], RANGE)[0] == RANGE.hidden_cost_factor)
+    assert np.all(
+        detectability_costs([np.zeros(3), np.full(2, np.nan)], RANGE)[0] == RANGE.hidden_cost_factor
+    )
 
 
 def _ring_layers(n_steps=4, walk=(1.3, 0.0, 0.0)):
     vs = ViewSphereParams()
-    return [view_sphere(np.array([walk[0] * (i + 1), walk[1] * (i + 1), 0.9]), vs) for i in range(n_steps)]
+    return [
+        view_sphere(np.array([walk[0] * (i + 1), walk[1] * (i + 1), 0.9]), vs)
+        for i in range(n_steps)
+    ]
 
 
 def test_scenes_whose_scores_differ_tenfold_plan_the_same_with_the_range_cost():
@@ -89,6 +94,8 @@ def test_lambda_is_the_travel_worth_the_worst_to_best_view(scale):
     for extra in (3.5, 3.99, 4.01, 4.5):
         layer = [np.array([[2.0, 0.0, 0.0], [0.0, 2.0 + extra, 0.0]])]
         scores = [np.array([1.0, 2.0]) * scale]  # span 1 >= floor 0.25 x 2
-        costs = detectability_costs(scores, dataclasses.replace(RANGE, cost_span_floor_fraction=0.25))
+        costs = detectability_costs(
+            scores, dataclasses.replace(RANGE, cost_span_floor_fraction=0.25)
+        )
         res = shortest_path(root, layer, costs, 20.0, lam)
         assert int(res.indices[0]) == (1 if extra < lam else 0)

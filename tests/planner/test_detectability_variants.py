@@ -46,11 +46,17 @@ def brute_force(img, target, valid, p: DetectabilityParams) -> float:
     def in_window(r, c):
         if p.metric not in ("window", "window_weighted"):
             return True
-        return (abs(r - (r0 + r1) / 2) <= p.window_factor * box_h / 2
-                and abs(c - (c0 + c1) / 2) <= p.window_factor * box_w / 2)
+        return (
+            abs(r - (r0 + r1) / 2) <= p.window_factor * box_h / 2
+            and abs(c - (c0 + c1) / 2) <= p.window_factor * box_w / 2
+        )
 
-    U_b = [(r, c) for r in range(H) for c in range(W)
-           if valid[r, c] and not target[r, c] and in_window(r, c)]
+    U_b = [
+        (r, c)
+        for r in range(H)
+        for c in range(W)
+        if valid[r, c] and not target[r, c] and in_window(r, c)
+    ]
 
     def bin_of(rc):
         return tuple(int(ch) * B // 256 for ch in img[rc])
@@ -75,7 +81,11 @@ def brute_force(img, target, valid, p: DetectabilityParams) -> float:
     ra = sum(r for r, _ in U_a) / len(U_a)
     ca = sum(c for _, c in U_a) / len(U_a)
     weighted = p.metric in ("paper", "window_weighted", "actor_scaled")
-    d_c = p.d_c_actor_factor * box_h if p.metric in ("window_weighted", "actor_scaled") else p.d_c_for(W)
+    d_c = (
+        p.d_c_actor_factor * box_h
+        if p.metric in ("window_weighted", "actor_scaled")
+        else p.d_c_for(W)
+    )
 
     def w(u):
         if not weighted:
@@ -112,9 +122,13 @@ def random_image(rng, H=14, W=16):
 
 def _params(rng, metric):
     return DetectabilityParams(
-        metric=metric, bins_per_channel=int(rng.choice([4, 8])), n_llr_bins=int(rng.choice([16, 64])),
-        window_factor=float(rng.choice([1.5, 2.0, 3.0])), d_c_actor_factor=float(rng.choice([0.7, 1.5])),
-        w_max=float(rng.choice([4.0, 16.0])))
+        metric=metric,
+        bins_per_channel=int(rng.choice([4, 8])),
+        n_llr_bins=int(rng.choice([16, 64])),
+        window_factor=float(rng.choice([1.5, 2.0, 3.0])),
+        d_c_actor_factor=float(rng.choice([0.7, 1.5])),
+        w_max=float(rng.choice([4.0, 16.0])),
+    )
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -134,12 +148,28 @@ def test_compiled_scorer_equals_numpy_for_each_variant(metric, seed):
     H, W = 14, 16
     img, target, valid = random_image(rng, H, W)
     p = _params(rng, metric)
-    label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(np.uint8)
+    label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(
+        np.uint8
+    )
     B, n = p.bins_per_channel, p.n_llr_bins
     got = K.variance_ratio_image(
-        img, label, B, p.epsilon, p.w_max, p.d_c_for(W), n, p.weighted, p.floor(), 1,
-        p.window_factor if p.windowed else 0.0, p.d_c_actor_factor if p.actor_scaled_d_c else 0.0,
-        np.empty(B**3), np.empty(B**3), np.empty(H * W, np.int64), np.empty(n), np.empty(n),
+        img,
+        label,
+        B,
+        p.epsilon,
+        p.w_max,
+        p.d_c_for(W),
+        n,
+        p.weighted,
+        p.floor(),
+        1,
+        p.window_factor if p.windowed else 0.0,
+        p.d_c_actor_factor if p.actor_scaled_d_c else 0.0,
+        np.empty(B**3),
+        np.empty(B**3),
+        np.empty(H * W, np.int64),
+        np.empty(n),
+        np.empty(n),
     )
     assert got == pytest.approx(variance_ratio(img, target, valid_mask=valid, params=p), rel=1e-12)
 
@@ -164,7 +194,9 @@ def test_contrasting_immediate_background_outranks_matching_whatever_the_far(met
     """White actor: dark right around it beats white right around it, for any far
     background of either view (the far backgrounds are varied independently)."""
     p = DetectabilityParams(metric=metric, window_factor=2.0)
-    contrast = [variance_ratio(*_scene(DARK, f), params=p) for f in (WHITE, DARK, RED, (120, 160, 60))]
+    contrast = [
+        variance_ratio(*_scene(DARK, f), params=p) for f in (WHITE, DARK, RED, (120, 160, 60))
+    ]
     matching = variance_ratio(*_scene(WHITE, far), params=p)
     assert min(contrast) > 2.0 * matching
 
@@ -174,7 +206,9 @@ def test_paper_metric_is_swayed_by_far_background():
     background over a contrasting far one scores above a contrasting immediate one over a
     matching far one (the far pixels outnumber the near ones)."""
     p = DetectabilityParams(metric="paper")
-    assert variance_ratio(*_scene(WHITE, DARK), params=p) > variance_ratio(*_scene(DARK, WHITE), params=p)
+    assert variance_ratio(*_scene(WHITE, DARK), params=p) > variance_ratio(
+        *_scene(DARK, WHITE), params=p
+    )
 
 
 @pytest.mark.parametrize("metric", ["window", "window_weighted"])
@@ -227,4 +261,7 @@ def test_crop_camera_spans_the_actor_heights_asked_for():
     assert cam.width_px == cam.height_px == 40
     assert 2 * d * math.tan(cam.vfov_rad / 2) == pytest.approx(3.0 * h, rel=1e-9)
     assert min_px == round(p.min_actor_px * (cam.fx / base.fx) ** 2)
-    assert scoring_camera(base, dataclasses.replace(p, crop_factor=0.0), actor, eyes, targets) == (base, p.min_actor_px)
+    assert scoring_camera(base, dataclasses.replace(p, crop_factor=0.0), actor, eyes, targets) == (
+        base,
+        p.min_actor_px,
+    )

@@ -78,11 +78,16 @@ def _great_circle(lat0, lon0, lat1, lon1, r):
     p0, p1, dl = math.radians(lat0), math.radians(lat1), math.radians(lon1 - lon0)
     h = math.sin((p1 - p0) / 2) ** 2 + math.cos(p0) * math.cos(p1) * math.sin(dl / 2) ** 2
     d = 2 * r * math.asin(math.sqrt(h))
-    brg = math.atan2(math.sin(dl) * math.cos(p1), math.cos(p0) * math.sin(p1) - math.sin(p0) * math.cos(p1) * math.cos(dl))
+    brg = math.atan2(
+        math.sin(dl) * math.cos(p1),
+        math.cos(p0) * math.sin(p1) - math.sin(p0) * math.cos(p1) * math.cos(dl),
+    )
     return d, brg
 
 
-@pytest.mark.parametrize(("lat1", "lon1"), [(47.406742, 8.545594), (47.397742, 8.558), (47.39, 8.53), (47.5, 8.7)])
+@pytest.mark.parametrize(
+    ("lat1", "lon1"), [(47.406742, 8.545594), (47.397742, 8.558), (47.39, 8.53), (47.5, 8.7)]
+)
 def test_geodetic_offsets_are_px4s_azimuthal_equidistant_projection(lat1, lon1):
     from darhp.planner.frames import PX4_EARTH_RADIUS_M, geodetic_to_ned_m, ned_to_geodetic
 

@@ -53,7 +53,9 @@ def test_pose_apply_matches_matrix():
 
 def _cloud(n=10):
     rng = np.random.default_rng(0)
-    return RgbCloud(rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8))
+    return RgbCloud(
+        rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    )
 
 
 def test_cloud_validation_messages():
@@ -84,7 +86,11 @@ def test_voxel_downsample_against_brute_force():
     for i, k in enumerate(map(tuple, np.floor(xyz / np.float32(0.5)).astype(int))):
         groups.setdefault(k, []).append(i)
     assert len(out) == len(groups)
-    expected = np.array(sorted(xyz[idx].astype(np.float64).mean(axis=0).round(4).tolist() for idx in groups.values()))
+    expected = np.array(
+        sorted(
+            xyz[idx].astype(np.float64).mean(axis=0).round(4).tolist() for idx in groups.values()
+        )
+    )
     got = np.array(sorted(out.xyz.astype(np.float64).round(4).tolist()))
     np.testing.assert_allclose(got, expected, atol=2e-4)
 

@@ -29,11 +29,15 @@ from darhp.sim.world.synthetic import box_actor, patch_yard
 TARGET_H = 0.9  # look-at height above the actor's feet (ViewSphereParams default)
 
 
-def _wall_map(rng: np.random.Generator, wall_x_m: float, top_m: float, spacing_m: float = 0.08) -> RgbCloud:
+def _wall_map(
+    rng: np.random.Generator, wall_x_m: float, top_m: float, spacing_m: float = 0.08
+) -> RgbCloud:
     """A red wall, the plane x = wall_x_m, 10 m wide (|y| <= 5), from the ground to top_m,
     sampled at about spacing_m, on a green ground square of 30 m (10 cm spacing)."""
     n_w = int(10.0 * top_m / spacing_m**2)
-    wall = np.column_stack([np.full(n_w, wall_x_m), rng.uniform(-5, 5, n_w), rng.uniform(0, top_m, n_w)])
+    wall = np.column_stack(
+        [np.full(n_w, wall_x_m), rng.uniform(-5, 5, n_w), rng.uniform(0, top_m, n_w)]
+    )
     g = rng.uniform(-15, 15, (90_000, 2))
     xyz = np.concatenate([wall, np.column_stack([g, np.zeros(len(g))])]).astype(np.float32)
     rgb = np.concatenate([np.tile([200, 40, 40], (n_w, 1)), np.tile([60, 140, 60], (len(g), 1))])
@@ -45,8 +49,13 @@ def _eyes_facing(side: float, n: int = 5) -> np.ndarray:
     at the origin, within +-20 deg of azimuth around the +x (side 1) or -x (side -1) axis."""
     el = np.radians(25.0)
     az = np.radians(np.linspace(-20, 20, n)) + (0.0 if side > 0 else np.pi)
-    return np.column_stack([5 * np.cos(el) * np.cos(az), 5 * np.cos(el) * np.sin(az),
-                            TARGET_H + 5 * np.sin(el) * np.ones(n)])
+    return np.column_stack(
+        [
+            5 * np.cos(el) * np.cos(az),
+            5 * np.cos(el) * np.sin(az),
+            TARGET_H + 5 * np.sin(el) * np.ones(n),
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +71,9 @@ def test_actor_fully_behind_a_wall_costs_exactly_the_maximum(actor):
     dp = DetectabilityParams()
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.4)
     hidden, clear = _eyes_facing(+1), _eyes_facing(-1)
-    d = score_viewpoints_detail(RenderParams().camera(), bg, actor, [pose, pose], [hidden, clear], dp)
+    d = score_viewpoints_detail(
+        RenderParams().camera(), bg, actor, [pose, pose], [hidden, clear], dp
+    )
     h, c = d
     assert np.all(h.unoccluded_px >= 12)  # the actor is in frame: ~15-25 px unoccluded
     assert np.all(h.actor_px < dp.min_actor_px)
@@ -86,13 +97,18 @@ def test_min_actor_px_is_the_threshold(actor):
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.0)
     cam = RenderParams().camera()
     eyes = _eyes_facing(+1)
-    d1 = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], DetectabilityParams(min_actor_px=1))[0]
+    d1 = score_viewpoints_detail(
+        cam, bg, actor, [pose], [eyes], DetectabilityParams(min_actor_px=1)
+    )[0]
     assert np.all(d1.actor_px < d1.unoccluded_px) and np.any(d1.actor_px >= 2)  # partly hidden
     for j in np.nonzero(d1.actor_px >= 2)[0]:
         k = int(d1.actor_px[j])
-        at = score_viewpoints_detail(cam, bg, actor, [pose], [eyes[j : j + 1]], DetectabilityParams(min_actor_px=k))[0]
-        above = score_viewpoints_detail(cam, bg, actor, [pose], [eyes[j : j + 1]],
-                                        DetectabilityParams(min_actor_px=k + 1))[0]
+        at = score_viewpoints_detail(
+            cam, bg, actor, [pose], [eyes[j : j + 1]], DetectabilityParams(min_actor_px=k)
+        )[0]
+        above = score_viewpoints_detail(
+            cam, bg, actor, [pose], [eyes[j : j + 1]], DetectabilityParams(min_actor_px=k + 1)
+        )[0]
         assert at.scores[0] == d1.scores[j] and at.scores[0] > 0
         assert above.scores[0] == 0.0 and above.actor_px[0] == k
 
@@ -162,14 +178,19 @@ def random_scene():
 def test_numba_detail_equals_numpy_reference(random_scene, actor):
     bg, rng = random_scene
     vs = ViewSphereParams(n_azimuth=6, elevations_deg=(10.0, 40.0))
-    poses = [Pose.from_xyz_yaw(np.r_[rng.uniform(-8, 8, 2), 0.0], rng.uniform(-3, 3)) for _ in range(3)]
+    poses = [
+        Pose.from_xyz_yaw(np.r_[rng.uniform(-8, 8, 2), 0.0], rng.uniform(-3, 3)) for _ in range(3)
+    ]
     layers = view_spheres(poses, vs)
     cam = PinholeCamera(64, 48)
     prep = prepare_actor_cloud(actor, bg)
     for weighted in (True, False):
-        got = score_viewpoints_detail(cam, bg, prep, poses, layers, DetectabilityParams(), weighted=weighted)
-        ref = score_viewpoints_detail(cam, bg, prep, poses, layers, DetectabilityParams(), weighted=weighted,
-                                      backend="numpy")
+        got = score_viewpoints_detail(
+            cam, bg, prep, poses, layers, DetectabilityParams(), weighted=weighted
+        )
+        ref = score_viewpoints_detail(
+            cam, bg, prep, poses, layers, DetectabilityParams(), weighted=weighted, backend="numpy"
+        )
         for g, r in zip(got, ref):
             np.testing.assert_array_equal(g.actor_px, r.actor_px)
             np.testing.assert_array_equal(g.unoccluded_px, r.unoccluded_px)
@@ -183,11 +204,14 @@ def test_numba_detail_equals_numpy_reference(random_scene, actor):
 
 def test_absent_actor_has_nan_fraction_and_zero_score(random_scene):
     bg, _ = random_scene
-    empty = PreparedActor(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32))
+    empty = PreparedActor(
+        np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32)
+    )
     eyes = np.array([[5.0, 0.0, 3.0], [0.0, 5.0, 2.0]])
     for backend in ("numba", "numpy"):
-        d = score_viewpoints_detail(PinholeCamera(), bg, empty, [Pose.from_xyz_yaw(np.zeros(3))], [eyes],
-                                    backend=backend)[0]  # type: ignore[arg-type]
+        d = score_viewpoints_detail(
+            PinholeCamera(), bg, empty, [Pose.from_xyz_yaw(np.zeros(3))], [eyes], backend=backend
+        )[0]  # type: ignore[arg-type]
         assert np.all(d.unoccluded_px == 0) and np.all(d.actor_px == 0)
         assert np.all(np.isnan(d.visible_fraction)) and np.all(d.scores == 0.0)
     v = ViewScores.from_counts(np.array([0.0, 2.0]), np.array([0, 3]), np.array([0, 4]))
@@ -204,11 +228,16 @@ def test_clear_views_clear_the_default_threshold(actor):
     min_actor_px actor pixels, while the fully hidden views above leak at most a stray one."""
     rng = np.random.default_rng(4)
     g = rng.uniform(-30, 30, (60_000, 2))
-    ground = RgbCloud(np.column_stack([g, np.zeros(len(g))]).astype(np.float32),
-                      np.tile(np.array([90, 140, 70], np.uint8), (len(g), 1)))
+    ground = RgbCloud(
+        np.column_stack([g, np.zeros(len(g))]).astype(np.float32),
+        np.tile(np.array([90, 140, 70], np.uint8), (len(g), 1)),
+    )
     bg = prepare_background(ground, RenderParams())
     vs = ViewSphereParams()
-    poses = [Pose.from_xyz_yaw(np.r_[rng.uniform(-10, 10, 2), 0.0], rng.uniform(-3, 3)) for _ in range(12)]
+    poses = [
+        Pose.from_xyz_yaw(np.r_[rng.uniform(-10, 10, 2), 0.0], rng.uniform(-3, 3))
+        for _ in range(12)
+    ]
     d = score_viewpoints_detail(RenderParams().camera(), bg, actor, poses, view_spheres(poses, vs))
     vis = np.concatenate([x.actor_px for x in d])
     unocc = np.concatenate([x.unoccluded_px for x in d])
@@ -219,6 +248,12 @@ def test_clear_views_clear_the_default_threshold(actor):
     assert np.all(np.concatenate([x.scores for x in d]) > 0)
     hidden = dataclasses.replace(DetectabilityParams(), min_actor_px=1)
     bgw = prepare_background(_wall_map(rng, 2.5, 4.0), RenderParams())
-    h = score_viewpoints_detail(RenderParams().camera(), bgw, actor, [Pose.from_xyz_yaw(np.zeros(3), 1.0)], [_eyes_facing(+1, 9)],
-                                 hidden)
+    h = score_viewpoints_detail(
+        RenderParams().camera(),
+        bgw,
+        actor,
+        [Pose.from_xyz_yaw(np.zeros(3), 1.0)],
+        [_eyes_facing(+1, 9)],
+        hidden,
+    )
     assert h[0].actor_px.max() <= 1

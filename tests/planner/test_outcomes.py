@@ -28,7 +28,10 @@ def test_a_forced_replan_says_so():
     from darhp.planner.config import PlannerConfig
 
     rhp = RecedingHorizonPlanner(PlannerConfig())
-    hist = [StampedPose(0.1 * k, Pose.from_xyz_yaw(np.array([0.1 * k, 0.0, 0.0]), 0.0)) for k in range(5)]
+    hist = [
+        StampedPose(0.1 * k, Pose.from_xyz_yaw(np.array([0.1 * k, 0.0, 0.0]), 0.0))
+        for k in range(5)
+    ]
     start = VehicleState(np.array([-5.0, 0.0, 3.0]), np.zeros(3), np.zeros(3), 0.0)
     res = rhp.replan(hist, 0.4, start)
     assert res.replanned and res.triggers == (Trigger.FORCED,)

@@ -65,7 +65,9 @@ def test_single_observation_gives_zero_velocity_and_observed_yaw():
 
 def test_slow_actor_keeps_last_observed_yaw():
     stamps = np.arange(5) * 0.1
-    fit = fit_constant_velocity(track(stamps, v=np.array([0.05, 0.0, 0.0]), yaw=-2.0), PredictionParams())
+    fit = fit_constant_velocity(
+        track(stamps, v=np.array([0.05, 0.0, 0.0]), yaw=-2.0), PredictionParams()
+    )
     assert fit.poses_at(np.array([1.0]))[0].yaw_rad == pytest.approx(-2.0)
 
 
@@ -112,7 +114,9 @@ def test_stale_history_holds_position():
 
 def test_speed_is_clipped():
     stamps = np.arange(3) * 0.1
-    fit = fit_constant_velocity(track(stamps, v=np.array([30.0, 0, 0])), PredictionParams(max_speed_m_s=5.0))
+    fit = fit_constant_velocity(
+        track(stamps, v=np.array([30.0, 0, 0])), PredictionParams(max_speed_m_s=5.0)
+    )
     assert np.linalg.norm(fit.v_enu_m_s) == pytest.approx(5.0)
 
 
@@ -153,8 +157,10 @@ def test_accumulated_error_grows_on_a_turning_track_and_matches_the_sum():
     totals = [acc.update(obs[:k]) for k in range(n_fit + 1, len(obs) + 1)]
     assert all(b > a for a, b in zip(totals[1:], totals[2:]))  # strictly growing once it turns
     # brute force: the sum of distances to the straight-line prediction
-    expect = sum(np.linalg.norm(p[k] - (np.array([1.0, 0, 0]) + np.array([1.0, 0, 0]) * (t[k] - 1.0)))
-                 for k in range(n_fit, len(obs)))
+    expect = sum(
+        np.linalg.norm(p[k] - (np.array([1.0, 0, 0]) + np.array([1.0, 0, 0]) * (t[k] - 1.0)))
+        for k in range(n_fit, len(obs))
+    )
     assert totals[-1] == pytest.approx(expect, rel=1e-9)
     # re-sending the same window adds nothing; an observation arriving late is not counted
     assert acc.update(obs) == pytest.approx(expect, rel=1e-9)
@@ -171,11 +177,15 @@ def test_accumulated_error_inactive_before_reset():
 def test_max_observations_and_fit_vertical():
     # climbing at 0.5 m/s; an old segment walked west must not enter a 5-observation fit
     old = track(np.arange(0, 1.0, 0.1), v=np.array([-1.0, 0, 0]))
-    new = [StampedPose(1.0 + 0.1 * k, Pose.from_xyz_yaw(P0 + np.array([0.3 * k, 0, 0.05 * k]), 0.0)) for k in range(5)]
+    new = [
+        StampedPose(1.0 + 0.1 * k, Pose.from_xyz_yaw(P0 + np.array([0.3 * k, 0, 0.05 * k]), 0.0))
+        for k in range(5)
+    ]
     params = PredictionParams(window_s=10.0, max_observations=5)
     fit = fit_constant_velocity(old + new, params)
     assert fit.n_used == 5
     np.testing.assert_allclose(fit.v_enu_m_s, [3.0, 0.0, 0.5], atol=1e-9)
-    flat = fit_constant_velocity(old + new, PredictionParams(window_s=10.0, max_observations=5,
-                                                             fit_vertical=False))
+    flat = fit_constant_velocity(
+        old + new, PredictionParams(window_s=10.0, max_observations=5, fit_vertical=False)
+    )
     np.testing.assert_allclose(flat.v_enu_m_s, [3.0, 0.0, 0.0], atol=1e-9)

@@ -18,8 +18,19 @@ FILES = sorted(PLANNER.glob("*.py"))
 
 FORBIDDEN_CALLS = {"print", "open", "input", "breakpoint"}
 # numpy's global-RNG entry points (np.random.default_rng(seed) is the allowed way)
-GLOBAL_RNG = {"seed", "rand", "randn", "randint", "random", "normal", "uniform", "choice",
-              "shuffle", "permutation", "random_sample"}
+GLOBAL_RNG = {
+    "seed",
+    "rand",
+    "randn",
+    "randint",
+    "random",
+    "normal",
+    "uniform",
+    "choice",
+    "shuffle",
+    "permutation",
+    "random_sample",
+}
 
 
 def _violations(path: Path) -> list[str]:
@@ -30,9 +41,14 @@ def _violations(path: Path) -> list[str]:
             f = node.func
             if isinstance(f, ast.Name) and f.id in FORBIDDEN_CALLS:
                 out.append(f"{path.name}:{node.lineno} calls {f.id}()")
-            if (isinstance(f, ast.Attribute) and f.attr in GLOBAL_RNG
-                    and isinstance(f.value, ast.Attribute) and f.value.attr == "random"
-                    and isinstance(f.value.value, ast.Name) and f.value.value.id in {"np", "numpy"}):
+            if (
+                isinstance(f, ast.Attribute)
+                and f.attr in GLOBAL_RNG
+                and isinstance(f.value, ast.Attribute)
+                and f.value.attr == "random"
+                and isinstance(f.value.value, ast.Name)
+                and f.value.value.id in {"np", "numpy"}
+            ):
                 out.append(f"{path.name}:{node.lineno} uses the global RNG np.random.{f.attr}")
     return out
 
@@ -50,8 +66,7 @@ def test_planner_module_is_pure(path: Path):
 def test_the_scanner_catches_violations(tmp_path: Path):
     bad = tmp_path / "bad.py"
     bad.write_text(
-        "import numpy as np\n"
-        "def f():\n    print(1)\n    open('x')\n    return np.random.rand(3)\n"
+        "import numpy as np\ndef f():\n    print(1)\n    open('x')\n    return np.random.rand(3)\n"
     )
     found = _violations(bad)
     assert any("calls print()" in v for v in found)

@@ -17,7 +17,9 @@ NO_IN = (np.zeros((0, 2)), np.zeros(0), np.zeros(0))
 
 def problem(A=None, b=None, C=None, l=None, u=None):  # noqa: E741
     A_, b_ = NO_EQ if A is None else (np.asarray(A, float), np.asarray(b, float))
-    C_, l_, u_ = NO_IN if C is None else (np.asarray(C, float), np.asarray(l, float), np.asarray(u, float))
+    C_, l_, u_ = (
+        NO_IN if C is None else (np.asarray(C, float), np.asarray(l, float), np.asarray(u, float))
+    )
     return QpProblem(H=H, g=G, A=A_, b=b_, C=C_, l=l_, u=u_)
 
 
@@ -70,8 +72,15 @@ def test_infeasible_problem_is_reported_not_ok():
 
 
 def test_unbounded_problem_is_not_ok():
-    p = QpProblem(H=np.zeros((1, 1)), g=np.array([1.0]), A=np.zeros((0, 1)), b=np.zeros(0),
-                  C=np.zeros((0, 1)), l=np.zeros(0), u=np.zeros(0))
+    p = QpProblem(
+        H=np.zeros((1, 1)),
+        g=np.array([1.0]),
+        A=np.zeros((0, 1)),
+        b=np.zeros(0),
+        C=np.zeros((0, 1)),
+        l=np.zeros(0),
+        u=np.zeros(0),
+    )
     sol = solve_qp(p, max_iter=200)
     assert not sol.ok
     assert sol.status in ("dual_infeasible", "max_iter_reached", "non_finite")
@@ -96,7 +105,15 @@ def test_iteration_cap_is_reported():
     ],
 )
 def test_problem_validation(kwargs, match):
-    args = {"H": H, "g": G, "A": NO_EQ[0], "b": NO_EQ[1], "C": NO_IN[0], "l": NO_IN[1], "u": NO_IN[2]}
+    args = {
+        "H": H,
+        "g": G,
+        "A": NO_EQ[0],
+        "b": NO_EQ[1],
+        "C": NO_IN[0],
+        "l": NO_IN[1],
+        "u": NO_IN[2],
+    }
     args.update(kwargs)
     with pytest.raises(InputError, match=match):
         QpProblem(**args)

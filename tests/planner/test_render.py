@@ -39,7 +39,10 @@ def test_single_point_lands_on_its_analytic_pixel():
     # projection.
     pose = CameraPose.from_yaw_pitch(np.zeros(3), 0.0)  # looks east
     p_world = np.array([100.0, 12.0, -7.0])
-    bg = prepare_background(RgbCloud(p_world[None].astype(np.float32), [[10, 20, 30]]), RenderParams(n_lod_levels=1, max_point_spacing_m=0.1, splat_scale=2.0))
+    bg = prepare_background(
+        RgbCloud(p_world[None].astype(np.float32), [[10, 20, 30]]),
+        RenderParams(n_lod_levels=1, max_point_spacing_m=0.1, splat_scale=2.0),
+    )
     for backend in ("numba", "numpy"):
         view = render_view(CAM, pose, bg, None, backend=backend)
         uv = CAM.project(pose.world_to_cam(np.asarray(bg.xyz[:1], np.float64)))[0]
@@ -58,24 +61,59 @@ def test_zero_radius_points_project_to_analytic_pixels():
     rng = np.random.default_rng(3)
     cam = PinholeCamera(80, 60)
     pose = CameraPose.look_at(np.array([0.0, 0.0, 2.0]), np.array([10.0, 3.0, 0.0]))
-    world = pose.eye_enu_m + (pose.R_world_cam @ np.column_stack(
-        [rng.uniform(-8, 8, 200), rng.uniform(-6, 6, 200), rng.uniform(5, 20, 200)]).T).T
+    world = (
+        pose.eye_enu_m
+        + (
+            pose.R_world_cam
+            @ np.column_stack(
+                [rng.uniform(-8, 8, 200), rng.uniform(-6, 6, 200), rng.uniform(5, 20, 200)]
+            ).T
+        ).T
+    )
     world = world.astype(np.float32)
     uv = cam.project(pose.world_to_cam(world.astype(np.float64)))
     n_keys = (60 + K.KEY_PAD) * (80 + K.KEY_PAD)
-    no_map = prepare_background(RgbCloud(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)), RenderParams())
+    no_map = prepare_background(
+        RgbCloud(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)), RenderParams()
+    )
     for i in range(len(world)):
         depth = np.empty((60, 80), np.float32)
         img = np.empty((60, 80, 3), np.uint8)
         lab = np.empty((60, 80), np.uint8)
         drawn, n_actor, _ = K.render_one(
-            no_map.xyz, no_map.rgb, no_map.radius_m, no_map.offsets, no_map.box_min, no_map.box_max,
-            no_map.box_pad_m, no_map.level_voxel_m,
-            world, np.full((len(world), 3), 7, np.uint8), np.zeros(len(world), np.float32), i, i + 1,
-            pose.R_world_cam, pose.eye_enu_m, cam.fx, cam.fy, cam.cx, cam.cy, cam.cx / cam.fx, cam.cy / cam.fy,
-            0.1, 150.0, RenderParams().lod_array(cam), 8.0, False,
-            np.empty(n_keys, np.uint64), np.empty(len(world) + 1, np.int64), np.zeros(1, np.float32),
-            np.empty(n_keys, np.uint8), depth, img, lab,
+            no_map.xyz,
+            no_map.rgb,
+            no_map.radius_m,
+            no_map.offsets,
+            no_map.box_min,
+            no_map.box_max,
+            no_map.box_pad_m,
+            no_map.level_voxel_m,
+            world,
+            np.full((len(world), 3), 7, np.uint8),
+            np.zeros(len(world), np.float32),
+            i,
+            i + 1,
+            pose.R_world_cam,
+            pose.eye_enu_m,
+            cam.fx,
+            cam.fy,
+            cam.cx,
+            cam.cy,
+            cam.cx / cam.fx,
+            cam.cy / cam.fy,
+            0.1,
+            150.0,
+            RenderParams().lod_array(cam),
+            8.0,
+            False,
+            np.empty(n_keys, np.uint64),
+            np.empty(len(world) + 1, np.int64),
+            np.zeros(1, np.float32),
+            np.empty(n_keys, np.uint8),
+            depth,
+            img,
+            lab,
         )
         assert n_actor == drawn
         inside = 0 <= uv[i, 0] < 80 and 0 <= uv[i, 1] < 60
@@ -89,10 +127,17 @@ def test_zero_radius_points_project_to_analytic_pixels():
 
 def test_points_behind_camera_or_outside_image_are_culled():
     pose = CameraPose.from_yaw_pitch(np.zeros(3), 0.0)  # looks east (+x)
-    behind = np.array([[-5.0, 0.0, 0.0], [-50.0, 1.0, 1.0], [0.05, 0.0, 0.0]])  # last: nearer than near_m
-    outside = np.array([[5.0, 50.0, 0.0], [5.0, 0.0, -40.0], [5.0, -50.0, 0.0]])  # far off the 120x98 deg FOV
+    behind = np.array(
+        [[-5.0, 0.0, 0.0], [-50.0, 1.0, 1.0], [0.05, 0.0, 0.0]]
+    )  # last: nearer than near_m
+    outside = np.array(
+        [[5.0, 50.0, 0.0], [5.0, 0.0, -40.0], [5.0, -50.0, 0.0]]
+    )  # far off the 120x98 deg FOV
     for pts in (behind, outside):
-        bg = prepare_background(RgbCloud(pts.astype(np.float32), np.full((3, 3), 200, np.uint8)), RenderParams(max_point_spacing_m=0.05))
+        bg = prepare_background(
+            RgbCloud(pts.astype(np.float32), np.full((3, 3), 200, np.uint8)),
+            RenderParams(max_point_spacing_m=0.05),
+        )
         for backend in ("numba", "numpy"):
             view = render_view(CAM, pose, bg, None, backend=backend)
             assert np.all(view.label == LABEL_EMPTY)
@@ -130,7 +175,9 @@ def test_actor_in_front_of_wall_is_visible_and_nearer(backend):
     assert mask[24, 32]
     assert np.all(view.depth_m[mask] < 3.4)
     wall_px = (view.label == LABEL_BACKGROUND) & (view.rgb[..., 0] == 200)
-    assert wall_px.sum() > 100 and np.all(view.depth_m[wall_px] > 4.0)  # optical depth of the x = 5 wall: 4.4..5.1
+    assert wall_px.sum() > 100 and np.all(
+        view.depth_m[wall_px] > 4.0
+    )  # optical depth of the x = 5 wall: 4.4..5.1
 
 
 @pytest.fixture(scope="module")
@@ -174,7 +221,9 @@ def test_numba_kernel_matches_numpy_reference():
             a = Pose.from_xyz_yaw(np.r_[rng.uniform(-8, 8, 2), 0.0], rng.uniform(-3, 3))
             az, el = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.8)
             target = a.p_enu_m + np.array([0.0, 0.0, 0.9])
-            eye = target + rng.uniform(3, 8) * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+            eye = target + rng.uniform(3, 8) * np.array(
+                [np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)]
+            )
             cam = PinholeCamera(int(rng.choice([48, 64, 97])), int(rng.choice([36, 48, 61])))
             pose = CameraPose.look_at(eye, target)
             aw = actor.transformed(a)
@@ -188,7 +237,9 @@ def test_numba_kernel_matches_numpy_reference():
 
 def test_lod_selection_culls_behind_and_coarsens_with_distance():
     rng = np.random.default_rng(2)
-    ground = _plane(rng, [0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 200.0, 200.0, 30_000, (100, 100, 100))
+    ground = _plane(
+        rng, [0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 200.0, 200.0, 30_000, (100, 100, 100)
+    )
     bg = prepare_background(ground, RenderParams())
     pose = CameraPose.from_yaw_pitch(np.array([0.0, 0.0, 2.0]), 0.0, -0.3)  # looks east, down
     levels = select_blocks_numpy(CAM, pose, bg)
@@ -230,18 +281,26 @@ def test_bad_inputs_raise():
         RenderParams(block_m=0.0)
     with pytest.raises(InputError, match="RgbCloud"):
         prepare_background(np.zeros((3, 3)), RenderParams())  # type: ignore[arg-type]
-    bg = prepare_background(RgbCloud(np.ones((4, 3), np.float32), np.zeros((4, 3), np.uint8)), RenderParams())
+    bg = prepare_background(
+        RgbCloud(np.ones((4, 3), np.float32), np.zeros((4, 3), np.uint8)), RenderParams()
+    )
     with pytest.raises(InputError, match="backend"):
         render_view(CAM, CameraPose.from_yaw_pitch(np.zeros(3), 0.0), bg, None, backend="gl")  # type: ignore[arg-type]
 
 
 def test_fast_voxel_downsample_equals_the_cloud_method():
     rng = np.random.default_rng(9)
-    cloud = RgbCloud(rng.uniform(-5, 5, (20_000, 3)).astype(np.float32), rng.integers(0, 256, (20_000, 3)))
+    cloud = RgbCloud(
+        rng.uniform(-5, 5, (20_000, 3)).astype(np.float32), rng.integers(0, 256, (20_000, 3))
+    )
     for voxel in (0.1, 0.7):
         a, b = voxel_downsample(cloud, voxel), cloud.voxel_downsample(voxel)
-        np.testing.assert_allclose(a.xyz, b.xyz, rtol=0, atol=1e-6)  # float32 rounding of the same sums
-        assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max() <= 1  # rint of equal means (ties)
+        np.testing.assert_allclose(
+            a.xyz, b.xyz, rtol=0, atol=1e-6
+        )  # float32 rounding of the same sums
+        assert (
+            np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max() <= 1
+        )  # rint of equal means (ties)
 
 
 @pytest.mark.parametrize("actor_x", [3.0, 8.0])
@@ -252,7 +311,10 @@ def test_render_without_background_is_the_unoccluded_actor(actor_x):
     rng = np.random.default_rng(0)
     bg, actor, cam_pose = _wall_scene(rng, actor_x=actor_x)
     full = render_view(CAM, cam_pose, bg, actor)
-    bare = [render_view(CAM, cam_pose, bg, actor, backend=b, draw_background=False) for b in ("numba", "numpy")]
+    bare = [
+        render_view(CAM, cam_pose, bg, actor, backend=b, draw_background=False)
+        for b in ("numba", "numpy")
+    ]
     for v in bare[1:]:
         np.testing.assert_array_equal(v.label, bare[0].label)
         np.testing.assert_array_equal(v.depth_m, bare[0].depth_m)

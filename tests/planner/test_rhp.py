@@ -112,7 +112,9 @@ def test_stale_history_is_reported_and_the_actor_held():
     res = rhp.step(history(0.0), 3.0, START)
     assert res.replanned and "stale observations" in res.reason
     assert res.plan is not None
-    np.testing.assert_allclose(res.plan.actor_p_enu_m[:, :2], 0.0, atol=1e-9)  # held at the last fix
+    np.testing.assert_allclose(
+        res.plan.actor_p_enu_m[:, :2], 0.0, atol=1e-9
+    )  # held at the last fix
 
 
 def test_messy_observations_are_reported_in_the_plan():
@@ -124,8 +126,10 @@ def test_messy_observations_are_reported_in_the_plan():
     fit = res.plan.prediction
     assert (fit.n_outliers, fit.n_duplicates) == (1, 1) and fit.n_out_of_order == 2
     np.testing.assert_allclose(fit.v_enu_m_s, V_ACTOR, atol=1e-9)
-    assert ("prediction: 1 outlier(s) dropped, 1 duplicate stamp(s) dropped, "
-            "2 out-of-order observation(s) sorted") in res.reason
+    assert (
+        "prediction: 1 outlier(s) dropped, 1 duplicate stamp(s) dropped, "
+        "2 out-of-order observation(s) sorted"
+    ) in res.reason
 
 
 def test_bad_inputs_raise():
@@ -146,7 +150,9 @@ def test_bad_inputs_raise():
 def test_trajectory_starts_at_the_vehicle_state_and_viewpoints_sit_on_the_spheres():
     cfg = PlannerConfig()
     rhp = RecedingHorizonPlanner(cfg)
-    veh = VehicleState(np.array([5.0, 1.0, 3.0]), np.array([0.5, -0.2, 0.1]), np.array([0.1, 0.0, 0.0]), 2.5)
+    veh = VehicleState(
+        np.array([5.0, 1.0, 3.0]), np.array([0.5, -0.2, 0.1]), np.array([0.1, 0.0, 0.0]), 2.5
+    )
     plan = rhp.step(history(0.0), 0.0, veh).plan
     assert plan is not None and plan.initial_state_source == "vehicle"
     sp = plan.sample(0.0)
@@ -166,7 +172,9 @@ def test_trajectory_starts_at_the_vehicle_state_and_viewpoints_sit_on_the_sphere
     d = np.linalg.norm(plan.viewpoints_enu_m - plan.actor_p_enu_m, axis=1)
     np.testing.assert_allclose(d, cfg.view_sphere.r_d_m, atol=1e-9)
     # consecutive viewpoints within r_max
-    steps = np.linalg.norm(np.diff(np.vstack([plan.root_enu_m, plan.viewpoints_enu_m]), axis=0), axis=1)
+    steps = np.linalg.norm(
+        np.diff(np.vstack([plan.root_enu_m, plan.viewpoints_enu_m]), axis=0), axis=1
+    )
     assert np.all(steps <= cfg.r_max_m)
     # the yaw ends up pointing at the actor (90 deg/s is enough to turn within the horizon)
     end = plan.sample(plan.t_end_s)
@@ -181,7 +189,9 @@ def test_next_plan_starts_from_the_plan_when_tracked_else_from_the_vehicle():
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
     tracked = on_plan(first, 2.5)
-    nudged = VehicleState(tracked.p_enu_m + np.array([0.3, 0, 0]), tracked.v_enu_m_s + 0.2, np.zeros(3), 0.0)
+    nudged = VehicleState(
+        tracked.p_enu_m + np.array([0.3, 0, 0]), tracked.v_enu_m_s + 0.2, np.zeros(3), 0.0
+    )
     second = rhp.step(history(2.5), 2.5, nudged).plan  # within tracking_tolerance_m = 1 m
     assert second is not None and second.initial_state_source == "plan"
     np.testing.assert_allclose(second.sample(2.5).p_enu_m, first.sample(2.5).p_enu_m, atol=1e-6)
@@ -197,7 +207,14 @@ def test_injected_timer_measures_every_stage_and_default_timer_reads_zero():
     rhp = RecedingHorizonPlanner(PlannerConfig(), timer=lambda: 0.001 * next(ticks))
     plan = rhp.step(history(0.0), 0.0, START).plan
     assert plan is not None
-    stages = ("predict", "render_score", "dag", "qp", "safety", "yaw")  # the laps partition the replan
+    stages = (
+        "predict",
+        "render_score",
+        "dag",
+        "qp",
+        "safety",
+        "yaw",
+    )  # the laps partition the replan
     assert all(plan.timings_ms[s] > 0 for s in stages if s != "render_score")
     assert plan.timings_ms["render_score"] == 0.0  # no map: nothing rendered
     assert plan.timings_ms["total"] == pytest.approx(sum(plan.timings_ms[s] for s in stages))
@@ -222,7 +239,12 @@ def test_catch_up_when_far_away_without_a_plan():
     rhp = RecedingHorizonPlanner(cfg)
     res = rhp.step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
     assert res.replanned and res.error is None and "catch-up" in res.reason
-    assert res.plan is not None and res.plan.indices == (-1, -1, -1, -1)  # not views: a path to them
+    assert res.plan is not None and res.plan.indices == (
+        -1,
+        -1,
+        -1,
+        -1,
+    )  # not views: a path to them
     assert rhp.counters["dag_catch_up"] == 1
     # waypoints spaced by the catch-up speed, ramping up from rest at a_max / 2: the curve
     # stays within the QP's speed limit (a soft limit, checked here densely)
@@ -232,7 +254,9 @@ def test_catch_up_when_far_away_without_a_plan():
     ramp = 0.5 * cfg.smoothing.a_max_m_s2
     t_ramp = cfg.catch_up_speed_m_s / ramp
     flown = 0.5 * ramp * t_ramp**2 + cfg.catch_up_speed_m_s * (4.0 - t_ramp)  # 12 m in 4 s
-    assert res.plan.sample(4.0).p_enu_m[0] == pytest.approx(40.0 - flown, abs=0.5)  # heading for the actor
+    assert res.plan.sample(4.0).p_enu_m[0] == pytest.approx(
+        40.0 - flown, abs=0.5
+    )  # heading for the actor
 
 
 def test_an_actor_seen_far_away_is_caught_up_not_kept_behind():
@@ -244,7 +268,11 @@ def test_an_actor_seen_far_away_is_caught_up_not_kept_behind():
     jumped = history(1.0)[:-3] + history(1.0, p0=(40.0, 0.0, 0.0))[-3:]
     res = rhp.step(jumped, 1.0, on_plan(first, 1.0))
     assert res.replanned and res.plan is not first and res.error is None
-    assert res.infeasible is not None and res.infeasible.constraint is Constraint.R_MAX and res.infeasible.step == 1
+    assert (
+        res.infeasible is not None
+        and res.infeasible.constraint is Constraint.R_MAX
+        and res.infeasible.step == 1
+    )
     assert "catch-up" in res.reason and "more than r_max 7.5 m" in res.reason
     assert rhp.counters["dag_failed_kept_plan"] == 0
 
@@ -269,13 +297,21 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
 
     def failing(self, *args, **kwargs):  # the real solve, reported as failed (fault injection)
         res = real(self, *args, **kwargs)
-        return dataclasses.replace(res, ok=False, status="primal_infeasible", trajectory=None,
-                                   detail="x: primal_infeasible (injected)")
+        return dataclasses.replace(
+            res,
+            ok=False,
+            status="primal_infeasible",
+            trajectory=None,
+            detail="x: primal_infeasible (injected)",
+        )
 
     monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", failing)
     res = rhp.step(history(2.5), 2.5, on_plan(first, 2.5))  # age trigger
     assert not res.replanned and res.plan is first
-    assert res.error is not None and "smoothing QP failed (x: primal_infeasible (injected))" in res.error
+    assert (
+        res.error is not None
+        and "smoothing QP failed (x: primal_infeasible (injected))" in res.error
+    )
     assert rhp.counters["qp_failed_kept_plan"] == 1
     monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", real)
     res = rhp.step(history(2.6), 2.6, on_plan(first, 2.6))  # the trigger was kept: retried
@@ -292,8 +328,9 @@ def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
     assert res.infeasible is not None and res.infeasible.constraint is Constraint.QP
     assert "smoothing QP failed" in res.infeasible.detail and "holding at the root" in res.reason
     assert res.plan is not None and res.plan.safety is Safety.HOLD and res.plan.indices == (-1,) * 4
-    np.testing.assert_allclose(res.plan.trajectory.position(res.plan.times_s), np.tile(START.p_enu_m, (5, 1)),
-                               atol=1e-3)
+    np.testing.assert_allclose(
+        res.plan.trajectory.position(res.plan.times_s), np.tile(START.p_enu_m, (5, 1)), atol=1e-3
+    )
     # a moving start cannot be braked in one iteration either: no plan at all, hold
     moving = vehicle_at([5.0, 0.0, 3.0], v=(2.0, -1.0, 0.5))
     res = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter)).step(history(0.0), 0.0, moving)
@@ -359,7 +396,10 @@ def test_default_lambda_prefers_the_dark_background_and_lambda_0_does_not(scene)
     plain = planner_with_scene(scene, lambda_detect=0.0).step(history(0.0, v=STILL), 0.0, START)
     assert da.plan is not None and plain.plan is not None
     assert da.triggers == (Trigger.NO_PLAN, Trigger.NEW_MAP, Trigger.NEW_ACTOR_CLOUD)
-    assert da.plan.lambda_detect == PlannerConfig().lambda_detect > 0 and plain.plan.lambda_detect == 0.0
+    assert (
+        da.plan.lambda_detect == PlannerConfig().lambda_detect > 0
+        and plain.plan.lambda_detect == 0.0
+    )
     assert "lambda_detect = 0: plain chase" in plain.reason
     # plain RHP stays east (shortest travel); DA-RHP moves round to the north
     assert plain.plan.indices == (0, 0, 0, 0)
@@ -370,8 +410,11 @@ def test_default_lambda_prefers_the_dark_background_and_lambda_0_does_not(scene)
 
 
 def test_known_answer_scores_and_only_reachable_candidates_are_rendered(scene):
-    everything = planner_with_scene(scene, score_all_viewpoints=True).step(
-        history(0.0, v=STILL), 0.0, START).plan
+    everything = (
+        planner_with_scene(scene, score_all_viewpoints=True)
+        .step(history(0.0, v=STILL), 0.0, START)
+        .plan
+    )
     lazy = planner_with_scene(scene).step(history(0.0, v=STILL), 0.0, START).plan
     assert everything is not None and lazy is not None
     # the scene's known answer: from the north (y > 0) the white actor is seen against the
@@ -434,8 +477,14 @@ def test_same_inputs_give_the_same_plan(scene):
         np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(a.trajectory.coefficients, b.trajectory.coefficients)
     np.testing.assert_array_equal(a.yaw.yaw_rad, b.yaw.yaw_rad)
-    fields = {f.name for f in dataclasses.fields(a)} - {"trajectory", "yaw", "candidates_enu_m", "scores",
-                                                          "timings_ms", "prediction"}
+    fields = {f.name for f in dataclasses.fields(a)} - {
+        "trajectory",
+        "yaw",
+        "candidates_enu_m",
+        "scores",
+        "timings_ms",
+        "prediction",
+    }
     for name in fields:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     for f in dataclasses.fields(a.prediction):

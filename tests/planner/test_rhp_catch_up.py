@@ -56,8 +56,10 @@ def planner(cfg, prepared) -> RecedingHorizonPlanner:
 
 def box_distance(p: np.ndarray) -> float:
     """Euclidean distance from ``p`` (3,) to the nearest solid box (0 inside)."""
-    return min(float(np.linalg.norm(np.maximum(np.maximum(np.asarray(lo) - p, p - np.asarray(hi)), 0.0)))
-               for lo, hi in BOXES)
+    return min(
+        float(np.linalg.norm(np.maximum(np.maximum(np.asarray(lo) - p, p - np.asarray(hi)), 0.0)))
+        for lo, hi in BOXES
+    )
 
 
 @pytest.mark.parametrize("behind_m", [10.0, 25.0, 50.0])
@@ -68,7 +70,9 @@ def test_catches_up_along_a_clear_path_in_bounded_time(scene, behind_m):
     reach = cfg.view_sphere.r_d_m + 1.5
     # closing at (catch-up speed - actor speed) over the gap to the view sphere, plus the
     # speed ramp and one replan period of slack
-    bound_s = (behind_m - cfg.view_sphere.r_d_m) / (cfg.catch_up_speed_m_s - float(np.linalg.norm(V_ACTOR))) + 4.0
+    bound_s = (behind_m - cfg.view_sphere.r_d_m) / (
+        cfg.catch_up_speed_m_s - float(np.linalg.norm(V_ACTOR))
+    ) + 4.0
     reached = None
     flown = []
     for k in range(int(round((bound_s + 5.0) / DT))):
@@ -93,7 +97,9 @@ def test_catches_up_along_a_clear_path_in_bounded_time(scene, behind_m):
 def test_a_stale_plan_is_not_kept_when_the_drone_is_far_behind(scene):
     cfg, prepared, _ = scene
     rhp = planner(cfg, prepared)
-    first = rhp.step(history(0.0), 0.0, VehicleState(np.array([-5.0, 0.0, 3.0]), np.zeros(3), np.zeros(3), 0.0))
+    first = rhp.step(
+        history(0.0), 0.0, VehicleState(np.array([-5.0, 0.0, 3.0]), np.zeros(3), np.zeros(3), 0.0)
+    )
     assert first.plan is not None and first.error is None
     # a stall: 2.1 s later the plan still covers now, but the drone is 25 m behind
     t = 2.1
@@ -105,8 +111,13 @@ def test_a_stale_plan_is_not_kept_when_the_drone_is_far_behind(scene):
     assert res.infeasible is not None and res.infeasible.constraint is Constraint.R_MAX
     # it heads for the actor: 4 s on, at most the catch-up speed along the way
     end = res.plan.sample(t + cfg.horizon_s).p_enu_m
-    assert np.linalg.norm(end - actor_centre(t + cfg.horizon_s, cfg)) < np.linalg.norm(far.p_enu_m - actor_centre(t, cfg))
+    assert np.linalg.norm(end - actor_centre(t + cfg.horizon_s, cfg)) < np.linalg.norm(
+        far.p_enu_m - actor_centre(t, cfg)
+    )
     span = np.linspace(t, t + cfg.horizon_s, 81)
     speeds = [np.linalg.norm(res.plan.sample(s).v_enu_m_s) for s in span]
     assert max(speeds) <= cfg.smoothing.v_max_m_s * 1.05
-    assert math.isfinite(res.plan.min_clearance_m) and res.plan.min_clearance_m >= cfg.clearance_m - 1e-6
+    assert (
+        math.isfinite(res.plan.min_clearance_m)
+        and res.plan.min_clearance_m >= cfg.clearance_m - 1e-6
+    )

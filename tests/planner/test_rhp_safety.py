@@ -53,7 +53,9 @@ def walking(v, p0=(0.0, 0.0, 0.0), yaw=None):
 
     def history(now_s, n=10):
         ts = now_s - (n - 1 - np.arange(n)) / 10.0
-        return [StampedPose(float(t), Pose.from_xyz_yaw(np.asarray(p0) + v * t, heading)) for t in ts]
+        return [
+            StampedPose(float(t), Pose.from_xyz_yaw(np.asarray(p0) + v * t, heading)) for t in ts
+        ]
 
     return history
 
@@ -162,7 +164,9 @@ def random_scene(rng):
         hi = c + half * np.array([1, 1, 1])
         lo[2] = 0.0
         boxes.append((lo, hi))
-    pts = [ground(-14, 14, -14, 14, 0.3)] + [box_surface(lo, hi, rng, spacing_m=0.12) for lo, hi in boxes]
+    pts = [ground(-14, 14, -14, 14, 0.3)] + [
+        box_surface(lo, hi, rng, spacing_m=0.12) for lo, hi in boxes
+    ]
     xyz = np.concatenate(pts)
     return cloud_of(xyz), cKDTree(xyz), boxes
 
@@ -184,8 +188,11 @@ def test_returned_trajectories_never_violate_clearance_over_random_scenes_and_st
             while True:
                 p0 = rng.uniform([-10, -10, 1.6], [10, 10, 5.5])
                 d0, i0 = tree.query(p0)
-                if (CLEAR + 0.05 <= d0 <= (2.5 if near else np.inf) and not inside_any(p0, boxes).any()
-                        and (not near or tree.data[i0][2] > 0.2)):  # near a box, not the ground
+                if (
+                    CLEAR + 0.05 <= d0 <= (2.5 if near else np.inf)
+                    and not inside_any(p0, boxes).any()
+                    and (not near or tree.data[i0][2] > 0.2)
+                ):  # near a box, not the ground
                     break
             actor = p0 + np.r_[rng.normal(0, 1, 2), 0.0] * 3.0
             actor[2] = 0.0
@@ -198,7 +205,11 @@ def test_returned_trajectories_never_violate_clearance_over_random_scenes_and_st
             hist = walking(v_actor, p0=actor)
             res = rhp.step(hist(0.0), 0.0, state(p0, v0))
             if res.plan is None:
-                assert res.hold and res.infeasible is not None and res.infeasible.constraint in set(Constraint)
+                assert (
+                    res.hold
+                    and res.infeasible is not None
+                    and res.infeasible.constraint in set(Constraint)
+                )
                 seen["no_plan"] += 1
                 continue
             plan = res.plan
@@ -235,16 +246,30 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     # the unrepaired curve through the same viewpoints from the same state does clip
     from darhp.planner.smoothing import smooth
 
-    raw = smooth(plan.times_s, plan.viewpoints_enu_m, start.p_enu_m, start.v_enu_m_s, start.a_enu_m_s2,
-                 cfg.smoothing)
+    raw = smooth(
+        plan.times_s,
+        plan.viewpoints_enu_m,
+        start.p_enu_m,
+        start.v_enu_m_s,
+        start.a_enu_m_s2,
+        cfg.smoothing,
+    )
     assert raw.trajectory is not None
     assert tree.query(raw.trajectory.position(np.linspace(0, 4, 4001)))[0].min() < 0.7
     # and the repair stayed flyable: the per-axis limits, enforced at the QP's samples (5 per
     # segment), widened there by at most the budget
     S = cfg.smoothing.samples_per_segment
-    ts = (plan.times_s[:-1, None] + np.diff(plan.times_s)[:, None] * (np.arange(1, S + 1) / S)).ravel()
-    assert np.abs(plan.trajectory.velocity(ts)).max() <= cfg.smoothing.v_max_m_s + cfg.safety.max_limit_excess + 1e-3
-    assert np.abs(plan.trajectory.acceleration(ts)).max() <= cfg.smoothing.a_max_m_s2 + cfg.safety.max_limit_excess + 1e-3
+    ts = (
+        plan.times_s[:-1, None] + np.diff(plan.times_s)[:, None] * (np.arange(1, S + 1) / S)
+    ).ravel()
+    assert (
+        np.abs(plan.trajectory.velocity(ts)).max()
+        <= cfg.smoothing.v_max_m_s + cfg.safety.max_limit_excess + 1e-3
+    )
+    assert (
+        np.abs(plan.trajectory.acceleration(ts)).max()
+        <= cfg.smoothing.a_max_m_s2 + cfg.safety.max_limit_excess + 1e-3
+    )
 
 
 # ------------------------------------------------------------------ infeasible, holds
@@ -257,21 +282,31 @@ def test_every_candidate_blocked_says_which_constraint_and_holds():
     rhp.set_map(cloud_of(np.concatenate([ground(-15, 15, -15, 15), roof])))
     start = np.array([4.53, 0.0, 3.01])
     res = rhp.step(walking([0, 1, 0])(0.0), 0.0, state(start))
-    assert res.infeasible is not None and res.infeasible.constraint is Constraint.CLEARANCE_VIEWPOINTS
+    assert (
+        res.infeasible is not None and res.infeasible.constraint is Constraint.CLEARANCE_VIEWPOINTS
+    )
     assert res.infeasible.step == 1 and "within clearance 1 m" in res.infeasible.detail
     plan = res.plan
     assert plan is not None and plan.safety is Safety.HOLD and plan.indices == (-1, -1, -1, -1)
     assert "holding at the root" in res.reason and rhp.counters["hold_plans"] == 1
-    np.testing.assert_allclose(plan.trajectory.position(plan.times_s), np.tile(start, (5, 1)), atol=0.05)
+    np.testing.assert_allclose(
+        plan.trajectory.position(plan.times_s), np.tile(start, (5, 1)), atol=0.05
+    )
     assert np.all(np.isnan(plan.chosen_scores))
 
 
 def test_blocked_steps_are_named_when_candidates_are_clear_but_unreachable(wall_map):
     # a wall all around the vehicle's cell (a closed ring of walls, 4 m high), the actor outside
     rng = np.random.default_rng(4)
-    ring = [([-3.3, -3.3, 0], [3.3, -3.0, 4.0]), ([-3.3, 3.0, 0], [3.3, 3.3, 4.0]),
-            ([-3.3, -3.3, 0], [-3.0, 3.3, 4.0]), ([3.0, -3.3, 0], [3.3, 3.3, 4.0])]
-    xyz = np.concatenate([ground(-15, 15, -15, 15)] + [box_surface(lo, hi, rng, spacing_m=0.08) for lo, hi in ring])
+    ring = [
+        ([-3.3, -3.3, 0], [3.3, -3.0, 4.0]),
+        ([-3.3, 3.0, 0], [3.3, 3.3, 4.0]),
+        ([-3.3, -3.3, 0], [-3.0, 3.3, 4.0]),
+        ([3.0, -3.3, 0], [3.3, 3.3, 4.0]),
+    ]
+    xyz = np.concatenate(
+        [ground(-15, 15, -15, 15)] + [box_surface(lo, hi, rng, spacing_m=0.08) for lo, hi in ring]
+    )
     cfg = dataclasses.replace(PlannerConfig(), r_max_m=8.0, r_max_relax_factor=1.0)
     rhp = RecedingHorizonPlanner(cfg)
     rhp.set_map(cloud_of(xyz))
@@ -292,7 +327,11 @@ def test_no_safe_plan_at_all_tells_the_caller_to_hold():
     xyz = np.concatenate([roof, box_surface(*wall, rng, spacing_m=0.1)])
     rhp = RecedingHorizonPlanner(PlannerConfig())
     rhp.set_map(cloud_of(xyz))
-    res = rhp.step(walking([0, 1, 0], p0=(-3, 0, 0))(0.0), 0.0, state([-0.6, 0.0, 3.6], v=(6.0, 0.0, 0.0), yaw=0.0))
+    res = rhp.step(
+        walking([0, 1, 0], p0=(-3, 0, 0))(0.0),
+        0.0,
+        state([-0.6, 0.0, 3.6], v=(6.0, 0.0, 0.0), yaw=0.0),
+    )
     assert res.plan is None and res.hold
     assert res.infeasible is not None and res.infeasible.constraint in set(Constraint)
     assert "no safe plan" in (res.error or "")
@@ -304,11 +343,19 @@ def test_a_previous_plan_that_a_new_map_makes_unsafe_is_not_kept(wall_map):
     cfg = PlannerConfig()
     rhp = RecedingHorizonPlanner(cfg)
     hist = walking([0.0, 0.0, 0.0], p0=(-4.0, 0.0, 0.0), yaw=0.0)
-    first = rhp.step(hist(0.0), 0.0, state([4.0, 0.0, 3.0])).plan  # no map: straight west through x = 0
+    first = rhp.step(
+        hist(0.0), 0.0, state([4.0, 0.0, 3.0])
+    ).plan  # no map: straight west through x = 0
     assert first is not None and first.safety is Safety.UNCHECKED
     assert tree.query(dense(first))[0].min() < CLEAR
     rhp.set_map(cloud)
-    res = rhp.step(hist(0.1), 0.1, VehicleState(*(lambda s: (s.p_enu_m, s.v_enu_m_s, s.a_enu_m_s2, s.yaw_rad))(first.sample(0.1))))
+    res = rhp.step(
+        hist(0.1),
+        0.1,
+        VehicleState(
+            *(lambda s: (s.p_enu_m, s.v_enu_m_s, s.a_enu_m_s2, s.yaw_rad))(first.sample(0.1))
+        ),
+    )
     assert res.plan is not first
     if res.plan is not None:
         assert tree.query(dense(res.plan))[0].min() >= CLEAR - TOL
@@ -340,10 +387,14 @@ def test_a_hidden_actor_costs_the_most_and_line_of_sight_is_checked():
     assert np.all(detectability_cost(plan.scores[0][behind & scored]) == 1.0)
     assert np.all(np.nan_to_num(plan.visible_fractions[0][behind & scored], nan=0.0) < 0.05)
     front = scored & (cands[:, 0] > 1.0)
-    assert np.all(plan.visible_fractions[0][front] > 0.7)  # the ground splats hide the feet (~10-20 %)
+    assert np.all(
+        plan.visible_fractions[0][front] > 0.7
+    )  # the ground splats hide the feet (~10-20 %)
     assert all(plan.line_of_sight)
     assert not inside_any(plan.viewpoints_enu_m, [wall], margin=1.0).any()
-    chosen_behind = (plan.viewpoints_enu_m[:, 0] < -3.0) & (np.abs(plan.viewpoints_enu_m[:, 1]) < 2.0)
+    chosen_behind = (plan.viewpoints_enu_m[:, 0] < -3.0) & (
+        np.abs(plan.viewpoints_enu_m[:, 1]) < 2.0
+    )
     assert not chosen_behind.any()
 
 

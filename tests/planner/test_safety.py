@@ -42,7 +42,11 @@ class Obstacles:
     """Exact nearest point of (points ∪ solid boxes), brute force over everything."""
 
     def __init__(self, points=None, boxes=()):
-        self.points = np.zeros((0, 3)) if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self.points = (
+            np.zeros((0, 3))
+            if points is None
+            else np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        )
         self.boxes = [(np.asarray(lo, float), np.asarray(hi, float)) for lo, hi in boxes]
 
     def exact(self, q):
@@ -94,16 +98,25 @@ def dense_min(traj, t0, t1, obstacles, step=1e-3):
 
 
 def test_joint_without_halfspaces_equals_per_axis_solve():
-    for v0, sm in ((V0, SM), (np.array([8.0, 0.0, 0.0]), SM), (V0, SmoothingParams(soft_limits=False))):
+    for v0, sm in (
+        (V0, SM),
+        (np.array([8.0, 0.0, 0.0]), SM),
+        (V0, SmoothingParams(soft_limits=False)),
+    ):
         a = smooth(TIMES, WAYPOINTS, P0, v0, A0, sm)
         b = smooth(TIMES, WAYPOINTS, P0, v0, A0, sm, halfspaces=FAR)
         assert a.ok and b.ok and a.status == b.status
-        assert a.method == "qp" and b.method == "joint_qp"  # a limit binds on some axis: both QPs ran
+        assert (
+            a.method == "qp" and b.method == "joint_qp"
+        )  # a limit binds on some axis: both QPs ran
         # both solved to eps_abs 1e-7 on a problem with condition ~1e8: agree to ~1e-6
         np.testing.assert_allclose(b.trajectory.coefficients, a.trajectory.coefficients, atol=1e-5)
         assert b.cost == pytest.approx(a.cost, rel=1e-6)
         assert b.limit_excess == pytest.approx(a.limit_excess, abs=1e-4)
-    assert smooth(TIMES, WAYPOINTS, P0, np.array([8.0, 0, 0]), A0, SM, halfspaces=FAR).status == "solved_relaxed"
+    assert (
+        smooth(TIMES, WAYPOINTS, P0, np.array([8.0, 0, 0]), A0, SM, halfspaces=FAR).status
+        == "solved_relaxed"
+    )
 
 
 def _seg(c, d, tau):
@@ -166,16 +179,26 @@ def independent_joint_kkt(times, w, state, rho, halfspaces, continuity=4, order=
     assert len(found) == 1, f"expected one KKT point, found {len(found)}"
     x, act = found[0]
     cost = x @ H @ x + 2 * g @ x + rho * np.sum(w**2)
-    return np.stack([x[k * n1 : (k + 1) * n1].reshape(n_seg, K) for k in range(3)], axis=-1), float(cost), act
+    return (
+        np.stack([x[k * n1 : (k + 1) * n1].reshape(n_seg, K) for k in range(3)], axis=-1),
+        float(cost),
+        act,
+    )
 
 
 def test_joint_with_halfspaces_matches_independent_kkt_and_holds():
-    sm = SmoothingParams(v_max_m_s=None, a_max_m_s2=None, z_min_m=None, qp_eps_abs=1e-10, qp_max_iter=1000)
+    sm = SmoothingParams(
+        v_max_m_s=None, a_max_m_s2=None, z_min_m=None, qp_eps_abs=1e-10, qp_max_iter=1000
+    )
     free = smooth(TIMES, WAYPOINTS, P0, V0, A0, sm)
     # three planes that cut the free curve, one that does not bind, axes mixed by the normals
     hs = []
-    for t_s, n, push in ((11.5, [0.0, 1.0, 0.0], 0.4), (12.6, [1.0, -1.0, 0.5], 0.3), (13.3, [0, 0, 1.0], 0.2),
-                         (10.5, [1.0, 0, 0], -5.0)):
+    for t_s, n, push in (
+        (11.5, [0.0, 1.0, 0.0], 0.4),
+        (12.6, [1.0, -1.0, 0.5], 0.3),
+        (13.3, [0, 0, 1.0], 0.2),
+        (10.5, [1.0, 0, 0], -5.0),
+    ):
         n = np.asarray(n) / np.linalg.norm(n)
         hs.append(HalfSpace(t_s, n, float(n @ free.trajectory.position(t_s)) + push))
     res = smooth(TIMES, WAYPOINTS, P0, V0, A0, sm, halfspaces=hs, warm_start=free)
@@ -193,8 +216,10 @@ def test_joint_with_halfspaces_matches_independent_kkt_and_holds():
 
 def test_joint_with_default_soft_limits_meets_every_halfspace():
     free = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM)
-    hs = [HalfSpace(t, np.array([0.0, -1.0, 0.0]), -float(free.trajectory.position(t)[1]) + 0.3)
-          for t in (11.2, 11.6, 12.0, 12.4)]
+    hs = [
+        HalfSpace(t, np.array([0.0, -1.0, 0.0]), -float(free.trajectory.position(t)[1]) + 0.3)
+        for t in (11.2, 11.6, 12.0, 12.4)
+    ]
     res = smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=hs)
     assert res.ok
     for h in hs:
@@ -229,7 +254,15 @@ def test_halfspace_validation(kwargs, match):
 
 def test_halfspace_outside_the_knot_times_is_rejected():
     with pytest.raises(InputError, match="outside the knot times"):
-        smooth(TIMES, WAYPOINTS, P0, V0, A0, SM, halfspaces=[HalfSpace(15.0, np.array([1.0, 0, 0]), 0.0)])
+        smooth(
+            TIMES,
+            WAYPOINTS,
+            P0,
+            V0,
+            A0,
+            SM,
+            halfspaces=[HalfSpace(15.0, np.array([1.0, 0, 0]), 0.0)],
+        )
 
 
 # ============================================================ certified check
@@ -273,7 +306,9 @@ def test_a_dip_between_samples_is_caught():
     tr = PolyTrajectory(times=np.array([0.0, 2.0]), coefficients=line)
     obs = Obstacles(points=[[0.0, 0.6, 3.0]])
     coarse = SafetyParams(check_spacing_m=2.0, nearest_radius_margin_m=5.0, refine_levels=0)
-    chk = check_trajectory(tr, 0.0, 2.0, obs.nearest_fn(nearest_radius_m(CLEAR, coarse)), CLEAR, coarse)
+    chk = check_trajectory(
+        tr, 0.0, 2.0, obs.nearest_fn(nearest_radius_m(CLEAR, coarse)), CLEAR, coarse
+    )
     assert chk.n_samples == 6 and chk.min_distance_m > CLEAR  # every sample is clear ...
     assert not chk.ok and chk.n_violations >= 1  # ... but the curve between them is not
     assert chk.lower_bound_m <= 0.6
@@ -285,21 +320,31 @@ def test_a_dip_between_samples_is_caught():
     assert fine.first_violation_t_s == pytest.approx(0.88, abs=0.1)  # d < 1 from x = -0.8 m
     far = Obstacles(points=[[0.0, 1.5, 3.0]])  # 1.5 m away: clear, and certified
     ok = check_trajectory(tr, 0.0, 2.0, far.nearest_fn(nearest_radius_m(CLEAR, SP)), CLEAR, SP)
-    assert ok.ok and 1.4 <= ok.lower_bound_m <= 1.5 and ok.min_distance_m == pytest.approx(1.5, abs=1e-3)
+    assert (
+        ok.ok
+        and 1.4 <= ok.lower_bound_m <= 1.5
+        and ok.min_distance_m == pytest.approx(1.5, abs=1e-3)
+    )
 
 
 @pytest.mark.parametrize(("spacing", "refine"), [(0.1, 0), (0.1, 3), (0.5, 0), (2.0, 0), (2.0, 3)])
 def test_certified_bound_holds_on_random_curves(spacing, refine):
     rng = np.random.default_rng(int(spacing * 10))
-    params = SafetyParams(check_spacing_m=spacing, nearest_radius_margin_m=max(1.0, spacing), refine_levels=refine)
+    params = SafetyParams(
+        check_spacing_m=spacing, nearest_radius_margin_m=max(1.0, spacing), refine_levels=refine
+    )
     n_ok = n_bad = 0
     for _ in range(40):
         tr = random_traj(rng)
         dirs = rng.normal(size=(3, 3))
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        pts = tr.position(rng.uniform(tr.t_start, tr.t_end, 3)) + dirs * rng.uniform(0.7, 3.5, (3, 1))
+        pts = tr.position(rng.uniform(tr.t_start, tr.t_end, 3)) + dirs * rng.uniform(
+            0.7, 3.5, (3, 1)
+        )
         obs = Obstacles(points=pts)
-        chk = check_trajectory(tr, tr.t_start, tr.t_end, obs.nearest_fn(nearest_radius_m(CLEAR, params)), CLEAR, params)
+        chk = check_trajectory(
+            tr, tr.t_start, tr.t_end, obs.nearest_fn(nearest_radius_m(CLEAR, params)), CLEAR, params
+        )
         _, d = dense_min(tr, tr.t_start, tr.t_end, obs, step=2e-4)
         true_min = min(float(d.min()), float(obs.exact(tr.position(tr.t_end))[0][0]))
         assert chk.lower_bound_m <= true_min + 1e-9
@@ -317,7 +362,9 @@ def test_a_discontinuous_curve_is_not_certified_across_its_jump():
     c[0, 1] = [1.0, 0, 0]  # x from 0 to 1 on [0, 1], then a jump to x = 3 held
     c[1, 0] = [3.0, 0, 0]
     tr = PolyTrajectory(times=np.array([0.0, 1.0, 2.0]), coefficients=c)
-    obs = Obstacles(points=[[2.0, 0.8, 0.0]])  # 1.28 m from both pieces, 0.8 m from the jump's chord
+    obs = Obstacles(
+        points=[[2.0, 0.8, 0.0]]
+    )  # 1.28 m from both pieces, 0.8 m from the jump's chord
     chk = check_trajectory(tr, 0.0, 2.0, obs.nearest_fn(nearest_radius_m(CLEAR, SP)), CLEAR, SP)
     assert chk.min_distance_m > CLEAR and not chk.ok
 
@@ -360,21 +407,33 @@ def corner_case(L=4.5, off=1.1):
     """A 4 x 4 x 5 m solid block; the reference turns around its corner 1.1 m from both faces
     at 4.5 m/s, so the unconstrained spline cuts the corner to ~0.7 m."""
     block = Obstacles(boxes=[((0.0, 0.0, 0.0), (4.0, 4.0, 5.0))])
-    ref = np.array([[-off, 1 + 2 * L, 3], [-off, 1 + L, 3], [-off, -off, 3], [-off + L, -off, 3], [-off + 2 * L, -off, 3]])
+    ref = np.array(
+        [
+            [-off, 1 + 2 * L, 3],
+            [-off, 1 + L, 3],
+            [-off, -off, 3],
+            [-off + L, -off, 3],
+            [-off + 2 * L, -off, 3],
+        ]
+    )
     times = np.arange(5.0)
     return block, times, ref, ref[0], np.array([0.0, -L, 0.0]), np.zeros(3)
 
 
 def test_a_spline_that_clips_a_corner_is_repaired():
     block, times, ref, p0, v0, a0 = corner_case()
-    _, d_ref = dense_min(PolyTrajectory(times=times, coefficients=_polyline_coeffs(times, ref)), 0, 4, block)
+    _, d_ref = dense_min(
+        PolyTrajectory(times=times, coefficients=_polyline_coeffs(times, ref)), 0, 4, block
+    )
     assert d_ref.min() >= CLEAR  # the reference itself is clear
     near = block.nearest_fn(nearest_radius_m(CLEAR, SP))
     first = smooth(times, ref[1:], p0, v0, a0, SM)
     _, d_first = dense_min(first.trajectory, 0, 4, block)
     assert d_first.min() < 0.8  # the spline clips the corner
     rep = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, near, CLEAR, first)
-    assert rep.ok and rep.result is not None and rep.iterations >= 1 and rep.n_halfspaces >= 1, rep.detail
+    assert rep.ok and rep.result is not None and rep.iterations >= 1 and rep.n_halfspaces >= 1, (
+        rep.detail
+    )
     assert rep.check.ok and rep.check.n_violations == 0
     t, d = dense_min(rep.result.trajectory, 0, 4, block)  # 1 ms brute force
     assert d.min() >= CLEAR
@@ -400,17 +459,27 @@ def test_clear_first_is_returned_unchanged_and_failures_never_raise():
     block, times, ref, p0, v0, a0 = corner_case()
     near = block.nearest_fn(nearest_radius_m(CLEAR, SP))
     first = smooth(times, ref[1:], p0, v0, a0, SM)
-    none = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SafetyParams(max_repairs=0), near, CLEAR, first)
+    none = repair_trajectory(
+        times, ref[1:], ref, p0, v0, a0, SMOOTHER, SafetyParams(max_repairs=0), near, CLEAR, first
+    )
     assert not none.ok and none.result is None and "still unsafe" in none.detail
-    failed = SmoothResult("max_iter_reached", False, None, float("nan"), 100, ("max_iter_reached",) * 3, 1.0, 0.0, "x")
+    failed = SmoothResult(
+        "max_iter_reached", False, None, float("nan"), 100, ("max_iter_reached",) * 3, 1.0, 0.0, "x"
+    )
     bad = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, near, CLEAR, failed)
-    assert not bad.ok and bad.result is None and not bad.check.ok and "nothing to repair" in bad.detail
-    tight = SafetyParams(max_limit_excess=0.0)  # the corner dodge within the limits: ok or refused, never unsafe
+    assert (
+        not bad.ok and bad.result is None and not bad.check.ok and "nothing to repair" in bad.detail
+    )
+    tight = SafetyParams(
+        max_limit_excess=0.0
+    )  # the corner dodge within the limits: ok or refused, never unsafe
     r2 = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, tight, near, CLEAR, first)
     assert r2.ok is (r2.result is not None)
     # a wall across the whole path: the repair cannot succeed, and says so
     wall = Obstacles(boxes=[((-20.0, 5.0, -5.0), (20.0, 6.0, 20.0))])
-    r3 = repair_trajectory(times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, wall.nearest_fn(2.0), CLEAR, first)
+    r3 = repair_trajectory(
+        times, ref[1:], ref, p0, v0, a0, SMOOTHER, SP, wall.nearest_fn(2.0), CLEAR, first
+    )
     assert not r3.ok and r3.result is None and r3.detail
 
 
@@ -424,7 +493,9 @@ def random_scene(rng):
     for _ in range(rng.integers(1, 4)):
         lo = np.r_[rng.uniform(-6, 4, 2), 0.0]
         boxes.append((lo, lo + np.r_[rng.uniform(0.5, 4, 2), rng.uniform(2, 6)]))
-    pts = np.r_[rng.uniform(-8, 8, 2), 0.0] + rng.normal(scale=[1.0, 1.0, 1.5], size=(int(rng.integers(0, 40)), 3))
+    pts = np.r_[rng.uniform(-8, 8, 2), 0.0] + rng.normal(
+        scale=[1.0, 1.0, 1.5], size=(int(rng.integers(0, 40)), 3)
+    )
     pts[:, 2] = np.abs(pts[:, 2]) + 1.0
     obs = Obstacles(points=pts, boxes=boxes)
     for _ in range(200):
@@ -450,13 +521,25 @@ def corner_scene(rng):
     size = rng.uniform(2.0, 5.0, 3)
     off, L = rng.uniform(1.0, 1.6), rng.uniform(3.0, 6.5)
     z = rng.uniform(1.5, size[2] - 0.2) if size[2] > 1.8 else size[2] + 1.2
-    local = np.array([[-off, 1 + 2 * L, z], [-off, 1 + L, z], [-off, -off, z], [L - off, -off, z], [2 * L - off, -off, z]])
+    local = np.array(
+        [
+            [-off, 1 + 2 * L, z],
+            [-off, 1 + L, z],
+            [-off, -off, z],
+            [L - off, -off, z],
+            [2 * L - off, -off, z],
+        ]
+    )
     local[:, 1] += rng.normal(scale=0.1, size=5) * [0, 0, 1, 0, 0]
     th = rng.integers(4) * np.pi / 2 + rng.normal(scale=0.05)
     R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
     shift = np.r_[rng.uniform(-5, 5, 2), 0.0]
     ref = local @ R.T + shift
-    corners = np.array([[x, y, zz] for x in (0, size[0]) for y in (0, size[1]) for zz in (0, size[2])]) @ R.T + shift
+    corners = (
+        np.array([[x, y, zz] for x in (0, size[0]) for y in (0, size[1]) for zz in (0, size[2])])
+        @ R.T
+        + shift
+    )
     box = (corners.min(0), corners.max(0))  # axis-aligned again up to the small jitter
     pts = ref[2] + rng.normal(scale=3.0, size=(int(rng.integers(0, 15)), 3))
     obs = Obstacles(points=pts[np.linalg.norm(pts - ref[2], axis=1) > 2.0], boxes=[box])
@@ -511,7 +594,11 @@ def test_property_random_scenes_never_ok_and_unsafe():
 
 
 def test_params_from_toml_mapping_and_validation():
-    p = from_mapping(SafetyParams, {"check_spacing_m": 0.05, "max_repairs": 2, "repair_margin_m": 0.2}, where="planner.safety")
+    p = from_mapping(
+        SafetyParams,
+        {"check_spacing_m": 0.05, "max_repairs": 2, "repair_margin_m": 0.2},
+        where="planner.safety",
+    )
     assert (p.check_spacing_m, p.max_repairs, p.repair_margin_m) == (0.05, 2, 0.2)
     assert nearest_radius_m(1.0, p) == pytest.approx(2.0)
     with pytest.raises(InputError, match="check_spacing_m"):
@@ -534,9 +621,23 @@ def test_rushing_at_a_wall_is_refused_fast_and_a_gentle_approach_is_repaired_or_
     times = np.arange(5.0)
     for y0, vy, must_fail in ((1.6, -6.0, True), (2.0, -2.5, False)):
         p0 = np.array([0.0, y0, 3.0])
-        ref = np.array([p0, [1.0, y0 + 1.0, 3], [2.0, y0 + 2.0, 3], [3.0, y0 + 3.0, 3], [4.0, y0 + 4.0, 3]])
+        ref = np.array(
+            [p0, [1.0, y0 + 1.0, 3], [2.0, y0 + 2.0, 3], [3.0, y0 + 3.0, 3], [4.0, y0 + 4.0, 3]]
+        )
         first = smooth(times, ref[1:], p0, np.array([0.0, vy, 0.0]), np.zeros(3), SM)
-        rep = repair_trajectory(times, ref[1:], ref, p0, np.array([0.0, vy, 0.0]), np.zeros(3), SMOOTHER, SP, near, CLEAR, first)
+        rep = repair_trajectory(
+            times,
+            ref[1:],
+            ref,
+            p0,
+            np.array([0.0, vy, 0.0]),
+            np.zeros(3),
+            SMOOTHER,
+            SP,
+            near,
+            CLEAR,
+            first,
+        )
         if must_fail:
             assert not rep.ok and rep.result is None
             assert "unreachable" in rep.detail or "limit excess" in rep.detail, rep.detail

@@ -20,11 +20,32 @@ WAYPOINTS = np.array([[2.0, 1.0, 3.0], [4.0, 3.0, 3.5], [6.0, 3.0, 3.0], [8.0, 2
 P0, V0, A0 = np.array([0.0, 0.0, 3.0]), np.array([1.0, -0.5, 0.2]), np.array([0.3, 0.1, -0.2])
 
 
-def smooth_kw(times, waypoints, p0, v0, a0, *, rho, v_max=None, a_max=None, z_min=None, eps_abs=1e-7,
-              max_iter=100, warm_start=None, **kw):
+def smooth_kw(
+    times,
+    waypoints,
+    p0,
+    v0,
+    a0,
+    *,
+    rho,
+    v_max=None,
+    a_max=None,
+    z_min=None,
+    eps_abs=1e-7,
+    max_iter=100,
+    warm_start=None,
+    **kw,
+):
     """``smooth`` with the math's names for the settings; no limits unless given."""
-    params = SmoothingParams(rho=rho, v_max_m_s=v_max, a_max_m_s2=a_max, z_min_m=z_min, qp_eps_abs=eps_abs,
-                             qp_max_iter=max_iter, **kw)
+    params = SmoothingParams(
+        rho=rho,
+        v_max_m_s=v_max,
+        a_max_m_s2=a_max,
+        z_min_m=z_min,
+        qp_eps_abs=eps_abs,
+        qp_max_iter=max_iter,
+        **kw,
+    )
     return smooth(times, waypoints, p0, v0, a0, params, warm_start=warm_start)
 
 
@@ -57,7 +78,9 @@ def test_jerk_integral_matches_quadrature():
     for i in range(2):  # per segment: the jerk jumps at the knot
         tau = np.linspace(0.0, times[i + 1] - times[i], 100_001)
         j2 = sum(seg_deriv(traj.coefficients[i, :, k], 3, tau) ** 2 for k in range(3))
-        numeric += float(np.sum((j2[1:] + j2[:-1]) * np.diff(tau)) / 2)  # trapezoid, rel. error ~1e-9
+        numeric += float(
+            np.sum((j2[1:] + j2[:-1]) * np.diff(tau)) / 2
+        )  # trapezoid, rel. error ~1e-9
     assert traj.jerk_integral() == pytest.approx(numeric, rel=1e-7)
 
 
@@ -67,13 +90,17 @@ def test_single_segment_from_rest_has_the_closed_form_answer():
     p = rho w / (20 + rho) and the cost is 20 rho / (20 + rho) w^2 per axis."""
     rho = 100.0
     w = np.array([[1.0, -2.0, 0.5]])
-    res = smooth_kw(np.array([0.0, 1.0]), w, np.zeros(3), np.zeros(3), np.zeros(3), rho=rho, eps_abs=1e-11)
+    res = smooth_kw(
+        np.array([0.0, 1.0]), w, np.zeros(3), np.zeros(3), np.zeros(3), rho=rho, eps_abs=1e-11
+    )
     p = rho * w[0] / (20.0 + rho)
     tr = res.trajectory
     np.testing.assert_allclose(tr.position(1.0), p, atol=1e-8)
     tau = np.linspace(0.0, 0.999, 7)
     np.testing.assert_allclose(tr.jerk(tau), 10 * np.outer((1 - tau) ** 2, p), atol=1e-6)
-    np.testing.assert_allclose(tr.coefficients[0, 3:, :], np.outer([10 / 6, -5 / 6, 1 / 6], p), atol=1e-7)
+    np.testing.assert_allclose(
+        tr.coefficients[0, 3:, :], np.outer([10 / 6, -5 / 6, 1 / 6], p), atol=1e-7
+    )
     assert tr.jerk_integral() == pytest.approx(20 * np.sum(p**2), rel=1e-8)
     assert res.cost == pytest.approx(20 * rho / (20 + rho) * np.sum(w**2), rel=1e-8)
 
@@ -128,9 +155,13 @@ def test_unconstrained_solution_equals_independent_kkt_solve(continuity):
     assert res.ok and res.status == "solved"
     total = 0.0
     for k in range(3):
-        c_ref, cost_ref = independent_kkt(TIMES, WAYPOINTS[:, k], [P0[k], V0[k], A0[k]], rho, continuity)
+        c_ref, cost_ref = independent_kkt(
+            TIMES, WAYPOINTS[:, k], [P0[k], V0[k], A0[k]], rho, continuity
+        )
         # 1e-6 relative: the KKT matrix has condition number ~1e8 (coefficients up to tau^5)
-        np.testing.assert_allclose(res.trajectory.coefficients[:, :, k], c_ref, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            res.trajectory.coefficients[:, :, k], c_ref, rtol=1e-6, atol=1e-6
+        )
         total += cost_ref
     assert res.cost == pytest.approx(total, rel=1e-8)
 
@@ -153,15 +184,27 @@ def test_closed_form_equals_the_qp_when_no_limit_binds():
         used += 1
         state = np.stack([p0, v0, a0])
         for k in range(3):
-            qp = build_spline_qp(TIMES, w[:, k], state[:, k], rho=params.rho, v_max=6.0, a_max=4.0,
-                                 p_min=1.0 if k == 2 else None, slack_weight=params.slack_weight)
+            qp = build_spline_qp(
+                TIMES,
+                w[:, k],
+                state[:, k],
+                rho=params.rho,
+                v_max=6.0,
+                a_max=4.0,
+                p_min=1.0 if k == 2 else None,
+                slack_weight=params.slack_weight,
+            )
             sol = solve_qp(qp, eps_abs=1e-11, max_iter=1000)
             assert sol.ok
             # 1e-6: ProxQP to 1e-11 on a problem of condition ~1e8; the slacks are exactly 0 here
-            np.testing.assert_allclose(res.trajectory.coefficients[:, :, k].reshape(-1), sol.x[:24], atol=1e-6)
+            np.testing.assert_allclose(
+                res.trajectory.coefficients[:, :, k].reshape(-1), sol.x[:24], atol=1e-6
+            )
             assert np.abs(sol.x[24:]).max() < 1e-9
             c_ref, _ = independent_kkt(TIMES, w[:, k], state[:, k], params.rho, 4)
-            np.testing.assert_allclose(res.trajectory.coefficients[:, :, k], c_ref, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(
+                res.trajectory.coefficients[:, :, k], c_ref, rtol=1e-6, atol=1e-6
+            )
     assert used >= 10  # most of these chases keep the limits
     fast = smooth(TIMES, WAYPOINTS * 4.0, P0, V0, A0, params)  # 8 m/s: the limits bind
     assert fast.method == "qp" and fast.iterations > 0
@@ -204,8 +247,14 @@ def test_c4_quintic_meets_the_euler_lagrange_conditions():
 def constrained_case():
     # far waypoints: the speed and acceleration limits and the altitude floor all bind
     w = np.array([[5.0, 1.0, 1.0], [10.0, 3.0, 0.0], [15.0, 3.0, 0.5], [20.0, 2.0, 2.5]])
-    kw = {"rho": 1000.0, "v_max": 3.0, "a_max": 2.0, "z_min": 1.5, "samples_per_segment": 6,
-          "soft_limits": False}
+    kw = {
+        "rho": 1000.0,
+        "v_max": 3.0,
+        "a_max": 2.0,
+        "z_min": 1.5,
+        "samples_per_segment": 6,
+        "soft_limits": False,
+    }
     return w, kw, smooth_kw(TIMES, w, P0, V0, A0, eps_abs=1e-9, **kw)
 
 
@@ -236,8 +285,14 @@ def test_constrained_solution_is_locally_optimal():
     rng = np.random.default_rng(5)
     for k in range(3):
         qp = build_spline_qp(
-            TIMES, w[:, k], np.array([P0[k], V0[k], A0[k]]), rho=kw["rho"], samples_per_segment=6,
-            v_max=3.0, a_max=kw["a_max"], p_min=1.5 if k == 2 else None,
+            TIMES,
+            w[:, k],
+            np.array([P0[k], V0[k], A0[k]]),
+            rho=kw["rho"],
+            samples_per_segment=6,
+            v_max=3.0,
+            a_max=kw["a_max"],
+            p_min=1.5 if k == 2 else None,
         )
         x = res.trajectory.coefficients[:, :, k].reshape(-1)
         f0 = qp.objective(x)
@@ -258,8 +313,18 @@ def test_constrained_solution_is_locally_optimal():
 
 def test_continuity_at_knots_and_exact_initial_state():
     for continuity in (2, 3, 4):
-        res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, continuity=continuity, v_max=4.0, a_max=4.0,
-                     soft_limits=False)
+        res = smooth_kw(
+            TIMES,
+            WAYPOINTS,
+            P0,
+            V0,
+            A0,
+            rho=500.0,
+            continuity=continuity,
+            v_max=4.0,
+            a_max=4.0,
+            soft_limits=False,
+        )
         assert res.ok
         c = res.trajectory.coefficients
         dur = np.diff(TIMES)
@@ -287,7 +352,11 @@ def test_lower_continuity_finds_the_same_c4_optimum_without_limits():
     assert lim2.ok and lim4.ok
     assert lim2.cost < lim4.cost - 1e-3  # a larger feasible set helps once limits bind
     c = lim2.trajectory.coefficients
-    jumps = [abs(seg_deriv(c[i - 1, :, k], 3, 1.0) - seg_deriv(c[i, :, k], 3, 0.0)) for i in range(1, 4) for k in range(3)]
+    jumps = [
+        abs(seg_deriv(c[i - 1, :, k], 3, 1.0) - seg_deriv(c[i, :, k], 3, 0.0))
+        for i in range(1, 4)
+        for k in range(3)
+    ]
     assert max(jumps) > 1e-3  # and the jerk then jumps at some knot
 
 
@@ -334,7 +403,9 @@ def test_soft_limits_give_a_plan_from_below_the_floor():
     """On the ground (z = 0) with the floor at 1 m: the first samples cannot be above it."""
     p0 = np.array([0.0, 0.0, 0.0])
     kw = {"rho": 1000.0, "v_max": 6.0, "a_max": 4.0, "z_min": 1.0}
-    hard = smooth_kw(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), soft_limits=False, max_iter=50, **kw)
+    hard = smooth_kw(
+        TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), soft_limits=False, max_iter=50, **kw
+    )
     assert not hard.ok
     res = smooth_kw(TIMES, WAYPOINTS, p0, np.zeros(3), np.zeros(3), **kw)
     assert res.ok and res.status == "solved_relaxed"
@@ -355,9 +426,14 @@ def test_start_over_the_speed_limit():
     soft = smooth_kw(TIMES, WAYPOINTS, P0, v0, np.zeros(3), **kw)
     assert soft.ok and soft.status == "solved_relaxed"
     assert soft.detail.startswith("x velocity limit relaxed by")
-    assert "x velocity limit relaxed by 1.5" in soft.detail.split(";")[0] and "segment 0" in soft.detail
+    assert (
+        "x velocity limit relaxed by 1.5" in soft.detail.split(";")[0]
+        and "segment 0" in soft.detail
+    )
     tr = soft.trajectory
-    np.testing.assert_allclose(tr.velocity(TIMES[0]), v0, atol=1e-9)  # still starts from the vehicle
+    np.testing.assert_allclose(
+        tr.velocity(TIMES[0]), v0, atol=1e-9
+    )  # still starts from the vehicle
     # the quadratic penalty spreads a little of the excess into later segments, but little
     later = np.linspace(12.0, 14.0, 11)
     assert np.all(np.abs(tr.velocity(later)) <= 6.0 + 1e-2)
@@ -370,11 +446,19 @@ def test_soft_limits_match_hard_limits_when_feasible():
     assert soft.status == "solved" and soft.limit_excess < 1e-3
     # the quadratic penalty gives a binding bound ~3e-4 m/s; the curves differ by about that much
     ts = np.linspace(TIMES[0], TIMES[-1], 81)
-    np.testing.assert_allclose(soft.trajectory.position(ts), hard.trajectory.position(ts), atol=5e-3)
+    np.testing.assert_allclose(
+        soft.trajectory.position(ts), hard.trajectory.position(ts), atol=5e-3
+    )
     assert soft.cost == pytest.approx(hard.cost, rel=1e-3)
-    free_res = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0)  # nothing binds
-    free_hard = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0, soft_limits=False)
-    np.testing.assert_allclose(free_res.trajectory.coefficients, free_hard.trajectory.coefficients, atol=1e-9)
+    free_res = smooth_kw(
+        TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0
+    )  # nothing binds
+    free_hard = smooth_kw(
+        TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=10.0, a_max=10.0, soft_limits=False
+    )
+    np.testing.assert_allclose(
+        free_res.trajectory.coefficients, free_hard.trajectory.coefficients, atol=1e-9
+    )
 
 
 def test_warm_start_gives_the_same_solution():
@@ -386,11 +470,15 @@ def test_warm_start_gives_the_same_solution():
     warm = smooth_kw(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=tr, **kw)
     assert cold.ok and warm.ok
     # both solve to eps_abs = 1e-9; the optimum is unique (strictly convex on the feasible set)
-    np.testing.assert_allclose(warm.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(
+        warm.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5
+    )
     assert warm.cost == pytest.approx(cold.cost, rel=1e-7)
     # a previous SmoothResult is accepted too (its trajectory is used)
     warm2 = smooth_kw(later, w + 0.2, p, v, a, eps_abs=1e-9, warm_start=first, **kw)
-    np.testing.assert_allclose(warm2.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(
+        warm2.trajectory.coefficients, cold.trajectory.coefficients, atol=1e-5, rtol=1e-5
+    )
 
 
 # ---------------------------------------------------------------- PolyTrajectory evaluation
@@ -416,7 +504,17 @@ def test_shapes_and_safe_hold_outside_the_time_range():
 
 def test_state_equals_position_velocity_acceleration():
     tr = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=1000.0).trajectory
-    for t in (9.0, 10.0, 10.37, 11.0, 12.999, 13.5, 14.0, 14.2, 100.0):  # before, at knots, inside, after
+    for t in (
+        9.0,
+        10.0,
+        10.37,
+        11.0,
+        12.999,
+        13.5,
+        14.0,
+        14.2,
+        100.0,
+    ):  # before, at knots, inside, after
         p, v, a = tr.state(t)
         # the same polynomial rows, summed in another order: equal to rounding
         np.testing.assert_allclose(p, tr.position(t), rtol=1e-14, atol=1e-12)
@@ -433,7 +531,9 @@ def test_evaluation_matches_hand_polynomial():
     tr = PolyTrajectory(times=np.array([0.0, 1.0, 3.0]), coefficients=c)
     t = 0.4
     assert tr.position(t)[0] == pytest.approx(sum((k + 1) * t**k for k in range(6)))
-    assert tr.jerk(t)[0] == pytest.approx(sum((k + 1) * factorial(k) / factorial(k - 3) * t ** (k - 3) for k in range(3, 6)))
+    assert tr.jerk(t)[0] == pytest.approx(
+        sum((k + 1) * factorial(k) / factorial(k - 3) * t ** (k - 3) for k in range(3, 6))
+    )
     assert tr.velocity(2.0)[1] == pytest.approx(3.0)  # d/dt (t-1)^3 at t = 2
     assert tr.jerk(2.5)[1] == pytest.approx(6.0)
     np.testing.assert_array_equal(tr.derivative(np.array([0.5, 2.0]), 6), 0.0)  # above the order
@@ -471,8 +571,22 @@ def test_params_from_toml_mapping_and_the_cached_smoother():
     params = from_mapping(SmoothingParams, {"rho": 500, "v_max_m_s": 4.0, "samples_per_segment": 3})
     assert params.rho == 500.0 and params.continuity == 4 and params.a_max_m_s2 == 4.0
     a = smooth(TIMES, WAYPOINTS, P0, V0, A0, params)
-    b = smooth_kw(TIMES, WAYPOINTS, P0, V0, A0, rho=500.0, v_max=4.0, a_max=4.0, z_min=1.0, samples_per_segment=3,
-                  eps_abs=1e-7, max_iter=100, soft_limits=True, slack_weight=1e8)
+    b = smooth_kw(
+        TIMES,
+        WAYPOINTS,
+        P0,
+        V0,
+        A0,
+        rho=500.0,
+        v_max=4.0,
+        a_max=4.0,
+        z_min=1.0,
+        samples_per_segment=3,
+        eps_abs=1e-7,
+        max_iter=100,
+        soft_limits=True,
+        slack_weight=1e8,
+    )
     np.testing.assert_allclose(a.trajectory.coefficients, b.trajectory.coefficients)
     cached = SplineSmoother(params)  # the planner's way: later calls reuse the first one's matrices
     for _ in range(2):
@@ -485,8 +599,16 @@ def test_params_from_toml_mapping_and_the_cached_smoother():
 
 
 def test_build_spline_qp_structure():
-    qp = build_spline_qp(TIMES, WAYPOINTS[:, 0], np.array([0.0, 1.0, 0.0]), rho=10.0, continuity=3,
-                         samples_per_segment=4, v_max=2.0, p_min=1.0)
+    qp = build_spline_qp(
+        TIMES,
+        WAYPOINTS[:, 0],
+        np.array([0.0, 1.0, 0.0]),
+        rho=10.0,
+        continuity=3,
+        samples_per_segment=4,
+        v_max=2.0,
+        p_min=1.0,
+    )
     assert qp.n == 4 * 6
     assert qp.A.shape == (3 + 3 * 4, 24)  # 3 initial conditions + 4 rows (C3) per interior knot
     assert qp.C.shape == (4 * 4 * 2, 24)  # 4 samples x 4 segments x (velocity, position)

@@ -29,8 +29,13 @@ def test_default_is_eight_viewpoints_at_r_d_on_one_ring():
 
 
 def test_rings_and_azimuths_are_configurable():
-    p = ViewSphereParams(r_d_m=7.5, n_azimuth=6, elevations_deg=(10.0, 40.0, 70.0), azimuth_offset_deg=15.0,
-                         min_altitude_m=-100.0)
+    p = ViewSphereParams(
+        r_d_m=7.5,
+        n_azimuth=6,
+        elevations_deg=(10.0, 40.0, 70.0),
+        azimuth_offset_deg=15.0,
+        min_altitude_m=-100.0,
+    )
     c = np.array([0.0, 0.0, 10.0])
     v = view_sphere(c, p)
     assert v.shape == (18, 3)
@@ -38,8 +43,11 @@ def test_rings_and_azimuths_are_configurable():
     el = np.rad2deg(np.arcsin((v[:, 2] - c[2]) / 7.5))
     np.testing.assert_allclose(np.sort(np.unique(np.round(el, 9))), [10.0, 40.0, 70.0], atol=1e-9)
     az = np.rad2deg(np.arctan2(v[:6, 1], v[:6, 0]))
-    np.testing.assert_allclose(az, 15.0 + 60.0 * np.arange(6) - np.where(15.0 + 60.0 * np.arange(6) > 180, 360, 0),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        az,
+        15.0 + 60.0 * np.arange(6) - np.where(15.0 + 60.0 * np.arange(6) > 180, 360, 0),
+        atol=1e-9,
+    )
 
 
 def test_low_candidates_are_lifted_along_the_sphere():
@@ -53,8 +61,11 @@ def test_low_candidates_are_lifted_along_the_sphere():
     lifted = v[:8]
     np.testing.assert_allclose(lifted[:, 2], 1.5, atol=1e-12)
     # azimuths kept
-    np.testing.assert_allclose(np.unwrap(np.arctan2(lifted[:, 1] - 2.0, lifted[:, 0] - 1.0)), np.arange(8) * np.pi / 4,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.unwrap(np.arctan2(lifted[:, 1] - 2.0, lifted[:, 0] - 1.0)),
+        np.arange(8) * np.pi / 4,
+        atol=1e-12,
+    )
 
 
 def test_low_candidates_dropped_or_merged():
@@ -90,10 +101,19 @@ def test_bad_parameters_raise():
 
 def test_view_spheres_at_equals_one_sphere_per_centre():
     rng = np.random.default_rng(4)
-    centres = np.column_stack([rng.uniform(-20, 20, (6, 2)), rng.uniform(-1.0, 6.0, 6)])  # some need lifting
-    for params in (ViewSphereParams(), ViewSphereParams(elevations_deg=(15.0, 40.0), n_azimuth=12),
-                   ViewSphereParams(elevations_deg=(-10.0, 25.0)), ViewSphereParams(below_min_altitude="drop")):
-        for cs in (centres, centres + np.array([0.0, 0.0, 10.0])):  # the second set: all above the floor
+    centres = np.column_stack(
+        [rng.uniform(-20, 20, (6, 2)), rng.uniform(-1.0, 6.0, 6)]
+    )  # some need lifting
+    for params in (
+        ViewSphereParams(),
+        ViewSphereParams(elevations_deg=(15.0, 40.0), n_azimuth=12),
+        ViewSphereParams(elevations_deg=(-10.0, 25.0)),
+        ViewSphereParams(below_min_altitude="drop"),
+    ):
+        for cs in (
+            centres,
+            centres + np.array([0.0, 0.0, 10.0]),
+        ):  # the second set: all above the floor
             got = view_spheres_at(cs, params)
             assert len(got) == len(cs)
             for c, g in zip(cs, got):

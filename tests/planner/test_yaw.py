@@ -111,7 +111,13 @@ def test_outside_the_range_and_degenerate_geometry():
     assert float(prof.yaw_rate(99.0)) == 0.0
     assert prof.yaw(np.array([0.0, 1.0])).shape == (2,)
     # actor straight below: bearing undefined -> heading held
-    below = yaw_profile(np.array([0.0, 0.5, 1.0]), np.zeros((3, 3)), np.array([[1.0, 0, 0], [0, 0, -3.0], [0, 0, -3.0]]), 0.3, LOOSE)
+    below = yaw_profile(
+        np.array([0.0, 0.5, 1.0]),
+        np.zeros((3, 3)),
+        np.array([[1.0, 0, 0], [0, 0, -3.0], [0, 0, -3.0]]),
+        0.3,
+        LOOSE,
+    )
     np.testing.assert_allclose(below.yaw_rad, [0.3, 0.0, 0.0], atol=1e-12)
     single = yaw_profile(np.array([2.0]), np.zeros((1, 3)), np.ones((1, 3)), 0.7, 1.0)
     assert float(single.yaw(5.0)) == 0.7 and float(single.yaw_rate(2.0)) == 0.0
@@ -153,5 +159,7 @@ def test_scalar_yaw_rate_equals_the_array_answer():
     t = np.linspace(0.0, 4.0, 41)
     cam = np.column_stack([np.cos(t), np.sin(t), np.full(41, 3.0)]) * 5.0
     traj = yaw_profile(t, cam, np.zeros((41, 3)), 0.3, np.deg2rad(90.0))
-    q = np.array([-1.0, 0.0, 0.05, 1.0, 1.05, 3.99, 4.0, 9.0])  # before, at and between samples, after
+    q = np.array(
+        [-1.0, 0.0, 0.05, 1.0, 1.05, 3.99, 4.0, 9.0]
+    )  # before, at and between samples, after
     np.testing.assert_array_equal(np.array([traj.yaw_rate(float(x)) for x in q]), traj.yaw_rate(q))

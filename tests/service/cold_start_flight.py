@@ -15,7 +15,9 @@ import numpy as np
 
 from tests.service.harness import closed_loop
 
-START_MAP_ENU_M = np.array([-29.0, -12.0, 0.0])  # the vehicle boots 5 m behind the actor (sim world 0)
+START_MAP_ENU_M = np.array(
+    [-29.0, -12.0, 0.0]
+)  # the vehicle boots 5 m behind the actor (sim world 0)
 CHASE_S = 8.0
 
 
@@ -26,7 +28,11 @@ def main() -> int:
     world_data = make_world(0, points=30_000, duration_s=60.0)
     frame = {"frame": MapFrameConfig(offset_enu_m=tuple(float(x) for x in -START_MAP_ENU_M))}
     rec: dict = {"python_started_mono_s": time.monotonic()}
-    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (veh, world, svc):
+    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (
+        veh,
+        world,
+        svc,
+    ):
         chased = svc.wait_state("chasing", 300.0)
         rec["chased"] = chased
         if chased:
@@ -36,7 +42,9 @@ def main() -> int:
         assert service is not None
         rec["transitions"] = [[tr.dst.value, tr.stamp_s] for tr in service.sm.history]
         rec["warmup"] = None if service.warmup is None else service.warmup.as_dict()
-        rec["kernel_events"] = [[e.start_mono_s, e.duration_s, e.thread] for e in service.kernels.events]
+        rec["kernel_events"] = [
+            [e.start_mono_s, e.duration_s, e.thread] for e in service.kernels.events
+        ]
         rec["events_while_armed"] = service.kernel_events_armed
         st = service.streamer.stats if service.streamer is not None else None
         rec["setpoints_sent"] = None if st is None else st.sent

@@ -37,7 +37,9 @@ from darhp.sim.vehicle.px4 import SimVehicle
 from darhp.sim.vehicle.px4 import VehicleConfig as SimVehicleConfig
 from darhp.sim.world.actor import ActorTrack, actor_cloud
 
-PX4_HOME_ALT_WANDER_M = 0.6  # std of HOME_POSITION's altitude in flight on PX4 SITL (45 s, 2.2 m range)
+PX4_HOME_ALT_WANDER_M = (
+    0.6  # std of HOME_POSITION's altitude in flight on PX4 SITL (45 s, 2.2 m range)
+)
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -63,8 +65,12 @@ def comms_config(endpoint: str, *, listen: bool) -> CommsConfig:
 def service_config(vehicle_port: int, endpoint: str, **overrides: Any) -> DarhpConfig:
     """Defaults except the test-specific ports, short timeouts and any ``section=dict`` overrides."""
     sections: dict[str, Any] = {
-        "vehicle": VehicleConfig(address=f"udpin://127.0.0.1:{vehicle_port}", connect_timeout_s=20.0,
-                                 health_timeout_s=20.0, takeoff_altitude_m=3.0),
+        "vehicle": VehicleConfig(
+            address=f"udpin://127.0.0.1:{vehicle_port}",
+            connect_timeout_s=20.0,
+            health_timeout_s=20.0,
+            takeoff_altitude_m=3.0,
+        ),
         "offboard": OffboardConfig(),
         "safety": SafetyConfig(geofence_radius_m=40.0),
         "service": ServiceConfig(status_rate_hz=5.0),
@@ -76,7 +82,9 @@ def service_config(vehicle_port: int, endpoint: str, **overrides: Any) -> DarhpC
     return cfg
 
 
-def straight_track(start_enu_m: np.ndarray, heading_rad: float, length_m: float, duration_s: float) -> ActorTrack:
+def straight_track(
+    start_enu_m: np.ndarray, heading_rad: float, length_m: float, duration_s: float
+) -> ActorTrack:
     end = start_enu_m + length_m * np.array([np.cos(heading_rad), np.sin(heading_rad), 0.0])
     return ActorTrack(np.stack([start_enu_m, end]), duration_s=duration_s, max_speed_m_s=1.3)
 
@@ -88,7 +96,9 @@ class World:
     start of its track until ``start_walk()``; ``actor_p_enu_m()`` gives the truth.
     """
 
-    def __init__(self, endpoint: str, track: ActorTrack, *, map_cloud: Any = None, rate_hz: float = 10.0) -> None:
+    def __init__(
+        self, endpoint: str, track: ActorTrack, *, map_cloud: Any = None, rate_hz: float = 10.0
+    ) -> None:
         self.cfg = comms_config(endpoint, listen=True)
         self.track = track
         self.map_cloud = map_cloud
@@ -127,7 +137,9 @@ class World:
         return wall_s - self.t0_wall if self.walking else 0.0
 
     def actor_p_enu_m(self, wall_s: float | None = None) -> np.ndarray:
-        return self.track.pose_at(self._track_time(time.time() if wall_s is None else wall_s)).p_enu_m
+        return self.track.pose_at(
+            self._track_time(time.time() if wall_s is None else wall_s)
+        ).p_enu_m
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
@@ -145,15 +157,29 @@ class World:
 class Vehicle:
     """S2's SimVehicle behind its MavlinkServer on test ports; ``port`` is where the service listens."""
 
-    def __init__(self, *, params: dict[str, float] | None = None, sim: SimVehicle | None = None,
-                 **server_kwargs: Any) -> None:
+    def __init__(
+        self,
+        *,
+        params: dict[str, float] | None = None,
+        sim: SimVehicle | None = None,
+        **server_kwargs: Any,
+    ) -> None:
         self.port = free_port()
         if sim is None:
             sim = SimVehicle(SimVehicleConfig(params=dict(params or {})))
-        server_kwargs.setdefault("home_alt_wander_m", PX4_HOME_ALT_WANDER_M)  # as PX4 SITL in flight
-        self.server = MavlinkServer(sim, bind_host="127.0.0.1", bind_port=0,
-                                    target=("127.0.0.1", self.port), **server_kwargs)
-        self.log: list[tuple[float, str, bool, np.ndarray]] = []  # (monotonic, mode, armed, p_ned_m) at 10 Hz
+        server_kwargs.setdefault(
+            "home_alt_wander_m", PX4_HOME_ALT_WANDER_M
+        )  # as PX4 SITL in flight
+        self.server = MavlinkServer(
+            sim,
+            bind_host="127.0.0.1",
+            bind_port=0,
+            target=("127.0.0.1", self.port),
+            **server_kwargs,
+        )
+        self.log: list[
+            tuple[float, str, bool, np.ndarray]
+        ] = []  # (monotonic, mode, armed, p_ned_m) at 10 Hz
         self._stop = threading.Event()
         self._sampler = threading.Thread(target=self._sample, name="test-vehicle-log", daemon=True)
 
@@ -200,7 +226,9 @@ class Vehicle:
 class ServiceThread:
     """Runs ``FlightService(cfg).run()`` in a thread with its own asyncio loop."""
 
-    def __init__(self, cfg: DarhpConfig, *, planner: Any = None, notifier: SdNotifier | None = None) -> None:
+    def __init__(
+        self, cfg: DarhpConfig, *, planner: Any = None, notifier: SdNotifier | None = None
+    ) -> None:
         self.cfg = cfg
         self.planner = planner
         self.notifier = notifier or SdNotifier({})
@@ -264,12 +292,21 @@ class ServiceThread:
 
 
 @contextlib.contextmanager
-def closed_loop(track: ActorTrack | None = None, *, map_cloud: Any = None, planner: Any = None,
-                vehicle_kwargs: dict[str, Any] | None = None, **cfg_overrides: Any) -> Iterator[tuple[Vehicle, World, ServiceThread]]:
+def closed_loop(
+    track: ActorTrack | None = None,
+    *,
+    map_cloud: Any = None,
+    planner: Any = None,
+    vehicle_kwargs: dict[str, Any] | None = None,
+    **cfg_overrides: Any,
+) -> Iterator[tuple[Vehicle, World, ServiceThread]]:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     if track is None:
         track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 40.0, 40.0)
-    with Vehicle(**(vehicle_kwargs or {})) as vehicle, World(endpoint, track, map_cloud=map_cloud) as world:
+    with (
+        Vehicle(**(vehicle_kwargs or {})) as vehicle,
+        World(endpoint, track, map_cloud=map_cloud) as world,
+    ):
         cfg = service_config(vehicle.port, endpoint, **cfg_overrides)
         with ServiceThread(cfg, planner=planner) as svc:
             yield vehicle, world, svc

@@ -21,16 +21,28 @@ from pymavlink import mavutil
 
 ROOTFS = os.environ.get("DARHP_PX4_ROOTFS", "")
 SCRIPTS = os.environ.get("DARHP_PX4_SCRIPTS", "")
-PX4_MODES = {0x00060000: "OFFBOARD", 0x00030000: "POSCTL", 0x03040000: "AUTO.LOITER", 0x02040000: "AUTO.TAKEOFF",
-             0x06040000: "AUTO.LAND", 0x00020000: "ALTCTL", 0x05040000: "AUTO.RTL"}
+PX4_MODES = {
+    0x00060000: "OFFBOARD",
+    0x00030000: "POSCTL",
+    0x03040000: "AUTO.LOITER",
+    0x02040000: "AUTO.TAKEOFF",
+    0x06040000: "AUTO.LAND",
+    0x00020000: "ALTCTL",
+    0x05040000: "AUTO.RTL",
+}
 
 
 def shell(*args: str, timeout_s: float = 10.0) -> str:
     """Run ``bin/px4-<args[0]> args[1:]`` in the rootfs; its stdout."""
     if not ROOTFS:
         raise RuntimeError("set DARHP_PX4_ROOTFS")
-    out = subprocess.run([str(Path(ROOTFS).parent / "bin" / f"px4-{args[0]}"), *args[1:]], cwd=ROOTFS,
-                         capture_output=True, text=True, timeout=timeout_s)
+    out = subprocess.run(
+        [str(Path(ROOTFS).parent / "bin" / f"px4-{args[0]}"), *args[1:]],
+        cwd=ROOTFS,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
     return out.stdout + out.stderr
 
 
@@ -61,7 +73,9 @@ class Sniffer:
 
     def __post_init__(self) -> None:
         self._stop = threading.Event()
-        self._conn = mavutil.mavlink_connection(f"udpin:0.0.0.0:{self.port}", source_system=254, source_component=190)
+        self._conn = mavutil.mavlink_connection(
+            f"udpin:0.0.0.0:{self.port}", source_system=254, source_component=190
+        )
         self._thread = threading.Thread(target=self._run, name="px4-sniffer", daemon=True)
 
     def __enter__(self) -> Sniffer:
@@ -76,7 +90,9 @@ class Sniffer:
     def _request(self) -> None:
         m = self._conn.mav
         for msg_id in (32, 85):  # LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED at 20 Hz
-            m.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 50_000, 0, 0, 0, 0, 0)
+            m.command_long_send(
+                1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 50_000, 0, 0, 0, 0, 0
+            )
         m.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 242, 0, 0, 0, 0, 0, 0)
 
     def _run(self) -> None:
@@ -85,7 +101,9 @@ class Sniffer:
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_hb and self._conn.target_system:
-                self._conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                self._conn.mav.heartbeat_send(
+                    mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0
+                )
                 next_hb = now + 1.0
                 if now - requested > 5.0:
                     self._request()
@@ -96,7 +114,13 @@ class Sniffer:
             t = time.monotonic()
             kind = msg.get_type()
             if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
-                self.modes.append((t, PX4_MODES.get(msg.custom_mode, hex(msg.custom_mode)), bool(msg.base_mode & 0x80)))
+                self.modes.append(
+                    (
+                        t,
+                        PX4_MODES.get(msg.custom_mode, hex(msg.custom_mode)),
+                        bool(msg.base_mode & 0x80),
+                    )
+                )
             elif kind == "LOCAL_POSITION_NED":
                 self.positions.append((t, (msg.x, msg.y, msg.z)))
             elif kind == "POSITION_TARGET_LOCAL_NED":

@@ -14,7 +14,9 @@ from darhp.sim.vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT
 from tests.service.harness import closed_loop
 
 pytestmark = pytest.mark.slow
-START_MAP_ENU_M = np.array([-29.0, -12.0, 0.0])  # where the drone boots, in the sim world's map (5 m behind the actor)
+START_MAP_ENU_M = np.array(
+    [-29.0, -12.0, 0.0]
+)  # where the drone boots, in the sim world's map (5 m behind the actor)
 
 
 @pytest.fixture(scope="module")
@@ -33,11 +35,17 @@ def origin_for(start_enu_m: np.ndarray) -> MapOrigin:
 
 def test_geodetic_origin_from_zenoh_aligns_the_map_and_the_chase_flies(world_data) -> None:
     frame = {"frame": MapFrameConfig(alignment="geodetic")}
-    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (veh, world, svc):
+    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (
+        veh,
+        world,
+        svc,
+    ):
         with MapOriginPublisher(world.session, world.cfg, origin_for(START_MAP_ENU_M)):
             assert svc.wait_state("chasing", 90.0), f"never chased: {svc.visited()}"
             service = svc.service
-            assert service.aligned and service.alignment["source"] == svc.cfg.comms.key("map_origin")
+            assert service.aligned and service.alignment["source"] == svc.cfg.comms.key(
+                "map_origin"
+            )
             # the map origin sits at minus the start position in PX4's local frame (the sim
             # boots at local 0; 1 cm: the float32 of HOME_POSITION's local fields)
             np.testing.assert_allclose(service.frame.offset_enu_m, -START_MAP_ENU_M, atol=0.01)
@@ -49,14 +57,27 @@ def test_geodetic_origin_from_zenoh_aligns_the_map_and_the_chase_flies(world_dat
 
 
 def test_a_map_outside_the_geofence_refuses_to_arm_with_a_clear_message(world_data) -> None:
-    far = origin_for(START_MAP_ENU_M + np.array([0.0, 2000.0, 0.0]))  # the map is 2 km north of the drone
-    frame = {"frame": MapFrameConfig(alignment="geodetic",
-                                     map_origin_lat_lon_alt=(far.lat_deg, far.lon_deg, far.alt_amsl_m))}
-    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (veh, world, svc):
+    far = origin_for(
+        START_MAP_ENU_M + np.array([0.0, 2000.0, 0.0])
+    )  # the map is 2 km north of the drone
+    frame = {
+        "frame": MapFrameConfig(
+            alignment="geodetic", map_origin_lat_lon_alt=(far.lat_deg, far.lon_deg, far.alt_amsl_m)
+        )
+    }
+    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (
+        veh,
+        world,
+        svc,
+    ):
         assert svc.wait_state("failed", 60.0), svc.visited()
         service = svc.service
         assert svc.stop() == 3
         assert "arming" not in svc.visited()
         reason = service.sm.history[-1].reason
-        assert "refusing to arm" in reason and "outside the 40 m geofence" in reason and "[vehicle.frame]" in reason
+        assert (
+            "refusing to arm" in reason
+            and "outside the 40 m geofence" in reason
+            and "[vehicle.frame]" in reason
+        )
         assert not any(armed for _, _, armed, _ in veh.log)

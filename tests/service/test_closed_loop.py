@@ -20,7 +20,9 @@ from tests.service.harness import closed_loop
 pytestmark = pytest.mark.slow
 
 CHASE_S = 20.0
-START_MAP_ENU_M = np.array([-29.0, -12.0, 0.0])  # where the vehicle boots, in the map (5 m behind the actor)
+START_MAP_ENU_M = np.array(
+    [-29.0, -12.0, 0.0]
+)  # where the vehicle boots, in the map (5 m behind the actor)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +38,11 @@ def test_closed_loop_chase(world_data) -> None:
     frame_cfg = {"frame": MapFrameConfig(offset_enu_m=tuple(float(x) for x in -START_MAP_ENU_M))}
     statuses: list[dict] = []
     lock = threading.Lock()
-    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame_cfg) as (veh, world, svc):
+    with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame_cfg) as (
+        veh,
+        world,
+        svc,
+    ):
         # listen to the status key like an operator would (the world's peer is the service's)
 
         def on_status(sample) -> None:
@@ -49,15 +55,25 @@ def test_closed_loop_chase(world_data) -> None:
             frame = svc.cfg.vehicle.frame.map_frame()
             service = svc.service
             # the first plan with the map (a cold numba cache compiles the renderer first)
-            assert veh.wait(lambda: service.planner_thread.stats.lambda_used == svc.cfg.planner.lambda_detect, 120.0)
+            assert veh.wait(
+                lambda: service.planner_thread.stats.lambda_used == svc.cfg.planner.lambda_detect,
+                120.0,
+            )
             world.start_walk()
             sent0 = service.streamer.stats.sent
             t0 = time.monotonic()
             samples = []
             while time.monotonic() - t0 < CHASE_S:
                 truth = veh.truth()
-                samples.append((time.monotonic() - t0, frame.point_from_ned(truth.position_ned_m),
-                                world.actor_p_enu_m(), svc.state, truth.mode.name))
+                samples.append(
+                    (
+                        time.monotonic() - t0,
+                        frame.point_from_ned(truth.position_ned_m),
+                        world.actor_p_enu_m(),
+                        svc.state,
+                        truth.mode.name,
+                    )
+                )
                 time.sleep(0.2)
             elapsed = time.monotonic() - t0
             sent = service.streamer.stats.sent - sent0
@@ -75,7 +91,9 @@ def test_closed_loop_chase(world_data) -> None:
     centre = np.array([0.0, 0.0, world_data.actor_body.centroid()[2]])
     d = np.array([np.linalg.norm(p - (a + centre)) for t, p, a, _, _ in samples if t > 6.0])
     r_d = svc.cfg.planner.view_sphere.r_d_m
-    assert abs(float(np.median(d)) - r_d) < 1.5, f"median distance {np.median(d):.2f} m, r_d {r_d} m"
+    assert abs(float(np.median(d)) - r_d) < 1.5, (
+        f"median distance {np.median(d):.2f} m, r_d {r_d} m"
+    )
     assert d.max() < 2.5 * r_d, f"fell behind: max distance {d.max():.2f} m"
     # geofence: every sampled position inside (vehicle tracking error 0.5 m allowed)
     for _, p, _, _, _ in samples:
@@ -98,9 +116,15 @@ def test_geofence_and_max_speed_bound_the_chase() -> None:
     """The actor walks out of a 10 m fence: the vehicle stops at the fence; speed <= 2 m/s."""
     from tests.service.harness import straight_track
 
-    track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 25.0, 20.0)  # ~1.25 m/s east, out of the fence
-    with closed_loop(track, safety={"geofence_radius_m": 10.0, "max_altitude_m": 4.0, "max_speed_m_s": 2.0}) as (
-        veh, world, svc,
+    track = straight_track(
+        np.array([6.0, 0.0, 0.0]), 0.0, 25.0, 20.0
+    )  # ~1.25 m/s east, out of the fence
+    with closed_loop(
+        track, safety={"geofence_radius_m": 10.0, "max_altitude_m": 4.0, "max_speed_m_s": 2.0}
+    ) as (
+        veh,
+        world,
+        svc,
     ):
         assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
         service = svc.service
@@ -108,7 +132,9 @@ def test_geofence_and_max_speed_bound_the_chase() -> None:
         assert veh.wait(lambda: service.planner_thread.stats.replans > 0, 60.0)
         world.start_walk()
         t0 = time.monotonic()
-        assert veh.wait(lambda: service.streamer.stats.geofence_clips > 0, 30.0), "the fence never clipped"
+        assert veh.wait(lambda: service.streamer.stats.geofence_clips > 0, 30.0), (
+            "the fence never clipped"
+        )
         # then keep flying against the fence for a while
         veh.wait(lambda: time.monotonic() - t0 > 20.0, 25.0, poll_s=0.2)
         log = veh.log_since(t0)

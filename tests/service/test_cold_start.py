@@ -31,8 +31,14 @@ def test_first_flight_from_an_empty_numba_cache(tmp_path: Path) -> None:
     cache = tmp_path / "numba-cache"
     cache.mkdir()
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1")
-    proc = subprocess.run([sys.executable, "-m", "tests.service.cold_start_flight"], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.service.cold_start_flight"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("COLD-START-RECORD ")]
     assert proc.returncode == 0 and lines, proc.stderr[-4000:]
     rec = json.loads(lines[-1].split(" ", 1)[1])

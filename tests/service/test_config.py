@@ -31,7 +31,10 @@ def test_defaults_fly_the_paper_setup() -> None:
 
 
 def test_values_and_nested_tables(tmp_path: Path) -> None:
-    cfg = load_config(_write(tmp_path, """
+    cfg = load_config(
+        _write(
+            tmp_path,
+            """
 [vehicle]
 address = "udpin://0.0.0.0:14600"
 takeoff_altitude_m = 4
@@ -45,7 +48,9 @@ stop_action = "land"
 lambda_detect = 0.0
 [comms]
 namespace = "drone7"
-"""))
+""",
+        )
+    )
     assert cfg.vehicle.address.endswith(":14600")
     assert cfg.vehicle.takeoff_altitude_m == 4.0
     assert cfg.safety.stop_action == "land"
@@ -68,7 +73,10 @@ def test_unknown_key_is_an_error_naming_it(tmp_path: Path) -> None:
     [
         ('[safety]\nstop_action = "crash"\n', "stop_action must be one of"),
         ("[safety]\nmin_altitude_m = 30.0\n", "must exceed"),
-        ("[safety]\ngeofence_margin_m = 9.5\nmin_altitude_m = 1.0\nmax_altitude_m = 10.0\n", "leave room"),
+        (
+            "[safety]\ngeofence_margin_m = 9.5\nmin_altitude_m = 1.0\nmax_altitude_m = 10.0\n",
+            "leave room",
+        ),
         ("[offboard]\nsetpoint_rate_hz = 0\n", "setpoint_rate_hz must be a positive"),
         ('[offboard]\nsetpoint_rate_hz = "fast"\n', "must be a number"),
         ('[vehicle]\naddress = "14540"\n', "not a MAVSDK URL"),
@@ -97,8 +105,13 @@ def test_the_example_config_loads_and_documents_every_key() -> None:
             else:
                 yield f"{prefix}{f.name}", f.name
 
-    missing = [full for full, name in keys(DarhpConfig()) if
-               not full.startswith(("planner.", "comms.")) and f"{name} =" not in text and f"# {name} =" not in text]
+    missing = [
+        full
+        for full, name in keys(DarhpConfig())
+        if not full.startswith(("planner.", "comms."))
+        and f"{name} =" not in text
+        and f"# {name} =" not in text
+    ]
     assert not missing, f"deploy/darhp.toml does not document {missing}"
     # the input limits (what every input is checked against) are listed with their defaults
     from darhp.comms.config import LimitsConfig
@@ -108,7 +121,11 @@ def test_the_example_config_loads_and_documents_every_key() -> None:
         assert f.name in lines, f"deploy/darhp.toml does not list comms.limits.{f.name}"
         value = lines[f.name].split("=", 1)[1].split("#")[0].strip()
         want = getattr(LimitsConfig(), f.name)
-        assert value == (str(want).lower() if isinstance(want, bool) else repr(want)), (f.name, value, want)
+        assert value == (str(want).lower() if isinstance(want, bool) else repr(want)), (
+            f.name,
+            value,
+            want,
+        )
 
 
 @pytest.mark.parametrize("name", ["peer-loopback.toml", "client-router.toml", "client-tls.toml"])
@@ -133,20 +150,27 @@ def test_systemd_unit_has_the_required_settings() -> None:
     assert "darhp run" in settings["ExecStart"]
 
 
-def test_run_refuses_a_missing_tls_file_before_starting(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_run_refuses_a_missing_tls_file_before_starting(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     # issue 12: it used to fail inside run (exit 1), and systemd restarted it in a loop
     import argparse
 
     from darhp.commands.run import main
 
-    cfg = _write(tmp_path, """
+    cfg = _write(
+        tmp_path,
+        """
 [comms.zenoh]
 mode = "client"
 connect_endpoints = ["tls/127.0.0.1:1"]
 [comms.zenoh.tls]
 root_ca_certificate = "/nonexistent/ca.pem"
-""")
-    args = argparse.Namespace(config=str(cfg), vehicle=None, duration=None, stop_action=None, check_config=False)
+""",
+    )
+    args = argparse.Namespace(
+        config=str(cfg), vehicle=None, duration=None, stop_action=None, check_config=False
+    )
     assert main(args) == 2
     assert "comms.zenoh.tls.root_ca_certificate: no such file" in caplog.text
 
@@ -157,34 +181,73 @@ _PEM = "-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n"
 @pytest.mark.parametrize(
     ("text", "key", "allowed"),
     [
-        ('[comms.zenoh]\nmode = "client"\nconnect_endpoints = ["tls/127.0.0.1:7447"]\n',
-         "comms.zenoh.connect_endpoints", "root_ca_certificate"),
-        ('[comms.zenoh]\nlisten_endpoints = ["tls/127.0.0.1:7448"]\n', "comms.zenoh.listen_endpoints",
-         "listen_certificate and listen_private_key"),
-        ('[comms.zenoh.tls]\nlisten_certificate = "NOTPEM"\n', "comms.zenoh.tls.listen_certificate",
-         "not a PEM file"),
-        ('[comms.zenoh]\naccess_control_path = "/nonexistent/acl.json5"\n', "comms.zenoh.access_control_path",
-         "JSON5 file"),
-        ('[comms.zenoh]\naccess_control_json5 = "{ enabled: true, rules: [ }"\n', "comms.zenoh.access_control_json5",
-         "not a valid zenoh access_control"),
-        ('[offboard]\nlink_resume_modes = ["HOLD", "WARP"]\n', "offboard.link_resume_modes", "'POSCTL'"),
-        ('[offboard]\nsetpoint_rate_hz = 1.0\n', "offboard.setpoint_rate_hz", "more than 2"),
-        ('[comms.zenoh]\nlisten_endpoints = ["tcp/127.0.0.1:99999"]\n', "comms.zenoh.listen_endpoints",
-         "0..65535"),
-        ('[comms.zenoh]\nconnect_endpoints = ["tcp/router"]\n', "comms.zenoh.connect_endpoints", "host:port"),
-        ('[comms.zenoh]\nwell_known_endpoint = "carrier-pigeon/x:1"\n', "comms.zenoh.well_known_endpoint",
-         "allowed protocols"),
+        (
+            '[comms.zenoh]\nmode = "client"\nconnect_endpoints = ["tls/127.0.0.1:7447"]\n',
+            "comms.zenoh.connect_endpoints",
+            "root_ca_certificate",
+        ),
+        (
+            '[comms.zenoh]\nlisten_endpoints = ["tls/127.0.0.1:7448"]\n',
+            "comms.zenoh.listen_endpoints",
+            "listen_certificate and listen_private_key",
+        ),
+        (
+            '[comms.zenoh.tls]\nlisten_certificate = "NOTPEM"\n',
+            "comms.zenoh.tls.listen_certificate",
+            "not a PEM file",
+        ),
+        (
+            '[comms.zenoh]\naccess_control_path = "/nonexistent/acl.json5"\n',
+            "comms.zenoh.access_control_path",
+            "JSON5 file",
+        ),
+        (
+            '[comms.zenoh]\naccess_control_json5 = "{ enabled: true, rules: [ }"\n',
+            "comms.zenoh.access_control_json5",
+            "not a valid zenoh access_control",
+        ),
+        (
+            '[offboard]\nlink_resume_modes = ["HOLD", "WARP"]\n',
+            "offboard.link_resume_modes",
+            "'POSCTL'",
+        ),
+        ("[offboard]\nsetpoint_rate_hz = 1.0\n", "offboard.setpoint_rate_hz", "more than 2"),
+        (
+            '[comms.zenoh]\nlisten_endpoints = ["tcp/127.0.0.1:99999"]\n',
+            "comms.zenoh.listen_endpoints",
+            "0..65535",
+        ),
+        (
+            '[comms.zenoh]\nconnect_endpoints = ["tcp/router"]\n',
+            "comms.zenoh.connect_endpoints",
+            "host:port",
+        ),
+        (
+            '[comms.zenoh]\nwell_known_endpoint = "carrier-pigeon/x:1"\n',
+            "comms.zenoh.well_known_endpoint",
+            "allowed protocols",
+        ),
         ('[vehicle]\naddress = "udpin://0.0.0.0:99999"\n', "vehicle.address", "1..65535"),
         ('[vehicle]\naddress = "http://px4:80"\n', "vehicle.address", "udpin, udpout"),
-        ("[planner.render]\nwidth_px = 100000\nheight_px = 100000\n", "planner.render", "each side <= 1024"),
+        (
+            "[planner.render]\nwidth_px = 100000\nheight_px = 100000\n",
+            "planner.render",
+            "each side <= 1024",
+        ),
         ("[safety]\ngeofence_radius_m = 1e9\n", "safety.geofence_radius_m", "beyond 10000"),
         ("[safety]\nmax_speed_m_s = 500.0\n", "safety.max_speed_m_s", "beyond 20"),
         ("[safety]\nmax_accel_m_s2 = 100.0\n", "safety.max_accel_m_s2", "beyond 15"),
         ("[planner.smoothing]\nv_max_m_s = 300.0\n", "planner.smoothing.v_max_m_s", "beyond 20"),
-        ('[comms.zenoh]\nlisten_endpoints = ["tcp/0.0.0.0:7448"]\n', "comms.zenoh",
-         "listen_on_all_interfaces = true"),
-        ('[comms.zenoh]\nlisten_endpoints = ["tcp/[::]:7448"]\n', "comms.zenoh",
-         "listen_on_all_interfaces = true"),
+        (
+            '[comms.zenoh]\nlisten_endpoints = ["tcp/0.0.0.0:7448"]\n',
+            "comms.zenoh",
+            "listen_on_all_interfaces = true",
+        ),
+        (
+            '[comms.zenoh]\nlisten_endpoints = ["tcp/[::]:7448"]\n',
+            "comms.zenoh",
+            "listen_on_all_interfaces = true",
+        ),
     ],
 )
 def test_check_config_rejects_what_would_break_or_endanger_a_flight(
@@ -196,14 +259,21 @@ def test_check_config_rejects_what_would_break_or_endanger_a_flight(
 
     text = text.replace("NOTPEM", str(tmp_path / "bad.pem"))
     (tmp_path / "bad.pem").write_text("not a certificate\n")
-    args = argparse.Namespace(config=str(_write(tmp_path, text)), vehicle=None, duration=None,
-                              stop_action=None, check_config=True)
+    args = argparse.Namespace(
+        config=str(_write(tmp_path, text)),
+        vehicle=None,
+        duration=None,
+        stop_action=None,
+        check_config=True,
+    )
     assert main(args) == 2
     # every message names the key and what is allowed
     assert key in caplog.text and allowed in caplog.text, caplog.text
 
 
-def test_check_config_accepts_explicit_choices(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_check_config_accepts_explicit_choices(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     import argparse
 
     from darhp.commands.run import main
@@ -215,17 +285,22 @@ def test_check_config_accepts_explicit_choices(tmp_path: Path, capsys: pytest.Ca
 listen_endpoints = ["tls/0.0.0.0:7448"]
 listen_on_all_interfaces = true
 [comms.zenoh.tls]
-root_ca_certificate = "{tmp_path / 'ca.pem'}"
-listen_certificate = "{tmp_path / 'srv.pem'}"
-listen_private_key = "{tmp_path / 'srv.key'}"
+root_ca_certificate = "{tmp_path / "ca.pem"}"
+listen_certificate = "{tmp_path / "srv.pem"}"
+listen_private_key = "{tmp_path / "srv.key"}"
 enable_mtls = true
 [offboard]
 link_resume_modes = ["HOLD"]
 [vehicle]
 address = "serial:///dev/ttyACM0:921600"
 """
-    args = argparse.Namespace(config=str(_write(tmp_path, text)), vehicle=None, duration=None,
-                              stop_action=None, check_config=True)
+    args = argparse.Namespace(
+        config=str(_write(tmp_path, text)),
+        vehicle=None,
+        duration=None,
+        stop_action=None,
+        check_config=True,
+    )
     assert main(args) == 0
     assert "config OK" in capsys.readouterr().out
 
@@ -238,13 +313,20 @@ def test_flight_mode_names_are_mavsdks() -> None:
     assert FLIGHT_MODE_NAMES == tuple(m.name for m in FlightMode)
 
 
-def test_run_reports_a_bad_config_with_exit_2(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_run_reports_a_bad_config_with_exit_2(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     import argparse
 
     from darhp.commands.run import main
 
-    args = argparse.Namespace(config=str(_write(tmp_path, "[safety]\nbogus_m = 1\n")), vehicle=None,
-                              duration=None, stop_action=None, check_config=False)
+    args = argparse.Namespace(
+        config=str(_write(tmp_path, "[safety]\nbogus_m = 1\n")),
+        vehicle=None,
+        duration=None,
+        stop_action=None,
+        check_config=False,
+    )
     assert main(args) == 2
     assert "bogus_m" in caplog.text
 

@@ -18,9 +18,15 @@ from darhp.service.failsafe import (
 from darhp.service.state_machine import FlightState as S
 
 
-def _sit(last_obs: float | None, valid_until: float | None, now: float = 100.0, now_in: float = 50.0) -> ChaseSituation:
-    return ChaseSituation(now_s=now, last_observation_s=last_obs, plan_valid_until_input_s=valid_until,
-                          now_input_s=now_in)
+def _sit(
+    last_obs: float | None, valid_until: float | None, now: float = 100.0, now_in: float = 50.0
+) -> ChaseSituation:
+    return ChaseSituation(
+        now_s=now,
+        last_observation_s=last_obs,
+        plan_valid_until_input_s=valid_until,
+        now_input_s=now_in,
+    )
 
 
 def test_chasing_with_fresh_observation_and_valid_plan() -> None:
@@ -45,13 +51,27 @@ def test_planner_failure_keeps_last_plan_while_it_lasts_then_holds() -> None:
 
 def test_the_chase_reason_tells_what_the_drone_really_does() -> None:
     # issue 12: the status said "chasing: following the plan" while the drone hovered
-    base = dict(now_s=100.0, last_observation_s=99.9, plan_valid_until_input_s=52.0, now_input_s=50.0,
-                plan_made_input_s=48.0, actor_distance_m=23.8)
+    base = dict(
+        now_s=100.0,
+        last_observation_s=99.9,
+        plan_valid_until_input_s=52.0,
+        now_input_s=50.0,
+        plan_made_input_s=48.0,
+        actor_distance_m=23.8,
+    )
     cases = {
-        ChaseActivity.HOVERING: ChaseSituation(**base, plan_safety="hold", plan_reason="no safe viewpoint"),
-        ChaseActivity.CATCHING_UP: ChaseSituation(**base, plan_safety="clear", plan_reason="error; catch-up: r_max"),
-        ChaseActivity.FOLLOWING_OLD_PLAN: ChaseSituation(**base, plan_safety="clear", failed_since_plan=7,
-                                                         last_error="r_max: 23.6 m from a reachable view"),
+        ChaseActivity.HOVERING: ChaseSituation(
+            **base, plan_safety="hold", plan_reason="no safe viewpoint"
+        ),
+        ChaseActivity.CATCHING_UP: ChaseSituation(
+            **base, plan_safety="clear", plan_reason="error; catch-up: r_max"
+        ),
+        ChaseActivity.FOLLOWING_OLD_PLAN: ChaseSituation(
+            **base,
+            plan_safety="clear",
+            failed_since_plan=7,
+            last_error="r_max: 23.6 m from a reachable view",
+        ),
         ChaseActivity.FOLLOWING: ChaseSituation(**base, plan_safety="clear"),
     }
     reasons = set()

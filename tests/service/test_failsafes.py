@@ -90,9 +90,15 @@ def flight():
     f = Flight()
     # PX4 set up as deploy/README.md recommends: offboard loss -> Hold (COM_OBL_RC_ACT 5)
     with Vehicle(params={"COM_OBL_RC_ACT": 5}) as veh, World(f.endpoint, f.track) as world:
-        cfg = service_config(veh.port, f.endpoint,
-                             safety={"target_lost_timeout_s": 1.0, "planner_stall_timeout_s": 2.0,
-                                     "geofence_radius_m": 80.0})
+        cfg = service_config(
+            veh.port,
+            f.endpoint,
+            safety={
+                "target_lost_timeout_s": 1.0,
+                "planner_stall_timeout_s": 2.0,
+                "geofence_radius_m": 80.0,
+            },
+        )
         planner = FaultyPlanner(cfg)
         notifier = SdNotifier({"NOTIFY_SOCKET": "@" + f.notify_name, "WATCHDOG_USEC": "400000"})
         with ServiceThread(cfg, planner=planner, notifier=notifier) as svc:
@@ -106,7 +112,9 @@ def flight():
 
 
 def _chasing(f: Flight, timeout_s: float = 20.0) -> None:
-    assert f.svc.wait_state("chasing", timeout_s), f"not chasing: {f.svc.state}, {f.svc.visited()[-6:]}"
+    assert f.svc.wait_state("chasing", timeout_s), (
+        f"not chasing: {f.svc.state}, {f.svc.visited()[-6:]}"
+    )
 
 
 def test_ready_and_watchdog_notifications(flight: Flight) -> None:
@@ -144,7 +152,11 @@ def test_target_lost_holds_at_a_safe_distance_facing_the_last_position(flight: F
             d = math.hypot(*(p[:2] - last[:2]))
             bearing_ned = math.atan2(*(frame.point_to_ned(last)[:2] - s.position_ned_m[:2])[::-1])
             yaw_err = abs((s.yaw_rad - bearing_ned + math.pi) % (2 * math.pi) - math.pi)
-            return d >= hold_m - 0.3 and yaw_err < math.radians(10) and np.linalg.norm(s.velocity_ned_m_s) < 0.3
+            return (
+                d >= hold_m - 0.3
+                and yaw_err < math.radians(10)
+                and np.linalg.norm(s.velocity_ned_m_s) < 0.3
+            )
 
         assert f.veh.wait(settled, 10.0), "did not settle at the hold distance facing the actor"
         assert f.veh.mode_name() == "OFFBOARD"
@@ -213,7 +225,9 @@ def test_px4_failsafe_params_were_read_at_start_up(flight: Flight) -> None:
     assert [fd.param for fd in service.param_findings if fd.severity != "info"] == []
 
 
-def test_link_loss_resumes_without_rearming(flight: Flight, caplog: pytest.LogCaptureFixture) -> None:
+def test_link_loss_resumes_without_rearming(
+    flight: Flight, caplog: pytest.LogCaptureFixture
+) -> None:
     f = flight
     _chasing(f)
     caplog.set_level(logging.INFO, logger="darhp.service.run")
@@ -225,7 +239,9 @@ def test_link_loss_resumes_without_rearming(flight: Flight, caplog: pytest.LogCa
     log = f.veh.log_since(t_fault)
     assert all(armed for _, _, armed, _ in log), "vehicle was disarmed"
     modes = [m for _, m, _, _ in log]
-    assert "AUTO.LOITER" in modes  # PX4's offboard-loss failsafe (COM_OBL_RC_ACT = 5: Hold) meanwhile
+    assert (
+        "AUTO.LOITER" in modes
+    )  # PX4's offboard-loss failsafe (COM_OBL_RC_ACT = 5: Hold) meanwhile
     after = f.svc.visited()[n_before:]
     assert "link_lost" in after and "arming" not in after and "taking_off" not in after, after
     assert f.veh.mode_name() == "OFFBOARD"

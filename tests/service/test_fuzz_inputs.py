@@ -50,20 +50,31 @@ KEYS = ("target_pose", "map_cloud", "target_cloud")
 class Corpus:
     """Seeded malformed messages; ``next()`` -> (kind, payload, class name)."""
 
-    def __init__(self, seed: int, actor_p: Callable[[], np.ndarray], latest_stamp: Callable[[], float]) -> None:
+    def __init__(
+        self, seed: int, actor_p: Callable[[], np.ndarray], latest_stamp: Callable[[], float]
+    ) -> None:
         self.rng = np.random.default_rng(seed)
         self.actor_p = actor_p
         self.latest_stamp = latest_stamp
         ts = codec.typestore()
         rng = np.random.default_rng(seed + 1)
-        cloud = RgbCloud(rng.uniform(-3, 3, (200, 3)).astype(np.float32), rng.integers(0, 256, (200, 3), dtype=np.uint8))
-        self.cloud = {k: codec.encode_cloud(cloud, time.time(), f) for k, f in (("map_cloud", "map"), ("target_cloud", "actor"))}
+        cloud = RgbCloud(
+            rng.uniform(-3, 3, (200, 3)).astype(np.float32),
+            rng.integers(0, 256, (200, 3), dtype=np.uint8),
+        )
+        self.cloud = {
+            k: codec.encode_cloud(cloud, time.time(), f)
+            for k, f in (("map_cloud", "map"), ("target_cloud", "actor"))
+        }
         self.cloud_variants: dict[str, dict[str, bytes]] = {}
         for kind, good in self.cloud.items():
             v: dict[str, bytes] = {}
             for name, change in (
                 ("empty", lambda m: setattr(m, "width", 0)),
-                ("too_many_points", lambda m: (setattr(m, "width", 3_000_000), setattr(m, "row_step", 48_000_000))),
+                (
+                    "too_many_points",
+                    lambda m: (setattr(m, "width", 3_000_000), setattr(m, "row_step", 48_000_000)),
+                ),
                 ("mistyped_field", lambda m: setattr(m.fields[0], "datatype", codec.INT8)),
                 ("point_step_too_small", lambda m: setattr(m, "point_step", 8)),
                 ("no_rgb", lambda m: setattr(m, "fields", m.fields[:3])),
@@ -73,24 +84,58 @@ class Corpus:
                 change(msg)
                 v[name] = bytes(ts.serialize_cdr(msg, codec.POINT_CLOUD2))
             nan = bytearray(good)
-            data_at = len(good) - 200 * 16  # the points are the payload's tail (is_dense after them: 1 byte + pad)
+            data_at = (
+                len(good) - 200 * 16
+            )  # the points are the payload's tail (is_dense after them: 1 byte + pad)
             data_at -= 1
             struct.pack_into("<f", nan, data_at + 16 * 7, float("nan"))
             v["nan_point"] = bytes(nan)
             self.cloud_variants[kind] = v
-        self.classes = (
-            [("target_pose", c) for c in ("truncated", "trailing", "encapsulation", "random", "wrong_type", "nan",
-                                          "inf", "quaternion", "zero_quaternion", "wrong_frame", "future",
-                                          "past", "nanosec", "absurd_far", "outside_region", "jump")] * 3
-            + [(k, c) for k in ("map_cloud", "target_cloud")
-               for c in ("truncated", "trailing", "encapsulation", "random", "wrong_type", "future", "nanosec",
-                         *self.cloud_variants["map_cloud"])]
-        )
+        self.classes = [
+            ("target_pose", c)
+            for c in (
+                "truncated",
+                "trailing",
+                "encapsulation",
+                "random",
+                "wrong_type",
+                "nan",
+                "inf",
+                "quaternion",
+                "zero_quaternion",
+                "wrong_frame",
+                "future",
+                "past",
+                "nanosec",
+                "absurd_far",
+                "outside_region",
+                "jump",
+            )
+        ] * 3 + [
+            (k, c)
+            for k in ("map_cloud", "target_cloud")
+            for c in (
+                "truncated",
+                "trailing",
+                "encapsulation",
+                "random",
+                "wrong_type",
+                "future",
+                "nanosec",
+                *self.cloud_variants["map_cloud"],
+            )
+        ]
 
-    def _pose(self, p: np.ndarray, stamp: float, q: np.ndarray | None = None, frame: str = "map") -> bytes:
+    def _pose(
+        self, p: np.ndarray, stamp: float, q: np.ndarray | None = None, frame: str = "map"
+    ) -> bytes:
         """A PoseStamped with raw position and orientation (x, y, z, w) values written in."""
-        out = bytearray(codec.encode_pose(StampedPose(stamp, Pose.from_xyz_yaw(np.zeros(3))), frame))
-        struct.pack_into("<3d", out, len(out) - 56, *(float(v) for v in p))  # position, then orientation
+        out = bytearray(
+            codec.encode_pose(StampedPose(stamp, Pose.from_xyz_yaw(np.zeros(3))), frame)
+        )
+        struct.pack_into(
+            "<3d", out, len(out) - 56, *(float(v) for v in p)
+        )  # position, then orientation
         if q is not None:
             struct.pack_into("<4d", out, len(out) - 32, *q)
         return bytes(out)
@@ -106,17 +151,29 @@ class Corpus:
         kind, cls = self.classes[int(r.integers(len(self.classes)))]
         now = time.time()
         here = self.actor_p()
-        good = self._pose(here, now - 0.5) if kind == "target_pose" else self._stamp(self.cloud[kind], int(now) - 1, 0)
+        good = (
+            self._pose(here, now - 0.5)
+            if kind == "target_pose"
+            else self._stamp(self.cloud[kind], int(now) - 1, 0)
+        )
         if cls == "truncated":
             return kind, good[: int(r.integers(0, len(good) - 1))], cls
         if cls == "trailing":
-            return kind, good + r.integers(0, 256, int(r.integers(1, 8)), dtype=np.uint8).tobytes(), cls
+            return (
+                kind,
+                good + r.integers(0, 256, int(r.integers(1, 8)), dtype=np.uint8).tobytes(),
+                cls,
+            )
         if cls == "encapsulation":
             return kind, good[:1] + bytes([int(r.integers(2, 256))]) + good[2:], cls
         if cls == "random":
             return kind, r.integers(0, 256, int(r.integers(0, 400)), dtype=np.uint8).tobytes(), cls
         if cls == "wrong_type":
-            return kind, (self.cloud["map_cloud"] if kind == "target_pose" else self._pose(here, now)), cls
+            return (
+                kind,
+                (self.cloud["map_cloud"] if kind == "target_pose" else self._pose(here, now)),
+                cls,
+            )
         if cls == "future":
             return kind, self._stamp(good, int(now) + int(r.integers(100, 10**6)), 0), cls
         if cls == "nanosec":
@@ -136,21 +193,41 @@ class Corpus:
         if cls == "past":  # random old stamps: never a consistent restarted stream
             return kind, self._pose(here, now - float(r.uniform(60, 10**6))), cls
         if cls == "absurd_far":
-            return kind, self._pose(here + np.array([float(r.choice([-1, 1])) * 10.0 ** float(r.uniform(6, 300)), 0, 0]), now - 0.5), cls
+            return (
+                kind,
+                self._pose(
+                    here
+                    + np.array([float(r.choice([-1, 1])) * 10.0 ** float(r.uniform(6, 300)), 0, 0]),
+                    now - 0.5,
+                ),
+                cls,
+            )
         if cls == "outside_region":
-            return kind, self._pose(here + np.array([float(r.uniform(500, 5000)), 0, 0]), now - 0.5), cls
+            return (
+                kind,
+                self._pose(here + np.array([float(r.uniform(500, 5000)), 0, 0]), now - 0.5),
+                cls,
+            )
         # jump: 40-80 m away, stamped just after the latest accepted pose (hundreds of m/s),
         # on either side at random (never consistent with each other)
         side = 1.0 if r.random() < 0.5 else -1.0
         stamp = self.latest_stamp() + float(r.uniform(0.005, 0.05))
-        return kind, self._pose(here + np.array([0.0, side * float(r.uniform(40, 80)), 0.0]), stamp), cls
+        return (
+            kind,
+            self._pose(here + np.array([0.0, side * float(r.uniform(40, 80)), 0.0]), stamp),
+            cls,
+        )
 
 
 def test_malformed_inputs_never_move_the_flying_service() -> None:
     track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 600.0, 600.0)  # walks ~460 s at 1.3 m/s
     # every malformed cloud is decoded (no rate limit), so the decoder itself is fuzzed
     limits = LimitsConfig(cloud_min_interval_s=0.0)
-    with closed_loop(track, comms={"limits": limits}, safety={"geofence_radius_m": 700.0}) as (veh, world, svc):
+    with closed_loop(track, comms={"limits": limits}, safety={"geofence_radius_m": 700.0}) as (
+        veh,
+        world,
+        svc,
+    ):
         assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
         service = svc.service
         store, pt = service.store, service.planner_thread
@@ -172,8 +249,14 @@ def test_malformed_inputs_never_move_the_flying_service() -> None:
             cfg = comms_config(world_endpoint(world), listen=False)
             cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, mode="client"))
             with open_session(cfg) as s:
-                pubs = {k: s.declare_publisher(keys[k], congestion_control=zenoh.CongestionControl.BLOCK,
-                                               reliability=zenoh.Reliability.RELIABLE) for k in KEYS}
+                pubs = {
+                    k: s.declare_publisher(
+                        keys[k],
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE,
+                    )
+                    for k in KEYS
+                }
                 assert _wait(lambda: len(s.info.peers_zid()) >= 1, 10.0)
                 period, next_t = 1.0 / RATE_HZ, time.monotonic()
                 for _ in range(N_MESSAGES):
@@ -200,14 +283,21 @@ def test_malformed_inputs_never_move_the_flying_service() -> None:
                 plans[id(plan)] = plan
             time.sleep(0.05)
         fuzz_s = time.monotonic() - t0
-        print(f"fuzz: {sum(sent.values())} messages in {fuzz_s:.1f} s over {len(classes)} classes: {dict(sent)}")
-        assert done.is_set(), f"the fuzzer did not finish: {sum(sent.values())} of {N_MESSAGES} sent"
+        print(
+            f"fuzz: {sum(sent.values())} messages in {fuzz_s:.1f} s over {len(classes)} classes: {dict(sent)}"
+        )
+        assert done.is_set(), (
+            f"the fuzzer did not finish: {sum(sent.values())} of {N_MESSAGES} sent"
+        )
         assert sum(sent.values()) == N_MESSAGES and len(classes) >= 30
 
         # every message is counted: rejected, or (a cloud) superseded by a newer one before decoding
         def counted() -> bool:
             c = store.counters()
-            return all(_delta(c, before, keys[k], "rejected_total", "superseded", "dropped") >= sent[k] for k in KEYS)
+            return all(
+                _delta(c, before, keys[k], "rejected_total", "superseded", "dropped") >= sent[k]
+                for k in KEYS
+            )
 
         assert store.wait_until(lambda s: counted(), 30.0), (sent, store.counters())
         after = store.counters()
@@ -215,10 +305,19 @@ def test_malformed_inputs_never_move_the_flying_service() -> None:
             assert _delta(after, before, keys[k], "rejected_total", "superseded") == sent[k], k
             assert _delta(after, before, keys[k], "accepted", "unchanged") == 0, k
         pose = keys["target_pose"]
-        if _delta(after, before, pose, "dropped") == 0:  # nothing overflowed: exactly the fuzz was rejected
+        if (
+            _delta(after, before, pose, "dropped") == 0
+        ):  # nothing overflowed: exactly the fuzz was rejected
             assert _delta(after, before, pose, "rejected_total") == sent["target_pose"]
         for c in after.values():
-            assert c["received"] == c["accepted"] + c["rejected_total"] + c["unchanged"] + c["superseded"] + c["dropped"]
+            assert (
+                c["received"]
+                == c["accepted"]
+                + c["rejected_total"]
+                + c["unchanged"]
+                + c["superseded"]
+                + c["dropped"]
+            )
 
         # the stream kept going in OFFBOARD, the state stayed CHASING
         rate = (veh.setpoints_received() - sp0) / fuzz_s
@@ -227,10 +326,17 @@ def test_malformed_inputs_never_move_the_flying_service() -> None:
 
         # no bogus input reached the planner: same clouds, and every plan predicts the real actor
         assert (pt.stats.map_version, pt.stats.actor_cloud_version) == versions
-        assert all(np.linalg.norm(p.pose.p_enu_m - world.track.pose_at(world._track_time(p.stamp_s)).p_enu_m) < 0.01
-                   for p in store.pose_history())
+        assert all(
+            np.linalg.norm(
+                p.pose.p_enu_m - world.track.pose_at(world._track_time(p.stamp_s)).p_enu_m
+            )
+            < 0.01
+            for p in store.pose_history()
+        )
         assert plans
-        for plan in plans.values():  # its first predicted centre, 1 s ahead, is where the actor went
+        for (
+            plan
+        ) in plans.values():  # its first predicted centre, 1 s ahead, is where the actor went
             truth = world.track.pose_at(world._track_time(float(plan.times_s[1]))).p_enu_m
             assert np.linalg.norm(plan.actor_p_enu_m[0, :2] - truth[:2]) < 2.0, plan.reason
             assert "new map" not in plan.reason and "new actor cloud" not in plan.reason

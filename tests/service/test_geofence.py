@@ -9,7 +9,9 @@ from darhp.service.geofence import Geofence, clamp_norm, limit_step
 
 
 def _fence() -> Geofence:
-    return Geofence(np.array([1.0, -2.0, 0.5]), radius_m=10.0, min_altitude_m=1.5, max_altitude_m=20.0)
+    return Geofence(
+        np.array([1.0, -2.0, 0.5]), radius_m=10.0, min_altitude_m=1.5, max_altitude_m=20.0
+    )
 
 
 def _brute_projection(fence: Geofence, p: np.ndarray) -> np.ndarray:
@@ -17,9 +19,13 @@ def _brute_projection(fence: Geofence, p: np.ndarray) -> np.ndarray:
     (the projection onto a vertical cylinder keeps the point's azimuth)."""
     h = fence.home_enu_m
     ang = np.arctan2(p[1] - h[1], p[0] - h[0])
-    r, z = np.meshgrid(np.linspace(0, fence.radius_m, 201),
-                       np.linspace(fence.min_altitude_m, fence.max_altitude_m, 371))
-    pts = np.stack([h[0] + r * np.cos(ang), h[1] + r * np.sin(ang), h[2] + z], axis=-1).reshape(-1, 3)
+    r, z = np.meshgrid(
+        np.linspace(0, fence.radius_m, 201),
+        np.linspace(fence.min_altitude_m, fence.max_altitude_m, 371),
+    )
+    pts = np.stack([h[0] + r * np.cos(ang), h[1] + r * np.sin(ang), h[2] + z], axis=-1).reshape(
+        -1, 3
+    )
     return pts[int(np.argmin(np.linalg.norm(pts - p, axis=1)))]
 
 
@@ -34,7 +40,13 @@ def test_inside_points_are_unchanged() -> None:
 
 @pytest.mark.parametrize(
     "p",
-    [[30.0, 4.0, 6.0], [1.0, -2.0, 100.0], [-20.0, -30.0, -4.0], [5.0, 5.0, 0.9], [11.5, -2.0, 25.0]],
+    [
+        [30.0, 4.0, 6.0],
+        [1.0, -2.0, 100.0],
+        [-20.0, -30.0, -4.0],
+        [5.0, 5.0, 0.9],
+        [11.5, -2.0, 25.0],
+    ],
 )
 def test_clip_is_the_euclidean_projection(p: list[float]) -> None:
     f = _fence()

@@ -26,7 +26,9 @@ def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it(
     sim = SimVehicle()
     sim.start_hovering(HOVER_NED_M)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    track = straight_track(np.array([-4.0, 9.0, 0.0]), 0.0, 10.0, 60.0)  # east of the hover point in ENU
+    track = straight_track(
+        np.array([-4.0, 9.0, 0.0]), 0.0, 10.0, 60.0
+    )  # east of the hover point in ENU
     with Vehicle(sim=sim, home_delay_s=4.0) as veh, World(endpoint, track):
         with veh.server.locked() as v:
             home_ned = v.home.p_ned_m.copy()
@@ -36,16 +38,22 @@ def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it(
             service = svc.service
             # it waited for the late HOME_POSITION ...
             left = next(tr.stamp_s for tr in service.sm.history if tr.src.value == "waiting_health")
-            assert left - veh.server.boot_mono_s >= 4.0 - 0.1  # HOME_POSITION is withheld from the server's start
+            assert (
+                left - veh.server.boot_mono_s >= 4.0 - 0.1
+            )  # HOME_POSITION is withheld from the server's start
             # ... and the fence is centred on it, not below the vehicle (10.8 m away)
             frame = cfg.vehicle.frame.map_frame()
-            np.testing.assert_allclose(service.fence.home_enu_m[:2], frame.point_from_ned(home_ned)[:2], atol=0.05)
+            np.testing.assert_allclose(
+                service.fence.home_enu_m[:2], frame.point_from_ned(home_ned)[:2], atol=0.05
+            )
             assert service.link.telemetry.home().has_global
             # in flight PX4 re-sends home with a wandering altitude (the harness's sim does
             # too): the fence keeps its altitude band
             tel = service.link.telemetry
             z0 = float(service.fence.home_enu_m[2])
-            assert veh.wait(lambda: tel.home_altitude_spread_m > 0.1, 8.0), "the sim's home altitude did not wander"
+            assert veh.wait(lambda: tel.home_altitude_spread_m > 0.1, 8.0), (
+                "the sim's home altitude did not wander"
+            )
             assert service.fence_updates == 0 and float(service.fence.home_enu_m[2]) == z0
             # PX4 moves home (it sets it again at arming; here a DO_SET_HOME): the fence follows
             with veh.server.locked() as v:
@@ -54,7 +62,9 @@ def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it(
                 new_home = v.home.p_ned_m.copy()
             assert veh.wait(lambda: service.fence_updates == 1, 5.0)
             # (horizontally exact; its altitude is the wandering one of the message that moved it)
-            np.testing.assert_allclose(service.fence.home_enu_m[:2], frame.point_from_ned(new_home)[:2], atol=0.05)
+            np.testing.assert_allclose(
+                service.fence.home_enu_m[:2], frame.point_from_ned(new_home)[:2], atol=0.05
+            )
             assert abs(service.fence.home_enu_m[2] - frame.point_from_ned(new_home)[2]) < 4 * 0.6
             np.testing.assert_allclose(service.command_fence.home_enu_m, service.fence.home_enu_m)
             assert svc.stop() == 0

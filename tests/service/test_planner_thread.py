@@ -77,7 +77,9 @@ class _Planner:
         self.clearance_field = None
         self.clearance_m = 0.0
         self.counters: dict[str, int] = {}
-        self._prepare = prepare if prepare is not None else (lambda cloud: ("prepared", len(cloud.xyz)))
+        self._prepare = (
+            prepare if prepare is not None else (lambda cloud: ("prepared", len(cloud.xyz)))
+        )
 
     def prepare_map(self, cloud):
         return self._prepare(cloud)
@@ -95,8 +97,14 @@ class _Planner:
         if self.mode == "fail":
             return _Result(False, None, "no path", "no feasible path")
         if self.mode == "hold":
-            return _Result(False, None, "unsafe", "no safe plan: hold", hold=True,
-                           infeasible=_Why("trajectory_clearance", None, "clips the house"))
+            return _Result(
+                False,
+                None,
+                "unsafe",
+                "no safe plan: hold",
+                hold=True,
+                infeasible=_Why("trajectory_clearance", None, "clips the house"),
+            )
         return _Result(True, _Plan(now_s, 20.0 if self.prepared else 0.0), "test")
 
 
@@ -147,8 +155,13 @@ def _wait(pred, timeout_s: float = 5.0) -> bool:
 
 def _thread(planner, store) -> PlannerThread:
     vs = VehicleState(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
-    return PlannerThread(planner, store, lambda: vs, InputClock(), ServiceConfig(planner_rate_hz=100.0,
-                         planner_thread_nice=0))
+    return PlannerThread(
+        planner,
+        store,
+        lambda: vs,
+        InputClock(),
+        ServiceConfig(planner_rate_hz=100.0, planner_thread_nice=0),
+    )
 
 
 def test_waits_for_inputs_then_plans_and_swaps_the_plan() -> None:
@@ -161,7 +174,9 @@ def test_waits_for_inputs_then_plans_and_swaps_the_plan() -> None:
         store.add_pose(1000.0)
         assert _wait(lambda: pt.plan is not None)
         first = pt.plan
-        assert _wait(lambda: pt.plan is not first)  # every step replans here: a new object each time
+        assert _wait(
+            lambda: pt.plan is not first
+        )  # every step replans here: a new object each time
         assert pt.stats.lambda_used == 0.0
         np.testing.assert_allclose(pt.last_actor_p_enu_m, [1000.0, 0.0, 0.0])
         assert pt.healthy(1.0)
@@ -189,7 +204,9 @@ def test_failures_and_exceptions_keep_the_last_plan() -> None:
         pt.stop()
 
 
-def test_what_an_input_makes_the_planner_do_is_logged_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
+def test_what_an_input_makes_the_planner_do_is_logged_rate_limited(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     # issue 12: bad inputs made the planner raise InputError over and over, each one logged
     planner, store = _Planner(), _Store()
     store.add_pose(5.0)
@@ -268,8 +285,15 @@ def test_the_service_overhead_around_each_replan_is_measured_apart() -> None:
 
     store = _Store()
     vs = VehicleState(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
-    pt = PlannerThread(Timed(), store, lambda: vs, InputClock(), ServiceConfig(planner_rate_hz=100.0,
-                       planner_thread_nice=0), on_plan=on_plan, timer=lambda: clock["t"])
+    pt = PlannerThread(
+        Timed(),
+        store,
+        lambda: vs,
+        InputClock(),
+        ServiceConfig(planner_rate_hz=100.0, planner_thread_nice=0),
+        on_plan=on_plan,
+        timer=lambda: clock["t"],
+    )
     store.add_pose(1000.0)
     pt.start()
     try:

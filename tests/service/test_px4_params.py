@@ -7,7 +7,13 @@ import pytest
 from darhp.service.px4_params import check_failsafe_params
 
 # PX4 SITL's defaults, read from a real PX4 (main of 2025-08) with MAVSDK
-SITL_DEFAULTS = {"COM_OBL_RC_ACT": 0, "NAV_DLL_ACT": 0, "COM_RC_IN_MODE": 1, "NAV_RCL_ACT": 2, "COM_OF_LOSS_T": 1.0}
+SITL_DEFAULTS = {
+    "COM_OBL_RC_ACT": 0,
+    "NAV_DLL_ACT": 0,
+    "COM_RC_IN_MODE": 1,
+    "NAV_RCL_ACT": 2,
+    "COM_OF_LOSS_T": 1.0,
+}
 
 
 def test_px4_defaults_warn_that_an_offboard_loss_needs_a_pilot() -> None:
@@ -20,7 +26,12 @@ def test_px4_defaults_warn_that_an_offboard_loss_needs_a_pilot() -> None:
 
 @pytest.mark.parametrize("action", [0, 1, 2])
 def test_no_stick_input_at_all_is_an_error(action: int) -> None:
-    found = {f.param: f for f in check_failsafe_params({**SITL_DEFAULTS, "COM_OBL_RC_ACT": action, "COM_RC_IN_MODE": 4})}
+    found = {
+        f.param: f
+        for f in check_failsafe_params(
+            {**SITL_DEFAULTS, "COM_OBL_RC_ACT": action, "COM_RC_IN_MODE": 4}
+        )
+    }
     assert found["COM_OBL_RC_ACT"].severity == "error"
 
 

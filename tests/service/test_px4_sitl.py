@@ -31,7 +31,9 @@ import pytest
 URL = os.environ.get("DARHP_PX4_URL", "")
 pytestmark = [
     pytest.mark.px4_sitl,
-    pytest.mark.skipif(not URL, reason="set DARHP_PX4_URL (e.g. udpin://0.0.0.0:14540) to fly a real PX4 SITL"),
+    pytest.mark.skipif(
+        not URL, reason="set DARHP_PX4_URL (e.g. udpin://0.0.0.0:14540) to fly a real PX4 SITL"
+    ),
 ]
 REPO = Path(__file__).resolve().parents[2]
 RESULTS: dict[str, Any] = {}
@@ -76,15 +78,28 @@ def flight():
     f.world_data = make_world(0, points=50_000, duration_s=120.0)
     f.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     with Sniffer() as sniffer:
-        assert sniffer.wait(lambda: sniffer.home is not None, 30.0), "no HOME_POSITION on PX4's GCS link"
+        assert sniffer.wait(lambda: sniffer.home is not None, 30.0), (
+            "no HOME_POSITION on PX4's GCS link"
+        )
         h = sniffer.home
-        f.origin = default_origin(f.world_data, (h.latitude * 1e-7, h.longitude * 1e-7, h.altitude * 1e-3))
-        with World(f.endpoint, f.world_data.track, map_cloud=f.world_data.background) as world, \
-                MapOriginPublisher(world.session, world.cfg, f.origin):
-            f.cfg = service_config(14540, f.endpoint,
-                                   vehicle={"address": _url(URL), "connect_timeout_s": 30.0, "health_timeout_s": 60.0,
-                                            "frame": MapFrameConfig(alignment="geodetic")},
-                                   safety={"geofence_radius_m": 80.0})
+        f.origin = default_origin(
+            f.world_data, (h.latitude * 1e-7, h.longitude * 1e-7, h.altitude * 1e-3)
+        )
+        with (
+            World(f.endpoint, f.world_data.track, map_cloud=f.world_data.background) as world,
+            MapOriginPublisher(world.session, world.cfg, f.origin),
+        ):
+            f.cfg = service_config(
+                14540,
+                f.endpoint,
+                vehicle={
+                    "address": _url(URL),
+                    "connect_timeout_s": 30.0,
+                    "health_timeout_s": 60.0,
+                    "frame": MapFrameConfig(alignment="geodetic"),
+                },
+                safety={"geofence_radius_m": 80.0},
+            )
             with ServiceThread(f.cfg) as svc:
                 f.svc, f.world, f.sniffer = svc, world, sniffer
                 yield f
@@ -92,7 +107,9 @@ def flight():
 
 
 def _chasing(f: Flight, timeout_s: float = 30.0) -> None:
-    assert f.svc.wait_state("chasing", timeout_s), f"not chasing: {f.svc.state}, {f.svc.visited()[-6:]}"
+    assert f.svc.wait_state("chasing", timeout_s), (
+        f"not chasing: {f.svc.state}, {f.svc.visited()[-6:]}"
+    )
 
 
 def _shell_or_skip() -> None:
@@ -128,7 +145,9 @@ def test_full_chase_over_zenoh_with_the_map(flight: Flight) -> None:
             above_home.append(float(sp.p_enu_m[2] - service.command_fence.home_enu_m[2]))
         vs = service._vehicle_state_enu()
         if vs is not None and time.monotonic() - t0 > 8.0:
-            a = f.world.actor_p_enu_m() + np.array([0.0, 0.0, cfg.planner.view_sphere.target_height_m])
+            a = f.world.actor_p_enu_m() + np.array(
+                [0.0, 0.0, cfg.planner.view_sphere.target_height_m]
+            )
             dists.append(float(np.linalg.norm(vs.p_enu_m - a)))
             clear.append(float(tree.query(vs.p_enu_m)[0]))
             q, _ = service.fence.clip(vs.p_enu_m)
@@ -150,17 +169,34 @@ def test_full_chase_over_zenoh_with_the_map(flight: Flight) -> None:
         for t, target in tp:
             i = int(np.clip(np.searchsorted(pt, t), 0, len(pt) - 1))
             track_err.append(float(np.linalg.norm(pp[i] - target)))
-    _record("chase", seconds=40.0, setpoints=st.sent - sent0, rate_hz=iv.get("rate_hz"), p50_ms=iv.get("p50_ms"),
-            p99_ms=iv.get("p99_ms"), max_ms=iv.get("max_ms"), px4_offboard_rate_hz=rates,
-            distance_to_actor_mean_m=float(np.mean(dists)), distance_to_actor_median_m=float(np.median(dists)),
-            closest_to_map_m=float(np.min(clear)), px4_tracking_error_mean_m=float(np.mean(track_err)) if track_err else None,
-            replans=ps["replans"], replan_ms_median=ps["replan_ms_median"], failures=ps["failures"],
-            lambda_used=ps["lambda"], geofence_clips=st.geofence_clips, fence_updates=service.fence_updates,
-            home_enu_m=[float(x) for x in service.fence.home_enu_m],
-            setpoint_above_home_min_median_m=[float(np.min(above_home)), float(np.median(above_home))],
-            command_fence_floor_m=service.command_fence.min_altitude_m, modes=sorted(m for m in modes if m),
-            kernel_events_while_armed=service.kernel_events_armed, warmup_s=service.warmup.seconds,
-            alignment=service.alignment, param_findings=[fd.text for fd in service.param_findings])
+    _record(
+        "chase",
+        seconds=40.0,
+        setpoints=st.sent - sent0,
+        rate_hz=iv.get("rate_hz"),
+        p50_ms=iv.get("p50_ms"),
+        p99_ms=iv.get("p99_ms"),
+        max_ms=iv.get("max_ms"),
+        px4_offboard_rate_hz=rates,
+        distance_to_actor_mean_m=float(np.mean(dists)),
+        distance_to_actor_median_m=float(np.median(dists)),
+        closest_to_map_m=float(np.min(clear)),
+        px4_tracking_error_mean_m=float(np.mean(track_err)) if track_err else None,
+        replans=ps["replans"],
+        replan_ms_median=ps["replan_ms_median"],
+        failures=ps["failures"],
+        lambda_used=ps["lambda"],
+        geofence_clips=st.geofence_clips,
+        fence_updates=service.fence_updates,
+        home_enu_m=[float(x) for x in service.fence.home_enu_m],
+        setpoint_above_home_min_median_m=[float(np.min(above_home)), float(np.median(above_home))],
+        command_fence_floor_m=service.command_fence.min_altitude_m,
+        modes=sorted(m for m in modes if m),
+        kernel_events_while_armed=service.kernel_events_armed,
+        warmup_s=service.warmup.seconds,
+        alignment=service.alignment,
+        param_findings=[fd.text for fd in service.param_findings],
+    )
     assert modes == {"OFFBOARD"}, modes
     assert ps["replans"] >= 5 and ps["lambda"] and ps["lambda"] > 0  # with the map
     assert abs(float(np.median(dists)) - cfg.planner.view_sphere.r_d_m) < 2.0
@@ -183,10 +219,16 @@ def test_target_lost_holds_and_chases_again(flight: Flight) -> None:
     finally:
         f.world.paused.clear()
     _chasing(f, 15.0)
-    _record("target_lost", detected_after_s=detected, resumed_after_s=time.monotonic() - t0 - 3.0 - detected)
+    _record(
+        "target_lost",
+        detected_after_s=detected,
+        resumed_after_s=time.monotonic() - t0 - 3.0 - detected,
+    )
 
 
-def test_a_pilot_taking_over_is_not_fought_and_no_stale_setpoint_reaches_px4(flight: Flight) -> None:
+def test_a_pilot_taking_over_is_not_fought_and_no_stale_setpoint_reaches_px4(
+    flight: Flight,
+) -> None:
     _shell_or_skip()
     from pymavlink import mavutil
 
@@ -197,7 +239,9 @@ def test_a_pilot_taking_over_is_not_fought_and_no_stale_setpoint_reaches_px4(fli
     assert offboard_rate_hz() > 20.0
     # a GCS switches PX4 to HOLD (AUTO.LOITER), as a pilot would
     t0 = time.monotonic()
-    f.sniffer._conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+    f.sniffer._conn.mav.command_long_send(
+        1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0
+    )
     assert f.svc.wait_state("pilot_override", 5.0), f.svc.visited()[-4:]
     passive = time.monotonic() - t0
     time.sleep(1.5)
@@ -228,13 +272,30 @@ def test_link_loss_then_resume_from_px4s_hold(flight: Flight) -> None:
         time.sleep(2.0)
         assert f.svc.state == "link_lost"  # no false "link back"
     finally:
-        shell("mavlink", "start", "-x", "-u", "14580", "-r", "4000000", "-f", "-m", "onboard", "-o", "14540")
+        shell(
+            "mavlink",
+            "start",
+            "-x",
+            "-u",
+            "14580",
+            "-r",
+            "4000000",
+            "-f",
+            "-m",
+            "onboard",
+            "-o",
+            "14540",
+        )
     t_back = time.monotonic()
     _chasing(f, 30.0)
     armed = all(a for t, _, a in f.sniffer.modes if t >= t0)
     assert armed
-    _record("link_loss", detected_after_s=detected, px4_hold_after_s=px4_hold,
-            resumed_after_link_back_s=time.monotonic() - t_back)
+    _record(
+        "link_loss",
+        detected_after_s=detected,
+        px4_hold_after_s=px4_hold,
+        resumed_after_link_back_s=time.monotonic() - t_back,
+    )
 
 
 def test_stop_leaves_offboard_into_hold(flight: Flight) -> None:
@@ -273,9 +334,13 @@ connect_retry_period_ms = 100
 
 
 def _start(config: Path, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "darhp", "-v", "run", "--config", str(config)],
-                            stdout=subprocess.DEVNULL, stderr=log.open("w"), cwd=REPO,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    return subprocess.Popen(
+        [sys.executable, "-m", "darhp", "-v", "run", "--config", str(config)],
+        stdout=subprocess.DEVNULL,
+        stderr=log.open("w"),
+        cwd=REPO,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
 
 
 def test_restart_in_the_air_then_sigterm_holds(flight: Flight, tmp_path: Path) -> None:
@@ -296,8 +361,16 @@ def test_restart_in_the_air_then_sigterm_holds(flight: Flight, tmp_path: Path) -
         t_hold, mode = f.sniffer.first_mode_after(t_term)
         assert mode == "AUTO.LOITER"
         text = log.read_text()
-        assert "skipping arm and takeoff" in text and "SIGTERM: stopping (hold)" in text and "hold commanded" in text
-        _record("restart_and_sigterm", took_over_after_start_s=took_over, sigterm_to_hold_seen_s=t_hold - t_term)
+        assert (
+            "skipping arm and takeoff" in text
+            and "SIGTERM: stopping (hold)" in text
+            and "hold commanded" in text
+        )
+        _record(
+            "restart_and_sigterm",
+            took_over_after_start_s=took_over,
+            sigterm_to_hold_seen_s=t_hold - t_term,
+        )
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -328,8 +401,11 @@ def test_px4_stopped_under_the_service(flight: Flight, tmp_path: Path) -> None:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=15.0) == 0, text[-3000:]
         assert "link is down" in log.read_text()
-        _record("px4_stopped", link_lost_logged_after_s=time.monotonic() - t_stop,
-                mavsdk_sending_failed_lines=failed_sends)
+        _record(
+            "px4_stopped",
+            link_lost_logged_after_s=time.monotonic() - t_stop,
+            mavsdk_sending_failed_lines=failed_sends,
+        )
         assert failed_sends <= 5, f"{failed_sends} 'Sending message failed': MAVSDK kept re-sending"
     finally:
         if proc.poll() is None:

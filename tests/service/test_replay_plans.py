@@ -294,7 +294,12 @@ def test_replay_plan_cli_writes_the_plans(
             len(x["trajectory"]["t_s"]) == 11 and x["timings_ms"]["total"] > 0
         )  # perf_counter timer
         # the collision/occlusion status of each plan is in the replay output
-        assert x["safety"] == s.plan.safety and x["safety"] in ("clear", "repaired", "hold", "unchecked")
+        assert x["safety"] == s.plan.safety and x["safety"] in (
+            "clear",
+            "repaired",
+            "hold",
+            "unchecked",
+        )
         assert x["line_of_sight"] == list(s.plan.line_of_sight) and x["hold"] is False
     summary = json.loads((out / "summary.json").read_text())
     assert summary["replans"] == len(live.replans)
@@ -466,7 +471,10 @@ def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> Non
     """Two different poses with one stamp: the canonical order picks the same one whatever
     the arrival order; the other is rejected as the service's store would."""
     a = codec.encode_pose(_pose(1.0, 0.0))
-    b1, b2 = codec.encode_pose(_pose(1.1, 0.1)), codec.encode_pose(_pose(1.1, 0.5))  # both plausible (<= 5 m/s)
+    b1, b2 = (
+        codec.encode_pose(_pose(1.1, 0.1)),
+        codec.encode_pose(_pose(1.1, 0.5)),
+    )  # both plausible (<= 5 m/s)
     c = codec.encode_pose(_pose(1.2, 0.2))
     pcfg = PlannerConfig()
     runs = [

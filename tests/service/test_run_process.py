@@ -69,10 +69,25 @@ connect_retry_period_ms = 100
 
 
 def _start(config: Path, log: Path, notify: NotifySocket, *extra: str) -> subprocess.Popen:
-    env = dict(os.environ, NOTIFY_SOCKET="@" + notify.name, WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ, NOTIFY_SOCKET="@" + notify.name, WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1"
+    )
     return subprocess.Popen(
-        [sys.executable, "-X", "faulthandler", "-m", "darhp", "run", "--config", str(config), *extra],
-        stdout=subprocess.DEVNULL, stderr=log.open("w"), env=env, cwd=Path(__file__).resolve().parents[2],
+        [
+            sys.executable,
+            "-X",
+            "faulthandler",
+            "-m",
+            "darhp",
+            "run",
+            "--config",
+            str(config),
+            *extra,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=log.open("w"),
+        env=env,
+        cwd=Path(__file__).resolve().parents[2],
     )
 
 
@@ -96,7 +111,9 @@ def test_sigterm_mid_flight_then_restart_while_airborne(tmp_path: Path) -> None:
             assert veh.wait(lambda: veh.mode_name() == "OFFBOARD", 90.0), log1.read_text()[-3000:]
             world.start_walk()  # (no distance assertions here: a cold planner may hold a while)
             t_chase = time.monotonic()
-            assert veh.wait(lambda: veh.log_since(t_chase) and len(veh.log_since(t_chase)) > 20, 10.0)
+            assert veh.wait(
+                lambda: veh.log_since(t_chase) and len(veh.log_since(t_chase)) > 20, 10.0
+            )
 
             # SIGTERM mid-flight: hold (not PX4's offboard-loss failsafe), exit 0
             t_term = time.monotonic()

@@ -41,7 +41,9 @@ class _Link:
 
 
 def _streamer(link, t, frame=None, safety=None) -> SetpointStreamer:
-    s = SetpointStreamer(link, frame or MapFrame(), OffboardConfig(), safety or SafetyConfig(), lambda: t[0])
+    s = SetpointStreamer(
+        link, frame or MapFrame(), OffboardConfig(), safety or SafetyConfig(), lambda: t[0]
+    )
     s.set_fence(Geofence(np.zeros(3), 20.0, 1.0, 10.0))
     return s
 

@@ -24,8 +24,21 @@ def test_nominal_flight_path() -> None:
     sm, _ = _machine()
     seen = []
     sm.add_listener(lambda tr: seen.append((tr.src, tr.dst)))
-    path = [S.CONNECTING, S.WAITING_HEALTH, S.ARMING, S.TAKING_OFF, S.ENTERING_OFFBOARD, S.CHASING,
-            S.TARGET_LOST, S.CHASING, S.NO_PLAN, S.CHASING, S.STOPPING, S.HOLDING, S.STOPPED]
+    path = [
+        S.CONNECTING,
+        S.WAITING_HEALTH,
+        S.ARMING,
+        S.TAKING_OFF,
+        S.ENTERING_OFFBOARD,
+        S.CHASING,
+        S.TARGET_LOST,
+        S.CHASING,
+        S.NO_PLAN,
+        S.CHASING,
+        S.STOPPING,
+        S.HOLDING,
+        S.STOPPED,
+    ]
     for dst in path:
         sm.transition(dst, "test")
     assert sm.state is S.STOPPED
@@ -43,9 +56,23 @@ def test_restart_while_airborne_skips_arming() -> None:
 
 def test_link_loss_and_pilot_override_paths() -> None:
     sm, _ = _machine()
-    for dst in (S.CONNECTING, S.WAITING_HEALTH, S.ARMING, S.TAKING_OFF, S.ENTERING_OFFBOARD, S.CHASING,
-                S.LINK_LOST, S.ENTERING_OFFBOARD, S.CHASING, S.PILOT_OVERRIDE, S.ENTERING_OFFBOARD,
-                S.TARGET_LOST, S.PILOT_OVERRIDE, S.STOPPING, S.STOPPED):
+    for dst in (
+        S.CONNECTING,
+        S.WAITING_HEALTH,
+        S.ARMING,
+        S.TAKING_OFF,
+        S.ENTERING_OFFBOARD,
+        S.CHASING,
+        S.LINK_LOST,
+        S.ENTERING_OFFBOARD,
+        S.CHASING,
+        S.PILOT_OVERRIDE,
+        S.ENTERING_OFFBOARD,
+        S.TARGET_LOST,
+        S.PILOT_OVERRIDE,
+        S.STOPPING,
+        S.STOPPED,
+    ):
         sm.transition(dst, "test")
     assert sm.state is S.STOPPED
 
@@ -56,7 +83,10 @@ def test_link_loss_and_pilot_override_paths() -> None:
         ((), S.CHASING),  # STARTING -> CHASING
         ((S.CONNECTING, S.WAITING_HEALTH), S.CHASING),  # must enter offboard first
         ((S.CONNECTING, S.WAITING_HEALTH, S.ARMING), S.CHASING),
-        ((S.CONNECTING, S.WAITING_HEALTH, S.ENTERING_OFFBOARD, S.PILOT_OVERRIDE), S.CHASING),  # no fighting the pilot
+        (
+            (S.CONNECTING, S.WAITING_HEALTH, S.ENTERING_OFFBOARD, S.PILOT_OVERRIDE),
+            S.CHASING,
+        ),  # no fighting the pilot
         ((S.CONNECTING, S.STOPPING, S.STOPPED), S.CONNECTING),  # final
     ],
 )

@@ -21,20 +21,39 @@ from darhp.service.vehicle_link import (
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 30.0, 90.0, 179.0, -120.0])
 @pytest.mark.parametrize(("roll_deg", "pitch_deg"), [(0.0, 0.0), (10.0, -15.0)])
-def test_yaw_from_quaternion_matches_the_body_x_axis(yaw_deg: float, roll_deg: float, pitch_deg: float) -> None:
+def test_yaw_from_quaternion_matches_the_body_x_axis(
+    yaw_deg: float, roll_deg: float, pitch_deg: float
+) -> None:
     # FRD body -> NED, ZYX Euler (yaw, pitch, roll) as PX4 reports it
     y, p, r = (math.radians(a) for a in (yaw_deg, pitch_deg, roll_deg))
-    cy, sy, cp, sp, cr, sr = math.cos(y / 2), math.sin(y / 2), math.cos(p / 2), math.sin(p / 2), math.cos(r / 2), math.sin(r / 2)
-    q = np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                  cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+    cy, sy, cp, sp, cr, sr = (
+        math.cos(y / 2),
+        math.sin(y / 2),
+        math.cos(p / 2),
+        math.sin(p / 2),
+        math.cos(r / 2),
+        math.sin(r / 2),
+    )
+    q = np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
     x_axis = quat_to_rot(q)[:, 0]  # body x in NED
-    expected = math.atan2(x_axis[1], x_axis[0])  # heading of its horizontal projection (east over north)
+    expected = math.atan2(
+        x_axis[1], x_axis[0]
+    )  # heading of its horizontal projection (east over north)
     assert yaw_from_quaternion_ned(*q) == pytest.approx(expected, abs=1e-9)
     assert yaw_from_quaternion_ned(*q) == pytest.approx(math.radians(yaw_deg), abs=1e-9)
 
 
 class _Home:
-    def __init__(self, n: float, e: float, d: float, lat: float = 47.4, lon: float = 8.5, alt: float = 488.0) -> None:
+    def __init__(
+        self, n: float, e: float, d: float, lat: float = 47.4, lon: float = 8.5, alt: float = 488.0
+    ) -> None:
         self.local_north_m, self.local_east_m, self.local_down_m = n, e, d
         self.latitude_deg, self.longitude_deg, self.absolute_altitude_m = lat, lon, alt
 
@@ -59,7 +78,9 @@ def test_home_only_from_home_position_never_guessed_below_the_vehicle() -> None:
     # in flight PX4 SITL re-sends home with its altitude wandering (down and AMSL together)
     for d in (0.5, 1.78, -0.39):
         link._on_home(_Home(0.0, 0.0, d, alt=489.83 - d))
-    assert t.home() is home and t.home_updates == 0 and t.home_altitude_spread_m == pytest.approx(1.58)
+    assert (
+        t.home() is home and t.home_updates == 0 and t.home_altitude_spread_m == pytest.approx(1.58)
+    )
     assert t.latest_home is not None and t.latest_home.p_ned_m[2] == pytest.approx(-0.39)
     link._on_home(_Home(3.0, 4.0, 0.2))  # a new home (DO_SET_HOME, re-armed elsewhere)
     assert t.home_updates == 1 and t.home() is not home

@@ -13,8 +13,13 @@ from darhp.sim.eval import detector as D
 
 # few windows and a coarse pyramid: the smoke tests check the pipeline, not the accuracy
 TINY_PARAMS = D.DetectorParams(
-    jitter_copies=1, random_negatives=8, hard_negative_rounds=1, hard_negatives_per_image=4,
-    min_actor_px=16.0, max_actor_px=70.0, scale_step=1.3,
+    jitter_copies=1,
+    random_negatives=8,
+    hard_negative_rounds=1,
+    hard_negatives_per_image=4,
+    min_actor_px=16.0,
+    max_actor_px=70.0,
+    scale_step=1.3,
 )
 
 

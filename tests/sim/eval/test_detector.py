@@ -38,7 +38,9 @@ def test_window_regression_round_trip_and_fill():
         # the window has the detector's aspect and the box fills `fill` of its height or
         # (for a wide box) the box's width x aspect does
         assert win[2] / win[3] == pytest.approx(p.window_px[0] / p.window_px[1])
-        assert max(box[3], box[2] * p.window_px[1] / p.window_px[0]) == pytest.approx(p.fill * win[3])
+        assert max(box[3], box[2] * p.window_px[1] / p.window_px[0]) == pytest.approx(
+            p.fill * win[3]
+        )
         # same centre
         assert win[0] + win[2] / 2 == pytest.approx(box[0] + box[2] / 2)
         back = D._apply_regression(win, D._regression_target(win, box))
@@ -56,8 +58,11 @@ def test_platt_fit_minimises_the_regularised_cross_entropy():
         p = 1 / (1 + np.exp(a_ * s + b_))
         return -np.sum(t * np.log(p) + (1 - t) * np.log(1 - p))
 
-    grid = [(loss(a + da, b + db), da, db) for da in np.linspace(-0.3, 0.3, 31)
-            for db in np.linspace(-0.3, 0.3, 31)]
+    grid = [
+        (loss(a + da, b + db), da, db)
+        for da in np.linspace(-0.3, 0.3, 31)
+        for db in np.linspace(-0.3, 0.3, 31)
+    ]
     best = min(grid)
     assert abs(best[1]) < 0.011 and abs(best[2]) < 0.011  # the grid's optimum is the fit
     assert a < 0  # higher score, more confident
@@ -129,8 +134,13 @@ def test_load_or_train_caches_by_recipe(tiny, tmp_path, monkeypatch):
         return tiny[0]
 
     monkeypatch.setattr(D, "train_from_spec", counting)
-    spec = D.TrainingSpec(images=3, calibration_images=3, train_seeds=D.TRAIN_SEEDS[:1],
-                          calibration_seeds=D.CALIBRATION_SEEDS[:1], kinds=("snow",))
+    spec = D.TrainingSpec(
+        images=3,
+        calibration_images=3,
+        train_seeds=D.TRAIN_SEEDS[:1],
+        calibration_seeds=D.CALIBRATION_SEEDS[:1],
+        kinds=("snow",),
+    )
     params = tiny[0].params
     m1, p1, trained1 = D.load_or_train(spec, params)
     m2, p2, trained2 = D.load_or_train(spec, params)

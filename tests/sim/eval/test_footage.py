@@ -20,9 +20,14 @@ ROUTE = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
 
 
 def _world(prims, points: RgbCloud | None = None, route=ROUTE) -> World:
-    scene = Scene(tuple(prims), actor_parts(), np.array([-20.0, -20]), np.array([20.0, 20]),
-                  route, points, 0)
-    bg = points if points is not None else RgbCloud(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8))
+    scene = Scene(
+        tuple(prims), actor_parts(), np.array([-20.0, -20]), np.array([20.0, 20]), route, points, 0
+    )
+    bg = (
+        points
+        if points is not None
+        else RgbCloud(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8))
+    )
     return World(scene, bg, actor_cloud(300), ActorTrack(route, duration_s=10.0))
 
 
@@ -44,7 +49,12 @@ def _look(world, t, offset, height=0.9):
 
 def test_box_is_the_tight_box_of_the_mask(world0, cam):
     n_seen = 0
-    for t, off in [(5.0, (0, -5, 1.5)), (20.0, (4, 3, 2.0)), (33.0, (5, 0, 3.0)), (50.0, (2, -3, 1.0))]:
+    for t, off in [
+        (5.0, (0, -5, 1.5)),
+        (20.0, (4, 3, 2.0)),
+        (33.0, (5, 0, 3.0)),
+        (50.0, (2, -3, 1.0)),
+    ]:
         cp, _ = _look(world0, t, off)
         f = cam.render(world0, cp, t)
         assert f.rgb.shape == (240, 320, 3) and f.rgb.dtype == np.uint8
@@ -55,7 +65,12 @@ def test_box_is_the_tight_box_of_the_mask(world0, cam):
             continue
         n_seen += 1
         x, y, w, h = f.actor_box
-        assert (x, y, w, h) == (cols.min(), rows.min(), cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
+        assert (x, y, w, h) == (
+            cols.min(),
+            rows.min(),
+            cols.max() - cols.min() + 1,
+            rows.max() - rows.min() + 1,
+        )
         assert all(isinstance(v, int) for v in f.actor_box)
     assert n_seen == 4
 
@@ -99,8 +114,14 @@ def test_actor_projects_at_the_image_centre_with_pinhole_size(cam):
 
 
 def test_wall_between_camera_and_actor_hides_it(cam):
-    wall = Primitive(Kind.BOX, Material.BRICK, np.array([5.0, 2.0, 1.5]), _rot_z(0.0),
-                     np.array([6.0, 0.2, 1.5]), name="wall")
+    wall = Primitive(
+        Kind.BOX,
+        Material.BRICK,
+        np.array([5.0, 2.0, 1.5]),
+        _rot_z(0.0),
+        np.array([6.0, 0.2, 1.5]),
+        name="wall",
+    )
     t = 5.0
     open_world, walled = _world([GROUND]), _world([GROUND, wall])
     cp, _ = _look(open_world, t, (0.0, 6.0, 0.5))
@@ -117,7 +138,7 @@ def test_wall_between_camera_and_actor_hides_it(cam):
     assert f2.actor_box is not None
     x, y, bw, bh = f2.actor_box
     ring = np.zeros_like(f2.actor_mask)
-    ring[max(y - 4, 0): y + bh + 4, max(x - 4, 0): x + bw + 4] = True
+    ring[max(y - 4, 0) : y + bh + 4, max(x - 4, 0) : x + bw + 4] = True
     ring &= ~f2.actor_mask
     rr, bb = f2.rgb[..., 0].astype(int)[ring], f2.rgb[..., 2].astype(int)[ring]
     assert np.mean(rr - bb > 40) > 0.5
@@ -173,7 +194,7 @@ def test_layout_makes_bearing_matter(world0, cam):
                 continue
             x, y, bw, bh = f.actor_box
             ring = np.zeros_like(f.actor_mask)
-            ring[max(y - 6, 0): y + bh + 6, max(x - 6, 0): x + bw + 6] = True
+            ring[max(y - 6, 0) : y + bh + 6, max(x - 6, 0) : x + bw + 6] = True
             ring &= ~f.actor_mask
             px = f.rgb[ring].astype(int)
             reds.append(np.mean(px[:, 0] - px[:, 2] > 40))
@@ -188,7 +209,9 @@ def test_point_scene_is_splatted_without_holes_and_occludes(cam):
     wall = np.column_stack([gx.ravel(), np.full(gx.size, 2.0), gz.ravel()])
     gx2, gy2 = np.meshgrid(np.arange(-6.0, 16.0, 0.15), np.arange(-8.0, 8.0, 0.15))
     ground = np.column_stack([gx2.ravel(), gy2.ravel(), np.zeros(gx2.size)])
-    rgb = np.concatenate([np.tile([150, 60, 45], (len(wall), 1)), np.tile([235, 238, 245], (len(ground), 1))])
+    rgb = np.concatenate(
+        [np.tile([150, 60, 45], (len(wall), 1)), np.tile([235, 238, 245], (len(ground), 1))]
+    )
     pts = RgbCloud(np.concatenate([wall, ground]).astype(np.float32), rgb.astype(np.uint8))
     w = _world([], points=pts)
     t = 5.0
@@ -255,7 +278,12 @@ class _NoCulling(FootageCamera):
 def test_culling_is_conservative(world0):
     """Screen-rectangle culling changes nothing: frames equal the unculled brute force."""
     fast, brute = FootageCamera(160, 120), _NoCulling(160, 120)
-    for t, off in [(5.0, (0, -5, 1.5)), (20.0, (4, 3, 2.0)), (33.0, (5, 0, 3.0)), (47.0, (-1, 6, 0.5))]:
+    for t, off in [
+        (5.0, (0, -5, 1.5)),
+        (20.0, (4, 3, 2.0)),
+        (33.0, (5, 0, 3.0)),
+        (47.0, (-1, 6, 0.5)),
+    ]:
         cp, _ = _look(world0, t, off)
         a, b = fast.render(world0, cp, t), brute.render(world0, cp, t)
         assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.actor_mask, b.actor_mask)

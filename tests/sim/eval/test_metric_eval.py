@@ -69,11 +69,22 @@ def _fake_results(rng, n_groups=7, per=8):
     for g in range(n_groups):
         for k in range(per):
             s = float(rng.uniform(0, 5))
-            r = me.ClipResult(g * per + k, g, scores={"a": s, "b": float(rng.uniform())},
-                              planner_actor_px=10, planner_visible_fraction=1.0, footage_actor_px=50,
-                              visible_frames=5)
-            r.trackers = {"T1": {"mean_iou": min(1.0, 0.2 * s + float(rng.normal(0, 0.3))), "frac_iou_ge_0_4": 0.0},
-                          "T2": {"mean_iou": float(rng.uniform()), "frac_iou_ge_0_4": 0.0}}
+            r = me.ClipResult(
+                g * per + k,
+                g,
+                scores={"a": s, "b": float(rng.uniform())},
+                planner_actor_px=10,
+                planner_visible_fraction=1.0,
+                footage_actor_px=50,
+                visible_frames=5,
+            )
+            r.trackers = {
+                "T1": {
+                    "mean_iou": min(1.0, 0.2 * s + float(rng.normal(0, 0.3))),
+                    "frac_iou_ge_0_4": 0.0,
+                },
+                "T2": {"mean_iou": float(rng.uniform()), "frac_iou_ge_0_4": 0.0},
+            }
             out.append(r)
     # a group whose tracker is constant: undefined there, left out of the mean
     for r in out[:per]:
@@ -91,7 +102,9 @@ def test_correlation_table_equals_brute_force_per_group_and_pooled():
             y = np.array([r.trackers[t]["mean_iou"] for r in res])
             g = np.array([r.group for r in res])
             rhos = [brute_spearman(x[g == k], y[g == k]) for k in range(7) if np.ptp(y[g == k]) > 0]
-            taus = [brute_kendall_tau_b(x[g == k], y[g == k]) for k in range(7) if np.ptp(y[g == k]) > 0]
+            taus = [
+                brute_kendall_tau_b(x[g == k], y[g == k]) for k in range(7) if np.ptp(y[g == k]) > 0
+            ]
             row = table[v]["trackers"][t]
             assert row["within_spearman"] == pytest.approx(np.mean(rhos), abs=1e-12)
             assert row["within_kendall"] == pytest.approx(np.mean(taus), abs=1e-12)
@@ -114,7 +127,10 @@ def test_clip_specs_are_view_spheres_within_the_ranges_and_clear():
         by_group.setdefault(s.group, []).append(s)
         assert 10.0 <= math.degrees(s.elevation_rad) <= 60.0 and 3.0 <= s.distance_m <= 8.0
     for members in by_group.values():
-        assert len({(m.scene_seed, m.t0_s, m.elevation_rad, m.distance_m, m.motion) for m in members}) == 1
+        assert (
+            len({(m.scene_seed, m.t0_s, m.elevation_rad, m.distance_m, m.motion) for m in members})
+            == 1
+        )
         steps = np.diff(sorted(m.azimuth_rad for m in members)) / (2 * np.pi / 8)
         assert np.allclose(steps, np.round(steps)) and np.all(np.round(steps) >= 1)
     assert {s.motion for s in specs} == set(me.MOTIONS)
@@ -126,7 +142,9 @@ def test_clip_specs_are_view_spheres_within_the_ranges_and_clear():
             if s.scene_seed != seed:
                 continue
             for pose in me.clip_camera_poses(dataclasses.replace(s, jitter_m=0.0), track):
-                assert not any(bool(p.inside(pose.eye_enu_m[None], margin_m=0.2)[0]) for p in solids)
+                assert not any(
+                    bool(p.inside(pose.eye_enu_m[None], margin_m=0.2)[0]) for p in solids
+                )
 
 
 def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
@@ -135,8 +153,24 @@ def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
     assert me.TARGET_HEIGHT_M == ViewSphereParams().target_height_m  # where the planner looks
     scene = generate_scene(0, kind="mixed")
     track = ActorTrack(scene.route_enu_m, duration_s=60.0, seed=0)
-    base = me.ClipSpec(0, 0, 0, "mixed", 1000, 20.0, 0.3, math.radians(30), 5.0, "hover", 1.0,
-                       3.0, 3.0, 12, 10.0, jitter_m=0.0)
+    base = me.ClipSpec(
+        0,
+        0,
+        0,
+        "mixed",
+        1000,
+        20.0,
+        0.3,
+        math.radians(30),
+        5.0,
+        "hover",
+        1.0,
+        3.0,
+        3.0,
+        12,
+        10.0,
+        jitter_m=0.0,
+    )
     times = me.clip_times(base)
     for motion in me.MOTIONS:
         spec = dataclasses.replace(base, motion=motion, camera_attitude="level")
@@ -146,7 +180,9 @@ def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
             c = track.pose_at(float(t)).p_enu_m + np.array([0.0, 0.0, 0.9])
             off = pose.eye_enu_m - c
             assert np.linalg.norm(off) == pytest.approx(5.0, abs=1e-9)
-            assert math.atan2(off[1], off[0]) == pytest.approx(math.remainder(a, 2 * math.pi), abs=1e-9)
+            assert math.atan2(off[1], off[0]) == pytest.approx(
+                math.remainder(a, 2 * math.pi), abs=1e-9
+            )
             # looking at the centre: the optical axis (camera z) points at it
             assert pose.R_world_cam[:, 2] @ (-off / 5.0) == pytest.approx(1.0, abs=1e-9)
         # the arc flown round the actor: none, v T, or 1/2 a t_v^2 + v (T - t_v) (t_v = v / a = 1 s)
@@ -156,8 +192,10 @@ def test_camera_motion_follows_the_sphere_and_tilts_with_acceleration():
     # body attitude: the camera's horizontal axis tilts with the lateral acceleration of a swing
     spec = dataclasses.replace(base, motion="swing")
     tilt = [abs(math.asin(p.R_world_cam[2, 0])) for p in me.clip_camera_poses(spec, track)]
-    level = [abs(math.asin(p.R_world_cam[2, 0])) for p in
-             me.clip_camera_poses(dataclasses.replace(spec, camera_attitude="level"), track)]
+    level = [
+        abs(math.asin(p.R_world_cam[2, 0]))
+        for p in me.clip_camera_poses(dataclasses.replace(spec, camera_attitude="level"), track)
+    ]
     assert max(level) < 1e-9 and max(tilt) > math.radians(3)
 
 
@@ -165,7 +203,9 @@ def test_one_clip_end_to_end_is_pure_and_picklable():
     spec = me.make_clip_specs([5], 8, points=20_000, n_frames=3, seed=1)[0]
     vp = me.variant_params(["paper", "window3", "crop4_window3"])
     a = me.run_clip(spec, vp, ["CSRT", "ColorDetector"])
-    b = pickle.loads(pickle.dumps(me.run_clip(pickle.loads(pickle.dumps(spec)), vp, ["CSRT", "ColorDetector"])))
+    b = pickle.loads(
+        pickle.dumps(me.run_clip(pickle.loads(pickle.dumps(spec)), vp, ["CSRT", "ColorDetector"]))
+    )
     assert a.scores == b.scores and a.trackers == b.trackers
     assert set(a.scores) == set(vp) and set(a.trackers) == {"CSRT", "ColorDetector"}
     assert a.footage_actor_px > 0 and a.visible_frames == 3

@@ -71,7 +71,9 @@ def test_map_clearance_metrics_against_brute_force():
     rng = np.random.default_rng(0)
     wall = np.column_stack([np.full(2000, 3.0), rng.uniform(-5, 5, 2000), rng.uniform(0, 4, 2000)])
     t = np.linspace(0, 1, 201)
-    path = np.stack([t * 2.5, np.zeros_like(t), np.full_like(t, 2.0)], axis=1)  # ends 0.5 m from the wall
+    path = np.stack(
+        [t * 2.5, np.zeros_like(t), np.full_like(t, 2.0)], axis=1
+    )  # ends 0.5 m from the wall
     m = map_clearance_metrics(path, wall, 1.0)
     d = np.min(np.linalg.norm(path[:, None, :] - wall[None, :, :], axis=2), axis=1)
     assert m["min_distance_to_map_m"] == pytest.approx(d.min(), abs=1e-9)
@@ -95,17 +97,28 @@ def test_start_pose_avoids_taking_off_next_to_an_obstacle():
             return np.array([1.0, 0.0, 0.0])
 
     gy, gz = np.meshgrid(np.arange(-3, 3, 0.1), np.arange(0, 6, 0.1))
-    wall = np.column_stack([np.full(gy.size, -4.3), gy.ravel(), gz.ravel()])  # 0.2 m behind the default start
+    wall = np.column_stack(
+        [np.full(gy.size, -4.3), gy.ravel(), gz.ravel()]
+    )  # 0.2 m behind the default start
     xyz = wall.astype(np.float32)
-    world = SimpleNamespace(track=Standing(), background=RgbCloud(xyz, np.full((len(xyz), 3), 99, np.uint8)))
+    world = SimpleNamespace(
+        track=Standing(), background=RgbCloud(xyz, np.full((len(xyz), 3), 99, np.uint8))
+    )
     cfg = PlannerConfig()
     far = np.array([[50.0, 50.0, 0.0]], np.float32)  # nothing near: the default start
-    p_default, yaw_default = start_pose(SimpleNamespace(track=Standing(), background=RgbCloud(far, np.zeros((1, 3), np.uint8))),
-                                        cfg, MissionConfig())
-    assert p_default[0] == pytest.approx(-4.53, abs=0.01) and yaw_default == pytest.approx(0.0, abs=1e-9)
+    p_default, yaw_default = start_pose(
+        SimpleNamespace(track=Standing(), background=RgbCloud(far, np.zeros((1, 3), np.uint8))),
+        cfg,
+        MissionConfig(),
+    )
+    assert p_default[0] == pytest.approx(-4.53, abs=0.01) and yaw_default == pytest.approx(
+        0.0, abs=1e-9
+    )
     p, yaw = start_pose(world, cfg, MissionConfig())
     field = build_clearance_field(xyz)
     low = np.array([p[0], p[1], 1.05])
     assert pairs_clear(field, low[None], p[None], 1.0)[0]  # the start and its climb keep 1 m
-    assert np.hypot(p[0], p[1]) == pytest.approx(np.hypot(p_default[0], p_default[1]), abs=1e-9)  # still at r_d
+    assert np.hypot(p[0], p[1]) == pytest.approx(
+        np.hypot(p_default[0], p_default[1]), abs=1e-9
+    )  # still at r_d
     assert yaw == pytest.approx(math.atan2(-p[1], -p[0]), abs=1e-9)  # facing the actor

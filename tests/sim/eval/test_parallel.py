@@ -25,15 +25,22 @@ distributed = pytest.importorskip("distributed")
 def cluster():
     """A two-process Dask cluster on loopback (no dashboard)."""
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-        dashboard_address=None, silence_logs=40,
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=40,
     ) as c:
         yield c
 
 
 def _runners(cluster):
-    return {"serial": TaskRunner(1), "pool": TaskRunner(2),
-            "dask": TaskRunner(scheduler=cluster.scheduler_address)}
+    return {
+        "serial": TaskRunner(1),
+        "pool": TaskRunner(2),
+        "dask": TaskRunner(scheduler=cluster.scheduler_address),
+    }
 
 
 def _summary_key(run):
@@ -51,8 +58,22 @@ def _summary_key(run):
 
 def test_runners_give_identical_runs_and_pin_threads(cluster, tiny_detector):
     tasks = [
-        RunTask("seed0", 0, None, "snow", 3000, 1.0, PlannerConfig(), MissionConfig(duration_s=1.0, footage_fps=5.0),
-                lam, (160, 120, 120.0), ("KCF", "Detector"), False, tiny_detector[0], show=False)
+        RunTask(
+            "seed0",
+            0,
+            None,
+            "snow",
+            3000,
+            1.0,
+            PlannerConfig(),
+            MissionConfig(duration_s=1.0, footage_fps=5.0),
+            lam,
+            (160, 120, 120.0),
+            ("KCF", "Detector"),
+            False,
+            tiny_detector[0],
+            show=False,
+        )
         for lam in (0.0, 20.0)
     ]
     results = {}
@@ -64,10 +85,13 @@ def test_runners_give_identical_runs_and_pin_threads(cluster, tiny_detector):
                 assert threads == [dict.fromkeys(THREAD_VARS, "1")] * 2
             # in reverse order: the results must not depend on which ran first
             runs = list(runner.map(run_task, tasks[::-1]))[::-1]
-            images = D.footage_images(2, D.TRAIN_SEEDS[:2],
-                                      map_fn=lambda fn, xs, r=runner: list(r.map(fn, xs)))
-        results[name] = ([_summary_key(r) for r in runs],
-                         [(im.rgb.tobytes(), im.box) for im in images])
+            images = D.footage_images(
+                2, D.TRAIN_SEEDS[:2], map_fn=lambda fn, xs, r=runner: list(r.map(fn, xs))
+            )
+        results[name] = (
+            [_summary_key(r) for r in runs],
+            [(im.rgb.tobytes(), im.box) for im in images],
+        )
     assert results["serial"][1][0] != results["serial"][1][1]  # two scenes, two images
     assert results["pool"] == results["serial"]
     assert results["dask"] == results["serial"]

@@ -32,7 +32,9 @@ def _sp(p=NAN3, v=NAN3, a=NAN3, yaw=0.0) -> ControlSetpoint:
     return ControlSetpoint(np.array(p, float), np.array(v, float), np.array(a, float), yaw)
 
 
-def fly(sp_of_t, duration_s, *, p0=(0.0, 0.0, -5.0), params=None, airframe=None, wind_ned_m_s=(0, 0, 0)):
+def fly(
+    sp_of_t, duration_s, *, p0=(0.0, 0.0, -5.0), params=None, airframe=None, wind_ned_m_s=(0, 0, 0)
+):
     """Closed loop controller + body in the air; returns (t, p(3), v(3), tilt, thrust) rows."""
     P = ParamStore(params or {})
     ctrl = PositionController(P)
@@ -45,9 +47,17 @@ def fly(sp_of_t, duration_s, *, p0=(0.0, 0.0, -5.0), params=None, airframe=None,
         t = i * DT
         sp = sp_of_t(t)
         out = ctrl.update(DT, body.p_ned_m, body.v_ned_m_s, body.a_ned_m_s2, sp)
-        R_sp = attitude_from_thrust(out.thrust_ned, sp.yaw_rad if math.isfinite(sp.yaw_rad) else 0.0)
-        body.step(DT, R_sp, float(np.linalg.norm(out.thrust_ned)), wind,
-                  math.radians(P["MC_ROLLRATE_MAX"]), math.radians(P["MC_YAWRATE_MAX"]))
+        R_sp = attitude_from_thrust(
+            out.thrust_ned, sp.yaw_rad if math.isfinite(sp.yaw_rad) else 0.0
+        )
+        body.step(
+            DT,
+            R_sp,
+            float(np.linalg.norm(out.thrust_ned)),
+            wind,
+            math.radians(P["MC_ROLLRATE_MAX"]),
+            math.radians(P["MC_YAWRATE_MAX"]),
+        )
         rows.append((t + DT, *body.p_ned_m, *body.v_ned_m_s, tilt_of(body.R_ned_body), body.thrust))
     return np.array(rows)
 
@@ -94,8 +104,11 @@ def test_velocity_limit_caps_speed_on_a_long_step():
 def test_tilt_limit_respected_under_huge_acceleration_feed_forward(tilt_max_deg):
     # 20 m/s^2 north asks for ~64 deg of tilt; the controller clips the thrust direction at
     # MPC_TILTMAX_AIR and the first-order attitude response approaches it monotonically.
-    log = fly(lambda t: _sp(v=(math.nan, math.nan, 0.0), a=(20.0, 0.0, math.nan)), 3.0,
-              params={"MPC_TILTMAX_AIR": tilt_max_deg})
+    log = fly(
+        lambda t: _sp(v=(math.nan, math.nan, 0.0), a=(20.0, 0.0, math.nan)),
+        3.0,
+        params={"MPC_TILTMAX_AIR": tilt_max_deg},
+    )
     assert math.degrees(log[:, 7].max()) <= tilt_max_deg + 0.01
     assert math.degrees(log[-1, 7]) == pytest.approx(tilt_max_deg, abs=0.1)
 
@@ -114,7 +127,10 @@ def _circle(radius_m, omega_rad_s, feed_forward):
 def _circle_error(log, radius_m, omega_rad_s, after_s=15.0):
     rows = log[log[:, 0] > after_s]
     t = rows[:, 0]
-    return np.hypot(rows[:, 1] - radius_m * np.cos(omega_rad_s * t), rows[:, 2] - radius_m * np.sin(omega_rad_s * t))
+    return np.hypot(
+        rows[:, 1] - radius_m * np.cos(omega_rad_s * t),
+        rows[:, 2] - radius_m * np.sin(omega_rad_s * t),
+    )
 
 
 def test_acceleration_feed_forward_tracks_a_circle():
@@ -136,7 +152,9 @@ def test_feed_forward_tracking_is_tight_without_drag_and_d_term():
     # before the position/velocity loops correct it; the closed loop keeps it under 8 cm.
     r, w = 5.0, 0.6
     af = AirframeParams(drag_linear_kg_s=0.0, drag_quadratic_kg_m=0.0)
-    log = fly(_circle(r, w, True), 30.0, p0=(r, 0.0, -5.0), airframe=af, params={"MPC_XY_VEL_D_ACC": 0.0})
+    log = fly(
+        _circle(r, w, True), 30.0, p0=(r, 0.0, -5.0), airframe=af, params={"MPC_XY_VEL_D_ACC": 0.0}
+    )
     assert _circle_error(log, r, w).max() < 0.08
 
 
@@ -182,7 +200,9 @@ def test_constrain_xy_matches_brute_force():
         cand = primary + s[:, None] * extra
         ok = np.linalg.norm(cand, axis=1) <= limit
         best = s[ok].max()
-        np.testing.assert_allclose(got, primary + best * extra, atol=2e-3 * (1 + np.linalg.norm(extra)))
+        np.testing.assert_allclose(
+            got, primary + best * extra, atol=2e-3 * (1 + np.linalg.norm(extra))
+        )
 
 
 def test_limit_tilt_keeps_direction_and_clips_angle():

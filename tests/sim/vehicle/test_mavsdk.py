@@ -37,8 +37,13 @@ def free_udp_port() -> int:
 def link():
     """(server, client_port): a running server that sends to 127.0.0.1:client_port."""
     client_port = free_udp_port()
-    server = MavlinkServer(SimVehicle(), bind_host="127.0.0.1", bind_port=0, target=("127.0.0.1", client_port),
-                           control_port=0)
+    server = MavlinkServer(
+        SimVehicle(),
+        bind_host="127.0.0.1",
+        bind_port=0,
+        target=("127.0.0.1", client_port),
+        control_port=0,
+    )
     server.start()
     try:
         yield server, client_port
@@ -108,13 +113,21 @@ def test_do_set_mode_gets_two_acks_and_offboard_needs_setpoints(link, peer):
     acks = []
     peer.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 6, 0)
     for _ in range(2):
-        acks.append(peer.recv("COMMAND_ACK", cond=lambda m: m.command == mavlink2.MAV_CMD_DO_SET_MODE))
-    assert [a.result for a in acks] == [mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_TEMPORARILY_REJECTED]
+        acks.append(
+            peer.recv("COMMAND_ACK", cond=lambda m: m.command == mavlink2.MAV_CMD_DO_SET_MODE)
+        )
+    assert [a.result for a in acks] == [
+        mavlink2.MAV_RESULT_ACCEPTED,
+        mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
+    ]
     assert acks[0].target_system == 255 and acks[0].target_component == 190
     # Stream a position setpoint, then the switch is accepted twice over.
     tm = 0b0000_1001_1111_1000  # ignore velocity, acceleration, yaw rate (what MAVSDK sends)
-    peer.send(peer.mav.set_position_target_local_ned_encode(0, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, tm,
-                                                             0, 0, -2, 0, 0, 0, 0, 0, 0, 0.0, 0))
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, tm, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0.0, 0
+        )
+    )
     peer.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 6, 0)
     results = [peer.recv("COMMAND_ACK", cond=lambda m: m.command == 176).result for _ in range(2)]
     assert results == [mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_ACCEPTED]
@@ -140,7 +153,10 @@ def test_parameter_protocol_encodes_integers_bytewise(peer):
     assert pv.param_type == mavlink2.MAV_PARAM_TYPE_REAL32 and pv.param_value == pytest.approx(1.0)
     peer.send(peer.mav.param_request_read_encode(1, 1, b"COM_OBL_RC_ACT", -1))
     pv = peer.recv("PARAM_VALUE", cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
-    assert pv.param_type == mavlink2.MAV_PARAM_TYPE_INT32 and decode_param_value(pv.param_value, pv.param_type) == 0
+    assert (
+        pv.param_type == mavlink2.MAV_PARAM_TYPE_INT32
+        and decode_param_value(pv.param_value, pv.param_type) == 0
+    )
     value, ptype = encode_param_value(4, is_int=True)
     peer.send(peer.mav.param_set_encode(1, 1, b"COM_OBL_RC_ACT", value, ptype))
     pv = peer.recv("PARAM_VALUE", cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
@@ -157,7 +173,9 @@ def test_statustext_only_to_a_link_with_a_gcs_heartbeat(link, peer):
     peer.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert peer.recv("COMMAND_ACK").result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
     assert peer.recv("STATUSTEXT", timeout_s=0.5) is None  # no GCS heartbeat yet
-    peer.send(peer.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    peer.send(
+        peer.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    )
     peer.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     # 51 characters: longer than one STATUSTEXT (50), so it comes in chunks sharing an id.
     first = peer.recv("STATUSTEXT")
@@ -182,7 +200,12 @@ def test_control_port_applies_text_fault_commands(link):
     server, _ = link
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.settimeout(3.0)
-        for cmd, expect in [("gps off", "ok"), ("deny-offboard 2", "ok"), ("mode POSCTL", "ok"), ("fly away", "error")]:
+        for cmd, expect in [
+            ("gps off", "ok"),
+            ("deny-offboard 2", "ok"),
+            ("mode POSCTL", "ok"),
+            ("fly away", "error"),
+        ]:
             s.sendto(cmd.encode(), ("127.0.0.1", server.control_port))
             assert s.recv(4096).decode().startswith(expect)
     with server.locked() as v:
@@ -198,14 +221,20 @@ def _msg(type_mask: int, frame: int = mavlink2.MAV_FRAME_LOCAL_NED):
 def test_type_mask_semantics_like_px4():
     pos_only = _msg(0b0000_1001_1111_1000)  # MAVSDK set_position_ned: yaw kept, yaw rate ignored
     sp = setpoint_from_local_ned(pos_only, 0.0)
-    assert sp.p_ned_m == (1.0, 2.0, -3.0) and all(math.isnan(x) for x in sp.v_ned_m_s + sp.a_ned_m_s2)
+    assert sp.p_ned_m == (1.0, 2.0, -3.0) and all(
+        math.isnan(x) for x in sp.v_ned_m_s + sp.a_ned_m_s2
+    )
     assert sp.yaw_rad == pytest.approx(0.7) and math.isnan(sp.yaw_rate_rad_s)
     full = setpoint_from_local_ned(_msg(0b0000_1000_0000_0000), 0.0)  # p, v, a feed-forward, yaw
     assert full.v_ned_m_s == (0.5, 0.0, 0.0) and full.a_ned_m_s2 == pytest.approx((0.1, 0.2, 0.3))
     assert setpoint_from_local_ned(_msg(0b0000_0010_0000_0000), 0.0) is None  # force setpoint
     assert setpoint_from_local_ned(_msg(0, frame=mavlink2.MAV_FRAME_GLOBAL), 0.0) is None
-    body = setpoint_from_local_ned(_msg(0b0000_1101_1100_0111, frame=mavlink2.MAV_FRAME_BODY_NED), math.pi / 2)
-    np.testing.assert_allclose(body.v_ned_m_s, (0.0, 0.5, 0.0), atol=1e-12)  # forward = east at yaw 90
+    body = setpoint_from_local_ned(
+        _msg(0b0000_1101_1100_0111, frame=mavlink2.MAV_FRAME_BODY_NED), math.pi / 2
+    )
+    np.testing.assert_allclose(
+        body.v_ned_m_s, (0.0, 0.5, 0.0), atol=1e-12
+    )  # forward = east at yaw 90
 
 
 # ----------------------------------------------------------------------------- MAVSDK
@@ -249,8 +278,14 @@ def test_mavsdk_arms_takes_off_follows_offboard_and_falls_back_to_posctl(link):
                     await asyncio.wait_for(off.start(), 5.0)
                 pv = await _until(
                     tel.subscribe_position_velocity_ned(),
-                    lambda p, t=target: max(abs(p.position.north_m - t[0]), abs(p.position.east_m - t[1]),
-                                            abs(p.position.down_m - t[2])) < 0.1,
+                    lambda p, t=target: (
+                        max(
+                            abs(p.position.north_m - t[0]),
+                            abs(p.position.east_m - t[1]),
+                            abs(p.position.down_m - t[2]),
+                        )
+                        < 0.1
+                    ),
                     12.0,
                 )
                 assert pv is not None
@@ -260,12 +295,16 @@ def test_mavsdk_arms_takes_off_follows_offboard_and_falls_back_to_posctl(link):
             np.testing.assert_allclose(truth, [3.0, 2.0, -3.0], atol=0.15)
             # The stream stops (every datagram to the vehicle lost): PX4 falls back to POSCTL.
             server.set_drop("rx", 1.0)
-            mode = await _until(tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.POSCTL, 5.0)
+            mode = await _until(
+                tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.POSCTL, 5.0
+            )
             assert mode == MavsdkFlightMode.POSCTL
             with server.locked() as v:
                 switched_s, mode = v.mode_changes[-1]
                 assert mode == POSCTL and v.failsafe and v.user_mode == OFFBOARD
-                assert 1.0 < switched_s - v.last_offboard_setpoint_s <= 1.0 + 0.01  # COM_OF_LOSS_T, 1 s
+                assert (
+                    1.0 < switched_s - v.last_offboard_setpoint_s <= 1.0 + 0.01
+                )  # COM_OF_LOSS_T, 1 s
             # The link heals. MAVSDK 4.1 stopped its 20 Hz re-sending when it saw the mode leave
             # OFFBOARD, so nothing brings OFFBOARD back by itself: the client must set a setpoint
             # and start offboard again.
@@ -273,7 +312,9 @@ def test_mavsdk_arms_takes_off_follows_offboard_and_falls_back_to_posctl(link):
             assert not await off.is_active()
             await off.set_position_ned(PositionNedYaw(3.0, 2.0, -3.0, 0.0))
             await asyncio.wait_for(off.start(), 5.0)
-            mode = await _until(tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.OFFBOARD, 5.0)
+            mode = await _until(
+                tel.subscribe_flight_mode(), lambda f: f == MavsdkFlightMode.OFFBOARD, 5.0
+            )
             assert mode == MavsdkFlightMode.OFFBOARD
 
     asyncio.run(fly())
@@ -289,7 +330,9 @@ def test_mavsdk_arming_refused_without_gps_fix_and_params_round_trip(link):
         async with _companion() as m:
             system = await _connect(m, client_port)
             tel, act = TelemetryAsync(system), ActionAsync(system)
-            health = await _until(tel.subscribe_health(), lambda h: h.is_local_position_ok is not None, 5.0)
+            health = await _until(
+                tel.subscribe_health(), lambda h: h.is_local_position_ok is not None, 5.0
+            )
             assert not health.is_global_position_ok and not health.is_armable
             with pytest.raises(ActionError) as err:
                 await asyncio.wait_for(act.arm(), 5.0)
@@ -299,7 +342,9 @@ def test_mavsdk_arming_refused_without_gps_fix_and_params_round_trip(link):
                 assert v.mode == HOLD and not v.armed
             # MAVSDK's parameter plugin against the bytewise-integer parameter protocol.
             param = ParamAsync(system)
-            assert await asyncio.wait_for(param.get_param_float("COM_OF_LOSS_T"), 5.0) == pytest.approx(1.0)
+            assert await asyncio.wait_for(
+                param.get_param_float("COM_OF_LOSS_T"), 5.0
+            ) == pytest.approx(1.0)
             await asyncio.wait_for(param.set_param_int("COM_OBL_RC_ACT", 4), 5.0)
             assert await asyncio.wait_for(param.get_param_int("COM_OBL_RC_ACT"), 5.0) == 4
             with server.locked() as v:
@@ -333,9 +378,25 @@ def test_cli_runs_until_sigterm_and_serves_control_port():
     client_port, control_port = free_udp_port(), free_udp_port()
     peer = RawPeer(client_port, 0)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "darhp.cli", "sim", "vehicle", "--bind-host", "127.0.0.1", "--bind-port", "0",
-         "--target", f"127.0.0.1:{client_port}", "--control-port", str(control_port), "--param", "COM_OBL_RC_ACT=5"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "darhp.cli",
+            "sim",
+            "vehicle",
+            "--bind-host",
+            "127.0.0.1",
+            "--bind-port",
+            "0",
+            "--target",
+            f"127.0.0.1:{client_port}",
+            "--control-port",
+            str(control_port),
+            "--param",
+            "COM_OBL_RC_ACT=5",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
     try:
         hb = peer.recv("HEARTBEAT", timeout_s=20.0)
@@ -362,10 +423,46 @@ def test_garbage_and_bad_setpoints_are_counted_not_fatal(link, peer):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
         stranger.sendto(b"\x00garbage, not MAVLink\xff" * 4, ("127.0.0.1", server.bound_port))
     # A setpoint with x but no y (PX4 rejects incomplete pairs), and one in an unsupported frame.
-    peer.send(peer.mav.set_position_target_local_ned_encode(
-        0, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b0000_1101_1111_1010, 1, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
-    peer.send(peer.mav.set_position_target_local_ned_encode(
-        0, 1, 1, mavlink2.MAV_FRAME_GLOBAL, 0b0000_1101_1111_1000, 1, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0,
+            1,
+            1,
+            mavlink2.MAV_FRAME_LOCAL_NED,
+            0b0000_1101_1111_1010,
+            1,
+            0,
+            -2,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+    )
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0,
+            1,
+            1,
+            mavlink2.MAV_FRAME_GLOBAL,
+            0b0000_1101_1111_1000,
+            1,
+            0,
+            -2,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+    )
     peer.send(peer.mav.ping_encode(1, 77, 0, 0))
     assert peer.recv("PING", cond=lambda m: m.seq == 77) is not None  # still serving, still to us
     with server.locked():

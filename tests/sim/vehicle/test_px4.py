@@ -282,7 +282,11 @@ def test_fault_deny_offboard_and_reject_arming_counts():
     v.deny_offboard(2)
     v.set_offboard_setpoint(OffboardSetpoint(p_ned_m=(0, 0, -2)))
     results = [v.request_mode(OFFBOARD.main).result for _ in range(3)]
-    assert results == [MavResult.TEMPORARILY_REJECTED, MavResult.TEMPORARILY_REJECTED, MavResult.ACCEPTED]
+    assert results == [
+        MavResult.TEMPORARILY_REJECTED,
+        MavResult.TEMPORARILY_REJECTED,
+        MavResult.ACCEPTED,
+    ]
 
 
 def test_pilot_mode_change_takes_over_from_offboard():
@@ -348,7 +352,9 @@ def test_estimator_drift_moves_the_truth_not_the_estimate():
     # minus the bias (NOTES.md: local NED drifts about +-0.3 m at rest in SITL).
     from darhp.sim.vehicle.px4 import EstimatorParams
 
-    v = SimVehicle(VehicleConfig(estimator=EstimatorParams(drift_std_m=0.3, drift_period_s=30.0, seed=2)))
+    v = SimVehicle(
+        VehicleConfig(estimator=EstimatorParams(drift_std_m=0.3, drift_period_s=30.0, seed=2))
+    )
     v.start_hovering(np.array([0.0, 0.0, -5.0]))
     offsets = []
     for _ in range(30):

@@ -162,7 +162,10 @@ def _lowest_z(parts) -> float:
     z = []
     for p in parts:
         if p.name.startswith("shoe"):
-            corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * p.size_m
+            corners = (
+                np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+                * p.size_m
+            )
             z.append((corners @ p.R.T + p.center_m)[:, 2].min())
     return float(min(z))
 

@@ -132,6 +132,10 @@ def test_the_default_origin_boots_px4_sitl_five_metres_behind_the_actor():
     boot = -ned_to_enu(geodetic_to_ned_m(*PX4_SITL_HOME, o.lat_deg, o.lon_deg, o.alt_amsl_m))
     actor = world.track.pose_at(0.0)
     d = actor.p_enu_m[:2] - boot[:2]
-    assert np.linalg.norm(d) == pytest.approx(START_BEHIND_M, abs=1e-6) and boot[2] == pytest.approx(0.0, abs=1e-6)
+    assert np.linalg.norm(d) == pytest.approx(START_BEHIND_M, abs=1e-6) and boot[
+        2
+    ] == pytest.approx(0.0, abs=1e-6)
     walk = actor.rotation[:2, 0]
-    assert float(np.dot(d, walk)) == pytest.approx(START_BEHIND_M * np.linalg.norm(walk), abs=1e-6)  # behind it
+    assert float(np.dot(d, walk)) == pytest.approx(
+        START_BEHIND_M * np.linalg.norm(walk), abs=1e-6
+    )  # behind it

@@ -31,10 +31,22 @@ def world0():
 def _prims() -> list[Primitive]:
     R = _rot_z(0.4) @ _rot_x(0.3)
     return [
-        Primitive(Kind.ELLIPSOID, Material.SNOW_PILE, np.array([1.0, 2.0, 0.5]), R, np.array([2.0, 1.0, 1.5])),
-        Primitive(Kind.BOX, Material.BRICK, np.array([-1.0, 0.5, 1.0]), R, np.array([1.5, 0.3, 1.0])),
-        Primitive(Kind.CYLINDER, Material.BARK, np.array([0.5, -1.0, 0.0]), R, np.array([0.6, 0.6, 2.0])),
-        Primitive(Kind.CONE, Material.FOLIAGE, np.array([0.0, 0.0, 0.3]), R, np.array([1.2, 1.2, 2.5])),
+        Primitive(
+            Kind.ELLIPSOID,
+            Material.SNOW_PILE,
+            np.array([1.0, 2.0, 0.5]),
+            R,
+            np.array([2.0, 1.0, 1.5]),
+        ),
+        Primitive(
+            Kind.BOX, Material.BRICK, np.array([-1.0, 0.5, 1.0]), R, np.array([1.5, 0.3, 1.0])
+        ),
+        Primitive(
+            Kind.CYLINDER, Material.BARK, np.array([0.5, -1.0, 0.0]), R, np.array([0.6, 0.6, 2.0])
+        ),
+        Primitive(
+            Kind.CONE, Material.FOLIAGE, np.array([0.0, 0.0, 0.3]), R, np.array([1.2, 1.2, 2.5])
+        ),
     ]
 
 
@@ -149,8 +161,12 @@ def test_route_is_clear_of_obstacles(world0):
     outside every solid (checked every 0.1 s at five heights, with 0.35 m of body radius)."""
     ts = np.arange(0.0, world0.track.duration_s, 0.1)
     feet = world0.track.positions_at(ts)
-    ring = 0.35 * np.array([[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
-    pts = np.concatenate([feet + ring[k] + [0, 0, z] for k in range(8) for z in (0.1, 0.5, 0.9, 1.3, 1.7)])
+    ring = 0.35 * np.array(
+        [[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    )
+    pts = np.concatenate(
+        [feet + ring[k] + [0, 0, z] for k in range(8) for z in (0.1, 0.5, 0.9, 1.3, 1.7)]
+    )
     for p in world0.scene.primitives:
         if p.kind != Kind.PLANE:
             assert not np.any(p.inside(pts, margin_m=0.0)), p.name
@@ -168,7 +184,11 @@ def test_sampling_rejects_bad_input():
 def test_generate_scene_is_pure_function_of_seed():
     a, b = generate_scene(7), generate_scene(7)
     for p, q in zip(a.primitives, b.primitives):
-        assert p.kind == q.kind and np.array_equal(p.center_m, q.center_m) and np.array_equal(p.size_m, q.size_m)
+        assert (
+            p.kind == q.kind
+            and np.array_equal(p.center_m, q.center_m)
+            and np.array_equal(p.size_m, q.size_m)
+        )
 
 
 # ---- files -------------------------------------------------------------------------------
@@ -176,7 +196,10 @@ def test_generate_scene_is_pure_function_of_seed():
 
 def _small_cloud() -> RgbCloud:
     rng = np.random.default_rng(5)
-    return RgbCloud(rng.uniform(-10, 10, (500, 3)).astype(np.float32), rng.integers(0, 256, (500, 3)).astype(np.uint8))
+    return RgbCloud(
+        rng.uniform(-10, 10, (500, 3)).astype(np.float32),
+        rng.integers(0, 256, (500, 3)).astype(np.uint8),
+    )
 
 
 @pytest.mark.parametrize("binary", [True, False])
@@ -214,7 +237,9 @@ def test_ply_errors(tmp_path):
     p.write_bytes(p.read_bytes()[:-100])
     with pytest.raises(SceneFileError, match="truncated"):
         read_ply(p)
-    p.write_text("ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nend_header\n")
+    p.write_text(
+        "ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nend_header\n"
+    )
     with pytest.raises(SceneFileError, match="no 'y'"):
         read_ply(p)
     with pytest.raises(SceneFileError, match="cannot read"):
@@ -247,8 +272,12 @@ def test_npz_minimal_and_errors(tmp_path):
     np.savez(tmp_path / "bad.npz", xyz=np.zeros((3, 3)))
     with pytest.raises(SceneFileError, match="no 'rgb'"):
         load_world(tmp_path / "bad.npz")
-    np.savez(tmp_path / "bad2.npz", xyz=np.zeros((3, 3)), rgb=np.zeros((3, 3), np.uint8),
-             actor_path_enu_m=np.zeros((1, 3)))
+    np.savez(
+        tmp_path / "bad2.npz",
+        xyz=np.zeros((3, 3)),
+        rgb=np.zeros((3, 3), np.uint8),
+        actor_path_enu_m=np.zeros((1, 3)),
+    )
     with pytest.raises(SceneFileError, match="actor_path_enu_m"):
         load_world(tmp_path / "bad2.npz")
     with pytest.raises(SceneFileError, match="unknown scene file type"):
@@ -267,12 +296,16 @@ def test_ply_world_uses_user_path_less_default(tmp_path):
 
 
 def test_ply_big_endian(tmp_path):
-    dt = np.dtype([("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    dt = np.dtype(
+        [("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    )
     arr = np.zeros(3, dt)
     arr["x"], arr["y"], arr["z"] = [1, 2, 3], [4, 5, 6], [7, 8, 9]
     arr["red"], arr["green"], arr["blue"] = [10, 20, 30], [40, 50, 60], [70, 80, 90]
-    head = ("ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
-            "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    head = (
+        "ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
+        "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     p = tmp_path / "be.ply"
     p.write_bytes(head.encode() + arr.tobytes())
     c = read_ply(p)
@@ -328,7 +361,10 @@ def test_mixed_scenes_put_a_ground_border_along_every_leg_and_use_every_material
         torso = next(p for p in sc.actor_parts if p.name == "torso")
         leg = next(p for p in sc.actor_parts if p.name == "leg_l")
         seen_outfit.add((torso.material, leg.material))
-    assert set(GROUND_MATERIALS) <= seen_mat and {Material.BRICK, Material.CONCRETE, Material.WOOD} <= seen_mat
+    assert (
+        set(GROUND_MATERIALS) <= seen_mat
+        and {Material.BRICK, Material.CONCRETE, Material.WOOD} <= seen_mat
+    )
     assert {"wall", "hedge", "fence", "house", "lpatch"} <= seen_kind
     assert len(seen_outfit) == len(OUTFITS)
 
@@ -340,8 +376,12 @@ def test_mixed_route_is_clear_of_obstacles(seed):
     w = make_world(seed, points=2000, kind="mixed")
     ts = np.arange(0.0, w.track.duration_s, 0.1)
     feet = w.track.positions_at(ts)
-    ring = 0.35 * np.array([[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
-    pts = np.concatenate([feet + ring[k] + [0, 0, z] for k in range(8) for z in (0.1, 0.5, 0.9, 1.3, 1.7)])
+    ring = 0.35 * np.array(
+        [[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    )
+    pts = np.concatenate(
+        [feet + ring[k] + [0, 0, z] for k in range(8) for z in (0.1, 0.5, 0.9, 1.3, 1.7)]
+    )
     for p in w.scene.primitives:
         if p.kind != Kind.PLANE:
             assert not np.any(p.inside(pts, margin_m=0.0)), p.name
