@@ -111,6 +111,8 @@ class EncodedFrame:
         import cv2
 
         img = cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError("a footage frame's JPEG does not decode")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -393,7 +393,7 @@ def make_clip_specs(
             )
             accel = float(rng.uniform(2.5, 4.0))
             step = 2 * np.pi / n_azimuth
-            members = []
+            members: list[ClipSpec] = []
             for k in range(n_azimuth):
                 spec = ClipSpec(
                     len(specs) + len(members),
@@ -423,7 +423,7 @@ def make_clip_specs(
             g += 1
     # round-robin over the scenes (the first groups of every scene, then the second ...), so
     # that a run stopped early still covers every scene; ids follow that order
-    rank = {}
+    rank: dict[Any, tuple[int, int]] = {}
     for sp in specs:
         rank.setdefault(
             sp.group, (sum(1 for k in rank.values() if k[1] == sp.scene_seed), sp.scene_seed)

@@ -64,8 +64,11 @@ def iou(a: Box | None, b: Box | None) -> float:
 class FrameLike(Protocol):
     """What the trackers read from a footage frame (``sim.eval.footage.Frame`` fits)."""
 
-    rgb: np.ndarray
-    actor_box: tuple[int, int, int, int] | None
+    @property
+    def rgb(self) -> np.ndarray: ...
+
+    @property
+    def actor_box(self) -> tuple[int, int, int, int] | None: ...
 
 
 class Tracker(Protocol):
