@@ -18,6 +18,7 @@ detection is weak on some infeasible problems: it then runs to ``max_iter`` and 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from proxsuite import proxqp
@@ -151,6 +152,26 @@ class QpSolution:
 _PROXQP_INF = 1e20
 
 
+def _dense_qp(
+    n: int,
+    n_eq: int,
+    n_in: int,
+    eps_abs: float,
+    eps_rel: float,
+    max_iter: int,
+    max_iter_in: int,
+    eps_infeasible: float,
+) -> Any:
+    """A ProxQP dense solver of this size with the planner's tolerances, quiet."""
+    solver = proxqp.dense.QP(n, n_eq, n_in)
+    st = solver.settings
+    st.eps_abs, st.eps_rel = eps_abs, eps_rel
+    st.max_iter, st.max_iter_in = max_iter, max_iter_in
+    st.eps_primal_inf = st.eps_dual_inf = eps_infeasible
+    st.verbose = False
+    return solver
+
+
 def solve_qp(
     problem: QpProblem,
     *,
@@ -197,15 +218,7 @@ def solve_qp(
     n_eq, n_in = p.b.shape[0], p.l.shape[0]
     l_ = np.clip(p.l, -_PROXQP_INF, _PROXQP_INF)
     u_ = np.clip(p.u, -_PROXQP_INF, _PROXQP_INF)
-    solver = proxqp.dense.QP(p.n, n_eq, n_in)
-    st = solver.settings
-    st.eps_abs = eps_abs
-    st.eps_rel = eps_rel
-    st.max_iter = max_iter
-    st.max_iter_in = max_iter_in
-    st.eps_primal_inf = eps_infeasible
-    st.eps_dual_inf = eps_infeasible
-    st.verbose = False
+    solver = _dense_qp(p.n, n_eq, n_in, eps_abs, eps_rel, max_iter, max_iter_in, eps_infeasible)
     solver.init(
         p.H,
         p.g,
@@ -221,10 +234,10 @@ def solve_qp(
             raise InputError(
                 f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({p.n},) finite"
             )
-        st.initial_guess = proxqp.WARM_START
+        solver.settings.initial_guess = proxqp.WARM_START
         solver.solve(x0a, np.zeros(n_eq), np.zeros(n_in))
     else:
-        st.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        solver.settings.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
         solver.solve()
     res = solver.results
     x = np.array(res.x, dtype=np.float64)
@@ -287,16 +300,10 @@ class DenseQpSolver:
         )  # validates shapes
         self._H, self._A, self._C, self._l, self._u = p.H, p.A, p.C, p.l, p.u
         self._n_eq, self._n_in = p.A.shape[0], p.C.shape[0]
-        solver = proxqp.dense.QP(n, self._n_eq, self._n_in)
-        st = solver.settings
-        st.eps_abs = eps_abs
-        st.eps_rel = eps_rel
-        st.max_iter = max_iter
-        st.max_iter_in = max_iter_in
-        st.eps_primal_inf = eps_infeasible
-        st.eps_dual_inf = eps_infeasible
-        st.verbose = False
-        st.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        solver = _dense_qp(
+            n, self._n_eq, self._n_in, eps_abs, eps_rel, max_iter, max_iter_in, eps_infeasible
+        )
+        solver.settings.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
         solver.init(
             p.H,
             p.g,
