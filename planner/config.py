@@ -78,6 +78,13 @@ class PlannerConfig:
     catch_up_half_width_m : the catch-up path is searched in a corridor this far to each side
         of the straight line to that view (and up to r_max above it), metres: obstacles
         narrower than this are flown around.
+    consistency_weight : hysteresis of the viewing side, dimensionless (metres of cost per metre),
+        used only when lambda > 0: a candidate's offset from the predicted actor centre is
+        compared with the previous plan's offset at the same time (its last one beyond its
+        end) and the distance between the two, times this weight, is added to the node's
+        cost. A switch to another side of the actor must then win more detectability than it
+        costs in steadiness at every step, so noise between replans no longer swings the drone
+        from side to side and back. 0 disables (the paper's DA-RHP).
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
     """
 
@@ -95,6 +102,7 @@ class PlannerConfig:
     score_all_viewpoints: bool = False
     catch_up_speed_m_s: float = 4.0
     catch_up_half_width_m: float = 15.0
+    consistency_weight: float = 0.0
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
     detectability: DetectabilityParams = field(default_factory=DetectabilityParams)
@@ -128,6 +136,10 @@ class PlannerConfig:
         if not (math.isfinite(self.clearance_m) and self.clearance_m >= 0):
             raise InputError(
                 f"planner clearance_m = {self.clearance_m}; expected >= 0 (0 disables)"
+            )
+        if not (math.isfinite(self.consistency_weight) and self.consistency_weight >= 0):
+            raise InputError(
+                f"planner consistency_weight = {self.consistency_weight}; expected >= 0 (0 disables)"
             )
         if not (math.isfinite(self.tracking_tolerance_m) and self.tracking_tolerance_m >= 0):
             raise InputError(

@@ -1090,6 +1090,26 @@ class RecedingHorizonPlanner:
             graph.edges = _edge_masks(field, self._clear_m, ctx.x0.p, ctx.layers, reach_m)[0]
         graph.reach_m = reach_m
 
+    def _consistency_costs(self, ctx: _Ctx) -> list[np.ndarray] | None:
+        """``consistency_weight`` times, for every candidate of every step, the distance (m)
+        between its offset from the predicted actor centre and the previous plan's offset at
+        that step's time (interpolated between the previous plan's knots, its first or last
+        one outside them). None without a weight or a previous plan that chose viewpoints."""
+        kappa = self.config.consistency_weight
+        prev = self._plan
+        if kappa <= 0 or prev is None or len(prev.indices) == 0 or min(prev.indices) < 0:
+            return None
+        t_prev = np.asarray(prev.times_s, dtype=np.float64)[1:]
+        off_prev = np.asarray(prev.viewpoints_enu_m) - np.asarray(prev.actor_p_enu_m)
+        if off_prev.shape != (len(t_prev), 3) or not np.isfinite(off_prev).all():
+            return None
+        out = []
+        for t, centre, layer in zip(ctx.times[1:], ctx.centres, ctx.layers):
+            want = np.array([np.interp(t, t_prev, off_prev[:, a]) for a in range(3)])
+            dev = layer - centre - want
+            out.append(kappa * np.sqrt(np.einsum("ij,ij->i", dev, dev)))
+        return out
+
     def _search(self, ctx: _Ctx, graph: _ClearanceGraph | None, scorer: _Scorer) -> _Search:
         """Stages 4-5: score the reachable candidates and search the DAG, with the search's own
         fallbacks (r_max relaxed, then every edge allowed). ``dag`` None with ``why`` means:
@@ -1104,8 +1124,14 @@ class RecedingHorizonPlanner:
         def diagnose(r_m: float) -> Infeasibility:
             return _diagnose(root, layers, node_ok, edges(), r_m, self._clear_m)
 
+        steady = self._consistency_costs(ctx) if lam > 0 else None
+
         def attempt(r_m: float) -> DagResult:
-            return shortest_path(root, layers, scorer.costs(r_m, edges()), r_m, lam, edges())
+            costs = scorer.costs(r_m, edges())
+            if steady is None:
+                return shortest_path(root, layers, costs, r_m, lam, edges())
+            total = [lam * c + s for c, s in zip(costs, steady)]
+            return shortest_path(root, layers, total, r_m, 1.0, edges())
 
         if any(len(layer) == 0 for layer in layers):
             return _Search(None, cfg.r_max_m, [], diagnose(cfg.r_max_m))

@@ -161,6 +161,9 @@ class ClipResult:
     planner_actor_px, planner_visible_fraction : the planner render's visible actor
         pixels and visible share (default camera, no crop).
     footage_actor_px : true actor pixels in the first footage frame.
+    footage_scores : ``FOOTAGE_PREFIX`` + variant -> the same score computed on the first
+        footage frame with its true actor mask (an oracle: what the score would say if the
+        planner's render were the camera's image; uncropped variants only).
     visible_frames : frames with a true box.
     trackers : tracker -> {"mean_iou", "frac_iou_ge_0_4"}.
     wall_s : seconds this clip took.
@@ -172,6 +175,7 @@ class ClipResult:
     planner_actor_px: int = 0
     planner_visible_fraction: float = float("nan")
     footage_actor_px: int = 0
+    footage_scores: dict[str, float] = field(default_factory=dict)
     visible_frames: int = 0
     trackers: dict[str, dict[str, float]] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -277,6 +281,33 @@ def _scene_assets(seed: int, kind: str, points: int, duration_s: float) -> tuple
     return world, bg, actor
 
 
+FOOTAGE_PREFIX = "footage:"
+
+
+def footage_scores(frame: Any, variant_params: Mapping[str, Any]) -> dict[str, float]:
+    """Each uncropped variant's score on a footage frame with its true actor mask (0 when
+    the frame has no actor or no background pixel), keyed ``FOOTAGE_PREFIX + name``."""
+    from ...planner.detectability import variance_ratio
+
+    out: dict[str, float] = {}
+    mask = np.asarray(frame.actor_mask, dtype=bool)
+    for name, params in variant_params.items():
+        if params.crop_factor != 0:
+            continue  # a crop is a render setting: the footage is already at full resolution
+        try:
+            out[FOOTAGE_PREFIX + name] = float(variance_ratio(frame.rgb, mask, params=params))
+        except ValueError:
+            out[FOOTAGE_PREFIX + name] = 0.0
+    return out
+
+
+def score_of(result: ClipResult, name: str) -> float:
+    """A clip's score by name: a planner-render variant or a ``FOOTAGE_PREFIX`` oracle."""
+    if name.startswith(FOOTAGE_PREFIX):
+        return result.footage_scores[name]
+    return result.scores[name]
+
+
 def scene_duration_s() -> float:
     """The walk's duration in every clip scene (the default mission length)."""
     return 60.0
@@ -327,6 +358,7 @@ def run_clip(
         for p, t in zip(clip_camera_poses(spec, world.track, th), clip_times(spec))
     ]
     res.footage_actor_px = int(frames[0].actor_mask.sum())
+    res.footage_scores = footage_scores(frames[0], variant_params)
     res.visible_frames = sum(f.actor_box is not None for f in frames)
     for name in tracker_names:
         tr = run_tracker(make_tracker(name, detector=detector), frames)
@@ -512,7 +544,7 @@ def correlation_table(
     n_pool_boot = max(n_boot // 5, 50)
     boot_clips = rng.integers(0, len(results), size=(n_pool_boot, len(results)))
     for v in variant_names:
-        x = np.array([r.scores[v] for r in results])
+        x = np.array([score_of(r, v) for r in results])
         per: dict[str, Any] = {}
         within_rho = []
         for t in tracker_names:
@@ -763,7 +795,7 @@ def scatter_plots(
 
     files = []
     for v in variant_names:
-        x = np.array([r.scores[v] for r in results])
+        x = np.array([score_of(r, v) for r in results])
         fig, axes = plt.subplots(
             1, len(tracker_names), figsize=(3.0 * len(tracker_names), 3.0), squeeze=False
         )
@@ -880,10 +912,13 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
             file=sys.stderr,
         )
         return 1
-    table = correlation_table(used, list(vparams), trackers, n_boot=args.bootstrap, seed=args.seed)
+    oracles = sorted({k for r in used for k in r.footage_scores})
+    oracles = [k for k in oracles if all(k in r.footage_scores for r in used)]
+    names = [*vparams, *oracles]
+    table = correlation_table(used, names, trackers, n_boot=args.bootstrap, seed=args.seed)
     table_frac = correlation_table(
         used,
-        list(vparams),
+        names,
         trackers,
         success="frac_iou_ge_0_4",
         n_boot=max(args.bootstrap // 5, 50),

@@ -59,6 +59,7 @@ def test_every_float_threshold_name_carries_a_unit():
         "samples_per_s",
         "variance_floor",
         "slack_weight",  # weights and solver tolerances are dimensionless here
+        "consistency_weight",  # metres of cost per metre of offset
         "max_limit_excess",
     }  # compared with speed (m/s) and acceleration (m/s^2) excesses alike
     top = PlannerConfig()

@@ -539,3 +539,44 @@ def test_relaxed_and_catch_up_searches_score_what_they_can_newly_reach(scene):
     assert far.plan is not None and "catch-up" in far.reason
     # far from every view, nothing is worth rendering: the catch-up flies a clear path to them
     assert all(np.all(np.isnan(s)) for s in far.plan.scores) and far.plan.indices == (-1,) * 4
+
+
+def dark_actor(rng: np.random.Generator) -> RgbCloud:
+    white = white_actor(rng)
+    rgb = np.clip(np.tile(DARK, (len(white.rgb), 1)) + rng.normal(0, 4, white.rgb.shape), 0, 255)
+    return RgbCloud(white.xyz, rgb.astype(np.uint8))
+
+
+def offsets(plan):
+    return plan.viewpoints_enu_m - plan.actor_p_enu_m
+
+
+@pytest.mark.parametrize("kappa", [0.0, 0.1, 50.0])
+def test_consistency_weight_holds_the_side_when_detectability_flips(scene, kappa):
+    """A white actor is best seen from the north (dark wall behind it), a dark one from the
+    south. Swap the actor for a dark one after the first plan: without hysteresis (0) or with
+    a little (0.1 m per m: the flip is worth more) the drone turns south; with a large
+    weight it keeps the previous plan's side, choosing at every step the candidate whose
+    offset from the actor is nearest the previous one (brute force below)."""
+    rhp = planner_with_scene(scene, consistency_weight=kappa)
+    first = rhp.step(history(0.0, v=STILL), 0.0, START).plan
+    assert first is not None and first.viewpoints_enu_m[-1, 1] > 3.0  # north
+    rhp.set_actor_cloud(dark_actor(np.random.default_rng(5)))
+    res = rhp.step(history(0.5, v=STILL), 0.5, on_plan(first, 0.5))
+    assert res.replanned and Trigger.NEW_ACTOR_CLOUD in res.triggers and res.plan is not None
+    second = res.plan
+    if kappa < 1.0:
+        assert second.viewpoints_enu_m[-1, 1] < -3.0  # turned south
+        return
+    assert np.all(second.viewpoints_enu_m[:, 1] > 3.0)
+    t_prev = first.times_s[1:]
+    for i, (t, cand) in enumerate(zip(second.times_s[1:], second.candidates_enu_m)):
+        want = np.array([np.interp(t, t_prev, offsets(first)[:, a]) for a in range(3)])
+        dev = np.linalg.norm(cand - second.actor_p_enu_m[i] - want, axis=1)
+        assert second.indices[i] == int(np.argmin(dev))
+
+
+def test_consistency_weight_must_be_finite_and_not_negative():
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="consistency_weight"):
+            PlannerConfig(consistency_weight=bad)

@@ -8,6 +8,7 @@ import dataclasses
 import itertools
 import math
 import pickle
+import types
 
 import numpy as np
 import pytest
@@ -210,3 +211,27 @@ def test_one_clip_end_to_end_is_pure_and_picklable():
     assert set(a.scores) == set(vp) and set(a.trackers) == {"CSRT", "ColorDetector"}
     assert a.footage_actor_px > 0 and a.visible_frames == 3
     assert all(0.0 <= v["mean_iou"] <= 1.0 for v in a.trackers.values())
+    # the oracle: each uncropped variant's score on the first footage frame and its true mask
+    assert a.footage_scores == b.footage_scores
+    assert set(a.footage_scores) == {me.FOOTAGE_PREFIX + "paper", me.FOOTAGE_PREFIX + "window3"}
+    assert me.score_of(a, "paper") == a.scores["paper"]
+    assert me.score_of(a, me.FOOTAGE_PREFIX + "window3") == a.footage_scores["footage:window3"]
+
+
+def test_footage_scores_equal_the_variance_ratio_of_the_frame_and_0_without_actor():
+    from darhp.planner.detectability import variance_ratio
+
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    mask = np.zeros((48, 64), bool)
+    mask[20:30, 28:36] = True
+    vp = me.variant_params(["paper", "collins", "crop4_paper"])
+    frame = types.SimpleNamespace(rgb=rgb, actor_mask=mask)
+    got = me.footage_scores(frame, vp)
+    assert got == {
+        "footage:paper": variance_ratio(rgb, mask, params=vp["paper"]),
+        "footage:collins": variance_ratio(rgb, mask, params=vp["collins"]),
+    }
+    assert got["footage:paper"] != got["footage:collins"]  # weighted vs unweighted
+    empty = types.SimpleNamespace(rgb=rgb, actor_mask=np.zeros_like(mask))
+    assert me.footage_scores(empty, vp) == {"footage:paper": 0.0, "footage:collins": 0.0}
