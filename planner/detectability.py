@@ -109,6 +109,12 @@ class DetectabilityParams:
         views that differ by noise (a flat replan) are not stretched to the full [0, 1].
     hidden_cost_factor : ``"range"`` cost of a view without the actor (score 0: hidden, out of
         frame, fewer than ``min_actor_px``) or not scored; above every visible view's.
+    size_exponent : gamma >= 0: a visible view's score is the variance ratio times
+        ``(actor_px / min_actor_px) ** gamma``, its visible actor pixels in the scoring render
+        (after occlusion) over the hidden threshold, so that among views of the same colour
+        contrast the one showing more of the actor wins (what trackers and detectors
+        measurably prefer: a bigger, less occluded target). 0: the variance ratio alone (the
+        paper). The ``"range"`` cost is scale-free, so the reference only sets the units.
     """
 
     bins_per_channel: int = 8
@@ -122,13 +128,16 @@ class DetectabilityParams:
     metric: str = "paper"
     window_factor: float = 3.0
     d_c_actor_factor: float = 1.0
-    crop_factor: float = 0.0
+    crop_factor: float = 4.0
     crop_px: int = 48
     cost: str = "range"
     cost_span_floor_fraction: float = 0.25
     hidden_cost_factor: float = 1.5
+    size_exponent: float = 2.0
 
     def __post_init__(self) -> None:
+        if not (self.size_exponent >= 0 and math.isfinite(self.size_exponent)):
+            raise InputError(f"size_exponent = {self.size_exponent}; expected >= 0")
         if self.cost not in COSTS:
             raise InputError(f"cost = {self.cost!r}; expected one of {', '.join(COSTS)}")
         if not (0 < self.cost_span_floor_fraction <= 1):
@@ -498,6 +507,17 @@ class ViewScores:
         return int(self.scores.shape[0])
 
 
+def size_weighted(
+    scores: np.ndarray, actor_px: np.ndarray, min_actor_px: int, size_exponent: float
+) -> np.ndarray:
+    """``scores * (actor_px / min_actor_px) ** size_exponent`` (``DetectabilityParams.size_exponent``);
+    ``scores`` unchanged (the same array) when the exponent is 0. Hidden views (score 0) stay 0."""
+    if size_exponent == 0:
+        return scores
+    px = np.asarray(actor_px, dtype=np.float64)
+    return np.asarray(scores, dtype=np.float64) * (px / float(min_actor_px)) ** size_exponent
+
+
 def scoring_camera(
     camera: PinholeCamera,
     params: DetectabilityParams,
@@ -695,6 +715,7 @@ def score_viewpoints_detail(
             params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
+    scores = size_weighted(scores, actor_px, min_px, params.size_exponent)
     every = ViewScores.from_counts(
         scores, actor_px, unoccluded_px
     )  # one read-only copy, sliced per step

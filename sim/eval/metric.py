@@ -80,7 +80,12 @@ def variants() -> dict[str, dict[str, Any]]:
     }
     for name in ("paper", "collins", "window2", "window3", "window3_weighted"):
         v[f"crop4_{name}"] = {**v[name], "crop_factor": 4.0, "crop_px": 48}
-    return v
+    # the score times (visible actor pixels / min_actor_px) ** gamma
+    for name in ("paper", "collins", "crop4_paper", "crop4_collins"):
+        for gamma in (1, 2):
+            v[f"{name}_px{gamma}"] = {**v[name], "size_exponent": float(gamma)}
+    # every variant says what it renders and how it weighs size, whatever the defaults are
+    return {k: {"crop_factor": 0.0, "size_exponent": 0.0, **o} for k, o in v.items()}
 
 
 def variant_params(names: Sequence[str] | None = None, base: Any = None) -> dict[str, Any]:
@@ -287,7 +292,7 @@ FOOTAGE_PREFIX = "footage:"
 def footage_scores(frame: Any, variant_params: Mapping[str, Any]) -> dict[str, float]:
     """Each uncropped variant's score on a footage frame with its true actor mask (0 when
     the frame has no actor or no background pixel), keyed ``FOOTAGE_PREFIX + name``."""
-    from ...planner.detectability import variance_ratio
+    from ...planner.detectability import size_weighted, variance_ratio
 
     out: dict[str, float] = {}
     mask = np.asarray(frame.actor_mask, dtype=bool)
@@ -295,9 +300,13 @@ def footage_scores(frame: Any, variant_params: Mapping[str, Any]) -> dict[str, f
         if params.crop_factor != 0:
             continue  # a crop is a render setting: the footage is already at full resolution
         try:
-            out[FOOTAGE_PREFIX + name] = float(variance_ratio(frame.rgb, mask, params=params))
+            r = float(variance_ratio(frame.rgb, mask, params=params))
         except ValueError:
-            out[FOOTAGE_PREFIX + name] = 0.0
+            r = 0.0
+        px = np.array([mask.sum()])
+        out[FOOTAGE_PREFIX + name] = float(
+            size_weighted(np.array([r]), px, params.min_actor_px, params.size_exponent)[0]
+        )
     return out
 
 

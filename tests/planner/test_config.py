@@ -60,6 +60,7 @@ def test_every_float_threshold_name_carries_a_unit():
         "variance_floor",
         "slack_weight",  # weights and solver tolerances are dimensionless here
         "consistency_weight",  # metres of cost per metre of offset
+        "size_exponent",  # an exponent
         "max_limit_excess",
     }  # compared with speed (m/s) and acceleration (m/s^2) excesses alike
     top = PlannerConfig()

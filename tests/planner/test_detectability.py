@@ -313,7 +313,7 @@ def test_score_viewpoints_equals_render_then_score(scene, prepared):
     vs = ViewSphereParams()
     rng = np.random.default_rng(3)
     poses, layers = _horizon(rng, 4, vs)
-    dp = DetectabilityParams()
+    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0)  # the scoring camera as given
     for prepared in (actor, prepare_actor_cloud(actor, bg)):
         got = score_viewpoints(
             cam, bg, prepared, poses, layers, dp, target_height_m=vs.target_height_m

@@ -265,3 +265,38 @@ def test_crop_camera_spans_the_actor_heights_asked_for():
         base,
         p.min_actor_px,
     )
+
+
+@pytest.mark.parametrize("crop", [0.0, 4.0])
+def test_size_exponent_multiplies_the_score_by_the_visible_pixels_over_the_threshold(crop):
+    """size_exponent gamma: score = R * (actor_px / min_actor_px) ** gamma on the same render
+    (checked against the unsized score and the render's own pixel counts); hidden stays 0."""
+    from darhp.planner.detectability import score_viewpoints_detail
+    from darhp.planner.geometry import Pose
+    from darhp.sim.world.synthetic import box_actor, patch_yard
+
+    rng = np.random.default_rng(2)
+    bg = prepare_background(patch_yard(rng, 20_000), RenderParams())
+    actor = prepare_actor_cloud(box_actor(rng), bg)
+    pose = Pose.from_xyz_yaw(np.zeros(3), 0.3)
+    az = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    eyes = np.column_stack([5 * np.cos(az), 5 * np.sin(az), np.full(8, 2.5)])
+    eyes[0] = [40.0, 0.0, -30.0]  # below the ground, looking up through it: hidden
+    cam = RenderParams().camera()
+    plain = DetectabilityParams(crop_factor=crop, size_exponent=0.0)
+    sized = dataclasses.replace(plain, size_exponent=2.0)
+    a = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], plain)[0]
+    b = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], sized)[0]
+    _, min_px = scoring_camera(cam, plain, actor, eyes, np.tile([0.0, 0.0, 0.9], (8, 1)))
+    np.testing.assert_array_equal(a.actor_px, b.actor_px)
+    np.testing.assert_allclose(b.scores, a.scores * (a.actor_px / min_px) ** 2.0, rtol=1e-12)
+    assert (a.scores > 0).sum() >= 6 and len(set(a.actor_px.tolist())) > 2
+    assert np.all((a.scores == 0) == (b.scores == 0))
+
+
+def test_size_exponent_must_be_finite_and_not_negative():
+    from darhp.planner.errors import InputError
+
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="size_exponent"):
+            DetectabilityParams(size_exponent=bad)

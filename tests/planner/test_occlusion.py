@@ -68,7 +68,7 @@ def test_actor_fully_behind_a_wall_costs_exactly_the_maximum(actor):
     # 3.0 - (3.0 - 4.0) * 4.53 / 2.0 = 5.3 m at the actor: all of it is hidden
     rng = np.random.default_rng(0)
     bg = prepare_background(_wall_map(rng, 2.5, 4.0), RenderParams())
-    dp = DetectabilityParams()
+    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0)
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.4)
     hidden, clear = _eyes_facing(+1), _eyes_facing(-1)
     d = score_viewpoints_detail(
@@ -98,16 +98,31 @@ def test_min_actor_px_is_the_threshold(actor):
     cam = RenderParams().camera()
     eyes = _eyes_facing(+1)
     d1 = score_viewpoints_detail(
-        cam, bg, actor, [pose], [eyes], DetectabilityParams(min_actor_px=1)
+        cam,
+        bg,
+        actor,
+        [pose],
+        [eyes],
+        DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=1),
     )[0]
     assert np.all(d1.actor_px < d1.unoccluded_px) and np.any(d1.actor_px >= 2)  # partly hidden
     for j in np.nonzero(d1.actor_px >= 2)[0]:
         k = int(d1.actor_px[j])
         at = score_viewpoints_detail(
-            cam, bg, actor, [pose], [eyes[j : j + 1]], DetectabilityParams(min_actor_px=k)
+            cam,
+            bg,
+            actor,
+            [pose],
+            [eyes[j : j + 1]],
+            DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=k),
         )[0]
         above = score_viewpoints_detail(
-            cam, bg, actor, [pose], [eyes[j : j + 1]], DetectabilityParams(min_actor_px=k + 1)
+            cam,
+            bg,
+            actor,
+            [pose],
+            [eyes[j : j + 1]],
+            DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=k + 1),
         )[0]
         assert at.scores[0] == d1.scores[j] and at.scores[0] > 0
         assert above.scores[0] == 0.0 and above.actor_px[0] == k
@@ -129,7 +144,9 @@ def test_half_hidden_actor_visible_fraction_matches_brute_force(actor):
     cam = params.camera()
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.3)
     eyes = _eyes_facing(+1)
-    dp = DetectabilityParams(min_actor_px=5 * 9)  # the default scaled with the pixel count
+    dp = DetectabilityParams(
+        crop_factor=0.0, size_exponent=0.0, min_actor_px=5 * 9
+    )  # the default scaled with the pixel count
     d = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], dp)[0]
     world = actor.transformed(pose)
     for j, eye in enumerate(eyes):
@@ -156,7 +173,7 @@ def test_visible_pixels_are_scored_exactly(actor):
     cam = params.camera()
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.3)
     eyes = np.concatenate([_eyes_facing(+1, 3), _eyes_facing(-1, 2)])
-    dp = DetectabilityParams(min_actor_px=1)
+    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=1)
     d = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], dp)[0]
     world = actor.transformed(pose)
     for j, eye in enumerate(eyes):
@@ -186,10 +203,23 @@ def test_numba_detail_equals_numpy_reference(random_scene, actor):
     prep = prepare_actor_cloud(actor, bg)
     for weighted in (True, False):
         got = score_viewpoints_detail(
-            cam, bg, prep, poses, layers, DetectabilityParams(), weighted=weighted
+            cam,
+            bg,
+            prep,
+            poses,
+            layers,
+            DetectabilityParams(crop_factor=0.0, size_exponent=0.0),
+            weighted=weighted,
         )
         ref = score_viewpoints_detail(
-            cam, bg, prep, poses, layers, DetectabilityParams(), weighted=weighted, backend="numpy"
+            cam,
+            bg,
+            prep,
+            poses,
+            layers,
+            DetectabilityParams(crop_factor=0.0, size_exponent=0.0),
+            weighted=weighted,
+            backend="numpy",
         )
         for g, r in zip(got, ref):
             np.testing.assert_array_equal(g.actor_px, r.actor_px)
@@ -243,10 +273,12 @@ def test_clear_views_clear_the_default_threshold(actor):
     unocc = np.concatenate([x.unoccluded_px for x in d])
     # measured with this actor: visible 12-27 px, unoccluded 16-30 px (ground splats in
     # front of the feet hide a few)
-    min_px = DetectabilityParams().min_actor_px
+    min_px = DetectabilityParams(crop_factor=0.0, size_exponent=0.0).min_actor_px
     assert vis.min() >= 2 * min_px and np.all(vis <= unocc)
     assert np.all(np.concatenate([x.scores for x in d]) > 0)
-    hidden = dataclasses.replace(DetectabilityParams(), min_actor_px=1)
+    hidden = dataclasses.replace(
+        DetectabilityParams(crop_factor=0.0, size_exponent=0.0), min_actor_px=1
+    )
     bgw = prepare_background(_wall_map(rng, 2.5, 4.0), RenderParams())
     h = score_viewpoints_detail(
         RenderParams().camera(),
