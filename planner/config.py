@@ -84,7 +84,9 @@ class PlannerConfig:
         end) and the distance between the two, times this weight, is added to the node's
         cost. A switch to another side of the actor must then win more detectability than it
         costs in steadiness at every step, so noise between replans no longer swings the drone
-        from side to side and back. 0 disables (the paper's DA-RHP).
+        from side to side and back. 0 disables (the paper's DA-RHP). 0.5, chosen on training
+        scenes of the evaluation (``darhp evaluate``): where DA-RHP swung, it halved the mean
+        acceleration; larger weights changed nothing more.
     prediction, render, detectability, view_sphere, smoothing, yaw : the stages' settings.
     """
 
@@ -102,7 +104,7 @@ class PlannerConfig:
     score_all_viewpoints: bool = False
     catch_up_speed_m_s: float = 4.0
     catch_up_half_width_m: float = 15.0
-    consistency_weight: float = 0.0
+    consistency_weight: float = 0.5
     prediction: PredictionParams = field(default_factory=PredictionParams)
     render: RenderParams = field(default_factory=RenderParams)
     detectability: DetectabilityParams = field(default_factory=DetectabilityParams)

@@ -322,26 +322,18 @@ def scene_duration_s() -> float:
     return 60.0
 
 
-def run_clip(
-    spec: ClipSpec,
-    variant_params: Mapping[str, Any],
-    tracker_names: Sequence[str],
-    detector: Any = None,
-) -> ClipResult:
-    """Render, track and score one clip (pure: the result depends only on the arguments).
-    ``detector``: the ``sim.eval.detector.ActorDetector`` "Detector" uses (default: the
-    cached model)."""
+def planner_scores(
+    spec: ClipSpec, variant_params: Mapping[str, Any]
+) -> tuple[dict[str, float], int, float]:
+    """(variant -> score, visible actor pixels, visible fraction) of the planner's render of
+    a clip's first pose: from the nominal viewpoint, looking at the actor's centre (the pixel
+    counts from the first uncropped variant; 0 and NaN without one)."""
     from ...planner.detectability import score_viewpoints_detail
     from ...planner.render import RenderParams
-    from .footage import FootageCamera
-    from .trackers import make_tracker, run_tracker
 
-    t_wall = time.perf_counter()
     world, bg, actor = _scene_assets(
         spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s()
     )
-    res = ClipResult(spec.clip_id, spec.group)
-    # the planner's view of the first pose: from the nominal viewpoint, at the actor's centre
     pose0 = world.track.pose_at(spec.t0_s)
     th = TARGET_HEIGHT_M
     ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
@@ -352,14 +344,47 @@ def run_clip(
         * np.array([ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
     )
     cam = RenderParams().camera()
+    scores: dict[str, float] = {}
+    px, vis = 0, float("nan")
     for name, params in variant_params.items():
         d = score_viewpoints_detail(
             cam, bg, actor, [pose0], [eye0[None]], params, target_height_m=th
         )[0]
-        res.scores[name] = float(d.scores[0])
-        if params.crop_factor == 0 and res.planner_actor_px == 0:
-            res.planner_actor_px = int(d.actor_px[0])
-            res.planner_visible_fraction = float(d.visible_fraction[0])
+        scores[name] = float(d.scores[0])
+        if params.crop_factor == 0 and px == 0:
+            px, vis = int(d.actor_px[0]), float(d.visible_fraction[0])
+    return scores, px, vis
+
+
+def rescore_clip(
+    item: tuple[ClipSpec, ClipResult], variant_params: Mapping[str, Any]
+) -> ClipResult:
+    """A recorded clip with the planner-render scores of ``variant_params`` recomputed (added
+    or replaced); its footage results and trackers are kept (they do not depend on the score)."""
+    spec, result = item
+    scores = planner_scores(spec, variant_params)[0]
+    return dataclasses.replace(result, scores={**result.scores, **scores})
+
+
+def run_clip(
+    spec: ClipSpec,
+    variant_params: Mapping[str, Any],
+    tracker_names: Sequence[str],
+    detector: Any = None,
+) -> ClipResult:
+    """Render, track and score one clip (pure: the result depends only on the arguments).
+    ``detector``: the ``sim.eval.detector.ActorDetector`` "Detector" uses (default: the
+    cached model)."""
+    from .footage import FootageCamera
+    from .trackers import make_tracker, run_tracker
+
+    t_wall = time.perf_counter()
+    world = _scene_assets(spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s())[0]
+    res = ClipResult(spec.clip_id, spec.group)
+    res.scores, res.planner_actor_px, res.planner_visible_fraction = planner_scores(
+        spec, variant_params
+    )
+    th = TARGET_HEIGHT_M
     # footage
     fcam = FootageCamera(spec.width_px, spec.height_px, spec.hfov_deg, seed=spec.seed)
     frames = [
@@ -714,6 +739,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="CLIPS_JSONL",
         help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)",
     )
+    parser.add_argument(
+        "--rescore",
+        action="store_true",
+        help="with --analyse: recompute the planner-render scores of --variants for the recorded "
+        "clips (e.g. a new variant), keeping their footage and tracker results",
+    )
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
     parser.add_argument(
         "--detector-model",
@@ -888,6 +919,15 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
     if args.analyse is not None:
         specs, results = read_clips(args.analyse)
         seeds = sorted({s.scene_seed for s in specs})
+        if getattr(args, "rescore", False):
+            by_spec = {s.clip_id: s for s in specs}
+            fn = functools.partial(rescore_clip, variant_params=dict(vparams))
+            with _progress_bar(len(results)) as bar:
+                rescored = []
+                for r in map_fn(fn, [(by_spec[r.clip_id], r) for r in results]):
+                    rescored.append(r)
+                    bar.update(1)
+            results = sorted(rescored, key=lambda r: r.clip_id)
         trackers = [t for t in trackers if all(t in r.trackers for r in results)]
         vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
     else:

@@ -119,10 +119,16 @@ def _chasing(f: Flight, timeout_s: float = 20.0) -> None:
 
 def test_ready_and_watchdog_notifications(flight: Flight) -> None:
     _chasing(flight)
-    grams = flight.datagrams()
+    # the status datagram follows the state change on the service's next status tick
+    grams: list[str] = []
+
+    def status_chasing() -> bool:
+        grams.extend(flight.datagrams())
+        return any(g.startswith("STATUS=chasing") for g in grams)
+
+    assert flight.veh.wait(status_chasing, 10.0), grams
     assert grams[0].startswith("READY=1"), grams[:3]
     assert "WATCHDOG=1" in grams
-    assert any(g.startswith("STATUS=chasing") for g in grams), grams
 
 
 def test_no_map_chases_without_detectability(flight: Flight) -> None:

@@ -235,3 +235,16 @@ def test_footage_scores_equal_the_variance_ratio_of_the_frame_and_0_without_acto
     assert got["footage:paper"] != got["footage:collins"]  # weighted vs unweighted
     empty = types.SimpleNamespace(rgb=rgb, actor_mask=np.zeros_like(mask))
     assert me.footage_scores(empty, vp) == {"footage:paper": 0.0, "footage:collins": 0.0}
+
+
+def test_rescore_adds_a_variant_and_keeps_the_footage_results():
+    spec = me.make_clip_specs([5], 8, points=20_000, n_frames=3, seed=1)[0]
+    a = me.run_clip(spec, me.variant_params(["paper"]), ["ColorDetector"])
+    b = me.rescore_clip((spec, a), me.variant_params(["paper", "paper_px2"]))
+    assert b.scores["paper"] == a.scores["paper"]  # the same render scored again
+    assert a.planner_actor_px > 5
+    assert b.scores["paper_px2"] == pytest.approx(
+        a.scores["paper"] * (a.planner_actor_px / 5) ** 2, rel=1e-12
+    )
+    assert b.trackers == a.trackers and b.footage_scores == a.footage_scores
+    assert "paper_px2" not in a.scores  # the recorded result is not mutated
