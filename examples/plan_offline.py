@@ -49,7 +49,7 @@ def main() -> int:
         if result.replanned:
             print(
                 f"t={now_s:5.1f} s  replanned ({result.reason}); "
-                f"viewpoint scores {np.round(result.plan.chosen_scores, 2).tolist()}"
+                f"viewpoint scores {np.round(result.plan.report.chosen_scores, 2).tolist()}"
             )
         sp = result.plan.sample(now_s + dt_s)  # the vehicle is exactly on its plan
         vehicle = VehicleState(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad)

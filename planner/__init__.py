@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 _EXPORTS = {
     "RecedingHorizonPlanner": "rhp",
     "Plan": "rhp",
+    "PlanReport": "rhp",
     "StepResult": "rhp",
     "Setpoint": "rhp",
     "Infeasibility": "rhp",
@@ -36,23 +37,34 @@ _EXPORTS = {
     "MapFrame": "frames",
     "enu_to_ned": "frames",
     "PlannerError": "errors",
+    "Constraint": "outcomes",
+    "Note": "outcomes",
+    "ReasonPiece": "outcomes",
+    "Safety": "outcomes",
+    "Trigger": "outcomes",
     "InputError": "errors",
 }
 __all__ = [
     "ConfigError",
+    "Constraint",
     "InputError",
     "Infeasibility",
     "MapFrame",
+    "Note",
     "Plan",
+    "PlanReport",
     "PlannerConfig",
     "PlannerError",
     "Pose",
     "PreparedMap",
+    "ReasonPiece",
     "RecedingHorizonPlanner",
     "RgbCloud",
+    "Safety",
     "Setpoint",
     "StampedPose",
     "StepResult",
+    "Trigger",
     "VehicleState",
     "enu_to_ned",
     "prepare_map",
@@ -64,9 +76,11 @@ if TYPE_CHECKING:
     from .errors import InputError, PlannerError
     from .frames import MapFrame, enu_to_ned
     from .geometry import Pose, StampedPose, VehicleState
+    from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger
     from .rhp import (
         Infeasibility,
         Plan,
+        PlanReport,
         PreparedMap,
         RecedingHorizonPlanner,
         Setpoint,

@@ -26,7 +26,7 @@ Initial state and root: when the current plan covers ``now_s`` and the vehicle i
 state at now (position, velocity, acceleration, yaw): that is the paper's x_c(t) and makes
 consecutive plans join without a jump in the setpoints (the vehicle tracks the setpoints,
 not its own noisy estimate). Otherwise (first plan, the vehicle was pushed off, offboard
-not yet engaged) the plan starts from the vehicle's state. ``Plan.initial_state_source``
+not yet engaged) the plan starts from the vehicle's state. ``PlanReport.initial_state_source``
 says which.
 
 Failures never raise: the DAG having no path within r_max is retried with r_max times
@@ -54,7 +54,7 @@ four times per replan:
   (``planner.safety.check_trajectory``); where it cuts a corner it is repaired by separating
   half-spaces and re-solved (``planner.safety.repair_trajectory``);
 - the line of sight from every chosen viewpoint to the predicted actor centre is checked
-  (``Plan.line_of_sight``); hidden views already cost the maximum through the render
+  (``PlanReport.line_of_sight``); hidden views already cost the maximum through the render
   (``planner.detectability``: fewer than ``min_actor_px`` visible actor pixels score 0).
 
 When the search, the QP or the repair cannot give a safe plan, the fallback chain is: the
@@ -66,7 +66,7 @@ plan's trajectory violates the clearance against the map it was made from (``Pla
 and ``Plan.min_clearance_m`` say how it stands).
 
 Without a map (or without an actor cloud) lambda is 0: a plain chase along the view
-spheres, and the reason says so. Timings (ms) per stage come from the injected ``timer``
+spheres, and the report says so (``Note.NO_MAP``, ...). Timings (ms) per stage come from the injected ``timer``
 (a callable returning seconds); the default timer returns 0.0, so the planner itself never
 reads a clock. Same inputs give the same plan (no randomness anywhere).
 """
@@ -95,7 +95,7 @@ from .dag import DagResult, shortest_path
 from .detectability import PreparedActor, detectability_costs, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
-from .outcomes import Constraint, Safety, Trigger
+from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger, reason_text
 from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
@@ -115,6 +115,7 @@ __all__ = [
     "CONSTRAINTS",
     "Infeasibility",
     "Plan",
+    "PlanReport",
     "PreparedMap",
     "RecedingHorizonPlanner",
     "Setpoint",
@@ -136,7 +137,7 @@ _TRIGGER_TEXT = {
 }
 # what can make a replan infeasible (``Infeasibility.constraint``)
 CONSTRAINTS = tuple(Constraint)
-# the stages of ``Plan.timings_ms`` that partition a replan, and the side totals beside them
+# the stages of ``PlanReport.timings_ms`` that partition a replan, and the side totals beside them
 STAGES = ("predict", "render_score", "dag", "qp", "safety", "yaw")
 SIDE_TOTALS = ("clearance_checks", "repair")
 
@@ -164,48 +165,28 @@ class Setpoint:
 
 
 @dataclass(frozen=True, slots=True)
-class Plan:
-    """A DA-RHP plan over [t0_s, t0_s + H].
+class PlanReport:
+    """How a plan was made: the numbers behind it, for logs, status and evaluation.
+
+    Nothing here is needed to fly the plan (``Plan`` holds that).
 
     Attributes
     ----------
-    t0_s : start of the window (the ``now_s`` of the replan), seconds.
-    trajectory : position spline (``planner.trajectory.PolyTrajectory``), ENU.
-    yaw : yaw profile (``planner.yaw.YawTrajectory``), ENU radians.
-    times_s : (N+1,) knot times t_0..t_N, seconds.
-    viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N.
     actor_p_enu_m : (N, 3) predicted actor centres at t_1..t_N (the view-sphere centres).
     candidates_enu_m : N arrays (M_i, 3), every candidate viewpoint of each step.
     scores : N arrays (M_i,), variance ratio of each candidate; NaN where not scored (not
         reachable within the r_max used, blocked by the clearance, or lambda = 0). The chosen
         ones are always scored when lambda > 0.
     indices : chosen candidate index per step; -1 in a hold plan (no obstacle-free path:
-        the viewpoints are the root).
+        the viewpoints are the root) and in a catch-up plan.
     lambda_detect : the lambda used (0 for a plain chase).
-    r_max_m : the r_max the DAG search used (may be relaxed, see ``reason``).
+    r_max_m : the r_max the DAG search used (may be relaxed, see ``notes``).
     dag_cost : DAG path cost (m + lambda * cost).
     root_enu_m : (3,) DAG root and trajectory start.
     initial_state_source : "plan" (previous plan at t0) or "vehicle".
     qp_status : the smoothing QP's status.
-    reason : why this plan was made (triggers, fallbacks, lambda = 0 notes).
-    blocked_viewpoints : candidates removed for being too close to the map (clearance).
-    blocked_steps : edges within the r_max used that were removed because their straight
-        step passes too close to the map (edges into blocked candidates not counted).
-    visible_fractions : N arrays (M_i,): the share of the actor's pixels a candidate's render
-        shows after occlusion by the map (``planner.detectability.ViewScores``); NaN where
-        not rendered or the actor is out of frame.
-    line_of_sight : per step, whether the straight line from the chosen viewpoint (the root
-        for a hold plan) to the predicted actor centre keeps ``line_of_sight_radius_m`` from
-        the map; all True without a map.
-    safety : how the trajectory stands against the map (``planner.outcomes.Safety``):
-        ``UNCHECKED`` (no map or clearance 0), ``CLEAR`` (the smoothed spline kept the
-        clearance), ``REPAIRED`` (it did after ``repair_iterations`` re-solves with
-        separating half-spaces), ``HOLD`` (a braking
-        hold at the root, checked like the others; see ``reason``).
-    min_clearance_m : a certified lower bound of the distance from the trajectory to the map
-        over [t0, t_N] (``TrajectoryCheck.lower_bound_m``, capped at the radius the check
-        looks within, a little over clearance + 1 m); inf when unchecked.
-    repair_iterations : re-solves the repair needed (0 if none).
+    pieces : why this plan was made, in order: its triggers, then what happened on the way
+        (fallbacks, lambda = 0, clearance), each a ``ReasonPiece`` (kind and sentence).
     prediction : the fitted actor motion the plan was made for (velocity, observations used,
         outliers, duplicate and out-of-order stamps, staleness).
     timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``
@@ -217,13 +198,18 @@ class Plan:
         not added again to ``total``: ``clearance_checks`` (every clearance query: candidates,
         steps, trajectory, line of sight; the issue's "safety checks") and ``repair`` (the
         repair's re-solves, 0 when the first curve was clear).
+    blocked_viewpoints : candidates removed for being too close to the map (clearance).
+    blocked_steps : edges within the r_max used that were removed because their straight
+        step passes too close to the map (edges into blocked candidates not counted).
+    visible_fractions : N arrays (M_i,): the share of the actor's pixels a candidate's render
+        shows after occlusion by the map (``planner.detectability.ViewScores``); NaN where
+        not rendered or the actor is out of frame.
+    line_of_sight : per step, whether the straight line from the chosen viewpoint (the root
+        for a hold plan) to the predicted actor centre keeps ``line_of_sight_radius_m`` from
+        the map; all True without a map.
+    repair_iterations : re-solves the repair needed (0 if none).
     """
 
-    t0_s: float
-    trajectory: PolyTrajectory
-    yaw: YawTrajectory
-    times_s: np.ndarray
-    viewpoints_enu_m: np.ndarray
     actor_p_enu_m: np.ndarray
     candidates_enu_m: tuple[np.ndarray, ...]
     scores: tuple[np.ndarray, ...]
@@ -234,28 +220,73 @@ class Plan:
     root_enu_m: np.ndarray
     initial_state_source: str
     qp_status: str
-    reason: str
+    pieces: tuple[ReasonPiece, ...]
     prediction: MotionFit
     timings_ms: Mapping[str, float] = field(default_factory=dict)
     blocked_viewpoints: int = 0
     blocked_steps: int = 0
     visible_fractions: tuple[np.ndarray, ...] = ()
     line_of_sight: tuple[bool, ...] = ()
-    safety: Safety = Safety.UNCHECKED
-    min_clearance_m: float = math.inf
     repair_iterations: int = 0
 
     @property
-    def t_end_s(self) -> float:
-        return float(self.times_s[-1])
+    def reason(self) -> str:
+        """The human-readable reason, built from ``pieces``."""
+        return reason_text(self.pieces)
+
+    @property
+    def triggers(self) -> tuple[Trigger, ...]:
+        """Why the plan was made (the ``Trigger`` pieces), in order."""
+        return tuple(p.kind for p in self.pieces if isinstance(p.kind, Trigger))
+
+    @property
+    def notes(self) -> tuple[Note, ...]:
+        """What happened on the way (the ``Note`` pieces), in order."""
+        return tuple(p.kind for p in self.pieces if isinstance(p.kind, Note))
 
     @property
     def chosen_scores(self) -> np.ndarray:
-        """(N,) scores of the chosen viewpoints (NaN for a hold plan's -1 indices)."""
+        """(N,) scores of the chosen viewpoints (NaN for -1 indices: hold and catch-up)."""
         return np.array(
             [s[i] if i >= 0 else np.nan for s, i in zip(self.scores, self.indices)],
             dtype=np.float64,
         )
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """A DA-RHP plan over [t0_s, t0_s + H]: what the service flies and checks.
+
+    Attributes
+    ----------
+    t0_s : start of the window (the ``now_s`` of the replan), seconds.
+    trajectory : position spline (``planner.trajectory.PolyTrajectory``), ENU.
+    yaw : yaw profile (``planner.yaw.YawTrajectory``), ENU radians.
+    times_s : (N+1,) knot times t_0..t_N, seconds.
+    viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N (published with the path).
+    safety : how the trajectory stands against the map (``planner.outcomes.Safety``):
+        ``UNCHECKED`` (no map or clearance 0), ``CLEAR`` (the smoothed spline kept the
+        clearance), ``REPAIRED`` (it did after ``report.repair_iterations`` re-solves with
+        separating half-spaces), ``HOLD`` (a braking hold at the root, checked like the
+        others; see ``report.reason``).
+    min_clearance_m : a certified lower bound of the distance from the trajectory to the map
+        over [t0, t_N] (``TrajectoryCheck.lower_bound_m``, capped at the radius the check
+        looks within, a little over clearance + 1 m); inf when unchecked.
+    report : how it was made (``PlanReport``: scores, candidates, timings, reason, ...).
+    """
+
+    t0_s: float
+    trajectory: PolyTrajectory
+    yaw: YawTrajectory
+    times_s: np.ndarray
+    viewpoints_enu_m: np.ndarray
+    safety: Safety
+    min_clearance_m: float
+    report: PlanReport
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self.times_s[-1])
 
     def covers(self, t_s: float) -> bool:
         return float(self.times_s[0]) <= t_s <= self.t_end_s
@@ -291,6 +322,8 @@ class StepResult:
         fell back to the previous plan or a hold plan), else None.
     triggers : why this step replanned (empty when it did not try), in the order ``reason``
         names them.
+    notes : what happened on the way when it tried (``planner.outcomes.Note``), in the order
+        ``reason`` names them after the triggers.
     """
 
     replanned: bool
@@ -301,6 +334,7 @@ class StepResult:
     hold: bool = False
     infeasible: Infeasibility | None = None
     triggers: tuple[Trigger, ...] = ()
+    notes: tuple[Note, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -644,7 +678,7 @@ class _Search:
 
     dag: DagResult | None
     r_used_m: float
-    notes: list[str]
+    notes: list[ReasonPiece]
     why: Infeasibility | None = None
 
 
@@ -898,7 +932,10 @@ class RecedingHorizonPlanner:
                 False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)", None, acc
             )
         return dataclasses.replace(
-            self._replan(history, now, vehicle, "; ".join(said.values()), acc), triggers=tuple(said)
+            self._replan(
+                history, now, vehicle, tuple(ReasonPiece(t, x) for t, x in said.items()), acc
+            ),
+            triggers=tuple(said),
         )
 
     def replan(
@@ -921,7 +958,8 @@ class RecedingHorizonPlanner:
             )
         acc = self._acc.update(history)
         return dataclasses.replace(
-            self._replan(history, now, vehicle, reason, acc), triggers=(Trigger.FORCED,)
+            self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc),
+            triggers=(Trigger.FORCED,),
         )
 
     # -------------------------------------------------------------- internals
@@ -972,13 +1010,13 @@ class RecedingHorizonPlanner:
         history: Sequence[StampedPose],
         now: float,
         vehicle: VehicleState,
-        reason: str,
+        triggers: tuple[ReasonPiece, ...],
         acc: float,
     ) -> StepResult:
         """The pipeline, stage by stage: predict -> candidates -> (clearance graph) -> score
         and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
         hands over to the fallback chain (``_recover``)."""
-        ctx = self._predict(history, now, vehicle, reason, acc, Stopwatch(self._timer))
+        ctx = self._predict(history, now, vehicle, triggers, acc, Stopwatch(self._timer))
         graph = self._clearance_graph(ctx)
         found = self._search(
             ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None)
@@ -997,13 +1035,17 @@ class RecedingHorizonPlanner:
             )
         if res.status != "solved":
             self.counters["qp_limits_relaxed"] += 1
-            ctx.notes.append(f"QP {res.status}: {res.detail}")
+            ctx.notes.append(ReasonPiece(Note.QP_LIMITS_RELAXED, f"QP {res.status}: {res.detail}"))
         safe = self._make_safe(ctx, np.asarray(dag.points), res)
         if not safe.status:
             return self._fallback(ctx, self._unsafe_why(ctx, safe))
         if safe.status == Safety.REPAIRED:
             ctx.notes.append(
-                f"trajectory repaired to keep clearance {self._clear_m:g} m ({safe.iterations} re-solve(s))"
+                ReasonPiece(
+                    Note.TRAJECTORY_REPAIRED,
+                    f"trajectory repaired to keep clearance {self._clear_m:g} m "
+                    f"({safe.iterations} re-solve(s))",
+                )
             )
         return self._finish(ctx, dag, safe, safe.status, None)
 
@@ -1012,7 +1054,7 @@ class RecedingHorizonPlanner:
         history: Sequence[StampedPose],
         now: float,
         vehicle: VehicleState,
-        reason: str,
+        triggers: tuple[ReasonPiece, ...],
         acc: float,
         watch: Stopwatch,
     ) -> _Ctx:
@@ -1021,11 +1063,14 @@ class RecedingHorizonPlanner:
         cfg = self.config
         times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
         fit = fit_constant_velocity(history, cfg.prediction, now)
-        notes: list[str] = []
+        notes: list[ReasonPiece] = []
         if fit.stale:
             self.counters["stale_history"] += 1
             notes.append(
-                f"stale observations ({fit.age_s:.2f} s old): actor held at its last position"
+                ReasonPiece(
+                    Note.STALE_OBSERVATIONS,
+                    f"stale observations ({fit.age_s:.2f} s old): actor held at its last position",
+                )
             )
         pred_notes = [
             f"{n} {what}"
@@ -1037,22 +1082,26 @@ class RecedingHorizonPlanner:
             if n
         ]
         if pred_notes:
-            notes.append("prediction: " + ", ".join(pred_notes))
+            notes.append(
+                ReasonPiece(Note.PREDICTION_CLEANED, "prediction: " + ", ".join(pred_notes))
+            )
         centres = self._actor_centres(fit, times[1:])
         layers = view_spheres_at(centres, cfg.view_sphere)
         lam = cfg.lambda_detect
         if self._background is None:
             lam = 0.0
-            notes.append("no map: chasing without detectability")
+            notes.append(ReasonPiece(Note.NO_MAP, "no map: chasing without detectability"))
         elif self._actor is None:
             lam = 0.0
-            notes.append("no actor cloud: chasing without detectability")
+            notes.append(
+                ReasonPiece(Note.NO_ACTOR_CLOUD, "no actor cloud: chasing without detectability")
+            )
         elif lam == 0.0:
-            notes.append("lambda_detect = 0: plain chase")
+            notes.append(ReasonPiece(Note.PLAIN_CHASE, "lambda_detect = 0: plain chase"))
         ctx = _Ctx(
             now=now,
             acc=acc,
-            trigger=reason,
+            triggers=triggers,
             notes=notes,
             times=times,
             fit=fit,
@@ -1121,7 +1170,13 @@ class RecedingHorizonPlanner:
             return _Search(
                 res,
                 r_relaxed,
-                [f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m"],
+                [
+                    ReasonPiece(
+                        Note.R_MAX_RELAXED,
+                        f"no path within r_max {cfg.r_max_m:g} m ({first}); "
+                        f"relaxed to {r_relaxed:g} m",
+                    )
+                ],
             )
         except NoFeasiblePath:
             pass
@@ -1151,8 +1206,11 @@ class RecedingHorizonPlanner:
             res,
             r_catch,
             [
-                f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
-                f"searched with r_max {r_catch:.3g} m"
+                ReasonPiece(
+                    Note.EVERY_EDGE,
+                    f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
+                    f"searched with r_max {r_catch:.3g} m",
+                )
             ],
         )
 
@@ -1168,8 +1226,11 @@ class RecedingHorizonPlanner:
             self.counters["clearance_blocked_steps"] += ctx.blocked_steps
             if ctx.blocked_vp or ctx.blocked_steps:
                 ctx.notes.append(
-                    f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
-                    f"{ctx.blocked_steps} step(s) blocked"
+                    ReasonPiece(
+                        Note.CLEARANCE_BLOCKED,
+                        f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) "
+                        f"and {ctx.blocked_steps} step(s) blocked",
+                    )
                 )
         ctx.notes.extend(found.notes)
 
@@ -1279,9 +1340,12 @@ class RecedingHorizonPlanner:
         self.counters["dag_catch_up"] += 1
         gap = float(np.linalg.norm(goal - p0))
         ctx.notes.append(
-            f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
-            f"clear path towards the nearest view ({gap:.1f} m away) at up to "
-            f"{cfg.catch_up_speed_m_s:g} m/s"
+            ReasonPiece(
+                Note.CATCH_UP,
+                f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
+                f"clear path towards the nearest view ({gap:.1f} m away) at up to "
+                f"{cfg.catch_up_speed_m_s:g} m/s",
+            )
         )
         waypoints.setflags(write=False)
         return self._finish(
@@ -1300,6 +1364,7 @@ class RecedingHorizonPlanner:
                 f"{why.detail}; keeping the previous plan",
                 ctx.acc,
                 infeasible=why,
+                notes=ctx.note_kinds,
             )
         n = len(ctx.layers)
         hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
@@ -1308,7 +1373,7 @@ class RecedingHorizonPlanner:
             safe = self._make_safe(ctx, hold_pts, res)
             if safe.status:
                 self.counters["hold_plans"] += 1
-                ctx.notes.append(f"{why.detail}; holding at the root")
+                ctx.notes.append(ReasonPiece(Note.HOLD, f"{why.detail}; holding at the root"))
                 hold_pts.setflags(write=False)
                 return self._finish(
                     ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, Safety.HOLD, why
@@ -1323,6 +1388,7 @@ class RecedingHorizonPlanner:
             ctx.acc,
             hold=True,
             infeasible=why,
+            notes=ctx.note_kinds,
         )
 
     # ---------------------------------------------------------------- safety
@@ -1437,19 +1503,17 @@ class RecedingHorizonPlanner:
                 self.counters["line_of_sight_blocked"] += 1
                 steps = [i + 1 for i in np.flatnonzero(~los)]
                 ctx.notes.append(
-                    f"line of sight to the actor blocked by the map at step(s) {steps}"
+                    ReasonPiece(
+                        Note.LINE_OF_SIGHT_BLOCKED,
+                        f"line of sight to the actor blocked by the map at step(s) {steps}",
+                    )
                 )
         ctx.watch.lap("safety")
         for arr in (times, ctx.centres, ctx.x0.p, *ctx.layers, *ctx.scores, *ctx.visible):
             arr.setflags(write=False)  # a Plan is shared with other threads: never mutated
         los.setflags(write=False)
         chk = safe.check
-        plan = Plan(
-            t0_s=ctx.now,
-            trajectory=traj,
-            yaw=yaw,
-            times_s=times,
-            viewpoints_enu_m=viewpoints,
+        report = PlanReport(
             actor_p_enu_m=ctx.centres,
             candidates_enu_m=tuple(ctx.layers),
             scores=tuple(ctx.scores),
@@ -1460,26 +1524,34 @@ class RecedingHorizonPlanner:
             root_enu_m=np.asarray(ctx.x0.p, dtype=np.float64),
             initial_state_source=ctx.x0.source,
             qp_status=safe.result.status,
-            reason=ctx.reason,
+            pieces=ctx.pieces,
             prediction=ctx.fit,
             timings_ms=ctx.watch.finish(),
             blocked_viewpoints=ctx.blocked_vp,
             blocked_steps=ctx.blocked_steps,
             visible_fractions=tuple(ctx.visible),
             line_of_sight=tuple(bool(x) for x in los),
+            repair_iterations=int(safe.iterations),
+        )
+        plan = Plan(
+            t0_s=ctx.now,
+            trajectory=traj,
+            yaw=yaw,
+            times_s=times,
+            viewpoints_enu_m=viewpoints,
             safety=safety,
             min_clearance_m=(
                 math.inf
                 if chk is None or not math.isfinite(chk.lower_bound_m)
                 else float(chk.lower_bound_m)
             ),
-            repair_iterations=int(safe.iterations),
+            report=report,
         )
         self._plan = plan
         self._acc.reset(ctx.fit)
         self._pending.clear()
         self.counters["replans"] += 1
-        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why)
+        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why, notes=report.notes)
 
 
 @dataclass(slots=True)
@@ -1488,8 +1560,8 @@ class _Ctx:
 
     now: float
     acc: float
-    trigger: str  # why it replans
-    notes: list[str]  # what happened on the way, in order (the reason after the trigger)
+    triggers: tuple[ReasonPiece, ...]  # why it replans
+    notes: list[ReasonPiece]  # what happened on the way, in order (the reason after them)
     times: np.ndarray
     fit: MotionFit
     actor_poses: list[Pose]
@@ -1505,5 +1577,13 @@ class _Ctx:
     blocked_steps: int = 0
 
     @property
+    def pieces(self) -> tuple[ReasonPiece, ...]:
+        return (*self.triggers, *self.notes)
+
+    @property
+    def note_kinds(self) -> tuple[Note, ...]:
+        return tuple(p.kind for p in self.notes if isinstance(p.kind, Note))
+
+    @property
     def reason(self) -> str:
-        return "; ".join([self.trigger, *self.notes])
+        return reason_text(self.pieces)

@@ -30,7 +30,7 @@ class ChaseSituation:
     now_input_s : now in the input clock.
     plan_made_input_s : when the plan being flown was made (its t0), input clock.
     plan_safety : its ``Plan.safety`` (``"hold"``: a braking hover, not a chase).
-    plan_reason : its ``Plan.reason`` (a catch-up says so).
+    plan_reason : its ``PlanReport.reason`` (a catch-up says so).
     failed_since_plan : planner steps that failed since that plan was made.
     last_error : the latest planner failure, if any.
     actor_distance_m : horizontal distance from the vehicle to the latest actor observation.

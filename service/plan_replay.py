@@ -74,7 +74,7 @@ def summarise(
 ) -> dict[str, Any]:
     """The summary written to ``summary.json`` and printed."""
     replans = run.replans
-    chosen = [float(x) for r in replans if r.plan is not None for x in r.plan.chosen_scores]
+    chosen = [float(x) for r in replans if r.plan is not None for x in r.plan.report.chosen_scores]
     return {
         "steps": len(run.steps),
         "waiting_steps": run.waiting,
@@ -82,11 +82,11 @@ def summarise(
         "failed_steps": sum(1 for s in run.steps if s.error is not None),
         "replan_ms": _stats([r.step_ms for r in replans]),
         "stage_ms_median": {
-            stage: float(np.median([r.plan.timings_ms[stage] for r in replans if r.plan]))
-            for stage in (replans[0].plan.timings_ms if replans and replans[0].plan else {})
+            stage: float(np.median([r.plan.report.timings_ms[stage] for r in replans if r.plan]))
+            for stage in (replans[0].plan.report.timings_ms if replans and replans[0].plan else {})
         },
         "chosen_scores": _stats(chosen),
-        "lambda": sorted({r.plan.lambda_detect for r in replans if r.plan is not None}),
+        "lambda": sorted({r.plan.report.lambda_detect for r in replans if r.plan is not None}),
         "triggers": dict(Counter(_trigger(r.reason) for r in replans)),
         "safety": dict(Counter(str(r.plan.safety) for r in replans if r.plan is not None)),
         "hold_steps": sum(1 for s in run.steps if s.hold),

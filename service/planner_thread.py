@@ -266,7 +266,7 @@ class PlannerThread:
         step_ms = (t1 - t0) * 1e3
         self._handle(result, step_ms)
         if result.replanned and result.plan is not None:
-            stages_ms = float(result.plan.timings_ms.get("total", 0.0))
+            stages_ms = float(result.plan.report.timings_ms.get("total", 0.0))
             self.stats.overhead_ms.append(
                 (1e3 * (t0 - t_in), max(step_ms - stages_ms, 0.0), 1e3 * (self.timer() - t1))
             )
@@ -303,12 +303,14 @@ class PlannerThread:
             plan = result.plan
             st.replans += 1
             st.replan_ms.append(step_ms)
-            st.last_timings_ms = {str(k): float(v) for k, v in plan.timings_ms.items()}
-            lam = float(plan.lambda_detect)
+            st.last_timings_ms = {str(k): float(v) for k, v in plan.report.timings_ms.items()}
+            lam = float(plan.report.lambda_detect)
             if lam != st.lambda_used:
                 if lam == 0.0:
                     self._rlog.warning(
-                        "lambda", "planning without detectability (lambda = 0): %s", plan.reason
+                        "lambda",
+                        "planning without detectability (lambda = 0): %s",
+                        plan.report.reason,
                     )
                 else:
                     self._rlog.info("lambda", "planning with detectability (lambda = %s)", lam)

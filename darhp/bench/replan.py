@@ -231,11 +231,11 @@ def run_size(
             failures.append(res.error or res.reason)
             continue
         for s in STAGES:
-            samples[s].append(float(res.plan.timings_ms.get(s, 0.0)))
+            samples[s].append(float(res.plan.report.timings_ms.get(s, 0.0)))
         wall_total.append(wall_ms)
         cpu_total.append(cpu_ms)
-        views.append(int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.scores)))
-        src = res.plan.initial_state_source
+        views.append(int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.report.scores)))
+        src = res.plan.report.initial_state_source
         sources[src] = sources.get(src, 0) + 1
         st = str(res.plan.safety)
         safety[st] = safety.get(st, 0) + 1

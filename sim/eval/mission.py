@@ -510,9 +510,9 @@ def run_mission(
                     ReplanRecord(
                         t,
                         wall_ms,
-                        dict(res.plan.timings_ms),
-                        res.plan.reason,
-                        res.plan.lambda_detect,
+                        dict(res.plan.report.timings_ms),
+                        res.plan.report.reason,
+                        res.plan.report.lambda_detect,
                     )
                 )
                 if keep_plans:

@@ -12,7 +12,7 @@ from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.errors import InputError
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
-from darhp.planner.outcomes import Constraint, Safety, Trigger
+from darhp.planner.outcomes import Constraint, Note, Safety, Trigger
 from darhp.planner.rhp import RecedingHorizonPlanner
 from darhp.planner.smoothing import SmoothingParams
 
@@ -46,13 +46,13 @@ def test_first_step_plans_a_plain_chase_without_map():
     res = rhp.step(history(0.0), 0.0, START)
     assert res.replanned and res.error is None
     assert res.triggers == (Trigger.NO_PLAN,)
-    assert not rhp.has_map and res.plan is not None and res.plan.lambda_detect == 0.0
+    assert not rhp.has_map and res.plan is not None and res.plan.report.lambda_detect == 0.0
     plan = res.plan
-    assert plan is not None and plan.lambda_detect == 0.0
+    assert plan is not None and plan.report.lambda_detect == 0.0
     np.testing.assert_allclose(plan.times_s, [0, 1, 2, 3, 4])
-    assert plan.viewpoints_enu_m.shape == (4, 3) and plan.actor_p_enu_m.shape == (4, 3)
+    assert plan.viewpoints_enu_m.shape == (4, 3) and plan.report.actor_p_enu_m.shape == (4, 3)
     # plain chase: the DAG only minimises travel, so from the east the drone stays east (azimuth 0)
-    assert plan.indices == (0, 0, 0, 0)
+    assert plan.report.indices == (0, 0, 0, 0)
 
 
 def test_no_replan_while_prediction_holds_then_age_triggers():
@@ -64,7 +64,7 @@ def test_no_replan_while_prediction_holds_then_age_triggers():
         res = rhp.step(history(now), now, on_plan(first, now))
         assert not res.replanned and res.plan is first and res.error is None
         assert res.accumulated_error_m == pytest.approx(0.0, abs=1e-9)  # perfectly predicted
-        assert "plan still valid" in res.reason
+        assert res.triggers == () and res.notes == ()
     res = rhp.step(history(2.1), 2.1, on_plan(first, 2.1))
     assert res.replanned and res.triggers == (Trigger.PLAN_AGE,)
     assert res.plan is not None and res.plan.t0_s == 2.1
@@ -110,10 +110,10 @@ def test_no_observations_reports_without_raising():
 def test_stale_history_is_reported_and_the_actor_held():
     rhp = RecedingHorizonPlanner(PlannerConfig())
     res = rhp.step(history(0.0), 3.0, START)
-    assert res.replanned and "stale observations" in res.reason
-    assert res.plan is not None
+    assert res.replanned and res.plan is not None
+    assert Note.STALE_OBSERVATIONS in res.plan.report.notes and res.plan.report.prediction.stale
     np.testing.assert_allclose(
-        res.plan.actor_p_enu_m[:, :2], 0.0, atol=1e-9
+        res.plan.report.actor_p_enu_m[:, :2], 0.0, atol=1e-9
     )  # held at the last fix
 
 
@@ -123,13 +123,10 @@ def test_messy_observations_are_reported_in_the_plan():
     wild = StampedPose(hist[5].stamp_s + 0.01, Pose.from_xyz_yaw([30.0, 0.0, 0.0], 0.0))
     res = RecedingHorizonPlanner(PlannerConfig()).step([*hist, wild], 1.0, START)
     assert res.plan is not None
-    fit = res.plan.prediction
+    fit = res.plan.report.prediction
     assert (fit.n_outliers, fit.n_duplicates) == (1, 1) and fit.n_out_of_order == 2
     np.testing.assert_allclose(fit.v_enu_m_s, V_ACTOR, atol=1e-9)
-    assert (
-        "prediction: 1 outlier(s) dropped, 1 duplicate stamp(s) dropped, "
-        "2 out-of-order observation(s) sorted"
-    ) in res.reason
+    assert Note.PREDICTION_CLEANED in res.notes and res.notes == res.plan.report.notes
 
 
 def test_bad_inputs_raise():
@@ -154,31 +151,31 @@ def test_trajectory_starts_at_the_vehicle_state_and_viewpoints_sit_on_the_sphere
         np.array([5.0, 1.0, 3.0]), np.array([0.5, -0.2, 0.1]), np.array([0.1, 0.0, 0.0]), 2.5
     )
     plan = rhp.step(history(0.0), 0.0, veh).plan
-    assert plan is not None and plan.initial_state_source == "vehicle"
+    assert plan is not None and plan.report.initial_state_source == "vehicle"
     sp = plan.sample(0.0)
     np.testing.assert_allclose(sp.p_enu_m, veh.p_enu_m, atol=1e-6)
     np.testing.assert_allclose(sp.v_enu_m_s, veh.v_enu_m_s, atol=1e-6)
     np.testing.assert_allclose(sp.a_enu_m_s2, veh.a_enu_m_s2, atol=1e-6)
     assert sp.yaw_rad == pytest.approx(2.5)
-    np.testing.assert_allclose(plan.root_enu_m, veh.p_enu_m)
+    np.testing.assert_allclose(plan.report.root_enu_m, veh.p_enu_m)
     with pytest.raises(ValueError, match="read-only"):  # plans are shared between threads
         plan.viewpoints_enu_m[0, 0] = 1.0
     with pytest.raises(ValueError, match="read-only"):
-        plan.scores[0][0] = 1.0
+        plan.report.scores[0][0] = 1.0
     # predicted actor centres: the constant-velocity track raised by target_height_m
     th = cfg.view_sphere.target_height_m
     truth = np.array([V_ACTOR * t + [0, 0, th] for t in plan.times_s[1:]])
-    np.testing.assert_allclose(plan.actor_p_enu_m, truth, atol=1e-9)
-    d = np.linalg.norm(plan.viewpoints_enu_m - plan.actor_p_enu_m, axis=1)
+    np.testing.assert_allclose(plan.report.actor_p_enu_m, truth, atol=1e-9)
+    d = np.linalg.norm(plan.viewpoints_enu_m - plan.report.actor_p_enu_m, axis=1)
     np.testing.assert_allclose(d, cfg.view_sphere.r_d_m, atol=1e-9)
     # consecutive viewpoints within r_max
     steps = np.linalg.norm(
-        np.diff(np.vstack([plan.root_enu_m, plan.viewpoints_enu_m]), axis=0), axis=1
+        np.diff(np.vstack([plan.report.root_enu_m, plan.viewpoints_enu_m]), axis=0), axis=1
     )
     assert np.all(steps <= cfg.r_max_m)
     # the yaw ends up pointing at the actor (90 deg/s is enough to turn within the horizon)
     end = plan.sample(plan.t_end_s)
-    look = plan.actor_p_enu_m[-1] - end.p_enu_m
+    look = plan.report.actor_p_enu_m[-1] - end.p_enu_m
     err = (end.yaw_rad - np.arctan2(look[1], look[0]) + np.pi) % (2 * np.pi) - np.pi
     assert abs(err) < 0.1
 
@@ -193,12 +190,12 @@ def test_next_plan_starts_from_the_plan_when_tracked_else_from_the_vehicle():
         tracked.p_enu_m + np.array([0.3, 0, 0]), tracked.v_enu_m_s + 0.2, np.zeros(3), 0.0
     )
     second = rhp.step(history(2.5), 2.5, nudged).plan  # within tracking_tolerance_m = 1 m
-    assert second is not None and second.initial_state_source == "plan"
+    assert second is not None and second.report.initial_state_source == "plan"
     np.testing.assert_allclose(second.sample(2.5).p_enu_m, first.sample(2.5).p_enu_m, atol=1e-6)
     np.testing.assert_allclose(second.sample(2.5).v_enu_m_s, first.sample(2.5).v_enu_m_s, atol=1e-6)
     pushed = vehicle_at(tracked.p_enu_m + np.array([0, 2.0, 0]))
     third = rhp.step(history(5.0), 5.0, pushed).plan
-    assert third is not None and third.initial_state_source == "vehicle"
+    assert third is not None and third.report.initial_state_source == "vehicle"
     np.testing.assert_allclose(third.sample(5.0).p_enu_m, pushed.p_enu_m, atol=1e-6)
 
 
@@ -215,11 +212,13 @@ def test_injected_timer_measures_every_stage_and_default_timer_reads_zero():
         "safety",
         "yaw",
     )  # the laps partition the replan
-    assert all(plan.timings_ms[s] > 0 for s in stages if s != "render_score")
-    assert plan.timings_ms["render_score"] == 0.0  # no map: nothing rendered
-    assert plan.timings_ms["total"] == pytest.approx(sum(plan.timings_ms[s] for s in stages))
+    assert all(plan.report.timings_ms[s] > 0 for s in stages if s != "render_score")
+    assert plan.report.timings_ms["render_score"] == 0.0  # no map: nothing rendered
+    assert plan.report.timings_ms["total"] == pytest.approx(
+        sum(plan.report.timings_ms[s] for s in stages)
+    )
     plain = RecedingHorizonPlanner(PlannerConfig()).step(history(0.0), 0.0, START).plan
-    assert plain is not None and all(v == 0.0 for v in plain.timings_ms.values())
+    assert plain is not None and all(v == 0.0 for v in plain.report.timings_ms.values())
 
 
 # ----------------------------------------------------------------------------- fallbacks
@@ -230,7 +229,7 @@ def test_relaxed_r_max_when_the_path_is_just_out_of_reach():
     v = np.array([2.4, 0.0, 0.0])
     res = rhp.step(history(0.0, v=v), 0.0, vehicle_at([-8.0, 0.0, 3.0]))
     assert res.replanned and res.plan is not None
-    assert "relaxed to 7.5 m" in res.reason and res.plan.r_max_m == 7.5
+    assert Note.R_MAX_RELAXED in res.plan.report.notes and res.plan.report.r_max_m == 7.5
     assert rhp.counters["dag_relaxed"] == 1
 
 
@@ -238,8 +237,8 @@ def test_catch_up_when_far_away_without_a_plan():
     cfg = PlannerConfig()
     rhp = RecedingHorizonPlanner(cfg)
     res = rhp.step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
-    assert res.replanned and res.error is None and "catch-up" in res.reason
-    assert res.plan is not None and res.plan.indices == (
+    assert res.replanned and res.error is None and Note.CATCH_UP in res.notes
+    assert res.plan is not None and res.plan.report.indices == (
         -1,
         -1,
         -1,
@@ -273,7 +272,7 @@ def test_an_actor_seen_far_away_is_caught_up_not_kept_behind():
         and res.infeasible.constraint is Constraint.R_MAX
         and res.infeasible.step == 1
     )
-    assert "catch-up" in res.reason and "more than r_max 7.5 m" in res.reason
+    assert res.plan is not None and Note.CATCH_UP in res.plan.report.notes
     assert rhp.counters["dag_failed_kept_plan"] == 0
 
 
@@ -283,7 +282,7 @@ def test_catch_up_when_the_previous_plan_has_expired():
     assert first is not None
     # 10 s later (the plan ended at 4 s) the actor is 40 m away: no point keeping the old plan
     res = rhp.step(history(10.0, p0=(40.0, 0.0, 0.0)), 10.0, on_plan(first, 10.0))
-    assert res.replanned and res.error is None and "catch-up" in res.reason
+    assert res.replanned and res.error is None and Note.CATCH_UP in res.notes
     assert res.plan is not None and res.plan.t0_s == 10.0
 
 
@@ -326,8 +325,12 @@ def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
     rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter))
     res = rhp.step(history(0.0), 0.0, START)
     assert res.infeasible is not None and res.infeasible.constraint is Constraint.QP
-    assert "smoothing QP failed" in res.infeasible.detail and "holding at the root" in res.reason
-    assert res.plan is not None and res.plan.safety is Safety.HOLD and res.plan.indices == (-1,) * 4
+    assert Note.HOLD in res.notes
+    assert (
+        res.plan is not None
+        and res.plan.safety is Safety.HOLD
+        and res.plan.report.indices == (-1,) * 4
+    )
     np.testing.assert_allclose(
         res.plan.trajectory.position(res.plan.times_s), np.tile(START.p_enu_m, (5, 1)), atol=1e-3
     )
@@ -397,16 +400,19 @@ def test_default_lambda_prefers_the_dark_background_and_lambda_0_does_not(scene)
     assert da.plan is not None and plain.plan is not None
     assert da.triggers == (Trigger.NO_PLAN, Trigger.NEW_MAP, Trigger.NEW_ACTOR_CLOUD)
     assert (
-        da.plan.lambda_detect == PlannerConfig().lambda_detect > 0
-        and plain.plan.lambda_detect == 0.0
+        da.plan.report.lambda_detect == PlannerConfig().lambda_detect > 0
+        and plain.plan.report.lambda_detect == 0.0
     )
-    assert "lambda_detect = 0: plain chase" in plain.reason
+    assert Note.PLAIN_CHASE in plain.plan.report.notes and Note.PLAIN_CHASE in plain.notes
     # plain RHP stays east (shortest travel); DA-RHP moves round to the north
-    assert plain.plan.indices == (0, 0, 0, 0)
-    assert np.all(np.isnan(plain.plan.scores[0]))  # not scored at all
+    assert plain.plan.report.indices == (0, 0, 0, 0)
+    assert np.all(np.isnan(plain.plan.report.scores[0]))  # not scored at all
     assert da.plan.viewpoints_enu_m[-1, 1] > 3.0
-    assert da.plan.indices != plain.plan.indices
-    assert da.plan.chosen_scores.mean() > plain_scores(da.plan, plain.plan.indices).mean()
+    assert da.plan.report.indices != plain.plan.report.indices
+    assert (
+        da.plan.report.chosen_scores.mean()
+        > plain_scores(da.plan, plain.plan.report.indices).mean()
+    )
 
 
 def test_known_answer_scores_and_only_reachable_candidates_are_rendered(scene):
@@ -419,25 +425,28 @@ def test_known_answer_scores_and_only_reachable_candidates_are_rendered(scene):
     assert everything is not None and lazy is not None
     # the scene's known answer: from the north (y > 0) the white actor is seen against the
     # dark wall and scores far above the views from the south (white wall behind it)
-    for cand, sc in zip(everything.candidates_enu_m, everything.scores):
+    for cand, sc in zip(everything.report.candidates_enu_m, everything.report.scores):
         assert not np.any(np.isnan(sc))
         north = sc[cand[:, 1] > 1.0]
         south = sc[cand[:, 1] < -1.0]
         assert north.min() > 2.0 * south.max()
     # scoring only what the DAG can reach changes nothing but the work
-    assert lazy.indices == everything.indices and lazy.dag_cost == everything.dag_cost
-    scored = np.concatenate([~np.isnan(s) for s in lazy.scores])
+    assert (
+        lazy.report.indices == everything.report.indices
+        and lazy.report.dag_cost == everything.report.dag_cost
+    )
+    scored = np.concatenate([~np.isnan(s) for s in lazy.report.scores])
     assert 0 < scored.sum() < scored.size
     # the root is 5 m east of the actor: step 1 can only reach the 3 eastern candidates
-    assert np.count_nonzero(~np.isnan(lazy.scores[0])) == 3
-    for a, b in zip(lazy.scores, everything.scores):
+    assert np.count_nonzero(~np.isnan(lazy.report.scores[0])) == 3
+    for a, b in zip(lazy.report.scores, everything.report.scores):
         ok = ~np.isnan(a)
         np.testing.assert_array_equal(a[ok], b[ok])
-    assert not np.any(np.isnan(lazy.chosen_scores))
+    assert not np.any(np.isnan(lazy.report.chosen_scores))
 
 
 def plain_scores(plan, indices):
-    return np.array([s[i] for s, i in zip(plan.scores, indices)])
+    return np.array([s[i] for s, i in zip(plan.report.scores, indices)])
 
 
 def test_new_map_and_cleared_map_trigger_replans(scene):
@@ -448,11 +457,11 @@ def test_new_map_and_cleared_map_trigger_replans(scene):
     rhp.set_map(None)
     res = rhp.step(history(0.6, v=STILL), 0.6, on_plan(first, 0.6))
     assert res.replanned and res.triggers == (Trigger.MAP_CLEARED,) and not rhp.has_map
-    assert res.plan is not None and res.plan.lambda_detect == 0.0
+    assert res.plan is not None and res.plan.report.lambda_detect == 0.0
     rhp.set_map(scene[0])
     res = rhp.step(history(0.7, v=STILL), 0.7, on_plan(res.plan, 0.7))
     assert res.replanned and res.triggers == (Trigger.NEW_MAP,) and res.plan is not None
-    assert res.plan.lambda_detect == PlannerConfig().lambda_detect
+    assert res.plan.report.lambda_detect == PlannerConfig().lambda_detect
 
 
 def test_prepared_map_handover_equals_set_map(scene):
@@ -462,8 +471,8 @@ def test_prepared_map_handover_equals_set_map(scene):
     rhp.set_actor_cloud(scene[1])
     res = rhp.step(history(0.0), 0.0, START)
     assert res.plan is not None and a is not None and Trigger.NEW_MAP in res.triggers
-    assert res.plan.indices == a.indices
-    np.testing.assert_array_equal(res.plan.scores[0], a.scores[0])
+    assert res.plan.report.indices == a.report.indices
+    np.testing.assert_array_equal(res.plan.report.scores[0], a.report.scores[0])
     with pytest.raises(TypeError, match="PreparedBackground"):
         rhp.set_prepared_map(scene[0])  # type: ignore[arg-type]
 
@@ -472,23 +481,27 @@ def test_same_inputs_give_the_same_plan(scene):
     a = planner_with_scene(scene).step(history(0.0), 0.0, START).plan
     b = planner_with_scene(scene).step(history(0.0), 0.0, START).plan
     assert a is not None and b is not None
-    assert a.indices == b.indices
-    for x, y in zip(a.scores, b.scores):
+    assert a.report.indices == b.report.indices
+    for x, y in zip(a.report.scores, b.report.scores):
         np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(a.trajectory.coefficients, b.trajectory.coefficients)
     np.testing.assert_array_equal(a.yaw.yaw_rad, b.yaw.yaw_rad)
-    fields = {f.name for f in dataclasses.fields(a)} - {
-        "trajectory",
-        "yaw",
+    for name in {f.name for f in dataclasses.fields(a)} - {"trajectory", "yaw", "report"}:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    report_fields = {f.name for f in dataclasses.fields(a.report)} - {
         "candidates_enu_m",
         "scores",
         "timings_ms",
         "prediction",
+        "pieces",
     }
-    for name in fields:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    for f in dataclasses.fields(a.prediction):
-        np.testing.assert_array_equal(getattr(a.prediction, f.name), getattr(b.prediction, f.name))
+    for name in report_fields:
+        np.testing.assert_array_equal(getattr(a.report, name), getattr(b.report, name))
+    assert a.report.pieces == b.report.pieces
+    for f in dataclasses.fields(a.report.prediction):
+        np.testing.assert_array_equal(
+            getattr(a.report.prediction, f.name), getattr(b.report.prediction, f.name)
+        )
 
 
 def test_closed_loop_with_perfect_tracking_gives_continuous_setpoints():
@@ -514,7 +527,7 @@ def test_closed_loop_with_perfect_tracking_gives_continuous_setpoints():
         sp = res.plan.sample(now)
         if res.replanned and before is not None:
             replans += 1
-            assert res.plan.initial_state_source == "plan"
+            assert res.plan.report.initial_state_source == "plan"
             np.testing.assert_allclose(sp.p_enu_m, before.p_enu_m, atol=1e-6)
             np.testing.assert_allclose(sp.v_enu_m_s, before.v_enu_m_s, atol=1e-6)
             np.testing.assert_allclose(sp.a_enu_m_s2, before.a_enu_m_s2, atol=1e-6)
@@ -529,13 +542,19 @@ def test_closed_loop_with_perfect_tracking_gives_continuous_setpoints():
 def test_relaxed_and_catch_up_searches_score_what_they_can_newly_reach(scene):
     rhp = planner_with_scene(scene)
     res = rhp.step(history(0.0, v=np.array([2.4, 0.0, 0.0])), 0.0, vehicle_at([-8.0, 0.0, 3.0]))
-    assert res.plan is not None and "relaxed to 7.5 m" in res.reason
-    assert not np.any(np.isnan(res.plan.chosen_scores))
+    assert res.plan is not None and Note.R_MAX_RELAXED in res.plan.report.notes
+    assert not np.any(np.isnan(res.plan.report.chosen_scores))
     # nothing is reachable within 5 m at step 1, so everything scored was reached within 7.5 m
-    first = res.plan.scores[0]
-    reach = np.linalg.norm(res.plan.candidates_enu_m[0] - res.plan.root_enu_m, axis=1) <= 7.5
+    first = res.plan.report.scores[0]
+    reach = (
+        np.linalg.norm(res.plan.report.candidates_enu_m[0] - res.plan.report.root_enu_m, axis=1)
+        <= 7.5
+    )
     np.testing.assert_array_equal(~np.isnan(first), reach)
     far = planner_with_scene(scene).step(history(0.0), 0.0, vehicle_at([40.0, 0.0, 3.0]))
-    assert far.plan is not None and "catch-up" in far.reason
+    assert far.plan is not None and Note.CATCH_UP in far.notes
     # far from every view, nothing is worth rendering: the catch-up flies a clear path to them
-    assert all(np.all(np.isnan(s)) for s in far.plan.scores) and far.plan.indices == (-1,) * 4
+    assert (
+        all(np.all(np.isnan(s)) for s in far.plan.report.scores)
+        and far.plan.report.indices == (-1,) * 4
+    )

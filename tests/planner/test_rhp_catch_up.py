@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
-from darhp.planner.outcomes import Constraint, Safety
+from darhp.planner.outcomes import Constraint, Note, Safety
 from darhp.planner.rhp import RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
 from darhp.sim.world.synthetic import box_surface
@@ -107,7 +107,7 @@ def test_a_stale_plan_is_not_kept_when_the_drone_is_far_behind(scene):
     far = VehicleState(np.array([-25.0, 0.0, 3.0]), np.zeros(3), np.zeros(3), 0.0)
     res = rhp.step(history(t), t, far)
     assert res.error is None and res.replanned, res.error
-    assert res.plan is not first.plan and "catch-up" in res.reason
+    assert res.plan is not first.plan and Note.CATCH_UP in res.notes
     assert res.infeasible is not None and res.infeasible.constraint is Constraint.R_MAX
     # it heads for the actor: 4 s on, at most the catch-up speed along the way
     end = res.plan.sample(t + cfg.horizon_s).p_enu_m

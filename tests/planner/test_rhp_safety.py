@@ -17,7 +17,7 @@ from darhp.planner.cloud import RgbCloud
 from darhp.planner.config import PlannerConfig
 from darhp.planner.detectability import detectability_cost
 from darhp.planner.geometry import Pose, StampedPose, VehicleState
-from darhp.planner.outcomes import Constraint, Safety
+from darhp.planner.outcomes import Constraint, Note, Safety
 from darhp.planner.render import prepare_background
 from darhp.planner.rhp import PreparedMap, RecedingHorizonPlanner, prepare_map
 from darhp.sim.world.actor import actor_cloud
@@ -110,7 +110,7 @@ def test_viewpoints_inside_the_house_are_never_chosen_and_the_path_goes_around(h
     rhp.set_map(cloud)
     results, flown = fly(rhp, hist, state([5.03, -4.0, 3.01]), 12.0)
     plans = [r.plan for r in results if r.replanned]
-    cands = np.concatenate([c for p in plans for c in p.candidates_enu_m])
+    cands = np.concatenate([c for p in plans for c in p.report.candidates_enu_m])
     assert inside_any(cands, [HOUSE]).sum() > 10  # the test has teeth: candidates were inside
     assert rhp.counters["clearance_blocked_viewpoints"] > 0
     vp = np.concatenate([p.viewpoints_enu_m for p in plans if p.safety != "hold"])
@@ -145,8 +145,8 @@ def test_dag_goes_around_a_wall_not_through_it(wall_map):
     res = rhp.step(hist(0.0), 0.0, state([3.3, 0.0, 3.0]))
     plan = res.plan
     assert plan is not None and plan.safety in (Safety.CLEAR, Safety.REPAIRED)
-    assert plan.blocked_steps > 0  # straight steps through the wall existed and were removed
-    pts = np.vstack([plan.root_enu_m, plan.viewpoints_enu_m])
+    assert plan.report.blocked_steps > 0  # straight steps through the wall existed and were removed
+    pts = np.vstack([plan.report.root_enu_m, plan.viewpoints_enu_m])
     for a, b in zip(pts[:-1], pts[1:]):
         seg = a + np.linspace(0, 1, 400)[:, None] * (b - a)
         assert tree.query(seg)[0].min() >= CLEAR - 1e-3
@@ -215,7 +215,7 @@ def test_returned_trajectories_never_violate_clearance_over_random_scenes_and_st
             plan = res.plan
             seen[plan.safety] += 1
             d = tree.query(dense(plan))[0]
-            assert d.min() >= CLEAR - TOL, (plan.safety, plan.reason, d.min())
+            assert d.min() >= CLEAR - TOL, (plan.safety, plan.report.reason, d.min())
             assert not inside_any(dense(plan, n=801), boxes).any()
             assert plan.min_clearance_m <= d.min() + TOL  # the reported bound is a lower bound
     assert seen["clear"] > 20
@@ -239,8 +239,8 @@ def test_a_spline_that_clips_a_corner_is_repaired():
     res = rhp.step(hist(0.0), 0.0, start)
     plan = res.plan
     assert plan is not None and plan.safety is Safety.REPAIRED, (plan and plan.safety, res.reason)
-    assert plan.repair_iterations >= 1 and rhp.counters["trajectory_repaired"] == 1
-    assert "trajectory repaired" in plan.reason
+    assert plan.report.repair_iterations >= 1 and rhp.counters["trajectory_repaired"] == 1
+    assert Note.TRAJECTORY_REPAIRED in plan.report.notes
     assert tree.query(dense(plan))[0].min() >= CLEAR - TOL
     assert not inside_any(dense(plan, n=801), [block]).any()
     # the unrepaired curve through the same viewpoints from the same state does clip
@@ -287,12 +287,14 @@ def test_every_candidate_blocked_says_which_constraint_and_holds():
     )
     assert res.infeasible.step == 1 and "within clearance 1 m" in res.infeasible.detail
     plan = res.plan
-    assert plan is not None and plan.safety is Safety.HOLD and plan.indices == (-1, -1, -1, -1)
-    assert "holding at the root" in res.reason and rhp.counters["hold_plans"] == 1
+    assert (
+        plan is not None and plan.safety is Safety.HOLD and plan.report.indices == (-1, -1, -1, -1)
+    )
+    assert Note.HOLD in plan.report.notes and rhp.counters["hold_plans"] == 1
     np.testing.assert_allclose(
         plan.trajectory.position(plan.times_s), np.tile(start, (5, 1)), atol=0.05
     )
-    assert np.all(np.isnan(plan.chosen_scores))
+    assert np.all(np.isnan(plan.report.chosen_scores))
 
 
 def test_blocked_steps_are_named_when_candidates_are_clear_but_unreachable(wall_map):
@@ -378,19 +380,19 @@ def test_a_hidden_actor_costs_the_most_and_line_of_sight_is_checked():
     hist = walking([0.0, 0.0, 0.0], p0=(0.0, 0.0, 0.0), yaw=0.0)
     res = rhp.step(hist(0.0), 0.0, state([5.0, 0.0, 3.0]))
     plan = res.plan
-    assert plan is not None and plan.lambda_detect > 0
-    cands = plan.candidates_enu_m[0]
+    assert plan is not None and plan.report.lambda_detect > 0
+    cands = plan.report.candidates_enu_m[0]
     behind = (cands[:, 0] < -3.0) & (np.abs(cands[:, 1]) < 2.0)  # straight behind the wall
-    scored = ~np.isnan(plan.scores[0])
+    scored = ~np.isnan(plan.report.scores[0])
     assert (behind & scored).sum() >= 1
-    assert np.all(plan.scores[0][behind & scored] == 0.0)
-    assert np.all(detectability_cost(plan.scores[0][behind & scored]) == 1.0)
-    assert np.all(np.nan_to_num(plan.visible_fractions[0][behind & scored], nan=0.0) < 0.05)
+    assert np.all(plan.report.scores[0][behind & scored] == 0.0)
+    assert np.all(detectability_cost(plan.report.scores[0][behind & scored]) == 1.0)
+    assert np.all(np.nan_to_num(plan.report.visible_fractions[0][behind & scored], nan=0.0) < 0.05)
     front = scored & (cands[:, 0] > 1.0)
     assert np.all(
-        plan.visible_fractions[0][front] > 0.7
+        plan.report.visible_fractions[0][front] > 0.7
     )  # the ground splats hide the feet (~10-20 %)
-    assert all(plan.line_of_sight)
+    assert all(plan.report.line_of_sight)
     assert not inside_any(plan.viewpoints_enu_m, [wall], margin=1.0).any()
     chosen_behind = (plan.viewpoints_enu_m[:, 0] < -3.0) & (
         np.abs(plan.viewpoints_enu_m[:, 1]) < 2.0

@@ -37,6 +37,7 @@ from darhp.comms.config import LimitsConfig
 from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
+from darhp.planner.outcomes import Trigger
 from tests.service.harness import closed_loop, comms_config, straight_track
 
 pytestmark = pytest.mark.slow
@@ -338,8 +339,11 @@ def test_malformed_inputs_never_move_the_flying_service() -> None:
             plan
         ) in plans.values():  # its first predicted centre, 1 s ahead, is where the actor went
             truth = world.track.pose_at(world._track_time(float(plan.times_s[1]))).p_enu_m
-            assert np.linalg.norm(plan.actor_p_enu_m[0, :2] - truth[:2]) < 2.0, plan.reason
-            assert "new map" not in plan.reason and "new actor cloud" not in plan.reason
+            assert np.linalg.norm(plan.report.actor_p_enu_m[0, :2] - truth[:2]) < 2.0, (
+                plan.report.reason
+            )
+            triggers = plan.report.triggers
+            assert Trigger.NEW_MAP not in triggers and Trigger.NEW_ACTOR_CLOUD not in triggers
         assert service.status()["state"] == "chasing"
 
 

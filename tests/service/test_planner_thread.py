@@ -58,11 +58,16 @@ class _Result:
 
 
 @dataclass
-class _Plan:
-    t0_s: float
+class _Report:
     lambda_detect: float
     reason: str = "test"
     timings_ms: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Plan:
+    t0_s: float
+    report: _Report
     safety: str = "clear"
 
 
@@ -105,7 +110,7 @@ class _Planner:
                 hold=True,
                 infeasible=_Why("trajectory_clearance", None, "clips the house"),
             )
-        return _Result(True, _Plan(now_s, 20.0 if self.prepared else 0.0), "test")
+        return _Result(True, _Plan(now_s, _Report(20.0 if self.prepared else 0.0)), "test")
 
 
 class _Cloud:
@@ -277,7 +282,7 @@ def test_the_service_overhead_around_each_replan_is_measured_apart() -> None:
         def step(self, history, now_s, vehicle):
             clock["t"] += 0.020  # 20 ms in the step, of which the planner's stages report 5
             res = super().step(history, now_s, vehicle)
-            res.plan.timings_ms = {"total": 5.0}
+            res.plan.report.timings_ms = {"total": 5.0}
             return res
 
     def on_plan(plan) -> None:

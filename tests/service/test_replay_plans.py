@@ -51,6 +51,7 @@ from darhp.comms.replay import replay_bag
 from darhp.comms.session import open_session
 from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose
+from darhp.planner.outcomes import Note
 from darhp.service.offline import (
     KinematicFollower,
     OfflineRun,
@@ -230,16 +231,16 @@ def test_replayed_bag_gives_the_live_plans(runs: dict[str, Any]) -> None:
     assert [s.index for s in live.replans] == [s.index for s in replay.replans]
     assert live.map_versions == replay.map_versions == 1
     first = live.replans[0].plan
-    assert first is not None and first.lambda_detect > 0  # map and actor cloud in use
+    assert first is not None and first.report.lambda_detect > 0  # map and actor cloud in use
     assert all(s.error is None for s in live.steps)
     # every step: same time, decision, reason and error; every plan: same discrete choices,
     # floats within PLAN_ATOL (see the note at the top)
     assert compare_runs(live, replay, atol=PLAN_ATOL) == []
     for a, b in zip(live.replans, replay.replans):
         assert a.plan is not None and b.plan is not None
-        assert a.plan.indices == b.plan.indices
+        assert a.plan.report.indices == b.plan.report.indices
         np.testing.assert_array_equal(a.plan.times_s, b.plan.times_s)
-        np.testing.assert_array_equal(a.plan.actor_p_enu_m, b.plan.actor_p_enu_m)
+        np.testing.assert_array_equal(a.plan.report.actor_p_enu_m, b.plan.report.actor_p_enu_m)
 
 
 def test_same_stream_in_any_arrival_order_gives_the_same_plans(
@@ -286,7 +287,7 @@ def test_replay_plan_cli_writes_the_plans(
     assert [x["step"] for x in replans] == [s.index for s in live.replans]
     for x, s in zip(replans, live.replans):
         assert s.plan is not None
-        assert x["reason"] == s.reason and x["indices"] == list(s.plan.indices)
+        assert x["reason"] == s.reason and x["indices"] == list(s.plan.report.indices)
         np.testing.assert_allclose(
             x["viewpoints_enu_m"], s.plan.viewpoints_enu_m, rtol=0, atol=PLAN_ATOL
         )
@@ -300,12 +301,14 @@ def test_replay_plan_cli_writes_the_plans(
             "hold",
             "unchecked",
         )
-        assert x["line_of_sight"] == list(s.plan.line_of_sight) and x["hold"] is False
+        assert x["line_of_sight"] == list(s.plan.report.line_of_sight) and x["hold"] is False
     summary = json.loads((out / "summary.json").read_text())
     assert summary["replans"] == len(live.replans)
     assert sum(summary["safety"].values()) == len(live.replans) and summary["hold_steps"] == 0
     assert summary["replan_ms"]["n"] == len(live.replans) and summary["replan_ms"]["median"] > 0
-    chosen = np.concatenate([s.plan.chosen_scores for s in live.replans if s.plan is not None])
+    chosen = np.concatenate(
+        [s.plan.report.chosen_scores for s in live.replans if s.plan is not None]
+    )
     assert summary["chosen_scores"]["max"] == pytest.approx(float(chosen.max()), abs=1e-12)
     text = capsys.readouterr().out
     assert f"{len(live.replans)} replans" in text and "replan ms: median" in text
@@ -316,7 +319,7 @@ def test_replay_plan_cli_writes_the_plans(
     assert plan_replay.main(part) == 0
     window = [json.loads(x) for x in (tmp_path / "part" / "plans.jsonl").read_text().splitlines()]
     assert [x["step"] for x in window] == list(range(10, 21))
-    assert window[0]["replanned"] and window[0]["reason"].startswith("no plan yet")
+    assert window[0]["replanned"] and window[0]["triggers"][0] == "no_plan"
     bad = Namespace(**{**vars(args), "out": tmp_path / "bad", "rate_hz": 0.0})
     assert plan_replay.main(bad) == 2
     bad = Namespace(**{**vars(args), "out": tmp_path / "bad", "topic": ["pose=/x"]})
@@ -488,7 +491,8 @@ def test_out_of_order_and_conflicting_poses_go_through_the_stores_rules() -> Non
     assert [s.t_ns for s in runs[0].steps] == [1_000_000_000, 1_100_000_000, 1_200_000_000]
     assert runs[0].store_counters["target/pose"]["rejected"] == {"stamp_order": 1}
     first = runs[0].replans[0].plan
-    assert first is not None and first.lambda_detect == 0.0 and "no map" in first.reason
+    assert first is not None and first.report.lambda_detect == 0.0
+    assert Note.NO_MAP in first.report.notes
 
 
 def test_a_map_the_planner_refuses_is_counted_and_planning_goes_on(
@@ -511,7 +515,7 @@ def test_a_map_the_planner_refuses_is_counted_and_planning_goes_on(
     assert run.map_versions == 0 and len(run.input_errors) == 1
     assert "map too small" in run.input_errors[0]
     assert len(run.steps) == 3 and run.steps[0].replanned
-    assert run.replans[0].plan is not None and run.replans[0].plan.lambda_detect == 0.0
+    assert run.replans[0].plan is not None and run.replans[0].plan.report.lambda_detect == 0.0
 
 
 def test_replay_plan_is_a_darhp_command(tmp_path: Path) -> None:
@@ -543,6 +547,7 @@ def test_kinematic_follower_is_on_the_plan(runs: dict[str, Any]) -> None:
     assert st.yaw_rad == sp.yaw_rad
     # after the first plan every replan starts from the plan's own state (vehicle on it)
     assert all(
-        s.plan is not None and s.plan.initial_state_source == "plan" for s in live.replans[1:]
+        s.plan is not None and s.plan.report.initial_state_source == "plan"
+        for s in live.replans[1:]
     )
     assert compare_plans(plan, plan) == []
