@@ -28,7 +28,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (
         ("evaluate", "metric"),
-        "darhp.sim.eval.metric",
+        "darhp.commands.evaluate_metric",
         "detectability score variants vs tracker success on short clips",
     ),
     (
@@ -38,7 +38,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (
         ("evaluate",),
-        "darhp.sim.eval.evaluate",
+        "darhp.commands.evaluate",
         "plain RHP vs DA-RHP footage, trackers and IOU (paper table)",
     ),
     (("record",), "darhp.commands.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),

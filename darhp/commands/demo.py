@@ -7,7 +7,8 @@ import logging
 import sys
 from pathlib import Path
 
-from ..sim.eval.demo import Demo, DemoError
+from ..sim.eval.demo import Demo, DemoError, DemoOptions
+from .options import add_footage_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,8 +30,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="scene seed")
     parser.add_argument("--points", type=int, default=200_000, help="background points")
-    from ..sim.eval.footage import add_footage_arguments
-
     add_footage_arguments(parser)
     parser.add_argument(
         "--takeoff-timeout",
@@ -52,7 +51,22 @@ def main(args: argparse.Namespace) -> int:
     if not (args.duration > 0 and args.fps > 0 and args.points >= 1):
         print("darhp demo: --duration and --fps must be > 0, --points >= 1", file=sys.stderr)
         return 2
-    demo = Demo(args)
+    demo = Demo(
+        DemoOptions(
+            duration_s=args.duration,
+            plain=args.plain,
+            lambda_detect=args.lambda_detect,
+            out=args.out,
+            seed=args.seed,
+            points=args.points,
+            fps=args.fps,
+            width_px=args.width,
+            height_px=args.height,
+            hfov_deg=args.hfov_deg,
+            takeoff_timeout_s=args.takeoff_timeout,
+            stop_timeout_s=args.stop_timeout,
+        )
+    )
     try:
         return demo.run()
     except DemoError as exc:

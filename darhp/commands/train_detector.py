@@ -16,14 +16,12 @@ from ..sim.eval.detector import (
     evaluate_detector,
     footage_images,
     load_or_train,
-    spec_from_args,
 )
+from .options import add_parallel_arguments
 
 
 def add_arguments(parser: Any) -> None:
     """``darhp evaluate train-detector``."""
-    from ..sim.eval.parallel import add_arguments as add_parallel
-
     d = TrainingSpec()
     parser.add_argument(
         "--images",
@@ -50,7 +48,7 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument(
         "--retrain", action="store_true", help="train even if a cached model exists"
     )
-    add_parallel(parser)
+    add_parallel_arguments(parser)
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON summary here")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -66,7 +64,14 @@ def main(args: Any) -> int:
             file=sys.stderr,
         )
         return 2
-    spec = spec_from_args(args)
+    spec = TrainingSpec(
+        images=int(args.images),
+        calibration_images=int(args.calibration_images),
+        width_px=int(args.width),
+        height_px=int(args.height),
+        hfov_deg=float(args.hfov_deg),
+        seed=int(args.seed),
+    )
 
     def say(msg: str) -> None:
         print(f"[train-detector] {msg}", file=sys.stderr, flush=True)

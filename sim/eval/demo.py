@@ -25,7 +25,6 @@ message the service published on zenoh).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -117,12 +116,42 @@ class _Recorder:
     status_bad: int = 0
 
 
+@dataclasses.dataclass(frozen=True, slots=True)
+class DemoOptions:
+    """What ``Demo`` flies (``darhp demo`` builds it from its options).
+
+    Attributes
+    ----------
+    duration_s : mission length, seconds (real time).
+    plain : fly plain RHP (lambda = 0) for comparison.
+    lambda_detect : the detectability weight, or None for the planner config's.
+    out : report folder, or None for ``darhp-report-<timestamp>``.
+    seed, points : the scene's seed and background points.
+    fps, width_px, height_px, hfov_deg : the report's footage camera.
+    takeoff_timeout_s : how long the service may take to reach OFFBOARD.
+    stop_timeout_s : how long ``darhp run`` may take to exit after SIGTERM.
+    """
+
+    duration_s: float = 60.0
+    plain: bool = False
+    lambda_detect: float | None = None
+    out: Path | None = None
+    seed: int = 0
+    points: int = 200_000
+    fps: float = 10.0
+    width_px: int = 320
+    height_px: int = 240
+    hfov_deg: float = 120.0
+    takeoff_timeout_s: float = 90.0
+    stop_timeout_s: float = 15.0
+
+
 class Demo:
     """One demo flight (see the module docstring). ``run()`` returns the exit code."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
-        self.args = args
-        self.out = Path(args.out or f"darhp-report-{time.strftime('%Y%m%d-%H%M%S')}")
+    def __init__(self, options: DemoOptions) -> None:
+        self.options = options
+        self.out = Path(options.out or f"darhp-report-{time.strftime('%Y%m%d-%H%M%S')}")
         self.rec = _Recorder()
         self.t0_mono = time.monotonic()
         self.t_go: float | None = None  # demo time at which OFFBOARD began (mission t = 0)
@@ -138,7 +167,7 @@ class Demo:
         go = self.t_go
         if go is None:
             return 0.0
-        return float(np.clip(demo_t - go, 0.0, self.args.duration))
+        return float(np.clip(demo_t - go, 0.0, self.options.duration_s))
 
     # ------------------------------------------------------------------ threads
     def _publish_poses(self, publisher: Any) -> None:
@@ -198,7 +227,7 @@ class Demo:
         from ..vehicle.px4 import SimVehicle
         from ..world.world import make_world
 
-        a = self.args
+        a = self.options
         self.out.mkdir(parents=True, exist_ok=True)
         lam = (
             0.0
@@ -209,13 +238,13 @@ class Demo:
         )
         self.lam = lam
         self.pcfg = dataclasses.replace(PlannerConfig(), lambda_detect=lam)
-        self.mcfg = MissionConfig(duration_s=a.duration, footage_fps=a.fps)
+        self.mcfg = MissionConfig(duration_s=a.duration_s, footage_fps=a.fps)
         self._say(f"building the world (seed {a.seed}, {a.points} background points)")
-        self.world = make_world(seed=a.seed, points=a.points, duration_s=max(a.duration, 1.0))
+        self.world = make_world(seed=a.seed, points=a.points, duration_s=max(a.duration_s, 1.0))
         p_start, yaw_start = start_pose(self.world, self.pcfg, self.mcfg)
         self.home_enu = np.array([p_start[0], p_start[1], 0.0])
         self.frame = MapFrame(offset_enu_m=-self.home_enu)
-        route = np.asarray(self.world.track.positions_at(np.linspace(0, a.duration, 200)))
+        route = np.asarray(self.world.track.positions_at(np.linspace(0, a.duration_s, 200)))
         reach = float(np.max(np.linalg.norm(route[:, :2] - self.home_enu[:2], axis=1)))
         self.geofence_radius_m = math.ceil(reach + 2.0 * self.pcfg.view_sphere.r_d_m + 10.0)
         self.max_alt_m = 20.0
@@ -251,7 +280,7 @@ class Demo:
                     "min_altitude_m": self.min_alt_m,
                     "max_altitude_m": self.max_alt_m,
                 },
-                "service": {"mission_duration_s": float(a.duration)},
+                "service": {"mission_duration_s": float(a.duration_s)},
             },
         )
 
@@ -333,7 +362,7 @@ class Demo:
         print(f"[demo {self.now():6.1f} s] {text}", file=sys.stderr, flush=True)
 
     def _wait_offboard(self, server: Any, service: subprocess.Popen[bytes], log_path: Path) -> None:
-        deadline = time.monotonic() + self.args.takeoff_timeout
+        deadline = time.monotonic() + self.options.takeoff_timeout_s
         last_mode = ""
         while time.monotonic() < deadline:
             if service.poll() is not None:
@@ -350,18 +379,18 @@ class Demo:
                 return
             time.sleep(0.05)
         raise DemoError(
-            f"the vehicle did not reach OFFBOARD within {self.args.takeoff_timeout:g} s; see {log_path}"
+            f"the vehicle did not reach OFFBOARD within {self.options.takeoff_timeout_s:g} s; see {log_path}"
         )
 
     def _fly(self, service: subprocess.Popen[bytes]) -> None:
         from tqdm import tqdm
 
         assert self.t_go is not None
-        end = self.t_go + self.args.duration
+        end = self.t_go + self.options.duration_s
         tty = sys.stderr.isatty()
         next_line = self.now() + 10.0
         with tqdm(
-            total=round(self.args.duration, 1),
+            total=round(self.options.duration_s, 1),
             desc="flying",
             unit="s",
             disable=not tty,
@@ -372,7 +401,7 @@ class Demo:
                 if service.poll() is not None:
                     raise DemoError(f"darhp run exited with {service.returncode} mid-flight")
                 time.sleep(0.2)
-                t = min(self.now() - self.t_go, self.args.duration)
+                t = min(self.now() - self.t_go, self.options.duration_s)
                 bar.update(round(t - done, 1))
                 done = round(t, 1)
                 st = self._latest_status()
@@ -382,7 +411,7 @@ class Demo:
                 if not tty and self.now() >= next_line:
                     next_line += 10.0
                     self._say(
-                        f"mission t = {t:.0f} / {self.args.duration:g} s, state "
+                        f"mission t = {t:.0f} / {self.options.duration_s:g} s, state "
                         f"{st.get('state') if st else '?'}, replans "
                         f"{st.get('planner', {}).get('replans') if st else '?'}"
                     )
@@ -391,10 +420,10 @@ class Demo:
         self._say("mission over: SIGTERM to darhp run")
         service.send_signal(signal.SIGTERM)
         try:
-            return int(service.wait(timeout=self.args.stop_timeout))
+            return int(service.wait(timeout=self.options.stop_timeout_s))
         except subprocess.TimeoutExpired:
             self._say(
-                f"darhp run did not exit within {self.args.stop_timeout:g} s; SIGABRT (its "
+                f"darhp run did not exit within {self.options.stop_timeout_s:g} s; SIGABRT (its "
                 "threads' tracebacks go to service.log) and kill"
             )
             service.send_signal(signal.SIGABRT)
@@ -426,7 +455,7 @@ class Demo:
             rx = np.asarray(r.setpoints_rx)
             modes = list(r.mode)
         go = self.t_go if self.t_go is not None else 0.0
-        sel = (t >= go) & (t <= go + self.args.duration)
+        sel = (t >= go) & (t <= go + self.options.duration_s)
         f = self.frame
         return {
             "t": t[sel] - go,
@@ -440,14 +469,14 @@ class Demo:
 
     def write_report(self, service_rc: int | None) -> dict[str, Any]:
         from .evaluate import FootageFrame, footage_detectability
-        from .footage import footage_camera_from_args
+        from .footage import FootageCamera
 
-        a = self.args
+        a = self.options
         m = self._mission_arrays()
         t, p = m["t"], m["p"]
         track = self.world.track
         actor = (
-            np.asarray(track.positions_at(np.clip(t, 0, a.duration)))
+            np.asarray(track.positions_at(np.clip(t, 0, a.duration_s)))
             if len(t)
             else np.zeros((0, 3))
         )
@@ -455,7 +484,7 @@ class Demo:
         flight = flight_metrics(t, p, m["v"], m["a"], centre)
         flight.update(map_clearance_metrics(p, self.world.background.xyz, self.pcfg.clearance_m))
         # footage at a fixed rate from the recorded truth (nearest 50 Hz sample)
-        camera = footage_camera_from_args(a)
+        camera = FootageCamera(width_px=a.width_px, height_px=a.height_px, hfov_deg=a.hfov_deg)
         pitch = camera_pitch_rad(self.pcfg, self.mcfg)
         frame_t = np.arange(0.0, (t[-1] if len(t) else 0.0) + 1e-9, 1.0 / a.fps)
         frames = []
@@ -545,7 +574,7 @@ class Demo:
             "service_exit_code": service_rc,
             "service_final_state": st.get("state"),
             "status_messages": len(self.rec.status),
-            "duration_s": a.duration,
+            "duration_s": a.duration_s,
             "seed": a.seed,
             "points": a.points,
             "mean_distance_to_actor_note": "distance to the actor's centre (feet + target_height_m); r_d = "
@@ -563,7 +592,7 @@ class Demo:
             pts = [
                 (t, st.get(table, {}).get(key))
                 for t, st in self.rec.status
-                if go <= t <= go + self.args.duration and isinstance(st.get(table), dict)
+                if go <= t <= go + self.options.duration_s and isinstance(st.get(table), dict)
             ]
         pts = [(t, v) for t, v in pts if isinstance(v, int | float)]
         if len(pts) < 2 or pts[-1][0] <= pts[0][0]:

@@ -1064,17 +1064,6 @@ def load_or_train(
 # ----------------------------------------------------------------------------- command
 
 
-def spec_from_args(args: Any) -> TrainingSpec:
-    return TrainingSpec(
-        images=int(args.images),
-        calibration_images=int(args.calibration_images),
-        width_px=int(args.width),
-        height_px=int(args.height),
-        hfov_deg=float(args.hfov_deg),
-        seed=int(args.seed),
-    )
-
-
 @functools.lru_cache(maxsize=4)
 def _cached_model(path: str, mtime_ns: int) -> ActorDetector:
     return ActorDetector.load(path)

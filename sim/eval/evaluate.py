@@ -22,7 +22,6 @@ Outputs (``--out DIR``): ``results.json``, ``results.md``, ``paths_<scene>.png``
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -601,92 +600,49 @@ def write_scene_outputs(
     return files
 
 
-# ----------------------------------------------------------------------------- CLI
+# ----------------------------------------------------------------------------- the whole evaluation
 
 
-def _float_list(text: str) -> list[float]:
-    try:
-        vals = [float(v) for v in text.replace(" ", "").split(",") if v]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated numbers, got {text!r}"
-        ) from None
-    if not vals or any(not math.isfinite(v) or v < 0 for v in vals):
-        raise argparse.ArgumentTypeError(f"lambdas must be finite and >= 0, got {text!r}")
-    return vals
+@dataclass(frozen=True, slots=True)
+class EvaluationSpec:
+    """What ``evaluate`` flies and measures (``darhp evaluate`` builds it from its options).
 
+    Attributes
+    ----------
+    out : report folder (created).
+    planner : the planner config every run flies (``PlannerConfig``), lambda aside.
+    mission : the mission of every run (duration, observations, footage rate, camera).
+    lambdas : lambda values to fly per scene, in order (the first is the "plain" one).
+    scenes : (name, seed) per scene; seed None with ``scene_file``.
+    scene_file : a scene file (PLY/NPZ) to fly instead of generated scenes, or None.
+    scene_kind : generated scenes: "snow" (the paper's) or "mixed".
+    points : background points of generated scenes.
+    footage_px : (width_px, height_px, hfov_deg) of the footage camera.
+    trackers : tracker names (``sim.eval.trackers.ALL_TRACKER_NAMES``).
+    video : write the MP4 footage.
+    detector_model : the Detector's model file, or None for the cached model of the paper's
+        recipe (trained first, minutes, if missing).
+    workers, scheduler : where the runs go (``sim.eval.parallel.TaskRunner``).
+    """
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--lambdas",
-        type=_float_list,
-        default=None,
-        help="comma-separated lambda values to fly (default 0 and the planner config's lambda_detect)",
-    )
-    parser.add_argument("--duration", type=float, default=60.0, help="mission length, sim seconds")
-    parser.add_argument("--scenes", type=int, default=1, help="number of random scenes (seeds)")
-    parser.add_argument("--seed", type=int, default=0, help="first scene seed")
-    parser.add_argument(
-        "--scene", type=Path, default=None, help="evaluate on a scene file (PLY/NPZ)"
-    )
-    parser.add_argument(
-        "--points", type=int, default=200_000, help="background points of generated scenes"
-    )
-    parser.add_argument(
-        "--scene-kind",
-        choices=("snow", "mixed"),
-        default="snow",
-        help="generated scenes: the paper's snowy one or the mixed grounds/walls/outfits "
-        "(held-out seeds start at 1000)",
-    )
-    parser.add_argument(
-        "--observations",
-        choices=("truth", "noisy"),
-        default="truth",
-        help="planner input: the actor's true pose (paper) or noisy observations",
-    )
-    from .footage import add_footage_arguments
-
-    add_footage_arguments(parser)
-    parser.add_argument(
-        "--camera-pitch-deg",
-        type=float,
-        default=None,
-        help="camera mount pitch, negative down (default: down by the view sphere's elevation)",
-    )
-    parser.add_argument(
-        "--camera-attitude",
-        choices=("body", "level"),
-        default="body",
-        help="camera tilts with the body (fixed mount) or stays level (gimbal)",
-    )
-    parser.add_argument(
-        "--config",
-        type=Path,
-        default=None,
-        help="TOML file whose [planner] table overrides the planner defaults",
-    )
-    parser.add_argument(
-        "--trackers", default=",".join(ALL_TRACKER_NAMES), help="comma-separated trackers to run"
-    )
-    parser.add_argument(
-        "--detector-model",
-        type=Path,
-        default=None,
-        help="the Detector's model file (default: the cached model of the paper's recipe, "
-        "trained first if missing; see 'darhp evaluate train-detector')",
-    )
-    from .parallel import add_arguments as add_parallel_arguments
-
-    add_parallel_arguments(parser)
-    parser.add_argument("--no-video", action="store_true", help="skip the MP4 footage")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="report folder (default darhp-eval-<timestamp>)"
-    )
-    parser.add_argument("--json", action="store_true", help="print the results as JSON to stdout")
+    out: Path
+    planner: Any
+    mission: MissionConfig
+    lambdas: tuple[float, ...]
+    scenes: tuple[tuple[str, int | None], ...]
+    scene_file: Path | None = None
+    scene_kind: str = "snow"
+    points: int = 200_000
+    footage_px: tuple[int, int, float] = (320, 240, 120.0)
+    trackers: tuple[str, ...] = ALL_TRACKER_NAMES
+    video: bool = True
+    detector_model: Path | None = None
+    workers: int | None = None
+    scheduler: str | None = None
 
 
 def load_planner_config(path: Path | None) -> Any:
+    """The ``[planner]`` table of a TOML file over the defaults (the defaults without one)."""
     from ...planner.config import PlannerConfig
     from ...util.config import from_mapping
 
@@ -697,179 +653,121 @@ def load_planner_config(path: Path | None) -> Any:
     return from_mapping(PlannerConfig, data.get("planner", {}), where="planner")
 
 
-def _detector_model(args: argparse.Namespace, runner: Any) -> Any:
-    """The Detector's model: ``--detector-model``, else the cached model of the paper's
+def _detector_model(spec: EvaluationSpec, runner: Any) -> Any:
+    """The Detector's model: ``spec.detector_model``, else the cached model of the paper's
     recipe for this footage camera (trained first, with ``runner``'s workers, if missing)."""
     from . import detector as det
 
-    if args.detector_model is not None:
-        return det.ActorDetector.load(args.detector_model)
-    spec = det.TrainingSpec(
-        width_px=int(args.width), height_px=int(args.height), hfov_deg=float(args.hfov_deg)
-    )
-    path = det.model_path(spec, det.DetectorParams())
+    if spec.detector_model is not None:
+        return det.ActorDetector.load(spec.detector_model)
+    width, height, hfov = spec.footage_px
+    tspec = det.TrainingSpec(width_px=int(width), height_px=int(height), hfov_deg=float(hfov))
+    path = det.model_path(tspec, det.DetectorParams())
     if not path.exists():
         _note(
-            f"no trained detector for this camera yet: training it ({spec.images} images; "
+            f"no trained detector for this camera yet: training it ({tspec.images} images; "
             f"minutes), cached at {path}"
         )
     model, path, _ = det.load_or_train(
-        spec,
+        tspec,
         map_fn=lambda fn, items: list(runner.map(fn, items)),
         progress=lambda m: _note(f"detector: {m}"),
     )
     return model
 
 
-def main(args: argparse.Namespace) -> int:
-    from ..world.world import load_world
-    from . import detector as det
-    from .parallel import ParallelError, TaskRunner
+def evaluate(spec: EvaluationSpec) -> dict[str, Any]:
+    """Fly every scene at every lambda, run the trackers on the footage, and write the report
+    (``results.json``, ``results.md`` and the per-scene plots and footage) into ``spec.out``.
 
-    if getattr(args, "verbose", 0) < 1:
-        # the simulated vehicle logs every mode change at INFO: quiet it unless -v
-        logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
-    lambdas = None if args.lambdas is None else list(dict.fromkeys(args.lambdas))
-    tracker_names = [n.strip() for n in args.trackers.split(",") if n.strip()]
-    unknown = sorted(set(tracker_names) - set(ALL_TRACKER_NAMES))
-    if unknown:
-        print(
-            f"darhp evaluate: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
-            file=sys.stderr,
-        )
-        return 2
-    if args.duration <= 0 or args.scenes < 1:
-        print("darhp evaluate: --duration must be > 0 and --scenes >= 1", file=sys.stderr)
-        return 2
-    if args.workers is not None and args.workers < 1:
-        print("darhp evaluate: --workers must be >= 1", file=sys.stderr)
-        return 2
-    try:
-        pcfg = load_planner_config(args.config)
-    except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
-        print(f"darhp evaluate: cannot load planner config {args.config}: {exc}", file=sys.stderr)
-        return 2
-    if lambdas is None:
-        lambdas = list(dict.fromkeys([0.0, float(pcfg.lambda_detect)]))
-    mcfg = MissionConfig(
-        duration_s=float(args.duration),
-        observations=args.observations,
-        footage_fps=float(args.fps),
-        camera_pitch_deg=args.camera_pitch_deg,
-        camera_attitude=args.camera_attitude,
-        seed=int(args.seed),
-    )
-    out = args.out or Path(f"darhp-eval-{time.strftime('%Y%m%d-%H%M%S')}")
+    Returns
+    -------
+    ``{"runs": [RunResult.summary()...], "win_rate": win_rates(...) or {}, "setup": {...},
+    "not_reproduced": NOT_REPRODUCED}``, as written to ``results.json``.
+
+    Raises
+    ------
+    sim.eval.parallel.ParallelError, sim.eval.detector.DetectorError
+        The workers failed, or the Detector's model could not be loaded or trained.
+    """
+    from .parallel import TaskRunner
+
+    lambdas = list(spec.lambdas)
+    tracker_names = list(spec.trackers)
+    width, height, hfov = spec.footage_px
+    out = spec.out
     out.mkdir(parents=True, exist_ok=True)
-
-    if args.scene is not None:
-        scenes: list[tuple[str, Any]] = [(str(args.scene), None)]
-        try:
-            load_world(args.scene)  # a clear error here rather than in a worker
-        except (OSError, ValueError) as exc:
-            print(f"darhp evaluate: cannot build scene {args.scene}: {exc}", file=sys.stderr)
-            return 2
-    else:
-        scenes = [(f"seed{args.seed + i}", args.seed + i) for i in range(args.scenes)]
     t_wall = time.perf_counter()
     summaries: list[dict[str, Any]] = []
-    files: list[Path] = []
-    try:
-        with TaskRunner(args.workers, args.scheduler) as runner:
-            model = _detector_model(args, runner) if DETECTOR_NAME in tracker_names else None
-            serial = runner.kind == "serial"
-            tasks = [
-                RunTask(
-                    scene,
-                    seed,
-                    None if seed is not None else str(args.scene),
-                    str(args.scene_kind),
-                    int(args.points),
-                    float(args.duration),
-                    pcfg,
-                    mcfg,
-                    float(lam),
-                    (int(args.width), int(args.height), float(args.hfov_deg)),
-                    tuple(tracker_names),
-                    not args.no_video,
-                    model,
-                    show=serial,
-                )
-                for scene, seed in scenes
-                for lam in lambdas
-            ]
-            if not serial:
-                _note(f"{len(tasks)} runs on {runner.describe()}")
-            pending: list[RunResult] = []
-            with _progress_bar(len(tasks), "runs", "run", not serial) as bar:
-                for task, run in zip(tasks, runner.map(run_task, tasks)):
-                    bar.update(1)
-                    _note(f"{task.scene} lambda={task.lambda_detect:g} done", not serial)
-                    pending.append(run)
-                    if len(pending) == len(lambdas):  # a scene's runs are all in
-                        world = _task_world(
-                            task.seed,
-                            task.scene_file,
-                            task.scene_kind,
-                            task.points,
-                            task.duration_s,
-                        )
-                        summaries += [r.summary() for r in pending]
-                        files += write_scene_outputs(
-                            out,
-                            task.scene,
-                            world,
-                            pending,
-                            lambdas,
-                            args.fps,
-                            video=not args.no_video,
-                        )
-                        pending = []
-            runner_info = runner.describe()
-    except (ParallelError, det.DetectorError) as exc:
-        print(f"darhp evaluate: {exc}", file=sys.stderr)
-        return 1
+    with TaskRunner(spec.workers, spec.scheduler) as runner:
+        model = _detector_model(spec, runner) if DETECTOR_NAME in tracker_names else None
+        serial = runner.kind == "serial"
+        tasks = [
+            RunTask(
+                scene,
+                seed,
+                None if seed is not None else str(spec.scene_file),
+                str(spec.scene_kind),
+                int(spec.points),
+                float(spec.mission.duration_s),
+                spec.planner,
+                spec.mission,
+                float(lam),
+                (int(width), int(height), float(hfov)),
+                tuple(tracker_names),
+                spec.video,
+                model,
+                show=serial,
+            )
+            for scene, seed in spec.scenes
+            for lam in lambdas
+        ]
+        if not serial:
+            _note(f"{len(tasks)} runs on {runner.describe()}")
+        pending: list[RunResult] = []
+        with _progress_bar(len(tasks), "runs", "run", not serial) as bar:
+            for task, run in zip(tasks, runner.map(run_task, tasks)):
+                bar.update(1)
+                _note(f"{task.scene} lambda={task.lambda_detect:g} done", not serial)
+                pending.append(run)
+                if len(pending) == len(lambdas):  # a scene's runs are all in
+                    world = _task_world(
+                        task.seed,
+                        task.scene_file,
+                        task.scene_kind,
+                        task.points,
+                        task.duration_s,
+                    )
+                    summaries += [r.summary() for r in pending]
+                    write_scene_outputs(
+                        out,
+                        task.scene,
+                        world,
+                        pending,
+                        lambdas,
+                        spec.mission.footage_fps,
+                        video=spec.video,
+                    )
+                    pending = []
+        runner_info = runner.describe()
     wins = win_rates(summaries, lambdas) if len(lambdas) > 1 else {}
     setup = {
         "lambdas": lambdas,
-        "mission": dataclasses.asdict(mcfg),
-        "planner": dataclasses.asdict(pcfg),
+        "mission": dataclasses.asdict(spec.mission),
+        "planner": dataclasses.asdict(spec.planner),
         "footage": {
-            "width_px": args.width,
-            "height_px": args.height,
-            "hfov_deg": args.hfov_deg,
-            "fps": args.fps,
+            "width_px": width,
+            "height_px": height,
+            "hfov_deg": hfov,
+            "fps": spec.mission.footage_fps,
         },
-        "points": args.points,
-        "scene_kind": args.scene_kind,
-        "scenes": [s for s, _ in scenes],
+        "points": spec.points,
+        "scene_kind": spec.scene_kind,
+        "scenes": [s for s, _ in spec.scenes],
         "runner": runner_info,
         "wall_s": time.perf_counter() - t_wall,
     }
     result = {"runs": summaries, "win_rate": wins, "setup": setup, "not_reproduced": NOT_REPRODUCED}
     report.write_json(out / "results.json", result)
     (out / "results.md").write_text(markdown_report(summaries, lambdas, tracker_names, wins, setup))
-    if args.json:
-        print(json.dumps(report.to_jsonable(result), indent=2))
-    else:
-        h1, r1, h2, r2 = tables(summaries, lambdas, tracker_names)
-        print(report.text_table(h1, r1))
-        print()
-        print(report.text_table(h2, r2))
-        print()
-        if wins:
-            rows = [[n, v] for n, v in wins["mean_iou"].items()]
-            rows += [
-                ["mean over trackers", wins["all_trackers_mean_iou"]],
-                ["footage detectability", wins["detectability_mean"]],
-                ["travel ratio (DA / plain)", wins["travel_ratio_mean"]],
-            ]
-            print(
-                f"win rate of lambda={wins['lambda_da']:g} over lambda={wins['lambda_plain']:g} "
-                f"({wins['scenes']} scenes):"
-            )
-            print(report.text_table(["", "win rate"], rows))
-            print()
-        print(NOT_REPRODUCED)
-        print(f"report: {out.resolve()} ({setup['wall_s']:.0f} s)")
-    return 0
+    return result

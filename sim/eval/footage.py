@@ -21,7 +21,6 @@ per frame from (seed, t_s), so frames are reproducible.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -462,18 +461,3 @@ if __name__ == "__main__":  # python -m sim.eval.footage: footage timing as JSON
     import json
 
     print(json.dumps(bench(), indent=1))
-
-
-def add_footage_arguments(parser: argparse.ArgumentParser) -> None:
-    """The footage options shared by ``darhp demo`` and ``darhp evaluate``."""
-    parser.add_argument("--fps", type=float, default=10.0, help="footage frame rate")
-    parser.add_argument("--width", type=int, default=320, help="footage width, px")
-    parser.add_argument("--height", type=int, default=240, help="footage height, px")
-    parser.add_argument(
-        "--hfov-deg", type=float, default=120.0, help="footage horizontal FOV, degrees"
-    )
-
-
-def footage_camera_from_args(args: argparse.Namespace) -> FootageCamera:
-    """The footage camera the options of ``add_footage_arguments`` describe."""
-    return FootageCamera(width_px=args.width, height_px=args.height, hfov_deg=args.hfov_deg)

@@ -31,7 +31,6 @@ correlations for mean IOU and for the fraction of frames with IOU >= 0.4), ``res
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -611,80 +610,6 @@ def evaluate_clips(
     return out
 
 
-def _seed_list(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part[1:]:
-            a, b = part.split("-", 1)
-            out += list(range(int(a), int(b) + 1))
-        else:
-            out.append(int(part))
-    if not out:
-        raise argparse.ArgumentTypeError(f"no seeds in {text!r}")
-    return out
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..world.scene import HELD_OUT_SEEDS, SCENE_KINDS, TRAIN_SEEDS
-
-    parser.add_argument(
-        "--clips", type=int, default=2000, help="number of clips (default 2000; ~8 per view sphere)"
-    )
-    parser.add_argument(
-        "--split",
-        choices=("heldout", "train"),
-        default="heldout",
-        help=f"scene seeds: held-out {HELD_OUT_SEEDS.start}.. or training {TRAIN_SEEDS.start}..",
-    )
-    parser.add_argument(
-        "--scenes", type=int, default=25, help="number of scenes (seeds from the split)"
-    )
-    parser.add_argument(
-        "--seeds", type=_seed_list, default=None, help="explicit scene seeds, e.g. 0-9,20"
-    )
-    parser.add_argument(
-        "--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
-    parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
-    parser.add_argument("--frames", type=int, default=12, help="frames per clip (at --fps)")
-    parser.add_argument("--fps", type=float, default=10.0, help="clip frame rate")
-    parser.add_argument(
-        "--camera-attitude",
-        choices=("body", "level"),
-        default="body",
-        help="camera tilts with the drone (fixed mount) or stays level (gimbal)",
-    )
-    parser.add_argument("--trackers", default=None, help="comma-separated trackers (default all)")
-    parser.add_argument(
-        "--variants", default=None, help="comma-separated score variants (default all)"
-    )
-    parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="report folder (default darhp-metric-<time>)"
-    )
-    parser.add_argument(
-        "--analyse",
-        type=Path,
-        default=None,
-        metavar="CLIPS_JSONL",
-        help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)",
-    )
-    parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
-    parser.add_argument(
-        "--detector-model",
-        type=Path,
-        default=None,
-        help="the Detector's model file (default: the cached model, trained first if missing)",
-    )
-    from .parallel import add_arguments as add_parallel_arguments
-
-    add_parallel_arguments(parser)
-
-
 def read_clips(path: Path) -> tuple[list[ClipSpec], list[ClipResult]]:
     """(specs, results) from a run's ``clips.jsonl`` (one clip per line, in finishing
     order; sorted by clip id here)."""
@@ -783,85 +708,107 @@ def scatter_plots(
     return files
 
 
-def main(args: argparse.Namespace) -> int:
-    """The clips go to every core (``--workers``) or to a Dask cluster (``--scheduler``)."""
-    from .parallel import ParallelError, TaskRunner
-
-    try:
-        with TaskRunner(getattr(args, "workers", None), getattr(args, "scheduler", None)) as runner:
-            # one view sphere per message (the specs come group by group): a worker then
-            # builds each scene it needs about once per sphere, not once per clip
-            return run(args, map_fn=functools.partial(runner.map, chunksize=8))
-    except ParallelError as exc:
-        print(f"darhp evaluate metric: {exc}", file=sys.stderr)
-        return 1
+class MetricError(ValueError):
+    """The clips give nothing to correlate (fewer than 2 usable view spheres)."""
 
 
-def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = map) -> int:
-    """``main`` with the clips mapped by ``map_fn`` (see ``evaluate_clips``)."""
-    from ..world.scene import HELD_OUT_SEEDS, TRAIN_SEEDS
+@dataclass(frozen=True, slots=True)
+class MetricSpec:
+    """What ``measure_metric`` runs (``darhp evaluate metric`` builds it from its options).
+
+    Attributes
+    ----------
+    out : report folder (created).
+    seeds : scene seeds (``make_clip_specs``); ``split`` names where they came from
+        ("heldout", "train" or "explicit").
+    clips, scene_kind, points, frames, fps, camera_attitude : the clips (``make_clip_specs``).
+    seed : seed of the clip sampling, the noise and the bootstrap.
+    trackers : tracker names (``sim.eval.trackers.ALL_TRACKER_NAMES``).
+    variants : score variant names (``variants()``), or None for all.
+    bootstrap : bootstrap resamples of the mean-IOU table (a fifth, at least 50, for the
+        fraction-of-frames one).
+    analyse : a run's ``clips.jsonl`` to recompute the tables from instead of running clips.
+    detector_model : the Detector's model file, or None for the cached default model.
+    workers, scheduler : where the clips go (``sim.eval.parallel.TaskRunner``).
+    """
+
+    out: Path
+    seeds: tuple[int, ...]
+    split: str = "heldout"
+    clips: int = 2000
+    scene_kind: str = "mixed"
+    points: int = 200_000
+    frames: int = 12
+    fps: float = 10.0
+    camera_attitude: str = "body"
+    seed: int = 0
+    trackers: tuple[str, ...] = ()
+    variants: tuple[str, ...] | None = None
+    bootstrap: int = 1000
+    analyse: Path | None = None
+    detector_model: Path | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+
+
+def measure_metric(spec: MetricSpec) -> dict[str, Any]:
+    """Run the clips (or read them back, ``spec.analyse``), correlate every score variant with
+    every tracker's success, and write ``clips.jsonl``, ``results.json``, ``results.md`` and
+    the scatter plots into ``spec.out``. The clips go to every core or to a Dask cluster.
+
+    Returns
+    -------
+    ``{"setup": {...}, "mean_iou": table, "frac_iou_ge_0_4": table}``, as in ``results.json``.
+
+    Raises
+    ------
+    MetricError
+        Fewer than 2 usable view spheres.
+    ValueError
+        An unknown score variant.
+    sim.eval.parallel.ParallelError, sim.eval.detector.DetectorError
+        The workers failed, or the Detector's model could not be loaded.
+    """
     from . import detector as det
-    from .trackers import ALL_TRACKER_NAMES, DETECTOR_NAME
+    from .parallel import TaskRunner
+    from .trackers import DETECTOR_NAME
 
-    if getattr(args, "verbose", 0) < 1:
-        logging.getLogger("darhp.sim.vehicle").setLevel(logging.WARNING)
-    trackers = (
-        list(ALL_TRACKER_NAMES)
-        if args.trackers is None
-        else [t.strip() for t in args.trackers.split(",") if t.strip()]
-    )
-    unknown = sorted(set(trackers) - set(ALL_TRACKER_NAMES))
-    if unknown:
-        print(
-            f"darhp evaluate metric: unknown tracker(s) {unknown}; choose from {list(ALL_TRACKER_NAMES)}",
-            file=sys.stderr,
-        )
-        return 2
+    trackers = list(spec.trackers)
+    vparams = variant_params(None if spec.variants is None else list(spec.variants))
     model = None
-    if DETECTOR_NAME in trackers and args.analyse is None:
+    if DETECTOR_NAME in trackers and spec.analyse is None:
         # loaded (or trained) once here, then sent with the tasks: no worker trains it
-        try:
-            model = (
-                det.ActorDetector.load(args.detector_model)
-                if getattr(args, "detector_model", None) is not None
-                else det.default_model()
-            )
-        except det.DetectorError as exc:
-            print(f"darhp evaluate metric: {exc}", file=sys.stderr)
-            return 1
-    try:
-        vparams = variant_params(
-            None if args.variants is None else [v.strip() for v in args.variants.split(",")]
+        model = (
+            det.ActorDetector.load(spec.detector_model)
+            if spec.detector_model is not None
+            else det.default_model()
         )
-    except ValueError as exc:
-        print(f"darhp evaluate metric: {exc}", file=sys.stderr)
-        return 2
-    if args.clips < 1 or args.scenes < 1 or args.frames < 2:
-        print("darhp evaluate metric: --clips, --scenes >= 1 and --frames >= 2", file=sys.stderr)
-        return 2
-    base = HELD_OUT_SEEDS if args.split == "heldout" else TRAIN_SEEDS
-    seeds = args.seeds if args.seeds is not None else [base.start + i for i in range(args.scenes)]
-    out = args.out or Path(f"darhp-metric-{time.strftime('%Y%m%d-%H%M%S')}")
+    seeds = list(spec.seeds)
+    out = spec.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if args.analyse is not None:
-        specs, results = read_clips(args.analyse)
+    if spec.analyse is not None:
+        specs, results = read_clips(spec.analyse)
         seeds = sorted({s.scene_seed for s in specs})
         trackers = [t for t in trackers if all(t in r.trackers for r in results)]
         vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
     else:
         specs = make_clip_specs(
             seeds,
-            args.clips,
-            scene_kind=args.scene_kind,
-            points=args.points,
-            n_frames=args.frames,
-            fps=args.fps,
-            camera_attitude=args.camera_attitude,
-            seed=args.seed,
+            spec.clips,
+            scene_kind=spec.scene_kind,
+            points=spec.points,
+            n_frames=spec.frames,
+            fps=spec.fps,
+            camera_attitude=spec.camera_attitude,
+            seed=spec.seed,
         )
         by_id = {s.clip_id: s for s in specs}
-        with _progress_bar(len(specs)) as bar, open(out / "clips.jsonl", "w") as fh:
+        with (
+            TaskRunner(spec.workers, spec.scheduler) as runner,
+            _progress_bar(len(specs)) as bar,
+            open(out / "clips.jsonl", "w") as fh,
+        ):
 
             def done(r: ClipResult) -> None:
                 fh.write(
@@ -870,24 +817,27 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
                 fh.flush()
                 bar.update(1)
 
+            # one view sphere per message (the specs come group by group): a worker then
+            # builds each scene it needs about once per sphere, not once per clip
             results = evaluate_clips(
-                specs, vparams, trackers, map_fn=map_fn, progress=done, detector=model
+                specs,
+                vparams,
+                trackers,
+                map_fn=functools.partial(runner.map, chunksize=8),
+                progress=done,
+                detector=model,
             )
     used = usable(results)
     if len({r.group for r in used}) < 2:
-        print(
-            "darhp evaluate metric: fewer than 2 usable view spheres; nothing to correlate",
-            file=sys.stderr,
-        )
-        return 1
-    table = correlation_table(used, list(vparams), trackers, n_boot=args.bootstrap, seed=args.seed)
+        raise MetricError("fewer than 2 usable view spheres; nothing to correlate")
+    table = correlation_table(used, list(vparams), trackers, n_boot=spec.bootstrap, seed=spec.seed)
     table_frac = correlation_table(
         used,
         list(vparams),
         trackers,
         success="frac_iou_ge_0_4",
-        n_boot=max(args.bootstrap // 5, 50),
-        seed=args.seed,
+        n_boot=max(spec.bootstrap // 5, 50),
+        seed=spec.seed,
     )
     for tb in (table, table_frac):
         for row in tb.values():
@@ -897,7 +847,7 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
         "clips_used": len(used),
         "groups": len({r.group for r in used}),
         "seeds": seeds,
-        "split": args.split if args.seeds is None else "explicit",
+        "split": spec.split,
         "scene_kind": specs[0].scene_kind,
         "points": specs[0].points,
         "frames": specs[0].n_frames,
@@ -905,7 +855,7 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
         "camera_attitude": specs[0].camera_attitude,
         "trackers": trackers,
         "variants": {k: v for k, v in variants().items() if k in vparams},
-        "seed": args.seed,
+        "seed": spec.seed,
         "wall_s": time.perf_counter() - t0,
         "motions": {m: sum(s.motion == m for s in specs) for m in MOTIONS},
     }
@@ -915,9 +865,4 @@ def run(args: argparse.Namespace, map_fn: Callable[..., Iterable[ClipResult]] = 
     report.write_json(out / "results.json", result)
     (out / "results.md").write_text(markdown(table, trackers, setup))
     scatter_plots(out, used, list(vparams), trackers)
-    if args.json:
-        print(json.dumps(report.to_jsonable({"setup": setup, "mean_iou": table}), indent=2))
-    else:
-        print(markdown(table, trackers, setup))
-        print(f"report: {out.resolve()} ({setup['wall_s']:.0f} s)")
-    return 0
+    return result

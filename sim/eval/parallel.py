@@ -182,20 +182,3 @@ def run_tasks(
             if progress is not None:
                 progress(r)
     return out
-
-
-def add_arguments(parser: Any) -> None:
-    """``--workers`` and ``--scheduler`` (shared by the evaluation commands)."""
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help=f"worker processes (default: every core, {available_cores()} here; 1 = in process)",
-    )
-    parser.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDR",
-        help="run the tasks on a Dask distributed cluster, e.g. tcp://host:8786 "
-        "(pip install 'darhp[cluster]')",
-    )
