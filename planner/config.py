@@ -6,6 +6,7 @@ Tables load with ``darhp.util.config.from_mapping`` (re-exported here with ``Con
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -59,8 +60,17 @@ class PlannerConfig:
         its columns): candidate viewpoints closer than this, and DAG edges whose straight step
         passes closer, are removed before the search; the smoothed trajectory is checked and
         repaired to keep it (``planner.safety``). 0 disables every check. Without a map there
-        is nothing to check. 1.0 m keeps viewpoints at ``view_sphere.min_altitude_m`` (1.5 m)
-        clear of flat ground at z = 0.
+        is nothing to check. 1.0 m keeps viewpoints at ``min_altitude_m`` (1.5 m) clear of
+        flat ground at z = 0.
+    min_altitude_m : the planner's one altitude floor, ENU map z, metres: no candidate
+        viewpoint below it (``view_sphere.below_min_altitude`` lifts or drops them), the
+        smoothing QP keeps its samples above it (soft, with ``smoothing.soft_limits``), and
+        the catch-up corridor stays above it. The stages' own floors
+        (``view_sphere.min_altitude_m``, ``smoothing.z_min_m``) are set from it, and are not
+        keys. The vehicle's floor is another, in another frame: ``[safety] min_altitude_m``,
+        height above home, which the service's geofence clips every setpoint to. The two
+        frames' vertical offset is known only in flight (PX4's home, the map alignment), so
+        neither is derived from the other at load.
     clearance_voxel_m : cell edge of the clearance field's grid, metres. Speed and memory
         only: the answers are exact at any voxel (the field grows it by itself for maps whose
         padded bounds would need more than 16 million cells).
@@ -90,6 +100,7 @@ class PlannerConfig:
     max_plan_age_fraction: float = 0.5
     tracking_tolerance_m: float = 1.0
     clearance_m: float = 1.0
+    min_altitude_m: float = 1.5
     clearance_voxel_m: float = 0.25
     line_of_sight_radius_m: float = 0.2
     score_all_viewpoints: bool = False
@@ -132,6 +143,19 @@ class PlannerConfig:
         if not (math.isfinite(self.tracking_tolerance_m) and self.tracking_tolerance_m >= 0):
             raise InputError(
                 f"planner tracking_tolerance_m = {self.tracking_tolerance_m}; expected >= 0"
+            )
+        if not math.isfinite(self.min_altitude_m):
+            raise InputError(f"planner min_altitude_m = {self.min_altitude_m}; expected finite")
+        # one floor: the stages that need it take it from here
+        if self.view_sphere.min_altitude_m != self.min_altitude_m:
+            object.__setattr__(
+                self,
+                "view_sphere",
+                dataclasses.replace(self.view_sphere, min_altitude_m=self.min_altitude_m),
+            )
+        if self.smoothing.z_min_m != self.min_altitude_m:
+            object.__setattr__(
+                self, "smoothing", dataclasses.replace(self.smoothing, z_min_m=self.min_altitude_m)
             )
 
     @property

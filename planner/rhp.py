@@ -1290,7 +1290,7 @@ class RecedingHorizonPlanner:
         goals = last[ok]
         goal = goals[int(np.argmin(np.linalg.norm(goals - p0, axis=1)))]
         layers, r = _corridor_layers(
-            p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m, cfg.view_sphere.min_altitude_m
+            p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m, cfg.min_altitude_m
         )
         masks = None
         if field is not None:

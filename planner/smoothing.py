@@ -71,7 +71,7 @@ Choices
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -124,7 +124,8 @@ class SmoothingParams:
     a_max_m_s2 : float or None
         Per-axis acceleration limit |a_k| at the samples.
     z_min_m : float or None
-        Minimum altitude (ENU z) at the samples.
+        Minimum altitude (ENU z) at the samples. Not a TOML key: a planner sets it from
+        ``planner.min_altitude_m`` (``PlannerConfig``), the planner's one floor.
     samples_per_segment : int
         Constraint sample points per segment.
     soft_limits : bool
@@ -145,7 +146,7 @@ class SmoothingParams:
     rho: float = 1000.0
     v_max_m_s: float | None = 5.0
     a_max_m_s2: float | None = 4.0
-    z_min_m: float | None = 1.0
+    z_min_m: float | None = field(default=1.0, metadata={"derived_from": "planner.min_altitude_m"})
     samples_per_segment: int = 5
     soft_limits: bool = True
     slack_weight: float = 1e8

@@ -16,7 +16,7 @@ n_azimuth * len(elevations_deg) points (possibly none).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,7 +34,8 @@ class ViewSphereParams:
     n_azimuth : azimuths per ring.
     elevations_deg : elevation of each ring above the actor centre's horizontal plane.
     azimuth_offset_deg : azimuth of the first candidate (ENU, CCW from east).
-    min_altitude_m : lowest allowed candidate z (ENU map frame).
+    min_altitude_m : lowest allowed candidate z (ENU map frame). Not a TOML key: a planner
+        sets it from ``planner.min_altitude_m`` (``PlannerConfig``), the planner's one floor.
     below_min_altitude : "lift" or "drop" (see module docstring).
     target_height_m : the actor's centre (look-at point) is the body origin (at the feet)
         plus this much along world up.
@@ -44,7 +45,7 @@ class ViewSphereParams:
     n_azimuth: int = 8
     elevations_deg: tuple[float, ...] = (25.0,)
     azimuth_offset_deg: float = 0.0
-    min_altitude_m: float = 1.5
+    min_altitude_m: float = field(default=1.5, metadata={"derived_from": "planner.min_altitude_m"})
     below_min_altitude: str = "lift"
     target_height_m: float = 0.9
 

@@ -27,12 +27,23 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], *, where: str = "") -> T
     """Build the frozen dataclass ``cls`` from a (TOML) mapping, recursively.
 
     Unknown keys raise ``ConfigError`` naming the key; missing keys take defaults; lists
-    become tuples; ints are accepted for float fields.
+    become tuples; ints are accepted for float fields. A field whose metadata names
+    ``derived_from`` (the key it is set from by an enclosing table) is not a key: setting it
+    raises ``ConfigError`` naming the key to set instead.
     """
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls} is not a dataclass")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    derived = {
+        f.name: f.metadata["derived_from"]
+        for f in dataclasses.fields(cls)
+        if "derived_from" in f.metadata
+    }
+    for name in sorted(set(data) & set(derived)):
+        raise ConfigError(
+            f"[{where or cls.__name__}] {name} is set from {derived[name]}: set that instead"
+        )
+    names = {f.name for f in dataclasses.fields(cls) if f.init} - set(derived)
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(

@@ -248,7 +248,8 @@ class Demo:
         reach = float(np.max(np.linalg.norm(route[:, :2] - self.home_enu[:2], axis=1)))
         self.geofence_radius_m = math.ceil(reach + 2.0 * self.pcfg.view_sphere.r_d_m + 10.0)
         self.max_alt_m = 20.0
-        self.min_alt_m = float(self.pcfg.view_sphere.min_altitude_m)
+        # home is on the map's ground (z = 0), so the planner's floor is also the vehicle's
+        self.min_alt_m = float(self.pcfg.min_altitude_m)
 
         vehicle_port = _free_port(socket.SOCK_DGRAM)
         zenoh_port = _free_port(socket.SOCK_STREAM)

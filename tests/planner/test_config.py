@@ -145,3 +145,20 @@ def test_config_is_frozen():
     c = PlannerConfig()
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.horizon_s = 3.0  # type: ignore[misc]
+
+
+def test_one_altitude_floor_sets_every_stage_and_is_the_only_key():
+    c = PlannerConfig()
+    assert c.min_altitude_m == c.view_sphere.min_altitude_m == c.smoothing.z_min_m == 1.5
+    c = from_mapping(PlannerConfig, {"min_altitude_m": 2.5}, where="planner")
+    assert c.view_sphere.min_altitude_m == c.smoothing.z_min_m == 2.5
+    # a floor given to a stage loses to the planner's (one source), so stage and plan agree
+    from darhp.planner.smoothing import SmoothingParams
+
+    c = PlannerConfig(smoothing=SmoothingParams(z_min_m=0.0), min_altitude_m=2.0)
+    assert c.smoothing.z_min_m == 2.0
+    for table, key in (("view_sphere", "min_altitude_m"), ("smoothing", "z_min_m")):
+        with pytest.raises(ConfigError, match=f"{key} is set from planner.min_altitude_m"):
+            from_mapping(PlannerConfig, {table: {key: 1.0}}, where="planner")
+    with pytest.raises(InputError, match="min_altitude_m"):
+        PlannerConfig(min_altitude_m=math.inf)
