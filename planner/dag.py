@@ -8,8 +8,10 @@ An optional ``edge_mask`` removes further edges (the planner's obstacle clearanc
 viewpoint too close to the map, or a straight step through an obstacle).
 
 The layer order *is* a topological order (paper eq. for S_T), so no DFS/topological sort
-is run: one dynamic-programming relaxation per layer, vectorised as an (n_{i-1}, n_i)
-distance matrix, computes the cheapest path to every node. Nodes that cannot be reached
+is run: one dynamic-programming relaxation per layer computes the cheapest path to every
+node (a compiled loop over the layers stacked into one array, ``planner._stage_kernels``;
+the numpy version with one (n_{i-1}, n_i) distance matrix per layer is kept as its
+reference and explains failures). Nodes that cannot be reached
 from the root keep an infinite cost and are pruned from the next relaxation; if a whole
 layer becomes unreachable, :class:`~planner.errors.NoFeasiblePath` names it.
 
@@ -19,14 +21,19 @@ the result is deterministic.
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import _stage_kernels as _k
 from .errors import InputError, NoFeasiblePath
 
 __all__ = ["DagResult", "shortest_path"]
+
+_NO_MASKS = np.ones(0, np.bool_)
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,20 +65,20 @@ def _check_inputs(
     r_max: float,
     weight: float,
 ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Shapes and scalars checked, arrays as float64 (the values, NaN, inf and negative
+    costs, are checked by the compiled search; ``_check_values`` names the offender)."""
     root_a = np.asarray(root, dtype=np.float64)
     if root_a.shape != (3,):
         raise InputError(f"root has shape {root_a.shape}; expected (3,) ENU metres")
-    if not np.isfinite(root_a).all():
-        raise InputError(f"root contains NaN or inf: {root_a}")
     if len(layers) == 0:
         raise InputError("layers is empty; expected at least one layer of candidate viewpoints")
     if len(node_costs) != len(layers):
         raise InputError(
             f"got {len(layers)} layers but {len(node_costs)} node_costs arrays; expected one per layer"
         )
-    if not np.isfinite(r_max) or r_max <= 0:
+    if not (math.isfinite(r_max) and r_max > 0):
         raise InputError(f"r_max must be a positive finite distance in metres, got {r_max!r}")
-    if not np.isfinite(weight) or weight < 0:
+    if not (math.isfinite(weight) and weight >= 0):
         raise InputError(f"weight must be finite and >= 0, got {weight!r}")
     pts_out: list[np.ndarray] = []
     cost_out: list[np.ndarray] = []
@@ -84,6 +91,17 @@ def _check_inputs(
             raise InputError(
                 f"node_costs[{i}] has shape {c.shape}; expected ({p.shape[0]},) to match layers[{i}]"
             )
+        pts_out.append(p)
+        cost_out.append(c)
+    return root_a, pts_out, cost_out
+
+
+def _check_values(root: np.ndarray, pts: list[np.ndarray], costs: list[np.ndarray]) -> None:
+    """Raise for the first NaN or inf (root, then each layer's points and costs) or negative
+    cost (the compiled search found one and says so by its status)."""
+    if not np.isfinite(root).all():
+        raise InputError(f"root contains NaN or inf: {root}")
+    for i, (p, c) in enumerate(zip(pts, costs)):
         if not np.isfinite(p).all():
             raise InputError(f"layers[{i}] contains NaN or inf")
         if not np.isfinite(c).all():
@@ -92,9 +110,6 @@ def _check_inputs(
             raise InputError(
                 f"node_costs[{i}] has negative entries (min {c.min():.3g}); costs must be >= 0"
             )
-        pts_out.append(p)
-        cost_out.append(c)
-    return root_a, pts_out, cost_out
 
 
 def _check_masks(
@@ -164,6 +179,53 @@ def shortest_path(
     """
     root_a, pts, costs = _check_inputs(root, layers, node_costs, r_max, weight)
     masks = _check_masks(edge_mask, pts)
+    # fresh C-contiguous writable arrays: the kernel's one signature (a read-only or strided
+    # argument would compile another)
+    all_pts = np.concatenate(pts)
+    all_costs = np.concatenate(costs)
+    offsets = np.array([0, *itertools.accumulate(p.shape[0] for p in pts)], np.int64)
+    if masks is None:
+        flat_masks, mask_offsets = _NO_MASKS, offsets  # not read
+    else:
+        flat_masks = np.concatenate([m.ravel() for m in masks])
+        mask_offsets = np.array([0, *itertools.accumulate(m.size for m in masks)], np.int64)
+    status, _, idx, total_cost, reach = _k.layered_shortest_path(
+        root_a.copy(),
+        all_pts,
+        all_costs,
+        offsets,
+        flat_masks,
+        mask_offsets,
+        masks is not None,
+        float(r_max) ** 2,
+        float(weight),
+    )
+    if status == _k.DAG_BAD_VALUES:
+        _check_values(root_a, pts, costs)
+    if status != _k.DAG_OK:  # the numpy relaxation names the layer and the nearest miss
+        _relax(root_a, pts, costs, float(r_max), float(weight), masks)
+        raise AssertionError("the compiled and the numpy DAG search disagree")  # pragma: no cover
+    points = all_pts[offsets[:-1] + idx]
+    points.setflags(write=False)
+    return DagResult(
+        indices=tuple(idx.tolist()),
+        cost=float(total_cost),
+        points=points,
+        reachable_counts=tuple(reach.tolist()),
+    )
+
+
+def _relax(
+    root_a: np.ndarray,
+    pts: list[np.ndarray],
+    costs: list[np.ndarray],
+    r_max: float,
+    weight: float,
+    masks: list[np.ndarray] | None,
+) -> DagResult:
+    """The same dynamic programme on numpy arrays, one (n_{i-1}, n_i) matrix per layer: the
+    reference of the compiled one (identical results, tested) and what explains a failure
+    (``NoFeasiblePath`` naming the layer and the nearest miss)."""
     r2 = float(r_max) ** 2
     prev_pts = root_a[None, :]
     prev_cost = np.zeros(1)

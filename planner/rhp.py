@@ -74,6 +74,7 @@ reads a clock. Same inputs give the same plan (no randomness anywhere).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -81,6 +82,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .clearance import (
     ClearanceField,
     build_clearance_field,
@@ -360,6 +362,30 @@ def _reach_sq(r_m: float) -> float:
     return (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
 
 
+def _stack(
+    root: np.ndarray, layers: Sequence[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The root (3,), the layers stacked (M, 3) and their row offsets (L + 1,), as the graph
+    kernels of ``planner._stage_kernels`` take them (fresh float64 C arrays: one signature)."""
+    root_a = np.array(root, dtype=np.float64)
+    pts = np.concatenate(layers).astype(np.float64, copy=False) if len(layers) else np.zeros((0, 3))
+    offsets = np.array([0, *itertools.accumulate(len(layer) for layer in layers)], np.int64)
+    return root_a, pts, offsets
+
+
+def _flat_masks(masks: Sequence[np.ndarray] | None) -> np.ndarray:
+    """The edge masks raveled and stacked (an empty array for None)."""
+    if masks is None or not len(masks):
+        return np.ones(0, np.bool_)
+    return np.concatenate([np.asarray(m, dtype=np.bool_).ravel() for m in masks])
+
+
+def _split(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    """Views of ``flat`` between consecutive ``offsets``."""
+    bounds = offsets.tolist()
+    return [flat[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+
+
 def _reachable(
     root: np.ndarray,
     layers: Sequence[np.ndarray],
@@ -369,22 +395,11 @@ def _reachable(
     """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
     <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches) over
     edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
-    r2 = _reach_sq(r_m)
-    prev = np.asarray(root, dtype=np.float64)[None, :]
-    rows = np.zeros(1, np.int64)  # indices of ``prev`` in its layer (the root: row 0)
-    out = []
-    for i, layer in enumerate(layers):
-        if len(prev) == 0 or len(layer) == 0:
-            mask = np.zeros(len(layer), bool)
-        else:
-            ok = _sq_dists(prev, layer) <= r2
-            if edge_mask is not None:
-                ok &= edge_mask[i][rows]
-            mask = np.any(ok, axis=0)
-        out.append(mask)
-        rows = np.flatnonzero(mask)
-        prev = layer[mask]
-    return out
+    root_a, pts, offsets = _stack(root, layers)
+    flat = _flat_masks(edge_mask)
+    m_off = _sk.mask_offsets(offsets)
+    out = _sk.reachable(root_a, pts, offsets, flat, m_off, edge_mask is not None, _reach_sq(r_m))
+    return _split(out, offsets)
 
 
 def _edge_masks(
@@ -398,44 +413,22 @@ def _edge_masks(
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
     no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
     for it); the root's always may start inside the margin (``skip_blocked_start``)."""
+    root_a, pts, offsets = _stack(root, layers)
     # one query per kind for all layers (each clearance call has a fixed cost of its own)
-    sizes = [len(layer) for layer in layers]
-    ok_all = (
-        points_clear(field, np.concatenate(layers), clearance_m)
-        if sum(sizes)
-        else np.zeros(0, bool)
+    node_ok = points_clear(field, pts, clearance_m) if len(pts) else np.zeros(0, bool)
+    m_off, flat, src, dst, n_root = _sk.candidate_steps(
+        root_a, pts, offsets, node_ok, _reach_sq(r_m)
     )
-    node_ok = list(np.split(ok_all, np.cumsum(sizes)[:-1]))
-    masks: list[np.ndarray] = []
-    prev = np.asarray(root, dtype=np.float64)[None, :]
-    prev_ok = np.ones(1, bool)
-    r2 = _reach_sq(r_m)
-    steps: list[
-        tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-    ] = []  # mask, j, k, from, to
-    for i, layer in enumerate(layers):
-        m = np.zeros((len(prev), len(layer)), bool)
-        if prev_ok.any() and node_ok[i].any():
-            j, k = np.nonzero(
-                prev_ok[:, None] & node_ok[i][None, :] & (_sq_dists(prev, layer) <= r2)
-            )
-            if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
-                m[0, k] = segments_clear(
-                    field, prev[:1], layer[k], clearance_m, skip_blocked_start=True
-                )[0]
-            elif len(k):
-                steps.append((m, j, k, prev, layer))
-        masks.append(m)
-        prev, prev_ok = layer, node_ok[i]
-    if steps:  # every step between layers in one row-wise query
-        a = np.concatenate([frm[j] for _, j, _, frm, _ in steps])
-        b = np.concatenate([to[k] for _, _, k, _, to in steps])
-        clear = pairs_clear(field, a, b, clearance_m)
-        at = 0
-        for m, j, k, _, _ in steps:
-            m[j, k] = clear[at : at + len(k)]
-            at += len(k)
-    return masks, node_ok
+    clear = np.zeros(int(m_off[-1]), np.bool_)
+    if n_root:  # the root: may leave a margin it starts in
+        clear[flat[:n_root]] = segments_clear(
+            field, root_a[None, :], pts[dst[:n_root]], clearance_m, skip_blocked_start=True
+        )[0]
+    if len(flat) > n_root:  # every step between layers in one row-wise query
+        clear[flat[n_root:]] = pairs_clear(field, pts[src[n_root:]], pts[dst[n_root:]], clearance_m)
+    sizes = [1, *(len(layer) for layer in layers)]
+    masks = [m.reshape(sizes[i], sizes[i + 1]) for i, m in enumerate(_split(clear, m_off))]
+    return masks, _split(node_ok, offsets)
 
 
 def _count_blocked_steps(
@@ -446,15 +439,12 @@ def _count_blocked_steps(
     r_m: float,
 ) -> int:
     """Edges within ``r_m`` between clear nodes (the root included) that the masks remove."""
-    r2 = r_m * r_m
-    n = 0
-    prev = np.asarray(root, dtype=np.float64)[None, :]
-    prev_ok = np.ones(1, bool)
-    for layer, m, ok in zip(layers, masks, node_ok):
-        within = (_sq_dists(prev, layer) <= r2) & prev_ok[:, None] & ok[None, :]
-        n += int(np.count_nonzero(within & ~m))
-        prev, prev_ok = layer, ok
-    return n
+    root_a, pts, offsets = _stack(root, layers)
+    ok = np.concatenate(node_ok) if len(node_ok) else np.zeros(0, bool)
+    flat = _flat_masks(masks)
+    return int(
+        _sk.count_blocked(root_a, pts, offsets, ok, flat, _sk.mask_offsets(offsets), r_m * r_m)
+    )
 
 
 def _diagnose(

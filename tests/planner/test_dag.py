@@ -290,3 +290,46 @@ def test_edge_mask_validation():
         shortest_path(
             root, layers, costs, 5.0, 1.0, edge_mask=[np.ones((1, 2)), np.ones((2, 3), bool)]
         )
+
+
+def test_compiled_search_is_bit_identical_to_the_numpy_relaxation():
+    """The compiled loop (``planner._stage_kernels``) against the numpy relaxation it replaced
+    (``dag._relax``): the same indices, the same cost to the last bit, the same reachable
+    counts, with and without masks, on lattices full of ties and on random instances; where
+    the numpy one raises, the compiled one raises the same message."""
+    from darhp.planner.dag import _relax
+
+    rng = np.random.default_rng(99)
+    n_same = n_fail = 0
+    for trial in range(400):
+        n_layers = int(rng.integers(1, 6))
+        if trial % 4 == 0:  # a lattice: many equal-cost paths, the tie-breaks decide
+            root = np.zeros(3)
+            layers = [
+                np.column_stack([np.full(4, i + 1.0), np.arange(4.0) - 1.5, np.zeros(4)])
+                for i in range(n_layers)
+            ]
+            costs = [np.zeros(4) for _ in range(n_layers)]
+        else:
+            root, layers, costs = random_instance(rng, n_layers, 7, 2.0)
+        r_max = float(rng.uniform(1.5, 8.0))
+        weight = float(rng.choice([0.0, 0.5, 20.0]))
+        masks = None
+        if trial % 2:
+            sizes = [1] + [len(p) for p in layers]
+            masks = [rng.random((sizes[i], sizes[i + 1])) < 0.7 for i in range(n_layers)]
+        try:
+            ref = _relax(root, layers, costs, r_max, weight, masks)
+        except NoFeasiblePath as exc:
+            n_fail += 1
+            with pytest.raises(NoFeasiblePath) as got:
+                shortest_path(root, layers, costs, r_max, weight, edge_mask=masks)
+            assert str(got.value) == str(exc)
+            continue
+        res = shortest_path(root, layers, costs, r_max, weight, edge_mask=masks)
+        assert res.indices == ref.indices
+        assert res.cost == ref.cost  # bit-identical: the same sums in the same order
+        assert res.reachable_counts == ref.reachable_counts
+        np.testing.assert_array_equal(res.points, ref.points)
+        n_same += 1
+    assert n_same > 150 and n_fail > 30

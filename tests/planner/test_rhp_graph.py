@@ -1,0 +1,139 @@
+"""planner.rhp's graph helpers (reach, clearance masks, blocked steps) against the numpy code
+they replaced, on random layered graphs around a real clearance field.
+
+The references below are the numpy versions the planner ran before the compiled kernels of
+``planner._stage_kernels``: the same squared distances (x, y, z summed in that order), the
+same comparisons, so the masks and counts must be equal, not close.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from darhp.planner.clearance import (
+    build_clearance_field,
+    pairs_clear,
+    points_clear,
+    segments_clear,
+)
+from darhp.planner.rhp import _count_blocked_steps, _edge_masks, _reach_sq, _reachable
+
+
+def _sq_dists(a, b):
+    d = a[:, None, :] - b[None, :, :]
+    return np.einsum("ijk,ijk->ij", d, d)
+
+
+def reachable_ref(root, layers, r_m, edge_mask=None):
+    r2 = _reach_sq(r_m)
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    rows = np.zeros(1, np.int64)
+    out = []
+    for i, layer in enumerate(layers):
+        if len(prev) == 0 or len(layer) == 0:
+            mask = np.zeros(len(layer), bool)
+        else:
+            ok = _sq_dists(prev, layer) <= r2
+            if edge_mask is not None:
+                ok &= edge_mask[i][rows]
+            mask = np.any(ok, axis=0)
+        out.append(mask)
+        rows = np.flatnonzero(mask)
+        prev = layer[mask]
+    return out
+
+
+def edge_masks_ref(field, clearance_m, root, layers, r_m=math.inf):
+    sizes = [len(layer) for layer in layers]
+    ok_all = (
+        points_clear(field, np.concatenate(layers), clearance_m) if sum(sizes) else np.zeros(0, bool)
+    )
+    node_ok = list(np.split(ok_all, np.cumsum(sizes)[:-1]))
+    masks = []
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    prev_ok = np.ones(1, bool)
+    r2 = _reach_sq(r_m)
+    for i, layer in enumerate(layers):
+        m = np.zeros((len(prev), len(layer)), bool)
+        if prev_ok.any() and node_ok[i].any():
+            j, k = np.nonzero(
+                prev_ok[:, None] & node_ok[i][None, :] & (_sq_dists(prev, layer) <= r2)
+            )
+            if i == 0 and len(k):
+                m[0, k] = segments_clear(
+                    field, prev[:1], layer[k], clearance_m, skip_blocked_start=True
+                )[0]
+            elif len(k):
+                m[j, k] = pairs_clear(field, prev[j], layer[k], clearance_m)
+        masks.append(m)
+        prev, prev_ok = layer, node_ok[i]
+    return masks, node_ok
+
+
+def count_blocked_ref(root, layers, masks, node_ok, r_m):
+    r2 = r_m * r_m
+    n = 0
+    prev = np.asarray(root, dtype=np.float64)[None, :]
+    prev_ok = np.ones(1, bool)
+    for layer, m, ok in zip(layers, masks, node_ok):
+        within = (_sq_dists(prev, layer) <= r2) & prev_ok[:, None] & ok[None, :]
+        n += int(np.count_nonzero(within & ~m))
+        prev, prev_ok = layer, ok
+    return n
+
+
+def _scene(rng):
+    """A ground and a few random blocks, as points, and its clearance field."""
+    gx, gy = np.meshgrid(np.arange(-12, 12, 0.3), np.arange(-12, 12, 0.3))
+    parts = [np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])]
+    for _ in range(4):
+        c = rng.uniform(-8, 8, 2)
+        h = rng.uniform(1.0, 5.0)
+        bx, by, bz = np.meshgrid(
+            np.arange(-1.0, 1.0, 0.25), np.arange(-1.0, 1.0, 0.25), np.arange(0.0, h, 0.25)
+        )
+        parts.append(np.column_stack([bx.ravel() + c[0], by.ravel() + c[1], bz.ravel()]))
+    return build_clearance_field(np.concatenate(parts), voxel_m=0.25)
+
+
+def test_graph_helpers_equal_the_numpy_code_they_replaced():
+    rng = np.random.default_rng(2024)
+    field = _scene(rng)
+    n_blocked_nodes = n_blocked_steps = n_unreached = 0
+    for trial in range(60):
+        n_layers = int(rng.integers(1, 6))
+        root = np.array([*rng.uniform(-6, 6, 2), rng.uniform(0.5, 4.0)])
+        layers = []
+        centre = root.copy()
+        for _ in range(n_layers):
+            centre = centre + np.array([*rng.normal(0, 2.0, 2), rng.normal(0, 0.5)])
+            n = int(rng.integers(0 if trial % 7 == 0 else 1, 10))
+            layers.append(centre + rng.uniform(-3, 3, (n, 3)) * np.array([1.0, 1.0, 0.5]))
+        r_m = float(rng.choice([2.5, 5.0, 7.5, math.inf]))
+        clearance = float(rng.choice([0.5, 1.0]))
+
+        masks, node_ok = _edge_masks(field, clearance, root, layers, r_m)
+        ref_masks, ref_ok = edge_masks_ref(field, clearance, root, layers, r_m)
+        assert len(masks) == len(ref_masks) and len(node_ok) == len(ref_ok)
+        for m, rm in zip(masks, ref_masks):
+            assert m.dtype == np.bool_ and m.shape == rm.shape
+            np.testing.assert_array_equal(m, rm)
+        for ok, rok in zip(node_ok, ref_ok):
+            np.testing.assert_array_equal(ok, rok)
+
+        for mask_arg in (None, masks):
+            got = _reachable(root, layers, r_m, mask_arg)
+            ref = reachable_ref(root, layers, r_m, mask_arg)
+            for g, rf in zip(got, ref):
+                np.testing.assert_array_equal(g, rf)
+            n_unreached += sum(int((~g).sum()) for g in got)
+
+        r_used = 5.0 if math.isinf(r_m) else r_m
+        blocked = _count_blocked_steps(root, layers, masks, node_ok, r_used)
+        assert blocked == count_blocked_ref(root, layers, masks, node_ok, r_used)
+        n_blocked_steps += blocked
+        n_blocked_nodes += sum(int((~ok).sum()) for ok in node_ok)
+    # the blocks, the ground and the reach all removed something
+    assert n_blocked_nodes > 20 and n_blocked_steps > 20 and n_unreached > 20
