@@ -48,7 +48,9 @@ def reachable_ref(root, layers, r_m, edge_mask=None):
 def edge_masks_ref(field, clearance_m, root, layers, r_m=math.inf):
     sizes = [len(layer) for layer in layers]
     ok_all = (
-        points_clear(field, np.concatenate(layers), clearance_m) if sum(sizes) else np.zeros(0, bool)
+        points_clear(field, np.concatenate(layers), clearance_m)
+        if sum(sizes)
+        else np.zeros(0, bool)
     )
     node_ok = list(np.split(ok_all, np.cumsum(sizes)[:-1]))
     masks = []
