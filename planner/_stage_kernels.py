@@ -255,3 +255,174 @@ def count_blocked(root, pts, offsets, node_ok, masks, m_off, r2):  # pragma: no 
                 ):
                     n += 1
     return n
+
+
+# ---------------------------------------------------------------------------------------------
+# piecewise polynomials (``planner.trajectory.PolyTrajectory``: knots (N+1,), coefficients
+# (N, K, 3) in local time)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment(knots, t):  # pragma: no cover - compiled
+    """Index of the segment holding ``t`` (clamped to the first and last)."""
+    n_seg = knots.shape[0] - 1
+    i = 0
+    while i < n_seg - 1 and knots[i + 1] <= t:
+        i += 1
+    return i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _poly_point(coeffs, i, tau, out, row):  # pragma: no cover - compiled
+    """out[row] = sum_k coeffs[i, k] tau^k (k ascending)."""
+    n_k = coeffs.shape[1]
+    for a in range(3):
+        out[row, a] = 0.0
+    for k in range(n_k):
+        w = math.pow(tau, k)
+        for a in range(3):
+            out[row, a] += w * coeffs[i, k, a]
+
+
+@njit(cache=True, nogil=True)
+def poly_positions(knots, coeffs, t):  # pragma: no cover - compiled
+    """(M, 3) positions at times ``t`` (M,) as ``PolyTrajectory.position``: the start point
+    before the first knot, the end point after the last."""
+    out = np.empty((t.shape[0], 3))
+    t_end = knots[knots.shape[0] - 1]
+    last = knots.shape[0] - 2
+    for m in range(t.shape[0]):
+        tm = t[m]
+        if tm > t_end:
+            _poly_point(coeffs, last, t_end - knots[last], out, m)
+            continue
+        tq = max(tm, knots[0])
+        i = _segment(knots, tq)
+        _poly_point(coeffs, i, tq - knots[i], out, m)
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _comb(k, j):  # pragma: no cover - compiled
+    """C(k, j) as a float (exact for the small k of a spline)."""
+    out = 1.0
+    for m in range(j):
+        out = out * (k - m) / (m + 1)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _speed_bound(coeffs, i, tau0, length, bern):  # pragma: no cover - compiled
+    """``planner.safety.speed_bound``: |x'| on local times [tau0, tau0 + length] of segment
+    i is at most n / length times the longest step between the Bernstein control points of
+    the curve there (``bern`` (K, K): power coefficients on [0, 1] -> control points)."""
+    n_k = coeffs.shape[1]
+    n = n_k - 1
+    if not length > 0 or n == 0:
+        return 0.0
+    rep = np.zeros((n_k, 3))  # coefficients in u in [0, 1] of the curve at tau0 + length u
+    for k in range(n_k):
+        for j in range(k + 1):
+            w = _comb(k, j) * math.pow(tau0, k - j) * math.pow(length, j)
+            for a in range(3):
+                rep[j, a] += w * coeffs[i, k, a]
+    best = 0.0
+    prev = np.zeros(3)
+    for j in range(n_k):
+        s = 0.0
+        for a in range(3):
+            p = 0.0
+            for k in range(n_k):
+                p += bern[j, k] * rep[k, a]
+            if j:
+                s += (p - prev[a]) ** 2
+            prev[a] = p
+        if j and s > best:
+            best = s
+    return n / length * math.sqrt(best)
+
+
+@njit(cache=True, nogil=True)
+def sample_curve(knots, coeffs, bern, t0, t1, spacing, max_samples):  # pragma: no cover - compiled
+    """``planner.safety``'s check samples over [t0, t1]: times (S,), the speed bound of each
+    interval (S-1,) and the positions (S, 3). Each knot segment clipped to the window gets
+    ceil(bound x length / spacing) equal steps (at least one; scaled down to fit
+    ``max_samples``); before the curve's start and after its end it is a held point (speed
+    0), sampled once at t0 / t1."""
+    n_seg = knots.shape[0] - 1
+    t_start = knots[0]
+    t_end = knots[n_seg]
+    a_w = max(t0, t_start)
+    b_w = min(t1, t_end)
+    if not b_w > a_w:  # the window lies outside the curve's range: a constant point there
+        ts = np.array([t0, t1])
+        return ts, np.zeros(1), poly_positions(knots, coeffs, ts)
+    lo = np.empty(n_seg)
+    hi = np.empty(n_seg)
+    vb = np.empty(n_seg)
+    counts = np.empty(n_seg, np.int64)
+    n_p = 0
+    total = 0
+    for i in range(n_seg):
+        a = max(a_w, knots[i])
+        b = min(b_w, knots[i + 1])
+        if b > a:
+            tau0 = a - knots[i]
+            v = _speed_bound(coeffs, i, tau0, (b - knots[i]) - tau0, bern)
+            lo[n_p] = a
+            hi[n_p] = b
+            vb[n_p] = v
+            # (1 - 1e-9): a bound that is a multiple of the spacing up to rounding needs no
+            # extra step
+            c = max(1, int(math.ceil(v * (b - a) / spacing * (1 - 1e-9))))
+            counts[n_p] = c
+            total += c
+            n_p += 1
+    budget = max_samples - 1 - (1 if a_w > t0 else 0) - (1 if t1 > b_w else 0)
+    if total > budget:  # longer steps: a coarser but still certified bound
+        scaled = 0
+        for p in range(n_p):
+            counts[p] = max(1, int(math.floor(counts[p] * (budget - n_p) / total)))
+            scaled += counts[p]
+        total = scaled
+    n_s = total + 1 + (1 if a_w > t0 else 0) + (1 if t1 > b_w else 0)
+    ts = np.empty(n_s)
+    vs = np.empty(n_s - 1)
+    s = 0
+    if a_w > t0:  # before t_start the curve holds its start point: zero speed
+        ts[0] = t0
+        vs[0] = 0.0
+        s = 1
+    for p in range(n_p):
+        m = counts[p]
+        step = (hi[p] - lo[p]) / m
+        for q in range(m):
+            ts[s] = q * step + lo[p]  # numpy.linspace's points
+            vs[s] = vb[p]
+            s += 1
+    ts[s] = b_w
+    if t1 > b_w:
+        vs[s] = 0.0
+        ts[s + 1] = t1
+    return ts, vs, poly_positions(knots, coeffs, ts)
+
+
+@njit(cache=True, nogil=True)
+def knot_jumps(knots, coeffs, t):  # pragma: no cover - compiled
+    """``planner.safety._knot_jumps``: (S-1,) the position jump at the end of each sample
+    interval that ends on an interior knot (0 elsewhere; 0 for a continuous spline)."""
+    out = np.zeros(t.shape[0] - 1)
+    end = np.empty((1, 3))
+    for i in range(1, knots.shape[0] - 1):
+        # the first sample at or after the knot (searchsorted, side left)
+        j = 0
+        while j < t.shape[0] and t[j] < knots[i]:
+            j += 1
+        j -= 1
+        if 0 <= j < out.shape[0] and t[j + 1] == knots[i]:
+            _poly_point(coeffs, i - 1, knots[i] - knots[i - 1], end, 0)
+            s = 0.0
+            for a in range(3):
+                s += (end[0, a] - coeffs[i, 0, a]) ** 2
+            out[j] = math.sqrt(s)
+    return out

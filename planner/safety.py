@@ -50,6 +50,7 @@ from math import comb
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .errors import InputError
 from .smoothing import HalfSpace, SmoothResult, SplineSmoother
 from .trajectory import PolyTrajectory
@@ -280,63 +281,6 @@ class _Samples:
     d0: float
 
 
-def _sample_times(
-    traj: PolyTrajectory, t0: float, t1: float, params: SafetyParams
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sample times (S,) and per-interval speed bounds (S-1,) over [t0, t1]."""
-    a_w = max(t0, traj.t_start)
-    b_w = min(t1, traj.t_end)
-    if not b_w > a_w:  # the window lies outside the curve's range: it is a constant point there
-        return np.array([t0, t1]), np.zeros(1)
-    knots = traj.times
-    pieces: list[tuple[float, float, float]] = []  # (start, end, speed bound)
-    for i in range(knots.shape[0] - 1):
-        lo, hi = max(a_w, float(knots[i])), min(b_w, float(knots[i + 1]))
-        if hi > lo:
-            pieces.append(
-                (lo, hi, speed_bound(traj, i, lo - float(knots[i]), hi - float(knots[i])))
-            )
-    lengths = np.array([v * (hi - lo) for lo, hi, v in pieces])
-    # (1 - 1e-9): a bound that is an exact multiple of the spacing up to rounding needs no extra step
-    counts = np.maximum(1, np.ceil(lengths / params.check_spacing_m * (1 - 1e-9))).astype(np.int64)
-    budget = params.max_samples - 1 - (a_w > t0) - (t1 > b_w)
-    if counts.sum() > budget:  # scale down: longer steps, a coarser but still certified bound
-        counts = np.maximum(1, np.floor(counts * (budget - len(pieces)) / counts.sum())).astype(
-            np.int64
-        )
-    ts: list[np.ndarray] = []
-    vs: list[np.ndarray] = []
-    if a_w > t0:  # before t_start the curve holds its start point: zero speed
-        ts.append(np.array([t0]))
-        vs.append(np.zeros(1))
-    for (lo, hi, v), m in zip(pieces, counts):
-        ts.append(np.linspace(lo, hi, int(m) + 1)[:-1])
-        vs.append(np.full(int(m), v))
-    ts.append(np.array([b_w]))
-    if t1 > b_w:
-        ts.append(np.array([t1]))
-        vs.append(np.zeros(1))
-    return np.concatenate(ts), np.concatenate(vs)
-
-
-def _knot_jumps(traj: PolyTrajectory, t: np.ndarray) -> np.ndarray:
-    """(S-1,) position jump at the end of each sample interval that ends on an interior knot.
-
-    A sample on a knot is evaluated with the next segment; if the curve were discontinuous
-    there (the smoother's never is: continuity >= 2), the interval's own end point differs by
-    the jump, which the bound then subtracts. Zero elsewhere.
-    """
-    out = np.zeros(t.shape[0] - 1)
-    knots = traj.times
-    c = traj.coefficients
-    for i in range(1, knots.shape[0] - 1):
-        j = int(np.searchsorted(t, knots[i])) - 1
-        if 0 <= j < out.shape[0] and t[j + 1] == knots[i]:
-            end = np.power(knots[i] - knots[i - 1], np.arange(c.shape[1])) @ c[i - 1]
-            out[j] = float(np.linalg.norm(end - c[i, 0]))
-    return out
-
-
 def _query(nearest: NearestFn, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d_raw, near = nearest(x)
     d_raw = np.array(d_raw, dtype=np.float64)
@@ -362,16 +306,22 @@ def _evaluate(
         raise InputError(f"check window [{t0}, {t1}] must be finite with t1 > t0")
     if not (np.isfinite(clearance_m) and clearance_m > 0):
         raise InputError(f"clearance_m must be positive and finite, got {clearance_m}")
-    t, v = _sample_times(traj, float(t0), float(t1), params)
-    x = traj.position(t)
+    knots, coeffs = traj.times, traj.coefficients
+    t, v, x = _sk.sample_curve(
+        knots,
+        coeffs,
+        _bernstein_matrix(coeffs.shape[1] - 1),
+        float(t0),
+        float(t1),
+        float(params.check_spacing_m),
+        int(params.max_samples),
+    )
     d_raw, near = _query(nearest, x)
     cap = nearest_radius_m(clearance_m, params)
     for level in range(params.refine_levels + 1):
         d = np.minimum(d_raw, cap)  # inf (beyond the radius) -> the radius: a lower bound
         h = np.diff(t)
-        d_end = d[1:] - _knot_jumps(
-            traj, t
-        )  # the curve's own end of each interval (see _knot_jumps)
+        d_end = d[1:] - _sk.knot_jumps(knots, coeffs, t)  # the curve's own end of each interval
         lb = np.minimum(np.minimum(d[:-1], d_end), 0.5 * (d[:-1] + d_end - v * h))
         d0 = float(d[0])
         thr_s = np.full(t.shape, float(clearance_m))
@@ -390,7 +340,7 @@ def _evaluate(
         if level == params.refine_levels or split.size == 0:
             break
         t_mid = 0.5 * (t[split] + t[split + 1])
-        x_mid = traj.position(t_mid)
+        x_mid = _sk.poly_positions(knots, coeffs, t_mid)
         d_mid, near_mid = _query(nearest, x_mid)
         order = np.argsort(np.concatenate([t, t_mid]), kind="stable")
         t = np.concatenate([t, t_mid])[order]

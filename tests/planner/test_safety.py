@@ -646,3 +646,96 @@ def test_rushing_at_a_wall_is_refused_fast_and_a_gentle_approach_is_repaired_or_
             assert rep.ok and rep.iterations >= 1, rep.detail
             _, d = dense_min(rep.result.trajectory, 0.0, 4.0, wall)
             assert d.min() >= CLEAR
+
+
+def _sample_times_ref(traj, t0, t1, params):
+    """The numpy sampling the compiled ``sample_curve`` replaced (per-segment speed_bound)."""
+    a_w = max(t0, traj.t_start)
+    b_w = min(t1, traj.t_end)
+    if not b_w > a_w:
+        return np.array([t0, t1]), np.zeros(1)
+    knots = traj.times
+    pieces = []
+    for i in range(knots.shape[0] - 1):
+        lo, hi = max(a_w, float(knots[i])), min(b_w, float(knots[i + 1]))
+        if hi > lo:
+            pieces.append(
+                (lo, hi, speed_bound(traj, i, lo - float(knots[i]), hi - float(knots[i])))
+            )
+    lengths = np.array([v * (hi - lo) for lo, hi, v in pieces])
+    counts = np.maximum(1, np.ceil(lengths / params.check_spacing_m * (1 - 1e-9))).astype(np.int64)
+    budget = params.max_samples - 1 - (a_w > t0) - (t1 > b_w)
+    if counts.sum() > budget:
+        counts = np.maximum(1, np.floor(counts * (budget - len(pieces)) / counts.sum())).astype(
+            np.int64
+        )
+    ts, vs = [], []
+    if a_w > t0:
+        ts.append(np.array([t0]))
+        vs.append(np.zeros(1))
+    for (lo, hi, v), m in zip(pieces, counts):
+        ts.append(np.linspace(lo, hi, int(m) + 1)[:-1])
+        vs.append(np.full(int(m), v))
+    ts.append(np.array([b_w]))
+    if t1 > b_w:
+        ts.append(np.array([t1]))
+        vs.append(np.zeros(1))
+    return np.concatenate(ts), np.concatenate(vs)
+
+
+def _knot_jumps_ref(traj, t):
+    out = np.zeros(t.shape[0] - 1)
+    knots, c = traj.times, traj.coefficients
+    for i in range(1, knots.shape[0] - 1):
+        j = int(np.searchsorted(t, knots[i])) - 1
+        if 0 <= j < out.shape[0] and t[j + 1] == knots[i]:
+            end = np.power(knots[i] - knots[i - 1], np.arange(c.shape[1])) @ c[i - 1]
+            out[j] = float(np.linalg.norm(end - c[i, 0]))
+    return out
+
+
+def test_compiled_sampling_matches_the_numpy_sampling_it_replaced():
+    """``_stage_kernels.sample_curve`` / ``knot_jumps`` / ``poly_positions`` against the numpy
+    code they replaced: the same number of samples, times and speed bounds to 1e-12 relative
+    (the Bernstein products are summed in another order), positions equal to
+    ``PolyTrajectory.position`` to 1e-12 m; windows inside, across and outside the curve,
+    sample caps that bind, discontinuous pieces."""
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.safety import _bernstein_matrix
+
+    rng = np.random.default_rng(17)
+    n_capped = n_jumps = 0
+    for trial in range(200):
+        tr = random_traj(rng, n_seg=int(rng.integers(1, 5)), scale=float(rng.uniform(0.5, 8)))
+        if trial % 5 == 0:  # discontinuous at the knots: non-zero jumps
+            c = tr.coefficients.copy()
+            c[1:, 0] += rng.normal(0, 0.3, (c.shape[0] - 1, 3))
+            tr = PolyTrajectory(times=tr.times, coefficients=c)
+        span = tr.t_end - tr.t_start
+        t0 = tr.t_start + float(rng.uniform(-0.5, 0.8)) * span
+        t1 = t0 + float(rng.uniform(0.05, 1.5)) * span
+        params = SafetyParams(
+            check_spacing_m=float(rng.choice([0.02, 0.1, 0.5])),
+            max_samples=int(rng.choice([20, 200, 2000])),
+        )
+        t_ref, v_ref = _sample_times_ref(tr, t0, t1, params)
+        t, v, x = sk.sample_curve(
+            tr.times,
+            tr.coefficients,
+            _bernstein_matrix(tr.order),
+            t0,
+            t1,
+            params.check_spacing_m,
+            params.max_samples,
+        )
+        assert t.shape == t_ref.shape and v.shape == v_ref.shape
+        np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(v, v_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            x, tr.position(t), rtol=0, atol=1e-12 * max(1.0, np.abs(x).max())
+        )
+        jumps = sk.knot_jumps(tr.times, tr.coefficients, t)
+        np.testing.assert_allclose(jumps, _knot_jumps_ref(tr, t), rtol=1e-12, atol=1e-12)
+        n_capped += int(t.shape[0] >= params.max_samples - 2)
+        n_jumps += int((jumps > 0).any())
+    assert n_capped > 5 and n_jumps > 5
