@@ -426,3 +426,36 @@ def knot_jumps(knots, coeffs, t):  # pragma: no cover - compiled
                 s += (end[0, a] - coeffs[i, 0, a]) ** 2
             out[j] = math.sqrt(s)
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# yaw (``planner.yaw``)
+
+
+@njit(cache=True, nogil=True)
+def yaw_track(t, cam, tgt, yaw0, rate_max, min_range):  # pragma: no cover - compiled
+    """``planner.yaw.yaw_profile``'s rate-limited pointing: (yaw (M,), bearing (M,)) from the
+    camera positions ``cam`` (M, 3) at the target positions ``tgt`` (M, 3), starting at
+    ``yaw0``: each sample turns the shortest way towards the bearing, by at most
+    ``rate_max`` times the time step; below ``min_range`` horizontally the last bearing is
+    held."""
+    m = t.shape[0]
+    yaw = np.empty(m)
+    bearing = np.empty(m)
+    two_pi = 2.0 * math.pi
+    prev = yaw0
+    held = prev  # last defined bearing (unwrapped), for the undefined-range case
+    for k in range(m):
+        dx = tgt[k, 0] - cam[k, 0]
+        dy = tgt[k, 1] - cam[k, 1]
+        if math.hypot(dx, dy) >= min_range:
+            want = prev + ((math.atan2(dy, dx) - prev + math.pi) % two_pi - math.pi)
+        else:
+            want = held
+        held = want
+        bearing[k] = want
+        if k:
+            step = rate_max * (t[k] - t[k - 1])
+            prev += min(max(want - prev, -step), step)
+        yaw[k] = prev
+    return yaw, bearing

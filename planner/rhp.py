@@ -111,7 +111,7 @@ from .safety import (
 from .smoothing import SmoothResult, SplineSmoother
 from .trajectory import PolyTrajectory
 from .viewsphere import view_spheres_at
-from .yaw import YawTrajectory, yaw_profile
+from .yaw import YawTrajectory, _pointing
 
 __all__ = [
     "CONSTRAINTS",
@@ -1408,13 +1408,13 @@ class RecedingHorizonPlanner:
         times = ctx.times
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
         ty = np.linspace(times[0], times[-1], n_yaw)
-        yaw = yaw_profile(
+        yaw = _pointing(  # yaw_profile without re-checking the planner's own arrays
             ty,
-            np.asarray(traj.position(ty)),
+            _sk.poly_positions(traj.times, traj.coefficients, ty),
             self._actor_centres(ctx.fit, ty),
-            ctx.x0.yaw,
+            float(ctx.x0.yaw),
             cfg.yaw.yaw_rate_max_rad_s,
-            min_range_m=cfg.yaw.min_horizontal_range_m,
+            cfg.yaw.min_horizontal_range_m,
         )
         ctx.watch.lap("yaw")
         viewpoints = np.asarray(dag.points, dtype=np.float64)

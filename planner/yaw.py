@@ -18,11 +18,11 @@ When the actor is (almost) straight below or above the camera (horizontal range 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .errors import InputError
 
 __all__ = ["YawParams", "YawTrajectory", "yaw_profile"]
@@ -99,6 +99,18 @@ class YawTrajectory:
         for name, a in (("times", t), ("yaw_rad", y), ("bearing_rad", b)):
             a.setflags(write=False)
             object.__setattr__(self, name, a)
+
+    @classmethod
+    def _trusted(
+        cls, times: np.ndarray, yaw_rad: np.ndarray, bearing_rad: np.ndarray
+    ) -> YawTrajectory:
+        """From float64 arrays (M,) already known to be finite, with strictly increasing
+        times (e.g. ``yaw_profile``'s own): no checks, no copies; they are made read-only."""
+        traj = object.__new__(cls)
+        for name, a in (("times", times), ("yaw_rad", yaw_rad), ("bearing_rad", bearing_rad)):
+            a.setflags(write=False)
+            object.__setattr__(traj, name, a)
+        return traj
 
     @property
     def t_start(self) -> float:
@@ -198,22 +210,30 @@ def yaw_profile(
         raise InputError(f"yaw0_rad must be finite, got {yaw0_rad}")
     if not (np.isfinite(yaw_rate_max_rad_s) and yaw_rate_max_rad_s > 0):
         raise InputError(f"yaw_rate_max_rad_s must be positive, got {yaw_rate_max_rad_s}")
-    d = tgt[:, :2] - cam[:, :2]
-    defined = (np.hypot(d[:, 0], d[:, 1]) >= min_range_m).tolist()
-    raw = np.arctan2(d[:, 1], d[:, 0]).tolist()
-    steps = (yaw_rate_max_rad_s * np.diff(t)).tolist()
-    # the rate limit makes each sample depend on the previous one: a scalar loop on floats
-    two_pi = 2.0 * math.pi
-    yaw = [float(yaw0_rad)] * m
-    bearing = [0.0] * m
-    prev = float(yaw0_rad)
-    held = prev  # last defined bearing (unwrapped), for the undefined-range case
-    for k in range(m):
-        want = prev + ((raw[k] - prev + math.pi) % two_pi - math.pi) if defined[k] else held
-        held = want
-        bearing[k] = want
-        if k:
-            step = steps[k - 1]
-            prev += min(max(want - prev, -step), step)
-            yaw[k] = prev
-    return YawTrajectory(times=t, yaw_rad=np.array(yaw), bearing_rad=np.array(bearing))
+    # fresh writable C arrays: the kernel's one signature (and the result owns its times)
+    t = np.array(t, order="C")
+    return _pointing(
+        t,
+        np.array(cam, order="C"),
+        np.array(tgt, order="C"),
+        float(yaw0_rad),
+        float(yaw_rate_max_rad_s),
+        float(min_range_m),
+    )
+
+
+def _pointing(
+    times: np.ndarray,
+    cam_p_enu_m: np.ndarray,
+    target_p_enu_m: np.ndarray,
+    yaw0_rad: float,
+    yaw_rate_max_rad_s: float,
+    min_range_m: float,
+) -> YawTrajectory:
+    """``yaw_profile`` for inputs the caller made itself and knows to be valid (the
+    planner: its own sample times, spline positions and predicted centres, all finite
+    float64, C-contiguous, writable): no checks, no copies."""
+    yaw, bearing = _sk.yaw_track(
+        times, cam_p_enu_m, target_p_enu_m, yaw0_rad, yaw_rate_max_rad_s, min_range_m
+    )
+    return YawTrajectory._trusted(times, yaw, bearing)

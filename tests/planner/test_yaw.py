@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -163,3 +165,50 @@ def test_scalar_yaw_rate_equals_the_array_answer():
         [-1.0, 0.0, 0.05, 1.0, 1.05, 3.99, 4.0, 9.0]
     )  # before, at and between samples, after
     np.testing.assert_array_equal(np.array([traj.yaw_rate(float(x)) for x in q]), traj.yaw_rate(q))
+
+
+def _yaw_loop_ref(t, cam, tgt, yaw0, rate_max, min_range):
+    """The Python loop the compiled ``yaw_track`` replaced."""
+    m = t.shape[0]
+    d = tgt[:, :2] - cam[:, :2]
+    defined = (np.hypot(d[:, 0], d[:, 1]) >= min_range).tolist()
+    raw = np.arctan2(d[:, 1], d[:, 0]).tolist()
+    steps = (rate_max * np.diff(t)).tolist()
+    yaw = [float(yaw0)] * m
+    bearing = [0.0] * m
+    prev = float(yaw0)
+    held = prev
+    for k in range(m):
+        want = prev + ((raw[k] - prev + math.pi) % (2 * math.pi) - math.pi) if defined[k] else held
+        held = want
+        bearing[k] = want
+        if k:
+            step = steps[k - 1]
+            prev += min(max(want - prev, -step), step)
+            yaw[k] = prev
+    return np.array(yaw), np.array(bearing)
+
+
+def test_compiled_profile_equals_the_python_loop_it_replaced():
+    """Random tracks with whole turns, rate limits that bind and samples right above the
+    actor (undefined bearing): the same yaw and bearing as the old loop, to 1e-12 rad (atan2
+    and hypot from another libm build may differ in the last bit)."""
+    rng = np.random.default_rng(5)
+    n_held = n_limited = 0
+    for _ in range(200):
+        m = int(rng.integers(1, 60))
+        t = np.cumsum(rng.uniform(0.02, 0.3, m))
+        cam = np.cumsum(rng.normal(0, 1.0, (m, 3)), axis=0)
+        tgt = cam + rng.normal(0, 3.0, (m, 3))
+        over = rng.random(m) < 0.1
+        tgt[over, :2] = cam[over, :2] + rng.normal(0, 0.01, (int(over.sum()), 2))
+        yaw0 = float(rng.uniform(-20, 20))
+        rate = float(rng.choice([0.5, 1.5, 10.0]))
+        traj = yaw_profile(t, cam, tgt, yaw0, rate, min_range_m=0.1)
+        y_ref, b_ref = _yaw_loop_ref(t, cam, tgt, yaw0, rate, 0.1)
+        np.testing.assert_allclose(traj.yaw_rad, y_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(traj.bearing_rad, b_ref, rtol=0, atol=1e-12)
+        assert traj.yaw_rad[0] == yaw0
+        n_held += int(over.any())
+        n_limited += int(np.any(np.abs(np.diff(traj.yaw_rad)) >= rate * np.diff(t) - 1e-12))
+    assert n_held > 50 and n_limited > 50
