@@ -1,7 +1,8 @@
 """Suite-wide fixtures and checks.
 
 Helpers that several test modules share are fixtures here (test modules never import each
-other): ``free_port`` and ``isolated_pair`` (zenoh sessions that talk only to each other),
+other): ``free_port``, ``comms_config`` (a loopback zenoh peer that listens on or connects to
+one endpoint) and ``isolated_pair`` (two such configs that talk only to each other),
 ``wait_for`` (poll a condition with a deadline), ``moving_rectangle`` (synthetic footage).
 """
 
@@ -37,25 +38,29 @@ def _free_port(kind: int = socket.SOCK_STREAM) -> int:
         return int(s.getsockname()[1])
 
 
+def _comms_config(endpoint: str, *, listen: bool, namespace: str = "") -> CommsConfig:
+    """A peer on loopback only, no discovery: one side listens on ``endpoint``, the other
+    connects to it."""
+    z = ZenohConfig(
+        mode="peer",
+        auto_discovery=False,
+        listen_endpoints=(endpoint,) if listen else (),
+        connect_endpoints=() if listen else (endpoint,),
+        multicast_scouting=False,
+        gossip_scouting=False,
+        connect_retry_period_ms=100,
+    )
+    return CommsConfig(namespace=namespace, zenoh=z)
+
+
 def _isolated_pair(namespace: str = "") -> tuple[CommsConfig, CommsConfig]:
     """(listen, connect): two comms configs that talk only to each other over a fresh
     loopback port (no scouting, no well-known endpoint)."""
-    port = _free_port()
-    listen = CommsConfig(
-        namespace=namespace,
-        zenoh=ZenohConfig(
-            auto_discovery=False, gossip_scouting=False, listen_endpoints=(f"tcp/127.0.0.1:{port}",)
-        ),
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    return (
+        _comms_config(endpoint, listen=True, namespace=namespace),
+        _comms_config(endpoint, listen=False, namespace=namespace),
     )
-    connect = CommsConfig(
-        namespace=namespace,
-        zenoh=ZenohConfig(
-            auto_discovery=False,
-            gossip_scouting=False,
-            connect_endpoints=(f"tcp/127.0.0.1:{port}",),
-        ),
-    )
-    return listen, connect
 
 
 def _wait_for(
@@ -77,6 +82,12 @@ def _wait_for(
 @pytest.fixture(scope="session")
 def free_port() -> Callable[..., int]:
     return _free_port
+
+
+@pytest.fixture(scope="session")
+def comms_config() -> Callable[..., CommsConfig]:
+    """``comms_config(endpoint, listen=True|False, namespace="")``."""
+    return _comms_config
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 
 import pytest
@@ -17,7 +16,6 @@ from darhp.comms.map_origin import (
     encode_map_origin,
 )
 from darhp.comms.session import open_session
-from tests.service.harness import comms_config, free_port
 
 
 def test_round_trip_and_rejects() -> None:
@@ -36,9 +34,10 @@ def test_round_trip_and_rejects() -> None:
         MapOrigin(float("nan"), 0.0, 0.0)
 
 
-def test_a_late_subscriber_gets_the_origin_by_query_and_rejects_are_counted() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    pub_cfg, sub_cfg = comms_config(endpoint, listen=True), comms_config(endpoint, listen=False)
+def test_a_late_subscriber_gets_the_origin_by_query_and_rejects_are_counted(
+    isolated_pair,
+) -> None:
+    pub_cfg, sub_cfg = isolated_pair()
     origin = MapOrigin(47.39, 8.54, 490.0)
     with open_session(pub_cfg) as s1, MapOriginPublisher(s1, pub_cfg, origin) as pub:
         got = threading.Event()

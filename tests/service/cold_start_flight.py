@@ -1,19 +1,17 @@
 """Child process of ``test_cold_start``: one short chase with a map from whatever numba
 cache ``NUMBA_CACHE_DIR`` points at; prints one JSON record of what happened, with times
-on this process's monotonic clock. Not a test module (no test_ prefix).
+on this process's monotonic clock. The suite does not collect it (no test_ prefix):
+``test_cold_start`` runs it in a fresh process, with the service tests' fixtures::
 
-    NUMBA_CACHE_DIR=$(mktemp -d) python -m tests.service.cold_start_flight
+    NUMBA_CACHE_DIR=$(mktemp -d) python -m pytest -q -s tests/service/cold_start_flight.py
 """
 
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 import numpy as np
-
-from tests.service.harness import closed_loop
 
 START_MAP_ENU_M = np.array(
     [-29.0, -12.0, 0.0]
@@ -21,7 +19,7 @@ START_MAP_ENU_M = np.array(
 CHASE_S = 8.0
 
 
-def main() -> int:
+def test_flight_record(closed_loop) -> None:
     from darhp.service.config import MapFrameConfig
     from darhp.sim.world.world import make_world
 
@@ -55,8 +53,3 @@ def main() -> int:
         rec["lambda"] = pt.get("lambda")
         rec["exit_code"] = svc.stop()
     print("COLD-START-RECORD " + json.dumps(rec))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,7 +11,6 @@ from darhp.comms.map_origin import MapOrigin, MapOriginPublisher
 from darhp.planner.frames import enu_to_ned, ned_to_geodetic
 from darhp.service.config import MapFrameConfig
 from darhp.sim.vehicle.px4 import DEFAULT_HOME_LAT_LON_ALT
-from tests.service.harness import closed_loop
 
 pytestmark = pytest.mark.slow
 START_MAP_ENU_M = np.array(
@@ -33,7 +32,9 @@ def origin_for(start_enu_m: np.ndarray) -> MapOrigin:
     return MapOrigin(lat, lon, alt)
 
 
-def test_geodetic_origin_from_zenoh_aligns_the_map_and_the_chase_flies(world_data) -> None:
+def test_geodetic_origin_from_zenoh_aligns_the_map_and_the_chase_flies(
+    world_data, closed_loop
+) -> None:
     frame = {"frame": MapFrameConfig(alignment="geodetic")}
     with closed_loop(world_data.track, map_cloud=world_data.background, vehicle=frame) as (
         veh,
@@ -56,7 +57,9 @@ def test_geodetic_origin_from_zenoh_aligns_the_map_and_the_chase_flies(world_dat
             assert svc.stop() == 0
 
 
-def test_a_map_outside_the_geofence_refuses_to_arm_with_a_clear_message(world_data) -> None:
+def test_a_map_outside_the_geofence_refuses_to_arm_with_a_clear_message(
+    world_data, closed_loop
+) -> None:
     far = origin_for(
         START_MAP_ENU_M + np.array([0.0, 2000.0, 0.0])
     )  # the map is 2 km north of the drone

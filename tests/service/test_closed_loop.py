@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from darhp.comms import codec
-from tests.service.harness import closed_loop
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +31,7 @@ def world_data():
     return make_world(0, points=30_000, duration_s=60.0)
 
 
-def test_closed_loop_chase(world_data) -> None:
+def test_closed_loop_chase(world_data, closed_loop) -> None:
     from darhp.service.config import MapFrameConfig
 
     frame_cfg = {"frame": MapFrameConfig(offset_enu_m=tuple(float(x) for x in -START_MAP_ENU_M))}
@@ -112,10 +111,8 @@ def test_closed_loop_chase(world_data) -> None:
     assert "chasing" in seen and "stopped" in seen, seen
 
 
-def test_geofence_and_max_speed_bound_the_chase() -> None:
+def test_geofence_and_max_speed_bound_the_chase(closed_loop, straight_track) -> None:
     """The actor walks out of a 10 m fence: the vehicle stops at the fence; speed <= 2 m/s."""
-    from tests.service.harness import straight_track
-
     track = straight_track(
         np.array([6.0, 0.0, 0.0]), 0.0, 25.0, 20.0
     )  # ~1.25 m/s east, out of the fence

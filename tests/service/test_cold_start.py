@@ -32,7 +32,18 @@ def test_first_flight_from_an_empty_numba_cache(tmp_path: Path) -> None:
     cache.mkdir()
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "tests.service.cold_start_flight"],
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-s",
+            "-p",
+            "no:cacheprovider",
+            "-o",
+            "timeout=590",
+            "tests/service/cold_start_flight.py",
+        ],
         cwd=REPO,
         env=env,
         capture_output=True,

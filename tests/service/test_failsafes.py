@@ -18,15 +18,6 @@ import pytest
 from darhp.planner.rhp import RecedingHorizonPlanner
 from darhp.service.config import DarhpConfig
 from darhp.service.sdnotify import SdNotifier
-from tests.service.harness import (
-    ServiceThread,
-    Vehicle,
-    World,
-    comms_config,
-    free_port,
-    service_config,
-    straight_track,
-)
 
 pytestmark = pytest.mark.slow
 
@@ -50,9 +41,9 @@ class FaultyPlanner(RecedingHorizonPlanner):
 
 
 class Flight:
-    def __init__(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-        self.track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 60.0, 120.0)
+    def __init__(self, endpoint: str, track: object) -> None:
+        self.endpoint = endpoint
+        self.track = track
         self.notify_name = f"darhp-test-{uuid.uuid4().hex}"
         self.sysd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sysd.bind(b"\0" + self.notify_name.encode())
@@ -86,10 +77,16 @@ class Flight:
 
 
 @pytest.fixture(scope="module")
-def flight():
-    f = Flight()
+def flight(free_port, straight_track, sim_vehicle, world_publisher, service_config, service_thread):
+    f = Flight(
+        f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",
+        straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 60.0, 120.0),
+    )
     # PX4 set up as deploy/README.md recommends: offboard loss -> Hold (COM_OBL_RC_ACT 5)
-    with Vehicle(params={"COM_OBL_RC_ACT": 5}) as veh, World(f.endpoint, f.track) as world:
+    with (
+        sim_vehicle(params={"COM_OBL_RC_ACT": 5}) as veh,
+        world_publisher(f.endpoint, f.track) as world,
+    ):
         cfg = service_config(
             veh.port,
             f.endpoint,
@@ -101,7 +98,7 @@ def flight():
         )
         planner = FaultyPlanner(cfg)
         notifier = SdNotifier({"NOTIFY_SOCKET": "@" + f.notify_name, "WATCHDOG_USEC": "400000"})
-        with ServiceThread(cfg, planner=planner, notifier=notifier) as svc:
+        with service_thread(cfg, planner=planner, notifier=notifier) as svc:
             f.veh, f.world, f.svc, f.planner, f.cfg = veh, world, svc, planner, cfg
             assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
             assert veh.wait(lambda: svc.service.planner_thread.stats.replans > 0, 60.0)
@@ -329,6 +326,6 @@ def test_stop_leaves_offboard_into_hold(flight: Flight) -> None:
     assert any(g.startswith("STOPPING=1") for g in grams), grams
 
 
-def test_harness_comms_helpers_are_loopback_only() -> None:
+def test_harness_comms_helpers_are_loopback_only(comms_config) -> None:
     cfg = comms_config("tcp/127.0.0.1:1", listen=True)
     assert cfg.zenoh.listen_endpoints == ("tcp/127.0.0.1:1",) and not cfg.zenoh.auto_discovery

@@ -38,7 +38,6 @@ from darhp.comms.session import open_session
 from darhp.planner.cloud import RgbCloud
 from darhp.planner.geometry import Pose, StampedPose
 from darhp.planner.outcomes import Trigger
-from tests.service.harness import closed_loop, comms_config, straight_track
 
 pytestmark = pytest.mark.slow
 
@@ -220,7 +219,9 @@ class Corpus:
         )
 
 
-def test_malformed_inputs_never_move_the_flying_service() -> None:
+def test_malformed_inputs_never_move_the_flying_service(
+    closed_loop, comms_config, straight_track
+) -> None:
     track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 600.0, 600.0)  # walks ~460 s at 1.3 m/s
     # every malformed cloud is decoded (no rate limit), so the decoder itself is fuzzed
     limits = LimitsConfig(cloud_min_interval_s=0.0)

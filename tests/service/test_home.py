@@ -9,31 +9,25 @@ import numpy as np
 import pytest
 
 from darhp.sim.vehicle.px4 import SimVehicle
-from tests.service.harness import (
-    ServiceThread,
-    Vehicle,
-    World,
-    free_port,
-    service_config,
-    straight_track,
-)
 
 pytestmark = pytest.mark.slow
 HOVER_NED_M = np.array([9.0, -6.0, -5.0])  # 10.8 m from home, 5 m up
 
 
-def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it() -> None:
+def test_restart_in_the_air_waits_for_home_position_and_centres_the_fence_on_it(
+    free_port, straight_track, sim_vehicle, world_publisher, service_config, service_thread
+) -> None:
     sim = SimVehicle()
     sim.start_hovering(HOVER_NED_M)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     track = straight_track(
         np.array([-4.0, 9.0, 0.0]), 0.0, 10.0, 60.0
     )  # east of the hover point in ENU
-    with Vehicle(sim=sim, home_delay_s=4.0) as veh, World(endpoint, track):
+    with sim_vehicle(sim=sim, home_delay_s=4.0) as veh, world_publisher(endpoint, track):
         with veh.server.locked() as v:
             home_ned = v.home.p_ned_m.copy()
         cfg = service_config(veh.port, endpoint, vehicle={"health_timeout_s": 30.0})
-        with ServiceThread(cfg) as svc:
+        with service_thread(cfg) as svc:
             assert svc.wait_state({"entering_offboard", "chasing"}, 40.0), svc.visited()
             service = svc.service
             # it waited for the late HOME_POSITION ...

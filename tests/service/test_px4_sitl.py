@@ -17,16 +17,20 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 URL = os.environ.get("DARHP_PX4_URL", "")
 pytestmark = [
@@ -37,6 +41,138 @@ pytestmark = [
 ]
 REPO = Path(__file__).resolve().parents[2]
 RESULTS: dict[str, Any] = {}
+
+# PX4's shell commands and a MAVLink sniffer on PX4's GCS link (UDP 14550), which sees what
+# PX4 does independently of MAVSDK. ``DARHP_PX4_ROOTFS`` is the PX4 SITL build's ``rootfs``
+# folder (for ``bin/px4-*`` shell commands: parameters, ``uorb top``, ``mavlink stop/start``);
+# ``DARHP_PX4_SCRIPTS`` the folder with ``start.sh``/``stop.sh`` (to stop and start PX4 itself).
+ROOTFS = os.environ.get("DARHP_PX4_ROOTFS", "")
+SCRIPTS = os.environ.get("DARHP_PX4_SCRIPTS", "")
+PX4_MODES = {
+    0x00060000: "OFFBOARD",
+    0x00030000: "POSCTL",
+    0x03040000: "AUTO.LOITER",
+    0x02040000: "AUTO.TAKEOFF",
+    0x06040000: "AUTO.LAND",
+    0x00020000: "ALTCTL",
+    0x05040000: "AUTO.RTL",
+}
+
+
+def shell(*args: str, timeout_s: float = 10.0) -> str:
+    """Run ``bin/px4-<args[0]> args[1:]`` in the rootfs; its stdout."""
+    if not ROOTFS:
+        raise RuntimeError("set DARHP_PX4_ROOTFS")
+    out = subprocess.run(
+        [str(Path(ROOTFS).parent / "bin" / f"px4-{args[0]}"), *args[1:]],
+        cwd=ROOTFS,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    return out.stdout + out.stderr
+
+
+def offboard_rate_hz() -> float:
+    """The rate PX4 receives offboard setpoints at (uORB offboard_control_mode), Hz."""
+    text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", shell("uorb", "top", "-1", "offboard_control_mode"))
+    for line in text.splitlines():
+        parts = line.split()
+        if parts and parts[0] == "offboard_control_mode" and len(parts) >= 4:
+            return float(parts[3])
+    return 0.0
+
+
+def set_param(name: str, value: float) -> None:
+    shell("param", "set", name, str(value))
+
+
+@dataclass
+class Sniffer:
+    """Records PX4's heartbeat mode, local position and position target on the GCS link."""
+
+    port: int = 14550
+    modes: list[tuple[float, str, bool]] = field(default_factory=list)  # (monotonic, mode, armed)
+    positions: list[tuple[float, tuple[float, float, float]]] = field(default_factory=list)
+    targets: list[tuple[float, tuple[float, float, float]]] = field(default_factory=list)
+    texts: list[tuple[float, str]] = field(default_factory=list)
+    home: Any = None
+
+    def __post_init__(self) -> None:
+        self._stop = threading.Event()
+        self._conn = mavutil.mavlink_connection(
+            f"udpin:0.0.0.0:{self.port}", source_system=254, source_component=190
+        )
+        self._thread = threading.Thread(target=self._run, name="px4-sniffer", daemon=True)
+
+    def __enter__(self) -> Sniffer:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._conn.close()
+
+    def _request(self) -> None:
+        m = self._conn.mav
+        for msg_id in (32, 85):  # LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED at 20 Hz
+            m.command_long_send(
+                1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 50_000, 0, 0, 0, 0, 0
+            )
+        m.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 242, 0, 0, 0, 0, 0, 0)
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        requested = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb and self._conn.target_system:
+                self._conn.mav.heartbeat_send(
+                    mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0
+                )
+                next_hb = now + 1.0
+                if now - requested > 5.0:
+                    self._request()
+                    requested = now
+            msg = self._conn.recv_match(blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            t = time.monotonic()
+            kind = msg.get_type()
+            if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                self.modes.append(
+                    (
+                        t,
+                        PX4_MODES.get(msg.custom_mode, hex(msg.custom_mode)),
+                        bool(msg.base_mode & 0x80),
+                    )
+                )
+            elif kind == "LOCAL_POSITION_NED":
+                self.positions.append((t, (msg.x, msg.y, msg.z)))
+            elif kind == "POSITION_TARGET_LOCAL_NED":
+                self.targets.append((t, (msg.x, msg.y, msg.z)))
+            elif kind == "HOME_POSITION":
+                self.home = msg
+            elif kind == "STATUSTEXT":
+                self.texts.append((t, msg.text))
+
+    def mode(self) -> str | None:
+        return self.modes[-1][1] if self.modes else None
+
+    def first_mode_after(self, t0: float, exclude: str = "OFFBOARD") -> tuple[float, str] | None:
+        for t, m, _ in list(self.modes):
+            if t >= t0 and m != exclude:
+                return t, m
+        return None
+
+    def wait(self, cond: Any, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if cond():
+                return True
+            time.sleep(0.05)
+        return bool(cond())
 
 
 def _url(url: str) -> str:
@@ -66,13 +202,11 @@ class Flight:
 
 
 @pytest.fixture(scope="module")
-def flight():
+def flight(free_port, world_publisher, service_config, service_thread):
     from darhp.comms.map_origin import MapOriginPublisher
     from darhp.service.config import MapFrameConfig
     from darhp.sim.world.publisher import default_origin
     from darhp.sim.world.world import make_world
-    from tests.service.harness import ServiceThread, World, free_port, service_config
-    from tests.service.px4_tools import Sniffer
 
     f = Flight()
     f.world_data = make_world(0, points=50_000, duration_s=120.0)
@@ -86,7 +220,9 @@ def flight():
             f.world_data, (h.latitude * 1e-7, h.longitude * 1e-7, h.altitude * 1e-3)
         )
         with (
-            World(f.endpoint, f.world_data.track, map_cloud=f.world_data.background) as world,
+            world_publisher(
+                f.endpoint, f.world_data.track, map_cloud=f.world_data.background
+            ) as world,
             MapOriginPublisher(world.session, world.cfg, f.origin),
         ):
             f.cfg = service_config(
@@ -100,7 +236,7 @@ def flight():
                 },
                 safety={"geofence_radius_m": 80.0},
             )
-            with ServiceThread(f.cfg) as svc:
+            with service_thread(f.cfg) as svc:
                 f.svc, f.world, f.sniffer = svc, world, sniffer
                 yield f
                 svc.stop()
@@ -113,7 +249,6 @@ def _chasing(f: Flight, timeout_s: float = 30.0) -> None:
 
 
 def _shell_or_skip() -> None:
-    from tests.service.px4_tools import ROOTFS
 
     if not ROOTFS:
         pytest.skip("set DARHP_PX4_ROOTFS to the PX4 build's rootfs for its shell commands")
@@ -121,8 +256,6 @@ def _shell_or_skip() -> None:
 
 def test_full_chase_over_zenoh_with_the_map(flight: Flight) -> None:
     from scipy.spatial import cKDTree
-
-    from tests.service.px4_tools import ROOTFS, offboard_rate_hz
 
     f, svc = flight, flight.svc
     assert svc.wait_state("chasing", 180.0), f"never chased: {svc.visited()}"
@@ -232,8 +365,6 @@ def test_a_pilot_taking_over_is_not_fought_and_no_stale_setpoint_reaches_px4(
     _shell_or_skip()
     from pymavlink import mavutil
 
-    from tests.service.px4_tools import offboard_rate_hz
-
     f = flight
     _chasing(f)
     assert offboard_rate_hz() > 20.0
@@ -257,7 +388,6 @@ def test_a_pilot_taking_over_is_not_fought_and_no_stale_setpoint_reaches_px4(
 
 def test_link_loss_then_resume_from_px4s_hold(flight: Flight) -> None:
     _shell_or_skip()
-    from tests.service.px4_tools import set_param, shell
 
     f = flight
     _chasing(f)
@@ -377,7 +507,6 @@ def test_restart_in_the_air_then_sigterm_holds(flight: Flight, tmp_path: Path) -
 
 
 def test_px4_stopped_under_the_service(flight: Flight, tmp_path: Path) -> None:
-    from tests.service.px4_tools import SCRIPTS
 
     if not SCRIPTS:
         pytest.skip("set DARHP_PX4_SCRIPTS to the folder with PX4's start.sh/stop.sh")

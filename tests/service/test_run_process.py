@@ -16,11 +16,10 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-
-from tests.service.harness import Vehicle, World, free_port, straight_track
 
 pytestmark = pytest.mark.slow
 
@@ -91,20 +90,22 @@ def _start(config: Path, log: Path, notify: NotifySocket, *extra: str) -> subpro
     )
 
 
-def _first_mode_after(veh: Vehicle, t0: float, exclude: str = "OFFBOARD") -> str | None:
+def _first_mode_after(veh: Any, t0: float, exclude: str = "OFFBOARD") -> str | None:
     for _, mode, _, _ in veh.log_since(t0):
         if mode != exclude:
             return mode
     return None
 
 
-def test_sigterm_mid_flight_then_restart_while_airborne(tmp_path: Path) -> None:
+def test_sigterm_mid_flight_then_restart_while_airborne(
+    tmp_path: Path, free_port, straight_track, sim_vehicle, world_publisher
+) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 40.0, 60.0)
     notify = NotifySocket()
     procs: list[subprocess.Popen] = []
     try:
-        with Vehicle() as veh, World(endpoint, track) as world:
+        with sim_vehicle() as veh, world_publisher(endpoint, track) as world:
             config = _config(tmp_path, veh.port, endpoint)
             log1 = tmp_path / "run1.log"
             procs.append(_start(config, log1, notify))

@@ -7,28 +7,24 @@ import socket
 import numpy as np
 import pytest
 
-from tests.service.harness import (
-    ServiceThread,
-    Vehicle,
-    World,
-    free_port,
-    service_config,
-    straight_track,
-)
-
 pytestmark = pytest.mark.slow
 
 
-def _endpoint() -> str:
+@pytest.fixture
+def endpoint(free_port) -> str:
     return f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
 
 
-def test_no_gps_times_out_waiting_for_health() -> None:
-    ep = _endpoint()
-    with Vehicle() as veh, World(ep, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)):
+def test_no_gps_times_out_waiting_for_health(
+    endpoint, straight_track, sim_vehicle, world_publisher, service_config, service_thread
+) -> None:
+    with (
+        sim_vehicle() as veh,
+        world_publisher(endpoint, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)),
+    ):
         veh.server.set_gps_fix(False)
-        cfg = service_config(veh.port, ep, vehicle={"health_timeout_s": 3.0})
-        with ServiceThread(cfg) as svc:
+        cfg = service_config(veh.port, endpoint, vehicle={"health_timeout_s": 3.0})
+        with service_thread(cfg) as svc:
             assert svc.wait_state("failed", 20.0), svc.visited()
             assert svc.stop() == 3
         assert svc.visited() == ["connecting", "waiting_health", "failed"]
@@ -36,12 +32,16 @@ def test_no_gps_times_out_waiting_for_health() -> None:
         assert not veh.truth().armed
 
 
-def test_arming_refused_fails_on_the_ground() -> None:
-    ep = _endpoint()
-    with Vehicle() as veh, World(ep, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)):
+def test_arming_refused_fails_on_the_ground(
+    endpoint, straight_track, sim_vehicle, world_publisher, service_config, service_thread
+) -> None:
+    with (
+        sim_vehicle() as veh,
+        world_publisher(endpoint, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)),
+    ):
         veh.server.reject_arming(-1)
-        cfg = service_config(veh.port, ep)
-        with ServiceThread(cfg) as svc:
+        cfg = service_config(veh.port, endpoint)
+        with service_thread(cfg) as svc:
             assert svc.wait_state("failed", 30.0), svc.visited()
             assert svc.stop() == 3
         assert svc.visited()[-2:] == ["arming", "failed"]
@@ -49,22 +49,27 @@ def test_arming_refused_fails_on_the_ground() -> None:
         assert not veh.truth().armed
 
 
-def test_no_autopilot_times_out_connecting() -> None:
-    ep = _endpoint()
-    port = free_port()  # nobody sends there
-    with World(ep, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)):
-        cfg = service_config(port, ep, vehicle={"connect_timeout_s": 2.0})
-        with ServiceThread(cfg) as svc:
+def test_no_autopilot_times_out_connecting(
+    endpoint, free_port, straight_track, world_publisher, service_config, service_thread
+) -> None:
+    port = free_port(socket.SOCK_DGRAM)  # nobody sends there
+    with world_publisher(endpoint, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)):
+        cfg = service_config(port, endpoint, vehicle={"connect_timeout_s": 2.0})
+        with service_thread(cfg) as svc:
             assert svc.wait_state("failed", 20.0), svc.visited()
             assert svc.stop() == 3
         assert "no autopilot heartbeat" in svc.service.reason
 
 
-def test_pilot_mode_change_during_takeoff_is_not_fought() -> None:
-    ep = _endpoint()
-    with Vehicle() as veh, World(ep, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)):
-        cfg = service_config(veh.port, ep, vehicle={"takeoff_altitude_m": 8.0})
-        with ServiceThread(cfg) as svc:
+def test_pilot_mode_change_during_takeoff_is_not_fought(
+    endpoint, straight_track, sim_vehicle, world_publisher, service_config, service_thread
+) -> None:
+    with (
+        sim_vehicle() as veh,
+        world_publisher(endpoint, straight_track(np.array([6.0, 0, 0]), 0.0, 10.0, 10.0)),
+    ):
+        cfg = service_config(veh.port, endpoint, vehicle={"takeoff_altitude_m": 8.0})
+        with service_thread(cfg) as svc:
             assert svc.wait_state("taking_off", 30.0), svc.visited()
             assert veh.wait(lambda: veh.mode_name() == "AUTO.TAKEOFF", 10.0)
             veh.server.pilot_mode_change("POSCTL")

@@ -1,8 +1,12 @@
-"""Closed-loop test harness: S2's simulated vehicle over real UDP, a world publishing over
-a real zenoh session on a test-specific loopback endpoint, and the service running in its
-own thread (its own asyncio loop), so faults can be injected from the test.
+"""Fixtures of the service tests: the closed-loop harness (the shared ones are in
+tests/conftest.py).
 
-Not a test module (no test_ prefix); the closed-loop tests import it.
+The simulated vehicle over real UDP (``sim_vehicle``), a world publishing over a real zenoh
+session on a test-specific loopback endpoint (``world_publisher``), and the service running
+in its own thread with its own asyncio loop (``service_thread``), so faults can be injected
+from the test; ``closed_loop`` starts all three. ``service_config`` is the defaults with the
+test's ports and short timeouts, ``straight_track`` a walk along a line. Each fixture gives
+the class or function, so one test can start several.
 """
 
 from __future__ import annotations
@@ -17,9 +21,10 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
+import pytest
 import zenoh
 
-from darhp.comms.config import CommsConfig, ZenohConfig
+from darhp.comms.config import CommsConfig
 from darhp.comms.inputs import InputPublisher
 from darhp.comms.session import open_session
 from darhp.planner.geometry import Pose, StampedPose
@@ -42,27 +47,7 @@ PX4_HOME_ALT_WANDER_M = (
 )
 
 
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def comms_config(endpoint: str, *, listen: bool) -> CommsConfig:
-    """Peer on loopback only, no discovery: one side listens on ``endpoint``, the other connects."""
-    z = ZenohConfig(
-        mode="peer",
-        auto_discovery=False,
-        listen_endpoints=(endpoint,) if listen else (),
-        connect_endpoints=() if listen else (endpoint,),
-        multicast_scouting=False,
-        gossip_scouting=False,
-        connect_retry_period_ms=100,
-    )
-    return CommsConfig(zenoh=z)
-
-
-def service_config(vehicle_port: int, endpoint: str, **overrides: Any) -> DarhpConfig:
+def _service_config(comms_cfg: CommsConfig, vehicle_port: int, **overrides: Any) -> DarhpConfig:
     """Defaults except the test-specific ports, short timeouts and any ``section=dict`` overrides."""
     sections: dict[str, Any] = {
         "vehicle": VehicleConfig(
@@ -74,7 +59,7 @@ def service_config(vehicle_port: int, endpoint: str, **overrides: Any) -> DarhpC
         "offboard": OffboardConfig(),
         "safety": SafetyConfig(geofence_radius_m=40.0),
         "service": ServiceConfig(status_rate_hz=5.0),
-        "comms": comms_config(endpoint, listen=False),
+        "comms": comms_cfg,
     }
     cfg = DarhpConfig(**sections)
     for name, values in overrides.items():
@@ -82,7 +67,7 @@ def service_config(vehicle_port: int, endpoint: str, **overrides: Any) -> DarhpC
     return cfg
 
 
-def straight_track(
+def _straight_track(
     start_enu_m: np.ndarray, heading_rad: float, length_m: float, duration_s: float
 ) -> ActorTrack:
     end = start_enu_m + length_m * np.array([np.cos(heading_rad), np.sin(heading_rad), 0.0])
@@ -97,9 +82,14 @@ class World:
     """
 
     def __init__(
-        self, endpoint: str, track: ActorTrack, *, map_cloud: Any = None, rate_hz: float = 10.0
+        self,
+        cfg: CommsConfig,
+        track: ActorTrack,
+        *,
+        map_cloud: Any = None,
+        rate_hz: float = 10.0,
     ) -> None:
-        self.cfg = comms_config(endpoint, listen=True)
+        self.cfg = cfg
         self.track = track
         self.map_cloud = map_cloud
         self.rate_hz = rate_hz
@@ -155,16 +145,18 @@ class World:
 
 
 class Vehicle:
-    """S2's SimVehicle behind its MavlinkServer on test ports; ``port`` is where the service listens."""
+    """The SimVehicle behind its MavlinkServer on test ports; ``port`` (a free UDP port) is
+    where the service listens."""
 
     def __init__(
         self,
+        port: int,
         *,
         params: dict[str, float] | None = None,
         sim: SimVehicle | None = None,
         **server_kwargs: Any,
     ) -> None:
-        self.port = free_port()
+        self.port = port
         if sim is None:
             sim = SimVehicle(SimVehicleConfig(params=dict(params or {})))
         server_kwargs.setdefault(
@@ -291,22 +283,79 @@ class ServiceThread:
         return [tr.dst.value for tr in self.service.sm.history]
 
 
-@contextlib.contextmanager
+@pytest.fixture(scope="session")
+def service_config(comms_config: Callable[..., CommsConfig]) -> Callable[..., DarhpConfig]:
+    """``service_config(vehicle_port, endpoint, **{section: {key: value}})``: the service's
+    config for a test (it connects to the world's ``endpoint``)."""
+
+    def make(vehicle_port: int, endpoint: str, **overrides: Any) -> DarhpConfig:
+        return _service_config(comms_config(endpoint, listen=False), vehicle_port, **overrides)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def straight_track() -> Callable[..., ActorTrack]:
+    """``straight_track(start_enu_m, heading_rad, length_m, duration_s)``."""
+    return _straight_track
+
+
+@pytest.fixture(scope="session")
+def sim_vehicle(free_port: Callable[..., int]) -> Callable[..., Vehicle]:
+    """``sim_vehicle(params=..., sim=..., **server_kwargs)``: a ``Vehicle`` on a free UDP port."""
+
+    def make(**kwargs: Any) -> Vehicle:
+        return Vehicle(free_port(socket.SOCK_DGRAM), **kwargs)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def world_publisher(comms_config: Callable[..., CommsConfig]) -> Callable[..., World]:
+    """``world_publisher(endpoint, track, map_cloud=..., rate_hz=...)``: a ``World`` that
+    listens on ``endpoint``."""
+
+    def make(endpoint: str, track: ActorTrack, **kwargs: Any) -> World:
+        return World(comms_config(endpoint, listen=True), track, **kwargs)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def service_thread() -> type[ServiceThread]:
+    """``service_thread(cfg, planner=..., notifier=...)``: the service in its own thread."""
+    return ServiceThread
+
+
+@pytest.fixture(scope="session")
 def closed_loop(
-    track: ActorTrack | None = None,
-    *,
-    map_cloud: Any = None,
-    planner: Any = None,
-    vehicle_kwargs: dict[str, Any] | None = None,
-    **cfg_overrides: Any,
-) -> Iterator[tuple[Vehicle, World, ServiceThread]]:
-    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    if track is None:
-        track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 40.0, 40.0)
-    with (
-        Vehicle(**(vehicle_kwargs or {})) as vehicle,
-        World(endpoint, track, map_cloud=map_cloud) as world,
-    ):
-        cfg = service_config(vehicle.port, endpoint, **cfg_overrides)
-        with ServiceThread(cfg, planner=planner) as svc:
-            yield vehicle, world, svc
+    free_port: Callable[..., int],
+    sim_vehicle: Callable[..., Vehicle],
+    world_publisher: Callable[..., World],
+    service_config: Callable[..., DarhpConfig],
+) -> Callable[..., contextlib.AbstractContextManager[tuple[Vehicle, World, ServiceThread]]]:
+    """``with closed_loop(track, map_cloud=..., planner=..., vehicle_kwargs=..., **cfg_overrides)
+    as (vehicle, world, service)``: the vehicle, a world walking ``track`` (default: 40 m east
+    in 40 s) and the service configured for both."""
+
+    @contextlib.contextmanager
+    def run(
+        track: ActorTrack | None = None,
+        *,
+        map_cloud: Any = None,
+        planner: Any = None,
+        vehicle_kwargs: dict[str, Any] | None = None,
+        **cfg_overrides: Any,
+    ) -> Iterator[tuple[Vehicle, World, ServiceThread]]:
+        endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        if track is None:
+            track = _straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 40.0, 40.0)
+        with (
+            sim_vehicle(**(vehicle_kwargs or {})) as vehicle,
+            world_publisher(endpoint, track, map_cloud=map_cloud) as world,
+        ):
+            cfg = service_config(vehicle.port, endpoint, **cfg_overrides)
+            with ServiceThread(cfg, planner=planner) as svc:
+                yield vehicle, world, svc
+
+    return run
