@@ -312,6 +312,32 @@ def _comb(k, j):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def poly_state(knots, coeffs, t):  # pragma: no cover - compiled
+    """(3, 3) position, velocity and acceleration at one time ``t`` as
+    ``PolyTrajectory.state``: the start state before the first knot, the end point (at
+    rest) after the last."""
+    out = np.zeros((3, 3))
+    last = knots.shape[0] - 2
+    t_end = knots[last + 1]
+    if t > t_end:  # hover at the end point
+        _poly_point(coeffs, last, t_end - knots[last], out, 0)
+        return out
+    tq = max(t, knots[0])
+    i = _segment(knots, tq)
+    tau = tq - knots[i]
+    for k in range(coeffs.shape[1]):
+        w0 = math.pow(tau, k)
+        w1 = k * math.pow(tau, k - 1) if k >= 1 else 0.0
+        w2 = k * (k - 1) * math.pow(tau, k - 2) if k >= 2 else 0.0
+        for a in range(3):
+            c = coeffs[i, k, a]
+            out[0, a] += w0 * c
+            out[1, a] += w1 * c
+            out[2, a] += w2 * c
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _speed_bound(coeffs, i, tau0, length, bern):  # pragma: no cover - compiled
     """``planner.safety.speed_bound``: |x'| on local times [tau0, tau0 + length] of segment
     i is at most n / length times the longest step between the Bernstein control points of
@@ -459,3 +485,72 @@ def yaw_track(t, cam, tgt, yaw0, rate_max, min_range):  # pragma: no cover - com
             prev += min(max(want - prev, -step), step)
         yaw[k] = prev
     return yaw, bearing
+
+
+# ---------------------------------------------------------------------------------------------
+# prediction (``planner.prediction``)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _line(t, p, keep, t_ref, a_out, b_out):  # pragma: no cover - compiled
+    """Least squares p ~ a + b (t - t_ref) per axis over the rows with ``keep``."""
+    n = 0
+    s_dt = 0.0
+    s_p = np.zeros(3)
+    for i in range(t.shape[0]):
+        if keep[i]:
+            n += 1
+            s_dt += t[i] - t_ref
+            for a in range(3):
+                s_p[a] += p[i, a]
+    dm = s_dt / n
+    s_ee = 0.0
+    s_ep = np.zeros(3)
+    for i in range(t.shape[0]):
+        if keep[i]:
+            e = (t[i] - t_ref) - dm
+            s_ee += e * e
+            for a in range(3):
+                s_ep[a] += e * (p[i, a] - s_p[a] / n)
+    for a in range(3):
+        b_out[a] = s_ep[a] / s_ee
+        a_out[a] = s_p[a] / n - b_out[a] * dm
+
+
+@njit(cache=True, nogil=True)
+def fit_line(t, p, t_ref, outlier_min, mad_factor):  # pragma: no cover - compiled
+    """``planner.prediction``'s robust line through stamps ``t`` (n,) >= 2 distinct and
+    positions ``p`` (n, 3): least squares, then (n >= 3) the residuals above
+    max(outlier_min, mad_factor x median residual) dropped (the two best always kept) and
+    the line refitted once. Returns (p_ref (3,) at t_ref, v (3,), outliers dropped)."""
+    n = t.shape[0]
+    keep = np.ones(n, np.bool_)
+    a_fit = np.empty(3)
+    b_fit = np.empty(3)
+    _line(t, p, keep, t_ref, a_fit, b_fit)
+    if n < 3:
+        return a_fit, b_fit, 0
+    res = np.empty(n)
+    for i in range(n):
+        dt = t[i] - t_ref
+        s = 0.0
+        for a in range(3):
+            d = p[i, a] - (a_fit[a] + dt * b_fit[a])
+            s += d * d
+        res[i] = math.sqrt(s)
+    srt = np.sort(res)
+    median = 0.5 * (srt[(n - 1) // 2] + srt[n // 2])
+    thr = max(outlier_min, mad_factor * median)
+    n_keep = 0
+    for i in range(n):
+        keep[i] = res[i] <= thr
+        n_keep += 1 if keep[i] else 0
+    if n_keep < 2:  # keep the two best-fitting observations (ties: the earlier)
+        order = np.argsort(res, kind="mergesort")
+        keep[:] = False
+        keep[order[0]] = True
+        keep[order[1]] = True
+        n_keep = 2
+    if n_keep < n:
+        _line(t, p, keep, t_ref, a_fit, b_fit)
+    return a_fit, b_fit, n - n_keep

@@ -8,6 +8,7 @@ Conventions
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,7 +69,8 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
 
 def yaw_to_quat(yaw_rad: float) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation by ``yaw_rad`` about the world z (up) axis."""
-    return np.array([np.cos(yaw_rad / 2), 0.0, 0.0, np.sin(yaw_rad / 2)])
+    half = 0.5 * float(yaw_rad)
+    return np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
 
 
 def quat_to_yaw(q_wxyz: np.ndarray) -> float:

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .errors import InputError
 from .geometry import Pose, StampedPose, yaw_to_quat
 
@@ -160,17 +161,6 @@ def _clean(history: Sequence[StampedPose]) -> tuple[list[StampedPose], int, int]
     return ordered, duplicates, out_of_order
 
 
-def _lstsq_line(t: np.ndarray, p: np.ndarray, t_ref: float) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares p ~ a + b (t - t_ref) per axis; (a (3,), b (3,)). Needs >= 2 distinct t."""
-    dt = t - t_ref
-    dm = float(dt.sum()) / dt.shape[0]
-    pm = p.sum(axis=0) / p.shape[0]
-    e = dt - dm
-    b = (e @ (p - pm)) / float(e @ e)
-    a = pm - b * dm
-    return a, b
-
-
 def fit_constant_velocity(
     history: Sequence[StampedPose], params: PredictionParams, now_s: float | None = None
 ) -> MotionFit:
@@ -207,25 +197,10 @@ def fit_constant_velocity(
     p = np.array([o.pose.p_enu_m for o in recent], dtype=np.float64)
 
     n_out = 0
-    if len(recent) >= 2:
-        a, b = _lstsq_line(t, p, t_ref)
-        if len(recent) >= 3:
-            d = p - (a + (t - t_ref)[:, None] * b)
-            res = np.sqrt(np.einsum("ij,ij->i", d, d))
-            srt = np.sort(res)
-            n = len(recent)
-            median = 0.5 * (float(srt[(n - 1) // 2]) + float(srt[n // 2]))  # np.median's definition
-            thr = max(params.outlier_min_m, params.outlier_mad_factor * MAD_TO_SIGMA * median)
-            keep = res <= thr
-            n_keep = int(np.count_nonzero(keep))
-            if n_keep < 2:  # keep the two best-fitting observations
-                keep = np.zeros(n, bool)
-                keep[np.argsort(res, kind="stable")[:2]] = True
-                n_keep = 2
-            n_out = n - n_keep
-            if n_out:
-                a, b = _lstsq_line(t[keep], p[keep], t_ref)
-        p_ref, v = a, b
+    if len(recent) >= 2:  # the stamps are distinct (``_clean``)
+        p_ref, v, n_out = _sk.fit_line(
+            t, p, t_ref, params.outlier_min_m, params.outlier_mad_factor * MAD_TO_SIGMA
+        )
     else:
         p_ref, v = p[-1].copy(), np.zeros(3)
     if not params.fit_vertical:
@@ -316,9 +291,17 @@ class AccumulatedError:
             s = float(obs.stamp_s)
             if s > self._cursor_s:
                 new[s] = obs  # the last received of equal stamps wins
-        for s in sorted(new):
-            err = float(np.linalg.norm(new[s].pose.p_enu_m - self._fit.position_at(s)))
-            self.total_m += err
+        if not new:
+            return self.total_m
+        fit = self._fit
+        px, py, pz = fit.p_ref_enu_m.tolist()
+        vx, vy, vz = fit.v_enu_m_s.tolist()
+        t_ref = fit.t_ref_s
+        for s in sorted(new):  # plain floats: a few observations, ~1 us each
+            dt = s - t_ref
+            x, y, z = new[s].pose.p_enu_m.tolist()
+            dx, dy, dz = x - (px + vx * dt), y - (py + vy * dt), z - (pz + vz * dt)
+            self.total_m += math.sqrt(dx * dx + dy * dy + dz * dz)
             self.n_counted += 1
             self._cursor_s = s
         return self.total_m

@@ -19,6 +19,7 @@ from math import factorial
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .errors import InputError
 
 __all__ = ["PolyTrajectory", "derivative_rows", "falling_factorials", "jerk_cost_matrix"]
@@ -170,24 +171,8 @@ class PolyTrajectory:
         t = float(t_s)
         if not math.isfinite(t):
             raise InputError(f"t {t_s} is not finite")
-        times = self.times
-        c = self.coefficients
-        K = c.shape[1]
-        if t > times[-1]:  # hover at the end point
-            end = derivative_rows(K - 1, 0, float(times[-1] - times[-2])) @ c[-1]
-            return end, np.zeros(3), np.zeros(3)
-        tq = max(t, float(times[0]))
-        i = min(max(int(np.searchsorted(times, tq, side="right")) - 1, 0), c.shape[0] - 1)
-        tau = tq - float(times[i])
-        pw = tau ** np.arange(K, dtype=np.float64)  # tau^0 .. tau^(K-1)
-        F = falling_factorials(K - 1)
-        rows = np.zeros((3, K))
-        rows[0] = pw
-        rows[1, 1:] = F[1, 1:] * pw[:-1]
-        if K > 2:
-            rows[2, 2:] = F[2, 2:] * pw[:-2]
-        pva = rows @ c[i]  # (3 derivatives, 3 axes)
-        return pva[0].copy(), pva[1].copy(), pva[2].copy()
+        pva = _sk.poly_state(self.times, self.coefficients, t)  # one compiled evaluation
+        return pva[0], pva[1], pva[2]
 
     def position(self, t: float | np.ndarray) -> np.ndarray:
         """Position p_enu_m: scalar t -> (3,), array (M,) -> (M, 3)."""

@@ -15,6 +15,7 @@ n_azimuth * len(elevations_deg) points (possibly none).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -129,16 +130,25 @@ def view_spheres_at(centres_enu_m: np.ndarray, params: ViewSphereParams) -> list
         raise InputError(
             f"view sphere centres have shape {c.shape} (or NaN); expected finite (N, 3) ENU"
         )
-    r = params.r_d_m
-    els = [math.radians(e) for e in params.elevations_deg]
-    simple = (
-        len(c) > 0
-        and len(set(params.elevations_deg)) == len(els)
-        and all(math.cos(el) > 1e-6 for el in els)
-        and float(c[:, 2].min()) + r * min(math.sin(el) for el in els) >= params.min_altitude_m
-    )
+    ring, lowest_dz, distinct = _rings(params)
+    simple = len(c) > 0 and distinct and float(c[:, 2].min()) + lowest_dz >= params.min_altitude_m
     if not simple:
         return [view_sphere(ci, params) for ci in c]
+    out = c[:, None, :] + ring[None, :, :]  # (N, M, 3), as view_sphere's c + r * ring
+    return list(out)
+
+
+@functools.lru_cache(maxsize=8)
+def _rings(params: ViewSphereParams) -> tuple[np.ndarray, float, bool]:
+    """For ``view_spheres_at``, made once per settings: the offsets r * ring (M, 3) of every
+    candidate from the centre (read-only), the lowest ring's height r sin(el) relative to
+    the centre, and whether the rings are distinct circles (no repeated elevation, none at
+    the poles)."""
+    r = params.r_d_m
+    els = [math.radians(e) for e in params.elevations_deg]
+    distinct = len(set(params.elevations_deg)) == len(els) and all(
+        math.cos(el) > 1e-6 for el in els
+    )
     az = (
         math.radians(params.azimuth_offset_deg)
         + 2.0 * np.pi * np.arange(params.n_azimuth) / params.n_azimuth
@@ -155,8 +165,9 @@ def view_spheres_at(centres_enu_m: np.ndarray, params: ViewSphereParams) -> list
             for el in els
         ]
     )
-    out = c[:, None, :] + (r * unit)[None, :, :]  # (N, M, 3), as view_sphere's c + r * ring
-    return [out[i] for i in range(len(c))]
+    ring = r * unit
+    ring.setflags(write=False)
+    return ring, r * min(math.sin(el) for el in els), distinct
 
 
 def view_spheres(poses: list[Pose], params: ViewSphereParams) -> list[np.ndarray]:

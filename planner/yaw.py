@@ -18,6 +18,7 @@ When the actor is (almost) straight below or above the camera (horizontal range 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,6 +128,12 @@ class YawTrajectory:
 
     def yaw(self, t: float | np.ndarray) -> float | np.ndarray:
         """Unwrapped yaw (rad) at ``t``: scalar -> float, array (K,) -> (K,)."""
+        if isinstance(t, float):  # one sample (the setpoint stream): no array round trip
+            if not math.isfinite(t):
+                raise InputError("t contains NaN or inf")
+            if self.times.shape[0] == 1:
+                return float(self.yaw_rad[0])
+            return float(np.interp(t, self.times, self.yaw_rad))
         tt = np.asarray(t, dtype=np.float64)
         if not np.all(np.isfinite(tt)):
             raise InputError("t contains NaN or inf")
@@ -138,14 +145,19 @@ class YawTrajectory:
 
     def yaw_rate(self, t: float | np.ndarray) -> float | np.ndarray:
         """Yaw rate (rad/s) at ``t``, the derivative of :meth:`yaw` (right-continuous at samples)."""
-        tt = np.asarray(t, dtype=np.float64)
-        if not np.all(np.isfinite(tt)):
-            raise InputError("t contains NaN or inf")
+        if isinstance(t, float):
+            if not math.isfinite(t):
+                raise InputError("t contains NaN or inf")
+            tt = np.asarray(t)
+        else:
+            tt = np.asarray(t, dtype=np.float64)
+            if not np.all(np.isfinite(tt)):
+                raise InputError("t contains NaN or inf")
         times = self.times
         if (
             tt.ndim == 0 and times.shape[0] > 1
         ):  # one sample (the setpoint stream): one segment's slope
-            ts = float(tt)
+            ts = float(t)
             if ts >= times[-1]:
                 return 0.0
             i = min(max(int(np.searchsorted(times, ts, side="right")) - 1, 0), times.shape[0] - 2)

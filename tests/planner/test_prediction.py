@@ -189,3 +189,65 @@ def test_max_observations_and_fit_vertical():
         old + new, PredictionParams(window_s=10.0, max_observations=5, fit_vertical=False)
     )
     np.testing.assert_allclose(flat.v_enu_m_s, [3.0, 0.0, 0.0], atol=1e-9)
+
+
+def _robust_line_ref(t, p, t_ref, params):
+    """The numpy fit the compiled ``fit_line`` replaced (least squares, MAD outliers, refit)."""
+
+    def line(t, p):
+        dt = t - t_ref
+        dm = float(dt.sum()) / dt.shape[0]
+        pm = p.sum(axis=0) / p.shape[0]
+        e = dt - dm
+        b = (e @ (p - pm)) / float(e @ e)
+        return pm - b * dm, b
+
+    a, b = line(t, p)
+    n_out = 0
+    if len(t) >= 3:
+        d = p - (a + (t - t_ref)[:, None] * b)
+        res = np.sqrt(np.einsum("ij,ij->i", d, d))
+        thr = max(params.outlier_min_m, params.outlier_mad_factor * 1.4826 * np.median(res))
+        keep = res <= thr
+        if keep.sum() < 2:
+            keep = np.zeros(len(t), bool)
+            keep[np.argsort(res, kind="stable")[:2]] = True
+        n_out = int(len(t) - keep.sum())
+        if n_out:
+            a, b = line(t[keep], p[keep])
+    return a, b, n_out
+
+
+def test_compiled_fit_matches_the_numpy_fit_it_replaced():
+    """Random irregular tracks with noise and gross outliers (and thresholds so tight that
+    only the two best are kept): the same outliers dropped and the same line to 1e-9 (sums in another
+    order; the stamps' offsets from t_ref are up to a second)."""
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(8)
+    n_outliers = n_two = 0
+    for trial in range(300):
+        # a factor below 1 (and no floor) leaves fewer than two inside: the two best are kept
+        params = (
+            PredictionParams(outlier_mad_factor=0.3, outlier_min_m=0.0)
+            if trial % 3 == 0
+            else PredictionParams()
+        )
+        n = int(rng.integers(2, 31))
+        t = np.sort(rng.uniform(100.0, 101.0, n))
+        t = np.unique(t)
+        n = len(t)
+        v = rng.normal(0, 2.0, 3)
+        p = rng.normal(0, 5.0, 3) + (t - t[-1])[:, None] * v + rng.normal(0, 0.05, (n, 3))
+        bad = rng.random(n) < float(rng.choice([0.0, 0.1, 0.9]))
+        p[bad] += rng.normal(0, 5.0, (int(bad.sum()), 3))
+        a_ref, b_ref, out_ref = _robust_line_ref(t, p, float(t[-1]), params)
+        a, b, out = sk.fit_line(
+            t, p, float(t[-1]), params.outlier_min_m, params.outlier_mad_factor * 1.4826
+        )
+        assert out == out_ref
+        np.testing.assert_allclose(a, a_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b, b_ref, rtol=0, atol=1e-9)
+        n_outliers += int(out > 0)
+        n_two += int(n >= 3 and n - out == 2)
+    assert n_outliers > 30 and n_two > 5
