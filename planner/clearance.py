@@ -352,9 +352,10 @@ def _check_points(pts: np.ndarray, name: str) -> np.ndarray:
         raise InputError(f"{name} are not numeric (M, 3) ENU metres: {exc}") from exc
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"{name} has shape {p.shape}; expected (M, 3) ENU metres")
-    if not np.all(np.isfinite(p)):
-        raise InputError(f"{name} contain NaN or inf")
-    if p.size and float(np.max(np.abs(p))) > _MAX_COORD_M:
+    # one reduction for both checks (a NaN makes the max NaN, which fails the comparison)
+    if p.size and not float(np.max(np.abs(p))) <= _MAX_COORD_M:
+        if not np.all(np.isfinite(p)):
+            raise InputError(f"{name} contain NaN or inf")
         raise InputError(f"{name} lie beyond {_MAX_COORD_M:g} m from the map origin")
     return np.ascontiguousarray(p)
 

@@ -26,6 +26,7 @@ fewer than ``min_actor_px`` of them count as hidden (score 0, cost 1).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -400,18 +401,18 @@ def detectability_costs(
             np.asarray(detectability_cost(np.nan_to_num(a, nan=0.0)), dtype=np.float64).reshape(-1)
             for a in arrs
         ]
-    vis = [np.isfinite(a) & (a > 0) for a in arrs]
-    vals = np.concatenate([a[v] for a, v in zip(arrs, vis)]) if arrs else np.zeros(0)
-    out = []
-    if vals.size == 0:
-        return [np.full(a.shape, params.hidden_cost_factor) for a in arrs]
-    best, worst = float(vals.max()), float(vals.min())
-    span = max(best - worst, params.cost_span_floor_fraction * best)
-    for a, v in zip(arrs, vis):
-        c = np.full(a.shape, params.hidden_cost_factor)
-        c[v] = np.clip((best - a[v]) / span, 0.0, 1.0)
-        out.append(c)
-    return out
+    # every step at once (one replan's few dozen candidates), then a view per step
+    flat = np.concatenate(arrs) if arrs else np.zeros(0)
+    vis = flat > 0  # NaN compares False
+    vis &= flat < np.inf
+    c = np.full(flat.shape, params.hidden_cost_factor)
+    if vis.any():
+        vals = flat[vis]
+        best, worst = float(vals.max()), float(vals.min())
+        span = max(best - worst, params.cost_span_floor_fraction * best)
+        c[vis] = np.clip((best - vals) / span, 0.0, 1.0)
+    bounds = [0, *itertools.accumulate(a.shape[0] for a in arrs)]
+    return [c[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 @dataclass(frozen=True, slots=True)

@@ -99,3 +99,36 @@ def test_lambda_is_the_travel_worth_the_worst_to_best_view(scale):
         )
         res = shortest_path(root, layer, costs, 20.0, lam)
         assert int(res.indices[0]) == (1 if extra < lam else 0)
+
+
+def test_range_costs_equal_the_per_step_code_they_replaced():
+    """All steps at once, then a view per step: the same costs, to the bit, as the per-step
+    loop it replaced, including steps with nothing visible, inf scores and empty steps."""
+
+    def per_step(scores, params):
+        arrs = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
+        vis = [np.isfinite(a) & (a > 0) for a in arrs]
+        vals = np.concatenate([a[v] for a, v in zip(arrs, vis)])
+        if vals.size == 0:
+            return [np.full(a.shape, params.hidden_cost_factor) for a in arrs]
+        best, worst = float(vals.max()), float(vals.min())
+        span = max(best - worst, params.cost_span_floor_fraction * best)
+        out = []
+        for a, v in zip(arrs, vis):
+            c = np.full(a.shape, params.hidden_cost_factor)
+            c[v] = np.clip((best - a[v]) / span, 0.0, 1.0)
+            out.append(c)
+        return out
+
+    rng = np.random.default_rng(12)
+    for trial in range(200):
+        scores = _random_scores(rng, n_steps=int(rng.integers(1, 6)), m=int(rng.integers(0, 9)))
+        if trial % 10 == 0:
+            scores = [np.where(np.isnan(s), np.nan, 0.0) for s in scores]  # nothing visible
+        if trial % 7 == 0 and len(scores[0]):
+            scores[0][0] = np.inf
+        got = detectability_costs(scores, RANGE)
+        ref = per_step(scores, RANGE)
+        assert len(got) == len(ref)
+        for g, r in zip(got, ref):
+            np.testing.assert_array_equal(g, r)
