@@ -81,6 +81,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "darhp.bench.qp",
         "the planner's spline QPs: ProxSuite vs OSQP, PIQP, DAQP, quadprog, Clarabel (JSON)",
     ),
+    (
+        ("bench", "footage"),
+        "darhp.bench.footage",
+        "the evaluation's footage camera: ray cast and splatted frames (JSON)",
+    ),
     (("bench", "page"), "darhp.bench.page", "write docs/benchmarks.md from the saved bench JSON"),
 ]
 

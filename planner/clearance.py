@@ -39,23 +39,9 @@ pieces where it is a quadratic). Every answer is exact up to float64 rounding of
 distances (no sampling); the kernels are numba ``nogil`` so a planner thread does not hold
 the GIL.
 
-Measured (``sim.world.make_world(seed=0, points=...).background``, 233 x 225 x 52 cells at
-voxel 0.25 m, pad 3 m, clearance 1.0 m; 2 cores shared with other jobs, load ~2.3; min of
-7-15 runs; workload in ``planner/README.md``, section "Clearance field"):
-
-==========================================================  ===========  ===========
-                                                             200k points  1M points
-==========================================================  ===========  ===========
-build (numba cache warm)                                      0.12 s       0.48 s
-nbytes                                                        11.6 MB      30.8 MB
-32 x 4 viewpoints, points_clear                               0.03 ms      0.03 ms
-root -> 32 + 3 x 32 x 32 segments (median 6.4 m), all pairs   2.3 ms       3.3 ms
-same, between clear candidates only                           1.4 ms       2.1 ms
-same, clear candidates <= 5 m apart (443 pairs)               0.39 ms      0.60 ms
-400 trajectory samples, points_clear                          0.07 ms      0.07 ms
-400 trajectory samples, nearest_obstacle(r = 2.15 m)          0.57 ms      0.85 ms
-128 lines of sight, pairs_clear                               0.10 ms      0.12 ms
-==========================================================  ===========  ===========
+The field's build time and memory and a replan's clearance queries are measured by
+``darhp bench replan`` (``clearance_field``, ``stages_ms.clearance_checks``; the
+benchmarks page, docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -491,7 +491,7 @@ def _unreachable(
     n . (p0 + v0 tau) + tau^2 / 2 * sum_k |n_k| A_k (tau = t - t0), whatever the profile
     (a0 and the speed limit only shrink the reachable set). A plane beyond that asks for a
     dodge the vehicle cannot fly: it is refused without a QP solve, which for such planes
-    runs to max_iter (~30 ms) or relaxes the limits far beyond the budget."""
+    runs to max_iter (many times a normal solve) or relaxes the limits far beyond the budget."""
     if a_max_m_s2 is None:
         return ""
     A = float(a_max_m_s2) + excess_budget

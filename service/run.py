@@ -169,7 +169,7 @@ class FlightService:
         sys.setswitchinterval(cfg.service.gil_switch_interval_s)
         # Everything alive now (modules, numba dispatchers, config) lives as long as the
         # process: move it out of the collector's reach, so that a full collection (which
-        # holds the GIL, 17-48 ms measured in the planner thread) only scans what the flight
+        # holds the GIL for tens of milliseconds with everything loaded) only scans what the flight
         # allocates.
         gc.collect()
         gc.freeze()

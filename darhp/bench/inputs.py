@@ -1,4 +1,4 @@
-"""``darhp bench inputs [--json]``: large actor clouds must not starve poses (issue 12).
+"""``darhp bench inputs [--json]``: large actor clouds must not starve poses.
 
 A publisher in its own process (own GIL, own zenoh session) sends a valid N-point actor
 cloud (default 2M points, every one different so nothing is deduplicated) at
@@ -314,7 +314,7 @@ def main(args: argparse.Namespace) -> int:
         args.skip_map,
     )
     result = {
-        "title": "Large actor clouds beside poses (issue 12)",
+        "title": "Large actor clouds beside poses",
         "command": f"darhp bench inputs --json --points {args.points} --cloud-rate-hz {args.cloud_rate_hz:g} "
         f"--pose-rate-hz {args.pose_rate_hz:g} --duration {args.duration:g}"
         + (" --skip-map" if args.skip_map else f" --map-points {args.map_points}"),

@@ -47,10 +47,10 @@ ACTOR_SPEED_M_S = 1.3
 SIZES = (200_000, 1_000_000, 5_000_000)  # default --points
 SCALING_VIEWS = (8, 16, 32)  # --scaling: views per sphere (azimuths on the ring)
 SCALING_STEPS = (4, 8)  # --scaling: steps N over the same horizon
-# issue 14, one core: whole replan median (ms) and map preparation (ms) by map size
+# the goals, one core: whole replan median (ms) and map preparation (ms) by map size
 TARGET_TOTAL_MS = {200_000: 6.0, 1_000_000: 8.0, 5_000_000: 30.0}
 TARGET_MAP_PREPARE_MS = {200_000: 300.0, 1_000_000: 1000.0}
-TARGET_SAFETY_MS = 3.0  # issue 7: the clearance checks of a replan <= 3 ms at 200k points
+TARGET_SAFETY_MS = 3.0  # the goal: the clearance checks of a replan <= 3 ms at 200k points
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

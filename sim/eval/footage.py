@@ -21,7 +21,7 @@ per frame from (seed, t_s), so frames are reproducible.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numba
@@ -416,48 +416,3 @@ class FootageCamera:
         col = cbuf / np.float32(255.0)
         tbuf[...] = zbuf / self._dirs_cam[..., 2]
         return col, sbuf
-
-
-def bench(frames: int = 200, points: int = 200_000, seed: int = 0) -> dict[str, float]:
-    """Time footage frames (JSON-able dict): a chase camera 5 m behind and 2.5 m above the
-    actor over the default walk, ray cast (primitives) and splatted (the same scene's
-    points). Reports CPU (process) time and wall time per frame, in ms."""
-    import time
-
-    from ..world.world import World, make_world
-
-    world = make_world(seed, points=points)
-    pts_world = World(
-        replace(world.scene, primitives=(), points=world.background),
-        world.background,
-        world.actor_body,
-        world.track,
-    )
-    cam = FootageCamera()
-    poses = []
-    for t in np.linspace(0.0, world.track.duration_s, frames, endpoint=False):
-        p = world.track.pose_at(float(t))
-        back = np.array([-np.cos(p.yaw_rad), -np.sin(p.yaw_rad), 0.0]) * 5.0 + [0.0, 0.0, 2.5]
-        poses.append(
-            (float(t), CameraPose.look_at(p.p_enu_m + back, p.p_enu_m + np.array([0.0, 0.0, 0.9])))
-        )
-    out: dict[str, float] = {
-        "frames": float(frames),
-        "points": float(points),
-        "width_px": float(cam.width_px),
-        "height_px": float(cam.height_px),
-    }
-    for name, w in (("raycast", world), ("splat", pts_world)):
-        cam.render(w, poses[0][1], poses[0][0])  # warm up (numba compile, caches)
-        c0, w0 = time.process_time(), time.perf_counter()
-        for t, cp in poses:
-            cam.render(w, cp, t)
-        out[f"{name}_cpu_ms_per_frame"] = (time.process_time() - c0) / frames * 1e3
-        out[f"{name}_wall_ms_per_frame"] = (time.perf_counter() - w0) / frames * 1e3
-    return out
-
-
-if __name__ == "__main__":  # python -m sim.eval.footage: footage timing as JSON
-    import json
-
-    print(json.dumps(bench(), indent=1))

@@ -217,7 +217,7 @@ class LockstepVehicle:
     """
 
     def __init__(self, home_enu_m: np.ndarray, **vehicle_kwargs: Any) -> None:
-        from ..vehicle.px4 import SimVehicle  # S2's module
+        from ..vehicle.px4 import SimVehicle
 
         self.home_enu_m = np.asarray(home_enu_m, dtype=np.float64)
         self.frame = MapFrame(offset_enu_m=-self.home_enu_m)
@@ -422,7 +422,7 @@ def _observer(
     """(observe(t) -> StampedPose | None, rate_hz) for the chosen observation mode."""
     if cfg.observations == "truth":
         return (lambda t: StampedPose(t, world.track.pose_at(t))), cfg.observation_rate_hz
-    from ..world.actor import ObservationModel  # S1's module
+    from ..world.actor import ObservationModel
 
     model = ObservationModel(
         noise_pos_m=cfg.noise_pos_m,
