@@ -67,37 +67,39 @@ def dt1d(f, n, d, v, z):  # pragma: no cover - compiled
 def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no cover - compiled
     """(nx, ny, nz) uint16: floor(mm) distance from each cell centre to the nearest obstacle
     cell centre (column c's obstacle cells are z in [col_zlo[c], col_zhi[c]]); squared cell
-    distances >= cap2 are treated as "far" and stored as cap_mm (still a lower bound)."""
-    g = np.empty((nx, ny, nz), np.int32)
+    distances >= cap2 are treated as "far" and stored as cap_mm (still a lower bound).
+
+    Separable (Felzenszwalb-Huttenlocher): the z pass is closed-form (a column's obstacle
+    cells are one interval), then 1-D transforms along y and along x. The intermediate is
+    kept z-major, (nz, ny, nx), so that the x lines are contiguous and the y pass writes
+    within one z slab; the x pass writes the result a (y, z) line at a time."""
+    g = np.empty((nz, ny, nx), np.int32)
     nmax = max(nx, ny, nz)
     f = np.empty(nmax)
     d = np.empty(nmax)
     v = np.empty(nmax, np.int64)
     z = np.empty(nmax + 1)
     for x in range(nx):
-        for y in range(ny):
-            c = x * ny + y
-            lo = col_zlo[c]
-            hi = col_zhi[c]
-            for k in range(nz):
-                if lo < 0:
-                    g[x, y, k] = cap2
-                else:
-                    dz = lo - k if k < lo else (k - hi if k > hi else 0)
-                    g[x, y, k] = min(dz * dz, cap2)
         for k in range(nz):
             for y in range(ny):
-                val = g[x, y, k]
-                f[y] = np.inf if val >= cap2 else float(val)
+                c = x * ny + y
+                lo = col_zlo[c]
+                if lo < 0:
+                    f[y] = np.inf
+                else:
+                    hi = col_zhi[c]
+                    dz = lo - k if k < lo else (k - hi if k > hi else 0)
+                    val = min(dz * dz, cap2)
+                    f[y] = np.inf if val >= cap2 else float(val)
             dt1d(f, ny, d, v, z)
             for y in range(ny):
-                g[x, y, k] = cap2 if d[y] >= cap2 else np.int32(d[y])
+                g[k, y, x] = cap2 if d[y] >= cap2 else np.int32(d[y])
     out = np.empty((nx, ny, nz), np.uint16)
     scale = voxel_m * 1000.0
     for y in range(ny):
         for k in range(nz):
             for x in range(nx):
-                val = g[x, y, k]
+                val = g[k, y, x]
                 f[x] = np.inf if val >= cap2 else float(val)
             dt1d(f, nx, d, v, z)
             for x in range(nx):
@@ -107,6 +109,131 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
                     mm = math.floor(math.sqrt(d[x]) * scale)
                     out[x, y, k] = min(mm, cap_mm)
     return out
+
+
+@njit(cache=True, nogil=True)
+def scan_points(pts):  # pragma: no cover - compiled
+    """One pass over the map ``pts`` (P, 3): (all finite, max |coordinate|, lower corner (3,),
+    upper corner (3,)) (the corners meaningful only when all are finite)."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    big = 0.0
+    finite = True
+    for i in range(pts.shape[0]):
+        for a in range(3):
+            x = np.float64(pts[i, a])
+            if not math.isfinite(x):
+                finite = False
+            else:
+                lo[a] = min(lo[a], x)
+                hi[a] = max(hi[a], x)
+                big = max(big, abs(x))
+    return finite, big, lo, hi
+
+
+@njit(cache=True, nogil=True)
+def sort_columns(pts, origin, s, nx, ny, nz):  # pragma: no cover - compiled
+    """Bin the points ``pts`` (P, 3) float64 into the grid's cells
+    (``floor((p - origin) / s)``) and order them by column ``ix * ny + iy``, then by z, ties
+    kept in input order (``np.lexsort((pts[:, 2], col))``): a stable counting sort by column,
+    then a stable sort by z inside each column. Returns (the sorted points (P, 3) float64,
+    col_start (nx * ny + 1,) int64, col_zlo, col_zhi (nx * ny,) int32, the filled runs (R, 2)
+    int32 with their column run_col (R,) int64, ok); ok is False when a point falls outside
+    the grid."""
+    n = pts.shape[0]
+    ncol = nx * ny
+    col = np.empty(n, np.int64)
+    col_start = np.zeros(ncol + 1, np.int64)
+    col_zlo = np.full(ncol, -1, np.int32)
+    col_zhi = np.full(ncol, -1, np.int32)
+    for i in range(n):
+        cx = np.int64(math.floor((pts[i, 0] - origin[0]) / s))
+        cy = np.int64(math.floor((pts[i, 1] - origin[1]) / s))
+        cz = np.int64(math.floor((pts[i, 2] - origin[2]) / s))
+        if cx < 0 or cy < 0 or cz < 0 or cx >= nx or cy >= ny or cz >= nz:
+            return (
+                np.zeros((0, 3)),
+                col_start,
+                col_zlo,
+                col_zhi,
+                np.zeros((0, 2), np.int32),
+                np.zeros(0, np.int64),
+                False,
+            )
+        col[i] = cx * ny + cy
+        col_start[cx * ny + cy + 1] += 1
+    for c in range(ncol):
+        col_start[c + 1] += col_start[c]
+    pos = col_start[:ncol].copy()
+    order = np.empty(n, np.int64)
+    zs = np.empty(n)  # z in column order (the sort key, read in sequence)
+    for i in range(n):
+        c = col[i]
+        order[pos[c]] = i
+        zs[pos[c]] = pts[i, 2]
+        pos[c] += 1
+    # z order inside each column (stable): insertion sort for short columns, merge sort else
+    for c in range(ncol):
+        a = col_start[c]
+        e = col_start[c + 1]
+        if e - a < 2:
+            continue
+        if e - a <= 32:
+            for j in range(a + 1, e):
+                o = order[j]
+                zo = zs[j]
+                u = j - 1
+                while u >= a and zs[u] > zo:
+                    order[u + 1] = order[u]
+                    zs[u + 1] = zs[u]
+                    u -= 1
+                order[u + 1] = o
+                zs[u + 1] = zo
+        else:
+            perm = np.argsort(zs[a:e], kind="mergesort")
+            seg = order[a:e][perm]
+            zseg = zs[a:e][perm]
+            order[a:e] = seg
+            zs[a:e] = zseg
+    points = np.empty((n, 3))
+    for j in range(n):
+        o = order[j]
+        points[j, 0] = pts[o, 0]
+        points[j, 1] = pts[o, 1]
+        points[j, 2] = zs[j]
+    # z-range of each column and the gaps between its occupied cells (the filled runs)
+    n_runs = 0
+    for c in range(ncol):
+        a = col_start[c]
+        e = col_start[c + 1]
+        if e == a:
+            continue
+        col_zlo[c] = np.int32(math.floor((zs[a] - origin[2]) / s))
+        col_zhi[c] = np.int32(math.floor((zs[e - 1] - origin[2]) / s))
+        prev = col_zlo[c]
+        for j in range(a + 1, e):
+            cz = np.int64(math.floor((zs[j] - origin[2]) / s))
+            if cz - prev > 1:
+                n_runs += 1
+            prev = cz
+    runs = np.empty((n_runs, 2), np.int32)
+    run_col = np.empty(n_runs, np.int64)
+    r = 0
+    for c in range(ncol):
+        a = col_start[c]
+        e = col_start[c + 1]
+        if e == a:
+            continue
+        prev = np.int64(col_zlo[c])
+        for j in range(a + 1, e):
+            cz = np.int64(math.floor((zs[j] - origin[2]) / s))
+            if cz - prev > 1:
+                runs[r, 0] = prev + 1
+                runs[r, 1] = cz - 1
+                run_col[r] = c
+                r += 1
+            prev = cz
+    return points, col_start, col_zlo, col_zhi, runs, run_col, True
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,63 +22,312 @@ _ACTOR = 2
 
 
 # --------------------------------------------------------------------------------------
+# map preparation: sorting, voxel means, blocks
+# --------------------------------------------------------------------------------------
+
+KNN_K_MAX = 8  # knn_pass keeps the k best in this many registers
+RADIX_BITS = 11  # digit of the LSD radix sort (2048 buckets: the counts stay in L1)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def radix_argsort(keys, n_bits):  # pragma: no cover - compiled
+    """Stable argsort (n,) int64 of non-negative int64 ``keys`` < 2**n_bits: an LSD radix
+    sort, ``ceil(n_bits / RADIX_BITS)`` counting passes (the same order as
+    ``np.argsort(keys, kind="stable")``)."""
+    n = keys.shape[0]
+    order = np.arange(n)
+    if n < 2 or n_bits <= 0:
+        return order
+    cur = keys.copy()  # the keys in the current order (read in sequence, not gathered)
+    tmp = np.empty(n, np.int64)
+    tmp_k = np.empty(n, np.int64)
+    nb = 1 << RADIX_BITS
+    mask = nb - 1
+    count = np.empty(nb + 1, np.int64)
+    shift = 0
+    while shift < n_bits:
+        count[:] = 0
+        for i in range(n):
+            count[((cur[i] >> shift) & mask) + 1] += 1
+        for j in range(nb):
+            count[j + 1] += count[j]
+        for i in range(n):
+            key = cur[i]
+            d = (key >> shift) & mask
+            p = count[d]
+            tmp[p] = order[i]
+            tmp_k[p] = key
+            count[d] = p + 1
+        order, tmp = tmp, order
+        cur, tmp_k = tmp_k, cur
+        shift += RADIX_BITS
+    return order
+    tmp = np.empty(n, np.int64)
+    nb = 1 << RADIX_BITS
+    mask = nb - 1
+    count = np.empty(nb + 1, np.int64)
+    shift = 0
+    while shift < n_bits:
+        count[:] = 0
+        for i in range(n):
+            count[((keys[i] >> shift) & mask) + 1] += 1
+        for j in range(nb):
+            count[j + 1] += count[j]
+        for i in range(n):
+            o = order[i]
+            d = (keys[o] >> shift) & mask
+            tmp[count[d]] = o
+            count[d] += 1
+        order, tmp = tmp, order
+        shift += RADIX_BITS
+    return order
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def bit_length(x):  # pragma: no cover - compiled
+    """Bits needed for the non-negative int ``x``."""
+    b = 0
+    while x > 0:
+        x >>= 1
+        b += 1
+    return b
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def grid_keys(xyz, inv, scale_f32):  # pragma: no cover - compiled
+    """Cell keys (n,) int64 of the points ``xyz`` (n, 3), ordered like the cells (x, then
+    y, then z), and the number of bits they need; -1 bits when a span exceeds 2**21 cells.
+    A point's cell is ``floor(p * inv)`` in float64, or with ``scale_f32`` (a float32)
+    ``floor(p / scale_f32)`` in float32 as ``np.floor(xyz / np.float32(s))`` computes it."""
+    n = xyz.shape[0]
+    ix = np.empty(n, np.int64)
+    iy = np.empty(n, np.int64)
+    iz = np.empty(n, np.int64)
+    big = np.int64(1) << 62
+    mn0 = big
+    mn1 = big
+    mn2 = big
+    mx0 = -big
+    mx1 = -big
+    mx2 = -big
+    for i in range(n):
+        if scale_f32 > 0:
+            a = np.int64(math.floor(xyz[i, 0] / scale_f32))
+            b = np.int64(math.floor(xyz[i, 1] / scale_f32))
+            c = np.int64(math.floor(xyz[i, 2] / scale_f32))
+        else:
+            a = np.int64(math.floor(np.float64(xyz[i, 0]) * inv))
+            b = np.int64(math.floor(np.float64(xyz[i, 1]) * inv))
+            c = np.int64(math.floor(np.float64(xyz[i, 2]) * inv))
+        ix[i] = a
+        iy[i] = b
+        iz[i] = c
+        mn0 = min(mn0, a)
+        mn1 = min(mn1, b)
+        mn2 = min(mn2, c)
+        mx0 = max(mx0, a)
+        mx1 = max(mx1, b)
+        mx2 = max(mx2, c)
+    keys = np.empty(n, np.int64)
+    if n == 0:
+        return keys, 0
+    s1 = mx1 - mn1 + 1
+    s2 = mx2 - mn2 + 1
+    if mx0 - mn0 + 1 > (1 << 21) or s1 > (1 << 21) or s2 > (1 << 21):
+        return keys, -1
+    for i in range(n):
+        keys[i] = ((ix[i] - mn0) * s1 + (iy[i] - mn1)) * s2 + (iz[i] - mn2)
+    return keys, bit_length((mx0 - mn0 + 1) * s1 * s2 - 1)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def voxel_means(xyz, rgb, voxel_f32):  # pragma: no cover - compiled
+    """Centroid (m, 3) float32 and rounded mean colour (m, 3) uint8 of the points of each
+    occupied voxel of edge ``voxel_f32`` (a float32), voxels in key order (x, then y, then
+    z), sums in float64 in input order: ``render.voxel_downsample``'s arithmetic (the
+    ``np.unique`` / ``np.bincount`` formulation) bit for bit. Returns (xyz, rgb, ok); ok is
+    False when the cloud spans more than 2**21 voxels on an axis."""
+    n = xyz.shape[0]
+    keys, n_bits = grid_keys(xyz, 0.0, voxel_f32)
+    if n_bits < 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), False
+    order = radix_argsort(keys, n_bits)
+    m = 0
+    for j in range(n):
+        if j == 0 or keys[order[j]] != keys[order[j - 1]]:
+            m += 1
+    out_xyz = np.empty((m, 3), np.float32)
+    out_rgb = np.empty((m, 3), np.uint8)
+    j = 0
+    v = 0
+    while j < n:
+        key = keys[order[j]]
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        c0 = 0.0
+        c1 = 0.0
+        c2 = 0.0
+        cnt = 0
+        while j < n and keys[order[j]] == key:
+            i = order[j]
+            s0 += np.float64(xyz[i, 0])
+            s1 += np.float64(xyz[i, 1])
+            s2 += np.float64(xyz[i, 2])
+            c0 += np.float64(rgb[i, 0])
+            c1 += np.float64(rgb[i, 1])
+            c2 += np.float64(rgb[i, 2])
+            cnt += 1
+            j += 1
+        fc = np.float64(cnt)
+        out_xyz[v, 0] = np.float32(s0 / fc)
+        out_xyz[v, 1] = np.float32(s1 / fc)
+        out_xyz[v, 2] = np.float32(s2 / fc)
+        out_rgb[v, 0] = np.uint8(np.rint(c0 / fc))
+        out_rgb[v, 1] = np.uint8(np.rint(c1 / fc))
+        out_rgb[v, 2] = np.uint8(np.rint(c2 / fc))
+        v += 1
+    return out_xyz, out_rgb, True
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def organize_blocks(xyz, level_start, block_f32):  # pragma: no cover - compiled
+    """Group the points of every LOD level by block: ``xyz`` (P, 3) float32 holds the
+    levels one after the other (level l is ``level_start[l]:level_start[l + 1]``); blocks
+    are the cells of edge ``block_f32`` (a float32) that hold a point of any level,
+    numbered in key order. Returns (order (P,) int64: the permutation that sorts the points
+    by level, then block, keeping their order within a block; offsets (L, B + 1) int64 as
+    ``PreparedBackground.offsets``; ok: False when the map spans more than 2**21 blocks on
+    an axis)."""
+    n = xyz.shape[0]
+    n_levels = level_start.shape[0] - 1
+    keys, n_bits = grid_keys(xyz, 0.0, block_f32)
+    if n_bits < 0:
+        return np.zeros(0, np.int64), np.zeros((n_levels, 1), np.int64), False
+    by_key = radix_argsort(keys, n_bits)
+    block_id = np.empty(n, np.int64)
+    b = -1
+    for j in range(n):
+        i = by_key[j]
+        if j == 0 or keys[i] != keys[by_key[j - 1]]:
+            b += 1
+        block_id[i] = b
+    n_blocks = b + 1
+    # a stable counting sort by (level, block): the levels are contiguous runs already
+    offsets = np.zeros((n_levels, n_blocks + 1), np.int64)
+    order = np.empty(n, np.int64)
+    for lv in range(n_levels):
+        a = level_start[lv]
+        e = level_start[lv + 1]
+        cnt = offsets[lv]
+        for i in range(a, e):
+            cnt[block_id[i] + 1] += 1
+        cnt[0] = a
+        for q in range(n_blocks):
+            cnt[q + 1] += cnt[q]
+        pos = cnt[:n_blocks].copy()
+        for i in range(a, e):
+            q = block_id[i]
+            order[pos[q]] = i
+            pos[q] += 1
+    return order, offsets, True
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def block_bounds(xyz, radius, offsets):  # pragma: no cover - compiled
+    """Per block (B,): bounds (B, 3) float64 of its points over every level and its largest
+    splat radius (float64); empty blocks keep (inf, -inf, 0)."""
+    n_levels = offsets.shape[0]
+    n_blocks = offsets.shape[1] - 1
+    lo = np.full((n_blocks, 3), np.inf)
+    hi = np.full((n_blocks, 3), -np.inf)
+    pad = np.zeros(n_blocks)
+    for lv in range(n_levels):
+        for b in range(n_blocks):
+            for i in range(offsets[lv, b], offsets[lv, b + 1]):
+                for a in range(3):
+                    x = np.float64(xyz[i, a])
+                    if x < lo[b, a]:
+                        lo[b, a] = x
+                    if x > hi[b, a]:
+                        hi[b, a] = x
+                r = np.float64(radius[i])
+                if r > pad[b]:
+                    pad[b] = r
+    return lo, hi, pad
+
+
+# --------------------------------------------------------------------------------------
 # point spacing (splat size) estimation
 # --------------------------------------------------------------------------------------
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
-    """Local surface point spacing (P,) float32 of the points of ``xyz`` (P, 3) where
-    ``query`` (P,) bool is set (NaN elsewhere).
+def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
+    """One pass of the exact k-th neighbour search behind ``render.splat_radii``
+    (1 <= k <= KNN_K_MAX).
 
-    For points sampled on a surface with spacing s, the k-th nearest neighbour lies at
-    about r_k = s * sqrt(k / pi); we return r_k / sqrt(k / pi), searching the 27 grid cells
-    of edge ``cell_m`` around each point, and -1 when fewer than k neighbours lie within
-    ``cell_m`` (the caller retries those with a larger cell).
-
-    The points are sorted by cell (x, y, then z) into a contiguous copy, so a cell and the
-    two above and below it are one run of that copy; the runs of the nine neighbouring
-    columns are found with one forward-only pointer per column offset (the cells are
-    visited in key order, so every target key only grows): no search per cell, and the
-    distance loops read memory in order. The own column is searched first; a neighbour
-    column is skipped when the point's distance to it (with a margin for float32 rounding)
-    is already no less than the k-th nearest distance found.
+    For every point i of ``xyz`` (P, 3) float32 with ``todo[i]`` set, r_k(i) is the k-th
+    smallest squared distance from it to the other points (the float32 sum
+    dx*dx + dy*dy + dz*dz of float32 differences; duplicates count). The points are
+    binned in cubic cells of edge ``cell_m``, sorted by cell (x, then y, then z: a cell
+    and the cells above and below it are one run), and each query scans the 27 cells
+    around its own; the nine column runs are found with one forward-only pointer per
+    column offset (cells are visited in key order). The search is exact for the query
+    when r_k <= g, g the distance from the point to the boundary of those 27 cells (less
+    a relative 1e-9 against rounding): then ``out[i]`` is ``sqrt(r_k) / sqrt(k / pi)``
+    (float32; the spacing of a surface sampled on a grid), or -1 when r_k > ``max_m``
+    (also when g >= max_m and nothing settles within it), and ``todo[i]`` is cleared.
+    Other queries are left for a pass with larger cells. Returns the number settled, or
+    -1 (nothing done) when the cloud spans more than 2**20 - 3 cells on an axis.
     """
     n = xyz.shape[0]
-    out = np.full(n, np.nan, np.float32)
     if n == 0:
-        return out
+        return 0
     inv = 1.0 / cell_m
-    keys = np.empty(n, np.int64)
-    ix = np.empty(n, np.int64)
-    iy = np.empty(n, np.int64)
-    iz = np.empty(n, np.int64)
-    mx = np.int64(1 << 62)
-    my = mx
-    mz = mx
+    ixyz = np.empty((n, 3), np.int64)
+    big = np.int64(1) << 62
+    mn0 = big
+    mn1 = big
+    mn2 = big
+    mx0 = -big
+    mx1 = -big
+    mx2 = -big
     for i in range(n):
-        ix[i] = np.int64(math.floor(xyz[i, 0] * inv))
-        iy[i] = np.int64(math.floor(xyz[i, 1] * inv))
-        iz[i] = np.int64(math.floor(xyz[i, 2] * inv))
-        mx = min(mx, ix[i])
-        my = min(my, iy[i])
-        mz = min(mz, iz[i])
+        a0 = np.int64(math.floor(np.float64(xyz[i, 0]) * inv))
+        a1 = np.int64(math.floor(np.float64(xyz[i, 1]) * inv))
+        a2 = np.int64(math.floor(np.float64(xyz[i, 2]) * inv))
+        ixyz[i, 0] = a0
+        ixyz[i, 1] = a1
+        ixyz[i, 2] = a2
+        mn0 = min(mn0, a0)
+        mn1 = min(mn1, a1)
+        mn2 = min(mn2, a2)
+        mx0 = max(mx0, a0)
+        mx1 = max(mx1, a1)
+        mx2 = max(mx2, a2)
+    if max(mx0 - mn0, max(mx1 - mn1, mx2 - mn2)) > (1 << 20) - 3:
+        return -1  # keys would overflow: the caller reports it
     # keys with a one-cell margin so that neighbour offsets stay non-negative
-    sy = np.int64(1 << 21)
-    sz = np.int64(1 << 21)
+    sy = mx1 - mn1 + 3
+    sz = mx2 - mn2 + 3
+    keys = np.empty(n, np.int64)
     for i in range(n):
-        ix[i] -= mx - 1
-        iy[i] -= my - 1
-        iz[i] -= mz - 1
-        keys[i] = (ix[i] * sy + iy[i]) * sz + iz[i]
-    order = np.argsort(keys)
-    sk = keys[order]
-    pts = np.empty((n, 3), xyz.dtype)  # the points in cell order
+        keys[i] = ((ixyz[i, 0] - mn0 + 1) * sy + (ixyz[i, 1] - mn1 + 1)) * sz + (
+            ixyz[i, 2] - mn2 + 1
+        )
+    n_bits = bit_length(keys.max())
+    order = radix_argsort(keys, n_bits)
+    px = np.empty(n, np.float32)
+    py = np.empty(n, np.float32)
+    pz = np.empty(n, np.float32)
+    sk = np.empty(n, np.int64)
     for m in range(n):
-        pts[m, 0] = xyz[order[m], 0]
-        pts[m, 1] = xyz[order[m], 1]
-        pts[m, 2] = xyz[order[m], 2]
-    # occupied cells: unique keys and the start of each run in sorted order
+        o = order[m]
+        px[m] = xyz[o, 0]
+        py[m] = xyz[o, 1]
+        pz[m] = xyz[o, 2]
+        sk[m] = keys[o]
     n_cells = 1
     for m in range(1, n):
         if sk[m] != sk[m - 1]:
@@ -94,7 +343,6 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
             ukeys[c] = sk[m]
             starts[c] = m
     starts[n_cells] = n
-    best = np.empty(k, np.float64)
     lo = np.empty(9, np.int64)
     hi = np.empty(9, np.int64)
     ptr = np.zeros(9, np.int64)  # per column offset: first cell with key >= its target
@@ -105,12 +353,18 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
             delta[t] = (ox * sy + oy) * sz - 1
             t += 1
     scale = 1.0 / math.sqrt(k / math.pi)
-    cell2 = cell_m * cell_m
-    visit = np.array([4, 1, 3, 5, 7, 0, 2, 6, 8])  # own column, then its edge and corner neighbours
+    max2 = max_m * max_m
+    # own column first, then the edge and corner neighbours; their x and y offsets
+    visit = np.array([4, 1, 3, 5, 7, 0, 2, 6, 8])
+    vox = np.array([0, -1, 0, 0, 1, -1, -1, 1, 1])
+    voy = np.array([0, 0, -1, 1, 0, -1, 1, -1, 1])
+    gxs = np.zeros(3)
+    gys = np.zeros(3)
+    n_done = 0
     for c in range(n_cells):
         any_query = False
         for m in range(starts[c], starts[c + 1]):
-            if query[order[m]]:
+            if todo[order[m]]:
                 any_query = True
                 break
         if not any_query:
@@ -126,50 +380,97 @@ def knn_spacing(xyz, query, cell_m, k):  # pragma: no cover - compiled
                 e += 1
             lo[t] = starts[j]
             hi[t] = starts[e]
+        o = order[starts[c]]
+        x_lo = ixyz[o, 0] * cell_m  # the corner of this cell, metres
+        y_lo = ixyz[o, 1] * cell_m
+        z_lo = ixyz[o, 2] * cell_m
+        prev = -1  # the last query of this cell settled in this pass
+        prev_bk = 0.0
         for m in range(starts[c], starts[c + 1]):
             i = order[m]
-            if not query[i]:
+            if not todo[i]:
                 continue
-            for j in range(k):
-                best[j] = np.inf
-            px = pts[m, 0]
-            py = pts[m, 1]
-            pz = pts[m, 2]
-            # the point's distance to its own cell's x and y faces: a neighbour column whose
-            # nearest possible point is no nearer than the k-th best so far is skipped
-            x_lo = (ix[i] + mx - 1) * cell_m
-            y_lo = (iy[i] + my - 1) * cell_m
-            gap_x0 = max(px - x_lo - 1e-9, 0.0)
-            gap_x1 = max(x_lo + cell_m - px - 1e-9, 0.0)
-            gap_y0 = max(py - y_lo - 1e-9, 0.0)
-            gap_y1 = max(y_lo + cell_m - py - 1e-9, 0.0)
-            for rank in range(9):
-                r = visit[rank]
-                if rank > 0:
-                    ox = r // 3 - 1
-                    oy = r % 3 - 1
-                    gx = gap_x0 if ox < 0 else (gap_x1 if ox > 0 else 0.0)
-                    gy = gap_y0 if oy < 0 else (gap_y1 if oy > 0 else 0.0)
-                    if (gx * gx + gy * gy) * (1.0 - 1e-5) >= best[k - 1]:
-                        continue
-                for mm in range(lo[r], hi[r]):
-                    if mm == m:
-                        continue
-                    dx = pts[mm, 0] - px
-                    dy = pts[mm, 1] - py
-                    dz = pts[mm, 2] - pz
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < best[k - 1]:
-                        u = k - 1
-                        while u > 0 and best[u - 1] > d2:
-                            best[u] = best[u - 1]
-                            u -= 1
-                        best[u] = d2
-            if best[k - 1] > cell2:
-                out[i] = -1.0
+            qx = px[m]
+            qy = py[m]
+            qz = pz[m]
+            fx = np.float64(qx)
+            fy = np.float64(qy)
+            fz = np.float64(qz)
+            # distances to the own cell's faces (>= 0 up to rounding): a neighbour column
+            # no nearer than the k-th best so far is skipped
+            gxs[0] = max(fx - x_lo, 0.0)
+            gxs[2] = max(x_lo + cell_m - fx, 0.0)
+            gys[0] = max(fy - y_lo, 0.0)
+            gys[2] = max(y_lo + cell_m - fy, 0.0)
+            # an upper bound on the k-th distance from the last point settled in this cell,
+            # r_k(q) <= r_k(p) + |pq| (with a margin for the float32 rounding of d2): most
+            # candidates then fail one comparison
+            bound = np.inf
+            if prev >= 0:
+                ex = fx - np.float64(px[prev])
+                ey = fy - np.float64(py[prev])
+                ez = fz - np.float64(pz[prev])
+                bound = (math.sqrt(prev_bk) + math.sqrt(ex * ex + ey * ey + ez * ez)) * (
+                    1.0 + 1e-5
+                ) + 1e-12
+                bound *= bound
+            bk = bound
+            for _attempt in range(2):
+                # the k smallest so far, ascending, in registers (K_MAX of them: a
+                # branch-free insertion; only the first k matter)
+                b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = bound
+                bk = bound
+                for rank in range(9):
+                    r = visit[rank]
+                    if rank > 0:
+                        gx = gxs[vox[rank] + 1]
+                        gy = gys[voy[rank] + 1]
+                        if (gx * gx + gy * gy) * (1.0 - 1e-5) >= bk:
+                            continue
+                    for mm in range(lo[r], hi[r]):
+                        dx = px[mm] - qx
+                        dy = py[mm] - qy
+                        dz = pz[mm] - qz
+                        d2 = np.float64(dx * dx + dy * dy + dz * dz)
+                        if mm == m:
+                            d2 = np.inf
+                        b7 = min(b7, max(b6, d2))
+                        b6 = min(b6, max(b5, d2))
+                        b5 = min(b5, max(b4, d2))
+                        b4 = min(b4, max(b3, d2))
+                        b3 = min(b3, max(b2, d2))
+                        b2 = min(b2, max(b1, d2))
+                        b1 = min(b1, max(b0, d2))
+                        b0 = min(b0, d2)
+                    if k <= 4:
+                        bk = b0 if k == 1 else (b1 if k == 2 else (b2 if k == 3 else b3))
+                    else:
+                        bk = b4 if k == 5 else (b5 if k == 6 else (b6 if k == 7 else b7))
+                if bk < bound or bound == np.inf:
+                    break
+                # fewer than k points under the bound (only float rounding could do that):
+                # search again without it
+                bound = np.inf
+            # the distance to the 27 cells' boundary: one cell plus the nearest own face
+            g = cell_m + max(
+                0.0,
+                min(
+                    min(gxs[0], gxs[2]),
+                    min(min(gys[0], gys[2]), min(fz - z_lo, z_lo + cell_m - fz)),
+                ),
+            )
+            g *= 1.0 - 1e-9
+            if bk <= g * g:
+                prev = m
+                prev_bk = bk
+                out[i] = np.float32(math.sqrt(bk) * scale) if bk <= max2 else np.float32(-1.0)
+            elif g >= max_m:
+                out[i] = np.float32(-1.0)
             else:
-                out[i] = math.sqrt(best[k - 1]) * scale
-    return out
+                continue
+            todo[i] = False
+            n_done += 1
+    return n_done
 
 
 # --------------------------------------------------------------------------------------
@@ -185,8 +486,9 @@ KEY_PAD = 4  # the z-buffer has this many spare columns and rows (a 4x4 splat ne
 def splat_keys(
     xyz,
     radius_m,
-    start,
-    stop,
+    starts,
+    stops,
+    n_ranges,
     R,
     eye,
     fx,
@@ -201,11 +503,13 @@ def splat_keys(
     code_sign,
     keys,
     codes,
-    n_drawn,
+    seq0,
     zbits,
     cover,
 ):  # pragma: no cover - compiled
-    """Z-buffer the points ``start:stop`` into ``keys`` (in place).
+    """Z-buffer the points ``starts[r]:stops[r]`` for r < ``n_ranges`` into ``keys`` (in
+    place), in that order; returns the next free sequence number (``seq0`` plus the points
+    drawn).
 
     A point at optical depth z >= near_m projects to (u, v) = (fx x/z + cx, fy y/z + cy)
     and covers a screen-aligned square of half-size min(fx r / z, max_half_px) pixels: every
@@ -216,10 +520,10 @@ def splat_keys(
     the point's drawing sequence number. The smallest key wins, so the nearer point wins
     and on an exact float32 tie the first drawn: the same result as a strict depth test in
     drawing order, computed with a branch-free min. ``codes[seq]`` records which point a
-    sequence number is (``code0 + code_sign * i``); ``n_drawn[0]`` counts them.
-    ``zbits`` is a (1,) float32 scratch cell (its bits are the key's high half). ``cover``
-    (flat like ``keys``, uint8) is set to 1 on every pixel a splat covers whether or not it
-    wins; ``cover=None`` marks nothing (numba compiles that case apart).
+    sequence number is (``code0 + code_sign * i``). ``zbits`` is a (1,) float32 scratch
+    cell (its bits are the key's high half). ``cover`` (flat like ``keys``, uint8) is set
+    to 1 on every pixel a splat covers whether or not it wins; ``cover=None`` marks nothing
+    (numba compiles that case apart).
     """
     stride = width + KEY_PAD
     e0 = eye[0]
@@ -230,66 +534,75 @@ def splat_keys(
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     bits = zbits.view(np.uint32)
-    for i in range(start, stop):
-        dx = np.float64(xyz[i, 0]) - e0
-        dy = np.float64(xyz[i, 1]) - e1
-        dz = np.float64(xyz[i, 2]) - e2
-        z = r02 * dx + r12 * dy + r22 * dz
-        if z < near_m:
-            continue
-        x = r00 * dx + r10 * dy + r20 * dz
-        y = r01 * dx + r11 * dy + r21 * dz
-        iz = 1.0 / z
-        u = fx * x * iz + cx
-        v = fy * y * iz + cy
-        half = fx * np.float64(radius_m[i]) * iz
-        if half > max_half_px:
-            half = max_half_px
-        if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
-            continue
-        fu = math.floor(u)
-        fv = math.floor(v)
-        c0 = min(fu, math.ceil(u - half - 0.5))
-        c1 = max(fu, math.floor(u + half - 0.5))
-        r0 = min(fv, math.ceil(v - half - 0.5))
-        r1 = max(fv, math.floor(v + half - 0.5))
-        c0 = max(c0, 0)
-        r0 = max(r0, 0)
-        c1 = min(c1, width - 1)
-        r1 = min(r1, height - 1)
-        if c0 > c1 or r0 > r1:
-            continue
-        seq = n_drawn[0]
-        n_drawn[0] = seq + 1
-        codes[seq] = code0 + code_sign * i
-        zbits[0] = np.float32(z)
-        key = (np.uint64(bits[0]) << np.uint64(32)) | np.uint64(seq)
-        nr = r1 - r0 + 1
-        nc = c1 - c0 + 1
-        base = r0 * stride + c0
-        if cover is None and nr <= 2 and nc <= 2:  # most splats: a fixed 2x2 block, masked
-            k01 = key if nc > 1 else _NO_KEY
-            k10 = key if nr > 1 else _NO_KEY
-            k11 = k01 if nr > 1 else _NO_KEY
-            keys[base] = min(keys[base], key)
-            keys[base + 1] = min(keys[base + 1], k01)
-            keys[base + stride] = min(keys[base + stride], k10)
-            keys[base + stride + 1] = min(keys[base + stride + 1], k11)
-            continue
-        if cover is None and nr <= 4 and nc <= 4:  # a fixed 4x4 block, masked
-            for a in range(4):
-                kr = key if a < nr else _NO_KEY
-                for b in range(4):
-                    kb = kr if b < nc else _NO_KEY
-                    q = base + a * stride + b
-                    keys[q] = min(keys[q], kb)
-            continue
-        for rr in range(r0, r1 + 1):
-            row = rr * stride
-            for q in range(row + c0, row + c1 + 1):
+    seq = seq0
+    for rg in range(n_ranges):
+        for i in range(starts[rg], stops[rg]):
+            dx = np.float64(xyz[i, 0]) - e0
+            dy = np.float64(xyz[i, 1]) - e1
+            dz = np.float64(xyz[i, 2]) - e2
+            z = r02 * dx + r12 * dy + r22 * dz
+            if z < near_m:
+                continue
+            x = r00 * dx + r10 * dy + r20 * dz
+            y = r01 * dx + r11 * dy + r21 * dz
+            iz = 1.0 / z
+            u = fx * x * iz + cx
+            v = fy * y * iz + cy
+            half = fx * np.float64(radius_m[i]) * iz
+            if half > max_half_px:
+                half = max_half_px
+            if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
+                continue
+            fu = math.floor(u)
+            fv = math.floor(v)
+            c0 = min(fu, math.ceil(u - half - 0.5))
+            c1 = max(fu, math.floor(u + half - 0.5))
+            r0 = min(fv, math.ceil(v - half - 0.5))
+            r1 = max(fv, math.floor(v + half - 0.5))
+            c0 = max(c0, 0)
+            r0 = max(r0, 0)
+            c1 = min(c1, width - 1)
+            r1 = min(r1, height - 1)
+            if c0 > c1 or r0 > r1:
+                continue
+            codes[seq] = code0 + code_sign * i
+            zbits[0] = np.float32(z)
+            key = (np.uint64(bits[0]) << np.uint64(32)) | np.uint64(seq)
+            seq += 1
+            nr = r1 - r0 + 1
+            nc = c1 - c0 + 1
+            base = r0 * stride + c0
+            if nr <= 2 and nc <= 2:  # most splats: a fixed 2x2 block, masked
+                k01 = key if nc > 1 else _NO_KEY
+                k10 = key if nr > 1 else _NO_KEY
+                k11 = k01 if nr > 1 else _NO_KEY
+                keys[base] = min(keys[base], key)
+                keys[base + 1] = min(keys[base + 1], k01)
+                keys[base + stride] = min(keys[base + stride], k10)
+                keys[base + stride + 1] = min(keys[base + stride + 1], k11)
                 if cover is not None:
-                    cover[q] = 1
-                keys[q] = min(keys[q], key)
+                    m01 = np.uint8(nc > 1)
+                    m10 = np.uint8(nr > 1)
+                    cover[base] = 1
+                    cover[base + 1] |= m01
+                    cover[base + stride] |= m10
+                    cover[base + stride + 1] |= m01 & m10
+                continue
+            if cover is None and nr <= 4 and nc <= 4:  # a fixed 4x4 block, masked
+                for a in range(4):
+                    kr = key if a < nr else _NO_KEY
+                    for b in range(4):
+                        kb = kr if b < nc else _NO_KEY
+                        q = base + a * stride + b
+                        keys[q] = min(keys[q], kb)
+                continue
+            for rr in range(r0, r1 + 1):
+                row = rr * stride
+                for q in range(row + c0, row + c1 + 1):
+                    if cover is not None:
+                        cover[q] = 1
+                    keys[q] = min(keys[q], key)
+    return seq
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -334,12 +647,34 @@ def resolve_keys(
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def block_level(
+def block_geometry(box_min, box_max, box_pad):  # pragma: no cover - compiled
+    """(B, 8) float64 per block: centre (3), edges (3), half diagonal and culling radius
+    (half diagonal + largest splat radius ``box_pad``), as ``visible_ranges`` reads them
+    (computed once per call of ``render_views``, not once per view)."""
+    n = box_min.shape[0]
+    geom = np.empty((n, 8))
+    for b in range(n):
+        e0 = box_max[b, 0] - box_min[b, 0]
+        e1 = box_max[b, 1] - box_min[b, 1]
+        e2 = box_max[b, 2] - box_min[b, 2]
+        half_diag = 0.5 * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        geom[b, 0] = 0.5 * (box_min[b, 0] + box_max[b, 0])
+        geom[b, 1] = 0.5 * (box_min[b, 1] + box_max[b, 1])
+        geom[b, 2] = 0.5 * (box_min[b, 2] + box_max[b, 2])
+        geom[b, 3] = e0
+        geom[b, 4] = e1
+        geom[b, 5] = e2
+        geom[b, 6] = half_diag
+        geom[b, 7] = half_diag + box_pad[b]
+    return geom
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def visible_ranges(
+    geom,
     box_min,
     box_max,
-    box_pad,
     offsets,
-    b,
     R,
     eye,
     tan_h,
@@ -349,62 +684,80 @@ def block_level(
     fx,
     level_voxel_m,
     lod,
+    starts,
+    stops,
 ):  # pragma: no cover - compiled
-    """LOD level of block ``b`` for this view, or -1 when the block is culled.
+    """The point ranges ``starts[j]:stops[j]`` (j < the returned count, in block order) one
+    view draws: every block not culled, at its LOD level (numba twin of
+    ``render.select_blocks_numpy``). ``geom`` is ``block_geometry``'s.
 
-    Culling: the block's bounding sphere, grown by its largest splat radius ``box_pad[b]``,
-    lies wholly behind the near plane or outside one of the four side planes of the
-    frustum, or the box is farther than ``max_range_m``.
-    ``lod`` = (lod_factor, points_per_px, max_extra_levels, n_pixels).
-    Distance rule: the coarsest level whose voxel is <= lod_factor * (distance to the box)
-    / fx, i.e. at most ``lod_factor`` pixels at the box's nearest point. Density rule
-    (points_per_px > 0): up to ``max_extra_levels`` coarser while the level still has at
-    least points_per_px points per pixel of the box's projected area (faces weighted by
-    their obliquity, at most the whole image), which thins surfaces seen at grazing angles.
+    Culling: the block's bounding sphere, grown by its largest splat radius, lies wholly
+    behind the near plane or outside one of the four side planes of the frustum, or the box
+    is farther than ``max_range_m``. ``lod`` = (lod_factor, points_per_px,
+    max_extra_levels, n_pixels). Distance rule: the coarsest level whose voxel is <=
+    lod_factor * (distance to the box) / fx, i.e. at most ``lod_factor`` pixels at the
+    box's nearest point. Density rule (points_per_px > 0): up to ``max_extra_levels``
+    coarser while the level still has at least points_per_px points per pixel of the box's
+    projected area (faces weighted by their obliquity, at most the whole image), which thins
+    surfaces seen at grazing angles. Empty ranges are left out.
     """
-    c0 = 0.5 * (box_min[b, 0] + box_max[b, 0])
-    c1 = 0.5 * (box_min[b, 1] + box_max[b, 1])
-    c2 = 0.5 * (box_min[b, 2] + box_max[b, 2])
-    e0 = box_max[b, 0] - box_min[b, 0]
-    e1 = box_max[b, 1] - box_min[b, 1]
-    e2 = box_max[b, 2] - box_min[b, 2]
-    half_diag = 0.5 * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-    rad = half_diag + box_pad[b]
-    dx = c0 - eye[0]
-    dy = c1 - eye[1]
-    dz = c2 - eye[2]
-    z = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
-    if z < near_m - rad:
-        return -1
-    x = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-    y = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
     nh = 1.0 / math.sqrt(1.0 + tan_h * tan_h)
     nv = 1.0 / math.sqrt(1.0 + tan_v * tan_v)
-    if (x - z * tan_h) * nh > rad or (-x - z * tan_h) * nh > rad:
-        return -1
-    if (y - z * tan_v) * nv > rad or (-y - z * tan_v) * nv > rad:
-        return -1
-    # distance from the eye to the box
-    qx = max(box_min[b, 0] - eye[0], 0.0, eye[0] - box_max[b, 0])
-    qy = max(box_min[b, 1] - eye[1], 0.0, eye[1] - box_max[b, 1])
-    qz = max(box_min[b, 2] - eye[2], 0.0, eye[2] - box_max[b, 2])
-    dmin = math.sqrt(qx * qx + qy * qy + qz * qz)
-    if dmin > max_range_m:
-        return -1
-    allowed = lod[0] * dmin / fx
-    level = 0
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    ex = eye[0]
+    ey = eye[1]
+    ez = eye[2]
     n_levels = level_voxel_m.shape[0]
-    while level + 1 < n_levels and level_voxel_m[level + 1] <= allowed:
-        level += 1
-    if lod[1] > 0.0 and z > half_diag:
-        area_px = (
-            (e1 * e2 * abs(dx) + e0 * e2 * abs(dy) + e0 * e1 * abs(dz)) * fx * fx / (z * z * z)
-        )
-        area_px = min(area_px, lod[3])
-        top = min(n_levels - 1, level + int(lod[2]))
-        while level < top and offsets[level + 1, b + 1] - offsets[level + 1, b] >= lod[1] * area_px:
+    n = 0
+    for b in range(geom.shape[0]):
+        rad = geom[b, 7]
+        dx = geom[b, 0] - ex
+        dy = geom[b, 1] - ey
+        dz = geom[b, 2] - ez
+        z = r02 * dx + r12 * dy + r22 * dz
+        if z < near_m - rad:
+            continue
+        x = r00 * dx + r10 * dy + r20 * dz
+        if (x - z * tan_h) * nh > rad or (-x - z * tan_h) * nh > rad:
+            continue
+        y = r01 * dx + r11 * dy + r21 * dz
+        if (y - z * tan_v) * nv > rad or (-y - z * tan_v) * nv > rad:
+            continue
+        # distance from the eye to the box
+        qx = max(box_min[b, 0] - ex, 0.0, ex - box_max[b, 0])
+        qy = max(box_min[b, 1] - ey, 0.0, ey - box_max[b, 1])
+        qz = max(box_min[b, 2] - ez, 0.0, ez - box_max[b, 2])
+        dmin = math.sqrt(qx * qx + qy * qy + qz * qz)
+        if dmin > max_range_m:
+            continue
+        allowed = lod[0] * dmin / fx
+        level = 0
+        while level + 1 < n_levels and level_voxel_m[level + 1] <= allowed:
             level += 1
-    return level
+        half_diag = geom[b, 6]
+        if lod[1] > 0.0 and z > half_diag:
+            e0 = geom[b, 3]
+            e1 = geom[b, 4]
+            e2 = geom[b, 5]
+            area_px = (
+                (e1 * e2 * abs(dx) + e0 * e2 * abs(dy) + e0 * e1 * abs(dz)) * fx * fx / (z * z * z)
+            )
+            area_px = min(area_px, lod[3])
+            top = min(n_levels - 1, level + int(lod[2]))
+            while (
+                level < top
+                and offsets[level + 1, b + 1] - offsets[level + 1, b] >= lod[1] * area_px
+            ):
+                level += 1
+        a = offsets[level, b]
+        e = offsets[level, b + 1]
+        if e > a:
+            starts[n] = a
+            stops[n] = e
+            n += 1
+    return n
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -428,7 +781,7 @@ def render_one(
     offsets,
     box_min,
     box_max,
-    box_pad,
+    geom,
     level_voxel_m,
     act_xyz,
     act_rgb,
@@ -452,6 +805,7 @@ def render_one(
     codes,
     zbits,
     cover,
+    ranges,
     depth,
     img,
     label,
@@ -459,62 +813,67 @@ def render_one(
     """Render one view from scratch: every visible block of the prepared background at its
     LOD level (unless ``draw_background`` is False), then the actor points ``a0:a1``
     (marking their footprint in ``cover``), into ``depth``/``img``/``label`` (H, W).
-    Work arrays: ``keys`` ((H + KEY_PAD) * (W + KEY_PAD),) uint64, ``codes`` (``max_drawn``,)
-    int64, ``zbits`` (1,) float32, ``cover`` like ``keys`` but uint8. Returns (points
-    drawn, actor pixels visible, actor pixels covered)."""
+    ``geom`` is ``block_geometry(box_min, box_max, box_pad)``. Work arrays: ``keys``
+    ((H + KEY_PAD) * (W + KEY_PAD),) uint64, ``codes`` (``max_drawn``,) int64, ``zbits``
+    (1,) float32, ``cover`` like ``keys`` but uint8, ``ranges`` (2, B + 1) int64. Returns
+    (points drawn, actor pixels visible, actor pixels covered)."""
     H = label.shape[0]
     W = label.shape[1]
     keys[:] = _NO_KEY
     cover[:] = 0
-    n_drawn = np.zeros(1, np.int64)
+    starts = ranges[0]
+    stops = ranges[1]
+    seq = 0
     if draw_background:
-        for b in range(box_min.shape[0]):
-            lv = block_level(
-                box_min,
-                box_max,
-                box_pad,
-                offsets,
-                b,
-                R,
-                eye,
-                tan_h,
-                tan_v,
-                near_m,
-                max_range_m,
-                fx,
-                level_voxel_m,
-                lod,
-            )
-            if lv < 0:
-                continue
-            splat_keys(
-                bg_xyz,
-                bg_radius,
-                offsets[lv, b],
-                offsets[lv, b + 1],
-                R,
-                eye,
-                fx,
-                fy,
-                cx,
-                cy,
-                near_m,
-                max_half_px,
-                W,
-                H,
-                0,
-                1,
-                keys,
-                codes,
-                n_drawn,
-                zbits,
-                None,
-            )
-    splat_keys(
+        n = visible_ranges(
+            geom,
+            box_min,
+            box_max,
+            offsets,
+            R,
+            eye,
+            tan_h,
+            tan_v,
+            near_m,
+            max_range_m,
+            fx,
+            level_voxel_m,
+            lod,
+            starts,
+            stops,
+        )
+        seq = splat_keys(
+            bg_xyz,
+            bg_radius,
+            starts,
+            stops,
+            n,
+            R,
+            eye,
+            fx,
+            fy,
+            cx,
+            cy,
+            near_m,
+            max_half_px,
+            W,
+            H,
+            0,
+            1,
+            keys,
+            codes,
+            seq,
+            zbits,
+            None,
+        )
+    starts[0] = a0
+    stops[0] = a1
+    seq = splat_keys(
         act_xyz,
         act_radius,
-        a0,
-        a1,
+        starts,
+        stops,
+        1,
         R,
         eye,
         fx,
@@ -529,7 +888,7 @@ def render_one(
         -1,
         keys,
         codes,
-        n_drawn,
+        seq,
         zbits,
         cover,
     )
@@ -539,7 +898,7 @@ def render_one(
     for r in range(H):
         for c in range(W):
             n_cov += cover[r * stride + c]
-    return n_drawn[0], n_vis, n_cov
+    return seq, n_vis, n_cov
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -597,6 +956,8 @@ def render_views(
     codes = np.empty(max_drawn(offsets, n_act), np.int64)
     zbits = np.zeros(1, np.float32)
     depth = np.empty((height, width), np.float32)
+    geom = block_geometry(box_min, box_max, box_pad)
+    ranges = np.empty((2, box_min.shape[0] + 1), np.int64)
     for v in range(n_views):
         a = view_actor[v]
         drawn[v], actor_px[v], unoccluded_px[v] = render_one(
@@ -606,7 +967,7 @@ def render_views(
             offsets,
             box_min,
             box_max,
-            box_pad,
+            geom,
             level_voxel_m,
             act_xyz,
             act_rgb,
@@ -630,6 +991,7 @@ def render_views(
             codes,
             zbits,
             cover,
+            ranges,
             depth,
             imgs[v],
             labels[v],

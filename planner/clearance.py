@@ -227,16 +227,17 @@ def build_clearance_field(
         raise InputError(f"max_cells = {max_cells!r}; expected an integer >= {_MIN_CELLS}")
     if not np.issubdtype(pts.dtype, np.number):
         raise InputError(f"clearance field points have dtype {pts.dtype}; expected floats")
-    pts = pts.astype(np.float64)  # exact for float32 input; one compiled variant per kernel
-    if not np.all(np.isfinite(pts)):
+    # exact for float32 input; one compiled variant per kernel
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    finite, max_abs, lo_m, hi_m = _k.scan_points(pts)
+    if not finite:
         raise InputError("clearance field points contain NaN or inf")
-    if pts.size and float(np.max(np.abs(pts))) > _MAX_COORD_M:
+    if max_abs > _MAX_COORD_M:
         raise InputError(
             f"clearance field points lie beyond {_MAX_COORD_M:g} m from the map origin"
         )
     if len(pts) == 0:
         return _empty_field(float(voxel_m))
-    lo_m, hi_m = pts.min(axis=0), pts.max(axis=0)
     s = float(voxel_m)
     while True:
         lo_cell = np.floor((lo_m - pad_m) / s)
@@ -247,32 +248,16 @@ def build_clearance_field(
         s *= max(1.01, (float(np.prod(dims)) / max_cells) ** (1.0 / 3.0))
     origin = lo_cell * s
     nx, ny, nz = (int(v) for v in dims)
-    cells = np.floor((pts - origin) / s).astype(np.int64)
-    if cells.min() < 0 or np.any(cells.max(axis=0) >= (nx, ny, nz)):
+    # points by column, then height (a counting sort in numba, not np.lexsort)
+    points, col_start, col_zlo, col_zhi, runs, run_col, ok = _k.sort_columns(
+        pts, np.ascontiguousarray(origin), s, nx, ny, nz
+    )
+    if not ok:
         raise InputError(
             "clearance field: points fall outside their own grid (coordinates too "
             "large for the voxel?)"
         )
-    col = cells[:, 0] * ny + cells[:, 1]
-    order = np.lexsort((pts[:, 2], col))
-    col = col[order]
-    iz = cells[order, 2]
-    points = np.ascontiguousarray(pts[order])
     ncol = nx * ny
-    col_start = np.searchsorted(col, np.arange(ncol + 1)).astype(np.int64)
-    counts = np.diff(col_start)
-    nonempty = np.flatnonzero(counts > 0)
-    col_zlo = np.full(ncol, -1, np.int32)
-    col_zhi = np.full(ncol, -1, np.int32)
-    col_zlo[nonempty] = iz[col_start[nonempty]]
-    col_zhi[nonempty] = iz[col_start[nonempty + 1] - 1]
-    # filled runs: gaps between consecutive distinct point cells of a column
-    key = col * nz + iz
-    first = np.r_[True, key[1:] != key[:-1]]
-    ucol, uz = col[first], iz[first]
-    gap = (ucol[1:] == ucol[:-1]) & (uz[1:] - uz[:-1] > 1)
-    runs = np.column_stack([uz[:-1][gap] + 1, uz[1:][gap] - 1]).astype(np.int32).reshape(-1, 2)
-    run_col = ucol[:-1][gap]
     run_start = np.searchsorted(run_col, np.arange(ncol + 1)).astype(np.int64)
     n_filled = int(np.sum(runs[:, 1] - runs[:, 0] + 1)) if len(runs) else 0
     # dense EDT of obstacle cells

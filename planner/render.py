@@ -71,7 +71,7 @@ class RenderParams:
     max_splat_fraction : cap on the splat half-size, as a fraction of the image width (so
         the same at every resolution; it only keeps a point just in front of the lens
         from covering the whole image).
-    knn_k : neighbour rank used to estimate the local spacing.
+    knn_k : neighbour rank used to estimate the local spacing (at most 8).
     max_point_spacing_m : map spacing estimates are capped at this (also the search cell).
     actor_voxel_m : the actor cloud is voxel-downsampled to this before scoring (0: keep).
     actor_max_spacing_m : cap (and search cell) for the actor's spacing estimate.
@@ -122,6 +122,8 @@ class RenderParams:
                 raise InputError(
                     f"render parameter {name} = {value}; expected a positive finite value"
                 )
+        if self.knn_k > _k.KNN_K_MAX:
+            raise InputError(f"render parameter knn_k = {self.knn_k}; expected 1..{_k.KNN_K_MAX}")
         if not (self.lod_points_per_px >= 0 and self.lod_max_extra_levels >= 0):
             raise InputError("lod_points_per_px and lod_max_extra_levels must be >= 0")
         if not (self.actor_voxel_m >= 0 and math.isfinite(self.actor_voxel_m)):
@@ -232,55 +234,54 @@ def splat_radii(
     min_spacing_m: float = 0.0,
 ) -> np.ndarray:
     """Splat radius (P,) float32 metres of each point of ``xyz`` (P, 3) float32:
-    ``0.5 * splat_scale * spacing``, the spacing estimated from the k-th neighbour and
-    capped at ``max_spacing_m``. The search first uses cells of 4 * ``min_spacing_m`` (the
-    voxel of a downsampled cloud) and retries only the points it could not settle with
-    cells of ``max_spacing_m``; the result is the same as one search with the large cell."""
+    ``0.5 * splat_scale * spacing``, the spacing estimated from the distance r_k to the
+    k-th nearest other point (``r_k / sqrt(k / pi)``) and ``max_spacing_m`` where r_k
+    exceeds ``max_spacing_m`` (or the cloud has at most k points).
+
+    The search is exact (``_render_kernels.knn_pass``): a first pass with cells of
+    4 * ``min_spacing_m`` (the voxel of a downsampled cloud) settles the points whose k
+    neighbours lie within its 27 cells, and each further pass doubles the cell for the
+    points left, up to ``max_spacing_m``: dense regions are searched with small cells,
+    sparse ones with large."""
+    if not 1 <= knn_k <= _k.KNN_K_MAX:
+        raise InputError(f"knn_k = {knn_k}; expected 1..{_k.KNN_K_MAX}")
     pts = np.ascontiguousarray(xyz, dtype=np.float32)
     spacing = np.full(len(pts), max_spacing_m, np.float32)
-    if len(pts) and np.any(
-        (pts.max(axis=0) - pts.min(axis=0))
-        / min(max_spacing_m, 4.0 * min_spacing_m or max_spacing_m)
-        > 2**20 - 3
-    ):
-        raise InputError("cloud too extended for the spacing search (over 2^20 cells per axis)")
+    small = 4.0 * min_spacing_m
+    cell = small if 0 < small < max_spacing_m else max_spacing_m
     if len(pts) > knn_k:
         todo = np.ones(len(pts), bool)
-        small = 4.0 * min_spacing_m
-        cells = [small, max_spacing_m] if 0 < small < max_spacing_m else [max_spacing_m]
-        for cell in cells:
-            s = _k.knn_spacing(pts, todo, float(cell), int(knn_k))
-            done = todo & (s >= 0)
-            spacing[done] = np.minimum(s[done], max_spacing_m)
-            todo &= ~done
-            if not todo.any():
+        out = np.full(len(pts), np.nan, np.float32)
+        while True:
+            last = cell >= max_spacing_m
+            if last:  # every point settles: its 27 cells reach beyond max_spacing_m
+                cell = max_spacing_m * (1.0 + 1e-6)
+            if _k.knn_pass(pts, todo, float(cell), int(knn_k), float(max_spacing_m), out) < 0:
+                raise InputError(
+                    "cloud too extended for the spacing search (over 2^20 cells per axis)"
+                )
+            if last or not todo.any():
                 break
+            cell *= 2.0
+        done = out >= 0
+        spacing[done] = np.minimum(out[done], max_spacing_m)
     return (0.5 * splat_scale * spacing).astype(np.float32)
 
 
 def voxel_downsample(cloud: RgbCloud, voxel_m: float) -> RgbCloud:
-    """``RgbCloud.voxel_downsample`` (centroid and mean colour per voxel, the same voxel
-    grid) computed with ``np.bincount`` instead of ``np.add.at`` (several times faster on
-    large maps)."""
+    """``RgbCloud.voxel_downsample``: centroid and mean colour (rounded half to even) per
+    occupied voxel of the grid ``floor(xyz / float32(voxel_m))``, voxels in key order (x,
+    then y, then z), sums in float64 (``_render_kernels.voxel_means``: a radix sort
+    instead of ``np.unique``, the same result as its ``np.unique`` / ``np.bincount``
+    formulation bit for bit)."""
     if not (voxel_m > 0 and np.isfinite(voxel_m)):
         raise InputError(f"voxel size must be positive and finite, got {voxel_m}")
-    keys = np.floor(cloud.xyz / np.float32(voxel_m)).astype(np.int64)
-    keys -= keys.min(axis=0)
-    if np.any(keys.max(axis=0) >= 1 << 21):
+    xyz = np.ascontiguousarray(cloud.xyz, dtype=np.float32)
+    rgb = np.ascontiguousarray(cloud.rgb, dtype=np.uint8)
+    out_xyz, out_rgb, ok = _k.voxel_means(xyz, rgb, np.float32(voxel_m))
+    if not ok:
         raise InputError(f"cloud too extended for voxel {voxel_m} m (over 2^21 voxels per axis)")
-    flat = (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
-    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    m = counts.shape[0]
-    xyz = np.column_stack(
-        [np.bincount(inv, weights=cloud.xyz[:, j], minlength=m) for j in range(3)]
-    )
-    rgb = np.column_stack(
-        [np.bincount(inv, weights=cloud.rgb[:, j], minlength=m) for j in range(3)]
-    )
-    xyz = xyz / counts[:, None]
-    rgb = np.rint(rgb / counts[:, None])
-    return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
+    return RgbCloud(out_xyz, out_rgb)
 
 
 def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackground:
@@ -321,46 +322,15 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
         for c, v in zip(levels, voxels)
     ]
     all_xyz = np.concatenate([c.xyz for c in levels])
-    keys = np.floor(all_xyz / np.float32(params.block_m)).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, block_id = np.unique(flat, return_inverse=True)
-    block_id = block_id.reshape(-1)
-    n_blocks = int(block_id.max()) + 1
-    xyz_parts, rgb_parts, rad_parts = [], [], []
-    offsets = np.zeros((len(levels), n_blocks + 1), np.int64)
-    start = 0
-    pos = 0
-    for lv, c in enumerate(levels):
-        ids = block_id[start : start + len(c)]
-        # the stable order by block, from a sort of unique keys: numpy's default sort releases
-        # the GIL, its stable sort does not (~0.3 s held at 10^6 points, a pause for every
-        # other thread while a map is prepared in a worker)
-        order = np.argsort(ids.astype(np.int64) * len(ids) + np.arange(len(ids), dtype=np.int64))
-        xyz_parts.append(c.xyz[order])
-        rgb_parts.append(c.rgb[order])
-        rad_parts.append(radii[lv][order])
-        offsets[lv] = pos + np.searchsorted(ids[order], np.arange(n_blocks + 1))
-        start += len(c)
-        pos += len(c)
-    xyz = np.ascontiguousarray(np.concatenate(xyz_parts))
-    rgb = np.ascontiguousarray(np.concatenate(rgb_parts))
-    rad = np.ascontiguousarray(np.concatenate(rad_parts))
-    # per-block bounds and largest radius, level by level over the block-sorted runs
-    box_min = np.full((n_blocks, 3), np.inf)
-    box_max = np.full((n_blocks, 3), -np.inf)
-    pad = np.zeros(n_blocks)
-    for lv in range(len(levels)):
-        counts = np.diff(offsets[lv])
-        nonempty = np.nonzero(counts)[0]
-        starts = offsets[lv, nonempty]
-        seg_xyz = xyz[offsets[lv, 0] : offsets[lv, -1]].astype(np.float64)
-        seg_rad = rad[offsets[lv, 0] : offsets[lv, -1]].astype(np.float64)
-        rel = starts - offsets[lv, 0]
-        box_min[nonempty] = np.minimum(box_min[nonempty], np.minimum.reduceat(seg_xyz, rel, axis=0))
-        box_max[nonempty] = np.maximum(box_max[nonempty], np.maximum.reduceat(seg_xyz, rel, axis=0))
-        pad[nonempty] = np.maximum(pad[nonempty], np.maximum.reduceat(seg_rad, rel))
+    level_start = np.cumsum([0] + [len(c) for c in levels]).astype(np.int64)
+    # by level, then block (blocks numbered in key order), keeping the voxel order inside
+    order, offsets, ok = _k.organize_blocks(all_xyz, level_start, np.float32(params.block_m))
+    if not ok:
+        raise InputError(f"map too extended for block_m {params.block_m} m (over 2^21 blocks)")
+    xyz = np.ascontiguousarray(all_xyz[order])
+    rgb = np.ascontiguousarray(np.concatenate([c.rgb for c in levels])[order])
+    rad = np.ascontiguousarray(np.concatenate(radii)[order])
+    box_min, box_max, pad = _k.block_bounds(xyz, rad, offsets)
     for a in (xyz, rgb, rad, offsets, box_min, box_max, pad):
         a.flags.writeable = False
     lvox = np.array(voxels, dtype=np.float64)
@@ -487,7 +457,7 @@ def _render_numba(
         bg.offsets,
         bg.box_min,
         bg.box_max,
-        bg.box_pad_m,
+        _k.block_geometry(bg.box_min, bg.box_max, bg.box_pad_m),
         bg.level_voxel_m,
         np.ascontiguousarray(act_xyz, np.float32),
         np.ascontiguousarray(act_rgb, np.uint8),
@@ -511,6 +481,7 @@ def _render_numba(
         codes,
         np.zeros(1, np.float32),
         np.empty(n_keys, np.uint8),
+        np.empty((2, bg.n_blocks + 1), np.int64),
         depth,
         img,
         label,
@@ -527,7 +498,7 @@ def select_blocks_numpy(
     camera: PinholeCamera, cam_pose: CameraPose, bg: PreparedBackground
 ) -> np.ndarray:
     """LOD level (B,) int of every block for this view, -1 where culled (numpy twin of
-    the kernel ``block_level``)."""
+    the kernel ``visible_ranges``)."""
     p = bg.params
     R = cam_pose.R_world_cam
     eye = cam_pose.eye_enu_m

@@ -153,6 +153,66 @@ def test_edt_against_brute_force():
     assert np.all(got <= dist * s * 1000.0 + 1e-6)  # and never above the true distance
 
 
+def test_edt_is_the_integer_brute_force_exactly():
+    """Each cell holds floor(sqrt(D2) * voxel * 1000) mm, D2 the exact integer squared cell
+    distance to the nearest obstacle cell (points' cells and the filled cells between them
+    in a column), on grids whose x, y and z extents differ."""
+    rng = np.random.default_rng(31)
+    for voxel, pad in ((0.25, 0.6), (0.4, 1.3)):
+        xyz = np.concatenate(
+            [
+                box_surface([0, 0, 0], [1.0, 1.4, 1.5], rng, spacing_m=0.2),
+                rng.uniform([-2, -1, 0], [3, 2, 4], (15, 3)),
+            ]
+        )
+        f = build_clearance_field(xyz, voxel_m=voxel, pad_m=pad)
+        nx, ny, nz = f.shape
+        zlo = f.col_zlo.reshape(nx, ny)
+        zhi = f.col_zhi.reshape(nx, ny)
+        obst = np.array(
+            [
+                (x, y, z)
+                for x in range(nx)
+                for y in range(ny)
+                if zlo[x, y] >= 0
+                for z in range(zlo[x, y], zhi[x, y] + 1)
+            ]
+        )
+        grid = np.stack(np.meshgrid(*[np.arange(n) for n in f.shape], indexing="ij"), -1)
+        d2 = np.full(f.shape, np.iinfo(np.int64).max)
+        for o in obst:
+            d2 = np.minimum(d2, ((grid - o) ** 2).sum(axis=-1))
+        want = np.minimum(np.floor(np.sqrt(d2.astype(np.float64)) * (f.voxel_m * 1000.0)), 65535)
+        np.testing.assert_array_equal(f.edt_mm, want.astype(np.uint16))
+
+
+def test_points_runs_and_columns_are_the_lexsort_reference(world):
+    """The compiled counting sort orders the points as ``np.lexsort((z, column))`` (stable),
+    and the column z-ranges and filled runs follow from the occupied cells."""
+    xyz, field, _ = world
+    rng = np.random.default_rng(2)
+    pts = np.concatenate([xyz, xyz[rng.choice(len(xyz), 200)]])  # ties in (column, z)
+    pts = pts[rng.permutation(len(pts))]
+    f = build_clearance_field(pts, voxel_m=field.voxel_m, pad_m=1.0)
+    nx, ny, nz = f.shape
+    cells = np.floor((pts - f.origin_enu_m) / f.voxel_m).astype(np.int64)
+    col = cells[:, 0] * ny + cells[:, 1]
+    order = np.lexsort((pts[:, 2], col))
+    np.testing.assert_array_equal(f.points, pts[order])
+    np.testing.assert_array_equal(f.col_start, np.searchsorted(col[order], np.arange(nx * ny + 1)))
+    occupied: dict[int, list[int]] = {}
+    for c, z in zip(col, cells[:, 2]):
+        occupied.setdefault(int(c), []).append(int(z))
+    runs = []
+    for c in range(nx * ny):
+        zs = sorted(set(occupied.get(c, [])))
+        assert f.col_zlo[c] == (zs[0] if zs else -1) and f.col_zhi[c] == (zs[-1] if zs else -1)
+        got = [tuple(r) for r in f.runs[f.run_start[c] : f.run_start[c + 1]]]
+        assert got == [(a + 1, b - 1) for a, b in zip(zs, zs[1:]) if b - a > 1]
+        runs += got
+    assert f.n_filled_cells == sum(b - a + 1 for a, b in runs)
+
+
 def test_empty_map_is_free():
     f = build_clearance_field(np.zeros((0, 3)))
     assert f.empty and f.n_points == 0 and f.n_filled_cells == 0

@@ -18,6 +18,7 @@ from darhp.planner.render import (
     prepare_background,
     render_view,
     select_blocks_numpy,
+    splat_radii,
     voxel_downsample,
 )
 from darhp.sim.world.synthetic import box_actor, patch_yard
@@ -87,7 +88,7 @@ def test_zero_radius_points_project_to_analytic_pixels():
             no_map.offsets,
             no_map.box_min,
             no_map.box_max,
-            no_map.box_pad_m,
+            K.block_geometry(no_map.box_min, no_map.box_max, no_map.box_pad_m),
             no_map.level_voxel_m,
             world,
             np.full((len(world), 3), 7, np.uint8),
@@ -111,6 +112,7 @@ def test_zero_radius_points_project_to_analytic_pixels():
             np.empty(len(world) + 1, np.int64),
             np.zeros(1, np.float32),
             np.empty(n_keys, np.uint8),
+            np.empty((2, no_map.n_blocks + 1), np.int64),
             depth,
             img,
             lab,
@@ -325,3 +327,115 @@ def test_render_without_background_is_the_unoccluded_actor(actor_x):
     assert np.all(mask[seen])
     # in front of the wall the ground still hides a few pixels of the feet
     assert (seen.sum() >= 0.7 * mask.sum()) if actor_x < 5 else (seen.sum() == 0)
+
+
+# --------------------------------------------------------------------------------------
+# map preparation kernels against plain references (issue 14: LODs in one compiled pass)
+# --------------------------------------------------------------------------------------
+
+
+def _voxel_reference(cloud: RgbCloud, voxel: float) -> RgbCloud:
+    """Voxel means with a dict: keys floor(xyz / float32(voxel)), float64 sums in input
+    order, voxels in lexicographic key order, colours rounded half to even."""
+    keys = np.floor(cloud.xyz / np.float32(voxel)).astype(np.int64)
+    sums: dict[tuple[int, int, int], list[float]] = {}
+    for key, p, c in zip(map(tuple, keys), cloud.xyz.astype(np.float64), cloud.rgb):
+        acc = sums.setdefault(key, [0.0] * 7)
+        for j in range(3):
+            acc[j] += float(p[j])
+            acc[3 + j] += float(c[j])
+        acc[6] += 1
+    order = sorted(sums)
+    xyz = np.array([[sums[k][j] / sums[k][6] for j in range(3)] for k in order])
+    rgb = np.rint(np.array([[sums[k][3 + j] / sums[k][6] for j in range(3)] for k in order]))
+    return RgbCloud(xyz.astype(np.float32), rgb.astype(np.uint8))
+
+
+def test_voxel_downsample_is_the_dict_reference_bit_for_bit():
+    rng = np.random.default_rng(21)
+    n = 4000
+    xyz = rng.uniform(-3, 3, (n, 3)).astype(np.float32)
+    xyz[: n // 4] = xyz[n // 4 : n // 2]  # duplicates
+    xyz[::97] = np.round(xyz[::97] / 0.25) * 0.25  # points on voxel faces
+    rgb = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    rgb[1::2] = rgb[::2] + 1  # pairs in one voxel whose mean is x.5 (ties to even)
+    xyz[1::2] = xyz[::2]
+    cloud = RgbCloud(xyz, rgb)
+    for voxel in (0.05, 0.25, 1.3):
+        got, want = voxel_downsample(cloud, voxel), _voxel_reference(cloud, voxel)
+        np.testing.assert_array_equal(got.xyz, want.xyz)
+        np.testing.assert_array_equal(got.rgb, want.rgb)
+    with pytest.raises(InputError, match="too extended"):
+        far = np.array([[0, 0, 0], [3e5, 0, 0]], np.float32)
+        voxel_downsample(RgbCloud(far, np.zeros((2, 3), np.uint8)), 0.1)
+
+
+def test_radix_argsort_is_a_stable_argsort():
+    rng = np.random.default_rng(4)
+    for bits in (1, 11, 12, 33, 62):
+        keys = rng.integers(0, 2**bits, 5000, dtype=np.int64)
+        keys[::3] = keys[1::3][: len(keys[::3])]  # ties
+        np.testing.assert_array_equal(K.radix_argsort(keys, bits), np.argsort(keys, kind="stable"))
+
+
+def _spacing_brute_force(xyz: np.ndarray, k: int, max_m: float) -> np.ndarray:
+    """k-th smallest float32 squared distance to the other points, as splat_radii turns it
+    into a spacing (max_m beyond max_m)."""
+    d = xyz[:, None, :] - xyz[None, :, :]  # float32 differences
+    d2 = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
+    np.fill_diagonal(d2, np.inf)
+    rk = np.sort(d2.astype(np.float64), axis=1)[:, k - 1]
+    s = (np.sqrt(rk) * (1.0 / np.sqrt(k / np.pi))).astype(np.float32)
+    return np.where(rk <= max_m * max_m, np.minimum(s, np.float32(max_m)), np.float32(max_m))
+
+
+def test_splat_radii_are_the_brute_force_kth_neighbour():
+    """The multi-pass grid search is exact: dense patches, sparse ground, lone points and
+    duplicates, each k, against all-pairs distances."""
+    rng = np.random.default_rng(8)
+    dense = rng.uniform(0, 0.5, (600, 3)) * [1, 1, 0.02]
+    sparse = rng.uniform(-4, 4, (500, 3)) * [1, 1, 0.05]
+    lone = rng.uniform(-6, 6, (12, 3))
+    dup = np.repeat(rng.uniform(1, 2, (5, 3)), 4, axis=0)
+    wall = np.column_stack([np.full(300, 2.0), rng.uniform(-1, 1, 300), rng.uniform(0, 2, 300)])
+    xyz = np.concatenate([dense, sparse, lone, dup, wall]).astype(np.float32)
+    for k in (1, 3, 6, 8):
+        for min_m, max_m in ((0.02, 0.6), (0.1, 0.35), (0.0, 1.5)):
+            got = splat_radii(
+                xyz, splat_scale=2.0, knn_k=k, max_spacing_m=max_m, min_spacing_m=min_m
+            )
+            want = (0.5 * 2.0 * _spacing_brute_force(xyz, k, max_m)).astype(np.float32)
+            np.testing.assert_array_equal(got, want)
+    with pytest.raises(InputError, match="knn_k"):
+        RenderParams(knn_k=9)
+
+
+def test_prepared_blocks_are_the_sorted_reference():
+    """Points grouped by level, then block (numbered in key order), voxel order kept inside;
+    offsets, bounds and pads as a numpy reference computes them."""
+    rng = np.random.default_rng(12)
+    cloud = patch_yard(rng, 30_000, size_m=25.0)
+    p = RenderParams(block_m=3.0, n_lod_levels=4)
+    bg = prepare_background(cloud, p)
+    levels = [voxel_downsample(cloud, p.base_voxel_m)]
+    for lv in range(1, p.n_lod_levels):
+        levels.append(voxel_downsample(levels[-1], p.base_voxel_m * 2**lv))
+    all_xyz = np.concatenate([c.xyz for c in levels])
+    keys = np.floor(all_xyz / np.float32(p.block_m)).astype(np.int64)
+    _, block = np.unique(keys, axis=0, return_inverse=True)
+    block = block.reshape(-1)
+    level = np.repeat(np.arange(len(levels)), [len(c) for c in levels])
+    order = np.lexsort((np.arange(len(level)), block, level))
+    np.testing.assert_array_equal(bg.xyz, all_xyz[order])
+    np.testing.assert_array_equal(bg.rgb, np.concatenate([c.rgb for c in levels])[order])
+    n_blocks = int(block.max()) + 1
+    for lv in range(len(levels)):
+        counts = np.bincount(block[level == lv], minlength=n_blocks)
+        np.testing.assert_array_equal(np.diff(bg.offsets[lv]), counts)
+        assert bg.offsets[lv, 0] == np.count_nonzero(level < lv)
+    b_sorted = block[order]
+    for b in rng.choice(n_blocks, 20, replace=False):
+        pts = bg.xyz[b_sorted == b].astype(np.float64)
+        np.testing.assert_array_equal(bg.box_min[b], pts.min(axis=0))
+        np.testing.assert_array_equal(bg.box_max[b], pts.max(axis=0))
+        assert bg.box_pad_m[b] == bg.radius_m[b_sorted == b].max()
