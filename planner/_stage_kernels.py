@@ -1,0 +1,556 @@
+"""Compiled (numba) kernels for the small per-replan problems.
+
+Private module. A replan's DAG has a few dozen nodes, its spline four segments and its yaw
+profile a few dozen samples: problems that numpy handles with a dozen tiny-array calls each
+(microseconds of overhead apiece, most of a stage's time), and that a loop does in a
+fraction of that. Each kernel here does exactly the arithmetic of the numpy code it
+replaced, in the same order, so that results are bit-identical where the callers promise it
+(``planner.dag.shortest_path``: same floating-point sums, same lowest-index tie-breaks); the
+tests compare every kernel with the reference it replaced on random inputs.
+
+The callers validate their inputs (or let a kernel report what it found wrong through a
+status code, then explain in Python). Every kernel is ``nogil`` and cached; the service's
+warm-up reaches each one through a real replan.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# status codes of ``layered_shortest_path``
+DAG_OK = 0
+DAG_EMPTY_LAYER = 1  # a layer without nodes
+DAG_UNREACHABLE = 2  # a layer with no node reachable from the previous one
+DAG_BAD_VALUES = 3  # NaN or inf in the root, the points or the costs, or a negative cost
+
+
+@njit(cache=True, nogil=True)
+def layered_shortest_path(
+    root, pts, costs, offsets, masks, mask_offsets, use_masks, r2, weight
+):  # pragma: no cover - compiled
+    """The layered-DAG dynamic programme of ``planner.dag.shortest_path``.
+
+    ``pts`` (M, 3) and ``costs`` (M,) are the layers stacked, layer i being rows
+    ``offsets[i]:offsets[i + 1]``; ``masks`` the edge masks raveled and stacked (layer i's
+    (n_{i-1}, n_i) block at ``mask_offsets[i]``), read only if ``use_masks``.
+
+    Returns (status, failing layer (0-based), indices (L,), cost, reachable counts (L,)); the
+    values are checked first (``DAG_BAD_VALUES``: the caller names the offender).
+    Edge lengths are ``sqrt(dx^2 + dy^2 + dz^2)`` summed in that order and added to the
+    predecessor's cost, as the numpy version did; ties go to the lowest predecessor index
+    and the lowest end node.
+    """
+    n_layers = offsets.shape[0] - 1
+    m_total = pts.shape[0]
+    cost = np.full(m_total, np.inf)
+    back = np.zeros(m_total, np.int64)
+    reach = np.zeros(n_layers, np.int64)
+    idx = np.zeros(n_layers, np.int64)
+    for a in range(3):
+        if not math.isfinite(root[a]):
+            return DAG_BAD_VALUES, -1, idx, np.inf, reach
+    for m in range(m_total):
+        if not (
+            math.isfinite(pts[m, 0] + pts[m, 1] + pts[m, 2])
+            and math.isfinite(costs[m])
+            and costs[m] >= 0.0
+        ):
+            return DAG_BAD_VALUES, -1, idx, np.inf, reach
+    for i in range(n_layers):
+        lo = offsets[i]
+        hi = offsets[i + 1]
+        if hi == lo:
+            return DAG_EMPTY_LAYER, i, idx, np.inf, reach
+        if i == 0:
+            p_lo = 0
+            p_hi = 1
+        else:
+            p_lo = offsets[i - 1]
+            p_hi = lo
+        n_prev = p_hi - p_lo
+        n_here = hi - lo
+        any_finite = False
+        count = 0
+        for k in range(n_here):
+            px = pts[lo + k, 0]
+            py = pts[lo + k, 1]
+            pz = pts[lo + k, 2]
+            best = np.inf
+            best_j = -1
+            for j in range(n_prev):
+                if i == 0:
+                    qc = 0.0
+                    qx = root[0]
+                    qy = root[1]
+                    qz = root[2]
+                else:
+                    qc = cost[p_lo + j]
+                    if not qc < np.inf:  # unreachable predecessor: pruned
+                        continue
+                    qx = pts[p_lo + j, 0]
+                    qy = pts[p_lo + j, 1]
+                    qz = pts[p_lo + j, 2]
+                if best_j < 0:
+                    best_j = j  # argmin over the alive predecessors of an all-inf column
+                dx = qx - px
+                d2 = dx * dx
+                dy = qy - py
+                d2 += dy * dy
+                dz = qz - pz
+                d2 += dz * dz
+                if d2 > r2:
+                    continue
+                if use_masks and not masks[mask_offsets[i] + j * n_here + k]:
+                    continue
+                t = math.sqrt(d2) + qc
+                if t < best:
+                    best = t
+                    best_j = j
+            if best < np.inf:
+                any_finite = True
+                count += 1
+            cost[lo + k] = best + weight * costs[lo + k]
+            back[lo + k] = best_j
+        if not any_finite:
+            return DAG_UNREACHABLE, i, idx, np.inf, reach
+        reach[i] = count
+    last = n_layers - 1
+    lo = offsets[last]
+    k_best = 0
+    c_best = cost[lo]
+    for k in range(1, offsets[last + 1] - lo):
+        if cost[lo + k] < c_best:
+            c_best = cost[lo + k]
+            k_best = k
+    idx[last] = k_best
+    k = k_best
+    for i in range(last, 0, -1):
+        k = back[offsets[i] + k]
+        idx[i - 1] = k
+    return DAG_OK, -1, idx, c_best, reach
+
+
+# ---------------------------------------------------------------------------------------------
+# the planner's layered graph: layers stacked as in ``layered_shortest_path`` (rows
+# ``offsets[i]:offsets[i + 1]`` of ``pts``), the root the single node before layer 0, edge
+# masks raveled and stacked (layer i's (n_{i-1}, n_i) block at ``mask_offsets[i]``)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sq_dist(ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
+    """(a - b) . (a - b) summed x, y, z in that order (as the einsum it replaced)."""
+    dx = ax - bx
+    dy = ay - by
+    dz = az - bz
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, nogil=True)
+def mask_offsets(offsets):  # pragma: no cover - compiled
+    """(L + 1,) start of each layer's (n_{i-1}, n_i) block in the stacked masks (n_{-1} = 1)."""
+    n_layers = offsets.shape[0] - 1
+    out = np.zeros(n_layers + 1, np.int64)
+    n_prev = 1
+    for i in range(n_layers):
+        n_here = offsets[i + 1] - offsets[i]
+        out[i + 1] = out[i] + n_prev * n_here
+        n_prev = n_here
+    return out
+
+
+@njit(cache=True, nogil=True)
+def candidate_steps(root, pts, offsets, node_ok, r2):  # pragma: no cover - compiled
+    """Every step the clearance must decide: from the root (always allowed to start) or a
+    clear node of layer i-1 to a clear node of layer i, no longer than sqrt(r2).
+
+    Returns (mask offsets (L + 1,), flat mask index (K,), source row in ``pts`` (K,), -1
+    for the root, target row (K,), number of root steps (they come first))."""
+    n_layers = offsets.shape[0] - 1
+    m_off = mask_offsets(offsets)
+    n_max = m_off[n_layers]
+    flat = np.empty(n_max, np.int64)
+    src = np.empty(n_max, np.int64)
+    dst = np.empty(n_max, np.int64)
+    n = 0
+    n_root = 0
+    for i in range(n_layers):
+        lo = offsets[i]
+        n_here = offsets[i + 1] - lo
+        p_lo = 0 if i == 0 else offsets[i - 1]
+        n_prev = 1 if i == 0 else lo - p_lo
+        for j in range(n_prev):
+            if i == 0:
+                qx, qy, qz = root[0], root[1], root[2]
+            else:
+                if not node_ok[p_lo + j]:
+                    continue
+                qx, qy, qz = pts[p_lo + j, 0], pts[p_lo + j, 1], pts[p_lo + j, 2]
+            for k in range(n_here):
+                if not node_ok[lo + k]:
+                    continue
+                if _sq_dist(qx, qy, qz, pts[lo + k, 0], pts[lo + k, 1], pts[lo + k, 2]) <= r2:
+                    flat[n] = m_off[i] + j * n_here + k
+                    src[n] = -1 if i == 0 else p_lo + j
+                    dst[n] = lo + k
+                    n += 1
+        if i == 0:
+            n_root = n
+    return m_off, flat[:n].copy(), src[:n].copy(), dst[:n].copy(), n_root
+
+
+@njit(cache=True, nogil=True)
+def reachable(root, pts, offsets, masks, m_off, use_masks, r2):  # pragma: no cover - compiled
+    """(M,) bool: the node is reachable from the root through the layers with steps of at most
+    sqrt(r2) over edges the masks allow (all, unless ``use_masks``)."""
+    n_layers = offsets.shape[0] - 1
+    out = np.zeros(pts.shape[0], np.bool_)
+    for i in range(n_layers):
+        lo = offsets[i]
+        n_here = offsets[i + 1] - lo
+        p_lo = 0 if i == 0 else offsets[i - 1]
+        n_prev = 1 if i == 0 else lo - p_lo
+        for k in range(n_here):
+            px, py, pz = pts[lo + k, 0], pts[lo + k, 1], pts[lo + k, 2]
+            for j in range(n_prev):
+                if i == 0:
+                    qx, qy, qz = root[0], root[1], root[2]
+                else:
+                    if not out[p_lo + j]:
+                        continue
+                    qx, qy, qz = pts[p_lo + j, 0], pts[p_lo + j, 1], pts[p_lo + j, 2]
+                if use_masks and not masks[m_off[i] + j * n_here + k]:
+                    continue
+                if _sq_dist(qx, qy, qz, px, py, pz) <= r2:
+                    out[lo + k] = True
+                    break
+    return out
+
+
+@njit(cache=True, nogil=True)
+def count_blocked(root, pts, offsets, node_ok, masks, m_off, r2):  # pragma: no cover - compiled
+    """Steps of at most sqrt(r2) between clear nodes (the root counts as clear) whose mask
+    entry is False."""
+    n_layers = offsets.shape[0] - 1
+    n = 0
+    for i in range(n_layers):
+        lo = offsets[i]
+        n_here = offsets[i + 1] - lo
+        p_lo = 0 if i == 0 else offsets[i - 1]
+        n_prev = 1 if i == 0 else lo - p_lo
+        for j in range(n_prev):
+            if i == 0:
+                qx, qy, qz = root[0], root[1], root[2]
+            else:
+                if not node_ok[p_lo + j]:
+                    continue
+                qx, qy, qz = pts[p_lo + j, 0], pts[p_lo + j, 1], pts[p_lo + j, 2]
+            for k in range(n_here):
+                if (
+                    node_ok[lo + k]
+                    and not masks[m_off[i] + j * n_here + k]
+                    and _sq_dist(qx, qy, qz, pts[lo + k, 0], pts[lo + k, 1], pts[lo + k, 2]) <= r2
+                ):
+                    n += 1
+    return n
+
+
+# ---------------------------------------------------------------------------------------------
+# piecewise polynomials (``planner.trajectory.PolyTrajectory``: knots (N+1,), coefficients
+# (N, K, 3) in local time)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment(knots, t):  # pragma: no cover - compiled
+    """Index of the segment holding ``t`` (clamped to the first and last)."""
+    n_seg = knots.shape[0] - 1
+    i = 0
+    while i < n_seg - 1 and knots[i + 1] <= t:
+        i += 1
+    return i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _poly_point(coeffs, i, tau, out, row):  # pragma: no cover - compiled
+    """out[row] = sum_k coeffs[i, k] tau^k (k ascending)."""
+    n_k = coeffs.shape[1]
+    for a in range(3):
+        out[row, a] = 0.0
+    for k in range(n_k):
+        w = math.pow(tau, k)
+        for a in range(3):
+            out[row, a] += w * coeffs[i, k, a]
+
+
+@njit(cache=True, nogil=True)
+def poly_positions(knots, coeffs, t):  # pragma: no cover - compiled
+    """(M, 3) positions at times ``t`` (M,) as ``PolyTrajectory.position``: the start point
+    before the first knot, the end point after the last."""
+    out = np.empty((t.shape[0], 3))
+    t_end = knots[knots.shape[0] - 1]
+    last = knots.shape[0] - 2
+    for m in range(t.shape[0]):
+        tm = t[m]
+        if tm > t_end:
+            _poly_point(coeffs, last, t_end - knots[last], out, m)
+            continue
+        tq = max(tm, knots[0])
+        i = _segment(knots, tq)
+        _poly_point(coeffs, i, tq - knots[i], out, m)
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _comb(k, j):  # pragma: no cover - compiled
+    """C(k, j) as a float (exact for the small k of a spline)."""
+    out = 1.0
+    for m in range(j):
+        out = out * (k - m) / (m + 1)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def poly_state(knots, coeffs, t):  # pragma: no cover - compiled
+    """(3, 3) position, velocity and acceleration at one time ``t`` as
+    ``PolyTrajectory.state``: the start state before the first knot, the end point (at
+    rest) after the last."""
+    out = np.zeros((3, 3))
+    last = knots.shape[0] - 2
+    t_end = knots[last + 1]
+    if t > t_end:  # hover at the end point
+        _poly_point(coeffs, last, t_end - knots[last], out, 0)
+        return out
+    tq = max(t, knots[0])
+    i = _segment(knots, tq)
+    tau = tq - knots[i]
+    for k in range(coeffs.shape[1]):
+        w0 = math.pow(tau, k)
+        w1 = k * math.pow(tau, k - 1) if k >= 1 else 0.0
+        w2 = k * (k - 1) * math.pow(tau, k - 2) if k >= 2 else 0.0
+        for a in range(3):
+            c = coeffs[i, k, a]
+            out[0, a] += w0 * c
+            out[1, a] += w1 * c
+            out[2, a] += w2 * c
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _speed_bound(coeffs, i, tau0, length, bern):  # pragma: no cover - compiled
+    """``planner.safety.speed_bound``: |x'| on local times [tau0, tau0 + length] of segment
+    i is at most n / length times the longest step between the Bernstein control points of
+    the curve there (``bern`` (K, K): power coefficients on [0, 1] -> control points)."""
+    n_k = coeffs.shape[1]
+    n = n_k - 1
+    if not length > 0 or n == 0:
+        return 0.0
+    rep = np.zeros((n_k, 3))  # coefficients in u in [0, 1] of the curve at tau0 + length u
+    for k in range(n_k):
+        for j in range(k + 1):
+            w = _comb(k, j) * math.pow(tau0, k - j) * math.pow(length, j)
+            for a in range(3):
+                rep[j, a] += w * coeffs[i, k, a]
+    best = 0.0
+    prev = np.zeros(3)
+    for j in range(n_k):
+        s = 0.0
+        for a in range(3):
+            p = 0.0
+            for k in range(n_k):
+                p += bern[j, k] * rep[k, a]
+            if j:
+                s += (p - prev[a]) ** 2
+            prev[a] = p
+        if j and s > best:
+            best = s
+    return n / length * math.sqrt(best)
+
+
+@njit(cache=True, nogil=True)
+def sample_curve(knots, coeffs, bern, t0, t1, spacing, max_samples):  # pragma: no cover - compiled
+    """``planner.safety``'s check samples over [t0, t1]: times (S,), the speed bound of each
+    interval (S-1,) and the positions (S, 3). Each knot segment clipped to the window gets
+    ceil(bound x length / spacing) equal steps (at least one; scaled down to fit
+    ``max_samples``); before the curve's start and after its end it is a held point (speed
+    0), sampled once at t0 / t1."""
+    n_seg = knots.shape[0] - 1
+    t_start = knots[0]
+    t_end = knots[n_seg]
+    a_w = max(t0, t_start)
+    b_w = min(t1, t_end)
+    if not b_w > a_w:  # the window lies outside the curve's range: a constant point there
+        ts = np.array([t0, t1])
+        return ts, np.zeros(1), poly_positions(knots, coeffs, ts)
+    lo = np.empty(n_seg)
+    hi = np.empty(n_seg)
+    vb = np.empty(n_seg)
+    counts = np.empty(n_seg, np.int64)
+    n_p = 0
+    total = 0
+    for i in range(n_seg):
+        a = max(a_w, knots[i])
+        b = min(b_w, knots[i + 1])
+        if b > a:
+            tau0 = a - knots[i]
+            v = _speed_bound(coeffs, i, tau0, (b - knots[i]) - tau0, bern)
+            lo[n_p] = a
+            hi[n_p] = b
+            vb[n_p] = v
+            # (1 - 1e-9): a bound that is a multiple of the spacing up to rounding needs no
+            # extra step
+            c = max(1, int(math.ceil(v * (b - a) / spacing * (1 - 1e-9))))
+            counts[n_p] = c
+            total += c
+            n_p += 1
+    budget = max_samples - 1 - (1 if a_w > t0 else 0) - (1 if t1 > b_w else 0)
+    if total > budget:  # longer steps: a coarser but still certified bound
+        scaled = 0
+        for p in range(n_p):
+            counts[p] = max(1, int(math.floor(counts[p] * (budget - n_p) / total)))
+            scaled += counts[p]
+        total = scaled
+    n_s = total + 1 + (1 if a_w > t0 else 0) + (1 if t1 > b_w else 0)
+    ts = np.empty(n_s)
+    vs = np.empty(n_s - 1)
+    s = 0
+    if a_w > t0:  # before t_start the curve holds its start point: zero speed
+        ts[0] = t0
+        vs[0] = 0.0
+        s = 1
+    for p in range(n_p):
+        m = counts[p]
+        step = (hi[p] - lo[p]) / m
+        for q in range(m):
+            ts[s] = q * step + lo[p]  # numpy.linspace's points
+            vs[s] = vb[p]
+            s += 1
+    ts[s] = b_w
+    if t1 > b_w:
+        vs[s] = 0.0
+        ts[s + 1] = t1
+    return ts, vs, poly_positions(knots, coeffs, ts)
+
+
+@njit(cache=True, nogil=True)
+def knot_jumps(knots, coeffs, t):  # pragma: no cover - compiled
+    """``planner.safety._knot_jumps``: (S-1,) the position jump at the end of each sample
+    interval that ends on an interior knot (0 elsewhere; 0 for a continuous spline)."""
+    out = np.zeros(t.shape[0] - 1)
+    end = np.empty((1, 3))
+    for i in range(1, knots.shape[0] - 1):
+        # the first sample at or after the knot (searchsorted, side left)
+        j = 0
+        while j < t.shape[0] and t[j] < knots[i]:
+            j += 1
+        j -= 1
+        if 0 <= j < out.shape[0] and t[j + 1] == knots[i]:
+            _poly_point(coeffs, i - 1, knots[i] - knots[i - 1], end, 0)
+            s = 0.0
+            for a in range(3):
+                s += (end[0, a] - coeffs[i, 0, a]) ** 2
+            out[j] = math.sqrt(s)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# yaw (``planner.yaw``)
+
+
+@njit(cache=True, nogil=True)
+def yaw_track(t, cam, tgt, yaw0, rate_max, min_range):  # pragma: no cover - compiled
+    """``planner.yaw.yaw_profile``'s rate-limited pointing: (yaw (M,), bearing (M,)) from the
+    camera positions ``cam`` (M, 3) at the target positions ``tgt`` (M, 3), starting at
+    ``yaw0``: each sample turns the shortest way towards the bearing, by at most
+    ``rate_max`` times the time step; below ``min_range`` horizontally the last bearing is
+    held."""
+    m = t.shape[0]
+    yaw = np.empty(m)
+    bearing = np.empty(m)
+    two_pi = 2.0 * math.pi
+    prev = yaw0
+    held = prev  # last defined bearing (unwrapped), for the undefined-range case
+    for k in range(m):
+        dx = tgt[k, 0] - cam[k, 0]
+        dy = tgt[k, 1] - cam[k, 1]
+        if math.hypot(dx, dy) >= min_range:
+            want = prev + ((math.atan2(dy, dx) - prev + math.pi) % two_pi - math.pi)
+        else:
+            want = held
+        held = want
+        bearing[k] = want
+        if k:
+            step = rate_max * (t[k] - t[k - 1])
+            prev += min(max(want - prev, -step), step)
+        yaw[k] = prev
+    return yaw, bearing
+
+
+# ---------------------------------------------------------------------------------------------
+# prediction (``planner.prediction``)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _line(t, p, keep, t_ref, a_out, b_out):  # pragma: no cover - compiled
+    """Least squares p ~ a + b (t - t_ref) per axis over the rows with ``keep``."""
+    n = 0
+    s_dt = 0.0
+    s_p = np.zeros(3)
+    for i in range(t.shape[0]):
+        if keep[i]:
+            n += 1
+            s_dt += t[i] - t_ref
+            for a in range(3):
+                s_p[a] += p[i, a]
+    dm = s_dt / n
+    s_ee = 0.0
+    s_ep = np.zeros(3)
+    for i in range(t.shape[0]):
+        if keep[i]:
+            e = (t[i] - t_ref) - dm
+            s_ee += e * e
+            for a in range(3):
+                s_ep[a] += e * (p[i, a] - s_p[a] / n)
+    for a in range(3):
+        b_out[a] = s_ep[a] / s_ee
+        a_out[a] = s_p[a] / n - b_out[a] * dm
+
+
+@njit(cache=True, nogil=True)
+def fit_line(t, p, t_ref, outlier_min, mad_factor):  # pragma: no cover - compiled
+    """``planner.prediction``'s robust line through stamps ``t`` (n,) >= 2 distinct and
+    positions ``p`` (n, 3): least squares, then (n >= 3) the residuals above
+    max(outlier_min, mad_factor x median residual) dropped (the two best always kept) and
+    the line refitted once. Returns (p_ref (3,) at t_ref, v (3,), outliers dropped)."""
+    n = t.shape[0]
+    keep = np.ones(n, np.bool_)
+    a_fit = np.empty(3)
+    b_fit = np.empty(3)
+    _line(t, p, keep, t_ref, a_fit, b_fit)
+    if n < 3:
+        return a_fit, b_fit, 0
+    res = np.empty(n)
+    for i in range(n):
+        dt = t[i] - t_ref
+        s = 0.0
+        for a in range(3):
+            d = p[i, a] - (a_fit[a] + dt * b_fit[a])
+            s += d * d
+        res[i] = math.sqrt(s)
+    srt = np.sort(res)
+    median = 0.5 * (srt[(n - 1) // 2] + srt[n // 2])
+    thr = max(outlier_min, mad_factor * median)
+    n_keep = 0
+    for i in range(n):
+        keep[i] = res[i] <= thr
+        n_keep += 1 if keep[i] else 0
+    if n_keep < 2:  # keep the two best-fitting observations (ties: the earlier)
+        order = np.argsort(res, kind="mergesort")
+        keep[:] = False
+        keep[order[0]] = True
+        keep[order[1]] = True
+        n_keep = 2
+    if n_keep < n:
+        _line(t, p, keep, t_ref, a_fit, b_fit)
+    return a_fit, b_fit, n - n_keep
