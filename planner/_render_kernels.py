@@ -431,9 +431,7 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
                         dx = px[mm] - qx
                         dy = py[mm] - qy
                         dz = pz[mm] - qz
-                        d2 = np.float64(dx * dx + dy * dy + dz * dz)
-                        if mm == m:
-                            d2 = np.inf
+                        d2 = np.inf if mm == m else np.float64(dx * dx + dy * dy + dz * dz)
                         b7 = min(b7, max(b6, d2))
                         b6 = min(b6, max(b5, d2))
                         b5 = min(b5, max(b4, d2))
