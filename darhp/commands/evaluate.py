@@ -15,7 +15,12 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from .options import add_footage_arguments, add_parallel_arguments
+from .options import (
+    add_camera_attitude_argument,
+    add_detector_model_argument,
+    add_footage_arguments,
+    add_parallel_arguments,
+)
 
 
 def _float_list(text: str) -> list[float]:
@@ -69,12 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="camera mount pitch, negative down (default: down by the view sphere's elevation)",
     )
-    parser.add_argument(
-        "--camera-attitude",
-        choices=("body", "level"),
-        default="body",
-        help="camera tilts with the body (fixed mount) or stays level (gimbal)",
-    )
+    add_camera_attitude_argument(parser)
     parser.add_argument(
         "--config",
         type=Path,
@@ -84,13 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trackers", default=",".join(ALL_TRACKER_NAMES), help="comma-separated trackers to run"
     )
-    parser.add_argument(
-        "--detector-model",
-        type=Path,
-        default=None,
-        help="the Detector's model file (default: the cached model of the paper's recipe, "
-        "trained first if missing; see 'darhp evaluate train-detector')",
-    )
+    add_detector_model_argument(parser)
     add_parallel_arguments(parser)
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 footage")
     parser.add_argument(

@@ -9,7 +9,11 @@ import sys
 import time
 from pathlib import Path
 
-from .options import add_parallel_arguments
+from .options import (
+    add_camera_attitude_argument,
+    add_detector_model_argument,
+    add_parallel_arguments,
+)
 
 
 def _seed_list(text: str) -> list[int]:
@@ -54,12 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
     parser.add_argument("--frames", type=int, default=12, help="frames per clip (at --fps)")
     parser.add_argument("--fps", type=float, default=10.0, help="clip frame rate")
-    parser.add_argument(
-        "--camera-attitude",
-        choices=("body", "level"),
-        default="body",
-        help="camera tilts with the drone (fixed mount) or stays level (gimbal)",
-    )
+    add_camera_attitude_argument(parser)
     parser.add_argument("--trackers", default=None, help="comma-separated trackers (default all)")
     parser.add_argument(
         "--variants", default=None, help="comma-separated score variants (default all)"
@@ -76,12 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)",
     )
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
-    parser.add_argument(
-        "--detector-model",
-        type=Path,
-        default=None,
-        help="the Detector's model file (default: the cached model, trained first if missing)",
-    )
+    add_detector_model_argument(parser)
     add_parallel_arguments(parser)
 
 

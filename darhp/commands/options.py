@@ -1,8 +1,9 @@
-"""Options shared by several commands: the footage camera and where tasks run."""
+"""Options shared by several commands: the footage camera, the Detector's model and where tasks run."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_footage_arguments(parser: argparse.ArgumentParser) -> None:
@@ -12,6 +13,27 @@ def add_footage_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=240, help="footage height, px")
     parser.add_argument(
         "--hfov-deg", type=float, default=120.0, help="footage horizontal FOV, degrees"
+    )
+
+
+def add_camera_attitude_argument(parser: argparse.ArgumentParser) -> None:
+    """``--camera-attitude body|level`` (``darhp evaluate`` and ``darhp evaluate metric``)."""
+    parser.add_argument(
+        "--camera-attitude",
+        choices=("body", "level"),
+        default="body",
+        help="camera tilts with the body (fixed mount) or stays level (gimbal)",
+    )
+
+
+def add_detector_model_argument(parser: argparse.ArgumentParser) -> None:
+    """``--detector-model FILE`` (``darhp evaluate`` and ``darhp evaluate metric``)."""
+    parser.add_argument(
+        "--detector-model",
+        type=Path,
+        default=None,
+        help="the Detector's model file (default: the cached model of the paper's recipe, "
+        "trained first if missing; see 'darhp evaluate train-detector')",
     )
 
 

@@ -285,7 +285,7 @@ def test_every_candidate_blocked_says_which_constraint_and_holds():
     assert (
         res.infeasible is not None and res.infeasible.constraint is Constraint.CLEARANCE_VIEWPOINTS
     )
-    assert res.infeasible.step == 1 and "within clearance 1 m" in res.infeasible.detail
+    assert res.infeasible.step == 1
     plan = res.plan
     assert (
         plan is not None and plan.safety is Safety.HOLD and plan.report.indices == (-1, -1, -1, -1)

@@ -17,6 +17,7 @@ import dataclasses
 import socket
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -152,11 +153,13 @@ class Vehicle:
         self,
         port: int,
         *,
+        wait_for: Callable[..., bool],
         params: dict[str, float] | None = None,
         sim: SimVehicle | None = None,
         **server_kwargs: Any,
     ) -> None:
         self.port = port
+        self._wait_for = wait_for
         if sim is None:
             sim = SimVehicle(SimVehicleConfig(params=dict(params or {})))
         server_kwargs.setdefault(
@@ -206,13 +209,9 @@ class Vehicle:
         with self.server.locked() as v:
             return v.mode.name
 
-    def wait(self, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(poll_s)
-        return predicate()
+    def wait(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Poll ``predicate`` until true or ``timeout_s`` (the suite's ``wait_for``)."""
+        return self._wait_for(predicate, timeout_s)
 
 
 class ServiceThread:
@@ -283,6 +282,54 @@ class ServiceThread:
         return [tr.dst.value for tr in self.service.sm.history]
 
 
+class NotifySocket:
+    """An abstract AF_UNIX datagram socket standing in for systemd's notify socket
+    (``address`` is what ``NOTIFY_SOCKET`` gets); a thread reads it all the time, as systemd
+    does. ``received`` is every datagram so far, ``datagrams()`` those since its last call."""
+
+    def __init__(self) -> None:
+        self.name = f"darhp-test-{uuid.uuid4().hex}"
+        self.address = "@" + self.name
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(b"\0" + self.name.encode())
+        self.sock.settimeout(0.2)
+        self.received: list[str] = []
+        self._unread: list[str] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="test-notify", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                g = self.sock.recv(4096).decode()
+            except TimeoutError:
+                continue
+            with self._lock:
+                self.received.append(g)
+                self._unread.append(g)
+
+    def datagrams(self) -> list[str]:
+        """Datagrams received since the last call."""
+        with self._lock:
+            out, self._unread = self._unread, []
+        return out
+
+    def close(self) -> None:
+        self._stop.set()
+        self._reader.join(1.0)
+        self.sock.close()
+
+
+@pytest.fixture(scope="module")
+def notify_socket() -> Iterator[NotifySocket]:
+    """A ``NotifySocket`` for the module's tests."""
+    sock = NotifySocket()
+    yield sock
+    sock.close()
+
+
 @pytest.fixture(scope="session")
 def service_config(comms_config: Callable[..., CommsConfig]) -> Callable[..., DarhpConfig]:
     """``service_config(vehicle_port, endpoint, **{section: {key: value}})``: the service's
@@ -301,11 +348,13 @@ def straight_track() -> Callable[..., ActorTrack]:
 
 
 @pytest.fixture(scope="session")
-def sim_vehicle(free_port: Callable[..., int]) -> Callable[..., Vehicle]:
+def sim_vehicle(
+    free_port: Callable[..., int], wait_for: Callable[..., bool]
+) -> Callable[..., Vehicle]:
     """``sim_vehicle(params=..., sim=..., **server_kwargs)``: a ``Vehicle`` on a free UDP port."""
 
     def make(**kwargs: Any) -> Vehicle:
-        return Vehicle(free_port(socket.SOCK_DGRAM), **kwargs)
+        return Vehicle(free_port(socket.SOCK_DGRAM), wait_for=wait_for, **kwargs)
 
     return make
 

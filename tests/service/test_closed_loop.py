@@ -133,7 +133,7 @@ def test_geofence_and_max_speed_bound_the_chase(closed_loop, straight_track) -> 
             "the fence never clipped"
         )
         # then keep flying against the fence for a while
-        veh.wait(lambda: time.monotonic() - t0 > 20.0, 25.0, poll_s=0.2)
+        veh.wait(lambda: time.monotonic() - t0 > 20.0, 25.0)
         log = veh.log_since(t0)
         svc.stop()
     home = service.home_enu_m

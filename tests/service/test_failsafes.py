@@ -10,7 +10,7 @@ import math
 import socket
 import threading
 import time
-import uuid
+from typing import Any
 
 import numpy as np
 import pytest
@@ -41,46 +41,30 @@ class FaultyPlanner(RecedingHorizonPlanner):
 
 
 class Flight:
-    def __init__(self, endpoint: str, track: object) -> None:
+    def __init__(self, endpoint: str, track: object, notify: Any) -> None:
         self.endpoint = endpoint
         self.track = track
-        self.notify_name = f"darhp-test-{uuid.uuid4().hex}"
-        self.sysd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sysd.bind(b"\0" + self.notify_name.encode())
-        self.sysd.settimeout(0.2)
-        self._grams: list[str] = []
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        """Reads like systemd does, all the time."""
-        while not self._stop.is_set():
-            try:
-                g = self.sysd.recv(4096).decode()
-            except TimeoutError:
-                continue
-            with self._lock:
-                self._grams.append(g)
+        self.notify = notify  # the notify_socket fixture
 
     def datagrams(self) -> list[str]:
-        """Datagrams received since the last call."""
-        with self._lock:
-            out, self._grams = self._grams, []
-        return out
-
-    def close(self) -> None:
-        self._stop.set()
-        self._reader.join(1.0)
-        self.sysd.close()
+        """sd_notify datagrams received since the last call."""
+        return list(self.notify.datagrams())
 
 
 @pytest.fixture(scope="module")
-def flight(free_port, straight_track, sim_vehicle, world_publisher, service_config, service_thread):
+def flight(
+    free_port,
+    straight_track,
+    sim_vehicle,
+    world_publisher,
+    service_config,
+    service_thread,
+    notify_socket,
+):
     f = Flight(
         f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",
         straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 60.0, 120.0),
+        notify_socket,
     )
     # PX4 set up as deploy/README.md recommends: offboard loss -> Hold (COM_OBL_RC_ACT 5)
     with (
@@ -97,7 +81,7 @@ def flight(free_port, straight_track, sim_vehicle, world_publisher, service_conf
             },
         )
         planner = FaultyPlanner(cfg)
-        notifier = SdNotifier({"NOTIFY_SOCKET": "@" + f.notify_name, "WATCHDOG_USEC": "400000"})
+        notifier = SdNotifier({"NOTIFY_SOCKET": f.notify.address, "WATCHDOG_USEC": "400000"})
         with service_thread(cfg, planner=planner, notifier=notifier) as svc:
             f.veh, f.world, f.svc, f.planner, f.cfg = veh, world, svc, planner, cfg
             assert svc.wait_state("chasing", 60.0), f"never chased: {svc.visited()}"
@@ -105,7 +89,6 @@ def flight(free_port, straight_track, sim_vehicle, world_publisher, service_conf
             world.start_walk()
             yield f
             svc.stop()
-    f.close()
 
 
 def _chasing(f: Flight, timeout_s: float = 20.0) -> None:

@@ -91,6 +91,7 @@ def set_param(name: str, value: float) -> None:
 class Sniffer:
     """Records PX4's heartbeat mode, local position and position target on the GCS link."""
 
+    wait_for: Any = None  # the suite's ``wait_for`` fixture
     port: int = 14550
     modes: list[tuple[float, str, bool]] = field(default_factory=list)  # (monotonic, mode, armed)
     positions: list[tuple[float, tuple[float, float, float]]] = field(default_factory=list)
@@ -167,12 +168,7 @@ class Sniffer:
         return None
 
     def wait(self, cond: Any, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if cond():
-                return True
-            time.sleep(0.05)
-        return bool(cond())
+        return bool(self.wait_for(cond, timeout_s))
 
 
 def _url(url: str) -> str:
@@ -202,7 +198,7 @@ class Flight:
 
 
 @pytest.fixture(scope="module")
-def flight(free_port, world_publisher, service_config, service_thread):
+def flight(free_port, wait_for, world_publisher, service_config, service_thread):
     from darhp.comms.map_origin import MapOriginPublisher
     from darhp.service.config import MapFrameConfig
     from darhp.sim.world.publisher import default_origin
@@ -211,7 +207,7 @@ def flight(free_port, world_publisher, service_config, service_thread):
     f = Flight()
     f.world_data = make_world(0, points=50_000, duration_s=120.0)
     f.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    with Sniffer() as sniffer:
+    with Sniffer(wait_for) as sniffer:
         assert sniffer.wait(lambda: sniffer.home is not None, 30.0), (
             "no HOME_POSITION on PX4's GCS link"
         )

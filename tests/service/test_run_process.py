@@ -12,9 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -22,30 +20,6 @@ import numpy as np
 import pytest
 
 pytestmark = pytest.mark.slow
-
-
-class NotifySocket:
-    def __init__(self) -> None:
-        self.name = f"darhp-test-{uuid.uuid4().hex}"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(b"\0" + self.name.encode())
-        self.sock.settimeout(0.2)
-        self.grams: list[str] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.grams.append(self.sock.recv(4096).decode())
-            except TimeoutError:
-                continue
-
-    def close(self) -> None:
-        self._stop.set()
-        self._t.join(1.0)
-        self.sock.close()
 
 
 def _config(tmp_path: Path, vehicle_port: int, endpoint: str) -> Path:
@@ -67,9 +41,9 @@ connect_retry_period_ms = 100
     return p
 
 
-def _start(config: Path, log: Path, notify: NotifySocket, *extra: str) -> subprocess.Popen:
+def _start(config: Path, log: Path, notify: Any, *extra: str) -> subprocess.Popen:
     env = dict(
-        os.environ, NOTIFY_SOCKET="@" + notify.name, WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1"
+        os.environ, NOTIFY_SOCKET=notify.address, WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1"
     )
     return subprocess.Popen(
         [
@@ -98,11 +72,11 @@ def _first_mode_after(veh: Any, t0: float, exclude: str = "OFFBOARD") -> str | N
 
 
 def test_sigterm_mid_flight_then_restart_while_airborne(
-    tmp_path: Path, free_port, straight_track, sim_vehicle, world_publisher
+    tmp_path: Path, free_port, straight_track, sim_vehicle, world_publisher, notify_socket
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     track = straight_track(np.array([6.0, 0.0, 0.0]), 0.0, 40.0, 60.0)
-    notify = NotifySocket()
+    notify = notify_socket
     procs: list[subprocess.Popen] = []
     try:
         with sim_vehicle() as veh, world_publisher(endpoint, track) as world:
@@ -124,8 +98,8 @@ def test_sigterm_mid_flight_then_restart_while_airborne(
             assert _first_mode_after(veh, t_term) == "AUTO.LOITER"
             text1 = log1.read_text()
             assert "SIGTERM: stopping (hold)" in text1 and "hold commanded" in text1
-            assert any(g.startswith("READY=1") for g in notify.grams)
-            assert any(g.startswith("STOPPING=1") for g in notify.grams)
+            assert any(g.startswith("READY=1") for g in notify.received)
+            assert any(g.startswith("STOPPING=1") for g in notify.received)
 
             # restart while airborne: no arming, no takeoff, back into OFFBOARD
             t_restart = time.monotonic()
@@ -149,4 +123,3 @@ def test_sigterm_mid_flight_then_restart_while_airborne(
             if p.poll() is None:
                 p.kill()
                 p.wait(5.0)
-        notify.close()
