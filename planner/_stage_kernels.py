@@ -554,3 +554,46 @@ def fit_line(t, p, t_ref, outlier_min, mad_factor):  # pragma: no cover - compil
     if n_keep < n:
         _line(t, p, keep, t_ref, a_fit, b_fit)
     return a_fit, b_fit, n - n_keep
+
+
+@njit(cache=True, nogil=True)
+def interval_bounds(
+    knots, coeffs, t, v, d_raw, cap, clearance, escape, eps
+):  # pragma: no cover - compiled
+    """One level of ``planner.safety``'s certified check on samples ``t`` (S,) with speed
+    bounds ``v`` (S-1,) and distances ``d_raw`` (S,) (inf beyond the query radius).
+
+    Returns d (S,) (capped at ``cap``), the certified interval bounds lb (S-1,), the
+    thresholds of samples (S,) and intervals (S-1,), the violating intervals (S-1,) bool,
+    those to halve (both samples fine, the bound not) (S-1,) bool and the first sample with
+    d >= clearance (-1 if none). Element by element the same arithmetic as the numpy code
+    it replaced (the bound 0.5 (d_j + d_end - V h), d_end the interval's own end point's
+    distance: d_{j+1} less any position jump at a knot)."""
+    s_n = t.shape[0]
+    jumps = knot_jumps(knots, coeffs, t)
+    d = np.empty(s_n)
+    for j in range(s_n):
+        d[j] = min(d_raw[j], cap)
+    lb = np.empty(s_n - 1)
+    for j in range(s_n - 1):
+        d_end = d[j + 1] - jumps[j]
+        lb[j] = min(min(d[j], d_end), 0.5 * (d[j] + d_end - v[j] * (t[j + 1] - t[j])))
+    first_clear = -1
+    for j in range(s_n):
+        if d[j] >= clearance:
+            first_clear = j
+            break
+    thr_s = np.full(s_n, clearance)
+    thr_i = np.full(s_n - 1, clearance)
+    if d[0] < clearance:  # start inside the margin: do not get closer until clear
+        stop = first_clear if first_clear >= 0 else s_n
+        for j in range(min(stop, s_n)):
+            thr_s[j] = d[0] - escape
+        for j in range(min(stop, s_n - 1)):
+            thr_i[j] = d[0] - escape
+    bad = np.empty(s_n - 1, np.bool_)
+    split = np.empty(s_n - 1, np.bool_)
+    for j in range(s_n - 1):
+        bad[j] = (lb[j] < thr_i[j] - eps) or (d[j + 1] < thr_s[j + 1] - eps)
+        split[j] = bad[j] and d[j] >= thr_s[j] and d[j + 1] >= thr_s[j + 1]
+    return d, lb, thr_s, thr_i, bad, split, first_clear

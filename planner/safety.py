@@ -319,24 +319,21 @@ def _evaluate(
     d_raw, near = _query(nearest, x)
     cap = nearest_radius_m(clearance_m, params)
     for level in range(params.refine_levels + 1):
-        d = np.minimum(d_raw, cap)  # inf (beyond the radius) -> the radius: a lower bound
-        h = np.diff(t)
-        d_end = d[1:] - _sk.knot_jumps(knots, coeffs, t)  # the curve's own end of each interval
-        lb = np.minimum(np.minimum(d[:-1], d_end), 0.5 * (d[:-1] + d_end - v * h))
+        d, lb, thr_s, thr_i, bad_mask, split_mask, first_clear = _sk.interval_bounds(
+            knots,
+            coeffs,
+            t,
+            v,
+            d_raw,
+            cap,
+            float(clearance_m),
+            float(params.escape_tolerance_m),
+            _EPS_M,
+        )
         d0 = float(d[0])
-        thr_s = np.full(t.shape, float(clearance_m))
-        thr_i = np.full(h.shape, float(clearance_m))
-        clear = np.flatnonzero(d >= clearance_m)
-        clear_from = float(t[clear[0]]) if clear.size else float("nan")
-        if d0 < clearance_m:  # start inside the margin: do not get closer until clear
-            j = int(clear[0]) if clear.size else t.shape[0]
-            thr_s[:j] = d0 - params.escape_tolerance_m
-            thr_i[:j] = (
-                d0 - params.escape_tolerance_m
-            )  # intervals ending at or before the first clear sample
-        bad_mask = (lb < thr_i - _EPS_M) | (d[1:] < thr_s[1:] - _EPS_M)
+        clear_from = float(t[first_clear]) if first_clear >= 0 else float("nan")
         # refine: halve the intervals whose samples are fine but whose bound is not
-        split = np.flatnonzero(bad_mask & (d[:-1] >= thr_s[:-1]) & (d[1:] >= thr_s[1:]))
+        split = np.flatnonzero(split_mask)
         if level == params.refine_levels or split.size == 0:
             break
         t_mid = 0.5 * (t[split] + t[split + 1])

@@ -739,3 +739,55 @@ def test_compiled_sampling_matches_the_numpy_sampling_it_replaced():
         n_capped += int(t.shape[0] >= params.max_samples - 2)
         n_jumps += int((jumps > 0).any())
     assert n_capped > 5 and n_jumps > 5
+
+
+def test_compiled_interval_bounds_equal_the_numpy_bounds_they_replaced():
+    """``_stage_kernels.interval_bounds`` against the numpy code it replaced, on random
+    samples with distances beyond the radius (inf), starts inside the margin that get clear
+    or never do, and discontinuous knots: every output equal to the bit (given the same
+    knot jumps, compared with numpy's in the test above)."""
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(23)
+    eps, esc = 1e-9, 0.05
+    n_inside = n_split = 0
+    for trial in range(300):
+        tr = random_traj(rng, n_seg=int(rng.integers(1, 4)))
+        if trial % 3 == 0:
+            c = tr.coefficients.copy()
+            c[1:, 0] += rng.normal(0, 0.2, (c.shape[0] - 1, 3))
+            tr = PolyTrajectory(times=tr.times, coefficients=c)
+        s = int(rng.integers(2, 60))
+        t = np.sort(rng.uniform(tr.t_start, tr.t_end, s))
+        t[rng.random(s) < 0.2] = tr.times[rng.integers(0, len(tr.times), 1)]  # on knots
+        t = np.unique(t)
+        s = len(t)
+        if s < 2:
+            continue
+        v = rng.uniform(0, 5, s - 1)
+        clearance = 1.0
+        d_raw = rng.uniform(0.3, 2.5, s)
+        d_raw[rng.random(s) < 0.3] = np.inf
+        cap = clearance + 1.0
+        # the numpy reference
+        d = np.minimum(d_raw, cap)
+        h = np.diff(t)
+        # the jumps as the kernel computes them (against the numpy ones: the test above)
+        d_end = d[1:] - sk.knot_jumps(tr.times, tr.coefficients, t)
+        lb = np.minimum(np.minimum(d[:-1], d_end), 0.5 * (d[:-1] + d_end - v * h))
+        thr_s = np.full(t.shape, clearance)
+        thr_i = np.full(h.shape, clearance)
+        clear = np.flatnonzero(d >= clearance)
+        if d[0] < clearance:
+            j = int(clear[0]) if clear.size else t.shape[0]
+            thr_s[:j] = d[0] - esc
+            thr_i[:j] = d[0] - esc
+            n_inside += 1
+        bad = (lb < thr_i - eps) | (d[1:] < thr_s[1:] - eps)
+        split = bad & (d[:-1] >= thr_s[:-1]) & (d[1:] >= thr_s[1:])
+        got = sk.interval_bounds(tr.times, tr.coefficients, t, v, d_raw, cap, clearance, esc, eps)
+        for g, r in zip(got[:6], (d, lb, thr_s, thr_i, bad, split)):
+            np.testing.assert_array_equal(g, r)
+        assert got[6] == (int(clear[0]) if clear.size else -1)
+        n_split += int(split.any())
+    assert n_inside > 30 and n_split > 30
