@@ -76,9 +76,9 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import TracebackType
 
 import numpy as np
 
@@ -614,25 +614,15 @@ class Stopwatch:
         self._mark = t
         self._carved = 0.0
 
-    @contextmanager
-    def carve(self, stage: str) -> Iterator[None]:
-        """Time the block as ``stage``, taken out of the lap it falls in."""
-        t = self._timer()
-        try:
-            yield
-        finally:
-            dt = self._timer() - t
-            self._book(stage, dt)
-            self._carved += dt
+    def carve(self, stage: str) -> _Block:
+        """``with watch.carve(stage):`` times the block as ``stage``, taken out of the lap it
+        falls in."""
+        return _Block(self, stage, True)
 
-    @contextmanager
-    def tally(self, key: str) -> Iterator[None]:
-        """Time the block into the side total ``key`` (the laps still count it)."""
-        t = self._timer()
-        try:
-            yield
-        finally:
-            self._book(key, self._timer() - t)
+    def tally(self, key: str) -> _Block:
+        """``with watch.tally(key):`` times the block into the side total ``key`` (the laps
+        still count it)."""
+        return _Block(self, key, False)
 
     def finish(self) -> dict[str, float]:
         """Every stage (0 where it did not run), the side totals and ``total`` (start to the
@@ -644,6 +634,34 @@ class Stopwatch:
 
     def _book(self, key: str, seconds: float) -> None:
         self.ms[key] = self.ms.get(key, 0.0) + 1e3 * seconds
+
+
+class _Block:
+    """The timed block of ``Stopwatch.carve`` / ``tally``: a plain context manager (a
+    generator-based one costs microseconds per block; a replan times a dozen)."""
+
+    __slots__ = ("_watch", "_key", "_carve", "_t")
+
+    def __init__(self, watch: Stopwatch, key: str, carve: bool) -> None:
+        self._watch = watch
+        self._key = key
+        self._carve = carve
+        self._t = 0.0
+
+    def __enter__(self) -> None:
+        self._t = self._watch._timer()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        watch = self._watch
+        dt = watch._timer() - self._t
+        watch._book(self._key, dt)
+        if self._carve:
+            watch._carved += dt
 
 
 @dataclass(slots=True)

@@ -885,7 +885,12 @@ def _check_problem(
         raise InputError(
             f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres"
         )
-    state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # (3 derivs, 3 axes)
+    try:  # (3 derivs, 3 axes), one conversion and one check for the usual good input
+        state = np.array([p0, v0, a0], dtype=np.float64)
+    except (TypeError, ValueError):
+        state = None
+    if state is None or state.shape != (3, 3) or not np.isfinite(state).all():
+        state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # names the bad one
     return t, w, state
 
 
@@ -893,7 +898,7 @@ def _relaxed_notes(
     axis: int, bounds: tuple[float | None, ...], slack: np.ndarray, n_seg: int
 ) -> tuple[list[str], float]:
     """Which soft limits of one axis were widened (slacks laid out as in :func:`_axis_template`)."""
-    if slack.size == 0:
+    if slack.size == 0 or not float(slack.max()) > _RELAXED_TOL:  # the usual case: none
         return [], 0.0
     rows = slack.reshape(-1, n_seg)
     names = [
