@@ -203,21 +203,22 @@ def fit_constant_velocity(
         )
     else:
         p_ref, v = p[-1].copy(), np.zeros(3)
+    vx, vy, vz = v.tolist()  # plain floats from here: three numbers
     if not params.fit_vertical:
-        v = v.copy()
-        v[2] = 0.0
-    vx, vy, vz = (float(x) for x in v)
+        vz = 0.0
     speed = math.sqrt(vx * vx + vy * vy + vz * vz)
     if speed > params.max_speed_m_s:
-        v = v * (params.max_speed_m_s / speed)
+        k = params.max_speed_m_s / speed
+        vx, vy, vz = vx * k, vy * k, vz * k
 
     age = 0.0 if now_s is None else float(now_s) - t_ref
     stale = age > params.stale_after_s
     if stale:
-        v = np.zeros(3)
-    hspeed = math.hypot(float(v[0]), float(v[1]))
+        vx = vy = vz = 0.0
+    v = np.array([vx, vy, vz])
+    hspeed = math.hypot(vx, vy)
     if hspeed >= params.min_speed_m_s and hspeed > 0.0:
-        q = yaw_to_quat(math.atan2(float(v[1]), float(v[0])))
+        q = yaw_to_quat(math.atan2(vy, vx))
     else:
         q = newest.pose.q_wxyz.copy()
     return MotionFit(

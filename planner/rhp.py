@@ -1007,10 +1007,9 @@ class RecedingHorizonPlanner:
     def _actor_centres(self, fit: MotionFit, times: np.ndarray) -> np.ndarray:
         """(M, 3) predicted actor centres: the predicted body origin (at the feet) raised by
         ``view_sphere.target_height_m`` (as ``planner.viewsphere.actor_center_enu_m``)."""
-        p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
-        return np.asarray(
-            p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64
-        )
+        p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))  # a new array
+        p[:, 2] += self.config.view_sphere.target_height_m
+        return p
 
     # ----------------------------------------------------------------- replan
     def _replan(
@@ -1093,8 +1092,13 @@ class RecedingHorizonPlanner:
             notes.append(
                 ReasonPiece(Note.PREDICTION_CLEANED, "prediction: " + ", ".join(pred_notes))
             )
-        centres = self._actor_centres(fit, times[1:])
+        feet = fit.position_at(times[1:])  # (N, 3) predicted body origins
+        centres = feet.copy()  # as _actor_centres: raised by the target height
+        centres[:, 2] += cfg.view_sphere.target_height_m
         layers = view_spheres_at(centres, cfg.view_sphere)
+        # every step's scores and visible fractions in one buffer (NaN: not scored), a view per step
+        bounds = [0, *itertools.accumulate(len(layer) for layer in layers)]
+        unscored = np.full((2, bounds[-1]), np.nan)
         lam = cfg.lambda_detect
         if self._background is None:
             lam = 0.0
@@ -1113,14 +1117,14 @@ class RecedingHorizonPlanner:
             notes=notes,
             times=times,
             fit=fit,
-            actor_poses=fit.poses_at(times[1:]),
+            actor_poses=[Pose._trusted(p, fit.q_wxyz) for p in feet],  # as fit.poses_at
             centres=centres,
             layers=layers,
             lam=lam,
             x0=self._initial_state(now, vehicle),
             watch=watch,
-            scores=[np.full(len(layer), np.nan) for layer in layers],
-            visible=[np.full(len(layer), np.nan) for layer in layers],
+            scores=[unscored[0, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])],
+            visible=[unscored[1, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])],
         )
         watch.lap("predict")
         return ctx
