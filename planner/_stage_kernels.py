@@ -148,7 +148,7 @@ def _sq_dist(ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
     return dx * dx + dy * dy + dz * dz
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def mask_offsets(offsets):  # pragma: no cover - compiled
     """(L + 1,) start of each layer's (n_{i-1}, n_i) block in the stacked masks (n_{-1} = 1)."""
     n_layers = offsets.shape[0] - 1
@@ -202,10 +202,11 @@ def candidate_steps(root, pts, offsets, node_ok, r2):  # pragma: no cover - comp
 
 
 @njit(cache=True, nogil=True)
-def reachable(root, pts, offsets, masks, m_off, use_masks, r2):  # pragma: no cover - compiled
+def reachable(root, pts, offsets, masks, use_masks, r2):  # pragma: no cover - compiled
     """(M,) bool: the node is reachable from the root through the layers with steps of at most
     sqrt(r2) over edges the masks allow (all, unless ``use_masks``)."""
     n_layers = offsets.shape[0] - 1
+    m_off = mask_offsets(offsets)
     out = np.zeros(pts.shape[0], np.bool_)
     for i in range(n_layers):
         lo = offsets[i]
@@ -230,10 +231,11 @@ def reachable(root, pts, offsets, masks, m_off, use_masks, r2):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
-def count_blocked(root, pts, offsets, node_ok, masks, m_off, r2):  # pragma: no cover - compiled
+def count_blocked(root, pts, offsets, node_ok, masks, r2):  # pragma: no cover - compiled
     """Steps of at most sqrt(r2) between clear nodes (the root counts as clear) whose mask
     entry is False."""
     n_layers = offsets.shape[0] - 1
+    m_off = mask_offsets(offsets)
     n = 0
     for i in range(n_layers):
         lo = offsets[i]
@@ -597,3 +599,91 @@ def interval_bounds(
         bad[j] = (lb[j] < thr_i[j] - eps) or (d[j + 1] < thr_s[j + 1] - eps)
         split[j] = bad[j] and d[j] >= thr_s[j] and d[j + 1] >= thr_s[j + 1]
     return d, lb, thr_s, thr_i, bad, split, first_clear
+
+
+# ---------------------------------------------------------------------------------------------
+# detection costs (``planner.detectability.detectability_costs``)
+
+
+@njit(cache=True, nogil=True)
+def range_costs(scores, hidden_cost, span_floor_fraction):  # pragma: no cover - compiled
+    """The ``"range"`` cost of every candidate of a replan (``scores`` (M,), all steps):
+    (R_best - R) / span clipped to [0, 1] for the visible views (0 < R < inf), R_best and
+    span = max(R_best - R_worst, floor x R_best) over all of them; ``hidden_cost`` for the
+    others (hidden: 0; unscored: NaN)."""
+    m = scores.shape[0]
+    out = np.full(m, hidden_cost)
+    best = -np.inf
+    worst = np.inf
+    n_vis = 0
+    for i in range(m):
+        r = scores[i]
+        if r > 0 and r < np.inf:
+            n_vis += 1
+            best = max(best, r)
+            worst = min(worst, r)
+    if n_vis == 0:
+        return out
+    span = max(best - worst, span_floor_fraction * best)
+    for i in range(m):
+        r = scores[i]
+        if r > 0 and r < np.inf:
+            out[i] = min(max((best - r) / span, 0.0), 1.0)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def window_geometry(
+    p_ref, v, t_ref, now, n_steps, horizon, target_height, ring
+):  # pragma: no cover - compiled
+    """A replan's knots and predicted geometry from a constant-velocity fit: the knot times
+    t_i = now + i H / N (N+1,), the predicted body origins at t_1..t_N (N, 3), the actor
+    centres above them (N, 3), the view spheres centre + ``ring`` (N, M, 3), and the lowest
+    sphere centre's z. The same arithmetic as ``np.arange``, ``MotionFit.position_at`` and
+    ``view_spheres_at``'s broadcast sum."""
+    step = horizon / n_steps
+    times = np.empty(n_steps + 1)
+    for i in range(n_steps + 1):
+        times[i] = now + i * step
+    feet = np.empty((n_steps, 3))
+    centres = np.empty((n_steps, 3))
+    m = ring.shape[0]
+    layers = np.empty((n_steps, m, 3))
+    z_min = np.inf
+    for i in range(n_steps):
+        dt = times[i + 1] - t_ref
+        for a in range(3):
+            feet[i, a] = p_ref[a] + dt * v[a]
+            centres[i, a] = feet[i, a]
+        centres[i, 2] = feet[i, 2] + target_height
+        z_min = min(z_min, centres[i, 2])
+        for k in range(m):
+            for a in range(3):
+                layers[i, k, a] = centres[i, a] + ring[k, a]
+    return times, feet, centres, layers, z_min
+
+
+@njit(cache=True, nogil=True)
+def yaw_on_plan(
+    knots, coeffs, n_samples, p_ref, v, t_ref, target_height, yaw0, rate_max, min_range
+):  # pragma: no cover - compiled
+    """The planner's yaw profile in one call: ``n_samples`` times from the first knot to the
+    last (as ``np.linspace``), the spline's positions there, the predicted actor centres
+    (p_ref + (t - t_ref) v, raised by ``target_height``) and ``yaw_track`` between them.
+    Returns (times (S,), yaw (S,), bearing (S,))."""
+    t0 = knots[0]
+    t1 = knots[knots.shape[0] - 1]
+    ts = np.empty(n_samples)
+    step = (t1 - t0) / (n_samples - 1)
+    for i in range(n_samples):
+        ts[i] = i * step + t0
+    ts[n_samples - 1] = t1
+    cam = poly_positions(knots, coeffs, ts)
+    tgt = np.empty((n_samples, 3))
+    for i in range(n_samples):
+        dt = ts[i] - t_ref
+        for a in range(3):
+            tgt[i, a] = p_ref[a] + dt * v[a]
+        tgt[i, 2] += target_height
+    yaw, bearing = yaw_track(ts, cam, tgt, yaw0, rate_max, min_range)
+    return ts, yaw, bearing

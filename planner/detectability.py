@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _render_kernels as _k
+from . import _stage_kernels as _sk
 from .camera import CameraPose, PinholeCamera
 from .cloud import RgbCloud
 from .errors import InputError
@@ -403,14 +404,9 @@ def detectability_costs(
         ]
     # every step at once (one replan's few dozen candidates), then a view per step
     flat = np.concatenate(arrs) if arrs else np.zeros(0)
-    vis = flat > 0  # NaN compares False
-    vis &= flat < np.inf
-    c = np.full(flat.shape, params.hidden_cost_factor)
-    if vis.any():
-        vals = flat[vis]
-        best, worst = float(vals.max()), float(vals.min())
-        span = max(best - worst, params.cost_span_floor_fraction * best)
-        c[vis] = np.clip((best - vals) / span, 0.0, 1.0)
+    c = _sk.range_costs(
+        flat, float(params.hidden_cost_factor), float(params.cost_span_floor_fraction)
+    )
     bounds = [0, *itertools.accumulate(a.shape[0] for a in arrs)]
     return [c[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
 

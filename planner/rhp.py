@@ -110,8 +110,8 @@ from .safety import (
 )
 from .smoothing import SmoothResult, SplineSmoother
 from .trajectory import PolyTrajectory
-from .viewsphere import view_spheres_at
-from .yaw import YawTrajectory, _pointing
+from .viewsphere import _rings, view_spheres_at
+from .yaw import YawTrajectory
 
 __all__ = [
     "CONSTRAINTS",
@@ -431,8 +431,7 @@ def _reachable(
     edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
     root_a, pts, offsets = _stack(root, layers)
     flat = _flat_masks(edge_mask)
-    m_off = _sk.mask_offsets(offsets)
-    out = _sk.reachable(root_a, pts, offsets, flat, m_off, edge_mask is not None, _reach_sq(r_m))
+    out = _sk.reachable(root_a, pts, offsets, flat, edge_mask is not None, _reach_sq(r_m))
     return _split(out, offsets)
 
 
@@ -476,9 +475,7 @@ def _count_blocked_steps(
     root_a, pts, offsets = _stack(root, layers)
     ok = np.concatenate(node_ok) if len(node_ok) else np.zeros(0, bool)
     flat = _flat_masks(masks)
-    return int(
-        _sk.count_blocked(root_a, pts, offsets, ok, flat, _sk.mask_offsets(offsets), r_m * r_m)
-    )
+    return int(_sk.count_blocked(root_a, pts, offsets, ok, flat, r_m * r_m))
 
 
 def _diagnose(
@@ -1004,13 +1001,6 @@ class RecedingHorizonPlanner:
             "vehicle",
         )
 
-    def _actor_centres(self, fit: MotionFit, times: np.ndarray) -> np.ndarray:
-        """(M, 3) predicted actor centres: the predicted body origin (at the feet) raised by
-        ``view_sphere.target_height_m`` (as ``planner.viewsphere.actor_center_enu_m``)."""
-        p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))  # a new array
-        p[:, 2] += self.config.view_sphere.target_height_m
-        return p
-
     # ----------------------------------------------------------------- replan
     def _replan(
         self,
@@ -1068,7 +1058,6 @@ class RecedingHorizonPlanner:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
-        times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
         fit = fit_constant_velocity(history, cfg.prediction, now)
         notes: list[ReasonPiece] = []
         if fit.stale:
@@ -1092,10 +1081,26 @@ class RecedingHorizonPlanner:
             notes.append(
                 ReasonPiece(Note.PREDICTION_CLEANED, "prediction: " + ", ".join(pred_notes))
             )
-        feet = fit.position_at(times[1:])  # (N, 3) predicted body origins
-        centres = feet.copy()  # as _actor_centres: raised by the target height
-        centres[:, 2] += cfg.view_sphere.target_height_m
-        layers = view_spheres_at(centres, cfg.view_sphere)
+        # knots t_0..t_N, predicted body origins (feet) and centres at t_1..t_N, and the view
+        # spheres around them, in one compiled pass (view_spheres_at when a ring must be
+        # lifted, dropped or merged)
+        vs = cfg.view_sphere
+        ring, lowest_dz, distinct = _rings(vs)
+        times, feet, centres, spheres, z_min = _sk.window_geometry(
+            fit.p_ref_enu_m,
+            fit.v_enu_m_s,
+            fit.t_ref_s,
+            now,
+            cfg.n_steps,
+            cfg.horizon_s,
+            vs.target_height_m,
+            ring,
+        )
+        layers = (
+            list(spheres)
+            if distinct and z_min + lowest_dz >= vs.min_altitude_m
+            else view_spheres_at(centres, vs)
+        )
         # every step's scores and visible fractions in one buffer (NaN: not scored), a view per step
         bounds = [0, *itertools.accumulate(len(layer) for layer in layers)]
         unscored = np.full((2, bounds[-1]), np.nan)
@@ -1495,15 +1500,22 @@ class RecedingHorizonPlanner:
         assert traj is not None
         times = ctx.times
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
-        ty = np.linspace(times[0], times[-1], n_yaw)
-        yaw = _pointing(  # yaw_profile without re-checking the planner's own arrays
-            ty,
-            _sk.poly_positions(traj.times, traj.coefficients, ty),
-            self._actor_centres(ctx.fit, ty),
+        # yaw_profile at n_yaw times over the window, pointing from the spline at the predicted
+        # actor centres, in one compiled call (no re-checks of the planner's own arrays)
+        fit = ctx.fit
+        ty, yaw_rad, bearing_rad = _sk.yaw_on_plan(
+            traj.times,
+            traj.coefficients,
+            n_yaw,
+            fit.p_ref_enu_m,
+            fit.v_enu_m_s,
+            fit.t_ref_s,
+            cfg.view_sphere.target_height_m,
             float(ctx.x0.yaw),
             cfg.yaw.yaw_rate_max_rad_s,
             cfg.yaw.min_horizontal_range_m,
         )
+        yaw = YawTrajectory._trusted(ty, yaw_rad, bearing_rad)
         ctx.watch.lap("yaw")
         viewpoints = np.asarray(dag.points, dtype=np.float64)
         los = np.ones(len(viewpoints), bool)

@@ -1,5 +1,6 @@
-"""planner.rhp's graph helpers (reach, clearance masks, blocked steps) against the numpy code
-they replaced, on random layered graphs around a real clearance field.
+"""planner.rhp's compiled helpers (reach, clearance masks, blocked steps, the window's
+geometry) against the numpy code they replaced, on random layered graphs around a real
+clearance field and random fits.
 
 The references below are the numpy versions the planner ran before the compiled kernels of
 ``planner._stage_kernels``: the same squared distances (x, y, z summed in that order), the
@@ -139,3 +140,57 @@ def test_graph_helpers_equal_the_numpy_code_they_replaced():
         n_blocked_nodes += sum(int((~ok).sum()) for ok in node_ok)
     # the blocks, the ground and the reach all removed something
     assert n_blocked_nodes > 20 and n_blocked_steps > 20 and n_unreached > 20
+
+
+def test_window_geometry_equals_the_numpy_code_it_replaced():
+    """The replan's knots, predicted origins and centres and the view spheres in one
+    compiled pass: bit for bit ``np.arange`` knots, ``MotionFit.position_at`` and
+    ``view_spheres_at`` (simple rings), on random fits and sphere settings."""
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.prediction import MotionFit
+    from darhp.planner.viewsphere import ViewSphereParams, _rings, view_spheres_at
+
+    rng = np.random.default_rng(31)
+    for _ in range(100):
+        fit = MotionFit(
+            t_ref_s=float(rng.uniform(0, 1e4)),
+            p_ref_enu_m=rng.normal(0, 50, 3),
+            v_enu_m_s=rng.normal(0, 2, 3),
+            q_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+            n_used=10,
+            n_outliers=0,
+            n_duplicates=0,
+            n_out_of_order=0,
+            stale=False,
+            age_s=0.0,
+        )
+        now = fit.t_ref_s + float(rng.uniform(0, 0.5))
+        n_steps = int(rng.integers(1, 9))
+        horizon = float(rng.uniform(1.0, 8.0))
+        vs = ViewSphereParams(
+            n_azimuth=int(rng.integers(1, 33)),
+            elevations_deg=tuple(float(e) for e in rng.uniform(-30, 60, int(rng.integers(1, 3)))),
+            azimuth_offset_deg=float(rng.uniform(0, 360)),
+            min_altitude_m=-1e3,
+            target_height_m=float(rng.uniform(0, 2)),
+        )
+        ring, _, _ = _rings(vs)
+        times, feet, centres, spheres, z_min = sk.window_geometry(
+            fit.p_ref_enu_m,
+            fit.v_enu_m_s,
+            fit.t_ref_s,
+            now,
+            n_steps,
+            horizon,
+            vs.target_height_m,
+            ring,
+        )
+        ref_times = now + np.arange(n_steps + 1, dtype=np.float64) * (horizon / n_steps)
+        np.testing.assert_array_equal(times, ref_times)
+        ref_feet = fit.position_at(ref_times[1:])
+        np.testing.assert_array_equal(feet, ref_feet)
+        ref_centres = ref_feet + np.array([0.0, 0.0, vs.target_height_m])
+        np.testing.assert_array_equal(centres, ref_centres)
+        assert z_min == ref_centres[:, 2].min()
+        for got, ref in zip(spheres, view_spheres_at(ref_centres, vs)):
+            np.testing.assert_array_equal(got, ref)

@@ -212,3 +212,31 @@ def test_compiled_profile_equals_the_python_loop_it_replaced():
         n_held += int(over.any())
         n_limited += int(np.any(np.abs(np.diff(traj.yaw_rad)) >= rate * np.diff(t) - 1e-12))
     assert n_held > 50 and n_limited > 50
+
+
+def test_the_planners_one_call_profile_equals_yaw_profile_on_its_samples():
+    """``_stage_kernels.yaw_on_plan`` (the planner's yaw stage: samples, spline positions,
+    predicted centres and the rate-limited pointing in one call) against ``np.linspace``,
+    ``PolyTrajectory.position``, ``MotionFit.position_at`` and ``yaw_profile``."""
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.trajectory import PolyTrajectory
+
+    rng = np.random.default_rng(41)
+    for _ in range(100):
+        n_seg = int(rng.integers(1, 6))
+        knots = 50.0 + np.cumsum(np.r_[0.0, rng.uniform(0.3, 1.5, n_seg)])
+        tr = PolyTrajectory(times=knots, coefficients=rng.normal(0, 2, (n_seg, 6, 3)))
+        p_ref, v, t_ref = rng.normal(0, 5, 3), rng.normal(0, 1.5, 3), float(knots[0] - 0.1)
+        h, yaw0, rate = float(rng.uniform(0, 2)), float(rng.uniform(-10, 10)), 1.5
+        n = int(rng.integers(2, 80))
+        ts, yaw, bearing = sk.yaw_on_plan(
+            tr.times, tr.coefficients, n, p_ref, v, t_ref, h, yaw0, rate, 0.1
+        )
+        ty = np.linspace(knots[0], knots[-1], n)
+        np.testing.assert_array_equal(ts, ty)
+        centres = p_ref[None, :] + (ty - t_ref)[:, None] * v[None, :]
+        centres[:, 2] += h
+        ref = yaw_profile(ty, tr.position(ty), centres, yaw0, rate, min_range_m=0.1)
+        # the spline is summed in another order than PolyTrajectory.position: to rounding
+        np.testing.assert_allclose(yaw, ref.yaw_rad, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(bearing, ref.bearing_rad, rtol=0, atol=1e-9)
