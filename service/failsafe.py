@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..planner.outcomes import Safety
+from ..planner.outcomes import Note, Safety
 from .state_machine import FlightState
 
 
@@ -30,7 +30,8 @@ class ChaseSituation:
     now_input_s : now in the input clock.
     plan_made_input_s : when the plan being flown was made (its t0), input clock.
     plan_safety : its ``Plan.safety`` (``"hold"``: a braking hover, not a chase).
-    plan_reason : its ``PlanReport.reason`` (a catch-up says so).
+    plan_reason : its ``PlanReport.reason`` (for the status sentence).
+    plan_notes : its ``PlanReport.notes`` (``planner.outcomes.Note``: a catch-up says so).
     failed_since_plan : planner steps that failed since that plan was made.
     last_error : the latest planner failure, if any.
     actor_distance_m : horizontal distance from the vehicle to the latest actor observation.
@@ -43,6 +44,7 @@ class ChaseSituation:
     plan_made_input_s: float | None = None
     plan_safety: str | None = None
     plan_reason: str = ""
+    plan_notes: tuple[Note, ...] = ()
     failed_since_plan: int = 0
     last_error: str | None = None
     actor_distance_m: float | None = None
@@ -86,7 +88,7 @@ def chase_activity(s: ChaseSituation) -> ChaseActivity:
     """Which ``ChaseActivity`` the plan being flown amounts to."""
     if s.plan_safety == Safety.HOLD:
         return ChaseActivity.HOVERING
-    if "catch-up" in s.plan_reason:
+    if Note.CATCH_UP in s.plan_notes or Note.EVERY_EDGE in s.plan_notes:
         return ChaseActivity.CATCHING_UP
     if s.failed_since_plan > 0:
         return ChaseActivity.FOLLOWING_OLD_PLAN

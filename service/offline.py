@@ -54,6 +54,7 @@ from ..comms.inputs import POSE, InputStore
 from ..planner.config import PlannerConfig
 from ..planner.errors import PlannerError
 from ..planner.geometry import StampedPose, VehicleState
+from ..planner.outcomes import Constraint, Trigger
 from ..planner.rhp import Plan, RecedingHorizonPlanner
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,8 @@ class StepRecord:
     step_ms : the step's duration on the injected timer (0 with the default timer).
     hold : the planner had no safe plan at all (``StepResult.hold``).
     infeasible : ``"constraint: detail"`` of ``StepResult.infeasible``, else None.
+    triggers : ``StepResult.triggers`` (``planner.outcomes.Trigger``; empty when it did not try).
+    constraint : ``StepResult.infeasible.constraint`` (``planner.outcomes.Constraint``), else None.
     """
 
     index: int
@@ -127,6 +130,8 @@ class StepRecord:
     step_ms: float
     hold: bool = False
     infeasible: str | None = None
+    triggers: tuple[Trigger, ...] = ()
+    constraint: Constraint | None = None
 
 
 @dataclass
@@ -274,6 +279,8 @@ def plan_over_events(
             None
             if res.infeasible is None
             else f"{res.infeasible.constraint}: {res.infeasible.detail}",
+            res.triggers,
+            None if res.infeasible is None else res.infeasible.constraint,
         )
         run.steps.append(rec)
         if on_step is not None:

@@ -60,15 +60,6 @@ def _stats(values: list[float]) -> dict[str, float] | None:
     }
 
 
-def _trigger(reason: str) -> str:
-    """The first trigger of a reason string, without its numbers."""
-    head = reason.split(";")[0].strip()
-    for word in ("accumulated error", "plan age", "time went backwards"):
-        if head.startswith(word):
-            return word
-    return head
-
-
 def summarise(
     run: OfflineRun, counts: dict[str, int], rejected: dict[str, dict[str, int]]
 ) -> dict[str, Any]:
@@ -87,12 +78,10 @@ def summarise(
         },
         "chosen_scores": _stats(chosen),
         "lambda": sorted({r.plan.report.lambda_detect for r in replans if r.plan is not None}),
-        "triggers": dict(Counter(_trigger(r.reason) for r in replans)),
+        "triggers": dict(Counter(str(t) for r in replans for t in r.triggers[:1])),
         "safety": dict(Counter(str(r.plan.safety) for r in replans if r.plan is not None)),
         "hold_steps": sum(1 for s in run.steps if s.hold),
-        "infeasible": dict(
-            Counter(s.infeasible.split(":", 1)[0] for s in run.steps if s.infeasible)
-        ),
+        "infeasible": dict(Counter(str(s.constraint) for s in run.steps if s.constraint)),
         "span_s": (run.steps[-1].now_s - run.steps[0].now_s) if run.steps else 0.0,
         "maps": run.map_versions,
         "map_prepare_ms": run.map_prepare_ms,

@@ -829,6 +829,7 @@ class FlightService:
             plan_made_input_s=None if plan is None else float(plan.t0_s),
             plan_safety=None if plan is None else str(plan.safety),
             plan_reason="" if plan is None else plan.report.reason,
+            plan_notes=() if plan is None else plan.report.notes,
             failed_since_plan=pstats.failed_since_plan,
             last_error=pstats.last_infeasible or pstats.last_error,
             actor_distance_m=None

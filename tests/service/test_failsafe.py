@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from darhp.planner.outcomes import Note
 from darhp.service.failsafe import (
     ChaseActivity,
     ChaseSituation,
@@ -64,7 +65,7 @@ def test_the_chase_reason_tells_what_the_drone_really_does() -> None:
             **base, plan_safety="hold", plan_reason="no safe viewpoint"
         ),
         ChaseActivity.CATCHING_UP: ChaseSituation(
-            **base, plan_safety="clear", plan_reason="error; catch-up: r_max"
+            **base, plan_safety="clear", plan_notes=(Note.CATCH_UP,)
         ),
         ChaseActivity.FOLLOWING_OLD_PLAN: ChaseSituation(
             **base,

@@ -51,7 +51,7 @@ from darhp.comms.replay import replay_bag
 from darhp.comms.session import open_session
 from darhp.planner.config import PlannerConfig
 from darhp.planner.geometry import Pose, StampedPose
-from darhp.planner.outcomes import Note
+from darhp.planner.outcomes import Note, Trigger
 from darhp.service.offline import (
     KinematicFollower,
     OfflineRun,
@@ -306,6 +306,12 @@ def test_replay_plan_cli_writes_the_plans(
     assert summary["replans"] == len(live.replans)
     assert sum(summary["safety"].values()) == len(live.replans) and summary["hold_steps"] == 0
     assert summary["replan_ms"]["n"] == len(live.replans) and summary["replan_ms"]["median"] > 0
+    # the first trigger of each replan, counted by its Trigger value (the first: no plan yet)
+    assert (
+        sum(summary["triggers"].values()) == len(live.replans)
+        and summary["triggers"]["no_plan"] == 1
+    )
+    assert set(summary["triggers"]) <= {str(t) for t in Trigger}
     chosen = np.concatenate(
         [s.plan.report.chosen_scores for s in live.replans if s.plan is not None]
     )
