@@ -987,12 +987,12 @@ class RecedingHorizonPlanner:
     def _initial_state(self, now: float, vehicle: VehicleState) -> _State:
         plan = self._plan
         if plan is not None and plan.covers(now):
-            sp = plan.sample(now)
-            if (
-                float(np.linalg.norm(sp.p_enu_m - vehicle.p_enu_m))
-                <= self.config.tracking_tolerance_m
-            ):
-                return _State(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad, "plan")
+            # Plan.sample(now), without the yaw rate it also works out
+            t = max(now, float(plan.times_s[0]))
+            p, v, a = plan.trajectory.state(t)
+            dx, dy, dz = (p - vehicle.p_enu_m).tolist()
+            if math.sqrt(dx * dx + dy * dy + dz * dz) <= self.config.tracking_tolerance_m:
+                return _State(p, v, a, float(plan.yaw.yaw(t)), "plan")
         return _State(
             vehicle.p_enu_m.copy(),
             vehicle.v_enu_m_s.copy(),
