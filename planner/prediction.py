@@ -199,7 +199,11 @@ def fit_constant_velocity(
     n_out = 0
     if len(recent) >= 2:  # the stamps are distinct (``_clean``)
         p_ref, v, n_out = _sk.fit_line(
-            t, p, t_ref, params.outlier_min_m, params.outlier_mad_factor * MAD_TO_SIGMA
+            t,
+            p,
+            t_ref,
+            float(params.outlier_min_m),
+            float(params.outlier_mad_factor) * MAD_TO_SIGMA,
         )
     else:
         p_ref, v = p[-1].copy(), np.zeros(3)

@@ -393,7 +393,7 @@ def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _reach_sq(r_m: float) -> float:
     """Squared step bound a hair over ``r_m`` (inf for an infinite one), so that the walks
     over the layers here reach a superset of what ``shortest_path`` reaches within r_m."""
-    return (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
+    return float(r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
 
 
 def _stack(
@@ -475,7 +475,7 @@ def _count_blocked_steps(
     root_a, pts, offsets = _stack(root, layers)
     ok = np.concatenate(node_ok) if len(node_ok) else np.zeros(0, bool)
     flat = _flat_masks(masks)
-    return int(_sk.count_blocked(root_a, pts, offsets, ok, flat, r_m * r_m))
+    return int(_sk.count_blocked(root_a, pts, offsets, ok, flat, float(r_m) ** 2))
 
 
 def _diagnose(
@@ -1091,9 +1091,9 @@ class RecedingHorizonPlanner:
             fit.v_enu_m_s,
             fit.t_ref_s,
             now,
-            cfg.n_steps,
-            cfg.horizon_s,
-            vs.target_height_m,
+            int(cfg.n_steps),
+            float(cfg.horizon_s),
+            float(vs.target_height_m),
             ring,
         )
         layers = (
@@ -1510,10 +1510,10 @@ class RecedingHorizonPlanner:
             fit.p_ref_enu_m,
             fit.v_enu_m_s,
             fit.t_ref_s,
-            cfg.view_sphere.target_height_m,
+            float(cfg.view_sphere.target_height_m),
             float(ctx.x0.yaw),
-            cfg.yaw.yaw_rate_max_rad_s,
-            cfg.yaw.min_horizontal_range_m,
+            float(cfg.yaw.yaw_rate_max_rad_s),
+            float(cfg.yaw.min_horizontal_range_m),
         )
         yaw = YawTrajectory._trusted(ty, yaw_rad, bearing_rad)
         ctx.watch.lap("yaw")
