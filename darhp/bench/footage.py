@@ -3,7 +3,9 @@
 A chase camera 5 m behind and 2.5 m above the actor over the default walk, rendered by
 ``sim.eval.footage.FootageCamera`` two ways: ray cast (the scene's primitives) and splatted
 (the same scene as a point cloud, as a scene file gives it). Prints one JSON object: CPU
-(process) time and wall time per frame in ms for each, with the load average.
+(process) time and wall time per frame in ms for each, with the load average. The process
+pins itself to one core with one numba/OpenMP/BLAS thread before those load (idle pool
+threads spinning would otherwise count in the CPU time).
 """
 
 from __future__ import annotations
@@ -14,13 +16,13 @@ import time
 from dataclasses import replace
 from typing import Any
 
-import numpy as np
-
-from .util import load_average
+from .util import load_average, pin_one_core
 
 
 def bench(frames: int = 200, points: int = 200_000, seed: int = 0) -> dict[str, Any]:
     """Time ``frames`` footage frames of the world of ``seed`` with ``points`` map points."""
+    import numpy as np
+
     from ..planner.camera import CameraPose
     from ..sim.eval.footage import FootageCamera
     from ..sim.world.world import World, make_world
@@ -64,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=200, help="frames per rendering path")
     parser.add_argument("--points", type=int, default=200_000, help="map points of the world")
     parser.add_argument("--seed", type=int, default=0, help="scene seed")
+    parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
     parser.add_argument("--json", action="store_true", help="(always JSON; accepted for symmetry)")
 
 
@@ -71,5 +74,8 @@ def main(args: argparse.Namespace) -> int:
     if args.frames < 1 or args.points < 1:
         print("darhp bench footage: --frames and --points must be >= 1")
         return 2
-    print(json.dumps(bench(args.frames, args.points, args.seed), indent=1))
+    affinity = None if args.no_pin else pin_one_core(single_thread_env=True)
+    result = bench(args.frames, args.points, args.seed)
+    result["cpus"] = affinity
+    print(json.dumps(result, indent=1))
     return 0
