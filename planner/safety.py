@@ -289,7 +289,7 @@ def _query(nearest: NearestFn, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(
             f"NearestFn returned shapes {d_raw.shape}, {near.shape}; expected {x.shape[:1]}, {x.shape}"
         )
-    if np.any(np.isnan(d_raw)) or np.any(d_raw < 0):
+    if not (d_raw >= 0).all():  # NaN compares False too
         raise InputError("NearestFn returned NaN or negative distances")
     return d_raw, near
 
