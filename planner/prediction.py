@@ -182,6 +182,14 @@ def fit_constant_velocity(
     TypeError : history is not a sequence of ``StampedPose``.
     """
     _check_history(history)
+    return _fit(history, params, now_s)
+
+
+def _fit(
+    history: Sequence[StampedPose], params: PredictionParams, now_s: float | None
+) -> MotionFit:
+    """``fit_constant_velocity`` of a history whose types were checked already (the planner
+    checks it once per step, in ``AccumulatedError.update``)."""
     if len(history) == 0:
         raise InputError("no actor observations; cannot predict")
     if now_s is not None and not math.isfinite(now_s):

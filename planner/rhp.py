@@ -98,7 +98,7 @@ from .detectability import PreparedActor, detectability_costs, score_viewpoints_
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
 from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger, reason_text
-from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
+from .prediction import AccumulatedError, MotionFit, _fit
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
     NearestFn,
@@ -1058,7 +1058,7 @@ class RecedingHorizonPlanner:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
-        fit = fit_constant_velocity(history, cfg.prediction, now)
+        fit = _fit(history, cfg.prediction, now)  # its types checked by self._acc.update
         notes: list[ReasonPiece] = []
         if fit.stale:
             self.counters["stale_history"] += 1
