@@ -687,3 +687,31 @@ def yaw_on_plan(
         tgt[i, 2] += target_height
     yaw, bearing = yaw_track(ts, cam, tgt, yaw0, rate_max, min_range)
     return ts, yaw, bearing
+
+
+@njit(cache=True, nogil=True)
+def fit_motion(
+    t, p, t_ref, outlier_min, mad_factor, fit_vertical, max_speed, stale
+):  # pragma: no cover - compiled
+    """``planner.prediction``'s constant-velocity model from stamps ``t`` (n,) (distinct,
+    sorted) and positions ``p`` (n, 3): ``fit_line`` (n >= 2; one observation: that
+    position, zero velocity), the vertical velocity zeroed unless ``fit_vertical``, the
+    speed clipped to ``max_speed``, the velocity zeroed when ``stale``. Returns (p_ref (3,),
+    v (3,), outliers dropped)."""
+    n = t.shape[0]
+    if n >= 2:
+        p_ref, v, n_out = fit_line(t, p, t_ref, outlier_min, mad_factor)
+    else:
+        p_ref = p[n - 1].copy()
+        v = np.zeros(3)
+        n_out = 0
+    if not fit_vertical:
+        v[2] = 0.0
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if speed > max_speed:
+        k = max_speed / speed
+        for a in range(3):
+            v[a] = v[a] * k
+    if stale:
+        v[:] = 0.0
+    return p_ref, v, n_out

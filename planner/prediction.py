@@ -204,30 +204,19 @@ def _fit(
     t = np.array([o.stamp_s for o in recent], dtype=np.float64)
     p = np.array([o.pose.p_enu_m for o in recent], dtype=np.float64)
 
-    n_out = 0
-    if len(recent) >= 2:  # the stamps are distinct (``_clean``)
-        p_ref, v, n_out = _sk.fit_line(
-            t,
-            p,
-            t_ref,
-            float(params.outlier_min_m),
-            float(params.outlier_mad_factor) * MAD_TO_SIGMA,
-        )
-    else:
-        p_ref, v = p[-1].copy(), np.zeros(3)
-    vx, vy, vz = v.tolist()  # plain floats from here: three numbers
-    if not params.fit_vertical:
-        vz = 0.0
-    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-    if speed > params.max_speed_m_s:
-        k = params.max_speed_m_s / speed
-        vx, vy, vz = vx * k, vy * k, vz * k
-
     age = 0.0 if now_s is None else float(now_s) - t_ref
     stale = age > params.stale_after_s
-    if stale:
-        vx = vy = vz = 0.0
-    v = np.array([vx, vy, vz])
+    p_ref, v, n_out = _sk.fit_motion(  # the line, outliers, refit, speed clip, staleness
+        t,
+        p,
+        t_ref,
+        float(params.outlier_min_m),
+        float(params.outlier_mad_factor) * MAD_TO_SIGMA,
+        bool(params.fit_vertical),
+        float(params.max_speed_m_s),
+        bool(stale),
+    )
+    vx, vy = float(v[0]), float(v[1])
     hspeed = math.hypot(vx, vy)
     if hspeed >= params.min_speed_m_s and hspeed > 0.0:
         q = yaw_to_quat(math.atan2(vy, vx))

@@ -1096,14 +1096,18 @@ class RecedingHorizonPlanner:
             float(vs.target_height_m),
             ring,
         )
-        layers = (
-            list(spheres)
-            if distinct and z_min + lowest_dz >= vs.min_altitude_m
-            else view_spheres_at(centres, vs)
-        )
-        # every step's scores and visible fractions in one buffer (NaN: not scored), a view per step
-        bounds = [0, *itertools.accumulate(len(layer) for layer in layers)]
-        unscored = np.full((2, bounds[-1]), np.nan)
+        # every step's scores and visible fractions in one buffer (NaN: not scored), a view per
+        # step
+        if distinct and z_min + lowest_dz >= vs.min_altitude_m:
+            layers = list(spheres)
+            unscored = np.full((2, *spheres.shape[:2]), np.nan)
+            scores, visible = list(unscored[0]), list(unscored[1])
+        else:
+            layers = view_spheres_at(centres, vs)
+            bounds = [0, *itertools.accumulate(len(layer) for layer in layers)]
+            flat = np.full((2, bounds[-1]), np.nan)
+            scores = [flat[0, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+            visible = [flat[1, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
         lam = cfg.lambda_detect
         if self._background is None:
             lam = 0.0
@@ -1128,8 +1132,8 @@ class RecedingHorizonPlanner:
             lam=lam,
             x0=self._initial_state(now, vehicle),
             watch=watch,
-            scores=[unscored[0, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])],
-            visible=[unscored[1, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])],
+            scores=scores,
+            visible=visible,
         )
         watch.lap("predict")
         return ctx
