@@ -257,6 +257,68 @@ def block_bounds(xyz, radius, offsets):  # pragma: no cover - compiled
     return lo, hi, pad
 
 
+CHUNK = 32  # points per culling chunk of a block's level run
+CHUNK_MARGIN_M = 1e-6  # added to every chunk radius: float rounding never decides a cull
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def chunk_spheres(xyz, radius, offsets):  # pragma: no cover - compiled
+    """Split every level run of every block (``offsets``) into chunks of at most ``CHUNK``
+    consecutive points and bound each: (chunk_offsets (L, B + 1) int64, the chunks of
+    level l of block b being ``chunk_offsets[l, b]:chunk_offsets[l, b + 1]``; chunk_start
+    (K + 1,) int64, chunk j holding the points ``chunk_start[j]:chunk_start[j + 1]``;
+    sphere (K, 4) float64, centre and radius: every point's splat sphere (its own radius
+    around it) lies inside, with ``CHUNK_MARGIN_M`` to spare)."""
+    n_levels = offsets.shape[0]
+    n_blocks = offsets.shape[1] - 1
+    chunk_offsets = np.zeros((n_levels, n_blocks + 1), np.int64)
+    k = 0
+    for lv in range(n_levels):
+        for b in range(n_blocks):
+            chunk_offsets[lv, b] = k
+            k += (offsets[lv, b + 1] - offsets[lv, b] + CHUNK - 1) // CHUNK
+        chunk_offsets[lv, n_blocks] = k
+    chunk_start = np.empty(k + 1, np.int64)
+    sphere = np.empty((k, 4))
+    j = 0
+    for lv in range(n_levels):
+        for b in range(n_blocks):
+            a = offsets[lv, b]
+            e = offsets[lv, b + 1]
+            while a < e:
+                stop = min(a + CHUNK, e)
+                lo0 = lo1 = lo2 = np.inf
+                hi0 = hi1 = hi2 = -np.inf
+                for i in range(a, stop):
+                    x = np.float64(xyz[i, 0])
+                    y = np.float64(xyz[i, 1])
+                    z = np.float64(xyz[i, 2])
+                    lo0 = min(lo0, x)
+                    hi0 = max(hi0, x)
+                    lo1 = min(lo1, y)
+                    hi1 = max(hi1, y)
+                    lo2 = min(lo2, z)
+                    hi2 = max(hi2, z)
+                c0 = 0.5 * (lo0 + hi0)
+                c1 = 0.5 * (lo1 + hi1)
+                c2 = 0.5 * (lo2 + hi2)
+                rad = 0.0
+                for i in range(a, stop):
+                    dx = np.float64(xyz[i, 0]) - c0
+                    dy = np.float64(xyz[i, 1]) - c1
+                    dz = np.float64(xyz[i, 2]) - c2
+                    rad = max(rad, math.sqrt(dx * dx + dy * dy + dz * dz) + radius[i])
+                chunk_start[j] = a
+                sphere[j, 0] = c0
+                sphere[j, 1] = c1
+                sphere[j, 2] = c2
+                sphere[j, 3] = rad * (1.0 + 1e-9) + CHUNK_MARGIN_M
+                j += 1
+                a = stop
+    chunk_start[k] = offsets[n_levels - 1, n_blocks] if k > 0 else 0
+    return chunk_offsets, chunk_start, sphere
+
+
 # --------------------------------------------------------------------------------------
 # point spacing (splat size) estimation
 # --------------------------------------------------------------------------------------
@@ -673,6 +735,9 @@ def visible_ranges(
     box_min,
     box_max,
     offsets,
+    chunk_offsets,
+    chunk_start,
+    sphere,
     R,
     eye,
     tan_h,
@@ -698,6 +763,12 @@ def visible_ranges(
     coarser while the level still has at least points_per_px points per pixel of the box's
     projected area (faces weighted by their obliquity, at most the whole image), which thins
     surfaces seen at grazing angles. Empty ranges are left out.
+
+    Within a block drawn in part, each chunk (``chunk_spheres``) whose sphere lies wholly
+    behind the near plane or outside a side plane is left out too: every point in it has
+    its splat sphere outside that plane, so its square misses the image (the per-point
+    test of ``splat_keys`` would skip it; the principal point is the image centre), and
+    leaving it out changes no sequence number. Ranges that touch are merged.
     """
     nh = 1.0 / math.sqrt(1.0 + tan_h * tan_h)
     nv = 1.0 / math.sqrt(1.0 + tan_v * tan_v)
@@ -751,10 +822,40 @@ def visible_ranges(
                 level += 1
         a = offsets[level, b]
         e = offsets[level, b + 1]
-        if e > a:
-            starts[n] = a
+        if e == a:
+            continue
+        if (
+            z >= near_m + rad
+            and (x - z * tan_h) * nh < -rad
+            and (-x - z * tan_h) * nh < -rad
+            and (y - z * tan_v) * nv < -rad
+            and (-y - z * tan_v) * nv < -rad
+        ):
+            starts[n] = a  # the whole block inside the frustum: every chunk drawn
             stops[n] = e
             n += 1
+            continue
+        for j in range(chunk_offsets[level, b], chunk_offsets[level, b + 1]):
+            cr = sphere[j, 3]
+            dx = sphere[j, 0] - ex
+            dy = sphere[j, 1] - ey
+            dz = sphere[j, 2] - ez
+            cz = r02 * dx + r12 * dy + r22 * dz
+            if cz < near_m - cr:
+                continue
+            cxx = r00 * dx + r10 * dy + r20 * dz
+            if (cxx - cz * tan_h) * nh > cr or (-cxx - cz * tan_h) * nh > cr:
+                continue
+            cy = r01 * dx + r11 * dy + r21 * dz
+            if (cy - cz * tan_v) * nv > cr or (-cy - cz * tan_v) * nv > cr:
+                continue
+            s0 = chunk_start[j]
+            if n > 0 and stops[n - 1] == s0:
+                stops[n - 1] = chunk_start[j + 1]
+            else:
+                starts[n] = s0
+                stops[n] = chunk_start[j + 1]
+                n += 1
     return n
 
 
@@ -780,6 +881,9 @@ def render_one(
     box_min,
     box_max,
     geom,
+    chunk_offsets,
+    chunk_start,
+    sphere,
     level_voxel_m,
     act_xyz,
     act_rgb,
@@ -809,11 +913,14 @@ def render_one(
     label,
 ):  # pragma: no cover - compiled
     """Render one view from scratch: every visible block of the prepared background at its
-    LOD level (unless ``draw_background`` is False), then the actor points ``a0:a1``
-    (marking their footprint in ``cover``), into ``depth``/``img``/``label`` (H, W).
-    ``geom`` is ``block_geometry(box_min, box_max, box_pad)``. Work arrays: ``keys``
-    ((H + KEY_PAD) * (W + KEY_PAD),) uint64, ``codes`` (``max_drawn``,) int64, ``zbits``
-    (1,) float32, ``cover`` like ``keys`` but uint8, ``ranges`` (2, B + 1) int64. Returns
+    LOD level (unless ``draw_background`` is False), then the actor points
+    ``act_xyz[a0:a1]`` (marking their footprint in ``cover``), into
+    ``depth``/``img``/``label`` (H, W); ``act_rgb`` and ``act_radius`` (a1 - a0 rows) are
+    those points' colours and radii (the same at every pose).
+    ``geom`` is ``block_geometry(box_min, box_max, box_pad)``, the chunks those of
+    ``chunk_spheres``. Work arrays: ``keys`` ((H + KEY_PAD) * (W + KEY_PAD),) uint64,
+    ``codes`` (``max_drawn``,) int64, ``zbits`` (1,) float32, ``cover`` like ``keys`` but
+    uint8, ``ranges`` (2, K + 1) int64 (K chunks). Returns
     (points drawn, actor pixels visible, actor pixels covered)."""
     H = label.shape[0]
     W = label.shape[1]
@@ -828,6 +935,9 @@ def render_one(
             box_min,
             box_max,
             offsets,
+            chunk_offsets,
+            chunk_start,
+            sphere,
             R,
             eye,
             tan_h,
@@ -864,10 +974,10 @@ def render_one(
             zbits,
             None,
         )
-    starts[0] = a0
-    stops[0] = a1
+    starts[0] = 0
+    stops[0] = a1 - a0
     seq = splat_keys(
-        act_xyz,
+        act_xyz[a0:a1],
         act_radius,
         starts,
         stops,
@@ -908,6 +1018,9 @@ def render_views(
     box_min,
     box_max,
     box_pad,
+    chunk_offsets,
+    chunk_start,
+    sphere,
     level_voxel_m,
     act_xyz,
     act_rgb,
@@ -932,8 +1045,8 @@ def render_views(
     """Render V views in one call, the shared pass behind every score of the views.
 
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
-    occupies ``act_offsets[i]:act_offsets[i + 1]`` (with ``act_rgb`` and ``act_radius``
-    alike). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
+    occupies ``act_offsets[i]:act_offsets[i + 1]`` (every pose has the same points:
+    ``act_rgb`` and ``act_radius`` hold one pose's colours and radii). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
     ``view_actor[v]``. Returns (img (V, H, W, 3) uint8, label (V, H, W) uint8, points drawn
     (V,), actor_px (V,), unoccluded_px (V,) int64): actor_px counts the pixels the actor
     wins in the z-test against the background, unoccluded_px the pixels its splats cover
@@ -955,7 +1068,7 @@ def render_views(
     zbits = np.zeros(1, np.float32)
     depth = np.empty((height, width), np.float32)
     geom = block_geometry(box_min, box_max, box_pad)
-    ranges = np.empty((2, box_min.shape[0] + 1), np.int64)
+    ranges = np.empty((2, sphere.shape[0] + 1), np.int64)
     for v in range(n_views):
         a = view_actor[v]
         drawn[v], actor_px[v], unoccluded_px[v] = render_one(
@@ -966,6 +1079,9 @@ def render_views(
             box_min,
             box_max,
             geom,
+            chunk_offsets,
+            chunk_start,
+            sphere,
             level_voxel_m,
             act_xyz,
             act_rgb,
@@ -1151,6 +1267,9 @@ def score_views(
     box_min,
     box_max,
     box_pad,
+    chunk_offsets,
+    chunk_start,
+    sphere,
     level_voxel_m,
     act_xyz,
     act_rgb,
@@ -1186,8 +1305,8 @@ def score_views(
     as in ``variance_ratio_image``).
 
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
-    occupies ``act_offsets[i]:act_offsets[i + 1]`` (with radii ``act_radius`` repeated).
-    View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
+    occupies ``act_offsets[i]:act_offsets[i + 1]`` (``act_rgb`` and ``act_radius``: one
+    pose's colours and radii, the same at every pose). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
     ``view_actor[v]``. Returns (scores (V,) float64, points drawn (V,), actor_px (V,),
     unoccluded_px (V,) int64): actor_px counts the pixels the actor wins in the z-test
     against the background, unoccluded_px the pixels its splats cover at all (what a render
@@ -1202,6 +1321,9 @@ def score_views(
         box_min,
         box_max,
         box_pad,
+        chunk_offsets,
+        chunk_start,
+        sphere,
         level_voxel_m,
         act_xyz,
         act_rgb,

@@ -630,7 +630,10 @@ def score_viewpoints_detail(
     act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
     centres = np.empty((len(actor_poses), 3))
     for i, pose in enumerate(actor_poses):
-        act_xyz[i * n_act : (i + 1) * n_act] = pose.apply(actor.xyz)
+        # Pose.apply's arithmetic (float32 product, then the float32 offset), in place
+        block = act_xyz[i * n_act : (i + 1) * n_act]
+        np.matmul(actor.xyz, pose.rotation.T.astype(np.float32, copy=False), out=block)
+        block += pose.p_enu_m.astype(np.float32)
         centres[i] = pose.p_enu_m
     centres[:, 2] += target_height_m
     all_targets = np.repeat(centres, counts, axis=0)
@@ -654,8 +657,6 @@ def score_viewpoints_detail(
             min_px,
         )
     else:
-        act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
-        act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
         p = background.params
         scores, _, actor_px, unoccluded_px = _k.score_views(
             background.xyz,
@@ -665,10 +666,13 @@ def score_viewpoints_detail(
             background.box_min,
             background.box_max,
             background.box_pad_m,
+            background.chunk_offsets,
+            background.chunk_start,
+            background.chunk_sphere,
             background.level_voxel_m,
             act_xyz,
-            act_rgb,
-            act_rad,
+            np.ascontiguousarray(actor.rgb),
+            np.ascontiguousarray(actor.radius_m),
             act_offsets,
             view_actor,
             Rs,

@@ -179,6 +179,12 @@ class PreparedBackground:
     level_voxel_m : (L,) float64 voxel edge of each level.
     params : the ``RenderParams`` used.
     n_input_points : size of the cloud it was built from.
+    chunk_offsets : (L, B + 1) int64; the culling chunks of level l of block b are
+        ``chunk_offsets[l, b]:chunk_offsets[l, b + 1]`` (runs of at most
+        ``_render_kernels.CHUNK`` points, so a block seen in part is drawn in part).
+    chunk_start : (K + 1,) int64; chunk j holds ``xyz[chunk_start[j]:chunk_start[j + 1]]``.
+    chunk_sphere : (K, 4) float64 centre and radius of a sphere holding every splat of
+        chunk j.
     """
 
     xyz: np.ndarray
@@ -191,6 +197,9 @@ class PreparedBackground:
     level_voxel_m: np.ndarray
     params: RenderParams
     n_input_points: int
+    chunk_offsets: np.ndarray
+    chunk_start: np.ndarray
+    chunk_sphere: np.ndarray
 
     @property
     def n_blocks(self) -> int:
@@ -331,12 +340,26 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
     rgb = np.ascontiguousarray(np.concatenate([c.rgb for c in levels])[order])
     rad = np.ascontiguousarray(np.concatenate(radii)[order])
     box_min, box_max, pad = _k.block_bounds(xyz, rad, offsets)
-    for a in (xyz, rgb, rad, offsets, box_min, box_max, pad):
-        a.flags.writeable = False
+    chunk_offsets, chunk_start, chunk_sphere = _k.chunk_spheres(xyz, rad, offsets)
     lvox = np.array(voxels, dtype=np.float64)
-    lvox.flags.writeable = False
+    for a in (xyz, rgb, rad, offsets, box_min, box_max, pad, lvox):
+        a.flags.writeable = False
+    for a in (chunk_offsets, chunk_start, chunk_sphere):
+        a.flags.writeable = False
     return PreparedBackground(
-        xyz, rgb, rad, offsets, box_min, box_max, pad, lvox, params, len(cloud)
+        xyz,
+        rgb,
+        rad,
+        offsets,
+        box_min,
+        box_max,
+        pad,
+        lvox,
+        params,
+        len(cloud),
+        chunk_offsets,
+        chunk_start,
+        chunk_sphere,
     )
 
 
@@ -458,6 +481,9 @@ def _render_numba(
         bg.box_min,
         bg.box_max,
         _k.block_geometry(bg.box_min, bg.box_max, bg.box_pad_m),
+        bg.chunk_offsets,
+        bg.chunk_start,
+        bg.chunk_sphere,
         bg.level_voxel_m,
         np.ascontiguousarray(act_xyz, np.float32),
         np.ascontiguousarray(act_rgb, np.uint8),
@@ -481,7 +507,7 @@ def _render_numba(
         codes,
         np.zeros(1, np.float32),
         np.empty(n_keys, np.uint8),
-        np.empty((2, bg.n_blocks + 1), np.int64),
+        np.empty((2, len(bg.chunk_sphere) + 1), np.int64),
         depth,
         img,
         label,
