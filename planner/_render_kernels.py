@@ -324,6 +324,43 @@ def chunk_spheres(xyz, radius, offsets):  # pragma: no cover - compiled
 # --------------------------------------------------------------------------------------
 
 
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def near_cells(keys, todo, n_q, sy, sz):  # pragma: no cover - compiled
+    """Indices (ascending) of the points whose cell key (``knn_pass``'s, strides sy, sz)
+    is one of the 27 cells around the cell of a point with ``todo`` set (n_q of them)."""
+    cap = 2
+    while cap < 54 * n_q:
+        cap *= 2
+    shift = np.uint64(64 - bit_length(cap - 1))
+    table = np.full(cap, -1, np.int64)
+    mask = cap - 1
+    for i in range(keys.shape[0]):
+        if not todo[i]:
+            continue
+        for ox in range(-1, 2):
+            for oy in range(-1, 2):
+                for oz in range(-1, 2):
+                    key = keys[i] + (ox * sy + oy) * sz + oz
+                    h = np.int64((np.uint64(key) * _HASH_MUL) >> shift)
+                    while table[h] != -1 and table[h] != key:
+                        h = (h + 1) & mask
+                    table[h] = key
+    keep = np.empty(keys.shape[0], np.int64)
+    m = 0
+    for i in range(keys.shape[0]):
+        key = keys[i]
+        h = np.int64((np.uint64(key) * _HASH_MUL) >> shift)
+        while table[h] != -1 and table[h] != key:
+            h = (h + 1) & mask
+        if table[h] == key:
+            keep[m] = i
+            m += 1
+    return keep[:m]
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
     """One pass of the exact k-th neighbour search behind ``render.splat_radii``
@@ -379,7 +416,20 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
             ixyz[i, 2] - mn2 + 1
         )
     n_bits = bit_length(keys.max())
-    order = radix_argsort(keys, n_bits)
+    n_q = 0
+    for i in range(n):
+        if todo[i]:
+            n_q += 1
+    if n_q == 0:
+        return 0
+    if 108 * n_q < n:
+        # few queries (a late pass): grid only the points in the 27 cells around a query's
+        # cell, found with a hash set of those cells' keys
+        sel = near_cells(keys, todo, n_q, sy, sz)
+        order = sel[radix_argsort(keys[sel], n_bits)]
+        n = sel.shape[0]
+    else:
+        order = radix_argsort(keys, n_bits)
     px = np.empty(n, np.float32)
     py = np.empty(n, np.float32)
     pz = np.empty(n, np.float32)

@@ -409,6 +409,16 @@ def test_splat_radii_are_the_brute_force_kth_neighbour():
             )
             want = (0.5 * 2.0 * _spacing_brute_force(xyz, k, max_m)).astype(np.float32)
             np.testing.assert_array_equal(got, want)
+    # a pass with few queries grids only the points around them: the same answers
+    full = np.full(len(xyz), np.nan, np.float32)
+    K.knn_pass(xyz, np.ones(len(xyz), bool), 0.3, 6, 0.6, full)
+    few = np.zeros(len(xyz), bool)
+    few[rng.choice(len(xyz), 7, replace=False)] = True
+    assert 108 * few.sum() < len(xyz)  # the sparse-pass branch
+    part = np.full(len(xyz), np.nan, np.float32)
+    K.knn_pass(xyz, few.copy(), 0.3, 6, 0.6, part)
+    np.testing.assert_array_equal(part[few], full[few])
+    assert np.isnan(part[~few]).all()
     with pytest.raises(InputError, match="knn_k"):
         RenderParams(knn_k=9)
 
