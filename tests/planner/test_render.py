@@ -89,6 +89,9 @@ def test_zero_radius_points_project_to_analytic_pixels():
             no_map.box_min,
             no_map.box_max,
             K.block_geometry(no_map.box_min, no_map.box_max, no_map.box_pad_m),
+            no_map.chunk_offsets,
+            no_map.chunk_start,
+            no_map.chunk_sphere,
             no_map.level_voxel_m,
             world,
             np.full((len(world), 3), 7, np.uint8),
@@ -112,7 +115,7 @@ def test_zero_radius_points_project_to_analytic_pixels():
             np.empty(len(world) + 1, np.int64),
             np.zeros(1, np.float32),
             np.empty(n_keys, np.uint8),
-            np.empty((2, no_map.n_blocks + 1), np.int64),
+            np.empty((2, len(no_map.chunk_sphere) + 1), np.int64),
             depth,
             img,
             lab,
@@ -406,6 +409,16 @@ def test_splat_radii_are_the_brute_force_kth_neighbour():
             )
             want = (0.5 * 2.0 * _spacing_brute_force(xyz, k, max_m)).astype(np.float32)
             np.testing.assert_array_equal(got, want)
+    # a pass with few queries grids only the points around them: the same answers
+    full = np.full(len(xyz), np.nan, np.float32)
+    K.knn_pass(xyz, np.ones(len(xyz), bool), 0.3, 6, 0.6, full)
+    few = np.zeros(len(xyz), bool)
+    few[rng.choice(len(xyz), 7, replace=False)] = True
+    assert 108 * few.sum() < len(xyz)  # the sparse-pass branch
+    part = np.full(len(xyz), np.nan, np.float32)
+    K.knn_pass(xyz, few.copy(), 0.3, 6, 0.6, part)
+    np.testing.assert_array_equal(part[few], full[few])
+    assert np.isnan(part[~few]).all()
     with pytest.raises(InputError, match="knn_k"):
         RenderParams(knn_k=9)
 
