@@ -28,7 +28,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (
         ("evaluate", "metric"),
-        "darhp.sim.eval.metric",
+        "darhp.commands.evaluate_metric",
         "detectability score variants vs tracker success on short clips",
     ),
     (
@@ -38,7 +38,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (
         ("evaluate",),
-        "darhp.sim.eval.evaluate",
+        "darhp.commands.evaluate",
         "plain RHP vs DA-RHP footage, trackers and IOU (paper table)",
     ),
     (("record",), "darhp.commands.record", "record the zenoh input keys to a rosbag2 (MCAP) bag"),
@@ -80,6 +80,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         ("bench", "qp"),
         "darhp.bench.qp",
         "the planner's spline QPs: ProxSuite vs OSQP, PIQP, DAQP, quadprog, Clarabel (JSON)",
+    ),
+    (
+        ("bench", "footage"),
+        "darhp.bench.footage",
+        "the evaluation's footage camera: ray cast and splatted frames (JSON)",
     ),
     (("bench", "page"), "darhp.bench.page", "write docs/benchmarks.md from the saved bench JSON"),
 ]

@@ -39,23 +39,9 @@ pieces where it is a quadratic). Every answer is exact up to float64 rounding of
 distances (no sampling); the kernels are numba ``nogil`` so a planner thread does not hold
 the GIL.
 
-Measured (``sim.world.make_world(seed=0, points=...).background``, 233 x 225 x 52 cells at
-voxel 0.25 m, pad 3 m, clearance 1.0 m; 2 cores shared with other jobs, load ~2.3; min of
-7-15 runs; workload in ``planner/README.md``, section "Clearance field"):
-
-==========================================================  ===========  ===========
-                                                             200k points  1M points
-==========================================================  ===========  ===========
-build (numba cache warm)                                      0.12 s       0.48 s
-nbytes                                                        11.6 MB      30.8 MB
-32 x 4 viewpoints, points_clear                               0.03 ms      0.03 ms
-root -> 32 + 3 x 32 x 32 segments (median 6.4 m), all pairs   2.3 ms       3.3 ms
-same, between clear candidates only                           1.4 ms       2.1 ms
-same, clear candidates <= 5 m apart (443 pairs)               0.39 ms      0.60 ms
-400 trajectory samples, points_clear                          0.07 ms      0.07 ms
-400 trajectory samples, nearest_obstacle(r = 2.15 m)          0.57 ms      0.85 ms
-128 lines of sight, pairs_clear                               0.10 ms      0.12 ms
-==========================================================  ===========  ===========
+The field's build time and memory and a replan's clearance queries are measured by
+``darhp bench replan`` (``clearance_field``, ``stages_ms.clearance_checks``; the
+benchmarks page, docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -227,16 +213,17 @@ def build_clearance_field(
         raise InputError(f"max_cells = {max_cells!r}; expected an integer >= {_MIN_CELLS}")
     if not np.issubdtype(pts.dtype, np.number):
         raise InputError(f"clearance field points have dtype {pts.dtype}; expected floats")
-    pts = pts.astype(np.float64)  # exact for float32 input; one compiled variant per kernel
-    if not np.all(np.isfinite(pts)):
+    # exact for float32 input; one compiled variant per kernel
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    finite, max_abs, lo_m, hi_m = _k.scan_points(pts)
+    if not finite:
         raise InputError("clearance field points contain NaN or inf")
-    if pts.size and float(np.max(np.abs(pts))) > _MAX_COORD_M:
+    if max_abs > _MAX_COORD_M:
         raise InputError(
             f"clearance field points lie beyond {_MAX_COORD_M:g} m from the map origin"
         )
     if len(pts) == 0:
         return _empty_field(float(voxel_m))
-    lo_m, hi_m = pts.min(axis=0), pts.max(axis=0)
     s = float(voxel_m)
     while True:
         lo_cell = np.floor((lo_m - pad_m) / s)
@@ -247,32 +234,16 @@ def build_clearance_field(
         s *= max(1.01, (float(np.prod(dims)) / max_cells) ** (1.0 / 3.0))
     origin = lo_cell * s
     nx, ny, nz = (int(v) for v in dims)
-    cells = np.floor((pts - origin) / s).astype(np.int64)
-    if cells.min() < 0 or np.any(cells.max(axis=0) >= (nx, ny, nz)):
+    # points by column, then height (a counting sort in numba, not np.lexsort)
+    points, col_start, col_zlo, col_zhi, runs, run_col, ok = _k.sort_columns(
+        pts, np.ascontiguousarray(origin), s, nx, ny, nz
+    )
+    if not ok:
         raise InputError(
             "clearance field: points fall outside their own grid (coordinates too "
             "large for the voxel?)"
         )
-    col = cells[:, 0] * ny + cells[:, 1]
-    order = np.lexsort((pts[:, 2], col))
-    col = col[order]
-    iz = cells[order, 2]
-    points = np.ascontiguousarray(pts[order])
     ncol = nx * ny
-    col_start = np.searchsorted(col, np.arange(ncol + 1)).astype(np.int64)
-    counts = np.diff(col_start)
-    nonempty = np.flatnonzero(counts > 0)
-    col_zlo = np.full(ncol, -1, np.int32)
-    col_zhi = np.full(ncol, -1, np.int32)
-    col_zlo[nonempty] = iz[col_start[nonempty]]
-    col_zhi[nonempty] = iz[col_start[nonempty + 1] - 1]
-    # filled runs: gaps between consecutive distinct point cells of a column
-    key = col * nz + iz
-    first = np.r_[True, key[1:] != key[:-1]]
-    ucol, uz = col[first], iz[first]
-    gap = (ucol[1:] == ucol[:-1]) & (uz[1:] - uz[:-1] > 1)
-    runs = np.column_stack([uz[:-1][gap] + 1, uz[1:][gap] - 1]).astype(np.int32).reshape(-1, 2)
-    run_col = ucol[:-1][gap]
     run_start = np.searchsorted(run_col, np.arange(ncol + 1)).astype(np.int64)
     n_filled = int(np.sum(runs[:, 1] - runs[:, 0] + 1)) if len(runs) else 0
     # dense EDT of obstacle cells
@@ -352,9 +323,10 @@ def _check_points(pts: np.ndarray, name: str) -> np.ndarray:
         raise InputError(f"{name} are not numeric (M, 3) ENU metres: {exc}") from exc
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"{name} has shape {p.shape}; expected (M, 3) ENU metres")
-    if not np.all(np.isfinite(p)):
-        raise InputError(f"{name} contain NaN or inf")
-    if p.size and float(np.max(np.abs(p))) > _MAX_COORD_M:
+    # one reduction for both checks (a NaN makes the max NaN, which fails the comparison)
+    if p.size and not float(np.max(np.abs(p))) <= _MAX_COORD_M:
+        if not np.all(np.isfinite(p)):
+            raise InputError(f"{name} contain NaN or inf")
         raise InputError(f"{name} lie beyond {_MAX_COORD_M:g} m from the map origin")
     return np.ascontiguousarray(p)
 

@@ -26,6 +26,7 @@ fewer than ``min_actor_px`` of them count as hidden (score 0, cost 1).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _render_kernels as _k
+from . import _stage_kernels as _sk
 from .camera import CameraPose, PinholeCamera
 from .cloud import RgbCloud
 from .errors import InputError
@@ -409,18 +411,13 @@ def detectability_costs(
             np.asarray(detectability_cost(np.nan_to_num(a, nan=0.0)), dtype=np.float64).reshape(-1)
             for a in arrs
         ]
-    vis = [np.isfinite(a) & (a > 0) for a in arrs]
-    vals = np.concatenate([a[v] for a, v in zip(arrs, vis)]) if arrs else np.zeros(0)
-    out = []
-    if vals.size == 0:
-        return [np.full(a.shape, params.hidden_cost_factor) for a in arrs]
-    best, worst = float(vals.max()), float(vals.min())
-    span = max(best - worst, params.cost_span_floor_fraction * best)
-    for a, v in zip(arrs, vis):
-        c = np.full(a.shape, params.hidden_cost_factor)
-        c[v] = np.clip((best - a[v]) / span, 0.0, 1.0)
-        out.append(c)
-    return out
+    # every step at once (one replan's few dozen candidates), then a view per step
+    flat = np.concatenate(arrs) if arrs else np.zeros(0)
+    c = _sk.range_costs(
+        flat, float(params.hidden_cost_factor), float(params.cost_span_floor_fraction)
+    )
+    bounds = [0, *itertools.accumulate(a.shape[0] for a in arrs)]
+    return [c[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 @dataclass(frozen=True, slots=True)
@@ -649,7 +646,10 @@ def score_viewpoints_detail(
     act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
     centres = np.empty((len(actor_poses), 3))
     for i, pose in enumerate(actor_poses):
-        act_xyz[i * n_act : (i + 1) * n_act] = pose.apply(actor.xyz)
+        # Pose.apply's arithmetic (float32 product, then the float32 offset), in place
+        block = act_xyz[i * n_act : (i + 1) * n_act]
+        np.matmul(actor.xyz, pose.rotation.T.astype(np.float32, copy=False), out=block)
+        block += pose.p_enu_m.astype(np.float32)
         centres[i] = pose.p_enu_m
     centres[:, 2] += target_height_m
     all_targets = np.repeat(centres, counts, axis=0)
@@ -673,8 +673,6 @@ def score_viewpoints_detail(
             min_px,
         )
     else:
-        act_rgb = np.ascontiguousarray(np.tile(actor.rgb, (len(actor_poses), 1)))
-        act_rad = np.ascontiguousarray(np.tile(actor.radius_m, len(actor_poses)))
         p = background.params
         scores, _, actor_px, unoccluded_px = _k.score_views(
             background.xyz,
@@ -684,10 +682,13 @@ def score_viewpoints_detail(
             background.box_min,
             background.box_max,
             background.box_pad_m,
+            background.chunk_offsets,
+            background.chunk_start,
+            background.chunk_sphere,
             background.level_voxel_m,
             act_xyz,
-            act_rgb,
-            act_rad,
+            np.ascontiguousarray(actor.rgb),
+            np.ascontiguousarray(actor.radius_m),
             act_offsets,
             view_actor,
             Rs,

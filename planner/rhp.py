@@ -26,7 +26,7 @@ Initial state and root: when the current plan covers ``now_s`` and the vehicle i
 state at now (position, velocity, acceleration, yaw): that is the paper's x_c(t) and makes
 consecutive plans join without a jump in the setpoints (the vehicle tracks the setpoints,
 not its own noisy estimate). Otherwise (first plan, the vehicle was pushed off, offboard
-not yet engaged) the plan starts from the vehicle's state. ``Plan.initial_state_source``
+not yet engaged) the plan starts from the vehicle's state. ``PlanReport.initial_state_source``
 says which.
 
 Failures never raise: the DAG having no path within r_max is retried with r_max times
@@ -54,7 +54,7 @@ four times per replan:
   (``planner.safety.check_trajectory``); where it cuts a corner it is repaired by separating
   half-spaces and re-solved (``planner.safety.repair_trajectory``);
 - the line of sight from every chosen viewpoint to the predicted actor centre is checked
-  (``Plan.line_of_sight``); hidden views already cost the maximum through the render
+  (``PlanReport.line_of_sight``); hidden views already cost the maximum through the render
   (``planner.detectability``: fewer than ``min_actor_px`` visible actor pixels score 0).
 
 When the search, the QP or the repair cannot give a safe plan, the fallback chain is: the
@@ -66,7 +66,7 @@ plan's trajectory violates the clearance against the map it was made from (``Pla
 and ``Plan.min_clearance_m`` say how it stands).
 
 Without a map (or without an actor cloud) lambda is 0: a plain chase along the view
-spheres, and the reason says so. Timings (ms) per stage come from the injected ``timer``
+spheres, and the report says so (``Note.NO_MAP``, ...). Timings (ms) per stage come from the injected ``timer``
 (a callable returning seconds); the default timer returns 0.0, so the planner itself never
 reads a clock. Same inputs give the same plan (no randomness anywhere).
 """
@@ -74,13 +74,15 @@ reads a clock. Same inputs give the same plan (no randomness anywhere).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import TracebackType
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .clearance import (
     ClearanceField,
     build_clearance_field,
@@ -95,8 +97,8 @@ from .dag import DagResult, shortest_path
 from .detectability import PreparedActor, detectability_costs, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
-from .outcomes import Constraint, Safety, Trigger
-from .prediction import AccumulatedError, MotionFit, fit_constant_velocity
+from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger, reason_text
+from .prediction import AccumulatedError, MotionFit, _fit
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
     NearestFn,
@@ -108,13 +110,14 @@ from .safety import (
 )
 from .smoothing import SmoothResult, SplineSmoother
 from .trajectory import PolyTrajectory
-from .viewsphere import view_spheres_at
-from .yaw import YawTrajectory, yaw_profile
+from .viewsphere import _rings, view_spheres_at
+from .yaw import YawTrajectory
 
 __all__ = [
     "CONSTRAINTS",
     "Infeasibility",
     "Plan",
+    "PlanReport",
     "PreparedMap",
     "RecedingHorizonPlanner",
     "Setpoint",
@@ -136,7 +139,7 @@ _TRIGGER_TEXT = {
 }
 # what can make a replan infeasible (``Infeasibility.constraint``)
 CONSTRAINTS = tuple(Constraint)
-# the stages of ``Plan.timings_ms`` that partition a replan, and the side totals beside them
+# the stages of ``PlanReport.timings_ms`` that partition a replan, and the side totals beside them
 STAGES = ("predict", "render_score", "dag", "qp", "safety", "yaw")
 SIDE_TOTALS = ("clearance_checks", "repair")
 
@@ -164,48 +167,28 @@ class Setpoint:
 
 
 @dataclass(frozen=True, slots=True)
-class Plan:
-    """A DA-RHP plan over [t0_s, t0_s + H].
+class PlanReport:
+    """How a plan was made: the numbers behind it, for logs, status and evaluation.
+
+    Nothing here is needed to fly the plan (``Plan`` holds that).
 
     Attributes
     ----------
-    t0_s : start of the window (the ``now_s`` of the replan), seconds.
-    trajectory : position spline (``planner.trajectory.PolyTrajectory``), ENU.
-    yaw : yaw profile (``planner.yaw.YawTrajectory``), ENU radians.
-    times_s : (N+1,) knot times t_0..t_N, seconds.
-    viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N.
     actor_p_enu_m : (N, 3) predicted actor centres at t_1..t_N (the view-sphere centres).
     candidates_enu_m : N arrays (M_i, 3), every candidate viewpoint of each step.
     scores : N arrays (M_i,), variance ratio of each candidate; NaN where not scored (not
         reachable within the r_max used, blocked by the clearance, or lambda = 0). The chosen
         ones are always scored when lambda > 0.
     indices : chosen candidate index per step; -1 in a hold plan (no obstacle-free path:
-        the viewpoints are the root).
+        the viewpoints are the root) and in a catch-up plan.
     lambda_detect : the lambda used (0 for a plain chase).
-    r_max_m : the r_max the DAG search used (may be relaxed, see ``reason``).
+    r_max_m : the r_max the DAG search used (may be relaxed, see ``notes``).
     dag_cost : DAG path cost (m + lambda * cost).
     root_enu_m : (3,) DAG root and trajectory start.
     initial_state_source : "plan" (previous plan at t0) or "vehicle".
     qp_status : the smoothing QP's status.
-    reason : why this plan was made (triggers, fallbacks, lambda = 0 notes).
-    blocked_viewpoints : candidates removed for being too close to the map (clearance).
-    blocked_steps : edges within the r_max used that were removed because their straight
-        step passes too close to the map (edges into blocked candidates not counted).
-    visible_fractions : N arrays (M_i,): the share of the actor's pixels a candidate's render
-        shows after occlusion by the map (``planner.detectability.ViewScores``); NaN where
-        not rendered or the actor is out of frame.
-    line_of_sight : per step, whether the straight line from the chosen viewpoint (the root
-        for a hold plan) to the predicted actor centre keeps ``line_of_sight_radius_m`` from
-        the map; all True without a map.
-    safety : how the trajectory stands against the map (``planner.outcomes.Safety``):
-        ``UNCHECKED`` (no map or clearance 0), ``CLEAR`` (the smoothed spline kept the
-        clearance), ``REPAIRED`` (it did after ``repair_iterations`` re-solves with
-        separating half-spaces), ``HOLD`` (a braking
-        hold at the root, checked like the others; see ``reason``).
-    min_clearance_m : a certified lower bound of the distance from the trajectory to the map
-        over [t0, t_N] (``TrajectoryCheck.lower_bound_m``, capped at the radius the check
-        looks within, a little over clearance + 1 m); inf when unchecked.
-    repair_iterations : re-solves the repair needed (0 if none).
+    pieces : why this plan was made, in order: its triggers, then what happened on the way
+        (fallbacks, lambda = 0, clearance), each a ``ReasonPiece`` (kind and sentence).
     prediction : the fitted actor motion the plan was made for (velocity, observations used,
         outliers, duplicate and out-of-order stamps, staleness).
     timings_ms : stage -> milliseconds measured with the planner's timer: ``predict``
@@ -217,13 +200,18 @@ class Plan:
         not added again to ``total``: ``clearance_checks`` (every clearance query: candidates,
         steps, trajectory, line of sight; the issue's "safety checks") and ``repair`` (the
         repair's re-solves, 0 when the first curve was clear).
+    blocked_viewpoints : candidates removed for being too close to the map (clearance).
+    blocked_steps : edges within the r_max used that were removed because their straight
+        step passes too close to the map (edges into blocked candidates not counted).
+    visible_fractions : N arrays (M_i,): the share of the actor's pixels a candidate's render
+        shows after occlusion by the map (``planner.detectability.ViewScores``); NaN where
+        not rendered or the actor is out of frame.
+    line_of_sight : per step, whether the straight line from the chosen viewpoint (the root
+        for a hold plan) to the predicted actor centre keeps ``line_of_sight_radius_m`` from
+        the map; all True without a map.
+    repair_iterations : re-solves the repair needed (0 if none).
     """
 
-    t0_s: float
-    trajectory: PolyTrajectory
-    yaw: YawTrajectory
-    times_s: np.ndarray
-    viewpoints_enu_m: np.ndarray
     actor_p_enu_m: np.ndarray
     candidates_enu_m: tuple[np.ndarray, ...]
     scores: tuple[np.ndarray, ...]
@@ -234,28 +222,73 @@ class Plan:
     root_enu_m: np.ndarray
     initial_state_source: str
     qp_status: str
-    reason: str
+    pieces: tuple[ReasonPiece, ...]
     prediction: MotionFit
     timings_ms: Mapping[str, float] = field(default_factory=dict)
     blocked_viewpoints: int = 0
     blocked_steps: int = 0
     visible_fractions: tuple[np.ndarray, ...] = ()
     line_of_sight: tuple[bool, ...] = ()
-    safety: Safety = Safety.UNCHECKED
-    min_clearance_m: float = math.inf
     repair_iterations: int = 0
 
     @property
-    def t_end_s(self) -> float:
-        return float(self.times_s[-1])
+    def reason(self) -> str:
+        """The human-readable reason, built from ``pieces``."""
+        return reason_text(self.pieces)
+
+    @property
+    def triggers(self) -> tuple[Trigger, ...]:
+        """Why the plan was made (the ``Trigger`` pieces), in order."""
+        return tuple(p.kind for p in self.pieces if isinstance(p.kind, Trigger))
+
+    @property
+    def notes(self) -> tuple[Note, ...]:
+        """What happened on the way (the ``Note`` pieces), in order."""
+        return tuple(p.kind for p in self.pieces if isinstance(p.kind, Note))
 
     @property
     def chosen_scores(self) -> np.ndarray:
-        """(N,) scores of the chosen viewpoints (NaN for a hold plan's -1 indices)."""
+        """(N,) scores of the chosen viewpoints (NaN for -1 indices: hold and catch-up)."""
         return np.array(
             [s[i] if i >= 0 else np.nan for s, i in zip(self.scores, self.indices)],
             dtype=np.float64,
         )
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """A DA-RHP plan over [t0_s, t0_s + H]: what the service flies and checks.
+
+    Attributes
+    ----------
+    t0_s : start of the window (the ``now_s`` of the replan), seconds.
+    trajectory : position spline (``planner.trajectory.PolyTrajectory``), ENU.
+    yaw : yaw profile (``planner.yaw.YawTrajectory``), ENU radians.
+    times_s : (N+1,) knot times t_0..t_N, seconds.
+    viewpoints_enu_m : (N, 3) chosen viewpoints at t_1..t_N (published with the path).
+    safety : how the trajectory stands against the map (``planner.outcomes.Safety``):
+        ``UNCHECKED`` (no map or clearance 0), ``CLEAR`` (the smoothed spline kept the
+        clearance), ``REPAIRED`` (it did after ``report.repair_iterations`` re-solves with
+        separating half-spaces), ``HOLD`` (a braking hold at the root, checked like the
+        others; see ``report.reason``).
+    min_clearance_m : a certified lower bound of the distance from the trajectory to the map
+        over [t0, t_N] (``TrajectoryCheck.lower_bound_m``, capped at the radius the check
+        looks within, a little over clearance + 1 m); inf when unchecked.
+    report : how it was made (``PlanReport``: scores, candidates, timings, reason, ...).
+    """
+
+    t0_s: float
+    trajectory: PolyTrajectory
+    yaw: YawTrajectory
+    times_s: np.ndarray
+    viewpoints_enu_m: np.ndarray
+    safety: Safety
+    min_clearance_m: float
+    report: PlanReport
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self.times_s[-1])
 
     def covers(self, t_s: float) -> bool:
         return float(self.times_s[0]) <= t_s <= self.t_end_s
@@ -291,6 +324,8 @@ class StepResult:
         fell back to the previous plan or a hold plan), else None.
     triggers : why this step replanned (empty when it did not try), in the order ``reason``
         names them.
+    notes : what happened on the way when it tried (``planner.outcomes.Note``), in the order
+        ``reason`` names them after the triggers.
     """
 
     replanned: bool
@@ -301,6 +336,7 @@ class StepResult:
     hold: bool = False
     infeasible: Infeasibility | None = None
     triggers: tuple[Trigger, ...] = ()
+    notes: tuple[Note, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,7 +393,31 @@ def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _reach_sq(r_m: float) -> float:
     """Squared step bound a hair over ``r_m`` (inf for an infinite one), so that the walks
     over the layers here reach a superset of what ``shortest_path`` reaches within r_m."""
-    return (r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
+    return float(r_m * (1.0 + 1e-9) + 1e-9) ** 2 if math.isfinite(r_m) else math.inf
+
+
+def _stack(
+    root: np.ndarray, layers: Sequence[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The root (3,), the layers stacked (M, 3) and their row offsets (L + 1,), as the graph
+    kernels of ``planner._stage_kernels`` take them (fresh float64 C arrays: one signature)."""
+    root_a = np.array(root, dtype=np.float64)
+    pts = np.concatenate(layers).astype(np.float64, copy=False) if len(layers) else np.zeros((0, 3))
+    offsets = np.array([0, *itertools.accumulate(len(layer) for layer in layers)], np.int64)
+    return root_a, pts, offsets
+
+
+def _flat_masks(masks: Sequence[np.ndarray] | None) -> np.ndarray:
+    """The edge masks raveled and stacked (an empty array for None)."""
+    if masks is None or not len(masks):
+        return np.ones(0, np.bool_)
+    return np.concatenate([np.asarray(m, dtype=np.bool_).ravel() for m in masks])
+
+
+def _split(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    """Views of ``flat`` between consecutive ``offsets``."""
+    bounds = offsets.tolist()
+    return [flat[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 def _reachable(
@@ -369,22 +429,10 @@ def _reachable(
     """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
     <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches) over
     edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
-    r2 = _reach_sq(r_m)
-    prev = np.asarray(root, dtype=np.float64)[None, :]
-    rows = np.zeros(1, np.int64)  # indices of ``prev`` in its layer (the root: row 0)
-    out = []
-    for i, layer in enumerate(layers):
-        if len(prev) == 0 or len(layer) == 0:
-            mask = np.zeros(len(layer), bool)
-        else:
-            ok = _sq_dists(prev, layer) <= r2
-            if edge_mask is not None:
-                ok &= edge_mask[i][rows]
-            mask = np.any(ok, axis=0)
-        out.append(mask)
-        rows = np.flatnonzero(mask)
-        prev = layer[mask]
-    return out
+    root_a, pts, offsets = _stack(root, layers)
+    flat = _flat_masks(edge_mask)
+    out = _sk.reachable(root_a, pts, offsets, flat, edge_mask is not None, _reach_sq(r_m))
+    return _split(out, offsets)
 
 
 def _edge_masks(
@@ -398,44 +446,22 @@ def _edge_masks(
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
     no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
     for it); the root's always may start inside the margin (``skip_blocked_start``)."""
+    root_a, pts, offsets = _stack(root, layers)
     # one query per kind for all layers (each clearance call has a fixed cost of its own)
-    sizes = [len(layer) for layer in layers]
-    ok_all = (
-        points_clear(field, np.concatenate(layers), clearance_m)
-        if sum(sizes)
-        else np.zeros(0, bool)
+    node_ok = points_clear(field, pts, clearance_m) if len(pts) else np.zeros(0, bool)
+    m_off, flat, src, dst, n_root = _sk.candidate_steps(
+        root_a, pts, offsets, node_ok, _reach_sq(r_m)
     )
-    node_ok = list(np.split(ok_all, np.cumsum(sizes)[:-1]))
-    masks: list[np.ndarray] = []
-    prev = np.asarray(root, dtype=np.float64)[None, :]
-    prev_ok = np.ones(1, bool)
-    r2 = _reach_sq(r_m)
-    steps: list[
-        tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-    ] = []  # mask, j, k, from, to
-    for i, layer in enumerate(layers):
-        m = np.zeros((len(prev), len(layer)), bool)
-        if prev_ok.any() and node_ok[i].any():
-            j, k = np.nonzero(
-                prev_ok[:, None] & node_ok[i][None, :] & (_sq_dists(prev, layer) <= r2)
-            )
-            if i == 0 and len(k):  # the root: one row, may leave a margin it starts in
-                m[0, k] = segments_clear(
-                    field, prev[:1], layer[k], clearance_m, skip_blocked_start=True
-                )[0]
-            elif len(k):
-                steps.append((m, j, k, prev, layer))
-        masks.append(m)
-        prev, prev_ok = layer, node_ok[i]
-    if steps:  # every step between layers in one row-wise query
-        a = np.concatenate([frm[j] for _, j, _, frm, _ in steps])
-        b = np.concatenate([to[k] for _, _, k, _, to in steps])
-        clear = pairs_clear(field, a, b, clearance_m)
-        at = 0
-        for m, j, k, _, _ in steps:
-            m[j, k] = clear[at : at + len(k)]
-            at += len(k)
-    return masks, node_ok
+    clear = np.zeros(int(m_off[-1]), np.bool_)
+    if n_root:  # the root: may leave a margin it starts in
+        clear[flat[:n_root]] = segments_clear(
+            field, root_a[None, :], pts[dst[:n_root]], clearance_m, skip_blocked_start=True
+        )[0]
+    if len(flat) > n_root:  # every step between layers in one row-wise query
+        clear[flat[n_root:]] = pairs_clear(field, pts[src[n_root:]], pts[dst[n_root:]], clearance_m)
+    sizes = [1, *(len(layer) for layer in layers)]
+    masks = [m.reshape(sizes[i], sizes[i + 1]) for i, m in enumerate(_split(clear, m_off))]
+    return masks, _split(node_ok, offsets)
 
 
 def _count_blocked_steps(
@@ -446,15 +472,10 @@ def _count_blocked_steps(
     r_m: float,
 ) -> int:
     """Edges within ``r_m`` between clear nodes (the root included) that the masks remove."""
-    r2 = r_m * r_m
-    n = 0
-    prev = np.asarray(root, dtype=np.float64)[None, :]
-    prev_ok = np.ones(1, bool)
-    for layer, m, ok in zip(layers, masks, node_ok):
-        within = (_sq_dists(prev, layer) <= r2) & prev_ok[:, None] & ok[None, :]
-        n += int(np.count_nonzero(within & ~m))
-        prev, prev_ok = layer, ok
-    return n
+    root_a, pts, offsets = _stack(root, layers)
+    ok = np.concatenate(node_ok) if len(node_ok) else np.zeros(0, bool)
+    flat = _flat_masks(masks)
+    return int(_sk.count_blocked(root_a, pts, offsets, ok, flat, float(r_m) ** 2))
 
 
 def _diagnose(
@@ -590,25 +611,15 @@ class Stopwatch:
         self._mark = t
         self._carved = 0.0
 
-    @contextmanager
-    def carve(self, stage: str) -> Iterator[None]:
-        """Time the block as ``stage``, taken out of the lap it falls in."""
-        t = self._timer()
-        try:
-            yield
-        finally:
-            dt = self._timer() - t
-            self._book(stage, dt)
-            self._carved += dt
+    def carve(self, stage: str) -> _Block:
+        """``with watch.carve(stage):`` times the block as ``stage``, taken out of the lap it
+        falls in."""
+        return _Block(self, stage, True)
 
-    @contextmanager
-    def tally(self, key: str) -> Iterator[None]:
-        """Time the block into the side total ``key`` (the laps still count it)."""
-        t = self._timer()
-        try:
-            yield
-        finally:
-            self._book(key, self._timer() - t)
+    def tally(self, key: str) -> _Block:
+        """``with watch.tally(key):`` times the block into the side total ``key`` (the laps
+        still count it)."""
+        return _Block(self, key, False)
 
     def finish(self) -> dict[str, float]:
         """Every stage (0 where it did not run), the side totals and ``total`` (start to the
@@ -620,6 +631,34 @@ class Stopwatch:
 
     def _book(self, key: str, seconds: float) -> None:
         self.ms[key] = self.ms.get(key, 0.0) + 1e3 * seconds
+
+
+class _Block:
+    """The timed block of ``Stopwatch.carve`` / ``tally``: a plain context manager (a
+    generator-based one costs microseconds per block; a replan times a dozen)."""
+
+    __slots__ = ("_watch", "_key", "_carve", "_t")
+
+    def __init__(self, watch: Stopwatch, key: str, carve: bool) -> None:
+        self._watch = watch
+        self._key = key
+        self._carve = carve
+        self._t = 0.0
+
+    def __enter__(self) -> None:
+        self._t = self._watch._timer()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        watch = self._watch
+        dt = watch._timer() - self._t
+        watch._book(self._key, dt)
+        if self._carve:
+            watch._carved += dt
 
 
 @dataclass(slots=True)
@@ -644,7 +683,7 @@ class _Search:
 
     dag: DagResult | None
     r_used_m: float
-    notes: list[str]
+    notes: list[ReasonPiece]
     why: Infeasibility | None = None
 
 
@@ -898,7 +937,10 @@ class RecedingHorizonPlanner:
                 False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)", None, acc
             )
         return dataclasses.replace(
-            self._replan(history, now, vehicle, "; ".join(said.values()), acc), triggers=tuple(said)
+            self._replan(
+                history, now, vehicle, tuple(ReasonPiece(t, x) for t, x in said.items()), acc
+            ),
+            triggers=tuple(said),
         )
 
     def replan(
@@ -921,7 +963,8 @@ class RecedingHorizonPlanner:
             )
         acc = self._acc.update(history)
         return dataclasses.replace(
-            self._replan(history, now, vehicle, reason, acc), triggers=(Trigger.FORCED,)
+            self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc),
+            triggers=(Trigger.FORCED,),
         )
 
     # -------------------------------------------------------------- internals
@@ -944,12 +987,12 @@ class RecedingHorizonPlanner:
     def _initial_state(self, now: float, vehicle: VehicleState) -> _State:
         plan = self._plan
         if plan is not None and plan.covers(now):
-            sp = plan.sample(now)
-            if (
-                float(np.linalg.norm(sp.p_enu_m - vehicle.p_enu_m))
-                <= self.config.tracking_tolerance_m
-            ):
-                return _State(sp.p_enu_m, sp.v_enu_m_s, sp.a_enu_m_s2, sp.yaw_rad, "plan")
+            # Plan.sample(now), without the yaw rate it also works out
+            t = max(now, float(plan.times_s[0]))
+            p, v, a = plan.trajectory.state(t)
+            dx, dy, dz = (p - vehicle.p_enu_m).tolist()
+            if math.sqrt(dx * dx + dy * dy + dz * dz) <= self.config.tracking_tolerance_m:
+                return _State(p, v, a, float(plan.yaw.yaw(t)), "plan")
         return _State(
             vehicle.p_enu_m.copy(),
             vehicle.v_enu_m_s.copy(),
@@ -958,27 +1001,19 @@ class RecedingHorizonPlanner:
             "vehicle",
         )
 
-    def _actor_centres(self, fit: MotionFit, times: np.ndarray) -> np.ndarray:
-        """(M, 3) predicted actor centres: the predicted body origin (at the feet) raised by
-        ``view_sphere.target_height_m`` (as ``planner.viewsphere.actor_center_enu_m``)."""
-        p = fit.position_at(np.asarray(times, dtype=np.float64).reshape(-1))
-        return np.asarray(
-            p + np.array([0.0, 0.0, self.config.view_sphere.target_height_m]), dtype=np.float64
-        )
-
     # ----------------------------------------------------------------- replan
     def _replan(
         self,
         history: Sequence[StampedPose],
         now: float,
         vehicle: VehicleState,
-        reason: str,
+        triggers: tuple[ReasonPiece, ...],
         acc: float,
     ) -> StepResult:
         """The pipeline, stage by stage: predict -> candidates -> (clearance graph) -> score
         and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
         hands over to the fallback chain (``_recover``)."""
-        ctx = self._predict(history, now, vehicle, reason, acc, Stopwatch(self._timer))
+        ctx = self._predict(history, now, vehicle, triggers, acc, Stopwatch(self._timer))
         graph = self._clearance_graph(ctx)
         found = self._search(
             ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None)
@@ -997,13 +1032,17 @@ class RecedingHorizonPlanner:
             )
         if res.status != "solved":
             self.counters["qp_limits_relaxed"] += 1
-            ctx.notes.append(f"QP {res.status}: {res.detail}")
+            ctx.notes.append(ReasonPiece(Note.QP_LIMITS_RELAXED, f"QP {res.status}: {res.detail}"))
         safe = self._make_safe(ctx, np.asarray(dag.points), res)
         if not safe.status:
             return self._fallback(ctx, self._unsafe_why(ctx, safe))
         if safe.status == Safety.REPAIRED:
             ctx.notes.append(
-                f"trajectory repaired to keep clearance {self._clear_m:g} m ({safe.iterations} re-solve(s))"
+                ReasonPiece(
+                    Note.TRAJECTORY_REPAIRED,
+                    f"trajectory repaired to keep clearance {self._clear_m:g} m "
+                    f"({safe.iterations} re-solve(s))",
+                )
             )
         return self._finish(ctx, dag, safe, safe.status, None)
 
@@ -1012,20 +1051,22 @@ class RecedingHorizonPlanner:
         history: Sequence[StampedPose],
         now: float,
         vehicle: VehicleState,
-        reason: str,
+        triggers: tuple[ReasonPiece, ...],
         acc: float,
         watch: Stopwatch,
     ) -> _Ctx:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
-        times = now + np.arange(cfg.n_steps + 1, dtype=np.float64) * (cfg.horizon_s / cfg.n_steps)
-        fit = fit_constant_velocity(history, cfg.prediction, now)
-        notes: list[str] = []
+        fit = _fit(history, cfg.prediction, now)  # its types checked by self._acc.update
+        notes: list[ReasonPiece] = []
         if fit.stale:
             self.counters["stale_history"] += 1
             notes.append(
-                f"stale observations ({fit.age_s:.2f} s old): actor held at its last position"
+                ReasonPiece(
+                    Note.STALE_OBSERVATIONS,
+                    f"stale observations ({fit.age_s:.2f} s old): actor held at its last position",
+                )
             )
         pred_notes = [
             f"{n} {what}"
@@ -1037,33 +1078,62 @@ class RecedingHorizonPlanner:
             if n
         ]
         if pred_notes:
-            notes.append("prediction: " + ", ".join(pred_notes))
-        centres = self._actor_centres(fit, times[1:])
-        layers = view_spheres_at(centres, cfg.view_sphere)
+            notes.append(
+                ReasonPiece(Note.PREDICTION_CLEANED, "prediction: " + ", ".join(pred_notes))
+            )
+        # knots t_0..t_N, predicted body origins (feet) and centres at t_1..t_N, and the view
+        # spheres around them, in one compiled pass (view_spheres_at when a ring must be
+        # lifted, dropped or merged)
+        vs = cfg.view_sphere
+        ring, lowest_dz, distinct = _rings(vs)
+        times, feet, centres, spheres, z_min = _sk.window_geometry(
+            fit.p_ref_enu_m,
+            fit.v_enu_m_s,
+            fit.t_ref_s,
+            now,
+            int(cfg.n_steps),
+            float(cfg.horizon_s),
+            float(vs.target_height_m),
+            ring,
+        )
+        # every step's scores and visible fractions in one buffer (NaN: not scored), a view per
+        # step
+        if distinct and z_min + lowest_dz >= vs.min_altitude_m:
+            layers = list(spheres)
+            unscored = np.full((2, *spheres.shape[:2]), np.nan)
+            scores, visible = list(unscored[0]), list(unscored[1])
+        else:
+            layers = view_spheres_at(centres, vs)
+            bounds = [0, *itertools.accumulate(len(layer) for layer in layers)]
+            flat = np.full((2, bounds[-1]), np.nan)
+            scores = [flat[0, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+            visible = [flat[1, lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
         lam = cfg.lambda_detect
         if self._background is None:
             lam = 0.0
-            notes.append("no map: chasing without detectability")
+            notes.append(ReasonPiece(Note.NO_MAP, "no map: chasing without detectability"))
         elif self._actor is None:
             lam = 0.0
-            notes.append("no actor cloud: chasing without detectability")
+            notes.append(
+                ReasonPiece(Note.NO_ACTOR_CLOUD, "no actor cloud: chasing without detectability")
+            )
         elif lam == 0.0:
-            notes.append("lambda_detect = 0: plain chase")
+            notes.append(ReasonPiece(Note.PLAIN_CHASE, "lambda_detect = 0: plain chase"))
         ctx = _Ctx(
             now=now,
             acc=acc,
-            trigger=reason,
+            triggers=triggers,
             notes=notes,
             times=times,
             fit=fit,
-            actor_poses=fit.poses_at(times[1:]),
+            actor_poses=[Pose._trusted(p, fit.q_wxyz) for p in feet],  # as fit.poses_at
             centres=centres,
             layers=layers,
             lam=lam,
             x0=self._initial_state(now, vehicle),
             watch=watch,
-            scores=[np.full(len(layer), np.nan) for layer in layers],
-            visible=[np.full(len(layer), np.nan) for layer in layers],
+            scores=scores,
+            visible=visible,
         )
         watch.lap("predict")
         return ctx
@@ -1097,10 +1167,13 @@ class RecedingHorizonPlanner:
         one outside them). None without a weight or a previous plan that chose viewpoints."""
         kappa = self.config.consistency_weight
         prev = self._plan
-        if kappa <= 0 or prev is None or len(prev.indices) == 0 or min(prev.indices) < 0:
+        if kappa <= 0 or prev is None:
+            return None
+        chosen = prev.report.indices
+        if len(chosen) == 0 or min(chosen) < 0:
             return None
         t_prev = np.asarray(prev.times_s, dtype=np.float64)[1:]
-        off_prev = np.asarray(prev.viewpoints_enu_m) - np.asarray(prev.actor_p_enu_m)
+        off_prev = np.asarray(prev.viewpoints_enu_m) - np.asarray(prev.report.actor_p_enu_m)
         if off_prev.shape != (len(t_prev), 3) or not np.isfinite(off_prev).all():
             return None
         out = []
@@ -1147,7 +1220,13 @@ class RecedingHorizonPlanner:
             return _Search(
                 res,
                 r_relaxed,
-                [f"no path within r_max {cfg.r_max_m:g} m ({first}); relaxed to {r_relaxed:g} m"],
+                [
+                    ReasonPiece(
+                        Note.R_MAX_RELAXED,
+                        f"no path within r_max {cfg.r_max_m:g} m ({first}); "
+                        f"relaxed to {r_relaxed:g} m",
+                    )
+                ],
             )
         except NoFeasiblePath:
             pass
@@ -1177,8 +1256,11 @@ class RecedingHorizonPlanner:
             res,
             r_catch,
             [
-                f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
-                f"searched with r_max {r_catch:.3g} m"
+                ReasonPiece(
+                    Note.EVERY_EDGE,
+                    f"catch-up: viewpoints out of reach within {r_relaxed:g} m; "
+                    f"searched with r_max {r_catch:.3g} m",
+                )
             ],
         )
 
@@ -1194,8 +1276,11 @@ class RecedingHorizonPlanner:
             self.counters["clearance_blocked_steps"] += ctx.blocked_steps
             if ctx.blocked_vp or ctx.blocked_steps:
                 ctx.notes.append(
-                    f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) and "
-                    f"{ctx.blocked_steps} step(s) blocked"
+                    ReasonPiece(
+                        Note.CLEARANCE_BLOCKED,
+                        f"clearance {self.config.clearance_m:g} m: {ctx.blocked_vp} candidate(s) "
+                        f"and {ctx.blocked_steps} step(s) blocked",
+                    )
                 )
         ctx.notes.extend(found.notes)
 
@@ -1255,7 +1340,7 @@ class RecedingHorizonPlanner:
         goals = last[ok]
         goal = goals[int(np.argmin(np.linalg.norm(goals - p0, axis=1)))]
         layers, r = _corridor_layers(
-            p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m, cfg.view_sphere.min_altitude_m
+            p0, goal, 0.5 * cfg.r_max_m, cfg.catch_up_half_width_m, cfg.min_altitude_m
         )
         masks = None
         if field is not None:
@@ -1305,9 +1390,12 @@ class RecedingHorizonPlanner:
         self.counters["dag_catch_up"] += 1
         gap = float(np.linalg.norm(goal - p0))
         ctx.notes.append(
-            f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
-            f"clear path towards the nearest view ({gap:.1f} m away) at up to "
-            f"{cfg.catch_up_speed_m_s:g} m/s"
+            ReasonPiece(
+                Note.CATCH_UP,
+                f"catch-up: {why.detail}; flying {float(s[-1]):.1f} m of a {float(path.cost):.1f} m "
+                f"clear path towards the nearest view ({gap:.1f} m away) at up to "
+                f"{cfg.catch_up_speed_m_s:g} m/s",
+            )
         )
         waypoints.setflags(write=False)
         return self._finish(
@@ -1326,6 +1414,7 @@ class RecedingHorizonPlanner:
                 f"{why.detail}; keeping the previous plan",
                 ctx.acc,
                 infeasible=why,
+                notes=ctx.note_kinds,
             )
         n = len(ctx.layers)
         hold_pts = np.repeat(np.asarray(ctx.x0.p, dtype=np.float64)[None, :], n, axis=0)
@@ -1334,7 +1423,7 @@ class RecedingHorizonPlanner:
             safe = self._make_safe(ctx, hold_pts, res)
             if safe.status:
                 self.counters["hold_plans"] += 1
-                ctx.notes.append(f"{why.detail}; holding at the root")
+                ctx.notes.append(ReasonPiece(Note.HOLD, f"{why.detail}; holding at the root"))
                 hold_pts.setflags(write=False)
                 return self._finish(
                     ctx, DagResult((-1,) * n, 0.0, hold_pts, (0,) * n), safe, Safety.HOLD, why
@@ -1349,6 +1438,7 @@ class RecedingHorizonPlanner:
             ctx.acc,
             hold=True,
             infeasible=why,
+            notes=ctx.note_kinds,
         )
 
     # ---------------------------------------------------------------- safety
@@ -1443,15 +1533,22 @@ class RecedingHorizonPlanner:
         assert traj is not None
         times = ctx.times
         n_yaw = max(2, int(math.ceil(cfg.horizon_s * cfg.yaw.samples_per_s - 1e-9)) + 1)
-        ty = np.linspace(times[0], times[-1], n_yaw)
-        yaw = yaw_profile(
-            ty,
-            np.asarray(traj.position(ty)),
-            self._actor_centres(ctx.fit, ty),
-            ctx.x0.yaw,
-            cfg.yaw.yaw_rate_max_rad_s,
-            min_range_m=cfg.yaw.min_horizontal_range_m,
+        # yaw_profile at n_yaw times over the window, pointing from the spline at the predicted
+        # actor centres, in one compiled call (no re-checks of the planner's own arrays)
+        fit = ctx.fit
+        ty, yaw_rad, bearing_rad = _sk.yaw_on_plan(
+            traj.times,
+            traj.coefficients,
+            n_yaw,
+            fit.p_ref_enu_m,
+            fit.v_enu_m_s,
+            fit.t_ref_s,
+            float(cfg.view_sphere.target_height_m),
+            float(ctx.x0.yaw),
+            float(cfg.yaw.yaw_rate_max_rad_s),
+            float(cfg.yaw.min_horizontal_range_m),
         )
+        yaw = YawTrajectory._trusted(ty, yaw_rad, bearing_rad)
         ctx.watch.lap("yaw")
         viewpoints = np.asarray(dag.points, dtype=np.float64)
         los = np.ones(len(viewpoints), bool)
@@ -1463,19 +1560,17 @@ class RecedingHorizonPlanner:
                 self.counters["line_of_sight_blocked"] += 1
                 steps = [i + 1 for i in np.flatnonzero(~los)]
                 ctx.notes.append(
-                    f"line of sight to the actor blocked by the map at step(s) {steps}"
+                    ReasonPiece(
+                        Note.LINE_OF_SIGHT_BLOCKED,
+                        f"line of sight to the actor blocked by the map at step(s) {steps}",
+                    )
                 )
         ctx.watch.lap("safety")
         for arr in (times, ctx.centres, ctx.x0.p, *ctx.layers, *ctx.scores, *ctx.visible):
             arr.setflags(write=False)  # a Plan is shared with other threads: never mutated
         los.setflags(write=False)
         chk = safe.check
-        plan = Plan(
-            t0_s=ctx.now,
-            trajectory=traj,
-            yaw=yaw,
-            times_s=times,
-            viewpoints_enu_m=viewpoints,
+        report = PlanReport(
             actor_p_enu_m=ctx.centres,
             candidates_enu_m=tuple(ctx.layers),
             scores=tuple(ctx.scores),
@@ -1486,26 +1581,34 @@ class RecedingHorizonPlanner:
             root_enu_m=np.asarray(ctx.x0.p, dtype=np.float64),
             initial_state_source=ctx.x0.source,
             qp_status=safe.result.status,
-            reason=ctx.reason,
+            pieces=ctx.pieces,
             prediction=ctx.fit,
             timings_ms=ctx.watch.finish(),
             blocked_viewpoints=ctx.blocked_vp,
             blocked_steps=ctx.blocked_steps,
             visible_fractions=tuple(ctx.visible),
             line_of_sight=tuple(bool(x) for x in los),
+            repair_iterations=int(safe.iterations),
+        )
+        plan = Plan(
+            t0_s=ctx.now,
+            trajectory=traj,
+            yaw=yaw,
+            times_s=times,
+            viewpoints_enu_m=viewpoints,
             safety=safety,
             min_clearance_m=(
                 math.inf
                 if chk is None or not math.isfinite(chk.lower_bound_m)
                 else float(chk.lower_bound_m)
             ),
-            repair_iterations=int(safe.iterations),
+            report=report,
         )
         self._plan = plan
         self._acc.reset(ctx.fit)
         self._pending.clear()
         self.counters["replans"] += 1
-        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why)
+        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why, notes=report.notes)
 
 
 @dataclass(slots=True)
@@ -1514,8 +1617,8 @@ class _Ctx:
 
     now: float
     acc: float
-    trigger: str  # why it replans
-    notes: list[str]  # what happened on the way, in order (the reason after the trigger)
+    triggers: tuple[ReasonPiece, ...]  # why it replans
+    notes: list[ReasonPiece]  # what happened on the way, in order (the reason after them)
     times: np.ndarray
     fit: MotionFit
     actor_poses: list[Pose]
@@ -1531,5 +1634,13 @@ class _Ctx:
     blocked_steps: int = 0
 
     @property
+    def pieces(self) -> tuple[ReasonPiece, ...]:
+        return (*self.triggers, *self.notes)
+
+    @property
+    def note_kinds(self) -> tuple[Note, ...]:
+        return tuple(p.kind for p in self.notes if isinstance(p.kind, Note))
+
+    @property
     def reason(self) -> str:
-        return "; ".join([self.trigger, *self.notes])
+        return reason_text(self.pieces)

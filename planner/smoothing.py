@@ -71,7 +71,7 @@ Choices
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -124,7 +124,8 @@ class SmoothingParams:
     a_max_m_s2 : float or None
         Per-axis acceleration limit |a_k| at the samples.
     z_min_m : float or None
-        Minimum altitude (ENU z) at the samples.
+        Minimum altitude (ENU z) at the samples. Not a TOML key: a planner sets it from
+        ``planner.min_altitude_m`` (``PlannerConfig``), the planner's one floor.
     samples_per_segment : int
         Constraint sample points per segment.
     soft_limits : bool
@@ -145,7 +146,7 @@ class SmoothingParams:
     rho: float = 1000.0
     v_max_m_s: float | None = 5.0
     a_max_m_s2: float | None = 4.0
-    z_min_m: float | None = 1.0
+    z_min_m: float | None = field(default=1.0, metadata={"derived_from": "planner.min_altitude_m"})
     samples_per_segment: int = 5
     soft_limits: bool = True
     slack_weight: float = 1e8
@@ -884,7 +885,12 @@ def _check_problem(
         raise InputError(
             f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres"
         )
-    state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # (3 derivs, 3 axes)
+    try:  # (3 derivs, 3 axes), one conversion and one check for the usual good input
+        state = np.array([p0, v0, a0], dtype=np.float64)
+    except (TypeError, ValueError):
+        state = None
+    if state is None or state.shape != (3, 3) or not np.isfinite(state).all():
+        state = np.stack([_vec3("p0", p0), _vec3("v0", v0), _vec3("a0", a0)])  # names the bad one
     return t, w, state
 
 
@@ -892,7 +898,7 @@ def _relaxed_notes(
     axis: int, bounds: tuple[float | None, ...], slack: np.ndarray, n_seg: int
 ) -> tuple[list[str], float]:
     """Which soft limits of one axis were widened (slacks laid out as in :func:`_axis_template`)."""
-    if slack.size == 0:
+    if slack.size == 0 or not float(slack.max()) > _RELAXED_TOL:  # the usual case: none
         return [], 0.0
     rows = slack.reshape(-1, n_seg)
     names = [

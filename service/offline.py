@@ -54,6 +54,7 @@ from ..comms.inputs import POSE, InputStore
 from ..planner.config import PlannerConfig
 from ..planner.errors import PlannerError
 from ..planner.geometry import StampedPose, VehicleState
+from ..planner.outcomes import Constraint, Trigger
 from ..planner.rhp import Plan, RecedingHorizonPlanner
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,8 @@ class StepRecord:
     step_ms : the step's duration on the injected timer (0 with the default timer).
     hold : the planner had no safe plan at all (``StepResult.hold``).
     infeasible : ``"constraint: detail"`` of ``StepResult.infeasible``, else None.
+    triggers : ``StepResult.triggers`` (``planner.outcomes.Trigger``; empty when it did not try).
+    constraint : ``StepResult.infeasible.constraint`` (``planner.outcomes.Constraint``), else None.
     """
 
     index: int
@@ -127,6 +130,8 @@ class StepRecord:
     step_ms: float
     hold: bool = False
     infeasible: str | None = None
+    triggers: tuple[Trigger, ...] = ()
+    constraint: Constraint | None = None
 
 
 @dataclass
@@ -274,6 +279,8 @@ def plan_over_events(
             None
             if res.infeasible is None
             else f"{res.infeasible.constraint}: {res.infeasible.detail}",
+            res.triggers,
+            None if res.infeasible is None else res.infeasible.constraint,
         )
         run.steps.append(rec)
         if on_step is not None:
@@ -297,19 +304,19 @@ def plan_fingerprint(plan: Plan, n_samples: int = 81) -> dict[str, Any]:
         "t0_s": plan.t0_s,
         "times_s": np.asarray(plan.times_s),
         "viewpoints_enu_m": np.asarray(plan.viewpoints_enu_m),
-        "actor_p_enu_m": np.asarray(plan.actor_p_enu_m),
+        "actor_p_enu_m": np.asarray(plan.report.actor_p_enu_m),
         "candidates_enu_m": np.concatenate(
-            [np.asarray(c).reshape(-1, 3) for c in plan.candidates_enu_m]
+            [np.asarray(c).reshape(-1, 3) for c in plan.report.candidates_enu_m]
         ),
-        "scores": np.concatenate([np.asarray(s).reshape(-1) for s in plan.scores]),
-        "indices": tuple(int(i) for i in plan.indices),
-        "lambda_detect": plan.lambda_detect,
-        "r_max_m": plan.r_max_m,
-        "dag_cost": plan.dag_cost,
-        "root_enu_m": np.asarray(plan.root_enu_m),
-        "initial_state_source": plan.initial_state_source,
-        "qp_status": plan.qp_status,
-        "reason": plan.reason,
+        "scores": np.concatenate([np.asarray(s).reshape(-1) for s in plan.report.scores]),
+        "indices": tuple(int(i) for i in plan.report.indices),
+        "lambda_detect": plan.report.lambda_detect,
+        "r_max_m": plan.report.r_max_m,
+        "dag_cost": plan.report.dag_cost,
+        "root_enu_m": np.asarray(plan.report.root_enu_m),
+        "initial_state_source": plan.report.initial_state_source,
+        "qp_status": plan.report.qp_status,
+        "reason": plan.report.reason,
         "position": np.asarray(plan.trajectory.position(ts)),
         "velocity": np.asarray(plan.trajectory.velocity(ts)),
         "acceleration": np.asarray(plan.trajectory.acceleration(ts)),
@@ -403,7 +410,8 @@ def _finite(x: float) -> float | None:
 
 def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
     """A JSON-ready dict of a step: t, reason, error, and for a replan the viewpoints, knot
-    times, chosen and all scores, lambda, timings and ``n_samples`` trajectory samples."""
+    times, chosen and all scores, lambda, triggers and notes (``planner.outcomes`` values),
+    timings and ``n_samples`` trajectory samples."""
     out: dict[str, Any] = {
         "t": rec.now_s,
         "t_ns": rec.t_ns,
@@ -423,21 +431,23 @@ def step_to_json(rec: StepRecord, n_samples: int = 21) -> dict[str, Any]:
             {
                 "times_s": _floats(plan.times_s),
                 "viewpoints_enu_m": _floats(plan.viewpoints_enu_m),
-                "actor_p_enu_m": _floats(plan.actor_p_enu_m),
-                "chosen_scores": _floats(plan.chosen_scores),
-                "scores": [_floats(s) for s in plan.scores],
-                "indices": [int(i) for i in plan.indices],
-                "lambda": _finite(plan.lambda_detect),
-                "r_max_m": _finite(plan.r_max_m),
-                "dag_cost": _finite(plan.dag_cost),
-                "qp_status": plan.qp_status,
-                "initial_state_source": plan.initial_state_source,
+                "actor_p_enu_m": _floats(plan.report.actor_p_enu_m),
+                "chosen_scores": _floats(plan.report.chosen_scores),
+                "scores": [_floats(s) for s in plan.report.scores],
+                "indices": [int(i) for i in plan.report.indices],
+                "lambda": _finite(plan.report.lambda_detect),
+                "r_max_m": _finite(plan.report.r_max_m),
+                "dag_cost": _finite(plan.report.dag_cost),
+                "qp_status": plan.report.qp_status,
+                "initial_state_source": plan.report.initial_state_source,
+                "triggers": [str(t) for t in plan.report.triggers],
+                "notes": [str(n) for n in plan.report.notes],
                 "safety": plan.safety,
                 "min_clearance_m": _finite(plan.min_clearance_m),
-                "repair_iterations": int(plan.repair_iterations),
-                "line_of_sight": [bool(x) for x in plan.line_of_sight],
-                "visible_fractions": [_floats(v) for v in plan.visible_fractions],
-                "timings_ms": {str(k): _finite(v) for k, v in plan.timings_ms.items()},
+                "repair_iterations": int(plan.report.repair_iterations),
+                "line_of_sight": [bool(x) for x in plan.report.line_of_sight],
+                "visible_fractions": [_floats(v) for v in plan.report.visible_fractions],
+                "timings_ms": {str(k): _finite(v) for k, v in plan.report.timings_ms.items()},
                 "trajectory": {
                     "t_s": _floats(ts),
                     "p_enu_m": _floats(plan.trajectory.position(ts)),

@@ -169,7 +169,7 @@ class FlightService:
         sys.setswitchinterval(cfg.service.gil_switch_interval_s)
         # Everything alive now (modules, numba dispatchers, config) lives as long as the
         # process: move it out of the collector's reach, so that a full collection (which
-        # holds the GIL, 17-48 ms measured in the planner thread) only scans what the flight
+        # holds the GIL for tens of milliseconds with everything loaded) only scans what the flight
         # allocates.
         gc.collect()
         gc.freeze()
@@ -828,7 +828,8 @@ class FlightService:
             now_input_s=self.clock.now(),
             plan_made_input_s=None if plan is None else float(plan.t0_s),
             plan_safety=None if plan is None else str(plan.safety),
-            plan_reason="" if plan is None else plan.reason,
+            plan_reason="" if plan is None else plan.report.reason,
+            plan_notes=() if plan is None else plan.report.notes,
             failed_since_plan=pstats.failed_since_plan,
             last_error=pstats.last_infeasible or pstats.last_error,
             actor_distance_m=None
