@@ -673,7 +673,7 @@ class _ClearanceGraph:
 
     @property
     def blocked_viewpoints(self) -> int:
-        return int(sum(int((~ok).sum()) for ok in self.node_ok))
+        return sum(len(ok) - int(np.count_nonzero(ok)) for ok in self.node_ok)
 
 
 @dataclass(slots=True)

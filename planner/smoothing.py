@@ -627,14 +627,13 @@ class SplineSmoother:
         free = grid.X @ np.concatenate([w, state])  # (n, 3): the closed form of every axis
         vals = grid.check_rows @ free  # (3 S N, 3): velocity, acceleration, position samples
         m = grid.n_samples
+        # per axis: a limit the closed form breaks at a sample (two reductions for all)
+        peak = np.abs(vals[: 2 * m]).reshape(2, m, 3).max(axis=1).tolist()  # |v|, |a| maxima
         bad = [False, False, False]
         if p.v_max_m_s is not None:
-            bad = [b or bool(np.abs(vals[:m, k]).max() > p.v_max_m_s) for k, b in enumerate(bad)]
+            bad = [b or peak[0][k] > p.v_max_m_s for k, b in enumerate(bad)]
         if p.a_max_m_s2 is not None:
-            bad = [
-                b or bool(np.abs(vals[m : 2 * m, k]).max() > p.a_max_m_s2)
-                for k, b in enumerate(bad)
-            ]
+            bad = [b or peak[1][k] > p.a_max_m_s2 for k, b in enumerate(bad)]
         if p.z_min_m is not None and bool(vals[2 * m :, 2].min() < p.z_min_m):
             bad[2] = True
         traj_free = None
