@@ -567,8 +567,10 @@ def interval_bounds(
 
     Returns d (S,) (capped at ``cap``), the certified interval bounds lb (S-1,), the
     thresholds of samples (S,) and intervals (S-1,), the violating intervals (S-1,) bool,
-    those to halve (both samples fine, the bound not) (S-1,) bool and the first sample with
-    d >= clearance (-1 if none). Element by element the same arithmetic as the numpy code
+    those to halve (both samples fine, the bound not) (S-1,) bool, the lowest bound (d[0]
+    when there is no interval) and (first sample with d >= clearance, violating intervals,
+    the first of them, intervals to halve, the sample of the smallest ``d_raw``), -1 for
+    none. Element by element the same arithmetic as the numpy code
     it replaced (the bound 0.5 (d_j + d_end - V h), d_end the interval's own end point's
     distance: d_{j+1} less any position jump at a knot)."""
     s_n = t.shape[0]
@@ -595,10 +597,22 @@ def interval_bounds(
             thr_i[j] = d[0] - escape
     bad = np.empty(s_n - 1, np.bool_)
     split = np.empty(s_n - 1, np.bool_)
+    n_bad = 0
+    first_bad = -1
+    n_split = 0
     for j in range(s_n - 1):
         bad[j] = (lb[j] < thr_i[j] - eps) or (d[j + 1] < thr_s[j + 1] - eps)
         split[j] = bad[j] and d[j] >= thr_s[j] and d[j + 1] >= thr_s[j + 1]
-    return d, lb, thr_s, thr_i, bad, split, first_clear
+        if bad[j]:
+            n_bad += 1
+            if first_bad < 0:
+                first_bad = j
+        if split[j]:
+            n_split += 1
+    lb_min = d[0] if s_n == 1 else lb.min()
+    k_min = int(np.argmin(d_raw))
+    stats = (first_clear, n_bad, first_bad, n_split, k_min)
+    return d, lb, thr_s, thr_i, bad, split, lb_min, stats
 
 
 # ---------------------------------------------------------------------------------------------

@@ -44,6 +44,7 @@ the receding horizon keeps moving it out.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from math import comb
@@ -302,9 +303,9 @@ def _evaluate(
     clearance_m: float,
     params: SafetyParams,
 ) -> tuple[TrajectoryCheck, _Samples]:
-    if not (np.isfinite(t0) and np.isfinite(t1) and t1 > t0):
+    if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
         raise InputError(f"check window [{t0}, {t1}] must be finite with t1 > t0")
-    if not (np.isfinite(clearance_m) and clearance_m > 0):
+    if not (math.isfinite(clearance_m) and clearance_m > 0):
         raise InputError(f"clearance_m must be positive and finite, got {clearance_m}")
     knots, coeffs = traj.times, traj.coefficients
     t, v, x = _sk.sample_curve(
@@ -319,7 +320,7 @@ def _evaluate(
     d_raw, near = _query(nearest, x)
     cap = nearest_radius_m(clearance_m, params)
     for level in range(params.refine_levels + 1):
-        d, lb, thr_s, thr_i, bad_mask, split_mask, first_clear = _sk.interval_bounds(
+        d, lb, thr_s, thr_i, bad_mask, split_mask, lower, stats = _sk.interval_bounds(
             knots,
             coeffs,
             t,
@@ -330,12 +331,11 @@ def _evaluate(
             float(params.escape_tolerance_m),
             _EPS_M,
         )
-        d0 = float(d[0])
-        clear_from = float(t[first_clear]) if first_clear >= 0 else float("nan")
+        first_clear, n_bad, j_bad, n_split, k = stats
         # refine: halve the intervals whose samples are fine but whose bound is not
-        split = np.flatnonzero(split_mask)
-        if level == params.refine_levels or split.size == 0:
+        if level == params.refine_levels or n_split == 0:
             break
+        split = np.flatnonzero(split_mask)
         t_mid = 0.5 * (t[split] + t[split + 1])
         x_mid = _sk.poly_positions(knots, coeffs, t_mid)
         d_mid, near_mid = _query(nearest, x_mid)
@@ -345,19 +345,17 @@ def _evaluate(
         d_raw = np.concatenate([d_raw, d_mid])[order]
         near = np.concatenate([near, near_mid])[order]
         v = np.insert(v, split + 1, v[split])  # both halves keep their parent's speed bound
-    bad = np.flatnonzero(bad_mask)
+    d0 = float(d[0])
+    clear_from = float(t[first_clear]) if first_clear >= 0 else float("nan")
     first_bad = float("nan")
-    if bad.size:
-        j = int(bad[0])
-        first_bad = float(t[j] if d[j] <= d[j + 1] else t[j + 1])
-    k = int(np.argmin(d_raw))
-    ok = bad.size == 0
-    lower = float(lb.min()) if lb.size else float(d[0])
+    if n_bad:
+        first_bad = float(t[j_bad] if d[j_bad] <= d[j_bad + 1] else t[j_bad + 1])
+    ok = n_bad == 0
     if ok:
         detail = f"clear: certified d >= {lower:.3g} m over {t.shape[0]} samples"
     else:
         detail = (
-            f"{bad.size} interval(s) below the threshold, first near t={first_bad:.3f} s, "
+            f"{n_bad} interval(s) below the threshold, first near t={first_bad:.3f} s, "
             f"sampled min d {float(d_raw[k]):.3g} m at t={float(t[k]):.3f} s"
         )
     t.setflags(write=False)
@@ -367,10 +365,10 @@ def _evaluate(
         min_distance_m=float(d_raw[k]),
         t_min_s=float(t[k]),
         n_samples=int(t.shape[0]),
-        n_violations=int(bad.size),
+        n_violations=int(n_bad),
         first_violation_t_s=first_bad,
         start_distance_m=float(d_raw[0]),
-        lower_bound_m=lower,
+        lower_bound_m=float(lower),
         clear_from_t_s=clear_from,
         detail=detail,
         t_samples_s=t,

@@ -788,6 +788,11 @@ def test_compiled_interval_bounds_equal_the_numpy_bounds_they_replaced():
         got = sk.interval_bounds(tr.times, tr.coefficients, t, v, d_raw, cap, clearance, esc, eps)
         for g, r in zip(got[:6], (d, lb, thr_s, thr_i, bad, split)):
             np.testing.assert_array_equal(g, r)
-        assert got[6] == (int(clear[0]) if clear.size else -1)
+        assert got[6] == (float(lb.min()) if lb.size else float(d[0]))
+        got_clear, got_bad, got_first_bad, got_split, got_k = got[7]
+        assert got_clear == (int(clear[0]) if clear.size else -1)
+        assert got_bad == int(bad.sum()) and got_split == int(split.sum())
+        assert got_first_bad == (int(np.flatnonzero(bad)[0]) if bad.any() else -1)
+        assert got_k == int(np.argmin(d_raw))
         n_split += int(split.any())
     assert n_inside > 30 and n_split > 30
