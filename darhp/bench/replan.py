@@ -341,11 +341,13 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """The headline table: per map size the preparation, the stage medians and the whole
-    replan against the targets (ms)."""
+    """The headline table: per map size the preparation (wall and this thread's CPU time:
+    other jobs on the core inflate only the first), the stage medians and the whole replan
+    against the targets (ms)."""
     cols = [
         "points",
-        "map prepare (LODs + field)",
+        "map prepare (LODs + field), wall",
+        "CPU",
         "target",
         "render+score",
         "dag",
@@ -367,6 +369,8 @@ def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
                 r["background_points"],
                 f"{r['map_prepare_ms']:.0f} ({r['render_lods_ms']['wall']:.0f} + "
                 f"{(r['clearance_field'] or {}).get('build_ms', 0.0):.0f})",
+                f"{r['map_prepare_cpu_ms']:.0f} ({r['render_lods_ms']['cpu']:.0f} + "
+                f"{(r['clearance_field'] or {}).get('build_cpu_ms', 0.0):.0f})",
                 r["targets"]["map_prepare_ms"],
                 med.get("render_score"),
                 med.get("dag"),
