@@ -682,7 +682,12 @@ def splat_keys(
             nr = r1 - r0 + 1
             nc = c1 - c0 + 1
             base = r0 * stride + c0
-            if nr <= 2 and nc <= 2:  # most splats: a fixed 2x2 block, masked
+            if nr == 1 and nc == 1:  # a far or small point (nearly every actor point)
+                keys[base] = min(keys[base], key)
+                if cover is not None:
+                    cover[base] = 1
+                continue
+            if nr <= 2 and nc <= 2:  # most map splats: a fixed 2x2 block, masked
                 k01 = key if nc > 1 else _NO_KEY
                 k10 = key if nr > 1 else _NO_KEY
                 k11 = k01 if nr > 1 else _NO_KEY
@@ -697,6 +702,14 @@ def splat_keys(
                     cover[base + 1] |= m01
                     cover[base + stride] |= m10
                     cover[base + stride + 1] |= m01 & m10
+                continue
+            if cover is None and nr <= 3 and nc <= 3:  # a fixed 3x3 block, masked
+                for a in range(3):
+                    kr = key if a < nr else _NO_KEY
+                    for b in range(3):
+                        kb = kr if b < nc else _NO_KEY
+                        q = base + a * stride + b
+                        keys[q] = min(keys[q], kb)
                 continue
             if cover is None and nr <= 4 and nc <= 4:  # a fixed 4x4 block, masked
                 for a in range(4):
