@@ -100,6 +100,29 @@ def _overhead(rows: list[tuple[float, float, float]]) -> dict[str, Any]:
     return out
 
 
+def _table(result: dict[str, Any]) -> dict[str, Any]:
+    """The headline table: the planner's replan beside the service's own overhead around it
+    (each part and their sum) and the setpoint interval, ms."""
+    rows: list[list[Any]] = []
+    rp = result.get("replan_ms")
+    if rp:
+        rows.append(["replan (the planner's step)", rp["median"], rp["p99"], rp["max"]])
+    over = result.get("service_overhead_ms", {})
+    for key, name in (
+        ("inputs", "service: copying the inputs"),
+        ("plan_building", "service: the step outside its stages (checks, building the Plan)"),
+        ("publish", "service: publishing the plan"),
+        ("total", "service overhead around a replan (sum)"),
+    ):
+        if key in over:
+            o = over[key]
+            rows.append([name, o["median"], o["p99"], o["max"]])
+    si = result.get("setpoint_interval", {})
+    if si:
+        rows.append(["setpoint interval", si["p50_ms"], si["p99_ms"], si["max_ms"]])
+    return {"columns": ["ms", "median", "p99", "max"], "rows": rows}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json", action="store_true", help="print one JSON object (default: a readable summary)"
@@ -257,9 +280,11 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             result["replan_ms"] = {
                 "median": round(float(np.median(ms)), 1),
                 "p90": round(float(np.percentile(ms, 90)), 1),
+                "p99": round(float(np.percentile(ms, 99)), 1),
                 "max": round(float(ms.max()), 1),
             }
         result["service_overhead_ms"] = _overhead(list(pt.stats.overhead_ms))
+        result["table"] = _table(result)
         result["planner_timings_ms_last"] = pt.stats.last_timings_ms
         result["planner_failures"] = pt.stats.failures
         result["loadavg_1m"] = [round(load0[0], 2), round(os.getloadavg()[0], 2)]
