@@ -36,6 +36,7 @@ Observations that arrive late with a stamp older than the newest counted one are
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -146,19 +147,20 @@ def _check_history(history: Sequence[StampedPose]) -> None:
             raise TypeError(f"history[{i}] is {type(obs).__name__}; expected StampedPose")
 
 
-def _clean(history: Sequence[StampedPose]) -> tuple[list[StampedPose], int, int]:
-    """Sorted by stamp, one observation per stamp (the last received); counts of
-    (duplicates dropped, out-of-order arrivals)."""
+def _clean(history: Sequence[StampedPose]) -> tuple[list[StampedPose], list[float], int, int]:
+    """Sorted by stamp, one observation per stamp (the last received); their stamps; counts
+    of (duplicates dropped, out-of-order arrivals)."""
     stamps = [float(o.stamp_s) for o in history]
-    if all(a < b for a, b in zip(stamps[:-1], stamps[1:])):  # the usual case: nothing to do
-        return list(history), 0, 0
+    if all(map(operator.lt, stamps, stamps[1:])):  # the usual case: nothing to do
+        return list(history), stamps, 0, 0
     out_of_order = sum(1 for a, b in zip(stamps[:-1], stamps[1:]) if b < a)
     by_stamp: dict[float, StampedPose] = {}
     for obs in history:
         by_stamp[float(obs.stamp_s)] = obs  # later arrival wins
     duplicates = len(history) - len(by_stamp)
-    ordered = [by_stamp[s] for s in sorted(by_stamp)]
-    return ordered, duplicates, out_of_order
+    ordered_stamps = sorted(by_stamp)
+    ordered = [by_stamp[s] for s in ordered_stamps]
+    return ordered, ordered_stamps, duplicates, out_of_order
 
 
 def fit_constant_velocity(
@@ -194,14 +196,14 @@ def _fit(
         raise InputError("no actor observations; cannot predict")
     if now_s is not None and not math.isfinite(now_s):
         raise InputError(f"now_s {now_s} is not finite")
-    ordered, n_dup, n_ooo = _clean(history)
+    ordered, stamps, n_dup, n_ooo = _clean(history)
     newest = ordered[-1]
-    t_ref = float(newest.stamp_s)
+    t_ref = stamps[-1]
     first = max(0, len(ordered) - params.max_observations)
-    while ordered[first].stamp_s < t_ref - params.window_s:  # sorted: the window is a suffix
+    while stamps[first] < t_ref - params.window_s:  # sorted: the window is a suffix
         first += 1
     recent = ordered[first:]
-    t = np.array([o.stamp_s for o in recent], dtype=np.float64)
+    t = np.array(stamps[first:], dtype=np.float64)
     p = np.array([o.pose.p_enu_m for o in recent], dtype=np.float64)
 
     age = 0.0 if now_s is None else float(now_s) - t_ref
