@@ -729,3 +729,73 @@ def fit_motion(
     if stale:
         v[:] = 0.0
     return p_ref, v, n_out
+
+
+# ---------------------------------------------------------------------------------------------
+# the smoothing QP's closed form (``planner.smoothing.SplineSmoother.smooth``)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _matmul(a, b, out):  # pragma: no cover - compiled
+    """The product a @ b of small dense matrices, into ``out``."""
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            s = 0.0
+            for k in range(a.shape[1]):
+                s += a[i, k] * b[k, j]
+            out[i, j] = s
+
+
+@njit(cache=True, nogil=True)
+def closed_form(
+    x_map, w, state, check_rows, m, h, e, a, rho, v_max, a_max, z_min
+):  # pragma: no cover - compiled
+    """The smoothing problem without inequalities, all three axes: coefficients c = X [w;
+    p0; v0; a0] (n, 3); which axes break a limit at the samples (|v| > v_max, |a| > a_max,
+    z < z_min; inf / -inf: no such limit) (3,) bool; the cost c^T H c / 2 - 2 rho w . (E c) +
+    rho w . w; and the largest equality residual |A c - b|."""
+    n_w = w.shape[0]
+    rhs = np.empty((n_w + 3, 3))
+    for i in range(n_w):
+        for k in range(3):
+            rhs[i, k] = w[i, k]
+    for i in range(3):
+        for k in range(3):
+            rhs[n_w + i, k] = state[i, k]
+    c = np.empty((x_map.shape[0], 3))
+    _matmul(x_map, rhs, c)
+    vals = np.empty((check_rows.shape[0], 3))  # velocity, acceleration, position samples
+    _matmul(check_rows, c, vals)
+    bad = np.zeros(3, np.bool_)
+    for k in range(3):
+        for i in range(m):
+            if abs(vals[i, k]) > v_max or abs(vals[m + i, k]) > a_max:
+                bad[k] = True
+                break
+    for i in range(m):
+        if vals[2 * m + i, 2] < z_min:
+            bad[2] = True
+            break
+    hc = np.empty_like(c)
+    _matmul(h, c, hc)
+    ec = np.empty((e.shape[0], 3))
+    _matmul(e, c, ec)
+    quad = 0.0
+    for i in range(c.shape[0]):
+        for k in range(3):
+            quad += c[i, k] * hc[i, k]
+    lin = 0.0
+    ww = 0.0
+    for i in range(n_w):
+        for k in range(3):
+            lin += w[i, k] * ec[i, k]
+            ww += w[i, k] * w[i, k]
+    cost = 0.5 * quad - 2.0 * rho * lin + rho * ww
+    ac = np.empty((a.shape[0], 3))
+    _matmul(a, c, ac)
+    residual = 0.0
+    for i in range(a.shape[0]):
+        for k in range(3):
+            r = ac[i, k] - (state[i, k] if i < 3 else 0.0)
+            residual = max(residual, abs(r))
+    return c, bad, cost, residual

@@ -70,11 +70,13 @@ Choices
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _stage_kernels as _sk
 from .errors import InputError
 from .qp import DenseQpSolver, QpProblem, QpSolution, solve_qp
 from .trajectory import PolyTrajectory, derivative_rows, falling_factorials, jerk_cost_matrix
@@ -624,18 +626,24 @@ class SplineSmoother:
                     f"half-space at t_s={h.t_s} lies outside the knot times [{t[0]}, {t[-1]}]"
                 )
         grid = self._grid(t)
-        free = grid.X @ np.concatenate([w, state])  # (n, 3): the closed form of every axis
-        vals = grid.check_rows @ free  # (3 S N, 3): velocity, acceleration, position samples
-        m = grid.n_samples
-        # per axis: a limit the closed form breaks at a sample (two reductions for all)
-        peak = np.abs(vals[: 2 * m]).reshape(2, m, 3).max(axis=1).tolist()  # |v|, |a| maxima
-        bad = [False, False, False]
-        if p.v_max_m_s is not None:
-            bad = [b or peak[0][k] > p.v_max_m_s for k, b in enumerate(bad)]
-        if p.a_max_m_s2 is not None:
-            bad = [b or peak[1][k] > p.a_max_m_s2 for k, b in enumerate(bad)]
-        if p.z_min_m is not None and bool(vals[2 * m :, 2].min() < p.z_min_m):
-            bad[2] = True
+        # the closed form of every axis (n, 3), the axes whose samples break a limit, its
+        # cost and equality residual: one compiled pass over the grid's cached matrices
+        st = grid.st
+        free, bad_axes, cost, residual = _sk.closed_form(
+            grid.X,
+            w,
+            state,
+            grid.check_rows,
+            grid.n_samples,
+            st.H,
+            st.E,
+            st.A,
+            float(st.rho),
+            math.inf if p.v_max_m_s is None else float(p.v_max_m_s),
+            math.inf if p.a_max_m_s2 is None else float(p.a_max_m_s2),
+            -math.inf if p.z_min_m is None else float(p.z_min_m),
+        )
+        bad = bad_axes.tolist()
         traj_free = None
         if hs and not any(bad):
             traj_free = self._trajectory(grid, t, free)
@@ -650,10 +658,10 @@ class SplineSmoother:
                 status="solved",
                 ok=True,
                 trajectory=traj,
-                cost=self._cost(grid, free, w),
+                cost=float(cost),
                 iterations=0,
                 axis_status=("solved",) * 3,
-                primal_residual=self._eq_residual(grid, free, state),
+                primal_residual=float(residual),
                 limit_excess=0.0,
                 detail="solved",
                 method="closed_form",
@@ -879,7 +887,7 @@ def _check_problem(
     if not np.isfinite(t).all() or bool((t[1:] <= t[:-1]).any()):
         raise InputError("times must be finite and strictly increasing")
     n_seg = t.shape[0] - 1
-    w = np.asarray(waypoints, dtype=np.float64)
+    w = np.array(waypoints, dtype=np.float64, order="C")  # a fresh C copy: one kernel signature
     if w.shape != (n_seg, 3) or not np.isfinite(w).all():
         raise InputError(
             f"waypoints have shape {w.shape} (or NaN); expected ({n_seg}, 3) finite ENU metres"

@@ -623,3 +623,67 @@ def test_build_spline_qp_structure():
     assert qp.A[2] @ c == pytest.approx(2 * c[2])  # x''(t0)
     np.testing.assert_array_equal(qp.b, [0.0, 1.0, 0.0] + [0.0] * 12)
     assert np.all(np.linalg.eigvalsh(qp.H) >= -1e-9)  # convex
+
+
+def test_compiled_closed_form_matches_the_numpy_products_it_replaced():
+    """``_stage_kernels.closed_form`` against the numpy code it replaced on random grids,
+    waypoints and start states: coefficients X [w; state], the axes whose samples break a
+    limit, the cost and the equality residual; products summed in another order than BLAS,
+    so equal to rounding (1e-12 relative), and the same axes flagged."""
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(61)
+    n_bad = n_free = 0
+    for trial in range(100):
+        params = SmoothingParams(
+            v_max_m_s=None if trial % 5 == 0 else float(rng.uniform(1.0, 6.0)),
+            a_max_m_s2=None if trial % 7 == 0 else float(rng.uniform(1.0, 5.0)),
+        )
+        sm = SplineSmoother(params)
+        n_seg = int(rng.integers(1, 9))
+        t = 100.0 + np.cumsum(np.r_[0.0, rng.uniform(0.3, 1.5, n_seg)])
+        gentle = trial % 2 == 0  # a slow walk that breaks no limit
+        spread = 0.05 if gentle else 4.0
+        w = rng.normal(0, spread, (n_seg, 3)) + np.array([0.0, 0.0, 3.0])
+        w[:, 0] += 0.3 * np.arange(1, n_seg + 1) if gentle else 0.0
+        state = np.array([rng.normal(0, spread, 3), rng.normal(0, spread, 3), np.zeros(3)])
+        state[0, 2] = 3.0
+        grid = sm._grid(t)
+        st = grid.st
+        free, bad, cost, residual = sk.closed_form(
+            grid.X,
+            w,
+            state,
+            grid.check_rows,
+            grid.n_samples,
+            st.H,
+            st.E,
+            st.A,
+            float(st.rho),
+            np.inf if params.v_max_m_s is None else params.v_max_m_s,
+            np.inf if params.a_max_m_s2 is None else params.a_max_m_s2,
+            -np.inf if params.z_min_m is None else params.z_min_m,
+        )
+        ref = grid.X @ np.concatenate([w, state])
+        scale = max(1.0, float(np.abs(ref).max()))
+        np.testing.assert_allclose(free, ref, rtol=0, atol=1e-12 * scale)
+        vals = grid.check_rows @ ref
+        m = grid.n_samples
+        ref_bad = [False, False, False]
+        for k in range(3):
+            if params.v_max_m_s is not None and np.abs(vals[:m, k]).max() > params.v_max_m_s:
+                ref_bad[k] = True
+            if (
+                params.a_max_m_s2 is not None
+                and np.abs(vals[m : 2 * m, k]).max() > params.a_max_m_s2
+            ):
+                ref_bad[k] = True
+        if params.z_min_m is not None and vals[2 * m :, 2].min() < params.z_min_m:
+            ref_bad[2] = True
+        assert bad.tolist() == ref_bad
+        ref_cost = sm._cost(grid, ref, w)
+        assert cost == pytest.approx(ref_cost, rel=1e-12, abs=1e-9)
+        assert residual == pytest.approx(sm._eq_residual(grid, ref, state), abs=1e-9 * scale)
+        n_bad += int(any(ref_bad))
+        n_free += int(not any(ref_bad))
+    assert n_bad > 20 and n_free > 10
