@@ -666,7 +666,7 @@ class SplineSmoother:
                 detail="solved",
                 method="closed_form",
             )
-        return self._solve_axes(grid, t, w, state, free, bad)
+        return self._solve_axes(grid, t, w, state, free, bad, float(residual))
 
     # ------------------------------------------------------------------ internals
     def _trajectory(self, grid: _Grid, t: np.ndarray, coeffs: np.ndarray) -> PolyTrajectory:
@@ -686,12 +686,6 @@ class SplineSmoother:
             + st.rho * float((w * w).sum())
         )
 
-    @staticmethod
-    def _eq_residual(grid: _Grid, coeffs: np.ndarray, state: np.ndarray) -> float:
-        r = grid.st.A @ coeffs
-        r[:3] -= state
-        return float(np.abs(r).max())
-
     def _solve_axes(
         self,
         grid: _Grid,
@@ -700,7 +694,10 @@ class SplineSmoother:
         state: np.ndarray,
         free: np.ndarray,
         bad: list[bool],
+        residual: float,
     ) -> SmoothResult:
+        """The axes in ``bad`` re-solved as QPs from the closed form ``free`` (n, 3), whose
+        equality residual is ``residual``."""
         p = self.params
         coeffs = free.copy()
         statuses = ["solved", "solved", "solved"]
@@ -708,7 +705,6 @@ class SplineSmoother:
         failed: list[tuple[str, QpSolution]] = []
         max_excess = 0.0
         iterations = 0
-        residual = self._eq_residual(grid, free, state)
         for k in range(3):
             if not bad[k]:
                 continue

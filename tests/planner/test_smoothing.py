@@ -683,7 +683,9 @@ def test_compiled_closed_form_matches_the_numpy_products_it_replaced():
         assert bad.tolist() == ref_bad
         ref_cost = sm._cost(grid, ref, w)
         assert cost == pytest.approx(ref_cost, rel=1e-12, abs=1e-9)
-        assert residual == pytest.approx(sm._eq_residual(grid, ref, state), abs=1e-9 * scale)
+        r = st.A @ ref
+        r[:3] -= state
+        assert residual == pytest.approx(float(np.abs(r).max()), abs=1e-9 * scale)
         n_bad += int(any(ref_bad))
         n_free += int(not any(ref_bad))
     assert n_bad > 20 and n_free > 10
