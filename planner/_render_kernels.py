@@ -589,6 +589,7 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
 
 
 _NO_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)  # an empty pixel's z-buffer key
+SPLAT_BATCH = 64  # points projected together by splat_keys
 KEY_PAD = 4  # the z-buffer has this many spare columns and rows (a 4x4 splat never leaves it)
 
 
@@ -645,86 +646,100 @@ def splat_keys(
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     bits = zbits.view(np.uint32)
     seq = seq0
+    zb = np.empty(SPLAT_BATCH)
+    ub = np.empty(SPLAT_BATCH)
+    vb = np.empty(SPLAT_BATCH)
+    hb = np.empty(SPLAT_BATCH)
     for rg in range(n_ranges):
-        for i in range(starts[rg], stops[rg]):
-            dx = np.float64(xyz[i, 0]) - e0
-            dy = np.float64(xyz[i, 1]) - e1
-            dz = np.float64(xyz[i, 2]) - e2
-            z = r02 * dx + r12 * dy + r22 * dz
-            if z < near_m:
-                continue
-            x = r00 * dx + r10 * dy + r20 * dz
-            y = r01 * dx + r11 * dy + r21 * dz
-            iz = 1.0 / z
-            u = fx * x * iz + cx
-            v = fy * y * iz + cy
-            half = fx * np.float64(radius_m[i]) * iz
-            if half > max_half_px:
-                half = max_half_px
-            if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
-                continue
-            fu = math.floor(u)
-            fv = math.floor(v)
-            c0 = min(fu, math.ceil(u - half - 0.5))
-            c1 = max(fu, math.floor(u + half - 0.5))
-            r0 = min(fv, math.ceil(v - half - 0.5))
-            r1 = max(fv, math.floor(v + half - 0.5))
-            c0 = max(c0, 0)
-            r0 = max(r0, 0)
-            c1 = min(c1, width - 1)
-            r1 = min(r1, height - 1)
-            if c0 > c1 or r0 > r1:
-                continue
-            codes[seq] = code0 + code_sign * i
-            zbits[0] = np.float32(z)
-            key = (np.uint64(bits[0]) << np.uint64(32)) | np.uint64(seq)
-            seq += 1
-            nr = r1 - r0 + 1
-            nc = c1 - c0 + 1
-            base = r0 * stride + c0
-            if nr == 1 and nc == 1:  # a far or small point (nearly every actor point)
-                keys[base] = min(keys[base], key)
-                if cover is not None:
-                    cover[base] = 1
-                continue
-            if nr <= 2 and nc <= 2:  # most map splats: a fixed 2x2 block, masked
-                k01 = key if nc > 1 else _NO_KEY
-                k10 = key if nr > 1 else _NO_KEY
-                k11 = k01 if nr > 1 else _NO_KEY
-                keys[base] = min(keys[base], key)
-                keys[base + 1] = min(keys[base + 1], k01)
-                keys[base + stride] = min(keys[base + stride], k10)
-                keys[base + stride + 1] = min(keys[base + stride + 1], k11)
-                if cover is not None:
-                    m01 = np.uint8(nc > 1)
-                    m10 = np.uint8(nr > 1)
-                    cover[base] = 1
-                    cover[base + 1] |= m01
-                    cover[base + stride] |= m10
-                    cover[base + stride + 1] |= m01 & m10
-                continue
-            if cover is None and nr <= 3 and nc <= 3:  # a fixed 3x3 block, masked
-                for a in range(3):
-                    kr = key if a < nr else _NO_KEY
-                    for b in range(3):
-                        kb = kr if b < nc else _NO_KEY
-                        q = base + a * stride + b
-                        keys[q] = min(keys[q], kb)
-                continue
-            if cover is None and nr <= 4 and nc <= 4:  # a fixed 4x4 block, masked
-                for a in range(4):
-                    kr = key if a < nr else _NO_KEY
-                    for b in range(4):
-                        kb = kr if b < nc else _NO_KEY
-                        q = base + a * stride + b
-                        keys[q] = min(keys[q], kb)
-                continue
-            for rr in range(r0, r1 + 1):
-                row = rr * stride
-                for q in range(row + c0, row + c1 + 1):
+        for i0 in range(starts[rg], stops[rg], SPLAT_BATCH):
+            nb = min(SPLAT_BATCH, stops[rg] - i0)
+            # the projections of a batch first (a branch-free loop the compiler vectorises;
+            # the same arithmetic per point), then the tests and the z-buffer point by point
+            for j in range(nb):
+                i = i0 + j
+                dx = np.float64(xyz[i, 0]) - e0
+                dy = np.float64(xyz[i, 1]) - e1
+                dz = np.float64(xyz[i, 2]) - e2
+                z = r02 * dx + r12 * dy + r22 * dz
+                x = r00 * dx + r10 * dy + r20 * dz
+                y = r01 * dx + r11 * dy + r21 * dz
+                iz = 1.0 / z
+                zb[j] = z
+                ub[j] = fx * x * iz + cx
+                vb[j] = fy * y * iz + cy
+                hb[j] = min(fx * np.float64(radius_m[i]) * iz, max_half_px)
+            for j in range(nb):
+                z = zb[j]
+                if z < near_m:
+                    continue
+                u = ub[j]
+                v = vb[j]
+                half = hb[j]
+                if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
+                    continue
+                i = i0 + j
+                fu = math.floor(u)
+                fv = math.floor(v)
+                c0 = min(fu, math.ceil(u - half - 0.5))
+                c1 = max(fu, math.floor(u + half - 0.5))
+                r0 = min(fv, math.ceil(v - half - 0.5))
+                r1 = max(fv, math.floor(v + half - 0.5))
+                c0 = max(c0, 0)
+                r0 = max(r0, 0)
+                c1 = min(c1, width - 1)
+                r1 = min(r1, height - 1)
+                if c0 > c1 or r0 > r1:
+                    continue
+                codes[seq] = code0 + code_sign * i
+                zbits[0] = np.float32(z)
+                key = (np.uint64(bits[0]) << np.uint64(32)) | np.uint64(seq)
+                seq += 1
+                nr = r1 - r0 + 1
+                nc = c1 - c0 + 1
+                base = r0 * stride + c0
+                if nr == 1 and nc == 1:  # a far or small point (nearly every actor point)
+                    keys[base] = min(keys[base], key)
                     if cover is not None:
-                        cover[q] = 1
-                    keys[q] = min(keys[q], key)
+                        cover[base] = 1
+                    continue
+                if nr <= 2 and nc <= 2:  # most map splats: a fixed 2x2 block, masked
+                    k01 = key if nc > 1 else _NO_KEY
+                    k10 = key if nr > 1 else _NO_KEY
+                    k11 = k01 if nr > 1 else _NO_KEY
+                    keys[base] = min(keys[base], key)
+                    keys[base + 1] = min(keys[base + 1], k01)
+                    keys[base + stride] = min(keys[base + stride], k10)
+                    keys[base + stride + 1] = min(keys[base + stride + 1], k11)
+                    if cover is not None:
+                        m01 = np.uint8(nc > 1)
+                        m10 = np.uint8(nr > 1)
+                        cover[base] = 1
+                        cover[base + 1] |= m01
+                        cover[base + stride] |= m10
+                        cover[base + stride + 1] |= m01 & m10
+                    continue
+                if cover is None and nr <= 3 and nc <= 3:  # a fixed 3x3 block, masked
+                    for a in range(3):
+                        kr = key if a < nr else _NO_KEY
+                        for b in range(3):
+                            kb = kr if b < nc else _NO_KEY
+                            q = base + a * stride + b
+                            keys[q] = min(keys[q], kb)
+                    continue
+                if cover is None and nr <= 4 and nc <= 4:  # a fixed 4x4 block, masked
+                    for a in range(4):
+                        kr = key if a < nr else _NO_KEY
+                        for b in range(4):
+                            kb = kr if b < nc else _NO_KEY
+                            q = base + a * stride + b
+                            keys[q] = min(keys[q], kb)
+                    continue
+                for rr in range(r0, r1 + 1):
+                    row = rr * stride
+                    for q in range(row + c0, row + c1 + 1):
+                        if cover is not None:
+                            cover[q] = 1
+                        keys[q] = min(keys[q], key)
     return seq
 
 
