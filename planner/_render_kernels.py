@@ -467,6 +467,7 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
     scale = 1.0 / math.sqrt(k / math.pi)
     max2 = max_m * max_m
     # own column first, then the edge and corner neighbours; their x and y offsets
+    wide = k > 6
     visit = np.array([4, 1, 3, 5, 7, 0, 2, 6, 8])
     vox = np.array([0, -1, 0, 0, 1, -1, -1, 1, 1])
     voy = np.array([0, 0, -1, 1, 0, -1, 1, -1, 1])
@@ -544,8 +545,9 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
                         dy = py[mm] - qy
                         dz = pz[mm] - qz
                         d2 = np.inf if mm == m else np.float64(dx * dx + dy * dy + dz * dz)
-                        b7 = min(b7, max(b6, d2))
-                        b6 = min(b6, max(b5, d2))
+                        if wide:  # k > 6 (the default k = 6 skips two of eight)
+                            b7 = min(b7, max(b6, d2))
+                            b6 = min(b6, max(b5, d2))
                         b5 = min(b5, max(b4, d2))
                         b4 = min(b4, max(b3, d2))
                         b3 = min(b3, max(b2, d2))
