@@ -787,6 +787,9 @@ class RecedingHorizonPlanner:
         self._smoother = SplineSmoother(
             config.smoothing
         )  # keeps the QP's matrices for the knot grid
+        # made once: the view-sphere ring offsets (see _predict) and the yaw rate limit
+        self._rings = _rings(config.view_sphere)
+        self._yaw_rate_max_rad_s = float(config.yaw.yaw_rate_max_rad_s)
         self._background: PreparedBackground | None = None
         self._field: ClearanceField | None = None
         self._clear_m = 0.0  # the clearance enforced on the current field (config + any pad)
@@ -1085,7 +1088,7 @@ class RecedingHorizonPlanner:
         # spheres around them, in one compiled pass (view_spheres_at when a ring must be
         # lifted, dropped or merged)
         vs = cfg.view_sphere
-        ring, lowest_dz, distinct = _rings(vs)
+        ring, lowest_dz, distinct = self._rings
         times, feet, centres, spheres, z_min = _sk.window_geometry(
             fit.p_ref_enu_m,
             fit.v_enu_m_s,
@@ -1545,7 +1548,7 @@ class RecedingHorizonPlanner:
             fit.t_ref_s,
             float(cfg.view_sphere.target_height_m),
             float(ctx.x0.yaw),
-            float(cfg.yaw.yaw_rate_max_rad_s),
+            self._yaw_rate_max_rad_s,
             float(cfg.yaw.min_horizontal_range_m),
         )
         yaw = YawTrajectory._trusted(ty, yaw_rad, bearing_rad)
