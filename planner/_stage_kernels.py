@@ -1,16 +1,24 @@
 """Compiled (numba) kernels for the small per-replan problems.
 
-Private module. A replan's DAG has a few dozen nodes, its spline four segments and its yaw
-profile a few dozen samples: problems that numpy handles with a dozen tiny-array calls each
-(microseconds of overhead apiece, most of a stage's time), and that a loop does in a
-fraction of that. Each kernel here does exactly the arithmetic of the numpy code it
-replaced, in the same order, so that results are bit-identical where the callers promise it
-(``planner.dag.shortest_path``: same floating-point sums, same lowest-index tie-breaks); the
-tests compare every kernel with the reference it replaced on random inputs.
+Private module. A replan's DAG has a few dozen nodes, its spline four segments, its yaw
+profile a few dozen samples and its fit 10-30 observations: problems that numpy handles
+with a dozen tiny-array calls each (microseconds of overhead apiece, several times that
+after the render has evicted the caches: most of a stage's time), and that one loop does
+in a fraction of it. Fewer calls matter as much as faster ones, so each stage makes one or
+two.
+
+Each kernel does the arithmetic of the numpy code it replaced. Where that code was
+element-wise or summed in a fixed order (the DAG search, the graph's reach, steps and
+counts, the window geometry, the range costs, the check's interval bounds) the operations
+are the same in the same order and the results bit-identical, tie-breaks included; where
+numpy left the order to BLAS or ``einsum`` (the closed form's products, polynomial sums, the
+fit's means) they agree to rounding. The tests compare every kernel with the numpy code it
+replaced on random inputs.
 
 The callers validate their inputs (or let a kernel report what it found wrong through a
-status code, then explain in Python). Every kernel is ``nogil`` and cached; the service's
-warm-up reaches each one through a real replan.
+status code, then explain in Python) and pass fresh float64 C arrays and Python scalars, so
+each kernel has one signature. Every kernel is ``nogil`` and cached; the service's warm-up
+reaches each one through a real replan.
 """
 
 from __future__ import annotations
@@ -25,6 +33,13 @@ DAG_OK = 0
 DAG_EMPTY_LAYER = 1  # a layer without nodes
 DAG_UNREACHABLE = 2  # a layer with no node reachable from the previous one
 DAG_BAD_VALUES = 3  # NaN or inf in the root, the points or the costs, or a negative cost
+
+
+# ---------------------------------------------------------------------------------------------
+# the layered DAG (``planner.dag``) and the planner's graph (``planner.rhp``): layers stacked
+# as in ``layered_shortest_path`` (rows ``offsets[i]:offsets[i + 1]`` of ``pts``), the root the
+# single node before layer 0, edge masks raveled and stacked (layer i's (n_{i-1}, n_i) block
+# at ``mask_offsets[i]``)
 
 
 @njit(cache=True, nogil=True)
@@ -131,12 +146,6 @@ def layered_shortest_path(
         k = back[offsets[i] + k]
         idx[i - 1] = k
     return DAG_OK, -1, idx, c_best, reach
-
-
-# ---------------------------------------------------------------------------------------------
-# the planner's layered graph: layers stacked as in ``layered_shortest_path`` (rows
-# ``offsets[i]:offsets[i + 1]`` of ``pts``), the root the single node before layer 0, edge
-# masks raveled and stacked (layer i's (n_{i-1}, n_i) block at ``mask_offsets[i]``)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -261,7 +270,7 @@ def count_blocked(root, pts, offsets, node_ok, masks, r2):  # pragma: no cover -
 
 # ---------------------------------------------------------------------------------------------
 # piecewise polynomials (``planner.trajectory.PolyTrajectory``: knots (N+1,), coefficients
-# (N, K, 3) in local time)
+# (N, K, 3) in local time) and the certified check (``planner.safety``)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -304,15 +313,6 @@ def poly_positions(knots, coeffs, t):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _comb(k, j):  # pragma: no cover - compiled
-    """C(k, j) as a float (exact for the small k of a spline)."""
-    out = 1.0
-    for m in range(j):
-        out = out * (k - m) / (m + 1)
-    return out
-
-
 @njit(cache=True, nogil=True)
 def poly_state(knots, coeffs, t):  # pragma: no cover - compiled
     """(3, 3) position, velocity and acceleration at one time ``t`` as
@@ -336,6 +336,15 @@ def poly_state(knots, coeffs, t):  # pragma: no cover - compiled
             out[0, a] += w0 * c
             out[1, a] += w1 * c
             out[2, a] += w2 * c
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _comb(k, j):  # pragma: no cover - compiled
+    """C(k, j) as a float (exact for the small k of a spline)."""
+    out = 1.0
+    for m in range(j):
+        out = out * (k - m) / (m + 1)
     return out
 
 
@@ -456,41 +465,65 @@ def knot_jumps(knots, coeffs, t):  # pragma: no cover - compiled
     return out
 
 
-# ---------------------------------------------------------------------------------------------
-# yaw (``planner.yaw``)
-
-
 @njit(cache=True, nogil=True)
-def yaw_track(t, cam, tgt, yaw0, rate_max, min_range):  # pragma: no cover - compiled
-    """``planner.yaw.yaw_profile``'s rate-limited pointing: (yaw (M,), bearing (M,)) from the
-    camera positions ``cam`` (M, 3) at the target positions ``tgt`` (M, 3), starting at
-    ``yaw0``: each sample turns the shortest way towards the bearing, by at most
-    ``rate_max`` times the time step; below ``min_range`` horizontally the last bearing is
-    held."""
-    m = t.shape[0]
-    yaw = np.empty(m)
-    bearing = np.empty(m)
-    two_pi = 2.0 * math.pi
-    prev = yaw0
-    held = prev  # last defined bearing (unwrapped), for the undefined-range case
-    for k in range(m):
-        dx = tgt[k, 0] - cam[k, 0]
-        dy = tgt[k, 1] - cam[k, 1]
-        if math.hypot(dx, dy) >= min_range:
-            want = prev + ((math.atan2(dy, dx) - prev + math.pi) % two_pi - math.pi)
-        else:
-            want = held
-        held = want
-        bearing[k] = want
-        if k:
-            step = rate_max * (t[k] - t[k - 1])
-            prev += min(max(want - prev, -step), step)
-        yaw[k] = prev
-    return yaw, bearing
+def interval_bounds(
+    knots, coeffs, t, v, d_raw, cap, clearance, escape, eps
+):  # pragma: no cover - compiled
+    """One level of ``planner.safety``'s certified check on samples ``t`` (S,) with speed
+    bounds ``v`` (S-1,) and distances ``d_raw`` (S,) (inf beyond the query radius).
+
+    Returns d (S,) (capped at ``cap``), the certified interval bounds lb (S-1,), the
+    thresholds of samples (S,) and intervals (S-1,), the violating intervals (S-1,) bool,
+    those to halve (both samples fine, the bound not) (S-1,) bool, the lowest bound (d[0]
+    when there is no interval) and (first sample with d >= clearance, violating intervals,
+    the first of them, intervals to halve, the sample of the smallest ``d_raw``), -1 for
+    none. Element by element the same arithmetic as the numpy code
+    it replaced (the bound 0.5 (d_j + d_end - V h), d_end the interval's own end point's
+    distance: d_{j+1} less any position jump at a knot)."""
+    s_n = t.shape[0]
+    jumps = knot_jumps(knots, coeffs, t)
+    d = np.empty(s_n)
+    for j in range(s_n):
+        d[j] = min(d_raw[j], cap)
+    lb = np.empty(s_n - 1)
+    for j in range(s_n - 1):
+        d_end = d[j + 1] - jumps[j]
+        lb[j] = min(min(d[j], d_end), 0.5 * (d[j] + d_end - v[j] * (t[j + 1] - t[j])))
+    first_clear = -1
+    for j in range(s_n):
+        if d[j] >= clearance:
+            first_clear = j
+            break
+    thr_s = np.full(s_n, clearance)
+    thr_i = np.full(s_n - 1, clearance)
+    if d[0] < clearance:  # start inside the margin: do not get closer until clear
+        stop = first_clear if first_clear >= 0 else s_n
+        for j in range(min(stop, s_n)):
+            thr_s[j] = d[0] - escape
+        for j in range(min(stop, s_n - 1)):
+            thr_i[j] = d[0] - escape
+    bad = np.empty(s_n - 1, np.bool_)
+    split = np.empty(s_n - 1, np.bool_)
+    n_bad = 0
+    first_bad = -1
+    n_split = 0
+    for j in range(s_n - 1):
+        bad[j] = (lb[j] < thr_i[j] - eps) or (d[j + 1] < thr_s[j + 1] - eps)
+        split[j] = bad[j] and d[j] >= thr_s[j] and d[j + 1] >= thr_s[j + 1]
+        if bad[j]:
+            n_bad += 1
+            if first_bad < 0:
+                first_bad = j
+        if split[j]:
+            n_split += 1
+    lb_min = d[0] if s_n == 1 else lb.min()
+    k_min = int(np.argmin(d_raw))
+    stats = (first_clear, n_bad, first_bad, n_split, k_min)
+    return d, lb, thr_s, thr_i, bad, split, lb_min, stats
 
 
 # ---------------------------------------------------------------------------------------------
-# prediction (``planner.prediction``)
+# prediction (``planner.prediction``) and the replan's window (``planner.rhp``)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -559,91 +592,31 @@ def fit_line(t, p, t_ref, outlier_min, mad_factor):  # pragma: no cover - compil
 
 
 @njit(cache=True, nogil=True)
-def interval_bounds(
-    knots, coeffs, t, v, d_raw, cap, clearance, escape, eps
+def fit_motion(
+    t, p, t_ref, outlier_min, mad_factor, fit_vertical, max_speed, stale
 ):  # pragma: no cover - compiled
-    """One level of ``planner.safety``'s certified check on samples ``t`` (S,) with speed
-    bounds ``v`` (S-1,) and distances ``d_raw`` (S,) (inf beyond the query radius).
-
-    Returns d (S,) (capped at ``cap``), the certified interval bounds lb (S-1,), the
-    thresholds of samples (S,) and intervals (S-1,), the violating intervals (S-1,) bool,
-    those to halve (both samples fine, the bound not) (S-1,) bool, the lowest bound (d[0]
-    when there is no interval) and (first sample with d >= clearance, violating intervals,
-    the first of them, intervals to halve, the sample of the smallest ``d_raw``), -1 for
-    none. Element by element the same arithmetic as the numpy code
-    it replaced (the bound 0.5 (d_j + d_end - V h), d_end the interval's own end point's
-    distance: d_{j+1} less any position jump at a knot)."""
-    s_n = t.shape[0]
-    jumps = knot_jumps(knots, coeffs, t)
-    d = np.empty(s_n)
-    for j in range(s_n):
-        d[j] = min(d_raw[j], cap)
-    lb = np.empty(s_n - 1)
-    for j in range(s_n - 1):
-        d_end = d[j + 1] - jumps[j]
-        lb[j] = min(min(d[j], d_end), 0.5 * (d[j] + d_end - v[j] * (t[j + 1] - t[j])))
-    first_clear = -1
-    for j in range(s_n):
-        if d[j] >= clearance:
-            first_clear = j
-            break
-    thr_s = np.full(s_n, clearance)
-    thr_i = np.full(s_n - 1, clearance)
-    if d[0] < clearance:  # start inside the margin: do not get closer until clear
-        stop = first_clear if first_clear >= 0 else s_n
-        for j in range(min(stop, s_n)):
-            thr_s[j] = d[0] - escape
-        for j in range(min(stop, s_n - 1)):
-            thr_i[j] = d[0] - escape
-    bad = np.empty(s_n - 1, np.bool_)
-    split = np.empty(s_n - 1, np.bool_)
-    n_bad = 0
-    first_bad = -1
-    n_split = 0
-    for j in range(s_n - 1):
-        bad[j] = (lb[j] < thr_i[j] - eps) or (d[j + 1] < thr_s[j + 1] - eps)
-        split[j] = bad[j] and d[j] >= thr_s[j] and d[j + 1] >= thr_s[j + 1]
-        if bad[j]:
-            n_bad += 1
-            if first_bad < 0:
-                first_bad = j
-        if split[j]:
-            n_split += 1
-    lb_min = d[0] if s_n == 1 else lb.min()
-    k_min = int(np.argmin(d_raw))
-    stats = (first_clear, n_bad, first_bad, n_split, k_min)
-    return d, lb, thr_s, thr_i, bad, split, lb_min, stats
-
-
-# ---------------------------------------------------------------------------------------------
-# detection costs (``planner.detectability.detectability_costs``)
-
-
-@njit(cache=True, nogil=True)
-def range_costs(scores, hidden_cost, span_floor_fraction):  # pragma: no cover - compiled
-    """The ``"range"`` cost of every candidate of a replan (``scores`` (M,), all steps):
-    (R_best - R) / span clipped to [0, 1] for the visible views (0 < R < inf), R_best and
-    span = max(R_best - R_worst, floor x R_best) over all of them; ``hidden_cost`` for the
-    others (hidden: 0; unscored: NaN)."""
-    m = scores.shape[0]
-    out = np.full(m, hidden_cost)
-    best = -np.inf
-    worst = np.inf
-    n_vis = 0
-    for i in range(m):
-        r = scores[i]
-        if r > 0 and r < np.inf:
-            n_vis += 1
-            best = max(best, r)
-            worst = min(worst, r)
-    if n_vis == 0:
-        return out
-    span = max(best - worst, span_floor_fraction * best)
-    for i in range(m):
-        r = scores[i]
-        if r > 0 and r < np.inf:
-            out[i] = min(max((best - r) / span, 0.0), 1.0)
-    return out
+    """``planner.prediction``'s constant-velocity model from stamps ``t`` (n,) (distinct,
+    sorted) and positions ``p`` (n, 3): ``fit_line`` (n >= 2; one observation: that
+    position, zero velocity), the vertical velocity zeroed unless ``fit_vertical``, the
+    speed clipped to ``max_speed``, the velocity zeroed when ``stale``. Returns (p_ref (3,),
+    v (3,), outliers dropped)."""
+    n = t.shape[0]
+    if n >= 2:
+        p_ref, v, n_out = fit_line(t, p, t_ref, outlier_min, mad_factor)
+    else:
+        p_ref = p[n - 1].copy()
+        v = np.zeros(3)
+        n_out = 0
+    if not fit_vertical:
+        v[2] = 0.0
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if speed > max_speed:
+        k = max_speed / speed
+        for a in range(3):
+            v[a] = v[a] * k
+    if stale:
+        v[:] = 0.0
+    return p_ref, v, n_out
 
 
 @njit(cache=True, nogil=True)
@@ -677,6 +650,39 @@ def window_geometry(
     return times, feet, centres, layers, z_min
 
 
+# ---------------------------------------------------------------------------------------------
+# yaw (``planner.yaw``)
+
+
+@njit(cache=True, nogil=True)
+def yaw_track(t, cam, tgt, yaw0, rate_max, min_range):  # pragma: no cover - compiled
+    """``planner.yaw.yaw_profile``'s rate-limited pointing: (yaw (M,), bearing (M,)) from the
+    camera positions ``cam`` (M, 3) at the target positions ``tgt`` (M, 3), starting at
+    ``yaw0``: each sample turns the shortest way towards the bearing, by at most
+    ``rate_max`` times the time step; below ``min_range`` horizontally the last bearing is
+    held."""
+    m = t.shape[0]
+    yaw = np.empty(m)
+    bearing = np.empty(m)
+    two_pi = 2.0 * math.pi
+    prev = yaw0
+    held = prev  # last defined bearing (unwrapped), for the undefined-range case
+    for k in range(m):
+        dx = tgt[k, 0] - cam[k, 0]
+        dy = tgt[k, 1] - cam[k, 1]
+        if math.hypot(dx, dy) >= min_range:
+            want = prev + ((math.atan2(dy, dx) - prev + math.pi) % two_pi - math.pi)
+        else:
+            want = held
+        held = want
+        bearing[k] = want
+        if k:
+            step = rate_max * (t[k] - t[k - 1])
+            prev += min(max(want - prev, -step), step)
+        yaw[k] = prev
+    return yaw, bearing
+
+
 @njit(cache=True, nogil=True)
 def yaw_on_plan(
     knots, coeffs, n_samples, p_ref, v, t_ref, target_height, yaw0, rate_max, min_range
@@ -703,32 +709,35 @@ def yaw_on_plan(
     return ts, yaw, bearing
 
 
+# ---------------------------------------------------------------------------------------------
+# detection costs (``planner.detectability.detectability_costs``)
+
+
 @njit(cache=True, nogil=True)
-def fit_motion(
-    t, p, t_ref, outlier_min, mad_factor, fit_vertical, max_speed, stale
-):  # pragma: no cover - compiled
-    """``planner.prediction``'s constant-velocity model from stamps ``t`` (n,) (distinct,
-    sorted) and positions ``p`` (n, 3): ``fit_line`` (n >= 2; one observation: that
-    position, zero velocity), the vertical velocity zeroed unless ``fit_vertical``, the
-    speed clipped to ``max_speed``, the velocity zeroed when ``stale``. Returns (p_ref (3,),
-    v (3,), outliers dropped)."""
-    n = t.shape[0]
-    if n >= 2:
-        p_ref, v, n_out = fit_line(t, p, t_ref, outlier_min, mad_factor)
-    else:
-        p_ref = p[n - 1].copy()
-        v = np.zeros(3)
-        n_out = 0
-    if not fit_vertical:
-        v[2] = 0.0
-    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if speed > max_speed:
-        k = max_speed / speed
-        for a in range(3):
-            v[a] = v[a] * k
-    if stale:
-        v[:] = 0.0
-    return p_ref, v, n_out
+def range_costs(scores, hidden_cost, span_floor_fraction):  # pragma: no cover - compiled
+    """The ``"range"`` cost of every candidate of a replan (``scores`` (M,), all steps):
+    (R_best - R) / span clipped to [0, 1] for the visible views (0 < R < inf), R_best and
+    span = max(R_best - R_worst, floor x R_best) over all of them; ``hidden_cost`` for the
+    others (hidden: 0; unscored: NaN)."""
+    m = scores.shape[0]
+    out = np.full(m, hidden_cost)
+    best = -np.inf
+    worst = np.inf
+    n_vis = 0
+    for i in range(m):
+        r = scores[i]
+        if r > 0 and r < np.inf:
+            n_vis += 1
+            best = max(best, r)
+            worst = min(worst, r)
+    if n_vis == 0:
+        return out
+    span = max(best - worst, span_floor_fraction * best)
+    for i in range(m):
+        r = scores[i]
+        if r > 0 and r < np.inf:
+            out[i] = min(max((best - r) / span, 0.0), 1.0)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
