@@ -234,6 +234,40 @@ class RenderedView:
         return self.label != LABEL_EMPTY
 
 
+_KNN_PILOT_MIN_POINTS = 20_000  # splat_radii pilots its first pass on larger clouds
+_KNN_PILOT_SLABS = 8  # ... on this many slabs across the cloud's x order
+_KNN_PILOT_SLAB_CELLS = 6.0  # ... each this many cells wide in x
+
+
+def _first_pass_settles_few(pts: np.ndarray, cell: float, knn_k: int, max_m: float) -> bool:
+    """Whether a first ``knn_pass`` with ``cell`` would settle under 80 % of the points of
+    ``pts`` (P, 3) float32, sorted by voxel (x first, as ``voxel_downsample`` leaves them):
+    the pass is tried on a few slabs of consecutive points about ``_KNN_PILOT_SLAB_CELLS``
+    cells wide in x, on every 8th point at least two cells inside a slab's x-range. Only a
+    guess of the cost, never of a result: every pass is exact whatever cell it uses."""
+    n = len(pts)
+    extent = float(pts[-1, 0] - pts[0, 0])
+    if not extent > 0:
+        return False
+    width = max(64, int(n * _KNN_PILOT_SLAB_CELLS * cell / extent))
+    if _KNN_PILOT_SLABS * width > n // 4:
+        return False  # a small or narrow cloud: the pilot would cost a pass
+    settled = tried = 0
+    for j in range(_KNN_PILOT_SLABS):
+        a = (2 * j + 1) * n // (2 * _KNN_PILOT_SLABS) - width // 2
+        slab = np.ascontiguousarray(pts[a : a + width])
+        x = slab[:, 0]
+        todo = (x >= x[0] + 2.0 * cell) & (x <= x[-1] - 2.0 * cell)
+        todo[np.arange(len(slab)) % 8 != 0] = False
+        m = int(np.count_nonzero(todo))
+        if m == 0:
+            continue
+        out = np.full(len(slab), np.nan, np.float32)
+        settled += max(_k.knn_pass(slab, todo, float(cell), int(knn_k), float(max_m), out), 0)
+        tried += m
+    return tried > 0 and settled < 0.8 * tried
+
+
 def splat_radii(
     xyz: np.ndarray,
     *,
@@ -261,6 +295,9 @@ def splat_radii(
     if len(pts) > knn_k:
         todo = np.ones(len(pts), bool)
         out = np.full(len(pts), np.nan, np.float32)
+        if len(pts) >= _KNN_PILOT_MIN_POINTS and cell < max_spacing_m:
+            if _first_pass_settles_few(pts, cell, knn_k, max_spacing_m):
+                cell *= 2.0  # a sparse cloud: its first pass would settle few points
         while True:
             last = cell >= max_spacing_m
             if last:  # every point settles: its 27 cells reach beyond max_spacing_m

@@ -423,6 +423,21 @@ def test_splat_radii_are_the_brute_force_kth_neighbour():
         RenderParams(knn_k=9)
 
 
+def test_the_first_pass_pilot_changes_the_cost_not_the_radii(monkeypatch):
+    """On a sparse cloud the pilot starts the search at a coarser cell; the radii are those
+    of the search without it (itself tested against brute force above)."""
+    import darhp.planner.render as render_mod
+
+    rng = np.random.default_rng(14)
+    ground = _plane(rng, [0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 60.0, 20.0, 40_000, (9, 9, 9))
+    pts = voxel_downsample(ground, 0.05).xyz  # spacing ~0.17 m: sparse for 0.2 m cells
+    assert render_mod._first_pass_settles_few(pts, 0.2, 6, 0.6)
+    kw = dict(splat_scale=2.0, knn_k=6, max_spacing_m=0.6, min_spacing_m=0.05)
+    with_pilot = splat_radii(pts, **kw)
+    monkeypatch.setattr(render_mod, "_KNN_PILOT_MIN_POINTS", 10**12)
+    np.testing.assert_array_equal(with_pilot, splat_radii(pts, **kw))
+
+
 def test_prepared_blocks_are_the_sorted_reference():
     """Points grouped by level, then block (numbered in key order), voxel order kept inside;
     offsets, bounds and pads as a numpy reference computes them."""
