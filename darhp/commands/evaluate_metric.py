@@ -74,6 +74,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="CLIPS_JSONL",
         help="no clips: recompute the tables from a run's clips.jsonl (e.g. a partial run)",
     )
+    parser.add_argument(
+        "--rescore",
+        action="store_true",
+        help="with --analyse: recompute the planner-render scores of --variants for the recorded "
+        "clips (e.g. a new variant), keeping their footage and tracker results",
+    )
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
     add_detector_model_argument(parser)
     add_parallel_arguments(parser)
@@ -129,6 +135,7 @@ def main(args: argparse.Namespace) -> int:
         variants=names,
         bootstrap=args.bootstrap,
         analyse=args.analyse,
+        rescore=args.rescore,
         detector_model=getattr(args, "detector_model", None),
         workers=getattr(args, "workers", None),
         scheduler=getattr(args, "scheduler", None),

@@ -79,7 +79,12 @@ def variants() -> dict[str, dict[str, Any]]:
     }
     for name in ("paper", "collins", "window2", "window3", "window3_weighted"):
         v[f"crop4_{name}"] = {**v[name], "crop_factor": 4.0, "crop_px": 48}
-    return v
+    # the score times (visible actor pixels / min_actor_px) ** gamma
+    for name in ("paper", "collins", "crop4_paper", "crop4_collins"):
+        for gamma in (1, 2):
+            v[f"{name}_px{gamma}"] = {**v[name], "size_exponent": float(gamma)}
+    # every variant says what it renders and how it weighs size, whatever the defaults are
+    return {k: {"crop_factor": 0.0, "size_exponent": 0.0, **o} for k, o in v.items()}
 
 
 def variant_params(names: Sequence[str] | None = None, base: Any = None) -> dict[str, Any]:
@@ -160,6 +165,9 @@ class ClipResult:
     planner_actor_px, planner_visible_fraction : the planner render's visible actor
         pixels and visible share (default camera, no crop).
     footage_actor_px : true actor pixels in the first footage frame.
+    footage_scores : ``FOOTAGE_PREFIX`` + variant -> the same score computed on the first
+        footage frame with its true actor mask (an oracle: what the score would say if the
+        planner's render were the camera's image; uncropped variants only).
     visible_frames : frames with a true box.
     trackers : tracker -> {"mean_iou", "frac_iou_ge_0_4"}.
     wall_s : seconds this clip took.
@@ -171,6 +179,7 @@ class ClipResult:
     planner_actor_px: int = 0
     planner_visible_fraction: float = float("nan")
     footage_actor_px: int = 0
+    footage_scores: dict[str, float] = field(default_factory=dict)
     visible_frames: int = 0
     trackers: dict[str, dict[str, float]] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -276,9 +285,84 @@ def _scene_assets(seed: int, kind: str, points: int, duration_s: float) -> tuple
     return world, bg, actor
 
 
+FOOTAGE_PREFIX = "footage:"
+
+
+def footage_scores(frame: Any, variant_params: Mapping[str, Any]) -> dict[str, float]:
+    """Each uncropped variant's score on a footage frame with its true actor mask (0 when
+    the frame has no actor or no background pixel), keyed ``FOOTAGE_PREFIX + name``."""
+    from ...planner.detectability import size_weighted, variance_ratio
+
+    out: dict[str, float] = {}
+    mask = np.asarray(frame.actor_mask, dtype=bool)
+    for name, params in variant_params.items():
+        if params.crop_factor != 0:
+            continue  # a crop is a render setting: the footage is already at full resolution
+        try:
+            r = float(variance_ratio(frame.rgb, mask, params=params))
+        except ValueError:
+            r = 0.0
+        px = np.array([mask.sum()])
+        out[FOOTAGE_PREFIX + name] = float(
+            size_weighted(np.array([r]), px, params.min_actor_px, params.size_exponent)[0]
+        )
+    return out
+
+
+def score_of(result: ClipResult, name: str) -> float:
+    """A clip's score by name: a planner-render variant or a ``FOOTAGE_PREFIX`` oracle."""
+    if name.startswith(FOOTAGE_PREFIX):
+        return result.footage_scores[name]
+    return result.scores[name]
+
+
 def scene_duration_s() -> float:
     """The walk's duration in every clip scene (the default mission length)."""
     return 60.0
+
+
+def planner_scores(
+    spec: ClipSpec, variant_params: Mapping[str, Any]
+) -> tuple[dict[str, float], int, float]:
+    """(variant -> score, visible actor pixels, visible fraction) of the planner's render of
+    a clip's first pose: from the nominal viewpoint, looking at the actor's centre (the pixel
+    counts from the first uncropped variant; 0 and NaN without one)."""
+    from ...planner.detectability import score_viewpoints_detail
+    from ...planner.render import RenderParams
+
+    world, bg, actor = _scene_assets(
+        spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s()
+    )
+    pose0 = world.track.pose_at(spec.t0_s)
+    th = TARGET_HEIGHT_M
+    ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
+    eye0 = (
+        pose0.p_enu_m
+        + np.array([0.0, 0.0, th])
+        + spec.distance_m
+        * np.array([ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
+    )
+    cam = RenderParams().camera()
+    scores: dict[str, float] = {}
+    px, vis = 0, float("nan")
+    for name, params in variant_params.items():
+        d = score_viewpoints_detail(
+            cam, bg, actor, [pose0], [eye0[None]], params, target_height_m=th
+        )[0]
+        scores[name] = float(d.scores[0])
+        if params.crop_factor == 0 and px == 0:
+            px, vis = int(d.actor_px[0]), float(d.visible_fraction[0])
+    return scores, px, vis
+
+
+def rescore_clip(
+    item: tuple[ClipSpec, ClipResult], variant_params: Mapping[str, Any]
+) -> ClipResult:
+    """A recorded clip with the planner-render scores of ``variant_params`` recomputed (added
+    or replaced); its footage results and trackers are kept (they do not depend on the score)."""
+    spec, result = item
+    scores = planner_scores(spec, variant_params)[0]
+    return dataclasses.replace(result, scores={**result.scores, **scores})
 
 
 def run_clip(
@@ -290,35 +374,16 @@ def run_clip(
     """Render, track and score one clip (pure: the result depends only on the arguments).
     ``detector``: the ``sim.eval.detector.ActorDetector`` "Detector" uses (default: the
     cached model)."""
-    from ...planner.detectability import score_viewpoints_detail
-    from ...planner.render import RenderParams
     from .footage import FootageCamera
     from .trackers import make_tracker, run_tracker
 
     t_wall = time.perf_counter()
-    world, bg, actor = _scene_assets(
-        spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s()
-    )
+    world = _scene_assets(spec.scene_seed, spec.scene_kind, spec.points, scene_duration_s())[0]
     res = ClipResult(spec.clip_id, spec.group)
-    # the planner's view of the first pose: from the nominal viewpoint, at the actor's centre
-    pose0 = world.track.pose_at(spec.t0_s)
-    th = TARGET_HEIGHT_M
-    ce, se = math.cos(spec.elevation_rad), math.sin(spec.elevation_rad)
-    eye0 = (
-        pose0.p_enu_m
-        + np.array([0.0, 0.0, th])
-        + spec.distance_m
-        * np.array([ce * math.cos(spec.azimuth_rad), ce * math.sin(spec.azimuth_rad), se])
+    res.scores, res.planner_actor_px, res.planner_visible_fraction = planner_scores(
+        spec, variant_params
     )
-    cam = RenderParams().camera()
-    for name, params in variant_params.items():
-        d = score_viewpoints_detail(
-            cam, bg, actor, [pose0], [eye0[None]], params, target_height_m=th
-        )[0]
-        res.scores[name] = float(d.scores[0])
-        if params.crop_factor == 0 and res.planner_actor_px == 0:
-            res.planner_actor_px = int(d.actor_px[0])
-            res.planner_visible_fraction = float(d.visible_fraction[0])
+    th = TARGET_HEIGHT_M
     # footage
     fcam = FootageCamera(spec.width_px, spec.height_px, spec.hfov_deg, seed=spec.seed)
     frames = [
@@ -326,6 +391,7 @@ def run_clip(
         for p, t in zip(clip_camera_poses(spec, world.track, th), clip_times(spec))
     ]
     res.footage_actor_px = int(frames[0].actor_mask.sum())
+    res.footage_scores = footage_scores(frames[0], variant_params)
     res.visible_frames = sum(f.actor_box is not None for f in frames)
     for name in tracker_names:
         tr = run_tracker(make_tracker(name, detector=detector), frames)
@@ -511,7 +577,7 @@ def correlation_table(
     n_pool_boot = max(n_boot // 5, 50)
     boot_clips = rng.integers(0, len(results), size=(n_pool_boot, len(results)))
     for v in variant_names:
-        x = np.array([r.scores[v] for r in results])
+        x = np.array([score_of(r, v) for r in results])
         per: dict[str, Any] = {}
         within_rho = []
         for t in tracker_names:
@@ -688,7 +754,7 @@ def scatter_plots(
 
     files = []
     for v in variant_names:
-        x = np.array([r.scores[v] for r in results])
+        x = np.array([score_of(r, v) for r in results])
         fig, axes = plt.subplots(
             1, len(tracker_names), figsize=(3.0 * len(tracker_names), 3.0), squeeze=False
         )
@@ -728,6 +794,8 @@ class MetricSpec:
     bootstrap : bootstrap resamples of the mean-IOU table (a fifth, at least 50, for the
         fraction-of-frames one).
     analyse : a run's ``clips.jsonl`` to recompute the tables from instead of running clips.
+    rescore : with ``analyse``: recompute the planner-render scores of ``variants`` for the
+        recorded clips (``rescore_clip``), keeping their footage and tracker results.
     detector_model : the Detector's model file, or None for the cached default model.
     workers, scheduler : where the clips go (``sim.eval.parallel.TaskRunner``).
     """
@@ -746,6 +814,7 @@ class MetricSpec:
     variants: tuple[str, ...] | None = None
     bootstrap: int = 1000
     analyse: Path | None = None
+    rescore: bool = False
     detector_model: Path | None = None
     workers: int | None = None
     scheduler: str | None = None
@@ -790,6 +859,18 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
     if spec.analyse is not None:
         specs, results = read_clips(spec.analyse)
         seeds = sorted({s.scene_seed for s in specs})
+        if spec.rescore:
+            by_spec = {s.clip_id: s for s in specs}
+            fn = functools.partial(rescore_clip, variant_params=dict(vparams))
+            with (
+                TaskRunner(spec.workers, spec.scheduler) as runner,
+                _progress_bar(len(results)) as bar,
+            ):
+                rescored = []
+                for r in runner.map(fn, [(by_spec[r.clip_id], r) for r in results], chunksize=8):
+                    rescored.append(r)
+                    bar.update(1)
+            results = sorted(rescored, key=lambda r: r.clip_id)
         trackers = [t for t in trackers if all(t in r.trackers for r in results)]
         vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
     else:
@@ -830,10 +911,13 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
     used = usable(results)
     if len({r.group for r in used}) < 2:
         raise MetricError("fewer than 2 usable view spheres; nothing to correlate")
-    table = correlation_table(used, list(vparams), trackers, n_boot=spec.bootstrap, seed=spec.seed)
+    oracles = sorted({k for r in used for k in r.footage_scores})
+    oracles = [k for k in oracles if all(k in r.footage_scores for r in used)]
+    names = [*vparams, *oracles]
+    table = correlation_table(used, names, trackers, n_boot=spec.bootstrap, seed=spec.seed)
     table_frac = correlation_table(
         used,
-        list(vparams),
+        names,
         trackers,
         success="frac_iou_ge_0_4",
         n_boot=max(spec.bootstrap // 5, 50),
