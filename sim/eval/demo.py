@@ -241,6 +241,14 @@ class Demo:
         self.mcfg = MissionConfig(duration_s=a.duration_s, footage_fps=a.fps)
         self._say(f"building the world (seed {a.seed}, {a.points} background points)")
         self.world = make_world(seed=a.seed, points=a.points, duration_s=max(a.duration_s, 1.0))
+        # as `darhp warmup` before the service (systemd's ExecStartPre): the first run after an
+        # install compiles the planner's kernels once (about a minute on two cores); the
+        # service then loads them from the numba cache instead of spending the takeoff
+        # timeout on them
+        from ...service.warmup import warm_up
+
+        self._say("warming up the planner's kernels (compiled once after an install)")
+        self._say(f"planner warm: {warm_up(self.pcfg).summary()}")
         p_start, yaw_start = start_pose(self.world, self.pcfg, self.mcfg)
         self.home_enu = np.array([p_start[0], p_start[1], 0.0])
         self.frame = MapFrame(offset_enu_m=-self.home_enu)
