@@ -8,11 +8,14 @@ in a fraction of it. Fewer calls matter as much as faster ones, so each stage ma
 two.
 
 Each kernel does the arithmetic of the numpy code it replaced. Where that code was
-element-wise or summed in a fixed order (the DAG search, the graph's reach, steps and
-counts, the window geometry, the range costs, the check's interval bounds) the operations
-are the same in the same order and the results bit-identical, tie-breaks included; where
-numpy left the order to BLAS or ``einsum`` (the closed form's products, polynomial sums, the
-fit's means) they agree to rounding. The tests compare every kernel with the numpy code it
+element-wise or summed in a fixed order (the DAG search, the window geometry, the range
+costs, the check's interval bounds) the operations are the same in the same order and the
+results bit-identical, tie-breaks included. Where numpy left the order to BLAS or
+``einsum`` (which may fuse a multiply-add) the kernels sum in plain order and agree to
+rounding: the closed form's products, polynomial sums, the fit's means, the consistency
+costs; the graph's reach, steps and blocked counts compare such squared distances with
+bounds, and give the same masks and counts (an ulp moves no comparison unless a distance
+sits within an ulp of its bound). The tests compare every kernel with the numpy code it
 replaced on random inputs.
 
 The callers validate their inputs (or let a kernel report what it found wrong through a
@@ -150,7 +153,7 @@ def layered_shortest_path(
 
 @njit(cache=True, nogil=True, inline="always")
 def _sq_dist(ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
-    """(a - b) . (a - b) summed x, y, z in that order (as the einsum it replaced)."""
+    """(a - b) . (a - b) summed x, y, z in that order."""
     dx = ax - bx
     dy = ay - by
     dz = az - bz
@@ -808,3 +811,50 @@ def closed_form(
             r = ac[i, k] - (state[i, k] if i < 3 else 0.0)
             residual = max(residual, abs(r))
     return c, bad, cost, residual
+
+
+# ---------------------------------------------------------------------------------------------
+# the consistency term of the DAG's node costs (``planner.rhp``)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _interp(x, xp, fp, a):  # pragma: no cover - compiled
+    """``np.interp(x, xp, fp[:, a])`` for one x, as numpy computes it: the end values
+    outside [xp[0], xp[-1]], fp at a sample hit exactly, else slope (x - xp_j) + fp_j."""
+    n = xp.shape[0]
+    if x < xp[0]:
+        return fp[0, a]
+    if x > xp[n - 1]:
+        return fp[n - 1, a]
+    if n == 1:
+        return fp[0, a]
+    j = 0
+    while j < n - 1 and xp[j + 1] <= x:
+        j += 1
+    if j == n - 1 or xp[j] == x:
+        return fp[j, a]
+    slope = (fp[j + 1, a] - fp[j, a]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j, a]
+
+
+@njit(cache=True, nogil=True)
+def consistency_costs(
+    t_prev, off_prev, times, centres, pts, offsets, kappa
+):  # pragma: no cover - compiled
+    """(M,) kappa times the distance between each candidate's offset from its step's actor
+    centre and the previous plan's offset ``off_prev`` (K, 3) at the step's time
+    (interpolated between its knot times ``t_prev`` (K,), as ``np.interp``); the layers
+    stacked in ``pts`` (rows ``offsets[i]:offsets[i + 1]``), their times (L,) and centres
+    (L, 3)."""
+    out = np.empty(pts.shape[0])
+    want = np.empty(3)
+    for i in range(offsets.shape[0] - 1):
+        for a in range(3):
+            want[a] = _interp(times[i], t_prev, off_prev, a)
+        for m in range(offsets[i], offsets[i + 1]):
+            s = 0.0
+            for a in range(3):
+                dev = (pts[m, a] - centres[i, a]) - want[a]
+                s += dev * dev
+            out[m] = kappa * math.sqrt(s)
+    return out

@@ -1179,12 +1179,18 @@ class RecedingHorizonPlanner:
         off_prev = np.asarray(prev.viewpoints_enu_m) - np.asarray(prev.report.actor_p_enu_m)
         if off_prev.shape != (len(t_prev), 3) or not np.isfinite(off_prev).all():
             return None
-        out = []
-        for t, centre, layer in zip(ctx.times[1:], ctx.centres, ctx.layers):
-            want = np.array([np.interp(t, t_prev, off_prev[:, a]) for a in range(3)])
-            dev = layer - centre - want
-            out.append(kappa * np.sqrt(np.einsum("ij,ij->i", dev, dev)))
-        return out
+        # every step at once, compiled (np.interp's arithmetic; tested bit-identical)
+        _, pts, offsets = _stack(ctx.x0.p, ctx.layers)
+        flat = _sk.consistency_costs(
+            np.array(t_prev),
+            np.array(off_prev, dtype=np.float64, order="C"),
+            np.array(ctx.times[1:]),
+            np.array(ctx.centres, dtype=np.float64, order="C"),
+            pts,
+            offsets,
+            float(kappa),
+        )
+        return _split(flat, offsets)
 
     def _search(self, ctx: _Ctx, graph: _ClearanceGraph | None, scorer: _Scorer) -> _Search:
         """Stages 4-5: score the reachable candidates and search the DAG, with the search's own

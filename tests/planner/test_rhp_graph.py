@@ -194,3 +194,48 @@ def test_window_geometry_equals_the_numpy_code_it_replaced():
         assert z_min == ref_centres[:, 2].min()
         for got, ref in zip(spheres, view_spheres_at(ref_centres, vs)):
             np.testing.assert_array_equal(got, ref)
+
+
+def test_consistency_costs_equal_the_numpy_code_they_replaced():
+    """The consistency term of the node costs in one compiled pass against the numpy loop
+    it replaced (``np.interp`` per axis, the offset's distance, times kappa), with step
+    times before, between, on and after the previous plan's knots: the interpolated
+    offsets bit for bit, the distances to rounding (numpy's einsum may fuse a
+    multiply-add; the kernel sums x, y, z in plain order)."""
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(47)
+    for trial in range(200):
+        k = int(rng.integers(1, 6))
+        t_prev = np.cumsum(rng.uniform(0.2, 1.5, k)) + 100.0
+        off_prev = rng.normal(0, 5, (k, 3))
+        n_steps = int(rng.integers(1, 6))
+        times = np.sort(rng.uniform(t_prev[0] - 1.0, t_prev[-1] + 1.0, n_steps))
+        if trial % 3 == 0:  # exactly on the previous knots
+            times = rng.choice(t_prev, n_steps)
+        centres = rng.normal(0, 10, (n_steps, 3))
+        layers = [c + rng.normal(0, 5, (int(rng.integers(0, 9)), 3)) for c in centres]
+        kappa = float(rng.uniform(0, 2))
+        ref = []
+        for t, centre, layer in zip(times, centres, layers):
+            want = np.array([np.interp(t, t_prev, off_prev[:, a]) for a in range(3)])
+            dev = layer - centre - want
+            ref.append(kappa * np.sqrt(np.einsum("ij,ij->i", dev, dev)))
+        pts = np.concatenate(layers)
+        offsets = np.array([0, *np.cumsum([len(layer) for layer in layers])], np.int64)
+        got = sk.consistency_costs(t_prev, off_prev, times, centres, pts, offsets, kappa)
+        np.testing.assert_allclose(got, np.concatenate(ref), rtol=1e-14, atol=1e-14)
+        # the interpolation itself is np.interp's to the bit: a candidate at its centre (0)
+        # costs |want|, which both sides sum in plain order here
+        for t in times:
+            w = [float(np.interp(t, t_prev, off_prev[:, a])) for a in range(3)]
+            one = sk.consistency_costs(
+                t_prev,
+                off_prev,
+                np.array([t]),
+                np.zeros((1, 3)),
+                np.zeros((1, 3)),
+                np.array([0, 1], np.int64),
+                1.0,
+            )
+            assert one[0] == math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
