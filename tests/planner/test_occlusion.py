@@ -201,23 +201,16 @@ def test_numba_detail_equals_numpy_reference(random_scene, actor):
     layers = view_spheres(poses, vs)
     cam = PinholeCamera(64, 48)
     prep = prepare_actor_cloud(actor, bg)
+    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0)
     for weighted in (True, False):
-        got = score_viewpoints_detail(
-            cam,
-            bg,
-            prep,
-            poses,
-            layers,
-            DetectabilityParams(crop_factor=0.0, size_exponent=0.0),
-            weighted=weighted,
-        )
+        got = score_viewpoints_detail(cam, bg, prep, poses, layers, dp, weighted=weighted)
         ref = score_viewpoints_detail(
             cam,
             bg,
             prep,
             poses,
             layers,
-            DetectabilityParams(crop_factor=0.0, size_exponent=0.0),
+            dp,
             weighted=weighted,
             backend="numpy",
         )
