@@ -8,6 +8,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from darhp.comms import codec
 from darhp.comms.config import CommsConfig, LimitsConfig
@@ -110,7 +111,9 @@ def test_each_cloud_key_keeps_only_its_latest_payload(isolated_pair, monkeypatch
         open_session(b_cfg) as sb,
         InputSubscriber(sb, b_cfg, store, query_latest=False) as sub,
     ):
-        pub = sa.declare_publisher("rx/map/cloud")
+        # BLOCK: a publisher that drops under congestion (zenoh's default for put) could
+        # lose one of the burst before the receiver ever sees it; this counts the receiver
+        pub = sa.declare_publisher("rx/map/cloud", congestion_control=zenoh.CongestionControl.BLOCK)
         t = iter(np.arange(100.0, 200.0, 0.05))
         assert _wait(
             lambda: (
