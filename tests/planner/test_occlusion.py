@@ -29,6 +29,12 @@ from darhp.sim.world.synthetic import box_actor, patch_yard
 TARGET_H = 0.9  # look-at height above the actor's feet (ViewSphereParams default)
 
 
+def uncropped(**kw) -> DetectabilityParams:
+    """The score on the scoring camera as given and without the size term: what these tests
+    compare with ``render_view`` of that camera (the defaults crop and weigh by size)."""
+    return DetectabilityParams(crop_factor=0.0, size_exponent=0.0, **kw)
+
+
 def _wall_map(
     rng: np.random.Generator, wall_x_m: float, top_m: float, spacing_m: float = 0.08
 ) -> RgbCloud:
@@ -68,7 +74,7 @@ def test_actor_fully_behind_a_wall_costs_exactly_the_maximum(actor):
     # 3.0 - (3.0 - 4.0) * 4.53 / 2.0 = 5.3 m at the actor: all of it is hidden
     rng = np.random.default_rng(0)
     bg = prepare_background(_wall_map(rng, 2.5, 4.0), RenderParams())
-    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0)
+    dp = uncropped()
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.4)
     hidden, clear = _eyes_facing(+1), _eyes_facing(-1)
     d = score_viewpoints_detail(
@@ -97,32 +103,15 @@ def test_min_actor_px_is_the_threshold(actor):
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.0)
     cam = RenderParams().camera()
     eyes = _eyes_facing(+1)
-    d1 = score_viewpoints_detail(
-        cam,
-        bg,
-        actor,
-        [pose],
-        [eyes],
-        DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=1),
-    )[0]
+    d1 = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], uncropped(min_actor_px=1))[0]
     assert np.all(d1.actor_px < d1.unoccluded_px) and np.any(d1.actor_px >= 2)  # partly hidden
     for j in np.nonzero(d1.actor_px >= 2)[0]:
         k = int(d1.actor_px[j])
         at = score_viewpoints_detail(
-            cam,
-            bg,
-            actor,
-            [pose],
-            [eyes[j : j + 1]],
-            DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=k),
+            cam, bg, actor, [pose], [eyes[j : j + 1]], uncropped(min_actor_px=k)
         )[0]
         above = score_viewpoints_detail(
-            cam,
-            bg,
-            actor,
-            [pose],
-            [eyes[j : j + 1]],
-            DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=k + 1),
+            cam, bg, actor, [pose], [eyes[j : j + 1]], uncropped(min_actor_px=k + 1)
         )[0]
         assert at.scores[0] == d1.scores[j] and at.scores[0] > 0
         assert above.scores[0] == 0.0 and above.actor_px[0] == k
@@ -173,7 +162,7 @@ def test_visible_pixels_are_scored_exactly(actor):
     cam = params.camera()
     pose = Pose.from_xyz_yaw(np.zeros(3), 0.3)
     eyes = np.concatenate([_eyes_facing(+1, 3), _eyes_facing(-1, 2)])
-    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0, min_actor_px=1)
+    dp = uncropped(min_actor_px=1)
     d = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], dp)[0]
     world = actor.transformed(pose)
     for j, eye in enumerate(eyes):
@@ -201,7 +190,7 @@ def test_numba_detail_equals_numpy_reference(random_scene, actor):
     layers = view_spheres(poses, vs)
     cam = PinholeCamera(64, 48)
     prep = prepare_actor_cloud(actor, bg)
-    dp = DetectabilityParams(crop_factor=0.0, size_exponent=0.0)
+    dp = uncropped()
     for weighted in (True, False):
         got = score_viewpoints_detail(cam, bg, prep, poses, layers, dp, weighted=weighted)
         ref = score_viewpoints_detail(
@@ -266,12 +255,10 @@ def test_clear_views_clear_the_default_threshold(actor):
     unocc = np.concatenate([x.unoccluded_px for x in d])
     # measured with this actor: visible 12-27 px, unoccluded 16-30 px (ground splats in
     # front of the feet hide a few)
-    min_px = DetectabilityParams(crop_factor=0.0, size_exponent=0.0).min_actor_px
+    min_px = uncropped().min_actor_px
     assert vis.min() >= 2 * min_px and np.all(vis <= unocc)
     assert np.all(np.concatenate([x.scores for x in d]) > 0)
-    hidden = dataclasses.replace(
-        DetectabilityParams(crop_factor=0.0, size_exponent=0.0), min_actor_px=1
-    )
+    hidden = dataclasses.replace(uncropped(), min_actor_px=1)
     bgw = prepare_background(_wall_map(rng, 2.5, 4.0), RenderParams())
     h = score_viewpoints_detail(
         RenderParams().camera(),
