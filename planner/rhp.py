@@ -909,14 +909,7 @@ class RecedingHorizonPlanner:
         now = self._check_step_inputs(history, now_s, vehicle)
         self.counters["steps"] += 1
         if len(history) == 0:
-            self.counters["no_observations"] += 1
-            return StepResult(
-                False,
-                self._plan,
-                "no actor observations",
-                "no actor observations",
-                self._acc.total_m,
-            )
+            return self._no_observations()
         acc = self._acc.update(history)
         cfg = self.config
         said = {t: _TRIGGER_TEXT[t] for t in self._pending}  # trigger -> its sentence
@@ -946,6 +939,14 @@ class RecedingHorizonPlanner:
             triggers=tuple(said),
         )
 
+    def _no_observations(self) -> StepResult:
+        """What a step or a forced replan returns without observations: the plan kept,
+        counted."""
+        self.counters["no_observations"] += 1
+        return StepResult(
+            False, self._plan, "no actor observations", "no actor observations", self._acc.total_m
+        )
+
     def replan(
         self,
         history: Sequence[StampedPose],
@@ -956,14 +957,7 @@ class RecedingHorizonPlanner:
         """Replan now regardless of the triggers (benchmarks, operator request)."""
         now = self._check_step_inputs(history, now_s, vehicle)
         if len(history) == 0:
-            self.counters["no_observations"] += 1
-            return StepResult(
-                False,
-                self._plan,
-                "no actor observations",
-                "no actor observations",
-                self._acc.total_m,
-            )
+            return self._no_observations()
         acc = self._acc.update(history)
         return dataclasses.replace(
             self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc),
