@@ -80,6 +80,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --analyse: recompute the planner-render scores of --variants for the recorded "
         "clips (e.g. a new variant), keeping their footage and tracker results",
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a stopped run in --out with the same options: keep the clips in its "
+        "clips.jsonl, run the missing ones",
+    )
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
     add_detector_model_argument(parser)
     add_parallel_arguments(parser)
@@ -119,6 +125,12 @@ def main(args: argparse.Namespace) -> int:
         return 2
     base = HELD_OUT_SEEDS if args.split == "heldout" else TRAIN_SEEDS
     seeds = args.seeds if args.seeds is not None else [base.start + i for i in range(args.scenes)]
+    if args.resume and (args.out is None or args.analyse is not None):
+        print(
+            "darhp evaluate metric: --resume needs the --out of the run, and no --analyse",
+            file=sys.stderr,
+        )
+        return 2
     out = args.out or Path(f"darhp-metric-{time.strftime('%Y%m%d-%H%M%S')}")
     spec = MetricSpec(
         out=out,
@@ -136,6 +148,7 @@ def main(args: argparse.Namespace) -> int:
         bootstrap=args.bootstrap,
         analyse=args.analyse,
         rescore=args.rescore,
+        resume=args.resume,
         detector_model=getattr(args, "detector_model", None),
         workers=getattr(args, "workers", None),
         scheduler=getattr(args, "scheduler", None),

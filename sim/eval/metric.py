@@ -691,6 +691,34 @@ def read_clips(path: Path) -> tuple[list[ClipSpec], list[ClipResult]]:
     return [specs[i] for i in order], [results[i] for i in order]
 
 
+def _resumed_clips(path: Path, by_id: Mapping[int, ClipSpec]) -> list[ClipResult]:
+    """The results recorded in ``path`` (none if it does not exist), after checking that
+    each was made from the spec ``by_id`` has under its id. A clip recorded twice counts
+    once; a last line cut short (a run killed while writing) is dropped. The file is
+    rewritten with the kept clips, so that the run appends to whole lines."""
+    if not path.exists():
+        return []
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    kept: dict[int, tuple[str, ClipResult]] = {}
+    for i, line in enumerate(lines):
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break  # cut short: that clip runs again
+            raise MetricError(f"{path}: line {i + 1} is not JSON") from None
+        s = ClipSpec(**d.pop("spec"))
+        if by_id.get(s.clip_id) != s:
+            raise MetricError(
+                f"{path}: clip {s.clip_id} was recorded with other options than this run's "
+                "(seeds, clips, scene kind, points, frames, fps, camera or seed); resume it "
+                "with the options it was started with, or choose another --out"
+            )
+        kept[s.clip_id] = (line, ClipResult(**d))
+    path.write_text("".join(line + "\n" for line, _ in kept.values()))
+    return [r for _, r in kept.values()]
+
+
 def _progress_bar(total: int) -> Any:
     from tqdm import tqdm
 
@@ -796,6 +824,9 @@ class MetricSpec:
     analyse : a run's ``clips.jsonl`` to recompute the tables from instead of running clips.
     rescore : with ``analyse``: recompute the planner-render scores of ``variants`` for the
         recorded clips (``rescore_clip``), keeping their footage and tracker results.
+    resume : continue a stopped run in ``out``: the clips already in its ``clips.jsonl``
+        are kept (each must be the clip these options make under its id, else
+        ``MetricError``) and only the missing ones run, appended to the file.
     detector_model : the Detector's model file, or None for the cached default model.
     workers, scheduler : where the clips go (``sim.eval.parallel.TaskRunner``).
     """
@@ -815,6 +846,7 @@ class MetricSpec:
     bootstrap: int = 1000
     analyse: Path | None = None
     rescore: bool = False
+    resume: bool = False
     detector_model: Path | None = None
     workers: int | None = None
     scheduler: str | None = None
@@ -885,10 +917,13 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
             seed=spec.seed,
         )
         by_id = {s.clip_id: s for s in specs}
+        kept = _resumed_clips(out / "clips.jsonl", by_id) if spec.resume else []
+        done_ids = {r.clip_id for r in kept}
+        todo = [s for s in specs if s.clip_id not in done_ids]
         with (
             TaskRunner(spec.workers, spec.scheduler) as runner,
-            _progress_bar(len(specs)) as bar,
-            open(out / "clips.jsonl", "w") as fh,
+            _progress_bar(len(todo)) as bar,
+            open(out / "clips.jsonl", "a" if spec.resume else "w") as fh,
         ):
 
             def done(r: ClipResult) -> None:
@@ -901,13 +936,18 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
             # one view sphere per message (the specs come group by group): a worker then
             # builds each scene it needs about once per sphere, not once per clip
             results = evaluate_clips(
-                specs,
+                todo,
                 vparams,
                 trackers,
                 map_fn=functools.partial(runner.map, chunksize=8),
                 progress=done,
                 detector=model,
             )
+        if kept:
+            results = sorted([*kept, *results], key=lambda r: r.clip_id)
+            # a resumed run may join clips scored with other variant sets or trackers
+            trackers = [t for t in trackers if all(t in r.trackers for r in results)]
+            vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
     used = usable(results)
     if len({r.group for r in used}) < 2:
         raise MetricError("fewer than 2 usable view spheres; nothing to correlate")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import pickle
 import types
@@ -248,3 +249,34 @@ def test_rescore_adds_a_variant_and_keeps_the_footage_results():
     )
     assert b.trackers == a.trackers and b.footage_scores == a.footage_scores
     assert "paper_px2" not in a.scores  # the recorded result is not mutated
+
+
+def test_a_resumed_run_keeps_its_clips_and_equals_an_uninterrupted_one(tmp_path):
+    kw = dict(
+        seeds=(5, 6),
+        clips=16,
+        points=20_000,
+        frames=3,
+        trackers=("ColorDetector",),
+        variants=("paper",),
+        bootstrap=20,
+        workers=1,
+    )
+    full = me.measure_metric(me.MetricSpec(out=tmp_path / "full", **kw))
+    lines = (tmp_path / "full" / "clips.jsonl").read_text().splitlines()
+    assert len(lines) == full["setup"]["clips"] >= 12
+    # a run stopped after 5 clips, killed while writing the 6th
+    part = tmp_path / "part"
+    part.mkdir()
+    (part / "clips.jsonl").write_text("\n".join(lines[:5]) + "\n" + lines[5][:40])
+    kept_ids = {json.loads(ln)["clip_id"] for ln in lines[:5]}
+    marker = {json.loads(ln)["clip_id"]: json.loads(ln)["wall_s"] for ln in lines[:5]}
+    resumed = me.measure_metric(me.MetricSpec(out=part, resume=True, **kw))
+    assert resumed["mean_iou"] == full["mean_iou"]
+    got = [json.loads(ln) for ln in (part / "clips.jsonl").read_text().splitlines()]
+    assert sorted(d["clip_id"] for d in got) == sorted(json.loads(ln)["clip_id"] for ln in lines)
+    # the kept clips were not run again (their recorded timings are still there)
+    assert {d["clip_id"]: d["wall_s"] for d in got if d["clip_id"] in kept_ids} == marker
+    # clips recorded with other options are refused, not mixed in
+    with pytest.raises(me.MetricError, match="other options"):
+        me.measure_metric(me.MetricSpec(out=part, resume=True, **{**kw, "frames": 4}))
