@@ -38,6 +38,7 @@ def _float_list(text: str) -> list[float]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``darhp evaluate``."""
     from ..sim.eval.trackers import ALL_TRACKER_NAMES
+    from ..sim.world.scene import ALL_SCENE_KINDS
 
     parser.add_argument(
         "--lambdas",
@@ -56,9 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--scene-kind",
-        choices=("snow", "mixed"),
+        choices=ALL_SCENE_KINDS,
         default="snow",
-        help="generated scenes: the paper's snowy one or the mixed grounds/walls/outfits "
+        help="generated scenes: the paper's snowy one, the mixed grounds/walls/outfits, or "
+        "camouflage (the actor on a path of its own colour, a contrasting wall beside it) "
         "(held-out seeds start at 1000)",
     )
     parser.add_argument(

@@ -34,7 +34,7 @@ def _seed_list(text: str) -> list[int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``darhp evaluate metric``."""
-    from ..sim.world.scene import HELD_OUT_SEEDS, SCENE_KINDS, TRAIN_SEEDS
+    from ..sim.world.scene import ALL_SCENE_KINDS, HELD_OUT_SEEDS, TRAIN_SEEDS
 
     parser.add_argument(
         "--clips", type=int, default=2000, help="number of clips (default 2000; ~8 per view sphere)"
@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seeds", type=_seed_list, default=None, help="explicit scene seeds, e.g. 0-9,20"
     )
     parser.add_argument(
-        "--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator"
+        "--scene-kind", choices=ALL_SCENE_KINDS, default="mixed", help="scene generator"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
     parser.add_argument("--points", type=int, default=200_000, help="background points per scene")

@@ -615,7 +615,8 @@ class EvaluationSpec:
     lambdas : lambda values to fly per scene, in order (the first is the "plain" one).
     scenes : (name, seed) per scene; seed None with ``scene_file``.
     scene_file : a scene file (PLY/NPZ) to fly instead of generated scenes, or None.
-    scene_kind : generated scenes: "snow" (the paper's) or "mixed".
+    scene_kind : generated scenes: "snow" (the paper's), "mixed" or "camouflage"
+        (``sim.world.scene.ALL_SCENE_KINDS``).
     points : background points of generated scenes.
     footage_px : (width_px, height_px, hfov_deg) of the footage camera.
     trackers : tracker names (``sim.eval.trackers.ALL_TRACKER_NAMES``).

@@ -67,6 +67,9 @@ class Material(IntEnum):
     CLOTH_BLACK = 18
     CLOTH_RED = 19
     CLOTH_BLUE = 20
+    TARMAC = 21  # fresh, dark road surface
+    TARTAN = 22  # a red running track
+    COURT = 23  # a blue sports court
 
 
 # Lighting shared by the cloud colours and the footage camera: a bright overcast winter day.
@@ -464,6 +467,9 @@ _BASE = {
     Material.CLOTH_BLACK: (0.07, 0.07, 0.08),
     Material.CLOTH_RED: (0.72, 0.09, 0.09),
     Material.CLOTH_BLUE: (0.10, 0.20, 0.62),
+    Material.TARMAC: (0.09, 0.09, 0.10),
+    Material.TARTAN: (0.66, 0.13, 0.10),
+    Material.COURT: (0.13, 0.23, 0.60),
 }
 _MORTAR = np.array([0.74, 0.72, 0.68], np.float32)
 # relative texture amplitude of the generic materials (noise of the albedo)
@@ -478,6 +484,9 @@ _NOISE_AMP = {
     Material.CONCRETE: 0.08,
     Material.ICE: 0.1,
     Material.WOOD: 0.25,
+    Material.TARMAC: 0.10,
+    Material.TARTAN: 0.08,
+    Material.COURT: 0.06,
 }
 
 
@@ -648,6 +657,11 @@ def _push_clear(p_xy: np.ndarray, radius: float, poly: np.ndarray, clearance: fl
 
 
 SCENE_KINDS: tuple[str, ...] = ("snow", "mixed")
+# Stress tests for the detection-aware planner, made by ``generate_scene`` too but kept out
+# of the detector's training (``sim.eval.detector.default_kinds`` uses ``SCENE_KINDS``):
+# "camouflage" puts the actor on ground of its own colour (``generate_camouflage_scene``).
+STRESS_SCENE_KINDS: tuple[str, ...] = ("camouflage",)
+ALL_SCENE_KINDS: tuple[str, ...] = SCENE_KINDS + STRESS_SCENE_KINDS
 # Seeds for choosing anything (score variants, parameters) and seeds held out from every
 # choice: results on HELD_OUT_SEEDS are reported, never tuned on.
 TRAIN_SEEDS = range(0, 1000)
@@ -668,11 +682,14 @@ WALL_MATERIALS: tuple[Material, ...] = (Material.BRICK, Material.CONCRETE)
 def generate_scene(seed: int = 0, kind: str = "snow") -> Scene:
     """The scene of ``kind`` (``SCENE_KINDS``), deterministic from ``seed``: ``"snow"`` is
     the paper's snowy setting (below), ``"mixed"`` the varied grounds, walls, hedges,
-    fences and outfits of ``generate_mixed_scene``."""
+    fences and outfits of ``generate_mixed_scene``, ``"camouflage"`` the stress test of
+    ``generate_camouflage_scene``."""
     if kind == "mixed":
         return generate_mixed_scene(seed)
+    if kind == "camouflage":
+        return generate_camouflage_scene(seed)
     if kind != "snow":
-        raise SceneError(f"unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
+        raise SceneError(f"unknown scene kind {kind!r}; expected one of {ALL_SCENE_KINDS}")
     return _generate_snow_scene(seed)
 
 
@@ -1041,6 +1058,145 @@ def generate_mixed_scene(seed: int) -> Scene:
                 )
             )
     outfit = OUTFITS[int(rng.integers(len(OUTFITS)))]
+    route3 = np.column_stack([route, np.zeros(len(route))])
+    return Scene(tuple(prims), actor_parts(outfit), lo.copy(), hi.copy(), route3, None, int(seed))
+
+
+# outfit -> the ground it blends into (a path of the outfit's colour; the two-colour
+# outfit's red jacket on a running track)
+CAMOUFLAGE_GROUND: dict[str, Material] = {
+    "white": Material.SNOW_GROUND,
+    "black": Material.TARMAC,
+    "red": Material.TARTAN,
+    "blue": Material.COURT,
+    "two_colour": Material.TARTAN,
+}
+
+
+def _rgb_distance(a: Material, b: Material) -> float:
+    return float(np.linalg.norm(np.subtract(_BASE[a], _BASE[b])))
+
+
+def generate_camouflage_scene(seed: int) -> Scene:
+    """A scene where the view from behind the walking actor is poor and a side view is
+    good: every leg of the default route runs down the middle of a path 5-10 m wide whose
+    surface has the colour of the actor's outfit (snow for white, tarmac for black, a
+    running track for red or the two-colour outfit, a court for blue), over a base
+    ground that contrasts with it; along one side of each leg (the side drawn per leg),
+    2.3-3.5 m from the walking line, stands a long wall, hedge or fence in the material
+    that contrasts most with the outfit, so that the camera on the other side sees the
+    actor against it. A few trees and rocks stand away from the route.
+
+    Filmed from behind, the actor is seen against its own colour up the path; that is
+    what a plain chase films. Deterministic from ``seed``; solids keep the route's
+    clearance as in ``generate_mixed_scene``.
+    """
+    from .actor import OUTFITS, _OUTFIT_MATERIALS, actor_parts
+
+    rng = np.random.default_rng([seed, 47])
+    route = DEFAULT_ROUTE_XY
+    lo, hi = DEFAULT_EXTENT_LO, DEFAULT_EXTENT_HI
+    outfit = OUTFITS[int(rng.integers(len(OUTFITS)))]
+    cloth = _OUTFIT_MATERIALS[outfit][0]
+    path_mat = CAMOUFLAGE_GROUND[outfit]
+    far = sorted(GROUND_MATERIALS, key=lambda m: -_rgb_distance(m, cloth))
+    base = far[int(rng.integers(2))]
+    prims: list[Primitive] = [
+        Primitive(Kind.PLANE, base, np.zeros(3), size_m=np.zeros(3), name="ground")
+    ]
+    # the structure beside each leg: of the wall, hedge and fence materials, the one
+    # farthest in colour from the outfit (a random one of the two farthest)
+    structures = {
+        Material.BRICK: (0.2, (2.2, 3.0)),
+        Material.CONCRETE: (0.2, (2.2, 3.0)),
+        Material.FOLIAGE: (0.45, (1.8, 2.4)),
+        Material.WOOD: (0.04, (1.6, 2.0)),
+    }
+    contrast = sorted(structures, key=lambda m: -_rgb_distance(m, cloth))[:2]
+    top = 0.01
+    for i in range(len(route) - 1):
+        a, b = route[i], route[i + 1]
+        mid, u, length, nrm = _leg_frame(a, b)
+        half_w = float(rng.uniform(2.5, 5.0))
+        half_len = length / 2 + float(rng.uniform(2.0, 4.0))
+        top += 0.004
+        prims.append(
+            Primitive(
+                Kind.BOX,
+                path_mat,
+                np.array([mid[0], mid[1], (top - 0.02) / 2]),
+                _rot_z(float(np.arctan2(u[1], u[0]))),
+                np.array([half_len, half_w, (top + 0.02) / 2]),
+                tint=float(rng.uniform(-0.5, 0.5)),
+                name=f"path{i}",
+            )
+        )
+    for i in range(len(route) - 1):
+        a, b = route[i], route[i + 1]
+        mid, u, length, nrm = _leg_frame(a, b)
+        mat = contrast[int(rng.integers(2))]
+        thick, (h_lo, h_hi) = structures[mat]
+        h = float(rng.uniform(h_lo, h_hi))
+        side = float(rng.choice([-1.0, 1.0]))
+        off = float(rng.uniform(2.3, 3.5))
+        c = mid + nrm * side * (off + thick)
+        # as long as the leg allows without reaching another leg near a corner
+        for frac in (0.95, 0.85, 0.75, 0.65, 0.5):
+            ends = c[None, :] + np.linspace(-1, 1, 21)[:, None] * (frac * length / 2) * u[None, :]
+            if min(_dist_to_polyline(e, route) for e in ends) >= 1.5 + thick:
+                break
+        else:
+            continue
+        prims.append(
+            Primitive(
+                Kind.BOX,
+                mat,
+                np.array([c[0], c[1], h / 2]),
+                _rot_z(float(np.arctan2(u[1], u[0]))),
+                np.array([frac * length / 2, thick, h / 2]),
+                tint=float(rng.uniform(-1, 1)),
+                name=f"side{i}",
+            )
+        )
+    for i in range(int(rng.integers(2, 5))):  # trees, away from the route
+        crown_r = rng.uniform(1.3, 1.9)
+        cxy = _push_clear(rng.uniform(lo + 3, hi - 3), crown_r, route, 6.0)
+        trunk_h = rng.uniform(1.6, 2.2)
+        tint = float(rng.uniform(-1, 1))
+        prims.append(
+            Primitive(
+                Kind.CYLINDER,
+                Material.BARK,
+                np.array([cxy[0], cxy[1], 0.0]),
+                size_m=np.array([0.22, 0.22, trunk_h]),
+                tint=tint,
+                name=f"trunk{i}",
+            )
+        )
+        prims.append(
+            Primitive(
+                Kind.CONE,
+                Material.FOLIAGE,
+                np.array([cxy[0], cxy[1], trunk_h * 0.6]),
+                size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]),
+                tint=tint,
+                name=f"crown{i}",
+            )
+        )
+    for i in range(int(rng.integers(2, 5))):  # rocks
+        r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
+        cxy = _push_clear(rng.uniform(lo + 2, hi - 2), r[0], route, 6.0)
+        prims.append(
+            Primitive(
+                Kind.ELLIPSOID,
+                Material.ROCK,
+                np.array([cxy[0], cxy[1], -0.3 * r[2]]),
+                _rot_z(float(rng.uniform(0, np.pi))),
+                r,
+                tint=float(rng.uniform(-1, 1)),
+                name=f"rock{i}",
+            )
+        )
     route3 = np.column_stack([route, np.zeros(len(route))])
     return Scene(tuple(prims), actor_parts(outfit), lo.copy(), hi.copy(), route3, None, int(seed))
 

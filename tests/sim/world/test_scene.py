@@ -394,3 +394,63 @@ def test_mixed_route_is_clear_of_obstacles(seed):
     mean = w.actor_body.rgb[(z > 1.0) & (z < 1.3)].astype(float).mean(axis=0)
     want = 255 * np.array(_BASE[torso.material]) * 0.9
     assert np.all(np.abs(mean - want) < 45), (mean, want)
+
+
+# ---- camouflage scenes: the view from behind is poor by construction --------------------
+
+
+@pytest.mark.parametrize("seed", [3, 1001])
+def test_camouflage_puts_the_actor_on_a_path_of_its_colour_with_a_contrasting_side(seed):
+    """Every walked point lies on a path of the outfit's camouflage ground (the highest
+    patch under it); every leg with a side structure has it 2.3-3.5 m from the walking
+    line, in one of the two wall/hedge/fence materials farthest from the jacket, and
+    farther in colour from the jacket than the path; the body column never enters a solid."""
+    from darhp.sim.world.scene import (
+        _BASE,
+        CAMOUFLAGE_GROUND,
+        Material,
+        generate_scene,
+    )
+
+    sc = generate_scene(seed, kind="camouflage")
+    key = [(p.name, int(p.material), tuple(p.center_m)) for p in sc.primitives]
+    again = generate_scene(seed, kind="camouflage").primitives
+    assert key == [(p.name, int(p.material), tuple(p.center_m)) for p in again]
+    jacket = next(p for p in sc.actor_parts if p.name == "torso").material
+    outfit = {
+        Material.CLOTH_WHITE: "white",
+        Material.CLOTH_BLACK: "black",
+        Material.CLOTH_RED: None,
+        Material.CLOTH_BLUE: "blue",
+    }[jacket]
+    path_mat = CAMOUFLAGE_GROUND[outfit] if outfit else Material.TARTAN
+    paths = [p for p in sc.primitives if p.name.startswith("path")]
+    assert len(paths) == len(sc.route_enu_m) - 1 and {p.material for p in paths} == {path_mat}
+
+    def dist(a, b):
+        return float(np.linalg.norm(np.subtract(_BASE[a], _BASE[b])))
+
+    w = make_world(seed, points=2000, kind="camouflage")
+    feet = w.track.positions_at(np.arange(0.0, w.track.duration_s, 0.2))
+    on = np.zeros(len(feet), bool)
+    for p in paths:
+        on |= p.inside(feet - [0, 0, 0.001], margin_m=0.0)
+    assert on.all()
+    sides = [p for p in sc.primitives if p.name.startswith("side")]
+    assert len(sides) >= 3
+    for p in sides:
+        i = int(p.name[4:])
+        a, b = sc.route_enu_m[i, :2], sc.route_enu_m[i + 1, :2]
+        u = (b - a) / np.linalg.norm(b - a)
+        off = abs(float((p.center_m[:2] - 0.5 * (a + b)) @ np.array([-u[1], u[0]])))
+        assert 2.3 <= off - p.size_m[1] <= 3.5 + 1e-9
+        assert dist(p.material, jacket) > dist(path_mat, jacket)
+    ring = 0.35 * np.array(
+        [[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    )
+    pts = np.concatenate(
+        [feet + ring[k] + [0, 0, z] for k in range(8) for z in (0.1, 0.5, 0.9, 1.3, 1.7)]
+    )
+    for p in sc.primitives:
+        if p.kind != Kind.PLANE and not p.name.startswith("path"):
+            assert not np.any(p.inside(pts, margin_m=0.0)), p.name
