@@ -20,7 +20,7 @@ ACTOR_HEIGHT_M = 1.75
 
 
 OUTFITS: tuple[str, ...] = ("white", "black", "red", "blue", "two_colour")
-_OUTFIT_MATERIALS = {  # outfit -> (jacket and sleeves, trousers)
+OUTFIT_MATERIALS = {  # outfit -> (jacket and sleeves, trousers)
     "white": (Material.CLOTH_WHITE, Material.CLOTH_WHITE),
     "black": (Material.CLOTH_BLACK, Material.CLOTH_BLACK),
     "red": (Material.CLOTH_RED, Material.CLOTH_RED),
@@ -33,9 +33,9 @@ def actor_parts(outfit: str = "white") -> tuple[Primitive, ...]:
     """The person-sized figure (1.75 m) in its body frame: jacket and trousers of the
     ``outfit`` (``OUTFITS``; default white, the paper's actor), dark hair and shoes,
     skin-tone face and hands."""
-    if outfit not in _OUTFIT_MATERIALS:
+    if outfit not in OUTFIT_MATERIALS:
         raise SceneError(f"unknown outfit {outfit!r}; expected one of {OUTFITS}")
-    top, bottom = _OUTFIT_MATERIALS[outfit]
+    top, bottom = OUTFIT_MATERIALS[outfit]
     P, M, K = Primitive, Material, Kind
     parts: list[Primitive] = []
     for side, y in (("l", 0.1), ("r", -0.1)):

@@ -1091,13 +1091,13 @@ def generate_camouflage_scene(seed: int) -> Scene:
     what a plain chase films. Deterministic from ``seed``; solids keep the route's
     clearance as in ``generate_mixed_scene``.
     """
-    from .actor import OUTFITS, _OUTFIT_MATERIALS, actor_parts
+    from .actor import OUTFIT_MATERIALS, OUTFITS, actor_parts
 
     rng = np.random.default_rng([seed, 47])
     route = DEFAULT_ROUTE_XY
     lo, hi = DEFAULT_EXTENT_LO, DEFAULT_EXTENT_HI
     outfit = OUTFITS[int(rng.integers(len(OUTFITS)))]
-    cloth = _OUTFIT_MATERIALS[outfit][0]
+    cloth = OUTFIT_MATERIALS[outfit][0]
     path_mat = CAMOUFLAGE_GROUND[outfit]
     far = sorted(GROUND_MATERIALS, key=lambda m: -_rgb_distance(m, cloth))
     base = far[int(rng.integers(2))]
