@@ -633,6 +633,92 @@ def correlation_table(
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _track_of(seed: int, kind: str) -> Any:
+    from ..world.scene import generate_scene
+    from ..world.world import make_track
+
+    return make_track(generate_scene(seed, kind=kind), scene_duration_s(), seed)
+
+
+def bearing_from_behind(spec: ClipSpec) -> float:
+    """The clip's first-frame camera bearing relative to the view from right behind the
+    walking actor (what a plain chase films), radians in [-pi, pi): 0 behind, +-pi/2 beside,
+    -pi in front."""
+    yaw = float(_track_of(spec.scene_seed, spec.scene_kind).yaws_at(np.array([spec.t0_s]))[0])
+    return float((spec.azimuth_rad - yaw - 2 * math.pi) % (2 * math.pi) - math.pi)
+
+
+def view_choice_table(
+    results: Sequence[ClipResult],
+    bearings_rad: Mapping[int, float],
+    variant_names: Sequence[str],
+    tracker_names: Sequence[str],
+    *,
+    chase_within_rad: float = math.radians(30.0),
+) -> dict[str, Any]:
+    """What choosing the view of a sphere is worth to each tracker.
+
+    Over the spheres that have a clip within ``chase_within_rad`` of the view from behind
+    the actor (``bearings_rad``: clip id -> ``bearing_from_behind``): the mean success of
+    that chase view (the nearest to behind), of the sphere's best view (an oracle: the
+    ceiling of any score), of its mean and worst view, and of the view each variant ranks
+    first (ties: the first clip). ``gain`` entries are differences from the chase view.
+    """
+    groups: dict[int, list[ClipResult]] = {}
+    for r in results:
+        groups.setdefault(r.group, []).append(r)
+    spheres = []
+    for members in groups.values():
+        members = sorted(members, key=lambda r: r.clip_id)
+        off = np.array([abs(bearings_rad[r.clip_id]) for r in members])
+        if len(members) < 2 or off.min() > chase_within_rad:
+            continue
+        spheres.append((members, int(np.argmin(off))))
+    out: dict[str, Any] = {
+        "spheres": len(spheres),
+        "chase_within_deg": math.degrees(chase_within_rad),
+    }
+    views: dict[str, Any] = {}
+    for t in tracker_names:
+        rows = np.array(
+            [
+                [
+                    (y := np.array([r.trackers[t]["mean_iou"] for r in m]))[c],
+                    y.max(),
+                    y.mean(),
+                    y.min(),
+                ]
+                for m, c in spheres
+            ]
+        ).reshape(-1, 4)
+        mean = rows.mean(axis=0) if len(rows) else np.full(4, np.nan)
+        views[t] = {
+            "chase": float(mean[0]),
+            "best": float(mean[1]),
+            "mean": float(mean[2]),
+            "worst": float(mean[3]),
+            "best_gain": float(mean[1] - mean[0]),
+            "chase_at_least_mean": float(np.mean(rows[:, 0] >= rows[:, 2]))
+            if len(rows)
+            else np.nan,
+        }
+    out["views"] = views
+    picked: dict[str, Any] = {}
+    for v in variant_names:
+        per = {}
+        for t in tracker_names:
+            got = [
+                m[int(np.argmax([score_of(r, v) for r in m]))].trackers[t]["mean_iou"]
+                for m, _ in spheres
+            ]
+            val = float(np.mean(got)) if got else float("nan")
+            per[t] = {"picked": val, "gain": val - views[t]["chase"]}
+        picked[v] = per
+    out["picked"] = picked
+    return out
+
+
 def usable(results: Iterable[ClipResult], min_visible_fraction: float = 0.5) -> list[ClipResult]:
     """Clips that test the colour score: the actor in the first footage frame and at
     least ``min_visible_fraction`` of it unoccluded in the planner's render (hidden views
@@ -766,6 +852,43 @@ def markdown(
     for v, row in table.items():
         cells = [f"{row['trackers'][t]['within_kendall']:.3f}" for t in tracker_names]
         lines.append(f"| {v} | " + " | ".join(cells) + f" | {row['mean_within_kendall']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def view_choice_markdown(choice: Mapping[str, Any], tracker_names: Sequence[str]) -> str:
+    """The ``view_choice_table`` as Markdown: the chase, best, mean and worst view of each
+    sphere per tracker, then each variant's pick as a gain over the chase."""
+    lines = [
+        "# What the choice of view is worth",
+        "",
+        f"{choice['spheres']} view spheres with a clip within {choice['chase_within_deg']:.0f}° "
+        "of the view from behind the actor (the chase). Mean IOU of the chase view, of each "
+        "sphere's best view (an oracle: no score can pick better), its mean and worst view:",
+        "",
+        "| view | " + " | ".join(tracker_names) + " |",
+        "|---|" + "---|" * len(tracker_names),
+    ]
+    v = choice["views"]
+    for key, label in (
+        ("chase", "chase (behind)"),
+        ("best", "best (oracle)"),
+        ("mean", "mean"),
+        ("worst", "worst"),
+        ("best_gain", "oracle gain over chase"),
+        ("chase_at_least_mean", "share of spheres: chase >= mean"),
+    ):
+        lines.append(f"| {label} | " + " | ".join(f"{v[t][key]:.3f}" for t in tracker_names) + " |")
+    lines += [
+        "",
+        "Each variant's first-ranked view, gain in mean IOU over the chase view:",
+        "",
+        "| variant | " + " | ".join(tracker_names) + " |",
+        "|---|" + "---|" * len(tracker_names),
+    ]
+    for name, per in choice["picked"].items():
+        lines.append(
+            f"| {name} | " + " | ".join(f"{per[t]['gain']:+.3f}" for t in tracker_names) + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -983,10 +1106,21 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
         "wall_s": time.perf_counter() - t0,
         "motions": {m: sum(s.motion == m for s in specs) for m in MOTIONS},
     }
-    result = {"setup": setup, "mean_iou": table, "frac_iou_ge_0_4": table_frac}
+    spec_of = {s.clip_id: s for s in specs}
+    choice = view_choice_table(
+        used, {r.clip_id: bearing_from_behind(spec_of[r.clip_id]) for r in used}, names, trackers
+    )
+    result = {
+        "setup": setup,
+        "mean_iou": table,
+        "frac_iou_ge_0_4": table_frac,
+        "view_choice": choice,
+    }
     from . import report
 
     report.write_json(out / "results.json", result)
-    (out / "results.md").write_text(markdown(table, trackers, setup))
+    (out / "results.md").write_text(
+        markdown(table, trackers, setup) + "\n" + view_choice_markdown(choice, trackers)
+    )
     scatter_plots(out, used, list(vparams), trackers)
     return result

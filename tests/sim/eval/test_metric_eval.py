@@ -280,3 +280,66 @@ def test_a_resumed_run_keeps_its_clips_and_equals_an_uninterrupted_one(tmp_path)
     # clips recorded with other options are refused, not mixed in
     with pytest.raises(me.MetricError, match="other options"):
         me.measure_metric(me.MetricSpec(out=part, resume=True, **{**kw, "frames": 4}))
+
+
+def test_bearing_from_behind_is_zero_behind_the_walking_actor():
+    spec = me.make_clip_specs([5], 8, points=20_000, n_frames=3, seed=1)[0]
+    track = me._track_of(spec.scene_seed, spec.scene_kind)
+    yaw = float(track.yaws_at(np.array([spec.t0_s]))[0])
+    for rel in (0.0, 0.5, -1.2, math.pi / 2, 3.0):
+        s = dataclasses.replace(spec, azimuth_rad=yaw + math.pi + rel + 4 * math.pi)
+        assert me.bearing_from_behind(s) == pytest.approx(rel, abs=1e-9)
+    # behind: the camera is on the side the actor comes from
+    behind = dataclasses.replace(spec, azimuth_rad=yaw + math.pi)
+    eye_dir = np.array([math.cos(behind.azimuth_rad), math.sin(behind.azimuth_rad)])
+    vel = track.velocity_at(spec.t0_s)[:2]
+    assert eye_dir @ vel < 0
+
+
+def test_view_choice_table_equals_a_brute_force_count():
+    rng = np.random.default_rng(3)
+    results, bearings = [], {}
+    cid = 0
+    for g in range(7):
+        n = int(rng.integers(2, 8))
+        offs = rng.uniform(-math.pi, math.pi, n)
+        if g == 6:
+            offs = np.full(n, 2.0)  # no view near behind: left out
+        for k in range(n):
+            r = me.ClipResult(cid, g, scores={"s": float(rng.integers(0, 4))})
+            r.trackers = {
+                t: {"mean_iou": float(rng.uniform()), "frac_iou_ge_0_4": 0.0} for t in "AB"
+            }
+            results.append(r)
+            bearings[cid] = float(offs[k])
+            cid += 1
+    got = me.view_choice_table(results, bearings, ["s"], ["A", "B"], chase_within_rad=1.0)
+    want_spheres = 0
+    acc = {t: {"chase": [], "best": [], "mean": [], "worst": [], "pick": []} for t in "AB"}
+    for g in range(7):
+        m = [r for r in results if r.group == g]
+        near = [abs(bearings[r.clip_id]) for r in m]
+        if min(near) > 1.0:
+            continue
+        want_spheres += 1
+        chase = m[near.index(min(near))]
+        top = max(r.scores["s"] for r in m)
+        pick = next(r for r in m if r.scores["s"] == top)
+        for t in "AB":
+            vals = [r.trackers[t]["mean_iou"] for r in m]
+            acc[t]["chase"].append(chase.trackers[t]["mean_iou"])
+            acc[t]["best"].append(max(vals))
+            acc[t]["mean"].append(sum(vals) / len(vals))
+            acc[t]["worst"].append(min(vals))
+            acc[t]["pick"].append(pick.trackers[t]["mean_iou"])
+    assert got["spheres"] == want_spheres >= 3
+    for t in "AB":
+        v = got["views"][t]
+        for key in ("chase", "best", "mean", "worst"):
+            assert v[key] == pytest.approx(np.mean(acc[t][key]), rel=1e-12)
+        assert v["best_gain"] == pytest.approx(v["best"] - v["chase"], rel=1e-12)
+        assert got["picked"]["s"][t]["picked"] == pytest.approx(np.mean(acc[t]["pick"]), rel=1e-12)
+        assert got["picked"]["s"][t]["gain"] == pytest.approx(
+            np.mean(acc[t]["pick"]) - np.mean(acc[t]["chase"]), rel=1e-12
+        )
+    assert "oracle" in me.view_choice_markdown(got, ["A", "B"])
