@@ -1022,7 +1022,10 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
                 _progress_bar(len(results)) as bar,
             ):
                 rescored = []
-                for r in runner.map(fn, [(by_spec[r.clip_id], r) for r in results], chunksize=8):
+                # scene by scene: a worker builds each scene's assets once, not once per
+                # clip (the recorded order takes turns over the scenes)
+                order = sorted(results, key=lambda r: (by_spec[r.clip_id].scene_seed, r.clip_id))
+                for r in runner.map(fn, [(by_spec[r.clip_id], r) for r in order], chunksize=8):
                     rescored.append(r)
                     bar.update(1)
             results = sorted(rescored, key=lambda r: r.clip_id)
