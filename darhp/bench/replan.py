@@ -18,6 +18,14 @@ query of a replan (candidates, DAG steps, the trajectory, line of sight),
 ``stages_ms.repair`` the re-solves of trajectories that needed a repair, ``safety_status``
 how the plans stood. Each run carries the issue's targets for its size.
 
+``--rounds K`` repeats the whole measurement K times, interleaved (round 1: every size's map
+prepared and its replans timed, then round 2, ...), each round the same workload on a fresh
+planner, so a machine whose speed drifts (a shared VM) slows all sizes alike and the goals
+are judged on K x ``--replans`` samples: ``stages_ms`` and the map preparation are the
+median over all replans (over the rounds for the preparation), ``rounds`` per run the
+median of each round, their spread and the 1-minute load average at each round's end.
+``--cpu`` picks the core (default: the last one the process may use).
+
 ``--scaling`` prints instead how each stage grows: the stage medians over map sizes x views
 per sphere (8, 16, 32 azimuths) x steps N (4, 8), the map prepared once per size.
 """
@@ -30,7 +38,7 @@ import os
 import sys
 from typing import Any
 
-from .util import pin_one_core
+from .util import cpu_ticks, pin_one_core, steal_percent
 
 STAGES = (
     "render_score",
@@ -50,6 +58,8 @@ SCALING_STEPS = (4, 8)  # --scaling: steps N over the same horizon
 # the goals, one core: whole replan median (ms) and map preparation (ms) by map size
 TARGET_TOTAL_MS = {200_000: 6.0, 1_000_000: 8.0, 5_000_000: 30.0}
 TARGET_MAP_PREPARE_MS = {200_000: 300.0, 1_000_000: 1000.0}
+# stage goals (median ms, every size)
+TARGET_STAGE_MS = {"dag": 0.4, "qp": 0.5, "yaw": 0.1, "predict": 0.1}
 TARGET_SAFETY_MS = 3.0  # the goal: the clearance checks of a replan <= 3 ms at 200k points
 
 
@@ -79,7 +89,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="TOML file whose [planner] table overrides the defaults (e.g. another "
         "[planner.detectability] metric)",
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="repeat the measurement in K interleaved rounds (every size per round): "
+        "medians over all K x --replans replans, with the spread of the round medians",
+    )
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one core")
+    parser.add_argument(
+        "--cpu", type=int, default=None, help="the core to pin to (default: the last allowed)"
+    )
     parser.add_argument(
         "--timer",
         choices=("wall", "cpu"),
@@ -117,10 +137,12 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def prepare(n_points: int, args: argparse.Namespace, config: Any) -> tuple[Any, dict[str, Any]]:
-    """The bench map of ``n_points`` prepared for ``config`` (a ``PreparedMap``) and how long
-    each part took: the renderer's LODs and the clearance field, wall and CPU ms, and the
-    field's size."""
+def prepare(
+    n_points: int, args: argparse.Namespace, config: Any, background: Any = None
+) -> tuple[Any, dict[str, Any]]:
+    """The bench map of ``n_points`` (``background``, generated here when None) prepared for
+    ``config`` (a ``PreparedMap``) and how long each part took: the renderer's LODs and the
+    clearance field, wall and CPU ms, and the field's size."""
     import time
 
     from ..planner.clearance import build_clearance_field
@@ -128,7 +150,8 @@ def prepare(n_points: int, args: argparse.Namespace, config: Any) -> tuple[Any, 
     from ..planner.rhp import PreparedMap
     from ..sim.world.synthetic import snow_yard
 
-    background = snow_yard(n_points, args.seed)
+    if background is None:
+        background = snow_yard(n_points, args.seed)
 
     def timed(fn: Any) -> tuple[Any, float, float]:
         w, c = time.perf_counter(), time.thread_time()
@@ -164,15 +187,9 @@ def prepare(n_points: int, args: argparse.Namespace, config: Any) -> tuple[Any, 
     return PreparedMap(lods, field), info
 
 
-def run_size(
-    n_points: int,
-    args: argparse.Namespace,
-    config: Any,
-    prepared: Any = None,
-    prep_info: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Time ``args.warmup + args.replans`` replans on the bench map of ``n_points`` (prepared
-    here unless ``prepared`` is given) with ``config``."""
+def _timed_replans(n_points: int, args: argparse.Namespace, config: Any, prepared: Any) -> Any:
+    """One round: ``args.warmup + args.replans`` replans on ``prepared`` with ``config``, a
+    fresh planner and the same workload every round; the raw samples (a ``_Round``)."""
     import time
 
     import numpy as np
@@ -182,22 +199,15 @@ def run_size(
     from ..sim.world.synthetic import white_actor
 
     rng = np.random.default_rng(args.seed + n_points)
-    if prepared is None:
-        prepared, prep_info = prepare(n_points, args, config)
     actor = white_actor(args.actor_points, args.seed)
     timer = time.thread_time if args.timer == "cpu" else time.perf_counter
     planner = RecedingHorizonPlanner(config, timer=timer)
     planner.set_prepared_map(prepared)
     planner.set_actor_cloud(actor)
-    safety: dict[str, int] = {}
-
-    warm: list[float] = []
-    samples: dict[str, list[float]] = {s: [] for s in STAGES}
-    wall_total: list[float] = []
-    cpu_total: list[float] = []
-    failures: list[str] = []
-    views: list[int] = []
-    sources: dict[str, int] = {}
+    out = _Round()
+    out.calibration_ms = _calibration_ms()
+    cpu = sorted(os.sched_getaffinity(0))[0] if hasattr(os, "sched_getaffinity") else 0
+    ticks = cpu_ticks(cpu)
     n_total = args.warmup + args.replans
     for k in range(n_total):
         now = 0.7 * k + float(rng.uniform(0.0, 0.2))
@@ -225,37 +235,193 @@ def run_size(
         cpu_ms = 1e3 * (time.thread_time() - c0)
         wall_ms = 1e3 * (time.perf_counter() - t0)
         if k < args.warmup:
-            warm.append(round(wall_ms, 3))
+            out.warm.append(round(wall_ms, 3))
             continue
         if not res.replanned or res.plan is None:
-            failures.append(res.error or res.reason)
+            out.failures.append(res.error or res.reason)
             continue
         for s in STAGES:
-            samples[s].append(float(res.plan.report.timings_ms.get(s, 0.0)))
-        wall_total.append(wall_ms)
-        cpu_total.append(cpu_ms)
-        views.append(int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.report.scores)))
+            out.samples.setdefault(s, []).append(float(res.plan.report.timings_ms.get(s, 0.0)))
+        out.wall.append(wall_ms)
+        out.cpu.append(cpu_ms)
+        out.views.append(
+            int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.report.scores))
+        )
         src = res.plan.report.initial_state_source
-        sources[src] = sources.get(src, 0) + 1
+        out.sources[src] = out.sources.get(src, 0) + 1
         st = str(res.plan.safety)
-        safety[st] = safety.get(st, 0) + 1
-    return {
+        out.safety[st] = out.safety.get(st, 0) + 1
+    out.loadavg_1m = round(os.getloadavg()[0], 2)
+    out.steal_pct = steal_percent(ticks, cpu_ticks(cpu))
+    return out
+
+
+def _calibration_ms() -> float:
+    """CPU ms of a fixed piece of work (sorting the same 200,000 floats, best of 5): how fast
+    the core is at the start of a round, so that rounds (and runs) can be compared when the
+    machine's speed drifts."""
+    import time
+
+    import numpy as np
+
+    a = np.random.default_rng(0).random(200_000)
+    best = float("inf")
+    for _ in range(5):
+        c = time.thread_time()
+        np.sort(a)
+        best = min(best, time.thread_time() - c)
+    return round(1e3 * best, 3)
+
+
+class _Round:
+    """The raw samples of one round of one size."""
+
+    def __init__(self) -> None:
+        self.warm: list[float] = []
+        self.samples: dict[str, list[float]] = {}
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+        self.failures: list[str] = []
+        self.views: list[int] = []
+        self.sources: dict[str, int] = {}
+        self.safety: dict[str, int] = {}
+        self.loadavg_1m = 0.0
+        self.steal_pct: float | None = None
+        self.calibration_ms = 0.0
+
+
+def _median(values: list[float]) -> float:
+    import numpy as np
+
+    return round(float(np.median(values)), 3)
+
+
+def _prep_median(infos: list[dict[str, Any]]) -> dict[str, Any]:
+    """The first preparation's info with every time replaced by its median over ``infos``."""
+    import copy
+
+    out = copy.deepcopy(infos[0])
+    for key in ("map_prepare_ms", "map_prepare_cpu_ms"):
+        out[key] = _median([i[key] for i in infos])
+    for key in ("wall", "cpu"):
+        out["render_lods_ms"][key] = _median([i["render_lods_ms"][key] for i in infos])
+    if out["clearance_field"] is not None:
+        for key in ("build_ms", "build_cpu_ms"):
+            out["clearance_field"][key] = _median([i["clearance_field"][key] for i in infos])
+    return out
+
+
+def summarise(
+    n_points: int,
+    args: argparse.Namespace,
+    config: Any,
+    rounds: list[Any],
+    prep_infos: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """One size's run from its rounds: statistics over every replan of every round, the
+    preparation's median over rounds and, with more than one round, each round's medians,
+    their spread and load."""
+    import numpy as np
+
+    def pooled(get: Any) -> list[Any]:
+        return [x for r in rounds for x in get(r)]
+
+    samples = {s: pooled(lambda r, s=s: r.samples.get(s, [])) for s in STAGES}
+    wall, cpu, views = pooled(lambda r: r.wall), pooled(lambda r: r.cpu), pooled(lambda r: r.views)
+    failures = pooled(lambda r: r.failures)
+
+    def merged(get: Any) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for r in rounds:
+            for k, v in get(r).items():
+                out[k] = out.get(k, 0) + v
+        return out
+
+    stages = {s: _stats(v) for s, v in samples.items() if v}
+    run: dict[str, Any] = {
         "background_points": n_points,
         "actor_points": args.actor_points,
-        **(prep_info or {}),
-        "safety_status": safety,
-        "warmup_replans_ms": warm,
+        **(_prep_median(prep_infos) if prep_infos else {}),
+        "safety_status": merged(lambda r: r.safety),
+        "warmup_replans_ms": rounds[0].warm,
         "timed_replans": len(samples["total"]),
         "failed_replans": len(failures),
         "failures": failures[:5],
-        "initial_state_sources": sources,
-        "stages_ms": {s: _stats(v) for s, v in samples.items() if v},
-        "replan_wall_ms": _stats(wall_total) if wall_total else None,
-        "replan_cpu_ms": _stats(cpu_total) if cpu_total else None,
+        "initial_state_sources": merged(lambda r: r.sources),
+        "stages_ms": stages,
+        "replan_wall_ms": _stats(wall) if wall else None,
+        "replan_cpu_ms": _stats(cpu) if cpu else None,
         "views_scored_mean": round(float(np.mean(views)), 2) if views else None,
         "views_per_sphere": config.view_sphere.size,
         "n_steps": config.n_steps,
+        "targets": {
+            "total_median_ms": TARGET_TOTAL_MS.get(n_points),
+            "map_prepare_ms": TARGET_MAP_PREPARE_MS.get(n_points),
+        },
     }
+    goals = {f"{s}_median_ms": TARGET_STAGE_MS[s] for s in TARGET_STAGE_MS}
+    if n_points in TARGET_TOTAL_MS:
+        goals["total_median_ms"] = TARGET_TOTAL_MS[n_points]
+    met = {
+        k: stages[k.removesuffix("_median_ms")]["median"] <= v
+        for k, v in goals.items()
+        if k.removesuffix("_median_ms") in stages
+    }
+    if n_points in TARGET_MAP_PREPARE_MS and prep_infos:
+        met["map_prepare_cpu_ms"] = run["map_prepare_cpu_ms"] <= TARGET_MAP_PREPARE_MS[n_points]
+    run["goals_met"] = met
+    if len(rounds) > 1:
+        per_round = {
+            s: [_median(r.samples[s]) for r in rounds if r.samples.get(s)] for s in STAGES
+        }
+        run["rounds"] = {
+            "count": len(rounds),
+            "replans_per_round": args.replans,
+            "loadavg_1m": [r.loadavg_1m for r in rounds],
+            "steal_pct": [r.steal_pct for r in rounds],
+            "calibration_ms": [r.calibration_ms for r in rounds],
+            "stage_medians_ms": {s: v for s, v in per_round.items() if v},
+            "stage_spread_pct": {
+                s: round(100.0 * (max(v) - min(v)) / max(stages[s]["median"], 1e-9), 1)
+                for s, v in per_round.items()
+                if v
+            },
+            "map_prepare_cpu_ms": [round(i["map_prepare_cpu_ms"], 1) for i in prep_infos],
+            "map_prepare_ms": [round(i["map_prepare_ms"], 1) for i in prep_infos],
+        }
+    return run
+
+
+def run_size(
+    n_points: int,
+    args: argparse.Namespace,
+    config: Any,
+    prepared: Any = None,
+    prep_info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Time one round of ``args.warmup + args.replans`` replans on the bench map of
+    ``n_points`` (prepared here unless ``prepared`` is given) with ``config``."""
+    if prepared is None:
+        prepared, prep_info = prepare(n_points, args, config)
+    rnd = _timed_replans(n_points, args, config, prepared)
+    return summarise(n_points, args, config, [rnd], [prep_info] if prep_info else [])
+
+
+def run_rounds(sizes: list[int], args: argparse.Namespace, config: Any) -> list[dict[str, Any]]:
+    """``args.rounds`` interleaved rounds over ``sizes`` (each round prepares every size's map
+    and times its replans), summarised per size."""
+    from ..sim.world.synthetic import snow_yard
+
+    backgrounds = {n: snow_yard(n, args.seed) for n in sizes}
+    rounds: dict[int, list[Any]] = {n: [] for n in sizes}
+    infos: dict[int, list[dict[str, Any]]] = {n: [] for n in sizes}
+    for _ in range(args.rounds):
+        for n in sizes:
+            prepared, info = prepare(n, args, config, backgrounds[n])
+            infos[n].append(info)
+            rounds[n].append(_timed_replans(n, args, config, prepared))
+            del prepared
+    return [summarise(n, args, config, rounds[n], infos[n]) for n in sizes]
 
 
 def scaling(args: argparse.Namespace, config: Any) -> list[dict[str, Any]]:
@@ -328,6 +494,8 @@ def _command(args: argparse.Namespace) -> str:
         parts.append(f"--points {n}")
     parts += [f"--replans {args.replans}", f"--warmup {args.warmup}", f"--timer {args.timer}"]
     for flag, value, default in (
+        ("--rounds", getattr(args, "rounds", 1), 1),
+        ("--cpu", getattr(args, "cpu", None), None),
         ("--resolution", args.resolution, None),
         ("--config", args.config, None),
         ("--actor-points", args.actor_points, 3000),
@@ -338,6 +506,17 @@ def _command(args: argparse.Namespace) -> str:
     if args.no_pin:
         parts.append("--no-pin")
     return " ".join(parts)
+
+
+def _range(run: dict[str, Any], stage: str) -> str | None:
+    """'lo-hi' of a stage's round medians, or None with one round."""
+    v = run.get("rounds", {}).get("stage_medians_ms", {}).get(stage)
+    return f"{min(v):.2f}-{max(v):.2f}" if v else None
+
+
+def _load_range(run: dict[str, Any]) -> str | None:
+    v = run.get("rounds", {}).get("loadavg_1m")
+    return f"{min(v):.2f}-{max(v):.2f}" if v else None
 
 
 def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -358,6 +537,8 @@ def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "total median",
         "target",
         "total p95",
+        "total: round medians min-max",
+        "load 1m (rounds)",
         "views rendered",
     ]
     rows = []
@@ -381,6 +562,8 @@ def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
                 med.get("total"),
                 r["targets"]["total_median_ms"],
                 st["total"]["p95"] if "total" in st else None,
+                _range(r, "total"),
+                _load_range(r),
                 r["views_scored_mean"],
             ]
         )
@@ -388,10 +571,14 @@ def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.replans < 1 or args.warmup < 0:
-        print("error: --replans must be >= 1 and --warmup >= 0", file=sys.stderr)
+    if args.replans < 1 or args.warmup < 0 or args.rounds < 1:
+        print("error: --replans and --rounds must be >= 1 and --warmup >= 0", file=sys.stderr)
         return 2
-    affinity = None if args.no_pin else pin_one_core(single_thread_env=True)
+    try:
+        affinity = None if args.no_pin else pin_one_core(single_thread_env=True, cpu=args.cpu)
+    except ValueError as exc:
+        print(f"error: --cpu: {exc}", file=sys.stderr)
+        return 2
     load_start = os.getloadavg()
     import dataclasses
 
@@ -488,13 +675,7 @@ def main(args: argparse.Namespace) -> int:
             )
         )
         return 0
-    runs = [run_size(n, args, config) for n in sizes]
-    for run in runs:
-        n = run["background_points"]
-        run["targets"] = {
-            "total_median_ms": TARGET_TOTAL_MS.get(n),
-            "map_prepare_ms": TARGET_MAP_PREPARE_MS.get(n),
-        }
+    runs = run_rounds(sizes, args, config)
     out = {
         "benchmark": "replan",
         "title": "Replan on one core (stage medians, ms; map preparation, ms)",
@@ -518,7 +699,10 @@ def main(args: argparse.Namespace) -> int:
         "runs": runs,
         "target_total_median_ms": {str(k): v for k, v in TARGET_TOTAL_MS.items()},
         "target_map_prepare_ms": {str(k): v for k, v in TARGET_MAP_PREPARE_MS.items()},
+        "target_stage_median_ms": TARGET_STAGE_MS,
         "target_clearance_checks_median_ms_at_200k": TARGET_SAFETY_MS,
+        "rounds": args.rounds,
+        "replans_per_round": args.replans,
         "clearance_m": config.clearance_m,
         "paper_ms": {
             "detectability": 220.0,
@@ -531,7 +715,12 @@ def main(args: argparse.Namespace) -> int:
         else "time.perf_counter (wall)",
         "note": "stages_ms from the planner's injected timer; replan_wall_ms / replan_cpu_ms "
         "around each whole replan (CPU time is what a quiet core would take); warm-up "
-        "replans (numba JIT) excluded; map preparation timed separately",
+        "replans (numba JIT) excluded; map preparation timed separately; with rounds > 1 "
+        "every statistic is over all rounds' replans (the preparation: the median over "
+        "rounds) and runs[].rounds holds each round's medians, their spread (max - min, "
+        "% of the pooled median), the 1-minute load average at each round's end, the pinned "
+        "CPU's steal time and calibration_ms (CPU ms to sort the same 200,000 floats at the "
+        "round's start: the core's speed in that round)",
     }
     print(json.dumps(out, indent=2))
     return 0
