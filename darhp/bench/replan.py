@@ -244,9 +244,7 @@ def _timed_replans(n_points: int, args: argparse.Namespace, config: Any, prepare
             out.samples.setdefault(s, []).append(float(res.plan.report.timings_ms.get(s, 0.0)))
         out.wall.append(wall_ms)
         out.cpu.append(cpu_ms)
-        out.views.append(
-            int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.report.scores))
-        )
+        out.views.append(int(sum(np.count_nonzero(~np.isnan(sc)) for sc in res.plan.report.scores)))
         src = res.plan.report.initial_state_source
         out.sources[src] = out.sources.get(src, 0) + 1
         st = str(res.plan.safety)
@@ -371,9 +369,7 @@ def summarise(
         met["map_prepare_cpu_ms"] = run["map_prepare_cpu_ms"] <= TARGET_MAP_PREPARE_MS[n_points]
     run["goals_met"] = met
     if len(rounds) > 1:
-        per_round = {
-            s: [_median(r.samples[s]) for r in rounds if r.samples.get(s)] for s in STAGES
-        }
+        per_round = {s: [_median(r.samples[s]) for r in rounds if r.samples.get(s)] for s in STAGES}
         run["rounds"] = {
             "count": len(rounds),
             "replans_per_round": args.replans,

@@ -107,3 +107,72 @@ def test_bench_scene_has_the_requested_size_and_colours():
     assert reds.mean() > 0.15 and whites.mean() > 0.4
     actor = white_actor(800, seed=1)
     assert len(actor) == 800 and actor.xyz[:, 2].max() <= 1.75
+
+
+def test_bench_replan_rounds_pool_the_replans_and_report_the_spread(capsys):
+    rc = main(
+        [
+            "bench",
+            "replan",
+            "--json",
+            "--points",
+            "20000",
+            "--replans",
+            "2",
+            "--warmup",
+            "0",
+            "--rounds",
+            "3",
+            "--actor-points",
+            "300",
+            "--resolution",
+            "32x24",
+            "--no-pin",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rounds"] == 3 and out["replans_per_round"] == 2
+    assert "--rounds 3" in out["command"]
+    (run,) = out["runs"]
+    assert run["timed_replans"] == 6  # every round's replans pooled
+    rounds = run["rounds"]
+    assert rounds["count"] == 3 and len(rounds["loadavg_1m"]) == 3
+    assert len(rounds["map_prepare_cpu_ms"]) == 3 and len(rounds["calibration_ms"]) == 3
+    # the pooled median lies within the round medians, the spread is their range
+    for stage in ("render_score", "qp", "total"):
+        per_round = rounds["stage_medians_ms"][stage]
+        assert len(per_round) == 3
+        pooled = run["stages_ms"][stage]["median"]
+        assert min(per_round) - 1e-3 <= pooled <= max(per_round) + 1e-3
+        spread = 100.0 * (max(per_round) - min(per_round)) / pooled
+        assert abs(rounds["stage_spread_pct"][stage] - spread) <= 0.1 + 1e-3 * spread
+    # the preparation: the median over the rounds
+    assert abs(run["map_prepare_cpu_ms"] - sorted(rounds["map_prepare_cpu_ms"])[1]) < 0.1
+    assert set(run["goals_met"]) == {
+        "dag_median_ms",
+        "qp_median_ms",
+        "yaw_median_ms",
+        "predict_median_ms",
+    }
+    assert main(["bench", "replan", "--json", "--rounds", "0", "--no-pin"]) == 2
+
+
+def test_pin_one_core_refuses_a_cpu_it_may_not_use():
+    import os
+
+    import pytest
+
+    from darhp.bench.util import pin_one_core, steal_percent
+
+    if not hasattr(os, "sched_setaffinity"):
+        pytest.skip("no sched_setaffinity")
+    before = os.sched_getaffinity(0)
+    try:
+        with pytest.raises(ValueError, match="not available"):
+            pin_one_core(cpu=max(before) + 1000)
+        assert pin_one_core(cpu=min(before)) == [min(before)]
+    finally:
+        os.sched_setaffinity(0, before)
+    assert steal_percent([1, 0, 1, 6, 0, 0, 0, 2], [2, 0, 2, 10, 0, 0, 0, 4]) == 25.0
+    assert steal_percent(None, [0] * 8) is None
