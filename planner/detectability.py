@@ -97,8 +97,15 @@ class DetectabilityParams:
         ``crop_factor`` x the actor's height at the viewpoint's distance (the camera looks at
         the actor's centre, so the crop is centred on it): a finer render where it matters.
         ``min_actor_px`` is scaled by the crop's pixel area per solid angle over the scoring
-        camera's.
+        camera's, but never asks for more than ``crop_visible_fraction`` of the actor's
+        unoccluded footprint in the crop (nor less than ``min_actor_px`` crop pixels).
     crop_px : side of the crop render, pixels.
+    crop_visible_fraction : with a crop, a view whose visible actor pixels reach this
+        fraction of its unoccluded footprint is never hidden. The crop zooms on the actor,
+        so the actor's footprint in crop pixels is about constant (about 35 px) while the
+        solid-angle threshold grows with the distance squared: without this cap every view
+        farther than about 6.5 m counted as hidden, however clear (17 of 35 px needed at
+        5 m, 33 at 7 m). 0.5 leaves the threshold unchanged up to about 5 m.
     cost : how a replan turns scores into the costs L the DAG weighs by lambda
         (``detectability_costs``): ``"range"`` (default) L = (R_best - R) / span over the
         replan's visible candidates, span = max(R_best - R_worst, ``cost_span_floor_fraction`` x
@@ -132,6 +139,7 @@ class DetectabilityParams:
     d_c_actor_factor: float = 1.0
     crop_factor: float = 4.0
     crop_px: int = 48
+    crop_visible_fraction: float = 0.5
     cost: str = "range"
     cost_span_floor_fraction: float = 0.25
     hidden_cost_factor: float = 1.5
@@ -160,6 +168,10 @@ class DetectabilityParams:
             raise InputError(f"crop_factor = {self.crop_factor}; expected 0 (off) or >= 1")
         if not (8 <= self.crop_px <= 1024):
             raise InputError(f"crop_px = {self.crop_px}; expected 8..1024")
+        if not (0 < self.crop_visible_fraction <= 1):
+            raise InputError(
+                f"crop_visible_fraction = {self.crop_visible_fraction}; expected in (0, 1]"
+            )
         if not (1 <= self.bins_per_channel <= 64):
             raise InputError(f"bins_per_channel = {self.bins_per_channel}; expected 1..64")
         if not (0 < self.epsilon < 1):
@@ -541,6 +553,17 @@ def scoring_camera(
     return crop, max(int(round(params.min_actor_px * max(scale, 1.0))), 1)
 
 
+def crop_hidden_threshold(
+    min_px: int, unoccluded_px: np.ndarray, params: DetectabilityParams
+) -> np.ndarray:
+    """(M,) visible actor pixels a crop-rendered view needs not to count as hidden: the
+    solid-angle threshold ``min_px`` (``scoring_camera``), capped at
+    ``crop_visible_fraction`` of the view's unoccluded actor footprint, and at least
+    ``min_actor_px``."""
+    cap = np.ceil(params.crop_visible_fraction * np.asarray(unoccluded_px, dtype=np.float64))
+    return np.maximum(np.minimum(float(min_px), cap), float(params.min_actor_px))
+
+
 def score_viewpoints(
     camera: PinholeCamera,
     background: PreparedBackground,
@@ -655,6 +678,9 @@ def score_viewpoints_detail(
     all_targets = np.repeat(centres, counts, axis=0)
     Rs = look_at_rotations(eyes, all_targets)
     camera, min_px = scoring_camera(camera, params, actor, eyes, all_targets)
+    cropped = params.crop_factor > 0
+    # with a crop the renders score from the unscaled floor; the hidden test per view follows
+    kernel_min_px = min(params.min_actor_px, min_px) if cropped else min_px
     use_weights = params.weighted if weighted is None else bool(weighted)
     view_actor = np.repeat(np.arange(len(vps)), counts).astype(np.int64)
     act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
@@ -670,7 +696,7 @@ def score_viewpoints_detail(
             eyes,
             params,
             use_weights,
-            min_px,
+            kernel_min_px,
         )
     else:
         p = background.params
@@ -712,9 +738,13 @@ def score_viewpoints_detail(
             params.n_llr_bins,
             use_weights,
             params.floor(),
-            min_px,
+            kernel_min_px,
             params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
+        )
+    if cropped:
+        scores = np.where(
+            actor_px >= crop_hidden_threshold(min_px, unoccluded_px, params), scores, 0.0
         )
     scores = size_weighted(scores, actor_px, min_px, params.size_exponent)
     every = ViewScores.from_counts(

@@ -300,3 +300,54 @@ def test_size_exponent_must_be_finite_and_not_negative():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(InputError, match="size_exponent"):
             DetectabilityParams(size_exponent=bad)
+
+
+def test_crop_hidden_test_caps_the_solid_angle_threshold_at_half_the_footprint():
+    """With a crop, a clear actor far away is visible (before the cap, every view beyond
+    about 6.5 m was hidden: the crop's actor footprint is about constant while the
+    solid-angle threshold grows with distance squared), a view with most of the actor
+    behind a wall is hidden, and every view's hidden decision is the rule's brute force."""
+    from darhp.planner.cloud import RgbCloud
+    from darhp.planner.detectability import crop_hidden_threshold, score_viewpoints_detail
+    from darhp.planner.geometry import Pose
+    from darhp.sim.world.synthetic import box_actor, patch_yard
+
+    rng = np.random.default_rng(5)
+    yard = patch_yard(rng, 20_000)
+    # a wall 1.6 m tall between the actor and the eyes on the +x side
+    n = 20_000
+    wall = np.column_stack(
+        [np.full(n, 2.0), rng.uniform(-1.5, 1.5, n), rng.uniform(0.0, 1.6, n)]
+    ).astype(np.float32)
+    cloud = RgbCloud(
+        np.concatenate([yard.xyz, wall]),
+        np.concatenate([yard.rgb, np.full((n, 3), 90, np.uint8)]),
+    )
+    bg = prepare_background(cloud, RenderParams())
+    actor = prepare_actor_cloud(box_actor(rng), bg)
+    pose = Pose.from_xyz_yaw(np.zeros(3), 0.0)
+    cam = RenderParams().camera()
+    p = DetectabilityParams(crop_factor=4.0, size_exponent=0.0)
+    for dist in (3.0, 5.0, 7.5, 9.0):
+        el = math.radians(15.0)
+        az = np.array([0.0, math.pi / 2, math.pi, 1.5 * math.pi])  # +x: behind the wall
+        eyes = np.column_stack(
+            [
+                dist * math.cos(el) * np.cos(az),
+                dist * math.cos(el) * np.sin(az),
+                np.full(4, 0.9 + dist * math.sin(el)),
+            ]
+        )
+        d = score_viewpoints_detail(cam, bg, actor, [pose], [eyes], p)[0]
+        _, min_px = scoring_camera(cam, p, actor, eyes, np.tile([0.0, 0.0, 0.9], (4, 1)))
+        need = np.maximum(np.minimum(min_px, np.ceil(0.5 * d.unoccluded_px)), p.min_actor_px)
+        np.testing.assert_array_equal(d.scores > 0, d.actor_px >= need)
+        np.testing.assert_array_equal(need, crop_hidden_threshold(min_px, d.unoccluded_px, p))
+        assert d.visible_fraction[0] < 0.5
+        if dist >= 7.5:  # the cap decides (closer, the solid-angle threshold is lower)
+            assert d.scores[0] == 0  # mostly behind the wall: hidden
+        assert np.all(d.scores[1:] > 0)  # clear views are visible at every distance
+        if dist == 9.0:
+            assert np.all(d.actor_px[1:] < min_px)  # the uncapped threshold would hide them
+    with pytest.raises(Exception, match="crop_visible_fraction"):
+        DetectabilityParams(crop_visible_fraction=0.0)
