@@ -31,6 +31,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ._clearance_kernels import pairs_kernel, points_clear_kernel, segments_kernel
+
 # status codes of ``layered_shortest_path``
 DAG_OK = 0
 DAG_EMPTY_LAYER = 1  # a layer without nodes
@@ -211,6 +213,80 @@ def candidate_steps(root, pts, offsets, node_ok, r2):  # pragma: no cover - comp
         if i == 0:
             n_root = n
     return m_off, flat[:n].copy(), src[:n].copy(), dst[:n].copy(), n_root
+
+
+@njit(cache=True, nogil=True)
+def edge_masks(
+    root,
+    pts,
+    offsets,
+    r2,
+    c,
+    max_coord,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover - compiled
+    """The planner's clearance graph in one call (``rhp._edge_masks``): which candidates keep
+    clearance ``c`` of the field (``points_clear_kernel``), which steps no longer than
+    sqrt(r2) between clear nodes do (``candidate_steps``; the root's by ``segments_kernel``
+    with ``skip_blocked_start``, the others by ``pairs_kernel``), the same kernels on the
+    same arrays as ``clearance.points_clear`` / ``segments_clear`` / ``pairs_clear``.
+
+    Returns (ok, stacked edge masks (``mask_offsets``) bool, node mask (M,) bool, mask
+    offsets (L + 1,)); ok False (nothing computed) when the root or a point is not finite
+    or lies beyond ``max_coord`` metres, which the checked functions refuse."""
+    fine = True
+    for ax in range(3):
+        fine = fine and abs(root[ax]) <= max_coord  # NaN fails the comparison
+    for i in range(pts.shape[0]):
+        for ax in range(3):
+            fine = fine and abs(pts[i, ax]) <= max_coord
+    m_off = mask_offsets(offsets)
+    clear = np.zeros(m_off[offsets.shape[0] - 1], np.bool_)
+    if not fine:
+        return False, clear, np.zeros(pts.shape[0], np.bool_), m_off
+    node_ok = points_clear_kernel(
+        pts, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi, run_start, runs,
+        block_z, ob_lo, ob_hi,
+    )  # fmt: skip
+    _, flat, src, dst, n_root = candidate_steps(root, pts, offsets, node_ok, r2)
+    if n_root > 0:
+        a = np.empty((1, 3))
+        a[0] = root
+        b = np.empty((n_root, 3))
+        for q in range(n_root):
+            b[q] = pts[dst[q]]
+        seg = segments_kernel(
+            a, b, c, True, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
+            run_start, runs, block_z, ob_lo, ob_hi,
+        )  # fmt: skip
+        for q in range(n_root):
+            clear[flat[q]] = seg[0, q]
+    n_rest = flat.shape[0] - n_root
+    if n_rest > 0:
+        a = np.empty((n_rest, 3))
+        b = np.empty((n_rest, 3))
+        for q in range(n_rest):
+            a[q] = pts[src[n_root + q]]
+            b[q] = pts[dst[n_root + q]]
+        ok = pairs_kernel(
+            a, b, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi, run_start,
+            runs, block_z, ob_lo, ob_hi,
+        )  # fmt: skip
+        for q in range(n_rest):
+            clear[flat[n_root + q]] = ok[q]
+    return True, clear, node_ok, m_off
 
 
 @njit(cache=True, nogil=True)

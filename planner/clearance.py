@@ -360,6 +360,18 @@ def _args(field: ClearanceField) -> tuple[Any, ...]:
     )
 
 
+def kernel_args(field: ClearanceField) -> tuple[Any, ...]:
+    """The field's arrays in the order the kernels of ``_clearance_kernels`` take them (``F``),
+    for planner code that fuses several queries in one kernel of its own (the planner's
+    graph, ``_stage_kernels.edge_masks``). Such a caller checks what these functions check:
+    points finite and within ``MAX_COORD_M`` of the origin, and an empty field (every query
+    clear) handled apart."""
+    return _args(field)
+
+
+MAX_COORD_M = _MAX_COORD_M  # |coordinate| bound of every query point (metres)
+
+
 def distance_lower_bound(field: ClearanceField, pts: np.ndarray) -> np.ndarray:
     """Certified lower bound of d(q), O(1) per point (EDT and O's bounding box).
 

@@ -215,6 +215,48 @@ def shortest_path(
     )
 
 
+def shortest_path_stacked(
+    root: np.ndarray,
+    pts: np.ndarray,
+    offsets: np.ndarray,
+    costs: np.ndarray,
+    flat_masks: np.ndarray | None,
+    mask_offsets: np.ndarray | None,
+    r_max: float,
+    weight: float,
+) -> DagResult | None:
+    """``shortest_path`` on layers already stacked as its kernel takes them, for a caller
+    that keeps them so (the planner): ``root`` (3,), ``pts`` (M, 3) and ``costs`` (M,) fresh
+    float64 C arrays, layer i rows ``offsets[i]:offsets[i + 1]`` ((L + 1,) int64), the edge
+    masks raveled and stacked (layer i's block at ``mask_offsets[i]``; None: every edge).
+    No validation: None whenever the search does not succeed (bad values, an empty or
+    unreachable layer), and the caller asks ``shortest_path`` on the same layers, which
+    raises the error that names the cause. Otherwise the same ``DagResult`` as
+    ``shortest_path``, bit for bit."""
+    use = flat_masks is not None and mask_offsets is not None
+    status, _, idx, total_cost, reach = _k.layered_shortest_path(
+        root,
+        pts,
+        costs,
+        offsets,
+        flat_masks if use else _NO_MASKS,
+        mask_offsets if use else offsets,
+        use,
+        float(r_max) ** 2,
+        float(weight),
+    )
+    if status != _k.DAG_OK:
+        return None
+    points = pts[offsets[:-1] + idx]
+    points.setflags(write=False)
+    return DagResult(
+        indices=tuple(idx.tolist()),
+        cost=float(total_cost),
+        points=points,
+        reachable_counts=tuple(reach.tolist()),
+    )
+
+
 def _relax(
     root_a: np.ndarray,
     pts: list[np.ndarray],

@@ -84,8 +84,10 @@ import numpy as np
 
 from . import _stage_kernels as _sk
 from .clearance import (
+    MAX_COORD_M,
     ClearanceField,
     build_clearance_field,
+    kernel_args,
     nearest_obstacle,
     pairs_clear,
     points_clear,
@@ -93,7 +95,7 @@ from .clearance import (
 )
 from .cloud import RgbCloud
 from .config import PlannerConfig
-from .dag import DagResult, shortest_path
+from .dag import DagResult, shortest_path, shortest_path_stacked
 from .detectability import PreparedActor, detectability_costs, score_viewpoints_detail
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
@@ -407,6 +409,9 @@ def _stack(
     return root_a, pts, offsets
 
 
+_NO_MASKS = np.ones(0, np.bool_)  # the stacked masks of a graph without any (never read)
+
+
 def _flat_masks(masks: Sequence[np.ndarray] | None) -> np.ndarray:
     """The edge masks raveled and stacked (an empty array for None)."""
     if masks is None or not len(masks):
@@ -429,10 +434,21 @@ def _reachable(
     """Masks (M_i,) of the candidates reachable from ``root`` through the layers with steps
     <= r_m (a hair more, so that it is a superset of what ``shortest_path`` reaches) over
     edges allowed by ``edge_mask`` (as in ``shortest_path``)."""
-    root_a, pts, offsets = _stack(root, layers)
-    flat = _flat_masks(edge_mask)
-    out = _sk.reachable(root_a, pts, offsets, flat, edge_mask is not None, _reach_sq(r_m))
-    return _split(out, offsets)
+    stack = _stack(root, layers)
+    return _split(
+        _reachable_flat(stack, r_m, _flat_masks(edge_mask), edge_mask is not None), stack[2]
+    )
+
+
+def _reachable_flat(
+    stack: tuple[np.ndarray, np.ndarray, np.ndarray],
+    r_m: float,
+    flat_masks: np.ndarray,
+    use_masks: bool,
+) -> np.ndarray:
+    """``_reachable`` on a ``_stack`` and stacked masks: (M,) bool over the stacked layers."""
+    root_a, pts, offsets = stack
+    return _sk.reachable(root_a, pts, offsets, flat_masks, use_masks, _reach_sq(r_m))
 
 
 def _edge_masks(
@@ -446,8 +462,52 @@ def _edge_masks(
     bool: the candidate keeps the clearance). Steps are checked only between clear nodes and
     no longer than ``r_m`` (the rest are False: a search with a longer reach needs masks made
     for it); the root's always may start inside the margin (``skip_blocked_start``)."""
-    root_a, pts, offsets = _stack(root, layers)
-    # one query per kind for all layers (each clearance call has a fixed cost of its own)
+    stack = _stack(root, layers)
+    clear, node_ok, m_off = _edge_masks_flat(field, clearance_m, stack, r_m)
+    return _mask_views(clear, m_off, stack[2]), _split(node_ok, stack[2])
+
+
+def _mask_views(clear: np.ndarray, m_off: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    """The stacked edge masks as the (n_{i-1}, n_i) views ``shortest_path`` takes."""
+    sizes = [1, *np.diff(offsets).tolist()]
+    return [m.reshape(sizes[i], sizes[i + 1]) for i, m in enumerate(_split(clear, m_off))]
+
+
+def _edge_masks_flat(
+    field: ClearanceField,
+    clearance_m: float,
+    stack: tuple[np.ndarray, np.ndarray, np.ndarray],
+    r_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_edge_masks`` on a ``_stack``: (stacked edge masks, node mask (M,), mask offsets),
+    in one compiled call (``_sk.edge_masks``: the kernels of the checked queries on the same
+    arrays); through the checked queries (``_edge_masks_checked``) for an empty field or
+    points they refuse (which then raise ``InputError``)."""
+    root_a, pts, offsets = stack
+    if not field.empty and len(pts):
+        ok, clear, node_ok, m_off = _sk.edge_masks(
+            root_a,
+            pts,
+            offsets,
+            _reach_sq(r_m),
+            float(clearance_m),
+            MAX_COORD_M,
+            *kernel_args(field),
+        )
+        if ok:
+            return clear, node_ok, m_off
+    return _edge_masks_checked(field, clearance_m, stack, r_m)
+
+
+def _edge_masks_checked(
+    field: ClearanceField,
+    clearance_m: float,
+    stack: tuple[np.ndarray, np.ndarray, np.ndarray],
+    r_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_edge_masks_flat`` through the checked public queries, one per kind for all layers
+    (the reference of the fused kernel, and its path for an empty field or bad points)."""
+    root_a, pts, offsets = stack
     node_ok = points_clear(field, pts, clearance_m) if len(pts) else np.zeros(0, bool)
     m_off, flat, src, dst, n_root = _sk.candidate_steps(
         root_a, pts, offsets, node_ok, _reach_sq(r_m)
@@ -459,9 +519,7 @@ def _edge_masks(
         )[0]
     if len(flat) > n_root:  # every step between layers in one row-wise query
         clear[flat[n_root:]] = pairs_clear(field, pts[src[n_root:]], pts[dst[n_root:]], clearance_m)
-    sizes = [1, *(len(layer) for layer in layers)]
-    masks = [m.reshape(sizes[i], sizes[i + 1]) for i, m in enumerate(_split(clear, m_off))]
-    return masks, _split(node_ok, offsets)
+    return clear, node_ok, m_off
 
 
 def _count_blocked_steps(
@@ -476,6 +534,18 @@ def _count_blocked_steps(
     ok = np.concatenate(node_ok) if len(node_ok) else np.zeros(0, bool)
     flat = _flat_masks(masks)
     return int(_sk.count_blocked(root_a, pts, offsets, ok, flat, float(r_m) ** 2))
+
+
+def _count_blocked_flat(
+    stack: tuple[np.ndarray, np.ndarray, np.ndarray], graph: _ClearanceGraph, r_m: float
+) -> int:
+    """``_count_blocked_steps`` on a ``_stack`` and its graph."""
+    root_a, pts, offsets = stack
+    return int(
+        _sk.count_blocked(
+            root_a, pts, offsets, graph.node_ok_flat, graph.flat_edges, float(r_m) ** 2
+        )
+    )
 
 
 def _diagnose(
@@ -663,17 +733,40 @@ class _Block:
 
 @dataclass(slots=True)
 class _ClearanceGraph:
-    """The map's verdict on one replan's candidates: ``node_ok`` (M_i,) bool per step (the
-    candidate keeps the clearance) and ``edges`` (n_{i-1}, n_i) bool per step as
-    ``shortest_path`` takes them, made for steps up to ``reach_m``."""
+    """The map's verdict on one replan's candidates, made for steps up to ``reach_m``:
+    ``flat_edges`` the stacked edge masks (layer i's (n_{i-1}, n_i) block at
+    ``mask_offsets[i]``) and ``edges`` their views as ``shortest_path`` takes them,
+    ``node_ok_flat`` (M,) over the stacked candidates (the candidate keeps the clearance)
+    and ``node_ok`` its views per step."""
 
-    node_ok: list[np.ndarray]
-    edges: list[np.ndarray]
+    flat_edges: np.ndarray
+    mask_offsets: np.ndarray
+    node_ok_flat: np.ndarray
     reach_m: float
+    edges: list[np.ndarray]
+    node_ok: list[np.ndarray]
+
+    @classmethod
+    def of(
+        cls,
+        masks: tuple[np.ndarray, np.ndarray, np.ndarray],
+        offsets: np.ndarray,
+        reach_m: float,
+    ) -> _ClearanceGraph:
+        """From ``_edge_masks_flat``'s result on the stack with these row ``offsets``."""
+        clear, node_ok, m_off = masks
+        return cls(
+            clear,
+            m_off,
+            node_ok,
+            reach_m,
+            _mask_views(clear, m_off, offsets),
+            _split(node_ok, offsets),
+        )
 
     @property
     def blocked_viewpoints(self) -> int:
-        return sum(len(ok) - int(np.count_nonzero(ok)) for ok in self.node_ok)
+        return len(self.node_ok_flat) - int(np.count_nonzero(self.node_ok_flat))
 
 
 @dataclass(slots=True)
@@ -701,40 +794,54 @@ class _Safe:
 
 
 class _Scorer:
-    """Renders and scores a replan's candidates on demand, each at most once: ``costs(r, edges)``
-    gives the node costs for a search with reach ``r`` (only the candidates reachable within
-    it over ``edges``, and clear of the map, are rendered; the others cost 1, a view without
-    the actor). Scores and visible fractions accumulate in ``ctx.scores`` / ``ctx.visible``."""
+    """Renders and scores a replan's candidates on demand, each at most once: ``costs(r, graph)``
+    gives the node costs (M,) over the stacked candidates (``ctx.stack``) for a search with
+    reach ``r`` (only the candidates reachable within it over the graph's edges, and clear
+    of the map, are rendered; the others cost as a view without the actor). Scores and
+    visible fractions accumulate in ``ctx.scores`` / ``ctx.visible`` (views of
+    ``ctx.scores_flat`` / ``ctx.visible_flat``)."""
 
     def __init__(
-        self, planner: RecedingHorizonPlanner, ctx: _Ctx, node_ok: list[np.ndarray] | None
+        self, planner: RecedingHorizonPlanner, ctx: _Ctx, node_ok: np.ndarray | None
     ) -> None:
         self._planner = planner
         self._ctx = ctx
         self._node_ok = node_ok
 
-    def costs(self, r_m: float, edges: list[np.ndarray] | None) -> list[np.ndarray]:
+    def costs(self, r_m: float, graph: _ClearanceGraph | None) -> np.ndarray:
         ctx = self._ctx
         if ctx.lam == 0.0:
-            return [np.zeros(len(layer)) for layer in ctx.layers]
+            return np.zeros(len(ctx.scores_flat))
         with ctx.watch.carve("render_score"):
-            self._render(r_m, edges)
+            self._render(r_m, graph)
         # an unscored node (unreachable within r) gets the cost of a view without the actor
-        return detectability_costs(ctx.scores, self._planner.config.detectability)
+        params = self._planner.config.detectability
+        if params.cost == "range":  # detectability_costs' kernel on the stacked scores
+            return _sk.range_costs(
+                ctx.scores_flat,
+                float(params.hidden_cost_factor),
+                float(params.cost_span_floor_fraction),
+            )
+        return np.concatenate(detectability_costs(ctx.scores, params))
 
-    def _render(self, r_m: float, edges: list[np.ndarray] | None) -> None:
+    def _render(self, r_m: float, graph: _ClearanceGraph | None) -> None:
         pl, ctx = self._planner, self._ctx
         cfg = pl.config
-        want = (
-            [np.ones(len(layer), bool) for layer in ctx.layers]
-            if cfg.score_all_viewpoints
-            else _reachable(ctx.x0.p, ctx.layers, r_m, edges)
-        )
+        if cfg.score_all_viewpoints:
+            want = np.ones(len(ctx.scores_flat), bool)
+        else:
+            want = _reachable_flat(
+                ctx.stack,
+                r_m,
+                graph.flat_edges if graph is not None else _NO_MASKS,
+                graph is not None,
+            )
         if self._node_ok is not None:  # blocked candidates can never be chosen: not rendered
-            want = [w & ok for w, ok in zip(want, self._node_ok)]
-        todo = [w & np.isnan(sc) for w, sc in zip(want, ctx.scores)]
-        if not any(t.any() for t in todo):
+            want &= self._node_ok
+        todo_flat = want & np.isnan(ctx.scores_flat)
+        if not todo_flat.any():
             return
+        todo = _split(todo_flat, ctx.stack[2])
         assert pl._background is not None and pl._actor is not None
         raw = score_viewpoints_detail(
             pl._camera,
@@ -1013,7 +1120,7 @@ class RecedingHorizonPlanner:
         ctx = self._predict(history, now, vehicle, triggers, acc, Stopwatch(self._timer))
         graph = self._clearance_graph(ctx)
         found = self._search(
-            ctx, graph, _Scorer(self, ctx, graph.node_ok if graph is not None else None)
+            ctx, graph, _Scorer(self, ctx, graph.node_ok_flat if graph is not None else None)
         )
         self._note_search(ctx, graph, found)
         ctx.watch.lap("dag")  # node and edge checks and the blocked-step count included
@@ -1099,6 +1206,7 @@ class RecedingHorizonPlanner:
             layers = list(spheres)
             unscored = np.full((2, *spheres.shape[:2]), np.nan)
             scores, visible = list(unscored[0]), list(unscored[1])
+            flat = unscored.reshape(2, -1)  # a view: the per-step arrays are its rows' pieces
         else:
             layers = view_spheres_at(centres, vs)
             bounds = [0, *itertools.accumulate(len(layer) for layer in layers)]
@@ -1116,6 +1224,7 @@ class RecedingHorizonPlanner:
             )
         elif lam == 0.0:
             notes.append(ReasonPiece(Note.PLAIN_CHASE, "lambda_detect = 0: plain chase"))
+        x0 = self._initial_state(now, vehicle)
         ctx = _Ctx(
             now=now,
             acc=acc,
@@ -1127,10 +1236,13 @@ class RecedingHorizonPlanner:
             centres=centres,
             layers=layers,
             lam=lam,
-            x0=self._initial_state(now, vehicle),
+            x0=x0,
             watch=watch,
             scores=scores,
             visible=visible,
+            stack=_stack(x0.p, layers),
+            scores_flat=flat[0],
+            visible_flat=flat[1],
         )
         watch.lap("predict")
         return ctx
@@ -1144,8 +1256,8 @@ class RecedingHorizonPlanner:
             return None
         reach = self.config.r_max_m
         with ctx.watch.tally("clearance_checks"):
-            edges, node_ok = _edge_masks(field, self._clear_m, ctx.x0.p, ctx.layers, reach)
-        return _ClearanceGraph(node_ok, edges, reach)
+            masks = _edge_masks_flat(field, self._clear_m, ctx.stack, reach)
+        return _ClearanceGraph.of(masks, ctx.stack[2], reach)
 
     def _extend_graph(self, ctx: _Ctx, graph: _ClearanceGraph | None, reach_m: float) -> None:
         """Check the steps up to ``reach_m`` too (a search with a longer reach needs them)."""
@@ -1154,11 +1266,13 @@ class RecedingHorizonPlanner:
         field = self._active_field()
         assert field is not None
         with ctx.watch.tally("clearance_checks"):
-            graph.edges = _edge_masks(field, self._clear_m, ctx.x0.p, ctx.layers, reach_m)[0]
+            clear, _, m_off = _edge_masks_flat(field, self._clear_m, ctx.stack, reach_m)
+        graph.flat_edges = clear
+        graph.edges = _mask_views(clear, m_off, ctx.stack[2])
         graph.reach_m = reach_m
 
-    def _consistency_costs(self, ctx: _Ctx) -> list[np.ndarray] | None:
-        """``consistency_weight`` times, for every candidate of every step, the distance (m)
+    def _consistency_costs(self, ctx: _Ctx) -> np.ndarray | None:
+        """``consistency_weight`` times, for every stacked candidate (``ctx.stack``), the distance (m)
         between its offset from the predicted actor centre and the previous plan's offset at
         that step's time (interpolated between the previous plan's knots, its first or last
         one outside them). None without a weight or a previous plan that chose viewpoints."""
@@ -1174,8 +1288,8 @@ class RecedingHorizonPlanner:
         if off_prev.shape != (len(t_prev), 3) or not np.isfinite(off_prev).all():
             return None
         # every step at once, compiled (np.interp's arithmetic; tested bit-identical)
-        _, pts, offsets = _stack(ctx.x0.p, ctx.layers)
-        flat = _sk.consistency_costs(
+        _, pts, offsets = ctx.stack
+        return _sk.consistency_costs(
             np.array(t_prev),
             np.array(off_prev, dtype=np.float64, order="C"),
             np.array(ctx.times[1:]),
@@ -1184,7 +1298,6 @@ class RecedingHorizonPlanner:
             offsets,
             float(kappa),
         )
-        return _split(flat, offsets)
 
     def _search(self, ctx: _Ctx, graph: _ClearanceGraph | None, scorer: _Scorer) -> _Search:
         """Stages 4-5: score the reachable candidates and search the DAG, with the search's own
@@ -1203,11 +1316,26 @@ class RecedingHorizonPlanner:
         steady = self._consistency_costs(ctx) if lam > 0 else None
 
         def attempt(r_m: float) -> DagResult:
-            costs = scorer.costs(r_m, edges())
-            if steady is None:
-                return shortest_path(root, layers, costs, r_m, lam, edges())
-            total = [lam * c + s for c, s in zip(costs, steady)]
-            return shortest_path(root, layers, total, r_m, 1.0, edges())
+            # the stacked layers and masks straight to the search's kernel; on a failure the
+            # checked search on the same layers raises what names the cause
+            costs = scorer.costs(r_m, graph)
+            weight = lam
+            if steady is not None:
+                costs, weight = lam * costs + steady, 1.0
+            root_a, pts, offsets = ctx.stack
+            res = shortest_path_stacked(
+                root_a,
+                pts,
+                offsets,
+                costs,
+                graph.flat_edges if graph is not None else None,
+                graph.mask_offsets if graph is not None else None,
+                r_m,
+                weight,
+            )
+            if res is not None:
+                return res
+            return shortest_path(root, layers, _split(costs, offsets), r_m, weight, edges())
 
         if any(len(layer) == 0 for layer in layers):
             return _Search(None, cfg.r_max_m, [], diagnose(cfg.r_max_m))
@@ -1273,9 +1401,7 @@ class RecedingHorizonPlanner:
         if graph is not None:
             ctx.blocked_vp = graph.blocked_viewpoints
             self.counters["clearance_blocked_viewpoints"] += ctx.blocked_vp
-            ctx.blocked_steps = _count_blocked_steps(
-                ctx.x0.p, ctx.layers, graph.edges, graph.node_ok, found.r_used_m
-            )
+            ctx.blocked_steps = _count_blocked_flat(ctx.stack, graph, found.r_used_m)
             self.counters["clearance_blocked_steps"] += ctx.blocked_steps
             if ctx.blocked_vp or ctx.blocked_steps:
                 ctx.notes.append(
@@ -1630,8 +1756,11 @@ class _Ctx:
     lam: float
     x0: _State
     watch: Stopwatch
-    scores: list[np.ndarray]
-    visible: list[np.ndarray]
+    scores: list[np.ndarray]  # views of scores_flat, one per step
+    visible: list[np.ndarray]  # views of visible_flat
+    stack: tuple[np.ndarray, np.ndarray, np.ndarray]  # _stack(x0.p, layers)
+    scores_flat: np.ndarray  # (M,) over the stacked candidates, NaN: not scored
+    visible_flat: np.ndarray
     r_used: float = 0.0
     blocked_vp: int = 0
     blocked_steps: int = 0

@@ -239,6 +239,7 @@ def warm_up(planner_cfg: Any = None) -> WarmupReport:
     from ..planner.geometry import VehicleState
     from ..planner.render import render_view
     from ..planner.rhp import RecedingHorizonPlanner, prepare_map
+    from .failsafe import clear_hold_point
 
     cfg = planner_cfg if planner_cfg is not None else PlannerConfig()
     t0 = time.monotonic()
@@ -302,6 +303,11 @@ def warm_up(planner_cfg: Any = None) -> WarmupReport:
         )
         if prepared.clearance is not None:
             distance_lower_bound(prepared.clearance, np.array([[0.0, 0.0, 2.0]]))
+            # the failsafe's hold-point check (segments_clear: the planner's graph calls its
+            # kernel from a fused one, so a replan no longer compiles its dispatcher)
+            clear_hold_point(
+                np.array([-6.0, 6.0, 3.0]), np.array([-5.0, 5.0, 3.0]), prepared.clearance, 1.0
+            )
         lock_s = sum(e.duration_s for e in mon.events)
     hits1, misses1 = _counts(dispatchers)
     cold = tuple(

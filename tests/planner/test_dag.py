@@ -333,3 +333,51 @@ def test_compiled_search_is_bit_identical_to_the_numpy_relaxation():
         np.testing.assert_array_equal(res.points, ref.points)
         n_same += 1
     assert n_same > 150 and n_fail > 30
+
+
+def test_stacked_search_equals_the_checked_one_and_defers_its_failures():
+    """``shortest_path_stacked`` (the planner's call on layers it keeps stacked) gives
+    ``shortest_path``'s result bit for bit on random layered graphs with and without masks,
+    and None where ``shortest_path`` raises (unreachable layer, bad values)."""
+    import itertools as it
+
+    from darhp.planner.dag import shortest_path_stacked
+
+    rng = np.random.default_rng(5)
+    n_none = n_ok = 0
+    for trial in range(120):
+        sizes = rng.integers(1, 9, int(rng.integers(1, 6)))
+        root = rng.normal(0, 2, 3)
+        layers = [rng.normal(0, 4, (int(n), 3)) for n in sizes]
+        costs = [rng.uniform(0, 1, int(n)) for n in sizes]
+        if trial % 10 == 0:
+            costs[0][0] = -1.0  # a bad value
+        masks = None
+        if trial % 2:
+            prev = [1, *sizes[:-1].tolist()]
+            masks = [rng.random((int(a), int(b))) < 0.7 for a, b in zip(prev, sizes)]
+        r_max = float(rng.choice([4.0, 8.0, 30.0]))
+        w = float(rng.choice([0.0, 1.0, 7.5]))
+        offsets = np.array([0, *it.accumulate(int(n) for n in sizes)], np.int64)
+        flat_masks = None if masks is None else np.concatenate([m.ravel() for m in masks])
+        m_off = (
+            None
+            if masks is None
+            else np.array([0, *it.accumulate(m.size for m in masks)], np.int64)
+        )
+        got = shortest_path_stacked(
+            root.copy(), np.concatenate(layers), offsets, np.concatenate(costs), flat_masks,
+            m_off, r_max, w,
+        )  # fmt: skip
+        try:
+            want = shortest_path(root, layers, costs, r_max, w, masks)
+        except (NoFeasiblePath, InputError):
+            assert got is None
+            n_none += 1
+            continue
+        assert got is not None
+        assert got.indices == want.indices and got.cost == want.cost
+        assert got.reachable_counts == want.reachable_counts
+        np.testing.assert_array_equal(got.points, want.points)
+        n_ok += 1
+    assert n_ok > 40 and n_none > 10

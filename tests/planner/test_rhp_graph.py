@@ -239,3 +239,50 @@ def test_consistency_costs_equal_the_numpy_code_they_replaced():
                 1.0,
             )
             assert one[0] == math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+
+
+def test_fused_edge_mask_kernel_equals_the_checked_queries_and_refuses_bad_points():
+    """``_sk.edge_masks`` (one compiled call for the node, root and step queries) against the
+    checked public queries it fuses (``_edge_masks_checked``), bit for bit, on random graphs;
+    points the checked queries refuse make it return not-ok, and the planner's helper then
+    raises their error."""
+    import pytest
+
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.clearance import MAX_COORD_M, kernel_args
+    from darhp.planner.errors import InputError
+    from darhp.planner.rhp import _edge_masks_checked, _edge_masks_flat, _stack
+
+    rng = np.random.default_rng(77)
+    field = _scene(rng)
+    n_false = 0
+    for _ in range(40):
+        root = np.array([*rng.uniform(-6, 6, 2), rng.uniform(0.3, 4.0)])
+        layers = [
+            root + np.array([*rng.normal(0, 3.0, 2), 0.0]) + rng.uniform(-3, 3, (int(n), 3))
+            for n in rng.integers(1, 10, int(rng.integers(1, 6)))
+        ]
+        stack = _stack(root, layers)
+        r_m = float(rng.choice([3.0, 5.0, math.inf]))
+        c = float(rng.choice([0.5, 1.0, 1.5]))
+        ok, clear, node_ok, m_off = sk.edge_masks(
+            *stack, _reach_sq(r_m), c, MAX_COORD_M, *kernel_args(field)
+        )
+        assert ok
+        ref = _edge_masks_checked(field, c, stack, r_m)
+        for got, want in zip((clear, node_ok, m_off), ref):
+            assert got.dtype == want.dtype
+            np.testing.assert_array_equal(got, want)
+        n_false += int((~clear).sum())
+    assert n_false > 20
+    root = np.array([0.0, 0.0, 2.0])
+    for bad in (np.nan, 2 * MAX_COORD_M):
+        layer = np.array([[1.0, 1.0, 2.0], [bad, 0.0, 2.0]])
+        stack = _stack(root, [layer])
+        assert not sk.edge_masks(*stack, _reach_sq(5.0), 1.0, MAX_COORD_M, *kernel_args(field))[0]
+        with pytest.raises(InputError):
+            _edge_masks_flat(field, 1.0, stack, 5.0)
+    # an empty map: every node and step clear, through the checked queries
+    empty = build_clearance_field(np.zeros((0, 3)), voxel_m=0.25)
+    clear, node_ok, _ = _edge_masks_flat(empty, 1.0, _stack(root, [root + np.eye(3)]), 5.0)
+    assert clear.all() and node_ok.all()
