@@ -34,7 +34,7 @@ def _seed_list(text: str) -> list[int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``darhp evaluate metric``."""
-    from ..sim.world.scene import HELD_OUT_SEEDS, SCENE_KINDS, TRAIN_SEEDS
+    from ..sim.world.scene import ALL_SCENE_KINDS, HELD_OUT_SEEDS, TRAIN_SEEDS
 
     parser.add_argument(
         "--clips", type=int, default=2000, help="number of clips (default 2000; ~8 per view sphere)"
@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seeds", type=_seed_list, default=None, help="explicit scene seeds, e.g. 0-9,20"
     )
     parser.add_argument(
-        "--scene-kind", choices=SCENE_KINDS, default="mixed", help="scene generator"
+        "--scene-kind", choices=ALL_SCENE_KINDS, default="mixed", help="scene generator"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the clip sampling and noise")
     parser.add_argument("--points", type=int, default=200_000, help="background points per scene")
@@ -79,6 +79,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="with --analyse: recompute the planner-render scores of --variants for the recorded "
         "clips (e.g. a new variant), keeping their footage and tracker results",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a stopped run in --out with the same options: keep the clips in its "
+        "clips.jsonl, run the missing ones",
     )
     parser.add_argument("--json", action="store_true", help="print the correlation table as JSON")
     add_detector_model_argument(parser)
@@ -119,6 +125,12 @@ def main(args: argparse.Namespace) -> int:
         return 2
     base = HELD_OUT_SEEDS if args.split == "heldout" else TRAIN_SEEDS
     seeds = args.seeds if args.seeds is not None else [base.start + i for i in range(args.scenes)]
+    if args.resume and (args.out is None or args.analyse is not None):
+        print(
+            "darhp evaluate metric: --resume needs the --out of the run, and no --analyse",
+            file=sys.stderr,
+        )
+        return 2
     out = args.out or Path(f"darhp-metric-{time.strftime('%Y%m%d-%H%M%S')}")
     spec = MetricSpec(
         out=out,
@@ -136,6 +148,7 @@ def main(args: argparse.Namespace) -> int:
         bootstrap=args.bootstrap,
         analyse=args.analyse,
         rescore=args.rescore,
+        resume=args.resume,
         detector_model=getattr(args, "detector_model", None),
         workers=getattr(args, "workers", None),
         scheduler=getattr(args, "scheduler", None),
