@@ -835,6 +835,58 @@ def _matmul(a, b, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def spline_cost(h, e, c, w, rho):  # pragma: no cover - compiled
+    """The smoothing cost of coefficients ``c`` (n, 3) through waypoints ``w`` (N, 3):
+    c^T H c / 2 - 2 rho w . (E c) + rho w . w (``SplineSmoother._cost``'s formula)."""
+    hc = np.empty_like(c)
+    _matmul(h, c, hc)
+    ec = np.empty((e.shape[0], 3))
+    _matmul(e, c, ec)
+    quad = 0.0
+    for i in range(c.shape[0]):
+        for k in range(3):
+            quad += c[i, k] * hc[i, k]
+    lin = 0.0
+    ww = 0.0
+    for i in range(w.shape[0]):
+        for k in range(3):
+            lin += w[i, k] * ec[i, k]
+            ww += w[i, k] * w[i, k]
+    return 0.5 * quad - 2.0 * rho * lin + rho * ww
+
+
+@njit(cache=True, nogil=True)
+def qp_check(h, g, a, b, c, lo, up, x):  # pragma: no cover - compiled
+    """How a QP's solution ``x`` stands (``qp.DenseQpSolver.solve``'s check): (all finite,
+    the largest violation max(|A x - b|, l - C x, C x - u, 0), the objective x^T H x / 2 +
+    g . x); the violation inf and the objective NaN when ``x`` is not finite."""
+    n = x.shape[0]
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            return False, np.inf, np.nan
+    viol = 0.0
+    for r in range(a.shape[0]):
+        s = 0.0
+        for i in range(n):
+            s += a[r, i] * x[i]
+        viol = max(viol, abs(s - b[r]))
+    for r in range(c.shape[0]):
+        s = 0.0
+        for i in range(n):
+            s += c[r, i] * x[i]
+        viol = max(viol, lo[r] - s, s - up[r])
+    quad = 0.0
+    lin = 0.0
+    for r in range(n):
+        s = 0.0
+        for i in range(n):
+            s += h[r, i] * x[i]
+        quad += x[r] * s
+        lin += g[r] * x[r]
+    return True, viol, 0.5 * quad + lin
+
+
+@njit(cache=True, nogil=True)
 def closed_form(
     x_map, w, state, check_rows, m, h, e, a, rho, v_max, a_max, z_min
 ):  # pragma: no cover - compiled
@@ -864,21 +916,7 @@ def closed_form(
         if vals[2 * m + i, 2] < z_min:
             bad[2] = True
             break
-    hc = np.empty_like(c)
-    _matmul(h, c, hc)
-    ec = np.empty((e.shape[0], 3))
-    _matmul(e, c, ec)
-    quad = 0.0
-    for i in range(c.shape[0]):
-        for k in range(3):
-            quad += c[i, k] * hc[i, k]
-    lin = 0.0
-    ww = 0.0
-    for i in range(n_w):
-        for k in range(3):
-            lin += w[i, k] * ec[i, k]
-            ww += w[i, k] * w[i, k]
-    cost = 0.5 * quad - 2.0 * rho * lin + rho * ww
+    cost = spline_cost(h, e, c, w, rho)
     ac = np.empty((a.shape[0], 3))
     _matmul(a, c, ac)
     residual = 0.0

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from proxsuite import proxqp
 
+from . import _stage_kernels as _sk
 from .errors import InputError
 
 __all__ = ["STATUS_NAMES", "DenseQpSolver", "QpProblem", "QpSolution", "solve_qp"]
@@ -320,44 +321,54 @@ class DenseQpSolver:
         """Number of variables."""
         return int(self._H.shape[0])
 
-    def solve(self, g: np.ndarray, b: np.ndarray, x0: np.ndarray | None = None) -> QpSolution:
+    def solve(
+        self,
+        g: np.ndarray,
+        b: np.ndarray,
+        x0: np.ndarray | None = None,
+        *,
+        checked: bool = True,
+    ) -> QpSolution:
         """Solve with linear term ``g`` (n,) and equality right-hand side ``b`` (n_eq,).
 
         ``x0`` (n,): primal warm start; without it ProxQP starts from the equality-constrained
-        initial guess. Never raises on solver failure: check ``.ok`` / ``.status``.
+        initial guess. ``checked=False`` skips the checks of ``g``, ``b`` and ``x0`` (shape,
+        finite) for a caller that built them from validated inputs (the smoother: fresh
+        float64 arrays of the right shapes). Never raises on solver failure: check ``.ok`` /
+        ``.status``.
         """
-        g = np.ascontiguousarray(g, dtype=np.float64)
-        b = np.ascontiguousarray(b, dtype=np.float64)
-        if g.shape != (self.n,) or b.shape != (self._n_eq,):
-            raise InputError(f"g {g.shape} / b {b.shape}; expected ({self.n},) / ({self._n_eq},)")
-        if not (np.isfinite(g).all() and np.isfinite(b).all()):
-            raise InputError("QP vectors g/b contain NaN or inf")
+        if checked:
+            g = np.ascontiguousarray(g, dtype=np.float64)
+            b = np.ascontiguousarray(b, dtype=np.float64)
+            if g.shape != (self.n,) or b.shape != (self._n_eq,):
+                raise InputError(
+                    f"g {g.shape} / b {b.shape}; expected ({self.n},) / ({self._n_eq},)"
+                )
+            if not (np.isfinite(g).all() and np.isfinite(b).all()):
+                raise InputError("QP vectors g/b contain NaN or inf")
+            if x0 is not None:
+                x0 = np.asarray(x0, dtype=np.float64)
+                if x0.shape != (self.n,) or not np.isfinite(x0).all():
+                    raise InputError(
+                        f"warm start x0 has shape {x0.shape} or non-finite values; "
+                        f"expected ({self.n},)"
+                    )
         solver = self._solver
         solver.update(g=g, b=b if self._n_eq else None)
         if x0 is not None:
-            x0a = np.asarray(x0, dtype=np.float64)
-            if x0a.shape != (self.n,) or not np.isfinite(x0a).all():
-                raise InputError(
-                    f"warm start x0 has shape {x0a.shape} or non-finite values; expected ({self.n},)"
-                )
             solver.settings.initial_guess = proxqp.WARM_START
-            solver.solve(x0a, None, None)
+            solver.solve(x0, None, None)
         else:
             solver.settings.initial_guess = proxqp.EQUALITY_CONSTRAINED_INITIAL_GUESS
             solver.solve()
         res = solver.results
         x = np.array(res.x, dtype=np.float64)
         status = STATUS_NAMES.get(res.info.status, f"unknown:{res.info.status}")
-        finite = bool(np.isfinite(x).all())
+        # finite, violation and objective in one compiled pass (the numpy formulas of
+        # QpProblem.violation / objective, summed in plain order: equal to rounding)
+        finite, viol, obj = _sk.qp_check(self._H, g, self._A, b, self._C, self._l, self._u, x)
         if not finite:
             status = "non_finite"
-        if finite:
-            eq = float(np.max(np.abs(self._A @ x - b), initial=0.0))
-            cx = self._C @ x
-            viol = max(eq, float(np.max(np.maximum(self._l - cx, cx - self._u), initial=0.0)), 0.0)
-            obj = float(0.5 * x @ self._H @ x + g @ x)
-        else:
-            viol, obj = float("inf"), float("nan")
         return QpSolution(
             status=status,
             ok=status == "solved",
@@ -365,6 +376,6 @@ class DenseQpSolver:
             y=_ro(np.array(res.y, dtype=np.float64) if self._n_eq else np.zeros(0)),
             z=_ro(np.array(res.z, dtype=np.float64) if self._n_in else np.zeros(0)),
             iterations=int(res.info.iter),
-            objective=obj,
-            primal_residual=viol,
+            objective=float(obj),
+            primal_residual=float(viol),
         )

@@ -678,13 +678,8 @@ class SplineSmoother:
 
     def _cost(self, grid: _Grid, coeffs: np.ndarray, w: np.ndarray) -> float:
         """Jerk integral + rho * waypoint residuals, from the QP matrices (exact)."""
-        st = grid.st
-        half_quad = 0.5 * float((coeffs * (st.H @ coeffs)).sum())  # c^T (Q + rho E^T E) c
-        return (
-            half_quad
-            - 2.0 * st.rho * float((w * (st.E @ coeffs)).sum())
-            + st.rho * float((w * w).sum())
-        )
+        st = grid.st  # c^T (Q + rho E^T E) c / 2 - 2 rho w . (E c) + rho w . w, compiled
+        return float(_sk.spline_cost(st.H, st.E, np.ascontiguousarray(coeffs), w, float(st.rho)))
 
     def _solve_axes(
         self,
@@ -712,7 +707,7 @@ class SplineSmoother:
             g, b = _linear_terms(grid.st, tpl.n, w[:, k], state[:, k], tpl.A.shape[0])
             x0 = np.zeros(tpl.n)
             x0[: tpl.n_c] = free[:, k]
-            sol = grid.solver(k, p).solve(g, b, x0)
+            sol = grid.solver(k, p).solve(g, b, x0, checked=False)  # built from checked inputs
             statuses[k] = sol.status
             iterations += sol.iterations
             residual = max(residual, sol.primal_residual)

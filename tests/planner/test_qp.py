@@ -123,3 +123,84 @@ def test_problem_arrays_are_read_only():
     p = problem()
     with pytest.raises(ValueError):
         p.H[0, 0] = 5.0
+
+
+def test_compiled_solution_check_equals_the_problem_formulas():
+    """``_sk.qp_check`` (DenseQpSolver's violation and objective in one compiled pass)
+    against ``QpProblem.violation`` / ``objective`` on random problems with infinite bounds,
+    empty constraint blocks and non-finite points: equal to rounding."""
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(12)
+    for trial in range(200):
+        n = int(rng.integers(1, 12))
+        n_eq = int(rng.integers(0, 4)) if trial % 5 else 0
+        n_in = int(rng.integers(0, 10)) if trial % 7 else 0
+        m = rng.normal(size=(n, n))
+        lo = rng.normal(size=n_in) - 1.0
+        up = lo + rng.uniform(0, 3, n_in)
+        lo[rng.random(n_in) < 0.3] = -np.inf
+        up[rng.random(n_in) < 0.3] = np.inf
+        p = QpProblem(
+            H=m @ m.T + np.eye(n),
+            g=rng.normal(size=n),
+            A=rng.normal(size=(n_eq, n)),
+            b=rng.normal(size=n_eq),
+            C=rng.normal(size=(n_in, n)),
+            l=lo,
+            u=up,
+        )
+        x = rng.normal(size=n) * 3
+        finite, viol, obj = sk.qp_check(p.H, p.g, p.A, p.b, p.C, p.l, p.u, x)
+        assert finite
+        assert viol == pytest.approx(p.violation(x), rel=1e-12, abs=1e-12)
+        assert obj == pytest.approx(p.objective(x), rel=1e-12, abs=1e-12)
+        x[int(rng.integers(n))] = np.nan if trial % 2 else np.inf
+        finite, viol, obj = sk.qp_check(p.H, p.g, p.A, p.b, p.C, p.l, p.u, x)
+        assert not finite and viol == np.inf and np.isnan(obj)
+
+
+def test_dense_solver_unchecked_solve_equals_the_checked_one():
+    """``DenseQpSolver.solve(checked=False)`` (the smoother's call) returns the checked call's
+    solution, status and residuals, bit for bit, and the checked call still refuses bad
+    vectors."""
+    from darhp.planner.qp import DenseQpSolver
+
+    rng = np.random.default_rng(3)
+    n, n_eq, n_in = 8, 2, 12
+    m = rng.normal(size=(n, n))
+    H, A, C = m @ m.T + np.eye(n), rng.normal(size=(n_eq, n)), rng.normal(size=(n_in, n))
+    lo, up = -np.ones(n_in), np.ones(n_in)
+    a, b = DenseQpSolver(H, A, C, lo, up), DenseQpSolver(H, A, C, lo, up)
+    for _ in range(20):
+        g, rhs, x0 = rng.normal(size=n) * 3, rng.normal(size=n_eq) * 0.3, rng.normal(size=n)
+        for start in (None, x0):
+            s1 = a.solve(g, rhs, start)
+            s2 = b.solve(g, rhs, start, checked=False)
+            assert s1.status == s2.status and s1.iterations == s2.iterations
+            np.testing.assert_array_equal(s1.x, s2.x)
+            assert s1.primal_residual == s2.primal_residual and s1.objective == s2.objective
+            p = QpProblem(H=H, g=g, A=A, b=rhs, C=C, l=lo, u=up)
+            assert s1.primal_residual == pytest.approx(p.violation(s1.x), rel=1e-9, abs=1e-12)
+            assert s1.objective == pytest.approx(p.objective(s1.x), rel=1e-12, abs=1e-12)
+    with pytest.raises(InputError):
+        a.solve(np.full(n, np.nan), rhs)
+
+
+def test_compiled_spline_cost_equals_the_numpy_formula():
+    """``_sk.spline_cost`` (``SplineSmoother._cost``) against its numpy formula on random
+    coefficients, to rounding."""
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(9)
+    for _ in range(100):
+        n, n_w = int(rng.integers(6, 30)), int(rng.integers(1, 6))
+        m = rng.normal(size=(n, n))
+        h, e = m @ m.T, rng.normal(size=(n_w, n))
+        c, w, rho = rng.normal(size=(n, 3)), rng.normal(size=(n_w, 3)), float(rng.uniform(1, 1e3))
+        want = (
+            0.5 * float((c * (h @ c)).sum())
+            - 2.0 * rho * float((w * (e @ c)).sum())
+            + rho * float((w * w).sum())
+        )
+        assert sk.spline_cost(h, e, c, w, rho) == pytest.approx(want, rel=1e-11, abs=1e-9)
