@@ -31,6 +31,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ._clearance_kernels import pairs_kernel, points_clear_kernel, segments_kernel
+
 # status codes of ``layered_shortest_path``
 DAG_OK = 0
 DAG_EMPTY_LAYER = 1  # a layer without nodes
@@ -211,6 +213,80 @@ def candidate_steps(root, pts, offsets, node_ok, r2):  # pragma: no cover - comp
         if i == 0:
             n_root = n
     return m_off, flat[:n].copy(), src[:n].copy(), dst[:n].copy(), n_root
+
+
+@njit(cache=True, nogil=True)
+def edge_masks(
+    root,
+    pts,
+    offsets,
+    r2,
+    c,
+    max_coord,
+    origin,
+    s,
+    shape,
+    edt,
+    points,
+    col_start,
+    col_zlo,
+    col_zhi,
+    run_start,
+    runs,
+    block_z,
+    ob_lo,
+    ob_hi,
+):  # pragma: no cover - compiled
+    """The planner's clearance graph in one call (``rhp._edge_masks``): which candidates keep
+    clearance ``c`` of the field (``points_clear_kernel``), which steps no longer than
+    sqrt(r2) between clear nodes do (``candidate_steps``; the root's by ``segments_kernel``
+    with ``skip_blocked_start``, the others by ``pairs_kernel``), the same kernels on the
+    same arrays as ``clearance.points_clear`` / ``segments_clear`` / ``pairs_clear``.
+
+    Returns (ok, stacked edge masks (``mask_offsets``) bool, node mask (M,) bool, mask
+    offsets (L + 1,)); ok False (nothing computed) when the root or a point is not finite
+    or lies beyond ``max_coord`` metres, which the checked functions refuse."""
+    fine = True
+    for ax in range(3):
+        fine = fine and abs(root[ax]) <= max_coord  # NaN fails the comparison
+    for i in range(pts.shape[0]):
+        for ax in range(3):
+            fine = fine and abs(pts[i, ax]) <= max_coord
+    m_off = mask_offsets(offsets)
+    clear = np.zeros(m_off[offsets.shape[0] - 1], np.bool_)
+    if not fine:
+        return False, clear, np.zeros(pts.shape[0], np.bool_), m_off
+    node_ok = points_clear_kernel(
+        pts, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi, run_start, runs,
+        block_z, ob_lo, ob_hi,
+    )  # fmt: skip
+    _, flat, src, dst, n_root = candidate_steps(root, pts, offsets, node_ok, r2)
+    if n_root > 0:
+        a = np.empty((1, 3))
+        a[0] = root
+        b = np.empty((n_root, 3))
+        for q in range(n_root):
+            b[q] = pts[dst[q]]
+        seg = segments_kernel(
+            a, b, c, True, origin, s, shape, edt, points, col_start, col_zlo, col_zhi,
+            run_start, runs, block_z, ob_lo, ob_hi,
+        )  # fmt: skip
+        for q in range(n_root):
+            clear[flat[q]] = seg[0, q]
+    n_rest = flat.shape[0] - n_root
+    if n_rest > 0:
+        a = np.empty((n_rest, 3))
+        b = np.empty((n_rest, 3))
+        for q in range(n_rest):
+            a[q] = pts[src[n_root + q]]
+            b[q] = pts[dst[n_root + q]]
+        ok = pairs_kernel(
+            a, b, c, origin, s, shape, edt, points, col_start, col_zlo, col_zhi, run_start,
+            runs, block_z, ob_lo, ob_hi,
+        )  # fmt: skip
+        for q in range(n_rest):
+            clear[flat[n_root + q]] = ok[q]
+    return True, clear, node_ok, m_off
 
 
 @njit(cache=True, nogil=True)
@@ -759,6 +835,58 @@ def _matmul(a, b, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def spline_cost(h, e, c, w, rho):  # pragma: no cover - compiled
+    """The smoothing cost of coefficients ``c`` (n, 3) through waypoints ``w`` (N, 3):
+    c^T H c / 2 - 2 rho w . (E c) + rho w . w (``SplineSmoother._cost``'s formula)."""
+    hc = np.empty_like(c)
+    _matmul(h, c, hc)
+    ec = np.empty((e.shape[0], 3))
+    _matmul(e, c, ec)
+    quad = 0.0
+    for i in range(c.shape[0]):
+        for k in range(3):
+            quad += c[i, k] * hc[i, k]
+    lin = 0.0
+    ww = 0.0
+    for i in range(w.shape[0]):
+        for k in range(3):
+            lin += w[i, k] * ec[i, k]
+            ww += w[i, k] * w[i, k]
+    return 0.5 * quad - 2.0 * rho * lin + rho * ww
+
+
+@njit(cache=True, nogil=True)
+def qp_check(h, g, a, b, c, lo, up, x):  # pragma: no cover - compiled
+    """How a QP's solution ``x`` stands (``qp.DenseQpSolver.solve``'s check): (all finite,
+    the largest violation max(|A x - b|, l - C x, C x - u, 0), the objective x^T H x / 2 +
+    g . x); the violation inf and the objective NaN when ``x`` is not finite."""
+    n = x.shape[0]
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            return False, np.inf, np.nan
+    viol = 0.0
+    for r in range(a.shape[0]):
+        s = 0.0
+        for i in range(n):
+            s += a[r, i] * x[i]
+        viol = max(viol, abs(s - b[r]))
+    for r in range(c.shape[0]):
+        s = 0.0
+        for i in range(n):
+            s += c[r, i] * x[i]
+        viol = max(viol, lo[r] - s, s - up[r])
+    quad = 0.0
+    lin = 0.0
+    for r in range(n):
+        s = 0.0
+        for i in range(n):
+            s += h[r, i] * x[i]
+        quad += x[r] * s
+        lin += g[r] * x[r]
+    return True, viol, 0.5 * quad + lin
+
+
+@njit(cache=True, nogil=True)
 def closed_form(
     x_map, w, state, check_rows, m, h, e, a, rho, v_max, a_max, z_min
 ):  # pragma: no cover - compiled
@@ -788,21 +916,7 @@ def closed_form(
         if vals[2 * m + i, 2] < z_min:
             bad[2] = True
             break
-    hc = np.empty_like(c)
-    _matmul(h, c, hc)
-    ec = np.empty((e.shape[0], 3))
-    _matmul(e, c, ec)
-    quad = 0.0
-    for i in range(c.shape[0]):
-        for k in range(3):
-            quad += c[i, k] * hc[i, k]
-    lin = 0.0
-    ww = 0.0
-    for i in range(n_w):
-        for k in range(3):
-            lin += w[i, k] * ec[i, k]
-            ww += w[i, k] * w[i, k]
-    cost = 0.5 * quad - 2.0 * rho * lin + rho * ww
+    cost = spline_cost(h, e, c, w, rho)
     ac = np.empty((a.shape[0], 3))
     _matmul(a, c, ac)
     residual = 0.0
