@@ -2,7 +2,7 @@
 
 Flies one lockstep mission (``darhp.sim.eval.mission.run_mission``) per JSON spec on stdin
 (one per line: ``{"seed": 5, "lam": 4.0, "overrides": {"consistency_weight": 0.5},
-"duration": 30}``; ``overrides`` keys are ``PlannerConfig`` fields or ``section.field``) and
+"duration": 30}``, optionally ``"kind": "camouflage"``; ``overrides`` keys are ``PlannerConfig`` fields or ``section.field``) and
 prints one JSON line per mission: path length, mean acceleration, the bearing turned round
 the actor, and how fast the actor's centre moves across a 320 x 240, 120 degree image with
 the camera fixed to the body and with a level (gimbal) camera, in pixels per 10 fps frame.
@@ -62,8 +62,10 @@ def configured(overrides: dict[str, Any]) -> PlannerConfig:
     return pc
 
 
-def screen(seed: int, lam: float, overrides: dict[str, Any], duration: float) -> dict[str, Any]:
-    world = make_world(seed=seed, points=200_000, duration_s=duration, kind="mixed")
+def screen(
+    seed: int, lam: float, overrides: dict[str, Any], duration: float, kind: str = "mixed"
+) -> dict[str, Any]:
+    world = make_world(seed=seed, points=200_000, duration_s=duration, kind=kind)
     pc = configured(overrides)
     mcfg = MissionConfig(duration_s=duration)
     log = run_mission(world, pc, mcfg, lambda_detect=lam)
@@ -97,7 +99,13 @@ def main() -> int:
             spec = json.loads(line)
             print(
                 json.dumps(
-                    screen(spec["seed"], spec["lam"], spec.get("overrides", {}), spec["duration"])
+                    screen(
+                        spec["seed"],
+                        spec["lam"],
+                        spec.get("overrides", {}),
+                        spec["duration"],
+                        spec.get("kind", "mixed"),
+                    )
                 ),
                 flush=True,
             )
