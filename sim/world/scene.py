@@ -879,6 +879,73 @@ def _leg_frame(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, fl
     return 0.5 * (a + b), u, length, np.array([-u[1], u[0]])
 
 
+def _trees(
+    rng: np.random.Generator,
+    n: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    route: np.ndarray,
+    clearance_m: float,
+) -> list[Primitive]:
+    """``n`` trees (a bark trunk under a foliage cone) at random in the extent, each crown
+    pushed ``clearance_m`` clear of the route."""
+    out: list[Primitive] = []
+    for i in range(n):
+        crown_r = rng.uniform(1.3, 1.9)
+        cxy = _push_clear(rng.uniform(lo + 3, hi - 3), crown_r, route, clearance_m)
+        trunk_h = rng.uniform(1.6, 2.2)
+        tint = float(rng.uniform(-1, 1))
+        out.append(
+            Primitive(
+                Kind.CYLINDER,
+                Material.BARK,
+                np.array([cxy[0], cxy[1], 0.0]),
+                size_m=np.array([0.22, 0.22, trunk_h]),
+                tint=tint,
+                name=f"trunk{i}",
+            )
+        )
+        out.append(
+            Primitive(
+                Kind.CONE,
+                Material.FOLIAGE,
+                np.array([cxy[0], cxy[1], trunk_h * 0.6]),
+                size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]),
+                tint=tint,
+                name=f"crown{i}",
+            )
+        )
+    return out
+
+
+def _rocks(
+    rng: np.random.Generator,
+    n: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    route: np.ndarray,
+    clearance_m: float,
+) -> list[Primitive]:
+    """``n`` half-buried rock ellipsoids at random in the extent, ``clearance_m`` clear of
+    the route."""
+    out: list[Primitive] = []
+    for i in range(n):
+        r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
+        cxy = _push_clear(rng.uniform(lo + 2, hi - 2), r[0], route, clearance_m)
+        out.append(
+            Primitive(
+                Kind.ELLIPSOID,
+                Material.ROCK,
+                np.array([cxy[0], cxy[1], -0.3 * r[2]]),
+                _rot_z(float(rng.uniform(0, np.pi))),
+                r,
+                tint=float(rng.uniform(-1, 1)),
+                name=f"rock{i}",
+            )
+        )
+    return out
+
+
 def generate_mixed_scene(seed: int) -> Scene:
     """A scene where the background right behind the actor decides: the default route
     over ground patches of different materials whose boundaries run along the legs
@@ -1001,45 +1068,8 @@ def generate_mixed_scene(seed: int) -> Scene:
             name="roof",
         )
     )
-    for i in range(int(rng.integers(3, 7))):  # trees
-        crown_r = rng.uniform(1.3, 1.9)
-        cxy = _push_clear(rng.uniform(lo + 3, hi - 3), crown_r, route, 1.5)
-        trunk_h = rng.uniform(1.6, 2.2)
-        tint = float(rng.uniform(-1, 1))
-        prims.append(
-            Primitive(
-                Kind.CYLINDER,
-                Material.BARK,
-                np.array([cxy[0], cxy[1], 0.0]),
-                size_m=np.array([0.22, 0.22, trunk_h]),
-                tint=tint,
-                name=f"trunk{i}",
-            )
-        )
-        prims.append(
-            Primitive(
-                Kind.CONE,
-                Material.FOLIAGE,
-                np.array([cxy[0], cxy[1], trunk_h * 0.6]),
-                size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]),
-                tint=tint,
-                name=f"crown{i}",
-            )
-        )
-    for i in range(int(rng.integers(3, 7))):  # rocks
-        r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
-        cxy = _push_clear(rng.uniform(lo + 2, hi - 2), r[0], route, 1.0)
-        prims.append(
-            Primitive(
-                Kind.ELLIPSOID,
-                Material.ROCK,
-                np.array([cxy[0], cxy[1], -0.3 * r[2]]),
-                _rot_z(float(rng.uniform(0, np.pi))),
-                r,
-                tint=float(rng.uniform(-1, 1)),
-                name=f"rock{i}",
-            )
-        )
+    prims += _trees(rng, int(rng.integers(3, 7)), lo, hi, route, 1.5)
+    prims += _rocks(rng, int(rng.integers(3, 7)), lo, hi, route, 1.0)
     if base == Material.SNOW_GROUND:
         for i in range(int(rng.integers(3, 7))):  # snow piles
             ra, rb, hgt = rng.uniform(2.2, 3.4), rng.uniform(2.0, 3.0), rng.uniform(1.6, 2.4)
@@ -1158,45 +1188,9 @@ def generate_camouflage_scene(seed: int) -> Scene:
                 name=f"side{i}",
             )
         )
-    for i in range(int(rng.integers(2, 5))):  # trees, away from the route
-        crown_r = rng.uniform(1.3, 1.9)
-        cxy = _push_clear(rng.uniform(lo + 3, hi - 3), crown_r, route, 6.0)
-        trunk_h = rng.uniform(1.6, 2.2)
-        tint = float(rng.uniform(-1, 1))
-        prims.append(
-            Primitive(
-                Kind.CYLINDER,
-                Material.BARK,
-                np.array([cxy[0], cxy[1], 0.0]),
-                size_m=np.array([0.22, 0.22, trunk_h]),
-                tint=tint,
-                name=f"trunk{i}",
-            )
-        )
-        prims.append(
-            Primitive(
-                Kind.CONE,
-                Material.FOLIAGE,
-                np.array([cxy[0], cxy[1], trunk_h * 0.6]),
-                size_m=np.array([crown_r, crown_r, rng.uniform(3.5, 5.0)]),
-                tint=tint,
-                name=f"crown{i}",
-            )
-        )
-    for i in range(int(rng.integers(2, 5))):  # rocks
-        r = rng.uniform(0.35, 0.9, 3) * np.array([1.0, 0.8, 0.6])
-        cxy = _push_clear(rng.uniform(lo + 2, hi - 2), r[0], route, 6.0)
-        prims.append(
-            Primitive(
-                Kind.ELLIPSOID,
-                Material.ROCK,
-                np.array([cxy[0], cxy[1], -0.3 * r[2]]),
-                _rot_z(float(rng.uniform(0, np.pi))),
-                r,
-                tint=float(rng.uniform(-1, 1)),
-                name=f"rock{i}",
-            )
-        )
+    # a few trees and rocks, away from the route
+    prims += _trees(rng, int(rng.integers(2, 5)), lo, hi, route, 6.0)
+    prims += _rocks(rng, int(rng.integers(2, 5)), lo, hi, route, 6.0)
     route3 = np.column_stack([route, np.zeros(len(route))])
     return Scene(tuple(prims), actor_parts(outfit), lo.copy(), hi.copy(), route3, None, int(seed))
 
