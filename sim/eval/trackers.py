@@ -115,8 +115,15 @@ class OpenCvTracker:
     """One of OpenCV's trackers (``KCF``, ``CSRT``, ``MIL``).
 
     A failed update returns ``None`` for that frame and the tracker keeps going; an OpenCV
-    exception (e.g. its box left the image) ends the track and is counted in ``errors``.
+    exception (e.g. its box left the image, or an initial box too small for its features,
+    such as 1 x 1 px) ends the track and is counted in ``errors``: the tracker then reports
+    nothing, as a lost tracker would. A tracker is not started on an initial box with a
+    side under ``MIN_INIT_SIDE_PX`` (MIL would hang in OpenCV): counted the same way.
     """
+
+    # the smallest initial box side each one starts on (measured with OpenCV 5.1: CSRT
+    # raises on a 1-px side; MIL's init never returns on 4 x 4 or 1 x 30 px boxes)
+    MIN_INIT_SIDE_PX = {"KCF": 1, "CSRT": 2, "MIL": 5}
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -129,8 +136,23 @@ class OpenCvTracker:
         b = _clip_box(box, img.shape[1], img.shape[0])
         if b is None:
             raise TrackerError(f"{self.name}: initial box {box} is empty inside the image")
+        self._tracker = None
+        side = self.MIN_INIT_SIDE_PX.get(self.name, 1)
+        if min(b[2], b[3]) < side:
+            self._fail("cannot start", ValueError(f"initial box {b} has a side under {side} px"))
+            return
         self._tracker = self._factory()
-        self._tracker.init(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), b)  # type: ignore[attr-defined]
+        try:
+            self._tracker.init(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), b)  # type: ignore[attr-defined]
+        except cv2.error as exc:
+            self._fail("could not start", exc)
+
+    def _fail(self, what: str, exc: Exception) -> None:
+        self.errors += 1
+        log.warning(
+            "%s tracker %s and stops: %s", self.name, what, str(exc).strip().splitlines()[-1]
+        )
+        self._tracker = None
 
     def update(self, rgb: np.ndarray) -> Box | None:
         if self._tracker is None:
@@ -139,11 +161,7 @@ class OpenCvTracker:
         try:
             ok, box = self._tracker.update(img)  # type: ignore[attr-defined]
         except cv2.error as exc:
-            self.errors += 1
-            log.warning(
-                "%s tracker failed and stops: %s", self.name, str(exc).strip().splitlines()[-1]
-            )
-            self._tracker = None
+            self._fail("failed", exc)
             return None
         if not ok:
             return None

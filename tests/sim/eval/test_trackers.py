@@ -112,3 +112,23 @@ def test_backprojection_matches_per_pixel_lookup():
             assert bp[r, c] == hist[(i * 8 + j) * 8 + k]
     # bins present only outside the box score 0; each box pixel's bin scores > 0
     assert np.all(bp[3:7, 2:7] > 0)
+
+
+@pytest.mark.parametrize("name", ["CSRT", "MIL"])
+@pytest.mark.parametrize("box", [(10, 10, 1, 1), (10, 10, 4, 4), (10, 10, 1, 30)])
+def test_a_tracker_that_cannot_start_on_a_tiny_box_is_lost_not_raised(moving_rectangle, name, box):
+    """Tiny initial boxes (an actor all but hidden at the edge of a wall, as in a held-out
+    harness clip) make CSRT raise inside OpenCV on a 1-px side and MIL never return on
+    4 x 4 or 1 x 30 px: the track is then lost, counted in ``errors``, with no box and IOU 0
+    on the later frames, and the run goes on."""
+    import dataclasses
+
+    frames = [dataclasses.replace(f, actor_box=box) for f in moving_rectangle(6)]
+    res = run_tracker(make_tracker(name), frames)
+    too_small = min(box[2:]) < (2 if name == "CSRT" else 5)
+    assert res.init_frame == 0 and res.iou[0] == 1.0  # the init frame is scored as given
+    if too_small:
+        assert res.errors == 1 and all(b is None for b in res.boxes[1:])
+        np.testing.assert_array_equal(res.iou[1:], 0.0)
+    else:
+        assert res.errors == 0 and res.boxes[1] is not None
