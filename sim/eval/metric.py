@@ -422,6 +422,8 @@ def make_clip_specs(
     and a direction; azimuths are
     the sphere's ``n_azimuth`` bearings from a random offset. Viewpoints inside a scene
     primitive (or below 0.5 m), at the first or last frame, are left out of the group.
+    When that leaves fewer than ``n_clips``, more groups follow, one scene after the other,
+    after all the others (so the first clips, and their ids, do not depend on it).
     """
     from ..world.scene import Kind, generate_scene
     from ..world.world import make_track
@@ -435,63 +437,87 @@ def make_clip_specs(
     dur = scene_duration_s()
     clip_s = (n_frames - 1) / fps
     g = 0
+    scenes: dict[int, tuple[list[Any], Any]] = {}
+
+    def scene_of(s: int) -> tuple[list[Any], Any]:
+        if s not in scenes:
+            scene = generate_scene(s, kind=scene_kind)
+            solids = [p for p in scene.primitives if p.kind != Kind.PLANE]
+            scenes[s] = (solids, make_track(scene, dur, s))
+        return scenes[s]
+
+    def one_group(s: int) -> list[ClipSpec]:
+        """A group's draws and its clear members (maybe too few to keep)."""
+        solids, track = scene_of(s)
+        t0 = float(rng.uniform(3.0, dur - 3.0 - clip_s))
+        el = math.radians(float(rng.uniform(*elevation_deg)))
+        dist = float(rng.uniform(*distance_m))
+        motion = MOTIONS[g % len(MOTIONS)]
+        direction = float(rng.choice([-1.0, 1.0]))
+        off = float(rng.uniform(0, 2 * np.pi / n_azimuth))
+        # an orbit at 1-2 m/s; a swing's onset at 2.5-4 m/s^2 up to 3-4 m/s
+        speed = float(rng.uniform(1.0, 2.0)) if motion == "orbit" else float(rng.uniform(3.0, 4.0))
+        accel = float(rng.uniform(2.5, 4.0))
+        step = 2 * np.pi / n_azimuth
+        members: list[ClipSpec] = []
+        for k in range(n_azimuth):
+            spec = ClipSpec(
+                len(specs) + len(members),
+                g,
+                int(s),
+                scene_kind,
+                int(points),
+                t0,
+                off + k * step,
+                el,
+                dist,
+                motion,
+                direction,
+                speed,
+                accel,
+                int(n_frames),
+                float(fps),
+                camera_attitude=camera_attitude,
+                seed=int(seed),
+            )
+            if _viewpoint_clear(spec, track, solids):
+                members.append(spec)
+        return members
+
+    enough = max(3, n_azimuth // 2)
     for si, s in enumerate(seeds):
         groups_here = n_groups // len(seeds) + (1 if si < n_groups % len(seeds) else 0)
-        if groups_here == 0:
-            continue
-        scene = generate_scene(s, kind=scene_kind)
-        solids = [p for p in scene.primitives if p.kind != Kind.PLANE]
-        track = make_track(scene, dur, s)
         made = 0
         tries = 0
         while made < groups_here and tries < 50 * groups_here:
             tries += 1
-            t0 = float(rng.uniform(3.0, dur - 3.0 - clip_s))
-            el = math.radians(float(rng.uniform(*elevation_deg)))
-            dist = float(rng.uniform(*distance_m))
-            motion = MOTIONS[g % len(MOTIONS)]
-            direction = float(rng.choice([-1.0, 1.0]))
-            off = float(rng.uniform(0, 2 * np.pi / n_azimuth))
-            # an orbit at 1-2 m/s; a swing's onset at 2.5-4 m/s^2 up to 3-4 m/s
-            speed = (
-                float(rng.uniform(1.0, 2.0)) if motion == "orbit" else float(rng.uniform(3.0, 4.0))
-            )
-            accel = float(rng.uniform(2.5, 4.0))
-            step = 2 * np.pi / n_azimuth
-            members: list[ClipSpec] = []
-            for k in range(n_azimuth):
-                spec = ClipSpec(
-                    len(specs) + len(members),
-                    g,
-                    int(s),
-                    scene_kind,
-                    int(points),
-                    t0,
-                    off + k * step,
-                    el,
-                    dist,
-                    motion,
-                    direction,
-                    speed,
-                    accel,
-                    int(n_frames),
-                    float(fps),
-                    camera_attitude=camera_attitude,
-                    seed=int(seed),
-                )
-                if _viewpoint_clear(spec, track, solids):
-                    members.append(spec)
-            if len(members) < max(3, n_azimuth // 2):
+            members = one_group(s)
+            if len(members) < enough:
                 continue
             specs += members
             made += 1
             g += 1
+    main_groups = g
+    # top up (the left-out viewpoints), scene after scene, after every group above
+    tries = 0
+    while len(specs) < n_clips and tries < 50 * len(seeds):
+        s = seeds[tries % len(seeds)]
+        tries += 1
+        members = one_group(s)
+        if len(members) >= enough:
+            specs += members
+            g += 1
     # round-robin over the scenes (the first groups of every scene, then the second ...), so
     # that a run stopped early still covers every scene; ids follow that order
-    rank: dict[Any, tuple[int, int]] = {}
+    rank: dict[Any, tuple[int, int, int]] = {}
     for sp in specs:
         rank.setdefault(
-            sp.group, (sum(1 for k in rank.values() if k[1] == sp.scene_seed), sp.scene_seed)
+            sp.group,
+            (
+                int(sp.group >= main_groups),
+                sum(1 for k in rank.values() if k[2] == sp.scene_seed),
+                sp.scene_seed,
+            ),
         )
     specs.sort(key=lambda sp: (rank[sp.group], sp.clip_id))
     return [dataclasses.replace(sp, clip_id=i) for i, sp in enumerate(specs)]

@@ -122,7 +122,11 @@ def test_correlation_table_equals_brute_force_per_group_and_pooled():
 
 def test_clip_specs_are_view_spheres_within_the_ranges_and_clear():
     specs = me.make_clip_specs([3, 4], 64, seed=2)
-    assert len(specs) >= 48 and [s.clip_id for s in specs] == list(range(len(specs)))
+    assert len(specs) >= 64 and [s.clip_id for s in specs] == list(range(len(specs)))
+    # left-out viewpoints are made up by more groups, whose clips come last
+    groups_in_order = list(dict.fromkeys(s.group for s in specs))
+    assert len(groups_in_order) > 64 // 8  # some spheres lost viewpoints: topped up
+    assert groups_in_order[-1] == max(s.group for s in specs)
     assert specs == me.make_clip_specs([3, 4], 64, seed=2)  # deterministic
     by_group: dict[int, list[me.ClipSpec]] = {}
     for s in specs:
