@@ -410,6 +410,11 @@ def _stack(
 
 
 _NO_MASKS = np.ones(0, np.bool_)  # the stacked masks of a graph without any (never read)
+_NO_STACK = (
+    np.zeros(3),
+    np.zeros((0, 3)),
+    np.zeros(1, np.int64),
+)  # _Ctx.stack before _replan sets it
 
 
 def _flat_masks(masks: Sequence[np.ndarray] | None) -> np.ndarray:
@@ -1118,6 +1123,7 @@ class RecedingHorizonPlanner:
         and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
         hands over to the fallback chain (``_recover``)."""
         ctx = self._predict(history, now, vehicle, triggers, acc, Stopwatch(self._timer))
+        ctx.stack = _stack(ctx.x0.p, ctx.layers)
         graph = self._clearance_graph(ctx)
         found = self._search(
             ctx, graph, _Scorer(self, ctx, graph.node_ok_flat if graph is not None else None)
@@ -1240,7 +1246,6 @@ class RecedingHorizonPlanner:
             watch=watch,
             scores=scores,
             visible=visible,
-            stack=_stack(x0.p, layers),
             scores_flat=flat[0],
             visible_flat=flat[1],
         )
@@ -1758,9 +1763,10 @@ class _Ctx:
     watch: Stopwatch
     scores: list[np.ndarray]  # views of scores_flat, one per step
     visible: list[np.ndarray]  # views of visible_flat
-    stack: tuple[np.ndarray, np.ndarray, np.ndarray]  # _stack(x0.p, layers)
     scores_flat: np.ndarray  # (M,) over the stacked candidates, NaN: not scored
     visible_flat: np.ndarray
+    # _stack(x0.p, layers), made by _replan (the graph and the search's work, timed as such)
+    stack: tuple[np.ndarray, np.ndarray, np.ndarray] = _NO_STACK
     r_used: float = 0.0
     blocked_vp: int = 0
     blocked_steps: int = 0
