@@ -729,6 +729,47 @@ def window_geometry(
     return times, feet, centres, layers, z_min
 
 
+@njit(cache=True, nogil=True)
+def fit_window(
+    t,
+    p,
+    t_ref,
+    outlier_min,
+    mad_factor,
+    fit_vertical,
+    max_speed,
+    stale,
+    now,
+    n_steps,
+    horizon,
+    target_height,
+    ring,
+):  # pragma: no cover - compiled
+    """``fit_motion`` then ``window_geometry`` on its fit, in one call (the replan's
+    prediction): (p_ref, v, outliers dropped, times, feet, centres, spheres, z_min)."""
+    p_ref, v, n_out = fit_motion(
+        t, p, t_ref, outlier_min, mad_factor, fit_vertical, max_speed, stale
+    )
+    times, feet, centres, layers, z_min = window_geometry(
+        p_ref, v, t_ref, now, n_steps, horizon, target_height, ring
+    )
+    return p_ref, v, n_out, times, feet, centres, layers, z_min
+
+
+@njit(cache=True, nogil=True)
+def plan_start(knots, coeffs, yaw_times, yaw_rad, t, px, py, pz):  # pragma: no cover - compiled
+    """Where a plan stands at ``t`` (a replan's start, ``rhp._initial_state``): its
+    position, velocity and acceleration (3, 3) as ``poly_state``, their distance from
+    (px, py, pz), and the yaw profile's yaw at ``t`` as ``YawTrajectory.yaw`` (np.interp)."""
+    pva = poly_state(knots, coeffs, t)
+    dx = pva[0, 0] - px
+    dy = pva[0, 1] - py
+    dz = pva[0, 2] - pz
+    n = yaw_rad.shape[0]
+    yaw = yaw_rad[0] if n == 1 else _interp(t, yaw_times, yaw_rad.reshape((n, 1)), 0)
+    return pva, math.sqrt(dx * dx + dy * dy + dz * dz), yaw
+
+
 # ---------------------------------------------------------------------------------------------
 # yaw (``planner.yaw``)
 

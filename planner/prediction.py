@@ -39,6 +39,7 @@ import math
 import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -192,50 +193,111 @@ def _fit(
 ) -> MotionFit:
     """``fit_constant_velocity`` of a history whose types were checked already (the planner
     checks it once per step, in ``AccumulatedError.update``)."""
+    obs = _observations(history, params, now_s)
+    p_ref, v, n_out = _sk.fit_motion(*obs.kernel_args(params))
+    return obs.motion_fit(params, p_ref, v, n_out)
+
+
+def _fit_window(
+    history: Sequence[StampedPose],
+    params: PredictionParams,
+    now_s: float,
+    n_steps: int,
+    horizon_s: float,
+    target_height_m: float,
+    ring: np.ndarray,
+) -> tuple[MotionFit, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """``_fit`` and the replan's window from it in one compiled call (``_sk.fit_window``:
+    ``fit_motion`` then ``window_geometry``, the same arithmetic): (fit, knot times (N+1,),
+    predicted body origins (N, 3), centres (N, 3), view spheres centre + ``ring`` (N, M, 3),
+    the lowest centre's z)."""
+    obs = _observations(history, params, now_s)
+    args = (
+        *obs.kernel_args(params),
+        float(now_s),
+        int(n_steps),
+        float(horizon_s),
+        float(target_height_m),
+        ring,
+    )
+    p_ref, v, n_out, times, feet, centres, spheres, z_min = _sk.fit_window(*args)
+    return obs.motion_fit(params, p_ref, v, n_out), times, feet, centres, spheres, float(z_min)
+
+
+class _Observations:
+    """The window of a history a fit uses (``_observations``) and the fit's bookkeeping."""
+
+    __slots__ = ("t", "p", "t_ref", "newest", "n_recent", "n_dup", "n_ooo", "age", "stale")
+
+    def __init__(
+        self,
+        t: np.ndarray,
+        p: np.ndarray,
+        newest: StampedPose,
+        n_dup: int,
+        n_ooo: int,
+        age: float,
+        stale: bool,
+    ) -> None:
+        self.t, self.p, self.newest = t, p, newest
+        self.t_ref = float(t[-1])
+        self.n_recent = len(t)
+        self.n_dup, self.n_ooo, self.age, self.stale = n_dup, n_ooo, age, stale
+
+    def kernel_args(self, params: PredictionParams) -> tuple[Any, ...]:
+        """``_sk.fit_motion``'s arguments: the line, outliers, refit, speed clip, staleness."""
+        return (
+            self.t,
+            self.p,
+            self.t_ref,
+            float(params.outlier_min_m),
+            float(params.outlier_mad_factor) * MAD_TO_SIGMA,
+            bool(params.fit_vertical),
+            float(params.max_speed_m_s),
+            bool(self.stale),
+        )
+
+    def motion_fit(
+        self, params: PredictionParams, p_ref: np.ndarray, v: np.ndarray, n_out: int
+    ) -> MotionFit:
+        vx, vy = float(v[0]), float(v[1])
+        hspeed = math.hypot(vx, vy)
+        if hspeed >= params.min_speed_m_s and hspeed > 0.0:
+            q = yaw_to_quat(math.atan2(vy, vx))
+        else:
+            q = self.newest.pose.q_wxyz.copy()
+        return MotionFit(
+            t_ref_s=self.t_ref,
+            p_ref_enu_m=np.asarray(p_ref, dtype=np.float64),
+            v_enu_m_s=np.asarray(v, dtype=np.float64),
+            q_wxyz=np.asarray(q, dtype=np.float64),
+            n_used=self.n_recent - int(n_out),
+            n_outliers=int(n_out),
+            n_duplicates=self.n_dup,
+            n_out_of_order=self.n_ooo,
+            stale=self.stale,
+            age_s=self.age,
+        )
+
+
+def _observations(
+    history: Sequence[StampedPose], params: PredictionParams, now_s: float | None
+) -> _Observations:
+    """The sorted, de-duplicated observations of the last ``window_s`` (at most
+    ``max_observations``) as the fit's arrays, and the staleness at ``now_s``."""
     if len(history) == 0:
         raise InputError("no actor observations; cannot predict")
     if now_s is not None and not math.isfinite(now_s):
         raise InputError(f"now_s {now_s} is not finite")
     ordered, stamps, n_dup, n_ooo = _clean(history)
-    newest = ordered[-1]
     t_ref = stamps[-1]
     first = max(0, len(ordered) - params.max_observations)
     while stamps[first] < t_ref - params.window_s:  # sorted: the window is a suffix
         first += 1
-    recent = ordered[first:]
     t = np.array(stamps[first:], dtype=np.float64)
-    p = np.array([o.pose.p_enu_m for o in recent], dtype=np.float64)
-
+    p = np.array([o.pose.p_enu_m for o in ordered[first:]], dtype=np.float64)
     age = 0.0 if now_s is None else float(now_s) - t_ref
-    stale = age > params.stale_after_s
-    p_ref, v, n_out = _sk.fit_motion(  # the line, outliers, refit, speed clip, staleness
-        t,
-        p,
-        t_ref,
-        float(params.outlier_min_m),
-        float(params.outlier_mad_factor) * MAD_TO_SIGMA,
-        bool(params.fit_vertical),
-        float(params.max_speed_m_s),
-        bool(stale),
-    )
-    vx, vy = float(v[0]), float(v[1])
-    hspeed = math.hypot(vx, vy)
-    if hspeed >= params.min_speed_m_s and hspeed > 0.0:
-        q = yaw_to_quat(math.atan2(vy, vx))
-    else:
-        q = newest.pose.q_wxyz.copy()
-    return MotionFit(
-        t_ref_s=t_ref,
-        p_ref_enu_m=np.asarray(p_ref, dtype=np.float64),
-        v_enu_m_s=np.asarray(v, dtype=np.float64),
-        q_wxyz=np.asarray(q, dtype=np.float64),
-        n_used=len(recent) - n_out,
-        n_outliers=n_out,
-        n_duplicates=n_dup,
-        n_out_of_order=n_ooo,
-        stale=stale,
-        age_s=age,
-    )
+    return _Observations(t, p, ordered[-1], n_dup, n_ooo, age, age > params.stale_after_s)
 
 
 def predict_constant_velocity(

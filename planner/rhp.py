@@ -100,7 +100,7 @@ from .detectability import PreparedActor, detectability_costs, score_viewpoints_
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
 from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger, reason_text
-from .prediction import AccumulatedError, MotionFit, _fit
+from .prediction import AccumulatedError, MotionFit, _fit_window
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
     NearestFn,
@@ -1097,11 +1097,22 @@ class RecedingHorizonPlanner:
         plan = self._plan
         if plan is not None and plan.covers(now):
             # Plan.sample(now), without the yaw rate it also works out
+            # Plan.sample(now)'s state and yaw and the distance from the vehicle in one
+            # compiled call (poly_state and np.interp's arithmetic)
             t = max(now, float(plan.times_s[0]))
-            p, v, a = plan.trajectory.state(t)
-            dx, dy, dz = (p - vehicle.p_enu_m).tolist()
-            if math.sqrt(dx * dx + dy * dy + dz * dz) <= self.config.tracking_tolerance_m:
-                return _State(p, v, a, float(plan.yaw.yaw(t)), "plan")
+            px, py, pz = vehicle.p_enu_m.tolist()
+            pva, dist, yaw = _sk.plan_start(
+                plan.trajectory.times,
+                plan.trajectory.coefficients,
+                plan.yaw.times,
+                plan.yaw.yaw_rad,
+                t,
+                px,
+                py,
+                pz,
+            )
+            if dist <= self.config.tracking_tolerance_m:
+                return _State(pva[0], pva[1], pva[2], float(yaw), "plan")
         return _State(
             vehicle.p_enu_m.copy(),
             vehicle.v_enu_m_s.copy(),
@@ -1168,7 +1179,21 @@ class RecedingHorizonPlanner:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
-        fit = _fit(history, cfg.prediction, now)  # its types checked by self._acc.update
+        # the fit, the knots t_0..t_N, predicted body origins (feet) and centres at t_1..t_N
+        # and the view spheres around them in one compiled pass (view_spheres_at below when a
+        # ring must be lifted, dropped or merged); the history's types were checked by
+        # self._acc.update
+        vs = cfg.view_sphere
+        ring, lowest_dz, distinct = self._rings
+        fit, times, feet, centres, spheres, z_min = _fit_window(
+            history,
+            cfg.prediction,
+            now,
+            cfg.n_steps,
+            cfg.horizon_s,
+            vs.target_height_m,
+            ring,
+        )
         notes: list[ReasonPiece] = []
         if fit.stale:
             self.counters["stale_history"] += 1
@@ -1191,21 +1216,6 @@ class RecedingHorizonPlanner:
             notes.append(
                 ReasonPiece(Note.PREDICTION_CLEANED, "prediction: " + ", ".join(pred_notes))
             )
-        # knots t_0..t_N, predicted body origins (feet) and centres at t_1..t_N, and the view
-        # spheres around them, in one compiled pass (view_spheres_at when a ring must be
-        # lifted, dropped or merged)
-        vs = cfg.view_sphere
-        ring, lowest_dz, distinct = self._rings
-        times, feet, centres, spheres, z_min = _sk.window_geometry(
-            fit.p_ref_enu_m,
-            fit.v_enu_m_s,
-            fit.t_ref_s,
-            now,
-            int(cfg.n_steps),
-            float(cfg.horizon_s),
-            float(vs.target_height_m),
-            ring,
-        )
         # every step's scores and visible fractions in one buffer (NaN: not scored), a view per
         # step
         if distinct and z_min + lowest_dz >= vs.min_altitude_m:

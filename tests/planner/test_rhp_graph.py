@@ -286,3 +286,106 @@ def test_fused_edge_mask_kernel_equals_the_checked_queries_and_refuses_bad_point
     empty = build_clearance_field(np.zeros((0, 3)), voxel_m=0.25)
     clear, node_ok, _ = _edge_masks_flat(empty, 1.0, _stack(root, [root + np.eye(3)]), 5.0)
     assert clear.all() and node_ok.all()
+
+
+def test_fused_prediction_window_equals_the_fit_and_the_window_apart():
+    """``prediction._fit_window`` (one compiled call: ``fit_motion`` then
+    ``window_geometry``) against ``_fit`` followed by ``window_geometry`` on its fit, bit for
+    bit, on random noisy, disordered, stale and single-observation histories."""
+    import dataclasses
+
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.geometry import Pose, StampedPose
+    from darhp.planner.prediction import PredictionParams, _fit, _fit_window
+    from darhp.planner.viewsphere import ViewSphereParams, _rings
+
+    rng = np.random.default_rng(8)
+    for trial in range(150):
+        n = int(rng.integers(1, 40))
+        stamps = np.sort(rng.uniform(0, 2.0, n)) + 100.0
+        if trial % 4 == 0:
+            stamps = rng.permutation(stamps)  # out of order
+        if trial % 5 == 0 and n > 2:
+            stamps[1] = stamps[0]  # a duplicate
+        v = rng.normal(0, 2, 3)
+        hist = [
+            StampedPose(
+                float(s),
+                Pose.from_xyz_yaw(
+                    v * (s - 100.0) + rng.normal(0, 0.05, 3), float(rng.uniform(-3, 3))
+                ),
+            )
+            for s in stamps
+        ]
+        params = dataclasses.replace(
+            PredictionParams(), fit_vertical=bool(trial % 2), max_speed_m_s=float(rng.uniform(1, 6))
+        )
+        now = float(stamps.max() + rng.choice([0.05, 0.5, 3.0]))  # 3 s: stale
+        vs = ViewSphereParams(n_azimuth=int(rng.integers(1, 17)))
+        ring, _, _ = _rings(vs)
+        n_steps, horizon = int(rng.integers(1, 9)), float(rng.uniform(1, 8))
+        fit, times, feet, centres, spheres, z_min = _fit_window(
+            hist, params, now, n_steps, horizon, vs.target_height_m, ring
+        )
+        ref = _fit(hist, params, now)
+        for name in (
+            "t_ref_s",
+            "n_used",
+            "n_outliers",
+            "n_duplicates",
+            "n_out_of_order",
+            "stale",
+            "age_s",
+        ):
+            assert getattr(fit, name) == getattr(ref, name), name
+        for name in ("p_ref_enu_m", "v_enu_m_s", "q_wxyz"):
+            np.testing.assert_array_equal(getattr(fit, name), getattr(ref, name))
+        want = sk.window_geometry(
+            ref.p_ref_enu_m,
+            ref.v_enu_m_s,
+            ref.t_ref_s,
+            now,
+            n_steps,
+            horizon,
+            vs.target_height_m,
+            ring,
+        )
+        for got, w in zip((times, feet, centres, spheres), want[:4]):
+            np.testing.assert_array_equal(got, w)
+        assert z_min == want[4]
+
+
+def test_plan_start_equals_the_plan_state_and_yaw_apart():
+    """``_sk.plan_start`` (a replan's start on the current plan in one compiled call) against
+    ``PolyTrajectory.state``, the distance from the vehicle and ``YawTrajectory.yaw``, bit for
+    bit, at times before, on, between and after the knots, and for a one-sample yaw."""
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.trajectory import PolyTrajectory
+    from darhp.planner.yaw import YawTrajectory
+
+    rng = np.random.default_rng(21)
+    for trial in range(200):
+        n_seg = int(rng.integers(1, 6))
+        knots = np.cumsum(np.r_[rng.uniform(0, 10), rng.uniform(0.2, 1.5, n_seg)])
+        traj = PolyTrajectory(times=knots, coefficients=rng.normal(0, 1, (n_seg, 6, 3)))
+        m = 1 if trial % 10 == 0 else int(rng.integers(2, 30))
+        yt = np.sort(rng.uniform(knots[0], knots[-1], m))
+        yt = yt if len(np.unique(yt)) == m else np.arange(m) * 0.1 + knots[0]
+        yaw = YawTrajectory(times=yt, yaw_rad=rng.normal(0, 3, m), bearing_rad=np.zeros(m))
+        choices = [
+            knots[0] - 1.0,  # before the plan
+            knots[int(rng.integers(len(knots)))],  # on a knot
+            yt[int(rng.integers(m))],  # on a yaw sample
+            rng.uniform(knots[0], knots[-1] + 1.0),  # between, or after the end
+        ]
+        t = float(choices[trial % 4])
+        veh = rng.normal(0, 5, 3)
+        pva, dist, y = sk.plan_start(
+            traj.times, traj.coefficients, yaw.times, yaw.yaw_rad, t, *veh.tolist()
+        )
+        p, v, a = traj.state(t)
+        for got, want in zip(pva, (p, v, a)):
+            np.testing.assert_array_equal(got, want)
+        dx, dy, dz = (p - veh).tolist()
+        assert dist == math.sqrt(dx * dx + dy * dy + dz * dz)
+        assert y == yaw.yaw(t)
