@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.core import types as _nbt
+from numba.extending import intrinsic
 
 _EMPTY = 0
 _BACKGROUND = 1
@@ -590,6 +592,29 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
 # --------------------------------------------------------------------------------------
 
 
+@intrinsic
+def _f32_bits(typingctx, x):  # pragma: no cover - compiled
+    """The bits of a float32 as a uint32 (an LLVM bitcast, in registers: no store and reload
+    through a scratch array)."""
+    sig = _nbt.uint32(_nbt.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(_nbt.uint32))
+
+    return sig, codegen
+
+
+@intrinsic
+def _bits_f32(typingctx, x):  # pragma: no cover - compiled
+    """The float32 whose bits are the uint32 ``x`` (the inverse of ``_f32_bits``)."""
+    sig = _nbt.float32(_nbt.uint32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(_nbt.float32))
+
+    return sig, codegen
+
+
 _NO_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)  # an empty pixel's z-buffer key
 SPLAT_BATCH = 64  # points projected together by splat_keys
 KEY_PAD = 4  # the z-buffer has this many spare columns and rows (a 4x4 splat never leaves it)
@@ -617,7 +642,6 @@ def splat_keys(
     keys,
     codes,
     seq0,
-    zbits,
     cover,
 ):  # pragma: no cover - compiled
     """Z-buffer the points ``starts[r]:stops[r]`` for r < ``n_ranges`` into ``keys`` (in
@@ -633,8 +657,7 @@ def splat_keys(
     the point's drawing sequence number. The smallest key wins, so the nearer point wins
     and on an exact float32 tie the first drawn: the same result as a strict depth test in
     drawing order, computed with a branch-free min. ``codes[seq]`` records which point a
-    sequence number is (``code0 + code_sign * i``). ``zbits`` is a (1,) float32 scratch
-    cell (its bits are the key's high half). ``cover`` (flat like ``keys``, uint8) is set
+    sequence number is (``code0 + code_sign * i``). ``cover`` (flat like ``keys``, uint8) is set
     to 1 on every pixel a splat covers whether or not it wins; ``cover=None`` marks nothing
     (numba compiles that case apart).
     """
@@ -646,7 +669,6 @@ def splat_keys(
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
-    bits = zbits.view(np.uint32)
     seq = seq0
     zb = np.empty(SPLAT_BATCH)
     ub = np.empty(SPLAT_BATCH)
@@ -693,18 +715,20 @@ def splat_keys(
                 if c0 > c1 or r0 > r1:
                     continue
                 codes[seq] = code0 + code_sign * i
-                zbits[0] = np.float32(z)
-                key = (np.uint64(bits[0]) << np.uint64(32)) | np.uint64(seq)
+                zhi = _f32_bits(np.float32(z))  # type: ignore[call-arg,var-annotated]  # intrinsic
+                key = (np.uint64(zhi) << np.uint64(32)) | np.uint64(seq)
                 seq += 1
                 nr = r1 - r0 + 1
                 nc = c1 - c0 + 1
                 base = r0 * stride + c0
-                if nr == 1 and nc == 1:  # a far or small point (nearly every actor point)
+                if cover is not None and nr == 1 and nc == 1:  # nearly every actor point
                     keys[base] = min(keys[base], key)
-                    if cover is not None:
-                        cover[base] = 1
+                    cover[base] = 1
                     continue
-                if nr <= 2 and nc <= 2:  # most map splats: a fixed 2x2 block, masked
+                # most map splats, 1x1 included: a fixed 2x2 block, masked (one path, no
+                # branch to mispredict between the two sizes; a min with _NO_KEY is a no-op
+                # and the padded buffer holds the spare column and row)
+                if nr <= 2 and nc <= 2:
                     k01 = key if nc > 1 else _NO_KEY
                     k10 = key if nr > 1 else _NO_KEY
                     k11 = k01 if nr > 1 else _NO_KEY
@@ -746,9 +770,7 @@ def splat_keys(
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def resolve_keys(
-    keys, codes, zbits, bg_rgb, act_rgb, depth, img, label
-):  # pragma: no cover - compiled
+def resolve_keys(keys, codes, bg_rgb, act_rgb, depth, img, label):  # pragma: no cover - compiled
     """Turn a z-buffer of ``splat_keys`` into ``depth`` (H, W) float32 (inf where empty),
     ``img`` (H, W, 3) uint8 and ``label`` (H, W) uint8. A code >= 0 is a background point
     (``bg_rgb`` row), a code c <= -2 the actor point -2 - c (``act_rgb`` row). Returns the
@@ -756,7 +778,6 @@ def resolve_keys(
     H = label.shape[0]
     W = label.shape[1]
     stride = W + KEY_PAD
-    bits = zbits.view(np.uint32)
     n_actor = 0
     for r in range(H):
         for c in range(W):
@@ -768,8 +789,7 @@ def resolve_keys(
                 img[r, c, 2] = 0
                 label[r, c] = _EMPTY
                 continue
-            bits[0] = np.uint32(k >> np.uint64(32))
-            depth[r, c] = zbits[0]
+            depth[r, c] = _bits_f32(np.uint32(k >> np.uint64(32)))  # type: ignore[call-arg]
             w = codes[np.int64(k & np.uint64(0xFFFFFFFF))]
             if w >= 0:
                 img[r, c, 0] = bg_rgb[w, 0]
@@ -985,7 +1005,6 @@ def render_one(
     draw_background,
     keys,
     codes,
-    zbits,
     cover,
     ranges,
     depth,
@@ -999,7 +1018,7 @@ def render_one(
     those points' colours and radii (the same at every pose).
     ``geom`` is ``block_geometry(box_min, box_max, box_pad)``, the chunks those of
     ``chunk_spheres``. Work arrays: ``keys`` ((H + KEY_PAD) * (W + KEY_PAD),) uint64,
-    ``codes`` (``max_drawn``,) int64, ``zbits`` (1,) float32, ``cover`` like ``keys`` but
+    ``codes`` (``max_drawn``,) int64, ``cover`` like ``keys`` but
     uint8, ``ranges`` (2, K + 1) int64 (K chunks). Returns
     (points drawn, actor pixels visible, actor pixels covered)."""
     H = label.shape[0]
@@ -1051,7 +1070,6 @@ def render_one(
             keys,
             codes,
             seq,
-            zbits,
             None,
         )
     starts[0] = 0
@@ -1077,10 +1095,9 @@ def render_one(
         keys,
         codes,
         seq,
-        zbits,
         cover,
     )
-    n_vis = resolve_keys(keys, codes, zbits, bg_rgb, act_rgb, depth, img, label)
+    n_vis = resolve_keys(keys, codes, bg_rgb, act_rgb, depth, img, label)
     n_cov = 0
     stride = W + KEY_PAD
     for r in range(H):
@@ -1145,7 +1162,6 @@ def render_views(
     for a in range(act_offsets.shape[0] - 1):
         n_act = max(n_act, act_offsets[a + 1] - act_offsets[a])
     codes = np.empty(max_drawn(offsets, n_act), np.int64)
-    zbits = np.zeros(1, np.float32)
     depth = np.empty((height, width), np.float32)
     geom = block_geometry(box_min, box_max, box_pad)
     ranges = np.empty((2, sphere.shape[0] + 1), np.int64)
@@ -1183,7 +1199,6 @@ def render_views(
             True,
             keys,
             codes,
-            zbits,
             cover,
             ranges,
             depth,

@@ -542,7 +542,6 @@ def _render_numba(
         draw_background,
         np.empty(n_keys, np.uint64),
         codes,
-        np.zeros(1, np.float32),
         np.empty(n_keys, np.uint8),
         np.empty((2, len(bg.chunk_sphere) + 1), np.int64),
         depth,

@@ -113,7 +113,6 @@ def test_zero_radius_points_project_to_analytic_pixels():
             False,
             np.empty(n_keys, np.uint64),
             np.empty(len(world) + 1, np.int64),
-            np.zeros(1, np.float32),
             np.empty(n_keys, np.uint8),
             np.empty((2, len(no_map.chunk_sphere) + 1), np.int64),
             depth,
