@@ -1354,6 +1354,47 @@ def variance_ratio_image(
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def look_at_rotations(eyes, targets):  # pragma: no cover - compiled
+    """R_world_cam (V, 3, 3) of cameras at ``eyes`` (V, 3) looking at ``targets`` (V, 3)
+    (numba twin of ``detectability.look_at_rotations_numpy``: the same products, sums and
+    divisions per element, so the same bits). Returns (ok, R); ok False when an eye
+    coincides with its target (|d| <= 1e-9 m)."""
+    v = eyes.shape[0]
+    out = np.empty((v, 3, 3))
+    for i in range(v):
+        d0 = targets[i, 0] - eyes[i, 0]
+        d1 = targets[i, 1] - eyes[i, 1]
+        d2 = targets[i, 2] - eyes[i, 2]
+        n = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if not n > 1e-9:
+            return False, out
+        z0 = d0 / n
+        z1 = d1 / n
+        z2 = d2 / n
+        # x = z x up, y = z x x, as np.cross computes them
+        x0 = z1 * 1.0 - z2 * 0.0
+        x1 = z2 * 0.0 - z0 * 1.0
+        x2 = z0 * 0.0 - z1 * 0.0
+        nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        if nx < 1e-9:  # looking straight up or down: image x is east
+            x0, x1, x2 = 1.0, 0.0, 0.0
+        else:
+            x0 = x0 / nx
+            x1 = x1 / nx
+            x2 = x2 / nx
+        out[i, 0, 0] = x0
+        out[i, 1, 0] = x1
+        out[i, 2, 0] = x2
+        out[i, 0, 1] = z1 * x2 - z2 * x1
+        out[i, 1, 1] = z2 * x0 - z0 * x2
+        out[i, 2, 1] = z0 * x1 - z1 * x0
+        out[i, 0, 2] = z0
+        out[i, 1, 2] = z1
+        out[i, 2, 2] = z2
+    return True, out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def score_views(
     bg_xyz,
     bg_rgb,

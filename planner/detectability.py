@@ -457,7 +457,20 @@ def prepare_actor_cloud(actor_body: RgbCloud, background: PreparedBackground) ->
 
 def look_at_rotations(eyes_enu_m: np.ndarray, targets_enu_m: np.ndarray) -> np.ndarray:
     """R_world_cam (V, 3, 3) of cameras at ``eyes`` (V, 3) looking at ``targets`` (V, 3),
-    identical to ``CameraPose.look_at`` (no roll; looking straight down, image x is east)."""
+    identical to ``CameraPose.look_at`` (no roll; looking straight down, image x is east).
+    One compiled pass (``_render_kernels.look_at_rotations``), bit for bit
+    ``look_at_rotations_numpy``."""
+    ok, out = _k.look_at_rotations(
+        np.ascontiguousarray(eyes_enu_m, dtype=np.float64),
+        np.ascontiguousarray(targets_enu_m, dtype=np.float64),
+    )
+    if not ok:
+        raise InputError("a viewpoint coincides with its look-at target")
+    return out
+
+
+def look_at_rotations_numpy(eyes_enu_m: np.ndarray, targets_enu_m: np.ndarray) -> np.ndarray:
+    """``look_at_rotations`` in numpy (the reference the tests compare the kernel with)."""
     d = targets_enu_m - eyes_enu_m
     n = np.linalg.norm(d, axis=1)
     if np.any(~(n > 1e-9)):

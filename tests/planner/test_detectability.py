@@ -259,6 +259,28 @@ def test_detectability_cost_positive_and_decreasing():
     assert detectability_cost(2.0, scale=2.0) == 0.5
 
 
+def test_compiled_look_at_rotations_equal_the_numpy_twin_bit_for_bit():
+    """The scorer's rotations in one compiled pass against the numpy code they replaced, on
+    random eyes and targets at scales from millimetres to hectometres, straight up and down,
+    and a coincident eye, which both refuse."""
+    from darhp.planner.detectability import look_at_rotations_numpy
+
+    rng = np.random.default_rng(4)
+    for trial in range(500):
+        n = int(rng.integers(1, 40))
+        eyes = rng.normal(0, 30, (n, 3))
+        targets = eyes + rng.normal(0, 5, (n, 3)) * rng.choice([1e-3, 1.0, 100.0])
+        if trial % 5 == 0:
+            targets[0, :2] = eyes[0, :2]  # straight up or down
+        np.testing.assert_array_equal(
+            look_at_rotations(eyes, targets), look_at_rotations_numpy(eyes, targets)
+        )
+    eyes = rng.normal(0, 30, (3, 3))
+    for fn in (look_at_rotations, look_at_rotations_numpy):
+        with pytest.raises(InputError, match="coincides"):
+            fn(eyes, eyes.copy())
+
+
 def test_look_at_rotations_match_camera_pose():
     rng = np.random.default_rng(1)
     eyes = rng.normal(size=(20, 3)) * 5
