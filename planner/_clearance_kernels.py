@@ -5,6 +5,9 @@ these with the field's arrays passed one by one (``F`` in the signatures below: 
 voxel, shape, EDT, points, column index, column z-ranges, filled runs, block z-ranges,
 obstacle bounding box). Every kernel is ``nogil`` (a planner thread does not hold the GIL)
 and cached; the tests check them against brute force through the public functions.
+``_stage_kernels.edge_masks`` calls the point, segment and pair kernels from a kernel of its
+own, and numba's cache does not follow edits across files: after editing this file, clear the
+numba cache (or touch ``_stage_kernels.py``).
 """
 
 from __future__ import annotations

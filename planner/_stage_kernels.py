@@ -18,6 +18,12 @@ bounds, and give the same masks and counts (an ulp moves no comparison unless a 
 sits within an ulp of its bound). The tests compare every kernel with the numpy code it
 replaced on random inputs.
 
+``edge_masks`` compiles the clearance kernels of ``_clearance_kernels`` into itself, and
+numba's cache sees edits to this file only: after editing ``_clearance_kernels.py``, clear
+the numba cache (or touch this file), else ``edge_masks`` keeps the old code. The test
+comparing it with the checked queries (``tests/planner/test_rhp_graph.py``) fails when the
+two disagree.
+
 The callers validate their inputs (or let a kernel report what it found wrong through a
 status code, then explain in Python) and pass fresh float64 C arrays and Python scalars, so
 each kernel has one signature. Every kernel is ``nogil`` and cached; the service's warm-up
