@@ -18,6 +18,12 @@ bounds, and give the same masks and counts (an ulp moves no comparison unless a 
 sits within an ulp of its bound). The tests compare every kernel with the numpy code it
 replaced on random inputs.
 
+``edge_masks`` compiles the clearance kernels of ``_clearance_kernels`` into itself, and
+numba's cache sees edits to this file only: after editing ``_clearance_kernels.py``, clear
+the numba cache (or touch this file), else ``edge_masks`` keeps the old code. The test
+comparing it with the checked queries (``tests/planner/test_rhp_graph.py``) fails when the
+two disagree.
+
 The callers validate their inputs (or let a kernel report what it found wrong through a
 status code, then explain in Python) and pass fresh float64 C arrays and Python scalars, so
 each kernel has one signature. Every kernel is ``nogil`` and cached; the service's warm-up
@@ -727,6 +733,47 @@ def window_geometry(
             for a in range(3):
                 layers[i, k, a] = centres[i, a] + ring[k, a]
     return times, feet, centres, layers, z_min
+
+
+@njit(cache=True, nogil=True)
+def fit_window(
+    t,
+    p,
+    t_ref,
+    outlier_min,
+    mad_factor,
+    fit_vertical,
+    max_speed,
+    stale,
+    now,
+    n_steps,
+    horizon,
+    target_height,
+    ring,
+):  # pragma: no cover - compiled
+    """``fit_motion`` then ``window_geometry`` on its fit, in one call (the replan's
+    prediction): (p_ref, v, outliers dropped, times, feet, centres, spheres, z_min)."""
+    p_ref, v, n_out = fit_motion(
+        t, p, t_ref, outlier_min, mad_factor, fit_vertical, max_speed, stale
+    )
+    times, feet, centres, layers, z_min = window_geometry(
+        p_ref, v, t_ref, now, n_steps, horizon, target_height, ring
+    )
+    return p_ref, v, n_out, times, feet, centres, layers, z_min
+
+
+@njit(cache=True, nogil=True)
+def plan_start(knots, coeffs, yaw_times, yaw_rad, t, px, py, pz):  # pragma: no cover - compiled
+    """Where a plan stands at ``t`` (a replan's start, ``rhp._initial_state``): its
+    position, velocity and acceleration (3, 3) as ``poly_state``, their distance from
+    (px, py, pz), and the yaw profile's yaw at ``t`` as ``YawTrajectory.yaw`` (np.interp)."""
+    pva = poly_state(knots, coeffs, t)
+    dx = pva[0, 0] - px
+    dy = pva[0, 1] - py
+    dz = pva[0, 2] - pz
+    n = yaw_rad.shape[0]
+    yaw = yaw_rad[0] if n == 1 else _interp(t, yaw_times, yaw_rad.reshape((n, 1)), 0)
+    return pva, math.sqrt(dx * dx + dy * dy + dz * dz), yaw
 
 
 # ---------------------------------------------------------------------------------------------
