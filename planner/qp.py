@@ -26,7 +26,14 @@ from proxsuite import proxqp
 from . import _stage_kernels as _sk
 from .errors import InputError
 
-__all__ = ["STATUS_NAMES", "DenseQpSolver", "QpProblem", "QpSolution", "solve_qp"]
+__all__ = [
+    "STATUS_NAMES",
+    "ActiveSetSolver",
+    "DenseQpSolver",
+    "QpProblem",
+    "QpSolution",
+    "solve_qp",
+]
 
 #: ProxSuite status -> our status string.
 STATUS_NAMES: dict[proxqp.QPSolverOutput, str] = {
@@ -376,6 +383,186 @@ class DenseQpSolver:
             y=_ro(np.array(res.y, dtype=np.float64) if self._n_eq else np.zeros(0)),
             z=_ro(np.array(res.z, dtype=np.float64) if self._n_in else np.zeros(0)),
             iterations=int(res.info.iter),
+            objective=float(obj),
+            primal_residual=float(viol),
+        )
+
+
+def _peaks(above: np.ndarray, below: np.ndarray, over: np.ndarray, under: np.ndarray) -> np.ndarray:
+    """Rows (sorted) that are the most violated of their run: a run is consecutive rows all
+    above their upper bound (excess ``over``) or all below their lower one (``under``)."""
+    side = above.astype(np.int8) - below.astype(np.int8)  # +1 above, -1 below, 0 holds
+    hit = np.flatnonzero(side)
+    if hit.size <= 1:
+        return hit
+    excess = np.where(side[hit] > 0, over[hit], under[hit])
+    starts = np.flatnonzero(
+        np.concatenate(([True], (np.diff(hit) != 1) | (side[hit[1:]] != side[hit[:-1]])))
+    )
+    best = np.empty(starts.size, dtype=np.int64)
+    ends = np.append(starts[1:], hit.size)
+    for j, (a, e) in enumerate(zip(starts.tolist(), ends.tolist())):
+        best[j] = hit[a + int(np.argmax(excess[a:e]))]
+    return best
+
+
+class ActiveSetSolver:
+    """An exact primal-dual active-set solve of the QP (see module docstring) for a *guessed*
+    active set, verified against the KKT conditions of the full problem; ``None`` when it
+    does not verify (the caller then runs ProxQP). ``H, A, C, l, u`` fixed at construction,
+    ``g`` and ``b`` per solve, as in :class:`DenseQpSolver`.
+
+    One round: with the working set W (rows of ``C``, each at the bound it is held at), solve
+    the equality-constrained KKT system ``[H A^T C_W^T; A 0 0; C_W 0 0] [x; y; z_W] = [-g; b;
+    bound_W]`` (dense LU). The point is the optimum of the full problem when (i) every row
+    of ``C`` holds within ``primal_tol`` (``A x = b`` too), and (ii) every row of W held at
+    its upper bound has ``z >= 0`` and at its lower bound ``z <= 0`` (ProxQP's sign
+    convention: ``H x + g + A^T y + C^T z = 0``), within ``dual_tol`` times the largest
+    multiplier. Otherwise the next W drops the rows of W with a wrong-signed multiplier if
+    there are any; else it adds the violated rows at the bound each breaks, but of each run
+    of consecutive violated rows (a limit broken at neighbouring samples) only the most
+    violated one. (Adding every violated row, or adding and dropping in the same round as
+    Hintermueller-Ito-Kunisch's primal-dual active-set method does, made the rounds cycle
+    on the smoother's recorded problems: a sampled limit is usually held at one sample per
+    bulge.) A working set met twice ends the solve (a cycle). The convex problem makes a
+    verified point *the* optimum, whatever path led to it. The first W is formed as an
+    addition from the rows a start point (the smoother's closed form) violates.
+
+    Parameters
+    ----------
+    H, A, C, l, u : np.ndarray
+        As in :class:`QpProblem`; the KKT matrix must be nonsingular for the working sets
+        met (H positive definite on the null space of the equalities and active rows, as for
+        the smoother's soft problems); a singular one ends the solve with ``None``.
+    max_rounds : int
+        Cap on KKT solves (rounds) per call.
+    primal_tol : float
+        Allowed violation of a row or equality at the answer (absolute).
+    dual_tol : float
+        Allowed wrong-signed multiplier, relative to ``max(1, max |z|)``.
+    """
+
+    __slots__ = ("_H", "_A", "_C", "_l", "_u", "_base", "max_rounds", "primal_tol", "dual_tol")
+
+    def __init__(
+        self,
+        H: np.ndarray,
+        A: np.ndarray,
+        C: np.ndarray,
+        l: np.ndarray,  # noqa: E741
+        u: np.ndarray,
+        *,
+        max_rounds: int = 8,
+        primal_tol: float = 1e-9,
+        dual_tol: float = 1e-9,
+    ) -> None:
+        if max_rounds < 1 or not (primal_tol > 0 and dual_tol > 0):
+            raise InputError(
+                f"bad active-set settings max_rounds={max_rounds}, primal_tol={primal_tol}, "
+                f"dual_tol={dual_tol}"
+            )
+        n = H.shape[0]
+        p = QpProblem(H=H, g=np.zeros(n), A=A, b=np.zeros(A.shape[0]), C=C, l=l, u=u)
+        self._H, self._A, self._C, self._l, self._u = p.H, p.A, p.C, p.l, p.u
+        m = p.A.shape[0]
+        base = np.zeros((n + m, n + m))
+        base[:n, :n] = p.H
+        base[:n, n:] = p.A.T
+        base[n:, :n] = p.A
+        self._base = base
+        self.max_rounds = int(max_rounds)
+        self.primal_tol = float(primal_tol)
+        self.dual_tol = float(dual_tol)
+
+    @property
+    def n(self) -> int:
+        """Number of variables."""
+        return int(self._H.shape[0])
+
+    def solve(self, g: np.ndarray, b: np.ndarray, x_start: np.ndarray) -> QpSolution | None:
+        """The verified optimum for ``g`` (n,), ``b`` (n_eq,), the first working set being the
+        rows ``x_start`` (n,) violates; ``None`` if no round verified within ``max_rounds``
+        or a KKT matrix was singular. The inputs are trusted (float64, right shapes, finite:
+        the smoother builds them). ``iterations`` of the answer counts the rounds."""
+        C, lo, up = self._C, self._l, self._u
+        n, m = self.n, self._A.shape[0]
+        tol = self.primal_tol
+        cx = C @ x_start
+        above = cx > up + tol
+        below = cx < lo - tol
+        work = _peaks(above, below, cx - up, lo - cx)
+        upper = above[work]
+        seen = {(work.tobytes(), upper.tobytes())}
+        base = self._base
+        for rnd in range(1, self.max_rounds + 1):
+            k = work.shape[0]
+            cw = C[work]
+            kkt = np.zeros((n + m + k, n + m + k))
+            kkt[: n + m, : n + m] = base
+            kkt[:n, n + m :] = cw.T
+            kkt[n + m :, :n] = cw
+            rhs = np.empty(n + m + k)
+            rhs[:n] = -g
+            rhs[n : n + m] = b
+            rhs[n + m :] = np.where(upper, up[work], lo[work])
+            try:
+                sol = np.linalg.solve(kkt, rhs)
+            except np.linalg.LinAlgError:
+                return None
+            if not np.isfinite(sol).all():
+                return None
+            x = sol[:n]
+            z_w = sol[n + m :]
+            cx = C @ x
+            above = cx > up + tol
+            below = cx < lo - tol
+            scale = max(1.0, float(np.abs(z_w).max(initial=0.0)))
+            wrong = np.where(upper, z_w < -self.dual_tol * scale, z_w > self.dual_tol * scale)
+            above[work] = below[work] = False  # rows held at a bound hold it to rounding
+            if not wrong.any() and not (above.any() or below.any()):
+                return self._verified(x, sol[n : n + m], work, z_w, g, b, rnd)
+            if wrong.any():  # first drop the rows that pull the wrong way, then add
+                work, upper = work[~wrong], upper[~wrong]
+            else:
+                new = _peaks(above, below, cx - up, lo - cx)
+                work = np.concatenate([work, new])
+                upper = np.concatenate([upper, above[new]])
+                order = np.argsort(work, kind="stable")
+                work, upper = work[order], upper[order]
+            key = (work.tobytes(), upper.tobytes())
+            if key in seen:  # a cycle: more rounds would only repeat it
+                return None
+            seen.add(key)
+        return None
+
+    def _verified(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        work: np.ndarray,
+        z_w: np.ndarray,
+        g: np.ndarray,
+        b: np.ndarray,
+        rounds: int,
+    ) -> QpSolution | None:
+        """The final check, recomputed from the problem (as ProxQP's answers are): finite,
+        every constraint within ``primal_tol``; and the stationarity residual small."""
+        z = np.zeros(self._C.shape[0])
+        z[work] = z_w
+        finite, viol, obj = _sk.qp_check(self._H, g, self._A, b, self._C, self._l, self._u, x)
+        if not finite or not viol <= self.primal_tol:
+            return None
+        grad = self._H @ x + g
+        stat = grad + self._A.T @ y + self._C.T @ z
+        if float(np.abs(stat).max()) > 1e-6 * max(1.0, float(np.abs(grad).max())):
+            return None
+        return QpSolution(
+            status="solved",
+            ok=True,
+            x=_ro(x.copy()),
+            y=_ro(y.copy()),
+            z=_ro(z),
+            iterations=rounds,
             objective=float(obj),
             primal_residual=float(viol),
         )

@@ -35,10 +35,17 @@ settings; g and b are linear in the waypoints and the start state.
    conditions of the inequality-constrained problem with zero multipliers, so it *is* the
    QP's optimum (the problem is strictly convex on the feasible set): the same answer, not
    an approximation; with soft limits every slack is zero.
-2. **Per-axis QP** for the axes whose closed form violates a limit: a dense ProxQP per axis
-   whose matrices were set up once for these durations (:class:`planner.qp.DenseQpSolver`;
-   only g and b change per solve), started from the closed form. Cost and limits do not
-   couple the axes, so this is exactly the joint problem, split.
+2. **Per-axis active set, else per-axis QP** for the axes whose closed form violates a
+   limit. First an exact equality-only solve (:class:`planner.qp.ActiveSetSolver`): the
+   violated rows (the most violated sample of each run) become equalities at the bound they
+   break, the KKT system of the axis' QP (slacks included, as the soft formulation defines
+   them) is solved densely, and the answer is kept only if it verifies as the optimum of the
+   full inequality problem (every row within 1e-9, the multipliers of the held rows of the
+   right sign); rows with wrong-signed multipliers are dropped and newly violated ones added
+   for up to 8 rounds. If it does not verify, a dense ProxQP per axis whose matrices were
+   set up once for these durations (:class:`planner.qp.DenseQpSolver`; only g and b change
+   per solve), started from the closed form. Cost and limits do not couple the axes, so
+   this is exactly the joint problem, split.
 3. **Joint QP** when half-spaces are given and the closed form violates something: one
    ProxQP over all three axes (a half-space couples them), built from the cached per-axis
    blocks plus one row per half-space.
@@ -78,7 +85,7 @@ import numpy as np
 
 from . import _stage_kernels as _sk
 from .errors import InputError
-from .qp import DenseQpSolver, QpProblem, QpSolution, solve_qp
+from .qp import ActiveSetSolver, DenseQpSolver, QpProblem, QpSolution, solve_qp
 from .trajectory import PolyTrajectory, derivative_rows, falling_factorials, jerk_cost_matrix
 
 __all__ = [
@@ -105,6 +112,8 @@ _CACHE_SIZE = 8
 # captured from the planner), with 1e-12 they solved in 70-210 iterations. Problems whose
 # limits do not bind have terms ~1e3, where 1e-12 adds nothing to eps_abs.
 _JOINT_EPS_REL = 1e-12
+# KKT solves the active-set method of an axis may take before ProxQP takes over
+_ACTIVE_SET_ROUNDS = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -246,7 +255,8 @@ class SmoothResult:
     cost : float
         Objective value (jerk integral + rho * waypoint residuals), summed over axes; NaN if not ok.
     iterations : int
-        ProxQP iterations summed over the QPs solved (0 for the closed form).
+        Solver iterations summed over the axes solved: ProxQP's, or the active-set method's
+        KKT solves (0 for the closed form).
     axis_status : tuple[str, str, str]
         Status of the x, y and z solves (the joint QP's status three times).
     primal_residual : float
@@ -256,8 +266,9 @@ class SmoothResult:
     detail : str
         Human-readable summary, e.g. ``"z: max_iter_reached (violation 3.2)"``.
     method : str
-        ``"closed_form"`` (no inequality active), ``"qp"`` (per-axis QPs for the axes whose
-        closed form violated a limit) or ``"joint_qp"`` (with half-spaces).
+        ``"closed_form"`` (no inequality active), ``"active_set"`` (every axis whose closed
+        form violated a limit was solved by the verified active-set method), ``"qp"`` (at
+        least one such axis needed ProxQP) or ``"joint_qp"`` (with half-spaces).
     """
 
     status: str
@@ -488,7 +499,17 @@ def _snap(durations: np.ndarray) -> tuple[int, ...]:
 class _Grid:
     """Everything that depends only on the knot durations (for one SmoothingParams)."""
 
-    __slots__ = ("durations", "st", "X", "check_rows", "n_samples", "axes", "solvers", "joint")
+    __slots__ = (
+        "durations",
+        "st",
+        "X",
+        "check_rows",
+        "n_samples",
+        "axes",
+        "solvers",
+        "active",
+        "joint",
+    )
 
     def __init__(self, durations: np.ndarray, p: SmoothingParams) -> None:
         self.durations = durations
@@ -515,6 +536,7 @@ class _Grid:
             for k in range(3)
         )
         self.solvers: list[DenseQpSolver | None] = [None, None, None]
+        self.active: list[ActiveSetSolver | None] = [None, None, None]
         self.joint: tuple[np.ndarray, ...] | None = None
 
     def solver(self, k: int, p: SmoothingParams) -> DenseQpSolver:
@@ -523,6 +545,14 @@ class _Grid:
             a = self.axes[k]
             s = DenseQpSolver(a.H, a.A, a.C, a.l, a.u, eps_abs=p.qp_eps_abs, max_iter=p.qp_max_iter)
             self.solvers[k] = s
+        return s
+
+    def active_set(self, k: int) -> ActiveSetSolver:
+        s = self.active[k]
+        if s is None:
+            a = self.axes[k]
+            s = ActiveSetSolver(a.H, a.A, a.C, a.l, a.u, max_rounds=_ACTIVE_SET_ROUNDS)
+            self.active[k] = s
         return s
 
     def joint_blocks(self) -> tuple[np.ndarray, ...]:
@@ -700,6 +730,7 @@ class SplineSmoother:
         failed: list[tuple[str, QpSolution]] = []
         max_excess = 0.0
         iterations = 0
+        method = "active_set"
         for k in range(3):
             if not bad[k]:
                 continue
@@ -707,7 +738,10 @@ class SplineSmoother:
             g, b = _linear_terms(grid.st, tpl.n, w[:, k], state[:, k], tpl.A.shape[0])
             x0 = np.zeros(tpl.n)
             x0[: tpl.n_c] = free[:, k]
-            sol = grid.solver(k, p).solve(g, b, x0, checked=False)  # built from checked inputs
+            sol = grid.active_set(k).solve(g, b, x0)
+            if sol is None:  # no verified active set: ProxQP as before, from the closed form
+                sol = grid.solver(k, p).solve(g, b, x0, checked=False)  # from checked inputs
+                method = "qp"
             statuses[k] = sol.status
             iterations += sol.iterations
             residual = max(residual, sol.primal_residual)
@@ -732,7 +766,7 @@ class SplineSmoother:
                 primal_residual=residual,
                 limit_excess=max_excess,
                 detail=detail,
-                method="qp",
+                method=method,
             )
         return SmoothResult(
             status="solved_relaxed" if relaxed else "solved",
@@ -744,7 +778,7 @@ class SplineSmoother:
             primal_residual=residual,
             limit_excess=max_excess,
             detail="; ".join(relaxed) if relaxed else "solved",
-            method="qp",
+            method=method,
         )
 
     def _solve_joint(

@@ -59,6 +59,7 @@ TOL = 1e-7  # every solver's tolerance (the planner's qp_eps_abs)
 GAMMA = 1e3  # augmented-Lagrangian weight that makes H positive definite for DAQP and quadprog
 METHODS_AXIS = (
     "planner",
+    "active_set",
     "proxsuite_per_call",
     "proxsuite_kept_cold",
     "proxsuite_kept_warm",
@@ -379,6 +380,23 @@ class _Solvers:
         return r.x, int(r.info.iter), r.info.status == proxqp.PROXQP_SOLVED
 
     # peers ------------------------------------------------------------------------------
+    def active_set(self, key: Any, qp: Any, x_cf: Any) -> tuple[Any, int, bool]:
+        """The smoother's verified active-set solve alone (kept per structure, as the
+        smoother keeps it); not ok where it does not verify (the smoother then runs ProxQP).
+        A start that violates nothing is its own answer (the closed form)."""
+        import numpy as np
+
+        from ..planner.qp import ActiveSetSolver
+
+        k = ("active_set", key)
+        s = self.kept.get(k)
+        if s is None:
+            s = self.kept[k] = ActiveSetSolver(qp.H, qp.A, qp.C, qp.l, qp.u)
+        sol = s.solve(np.array(qp.g), np.array(qp.b), x_cf)
+        if sol is None:
+            return np.full(qp.n, np.nan), 8, False
+        return sol.x, sol.iterations, True
+
     def osqp(self, key: Any, qp: Any, x_cf: Any) -> tuple[Any, int, bool]:
         import numpy as np
         import osqp
@@ -552,7 +570,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     calls = [c for c in _record(args) if c["ok"]]
     cats = {
         "free": [c for c in calls if c["method"] == "closed_form"],
-        "limits": [c for c in calls if c["method"] == "qp"],
+        "limits": [c for c in calls if c["method"] in ("active_set", "qp")],
         "halfspaces": [c for c in calls if c["method"] == "joint_qp"],
     }
     clock = time.thread_time if args.timer == "cpu" else time.perf_counter
@@ -621,6 +639,7 @@ def _category(
         methods["proxsuite_kept_prev"] = keyed(
             lambda key, q, x: solvers.proxsuite_kept(key, q, x, "prev")
         )
+        methods["active_set"] = keyed(solvers.active_set)
         methods["proxsuite_kept_pdldlt"] = keyed(
             lambda key, q, x: solvers.proxsuite_kept(
                 key, q, x, "warm", proxqp.dense.DenseBackend.PrimalDualLDLT
@@ -649,6 +668,8 @@ def _category(
         for ps, rs, xk in zip(probs, refs, xs):
             for q, (xr, fr, _), x in zip(ps, rs, xk):
                 x = np.asarray(x, dtype=np.float64)
+                if name == "active_set" and np.isnan(x).all():
+                    continue  # did not verify (counted in failed): the smoother runs ProxQP
                 if x.shape != xr.shape or not np.isfinite(x).all():
                     dx = dobj = float("inf")
                     continue

@@ -207,7 +207,7 @@ def test_closed_form_equals_the_qp_when_no_limit_binds():
             )
     assert used >= 10  # most of these chases keep the limits
     fast = smooth(TIMES, WAYPOINTS * 4.0, P0, V0, A0, params)  # 8 m/s: the limits bind
-    assert fast.method == "qp" and fast.iterations > 0
+    assert fast.method in ("active_set", "qp") and fast.iterations > 0
 
 
 def test_reported_cost_is_jerk_integral_plus_waypoint_residuals():
