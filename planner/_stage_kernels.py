@@ -1019,3 +1019,156 @@ def consistency_costs(
                 s += dev * dev
             out[m] = kappa * math.sqrt(s)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _peak_rows(cx, lo, up, tol, skip, out_rows, out_side):  # pragma: no cover - compiled
+    """Of each run of consecutive rows above ``up + tol`` (side +1) or below ``lo - tol``
+    (side -1), rows with ``skip`` left out, the most violated one: written to ``out_rows`` /
+    ``out_side``; returns how many (``qp._peaks``'s rule)."""
+    k = 0
+    run_side = 0
+    best = -1
+    best_ex = 0.0
+    for r in range(cx.shape[0]):
+        side = 0
+        ex = 0.0
+        if not skip[r]:
+            if cx[r] > up[r] + tol:
+                side, ex = 1, cx[r] - up[r]
+            elif cx[r] < lo[r] - tol:
+                side, ex = -1, lo[r] - cx[r]
+        if side != run_side:
+            if run_side != 0:
+                out_rows[k] = best
+                out_side[k] = run_side
+                k += 1
+            run_side = side
+            best, best_ex = r, ex
+        elif side != 0 and ex > best_ex:
+            best, best_ex = r, ex
+    if run_side != 0:
+        out_rows[k] = best
+        out_side[k] = run_side
+        k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def active_set_rounds(c, lo, up, s, x_start, max_rounds, tol, dual_tol):  # pragma: no cover
+    """The rounds of ``qp.ActiveSetSolver.solve`` (see there): from the equality-only optimum
+    ``x_start``, working sets of rows held at a bound, each round's multipliers from the
+    range-space system ``S_WW z = C_W x_start - bound_W`` (Gaussian elimination with partial
+    pivoting). Returns (code, rounds, rows (m,), sides (m,), z (m,), k): code 0 verified
+    (rows[:k] at sides[:k] (+1 upper, -1 lower) with multipliers z[:k]), 1 rounds ran out,
+    2 a working set repeated, 3 a singular reduced matrix."""
+    m, n = c.shape
+    cx0 = np.empty(m)
+    for r in range(m):
+        acc = 0.0
+        for i in range(n):
+            acc += c[r, i] * x_start[i]
+        cx0[r] = acc
+    rows = np.empty(m, np.int64)
+    sides = np.empty(m, np.int64)
+    z = np.zeros(m)
+    held = np.zeros(m, np.bool_)
+    k = _peak_rows(cx0, lo, up, tol, held, rows, sides)
+    hist = np.zeros((max_rounds + 1, m), np.int8)
+    for j in range(k):
+        hist[0, rows[j]] = sides[j]
+    new_rows = np.empty(m, np.int64)
+    new_side = np.empty(m, np.int64)
+    cx = np.empty(m)
+    for rnd in range(1, max_rounds + 1):
+        # multipliers: S_WW z = C_W x_start - bound_W
+        mat = np.empty((k, k))
+        rhs = np.empty(k)
+        for a in range(k):
+            ra = rows[a]
+            for bb in range(k):
+                mat[a, bb] = s[ra, rows[bb]]
+            rhs[a] = cx0[ra] - (up[ra] if sides[a] > 0 else lo[ra])
+        for col in range(k):
+            piv = col
+            big = abs(mat[col, col])
+            for r in range(col + 1, k):
+                if abs(mat[r, col]) > big:
+                    piv, big = r, abs(mat[r, col])
+            if not big > 0.0 or not math.isfinite(big):
+                return 3, rnd, rows, sides, z, k
+            if piv != col:
+                for q in range(k):
+                    mat[col, q], mat[piv, q] = mat[piv, q], mat[col, q]
+                rhs[col], rhs[piv] = rhs[piv], rhs[col]
+            for r in range(col + 1, k):
+                f = mat[r, col] / mat[col, col]
+                if f != 0.0:
+                    for q in range(col, k):
+                        mat[r, q] -= f * mat[col, q]
+                    rhs[r] -= f * rhs[col]
+        for a in range(k - 1, -1, -1):
+            acc = rhs[a]
+            for q in range(a + 1, k):
+                acc -= mat[a, q] * z[q]
+            z[a] = acc / mat[a, a]
+        scale = 1.0
+        for a in range(k):
+            if not math.isfinite(z[a]):
+                return 3, rnd, rows, sides, z, k
+            scale = max(scale, abs(z[a]))
+        for r in range(m):
+            acc = cx0[r]
+            for a in range(k):
+                acc -= s[r, rows[a]] * z[a]
+            cx[r] = acc
+        held[:] = False
+        for a in range(k):
+            held[rows[a]] = True
+        n_wrong = 0
+        for a in range(k):
+            if (sides[a] > 0 and z[a] < -dual_tol * scale) or (
+                sides[a] < 0 and z[a] > dual_tol * scale
+            ):
+                n_wrong += 1
+        if n_wrong:  # drop the rows that pull the wrong way
+            kk = 0
+            for a in range(k):
+                if not (
+                    (sides[a] > 0 and z[a] < -dual_tol * scale)
+                    or (sides[a] < 0 and z[a] > dual_tol * scale)
+                ):
+                    rows[kk], sides[kk], z[kk] = rows[a], sides[a], z[a]
+                    kk += 1
+            k = kk
+        else:
+            n_new = _peak_rows(cx, lo, up, tol, held, new_rows, new_side)
+            if n_new == 0:
+                return 0, rnd, rows, sides, z, k
+            # merge (both sorted by row)
+            merged_r = np.empty(k + n_new, np.int64)
+            merged_s = np.empty(k + n_new, np.int64)
+            a = bb = q = 0
+            while a < k or bb < n_new:
+                if bb >= n_new or (a < k and rows[a] < new_rows[bb]):
+                    merged_r[q], merged_s[q] = rows[a], sides[a]
+                    a += 1
+                else:
+                    merged_r[q], merged_s[q] = new_rows[bb], new_side[bb]
+                    bb += 1
+                q += 1
+            k = k + n_new
+            rows[:k] = merged_r
+            sides[:k] = merged_s
+        hist[rnd, :] = 0
+        for a in range(k):
+            hist[rnd, rows[a]] = sides[a]
+        for h in range(rnd):
+            same = True
+            for r in range(m):
+                if hist[h, r] != hist[rnd, r]:
+                    same = False
+                    break
+            if same:
+                return 2, rnd, rows, sides, z, k
+    return 1, max_rounds, rows, sides, z, k

@@ -414,7 +414,8 @@ class ActiveSetSolver:
 
     One round: with the working set W (rows of ``C``, each at the bound it is held at), solve
     the equality-constrained KKT system ``[H A^T C_W^T; A 0 0; C_W 0 0] [x; y; z_W] = [-g; b;
-    bound_W]`` (dense LU). The point is the optimum of the full problem when (i) every row
+    bound_W]``, in range-space form: ``K^-1 [C^T; 0]`` and ``S = C K^-1 C^T`` are set up once, so a round
+    solves only ``S_WW z_W = C_W x_eq - bound_W`` (one compiled kernel runs the rounds). The point is the optimum of the full problem when (i) every row
     of ``C`` holds within ``primal_tol`` (``A x = b`` too), and (ii) every row of W held at
     its upper bound has ``z >= 0`` and at its lower bound ``z <= 0`` (ProxQP's sign
     convention: ``H x + g + A^T y + C^T z = 0``), within ``dual_tol`` times the largest
@@ -442,7 +443,19 @@ class ActiveSetSolver:
         Allowed wrong-signed multiplier, relative to ``max(1, max |z|)``.
     """
 
-    __slots__ = ("_H", "_A", "_C", "_l", "_u", "_base", "max_rounds", "primal_tol", "dual_tol")
+    __slots__ = (
+        "_H",
+        "_A",
+        "_C",
+        "_l",
+        "_u",
+        "_G",
+        "_S",
+        "_Y",
+        "max_rounds",
+        "primal_tol",
+        "dual_tol",
+    )
 
     def __init__(
         self,
@@ -469,7 +482,18 @@ class ActiveSetSolver:
         base[:n, :n] = p.H
         base[:n, n:] = p.A.T
         base[n:, :n] = p.A
-        self._base = base
+        # the response of (x, y) to a unit force on each row of C, and of C x to it:
+        # with W held, x = x_eq - G_x[:, W] z_W and C x = C x_eq - S[:, W] z_W
+        rhs = np.zeros((n + m, p.C.shape[0]))
+        rhs[:n] = p.C.T
+        try:
+            G = np.linalg.solve(base, rhs)
+            Y = np.linalg.solve(base, np.eye(n + m)[:, :])[n:]  # y_eq = Y [-g; b]
+        except np.linalg.LinAlgError as e:
+            raise InputError("the equality-constrained KKT matrix is singular") from e
+        self._G = np.ascontiguousarray(G)
+        self._S = np.ascontiguousarray(p.C @ G[:n])
+        self._Y = np.ascontiguousarray(Y)
         self.max_rounds = int(max_rounds)
         self.primal_tol = float(primal_tol)
         self.dual_tol = float(dual_tol)
@@ -480,60 +504,35 @@ class ActiveSetSolver:
         return int(self._H.shape[0])
 
     def solve(self, g: np.ndarray, b: np.ndarray, x_start: np.ndarray) -> QpSolution | None:
-        """The verified optimum for ``g`` (n,), ``b`` (n_eq,), the first working set being the
-        rows ``x_start`` (n,) violates; ``None`` if no round verified within ``max_rounds``
-        or a KKT matrix was singular. The inputs are trusted (float64, right shapes, finite:
-        the smoother builds them). ``iterations`` of the answer counts the rounds."""
-        C, lo, up = self._C, self._l, self._u
-        n, m = self.n, self._A.shape[0]
-        tol = self.primal_tol
-        cx = C @ x_start
-        above = cx > up + tol
-        below = cx < lo - tol
-        work = _peaks(above, below, cx - up, lo - cx)
-        upper = above[work]
-        seen = {(work.tobytes(), upper.tobytes())}
-        base = self._base
-        for rnd in range(1, self.max_rounds + 1):
-            k = work.shape[0]
-            cw = C[work]
-            kkt = np.zeros((n + m + k, n + m + k))
-            kkt[: n + m, : n + m] = base
-            kkt[:n, n + m :] = cw.T
-            kkt[n + m :, :n] = cw
-            rhs = np.empty(n + m + k)
-            rhs[:n] = -g
-            rhs[n : n + m] = b
-            rhs[n + m :] = np.where(upper, up[work], lo[work])
-            try:
-                sol = np.linalg.solve(kkt, rhs)
-            except np.linalg.LinAlgError:
-                return None
-            if not np.isfinite(sol).all():
-                return None
-            x = sol[:n]
-            z_w = sol[n + m :]
-            cx = C @ x
-            above = cx > up + tol
-            below = cx < lo - tol
-            scale = max(1.0, float(np.abs(z_w).max(initial=0.0)))
-            wrong = np.where(upper, z_w < -self.dual_tol * scale, z_w > self.dual_tol * scale)
-            above[work] = below[work] = False  # rows held at a bound hold it to rounding
-            if not wrong.any() and not (above.any() or below.any()):
-                return self._verified(x, sol[n : n + m], work, z_w, g, b, rnd)
-            if wrong.any():  # first drop the rows that pull the wrong way, then add
-                work, upper = work[~wrong], upper[~wrong]
-            else:
-                new = _peaks(above, below, cx - up, lo - cx)
-                work = np.concatenate([work, new])
-                upper = np.concatenate([upper, above[new]])
-                order = np.argsort(work, kind="stable")
-                work, upper = work[order], upper[order]
-            key = (work.tobytes(), upper.tobytes())
-            if key in seen:  # a cycle: more rounds would only repeat it
-                return None
-            seen.add(key)
-        return None
+        """The verified optimum for ``g`` (n,), ``b`` (n_eq,); ``x_start`` (n,) must be the
+        equality-constrained optimum (the smoother's closed form, slacks 0): the first
+        working set is formed from the rows it violates, and each round is solved from it in
+        range-space form (``z_W = S_WW^-1 (C_W x_start - bound_W)``, ``S = C K^-1 C^T`` set up
+        once; the same point as the full KKT solve). ``None`` if no round verified within
+        ``max_rounds``, a working set repeated, or a reduced matrix was singular. The inputs
+        are trusted (float64, right shapes, finite: the smoother builds them).
+        ``iterations`` of the answer counts the rounds."""
+        code, rounds, rows, sides, z, k = _sk.active_set_rounds(
+            self._C,
+            self._l,
+            self._u,
+            self._S,
+            x_start,
+            self.max_rounds,
+            self.primal_tol,
+            self.dual_tol,
+        )
+        if code != 0:
+            return None
+        work, z_w = rows[:k], z[:k]
+        n = self.n
+        rhs = np.concatenate([-g, b])
+        if k:
+            x = x_start - self._G[:n, work] @ z_w
+            y = self._Y @ rhs - self._G[n:, work] @ z_w
+        else:
+            x, y = x_start.copy(), self._Y @ rhs
+        return self._verified(x, y, work, z_w, g, b, int(rounds))
 
     def _verified(
         self,

@@ -300,3 +300,21 @@ def test_smoother_reports_the_path_and_keeps_soft_limit_semantics():
     fast = smooth(TIMES, w, P0, np.array([6.0, 0.0, 0.0]), A0, PARAMS)
     assert fast.ok and fast.status == "solved_relaxed" and fast.limit_excess > 0.5
     assert "velocity limit relaxed" in fast.detail
+
+
+def test_compiled_peak_rows_equal_the_numpy_rule():
+    from darhp.planner import _stage_kernels as sk
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        m = int(rng.integers(1, 40))
+        cx = rng.normal(0, 2, m)
+        lo = np.where(rng.random(m) < 0.5, -1.0, -np.inf)
+        up = np.where(np.isinf(lo), 1.0, np.where(rng.random(m) < 0.5, 1.0, np.inf))
+        skip = rng.random(m) < 0.2
+        rows, side = np.empty(m, np.int64), np.empty(m, np.int64)
+        k = sk._peak_rows(cx, lo, up, 1e-9, skip, rows, side)
+        above, below = (cx > up + 1e-9) & ~skip, (cx < lo - 1e-9) & ~skip
+        ref = _peaks(above, below, cx - up, lo - cx)
+        np.testing.assert_array_equal(rows[:k], ref)
+        np.testing.assert_array_equal(side[:k], np.where(above[ref], 1, -1))
