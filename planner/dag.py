@@ -205,14 +205,7 @@ def shortest_path(
     if status != _k.DAG_OK:  # the numpy relaxation names the layer and the nearest miss
         _relax(root_a, pts, costs, float(r_max), float(weight), masks)
         raise AssertionError("the compiled and the numpy DAG search disagree")  # pragma: no cover
-    points = all_pts[offsets[:-1] + idx]
-    points.setflags(write=False)
-    return DagResult(
-        indices=tuple(idx.tolist()),
-        cost=float(total_cost),
-        points=points,
-        reachable_counts=tuple(reach.tolist()),
-    )
+    return _result(all_pts, offsets, idx, total_cost, reach)
 
 
 def shortest_path_stacked(
@@ -247,6 +240,13 @@ def shortest_path_stacked(
     )
     if status != _k.DAG_OK:
         return None
+    return _result(pts, offsets, idx, total_cost, reach)
+
+
+def _result(
+    pts: np.ndarray, offsets: np.ndarray, idx: np.ndarray, total_cost: float, reach: np.ndarray
+) -> DagResult:
+    """The ``DagResult`` of the search kernel's answer on stacked layers ``pts``."""
     points = pts[offsets[:-1] + idx]
     points.setflags(write=False)
     return DagResult(
