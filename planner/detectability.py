@@ -691,9 +691,8 @@ def score_viewpoints_detail(
     all_targets = np.repeat(centres, counts, axis=0)
     Rs = look_at_rotations(eyes, all_targets)
     camera, min_px = scoring_camera(camera, params, actor, eyes, all_targets)
-    cropped = params.crop_factor > 0
-    # with a crop the renders score from the unscaled floor; the hidden test per view follows
-    kernel_min_px = min(params.min_actor_px, min_px) if cropped else min_px
+    # the renders score every view with at least params.min_actor_px actor pixels (min_px
+    # itself without a crop); with one, the hidden test per view follows them
     use_weights = params.weighted if weighted is None else bool(weighted)
     view_actor = np.repeat(np.arange(len(vps)), counts).astype(np.int64)
     act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
@@ -709,7 +708,7 @@ def score_viewpoints_detail(
             eyes,
             params,
             use_weights,
-            kernel_min_px,
+            params.min_actor_px,
         )
     else:
         p = background.params
@@ -751,11 +750,11 @@ def score_viewpoints_detail(
             params.n_llr_bins,
             use_weights,
             params.floor(),
-            kernel_min_px,
+            params.min_actor_px,
             params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
-    if cropped:
+    if params.crop_factor > 0:
         scores = np.where(
             actor_px >= crop_hidden_threshold(min_px, unoccluded_px, params), scores, 0.0
         )

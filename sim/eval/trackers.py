@@ -136,7 +136,6 @@ class OpenCvTracker:
         b = _clip_box(box, img.shape[1], img.shape[0])
         if b is None:
             raise TrackerError(f"{self.name}: initial box {box} is empty inside the image")
-        self._tracker = None
         side = self.MIN_INIT_SIDE_PX.get(self.name, 1)
         if min(b[2], b[3]) < side:
             self._fail("cannot start", ValueError(f"initial box {b} has a side under {side} px"))
