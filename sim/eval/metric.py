@@ -671,8 +671,10 @@ def bearing_from_behind(spec: ClipSpec) -> float:
     """The clip's first-frame camera bearing relative to the view from right behind the
     walking actor (what a plain chase films), radians in [-pi, pi): 0 behind, +-pi/2 beside,
     -pi in front."""
+    from ...planner.geometry import wrap_angle
+
     yaw = float(_track_of(spec.scene_seed, spec.scene_kind).yaws_at(np.array([spec.t0_s]))[0])
-    return float((spec.azimuth_rad - yaw - 2 * math.pi) % (2 * math.pi) - math.pi)
+    return float(wrap_angle(spec.azimuth_rad - (yaw + math.pi)))
 
 
 def view_choice_table(
@@ -829,6 +831,17 @@ def _resumed_clips(path: Path, by_id: Mapping[int, ClipSpec]) -> list[ClipResult
         kept[s.clip_id] = (line, ClipResult(**d))
     path.write_text("".join(line + "\n" for line, _ in kept.values()))
     return [r for _, r in kept.values()]
+
+
+def _in_every_clip(
+    results: Sequence[ClipResult], trackers: Sequence[str], vparams: Mapping[str, Any]
+) -> tuple[list[str], dict[str, Any]]:
+    """The trackers and score variants every one of ``results`` has (recorded clips may
+    come from runs with other lists)."""
+    return (
+        [t for t in trackers if all(t in r.trackers for r in results)],
+        {k: v for k, v in vparams.items() if all(k in r.scores for r in results)},
+    )
 
 
 def _progress_bar(total: int) -> Any:
@@ -1055,8 +1068,7 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
                     rescored.append(r)
                     bar.update(1)
             results = sorted(rescored, key=lambda r: r.clip_id)
-        trackers = [t for t in trackers if all(t in r.trackers for r in results)]
-        vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
+        trackers, vparams = _in_every_clip(results, trackers, vparams)
     else:
         specs = make_clip_specs(
             seeds,
@@ -1098,8 +1110,7 @@ def measure_metric(spec: MetricSpec) -> dict[str, Any]:
         if kept:
             results = sorted([*kept, *results], key=lambda r: r.clip_id)
             # a resumed run may join clips scored with other variant sets or trackers
-            trackers = [t for t in trackers if all(t in r.trackers for r in results)]
-            vparams = {k: v for k, v in vparams.items() if all(k in r.scores for r in results)}
+            trackers, vparams = _in_every_clip(results, trackers, vparams)
     used = usable(results)
     if len({r.group for r in used}) < 2:
         raise MetricError("fewer than 2 usable view spheres; nothing to correlate")
