@@ -973,6 +973,123 @@ def max_drawn(offsets, n_actor):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def draw_view(
+    bg_xyz,
+    bg_radius,
+    offsets,
+    box_min,
+    box_max,
+    geom,
+    chunk_offsets,
+    chunk_start,
+    sphere,
+    level_voxel_m,
+    act_xyz,
+    act_radius,
+    a0,
+    a1,
+    R,
+    eye,
+    width,
+    height,
+    fx,
+    fy,
+    cx,
+    cy,
+    tan_h,
+    tan_v,
+    near_m,
+    max_range_m,
+    lod,
+    max_half_px,
+    draw_background,
+    keys,
+    codes,
+    cover,
+    ranges,
+):  # pragma: no cover - compiled
+    """Z-buffer one view from scratch into ``keys`` / ``codes`` / ``cover``: every visible
+    block of the prepared background at its LOD level (unless ``draw_background`` is
+    False), then the actor points ``act_xyz[a0:a1]`` (marking their footprint in ``cover``).
+    Arguments as ``render_one``'s; returns the points drawn. ``resolve_keys`` turns the
+    z-buffer into an image, ``score_keys`` scores it straight from the z-buffer."""
+    keys[:] = _NO_KEY
+    cover[:] = 0
+    starts = ranges[0]
+    stops = ranges[1]
+    seq = 0
+    if draw_background:
+        n = visible_ranges(
+            geom,
+            box_min,
+            box_max,
+            offsets,
+            chunk_offsets,
+            chunk_start,
+            sphere,
+            R,
+            eye,
+            tan_h,
+            tan_v,
+            near_m,
+            max_range_m,
+            fx,
+            level_voxel_m,
+            lod,
+            starts,
+            stops,
+        )
+        seq = splat_keys(
+            bg_xyz,
+            bg_radius,
+            starts,
+            stops,
+            n,
+            R,
+            eye,
+            fx,
+            fy,
+            cx,
+            cy,
+            near_m,
+            max_half_px,
+            width,
+            height,
+            0,
+            1,
+            keys,
+            codes,
+            seq,
+            None,
+        )
+    starts[0] = 0
+    stops[0] = a1 - a0
+    return splat_keys(
+        act_xyz[a0:a1],
+        act_radius,
+        starts,
+        stops,
+        1,
+        R,
+        eye,
+        fx,
+        fy,
+        cx,
+        cy,
+        near_m,
+        max_half_px,
+        width,
+        height,
+        -2,
+        -1,
+        keys,
+        codes,
+        seq,
+        cover,
+    )
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def render_one(
     bg_xyz,
     bg_rgb,
@@ -1023,79 +1140,40 @@ def render_one(
     (points drawn, actor pixels visible, actor pixels covered)."""
     H = label.shape[0]
     W = label.shape[1]
-    keys[:] = _NO_KEY
-    cover[:] = 0
-    starts = ranges[0]
-    stops = ranges[1]
-    seq = 0
-    if draw_background:
-        n = visible_ranges(
-            geom,
-            box_min,
-            box_max,
-            offsets,
-            chunk_offsets,
-            chunk_start,
-            sphere,
-            R,
-            eye,
-            tan_h,
-            tan_v,
-            near_m,
-            max_range_m,
-            fx,
-            level_voxel_m,
-            lod,
-            starts,
-            stops,
-        )
-        seq = splat_keys(
-            bg_xyz,
-            bg_radius,
-            starts,
-            stops,
-            n,
-            R,
-            eye,
-            fx,
-            fy,
-            cx,
-            cy,
-            near_m,
-            max_half_px,
-            W,
-            H,
-            0,
-            1,
-            keys,
-            codes,
-            seq,
-            None,
-        )
-    starts[0] = 0
-    stops[0] = a1 - a0
-    seq = splat_keys(
-        act_xyz[a0:a1],
+    seq = draw_view(
+        bg_xyz,
+        bg_radius,
+        offsets,
+        box_min,
+        box_max,
+        geom,
+        chunk_offsets,
+        chunk_start,
+        sphere,
+        level_voxel_m,
+        act_xyz,
         act_radius,
-        starts,
-        stops,
-        1,
+        a0,
+        a1,
         R,
         eye,
+        W,
+        H,
         fx,
         fy,
         cx,
         cy,
+        tan_h,
+        tan_v,
         near_m,
+        max_range_m,
+        lod,
         max_half_px,
-        W,
-        H,
-        -2,
-        -1,
+        draw_background,
         keys,
         codes,
-        seq,
         cover,
+        ranges,
     )
     n_vis = resolve_keys(keys, codes, bg_rgb, act_rgb, depth, img, label)
     n_cov = 0
@@ -1106,117 +1184,20 @@ def render_one(
     return seq, n_vis, n_cov
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
-def render_views(
-    bg_xyz,
-    bg_rgb,
-    bg_radius,
-    offsets,
-    box_min,
-    box_max,
-    box_pad,
-    chunk_offsets,
-    chunk_start,
-    sphere,
-    level_voxel_m,
-    act_xyz,
-    act_rgb,
-    act_radius,
-    act_offsets,
-    view_actor,
-    Rs,
-    eyes,
-    width,
-    height,
-    fx,
-    fy,
-    cx,
-    cy,
-    tan_h,
-    tan_v,
-    near_m,
-    max_range_m,
-    lod,
-    max_half_px,
-):  # pragma: no cover - compiled
-    """Render V views in one call, the shared pass behind every score of the views.
-
-    ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
-    occupies ``act_offsets[i]:act_offsets[i + 1]`` (every pose has the same points:
-    ``act_rgb`` and ``act_radius`` hold one pose's colours and radii). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
-    ``view_actor[v]``. Returns (img (V, H, W, 3) uint8, label (V, H, W) uint8, points drawn
-    (V,), actor_px (V,), unoccluded_px (V,) int64): actor_px counts the pixels the actor
-    wins in the z-test against the background, unoccluded_px the pixels its splats cover
-    at all (what a render without background would label actor), from the same splat pass.
-    """
-    n_views = Rs.shape[0]
-    imgs = np.zeros((n_views, height, width, 3), np.uint8)
-    labels = np.zeros((n_views, height, width), np.uint8)
-    drawn = np.zeros(n_views, np.int64)
-    actor_px = np.zeros(n_views, np.int64)
-    unoccluded_px = np.zeros(n_views, np.int64)
-    n_keys = (height + KEY_PAD) * (width + KEY_PAD)
-    keys = np.empty(n_keys, np.uint64)
-    cover = np.empty(n_keys, np.uint8)
-    n_act = 0
-    for a in range(act_offsets.shape[0] - 1):
-        n_act = max(n_act, act_offsets[a + 1] - act_offsets[a])
-    codes = np.empty(max_drawn(offsets, n_act), np.int64)
-    depth = np.empty((height, width), np.float32)
-    geom = block_geometry(box_min, box_max, box_pad)
-    ranges = np.empty((2, sphere.shape[0] + 1), np.int64)
-    for v in range(n_views):
-        a = view_actor[v]
-        drawn[v], actor_px[v], unoccluded_px[v] = render_one(
-            bg_xyz,
-            bg_rgb,
-            bg_radius,
-            offsets,
-            box_min,
-            box_max,
-            geom,
-            chunk_offsets,
-            chunk_start,
-            sphere,
-            level_voxel_m,
-            act_xyz,
-            act_rgb,
-            act_radius,
-            act_offsets[a],
-            act_offsets[a + 1],
-            Rs[v],
-            eyes[v],
-            fx,
-            fy,
-            cx,
-            cy,
-            tan_h,
-            tan_v,
-            near_m,
-            max_range_m,
-            lod,
-            max_half_px,
-            True,
-            keys,
-            codes,
-            cover,
-            ranges,
-            depth,
-            imgs[v],
-            labels[v],
-        )
-    return imgs, labels, drawn, actor_px, unoccluded_px
-
-
 # --------------------------------------------------------------------------------------
 # detectability (variance ratio) of a rendered view
 # --------------------------------------------------------------------------------------
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def variance_ratio_image(
-    img,
-    label,
+def score_keys(
+    keys,
+    codes,
+    cover,
+    bg_rgb,
+    act_rgb,
+    width,
+    height,
     bins,
     eps,
     w_max,
@@ -1227,48 +1208,83 @@ def variance_ratio_image(
     min_actor_px,
     window_factor,
     d_c_actor_factor,
-    count_a,
-    count_b,
-    bin_of,
+    work,
     hist_a,
     hist_b,
 ):  # pragma: no cover - compiled
-    """Variance ratio of a labelled image (numba twin of ``detectability.variance_ratio``).
+    """Variance ratio of the view a z-buffer of ``draw_view`` holds, read straight from it:
+    the numba twin of ``detectability.variance_ratio`` on the resolved view, with no image,
+    label or depth written. ``keys``, ``codes`` and ``cover`` as ``draw_view`` leaves them
+    (a code >= 0 is the background point of colour ``bg_rgb[code]``, a code c <= -2 the
+    actor point of colour ``act_rgb[-2 - c]``).
 
-    ``window_factor`` > 0 restricts the background to the window of that many actor-box
-    sides around the box centre; ``d_c_actor_factor`` > 0 makes d_c that many box heights
-    (else ``d_c_px``). Returns the score, -1.0 when fewer than ``min_actor_px`` actor
-    pixels, -2.0 when no background pixel. Work arrays (overwritten): count_a, count_b
-    (bins**3,) float64; bin_of (H*W,) int64; hist_a, hist_b (n_llr,) float64.
+    One pass over the pixels counts the RGB bins of the actor and background pixels
+    (integers), the actor's centroid and box, and lists the background pixels in row-major
+    order; I_l and its histogram bin are computed once per occupied colour bin; the actor's
+    I_l histogram is then a sum over colour bins (whole numbers: exact in any order) and
+    the background's weighted histogram one pass over the listed pixels in row-major order
+    (each bin's float sum in the order of the pixel pass, so the same bits; a pixel
+    farther than d_c, by a squared distance clear of rounding, weighs 1 without a square
+    root). ``window_factor`` > 0 restricts the background to the window of that many
+    actor-box sides around the box centre; ``d_c_actor_factor`` > 0 makes d_c that many
+    box heights (else ``d_c_px``).
+
+    Work arrays (overwritten): ``work`` (``score_work_size``,) int64; ``hist_a``,
+    ``hist_b`` (n_llr,) float64. Returns (score, actor pixels visible, actor pixels
+    covered): score -1.0 when fewer than ``min_actor_px`` actor pixels, -2.0 when no
+    background pixel.
     """
-    H = label.shape[0]
-    W = label.shape[1]
-    for j in range(count_a.shape[0]):
-        count_a[j] = 0.0
-        count_b[j] = 0.0
+    stride = width + KEY_PAD
+    nq = bins * bins * bins
+    bb = bins * bins
+    count_a = work[:nq]
+    count_b = work[nq : 2 * nq]
+    k_of = work[2 * nq : 3 * nq]
+    touched = work[3 * nq : 4 * nq]
+    bg_px = work[4 * nq : 4 * nq + width * height]  # q | row << 20 | col << 40
+    count_a[:] = 0
+    count_b[:] = 0
+    n_t = 0
     n_a = 0
     n_b = 0
-    su = 0.0
-    sv = 0.0
-    r0 = H
+    n_cov = 0
+    su = 0
+    sv = 0
+    r0 = height
     r1 = -1
-    c0 = W
+    c0 = width
     c1 = -1
-    for r in range(H):
-        for c in range(W):
-            lab = label[r, c]
-            p = r * W + c
-            if lab == _EMPTY:
-                bin_of[p] = -1
+    for r in range(height):
+        row = r * stride
+        for c in range(width):
+            n_cov += cover[row + c]
+            key = keys[row + c]
+            if key == _NO_KEY:
                 continue
-            q = (
-                ((img[r, c, 0] * bins) >> 8) * bins * bins
-                + ((img[r, c, 1] * bins) >> 8) * bins
-                + ((img[r, c, 2] * bins) >> 8)
-            )
-            bin_of[p] = q
-            if lab == _ACTOR:
-                count_a[q] += 1.0
+            q = codes[np.int64(key & np.uint64(0xFFFFFFFF))]
+            if q >= 0:
+                q = (
+                    ((bg_rgb[q, 0] * bins) >> 8) * bb
+                    + ((bg_rgb[q, 1] * bins) >> 8) * bins
+                    + ((bg_rgb[q, 2] * bins) >> 8)
+                )
+                if count_b[q] == 0 and count_a[q] == 0:
+                    touched[n_t] = q
+                    n_t += 1
+                count_b[q] += 1
+                bg_px[n_b] = q | (r << 20) | (c << 40)
+                n_b += 1
+            else:
+                j = -2 - q
+                q = (
+                    ((act_rgb[j, 0] * bins) >> 8) * bb
+                    + ((act_rgb[j, 1] * bins) >> 8) * bins
+                    + ((act_rgb[j, 2] * bins) >> 8)
+                )
+                if count_a[q] == 0 and count_b[q] == 0:
+                    touched[n_t] = q
+                    n_t += 1
+                count_a[q] += 1
                 n_a += 1
                 su += c
                 sv += r
@@ -1277,60 +1293,71 @@ def variance_ratio_image(
                 c0 = min(c0, c)
                 c1 = max(c1, c)
     if n_a < min_actor_px or n_a == 0:
-        return -1.0
-    rc = 0.5 * (r0 + r1)
-    cc = 0.5 * (c0 + c1)
-    hr = 0.5 * window_factor * (r1 - r0 + 1)
-    hc = 0.5 * window_factor * (c1 - c0 + 1)
+        return -1.0, n_a, n_cov
     if d_c_actor_factor > 0.0:
         d_c_px = d_c_actor_factor * (r1 - r0 + 1)
-    for r in range(H):
-        for c in range(W):
-            p = r * W + c
-            q = bin_of[p]
-            if q < 0 or label[r, c] == _ACTOR:
+    mask20 = (1 << 20) - 1
+    if window_factor > 0.0:  # keep the window's background pixels, in order
+        rc = 0.5 * (r0 + r1)
+        cc = 0.5 * (c0 + c1)
+        hr = 0.5 * window_factor * (r1 - r0 + 1)
+        hc = 0.5 * window_factor * (c1 - c0 + 1)
+        m = 0
+        for i in range(n_b):
+            e = bg_px[i]
+            r = (e >> 20) & mask20
+            c = e >> 40
+            if abs(r - rc) > hr or abs(c - cc) > hc:
+                count_b[e & mask20] -= 1
                 continue
-            if window_factor > 0.0 and (abs(r - rc) > hr or abs(c - cc) > hc):
-                bin_of[p] = -1
-                continue
-            count_b[q] += 1.0
-            n_b += 1
+            bg_px[m] = e
+            m += 1
+        n_b = m
     if n_b == 0:
-        return -2.0
+        return -2.0, n_a, n_cov
     ua = su / n_a
     va = sv / n_a
     hmax = math.log(1.0 / eps)
     for j in range(n_llr):
         hist_a[j] = 0.0
         hist_b[j] = 0.0
-    # I_l and its histogram bin once per occupied colour bin (stored over count_a)
-    for q in range(count_a.shape[0]):
-        if count_a[q] > 0.0 or count_b[q] > 0.0:
+    # I_l and its histogram bin once per occupied colour bin
+    for t in range(n_t):
+        q = touched[t]
+        if count_a[q] > 0 or count_b[q] > 0:
             pa = max(count_a[q] / n_a, eps)
             pb = max(count_b[q] / n_b, eps)
             h = math.log(pa / pb)
             k = int(math.floor((h + hmax) / (2.0 * hmax) * n_llr))
-            count_a[q] = min(max(k, 0), n_llr - 1)
+            k = min(max(k, 0), n_llr - 1)
+            k_of[q] = k
+            hist_a[k] += np.float64(count_a[q])
+    # beyond this squared distance the distance rounds above d_c (a relative margin of
+    # 1e-12 over the rounding of the square and the root)
+    far2 = d_c_px * d_c_px * (1.0 + 1e-12)
     wsum = 0.0
-    for r in range(H):
-        for c in range(W):
-            p = r * W + c
-            q = bin_of[p]
-            if q < 0:
-                continue
-            k = int(count_a[q])
-            if label[r, c] == _ACTOR:
-                hist_a[k] += 1.0
-            else:
-                w = 1.0
-                if weighted:
-                    du = c - ua
-                    dv = r - va
-                    d = math.sqrt(du * du + dv * dv)
-                    if d <= d_c_px:
-                        w = w_max * (1.0 - d / d_c_px) + d / d_c_px
-                hist_b[k] += w
-                wsum += w
+    kp = -1
+    acc = 0.0  # hist_b[kp], held while the pixels stay in one bin
+    for i in range(n_b):
+        e = bg_px[i]
+        k = k_of[e & mask20]
+        w = 1.0
+        if weighted:
+            du = (e >> 40) - ua
+            dv = ((e >> 20) & mask20) - va
+            d2 = du * du + dv * dv
+            if not d2 > far2:
+                d = math.sqrt(d2)
+                if d <= d_c_px:
+                    w = w_max * (1.0 - d / d_c_px) + d / d_c_px
+        if k != kp:
+            if kp >= 0:
+                hist_b[kp] = acc
+            kp = k
+            acc = hist_b[k]
+        acc += w
+        wsum += w
+    hist_b[kp] = acc
     # moments with respect to bin centres
     step = 2.0 * hmax / n_llr
     ma = 0.0
@@ -1350,7 +1377,13 @@ def variance_ratio_image(
         va_ += hist_a[j] * (hj - ma) ** 2
         vb_ += hist_b[j] * (hj - mb) ** 2
         vm_ += 0.5 * (hist_a[j] + hist_b[j]) * (hj - mm) ** 2
-    return vm_ / (va_ + vb_ + var_floor)
+    return vm_ / (va_ + vb_ + var_floor), n_a, n_cov
+
+
+def score_work_size(bins: int, width: int, height: int) -> int:
+    """Length of ``score_keys``'s int64 work array for ``bins`` per channel and a
+    ``width`` x ``height`` view."""
+    return 4 * bins**3 + width * height
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -1437,61 +1470,81 @@ def score_views(
     window_factor,
     d_c_actor_factor,
 ):  # pragma: no cover - compiled
-    """Render (``render_views``) and score V views in one call (the score's window and d_c
-    as in ``variance_ratio_image``).
+    """Render and score V views in one call: per view ``draw_view`` then ``score_keys`` on
+    the same z-buffer (every work array allocated once for all views; no image is written).
 
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
     occupies ``act_offsets[i]:act_offsets[i + 1]`` (``act_rgb`` and ``act_radius``: one
-    pose's colours and radii, the same at every pose). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
-    ``view_actor[v]``. Returns (scores (V,) float64, points drawn (V,), actor_px (V,),
-    unoccluded_px (V,) int64): actor_px counts the pixels the actor wins in the z-test
-    against the background, unoccluded_px the pixels its splats cover at all (what a render
-    without background would label actor), from the same splat pass. A view with fewer
-    than ``min_actor_px`` actor pixels, or no background pixel, scores 0.
+    pose's colours and radii, the same at every pose). View ``v`` looks from ``eyes[v]``
+    with rotation ``Rs[v]`` at the actor pose ``view_actor[v]``. Returns (scores (V,)
+    float64, points drawn (V,), actor_px (V,), unoccluded_px (V,) int64): actor_px counts
+    the pixels the actor wins in the z-test against the background, unoccluded_px the
+    pixels its splats cover at all (what a render without background would label actor),
+    from the same splat pass. A view with fewer than ``min_actor_px`` actor pixels, or no
+    background pixel, scores 0.
     """
-    imgs, labels, drawn, actor_px, unoccluded_px = render_views(
-        bg_xyz,
-        bg_rgb,
-        bg_radius,
-        offsets,
-        box_min,
-        box_max,
-        box_pad,
-        chunk_offsets,
-        chunk_start,
-        sphere,
-        level_voxel_m,
-        act_xyz,
-        act_rgb,
-        act_radius,
-        act_offsets,
-        view_actor,
-        Rs,
-        eyes,
-        width,
-        height,
-        fx,
-        fy,
-        cx,
-        cy,
-        tan_h,
-        tan_v,
-        near_m,
-        max_range_m,
-        lod,
-        max_half_px,
-    )
     n_views = Rs.shape[0]
     scores = np.zeros(n_views, np.float64)
-    count_a = np.empty(bins * bins * bins, np.float64)
-    count_b = np.empty(bins * bins * bins, np.float64)
-    bin_of = np.empty(height * width, np.int64)
+    drawn = np.zeros(n_views, np.int64)
+    actor_px = np.zeros(n_views, np.int64)
+    unoccluded_px = np.zeros(n_views, np.int64)
+    n_keys = (height + KEY_PAD) * (width + KEY_PAD)
+    keys = np.empty(n_keys, np.uint64)
+    cover = np.empty(n_keys, np.uint8)
+    n_act = 0
+    for a in range(act_offsets.shape[0] - 1):
+        n_act = max(n_act, act_offsets[a + 1] - act_offsets[a])
+    codes = np.empty(max_drawn(offsets, n_act), np.int64)
+    geom = block_geometry(box_min, box_max, box_pad)
+    ranges = np.empty((2, sphere.shape[0] + 1), np.int64)
+    work = np.empty(4 * bins * bins * bins + width * height, np.int64)
     hist_a = np.empty(n_llr, np.float64)
     hist_b = np.empty(n_llr, np.float64)
     for v in range(n_views):
-        s = variance_ratio_image(
-            imgs[v],
-            labels[v],
+        a = view_actor[v]
+        drawn[v] = draw_view(
+            bg_xyz,
+            bg_radius,
+            offsets,
+            box_min,
+            box_max,
+            geom,
+            chunk_offsets,
+            chunk_start,
+            sphere,
+            level_voxel_m,
+            act_xyz,
+            act_radius,
+            act_offsets[a],
+            act_offsets[a + 1],
+            Rs[v],
+            eyes[v],
+            width,
+            height,
+            fx,
+            fy,
+            cx,
+            cy,
+            tan_h,
+            tan_v,
+            near_m,
+            max_range_m,
+            lod,
+            max_half_px,
+            True,
+            keys,
+            codes,
+            cover,
+            ranges,
+        )
+        s, actor_px[v], unoccluded_px[v] = score_keys(
+            keys,
+            codes,
+            cover,
+            bg_rgb,
+            act_rgb,
+            width,
+            height,
             bins,
             eps,
             w_max,
@@ -1502,9 +1555,7 @@ def score_views(
             min_actor_px,
             window_factor,
             d_c_actor_factor,
-            count_a,
-            count_b,
-            bin_of,
+            work,
             hist_a,
             hist_b,
         )

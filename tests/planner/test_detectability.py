@@ -116,37 +116,70 @@ def test_variance_ratio_equals_brute_force(seed, weighted):
     assert got == pytest.approx(want, rel=1e-12)  # same formula, only summation order differs
 
 
+def compiled_score(img, label, p: DetectabilityParams, min_actor_px=1, weighted=None):
+    """``K.score_keys`` on the z-buffer of a labelled image (each non-empty pixel won by a
+    point of its colour, background or actor as ``label`` says; random depths), the way
+    ``score_views`` calls it: (score, actor pixels, covered pixels)."""
+    H, W = label.shape
+    stride = W + K.KEY_PAD
+    keys = np.full((H + K.KEY_PAD) * stride, K._NO_KEY, np.uint64)
+    cover = np.zeros(len(keys), np.uint8)
+    codes = np.empty(H * W, np.int64)
+    depth = np.random.default_rng(0).uniform(1, 9, H * W).astype(np.float32).view(np.uint32)
+    for r in range(H):
+        for c in range(W):
+            q = r * W + c
+            if label[r, c] == LABEL_EMPTY:
+                continue
+            codes[q] = q if label[r, c] == LABEL_BACKGROUND else -2 - q
+            keys[r * stride + c] = (np.uint64(depth[q]) << np.uint64(32)) | np.uint64(q)
+            cover[r * stride + c] = label[r, c] == LABEL_ACTOR
+    rgb = np.ascontiguousarray(img.reshape(-1, 3))
+    B, n = p.bins_per_channel, p.n_llr_bins
+    return K.score_keys(
+        keys,
+        codes,
+        cover,
+        rgb,
+        rgb,
+        W,
+        H,
+        B,
+        p.epsilon,
+        p.w_max,
+        p.d_c_for(W),
+        n,
+        p.weighted if weighted is None else weighted,
+        p.floor(),
+        min_actor_px,
+        p.window_factor if p.windowed else 0.0,
+        p.d_c_actor_factor if p.actor_scaled_d_c else 0.0,
+        np.empty(K.score_work_size(B, W, H), np.int64),
+        np.empty(n),
+        np.empty(n),
+    )
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_numba_scorer_equals_numpy_variance_ratio(seed):
+    """The compiled scorer reads the z-buffer (no image): against the numpy score of the
+    image it stands for, and its pixel counts against the labels."""
     rng = np.random.default_rng(100 + seed)
     img, target, valid = random_labelled_image(rng, 24, 32)
     label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(
         np.uint8
     )
     p = DetectabilityParams(bins_per_channel=int(rng.choice([4, 8, 16])))
-    B, n = p.bins_per_channel, p.n_llr_bins
     for weighted in (True, False):
         want = variance_ratio(img, target, weighted=weighted, valid_mask=valid, params=p)
-        got = K.variance_ratio_image(
-            img,
-            label,
-            B,
-            p.epsilon,
-            p.w_max,
-            p.d_c_for(32),
-            n,
-            weighted,
-            p.floor(),
-            1,
-            0.0,
-            0.0,
-            np.empty(B**3),
-            np.empty(B**3),
-            np.empty(24 * 32, np.int64),
-            np.empty(n),
-            np.empty(n),
-        )
-        assert got == pytest.approx(want, rel=1e-12)
+        got, n_a, n_cov = compiled_score(img, label, p, weighted=weighted)
+        assert got == pytest.approx(want, rel=1e-12)  # summation order
+        assert n_a == n_cov == np.count_nonzero(target & valid)
+    # too few actor pixels: -1; no background pixel: -2
+    n_a = int(np.count_nonzero(target & valid))
+    assert compiled_score(img, label, p, min_actor_px=n_a + 1)[0] == -1.0
+    only_actor = np.where(label == LABEL_BACKGROUND, LABEL_EMPTY, label).astype(np.uint8)
+    assert compiled_score(img, only_actor, p)[0] == -2.0
 
 
 def _actor_on(background_rgb, H=40, W=40, box=(16, 24, 18, 22)):

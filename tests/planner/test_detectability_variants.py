@@ -11,7 +11,6 @@ import math
 import numpy as np
 import pytest
 
-from darhp.planner import _render_kernels as K
 from darhp.planner.camera import PinholeCamera
 from darhp.planner.detectability import (
     METRICS,
@@ -27,6 +26,8 @@ from darhp.planner.render import (
     RenderParams,
     prepare_background,
 )
+
+from .test_detectability import compiled_score
 
 WHITE = (235, 235, 232)
 DARK = (70, 50, 35)
@@ -151,26 +152,7 @@ def test_compiled_scorer_equals_numpy_for_each_variant(metric, seed):
     label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(
         np.uint8
     )
-    B, n = p.bins_per_channel, p.n_llr_bins
-    got = K.variance_ratio_image(
-        img,
-        label,
-        B,
-        p.epsilon,
-        p.w_max,
-        p.d_c_for(W),
-        n,
-        p.weighted,
-        p.floor(),
-        1,
-        p.window_factor if p.windowed else 0.0,
-        p.d_c_actor_factor if p.actor_scaled_d_c else 0.0,
-        np.empty(B**3),
-        np.empty(B**3),
-        np.empty(H * W, np.int64),
-        np.empty(n),
-        np.empty(n),
-    )
+    got = compiled_score(img, label, p)[0]
     assert got == pytest.approx(variance_ratio(img, target, valid_mask=valid, params=p), rel=1e-12)
 
 
