@@ -1428,6 +1428,105 @@ def look_at_rotations(eyes, targets):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def rotations_t_f32(q_wxyz):  # pragma: no cover - compiled
+    """The float32 transposes of the rotations of N unit quaternions (N, 4) side by side:
+    (3, 3N) float32, columns 3i..3i+2 holding R_i^T (``geometry.quat_to_rot``'s float64
+    entries, the same operations, then rounded to float32 as ``astype`` does)."""
+    n = q_wxyz.shape[0]
+    out = np.empty((3, 3 * n), np.float32)
+    for i in range(n):
+        w = q_wxyz[i, 0]
+        x = q_wxyz[i, 1]
+        y = q_wxyz[i, 2]
+        z = q_wxyz[i, 3]
+        c = 3 * i
+        # out[k, c + j] = R[j, k]
+        out[0, c + 0] = np.float32(1 - 2 * (y * y + z * z))
+        out[1, c + 0] = np.float32(2 * (x * y - w * z))
+        out[2, c + 0] = np.float32(2 * (x * z + w * y))
+        out[0, c + 1] = np.float32(2 * (x * y + w * z))
+        out[1, c + 1] = np.float32(1 - 2 * (x * x + z * z))
+        out[2, c + 1] = np.float32(2 * (y * z - w * x))
+        out[0, c + 2] = np.float32(2 * (x * z - w * y))
+        out[1, c + 2] = np.float32(2 * (y * z + w * x))
+        out[2, c + 2] = np.float32(1 - 2 * (x * x + y * y))
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def offset_poses(prod, p_enu_m):  # pragma: no cover - compiled
+    """(N * P, 3) float32: row i * P + p is ``prod[p, 3i:3i + 3]`` (float32, P rows) plus
+    the float32 rounding of ``p_enu_m[i]`` (N, 3) float64, a float32 addition each."""
+    m = prod.shape[0]
+    n = p_enu_m.shape[0]
+    out = np.empty((n * m, 3), np.float32)
+    for i in range(n):
+        o0 = np.float32(p_enu_m[i, 0])
+        o1 = np.float32(p_enu_m[i, 1])
+        o2 = np.float32(p_enu_m[i, 2])
+        c = 3 * i
+        for p in range(m):
+            r = i * m + p
+            out[r, 0] = prod[p, c] + o0
+            out[r, 1] = prod[p, c + 1] + o1
+            out[r, 2] = prod[p, c + 2] + o2
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def view_setup(eyes, centres, counts):  # pragma: no cover - compiled
+    """Per view of a replan (``counts[i]`` views, in order, look at ``centres[i]``): its
+    target (V, 3) (``np.repeat(centres, counts, axis=0)``), rotation (V, 3, 3)
+    (``look_at_rotations``), distance to the target (V,) (as ``np.linalg.norm(targets -
+    eyes, axis=1)`` computes it: ((d0 d0 + d1 d1) + d2 d2) then the root) and actor pose
+    (V,) int64. Returns (ok, targets, R, distances, pose index); ok False when an eye
+    coincides with its target."""
+    n = eyes.shape[0]
+    targets = np.empty((n, 3))
+    pose = np.empty(n, np.int64)
+    dist = np.empty(n)
+    v = 0
+    for i in range(counts.shape[0]):
+        for _ in range(counts[i]):
+            targets[v, 0] = centres[i, 0]
+            targets[v, 1] = centres[i, 1]
+            targets[v, 2] = centres[i, 2]
+            pose[v] = i
+            v += 1
+    for v in range(n):
+        d0 = targets[v, 0] - eyes[v, 0]
+        d1 = targets[v, 1] - eyes[v, 1]
+        d2 = targets[v, 2] - eyes[v, 2]
+        dist[v] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    ok, R = look_at_rotations(eyes, targets)
+    return ok, targets, R, dist, pose
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def finish_views(
+    scores, actor_px, unoccluded_px, crop, min_px, visible_frac, min_actor_px
+):  # pragma: no cover - compiled
+    """The scores (V,) float64 after the crop's hidden test and the visible fractions
+    (V,) float64 (``actor_px / unoccluded_px``, NaN where nothing is covered), both new
+    arrays. With ``crop``, a view keeps its score only with ``actor_px`` at least
+    max(min(``min_px``, ceil(``visible_frac`` x ``unoccluded_px``)), ``min_actor_px``)
+    (``detectability.crop_hidden_threshold``, the same float64 operations), else 0."""
+    n = scores.shape[0]
+    out = np.empty(n)
+    frac = np.empty(n)
+    for v in range(n):
+        u = unoccluded_px[v]
+        frac[v] = actor_px[v] / u if u > 0 else np.nan
+        s = scores[v]
+        if crop:
+            thr = max(min(min_px, np.ceil(visible_frac * np.float64(u))), min_actor_px)
+            if not actor_px[v] >= thr:
+                s = 0.0
+        out[v] = s
+    return out, frac
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def score_views(
     bg_xyz,
     bg_rgb,

@@ -260,6 +260,23 @@ def background_weights(
     return np.where(d <= d_c_px, w_max * (1.0 - d / d_c_px) + d / d_c_px, 1.0)
 
 
+def actor_at_poses(xyz_body: np.ndarray, poses: Sequence[Pose]) -> np.ndarray:
+    """The actor's points (P, 3) float32 (body frame) at each of the N ``poses``: (N * P, 3)
+    float32, pose i in rows ``i * P:(i + 1) * P``, with ``Pose.apply``'s arithmetic (the
+    float32 product with the rotation's float32 transpose, then the float32 offset), every
+    pose in one matrix product (each output element is the same three-term product
+    whatever the other columns; ``tests/planner/test_detectability.py`` checks it), the
+    rotations and offsets in compiled passes."""
+    n, m = len(poses), len(xyz_body)
+    if n == 0 or m == 0:
+        return np.empty((n * m, 3), np.float32)
+    rt = _k.rotations_t_f32(np.array([pose.q_wxyz for pose in poses]))
+    return _k.offset_poses(
+        np.matmul(np.ascontiguousarray(xyz_body, dtype=np.float32), rt),
+        np.array([pose.p_enu_m for pose in poses]),
+    )
+
+
 def actor_box_rc(target_mask: np.ndarray) -> tuple[int, int, int, int]:
     """(row_min, row_max, col_min, col_max) of the True pixels (inclusive); the mask must
     have one."""
@@ -557,8 +574,15 @@ def scoring_camera(
     """
     if params.crop_factor <= 0 or len(eyes_enu_m) == 0:
         return camera, params.min_actor_px
-    height_m = float(actor.xyz[:, 2].max() - actor.xyz[:, 2].min()) if len(actor.xyz) else 1.75
     dist_m = float(np.mean(np.linalg.norm(targets_enu_m - eyes_enu_m, axis=1)))
+    return _crop_camera(camera, params, actor, dist_m)
+
+
+def _crop_camera(
+    camera: PinholeCamera, params: DetectabilityParams, actor: PreparedActor, dist_m: float
+) -> tuple[PinholeCamera, int]:
+    """``scoring_camera`` with a crop, from the mean eye-target distance ``dist_m``."""
+    height_m = float(actor.xyz[:, 2].max() - actor.xyz[:, 2].min()) if len(actor.xyz) else 1.75
     half = 0.5 * params.crop_factor * max(height_m, 0.1)
     fov = 2.0 * math.atan2(half, max(dist_m, 1e-3))
     crop = PinholeCamera(params.crop_px, params.crop_px, min(fov, math.radians(170.0)))
@@ -679,22 +703,22 @@ def score_viewpoints_detail(
         bad = next(i for i, a in enumerate(vps) if not np.isfinite(a).all())
         raise InputError(f"viewpoints[{bad}] contains NaN or inf")
     n_act = len(actor.xyz)
-    act_xyz = np.empty((len(actor_poses) * n_act, 3), np.float32)
-    centres = np.empty((len(actor_poses), 3))
-    for i, pose in enumerate(actor_poses):
-        # Pose.apply's arithmetic (float32 product, then the float32 offset), in place
-        block = act_xyz[i * n_act : (i + 1) * n_act]
-        np.matmul(actor.xyz, pose.rotation.T.astype(np.float32, copy=False), out=block)
-        block += pose.p_enu_m.astype(np.float32)
-        centres[i] = pose.p_enu_m
+    act_xyz = actor_at_poses(actor.xyz, actor_poses)
+    centres = np.array([pose.p_enu_m for pose in actor_poses])
     centres[:, 2] += target_height_m
-    all_targets = np.repeat(centres, counts, axis=0)
-    Rs = look_at_rotations(eyes, all_targets)
-    camera, min_px = scoring_camera(camera, params, actor, eyes, all_targets)
+    # per view: its target (the repeated centres), rotation, distance and actor pose
+    ok, all_targets, Rs, dists, view_actor = _k.view_setup(
+        eyes, centres, np.array(counts, dtype=np.int64)
+    )
+    if not ok:
+        raise InputError("a viewpoint coincides with its look-at target")
+    if params.crop_factor > 0:  # scoring_camera, with the distances computed above
+        camera, min_px = _crop_camera(camera, params, actor, float(np.mean(dists)))
+    else:
+        min_px = params.min_actor_px
     # the renders score every view with at least params.min_actor_px actor pixels (min_px
     # itself without a crop); with one, the hidden test per view follows them
     use_weights = params.weighted if weighted is None else bool(weighted)
-    view_actor = np.repeat(np.arange(len(vps)), counts).astype(np.int64)
     act_offsets = (np.arange(len(actor_poses) + 1) * n_act).astype(np.int64)
     if backend == "numpy":
         scores, actor_px, unoccluded_px = _score_views_numpy(
@@ -712,6 +736,7 @@ def score_viewpoints_detail(
         )
     else:
         p = background.params
+        fx = camera.fx
         scores, _, actor_px, unoccluded_px = _k.score_views(
             background.xyz,
             background.rgb,
@@ -733,12 +758,12 @@ def score_viewpoints_detail(
             eyes,
             camera.width_px,
             camera.height_px,
-            camera.fx,
-            camera.fy,
+            fx,
+            fx,
             camera.cx,
             camera.cy,
-            camera.cx / camera.fx,
-            camera.cy / camera.fy,
+            camera.cx / fx,
+            camera.cy / fx,
             p.near_m,
             p.max_range_m,
             p.lod_array(camera),
@@ -754,24 +779,32 @@ def score_viewpoints_detail(
             params.window_factor if params.windowed else 0.0,
             params.d_c_actor_factor if params.actor_scaled_d_c else 0.0,
         )
-    if params.crop_factor > 0:
-        scores = np.where(
-            actor_px >= crop_hidden_threshold(min_px, unoccluded_px, params), scores, 0.0
-        )
+    # the crop's hidden test (crop_hidden_threshold) and the visible fractions, compiled
+    scores, fraction = _k.finish_views(
+        scores,
+        actor_px,
+        unoccluded_px,
+        params.crop_factor > 0,
+        float(min_px),
+        float(params.crop_visible_fraction),
+        float(params.min_actor_px),
+    )
     scores = size_weighted(scores, actor_px, min_px, params.size_exponent)
-    every = ViewScores.from_counts(
-        scores, actor_px, unoccluded_px
-    )  # one read-only copy, sliced per step
-    ends = np.cumsum(counts).tolist()
-    return [
-        ViewScores(
-            every.scores[e - m : e],
-            every.actor_px[e - m : e],
-            every.unoccluded_px[e - m : e],
-            every.visible_fraction[e - m : e],
+    for x in (scores, actor_px, unoccluded_px, fraction):  # fresh arrays: read-only, sliced
+        x.flags.writeable = False
+    out = []
+    e = 0
+    for m in counts:
+        out.append(
+            ViewScores(
+                scores[e : e + m],
+                actor_px[e : e + m],
+                unoccluded_px[e : e + m],
+                fraction[e : e + m],
+            )
         )
-        for e, m in zip(ends, counts)
-    ]
+        e += m
+    return out
 
 
 def _score_views_numpy(

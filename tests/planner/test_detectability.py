@@ -314,6 +314,59 @@ def test_compiled_look_at_rotations_equal_the_numpy_twin_bit_for_bit():
             fn(eyes, eyes.copy())
 
 
+def test_actor_at_poses_equals_pose_apply_bit_for_bit():
+    """Every pose in one product (compiled rotations and offsets) against ``Pose.apply`` per
+    pose, the arithmetic the numpy renders of the actor use."""
+    from darhp.planner.detectability import actor_at_poses
+
+    rng = np.random.default_rng(21)
+    xyz = (rng.normal(0, 0.6, (1500, 3)) + np.array([0, 0, 0.9])).astype(np.float32)
+    for n in (1, 4, 9):
+        poses = []
+        for _ in range(n):
+            q = rng.normal(size=4)
+            poses.append(Pose(rng.uniform(-40, 40, 3), q / np.linalg.norm(q)))
+        got = actor_at_poses(xyz, poses)
+        want = np.concatenate([pose.apply(xyz) for pose in poses])
+        assert got.dtype == np.float32 and got.shape == (n * len(xyz), 3)
+        assert np.array_equal(got, want)
+    assert actor_at_poses(xyz, []).shape == (0, 3)
+
+
+def test_view_setup_and_finish_views_equal_their_numpy_twins():
+    """The per-view setup (targets, rotations, distances, pose index) and the crop's hidden
+    test with the visible fractions, compiled, against the numpy code they replaced."""
+    from darhp.planner.detectability import crop_hidden_threshold, look_at_rotations_numpy
+
+    rng = np.random.default_rng(22)
+    counts = np.array([3, 0, 5, 2], np.int64)
+    centres = rng.uniform(-10, 10, (4, 3))
+    eyes = np.repeat(centres, counts, axis=0) + rng.normal(0, 4, (counts.sum(), 3))
+    ok, targets, R, dist, pose = K.view_setup(eyes, centres, counts)
+    assert ok
+    assert np.array_equal(targets, np.repeat(centres, counts, axis=0))
+    assert np.array_equal(R, look_at_rotations_numpy(eyes, targets))
+    assert np.array_equal(dist, np.linalg.norm(targets - eyes, axis=1))
+    assert np.array_equal(pose, np.repeat(np.arange(4), counts))
+    assert not K.view_setup(targets[:1].copy(), centres[:1], np.array([1], np.int64))[0]
+    p = DetectabilityParams()
+    n = 400
+    unocc = rng.integers(0, 80, n)
+    actor_px = np.minimum(rng.integers(0, 80, n), unocc)
+    scores = rng.uniform(0, 3, n)
+    for crop in (True, False):
+        for min_px in (5, 17, 40):
+            got, frac = K.finish_views(
+                scores, actor_px, unocc, crop, float(min_px), p.crop_visible_fraction, 5.0
+            )
+            thr = crop_hidden_threshold(min_px, unocc, p)
+            want = np.where(actor_px >= thr, scores, 0.0) if crop else scores
+            assert np.array_equal(got, want)
+            np.testing.assert_array_equal(
+                frac, np.divide(actor_px, unocc, out=np.full(n, np.nan), where=unocc > 0)
+            )
+
+
 def test_look_at_rotations_match_camera_pose():
     rng = np.random.default_rng(1)
     eyes = rng.normal(size=(20, 3)) * 5

@@ -214,6 +214,34 @@ def test_numba_detail_equals_numpy_reference(random_scene, actor):
     assert np.all(np.concatenate([g.unoccluded_px for g in got]) > 0) and np.any(flat < 0.9)
 
 
+@pytest.mark.parametrize(
+    "dp",
+    [DetectabilityParams(), DetectabilityParams(metric="window_weighted", min_actor_px=1)],
+    ids=["default", "window_weighted"],
+)
+def test_numba_detail_equals_numpy_reference_with_crop_and_size(random_scene, actor, dp):
+    """The default score (crop, size term) and a windowed one through the whole compiled
+    pass (z-buffer scored in place, crop hidden test, fractions) against the numpy renders
+    scored by ``score_view`` and the numpy hidden test."""
+    bg, _ = random_scene
+    rng = np.random.default_rng(2)  # 8 of the 20 views visible, some in part
+    vs = ViewSphereParams(n_azimuth=5, elevations_deg=(20.0, 50.0))
+    poses = [
+        Pose.from_xyz_yaw(np.r_[rng.uniform(-8, 8, 2), 0.0], rng.uniform(-3, 3)) for _ in range(2)
+    ]
+    layers = view_spheres(poses, vs)
+    prep = prepare_actor_cloud(actor, bg)
+    cam = PinholeCamera(64, 48)
+    got = score_viewpoints_detail(cam, bg, prep, poses, layers, dp)
+    ref = score_viewpoints_detail(cam, bg, prep, poses, layers, dp, backend="numpy")
+    for g, r in zip(got, ref):
+        np.testing.assert_array_equal(g.actor_px, r.actor_px)
+        np.testing.assert_array_equal(g.unoccluded_px, r.unoccluded_px)
+        np.testing.assert_array_equal(g.visible_fraction, r.visible_fraction)
+        np.testing.assert_allclose(g.scores, r.scores, rtol=1e-9, atol=1e-12)  # summation order
+    assert np.count_nonzero(np.concatenate([g.scores for g in got])) >= 5
+
+
 def test_absent_actor_has_nan_fraction_and_zero_score(random_scene):
     bg, _ = random_scene
     empty = PreparedActor(
