@@ -736,7 +736,7 @@ def window_geometry(
 
 
 @njit(cache=True, nogil=True)
-def fit_window(
+def replan_start(
     t,
     p,
     t_ref,
@@ -745,21 +745,50 @@ def fit_window(
     fit_vertical,
     max_speed,
     stale,
+    min_speed,
+    qw,
+    qx,
+    qy,
+    qz,
     now,
     n_steps,
     horizon,
     target_height,
     ring,
+    knots,
+    coeffs,
+    yaw_times,
+    yaw_rad,
+    t_plan,
+    px,
+    py,
+    pz,
 ):  # pragma: no cover - compiled
-    """``fit_motion`` then ``window_geometry`` on its fit, in one call (the replan's
-    prediction): (p_ref, v, outliers dropped, times, feet, centres, spheres, z_min)."""
+    """A replan's start in one call (``rhp._predict``): ``fit_motion``, the predicted
+    orientation (``yaw_to_quat`` of the horizontal velocity's bearing at or above
+    ``min_speed``, else the newest observation's (qw, qx, qy, qz)), ``window_geometry`` on the fit, ``plan_start`` at
+    ``t_plan`` from (px, py, pz) when ``knots`` has a segment (else a zero state at an infinite distance), and
+    the (2, N, M) NaN buffer of the steps' scores and visible fractions. Returns (p_ref, v,
+    q, outliers dropped, times, feet, centres, spheres, z_min, pva, distance, yaw,
+    unscored)."""
     p_ref, v, n_out = fit_motion(
         t, p, t_ref, outlier_min, mad_factor, fit_vertical, max_speed, stale
     )
-    times, feet, centres, layers, z_min = window_geometry(
+    hspeed = math.hypot(v[0], v[1])
+    if hspeed >= min_speed and hspeed > 0.0:
+        half = 0.5 * math.atan2(v[1], v[0])
+        q = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
+    else:
+        q = np.array([qw, qx, qy, qz])
+    times, feet, centres, spheres, z_min = window_geometry(
         p_ref, v, t_ref, now, n_steps, horizon, target_height, ring
     )
-    return p_ref, v, n_out, times, feet, centres, layers, z_min
+    if knots.shape[0] >= 2:
+        pva, dist, yaw = plan_start(knots, coeffs, yaw_times, yaw_rad, t_plan, px, py, pz)
+    else:
+        pva, dist, yaw = np.zeros((3, 3)), np.inf, 0.0
+    unscored = np.full((2, n_steps, ring.shape[0]), np.nan)
+    return p_ref, v, q, n_out, times, feet, centres, spheres, z_min, pva, dist, yaw, unscored
 
 
 @njit(cache=True, nogil=True)

@@ -198,32 +198,6 @@ def _fit(
     return obs.motion_fit(params, p_ref, v, n_out)
 
 
-def _fit_window(
-    history: Sequence[StampedPose],
-    params: PredictionParams,
-    now_s: float,
-    n_steps: int,
-    horizon_s: float,
-    target_height_m: float,
-    ring: np.ndarray,
-) -> tuple[MotionFit, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """``_fit`` and the replan's window from it in one compiled call (``_sk.fit_window``:
-    ``fit_motion`` then ``window_geometry``, the same arithmetic): (fit, knot times (N+1,),
-    predicted body origins (N, 3), centres (N, 3), view spheres centre + ``ring`` (N, M, 3),
-    the lowest centre's z)."""
-    obs = _observations(history, params, now_s)
-    args = (
-        *obs.kernel_args(params),
-        float(now_s),
-        int(n_steps),
-        float(horizon_s),
-        float(target_height_m),
-        ring,
-    )
-    p_ref, v, n_out, times, feet, centres, spheres, z_min = _sk.fit_window(*args)
-    return obs.motion_fit(params, p_ref, v, n_out), times, feet, centres, spheres, float(z_min)
-
-
 class _Observations:
     """The window of a history a fit uses (``_observations``) and the fit's bookkeeping."""
 
@@ -258,19 +232,27 @@ class _Observations:
         )
 
     def motion_fit(
-        self, params: PredictionParams, p_ref: np.ndarray, v: np.ndarray, n_out: int
+        self,
+        params: PredictionParams,
+        p_ref: np.ndarray,
+        v: np.ndarray,
+        n_out: int,
+        q: np.ndarray | None = None,
     ) -> MotionFit:
-        vx, vy = float(v[0]), float(v[1])
-        hspeed = math.hypot(vx, vy)
-        if hspeed >= params.min_speed_m_s and hspeed > 0.0:
-            q = yaw_to_quat(math.atan2(vy, vx))
-        else:
-            q = self.newest.pose.q_wxyz.copy()
+        """The fit of ``fit_motion``'s (p_ref, v, outliers); ``q`` the orientation when the
+        caller's kernel worked it out already (``_sk.replan_start``), else worked out here."""
+        if q is None:
+            vx, vy = float(v[0]), float(v[1])
+            hspeed = math.hypot(vx, vy)
+            if hspeed >= params.min_speed_m_s and hspeed > 0.0:
+                q = yaw_to_quat(math.atan2(vy, vx))
+            else:
+                q = self.newest.pose.q_wxyz.copy()
         return MotionFit(
             t_ref_s=self.t_ref,
-            p_ref_enu_m=np.asarray(p_ref, dtype=np.float64),
-            v_enu_m_s=np.asarray(v, dtype=np.float64),
-            q_wxyz=np.asarray(q, dtype=np.float64),
+            p_ref_enu_m=p_ref,
+            v_enu_m_s=v,
+            q_wxyz=q,
             n_used=self.n_recent - int(n_out),
             n_outliers=int(n_out),
             n_duplicates=self.n_dup,

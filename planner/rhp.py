@@ -100,7 +100,7 @@ from .detectability import PreparedActor, detectability_costs, score_viewpoints_
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
 from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger, reason_text
-from .prediction import AccumulatedError, MotionFit, _fit_window
+from .prediction import AccumulatedError, MotionFit, _observations
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
     NearestFn,
@@ -409,6 +409,11 @@ def _stack(
     return root_a, pts, offsets
 
 
+# a replan's start without a plan that covers now: read-only float64 arrays as a Plan's own
+# (one knot: no segment; ``_sk.replan_start`` skips the plan), so one compiled signature
+_NO_PLAN = (np.zeros(1), np.zeros((0, 6, 3)), np.zeros(1), np.zeros(1))
+for _a in _NO_PLAN:
+    _a.setflags(write=False)
 _NO_MASKS = np.ones(0, np.bool_)  # the stacked masks of a graph without any (never read)
 _NO_STACK = (
     np.zeros(3),
@@ -1093,34 +1098,6 @@ class RecedingHorizonPlanner:
             )
         return float(now_s)
 
-    def _initial_state(self, now: float, vehicle: VehicleState) -> _State:
-        plan = self._plan
-        if plan is not None and plan.covers(now):
-            # Plan.sample(now), without the yaw rate it also works out
-            # Plan.sample(now)'s state and yaw and the distance from the vehicle in one
-            # compiled call (poly_state and np.interp's arithmetic)
-            t = max(now, float(plan.times_s[0]))
-            px, py, pz = vehicle.p_enu_m.tolist()
-            pva, dist, yaw = _sk.plan_start(
-                plan.trajectory.times,
-                plan.trajectory.coefficients,
-                plan.yaw.times,
-                plan.yaw.yaw_rad,
-                t,
-                px,
-                py,
-                pz,
-            )
-            if dist <= self.config.tracking_tolerance_m:
-                return _State(pva[0], pva[1], pva[2], float(yaw), "plan")
-        return _State(
-            vehicle.p_enu_m.copy(),
-            vehicle.v_enu_m_s.copy(),
-            vehicle.a_enu_m_s2.copy(),
-            float(vehicle.yaw_rad),
-            "vehicle",
-        )
-
     # ----------------------------------------------------------------- replan
     def _replan(
         self,
@@ -1179,21 +1156,46 @@ class RecedingHorizonPlanner:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
-        # the fit, the knots t_0..t_N, predicted body origins (feet) and centres at t_1..t_N
-        # and the view spheres around them in one compiled pass (view_spheres_at below when a
-        # ring must be lifted, dropped or merged); the history's types were checked by
-        # self._acc.update
+        # one compiled pass (``_sk.replan_start``): the fit, the knots t_0..t_N, predicted
+        # body origins (feet) and centres at t_1..t_N, the view spheres around them
+        # (view_spheres_at below when a ring must be lifted, dropped or merged), the state of
+        # the current plan at now and the steps' unscored buffers; the history's types were
+        # checked by self._acc.update
         vs = cfg.view_sphere
         ring, lowest_dz, distinct = self._rings
-        fit, times, feet, centres, spheres, z_min = _fit_window(
-            history,
-            cfg.prediction,
-            now,
-            cfg.n_steps,
-            cfg.horizon_s,
-            vs.target_height_m,
+        params = cfg.prediction
+        obs = _observations(history, params, now)
+        plan = self._plan
+        if plan is not None and plan.covers(now):
+            traj, yaw_traj = plan.trajectory, plan.yaw
+            knots, coeffs, yaw_t, yaw_v = (
+                traj.times,
+                traj.coefficients,
+                yaw_traj.times,
+                yaw_traj.yaw_rad,
+            )
+            t_plan = max(now, float(plan.times_s[0]))
+        else:  # no plan that covers now: the kernel skips it (one knot)
+            knots, coeffs, yaw_t, yaw_v, t_plan = *_NO_PLAN, now
+        args = (
+            *obs.kernel_args(params),
+            float(params.min_speed_m_s),
+            *obs.newest.pose.q_wxyz.tolist(),
+            float(now),
+            int(cfg.n_steps),
+            float(cfg.horizon_s),
+            float(vs.target_height_m),
             ring,
+            knots,
+            coeffs,
+            yaw_t,
+            yaw_v,
+            t_plan,
+            *vehicle.p_enu_m.tolist(),
         )
+        out = _sk.replan_start(*args)
+        p_ref, v, q, n_out, times, feet, centres, spheres, z_min, pva, dist, yaw0, unscored = out
+        fit = obs.motion_fit(params, p_ref, v, n_out, q)
         notes: list[ReasonPiece] = []
         if fit.stale:
             self.counters["stale_history"] += 1
@@ -1220,7 +1222,6 @@ class RecedingHorizonPlanner:
         # step
         if distinct and z_min + lowest_dz >= vs.min_altitude_m:
             layers = list(spheres)
-            unscored = np.full((2, *spheres.shape[:2]), np.nan)
             scores, visible = list(unscored[0]), list(unscored[1])
             flat = unscored.reshape(2, -1)  # a view: the per-step arrays are its rows' pieces
         else:
@@ -1240,7 +1241,16 @@ class RecedingHorizonPlanner:
             )
         elif lam == 0.0:
             notes.append(ReasonPiece(Note.PLAIN_CHASE, "lambda_detect = 0: plain chase"))
-        x0 = self._initial_state(now, vehicle)
+        if len(knots) > 1 and dist <= cfg.tracking_tolerance_m:  # tracking: Plan.sample(now)
+            x0 = _State(pva[0], pva[1], pva[2], float(yaw0), "plan")
+        else:
+            x0 = _State(
+                vehicle.p_enu_m.copy(),
+                vehicle.v_enu_m_s.copy(),
+                vehicle.a_enu_m_s2.copy(),
+                float(vehicle.yaw_rad),
+                "vehicle",
+            )
         ctx = _Ctx(
             now=now,
             acc=acc,

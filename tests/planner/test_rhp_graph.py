@@ -288,15 +288,17 @@ def test_fused_edge_mask_kernel_equals_the_checked_queries_and_refuses_bad_point
     assert clear.all() and node_ok.all()
 
 
-def test_fused_prediction_window_equals_the_fit_and_the_window_apart():
-    """``prediction._fit_window`` (one compiled call: ``fit_motion`` then
-    ``window_geometry``) against ``_fit`` followed by ``window_geometry`` on its fit, bit for
-    bit, on random noisy, disordered, stale and single-observation histories."""
+def test_replan_start_equals_the_fit_the_window_and_the_plan_start_apart():
+    """``_sk.replan_start`` (a replan's start in one compiled call) against ``_fit``, then
+    ``window_geometry`` on its fit and ``plan_start`` on a plan, bit for bit, on random noisy,
+    disordered, stale and single-observation histories, with and without a plan (one knot:
+    skipped, an infinite distance)."""
     import dataclasses
 
     from darhp.planner import _stage_kernels as sk
     from darhp.planner.geometry import Pose, StampedPose
-    from darhp.planner.prediction import PredictionParams, _fit, _fit_window
+    from darhp.planner.prediction import PredictionParams, _fit, _observations
+    from darhp.planner.rhp import _NO_PLAN
     from darhp.planner.viewsphere import ViewSphereParams, _rings
 
     rng = np.random.default_rng(8)
@@ -307,7 +309,7 @@ def test_fused_prediction_window_equals_the_fit_and_the_window_apart():
             stamps = rng.permutation(stamps)  # out of order
         if trial % 5 == 0 and n > 2:
             stamps[1] = stamps[0]  # a duplicate
-        v = rng.normal(0, 2, 3)
+        v = rng.normal(0, 2, 3) * (0.0 if trial % 7 == 0 else 1.0)  # some at rest
         hist = [
             StampedPose(
                 float(s),
@@ -324,22 +326,35 @@ def test_fused_prediction_window_equals_the_fit_and_the_window_apart():
         vs = ViewSphereParams(n_azimuth=int(rng.integers(1, 17)))
         ring, _, _ = _rings(vs)
         n_steps, horizon = int(rng.integers(1, 9)), float(rng.uniform(1, 8))
-        fit, times, feet, centres, spheres, z_min = _fit_window(
-            hist, params, now, n_steps, horizon, vs.target_height_m, ring
+        if trial % 3:
+            knots = np.cumsum(np.r_[now - 1.0, rng.uniform(0.2, 1.5, 4)])
+            coeffs = rng.normal(0, 1, (4, 6, 3))
+            yaw_t = np.linspace(knots[0], knots[-1], 9)
+            plan = (knots, coeffs, yaw_t, rng.normal(0, 3, 9))
+        else:
+            plan = _NO_PLAN
+        veh = rng.normal(0, 5, 3)
+        obs = _observations(hist, params, now)
+        got = sk.replan_start(
+            *obs.kernel_args(params),
+            params.min_speed_m_s,
+            *obs.newest.pose.q_wxyz.tolist(),
+            now,
+            n_steps,
+            horizon,
+            vs.target_height_m,
+            ring,
+            *plan,
+            now,
+            *veh.tolist(),
         )
+        p_ref, v_fit, q, n_out, times, feet, centres, spheres, z_min = got[:9]
+        pva, dist, yaw, unscored = got[9:]
         ref = _fit(hist, params, now)
-        for name in (
-            "t_ref_s",
-            "n_used",
-            "n_outliers",
-            "n_duplicates",
-            "n_out_of_order",
-            "stale",
-            "age_s",
-        ):
-            assert getattr(fit, name) == getattr(ref, name), name
-        for name in ("p_ref_enu_m", "v_enu_m_s", "q_wxyz"):
-            np.testing.assert_array_equal(getattr(fit, name), getattr(ref, name))
+        np.testing.assert_array_equal(p_ref, ref.p_ref_enu_m)
+        np.testing.assert_array_equal(v_fit, ref.v_enu_m_s)
+        np.testing.assert_array_equal(q, ref.q_wxyz)
+        assert n_out == ref.n_outliers
         want = sk.window_geometry(
             ref.p_ref_enu_m,
             ref.v_enu_m_s,
@@ -350,9 +365,16 @@ def test_fused_prediction_window_equals_the_fit_and_the_window_apart():
             vs.target_height_m,
             ring,
         )
-        for got, w in zip((times, feet, centres, spheres), want[:4]):
-            np.testing.assert_array_equal(got, w)
+        for g, w in zip((times, feet, centres, spheres), want[:4]):
+            np.testing.assert_array_equal(g, w)
         assert z_min == want[4]
+        if plan is _NO_PLAN:
+            assert dist == math.inf
+        else:
+            w_pva, w_dist, w_yaw = sk.plan_start(*plan, now, *veh.tolist())
+            np.testing.assert_array_equal(pva, w_pva)
+            assert (dist, yaw) == (w_dist, w_yaw)
+        assert unscored.shape == (2, n_steps, len(ring)) and np.isnan(unscored).all()
 
 
 def test_plan_start_equals_the_plan_state_and_yaw_apart():
