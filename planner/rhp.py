@@ -399,11 +399,15 @@ def _reach_sq(r_m: float) -> float:
 
 
 def _stack(
-    root: np.ndarray, layers: Sequence[np.ndarray]
+    root: np.ndarray, layers: Sequence[np.ndarray], grid: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The root (3,), the layers stacked (M, 3) and their row offsets (L + 1,), as the graph
-    kernels of ``planner._stage_kernels`` take them (fresh float64 C arrays: one signature)."""
+    kernels of ``planner._stage_kernels`` take them (float64 C arrays: one signature). With
+    ``grid``, the (L, n, 3) C array whose rows ``layers`` are, its rows without a copy."""
     root_a = np.array(root, dtype=np.float64)
+    if grid is not None:
+        n_layers, n, _ = grid.shape
+        return root_a, grid.reshape(n_layers * n, 3), np.arange(n_layers + 1, dtype=np.int64) * n
     pts = np.concatenate(layers).astype(np.float64, copy=False) if len(layers) else np.zeros((0, 3))
     offsets = np.array([0, *itertools.accumulate(len(layer) for layer in layers)], np.int64)
     return root_a, pts, offsets
@@ -741,38 +745,43 @@ class _Block:
             watch._carved += dt
 
 
-@dataclass(slots=True)
 class _ClearanceGraph:
     """The map's verdict on one replan's candidates, made for steps up to ``reach_m``:
     ``flat_edges`` the stacked edge masks (layer i's (n_{i-1}, n_i) block at
-    ``mask_offsets[i]``) and ``edges`` their views as ``shortest_path`` takes them,
-    ``node_ok_flat`` (M,) over the stacked candidates (the candidate keeps the clearance)
-    and ``node_ok`` its views per step."""
+    ``mask_offsets[i]``), ``node_ok_flat`` (M,) over the stacked candidates (the candidate
+    keeps the clearance), and, made when first asked for (only the checked search and the
+    diagnosis of a failure read them), ``edges`` and ``node_ok``: their views per step as
+    ``shortest_path`` takes them."""
 
-    flat_edges: np.ndarray
-    mask_offsets: np.ndarray
-    node_ok_flat: np.ndarray
-    reach_m: float
-    edges: list[np.ndarray]
-    node_ok: list[np.ndarray]
+    __slots__ = ("flat_edges", "mask_offsets", "node_ok_flat", "reach_m", "_offsets", "_edges")
 
-    @classmethod
-    def of(
-        cls,
+    def __init__(
+        self,
         masks: tuple[np.ndarray, np.ndarray, np.ndarray],
         offsets: np.ndarray,
         reach_m: float,
-    ) -> _ClearanceGraph:
+    ) -> None:
         """From ``_edge_masks_flat``'s result on the stack with these row ``offsets``."""
-        clear, node_ok, m_off = masks
-        return cls(
-            clear,
-            m_off,
-            node_ok,
-            reach_m,
-            _mask_views(clear, m_off, offsets),
-            _split(node_ok, offsets),
-        )
+        self.flat_edges, self.node_ok_flat, self.mask_offsets = masks
+        self.reach_m = reach_m
+        self._offsets = offsets
+        self._edges: list[np.ndarray] | None = None
+
+    def extend(self, masks: tuple[np.ndarray, np.ndarray, np.ndarray], reach_m: float) -> None:
+        """The edge masks checked again for steps up to a longer ``reach_m``."""
+        self.flat_edges, _, self.mask_offsets = masks
+        self.reach_m = reach_m
+        self._edges = None
+
+    @property
+    def edges(self) -> list[np.ndarray]:
+        if self._edges is None:
+            self._edges = _mask_views(self.flat_edges, self.mask_offsets, self._offsets)
+        return self._edges
+
+    @property
+    def node_ok(self) -> list[np.ndarray]:
+        return _split(self.node_ok_flat, self._offsets)
 
     @property
     def blocked_viewpoints(self) -> int:
@@ -1111,7 +1120,7 @@ class RecedingHorizonPlanner:
         and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
         hands over to the fallback chain (``_recover``)."""
         ctx = self._predict(history, now, vehicle, triggers, acc, Stopwatch(self._timer))
-        ctx.stack = _stack(ctx.x0.p, ctx.layers)
+        ctx.stack = _stack(ctx.x0.p, ctx.layers, ctx.grid)
         graph = self._clearance_graph(ctx)
         found = self._search(
             ctx, graph, _Scorer(self, ctx, graph.node_ok_flat if graph is not None else None)
@@ -1220,7 +1229,9 @@ class RecedingHorizonPlanner:
             )
         # every step's scores and visible fractions in one buffer (NaN: not scored), a view per
         # step
+        grid = None  # the view spheres as one (N, M, 3) array when they are the layers
         if distinct and z_min + lowest_dz >= vs.min_altitude_m:
+            grid = spheres
             layers = list(spheres)
             scores, visible = list(unscored[0]), list(unscored[1])
             flat = unscored.reshape(2, -1)  # a view: the per-step arrays are its rows' pieces
@@ -1268,6 +1279,7 @@ class RecedingHorizonPlanner:
             visible=visible,
             scores_flat=flat[0],
             visible_flat=flat[1],
+            grid=grid,
         )
         watch.lap("predict")
         return ctx
@@ -1282,7 +1294,7 @@ class RecedingHorizonPlanner:
         reach = self.config.r_max_m
         with ctx.watch.tally("clearance_checks"):
             masks = _edge_masks_flat(field, self._clear_m, ctx.stack, reach)
-        return _ClearanceGraph.of(masks, ctx.stack[2], reach)
+        return _ClearanceGraph(masks, ctx.stack[2], reach)
 
     def _extend_graph(self, ctx: _Ctx, graph: _ClearanceGraph | None, reach_m: float) -> None:
         """Check the steps up to ``reach_m`` too (a search with a longer reach needs them)."""
@@ -1291,10 +1303,7 @@ class RecedingHorizonPlanner:
         field = self._active_field()
         assert field is not None
         with ctx.watch.tally("clearance_checks"):
-            clear, _, m_off = _edge_masks_flat(field, self._clear_m, ctx.stack, reach_m)
-        graph.flat_edges = clear
-        graph.edges = _mask_views(clear, m_off, ctx.stack[2])
-        graph.reach_m = reach_m
+            graph.extend(_edge_masks_flat(field, self._clear_m, ctx.stack, reach_m), reach_m)
 
     def _consistency_costs(self, ctx: _Ctx) -> np.ndarray | None:
         """``consistency_weight`` times, for every stacked candidate (``ctx.stack``), the distance (m)
@@ -1330,12 +1339,12 @@ class RecedingHorizonPlanner:
         the caller's fallback chain takes over."""
         cfg = self.config
         root, layers, lam = ctx.x0.p, ctx.layers, ctx.lam
-        node_ok = graph.node_ok if graph is not None else None
 
         def edges() -> list[np.ndarray] | None:
             return graph.edges if graph is not None else None
 
         def diagnose(r_m: float) -> Infeasibility:
+            node_ok = graph.node_ok if graph is not None else None
             return _diagnose(root, layers, node_ok, edges(), r_m, self._clear_m)
 
         steady = self._consistency_costs(ctx) if lam > 0 else None
@@ -1785,7 +1794,10 @@ class _Ctx:
     visible: list[np.ndarray]  # views of visible_flat
     scores_flat: np.ndarray  # (M,) over the stacked candidates, NaN: not scored
     visible_flat: np.ndarray
-    # _stack(x0.p, layers), made by _replan (the graph and the search's work, timed as such)
+    # the layers as the rows of one (N, M, 3) array (the view spheres), else None
+    grid: np.ndarray | None = None
+    # _stack(x0.p, layers, grid), made by _replan (the graph and the search's work, timed as
+    # such)
     stack: tuple[np.ndarray, np.ndarray, np.ndarray] = _NO_STACK
     r_used: float = 0.0
     blocked_vp: int = 0
