@@ -1201,3 +1201,63 @@ def active_set_rounds(c, lo, up, s, x_start, max_rounds, tol, dual_tol):  # prag
             if same:
                 return 2, rnd, rows, sides, z, k
     return 1, max_rounds, rows, sides, z, k
+
+
+@njit(cache=True, nogil=True)
+def active_set_solve(
+    h, a, c, lo, up, s, gmat, ymat, x_start, g, b, max_rounds, tol, dual_tol, stat_tol
+):  # pragma: no cover - compiled
+    """``qp.ActiveSetSolver.solve`` in one call: ``active_set_rounds``, then the answer of
+    its working set W (x = x_start - G_x[:, W] z_W, y = Y [-g; b] - G_y[:, W] z_W, z with
+    z_W at W's rows and 0 elsewhere) and its check against the full problem: ``qp_check``'s
+    finiteness and largest violation within ``tol``, and the stationarity residual
+    max |H x + g + A^T y + C^T z| within ``stat_tol`` max(1, max |H x + g|). Returns (code,
+    rounds, x, y, z, violation, objective): code 0 verified, 1-3 as ``active_set_rounds``,
+    4 a violation, 5 not stationary."""
+    code, rounds, rows, _, zw, k = active_set_rounds(
+        c, lo, up, s, x_start, max_rounds, tol, dual_tol
+    )
+    n = x_start.shape[0]
+    m_eq = a.shape[0]
+    m = c.shape[0]
+    x = x_start.copy()
+    y = np.zeros(m_eq)
+    z = np.zeros(m)
+    if code != 0:
+        return code, rounds, x, y, z, np.inf, np.nan
+    for i in range(n):
+        acc = 0.0
+        for j in range(k):
+            acc += gmat[i, rows[j]] * zw[j]
+        x[i] = x_start[i] - acc
+    for r in range(m_eq):
+        acc = 0.0
+        for i in range(n):
+            acc += ymat[r, i] * -g[i]
+        for i in range(m_eq):
+            acc += ymat[r, n + i] * b[i]
+        sub = 0.0
+        for j in range(k):
+            sub += gmat[n + r, rows[j]] * zw[j]
+        y[r] = acc - sub
+    for j in range(k):
+        z[rows[j]] = zw[j]
+    finite, viol, obj = qp_check(h, g, a, b, c, lo, up, x)
+    if not finite or not viol <= tol:
+        return 4, rounds, x, y, z, viol, obj
+    big_grad = 1.0
+    big_stat = 0.0
+    for i in range(n):
+        grad = g[i]
+        for q in range(n):
+            grad += h[i, q] * x[q]
+        big_grad = max(big_grad, abs(grad))
+        st = grad
+        for r in range(m_eq):
+            st += a[r, i] * y[r]
+        for r in range(m):
+            st += c[r, i] * z[r]
+        big_stat = max(big_stat, abs(st))
+    if big_stat > stat_tol * big_grad:
+        return 5, rounds, x, y, z, viol, obj
+    return 0, rounds, x, y, z, viol, obj

@@ -406,6 +406,10 @@ def _peaks(above: np.ndarray, below: np.ndarray, over: np.ndarray, under: np.nda
     return best
 
 
+# the active set's answer is stationary within this times max(1, max |H x + g|)
+STATIONARITY_TOL = 1e-6
+
+
 class ActiveSetSolver:
     """An exact primal-dual active-set solve of the QP (see module docstring) for a *guessed*
     active set, verified against the KKT conditions of the full problem; ``None`` when it
@@ -510,58 +514,37 @@ class ActiveSetSolver:
         range-space form (``z_W = S_WW^-1 (C_W x_start - bound_W)``, ``S = C K^-1 C^T`` set up
         once; the same point as the full KKT solve). ``None`` if no round verified within
         ``max_rounds``, a working set repeated, or a reduced matrix was singular. The inputs
-        are trusted (float64, right shapes, finite: the smoother builds them).
-        ``iterations`` of the answer counts the rounds."""
-        code, rounds, rows, sides, z, k = _sk.active_set_rounds(
+        are trusted (float64, right shapes, finite: the smoother builds them). The answer is
+        checked as ProxQP's are, recomputed from the problem: finite, every constraint within
+        ``primal_tol``, and the stationarity residual within ``STATIONARITY_TOL`` (all in
+        one compiled call, ``_sk.active_set_solve``). ``iterations`` of the answer counts the
+        rounds."""
+        code, rounds, x, y, z, viol, obj = _sk.active_set_solve(
+            self._H,
+            self._A,
             self._C,
             self._l,
             self._u,
             self._S,
+            self._G,
+            self._Y,
             x_start,
+            g,
+            b,
             self.max_rounds,
             self.primal_tol,
             self.dual_tol,
+            STATIONARITY_TOL,
         )
         if code != 0:
-            return None
-        work, z_w = rows[:k], z[:k]
-        n = self.n
-        rhs = np.concatenate([-g, b])
-        if k:
-            x = x_start - self._G[:n, work] @ z_w
-            y = self._Y @ rhs - self._G[n:, work] @ z_w
-        else:
-            x, y = x_start.copy(), self._Y @ rhs
-        return self._verified(x, y, work, z_w, g, b, int(rounds))
-
-    def _verified(
-        self,
-        x: np.ndarray,
-        y: np.ndarray,
-        work: np.ndarray,
-        z_w: np.ndarray,
-        g: np.ndarray,
-        b: np.ndarray,
-        rounds: int,
-    ) -> QpSolution | None:
-        """The final check, recomputed from the problem (as ProxQP's answers are): finite,
-        every constraint within ``primal_tol``; and the stationarity residual small."""
-        z = np.zeros(self._C.shape[0])
-        z[work] = z_w
-        finite, viol, obj = _sk.qp_check(self._H, g, self._A, b, self._C, self._l, self._u, x)
-        if not finite or not viol <= self.primal_tol:
-            return None
-        grad = self._H @ x + g
-        stat = grad + self._A.T @ y + self._C.T @ z
-        if float(np.abs(stat).max()) > 1e-6 * max(1.0, float(np.abs(grad).max())):
             return None
         return QpSolution(
             status="solved",
             ok=True,
-            x=_ro(x.copy()),
-            y=_ro(y.copy()),
+            x=_ro(x),
+            y=_ro(y),
             z=_ro(z),
-            iterations=rounds,
+            iterations=int(rounds),
             objective=float(obj),
             primal_residual=float(viol),
         )

@@ -1449,7 +1449,8 @@ class RecedingHorizonPlanner:
 
     def _smooth(self, ctx: _Ctx, waypoints: np.ndarray) -> SmoothResult:
         """Stage 6: the smoothing QP from the initial state through ``waypoints`` (N, 3)."""
-        res = self._smoother.smooth(ctx.times, waypoints, ctx.x0.p, ctx.x0.v, ctx.x0.a)
+        x0 = ctx.x0  # the planner's own inputs: finite, increasing knots (see smooth_trusted)
+        res = self._smoother.smooth_trusted(ctx.times, waypoints, np.array([x0.p, x0.v, x0.a]))
         ctx.watch.lap("qp")
         return res
 

@@ -645,9 +645,30 @@ class SplineSmoother:
             ``ok`` False (with ``status``/``detail``) when a QP is infeasible or does not
             converge; never raises for solver failure. ``InputError`` for bad input.
         """
-        p = self.params
         t, w, state = _check_problem(times, waypoints, p0, v0, a0)
-        hs = tuple(halfspaces)
+        return self._solve(t, w, state, tuple(halfspaces), warm_start)
+
+    def smooth_trusted(
+        self, times: np.ndarray, waypoints: np.ndarray, state: np.ndarray
+    ) -> SmoothResult:
+        """``smooth`` without half-spaces for inputs already known to be good (the planner's
+        own: kernel-made increasing knot times (N+1,) and finite waypoints (N, 3) float64,
+        the initial state (3 derivatives, 3 axes) from a checked vehicle state or plan):
+        no re-validation. The waypoints are copied (one kernel signature, the caller keeps
+        its array)."""
+        w = np.array(waypoints, dtype=np.float64, order="C")
+        return self._solve(times, w, state, (), None)
+
+    def _solve(
+        self,
+        t: np.ndarray,
+        w: np.ndarray,
+        state: np.ndarray,
+        hs: tuple[HalfSpace, ...],
+        warm_start: PolyTrajectory | SmoothResult | None,
+    ) -> SmoothResult:
+        """``smooth`` on validated inputs."""
+        p = self.params
         for h in hs:
             if not isinstance(h, HalfSpace):
                 raise InputError(f"halfspaces must be HalfSpace instances, got {type(h).__name__}")

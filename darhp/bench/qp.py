@@ -107,7 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 # ----------------------------------------------------------------------------- recording
 def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
-    """Every SplineSmoother.smooth call of real replans and repairs, with what it returned."""
+    """Every SplineSmoother.smooth (and smooth_trusted, the planner's own entry) call of
+    real replans and repairs, with what it returned."""
     from unittest import mock
 
     import numpy as np
@@ -141,9 +142,17 @@ def _record(args: argparse.Namespace) -> list[dict[str, Any]]:
         )
         return res
 
+    def recording_trusted(self: Any, times: Any, waypoints: Any, state: Any) -> Any:
+        # the planner's own solves: recorded as smooth calls of the same problem
+        p0, v0, a0 = np.asarray(state, float)
+        return recording(self, times, waypoints, p0, v0, a0)
+
     config = PlannerConfig()
     rng = np.random.default_rng(args.seed)
-    with mock.patch.object(smoothing.SplineSmoother, "smooth", recording):
+    with (
+        mock.patch.object(smoothing.SplineSmoother, "smooth", recording),
+        mock.patch.object(smoothing.SplineSmoother, "smooth_trusted", recording_trusted),
+    ):
         planner = RecedingHorizonPlanner(config)
         planner.set_map(snow_yard(args.points, args.seed))
         planner.set_actor_cloud(white_actor(3000, args.seed))

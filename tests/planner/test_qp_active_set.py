@@ -318,3 +318,45 @@ def test_compiled_peak_rows_equal_the_numpy_rule():
         ref = _peaks(above, below, cx - up, lo - cx)
         np.testing.assert_array_equal(rows[:k], ref)
         np.testing.assert_array_equal(side[:k], np.where(above[ref], 1, -1))
+
+
+def test_the_fused_solve_equals_the_rounds_and_the_numpy_check():
+    """``_sk.active_set_solve`` (rounds, answer and check in one compiled call) against
+    ``_sk.active_set_rounds`` followed by the answer and the KKT check in numpy, on random
+    binding problems, soft and hard: the same verdict, and x, y, z to rounding."""
+    from darhp.planner import _stage_kernels as sk
+    from darhp.planner.qp import STATIONARITY_TOL
+
+    rng = np.random.default_rng(31)
+    verdicts = {True: 0, False: 0}
+    for soft in (True, False):
+        for *_, qp in binding_problems(rng, 15, soft=soft):
+            s = ActiveSetSolver(qp.H, qp.A, qp.C, qp.l, qp.u)
+            g, b, x0 = np.array(qp.g), np.array(qp.b), closed_form(qp)
+            args = (s._C, s._l, s._u, s._S, x0, s.max_rounds, s.primal_tol, s.dual_tol)
+            code, _, rows, _, zw, k = sk.active_set_rounds(*args)
+            got = sk.active_set_solve(
+                s._H, s._A, *args[:4], s._G, s._Y, x0, g, b, *args[5:], STATIONARITY_TOL
+            )
+            if code != 0:
+                assert got[0] == code
+                verdicts[False] += 1
+                continue
+            n, work = qp.n, rows[:k]
+            x = x0 - s._G[:n, work] @ zw[:k]
+            y = s._Y @ np.concatenate([-g, b]) - s._G[n:, work] @ zw[:k]
+            z = np.zeros(len(qp.l))
+            z[work] = zw[:k]
+            grad = qp.H @ x + g
+            stat = grad + qp.A.T @ y + qp.C.T @ z
+            ok = qp.violation(x) <= s.primal_tol and np.abs(stat).max() <= STATIONARITY_TOL * max(
+                1.0, np.abs(grad).max()
+            )
+            assert (got[0] == 0) == ok
+            verdicts[ok] += 1
+            scale = max(1.0, np.abs(x).max())
+            np.testing.assert_allclose(got[2], x, rtol=0, atol=1e-12 * scale)
+            np.testing.assert_allclose(got[3], y, rtol=0, atol=1e-9 * max(1.0, np.abs(y).max()))
+            np.testing.assert_array_equal(got[4], z)
+            assert abs(got[5] - qp.violation(x)) <= 1e-12 * scale
+    assert verdicts[True] >= 5 and verdicts[False] >= 1

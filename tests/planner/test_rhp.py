@@ -292,7 +292,7 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
     rhp = RecedingHorizonPlanner(PlannerConfig())
     first = rhp.step(history(0.0), 0.0, START).plan
     assert first is not None
-    real = rhp_mod.SplineSmoother.smooth
+    real = rhp_mod.SplineSmoother.smooth_trusted  # the entry the planner solves through
 
     def failing(self, *args, **kwargs):  # the real solve, reported as failed (fault injection)
         res = real(self, *args, **kwargs)
@@ -304,7 +304,7 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
             detail="x: primal_infeasible (injected)",
         )
 
-    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", failing)
+    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth_trusted", failing)
     res = rhp.step(history(2.5), 2.5, on_plan(first, 2.5))  # age trigger
     assert not res.replanned and res.plan is first
     assert (
@@ -312,7 +312,7 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
         and "smoothing QP failed (x: primal_infeasible (injected))" in res.error
     )
     assert rhp.counters["qp_failed_kept_plan"] == 1
-    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth", real)
+    monkeypatch.setattr(rhp_mod.SplineSmoother, "smooth_trusted", real)
     res = rhp.step(history(2.6), 2.6, on_plan(first, 2.6))  # the trigger was kept: retried
     assert res.replanned and res.plan is not None and res.plan.t0_s == 2.6
 

@@ -689,3 +689,23 @@ def test_compiled_closed_form_matches_the_numpy_products_it_replaced():
         n_bad += int(any(ref_bad))
         n_free += int(not any(ref_bad))
     assert n_bad > 20 and n_free > 10
+
+
+def test_the_trusted_entry_equals_the_checked_one():
+    """``smooth_trusted`` (the planner's own inputs, not re-validated) gives what ``smooth``
+    gives, closed form and binding limits alike, and leaves the caller's waypoints alone."""
+    rng = np.random.default_rng(5)
+    sm = SplineSmoother(SmoothingParams(v_max_m_s=3.0, a_max_m_s2=2.5))
+    methods = set()
+    for k in range(20):
+        spread = 0.5 if k % 2 else 3.0  # slow chases: the closed form; fast: limits bind
+        w = np.cumsum(rng.uniform(-spread, spread, (4, 3)), axis=0) + np.array([0.0, 0.0, 4.0])
+        v0 = rng.normal(0, 1.5 if spread > 1 else 0.2, 3)
+        want = sm.smooth(TIMES, w, P0, v0, A0)
+        w_ro = w.copy()
+        w_ro.setflags(write=False)  # as the DAG's points are
+        got = sm.smooth_trusted(TIMES, w_ro, np.array([P0, v0, A0]))
+        methods.add(got.method)
+        assert (got.status, got.method, got.cost) == (want.status, want.method, want.cost)
+        np.testing.assert_array_equal(got.trajectory.coefficients, want.trajectory.coefficients)
+    assert {"closed_form", "active_set", "qp"} <= methods
