@@ -1204,19 +1204,149 @@ def active_set_rounds(c, lo, up, s, x_start, max_rounds, tol, dual_tol):  # prag
 
 
 @njit(cache=True, nogil=True)
+def _solve_small(mat, rhs, k, out):  # pragma: no cover - compiled
+    """``mat[:k, :k] out[:k] = rhs[:k]`` by Gaussian elimination with partial pivoting (both
+    overwritten); False for a singular (or non-finite) matrix."""
+    for col in range(k):
+        piv = col
+        big = abs(mat[col, col])
+        for r in range(col + 1, k):
+            if abs(mat[r, col]) > big:
+                piv, big = r, abs(mat[r, col])
+        if not big > 0.0 or not math.isfinite(big):
+            return False
+        if piv != col:
+            for q in range(k):
+                mat[col, q], mat[piv, q] = mat[piv, q], mat[col, q]
+            rhs[col], rhs[piv] = rhs[piv], rhs[col]
+        for r in range(col + 1, k):
+            f = mat[r, col] / mat[col, col]
+            if f != 0.0:
+                for q in range(col, k):
+                    mat[r, q] -= f * mat[col, q]
+                rhs[r] -= f * rhs[col]
+    for a in range(k - 1, -1, -1):
+        acc = rhs[a]
+        for q in range(a + 1, k):
+            acc -= mat[a, q] * out[q]
+        out[a] = acc / mat[a, a]
+        if not math.isfinite(out[a]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def dual_active_set(c, lo, up, s, x_start, max_steps, tol):  # pragma: no cover - compiled
+    """Goldfarb and Idnani's dual method in the range-space form of ``qp.ActiveSetSolver``
+    (``S = C K^-1 C^T``; with the rows W held, ``C x = C x_start - S[:, W] z_W``): from the
+    equality-only optimum, add the most violated row p (beyond ``tol``), raising its
+    multiplier while the held rows stay at their bounds; when a held row's multiplier would
+    change sign first (a partial step), drop that row and go on with p. Every step raises
+    the dual objective, so no working set repeats (no cycling, unlike the rounds of
+    ``active_set_rounds``); for a feasible strictly convex problem it ends at the optimum.
+    Multipliers use ProxQP's signs (z > 0 at an upper bound, z < 0 at a lower one).
+    Returns (code, steps, rows (m,), sides (m,), z (m,), k) as ``active_set_rounds``: code
+    0 no row violated (rows[:k] held at sides[:k] with multipliers z[:k]), 1 ``max_steps``
+    ran out, 3 a singular reduced matrix, 6 a violated row no step can repair (primal
+    infeasible)."""
+    m, n = c.shape
+    cx = np.empty(m)
+    for r in range(m):
+        acc = 0.0
+        for i in range(n):
+            acc += c[r, i] * x_start[i]
+        cx[r] = acc
+    rows = np.empty(m, np.int64)
+    sides = np.empty(m, np.int64)
+    lam = np.zeros(m)  # the held rows' multipliers, oriented (>= 0)
+    held = np.zeros(m, np.bool_)
+    mat = np.empty((m, m))
+    rhs = np.empty(m)
+    rr = np.empty(m)
+    k = 0
+    steps = 0
+    while True:
+        p = -1
+        side_p = 0
+        worst = tol
+        for q in range(m):
+            if held[q]:
+                continue
+            if cx[q] - up[q] > worst:
+                worst, p, side_p = cx[q] - up[q], q, 1
+            if lo[q] - cx[q] > worst:
+                worst, p, side_p = lo[q] - cx[q], q, -1
+        if p < 0:
+            z = np.zeros(m)
+            for a in range(k):
+                z[a] = sides[a] * lam[a]
+            return 0, steps, rows, sides, z, k
+        bound_p = up[p] if side_p > 0 else lo[p]
+        lam_p = 0.0
+        while True:
+            steps += 1
+            if steps > max_steps:
+                return 1, steps, rows, sides, lam, k
+            # the held multipliers' response to a unit force on p: S~_WW r = S~_Wp
+            for a in range(k):
+                for b in range(k):
+                    mat[a, b] = sides[a] * sides[b] * s[rows[a], rows[b]]
+                rhs[a] = sides[a] * side_p * s[rows[a], p]
+            if not _solve_small(mat, rhs, k, rr):
+                return 3, steps, rows, sides, lam, k
+            sigma = s[p, p]
+            for a in range(k):
+                sigma -= side_p * sides[a] * s[p, rows[a]] * rr[a]
+            t_part = np.inf
+            j = -1
+            for a in range(k):
+                if rr[a] > 0.0:
+                    ta = lam[a] / rr[a]
+                    if ta < t_part:
+                        t_part, j = ta, a
+            t_full = np.inf
+            if sigma > 1e-12 * max(1.0, abs(s[p, p])):
+                t_full = side_p * (cx[p] - bound_p) / sigma
+            t = min(t_full, t_part)
+            if not t < np.inf:
+                return 6, steps, rows, sides, lam, k
+            for q in range(m):
+                acc = side_p * s[q, p]
+                for a in range(k):
+                    acc -= sides[a] * s[q, rows[a]] * rr[a]
+                cx[q] -= t * acc
+            for a in range(k):
+                lam[a] -= t * rr[a]
+            lam_p += t
+            if t_full <= t_part:  # p reaches its bound: held from now on
+                rows[k], sides[k], lam[k] = p, side_p, lam_p
+                held[p] = True
+                k += 1
+                break
+            held[rows[j]] = False  # row j's multiplier reached 0 first: released
+            for a in range(j, k - 1):
+                rows[a], sides[a], lam[a] = rows[a + 1], sides[a + 1], lam[a + 1]
+            k -= 1
+
+
+@njit(cache=True, nogil=True)
 def active_set_solve(
-    h, a, c, lo, up, s, gmat, ymat, x_start, g, b, max_rounds, tol, dual_tol, stat_tol
+    h, a, c, lo, up, s, gmat, ymat, x_start, g, b, max_rounds, tol, dual_tol, stat_tol, max_steps
 ):  # pragma: no cover - compiled
-    """``qp.ActiveSetSolver.solve`` in one call: ``active_set_rounds``, then the answer of
-    its working set W (x = x_start - G_x[:, W] z_W, y = Y [-g; b] - G_y[:, W] z_W, z with
+    """``qp.ActiveSetSolver.solve`` in one call: ``active_set_rounds`` (and, when they cycle
+    or run out, ``dual_active_set`` with at most ``max_steps`` steps; 0: never), then the
+    answer of the working set W (x = x_start - G_x[:, W] z_W, y = Y [-g; b] - G_y[:, W] z_W, z with
     z_W at W's rows and 0 elsewhere) and its check against the full problem: ``qp_check``'s
     finiteness and largest violation within ``tol``, and the stationarity residual
     max |H x + g + A^T y + C^T z| within ``stat_tol`` max(1, max |H x + g|). Returns (code,
-    rounds, x, y, z, violation, objective): code 0 verified, 1-3 as ``active_set_rounds``,
-    4 a violation, 5 not stationary."""
+    rounds, x, y, z, violation, objective): code 0 verified, 1-3 and 6 as the rounds or
+    the dual method, 4 a violation, 5 not stationary."""
     code, rounds, rows, _, zw, k = active_set_rounds(
         c, lo, up, s, x_start, max_rounds, tol, dual_tol
     )
+    if code != 0 and max_steps > 0:  # the rounds cycled or ran out: the dual method
+        code, steps, rows, _, zw, k = dual_active_set(c, lo, up, s, x_start, max_steps, tol)
+        rounds += steps
     n = x_start.shape[0]
     m_eq = a.shape[0]
     m = c.shape[0]

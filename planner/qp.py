@@ -441,6 +441,11 @@ class ActiveSetSolver:
         the smoother's soft problems); a singular one ends the solve with ``None``.
     max_rounds : int
         Cap on KKT solves (rounds) per call.
+    max_dual_steps : int
+        When the rounds cycle or run out: cap on the steps of Goldfarb and Idnani's dual
+        method (``_sk.dual_active_set``: the most violated row added at a time, a held row
+        released when its multiplier would change sign; it cannot cycle), which then
+        answers from the same start; 0 never runs it.
     primal_tol : float
         Allowed violation of a row or equality at the answer (absolute).
     dual_tol : float
@@ -457,6 +462,7 @@ class ActiveSetSolver:
         "_S",
         "_Y",
         "max_rounds",
+        "max_dual_steps",
         "primal_tol",
         "dual_tol",
     )
@@ -470,13 +476,14 @@ class ActiveSetSolver:
         u: np.ndarray,
         *,
         max_rounds: int = 8,
+        max_dual_steps: int = 200,
         primal_tol: float = 1e-9,
         dual_tol: float = 1e-9,
     ) -> None:
-        if max_rounds < 1 or not (primal_tol > 0 and dual_tol > 0):
+        if max_rounds < 1 or max_dual_steps < 0 or not (primal_tol > 0 and dual_tol > 0):
             raise InputError(
-                f"bad active-set settings max_rounds={max_rounds}, primal_tol={primal_tol}, "
-                f"dual_tol={dual_tol}"
+                f"bad active-set settings max_rounds={max_rounds}, "
+                f"max_dual_steps={max_dual_steps}, primal_tol={primal_tol}, dual_tol={dual_tol}"
             )
         n = H.shape[0]
         p = QpProblem(H=H, g=np.zeros(n), A=A, b=np.zeros(A.shape[0]), C=C, l=l, u=u)
@@ -499,6 +506,7 @@ class ActiveSetSolver:
         self._S = np.ascontiguousarray(p.C @ G[:n])
         self._Y = np.ascontiguousarray(Y)
         self.max_rounds = int(max_rounds)
+        self.max_dual_steps = int(max_dual_steps)
         self.primal_tol = float(primal_tol)
         self.dual_tol = float(dual_tol)
 
@@ -535,6 +543,7 @@ class ActiveSetSolver:
             self.primal_tol,
             self.dual_tol,
             STATIONARITY_TOL,
+            self.max_dual_steps,
         )
         if code != 0:
             return None

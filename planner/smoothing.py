@@ -112,8 +112,10 @@ _CACHE_SIZE = 8
 # captured from the planner), with 1e-12 they solved in 70-210 iterations. Problems whose
 # limits do not bind have terms ~1e3, where 1e-12 adds nothing to eps_abs.
 _JOINT_EPS_REL = 1e-12
-# KKT solves the active-set method of an axis may take before ProxQP takes over
+# KKT solves the active-set rounds of an axis may take before the dual method takes over,
+# and that method's steps before ProxQP does
 _ACTIVE_SET_ROUNDS = 8
+_ACTIVE_SET_DUAL_STEPS = 200
 
 
 @dataclass(frozen=True, slots=True)
@@ -551,7 +553,15 @@ class _Grid:
         s = self.active[k]
         if s is None:
             a = self.axes[k]
-            s = ActiveSetSolver(a.H, a.A, a.C, a.l, a.u, max_rounds=_ACTIVE_SET_ROUNDS)
+            s = ActiveSetSolver(
+                a.H,
+                a.A,
+                a.C,
+                a.l,
+                a.u,
+                max_rounds=_ACTIVE_SET_ROUNDS,
+                max_dual_steps=_ACTIVE_SET_DUAL_STEPS,
+            )
             self.active[k] = s
         return s
 

@@ -242,12 +242,14 @@ PARAMS = SmoothingParams(v_max_m_s=3.0, a_max_m_s2=2.5, z_min_m=1.0)
 
 
 def test_one_round_cap_falls_back_to_proxsuite(monkeypatch):
-    """When the active-set rounds run out the smoother runs ProxQP, unchanged: the same plan
-    as ProxQP gives, method "qp"; with the rounds it needs, "active_set" and the same plan."""
+    """When the active-set rounds run out (and the dual method is off) the smoother runs
+    ProxQP, unchanged: the same plan as ProxQP gives, method "qp"; with the rounds it needs,
+    "active_set" and the same plan."""
     multi = [c for c in chases(PARAMS, 30, 31) if c[2].method == "active_set"]
     multi = [c for c in multi if c[2].iterations >= 2]  # rounds summed over the axes
     assert multi
     monkeypatch.setattr(smoothing, "_ACTIVE_SET_ROUNDS", 1)
+    monkeypatch.setattr(smoothing, "_ACTIVE_SET_DUAL_STEPS", 0)
     fell_back = 0
     for w, v0, full in multi:
         capped = SplineSmoother(PARAMS).smooth(TIMES, w, P0, v0, A0)
@@ -267,8 +269,10 @@ def test_one_round_cap_falls_back_to_proxsuite(monkeypatch):
 
 def test_smoother_reports_the_path_and_keeps_soft_limit_semantics():
     """Binding but feasible chases: the path is reported; "active_set" ones are "solved"
-    with no limit widened and equal a tight ProxQP solve of the axis QPs; a start over the
-    speed limit still gets a plan, "solved_relaxed" with the excess reported."""
+    with no limit widened, or "solved_relaxed" with the excess reported (the dual method
+    answers starts that need a slack), and equal a tight ProxQP solve of the axis QPs; a
+    start over the speed limit still gets a plan, "solved_relaxed" with the excess
+    reported."""
     runs = chases(PARAMS, 30, 41)
     methods = {r.method for _, _, r in runs}
     assert methods <= {"closed_form", "active_set", "qp"} and "active_set" in methods
@@ -277,7 +281,11 @@ def test_smoother_reports_the_path_and_keeps_soft_limit_semantics():
         assert res.ok
         if res.method != "active_set":
             continue
-        assert res.status == "solved" and res.limit_excess == 0.0 and res.detail == "solved"
+        if res.status == "solved":
+            assert res.limit_excess == 0.0 and res.detail == "solved"
+        else:
+            assert res.status == "solved_relaxed" and res.limit_excess > 0.0
+            assert "relaxed" in res.detail
         state = state_rest.copy()
         state[1] = v0
         for k in range(3):
@@ -336,7 +344,7 @@ def test_the_fused_solve_equals_the_rounds_and_the_numpy_check():
             args = (s._C, s._l, s._u, s._S, x0, s.max_rounds, s.primal_tol, s.dual_tol)
             code, _, rows, _, zw, k = sk.active_set_rounds(*args)
             got = sk.active_set_solve(
-                s._H, s._A, *args[:4], s._G, s._Y, x0, g, b, *args[5:], STATIONARITY_TOL
+                s._H, s._A, *args[:4], s._G, s._Y, x0, g, b, *args[5:], STATIONARITY_TOL, 0
             )
             if code != 0:
                 assert got[0] == code
@@ -360,3 +368,30 @@ def test_the_fused_solve_equals_the_rounds_and_the_numpy_check():
             np.testing.assert_array_equal(got[4], z)
             assert abs(got[5] - qp.violation(x)) <= 1e-12 * scale
     assert verdicts[True] >= 5 and verdicts[False] >= 1
+
+
+@pytest.mark.parametrize("soft", [True, False])
+def test_the_dual_method_answers_where_the_rounds_cycle(soft):
+    """Where the rounds cycle or run out (``max_dual_steps=0`` gives None), Goldfarb and
+    Idnani's dual method answers: the full problem's optimality conditions hold from scratch,
+    the answer equals the independent KKT solve of its active set, and ProxSuite at tight
+    tolerances finds no better objective."""
+    rng = np.random.default_rng(41 if soft else 42)
+    covered = 0
+    for w, state, p_min, qp in binding_problems(rng, 60, soft=soft):
+        x_cf = closed_form(qp)
+        g, b = np.array(qp.g), np.array(qp.b)
+        if ActiveSetSolver(qp.H, qp.A, qp.C, qp.l, qp.u, max_dual_steps=0).solve(g, b, x_cf):
+            continue  # the rounds answer it: covered by the tests above
+        sol = ActiveSetSolver(qp.H, qp.A, qp.C, qp.l, qp.u).solve(g, b, x_cf)
+        if sol is None:
+            continue
+        covered += 1
+        assert_kkt_optimal(qp, sol)
+        x_ref = independent_reference(w, state, p_min, qp, np.asarray(sol.z))
+        np.testing.assert_allclose(sol.x, x_ref, rtol=0, atol=1e-9 * max(1.0, np.abs(x_ref).max()))
+        ref = solve_qp(qp, eps_abs=1e-10, eps_rel=1e-12, max_iter=2000, max_iter_in=200)
+        if ref.ok:
+            gain = np.abs(sol.z).sum() * ref.primal_residual
+            assert sol.objective <= ref.objective + gain + 1e-9 * max(1.0, abs(ref.objective))
+    assert covered >= 3

@@ -708,4 +708,4 @@ def test_the_trusted_entry_equals_the_checked_one():
         methods.add(got.method)
         assert (got.status, got.method, got.cost) == (want.status, want.method, want.cost)
         np.testing.assert_array_equal(got.trajectory.coefficients, want.trajectory.coefficients)
-    assert {"closed_form", "active_set", "qp"} <= methods
+    assert {"closed_form", "active_set"} <= methods
