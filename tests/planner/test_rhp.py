@@ -317,10 +317,14 @@ def test_qp_failure_keeps_the_previous_plan(monkeypatch):
     assert res.replanned and res.plan is not None and res.plan.t0_s == 2.6
 
 
-def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so():
-    # the chase needs more than 0.5 m/s, so the closed form breaks the limit and the QP runs;
+def test_solver_that_does_not_converge_falls_back_to_a_hold_and_says_so(monkeypatch):
+    # the chase needs more than 0.5 m/s, so the closed form breaks the limit and the QP runs
+    # (the active set's rounds do not verify; its dual method, which would, is off here);
     # one ProxQP iteration cannot reach 1e-7 for it: a real, unmodified solver failure;
     # braking to a hover where the vehicle is (here: at rest) still solves
+    from darhp.planner import smoothing
+
+    monkeypatch.setattr(smoothing, "_ACTIVE_SET_DUAL_STEPS", 0)
     one_iter = SmoothingParams(qp_max_iter=1, v_max_m_s=0.5)
     rhp = RecedingHorizonPlanner(PlannerConfig(smoothing=one_iter))
     res = rhp.step(history(0.0), 0.0, START)
