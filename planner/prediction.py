@@ -153,7 +153,7 @@ def _clean(history: Sequence[StampedPose]) -> tuple[list[StampedPose], list[floa
     of (duplicates dropped, out-of-order arrivals)."""
     stamps = [float(o.stamp_s) for o in history]
     if all(map(operator.lt, stamps, stamps[1:])):  # the usual case: nothing to do
-        return list(history), stamps, 0, 0
+        return history if isinstance(history, list) else list(history), stamps, 0, 0
     out_of_order = sum(1 for a, b in zip(stamps[:-1], stamps[1:]) if b < a)
     by_stamp: dict[float, StampedPose] = {}
     for obs in history:
@@ -207,6 +207,8 @@ class _Observations:
         self,
         t: np.ndarray,
         p: np.ndarray,
+        t_ref: float,
+        n_recent: int,
         newest: StampedPose,
         n_dup: int,
         n_ooo: int,
@@ -214,8 +216,8 @@ class _Observations:
         stale: bool,
     ) -> None:
         self.t, self.p, self.newest = t, p, newest
-        self.t_ref = float(t[-1])
-        self.n_recent = len(t)
+        self.t_ref = t_ref
+        self.n_recent = n_recent
         self.n_dup, self.n_ooo, self.age, self.stale = n_dup, n_ooo, age, stale
 
     def kernel_args(self, params: PredictionParams) -> tuple[Any, ...]:
@@ -276,10 +278,13 @@ def _observations(
     first = max(0, len(ordered) - params.max_observations)
     while stamps[first] < t_ref - params.window_s:  # sorted: the window is a suffix
         first += 1
-    t = np.array(stamps[first:], dtype=np.float64)
-    p = np.array([o.pose.p_enu_m for o in ordered[first:]], dtype=np.float64)
+    recent = ordered[first:] if first else ordered
+    t = np.array(stamps[first:] if first else stamps, dtype=np.float64)
+    p = np.array([o.pose.p_enu_m for o in recent], dtype=np.float64)
     age = 0.0 if now_s is None else float(now_s) - t_ref
-    return _Observations(t, p, ordered[-1], n_dup, n_ooo, age, age > params.stale_after_s)
+    return _Observations(
+        t, p, t_ref, len(recent), ordered[-1], n_dup, n_ooo, age, age > params.stale_after_s
+    )
 
 
 def predict_constant_velocity(

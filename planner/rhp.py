@@ -73,7 +73,6 @@ reads a clock. Same inputs give the same plan (no randomness anywhere).
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -1058,11 +1057,9 @@ class RecedingHorizonPlanner:
             return StepResult(
                 False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)", None, acc
             )
-        return dataclasses.replace(
-            self._replan(
-                history, now, vehicle, tuple(ReasonPiece(t, x) for t, x in said.items()), acc
-            ),
-            triggers=tuple(said),
+        # the result names the triggers (StepResult.triggers: ctx.trigger_kinds)
+        return self._replan(
+            history, now, vehicle, tuple(ReasonPiece(t, x) for t, x in said.items()), acc
         )
 
     def _no_observations(self) -> StepResult:
@@ -1085,10 +1082,7 @@ class RecedingHorizonPlanner:
         if len(history) == 0:
             return self._no_observations()
         acc = self._acc.update(history)
-        return dataclasses.replace(
-            self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc),
-            triggers=(Trigger.FORCED,),
-        )
+        return self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc)
 
     # -------------------------------------------------------------- internals
     @staticmethod
@@ -1269,7 +1263,7 @@ class RecedingHorizonPlanner:
             notes=notes,
             times=times,
             fit=fit,
-            actor_poses=[Pose._trusted(p, fit.q_wxyz) for p in feet],  # as fit.poses_at
+            feet=feet,
             centres=centres,
             layers=layers,
             lam=lam,
@@ -1578,6 +1572,7 @@ class RecedingHorizonPlanner:
                 f"{why.detail}; keeping the previous plan",
                 ctx.acc,
                 infeasible=why,
+                triggers=ctx.trigger_kinds,
                 notes=ctx.note_kinds,
             )
         n = len(ctx.layers)
@@ -1602,6 +1597,7 @@ class RecedingHorizonPlanner:
             ctx.acc,
             hold=True,
             infeasible=why,
+            triggers=ctx.trigger_kinds,
             notes=ctx.note_kinds,
         )
 
@@ -1772,7 +1768,16 @@ class RecedingHorizonPlanner:
         self._acc.reset(ctx.fit)
         self._pending.clear()
         self.counters["replans"] += 1
-        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why, notes=report.notes)
+        return StepResult(
+            True,
+            plan,
+            ctx.reason,
+            None,
+            ctx.acc,
+            infeasible=why,
+            triggers=ctx.trigger_kinds,
+            notes=report.notes,
+        )
 
 
 @dataclass(slots=True)
@@ -1785,7 +1790,7 @@ class _Ctx:
     notes: list[ReasonPiece]  # what happened on the way, in order (the reason after them)
     times: np.ndarray
     fit: MotionFit
-    actor_poses: list[Pose]
+    feet: np.ndarray  # (N, 3) predicted body origins at t_1..t_N
     centres: np.ndarray
     layers: list[np.ndarray]
     lam: float
@@ -1803,10 +1808,25 @@ class _Ctx:
     r_used: float = 0.0
     blocked_vp: int = 0
     blocked_steps: int = 0
+    poses: list[Pose] | None = None  # actor_poses, once the scorer asked for them
+
+    @property
+    def actor_poses(self) -> list[Pose]:
+        """The predicted actor poses at t_1..t_N (as ``fit.poses_at``), made when the scorer
+        first renders: a replan that renders nothing (lambda 0, no actor cloud) never needs
+        them."""
+        if self.poses is None:
+            q = self.fit.q_wxyz
+            self.poses = [Pose._trusted(p, q) for p in self.feet]
+        return self.poses
 
     @property
     def pieces(self) -> tuple[ReasonPiece, ...]:
         return (*self.triggers, *self.notes)
+
+    @property
+    def trigger_kinds(self) -> tuple[Trigger, ...]:
+        return tuple(p.kind for p in self.triggers if isinstance(p.kind, Trigger))
 
     @property
     def note_kinds(self) -> tuple[Note, ...]:
