@@ -365,6 +365,8 @@ def summarise(
         for k, v in goals.items()
         if k.removesuffix("_median_ms") in stages
     }
+    if n_points in TARGET_TOTAL_MS and cpu:  # the whole call, bookkeeping included
+        met["whole_call_cpu_median_ms"] = float(np.median(cpu)) <= TARGET_TOTAL_MS[n_points]
     if n_points in TARGET_MAP_PREPARE_MS and prep_infos:
         met["map_prepare_cpu_ms"] = run["map_prepare_cpu_ms"] <= TARGET_MAP_PREPARE_MS[n_points]
     run["goals_met"] = met
@@ -515,10 +517,17 @@ def _load_range(run: dict[str, Any]) -> str | None:
     return f"{min(v):.2f}-{max(v):.2f}" if v else None
 
 
+def _calibration_range(run: dict[str, Any]) -> str | None:
+    """The rounds' calibration times (a fixed sort, ms: larger is a slower core) min-max."""
+    cal = run.get("rounds", {}).get("calibration_ms")
+    return f"{min(cal):.2f}-{max(cal):.2f}" if cal else None
+
+
 def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """The headline table: per map size the preparation (wall and this thread's CPU time:
-    other jobs on the core inflate only the first), the stage medians and the whole replan
-    against the targets (ms)."""
+    other jobs on the core inflate only the first), the stage medians and their total (first
+    stage to last) against the targets, and the whole ``replan`` call's CPU time (the
+    planner's bookkeeping around the stages included), ms."""
     cols = [
         "points",
         "map prepare (LODs + field), wall",
@@ -532,9 +541,11 @@ def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "predict",
         "total median",
         "target",
+        "whole call (CPU)",
         "total p95",
         "total: round medians min-max",
         "load 1m (rounds)",
+        "calibration ms (rounds)",
         "views rendered",
     ]
     rows = []
@@ -557,9 +568,11 @@ def _table(runs: list[dict[str, Any]]) -> dict[str, Any]:
                 med.get("predict"),
                 med.get("total"),
                 r["targets"]["total_median_ms"],
+                (r.get("replan_cpu_ms") or {}).get("median"),
                 st["total"]["p95"] if "total" in st else None,
                 _range(r, "total"),
                 _load_range(r),
+                _calibration_range(r),
                 r["views_scored_mean"],
             ]
         )
