@@ -67,8 +67,11 @@ def dt1d(f, n, d, v, z):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no cover - compiled
-    """(nx, ny, nz) uint16: floor(mm) distance from each cell centre to the nearest obstacle
+def edt_mm_float(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no cover - compiled
+    """``edt_mm`` in float64 arithmetic (``dt1d``), for grids with an axis longer than
+    ``EDT_INT_MAX_CELLS``, where the integer products of ``dt1d_int`` could overflow.
+
+    (nx, ny, nz) uint16: floor(mm) distance from each cell centre to the nearest obstacle
     cell centre (column c's obstacle cells are z in [col_zlo[c], col_zhi[c]]); squared cell
     distances >= cap2 are treated as "far" and stored as cap_mm (still a lower bound).
 
@@ -110,6 +113,114 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
                     out[x, y, k] = cap_mm
                 else:
                     mm = math.floor(math.sqrt(d[x]) * scale)
+                    out[x, y, k] = min(mm, cap_mm)
+    return out
+
+
+EDT_INT_MAX_CELLS = 1 << 20  # longest axis for dt1d_int: its products stay below 2**62
+
+
+@njit(cache=True, nogil=True, inline="always")
+def dt1d_int(f, n, d, v, h, zn, zd):  # pragma: no cover - compiled
+    """``dt1d`` in exact integer arithmetic: the lower envelope of the parabolas
+    (q - p)**2 + f[p] over the sites p with f[p] >= 0 (int64; -1: no site), evaluated at
+    q = 0..n-1 into d[:n] int64 (-1 everywhere when there is no site). The envelope's
+    parabolas are v[:k+1] with heights h = f[p] + p*p; the boundary between envelope
+    parabolas j-1 and j is the fraction zn[j] / zd[j] (zd > 0), compared by cross
+    multiplication: no division, no rounding. Needs n <= EDT_INT_MAX_CELLS and
+    f < 2**31 (|products| < 2**62). v, h, zn, zd: (n,) int64 scratch."""
+    k = -1
+    for q in range(n):
+        fq = f[q]
+        if fq < 0:
+            continue
+        hq = fq + q * q
+        if k < 0:
+            k = 0
+            v[0] = q
+            h[0] = hq
+            continue
+        num = hq - h[k]
+        den = 2 * (q - v[k])
+        while k > 0 and num * zd[k] <= zn[k] * den:
+            k -= 1
+            num = hq - h[k]
+            den = 2 * (q - v[k])
+        k += 1
+        v[k] = q
+        h[k] = hq
+        zn[k] = num
+        zd[k] = den
+    if k < 0:
+        for q in range(n):
+            d[q] = -1
+        return
+    m = k
+    k = 0
+    nxt_n = zn[1] if m > 0 else 0
+    nxt_d = zd[1] if m > 0 else 1
+    for q in range(n):
+        while k < m and nxt_n < q * nxt_d:
+            k += 1
+            if k < m:
+                nxt_n = zn[k + 1]
+                nxt_d = zd[k + 1]
+        dq = q - v[k]
+        d[q] = dq * dq + (h[k] - v[k] * v[k])
+
+
+@njit(cache=True, nogil=True)
+def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no cover - compiled
+    """(nx, ny, nz) uint16: floor(mm) distance from each cell centre to the nearest obstacle
+    cell centre (column c's obstacle cells are z in [col_zlo[c], col_zhi[c]]); squared cell
+    distances >= cap2 are treated as "far" and stored as cap_mm (still a lower bound).
+
+    Separable (Felzenszwalb-Huttenlocher): the z pass is closed-form (a column's obstacle
+    cells are one interval), then exact integer 1-D transforms (``dt1d_int``) along y and
+    along x. The intermediate is kept z-major, (nz, ny, nx), so that the x lines are
+    contiguous. The squared distances are exact integers, so the result is that of
+    ``edt_mm_float`` (the float64 transform, used here for an axis longer than
+    ``EDT_INT_MAX_CELLS``) cell for cell."""
+    nmax = max(nx, ny, nz)
+    if nmax > EDT_INT_MAX_CELLS:
+        return edt_mm_float(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm)
+    g = np.empty((nz, ny, nx), np.int32)
+    f = np.empty(nmax, np.int64)
+    d = np.empty(nmax, np.int64)
+    v = np.empty(nmax, np.int64)
+    h = np.empty(nmax, np.int64)
+    zn = np.empty(nmax + 1, np.int64)
+    zd = np.empty(nmax + 1, np.int64)
+    for x in range(nx):
+        base = x * ny
+        for k in range(nz):
+            for y in range(ny):
+                lo = col_zlo[base + y]
+                if lo < 0:
+                    f[y] = -1
+                else:
+                    hi = col_zhi[base + y]
+                    dz = np.int64(lo - k if k < lo else (k - hi if k > hi else 0))
+                    val = dz * dz
+                    f[y] = -1 if val >= cap2 else val
+            dt1d_int(f, ny, d, v, h, zn, zd)
+            for y in range(ny):
+                dy = d[y]
+                g[k, y, x] = cap2 if (dy < 0 or dy >= cap2) else np.int32(dy)
+    out = np.empty((nx, ny, nz), np.uint16)
+    scale = voxel_m * 1000.0
+    for y in range(ny):
+        for k in range(nz):
+            for x in range(nx):
+                val = g[k, y, x]
+                f[x] = -1 if val >= cap2 else np.int64(val)
+            dt1d_int(f, nx, d, v, h, zn, zd)
+            for x in range(nx):
+                dx = d[x]
+                if dx < 0 or dx >= cap2:
+                    out[x, y, k] = cap_mm
+                else:
+                    mm = math.floor(math.sqrt(np.float64(dx)) * scale)
                     out[x, y, k] = min(mm, cap_mm)
     return out
 

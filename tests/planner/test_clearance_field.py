@@ -186,6 +186,27 @@ def test_edt_is_the_integer_brute_force_exactly():
         np.testing.assert_array_equal(f.edt_mm, want.astype(np.uint16))
 
 
+def test_integer_edt_is_the_float_transform_cell_for_cell():
+    """``edt_mm`` (exact integer Felzenszwalb-Huttenlocher) against the float64 transform
+    it replaced (``edt_mm_float``, kept for axes beyond ``EDT_INT_MAX_CELLS``): random
+    column intervals with empty columns and whole empty lines, on uneven grids, with a cap
+    that bites and one that does not."""
+    from darhp.planner import _clearance_kernels as ck
+
+    rng = np.random.default_rng(17)
+    for nx, ny, nz, p_empty in ((23, 31, 17, 0.3), (40, 9, 26, 0.9), (5, 64, 3, 0.0)):
+        lo = rng.integers(0, nz, nx * ny).astype(np.int32)
+        hi = np.minimum(lo + rng.integers(0, 4, nx * ny), nz - 1).astype(np.int32)
+        empty = rng.random(nx * ny) < p_empty
+        empty.reshape(nx, ny)[nx // 2, :] = True  # a line without any site
+        lo[empty] = -1
+        hi[empty] = -1
+        for cap2 in (2**31 - 1, 40):
+            cap_mm = int(min(ck.MM_CAP, math.floor(math.sqrt(cap2) * 0.3 * 1000.0)))
+            args = (lo, hi, nx, ny, nz, 0.3, np.int32(cap2), cap_mm)
+            np.testing.assert_array_equal(ck.edt_mm(*args), ck.edt_mm_float(*args))
+
+
 def test_points_runs_and_columns_are_the_lexsort_reference(world):
     """The compiled counting sort orders the points as ``np.lexsort((z, column))`` (stable),
     and the column z-ranges and filled runs follow from the occupied cells."""
