@@ -67,7 +67,9 @@ def dt1d(f, n, d, v, z):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def edt_mm_float(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no cover - compiled
+def edt_mm_float(
+    col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm
+):  # pragma: no cover - compiled
     """``edt_mm`` in float64 arithmetic (``dt1d``), for grids with an axis longer than
     ``EDT_INT_MAX_CELLS``, where the integer products of ``dt1d_int`` could overflow.
 
