@@ -248,17 +248,89 @@ def scan_points(pts):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _insertion_sort_by_z(points, a, e):  # pragma: no cover - compiled
+    """Stable insertion sort of the rows ``points[a:e]`` by z (fast when nearly sorted)."""
+    for j in range(a + 1, e):
+        zo = points[j, 2]
+        if points[j - 1, 2] <= zo:
+            continue
+        r0 = points[j, 0]
+        r1 = points[j, 1]
+        u = j - 1
+        while u >= a and points[u, 2] > zo:
+            points[u + 1, 0] = points[u, 0]
+            points[u + 1, 1] = points[u, 1]
+            points[u + 1, 2] = points[u, 2]
+            u -= 1
+        points[u + 1, 0] = r0
+        points[u + 1, 1] = r1
+        points[u + 1, 2] = zo
+
+
+@njit(cache=True, nogil=True)
+def _sort_column_by_z(points, a, e, scratch, keys, count):  # pragma: no cover - compiled
+    """Sort the rows ``points[a:e]`` by z, stably (ties keep their order). Short runs: an
+    insertion sort. Long ones: a stable bucket sort on ``floor((z - z_min) * (m - 1) /
+    (z_max - z_min))`` (monotone in z, about one point per bucket), then the insertion sort
+    finishes inside the buckets; a run whose buckets are crowded is merge-sorted instead.
+    scratch (>= m, 3), keys (>= m,), count (>= m + 1,) are work space."""
+    m = e - a
+    if m < 2:
+        return
+    if m <= 32:
+        _insertion_sort_by_z(points, a, e)
+        return
+    z_lo = points[a, 2]
+    z_hi = points[a, 2]
+    for j in range(a + 1, e):
+        z_lo = min(z_lo, points[j, 2])
+        z_hi = max(z_hi, points[j, 2])
+    if not z_hi > z_lo:
+        return  # one height: already in order
+    inv = (m - 1) / (z_hi - z_lo)
+    count[: m + 1] = 0
+    for j in range(m):
+        key = min(max(np.int64(math.floor((points[a + j, 2] - z_lo) * inv)), 0), m - 1)
+        keys[j] = key
+        count[key + 1] += 1
+    crowded = 0
+    for b in range(m):
+        crowded = max(crowded, count[b + 1])
+        count[b + 1] += count[b]
+    if crowded > 32:
+        perm = np.argsort(points[a:e, 2], kind="mergesort")
+        seg = points[a:e][perm]
+        points[a:e] = seg
+        return
+    for j in range(m):
+        p = count[keys[j]]
+        scratch[p, 0] = points[a + j, 0]
+        scratch[p, 1] = points[a + j, 1]
+        scratch[p, 2] = points[a + j, 2]
+        count[keys[j]] = p + 1
+    for j in range(m):
+        points[a + j, 0] = scratch[j, 0]
+        points[a + j, 1] = scratch[j, 1]
+        points[a + j, 2] = scratch[j, 2]
+    _insertion_sort_by_z(points, a, e)
+
+
+@njit(cache=True, nogil=True)
 def sort_columns(pts, origin, s, nx, ny, nz):  # pragma: no cover - compiled
     """Bin the points ``pts`` (P, 3) float64 into the grid's cells
     (``floor((p - origin) / s)``) and order them by column ``ix * ny + iy``, then by z, ties
-    kept in input order (``np.lexsort((pts[:, 2], col))``): a stable counting sort by column,
-    then a stable sort by z inside each column. Returns (the sorted points (P, 3) float64,
-    col_start (nx * ny + 1,) int64, col_zlo, col_zhi (nx * ny,) int32, the filled runs (R, 2)
-    int32 with their column run_col (R,) int64, ok); ok is False when a point falls outside
-    the grid."""
+    kept in input order (``np.lexsort((pts[:, 2], col))``): stable counting sorts that move
+    the points themselves, by x slab (few output streams), then by column inside each slab
+    (in cache), never gathering in random order; then a stable sort by z inside each
+    column. Returns (the sorted
+    points (P, 3) float64, col_start (nx * ny + 1,) int64, col_zlo, col_zhi (nx * ny,)
+    int32, the filled runs (R, 2) int32 with their column run_col (R,) int64, ok); ok is
+    False when a point falls outside the grid."""
     n = pts.shape[0]
     ncol = nx * ny
-    col = np.empty(n, np.int64)
+    cell_x = np.empty(n, np.int64)
+    cell_y = np.empty(n, np.int64)
+    x_start = np.zeros(nx + 1, np.int64)
     col_start = np.zeros(ncol + 1, np.int64)
     col_zlo = np.full(ncol, -1, np.int32)
     col_zhi = np.full(ncol, -1, np.int32)
@@ -276,47 +348,46 @@ def sort_columns(pts, origin, s, nx, ny, nz):  # pragma: no cover - compiled
                 np.zeros(0, np.int64),
                 False,
             )
-        col[i] = cx * ny + cy
+        cell_x[i] = cx
+        cell_y[i] = cy
+        x_start[cx + 1] += 1
         col_start[cx * ny + cy + 1] += 1
+    for c in range(nx):
+        x_start[c + 1] += x_start[c]
     for c in range(ncol):
         col_start[c + 1] += col_start[c]
-    pos = col_start[:ncol].copy()
-    order = np.empty(n, np.int64)
-    zs = np.empty(n)  # z in column order (the sort key, read in sequence)
+    # by x slab first (few output streams), then by column inside each slab (in cache)
+    pos = x_start[:nx].copy()
+    slab = np.empty((n, 3))
+    slab_y = np.empty(n, np.int64)
     for i in range(n):
-        c = col[i]
-        order[pos[c]] = i
-        zs[pos[c]] = pts[i, 2]
-        pos[c] += 1
-    # z order inside each column (stable): insertion sort for short columns, merge sort else
-    for c in range(ncol):
-        a = col_start[c]
-        e = col_start[c + 1]
-        if e - a < 2:
-            continue
-        if e - a <= 32:
-            for j in range(a + 1, e):
-                o = order[j]
-                zo = zs[j]
-                u = j - 1
-                while u >= a and zs[u] > zo:
-                    order[u + 1] = order[u]
-                    zs[u + 1] = zs[u]
-                    u -= 1
-                order[u + 1] = o
-                zs[u + 1] = zo
-        else:
-            perm = np.argsort(zs[a:e], kind="mergesort")
-            seg = order[a:e][perm]
-            zseg = zs[a:e][perm]
-            order[a:e] = seg
-            zs[a:e] = zseg
+        c = cell_x[i]
+        p = pos[c]
+        slab[p, 0] = pts[i, 0]
+        slab[p, 1] = pts[i, 1]
+        slab[p, 2] = pts[i, 2]
+        slab_y[p] = cell_y[i]
+        pos[c] = p + 1
     points = np.empty((n, 3))
-    for j in range(n):
-        o = order[j]
-        points[j, 0] = pts[o, 0]
-        points[j, 1] = pts[o, 1]
-        points[j, 2] = zs[j]
+    pos = col_start[:ncol].copy()
+    for cx in range(nx):
+        base = cx * ny
+        for j in range(x_start[cx], x_start[cx + 1]):
+            c = base + slab_y[j]
+            p = pos[c]
+            points[p, 0] = slab[j, 0]
+            points[p, 1] = slab[j, 1]
+            points[p, 2] = slab[j, 2]
+            pos[c] = p + 1
+    # z order inside each column (stable)
+    longest = 0
+    for c in range(ncol):
+        longest = max(longest, col_start[c + 1] - col_start[c])
+    scratch = np.empty((longest, 3))
+    keys = np.empty(longest, np.int64)
+    count = np.empty(longest + 1, np.int64)
+    for c in range(ncol):
+        _sort_column_by_z(points, col_start[c], col_start[c + 1], scratch, keys, count)
     # z-range of each column and the gaps between its occupied cells (the filled runs)
     n_runs = 0
     for c in range(ncol):
@@ -324,11 +395,11 @@ def sort_columns(pts, origin, s, nx, ny, nz):  # pragma: no cover - compiled
         e = col_start[c + 1]
         if e == a:
             continue
-        col_zlo[c] = np.int32(math.floor((zs[a] - origin[2]) / s))
-        col_zhi[c] = np.int32(math.floor((zs[e - 1] - origin[2]) / s))
+        col_zlo[c] = np.int32(math.floor((points[a, 2] - origin[2]) / s))
+        col_zhi[c] = np.int32(math.floor((points[e - 1, 2] - origin[2]) / s))
         prev = col_zlo[c]
         for j in range(a + 1, e):
-            cz = np.int64(math.floor((zs[j] - origin[2]) / s))
+            cz = np.int64(math.floor((points[j, 2] - origin[2]) / s))
             if cz - prev > 1:
                 n_runs += 1
             prev = cz
@@ -342,7 +413,7 @@ def sort_columns(pts, origin, s, nx, ny, nz):  # pragma: no cover - compiled
             continue
         prev = np.int64(col_zlo[c])
         for j in range(a + 1, e):
-            cz = np.int64(math.floor((zs[j] - origin[2]) / s))
+            cz = np.int64(math.floor((points[j, 2] - origin[2]) / s))
             if cz - prev > 1:
                 runs[r, 0] = prev + 1
                 runs[r, 1] = cz - 1

@@ -234,6 +234,32 @@ def test_points_runs_and_columns_are_the_lexsort_reference(world):
     assert f.n_filled_cells == sum(b - a + 1 for a, b in runs)
 
 
+def test_long_columns_sort_as_the_lexsort_reference():
+    """Columns of over 32 points take the bucket sort (or, where its buckets crowd, the merge
+    sort): uniform tall columns, a dense cluster with outliers, one height repeated, exact
+    ties in z, all in random input order; the order is ``np.lexsort((z, column))``."""
+    rng = np.random.default_rng(23)
+    tall = np.column_stack([np.full(500, 0.1), np.full(500, 0.1), rng.uniform(0, 6, 500)])
+    cluster = np.column_stack(
+        [
+            np.full(300, 0.6),
+            np.full(300, 0.1),
+            np.r_[rng.normal(1.0, 1e-4, 290), rng.uniform(0, 6, 10)],
+        ]
+    )
+    flat = np.column_stack([rng.uniform(1.0, 1.2, (80, 2)), np.full(80, 2.0)])
+    ties = np.column_stack([rng.uniform(0.01, 0.24, (200, 2)), rng.integers(0, 8, 200) * 0.5])
+    pts = np.concatenate([tall, cluster, flat, ties, rng.uniform(-1, 2, (100, 3))])
+    pts = pts[rng.permutation(len(pts))]
+    f = build_clearance_field(pts, voxel_m=0.25, pad_m=0.5)
+    _, ny, _ = f.shape
+    cells = np.floor((pts - f.origin_enu_m) / f.voxel_m).astype(np.int64)
+    col = cells[:, 0] * ny + cells[:, 1]
+    assert np.bincount(col).max() > 32
+    order = np.lexsort((pts[:, 2], col))
+    np.testing.assert_array_equal(f.points, pts[order])
+
+
 def test_empty_map_is_free():
     f = build_clearance_field(np.zeros((0, 3)))
     assert f.empty and f.n_points == 0 and f.n_filled_cells == 0
