@@ -364,7 +364,51 @@ def near_cells(keys, todo, n_q, sy, sz):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
+def ring_search(
+    m, kx, ky, kz, sx, sy, sz, ukeys, starts, px, py, pz, k, cell_m, face_m, max_m
+):  # pragma: no cover - compiled
+    """``knn_pass``'s search for a query its 27 cells did not settle: the cubes of
+    (2R + 1)**3 cells around the query's cell (key coordinates kx, ky, kz of the sorted grid
+    ``ukeys`` / ``starts``, strides sx, sy, sz), R = 2, 3, ..., until the k-th smallest
+    squared distance bk (the same float32 sums as ``knn_pass``; the query is point m) is at
+    most g**2, g = (R * cell_m + face_m) * (1 - 1e-9) the distance to the cube's boundary
+    (``face_m``: to the nearest face of its own cell), or g >= max_m. Returns (bk, g)."""
+    qx = px[m]
+    qy = py[m]
+    qz = pz[m]
+    best = np.empty(k)
+    r = 2
+    while True:
+        best[:] = np.inf
+        for cx in range(max(kx - r, 0), min(kx + r, sx - 1) + 1):
+            for cy in range(max(ky - r, 0), min(ky + r, sy - 1) + 1):
+                base = (cx * sy + cy) * sz
+                j = np.searchsorted(ukeys, base + max(kz - r, 0))
+                top = base + min(kz + r, sz - 1)
+                while j < ukeys.shape[0] and ukeys[j] <= top:
+                    for mm in range(starts[j], starts[j + 1]):
+                        if mm == m:
+                            continue
+                        dx = px[mm] - qx
+                        dy = py[mm] - qy
+                        dz = pz[mm] - qz
+                        d2 = np.float64(dx * dx + dy * dy + dz * dz)
+                        if d2 < best[k - 1]:
+                            t = k - 1
+                            while t > 0 and best[t - 1] > d2:
+                                best[t] = best[t - 1]
+                                t -= 1
+                            best[t] = d2
+                    j += 1
+        g = (r * cell_m + face_m) * (1.0 - 1e-9)
+        bk = best[k - 1]
+        if bk <= g * g or g >= max_m:
+            return bk, g
+        r += 1
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def knn_pass(xyz, todo, cell_m, k, max_m, out, widen):  # pragma: no cover - compiled
     """One pass of the exact k-th neighbour search behind ``render.splat_radii``
     (1 <= k <= KNN_K_MAX).
 
@@ -379,8 +423,11 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
     a relative 1e-9 against rounding): then ``out[i]`` is ``sqrt(r_k) / sqrt(k / pi)``
     (float32; the spacing of a surface sampled on a grid), or -1 when r_k > ``max_m``
     (also when g >= max_m and nothing settles within it), and ``todo[i]`` is cleared.
-    Other queries are left for a pass with larger cells. Returns the number settled, or
-    -1 (nothing done) when the cloud spans more than 2**20 - 3 cells on an axis.
+    With ``widen`` and every point gridded (not the few-queries case below), a query its
+    27 cells do not settle searches cubes of 5**3, 7**3, ... cells of the same grid
+    (``ring_search``) until it settles: one pass settles every query. Otherwise such
+    queries are left for a pass with larger cells. Returns the number settled, or -1
+    (nothing done) when the cloud spans more than 2**20 - 3 cells on an axis.
     """
     n = xyz.shape[0]
     if n == 0:
@@ -424,7 +471,8 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
             n_q += 1
     if n_q == 0:
         return 0
-    if 108 * n_q < n:
+    full = 108 * n_q >= n  # every point is gridded (unsettled queries may search wider)
+    if not full:
         # few queries (a late pass): grid only the points in the 27 cells around a query's
         # cell, found with a hash set of those cells' keys
         sel = near_cells(keys, todo, n_q, sy, sz)
@@ -566,14 +614,34 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
                 # search again without it
                 bound = np.inf
             # the distance to the 27 cells' boundary: one cell plus the nearest own face
-            g = cell_m + max(
+            face = max(
                 0.0,
                 min(
                     min(gxs[0], gxs[2]),
                     min(min(gys[0], gys[2]), min(fz - z_lo, z_lo + cell_m - fz)),
                 ),
             )
-            g *= 1.0 - 1e-9
+            g = (cell_m + face) * (1.0 - 1e-9)
+            if bk > g * g and g < max_m and full and widen:
+                # not settled by its 27 cells: search wider in this grid (rings of cells)
+                bk, g = ring_search(
+                    m,
+                    ixyz[o, 0] - mn0 + 1,
+                    ixyz[o, 1] - mn1 + 1,
+                    ixyz[o, 2] - mn2 + 1,
+                    mx0 - mn0 + 3,
+                    sy,
+                    sz,
+                    ukeys,
+                    starts,
+                    px,
+                    py,
+                    pz,
+                    k,
+                    cell_m,
+                    face,
+                    max_m,
+                )
             if bk <= g * g:
                 prev = m
                 prev_bk = bk

@@ -263,7 +263,9 @@ def _first_pass_settles_few(pts: np.ndarray, cell: float, knn_k: int, max_m: flo
         if m == 0:
             continue
         out = np.full(len(slab), np.nan, np.float32)
-        settled += max(_k.knn_pass(slab, todo, float(cell), int(knn_k), float(max_m), out), 0)
+        settled += max(
+            _k.knn_pass(slab, todo, float(cell), int(knn_k), float(max_m), out, False), 0
+        )
         tried += m
     return tried > 0 and settled < 0.8 * tried
 
@@ -281,11 +283,10 @@ def splat_radii(
     k-th nearest other point (``r_k / sqrt(k / pi)``) and ``max_spacing_m`` where r_k
     exceeds ``max_spacing_m`` (or the cloud has at most k points).
 
-    The search is exact (``_render_kernels.knn_pass``): a first pass with cells of
-    4 * ``min_spacing_m`` (the voxel of a downsampled cloud) settles the points whose k
-    neighbours lie within its 27 cells, and each further pass doubles the cell for the
-    points left, up to ``max_spacing_m``: dense regions are searched with small cells,
-    sparse ones with large."""
+    The search is exact (``_render_kernels.knn_pass``): one pass with cells of
+    4 * ``min_spacing_m`` (the voxel of a downsampled cloud; twice that where a pilot on a
+    few slabs finds the cloud sparser) settles the points whose k neighbours lie within
+    their 27 cells, and searches wider cubes of the same grid for the few others."""
     if not 1 <= knn_k <= _k.KNN_K_MAX:
         raise InputError(f"knn_k = {knn_k}; expected 1..{_k.KNN_K_MAX}")
     pts = np.ascontiguousarray(xyz, dtype=np.float32)
@@ -302,7 +303,10 @@ def splat_radii(
             last = cell >= max_spacing_m
             if last:  # every point settles: its 27 cells reach beyond max_spacing_m
                 cell = max_spacing_m * (1.0 + 1e-6)
-            if _k.knn_pass(pts, todo, float(cell), int(knn_k), float(max_spacing_m), out) < 0:
+            n_done = _k.knn_pass(
+                pts, todo, float(cell), int(knn_k), float(max_spacing_m), out, True
+            )
+            if n_done < 0:
                 raise InputError(
                     "cloud too extended for the spacing search (over 2^20 cells per axis)"
                 )

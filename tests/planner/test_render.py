@@ -408,16 +408,30 @@ def test_splat_radii_are_the_brute_force_kth_neighbour():
             )
             want = (0.5 * 2.0 * _spacing_brute_force(xyz, k, max_m)).astype(np.float32)
             np.testing.assert_array_equal(got, want)
-    # a pass with few queries grids only the points around them: the same answers
+    # one pass that grids every point settles every query: those its 27 cells do not settle
+    # search rings of cells further out (ring_search), with the brute-force answers
+    want = _spacing_brute_force(xyz, 6, 0.6)
     full = np.full(len(xyz), np.nan, np.float32)
-    K.knn_pass(xyz, np.ones(len(xyz), bool), 0.3, 6, 0.6, full)
+    assert K.knn_pass(xyz, np.ones(len(xyz), bool), 0.1, 6, 0.6, full, True) == len(xyz)
+    np.testing.assert_array_equal(np.where(full < 0, np.float32(0.6), np.minimum(full, 0.6)), want)
+    # without widening (the pilot's pass) some are left, and those settled agree
+    narrow = np.full(len(xyz), np.nan, np.float32)
+    todo = np.ones(len(xyz), bool)
+    n_narrow = K.knn_pass(xyz, todo, 0.1, 6, 0.6, narrow, False)
+    assert 0 < n_narrow < len(xyz) and np.isnan(narrow[todo]).all()
+    np.testing.assert_array_equal(narrow[~todo], full[~todo])
+    # a pass with few queries grids only the points around them: the same answers for the
+    # queries it settles, the others left for a pass with larger cells
     few = np.zeros(len(xyz), bool)
     few[rng.choice(len(xyz), 7, replace=False)] = True
     assert 108 * few.sum() < len(xyz)  # the sparse-pass branch
     part = np.full(len(xyz), np.nan, np.float32)
-    K.knn_pass(xyz, few.copy(), 0.3, 6, 0.6, part)
-    np.testing.assert_array_equal(part[few], full[few])
-    assert np.isnan(part[~few]).all()
+    left = few.copy()
+    K.knn_pass(xyz, left, 0.1, 6, 0.6, part, True)
+    done = few & ~left
+    assert done.any() and left.any()
+    np.testing.assert_array_equal(part[done], full[done])
+    assert np.isnan(part[~done]).all()
     with pytest.raises(InputError, match="knn_k"):
         RenderParams(knn_k=9)
 
