@@ -365,23 +365,46 @@ def near_cells(keys, todo, n_q, sy, sz):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def ring_search(
-    m, kx, ky, kz, sx, sy, sz, ukeys, starts, px, py, pz, k, cell_m, face_m, max_m
+    m, kx, ky, kz, sx, sy, sz, ukeys, starts, px, py, pz, k, cell_m, faces, max_m, bound
 ):  # pragma: no cover - compiled
-    """``knn_pass``'s search for a query its 27 cells did not settle: the cubes of
+    """``knn_pass``'s search for a query its 27 cells did not settle: a cube of
     (2R + 1)**3 cells around the query's cell (key coordinates kx, ky, kz of the sorted grid
-    ``ukeys`` / ``starts``, strides sx, sy, sz), R = 2, 3, ..., until the k-th smallest
-    squared distance bk (the same float32 sums as ``knn_pass``; the query is point m) is at
-    most g**2, g = (R * cell_m + face_m) * (1 - 1e-9) the distance to the cube's boundary
-    (``face_m``: to the nearest face of its own cell), or g >= max_m. Returns (bk, g)."""
+    ``ukeys`` / ``starts``, strides sx, sy, sz; the query is point m), R = 2, 3, ..., until
+    the k-th smallest squared distance bk (the same float32 sums as ``knn_pass``) is at most
+    g**2, g = (R * cell_m + face) * (1 - 1e-9) the distance to the cube's boundary, or
+    g >= max_m. ``faces``: distances to the own cell's faces (x low, x high, y low, y high,
+    and ``face``, the nearest of all six). ``bound``: the k-th smallest of the 27 cells (inf
+    if they hold fewer than k points), an upper bound of bk: the first cube is made to reach
+    beyond it (one cube settles the query) and its columns farther than it are skipped.
+    Returns (bk, g)."""
     qx = px[m]
     qy = py[m]
     qz = pz[m]
+    face = faces[4]
     best = np.empty(k)
     r = 2
+    lim = np.inf
+    if bound < np.inf:
+        r = max(2, np.int64(math.ceil((math.sqrt(bound) * (1.0 + 1e-6) - face) / cell_m)) + 1)
+        lim = bound * (1.0 + 1e-5) + 1e-12  # the float32 rounding of d2, as in knn_pass
     while True:
         best[:] = np.inf
         for cx in range(max(kx - r, 0), min(kx + r, sx - 1) + 1):
+            ox = cx - kx
+            gx = 0.0
+            if ox < 0:
+                gx = (-ox - 1) * cell_m + faces[0]
+            elif ox > 0:
+                gx = (ox - 1) * cell_m + faces[1]
             for cy in range(max(ky - r, 0), min(ky + r, sy - 1) + 1):
+                oy = cy - ky
+                gy = 0.0
+                if oy < 0:
+                    gy = (-oy - 1) * cell_m + faces[2]
+                elif oy > 0:
+                    gy = (oy - 1) * cell_m + faces[3]
+                if (gx * gx + gy * gy) * (1.0 - 1e-5) >= lim:
+                    continue  # every point of the column is farther than the bound
                 base = (cx * sy + cy) * sz
                 j = np.searchsorted(ukeys, base + max(kz - r, 0))
                 top = base + min(kz + r, sz - 1)
@@ -400,11 +423,12 @@ def ring_search(
                                 t -= 1
                             best[t] = d2
                     j += 1
-        g = (r * cell_m + face_m) * (1.0 - 1e-9)
+        g = (r * cell_m + face) * (1.0 - 1e-9)
         bk = best[k - 1]
         if bk <= g * g or g >= max_m:
             return bk, g
         r += 1
+        lim = np.inf
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -523,6 +547,7 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out, widen):  # pragma: no cover - com
     voy = np.array([0, 0, -1, 1, 0, -1, 1, -1, 1])
     gxs = np.zeros(3)
     gys = np.zeros(3)
+    faces = np.zeros(5)
     n_done = 0
     for c in range(n_cells):
         any_query = False
@@ -623,6 +648,11 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out, widen):  # pragma: no cover - com
             )
             g = (cell_m + face) * (1.0 - 1e-9)
             if bk > g * g and g < max_m and full and widen:
+                faces[0] = gxs[0]
+                faces[1] = gxs[2]
+                faces[2] = gys[0]
+                faces[3] = gys[2]
+                faces[4] = face
                 # not settled by its 27 cells: search wider in this grid (rings of cells)
                 bk, g = ring_search(
                     m,
@@ -639,8 +669,9 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out, widen):  # pragma: no cover - com
                     pz,
                     k,
                     cell_m,
-                    face,
+                    faces,
                     max_m,
+                    bk,
                 )
             if bk <= g * g:
                 prev = m
