@@ -406,6 +406,10 @@ def _peaks(above: np.ndarray, below: np.ndarray, over: np.ndarray, under: np.nda
     return best
 
 
+# the active set's answer is stationary within this times max(1, max |H x + g|)
+STATIONARITY_TOL = 1e-6
+
+
 class ActiveSetSolver:
     """An exact primal-dual active-set solve of the QP (see module docstring) for a *guessed*
     active set, verified against the KKT conditions of the full problem; ``None`` when it
@@ -437,6 +441,11 @@ class ActiveSetSolver:
         the smoother's soft problems); a singular one ends the solve with ``None``.
     max_rounds : int
         Cap on KKT solves (rounds) per call.
+    max_dual_steps : int
+        When the rounds cycle or run out: cap on the steps of Goldfarb and Idnani's dual
+        method (``_sk.dual_active_set``: the most violated row added at a time, a held row
+        released when its multiplier would change sign; it cannot cycle), which then
+        answers from the same start; 0 never runs it.
     primal_tol : float
         Allowed violation of a row or equality at the answer (absolute).
     dual_tol : float
@@ -453,6 +462,7 @@ class ActiveSetSolver:
         "_S",
         "_Y",
         "max_rounds",
+        "max_dual_steps",
         "primal_tol",
         "dual_tol",
     )
@@ -466,13 +476,14 @@ class ActiveSetSolver:
         u: np.ndarray,
         *,
         max_rounds: int = 8,
+        max_dual_steps: int = 200,
         primal_tol: float = 1e-9,
         dual_tol: float = 1e-9,
     ) -> None:
-        if max_rounds < 1 or not (primal_tol > 0 and dual_tol > 0):
+        if max_rounds < 1 or max_dual_steps < 0 or not (primal_tol > 0 and dual_tol > 0):
             raise InputError(
-                f"bad active-set settings max_rounds={max_rounds}, primal_tol={primal_tol}, "
-                f"dual_tol={dual_tol}"
+                f"bad active-set settings max_rounds={max_rounds}, "
+                f"max_dual_steps={max_dual_steps}, primal_tol={primal_tol}, dual_tol={dual_tol}"
             )
         n = H.shape[0]
         p = QpProblem(H=H, g=np.zeros(n), A=A, b=np.zeros(A.shape[0]), C=C, l=l, u=u)
@@ -495,6 +506,7 @@ class ActiveSetSolver:
         self._S = np.ascontiguousarray(p.C @ G[:n])
         self._Y = np.ascontiguousarray(Y)
         self.max_rounds = int(max_rounds)
+        self.max_dual_steps = int(max_dual_steps)
         self.primal_tol = float(primal_tol)
         self.dual_tol = float(dual_tol)
 
@@ -510,58 +522,38 @@ class ActiveSetSolver:
         range-space form (``z_W = S_WW^-1 (C_W x_start - bound_W)``, ``S = C K^-1 C^T`` set up
         once; the same point as the full KKT solve). ``None`` if no round verified within
         ``max_rounds``, a working set repeated, or a reduced matrix was singular. The inputs
-        are trusted (float64, right shapes, finite: the smoother builds them).
-        ``iterations`` of the answer counts the rounds."""
-        code, rounds, rows, sides, z, k = _sk.active_set_rounds(
+        are trusted (float64, right shapes, finite: the smoother builds them). The answer is
+        checked as ProxQP's are, recomputed from the problem: finite, every constraint within
+        ``primal_tol``, and the stationarity residual within ``STATIONARITY_TOL`` (all in
+        one compiled call, ``_sk.active_set_solve``). ``iterations`` of the answer counts the
+        rounds."""
+        code, rounds, x, y, z, viol, obj = _sk.active_set_solve(
+            self._H,
+            self._A,
             self._C,
             self._l,
             self._u,
             self._S,
+            self._G,
+            self._Y,
             x_start,
+            g,
+            b,
             self.max_rounds,
             self.primal_tol,
             self.dual_tol,
+            STATIONARITY_TOL,
+            self.max_dual_steps,
         )
         if code != 0:
-            return None
-        work, z_w = rows[:k], z[:k]
-        n = self.n
-        rhs = np.concatenate([-g, b])
-        if k:
-            x = x_start - self._G[:n, work] @ z_w
-            y = self._Y @ rhs - self._G[n:, work] @ z_w
-        else:
-            x, y = x_start.copy(), self._Y @ rhs
-        return self._verified(x, y, work, z_w, g, b, int(rounds))
-
-    def _verified(
-        self,
-        x: np.ndarray,
-        y: np.ndarray,
-        work: np.ndarray,
-        z_w: np.ndarray,
-        g: np.ndarray,
-        b: np.ndarray,
-        rounds: int,
-    ) -> QpSolution | None:
-        """The final check, recomputed from the problem (as ProxQP's answers are): finite,
-        every constraint within ``primal_tol``; and the stationarity residual small."""
-        z = np.zeros(self._C.shape[0])
-        z[work] = z_w
-        finite, viol, obj = _sk.qp_check(self._H, g, self._A, b, self._C, self._l, self._u, x)
-        if not finite or not viol <= self.primal_tol:
-            return None
-        grad = self._H @ x + g
-        stat = grad + self._A.T @ y + self._C.T @ z
-        if float(np.abs(stat).max()) > 1e-6 * max(1.0, float(np.abs(grad).max())):
             return None
         return QpSolution(
             status="solved",
             ok=True,
-            x=_ro(x.copy()),
-            y=_ro(y.copy()),
+            x=_ro(x),
+            y=_ro(y),
             z=_ro(z),
-            iterations=rounds,
+            iterations=int(rounds),
             objective=float(obj),
             primal_residual=float(viol),
         )
