@@ -370,9 +370,9 @@ def sort_columns(pts, origin, s, nx, ny, nz):  # pragma: no cover - compiled
         pos[c] = p + 1
     points = np.empty((n, 3))
     pos = col_start[:ncol].copy()
-    for cx in range(nx):
-        base = cx * ny
-        for j in range(x_start[cx], x_start[cx + 1]):
+    for slab_x in range(nx):
+        base = slab_x * ny
+        for j in range(x_start[slab_x], x_start[slab_x + 1]):
             c = base + slab_y[j]
             p = pos[c]
             points[p, 0] = slab[j, 0]

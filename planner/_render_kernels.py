@@ -385,7 +385,7 @@ def ring_search(
     r = 2
     lim = np.inf
     if bound < np.inf:
-        r = max(2, np.int64(math.ceil((math.sqrt(bound) * (1.0 + 1e-6) - face) / cell_m)) + 1)
+        r = max(2, math.ceil((math.sqrt(bound) * (1.0 + 1e-6) - face) / cell_m) + 1)
         lim = bound * (1.0 + 1e-5) + 1e-12  # the float32 rounding of d2, as in knn_pass
     while True:
         best[:] = np.inf
