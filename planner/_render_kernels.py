@@ -364,7 +364,75 @@ def near_cells(keys, todo, n_q, sy, sz):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
+def ring_search(
+    m, kx, ky, kz, sx, sy, sz, ukeys, starts, px, py, pz, k, cell_m, faces, max_m, bound
+):  # pragma: no cover - compiled
+    """``knn_pass``'s search for a query its 27 cells did not settle: a cube of
+    (2R + 1)**3 cells around the query's cell (key coordinates kx, ky, kz of the sorted grid
+    ``ukeys`` / ``starts``, strides sx, sy, sz; the query is point m), R = 2, 3, ..., until
+    the k-th smallest squared distance bk (the same float32 sums as ``knn_pass``) is at most
+    g**2, g = (R * cell_m + face) * (1 - 1e-9) the distance to the cube's boundary, or
+    g >= max_m. ``faces``: distances to the own cell's faces (x low, x high, y low, y high,
+    and ``face``, the nearest of all six). ``bound``: the k-th smallest of the 27 cells (inf
+    if they hold fewer than k points), an upper bound of bk: the first cube is made to reach
+    beyond it (one cube settles the query) and its columns farther than it are skipped.
+    Returns (bk, g)."""
+    qx = px[m]
+    qy = py[m]
+    qz = pz[m]
+    face = faces[4]
+    best = np.empty(k)
+    r = 2
+    lim = np.inf
+    if bound < np.inf:
+        r = max(2, math.ceil((math.sqrt(bound) * (1.0 + 1e-6) - face) / cell_m) + 1)
+        lim = bound * (1.0 + 1e-5) + 1e-12  # the float32 rounding of d2, as in knn_pass
+    while True:
+        best[:] = np.inf
+        for cx in range(max(kx - r, 0), min(kx + r, sx - 1) + 1):
+            ox = cx - kx
+            gx = 0.0
+            if ox < 0:
+                gx = (-ox - 1) * cell_m + faces[0]
+            elif ox > 0:
+                gx = (ox - 1) * cell_m + faces[1]
+            for cy in range(max(ky - r, 0), min(ky + r, sy - 1) + 1):
+                oy = cy - ky
+                gy = 0.0
+                if oy < 0:
+                    gy = (-oy - 1) * cell_m + faces[2]
+                elif oy > 0:
+                    gy = (oy - 1) * cell_m + faces[3]
+                if (gx * gx + gy * gy) * (1.0 - 1e-5) >= lim:
+                    continue  # every point of the column is farther than the bound
+                base = (cx * sy + cy) * sz
+                j = np.searchsorted(ukeys, base + max(kz - r, 0))
+                top = base + min(kz + r, sz - 1)
+                while j < ukeys.shape[0] and ukeys[j] <= top:
+                    for mm in range(starts[j], starts[j + 1]):
+                        if mm == m:
+                            continue
+                        dx = px[mm] - qx
+                        dy = py[mm] - qy
+                        dz = pz[mm] - qz
+                        d2 = np.float64(dx * dx + dy * dy + dz * dz)
+                        if d2 < best[k - 1]:
+                            t = k - 1
+                            while t > 0 and best[t - 1] > d2:
+                                best[t] = best[t - 1]
+                                t -= 1
+                            best[t] = d2
+                    j += 1
+        g = (r * cell_m + face) * (1.0 - 1e-9)
+        bk = best[k - 1]
+        if bk <= g * g or g >= max_m:
+            return bk, g
+        r += 1
+        lim = np.inf
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def knn_pass(xyz, todo, cell_m, k, max_m, out, widen):  # pragma: no cover - compiled
     """One pass of the exact k-th neighbour search behind ``render.splat_radii``
     (1 <= k <= KNN_K_MAX).
 
@@ -379,8 +447,11 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
     a relative 1e-9 against rounding): then ``out[i]`` is ``sqrt(r_k) / sqrt(k / pi)``
     (float32; the spacing of a surface sampled on a grid), or -1 when r_k > ``max_m``
     (also when g >= max_m and nothing settles within it), and ``todo[i]`` is cleared.
-    Other queries are left for a pass with larger cells. Returns the number settled, or
-    -1 (nothing done) when the cloud spans more than 2**20 - 3 cells on an axis.
+    With ``widen`` and every point gridded (not the few-queries case below), a query its
+    27 cells do not settle searches cubes of 5**3, 7**3, ... cells of the same grid
+    (``ring_search``) until it settles: one pass settles every query. Otherwise such
+    queries are left for a pass with larger cells. Returns the number settled, or -1
+    (nothing done) when the cloud spans more than 2**20 - 3 cells on an axis.
     """
     n = xyz.shape[0]
     if n == 0:
@@ -424,7 +495,8 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
             n_q += 1
     if n_q == 0:
         return 0
-    if 108 * n_q < n:
+    full = 108 * n_q >= n  # every point is gridded (unsettled queries may search wider)
+    if not full:
         # few queries (a late pass): grid only the points in the 27 cells around a query's
         # cell, found with a hash set of those cells' keys
         sel = near_cells(keys, todo, n_q, sy, sz)
@@ -475,6 +547,7 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
     voy = np.array([0, 0, -1, 1, 0, -1, 1, -1, 1])
     gxs = np.zeros(3)
     gys = np.zeros(3)
+    faces = np.zeros(5)
     n_done = 0
     for c in range(n_cells):
         any_query = False
@@ -566,14 +639,40 @@ def knn_pass(xyz, todo, cell_m, k, max_m, out):  # pragma: no cover - compiled
                 # search again without it
                 bound = np.inf
             # the distance to the 27 cells' boundary: one cell plus the nearest own face
-            g = cell_m + max(
+            face = max(
                 0.0,
                 min(
                     min(gxs[0], gxs[2]),
                     min(min(gys[0], gys[2]), min(fz - z_lo, z_lo + cell_m - fz)),
                 ),
             )
-            g *= 1.0 - 1e-9
+            g = (cell_m + face) * (1.0 - 1e-9)
+            if bk > g * g and g < max_m and full and widen:
+                faces[0] = gxs[0]
+                faces[1] = gxs[2]
+                faces[2] = gys[0]
+                faces[3] = gys[2]
+                faces[4] = face
+                # not settled by its 27 cells: search wider in this grid (rings of cells)
+                bk, g = ring_search(
+                    m,
+                    ixyz[o, 0] - mn0 + 1,
+                    ixyz[o, 1] - mn1 + 1,
+                    ixyz[o, 2] - mn2 + 1,
+                    mx0 - mn0 + 3,
+                    sy,
+                    sz,
+                    ukeys,
+                    starts,
+                    px,
+                    py,
+                    pz,
+                    k,
+                    cell_m,
+                    faces,
+                    max_m,
+                    bk,
+                )
             if bk <= g * g:
                 prev = m
                 prev_bk = bk

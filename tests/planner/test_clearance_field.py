@@ -186,6 +186,27 @@ def test_edt_is_the_integer_brute_force_exactly():
         np.testing.assert_array_equal(f.edt_mm, want.astype(np.uint16))
 
 
+def test_integer_edt_is_the_float_transform_cell_for_cell():
+    """``edt_mm`` (exact integer Felzenszwalb-Huttenlocher) against the float64 transform
+    it replaced (``edt_mm_float``, kept for axes beyond ``EDT_INT_MAX_CELLS``): random
+    column intervals with empty columns and whole empty lines, on uneven grids, with a cap
+    that bites and one that does not."""
+    from darhp.planner import _clearance_kernels as ck
+
+    rng = np.random.default_rng(17)
+    for nx, ny, nz, p_empty in ((23, 31, 17, 0.3), (40, 9, 26, 0.9), (5, 64, 3, 0.0)):
+        lo = rng.integers(0, nz, nx * ny).astype(np.int32)
+        hi = np.minimum(lo + rng.integers(0, 4, nx * ny), nz - 1).astype(np.int32)
+        empty = rng.random(nx * ny) < p_empty
+        empty.reshape(nx, ny)[nx // 2, :] = True  # a line without any site
+        lo[empty] = -1
+        hi[empty] = -1
+        for cap2 in (2**31 - 1, 40):
+            cap_mm = int(min(ck.MM_CAP, math.floor(math.sqrt(cap2) * 0.3 * 1000.0)))
+            args = (lo, hi, nx, ny, nz, 0.3, np.int32(cap2), cap_mm)
+            np.testing.assert_array_equal(ck.edt_mm(*args), ck.edt_mm_float(*args))
+
+
 def test_points_runs_and_columns_are_the_lexsort_reference(world):
     """The compiled counting sort orders the points as ``np.lexsort((z, column))`` (stable),
     and the column z-ranges and filled runs follow from the occupied cells."""
@@ -211,6 +232,32 @@ def test_points_runs_and_columns_are_the_lexsort_reference(world):
         assert got == [(a + 1, b - 1) for a, b in zip(zs, zs[1:]) if b - a > 1]
         runs += got
     assert f.n_filled_cells == sum(b - a + 1 for a, b in runs)
+
+
+def test_long_columns_sort_as_the_lexsort_reference():
+    """Columns of over 32 points take the bucket sort (or, where its buckets crowd, the merge
+    sort): uniform tall columns, a dense cluster with outliers, one height repeated, exact
+    ties in z, all in random input order; the order is ``np.lexsort((z, column))``."""
+    rng = np.random.default_rng(23)
+    tall = np.column_stack([np.full(500, 0.1), np.full(500, 0.1), rng.uniform(0, 6, 500)])
+    cluster = np.column_stack(
+        [
+            np.full(300, 0.6),
+            np.full(300, 0.1),
+            np.r_[rng.normal(1.0, 1e-4, 290), rng.uniform(0, 6, 10)],
+        ]
+    )
+    flat = np.column_stack([rng.uniform(1.0, 1.2, (80, 2)), np.full(80, 2.0)])
+    ties = np.column_stack([rng.uniform(0.01, 0.24, (200, 2)), rng.integers(0, 8, 200) * 0.5])
+    pts = np.concatenate([tall, cluster, flat, ties, rng.uniform(-1, 2, (100, 3))])
+    pts = pts[rng.permutation(len(pts))]
+    f = build_clearance_field(pts, voxel_m=0.25, pad_m=0.5)
+    _, ny, _ = f.shape
+    cells = np.floor((pts - f.origin_enu_m) / f.voxel_m).astype(np.int64)
+    col = cells[:, 0] * ny + cells[:, 1]
+    assert np.bincount(col).max() > 32
+    order = np.lexsort((pts[:, 2], col))
+    np.testing.assert_array_equal(f.points, pts[order])
 
 
 def test_empty_map_is_free():
