@@ -73,7 +73,6 @@ reads a clock. Same inputs give the same plan (no randomness anywhere).
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -100,7 +99,7 @@ from .detectability import PreparedActor, detectability_costs, score_viewpoints_
 from .errors import InputError, NoFeasiblePath
 from .geometry import Pose, StampedPose, VehicleState
 from .outcomes import Constraint, Note, ReasonPiece, Safety, Trigger, reason_text
-from .prediction import AccumulatedError, MotionFit, _fit_window
+from .prediction import AccumulatedError, MotionFit, _observations
 from .render import PreparedBackground, prepare_actor, prepare_background
 from .safety import (
     NearestFn,
@@ -399,16 +398,25 @@ def _reach_sq(r_m: float) -> float:
 
 
 def _stack(
-    root: np.ndarray, layers: Sequence[np.ndarray]
+    root: np.ndarray, layers: Sequence[np.ndarray], grid: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The root (3,), the layers stacked (M, 3) and their row offsets (L + 1,), as the graph
-    kernels of ``planner._stage_kernels`` take them (fresh float64 C arrays: one signature)."""
+    kernels of ``planner._stage_kernels`` take them (float64 C arrays: one signature). With
+    ``grid``, the (L, n, 3) C array whose rows ``layers`` are, its rows without a copy."""
     root_a = np.array(root, dtype=np.float64)
+    if grid is not None:
+        n_layers, n, _ = grid.shape
+        return root_a, grid.reshape(n_layers * n, 3), np.arange(n_layers + 1, dtype=np.int64) * n
     pts = np.concatenate(layers).astype(np.float64, copy=False) if len(layers) else np.zeros((0, 3))
     offsets = np.array([0, *itertools.accumulate(len(layer) for layer in layers)], np.int64)
     return root_a, pts, offsets
 
 
+# a replan's start without a plan that covers now: read-only float64 arrays as a Plan's own
+# (one knot: no segment; ``_sk.replan_start`` skips the plan), so one compiled signature
+_NO_PLAN = (np.zeros(1), np.zeros((0, 6, 3)), np.zeros(1), np.zeros(1))
+for _a in _NO_PLAN:
+    _a.setflags(write=False)
 _NO_MASKS = np.ones(0, np.bool_)  # the stacked masks of a graph without any (never read)
 _NO_STACK = (
     np.zeros(3),
@@ -736,38 +744,43 @@ class _Block:
             watch._carved += dt
 
 
-@dataclass(slots=True)
 class _ClearanceGraph:
     """The map's verdict on one replan's candidates, made for steps up to ``reach_m``:
     ``flat_edges`` the stacked edge masks (layer i's (n_{i-1}, n_i) block at
-    ``mask_offsets[i]``) and ``edges`` their views as ``shortest_path`` takes them,
-    ``node_ok_flat`` (M,) over the stacked candidates (the candidate keeps the clearance)
-    and ``node_ok`` its views per step."""
+    ``mask_offsets[i]``), ``node_ok_flat`` (M,) over the stacked candidates (the candidate
+    keeps the clearance), and, made when first asked for (only the checked search and the
+    diagnosis of a failure read them), ``edges`` and ``node_ok``: their views per step as
+    ``shortest_path`` takes them."""
 
-    flat_edges: np.ndarray
-    mask_offsets: np.ndarray
-    node_ok_flat: np.ndarray
-    reach_m: float
-    edges: list[np.ndarray]
-    node_ok: list[np.ndarray]
+    __slots__ = ("flat_edges", "mask_offsets", "node_ok_flat", "reach_m", "_offsets", "_edges")
 
-    @classmethod
-    def of(
-        cls,
+    def __init__(
+        self,
         masks: tuple[np.ndarray, np.ndarray, np.ndarray],
         offsets: np.ndarray,
         reach_m: float,
-    ) -> _ClearanceGraph:
+    ) -> None:
         """From ``_edge_masks_flat``'s result on the stack with these row ``offsets``."""
-        clear, node_ok, m_off = masks
-        return cls(
-            clear,
-            m_off,
-            node_ok,
-            reach_m,
-            _mask_views(clear, m_off, offsets),
-            _split(node_ok, offsets),
-        )
+        self.flat_edges, self.node_ok_flat, self.mask_offsets = masks
+        self.reach_m = reach_m
+        self._offsets = offsets
+        self._edges: list[np.ndarray] | None = None
+
+    def extend(self, masks: tuple[np.ndarray, np.ndarray, np.ndarray], reach_m: float) -> None:
+        """The edge masks checked again for steps up to a longer ``reach_m``."""
+        self.flat_edges, _, self.mask_offsets = masks
+        self.reach_m = reach_m
+        self._edges = None
+
+    @property
+    def edges(self) -> list[np.ndarray]:
+        if self._edges is None:
+            self._edges = _mask_views(self.flat_edges, self.mask_offsets, self._offsets)
+        return self._edges
+
+    @property
+    def node_ok(self) -> list[np.ndarray]:
+        return _split(self.node_ok_flat, self._offsets)
 
     @property
     def blocked_viewpoints(self) -> int:
@@ -1044,11 +1057,9 @@ class RecedingHorizonPlanner:
             return StepResult(
                 False, self._plan, f"plan still valid (accumulated error {acc:.3f} m)", None, acc
             )
-        return dataclasses.replace(
-            self._replan(
-                history, now, vehicle, tuple(ReasonPiece(t, x) for t, x in said.items()), acc
-            ),
-            triggers=tuple(said),
+        # the result names the triggers (StepResult.triggers: ctx.trigger_kinds)
+        return self._replan(
+            history, now, vehicle, tuple(ReasonPiece(t, x) for t, x in said.items()), acc
         )
 
     def _no_observations(self) -> StepResult:
@@ -1071,10 +1082,7 @@ class RecedingHorizonPlanner:
         if len(history) == 0:
             return self._no_observations()
         acc = self._acc.update(history)
-        return dataclasses.replace(
-            self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc),
-            triggers=(Trigger.FORCED,),
-        )
+        return self._replan(history, now, vehicle, (ReasonPiece(Trigger.FORCED, reason),), acc)
 
     # -------------------------------------------------------------- internals
     @staticmethod
@@ -1093,34 +1101,6 @@ class RecedingHorizonPlanner:
             )
         return float(now_s)
 
-    def _initial_state(self, now: float, vehicle: VehicleState) -> _State:
-        plan = self._plan
-        if plan is not None and plan.covers(now):
-            # Plan.sample(now), without the yaw rate it also works out
-            # Plan.sample(now)'s state and yaw and the distance from the vehicle in one
-            # compiled call (poly_state and np.interp's arithmetic)
-            t = max(now, float(plan.times_s[0]))
-            px, py, pz = vehicle.p_enu_m.tolist()
-            pva, dist, yaw = _sk.plan_start(
-                plan.trajectory.times,
-                plan.trajectory.coefficients,
-                plan.yaw.times,
-                plan.yaw.yaw_rad,
-                t,
-                px,
-                py,
-                pz,
-            )
-            if dist <= self.config.tracking_tolerance_m:
-                return _State(pva[0], pva[1], pva[2], float(yaw), "plan")
-        return _State(
-            vehicle.p_enu_m.copy(),
-            vehicle.v_enu_m_s.copy(),
-            vehicle.a_enu_m_s2.copy(),
-            float(vehicle.yaw_rad),
-            "vehicle",
-        )
-
     # ----------------------------------------------------------------- replan
     def _replan(
         self,
@@ -1134,7 +1114,7 @@ class RecedingHorizonPlanner:
         and search -> smooth -> make safe -> yaw (in ``_finish``); a stage that gives nothing
         hands over to the fallback chain (``_recover``)."""
         ctx = self._predict(history, now, vehicle, triggers, acc, Stopwatch(self._timer))
-        ctx.stack = _stack(ctx.x0.p, ctx.layers)
+        ctx.stack = _stack(ctx.x0.p, ctx.layers, ctx.grid)
         graph = self._clearance_graph(ctx)
         found = self._search(
             ctx, graph, _Scorer(self, ctx, graph.node_ok_flat if graph is not None else None)
@@ -1179,21 +1159,46 @@ class RecedingHorizonPlanner:
         """Stages 1-3: the knot times, the actor's predicted poses and centres, the view
         spheres around them, lambda and the initial state (the DAG's root)."""
         cfg = self.config
-        # the fit, the knots t_0..t_N, predicted body origins (feet) and centres at t_1..t_N
-        # and the view spheres around them in one compiled pass (view_spheres_at below when a
-        # ring must be lifted, dropped or merged); the history's types were checked by
-        # self._acc.update
+        # one compiled pass (``_sk.replan_start``): the fit, the knots t_0..t_N, predicted
+        # body origins (feet) and centres at t_1..t_N, the view spheres around them
+        # (view_spheres_at below when a ring must be lifted, dropped or merged), the state of
+        # the current plan at now and the steps' unscored buffers; the history's types were
+        # checked by self._acc.update
         vs = cfg.view_sphere
         ring, lowest_dz, distinct = self._rings
-        fit, times, feet, centres, spheres, z_min = _fit_window(
-            history,
-            cfg.prediction,
-            now,
-            cfg.n_steps,
-            cfg.horizon_s,
-            vs.target_height_m,
+        params = cfg.prediction
+        obs = _observations(history, params, now)
+        plan = self._plan
+        if plan is not None and plan.covers(now):
+            traj, yaw_traj = plan.trajectory, plan.yaw
+            knots, coeffs, yaw_t, yaw_v = (
+                traj.times,
+                traj.coefficients,
+                yaw_traj.times,
+                yaw_traj.yaw_rad,
+            )
+            t_plan = max(now, float(plan.times_s[0]))
+        else:  # no plan that covers now: the kernel skips it (one knot)
+            knots, coeffs, yaw_t, yaw_v, t_plan = *_NO_PLAN, now
+        args = (
+            *obs.kernel_args(params),
+            float(params.min_speed_m_s),
+            *obs.newest.pose.q_wxyz.tolist(),
+            float(now),
+            int(cfg.n_steps),
+            float(cfg.horizon_s),
+            float(vs.target_height_m),
             ring,
+            knots,
+            coeffs,
+            yaw_t,
+            yaw_v,
+            t_plan,
+            *vehicle.p_enu_m.tolist(),
         )
+        out = _sk.replan_start(*args)
+        p_ref, v, q, n_out, times, feet, centres, spheres, z_min, pva, dist, yaw0, unscored = out
+        fit = obs.motion_fit(params, p_ref, v, n_out, q)
         notes: list[ReasonPiece] = []
         if fit.stale:
             self.counters["stale_history"] += 1
@@ -1218,9 +1223,10 @@ class RecedingHorizonPlanner:
             )
         # every step's scores and visible fractions in one buffer (NaN: not scored), a view per
         # step
+        grid = None  # the view spheres as one (N, M, 3) array when they are the layers
         if distinct and z_min + lowest_dz >= vs.min_altitude_m:
+            grid = spheres
             layers = list(spheres)
-            unscored = np.full((2, *spheres.shape[:2]), np.nan)
             scores, visible = list(unscored[0]), list(unscored[1])
             flat = unscored.reshape(2, -1)  # a view: the per-step arrays are its rows' pieces
         else:
@@ -1240,7 +1246,16 @@ class RecedingHorizonPlanner:
             )
         elif lam == 0.0:
             notes.append(ReasonPiece(Note.PLAIN_CHASE, "lambda_detect = 0: plain chase"))
-        x0 = self._initial_state(now, vehicle)
+        if len(knots) > 1 and dist <= cfg.tracking_tolerance_m:  # tracking: Plan.sample(now)
+            x0 = _State(pva[0], pva[1], pva[2], float(yaw0), "plan")
+        else:
+            x0 = _State(
+                vehicle.p_enu_m.copy(),
+                vehicle.v_enu_m_s.copy(),
+                vehicle.a_enu_m_s2.copy(),
+                float(vehicle.yaw_rad),
+                "vehicle",
+            )
         ctx = _Ctx(
             now=now,
             acc=acc,
@@ -1248,7 +1263,7 @@ class RecedingHorizonPlanner:
             notes=notes,
             times=times,
             fit=fit,
-            actor_poses=[Pose._trusted(p, fit.q_wxyz) for p in feet],  # as fit.poses_at
+            feet=feet,
             centres=centres,
             layers=layers,
             lam=lam,
@@ -1258,6 +1273,7 @@ class RecedingHorizonPlanner:
             visible=visible,
             scores_flat=flat[0],
             visible_flat=flat[1],
+            grid=grid,
         )
         watch.lap("predict")
         return ctx
@@ -1272,7 +1288,7 @@ class RecedingHorizonPlanner:
         reach = self.config.r_max_m
         with ctx.watch.tally("clearance_checks"):
             masks = _edge_masks_flat(field, self._clear_m, ctx.stack, reach)
-        return _ClearanceGraph.of(masks, ctx.stack[2], reach)
+        return _ClearanceGraph(masks, ctx.stack[2], reach)
 
     def _extend_graph(self, ctx: _Ctx, graph: _ClearanceGraph | None, reach_m: float) -> None:
         """Check the steps up to ``reach_m`` too (a search with a longer reach needs them)."""
@@ -1281,10 +1297,7 @@ class RecedingHorizonPlanner:
         field = self._active_field()
         assert field is not None
         with ctx.watch.tally("clearance_checks"):
-            clear, _, m_off = _edge_masks_flat(field, self._clear_m, ctx.stack, reach_m)
-        graph.flat_edges = clear
-        graph.edges = _mask_views(clear, m_off, ctx.stack[2])
-        graph.reach_m = reach_m
+            graph.extend(_edge_masks_flat(field, self._clear_m, ctx.stack, reach_m), reach_m)
 
     def _consistency_costs(self, ctx: _Ctx) -> np.ndarray | None:
         """``consistency_weight`` times, for every stacked candidate (``ctx.stack``), the distance (m)
@@ -1320,12 +1333,12 @@ class RecedingHorizonPlanner:
         the caller's fallback chain takes over."""
         cfg = self.config
         root, layers, lam = ctx.x0.p, ctx.layers, ctx.lam
-        node_ok = graph.node_ok if graph is not None else None
 
         def edges() -> list[np.ndarray] | None:
             return graph.edges if graph is not None else None
 
         def diagnose(r_m: float) -> Infeasibility:
+            node_ok = graph.node_ok if graph is not None else None
             return _diagnose(root, layers, node_ok, edges(), r_m, self._clear_m)
 
         steady = self._consistency_costs(ctx) if lam > 0 else None
@@ -1430,7 +1443,8 @@ class RecedingHorizonPlanner:
 
     def _smooth(self, ctx: _Ctx, waypoints: np.ndarray) -> SmoothResult:
         """Stage 6: the smoothing QP from the initial state through ``waypoints`` (N, 3)."""
-        res = self._smoother.smooth(ctx.times, waypoints, ctx.x0.p, ctx.x0.v, ctx.x0.a)
+        x0 = ctx.x0  # the planner's own inputs: finite, increasing knots (see smooth_trusted)
+        res = self._smoother.smooth_trusted(ctx.times, waypoints, np.array([x0.p, x0.v, x0.a]))
         ctx.watch.lap("qp")
         return res
 
@@ -1558,6 +1572,7 @@ class RecedingHorizonPlanner:
                 f"{why.detail}; keeping the previous plan",
                 ctx.acc,
                 infeasible=why,
+                triggers=ctx.trigger_kinds,
                 notes=ctx.note_kinds,
             )
         n = len(ctx.layers)
@@ -1582,6 +1597,7 @@ class RecedingHorizonPlanner:
             ctx.acc,
             hold=True,
             infeasible=why,
+            triggers=ctx.trigger_kinds,
             notes=ctx.note_kinds,
         )
 
@@ -1752,7 +1768,16 @@ class RecedingHorizonPlanner:
         self._acc.reset(ctx.fit)
         self._pending.clear()
         self.counters["replans"] += 1
-        return StepResult(True, plan, ctx.reason, None, ctx.acc, infeasible=why, notes=report.notes)
+        return StepResult(
+            True,
+            plan,
+            ctx.reason,
+            None,
+            ctx.acc,
+            infeasible=why,
+            triggers=ctx.trigger_kinds,
+            notes=report.notes,
+        )
 
 
 @dataclass(slots=True)
@@ -1765,7 +1790,7 @@ class _Ctx:
     notes: list[ReasonPiece]  # what happened on the way, in order (the reason after them)
     times: np.ndarray
     fit: MotionFit
-    actor_poses: list[Pose]
+    feet: np.ndarray  # (N, 3) predicted body origins at t_1..t_N
     centres: np.ndarray
     layers: list[np.ndarray]
     lam: float
@@ -1775,15 +1800,33 @@ class _Ctx:
     visible: list[np.ndarray]  # views of visible_flat
     scores_flat: np.ndarray  # (M,) over the stacked candidates, NaN: not scored
     visible_flat: np.ndarray
-    # _stack(x0.p, layers), made by _replan (the graph and the search's work, timed as such)
+    # the layers as the rows of one (N, M, 3) array (the view spheres), else None
+    grid: np.ndarray | None = None
+    # _stack(x0.p, layers, grid), made by _replan (the graph and the search's work, timed as
+    # such)
     stack: tuple[np.ndarray, np.ndarray, np.ndarray] = _NO_STACK
     r_used: float = 0.0
     blocked_vp: int = 0
     blocked_steps: int = 0
+    poses: list[Pose] | None = None  # actor_poses, once the scorer asked for them
+
+    @property
+    def actor_poses(self) -> list[Pose]:
+        """The predicted actor poses at t_1..t_N (as ``fit.poses_at``), made when the scorer
+        first renders: a replan that renders nothing (lambda 0, no actor cloud) never needs
+        them."""
+        if self.poses is None:
+            q = self.fit.q_wxyz
+            self.poses = [Pose._trusted(p, q) for p in self.feet]
+        return self.poses
 
     @property
     def pieces(self) -> tuple[ReasonPiece, ...]:
         return (*self.triggers, *self.notes)
+
+    @property
+    def trigger_kinds(self) -> tuple[Trigger, ...]:
+        return tuple(p.kind for p in self.triggers if isinstance(p.kind, Trigger))
 
     @property
     def note_kinds(self) -> tuple[Note, ...]:

@@ -112,8 +112,10 @@ _CACHE_SIZE = 8
 # captured from the planner), with 1e-12 they solved in 70-210 iterations. Problems whose
 # limits do not bind have terms ~1e3, where 1e-12 adds nothing to eps_abs.
 _JOINT_EPS_REL = 1e-12
-# KKT solves the active-set method of an axis may take before ProxQP takes over
+# KKT solves the active-set rounds of an axis may take before the dual method takes over,
+# and that method's steps before ProxQP does
 _ACTIVE_SET_ROUNDS = 8
+_ACTIVE_SET_DUAL_STEPS = 200
 
 
 @dataclass(frozen=True, slots=True)
@@ -551,7 +553,15 @@ class _Grid:
         s = self.active[k]
         if s is None:
             a = self.axes[k]
-            s = ActiveSetSolver(a.H, a.A, a.C, a.l, a.u, max_rounds=_ACTIVE_SET_ROUNDS)
+            s = ActiveSetSolver(
+                a.H,
+                a.A,
+                a.C,
+                a.l,
+                a.u,
+                max_rounds=_ACTIVE_SET_ROUNDS,
+                max_dual_steps=_ACTIVE_SET_DUAL_STEPS,
+            )
             self.active[k] = s
         return s
 
@@ -645,9 +655,30 @@ class SplineSmoother:
             ``ok`` False (with ``status``/``detail``) when a QP is infeasible or does not
             converge; never raises for solver failure. ``InputError`` for bad input.
         """
-        p = self.params
         t, w, state = _check_problem(times, waypoints, p0, v0, a0)
-        hs = tuple(halfspaces)
+        return self._solve(t, w, state, tuple(halfspaces), warm_start)
+
+    def smooth_trusted(
+        self, times: np.ndarray, waypoints: np.ndarray, state: np.ndarray
+    ) -> SmoothResult:
+        """``smooth`` without half-spaces for inputs already known to be good (the planner's
+        own: kernel-made increasing knot times (N+1,) and finite waypoints (N, 3) float64,
+        the initial state (3 derivatives, 3 axes) from a checked vehicle state or plan):
+        no re-validation. The waypoints are copied (one kernel signature, the caller keeps
+        its array)."""
+        w = np.array(waypoints, dtype=np.float64, order="C")
+        return self._solve(times, w, state, (), None)
+
+    def _solve(
+        self,
+        t: np.ndarray,
+        w: np.ndarray,
+        state: np.ndarray,
+        hs: tuple[HalfSpace, ...],
+        warm_start: PolyTrajectory | SmoothResult | None,
+    ) -> SmoothResult:
+        """``smooth`` on validated inputs."""
+        p = self.params
         for h in hs:
             if not isinstance(h, HalfSpace):
                 raise InputError(f"halfspaces must be HalfSpace instances, got {type(h).__name__}")
