@@ -773,16 +773,37 @@ def splat_keys(
     ub = np.empty(SPLAT_BATCH)
     vb = np.empty(SPLAT_BATCH)
     hb = np.empty(SPLAT_BATCH)
+    xb = np.empty(SPLAT_BATCH)
+    yb = np.empty(SPLAT_BATCH)
+    wb = np.empty(SPLAT_BATCH)
+    rb = np.empty(SPLAT_BATCH)
+    c0b = np.empty(SPLAT_BATCH)
+    c1b = np.empty(SPLAT_BATCH)
+    r0b = np.empty(SPLAT_BATCH)
+    r1b = np.empty(SPLAT_BATCH)
+    okb = np.empty(SPLAT_BATCH, np.bool_)
+    fw = np.float64(width)
+    fh = np.float64(height)
+    wm1 = np.float64(width - 1)
+    hm1 = np.float64(height - 1)
     for rg in range(n_ranges):
         for i0 in range(starts[rg], stops[rg], SPLAT_BATCH):
             nb = min(SPLAT_BATCH, stops[rg] - i0)
-            # the projections of a batch first (a branch-free loop the compiler vectorises;
-            # the same arithmetic per point), then the tests and the z-buffer point by point
+            # a batch in four loops: the points' coordinates and radii into contiguous
+            # float64 buffers (the (P, 3) layout keeps the compiler from vectorising the
+            # next loop), the projections and the splat bounds and tests (branch-free
+            # loops it vectorises: the same IEEE operations per point as a scalar loop, so
+            # the same bits), then the z-buffer point by point for those that pass
             for j in range(nb):
                 i = i0 + j
-                dx = np.float64(xyz[i, 0]) - e0
-                dy = np.float64(xyz[i, 1]) - e1
-                dz = np.float64(xyz[i, 2]) - e2
+                xb[j] = np.float64(xyz[i, 0])
+                yb[j] = np.float64(xyz[i, 1])
+                wb[j] = np.float64(xyz[i, 2])
+                rb[j] = np.float64(radius_m[i])
+            for j in range(nb):
+                dx = xb[j] - e0
+                dy = yb[j] - e1
+                dz = wb[j] - e2
                 z = r02 * dx + r12 * dy + r22 * dz
                 x = r00 * dx + r10 * dy + r20 * dz
                 y = r01 * dx + r11 * dy + r21 * dz
@@ -790,29 +811,41 @@ def splat_keys(
                 zb[j] = z
                 ub[j] = fx * x * iz + cx
                 vb[j] = fy * y * iz + cy
-                hb[j] = min(fx * np.float64(radius_m[i]) * iz, max_half_px)
+                hb[j] = min(fx * rb[j] * iz, max_half_px)
             for j in range(nb):
                 z = zb[j]
-                if z < near_m:
-                    continue
                 u = ub[j]
                 v = vb[j]
                 half = hb[j]
-                if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
+                fu = np.floor(u)
+                fv = np.floor(v)
+                c0 = max(min(fu, np.ceil(u - half - 0.5)), 0.0)
+                c1 = min(max(fu, np.floor(u + half - 0.5)), wm1)
+                r0 = max(min(fv, np.ceil(v - half - 0.5)), 0.0)
+                r1 = min(max(fv, np.floor(v + half - 0.5)), hm1)
+                ok = (
+                    (z >= near_m)
+                    & (u + half >= 0.0)
+                    & (v + half >= 0.0)
+                    & (u - half < fw)
+                    & (v - half < fh)
+                    & (c0 <= c1)
+                    & (r0 <= r1)
+                )
+                c0b[j] = c0
+                c1b[j] = c1
+                r0b[j] = r0
+                r1b[j] = r1
+                okb[j] = ok
+            for j in range(nb):
+                if not okb[j]:
                     continue
                 i = i0 + j
-                fu = math.floor(u)
-                fv = math.floor(v)
-                c0 = min(fu, math.ceil(u - half - 0.5))
-                c1 = max(fu, math.floor(u + half - 0.5))
-                r0 = min(fv, math.ceil(v - half - 0.5))
-                r1 = max(fv, math.floor(v + half - 0.5))
-                c0 = max(c0, 0)
-                r0 = max(r0, 0)
-                c1 = min(c1, width - 1)
-                r1 = min(r1, height - 1)
-                if c0 > c1 or r0 > r1:
-                    continue
+                z = zb[j]
+                c0 = np.int64(c0b[j])
+                c1 = np.int64(c1b[j])
+                r0 = np.int64(r0b[j])
+                r1 = np.int64(r1b[j])
                 codes[seq] = code0 + code_sign * i
                 zhi = _f32_bits(np.float32(z))  # type: ignore[call-arg,var-annotated]  # intrinsic
                 key = (np.uint64(zhi) << np.uint64(32)) | np.uint64(seq)
