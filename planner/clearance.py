@@ -424,6 +424,29 @@ def nearest_obstacle(
     return _k.nearest_kernel(q, r, f[0], f[1], f[2], *f[3:])
 
 
+class FieldNearest:
+    """``nearest_obstacle(field, ., radius_m)`` as a ``planner.safety.NearestFn`` (the radius
+    checked once). ``query_trusted`` answers for points its caller made itself (finite
+    float64 (M, 3) C arrays, e.g. the safety check's samples of a checked trajectory)
+    without checking them again: the same kernel, the same answer, fresh arrays."""
+
+    __slots__ = ("field", "radius_m", "_args")
+
+    def __init__(self, field: ClearanceField, radius_m: float) -> None:
+        self.field = field
+        self.radius_m = _check_distance(radius_m, "radius_m")
+        self._args = _args(field)
+
+    def __call__(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return nearest_obstacle(self.field, pts, self.radius_m)
+
+    def query_trusted(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.field.empty or pts.shape[0] == 0:
+            return np.full(pts.shape[0], np.inf), np.full((pts.shape[0], 3), np.nan)
+        f = self._args
+        return _k.nearest_kernel(pts, self.radius_m, f[0], f[1], f[2], *f[3:])
+
+
 def points_clear(field: ClearanceField, pts: np.ndarray, clearance_m: float) -> np.ndarray:
     """Exact: d(q) >= ``clearance_m``.
 

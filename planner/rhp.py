@@ -85,9 +85,9 @@ from . import _stage_kernels as _sk
 from .clearance import (
     MAX_COORD_M,
     ClearanceField,
+    FieldNearest,
     build_clearance_field,
     kernel_args,
-    nearest_obstacle,
     pairs_clear,
     points_clear,
     segments_clear,
@@ -1615,10 +1615,7 @@ class RecedingHorizonPlanner:
             self._clear_m + self.config.safety.repair_margin_m + NEAREST_REACH_M,
         )
 
-        def nearest(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return nearest_obstacle(field, pts, reach)
-
-        return nearest
+        return FieldNearest(field, reach)
 
     def _check(
         self, traj: PolyTrajectory, t0: float, t1: float, nearest: NearestFn

@@ -283,6 +283,14 @@ class _Samples:
 
 
 def _query(nearest: NearestFn, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``nearest`` at the check's own samples ``x`` (finite (M, 3) float64, made here from a
+    checked trajectory): through its ``query_trusted`` when it has one (it then vouches for
+    fresh float64 arrays of these shapes with distances >= 0, as
+    ``planner.clearance.FieldNearest`` does), else called and its answer checked."""
+    trusted = getattr(nearest, "query_trusted", None)
+    if trusted is not None:
+        d_trusted, near_trusted = trusted(x)
+        return d_trusted, near_trusted
     d_raw, near = nearest(x)
     d_raw = np.array(d_raw, dtype=np.float64)
     near = np.array(near, dtype=np.float64)

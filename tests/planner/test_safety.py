@@ -796,3 +796,44 @@ def test_compiled_interval_bounds_equal_the_numpy_bounds_they_replaced():
         assert got_k == int(np.argmin(d_raw))
         n_split += int(split.any())
     assert n_inside > 30 and n_split > 30
+
+
+def test_the_field_nearest_gives_the_checked_query_and_the_same_check():
+    """``clearance.FieldNearest`` (the planner's NearestFn): ``query_trusted`` equals
+    ``nearest_obstacle`` bit for bit (an empty field too), and a check through it equals the
+    check through a plain function (which ``_query`` validates and copies)."""
+    from darhp.planner.clearance import FieldNearest, build_clearance_field, nearest_obstacle
+
+    rng = np.random.default_rng(12)
+    wall = np.column_stack(
+        [np.full(4000, 3.0), rng.uniform(-4, 4, 4000), rng.uniform(0, 4, 4000)]
+    ) + rng.normal(0, 0.01, (4000, 3))
+    for pts_map in (wall, np.zeros((0, 3))):
+        field = build_clearance_field(pts_map, voxel_m=0.25)
+        fn = FieldNearest(field, 2.5)
+        q = rng.uniform(-2, 6, (300, 3))
+        for got, want in zip(fn.query_trusted(q), nearest_obstacle(field, q, 2.5)):
+            np.testing.assert_array_equal(got, want)
+        for got, want in zip(fn(q), nearest_obstacle(field, q, 2.5)):
+            np.testing.assert_array_equal(got, want)
+        params = SafetyParams()
+        verdicts = set()
+        for _ in range(10):
+            c = np.zeros((2, 6, 3))  # a straight line over two segments (continuous)
+            c[0, 0] = rng.uniform(-1, 1.5, 3) + np.array([0.0, 0.0, 2.0])
+            c[0, 1] = c[1, 1] = rng.uniform(-1.5, 1.5, 3)
+            c[1, 0] = c[0, 0] + c[0, 1]
+            traj = PolyTrajectory(times=np.array([0.0, 1.0, 2.0]), coefficients=c)
+            a = check_trajectory(traj, 0.0, 2.0, fn, 0.8, params)
+            b = check_trajectory(
+                traj, 0.0, 2.0, lambda p, f=field: nearest_obstacle(f, p, 2.5), 0.8, params
+            )
+            assert (a.ok, a.min_distance_m, a.n_samples, a.detail) == (
+                b.ok,
+                b.min_distance_m,
+                b.n_samples,
+                b.detail,
+            )
+            np.testing.assert_array_equal(a.d_samples_m, b.d_samples_m)
+            verdicts.add(a.ok)
+        assert verdicts == ({True, False} if len(pts_map) else {True})
