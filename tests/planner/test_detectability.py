@@ -116,37 +116,70 @@ def test_variance_ratio_equals_brute_force(seed, weighted):
     assert got == pytest.approx(want, rel=1e-12)  # same formula, only summation order differs
 
 
+def compiled_score(img, label, p: DetectabilityParams, min_actor_px=1, weighted=None):
+    """``K.score_keys`` on the z-buffer of a labelled image (each non-empty pixel won by a
+    point of its colour, background or actor as ``label`` says; random depths), the way
+    ``score_views`` calls it: (score, actor pixels, covered pixels)."""
+    H, W = label.shape
+    stride = W + K.KEY_PAD
+    keys = np.full((H + K.KEY_PAD) * stride, K._NO_KEY, np.uint64)
+    cover = np.zeros(len(keys), np.uint8)
+    codes = np.empty(H * W, np.int64)
+    depth = np.random.default_rng(0).uniform(1, 9, H * W).astype(np.float32).view(np.uint32)
+    for r in range(H):
+        for c in range(W):
+            q = r * W + c
+            if label[r, c] == LABEL_EMPTY:
+                continue
+            codes[q] = q if label[r, c] == LABEL_BACKGROUND else -2 - q
+            keys[r * stride + c] = (np.uint64(depth[q]) << np.uint64(32)) | np.uint64(q)
+            cover[r * stride + c] = label[r, c] == LABEL_ACTOR
+    rgb = np.ascontiguousarray(img.reshape(-1, 3))
+    B, n = p.bins_per_channel, p.n_llr_bins
+    return K.score_keys(
+        keys,
+        codes,
+        cover,
+        rgb,
+        rgb,
+        W,
+        H,
+        B,
+        p.epsilon,
+        p.w_max,
+        p.d_c_for(W),
+        n,
+        p.weighted if weighted is None else weighted,
+        p.floor(),
+        min_actor_px,
+        p.window_factor if p.windowed else 0.0,
+        p.d_c_actor_factor if p.actor_scaled_d_c else 0.0,
+        np.empty(K.score_work_size(B, W, H), np.int64),
+        np.empty(n),
+        np.empty(n),
+    )
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_numba_scorer_equals_numpy_variance_ratio(seed):
+    """The compiled scorer reads the z-buffer (no image): against the numpy score of the
+    image it stands for, and its pixel counts against the labels."""
     rng = np.random.default_rng(100 + seed)
     img, target, valid = random_labelled_image(rng, 24, 32)
     label = np.where(valid, np.where(target, LABEL_ACTOR, LABEL_BACKGROUND), LABEL_EMPTY).astype(
         np.uint8
     )
     p = DetectabilityParams(bins_per_channel=int(rng.choice([4, 8, 16])))
-    B, n = p.bins_per_channel, p.n_llr_bins
     for weighted in (True, False):
         want = variance_ratio(img, target, weighted=weighted, valid_mask=valid, params=p)
-        got = K.variance_ratio_image(
-            img,
-            label,
-            B,
-            p.epsilon,
-            p.w_max,
-            p.d_c_for(32),
-            n,
-            weighted,
-            p.floor(),
-            1,
-            0.0,
-            0.0,
-            np.empty(B**3),
-            np.empty(B**3),
-            np.empty(24 * 32, np.int64),
-            np.empty(n),
-            np.empty(n),
-        )
-        assert got == pytest.approx(want, rel=1e-12)
+        got, n_a, n_cov = compiled_score(img, label, p, weighted=weighted)
+        assert got == pytest.approx(want, rel=1e-12)  # summation order
+        assert n_a == n_cov == np.count_nonzero(target & valid)
+    # too few actor pixels: -1; no background pixel: -2
+    n_a = int(np.count_nonzero(target & valid))
+    assert compiled_score(img, label, p, min_actor_px=n_a + 1)[0] == -1.0
+    only_actor = np.where(label == LABEL_BACKGROUND, LABEL_EMPTY, label).astype(np.uint8)
+    assert compiled_score(img, only_actor, p)[0] == -2.0
 
 
 def _actor_on(background_rgb, H=40, W=40, box=(16, 24, 18, 22)):
@@ -279,6 +312,59 @@ def test_compiled_look_at_rotations_equal_the_numpy_twin_bit_for_bit():
     for fn in (look_at_rotations, look_at_rotations_numpy):
         with pytest.raises(InputError, match="coincides"):
             fn(eyes, eyes.copy())
+
+
+def test_actor_at_poses_equals_pose_apply_bit_for_bit():
+    """Every pose in one product (compiled rotations and offsets) against ``Pose.apply`` per
+    pose, the arithmetic the numpy renders of the actor use."""
+    from darhp.planner.detectability import actor_at_poses
+
+    rng = np.random.default_rng(21)
+    xyz = (rng.normal(0, 0.6, (1500, 3)) + np.array([0, 0, 0.9])).astype(np.float32)
+    for n in (1, 4, 9):
+        poses = []
+        for _ in range(n):
+            q = rng.normal(size=4)
+            poses.append(Pose(rng.uniform(-40, 40, 3), q / np.linalg.norm(q)))
+        got = actor_at_poses(xyz, poses)
+        want = np.concatenate([pose.apply(xyz) for pose in poses])
+        assert got.dtype == np.float32 and got.shape == (n * len(xyz), 3)
+        assert np.array_equal(got, want)
+    assert actor_at_poses(xyz, []).shape == (0, 3)
+
+
+def test_view_setup_and_finish_views_equal_their_numpy_twins():
+    """The per-view setup (targets, rotations, distances, pose index) and the crop's hidden
+    test with the visible fractions, compiled, against the numpy code they replaced."""
+    from darhp.planner.detectability import crop_hidden_threshold, look_at_rotations_numpy
+
+    rng = np.random.default_rng(22)
+    counts = np.array([3, 0, 5, 2], np.int64)
+    centres = rng.uniform(-10, 10, (4, 3))
+    eyes = np.repeat(centres, counts, axis=0) + rng.normal(0, 4, (counts.sum(), 3))
+    ok, targets, R, dist, pose = K.view_setup(eyes, centres, counts)
+    assert ok
+    assert np.array_equal(targets, np.repeat(centres, counts, axis=0))
+    assert np.array_equal(R, look_at_rotations_numpy(eyes, targets))
+    assert np.array_equal(dist, np.linalg.norm(targets - eyes, axis=1))
+    assert np.array_equal(pose, np.repeat(np.arange(4), counts))
+    assert not K.view_setup(targets[:1].copy(), centres[:1], np.array([1], np.int64))[0]
+    p = DetectabilityParams()
+    n = 400
+    unocc = rng.integers(0, 80, n)
+    actor_px = np.minimum(rng.integers(0, 80, n), unocc)
+    scores = rng.uniform(0, 3, n)
+    for crop in (True, False):
+        for min_px in (5, 17, 40):
+            got, frac = K.finish_views(
+                scores, actor_px, unocc, crop, float(min_px), p.crop_visible_fraction, 5.0
+            )
+            thr = crop_hidden_threshold(min_px, unocc, p)
+            want = np.where(actor_px >= thr, scores, 0.0) if crop else scores
+            assert np.array_equal(got, want)
+            np.testing.assert_array_equal(
+                frac, np.divide(actor_px, unocc, out=np.full(n, np.nan), where=unocc > 0)
+            )
 
 
 def test_look_at_rotations_match_camera_pose():
