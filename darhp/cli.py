@@ -63,6 +63,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "publish the simulated actor and clouds over zenoh",
     ),
     (("bench", "replan"), "darhp.bench.replan", "time a full DA-RHP replan (JSON)"),
+    (("bench", "ab"), "darhp.bench.ab", "two checkouts' replans paired on one core (JSON)"),
     (("bench", "dag"), "darhp.bench.dag", "layered DAG search vs networkx / scipy (JSON)"),
     (("bench", "comms"), "darhp.bench.comms", "decode/validate and zenoh latency (JSON)"),
     (
