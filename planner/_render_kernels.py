@@ -192,32 +192,59 @@ def voxel_means(xyz, rgb, voxel_f32):  # pragma: no cover - compiled
     return out_xyz, out_rgb, True
 
 
+DENSE_BLOCK_KEYS = 1 << 20  # organize_blocks numbers blocks with a dense table up to this
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
-def organize_blocks(xyz, level_start, block_f32):  # pragma: no cover - compiled
-    """Group the points of every LOD level by block: ``xyz`` (P, 3) float32 holds the
-    levels one after the other (level l is ``level_start[l]:level_start[l + 1]``); blocks
-    are the cells of edge ``block_f32`` (a float32) that hold a point of any level,
-    numbered in key order. Returns (order (P,) int64: the permutation that sorts the points
-    by level, then block, keeping their order within a block; offsets (L, B + 1) int64 as
-    ``PreparedBackground.offsets``; ok: False when the map spans more than 2**21 blocks on
-    an axis)."""
+def organize_blocks(xyz, rgb, radius, level_start, block_f32):  # pragma: no cover - compiled
+    """Group the points of every LOD level by block: ``xyz`` (P, 3) float32, ``rgb`` (P, 3)
+    uint8 and ``radius`` (P,) float32 hold the levels one after the other (level l is
+    ``level_start[l]:level_start[l + 1]``); blocks are the cells of edge ``block_f32`` (a
+    float32) that hold a point of any level, numbered in key order. Returns (xyz, rgb,
+    radius sorted by level, then block, keeping their order within a block; offsets
+    (L, B + 1) int64 as ``PreparedBackground.offsets``; ok: False when the map spans more
+    than 2**21 blocks on an axis). Blocks are numbered with a dense table of the keys when
+    they span at most ``DENSE_BLOCK_KEYS`` (a map of a few km) and not many more than the
+    points, else by a radix sort of the keys."""
     n = xyz.shape[0]
     n_levels = level_start.shape[0] - 1
     keys, n_bits = grid_keys(xyz, 0.0, block_f32)
     if n_bits < 0:
-        return np.zeros(0, np.int64), np.zeros((n_levels, 1), np.int64), False
-    by_key = radix_argsort(keys, n_bits)
+        return (
+            np.zeros((0, 3), np.float32),
+            np.zeros((0, 3), np.uint8),
+            np.zeros(0, np.float32),
+            np.zeros((n_levels, 1), np.int64),
+            False,
+        )
     block_id = np.empty(n, np.int64)
-    b = -1
-    for j in range(n):
-        i = by_key[j]
-        if j == 0 or keys[i] != keys[by_key[j - 1]]:
-            b += 1
-        block_id[i] = b
-    n_blocks = b + 1
+    span = np.int64(1) << n_bits
+    if span <= DENSE_BLOCK_KEYS and span <= 4 * n + 4096:
+        table = np.zeros(span, np.int64)
+        for i in range(n):
+            table[keys[i]] = 1
+        b = 0
+        for key in range(table.shape[0]):
+            if table[key]:
+                table[key] = b
+                b += 1
+        for i in range(n):
+            block_id[i] = table[keys[i]]
+        n_blocks = b
+    else:
+        by_key = radix_argsort(keys, n_bits)
+        b = -1
+        for j in range(n):
+            i = by_key[j]
+            if j == 0 or keys[i] != keys[by_key[j - 1]]:
+                b += 1
+            block_id[i] = b
+        n_blocks = b + 1
     # a stable counting sort by (level, block): the levels are contiguous runs already
     offsets = np.zeros((n_levels, n_blocks + 1), np.int64)
-    order = np.empty(n, np.int64)
+    out_xyz = np.empty((n, 3), np.float32)
+    out_rgb = np.empty((n, 3), np.uint8)
+    out_rad = np.empty(n, np.float32)
     for lv in range(n_levels):
         a = level_start[lv]
         e = level_start[lv + 1]
@@ -230,9 +257,16 @@ def organize_blocks(xyz, level_start, block_f32):  # pragma: no cover - compiled
         pos = cnt[:n_blocks].copy()
         for i in range(a, e):
             q = block_id[i]
-            order[pos[q]] = i
-            pos[q] += 1
-    return order, offsets, True
+            p = pos[q]
+            out_xyz[p, 0] = xyz[i, 0]
+            out_xyz[p, 1] = xyz[i, 1]
+            out_xyz[p, 2] = xyz[i, 2]
+            out_rgb[p, 0] = rgb[i, 0]
+            out_rgb[p, 1] = rgb[i, 1]
+            out_rgb[p, 2] = rgb[i, 2]
+            out_rad[p] = radius[i]
+            pos[q] = p + 1
+    return out_xyz, out_rgb, out_rad, offsets, True
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

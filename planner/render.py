@@ -371,15 +371,17 @@ def prepare_background(cloud: RgbCloud, params: RenderParams) -> PreparedBackgro
         )
         for c, v in zip(levels, voxels)
     ]
-    all_xyz = np.concatenate([c.xyz for c in levels])
     level_start = np.cumsum([0] + [len(c) for c in levels]).astype(np.int64)
     # by level, then block (blocks numbered in key order), keeping the voxel order inside
-    order, offsets, ok = _k.organize_blocks(all_xyz, level_start, np.float32(params.block_m))
+    xyz, rgb, rad, offsets, ok = _k.organize_blocks(
+        np.concatenate([c.xyz for c in levels]),
+        np.concatenate([c.rgb for c in levels]),
+        np.concatenate(radii),
+        level_start,
+        np.float32(params.block_m),
+    )
     if not ok:
         raise InputError(f"map too extended for block_m {params.block_m} m (over 2^21 blocks)")
-    xyz = np.ascontiguousarray(all_xyz[order])
-    rgb = np.ascontiguousarray(np.concatenate([c.rgb for c in levels])[order])
-    rad = np.ascontiguousarray(np.concatenate(radii)[order])
     box_min, box_max, pad = _k.block_bounds(xyz, rad, offsets)
     chunk_offsets, chunk_start, chunk_sphere = _k.chunk_spheres(xyz, rad, offsets)
     lvox = np.array(voxels, dtype=np.float64)

@@ -480,3 +480,38 @@ def test_prepared_blocks_are_the_sorted_reference():
         np.testing.assert_array_equal(bg.box_min[b], pts.min(axis=0))
         np.testing.assert_array_equal(bg.box_max[b], pts.max(axis=0))
         assert bg.box_pad_m[b] == bg.radius_m[b_sorted == b].max()
+
+
+def test_block_grouping_by_table_and_by_radix_sort_agree():
+    """organize_blocks numbers blocks with a dense key table (a compact map) or a radix sort
+    of the keys (a sparse, extended one): both are the np.unique / lexsort reference, and
+    xyz, rgb and radii move together."""
+    rng = np.random.default_rng(29)
+    n = 3000
+    xyz = rng.uniform(-20, 20, (n, 3)).astype(np.float32)
+    xyz[::50] *= 400  # a few far points: the keys span far more than the points
+    rgb = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    rad = rng.uniform(0.01, 1.0, n).astype(np.float32)
+    level_start = np.array([0, 1700, 2600, n], np.int64)
+    level = np.repeat(np.arange(3), np.diff(level_start))
+    for block_m, dense in ((2000.0, True), (0.5, False)):
+        keys = np.floor(xyz / np.float32(block_m)).astype(np.int64)
+        ix = keys - keys.min(axis=0)
+        span = ix.max(axis=0) + 1
+        flat = (ix[:, 0] * span[1] + ix[:, 1]) * span[2] + ix[:, 2]
+        assert (2 ** int(flat.max()).bit_length() <= 4 * n + 4096) == dense  # the path taken
+        _, block = np.unique(keys, axis=0, return_inverse=True)
+        block = block.reshape(-1)
+        order = np.lexsort((np.arange(n), block, level))
+        got_xyz, got_rgb, got_rad, offsets, ok = K.organize_blocks(
+            xyz, rgb, rad, level_start, np.float32(block_m)
+        )
+        assert ok
+        np.testing.assert_array_equal(got_xyz, xyz[order])
+        np.testing.assert_array_equal(got_rgb, rgb[order])
+        np.testing.assert_array_equal(got_rad, rad[order])
+        n_blocks = int(block.max()) + 1
+        for lv in range(3):
+            counts = np.bincount(block[level == lv], minlength=n_blocks)
+            np.testing.assert_array_equal(np.diff(offsets[lv]), counts)
+            assert offsets[lv, 0] == level_start[lv]
