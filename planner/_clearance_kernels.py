@@ -120,6 +120,7 @@ def edt_mm_float(
 
 
 EDT_INT_MAX_CELLS = 1 << 20  # longest axis for dt1d_int: its products stay below 2**62
+EDT_MM_TABLE = 1 << 20  # edt_mm looks the millimetres up in a table below this cap2
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -182,7 +183,8 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
     along x. The intermediate is kept z-major, (nz, ny, nx), so that the x lines are
     contiguous. The squared distances are exact integers, so the result is that of
     ``edt_mm_float`` (the float64 transform, used here for an axis longer than
-    ``EDT_INT_MAX_CELLS``) cell for cell."""
+    ``EDT_INT_MAX_CELLS``) cell for cell; the millimetres of each squared distance come from
+    a table of the same expression when cap2 <= ``EDT_MM_TABLE``."""
     nmax = max(nx, ny, nz)
     if nmax > EDT_INT_MAX_CELLS:
         return edt_mm_float(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm)
@@ -211,6 +213,10 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
                 g[k, y, x] = cap2 if (dy < 0 or dy >= cap2) else np.int32(dy)
     out = np.empty((nx, ny, nz), np.uint16)
     scale = voxel_m * 1000.0
+    # the stored millimetres of every squared distance below the cap, when few enough
+    table = np.empty(cap2 if cap2 <= EDT_MM_TABLE else 0, np.uint16)
+    for d2 in range(table.shape[0]):
+        table[d2] = min(math.floor(math.sqrt(np.float64(d2)) * scale), cap_mm)
     for y in range(ny):
         for k in range(nz):
             for x in range(nx):
@@ -221,6 +227,8 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
                 dx = d[x]
                 if dx < 0 or dx >= cap2:
                     out[x, y, k] = cap_mm
+                elif dx < table.shape[0]:
+                    out[x, y, k] = table[dx]
                 else:
                     mm = math.floor(math.sqrt(np.float64(dx)) * scale)
                     out[x, y, k] = min(mm, cap_mm)
