@@ -28,107 +28,16 @@ BLOCK = 4  # columns per side of the blocks whose obstacle z-range prunes whole 
 # build: the distance transform
 
 
-@njit(cache=True, nogil=True)
-def dt1d(f, n, d, v, z):  # pragma: no cover - compiled
-    """Felzenszwalb-Huttenlocher 1-D squared distance transform of f[:n] (inf = no site)
-    into d[:n]; v (n,) int64 and z (n + 1,) float64 are scratch."""
-    k = -1
-    for q in range(n):
-        fq = f[q]
-        if fq == np.inf:
-            continue
-        if k < 0:
-            k = 0
-            v[0] = q
-            z[0] = -np.inf
-            z[1] = np.inf
-            continue
-        while True:
-            vk = v[k]
-            s = ((fq + q * q) - (f[vk] + vk * vk)) / (2.0 * (q - vk))
-            if s <= z[k]:
-                k -= 1  # z[0] = -inf, so k never drops below 0
-            else:
-                break
-        k += 1
-        v[k] = q
-        z[k] = s
-        z[k + 1] = np.inf
-    if k < 0:
-        for q in range(n):
-            d[q] = np.inf
-        return
-    k = 0
-    for q in range(n):
-        while z[k + 1] < q:
-            k += 1
-        dq = q - v[k]
-        d[q] = dq * dq + f[v[k]]
-
-
-@njit(cache=True, nogil=True)
-def edt_mm_float(
-    col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm
-):  # pragma: no cover - compiled
-    """``edt_mm`` in float64 arithmetic (``dt1d``), for grids with an axis longer than
-    ``EDT_INT_MAX_CELLS``, where the integer products of ``dt1d_int`` could overflow.
-
-    (nx, ny, nz) uint16: floor(mm) distance from each cell centre to the nearest obstacle
-    cell centre (column c's obstacle cells are z in [col_zlo[c], col_zhi[c]]); squared cell
-    distances >= cap2 are treated as "far" and stored as cap_mm (still a lower bound).
-
-    Separable (Felzenszwalb-Huttenlocher): the z pass is closed-form (a column's obstacle
-    cells are one interval), then 1-D transforms along y and along x. The intermediate is
-    kept z-major, (nz, ny, nx), so that the x lines are contiguous and the y pass writes
-    within one z slab; the x pass writes the result a (y, z) line at a time."""
-    g = np.empty((nz, ny, nx), np.int32)
-    nmax = max(nx, ny, nz)
-    f = np.empty(nmax)
-    d = np.empty(nmax)
-    v = np.empty(nmax, np.int64)
-    z = np.empty(nmax + 1)
-    for x in range(nx):
-        for k in range(nz):
-            for y in range(ny):
-                c = x * ny + y
-                lo = col_zlo[c]
-                if lo < 0:
-                    f[y] = np.inf
-                else:
-                    hi = col_zhi[c]
-                    dz = lo - k if k < lo else (k - hi if k > hi else 0)
-                    val = min(dz * dz, cap2)
-                    f[y] = np.inf if val >= cap2 else float(val)
-            dt1d(f, ny, d, v, z)
-            for y in range(ny):
-                g[k, y, x] = cap2 if d[y] >= cap2 else np.int32(d[y])
-    out = np.empty((nx, ny, nz), np.uint16)
-    scale = voxel_m * 1000.0
-    for y in range(ny):
-        for k in range(nz):
-            for x in range(nx):
-                val = g[k, y, x]
-                f[x] = np.inf if val >= cap2 else float(val)
-            dt1d(f, nx, d, v, z)
-            for x in range(nx):
-                if d[x] >= cap2:
-                    out[x, y, k] = cap_mm
-                else:
-                    mm = math.floor(math.sqrt(d[x]) * scale)
-                    out[x, y, k] = min(mm, cap_mm)
-    return out
-
-
 EDT_INT_MAX_CELLS = 1 << 20  # longest axis for dt1d_int: its products stay below 2**62
 EDT_MM_TABLE = 1 << 20  # edt_mm looks the millimetres up in a table below this cap2
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def dt1d_int(f, n, d, v, h, zn, zd):  # pragma: no cover - compiled
-    """``dt1d`` in exact integer arithmetic: the lower envelope of the parabolas
-    (q - p)**2 + f[p] over the sites p with f[p] >= 0 (int64; -1: no site), evaluated at
-    q = 0..n-1 into d[:n] int64 (-1 everywhere when there is no site). The envelope's
-    parabolas are v[:k+1] with heights h = f[p] + p*p; the boundary between envelope
+    """Felzenszwalb-Huttenlocher 1-D squared distance transform in exact integer
+    arithmetic: the lower envelope of the parabolas (q - p)**2 + f[p] over the sites p with
+    f[p] >= 0 (int64; -1: no site), evaluated at q = 0..n-1 into d[:n] int64 (-1
+    everywhere when there is no site). The envelope's parabolas are v[:k+1] with heights h = f[p] + p*p; the boundary between envelope
     parabolas j-1 and j is the fraction zn[j] / zd[j] (zd > 0), compared by cross
     multiplication: no division, no rounding. Needs n <= EDT_INT_MAX_CELLS and
     f < 2**31 (|products| < 2**62). v, h, zn, zd: (n,) int64 scratch."""
@@ -182,12 +91,11 @@ def edt_mm(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm):  # pragma: no c
     cells are one interval), then exact integer 1-D transforms (``dt1d_int``) along y and
     along x. The intermediate is kept z-major, (nz, ny, nx), so that the x lines are
     contiguous. The squared distances are exact integers, so the result is that of
-    ``edt_mm_float`` (the float64 transform, used here for an axis longer than
-    ``EDT_INT_MAX_CELLS``) cell for cell; the millimetres of each squared distance come from
-    a table of the same expression when cap2 <= ``EDT_MM_TABLE``."""
+    its float64 formulation (the Felzenszwalb-Huttenlocher division, the test's reference)
+    cell for cell; the millimetres of each squared distance come from a table of the same
+    expression when cap2 <= ``EDT_MM_TABLE``. Needs every axis <= ``EDT_INT_MAX_CELLS``
+    (``build_clearance_field`` grows the voxel to keep it)."""
     nmax = max(nx, ny, nz)
-    if nmax > EDT_INT_MAX_CELLS:
-        return edt_mm_float(col_zlo, col_zhi, nx, ny, nz, voxel_m, cap2, cap_mm)
     g = np.empty((nz, ny, nx), np.int32)
     f = np.empty(nmax, np.int64)
     d = np.empty(nmax, np.int64)
@@ -276,11 +184,50 @@ def _insertion_sort_by_z(points, a, e):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _merge_sort_by_z(points, a, e, scratch):  # pragma: no cover - compiled
+    """Stable bottom-up merge sort of the rows ``points[a:e]`` by z: runs of 16 sorted by
+    insertion, then merged pairwise through ``scratch`` (>= e - a rows)."""
+    m = e - a
+    for r0 in range(a, e, 16):
+        _insertion_sort_by_z(points, r0, min(r0 + 16, e))
+    width = 16
+    src = points
+    dst = scratch
+    s_off = a  # row of element 0 in src
+    d_off = 0
+    while width < m:
+        for lo in range(0, m, 2 * width):
+            mid = min(lo + width, m)
+            hi = min(lo + 2 * width, m)
+            i = lo
+            j = mid
+            for t in range(lo, hi):
+                if j >= hi or (i < mid and src[s_off + i, 2] <= src[s_off + j, 2]):
+                    u = s_off + i
+                    i += 1
+                else:
+                    u = s_off + j
+                    j += 1
+                dst[d_off + t, 0] = src[u, 0]
+                dst[d_off + t, 1] = src[u, 1]
+                dst[d_off + t, 2] = src[u, 2]
+        src, dst = dst, src
+        s_off, d_off = d_off, s_off
+        width *= 2
+    if s_off != a:  # the sorted rows are in scratch
+        for t in range(m):
+            points[a + t, 0] = src[t, 0]
+            points[a + t, 1] = src[t, 1]
+            points[a + t, 2] = src[t, 2]
+
+
+@njit(cache=True, nogil=True)
 def _sort_column_by_z(points, a, e, scratch, keys, count):  # pragma: no cover - compiled
     """Sort the rows ``points[a:e]`` by z, stably (ties keep their order). Short runs: an
     insertion sort. Long ones: a stable bucket sort on ``floor((z - z_min) * (m - 1) /
     (z_max - z_min))`` (monotone in z, about one point per bucket), then the insertion sort
-    finishes inside the buckets; a run whose buckets are crowded is merge-sorted instead.
+    finishes inside the buckets; a run whose buckets are crowded is merge-sorted instead
+    (``_merge_sort_by_z``).
     scratch (>= m, 3), keys (>= m,), count (>= m + 1,) are work space."""
     m = e - a
     if m < 2:
@@ -306,9 +253,7 @@ def _sort_column_by_z(points, a, e, scratch, keys, count):  # pragma: no cover -
         crowded = max(crowded, count[b + 1])
         count[b + 1] += count[b]
     if crowded > 32:
-        perm = np.argsort(points[a:e, 2], kind="mergesort")
-        seg = points[a:e][perm]
-        points[a:e] = seg
+        _merge_sort_by_z(points, a, e, scratch)
         return
     for j in range(m):
         p = count[keys[j]]

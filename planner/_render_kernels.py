@@ -440,7 +440,15 @@ def ring_search(
                 if (gx * gx + gy * gy) * (1.0 - 1e-5) >= lim:
                     continue  # every point of the column is farther than the bound
                 base = (cx * sy + cy) * sz
-                j = np.searchsorted(ukeys, base + max(kz - r, 0))
+                target = base + max(kz - r, 0)
+                j = 0  # the first cell with key >= target (binary search)
+                e = ukeys.shape[0]
+                while j < e:
+                    mid = (j + e) >> 1
+                    if ukeys[mid] < target:
+                        j = mid + 1
+                    else:
+                        e = mid
                 top = base + min(kz + r, sz - 1)
                 while j < ukeys.shape[0] and ukeys[j] <= top:
                     for mm in range(starts[j], starts[j + 1]):

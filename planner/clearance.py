@@ -186,7 +186,8 @@ def build_clearance_field(
         Margin of the grid around the points' bounding box, metres (>= 0). Beyond the grid
         the lower bound is the distance to O's bounding box; answers stay exact everywhere.
     max_cells : int
-        Most cells of the dense grid (>= 64). If the padded box needs more at ``voxel_m``, the voxel
+        Most cells of the dense grid (>= 64). If the padded box needs more at ``voxel_m``
+        (or more than 2**20 cells along one axis, the exact integer EDT's limit), the voxel
         grows until it fits (``field.voxel_m`` reports it); the filled cells are then those
         of the coarser grid (module docstring).
 
@@ -229,9 +230,10 @@ def build_clearance_field(
         lo_cell = np.floor((lo_m - pad_m) / s)
         hi_cell = np.floor((hi_m + pad_m) / s) + 2.0  # exclusive, one spare cell against rounding
         dims = hi_cell - lo_cell
-        if float(np.prod(dims)) <= max_cells:
+        longest = float(np.max(dims)) / _k.EDT_INT_MAX_CELLS
+        if float(np.prod(dims)) <= max_cells and longest <= 1.0:
             break
-        s *= max(1.01, (float(np.prod(dims)) / max_cells) ** (1.0 / 3.0))
+        s *= max(1.01, (float(np.prod(dims)) / max_cells) ** (1.0 / 3.0), longest)
     origin = lo_cell * s
     nx, ny, nz = (int(v) for v in dims)
     # points by column, then height (a counting sort in numba, not np.lexsort)

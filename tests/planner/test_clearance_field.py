@@ -186,11 +186,67 @@ def test_edt_is_the_integer_brute_force_exactly():
         np.testing.assert_array_equal(f.edt_mm, want.astype(np.uint16))
 
 
+def _dt1d_float(f: np.ndarray) -> np.ndarray:
+    """The float64 Felzenszwalb-Huttenlocher transform the field used before the integer
+    one (division for the parabola intersections; inf = no site), in plain Python."""
+    n = len(f)
+    v = np.zeros(n, np.int64)
+    z = np.zeros(n + 1)
+    k = -1
+    for q in range(n):
+        if f[q] == np.inf:
+            continue
+        if k < 0:
+            k, v[0], z[0], z[1] = 0, q, -np.inf, np.inf
+            continue
+        while True:
+            s = ((f[q] + q * q) - (f[v[k]] + v[k] * v[k])) / (2.0 * (q - v[k]))
+            if s <= z[k]:
+                k -= 1
+            else:
+                break
+        k += 1
+        v[k], z[k], z[k + 1] = q, s, np.inf
+    if k < 0:
+        return np.full(n, np.inf)
+    d = np.empty(n)
+    k = 0
+    for q in range(n):
+        while z[k + 1] < q:
+            k += 1
+        d[q] = (q - v[k]) ** 2 + f[v[k]]
+    return d
+
+
+def _edt_mm_float(lo, hi, nx, ny, nz, voxel_m, cap2, cap_mm) -> np.ndarray:
+    """The former ``_clearance_kernels.edt_mm``: closed-form z pass, float64 transforms
+    along y, then x, capped at cap2 (squared cells) and cap_mm."""
+    g = np.empty((nz, ny, nx))
+    for x in range(nx):
+        for k in range(nz):
+            f = np.full(ny, np.inf)
+            for y in range(ny):
+                c = x * ny + y
+                if lo[c] >= 0:
+                    dz = lo[c] - k if k < lo[c] else (k - hi[c] if k > hi[c] else 0)
+                    if dz * dz < cap2:
+                        f[y] = float(dz * dz)
+            d = _dt1d_float(f)
+            g[k, :, x] = np.where(d >= cap2, cap2, d)
+    out = np.empty((nx, ny, nz), np.uint16)
+    for y in range(ny):
+        for k in range(nz):
+            d = _dt1d_float(np.where(g[k, y] >= cap2, np.inf, g[k, y]))
+            mm = np.floor(np.sqrt(np.where(d >= cap2, 0.0, d)) * (voxel_m * 1000.0))
+            out[:, y, k] = np.where(d >= cap2, cap_mm, np.minimum(mm, cap_mm))
+    return out
+
+
 def test_integer_edt_is_the_float_transform_cell_for_cell():
-    """``edt_mm`` (exact integer Felzenszwalb-Huttenlocher) against the float64 transform
-    it replaced (``edt_mm_float``, kept for axes beyond ``EDT_INT_MAX_CELLS``): random
-    column intervals with empty columns and whole empty lines, on uneven grids, with a cap
-    that bites and one that does not."""
+    """``edt_mm`` (exact integer Felzenszwalb-Huttenlocher, millimetres from a table)
+    against the float64 transform it replaced: random column intervals with empty columns
+    and whole empty lines, on uneven grids, with a cap that bites (the table) and one that
+    does not (no table)."""
     from darhp.planner import _clearance_kernels as ck
 
     rng = np.random.default_rng(17)
@@ -204,34 +260,26 @@ def test_integer_edt_is_the_float_transform_cell_for_cell():
         for cap2 in (2**31 - 1, 40):
             cap_mm = int(min(ck.MM_CAP, math.floor(math.sqrt(cap2) * 0.3 * 1000.0)))
             args = (lo, hi, nx, ny, nz, 0.3, np.int32(cap2), cap_mm)
-            np.testing.assert_array_equal(ck.edt_mm(*args), ck.edt_mm_float(*args))
+            np.testing.assert_array_equal(ck.edt_mm(*args), _edt_mm_float(*args))
 
 
-def test_points_runs_and_columns_are_the_lexsort_reference(world):
-    """The compiled counting sort orders the points as ``np.lexsort((z, column))`` (stable),
-    and the column z-ranges and filled runs follow from the occupied cells."""
-    xyz, field, _ = world
-    rng = np.random.default_rng(2)
-    pts = np.concatenate([xyz, xyz[rng.choice(len(xyz), 200)]])  # ties in (column, z)
-    pts = pts[rng.permutation(len(pts))]
-    f = build_clearance_field(pts, voxel_m=field.voxel_m, pad_m=1.0)
-    nx, ny, nz = f.shape
-    cells = np.floor((pts - f.origin_enu_m) / f.voxel_m).astype(np.int64)
-    col = cells[:, 0] * ny + cells[:, 1]
-    order = np.lexsort((pts[:, 2], col))
-    np.testing.assert_array_equal(f.points, pts[order])
-    np.testing.assert_array_equal(f.col_start, np.searchsorted(col[order], np.arange(nx * ny + 1)))
-    occupied: dict[int, list[int]] = {}
-    for c, z in zip(col, cells[:, 2]):
-        occupied.setdefault(int(c), []).append(int(z))
-    runs = []
-    for c in range(nx * ny):
-        zs = sorted(set(occupied.get(c, [])))
-        assert f.col_zlo[c] == (zs[0] if zs else -1) and f.col_zhi[c] == (zs[-1] if zs else -1)
-        got = [tuple(r) for r in f.runs[f.run_start[c] : f.run_start[c + 1]]]
-        assert got == [(a + 1, b - 1) for a, b in zip(zs, zs[1:]) if b - a > 1]
-        runs += got
-    assert f.n_filled_cells == sum(b - a + 1 for a, b in runs)
+def test_a_grid_axis_stays_within_the_integer_edt():
+    """A map so long and thin that one axis would exceed ``EDT_INT_MAX_CELLS`` cells gets
+    a coarser voxel (as for ``max_cells``), and its EDT is still the brute force."""
+    from darhp.planner import _clearance_kernels as ck
+
+    xyz = np.column_stack([np.linspace(0.0, 30.0, 7), np.zeros(7), np.zeros(7)])
+    f = build_clearance_field(xyz, voxel_m=1e-5, pad_m=0.0, max_cells=2**24)
+    assert max(f.shape) <= ck.EDT_INT_MAX_CELLS and f.voxel_m > 1e-5
+    occ = np.floor((xyz - f.origin_enu_m) / f.voxel_m)
+    cx = np.arange(f.shape[0])[::5000]
+    d2 = ((cx[:, None] - occ[None, :, 0]) ** 2).min(axis=1)
+    # the field's cap on squared cell distances (2**31 - 1 here) and its millimetres
+    cap2 = min(math.ceil((65.536 / f.voxel_m) ** 2) + 1, 2**31 - 1)
+    cap_mm = min(ck.MM_CAP, math.floor(math.sqrt(cap2) * f.voxel_m * 1000.0))
+    mm = np.minimum(np.floor(np.sqrt(d2) * f.voxel_m * 1000.0), cap_mm)
+    want = np.where(d2 >= cap2, cap_mm, mm)
+    np.testing.assert_array_equal(f.edt_mm[cx, 0, 0], want)
 
 
 def test_long_columns_sort_as_the_lexsort_reference():
