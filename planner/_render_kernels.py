@@ -815,16 +815,37 @@ def splat_keys(
     ub = np.empty(SPLAT_BATCH)
     vb = np.empty(SPLAT_BATCH)
     hb = np.empty(SPLAT_BATCH)
+    xb = np.empty(SPLAT_BATCH)
+    yb = np.empty(SPLAT_BATCH)
+    wb = np.empty(SPLAT_BATCH)
+    rb = np.empty(SPLAT_BATCH)
+    c0b = np.empty(SPLAT_BATCH)
+    c1b = np.empty(SPLAT_BATCH)
+    r0b = np.empty(SPLAT_BATCH)
+    r1b = np.empty(SPLAT_BATCH)
+    okb = np.empty(SPLAT_BATCH, np.bool_)
+    fw = np.float64(width)
+    fh = np.float64(height)
+    wm1 = np.float64(width - 1)
+    hm1 = np.float64(height - 1)
     for rg in range(n_ranges):
         for i0 in range(starts[rg], stops[rg], SPLAT_BATCH):
             nb = min(SPLAT_BATCH, stops[rg] - i0)
-            # the projections of a batch first (a branch-free loop the compiler vectorises;
-            # the same arithmetic per point), then the tests and the z-buffer point by point
+            # a batch in four loops: the points' coordinates and radii into contiguous
+            # float64 buffers (the (P, 3) layout keeps the compiler from vectorising the
+            # next loop), the projections and the splat bounds and tests (branch-free
+            # loops it vectorises: the same IEEE operations per point as a scalar loop, so
+            # the same bits), then the z-buffer point by point for those that pass
             for j in range(nb):
                 i = i0 + j
-                dx = np.float64(xyz[i, 0]) - e0
-                dy = np.float64(xyz[i, 1]) - e1
-                dz = np.float64(xyz[i, 2]) - e2
+                xb[j] = np.float64(xyz[i, 0])
+                yb[j] = np.float64(xyz[i, 1])
+                wb[j] = np.float64(xyz[i, 2])
+                rb[j] = np.float64(radius_m[i])
+            for j in range(nb):
+                dx = xb[j] - e0
+                dy = yb[j] - e1
+                dz = wb[j] - e2
                 z = r02 * dx + r12 * dy + r22 * dz
                 x = r00 * dx + r10 * dy + r20 * dz
                 y = r01 * dx + r11 * dy + r21 * dz
@@ -832,29 +853,41 @@ def splat_keys(
                 zb[j] = z
                 ub[j] = fx * x * iz + cx
                 vb[j] = fy * y * iz + cy
-                hb[j] = min(fx * np.float64(radius_m[i]) * iz, max_half_px)
+                hb[j] = min(fx * rb[j] * iz, max_half_px)
             for j in range(nb):
                 z = zb[j]
-                if z < near_m:
-                    continue
                 u = ub[j]
                 v = vb[j]
                 half = hb[j]
-                if u + half < 0.0 or v + half < 0.0 or u - half >= width or v - half >= height:
+                fu = np.floor(u)
+                fv = np.floor(v)
+                c0 = max(min(fu, np.ceil(u - half - 0.5)), 0.0)
+                c1 = min(max(fu, np.floor(u + half - 0.5)), wm1)
+                r0 = max(min(fv, np.ceil(v - half - 0.5)), 0.0)
+                r1 = min(max(fv, np.floor(v + half - 0.5)), hm1)
+                ok = (
+                    (z >= near_m)
+                    & (u + half >= 0.0)
+                    & (v + half >= 0.0)
+                    & (u - half < fw)
+                    & (v - half < fh)
+                    & (c0 <= c1)
+                    & (r0 <= r1)
+                )
+                c0b[j] = c0
+                c1b[j] = c1
+                r0b[j] = r0
+                r1b[j] = r1
+                okb[j] = ok
+            for j in range(nb):
+                if not okb[j]:
                     continue
                 i = i0 + j
-                fu = math.floor(u)
-                fv = math.floor(v)
-                c0 = min(fu, math.ceil(u - half - 0.5))
-                c1 = max(fu, math.floor(u + half - 0.5))
-                r0 = min(fv, math.ceil(v - half - 0.5))
-                r1 = max(fv, math.floor(v + half - 0.5))
-                c0 = max(c0, 0)
-                r0 = max(r0, 0)
-                c1 = min(c1, width - 1)
-                r1 = min(r1, height - 1)
-                if c0 > c1 or r0 > r1:
-                    continue
+                z = zb[j]
+                c0 = np.int64(c0b[j])
+                c1 = np.int64(c1b[j])
+                r0 = np.int64(r0b[j])
+                r1 = np.int64(r1b[j])
                 codes[seq] = code0 + code_sign * i
                 zhi = _f32_bits(np.float32(z))  # type: ignore[call-arg,var-annotated]  # intrinsic
                 key = (np.uint64(zhi) << np.uint64(32)) | np.uint64(seq)
@@ -1114,6 +1147,123 @@ def max_drawn(offsets, n_actor):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def draw_view(
+    bg_xyz,
+    bg_radius,
+    offsets,
+    box_min,
+    box_max,
+    geom,
+    chunk_offsets,
+    chunk_start,
+    sphere,
+    level_voxel_m,
+    act_xyz,
+    act_radius,
+    a0,
+    a1,
+    R,
+    eye,
+    width,
+    height,
+    fx,
+    fy,
+    cx,
+    cy,
+    tan_h,
+    tan_v,
+    near_m,
+    max_range_m,
+    lod,
+    max_half_px,
+    draw_background,
+    keys,
+    codes,
+    cover,
+    ranges,
+):  # pragma: no cover - compiled
+    """Z-buffer one view from scratch into ``keys`` / ``codes`` / ``cover``: every visible
+    block of the prepared background at its LOD level (unless ``draw_background`` is
+    False), then the actor points ``act_xyz[a0:a1]`` (marking their footprint in ``cover``).
+    Arguments as ``render_one``'s; returns the points drawn. ``resolve_keys`` turns the
+    z-buffer into an image, ``score_keys`` scores it straight from the z-buffer."""
+    keys[:] = _NO_KEY
+    cover[:] = 0
+    starts = ranges[0]
+    stops = ranges[1]
+    seq = 0
+    if draw_background:
+        n = visible_ranges(
+            geom,
+            box_min,
+            box_max,
+            offsets,
+            chunk_offsets,
+            chunk_start,
+            sphere,
+            R,
+            eye,
+            tan_h,
+            tan_v,
+            near_m,
+            max_range_m,
+            fx,
+            level_voxel_m,
+            lod,
+            starts,
+            stops,
+        )
+        seq = splat_keys(
+            bg_xyz,
+            bg_radius,
+            starts,
+            stops,
+            n,
+            R,
+            eye,
+            fx,
+            fy,
+            cx,
+            cy,
+            near_m,
+            max_half_px,
+            width,
+            height,
+            0,
+            1,
+            keys,
+            codes,
+            seq,
+            None,
+        )
+    starts[0] = 0
+    stops[0] = a1 - a0
+    return splat_keys(
+        act_xyz[a0:a1],
+        act_radius,
+        starts,
+        stops,
+        1,
+        R,
+        eye,
+        fx,
+        fy,
+        cx,
+        cy,
+        near_m,
+        max_half_px,
+        width,
+        height,
+        -2,
+        -1,
+        keys,
+        codes,
+        seq,
+        cover,
+    )
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def render_one(
     bg_xyz,
     bg_rgb,
@@ -1164,79 +1314,40 @@ def render_one(
     (points drawn, actor pixels visible, actor pixels covered)."""
     H = label.shape[0]
     W = label.shape[1]
-    keys[:] = _NO_KEY
-    cover[:] = 0
-    starts = ranges[0]
-    stops = ranges[1]
-    seq = 0
-    if draw_background:
-        n = visible_ranges(
-            geom,
-            box_min,
-            box_max,
-            offsets,
-            chunk_offsets,
-            chunk_start,
-            sphere,
-            R,
-            eye,
-            tan_h,
-            tan_v,
-            near_m,
-            max_range_m,
-            fx,
-            level_voxel_m,
-            lod,
-            starts,
-            stops,
-        )
-        seq = splat_keys(
-            bg_xyz,
-            bg_radius,
-            starts,
-            stops,
-            n,
-            R,
-            eye,
-            fx,
-            fy,
-            cx,
-            cy,
-            near_m,
-            max_half_px,
-            W,
-            H,
-            0,
-            1,
-            keys,
-            codes,
-            seq,
-            None,
-        )
-    starts[0] = 0
-    stops[0] = a1 - a0
-    seq = splat_keys(
-        act_xyz[a0:a1],
+    seq = draw_view(
+        bg_xyz,
+        bg_radius,
+        offsets,
+        box_min,
+        box_max,
+        geom,
+        chunk_offsets,
+        chunk_start,
+        sphere,
+        level_voxel_m,
+        act_xyz,
         act_radius,
-        starts,
-        stops,
-        1,
+        a0,
+        a1,
         R,
         eye,
+        W,
+        H,
         fx,
         fy,
         cx,
         cy,
+        tan_h,
+        tan_v,
         near_m,
+        max_range_m,
+        lod,
         max_half_px,
-        W,
-        H,
-        -2,
-        -1,
+        draw_background,
         keys,
         codes,
-        seq,
         cover,
+        ranges,
     )
     n_vis = resolve_keys(keys, codes, bg_rgb, act_rgb, depth, img, label)
     n_cov = 0
@@ -1247,117 +1358,20 @@ def render_one(
     return seq, n_vis, n_cov
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
-def render_views(
-    bg_xyz,
-    bg_rgb,
-    bg_radius,
-    offsets,
-    box_min,
-    box_max,
-    box_pad,
-    chunk_offsets,
-    chunk_start,
-    sphere,
-    level_voxel_m,
-    act_xyz,
-    act_rgb,
-    act_radius,
-    act_offsets,
-    view_actor,
-    Rs,
-    eyes,
-    width,
-    height,
-    fx,
-    fy,
-    cx,
-    cy,
-    tan_h,
-    tan_v,
-    near_m,
-    max_range_m,
-    lod,
-    max_half_px,
-):  # pragma: no cover - compiled
-    """Render V views in one call, the shared pass behind every score of the views.
-
-    ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
-    occupies ``act_offsets[i]:act_offsets[i + 1]`` (every pose has the same points:
-    ``act_rgb`` and ``act_radius`` hold one pose's colours and radii). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
-    ``view_actor[v]``. Returns (img (V, H, W, 3) uint8, label (V, H, W) uint8, points drawn
-    (V,), actor_px (V,), unoccluded_px (V,) int64): actor_px counts the pixels the actor
-    wins in the z-test against the background, unoccluded_px the pixels its splats cover
-    at all (what a render without background would label actor), from the same splat pass.
-    """
-    n_views = Rs.shape[0]
-    imgs = np.zeros((n_views, height, width, 3), np.uint8)
-    labels = np.zeros((n_views, height, width), np.uint8)
-    drawn = np.zeros(n_views, np.int64)
-    actor_px = np.zeros(n_views, np.int64)
-    unoccluded_px = np.zeros(n_views, np.int64)
-    n_keys = (height + KEY_PAD) * (width + KEY_PAD)
-    keys = np.empty(n_keys, np.uint64)
-    cover = np.empty(n_keys, np.uint8)
-    n_act = 0
-    for a in range(act_offsets.shape[0] - 1):
-        n_act = max(n_act, act_offsets[a + 1] - act_offsets[a])
-    codes = np.empty(max_drawn(offsets, n_act), np.int64)
-    depth = np.empty((height, width), np.float32)
-    geom = block_geometry(box_min, box_max, box_pad)
-    ranges = np.empty((2, sphere.shape[0] + 1), np.int64)
-    for v in range(n_views):
-        a = view_actor[v]
-        drawn[v], actor_px[v], unoccluded_px[v] = render_one(
-            bg_xyz,
-            bg_rgb,
-            bg_radius,
-            offsets,
-            box_min,
-            box_max,
-            geom,
-            chunk_offsets,
-            chunk_start,
-            sphere,
-            level_voxel_m,
-            act_xyz,
-            act_rgb,
-            act_radius,
-            act_offsets[a],
-            act_offsets[a + 1],
-            Rs[v],
-            eyes[v],
-            fx,
-            fy,
-            cx,
-            cy,
-            tan_h,
-            tan_v,
-            near_m,
-            max_range_m,
-            lod,
-            max_half_px,
-            True,
-            keys,
-            codes,
-            cover,
-            ranges,
-            depth,
-            imgs[v],
-            labels[v],
-        )
-    return imgs, labels, drawn, actor_px, unoccluded_px
-
-
 # --------------------------------------------------------------------------------------
 # detectability (variance ratio) of a rendered view
 # --------------------------------------------------------------------------------------
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def variance_ratio_image(
-    img,
-    label,
+def score_keys(
+    keys,
+    codes,
+    cover,
+    bg_rgb,
+    act_rgb,
+    width,
+    height,
     bins,
     eps,
     w_max,
@@ -1368,48 +1382,83 @@ def variance_ratio_image(
     min_actor_px,
     window_factor,
     d_c_actor_factor,
-    count_a,
-    count_b,
-    bin_of,
+    work,
     hist_a,
     hist_b,
 ):  # pragma: no cover - compiled
-    """Variance ratio of a labelled image (numba twin of ``detectability.variance_ratio``).
+    """Variance ratio of the view a z-buffer of ``draw_view`` holds, read straight from it:
+    the numba twin of ``detectability.variance_ratio`` on the resolved view, with no image,
+    label or depth written. ``keys``, ``codes`` and ``cover`` as ``draw_view`` leaves them
+    (a code >= 0 is the background point of colour ``bg_rgb[code]``, a code c <= -2 the
+    actor point of colour ``act_rgb[-2 - c]``).
 
-    ``window_factor`` > 0 restricts the background to the window of that many actor-box
-    sides around the box centre; ``d_c_actor_factor`` > 0 makes d_c that many box heights
-    (else ``d_c_px``). Returns the score, -1.0 when fewer than ``min_actor_px`` actor
-    pixels, -2.0 when no background pixel. Work arrays (overwritten): count_a, count_b
-    (bins**3,) float64; bin_of (H*W,) int64; hist_a, hist_b (n_llr,) float64.
+    One pass over the pixels counts the RGB bins of the actor and background pixels
+    (integers), the actor's centroid and box, and lists the background pixels in row-major
+    order; I_l and its histogram bin are computed once per occupied colour bin; the actor's
+    I_l histogram is then a sum over colour bins (whole numbers: exact in any order) and
+    the background's weighted histogram one pass over the listed pixels in row-major order
+    (each bin's float sum in the order of the pixel pass, so the same bits; a pixel
+    farther than d_c, by a squared distance clear of rounding, weighs 1 without a square
+    root). ``window_factor`` > 0 restricts the background to the window of that many
+    actor-box sides around the box centre; ``d_c_actor_factor`` > 0 makes d_c that many
+    box heights (else ``d_c_px``).
+
+    Work arrays (overwritten): ``work`` (``score_work_size``,) int64; ``hist_a``,
+    ``hist_b`` (n_llr,) float64. Returns (score, actor pixels visible, actor pixels
+    covered): score -1.0 when fewer than ``min_actor_px`` actor pixels, -2.0 when no
+    background pixel.
     """
-    H = label.shape[0]
-    W = label.shape[1]
-    for j in range(count_a.shape[0]):
-        count_a[j] = 0.0
-        count_b[j] = 0.0
+    stride = width + KEY_PAD
+    nq = bins * bins * bins
+    bb = bins * bins
+    count_a = work[:nq]
+    count_b = work[nq : 2 * nq]
+    k_of = work[2 * nq : 3 * nq]
+    touched = work[3 * nq : 4 * nq]
+    bg_px = work[4 * nq : 4 * nq + width * height]  # q | row << 20 | col << 40
+    count_a[:] = 0
+    count_b[:] = 0
+    n_t = 0
     n_a = 0
     n_b = 0
-    su = 0.0
-    sv = 0.0
-    r0 = H
+    n_cov = 0
+    su = 0
+    sv = 0
+    r0 = height
     r1 = -1
-    c0 = W
+    c0 = width
     c1 = -1
-    for r in range(H):
-        for c in range(W):
-            lab = label[r, c]
-            p = r * W + c
-            if lab == _EMPTY:
-                bin_of[p] = -1
+    for r in range(height):
+        row = r * stride
+        for c in range(width):
+            n_cov += cover[row + c]
+            key = keys[row + c]
+            if key == _NO_KEY:
                 continue
-            q = (
-                ((img[r, c, 0] * bins) >> 8) * bins * bins
-                + ((img[r, c, 1] * bins) >> 8) * bins
-                + ((img[r, c, 2] * bins) >> 8)
-            )
-            bin_of[p] = q
-            if lab == _ACTOR:
-                count_a[q] += 1.0
+            q = codes[np.int64(key & np.uint64(0xFFFFFFFF))]
+            if q >= 0:
+                q = (
+                    ((bg_rgb[q, 0] * bins) >> 8) * bb
+                    + ((bg_rgb[q, 1] * bins) >> 8) * bins
+                    + ((bg_rgb[q, 2] * bins) >> 8)
+                )
+                if count_b[q] == 0 and count_a[q] == 0:
+                    touched[n_t] = q
+                    n_t += 1
+                count_b[q] += 1
+                bg_px[n_b] = q | (r << 20) | (c << 40)
+                n_b += 1
+            else:
+                j = -2 - q
+                q = (
+                    ((act_rgb[j, 0] * bins) >> 8) * bb
+                    + ((act_rgb[j, 1] * bins) >> 8) * bins
+                    + ((act_rgb[j, 2] * bins) >> 8)
+                )
+                if count_a[q] == 0 and count_b[q] == 0:
+                    touched[n_t] = q
+                    n_t += 1
+                count_a[q] += 1
                 n_a += 1
                 su += c
                 sv += r
@@ -1418,60 +1467,71 @@ def variance_ratio_image(
                 c0 = min(c0, c)
                 c1 = max(c1, c)
     if n_a < min_actor_px or n_a == 0:
-        return -1.0
-    rc = 0.5 * (r0 + r1)
-    cc = 0.5 * (c0 + c1)
-    hr = 0.5 * window_factor * (r1 - r0 + 1)
-    hc = 0.5 * window_factor * (c1 - c0 + 1)
+        return -1.0, n_a, n_cov
     if d_c_actor_factor > 0.0:
         d_c_px = d_c_actor_factor * (r1 - r0 + 1)
-    for r in range(H):
-        for c in range(W):
-            p = r * W + c
-            q = bin_of[p]
-            if q < 0 or label[r, c] == _ACTOR:
+    mask20 = (1 << 20) - 1
+    if window_factor > 0.0:  # keep the window's background pixels, in order
+        rc = 0.5 * (r0 + r1)
+        cc = 0.5 * (c0 + c1)
+        hr = 0.5 * window_factor * (r1 - r0 + 1)
+        hc = 0.5 * window_factor * (c1 - c0 + 1)
+        m = 0
+        for i in range(n_b):
+            e = bg_px[i]
+            r = (e >> 20) & mask20
+            c = e >> 40
+            if abs(r - rc) > hr or abs(c - cc) > hc:
+                count_b[e & mask20] -= 1
                 continue
-            if window_factor > 0.0 and (abs(r - rc) > hr or abs(c - cc) > hc):
-                bin_of[p] = -1
-                continue
-            count_b[q] += 1.0
-            n_b += 1
+            bg_px[m] = e
+            m += 1
+        n_b = m
     if n_b == 0:
-        return -2.0
+        return -2.0, n_a, n_cov
     ua = su / n_a
     va = sv / n_a
     hmax = math.log(1.0 / eps)
     for j in range(n_llr):
         hist_a[j] = 0.0
         hist_b[j] = 0.0
-    # I_l and its histogram bin once per occupied colour bin (stored over count_a)
-    for q in range(count_a.shape[0]):
-        if count_a[q] > 0.0 or count_b[q] > 0.0:
+    # I_l and its histogram bin once per occupied colour bin
+    for t in range(n_t):
+        q = touched[t]
+        if count_a[q] > 0 or count_b[q] > 0:
             pa = max(count_a[q] / n_a, eps)
             pb = max(count_b[q] / n_b, eps)
             h = math.log(pa / pb)
             k = int(math.floor((h + hmax) / (2.0 * hmax) * n_llr))
-            count_a[q] = min(max(k, 0), n_llr - 1)
+            k = min(max(k, 0), n_llr - 1)
+            k_of[q] = k
+            hist_a[k] += np.float64(count_a[q])
+    # beyond this squared distance the distance rounds above d_c (a relative margin of
+    # 1e-12 over the rounding of the square and the root)
+    far2 = d_c_px * d_c_px * (1.0 + 1e-12)
     wsum = 0.0
-    for r in range(H):
-        for c in range(W):
-            p = r * W + c
-            q = bin_of[p]
-            if q < 0:
-                continue
-            k = int(count_a[q])
-            if label[r, c] == _ACTOR:
-                hist_a[k] += 1.0
-            else:
-                w = 1.0
-                if weighted:
-                    du = c - ua
-                    dv = r - va
-                    d = math.sqrt(du * du + dv * dv)
-                    if d <= d_c_px:
-                        w = w_max * (1.0 - d / d_c_px) + d / d_c_px
-                hist_b[k] += w
-                wsum += w
+    kp = -1
+    acc = 0.0  # hist_b[kp], held while the pixels stay in one bin
+    for i in range(n_b):
+        e = bg_px[i]
+        k = k_of[e & mask20]
+        w = 1.0
+        if weighted:
+            du = (e >> 40) - ua
+            dv = ((e >> 20) & mask20) - va
+            d2 = du * du + dv * dv
+            if not d2 > far2:
+                d = math.sqrt(d2)
+                if d <= d_c_px:
+                    w = w_max * (1.0 - d / d_c_px) + d / d_c_px
+        if k != kp:
+            if kp >= 0:
+                hist_b[kp] = acc
+            kp = k
+            acc = hist_b[k]
+        acc += w
+        wsum += w
+    hist_b[kp] = acc
     # moments with respect to bin centres
     step = 2.0 * hmax / n_llr
     ma = 0.0
@@ -1491,7 +1551,13 @@ def variance_ratio_image(
         va_ += hist_a[j] * (hj - ma) ** 2
         vb_ += hist_b[j] * (hj - mb) ** 2
         vm_ += 0.5 * (hist_a[j] + hist_b[j]) * (hj - mm) ** 2
-    return vm_ / (va_ + vb_ + var_floor)
+    return vm_ / (va_ + vb_ + var_floor), n_a, n_cov
+
+
+def score_work_size(bins: int, width: int, height: int) -> int:
+    """Length of ``score_keys``'s int64 work array for ``bins`` per channel and a
+    ``width`` x ``height`` view."""
+    return 4 * bins**3 + width * height
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -1533,6 +1599,105 @@ def look_at_rotations(eyes, targets):  # pragma: no cover - compiled
         out[i, 1, 2] = z1
         out[i, 2, 2] = z2
     return True, out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def rotations_t_f32(q_wxyz):  # pragma: no cover - compiled
+    """The float32 transposes of the rotations of N unit quaternions (N, 4) side by side:
+    (3, 3N) float32, columns 3i..3i+2 holding R_i^T (``geometry.quat_to_rot``'s float64
+    entries, the same operations, then rounded to float32 as ``astype`` does)."""
+    n = q_wxyz.shape[0]
+    out = np.empty((3, 3 * n), np.float32)
+    for i in range(n):
+        w = q_wxyz[i, 0]
+        x = q_wxyz[i, 1]
+        y = q_wxyz[i, 2]
+        z = q_wxyz[i, 3]
+        c = 3 * i
+        # out[k, c + j] = R[j, k]
+        out[0, c + 0] = np.float32(1 - 2 * (y * y + z * z))
+        out[1, c + 0] = np.float32(2 * (x * y - w * z))
+        out[2, c + 0] = np.float32(2 * (x * z + w * y))
+        out[0, c + 1] = np.float32(2 * (x * y + w * z))
+        out[1, c + 1] = np.float32(1 - 2 * (x * x + z * z))
+        out[2, c + 1] = np.float32(2 * (y * z - w * x))
+        out[0, c + 2] = np.float32(2 * (x * z - w * y))
+        out[1, c + 2] = np.float32(2 * (y * z + w * x))
+        out[2, c + 2] = np.float32(1 - 2 * (x * x + y * y))
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def offset_poses(prod, p_enu_m):  # pragma: no cover - compiled
+    """(N * P, 3) float32: row i * P + p is ``prod[p, 3i:3i + 3]`` (float32, P rows) plus
+    the float32 rounding of ``p_enu_m[i]`` (N, 3) float64, a float32 addition each."""
+    m = prod.shape[0]
+    n = p_enu_m.shape[0]
+    out = np.empty((n * m, 3), np.float32)
+    for i in range(n):
+        o0 = np.float32(p_enu_m[i, 0])
+        o1 = np.float32(p_enu_m[i, 1])
+        o2 = np.float32(p_enu_m[i, 2])
+        c = 3 * i
+        for p in range(m):
+            r = i * m + p
+            out[r, 0] = prod[p, c] + o0
+            out[r, 1] = prod[p, c + 1] + o1
+            out[r, 2] = prod[p, c + 2] + o2
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def view_setup(eyes, centres, counts):  # pragma: no cover - compiled
+    """Per view of a replan (``counts[i]`` views, in order, look at ``centres[i]``): its
+    target (V, 3) (``np.repeat(centres, counts, axis=0)``), rotation (V, 3, 3)
+    (``look_at_rotations``), distance to the target (V,) (as ``np.linalg.norm(targets -
+    eyes, axis=1)`` computes it: ((d0 d0 + d1 d1) + d2 d2) then the root) and actor pose
+    (V,) int64. Returns (ok, targets, R, distances, pose index); ok False when an eye
+    coincides with its target."""
+    n = eyes.shape[0]
+    targets = np.empty((n, 3))
+    pose = np.empty(n, np.int64)
+    dist = np.empty(n)
+    v = 0
+    for i in range(counts.shape[0]):
+        for _ in range(counts[i]):
+            targets[v, 0] = centres[i, 0]
+            targets[v, 1] = centres[i, 1]
+            targets[v, 2] = centres[i, 2]
+            pose[v] = i
+            v += 1
+    for v in range(n):
+        d0 = targets[v, 0] - eyes[v, 0]
+        d1 = targets[v, 1] - eyes[v, 1]
+        d2 = targets[v, 2] - eyes[v, 2]
+        dist[v] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    ok, R = look_at_rotations(eyes, targets)
+    return ok, targets, R, dist, pose
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def finish_views(
+    scores, actor_px, unoccluded_px, crop, min_px, visible_frac, min_actor_px
+):  # pragma: no cover - compiled
+    """The scores (V,) float64 after the crop's hidden test and the visible fractions
+    (V,) float64 (``actor_px / unoccluded_px``, NaN where nothing is covered), both new
+    arrays. With ``crop``, a view keeps its score only with ``actor_px`` at least
+    max(min(``min_px``, ceil(``visible_frac`` x ``unoccluded_px``)), ``min_actor_px``)
+    (``detectability.crop_hidden_threshold``, the same float64 operations), else 0."""
+    n = scores.shape[0]
+    out = np.empty(n)
+    frac = np.empty(n)
+    for v in range(n):
+        u = unoccluded_px[v]
+        frac[v] = actor_px[v] / u if u > 0 else np.nan
+        s = scores[v]
+        if crop:
+            thr = max(min(min_px, np.ceil(visible_frac * np.float64(u))), min_actor_px)
+            if not actor_px[v] >= thr:
+                s = 0.0
+        out[v] = s
+    return out, frac
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -1578,61 +1743,81 @@ def score_views(
     window_factor,
     d_c_actor_factor,
 ):  # pragma: no cover - compiled
-    """Render (``render_views``) and score V views in one call (the score's window and d_c
-    as in ``variance_ratio_image``).
+    """Render and score V views in one call: per view ``draw_view`` then ``score_keys`` on
+    the same z-buffer (every work array allocated once for all views; no image is written).
 
     ``act_xyz`` holds the actor cloud at every predicted pose, concatenated; pose ``i``
     occupies ``act_offsets[i]:act_offsets[i + 1]`` (``act_rgb`` and ``act_radius``: one
-    pose's colours and radii, the same at every pose). View ``v`` looks from ``eyes[v]`` with rotation ``Rs[v]`` at the actor pose
-    ``view_actor[v]``. Returns (scores (V,) float64, points drawn (V,), actor_px (V,),
-    unoccluded_px (V,) int64): actor_px counts the pixels the actor wins in the z-test
-    against the background, unoccluded_px the pixels its splats cover at all (what a render
-    without background would label actor), from the same splat pass. A view with fewer
-    than ``min_actor_px`` actor pixels, or no background pixel, scores 0.
+    pose's colours and radii, the same at every pose). View ``v`` looks from ``eyes[v]``
+    with rotation ``Rs[v]`` at the actor pose ``view_actor[v]``. Returns (scores (V,)
+    float64, points drawn (V,), actor_px (V,), unoccluded_px (V,) int64): actor_px counts
+    the pixels the actor wins in the z-test against the background, unoccluded_px the
+    pixels its splats cover at all (what a render without background would label actor),
+    from the same splat pass. A view with fewer than ``min_actor_px`` actor pixels, or no
+    background pixel, scores 0.
     """
-    imgs, labels, drawn, actor_px, unoccluded_px = render_views(
-        bg_xyz,
-        bg_rgb,
-        bg_radius,
-        offsets,
-        box_min,
-        box_max,
-        box_pad,
-        chunk_offsets,
-        chunk_start,
-        sphere,
-        level_voxel_m,
-        act_xyz,
-        act_rgb,
-        act_radius,
-        act_offsets,
-        view_actor,
-        Rs,
-        eyes,
-        width,
-        height,
-        fx,
-        fy,
-        cx,
-        cy,
-        tan_h,
-        tan_v,
-        near_m,
-        max_range_m,
-        lod,
-        max_half_px,
-    )
     n_views = Rs.shape[0]
     scores = np.zeros(n_views, np.float64)
-    count_a = np.empty(bins * bins * bins, np.float64)
-    count_b = np.empty(bins * bins * bins, np.float64)
-    bin_of = np.empty(height * width, np.int64)
+    drawn = np.zeros(n_views, np.int64)
+    actor_px = np.zeros(n_views, np.int64)
+    unoccluded_px = np.zeros(n_views, np.int64)
+    n_keys = (height + KEY_PAD) * (width + KEY_PAD)
+    keys = np.empty(n_keys, np.uint64)
+    cover = np.empty(n_keys, np.uint8)
+    n_act = 0
+    for a in range(act_offsets.shape[0] - 1):
+        n_act = max(n_act, act_offsets[a + 1] - act_offsets[a])
+    codes = np.empty(max_drawn(offsets, n_act), np.int64)
+    geom = block_geometry(box_min, box_max, box_pad)
+    ranges = np.empty((2, sphere.shape[0] + 1), np.int64)
+    work = np.empty(4 * bins * bins * bins + width * height, np.int64)
     hist_a = np.empty(n_llr, np.float64)
     hist_b = np.empty(n_llr, np.float64)
     for v in range(n_views):
-        s = variance_ratio_image(
-            imgs[v],
-            labels[v],
+        a = view_actor[v]
+        drawn[v] = draw_view(
+            bg_xyz,
+            bg_radius,
+            offsets,
+            box_min,
+            box_max,
+            geom,
+            chunk_offsets,
+            chunk_start,
+            sphere,
+            level_voxel_m,
+            act_xyz,
+            act_radius,
+            act_offsets[a],
+            act_offsets[a + 1],
+            Rs[v],
+            eyes[v],
+            width,
+            height,
+            fx,
+            fy,
+            cx,
+            cy,
+            tan_h,
+            tan_v,
+            near_m,
+            max_range_m,
+            lod,
+            max_half_px,
+            True,
+            keys,
+            codes,
+            cover,
+            ranges,
+        )
+        s, actor_px[v], unoccluded_px[v] = score_keys(
+            keys,
+            codes,
+            cover,
+            bg_rgb,
+            act_rgb,
+            width,
+            height,
             bins,
             eps,
             w_max,
@@ -1643,9 +1828,7 @@ def score_views(
             min_actor_px,
             window_factor,
             d_c_actor_factor,
-            count_a,
-            count_b,
-            bin_of,
+            work,
             hist_a,
             hist_b,
         )
