@@ -1244,18 +1244,23 @@ def dual_active_set(c, lo, up, s, x_start, max_steps, tol):  # pragma: no cover 
     change sign first (a partial step), drop that row and go on with p. Every step raises
     the dual objective, so no working set repeats (no cycling, unlike the rounds of
     ``active_set_rounds``); for a feasible strictly convex problem it ends at the optimum.
+    When no row is violated, the held rows' multipliers are solved afresh from S_WW (the
+    step-by-step updates drift by rounding over many steps) and the rows looked at again
+    from the exact C x before it ends.
     Multipliers use ProxQP's signs (z > 0 at an upper bound, z < 0 at a lower one).
     Returns (code, steps, rows (m,), sides (m,), z (m,), k) as ``active_set_rounds``: code
     0 no row violated (rows[:k] held at sides[:k] with multipliers z[:k]), 1 ``max_steps``
     ran out, 3 a singular reduced matrix, 6 a violated row no step can repair (primal
     infeasible)."""
     m, n = c.shape
-    cx = np.empty(m)
+    cx0 = np.empty(m)
     for r in range(m):
         acc = 0.0
         for i in range(n):
             acc += c[r, i] * x_start[i]
-        cx[r] = acc
+        cx0[r] = acc
+    cx = cx0.copy()
+    refreshed = False
     rows = np.empty(m, np.int64)
     sides = np.empty(m, np.int64)
     lam = np.zeros(m)  # the held rows' multipliers, oriented (>= 0)
@@ -1276,11 +1281,31 @@ def dual_active_set(c, lo, up, s, x_start, max_steps, tol):  # pragma: no cover 
                 worst, p, side_p = cx[q] - up[q], q, 1
             if lo[q] - cx[q] > worst:
                 worst, p, side_p = lo[q] - cx[q], q, -1
+        if p < 0 and not refreshed:
+            # the multipliers and C x were updated step by step: solve the held rows'
+            # system afresh (as a round does) and look again from the exact C x
+            refreshed = True
+            for a in range(k):
+                ra = rows[a]
+                for bb in range(k):
+                    mat[a, bb] = s[ra, rows[bb]]
+                rhs[a] = cx0[ra] - (up[ra] if sides[a] > 0 else lo[ra])
+            if not _solve_small(mat, rhs, k, rr):
+                return 3, steps, rows, sides, lam, k
+            for a in range(k):
+                lam[a] = max(sides[a] * rr[a], 0.0)  # >= 0 but for rounding
+            for q in range(m):
+                acc = cx0[q]
+                for a in range(k):
+                    acc -= s[q, rows[a]] * sides[a] * lam[a]
+                cx[q] = acc
+            continue
         if p < 0:
             z = np.zeros(m)
             for a in range(k):
                 z[a] = sides[a] * lam[a]
             return 0, steps, rows, sides, z, k
+        refreshed = False
         bound_p = up[p] if side_p > 0 else lo[p]
         lam_p = 0.0
         while True:

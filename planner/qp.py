@@ -17,6 +17,7 @@ detection is weak on some infeasible problems: it then runs to ``max_iter`` and 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -461,6 +462,7 @@ class ActiveSetSolver:
         "_G",
         "_S",
         "_Y",
+        "_KKT",
         "max_rounds",
         "max_dual_steps",
         "primal_tol",
@@ -499,12 +501,13 @@ class ActiveSetSolver:
         rhs[:n] = p.C.T
         try:
             G = np.linalg.solve(base, rhs)
-            Y = np.linalg.solve(base, np.eye(n + m)[:, :])[n:]  # y_eq = Y [-g; b]
+            K_inv = np.linalg.solve(base, np.eye(n + m))
         except np.linalg.LinAlgError as e:
             raise InputError("the equality-constrained KKT matrix is singular") from e
         self._G = np.ascontiguousarray(G)
         self._S = np.ascontiguousarray(p.C @ G[:n])
-        self._Y = np.ascontiguousarray(Y)
+        self._Y = np.ascontiguousarray(K_inv[n:])  # y_eq = Y [-g; b]
+        self._KKT = _ro(base)
         self.max_rounds = int(max_rounds)
         self.max_dual_steps = int(max_dual_steps)
         self.primal_tol = float(primal_tol)
@@ -514,6 +517,64 @@ class ActiveSetSolver:
     def n(self) -> int:
         """Number of variables."""
         return int(self._H.shape[0])
+
+    @classmethod
+    def joint(
+        cls,
+        parts: Sequence[ActiveSetSolver],
+        C_extra: np.ndarray,
+        l_extra: np.ndarray,
+        u_extra: np.ndarray,
+    ) -> ActiveSetSolver:
+        """The solver of the problem that stacks ``parts``' variables (block-diagonal H, A,
+        C; their equalities in order) with the rows ``C_extra`` (h, sum n) over all of them
+        below their rows, bounds ``l_extra`` / ``u_extra`` (the smoother's 3-axis QP with
+        half-spaces). The equality KKT matrix is block-diagonal, so its inverse applied to
+        a row is each part's applied to that row's columns: only the extra rows are solved
+        for (a small solve per part); the parts' own matrices are reused, and S's blocks
+        between different parts' rows are zero. Settings from ``parts[0]``."""
+        n_k = [q.n for q in parts]
+        m_k = [q._A.shape[0] for q in parts]
+        r_k = [q._C.shape[0] for q in parts]
+        N, M, h = sum(n_k), sum(m_k), C_extra.shape[0]
+        R = sum(r_k) + h
+        ox = np.cumsum([0, *n_k])
+        oy = np.cumsum([0, *m_k])
+        oc = np.cumsum([0, *r_k])
+        H = np.zeros((N, N))
+        A = np.zeros((M, N))
+        C = np.zeros((R, N))
+        G = np.zeros((N + M, R))
+        S = np.zeros((R, R))
+        Y = np.zeros((M, N + M))
+        C[oc[-1] :] = C_extra
+        for k, q in enumerate(parts):
+            xs, ys, cs = slice(ox[k], ox[k + 1]), slice(oy[k], oy[k + 1]), slice(oc[k], oc[k + 1])
+            n = n_k[k]
+            H[xs, xs] = q._H
+            A[ys, xs] = q._A
+            C[cs, xs] = q._C
+            G[xs, cs] = q._G[:n]
+            G[N + oy[k] : N + oy[k + 1], cs] = q._G[n:]
+            E = C_extra[:, xs]  # the extra rows on this part's variables
+            G_e = np.linalg.solve(q._KKT, np.vstack([E.T, np.zeros((m_k[k], h))]))
+            G[xs, oc[-1] :] = G_e[:n]
+            G[N + oy[k] : N + oy[k + 1], oc[-1] :] = G_e[n:]
+            S[cs, cs] = q._S
+            S[cs, oc[-1] :] = q._C @ G_e[:n]
+            S[oc[-1] :, cs] = E @ q._G[:n]
+            S[oc[-1] :, oc[-1] :] += E @ G_e[:n]
+            Y[ys, xs] = q._Y[:, :n]
+            Y[ys, N + oy[k] : N + oy[k + 1]] = q._Y[:, n:]
+        out = object.__new__(cls)
+        first = parts[0]
+        out._H, out._A, out._C = _ro(H), _ro(A), _ro(C)
+        out._l = _ro(np.concatenate([*(q._l for q in parts), np.asarray(l_extra, np.float64)]))
+        out._u = _ro(np.concatenate([*(q._u for q in parts), np.asarray(u_extra, np.float64)]))
+        out._G, out._S, out._Y, out._KKT = G, S, Y, np.zeros((0, 0))  # no joint of joints
+        out.max_rounds, out.max_dual_steps = first.max_rounds, first.max_dual_steps
+        out.primal_tol, out.dual_tol = first.primal_tol, first.dual_tol
+        return out
 
     def solve(self, g: np.ndarray, b: np.ndarray, x_start: np.ndarray) -> QpSolution | None:
         """The verified optimum for ``g`` (n,), ``b`` (n_eq,); ``x_start`` (n,) must be the

@@ -270,7 +270,8 @@ class SmoothResult:
     method : str
         ``"closed_form"`` (no inequality active), ``"active_set"`` (every axis whose closed
         form violated a limit was solved by the verified active-set method), ``"qp"`` (at
-        least one such axis needed ProxQP) or ``"joint_qp"`` (with half-spaces).
+        least one such axis needed ProxQP); with half-spaces ``"joint_active_set"`` (the
+        3-axis problem by the verified active-set method) or ``"joint_qp"`` (ProxQP).
     """
 
     status: str
@@ -842,14 +843,25 @@ class SplineSmoother:
             row = derivative_rows(p.order, 0, h.t_s - t[i])
             for k in range(3):
                 C_hs[j, offsets[k] + i * K : offsets[k] + (i + 1) * K] = h.normal[k] * row
+        l_hs = np.array([h.offset_m for h in hs])
+        u_hs = np.full(len(hs), np.inf)
+        # the exact active set first, from the equality optimum (the closed form, slacks 0),
+        # the range-space matrices assembled from the axes' own (no new factorisation)
+        x_eq = np.zeros(n)
+        for k in range(3):
+            x_eq[offsets[k] : offsets[k] + n_c] = free[:, k]
+        joint = ActiveSetSolver.joint([grid.active_set(k) for k in range(3)], C_hs, l_hs, u_hs)
+        sol = joint.solve(g, b, x_eq)
+        if sol is not None:
+            return self._joint_result(grid, t, w, hs, sol, offsets, "joint_active_set")
         qp = QpProblem(
             H=H,
             g=g,
             A=A,
             b=b,
             C=np.vstack([C_lim, C_hs]),
-            l=np.concatenate([l_lim, np.array([h.offset_m for h in hs])]),
-            u=np.concatenate([u_lim, np.full(len(hs), np.inf)]),
+            l=np.concatenate([l_lim, l_hs]),
+            u=np.concatenate([u_lim, u_hs]),
         )
         start = free
         prev = warm_start.trajectory if isinstance(warm_start, SmoothResult) else warm_start
@@ -865,6 +877,22 @@ class SplineSmoother:
         sol = solve_qp(
             qp, x0=x0, eps_abs=p.qp_eps_abs, eps_rel=_JOINT_EPS_REL, max_iter=p.qp_max_iter
         )
+        return self._joint_result(grid, t, w, hs, sol, offsets, "joint_qp")
+
+    def _joint_result(
+        self,
+        grid: _Grid,
+        t: np.ndarray,
+        w: np.ndarray,
+        hs: tuple[HalfSpace, ...],
+        sol: QpSolution,
+        offsets: np.ndarray,
+        method: str,
+    ) -> SmoothResult:
+        """The ``SmoothResult`` of a joint solve (its slacks read as relaxed limits, the
+        half-spaces checked on the curve)."""
+        n_seg = t.shape[0] - 1
+        n_c = n_seg * (self.params.order + 1)
         coeffs = np.stack([sol.x[offsets[k] : offsets[k] + n_c] for k in range(3)], axis=-1)
         relaxed: list[str] = []
         max_excess = 0.0
@@ -886,7 +914,7 @@ class SplineSmoother:
                 primal_residual=sol.primal_residual,
                 limit_excess=max_excess,
                 detail=f"joint QP with {len(hs)} half-space(s): {sol.status} (violation {sol.primal_residual:.3g})",
-                method="joint_qp",
+                method=method,
             )
         traj = self._trajectory(grid, t, coeffs)
         notes = list(relaxed)
@@ -905,7 +933,7 @@ class SplineSmoother:
             primal_residual=sol.primal_residual,
             limit_excess=max_excess,
             detail="; ".join(notes) if notes else "solved",
-            method="joint_qp",
+            method=method,
         )
 
 

@@ -580,7 +580,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cats = {
         "free": [c for c in calls if c["method"] == "closed_form"],
         "limits": [c for c in calls if c["method"] in ("active_set", "qp")],
-        "halfspaces": [c for c in calls if c["method"] == "joint_qp"],
+        "halfspaces": [c for c in calls if c["method"] in ("joint_qp", "joint_active_set")],
     }
     clock = time.thread_time if args.timer == "cpu" else time.perf_counter
     return {cat: _category(cat, cs, args.repeats, clock) for cat, cs in cats.items()}

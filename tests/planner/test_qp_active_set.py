@@ -395,3 +395,74 @@ def test_the_dual_method_answers_where_the_rounds_cycle(soft):
             gain = np.abs(sol.z).sum() * ref.primal_residual
             assert sol.objective <= ref.objective + gain + 1e-9 * max(1.0, abs(ref.objective))
     assert covered >= 3
+
+
+def test_the_joint_solver_from_the_axes_equals_one_built_from_scratch():
+    """``ActiveSetSolver.joint`` (the 3-axis problem with coupling rows, assembled from the
+    axes' own range-space matrices) against the solver built from the stacked matrices
+    directly; and its answers on half-space problems satisfy the full problem's optimality
+    conditions and match a tight ProxSuite solve."""
+    from darhp.planner.qp import QpProblem
+    from darhp.planner.trajectory import derivative_rows
+
+    rng = np.random.default_rng(51)
+    grid = smoothing._Grid(np.diff(TIMES), PARAMS)
+    parts = [grid.active_set(k) for k in range(3)]
+    H, A, C_lim, l_lim, u_lim, offsets = grid.joint_blocks()
+    n = H.shape[0]
+    solved = 0
+    for trial in range(12):
+        h = int(rng.integers(1, 5))
+        C_hs = np.zeros((h, n))
+        for j in range(h):
+            seg = int(rng.integers(0, 4))
+            row = derivative_rows(5, 0, float(rng.uniform(0, 1.0)))
+            normal = rng.normal(size=3)
+            normal /= np.linalg.norm(normal)
+            for k in range(3):
+                C_hs[j, offsets[k] + seg * 6 : offsets[k] + (seg + 1) * 6] = normal[k] * row
+        l_hs, u_hs = rng.uniform(-1.0, 3.0, h), np.full(h, np.inf)
+        joint = ActiveSetSolver.joint(parts, C_hs, l_hs, u_hs)
+        if trial < 3:
+            full = ActiveSetSolver(
+                H, A, np.vstack([C_lim, C_hs]), np.r_[l_lim, l_hs], np.r_[u_lim, u_hs]
+            )
+            for name in ("_H", "_A", "_C", "_l", "_u"):
+                np.testing.assert_array_equal(getattr(joint, name), getattr(full, name))
+            for name in ("_G", "_S", "_Y"):
+                want = getattr(full, name)
+                np.testing.assert_allclose(
+                    getattr(joint, name), want, rtol=0, atol=1e-9 * np.abs(want).max()
+                )
+        w = np.cumsum(rng.uniform(-2.0, 2.0, (4, 3)), axis=0) + np.array([0.0, 0.0, 3.0])
+        state = np.stack([P0, rng.normal(0, 1.0, 3), A0])
+        g = np.zeros(n)
+        b = np.zeros(A.shape[0])
+        x_eq = np.zeros(n)
+        r = 0
+        for k, tpl in enumerate(grid.axes):
+            gk, bk = smoothing._linear_terms(grid.st, tpl.n, w[:, k], state[:, k], tpl.A.shape[0])
+            g[offsets[k] : offsets[k + 1]] = gk
+            b[r : r + len(bk)] = bk
+            r += len(bk)
+        qp = QpProblem(
+            H=H,
+            g=g,
+            A=A,
+            b=b,
+            C=np.vstack([C_lim, C_hs]),
+            l=np.r_[l_lim, l_hs],
+            u=np.r_[u_lim, u_hs],
+        )
+        x_eq = closed_form(qp)
+        sol = joint.solve(g, b, x_eq)
+        if sol is None:  # ProxQP then (some of these random planes are infeasible)
+            continue
+        solved += 1
+        assert_kkt_optimal(qp, sol)
+        ref = solve_qp(qp, eps_abs=1e-10, eps_rel=1e-12, max_iter=4000, max_iter_in=200)
+        if ref.ok:
+            gain = np.abs(sol.z).sum() * ref.primal_residual
+            assert sol.objective <= ref.objective + gain + 1e-9 * max(1.0, abs(ref.objective))
+            np.testing.assert_allclose(sol.x[:24], ref.x[:24], atol=1e-5)
+    assert solved >= 5  # 6 of 12 here; 10 of 11 of the planner's recorded repairs

@@ -106,8 +106,9 @@ def test_joint_without_halfspaces_equals_per_axis_solve():
         a = smooth(TIMES, WAYPOINTS, P0, v0, A0, sm)
         b = smooth(TIMES, WAYPOINTS, P0, v0, A0, sm, halfspaces=FAR)
         assert a.ok and b.ok and a.status == b.status
-        assert (
-            a.method in ("active_set", "qp") and b.method == "joint_qp"
+        assert a.method in ("active_set", "qp") and b.method in (
+            "joint_active_set",
+            "joint_qp",
         )  # a limit binds on some axis: both QPs ran
         # both solved to eps_abs 1e-7 on a problem with condition ~1e8: agree to ~1e-6
         np.testing.assert_allclose(b.trajectory.coefficients, a.trajectory.coefficients, atol=1e-5)
