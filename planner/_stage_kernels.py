@@ -1118,29 +1118,8 @@ def active_set_rounds(c, lo, up, s, x_start, max_rounds, tol, dual_tol):  # prag
             for bb in range(k):
                 mat[a, bb] = s[ra, rows[bb]]
             rhs[a] = cx0[ra] - (up[ra] if sides[a] > 0 else lo[ra])
-        for col in range(k):
-            piv = col
-            big = abs(mat[col, col])
-            for r in range(col + 1, k):
-                if abs(mat[r, col]) > big:
-                    piv, big = r, abs(mat[r, col])
-            if not big > 0.0 or not math.isfinite(big):
-                return 3, rnd, rows, sides, z, k
-            if piv != col:
-                for q in range(k):
-                    mat[col, q], mat[piv, q] = mat[piv, q], mat[col, q]
-                rhs[col], rhs[piv] = rhs[piv], rhs[col]
-            for r in range(col + 1, k):
-                f = mat[r, col] / mat[col, col]
-                if f != 0.0:
-                    for q in range(col, k):
-                        mat[r, q] -= f * mat[col, q]
-                    rhs[r] -= f * rhs[col]
-        for a in range(k - 1, -1, -1):
-            acc = rhs[a]
-            for q in range(a + 1, k):
-                acc -= mat[a, q] * z[q]
-            z[a] = acc / mat[a, a]
+        if not _solve_small(mat, rhs, k, z):
+            return 3, rnd, rows, sides, z, k
         scale = 1.0
         for a in range(k):
             if not math.isfinite(z[a]):

@@ -78,21 +78,17 @@ class _Worker:
         self.proc.wait(timeout=60)
 
 
+def _git(checkout: str, *args: str) -> str:
+    return subprocess.run(
+        ["git", "-C", checkout, *args], capture_output=True, text=True, timeout=10
+    ).stdout.strip()
+
+
 def _commit(checkout: str) -> str | None:
     """The checkout's commit, "+dirty" when its files differ from it; None outside git."""
     try:
-        head = subprocess.run(
-            ["git", "-C", checkout, "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", checkout, "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-        ).stdout.strip()
+        head = _git(checkout, "rev-parse", "--short", "HEAD")
+        dirty = _git(checkout, "status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.TimeoutExpired):
         return None
     return (head + ("+dirty" if dirty else "")) or None
