@@ -7,9 +7,11 @@ machine is): the warm-up compiled the kernels and finished before the arm comman
 never took its compiler lock (no compile, no cache load) from the arm command on; and the
 stream never paused: no interval between setpoints reached ``MAX_PAUSE_S``. That bound is
 above a busy machine's scheduling noise (the 50 Hz stream's worst interval was 40-52 ms
-at load 3-4, up to 0.42 s at load 14 with six other jobs on 2 cores) and far below the pause
-a compile or cache load in flight caused (2.06 s); the 100 ms goal itself is measured, not
-asserted here (service/README.md, "Cold start").
+at load 3-4, up to 0.42 s at load 14 with six other jobs on 2 cores, and 0.52 / 0.59 s once
+each in CI runs on this 2-core VM, where the same flight run again alone gave 28 ms) and
+below the pause a compile or cache load in flight caused (2.06 s); the compiler lock itself
+is asserted directly. The 100 ms goal is measured, not asserted here (service/README.md,
+"Cold start").
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-MAX_PAUSE_S = 0.5
+MAX_PAUSE_S = 1.0
 
 
 def test_first_flight_from_an_empty_numba_cache(tmp_path: Path) -> None:
