@@ -91,7 +91,11 @@ def test_poses_are_stored_while_a_cloud_is_being_decoded(isolated_pair, monkeypa
             assert store.wait_until(
                 lambda st: abs(st.latest_pose().stamp_s - stamps[-1]) < 1e-6, TIMEOUT_S
             )
-            assert store.counters()["rx/target/pose"]["accepted"] == before + 10
+            # every one of the 10 stored while the decode is held (a pose the link-up loop
+            # sent just before may still land after ``before`` was read: >=, and the stamps)
+            assert store.counters()["rx/target/pose"]["accepted"] >= before + 10
+            stored = {round(p.stamp_s, 6) for p in store.pose_history()}
+            assert {round(x, 6) for x in stamps} <= stored
             assert store.map_cloud() is None  # the map decode is still held
         finally:
             blocker.release.set()
